@@ -1,0 +1,89 @@
+"""The one small interface between a campaign and a vehicle.
+
+A campaign never sees MAVLink: it asks a :class:`VehicleLink` to connect, to bring the vehicle
+to rest at a heading, to fly one trial's command sequence, and gets back a :class:`TrialRecord`
+on the trial's own sample grid, aligned by the vehicle's timestamps. Backends live beside this
+file (``pymavlink_link.py``, ``mavsdk_link.py``); ``simulated.py`` is the no-MAVLink stand-in
+used by ``gcs-ilc simulate``. Wire protocol: ``docs/vehicle-protocol.md``.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VehicleInfo:
+    """What was learned about the vehicle on connect."""
+
+    system_id: int
+    component_id: int
+    autopilot: str  # "px4", "ardupilot", ...
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    """One flown trial on its sample grid (length N = len(commands)).
+
+    ``heading_deg`` is the reported heading, wrapped as the vehicle sent it, NaN where a sample
+    is missing; unwrapping against the reference is the campaign's job. ``vehicle_time_ms`` is
+    the vehicle's ``time_boot_ms`` of each sample (-1 where missing). ``valid`` is False when the
+    record cannot be learned from; ``reason`` says why in a few words.
+    """
+
+    heading_deg: np.ndarray
+    vehicle_time_ms: np.ndarray
+    valid: bool = True
+    reason: str = ""
+    target_echo_deg: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+
+ProgressCallback = Callable[[int, int], None]  # (samples done, samples total)
+
+
+class VehicleLink(abc.ABC):
+    """A vehicle that can fly heading trials. Implementations translate their backend's errors
+    into :mod:`gcs_ilc.errors` (LinkError, VehicleRefused, PilotTookOver) in one place."""
+
+    @abc.abstractmethod
+    def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
+        """Wait for the vehicle's heartbeat and handshake; raise LinkError on timeout."""
+
+    @abc.abstractmethod
+    def rest_at(self, heading_deg: float, tolerance_deg: float, samples: int,
+                timeout_s: float) -> float:
+        """Arm if needed, take control (OFFBOARD with a setpoint stream at ``heading_deg``) and
+        return the heading once it changed by less than ``tolerance_deg`` over ``samples``
+        consecutive samples. Raise LinkError on timeout or lost link."""
+
+    @abc.abstractmethod
+    def fly_trial(self, commands_deg: np.ndarray, sample_time_s: float,
+                  progress: ProgressCallback | None = None) -> TrialRecord:
+        """Fly one trial: one command per sample (continuous degrees, wrapped here for the
+        wire). Return the record; a lost link or a mode change gives an invalid record (and a
+        mode change also raises PilotTookOver after the record is returned via ``last_record``)."""
+
+    @abc.abstractmethod
+    def hold(self) -> None:
+        """Stop commanding and leave the vehicle holding (AUTO.LOITER). Never raises."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the connection. Never raises."""
+
+    def set_tlog(self, path) -> None:  # noqa: B027 - optional for backends without raw access
+        """Record raw traffic in both directions to ``path`` (a .tlog) until the next call;
+        ``None`` stops recording."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
