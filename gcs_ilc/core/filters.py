@@ -1,0 +1,349 @@
+"""Discrete LTI filters on finite trials.
+
+A filter is an operator on one trial's samples. Elementary pieces are transfer functions in
+powers of z^-1 with an optional integer lead, and forward-backward (zero-phase) versions of
+them; composites (series, sums, ``1 - X``, integer powers) are kept as expression trees and
+applied piece by piece, never expanded into one high-order polynomial pair: expanding Δ of
+design 4 (eq. (12)) that way and running ``lfilter`` on it is off by about 5 %.
+
+Conventions for a finite trial of N samples (the operator every filter applies, and the one
+its :meth:`Filter.lifted` matrix represents exactly):
+
+- causal pieces run from zero initial state;
+- a lead of d samples uses the input held at its last sample for the d samples past the end;
+- a zero-phase piece filters forward then backward; its ``edge`` rule says what it assumes
+  outside the trial (see :class:`ZeroPhase`).
+
+Frequencies are in rad/sample (``w``) unless a name says ``_hz``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from gcs_ilc.errors import FilterError
+
+__all__ = [
+    "Filter",
+    "TransferFunction",
+    "ZeroPhase",
+    "Series",
+    "Sum",
+    "identity",
+    "gain",
+    "EDGE_RULES",
+]
+
+EDGE_RULES = ("hold", "zero", "odd", "even")
+
+
+def _as_trial(x) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"x must be 1-D (N,) or 2-D (N, M), got shape {x.shape}")
+    if x.shape[0] == 0:
+        raise ValueError("x must have at least one sample, got 0")
+    return x
+
+
+class Filter:
+    """An LTI operator on finite trials. Compose with ``*`` (series: ``A * B`` applies B
+    first), ``+``, ``-``, unary ``-``, a number on either side, and ``** n`` (n >= 0)."""
+
+    def apply(self, x) -> np.ndarray:
+        """Apply to one trial ``x`` of shape (N,), or to M trials at once, shape (N, M)."""
+        raise NotImplementedError
+
+    def freqresp(self, w) -> np.ndarray:
+        """Frequency response at ``w`` rad/sample (the non-finite-trial, textbook one)."""
+        raise NotImplementedError
+
+    @property
+    def is_causal(self) -> bool:
+        """True when every piece is causal from zero state (lower-triangular Toeplitz)."""
+        raise NotImplementedError
+
+    def lifted(self, n_samples: int) -> np.ndarray:
+        """The N x N matrix of this operator on an N-sample trial: ``F.lifted(N) @ x ==
+        F.apply(x)``. O(N^2) memory: for analysis, not for applying."""
+        return self.apply(np.eye(n_samples))
+
+    def freqresp_hz(self, f_hz, sample_time_s: float) -> np.ndarray:
+        return self.freqresp(2.0 * np.pi * np.asarray(f_hz, dtype=float) * sample_time_s)
+
+    # --- algebra -------------------------------------------------------------------------
+    def __mul__(self, other):
+        other = _coerce(other)
+        if other is NotImplemented:
+            return NotImplemented
+        return Series((self, other))
+
+    def __rmul__(self, other):
+        other = _coerce(other)
+        if other is NotImplemented:
+            return NotImplemented
+        return Series((other, self))
+
+    def __add__(self, other):
+        other = _coerce(other)
+        if other is NotImplemented:
+            return NotImplemented
+        return Sum(((1.0, self), (1.0, other)))
+
+    def __radd__(self, other):
+        other = _coerce(other)
+        if other is NotImplemented:
+            return NotImplemented
+        return Sum(((1.0, other), (1.0, self)))
+
+    def __sub__(self, other):
+        other = _coerce(other)
+        if other is NotImplemented:
+            return NotImplemented
+        return Sum(((1.0, self), (-1.0, other)))
+
+    def __rsub__(self, other):
+        other = _coerce(other)
+        if other is NotImplemented:
+            return NotImplemented
+        return Sum(((1.0, other), (-1.0, self)))
+
+    def __neg__(self):
+        return Sum(((-1.0, self),))
+
+    def __pow__(self, n):
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+            raise ValueError(f"filter power must be an integer >= 0, got {n!r}")
+        if n == 0:
+            return identity()
+        if n == 1:
+            return self
+        return Series((self,) * int(n))
+
+
+def _coerce(value):
+    if isinstance(value, Filter):
+        return value
+    if isinstance(value, int | float | np.floating | np.integer) and not isinstance(value, bool):
+        return gain(float(value))
+    return NotImplemented
+
+
+@dataclass(frozen=True, eq=False)
+class TransferFunction(Filter):
+    """H(z) = z^lead * (num[0] + num[1] z^-1 + ...) / (den[0] + den[1] z^-1 + ...).
+
+    Output at sample t uses input up to t + lead; past the trial's end the input is held at its
+    last sample. ``den[0]`` must be non-zero (a causal recursion).
+    """
+
+    num: tuple
+    den: tuple = (1.0,)
+    lead: int = 0
+
+    def __post_init__(self):
+        num = tuple(float(v) for v in np.atleast_1d(np.asarray(self.num, dtype=float)))
+        den = tuple(float(v) for v in np.atleast_1d(np.asarray(self.den, dtype=float)))
+        if not num or not den:
+            raise FilterError(f"num and den need at least one coefficient, got {num}, {den}")
+        if not all(map(math.isfinite, num + den)):
+            raise FilterError(f"coefficients must be finite, got num={num} den={den}")
+        if den[0] == 0.0:
+            raise FilterError(f"den[0] must be non-zero (causal recursion), got den={den}")
+        if isinstance(self.lead, bool) or int(self.lead) != self.lead or self.lead < 0:
+            raise FilterError(f"lead must be an integer >= 0, got {self.lead!r}")
+        object.__setattr__(self, "num", num)
+        object.__setattr__(self, "den", den)
+        object.__setattr__(self, "lead", int(self.lead))
+        object.__setattr__(self, "_sos", _to_sos(num, den))
+
+    @property
+    def poles(self) -> np.ndarray:
+        return np.roots(self.den) if len(self.den) > 1 else np.zeros(0)
+
+    @property
+    def is_stable(self) -> bool:
+        return bool(np.all(np.abs(self.poles) < 1.0))
+
+    @property
+    def is_causal(self) -> bool:
+        return self.lead == 0
+
+    def _causal(self, x: np.ndarray) -> np.ndarray:
+        if self._sos is None:
+            return signal.lfilter(self.num, self.den, x, axis=0)
+        return signal.sosfilt(self._sos, x, axis=0)
+
+    def apply(self, x) -> np.ndarray:
+        x = _as_trial(x)
+        if self.lead == 0:
+            return self._causal(x)
+        held = np.repeat(x[-1:], self.lead, axis=0)
+        return self._causal(np.concatenate([x, held], axis=0))[self.lead :]
+
+    def freqresp(self, w) -> np.ndarray:
+        w = np.asarray(w, dtype=float)
+        zinv = np.exp(-1j * w)
+        b = np.polyval(self.num[::-1], zinv)
+        a = np.polyval(self.den[::-1], zinv)
+        return np.exp(1j * w * self.lead) * b / a
+
+
+def _to_sos(num, den):
+    """Second-order sections for recursions above order 2 (accuracy); None means lfilter."""
+    if len(den) <= 3:
+        return None
+    b = np.asarray(num)
+    a = np.asarray(den)
+    n = max(len(b), len(a))
+    b = np.pad(b, (0, n - len(b)))
+    a = np.pad(a, (0, n - len(a)))
+    return signal.tf2sos(b, a)
+
+
+def identity() -> TransferFunction:
+    return TransferFunction((1.0,), (1.0,))
+
+
+def gain(k: float) -> TransferFunction:
+    return TransferFunction((float(k),), (1.0,))
+
+
+@dataclass(frozen=True, eq=False)
+class ZeroPhase(Filter):
+    """Forward-backward application of a causal filter F: frequency response |F|^2, no phase.
+
+    ``edge`` is what the two passes assume outside the trial:
+
+    - ``hold`` (default): no padding; each pass starts in the steady state of its first input
+      sample, as if that sample had been held forever (scipy ``sosfiltfilt(padtype=None)``).
+      This keeps the finite-trial ILC iteration contractive where the frequency-domain checks
+      say it should be (spectral radius 0.09 on the paper's scenario 1, against 1.28 when the
+      trial is also padded with its held edge values before filtering).
+    - ``zero``: no extension; both passes start from zero state.
+    - ``odd`` / ``even``: scipy's reflection padding (``sosfiltfilt`` default length).
+      ``odd`` with a one-step-lead inverse L can make the finite-trial iteration diverge
+      although ||Q(1 - PL)||∞ < 1; ``gcs-ilc check`` computes the finite-trial truth.
+    """
+
+    inner: Filter
+    edge: str = "hold"
+
+    def __post_init__(self):
+        if self.edge not in EDGE_RULES:
+            raise FilterError(f"edge must be one of {', '.join(EDGE_RULES)}, got {self.edge!r}")
+        sos = _sections_of(self.inner)
+        if sos is None:
+            raise FilterError("a zero-phase filter needs a causal transfer function or a series of them")
+        object.__setattr__(self, "_sos", sos)
+        poles = np.concatenate([np.roots(row[3:]) for row in sos]) if len(sos) else np.zeros(0)
+        if poles.size and float(np.max(np.abs(poles))) >= 1.0:
+            raise FilterError("a zero-phase filter must be stable")
+
+    @property
+    def is_causal(self) -> bool:
+        return False
+
+    def apply(self, x) -> np.ndarray:
+        x = _as_trial(x)
+        sos = self._sos
+        if self.edge in ("odd", "even"):
+            return signal.sosfiltfilt(sos, x, axis=0, padtype=self.edge)
+        if self.edge == "zero":
+            y = signal.sosfilt(sos, x, axis=0)
+            return signal.sosfilt(sos, y[::-1], axis=0)[::-1]
+        return signal.sosfiltfilt(sos, x, axis=0, padtype=None)
+
+    def freqresp(self, w) -> np.ndarray:
+        return np.abs(self.inner.freqresp(w)) ** 2 + 0j
+
+
+def _sections_of(f: Filter):
+    """The (n, 6) SOS array of a causal TF or a series of them, or None."""
+    if isinstance(f, TransferFunction):
+        if f.lead != 0:
+            return None
+        if f._sos is not None:
+            return f._sos
+        b = np.pad(np.asarray(f.num), (0, max(0, 3 - len(f.num))))
+        a = np.pad(np.asarray(f.den), (0, max(0, 3 - len(f.den))))
+        if len(b) > 3:
+            return signal.tf2sos(*_same_length(f.num, f.den))
+        return np.concatenate([b, a])[None, :]
+    if isinstance(f, Series):
+        parts = [_sections_of(g) for g in f.factors]
+        if any(p is None for p in parts):
+            return None
+        return np.vstack(parts)
+    return None
+
+
+def _same_length(b, a):
+    n = max(len(b), len(a))
+    return np.pad(np.asarray(b), (0, n - len(b))), np.pad(np.asarray(a), (0, n - len(a)))
+
+
+@dataclass(frozen=True, eq=False)
+class Series(Filter):
+    """factors[0] * factors[1] * ...: the last factor is applied first."""
+
+    factors: tuple
+
+    def __post_init__(self):
+        flat = []
+        for f in self.factors:
+            flat.extend(f.factors if isinstance(f, Series) else (f,))
+        object.__setattr__(self, "factors", tuple(flat))
+
+    @property
+    def is_causal(self) -> bool:
+        return all(f.is_causal for f in self.factors)
+
+    def apply(self, x) -> np.ndarray:
+        y = _as_trial(x)
+        for f in reversed(self.factors):
+            y = f.apply(y)
+        return y
+
+    def freqresp(self, w) -> np.ndarray:
+        out = np.ones_like(np.asarray(w, dtype=float), dtype=complex)
+        for f in self.factors:
+            out = out * f.freqresp(w)
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Sum(Filter):
+    """sum_i c_i * F_i, given as ((c_1, F_1), (c_2, F_2), ...)."""
+
+    terms: tuple
+
+    def __post_init__(self):
+        flat = []
+        for c, f in self.terms:
+            if isinstance(f, Sum):
+                flat.extend((c * ci, fi) for ci, fi in f.terms)
+            else:
+                flat.append((float(c), f))
+        object.__setattr__(self, "terms", tuple(flat))
+
+    @property
+    def is_causal(self) -> bool:
+        return all(f.is_causal for _, f in self.terms)
+
+    def apply(self, x) -> np.ndarray:
+        x = _as_trial(x)
+        out = np.zeros_like(x)
+        for c, f in self.terms:
+            out = out + c * f.apply(x)
+        return out
+
+    def freqresp(self, w) -> np.ndarray:
+        out = np.zeros_like(np.asarray(w, dtype=float), dtype=complex)
+        for c, f in self.terms:
+            out = out + c * f.freqresp(w)
+        return out
