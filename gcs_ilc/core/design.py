@@ -25,8 +25,9 @@ TABLE1 = {1: (1, 0, 0), 2: (1, 0, 1), 3: (1, 1, 1), 4: (1, 1, 2)}
 
 
 # --- Q ------------------------------------------------------------------------------------
-def butterworth_q(cutoff_hz: float, order: int, sample_time_s: float, zero_phase: bool = True,
-                  edge: str = "hold") -> Filter:
+def butterworth_q(
+    cutoff_hz: float, order: int, sample_time_s: float, zero_phase: bool = True, edge: str = "hold"
+) -> Filter:
     """Butterworth low-pass of ``order`` at ``cutoff_hz`` (-3 dB of one pass; a zero-phase
     Q is -6 dB there, with |Q| = |Q_causal|^2), as second-order sections."""
     nyquist_hz = 0.5 / sample_time_s
@@ -173,8 +174,9 @@ class BandCheck:
         return self.peak < self.bound if self.strict else self.peak <= self.bound + 1e-12
 
 
-def band_checks(P, Q, L, sample_time_s: float, band_hz: float, kmn=None,
-                points: int = 2000) -> list[BandCheck]:
+def band_checks(
+    P, Q, L, sample_time_s: float, band_hz: float, kmn=None, points: int = 2000
+) -> list[BandCheck]:
     """Guideline checks (5), (9) and, with a compensator, (17) over (0, band_hz]."""
     f = np.linspace(band_hz / points, band_hz, points)
     w = 2.0 * np.pi * f * sample_time_s

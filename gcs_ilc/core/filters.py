@@ -238,7 +238,9 @@ class ZeroPhase(Filter):
             raise FilterError(f"edge must be one of {', '.join(EDGE_RULES)}, got {self.edge!r}")
         sos = _sections_of(self.inner)
         if sos is None:
-            raise FilterError("a zero-phase filter needs a causal transfer function or a series of them")
+            raise FilterError(
+                "a zero-phase filter needs a causal transfer function or a series of them"
+            )
         object.__setattr__(self, "_sos", sos)
         poles = np.concatenate([np.roots(row[3:]) for row in sos]) if len(sos) else np.zeros(0)
         if poles.size and float(np.max(np.abs(poles))) >= 1.0:
