@@ -1,0 +1,71 @@
+# gcs-ilc default mission: the example of SPEC.md, flown on the embedded sitl-mock.
+# Every key is explained once here; the paper_scenario*.yaml files use the same format.
+# Try a variant without copying this file:  gcs-ilc simulate missions/default.yaml --set ilc.compensator.design=3
+
+name: default                 # free text; names the run folder
+sample_time_s: 0.1            # Ts: one command and one heading sample per 0.1 s (10 Hz)
+
+# The repeated heading trajectory r, sampled at t_k = k * Ts from 0 to the last time.
+# waypoints: [time_s, heading_deg], times from 0, strictly increasing, on the Ts grid,
+# straight lines in between.  Alternatives:
+#   reference: {sine: {amplitude_deg: 20, frequency_hz: 0.1, duration_s: 40, offset_deg: 0, phase_deg: 0}}
+#   reference: {csv: ref.csv}   # columns time_s,heading_deg on the grid, path relative to this file
+reference:
+  waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]
+
+# Nominal model P-hat of the closed-loop heading dynamics, num/den in powers of z^-1
+# (eq. (20) of the paper: 0.01241 z^-1 / (0.9829 - 1.775 z^-1 + 0.8041 z^-2)).
+# L and Δ are designed on it.  den[0] != 0 and all poles inside the unit circle.
+model:
+  num: [0, 0.01241]
+  den: [0.9829, -1.775, 0.8041]
+
+ilc:
+  # Q filter: Butterworth low-pass (cutoff below Nyquist = 1/(2 Ts)), zero-phase by default;
+  # edge: hold | zero | odd | even = how the zero-phase pass treats the trial's ends.
+  # Or an explicit causal filter {num: [...], den: [...], lead: 0}.
+  Q: {lowpass: {cutoff_hz: 0.6, order: 2, zero_phase: true, edge: hold}}
+  # Learning filter L: gain times the inverse of the model (method auto | exact | zpetc),
+  # or explicit {num, den, lead: d} (output at t uses input up to t + d samples).
+  L: {inverse_of: model, gain: 1.0, method: auto}
+  # Compensatory filter Δ of eq. (12): {design: 1..4} as in Table 1, or {k: 1, m: 1, n: 2},
+  # or none (traditional Q-filtered ILC, eq. (2) only).
+  compensator: {design: 2}
+  sigma: 1.0e-5               # convergence threshold σ of eq. (6)
+  convergence: paper          # paper = eq. (6) as written; plateau = the noise-robust rule
+  plateau_tolerance: 0.02     # plateau rule: relative change of ||e_j|| counted as "flat"
+  plateau_trials: 2           # plateau rule: that many flat trials in a row
+  trials: 14                  # trials in the campaign (trial 0 has no learning signal)
+  guard: true                 # refuse designs that `check` predicts to diverge
+  band_hz: 1.0                # band of interest for the checks (5), (9), (17)
+
+# The vehicle that `fly` talks to.  connection: sitl = start the embedded sitl-mock,
+# or a pymavlink URL such as udpin:0.0.0.0:14550.  backend: pymavlink | mavsdk.
+# transport: upload (one mission item per sample) | stream (one setpoint per sample).
+vehicle:
+  connection: sitl
+  backend: pymavlink
+  transport: upload
+  # signing_key_file: key.hex   # MAVLink 2 signing: 64 hex characters (or signing_key_env: VAR)
+  rest_tolerance_deg: 0.01    # at rest when the heading changes less than this ...
+  rest_samples: 5             # ... for this many consecutive samples
+  rest_timeout_s: 120.0
+  connect_timeout_s: 20.0
+  trial_retries: 3            # an invalid trial is flown again at most this many times
+
+# The simulated vehicle (`simulate`, and the sitl-mock that `fly` starts).
+sitl:
+  plant:                      # true closed-loop dynamics P (defaults to model when absent)
+    num: [0, 0.01241]
+    den: [0.9829, -1.775, 0.8041]
+  noise_std_deg: 0.0          # measurement noise on the reported heading (std, degrees)
+  noise_frozen: false         # true: the same noise realisation every trial
+  seed: 1
+
+# Safety bounds; these defaults are safe for a real vehicle and never bind here.
+safety:
+  max_command_deviation_deg: 90.0   # |u - r| bound on any command
+  max_learning_signal_deg: 90.0     # |s_j| bound
+  max_learning_rate_deg_s: 360.0    # |Δs_j / Ts| bound
+  abort_error_growth: 10.0          # abort when ||e_j|| > this times ||e_0||
+  abort_on_mode_change: true        # stop when the pilot changes mode
