@@ -1,6 +1,178 @@
-def main(argv=None):  # placeholder until the mock lands
-    raise SystemExit("sitl-mock: not built yet")
+"""``sitl-mock``: a MAVLink vehicle whose closed-loop heading follows P(z).
+
+See docs/sitl-mock.md."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+
+from .config import ConfigError, MockConfig, load_mission, read_signing_key
+from .dynamics import Plant, PlantError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # exit status 2, one line, no traceback
+        self.print_usage(sys.stderr)
+        print(f"sitl-mock: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="sitl-mock", description="A MAVLink vehicle (PX4-style) whose closed-loop "
+                "heading follows a discrete transfer function P(z).")
+    p.add_argument("--connect", metavar="URL",
+                   help="pymavlink-style URL: udpin:HOST:PORT (listen, answer the last sender; "
+                        "default udpin:127.0.0.1:14540), udpout:HOST:PORT, tcp:HOST:PORT, "
+                        "tcpin:HOST:PORT")
+    p.add_argument("--port", type=int, metavar="N",
+                   help="shorthand for --connect udpin:127.0.0.1:N; 0 picks a free port "
+                        "(printed on the ready line)")
+    p.add_argument("--mission", metavar="MISSION.yaml",
+                   help="take sample_time_s, r[0] and the sitl: section from this mission")
+    p.add_argument("--plant", metavar="NUM;DEN",
+                   help="P(z) as coefficients of powers of z^-1, e.g. '0,0.01241;0.9829,-1.775,"
+                        "0.8041' (overrides the mission's sitl.plant)")
+    p.add_argument("--sample-time-s", type=float, metavar="S", help="plant sample time")
+    p.add_argument("--initial-heading-deg", type=float, metavar="DEG",
+                   help="h0, the heading at rest at boot (default: the mission's r[0], else 0)")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true",
+                       help="advance the plant one step per SET_POSITION_TARGET_LOCAL_NED and run "
+                            "mission playback back to back")
+    clock.add_argument("--speedup", type=float, metavar="S", default=1.0,
+                       help="real time S times faster (default 1)")
+    p.add_argument("--playback-rate-hz", type=float, metavar="HZ", default=5000.0,
+                   help="lockstep playback: at most this many steps per wall second "
+                        "(0: unpaced; default 5000)")
+    p.add_argument("--noise-std", type=float, metavar="DEG",
+                   help="measurement noise std on the reported heading (default: mission's "
+                        "sitl.noise_std_deg, else 0)")
+    p.add_argument("--noise-frozen", action="store_true", default=None,
+                   help="same noise realisation per playback sample index in every playback")
+    p.add_argument("--seed", type=int, metavar="N", help="seed for noise and --loss (default: "
+                   "mission's sitl.seed, else 1)")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="drop each packet in each direction with probability P")
+    p.add_argument("--latency-ms", type=float, default=0.0, metavar="MS",
+                   help="delay every outgoing packet")
+    p.add_argument("--outage", metavar="START_S,DURATION_S",
+                   help="drop everything both ways for DURATION_S wall seconds once the vehicle "
+                        "clock reaches START_S")
+    p.add_argument("--takeover-at-s", type=float, metavar="T",
+                   help="switch to POSCTL when the vehicle clock reaches T, as if a pilot "
+                        "took over")
+    p.add_argument("--offboard-timeout-s", type=float, default=1.0, metavar="S",
+                   help="OFFBOARD falls back to AUTO.LOITER after S wall seconds without a "
+                        "setpoint (default 1.0)")
+    p.add_argument("--signing-key-file", metavar="F",
+                   help="MAVLink 2 signing: 64 hex characters; sign everything, refuse unsigned, "
+                        "forged and replayed packets")
+    p.add_argument("--allow-unsigned-heartbeat", action="store_true",
+                   help="with a signing key, accept unsigned HEARTBEAT")
+    p.add_argument("--system-id", type=int, default=1, metavar="ID", help="default 1")
+    p.add_argument("--stats-file", metavar="PATH", help="write the counters as JSON on exit")
+    p.add_argument("--trace-file", metavar="PATH",
+                   help="CSV of every plant step in full double precision: time_boot_ms,"
+                        "playback_index,target_deg,heading_deg,reported_deg")
+    return p
+
+
+def _positive(value: float | None, name: str, allow_zero: bool = False) -> None:
+    if value is None:
+        return
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise ConfigError(f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, "
+                          f"found {value}")
+
+
+def config_from_args(args: argparse.Namespace) -> MockConfig:
+    """Command line (+ mission file) -> MockConfig; raises ConfigError on bad input."""
+    cfg = MockConfig()
+    changes: dict = {}
+    if args.mission:
+        m = load_mission(args.mission)
+        changes.update(sample_time_s=m.sample_time_s, initial_heading_deg=m.first_heading_deg,
+                       plant=m.plant, noise_std_deg=m.noise_std_deg, noise_frozen=m.noise_frozen,
+                       seed=m.seed)
+    if args.connect and args.port is not None:
+        raise ConfigError("--connect and --port: expected one of them, found both")
+    if args.port is not None:
+        if not 0 <= args.port <= 65535:
+            raise ConfigError(f"--port: expected 0..65535, found {args.port}")
+        changes["connect"] = f"udpin:127.0.0.1:{args.port}"
+    elif args.connect:
+        changes["connect"] = args.connect
+    if args.plant:
+        try:
+            changes["plant"] = Plant.parse(args.plant)
+        except PlantError as exc:
+            raise ConfigError(str(exc)) from None
+    _positive(args.sample_time_s, "--sample-time-s")
+    _positive(args.speedup, "--speedup")
+    _positive(args.noise_std, "--noise-std", allow_zero=True)
+    _positive(args.latency_ms, "--latency-ms", allow_zero=True)
+    _positive(args.offboard_timeout_s, "--offboard-timeout-s")
+    _positive(args.playback_rate_hz, "--playback-rate-hz", allow_zero=True)
+    if not (0.0 <= args.loss < 1.0):
+        raise ConfigError(f"--loss: expected a probability in [0, 1), found {args.loss}")
+    for name, value in (("sample_time_s", args.sample_time_s),
+                        ("initial_heading_deg", args.initial_heading_deg),
+                        ("noise_std_deg", args.noise_std), ("noise_frozen", args.noise_frozen),
+                        ("seed", args.seed)):
+        if value is not None:
+            changes[name] = value
+    if args.initial_heading_deg is not None and not math.isfinite(args.initial_heading_deg):
+        raise ConfigError("--initial-heading-deg: expected a finite number, found "
+                          f"{args.initial_heading_deg}")
+    if args.outage:
+        try:
+            start, dur = (float(x) for x in args.outage.split(","))
+        except ValueError:
+            raise ConfigError(f"--outage: expected START_S,DURATION_S, found {args.outage!r}") \
+                from None
+        _positive(start, "--outage START_S", allow_zero=True)
+        _positive(dur, "--outage DURATION_S")
+        changes["outage"] = (start, dur)
+    if args.takeover_at_s is not None:
+        _positive(args.takeover_at_s, "--takeover-at-s", allow_zero=True)
+        changes["takeover_at_s"] = args.takeover_at_s
+    if args.signing_key_file:
+        changes["signing_key"] = read_signing_key(args.signing_key_file)
+    if not 1 <= args.system_id <= 255:
+        raise ConfigError(f"--system-id: expected 1..255, found {args.system_id}")
+    changes.update(lockstep=args.lockstep, speedup=args.speedup, loss=args.loss,
+                   latency_ms=args.latency_ms, offboard_timeout_s=args.offboard_timeout_s,
+                   allow_unsigned_heartbeat=args.allow_unsigned_heartbeat,
+                   system_id=args.system_id, stats_file=args.stats_file,
+                   playback_rate_hz=args.playback_rate_hz)
+    return dataclasses.replace(cfg, **changes)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        from .server import Server  # after validation: keeps `--help` and bad input fast
+
+        server = Server(cfg)
+    except ConfigError as exc:
+        print(f"sitl-mock: {exc}", file=sys.stderr)
+        return 2
+    server.install_signal_handlers()
+    server.announce()
+    trace = open(args.trace_file, "w") if args.trace_file else None  # noqa: SIM115
+    try:
+        server.run(trace)
+    finally:
+        if trace is not None:
+            trace.close()
+        server.write_stats()
+        server.transport.close()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""Raw bytes -> checked MAVLink messages: framing, CRC, signature, then decoding.
+
+This is the mock's one entry point for untrusted input (``FrameReader.feed``), so it is where
+garbage is counted and dropped: stray bytes, truncated frames, wrong CRCs, unknown message ids,
+and (with a key) unsigned, forged and replayed packets. Pure code, no sockets.
+
+Signing: unlike pymavlink's ``MAVLink.check_signature`` (which stores the stream's timestamp
+before it checks the HMAC, so one forged packet with a future timestamp locks the real sender
+out), the HMAC is verified first and the timestamp is stored only for authentic packets.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import struct
+import time
+from collections import Counter
+
+from pymavlink.dialects.v20 import common as mavlink
+
+try:  # pymavlink's own fast path, when available
+    from fastcrc.crc16 import mcrf4xx as _crc16
+except ImportError:  # pragma: no cover - pure Python fallback
+    from pymavlink.generator.mavcrc import x25crc as _x25
+
+    def _crc16(data: bytes) -> int:
+        return _x25(data).crc
+
+V1, V2 = 0xFE, 0xFD
+SIGNATURE_LEN = 13
+SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01
+NEW_STREAM_WINDOW = 60 * 100_000  # a new stream may start at most a minute behind (10 us units)
+MAX_STREAMS = 4096
+
+
+def signing_timestamp_now() -> int:
+    """MAVLink 2 signing time: 10 us units since 2015-01-01."""
+    return int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+def frame_crc(frame: bytes | bytearray, header_len: int, payload_len: int, crc_extra: int) -> int:
+    return _crc16(bytes(frame[1:header_len + payload_len]) + bytes((crc_extra,)))
+
+
+class SignatureChecker:
+    """MAVLink 2 signature policy for incoming frames: verify the HMAC, then the timestamp."""
+
+    def __init__(self, key: bytes, allow_unsigned_heartbeat: bool = False):
+        if len(key) != 32:
+            raise ValueError(f"signing key: expected 32 bytes, got {len(key)}")
+        self.key = bytes(key)
+        self.allow_unsigned_heartbeat = allow_unsigned_heartbeat
+        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self.timestamp = signing_timestamp_now()
+
+    def check(self, frame: bytes, msgid: int, signed: bool, src: tuple[int, int]) -> str | None:
+        """None if the frame is acceptable, else the reason it is refused."""
+        if not signed:
+            if self.allow_unsigned_heartbeat and msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                return None
+            return "unsigned_refused"
+        expected = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
+        if not hmac.compare_digest(expected, frame[-6:]):
+            return "forged_refused"
+        link_id = frame[-13]
+        tlow, thigh = struct.unpack("<IH", frame[-12:-6])
+        ts = tlow | thigh << 32
+        stream = (link_id, src[0], src[1])
+        last = self.stream_timestamps.get(stream)
+        if last is not None:
+            if ts <= last:
+                return "replay_refused"
+        elif ts + NEW_STREAM_WINDOW < self.timestamp:
+            return "replay_refused"
+        if last is None and len(self.stream_timestamps) >= MAX_STREAMS:
+            self.stream_timestamps.clear()  # bounded memory under a flood of authentic streams
+        self.stream_timestamps[stream] = ts
+        self.timestamp = max(self.timestamp, ts)
+        return None
+
+
+class FrameReader:
+    """Splits bytes into MAVLink frames, checks them and decodes the good ones.
+
+    ``feed(data, datagram=True)`` treats ``data`` as one whole UDP datagram (a frame cut short
+    at its end is counted as truncated and dropped); with ``datagram=False`` (TCP, serial) the
+    tail is kept for the next call.
+    """
+
+    def __init__(self, stats: Counter | None = None, signing: SignatureChecker | None = None):
+        self.stats = stats if stats is not None else Counter()
+        self.signing = signing
+        self._decoder = mavlink.MAVLink(None)
+        self._decoder.robust_parsing = True
+        self._buf = bytearray()
+
+    def feed(self, data: bytes, datagram: bool = True) -> list:
+        st = self.stats
+        if datagram:
+            buf = bytes(data)
+        else:
+            self._buf += data
+            buf = bytes(self._buf)
+        out = []
+        i, n = 0, len(buf)
+        while i < n:
+            j1, j2 = buf.find(V2, i), buf.find(V1, i)
+            j = min(j for j in (j1, j2, n) if j >= 0)
+            if j > i:
+                st["rx_garbage_bytes"] += j - i
+                i = j
+            if i >= n:
+                break
+            v2 = buf[i] == V2
+            hlen = 10 if v2 else 6
+            if n - i < hlen:
+                break  # header cut short
+            plen = buf[i + 1]
+            if v2:
+                incompat = buf[i + 2]
+                if incompat & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                    st["rx_bad_header"] += 1
+                    i += 1
+                    continue
+                signed = bool(incompat & mavlink.MAVLINK_IFLAG_SIGNED)
+                msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+                src = (buf[i + 5], buf[i + 6])
+            else:
+                signed = False
+                msgid = buf[i + 5]
+                src = (buf[i + 3], buf[i + 4])
+            total = hlen + plen + 2 + (SIGNATURE_LEN if signed else 0)
+            if n - i < total:
+                break  # frame cut short
+            frame = buf[i:i + total]
+            cls = mavlink.mavlink_map.get(msgid)
+            if cls is None:
+                st["rx_unknown_msgid"] += 1
+                i += 1  # cannot check its CRC: resynchronise rather than trust its length
+                continue
+            crc = frame[hlen + plen] | frame[hlen + plen + 1] << 8
+            if crc != frame_crc(frame, hlen, plen, cls.crc_extra):
+                st["rx_bad_crc"] += 1
+                i += 1
+                continue
+            i += total
+            if self.signing is not None:
+                refused = self.signing.check(frame, msgid, signed, src)
+                if refused is not None:
+                    st[refused] += 1
+                    continue
+            try:
+                msg = self._decoder.decode(bytearray(frame))
+            except Exception:  # pymavlink raises MAVError and others on absurd payloads
+                st["rx_decode_errors"] += 1
+                continue
+            st["rx_messages"] += 1
+            out.append(msg)
+        if i < n:
+            if datagram:
+                st["rx_truncated"] += 1
+                st["rx_garbage_bytes"] += n - i
+            else:
+                if len(buf) - i > 4096:  # never hold more than a few frames of junk
+                    st["rx_garbage_bytes"] += len(buf) - i
+                    i = len(buf)
+        if not datagram:
+            self._buf = bytearray(buf[i:])
+        return out

@@ -1,0 +1,310 @@
+"""The mock's MAVLink loop: transport, clocks, fault injection and signing around a Vehicle.
+
+One thread, one ``select`` loop. Clocks (``docs/vehicle-protocol.md``, "Clocks"):
+
+- real time: a plant step every ``sample_time_s / speedup`` wall seconds;
+- lockstep: a step for each SET_POSITION_TARGET_LOCAL_NED received (inside the vehicle's
+  handler), and during a mission playback steps back to back, paced at most
+  ``playback_rate_hz`` with the socket polled between steps;
+- heartbeat, streams, offboard timeout and mission retries always on the wall clock.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import select
+import signal
+import socket
+import sys
+import time
+from collections import Counter, deque
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from .config import ConfigError, MockConfig
+from .framing import FrameReader, SignatureChecker, signing_timestamp_now
+from .vehicle import Vehicle
+
+MAX_DATAGRAM = 1200  # outgoing frames of one moment are packed into datagrams up to this size
+
+
+class UdpTransport:
+    """``udpin:HOST:PORT`` listens (answers whoever sent last); ``udpout:HOST:PORT`` sends there."""
+
+    datagram = True
+
+    def __init__(self, kind: str, host: str, port: int):
+        self.kind = kind
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.setblocking(False)
+        if kind == "udpin":
+            self.sock.bind((host, port))
+            self.peer = None
+        else:
+            self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
+            self.peer = (host, port)
+        self.host, self.port = self.sock.getsockname()[0], self.sock.getsockname()[1]
+        self.url = f"{kind}:{host}:{self.port if kind == 'udpin' else port}"
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def recv(self) -> list[bytes]:
+        out = []
+        for _ in range(256):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:  # ICMP from a peer that went away
+                continue
+            if self.kind == "udpin":
+                self.peer = addr
+            out.append(data)
+        return out
+
+    def send(self, data: bytes) -> bool:
+        if self.peer is None:
+            return False
+        try:
+            self.sock.sendto(data, self.peer)
+            return True
+        except (BlockingIOError, ConnectionRefusedError, InterruptedError):
+            return False
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class MavutilTransport:
+    """Anything else pymavlink can open (``tcp:``, ``tcpin:``, serial): a byte stream."""
+
+    datagram = False
+
+    def __init__(self, url: str):
+        self.conn = mavutil.mavlink_connection(url, autoreconnect=True)
+        self.url = url
+        self.port = getattr(getattr(self.conn, "port", None), "getsockname", lambda: (0, 0))()[1] \
+            if url.startswith(("tcp", "udp")) else 0
+
+    def fileno(self) -> int:
+        return self.conn.fd
+
+    def recv(self) -> list[bytes]:
+        try:
+            data = self.conn.recv(65536)
+        except OSError:
+            return []
+        return [bytes(data)] if data else []
+
+    def send(self, data: bytes) -> bool:
+        try:
+            self.conn.write(data)
+            return True
+        except OSError:
+            return False
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def open_transport(url: str):
+    parts = url.split(":")
+    if parts[0] in ("udpin", "udpout", "udp") and len(parts) == 3:
+        kind = "udpin" if parts[0] in ("udpin", "udp") else "udpout"
+        try:
+            port = int(parts[2])
+        except ValueError:
+            raise ConfigError(f"--connect: expected {parts[0]}:HOST:PORT, found {url!r}") from None
+        return UdpTransport(kind, parts[1] or "0.0.0.0", port)
+    if parts[0] in ("udpin", "udpout", "udp"):
+        raise ConfigError(f"--connect: expected {parts[0]}:HOST:PORT, found {url!r}")
+    try:
+        return MavutilTransport(url)
+    except Exception as exc:
+        raise ConfigError(f"--connect: cannot open {url!r}: {exc}") from None
+
+
+class _Sink:
+    """What pymavlink's encoder writes to: a list of packed frames."""
+
+    def __init__(self):
+        self.frames: list[bytes] = []
+
+    def write(self, buf):
+        self.frames.append(bytes(buf))
+
+
+class Server:
+    """Runs one vehicle on one transport until stopped."""
+
+    def __init__(self, config: MockConfig, transport=None, out=sys.stdout):
+        self.cfg = config
+        self.out = out
+        self.transport = transport if transport is not None else open_transport(config.connect)
+        self.stats: Counter = Counter()
+        self._sink = _Sink()
+        self.tx_mav = mavlink.MAVLink(self._sink, srcSystem=config.system_id,
+                                      srcComponent=config.component_id)
+        signing = None
+        if config.signing_key is not None:
+            self.tx_mav.signing.secret_key = config.signing_key
+            self.tx_mav.signing.sign_outgoing = True
+            self.tx_mav.signing.link_id = 0
+            self.tx_mav.signing.timestamp = signing_timestamp_now()
+            signing = SignatureChecker(config.signing_key, config.allow_unsigned_heartbeat)
+        self.reader = FrameReader(self.stats, signing)
+        self._rng_rx = random.Random(f"rx-{config.seed}")
+        self._rng_tx = random.Random(f"tx-{config.seed}")
+        self._latency_q: deque[tuple[float, bytes]] = deque()
+        self._pending: list[bytes] = []
+        self._outage_until: float | None = None
+        self._outage_done = config.outage is None
+        self._trace_lines: list[str] = []
+        self.running = False
+        self.t0 = time.monotonic()
+        self.vehicle = Vehicle(config, self._send_msg, self.t0, trace=self._trace)
+        self.vehicle.stats = self.stats  # one counter for the whole mock
+
+    # ------------------------------------------------------------------ outgoing
+    def _trace(self, t_ms, k, target, heading, reported):
+        self._trace_lines.append(f"{t_ms},{k},{target!r},{heading!r},{reported!r}\n")
+
+    def _in_outage(self, now: float) -> bool:
+        return self._outage_until is not None and now < self._outage_until
+
+    def _send_msg(self, msg) -> None:
+        """Vehicle -> wire: pack (and sign), drop by --loss or outage, queue for --latency-ms."""
+        self.tx_mav.send(msg)
+        buf = self._sink.frames.pop()
+        self.stats["tx_messages"] += 1
+        now = time.monotonic()
+        if self._in_outage(now):
+            self.stats["tx_dropped_outage"] += 1
+            return
+        if self.cfg.loss > 0 and self._rng_tx.random() < self.cfg.loss:
+            self.stats["tx_dropped_loss"] += 1
+            return
+        if self.cfg.latency_ms > 0:
+            self._latency_q.append((now + self.cfg.latency_ms / 1000.0, buf))
+        else:
+            self._pending.append(buf)
+
+    def _flush(self, now: float) -> None:
+        while self._latency_q and self._latency_q[0][0] <= now:
+            self._pending.append(self._latency_q.popleft()[1])
+        if not self._pending:
+            return
+        if self.transport.datagram:
+            chunk = b""
+            for buf in self._pending:
+                if chunk and len(chunk) + len(buf) > MAX_DATAGRAM:
+                    self._write(chunk)
+                    chunk = b""
+                chunk += buf
+            if chunk:
+                self._write(chunk)
+        else:
+            self._write(b"".join(self._pending))
+        self._pending.clear()
+
+    def _write(self, data: bytes) -> None:
+        if self.transport.send(data):
+            self.stats["tx_datagrams"] += 1
+        else:
+            self.stats["tx_no_peer_or_busy"] += 1
+
+    # ------------------------------------------------------------------ incoming
+    def _receive(self, now: float) -> None:
+        for data in self.transport.recv():
+            self.stats["rx_datagrams"] += 1
+            self.stats["rx_bytes"] += len(data)
+            if self._in_outage(now):
+                self.stats["rx_dropped_outage"] += 1
+                continue
+            for msg in self.reader.feed(data, self.transport.datagram):
+                if self.cfg.loss > 0 and self._rng_rx.random() < self.cfg.loss:
+                    self.stats["rx_dropped_loss"] += 1
+                    continue
+                try:
+                    self.vehicle.handle(msg, now)
+                except Exception as exc:  # a handler must never take the vehicle down
+                    self.stats["rx_handler_errors"] += 1
+                    self.stats[f"rx_handler_error_{type(exc).__name__}"] += 1
+
+    # ------------------------------------------------------------------ loop
+    def announce(self) -> None:
+        print(f"sitl-mock: listening on {self.transport.url}", file=self.out, flush=True)
+
+    def run(self, trace_file=None) -> None:
+        cfg, v = self.cfg, self.vehicle
+        self.running = True
+        period = cfg.sample_time_s / cfg.speedup
+        next_step = time.monotonic() + period
+        next_play = 0.0
+        play_period = 1.0 / cfg.playback_rate_hz if cfg.playback_rate_hz > 0 else 0.0
+        fd = self.transport.fileno()
+        while self.running:
+            now = time.monotonic()
+            self._receive(now)
+            now = time.monotonic()
+            v.tick(now)
+            if not self._outage_done and v.sim_time_s >= cfg.outage[0] - 1e-9:
+                self._outage_done = True
+                self._outage_until = now + cfg.outage[1]
+                self.stats["outages"] += 1
+            if cfg.lockstep:
+                if v.playing and now >= next_play:
+                    v.step()
+                    next_play = now + play_period
+            else:
+                if now >= next_step:
+                    v.step()
+                    next_step += period
+                    if now - next_step > 1.0:  # fell far behind (suspended?): do not catch up
+                        self.stats["realtime_resyncs"] += 1
+                        next_step = now + period
+            self._flush(now)
+            if trace_file is not None and self._trace_lines:
+                trace_file.writelines(self._trace_lines)
+                self._trace_lines.clear()
+            deadline = v.next_wall_deadline()
+            if not cfg.lockstep:
+                deadline = min(deadline, next_step)
+            elif v.playing:
+                deadline = min(deadline, next_play)
+            if self._latency_q:
+                deadline = min(deadline, self._latency_q[0][0])
+            if self._outage_until is not None and now < self._outage_until:
+                deadline = min(deadline, self._outage_until)
+            timeout = max(0.0, min(deadline - time.monotonic(), 0.5))
+            try:
+                select.select([fd], [], [], timeout)
+            except InterruptedError:
+                pass
+        self._flush(math.inf)
+
+    def stop(self, *_args) -> None:
+        self.running = False
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, self.stop)
+        signal.signal(signal.SIGINT, self.stop)
+
+    def stats_dict(self) -> dict:
+        d = dict(sorted(self.stats.items()))
+        d["vehicle_time_s"] = self.vehicle.sim_time_s
+        d["wall_time_s"] = time.monotonic() - self.t0
+        d["mission_items"] = len(self.vehicle.mission)
+        return d
+
+    def write_stats(self) -> None:
+        text = json.dumps(self.stats_dict(), sort_keys=True)
+        print(f"sitl-mock: stats {text}", file=sys.stderr, flush=True)
+        if self.cfg.stats_file:
+            with open(self.cfg.stats_file, "w") as f:
+                f.write(text + "\n")

@@ -1,0 +1,625 @@
+"""The mock vehicle's behaviour: modes, arming, commands, the mission store and telemetry.
+
+No sockets here. The server feeds decoded pymavlink messages to :meth:`Vehicle.handle` with the
+wall-clock time, calls :meth:`Vehicle.tick` for wall-clock duties (heartbeat, rates, timeouts)
+and :meth:`Vehicle.step` for plant steps; every outgoing message goes through the ``send``
+callable given at construction. Wire contract: ``docs/vehicle-protocol.md``; this module's
+choices: ``docs/sitl-mock.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .config import MockConfig
+from .dynamics import HeadingDynamics, MeasurementNoise, unwrap_near, wrap_deg, wrap_rad
+
+# PX4 custom modes: main << 16 | sub << 24.
+POSCTL = 3 << 16
+AUTO_LOITER = 4 << 16 | 3 << 24
+AUTO_MISSION = 4 << 16 | 4 << 24
+OFFBOARD = 6 << 16
+MODE_NAMES = {POSCTL: "POSCTL", AUTO_LOITER: "AUTO.LOITER", AUTO_MISSION: "AUTO.MISSION",
+              OFFBOARD: "OFFBOARD"}
+
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+
+HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000  # PX4 SITL's Zurich home
+YAW_IGNORE = 1024
+DEDUP_WINDOW_S = 1.0
+ITEM_X_SCALE = 1e-7  # MISSION_ITEM_INT.x is heading in 1e-7 deg
+
+# Default streams on the wall clock, message id -> interval s (None: off until requested).
+DEFAULT_INTERVALS_S = {
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.2,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: None,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: None,  # ATTITUDE goes out at every plant step anyway
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: None,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: None,
+}
+
+PARAMS = {  # a few read-only parameters so that parameter-hungry clients finish their download
+    "MAV_SYS_ID": (1.0, mavlink.MAV_PARAM_TYPE_INT32),
+    "MAV_TYPE": (2.0, mavlink.MAV_PARAM_TYPE_INT32),
+    "COM_OF_LOSS_T": (1.0, mavlink.MAV_PARAM_TYPE_REAL32),
+}
+
+
+@dataclass
+class _Upload:
+    peer: tuple[int, int]
+    count: int
+    items: list
+    next_seq: int
+    last_request_wall: float
+    retries: int = 0
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """A stored MISSION_ITEM_INT, kept verbatim so a download returns what was uploaded."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+
+    @property
+    def heading_deg(self) -> float:
+        return wrap_deg(self.x * ITEM_X_SCALE)
+
+
+class Vehicle:
+    """One PX4-like vehicle around a :class:`HeadingDynamics`."""
+
+    def __init__(self, config: MockConfig, send: Callable[[object], None], now: float,
+                 trace: Callable[[int, int, float, float, float], None] | None = None):
+        self.cfg = config
+        self.send = send
+        self.trace = trace
+        self.mav = mavlink.MAVLink(None, srcSystem=config.system_id,
+                                   srcComponent=config.component_id)
+        self.dyn = HeadingDynamics(config.plant, config.initial_heading_deg)
+        self.noise = MeasurementNoise(config.noise_std_deg, config.seed, config.noise_frozen)
+        self.stats: Counter = Counter()
+        self.mode = AUTO_LOITER
+        self.armed = False
+        self.hold_target_deg = self.dyn.h0_deg
+        self.setpoint_deg: float | None = None
+        self.setpoint_wall = -math.inf
+        self._unwrap_ref = self.dyn.h0_deg
+        self.mission: list[MissionItem] = []
+        self.mission_current = 0
+        self._upload: _Upload | None = None
+        self.playback_index: int | None = None
+        self._reported_deg = self.dyn.h0_deg
+        self._last_heading_deg = self.dyn.h0_deg
+        self._takeover_done = False
+        self._recent_commands: dict[bytes, tuple[float, list]] = {}
+        self._intervals = dict(DEFAULT_INTERVALS_S)
+        self._next_due = {mid: now for mid in self._intervals}
+        self._next_heartbeat = now
+        self.sample_time_ms = config.sample_time_s * 1000.0
+        self._handlers = {
+            "HEARTBEAT": self._ignore,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
+            "MISSION_COUNT": self._on_mission_count,
+            "MISSION_ITEM_INT": self._on_mission_item_int,
+            "MISSION_ITEM": self._on_mission_item_float,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "MISSION_REQUEST_INT": self._on_mission_request_int,
+            "MISSION_REQUEST": self._on_mission_request_float,
+            "MISSION_ACK": self._on_mission_ack,
+            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+            "MISSION_SET_CURRENT": self._on_mission_set_current,
+            "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+        }
+        self._commands = {
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_MISSION_START: self._cmd_mission_start,
+        }
+
+    # ------------------------------------------------------------------ clocks
+    @property
+    def time_boot_ms(self) -> int:
+        """The vehicle clock: plant steps times the sample time (the simulated time)."""
+        return int(round(self.dyn.steps * self.sample_time_ms))
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.dyn.steps * self.cfg.sample_time_s
+
+    @property
+    def playing(self) -> bool:
+        return self.playback_index is not None
+
+    def tick(self, now: float) -> None:
+        """Wall-clock duties: heartbeat, streams, offboard timeout, mission-protocol retries."""
+        if now >= self._next_heartbeat:
+            self._send_heartbeat()
+            self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
+        for mid, interval in self._intervals.items():
+            if interval is not None and now >= self._next_due[mid]:
+                self._send_message_id(mid)
+                self._next_due[mid] = max(self._next_due[mid] + interval, now + interval / 2)
+        if self.mode == OFFBOARD and now - self.setpoint_wall > self.cfg.offboard_timeout_s:
+            self.stats["offboard_timeouts"] += 1
+            self._set_mode(AUTO_LOITER)
+        up = self._upload
+        if up is not None and now - up.last_request_wall > self.cfg.mission_timeout_s:
+            if up.retries >= self.cfg.mission_retries:
+                self.stats["mission_upload_timeouts"] += 1
+                self._upload = None
+                self._mission_ack(up.peer, mavlink.MAV_MISSION_OPERATION_CANCELLED)
+            else:
+                up.retries += 1
+                self.stats["mission_request_retries"] += 1
+                self._request_item(up, now)
+
+    def next_wall_deadline(self) -> float:
+        """The earliest wall time at which :meth:`tick` has something to do."""
+        t = self._next_heartbeat
+        for mid, interval in self._intervals.items():
+            if interval is not None:
+                t = min(t, self._next_due[mid])
+        if self.mode == OFFBOARD:
+            t = min(t, self.setpoint_wall + self.cfg.offboard_timeout_s + 1e-3)
+        if self._upload is not None:
+            t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
+        return t
+
+    def target_for_next_step(self) -> float:
+        if self.mode == AUTO_MISSION and self.playing:
+            item = self.mission[self.playback_index]
+            return unwrap_near(item.heading_deg, self._unwrap_ref)
+        if self.mode == OFFBOARD and self.setpoint_deg is not None:
+            return self.setpoint_deg
+        return self.hold_target_deg
+
+    def step(self) -> None:
+        """One plant sample on the vehicle clock, and the per-step telemetry."""
+        k = self.playback_index if self.playing and self.mode == AUTO_MISSION else None
+        target = self.target_for_next_step()
+        prev = self.dyn.heading_deg
+        heading = self.dyn.step(target)
+        self._unwrap_ref = target
+        self.hold_target_deg = target
+        self.stats["steps"] += 1
+        self._reported_deg = heading + self.noise.sample(k)
+        t_ms = self.time_boot_ms
+        yawspeed = math.radians(heading - prev) / self.cfg.sample_time_s
+        yaw = wrap_rad(math.radians(self._reported_deg))
+        self.send(self.mav.attitude_encode(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
+        self.send(self._position_target(t_ms, target))
+        if self.trace is not None:
+            self.trace(t_ms, -1 if k is None else k, target, heading, self._reported_deg)
+        if k is not None:
+            self.send(self.mav.mission_current_encode(k, len(self.mission),
+                                                      mavlink.MISSION_STATE_ACTIVE))
+            self.send(self.mav.named_value_int_encode(t_ms, b"ilc_seq", k))
+            if k + 1 >= len(self.mission):
+                self.send(self.mav.mission_item_reached_encode(k))
+                self.playback_index = None
+                self.stats["playbacks_completed"] += 1
+                self._set_mode(AUTO_LOITER)
+            else:
+                self.playback_index = k + 1
+                self.mission_current = k + 1
+        if (self.cfg.takeover_at_s is not None and not self._takeover_done
+                and self.sim_time_s >= self.cfg.takeover_at_s - 1e-9):
+            self._takeover_done = True
+            self.stats["takeovers"] += 1
+            self.hold_target_deg = self.dyn.heading_deg
+            self._set_mode(POSCTL)
+
+    # ------------------------------------------------------------------ dispatch
+    def handle(self, msg, now: float) -> None:
+        """One decoded message from the ground station."""
+        name = msg.get_type()
+        handler = self._handlers.get(name)
+        if handler is None:
+            self.stats["rx_ignored_types"] += 1
+            return
+        target = getattr(msg, "target_system", 0)
+        if name not in ("PING",) and target not in (0, self.cfg.system_id):
+            self.stats["rx_not_for_us"] += 1
+            return
+        handler(msg, now)
+
+    def _ignore(self, msg, now):
+        pass
+
+    @staticmethod
+    def _peer(msg) -> tuple[int, int]:
+        return msg.get_srcSystem(), msg.get_srcComponent()
+
+    # ------------------------------------------------------------------ telemetry
+    def _send_heartbeat(self) -> None:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                            base, self.mode, status))
+
+    def _position_target(self, t_ms: int, target_deg: float):
+        return self.mav.position_target_local_ned_encode(
+            t_ms, mavlink.MAV_FRAME_LOCAL_NED, 0x9F8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            0.0, 0.0, 0.0, wrap_rad(math.radians(target_deg)), 0.0)
+
+    def _home(self):
+        return self.mav.home_position_encode(HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM, 0.0, 0.0, 0.0,
+                                             [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                             self.time_boot_ms * 1000)
+
+    def _message(self, mid: int):
+        """The message with id ``mid`` as it is now, or None if the vehicle does not provide it."""
+        t_ms = self.time_boot_ms
+        if mid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            hdg = int(round(self._reported_deg % 360.0 * 100.0)) % 36000
+            return self.mav.global_position_int_encode(t_ms, HOME_LAT_E7, HOME_LON_E7,
+                                                       HOME_ALT_MM, 0, 0, 0, 0, hdg)
+        if mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            sensors = 0x0020_002F  # gyro, accel, mag, abs pressure, GPS, AHRS
+            return self.mav.sys_status_encode(sensors, sensors, sensors, 100, 12600, 100, 90,
+                                              0, 0, 0, 0, 0, 0)
+        if mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            return self._home()
+        if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            return self.mav.attitude_encode(t_ms, 0.0, 0.0,
+                                            wrap_rad(math.radians(self._reported_deg)),
+                                            0.0, 0.0, 0.0)
+        if mid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            return self._position_target(t_ms, self.hold_target_deg)
+        if mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed = (mavlink.MAV_LANDED_STATE_IN_AIR if self.armed
+                      else mavlink.MAV_LANDED_STATE_ON_GROUND)
+            return self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
+        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self.mav.autopilot_version_encode(
+                CAPABILITIES, 0x010E0000 | 0xFF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                0, 0, 0x5157_4D4F_434B_0001)
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            return self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
+                                             mavlink.MAV_AUTOPILOT_PX4, base, self.mode,
+                                             mavlink.MAV_STATE_STANDBY)
+        if mid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return self.mav.mission_current_encode(self.mission_current, len(self.mission))
+        return None
+
+    def _send_message_id(self, mid: int) -> bool:
+        msg = self._message(mid)
+        if msg is None:
+            return False
+        self.send(msg)
+        return True
+
+    # ------------------------------------------------------------------ modes
+    def _set_mode(self, mode: int) -> None:
+        if mode != self.mode:
+            self.stats["mode_changes"] += 1
+            if self.mode == AUTO_MISSION and self.playing:
+                self.playback_index = None
+                self.stats["playbacks_interrupted"] += 1
+            if mode in (AUTO_LOITER, POSCTL) and self.mode == OFFBOARD \
+                    and self.setpoint_deg is not None:
+                self.hold_target_deg = self.dyn.target_deg
+            self.mode = mode
+            self._send_heartbeat()  # announce at once, as PX4 does on a mode change
+
+    def _start_playback(self) -> None:
+        self.playback_index = 0
+        self.mission_current = 0
+        self.stats["playbacks_started"] += 1
+        self.mode = AUTO_MISSION
+        self._send_heartbeat()
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, msg, now: float) -> None:
+        self.stats["commands"] += 1
+        peer = self._peer(msg)
+        is_int = msg.get_type() == "COMMAND_INT"
+        params = (msg.param1, msg.param2, msg.param3, msg.param4,
+                  float(msg.x) if is_int else msg.param5,
+                  float(msg.y) if is_int else msg.param6, msg.z if is_int else msg.param7)
+        key = struct.pack("<BBH7d", peer[0], peer[1], msg.command, *params)
+        for k, (t, _) in list(self._recent_commands.items()):
+            if now - t > DEDUP_WINDOW_S:
+                del self._recent_commands[k]
+        if key in self._recent_commands:
+            self.stats["commands_deduplicated"] += 1
+            for out in self._recent_commands[key][1]:
+                self.send(out)
+            return
+        handler = self._commands.get(msg.command)
+        if handler is None:
+            self.stats["commands_unsupported"] += 1
+            replies = [self._ack(msg, mavlink.MAV_RESULT_UNSUPPORTED)]
+        else:
+            try:
+                result, extra = handler(params, msg, now)
+            except (ValueError, OverflowError):  # NaN or absurd parameters
+                self.stats["invalid_values"] += 1
+                result, extra = mavlink.MAV_RESULT_DENIED, []
+            replies = [self._ack(msg, result)] + extra
+        self._recent_commands[key] = (now, replies)
+        for out in replies:
+            self.send(out)
+
+    def _ack(self, msg, result: int):
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            self.stats[f"command_{msg.command}_result_{result}"] += 1
+        return self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                           msg.get_srcComponent())
+
+    def _cmd_request_message(self, p, msg, now):
+        if not math.isfinite(p[0]):
+            return mavlink.MAV_RESULT_DENIED, []
+        out = self._message(int(p[0]))
+        if out is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED, []
+        return mavlink.MAV_RESULT_ACCEPTED, [out]
+
+    def _cmd_request_capabilities(self, p, msg, now):
+        version = self._message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        return mavlink.MAV_RESULT_ACCEPTED, [version]
+
+    def _cmd_get_home(self, p, msg, now):
+        return mavlink.MAV_RESULT_ACCEPTED, [self._home()]
+
+    def _cmd_set_message_interval(self, p, msg, now):
+        mid, interval_us = p[0], p[1]
+        if not (math.isfinite(mid) and math.isfinite(interval_us)):
+            return mavlink.MAV_RESULT_DENIED, []
+        mid = int(mid)
+        if mid not in self._intervals:
+            return mavlink.MAV_RESULT_UNSUPPORTED, []
+        if interval_us < 0:
+            self._intervals[mid] = None
+        elif interval_us == 0:
+            self._intervals[mid] = DEFAULT_INTERVALS_S[mid]
+        else:
+            self._intervals[mid] = max(interval_us * 1e-6, 0.001)
+        self._next_due[mid] = now
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_do_set_mode(self, p, msg, now):
+        base, main, sub = p[0], p[1], p[2]
+        if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_UNSUPPORTED, []
+        main, sub = int(main), int(sub)
+        if main == 3:
+            self.hold_target_deg = self.dyn.heading_deg
+            self._set_mode(POSCTL)
+        elif main == 4 and sub == 3:
+            self._set_mode(AUTO_LOITER)
+        elif main == 4 and sub == 4:
+            if not self.mission:
+                return mavlink.MAV_RESULT_DENIED, []
+            if self.armed:
+                if not (self.mode == AUTO_MISSION and self.playing):
+                    self._start_playback()
+            else:
+                self._set_mode(AUTO_MISSION)
+        elif main == 6:
+            if now - self.setpoint_wall > self.cfg.offboard_timeout_s:
+                return mavlink.MAV_RESULT_DENIED, []
+            self._set_mode(OFFBOARD)
+        else:
+            return mavlink.MAV_RESULT_UNSUPPORTED, []
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_arm_disarm(self, p, msg, now):
+        if not math.isfinite(p[0]):
+            raise ValueError("arm: NaN")
+        arm = p[0] >= 0.5
+        if arm != self.armed:
+            self.armed = arm
+            self.stats["arms" if arm else "disarms"] += 1
+            if arm and self.mode == AUTO_MISSION and self.mission and not self.playing:
+                self._start_playback()
+            self._send_heartbeat()
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_mission_start(self, p, msg, now):
+        if not self.mission:
+            return mavlink.MAV_RESULT_DENIED, []
+        self._start_playback()
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    # ------------------------------------------------------------------ setpoints
+    def _on_setpoint(self, msg, now: float) -> None:
+        self.stats["setpoints"] += 1
+        if not msg.type_mask & YAW_IGNORE:
+            if not math.isfinite(msg.yaw):
+                self.stats["invalid_values"] += 1
+                return
+            self.setpoint_deg = unwrap_near(math.degrees(msg.yaw), self._unwrap_ref)
+            self._unwrap_ref = self.setpoint_deg
+        self.setpoint_wall = now
+        if self.cfg.lockstep and not (self.mode == AUTO_MISSION and self.playing):
+            self.step()
+
+    # ------------------------------------------------------------------ mission protocol
+    def _mission_ack(self, peer, result: int, mission_type: int = 0) -> None:
+        self.send(self.mav.mission_ack_encode(peer[0], peer[1], result, mission_type))
+
+    def _request_item(self, up: _Upload, now: float) -> None:
+        up.last_request_wall = now
+        self.send(self.mav.mission_request_int_encode(up.peer[0], up.peer[1], up.next_seq))
+
+    def _on_mission_count(self, msg, now):
+        peer = self._peer(msg)
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            self._mission_ack(peer, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        if self.playing:
+            self._mission_ack(peer, mavlink.MAV_MISSION_DENIED)
+            return
+        self.stats["mission_uploads_started"] += 1
+        if msg.count == 0:
+            self.mission = []
+            self._upload = None
+            self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+            return
+        self._upload = _Upload(peer, msg.count, [], 0, now)
+        self._request_item(self._upload, now)
+
+    def _on_mission_item_int(self, msg, now):
+        up = self._upload
+        peer = self._peer(msg)
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            self.stats["mission_items_ignored"] += 1
+            return
+        if up is None or peer != up.peer:
+            if self.mission and msg.seq == len(self.mission) - 1:  # our final ACK was lost
+                self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+            else:
+                self.stats["mission_items_unexpected"] += 1
+            return
+        if msg.seq >= up.count or msg.seq > up.next_seq:
+            self.stats["out_of_range_seq"] += 1
+            return
+        if msg.seq < up.next_seq:  # a retransmit of an item we already have
+            self.stats["mission_items_duplicate"] += 1
+            self._request_item(up, now)
+            return
+        if msg.command != mavlink.MAV_CMD_CONDITION_YAW:
+            self._upload = None
+            self.stats["mission_uploads_refused"] += 1
+            self._mission_ack(peer, mavlink.MAV_MISSION_UNSUPPORTED)
+            return
+        if msg.frame != mavlink.MAV_FRAME_MISSION:
+            self._upload = None
+            self.stats["mission_uploads_refused"] += 1
+            self._mission_ack(peer, mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
+            return
+        up.items.append(MissionItem(msg.seq, msg.frame, msg.command, msg.current,
+                                    msg.autocontinue, msg.param1, msg.param2, msg.param3,
+                                    msg.param4, msg.x, msg.y, msg.z))
+        up.next_seq += 1
+        up.retries = 0
+        if up.next_seq < up.count:
+            self._request_item(up, now)
+            return
+        self.mission = up.items
+        self.mission_current = 0
+        self._upload = None
+        self.stats["mission_uploads_completed"] += 1
+        self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+
+    def _on_mission_item_float(self, msg, now):
+        self.stats["mission_item_float_refused"] += 1
+        self._mission_ack(self._peer(msg), mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+
+    def _on_mission_request_list(self, msg, now):
+        n = len(self.mission) if msg.mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0
+        self.stats["mission_downloads_started"] += 1
+        peer = self._peer(msg)
+        self.send(self.mav.mission_count_encode(peer[0], peer[1], n, msg.mission_type))
+
+    def _on_mission_request_int(self, msg, now):
+        peer = self._peer(msg)
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION or msg.seq >= len(self.mission):
+            self.stats["out_of_range_seq"] += 1
+            return
+        it = self.mission[msg.seq]
+        self.stats["mission_items_sent"] += 1
+        self.send(self.mav.mission_item_int_encode(
+            peer[0], peer[1], it.seq, it.frame, it.command, it.current, it.autocontinue,
+            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z))
+
+    def _on_mission_request_float(self, msg, now):
+        self.stats["mission_request_float_refused"] += 1
+        self._mission_ack(self._peer(msg), mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+
+    def _on_mission_ack(self, msg, now):
+        self.stats["mission_acks_received"] += 1
+
+    def _on_mission_clear_all(self, msg, now):
+        if self.playing:
+            self._set_mode(AUTO_LOITER)
+        if msg.mission_type in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
+            self.mission = []
+            self.mission_current = 0
+        self._upload = None
+        self._mission_ack(self._peer(msg), mavlink.MAV_MISSION_ACCEPTED, msg.mission_type)
+
+    def _on_mission_set_current(self, msg, now):
+        if msg.seq >= len(self.mission):
+            self.stats["out_of_range_seq"] += 1
+            return
+        self.mission_current = msg.seq
+        if self.playing:
+            self.playback_index = msg.seq
+        self.send(self.mav.mission_current_encode(msg.seq, len(self.mission)))
+
+    # ------------------------------------------------------------------ small services
+    def _on_timesync(self, msg, now):
+        if msg.tc1 == 0:
+            self.send(self.mav.timesync_encode(int(now * 1e9), msg.ts1))
+
+    def _on_ping(self, msg, now):
+        if msg.target_system == 0:
+            self.send(self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                           msg.get_srcComponent()))
+
+    def _param_value(self, index: int):
+        name = list(PARAMS)[index]
+        value, ptype = PARAMS[name]
+        if name == "MAV_SYS_ID":
+            value = float(self.cfg.system_id)
+        elif name == "COM_OF_LOSS_T":
+            value = float(self.cfg.offboard_timeout_s)
+        return self.mav.param_value_encode(name.encode(), value, ptype, len(PARAMS), index)
+
+    def _on_param_request_list(self, msg, now):
+        for i in range(len(PARAMS)):
+            self.send(self._param_value(i))
+
+    def _on_param_request_read(self, msg, now):
+        names = list(PARAMS)
+        pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(
+            errors="replace")
+        if 0 <= msg.param_index < len(names):
+            self.send(self._param_value(msg.param_index))
+        elif pid in names:
+            self.send(self._param_value(names.index(pid)))
+
+    def _on_param_set(self, msg, now):
+        names = list(PARAMS)
+        pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(
+            errors="replace")
+        if pid in names:  # read-only: echo the current value so the client stops retrying
+            self.send(self._param_value(names.index(pid)))
