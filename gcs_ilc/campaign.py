@@ -1,0 +1,163 @@
+"""Campaign orchestration: rest, fly, validate, learn, persist, decide whether to go on.
+
+The same loop serves ``simulate`` (a :class:`SimulatedVehicle`) and ``fly`` (a MAVLink link):
+they differ only in the :class:`VehicleLink` they are given.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from gcs_ilc.core.heading import unwrap_against
+from gcs_ilc.core.learning import LearningLaw, LearningState, initial_state, learn
+from gcs_ilc.errors import LinkError, PilotTookOver, SafetyAbort
+from gcs_ilc.link.base import VehicleLink
+from gcs_ilc.mission import Mission
+from gcs_ilc.runs import CampaignProgress, RunFolder, TrialResult
+
+
+@dataclass(frozen=True)
+class CampaignOutcome:
+    run: RunFolder
+    state: LearningState
+    completed: bool
+    reason: str = ""
+
+
+def _error_norm(e: np.ndarray) -> float:
+    return float(np.linalg.norm(e)) if np.all(np.isfinite(e)) else math.nan
+
+
+def run_campaign(
+    run: RunFolder,
+    link: VehicleLink,
+    law: LearningLaw,
+    trials: int | None = None,
+    on_trial: Callable[[TrialResult], None] | None = None,
+    on_progress: Callable[[int, int, int], None] | None = None,
+) -> CampaignOutcome:
+    """Fly until ``trials`` valid trials (default: the mission's ``ilc.trials``) have been
+    learned from, committing every trial to ``run`` before the next one starts. Continues from
+    the run's committed state, so the same call resumes an interrupted campaign.
+
+    Raises SafetyAbort, PilotTookOver or LinkError after committing what was flown; the caller
+    leaves the vehicle holding.
+    """
+    mission: Mission = run.mission
+    target = mission.ilc.trials if trials is None else int(trials)
+    r = mission.reference
+    t = mission.time_s_array if hasattr(mission, "time_s_array") else np.asarray(mission.time_s)
+    loaded = run.load_state()
+    state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    vehicle, safety = mission.vehicle, mission.safety
+    run.meta["target_trials"] = target
+    run.set_status("running")
+
+    while state.iteration < target:
+        k = progress.next_trial
+        command = r + state.s
+        run_started = time.monotonic()
+        link.set_tlog(run.tlog_path(k))
+        try:
+            link.rest_at(
+                float(r[0]),
+                vehicle.rest_tolerance_deg,
+                vehicle.rest_samples,
+                vehicle.rest_timeout_s,
+            )
+            record = link.fly_trial(
+                command,
+                mission.sample_time_s,
+                None
+                if on_progress is None
+                else (lambda done, total, k=k: on_progress(k, done, total)),
+            )
+        finally:
+            link.set_tlog(None)
+        y = unwrap_against(record.heading_deg, r)
+        e = r - y
+        valid = bool(record.valid) and bool(np.all(np.isfinite(e)))
+        reason = record.reason if not record.valid else ("" if valid else "samples missing")
+        extra = {"duration_s": round(time.monotonic() - run_started, 6)}
+        if record.stats:
+            extra["link"] = {key: v for key, v in record.stats.items() if _jsonable(v)}
+
+        if valid:
+            update = learn(law, state, e)
+            result = TrialResult(
+                trial=k,
+                iteration=state.iteration,
+                valid=True,
+                reason="",
+                error_norm=update.error_norm,
+                law_terms=state.n_terms,
+                converged=update.converged,
+                law_updated=update.law_updated,
+                time_s=t,
+                reference_deg=r,
+                command_deg=command,
+                response_deg=y,
+                error_deg=e,
+                vehicle_time_ms=np.asarray(record.vehicle_time_ms),
+                notes=update.notes,
+                extra=extra,
+            )
+            best_before = progress.best_norm
+            state = update.state
+            progress = replace(
+                progress,
+                next_trial=k + 1,
+                retries=0,
+                best_norm=min(progress.best_norm, update.error_norm),
+            )
+            run.commit_trial(result, state, progress)
+            if on_trial:
+                on_trial(result)
+            if (
+                math.isfinite(best_before)
+                and update.error_norm > safety.abort_error_growth * best_before
+            ):
+                raise SafetyAbort(
+                    f"trial {k}: error norm {update.error_norm:.4g} grew past "
+                    f"{safety.abort_error_growth:g} x the best so far ({best_before:.4g})"
+                )
+        else:
+            result = TrialResult(
+                trial=k,
+                iteration=state.iteration,
+                valid=False,
+                reason=reason or "invalid",
+                error_norm=_error_norm(e),
+                law_terms=state.n_terms,
+                converged=False,
+                law_updated=False,
+                time_s=t,
+                reference_deg=r,
+                command_deg=command,
+                response_deg=y,
+                error_deg=e,
+                vehicle_time_ms=np.asarray(record.vehicle_time_ms),
+                extra=extra,
+            )
+            progress = replace(progress, next_trial=k + 1, retries=progress.retries + 1)
+            run.commit_trial(result, state, progress)
+            if on_trial:
+                on_trial(result)
+            if record.stats.get("pilot_took_over") and safety.abort_on_mode_change:
+                raise PilotTookOver(f"trial {k}: {result.reason}")
+            if progress.retries > vehicle.trial_retries:
+                raise LinkError(
+                    f"trial {k}: {progress.retries} invalid trials in a row "
+                    f"(last: {result.reason}); giving up"
+                )
+    run.set_status("done")
+    return CampaignOutcome(run, state, True)
+
+
+def _jsonable(v) -> bool:
+    return isinstance(v, bool | int | float | str) or v is None
