@@ -1,0 +1,41 @@
+"""Vehicle links: one interface (:mod:`gcs_ilc.link.base`), two MAVLink backends.
+
+``open_link`` is the one way the campaign gets a link; backends are imported lazily so that
+``gcs-ilc simulate`` needs neither pymavlink nor mavsdk at import time.
+"""
+
+from __future__ import annotations
+
+from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
+
+BACKENDS = ("pymavlink", "mavsdk")
+TRANSPORTS = ("upload", "stream")
+
+__all__ = ["BACKENDS", "TRANSPORTS", "ProgressCallback", "TrialRecord", "VehicleInfo",
+           "VehicleLink", "open_link"]
+
+
+def open_link(url: str, backend: str = "pymavlink", transport: str = "upload",
+              signing_key: bytes | None = None, lockstep: bool = False,
+              sample_time_s: float = 0.1) -> VehicleLink:
+    """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
+
+    ``url`` is a mavutil string for the pymavlink backend (``udpout:127.0.0.1:14540``,
+    ``udpin:0.0.0.0:14550``, ``tcp:host:port``, ``/dev/ttyACM0,57600``) and a MAVSDK URL for
+    the mavsdk backend (``udpout://127.0.0.1:14540``, ``udpin://0.0.0.0:14550``); ``lockstep``
+    says the vehicle's clock advances only when stepped (sitl-mock ``--lockstep``). The mavsdk
+    backend refuses a signing key (LinkError): MAVSDK has no MAVLink 2 signing.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    if transport not in TRANSPORTS:
+        raise ValueError(f"transport: expected one of {', '.join(TRANSPORTS)}, got {transport!r}")
+    if backend == "pymavlink":
+        from gcs_ilc.link.pymavlink_link import PymavlinkLink
+
+        return PymavlinkLink(url, transport=transport, signing_key=signing_key,
+                             lockstep=lockstep, sample_time_s=sample_time_s)
+    from gcs_ilc.link.mavsdk_link import MavsdkLink
+
+    return MavsdkLink(url, transport=transport, signing_key=signing_key, lockstep=lockstep,
+                      sample_time_s=sample_time_s)
