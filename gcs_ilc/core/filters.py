@@ -275,7 +275,7 @@ def _sections_of(f: Filter):
         a = np.pad(np.asarray(f.den), (0, max(0, 3 - len(f.den))))
         if len(b) > 3:
             return signal.tf2sos(*_same_length(f.num, f.den))
-        return np.concatenate([b, a])[None, :]
+        return np.concatenate([b, a])[None, :] / a[0]
     if isinstance(f, Series):
         parts = [_sections_of(g) for g in f.factors]
         if any(p is None for p in parts):
