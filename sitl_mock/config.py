@@ -85,7 +85,10 @@ def _first_heading(reference, mission_path: Path) -> float:
     if kind == "sine":
         if not isinstance(body, dict):
             raise ConfigError(f"{where}.sine: expected a mapping, found {body!r}")
-        return _float(body.get("offset_deg", 0.0), f"{where}.sine.offset_deg")
+        offset = _float(body.get("offset_deg", 0.0), f"{where}.sine.offset_deg")
+        amplitude = _float(body.get("amplitude_deg", 0.0), f"{where}.sine.amplitude_deg")
+        phase = _float(body.get("phase_deg", 0.0), f"{where}.sine.phase_deg")
+        return offset + amplitude * math.sin(math.radians(phase))
     if kind == "csv":
         path = mission_path.parent / str(body)
         try:
@@ -119,8 +122,10 @@ def load_mission(path: str | Path) -> MissionSettings:
     if not isinstance(sitl, dict):
         raise ConfigError(f"{path}: sitl: expected a mapping, found {sitl!r}")
     plant = Plant()
-    if "plant" in sitl:
-        p = sitl["plant"]
+    # sitl.plant, else (as the mission format says) the nominal model, else the paper's eq. (20)
+    p = sitl.get("plant", doc.get("model") if isinstance(doc.get("model"), dict)
+                 and {"num", "den"} <= set(doc["model"]) else None)
+    if p is not None:
         if not isinstance(p, dict) or "num" not in p or "den" not in p:
             raise ConfigError(f"{path}: sitl.plant: expected {{num: [...], den: [...]}}, "
                               f"found {p!r}")
