@@ -14,18 +14,23 @@ import numpy as np
 from gcs_ilc.core.filters import Filter
 from gcs_ilc.core.heading import wrap_deg
 
+from . import wire
 from .base import TrialRecord, VehicleInfo, VehicleLink
 
 
 def as_float32_rad_deg(heading_deg) -> np.ndarray:
-    """A heading after a float32-radians round trip (ATTITUDE.yaw, SET_POSITION_TARGET yaw)."""
-    rad32 = np.radians(wrap_deg(heading_deg)).astype(np.float32)
-    return np.degrees(rad32.astype(np.float64))
+    """A heading after a float32-radians round trip (ATTITUDE.yaw, SET_POSITION_TARGET yaw),
+    through the same encoder and decoder the pymavlink link uses."""
+    return np.array(
+        [wire.yaw_rad_to_heading_deg(wire.heading_to_yaw_rad(h)) for h in np.ravel(heading_deg)]
+    )
 
 
 def as_e7_deg(heading_deg) -> np.ndarray:
     """A heading after the upload item's int32 1e-7 deg round trip (wrapped)."""
-    return np.round(wrap_deg(heading_deg) * 1e7) / 1e7
+    return np.array(
+        [wire.item_x_to_heading_deg(wire.heading_to_item_x(h)) for h in np.ravel(heading_deg)]
+    )
 
 
 def _unwrap_near(wrapped_deg, near_deg):
@@ -56,7 +61,7 @@ class SimulatedVehicle(VehicleLink):
 
     def rest_at(self, heading_deg, tolerance_deg, samples, timeout_s) -> float:
         if self.wire is not None:
-            heading_deg = float(_unwrap_near(as_float32_rad_deg(heading_deg), heading_deg))
+            heading_deg = float(_unwrap_near(as_float32_rad_deg(heading_deg)[0], heading_deg))
         self.rest_heading_deg = float(heading_deg)
         return self.rest_heading_deg
 

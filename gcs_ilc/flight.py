@@ -1,0 +1,169 @@
+"""``gcs-ilc fly`` / ``resume`` of a flown run: connect (or start the embedded sitl-mock), fly.
+
+With ``vehicle.connection: sitl`` and no ``--connect``, a ``sitl-mock`` process is started on a
+free loopback port in lockstep with the run's own mission file (so ``--set`` overrides reach
+the vehicle too) and stopped afterwards. It is a separate process: gcs_ilc never imports
+sitl_mock.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from gcs_ilc.errors import LinkError, MissionError
+from gcs_ilc.runs import RunFolder
+
+_READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
+
+
+class EmbeddedSitl:
+    """A ``sitl-mock --lockstep`` child process for one campaign."""
+
+    def __init__(self, mission_path: Path, extra_args=(), ready_timeout_s: float = 15.0):
+        exe = shutil.which("sitl-mock", path=str(Path(sys.executable).parent))
+        cmd = ([exe] if exe else [sys.executable, "-m", "sitl_mock"]) + [
+            "--port",
+            "0",
+            "--lockstep",
+            "--mission",
+            str(mission_path),
+            *extra_args,
+        ]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        found: list[int] = []
+        reader = threading.Thread(target=lambda: found.extend(self._read_port()), daemon=True)
+        reader.start()
+        reader.join(ready_timeout_s)
+        if not found:
+            self.stop()
+            err = self.proc.stderr.read() if self.proc.stderr else ""
+            raise LinkError(f"the embedded sitl-mock did not start: {err.strip()[-500:]}")
+        self.port = found[0]
+
+    def _read_port(self):
+        for line in self.proc.stdout:
+            m = _READY.match(line)
+            if m:
+                return [int(m.group(1))]
+        return []
+
+    def url(self, backend: str) -> str:
+        if backend == "mavsdk":
+            return f"udpout://127.0.0.1:{self.port}"
+        return f"udpout:127.0.0.1:{self.port}"
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def _signing_key(mission):
+    from gcs_ilc.link.wire import load_signing_key
+
+    v = mission.vehicle
+    if v.signing_key_file is None and v.signing_key_env is None:
+        return None
+    if v.signing_key_file is not None:
+        return load_signing_key(v.signing_key_file)
+    key = load_signing_key(None, env_var=v.signing_key_env)
+    if key is None:
+        raise MissionError(
+            [
+                f"{mission.source}: vehicle.signing_key_env: expected the environment variable "
+                f"{v.signing_key_env} to hold a key, got nothing"
+            ]
+        )
+    return key
+
+
+def fly(args) -> int:
+    from gcs_ilc.laws import build_design
+    from gcs_ilc.mission import load_mission
+
+    mission = load_mission(args.mission, args.overrides)
+    build_design(mission)
+    backend = args.backend or mission.vehicle.backend
+    if backend == "mavsdk" and (
+        mission.vehicle.signing_key_file or mission.vehicle.signing_key_env
+    ):
+        raise MissionError(
+            [
+                f"{mission.source}: vehicle.backend: expected pymavlink when signing "
+                "is configured, got mavsdk (MAVSDK has no MAVLink 2 signing)"
+            ]
+        )
+    _signing_key(mission)  # a bad key is bad input: say so before creating anything
+    path = args.out or RunFolder.default_path(mission)
+    run = RunFolder.create(
+        path,
+        mission,
+        {
+            "command": "fly",
+            "name": mission.name,
+            "mission_source": str(args.mission),
+            "overrides": list(args.overrides),
+            "backend": backend,
+            "transport": mission.vehicle.transport,
+            "connection": args.connect or mission.vehicle.connection,
+        },
+    )
+    return fly_run(run, connect=args.connect, quiet=args.quiet, trials=args.trials)
+
+
+def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, trials=None) -> int:
+    from gcs_ilc.cli import EXIT_STOPPED, _campaign
+    from gcs_ilc.link import open_link
+
+    mission = run.mission
+    backend = run.meta.get("backend") or mission.vehicle.backend
+    url = connect or run.meta.get("connection") or mission.vehicle.connection
+    key = _signing_key(mission)
+    sitl = None
+    lockstep = bool(mission.vehicle.lockstep)
+    try:
+        if url == "sitl":
+            extra = []
+            if mission.vehicle.signing_key_file is not None:
+                extra = ["--signing-key-file", str(mission.vehicle.signing_key_file)]
+            sitl = EmbeddedSitl(run.path / "mission.yaml", extra)
+            url = sitl.url(backend)
+            lockstep = True if mission.vehicle.lockstep is None else lockstep
+        link = open_link(
+            url,
+            backend=backend,
+            transport=mission.vehicle.transport,
+            signing_key=key,
+            lockstep=lockstep,
+            sample_time_s=mission.sample_time_s,
+        )
+        try:
+            info = link.connect(mission.vehicle.connect_timeout_s)
+            if not quiet:
+                print(
+                    f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
+                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}",
+                    flush=True,
+                )
+            return _campaign(run, link, quiet, trials)
+        except LinkError as exc:
+            run.set_status(f"stopped: {exc}")
+            print(f"gcs-ilc: {exc}", file=sys.stderr)
+            return EXIT_STOPPED
+        finally:
+            link.close()
+    finally:
+        if sitl is not None:
+            sitl.stop()
