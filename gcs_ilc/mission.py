@@ -326,7 +326,16 @@ class _Problems:
 def _compose(text: str, source: str, probs: _Problems, fixed: Loc | None = None) -> _Doc | None:
     """Parse ``text`` into a :class:`_Doc`; None (with a problem added) on YAML syntax errors."""
     doc = _Doc()
-    loader = _Loader(text)
+    try:
+        loader = _Loader(text)
+    except yaml.reader.ReaderError as exc:  # non-printable characters
+        line = text.count("\n", 0, exc.position) + 1
+        what = f"character #x{exc.character:04x} ({exc.reason})"
+        if fixed is not None:
+            probs.add(fixed, source, "a YAML value", f"invalid YAML ({what})")
+        else:
+            probs.add((source, line), "(yaml)", "valid YAML", f"a {what}")
+        return None
     try:
         try:
             root = loader.get_single_node()
@@ -334,11 +343,14 @@ def _compose(text: str, source: str, probs: _Problems, fixed: Loc | None = None)
             mark = exc.problem_mark or exc.context_mark
             line = mark.line + 1 if mark is not None else 1
             what = exc.problem or str(exc)
+            cm = exc.context_mark
+            if exc.context and cm is not None and cm.line != (mark.line if mark else -1):
+                what += f" ({exc.context} at line {cm.line + 1})"
             if fixed is not None:
                 probs.add(fixed, source, "a YAML value", f"invalid YAML ({what})")
             else:
-                col = f", column {mark.column + 1}" if mark is not None else ""
-                probs.add((source, line), "(yaml)", "valid YAML", f"a syntax error: {what}{col}")
+                col = f" at column {mark.column + 1}" if mark is not None else ""
+                probs.add((source, line), "(yaml)", "valid YAML", f"a syntax error{col}: {what}")
             return None
         except yaml.YAMLError as exc:  # pragma: no cover - defensive
             probs.add(fixed or (source, 1), "(yaml)", "valid YAML", f"{exc}")
@@ -843,7 +855,18 @@ class _Checker:
             return None
         amp = self.get(m, path, "amplitude_deg", None, self.number)
         nyq = 0.5 / ts if ts is not None else None
-        freq = self.get(m, path, "frequency_hz", None, self.number, gt=0, lt=nyq)
+        freq = self.get(
+            m,
+            path,
+            "frequency_hz",
+            None,
+            self.number,
+            gt=0,
+            lt=nyq,
+            what=None
+            if nyq is None
+            else f"a frequency 0 < frequency_hz < {_fmt(nyq)} Hz (Nyquist)",
+        )
         dur = self.get(m, path, "duration_s", None, self.number, gt=0)
         off = self.get(m, path, "offset_deg", 0.0, self.number)
         phase = self.get(m, path, "phase_deg", 0.0, self.number)
@@ -1360,4 +1383,4 @@ def mission_to_yaml(mission: Mission) -> str:
         allow_unicode=True,
         width=100,
     )
-    return f"# gcs-ilc mission '{mission.name}', resolved (overrides applied)\n" + body
+    return "# gcs-ilc mission, resolved (overrides applied)\n" + body
