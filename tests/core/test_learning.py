@@ -1,0 +1,284 @@
+"""gcs_ilc.core.learning: Algorithm 1's fixed points (eqs. (7)-(8), (19)), the update formula of
+learn(), the convergence rules (eq. (6), plateau), the guard, bounds, and input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gcs_ilc.core.design import TABLE1, finite_trial_check, gamma_lifted, omega, table1_compensator
+from gcs_ilc.core.learning import (
+    LearningLaw,
+    initial_state,
+    learn,
+    limit_learning_signal,
+    paper_converged,
+    plateau_converged,
+)
+
+from .conftest import rel
+
+
+def _fixed_point(P, Q, L, e0, comp, s=None, tol=1e-15, max_iter=3000):
+    """Iterate s <- Q(s + L(e0 - P s)) + comp until ||Δs|| <= tol ||s||; return (s, e)."""
+    s = np.zeros_like(e0) if s is None else s
+    for _ in range(max_iter):
+        s_next = Q.apply(s + L.apply(e0 - P.apply(s))) + comp
+        if np.linalg.norm(s_next - s) <= tol * np.linalg.norm(s_next):
+            return s_next, e0 - P.apply(s_next)
+        s = s_next
+    raise AssertionError("no fixed point")
+
+
+@pytest.fixture(scope="module")
+def causal_case(P, Q_causal, L_causal, N, e0):
+    ft = finite_trial_check(P, Q_causal, L_causal, N)
+    assert ft.converges  # ρ = q0 ≈ 0.028 (lower-triangular map)
+    G = gamma_lifted(P, Q_causal, L_causal, N)
+    s_a, e_a = _fixed_point(P, Q_causal, L_causal, e0, np.zeros(N))
+    return G, s_a, e_a
+
+
+def test_traditional_fixed_point_is_gamma_e0(causal_case, e0):
+    """Eqs. (7)-(8): e_a == Γ e_0, Γ = [1 - Q(1 - PL)]^-1 (1 - Q), all filters causal."""
+    G, _, e_a = causal_case
+    assert rel(e_a, G @ e0) < 1e-9
+    assert np.linalg.norm(e_a) < 0.5 * np.linalg.norm(e0)
+
+
+@pytest.mark.parametrize("design", [1, 2, 3, 4])
+def test_compensated_fixed_points_are_omega_gamma(design, causal_case, P, Q_causal, L_causal, e0):
+    """Eq. (19): e_b == Ω Γ e_a after adding Δ{e_a}; e_c == Ω Γ e_b after adding Δ{e_b}."""
+    G, s_a, e_a = causal_case
+    D = table1_compensator(design, P, Q_causal, L_causal)
+    OG = omega(P, Q_causal, L_causal, *TABLE1[design]).lifted(e0.size) @ G
+    s_b, e_b = _fixed_point(P, Q_causal, L_causal, e0, D.apply(e_a), s_a)
+    _, e_c = _fixed_point(P, Q_causal, L_causal, e0, D.apply(e_a) + D.apply(e_b), s_b)
+    assert rel(e_b, OG @ e_a) < 1e-9
+    assert rel(e_c, OG @ e_b) < 1e-9
+
+
+def _run(law, P, e0, trials, noise=None):
+    state = initial_state(e0.size)
+    updates = []
+    for j in range(trials):
+        e = e0 - P.apply(state.s)
+        if noise is not None:
+            e = e + noise(j)
+        u = learn(law, state, e)
+        updates.append((state, e, u))
+        state = u.state
+    return state, updates
+
+
+@pytest.mark.parametrize("design", [2, 3, 4])
+def test_learn_reaches_the_same_fixed_points(design, causal_case, P, Q_causal, L_causal, e0):
+    """learn() with σ = 1e-13 (eq. (6) fires only at the fixed point), guard off: its set E is
+    (e_a, e_b, e_c) with e_a = Γ e_0, e_b = ΩΓ e_a, e_c = ΩΓ e_b; every state it produces
+    follows s_{j+1} = Q(s_j + L e_j) + Σ_{e∈E} Δ{e}."""
+    G, _, _ = causal_case
+    D = table1_compensator(design, P, Q_causal, L_causal)
+    OG = omega(P, Q_causal, L_causal, *TABLE1[design]).lifted(e0.size) @ G
+    law = LearningLaw(Q_causal, L_causal, D, sigma=1e-13, guard=False)
+    state, updates = _run(law, P, e0, 90)
+    E = state.final_errors
+    assert len(E) == 3
+    assert rel(E[0], G @ e0) < 1e-9
+    assert rel(E[1], OG @ E[0]) < 1e-9
+    assert rel(E[2], OG @ E[1]) < 1e-9
+    fired = [j for j, c in enumerate(state.converged) if c]
+    assert len(fired) >= 3 and fired[0] > 5
+    for before, e, u in updates:
+        after = u.state
+        np.testing.assert_allclose(
+            after.compensation,
+            sum((D.apply(x) for x in after.final_errors), np.zeros(e0.size)),
+            atol=1e-9,
+        )
+        expected = Q_causal.apply(before.s + L_causal.apply(e)) + after.compensation
+        np.testing.assert_allclose(after.s, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+        assert u.error_norm == pytest.approx(np.linalg.norm(e))
+        assert after.law_terms[-1] == before.n_terms
+        assert u.law_updated == (after.n_terms == before.n_terms + 1)
+    assert state.iteration == 90 and len(state.norms) == 90
+
+
+def test_exact_inverse_design2_error_vanishes_after_update(P, Q_zp, L, e0):
+    """Exact one-step-lead inverse, design 2 (Δ = L), nominal plant, zero-phase hold Q: one
+    trial after the first law update the error is ~0 (e_a[0] = 0, so P L e_a = e_a)."""
+    law = LearningLaw(Q_zp, L, table1_compensator(2, P, Q_zp, L), sigma=1e-13)
+    state = initial_state(e0.size)
+    for _ in range(60):
+        u = learn(law, state, e0 - P.apply(state.s))
+        state = u.state
+        if u.law_updated:
+            break
+    assert u.law_updated and state.n_terms == 1
+    e_next = e0 - P.apply(state.s)
+    assert np.linalg.norm(state.final_errors[0]) > 1.0
+    assert np.linalg.norm(e_next) < 1e-9 * np.linalg.norm(e0)
+
+
+# --- convergence rules --------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "now, prev, sigma, expected",
+    [
+        (5.0, 5.0, 1e-5, True),  # equal norms
+        (5.0 * (1 - 1e-6), 5.0, 1e-5, True),  # tiny decrease
+        (4.0, 5.0, 1e-5, False),  # still learning
+        (5.0 * (1 + 1e-12), 5.0, 1e-5, False),  # any increase
+        (6.0, 5.0, 1.0, False),
+        (0.0, 0.0, 1e-5, True),  # zero norms
+        (0.0, 1.0, 1e-5, False),
+        (1.0, 0.0, 1e-5, False),
+        (0.99, 1.0, 0.01, False),  # strict <
+        (0.995, 1.0, 0.01, True),
+    ],
+)
+def test_paper_converged_eq6(now, prev, sigma, expected):
+    assert paper_converged(now, prev, sigma) is expected
+
+
+@pytest.mark.parametrize(
+    "norms, expected",
+    [
+        ([10.0, 9.99, 9.985], True),
+        ([10.0, 9.99, 10.5], True),  # an increase counts as no improvement
+        ([10.0, 9.0, 8.99], False),  # the first step improved 10 %
+        ([10.0, 9.99], False),  # too few trials
+        ([20.0, 10.0, 9.99, 9.98], True),  # only the last `trials` steps matter
+        ([0.0, 0.0, 0.0], True),
+        ([1.0, 0.98, 0.9604], False),  # exactly 2 % is still an improvement
+    ],
+)
+def test_plateau_rule_on_hand_sequences(norms, expected):
+    assert plateau_converged(norms, tolerance=0.02, trials=2) is expected
+
+
+def test_plateau_fires_with_fresh_noise_where_eq6_never_does(P, Q_zp, L, e0):
+    """Fresh measurement noise every trial (seeded, 0.1 deg): in 10 runs of 14 trials eq. (6)
+    with σ = 1e-5 never fires (the norm jitters far more than σ), the plateau rule always does,
+    and only after the learning has settled (never on the first trials)."""
+    paper_fired = plateau_fired = 0
+    for run in range(10):
+        for rule in ("paper", "plateau"):
+            rng = np.random.default_rng(run)
+            law = LearningLaw(Q_zp, L, L, sigma=1e-5, convergence=rule)
+            state, _ = _run(
+                law, P, e0, 14, noise=lambda j, rng=rng: 0.1 * rng.standard_normal(e0.size)
+            )
+            fired = [j for j, c in enumerate(state.converged) if c]
+            if rule == "paper":
+                paper_fired += bool(fired)
+            else:
+                plateau_fired += bool(fired)
+                if fired:
+                    assert fired[0] >= 2
+    assert paper_fired == 0
+    assert plateau_fired == 10
+
+
+def test_plateau_counts_only_trials_under_the_current_law(Q_zp, L):
+    """After a law update the plateau needs `trials` fresh steps under the new law."""
+    law = LearningLaw(Q_zp, L, None, convergence="plateau", plateau_trials=2)
+    state = initial_state(4)
+    flags = []
+    for norm in (10.0, 9.999, 9.998, 9.997):
+        e = np.full(4, norm / 2.0)
+        flags.append(learn(law, state, e).converged)
+        state = learn(law, state, e).state
+    assert flags == [False, False, True, True]
+
+
+# --- guard --------------------------------------------------------------------------------
+def test_guard_withdraws_a_worsening_term_and_freezes(P, Q_causal, L, e0):
+    """Causal 2nd-order Q + exact one-step-lead inverse, design 4, reference #1: the second Δ
+    term makes the converged error worse (e_b < e_c). With the guard the term is withdrawn and
+    the law frozen, ending at e_b's level; with guard=False the error ends far worse."""
+    D = table1_compensator(4, P, Q_causal, L)
+    guarded, ups = _run(LearningLaw(Q_causal, L, D, sigma=1e-5), P, e0, 14)
+    free, _ = _run(LearningLaw(Q_causal, L, D, sigma=1e-5, guard=False), P, e0, 14)
+    final_guarded = np.linalg.norm(e0 - P.apply(guarded.s))
+    final_free = np.linalg.norm(e0 - P.apply(free.s))
+    # the worsening really happens without the guard
+    assert free.n_terms >= 3
+    free_finals = [np.linalg.norm(x) for x in free.final_errors]
+    assert free_finals[2] > free_finals[1]
+    # with it: one withdrawal, frozen, only the helpful e_a term kept
+    assert guarded.frozen and guarded.withdrawn == 1 and guarded.n_terms == 1
+    assert sum(u.withdrawn for _, _, u in ups) == 1
+    assert any("guard" in note for _, _, u in ups for note in u.notes)
+    assert final_guarded == pytest.approx(free_finals[1], rel=1e-6)
+    assert final_guarded < free_finals[0]
+    assert final_free > 3.0 * final_guarded
+
+
+# --- bounds -------------------------------------------------------------------------------
+signals = st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=60).map(np.array)
+limits = st.floats(0.01, 500.0) | st.just(np.inf)
+
+
+@settings(max_examples=100, deadline=None)
+@given(s=signals, max_abs=limits, max_step=limits)
+def test_limit_learning_signal(s, max_abs, max_step):
+    """out = limit(s): |out| <= max_abs, |out[t] - out[t-1]| <= max_step with out[-1] := 0;
+    limit(out) == out (idempotent); s already within bounds comes back unchanged; the count
+    is the number of changed samples; s itself is not modified."""
+    s_copy = s.copy()
+    out, changed = limit_learning_signal(s, max_abs, max_step)
+    np.testing.assert_array_equal(s, s_copy)
+    assert np.all(np.abs(out) <= max_abs)
+    assert np.all(np.abs(np.diff(np.r_[0.0, out])) <= max_step * (1 + 1e-12))
+    assert changed == int(np.count_nonzero(out != s))
+    again, changed_again = limit_learning_signal(out, max_abs, max_step)
+    np.testing.assert_array_equal(again, out)
+    assert changed_again == 0
+    inside = np.clip(s, -max_abs, max_abs)
+    prev = np.r_[0.0, inside[:-1]]
+    # "within bounds" as the float arithmetic sees it: prev - step <= s[t] <= prev + step
+    if np.all((inside <= prev + max_step) & (inside >= prev - max_step)):
+        np.testing.assert_array_equal(limit_learning_signal(inside, max_abs, max_step)[0], inside)
+
+
+def test_learn_applies_the_bounds_and_counts_them(P, Q_zp, L, e0):
+    law = LearningLaw(Q_zp, L, None, max_learning_signal_deg=2.0, max_learning_step_deg=0.5)
+    u = learn(law, initial_state(e0.size), e0)
+    assert np.abs(u.state.s).max() <= 2.0
+    assert np.abs(np.diff(np.r_[0.0, u.state.s])).max() <= 0.5 + 1e-12
+    assert u.state.clamped_samples > 0 and any("clamped" in n for n in u.notes)
+
+
+# --- inputs -------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros(250),
+        np.zeros(252),
+        np.zeros((251, 1)),
+        np.r_[np.zeros(250), np.nan],
+        np.r_[np.inf, np.zeros(250)],
+    ],
+)
+def test_learn_rejects_wrong_shapes_and_non_finite(bad, Q_zp, L, N):
+    law = LearningLaw(Q_zp, L, None)
+    with pytest.raises(ValueError):
+        learn(law, initial_state(N), bad)
+
+
+def test_law_rejects_unknown_convergence_rule(Q_zp, L):
+    with pytest.raises(ValueError, match="convergence"):
+        LearningLaw(Q_zp, L, None, convergence="sometimes")
+
+
+def test_learn_is_pure(P, Q_zp, L, e0):
+    state = initial_state(e0.size)
+    e = e0.copy()
+    law = LearningLaw(Q_zp, L, L)
+    a = learn(law, state, e)
+    b = learn(law, state, e)
+    np.testing.assert_array_equal(state.s, 0.0)
+    np.testing.assert_array_equal(e, e0)
+    np.testing.assert_array_equal(a.state.s, b.state.s)
+    assert state.norms == () and a.state.norms == (pytest.approx(np.linalg.norm(e0)),)
