@@ -170,9 +170,9 @@ class SitlSpec:
 
 @dataclass(frozen=True)
 class SafetySpec:
-    max_command_deviation_deg: float = 90.0
-    max_learning_signal_deg: float = 90.0
-    max_learning_rate_deg_s: float = 360.0
+    max_command_deviation_deg: float = 150.0
+    max_learning_signal_deg: float = 150.0
+    max_learning_rate_deg_s: float = 1500.0
     abort_error_growth: float = 10.0
     abort_on_mode_change: bool = True
 
@@ -1220,9 +1220,9 @@ class _Checker:
         if m is None:
             return None
         g = self.get
-        dev = g(m, path, "max_command_deviation_deg", 90.0, self.number, gt=0)
-        sig = g(m, path, "max_learning_signal_deg", 90.0, self.number, gt=0)
-        rate = g(m, path, "max_learning_rate_deg_s", 360.0, self.number, gt=0)
+        dev = g(m, path, "max_command_deviation_deg", 150.0, self.number, gt=0)
+        sig = g(m, path, "max_learning_signal_deg", 150.0, self.number, gt=0)
+        rate = g(m, path, "max_learning_rate_deg_s", 1500.0, self.number, gt=0)
         growth = g(m, path, "abort_error_growth", 10.0, self.number, gt=1)
         mode = g(m, path, "abort_on_mode_change", True, self.boolean)
         if None in (dev, sig, rate, growth, mode):

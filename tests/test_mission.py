@@ -110,7 +110,7 @@ def test_defaults_and_grid():
     assert m.reference_deg[10] == 10 and m.reference_deg[5] == pytest.approx(5)
     assert m.sitl.plant == m.model  # sitl.plant defaults to model
     assert m.vehicle.backend == "pymavlink" and m.vehicle.lockstep is None
-    assert m.safety.max_command_deviation_deg == 90.0
+    assert m.safety.max_command_deviation_deg == 150.0
     assert m.ilc.guard and m.ilc.band_hz == 1.0
     assert m.source == "m.yaml"
     assert isinstance(m.reference, np.ndarray)

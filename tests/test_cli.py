@@ -1,0 +1,166 @@
+"""The CLI over simulate / check / export / resume: exit codes, run folder, export columns."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.io import loadmat
+
+from gcs_ilc.cli import main
+from gcs_ilc.runs import SAMPLE_COLUMNS, TRIAL_COLUMNS, RunFolder
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT = ROOT / "missions" / "default.yaml"
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "default"
+    assert main(["simulate", str(DEFAULT), "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_simulate_writes_every_trial_and_the_state(default_run):
+    run = RunFolder.open(default_run)
+    trials = run.trials()
+    assert [t.trial for t in trials] == list(range(14))
+    assert all(t.valid for t in trials)
+    state, progress = run.load_state()
+    assert progress.next_trial == 14 and state.iteration == 14
+    assert run.meta["status"] == "done"
+    # trial convention: e_j = r - y_j, command u_j = r + s_j, s_0 = 0
+    t0 = trials[0]
+    np.testing.assert_array_equal(t0.command_deg, t0.reference_deg)
+    np.testing.assert_allclose(t0.error_deg, t0.reference_deg - t0.response_deg, atol=0)
+    assert t0.error_norm == pytest.approx(np.linalg.norm(t0.error_deg), rel=1e-15)
+
+
+def test_default_mission_design2_reaches_zero_after_the_update(default_run):
+    """Exact inverse + design 2 on the nominal plant: error ~0 one trial after the update,
+    up to the float32 resolution of the MAVLink wire that simulate models (~1e-6 deg)."""
+    trials = RunFolder.open(default_run).trials()
+    updated = [t.trial for t in trials if t.law_updated]
+    assert updated, "the law was never updated"
+    after = trials[updated[0] + 1].error_norm
+    assert after < 1e-3 * trials[updated[0]].error_norm
+
+
+def test_export_csv_has_exactly_the_spec_columns(default_run, tmp_path):
+    assert main(["export", str(default_run), "--format", "csv", "-o", str(tmp_path)]) == 0
+    with open(tmp_path / "trials.csv") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == TRIAL_COLUMNS
+    assert len(rows) == 15
+    with open(tmp_path / "samples.csv") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == ("trial", "sample") + SAMPLE_COLUMNS
+    assert len(rows) == 1 + 14 * 251
+    trials = RunFolder.open(default_run).trials()
+    last = rows[-1]
+    assert float(last[5]) == trials[-1].response_deg[-1]  # repr round-trips exactly
+
+
+def test_export_json_and_mat(default_run, tmp_path):
+    assert (
+        main(["export", str(default_run), "--format", "json", "-o", str(tmp_path / "c.json")]) == 0
+    )
+    doc = json.loads((tmp_path / "c.json").read_text())
+    assert doc["mission"]["name"] == "default"
+    assert len(doc["trials"]) == 14
+    first = doc["trials"][0]
+    assert set(TRIAL_COLUMNS) <= set(first)
+    assert set(first["samples"]) == set(SAMPLE_COLUMNS)
+    assert main(["export", str(default_run), "--format", "mat", "-o", str(tmp_path / "c.mat")]) == 0
+    mat = loadmat(tmp_path / "c.mat")
+    assert mat["error_norm"].size == 14
+    assert mat["response_deg"].shape == (14, 251)
+    np.testing.assert_allclose(mat["error_norm"].ravel(), [t["error_norm"] for t in doc["trials"]])
+
+
+def test_check_passes_the_default_and_fails_a_divergent_design(capsys):
+    assert main(["check", str(DEFAULT)]) == 0
+    out = capsys.readouterr().out
+    assert "spectral radius" in out and "result: ok" in out
+    # scipy's odd padding with the one-step-lead inverse diverges on a finite trial
+    assert main(["check", str(DEFAULT), "--set", "ilc.Q.lowpass.edge=odd"]) == 1
+    out = capsys.readouterr().out
+    assert "DIVERGES" in out and "result: FAIL" in out
+    assert "(5)   ||Lambda|| = 0.0000" in out  # ... although (5) holds
+
+
+def test_check_warns_on_fresh_noise_with_the_paper_rule(capsys):
+    main(["check", str(DEFAULT), "--set", "sitl.noise_std_deg=0.1"])
+    assert "eq. (6)" in capsys.readouterr().out
+
+
+def test_bad_mission_exits_2_with_one_line_no_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(DEFAULT.read_text().replace("sample_time_s: 0.1", "sample_time_s: fast"))
+    assert main(["simulate", str(bad), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"{bad}:")
+    assert "sample_time_s" in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_bad_override_exits_2(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "simulate",
+                str(DEFAULT),
+                "--set",
+                "ilc.compensator.design=7",
+                "--out",
+                str(tmp_path / "r"),
+            ]
+        )
+        == 2
+    )
+    assert "--set" in capsys.readouterr().err
+
+
+def test_not_a_run_folder_exits_2(tmp_path, capsys):
+    assert main(["export", str(tmp_path), "--format", "csv"]) == 2
+    assert "not a gcs-ilc run folder" in capsys.readouterr().err
+
+
+def test_resume_of_an_interrupted_simulation_equals_an_uninterrupted_one(tmp_path):
+    """Stop after 5 trials (as if killed after trial 4 was committed), resume to 14: the
+    learning state is bit-for-bit the uninterrupted run's, noise included."""
+    noisy = ["--set", "sitl.noise_std_deg=0.05", "--set", "ilc.convergence=plateau"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert main(["simulate", str(DEFAULT), "--out", str(full), "--quiet", *noisy]) == 0
+    assert (
+        main(["simulate", str(DEFAULT), "--out", str(part), "--quiet", "--trials", "5", *noisy])
+        == 0
+    )
+    run = RunFolder.open(part)
+    run.meta["target_trials"] = 14
+    run.set_status("interrupted")
+    assert main(["resume", str(part), "--quiet"]) == 0
+    a, _ = RunFolder.open(full).load_state()
+    b, _ = RunFolder.open(part).load_state()
+    np.testing.assert_array_equal(a.s, b.s)
+    np.testing.assert_array_equal(a.compensation, b.compensation)
+    assert a.norms == b.norms and a.converged == b.converged and a.law_terms == b.law_terms
+
+
+def test_uncommitted_trial_files_are_ignored_and_reflown(tmp_path):
+    """Trial files past the commit point (a kill between writing them and state.npz) do not
+    count; resume flies that trial again."""
+    part = tmp_path / "part"
+    assert main(["simulate", str(DEFAULT), "--out", str(part), "--quiet", "--trials", "3"]) == 0
+    run = RunFolder.open(part)
+    stem = run.trial_stem(3)
+    stem.with_suffix(".json").write_text('{"trial": 3, "garbage": true}')
+    assert run.committed_trials() == 3
+    assert len(run.trials()) == 3
+    run.meta["target_trials"] = 5
+    run.set_status("interrupted")
+    assert main(["resume", str(part), "--quiet"]) == 0
+    assert [t.trial for t in RunFolder.open(part).trials()] == [0, 1, 2, 3, 4]
