@@ -67,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offboard-timeout-s", type=float, default=1.0, metavar="S",
                    help="OFFBOARD falls back to AUTO.LOITER after S wall seconds without a "
                         "setpoint (default 1.0)")
+    p.add_argument("--mission-timeout-s", type=float, default=0.5, metavar="S",
+                   help="vehicle side of a mission upload: re-request an item after S seconds "
+                        "(default 0.5), give up after --mission-retries")
+    p.add_argument("--mission-retries", type=int, default=5, metavar="N", help="default 5")
     p.add_argument("--signing-key-file", metavar="F",
                    help="MAVLink 2 signing: 64 hex characters; sign everything, refuse unsigned, "
                         "forged and replayed packets")
@@ -116,6 +120,9 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
     _positive(args.latency_ms, "--latency-ms", allow_zero=True)
     _positive(args.offboard_timeout_s, "--offboard-timeout-s")
     _positive(args.playback_rate_hz, "--playback-rate-hz", allow_zero=True)
+    _positive(args.mission_timeout_s, "--mission-timeout-s")
+    if args.mission_retries < 0:
+        raise ConfigError(f"--mission-retries: expected >= 0, found {args.mission_retries}")
     if not (0.0 <= args.loss < 1.0):
         raise ConfigError(f"--loss: expected a probability in [0, 1), found {args.loss}")
     for name, value in (("sample_time_s", args.sample_time_s),
@@ -147,7 +154,8 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
                    latency_ms=args.latency_ms, offboard_timeout_s=args.offboard_timeout_s,
                    allow_unsigned_heartbeat=args.allow_unsigned_heartbeat,
                    system_id=args.system_id, stats_file=args.stats_file,
-                   playback_rate_hz=args.playback_rate_hz)
+                   playback_rate_hz=args.playback_rate_hz,
+                   mission_timeout_s=args.mission_timeout_s, mission_retries=args.mission_retries)
     return dataclasses.replace(cfg, **changes)
 
 

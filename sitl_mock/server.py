@@ -41,6 +41,7 @@ class UdpTransport:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.setblocking(False)
+        self.new_peer = False
         if kind == "udpin":
             self.sock.bind((host, port))
             self.peer = None
@@ -63,6 +64,8 @@ class UdpTransport:
             except ConnectionRefusedError:  # ICMP from a peer that went away
                 continue
             if self.kind == "udpin":
+                if addr != self.peer:
+                    self.new_peer = True
                 self.peer = addr
             out.append(data)
         return out
@@ -220,7 +223,12 @@ class Server:
 
     # ------------------------------------------------------------------ incoming
     def _receive(self, now: float) -> None:
-        for data in self.transport.recv():
+        datagrams = self.transport.recv()
+        if getattr(self.transport, "new_peer", False):
+            self.transport.new_peer = False
+            self.stats["peers_seen"] += 1
+            self.vehicle.announce()  # a heartbeat at once, so a new client connects quickly
+        for data in datagrams:
             self.stats["rx_datagrams"] += 1
             self.stats["rx_bytes"] += len(data)
             if self._in_outage(now):

@@ -264,6 +264,10 @@ class Vehicle:
         return msg.get_srcSystem(), msg.get_srcComponent()
 
     # ------------------------------------------------------------------ telemetry
+    def announce(self) -> None:
+        """Heartbeat now (a new client appeared)."""
+        self._send_heartbeat()
+
     def _send_heartbeat(self) -> None:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.armed:
