@@ -195,14 +195,25 @@ class TransferFunction(Filter):
 
 def _to_sos(num, den):
     """Second-order sections for recursions above order 2 (accuracy); None means lfilter."""
-    if len(den) <= 3:
-        return None
-    b = np.asarray(num)
-    a = np.asarray(den)
-    n = max(len(b), len(a))
-    b = np.pad(b, (0, n - len(b)))
-    a = np.pad(a, (0, n - len(a)))
-    return signal.tf2sos(b, a)
+    return _sections(num, den) if len(den) > 3 else None
+
+
+def _sections(num, den) -> np.ndarray:
+    """The (n, 6) SOS array of num/den in powers of z^-1. Leading zeros of num (a delay) are
+    kept as pure-delay sections: ``tf2sos`` would strip them and lose the delay."""
+    num = np.asarray(num, dtype=float)
+    nonzero = np.flatnonzero(num)
+    delay = int(nonzero[0]) if nonzero.size else 0
+    b, a = _same_length(num[delay:], np.asarray(den, dtype=float))
+    if len(b) <= 3:
+        sos = np.concatenate([np.pad(b, (0, 3 - len(b))), np.pad(a, (0, 3 - len(a)))]) / a[0]
+        sos = sos[None, :]
+    else:
+        sos = signal.tf2sos(b, a)
+    delays = [[0.0, 0.0, 1.0, 1.0, 0.0, 0.0]] * (delay // 2) + [[0.0, 1.0, 0.0, 1.0, 0.0, 0.0]] * (
+        delay % 2
+    )
+    return np.vstack([sos, *[np.array([row]) for row in delays]])
 
 
 def identity() -> TransferFunction:
@@ -267,15 +278,7 @@ class ZeroPhase(Filter):
 def _sections_of(f: Filter):
     """The (n, 6) SOS array of a causal TF or a series of them, or None."""
     if isinstance(f, TransferFunction):
-        if f.lead != 0:
-            return None
-        if f._sos is not None:
-            return f._sos
-        b = np.pad(np.asarray(f.num), (0, max(0, 3 - len(f.num))))
-        a = np.pad(np.asarray(f.den), (0, max(0, 3 - len(f.den))))
-        if len(b) > 3:
-            return signal.tf2sos(*_same_length(f.num, f.den))
-        return np.concatenate([b, a])[None, :] / a[0]
+        return None if f.lead != 0 else _sections(f.num, f.den)
     if isinstance(f, Series):
         parts = [_sections_of(g) for g in f.factors]
         if any(p is None for p in parts):

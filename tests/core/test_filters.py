@@ -3,8 +3,6 @@ edge rules of the zero-phase pieces, and the accuracy of applying composites pie
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 import scipy.linalg
@@ -116,19 +114,17 @@ def test_high_order_apply_equals_lfilter(num, den):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="filters._to_sos: tf2sos drops a numerator's leading zeros (the model's delay) "
-    "for den order >= 3, with a BadCoefficients warning; the applied output loses the delay",
-)
 def test_high_order_apply_with_delay_equals_lfilter():
-    """A 3rd-order model with a one-step delay z^-1 / A(z^-1) must apply as lfilter does."""
-    num, den = (0.0, 1.0), (1.0, -0.5, 0.1, 0.02)
+    """3rd-order models with a delay (z^-1, z^-2, z^-3 over A(z^-1)) apply as lfilter does,
+    without a warning (tf2sos alone would strip the delay), also as a zero-phase inner filter."""
+    den = (1.0, -0.5, 0.1, 0.02)
     x = _x(2, 80)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    for num in ((0.0, 1.0), (0.0, 0.0, 1.0, 0.3), (0.0, 0.0, 0.0, 2.0)):
         y = TransferFunction(num, den).apply(x)
-    np.testing.assert_allclose(y, signal.lfilter(num, den, x), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(y, signal.lfilter(num, den, x), rtol=1e-10, atol=1e-12)
+        zp = ZeroPhase(TransferFunction(num, den), edge="zero").apply(x)
+        fwd = signal.lfilter(num, den, x)
+        np.testing.assert_allclose(zp, signal.lfilter(num, den, fwd[::-1])[::-1], atol=1e-10)
 
 
 @SETTINGS
