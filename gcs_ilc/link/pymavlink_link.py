@@ -145,11 +145,13 @@ def _grid_index(t_ms: float, t0_ms: float, ts_ms: float, n: int) -> int | None:
 
 
 def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, ts_ms: float,
-                 reasons: list[str], stats: dict, check_echo: bool) -> TrialRecord:
+                 reasons: list[str], stats: dict, check_echo: bool,
+                 max_missing: int = 0) -> TrialRecord:
     """Place the steps on the trial grid from ``t0_ms`` and judge the record.
 
     Invalid when a reason was given already, when any sample is missing, or (``check_echo``)
-    when an echoed target differs from the command of its sample."""
+    when an echoed target differs from the command of its sample. ``max_missing`` isolated
+    missing samples (NaN, never filled in) may be tolerated; the default tolerates none."""
     n = len(commands_deg)
     heading = np.full(n, np.nan)
     echo = np.full(n, np.nan)
@@ -173,8 +175,9 @@ def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, t
         runs = np.split(missing, np.flatnonzero(np.diff(missing) != 1) + 1)
         longest = max(len(r) for r in runs)
         stats["longest_gap_samples"] = int(longest)
-        reasons.append(f"{missing.size} of {n} samples missing (first at sample {missing[0]}, "
-                       f"longest gap {longest})")
+        if missing.size > max_missing or longest > 1:
+                reasons.append(f"{missing.size} of {n} samples missing (first at sample "
+                           f"{missing[0]}, longest gap {longest})")
     if check_echo and t0_ms is not None:
         want = wire.wrap_deg_array(commands_deg)
         diff = np.abs(wire.wrap_deg_array(echo - want))
@@ -221,6 +224,11 @@ class PymavlinkLink(VehicleLink):
         self._last_step_ms: int | None = None
         self._last_step_rx: float | None = None
         self._step_rtt_s: list[float] = []
+        self._mode_set = -1
+        self._mode_set_at = -math.inf
+        self._last_setpoint_at = -math.inf
+        self._rest_heading_deg: float | None = None
+        self.max_missing_samples = 0
         self.last_record: TrialRecord | None = None
         self.info: VehicleInfo | None = None
         self.stats: dict = {}
@@ -335,6 +343,14 @@ class PymavlinkLink(VehicleLink):
         with self._state_lock:
             return self._state.custom_mode
 
+    def _fresh_mode(self) -> int:
+        """The vehicle's mode from a heartbeat newer than our last mode change, else the mode
+        we last put it in (a heartbeat older than the change says nothing about it)."""
+        with self._state_lock:
+            if self._state.last_heartbeat > self._mode_set_at:
+                return self._state.custom_mode
+        return self._mode_set
+
     def _armed(self) -> bool:
         with self._state_lock:
             return bool(self._state.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -443,8 +459,9 @@ class PymavlinkLink(VehicleLink):
         st = self._state
         with self._subscribe("COMMAND_ACK") as q:
             for attempt in range(COMMAND_TRIES):
+                sent = time.monotonic()
                 self._send_command(command, attempt, *params)
-                deadline = time.monotonic() + COMMAND_RETRY_S
+                deadline = sent + COMMAND_RETRY_S
                 while True:
                     msg = self._get(q, min(0.05, deadline - time.monotonic()))
                     if msg is not None:
@@ -452,6 +469,8 @@ class PymavlinkLink(VehicleLink):
                                 or getattr(msg, "target_system", 0) not in (0, me)):
                             continue
                         if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+                            if attempt == 0:
+                                self._step_rtt_s.append(time.monotonic() - sent)
                             return
                         if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
                             deadline = time.monotonic() + COMMAND_RETRY_S
@@ -470,6 +489,10 @@ class PymavlinkLink(VehicleLink):
         if self._armed():
             flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         self._command(what, mavlink.MAV_CMD_DO_SET_MODE, flags, main, sub)
+        self._note_mode(custom_mode)
+
+    def _note_mode(self, custom_mode: int):
+        self._mode_set, self._mode_set_at = custom_mode, time.monotonic()
 
     def _arm(self):
         self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, done=self._armed)
@@ -479,13 +502,24 @@ class PymavlinkLink(VehicleLink):
         self._send("set_position_target_local_ned", 0, st.system_id, st.component_id,
                    mavlink.MAV_FRAME_LOCAL_NED, 0x9F8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                    0.0, 0.0, 0.0, wire.heading_to_yaw_rad(heading_deg), 0.0)
+        self._last_setpoint_at = time.monotonic()
 
     # ------------------------------------------------------------------ lockstep stepping
-    def _step_timeout(self) -> float:
+    def _rtt_p90(self) -> float | None:
         if not self._step_rtt_s:
-            return 0.05
+            return None
         rtts = sorted(self._step_rtt_s[-200:])
-        return max(0.05, 4.0 * rtts[int(0.9 * (len(rtts) - 1))])
+        return rtts[int(0.9 * (len(rtts) - 1))]
+
+    def _step_timeout(self) -> float:
+        rtt = self._rtt_p90()
+        return 0.05 if rtt is None else max(0.05, 4.0 * rtt)
+
+    def _mission_timeout(self) -> float:
+        """Per-message timeout of the mission protocol: MAVLink's 0.5 s, shortened to 8 round
+        trips (not below 30 ms) once round trips were measured on this link."""
+        rtt = self._rtt_p90()
+        return MISSION_RETRY_S if rtt is None else min(MISSION_RETRY_S, max(0.03, 8.0 * rtt))
 
     def _lockstep_step(self, q, steps: _Steps, heading_deg: float, stats: dict,
                        give_up_s: float) -> tuple[int | None, bool]:
@@ -522,64 +556,77 @@ class PymavlinkLink(VehicleLink):
     # ------------------------------------------------------------------ rest
     def rest_at(self, heading_deg: float, tolerance_deg: float, samples: int,
                 timeout_s: float) -> float:
+        """Arm if needed, prime two setpoints, DO_SET_MODE OFFBOARD, and keep streaming
+        ``heading_deg`` until ``samples`` consecutive steps that used it as their target (by the
+        echo) each changed the heading by less than ``tolerance_deg``."""
         self._require_link("rest_at")
         deadline = time.monotonic() + timeout_s
         ts = self.sample_time_s
         if not self._armed():
             self._arm()
         steps = _Steps()
-        history: list[float] = []
+        judged: set[int] = set()
+        last_h: float | None = None
         settled = 0
         sent = 0
-        kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED")
+        asked_offboard = -math.inf
         next_send = time.monotonic()
-        with self._subscribe(*kinds) as q:
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
             while True:
-                if time.monotonic() > deadline:
+                now = time.monotonic()
+                if now > deadline:
                     raise LinkError(f"rest_at {heading_deg:.3f} deg: not settled within "
                                     f"{timeout_s:g} s (last heading "
-                                    f"{history[-1] if history else float('nan'):.4f} deg)")
+                                    f"{last_h if last_h is not None else float('nan'):.4f} deg)")
                 problem = self._link_problem()
                 if problem:
                     raise LinkError(f"rest_at: {problem}")
                 if self.lockstep:
-                    t, _ = self._lockstep_step(q, steps, heading_deg, {},
-                                               max(0.05, deadline - time.monotonic()))
-                    new_times = [t] if t is not None else []
+                    give_up = min(LINK_TIMEOUT_S, max(0.05, deadline - now))
+                    t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up)
+                    if t is None:
+                        raise LinkError(f"rest_at: the vehicle made no step on our setpoints for "
+                                        f"{give_up:.1f} s (lockstep): setpoints refused or lost")
+                    sent += 1
                     self._drain(q, steps)
                 else:
-                    now = time.monotonic()
                     if now >= next_send:
                         self._send_setpoint(heading_deg)
+                        sent += 1
                         next_send += ts
                         if next_send < now:
                             next_send = now + ts
-                    before = set(steps.heading)
                     self._drain_until(q, steps, next_send)
-                    new_times = sorted(set(steps.heading) - before)
-                sent += 1
-                if sent >= 2 and self._mode() != wire.CUSTOM_MODE_OFFBOARD:
+                if sent >= 2 and (time.monotonic() - asked_offboard > 1.0
+                                  and (asked_offboard == -math.inf
+                                       or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD)):
                     self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
-                    history.clear()
+                    asked_offboard = time.monotonic()
                     settled = 0
                     continue
-                if self._mode() != wire.CUSTOM_MODE_OFFBOARD:
-                    continue
-                for t in new_times:
-                    h = steps.heading.get(t)
-                    if h is None:
+                times = steps.times()
+                latest = times[-1] if times else None
+                for t in times:
+                    if t in judged or (t == latest and not (t in steps.heading
+                                                            and t in steps.target)):
                         continue
-                    if history and abs(wire.wrap_deg(h - history[-1])) < tolerance_deg:
+                    judged.add(t)
+                    h, echo = steps.heading.get(t), steps.target.get(t)
+                    if echo is not None and abs(wire.wrap_deg(echo - heading_deg)) > ECHO_TOL_DEG:
+                        settled = 0  # not (yet) following our setpoints
+                        continue
+                    if h is None or echo is None:
+                        continue  # a lost report: neither counts nor breaks the run
+                    if last_h is not None and abs(wire.wrap_deg(h - last_h)) < tolerance_deg:
                         settled += 1
                     else:
                         settled = 0
-                    history.append(h)
-                    if t in steps.rx:
-                        self._last_step_rx = steps.rx[t]
-                if settled >= samples:
-                    # the vehicle time of the last step seen, for stream t0 in lockstep
-                    self._last_step_ms = max(steps.times()) if steps.times() else None
-                    return history[-1]
+                    last_h = h
+                    self._last_step_rx = steps.rx.get(t)
+                if settled >= samples and asked_offboard > -math.inf:
+                    self._last_step_ms = latest
+                    self._rest_heading_deg = float(heading_deg)
+                    return last_h
 
     def _drain_until(self, q, steps, until: float):
         while (msg := self._get(q, until - time.monotonic())) is not None:
@@ -644,7 +691,7 @@ class PymavlinkLink(VehicleLink):
             tries = 0
             requested = set()
             while True:
-                msg = self._get(q, MISSION_RETRY_S)
+                msg = self._get(q, self._mission_timeout())
                 if msg is None:
                     tries += 1
                     if tries >= MISSION_TRIES:
@@ -681,7 +728,7 @@ class PymavlinkLink(VehicleLink):
             def ask(request, accept):
                 for _ in range(MISSION_TRIES):
                     self._send(*request)
-                    deadline = time.monotonic() + MISSION_RETRY_S
+                    deadline = time.monotonic() + self._mission_timeout()
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
                             return m
@@ -760,6 +807,7 @@ class PymavlinkLink(VehicleLink):
                 return build_record(steps, None, commands, ts_ms,
                                     [self._link_problem() or str(exc)], stats, False)
             started = time.monotonic()
+            self._note_mode(wire.CUSTOM_MODE_MISSION)
             deadline = started + wall_budget
             ended_at = None
             last_progress = -1
@@ -800,6 +848,8 @@ class PymavlinkLink(VehicleLink):
                     reasons.append(f"trial did not end within {wall_budget:.1f} s wall")
                     break
             self._drain(q, steps)
+        if not stats["pilot_took_over"]:
+            self._note_mode(wire.CUSTOM_MODE_LOITER)  # the vehicle holds after the last item
         t0 = self._upload_t0(steps, ts_ms)
         if t0 is None and not reasons:
             reasons.append("no start marker (ilc_seq) received")
@@ -809,7 +859,8 @@ class PymavlinkLink(VehicleLink):
         stats["vehicle_t0_ms"] = t0
         if progress is not None:
             progress(n, n)
-        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True)
+        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
+                            max_missing=self.max_missing_samples)
 
     @staticmethod
     def _upload_t0(steps: _Steps, ts_ms: float) -> float | None:
@@ -825,10 +876,27 @@ class PymavlinkLink(VehicleLink):
 
     # stream -----------------------------------------------------------
     def _fly_stream(self, commands, stats, progress) -> TrialRecord:
-        if self._mode() != wire.CUSTOM_MODE_OFFBOARD:
-            return build_record(_Steps(), None, commands, self.sample_time_s * 1000.0,
-                                [f"vehicle in {wire.px4_mode_name(self._mode())}, not OFFBOARD:"
-                                 " call rest_at first"], stats, False)
+        ts_ms = self.sample_time_s * 1000.0
+        if self._rest_heading_deg is None:
+            return build_record(_Steps(), None, commands, ts_ms,
+                                ["not at rest: call rest_at before a stream trial"], stats, False)
+        if (time.monotonic() - self._last_setpoint_at > 0.5
+                or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD):
+            # Since rest_at the vehicle may have dropped OFFBOARD on its setpoint timeout: take
+            # it again with one more setpoint at the rest heading (one more rest step).
+            stats["reasserted_offboard"] = True
+            try:
+                with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+                    if self.lockstep:
+                        self._lockstep_step(q, _Steps(), self._rest_heading_deg, stats, 1.0)
+                    else:
+                        self._send_setpoint(self._rest_heading_deg)
+                self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
+            except VehicleRefused:
+                raise
+            except LinkError as exc:
+                return build_record(_Steps(), None, commands, ts_ms,
+                                    [self._link_problem() or str(exc)], stats, False)
         if self.lockstep:
             return self._fly_stream_lockstep(commands, stats, progress)
         return self._fly_stream_realtime(commands, stats, progress)
@@ -885,14 +953,15 @@ class PymavlinkLink(VehicleLink):
                         reasons.append(f"vehicle used target {echo:.4f} deg at sample {k}, "
                                        f"commanded {wire.wrap_deg(c):.4f} deg")
                     break
-                if self._mode() not in (wire.CUSTOM_MODE_OFFBOARD,):
+                if self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD:
                     if self._judge_mode_change(reasons, stats, 0.0):
                         break
                 if progress is not None and (k % 50 == 0 or k == n - 1):
                     progress(k + 1, n)
             self._drain(q, steps, linger_s=0.01)
         stats["vehicle_t0_ms"] = t0
-        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True)
+        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
+                            max_missing=self.max_missing_samples)
 
     def _fly_stream_realtime(self, commands, stats, progress) -> TrialRecord:
         n = len(commands)
@@ -918,7 +987,7 @@ class PymavlinkLink(VehicleLink):
                 lateness.append(sent - due)
                 if first_send is None:
                     first_send = sent
-                mode = self._mode()
+                mode = self._fresh_mode()
                 if mode != wire.CUSTOM_MODE_OFFBOARD:
                     if self._judge_mode_change(reasons, stats, 0.0):
                         break
@@ -941,7 +1010,8 @@ class PymavlinkLink(VehicleLink):
             last_t = max(steps.times())
             self._last_step_ms = last_t
             self._last_step_rx = steps.rx.get(last_t)
-        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True)
+        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
+                            max_missing=self.max_missing_samples)
 
     @staticmethod
     def _best_shift(steps: _Steps, commands, ts_ms, first_send) -> float | None:

@@ -61,7 +61,8 @@ def read_tlog(path: str | os.PathLike):
     """Yield ``(usec, packet_bytes)`` records of a .tlog by framing each MAVLink packet from its
     header (v1 0xFE, v2 0xFD with the signature flag). For tests and tools; pymavlink reads the
     same files with ``mavutil.mavlink_connection(path)``."""
-    data = open(os.fspath(path), "rb").read()
+    with open(os.fspath(path), "rb") as f:
+        data = f.read()
     i = 0
     while i + 8 < len(data):
         (usec,) = _STAMP.unpack_from(data, i)

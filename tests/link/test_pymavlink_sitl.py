@@ -1,0 +1,176 @@
+"""The pymavlink backend against the real sitl-mock process (lockstep unless stated)."""
+
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from gcs_ilc.errors import LinkError, PilotTookOver
+from gcs_ilc.link import open_link, wire
+from gcs_ilc.link.tlog import read_tlog
+from tests.link.conftest import KEY_HEX, expected_heading, unwrap_near
+
+pytestmark = pytest.mark.sitl
+
+F32_DEG = 1e-5  # float32 ATTITUDE.yaw resolution in degrees, about
+
+
+def sine(h0, n=100, amp=20.0):
+    return h0 + amp * np.sin(np.arange(n) * 2 * np.pi / 40)
+
+
+@pytest.fixture(params=["upload", "stream"])
+def transport(request):
+    return request.param
+
+
+def fly(mock, transport, commands, h0, key=None, **kw):
+    link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True,
+                     signing_key=key, **kw)
+    try:
+        link.connect(timeout_s=5)
+        link.rest_at(h0, 1e-6, 5, 5.0)
+        return link.fly_trial(commands, 0.1), link
+    finally:
+        link.close()
+
+
+def test_trial_matches_the_plant(mock_factory, transport, tmp_path):
+    """Rest at h0, then a 100-sample trial: heading = lfilter(P)(u - h0) + h0 to float32
+    resolution, on contiguous vehicle times, with every echo equal to its command; the tlog
+    holds the trial both ways and mavutil reads it."""
+    h0 = 10.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0)
+    u = sine(h0)
+    link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
+    try:
+        info = link.connect(timeout_s=5)
+        assert (info.system_id, info.component_id, info.autopilot) == (1, 1, "px4")
+        assert abs(link.rest_at(h0, 1e-6, 5, 5.0) - h0) < F32_DEG
+        tlog = tmp_path / "trial.tlog"
+        link.set_tlog(tlog)
+        rec = link.fly_trial(u, 0.1)
+        link.set_tlog(None)
+    finally:
+        link.close()
+    assert rec.valid, rec.reason
+    np.testing.assert_allclose(rec.heading_deg, expected_heading(u, h0), rtol=0, atol=F32_DEG)
+    np.testing.assert_allclose(rec.target_echo_deg, wire.wrap_deg_array(u), rtol=0, atol=1e-4)
+    assert np.all(np.diff(rec.vehicle_time_ms) == 100)
+    assert rec.stats["pilot_took_over"] is False
+    conn = mavutil.mavlink_connection(str(tlog))
+    types = []
+    while (m := conn.recv_match()) is not None:
+        types.append(m.get_type())
+    conn.close()
+    assert types.count("ATTITUDE") >= 100
+    sent = "MISSION_ITEM_INT" if transport == "upload" else "SET_POSITION_TARGET_LOCAL_NED"
+    assert types.count(sent) >= 100
+    assert {u & 3 for u, _ in read_tlog(tlog)} == {0, 3}
+
+
+def test_trial_through_180_is_like_one_away_from_it(mock_factory, transport):
+    """A sine about 170 deg crosses +-180 on the wire; unwrapped, the record is the plant's
+    response, the same as the one about 80 deg shifted by 90 deg."""
+    records = {}
+    for h0 in (170.0, 80.0):
+        mock = mock_factory("--lockstep", "--initial-heading-deg", h0)
+        u = sine(h0, amp=30.0)
+        rec, _ = fly(mock, transport, u, h0)
+        assert rec.valid, rec.reason
+        y = unwrap_near(rec.heading_deg, u)
+        np.testing.assert_allclose(y, expected_heading(u, h0), rtol=0, atol=F32_DEG)
+        records[h0] = y
+    assert np.nanmax(records[170.0]) > 180.0  # it did cross
+    np.testing.assert_allclose(records[170.0] - 90.0, records[80.0], rtol=0, atol=2 * F32_DEG)
+
+
+def test_pilot_takeover_stops_the_trial(mock_factory, transport):
+    """--takeover-at-s during the trial: PilotTookOver, with an invalid record on the link."""
+    h0 = 0.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--takeover-at-s", "5")
+    link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
+    try:
+        link.connect(timeout_s=5)
+        link.rest_at(h0, 1e-6, 5, 5.0)
+        t = time.monotonic()
+        with pytest.raises(PilotTookOver) as info:
+            link.fly_trial(sine(h0), 0.1)
+        assert time.monotonic() - t < 3.0
+    finally:
+        link.close()
+    rec = link.last_record
+    assert info.value.record is rec
+    assert not rec.valid and "pilot took over" in rec.reason and "POSCTL" in rec.reason
+    assert rec.stats["pilot_took_over"] is True
+
+
+def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
+    """Under --loss 0.1 a trial is either valid and right, or invalid with a reason; every
+    sample it does hold is right (never wrong data)."""
+    h0 = 0.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--loss", "0.1",
+                        "--seed", "7")
+    u = sine(h0, n=60)
+    link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
+    try:
+        link.connect(timeout_s=10)
+        link.rest_at(h0, 1e-6, 3, 10.0)
+        rec = link.fly_trial(u, 0.1)
+    finally:
+        link.close()
+    assert rec.valid or rec.reason
+    held = ~np.isnan(rec.heading_deg)
+    if rec.valid:
+        assert held.all()
+    if "twice" not in rec.reason:  # a doubled step shifts the input; the reason says so
+        np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
+                                   rtol=0, atol=F32_DEG)
+
+
+def test_signing(mock_factory, key_file):
+    """With the mock's key the link flies; without it the vehicle refuses our commands and the
+    link says so; the key never appears in the link's repr."""
+    h0 = 0.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0,
+                        "--signing-key-file", key_file)
+    key = wire.load_signing_key(key_file)
+    u = sine(h0, n=50)
+    rec, link = fly(mock, "upload", u, h0, key=key)
+    assert rec.valid, rec.reason
+    np.testing.assert_allclose(rec.heading_deg, expected_heading(u, h0), rtol=0, atol=F32_DEG)
+    assert KEY_HEX not in repr(link) and key.hex() not in repr(link)
+    unsigned = open_link(mock.url_for_pymavlink, transport="stream", lockstep=True)
+    try:
+        unsigned.connect(timeout_s=5)  # the vehicle's signed heartbeats are readable
+        with pytest.raises(LinkError, match="no step on our setpoints|no COMMAND_ACK"):
+            unsigned.rest_at(h0, 1e-6, 5, 1.0)
+    finally:
+        unsigned.close()
+
+
+def test_stream_in_real_time(mock_factory):
+    """Real time (no lockstep): setpoints on a drift-free schedule, aligned by their echo."""
+    h0 = 5.0
+    mock = mock_factory("--initial-heading-deg", h0)
+    u = h0 + np.concatenate([np.zeros(3), np.linspace(0, 10, 12)])
+    link = open_link(mock.url_for_pymavlink, transport="stream", lockstep=False)
+    try:
+        link.connect(timeout_s=5)
+        link.rest_at(h0, 1e-6, 3, 5.0)
+        rec = link.fly_trial(u, 0.1)
+    finally:
+        link.close()
+    assert rec.valid, rec.reason
+    np.testing.assert_allclose(rec.heading_deg, expected_heading(u, h0), rtol=0, atol=F32_DEG)
+    assert rec.stats["send_late_ms_max"] < 20.0
+
+
+def test_no_vehicle_is_a_link_error():
+    link = open_link("udpout:127.0.0.1:9", transport="upload")
+    try:
+        with pytest.raises(LinkError, match="no vehicle heartbeat"):
+            link.connect(timeout_s=0.3)
+    finally:
+        link.close()
