@@ -118,6 +118,7 @@ class Vehicle:
         self._intervals = dict(DEFAULT_INTERVALS_S)
         self._next_due = {mid: now for mid in self._intervals}
         self._next_heartbeat = now
+        self._heartbeat_due = False
         self.sample_time_ms = config.sample_time_s * 1000.0
         self._handlers = {
             "HEARTBEAT": self._ignore,
@@ -165,7 +166,8 @@ class Vehicle:
 
     def tick(self, now: float) -> None:
         """Wall-clock duties: heartbeat, streams, offboard timeout, mission-protocol retries."""
-        if now >= self._next_heartbeat:
+        if now >= self._next_heartbeat or self._heartbeat_due:
+            self._heartbeat_due = False
             self._send_heartbeat()
             self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
         for mid, interval in self._intervals.items():
@@ -188,7 +190,7 @@ class Vehicle:
 
     def next_wall_deadline(self) -> float:
         """The earliest wall time at which :meth:`tick` has something to do."""
-        t = self._next_heartbeat
+        t = -math.inf if self._heartbeat_due else self._next_heartbeat
         for mid, interval in self._intervals.items():
             if interval is not None:
                 t = min(t, self._next_due[mid])
@@ -340,14 +342,14 @@ class Vehicle:
                     and self.setpoint_deg is not None:
                 self.hold_target_deg = self.dyn.target_deg
             self.mode = mode
-            self._send_heartbeat()  # announce at once, as PX4 does on a mode change
+            self._heartbeat_due = True  # announce soon (after the COMMAND_ACK), as PX4 does
 
     def _start_playback(self) -> None:
         self.playback_index = 0
         self.mission_current = 0
         self.stats["playbacks_started"] += 1
         self.mode = AUTO_MISSION
-        self._send_heartbeat()
+        self._heartbeat_due = True
 
     # ------------------------------------------------------------------ commands
     def _on_command(self, msg, now: float) -> None:
@@ -453,7 +455,7 @@ class Vehicle:
             self.stats["arms" if arm else "disarms"] += 1
             if arm and self.mode == AUTO_MISSION and self.mission and not self.playing:
                 self._start_playback()
-            self._send_heartbeat()
+            self._heartbeat_due = True
         return mavlink.MAV_RESULT_ACCEPTED, []
 
     def _cmd_mission_start(self, p, msg, now):

@@ -46,18 +46,19 @@ class Client:
     def send_raw(self, data: bytes) -> None:
         self.sock.send(data)
 
-    def _pump(self, wait_s: float) -> None:
+    def _pump(self, wait_s: float) -> bool:
         self.sock.settimeout(max(wait_s, 1e-4))
         try:
             data = self.sock.recv(65535)
         except (TimeoutError, ConnectionRefusedError):
-            return
+            return False
         self.received_raw.append(data)
         try:
             msgs = self.rx.parse_buffer(data) or []
         except mavlink.MAVError:
             msgs = []
         self._queue.extend(m for m in msgs if m.get_type() != "BAD_DATA")
+        return True
 
     def recv(self, types=None, timeout: float = 2.0, cond=None):
         """The next message of one of ``types`` (str or tuple) satisfying ``cond``, or None."""
@@ -76,11 +77,10 @@ class Client:
             self._pump(min(left, 0.05))
 
     def drain(self, for_s: float = 0.0) -> list:
+        """Everything received until now (and for ``for_s`` more seconds), oldest first."""
         end = time.monotonic() + for_s
-        while True:
-            self._pump(max(0.0, min(0.01, end - time.monotonic())))
-            if time.monotonic() >= end:
-                break
+        while self._pump(1e-4) or time.monotonic() < end:
+            pass
         out, self._queue = self._queue, []
         return out
 

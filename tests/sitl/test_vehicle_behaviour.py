@@ -1,0 +1,123 @@
+"""What a ground station relies on besides the heading: modes, commands, services, clocks and
+the scripted faults."""
+
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from .client import Client
+
+pytestmark = pytest.mark.sitl
+
+LOITER, OFFBOARD_MODE, POSCTL, MISSION = 0x03040000, 0x00060000, 0x00030000, 0x04040000
+
+
+def setpoint(c, yaw_deg=0.0, type_mask=0x9F8):
+    c.mav.set_position_target_local_ned_send(0, 1, 1, 1, type_mask, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                             math.radians(yaw_deg), 0)
+
+
+def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
+    mock = mock_factory("--lockstep", "--offboard-timeout-s", "0.3")
+    with Client(mock.port) as c:
+        hb = c.hello()
+        assert (hb.type, hb.autopilot, hb.custom_mode) == (2, 12, LOITER)
+        assert hb.base_mode & 1 and not hb.base_mode & 128 and hb.system_status == 3
+        assert c.command(176, 1, 6, 0).result == mavlink.MAV_RESULT_DENIED  # no setpoint yet
+        assert c.command(176, 1, 4, 4).result == mavlink.MAV_RESULT_DENIED  # no mission
+        assert c.command(176, 1, 7, 0).result == mavlink.MAV_RESULT_UNSUPPORTED
+        assert c.command(400, 1).result == mavlink.MAV_RESULT_ACCEPTED
+        hb = c.recv("HEARTBEAT", cond=lambda m: m.base_mode & 128)
+        assert hb.system_status == 4
+        setpoint(c, 10.0)
+        assert c.command(176, 129, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
+        assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == OFFBOARD_MODE) is not None
+        # setpoints stop: OFFBOARD falls back to hold on the wall clock, even in lockstep
+        assert c.recv("HEARTBEAT", timeout=2.0, cond=lambda m: m.custom_mode == LOITER)
+        assert c.command(176, 1, 3, 0).result == mavlink.MAV_RESULT_ACCEPTED
+        assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == POSCTL) is not None
+        # ignore-yaw bit: the step happens, the setpoint does not change
+        c.command(176, 1, 4, 3)
+        setpoint(c, 50.0, type_mask=0x9F8 | 1024)
+        pt = c.recv("POSITION_TARGET_LOCAL_NED")
+        assert pt is not None and abs(math.degrees(pt.yaw)) < 1e-5
+    stats = mock.stop()
+    assert stats["offboard_timeouts"] == 1 and stats["arms"] == 1
+
+
+def test_commands_dedup_unsupported_and_requests(mock):
+    with Client(mock.port) as c:
+        c.hello()
+        for _ in range(3):  # MAVSDK-style retransmits: same command, same params, confirmation 0
+            c.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+        acks = [c.recv("COMMAND_ACK") for _ in range(3)]
+        assert all(a is not None and a.result == 0 and a.command == 400 for a in acks)
+        assert (acks[0].target_system, acks[0].target_component) == (255, 190)
+        assert c.command(31337).result == mavlink.MAV_RESULT_UNSUPPORTED
+        assert c.command(520, 1).result == 0 and c.recv("AUTOPILOT_VERSION").capabilities & 4
+        assert c.command(410).result == 0 and c.recv("HOME_POSITION") is not None
+        assert c.command(512, 242).result == 0 and c.recv("HOME_POSITION") is not None
+        assert c.command(512, 9999).result == mavlink.MAV_RESULT_UNSUPPORTED
+        assert c.command(511, 33, 20_000).result == 0  # GLOBAL_POSITION_INT at 50 Hz
+        t = time.monotonic()
+        gpis = [c.recv("GLOBAL_POSITION_INT") for _ in range(20)]
+        assert all(gpis) and time.monotonic() - t < 1.5
+        c.mav.command_int_send(1, 1, 0, 300, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        assert c.recv("COMMAND_ACK", cond=lambda m: m.command == 300).result == \
+            mavlink.MAV_RESULT_DENIED
+        c.mav.timesync_send(0, 123456)
+        ts = c.recv("TIMESYNC")
+        assert ts.ts1 == 123456 and ts.tc1 > 0
+        c.mav.param_request_list_send(1, 1)
+        params = [c.recv("PARAM_VALUE") for _ in range(3)]
+        assert all(params) and params[0].param_count == 3
+    stats = mock.stop()
+    assert stats["arms"] == 1 and stats["commands_deduplicated"] == 2
+
+
+def test_realtime_clock_and_latency(mock_factory):
+    mock = mock_factory("--speedup", "4", "--latency-ms", "60")
+    with Client(mock.port) as c:
+        c.hello()
+        t = time.monotonic()
+        c.mav.ping_send(5, 0, 0, 0)
+        assert c.recv("PING", cond=lambda m: m.time_usec == 5) is not None
+        assert time.monotonic() - t >= 0.055
+        first = c.recv("ATTITUDE")
+        t = time.monotonic()
+        time.sleep(1.0)
+        c.drain()
+        last = c.recv("ATTITUDE")
+        rate = (last.time_boot_ms - first.time_boot_ms) / 1000.0 / (time.monotonic() - t)
+        assert 3.0 < rate < 5.0  # vehicle seconds per wall second
+    mock.stop()
+
+
+def test_takeover_and_outage(mock_factory):
+    mock = mock_factory("--lockstep", "--takeover-at-s", "1.0", "--outage", "2.0,0.6")
+    with Client(mock.port) as c:
+        c.hello()
+        setpoint(c, 5.0)
+        c.recv("ATTITUDE")
+        assert c.command(176, 1, 6, 0).result == 0
+        for _ in range(9):
+            setpoint(c, 5.0)
+            c.recv("ATTITUDE")
+        hb = c.recv("HEARTBEAT", cond=lambda m: m.custom_mode != OFFBOARD_MODE)
+        assert hb.custom_mode == POSCTL  # the pilot took over at vehicle time 1.0 s
+        for _ in range(10):
+            setpoint(c, 5.0)
+            att = c.recv("ATTITUDE")
+        assert att.time_boot_ms == 2000
+        # the vehicle clock reached 2.0 s: now nothing gets through either way for 0.6 s
+        time.sleep(0.05)
+        c.drain()
+        setpoint(c, 5.0)
+        assert c.recv(None, timeout=0.4) is None
+        time.sleep(0.3)
+        assert c.hello() is not None  # and back afterwards
+    stats = mock.stop()
+    assert stats["takeovers"] == 1 and stats["outages"] == 1
+    assert stats["rx_dropped_outage"] >= 1 and stats["tx_dropped_outage"] >= 1
