@@ -67,7 +67,9 @@ class RunView:
 
     @property
     def title(self) -> str:
-        return f"{self.name}: {self.design.label}"
+        if self.name == self.mission.name:
+            return f"{self.name}: {self.design.label}"
+        return f"{self.name} (mission {self.mission.name}): {self.design.label}"
 
 
 def load_run(run_dir) -> RunView:
