@@ -37,6 +37,9 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000  # PX4 SITL's Zurich home
 YAW_IGNORE = 1024
 DEDUP_WINDOW_S = 1.0
+# Commands that change state are de-duplicated; requests are simply answered again.
+STATEFUL_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                     mavlink.MAV_CMD_MISSION_START)
 ITEM_X_SCALE = 1e-7  # MISSION_ITEM_INT.x is heading in 1e-7 deg
 
 # Default streams on the wall clock, message id -> interval s (None: off until requested).
@@ -114,7 +117,9 @@ class Vehicle:
         self._reported_deg = self.dyn.h0_deg
         self._last_heading_deg = self.dyn.h0_deg
         self._takeover_done = False
-        self._recent_commands: dict[bytes, tuple[float, list]] = {}
+        # last state-changing command per sender: (key, wall time, state epoch after it, replies)
+        self._last_command: dict[tuple[int, int], tuple[bytes, float, int, list]] = {}
+        self.epoch = 0  # bumped by every change of mode, arming, playback or mission
         self._intervals = dict(DEFAULT_INTERVALS_S)
         self._next_due = {mid: now for mid in self._intervals}
         self._next_heartbeat = now
@@ -169,7 +174,8 @@ class Vehicle:
         if now >= self._next_heartbeat or self._heartbeat_due:
             self._heartbeat_due = False
             self._send_heartbeat()
-            self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
+            if now >= self._next_heartbeat:  # a mode-change heartbeat does not shift the 1 Hz
+                self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
         for mid, interval in self._intervals.items():
             if interval is not None and now >= self._next_due[mid]:
                 self._send_message_id(mid)
@@ -334,6 +340,7 @@ class Vehicle:
     # ------------------------------------------------------------------ modes
     def _set_mode(self, mode: int) -> None:
         if mode != self.mode:
+            self.epoch += 1
             self.stats["mode_changes"] += 1
             if self.mode == AUTO_MISSION and self.playing:
                 self.playback_index = None
@@ -345,6 +352,7 @@ class Vehicle:
             self._heartbeat_due = True  # announce soon (after the COMMAND_ACK), as PX4 does
 
     def _start_playback(self) -> None:
+        self.epoch += 1
         self.playback_index = 0
         self.mission_current = 0
         self.stats["playbacks_started"] += 1
@@ -359,13 +367,16 @@ class Vehicle:
         params = (msg.param1, msg.param2, msg.param3, msg.param4,
                   float(msg.x) if is_int else msg.param5,
                   float(msg.y) if is_int else msg.param6, msg.z if is_int else msg.param7)
-        key = struct.pack("<BBH7d", peer[0], peer[1], msg.command, *params)
-        for k, (t, _) in list(self._recent_commands.items()):
-            if now - t > DEDUP_WINDOW_S:
-                del self._recent_commands[k]
-        if key in self._recent_commands:
+        key = struct.pack("<H7d", msg.command, *params)
+        last = self._last_command.get(peer)
+        if (last is not None and last[0] == key and now - last[1] <= DEDUP_WINDOW_S
+                and last[2] == self.epoch):
+            # A retransmit (MAVSDK leaves confirmation at 0): same command and parameters as
+            # this sender's previous state-changing one, within the window, and no change of
+            # state since. The same command after a change of state (the next trial's
+            # MISSION_START, however soon in lockstep) runs again.
             self.stats["commands_deduplicated"] += 1
-            for out in self._recent_commands[key][1]:
+            for out in last[3]:
                 self.send(out)
             return
         handler = self._commands.get(msg.command)
@@ -379,7 +390,8 @@ class Vehicle:
                 self.stats["invalid_values"] += 1
                 result, extra = mavlink.MAV_RESULT_DENIED, []
             replies = [self._ack(msg, result)] + extra
-        self._recent_commands[key] = (now, replies)
+        if msg.command in STATEFUL_COMMANDS:
+            self._last_command[peer] = (key, now, self.epoch, replies)
         for out in replies:
             self.send(out)
 
@@ -452,6 +464,7 @@ class Vehicle:
         arm = p[0] >= 0.5
         if arm != self.armed:
             self.armed = arm
+            self.epoch += 1
             self.stats["arms" if arm else "disarms"] += 1
             if arm and self.mode == AUTO_MISSION and self.mission and not self.playing:
                 self._start_playback()
@@ -540,6 +553,7 @@ class Vehicle:
             self._request_item(up, now)
             return
         self.mission = up.items
+        self.epoch += 1
         self.mission_current = 0
         self._upload = None
         self.stats["mission_uploads_completed"] += 1
