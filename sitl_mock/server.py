@@ -255,7 +255,6 @@ class Server:
         next_step = time.monotonic() + period
         next_play = 0.0
         play_period = 1.0 / cfg.playback_rate_hz if cfg.playback_rate_hz > 0 else 0.0
-        fd = self.transport.fileno()
         while self.running:
             now = time.monotonic()
             self._receive(now)
@@ -291,7 +290,7 @@ class Server:
                 deadline = min(deadline, self._outage_until)
             timeout = max(0.0, min(deadline - time.monotonic(), 0.5))
             try:
-                select.select([fd], [], [], timeout)
+                select.select([self.transport.fileno()], [], [], timeout)  # tcpin: fd changes
             except InterruptedError:
                 pass
         self._flush(math.inf)
