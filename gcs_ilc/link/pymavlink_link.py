@@ -672,7 +672,7 @@ class PymavlinkLink(VehicleLink):
         st = self._state
         return [
             (st.system_id, st.component_id, k, mavlink.MAV_FRAME_MISSION,
-             mavlink.MAV_CMD_CONDITION_YAW, 0, 1,
+             mavlink.MAV_CMD_CONDITION_YAW, int(k == 0), 1,
              wire.heading_to_param1_deg(c), 0.0, 0.0, 0.0,
              wire.heading_to_item_x(c), 0, 0.0, mavlink.MAV_MISSION_TYPE_MISSION)
             for k, c in enumerate(commands)
@@ -752,11 +752,13 @@ class PymavlinkLink(VehicleLink):
 
     @staticmethod
     def _as_stored(item):
-        """An item as the vehicle stores it: the float fields through float32."""
+        """An item as the vehicle stores it: the float fields through float32, and without
+        ``current`` (on download it tells the vehicle's current item, not what was sent)."""
         f32 = lambda v: float(np.float32(v))  # noqa: E731
         i = list(item)
         for j in (7, 8, 9, 10, 13):
             i[j] = f32(i[j])
+        i[5] = None
         return tuple(i)
 
     def _upload_verified(self, items, stats):
@@ -783,6 +785,7 @@ class PymavlinkLink(VehicleLink):
         ts_ms = self.sample_time_s * 1000.0
         reasons: list[str] = []
         try:
+            self._before_upload()
             self._upload_verified(self._items(commands), stats)
         except VehicleRefused:
             raise
@@ -799,8 +802,7 @@ class PymavlinkLink(VehicleLink):
             wall_budget = 3.0 + n * self.sample_time_s
         with self._subscribe(*kinds) as q:
             try:
-                self._command("start mission", mavlink.MAV_CMD_MISSION_START, 0, n - 1,
-                              done=lambda: (self._drain(q, steps), bool(steps.markers))[1])
+                self._start_mission(n, done=lambda: (self._drain(q, steps), bool(steps.markers))[1])
             except VehicleRefused:
                 raise
             except LinkError as exc:
@@ -861,6 +863,13 @@ class PymavlinkLink(VehicleLink):
             progress(n, n)
         return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
                             max_missing=self.max_missing_samples)
+
+    def _start_mission(self, n: int, done) -> None:
+        """MAV_CMD_MISSION_START from item 0 to n - 1; ``done()`` tells it started anyway."""
+        self._command("start mission", mavlink.MAV_CMD_MISSION_START, 0, n - 1, done=done)
+
+    def _before_upload(self) -> None:
+        """Hook: what a backend must stop before a mission plays (nothing here)."""
 
     @staticmethod
     def _upload_t0(steps: _Steps, ts_ms: float) -> float | None:

@@ -57,6 +57,31 @@ class TlogWriter:
             f.close()
 
 
+def packet_size(data, i: int = 0) -> int:
+    """Length of the MAVLink packet starting at ``data[i]`` (v1 0xFE, v2 0xFD with the signature
+    flag), from its header; ValueError if no packet starts there."""
+    magic = data[i]
+    if magic == 0xFD:
+        return 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+    if magic == 0xFE:
+        return 8 + data[i + 1]
+    raise ValueError(f"expected a MAVLink packet at byte {i}, got 0x{magic:02x}")
+
+
+def split_packets(data: bytes) -> list[bytes]:
+    """The MAVLink packets of one datagram (several may share it); a truncated or foreign tail
+    is returned whole as the last element, so nothing is dropped."""
+    out, i = [], 0
+    while i < len(data):
+        try:
+            size = packet_size(data, i)
+        except (ValueError, IndexError):
+            size = len(data) - i
+        out.append(bytes(data[i:i + size]))
+        i += size
+    return out
+
+
 def read_tlog(path: str | os.PathLike):
     """Yield ``(usec, packet_bytes)`` records of a .tlog by framing each MAVLink packet from its
     header (v1 0xFE, v2 0xFD with the signature flag). For tests and tools; pymavlink reads the
@@ -67,14 +92,9 @@ def read_tlog(path: str | os.PathLike):
     while i + 8 < len(data):
         (usec,) = _STAMP.unpack_from(data, i)
         i += 8
-        magic = data[i]
-        if magic == 0xFD:
-            length = data[i + 1]
-            incompat = data[i + 2]
-            size = 10 + length + 2 + (13 if incompat & 0x01 else 0)
-        elif magic == 0xFE:
-            size = 6 + data[i + 1] + 2
-        else:
-            raise ValueError(f"{path}: expected a MAVLink packet at byte {i}, got 0x{magic:02x}")
+        try:
+            size = packet_size(data, i)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
         yield usec, data[i:i + size]
         i += size

@@ -1,0 +1,350 @@
+"""The MAVSDK backend: the real ``mavsdk`` package (4.x, ctypes over libcmavsdk).
+
+What MAVSDK does here: discovery and heartbeats (``Mavsdk``/``System``), arming (``Action``),
+offboard with ``set_position_ned(PositionNedYaw(0, 0, 0, yaw_deg))`` (``Offboard``), the
+mission as ``MissionRaw`` items (upload, download for verification, ``start_mission``), and the
+incoming messages (``MavlinkDirect``). The trial logic (resting, pacing, alignment, validity) is
+the pymavlink backend's, on top of these primitives, so both backends judge trials alike.
+
+Choices and limits, stated once:
+
+* Alignment uses the raw ATTITUDE, POSITION_TARGET_LOCAL_NED and NAMED_VALUE_INT "ilc_seq"
+  from ``MavlinkDirect`` with their ``time_boot_ms``. ``Telemetry.attitude_euler`` carries the
+  same time (``timestamp_us = time_boot_ms * 1000``) but its ``yaw_deg`` is a float32 in
+  degrees, a second rounding of the float32 radians (up to 1.5e-5 deg near +-180), so the raw
+  yaw is taken instead.
+* ``PositionNedYaw.yaw_deg`` is a float32 in degrees, converted to radians inside MAVSDK: the
+  setpoint the vehicle receives differs from the command by up to about 1.5e-5 deg near
+  +-180 (the pymavlink stream sends float32 radians: 7e-6 deg). The echo shows what was used.
+* MAVSDK re-sends the last offboard setpoint every 50 ms after the latest ``set_position_ned``.
+  In lockstep each one advances the vehicle a step, so: a stream trial sends its setpoints
+  faster than that (each waits only for the step it caused) and a doubled step is detected by
+  the vehicle time and makes the trial invalid; before an upload trial offboard is stopped
+  (``Offboard.stop()``, which also ends the re-sending) so no setpoint steps a playback.
+* No MAVLink 2 signing in MAVSDK: a signing key is refused before anything is sent.
+* UDP URLs (``udpin://``, ``udpout://``) run over MAVSDK's ``raw://`` connection with the
+  socket here, so the .tlog holds the exact packets both ways; other URLs are given to MAVSDK
+  as they are and then ``set_tlog`` records nothing (a warning is logged).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from contextlib import contextmanager
+from urllib.parse import urlsplit
+
+from gcs_ilc.errors import LinkError, VehicleRefused
+from gcs_ilc.link import wire
+from gcs_ilc.link.base import VehicleInfo
+from gcs_ilc.link.pymavlink_link import PymavlinkLink
+from gcs_ilc.link.tlog import split_packets
+
+log = logging.getLogger(__name__)
+
+NO_SIGNING = "mavsdk backend has no MAVLink 2 signing; use --backend pymavlink"
+_MESSAGES = ("HEARTBEAT", "ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT",
+             "MISSION_ITEM_REACHED", "COMMAND_ACK")
+_REFUSALS = ("DENIED", "UNSUPPORTED", "INT_MESSAGES_NOT_SUPPORTED", "NO_SETPOINT_SET",
+             "TOO_MANY_MISSION_ITEMS", "INVALID_ARGUMENT")
+
+
+class _Msg:
+    """A MavlinkDirect message with the accessors the trial logic reads (as pymavlink's)."""
+
+    def __init__(self, name, system_id, component_id, fields):
+        self._name = name
+        self._src = (system_id, component_id)
+        self.__dict__.update(fields)
+        self._rx_mono = time.monotonic()
+
+    def get_type(self):
+        return self._name
+
+    def get_srcSystem(self):  # noqa: N802 - pymavlink's spelling
+        return self._src[0]
+
+    def get_srcComponent(self):  # noqa: N802
+        return self._src[1]
+
+
+def _route_mavsdk_log(level, message, file, line):
+    log.debug("mavsdk %s: %s", getattr(level, "name", level), message)
+    return True  # suppress MAVSDK's own printing
+
+
+class _RawUdp:
+    """The UDP socket behind a ``raw://`` MAVSDK connection; taps both directions."""
+
+    def __init__(self, url: str, on_packet_in, on_packet_out):
+        parts = urlsplit(url)
+        host, port = parts.hostname or "0.0.0.0", parts.port
+        if port is None:
+            raise LinkError(f"{url}: expected udpin://HOST:PORT or udpout://HOST:PORT")
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.settimeout(0.05)
+        self.peer = None
+        if parts.scheme == "udpin":
+            self.sock.bind((host, port))
+        else:
+            self.peer = (socket.gethostbyname(host), port)
+        self._in, self._out = on_packet_in, on_packet_out
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = None
+
+    def start(self, deliver):
+        def run():
+            while not self._stop.is_set():
+                try:
+                    data, addr = self.sock.recvfrom(65536)
+                except TimeoutError:
+                    continue
+                except OSError as exc:
+                    if not self._stop.is_set():
+                        self.error = exc
+                    return
+                if self.peer is None or addr != self.peer:
+                    self.peer = addr  # udpin: answer the last sender, as mavutil does
+                for p in split_packets(data):
+                    self._in(p)
+                deliver(data)
+
+        self._thread = threading.Thread(target=run, name="gcs-ilc-mavsdk-udp", daemon=True)
+        self._thread.start()
+
+    def send(self, data: bytes):
+        self._out(data)
+        if self.peer is not None:
+            try:
+                self.sock.sendto(data, self.peer)
+            except OSError as exc:
+                self.error = exc
+
+    def close(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        self.sock.close()
+
+
+class MavsdkLink(PymavlinkLink):
+    """A PX4 vehicle through MAVSDK; URLs in MAVSDK's form (``udpout://127.0.0.1:14540``)."""
+
+    def __init__(self, url: str, transport: str = "upload", signing_key: bytes | None = None,
+                 lockstep: bool = False, sample_time_s: float = 0.1, verify: str = "changed"):
+        if signing_key is not None:
+            raise LinkError(NO_SIGNING)
+        super().__init__(url, transport=transport, signing_key=None, lockstep=lockstep,
+                         sample_time_s=sample_time_s, verify=verify)
+        self._mavsdk = None
+        self._system = None
+        self._raw: _RawUdp | None = None
+        self._plugins: dict = {}
+
+    def __repr__(self):
+        return f"MavsdkLink({self.url!r}, transport={self.transport!r})"
+
+    # ------------------------------------------------------------------ backend boundary
+    @contextmanager
+    def _io(self, what: str):
+        """The one place where MAVSDK's errors become VehicleRefused or LinkError."""
+        from mavsdk import MavsdkError
+
+        try:
+            yield
+        except (LinkError, KeyboardInterrupt):
+            raise
+        except MavsdkError as exc:
+            result = getattr(exc, "result", None)
+            name = getattr(result, "name", str(result))
+            if name in _REFUSALS or "DENIED" in name:
+                raise VehicleRefused(what, name) from exc
+            raise LinkError(f"{what} on {self.url}: MAVSDK {name}") from exc
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise LinkError(f"{what} on {self.url}: {type(exc).__name__}: {exc}") from exc
+
+    # ------------------------------------------------------------------ connect / close
+    def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
+        """Open MAVSDK on the URL, wait for the autopilot, set up the plugins."""
+        if self._system is None:
+            self._open_mavsdk(timeout_s)
+        with self._state_lock:
+            fresh = time.monotonic() - self._state.last_heartbeat < 3.0
+        if not fresh:
+            with self._subscribe("HEARTBEAT") as q:
+                if self._get(q, timeout_s) is None:
+                    raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
+        with self._io("reading the autopilot type"):
+            from mavsdk import Autopilot
+
+            autopilot = self._system.autopilot_type()
+            sysid = self._system.get_system_id()
+        if autopilot != Autopilot.PX4:
+            raise LinkError(f"vehicle {sysid} on {self.url}: expected a PX4 autopilot "
+                            f"(PX4 custom modes), got {getattr(autopilot, 'name', autopilot)}")
+        with self._state_lock:
+            self._state.system_id, self._state.component_id = sysid, 1
+        self.info = VehicleInfo(system_id=sysid, component_id=1, autopilot="px4",
+                                description="via MAVSDK")
+        return self.info
+
+    def _open_mavsdk(self, timeout_s):
+        from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk, log_subscribe
+        from mavsdk.plugins.action import Action
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect
+        from mavsdk.plugins.mission_raw import MissionRaw
+        from mavsdk.plugins.offboard import Offboard
+
+        log_subscribe(_route_mavsdk_log)
+        scheme = urlsplit(self.url).scheme
+        with self._io("opening MAVSDK"):
+            m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+            self._mavsdk = m
+            self._conn = m  # "connected" for the shared checks
+            if scheme in ("udpin", "udpout"):
+                self._raw = _RawUdp(self.url, self._tap(False), self._tap(True))
+                result = m.add_any_connection("raw://")
+                m.subscribe_raw_bytes_to_be_sent(self._raw.send)
+                self._raw.start(m.pass_received_raw_bytes)
+            else:
+                result = m.add_any_connection(self.url)
+        if result != ConnectionResult.SUCCESS:
+            self.close()
+            raise LinkError(f"MAVSDK could not open {self.url}: {result.name}")
+        with self._io("waiting for the autopilot"):
+            system = m.first_autopilot(timeout_s)
+        if system is None:
+            self.close()
+            raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
+        self._system = system
+        with self._io("creating the MAVSDK plugins"):
+            direct = MavlinkDirect(system)
+            self._plugins = {"direct": direct, "action": Action(system),
+                             "offboard": Offboard(system), "mission": MissionRaw(system)}
+            for name in _MESSAGES:
+                direct.subscribe_message(name, self._on_message)
+
+    def _tap(self, outgoing: bool):
+        def write(packet):
+            tlog = self._tlog
+            if tlog is not None:
+                tlog.write(packet, outgoing=outgoing)
+        return write
+
+    def _on_message(self, message, _user_data=None):
+        try:
+            fields = json.loads(message.fields_json)
+        except ValueError:
+            return
+        msg = _Msg(message.message_name, message.system_id, message.component_id, fields)
+        with self._state_lock:
+            if not self._state.system_id and message.component_id == 1:
+                self._state.system_id, self._state.component_id = message.system_id, 1
+        self._dispatch(msg, msg.get_type())
+
+    def _link_problem(self) -> str | None:
+        if self._raw is not None and self._raw.error is not None:
+            return f"link lost: socket error ({type(self._raw.error).__name__})"
+        return super()._link_problem()
+
+    def close(self) -> None:
+        m, self._mavsdk = self._mavsdk, None
+        self._system = None
+        self._plugins = {}
+        if m is not None:
+            try:
+                m.destroy()
+            except Exception:
+                pass
+        raw, self._raw = self._raw, None
+        if raw is not None:
+            try:
+                raw.close()
+            except Exception:
+                pass
+        self._conn = None
+        tlog, self._tlog = self._tlog, None
+        if tlog is not None:
+            try:
+                tlog.close()
+            except Exception:
+                pass
+
+    def set_tlog(self, path) -> None:
+        if path is not None and self._raw is None and self._mavsdk is not None:
+            log.warning("mavsdk backend on %s: no raw access, the tlog stays empty", self.url)
+        super().set_tlog(path)
+
+    # ------------------------------------------------------------------ primitives
+    def _send(self, name: str, *args) -> None:
+        raise LinkError(f"mavsdk backend: no raw {name} (internal error)")
+
+    def _send_setpoint(self, heading_deg: float):
+        from mavsdk.plugins.offboard import PositionNedYaw
+
+        with self._io("offboard setpoint"):
+            self._plugins["offboard"].set_position_ned(
+                PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg)))
+        self._last_setpoint_at = time.monotonic()
+
+    def _arm(self):
+        with self._io("arm"):
+            self._plugins["action"].arm()
+
+    def _set_mode(self, custom_mode: int, what: str):
+        with self._io(what):
+            if custom_mode == wire.CUSTOM_MODE_OFFBOARD:
+                self._plugins["offboard"].start()
+            elif custom_mode == wire.CUSTOM_MODE_LOITER:
+                offboard = self._plugins["offboard"]
+                if offboard.is_active():
+                    offboard.stop()  # stops the 50 ms re-sending too; asks for Hold
+                else:
+                    self._plugins["action"].hold()
+            else:
+                raise LinkError(f"{what}: no MAVSDK call for {wire.px4_mode_name(custom_mode)}")
+        self._note_mode(custom_mode)
+
+    def _before_upload(self) -> None:
+        with self._io("stop offboard"):
+            offboard = self._plugins["offboard"]
+            if offboard.is_active():
+                offboard.stop()
+                self._note_mode(wire.CUSTOM_MODE_LOITER)
+
+    def _start_mission(self, n: int, done) -> None:
+        with self._io("start mission"):
+            self._plugins["mission"].start_mission()
+
+    def upload_mission(self, items) -> dict:
+        from mavsdk.plugins.mission_raw import MissionItem
+
+        t = time.monotonic()
+        mission = [MissionItem(seq=i[2], frame=i[3], command=i[4], current=i[5],
+                               autocontinue=i[6], param1=i[7], param2=i[8], param3=i[9],
+                               param4=i[10], x=i[11], y=i[12], z=i[13], mission_type=i[14])
+                   for i in items]
+        with self._io("mission upload"):
+            self._plugins["mission"].upload_mission(mission)
+        return {"upload_s": time.monotonic() - t}
+
+    def download_mission(self) -> list:
+        st = self._state
+        with self._io("mission download"):
+            got = self._plugins["mission"].download_mission()
+        items = got if isinstance(got, list) else getattr(got, "mission_items", got)
+        return [(st.system_id, st.component_id, m.seq, m.frame, m.command, m.current,
+                 m.autocontinue, m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z,
+                 m.mission_type) for m in items]
+
+    def hold(self) -> None:
+        try:
+            if self._system is not None:
+                self._set_mode(wire.CUSTOM_MODE_LOITER, "hold")
+        except Exception:  # never raises, by contract
+            pass
+
