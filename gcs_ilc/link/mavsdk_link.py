@@ -117,6 +117,8 @@ class _RawUdp:
         self._thread.start()
 
     def send(self, data: bytes):
+        if self._stop.is_set():
+            return
         self._out(data)
         if self.peer is not None:
             try:
@@ -252,18 +254,19 @@ class MavsdkLink(PymavlinkLink):
         return super()._link_problem()
 
     def close(self) -> None:
+        # The socket thread first: it feeds MAVSDK, which must not be fed once destroyed.
+        raw, self._raw = self._raw, None
+        if raw is not None:
+            try:
+                raw.close()
+            except Exception:
+                pass
         m, self._mavsdk = self._mavsdk, None
         self._system = None
         self._plugins = {}
         if m is not None:
             try:
                 m.destroy()
-            except Exception:
-                pass
-        raw, self._raw = self._raw, None
-        if raw is not None:
-            try:
-                raw.close()
             except Exception:
                 pass
         self._conn = None
