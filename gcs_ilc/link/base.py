@@ -55,19 +55,32 @@ class VehicleLink(abc.ABC):
     def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
         """Wait for the vehicle's heartbeat and handshake; raise LinkError on timeout."""
 
+    last_record: TrialRecord | None = None  # the record of the last fly_trial
+
     @abc.abstractmethod
     def rest_at(self, heading_deg: float, tolerance_deg: float, samples: int,
                 timeout_s: float) -> float:
         """Arm if needed, take control (OFFBOARD with a setpoint stream at ``heading_deg``) and
-        return the heading once it changed by less than ``tolerance_deg`` over ``samples``
-        consecutive samples. Raise LinkError on timeout or lost link."""
+        return the heading (wrapped degrees) once it changed by less than ``tolerance_deg`` over
+        ``samples`` consecutive samples whose echoed target was ``heading_deg``. Raise LinkError
+        on timeout or lost link, PilotTookOver if the vehicle leaves OFFBOARD while resting.
+
+        The reported heading is a float32 in radians (about 1.4e-5 deg per step near +-180): a
+        tolerance below that sees "no change" while the heading still creeps, so ask for enough
+        ``samples`` (tens) when the tolerance is that small. Call ``fly_trial`` promptly: after
+        the vehicle's offboard timeout (1 s) a stream trial first re-takes OFFBOARD with one more
+        setpoint at this heading."""
 
     @abc.abstractmethod
     def fly_trial(self, commands_deg: np.ndarray, sample_time_s: float,
                   progress: ProgressCallback | None = None) -> TrialRecord:
         """Fly one trial: one command per sample (continuous degrees, wrapped here for the
-        wire). Return the record; a lost link or a mode change gives an invalid record (and a
-        mode change also raises PilotTookOver after the record is returned via ``last_record``)."""
+        wire). Return the record, also kept as ``last_record``. A lost link, missing samples or
+        a mode change give an invalid record with ``reason``, never an exception; a mode change
+        (a pilot taking over) also sets ``stats['pilot_took_over'] = True`` and the link stops
+        commanding at once; stopping the campaign is the caller's decision. Raises LinkError
+        only when the vehicle cannot be reached at all, VehicleRefused when it refuses the
+        trial (e.g. a mission upload it denies)."""
 
     @abc.abstractmethod
     def hold(self) -> None:

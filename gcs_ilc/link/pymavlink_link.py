@@ -227,6 +227,7 @@ class PymavlinkLink(VehicleLink):
         self._mode_set = -1
         self._mode_set_at = -math.inf
         self._last_setpoint_at = -math.inf
+        self._last_reply_at = 0.0
         self._rest_heading_deg: float | None = None
         self.max_missing_samples = 0
         self.last_record: TrialRecord | None = None
@@ -309,6 +310,8 @@ class PymavlinkLink(VehicleLink):
                 st.heartbeats += 1
         if st.system_id and src[0] != st.system_id:
             return
+        if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
+            self._last_reply_at = msg._rx_mono
         for kinds, q in list(self._subscribers):
             if kind in kinds:
                 q.put(msg)
@@ -597,6 +600,14 @@ class PymavlinkLink(VehicleLink):
                         if next_send < now:
                             next_send = now + ts
                     self._drain_until(q, steps, next_send)
+                if asked_offboard > -math.inf:
+                    mode = self._mode_after(asked_offboard)
+                    if mode is not None and mode != wire.CUSTOM_MODE_OFFBOARD:
+                        quiet = time.monotonic() - self._last_reply_at
+                        if not (mode == wire.CUSTOM_MODE_LOITER and quiet > 0.8):
+                            # a pilot (or someone) switched modes: never fight them for it
+                            raise PilotTookOver(f"rest_at: vehicle switched to "
+                                                f"{wire.px4_mode_name(mode)} while resting")
                 if sent >= 2 and (time.monotonic() - asked_offboard > 1.0
                                   and (asked_offboard == -math.inf
                                        or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD)):
@@ -654,10 +665,6 @@ class PymavlinkLink(VehicleLink):
                 self._tlog.flush()
         record.stats["wall_s"] = time.monotonic() - start
         self.last_record = record
-        if record.stats.get("pilot_took_over"):
-            exc = PilotTookOver(record.reason)
-            exc.record = record
-            raise exc
         return record
 
     def _mode_after(self, since: float) -> int | None:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from gcs_ilc.errors import LinkError, PilotTookOver
+from gcs_ilc.errors import LinkError
 from gcs_ilc.link import open_link, wire
 from tests.link.conftest import expected_heading, unwrap_near
 
@@ -68,8 +68,8 @@ def test_pilot_takeover(mock_factory, transport):
     try:
         link.connect(timeout_s=5)
         link.rest_at(0.0, 1e-6, 5, 5.0)
-        with pytest.raises(PilotTookOver):
-            link.fly_trial(20 * np.sin(np.arange(100) * 0.1), 0.1)
+        rec = link.fly_trial(20 * np.sin(np.arange(100) * 0.1), 0.1)
+        assert rec is link.last_record
     finally:
         link.close()
     assert link.last_record.stats["pilot_took_over"] is True

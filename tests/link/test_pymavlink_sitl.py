@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from gcs_ilc.errors import LinkError, PilotTookOver
+from gcs_ilc.errors import LinkError
 from gcs_ilc.link import open_link, wire
 from gcs_ilc.link.tlog import read_tlog
 from tests.link.conftest import KEY_HEX, expected_heading, unwrap_near
@@ -87,7 +87,8 @@ def test_trial_through_180_is_like_one_away_from_it(mock_factory, transport):
 
 
 def test_pilot_takeover_stops_the_trial(mock_factory, transport):
-    """--takeover-at-s during the trial: PilotTookOver, with an invalid record on the link."""
+    """--takeover-at-s during the trial: the link stops commanding at once and returns an
+    invalid record with stats['pilot_took_over'] (the campaign decides whether to stop)."""
     h0 = 0.0
     mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--takeover-at-s", "5")
     link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
@@ -95,15 +96,13 @@ def test_pilot_takeover_stops_the_trial(mock_factory, transport):
         link.connect(timeout_s=5)
         link.rest_at(h0, 1e-6, 5, 5.0)
         t = time.monotonic()
-        with pytest.raises(PilotTookOver) as info:
-            link.fly_trial(sine(h0), 0.1)
+        rec = link.fly_trial(sine(h0), 0.1)
         assert time.monotonic() - t < 3.0
+        assert link.last_record is rec
+        assert not rec.valid and "pilot took over" in rec.reason and "POSCTL" in rec.reason
+        assert rec.stats["pilot_took_over"] is True
     finally:
         link.close()
-    rec = link.last_record
-    assert info.value.record is rec
-    assert not rec.valid and "pilot took over" in rec.reason and "POSCTL" in rec.reason
-    assert rec.stats["pilot_took_over"] is True
 
 
 def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
