@@ -44,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "mission playback back to back")
     clock.add_argument("--speedup", type=float, metavar="S", default=1.0,
                        help="real time S times faster (default 1)")
-    p.add_argument("--playback-rate-hz", type=float, metavar="HZ", default=5000.0,
+    p.add_argument("--playback-rate-hz", type=float, metavar="HZ", default=1000.0,
                    help="lockstep playback: at most this many steps per wall second "
-                        "(0: unpaced; default 5000)")
+                        "(0: unpaced; default 1000)")
     p.add_argument("--noise-std", type=float, metavar="DEG",
                    help="measurement noise std on the reported heading (default: mission's "
                         "sitl.noise_std_deg, else 0)")

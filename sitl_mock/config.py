@@ -56,7 +56,7 @@ class MockConfig:
     mission_timeout_s: float = 0.5  # vehicle-side mission-protocol retry interval
     mission_retries: int = 5
     stats_file: str | None = None
-    playback_rate_hz: float = 20000.0  # lockstep playback pacing ceiling (steps per wall second)
+    playback_rate_hz: float = 1000.0  # lockstep playback pacing ceiling (steps per wall second)
 
 
 def _float(value, where: str) -> float:
