@@ -117,3 +117,30 @@ def test_upload_playback_lockstep_response_is_pz(mock_factory):
     worst = max(wire_error_deg(att[seq[k]], expected[k]) for k in seq)
     assert worst <= F32_ULP_AT_PI_DEG, worst
     assert mock.stats["playbacks_completed"] == 1
+
+
+@pytest.mark.parametrize("frozen", [True, False])
+def test_noise_frozen_repeats_per_playback_fresh_does_not(mock_factory, frozen):
+    """Measurement noise is on the reported heading only; frozen noise is the same realisation
+    in every playback (per sample index), fresh noise differs; both are seeded."""
+    args = ["--lockstep", "--noise-std", "0.5", "--seed", "3"] + (["--noise-frozen"] if frozen
+                                                                  else [])
+    mock = mock_factory(*args)
+    items = [(k, 2, 115, 0, 1, 10.0, 0.0, 0.0, 0.0, 10**8, 0, 0.0) for k in range(40)]
+    with Client(mock.port) as c:
+        c.hello()
+        assert upload_mission(c, items) == mavlink.MAV_MISSION_ACCEPTED
+        for _ in range(2):
+            assert c.command(300).result == mavlink.MAV_RESULT_ACCEPTED
+            assert c.recv("MISSION_ITEM_REACHED", timeout=3.0) is not None
+    mock.stop()
+    rows = [r for r in mock.trace() if r[1] >= 0]
+    assert len(rows) == 80
+    noise = [[r[4] - r[3] for r in rows if r[1] == k] for k in range(40)]
+    assert np.std([n[0] for n in noise]) > 0.2
+    same = all(abs(a - b) < 1e-9 for a, b in noise)
+    assert same == frozen
+    # the state itself is noise-free: P(z) of the targets from rest
+    headings = [r[3] for r in mock.trace()]
+    targets = [r[2] for r in mock.trace()]
+    np.testing.assert_allclose(headings, lfilter(DEFAULT_NUM, DEFAULT_DEN, targets), atol=1e-9)
