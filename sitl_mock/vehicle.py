@@ -258,9 +258,10 @@ class Vehicle:
         if handler is None:
             self.stats["rx_ignored_types"] += 1
             return
-        target = getattr(msg, "target_system", 0)
-        if name not in ("PING",) and target not in (0, self.cfg.system_id):
-            self.stats["rx_not_for_us"] += 1
+        if name != "PING" and (
+                getattr(msg, "target_system", 0) not in (0, self.cfg.system_id)
+                or getattr(msg, "target_component", 0) not in (0, self.cfg.component_id)):
+            self.stats["rx_not_for_us"] += 1  # e.g. MAVSDK asking for a camera component
             return
         handler(msg, now)
 
