@@ -71,8 +71,8 @@ class SignatureChecker:
         if last is not None:
             if ts <= last:
                 return "replay_refused"
-        elif ts + NEW_STREAM_WINDOW < self.timestamp:
-            return "replay_refused"
+        elif ts + NEW_STREAM_WINDOW < max(self.timestamp, signing_timestamp_now()):
+            return "replay_refused"  # a new stream more than a minute in the past
         if last is None and len(self.stream_timestamps) >= MAX_STREAMS:
             self.stream_timestamps.clear()  # bounded memory under a flood of authentic streams
         self.stream_timestamps[stream] = ts

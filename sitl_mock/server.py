@@ -267,7 +267,7 @@ class Server:
             if cfg.lockstep:
                 if v.playing and now >= next_play:
                     v.step()
-                    next_play = now + play_period
+                    next_play = max(next_play + play_period, now - 0.01)
             else:
                 if now >= next_step:
                     v.step()
