@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,6 +41,9 @@ DEDUP_WINDOW_S = 1.0
 STATEFUL_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                      mavlink.MAV_CMD_MISSION_START)
 ITEM_X_SCALE = 1e-7  # MISSION_ITEM_INT.x is heading in 1e-7 deg
+HISTORY_STEPS = 100_000  # past steps whose telemetry can be requested again (lossy links)
+HISTORIC_IDS = (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+                mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT)
 
 # Default streams on the wall clock, message id -> interval s (None: off until requested).
 DEFAULT_INTERVALS_S = {
@@ -121,6 +124,7 @@ class Vehicle:
         self._last_command: dict[tuple[int, int], tuple[bytes, float, int, list]] = {}
         self.epoch = 0  # bumped by every change of mode, arming, playback or mission
         self._intervals = dict(DEFAULT_INTERVALS_S)
+        self._history: OrderedDict[int, tuple] = OrderedDict()  # time_boot_ms -> step record
         self._next_due = {mid: now for mid in self._intervals}
         self._next_heartbeat = now
         self._heartbeat_due = False
@@ -229,6 +233,9 @@ class Vehicle:
         yaw = wrap_rad(math.radians(self._reported_deg))
         self.send(self.mav.attitude_encode(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
         self.send(self._position_target(t_ms, target))
+        self._history[t_ms] = (yaw, yawspeed, target, k)
+        if len(self._history) > HISTORY_STEPS:
+            self._history.popitem(last=False)
         if self.trace is not None:
             self.trace(t_ms, -1 if k is None else k, target, heading, self._reported_deg)
         if k is not None:
@@ -405,9 +412,32 @@ class Vehicle:
     def _cmd_request_message(self, p, msg, now):
         if not math.isfinite(p[0]):
             return mavlink.MAV_RESULT_DENIED, []
-        out = self._message(int(p[0]))
+        mid = int(p[0])
+        if mid in HISTORIC_IDS and math.isfinite(p[1]) and p[1] > 0:
+            return self._historic_message(mid, p[1])
+        out = self._message(mid)
         if out is None:
             return mavlink.MAV_RESULT_UNSUPPORTED, []
+        return mavlink.MAV_RESULT_ACCEPTED, [out]
+
+    def _historic_message(self, mid: int, time_boot_ms: float):
+        """Extension for lossy links: REQUEST_MESSAGE(id, p2 = time_boot_ms of a past step)
+        sends that step's ATTITUDE / POSITION_TARGET_LOCAL_NED / NAMED_VALUE_INT ilc_seq again,
+        exactly as it was (the time is snapped to the step grid: float32 params)."""
+        t_ms = int(round(round(time_boot_ms / self.sample_time_ms) * self.sample_time_ms))
+        rec = self._history.get(t_ms)
+        if rec is None:
+            return mavlink.MAV_RESULT_DENIED, []
+        yaw, yawspeed, target, k = rec
+        self.stats["historic_requests"] += 1
+        if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            out = self.mav.attitude_encode(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed)
+        elif mid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            out = self._position_target(t_ms, target)
+        elif k is None:
+            return mavlink.MAV_RESULT_DENIED, []  # not a playback step: no ilc_seq
+        else:
+            out = self.mav.named_value_int_encode(t_ms, b"ilc_seq", k)
         return mavlink.MAV_RESULT_ACCEPTED, [out]
 
     def _cmd_request_capabilities(self, p, msg, now):

@@ -7,7 +7,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from .client import Client
+from .client import Client, upload_mission
 
 pytestmark = pytest.mark.sitl
 
@@ -60,6 +60,7 @@ def test_commands_dedup_unsupported_and_requests(mock):
         assert c.command(410).result == 0 and c.recv("HOME_POSITION") is not None
         assert c.command(512, 242).result == 0 and c.recv("HOME_POSITION") is not None
         assert c.command(512, 9999).result == mavlink.MAV_RESULT_UNSUPPORTED
+        assert c.command(512, 30, 10**6).result == mavlink.MAV_RESULT_DENIED  # no such step
         assert c.command(511, 33, 20_000).result == 0  # GLOBAL_POSITION_INT at 50 Hz
         t = time.monotonic()
         gpis = [c.recv("GLOBAL_POSITION_INT") for _ in range(20)]
@@ -121,3 +122,44 @@ def test_takeover_and_outage(mock_factory):
     stats = mock.stop()
     assert stats["takeovers"] == 1 and stats["outages"] == 1
     assert stats["rx_dropped_outage"] >= 1 and stats["tx_dropped_outage"] >= 1
+
+
+def test_lost_step_telemetry_can_be_requested_again(mock_factory):
+    """Extension for lossy links (docs/sitl-mock.md): REQUEST_MESSAGE(id, time_boot_ms) re-sends
+    a past step's ATTITUDE / POSITION_TARGET_LOCAL_NED / ilc_seq exactly. Under --loss 0.25 a
+    client recovers every sample of a playback."""
+    mock = mock_factory("--lockstep", "--loss", "0.25", "--seed", "2", "--noise-std", "0.1")
+    n = 40
+    items = [(k, 2, 115, 0, 1, 0.0, 0.0, 0.0, 0.0, (k % 30) * 10**7, 0, 0.0) for k in range(n)]
+    with Client(mock.port) as c:
+        assert c.hello(timeout=10) is not None
+        assert upload_mission(c, items, timeout_s=0.03) == mavlink.MAV_MISSION_ACCEPTED
+        for _ in range(20):
+            ack = c.command(300, timeout=0.2)
+            if ack is not None:
+                break
+        assert ack.result == 0
+        time.sleep(0.3)
+        got = {}
+        seq = {}
+        for m in c.drain():
+            if m.get_type() == "ATTITUDE":
+                got[m.time_boot_ms] = m.yaw
+            elif m.get_type() == "NAMED_VALUE_INT":
+                seq[m.value] = m.time_boot_ms
+        assert len(seq) < n  # the link did lose some
+        t0 = min(t - 100 * k for k, t in seq.items())
+        wanted = [t0 + 100 * k for k in range(n)]
+        for t in wanted:
+            for _ in range(30):
+                if t in got:
+                    break
+                c.mav.command_long_send(1, 1, 512, 0, 30, t, 0, 0, 0, 0, 0)
+                m = c.recv("ATTITUDE", timeout=0.05, cond=lambda m, t=t: m.time_boot_ms == t)
+                if m is not None:
+                    got[t] = m.yaw
+    mock.stop()
+    assert all(t in got for t in wanted)
+    trace = {row[0]: row for row in mock.trace()}
+    for t in wanted:  # exactly what the step reported
+        assert abs(math.degrees(got[t]) - ((trace[t][4] + 180) % 360 - 180)) < 2e-5
