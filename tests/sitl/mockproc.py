@@ -35,13 +35,15 @@ def _command() -> list[str]:
 class MockProcess:
     """A running ``sitl-mock``; see the module docstring."""
 
-    def __init__(self, args: tuple[str, ...], ready_timeout_s: float = 10.0):
+    def __init__(self, args: tuple[str, ...], ready_timeout_s: float = 10.0, trace: bool = True):
         self._dir = tempfile.mkdtemp(prefix="sitl-mock-")
         self.stats_path = os.path.join(self._dir, "stats.json")
         self.trace_path = os.path.join(self._dir, "trace.csv")
         self.stderr_path = os.path.join(self._dir, "stderr.txt")
-        cmd = _command() + ["--port", "0", "--stats-file", self.stats_path,
-                            "--trace-file", self.trace_path, *args]
+        cmd = _command() + ["--port", "0", "--stats-file", self.stats_path]
+        if trace:
+            cmd += ["--trace-file", self.trace_path]
+        cmd += list(args)
         self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True)
         self.stats: dict | None = None
@@ -61,7 +63,9 @@ class MockProcess:
         t.join(timeout_s)
         if not found:
             self.stop()
-            raise RuntimeError(f"sitl-mock did not become ready: {self.stderr_text()!r}")
+            err = self.stderr_text().strip()
+            shutil.rmtree(self._dir, ignore_errors=True)
+            raise RuntimeError(f"sitl-mock did not become ready: {err}")
         return found[0]
 
     @property
@@ -117,6 +121,10 @@ class MockProcess:
         return False
 
 
-def start_mock(*args: str, ready_timeout_s: float = 10.0) -> MockProcess:
-    """Start ``sitl-mock --port 0 ARGS...`` and wait until it is listening."""
-    return MockProcess(tuple(str(a) for a in args), ready_timeout_s)
+def start_mock(*args: str, ready_timeout_s: float = 10.0, trace: bool = True) -> MockProcess:
+    """Start ``sitl-mock --port 0 ARGS...`` and wait until it is listening.
+
+    ``args`` are any sitl-mock options but ``--port``/``--connect`` (the helper owns the port).
+    ``trace=False`` skips the per-step trace file (long campaigns). Raises RuntimeError, with
+    the mock's stderr, if it exits or does not become ready in time."""
+    return MockProcess(tuple(str(a) for a in args), ready_timeout_s, trace)

@@ -163,3 +163,20 @@ def test_lost_step_telemetry_can_be_requested_again(mock_factory):
     trace = {row[0]: row for row in mock.trace()}
     for t in wanted:  # exactly what the step reported
         assert abs(math.degrees(got[t]) - ((trace[t][4] + 180) % 360 - 180)) < 2e-5
+
+
+def test_helper_reports_a_mock_that_does_not_start():
+    from .mockproc import start_mock
+
+    with pytest.raises(RuntimeError, match="--loss"):
+        start_mock("--loss", "2")
+
+
+def test_sigterm_prints_and_writes_the_counters(mock_factory):
+    mock = mock_factory("--lockstep")
+    with Client(mock.port) as c:
+        c.hello()
+    stats = mock.stop()
+    assert mock.proc.returncode == 0
+    assert stats["rx_messages"] >= 1 and "wall_time_s" in stats
+    assert "sitl-mock: stats {" in mock.stderr_text()
