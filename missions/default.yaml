@@ -47,8 +47,13 @@ vehicle:
   backend: pymavlink
   transport: upload
   # signing_key_file: key.hex   # MAVLink 2 signing: 64 hex characters (or signing_key_env: VAR)
-  rest_tolerance_deg: 0.01    # at rest when the heading changes less than this ...
-  rest_samples: 5             # ... for this many consecutive samples
+  # At rest when the heading changes by less than rest_tolerance_deg per sample for
+  # rest_samples consecutive samples.  Keep the tolerance above the heading noise and the
+  # window long enough for the closed loop to settle: a trial that starts before the vehicle
+  # is really at rest repeats badly and the learning chases the difference.  200 samples
+  # (20 s at 10 Hz) leave the mock's P(z) within 1e-9 deg of rest; in lockstep they cost ~0.1 s.
+  rest_tolerance_deg: 0.05
+  rest_samples: 200
   rest_timeout_s: 120.0
   connect_timeout_s: 20.0
   trial_retries: 3            # an invalid trial is flown again at most this many times

@@ -22,7 +22,8 @@ ilc:
   convergence: paper
   trials: 14
 
-vehicle: {connection: sitl, backend: pymavlink, transport: upload}
+vehicle:                     # rest: see default.yaml
+  {connection: sitl, backend: pymavlink, transport: upload, rest_tolerance_deg: 0.1, rest_samples: 200}
 
 sitl:
   plant:                      # eq. (20)
