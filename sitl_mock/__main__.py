@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--playback-rate-hz", type=float, metavar="HZ", default=1000.0,
                    help="lockstep playback: at most this many steps per wall second "
                         "(0: unpaced; default 1000)")
+    p.add_argument("--heading-e7", action="store_true",
+                   help="also send, at every step, NAMED_VALUE_INT 'hdg_e7' = the reported "
+                        "heading wrapped to (-180, 180] in 1e-7 deg (ATTITUDE.yaw is float32)")
     p.add_argument("--noise-std", type=float, metavar="DEG",
                    help="measurement noise std on the reported heading (default: mission's "
                         "sitl.noise_std_deg, else 0)")
@@ -154,7 +157,7 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
                    latency_ms=args.latency_ms, offboard_timeout_s=args.offboard_timeout_s,
                    allow_unsigned_heartbeat=args.allow_unsigned_heartbeat,
                    system_id=args.system_id, stats_file=args.stats_file,
-                   playback_rate_hz=args.playback_rate_hz,
+                   playback_rate_hz=args.playback_rate_hz, heading_e7=args.heading_e7,
                    mission_timeout_s=args.mission_timeout_s, mission_retries=args.mission_retries)
     return dataclasses.replace(cfg, **changes)
 

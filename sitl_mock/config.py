@@ -56,6 +56,7 @@ class MockConfig:
     mission_timeout_s: float = 0.5  # vehicle-side mission-protocol retry interval
     mission_retries: int = 5
     stats_file: str | None = None
+    heading_e7: bool = False  # also NAMED_VALUE_INT "hdg_e7" per step (heading in 1e-7 deg)
     playback_rate_hz: float = 1000.0  # lockstep playback pacing ceiling (steps per wall second)
 
 

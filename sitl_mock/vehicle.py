@@ -233,6 +233,9 @@ class Vehicle:
         yaw = wrap_rad(math.radians(self._reported_deg))
         self.send(self.mav.attitude_encode(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
         self.send(self._position_target(t_ms, target))
+        if self.cfg.heading_e7:  # opt-in: the reported heading at 1e-7 deg, beyond float32
+            self.send(self.mav.named_value_int_encode(
+                t_ms, b"hdg_e7", int(round(wrap_deg(self._reported_deg) * 1e7))))
         self._history[t_ms] = (yaw, yawspeed, target, k)
         if len(self._history) > HISTORY_STEPS:
             self._history.popitem(last=False)

@@ -42,7 +42,7 @@ def wire_error_deg(yaw_rad, expected_deg):
 
 @pytest.mark.parametrize("h0", [20.0, 165.0])
 def test_stream_lockstep_response_is_pz(mock_factory, h0):
-    mock = mock_factory("--lockstep", "--initial-heading-deg", str(h0))
+    mock = mock_factory("--lockstep", "--initial-heading-deg", str(h0), "--heading-e7")
     u = trajectory(h0)
     if h0 > 100:
         assert u.max() > 180.0  # this one crosses +-180
@@ -54,7 +54,7 @@ def test_stream_lockstep_response_is_pz(mock_factory, h0):
                                                      0, yaw0, 0)
             assert c.recv("ATTITUDE") is not None
         assert c.command(176, *OFFBOARD).result == mavlink.MAV_RESULT_ACCEPTED
-        sent, got = [], []
+        sent, got, e7 = [], [], []
         for cmd in u:
             yaw = float(np.float32(math.radians(wrap_deg(cmd))))
             sent.append(math.degrees(yaw))
@@ -63,6 +63,9 @@ def test_stream_lockstep_response_is_pz(mock_factory, h0):
             att = c.recv("ATTITUDE")
             assert att is not None
             got.append((att.time_boot_ms, att.yaw))
+            hi = c.recv("NAMED_VALUE_INT", cond=lambda m: m.name == "hdg_e7")
+            assert hi.time_boot_ms == att.time_boot_ms
+            e7.append(hi.value * 1e-7)
     mock.stop()
     u_rx = unwrap_seq(sent, h0)  # what the vehicle received, made continuous
     np.testing.assert_allclose(u_rx, u, atol=1e-4)
@@ -74,6 +77,8 @@ def test_stream_lockstep_response_is_pz(mock_factory, h0):
     worst = max(wire_error_deg(yaw, e) for (_, yaw), e in zip(got, expected, strict=True))
     assert worst <= F32_ULP_AT_PI_DEG, worst
     assert [t for t, _ in got] == [100 * (k + 4) for k in range(len(u))]
+    # opt-in --heading-e7: the same heading at 1e-7 deg on the wire (rounding: 5e-8)
+    assert max(abs(wrap_deg(a - e)) for a, e in zip(e7, expected, strict=True)) <= 5.1e-8
 
 
 def test_upload_playback_lockstep_response_is_pz(mock_factory):
