@@ -40,7 +40,7 @@ from urllib.parse import urlsplit
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link import wire
 from gcs_ilc.link.base import VehicleInfo
-from gcs_ilc.link.pymavlink_link import PymavlinkLink
+from gcs_ilc.link.pymavlink_link import PymavlinkLink, _Steps
 from gcs_ilc.link.tlog import split_packets
 
 log = logging.getLogger(__name__)
@@ -311,6 +311,19 @@ class MavsdkLink(PymavlinkLink):
             else:
                 raise LinkError(f"{what}: no MAVSDK call for {wire.px4_mode_name(custom_mode)}")
         self._note_mode(custom_mode)
+
+    def _before_lockstep_stream(self, q) -> None:
+        # MAVSDK re-sends the rest setpoint every 50 ms while idle, and each re-send steps the
+        # vehicle. Let the replies of those land, then one more rest step right before
+        # setpoint 0: it restarts the re-send timer, so nothing but the trial's own setpoints
+        # steps the vehicle during the trial (each follows the last within a round trip).
+        seen = _Steps()
+        self._drain(q, seen, linger_s=0.01)
+        if seen.times():
+            self._last_step_ms = max(self._last_step_ms or -1, seen.times()[-1])
+        self._lockstep_step(q, seen, self._rest_heading_deg, {}, 1.0)
+        self._drain(q, seen, linger_s=0.002)
+        self._last_step_ms = max(self._last_step_ms or -1, seen.times()[-1])
 
     def _before_upload(self) -> None:
         with self._io("stop offboard"):

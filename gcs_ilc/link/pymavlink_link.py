@@ -146,11 +146,13 @@ def _grid_index(t_ms: float, t0_ms: float, ts_ms: float, n: int) -> int | None:
 
 def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, ts_ms: float,
                  reasons: list[str], stats: dict, check_echo: bool,
-                 max_missing: int = 0) -> TrialRecord:
+                 max_missing: int = 0, valid_until: int | None = None) -> TrialRecord:
     """Place the steps on the trial grid from ``t0_ms`` and judge the record.
 
     Invalid when a reason was given already, when any sample is missing, or (``check_echo``)
-    when an echoed target differs from the command of its sample. ``max_missing`` isolated
+    when an echoed target differs from the command of its sample. Samples from the first one
+    the vehicle did not fly as commanded (``valid_until``, or the first differing echo) on are
+    left NaN: what is there is always the response to the commands. ``max_missing`` isolated
     missing samples (NaN, never filled in) may be tolerated; the default tolerates none."""
     n = len(commands_deg)
     heading = np.full(n, np.nan)
@@ -169,23 +171,31 @@ def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, t
                 echo[k] = y
     elif not reasons:
         reasons.append("no trial start seen on the vehicle")
-    missing = np.flatnonzero(np.isnan(heading))
+    cut = n if valid_until is None else max(0, min(n, valid_until))
+    if check_echo and t0_ms is not None:
+        want = wire.wrap_deg_array(commands_deg)
+        diff = np.abs(wire.wrap_deg_array(echo - want))
+        bad = np.flatnonzero(diff[:cut] > ECHO_TOL_DEG)  # NaN (echo lost) compares False
+        if bad.size:
+            k = int(bad[0])
+            reasons.append(f"vehicle used target {echo[k]:.4f} deg at sample {k}, "
+                           f"commanded {want[k]:.4f} deg")
+            cut = k
+    if cut < n:
+        heading[cut:] = np.nan
+        vtime[cut:] = -1
+        stats["flown_as_commanded"] = cut
+    missing = np.flatnonzero(np.isnan(heading[:cut]))
     stats["missing_samples"] = int(missing.size)
     if missing.size and t0_ms is not None:
         runs = np.split(missing, np.flatnonzero(np.diff(missing) != 1) + 1)
         longest = max(len(r) for r in runs)
         stats["longest_gap_samples"] = int(longest)
         if missing.size > max_missing or longest > 1:
-                reasons.append(f"{missing.size} of {n} samples missing (first at sample "
+            reasons.append(f"{missing.size} of {n} samples missing (first at sample "
                            f"{missing[0]}, longest gap {longest})")
-    if check_echo and t0_ms is not None:
-        want = wire.wrap_deg_array(commands_deg)
-        diff = np.abs(wire.wrap_deg_array(echo - want))
-        bad = np.flatnonzero(diff > ECHO_TOL_DEG)  # NaN (echo lost) compares False
-        if bad.size:
-            k = int(bad[0])
-            reasons.append(f"vehicle used target {echo[k]:.4f} deg at sample {k}, "
-                           f"commanded {want[k]:.4f} deg ({bad.size} samples differ)")
+    if cut < n and not reasons:
+        reasons.append(f"trial stopped at sample {cut} of {n}")
     stats.setdefault("pilot_took_over", False)
     return TrialRecord(heading_deg=heading, vehicle_time_ms=vtime, valid=not reasons,
                        reason="; ".join(reasons), target_echo_deg=echo, stats=stats)
@@ -875,6 +885,10 @@ class PymavlinkLink(VehicleLink):
         """MAV_CMD_MISSION_START from item 0 to n - 1; ``done()`` tells it started anyway."""
         self._command("start mission", mavlink.MAV_CMD_MISSION_START, 0, n - 1, done=done)
 
+    def _before_lockstep_stream(self, q) -> None:
+        """Hook: what a backend must do just before the first setpoint of a lockstep stream
+        trial (nothing here: only our setpoints step the vehicle)."""
+
     def _before_upload(self) -> None:
         """Hook: what a backend must stop before a mission plays (nothing here)."""
 
@@ -945,7 +959,12 @@ class PymavlinkLink(VehicleLink):
         t0 = None
         stats["retransmits"] = 0
         last_reply = time.monotonic()
+        valid_until = None
+        gaps: list[float] = []  # wall time waited for each step
+        checked = 0  # echoes of samples below this index were compared with their commands
+        want = wire.wrap_deg_array(commands)
         with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+            self._before_lockstep_stream(q)
             self._drain(q, steps)
             for k, c in enumerate(commands):
                 t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
@@ -955,29 +974,46 @@ class PymavlinkLink(VehicleLink):
                                        or f"link lost: no vehicle step for setpoint {k} "
                                           f"within {LINK_TIMEOUT_S:g} s")
                     break
+                gap = time.monotonic() - last_reply
+                gaps.append(gap)
                 last_reply = time.monotonic()
                 if t0 is None:
                     t0 = t
                 if abs(t - (t0 + k * ts_ms)) > min(1.5, ts_ms / 4):
-                    reasons.append(f"vehicle stepped twice on setpoint {k - 1} (retransmitted "
+                    reasons.append(f"vehicle stepped twice on setpoint {k} (retransmitted "
                                    "after both replies were lost)")
+                    valid_until = k + 1
                     break
-                echo = steps.target.get(t)
-                if echo is not None and abs(wire.wrap_deg(echo - c)) > ECHO_TOL_DEG:
+                # Every echo received so far (the echo of a step may come after its ATTITUDE).
+                while checked <= k:
+                    echo = steps.target.get(round(t0 + checked * ts_ms))
+                    if echo is None and checked < k:
+                        checked += 1  # lost; build_record judges what arrives later
+                        continue
+                    if echo is None:
+                        break
+                    if abs(wire.wrap_deg(echo - want[checked])) > ECHO_TOL_DEG:
+                        valid_until = checked
+                        break
+                    checked += 1
+                if valid_until is not None:
                     # the vehicle is not following: stop commanding at once, then classify
-                    if not self._judge_mode_change(reasons, stats, 0.0):
-                        reasons.append(f"vehicle used target {echo:.4f} deg at sample {k}, "
-                                       f"commanded {wire.wrap_deg(c):.4f} deg")
+                    # (a long wait for that step means a link gap: offboard timed out)
+                    if not self._judge_mode_change(reasons, stats, max(gaps[valid_until:])):
+                        echo = steps.target.get(round(t0 + valid_until * ts_ms))
+                        reasons.append(f"vehicle used target {echo:.4f} deg at sample "
+                                       f"{valid_until}, commanded {want[valid_until]:.4f} deg "
+                                       "(a step on another setpoint)")
                     break
                 if self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD:
-                    if self._judge_mode_change(reasons, stats, 0.0):
+                    if self._judge_mode_change(reasons, stats, gap):
                         break
                 if progress is not None and (k % 50 == 0 or k == n - 1):
                     progress(k + 1, n)
             self._drain(q, steps, linger_s=0.01)
         stats["vehicle_t0_ms"] = t0
         return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
-                            max_missing=self.max_missing_samples)
+                            max_missing=self.max_missing_samples, valid_until=valid_until)
 
     def _fly_stream_realtime(self, commands, stats, progress) -> TrialRecord:
         n = len(commands)

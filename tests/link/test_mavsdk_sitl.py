@@ -72,7 +72,7 @@ def test_pilot_takeover(mock_factory, transport):
         assert rec is link.last_record
     finally:
         link.close()
-    assert link.last_record.stats["pilot_took_over"] is True
+    assert link.last_record.stats["pilot_took_over"] is True, link.last_record.reason
     assert not link.last_record.valid and "POSCTL" in link.last_record.reason
 
 

@@ -173,3 +173,27 @@ def test_no_vehicle_is_a_link_error():
             link.connect(timeout_s=0.3)
     finally:
         link.close()
+
+
+def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
+    """A 1.5 s outage mid-trial (--outage): an invalid record saying what was lost, not a pilot
+    takeover (the vehicle's fall-back to AUTO.LOITER after its offboard timeout is a failsafe),
+    and the link flies the next trial normally."""
+    h0 = 0.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--outage", "4,1.5")
+    u = sine(h0)
+    link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
+    try:
+        link.connect(timeout_s=5)
+        link.rest_at(h0, 1e-6, 5, 5.0)
+        rec = link.fly_trial(u, 0.1)
+        assert not rec.valid and rec.reason
+        assert rec.stats["pilot_took_over"] is False
+        held = ~np.isnan(rec.heading_deg)
+        np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
+                                   rtol=0, atol=F32_DEG)
+        link.rest_at(h0, 1e-6, 60, 10.0)
+        rec = link.fly_trial(u, 0.1)
+        assert rec.valid, rec.reason
+    finally:
+        link.close()
