@@ -185,6 +185,7 @@ class Server:
         self.tx_mav.send(msg)
         buf = self._sink.frames.pop()
         self.stats["tx_messages"] += 1
+        self.stats[f"tx_msg_{msg.get_type()}"] += 1
         now = time.monotonic()
         if self._in_outage(now):
             self.stats["tx_dropped_outage"] += 1
@@ -238,6 +239,7 @@ class Server:
                 if self.cfg.loss > 0 and self._rng_rx.random() < self.cfg.loss:
                     self.stats["rx_dropped_loss"] += 1
                     continue
+                self.stats[f"rx_msg_{msg.get_type()}"] += 1
                 try:
                     self.vehicle.handle(msg, now)
                 except Exception as exc:  # a handler must never take the vehicle down
