@@ -180,3 +180,30 @@ def test_sigterm_prints_and_writes_the_counters(mock_factory):
     assert mock.proc.returncode == 0
     assert stats["rx_messages"] >= 1 and "wall_time_s" in stats
     assert "sitl-mock: stats {" in mock.stderr_text()
+
+
+def test_realtime_playback_one_item_per_sample(mock_factory):
+    """Real time at --speedup 10: a 30-item playback takes ~0.3 wall s, one item per 100 ms of
+    vehicle clock; DO_SET_MODE AUTO.MISSION while armed starts it too."""
+    mock = mock_factory("--speedup", "10")
+    items = [(k, 2, 115, 0, 1, 0.0, 0.0, 0.0, 0.0, -k * 10**7, 0, 0.0) for k in range(30)]
+    with Client(mock.port) as c:
+        c.hello()
+        assert upload_mission(c, items) == mavlink.MAV_MISSION_ACCEPTED
+        assert c.command(400, 1).result == 0
+        t = time.monotonic()
+        assert c.command(176, 129, 4, 4).result == 0
+        seq = {}
+        while True:
+            m = c.recv(("NAMED_VALUE_INT", "MISSION_ITEM_REACHED"), timeout=2.0)
+            assert m is not None
+            if m.get_type() == "MISSION_ITEM_REACHED":
+                break
+            seq[m.value] = m.time_boot_ms
+        wall = time.monotonic() - t
+    mock.stop()
+    assert sorted(seq) == list(range(30))
+    assert all(seq[k] - seq[0] == 100 * k for k in seq)
+    assert 0.25 < wall < 0.8
+    rows = [r for r in mock.trace() if r[1] >= 0]
+    assert [round(r[2], 9) for r in rows] == [-float(k) for k in range(30)]
