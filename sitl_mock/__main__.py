@@ -21,69 +21,148 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="sitl-mock", description="A MAVLink vehicle (PX4-style) whose closed-loop "
-                "heading follows a discrete transfer function P(z).")
-    p.add_argument("--connect", metavar="URL",
-                   help="pymavlink-style URL: udpin:HOST:PORT (listen, answer the last sender; "
-                        "default udpin:127.0.0.1:14540), udpout:HOST:PORT, tcp:HOST:PORT, "
-                        "tcpin:HOST:PORT")
-    p.add_argument("--port", type=int, metavar="N",
-                   help="shorthand for --connect udpin:127.0.0.1:N; 0 picks a free port "
-                        "(printed on the ready line)")
-    p.add_argument("--mission", metavar="MISSION.yaml",
-                   help="take sample_time_s, r[0] and the sitl: section from this mission")
-    p.add_argument("--plant", metavar="NUM;DEN",
-                   help="P(z) as coefficients of powers of z^-1, e.g. '0,0.01241;0.9829,-1.775,"
-                        "0.8041' (overrides the mission's sitl.plant)")
+    p = _Parser(
+        prog="sitl-mock",
+        description="A MAVLink vehicle (PX4-style) whose closed-loop "
+        "heading follows a discrete transfer function P(z).",
+    )
+    p.add_argument(
+        "--connect",
+        metavar="URL",
+        help="pymavlink-style URL: udpin:HOST:PORT (listen, answer the last sender; "
+        "default udpin:127.0.0.1:14540), udpout:HOST:PORT, tcp:HOST:PORT, "
+        "tcpin:HOST:PORT",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        metavar="N",
+        help="shorthand for --connect udpin:127.0.0.1:N; 0 picks a free port "
+        "(printed on the ready line)",
+    )
+    p.add_argument(
+        "--mission",
+        metavar="MISSION.yaml",
+        help="take sample_time_s, r[0] and the sitl: section from this mission",
+    )
+    p.add_argument(
+        "--plant",
+        metavar="NUM;DEN",
+        help="P(z) as coefficients of powers of z^-1, e.g. '0,0.01241;0.9829,-1.775,"
+        "0.8041' (overrides the mission's sitl.plant)",
+    )
     p.add_argument("--sample-time-s", type=float, metavar="S", help="plant sample time")
-    p.add_argument("--initial-heading-deg", type=float, metavar="DEG",
-                   help="h0, the heading at rest at boot (default: the mission's r[0], else 0)")
+    p.add_argument(
+        "--initial-heading-deg",
+        type=float,
+        metavar="DEG",
+        help="h0, the heading at rest at boot (default: the mission's r[0], else 0)",
+    )
     clock = p.add_mutually_exclusive_group()
-    clock.add_argument("--lockstep", action="store_true",
-                       help="advance the plant one step per SET_POSITION_TARGET_LOCAL_NED and run "
-                            "mission playback back to back")
-    clock.add_argument("--speedup", type=float, metavar="S", default=1.0,
-                       help="real time S times faster (default 1)")
-    p.add_argument("--playback-rate-hz", type=float, metavar="HZ", default=1000.0,
-                   help="lockstep playback: at most this many steps per wall second "
-                        "(0: unpaced; default 1000)")
-    p.add_argument("--heading-e7", action="store_true",
-                   help="also send, at every step, NAMED_VALUE_INT 'hdg_e7' = the reported "
-                        "heading wrapped to (-180, 180] in 1e-7 deg (ATTITUDE.yaw is float32)")
-    p.add_argument("--noise-std", type=float, metavar="DEG",
-                   help="measurement noise std on the reported heading (default: mission's "
-                        "sitl.noise_std_deg, else 0)")
-    p.add_argument("--noise-frozen", action="store_true", default=None,
-                   help="same noise realisation per playback sample index in every playback")
-    p.add_argument("--seed", type=int, metavar="N", help="seed for noise and --loss (default: "
-                   "mission's sitl.seed, else 1)")
-    p.add_argument("--loss", type=float, default=0.0, metavar="P",
-                   help="drop each packet in each direction with probability P")
-    p.add_argument("--latency-ms", type=float, default=0.0, metavar="MS",
-                   help="delay every outgoing packet")
-    p.add_argument("--outage", metavar="START_S,DURATION_S",
-                   help="drop everything both ways for DURATION_S wall seconds once the vehicle "
-                        "clock reaches START_S")
-    p.add_argument("--takeover-at-s", type=float, metavar="T",
-                   help="switch to POSCTL when the vehicle clock reaches T, as if a pilot "
-                        "took over")
-    p.add_argument("--offboard-timeout-s", type=float, default=1.0, metavar="S",
-                   help="OFFBOARD falls back to AUTO.LOITER after S wall seconds without a "
-                        "setpoint (default 1.0)")
-    p.add_argument("--mission-timeout-s", type=float, default=0.5, metavar="S",
-                   help="vehicle side of a mission upload: re-request an item after S seconds "
-                        "(default 0.5), give up after --mission-retries")
+    clock.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance the plant one step per SET_POSITION_TARGET_LOCAL_NED and run "
+        "mission playback back to back",
+    )
+    clock.add_argument(
+        "--speedup",
+        type=float,
+        metavar="S",
+        default=1.0,
+        help="real time S times faster (default 1)",
+    )
+    p.add_argument(
+        "--playback-rate-hz",
+        type=float,
+        metavar="HZ",
+        default=1000.0,
+        help="lockstep playback: at most this many steps per wall second "
+        "(0: unpaced; default 1000)",
+    )
+    p.add_argument(
+        "--heading-e7",
+        action="store_true",
+        help="also send, at every step, NAMED_VALUE_INT 'hdg_e7' = the reported "
+        "heading wrapped to (-180, 180] in 1e-7 deg (ATTITUDE.yaw is float32)",
+    )
+    p.add_argument(
+        "--noise-std",
+        type=float,
+        metavar="DEG",
+        help="measurement noise std on the reported heading (default: mission's "
+        "sitl.noise_std_deg, else 0)",
+    )
+    p.add_argument(
+        "--noise-frozen",
+        action="store_true",
+        default=None,
+        help="same noise realisation per playback sample index in every playback",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        metavar="N",
+        help="seed for noise and --loss (default: mission's sitl.seed, else 1)",
+    )
+    p.add_argument(
+        "--loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="drop each packet in each direction with probability P",
+    )
+    p.add_argument(
+        "--latency-ms", type=float, default=0.0, metavar="MS", help="delay every outgoing packet"
+    )
+    p.add_argument(
+        "--outage",
+        metavar="START_S,DURATION_S",
+        help="drop everything both ways for DURATION_S wall seconds once the vehicle "
+        "clock reaches START_S",
+    )
+    p.add_argument(
+        "--takeover-at-s",
+        type=float,
+        metavar="T",
+        help="switch to POSCTL when the vehicle clock reaches T, as if a pilot took over",
+    )
+    p.add_argument(
+        "--offboard-timeout-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="OFFBOARD falls back to AUTO.LOITER after S wall seconds without a "
+        "setpoint (default 1.0)",
+    )
+    p.add_argument(
+        "--mission-timeout-s",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="vehicle side of a mission upload: re-request an item after S seconds "
+        "(default 0.5), give up after --mission-retries",
+    )
     p.add_argument("--mission-retries", type=int, default=5, metavar="N", help="default 5")
-    p.add_argument("--signing-key-file", metavar="F",
-                   help="MAVLink 2 signing: 64 hex characters; sign everything, refuse unsigned, "
-                        "forged and replayed packets")
-    p.add_argument("--allow-unsigned-heartbeat", action="store_true",
-                   help="with a signing key, accept unsigned HEARTBEAT")
+    p.add_argument(
+        "--signing-key-file",
+        metavar="F",
+        help="MAVLink 2 signing: 64 hex characters; sign everything, refuse unsigned, "
+        "forged and replayed packets",
+    )
+    p.add_argument(
+        "--allow-unsigned-heartbeat",
+        action="store_true",
+        help="with a signing key, accept unsigned HEARTBEAT",
+    )
     p.add_argument("--system-id", type=int, default=1, metavar="ID", help="default 1")
     p.add_argument("--stats-file", metavar="PATH", help="write the counters as JSON on exit")
-    p.add_argument("--trace-file", metavar="PATH",
-                   help="CSV of every plant step in full double precision: time_boot_ms,"
-                        "playback_index,target_deg,heading_deg,reported_deg")
+    p.add_argument(
+        "--trace-file",
+        metavar="PATH",
+        help="CSV of every plant step in full double precision: time_boot_ms,"
+        "playback_index,target_deg,heading_deg,reported_deg",
+    )
     return p
 
 
@@ -91,8 +170,9 @@ def _positive(value: float | None, name: str, allow_zero: bool = False) -> None:
     if value is None:
         return
     if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-        raise ConfigError(f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, "
-                          f"found {value}")
+        raise ConfigError(
+            f"{name}: expected a finite number {'>=' if allow_zero else '>'} 0, found {value}"
+        )
 
 
 def config_from_args(args: argparse.Namespace) -> MockConfig:
@@ -101,9 +181,14 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
     changes: dict = {}
     if args.mission:
         m = load_mission(args.mission)
-        changes.update(sample_time_s=m.sample_time_s, initial_heading_deg=m.first_heading_deg,
-                       plant=m.plant, noise_std_deg=m.noise_std_deg, noise_frozen=m.noise_frozen,
-                       seed=m.seed)
+        changes.update(
+            sample_time_s=m.sample_time_s,
+            initial_heading_deg=m.first_heading_deg,
+            plant=m.plant,
+            noise_std_deg=m.noise_std_deg,
+            noise_frozen=m.noise_frozen,
+            seed=m.seed,
+        )
     if args.connect and args.port is not None:
         raise ConfigError("--connect and --port: expected one of them, found both")
     if args.port is not None:
@@ -128,21 +213,26 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
         raise ConfigError(f"--mission-retries: expected >= 0, found {args.mission_retries}")
     if not (0.0 <= args.loss < 1.0):
         raise ConfigError(f"--loss: expected a probability in [0, 1), found {args.loss}")
-    for name, value in (("sample_time_s", args.sample_time_s),
-                        ("initial_heading_deg", args.initial_heading_deg),
-                        ("noise_std_deg", args.noise_std), ("noise_frozen", args.noise_frozen),
-                        ("seed", args.seed)):
+    for name, value in (
+        ("sample_time_s", args.sample_time_s),
+        ("initial_heading_deg", args.initial_heading_deg),
+        ("noise_std_deg", args.noise_std),
+        ("noise_frozen", args.noise_frozen),
+        ("seed", args.seed),
+    ):
         if value is not None:
             changes[name] = value
     if args.initial_heading_deg is not None and not math.isfinite(args.initial_heading_deg):
-        raise ConfigError("--initial-heading-deg: expected a finite number, found "
-                          f"{args.initial_heading_deg}")
+        raise ConfigError(
+            f"--initial-heading-deg: expected a finite number, found {args.initial_heading_deg}"
+        )
     if args.outage:
         try:
             start, dur = (float(x) for x in args.outage.split(","))
         except ValueError:
-            raise ConfigError(f"--outage: expected START_S,DURATION_S, found {args.outage!r}") \
-                from None
+            raise ConfigError(
+                f"--outage: expected START_S,DURATION_S, found {args.outage!r}"
+            ) from None
         _positive(start, "--outage START_S", allow_zero=True)
         _positive(dur, "--outage DURATION_S")
         changes["outage"] = (start, dur)
@@ -153,12 +243,20 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
         changes["signing_key"] = read_signing_key(args.signing_key_file)
     if not 1 <= args.system_id <= 255:
         raise ConfigError(f"--system-id: expected 1..255, found {args.system_id}")
-    changes.update(lockstep=args.lockstep, speedup=args.speedup, loss=args.loss,
-                   latency_ms=args.latency_ms, offboard_timeout_s=args.offboard_timeout_s,
-                   allow_unsigned_heartbeat=args.allow_unsigned_heartbeat,
-                   system_id=args.system_id, stats_file=args.stats_file,
-                   playback_rate_hz=args.playback_rate_hz, heading_e7=args.heading_e7,
-                   mission_timeout_s=args.mission_timeout_s, mission_retries=args.mission_retries)
+    changes.update(
+        lockstep=args.lockstep,
+        speedup=args.speedup,
+        loss=args.loss,
+        latency_ms=args.latency_ms,
+        offboard_timeout_s=args.offboard_timeout_s,
+        allow_unsigned_heartbeat=args.allow_unsigned_heartbeat,
+        system_id=args.system_id,
+        stats_file=args.stats_file,
+        playback_rate_hz=args.playback_rate_hz,
+        heading_e7=args.heading_e7,
+        mission_timeout_s=args.mission_timeout_s,
+        mission_retries=args.mission_retries,
+    )
     return dataclasses.replace(cfg, **changes)
 
 

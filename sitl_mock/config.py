@@ -78,10 +78,15 @@ def _first_heading(reference, mission_path: Path) -> float:
         raise ConfigError(f"{where}: expected one of waypoints/sine/csv, found {reference!r}")
     kind, body = next(iter(reference.items()))
     if kind == "waypoints":
-        if not isinstance(body, list) or not body or not isinstance(body[0], list | tuple) \
-                or len(body[0]) != 2:
-            raise ConfigError(f"{where}.waypoints: expected [[time_s, heading_deg], ...], "
-                              f"found {body!r}")
+        if (
+            not isinstance(body, list)
+            or not body
+            or not isinstance(body[0], list | tuple)
+            or len(body[0]) != 2
+        ):
+            raise ConfigError(
+                f"{where}.waypoints: expected [[time_s, heading_deg], ...], found {body!r}"
+            )
         return _float(body[0][1], f"{where}.waypoints[0][1]")
     if kind == "sine":
         if not isinstance(body, dict):
@@ -98,8 +103,10 @@ def _first_heading(reference, mission_path: Path) -> float:
                 first = next(rows)
                 return _float(float(first["heading_deg"]), f"{path}: heading_deg")
         except (OSError, StopIteration, KeyError, ValueError, TypeError) as exc:
-            raise ConfigError(f"{path}: expected columns time_s,heading_deg with at least one "
-                              f"row, found {type(exc).__name__}: {exc}") from None
+            raise ConfigError(
+                f"{path}: expected columns time_s,heading_deg with at least one "
+                f"row, found {type(exc).__name__}: {exc}"
+            ) from None
     raise ConfigError(f"{where}: expected waypoints, sine or csv, found {kind!r}")
 
 
@@ -109,8 +116,9 @@ def load_mission(path: str | Path) -> MissionSettings:
     try:
         doc = yaml.safe_load(path.read_text())
     except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable mission file, found {exc.strerror}") \
-            from None
+        raise ConfigError(
+            f"{path}: expected a readable mission file, found {exc.strerror}"
+        ) from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: expected YAML, found {str(exc).splitlines()[0]}") from None
     if not isinstance(doc, dict):
@@ -124,15 +132,22 @@ def load_mission(path: str | Path) -> MissionSettings:
         raise ConfigError(f"{path}: sitl: expected a mapping, found {sitl!r}")
     plant = Plant()
     # sitl.plant, else (as the mission format says) the nominal model, else the paper's eq. (20)
-    p = sitl.get("plant", doc.get("model") if isinstance(doc.get("model"), dict)
-                 and {"num", "den"} <= set(doc["model"]) else None)
+    p = sitl.get(
+        "plant",
+        doc.get("model")
+        if isinstance(doc.get("model"), dict) and {"num", "den"} <= set(doc["model"])
+        else None,
+    )
     if p is not None:
         if not isinstance(p, dict) or "num" not in p or "den" not in p:
-            raise ConfigError(f"{path}: sitl.plant: expected {{num: [...], den: [...]}}, "
-                              f"found {p!r}")
+            raise ConfigError(
+                f"{path}: sitl.plant: expected {{num: [...], den: [...]}}, found {p!r}"
+            )
         try:
-            plant = Plant(_coeffs(p["num"], f"{path}: sitl.plant.num"),
-                          _coeffs(p["den"], f"{path}: sitl.plant.den"))
+            plant = Plant(
+                _coeffs(p["num"], f"{path}: sitl.plant.num"),
+                _coeffs(p["den"], f"{path}: sitl.plant.den"),
+            )
         except PlantError as exc:
             raise ConfigError(f"{path}: sitl.{exc}") from None
     noise = _float(sitl.get("noise_std_deg", 0.0), f"{path}: sitl.noise_std_deg")
@@ -158,5 +173,6 @@ def read_signing_key(path: str | Path) -> bytes:
     try:
         return bytes.fromhex(text)
     except ValueError:
-        raise ConfigError(f"{path}: expected 64 hexadecimal characters, found non-hex text") \
-            from None
+        raise ConfigError(
+            f"{path}: expected 64 hexadecimal characters, found non-hex text"
+        ) from None

@@ -104,7 +104,8 @@ class HeadingDynamics:
     def __init__(self, plant: Plant = Plant(), initial_heading_deg: float = 0.0):
         if not math.isfinite(initial_heading_deg):
             raise PlantError(
-                f"initial heading: expected a finite number, got {initial_heading_deg}")
+                f"initial heading: expected a finite number, got {initial_heading_deg}"
+            )
         self.plant = plant
         n = max(len(plant.num), len(plant.den))
         a0 = plant.den[0]

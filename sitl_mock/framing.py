@@ -27,6 +27,7 @@ except ImportError:  # pragma: no cover - pure Python fallback
     def _crc16(data: bytes) -> int:
         return _x25(data).crc
 
+
 V1, V2 = 0xFE, 0xFD
 SIGNATURE_LEN = 13
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01
@@ -40,7 +41,7 @@ def signing_timestamp_now() -> int:
 
 
 def frame_crc(frame: bytes | bytearray, header_len: int, payload_len: int, crc_extra: int) -> int:
-    return _crc16(bytes(frame[1:header_len + payload_len]) + bytes((crc_extra,)))
+    return _crc16(bytes(frame[1 : header_len + payload_len]) + bytes((crc_extra,)))
 
 
 class SignatureChecker:
@@ -133,7 +134,7 @@ class FrameReader:
             total = hlen + plen + 2 + (SIGNATURE_LEN if signed else 0)
             if n - i < total:
                 break  # frame cut short
-            frame = buf[i:i + total]
+            frame = buf[i : i + total]
             cls = mavlink.mavlink_map.get(msgid)
             if cls is None:
                 st["rx_unknown_msgid"] += 1

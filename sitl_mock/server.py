@@ -91,8 +91,11 @@ class MavutilTransport:
     def __init__(self, url: str):
         self.conn = mavutil.mavlink_connection(url, autoreconnect=True)
         self.url = url
-        self.port = getattr(getattr(self.conn, "port", None), "getsockname", lambda: (0, 0))()[1] \
-            if url.startswith(("tcp", "udp")) else 0
+        self.port = (
+            getattr(getattr(self.conn, "port", None), "getsockname", lambda: (0, 0))()[1]
+            if url.startswith(("tcp", "udp"))
+            else 0
+        )
 
     def fileno(self) -> int:
         return self.conn.fd
@@ -151,8 +154,9 @@ class Server:
         self.transport = transport if transport is not None else open_transport(config.connect)
         self.stats: Counter = Counter()
         self._sink = _Sink()
-        self.tx_mav = mavlink.MAVLink(self._sink, srcSystem=config.system_id,
-                                      srcComponent=config.component_id)
+        self.tx_mav = mavlink.MAVLink(
+            self._sink, srcSystem=config.system_id, srcComponent=config.component_id
+        )
         signing = None
         if config.signing_key is not None:
             self.tx_mav.signing.secret_key = config.signing_key

@@ -25,25 +25,37 @@ POSCTL = 3 << 16
 AUTO_LOITER = 4 << 16 | 3 << 24
 AUTO_MISSION = 4 << 16 | 4 << 24
 OFFBOARD = 6 << 16
-MODE_NAMES = {POSCTL: "POSCTL", AUTO_LOITER: "AUTO.LOITER", AUTO_MISSION: "AUTO.MISSION",
-              OFFBOARD: "OFFBOARD"}
+MODE_NAMES = {
+    POSCTL: "POSCTL",
+    AUTO_LOITER: "AUTO.LOITER",
+    AUTO_MISSION: "AUTO.MISSION",
+    OFFBOARD: "OFFBOARD",
+}
 
-CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
 
 HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000  # PX4 SITL's Zurich home
 YAW_IGNORE = 1024
 DEDUP_WINDOW_S = 1.0
 # Commands that change state are de-duplicated; requests are simply answered again.
-STATEFUL_COMMANDS = (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
-                     mavlink.MAV_CMD_MISSION_START)
+STATEFUL_COMMANDS = (
+    mavlink.MAV_CMD_DO_SET_MODE,
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+    mavlink.MAV_CMD_MISSION_START,
+)
 ITEM_X_SCALE = 1e-7  # MISSION_ITEM_INT.x is heading in 1e-7 deg
 HISTORY_STEPS = 100_000  # past steps whose telemetry can be requested again (lossy links)
-HISTORIC_IDS = (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
-                mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT)
+HISTORIC_IDS = (
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT,
+)
 
 # Default streams on the wall clock, message id -> interval s (None: off until requested).
 DEFAULT_INTERVALS_S = {
@@ -97,13 +109,19 @@ class MissionItem:
 class Vehicle:
     """One PX4-like vehicle around a :class:`HeadingDynamics`."""
 
-    def __init__(self, config: MockConfig, send: Callable[[object], None], now: float,
-                 trace: Callable[[int, int, float, float, float], None] | None = None):
+    def __init__(
+        self,
+        config: MockConfig,
+        send: Callable[[object], None],
+        now: float,
+        trace: Callable[[int, int, float, float, float], None] | None = None,
+    ):
         self.cfg = config
         self.send = send
         self.trace = trace
-        self.mav = mavlink.MAVLink(None, srcSystem=config.system_id,
-                                   srcComponent=config.component_id)
+        self.mav = mavlink.MAVLink(
+            None, srcSystem=config.system_id, srcComponent=config.component_id
+        )
         self.dyn = HeadingDynamics(config.plant, config.initial_heading_deg)
         self.noise = MeasurementNoise(config.noise_std_deg, config.seed, config.noise_frozen)
         self.stats: Counter = Counter()
@@ -234,16 +252,20 @@ class Vehicle:
         self.send(self.mav.attitude_encode(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
         self.send(self._position_target(t_ms, target))
         if self.cfg.heading_e7:  # opt-in: the reported heading at 1e-7 deg, beyond float32
-            self.send(self.mav.named_value_int_encode(
-                t_ms, b"hdg_e7", int(round(wrap_deg(self._reported_deg) * 1e7))))
+            self.send(
+                self.mav.named_value_int_encode(
+                    t_ms, b"hdg_e7", int(round(wrap_deg(self._reported_deg) * 1e7))
+                )
+            )
         self._history[t_ms] = (yaw, yawspeed, target, k)
         if len(self._history) > HISTORY_STEPS:
             self._history.popitem(last=False)
         if self.trace is not None:
             self.trace(t_ms, -1 if k is None else k, target, heading, self._reported_deg)
         if k is not None:
-            self.send(self.mav.mission_current_encode(k, len(self.mission),
-                                                      mavlink.MISSION_STATE_ACTIVE))
+            self.send(
+                self.mav.mission_current_encode(k, len(self.mission), mavlink.MISSION_STATE_ACTIVE)
+            )
             self.send(self.mav.named_value_int_encode(t_ms, b"ilc_seq", k))
             if k + 1 >= len(self.mission):
                 self.send(self.mav.mission_item_reached_encode(k))
@@ -253,8 +275,11 @@ class Vehicle:
             else:
                 self.playback_index = k + 1
                 self.mission_current = k + 1
-        if (self.cfg.takeover_at_s is not None and not self._takeover_done
-                and self.sim_time_s >= self.cfg.takeover_at_s - 1e-9):
+        if (
+            self.cfg.takeover_at_s is not None
+            and not self._takeover_done
+            and self.sim_time_s >= self.cfg.takeover_at_s - 1e-9
+        ):
             self._takeover_done = True
             self.stats["takeovers"] += 1
             self.hold_target_deg = self.dyn.heading_deg
@@ -269,8 +294,9 @@ class Vehicle:
             self.stats["rx_ignored_types"] += 1
             return
         if name != "PING" and (
-                getattr(msg, "target_system", 0) not in (0, self.cfg.system_id)
-                or getattr(msg, "target_component", 0) not in (0, self.cfg.component_id)):
+            getattr(msg, "target_system", 0) not in (0, self.cfg.system_id)
+            or getattr(msg, "target_component", 0) not in (0, self.cfg.component_id)
+        ):
             self.stats["rx_not_for_us"] += 1  # e.g. MAVSDK asking for a camera component
             return
         handler(msg, now)
@@ -292,51 +318,96 @@ class Vehicle:
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
-        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
-                                            base, self.mode, status))
+        self.send(
+            self.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, self.mode, status
+            )
+        )
 
     def _position_target(self, t_ms: int, target_deg: float):
         return self.mav.position_target_local_ned_encode(
-            t_ms, mavlink.MAV_FRAME_LOCAL_NED, 0x9F8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-            0.0, 0.0, 0.0, wrap_rad(math.radians(target_deg)), 0.0)
+            t_ms,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            0x9F8,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            wrap_rad(math.radians(target_deg)),
+            0.0,
+        )
 
     def _home(self):
-        return self.mav.home_position_encode(HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM, 0.0, 0.0, 0.0,
-                                             [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                             self.time_boot_ms * 1000)
+        return self.mav.home_position_encode(
+            HOME_LAT_E7,
+            HOME_LON_E7,
+            HOME_ALT_MM,
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            self.time_boot_ms * 1000,
+        )
 
     def _message(self, mid: int):
         """The message with id ``mid`` as it is now, or None if the vehicle does not provide it."""
         t_ms = self.time_boot_ms
         if mid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             hdg = int(round(self._reported_deg % 360.0 * 100.0)) % 36000
-            return self.mav.global_position_int_encode(t_ms, HOME_LAT_E7, HOME_LON_E7,
-                                                       HOME_ALT_MM, 0, 0, 0, 0, hdg)
+            return self.mav.global_position_int_encode(
+                t_ms, HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM, 0, 0, 0, 0, hdg
+            )
         if mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             sensors = 0x0020_002F  # gyro, accel, mag, abs pressure, GPS, AHRS
-            return self.mav.sys_status_encode(sensors, sensors, sensors, 100, 12600, 100, 90,
-                                              0, 0, 0, 0, 0, 0)
+            return self.mav.sys_status_encode(
+                sensors, sensors, sensors, 100, 12600, 100, 90, 0, 0, 0, 0, 0, 0
+            )
         if mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             return self._home()
         if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            return self.mav.attitude_encode(t_ms, 0.0, 0.0,
-                                            wrap_rad(math.radians(self._reported_deg)),
-                                            0.0, 0.0, 0.0)
+            return self.mav.attitude_encode(
+                t_ms, 0.0, 0.0, wrap_rad(math.radians(self._reported_deg)), 0.0, 0.0, 0.0
+            )
         if mid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
             return self._position_target(t_ms, self.hold_target_deg)
         if mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            landed = (mavlink.MAV_LANDED_STATE_IN_AIR if self.armed
-                      else mavlink.MAV_LANDED_STATE_ON_GROUND)
+            landed = (
+                mavlink.MAV_LANDED_STATE_IN_AIR
+                if self.armed
+                else mavlink.MAV_LANDED_STATE_ON_GROUND
+            )
             return self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
         if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self.mav.autopilot_version_encode(
-                CAPABILITIES, 0x010E0000 | 0xFF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                0, 0, 0x5157_4D4F_434B_0001)
+                CAPABILITIES,
+                0x010E0000 | 0xFF,
+                0,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0,
+                0,
+                0x5157_4D4F_434B_0001,
+            )
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            return self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
-                                             mavlink.MAV_AUTOPILOT_PX4, base, self.mode,
-                                             mavlink.MAV_STATE_STANDBY)
+            return self.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_QUADROTOR,
+                mavlink.MAV_AUTOPILOT_PX4,
+                base,
+                self.mode,
+                mavlink.MAV_STATE_STANDBY,
+            )
         if mid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
             return self.mav.mission_current_encode(self.mission_current, len(self.mission))
         return None
@@ -356,8 +427,11 @@ class Vehicle:
             if self.mode == AUTO_MISSION and self.playing:
                 self.playback_index = None
                 self.stats["playbacks_interrupted"] += 1
-            if mode in (AUTO_LOITER, POSCTL) and self.mode == OFFBOARD \
-                    and self.setpoint_deg is not None:
+            if (
+                mode in (AUTO_LOITER, POSCTL)
+                and self.mode == OFFBOARD
+                and self.setpoint_deg is not None
+            ):
                 self.hold_target_deg = self.dyn.target_deg
             self.mode = mode
             self._heartbeat_due = True  # announce soon (after the COMMAND_ACK), as PX4 does
@@ -375,13 +449,23 @@ class Vehicle:
         self.stats["commands"] += 1
         peer = self._peer(msg)
         is_int = msg.get_type() == "COMMAND_INT"
-        params = (msg.param1, msg.param2, msg.param3, msg.param4,
-                  float(msg.x) if is_int else msg.param5,
-                  float(msg.y) if is_int else msg.param6, msg.z if is_int else msg.param7)
+        params = (
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            float(msg.x) if is_int else msg.param5,
+            float(msg.y) if is_int else msg.param6,
+            msg.z if is_int else msg.param7,
+        )
         key = struct.pack("<H7d", msg.command, *params)
         last = self._last_command.get(peer)
-        if (last is not None and last[0] == key and now - last[1] <= DEDUP_WINDOW_S
-                and last[2] == self.epoch):
+        if (
+            last is not None
+            and last[0] == key
+            and now - last[1] <= DEDUP_WINDOW_S
+            and last[2] == self.epoch
+        ):
             # A retransmit (MAVSDK leaves confirmation at 0): same command and parameters as
             # this sender's previous state-changing one, within the window, and no change of
             # state since. The same command after a change of state (the next trial's
@@ -409,8 +493,9 @@ class Vehicle:
     def _ack(self, msg, result: int):
         if result != mavlink.MAV_RESULT_ACCEPTED:
             self.stats[f"command_{msg.command}_result_{result}"] += 1
-        return self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
-                                           msg.get_srcComponent())
+        return self.mav.command_ack_encode(
+            msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
 
     def _cmd_request_message(self, p, msg, now):
         if not math.isfinite(p[0]):
@@ -578,9 +663,22 @@ class Vehicle:
             self.stats["mission_uploads_refused"] += 1
             self._mission_ack(peer, mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
             return
-        up.items.append(MissionItem(msg.seq, msg.frame, msg.command, msg.current,
-                                    msg.autocontinue, msg.param1, msg.param2, msg.param3,
-                                    msg.param4, msg.x, msg.y, msg.z))
+        up.items.append(
+            MissionItem(
+                msg.seq,
+                msg.frame,
+                msg.command,
+                msg.current,
+                msg.autocontinue,
+                msg.param1,
+                msg.param2,
+                msg.param3,
+                msg.param4,
+                msg.x,
+                msg.y,
+                msg.z,
+            )
+        )
         up.next_seq += 1
         up.retries = 0
         if up.next_seq < up.count:
@@ -610,9 +708,24 @@ class Vehicle:
             return
         it = self.mission[msg.seq]
         self.stats["mission_items_sent"] += 1
-        self.send(self.mav.mission_item_int_encode(
-            peer[0], peer[1], it.seq, it.frame, it.command, it.current, it.autocontinue,
-            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z))
+        self.send(
+            self.mav.mission_item_int_encode(
+                peer[0],
+                peer[1],
+                it.seq,
+                it.frame,
+                it.command,
+                it.current,
+                it.autocontinue,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x,
+                it.y,
+                it.z,
+            )
+        )
 
     def _on_mission_request_float(self, msg, now):
         self.stats["mission_request_float_refused"] += 1
@@ -646,8 +759,11 @@ class Vehicle:
 
     def _on_ping(self, msg, now):
         if msg.target_system == 0:
-            self.send(self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
-                                           msg.get_srcComponent()))
+            self.send(
+                self.mav.ping_encode(
+                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                )
+            )
 
     def _param_value(self, index: int):
         name = list(PARAMS)[index]
@@ -664,8 +780,9 @@ class Vehicle:
 
     def _on_param_request_read(self, msg, now):
         names = list(PARAMS)
-        pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(
-            errors="replace")
+        pid = (
+            msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+        )
         if 0 <= msg.param_index < len(names):
             self.send(self._param_value(msg.param_index))
         elif pid in names:
@@ -673,7 +790,8 @@ class Vehicle:
 
     def _on_param_set(self, msg, now):
         names = list(PARAMS)
-        pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(
-            errors="replace")
+        pid = (
+            msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+        )
         if pid in names:  # read-only: echo the current value so the client stops retrying
             self.send(self._param_value(names.index(pid)))

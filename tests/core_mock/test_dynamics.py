@@ -25,8 +25,7 @@ headings = st.floats(-720.0, 720.0, allow_nan=False)
 
 
 @settings(max_examples=60, deadline=None)
-@given(h0=headings, u=st.lists(st.floats(-400.0, 400.0, allow_nan=False), min_size=1,
-                               max_size=200))
+@given(h0=headings, u=st.lists(st.floats(-400.0, 400.0, allow_nan=False), min_size=1, max_size=200))
 def test_response_is_lfilter_on_deviations(h0, u):
     """heading - h0 == lfilter(num, den, u - h0) to 1e-9 deg, from rest, for the paper's P."""
     u = np.asarray(u)
@@ -36,9 +35,11 @@ def test_response_is_lfilter_on_deviations(h0, u):
 
 
 @settings(max_examples=40, deadline=None)
-@given(num=st.lists(st.floats(-2, 2), min_size=1, max_size=4),
-       poles=st.lists(st.floats(-0.9, 0.9), min_size=0, max_size=3),
-       a0=st.floats(0.5, 2.0))
+@given(
+    num=st.lists(st.floats(-2, 2), min_size=1, max_size=4),
+    poles=st.lists(st.floats(-0.9, 0.9), min_size=0, max_size=3),
+    a0=st.floats(0.5, 2.0),
+)
 def test_any_stable_plant_matches_lfilter(num, poles, a0):
     """Direct form II transposed, normalised by den[0], is lfilter's recursion."""
     den = a0 * np.poly(poles) if poles else np.array([a0])
@@ -102,14 +103,23 @@ def test_noise_fresh_and_frozen_are_seeded():
 
 def test_mission_reader(tmp_path):
     m = tmp_path / "m.yaml"
-    m.write_text("sample_time_s: 0.05\nreference: {waypoints: [[0, 42.5], [5, 30]]}\n"
-                 "sitl: {plant: {num: [0, 0.5], den: [1, -0.5]}, noise_std_deg: 0.1,"
-                 " noise_frozen: true, seed: 7}\nilc: {whatever: 1}\n")
+    m.write_text(
+        "sample_time_s: 0.05\nreference: {waypoints: [[0, 42.5], [5, 30]]}\n"
+        "sitl: {plant: {num: [0, 0.5], den: [1, -0.5]}, noise_std_deg: 0.1,"
+        " noise_frozen: true, seed: 7}\nilc: {whatever: 1}\n"
+    )
     s = load_mission(m)
-    assert (s.sample_time_s, s.first_heading_deg, s.plant.num, s.noise_frozen, s.seed) == \
-        (0.05, 42.5, (0.0, 0.5), True, 7)
-    m.write_text("reference: {sine: {amplitude_deg: 20, frequency_hz: 0.1, duration_s: 4,"
-                 " offset_deg: -170, phase_deg: 90}}\n")
+    assert (s.sample_time_s, s.first_heading_deg, s.plant.num, s.noise_frozen, s.seed) == (
+        0.05,
+        42.5,
+        (0.0, 0.5),
+        True,
+        7,
+    )
+    m.write_text(
+        "reference: {sine: {amplitude_deg: 20, frequency_hz: 0.1, duration_s: 4,"
+        " offset_deg: -170, phase_deg: 90}}\n"
+    )
     assert load_mission(m).first_heading_deg == pytest.approx(-150.0)
     (tmp_path / "r.csv").write_text("time_s,heading_deg\n0,12.5\n0.1,13\n")
     m.write_text("reference: {csv: r.csv}\nmodel: {num: [0, 1], den: [1, -0.2]}\n")

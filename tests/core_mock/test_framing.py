@@ -128,8 +128,9 @@ def mutated_frames(n, seed):
     out-of-range seq), unknown ids."""
     rng = random.Random(seed)
     mav, sink = encoder()
-    mav.set_position_target_local_ned_send(0, 1, 1, 1, 0x9F8, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                           math.nan, 0)
+    mav.set_position_target_local_ned_send(
+        0, 1, 1, 1, 0x9F8, 0, 0, 0, 0, 0, 0, 0, 0, 0, math.nan, 0
+    )
     mav.mission_item_int_send(1, 1, 60000, 2, 115, 0, 1, 0, 0, 0, 0, 0, 0, 0)
     mav.mission_request_int_send(1, 1, 65535)
     mav.command_long_send(1, 1, 176, 0, math.nan, math.inf, 0, 0, 0, 0, 0)
@@ -145,7 +146,7 @@ def mutated_frames(n, seed):
         if kind < 0.25:
             yield bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 64)))
         elif kind < 0.45:
-            yield bytes(base[:rng.randint(0, len(base) - 1)])
+            yield bytes(base[: rng.randint(0, len(base) - 1)])
         elif kind < 0.8:
             for _ in range(rng.randint(1, 3)):
                 base[rng.randrange(len(base))] ^= 1 << rng.randrange(8)

@@ -15,9 +15,16 @@ GCS_SYSID, GCS_COMPID = 255, 190
 
 
 class Client:
-    def __init__(self, port: int, sysid: int = GCS_SYSID, compid: int = GCS_COMPID,
-                 key: bytes | None = None, link_id: int = 0, timestamp: int | None = None,
-                 verify: bool = True):
+    def __init__(
+        self,
+        port: int,
+        sysid: int = GCS_SYSID,
+        compid: int = GCS_COMPID,
+        key: bytes | None = None,
+        link_id: int = 0,
+        timestamp: int | None = None,
+        verify: bool = True,
+    ):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         self.sock.connect(("127.0.0.1", port))
@@ -30,8 +37,9 @@ class Client:
             self.mav.signing.secret_key = key
             self.mav.signing.sign_outgoing = True
             self.mav.signing.link_id = link_id
-            self.mav.signing.timestamp = timestamp if timestamp is not None else int(
-                (time.time() - 1420070400) * 100_000)
+            self.mav.signing.timestamp = (
+                timestamp if timestamp is not None else int((time.time() - 1420070400) * 100_000)
+            )
             if verify:
                 self.rx.signing.secret_key = key
                 self.rx.signing.timestamp = self.mav.signing.timestamp
@@ -68,7 +76,7 @@ class Client:
         while True:
             for i, m in enumerate(self._queue):
                 if (types is None or m.get_type() in types) and (cond is None or cond(m)):
-                    del self._queue[:i + 1]
+                    del self._queue[: i + 1]
                     return m
             self._queue.clear()
             left = deadline - time.monotonic()
@@ -110,8 +118,9 @@ class Client:
         return False
 
 
-def upload_mission(conn, items, timeout_s: float = 0.1, give_up_s: float = 30.0,
-                   target=(1, 1)) -> int:
+def upload_mission(
+    conn, items, timeout_s: float = 0.1, give_up_s: float = 30.0, target=(1, 1)
+) -> int:
     """Client side of the mission upload with retries; works on mavutil or :class:`Client`
     (``conn.mav`` + a ``recv_match``-like ``_recv``). ``items`` are MISSION_ITEM_INT argument
     tuples (seq, frame, command, current, autocontinue, p1, p2, p3, p4, x, y, z). Returns the
@@ -162,5 +171,6 @@ def download_mission(conn, timeout_s: float = 0.1, give_up_s: float = 30.0, targ
 def _recv_fn(conn):
     if isinstance(conn, Client):
         return lambda types, t: conn.recv(types, t)
-    return lambda types, t: conn.recv_match(type=list(types) if not isinstance(types, str)
-                                            else types, blocking=True, timeout=t)
+    return lambda types, t: conn.recv_match(
+        type=list(types) if not isinstance(types, str) else types, blocking=True, timeout=t
+    )

@@ -50,16 +50,18 @@ def test_stream_lockstep_response_is_pz(mock_factory, h0):
         assert c.hello() is not None
         yaw0 = float(np.float32(math.radians(wrap_deg(h0))))
         for _ in range(3):  # hold at h0 (AUTO.LOITER holds its target; each setpoint is a step)
-            c.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0x9F8, 0, 0, 0, 0, 0, 0, 0, 0,
-                                                     0, yaw0, 0)
+            c.mav.set_position_target_local_ned_send(
+                0, 1, 1, 1, 0x9F8, 0, 0, 0, 0, 0, 0, 0, 0, 0, yaw0, 0
+            )
             assert c.recv("ATTITUDE") is not None
         assert c.command(176, *OFFBOARD).result == mavlink.MAV_RESULT_ACCEPTED
         sent, got, e7 = [], [], []
         for cmd in u:
             yaw = float(np.float32(math.radians(wrap_deg(cmd))))
             sent.append(math.degrees(yaw))
-            c.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0x9F8, 0, 0, 0, 0, 0, 0, 0, 0,
-                                                     0, yaw, 0)
+            c.mav.set_position_target_local_ned_send(
+                0, 1, 1, 1, 0x9F8, 0, 0, 0, 0, 0, 0, 0, 0, 0, yaw, 0
+            )
             att = c.recv("ATTITUDE")
             assert att is not None
             got.append((att.time_boot_ms, att.yaw))
@@ -89,8 +91,10 @@ def test_upload_playback_lockstep_response_is_pz(mock_factory):
     u = trajectory(h0, 200) - 20.0  # goes below -180
     assert u.min() < -180.0
     xs = [int(round(wrap_deg(c) * 1e7)) for c in u]
-    items = [(k, 2, 115, int(k == 0), 1, wrap_deg(c) % 360.0, 0.0, 0.0, 0.0, x, 0, 0.0)
-             for k, (c, x) in enumerate(zip(u, xs, strict=True))]
+    items = [
+        (k, 2, 115, int(k == 0), 1, wrap_deg(c) % 360.0, 0.0, 0.0, 0.0, x, 0, 0.0)
+        for k, (c, x) in enumerate(zip(u, xs, strict=True))
+    ]
     with Client(mock.port) as c:
         assert c.hello() is not None
         assert upload_mission(c, items) == mavlink.MAV_MISSION_ACCEPTED
@@ -128,8 +132,9 @@ def test_upload_playback_lockstep_response_is_pz(mock_factory):
 def test_noise_frozen_repeats_per_playback_fresh_does_not(mock_factory, frozen):
     """Measurement noise is on the reported heading only; frozen noise is the same realisation
     in every playback (per sample index), fresh noise differs; both are seeded."""
-    args = ["--lockstep", "--noise-std", "0.5", "--seed", "3"] + (["--noise-frozen"] if frozen
-                                                                  else [])
+    args = ["--lockstep", "--noise-std", "0.5", "--seed", "3"] + (
+        ["--noise-frozen"] if frozen else []
+    )
     mock = mock_factory(*args)
     items = [(k, 2, 115, 0, 1, 10.0, 0.0, 0.0, 0.0, 10**8, 0, 0.0) for k in range(40)]
     with Client(mock.port) as c:

@@ -83,8 +83,24 @@ def test_mission_raw_upload_and_download_round_trip(drone):
     mock, system = drone
     n = 400
     headings = (np.arange(n) * 1.37) % 360.0 - 180.0  # sweeps through +-180 several times
-    items = [MissionItem(k, 2, 115, int(k == 0), 1, float(h % 360.0), 0.0, 0.0, 0.0,
-                         int(round(h * 1e7)), 0, 0.0, 0) for k, h in enumerate(headings)]
+    items = [
+        MissionItem(
+            k,
+            2,
+            115,
+            int(k == 0),
+            1,
+            float(h % 360.0),
+            0.0,
+            0.0,
+            0.0,
+            int(round(h * 1e7)),
+            0,
+            0.0,
+            0,
+        )
+        for k, h in enumerate(headings)
+    ]
     mr = MissionRaw(system)
     t = time.monotonic()
     mr.upload_mission(items)
@@ -92,8 +108,15 @@ def test_mission_raw_upload_and_download_round_trip(drone):
     back = mr.download_mission()
     assert len(back) == n
     for a, b in zip(items, back, strict=True):
-        assert (a.seq, a.frame, a.command, a.autocontinue, a.x, a.y, a.mission_type) == \
-            (b.seq, b.frame, b.command, b.autocontinue, b.x, b.y, b.mission_type)
+        assert (a.seq, a.frame, a.command, a.autocontinue, a.x, a.y, a.mission_type) == (
+            b.seq,
+            b.frame,
+            b.command,
+            b.autocontinue,
+            b.x,
+            b.y,
+            b.mission_type,
+        )
         assert np.float32(a.param1) == np.float32(b.param1) and a.param4 == b.param4
     assert upload_s < 5.0
     mock.stop()

@@ -11,8 +11,23 @@ pytestmark = pytest.mark.sitl
 
 
 def items_for(n):
-    return [(k, 2, 115, int(k == 0), 1, float(k % 360), 0.0, 0.0, 0.0,
-             int(round(((k * 7.3) % 360 - 180) * 1e7)), 0, 0.0) for k in range(n)]
+    return [
+        (
+            k,
+            2,
+            115,
+            int(k == 0),
+            1,
+            float(k % 360),
+            0.0,
+            0.0,
+            0.0,
+            int(round(((k * 7.3) % 360 - 180) * 1e7)),
+            0,
+            0.0,
+        )
+        for k in range(n)
+    ]
 
 
 @pytest.fixture
@@ -20,8 +35,9 @@ def conn_factory():
     conns = []
 
     def make(url):
-        c = mavutil.mavlink_connection(url, source_system=255, source_component=190,
-                                       dialect="common")
+        c = mavutil.mavlink_connection(
+            url, source_system=255, source_component=190, dialect="common"
+        )
         conns.append(c)
         return c
 
@@ -46,8 +62,9 @@ def test_upload_download_with_mavutil(mock_factory, conn_factory, loss):
     items = items_for(50)
     assert upload_mission(conn, items, timeout_s=0.03) == mavlink.MAV_MISSION_ACCEPTED
     back = download_mission(conn, timeout_s=0.03)
-    assert [(m.seq, m.frame, m.command, m.x, m.autocontinue) for m in back] == \
-        [(it[0], it[1], it[2], it[9], it[4]) for it in items]
+    assert [(m.seq, m.frame, m.command, m.x, m.autocontinue) for m in back] == [
+        (it[0], it[1], it[2], it[9], it[4]) for it in items
+    ]
     mock.stop()
     assert mock.stats["mission_items"] == 50
     if loss != "0":
@@ -77,8 +94,7 @@ def test_protocol_edge_cases(mock_factory):
         c.mav.mission_item_int_send(1, 1, 7, 2, 115, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0)
         assert c.recv("MISSION_REQUEST_INT", timeout=2.0).seq == 0  # vehicle-side retry
         for seq in (0, 1):
-            c.mav.mission_item_int_send(1, 1, seq, 2, 115, 0, 1, 0, 0, 0, 0, 10**7 * seq, 0,
-                                        0, 0)
+            c.mav.mission_item_int_send(1, 1, seq, 2, 115, 0, 1, 0, 0, 0, 0, 10**7 * seq, 0, 0, 0)
             c.recv(("MISSION_REQUEST_INT", "MISSION_ACK"))
         # the final ACK lost: a re-sent last item gets the ACK again
         c.mav.mission_item_int_send(1, 1, 1, 2, 115, 0, 1, 0, 0, 0, 0, 10**7, 0, 0, 0)

@@ -21,8 +21,11 @@ def pinged(c, usec, timeout=0.5):
 def test_signed_link_and_refusals(mock_factory, signing_key_file):
     key, path = signing_key_file
     mock = mock_factory("--lockstep", "--signing-key-file", path)
-    with Client(mock.port, key=key) as good, Client(mock.port) as plain, \
-            Client(mock.port, key=bytes(32), verify=False) as evil:
+    with (
+        Client(mock.port, key=key) as good,
+        Client(mock.port) as plain,
+        Client(mock.port, key=bytes(32), verify=False) as evil,
+    ):
         assert pinged(good, 1)  # the client verifies the mock's signatures (pymavlink check)
         assert good.received_raw and all(d[2] & 1 for d in good.received_raw)  # signed
         assert not pinged(plain, 2)
@@ -40,9 +43,12 @@ def test_signed_link_and_refusals(mock_factory, signing_key_file):
 def test_forged_future_timestamp_does_not_lock_out_real_sender(mock_factory, signing_key_file):
     key, path = signing_key_file
     mock = mock_factory("--lockstep", "--signing-key-file", path)
-    with Client(mock.port, key=key, link_id=3) as real, \
-            Client(mock.port, key=bytes(32), link_id=3, verify=False,
-                   timestamp=NOW_TS + 10**11) as forger:  # same sys/comp/link, ~31 years ahead
+    with (
+        Client(mock.port, key=key, link_id=3) as real,
+        Client(
+            mock.port, key=bytes(32), link_id=3, verify=False, timestamp=NOW_TS + 10**11
+        ) as forger,
+    ):  # same sys/comp/link, ~31 years ahead
         assert pinged(real, 10)
         forger.mav.ping_send(11, 1, 0, 0)
         forger.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)

@@ -15,8 +15,9 @@ LOITER, OFFBOARD_MODE, POSCTL, MISSION = 0x03040000, 0x00060000, 0x00030000, 0x0
 
 
 def setpoint(c, yaw_deg=0.0, type_mask=0x9F8):
-    c.mav.set_position_target_local_ned_send(0, 1, 1, 1, type_mask, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                             math.radians(yaw_deg), 0)
+    c.mav.set_position_target_local_ned_send(
+        0, 1, 1, 1, type_mask, 0, 0, 0, 0, 0, 0, 0, 0, 0, math.radians(yaw_deg), 0
+    )
 
 
 def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
@@ -66,8 +67,10 @@ def test_commands_dedup_unsupported_and_requests(mock):
         gpis = [c.recv("GLOBAL_POSITION_INT") for _ in range(20)]
         assert all(gpis) and time.monotonic() - t < 1.5
         c.mav.command_int_send(1, 1, 0, 300, 0, 0, 0, 0, 0, 0, 0, 0, 0)
-        assert c.recv("COMMAND_ACK", cond=lambda m: m.command == 300).result == \
-            mavlink.MAV_RESULT_DENIED
+        assert (
+            c.recv("COMMAND_ACK", cond=lambda m: m.command == 300).result
+            == mavlink.MAV_RESULT_DENIED
+        )
         c.mav.timesync_send(0, 123456)
         ts = c.recv("TIMESYNC")
         assert ts.ts1 == 123456 and ts.tc1 > 0
