@@ -294,6 +294,12 @@ class MavsdkLink(PymavlinkLink):
                 PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg)))
         self._last_setpoint_at = time.monotonic()
 
+    # No clock probe: a premature timeout re-sends a setpoint that may have arrived.
+    MIN_STEP_TIMEOUT_S = 0.04
+
+    def _probe_clock(self) -> bool:
+        return False  # (MAVSDK re-sends the setpoint itself after 50 ms anyway)
+
     def _arm(self):
         with self._io("arm"):
             self._plugins["action"].arm()

@@ -109,6 +109,7 @@ class _Steps:
         self.target = {}  # time_ms -> wrapped deg (POSITION_TARGET_LOCAL_NED.yaw)
         self.rx = {}  # time_ms -> monotonic receive time of the first message of that step
         self.markers = {}  # ilc_seq value -> time_ms
+        self.heading_e7 = {}  # time_ms -> wrapped deg from NAMED_VALUE_INT "hdg_e7" (if sent)
         self.item_reached = -1
 
     def feed(self, msg) -> int | None:
@@ -122,8 +123,11 @@ class _Steps:
             self.target.setdefault(t, wire.yaw_rad_to_heading_deg(msg.yaw))
         elif kind == "NAMED_VALUE_INT":
             name = msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")
-            if name.rstrip("\x00") == "ilc_seq":
+            name = name.rstrip("\x00")
+            if name == "ilc_seq":
                 self.markers.setdefault(int(msg.value), msg.time_boot_ms)
+            elif name == "hdg_e7":
+                self.heading_e7.setdefault(msg.time_boot_ms, wire.item_x_to_heading_deg(msg.value))
             return None
         elif kind == "MISSION_ITEM_REACHED":
             self.item_reached = max(self.item_reached, msg.seq)
@@ -160,11 +164,20 @@ def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, t
     vtime = np.full(n, -1, dtype=np.int64)
     reasons = list(reasons)
     if t0_ms is not None:
-        for t, h in steps.heading.items():
+        fine = 0
+        for t in set(steps.heading) | set(steps.heading_e7):
             k = _grid_index(t, t0_ms, ts_ms, n)
             if k is not None:
+                # the 1e-7 deg heading of the same step where the vehicle sends one
+                h = steps.heading.get(t)
+                e7 = steps.heading_e7.get(t)
+                if e7 is not None and (h is None or abs(wire.wrap_deg(e7 - h)) < 1e-3):
+                    h = e7
+                    fine += 1
                 heading[k] = h
                 vtime[k] = t
+        if fine:
+            stats["samples_at_1e7_deg"] = fine
         for t, y in steps.target.items():
             k = _grid_index(t, t0_ms, ts_ms, n)
             if k is not None:
@@ -240,6 +253,7 @@ class PymavlinkLink(VehicleLink):
         self._last_reply_at = 0.0
         self._rest_heading_deg: float | None = None
         self.max_missing_samples = 0
+        self.recover_missing = True  # ask again for lost step reports (sitl-mock extension)
         self.last_record: TrialRecord | None = None
         self.info: VehicleInfo | None = None
         self.stats: dict = {}
@@ -524,9 +538,13 @@ class PymavlinkLink(VehicleLink):
         rtts = sorted(self._step_rtt_s[-200:])
         return rtts[int(0.9 * (len(rtts) - 1))]
 
+    # A premature step timeout only costs a clock probe here (never a doubled step).
+    MIN_STEP_TIMEOUT_S = 0.01
+
     def _step_timeout(self) -> float:
         rtt = self._rtt_p90()
-        return 0.05 if rtt is None else max(0.05, 4.0 * rtt)
+        floor = self.MIN_STEP_TIMEOUT_S
+        return max(floor, 0.05) if rtt is None else max(floor, 4.0 * rtt)
 
     def _mission_timeout(self) -> float:
         """Per-message timeout of the mission protocol: MAVLink's 0.5 s, shortened to 8 round
@@ -537,29 +555,87 @@ class PymavlinkLink(VehicleLink):
     def _lockstep_step(self, q, steps: _Steps, heading_deg: float, stats: dict,
                        give_up_s: float) -> tuple[int | None, bool]:
         """Send one setpoint and wait until the vehicle stepped on it (ATTITUDE or the echo of a
-        step newer than the last). Retransmits if both replies were lost. Returns (step time,
-        retransmitted) or (None, ...) when the vehicle gave no step within ``give_up_s``."""
+        step newer than the last). When neither comes back in time, first ask for the current
+        ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle): newer than the last step,
+        the step happened and only its reports were lost; not newer, the setpoint was lost and
+        is sent again. So a setpoint is retransmitted only when it did not arrive. Returns (step
+        time, retransmitted) or (None, ...) when the vehicle gave no step within ``give_up_s``."""
         last = self._last_step_ms if self._last_step_ms is not None else -1
         give_up = time.monotonic() + give_up_s
         retransmitted = False
+        probed = False
+        sent = time.monotonic()
+        self._send_setpoint(heading_deg)
+        deadline = sent + self._step_timeout()
         while True:
-            sent = time.monotonic()
-            self._send_setpoint(heading_deg)
-            deadline = sent + self._step_timeout()
-            while True:
-                msg = self._get(q, min(deadline, give_up) - time.monotonic())
-                if msg is None:
-                    break
-                t = steps.feed(msg)
-                if t is not None and t > last:
-                    if not retransmitted:
-                        self._step_rtt_s.append(time.monotonic() - sent)
-                    self._last_step_ms = t
-                    return t, retransmitted
-            if time.monotonic() >= give_up:
-                return None, retransmitted
-            retransmitted = True
-            stats["retransmits"] = stats.get("retransmits", 0) + 1
+            msg = self._get(q, min(deadline, give_up) - time.monotonic())
+            now = time.monotonic()
+            if msg is None:
+                if now >= give_up:
+                    return None, retransmitted
+                probed = self._probe_clock()
+                if not probed:  # no way to ask: send again (may step twice; detected later)
+                    self._send_setpoint(heading_deg)
+                    retransmitted = True
+                    stats["retransmits"] = stats.get("retransmits", 0) + 1
+                else:
+                    stats["probes"] = stats.get("probes", 0) + 1
+                deadline = now + self._step_timeout()
+                continue
+            t = steps.feed(msg)
+            if t is None:
+                continue
+            if t > last:
+                if not retransmitted and not probed:
+                    self._step_rtt_s.append(now - sent)
+                self._last_step_ms = t
+                return t, retransmitted
+            if probed and msg.get_type() == "ATTITUDE":
+                # the vehicle's clock has not moved: the setpoint was lost
+                probed = False
+                self._send_setpoint(heading_deg)
+                retransmitted = True
+                stats["retransmits"] = stats.get("retransmits", 0) + 1
+                deadline = now + self._step_timeout()
+
+    def _probe_clock(self) -> bool:
+        """Ask for the vehicle's current ATTITUDE (does not step it); False if not possible."""
+        self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_ATTITUDE)
+        return True
+
+    def _recover_missing(self, q, steps: _Steps, t0_ms, ts_ms: float, until: int,
+                         stats: dict) -> None:
+        """Ask again for the ATTITUDE / POSITION_TARGET_LOCAL_NED of trial steps that did not
+        arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, a few
+        rounds. This is a sitl-mock extension for lossy links (``docs/sitl-mock.md``); a vehicle
+        without it answers with its current message, whose time matches no missing step, so
+        nothing lands on the grid that was not that step's report."""
+        if t0_ms is None or until <= 0:
+            return
+        asked = got = 0
+        for attempt in range(5):
+            want = []
+            for k in range(until):
+                t = round(t0_ms + k * ts_ms)
+                if t not in steps.heading and t not in steps.heading_e7:
+                    want.append((mavlink.MAVLINK_MSG_ID_ATTITUDE, t))
+                if t not in steps.target:
+                    want.append((mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, t))
+            if not want:
+                break
+            before = len(steps.heading) + len(steps.target)
+            for msg_id, t in want:
+                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
+            asked += len(want)
+            rtt = self._rtt_p90() or 0.05
+            self._drain(q, steps, linger_s=max(0.03, 8.0 * rtt))
+            gained = len(steps.heading) + len(steps.target) - before
+            got += gained
+            if gained == 0 and attempt >= 1:
+                break
+        if asked:
+            stats["reports_requested_again"] = asked
+            stats["reports_recovered"] = got
 
     def _drain(self, q, steps: _Steps, linger_s: float = 0.0):
         end = time.monotonic() + linger_s
@@ -867,6 +943,8 @@ class PymavlinkLink(VehicleLink):
                     reasons.append(f"trial did not end within {wall_budget:.1f} s wall")
                     break
             self._drain(q, steps)
+            if not stats["pilot_took_over"] and self.recover_missing:
+                self._recover_missing(q, steps, self._upload_t0(steps, ts_ms), ts_ms, n, stats)
         if not stats["pilot_took_over"]:
             self._note_mode(wire.CUSTOM_MODE_LOITER)  # the vehicle holds after the last item
         t0 = self._upload_t0(steps, ts_ms)
@@ -963,7 +1041,7 @@ class PymavlinkLink(VehicleLink):
         gaps: list[float] = []  # wall time waited for each step
         checked = 0  # echoes of samples below this index were compared with their commands
         want = wire.wrap_deg_array(commands)
-        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT") as q:
             self._before_lockstep_stream(q)
             self._drain(q, steps)
             for k, c in enumerate(commands):
@@ -1011,6 +1089,10 @@ class PymavlinkLink(VehicleLink):
                 if progress is not None and (k % 50 == 0 or k == n - 1):
                     progress(k + 1, n)
             self._drain(q, steps, linger_s=0.01)
+            if self.recover_missing and not stats["pilot_took_over"]:
+                done = n if valid_until is None else valid_until
+                if not reasons or valid_until is not None:
+                    self._recover_missing(q, steps, t0, ts_ms, min(done, len(gaps)), stats)
         stats["vehicle_t0_ms"] = t0
         return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
                             max_missing=self.max_missing_samples, valid_until=valid_until)
@@ -1022,7 +1104,8 @@ class PymavlinkLink(VehicleLink):
         steps = _Steps()
         reasons: list[str] = []
         lateness = []
-        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+        t0 = None
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT") as q:
             # Phase: send half a sample after a vehicle step, so each setpoint lands mid-step.
             now = time.monotonic()
             start = now + ts
@@ -1050,13 +1133,14 @@ class PymavlinkLink(VehicleLink):
                 if progress is not None and (k % 10 == 0 or k == n - 1):
                     progress(k + 1, n)
             self._drain_until(q, steps, time.monotonic() + 2 * ts + 0.05)
+            if first_send is not None:
+                t0 = self._best_shift(steps, commands, ts_ms, first_send)
+            if self.recover_missing and not stats["pilot_took_over"]:
+                self._recover_missing(q, steps, t0, ts_ms, n, stats)
         late = np.array(lateness)
         if late.size:
             stats["send_late_ms_median"] = float(np.median(late) * 1e3)
             stats["send_late_ms_max"] = float(late.max() * 1e3)
-        t0 = None
-        if first_send is not None:
-            t0 = self._best_shift(steps, commands, ts_ms, first_send)
         stats["vehicle_t0_ms"] = t0
         if steps.times():
             last_t = max(steps.times())

@@ -107,25 +107,30 @@ def test_pilot_takeover_stops_the_trial(mock_factory, transport):
 
 def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
     """Under --loss 0.1 a trial is either valid and right, or invalid with a reason; every
-    sample it does hold is right (never wrong data)."""
+    sample it does hold is right (never wrong data). Lost step reports are asked for again
+    (the mock's REQUEST_MESSAGE-by-time extension), so most trials come out whole."""
     h0 = 0.0
     mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--loss", "0.1",
                         "--seed", "7")
-    u = sine(h0, n=60)
     link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
+    valid = 0
     try:
         link.connect(timeout_s=10)
-        link.rest_at(h0, 1e-6, 3, 10.0)
-        rec = link.fly_trial(u, 0.1)
+        for i in range(3):
+            u = sine(h0, n=60, amp=10.0 + i)
+            link.rest_at(h0, 1e-6, 60, 10.0)
+            rec = link.fly_trial(u, 0.1)
+            assert rec.valid or rec.reason
+            held = ~np.isnan(rec.heading_deg)
+            if rec.valid:
+                valid += 1
+                assert held.all()
+            # the rest before each trial is as good as float32 reports can tell: 2e-5
+            np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
+                                       rtol=0, atol=2e-5)
     finally:
         link.close()
-    assert rec.valid or rec.reason
-    held = ~np.isnan(rec.heading_deg)
-    if rec.valid:
-        assert held.all()
-    if "twice" not in rec.reason:  # a doubled step shifts the input; the reason says so
-        np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
-                                   rtol=0, atol=F32_DEG)
+    assert valid >= 2
 
 
 def test_signing(mock_factory, key_file):
@@ -176,9 +181,11 @@ def test_no_vehicle_is_a_link_error():
 
 
 def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
-    """A 1.5 s outage mid-trial (--outage): an invalid record saying what was lost, not a pilot
-    takeover (the vehicle's fall-back to AUTO.LOITER after its offboard timeout is a failsafe),
-    and the link flies the next trial normally."""
+    """A 1.5 s outage mid-trial (--outage): stream gets an invalid record saying what was lost,
+    not a pilot takeover (the vehicle's fall-back to AUTO.LOITER after its offboard timeout is a
+    failsafe); upload plays on the vehicle anyway, so its record is whole once the lost reports
+    are asked for again, or invalid. Either way what it holds is right, and the link flies the
+    next trial normally."""
     h0 = 0.0
     mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--outage", "4,1.5")
     u = sine(h0)
@@ -187,7 +194,9 @@ def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
         link.connect(timeout_s=5)
         link.rest_at(h0, 1e-6, 5, 5.0)
         rec = link.fly_trial(u, 0.1)
-        assert not rec.valid and rec.reason
+        assert rec.valid or rec.reason
+        if transport == "stream":
+            assert not rec.valid and "link lost" in rec.reason
         assert rec.stats["pilot_took_over"] is False
         held = ~np.isnan(rec.heading_deg)
         np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
@@ -197,3 +206,15 @@ def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
         assert rec.valid, rec.reason
     finally:
         link.close()
+
+
+def test_heading_e7_gives_1e6_agreement(mock_factory, transport):
+    """With the mock's --heading-e7 the record takes the 1e-7 deg heading of each step and
+    matches the plant to 1e-6 deg (ATTITUDE alone: float32, ~1e-5)."""
+    h0 = 10.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--heading-e7")
+    u = sine(h0)
+    rec, _ = fly(mock, transport, u, h0)
+    assert rec.valid, rec.reason
+    assert rec.stats["samples_at_1e7_deg"] == len(u)
+    np.testing.assert_allclose(rec.heading_deg, expected_heading(u, h0), rtol=0, atol=1e-6)
