@@ -68,11 +68,22 @@ def _parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("plot", help="PNG figures of one or several runs")
     sp.add_argument("run_dirs", type=Path, nargs="+")
-    sp.add_argument("-o", "--output", type=Path)
+    sp.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        help="output folder (default: ./plots); each run's figures go to OUT/<run folder name>/,"
+        " several runs also get OUT/error-norms-overlay.png; never inside a run folder",
+    )
 
     sp = sub.add_parser("report", help="one self-contained HTML report of a run")
     sp.add_argument("run_dir", type=Path)
-    sp.add_argument("-o", "--output", type=Path)
+    sp.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        help="HTML file (default: RUN_DIR.report.html beside the run folder)",
+    )
     return p
 
 
