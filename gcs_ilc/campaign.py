@@ -51,7 +51,7 @@ def run_campaign(
     mission: Mission = run.mission
     target = mission.ilc.trials if trials is None else int(trials)
     r = mission.reference
-    t = mission.time_s_array if hasattr(mission, "time_s_array") else np.asarray(mission.time_s)
+    t = np.asarray(mission.time_s)
     loaded = run.load_state()
     state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
     vehicle, safety = mission.vehicle, mission.safety

@@ -1,15 +1,9 @@
-"""Headings: continuous (unwrapped) degrees inside, wrapped only on the wire."""
+"""Headings: continuous (unwrapped) degrees inside, wrapped only on the wire (the wire's
+wrapping lives in ``gcs_ilc.link.wire``)."""
 
 from __future__ import annotations
 
 import numpy as np
-
-
-def wrap_deg(heading_deg):
-    """Wrap to (-180, 180]."""
-    h = np.asarray(heading_deg, dtype=float)
-    w = np.mod(h + 180.0, 360.0) - 180.0
-    return np.where(w == -180.0, 180.0, w)
 
 
 def unwrap_against(heading_wrapped_deg, reference_deg) -> np.ndarray:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 
 from gcs_ilc.core.filters import Filter
-from gcs_ilc.core.heading import wrap_deg
 
 from . import wire
 from .base import TrialRecord, VehicleInfo, VehicleLink
@@ -81,11 +80,13 @@ class SimulatedVehicle(VehicleLink):
         h0 = self.rest_heading_deg
         y = h0 + self.plant.apply(u - h0) + self.noise(self.trials_flown, u.size)
         self.trials_flown += 1
-        reported = as_float32_rad_deg(y) if self.wire is not None else wrap_deg(y)
+        reported = as_float32_rad_deg(y) if self.wire is not None else wire.wrap_deg_array(y)
         t_ms = np.round(np.arange(u.size) * sample_time_s * 1000.0).astype(np.int64)
         if progress is not None:
             progress(u.size, u.size)
-        return TrialRecord(heading_deg=reported, vehicle_time_ms=t_ms, target_echo_deg=wrap_deg(u))
+        return TrialRecord(
+            heading_deg=reported, vehicle_time_ms=t_ms, target_echo_deg=wire.wrap_deg_array(u)
+        )
 
     def hold(self) -> None:
         pass
