@@ -50,6 +50,8 @@ COMMAND_RETRY_S = 0.5
 COMMAND_TRIES = 4
 MISSION_RETRY_S = 0.5
 MISSION_TRIES = 5
+MISSION_PATIENCE_S = MISSION_TRIES * MISSION_RETRY_S  # silence before giving up, however short
+                                                      # the per-message timeout
 ECHO_TOL_DEG = 1e-4  # echoed target (float32 rad) vs command
 
 
@@ -782,12 +784,14 @@ class PymavlinkLink(VehicleLink):
                          mavlink.MAV_MISSION_TYPE_MISSION, 0)
             self._send(*last_sent)
             tries = 0
+            quiet_since = time.monotonic()
             requested = set()
             while True:
                 msg = self._get(q, self._mission_timeout())
                 if msg is None:
                     tries += 1
-                    if tries >= MISSION_TRIES:
+                    if (tries >= MISSION_TRIES
+                            and time.monotonic() - quiet_since >= MISSION_PATIENCE_S):
                         what = (f"item {max(requested) + 1}" if requested else "MISSION_COUNT")
                         raise LinkError(f"mission upload: vehicle silent after {what} "
                                         f"({MISSION_TRIES} tries)")
@@ -806,6 +810,7 @@ class PymavlinkLink(VehicleLink):
                 if not 0 <= seq < n:
                     continue
                 tries = 0
+                quiet_since = time.monotonic()
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
@@ -819,7 +824,9 @@ class PymavlinkLink(VehicleLink):
         st = self._state
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
             def ask(request, accept):
-                for _ in range(MISSION_TRIES):
+                start, tries = time.monotonic(), 0
+                while tries < MISSION_TRIES or time.monotonic() - start < MISSION_PATIENCE_S:
+                    tries += 1
                     self._send(*request)
                     deadline = time.monotonic() + self._mission_timeout()
                     while (m := self._get(q, deadline - time.monotonic())) is not None:

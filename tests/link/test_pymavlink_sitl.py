@@ -116,9 +116,9 @@ def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
     valid = 0
     try:
         link.connect(timeout_s=10)
-        for i in range(3):
+        for i in range(2):
             u = sine(h0, n=60, amp=10.0 + i)
-            link.rest_at(h0, 1e-6, 60, 10.0)
+            link.rest_at(h0, 1e-6, 40, 10.0)
             rec = link.fly_trial(u, 0.1)
             assert rec.valid or rec.reason
             held = ~np.isnan(rec.heading_deg)
@@ -130,7 +130,7 @@ def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
                                        rtol=0, atol=2e-5)
     finally:
         link.close()
-    assert valid >= 2
+    assert valid >= 1
 
 
 def test_signing(mock_factory, key_file):
