@@ -17,10 +17,18 @@ Choices and limits, stated once:
   setpoint the vehicle receives differs from the command by up to about 1.5e-5 deg near
   +-180 (the pymavlink stream sends float32 radians: 7e-6 deg). The echo shows what was used.
 * MAVSDK re-sends the last offboard setpoint every 50 ms after the latest ``set_position_ned``.
-  In lockstep each one advances the vehicle a step, so: a stream trial sends its setpoints
-  faster than that (each waits only for the step it caused) and a doubled step is detected by
-  the vehicle time and makes the trial invalid; before an upload trial offboard is stopped
-  (``Offboard.stop()``, which also ends the re-sending) so no setpoint steps a playback.
+  In lockstep each one advances the vehicle a step, so: a stream trial starts with one more
+  rest step (restarting that timer) and then sends each setpoint as soon as the previous step
+  came back, well inside 50 ms; a lost reply is resolved by a clock probe (below) in about
+  10 ms; a step doubled anyway (a stall past 50 ms) shows in the vehicle time and makes the
+  trial invalid. Before an upload trial offboard is stopped (``Offboard.stop()``, which also
+  ends the re-sending), so no setpoint steps a playback.
+* The clock probe (REQUEST_MESSAGE ATTITUDE) and the requests for lost step reports are
+  COMMAND_LONGs sent through ``MavlinkDirect`` (MAVSDK has no call for them); their ACKs are
+  not waited for.
+* Under heavy loss MAVSDK's MissionRaw upload can give up (TIMEOUT: it never re-sends an item
+  by itself and waits for the vehicle's re-requests); the trial is then invalid with that
+  reason and the campaign flies it again.
 * No MAVLink 2 signing in MAVSDK: a signing key is refused before anything is sent.
 * UDP URLs (``udpin://``, ``udpout://``) run over MAVSDK's ``raw://`` connection with the
   socket here, so the .tlog holds the exact packets both ways; other URLs are given to MAVSDK
@@ -294,11 +302,22 @@ class MavsdkLink(PymavlinkLink):
                 PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg)))
         self._last_setpoint_at = time.monotonic()
 
-    # No clock probe: a premature timeout re-sends a setpoint that may have arrived.
-    MIN_STEP_TIMEOUT_S = 0.04
+    def _send_command(self, command, confirmation, *params):
+        """COMMAND_LONG through MavlinkDirect, for what MAVSDK has no call for (the clock probe
+        and the requests for lost step reports); fire and forget."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
-    def _probe_clock(self) -> bool:
-        return False  # (MAVSDK re-sends the setpoint itself after 50 ms anyway)
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        st = self._state
+        fields = {"target_system": st.system_id, "target_component": st.component_id,
+                  "command": int(command), "confirmation": int(confirmation) & 0xFF,
+                  **{f"param{i + 1}": v for i, v in enumerate(p)}}
+        message = MavlinkMessage(message_name="COMMAND_LONG", system_id=245, component_id=190,
+                                 target_system_id=st.system_id,
+                                 target_component_id=st.component_id,
+                                 fields_json=json.dumps(fields))
+        with self._io("COMMAND_LONG"):
+            self._plugins["direct"].send_message(message)
 
     def _arm(self):
         with self._io("arm"):

@@ -84,3 +84,24 @@ def test_no_vehicle_is_a_link_error():
             link.connect(timeout_s=0.3)
     finally:
         link.close()
+
+
+@pytest.mark.sitl
+def test_lossy_stream(mock_factory):
+    """--loss 0.1, stream: lost replies are resolved by clock probes (no doubled steps) and
+    lost reports asked for again, so the trial comes out whole and right (or invalid with a
+    reason, never wrong)."""
+    mock = mock_factory("--lockstep", "--loss", "0.1", "--seed", "7")
+    link = open_link(mock.url_for_mavsdk, backend="mavsdk", transport="stream", lockstep=True)
+    u = 10 * np.sin(np.arange(60) * 2 * np.pi / 40)
+    try:
+        link.connect(timeout_s=10)
+        link.rest_at(0.0, 1e-6, 20, 10.0)
+        rec = link.fly_trial(u, 0.1)
+    finally:
+        link.close()
+    assert rec.valid or rec.reason
+    held = ~np.isnan(rec.heading_deg)
+    assert held.sum() > 0
+    np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, 0.0)[held],
+                               rtol=0, atol=MAVSDK_STREAM_DEG)
