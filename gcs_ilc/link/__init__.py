@@ -11,13 +11,25 @@ from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, Vehicl
 BACKENDS = ("pymavlink", "mavsdk")
 TRANSPORTS = ("upload", "stream")
 
-__all__ = ["BACKENDS", "TRANSPORTS", "ProgressCallback", "TrialRecord", "VehicleInfo",
-           "VehicleLink", "open_link"]
+__all__ = [
+    "BACKENDS",
+    "TRANSPORTS",
+    "ProgressCallback",
+    "TrialRecord",
+    "VehicleInfo",
+    "VehicleLink",
+    "open_link",
+]
 
 
-def open_link(url: str, backend: str = "pymavlink", transport: str = "upload",
-              signing_key: bytes | None = None, lockstep: bool = False,
-              sample_time_s: float = 0.1) -> VehicleLink:
+def open_link(
+    url: str,
+    backend: str = "pymavlink",
+    transport: str = "upload",
+    signing_key: bytes | None = None,
+    lockstep: bool = False,
+    sample_time_s: float = 0.1,
+) -> VehicleLink:
     """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
 
     ``url`` is a mavutil string for the pymavlink backend (``udpout:127.0.0.1:14540``,
@@ -33,9 +45,19 @@ def open_link(url: str, backend: str = "pymavlink", transport: str = "upload",
     if backend == "pymavlink":
         from gcs_ilc.link.pymavlink_link import PymavlinkLink
 
-        return PymavlinkLink(url, transport=transport, signing_key=signing_key,
-                             lockstep=lockstep, sample_time_s=sample_time_s)
+        return PymavlinkLink(
+            url,
+            transport=transport,
+            signing_key=signing_key,
+            lockstep=lockstep,
+            sample_time_s=sample_time_s,
+        )
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
-    return MavsdkLink(url, transport=transport, signing_key=signing_key, lockstep=lockstep,
-                      sample_time_s=sample_time_s)
+    return MavsdkLink(
+        url,
+        transport=transport,
+        signing_key=signing_key,
+        lockstep=lockstep,
+        sample_time_s=sample_time_s,
+    )

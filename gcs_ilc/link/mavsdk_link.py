@@ -54,10 +54,22 @@ from gcs_ilc.link.tlog import split_packets
 log = logging.getLogger(__name__)
 
 NO_SIGNING = "mavsdk backend has no MAVLink 2 signing; use --backend pymavlink"
-_MESSAGES = ("HEARTBEAT", "ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT",
-             "MISSION_ITEM_REACHED", "COMMAND_ACK")
-_REFUSALS = ("DENIED", "UNSUPPORTED", "INT_MESSAGES_NOT_SUPPORTED", "NO_SETPOINT_SET",
-             "TOO_MANY_MISSION_ITEMS", "INVALID_ARGUMENT")
+_MESSAGES = (
+    "HEARTBEAT",
+    "ATTITUDE",
+    "POSITION_TARGET_LOCAL_NED",
+    "NAMED_VALUE_INT",
+    "MISSION_ITEM_REACHED",
+    "COMMAND_ACK",
+)
+_REFUSALS = (
+    "DENIED",
+    "UNSUPPORTED",
+    "INT_MESSAGES_NOT_SUPPORTED",
+    "NO_SETPOINT_SET",
+    "TOO_MANY_MISSION_ITEMS",
+    "INVALID_ARGUMENT",
+)
 
 
 class _Msg:
@@ -144,12 +156,25 @@ class _RawUdp:
 class MavsdkLink(PymavlinkLink):
     """A PX4 vehicle through MAVSDK; URLs in MAVSDK's form (``udpout://127.0.0.1:14540``)."""
 
-    def __init__(self, url: str, transport: str = "upload", signing_key: bytes | None = None,
-                 lockstep: bool = False, sample_time_s: float = 0.1, verify: str = "changed"):
+    def __init__(
+        self,
+        url: str,
+        transport: str = "upload",
+        signing_key: bytes | None = None,
+        lockstep: bool = False,
+        sample_time_s: float = 0.1,
+        verify: str = "changed",
+    ):
         if signing_key is not None:
             raise LinkError(NO_SIGNING)
-        super().__init__(url, transport=transport, signing_key=None, lockstep=lockstep,
-                         sample_time_s=sample_time_s, verify=verify)
+        super().__init__(
+            url,
+            transport=transport,
+            signing_key=None,
+            lockstep=lockstep,
+            sample_time_s=sample_time_s,
+            verify=verify,
+        )
         self._mavsdk = None
         self._system = None
         self._raw: _RawUdp | None = None
@@ -194,12 +219,15 @@ class MavsdkLink(PymavlinkLink):
             autopilot = self._system.autopilot_type()
             sysid = self._system.get_system_id()
         if autopilot != Autopilot.PX4:
-            raise LinkError(f"vehicle {sysid} on {self.url}: expected a PX4 autopilot "
-                            f"(PX4 custom modes), got {getattr(autopilot, 'name', autopilot)}")
+            raise LinkError(
+                f"vehicle {sysid} on {self.url}: expected a PX4 autopilot "
+                f"(PX4 custom modes), got {getattr(autopilot, 'name', autopilot)}"
+            )
         with self._state_lock:
             self._state.system_id, self._state.component_id = sysid, 1
-        self.info = VehicleInfo(system_id=sysid, component_id=1, autopilot="px4",
-                                description="via MAVSDK")
+        self.info = VehicleInfo(
+            system_id=sysid, component_id=1, autopilot="px4", description="via MAVSDK"
+        )
         return self.info
 
     def _open_mavsdk(self, timeout_s):
@@ -233,8 +261,12 @@ class MavsdkLink(PymavlinkLink):
         self._system = system
         with self._io("creating the MAVSDK plugins"):
             direct = MavlinkDirect(system)
-            self._plugins = {"direct": direct, "action": Action(system),
-                             "offboard": Offboard(system), "mission": MissionRaw(system)}
+            self._plugins = {
+                "direct": direct,
+                "action": Action(system),
+                "offboard": Offboard(system),
+                "mission": MissionRaw(system),
+            }
             for name in _MESSAGES:
                 direct.subscribe_message(name, self._on_message)
 
@@ -243,6 +275,7 @@ class MavsdkLink(PymavlinkLink):
             tlog = self._tlog
             if tlog is not None:
                 tlog.write(packet, outgoing=outgoing)
+
         return write
 
     def _on_message(self, message, _user_data=None):
@@ -299,7 +332,8 @@ class MavsdkLink(PymavlinkLink):
 
         with self._io("offboard setpoint"):
             self._plugins["offboard"].set_position_ned(
-                PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg)))
+                PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg))
+            )
         self._last_setpoint_at = time.monotonic()
 
     def _send_command(self, command, confirmation, *params):
@@ -309,13 +343,21 @@ class MavsdkLink(PymavlinkLink):
 
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
         st = self._state
-        fields = {"target_system": st.system_id, "target_component": st.component_id,
-                  "command": int(command), "confirmation": int(confirmation) & 0xFF,
-                  **{f"param{i + 1}": v for i, v in enumerate(p)}}
-        message = MavlinkMessage(message_name="COMMAND_LONG", system_id=245, component_id=190,
-                                 target_system_id=st.system_id,
-                                 target_component_id=st.component_id,
-                                 fields_json=json.dumps(fields))
+        fields = {
+            "target_system": st.system_id,
+            "target_component": st.component_id,
+            "command": int(command),
+            "confirmation": int(confirmation) & 0xFF,
+            **{f"param{i + 1}": v for i, v in enumerate(p)},
+        }
+        message = MavlinkMessage(
+            message_name="COMMAND_LONG",
+            system_id=245,
+            component_id=190,
+            target_system_id=st.system_id,
+            target_component_id=st.component_id,
+            fields_json=json.dumps(fields),
+        )
         with self._io("COMMAND_LONG"):
             self._plugins["direct"].send_message(message)
 
@@ -365,10 +407,24 @@ class MavsdkLink(PymavlinkLink):
         from mavsdk.plugins.mission_raw import MissionItem
 
         t = time.monotonic()
-        mission = [MissionItem(seq=i[2], frame=i[3], command=i[4], current=i[5],
-                               autocontinue=i[6], param1=i[7], param2=i[8], param3=i[9],
-                               param4=i[10], x=i[11], y=i[12], z=i[13], mission_type=i[14])
-                   for i in items]
+        mission = [
+            MissionItem(
+                seq=i[2],
+                frame=i[3],
+                command=i[4],
+                current=i[5],
+                autocontinue=i[6],
+                param1=i[7],
+                param2=i[8],
+                param3=i[9],
+                param4=i[10],
+                x=i[11],
+                y=i[12],
+                z=i[13],
+                mission_type=i[14],
+            )
+            for i in items
+        ]
         with self._io("mission upload"):
             self._plugins["mission"].upload_mission(mission)
         return {"upload_s": time.monotonic() - t}
@@ -378,9 +434,26 @@ class MavsdkLink(PymavlinkLink):
         with self._io("mission download"):
             got = self._plugins["mission"].download_mission()
         items = got if isinstance(got, list) else getattr(got, "mission_items", got)
-        return [(st.system_id, st.component_id, m.seq, m.frame, m.command, m.current,
-                 m.autocontinue, m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z,
-                 m.mission_type) for m in items]
+        return [
+            (
+                st.system_id,
+                st.component_id,
+                m.seq,
+                m.frame,
+                m.command,
+                m.current,
+                m.autocontinue,
+                m.param1,
+                m.param2,
+                m.param3,
+                m.param4,
+                m.x,
+                m.y,
+                m.z,
+                m.mission_type,
+            )
+            for m in items
+        ]
 
     def hold(self) -> None:
         try:
@@ -388,4 +461,3 @@ class MavsdkLink(PymavlinkLink):
                 self._set_mode(wire.CUSTOM_MODE_LOITER, "hold")
         except Exception:  # never raises, by contract
             pass
-

@@ -51,7 +51,7 @@ COMMAND_TRIES = 4
 MISSION_RETRY_S = 0.5
 MISSION_TRIES = 5
 MISSION_PATIENCE_S = MISSION_TRIES * MISSION_RETRY_S  # silence before giving up, however short
-                                                      # the per-message timeout
+# the per-message timeout
 ECHO_TOL_DEG = 1e-4  # echoed target (float32 rad) vs command
 
 
@@ -150,9 +150,17 @@ def _grid_index(t_ms: float, t0_ms: float, ts_ms: float, n: int) -> int | None:
     return None
 
 
-def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, ts_ms: float,
-                 reasons: list[str], stats: dict, check_echo: bool,
-                 max_missing: int = 0, valid_until: int | None = None) -> TrialRecord:
+def build_record(
+    steps: _Steps,
+    t0_ms: float | None,
+    commands_deg: np.ndarray,
+    ts_ms: float,
+    reasons: list[str],
+    stats: dict,
+    check_echo: bool,
+    max_missing: int = 0,
+    valid_until: int | None = None,
+) -> TrialRecord:
     """Place the steps on the trial grid from ``t0_ms`` and judge the record.
 
     Invalid when a reason was given already, when any sample is missing, or (``check_echo``)
@@ -193,8 +201,9 @@ def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, t
         bad = np.flatnonzero(diff[:cut] > ECHO_TOL_DEG)  # NaN (echo lost) compares False
         if bad.size:
             k = int(bad[0])
-            reasons.append(f"vehicle used target {echo[k]:.4f} deg at sample {k}, "
-                           f"commanded {want[k]:.4f} deg")
+            reasons.append(
+                f"vehicle used target {echo[k]:.4f} deg at sample {k}, commanded {want[k]:.4f} deg"
+            )
             cut = k
     if cut < n:
         heading[cut:] = np.nan
@@ -207,22 +216,37 @@ def build_record(steps: _Steps, t0_ms: float | None, commands_deg: np.ndarray, t
         longest = max(len(r) for r in runs)
         stats["longest_gap_samples"] = int(longest)
         if missing.size > max_missing or longest > 1:
-            reasons.append(f"{missing.size} of {n} samples missing (first at sample "
-                           f"{missing[0]}, longest gap {longest})")
+            reasons.append(
+                f"{missing.size} of {n} samples missing (first at sample "
+                f"{missing[0]}, longest gap {longest})"
+            )
     if cut < n and not reasons:
         reasons.append(f"trial stopped at sample {cut} of {n}")
     stats.setdefault("pilot_took_over", False)
-    return TrialRecord(heading_deg=heading, vehicle_time_ms=vtime, valid=not reasons,
-                       reason="; ".join(reasons), target_echo_deg=echo, stats=stats)
+    return TrialRecord(
+        heading_deg=heading,
+        vehicle_time_ms=vtime,
+        valid=not reasons,
+        reason="; ".join(reasons),
+        target_echo_deg=echo,
+        stats=stats,
+    )
 
 
 class PymavlinkLink(VehicleLink):
     """A PX4-style vehicle over any mavutil connection string."""
 
-    def __init__(self, url: str, transport: str = "upload", signing_key: bytes | None = None,
-                 lockstep: bool = False, sample_time_s: float = 0.1,
-                 source_system: int = 255, source_component: int = 190,
-                 verify: str = "changed"):
+    def __init__(
+        self,
+        url: str,
+        transport: str = "upload",
+        signing_key: bytes | None = None,
+        lockstep: bool = False,
+        sample_time_s: float = 0.1,
+        source_system: int = 255,
+        source_component: int = 190,
+        verify: str = "changed",
+    ):
         if transport not in ("upload", "stream"):
             raise ValueError(f"transport: expected 'upload' or 'stream', got {transport!r}")
         if verify not in ("changed", "always", "never"):
@@ -279,12 +303,14 @@ class PymavlinkLink(VehicleLink):
 
     def _open(self):
         with self._io("opening the connection"):
-            conn = mavutil.mavlink_connection(self.url, source_system=self._source[0],
-                                              source_component=self._source[1],
-                                              autoreconnect=False)
+            conn = mavutil.mavlink_connection(
+                self.url,
+                source_system=self._source[0],
+                source_component=self._source[1],
+                autoreconnect=False,
+            )
         if self._signing_key is not None:
-            conn.setup_signing(self._signing_key, sign_outgoing=True,
-                               allow_unsigned_callback=None)
+            conn.setup_signing(self._signing_key, sign_outgoing=True, allow_unsigned_callback=None)
             import types
 
             conn.mav.check_signature = types.MethodType(_verify_first_check_signature, conn.mav)
@@ -345,8 +371,14 @@ class PymavlinkLink(VehicleLink):
     def _heartbeat_loop(self):
         while not self._stop.is_set():
             try:
-                self._send("heartbeat", mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
-                           0, 0, mavlink.MAV_STATE_ACTIVE)
+                self._send(
+                    "heartbeat",
+                    mavlink.MAV_TYPE_GCS,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
+                )
             except LinkError:
                 pass
             self._stop.wait(HEARTBEAT_PERIOD_S)
@@ -411,8 +443,9 @@ class PymavlinkLink(VehicleLink):
             self._stop.clear()
             with self._subscribe("HEARTBEAT") as q:
                 for target in (self._reader, self._heartbeat_loop):
-                    t = threading.Thread(target=target, name=f"gcs-ilc-{target.__name__}",
-                                         daemon=True)
+                    t = threading.Thread(
+                        target=target, name=f"gcs-ilc-{target.__name__}", daemon=True
+                    )
                     t.start()
                     self._threads.append(t)
                 hb = self._wait_vehicle_heartbeat(q, timeout_s)
@@ -428,24 +461,34 @@ class PymavlinkLink(VehicleLink):
             self._state.last_heartbeat = hb._rx_mono
         self._conn.target_system, self._conn.target_component = src
         if hb.autopilot != mavlink.MAV_AUTOPILOT_PX4:
-            raise LinkError(f"vehicle {src[0]}/{src[1]} on {self.url}: expected a PX4 autopilot "
-                            f"(PX4 custom modes), got autopilot {hb.autopilot}")
+            raise LinkError(
+                f"vehicle {src[0]}/{src[1]} on {self.url}: expected a PX4 autopilot "
+                f"(PX4 custom modes), got autopilot {hb.autopilot}"
+            )
         version = self._request_autopilot_version()
         description = ""
         if version is not None:
             sw = version.flight_sw_version
-            description = (f"flight_sw {sw >> 24 & 0xFF}.{sw >> 16 & 0xFF}.{sw >> 8 & 0xFF}, "
-                           f"capabilities 0x{version.capabilities:x}")
+            description = (
+                f"flight_sw {sw >> 24 & 0xFF}.{sw >> 16 & 0xFF}.{sw >> 8 & 0xFF}, "
+                f"capabilities 0x{version.capabilities:x}"
+            )
             has_int = bool(version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
         else:
             has_int = False
         if self.transport == "upload" and not has_int:
-            why = ("did not send AUTOPILOT_VERSION" if version is None
-                   else "does not report MAV_PROTOCOL_CAPABILITY_MISSION_INT")
-            raise LinkError(f"vehicle {src[0]}/{src[1]} {why}: the upload transport needs "
-                            "MISSION_ITEM_INT; use transport 'stream'")
-        self.info = VehicleInfo(system_id=src[0], component_id=src[1], autopilot="px4",
-                                description=description)
+            why = (
+                "did not send AUTOPILOT_VERSION"
+                if version is None
+                else "does not report MAV_PROTOCOL_CAPABILITY_MISSION_INT"
+            )
+            raise LinkError(
+                f"vehicle {src[0]}/{src[1]} {why}: the upload transport needs "
+                "MISSION_ITEM_INT; use transport 'stream'"
+            )
+        self.info = VehicleInfo(
+            system_id=src[0], component_id=src[1], autopilot="px4", description=description
+        )
         return self.info
 
     def _wait_vehicle_heartbeat(self, q, timeout_s):
@@ -456,22 +499,25 @@ class PymavlinkLink(VehicleLink):
                 if self._reader_error is not None:
                     raise LinkError(f"no vehicle on {self.url}: {self._reader_error}")
                 raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
-            if (msg.type != mavlink.MAV_TYPE_GCS
-                    and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
+            if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 return msg
 
     def _request_autopilot_version(self):
         with self._subscribe("AUTOPILOT_VERSION", "COMMAND_ACK") as q:
             for attempt in range(COMMAND_TRIES):
-                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt,
-                                   mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+                self._send_command(
+                    mavlink.MAV_CMD_REQUEST_MESSAGE,
+                    attempt,
+                    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                )
                 deadline = time.monotonic() + COMMAND_RETRY_S
                 while (msg := self._get(q, deadline - time.monotonic())) is not None:
                     if msg.get_type() == "AUTOPILOT_VERSION":
                         return msg
-                    if (msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE
-                            and msg.result not in (mavlink.MAV_RESULT_ACCEPTED,
-                                                   mavlink.MAV_RESULT_IN_PROGRESS)):
+                    if msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE and msg.result not in (
+                        mavlink.MAV_RESULT_ACCEPTED,
+                        mavlink.MAV_RESULT_IN_PROGRESS,
+                    ):
                         return None
         return None
 
@@ -494,8 +540,11 @@ class PymavlinkLink(VehicleLink):
                 while True:
                     msg = self._get(q, min(0.05, deadline - time.monotonic()))
                     if msg is not None:
-                        if (msg.command != command or msg.get_srcComponent() != st.component_id
-                                or getattr(msg, "target_system", 0) not in (0, me)):
+                        if (
+                            msg.command != command
+                            or msg.get_srcComponent() != st.component_id
+                            or getattr(msg, "target_system", 0) not in (0, me)
+                        ):
                             continue
                         if msg.result == mavlink.MAV_RESULT_ACCEPTED:
                             if attempt == 0:
@@ -509,8 +558,10 @@ class PymavlinkLink(VehicleLink):
                         return
                     if time.monotonic() >= deadline:
                         break
-        raise LinkError(f"{what}: no COMMAND_ACK from vehicle {st.system_id}/{st.component_id} "
-                        f"after {COMMAND_TRIES} tries over {COMMAND_TRIES * COMMAND_RETRY_S:g} s")
+        raise LinkError(
+            f"{what}: no COMMAND_ACK from vehicle {st.system_id}/{st.component_id} "
+            f"after {COMMAND_TRIES} tries over {COMMAND_TRIES * COMMAND_RETRY_S:g} s"
+        )
 
     def _set_mode(self, custom_mode: int, what: str):
         main, sub = wire.px4_mode_of(custom_mode)
@@ -528,9 +579,25 @@ class PymavlinkLink(VehicleLink):
 
     def _send_setpoint(self, heading_deg: float):
         st = self._state
-        self._send("set_position_target_local_ned", 0, st.system_id, st.component_id,
-                   mavlink.MAV_FRAME_LOCAL_NED, 0x9F8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                   0.0, 0.0, 0.0, wire.heading_to_yaw_rad(heading_deg), 0.0)
+        self._send(
+            "set_position_target_local_ned",
+            0,
+            st.system_id,
+            st.component_id,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            0x9F8,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            wire.heading_to_yaw_rad(heading_deg),
+            0.0,
+        )
         self._last_setpoint_at = time.monotonic()
 
     # ------------------------------------------------------------------ lockstep stepping
@@ -554,8 +621,9 @@ class PymavlinkLink(VehicleLink):
         rtt = self._rtt_p90()
         return MISSION_RETRY_S if rtt is None else min(MISSION_RETRY_S, max(0.03, 8.0 * rtt))
 
-    def _lockstep_step(self, q, steps: _Steps, heading_deg: float, stats: dict,
-                       give_up_s: float) -> tuple[int | None, bool]:
+    def _lockstep_step(
+        self, q, steps: _Steps, heading_deg: float, stats: dict, give_up_s: float
+    ) -> tuple[int | None, bool]:
         """Send one setpoint and wait until the vehicle stepped on it (ATTITUDE or the echo of a
         step newer than the last). When neither comes back in time, first ask for the current
         ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle): newer than the last step,
@@ -605,8 +673,9 @@ class PymavlinkLink(VehicleLink):
         self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_ATTITUDE)
         return True
 
-    def _recover_missing(self, q, steps: _Steps, t0_ms, ts_ms: float, until: int,
-                         stats: dict) -> None:
+    def _recover_missing(
+        self, q, steps: _Steps, t0_ms, ts_ms: float, until: int, stats: dict
+    ) -> None:
         """Ask again for the ATTITUDE / POSITION_TARGET_LOCAL_NED of trial steps that did not
         arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, a few
         rounds. This is a sitl-mock extension for lossy links (``docs/sitl-mock.md``); a vehicle
@@ -645,8 +714,9 @@ class PymavlinkLink(VehicleLink):
             steps.feed(msg)
 
     # ------------------------------------------------------------------ rest
-    def rest_at(self, heading_deg: float, tolerance_deg: float, samples: int,
-                timeout_s: float) -> float:
+    def rest_at(
+        self, heading_deg: float, tolerance_deg: float, samples: int, timeout_s: float
+    ) -> float:
         """Arm if needed, prime two setpoints, DO_SET_MODE OFFBOARD, and keep streaming
         ``heading_deg`` until ``samples`` consecutive steps that used it as their target (by the
         echo) each changed the heading by less than ``tolerance_deg``."""
@@ -666,9 +736,11 @@ class PymavlinkLink(VehicleLink):
             while True:
                 now = time.monotonic()
                 if now > deadline:
-                    raise LinkError(f"rest_at {heading_deg:.3f} deg: not settled within "
-                                    f"{timeout_s:g} s (last heading "
-                                    f"{last_h if last_h is not None else float('nan'):.4f} deg)")
+                    raise LinkError(
+                        f"rest_at {heading_deg:.3f} deg: not settled within "
+                        f"{timeout_s:g} s (last heading "
+                        f"{last_h if last_h is not None else float('nan'):.4f} deg)"
+                    )
                 problem = self._link_problem()
                 if problem:
                     raise LinkError(f"rest_at: {problem}")
@@ -676,8 +748,10 @@ class PymavlinkLink(VehicleLink):
                     give_up = min(LINK_TIMEOUT_S, max(0.05, deadline - now))
                     t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up)
                     if t is None:
-                        raise LinkError(f"rest_at: the vehicle made no step on our setpoints for "
-                                        f"{give_up:.1f} s (lockstep): setpoints refused or lost")
+                        raise LinkError(
+                            f"rest_at: the vehicle made no step on our setpoints for "
+                            f"{give_up:.1f} s (lockstep): setpoints refused or lost"
+                        )
                     sent += 1
                     self._drain(q, steps)
                 else:
@@ -694,11 +768,17 @@ class PymavlinkLink(VehicleLink):
                         quiet = time.monotonic() - self._last_reply_at
                         if not (mode == wire.CUSTOM_MODE_LOITER and quiet > 0.8):
                             # a pilot (or someone) switched modes: never fight them for it
-                            raise PilotTookOver(f"rest_at: vehicle switched to "
-                                                f"{wire.px4_mode_name(mode)} while resting")
-                if sent >= 2 and (time.monotonic() - asked_offboard > 1.0
-                                  and (asked_offboard == -math.inf
-                                       or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD)):
+                            raise PilotTookOver(
+                                f"rest_at: vehicle switched to "
+                                f"{wire.px4_mode_name(mode)} while resting"
+                            )
+                if sent >= 2 and (
+                    time.monotonic() - asked_offboard > 1.0
+                    and (
+                        asked_offboard == -math.inf
+                        or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD
+                    )
+                ):
                     self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
                     asked_offboard = time.monotonic()
                     settled = 0
@@ -706,8 +786,9 @@ class PymavlinkLink(VehicleLink):
                 times = steps.times()
                 latest = times[-1] if times else None
                 for t in times:
-                    if t in judged or (t == latest and not (t in steps.heading
-                                                            and t in steps.target)):
+                    if t in judged or (
+                        t == latest and not (t in steps.heading and t in steps.target)
+                    ):
                         continue
                     judged.add(t)
                     h, echo = steps.heading.get(t), steps.target.get(t)
@@ -732,16 +813,24 @@ class PymavlinkLink(VehicleLink):
             steps.feed(msg)
 
     # ------------------------------------------------------------------ trials
-    def fly_trial(self, commands_deg: np.ndarray, sample_time_s: float,
-                  progress: ProgressCallback | None = None) -> TrialRecord:
+    def fly_trial(
+        self,
+        commands_deg: np.ndarray,
+        sample_time_s: float,
+        progress: ProgressCallback | None = None,
+    ) -> TrialRecord:
         commands = np.asarray(commands_deg, dtype=float)
         if commands.ndim != 1 or commands.size == 0 or not np.all(np.isfinite(commands)):
-            raise ValueError(f"commands_deg: expected a non-empty 1-D finite array, got shape "
-                             f"{commands.shape}")
+            raise ValueError(
+                f"commands_deg: expected a non-empty 1-D finite array, got shape {commands.shape}"
+            )
         self._require_link("fly_trial")
         self.sample_time_s = float(sample_time_s)
-        stats: dict = {"transport": self.transport, "lockstep": self.lockstep,
-                       "pilot_took_over": False}
+        stats: dict = {
+            "transport": self.transport,
+            "lockstep": self.lockstep,
+            "pilot_took_over": False,
+        }
         start = time.monotonic()
         try:
             if self.transport == "upload":
@@ -766,10 +855,23 @@ class PymavlinkLink(VehicleLink):
     def _items(self, commands: np.ndarray):
         st = self._state
         return [
-            (st.system_id, st.component_id, k, mavlink.MAV_FRAME_MISSION,
-             mavlink.MAV_CMD_CONDITION_YAW, int(k == 0), 1,
-             wire.heading_to_param1_deg(c), 0.0, 0.0, 0.0,
-             wire.heading_to_item_x(c), 0, 0.0, mavlink.MAV_MISSION_TYPE_MISSION)
+            (
+                st.system_id,
+                st.component_id,
+                k,
+                mavlink.MAV_FRAME_MISSION,
+                mavlink.MAV_CMD_CONDITION_YAW,
+                int(k == 0),
+                1,
+                wire.heading_to_param1_deg(c),
+                0.0,
+                0.0,
+                0.0,
+                wire.heading_to_item_x(c),
+                0,
+                0.0,
+                mavlink.MAV_MISSION_TYPE_MISSION,
+            )
             for k, c in enumerate(commands)
         ]
 
@@ -780,8 +882,14 @@ class PymavlinkLink(VehicleLink):
         t_start = time.monotonic()
         resent = 0
         with self._subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as q:
-            last_sent = ("mission_count", st.system_id, st.component_id, n,
-                         mavlink.MAV_MISSION_TYPE_MISSION, 0)
+            last_sent = (
+                "mission_count",
+                st.system_id,
+                st.component_id,
+                n,
+                mavlink.MAV_MISSION_TYPE_MISSION,
+                0,
+            )
             self._send(*last_sent)
             tries = 0
             quiet_since = time.monotonic()
@@ -790,11 +898,14 @@ class PymavlinkLink(VehicleLink):
                 msg = self._get(q, self._mission_timeout())
                 if msg is None:
                     tries += 1
-                    if (tries >= MISSION_TRIES
-                            and time.monotonic() - quiet_since >= MISSION_PATIENCE_S):
-                        what = (f"item {max(requested) + 1}" if requested else "MISSION_COUNT")
-                        raise LinkError(f"mission upload: vehicle silent after {what} "
-                                        f"({MISSION_TRIES} tries)")
+                    if (
+                        tries >= MISSION_TRIES
+                        and time.monotonic() - quiet_since >= MISSION_PATIENCE_S
+                    ):
+                        what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
+                        raise LinkError(
+                            f"mission upload: vehicle silent after {what} ({MISSION_TRIES} tries)"
+                        )
                     self._send(*last_sent)
                     resent += 1
                     continue
@@ -823,6 +934,7 @@ class PymavlinkLink(VehicleLink):
         the order of :meth:`_items`."""
         st = self._state
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
+
             def ask(request, accept):
                 start, tries = time.monotonic(), 0
                 while tries < MISSION_TRIES or time.monotonic() - start < MISSION_PATIENCE_S:
@@ -832,22 +944,43 @@ class PymavlinkLink(VehicleLink):
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
                             return m
-                raise LinkError(f"mission download: no answer to {request[0]} "
-                                f"after {MISSION_TRIES} tries")
+                raise LinkError(
+                    f"mission download: no answer to {request[0]} after {MISSION_TRIES} tries"
+                )
 
             mt = mavlink.MAV_MISSION_TYPE_MISSION
-            count = ask(("mission_request_list", st.system_id, st.component_id, mt),
-                        lambda m: m.get_type() == "MISSION_COUNT"
-                        and getattr(m, "mission_type", 0) == mt).count
+            count = ask(
+                ("mission_request_list", st.system_id, st.component_id, mt),
+                lambda m: m.get_type() == "MISSION_COUNT" and getattr(m, "mission_type", 0) == mt,
+            ).count
             items = []
             for seq in range(count):
-                m = ask(("mission_request_int", st.system_id, st.component_id, seq, mt),
-                        lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s)
-                items.append((st.system_id, st.component_id, m.seq, m.frame, m.command,
-                              m.current, m.autocontinue, m.param1, m.param2, m.param3,
-                              m.param4, m.x, m.y, m.z, m.mission_type))
-            self._send("mission_ack", st.system_id, st.component_id,
-                       mavlink.MAV_MISSION_ACCEPTED, mt, 0)
+                m = ask(
+                    ("mission_request_int", st.system_id, st.component_id, seq, mt),
+                    lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
+                )
+                items.append(
+                    (
+                        st.system_id,
+                        st.component_id,
+                        m.seq,
+                        m.frame,
+                        m.command,
+                        m.current,
+                        m.autocontinue,
+                        m.param1,
+                        m.param2,
+                        m.param3,
+                        m.param4,
+                        m.x,
+                        m.y,
+                        m.z,
+                        m.mission_type,
+                    )
+                )
+            self._send(
+                "mission_ack", st.system_id, st.component_id, mavlink.MAV_MISSION_ACCEPTED, mt, 0
+            )
         return items
 
     @staticmethod
@@ -873,11 +1006,14 @@ class PymavlinkLink(VehicleLink):
         if got != want:
             self._verified_items = None
             if len(got) != len(want):
-                raise LinkError(f"mission verify: vehicle holds {len(got)} items, "
-                                f"uploaded {len(want)}")
+                raise LinkError(
+                    f"mission verify: vehicle holds {len(got)} items, uploaded {len(want)}"
+                )
             k = next(j for j in range(len(want)) if got[j] != want[j])
-            raise LinkError(f"mission verify: item {k} differs: uploaded {want[k][2:]}, "
-                            f"vehicle holds {got[k][2:]}")
+            raise LinkError(
+                f"mission verify: item {k} differs: uploaded {want[k][2:]}, "
+                f"vehicle holds {got[k][2:]}"
+            )
         self._verified_items = want
 
     def _fly_upload(self, commands, stats, progress) -> TrialRecord:
@@ -894,8 +1030,7 @@ class PymavlinkLink(VehicleLink):
             reason = problem or f"mission upload failed: {exc}"
             return build_record(_Steps(), None, commands, ts_ms, [reason], stats, False)
         steps = _Steps()
-        kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT",
-                 "MISSION_ITEM_REACHED")
+        kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT", "MISSION_ITEM_REACHED")
         if self.lockstep:
             wall_budget = 3.0 + n * 0.005
         else:
@@ -906,8 +1041,9 @@ class PymavlinkLink(VehicleLink):
             except VehicleRefused:
                 raise
             except LinkError as exc:
-                return build_record(steps, None, commands, ts_ms,
-                                    [self._link_problem() or str(exc)], stats, False)
+                return build_record(
+                    steps, None, commands, ts_ms, [self._link_problem() or str(exc)], stats, False
+                )
             started = time.monotonic()
             self._note_mode(wire.CUSTOM_MODE_MISSION)
             deadline = started + wall_budget
@@ -925,20 +1061,24 @@ class PymavlinkLink(VehicleLink):
                     if progress is not None and done_markers != last_progress:
                         last_progress = done_markers
                         progress(min(done_markers + 1, n), n)
-                    if (n - 1) in steps.markers and any(abs(t - last_t) < 1.5
-                                                         for t in steps.heading):
+                    if (n - 1) in steps.markers and any(
+                        abs(t - last_t) < 1.5 for t in steps.heading
+                    ):
                         break
-                if ended_at is None and (steps.item_reached >= n - 1
-                                         or (n - 1) in steps.markers):
+                if ended_at is None and (steps.item_reached >= n - 1 or (n - 1) in steps.markers):
                     ended_at = now
                 if ended_at is not None and now - ended_at > 0.2 + 5 * self.sample_time_s:
                     break  # the end was seen, the last samples were lost
                 mode = self._mode_after(started)
-                if mode is not None and mode not in (wire.CUSTOM_MODE_MISSION,
-                                                     wire.CUSTOM_MODE_LOITER):
+                if mode is not None and mode not in (
+                    wire.CUSTOM_MODE_MISSION,
+                    wire.CUSTOM_MODE_LOITER,
+                ):
                     stats["pilot_took_over"] = True
-                    reasons.append(f"pilot took over: vehicle switched to "
-                                   f"{wire.px4_mode_name(mode)} during the trial")
+                    reasons.append(
+                        f"pilot took over: vehicle switched to "
+                        f"{wire.px4_mode_name(mode)} during the trial"
+                    )
                     break
                 if mode == wire.CUSTOM_MODE_LOITER and ended_at is None:
                     ended_at = now  # playback over; collect stragglers, then judge coverage
@@ -963,8 +1103,16 @@ class PymavlinkLink(VehicleLink):
         stats["vehicle_t0_ms"] = t0
         if progress is not None:
             progress(n, n)
-        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
-                            max_missing=self.max_missing_samples)
+        return build_record(
+            steps,
+            t0,
+            commands,
+            ts_ms,
+            reasons,
+            stats,
+            check_echo=True,
+            max_missing=self.max_missing_samples,
+        )
 
     def _start_mission(self, n: int, done) -> None:
         """MAV_CMD_MISSION_START from item 0 to n - 1; ``done()`` tells it started anyway."""
@@ -986,17 +1134,27 @@ class PymavlinkLink(VehicleLink):
 
     @staticmethod
     def _markers_disagree(steps: _Steps, t0: float, ts_ms: float) -> bool:
-        return any(abs(t - (t0 + k * ts_ms)) > min(1.5, ts_ms / 4)
-                   for k, t in steps.markers.items())
+        return any(
+            abs(t - (t0 + k * ts_ms)) > min(1.5, ts_ms / 4) for k, t in steps.markers.items()
+        )
 
     # stream -----------------------------------------------------------
     def _fly_stream(self, commands, stats, progress) -> TrialRecord:
         ts_ms = self.sample_time_s * 1000.0
         if self._rest_heading_deg is None:
-            return build_record(_Steps(), None, commands, ts_ms,
-                                ["not at rest: call rest_at before a stream trial"], stats, False)
-        if (time.monotonic() - self._last_setpoint_at > 0.5
-                or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD):
+            return build_record(
+                _Steps(),
+                None,
+                commands,
+                ts_ms,
+                ["not at rest: call rest_at before a stream trial"],
+                stats,
+                False,
+            )
+        if (
+            time.monotonic() - self._last_setpoint_at > 0.5
+            or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD
+        ):
             # Since rest_at the vehicle may have dropped OFFBOARD on its setpoint timeout: take
             # it again with one more setpoint at the rest heading (one more rest step).
             stats["reasserted_offboard"] = True
@@ -1010,8 +1168,15 @@ class PymavlinkLink(VehicleLink):
             except VehicleRefused:
                 raise
             except LinkError as exc:
-                return build_record(_Steps(), None, commands, ts_ms,
-                                    [self._link_problem() or str(exc)], stats, False)
+                return build_record(
+                    _Steps(),
+                    None,
+                    commands,
+                    ts_ms,
+                    [self._link_problem() or str(exc)],
+                    stats,
+                    False,
+                )
         if self.lockstep:
             return self._fly_stream_lockstep(commands, stats, progress)
         return self._fly_stream_realtime(commands, stats, progress)
@@ -1026,12 +1191,15 @@ class PymavlinkLink(VehicleLink):
                 if mode == wire.CUSTOM_MODE_OFFBOARD:
                     return False
                 if mode == wire.CUSTOM_MODE_LOITER and since_reply > 0.8:
-                    reasons.append("link lost: vehicle fell back to AUTO.LOITER "
-                                   "(offboard setpoints timed out)")
+                    reasons.append(
+                        "link lost: vehicle fell back to AUTO.LOITER (offboard setpoints timed out)"
+                    )
                     return True
                 stats["pilot_took_over"] = True
-                reasons.append(f"pilot took over: vehicle switched to "
-                               f"{wire.px4_mode_name(mode)} during the trial")
+                reasons.append(
+                    f"pilot took over: vehicle switched to "
+                    f"{wire.px4_mode_name(mode)} during the trial"
+                )
                 return True
             time.sleep(0.01)
         return False
@@ -1055,9 +1223,11 @@ class PymavlinkLink(VehicleLink):
                 t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
                 if t is None:
                     if not self._judge_mode_change(reasons, stats, time.monotonic() - last_reply):
-                        reasons.append(self._link_problem()
-                                       or f"link lost: no vehicle step for setpoint {k} "
-                                          f"within {LINK_TIMEOUT_S:g} s")
+                        reasons.append(
+                            self._link_problem()
+                            or f"link lost: no vehicle step for setpoint {k} "
+                            f"within {LINK_TIMEOUT_S:g} s"
+                        )
                     break
                 gap = time.monotonic() - last_reply
                 gaps.append(gap)
@@ -1065,8 +1235,10 @@ class PymavlinkLink(VehicleLink):
                 if t0 is None:
                     t0 = t
                 if abs(t - (t0 + k * ts_ms)) > min(1.5, ts_ms / 4):
-                    reasons.append(f"vehicle stepped twice on setpoint {k} (retransmitted "
-                                   "after both replies were lost)")
+                    reasons.append(
+                        f"vehicle stepped twice on setpoint {k} (retransmitted "
+                        "after both replies were lost)"
+                    )
                     valid_until = k + 1
                     break
                 # Every echo received so far (the echo of a step may come after its ATTITUDE).
@@ -1086,9 +1258,11 @@ class PymavlinkLink(VehicleLink):
                     # (a long wait for that step means a link gap: offboard timed out)
                     if not self._judge_mode_change(reasons, stats, max(gaps[valid_until:])):
                         echo = steps.target.get(round(t0 + valid_until * ts_ms))
-                        reasons.append(f"vehicle used target {echo:.4f} deg at sample "
-                                       f"{valid_until}, commanded {want[valid_until]:.4f} deg "
-                                       "(a step on another setpoint)")
+                        reasons.append(
+                            f"vehicle used target {echo:.4f} deg at sample "
+                            f"{valid_until}, commanded {want[valid_until]:.4f} deg "
+                            "(a step on another setpoint)"
+                        )
                     break
                 if self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD:
                     if self._judge_mode_change(reasons, stats, gap):
@@ -1101,8 +1275,17 @@ class PymavlinkLink(VehicleLink):
                 if not reasons or valid_until is not None:
                     self._recover_missing(q, steps, t0, ts_ms, min(done, len(gaps)), stats)
         stats["vehicle_t0_ms"] = t0
-        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
-                            max_missing=self.max_missing_samples, valid_until=valid_until)
+        return build_record(
+            steps,
+            t0,
+            commands,
+            ts_ms,
+            reasons,
+            stats,
+            check_echo=True,
+            max_missing=self.max_missing_samples,
+            valid_until=valid_until,
+        )
 
     def _fly_stream_realtime(self, commands, stats, progress) -> TrialRecord:
         n = len(commands)
@@ -1153,8 +1336,16 @@ class PymavlinkLink(VehicleLink):
             last_t = max(steps.times())
             self._last_step_ms = last_t
             self._last_step_rx = steps.rx.get(last_t)
-        return build_record(steps, t0, commands, ts_ms, reasons, stats, check_echo=True,
-                            max_missing=self.max_missing_samples)
+        return build_record(
+            steps,
+            t0,
+            commands,
+            ts_ms,
+            reasons,
+            stats,
+            check_echo=True,
+            max_missing=self.max_missing_samples,
+        )
 
     @staticmethod
     def _best_shift(steps: _Steps, commands, ts_ms, first_send) -> float | None:

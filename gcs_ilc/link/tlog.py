@@ -77,7 +77,7 @@ def split_packets(data: bytes) -> list[bytes]:
             size = packet_size(data, i)
         except (ValueError, IndexError):
             size = len(data) - i
-        out.append(bytes(data[i:i + size]))
+        out.append(bytes(data[i : i + size]))
         i += size
     return out
 
@@ -96,5 +96,5 @@ def read_tlog(path: str | os.PathLike):
             size = packet_size(data, i)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
-        yield usec, data[i:i + size]
+        yield usec, data[i : i + size]
         i += size

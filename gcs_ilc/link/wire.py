@@ -122,21 +122,26 @@ def parse_signing_key(text: str, where: str = "signing key") -> bytes:
     """
     body = text.strip()
     if "\n" in body or "\r" in body:
-        raise MissionError(f"{where}: expected 64 hexadecimal characters on one line, "
-                           f"got {len(body.splitlines())} lines")
+        raise MissionError(
+            f"{where}: expected 64 hexadecimal characters on one line, "
+            f"got {len(body.splitlines())} lines"
+        )
     if len(body) != 64:
-        raise MissionError(f"{where}: expected 64 hexadecimal characters, "
-                           f"got {len(body)} characters")
+        raise MissionError(
+            f"{where}: expected 64 hexadecimal characters, got {len(body)} characters"
+        )
     try:
         key = bytes.fromhex(body)
     except ValueError:
-        raise MissionError(f"{where}: expected 64 hexadecimal characters, "
-                           "got characters that are not hexadecimal") from None
+        raise MissionError(
+            f"{where}: expected 64 hexadecimal characters, got characters that are not hexadecimal"
+        ) from None
     return key
 
 
-def load_signing_key(path: str | os.PathLike | None = None,
-                     env_var: str = SIGNING_KEY_ENV) -> bytes | None:
+def load_signing_key(
+    path: str | os.PathLike | None = None, env_var: str = SIGNING_KEY_ENV
+) -> bytes | None:
     """The signing key from ``path`` (a key file) or, without a path, from the environment
     variable ``env_var``; None when neither is given."""
     if path is not None:
@@ -144,8 +149,9 @@ def load_signing_key(path: str | os.PathLike | None = None,
         try:
             text = p.read_text(encoding="ascii")
         except UnicodeDecodeError:
-            raise MissionError(f"{p}:1: signing key: expected 64 hexadecimal characters, "
-                               "got non-ASCII bytes") from None
+            raise MissionError(
+                f"{p}:1: signing key: expected 64 hexadecimal characters, got non-ASCII bytes"
+            ) from None
         except OSError as exc:
             raise MissionError(f"{p}: signing key file: cannot be read ({exc.strerror})") from None
         return parse_signing_key(text, where=f"{p}:1: signing key")

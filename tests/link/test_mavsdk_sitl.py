@@ -103,5 +103,6 @@ def test_lossy_stream(mock_factory):
     assert rec.valid or rec.reason
     held = ~np.isnan(rec.heading_deg)
     assert held.sum() > 0
-    np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, 0.0)[held],
-                               rtol=0, atol=MAVSDK_STREAM_DEG)
+    np.testing.assert_allclose(
+        rec.heading_deg[held], expected_heading(u, 0.0)[held], rtol=0, atol=MAVSDK_STREAM_DEG
+    )

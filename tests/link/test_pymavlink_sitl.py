@@ -26,8 +26,9 @@ def transport(request):
 
 
 def fly(mock, transport, commands, h0, key=None, **kw):
-    link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True,
-                     signing_key=key, **kw)
+    link = open_link(
+        mock.url_for_pymavlink, transport=transport, lockstep=True, signing_key=key, **kw
+    )
     try:
         link.connect(timeout_s=5)
         link.rest_at(h0, 1e-6, 5, 5.0)
@@ -110,8 +111,7 @@ def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
     sample it does hold is right (never wrong data). Lost step reports are asked for again
     (the mock's REQUEST_MESSAGE-by-time extension), so most trials come out whole."""
     h0 = 0.0
-    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--loss", "0.1",
-                        "--seed", "7")
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--loss", "0.1", "--seed", "7")
     link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
     valid = 0
     try:
@@ -126,8 +126,9 @@ def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
                 valid += 1
                 assert held.all()
             # the rest before each trial is as good as float32 reports can tell: 2e-5
-            np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
-                                       rtol=0, atol=2e-5)
+            np.testing.assert_allclose(
+                rec.heading_deg[held], expected_heading(u, h0)[held], rtol=0, atol=2e-5
+            )
     finally:
         link.close()
     assert valid >= 1
@@ -137,8 +138,7 @@ def test_signing(mock_factory, key_file):
     """With the mock's key the link flies; without it the vehicle refuses our commands and the
     link says so; the key never appears in the link's repr."""
     h0 = 0.0
-    mock = mock_factory("--lockstep", "--initial-heading-deg", h0,
-                        "--signing-key-file", key_file)
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--signing-key-file", key_file)
     key = wire.load_signing_key(key_file)
     u = sine(h0, n=50)
     rec, link = fly(mock, "upload", u, h0, key=key)
@@ -199,8 +199,9 @@ def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
             assert not rec.valid and "link lost" in rec.reason
         assert rec.stats["pilot_took_over"] is False
         held = ~np.isnan(rec.heading_deg)
-        np.testing.assert_allclose(rec.heading_deg[held], expected_heading(u, h0)[held],
-                                   rtol=0, atol=F32_DEG)
+        np.testing.assert_allclose(
+            rec.heading_deg[held], expected_heading(u, h0)[held], rtol=0, atol=F32_DEG
+        )
         link.rest_at(h0, 1e-6, 60, 10.0)
         rec = link.fly_trial(u, 0.1)
         assert rec.valid, rec.reason

@@ -39,8 +39,9 @@ def test_wrap_edges():
     assert wire.wrap_deg(-180.0) == 180.0
     assert wire.wrap_deg(540.0) == 180.0
     assert wire.wrap_deg(-0.0) == 0.0
-    np.testing.assert_array_equal(wire.wrap_deg_array([180.0, -180.0, 190.0, -190.0]),
-                                  [180.0, 180.0, -170.0, 170.0])
+    np.testing.assert_array_equal(
+        wire.wrap_deg_array([180.0, -180.0, 190.0, -190.0]), [180.0, 180.0, -170.0, 170.0]
+    )
 
 
 @given(headings)
@@ -107,11 +108,14 @@ def test_signing_key_file(tmp_path):
     assert wire.load_signing_key(p) == bytes.fromhex(KEY_HEX)
 
 
-@pytest.mark.parametrize("text, expected", [
-    (KEY_HEX[:-2], "got 62 characters"),
-    (KEY_HEX[:-1] + "g", "not hexadecimal"),
-    (KEY_HEX[:32] + "\n" + KEY_HEX[32:], "on one line"),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        (KEY_HEX[:-2], "got 62 characters"),
+        (KEY_HEX[:-1] + "g", "not hexadecimal"),
+        (KEY_HEX[:32] + "\n" + KEY_HEX[32:], "on one line"),
+    ],
+)
 def test_signing_key_errors_never_show_the_key(tmp_path, text, expected):
     p = tmp_path / "key"
     p.write_text(text)
