@@ -14,6 +14,17 @@ at ``t0 + k * Ts`` where ``t0`` is the vehicle time of sample 0:
 * stream, real time: the first step after the first send whose echoed targets match the
   commands best; the receive time only narrows the search, it never places a sample.
 
+Lockstep: each setpoint steps the vehicle once, so a setpoint is re-sent only when it is known
+to be lost: when neither report of its step came back in time, the link first asks for the
+current ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle) and re-sends only if the
+vehicle's clock has not moved. A step doubled anyway shows in the vehicle time; samples from
+the first one not flown as commanded (doubled step, echo differing) on are left NaN.
+
+Lost step reports are asked for again after the trial by REQUEST_MESSAGE with p2 = the step's
+``time_boot_ms`` (a sitl-mock extension; a vehicle without it sends its current message, whose
+time matches no missing step). Where the vehicle sends NAMED_VALUE_INT ``hdg_e7`` (sitl-mock
+``--heading-e7``) that step's heading is taken at 1e-7 deg instead of float32 ATTITUDE.yaw.
+
 Backend exceptions (socket, serial, pymavlink) become :class:`LinkError` in :meth:`_io` only.
 """
 
