@@ -1,0 +1,256 @@
+"""`gcs-ilc fly` end to end against a real sitl-mock process over UDP loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_ilc.cli import main
+from gcs_ilc.runs import RunFolder
+from tests.sitl.mockproc import start_mock
+
+pytestmark = pytest.mark.sitl
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT = ROOT / "missions" / "default.yaml"
+
+# Per-sample equality to 1e-6 deg goes through float32 yaw on the wire (ulp 1.7e-6 deg at
+# 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. 400 rest samples
+# leave P within ~1e-16 of rest.
+TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
+
+
+def _trials(path):
+    return RunFolder.open(path).trials()
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """simulate of the default mission, per transport (it models that transport's wire)."""
+    out = {}
+    for transport in ("upload", "stream"):
+        path = tmp_path_factory.mktemp("sim") / transport
+        args = [
+            "simulate",
+            str(DEFAULT),
+            "--out",
+            str(path),
+            "--quiet",
+            "--set",
+            f"vehicle.transport={transport}",
+        ]
+        assert main(args) == 0
+        out[transport] = _trials(path)
+    return out
+
+
+@pytest.mark.parametrize(
+    "backend,transport",
+    [("pymavlink", "upload"), ("pymavlink", "stream"), ("mavsdk", "upload"), ("mavsdk", "stream")],
+)
+def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path):
+    """Noise-free lockstep: the same per-sample responses (1e-6 deg) and law updates.
+
+    simulate models the pymavlink link's wire formats exactly. MAVSDK's offboard API takes yaw
+    as float32 degrees and converts to radians in its own float32 arithmetic, so a command can
+    land a float32 ulp or two away (3.4e-6 deg each at 30 deg): 1e-5 deg for mavsdk stream."""
+    out = tmp_path / "fly"
+    rc = main(
+        [
+            "fly",
+            str(DEFAULT),
+            "--out",
+            str(out),
+            "--quiet",
+            "--backend",
+            backend,
+            "--set",
+            f"vehicle.transport={transport}",
+            *TIGHT_REST,
+        ]
+    )
+    assert rc == 0
+    flown, sim = _trials(out), simulated[transport]
+    assert [t.valid for t in flown] == [True] * 14
+    assert [t.law_updated for t in flown] == [t.law_updated for t in sim]
+    assert [t.converged for t in flown] == [t.converged for t in sim]
+    atol = 1e-5 if (backend, transport) == ("mavsdk", "stream") else 1e-6
+    for f, s in zip(flown, sim, strict=True):
+        np.testing.assert_allclose(f.response_deg, s.response_deg, rtol=0, atol=atol)
+    assert any(t.law_updated for t in flown)
+    assert (out / "trials" / "0000.tlog").stat().st_size > 0
+
+
+def _shifted_mission(tmp_path, shift_deg: float) -> Path:
+    text = DEFAULT.read_text().replace(
+        "waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]",
+        "waypoints: [[0, {0}], [5, {1}], [10, {1}], [15, {2}], [25, {0}]]".format(
+            shift_deg, shift_deg + 30, shift_deg - 20
+        ),
+    )
+    assert str(shift_deg) in text
+    path = tmp_path / f"shift{shift_deg:g}.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
+    """170 -> 200 -> 150 -> 170 deg crosses ±180; shifted by -90 it does not.
+
+    The plateau rule decides convergence: the float32 wire resolves 170 deg and 80 deg
+    differently, and L amplifies that into norm jitter of ~1e-5 relative, enough to tip eq. (6)
+    (σ = 1e-5, and its "no increase" condition) one trial either way. After the law update both
+    errors sit at that floor (~1e-4 deg), hence the absolute tolerance."""
+    norms = {}
+    for shift in (170.0, 80.0):
+        out = tmp_path / f"run{shift:g}"
+        assert (
+            main(
+                [
+                    "fly",
+                    str(_shifted_mission(tmp_path, shift)),
+                    "--out",
+                    str(out),
+                    "--quiet",
+                    "--trials",
+                    "6",
+                    "--set",
+                    "ilc.convergence=plateau",
+                    *TIGHT_REST,
+                ]
+            )
+            == 0
+        )
+        trials = _trials(out)
+        norms[shift] = np.array([t.error_norm for t in trials])
+        assert all(t.valid for t in trials)
+        assert trials[0].response_deg.max() > 180.0 if shift == 170.0 else True
+    np.testing.assert_allclose(norms[170.0], norms[80.0], rtol=1e-5, atol=1e-3)
+    assert norms[170.0][-1] < 1e-3 * norms[170.0][0]
+
+
+def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_path):
+    full = tmp_path / "full"
+    assert main(["fly", str(DEFAULT), "--out", str(full), "--quiet", *TIGHT_REST]) == 0
+    part = tmp_path / "part"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gcs_ilc.cli",
+            "fly",
+            str(DEFAULT),
+            "--out",
+            str(part),
+            "--quiet",
+            *TIGHT_REST,
+        ],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if (
+                (part / "trials" / "0004.json").exists()
+                and (part / "state.npz").exists()
+                and RunFolder.open(part).committed_trials() >= 5
+            ):
+                break
+            assert proc.poll() is None, "fly ended before trial 5"
+            time.sleep(0.005)
+        else:
+            pytest.fail("trial 5 never started")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # gcs-ilc and its embedded sitl-mock
+        proc.wait()
+    run = RunFolder.open(part)
+    assert 5 <= run.committed_trials() < 14
+    assert main(["resume", str(part), "--quiet"]) == 0
+    a, _ = RunFolder.open(full).load_state()
+    b, _ = RunFolder.open(part).load_state()
+    assert b.iteration == a.iteration == 14
+    assert a.law_terms == b.law_terms and a.converged == b.converged
+    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
+
+
+@pytest.mark.parametrize("transport", ["stream", "upload"])
+def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
+    """--loss 0.1 each way plus a 2 s outage when the vehicle clock reaches 40 s (trial 0).
+
+    stream: the setpoints stop, the vehicle falls back to hold, the trial is kept on disk marked
+    invalid and flown again with the same command. upload: the vehicle flies the uploaded trial
+    on through the outage and the link asks for the reports it missed, so the trial is whole.
+    Either way the campaign completes with every valid trial complete."""
+    with start_mock(
+        "--lockstep", "--mission", str(DEFAULT), "--loss", "0.1", "--seed", "7", "--outage", "40,2"
+    ) as mock:
+        out = tmp_path / "lossy"
+        rc = main(
+            [
+                "fly",
+                str(DEFAULT),
+                "--connect",
+                mock.url_for_pymavlink,
+                "--out",
+                str(out),
+                "--quiet",
+                "--trials",
+                "4",
+                "--set",
+                "vehicle.lockstep=true",
+                "--set",
+                f"vehicle.transport={transport}",
+                "--set",
+                "vehicle.trial_retries=10",
+            ]
+        )
+        stats = mock.stop()
+    trials = _trials(out)
+    assert rc == 0, [(t.trial, t.reason) for t in trials]
+    assert stats["outages"] == 1 and stats["tx_dropped_outage"] > 0
+    valid = [t for t in trials if t.valid]
+    invalid = [t for t in trials if not t.valid]
+    assert len(valid) == 4
+    assert all(np.all(np.isfinite(t.response_deg)) for t in valid)
+    if transport == "stream":
+        assert invalid, "the outage should have spoiled the trial it hit"
+    assert all(t.reason for t in invalid)
+    for t in invalid:  # flown again with the same learning signal
+        again = next(v for v in trials if v.trial > t.trial and v.iteration == t.iteration)
+        np.testing.assert_array_equal(again.command_deg, t.command_deg)
+    # what was learned from equals the loss-free campaign's first trials
+    np.testing.assert_allclose([t.error_norm for t in valid][:2], [115.678040, 4.714838], rtol=1e-6)
+
+
+def test_pilot_takeover_stops_the_campaign_with_exit_1_and_keeps_every_trial(tmp_path, capsys):
+    with start_mock("--lockstep", "--mission", str(DEFAULT), "--takeover-at-s", "75") as mock:
+        out = tmp_path / "takeover"
+        rc = main(
+            [
+                "fly",
+                str(DEFAULT),
+                "--connect",
+                mock.url_for_pymavlink,
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "vehicle.lockstep=true",
+            ]
+        )
+    assert rc == 1
+    assert "stopped" in capsys.readouterr().err
+    trials = _trials(out)
+    assert trials and not trials[-1].valid
+    assert all(t.valid for t in trials[:-1])
+    assert RunFolder.open(out).meta["status"].startswith("stopped")
