@@ -608,6 +608,14 @@ class _Checker:
             return None
         return v
 
+    def run_name(self, path: tuple, v) -> str | None:
+        """The mission's name also names its run folder: one printable line, no separators."""
+        what = "a non-empty printable name without / or \\"
+        if not isinstance(v, str) or not v.strip() or not v.isprintable() or "/" in v or "\\" in v:
+            self.bad(path, what, _describe(v))
+            return None
+        return v
+
     def get(self, m: dict, path: tuple, key: str, default, fn, *args, **kw):
         v = m.get(key, _MISSING)
         if v is _MISSING:
@@ -720,7 +728,7 @@ class _Checker:
                 "ilc": "a mapping with keys Q, L, compensator, ...",
             },
         )
-        name = self.get(d, (), "name", None, self.text)
+        name = self.get(d, (), "name", None, self.run_name)
         ts = self.get(d, (), "sample_time_s", None, self.number, gt=0)
         ref = self.reference(d["reference"], ts) if "reference" in d else None
         model = self.filter(("model",), d["model"], allow_lead=False) if "model" in d else None

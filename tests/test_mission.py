@@ -247,6 +247,11 @@ WP = "  waypoints: [[0, 0], [1, 10], [2, 0]]\n"
 
 BROKEN = [
     (
+        "name_with_slash",
+        sub("name: t", "name: runs/../t"),
+        "m.yaml:1: name: expected a non-empty printable name without / or \\, got 'runs/../t'",
+    ),
+    (
         "ts_bool",
         sub("sample_time_s: 0.1", "sample_time_s: true"),
         "m.yaml:2: sample_time_s: expected a number > 0, got true (a boolean)",
@@ -744,7 +749,11 @@ REFERENCES = st.one_of(
 @st.composite
 def missions(draw):
     doc = {
-        "name": draw(st.text(min_size=1, max_size=12).filter(lambda s: s.strip())),
+        "name": draw(
+            st.text(min_size=1, max_size=12).filter(
+                lambda s: s.strip() and s.isprintable() and "/" not in s and "\\" not in s
+            )
+        ),
         "sample_time_s": 0.1,
         "reference": draw(REFERENCES),
         "model": draw(FILTERS),
