@@ -135,9 +135,12 @@ def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, tri
     lockstep = bool(mission.vehicle.lockstep)
     try:
         if url == "sitl":
-            extra = []
+            # Lockstep playback pace: pymavlink keeps up with 3000 steps/s on loopback (a
+            # 14-trial default campaign in 5.3 s against 7.5 s at the mock's default 1000);
+            # MAVSDK's link lost ~10 % of reports at 5000, so it keeps the default.
+            extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
             if mission.vehicle.signing_key_file is not None:
-                extra = ["--signing-key-file", str(mission.vehicle.signing_key_file)]
+                extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
             sitl = EmbeddedSitl(run.path / "mission.yaml", extra)
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep

@@ -254,3 +254,46 @@ def test_pilot_takeover_stops_the_campaign_with_exit_1_and_keeps_every_trial(tmp
     assert trials and not trials[-1].valid
     assert all(t.valid for t in trials[:-1])
     assert RunFolder.open(out).meta["status"].startswith("stopped")
+
+
+def test_fly_with_mavlink2_signing_and_refusals(tmp_path, capsys):
+    """The embedded mock gets the mission's key; a wrong key never connects; mavsdk, which has
+    no signing, is refused as bad input before anything flies."""
+    key = tmp_path / "key.hex"
+    key.write_text("ab" * 32 + "\n")
+    signed = ["--set", f"vehicle.signing_key_file={key}"]
+    out = tmp_path / "signed"
+    assert main(["fly", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "3", *signed]) == 0
+    assert all(t.valid for t in _trials(out))
+    assert "ab" * 32 not in (out / "run.json").read_text() + (out / "mission.yaml").read_text()
+
+    with start_mock(
+        "--lockstep", "--mission", str(DEFAULT), "--signing-key-file", str(key)
+    ) as mock:
+        wrong = tmp_path / "wrong.hex"
+        wrong.write_text("cd" * 32)
+        rc = main(
+            [
+                "fly",
+                str(DEFAULT),
+                "--connect",
+                mock.url_for_pymavlink,
+                "--quiet",
+                "--out",
+                str(tmp_path / "wrong"),
+                "--set",
+                f"vehicle.signing_key_file={wrong}",
+                "--set",
+                "vehicle.connect_timeout_s=2",
+                "--set",
+                "vehicle.lockstep=true",
+            ]
+        )
+        stats = mock.stop()
+    assert rc == 1
+    assert stats["forged_refused"] > 0  # the mock saw our packets and refused every one
+    capsys.readouterr()
+    rc = main(["fly", str(DEFAULT), "--backend", "mavsdk", "--out", str(tmp_path / "m"), *signed])
+    assert rc == 2
+    assert "MAVSDK has no MAVLink 2 signing" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
