@@ -164,3 +164,63 @@ def test_uncommitted_trial_files_are_ignored_and_reflown(tmp_path):
     run.set_status("interrupted")
     assert main(["resume", str(part), "--quiet"]) == 0
     assert [t.trial for t in RunFolder.open(part).trials()] == [0, 1, 2, 3, 4]
+
+
+def test_safety_abort_when_the_error_grows_past_the_bound(tmp_path, capsys):
+    """A design that diverges on the finite trial (odd padding) is stopped once ||e_j|| passes
+    abort_error_growth x the best so far (the learning-signal bounds slow it, they do not stop
+    it); every trial flown is on disk; exit 1."""
+    out = tmp_path / "diverging"
+    rc = main(
+        [
+            "simulate",
+            str(DEFAULT),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "ilc.Q.lowpass.edge=odd",
+            "--set",
+            "ilc.compensator=none",
+            "--set",
+            "safety.abort_error_growth=3",
+            "--set",
+            "ilc.trials=30",
+        ]
+    )
+    assert rc == 1
+    assert "grew past 1.5 x the best so far" in capsys.readouterr().err
+    run = RunFolder.open(out)
+    trials = run.trials()
+    best = min(t.error_norm for t in trials[:-1])
+    assert trials[-1].error_norm > 1.5 * best
+    assert all(
+        t.error_norm <= 3 * min(u.error_norm for u in trials[: t.trial + 1]) for t in trials[:-1]
+    )
+    assert run.meta["status"].startswith("stopped")
+
+
+def test_commands_are_clamped_before_they_are_sent(tmp_path):
+    out = tmp_path / "clamped"
+    assert (
+        main(
+            [
+                "simulate",
+                str(DEFAULT),
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "safety.max_command_deviation_deg=20",
+                "--set",
+                "safety.max_learning_rate_deg_s=100",
+            ]
+        )
+        == 0
+    )
+    trials = RunFolder.open(out).trials()
+    deviation = np.array([t.command_deg - t.reference_deg for t in trials])
+    assert np.abs(deviation).max() <= 20.0
+    assert np.abs(np.diff(deviation, axis=1)).max() <= 100.0 * 0.1 + 1e-9
+    assert np.abs(deviation).max() == pytest.approx(20.0)  # the bound did bind
+    assert any("clamped" in n for t in trials for n in t.notes)
