@@ -183,7 +183,7 @@ def test_safety_abort_when_the_error_grows_past_the_bound(tmp_path, capsys):
             "--set",
             "ilc.compensator=none",
             "--set",
-            "safety.abort_error_growth=3",
+            "safety.abort_error_growth=1.5",
             "--set",
             "ilc.trials=30",
         ]
@@ -195,7 +195,7 @@ def test_safety_abort_when_the_error_grows_past_the_bound(tmp_path, capsys):
     best = min(t.error_norm for t in trials[:-1])
     assert trials[-1].error_norm > 1.5 * best
     assert all(
-        t.error_norm <= 3 * min(u.error_norm for u in trials[: t.trial + 1]) for t in trials[:-1]
+        t.error_norm <= 1.5 * min(u.error_norm for u in trials[: t.trial + 1]) for t in trials[:-1]
     )
     assert run.meta["status"].startswith("stopped")
 
