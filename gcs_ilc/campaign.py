@@ -87,27 +87,30 @@ def run_campaign(
         if record.stats:
             extra["link"] = {key: v for key, v in record.stats.items() if _jsonable(v)}
 
+        common = dict(
+            trial=k,
+            iteration=state.iteration,
+            law_terms=state.n_terms,
+            time_s=t,
+            reference_deg=r,
+            command_deg=command,
+            response_deg=y,
+            error_deg=e,
+            vehicle_time_ms=np.asarray(record.vehicle_time_ms),
+            extra=extra,
+        )
+        best_before = progress.best_norm
         if valid:
             update = learn(law, state, e)
             result = TrialResult(
-                trial=k,
-                iteration=state.iteration,
                 valid=True,
                 reason="",
                 error_norm=update.error_norm,
-                law_terms=state.n_terms,
                 converged=update.converged,
                 law_updated=update.law_updated,
-                time_s=t,
-                reference_deg=r,
-                command_deg=command,
-                response_deg=y,
-                error_deg=e,
-                vehicle_time_ms=np.asarray(record.vehicle_time_ms),
                 notes=update.notes,
-                extra=extra,
+                **common,
             )
-            best_before = progress.best_norm
             state = update.state
             progress = replace(
                 progress,
@@ -115,46 +118,32 @@ def run_campaign(
                 retries=0,
                 best_norm=min(progress.best_norm, update.error_norm),
             )
-            run.commit_trial(result, state, progress)
-            if on_trial:
-                on_trial(result)
-            if (
-                math.isfinite(best_before)
-                and update.error_norm > safety.abort_error_growth * best_before
-            ):
-                raise SafetyAbort(
-                    f"trial {k}: error norm {update.error_norm:.4g} grew past "
-                    f"{safety.abort_error_growth:g} x the best so far ({best_before:.4g})"
-                )
         else:
             result = TrialResult(
-                trial=k,
-                iteration=state.iteration,
                 valid=False,
                 reason=reason or "invalid",
                 error_norm=_error_norm(e),
-                law_terms=state.n_terms,
                 converged=False,
                 law_updated=False,
-                time_s=t,
-                reference_deg=r,
-                command_deg=command,
-                response_deg=y,
-                error_deg=e,
-                vehicle_time_ms=np.asarray(record.vehicle_time_ms),
-                extra=extra,
+                **common,
             )
             progress = replace(progress, next_trial=k + 1, retries=progress.retries + 1)
-            run.commit_trial(result, state, progress)
-            if on_trial:
-                on_trial(result)
-            if record.stats.get("pilot_took_over") and safety.abort_on_mode_change:
-                raise PilotTookOver(f"trial {k}: {result.reason}")
-            if progress.retries > vehicle.trial_retries:
-                raise LinkError(
-                    f"trial {k}: {progress.retries} invalid trials in a row "
-                    f"(last: {result.reason}); giving up"
-                )
+        run.commit_trial(result, state, progress)
+        if on_trial:
+            on_trial(result)
+        growth = safety.abort_error_growth
+        if valid and math.isfinite(best_before) and result.error_norm > growth * best_before:
+            raise SafetyAbort(
+                f"trial {k}: error norm {result.error_norm:.4g} grew past "
+                f"{growth:g} x the best so far ({best_before:.4g})"
+            )
+        if not valid and record.stats.get("pilot_took_over") and safety.abort_on_mode_change:
+            raise PilotTookOver(f"trial {k}: {result.reason}")
+        if progress.retries > vehicle.trial_retries:  # only invalid trials count
+            raise LinkError(
+                f"trial {k}: {progress.retries} invalid trials in a row "
+                f"(last: {result.reason}); giving up"
+            )
     run.set_status("done")
     return CampaignOutcome(run, state, True)
 

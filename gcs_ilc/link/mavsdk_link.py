@@ -48,7 +48,7 @@ from urllib.parse import urlsplit
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link import wire
 from gcs_ilc.link.base import VehicleInfo
-from gcs_ilc.link.pymavlink_link import PymavlinkLink, _Steps
+from gcs_ilc.link.pymavlink_link import PymavlinkLink, _Steps, item_tuple
 from gcs_ilc.link.tlog import split_packets
 
 log = logging.getLogger(__name__)
@@ -434,26 +434,7 @@ class MavsdkLink(PymavlinkLink):
         with self._io("mission download"):
             got = self._plugins["mission"].download_mission()
         items = got if isinstance(got, list) else getattr(got, "mission_items", got)
-        return [
-            (
-                st.system_id,
-                st.component_id,
-                m.seq,
-                m.frame,
-                m.command,
-                m.current,
-                m.autocontinue,
-                m.param1,
-                m.param2,
-                m.param3,
-                m.param4,
-                m.x,
-                m.y,
-                m.z,
-                m.mission_type,
-            )
-            for m in items
-        ]
+        return [item_tuple(m, st.system_id, st.component_id) for m in items]
 
     def hold(self) -> None:
         try:

@@ -244,6 +244,28 @@ def build_record(
     )
 
 
+def item_tuple(m, system_id: int, component_id: int) -> tuple:
+    """A downloaded MISSION_ITEM_INT (pymavlink or MAVSDK's) as the argument tuple of
+    ``mission_item_int_send`` after the target ids, for field-by-field verification."""
+    return (
+        system_id,
+        component_id,
+        m.seq,
+        m.frame,
+        m.command,
+        m.current,
+        m.autocontinue,
+        m.param1,
+        m.param2,
+        m.param3,
+        m.param4,
+        m.x,
+        m.y,
+        m.z,
+        m.mission_type,
+    )
+
+
 class PymavlinkLink(VehicleLink):
     """A PX4-style vehicle over any mavutil connection string."""
 
@@ -970,25 +992,7 @@ class PymavlinkLink(VehicleLink):
                     ("mission_request_int", st.system_id, st.component_id, seq, mt),
                     lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
                 )
-                items.append(
-                    (
-                        st.system_id,
-                        st.component_id,
-                        m.seq,
-                        m.frame,
-                        m.command,
-                        m.current,
-                        m.autocontinue,
-                        m.param1,
-                        m.param2,
-                        m.param3,
-                        m.param4,
-                        m.x,
-                        m.y,
-                        m.z,
-                        m.mission_type,
-                    )
-                )
+                items.append(item_tuple(m, st.system_id, st.component_id))
             self._send(
                 "mission_ack", st.system_id, st.component_id, mavlink.MAV_MISSION_ACCEPTED, mt, 0
             )
