@@ -8,8 +8,10 @@ sitl_mock.
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -19,6 +21,15 @@ from gcs_ilc.errors import LinkError, MissionError
 from gcs_ilc.runs import RunFolder
 
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
+
+
+def _own_session_dying_with_parent() -> None:  # runs in the child between fork and exec
+    os.setsid()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 class EmbeddedSitl:
@@ -34,7 +45,16 @@ class EmbeddedSitl:
             str(mission_path),
             *extra_args,
         ]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # Its own session: a Ctrl-C at the terminal reaches gcs-ilc, which sends the vehicle to
+        # hold before it stops the mock; the mock must not die first. And it goes when gcs-ilc
+        # goes, even by kill -9 (Linux: parent-death signal).
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=_own_session_dying_with_parent,
+        )
         found: list[int] = []
         reader = threading.Thread(target=lambda: found.extend(self._read_port()), daemon=True)
         reader.start()

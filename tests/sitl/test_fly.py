@@ -27,6 +27,29 @@ DEFAULT = ROOT / "missions" / "default.yaml"
 TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
 
 
+def _mock_pids(marker: str) -> list[int]:
+    """sitl-mock processes whose command line mentions ``marker`` (a run's mission path)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if any(b"sitl" in c for c in cmd) and marker.encode() in cmd:
+                pids.append(int(d.name))
+    return pids
+
+
+def _wait_gone(marker: str, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while _mock_pids(marker):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
 def _trials(path):
     return RunFolder.open(path).trials()
 
@@ -170,8 +193,9 @@ def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_pat
         else:
             pytest.fail("trial 5 never started")
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # gcs-ilc and its embedded sitl-mock
+        os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
+    assert _wait_gone(str(part / "mission.yaml")), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
     assert 5 <= run.committed_trials() < 14
     assert main(["resume", str(part), "--quiet"]) == 0
@@ -297,3 +321,52 @@ def test_fly_with_mavlink2_signing_and_refusals(tmp_path, capsys):
     assert rc == 2
     assert "MAVSDK has no MAVLink 2 signing" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
+
+
+def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
+    """SIGINT (Ctrl-C) during the campaign: exit 1, status interrupted, every committed trial
+    on disk, the vehicle left in AUTO.LOITER; resume on the same vehicle completes it."""
+    from pymavlink import mavutil
+
+    with start_mock("--lockstep", "--mission", str(DEFAULT)) as mock:
+        out = tmp_path / "ctrlc"
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "gcs_ilc.cli",
+                "fly",
+                str(DEFAULT),
+                "--connect",
+                mock.url_for_pymavlink,
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "vehicle.lockstep=true",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        deadline = time.monotonic() + 60
+        while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 2:
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1, err
+        assert "Traceback" not in err
+        conn = mavutil.mavlink_connection(mock.url_for_pymavlink, source_system=250)
+        try:
+            conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        finally:
+            conn.close()
+        assert hb is not None and hb.custom_mode == 0x03040000  # PX4 AUTO.LOITER
+        run = RunFolder.open(out)
+        assert run.meta["status"] == "interrupted"
+        assert 2 <= run.committed_trials() < 14
+        # the same vehicle, still holding: resume takes it from there
+        assert main(["resume", str(out), "--connect", mock.url_for_pymavlink, "--quiet"]) == 0
+    assert len([t for t in _trials(out) if t.valid]) == 14
