@@ -101,6 +101,9 @@ def main(argv=None) -> int:
     except GcsIlcError as exc:
         print(f"gcs-ilc: {exc}", file=sys.stderr)
         return EXIT_STOPPED
+    except KeyboardInterrupt:  # before a campaign started (inside one, _campaign handles it)
+        print("gcs-ilc: interrupted", file=sys.stderr)
+        return EXIT_STOPPED
 
 
 # --- commands -----------------------------------------------------------------------------

@@ -351,7 +351,10 @@ def export_run(run: RunFolder, fmt: str, out: Path | None = None) -> list[Path]:
         for t in trials:
             row = _trial_row(t)
             row["error_norm"] = _json_float(row["error_norm"])
-            row["samples"] = {c: [_json_float(v) for v in getattr(t, c)] for c in SAMPLE_COLUMNS}
+            row["samples"] = {"sample": list(range(t.time_s.size))}
+            row["samples"].update(
+                {c: [_json_float(v) for v in getattr(t, c)] for c in SAMPLE_COLUMNS}
+            )
             doc["trials"].append(row)
         path.write_text(json.dumps(doc) + "\n")
         return [path]

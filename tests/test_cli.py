@@ -73,7 +73,7 @@ def test_export_json_and_mat(default_run, tmp_path):
     assert len(doc["trials"]) == 14
     first = doc["trials"][0]
     assert set(TRIAL_COLUMNS) <= set(first)
-    assert set(first["samples"]) == set(SAMPLE_COLUMNS)
+    assert set(first["samples"]) == {"sample", *SAMPLE_COLUMNS}  # samples.csv less trial
     assert main(["export", str(default_run), "--format", "mat", "-o", str(tmp_path / "c.mat")]) == 0
     mat = loadmat(tmp_path / "c.mat")
     assert mat["error_norm"].size == 14
