@@ -103,6 +103,10 @@ def _verify_first_check_signature(self, msgbuf, src_system, src_component):
     return True
 
 
+OFFBOARD_DENIALS_MAX = 5
+_RETRYABLE = ("MAV_RESULT_DENIED", "MAV_RESULT_TEMPORARILY_REJECTED")
+
+
 @dataclass
 class _VehicleState:
     system_id: int = 0
@@ -764,6 +768,7 @@ class PymavlinkLink(VehicleLink):
         settled = 0
         sent = 0
         asked_offboard = -math.inf
+        denials = fallbacks = 0
         next_send = time.monotonic()
         with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
             while True:
@@ -798,13 +803,24 @@ class PymavlinkLink(VehicleLink):
                 if asked_offboard > -math.inf:
                     mode = self._mode_after(asked_offboard)
                     if mode is not None and mode != wire.CUSTOM_MODE_OFFBOARD:
-                        quiet = time.monotonic() - self._last_reply_at
-                        if not (mode == wire.CUSTOM_MODE_LOITER and quiet > 0.8):
+                        if mode != wire.CUSTOM_MODE_LOITER:
                             # a pilot (or someone) switched modes: never fight them for it
                             raise PilotTookOver(
                                 f"rest_at: vehicle switched to "
                                 f"{wire.px4_mode_name(mode)} while resting"
                             )
+                        # AUTO.LOITER is the offboard-loss failsafe (setpoints lost on the
+                        # link): prime again and ask for OFFBOARD again, a few times.
+                        fallbacks += 1
+                        if fallbacks > OFFBOARD_DENIALS_MAX:
+                            raise LinkError(
+                                "rest_at: the vehicle kept falling back to AUTO.LOITER "
+                                "(offboard setpoints lost)"
+                            )
+                        asked_offboard = -math.inf
+                        sent = 0
+                        settled = 0
+                        continue
                 if sent >= 2 and (
                     time.monotonic() - asked_offboard > 1.0
                     and (
@@ -812,7 +828,16 @@ class PymavlinkLink(VehicleLink):
                         or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD
                     )
                 ):
-                    self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
+                    try:
+                        self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
+                    except VehicleRefused as exc:
+                        # PX4 refuses OFFBOARD until setpoints arrive; on a lossy link both
+                        # primers can be lost. Prime again and ask again, a few times.
+                        denials += 1
+                        if denials >= OFFBOARD_DENIALS_MAX or exc.result not in _RETRYABLE:
+                            raise
+                        sent = 0
+                        continue
                     asked_offboard = time.monotonic()
                     settled = 0
                     continue

@@ -50,6 +50,24 @@ def _wait_gone(marker: str, timeout_s: float = 5.0) -> bool:
     return True
 
 
+def _fly_against(mock, out, *args) -> int:
+    """``gcs-ilc fly`` the default mission against a mock this test started (lockstep)."""
+    return main(
+        [
+            "fly",
+            str(DEFAULT),
+            "--connect",
+            mock.url_for_pymavlink,
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "vehicle.lockstep=true",
+            *args,
+        ]
+    )
+
+
 def _trials(path):
     return RunFolder.open(path).trials()
 
@@ -219,24 +237,15 @@ def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
         "--lockstep", "--mission", str(DEFAULT), "--loss", "0.1", "--seed", "7", "--outage", "40,2"
     ) as mock:
         out = tmp_path / "lossy"
-        rc = main(
-            [
-                "fly",
-                str(DEFAULT),
-                "--connect",
-                mock.url_for_pymavlink,
-                "--out",
-                str(out),
-                "--quiet",
-                "--trials",
-                "4",
-                "--set",
-                "vehicle.lockstep=true",
-                "--set",
-                f"vehicle.transport={transport}",
-                "--set",
-                "vehicle.trial_retries=10",
-            ]
+        rc = _fly_against(
+            mock,
+            out,
+            "--trials",
+            "4",
+            "--set",
+            f"vehicle.transport={transport}",
+            "--set",
+            "vehicle.trial_retries=10",
         )
         stats = mock.stop()
     trials = _trials(out)
@@ -259,19 +268,7 @@ def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
 def test_pilot_takeover_stops_the_campaign_with_exit_1_and_keeps_every_trial(tmp_path, capsys):
     with start_mock("--lockstep", "--mission", str(DEFAULT), "--takeover-at-s", "75") as mock:
         out = tmp_path / "takeover"
-        rc = main(
-            [
-                "fly",
-                str(DEFAULT),
-                "--connect",
-                mock.url_for_pymavlink,
-                "--out",
-                str(out),
-                "--quiet",
-                "--set",
-                "vehicle.lockstep=true",
-            ]
-        )
+        rc = _fly_against(mock, out)
     assert rc == 1
     assert "stopped" in capsys.readouterr().err
     trials = _trials(out)
@@ -296,22 +293,13 @@ def test_fly_with_mavlink2_signing_and_refusals(tmp_path, capsys):
     ) as mock:
         wrong = tmp_path / "wrong.hex"
         wrong.write_text("cd" * 32)
-        rc = main(
-            [
-                "fly",
-                str(DEFAULT),
-                "--connect",
-                mock.url_for_pymavlink,
-                "--quiet",
-                "--out",
-                str(tmp_path / "wrong"),
-                "--set",
-                f"vehicle.signing_key_file={wrong}",
-                "--set",
-                "vehicle.connect_timeout_s=2",
-                "--set",
-                "vehicle.lockstep=true",
-            ]
+        rc = _fly_against(
+            mock,
+            tmp_path / "wrong",
+            "--set",
+            f"vehicle.signing_key_file={wrong}",
+            "--set",
+            "vehicle.connect_timeout_s=2",
         )
         stats = mock.stop()
     assert rc == 1
