@@ -54,6 +54,7 @@ def run_campaign(
     t = np.asarray(mission.time_s)
     loaded = run.load_state()
     state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    progress = replace(progress, retries=0)  # a new start gets a fresh retry budget
     vehicle, safety = mission.vehicle, mission.safety
     run.meta["target_trials"] = target
     run.set_status("running")

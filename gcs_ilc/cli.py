@@ -15,6 +15,16 @@ from gcs_ilc.errors import GcsIlcError, LinkError, MissionError, RunFolderError,
 EXIT_OK, EXIT_STOPPED, EXIT_BAD_INPUT = 0, 1, 2
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # argparse's own exit code 2 is right; keep its one-line form
         self.print_usage(sys.stderr)
@@ -41,7 +51,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     mission_args(sp)
     sp.add_argument("--out", type=Path, help="run folder (default: runs/STAMP-NAME)")
-    sp.add_argument("--trials", type=int, help="valid trials to learn from (default: ilc.trials)")
+    sp.add_argument(
+        "--trials", type=_positive_int, help="valid trials to learn from (default: ilc.trials)"
+    )
     sp.add_argument("--quiet", action="store_true", help="no per-trial lines")
 
     sp = sub.add_parser("fly", help="the campaign over MAVLink")
@@ -49,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--connect", help="vehicle URL (default: the mission's vehicle.connection)")
     sp.add_argument("--backend", choices=("pymavlink", "mavsdk"))
     sp.add_argument("--out", type=Path)
-    sp.add_argument("--trials", type=int)
+    sp.add_argument("--trials", type=_positive_int)
     sp.add_argument("--quiet", action="store_true")
 
     sp = sub.add_parser("check", help="design checks (5), (9), (17) and the finite-trial truth")
@@ -193,6 +205,10 @@ def _campaign(run, link, quiet: bool, trials=None) -> int:
         print(f"gcs-ilc: stopped: {exc}", file=sys.stderr)
         _summary(run, "stopped early; every trial flown is in the run folder")
         return EXIT_STOPPED
+    except BaseException as exc:  # a bug: keep the vehicle safe and say so in the run folder
+        link.hold()
+        run.set_status(f"crashed: {type(exc).__name__}: {exc}")
+        raise
     norms = outcome.state.norms
     _summary(
         run,
@@ -257,11 +273,23 @@ def cmd_resume(args) -> int:
     return fly_run(run, connect=args.connect, quiet=args.quiet, trials=trials)
 
 
+def _cannot_write(exc: OSError) -> int:
+    print(
+        f"gcs-ilc: -o: expected a writable path, got {exc.filename}: {exc.strerror}",
+        file=sys.stderr,
+    )
+    return EXIT_BAD_INPUT
+
+
 def cmd_export(args) -> int:
     from gcs_ilc.runs import RunFolder, export_run
 
     run = RunFolder.open(args.run_dir)
-    for p in export_run(run, args.format, args.output):
+    try:
+        paths = export_run(run, args.format, args.output)
+    except OSError as exc:
+        return _cannot_write(exc)
+    for p in paths:
         print(p)
     return EXIT_OK
 
@@ -283,7 +311,11 @@ def cmd_check(args) -> int:
 def cmd_plot(args) -> int:
     from gcs_ilc.plots import plot_runs
 
-    for p in plot_runs(args.run_dirs, args.output):
+    try:
+        paths = plot_runs(args.run_dirs, args.output)
+    except OSError as exc:
+        return _cannot_write(exc)
+    for p in paths:
         print(p)
     return EXIT_OK
 
@@ -291,7 +323,10 @@ def cmd_plot(args) -> int:
 def cmd_report(args) -> int:
     from gcs_ilc.report import write_report
 
-    print(write_report(args.run_dir, args.output))
+    try:
+        print(write_report(args.run_dir, args.output))
+    except OSError as exc:
+        return _cannot_write(exc)
     return EXIT_OK
 
 

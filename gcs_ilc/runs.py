@@ -25,14 +25,14 @@ import io
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from gcs_ilc.core.learning import LearningState
 from gcs_ilc.errors import MissionError, RunFolderError
-from gcs_ilc.mission import Mission, load_mission, mission_to_yaml
+from gcs_ilc.mission import FrozenMap, Mission, load_mission, mission_to_yaml
 
 FORMAT = "gcs-ilc-run/1"
 SAMPLE_COLUMNS = ("time_s", "reference_deg", "command_deg", "response_deg", "error_deg")
@@ -136,6 +136,13 @@ class RunFolder:
         if path.exists() and any(path.iterdir()):
             raise RunFolderError(f"{path}: run folder exists and is not empty")
         (path / "trials").mkdir(parents=True, exist_ok=True)
+        if "csv" in mission.reference_spec:
+            # the run keeps its own reference: resume, export and plots never depend on a file
+            # outside the run folder that may have changed or gone
+            pairs = zip(mission.time_s, mission.reference_deg, strict=True)
+            rows = "".join(f"{float(t)!r},{float(h)!r}\n" for t, h in pairs)
+            _atomic_write(path / "reference.csv", ("time_s,heading_deg\n" + rows).encode())
+            mission = replace(mission, reference_spec=FrozenMap({"csv": "reference.csv"}))
         _atomic_write(path / "mission.yaml", mission_to_yaml(mission).encode())
         meta = {"format": FORMAT, "created_utc": _utc_now(), "status": "running", **meta}
         run = cls(path, mission, meta)
@@ -259,6 +266,13 @@ class RunFolder:
                 )
         except (OSError, ValueError, KeyError) as exc:
             raise RunFolderError(f"{p}: unreadable learning state: {exc}") from exc
+        n = self.mission.n_samples
+        shapes = [state.s.shape, state.compensation.shape, *(e.shape for e in state.final_errors)]
+        if any(shape != (n,) for shape in shapes):
+            raise RunFolderError(
+                f"{p}: learning state: expected arrays of {n} samples (the run's mission), "
+                f"got shapes {sorted(set(shapes))}"
+            )
         return state, CampaignProgress(**meta["progress"])
 
     def committed_trials(self) -> int:

@@ -224,3 +224,60 @@ def test_commands_are_clamped_before_they_are_sent(tmp_path):
     assert np.abs(np.diff(deviation, axis=1)).max() <= 100.0 * 0.1 + 1e-9
     assert np.abs(deviation).max() == pytest.approx(20.0)  # the bound did bind
     assert any("clamped" in n for t in trials for n in t.notes)
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "two"])
+def test_trials_must_be_a_positive_integer(value, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", str(DEFAULT), "--trials", value, "--out", str(tmp_path / "r")])
+    assert exc.value.code == 2
+    assert "expected an integer >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_zpetc_on_a_minimum_phase_model_is_the_exact_inverse(capsys):
+    """With no zero outside the unit circle ZPETC has nothing to approximate."""
+    assert main(["check", str(DEFAULT), "--set", "ilc.L.method=zpetc"]) == 0
+    assert "spectral radius 0.0861" in capsys.readouterr().out
+
+
+def test_a_csv_reference_travels_with_the_run(tmp_path):
+    """The run folder keeps its own copy: export and resume work after the source CSV is
+    edited or deleted."""
+    ref = tmp_path / "ref.csv"
+    t = np.arange(0, 61) * 0.1
+    ref.write_text(
+        "time_s,heading_deg\n" + "".join(f"{float(a)!r},{float(10 * np.sin(a))!r}\n" for a in t)
+    )
+    mission = tmp_path / "m.yaml"
+    text = DEFAULT.read_text().replace(
+        "  waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]", "  csv: ref.csv"
+    )
+    mission.write_text(text)
+    out = tmp_path / "run"
+    assert main(["simulate", str(mission), "--out", str(out), "--quiet", "--trials", "2"]) == 0
+    ref.unlink()
+    run = RunFolder.open(out)
+    assert (out / "reference.csv").exists()
+    np.testing.assert_array_equal(run.mission.reference, 10 * np.sin(t))
+    run.meta["target_trials"] = 4
+    run.set_status("interrupted")
+    assert main(["resume", str(out), "--quiet"]) == 0
+    assert len(RunFolder.open(out).trials()) == 4
+    assert main(["export", str(out), "--format", "csv", "-o", str(tmp_path / "x")]) == 0
+
+
+def test_unwritable_export_path_is_bad_input(default_run, capsys):
+    assert main(["export", str(default_run), "--format", "csv", "-o", "/proc/no/such"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gcs-ilc: -o: expected a writable path") and "Traceback" not in err
+
+
+def test_a_learning_state_that_does_not_fit_the_mission_is_bad_input(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["simulate", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "2"]) == 0
+    short = tmp_path / "short.yaml"
+    short.write_text(DEFAULT.read_text().replace("[15, -20], [25, 0]", "[15, -20], [24, 0]"))
+    (out / "mission.yaml").write_text(short.read_text())
+    assert main(["export", str(out), "--format", "json", "-o", str(tmp_path / "c.json")]) == 2
+    assert "expected arrays of 241 samples" in capsys.readouterr().err

@@ -82,8 +82,8 @@ def inverse_l(model: TransferFunction, gain_factor: float = 1.0, method: str = "
     zeros = model_zeros(model)
     stable = zeros[np.abs(zeros) < 1.0]
     unstable = zeros[np.abs(zeros) >= 1.0]
-    b_s = b[0] * np.real(np.poly(stable))  # polynomial in z^-1 with these zeros
-    b_u = np.real(np.poly(unstable))
+    b_s = b[0] * np.atleast_1d(np.real(np.poly(stable)))  # polynomial in z^-1 with these zeros
+    b_u = np.atleast_1d(np.real(np.poly(unstable)))
     b_u_at_1 = float(np.sum(b_u))
     if b_u_at_1 == 0.0:
         raise FilterError("the model has a zero at z = 1: zero DC gain, no ZPETC inverse")

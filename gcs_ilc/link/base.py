@@ -58,8 +58,9 @@ class VehicleLink(abc.ABC):
     last_record: TrialRecord | None = None  # the record of the last fly_trial
 
     @abc.abstractmethod
-    def rest_at(self, heading_deg: float, tolerance_deg: float, samples: int,
-                timeout_s: float) -> float:
+    def rest_at(
+        self, heading_deg: float, tolerance_deg: float, samples: int, timeout_s: float
+    ) -> float:
         """Arm if needed, take control (OFFBOARD with a setpoint stream at ``heading_deg``) and
         return the heading (wrapped degrees) once it changed by less than ``tolerance_deg`` over
         ``samples`` consecutive samples whose echoed target was ``heading_deg``. Raise LinkError
@@ -72,8 +73,12 @@ class VehicleLink(abc.ABC):
         setpoint at this heading."""
 
     @abc.abstractmethod
-    def fly_trial(self, commands_deg: np.ndarray, sample_time_s: float,
-                  progress: ProgressCallback | None = None) -> TrialRecord:
+    def fly_trial(
+        self,
+        commands_deg: np.ndarray,
+        sample_time_s: float,
+        progress: ProgressCallback | None = None,
+    ) -> TrialRecord:
         """Fly one trial: one command per sample (continuous degrees, wrapped here for the
         wire). Return the record, also kept as ``last_record``. A lost link, missing samples or
         a mode change give an invalid record with ``reason``, never an exception; a mode change
