@@ -110,7 +110,7 @@ def run_campaign(
                 converged=update.converged,
                 law_updated=update.law_updated,
                 notes=update.notes,
-                **common,
+                **{**common, "extra": {**extra, "eq6": update.eq6}},
             )
             state = update.state
             progress = replace(
@@ -138,7 +138,7 @@ def run_campaign(
                 f"trial {k}: error norm {result.error_norm:.4g} grew past "
                 f"{growth:g} x the best so far ({best_before:.4g})"
             )
-        if not valid and record.stats.get("pilot_took_over") and safety.abort_on_mode_change:
+        if not valid and record.stats.get("pilot_took_over"):  # never take control back
             raise PilotTookOver(f"trial {k}: {result.reason}")
         if progress.retries > vehicle.trial_retries:  # only invalid trials count
             raise LinkError(

@@ -10,6 +10,7 @@ from gcs_ilc.core import design as dz
 from gcs_ilc.laws import Design, build_design, initial_error
 from gcs_ilc.mission import Mission
 
+WIRE_JITTER_RELATIVE = 1e-5  # measured: default mission at 0 and at 80 deg, design 2
 MAX_LIFTED_SAMPLES = 4000  # 128 MB per N x N matrix; beyond this the finite-trial check is skipped
 
 
@@ -71,6 +72,13 @@ def run_checks(mission: Mission) -> CheckReport:
             "fresh measurement noise with convergence: paper: eq. (6) with sigma = "
             f"{mission.ilc.sigma:g} will almost never hold (the norm jitters by more); "
             "consider ilc.convergence: plateau"
+        )
+    if mission.ilc.convergence == "paper" and mission.ilc.sigma < WIRE_JITTER_RELATIVE * 10:
+        warnings.append(
+            f"convergence: paper with sigma = {mission.ilc.sigma:g}: over MAVLink (and in "
+            "simulate, which models it) the float32 heading resolution makes ||e_j|| jitter by "
+            f"about {WIRE_JITTER_RELATIVE:g} relative once learning has converged, so whether and "
+            "when eq. (6) fires can depend on the absolute heading; plateau does not"
         )
     return CheckReport(mission, d, band, finite, predicted, warnings)
 

@@ -170,9 +170,9 @@ class SitlSpec:
 
 @dataclass(frozen=True)
 class SafetySpec:
-    max_command_deviation_deg: float = 150.0
-    max_learning_signal_deg: float = 150.0
-    max_learning_rate_deg_s: float = 1500.0
+    max_command_deviation_deg: float = 45.0
+    max_learning_signal_deg: float = 45.0
+    max_learning_rate_deg_s: float = 180.0
     abort_error_growth: float = 10.0
     abort_on_mode_change: bool = True
 
@@ -587,6 +587,13 @@ class _Checker:
             expected = "an integer"
         if type(v) is not int or (ge is not None and v < ge) or (le is not None and v > le):
             self.bad(path, expected, _describe(v))
+            return None
+        return v
+
+    def always_true(self, path: tuple, v) -> bool | None:
+        """safety.abort_on_mode_change: gcs-ilc never takes control back from a pilot."""
+        if v is not True:
+            self.bad(path, "true (gcs-ilc never takes control back from a pilot)", _describe(v))
             return None
         return v
 
@@ -1228,11 +1235,11 @@ class _Checker:
         if m is None:
             return None
         g = self.get
-        dev = g(m, path, "max_command_deviation_deg", 150.0, self.number, gt=0)
-        sig = g(m, path, "max_learning_signal_deg", 150.0, self.number, gt=0)
-        rate = g(m, path, "max_learning_rate_deg_s", 1500.0, self.number, gt=0)
+        dev = g(m, path, "max_command_deviation_deg", 45.0, self.number, gt=0)
+        sig = g(m, path, "max_learning_signal_deg", 45.0, self.number, gt=0)
+        rate = g(m, path, "max_learning_rate_deg_s", 180.0, self.number, gt=0)
         growth = g(m, path, "abort_error_growth", 10.0, self.number, gt=1)
-        mode = g(m, path, "abort_on_mode_change", True, self.boolean)
+        mode = g(m, path, "abort_on_mode_change", True, self.always_true)
         if None in (dev, sig, rate, growth, mode):
             return None
         return SafetySpec(

@@ -320,12 +320,14 @@ class RunFolder:
 
 # --- export -------------------------------------------------------------------------------
 def _trial_row(t: TrialResult) -> dict:
+    """The trials.csv row. ``converged`` is whether eq. (6) held (SPEC.md), also when the
+    mission's plateau rule decides the law updates (``law_updated`` says when it did)."""
     return {
         "trial": t.trial,
         "valid": t.valid,
         "error_norm": t.error_norm,
         "law_terms": t.law_terms,
-        "converged": t.converged,
+        "converged": bool(t.extra.get("eq6", t.converged)),
     }
 
 

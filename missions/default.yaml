@@ -32,7 +32,10 @@ ilc:
   # or none (traditional Q-filtered ILC, eq. (2) only).
   compensator: {design: 2}
   sigma: 1.0e-5               # convergence threshold σ of eq. (6)
-  convergence: paper          # paper = eq. (6) as written; plateau = the noise-robust rule
+  # paper = eq. (6) as written; plateau = the noise-robust rule.  Over MAVLink even a noise-free
+  # vehicle's heading arrives as float32, which makes ||e_j|| jitter by ~1e-5 relative once the
+  # learning has converged: as large as sigma, so eq. (6) may fire at 0 deg and never at 80 deg.
+  convergence: plateau
   plateau_tolerance: 0.02     # plateau rule: relative change of ||e_j|| counted as "flat"
   plateau_trials: 2           # plateau rule: that many flat trials in a row
   trials: 14                  # trials in the campaign (trial 0 has no learning signal)
@@ -69,10 +72,11 @@ sitl:
 
 # Safety bounds; these defaults are safe for a real vehicle and never bind here.
 safety:
-  # Bounds apply to the learning signal before a command is sent (never after).  The vehicle's
-  # own yaw-rate limit still governs how fast it turns; these stop a learning signal that runs
-  # away.  The shipped missions never reach them (design 2 on scenario 1 peaks at 81 deg and
-  # 951 deg/s: the exact inverse asks for large, fast commands at the reference's corners).
+  # Bounds apply to the learning signal before a command is sent (never after).  Without this
+  # section gcs-ilc uses 45 deg, 45 deg and 180 deg/s (PX4's default yaw-rate limit is 200
+  # deg/s), conservative for a real vehicle.  The exact inverse L of this mission asks for far
+  # more at the reference's corners (design 2 on this reference peaks at 81 deg and 951 deg/s),
+  # so the shipped missions allow it; the vehicle's own yaw-rate limit still governs its motion.
   max_command_deviation_deg: 150.0  # |u - r| bound on any command
   max_learning_signal_deg: 150.0    # |s_j| bound
   max_learning_rate_deg_s: 1500.0   # |s_j[t] - s_j[t-1]| / Ts bound

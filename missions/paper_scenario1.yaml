@@ -31,3 +31,8 @@ sitl:
     den: [0.9829, -1.775, 0.8041]
   noise_std_deg: 0.0
   seed: 1
+
+safety:                       # see default.yaml: the exact inverse asks for large, fast commands
+  max_command_deviation_deg: 150.0
+  max_learning_signal_deg: 150.0
+  max_learning_rate_deg_s: 1500.0

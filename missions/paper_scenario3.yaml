@@ -30,3 +30,8 @@ sitl:
   noise_std_deg: 0.02
   noise_frozen: true
   seed: 1
+
+safety:                       # see default.yaml: the exact inverse asks for large, fast commands
+  max_command_deviation_deg: 150.0
+  max_learning_signal_deg: 150.0
+  max_learning_rate_deg_s: 1500.0

@@ -93,7 +93,9 @@ def test_check_passes_the_default_and_fails_a_divergent_design(capsys):
 
 
 def test_check_warns_on_fresh_noise_with_the_paper_rule(capsys):
-    main(["check", str(DEFAULT), "--set", "sitl.noise_std_deg=0.1"])
+    main(
+        ["check", str(DEFAULT), "--set", "sitl.noise_std_deg=0.1", "--set", "ilc.convergence=paper"]
+    )
     assert "eq. (6)" in capsys.readouterr().out
 
 
@@ -281,3 +283,17 @@ def test_a_learning_state_that_does_not_fit_the_mission_is_bad_input(tmp_path, c
     (out / "mission.yaml").write_text(short.read_text())
     assert main(["export", str(out), "--format", "json", "-o", str(tmp_path / "c.json")]) == 2
     assert "expected arrays of 241 samples" in capsys.readouterr().err
+
+
+def test_the_converged_column_is_eq6_also_under_the_plateau_rule(default_run, tmp_path):
+    """SPEC: trials.csv `converged` is whether eq. (6) held at that trial."""
+    main(["export", str(default_run), "--format", "csv", "-o", str(tmp_path)])
+    with open(tmp_path / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    norms = [float(r["error_norm"]) for r in rows]
+    eq6 = [False] + [
+        b <= a and abs(b - a) / a < 1e-5 for a, b in zip(norms[:-1], norms[1:], strict=True)
+    ]
+    assert [r["converged"] == "1" for r in rows] == eq6
+    assert RunFolder.open(default_run).mission.ilc.convergence == "plateau"
+    assert any(t.law_updated for t in RunFolder.open(default_run).trials())

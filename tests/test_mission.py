@@ -68,7 +68,10 @@ def test_shipped_mission_loads_and_round_trips(name):
     m = load_mission(MISSIONS / f"{name}.yaml")
     assert m == parse_mission_text(mission_to_yaml(m))
     assert m.sitl.plant == EQ20
-    assert m.ilc.sigma == 1e-5 and m.ilc.convergence == "paper" and m.ilc.trials == 14
+    rule = (
+        "plateau" if name == "default" else "paper"
+    )  # default flies over MAVLink: see its comment
+    assert m.ilc.sigma == 1e-5 and m.ilc.convergence == rule and m.ilc.trials == 14
     assert m.ilc.Q == LowpassSpec(cutoff_hz=0.6, order=2, zero_phase=True, edge="hold")
     assert m.ilc.L == InverseSpec()
     assert m.vehicle.connection == "sitl" and m.vehicle.transport == "upload"
@@ -110,7 +113,7 @@ def test_defaults_and_grid():
     assert m.reference_deg[10] == 10 and m.reference_deg[5] == pytest.approx(5)
     assert m.sitl.plant == m.model  # sitl.plant defaults to model
     assert m.vehicle.backend == "pymavlink" and m.vehicle.lockstep is None
-    assert m.safety.max_command_deviation_deg == 150.0
+    assert m.safety.max_command_deviation_deg == 45.0
     assert m.ilc.guard and m.ilc.band_hz == 1.0
     assert m.source == "m.yaml"
     assert isinstance(m.reference, np.ndarray)
@@ -246,6 +249,12 @@ KEYS_TOP = "name, sample_time_s, reference, model, ilc, vehicle, sitl, safety"
 WP = "  waypoints: [[0, 0], [1, 10], [2, 0]]\n"
 
 BROKEN = [
+    (
+        "take_control_back",
+        sub("name: t", "name: t\nsafety: {abort_on_mode_change: false}"),
+        "m.yaml:2: safety.abort_on_mode_change: expected true (gcs-ilc never takes control back "
+        "from a pilot), got false (a boolean)",
+    ),
     (
         "name_with_slash",
         sub("name: t", "name: runs/../t"),

@@ -82,6 +82,7 @@ class Update:
     law_updated: bool  # a Δ term was added for the next trial
     withdrawn: bool = False  # the guard withdrew the last term
     notes: tuple = field(default_factory=tuple)
+    eq6: bool = False  # eq. (6) held, whichever rule decides convergence
 
 
 def initial_state(n_samples: int) -> LearningState:
@@ -141,8 +142,9 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     norm = float(np.linalg.norm(e_j))
     terms_now = state.n_terms
 
+    eq6 = bool(state.norms) and paper_converged(norm, state.norms[-1], law.sigma)
     if law.convergence == "paper":
-        converged = bool(state.norms) and paper_converged(norm, state.norms[-1], law.sigma)
+        converged = eq6
     else:
         same_law = [n for n, t in zip(state.norms, state.law_terms, strict=True) if t == terms_now]
         converged = plateau_converged(same_law + [norm], law.plateau_tolerance, law.plateau_trials)
@@ -187,7 +189,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         withdrawn=withdrawn,
         clamped_samples=state.clamped_samples + clamped,
     )
-    return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes))
+    return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
 
 
 def _sum_terms(Delta: Filter, errors, n_samples: int) -> np.ndarray:
