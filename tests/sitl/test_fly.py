@@ -25,6 +25,11 @@ DEFAULT = ROOT / "missions" / "default.yaml"
 # 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. 400 rest samples
 # leave P within ~1e-16 of rest.
 TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
+# The equality tests decide convergence by eq. (6): once design 2 has taken the error to the
+# float32 floor (~1e-4 deg), the plateau rule fires on that floor's jitter, which a one-ulp
+# difference (MAVSDK's own float32 yaw conversion) can tip; eq. (6) at sigma = 1e-5 never fires
+# there, so both sides decide alike.
+PAPER_RULE = ["--set", "ilc.convergence=paper"]
 
 
 def _mock_pids(marker: str) -> list[int]:
@@ -86,6 +91,7 @@ def simulated(tmp_path_factory):
             "--quiet",
             "--set",
             f"vehicle.transport={transport}",
+            *PAPER_RULE,
         ]
         assert main(args) == 0
         out[transport] = _trials(path)
@@ -115,6 +121,7 @@ def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path
             "--set",
             f"vehicle.transport={transport}",
             *TIGHT_REST,
+            *PAPER_RULE,
         ]
     )
     assert rc == 0
