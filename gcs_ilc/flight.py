@@ -109,6 +109,17 @@ def _signing_key(mission):
     return key
 
 
+def _check_connection(url: str, backend: str, mission, flag: str | None) -> None:
+    from gcs_ilc.link import check_url
+
+    if url == "sitl":
+        return
+    expected = check_url(url, backend)
+    if expected is not None:
+        where = f"{flag}" if flag else f"{mission.source}: vehicle.connection"
+        raise MissionError([f"{where}: expected {expected}, got {url!r}"])
+
+
 def fly(args) -> int:
     from gcs_ilc.laws import build_design
     from gcs_ilc.mission import load_mission
@@ -126,6 +137,12 @@ def fly(args) -> int:
             ]
         )
     _signing_key(mission)  # a bad key is bad input: say so before creating anything
+    _check_connection(
+        args.connect or mission.vehicle.connection,
+        backend,
+        mission,
+        "--connect" if args.connect else None,
+    )
     path = args.out or RunFolder.default_path(mission)
     run = RunFolder.create(
         path,
@@ -150,6 +167,7 @@ def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, tri
     mission = run.mission
     backend = run.meta.get("backend") or mission.vehicle.backend
     url = connect or run.meta.get("connection") or mission.vehicle.connection
+    _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
     sitl = None
     lockstep = bool(mission.vehicle.lockstep)

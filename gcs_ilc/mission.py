@@ -62,6 +62,19 @@ MAX_KMN = 10
 # --------------------------------------------------------------------------------------------
 
 
+def _signing_key_file_problem(path: Path) -> str | None:
+    """What is wrong with a signing key file, in words that never quote the key."""
+    try:
+        body = path.read_text(encoding="ascii").strip()
+    except UnicodeDecodeError:
+        return "not ASCII"
+    except OSError as exc:
+        return exc.strerror or "cannot be read"
+    if len(body) != 64 or any(c not in "0123456789abcdefABCDEF" for c in body):
+        return f"{len(body)} characters, not 64 hexadecimal digits"
+    return None
+
+
 class FrozenMap(Mapping):
     """A small immutable, hashable, picklable mapping (compares equal to an equal dict)."""
 
@@ -1159,6 +1172,13 @@ class _Checker:
             if s is not None:
                 p = Path(s).expanduser()
                 key_file = p if p.is_absolute() else Path(str((self.base_dir / p).resolve()))
+                problem = _signing_key_file_problem(key_file)
+                if problem:
+                    self.bad(
+                        path + ("signing_key_file",),
+                        "a readable file of 64 hexadecimal characters on one line",
+                        f"{s!r} ({problem})",
+                    )
         key_env = m.get("signing_key_env")
         if key_env is not None and (not isinstance(key_env, str) or not _KEY_RE.match(key_env)):
             self.bad(

@@ -297,3 +297,34 @@ def test_the_converged_column_is_eq6_also_under_the_plateau_rule(default_run, tm
     assert [r["converged"] == "1" for r in rows] == eq6
     assert RunFolder.open(default_run).mission.ilc.convergence == "plateau"
     assert any(t.law_updated for t in RunFolder.open(default_run).trials())
+
+
+def test_a_malformed_connection_url_is_bad_input_before_anything_is_created(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["fly", str(DEFAULT), "--connect", "garbage:xyz", "--out", str(out)]) == 2
+    assert "--connect: expected a mavutil URL" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                "fly",
+                str(DEFAULT),
+                "--backend",
+                "mavsdk",
+                "--connect",
+                "udpout:1.2.3.4:5",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
+    assert "expected a MAVSDK URL" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_unreadable_signing_key_is_bad_input_with_its_line(tmp_path, capsys):
+    assert (
+        main(["check", str(DEFAULT), "--set", f"vehicle.signing_key_file={tmp_path}/no.hex"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert err.startswith("--set:1: vehicle.signing_key_file: expected a readable file")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,13 @@ ilc:
   compensator: {design: 2}
   trials: 5
 """
+
+
+_KEYS = Path(tempfile.mkdtemp(prefix="gcs-ilc-keys-"))
+KEY_FILE = _KEYS / "good.hex"
+KEY_FILE.write_text("0f" * 32 + "\n")
+SHORT_KEY_FILE = _KEYS / "short.hex"
+SHORT_KEY_FILE.write_text("abcdef\n")
 
 
 def parse(text: str = BASE, overrides=(), **kw) -> Mission:
@@ -173,6 +181,7 @@ def test_sine_and_csv_references(tmp_path):
 
 def test_signing_key_file_is_relative_to_mission(tmp_path):
     (tmp_path / "m.yaml").write_text(BASE + "vehicle: {signing_key_file: key.hex}\n")
+    (tmp_path / "key.hex").write_text("ab" * 32)
     m = load_mission(tmp_path / "m.yaml")
     assert m.vehicle.signing_key_file == (tmp_path / "key.hex").resolve()
     assert m == parse_mission_text(mission_to_yaml(m))
@@ -492,9 +501,16 @@ BROKEN = [
     ),
     (
         "signing_both",
-        BASE + "vehicle: {signing_key_file: k.hex, signing_key_env: KEY}\n",
+        BASE + "vehicle: {signing_key_file: " + str(KEY_FILE) + ", signing_key_env: KEY}\n",
         "m.yaml:13: vehicle.signing_key_env: expected at most one of signing_key_file, "
         "signing_key_env, got both",
+    ),
+    (
+        "signing_key_short",
+        BASE + "vehicle: {signing_key_file: " + str(SHORT_KEY_FILE) + "}\n",
+        "m.yaml:13: vehicle.signing_key_file: expected a readable file of 64 hexadecimal "
+        f"characters on one line, got '{SHORT_KEY_FILE}' (6 characters, not 64 hexadecimal "
+        "digits)",
     ),
     (
         "duplicate_key",

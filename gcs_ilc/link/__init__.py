@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import re
+
 from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
 
 BACKENDS = ("pymavlink", "mavsdk")
@@ -20,6 +22,24 @@ __all__ = [
     "VehicleLink",
     "open_link",
 ]
+
+
+_PYMAVLINK_URL = re.compile(
+    r"^(udpin|udpout|udp|udpbcast|tcp|tcpin):[^:\s]*:\d{1,5}$"  # network: kind:host:port
+    r"|^(/|COM\d)[^,\s]*(,\d+)?$"  # serial device, optional baud
+)
+_MAVSDK_URL = re.compile(r"^(udpin|udpout|udp|tcpin|tcpout|tcp|serial)://\S+$")
+
+
+def check_url(url: str, backend: str = "pymavlink") -> str | None:
+    """None when ``url`` has the form ``backend`` takes, else what was expected (no I/O)."""
+    if backend == "mavsdk":
+        ok = _MAVSDK_URL.match(url)
+        expected = "a MAVSDK URL such as udpin://0.0.0.0:14540 or serial:///dev/ttyACM0:57600"
+    else:
+        ok = _PYMAVLINK_URL.match(url)
+        expected = "a mavutil URL such as udpin:0.0.0.0:14550, tcp:host:5760 or /dev/ttyACM0,57600"
+    return None if ok else expected
 
 
 def open_link(
