@@ -159,6 +159,9 @@ def load_mission(path: str | Path) -> MissionSettings:
     seed = sitl.get("seed", 1)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"{path}: sitl.seed: expected an integer >= 0, found {seed!r}")
+    h0 = sitl.get("initial_heading_deg")
+    if h0 is not None:  # the mission's own choice of h0 (gcs-ilc writes it when set)
+        first = _float(h0, f"{path}: sitl.initial_heading_deg")
     return MissionSettings(ts, first, plant, noise, frozen, seed)
 
 
