@@ -54,10 +54,7 @@ def simulate(mission_path: Path, design: str):
     )
     mission = load_mission(mission_path, [override, f"ilc.trials={TRIALS}"])
     d = build_design(mission)
-    s = mission.sitl
-    link = SimulatedVehicle(
-        d.plant, s.noise_std_deg, s.noise_frozen, s.seed, wire=mission.vehicle.transport
-    )
+    link = SimulatedVehicle.for_mission(mission, d.plant)
     with tempfile.TemporaryDirectory() as tmp:
         run = RunFolder.create(Path(tmp) / "run", mission, {"command": "simulate"})
         run_campaign(run, link, learning_law(mission, d))

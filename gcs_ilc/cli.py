@@ -222,13 +222,7 @@ def _simulated_link(mission, first_trial: int = 0):
     from gcs_ilc.laws import build_design
     from gcs_ilc.link.simulated import SimulatedVehicle
 
-    d = build_design(mission)
-    s = mission.sitl
-    link = SimulatedVehicle(
-        d.plant, s.noise_std_deg, s.noise_frozen, s.seed, wire=mission.vehicle.transport
-    )
-    link.trials_flown = first_trial
-    return link
+    return SimulatedVehicle.for_mission(mission, build_design(mission).plant, first_trial)
 
 
 def cmd_simulate(args) -> int:

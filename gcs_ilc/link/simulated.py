@@ -44,6 +44,7 @@ class SimulatedVehicle(VehicleLink):
         noise_frozen: bool = False,
         seed: int = 1,
         wire: str | None = None,
+        first_trial: int = 0,
     ):
         if wire not in (None, "upload", "stream"):
             raise ValueError(f"wire must be None, upload or stream, got {wire!r}")
@@ -53,7 +54,21 @@ class SimulatedVehicle(VehicleLink):
         self.seed = int(seed)
         self.wire = wire
         self.rest_heading_deg = 0.0
-        self.trials_flown = 0
+        self.trials_flown = int(first_trial)  # seeds fresh noise: resume continues the sequence
+
+    @classmethod
+    def for_mission(cls, mission, plant: Filter, first_trial: int = 0) -> SimulatedVehicle:
+        """The vehicle ``gcs-ilc simulate`` flies: ``plant`` with the mission's ``sitl`` noise
+        and the number formats of its ``vehicle.transport``."""
+        s = mission.sitl
+        return cls(
+            plant,
+            s.noise_std_deg,
+            s.noise_frozen,
+            s.seed,
+            wire=mission.vehicle.transport,
+            first_trial=first_trial,
+        )
 
     def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
         return VehicleInfo(1, 1, "simulated", "mission sitl.plant, no MAVLink")

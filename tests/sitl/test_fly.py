@@ -55,22 +55,24 @@ def _wait_gone(marker: str, timeout_s: float = 5.0) -> bool:
     return True
 
 
+def _fly_args(mock, out, *args) -> list[str]:
+    """``fly`` of the default mission against a mock this test started (lockstep)."""
+    return [
+        "fly",
+        str(DEFAULT),
+        "--connect",
+        mock.url_for_pymavlink,
+        "--out",
+        str(out),
+        "--quiet",
+        "--set",
+        "vehicle.lockstep=true",
+        *args,
+    ]
+
+
 def _fly_against(mock, out, *args) -> int:
-    """``gcs-ilc fly`` the default mission against a mock this test started (lockstep)."""
-    return main(
-        [
-            "fly",
-            str(DEFAULT),
-            "--connect",
-            mock.url_for_pymavlink,
-            "--out",
-            str(out),
-            "--quiet",
-            "--set",
-            "vehicle.lockstep=true",
-            *args,
-        ]
-    )
+    return main(_fly_args(mock, out, *args))
 
 
 def _trials(path):
@@ -326,20 +328,7 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
     with start_mock("--lockstep", "--mission", str(DEFAULT)) as mock:
         out = tmp_path / "ctrlc"
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "gcs_ilc.cli",
-                "fly",
-                str(DEFAULT),
-                "--connect",
-                mock.url_for_pymavlink,
-                "--out",
-                str(out),
-                "--quiet",
-                "--set",
-                "vehicle.lockstep=true",
-            ],
+            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
