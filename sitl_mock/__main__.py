@@ -58,6 +58,27 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DEG",
         help="h0, the heading at rest at boot (default: the mission's r[0], else 0)",
     )
+    p.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot", "ideal"),
+        help="personality (docs/autopilots.md): px4 or ardupilot behave on the wire as that "
+        "firmware does; ideal (default) is the original mock, not a real autopilot "
+        "(default: the mission's sitl.autopilot, else ideal)",
+    )
+    p.add_argument(
+        "--yaw-rate-limit-deg-s",
+        type=float,
+        metavar="DEG_S",
+        help="px4/ardupilot: yaw rate limit on top of P(z), 0 = off (default: the mission's "
+        "sitl.yaw_rate_limit_deg_s, else the firmware's MC_YAWRATE_MAX / ATC_SLEW_YAW)",
+    )
+    p.add_argument(
+        "--step-ms",
+        type=float,
+        metavar="MS",
+        help="px4/ardupilot with --lockstep: vehicle time per stepping message "
+        "(default: sample_time_s)",
+    )
     clock = p.add_mutually_exclusive_group()
     clock.add_argument(
         "--lockstep",
@@ -189,6 +210,10 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
             noise_frozen=m.noise_frozen,
             seed=m.seed,
         )
+        if m.autopilot is not None:
+            changes["autopilot"] = m.autopilot
+        if m.yaw_rate_limit_deg_s is not None:
+            changes["yaw_rate_limit_deg_s"] = m.yaw_rate_limit_deg_s
     if args.connect and args.port is not None:
         raise ConfigError("--connect and --port: expected one of them, found both")
     if args.port is not None:
@@ -211,6 +236,14 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
     _positive(args.mission_timeout_s, "--mission-timeout-s")
     if args.mission_retries < 0:
         raise ConfigError(f"--mission-retries: expected >= 0, found {args.mission_retries}")
+    _positive(args.yaw_rate_limit_deg_s, "--yaw-rate-limit-deg-s", allow_zero=True)
+    _positive(args.step_ms, "--step-ms")
+    if args.autopilot is not None:
+        changes["autopilot"] = args.autopilot
+    if args.yaw_rate_limit_deg_s is not None:
+        changes["yaw_rate_limit_deg_s"] = args.yaw_rate_limit_deg_s
+    if args.step_ms is not None:
+        changes["step_ms"] = args.step_ms
     if not (0.0 <= args.loss < 1.0):
         raise ConfigError(f"--loss: expected a probability in [0, 1), found {args.loss}")
     for name, value in (

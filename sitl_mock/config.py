@@ -29,6 +29,11 @@ class MissionSettings:
     noise_std_deg: float = 0.0
     noise_frozen: bool = False
     seed: int = 1
+    autopilot: str | None = None  # sitl.autopilot: px4 | ardupilot | ideal (None: not set)
+    yaw_rate_limit_deg_s: float | None = None  # sitl.yaw_rate_limit_deg_s (None: firmware's)
+
+
+AUTOPILOTS = ("px4", "ardupilot", "ideal")
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,9 @@ class MockConfig:
     stats_file: str | None = None
     heading_e7: bool = False  # also NAMED_VALUE_INT "hdg_e7" per step (heading in 1e-7 deg)
     playback_rate_hz: float = 1000.0  # lockstep playback pacing ceiling (steps per wall second)
+    autopilot: str = "ideal"  # personality: px4 | ardupilot | ideal (docs/autopilots.md)
+    yaw_rate_limit_deg_s: float | None = None  # px4/ardupilot: None = the firmware default, 0 off
+    step_ms: float | None = None  # px4/ardupilot lockstep step (None: sample_time_s)
 
 
 def _float(value, where: str) -> float:
@@ -162,7 +170,17 @@ def load_mission(path: str | Path) -> MissionSettings:
     h0 = sitl.get("initial_heading_deg")
     if h0 is not None:  # the mission's own choice of h0 (gcs-ilc writes it when set)
         first = _float(h0, f"{path}: sitl.initial_heading_deg")
-    return MissionSettings(ts, first, plant, noise, frozen, seed)
+    autopilot = sitl.get("autopilot")
+    if autopilot is not None and autopilot not in AUTOPILOTS:
+        raise ConfigError(
+            f"{path}: sitl.autopilot: expected one of {', '.join(AUTOPILOTS)}, found {autopilot!r}"
+        )
+    limit = sitl.get("yaw_rate_limit_deg_s")
+    if limit is not None:
+        limit = _float(limit, f"{path}: sitl.yaw_rate_limit_deg_s")
+        if limit < 0:
+            raise ConfigError(f"{path}: sitl.yaw_rate_limit_deg_s: expected >= 0, found {limit}")
+    return MissionSettings(ts, first, plant, noise, frozen, seed, autopilot, limit)
 
 
 def read_signing_key(path: str | Path) -> bytes:

@@ -24,10 +24,12 @@ from collections import Counter, deque
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from .autopilot import PERSONALITIES
 from .config import ConfigError, MockConfig
 from .framing import FrameReader, SignatureChecker, signing_timestamp_now
 from .vehicle import Vehicle
 
+REALTIME_MIN_WAKE_S = 0.004  # px4/ardupilot in real time: run the inner loop in batches
 MAX_DATAGRAM = 1200  # outgoing frames of one moment are packed into datagrams up to this size
 
 
@@ -174,7 +176,12 @@ class Server:
         self._trace_lines: list[str] = []
         self.running = False
         self.t0 = time.monotonic()
-        self.vehicle = Vehicle(config, self._send_msg, self.t0, trace=self._trace)
+        if config.autopilot == "ideal":
+            self.vehicle = Vehicle(config, self._send_msg, self.t0, trace=self._trace)
+        else:
+            self.vehicle = PERSONALITIES[config.autopilot](
+                config, self._send_msg, self.t0, trace=self._trace
+            )
         self.vehicle.stats = self.stats  # one counter for the whole mock
 
     # ------------------------------------------------------------------ outgoing
@@ -261,6 +268,7 @@ class Server:
         next_step = time.monotonic() + period
         next_play = 0.0
         play_period = 1.0 / cfg.playback_rate_hz if cfg.playback_rate_hz > 0 else 0.0
+        real = cfg.autopilot != "ideal"
         while self.running:
             now = time.monotonic()
             self._receive(now)
@@ -270,7 +278,10 @@ class Server:
                 self._outage_done = True
                 self._outage_until = now + cfg.outage[1]
                 self.stats["outages"] += 1
-            if cfg.lockstep:
+            if real:
+                if not cfg.lockstep:  # the vehicle clock follows the wall clock
+                    v.advance_to(int((now - self.t0) * cfg.speedup * 1e6))
+            elif cfg.lockstep:
                 if v.playing and now >= next_play:
                     v.step()
                     next_play = max(next_play + play_period, now - 0.01)
@@ -286,7 +297,11 @@ class Server:
                 trace_file.writelines(self._trace_lines)
                 self._trace_lines.clear()
             deadline = v.next_wall_deadline()
-            if not cfg.lockstep:
+            if real:
+                if not cfg.lockstep:
+                    wake = self.t0 + v.next_event_us() * 1e-6 / cfg.speedup
+                    deadline = min(deadline, max(wake, now + REALTIME_MIN_WAKE_S))
+            elif not cfg.lockstep:
                 deadline = min(deadline, next_step)
             elif v.playing:
                 deadline = min(deadline, next_play)
