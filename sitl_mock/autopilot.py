@@ -202,6 +202,7 @@ class Autopilot:
         self.takeoff_z: float | None = None  # climbing to this z (NED) in a takeoff
         self.landing = False
         self._takeover_done = False
+        self._text_id = 0
         self.mission: list[dict] = []
         self.mission_current = 0
         self._upload: _Upload | None = None
@@ -479,8 +480,18 @@ class Autopilot:
         self._send_heartbeat()
 
     def text(self, severity: int, text: str) -> None:
+        """STATUSTEXT; longer than 50 bytes: chunks sharing an id (MAVLink 2 STATUSTEXT.id)."""
         self.stats["statustexts"] += 1
-        self.send(self.mav.statustext_encode(severity, text.encode()[:50]))
+        raw = text.encode()
+        if len(raw) <= 50:
+            self.send(self.mav.statustext_encode(severity, raw))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")  # a full last chunk is followed by an empty one (no terminator)
+        for seq, chunk in enumerate(chunks):
+            self.send(self.mav.statustext_encode(severity, chunk, self._text_id, seq))
 
     # ------------------------------------------------------------------ telemetry
     def base_mode(self) -> int:
@@ -1216,7 +1227,8 @@ class Px4(Autopilot):
                     and (t - self.landed_since_us >= limit * 1e6)
                 ):
                     self._disarm("landed")
-        if self.mode == PX4_MODES["OFFBOARD"] and not self.offboard_signal():
+        if self.armed and self.mode == PX4_MODES["OFFBOARD"] and not self.offboard_signal():
+            # failsafe/framework.cpp: no action while disarmed
             self.stats["offboard_losses"] += 1
             action = int(self.param("COM_OBL_RC_ACT"))
             # 0 Position, 1 Altitude, 2 Manual need RC: the mock has none, so the failsafe falls

@@ -1,0 +1,217 @@
+"""The px4 / ardupilot personalities driven directly (no sockets): setpoint semantics by
+type_mask, mission storage as each firmware re-encodes it, parameter encodings, timers.
+Facts and sources: docs/autopilots.md."""
+
+import math
+import struct
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_mock.autopilot import (
+    AP_MODES,
+    ON_GROUND,
+    PERSONALITIES,
+    PX4_MODES,
+)
+from sitl_mock.config import MockConfig
+
+GCS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+
+class Harness:
+    def __init__(self, name, **cfg):
+        self.out = []
+        self.cfg = MockConfig(autopilot=name, lockstep=True, **cfg)
+        self.ap = PERSONALITIES[name](self.cfg, self.out.append, 0.0)
+
+    def send(self, msg):
+        decoded = GCS.decode(bytearray(msg.pack(GCS)))
+        self.ap.handle(decoded, 0.0)
+
+    def command(self, cmd, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        self.out.clear()
+        self.send(GCS.command_long_encode(1, 1, cmd, 0, *p))
+        return next(m for m in self.out if m.get_type() == "COMMAND_ACK").result
+
+    def texts(self):
+        """STATUSTEXTs, chunks (same id) joined."""
+        out, chunks = [], {}
+        for m in self.out:
+            if m.get_type() != "STATUSTEXT":
+                continue
+            if m.id == 0:
+                out.append(m.text)
+            else:
+                chunks.setdefault(m.id, []).append(m.text)
+        return out + ["".join(c) for c in chunks.values()]
+
+    def setpoint(self, mask=0x9F8, x=0.0, y=0.0, z=0.0, yaw=0.0, frame=1):
+        self.send(
+            GCS.set_position_target_local_ned_encode(
+                0, 1, 1, frame, mask, x, y, z, 0, 0, 0, 0, 0, 0, yaw, 0
+            )
+        )
+
+    def timesync(self, n=1):
+        for _ in range(n):
+            self.send(GCS.timesync_encode(0, 1))
+
+
+def px4_hovering(z=-5.0):
+    h = Harness("px4")
+    for _ in range(3):
+        h.setpoint(z=z)
+    assert h.command(176, 1, 6, 0) == 0
+    assert h.command(400, 1) == 0
+    for _ in range(100):
+        h.setpoint(z=z)
+    assert h.ap.flying and abs(h.ap.loop.position[2] - z) < 0.05
+    return h
+
+
+def test_px4_old_setpoint_is_a_position_at_the_origin_and_yaw_only_is_invalid():
+    h = px4_hovering()
+    h.setpoint(mask=0x9F8 | 0x7 | 0x400, yaw=1.0)  # nothing but (ignored) yaw: invalid
+    assert "SET_POSITION_TARGET_LOCAL_NED invalid" in h.texts()
+    h.setpoint(mask=0x9F8, x=0.0, y=0.0, z=0.0, yaw=0.3)  # the old ground-station setpoint
+    assert h.ap.sp_position == [0.0, 0.0, 0.0]
+    for _ in range(150):
+        h.setpoint(mask=0x9F8, yaw=0.3)
+    assert not h.ap.flying and h.ap.landed_state() == ON_GROUND  # flew down to the ground
+    h.setpoint(mask=0x9F8, z=-5.0, frame=mavlink.MAV_FRAME_BODY_OFFSET_NED)
+    assert any("coordinate frame 9 unsupported" in t for t in h.texts())
+
+
+def test_px4_setpoints_outside_offboard_are_proof_of_life_only():
+    h = Harness("px4")
+    h.setpoint(z=-5.0)
+    assert h.ap.sp_position is None and h.ap.offboard_signal()
+    h.timesync(11)  # 1.1 s without a setpoint
+    assert not h.ap.offboard_signal()
+    assert h.command(176, 1, 6, 0) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert "Switching to Offboard is currently not available" in h.texts()
+
+
+def test_px4_yaw_discarded_until_airborne():
+    h = Harness("px4", initial_heading_deg=10.0)
+    h.setpoint(z=0.0, yaw=1.0)
+    assert h.command(176, 1, 6, 0) == 0 and h.command(400, 1) == 0
+    for _ in range(30):  # armed, OFFBOARD, z not above the vehicle: no takeoff, no yaw
+        h.setpoint(z=0.0, yaw=1.0)
+    assert not h.ap.flying and h.ap.path.heading_deg == 10.0
+
+
+def test_px4_preflight_auto_disarm_and_offboard_loss_failsafe():
+    h = Harness("px4")
+    assert h.command(400, 1) == 0
+    h.timesync(99)
+    assert h.ap.armed
+    h.timesync(2)  # COM_DISARM_PRFLT = 10 s
+    assert not h.ap.armed
+    h = px4_hovering()
+    h.timesync(9)
+    assert h.ap.mode == PX4_MODES["OFFBOARD"]
+    h.timesync(2)
+    assert h.ap.mode == PX4_MODES["AUTO.LOITER"]  # COM_OBL_RC_ACT 0 needs RC: falls to Hold
+
+
+def test_px4_arming_refused_in_offboard_without_a_signal():
+    h = Harness("px4")
+    h.setpoint(z=-5.0)
+    assert h.command(176, 1, 6, 0) == 0
+    h.timesync(12)  # disarmed: the failsafe does nothing, the mode stays
+    assert h.ap.mode == PX4_MODES["OFFBOARD"]
+    assert h.command(400, 1) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert "Arming denied: Resolve system health failures first" in h.texts()
+
+
+def mission_item(seq, cmd, frame, p=(0.0, 0.0, 0.0, 0.0), x=0, y=0, z=0.0):
+    return GCS.mission_item_int_encode(1, 1, seq, frame, cmd, int(seq == 0), 1, *p, x, y, z)
+
+
+def upload(h, items):
+    h.out.clear()
+    h.send(GCS.mission_count_encode(1, 1, len(items)))
+    for it in items:
+        h.send(it)
+    return [m for m in h.out if m.get_type() == "MISSION_ACK"][-1].type
+
+
+def download(h, seq):
+    h.out.clear()
+    h.send(GCS.mission_request_int_encode(1, 1, seq))
+    return next(m for m in h.out if m.get_type() == "MISSION_ITEM_INT")
+
+
+def test_px4_mission_refuses_condition_yaw_and_reencodes_waypoints():
+    h = Harness("px4")
+    yaw_item = mission_item(0, 115, mavlink.MAV_FRAME_MISSION, (30.0, 0, 0, 0))
+    assert upload(h, [yaw_item]) == mavlink.MAV_MISSION_UNSUPPORTED
+    wp = mission_item(0, 16, 6, (2.0, 1.5, 7.0, -90.0), 473977420, 85455940, 10.0)
+    assert upload(h, [wp]) == mavlink.MAV_MISSION_ACCEPTED
+    back = download(h, 0)
+    assert (back.command, back.frame, back.x, back.y, back.z) == (16, 6, 473977420, 85455940, 10.0)
+    assert (back.param1, back.param2, back.param3) == (2.0, 1.5, 0.0)  # param3 is not kept
+    assert back.param4 == pytest.approx(270.0, abs=1e-4)  # yaw through wrap_2pi
+
+
+def test_ardupilot_seq0_is_home_and_frames_come_back_non_int():
+    h = Harness("ardupilot")
+    h.send(GCS.mission_request_list_encode(1, 1))
+    assert next(m for m in h.out if m.get_type() == "MISSION_COUNT").count == 1
+    items = [mission_item(0, 16, 0, z=0.0)] + [
+        mission_item(k, 16, 6, (3.0, 0, 0, 0), 10 * k, -10 * k, 20.0) for k in range(1, 4)
+    ]
+    assert upload(h, items) == mavlink.MAV_MISSION_ACCEPTED
+    home = download(h, 0)
+    assert (home.x, home.y, home.frame) == (h.ap.home[0], h.ap.home[1], 0)
+    back = download(h, 2)
+    assert (back.frame, back.x, back.y, back.z, back.param1) == (3, 20, -20, 20.0, 3.0)
+    yaw = mission_item(1, 115, mavlink.MAV_FRAME_MISSION, (30.0, 10.0, 1.0, 0.0))
+    assert upload(h, [items[0], yaw]) == mavlink.MAV_MISSION_ACCEPTED  # CONDITION_YAW is fine
+
+
+def test_ardupilot_type_mask_groups_and_guided_only():
+    h = Harness("ardupilot")
+    h.setpoint(x=3.0)
+    assert h.ap.sp_position is None  # not GUIDED: dropped
+    assert h.command(176, 1, AP_MODES["GUIDED"]) == 0
+    h.setpoint(mask=0x9F8 | 0x1, x=3.0, y=4.0, z=-2.0)  # one position bit: the group is ignored
+    assert h.ap.stats["setpoints_invalid"] == 1 and h.ap.sp_position == [0.0, 0.0, 0.0]
+    h.setpoint(mask=0x9F8, x=3.0, y=4.0, z=-2.0)
+    assert h.ap.sp_position == [3.0, 4.0, -2.0]
+    h.timesync(20)
+    assert not h.ap.flying  # GUIDED on the ground: setpoints never take off
+
+
+def test_ardupilot_takeoff_rules_and_arming_refusal():
+    h = Harness("ardupilot")
+    assert h.command(176, 1, AP_MODES["RTL"]) == 0
+    assert h.command(400, 1) == mavlink.MAV_RESULT_FAILED
+    assert "Arm: Mode not armable" in h.texts()
+    assert h.command(176, 1, AP_MODES["GUIDED"]) == 0
+    assert h.command(22, 0, 0, 0, 0, 0, 0, 5.0) == mavlink.MAV_RESULT_FAILED  # disarmed
+    assert h.command(400, 1) == 0
+    assert h.command(22, 0, 0, 0, 0, 0, 0, 5.0) == 0
+    h.timesync(80)
+    assert h.ap.flying and h.ap.loop.position[2] == pytest.approx(-5.0, abs=0.1)
+    assert h.command(22, 0, 0, 0, 0, 0, 0, 8.0) == mavlink.MAV_RESULT_FAILED  # already flying
+
+
+def test_parameter_encodings():
+    px4 = Harness("px4")
+    px4.out.clear()
+    px4.send(GCS.param_request_read_encode(1, 1, b"COM_OBL_RC_ACT", -1))
+    pv = next(m for m in px4.out if m.get_type() == "PARAM_VALUE")
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 0  # bytewise int32
+    five = struct.unpack("<f", struct.pack("<i", 5))[0]
+    px4.send(GCS.param_set_encode(1, 1, b"COM_OBL_RC_ACT", five, mavlink.MAV_PARAM_TYPE_INT32))
+    assert px4.ap.param("COM_OBL_RC_ACT") == 5.0
+    ap = Harness("ardupilot")
+    ap.send(GCS.param_set_encode(1, 1, b"SR0_EXTRA1", 10.0, mavlink.MAV_PARAM_TYPE_INT16))
+    assert ap.ap.streams[mavlink.MAVLINK_MSG_ID_ATTITUDE].interval_us == 100_000
+    ap.send(GCS.param_set_encode(1, 1, b"ATC_SLEW_YAW", 1500.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert ap.ap.path.rate_limit_deg_s == 15.0
+    assert math.isclose(Harness("px4", yaw_rate_limit_deg_s=0.0).ap.path.rate_limit_deg_s, 0.0)
