@@ -178,3 +178,24 @@ def test_300_waypoints_round_trip_with_home_at_seq_0(mock_factory):
         ]
     finally:
         conn.close()
+
+
+def test_mavsdk_accepts_ardupilot(mock_factory):
+    mavsdk = pytest.importorskip("mavsdk")
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+    from .test_mavsdk import wait_for
+
+    mock = mock_factory("--autopilot", "ardupilot", "--speedup", "5", "--initial-heading-deg", "10")
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        sdk.add_any_connection(mock.url_for_mavsdk)
+        system = sdk.first_autopilot(5.0)
+        assert system is not None and system.autopilot_type() == mavsdk.Autopilot.ARDUPILOT
+        tel = Telemetry(system)
+        assert wait_for(lambda: tel.flight_mode() == FlightMode.STABILIZED)
+        assert wait_for(lambda: abs(tel.heading().heading_deg - 10.0) < 0.01)  # SR0_POSITION
+        assert not tel.armed()
+    finally:
+        sdk.destroy()

@@ -241,3 +241,61 @@ def test_300_waypoints_round_trip_with_pymavlink_and_condition_yaw_refused(mock_
         assert upload_mission(conn, yaw_item, timeout_s=0.2) == mavlink.MAV_MISSION_UNSUPPORTED
     finally:
         conn.close()
+
+
+def test_mavsdk_accepts_px4_telemetry_offboard_and_mission_raw(mock_factory):
+    """The real MAVSDK: connects as to PX4, reads telemetry, flies offboard (MAVSDK's
+    PositionNedYaw is a position setpoint), and round-trips 300 waypoints with MissionRaw."""
+    mavsdk = pytest.importorskip("mavsdk")
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
+    from mavsdk.plugins.offboard import Offboard, PositionNedYaw
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+    from .test_mavsdk import wait_for
+
+    mock = mock_factory("--autopilot", "px4", "--speedup", "5")
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        sdk.add_any_connection(mock.url_for_mavsdk)
+        system = sdk.first_autopilot(5.0)
+        assert system is not None and system.autopilot_type() == mavsdk.Autopilot.PX4
+        tel = Telemetry(system)
+        assert wait_for(lambda: tel.flight_mode() == FlightMode.HOLD)
+        items = [
+            MissionItem(
+                k,
+                6,
+                16,
+                int(k == 0),
+                1,
+                0.0,
+                1.0,
+                0.0,
+                0.0,
+                473977420 + 37 * k,
+                85455940 - 23 * k,
+                float(10 + k % 20),
+                0,
+            )
+            for k in range(300)
+        ]
+        mr = MissionRaw(system)
+        mr.upload_mission(items)
+        back = mr.download_mission()
+        key = ("seq", "frame", "command", "param1", "param2", "param3", "param4", "x", "y", "z")
+        assert [tuple(getattr(b, f) for f in key) for b in back] == [
+            tuple(getattr(a, f) for f in key) for a in items
+        ]
+        off = Offboard(system)
+        off.set_position_ned(PositionNedYaw(0.0, 0.0, -4.0, 30.0))
+        off.start()
+        Action(system).arm()
+        assert wait_for(lambda: tel.flight_mode() == FlightMode.OFFBOARD)
+        assert wait_for(lambda: tel.position_velocity_ned().position.down_m < -3.5, 10.0)
+        assert wait_for(lambda: tel.attitude_euler().yaw_deg > 25.0, 10.0)
+        off.stop()
+        assert wait_for(lambda: tel.flight_mode() == FlightMode.HOLD)
+    finally:
+        sdk.destroy()
