@@ -131,6 +131,31 @@ def wrap_2pi(x: float) -> float:
     return w + 2.0 * math.pi if w < 0 else w
 
 
+class ProtocolVersionMessage(mavlink.MAVLink_message):
+    """PROTOCOL_VERSION (300), which pymavlink's common dialect lacks: 3 x uint16, 2 x uint8[8],
+    CRC extra 217 (the C library's mavlink_msg_protocol_version.h)."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    crc_extra = 217
+    fieldnames = ["version", "min_version", "max_version"]
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, version: int, min_version: int, max_version: int):
+        super().__init__(self.id, self.msgname)
+        self._fieldnames = self.fieldnames
+        self._instance_field = self.instance_field
+        self._instance_offset = self.instance_offset
+        self.version, self.min_version, self.max_version = version, min_version, max_version
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        payload = struct.pack(
+            "<HHH8s8s", self.version, self.min_version, self.max_version, bytes(8), bytes(8)
+        )
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+
 @dataclass
 class _Upload:
     peer: tuple[int, int]
@@ -1160,8 +1185,21 @@ class Px4(Autopilot):
 
     def commands(self):
         c = super().commands()
-        c[MSG.MAV_CMD_REQUEST_PROTOCOL_VERSION] = lambda p, f, m: (MSG.MAV_RESULT_UNSUPPORTED, [])
+        c[MSG.MAV_CMD_REQUEST_PROTOCOL_VERSION] = lambda p, f, m: (
+            MSG.MAV_RESULT_ACCEPTED,
+            [self._protocol_version()],
+        )
         return c
+
+    @staticmethod
+    def _protocol_version():
+        # Mavlink::send_protocol_version: version = protocol (2) * 100, min 100, max 203
+        return ProtocolVersionMessage(200, 100, 203)
+
+    def _message(self, mid):
+        if mid == ProtocolVersionMessage.id:
+            return self._protocol_version()
+        return super()._message(mid)
 
     # --- setpoints (mavlink_receiver.cpp handle_message_set_position_target_local_ned)
     def accept_setpoint(self, msg):

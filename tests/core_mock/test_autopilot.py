@@ -215,3 +215,22 @@ def test_parameter_encodings():
     ap.send(GCS.param_set_encode(1, 1, b"ATC_SLEW_YAW", 1500.0, mavlink.MAV_PARAM_TYPE_REAL32))
     assert ap.ap.path.rate_limit_deg_s == 15.0
     assert math.isclose(Harness("px4", yaw_rate_limit_deg_s=0.0).ap.path.rate_limit_deg_s, 0.0)
+
+
+def test_px4_protocol_version_frame():
+    """PROTOCOL_VERSION (300) as PX4 sends it: version 200, min 100, max 203; a well-formed
+    MAVLink 2 frame (pymavlink's dialect cannot decode it, so the frame is checked by hand)."""
+    from pymavlink.generator.mavcrc import x25crc
+
+    h = Harness("px4")
+    assert h.command(519) == mavlink.MAV_RESULT_ACCEPTED
+    msg = next(m for m in h.out if m.get_type() == "PROTOCOL_VERSION")
+    frame = msg.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=1))
+    assert frame[0] == 0xFD and frame[7:10] == bytes((44, 1, 0))  # msgid 300, little endian
+    plen = frame[1]
+    payload = frame[10 : 10 + plen] + bytes(22 - plen)  # MAVLink 2 trims trailing zeros
+    assert struct.unpack("<HHH", payload[:6]) == (200, 100, 203)
+    crc = x25crc(frame[1 : 10 + plen])
+    crc.accumulate(bytes((217,)))
+    assert struct.unpack("<H", frame[10 + plen : 12 + plen])[0] == crc.crc
+    assert Harness("ardupilot").command(519) == mavlink.MAV_RESULT_UNSUPPORTED
