@@ -92,6 +92,26 @@ class Client:
         out, self._queue = self._queue, []
         return out
 
+    def sync(self, timeout: float = 20.0) -> list:
+        """Everything the vehicle sent until it answered a PING sent now, oldest first.
+
+        The vehicle handles messages in order, so this waits until it has handled everything
+        sent before (a lockstep burst included) without guessing a time; the PING does not step
+        the clock."""
+        self._ping_seq = getattr(self, "_ping_seq", 0) + 1
+        seq = self._ping_seq
+        self.mav.ping_send(int(time.time() * 1e6), seq, 0, 0)
+        out, deadline = [], time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self._pump(0.05)
+            queue, self._queue = self._queue, []
+            for i, m in enumerate(queue):
+                if m.get_type() == "PING" and m.seq == seq and m.target_system != 0:
+                    self._queue = queue[i + 1 :]
+                    return out
+                out.append(m)
+        raise TimeoutError("the vehicle did not answer PING")
+
     def hello(self, timeout: float = 3.0):
         """Heartbeat until the vehicle's heartbeat comes back."""
         deadline = time.monotonic() + timeout

@@ -29,7 +29,7 @@ def timesync(c, n):
 
 def command_texts(c, cmd, *params):
     c.mav.command_long_send(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params))))
-    msgs = c.drain(0.2)
+    msgs = c.sync()
     ack = [m for m in msgs if m.get_type() == "COMMAND_ACK" and m.command == cmd]
     return ack[-1].result, [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
 
@@ -41,7 +41,7 @@ def airborne(c, alt_m=5.0):
     assert c.command(400, 1).result == 0
     assert c.command(22, 0, 0, 0, 0, 0, 0, alt_m).result == 0
     timesync(c, 80)
-    return c.drain(0.3)
+    return c.sync()
 
 
 @pytest.fixture
@@ -78,7 +78,7 @@ def test_guided_takeoff_hover_hold_while_yawing(ardupilot):
     assert mavlink.MAV_LANDED_STATE_TAKEOFF in states and states[-1] == 2  # IN_AIR
     for k in range(150):
         setpoint(c, HOVER, math.radians(15.0 * math.sin(k * 0.1)))
-    msgs = c.drain(0.3)
+    msgs = c.sync()
     lpos = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"]
     assert len(lpos) > 600
     assert max(math.dist((m.x, m.y, m.z), HOVER) for m in lpos) < 0.5
@@ -95,7 +95,7 @@ def test_old_setpoint_flies_the_vehicle_to_the_origin(ardupilot):
         setpoint(c, away)
     for _ in range(100):
         setpoint(c, (0.0, 0.0, 0.0), math.radians(30.0))
-    lpos = [m for m in c.drain(0.3) if m.get_type() == "LOCAL_POSITION_NED"]
+    lpos = [m for m in c.sync() if m.get_type() == "LOCAL_POSITION_NED"]
     assert max(math.dist((m.x, m.y, m.z), away) for m in lpos) > 6.0
     last = lpos[-1]
     assert math.dist((last.x, last.y, last.z), (0, 0, 0)) < 1.0
@@ -107,7 +107,7 @@ def test_no_failsafe_when_the_stream_stops(ardupilot):
     for _ in range(10):
         setpoint(c, HOVER, math.radians(40.0))
     timesync(c, 60)  # 6 s, past GUID_TIMEOUT: position held, still GUIDED
-    msgs = c.drain(0.3)
+    msgs = c.sync()
     lpos = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"]
     assert max(math.dist((m.x, m.y, m.z), HOVER) for m in lpos) < 0.5
     assert c.command(512, 0).result == 0
@@ -119,12 +119,12 @@ def test_rates_obeyed_and_slowed_four_times_during_a_mission_upload(ardupilot):
     mock, c = ardupilot
     assert c.command(511, ATT, 50000).result == 0  # 20 Hz
     timesync(c, 20)
-    att = [m for m in c.drain(0.3) if m.get_type() == "ATTITUDE"]
+    att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
     assert 38 <= len(att) <= 41
     c.mav.mission_count_send(1, 1, 5, 0)  # an upload in progress: waypoint_receiving
     assert c.recv("MISSION_REQUEST_INT").seq == 0
     timesync(c, 20)
-    att = [m for m in c.drain(0.3) if m.get_type() == "ATTITUDE"]
+    att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
     assert 9 <= len(att) <= 11
 
 

@@ -16,7 +16,7 @@ from .client import Client, download_mission, upload_mission
 
 pytestmark = pytest.mark.sitl
 
-LOITER, OFFBOARD, TAKEOFF_MODE = 0x03040000, 0x00060000, 0x02040000
+LOITER, OFFBOARD = 0x03040000, 0x00060000
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 HOVER = (0.0, 0.0, -5.0)
 ATT, LPOS, ESS = 30, 32, 245
@@ -41,7 +41,7 @@ def texts(msgs):
 def command_texts(c, cmd, *params):
     """Send a command; (its COMMAND_ACK result, the STATUSTEXTs that came with it)."""
     c.mav.command_long_send(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params))))
-    msgs = c.drain(0.2)
+    msgs = c.sync()
     ack = [m for m in msgs if m.get_type() == "COMMAND_ACK" and m.command == cmd]
     return ack[-1].result, texts(msgs)
 
@@ -56,7 +56,7 @@ def airborne(c, pos=HOVER, steps=120):
     assert c.command(400, 1).result == mavlink.MAV_RESULT_ACCEPTED
     for _ in range(steps):
         setpoint(c, pos)
-    return c.drain(0.3)
+    return c.sync()
 
 
 @pytest.fixture
@@ -97,7 +97,7 @@ def test_offboard_takeoff_hover_hold_while_yawing_and_heading_is_pz(px4):
     u = 20.0 * np.sin(np.arange(150) * 0.1 * 2 * np.pi * 0.2)
     for yaw in u:
         setpoint(c, HOVER, math.radians(yaw))
-    msgs = c.drain(0.3)
+    msgs = c.sync()
     lpos = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"]
     assert len(lpos) > 600  # 50 Hz over 15 s
     worst = max(math.dist((m.x, m.y, m.z), HOVER) for m in lpos)
@@ -123,7 +123,7 @@ def test_old_setpoint_flies_the_vehicle_to_the_origin(px4):
     airborne(c, away, steps=200)
     for _ in range(100):
         setpoint(c, (0.0, 0.0, 0.0), math.radians(30.0))
-    lpos = [m for m in c.drain(0.3) if m.get_type() == "LOCAL_POSITION_NED"]
+    lpos = [m for m in c.sync() if m.get_type() == "LOCAL_POSITION_NED"]
     first, last = lpos[0], lpos[-1]
     assert math.dist((first.x, first.y, first.z), away) < 0.5
     assert math.dist((last.x, last.y, last.z), (0, 0, 0)) < 1.0  # flown to the origin
@@ -135,13 +135,13 @@ def test_nav_takeoff_climbs_to_mis_takeoff_alt_then_holds(px4):
     assert c.command(400, 1).result == 0
     assert c.command(22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan).result == 0
     timesync(c, 80)
-    msgs = c.drain(0.3)
-    modes = [m.custom_mode for m in msgs if m.get_type() == "HEARTBEAT"]
-    assert TAKEOFF_MODE in modes or modes[-1] == LOITER
+    states = [m.landed_state for m in c.sync() if m.get_type() == "EXTENDED_SYS_STATE"]
+    assert states[0] == mavlink.MAV_LANDED_STATE_TAKEOFF and states[-1] == 2  # then IN_AIR
     assert c.command(512, LPOS).result == 0
     assert abs(c.recv("LOCAL_POSITION_NED").z + 2.5) < 0.15  # MIS_TAKEOFF_ALT
     timesync(c, 1)
-    assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == LOITER, timeout=3) is not None
+    assert c.command(512, 0).result == 0
+    assert c.recv("HEARTBEAT").custom_mode == LOITER  # takeoff done: Hold
     assert c.command(512, ESS).result == 0
     assert c.recv("EXTENDED_SYS_STATE").landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
 
@@ -156,7 +156,7 @@ def test_offboard_loss_failsafe_after_com_of_loss_t(px4):
     assert c.command(512, 0).result == 0
     assert c.recv("HEARTBEAT").custom_mode == LOITER  # COM_OBL_RC_ACT 0 without RC: Hold
     timesync(c, 30)
-    lpos = [m for m in c.drain(0.3) if m.get_type() == "LOCAL_POSITION_NED"]
+    lpos = [m for m in c.sync() if m.get_type() == "LOCAL_POSITION_NED"]
     assert max(math.dist((m.x, m.y, m.z), HOVER) for m in lpos) < 0.5  # holds where it was
     assert mock.stop()["offboard_losses"] == 1
 
@@ -164,16 +164,16 @@ def test_offboard_loss_failsafe_after_com_of_loss_t(px4):
 def test_default_rates_and_set_message_interval(px4):
     mock, c = px4
     timesync(c, 20)  # 2 s of vehicle time at the default 15 Hz
-    att = [m for m in c.drain(0.3) if m.get_type() == "ATTITUDE"]
+    att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
     assert 28 <= len(att) <= 32
     assert all(m.time_boot_ms % 100 for m in att)
     assert c.command(511, ATT, 10000).result == 0
     timesync(c, 20)
-    att = [m for m in c.drain(0.3) if m.get_type() == "ATTITUDE"]
+    att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
     assert 195 <= len(att) <= 201  # 100 Hz: the estimator's rate
     assert c.command(511, ATT, -1).result == 0
     timesync(c, 10)
-    assert not [m for m in c.drain(0.3) if m.get_type() == "ATTITUDE"]
+    assert not [m for m in c.sync() if m.get_type() == "ATTITUDE"]
     assert c.command(511, 31337, 10000).result == mavlink.MAV_RESULT_FAILED
 
 
