@@ -477,7 +477,8 @@ class Vehicle:
         handler = self._commands.get(msg.command)
         if handler is None:
             self.stats["commands_unsupported"] += 1
-            replies = [self._ack(msg, mavlink.MAV_RESULT_UNSUPPORTED)]
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+            replies = [self._ack(msg, result)]
         else:
             try:
                 result, extra = handler(params, msg, now)
@@ -485,7 +486,9 @@ class Vehicle:
                 self.stats["invalid_values"] += 1
                 result, extra = mavlink.MAV_RESULT_DENIED, []
             replies = [self._ack(msg, result)] + extra
-        if msg.command in STATEFUL_COMMANDS:
+        if msg.command in STATEFUL_COMMANDS and result == mavlink.MAV_RESULT_ACCEPTED:
+            # Only what ran is remembered: a refused command changed nothing, and the same
+            # command sent again (OFFBOARD once setpoints flow) must be judged afresh.
             self._last_command[peer] = (key, now, self.epoch, replies)
         for out in replies:
             self.send(out)

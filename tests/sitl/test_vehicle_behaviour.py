@@ -48,6 +48,22 @@ def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
     assert stats["offboard_timeouts"] == 1 and stats["arms"] == 1
 
 
+def test_a_refused_command_sent_again_is_judged_afresh(mock_factory):
+    """Only accepted commands are de-duplicated: OFFBOARD denied for want of setpoints, then
+    the same command (same params, within the 1 s window) once a setpoint arrived, runs and is
+    accepted (replaying the stored DENIED kept a ground station out of OFFBOARD for good)."""
+    mock = mock_factory("--lockstep")
+    with Client(mock.port) as c:
+        c.hello()
+        assert c.command(400, 1).result == mavlink.MAV_RESULT_ACCEPTED
+        assert c.command(176, 129, 6, 0).result == mavlink.MAV_RESULT_DENIED
+        setpoint(c, 10.0)
+        assert c.command(176, 129, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
+        assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == OFFBOARD_MODE) is not None
+    stats = mock.stop()
+    assert stats.get("commands_deduplicated", 0) == 0
+
+
 def test_commands_dedup_unsupported_and_requests(mock):
     with Client(mock.port) as c:
         c.hello()
