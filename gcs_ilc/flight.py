@@ -189,6 +189,7 @@ def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, tri
             signing_key=key,
             lockstep=lockstep,
             sample_time_s=mission.sample_time_s,
+            link_timeout_s=mission.vehicle.link_timeout_s,
         )
         try:
             info = link.connect(mission.vehicle.connect_timeout_s)

@@ -168,6 +168,7 @@ class VehicleSpec:
     rest_samples: int = 5
     rest_timeout_s: float = 120.0
     connect_timeout_s: float = 20.0
+    link_timeout_s: float = 30.0
     trial_retries: int = 3
     lockstep: bool | None = None
 
@@ -1146,6 +1147,7 @@ class _Checker:
             "rest_samples",
             "rest_timeout_s",
             "connect_timeout_s",
+            "link_timeout_s",
             "trial_retries",
             "lockstep",
         )
@@ -1196,13 +1198,14 @@ class _Checker:
         samples = g(m, path, "rest_samples", 5, self.integer, ge=1)
         rest_to = g(m, path, "rest_timeout_s", 120.0, self.number, gt=0)
         conn_to = g(m, path, "connect_timeout_s", 20.0, self.number, gt=0)
+        link_to = g(m, path, "link_timeout_s", 30.0, self.number, gt=0)
         retries = g(m, path, "trial_retries", 3, self.integer, ge=0)
         lockstep = m.get("lockstep")
         if lockstep is not None:
             lockstep = self.boolean(path + ("lockstep",), lockstep)
             if lockstep is None:
                 lockstep = _MISSING
-        vals = (conn, backend, transport, tol, samples, rest_to, conn_to, retries)
+        vals = (conn, backend, transport, tol, samples, rest_to, conn_to, link_to, retries)
         if None in vals or _MISSING in (key_file, key_env, lockstep):
             return None
         return VehicleSpec(
@@ -1215,6 +1218,7 @@ class _Checker:
             rest_samples=samples,
             rest_timeout_s=rest_to,
             connect_timeout_s=conn_to,
+            link_timeout_s=link_to,
             trial_retries=retries,
             lockstep=lockstep,
         )
@@ -1389,6 +1393,7 @@ def mission_to_yaml(mission: Mission) -> str:
             "rest_samples": v.rest_samples,
             "rest_timeout_s": v.rest_timeout_s,
             "connect_timeout_s": v.connect_timeout_s,
+            "link_timeout_s": v.link_timeout_s,
             "trial_retries": v.trial_retries,
             "lockstep": v.lockstep,
         },

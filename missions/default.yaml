@@ -59,6 +59,10 @@ vehicle:
   rest_samples: 200
   rest_timeout_s: 120.0
   connect_timeout_s: 20.0
+  # Vehicle silence (no heartbeat) that gcs-ilc rides through before it stops: commands are
+  # retried meanwhile, and a trial the outage spoiled is flown again.  A telemetry radio
+  # drops out for seconds at a time; 30 s is far longer than that.
+  link_timeout_s: 30.0
   trial_retries: 3            # an invalid trial is flown again at most this many times
 
 # The simulated vehicle (`simulate`, and the sitl-mock that `fly` starts).

@@ -49,13 +49,16 @@ def open_link(
     signing_key: bytes | None = None,
     lockstep: bool = False,
     sample_time_s: float = 0.1,
+    link_timeout_s: float = 30.0,
 ) -> VehicleLink:
     """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
 
     ``url`` is a mavutil string for the pymavlink backend (``udpout:127.0.0.1:14540``,
     ``udpin:0.0.0.0:14550``, ``tcp:host:port``, ``/dev/ttyACM0,57600``) and a MAVSDK URL for
     the mavsdk backend (``udpout://127.0.0.1:14540``, ``udpin://0.0.0.0:14550``); ``lockstep``
-    says the vehicle's clock advances only when stepped (sitl-mock ``--lockstep``). The mavsdk
+    says the vehicle's clock advances only when stepped (sitl-mock ``--lockstep``);
+    ``link_timeout_s`` is how long the vehicle may be silent before the link gives up on it
+    (shorter outages are ridden through: commands are retried meanwhile). The mavsdk
     backend refuses a signing key (LinkError): MAVSDK has no MAVLink 2 signing.
     """
     if backend not in BACKENDS:
@@ -71,6 +74,7 @@ def open_link(
             signing_key=signing_key,
             lockstep=lockstep,
             sample_time_s=sample_time_s,
+            link_timeout_s=link_timeout_s,
         )
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
@@ -80,4 +84,5 @@ def open_link(
         signing_key=signing_key,
         lockstep=lockstep,
         sample_time_s=sample_time_s,
+        link_timeout_s=link_timeout_s,
     )

@@ -48,7 +48,13 @@ from urllib.parse import urlsplit
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link import wire
 from gcs_ilc.link.base import VehicleInfo
-from gcs_ilc.link.pymavlink_link import PymavlinkLink, _Steps, item_tuple
+from gcs_ilc.link.pymavlink_link import (
+    GIVE_UP_S,
+    LINK_TIMEOUT_S,
+    PymavlinkLink,
+    _Steps,
+    item_tuple,
+)
 from gcs_ilc.link.tlog import split_packets
 
 log = logging.getLogger(__name__)
@@ -164,6 +170,7 @@ class MavsdkLink(PymavlinkLink):
         lockstep: bool = False,
         sample_time_s: float = 0.1,
         verify: str = "changed",
+        link_timeout_s: float = GIVE_UP_S,
     ):
         if signing_key is not None:
             raise LinkError(NO_SIGNING)
@@ -174,6 +181,7 @@ class MavsdkLink(PymavlinkLink):
             lockstep=lockstep,
             sample_time_s=sample_time_s,
             verify=verify,
+            link_timeout_s=link_timeout_s,
         )
         self._mavsdk = None
         self._system = None
@@ -289,10 +297,10 @@ class MavsdkLink(PymavlinkLink):
                 self._state.system_id, self._state.component_id = message.system_id, 1
         self._dispatch(msg, msg.get_type())
 
-    def _link_problem(self) -> str | None:
+    def _link_problem(self, silence_s: float = LINK_TIMEOUT_S) -> str | None:
         if self._raw is not None and self._raw.error is not None:
             return f"link lost: socket error ({type(self._raw.error).__name__})"
-        return super()._link_problem()
+        return super()._link_problem(silence_s)
 
     def close(self) -> None:
         # The socket thread first: it feeds MAVSDK, which must not be fed once destroyed.

@@ -36,8 +36,9 @@ import queue
 import struct
 import threading
 import time
+from collections import deque
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -56,9 +57,13 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
 mavlink = mavutil.mavlink
 
 HEARTBEAT_PERIOD_S = 1.0
-LINK_TIMEOUT_S = 3.0
+LINK_TIMEOUT_S = 3.0  # vehicle silence that spoils a trial ("link lost" in its record)
+GIVE_UP_S = 30.0  # vehicle silence after which gcs-ilc stops (vehicle.link_timeout_s)
 COMMAND_RETRY_S = 0.5
-COMMAND_TRIES = 4
+COMMAND_TRIES = 4  # AUTOPILOT_VERSION requests at connect
+COMMAND_TRIES_HEARD = 8  # unanswered tries sent while the vehicle was heard, before giving up
+REPLY_GAP_S = 0.5  # a pause in the vehicle's step reports worth remembering
+HEARD_WITHIN_S = 1.25  # a try was "heard" when vehicle heartbeats came this close either side
 MISSION_RETRY_S = 0.5
 MISSION_TRIES = 5
 MISSION_PATIENCE_S = MISSION_TRIES * MISSION_RETRY_S  # silence before giving up, however short
@@ -116,6 +121,7 @@ class _VehicleState:
     base_mode: int = 0
     last_heartbeat: float = -math.inf  # monotonic wall clock
     heartbeats: int = 0
+    heartbeat_times: deque = field(default_factory=lambda: deque(maxlen=64))  # monotonic
 
 
 class _Steps:
@@ -283,6 +289,7 @@ class PymavlinkLink(VehicleLink):
         source_system: int = 255,
         source_component: int = 190,
         verify: str = "changed",
+        link_timeout_s: float = GIVE_UP_S,
     ):
         if transport not in ("upload", "stream"):
             raise ValueError(f"transport: expected 'upload' or 'stream', got {transport!r}")
@@ -295,6 +302,7 @@ class PymavlinkLink(VehicleLink):
         self.lockstep = bool(lockstep)
         self.sample_time_s = float(sample_time_s)
         self.verify = verify
+        self.link_timeout_s = float(link_timeout_s)
         self._signing_key = signing_key
         self._source = (source_system, source_component)
         self._conn = None
@@ -314,6 +322,7 @@ class PymavlinkLink(VehicleLink):
         self._mode_set_at = -math.inf
         self._last_setpoint_at = -math.inf
         self._last_reply_at = 0.0
+        self._reply_gaps: deque = deque(maxlen=64)  # (from, to) silences of the step reports
         self._rest_heading_deg: float | None = None
         self.max_missing_samples = 0
         self.recover_missing = True  # ask again for lost step reports (sitl-mock extension)
@@ -396,10 +405,13 @@ class PymavlinkLink(VehicleLink):
                 st.custom_mode = msg.custom_mode
                 st.base_mode = msg.base_mode
                 st.last_heartbeat = msg._rx_mono
+                st.heartbeat_times.append(msg._rx_mono)
                 st.heartbeats += 1
         if st.system_id and src[0] != st.system_id:
             return
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
+            if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
+                self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
             self._last_reply_at = msg._rx_mono
         for kinds, q in list(self._subscribers):
             if kind in kinds:
@@ -457,20 +469,43 @@ class PymavlinkLink(VehicleLink):
         with self._state_lock:
             return time.monotonic() - self._state.last_heartbeat
 
-    def _link_problem(self) -> str | None:
+    def _link_problem(self, silence_s: float = LINK_TIMEOUT_S) -> str | None:
+        """Why the link is down (no heartbeat for ``silence_s``), or None."""
         if self._reader_error is not None:
             return f"link lost: receive failed ({type(self._reader_error).__name__})"
         age = self._heartbeat_age()
-        if age > LINK_TIMEOUT_S:
+        if age > silence_s:
             return f"link lost: no heartbeat from the vehicle for {age:.1f} s"
         return None
+
+    def _link_gone(self) -> str | None:
+        """Why gcs-ilc should give up on the vehicle (silent past ``link_timeout_s``), or None.
+        Shorter gaps are outages the vehicle may come back from."""
+        return self._link_problem(self.link_timeout_s)
+
+    def _silent_between(self, t0: float, t1: float) -> bool:
+        """The vehicle's heartbeat paused (more than two periods) somewhere in [t0, t1]."""
+        with self._state_lock:
+            times = [h for h in self._state.heartbeat_times if t0 <= h <= t1]
+        edges = [t0, *times, t1]
+        gaps = np.diff(edges)
+        return bool(np.any(gaps > 2 * HEARTBEAT_PERIOD_S))
+
+    def _heard_around(self, t: float) -> bool:
+        """Vehicle heartbeats arrived within HEARD_WITHIN_S before and after time ``t``: the
+        link was carrying traffic when something sent at ``t`` reached the vehicle."""
+        with self._state_lock:
+            times = list(self._state.heartbeat_times)
+        before = any(t - HEARD_WITHIN_S <= h <= t for h in times)
+        after = any(t < h <= t + HEARD_WITHIN_S for h in times)
+        return before and after
 
     def _require_link(self, what: str):
         if self._conn is None or self.info is None:
             raise LinkError(f"{what}: not connected (call connect() first)")
-        problem = self._link_problem()
-        if problem:
-            raise LinkError(f"{what}: {problem}")
+        gone = self._link_gone()
+        if gone:
+            raise LinkError(f"{what}: {gone}")
 
     # ------------------------------------------------------------------ connect
     def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
@@ -566,13 +601,21 @@ class PymavlinkLink(VehicleLink):
 
     def _command(self, what: str, command: int, *params, done=None) -> None:
         """COMMAND_LONG with retries; VehicleRefused on a failure result. ``done()`` is evidence
-        that the command took effect although its ACK was lost (then no retransmit)."""
+        that the command took effect although its ACK was lost (then no retransmit).
+
+        A try sent into an outage proves nothing, so the command is retried every
+        COMMAND_RETRY_S for as long as the vehicle may still come back (``link_timeout_s`` of
+        silence). It gives up, with the reason, when COMMAND_TRIES_HEARD tries went unanswered
+        while the vehicle's heartbeats were arriving around them, or when the link is gone."""
         me = self._source[0]
         st = self._state
+        first = time.monotonic()
+        sends: list[float] = []
         with self._subscribe("COMMAND_ACK") as q:
-            for attempt in range(COMMAND_TRIES):
+            while True:
                 sent = time.monotonic()
-                self._send_command(command, attempt, *params)
+                self._send_command(command, min(len(sends), 255), *params)
+                sends.append(sent)
                 deadline = sent + COMMAND_RETRY_S
                 while True:
                     msg = self._get(q, min(0.05, deadline - time.monotonic()))
@@ -584,7 +627,7 @@ class PymavlinkLink(VehicleLink):
                         ):
                             continue
                         if msg.result == mavlink.MAV_RESULT_ACCEPTED:
-                            if attempt == 0:
+                            if len(sends) == 1:
                                 self._step_rtt_s.append(time.monotonic() - sent)
                             return
                         if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
@@ -595,10 +638,17 @@ class PymavlinkLink(VehicleLink):
                         return
                     if time.monotonic() >= deadline:
                         break
-        raise LinkError(
-            f"{what}: no COMMAND_ACK from vehicle {st.system_id}/{st.component_id} "
-            f"after {COMMAND_TRIES} tries over {COMMAND_TRIES * COMMAND_RETRY_S:g} s"
-        )
+                heard = sum(self._heard_around(t) for t in sends)
+                took = time.monotonic() - first
+                tries = f"{len(sends)} tries over {took:.1f} s"
+                if heard >= COMMAND_TRIES_HEARD:
+                    raise LinkError(
+                        f"{what}: no COMMAND_ACK from vehicle {st.system_id}/{st.component_id} "
+                        f"({tries}; {heard} of them sent while its heartbeats were arriving)"
+                    )
+                gone = self._link_gone()
+                if gone:
+                    raise LinkError(f"{what}: no COMMAND_ACK ({tries}): {gone}")
 
     def _set_mode(self, custom_mode: int, what: str):
         main, sub = wire.px4_mode_of(custom_mode)
@@ -779,12 +829,15 @@ class PymavlinkLink(VehicleLink):
                         f"{timeout_s:g} s (last heading "
                         f"{last_h if last_h is not None else float('nan'):.4f} deg)"
                     )
-                problem = self._link_problem()
-                if problem:
-                    raise LinkError(f"rest_at: {problem}")
+                gone = self._link_gone()
+                if gone:
+                    raise LinkError(f"rest_at: {gone}")
                 if self.lockstep:
                     give_up = min(LINK_TIMEOUT_S, max(0.05, deadline - now))
                     t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up)
+                    if t is None and self._silent_between(now, time.monotonic()):
+                        settled = 0  # an outage: keep stepping until the vehicle is back
+                        continue
                     if t is None:
                         raise LinkError(
                             f"rest_at: the vehicle made no step on our setpoints for "
@@ -1221,6 +1274,19 @@ class PymavlinkLink(VehicleLink):
             return self._fly_stream_lockstep(commands, stats, progress)
         return self._fly_stream_realtime(commands, stats, progress)
 
+    def _reply_silence(self, since: float) -> float:
+        """The longest pause in the vehicle's step reports after ``since`` (monotonic) and
+        within the last three heartbeat periods, the current one included: the link gap that
+        may have tripped the vehicle's offboard failsafe. (A mode change shows in a heartbeat
+        up to ~2 s after it happened, some steps past the gap that caused it.)"""
+        now = time.monotonic()
+        since = max(since, now - 3 * HEARTBEAT_PERIOD_S)
+        longest = now - max(self._last_reply_at, since)
+        for a, b in list(self._reply_gaps):
+            if b >= since:
+                longest = max(longest, b - max(a, since))
+        return longest
+
     def _judge_mode_change(self, reasons, stats, since_reply: float) -> bool:
         """After the vehicle stopped following: classify by its mode. True if classified."""
         deadline = time.monotonic() + HEARTBEAT_PERIOD_S * 1.5
@@ -1259,6 +1325,7 @@ class PymavlinkLink(VehicleLink):
         with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT") as q:
             self._before_lockstep_stream(q)
             self._drain(q, steps)
+            started = time.monotonic()
             for k, c in enumerate(commands):
                 t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
                 if t is None:
@@ -1296,7 +1363,8 @@ class PymavlinkLink(VehicleLink):
                 if valid_until is not None:
                     # the vehicle is not following: stop commanding at once, then classify
                     # (a long wait for that step means a link gap: offboard timed out)
-                    if not self._judge_mode_change(reasons, stats, max(gaps[valid_until:])):
+                    since = max(max(gaps[valid_until:]), self._reply_silence(started))
+                    if not self._judge_mode_change(reasons, stats, since):
                         echo = steps.target.get(round(t0 + valid_until * ts_ms))
                         reasons.append(
                             f"vehicle used target {echo:.4f} deg at sample "
@@ -1305,7 +1373,7 @@ class PymavlinkLink(VehicleLink):
                         )
                     break
                 if self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD:
-                    if self._judge_mode_change(reasons, stats, gap):
+                    if self._judge_mode_change(reasons, stats, self._reply_silence(started)):
                         break
                 if progress is not None and (k % 50 == 0 or k == n - 1):
                     progress(k + 1, n)
@@ -1354,7 +1422,7 @@ class PymavlinkLink(VehicleLink):
                     first_send = sent
                 mode = self._fresh_mode()
                 if mode != wire.CUSTOM_MODE_OFFBOARD:
-                    if self._judge_mode_change(reasons, stats, 0.0):
+                    if self._judge_mode_change(reasons, stats, self._reply_silence(first_send)):
                         break
                 problem = self._link_problem()
                 if problem:

@@ -209,6 +209,43 @@ def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
         link.close()
 
 
+def test_a_command_sent_into_an_outage_is_retried_until_the_vehicle_is_back(mock_factory):
+    """Issue 8: the outage (3 s, longer than MAVSDK-style 4 tries over 2 s) starts after the
+    first setpoint, so DO_SET_MODE OFFBOARD goes into it. The link keeps retrying while the
+    vehicle may still come back (vehicle.link_timeout_s), then rests and flies normally."""
+    h0 = 0.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--outage", "0.1,3")
+    link = open_link(mock.url_for_pymavlink, transport="stream", lockstep=True)
+    try:
+        link.connect(timeout_s=5)
+        started = time.monotonic()
+        link.rest_at(h0, 1e-6, 5, 20.0)
+        assert time.monotonic() - started > 2.5  # it really rode through the outage
+        rec = link.fly_trial(sine(h0), 0.1)
+        assert rec.valid, rec.reason
+    finally:
+        link.close()
+    stats = mock.stop()
+    assert stats["outages"] == 1 and stats["rx_dropped_outage"] > 0
+
+
+def test_a_vehicle_silent_past_the_link_timeout_is_given_up_with_the_reason(mock_factory):
+    """Past link_timeout_s of silence the command gives up and says why."""
+    h0 = 0.0
+    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--outage", "0.1,30")
+    link = open_link(mock.url_for_pymavlink, transport="stream", lockstep=True, link_timeout_s=2)
+    try:
+        link.connect(timeout_s=5)
+        started = time.monotonic()
+        with pytest.raises(
+            LinkError, match=r"link lost: no heartbeat from the vehicle for \d+\.\d s"
+        ):
+            link.rest_at(h0, 1e-6, 5, 20.0)
+        assert time.monotonic() - started < 6
+    finally:
+        link.close()
+
+
 def test_heading_e7_gives_1e6_agreement(mock_factory, transport):
     """With the mock's --heading-e7 the record takes the 1e-7 deg heading of each step and
     matches the plant to 1e-6 deg (ATTITUDE alone: float32, ~1e-5)."""
