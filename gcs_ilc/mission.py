@@ -1415,12 +1415,18 @@ def mission_to_yaml(mission: Mission) -> str:
             )
         },
     }
-    body = yaml.dump(
-        doc,
+    return "# gcs-ilc mission, resolved (overrides applied)\n" + dump_yaml(doc)
+
+
+def dump_yaml(data: Any) -> str:
+    """``data`` as YAML that gcs-ilc's loader reads back equal: a string that the loader would
+    take for a number (YAML 1.2 floats such as ``0E0`` or ``1e5``, which PyYAML's own dumper
+    leaves unquoted) is quoted."""
+    return yaml.dump(
+        data,
         Dumper=_Dumper,
         sort_keys=False,
         default_flow_style=False,
         allow_unicode=True,
         width=100,
     )
-    return "# gcs-ilc mission, resolved (overrides applied)\n" + body

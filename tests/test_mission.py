@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from gcs_ilc.errors import MissionError
@@ -19,6 +19,7 @@ from gcs_ilc.mission import (
     InverseSpec,
     LowpassSpec,
     Mission,
+    dump_yaml,
     load_mission,
     mission_to_yaml,
     parse_mission_text,
@@ -807,12 +808,33 @@ def missions(draw):
     return doc
 
 
+# Hypothesis found it: PyYAML's safe_dump writes the name 0E0 unquoted (no float under its
+# YAML 1.1 rules), and gcs-ilc, which reads YAML 1.2 floats, takes it for the number 0.0.
+NAME_0E0 = {**yaml.safe_load(BASE), "name": "0E0"}
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(missions())
+@example(NAME_0E0)
 def test_mission_to_yaml_round_trips(doc):
-    """parse(mission_to_yaml(parse(doc))) == parse(doc) for any valid mission."""
-    m = parse(yaml.safe_dump(doc))
+    """parse(mission_to_yaml(parse(doc))) == parse(doc) for any valid mission, written as YAML
+    the way gcs-ilc reads it (dump_yaml quotes what its loader would take for a number)."""
+    m = parse(dump_yaml(doc))
     text = mission_to_yaml(m)
     again = parse_mission_text(text, "again.yaml")
     assert again == m
     assert mission_to_yaml(again) == text
+
+
+@pytest.mark.parametrize("text", ["0E0", "1e5", "-2.5E-3", ".inf", "0x1F", "1_000", "null", "yes"])
+def test_names_that_look_like_numbers_survive_dump_yaml(text):
+    """A name that a YAML 1.2 reader takes for a number or a keyword stays a string through
+    dump_yaml (PyYAML's safe_dump leaves 0E0 and 1e5 bare, which gcs-ilc reads as floats)."""
+    doc = {**NAME_0E0, "name": text}
+    assert parse(dump_yaml(doc)).name == text
+
+
+def test_an_unquoted_number_as_name_is_bad_input():
+    """What a user's editor writes unquoted is read as YAML 1.2 does: name: 0E0 is a number."""
+    with pytest.raises(MissionError, match=r"m\.yaml:\d+: name: expected a non-empty .*, got 0\.0"):
+        parse(yaml.safe_dump(NAME_0E0))
