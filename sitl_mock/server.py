@@ -24,9 +24,9 @@ from collections import Counter, deque
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from .autopilot import PERSONALITIES
 from .config import ConfigError, MockConfig
 from .framing import FrameReader, SignatureChecker, signing_timestamp_now
+from .personalities import PERSONALITIES
 from .vehicle import Vehicle
 
 REALTIME_MIN_WAKE_S = 0.004  # px4/ardupilot in real time: run the inner loop in batches

@@ -8,13 +8,11 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_mock.autopilot import (
-    AP_MODES,
-    ON_GROUND,
-    PERSONALITIES,
-    PX4_MODES,
-)
+from sitl_mock.ardupilot import AP_MODES
+from sitl_mock.autopilot import ON_GROUND
 from sitl_mock.config import MockConfig
+from sitl_mock.personalities import PERSONALITIES
+from sitl_mock.px4 import PX4_MODES
 
 GCS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
 

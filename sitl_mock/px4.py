@@ -1,0 +1,469 @@
+"""The ``px4`` personality: PX4 multicopter as docs/autopilots.md describes it (OFFBOARD,
+AUTO.*, the offboard-loss failsafe, bytewise parameters, missions as PX4 re-encodes them)."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .autopilot import (
+    ACC_IGNORE,
+    ATTITUDE,
+    ESTIMATED,
+    EXTENDED_SYS_STATE,
+    FORCE_SET,
+    GLOBAL_FRAMES,
+    GLOBAL_POSITION_INT,
+    HOME_POSITION,
+    INT32,
+    INT_TYPES,
+    LOCAL_POSITION_NED,
+    MSG,
+    POSITION_TARGET_LOCAL_NED,
+    PX4_STREAM_SLACK_US,
+    REAL32,
+    RELATIVE_FRAMES,
+    SYS_STATUS,
+    VEL_IGNORE,
+    YAW_IGNORE,
+    YAW_RATE_IGNORE,
+    Autopilot,
+    f32,
+    wrap_2pi,
+)
+from .dynamics import wrap_deg
+
+
+def px4_mode(main: int, sub: int = 0) -> int:
+    """PX4 custom_mode: main_mode in bits 16-23, sub_mode in bits 24-31 (px4_custom_mode.h)."""
+    return main << 16 | sub << 24
+
+
+PX4_MODES = {
+    "MANUAL": px4_mode(1),
+    "ALTCTL": px4_mode(2),
+    "POSCTL": px4_mode(3),
+    "AUTO.READY": px4_mode(4, 1),
+    "AUTO.TAKEOFF": px4_mode(4, 2),
+    "AUTO.LOITER": px4_mode(4, 3),
+    "AUTO.MISSION": px4_mode(4, 4),
+    "AUTO.RTL": px4_mode(4, 5),
+    "AUTO.LAND": px4_mode(4, 6),
+    "ACRO": px4_mode(5),
+    "OFFBOARD": px4_mode(6),
+    "STABILIZED": px4_mode(7),
+}
+PX4_MODE_NAMES = {v: k for k, v in PX4_MODES.items()}
+PX4_NEEDS_RC = ("MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED")
+
+
+class ProtocolVersionMessage(mavlink.MAVLink_message):
+    """PROTOCOL_VERSION (300), which pymavlink's common dialect lacks: 3 x uint16, 2 x uint8[8],
+    CRC extra 217 (the C library's mavlink_msg_protocol_version.h)."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    crc_extra = 217
+    fieldnames = ["version", "min_version", "max_version"]
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, version: int, min_version: int, max_version: int):
+        super().__init__(self.id, self.msgname)
+        self._fieldnames = self.fieldnames
+        self._instance_field = self.instance_field
+        self._instance_offset = self.instance_offset
+        self.version, self.min_version, self.max_version = version, min_version, max_version
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        payload = struct.pack(
+            "<HHH8s8s", self.version, self.min_version, self.max_version, bytes(8), bytes(8)
+        )
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+
+class Px4(Autopilot):
+    """PX4 (multicopter): OFFBOARD, AUTO.*, offboard-loss failsafe, bytewise parameters."""
+
+    name = "px4"
+    autopilot_id = MSG.MAV_AUTOPILOT_PX4
+    nack = MSG.MAV_RESULT_TEMPORARILY_REJECTED
+    unknown_stream_result = MSG.MAV_RESULT_FAILED
+
+    def default_params(self):
+        limit = self.cfg.yaw_rate_limit_deg_s
+        return {
+            "MAV_SYS_ID": (self.cfg.system_id, INT32),
+            "MAV_TYPE": (2, INT32),
+            "COM_OF_LOSS_T": (self.cfg.offboard_timeout_s, REAL32),
+            "COM_OBL_RC_ACT": (0, INT32),
+            "COM_DISARM_PRFLT": (10.0, REAL32),
+            "COM_DISARM_LAND": (2.0, REAL32),
+            "MC_YAWRATE_MAX": (200.0 if limit is None else limit, REAL32),
+            "MIS_TAKEOFF_ALT": (2.5, REAL32),
+        }
+
+    def default_streams_us(self):
+        hz = {  # mavlink_main.cpp streams_mode_normal
+            ATTITUDE: 15.0,
+            GLOBAL_POSITION_INT: 5.0,
+            LOCAL_POSITION_NED: 1.0,
+            EXTENDED_SYS_STATE: 1.0,
+            POSITION_TARGET_LOCAL_NED: 1.5,
+            SYS_STATUS: 1.0,
+            HOME_POSITION: 0.5,
+        }
+        return {mid: int(1e6 / r) for mid, r in hz.items()}
+
+    def boot_mode(self):
+        return PX4_MODES["AUTO.LOITER"]
+
+    def yaw_limit_deg_s(self):
+        return self.param("MC_YAWRATE_MAX")
+
+    def mode_name(self, mode=None):
+        return PX4_MODE_NAMES.get(self.mode if mode is None else mode, "?")
+
+    def guided_mode(self):
+        return self.mode == PX4_MODES["OFFBOARD"]
+
+    def param_changed(self, name):
+        if name == "MC_YAWRATE_MAX":
+            self.path.rate_limit_deg_s = self.param(name)
+
+    def encode_param(self, value, ptype):
+        if ptype in INT_TYPES:  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return float(value)
+
+    def decode_param(self, value, ptype):
+        if ptype in INT_TYPES:
+            return float(struct.unpack("<i", struct.pack("<f", value))[0])
+        return float(value)
+
+    # --- telemetry: estimator stamps, PX4's MavlinkStream::update pacing
+    def _state_for(self, mid):
+        t, hdg, rate, p, v = self._est
+        return t // 1000, hdg, rate, p, v
+
+    def _due(self, mid, s):
+        dt = self.t_us - s.last_sent_us
+        if dt <= s.interval_us - PX4_STREAM_SLACK_US:
+            return False
+        if mid in ESTIMATED:
+            if s.last_sample == self._sample:
+                return False  # _att_sub.update(): nothing new since the last one
+            s.last_sample = self._sample
+        s.last_sent_us = s.last_sent_us + s.interval_us if 1.5 * s.interval_us > dt else self.t_us
+        return True
+
+    def _position_target_message(self):
+        if self.flying and self.guided_mode() and self.sp_position is not None:
+            p = self.sp_position
+            yaw = math.radians(wrap_deg(self._yaw_target_deg()))
+            return self.mav.position_target_local_ned_encode(
+                self._est[0] // 1000,
+                MSG.MAV_FRAME_LOCAL_NED,
+                VEL_IGNORE | ACC_IGNORE | YAW_RATE_IGNORE,
+                p[0],
+                p[1],
+                p[2],
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                yaw,
+                0.0,
+            )
+        return None
+
+    def _autopilot_version(self):
+        caps = (
+            MSG.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | MSG.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | MSG.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            | MSG.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | MSG.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )
+        return self.mav.autopilot_version_encode(
+            caps, 0x010F00FF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5034_4D4F_434B_0001
+        )
+
+    # --- modes and commands
+    def offboard_signal(self) -> bool:
+        return self.sp_time_us is not None and (
+            self.t_us - self.sp_time_us <= self.param("COM_OF_LOSS_T") * 1e6
+        )
+
+    def set_mode(self, mode, reason=""):
+        if mode != self.mode:
+            self._enter_hold()
+            if mode == PX4_MODES["OFFBOARD"]:  # holds until the next setpoint arrives
+                self.sp_position = self.sp_velocity = self.sp_yaw_deg = None
+            self.landing = mode == PX4_MODES["AUTO.LAND"] and self.flying
+            if mode != PX4_MODES["AUTO.TAKEOFF"]:
+                self.takeoff_z = None
+            if mode == PX4_MODES["AUTO.RTL"] and self.flying:
+                self.hold_position = [0.0, 0.0, self.loop.position[2]]
+            if mode == PX4_MODES["AUTO.TAKEOFF"]:
+                self._begin_takeoff()
+        super().set_mode(mode, reason)
+
+    def _mode_refusal(self, mode: int) -> str | None:
+        name = PX4_MODE_NAMES.get(mode)
+        if name is None or name == "AUTO.READY":
+            return "unsupported"
+        if name in PX4_NEEDS_RC:
+            return f"Switching to {name} is currently not available"
+        if name == "OFFBOARD" and not self.offboard_signal():
+            return "Switching to Offboard is currently not available"
+        if name == "AUTO.MISSION" and not self.mission:
+            return "Switching to Mission is currently not available"
+        return None
+
+    def set_mode_request(self, custom_mode):
+        refusal = self._mode_refusal(custom_mode)
+        if refusal == "unsupported":
+            return MSG.MAV_RESULT_UNSUPPORTED
+        if refusal is not None:
+            self.text(MSG.MAV_SEVERITY_CRITICAL, refusal)
+            return self.nack
+        self.set_mode(custom_mode)
+        return MSG.MAV_RESULT_ACCEPTED
+
+    def _cmd_do_set_mode(self, p, frame, msg):
+        if not int(p[0]) & MSG.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return MSG.MAV_RESULT_UNSUPPORTED, []
+        main, sub = int(p[1]), int(p[2]) if int(p[1]) == 4 else 0
+        return self.set_mode_request(px4_mode(main, sub)), []
+
+    def arming_refusal(self):
+        name = self.mode_name()
+        if (
+            name in PX4_NEEDS_RC
+            or (name == "OFFBOARD" and not self.offboard_signal())
+            or (name == "AUTO.MISSION" and not self.mission)
+        ):
+            return "Arming denied: Resolve system health failures first"
+        return None
+
+    def armed_now(self):
+        self.text(MSG.MAV_SEVERITY_INFO, "Armed by external command")
+        if self.mode == PX4_MODES["AUTO.TAKEOFF"]:
+            self._begin_takeoff()
+
+    def _takeoff_altitude_m(self) -> float:
+        alt = getattr(self, "_takeoff_amsl", None)
+        if alt is not None and math.isfinite(alt):
+            return alt - self.home[2]
+        return self.param("MIS_TAKEOFF_ALT")
+
+    def _begin_takeoff(self) -> None:
+        if not self.armed:
+            return
+        z = min(-self._takeoff_altitude_m(), self.loop.position[2])
+        self.hold_position = list(self.loop.position)
+        self.hold_yaw_deg = self.path.target_deg if self.flying else self.path.heading_deg
+        self.takeoff_z = z
+        self._start_flying()
+
+    def takeoff_complete(self):
+        self.set_mode(PX4_MODES["AUTO.LOITER"])
+
+    def _cmd_takeoff(self, p, frame, msg):
+        self._takeoff_amsl = p[6]
+        if self.mode == PX4_MODES["AUTO.TAKEOFF"]:
+            self._begin_takeoff()
+        else:
+            self.set_mode(PX4_MODES["AUTO.TAKEOFF"])
+        return MSG.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_land(self, p, frame, msg):
+        return self.set_mode_request(PX4_MODES["AUTO.LAND"]), []
+
+    def _cmd_rtl(self, p, frame, msg):
+        return self.set_mode_request(PX4_MODES["AUTO.RTL"]), []
+
+    def _cmd_mission_start(self, p, frame, msg):
+        return self.set_mode_request(PX4_MODES["AUTO.MISSION"]), []
+
+    def commands(self):
+        c = super().commands()
+        c[MSG.MAV_CMD_REQUEST_PROTOCOL_VERSION] = lambda p, f, m: (
+            MSG.MAV_RESULT_ACCEPTED,
+            [self._protocol_version()],
+        )
+        return c
+
+    @staticmethod
+    def _protocol_version():
+        # Mavlink::send_protocol_version: version = protocol (2) * 100, min 100, max 203
+        return ProtocolVersionMessage(200, 100, 203)
+
+    def _message(self, mid):
+        if mid == ProtocolVersionMessage.id:
+            return self._protocol_version()
+        return super()._message(mid)
+
+    # --- setpoints (mavlink_receiver.cpp handle_message_set_position_target_local_ned)
+    def accept_setpoint(self, msg):
+        if msg.coordinate_frame != MSG.MAV_FRAME_LOCAL_NED:
+            self.stats["setpoints_refused_frame"] += 1
+            self.text(
+                MSG.MAV_SEVERITY_CRITICAL,
+                "SET_POSITION_TARGET_LOCAL_NED coordinate frame "
+                f"{msg.coordinate_frame} unsupported",
+            )
+            return
+        m = msg.type_mask
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
+        fields = [math.nan if m & (1 << i) else vals[i] for i in range(9)]
+        pos, vel, acc = fields[0:3], fields[3:6], fields[6:9]
+        has = [any(math.isfinite(c) for c in g) for g in (pos, vel, acc)]
+        if has[2] and m & FORCE_SET:
+            self.text(
+                MSG.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported"
+            )
+            return
+        if not any(has):
+            self.stats["setpoints_invalid"] += 1
+            self.text(MSG.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid")
+            return
+        yaw = None if m & YAW_IGNORE else msg.yaw
+        if yaw is not None and not math.isfinite(yaw):
+            yaw = None
+        self.sp_time_us = self.t_us  # offboard_control_mode: proof of life in any mode
+        if self.mode != PX4_MODES["OFFBOARD"]:
+            return  # the trajectory setpoint is only published in OFFBOARD
+        cur = self.loop.position if self.sp_position is None else self.sp_position
+        new_pos = [pos[i] if math.isfinite(pos[i]) else cur[i] for i in range(3)]
+        new_vel = [v if math.isfinite(v) else 0.0 for v in vel] if has[1] else None
+        if not has[0]:
+            new_pos = list(cur)
+        self._store_setpoint(new_pos, new_vel, yaw)
+        if (
+            self.armed
+            and not self.flying
+            and (
+                (math.isfinite(pos[2]) and pos[2] < self.loop.position[2])
+                or (math.isfinite(vel[2]) and vel[2] < 0)
+                or (math.isfinite(acc[2]) and acc[2] < 0)
+            )
+        ):
+            self.hold_position = list(self.loop.position)
+            self._start_flying()
+
+    # --- timers: auto-disarm and the offboard-loss failsafe (vehicle time)
+    def _timers(self):
+        t = self.t_us
+        if self.armed and not self.flying:
+            if not self.took_off_since_arming:
+                limit = self.param("COM_DISARM_PRFLT")
+                if limit > 0 and t - self.armed_at_us >= limit * 1e6:
+                    self._disarm("preflight_timeout")
+            else:
+                limit = self.param("COM_DISARM_LAND")
+                if (
+                    limit > 0
+                    and self.landed_since_us is not None
+                    and (t - self.landed_since_us >= limit * 1e6)
+                ):
+                    self._disarm("landed")
+        if self.armed and self.mode == PX4_MODES["OFFBOARD"] and not self.offboard_signal():
+            # failsafe/framework.cpp: no action while disarmed
+            self.stats["offboard_losses"] += 1
+            action = int(self.param("COM_OBL_RC_ACT"))
+            # 0 Position, 1 Altitude, 2 Manual need RC: the mock has none, so the failsafe falls
+            # through to Hold; 3 Return, 4 Land, 5 Hold
+            mode = {3: "AUTO.RTL", 4: "AUTO.LAND"}.get(action, "AUTO.LOITER")
+            self.set_mode(PX4_MODES[mode], "offboard loss")
+        if (
+            self.cfg.takeover_at_s is not None
+            and not self._takeover_done
+            and t >= self.cfg.takeover_at_s * 1e6
+        ):
+            self._takeover_done = True
+            self.stats["takeovers"] += 1
+            self.set_mode(PX4_MODES["POSCTL"], "pilot")
+
+    def land_point(self):
+        return self.hold_position
+
+    # --- missions (mavlink_mission.cpp parse_mavlink_mission_item / format_mavlink_mission_item)
+    GLOBAL_CMDS = (16, 17, 19, 21, 22)
+    MISSION_FRAME_CMDS = (20, 93, 112, 114, 177, 178, 179, 183, 189)
+
+    def parse_item(self, msg):
+        frame, cmd = msg.frame, msg.command
+        if frame in GLOBAL_FRAMES:
+            if cmd not in self.GLOBAL_CMDS:
+                return MSG.MAV_MISSION_UNSUPPORTED, None
+            yaw = f32(wrap_2pi(f32(math.radians(msg.param4))))
+            it = {
+                "global": True,
+                "command": cmd,
+                "lat": msg.x,
+                "lon": msg.y,
+                "alt": f32(msg.z),
+                "relative": frame in RELATIVE_FRAMES,
+                "autocontinue": msg.autocontinue,
+                "p": [0.0, 0.0, 0.0, 0.0],
+            }
+            if cmd == 16:
+                it["p"] = [f32(msg.param1), f32(msg.param2), 0.0, yaw]
+            elif cmd == 17:
+                it["p"] = [0.0, 0.0, f32(msg.param3), yaw]
+            elif cmd == 19:
+                it["p"] = [f32(msg.param1), 0.0, f32(msg.param3), 1.0 if msg.param4 > 0 else 0.0]
+                it["raw_yaw"] = False
+            elif cmd == 21:
+                it["p"] = [0.0, f32(msg.param2), 0.0, yaw]
+            elif cmd == 22:
+                it["p"] = [0.0, 0.0, 0.0, yaw]
+            it["yaw_in_p4"] = cmd in (16, 17, 21, 22)
+            return MSG.MAV_MISSION_ACCEPTED, it
+        if frame == MSG.MAV_FRAME_MISSION:
+            if cmd not in self.MISSION_FRAME_CMDS:
+                return MSG.MAV_MISSION_UNSUPPORTED, None
+            return MSG.MAV_MISSION_ACCEPTED, {
+                "global": False,
+                "command": cmd,
+                "autocontinue": msg.autocontinue,
+                "p": [f32(msg.param1), f32(msg.param2), f32(msg.param3), f32(msg.param4)],
+                "x": msg.x,
+                "y": msg.y,
+                "z": f32(msg.z),
+            }
+        return MSG.MAV_MISSION_UNSUPPORTED_FRAME, None
+
+    def format_item(self, seq):
+        it = self.mission[seq]
+        p = list(it["p"])
+        if it["global"]:
+            if it.get("yaw_in_p4"):
+                p[3] = f32(math.degrees(p[3]))
+            frame = (
+                MSG.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+                if it["relative"]
+                else MSG.MAV_FRAME_GLOBAL_INT
+            )
+            x, y, z = it["lat"], it["lon"], it["alt"]
+        else:
+            frame, x, y, z = MSG.MAV_FRAME_MISSION, it["x"], it["y"], it["z"]
+        return {
+            "frame": frame,
+            "command": it["command"],
+            "current": int(seq == self.mission_current),
+            "autocontinue": it["autocontinue"],
+            "param1": p[0],
+            "param2": p[1],
+            "param3": p[2],
+            "param4": p[3],
+            "x": x,
+            "y": y,
+            "z": z,
+        }
