@@ -105,6 +105,9 @@ class ArduPilot(Autopilot):
     def guided_mode(self):
         return self.mode == AP_MODES["GUIDED"]
 
+    def returning(self):
+        return self.mode == AP_MODES["RTL"]
+
     def velocity_active(self):
         return self.t_us - self.guided_update_us <= self.param("GUID_TIMEOUT") * 1e6
 

@@ -354,6 +354,9 @@ class Autopilot:
             self.takeoff_z = None
             self.takeoff_complete()
             self.hold_position = point  # hold the takeoff point
+        if self.returning() and not self.landing and math.hypot(pos[0], pos[1]) < REACHED_M:
+            self.landing = True  # RTL: above home, then land
+            self.hold_position = [0.0, 0.0, pos[2]]
         if (
             self.takeoff_z is None
             and pos[2] >= -TOUCHDOWN_M
@@ -394,6 +397,10 @@ class Autopilot:
 
     def velocity_active(self) -> bool:
         return True
+
+    def returning(self) -> bool:
+        """In a return-to-launch mode."""
+        return False
 
     def takeoff_complete(self) -> None:
         pass

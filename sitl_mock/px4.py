@@ -129,6 +129,9 @@ class Px4(Autopilot):
     def guided_mode(self):
         return self.mode == PX4_MODES["OFFBOARD"]
 
+    def returning(self):
+        return self.mode == PX4_MODES["AUTO.RTL"]
+
     def param_changed(self, name):
         if name == "MC_YAWRATE_MAX":
             self.path.rate_limit_deg_s = self.param(name)

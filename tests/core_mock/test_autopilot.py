@@ -232,3 +232,20 @@ def test_px4_protocol_version_frame():
     crc.accumulate(bytes((217,)))
     assert struct.unpack("<H", frame[10 + plen : 12 + plen])[0] == crc.crc
     assert Harness("ardupilot").command(519) == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+@pytest.mark.parametrize("name,rtl", [("px4", (1, 4, 5)), ("ardupilot", (1, AP_MODES["RTL"]))])
+def test_rtl_returns_above_home_lands_and_disarms(name, rtl):
+    h = px4_hovering() if name == "px4" else Harness("ardupilot")
+    if name == "ardupilot":
+        assert h.command(176, 1, AP_MODES["GUIDED"]) == 0 and h.command(400, 1) == 0
+        assert h.command(22, 0, 0, 0, 0, 0, 0, 5.0) == 0
+        h.timesync(60)
+    h.setpoint(x=8.0, z=-5.0)
+    for _ in range(80):
+        h.setpoint(x=8.0, z=-5.0)
+    assert h.ap.loop.position[0] == pytest.approx(8.0, abs=0.1)
+    assert h.command(176, *rtl) == 0
+    h.timesync(250)  # fly back at up to 5 m/s, descend at 0.7 m/s, touch down, disarm
+    assert not h.ap.flying and not h.ap.armed
+    assert math.hypot(h.ap.loop.position[0], h.ap.loop.position[1]) < 0.2
