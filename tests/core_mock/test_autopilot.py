@@ -249,3 +249,13 @@ def test_rtl_returns_above_home_lands_and_disarms(name, rtl):
     h.timesync(250)  # fly back at up to 5 m/s, descend at 0.7 m/s, touch down, disarm
     assert not h.ap.flying and not h.ap.armed
     assert math.hypot(h.ap.loop.position[0], h.ap.loop.position[1]) < 0.2
+
+
+def test_lockstep_step_ms_and_timesync_answers():
+    """--step-ms 20 with a 0.1 s plant: five stepping messages per P(z) sample; each TIMESYNC is
+    answered with the vehicle time before its step (ns)."""
+    h = Harness("px4", step_ms=20.0)
+    h.timesync(10)
+    answers = [m.tc1 for m in h.out if m.get_type() == "TIMESYNC"]
+    assert answers == [k * 20_000_000 for k in range(10)]
+    assert h.ap.t_us == 200_000 and h.ap.stats["plant_samples"] == 2  # at 0 and 100 ms

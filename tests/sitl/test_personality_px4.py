@@ -299,3 +299,20 @@ def test_mavsdk_accepts_px4_telemetry_offboard_and_mission_raw(mock_factory):
         assert wait_for(lambda: tel.flight_mode() == FlightMode.HOLD)
     finally:
         sdk.destroy()
+
+
+def test_yaw_rate_limit_on_top_of_pz(px4):
+    """MC_YAWRATE_MAX set to 10 deg/s: a 60 deg yaw step turns at no more than that."""
+    mock, c = px4
+    c.mav.param_set_send(1, 1, b"MC_YAWRATE_MAX", 10.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert c.recv("PARAM_VALUE", cond=lambda m: m.param_id == "MC_YAWRATE_MAX").param_value == 10
+    airborne(c)
+    for _ in range(80):
+        setpoint(c, HOVER, math.radians(60.0))
+    att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
+    rates = [
+        math.degrees(b.yaw - a.yaw) / ((b.time_boot_ms - a.time_boot_ms) / 1000.0)
+        for a, b in zip(att, att[1:], strict=False)
+    ]
+    assert max(rates) <= 10.0 * 1.05  # ms truncation of the stamps
+    assert max(rates) > 9.0 and math.degrees(att[-1].yaw) > 55.0  # it did turn, at the limit
