@@ -1,0 +1,921 @@
+"""What the ``px4`` and ``ardupilot`` personalities share (``px4.py``, ``ardupilot.py``): a
+vehicle that behaves on the wire as that firmware does for everything gcs-ilc touches
+(``docs/autopilots.md`` has every fact and its source).
+
+No sockets here. Like :class:`sitl_mock.vehicle.Vehicle` the server feeds decoded messages to
+:meth:`Autopilot.handle` and calls :meth:`Autopilot.tick` with the wall time; unlike it, a
+personality has its own vehicle clock (integer microseconds since boot) moved by
+:meth:`Autopilot.advance_to`: in real time by the server, in lockstep by the stepping messages
+themselves (each SET_POSITION_TARGET_LOCAL_NED and each TIMESYNC request advances it one step).
+Within a step the inner loop runs as it would in real time: a 400 Hz tick (physics, the
+firmware's send loop, failsafe and disarm timers) and P(z) samples on the ``sample_time_s``
+grid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from .config import MockConfig
+from .dynamics import MeasurementNoise, unwrap_near, wrap_rad
+from .flight import HeadingPath, PositionLoop
+
+TICK_US = 2500  # the inner loop: ArduCopter's 400 Hz main loop; PX4's estimator runs every 4th
+TICK_PHASE_US = 1100  # ticks are not on the sample grid (the vehicle booted at its own time)
+ESTIMATOR_EVERY = 4  # PX4: a 100 Hz estimator output (vehicle_attitude, local/global position)
+PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
+EARTH_RADIUS_M = 6378137.0
+TAKEOFF_SPEED_M_S = 1.5
+LAND_SPEED_M_S = 0.7
+TOUCHDOWN_M = 0.05
+REACHED_M = 0.1
+
+MSG = mavlink
+ATTITUDE = MSG.MAVLINK_MSG_ID_ATTITUDE
+GLOBAL_POSITION_INT = MSG.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+LOCAL_POSITION_NED = MSG.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+EXTENDED_SYS_STATE = MSG.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+SYS_STATUS = MSG.MAVLINK_MSG_ID_SYS_STATUS
+HOME_POSITION = MSG.MAVLINK_MSG_ID_HOME_POSITION
+POSITION_TARGET_LOCAL_NED = MSG.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
+ESTIMATED = (ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED)  # PX4: sent on a new sample
+
+POS_IGNORE = 0x7
+VEL_IGNORE = 0x38
+ACC_IGNORE = 0x1C0
+FORCE_SET = 0x200
+YAW_IGNORE = 0x400
+YAW_RATE_IGNORE = 0x800
+
+ON_GROUND = MSG.MAV_LANDED_STATE_ON_GROUND
+IN_AIR = MSG.MAV_LANDED_STATE_IN_AIR
+TAKEOFF = MSG.MAV_LANDED_STATE_TAKEOFF
+LANDING = MSG.MAV_LANDED_STATE_LANDING
+
+GLOBAL_FRAMES = (
+    MSG.MAV_FRAME_GLOBAL,
+    MSG.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    MSG.MAV_FRAME_GLOBAL_INT,
+    MSG.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+)
+RELATIVE_FRAMES = (MSG.MAV_FRAME_GLOBAL_RELATIVE_ALT, MSG.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+
+INT_TYPES = (
+    MSG.MAV_PARAM_TYPE_INT8,
+    MSG.MAV_PARAM_TYPE_UINT8,
+    MSG.MAV_PARAM_TYPE_INT16,
+    MSG.MAV_PARAM_TYPE_UINT16,
+    MSG.MAV_PARAM_TYPE_INT32,
+    MSG.MAV_PARAM_TYPE_UINT32,
+)
+REAL32, INT32, INT16, INT8 = (
+    MSG.MAV_PARAM_TYPE_REAL32,
+    MSG.MAV_PARAM_TYPE_INT32,
+    MSG.MAV_PARAM_TYPE_INT16,
+    MSG.MAV_PARAM_TYPE_INT8,
+)
+
+F32 = np.float32
+
+
+def f32(x: float) -> float:
+    return float(F32(x))
+
+
+def wrap_2pi(x: float) -> float:
+    w = math.fmod(x, 2.0 * math.pi)
+    return w + 2.0 * math.pi if w < 0 else w
+
+
+@dataclass
+class _Upload:
+    peer: tuple[int, int]
+    count: int
+    items: list
+    next_seq: int
+    last_request_wall: float
+    retries: int = 0
+
+
+@dataclass
+class _Stream:
+    default_us: int | None  # None: off by default
+    interval_us: int | None
+    last_sent_us: int = 0
+    last_sample: int = -1  # PX4: the estimator sample last sent
+
+
+class Autopilot:
+    """What the two personalities share; subclasses hold the tables and the differences."""
+
+    name = "autopilot"
+    autopilot_id = MSG.MAV_AUTOPILOT_GENERIC
+    home = (473977420, 85455940, 488.0)  # lat e7, lon e7, AMSL m
+    nack = MSG.MAV_RESULT_FAILED  # how a refused command is ACKed
+    unknown_stream_result = MSG.MAV_RESULT_UNSUPPORTED  # SET_MESSAGE_INTERVAL, unknown id
+
+    def __init__(
+        self,
+        config: MockConfig,
+        send: Callable[[object], None],
+        now: float,
+        trace: Callable[[int, int, float, float, float], None] | None = None,
+    ):
+        self.cfg = config
+        self.send = send
+        self.trace = trace
+        self.mav = mavlink.MAVLink(
+            None, srcSystem=config.system_id, srcComponent=config.component_id
+        )
+        self.stats: Counter = Counter()
+        self.noise = MeasurementNoise(config.noise_std_deg, config.seed, False)
+        self.t_us = 0
+        self.sample_us = int(round(config.sample_time_s * 1e6))
+        self.step_us = int(round((config.step_ms or config.sample_time_s * 1000.0) * 1000.0))
+        self._next_plant_us = 0
+        self._last_plant_us = 0
+        self._next_tick_us = TICK_PHASE_US
+        self._tick_index = 0
+        self.params: OrderedDict[str, list] = OrderedDict(
+            (k, [float(v), t]) for k, (v, t) in self.default_params().items()
+        )
+        self.path = HeadingPath(
+            config.plant, config.initial_heading_deg, config.sample_time_s, self.yaw_limit_deg_s()
+        )
+        self.loop = PositionLoop()
+        self.armed = False
+        self.flying = False
+        self.took_off_since_arming = False
+        self.landed_since_us: int | None = 0
+        self.armed_at_us = 0
+        self.mode = self.boot_mode()
+        self.hold_position = list(self.loop.position)
+        self.hold_yaw_deg = self.path.heading_deg
+        self.sp_position: list | None = None  # the commanded point (NED m), None: hold
+        self.sp_velocity: list | None = None
+        self.sp_yaw_deg: float | None = None
+        self.sp_time_us: int | None = None  # vehicle time of the last accepted setpoint
+        self.takeoff_z: float | None = None  # climbing to this z (NED) in a takeoff
+        self.landing = False
+        self._takeover_done = False
+        self._text_id = 0
+        self.mission: list[dict] = []
+        self.mission_current = 0
+        self._upload: _Upload | None = None
+        self._param_until_us = -1
+        self.streams: dict[int, _Stream] = {
+            mid: _Stream(us, us) for mid, us in self.default_streams_us().items()
+        }
+        self._sample = 0  # PX4 estimator sample counter
+        self._est = self._snapshot()
+        self._reported_deg = self.path.heading_deg
+        self._next_heartbeat = now
+        self._heartbeat_due = False
+        self._handlers = {
+            "HEARTBEAT": lambda m, now: None,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
+            "SET_MODE": self._on_set_mode,
+            "MISSION_COUNT": self._on_mission_count,
+            "MISSION_ITEM_INT": self._on_mission_item_int,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "MISSION_REQUEST_INT": self._on_mission_request_int,
+            "MISSION_ACK": lambda m, now: None,
+            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+            "MISSION_SET_CURRENT": self._on_mission_set_current,
+            "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "REQUEST_DATA_STREAM": self._on_request_data_stream,
+        }
+
+    # ------------------------------------------------------------------ tables (subclasses)
+    def default_params(self) -> dict[str, tuple[float, int]]:
+        raise NotImplementedError
+
+    def default_streams_us(self) -> dict[int, int | None]:
+        raise NotImplementedError
+
+    def boot_mode(self) -> int:
+        raise NotImplementedError
+
+    def yaw_limit_deg_s(self) -> float:
+        raise NotImplementedError
+
+    def mode_name(self, mode: int | None = None) -> str:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ clocks
+    @property
+    def sim_time_s(self) -> float:
+        return self.t_us * 1e-6
+
+    @property
+    def time_boot_ms(self) -> int:
+        return self.t_us // 1000
+
+    @property
+    def playing(self) -> bool:
+        return False
+
+    def param(self, name: str) -> float:
+        return self.params[name][0]
+
+    def advance_to(self, t_end_us: int) -> None:
+        """Run the inner loop over [now, t_end_us): P(z) grid instants and 400 Hz ticks."""
+        while True:
+            te = min(self._next_plant_us, self._next_tick_us)
+            if te >= t_end_us:
+                break
+            self.t_us = te
+            if te == self._next_plant_us:
+                self._plant_instant()
+                self._next_plant_us += self.sample_us
+            else:
+                self._tick()
+                self._next_tick_us += TICK_US
+                self._tick_index += 1
+        self.t_us = max(self.t_us, t_end_us)
+
+    def step(self) -> None:
+        """Lockstep: one step of ``--step-ms``."""
+        self.stats["steps"] += 1
+        self.advance_to(self.t_us + self.step_us)
+
+    def next_event_us(self) -> int:
+        """Vehicle time of the next thing that sends something (real-time wake-up)."""
+        return min(self._next_plant_us, self._next_tick_us)
+
+    def tick(self, now: float) -> None:
+        """Wall-clock duties: heartbeat, mission-protocol retries."""
+        if now >= self._next_heartbeat or self._heartbeat_due:
+            self._heartbeat_due = False
+            self._send_heartbeat()
+            if now >= self._next_heartbeat:
+                self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
+        up = self._upload
+        if up is not None and now - up.last_request_wall > self.cfg.mission_timeout_s:
+            if up.retries >= self.cfg.mission_retries:
+                self.stats["mission_upload_timeouts"] += 1
+                self._upload = None
+                self._mission_ack(up.peer, MSG.MAV_MISSION_OPERATION_CANCELLED)
+            else:
+                up.retries += 1
+                self.stats["mission_request_retries"] += 1
+                self._request_item(up, now)
+
+    def next_wall_deadline(self) -> float:
+        t = -math.inf if self._heartbeat_due else self._next_heartbeat
+        if self._upload is not None:
+            t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
+        return t
+
+    # ------------------------------------------------------------------ the inner loop
+    def _plant_instant(self) -> None:
+        if not self.flying:
+            self.path.reset(self.path.heading_deg)  # yaw setpoints discarded on the ground
+        else:
+            self.path.sample(unwrap_near(self._yaw_target_deg(), self.path.target_deg))
+        self._last_plant_us = self.t_us
+        self.stats["plant_samples"] += 1
+        if self.trace is not None:
+            y = self.path.y_now
+            self.trace(self.t_us // 1000, -1, self.path.target_deg, y, y)
+
+    def _tick(self) -> None:
+        dt = TICK_US * 1e-6
+        if self.flying:
+            frac = (self.t_us - self._last_plant_us) / self.sample_us
+            self.path.advance(min(frac, 1.0), dt)
+            target, up, down = self._position_command(dt)
+            self.loop.step(dt, target, up, down)
+            self._check_flight_phase(target)
+        else:
+            self.path.rate_deg_s = 0.0
+            self.loop.hold()
+        self._timers()
+        if self._tick_index % ESTIMATOR_EVERY == 0:
+            self._sample += 1
+            self._est = self._snapshot()
+        self._send_streams()
+
+    def _snapshot(self):
+        """What the estimator publishes now: (t_us, heading_deg, yawrate_rad_s, pos, vel)."""
+        reported = self.path.heading_deg + self.noise.sample()
+        return (
+            self.t_us,
+            reported,
+            math.radians(self.path.rate_deg_s),
+            tuple(self.loop.position),
+            tuple(self.loop.velocity),
+        )
+
+    def _yaw_target_deg(self) -> float:
+        if self.guided_mode() and self.sp_yaw_deg is not None:
+            return self.sp_yaw_deg
+        return self.hold_yaw_deg
+
+    def _position_command(self, dt: float):
+        """The point the position loop flies to now, and the climb / descent speed limits."""
+        up, down = 2.5, 1.5
+        if self.takeoff_z is not None:
+            p = self.hold_position
+            return [p[0], p[1], self.takeoff_z], TAKEOFF_SPEED_M_S, down
+        if self.landing:
+            x, y, _ = self.land_point()
+            return [x, y, 1.0], up, LAND_SPEED_M_S
+        if self.guided_mode() and (self.sp_position is not None or self.sp_velocity is not None):
+            p = list(self.sp_position if self.sp_position is not None else self.loop.position)
+            if self.sp_velocity is not None and self.velocity_active():
+                for i in range(3):
+                    p[i] += self.sp_velocity[i] * dt
+                self.sp_position = p
+            return p, up, down
+        return list(self.hold_position), up, down
+
+    def land_point(self):
+        return self.hold_position
+
+    def _check_flight_phase(self, target) -> None:
+        pos = self.loop.position
+        if self.takeoff_z is not None and abs(pos[2] - self.takeoff_z) < REACHED_M:
+            point = [self.hold_position[0], self.hold_position[1], self.takeoff_z]
+            self.takeoff_z = None
+            self.takeoff_complete()
+            self.hold_position = point  # hold the takeoff point
+        if self.returning() and not self.landing and math.hypot(pos[0], pos[1]) < REACHED_M:
+            self.landing = True  # RTL: above home, then land
+            self.hold_position = [0.0, 0.0, pos[2]]
+        if (
+            self.takeoff_z is None
+            and pos[2] >= -TOUCHDOWN_M
+            and target[2] > -TOUCHDOWN_M
+            and self.loop.velocity[2] >= -0.05
+        ):
+            self._touchdown()
+
+    def _touchdown(self) -> None:
+        self.flying = False
+        self.landing = False
+        self.landed_since_us = self.t_us
+        self.loop.hold()
+        self.path.reset(self.path.heading_deg)
+        self.stats["touchdowns"] += 1
+        self.landed()
+
+    def _start_flying(self) -> None:
+        if not self.flying:
+            self.flying = True
+            self.took_off_since_arming = True
+            self.landed_since_us = None
+            self.path.reset(self.path.heading_deg)
+            self.stats["takeoffs"] += 1
+
+    def landed_state(self) -> int:
+        if not self.flying:
+            return ON_GROUND
+        if self.landing:
+            return LANDING
+        if self.takeoff_z is not None:
+            return TAKEOFF
+        return IN_AIR
+
+    # ------------------------------------------------------------------ mode hooks
+    def guided_mode(self) -> bool:
+        raise NotImplementedError
+
+    def velocity_active(self) -> bool:
+        return True
+
+    def returning(self) -> bool:
+        """In a return-to-launch mode."""
+        return False
+
+    def takeoff_complete(self) -> None:
+        pass
+
+    def landed(self) -> None:
+        pass
+
+    def _timers(self) -> None:
+        raise NotImplementedError
+
+    def _enter_hold(self) -> None:
+        self.hold_position = list(self.loop.position)
+        self.hold_yaw_deg = self.path.target_deg if self.flying else self.path.heading_deg
+
+    def set_mode(self, mode: int, reason: str = "") -> None:
+        if mode != self.mode:
+            self.stats["mode_changes"] += 1
+            self.mode = mode
+            self._heartbeat_due = True
+
+    def _disarm(self, reason: str) -> None:
+        if self.armed:
+            self.armed = False
+            self.takeoff_z = None
+            self.stats[f"disarms_{reason}"] += 1
+            self._heartbeat_due = True
+
+    # ------------------------------------------------------------------ dispatch
+    def handle(self, msg, now: float) -> None:
+        name = msg.get_type()
+        handler = self._handlers.get(name)
+        if handler is None:
+            self.stats["rx_ignored_types"] += 1
+            return
+        if name not in ("PING", "TIMESYNC") and (
+            getattr(msg, "target_system", 0) not in (0, self.cfg.system_id)
+            or getattr(msg, "target_component", 0) not in (0, self.cfg.component_id)
+        ):
+            self.stats["rx_not_for_us"] += 1
+            return
+        handler(msg, now)
+
+    @staticmethod
+    def _peer(msg) -> tuple[int, int]:
+        return msg.get_srcSystem(), msg.get_srcComponent()
+
+    def announce(self) -> None:
+        self._send_heartbeat()
+
+    def text(self, severity: int, text: str) -> None:
+        """STATUSTEXT; longer than 50 bytes: chunks sharing an id (MAVLink 2 STATUSTEXT.id)."""
+        self.stats["statustexts"] += 1
+        raw = text.encode()
+        if len(raw) <= 50:
+            self.send(self.mav.statustext_encode(severity, raw))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")  # a full last chunk is followed by an empty one (no terminator)
+        for seq, chunk in enumerate(chunks):
+            self.send(self.mav.statustext_encode(severity, chunk, self._text_id, seq))
+
+    # ------------------------------------------------------------------ telemetry
+    def base_mode(self) -> int:
+        base = MSG.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= MSG.MAV_MODE_FLAG_SAFETY_ARMED
+        return base
+
+    def system_status(self) -> int:
+        return MSG.MAV_STATE_ACTIVE if self.armed else MSG.MAV_STATE_STANDBY
+
+    def _heartbeat(self):
+        return self.mav.heartbeat_encode(
+            MSG.MAV_TYPE_QUADROTOR,
+            self.autopilot_id,
+            self.base_mode(),
+            self.mode,
+            self.system_status(),
+        )
+
+    def _send_heartbeat(self) -> None:
+        self.send(self._heartbeat())
+
+    def stamp_ms(self, mid: int) -> int:
+        raise NotImplementedError
+
+    def _latlon(self, north_m: float, east_m: float) -> tuple[int, int]:
+        lat0, lon0 = self.home[0] * 1e-7, self.home[1] * 1e-7
+        lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
+        lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+        return int(round(lat * 1e7)), int(round(lon * 1e7))
+
+    def _state_for(self, mid: int):
+        """(stamp_ms, heading_deg, yawrate, pos, vel) as the firmware reports it for ``mid``."""
+        raise NotImplementedError
+
+    def _message(self, mid: int):
+        if mid == ATTITUDE:
+            t, hdg, rate, _, _ = self._state_for(mid)
+            return self.mav.attitude_encode(
+                t, 0.0, 0.0, wrap_rad(math.radians(hdg)), 0.0, 0.0, rate
+            )
+        if mid == LOCAL_POSITION_NED:
+            t, _, _, p, v = self._state_for(mid)
+            return self.mav.local_position_ned_encode(t, p[0], p[1], p[2], v[0], v[1], v[2])
+        if mid == GLOBAL_POSITION_INT:
+            t, hdg, _, p, v = self._state_for(mid)
+            lat, lon = self._latlon(p[0], p[1])
+            return self.mav.global_position_int_encode(
+                t,
+                lat,
+                lon,
+                int(round((self.home[2] - p[2]) * 1000)),
+                int(round(-p[2] * 1000)),
+                int(round(v[0] * 100)),
+                int(round(v[1] * 100)),
+                int(round(v[2] * 100)),
+                int(round(hdg % 360.0 * 100.0)) % 36000,
+            )
+        if mid == EXTENDED_SYS_STATE:
+            return self.mav.extended_sys_state_encode(
+                MSG.MAV_VTOL_STATE_UNDEFINED, self.landed_state()
+            )
+        if mid == SYS_STATUS:
+            sensors = 0x0020_002F
+            return self.mav.sys_status_encode(
+                sensors, sensors, sensors, 100, 12600, 100, 90, 0, 0, 0, 0, 0, 0
+            )
+        if mid == HOME_POSITION:
+            return self.mav.home_position_encode(
+                self.home[0],
+                self.home[1],
+                int(round(self.home[2] * 1000)),
+                0.0,
+                0.0,
+                0.0,
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                self.t_us,
+            )
+        if mid == POSITION_TARGET_LOCAL_NED:
+            return self._position_target_message()
+        if mid == MSG.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self._autopilot_version()
+        if mid == MSG.MAVLINK_MSG_ID_HEARTBEAT:
+            return self._heartbeat()
+        if mid == MSG.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return self.mav.mission_current_encode(self.mission_current, self.mission_count())
+        return None
+
+    def _position_target_message(self):
+        return None
+
+    def _autopilot_version(self):
+        raise NotImplementedError
+
+    def _send_streams(self) -> None:
+        for mid, s in self.streams.items():
+            if s.interval_us is None or not self._due(mid, s):
+                continue
+            out = self._message(mid)
+            if out is not None:
+                self.send(out)
+                self.stats[f"stream_{mid}"] += 1
+
+    def _due(self, mid: int, s: _Stream) -> bool:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, msg, now: float) -> None:
+        self.stats["commands"] += 1
+        is_int = msg.get_type() == "COMMAND_INT"
+        p = (
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            float(msg.x) if is_int else msg.param5,
+            float(msg.y) if is_int else msg.param6,
+            msg.z if is_int else msg.param7,
+        )
+        frame = msg.frame if is_int else None
+        handler = self.commands().get(msg.command)
+        extra: list = []
+        if handler is None:
+            self.stats["commands_unsupported"] += 1
+            result = MSG.MAV_RESULT_UNSUPPORTED
+        else:
+            try:
+                result, extra = handler(p, frame, msg)
+            except (ValueError, OverflowError):
+                self.stats["invalid_values"] += 1
+                result = MSG.MAV_RESULT_DENIED
+        if result != MSG.MAV_RESULT_ACCEPTED:
+            self.stats[f"command_{msg.command}_result_{result}"] += 1
+        self.send(
+            self.mav.command_ack_encode(
+                msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+        for out in extra:
+            self.send(out)
+
+    def commands(self) -> dict:
+        return {
+            MSG.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            MSG.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            MSG.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda p, f, m: (
+                MSG.MAV_RESULT_ACCEPTED,
+                [self._autopilot_version()],
+            ),
+            MSG.MAV_CMD_GET_HOME_POSITION: lambda p, f, m: (
+                MSG.MAV_RESULT_ACCEPTED,
+                [self._message(HOME_POSITION)],
+            ),
+            MSG.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
+            MSG.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            MSG.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            MSG.MAV_CMD_NAV_LAND: self._cmd_land,
+            MSG.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
+            MSG.MAV_CMD_MISSION_START: self._cmd_mission_start,
+        }
+
+    def _cmd_set_message_interval(self, p, frame, msg):
+        if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+            return MSG.MAV_RESULT_DENIED, []
+        mid = int(round(p[0]))
+        s = self.streams.get(mid)
+        if s is None:
+            return self.unknown_stream_result, []
+        if p[1] < 0:
+            s.interval_us = None
+        elif p[1] == 0:
+            s.interval_us = s.default_us
+        else:
+            s.interval_us = max(int(p[1]), 1000)
+        s.last_sent_us = self.t_us - (s.interval_us or 0)
+        self.stats["message_intervals_set"] += 1
+        return MSG.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_request_message(self, p, frame, msg):
+        if not math.isfinite(p[0]):
+            return MSG.MAV_RESULT_DENIED, []
+        out = self._message(int(round(p[0])))
+        if out is None:
+            return MSG.MAV_RESULT_UNSUPPORTED, []
+        return MSG.MAV_RESULT_ACCEPTED, [out]
+
+    def _cmd_do_set_mode(self, p, frame, msg):
+        raise NotImplementedError
+
+    def _cmd_arm_disarm(self, p, frame, msg):
+        if not math.isfinite(p[0]):
+            raise ValueError("arm: NaN")
+        forced = int(round(p[1])) == FORCE_MAGIC if math.isfinite(p[1]) else False
+        if p[0] >= 0.5:
+            if self.armed:
+                return MSG.MAV_RESULT_ACCEPTED, []
+            refusal = None if forced else self.arming_refusal()
+            if refusal is not None:
+                self.text(MSG.MAV_SEVERITY_CRITICAL, refusal)
+                return self.nack, []
+            self.armed = True
+            self.armed_at_us = self.t_us
+            self.took_off_since_arming = False
+            self.landed_since_us = self.t_us
+            self.stats["arms"] += 1
+            self._heartbeat_due = True
+            self.armed_now()
+            return MSG.MAV_RESULT_ACCEPTED, []
+        if not self.armed:
+            return MSG.MAV_RESULT_ACCEPTED, []
+        if self.flying and not forced:  # mock choice: no disarm in the air unless forced
+            return self.nack, []
+        self._disarm("command")
+        if self.flying:
+            self.flying = False  # forced in the air: it falls; the mock puts it on the ground
+            self.loop.position[2] = 0.0
+            self.loop.hold()
+        return MSG.MAV_RESULT_ACCEPTED, []
+
+    def arming_refusal(self) -> str | None:
+        raise NotImplementedError
+
+    def armed_now(self) -> None:
+        pass
+
+    def _cmd_takeoff(self, p, frame, msg):
+        raise NotImplementedError
+
+    def _cmd_land(self, p, frame, msg):
+        raise NotImplementedError
+
+    def _cmd_rtl(self, p, frame, msg):
+        raise NotImplementedError
+
+    def _cmd_mission_start(self, p, frame, msg):
+        raise NotImplementedError
+
+    def _on_set_mode(self, msg, now: float) -> None:
+        if msg.target_system not in (0, self.cfg.system_id):
+            return
+        self.set_mode_request(msg.custom_mode)
+
+    def set_mode_request(self, custom_mode: int) -> int:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ setpoints
+    def _on_setpoint(self, msg, now: float) -> None:
+        self.stats["setpoints"] += 1
+        self.accept_setpoint(msg)
+        if self.cfg.lockstep:
+            self.step()
+
+    def accept_setpoint(self, msg) -> None:
+        raise NotImplementedError
+
+    def _store_setpoint(self, pos, vel, yaw_rad) -> None:
+        self.sp_position = pos
+        self.sp_velocity = vel
+        if yaw_rad is not None:
+            self.sp_yaw_deg = unwrap_near(math.degrees(yaw_rad), self.path.target_deg)
+        self.sp_time_us = self.t_us
+
+    # ------------------------------------------------------------------ small services
+    def _on_timesync(self, msg, now: float) -> None:
+        if msg.tc1 != 0:
+            return
+        self.send(self.mav.timesync_encode(self.t_us * 1000, msg.ts1))
+        if self.cfg.lockstep:
+            self.step()
+
+    def _on_ping(self, msg, now: float) -> None:
+        if msg.target_system == 0:
+            self.send(
+                self.mav.ping_encode(
+                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                )
+            )
+
+    def _on_request_data_stream(self, msg, now: float) -> None:
+        pass
+
+    # ------------------------------------------------------------------ parameters
+    def _param_value(self, index: int):
+        name = list(self.params)[index]
+        value, ptype = self.params[name]
+        return self.mav.param_value_encode(
+            name.encode(), self.encode_param(value, ptype), ptype, len(self.params), index
+        )
+
+    def encode_param(self, value: float, ptype: int) -> float:
+        return float(value)
+
+    def decode_param(self, value: float, ptype: int) -> float:
+        return float(value)
+
+    @staticmethod
+    def _param_name(msg) -> str:
+        pid = msg.param_id
+        return pid if isinstance(pid, str) else pid.decode(errors="replace")
+
+    def _on_param_request_list(self, msg, now: float) -> None:
+        self.stats["param_lists"] += 1
+        self._param_until_us = self.t_us + len(self.params) * TICK_US
+        for i in range(len(self.params)):
+            self.send(self._param_value(i))
+
+    def _on_param_request_read(self, msg, now: float) -> None:
+        names = list(self.params)
+        pid = self._param_name(msg)
+        if 0 <= msg.param_index < len(names):
+            self.send(self._param_value(msg.param_index))
+        elif pid in names:
+            self.send(self._param_value(names.index(pid)))
+
+    def _on_param_set(self, msg, now: float) -> None:
+        names = list(self.params)
+        pid = self._param_name(msg)
+        if pid not in names:
+            self.stats["param_set_unknown"] += 1
+            return
+        ptype = self.params[pid][1]
+        value = self.decode_param(msg.param_value, ptype)
+        if math.isfinite(value):
+            self.params[pid][0] = float(int(value)) if ptype in INT_TYPES else f32(value)
+            self.stats["params_set"] += 1
+            self.param_changed(pid)
+        self.send(self._param_value(names.index(pid)))
+
+    def param_changed(self, name: str) -> None:
+        pass
+
+    # ------------------------------------------------------------------ missions
+    def mission_count(self) -> int:
+        return len(self.mission)
+
+    def max_mission_items(self) -> int:
+        return 2000
+
+    def _mission_ack(self, peer, result: int, mission_type: int = 0) -> None:
+        self.send(self.mav.mission_ack_encode(peer[0], peer[1], result, mission_type))
+
+    def _request_item(self, up: _Upload, now: float) -> None:
+        up.last_request_wall = now
+        self.send(self.mav.mission_request_int_encode(up.peer[0], up.peer[1], up.next_seq))
+
+    def _on_mission_count(self, msg, now: float) -> None:
+        peer = self._peer(msg)
+        if msg.mission_type != MSG.MAV_MISSION_TYPE_MISSION:
+            self._mission_ack(peer, MSG.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        self.stats["mission_uploads_started"] += 1
+        if msg.count > self.max_mission_items():
+            self._mission_ack(peer, MSG.MAV_MISSION_NO_SPACE)
+            return
+        if msg.count == 0:
+            self.clear_mission()
+            self._upload = None
+            self._mission_ack(peer, MSG.MAV_MISSION_ACCEPTED)
+            return
+        self._upload = _Upload(peer, msg.count, [], 0, now)
+        self._request_item(self._upload, now)
+
+    def _on_mission_item_int(self, msg, now: float) -> None:
+        up = self._upload
+        peer = self._peer(msg)
+        if msg.mission_type != MSG.MAV_MISSION_TYPE_MISSION:
+            return
+        if up is None or peer != up.peer:
+            if self.mission and msg.seq == self.mission_count() - 1:  # our final ACK was lost
+                self._mission_ack(peer, MSG.MAV_MISSION_ACCEPTED)
+            else:
+                self.stats["mission_items_unexpected"] += 1
+            return
+        if msg.seq >= up.count or msg.seq > up.next_seq:
+            self.stats["out_of_range_seq"] += 1
+            return
+        if msg.seq < up.next_seq:
+            self.stats["mission_items_duplicate"] += 1
+            self._request_item(up, now)
+            return
+        result, item = self.parse_item(msg)
+        if result != MSG.MAV_MISSION_ACCEPTED:
+            self._upload = None
+            self.stats["mission_uploads_refused"] += 1
+            self._mission_ack(peer, result)
+            return
+        up.items.append(item)
+        up.next_seq += 1
+        up.retries = 0
+        if up.next_seq < up.count:
+            self._request_item(up, now)
+            return
+        self.mission = up.items
+        self.mission_current = 0
+        self._upload = None
+        self.stats["mission_uploads_completed"] += 1
+        self._mission_ack(peer, MSG.MAV_MISSION_ACCEPTED)
+
+    def _on_mission_request_list(self, msg, now: float) -> None:
+        peer = self._peer(msg)
+        n = self.mission_count() if msg.mission_type == MSG.MAV_MISSION_TYPE_MISSION else 0
+        self.stats["mission_downloads_started"] += 1
+        self.send(self.mav.mission_count_encode(peer[0], peer[1], n, msg.mission_type))
+
+    def _on_mission_request_int(self, msg, now: float) -> None:
+        peer = self._peer(msg)
+        if msg.mission_type != MSG.MAV_MISSION_TYPE_MISSION or msg.seq >= self.mission_count():
+            self.stats["out_of_range_seq"] += 1
+            return
+        f = self.format_item(msg.seq)
+        self.stats["mission_items_sent"] += 1
+        self.send(
+            self.mav.mission_item_int_encode(
+                peer[0],
+                peer[1],
+                msg.seq,
+                f["frame"],
+                f["command"],
+                f["current"],
+                f["autocontinue"],
+                f["param1"],
+                f["param2"],
+                f["param3"],
+                f["param4"],
+                f["x"],
+                f["y"],
+                f["z"],
+            )
+        )
+
+    def _on_mission_clear_all(self, msg, now: float) -> None:
+        if msg.mission_type in (MSG.MAV_MISSION_TYPE_MISSION, MSG.MAV_MISSION_TYPE_ALL):
+            self.clear_mission()
+        self._upload = None
+        self._mission_ack(self._peer(msg), MSG.MAV_MISSION_ACCEPTED, msg.mission_type)
+
+    def _on_mission_set_current(self, msg, now: float) -> None:
+        if msg.seq >= self.mission_count():
+            self.stats["out_of_range_seq"] += 1
+            return
+        self.mission_current = msg.seq
+        self.send(self.mav.mission_current_encode(msg.seq, self.mission_count()))
+
+    def clear_mission(self) -> None:
+        self.mission = []
+        self.mission_current = 0
+
+    def parse_item(self, msg) -> tuple[int, dict | None]:
+        raise NotImplementedError
+
+    def format_item(self, seq: int) -> dict:
+        raise NotImplementedError
