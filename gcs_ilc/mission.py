@@ -55,6 +55,7 @@ GRID_TOLERANCE = 1e-9  # |t/Ts - round(t/Ts)| below this counts as on the sample
 MAX_SAMPLES = 1_000_000
 MAX_LOWPASS_ORDER = 10
 MAX_KMN = 10
+MAX_TRIALS = 10_000  # trials in one campaign (ilc.trials, --trials, resume --trials)
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,7 +150,7 @@ class IlcSpec:
     L: FilterSpec | InverseSpec
     compensator: CompensatorSpec | None
     sigma: float = 1e-5
-    convergence: str = "paper"
+    convergence: str = "plateau"
     plateau_tolerance: float = 0.02
     plateau_trials: int = 2
     trials: int = 14
@@ -164,8 +165,8 @@ class VehicleSpec:
     transport: str = "upload"
     signing_key_file: Path | None = None
     signing_key_env: str | None = None
-    rest_tolerance_deg: float = 0.01
-    rest_samples: int = 5
+    rest_tolerance_deg: float = 0.05
+    rest_samples: int = 200
     rest_timeout_s: float = 120.0
     connect_timeout_s: float = 20.0
     trial_retries: int = 3
@@ -1015,10 +1016,10 @@ class _Checker:
         L = self.l_filter(m["L"], model) if "L" in m else None
         comp = self.compensator(m["compensator"]) if "compensator" in m else _MISSING
         sigma = self.get(m, path, "sigma", 1e-5, self.number, gt=0)
-        conv = self.get(m, path, "convergence", "paper", self.choice, CONVERGENCE_RULES)
+        conv = self.get(m, path, "convergence", "plateau", self.choice, CONVERGENCE_RULES)
         ptol = self.get(m, path, "plateau_tolerance", 0.02, self.number, gt=0, lt=1)
         ptrials = self.get(m, path, "plateau_trials", 2, self.integer, ge=1)
-        trials = self.get(m, path, "trials", 14, self.integer, ge=1)
+        trials = self.get(m, path, "trials", 14, self.integer, ge=1, le=MAX_TRIALS)
         guard = self.get(m, path, "guard", True, self.boolean)
         band = self.get(m, path, "band_hz", 1.0, self.number, gt=0, le=nyq)
         if None in (q, L, sigma, conv, ptol, ptrials, trials, guard, band) or comp is _MISSING:
@@ -1192,8 +1193,8 @@ class _Checker:
                 "both",
             )
             key_env = _MISSING
-        tol = g(m, path, "rest_tolerance_deg", 0.01, self.number, gt=0)
-        samples = g(m, path, "rest_samples", 5, self.integer, ge=1)
+        tol = g(m, path, "rest_tolerance_deg", 0.05, self.number, gt=0)
+        samples = g(m, path, "rest_samples", 200, self.integer, ge=1)
         rest_to = g(m, path, "rest_timeout_s", 120.0, self.number, gt=0)
         conn_to = g(m, path, "connect_timeout_s", 20.0, self.number, gt=0)
         retries = g(m, path, "trial_retries", 3, self.integer, ge=0)

@@ -70,13 +70,17 @@ sitl:
   noise_frozen: false         # true: the same noise realisation every trial
   seed: 1
 
-# Safety bounds; these defaults are safe for a real vehicle and never bind here.
+# Safety bounds.  These values are for sitl-mock, NOT for a real vehicle: they let the exact
+# inverse of this mission's model through, and its learned command is violent (design 2 on this
+# reference: the learning signal starts at 47.5 deg, so the first command of the learned trial
+# jumps 47.5 deg away from the vehicle's resting heading at t = 0; it peaks at 81 deg and
+# 951 deg/s; `gcs-ilc simulate missions/default.yaml`, then `gcs-ilc plot` shows it against
+# these bounds).  Before flying a real vehicle, delete this section to get the built-in
+# conservative bounds (45 deg, 45 deg, 180 deg/s; PX4's default yaw-rate limit is 200 deg/s,
+# docs/defaults.md), lower ilc.L.gain or Q's cutoff until the learned command stays inside them,
+# and look at the command figure of a simulated run first.
 safety:
-  # Bounds apply to the learning signal before a command is sent (never after).  Without this
-  # section gcs-ilc uses 45 deg, 45 deg and 180 deg/s (PX4's default yaw-rate limit is 200
-  # deg/s), conservative for a real vehicle.  The exact inverse L of this mission asks for far
-  # more at the reference's corners (design 2 on this reference peaks at 81 deg and 951 deg/s),
-  # so the shipped missions allow it; the vehicle's own yaw-rate limit still governs its motion.
+  # Bounds apply to the learning signal before a command is sent (never after).
   max_command_deviation_deg: 150.0  # |u - r| bound on any command
   max_learning_signal_deg: 150.0    # |s_j| bound
   max_learning_rate_deg_s: 1500.0   # |s_j[t] - s_j[t-1]| / Ts bound

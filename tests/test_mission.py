@@ -123,6 +123,10 @@ def test_defaults_and_grid():
     assert m.vehicle.backend == "pymavlink" and m.vehicle.lockstep is None
     assert m.safety.max_command_deviation_deg == 45.0
     assert m.ilc.guard and m.ilc.band_hz == 1.0
+    # the defaults missions/default.yaml argues for (its comments say why)
+    assert m.ilc.convergence == "plateau" and m.ilc.plateau_tolerance == 0.02
+    assert m.ilc.plateau_trials == 2
+    assert m.vehicle.rest_samples == 200 and m.vehicle.rest_tolerance_deg == 0.05
     assert m.source == "m.yaml"
     assert isinstance(m.reference, np.ndarray)
     m.reference[0] = 99  # a copy
@@ -472,7 +476,12 @@ BROKEN = [
     (
         "trials_zero",
         sub("trials: 5", "trials: 0"),
-        "m.yaml:12: ilc.trials: expected an integer >= 1, got 0",
+        "m.yaml:12: ilc.trials: expected an integer from 1 to 10000, got 0",
+    ),
+    (
+        "trials_huge",
+        sub("trials: 5", "trials: 99999999999999999999"),
+        "m.yaml:12: ilc.trials: expected an integer from 1 to 10000, got 99999999999999999999",
     ),
     (
         "sigma_negative",
@@ -554,7 +563,7 @@ def test_all_problems_are_reported_in_file_order():
     text += "vehicle: {backend: dronekit}\n"
     assert problems(text) == [
         "m.yaml:2: sample_time_s: expected a number > 0, got -1",
-        "m.yaml:12: ilc.trials: expected an integer >= 1, got 0",
+        "m.yaml:12: ilc.trials: expected an integer from 1 to 10000, got 0",
         "m.yaml:13: vehicle.backend: expected one of pymavlink, mavsdk, got 'dronekit'",
     ]
 
@@ -620,7 +629,7 @@ def test_broken_override(overrides, expected):
 def test_file_problems_come_before_override_problems():
     text = sub("trials: 5", "trials: 0")
     assert problems(text, ["vehicle.transport=tcp"]) == [
-        "m.yaml:12: ilc.trials: expected an integer >= 1, got 0",
+        "m.yaml:12: ilc.trials: expected an integer from 1 to 10000, got 0",
         "--set:1: vehicle.transport: expected one of upload, stream, got 'tcp'",
     ]
 
@@ -637,7 +646,7 @@ def test_broken_file_names_the_file(tmp_path):
     f.write_text(sub("trials: 5", "trials: five"))
     with pytest.raises(MissionError) as info:
         load_mission(f)
-    assert info.value.problems == [f"{f}:12: ilc.trials: expected an integer >= 1, got 'five'"]
+    assert info.value.problems == [f"{f}:12: ilc.trials: expected an integer from 1 to 10000, got 'five'"]
 
 
 def test_csv_problems_name_the_csv_line(tmp_path):

@@ -1,0 +1,161 @@
+"""Regenerate docs/defaults.md: every mission key, whether it is required, its built-in default.
+
+    python docs/make_defaults.py          # rewrite docs/defaults.md
+    python docs/make_defaults.py --check  # exit 1 when docs/defaults.md is out of date
+
+The defaults are not copied by hand: a mission holding only the required keys is validated by
+gcs_ilc.mission and the resolved mission is read back, so the table shows what the validator
+really fills in. A key without a line in DESCRIPTIONS below shows up as "(not described)" and the
+test of this file fails until it is described.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import yaml
+
+from gcs_ilc.mission import mission_to_yaml, parse_mission_text
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "docs" / "defaults.md"
+
+# The smallest valid mission: only what has no default. Each value here is a required key.
+MINIMAL = """\
+name: minimal
+sample_time_s: 0.1
+reference: {waypoints: [[0, 0], [1, 10]]}
+model: {num: [0, 0.01241], den: [0.9829, -1.775, 0.8041]}
+ilc:
+  Q: {lowpass: {cutoff_hz: 0.6, order: 2}}
+  L: {inverse_of: model}
+  compensator: {design: 2}
+"""
+
+REQUIRED = {
+    "name": "free text, one printable line without / or \\; names the run folder",
+    "sample_time_s": "Ts (s): one command and one heading sample per Ts",
+    "reference": "the heading trajectory: waypoints, sine or csv (see missions/default.yaml)",
+    "model": "nominal closed-loop model P-hat {num, den} in powers of z^-1",
+    "ilc.Q": "Q filter: {lowpass: {cutoff_hz, order}} or {num, den, lead}",
+    "ilc.L": "learning filter: {inverse_of: model} or {num, den, lead}",
+    "ilc.compensator": "Δ of eq. (12): {design: 1..4}, {k, m, n} or none",
+}
+
+DESCRIPTIONS = {
+    "ilc.Q.lowpass.zero_phase": "run the low-pass forward and backward (no phase lag)",
+    "ilc.Q.lowpass.edge": "how the zero-phase pass treats the trial's ends: hold|zero|odd|even",
+    "ilc.L.gain": "gain on the inverse of the model",
+    "ilc.L.method": "inverse: auto | exact | zpetc (auto: exact when minimum-phase)",
+    "ilc.sigma": "convergence threshold σ of eq. (6)",
+    "ilc.convergence": "paper = eq. (6) as written; plateau = the noise-robust rule (README)",
+    "ilc.plateau_tolerance": "plateau rule: relative change of ||e_j|| counted as flat",
+    "ilc.plateau_trials": "plateau rule: that many flat trials in a row",
+    "ilc.trials": "valid trials learned from (1 to 10000; --trials overrides)",
+    "ilc.guard": "withdraw a Δ term whose converged error is not below the last one",
+    "ilc.band_hz": "band of interest of the checks (5), (9), (17), Hz",
+    "vehicle.connection": "sitl (start the embedded sitl-mock) or a connection URL",
+    "vehicle.backend": "pymavlink | mavsdk (mavsdk needs the gcs-ilc[mavsdk] extra)",
+    "vehicle.transport": "upload (onboard playback) | stream (setpoints from the ground)",
+    "vehicle.signing_key_file": "MAVLink 2 signing key file (64 hex characters); none: unsigned",
+    "vehicle.signing_key_env": "or an environment variable holding the key",
+    "vehicle.rest_tolerance_deg": "at rest when the heading changes by less than this per sample",
+    "vehicle.rest_samples": "... for this many consecutive samples (200 = 20 s at 10 Hz)",
+    "vehicle.rest_timeout_s": "give up resting after this long (s)",
+    "vehicle.connect_timeout_s": "wait this long for the vehicle's first answer (s)",
+    "vehicle.trial_retries": "an invalid trial is flown again at most this many times",
+    "vehicle.lockstep": "the vehicle's clock is stepped by the ground (null: only the embedded"
+    " sitl-mock)",
+    "sitl.plant": "true closed-loop dynamics of the simulated vehicle (null: the model)",
+    "sitl.noise_std_deg": "measurement noise on the reported heading (std, deg)",
+    "sitl.noise_frozen": "true: the same noise realisation every trial",
+    "sitl.seed": "noise seed",
+    "sitl.initial_heading_deg": "the embedded sitl-mock's heading at boot (null: the reference's"
+    " first heading)",
+    "safety.max_command_deviation_deg": "bound on |u - r| of every command sent (deg)",
+    "safety.max_learning_signal_deg": "bound on |s_j| (deg)",
+    "safety.max_learning_rate_deg_s": "bound on |s_j[t] - s_j[t-1]| / Ts (deg/s)",
+    "safety.abort_error_growth": "stop when ||e_j|| exceeds this times the best so far",
+    "safety.abort_on_mode_change": "stop when the vehicle leaves the commanded mode (always true)",
+}
+
+
+def _leaves(doc, prefix=""):
+    for key, value in doc.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and value and not {"num", "den"} <= set(value):
+            yield from _leaves(value, dotted + ".")
+        else:
+            yield dotted, value
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_cell(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_cell(v) for v in value) + "]"
+    return str(value)
+
+
+def _escape(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def render() -> str:
+    resolved = yaml.safe_load(mission_to_yaml(parse_mission_text(MINIMAL, source="minimal")))
+    given = yaml.safe_load(MINIMAL)
+    lines = [
+        "# Mission keys and their built-in defaults",
+        "",
+        "Generated by `python docs/make_defaults.py` from the mission validator itself (a mission",
+        "holding only the required keys, validated and read back); a test fails when this file",
+        "is out of date. `missions/default.yaml` explains each key in context.",
+        "",
+        "## Required keys",
+        "",
+        "| key | what |",
+        "|---|---|",
+    ]
+    lines += [f"| `{k}` | {_escape(v)} |" for k, v in REQUIRED.items()]
+    lines += [
+        "",
+        "## Keys with a default",
+        "",
+        "| key | default | what |",
+        "|---|---|---|",
+    ]
+    for dotted, value in _leaves(resolved):
+        top = dotted.split(".")[0]
+        if any(dotted == r or dotted.startswith(r + ".") for r in REQUIRED) and (
+            dotted not in DESCRIPTIONS
+        ):
+            continue  # part of a required value (given in MINIMAL, not a default)
+        if top in given and not isinstance(given[top], dict):
+            continue
+        if dotted == "sitl.plant":
+            value = None  # resolved to the model; the default is "the model"
+        text = DESCRIPTIONS.get(dotted, "(not described)")
+        lines.append(f"| `{dotted}` | `{_cell(value)}` | {_escape(text)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    text = render()
+    if "--check" in argv:
+        if not OUT.exists() or OUT.read_text() != text:
+            print(f"{OUT} is out of date: run python docs/make_defaults.py", file=sys.stderr)
+            return 1
+        return 0
+    OUT.write_text(text)
+    print(OUT)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
