@@ -40,13 +40,15 @@ def run_campaign(
     trials: int | None = None,
     on_trial: Callable[[TrialResult], None] | None = None,
     on_progress: Callable[[int, int, int], None] | None = None,
+    on_phase: Callable[..., None] | None = None,
 ) -> CampaignOutcome:
     """Fly until ``trials`` valid trials (default: the mission's ``ilc.trials``) have been
     learned from, committing every trial to ``run`` before the next one starts. Continues from
     the run's committed state, so the same call resumes an interrupted campaign.
 
     Raises SafetyAbort, PilotTookOver or LinkError after committing what was flown; the caller
-    leaves the vehicle holding.
+    leaves the vehicle holding. ``on_phase(name, **fields)`` is told when the campaign starts
+    ("start": target, learned, trial) and before each rest ("resting") and flight ("flying").
     """
     mission: Mission = run.mission
     target = mission.ilc.trials if trials is None else int(trials)
@@ -58,6 +60,8 @@ def run_campaign(
     vehicle, safety = mission.vehicle, mission.safety
     run.meta["target_trials"] = target
     run.set_status("running")
+    phase = on_phase or (lambda name, **fields: None)
+    phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
 
     while state.iteration < target:
         k = progress.next_trial
@@ -65,12 +69,14 @@ def run_campaign(
         run_started = time.monotonic()
         link.set_tlog(run.tlog_path(k))
         try:
+            phase("resting", trial=k, heading_deg=float(r[0]))
             link.rest_at(
                 float(r[0]),
                 vehicle.rest_tolerance_deg,
                 vehicle.rest_samples,
                 vehicle.rest_timeout_s,
             )
+            phase("flying", trial=k, samples=int(r.size))
             record = link.fly_trial(
                 command,
                 mission.sample_time_s,
@@ -151,3 +157,100 @@ def run_campaign(
 
 def _jsonable(v) -> bool:
     return isinstance(v, bool | int | float | str) or v is None
+
+
+@dataclass(frozen=True)
+class ReplayOutcome:
+    run: RunFolder
+    norms: tuple  # ||e|| of each valid replayed trial
+
+
+def replay_campaign(
+    run: RunFolder,
+    link: VehicleLink,
+    replay: tuple,
+    trials: int | None = None,
+    on_trial: Callable[[TrialResult], None] | None = None,
+    on_progress: Callable[[int, int, int], None] | None = None,
+    on_phase: Callable[..., None] | None = None,
+) -> ReplayOutcome:
+    """Fly the fixed command ``replay = (source_run_path, command_deg)`` ``trials`` times
+    (valid ones; default 1) and record them like a campaign, without learning: ``s`` stays the
+    learned ``command - r`` of the source run. Resumable like a campaign."""
+    mission: Mission = run.mission
+    target = 1 if trials is None else int(trials)
+    r = mission.reference
+    t = np.asarray(mission.time_s)
+    command = np.asarray(replay[1], dtype=float)
+    loaded = run.load_state()
+    state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    state = replace(state, s=command - r)
+    progress = replace(progress, retries=0)
+    vehicle = mission.vehicle
+    run.meta["target_trials"] = target
+    run.set_status("running")
+    phase = on_phase or (lambda name, **fields: None)
+    phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
+    while state.iteration < target:
+        k = progress.next_trial
+        started = time.monotonic()
+        link.set_tlog(run.tlog_path(k))
+        try:
+            phase("resting", trial=k, heading_deg=float(r[0]))
+            link.rest_at(
+                float(r[0]),
+                vehicle.rest_tolerance_deg,
+                vehicle.rest_samples,
+                vehicle.rest_timeout_s,
+            )
+            phase("flying", trial=k, samples=int(r.size))
+            record = link.fly_trial(
+                command,
+                mission.sample_time_s,
+                None
+                if on_progress is None
+                else (lambda done, total, k=k: on_progress(k, done, total)),
+            )
+        finally:
+            link.set_tlog(None)
+        y = unwrap_against(record.heading_deg, r)
+        e = r - y
+        valid = bool(record.valid) and bool(np.all(np.isfinite(e)))
+        norm = _error_norm(e)
+        result = TrialResult(
+            trial=k,
+            iteration=state.iteration,
+            valid=valid,
+            reason="" if valid else (record.reason or "samples missing"),
+            error_norm=norm,
+            law_terms=state.n_terms,
+            converged=False,
+            law_updated=False,
+            time_s=t,
+            reference_deg=r,
+            command_deg=command,
+            response_deg=y,
+            error_deg=e,
+            vehicle_time_ms=np.asarray(record.vehicle_time_ms),
+            notes=("replay: no learning",),
+            extra={"duration_s": round(time.monotonic() - started, 6), "eq6": False},
+        )
+        if valid:
+            state = replace(
+                state,
+                norms=state.norms + (norm,),
+                converged=state.converged + (False,),
+                law_terms=state.law_terms + (state.n_terms,),
+            )
+            progress = replace(progress, next_trial=k + 1, retries=0)
+        else:
+            progress = replace(progress, next_trial=k + 1, retries=progress.retries + 1)
+        run.commit_trial(result, state, progress)
+        if on_trial:
+            on_trial(result)
+        if not valid and record.stats.get("pilot_took_over"):
+            raise PilotTookOver(f"trial {k}: {result.reason}")
+        if progress.retries > vehicle.trial_retries:
+            raise LinkError(f"trial {k}: {progress.retries} invalid trials in a row; giving up")
+    run.set_status("done")
+    return ReplayOutcome(run, state.norms)

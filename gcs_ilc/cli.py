@@ -1,5 +1,7 @@
-"""``gcs-ilc``: thin argparse over the library. ``main(argv) -> exit code``.
+"""gcs-ilc: fly a repetitive heading manoeuvre on a MAVLink vehicle (PX4, ArduPilot, sitl-mock)
+again and again, and make it better every trial with iterative learning control.
 
+``main(argv) -> exit code``; each command is a thin function over the library.
 Exit status: 0 done; 1 the campaign stopped early or a check failed; 2 bad input.
 """
 
@@ -7,21 +9,59 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import shlex
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from gcs_ilc.errors import GcsIlcError, LinkError, MissionError, RunFolderError, SafetyAbort
 
 EXIT_OK, EXIT_STOPPED, EXIT_BAD_INPUT = 0, 1, 2
 
+DESCRIPTION = """\
+A MAVLink ground station that flies one heading manoeuvre trial after trial and refines the
+command sequence with iterative learning control (Q-filtered ILC plus a compensation term each
+time the error converges). `fly` flies a vehicle (by default an embedded sitl-mock), `simulate`
+runs the same campaign with no MAVLink, `check` tests a design before flying; `export`, `plot`
+and `report` read a run folder.
+"""
+EPILOG = """\
+examples:
+  gcs-ilc check missions/default.yaml
+  gcs-ilc fly missions/default.yaml
+  gcs-ilc fly missions/default.yaml --connect udpin:0.0.0.0:14550 --events events.jsonl
+  gcs-ilc export runs/RUN --format csv
+exit status: 0 done; 1 stopped early (safety abort, vehicle lost, pilot took over,
+interrupted) or a check failed; 2 bad input (one line per problem, no traceback).
+"""
 
-def _positive_int(text: str) -> int:
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("gcs-ilc")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "unknown"
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def _trial_count(text: str) -> int:
+    from gcs_ilc.mission import MAX_TRIALS
+
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+        raise argparse.ArgumentTypeError(
+            f"expected an integer from 1 to {MAX_TRIALS}, got {text!r}"
+        ) from None
+    if not 1 <= value <= MAX_TRIALS:
+        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {MAX_TRIALS}, got {value}")
     return value
 
 
@@ -32,90 +72,246 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="gcs-ilc", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = _Parser(
+        prog="gcs-ilc",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"gcs-ilc {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
 
-    def mission_args(sp):
-        sp.add_argument("mission", type=Path, help="mission YAML")
+    def mission_args(sp, required=True):
+        sp.add_argument(
+            "mission",
+            type=Path,
+            nargs=None if required else "?",
+            help="mission YAML (missions/default.yaml documents every key; docs/defaults.md"
+            " lists the defaults)",
+        )
         sp.add_argument(
             "--set",
             dest="overrides",
             action="append",
             default=[],
             metavar="dotted.key=value",
-            help="override one mission value (repeatable)",
+            help="override one mission value, e.g. ilc.compensator.design=3 (repeatable)",
+        )
+
+    def campaign_args(sp):
+        sp.add_argument(
+            "--out",
+            type=Path,
+            metavar="DIR",
+            help="run folder to create (default: runs/STAMP-NAME); must not exist or be empty",
+        )
+        sp.add_argument(
+            "--trials",
+            type=_trial_count,
+            metavar="N",
+            help="valid trials to learn from, 1 to 10000 (default: the mission's ilc.trials)",
+        )
+        output_args(sp)
+
+    def output_args(sp):
+        sp.add_argument(
+            "--quiet",
+            action="store_true",
+            help="print no per-trial lines and no status line (the summary still prints)",
+        )
+        sp.add_argument(
+            "--events",
+            type=Path,
+            metavar="FILE",
+            help="append the live status as JSON lines to FILE (one event per phase, sample"
+            " batch, trial and end; see README 'Live status')",
         )
 
     sp = sub.add_parser(
-        "simulate", help="the campaign against the mission's sitl.plant, no MAVLink"
+        "simulate",
+        help="the campaign against the mission's sitl.plant, no MAVLink",
+        description="Run the campaign with the mission's sitl.plant (and its noise) standing in"
+        " for the vehicle. Prints one line per trial and writes a run folder.",
     )
     mission_args(sp)
-    sp.add_argument("--out", type=Path, help="run folder (default: runs/STAMP-NAME)")
+    campaign_args(sp)
+
+    sp = sub.add_parser(
+        "fly",
+        help="the campaign over MAVLink (embedded sitl-mock by default)",
+        description="Fly the campaign over MAVLink. With vehicle.connection: sitl and no"
+        " --connect, starts its own sitl-mock (lockstep) and stops it afterwards. The run folder"
+        " is created once the vehicle has answered. With --replay RUN, flies that run's learned"
+        " command without learning.",
+    )
+    mission_args(sp, required=False)
     sp.add_argument(
-        "--trials", type=_positive_int, help="valid trials to learn from (default: ilc.trials)"
+        "--connect",
+        metavar="URL",
+        help="vehicle URL, e.g. udpin:0.0.0.0:14550, tcp:HOST:PORT, /dev/ttyACM0,57600 (mavsdk:"
+        " udpin://0.0.0.0:14540); default: the mission's vehicle.connection",
     )
-    sp.add_argument("--quiet", action="store_true", help="no per-trial lines")
+    sp.add_argument(
+        "--backend",
+        choices=("pymavlink", "mavsdk"),
+        help="MAVLink library (default: the mission's vehicle.backend; mavsdk needs"
+        " pip install 'gcs-ilc[mavsdk]')",
+    )
+    sp.add_argument(
+        "--replay",
+        type=Path,
+        metavar="RUN",
+        help="fly the learned command of run folder RUN (its mission unless MISSION is given),"
+        " --trials times (default 1), without learning",
+    )
+    campaign_args(sp)
 
-    sp = sub.add_parser("fly", help="the campaign over MAVLink")
+    sp = sub.add_parser(
+        "check",
+        help="design checks (5), (9), (17) and the finite-trial truth",
+        description="Validate the mission and print the paper's design checks over the band of"
+        " interest and the predicted final errors. Exit 1 when a check fails.",
+    )
     mission_args(sp)
-    sp.add_argument("--connect", help="vehicle URL (default: the mission's vehicle.connection)")
-    sp.add_argument("--backend", choices=("pymavlink", "mavsdk"))
-    sp.add_argument("--out", type=Path)
-    sp.add_argument("--trials", type=_positive_int)
-    sp.add_argument("--quiet", action="store_true")
+    sp.add_argument(
+        "--plot",
+        type=Path,
+        metavar="DIR",
+        help="also write Bode plots of P, Q, L and of Λ, Γ, Ω (Figs. 2 and 7) as PNG into DIR",
+    )
 
-    sp = sub.add_parser("check", help="design checks (5), (9), (17) and the finite-trial truth")
-    mission_args(sp)
-    sp.add_argument("--plot", type=Path, metavar="DIR", help="write Bode plots (Figs. 2 and 7)")
+    sp = sub.add_parser(
+        "resume",
+        help="continue an interrupted campaign, or extend a finished one with --trials",
+        description="Continue a campaign from its last complete trial with the same learning"
+        " state. A flown run reconnects to its vehicle (or starts a new embedded sitl-mock).",
+    )
+    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    sp.add_argument(
+        "--connect", metavar="URL", help="vehicle URL (default: the one the run was flown with)"
+    )
+    sp.add_argument(
+        "--trials",
+        type=_trial_count,
+        metavar="N",
+        help="learn from N valid trials in all (default: the run's target); more than a"
+        " finished run has extends it",
+    )
+    output_args(sp)
 
-    sp = sub.add_parser("resume", help="continue an interrupted campaign")
-    sp.add_argument("run_dir", type=Path)
-    sp.add_argument("--connect")
-    sp.add_argument("--quiet", action="store_true")
-
-    sp = sub.add_parser("export", help="write a campaign as csv, mat or json")
-    sp.add_argument("run_dir", type=Path)
-    sp.add_argument("--format", required=True, choices=("csv", "mat", "json"))
-    sp.add_argument("-o", "--output", type=Path)
-
-    sp = sub.add_parser("plot", help="PNG figures of one or several runs")
-    sp.add_argument("run_dirs", type=Path, nargs="+")
+    sp = sub.add_parser(
+        "export",
+        help="write a campaign as csv, mat or json, or its learned command",
+        description="Write a run for analysis (README 'Run folder and export' lists every"
+        " column and its unit). Prints the paths written.",
+    )
+    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    sp.add_argument(
+        "--format",
+        required=True,
+        choices=("csv", "mat", "json", "command"),
+        help="csv: run.csv, trials.csv, samples.csv; json: campaign.json; mat: campaign.mat;"
+        " command: command.csv, the learned command sequence (time_s,command_deg)",
+    )
     sp.add_argument(
         "-o",
         "--output",
         type=Path,
+        metavar="PATH",
+        help="folder (csv) or file (json, mat, command); default: RUN_DIR/export/",
+    )
+
+    sp = sub.add_parser(
+        "plot",
+        help="PNG figures of one or several runs",
+        description="Write PNG figures of each run; prints the paths written.",
+    )
+    sp.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run folders")
+    sp.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="DIR",
         help="output folder (default: ./plots); each run's figures go to OUT/<run folder name>/,"
         " several runs also get OUT/error-norms-overlay.png; never inside a run folder",
     )
 
-    sp = sub.add_parser("report", help="one self-contained HTML report of a run")
-    sp.add_argument("run_dir", type=Path)
+    sp = sub.add_parser(
+        "report",
+        help="one self-contained HTML report of a run",
+        description="Write one HTML file (figures embedded, no network); prints its path.",
+    )
+    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
     sp.add_argument(
         "-o",
         "--output",
         type=Path,
+        metavar="FILE",
         help="HTML file (default: RUN_DIR.report.html beside the run folder)",
     )
     return p
 
 
+# --- output that survives a closed pipe (gcs-ilc ... | head) -------------------------------
+def _stdout_gone() -> None:
+    """stdout's reader left: send the rest of our output to /dev/null and carry on (a campaign
+    must not stop because nobody reads its trial lines)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
+def _out(text: str = "") -> None:
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        _stdout_gone()
+
+
+def _err(text: str) -> None:
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (BrokenPipeError, ValueError):
+        pass
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (systemd, docker, CI): handled exactly like Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return _COMMANDS[args.command](args)
     except MissionError as exc:
         for line in exc.problems:
-            print(line, file=sys.stderr)
+            _err(line)
         return EXIT_BAD_INPUT
     except RunFolderError as exc:
-        print(f"gcs-ilc: {exc}", file=sys.stderr)
+        _err(f"gcs-ilc: {exc}")
         return EXIT_BAD_INPUT
     except GcsIlcError as exc:
-        print(f"gcs-ilc: {exc}", file=sys.stderr)
+        _err(f"gcs-ilc: {exc}")
         return EXIT_STOPPED
-    except KeyboardInterrupt:  # before a campaign started (inside one, _campaign handles it)
-        print("gcs-ilc: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:  # before a campaign started (inside one, _campaign does)
+        _err(f"gcs-ilc: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}")
         return EXIT_STOPPED
+    except BrokenPipeError:
+        _stdout_gone()
+        return EXIT_STOPPED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 # --- commands -----------------------------------------------------------------------------
@@ -125,95 +321,190 @@ def _load(args):
     return load_mission(args.mission, args.overrides)
 
 
-def _trial_printer(quiet: bool):
-    previous = {}
+def require_backend(backend: str) -> None:
+    """The mavsdk backend is an extra: say how to get it rather than fail deep inside."""
+    if backend == "mavsdk":
+        import importlib.util
 
-    def show(res):
-        if quiet:
+        if importlib.util.find_spec("mavsdk") is None:
+            raise MissionError(
+                [
+                    "--backend: expected the mavsdk package for the mavsdk backend (install it"
+                    " with: pip install 'gcs-ilc[mavsdk]'), got it not installed"
+                ]
+            )
+
+
+class Console:
+    """What the operator sees (trial lines on stdout, the status line on stderr) and the
+    machine-readable events (``--events``)."""
+
+    def __init__(self, quiet: bool = False, events_path: Path | None = None):
+        from gcs_ilc.status import Status
+
+        self.quiet = quiet
+        self.events_file = None
+        if events_path is not None:
+            try:
+                self.events_file = open(events_path, "a", encoding="utf-8")  # noqa: SIM115
+            except OSError as exc:
+                raise RunFolderError(
+                    f"--events: expected a writable file, got {events_path}: {exc.strerror}"
+                ) from None
+        self.status = Status(events=self.events_file, show=not quiet)
+        self._previous_norm = None
+
+    @classmethod
+    def of(cls, value) -> Console:
+        return value if isinstance(value, Console) else cls(quiet=bool(value))
+
+    def trial(self, res) -> None:
+        self.status.trial_done(res)
+        if self.quiet:
             return
         change = ""
-        last = previous.get("norm")
+        last = self._previous_norm
         if res.valid and last:
             change = f"{100.0 * (res.error_norm - last) / last:+8.2f}%"
         if res.valid:
-            previous["norm"] = res.error_norm
+            self._previous_norm = res.error_norm
         flags = []
-        if res.converged:
-            flags.append("converged")
+        if res.eq6:
+            flags.append("converged (eq. 6)")
+        if res.converged and not res.eq6:  # the mission's plateau rule
+            flags.append("plateau")
         if res.law_updated:
             flags.append("law updated")
         if not res.valid:
             flags.append(f"INVALID: {res.reason}")
         flags.extend(res.notes)
-        norm = "nan" if not math.isfinite(res.error_norm) else f"{res.error_norm:.6g}"
-        print(
+
+        def g(x, width):
+            return f"{'nan' if not math.isfinite(x) else f'{x:.6g}':>{width}s}"
+
+        line = (
             f"trial {res.trial:3d}  j={res.iteration:<3d} {'valid' if res.valid else 'invalid':7s}"
-            f" |e|={norm:>11s} {change:>9s}  terms={res.law_terms}  {'; '.join(flags)}",
-            flush=True,
+            f" |e|={g(res.error_norm, 11)} {change:>9s}  rms={g(res.rms_error_deg, 9)}"
+            f"  max={g(res.max_error_deg, 9)} deg  terms={res.law_terms}  {'; '.join(flags)}"
         )
+        _out(line.rstrip())
 
-    return show
+    def close(self, exit_code: int | None = None) -> None:
+        """Close the events file; an end event goes in first if the campaign never ended
+        (e.g. the vehicle never answered)."""
+        if exit_code is not None and not self.status.ended:
+            self.status.end("stopped before the campaign", exit_code)
+        if self.events_file is not None:
+            self.events_file.close()
+            self.events_file = None
 
 
-def _progress_printer(quiet: bool):
-    if quiet or not sys.stderr.isatty():
-        return None
-
-    def show(trial, done, total):
-        print(
-            f"\r  trial {trial}: {done}/{total} samples",
-            end="" if done < total else "\r",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    return show
+def _finishing(console: Console, work) -> int:
+    """``work()``'s exit code; the events file is closed with an end event whatever happens."""
+    rc = EXIT_STOPPED
+    try:
+        rc = work()
+        return rc
+    except (MissionError, RunFolderError):
+        rc = EXIT_BAD_INPUT
+        raise
+    finally:
+        console.close(rc)
 
 
 def _summary(run, outcome_text: str) -> None:
-    print(
+    where = shlex.quote(str(run.path))
+    _out(
         f"{outcome_text}\nrun folder: {run.path}\n"
-        f"  export: gcs-ilc export {run.path} --format csv\n"
-        f"  plot:   gcs-ilc plot {run.path}\n"
-        f"  report: gcs-ilc report {run.path}"
+        f"  export: gcs-ilc export {where} --format csv\n"
+        f"  plot:   gcs-ilc plot {where}\n"
+        f"  report: gcs-ilc report {where}"
     )
 
 
-def _campaign(run, link, quiet: bool, trials=None) -> int:
-    from gcs_ilc.campaign import run_campaign
+def _safe_status(run, status: str) -> None:
+    try:
+        run.set_status(status)
+    except OSError as exc:  # the disk that failed may refuse this too; the state is intact
+        _err(f"gcs-ilc: could not record status {status!r} in run.json: {exc.strerror}")
+
+
+def _campaign(run, link, console, trials=None, replay=None) -> int:
+    """Run (or replay) the campaign on ``link`` and turn its ending into an exit code; the
+    vehicle is left holding whenever it stops early."""
+    from gcs_ilc.campaign import replay_campaign, run_campaign
     from gcs_ilc.laws import build_design, learning_law
 
+    console = Console.of(console)
+    status = console.status
     design = build_design(run.mission)
-    law = learning_law(run.mission, design)
     try:
-        outcome = run_campaign(
-            run,
-            link,
-            law,
-            trials=trials,
-            on_trial=_trial_printer(quiet),
-            on_progress=_progress_printer(quiet),
-        )
-    except KeyboardInterrupt:
+        if replay is not None:
+            outcome = replay_campaign(
+                run,
+                link,
+                replay,
+                trials=trials,
+                on_trial=console.trial,
+                on_progress=status.samples,
+                on_phase=status.phase,
+            )
+        else:
+            outcome = run_campaign(
+                run,
+                link,
+                learning_law(run.mission, design),
+                trials=trials,
+                on_trial=console.trial,
+                on_progress=status.samples,
+                on_phase=status.phase,
+            )
+    except KeyboardInterrupt as exc:
         link.hold()
-        run.set_status("interrupted")
-        _summary(run, "interrupted: the vehicle was sent to hold; `gcs-ilc resume` continues")
+        what = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+        _safe_status(run, "interrupted")
+        status.end("interrupted", EXIT_STOPPED)
+        _summary(run, f"{what}: the vehicle was sent to hold; `gcs-ilc resume` continues")
         return EXIT_STOPPED
     except (SafetyAbort, LinkError) as exc:
         link.hold()
-        run.set_status(f"stopped: {exc}")
-        print(f"gcs-ilc: stopped: {exc}", file=sys.stderr)
+        _safe_status(run, f"stopped: {exc}")
+        status.end(f"stopped: {exc}", EXIT_STOPPED)
+        _err(f"gcs-ilc: stopped: {exc}")
         _summary(run, "stopped early; every trial flown is in the run folder")
+        return EXIT_STOPPED
+    except OSError as exc:  # the run folder cannot be written (disk full, removed, read-only)
+        link.hold()
+        what = f"cannot write the run folder: {exc.filename or run.path}: {exc.strerror or exc}"
+        _safe_status(run, f"stopped: {what}")
+        status.end(f"stopped: {what}", EXIT_STOPPED)
+        _err(f"gcs-ilc: stopped: {what}")
+        _summary(
+            run,
+            "stopped early; every committed trial is in the run folder; free space, then"
+            " `gcs-ilc resume` continues",
+        )
         return EXIT_STOPPED
     except BaseException as exc:  # a bug: keep the vehicle safe and say so in the run folder
         link.hold()
-        run.set_status(f"crashed: {type(exc).__name__}: {exc}")
+        _safe_status(run, f"crashed: {type(exc).__name__}: {exc}")
         raise
+    status.end("done", EXIT_OK)
+    if replay is not None:
+        n = len(outcome.norms)
+        _summary(
+            run,
+            f"done: {_plural(n, 'replayed trial')} of the learned command, last |e| ="
+            f" {outcome.norms[-1]:.6g}"
+            if n
+            else "done: nothing flown",
+        )
+        return EXIT_OK
     norms = outcome.state.norms
     _summary(
         run,
-        f"done: {len(norms)} trials learned from, final |e| = {norms[-1]:.6g}"
-        f" ({outcome.state.n_terms} compensation terms, {design.label})",
+        f"done: {_plural(len(norms), 'trial')} learned from, final |e| = {norms[-1]:.6g}"
+        f" ({_plural(outcome.state.n_terms, 'compensation term')}, {design.label})",
     )
     return EXIT_OK
 
@@ -227,11 +518,14 @@ def _simulated_link(mission, first_trial: int = 0):
 
 def cmd_simulate(args) -> int:
     from gcs_ilc.laws import build_design
-    from gcs_ilc.runs import RunFolder
+    from gcs_ilc.runs import RunFolder, check_run_path
 
     mission = _load(args)
     build_design(mission)  # design problems are bad input: report before creating a folder
     path = args.out or RunFolder.default_path(mission)
+    check_run_path(path, mission, args.trials or mission.ilc.trials, flown=False)
+    console = Console(args.quiet, args.events)
+    console.status.arms = False  # no vehicle to arm
     run = RunFolder.create(
         path,
         mission,
@@ -242,36 +536,77 @@ def cmd_simulate(args) -> int:
             "overrides": list(args.overrides),
         },
     )
-    return _campaign(run, _simulated_link(mission), args.quiet, args.trials)
+    return _finishing(
+        console, lambda: _campaign(run, _simulated_link(mission), console, args.trials)
+    )
 
 
 def cmd_fly(args) -> int:
     from gcs_ilc.flight import fly
 
-    return fly(args)
+    if args.replay is not None:
+        return _fly_replay(args)
+    if args.mission is None:
+        raise MissionError(["fly: expected a MISSION file (or --replay RUN), got neither"])
+    console = Console(args.quiet, args.events)
+    return _finishing(console, lambda: fly(args, console))
+
+
+def _fly_replay(args) -> int:
+    """``fly --replay RUN``: a new run folder flying RUN's learned command, never learning."""
+    from gcs_ilc.flight import fly
+    from gcs_ilc.mission import load_mission
+    from gcs_ilc.runs import RunFolder, learned_command
+
+    source = RunFolder.open(args.replay)
+    command = learned_command(source)
+    if args.mission is None:
+        args.mission = source.path / "mission.yaml"
+    mission = load_mission(args.mission, args.overrides)
+    if mission.n_samples != command.size or mission.time_s != source.mission.time_s:
+        raise MissionError(
+            [
+                f"{args.mission}: reference: expected the sample grid of {source.path}"
+                f" ({source.mission.n_samples} samples at {source.mission.sample_time_s} s),"
+                f" got {mission.n_samples} samples at {mission.sample_time_s} s"
+            ]
+        )
+    args.trials = args.trials or 1
+    console = Console(args.quiet, args.events)
+    return _finishing(console, lambda: fly(args, console, replay=(source.path, command)))
 
 
 def cmd_resume(args) -> int:
     from gcs_ilc.runs import RunFolder
 
     run = RunFolder.open(args.run_dir)
-    if run.meta.get("status") == "done":
-        print(f"gcs-ilc: {run.path}: campaign already done", file=sys.stderr)
+    trials = args.trials or run.meta.get("target_trials")
+    loaded = run.load_state()
+    learned = 0 if loaded is None else loaded[0].iteration
+    if run.meta.get("status") == "done" and (trials is None or learned >= trials):
+        _err(
+            f"gcs-ilc: {run.path}: campaign already done ({_plural(learned, 'trial')} learned"
+            " from); --trials N with N larger extends it"
+        )
         return EXIT_OK
-    trials = run.meta.get("target_trials")
+    console = Console(args.quiet, args.events)
+    replay = None
+    if run.meta.get("replay_of"):
+        import numpy as np
+
+        replay = (Path(run.meta["replay_of"]), np.asarray(run.meta["replay_command_deg"]))
     if run.meta.get("command") == "simulate":
         link = _simulated_link(run.mission, first_trial=run.committed_trials())
-        return _campaign(run, link, args.quiet, trials)
+        return _finishing(console, lambda: _campaign(run, link, console, trials))
     from gcs_ilc.flight import fly_run
 
-    return fly_run(run, connect=args.connect, quiet=args.quiet, trials=trials)
-
-
-def _cannot_write(exc: OSError) -> int:
-    print(
-        f"gcs-ilc: -o: expected a writable path, got {exc.filename}: {exc.strerror}",
-        file=sys.stderr,
+    return _finishing(
+        console, lambda: fly_run(run, args.connect, args.quiet, trials, console, replay)
     )
+
+
+def _cannot_write(exc: OSError, flag: str = "-o") -> int:
+    _err(f"gcs-ilc: {flag}: expected a writable path, got {exc.filename}: {exc.strerror}")
     return EXIT_BAD_INPUT
 
 
@@ -284,7 +619,7 @@ def cmd_export(args) -> int:
     except OSError as exc:
         return _cannot_write(exc)
     for p in paths:
-        print(p)
+        _out(str(p))
     return EXIT_OK
 
 
@@ -293,12 +628,16 @@ def cmd_check(args) -> int:
 
     mission = _load(args)
     report = run_checks(mission)
-    print(format_report(report))
+    _out(format_report(report))
     if args.plot:
         from gcs_ilc.plots import design_bode_plots
 
-        for p in design_bode_plots(mission, args.plot):
-            print(f"wrote {p}")
+        try:
+            paths = design_bode_plots(mission, args.plot)
+        except OSError as exc:
+            return _cannot_write(exc, "--plot")
+        for p in paths:
+            _out(f"wrote {p}")
     return EXIT_OK if report.ok else EXIT_STOPPED
 
 
@@ -310,7 +649,7 @@ def cmd_plot(args) -> int:
     except OSError as exc:
         return _cannot_write(exc)
     for p in paths:
-        print(p)
+        _out(str(p))
     return EXIT_OK
 
 
@@ -318,9 +657,10 @@ def cmd_report(args) -> int:
     from gcs_ilc.report import write_report
 
     try:
-        print(write_report(args.run_dir, args.output))
+        path = write_report(args.run_dir, args.output)
     except OSError as exc:
         return _cannot_write(exc)
+    _out(str(path))
     return EXIT_OK
 
 

@@ -18,7 +18,7 @@ import threading
 from pathlib import Path
 
 from gcs_ilc.errors import LinkError, MissionError
-from gcs_ilc.runs import RunFolder
+from gcs_ilc.runs import PendingRun, RunFolder, check_run_path
 
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
 
@@ -120,7 +120,7 @@ def _check_connection(url: str, backend: str, mission, flag: str | None) -> None
         raise MissionError([f"{where}: expected {expected}, got {url!r}"])
 
 
-def fly(args) -> int:
+def fly(args, console=None, replay=None) -> int:
     from gcs_ilc.laws import build_design
     from gcs_ilc.mission import load_mission
 
@@ -144,7 +144,8 @@ def fly(args) -> int:
         "--connect" if args.connect else None,
     )
     path = args.out or RunFolder.default_path(mission)
-    run = RunFolder.create(
+    check_run_path(path, mission, args.trials or mission.ilc.trials, flown=True)
+    run = PendingRun(  # made once the vehicle answers
         path,
         mission,
         {
@@ -155,18 +156,25 @@ def fly(args) -> int:
             "backend": backend,
             "transport": mission.vehicle.transport,
             "connection": args.connect or mission.vehicle.connection,
+            **(
+                {"replay_of": str(replay[0]), "replay_command_deg": list(replay[1])}
+                if replay
+                else {}
+            ),
         },
     )
-    return fly_run(run, connect=args.connect, quiet=args.quiet, trials=args.trials)
+    return fly_run(run, args.connect, args.quiet, args.trials, console, replay)
 
 
-def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, trials=None) -> int:
-    from gcs_ilc.cli import EXIT_STOPPED, _campaign
+def fly_run(run, connect=None, quiet=False, trials=None, console=None, replay=None) -> int:
+    from gcs_ilc.cli import EXIT_STOPPED, Console, _campaign, _out, require_backend
     from gcs_ilc.link import open_link
 
     mission = run.mission
     backend = run.meta.get("backend") or mission.vehicle.backend
     url = connect or run.meta.get("connection") or mission.vehicle.connection
+    require_backend(backend)
+    console = Console.of(console or quiet)
     _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
     sitl = None
@@ -179,7 +187,7 @@ def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, tri
             extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
             if mission.vehicle.signing_key_file is not None:
                 extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
-            sitl = EmbeddedSitl(run.path / "mission.yaml", extra)
+            sitl = EmbeddedSitl(run.mission_file(), extra)
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep
         link = open_link(
@@ -191,14 +199,15 @@ def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, tri
             sample_time_s=mission.sample_time_s,
         )
         try:
+            console.status.phase("connecting", url=url)
             info = link.connect(mission.vehicle.connect_timeout_s)
+            run = run.created(autopilot=info.autopilot, system_id=info.system_id)
             if not quiet:
-                print(
+                _out(
                     f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
-                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}",
-                    flush=True,
+                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}"
                 )
-            return _campaign(run, link, quiet, trials)
+            return _campaign(run, link, console, trials, replay)
         except LinkError as exc:
             run.set_status(f"stopped: {exc}")
             print(f"gcs-ilc: {exc}", file=sys.stderr)

@@ -23,8 +23,11 @@ import csv
 import datetime as _dt
 import io
 import json
+import math
 import os
+import shutil
 import tempfile
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -37,6 +40,112 @@ from gcs_ilc.mission import FrozenMap, Mission, load_mission, mission_to_yaml
 FORMAT = "gcs-ilc-run/1"
 SAMPLE_COLUMNS = ("time_s", "reference_deg", "command_deg", "response_deg", "error_deg")
 TRIAL_COLUMNS = ("trial", "valid", "error_norm", "law_terms", "converged")
+#: Export schema (README "Run folder and export"): SPEC's columns first, then these.
+EXPORT_TRIAL_COLUMNS = TRIAL_COLUMNS + (
+    "iteration",
+    "rms_error_deg",
+    "max_error_deg",
+    "rule_converged",
+    "law_updated",
+    "reason",
+    "notes",
+    "duration_s",
+)
+EXPORT_SAMPLE_COLUMNS = SAMPLE_COLUMNS + ("vehicle_time_ms",)
+EXPORT_RUN_FIELDS = (
+    "name",
+    "command",
+    "status",
+    "backend",
+    "transport",
+    "autopilot",
+    "connection",
+    "sample_time_s",
+    "n_samples",
+    "convergence_rule",
+    "created_utc",
+    "updated_utc",
+)
+UNITS = {
+    "trial": "count from 0",
+    "valid": "1/0",
+    "error_norm": "deg (2-norm over the trial's samples)",
+    "law_terms": "count",
+    "converged": "1/0, eq. (6)",
+    "iteration": "learning index j",
+    "rms_error_deg": "deg (error_norm / sqrt(N))",
+    "max_error_deg": "deg (max |e| over the trial)",
+    "rule_converged": "1/0, the mission's ilc.convergence rule",
+    "law_updated": "1/0, a Δ term was added after this trial",
+    "reason": "text (why invalid)",
+    "notes": "text",
+    "duration_s": "s of wall time (rest + trial)",
+    "sample": "index from 0",
+    "time_s": "s from the trial's start",
+    "reference_deg": "deg (continuous)",
+    "command_deg": "deg (continuous, what was sent)",
+    "response_deg": "deg (continuous, unwrapped against the reference)",
+    "error_deg": "deg (reference - response)",
+    "vehicle_time_ms": "ms, the vehicle's time_boot_ms (-1: missing)",
+    "sample_time_s": "s",
+}
+#: Unreadable-file errors of np.load on a truncated or corrupt .npz.
+_NPZ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
+#: Bytes on disk per trial, measured on the default mission (`gcs-ilc fly`, 251 samples, 200 rest
+#: samples): 13.6 kB .npz (54 B a sample), 0.5 kB .json, 119 kB .tlog (265 B per rest or trial
+#: sample). The estimate rounds each up.
+_NPZ_BYTES_PER_SAMPLE = 64
+_TLOG_BYTES_PER_SAMPLE = 320
+_TRIAL_OVERHEAD_BYTES = 4096
+_FREE_RESERVE_BYTES = 16 * 2**20  # never plan to fill a disk to the last byte
+
+
+def estimated_campaign_bytes(mission: Mission, trials: int, flown: bool) -> int:
+    """What ``trials`` trials of ``mission`` take on disk (upper estimate)."""
+    n = mission.n_samples
+    per_trial = _TRIAL_OVERHEAD_BYTES + n * _NPZ_BYTES_PER_SAMPLE
+    if flown:
+        per_trial += (n + mission.vehicle.rest_samples) * _TLOG_BYTES_PER_SAMPLE
+    return int(trials) * per_trial
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = Path(os.path.abspath(path))
+    while not p.exists():
+        p = p.parent
+    return p
+
+
+def check_run_path(path, mission: Mission, trials: int, flown: bool, flag: str = "--out") -> None:
+    """Bad input, said before anything is made: ``path`` must be a folder gcs-ilc can create
+    (or an empty one), on a disk with room for the campaign's estimated size."""
+    path = Path(path)
+    where = f"{flag}: {path}" if flag else str(path)
+    if path.exists():
+        if not path.is_dir():
+            raise RunFolderError(f"{where}: expected a folder, got a file")
+        if any(path.iterdir()):
+            raise RunFolderError(f"{path}: run folder exists and is not empty")
+    base = _existing_ancestor(path)
+    if not base.is_dir():
+        raise RunFolderError(f"{where}: expected a folder path, got {base} which is a file")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".gcs-ilc-probe.", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise RunFolderError(
+            f"{where}: expected a writable place for the run folder, got {base}: "
+            f"{exc.strerror or exc}"
+        ) from None
+    need = estimated_campaign_bytes(mission, trials, flown)
+    free = shutil.disk_usage(base).free
+    if free < need + _FREE_RESERVE_BYTES:
+        raise RunFolderError(
+            f"{where}: expected at least {(need + _FREE_RESERVE_BYTES) / 1e6:.1f} MB free for "
+            f"{trials} trial{'s' if trials != 1 else ''} of {mission.n_samples} samples "
+            f"(estimated {need / 1e6:.1f} MB), got {free / 1e6:.1f} MB free on {base}"
+        )
 
 
 @dataclass(frozen=True)
@@ -59,6 +168,23 @@ class TrialResult:
     vehicle_time_ms: np.ndarray
     notes: tuple = ()
     extra: dict = field(default_factory=dict)
+
+    @property
+    def rms_error_deg(self) -> float:
+        """RMS error over the trial, ||e||_2 / sqrt(N) (NaN when samples are missing)."""
+        e = np.asarray(self.error_deg, dtype=float)
+        return float(np.sqrt(np.mean(e**2))) if e.size and np.all(np.isfinite(e)) else math.nan
+
+    @property
+    def max_error_deg(self) -> float:
+        """max |e| over the trial (NaN when samples are missing)."""
+        e = np.asarray(self.error_deg, dtype=float)
+        return float(np.max(np.abs(e))) if e.size and np.all(np.isfinite(e)) else math.nan
+
+    @property
+    def eq6(self) -> bool:
+        """Whether eq. (6) held at this trial (``converged`` is the mission's rule)."""
+        return bool(self.extra.get("eq6", self.converged))
 
     def summary(self) -> dict:
         out = {
@@ -133,9 +259,14 @@ class RunFolder:
     @classmethod
     def create(cls, path, mission: Mission, meta: dict) -> RunFolder:
         path = Path(path)
-        if path.exists() and any(path.iterdir()):
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunFolderError(f"{path}: run folder exists and is not empty")
-        (path / "trials").mkdir(parents=True, exist_ok=True)
+        try:
+            (path / "trials").mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunFolderError(
+                f"{path}: expected a run folder gcs-ilc can create, got {exc.strerror or exc}"
+            ) from None
         if "csv" in mission.reference_spec:
             # the run keeps its own reference: resume, export and plots never depend on a file
             # outside the run folder that may have changed or gone
@@ -148,6 +279,16 @@ class RunFolder:
         run = cls(path, mission, meta)
         run.write_meta()
         return run
+
+    def created(self, **meta) -> RunFolder:
+        """This folder (it exists); ``meta`` is added to run.json."""
+        if meta:
+            self.meta.update(meta)
+            self.write_meta()
+        return self
+
+    def mission_file(self) -> Path:
+        return self.path / "mission.yaml"
 
     @classmethod
     def open(cls, path) -> RunFolder:
@@ -264,8 +405,11 @@ class RunFolder:
                     withdrawn=int(meta["withdrawn"]),
                     clamped_samples=int(meta["clamped_samples"]),
                 )
-        except (OSError, ValueError, KeyError) as exc:
-            raise RunFolderError(f"{p}: unreadable learning state: {exc}") from exc
+        except _NPZ_ERRORS as exc:
+            raise RunFolderError(
+                f"{p}: unreadable learning state ({type(exc).__name__}: {exc}); a truncated"
+                " state.npz is not a committed trial"
+            ) from exc
         n = self.mission.n_samples
         shapes = [state.s.shape, state.compensation.shape, *(e.shape for e in state.final_errors)]
         if any(shape != (n,) for shape in shapes):
@@ -289,7 +433,7 @@ class RunFolder:
             summary = json.loads(stem.with_suffix(".json").read_text())
             with np.load(stem.with_suffix(".npz"), allow_pickle=False) as z:
                 arrays = {k: z[k].copy() for k in z.files}
-        except (OSError, ValueError) as exc:
+        except (*_NPZ_ERRORS, json.JSONDecodeError) as exc:
             raise RunFolderError(f"{stem}: trial {trial} is missing or unreadable: {exc}") from exc
         known = {
             "trial",
@@ -318,85 +462,185 @@ class RunFolder:
         )
 
 
+class PendingRun:
+    """A run folder not made yet: ``fly`` makes it (:meth:`created`) once the vehicle has
+    answered, so a failed connection leaves nothing behind. Until then :meth:`mission_file` is
+    a temporary copy of the resolved mission (for the embedded sitl-mock)."""
+
+    def __init__(self, path, mission: Mission, meta: dict):
+        self.path = Path(path)
+        self.mission = mission
+        self.meta = dict(meta)
+        self._tmp: tempfile.TemporaryDirectory | None = None
+
+    def mission_file(self) -> Path:
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="gcs-ilc-mission-")
+            (Path(self._tmp.name) / "mission.yaml").write_text(mission_to_yaml(self.mission))
+        return Path(self._tmp.name) / "mission.yaml"
+
+    def created(self, **meta) -> RunFolder:
+        run = RunFolder.create(self.path, self.mission, {**self.meta, **meta})
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+        return run
+
+    def set_status(self, status: str) -> None:  # nothing on disk yet: nothing to record
+        self.meta["status"] = status
+
+    def committed_trials(self) -> int:
+        return 0
+
+
 # --- export -------------------------------------------------------------------------------
+EXPORT_FORMATS = ("csv", "json", "mat", "command")
+
+
 def _trial_row(t: TrialResult) -> dict:
-    """The trials.csv row. ``converged`` is whether eq. (6) held (SPEC.md), also when the
-    mission's plateau rule decides the law updates (``law_updated`` says when it did)."""
+    """One trial in the export schema (EXPORT_TRIAL_COLUMNS). ``converged`` is whether eq. (6)
+    held (SPEC.md) in every format, also when the mission's plateau rule decides the law
+    updates; ``rule_converged`` is that rule's decision, ``law_updated`` when a term was added."""
     return {
         "trial": t.trial,
         "valid": t.valid,
         "error_norm": t.error_norm,
         "law_terms": t.law_terms,
-        "converged": bool(t.extra.get("eq6", t.converged)),
+        "converged": t.eq6,
+        "iteration": t.iteration,
+        "rms_error_deg": t.rms_error_deg,
+        "max_error_deg": t.max_error_deg,
+        "rule_converged": bool(t.converged),
+        "law_updated": bool(t.law_updated),
+        "reason": t.reason,
+        "notes": "; ".join(t.notes),
+        "duration_s": t.extra.get("duration_s", math.nan),
     }
 
 
+def run_fields(run: RunFolder) -> dict:
+    """The run-level fields of every export (EXPORT_RUN_FIELDS); missing ones are ''."""
+    m = run.mission
+    values = {
+        "name": m.name,
+        "command": run.meta.get("command", ""),
+        "status": run.meta.get("status", ""),
+        "backend": run.meta.get("backend", "" if run.meta.get("command") == "fly" else "none"),
+        "transport": run.meta.get("transport", m.vehicle.transport),
+        "autopilot": run.meta.get("autopilot", ""),
+        "connection": run.meta.get("connection", ""),
+        "sample_time_s": m.sample_time_s,
+        "n_samples": m.n_samples,
+        "convergence_rule": m.ilc.convergence,
+        "created_utc": run.meta.get("created_utc", ""),
+        "updated_utc": run.meta.get("updated_utc", ""),
+    }
+    return {k: values[k] for k in EXPORT_RUN_FIELDS}
+
+
+def _cell(v) -> str:
+    if isinstance(v, bool):
+        return str(int(v))
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def learned_command(run: RunFolder) -> np.ndarray:
+    """The command the next trial would fly, u = r + s, from the committed learning state."""
+    loaded = run.load_state()
+    if loaded is None:
+        raise RunFolderError(f"{run.path}: no committed trial: nothing learned to export")
+    return np.asarray(run.mission.reference) + loaded[0].s
+
+
 def export_run(run: RunFolder, fmt: str, out: Path | None = None) -> list[Path]:
-    """Write the campaign as csv (trials.csv + samples.csv), json or mat; return the paths."""
+    """Write the campaign as csv (run.csv, trials.csv, samples.csv), json, mat, or the learned
+    command sequence (command.csv); return the paths written."""
+    if fmt not in EXPORT_FORMATS:
+        raise RunFolderError(f"--format: expected one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    if fmt == "command":
+        u = learned_command(run)
+        path = Path(out) if out else run.path / "export" / "command.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = "".join(
+            f"{float(t)!r},{float(v)!r}\n" for t, v in zip(run.mission.time_s, u, strict=True)
+        )
+        path.write_text("time_s,command_deg\n" + rows)
+        return [path]
     trials = run.trials()
+    meta = run_fields(run)
     if fmt == "csv":
         out_dir = Path(out) if out else run.path / "export"
         out_dir.mkdir(parents=True, exist_ok=True)
-        tpath, spath = out_dir / "trials.csv", out_dir / "samples.csv"
+        rpath, tpath, spath = out_dir / "run.csv", out_dir / "trials.csv", out_dir / "samples.csv"
+        with open(rpath, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(("key", "value"))
+            for k, v in meta.items():
+                w.writerow((k, _cell(v)))
         with open(tpath, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(TRIAL_COLUMNS)
+            w.writerow(EXPORT_TRIAL_COLUMNS)
             for t in trials:
                 row = _trial_row(t)
-                w.writerow(
-                    [
-                        row["trial"],
-                        int(row["valid"]),
-                        repr(float(row["error_norm"])),
-                        row["law_terms"],
-                        int(row["converged"]),
-                    ]
-                )
+                w.writerow([_cell(row[c]) for c in EXPORT_TRIAL_COLUMNS])
         with open(spath, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(("trial", "sample") + SAMPLE_COLUMNS)
+            w.writerow(("trial", "sample") + EXPORT_SAMPLE_COLUMNS)
             for t in trials:
                 cols = [getattr(t, c) for c in SAMPLE_COLUMNS]
+                vt = np.asarray(t.vehicle_time_ms)
                 for k in range(t.time_s.size):
-                    w.writerow([t.trial, k] + [repr(float(c[k])) for c in cols])
-        return [tpath, spath]
+                    vtk = int(vt[k]) if k < vt.size else -1
+                    w.writerow([t.trial, k] + [repr(float(c[k])) for c in cols] + [vtk])
+        return [rpath, tpath, spath]
     if fmt == "json":
         path = Path(out) if out else run.path / "export" / "campaign.json"
         path.parent.mkdir(parents=True, exist_ok=True)
-        doc = {"mission": _mission_doc(run), "trials": []}
+        doc = {
+            "run": meta,
+            "units": UNITS,
+            "mission": _mission_doc(run),
+            "trials": [],
+        }
         for t in trials:
             row = _trial_row(t)
-            row["error_norm"] = _json_float(row["error_norm"])
+            for c in ("error_norm", "rms_error_deg", "max_error_deg", "duration_s"):
+                row[c] = _json_float(row[c])
             row["samples"] = {"sample": list(range(t.time_s.size))}
             row["samples"].update(
                 {c: [_json_float(v) for v in getattr(t, c)] for c in SAMPLE_COLUMNS}
             )
+            row["samples"]["vehicle_time_ms"] = [int(v) for v in np.asarray(t.vehicle_time_ms)]
             doc["trials"].append(row)
         path.write_text(json.dumps(doc) + "\n")
         return [path]
-    if fmt == "mat":
-        from scipy.io import savemat
+    from scipy.io import savemat
 
-        path = Path(out) if out else run.path / "export" / "campaign.mat"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        n = len(trials)
-        width = max((t.time_s.size for t in trials), default=0)
-        data = {
-            "mission_yaml": mission_to_yaml(run.mission),
-            "trial": np.array([t.trial for t in trials], dtype=float),
-            "valid": np.array([t.valid for t in trials], dtype=float),
-            "error_norm": np.array([t.error_norm for t in trials], dtype=float),
-            "law_terms": np.array([t.law_terms for t in trials], dtype=float),
-            "converged": np.array([t.converged for t in trials], dtype=float),
-        }
-        for c in SAMPLE_COLUMNS:
-            m = np.full((n, width), np.nan)
-            for i, t in enumerate(trials):
-                m[i, : t.time_s.size] = getattr(t, c)
-            data[c] = m  # one row per trial
-        savemat(path, data, do_compression=True)
-        return [path]
-    raise RunFolderError(f"--format: expected csv, mat or json, got {fmt!r}")
+    path = Path(out) if out else run.path / "export" / "campaign.mat"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = len(trials)
+    width = max((t.time_s.size for t in trials), default=0)
+    rows = [_trial_row(t) for t in trials]
+    data = {
+        "mission_yaml": mission_to_yaml(run.mission),
+        "run": meta,
+        "units": UNITS,
+    }
+    for c in EXPORT_TRIAL_COLUMNS:
+        if c in ("reason", "notes"):
+            data[c] = np.array([r[c] for r in rows] or [""], dtype=object)[:n].reshape(n, 1)
+        else:
+            data[c] = np.array([float(r[c]) for r in rows], dtype=float)
+    for c in EXPORT_SAMPLE_COLUMNS:
+        m = np.full((n, width), np.nan)
+        for i, t in enumerate(trials):
+            v = np.asarray(getattr(t, c), dtype=float)
+            m[i, : v.size] = v
+        data[c] = m  # one row per trial
+    savemat(path, data, do_compression=True)
+    return [path]
 
 
 def _mission_doc(run: RunFolder):

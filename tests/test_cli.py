@@ -11,7 +11,15 @@ import pytest
 from scipy.io import loadmat
 
 from gcs_ilc.cli import main
-from gcs_ilc.runs import SAMPLE_COLUMNS, TRIAL_COLUMNS, RunFolder
+from gcs_ilc.runs import (
+    EXPORT_RUN_FIELDS,
+    EXPORT_SAMPLE_COLUMNS,
+    EXPORT_TRIAL_COLUMNS,
+    SAMPLE_COLUMNS,
+    TRIAL_COLUMNS,
+    UNITS,
+    RunFolder,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = ROOT / "missions" / "default.yaml"
@@ -49,19 +57,58 @@ def test_default_mission_design2_reaches_zero_after_the_update(default_run):
     assert after < 1e-3 * trials[updated[0]].error_norm
 
 
-def test_export_csv_has_exactly_the_spec_columns(default_run, tmp_path):
+def test_export_csv_has_the_spec_columns_first(default_run, tmp_path):
     assert main(["export", str(default_run), "--format", "csv", "-o", str(tmp_path)]) == 0
     with open(tmp_path / "trials.csv") as f:
         rows = list(csv.reader(f))
-    assert tuple(rows[0]) == TRIAL_COLUMNS
+    assert tuple(rows[0][: len(TRIAL_COLUMNS)]) == TRIAL_COLUMNS
+    assert tuple(rows[0]) == EXPORT_TRIAL_COLUMNS
     assert len(rows) == 15
     with open(tmp_path / "samples.csv") as f:
         rows = list(csv.reader(f))
-    assert tuple(rows[0]) == ("trial", "sample") + SAMPLE_COLUMNS
+    assert tuple(rows[0][: 2 + len(SAMPLE_COLUMNS)]) == ("trial", "sample") + SAMPLE_COLUMNS
+    assert tuple(rows[0]) == ("trial", "sample") + EXPORT_SAMPLE_COLUMNS
     assert len(rows) == 1 + 14 * 251
     trials = RunFolder.open(default_run).trials()
     last = rows[-1]
     assert float(last[5]) == trials[-1].response_deg[-1]  # repr round-trips exactly
+    assert int(last[7]) == int(trials[-1].vehicle_time_ms[-1])
+    with open(tmp_path / "run.csv") as f:
+        run = dict(list(csv.reader(f))[1:])
+    assert tuple(run) == EXPORT_RUN_FIELDS
+    assert run["status"] == "done" and run["command"] == "simulate"
+    assert run["sample_time_s"] == "0.1" and run["convergence_rule"] == "plateau"
+
+
+def test_every_export_column_has_a_unit_and_the_readme_lists_it():
+    readme = (ROOT / "README.md").read_text()
+    for c in ("sample",) + EXPORT_TRIAL_COLUMNS + EXPORT_SAMPLE_COLUMNS:
+        assert c in UNITS, c
+        assert f"`{c}`" in readme, c
+
+
+def test_exports_agree_on_every_trial_field(default_run, tmp_path):
+    """csv, json and mat carry the same schema and the same values; converged is eq. (6)."""
+    for fmt, name in (("csv", "c"), ("json", "c.json"), ("mat", "c.mat")):
+        assert main(["export", str(default_run), "--format", fmt, "-o", str(tmp_path / name)]) == 0
+    with open(tmp_path / "c" / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    doc = json.loads((tmp_path / "c.json").read_text())
+    mat = loadmat(tmp_path / "c.mat")
+    trials = RunFolder.open(default_run).trials()
+    for i, t in enumerate(trials):
+        row, js = rows[i], doc["trials"][i]
+        assert set(EXPORT_TRIAL_COLUMNS) <= set(js)
+        assert int(row["converged"]) == js["converged"] == mat["converged"][0, i] == t.eq6
+        assert int(row["rule_converged"]) == js["rule_converged"] == t.converged
+        assert int(row["law_updated"]) == js["law_updated"] == mat["law_updated"][0, i]
+        rms = t.error_norm / np.sqrt(251)
+        assert float(row["rms_error_deg"]) == pytest.approx(rms, rel=1e-12)
+        assert js["rms_error_deg"] == pytest.approx(mat["rms_error_deg"][0, i], rel=1e-15)
+        assert float(row["max_error_deg"]) == np.max(np.abs(t.error_deg))
+        assert js["max_error_deg"] == mat["max_error_deg"][0, i]
+    assert doc["run"]["status"] == "done" and doc["units"]["error_norm"].startswith("deg")
+    assert any(t.law_updated and not t.eq6 for t in trials)  # the plateau rule fired alone
 
 
 def test_export_json_and_mat(default_run, tmp_path):
@@ -73,7 +120,7 @@ def test_export_json_and_mat(default_run, tmp_path):
     assert len(doc["trials"]) == 14
     first = doc["trials"][0]
     assert set(TRIAL_COLUMNS) <= set(first)
-    assert set(first["samples"]) == {"sample", *SAMPLE_COLUMNS}  # samples.csv less trial
+    assert set(first["samples"]) == {"sample", *EXPORT_SAMPLE_COLUMNS}  # samples.csv less trial
     assert main(["export", str(default_run), "--format", "mat", "-o", str(tmp_path / "c.mat")]) == 0
     mat = loadmat(tmp_path / "c.mat")
     assert mat["error_norm"].size == 14
@@ -228,12 +275,13 @@ def test_commands_are_clamped_before_they_are_sent(tmp_path):
     assert any("clamped" in n for t in trials for n in t.notes)
 
 
-@pytest.mark.parametrize("value", ["0", "-3", "two"])
-def test_trials_must_be_a_positive_integer(value, tmp_path, capsys):
+@pytest.mark.parametrize("value", ["0", "-3", "two", "10001", "99999999999999999999"])
+def test_trials_must_be_a_bounded_positive_integer(value, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["simulate", str(DEFAULT), "--trials", value, "--out", str(tmp_path / "r")])
     assert exc.value.code == 2
-    assert "expected an integer >= 1" in capsys.readouterr().err
+    assert "--trials: expected an integer from 1 to 10000" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
     assert not (tmp_path / "r").exists()
 
 
