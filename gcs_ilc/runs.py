@@ -392,7 +392,7 @@ class RunFolder:
         if not p.exists():
             return None
         try:
-            with np.load(p, allow_pickle=False) as z:
+            with open(p, "rb") as f, np.load(f, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
                 state = LearningState(
                     s=z["s"].copy(),
@@ -431,7 +431,10 @@ class RunFolder:
         stem = self.trial_stem(trial)
         try:
             summary = json.loads(stem.with_suffix(".json").read_text())
-            with np.load(stem.with_suffix(".npz"), allow_pickle=False) as z:
+            with (
+                open(stem.with_suffix(".npz"), "rb") as f,
+                np.load(f, allow_pickle=False) as z,
+            ):
                 arrays = {k: z[k].copy() for k in z.files}
         except (*_NPZ_ERRORS, json.JSONDecodeError) as exc:
             raise RunFolderError(f"{stem}: trial {trial} is missing or unreadable: {exc}") from exc

@@ -282,7 +282,6 @@ def test_trials_must_be_a_bounded_positive_integer(value, tmp_path, capsys):
     assert exc.value.code == 2
     assert "--trials: expected an integer from 1 to 10000" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
-    assert not (tmp_path / "r").exists()
 
 
 def test_zpetc_on_a_minimum_phase_model_is_the_exact_inverse(capsys):

@@ -646,7 +646,9 @@ def test_broken_file_names_the_file(tmp_path):
     f.write_text(sub("trials: 5", "trials: five"))
     with pytest.raises(MissionError) as info:
         load_mission(f)
-    assert info.value.problems == [f"{f}:12: ilc.trials: expected an integer from 1 to 10000, got 'five'"]
+    assert info.value.problems == [
+        f"{f}:12: ilc.trials: expected an integer from 1 to 10000, got 'five'"
+    ]
 
 
 def test_csv_problems_name_the_csv_line(tmp_path):
