@@ -16,7 +16,14 @@ import sys
 import threading
 from pathlib import Path
 
-from gcs_ilc.errors import GcsIlcError, LinkError, MissionError, RunFolderError, SafetyAbort
+from gcs_ilc.errors import (
+    GcsIlcError,
+    LinkError,
+    MissionError,
+    RunFolderError,
+    SafetyAbort,
+    Terminated,
+)
 
 EXIT_OK, EXIT_STOPPED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -278,10 +285,6 @@ def _err(text: str) -> None:
         pass
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (systemd, docker, CI): handled exactly like Ctrl-C."""
-
-
 def _on_sigterm(signum, frame):
     raise Terminated()
 
@@ -356,7 +359,7 @@ class Console:
 
     @classmethod
     def of(cls, value) -> Console:
-        return value if isinstance(value, Console) else cls(quiet=bool(value))
+        return value if hasattr(value, "status") else cls(quiet=bool(value))
 
     def trial(self, res) -> None:
         self.status.trial_done(res)
@@ -675,5 +678,7 @@ _COMMANDS = {
 }
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # python -m gcs_ilc.cli: the one gcs_ilc.cli module, not a copy
+    from gcs_ilc.cli import main as _main
+
+    sys.exit(_main())

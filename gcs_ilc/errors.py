@@ -43,3 +43,7 @@ class PilotTookOver(LinkError):
 
 class SafetyAbort(GcsIlcError):
     """A safety rule of the mission stopped the campaign."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (systemd, docker, CI): handled exactly like Ctrl-C (KeyboardInterrupt)."""
