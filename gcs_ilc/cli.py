@@ -574,9 +574,33 @@ def _fly_replay(args) -> int:
                 f" got {mission.n_samples} samples at {mission.sample_time_s} s"
             ]
         )
+    _check_replay_bounds(mission, command)
     args.trials = args.trials or 1
     console = Console(args.quiet, args.events)
     return _finishing(console, lambda: fly(args, console, replay=(source.path, command)))
+
+
+def _check_replay_bounds(mission, command) -> None:
+    """A replayed command is sent as it is: it must sit inside the mission's safety bounds."""
+    import numpy as np
+
+    safety = mission.safety
+    s = np.asarray(command) - mission.reference
+    rate = float(np.max(np.abs(np.diff(s)))) / mission.sample_time_s if s.size > 1 else 0.0
+    peak = float(np.max(np.abs(s)))
+    bound = min(safety.max_command_deviation_deg, safety.max_learning_signal_deg)
+    problems = []
+    if peak > bound:
+        problems.append(f"|u - r| <= {bound:g} deg, got {peak:.4g} deg")
+    if rate > safety.max_learning_rate_deg_s:
+        problems.append(f"rate <= {safety.max_learning_rate_deg_s:g} deg/s, got {rate:.4g} deg/s")
+    if problems:
+        raise MissionError(
+            [
+                f"{mission.source}: safety: expected the replayed command within {p}"
+                for p in problems
+            ]
+        )
 
 
 def cmd_resume(args) -> int:

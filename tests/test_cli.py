@@ -375,3 +375,104 @@ def test_an_unreadable_signing_key_is_bad_input_with_its_line(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert err.startswith("--set:1: vehicle.signing_key_file: expected a readable file")
+
+
+# --- words: --help, --version, grammar, follow-up commands ------------------------------------
+def _subparsers():
+    import argparse
+
+    from gcs_ilc.cli import _parser
+
+    p = _parser()
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    return p, sub.choices
+
+
+def test_every_option_and_command_has_help():
+    p, commands = _subparsers()
+    assert "thin" not in p.description and "library" not in p.description
+    assert "iterative learning control" in p.description
+    for name, sp in commands.items():
+        assert sp.description, name
+        for action in sp._actions:
+            assert action.help, f"{name} {action.option_strings or action.dest}"
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"gcs-ilc {version('gcs-ilc')}"
+
+
+def test_one_trial_one_term_in_the_singular(tmp_path, capsys):
+    out = tmp_path / "one"
+    assert main(["simulate", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "done: 1 trial learned from" in text and "(0 compensation terms" in text
+    run = RunFolder.open(out)
+    assert main(["resume", str(out), "--trials", "5", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "done: 5 trials learned from" in text and "(1 compensation term," in text
+    assert RunFolder.open(out).committed_trials() == 5 and run.meta["status"] == "done"
+
+
+def test_resume_extends_a_finished_campaign_only_when_asked(default_run, tmp_path, capsys):
+    import shutil
+
+    run_dir = tmp_path / "copy"
+    shutil.copytree(default_run, run_dir)
+    assert main(["resume", str(run_dir)]) == 0
+    assert "campaign already done (14 trials learned from)" in capsys.readouterr().err
+    assert main(["resume", str(run_dir), "--trials", "16", "--quiet"]) == 0
+    run = RunFolder.open(run_dir)
+    assert run.committed_trials() == 16 and run.meta["status"] == "done"
+    assert run.meta["target_trials"] == 16
+
+
+def test_follow_up_commands_are_shell_quoted(tmp_path, capsys):
+    import shlex
+
+    out = tmp_path / "a run; rm -rf x"
+    assert main(["simulate", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    export = next(ln for ln in lines if ln.strip().startswith("export:"))
+    argv = shlex.split(export.split(":", 1)[1])
+    assert argv == ["gcs-ilc", "export", str(out), "--format", "csv"]
+
+
+# --- keeping the result: the learned command, and flying it without learning -------------------
+def test_export_command_is_the_learned_command(default_run, tmp_path):
+    path = tmp_path / "u.csv"
+    assert main(["export", str(default_run), "--format", "command", "-o", str(path)]) == 0
+    rows = list(csv.reader(path.read_text().splitlines()))
+    assert rows[0] == ["time_s", "command_deg"] and len(rows) == 252
+    run = RunFolder.open(default_run)
+    u = np.array([float(r[1]) for r in rows[1:]])
+    np.testing.assert_array_equal(u, run.mission.reference + run.load_state()[0].s)
+
+
+def test_replay_refuses_a_command_outside_the_missions_safety_bounds(default_run, capsys):
+    """The default mission's learned command peaks at 81 deg: the built-in 45 deg bound of a
+    mission without a safety section refuses to replay it (exit 2, before any connection)."""
+    rc = main(
+        [
+            "fly",
+            "--replay",
+            str(default_run),
+            "--set",
+            "safety.max_command_deviation_deg=45",
+            "--set",
+            "safety.max_learning_signal_deg=45",
+            "--set",
+            "safety.max_learning_rate_deg_s=180",
+        ]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].endswith(
+        "safety: expected the replayed command within |u - r| <= 45 deg, got 81.3 deg"
+    )
+    assert "rate <= 180 deg/s" in err[1]

@@ -165,3 +165,30 @@ def test_sigterm_while_connecting_leaves_nothing(tmp_path):
     assert proc.returncode == 1 and "Traceback" not in err
     assert "gcs-ilc: terminated" in err
     assert not out.exists()
+
+
+def test_fly_replay_flies_the_learned_command_without_learning(tmp_path, capsys):
+    """`fly --replay RUN` flies RUN's learned command (the embedded sitl-mock here) and never
+    learns: every trial has that command, no law update, and the error stays where RUN's
+    learning left it."""
+    import numpy as np
+
+    from gcs_ilc.cli import main
+
+    learned = tmp_path / "learned"
+    assert main(["simulate", str(DEFAULT), "--out", str(learned), "--quiet"]) == 0
+    source = RunFolder.open(learned)
+    u = source.mission.reference + source.load_state()[0].s
+    out = tmp_path / "replay"
+    assert main(["fly", "--replay", str(learned), "--trials", "2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "done: 2 replayed trials of the learned command" in text
+    run = RunFolder.open(out)
+    assert run.meta["replay_of"] == str(learned)
+    trials = run.trials()
+    assert len(trials) == 2 and all(t.valid and not t.law_updated for t in trials)
+    for t in trials:
+        np.testing.assert_array_equal(t.command_deg, u)
+        assert t.error_norm < 1e-3  # design 2's learned command: the float32 floor
+    state = run.load_state()[0]
+    np.testing.assert_array_equal(state.s, u - source.mission.reference)  # nothing learned
