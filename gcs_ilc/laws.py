@@ -57,8 +57,9 @@ def build_design(mission: Mission) -> Design:
         raise MissionError(
             [f"{mission.source}: ilc: expected a realisable design, got {exc}"]
         ) from exc
-    name = f"design {comp.design} " if comp.design else ""
-    return Design(model, plant, Q, L, Delta, kmn, f"{name}(k={kmn[0]}, m={kmn[1]}, n={kmn[2]})")
+    k_m_n = f"k={kmn[0]}, m={kmn[1]}, n={kmn[2]}"
+    label = f"design {comp.design} ({k_m_n})" if comp.design else f"custom Δ {k_m_n}"
+    return Design(model, plant, Q, L, Delta, kmn, label)
 
 
 def learning_law(mission: Mission, d: Design) -> LearningLaw:

@@ -13,6 +13,10 @@ Run figures (the paper's Figs. 4-6, plus the error spectrum):
 - ``errors.png``          the error signal of the same trials (Fig. 6)
 - ``error-spectrum.png``  amplitude spectrum of the error of the converged trials against Q's
                           cutoff and |Q|: what lies above the cutoff, the learning cannot reach
+- ``error-rms-max.png``   RMS and max |e| per trial (deg): the numbers read at a glance
+- ``command.png``         the learned command (the next trial's, from state.npz) and the last
+                          flown one against the mission's safety bounds: |u - r|, |s| and the
+                          rate of s; the first thing to look at before flying a learned command
 - ``error-norms-overlay.png`` (several runs) their error norms per trial, one line per run
 
 Design figures (``gcs-ilc check --plot DIR``): ``bode-P-Q-L.png`` (Fig. 2) and
@@ -32,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from gcs_ilc.checks import MAX_LIFTED_SAMPLES, predicted_final_errors
 from gcs_ilc.core import design as dz
@@ -45,7 +50,7 @@ DEFAULT_PLOT_ROOT = Path("plots")
 FIGSIZE_IN = (8.0, 4.8)
 DPI = 100
 MAX_SELECTED_TRIALS = 8
-RUN_FIGURES = ("error-norms", "tracking", "errors", "error-spectrum")
+RUN_FIGURES = ("error-norms", "error-rms-max", "tracking", "errors", "error-spectrum", "command")
 OVERLAY_FIGURE = "error-norms-overlay"
 BODE_FIGURES = ("bode-P-Q-L", "bode-Lambda-Gamma-Omega")
 
@@ -94,15 +99,37 @@ def _figure(size=FIGSIZE_IN) -> Figure:
     return fig
 
 
+_FONTS: dict = {}
+
+
+def _drawable_text(fig: Figure) -> None:
+    """Replace characters the text's font has no glyph for (a mission named in CJK, an emoji)
+    by '?': matplotlib would draw an empty box and warn on stderr for each one."""
+    from matplotlib import font_manager, ft2font
+    from matplotlib.text import Text
+
+    for text in fig.findobj(Text):
+        s = text.get_text()
+        if not s or s.isascii():
+            continue
+        path = font_manager.findfont(text.get_fontproperties())
+        font = _FONTS.get(path) or _FONTS.setdefault(path, ft2font.FT2Font(path))
+        fixed = "".join(c if c.isascii() or font.get_char_index(ord(c)) else "?" for c in s)
+        if fixed != s:
+            text.set_text(fixed)
+
+
 def save_figure(fig: Figure, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _drawable_text(fig)
     fig.savefig(path, format="png", dpi=DPI)
     return path
 
 
 def figure_png(fig: Figure) -> bytes:
     buf = io.BytesIO()
+    _drawable_text(fig)
     fig.savefig(buf, format="png", dpi=DPI)
     return buf.getvalue()
 
@@ -218,16 +245,25 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
     positive = y[np.isfinite(y) & (y > 0)]
     invalid = [t for t in rv.trials if not t.valid]
     if invalid:
-        floor = float(np.min(positive)) if positive.size else 1.0
-        iy = [t.error_norm if np.isfinite(t.error_norm) else floor for t in invalid]
+        # an invalid trial has no trustworthy norm: marked at the foot of the axes (x in data,
+        # y in axes coordinates), never at a made-up height
         (il,) = ax.plot(
-            [t.trial for t in invalid], iy, "x", color="C3", ms=10, mew=2.5, label="invalid trial"
+            [t.trial for t in invalid],
+            [0.04] * len(invalid),
+            "x",
+            color="C3",
+            ms=10,
+            mew=2.5,
+            label="invalid trial (no norm)",
+            transform=ax.get_xaxis_transform(),
+            clip_on=False,
         )
         il.set_gid("invalid")
-        for t, yy in zip(invalid, iy, strict=True):
+        for t in invalid:
             ax.annotate(
                 t.reason[:30] or "invalid",
-                (t.trial, yy),
+                (t.trial, 0.04),
+                xycoords=ax.get_xaxis_transform(),
                 textcoords="offset points",
                 xytext=(4, 6),
                 fontsize=8,
@@ -261,6 +297,7 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
     if positive.size and np.all(positive > 0):
         ax.set_yscale("log")
     ax.set_xlabel("trial")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("tracking error ||e_j||_2 (deg)")
     ax.set_title(f"{rv.title}\nerror 2-norm per trial")
     if rv.trials:
@@ -271,6 +308,113 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
 
 
 # --- Figs. 5 and 6: tracking and error of selected trials ----------------------------------
+def make_rms_max_figure(run) -> Figure:
+    """RMS error ||e_j||_2 / sqrt(N) and max |e_j| per valid trial, in degrees. Lines (gid):
+    ``rms``, ``max``; invalid trials marked at the foot (``invalid``)."""
+    rv = _as_view(run)
+    fig = _figure()
+    ax = fig.add_subplot()
+    valid = rv.valid
+    x = [t.trial for t in valid]
+    rms = np.array([t.rms_error_deg for t in valid], dtype=float)
+    mx = np.array([t.max_error_deg for t in valid], dtype=float)
+    (a,) = ax.plot(x, rms, "o-", color="C0", lw=1.8, ms=5, label="RMS error (deg)")
+    a.set_gid("rms")
+    (b,) = ax.plot(x, mx, "s--", color="C1", lw=1.4, ms=4, label="max |error| (deg)")
+    b.set_gid("max")
+    invalid = [t for t in rv.trials if not t.valid]
+    if invalid:
+        (il,) = ax.plot(
+            [t.trial for t in invalid],
+            [0.04] * len(invalid),
+            "x",
+            color="C3",
+            ms=10,
+            mew=2.5,
+            label="invalid trial",
+            transform=ax.get_xaxis_transform(),
+            clip_on=False,
+        )
+        il.set_gid("invalid")
+    both = np.concatenate([rms, mx])
+    if both.size and np.all(np.isfinite(both) & (both > 0)):
+        ax.set_yscale("log")
+    ax.set_xlabel("trial")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylabel("error (deg)")
+    ax.set_title(f"{rv.title}\nRMS and max error per trial")
+    if rv.trials:
+        ax.set_xlim(-0.5, max(t.trial for t in rv.trials) + 0.5)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=9, loc="upper right")
+    return fig
+
+
+def learned_signal(rv: RunView) -> np.ndarray | None:
+    """s of the next trial from the run's committed state (None before any trial)."""
+    loaded = RunFolder.open(rv.path).load_state()
+    return None if loaded is None else loaded[0].s
+
+
+def make_command_figure(run) -> Figure:
+    """The command against the safety bounds, three panels over time: the command u with the
+    reference r and the band r ± max_command_deviation_deg (gids ``command-learned``,
+    ``command-last``, ``reference``, ``bound-command``); the learning signal s = u - r with
+    ± max_learning_signal_deg (``s-learned``, ``s-last``, ``bound-s``); the rate |Δs| / Ts with
+    max_learning_rate_deg_s (``rate-learned``, ``rate-last``, ``bound-rate``). "learned" is the
+    command the next trial would fly (state.npz), "last" the last valid flown trial's."""
+    rv = _as_view(run)
+    m, safety = rv.mission, rv.mission.safety
+    t = np.asarray(m.time_s)
+    r = np.asarray(m.reference, dtype=float)
+    fig = _figure((8.0, 7.2))
+    ax_u, ax_s, ax_rate = fig.subplots(3, 1, sharex=True)
+    curves = []
+    s_next = learned_signal(rv)
+    if s_next is not None:
+        curves.append(("learned", "learned (next trial)", s_next, "C0", "-"))
+    if rv.valid:
+        last = rv.valid[-1]
+        curves.append(
+            ("last", f"trial {last.trial} (last flown)", last.command_deg - r, "C1", "--")
+        )
+    (rl,) = ax_u.plot(t, r, color="k", lw=1.2, label="reference r")
+    rl.set_gid("reference")
+    dev = safety.max_command_deviation_deg
+    band = ax_u.fill_between(t, r - dev, r + dev, color="C3", alpha=0.08, label=f"r ± {dev:g} deg")
+    band.set_gid("bound-command")
+    for key, label, s, color, ls in curves:
+        (a,) = ax_u.plot(t, r + s, color=color, ls=ls, lw=1.4, label=label)
+        a.set_gid(f"command-{key}")
+        (b,) = ax_s.plot(t, s, color=color, ls=ls, lw=1.4, label=label)
+        b.set_gid(f"s-{key}")
+        rate = np.abs(np.diff(s)) / m.sample_time_s
+        (c,) = ax_rate.plot(t[1:], rate, color=color, ls=ls, lw=1.2, label=label)
+        c.set_gid(f"rate-{key}")
+    smax = safety.max_learning_signal_deg
+    for sign in (1, -1):
+        hl = ax_s.axhline(sign * smax, color="C3", lw=1.2, ls=":")
+        hl.set_gid("bound-s")
+    ax_s.lines[-1].set_label(f"± {smax:g} deg")
+    hr = ax_rate.axhline(
+        safety.max_learning_rate_deg_s,
+        color="C3",
+        lw=1.2,
+        ls=":",
+        label=f"{safety.max_learning_rate_deg_s:g} deg/s",
+    )
+    hr.set_gid("bound-rate")
+    ax_u.set_ylabel("command u (deg)")
+    ax_s.set_ylabel("s = u - r (deg)")
+    ax_rate.set_ylabel("|Δs| / Ts (deg/s)")
+    ax_rate.set_xlabel("time (s)")
+    ax_u.set_title(f"{rv.title}\ncommand and learning signal against the safety bounds")
+    for ax in (ax_u, ax_s, ax_rate):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    return fig
+
+
 def make_tracking_figure(run) -> Figure:
     """Reference and response of the selected trials (the paper's Fig. 5). The reference line
     has gid ``reference``; each response has gid ``response-<trial>``."""
@@ -546,13 +690,15 @@ def design_bode_plots(mission: Mission, out_dir) -> list[Path]:
 
 # --- writing the run figures --------------------------------------------------------------
 def run_figures(run) -> dict[str, Figure]:
-    """The four figures of one run, by file stem."""
+    """The figures of one run (RUN_FIGURES), by file stem."""
     rv = _as_view(run)
     return {
         "error-norms": make_error_norm_figure(rv),
+        "error-rms-max": make_rms_max_figure(rv),
         "tracking": make_tracking_figure(rv),
         "errors": make_error_figure(rv),
         "error-spectrum": make_spectrum_figure(rv),
+        "command": make_command_figure(rv),
     }
 
 

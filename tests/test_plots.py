@@ -117,6 +117,85 @@ def test_invalid_trials_are_marked(tmp_path):
     assert any("link lost" in t.get_text() for t in ax.texts)
 
 
+def _all_invalid_copy(tmp_path) -> Path:
+    run = tmp_path / "all-invalid"
+    shutil.copytree(RUN_D1, run)
+    for summary in (run / "trials").glob("*.json"):
+        doc = json.loads(summary.read_text())
+        doc.update(valid=False, reason="samples missing", error_norm=None)
+        summary.write_text(json.dumps(doc))
+    return run
+
+
+def test_an_all_invalid_run_marks_its_trials_at_the_foot_on_whole_trial_ticks(tmp_path):
+    """No trial has a norm: the markers sit at the bottom of the axes (axes coordinates), not
+    at a made-up y = 1, and the trial axis ticks whole trials only."""
+    fig = plots.make_error_norm_figure(_all_invalid_copy(tmp_path))
+    ax = fig.axes[0]
+    (invalid,) = line(ax, "invalid")
+    assert list(invalid.get_xdata()) == list(range(8))
+    assert invalid.get_transform() == ax.get_xaxis_transform()
+    assert set(invalid.get_ydata()) == {0.04}
+    ticks = ax.get_xticks()
+    assert np.all(ticks == np.round(ticks))
+    plots.figure_png(fig)  # draws
+
+
+def test_rms_max_figure_draws_each_trials_rms_and_max_error():
+    fig = plots.make_rms_max_figure(RUN_D1)
+    ax = fig.axes[0]
+    trials = trials_of(RUN_D1)
+    (rms,) = line(ax, "rms")
+    (mx,) = line(ax, "max")
+    np.testing.assert_allclose(
+        rms.get_ydata(), [np.linalg.norm(t.error_deg) / np.sqrt(t.error_deg.size) for t in trials]
+    )
+    np.testing.assert_array_equal(mx.get_ydata(), [np.max(np.abs(t.error_deg)) for t in trials])
+    assert ax.get_ylabel() == "error (deg)"
+
+
+def test_command_figure_shows_the_learned_command_against_the_safety_bounds():
+    run = RunFolder.open(RUN_D1)
+    m = run.mission
+    s_next = run.load_state()[0].s
+    fig = plots.make_command_figure(RUN_D1)
+    ax_u, ax_s, ax_rate = fig.axes[:3]
+    (u,) = line(ax_u, "command-learned")
+    np.testing.assert_array_equal(u.get_ydata(), m.reference + s_next)
+    (s_line,) = line(ax_s, "s-learned")
+    np.testing.assert_array_equal(s_line.get_ydata(), s_next)
+    bounds = sorted(b.get_ydata()[0] for b in line(ax_s, "bound-s"))
+    assert bounds == [-m.safety.max_learning_signal_deg, m.safety.max_learning_signal_deg]
+    (rate,) = line(ax_rate, "rate-learned")
+    np.testing.assert_allclose(rate.get_ydata(), np.abs(np.diff(s_next)) / m.sample_time_s)
+    (rb,) = line(ax_rate, "bound-rate")
+    assert rb.get_ydata()[0] == m.safety.max_learning_rate_deg_s
+    last = trials_of(RUN_D1)[-1]
+    (u_last,) = line(ax_u, "command-last")
+    np.testing.assert_array_equal(u_last.get_ydata(), last.command_deg)
+
+
+def test_glyphs_the_font_lacks_never_warn(tmp_path):
+    """A mission named in CJK: the figure says '?' where the font has no glyph; no
+    'Glyph ... missing from font' warning leaks (the suite turns warnings into errors)."""
+    run = tmp_path / "cjk"
+    shutil.copytree(RUN_TILC, run)
+    mission = run / "mission.yaml"
+    mission.write_text(mission.read_text().replace("name: short", "name: vol 試験"))
+    paths = plots.plot_runs([run], tmp_path / "out")
+    assert len(paths) == len(plots.RUN_FIGURES)
+    fig = plots.make_error_norm_figure(run)
+    plots.figure_png(fig)
+    assert "vol ??" in fig.axes[0].get_title()
+
+
+def test_a_custom_compensator_title_has_one_pair_of_parentheses():
+    m = load_mission(MISSIONS / "default.yaml", ["ilc.compensator={k: 1, m: 1, n: 2}"])
+    label = build_design(m).label
+    assert label == "custom Δ k=1, m=1, n=2"
+    assert "design 2 (k=1, m=0, n=1)" == build_design(load_mission(MISSIONS / "default.yaml")).label
+
+
 # --- Figs. 5 and 6 ------------------------------------------------------------------------
 def test_selected_trials_are_first_converged_and_last():
     assert [t.trial for t in plots.selected_trials(trials_of(RUN_D1))] == [0, 3, 6, 7]
@@ -198,7 +277,7 @@ def test_plot_runs_writes_pngs_of_readable_size_and_leaves_runs_alone(tmp_path, 
     assert set(paths) == expected
     for p in paths:
         w, h = png_size(p)
-        assert (w, h) == (800, 480), p
+        assert (w, h) == ((800, 720) if p.stem == "command" else (800, 480)), p
         assert p.stat().st_size > 10_000  # not blank
     assert {p: tree_hash(p) for p in (RUN_D1, RUN_TILC)} == hashes_before
 
@@ -223,7 +302,7 @@ def test_output_inside_a_run_folder_is_refused(tmp_path):
 def test_cli_plot(tmp_path, capsys, hashes_before):
     assert main(["plot", str(RUN_D1), "-o", str(tmp_path)]) == 0
     printed = capsys.readouterr().out.split()
-    assert len(printed) == 4 and all(Path(p).is_file() for p in printed)
+    assert len(printed) == len(plots.RUN_FIGURES) and all(Path(p).is_file() for p in printed)
     assert tree_hash(RUN_D1) == hashes_before[RUN_D1]
 
 
