@@ -37,6 +37,11 @@ figcaption{font-size:.9em;color:#555}.ok{color:#176c2a}.fail{color:#b00020;font-
 
 _CAPTIONS = {
     "error-norms": "Error 2-norm per trial (cf. the paper's Fig. 4).",
+    "error-rms-max": "RMS and max error per trial, in degrees.",
+    "command": "The learned command (the next trial's) and the last flown one against the"
+    " mission's safety bounds: command u with r ± max_command_deviation_deg, learning signal"
+    " s = u - r with ± max_learning_signal_deg, and its rate with max_learning_rate_deg_s."
+    " Look at this before flying a learned command.",
     "tracking": "Reference and response of the first, converged and last trials (Fig. 5).",
     "errors": "Tracking error of the same trials (Fig. 6).",
     "error-spectrum": "Amplitude spectrum of the error against Q's cutoff.",
@@ -93,19 +98,26 @@ def _img(stem: str, png: bytes) -> str:
     )
 
 
-def _trial_table(trials: list[TrialResult]) -> str:
+def _trial_table(trials: list[TrialResult], rule: str = "paper") -> str:
+    """The export schema's columns: ``converged`` is eq. (6) as in every export; with the
+    plateau rule its own decision has a column of its own."""
+    plateau = rule == "plateau"
     rows = [
         '<table id="trials"><thead><tr><th>trial</th><th>valid</th><th>reason</th>'
-        "<th>error norm (deg)</th><th>law terms</th><th>converged</th><th>law updated</th>"
-        "<th>notes</th></tr></thead><tbody>"
+        "<th>error norm (deg)</th><th>RMS error (deg)</th><th>max error (deg)</th>"
+        "<th>law terms</th><th>converged (eq. 6)</th>"
+        + ("<th>plateau reached</th>" if plateau else "")
+        + "<th>law updated</th><th>notes</th></tr></thead><tbody>"
     ]
     for t in trials:
         cls = "invalid" if not t.valid else ("updated" if t.law_updated else "")
         rows.append(
             f'<tr class="{cls}"><td>{t.trial}</td><td>{"yes" if t.valid else "no"}</td>'
             f'<td class="l">{_e(t.reason)}</td><td>{_num(t.error_norm)}</td>'
-            f"<td>{t.law_terms}</td><td>{'yes' if t.converged else ''}</td>"
-            f"<td>{'yes' if t.law_updated else ''}</td>"
+            f"<td>{_num(t.rms_error_deg)}</td><td>{_num(t.max_error_deg)}</td>"
+            f"<td>{t.law_terms}</td><td>{'yes' if t.eq6 else ''}</td>"
+            + (f"<td>{'yes' if t.converged else ''}</td>" if plateau else "")
+            + f"<td>{'yes' if t.law_updated else ''}</td>"
             f'<td class="l">{_e("; ".join(t.notes))}</td></tr>'
         )
     rows.append("</tbody></table>")
@@ -232,6 +244,11 @@ def render_report(run_dir) -> str:
             for x in (
                 f"mission {run.mission.name}",
                 f"command {meta.get('command', '?')}",
+                *(
+                    f"{k} {meta[k]}"
+                    for k in ("backend", "transport", "autopilot", "connection")
+                    if meta.get(k)
+                ),
                 f"status {meta.get('status', '?')}",
                 f"{len(trials)} trials ({sum(t.valid for t in trials)} valid)",
                 f"created {meta.get('created_utc', '?')}",
@@ -245,7 +262,7 @@ def render_report(run_dir) -> str:
         '<h2 id="figures">Figures</h2>',
         *(_img(stem, images[stem]) for stem in plots.RUN_FIGURES),
         '<h2 id="trial-table">Trials</h2>',
-        _trial_table(trials),
+        _trial_table(trials, run.mission.ilc.convergence),
         '<h2 id="check">Design checks (<code>gcs-ilc check</code>)</h2>',
         _check_table(rep),
         f'<pre id="check-text">{_e(format_report(rep))}</pre>',

@@ -11,6 +11,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gcs_ilc import plots, report
@@ -66,7 +67,13 @@ def test_report_has_the_trial_table_mission_and_checks(run_copy, tmp_path):
         cells = re.findall(r"<td[^>]*>(.*?)</td>", row)
         assert cells[0] == str(t.trial)
         assert float(cells[3]) == pytest.approx(t.error_norm, rel=1e-5)
-        assert cells[6] == ("yes" if t.law_updated else "")
+        assert float(cells[4]) == pytest.approx(t.error_norm / np.sqrt(61), rel=1e-5)
+        assert float(cells[5]) == pytest.approx(np.max(np.abs(t.error_deg)), rel=1e-5)
+        assert cells[7] == ("yes" if t.eq6 else "")  # converged: eq. (6), as in the exports
+        assert cells[8] == ("yes" if t.converged else "")  # the mission's plateau rule
+        assert cells[9] == ("yes" if t.law_updated else "")
+    assert "<th>plateau reached</th>" in table and "<th>converged (eq. 6)</th>" in table
+    assert 'id="fig-command"' in text and 'id="fig-error-rms-max"' in text
     assert 'class="updated"' in table  # law updates highlighted
     assert "name: short" in text and "cutoff_hz: 0.6" in text  # the mission YAML
     assert "||Lambda||" in text and "finite trial (N = 61)" in text  # check results
