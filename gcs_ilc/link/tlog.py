@@ -26,7 +26,8 @@ class TlogWriter:
         self.path = os.fspath(path)
         self._clock = clock
         self._lock = threading.Lock()
-        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # like the run
+        self._file = os.fdopen(fd, "wb")
         self.records = 0
 
     def write(self, packet: bytes, outgoing: bool, time_s: float | None = None) -> None:
