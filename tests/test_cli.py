@@ -476,3 +476,20 @@ def test_replay_refuses_a_command_outside_the_missions_safety_bounds(default_run
         "safety: expected the replayed command within |u - r| <= 45 deg, got 81.3 deg"
     )
     assert "rate <= 180 deg/s" in err[1]
+
+
+def test_quick_start_is_two_commands_and_installs_what_ci_installs():
+    """mavsdk is an extra; the Quick start and .ci/run install the same extras."""
+    import re
+    import tomllib
+
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    commands = [ln for ln in quick.splitlines() if ln.strip()]
+    assert len(commands) == 2
+    spec = re.search(r"pip install -e '(\.\[[a-z,]+\])'", commands[0]).group(1)
+    assert spec == ".[test,mavsdk]"
+    assert f"pip install -q -e '{spec}'" in (ROOT / ".ci" / "run").read_text()
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not any(d.startswith("mavsdk") for d in project["dependencies"])
+    assert any(d.startswith("mavsdk") for d in project["optional-dependencies"]["mavsdk"])
