@@ -148,7 +148,8 @@ def run_campaign(
             raise PilotTookOver(f"trial {k}: {result.reason}")
         if progress.retries > vehicle.trial_retries:  # only invalid trials count
             raise LinkError(
-                f"trial {k}: {progress.retries} invalid trials in a row "
+                f"trial {k}: {progress.retries} invalid trial"
+                f"{'' if progress.retries == 1 else 's'} in a row "
                 f"(last: {result.reason}); giving up"
             )
     run.set_status("done")
@@ -251,6 +252,9 @@ def replay_campaign(
         if not valid and record.stats.get("pilot_took_over"):
             raise PilotTookOver(f"trial {k}: {result.reason}")
         if progress.retries > vehicle.trial_retries:
-            raise LinkError(f"trial {k}: {progress.retries} invalid trials in a row; giving up")
+            raise LinkError(
+                f"trial {k}: {progress.retries} invalid trial"
+                f"{'' if progress.retries == 1 else 's'} in a row; giving up"
+            )
     run.set_status("done")
     return ReplayOutcome(run, state.norms)

@@ -616,6 +616,11 @@ def cmd_resume(args) -> int:
             " from); --trials N with N larger extends it"
         )
         return EXIT_OK
+    if trials is not None and trials > learned:
+        from gcs_ilc.runs import check_free_space
+
+        flown = run.meta.get("command") == "fly"
+        check_free_space(run.path, run.mission, trials - learned, flown, "resume")
     console = Console(args.quiet, args.events)
     replay = None
     if run.meta.get("replay_of"):

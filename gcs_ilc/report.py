@@ -250,7 +250,8 @@ def render_report(run_dir) -> str:
                     if meta.get(k)
                 ),
                 f"status {meta.get('status', '?')}",
-                f"{len(trials)} trials ({sum(t.valid for t in trials)} valid)",
+                f"{len(trials)} trial{'' if len(trials) == 1 else 's'}"
+                f" ({sum(t.valid for t in trials)} valid)",
                 f"created {meta.get('created_utc', '?')}",
                 f"run folder {run.path.resolve()}",
             )

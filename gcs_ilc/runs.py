@@ -138,6 +138,13 @@ def check_run_path(path, mission: Mission, trials: int, flown: bool, flag: str =
             f"{where}: expected a writable place for the run folder, got {base}: "
             f"{exc.strerror or exc}"
         ) from None
+    check_free_space(base, mission, trials, flown, where)
+
+
+def check_free_space(folder, mission: Mission, trials: int, flown: bool, where=None) -> None:
+    """Bad input when ``trials`` more trials of ``mission`` do not fit on ``folder``'s disk."""
+    base = _existing_ancestor(Path(folder))
+    where = where or str(folder)
     need = estimated_campaign_bytes(mission, trials, flown)
     free = shutil.disk_usage(base).free
     if free < need + _FREE_RESERVE_BYTES:

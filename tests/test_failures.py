@@ -284,3 +284,22 @@ def test_an_unwritable_events_file_is_bad_input(tmp_path, capsys, read_only):
     assert rc == 2
     assert _one_line(capsys.readouterr().err).startswith("gcs-ilc: --events: expected a writable")
     assert not out.exists()
+
+
+def test_resume_trials_checks_the_free_space_for_the_extension(
+    short_run, tmp_path, capsys, monkeypatch
+):
+    import shutil
+
+    run_dir = tmp_path / "copy"
+    shutil.copytree(short_run, run_dir)
+
+    class Usage:
+        free = 20 * 2**20
+
+    monkeypatch.setattr(runs.shutil, "disk_usage", lambda path: Usage)
+    assert main(["resume", str(run_dir), "--trials", "10000"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("gcs-ilc: resume: expected at least")
+    assert "for 9992 trials of 61 samples" in line
+    assert RunFolder.open(run_dir).committed_trials() == 8  # nothing flown
