@@ -261,6 +261,42 @@ def test_a_vehicle_that_never_answers_leaves_no_run_folder(tmp_path, capsys, mon
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.parametrize(
+    "case",
+    [
+        # the pymavlink link leaves the socket of a failed udpin bind unclosed (a ResourceWarning
+        # from gcs_ilc/link/, outside this test's subject: the run folder)
+        pytest.param(
+            "udpin-port-in-use",
+            marks=pytest.mark.filterwarnings(
+                "ignore::pytest.PytestUnraisableExceptionWarning", "ignore::ResourceWarning"
+            ),
+        ),
+        "tcp-refused",
+        "no-serial-device",
+    ],
+)
+def test_a_failed_connection_leaves_no_run_folder(case, tmp_path, capsys, monkeypatch):
+    import socket
+
+    monkeypatch.chdir(tmp_path)
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        url = {
+            "udpin-port-in-use": f"udpin:127.0.0.1:{busy.getsockname()[1]}",
+            "tcp-refused": "tcp:127.0.0.1:1",
+            "no-serial-device": str(tmp_path / "ttyACM9") + ",57600",
+        }[case]
+        rc = main(["fly", str(SHORT), "--connect", url, "--set", "vehicle.connect_timeout_s=1"])
+    finally:
+        busy.close()
+    assert rc in (1, 2)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "gcs-ilc: " in err
+    assert not (tmp_path / "runs").exists()
+
+
 def test_mavsdk_backend_without_the_extra_says_how_to_install_it(tmp_path, capsys, monkeypatch):
     import importlib.util
 
