@@ -203,12 +203,18 @@ def selected_trials(trials: Sequence[TrialResult]) -> list[TrialResult]:
     return out
 
 
-def _trial_label(t: TrialResult, first: int, last: int) -> str:
+def _converged_word(mission: Mission) -> str:
+    """What the markers of converged trials mean: the mission's rule, said as the console and
+    the report say it (``converged`` alone is eq. (6) there and in every export)."""
+    return "plateau reached" if mission.ilc.convergence == "plateau" else "converged (eq. 6)"
+
+
+def _trial_label(t: TrialResult, first: int, last: int, mission: Mission | None = None) -> str:
     tags = []
     if t.trial == first:
         tags.append("first")
     if t.converged:
-        tags.append("converged")
+        tags.append(_converged_word(mission) if mission is not None else "converged")
     if t.trial == last:
         tags.append("last")
     tag = ", ".join(tags)
@@ -239,7 +245,7 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
             mfc="none",
             mec="C2",
             mew=2,
-            label="converged",
+            label=_converged_word(rv.mission),
         )
         cl.set_gid("converged")
     positive = y[np.isfinite(y) & (y > 0)]
@@ -433,7 +439,11 @@ def make_tracking_figure(run) -> Figure:
     colors = _trial_colors(len(sel))
     for t, c in zip(sel, colors, strict=True):
         (ln,) = ax.plot(
-            t.time_s, t.response_deg, color=c, lw=1.4, label=_trial_label(t, first, last)
+            t.time_s,
+            t.response_deg,
+            color=c,
+            lw=1.4,
+            label=_trial_label(t, first, last, rv.mission),
         )
         ln.set_gid(f"response-{t.trial}")
     ax.set_xlabel("time (s)")
@@ -452,7 +462,9 @@ def make_error_figure(run) -> Figure:
     sel = selected_trials(rv.trials)
     first, last = (sel[0].trial, sel[-1].trial) if sel else (-1, -1)
     for t, c in zip(sel, _trial_colors(len(sel)), strict=True):
-        (ln,) = ax.plot(t.time_s, t.error_deg, color=c, lw=1.4, label=_trial_label(t, first, last))
+        (ln,) = ax.plot(
+            t.time_s, t.error_deg, color=c, lw=1.4, label=_trial_label(t, first, last, rv.mission)
+        )
         ln.set_gid(f"error-{t.trial}")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("time (s)")
