@@ -8,6 +8,7 @@ Exit status: 0 done; 1 the campaign stopped early or a check failed; 2 bad input
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
 import shlex
@@ -425,6 +426,22 @@ def _summary(run, outcome_text: str) -> None:
     )
 
 
+#: OSErrors that mean "the run folder cannot be written": a clean stop, the run resumable.
+_DISK_ERRNOS = frozenset(
+    {
+        errno.ENOSPC,
+        errno.EDQUOT,
+        errno.EFBIG,
+        errno.EROFS,
+        errno.EACCES,
+        errno.EPERM,
+        errno.EIO,
+        errno.ENOENT,
+        errno.ENOTDIR,
+    }
+)
+
+
 def _safe_status(run, status: str) -> None:
     try:
         run.set_status(status)
@@ -477,6 +494,10 @@ def _campaign(run, link, console, trials=None, replay=None) -> int:
         _summary(run, "stopped early; every trial flown is in the run folder")
         return EXIT_STOPPED
     except OSError as exc:  # the run folder cannot be written (disk full, removed, read-only)
+        if exc.errno not in _DISK_ERRNOS:
+            link.hold()
+            _safe_status(run, f"crashed: {type(exc).__name__}: {exc}")
+            raise
         link.hold()
         what = f"cannot write the run folder: {exc.filename or run.path}: {exc.strerror or exc}"
         _safe_status(run, f"stopped: {what}")

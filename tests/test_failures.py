@@ -157,15 +157,15 @@ def test_enospc_mid_run_stops_cleanly_and_the_run_resumes(tmp_path, capsys, monk
     reference = tmp_path / "reference"
     assert main(["simulate", str(SHORT), "--out", str(reference), "--quiet"]) == 0
     capsys.readouterr()
-    real = runs._atomic_write
+    real = os.replace
     failing = {"on": True}
 
-    def write(path, data):
-        if failing["on"] and Path(path).name == "0003.npz":
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
-        return real(path, data)
+    def replace(src, dst):  # the write of trial 3's samples fails as write(2) would: no name
+        if failing["on"] and Path(dst).name == "0003.npz":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst)
 
-    monkeypatch.setattr(runs, "_atomic_write", write)
+    monkeypatch.setattr(runs.os, "replace", replace)
     assert main(["simulate", str(SHORT), "--out", str(out), "--quiet"]) == 1
     captured = capsys.readouterr()
     line = _one_line(captured.err)
@@ -339,3 +339,18 @@ def test_resume_trials_checks_the_free_space_for_the_extension(
     assert line.startswith("gcs-ilc: resume: expected at least")
     assert "for 9992 trials of 61 samples" in line
     assert RunFolder.open(run_dir).committed_trials() == 8  # nothing flown
+
+
+def test_an_oserror_that_is_not_the_disk_is_not_called_a_full_disk(tmp_path, monkeypatch):
+    """Only the errors of a folder that cannot be written stop cleanly as "cannot write";
+    anything else is a bug: the vehicle is held, run.json says crashed, the error propagates."""
+    from gcs_ilc.link.simulated import SimulatedVehicle
+
+    def broken(self, *a, **kw):
+        raise ConnectionResetError(errno.ECONNRESET, "Connection reset by peer")
+
+    monkeypatch.setattr(SimulatedVehicle, "fly_trial", broken)
+    out = tmp_path / "r"
+    with pytest.raises(ConnectionResetError):
+        main(["simulate", str(SHORT), "--out", str(out), "--quiet"])
+    assert RunFolder.open(out).meta["status"].startswith("crashed: ConnectionResetError")
