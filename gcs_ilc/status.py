@@ -56,6 +56,7 @@ class Status:
         tty: bool | None = None,
         plain_interval_s: float = 5.0,
         sample_event_interval_s: float = 0.25,
+        tty_interval_s: float = 0.1,
     ):
         self.arms = True  # a flown vehicle arms at the first rest; simulate sets False
         self.stream = sys.stderr if stream is None else stream
@@ -64,6 +65,7 @@ class Status:
         self.tty = self.stream.isatty() if tty is None else tty
         self.plain_interval_s = plain_interval_s
         self.sample_event_interval_s = sample_event_interval_s
+        self.tty_interval_s = tty_interval_s
         self.started = _clock()
         self.target: int | None = None  # valid trials to learn from
         self.learned = 0  # valid trials learned from so far
@@ -75,6 +77,7 @@ class Status:
         self.last: dict = {}
         self._line_len = 0
         self._last_plain = -math.inf
+        self._last_tty = -math.inf
         self._last_sample_event = -math.inf
         self._armed_once = False
         self.ended = False
@@ -213,23 +216,29 @@ class Status:
     def _draw(self, force_plain: bool = False, extra: dict | None = None) -> None:
         if not self.show:
             return
-        text = self.text()
-        if self.phase_name in ("connecting", "connected") and extra:
-            text += "  " + " ".join(f"{k}={v}" for k, v in extra.items())
-        if self.tty:
-            line = self._bar() + text
+        now = _clock()
+        if self.tty:  # redraw on every phase, and at most every tty_interval_s while flying
+            if not force_plain and now - self._last_tty < self.tty_interval_s:
+                return
+            self._last_tty = now
+            line = self._bar() + self._text(extra)
             pad = max(0, self._line_len - len(line))
             self._line_len = len(line)
             self._write("\r" + line + " " * pad)
             return
-        now = _clock()
         # plain lines: each new phase once the last line is a second old (a fast simulate
         # stays quiet), the slow phases always, and a progress line every plain_interval_s
         slow = self.phase_name in ("connecting", "connected", "arming")
         due = now - self._last_plain >= (1.0 if force_plain else self.plain_interval_s)
         if due or (force_plain and slow):
             self._last_plain = now
-            self._write(f"status: {text}\n")
+            self._write(f"status: {self._text(extra)}\n")
+
+    def _text(self, extra: dict | None) -> str:
+        text = self.text()
+        if self.phase_name in ("connecting", "connected") and extra:
+            text += "  " + " ".join(f"{k}={v}" for k, v in extra.items())
+        return text
 
     def _clear(self) -> None:
         if self.show and self.tty and self._line_len:

@@ -92,7 +92,9 @@ def test_a_terminal_gets_one_line_rewritten_with_a_bar(clock):
     s = Status(stream=out, tty=True)
     s.phase("start", target=2, learned=0, trial=0)
     s.phase("resting", trial=0)
+    clock.now += 0.2
     s.samples(0, 50, 100)
+    s.samples(0, 51, 100)  # 0 s later: not redrawn (at most every 0.1 s)
     text = out.getvalue()
     assert "\n" not in text and text.count("\r") >= 2
     last = text.split("\r")[-1]
