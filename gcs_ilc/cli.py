@@ -62,7 +62,8 @@ class _VersionAction(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
 
     def __call__(self, parser, namespace, values, option_string=None):
-        parser.exit(0, f"gcs-ilc {_version()}\n")
+        _out(f"gcs-ilc {_version()}")
+        parser.exit(0)
 
 
 def _plural(n: int, word: str) -> str:
