@@ -373,6 +373,11 @@ class Console:
     def of(cls, value) -> Console:
         return value if hasattr(value, "status") else cls(quiet=bool(value))
 
+    def say(self, text: str) -> None:
+        """One line on stdout, below the status line (cleared first on a terminal)."""
+        self.status.clear()
+        _out(text)
+
     def trial(self, res) -> None:
         self.status.trial_done(res)
         if self.quiet:

@@ -167,7 +167,7 @@ def fly(args, console=None, replay=None) -> int:
 
 
 def fly_run(run, connect=None, quiet=False, trials=None, console=None, replay=None) -> int:
-    from gcs_ilc.cli import EXIT_STOPPED, Console, _campaign, _out, require_backend
+    from gcs_ilc.cli import EXIT_STOPPED, Console, _campaign, require_backend
     from gcs_ilc.link import open_link
 
     mission = run.mission
@@ -203,7 +203,7 @@ def fly_run(run, connect=None, quiet=False, trials=None, console=None, replay=No
             info = link.connect(mission.vehicle.connect_timeout_s)
             run = run.created(autopilot=info.autopilot, system_id=info.system_id)
             if not quiet:
-                _out(
+                console.say(
                     f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
                     f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}"
                 )

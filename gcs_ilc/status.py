@@ -98,6 +98,8 @@ class Status:
             self._armed_once = True
             self.trial_started = now
             self.trial = fields.get("trial", self.trial)
+        if name == "flying":
+            self.done, self.total = 0, int(fields.get("samples", 0))
         self.phase_name, self.phase_started = name, now
         self._emit({"event": "phase", "phase": name, **self._where(), **fields})
         self._draw(force_plain=True, extra=fields)
@@ -137,11 +139,11 @@ class Status:
         self.trial = result.trial + 1
         self.phase_name = "trial done"
         self._emit({"event": "trial", **self.last, "learned": self.learned, "eta_s": self.eta_s()})
-        self._clear()
+        self.clear()
 
     def end(self, status: str, exit_code: int) -> None:
         self.ended = True
-        self._clear()
+        self.clear()
         self._emit(
             {"event": "end", "status": status, "exit_code": int(exit_code), "learned": self.learned}
         )
@@ -223,6 +225,10 @@ class Status:
             self._last_tty = now
             line = self._bar() + self._text(extra)
             pad = max(0, self._line_len - len(line))
+            if self.phase_name == "connecting":  # a line of its own: what follows may be an error
+                self._line_len = 0
+                self._write("\r" + line + " " * pad + "\n")
+                return
             self._line_len = len(line)
             self._write("\r" + line + " " * pad)
             return
@@ -240,7 +246,7 @@ class Status:
             text += "  " + " ".join(f"{k}={v}" for k, v in extra.items())
         return text
 
-    def _clear(self) -> None:
+    def clear(self) -> None:
         if self.show and self.tty and self._line_len:
             self._write("\r" + " " * self._line_len + "\r")
             self._line_len = 0

@@ -101,6 +101,10 @@ def test_a_terminal_gets_one_line_rewritten_with_a_bar(clock):
     assert last.startswith("[#####---------------] trial 0 (0/2 learned)  flying sample 50/100")
     s.trial_done(_result(0, [1.0]))
     assert out.getvalue().endswith("\r")  # the line is cleared before the trial line prints
+    s.phase("resting", trial=1)
+    s.phase("flying", trial=1, samples=100)  # a new trial starts from sample 0, not 50
+    assert out.getvalue().split("\r")[-1].startswith("[##########----------] trial 1 (1/2")
+    assert "flying sample 0/100" in out.getvalue().split("\r")[-1]
 
 
 def test_plain_lines_where_there_is_no_terminal(clock):
