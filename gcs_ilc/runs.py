@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import csv
 import datetime as _dt
+import hashlib
 import io
 import json
 import math
 import os
 import shutil
 import tempfile
+import weakref
 import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -479,6 +481,14 @@ class RunFolder:
         )
 
 
+def pending_mission_file(path) -> Path:
+    """Where :class:`PendingRun` keeps the mission of the run folder ``path`` until it exists:
+    a private folder in the temporary directory named after the folder's absolute path, so
+    that the embedded sitl-mock started with it can be recognised (tests look for it)."""
+    digest = hashlib.sha256(os.path.abspath(path).encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"gcs-ilc-pending-{digest}" / "mission.yaml"
+
+
 class PendingRun:
     """A run folder not made yet: ``fly`` makes it (:meth:`created`) once the vehicle has
     answered, so a failed connection leaves nothing behind. Until then :meth:`mission_file` is
@@ -488,19 +498,26 @@ class PendingRun:
         self.path = Path(path)
         self.mission = mission
         self.meta = dict(meta)
-        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._tmp: Path | None = None
+        self._cleanup = None
 
     def mission_file(self) -> Path:
         if self._tmp is None:
-            self._tmp = tempfile.TemporaryDirectory(prefix="gcs-ilc-mission-")
-            (Path(self._tmp.name) / "mission.yaml").write_text(mission_to_yaml(self.mission))
-        return Path(self._tmp.name) / "mission.yaml"
+            file = pending_mission_file(self.path)
+            try:
+                os.mkdir(file.parent, 0o700)
+            except FileExistsError:  # left by a killed gcs-ilc: use a fresh private folder
+                file = Path(tempfile.mkdtemp(prefix="gcs-ilc-pending-")) / "mission.yaml"
+            file.write_text(mission_to_yaml(self.mission))
+            self._tmp = file.parent
+            self._cleanup = weakref.finalize(self, shutil.rmtree, str(file.parent), True)
+        return self._tmp / "mission.yaml"
 
     def created(self, **meta) -> RunFolder:
         run = RunFolder.create(self.path, self.mission, {**self.meta, **meta})
-        if self._tmp is not None:
-            self._tmp.cleanup()
-            self._tmp = None
+        if self._cleanup is not None:
+            self._cleanup()
+            self._tmp = self._cleanup = None
         return run
 
     def set_status(self, status: str) -> None:  # nothing on disk yet: nothing to record

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from gcs_ilc.cli import main
-from gcs_ilc.runs import RunFolder
+from gcs_ilc.runs import RunFolder, pending_mission_file
 from tests.sitl.mockproc import start_mock
 
 pytestmark = pytest.mark.sitl
@@ -219,10 +219,13 @@ def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_pat
             time.sleep(0.005)
         else:
             pytest.fail("trial 5 never started")
+        # the mock was started before the run folder existed (made once the vehicle answers)
+        marker = str(pending_mission_file(part))
+        assert _mock_pids(marker), "the embedded sitl-mock is not found by its mission path"
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    assert _wait_gone(str(part / "mission.yaml")), "the embedded sitl-mock outlived kill -9"
+    assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
     assert 5 <= run.committed_trials() < 14
     assert main(["resume", str(part), "--quiet"]) == 0
