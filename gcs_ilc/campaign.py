@@ -246,9 +246,18 @@ def replay_campaign(
             progress = replace(progress, next_trial=k + 1, retries=0)
         else:
             progress = replace(progress, next_trial=k + 1, retries=progress.retries + 1)
+        best_before = progress.best_norm
+        if valid:
+            progress = replace(progress, best_norm=min(progress.best_norm, norm))
         run.commit_trial(result, state, progress)
         if on_trial:
             on_trial(result)
+        growth = mission.safety.abort_error_growth
+        if valid and math.isfinite(best_before) and norm > growth * best_before:
+            raise SafetyAbort(
+                f"trial {k}: error norm {norm:.4g} grew past {growth:g} x the best replay so far"
+                f" ({best_before:.4g})"
+            )
         if not valid and record.stats.get("pilot_took_over"):
             raise PilotTookOver(f"trial {k}: {result.reason}")
         if progress.retries > vehicle.trial_retries:
