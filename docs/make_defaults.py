@@ -64,6 +64,7 @@ DESCRIPTIONS = {
     "vehicle.rest_samples": "... for this many consecutive samples (200 = 20 s at 10 Hz)",
     "vehicle.rest_timeout_s": "give up resting after this long (s)",
     "vehicle.connect_timeout_s": "wait this long for the vehicle's first answer (s)",
+    "vehicle.link_timeout_s": "vehicle silence ridden through (commands retried, a spoiled trial flown again) before gcs-ilc stops (s)",
     "vehicle.trial_retries": "an invalid trial is flown again at most this many times",
     "vehicle.lockstep": "the vehicle's clock is stepped by the ground (null: only the embedded"
     " sitl-mock)",
