@@ -43,3 +43,7 @@ class PilotTookOver(LinkError):
 
 class SafetyAbort(GcsIlcError):
     """A safety rule of the mission stopped the campaign."""
+
+
+class IdentificationError(GcsIlcError, ValueError):
+    """The data do not determine a usable model (too few samples, no stable fit, ...)."""

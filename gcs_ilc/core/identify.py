@@ -1,0 +1,426 @@
+"""Identification of the nominal model P̂ from flown trials (pure numpy / scipy).
+
+The model is output-error (OE): y(t) = B(z^-1)/A(z^-1) u(t - nk) + v(t), with
+A = 1 + a_1 z^-1 + ... + a_na z^-na and B = b_0 + ... + b_{nb-1} z^-(nb-1), so that
+``num = [0]*nk + [b_0, ...]`` and ``den = [1, a_1, ...]`` in the mission's powers of z^-1
+(the plant of the paper's eq. (20) is na = 2, nb = 1, nk = 1).
+
+Every trial starts from rest (SPEC.md's trial convention): in deviation coordinates
+``u - r[0]``, ``y - r[0]`` the response is the zero-state response of P, so each trial is
+simulated from zero state and no initial condition is estimated. Missing samples (NaN in y)
+simply do not enter the cost.
+
+Estimator: least squares on the equation error (ARX, biased when the output is noisy), refined
+by instrumental variables (instruments simulated from the current model: consistent under
+white output noise), then the prediction-error minimum of the OE model (Gauss-Newton /
+Levenberg-Marquardt on the simulated-output residual, analytic sensitivities). Its covariance
+is sigma^2 (J^T J)^-1 from the residuals; the frequency response's uncertainty follows by
+linearisation. Orders are chosen on held-out data (the last trial, or the last third of a
+single trial): the fewest parameters whose held-out residual is within ``tolerance`` of the
+best.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize, signal
+
+from gcs_ilc.errors import IdentificationError
+
+__all__ = [
+    "TrialData",
+    "OeModel",
+    "OrderScore",
+    "Identification",
+    "arx_fit",
+    "iv_fit",
+    "oe_fit",
+    "fit_percent",
+    "simulate",
+    "identify",
+    "candidate_orders",
+    "freqresp_band",
+]
+
+
+@dataclass(frozen=True)
+class TrialData:
+    """One trial in deviation coordinates: ``u_deg`` = command - r[0], ``y_deg`` = reported
+    heading - r[0] (NaN where the vehicle reported nothing). ``mask``: samples whose residual
+    counts (None: every finite sample)."""
+
+    u_deg: np.ndarray
+    y_deg: np.ndarray
+    mask: np.ndarray | None = None
+
+    def __post_init__(self):
+        u = np.asarray(self.u_deg, dtype=float)
+        y = np.asarray(self.y_deg, dtype=float)
+        if u.ndim != 1 or y.shape != u.shape:
+            raise IdentificationError(
+                f"u and y must be 1-D of the same length, got shapes {u.shape} and {y.shape}"
+            )
+        if not np.all(np.isfinite(u)):
+            raise IdentificationError("the command u must be finite at every sample")
+        object.__setattr__(self, "u_deg", u)
+        object.__setattr__(self, "y_deg", y)
+        if self.mask is not None:
+            object.__setattr__(self, "mask", np.asarray(self.mask, dtype=bool))
+
+    @property
+    def used(self) -> np.ndarray:
+        ok = np.isfinite(self.y_deg)
+        return ok if self.mask is None else ok & self.mask
+
+
+@dataclass(frozen=True)
+class OeModel:
+    """A fitted model: num/den (den[0] = 1), orders, parameter covariance (order
+    a_1..a_na, b_0..b_{nb-1}), residual std, the samples it was fitted on."""
+
+    num: tuple
+    den: tuple
+    orders: tuple  # (na, nb, nk)
+    covariance: np.ndarray = field(repr=False)
+    noise_std_deg: float
+    n_samples: int
+    method: str = "output-error"
+
+    @property
+    def theta(self) -> np.ndarray:
+        na, nb, nk = self.orders
+        return np.concatenate([np.asarray(self.den[1:]), np.asarray(self.num[nk:])])
+
+    @property
+    def theta_std(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+    @property
+    def poles(self) -> np.ndarray:
+        return np.roots(self.den) if len(self.den) > 1 else np.zeros(0)
+
+    @property
+    def pole_radius(self) -> float:
+        p = self.poles
+        return float(np.max(np.abs(p))) if p.size else 0.0
+
+    @property
+    def is_stable(self) -> bool:
+        return self.pole_radius < 1.0
+
+    @property
+    def dc_gain(self) -> float:
+        return float(np.sum(self.num) / np.sum(self.den))
+
+    def freqresp(self, w) -> np.ndarray:
+        zinv = np.exp(-1j * np.asarray(w, dtype=float))
+        return np.polyval(self.num[::-1], zinv) / np.polyval(self.den[::-1], zinv)
+
+
+def _split(theta, orders):
+    na, nb, nk = orders
+    den = np.concatenate([[1.0], theta[:na]])
+    num = np.concatenate([np.zeros(nk), theta[na : na + nb]])
+    return num, den
+
+
+def simulate(num, den, u) -> np.ndarray:
+    """Zero-state response of num/den (powers of z^-1) to u."""
+    return signal.lfilter(np.asarray(num, float), np.asarray(den, float), np.asarray(u, float))
+
+
+def _shift(x, k):
+    """x delayed by k samples, zero before the trial (rest)."""
+    if k == 0:
+        return x
+    out = np.zeros_like(x)
+    out[k:] = x[: x.size - k]
+    return out
+
+
+def _regressors(y, u, orders):
+    na, nb, nk = orders
+    cols = [-_shift(y, i) for i in range(1, na + 1)]
+    cols += [_shift(u, nk + i) for i in range(nb)]
+    return np.column_stack(cols)
+
+
+def _lstsq_rows(data, orders, instruments=None):
+    """Rows of the equation error where y(t) and every lagged y are known."""
+    na = orders[0]
+    phis, zs, ys = [], [], []
+    for i, d in enumerate(data):
+        y0 = np.nan_to_num(d.y_deg, nan=0.0)
+        phi = _regressors(y0, d.u_deg, orders)
+        known = d.used.copy()
+        finite = np.isfinite(d.y_deg)
+        for lag in range(1, na + 1):
+            known &= np.concatenate([np.ones(lag, bool), finite[:-lag]])
+        phis.append(phi[known])
+        ys.append(d.y_deg[known])
+        if instruments is not None:
+            zs.append(instruments[i][known])
+    phi = np.vstack(phis)
+    y = np.concatenate(ys)
+    return phi, y, (np.vstack(zs) if instruments is not None else None)
+
+
+def _stabilise(den):
+    """Reflect poles outside the unit circle inside it (a usable start for OE)."""
+    if len(den) < 2:
+        return np.asarray(den, float)
+    p = np.roots(den)
+    big = np.abs(p) >= 1.0
+    if not np.any(big):
+        return np.asarray(den, float)
+    p[big] = 0.99 / np.conj(p[big])
+    return np.real(np.poly(p))
+
+
+def _n_params(orders):
+    return orders[0] + orders[1]
+
+
+def _check_orders(orders):
+    na, nb, nk = orders
+    for name, v, lo in (("na", na, 0), ("nb", nb, 1), ("nk", nk, 0)):
+        if isinstance(v, bool) or int(v) != v or v < lo:
+            raise IdentificationError(f"{name} must be an integer >= {lo}, got {v!r}")
+
+
+def arx_fit(data, orders) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares on the equation error A y = B u (biased with output noise)."""
+    _check_orders(orders)
+    phi, y, _ = _lstsq_rows(data, orders)
+    if phi.shape[0] <= phi.shape[1]:
+        raise IdentificationError(
+            f"orders {tuple(orders)}: {phi.shape[1]} parameters need more than "
+            f"{phi.shape[0]} usable samples"
+        )
+    theta, *_ = np.linalg.lstsq(phi, y, rcond=None)
+    return _split(theta, orders)
+
+
+def iv_fit(data, orders, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Instrumental variables: instruments are the regressors built from the output simulated
+    by the current estimate (uncorrelated with the output noise), started from ARX."""
+    num, den = arx_fit(data, orders)
+    for _ in range(iterations):
+        den = _stabilise(den)
+        inst = [_regressors(simulate(num, den, d.u_deg), d.u_deg, orders) for d in data]
+        phi, y, z = _lstsq_rows(data, orders, inst)
+        try:
+            theta = np.linalg.solve(z.T @ phi, z.T @ y)
+        except np.linalg.LinAlgError:
+            break
+        num, den = _split(theta, orders)
+    return num, den
+
+
+def _oe_residual_and_jac(theta, data, orders):
+    na, nb, nk = orders
+    num, den = _split(theta, orders)
+    res, jac = [], []
+    for d in data:
+        yhat = simulate(num, den, d.u_deg)
+        use = d.used
+        sens = [-simulate(np.eye(1, i + 1, i)[0], den, yhat) for i in range(1, na + 1)]
+        sens += [simulate(np.eye(1, nk + i + 1, nk + i)[0], den, d.u_deg) for i in range(nb)]
+        res.append((d.y_deg - yhat)[use])
+        jac.append(-np.column_stack(sens)[use])
+    return np.concatenate(res), np.vstack(jac)
+
+
+def oe_fit(data, orders, start=None) -> OeModel:
+    """Prediction-error minimum of the output-error model (the simulated-output residual),
+    started from IV; covariance sigma^2 (J^T J)^-1 at the minimum."""
+    _check_orders(orders)
+    data = list(data)
+    na, nb, nk = orders
+    n_used = int(sum(int(np.count_nonzero(d.used)) for d in data))
+    p = na + nb
+    if n_used <= p:
+        raise IdentificationError(
+            f"orders {tuple(orders)}: {p} parameters need more than {n_used} usable samples"
+        )
+    if start is None:
+        num0, den0 = iv_fit(data, orders)
+    else:
+        num0, den0 = start
+    den0 = _stabilise(den0)
+    theta0 = np.concatenate([den0[1:], np.asarray(num0)[nk:]])
+
+    def fun(th):
+        r, _ = _oe_residual_and_jac(th, data, orders)
+        return r if np.all(np.isfinite(r)) else np.full(r.shape, 1e150)
+
+    def jac(th):
+        _, j = _oe_residual_and_jac(th, data, orders)
+        return j if np.all(np.isfinite(j)) else np.zeros(j.shape)
+
+    sol = optimize.least_squares(fun, theta0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+    theta = sol.x
+    r, J = _oe_residual_and_jac(theta, data, orders)
+    dof = max(n_used - p, 1)
+    sigma2 = float(r @ r) / dof
+    cov = sigma2 * np.linalg.pinv(J.T @ J)
+    num, den = _split(theta, orders)
+    return OeModel(
+        num=tuple(float(v) for v in num),
+        den=tuple(float(v) for v in den),
+        orders=tuple(int(v) for v in orders),
+        covariance=cov,
+        noise_std_deg=float(np.sqrt(sigma2)),
+        n_samples=n_used,
+    )
+
+
+def fit_percent(model, data) -> float:
+    """NRMSE fit on ``data``: 100 (1 - ||y - ŷ|| / ||y - mean(y)||) over the samples used,
+    ŷ simulated from rest (100 % is a perfect fit; it can be negative)."""
+    ys, es = [], []
+    for d in data:
+        use = d.used
+        yhat = simulate(model.num, model.den, d.u_deg)
+        ys.append(d.y_deg[use])
+        es.append((d.y_deg - yhat)[use])
+    y, e = np.concatenate(ys), np.concatenate(es)
+    if not np.all(np.isfinite(e)):
+        return -np.inf
+    spread = float(np.linalg.norm(y - y.mean()))
+    return 100.0 * (1.0 - float(np.linalg.norm(e)) / spread) if spread > 0 else -np.inf
+
+
+def freqresp_band(model: OeModel, w) -> tuple[np.ndarray, np.ndarray]:
+    """Frequency response G(e^jw) and its standard deviation sqrt(E|ΔG|^2) from the parameter
+    covariance, linearised: dG/db_k = e^{-jw(nk+k)}/A, dG/da_i = -G e^{-jwi}/A."""
+    na, nb, nk = model.orders
+    w = np.asarray(w, dtype=float)
+    zinv = np.exp(-1j * w)
+    A = np.polyval(np.asarray(model.den)[::-1], zinv)
+    G = model.freqresp(w)
+    grads = [-G * zinv**i / A for i in range(1, na + 1)]
+    grads += [zinv ** (nk + i) / A for i in range(nb)]
+    g = np.stack(grads, axis=-1)  # (len(w), p)
+    var = np.real(np.einsum("fi,ij,fj->f", g, model.covariance, np.conj(g)))
+    return G, np.sqrt(np.clip(var, 0.0, None))
+
+
+@dataclass(frozen=True)
+class OrderScore:
+    orders: tuple
+    held_out_fit_percent: float
+    held_out_rms_deg: float
+    stable: bool
+
+
+@dataclass(frozen=True)
+class Identification:
+    """The chosen model (refitted on all the data), how its order was chosen, and its fit on
+    the held-out data by the model fitted without them."""
+
+    model: OeModel
+    scores: tuple  # OrderScore per candidate, in the order tried
+    held_out: str  # what was held out, in words
+    held_out_fit_percent: float
+    fit_percent_all: float  # the final model on every sample used
+    chosen_by: str  # "held-out fit" or "given"
+    tolerance: float = 0.0  # relative held-out RMS within which the smaller model wins
+
+
+def candidate_orders(max_na: int = 3, max_nb: int = 2, max_nk: int = 2) -> list[tuple]:
+    """(na, nb, nk) with 1 <= na <= max_na, 1 <= nb <= max_nb, 0 <= nk <= max_nk."""
+    return [
+        (na, nb, nk)
+        for na in range(1, max_na + 1)
+        for nb in range(1, max_nb + 1)
+        for nk in range(0, max_nk + 1)
+    ]
+
+
+def _holdout(data):
+    """(estimation, validation, description): the last trial held out when there are two or
+    more, else the last third of the only trial (simulated from rest over the whole trial,
+    scored only there)."""
+    if len(data) >= 2:
+        return data[:-1], data[-1:], f"the last of {len(data)} trials"
+    (d,) = data
+    split = (2 * d.u_deg.size) // 3
+    early = np.arange(d.u_deg.size) < split
+    base = d.used
+    return (
+        [TrialData(d.u_deg, d.y_deg, base & early)],
+        [TrialData(d.u_deg, d.y_deg, base & ~early)],
+        f"samples {split}-{d.u_deg.size - 1} of the only trial",
+    )
+
+
+def _rms(model, data) -> float:
+    es = []
+    for d in data:
+        yhat = simulate(model.num, model.den, d.u_deg)
+        es.append((d.y_deg - yhat)[d.used])
+    e = np.concatenate(es)
+    return float(np.sqrt(np.mean(e**2))) if np.all(np.isfinite(e)) else np.inf
+
+
+def identify(data, orders=None, candidates=None, tolerance: float | None = None) -> Identification:
+    """Fit an OE model to ``data`` (TrialData list). With ``orders`` given, that order;
+    otherwise every candidate (default :func:`candidate_orders`) is fitted on the estimation
+    part and scored on the held-out part, and the fewest parameters (then the best score)
+    whose held-out RMS is within ``(1 + tolerance)`` of the best stable candidate's wins.
+    The default tolerance, sqrt(2 / N_held_out), is two standard errors of an RMS estimated
+    from N_held_out samples: a smaller gain of a larger model is what noise alone gives it.
+    (Plus 1e-6 of the held-out output's RMS, for noise-free data.) The chosen order is then
+    refitted on all the data."""
+    data = [d for d in data if np.count_nonzero(d.used)]
+    if not data:
+        raise IdentificationError("no reported samples to identify from")
+    est, val, held_out = _holdout(data)
+    tried = [tuple(orders)] if orders is not None else list(candidates or candidate_orders())
+    scores, models = [], {}
+    for o in tried:
+        try:
+            m = oe_fit(est, o)
+        except IdentificationError:
+            if orders is not None:
+                raise
+            continue
+        models[o] = m
+        stable = m.is_stable
+        scores.append(OrderScore(o, fit_percent(m, val), _rms(m, val), stable))
+    ok = [s for s in scores if s.stable and np.isfinite(s.held_out_rms_deg)]
+    if not ok:
+        raise IdentificationError(
+            "no stable model fits the data (orders tried: "
+            + ", ".join(",".join(map(str, o)) for o in tried)
+            + ")"
+        )
+    best = min(s.held_out_rms_deg for s in ok)
+    if tolerance is None:
+        n_val = sum(int(np.count_nonzero(d.used)) for d in val)
+        tolerance = float(np.sqrt(2.0 / max(n_val, 1)))
+    # a floor for noise-free data, where every adequate order fits to rounding error
+    y_val = np.concatenate([d.y_deg[d.used] for d in val])
+    floor = 1e-6 * float(np.sqrt(np.mean(y_val**2))) if y_val.size else 0.0
+    near = [s for s in ok if s.held_out_rms_deg <= (1.0 + tolerance) * best + floor]
+    chosen = min(near, key=lambda s: (_n_params(s.orders), s.held_out_rms_deg))
+    final = oe_fit(
+        data, chosen.orders, start=(models[chosen.orders].num, models[chosen.orders].den)
+    )
+    if not final.is_stable:
+        raise IdentificationError(
+            f"the model of orders {chosen.orders} fitted on all the data is unstable "
+            f"(pole radius {final.pole_radius:.4g})"
+        )
+    return Identification(
+        model=final,
+        scores=tuple(scores),
+        held_out=held_out,
+        held_out_fit_percent=chosen.held_out_fit_percent,
+        fit_percent_all=fit_percent(final, data),
+        chosen_by="given" if orders is not None else "held-out fit",
+        tolerance=float(tolerance),
+    )

@@ -1,0 +1,170 @@
+"""Identification of P from trials (gcs_ilc.core.identify), without sockets.
+
+The data are what scenario 2 flies: trial 0 the reference alone, trial 1 the first learning
+trial u_1 = r + Q{L{e_0}} with L and Q designed on the paper's P̂ (eq. (21)); the vehicle is
+eq. (20) with fresh measurement noise, in deviation coordinates (rest at r[0]).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs_ilc.core.design import butterworth_q, inverse_l
+from gcs_ilc.core.filters import TransferFunction
+from gcs_ilc.core.identify import (
+    TrialData,
+    arx_fit,
+    fit_percent,
+    freqresp_band,
+    identify,
+    oe_fit,
+)
+from gcs_ilc.errors import IdentificationError
+
+from .conftest import TS, paper_plant, reference_1
+
+P_HAT_21 = TransferFunction([0.0, 0.01241], [0.7175, -1.292, 0.587])
+BAND_W = 2.0 * np.pi * np.linspace(0.005, 1.0, 200) * TS  # the missions' band, 0-1 Hz
+
+
+def _truth_theta(P):
+    num, den = np.asarray(P.num) / P.den[0], np.asarray(P.den) / P.den[0]
+    return np.concatenate([den[1:], num[1:]])
+
+
+def scenario2_trials(noise_std_deg: float, seed: int = 0, n_trials: int = 2):
+    """Trials 0..n-1 of traditional ILC designed on eq. (21), flown on eq. (20)."""
+    P, r = paper_plant(), reference_1()
+    Q, L = butterworth_q(0.6, 2, TS), inverse_l(P_HAT_21)
+    rng = np.random.default_rng([seed, 12])
+    s = np.zeros(r.size)
+    out = []
+    for _ in range(n_trials):
+        u = r + s - r[0]
+        y = P.apply(u) + rng.normal(0.0, noise_std_deg, r.size)
+        out.append(TrialData(u, y))
+        e = (r - r[0]) - y
+        s = Q.apply(s + L.apply(e))
+    return out
+
+
+@pytest.mark.parametrize(
+    "noise_std_deg, coef_rel_tol, freq_rel_tol", [(0.02, 2e-3, 3e-3), (0.1, 1e-2, 1e-2)]
+)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_output_error_recovers_eq20_from_two_noisy_trials(
+    noise_std_deg, coef_rel_tol, freq_rel_tol, seed
+):
+    """Orders (2, 1, 1) chosen by the held-out trial; every coefficient of eq. (20)
+    (normalised to den[0] = 1) within coef_rel_tol; |Ĝ - G| / |G| within freq_rel_tol over
+    0-1 Hz; the truth inside the 3-sigma band of the fit's own uncertainty."""
+    P = paper_plant()
+    ident = identify(scenario2_trials(noise_std_deg, seed))
+    m = ident.model
+    assert m.orders == (2, 1, 1)
+    assert m.is_stable
+    truth = _truth_theta(P)
+    np.testing.assert_allclose(m.theta, truth, rtol=coef_rel_tol)
+    assert np.all(np.abs(m.theta - truth) < 3.0 * m.theta_std)
+    G, sd = freqresp_band(m, BAND_W)
+    G_true = P.freqresp(BAND_W)
+    assert np.max(np.abs(G - G_true) / np.abs(G_true)) < freq_rel_tol
+    assert np.all(np.abs(G - G_true) < 3.0 * sd)
+    # the residual std estimates the noise, and the held-out fit is what that noise allows
+    assert m.noise_std_deg == pytest.approx(noise_std_deg, rel=0.15)
+    assert ident.held_out_fit_percent > 99.0
+
+
+def test_least_squares_alone_is_biased_at_this_noise():
+    """The equation-error fit (ARX) that starts the estimator is off by percent at 0.1 deg
+    noise: at least 10 times the output-error fit's error on every coefficient."""
+    data = scenario2_trials(0.1)
+    truth = _truth_theta(paper_plant())
+    num, den = arx_fit(data, (2, 1, 1))
+    arx_err = np.abs(np.concatenate([den[1:], num[1:]]) - truth)
+    oe_err = np.abs(oe_fit(data, (2, 1, 1)).theta - truth)
+    assert np.all(arx_err > 10.0 * oe_err)
+    assert np.max(arx_err / np.abs(truth)) > 0.05
+
+
+def test_noise_free_data_give_the_plant_to_many_digits():
+    m = identify(scenario2_trials(0.0)).model
+    np.testing.assert_allclose(m.theta, _truth_theta(paper_plant()), rtol=1e-8)
+
+
+def test_a_wrong_order_is_rejected_by_the_held_out_fit():
+    """A first-order model (1, 1, 1) and a model with no delay (2, 1, 0) fit the held-out
+    trial clearly worse than (2, 1, 1), so order selection does not take them; asked for
+    explicitly, (1, 1, 1) fits, and its held-out fit says how much worse it is."""
+    data = scenario2_trials(0.1)
+    ident = identify(data)
+    by_order = {s.orders: s for s in ident.scores}
+    right = by_order[(2, 1, 1)]
+    assert ident.model.orders == (2, 1, 1)
+    for wrong in [(1, 1, 1), (2, 1, 0)]:
+        assert by_order[wrong].held_out_rms_deg > (1.0 + ident.tolerance) * right.held_out_rms_deg
+        assert by_order[wrong].held_out_fit_percent < right.held_out_fit_percent
+    forced = identify(data, orders=(1, 1, 1))
+    assert forced.model.orders == (1, 1, 1) and forced.chosen_by == "given"
+    assert forced.held_out_fit_percent < right.held_out_fit_percent - 1.0
+
+
+def test_overparametrised_orders_gain_nothing_and_lose():
+    """Larger orders that contain the true one reach the same held-out residual (within the
+    selection tolerance), and the smallest is chosen."""
+    ident = identify(scenario2_trials(0.02, seed=3))
+    by_order = {s.orders: s for s in ident.scores}
+    right = by_order[(2, 1, 1)].held_out_rms_deg
+    assert by_order[(3, 2, 1)].held_out_rms_deg > right / (1.0 + ident.tolerance)
+    assert ident.model.orders == (2, 1, 1)
+
+
+def test_missing_samples_are_left_out_not_zeroed():
+    """10 % of the reported samples lost (NaN): the fit is still within the tolerance of the
+    complete data's, and uses only the reported samples."""
+    data = scenario2_trials(0.02)
+    rng = np.random.default_rng(5)
+    holed = []
+    for d in data:
+        y = d.y_deg.copy()
+        y[rng.random(y.size) < 0.1] = np.nan
+        holed.append(TrialData(d.u_deg, y))
+    n_reported = sum(int(np.count_nonzero(np.isfinite(d.y_deg))) for d in holed)
+    m = identify(holed, orders=(2, 1, 1)).model
+    assert m.n_samples == n_reported
+    np.testing.assert_allclose(m.theta, _truth_theta(paper_plant()), rtol=3e-3)
+
+
+def test_a_single_trial_holds_out_its_last_third():
+    (d,) = scenario2_trials(0.02, n_trials=1)
+    ident = identify([d])
+    assert "only trial" in ident.held_out
+    assert ident.model.orders == (2, 1, 1)
+    np.testing.assert_allclose(ident.model.theta, _truth_theta(paper_plant()), rtol=5e-3)
+
+
+def test_fit_percent_is_nrmse():
+    (d,) = scenario2_trials(0.0, n_trials=1)
+    m = oe_fit([d], (2, 1, 1))
+    assert fit_percent(m, [d]) == pytest.approx(100.0, abs=1e-6)
+    shifted = TrialData(d.u_deg, d.y_deg + 1.0)
+    expected = 100.0 * (1.0 - np.sqrt(d.y_deg.size) / np.linalg.norm(d.y_deg - d.y_deg.mean()))
+    assert fit_percent(m, [shifted]) == pytest.approx(expected, rel=1e-9)
+
+
+def test_uncertainty_band_shrinks_with_the_noise():
+    lo = freqresp_band(identify(scenario2_trials(0.02)).model, BAND_W)[1]
+    hi = freqresp_band(identify(scenario2_trials(0.1)).model, BAND_W)[1]
+    assert np.median(hi / lo) == pytest.approx(5.0, rel=0.2)
+
+
+def test_bad_input_is_an_identification_error():
+    with pytest.raises(IdentificationError, match="same length"):
+        TrialData(np.zeros(5), np.zeros(4))
+    with pytest.raises(IdentificationError, match="usable samples"):
+        oe_fit([TrialData(np.ones(3), np.ones(3))], (2, 2, 1))
+    with pytest.raises(IdentificationError, match="no reported samples"):
+        identify([TrialData(np.ones(10), np.full(10, np.nan))])
+    with pytest.raises(IdentificationError, match="nb must be"):
+        oe_fit(scenario2_trials(0.0, n_trials=1), (2, 0, 1))
