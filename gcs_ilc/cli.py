@@ -181,17 +181,22 @@ def _summary(run, outcome_text: str) -> None:
 
 def _campaign(run, link, quiet: bool, trials=None) -> int:
     from gcs_ilc.campaign import run_campaign
+    from gcs_ilc.errors import IdentificationError
+    from gcs_ilc.identification import prepare_campaign
     from gcs_ilc.laws import build_design, learning_law
 
-    design = build_design(run.mission)
-    law = learning_law(run.mission, design)
+    show = _trial_printer(quiet)
     try:
+        # model: identify / compensator: auto: fly the reference, fit, choose (a no-op else)
+        prepare_campaign(run, link, show, None if quiet else print)
+        design = build_design(run.mission)
+        law = learning_law(run.mission, design)
         outcome = run_campaign(
             run,
             link,
             law,
             trials=trials,
-            on_trial=_trial_printer(quiet),
+            on_trial=show,
             on_progress=_progress_printer(quiet),
         )
     except KeyboardInterrupt:
@@ -199,7 +204,7 @@ def _campaign(run, link, quiet: bool, trials=None) -> int:
         run.set_status("interrupted")
         _summary(run, "interrupted: the vehicle was sent to hold; `gcs-ilc resume` continues")
         return EXIT_STOPPED
-    except (SafetyAbort, LinkError) as exc:
+    except (SafetyAbort, LinkError, IdentificationError) as exc:
         link.hold()
         run.set_status(f"stopped: {exc}")
         print(f"gcs-ilc: stopped: {exc}", file=sys.stderr)
@@ -219,18 +224,19 @@ def _campaign(run, link, quiet: bool, trials=None) -> int:
 
 
 def _simulated_link(mission, first_trial: int = 0):
-    from gcs_ilc.laws import build_design
+    from gcs_ilc.core.filters import TransferFunction
     from gcs_ilc.link.simulated import SimulatedVehicle
 
-    return SimulatedVehicle.for_mission(mission, build_design(mission).plant, first_trial)
+    plant = TransferFunction(mission.sitl.plant.num, mission.sitl.plant.den)
+    return SimulatedVehicle.for_mission(mission, plant, first_trial)
 
 
 def cmd_simulate(args) -> int:
-    from gcs_ilc.laws import build_design
+    from gcs_ilc.identification import validate_design
     from gcs_ilc.runs import RunFolder
 
     mission = _load(args)
-    build_design(mission)  # design problems are bad input: report before creating a folder
+    validate_design(mission)  # design problems are bad input: report before creating a folder
     path = args.out or RunFolder.default_path(mission)
     run = RunFolder.create(
         path,
@@ -290,8 +296,11 @@ def cmd_export(args) -> int:
 
 def cmd_check(args) -> int:
     from gcs_ilc.checks import format_report, run_checks
+    from gcs_ilc.identification import stand_in
 
-    mission = _load(args)
+    mission, notes = stand_in(_load(args))  # model: identify / compensator: auto
+    for line in notes:
+        print(line)
     report = run_checks(mission)
     print(format_report(report))
     if args.plot:

@@ -121,11 +121,11 @@ def _check_connection(url: str, backend: str, mission, flag: str | None) -> None
 
 
 def fly(args) -> int:
-    from gcs_ilc.laws import build_design
+    from gcs_ilc.identification import validate_design
     from gcs_ilc.mission import load_mission
 
     mission = load_mission(args.mission, args.overrides)
-    build_design(mission)
+    validate_design(mission)
     backend = args.backend or mission.vehicle.backend
     if backend == "mavsdk" and (
         mission.vehicle.signing_key_file or mission.vehicle.signing_key_env

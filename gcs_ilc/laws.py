@@ -10,7 +10,7 @@ from gcs_ilc.core import design
 from gcs_ilc.core.filters import Filter, TransferFunction
 from gcs_ilc.core.learning import LearningLaw
 from gcs_ilc.errors import FilterError, MissionError
-from gcs_ilc.mission import FilterSpec, InverseSpec, LowpassSpec, Mission
+from gcs_ilc.mission import CompensatorSpec, FilterSpec, InverseSpec, LowpassSpec, Mission
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,10 @@ def _tf(spec: FilterSpec) -> TransferFunction:
 
 def build_design(mission: Mission) -> Design:
     """Build Q, L and Δ as the mission asks; design problems become MissionError lines."""
+    if not isinstance(mission.model, FilterSpec) or not isinstance(
+        mission.ilc.compensator, CompensatorSpec | None
+    ):  # model: identify / compensator: auto are resolved first (gcs_ilc/identification.py)
+        raise MissionError([f"{mission.source}: model: expected a model, got one still to come"])
     try:
         model = _tf(mission.model)
         plant = _tf(mission.sitl.plant)

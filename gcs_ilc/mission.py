@@ -24,9 +24,12 @@ import yaml
 from gcs_ilc.errors import MissionError
 
 __all__ = [
+    "AutoCompensatorSpec",
     "CompensatorSpec",
+    "ExcitationSpec",
     "FilterSpec",
     "FrozenMap",
+    "IdentifySpec",
     "IlcSpec",
     "InverseSpec",
     "LowpassSpec",
@@ -55,6 +58,9 @@ GRID_TOLERANCE = 1e-9  # |t/Ts - round(t/Ts)| below this counts as on the sample
 MAX_SAMPLES = 1_000_000
 MAX_LOWPASS_ORDER = 10
 MAX_KMN = 10
+#: The vehicle simulate and sitl-mock stand in with when the model is identified and no
+#: sitl.plant is given (the paper's eq. (20); sitl-mock's own default).
+DEFAULT_SITL_PLANT = ((0.0, 0.01241), (0.9829, -1.775, 0.8041))
 
 
 # --------------------------------------------------------------------------------------------
@@ -144,10 +150,35 @@ class CompensatorSpec:
 
 
 @dataclass(frozen=True)
+class AutoCompensatorSpec:
+    """``compensator: auto``: (k, m, n) chosen before learning (see gcs_ilc/autodesign.py)."""
+
+
+@dataclass(frozen=True)
+class ExcitationSpec:
+    """A trial of pseudo-random steps of ±amplitude_deg about r[0], held hold_s each at least,
+    flown after trial 0 for identification only (never learned from)."""
+
+    amplitude_deg: float
+    duration_s: float
+    hold_s: float = 1.0
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class IdentifySpec:
+    """``model: identify``: P̂ is fitted from the reference trial (and the excitation) before
+    learning. ``orders`` (na, nb, nk), or None: chosen by the held-out fit."""
+
+    orders: tuple | None = None
+    excitation: ExcitationSpec | None = None
+
+
+@dataclass(frozen=True)
 class IlcSpec:
     Q: FilterSpec | LowpassSpec
     L: FilterSpec | InverseSpec
-    compensator: CompensatorSpec | None
+    compensator: CompensatorSpec | AutoCompensatorSpec | None
     sigma: float = 1e-5
     convergence: str = "paper"
     plateau_tolerance: float = 0.02
@@ -203,7 +234,7 @@ class Mission:
     sample_time_s: float
     time_s: tuple[float, ...]
     reference_deg: tuple[float, ...]
-    model: FilterSpec
+    model: FilterSpec | IdentifySpec
     ilc: IlcSpec
     vehicle: VehicleSpec
     sitl: SitlSpec
@@ -751,11 +782,19 @@ class _Checker:
         name = self.get(d, (), "name", None, self.run_name)
         ts = self.get(d, (), "sample_time_s", None, self.number, gt=0)
         ref = self.reference(d["reference"], ts) if "reference" in d else None
-        model = self.filter(("model",), d["model"], allow_lead=False) if "model" in d else None
+        model = self.model(d["model"], ts) if "model" in d else None
         ilc = self.ilc(d["ilc"], ts, model) if "ilc" in d else None
         vehicle = self.vehicle(self.section(d, "vehicle"))
         sitl = self.sitl(self.section(d, "sitl"), model)
         safety = self.safety(self.section(d, "safety"))
+        if isinstance(model, IdentifySpec) and model.excitation and safety is not None:
+            bound = min(safety.max_command_deviation_deg, safety.max_learning_signal_deg)
+            if model.excitation.amplitude_deg > bound:
+                self.bad(
+                    ("model", "identify", "excitation", "amplitude_deg"),
+                    f"an amplitude within safety: (<= {_fmt(bound)} deg)",
+                    _describe(model.excitation.amplitude_deg),
+                )
         if self.probs or None in (name, ts, ref, model, ilc, vehicle, sitl, safety):
             return None
         time_s, ref_deg, spec = ref
@@ -772,6 +811,56 @@ class _Checker:
             source=self.probs.main,
             reference_spec=spec,
         )
+
+    def model(self, v, ts: float | None):
+        """``model: {num, den}``, ``model: identify`` or ``model: {identify: {...}}``."""
+        if v == "identify":
+            return IdentifySpec()
+        if isinstance(v, str):
+            self.bad(("model",), "a filter {num, den} or identify", _describe(v))
+            return None
+        if not (isinstance(v, dict) and "identify" in v):
+            return self.filter(("model",), v, allow_lead=False)
+        if not self.mapping(("model",), v, ("identify",)) or len(v) != 1:
+            return None
+        path = ("model", "identify")
+        m = self.mapping(path, self.section(v, "identify"), ("orders", "excitation"))
+        if m is None:
+            return None
+        orders = None
+        if m.get("orders", "auto") != "auto":
+            o = m["orders"]
+            ok = isinstance(o, list) and len(o) == 3 and all(type(x) is int for x in o)
+            if not ok or o[0] < 0 or o[1] < 1 or o[2] < 0 or max(o) > MAX_KMN:
+                self.bad(
+                    path + ("orders",),
+                    f"auto or [na, nb, nk] (integers, na >= 0, nb >= 1, nk >= 0, <= {MAX_KMN})",
+                    _describe(o),
+                )
+                return None
+            orders = tuple(o)
+        exc = None
+        if m.get("excitation") is not None:
+            ep = path + ("excitation",)
+            e = self.mapping(
+                ep,
+                m["excitation"],
+                ("amplitude_deg", "duration_s", "hold_s", "seed"),
+                required={"amplitude_deg": "a step amplitude in degrees"},
+            )
+            if e is None:
+                return None
+            amp = self.get(e, ep, "amplitude_deg", None, self.number, gt=0)
+            dur = self.get(e, ep, "duration_s", 10.0, self.number, gt=0)
+            hold = self.get(e, ep, "hold_s", 1.0, self.number, gt=0)
+            seed = self.get(e, ep, "seed", 1, self.integer, ge=0)
+            if None in (amp, dur, hold, seed):
+                return None
+            if ts is not None and dur / ts > MAX_SAMPLES:
+                self.bad(ep + ("duration_s",), f"at most {MAX_SAMPLES} samples", _describe(dur))
+                return None
+            exc = ExcitationSpec(amp, dur, hold, seed)
+        return IdentifySpec(orders=orders, excitation=exc)
 
     # reference
     def reference(self, v, ts: float | None):
@@ -1090,7 +1179,7 @@ class _Checker:
         of = self.get(m, path, "inverse_of", "model", self.choice, ("model",))
         gain = self.get(m, path, "gain", 1.0, self.number, gt=0)
         method = self.get(m, path, "method", "auto", self.choice, L_METHODS)
-        if method == "exact" and model is not None:
+        if method == "exact" and isinstance(model, FilterSpec):
             zeros = np.roots(model.num) if len(model.num) > 1 else np.array([])
             if zeros.size and float(np.max(np.abs(zeros))) >= 1:
                 self.bad(
@@ -1108,8 +1197,10 @@ class _Checker:
         path = ("ilc", "compensator")
         if v is None or (isinstance(v, str) and v.strip().lower() == "none"):
             return None
+        if isinstance(v, str) and v.strip().lower() == "auto":
+            return AutoCompensatorSpec()
         if not isinstance(v, dict):
-            self.bad(path, "{design: 1..4}, {k, m, n} or none", _describe(v))
+            self.bad(path, "{design: 1..4}, {k, m, n}, auto or none", _describe(v))
             return _MISSING
         m = self.mapping(path, v, ("design", "k", "m", "n"))
         form = self.one_of(
@@ -1228,6 +1319,8 @@ class _Checker:
         plant = (
             self.filter(path + ("plant",), m["plant"], allow_lead=False) if "plant" in m else model
         )
+        if isinstance(plant, IdentifySpec):
+            plant = FilterSpec(*DEFAULT_SITL_PLANT)
         noise = self.get(m, path, "noise_std_deg", 0.0, self.number, ge=0)
         frozen = self.get(m, path, "noise_frozen", False, self.boolean)
         seed = self.get(m, path, "seed", 1, self.integer, ge=0)
@@ -1323,6 +1416,21 @@ def _filter_dict(f: FilterSpec, with_lead: bool) -> dict:
     return out
 
 
+def _model_dict(model):
+    if isinstance(model, FilterSpec):
+        return _filter_dict(model, False)
+    body: dict = {"orders": "auto" if model.orders is None else list(model.orders)}
+    e = model.excitation
+    if e is not None:
+        body["excitation"] = {
+            "amplitude_deg": e.amplitude_deg,
+            "duration_s": e.duration_s,
+            "hold_s": e.hold_s,
+            "seed": e.seed,
+        }
+    return {"identify": body}
+
+
 def _plain(v):
     if isinstance(v, Mapping):
         return {k: _plain(x) for k, x in v.items()}
@@ -1356,6 +1464,8 @@ def mission_to_yaml(mission: Mission) -> str:
     comp: Any = (
         "none"
         if c is None
+        else "auto"
+        if isinstance(c, AutoCompensatorSpec)
         else {"design": c.design}
         if c.design is not None
         else {"k": c.k, "m": c.m, "n": c.n}
@@ -1366,7 +1476,7 @@ def mission_to_yaml(mission: Mission) -> str:
         "name": mission.name,
         "sample_time_s": mission.sample_time_s,
         "reference": _plain(mission.reference_spec),
-        "model": _filter_dict(mission.model, False),
+        "model": _model_dict(mission.model),
         "ilc": {
             "Q": q,
             "L": L,

@@ -11,6 +11,9 @@ Layout (format ``gcs-ilc-run/1``)::
       trials/NNNN.json    trial summary: trial, iteration, valid, reason, error_norm,
                           law_terms, converged, law_updated, notes, ...
       trials/NNNN.tlog    raw MAVLink traffic of that trial, both directions (fly only)
+      identified_model.json   with ``model: identify``: the fitted P̂, its fit and uncertainty
+      auto_compensator.json   with ``compensator: auto``: the chosen (k, m, n) and why
+      identification/     the flights the fit used (reference, excitation)
 
 Every file is written to a temporary name, flushed and renamed. ``state.npz`` is the commit
 point: its ``next_trial`` says how many trials are complete. Trial files numbered at or past
@@ -35,6 +38,8 @@ from gcs_ilc.errors import MissionError, RunFolderError
 from gcs_ilc.mission import FrozenMap, Mission, load_mission, mission_to_yaml
 
 FORMAT = "gcs-ilc-run/1"
+IDENTIFIED_MODEL = "identified_model.json"
+AUTO_COMPENSATOR = "auto_compensator.json"
 SAMPLE_COLUMNS = ("time_s", "reference_deg", "command_deg", "response_deg", "error_deg")
 TRIAL_COLUMNS = ("trial", "valid", "error_norm", "law_terms", "converged")
 
@@ -167,7 +172,7 @@ class RunFolder:
             mission = load_mission(path / "mission.yaml")
         except MissionError as exc:
             raise RunFolderError(f"{path}: its mission.yaml does not load: {exc}") from exc
-        return cls(path, mission, meta)
+        return cls(path, resolved_mission(path, mission), meta)
 
     @staticmethod
     def default_path(mission: Mission, root="runs") -> Path:
@@ -316,6 +321,34 @@ class RunFolder:
             extra={k: v for k, v in summary.items() if k not in known},
             **arrays,
         )
+
+
+def resolved_mission(path, mission: Mission) -> Mission:
+    """The mission as the campaign flies it: ``model: identify`` and ``compensator: auto``
+    replaced by what ``identified_model.json`` and ``auto_compensator.json`` hold, when the
+    run has them (a resumed campaign uses the same model and design, never a refit)."""
+    from gcs_ilc.mission import TABLE1_DESIGNS, CompensatorSpec, FilterSpec
+
+    path = Path(path)
+    try:
+        p = path / IDENTIFIED_MODEL
+        if p.is_file():
+            doc = json.loads(p.read_text())
+            mission = replace(mission, model=FilterSpec(tuple(doc["num"]), tuple(doc["den"])))
+        p = path / AUTO_COMPENSATOR
+        if p.is_file():
+            kmn = tuple(int(v) for v in json.loads(p.read_text())["kmn"])
+            number = next((d for d, t in TABLE1_DESIGNS.items() if t == kmn), None)
+            ilc = replace(mission.ilc, compensator=CompensatorSpec(*kmn, design=number))
+            mission = replace(mission, ilc=ilc)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RunFolderError(f"{p}: unreadable: {exc}") from exc
+    return mission
+
+
+def write_json(path, doc) -> None:
+    """Write a JSON document atomically (the run folder's rule for every file)."""
+    _atomic_write(Path(path), (json.dumps(doc, indent=2) + "\n").encode())
 
 
 # --- export -------------------------------------------------------------------------------

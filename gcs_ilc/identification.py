@@ -1,0 +1,518 @@
+"""Identification of P̂ from a run folder, and the identification phase of a campaign.
+
+``gcs-ilc identify RUN_DIR`` fits P̂ to the recorded (command, response) pairs of a run's trials
+(:func:`identify_run`) and prints a ``model:`` block (or writes it into a mission).
+
+With ``model: identify`` a campaign (:func:`prepare_campaign`, before the learning loop)
+flies the reference (trial 0, s_0 = 0) and, if asked, an excitation trial bounded by
+``safety:``; fits P̂ on them; writes ``identified_model.json``; designs L and Δ on it
+(``compensator: auto`` chooses (k, m, n), ``auto_compensator.json``); prints the ``check`` of
+that design; and learns from trial 0, committing it as the campaign's first trial. A resumed
+campaign reads both files back (runs.resolved_mission) and never refits.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from gcs_ilc.core import identify as idf
+from gcs_ilc.core.heading import unwrap_against
+from gcs_ilc.core.learning import initial_state, learn, limit_learning_signal
+from gcs_ilc.errors import IdentificationError, LinkError, MissionError, SafetyAbort
+from gcs_ilc.mission import (
+    TABLE1_DESIGNS,
+    AutoCompensatorSpec,
+    CompensatorSpec,
+    IdentifySpec,
+    Mission,
+    parse_mission_text,
+)
+from gcs_ilc.runs import (
+    AUTO_COMPENSATOR,
+    IDENTIFIED_MODEL,
+    CampaignProgress,
+    RunFolder,
+    TrialResult,
+    _atomic_write,
+    resolved_mission,
+    write_json,
+)
+
+REPORT_FREQS_HZ = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+
+
+# --- data from a run folder ---------------------------------------------------------------
+def trial_data(t: TrialResult) -> idf.TrialData:
+    """A trial in deviation coordinates (rest at r[0]): u - r[0], y - r[0]."""
+    r0 = float(t.reference_deg[0])
+    return idf.TrialData(t.command_deg - r0, t.response_deg - r0)
+
+
+def parse_trials(text: str) -> list[int]:
+    """``0,1,5-8`` -> [0, 1, 5, 6, 7, 8]; bad text is a ValueError saying what was expected."""
+    out: list[int] = []
+    for part in text.split(","):
+        m = re.fullmatch(r"\s*(\d+)\s*(?:(?:-|\.\.)\s*(\d+)\s*)?", part)
+        if not m:
+            raise ValueError(f"expected trial numbers like 0,1,5-8, got {text!r}")
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if hi < lo:
+            raise ValueError(f"expected an increasing range, got {part.strip()!r}")
+        out.extend(range(lo, hi + 1))
+    return sorted(set(out))
+
+
+def identify_run(run: RunFolder, trials=None, orders=None):
+    """Fit P̂ to ``trials`` of the run (default: every valid committed trial, and the
+    excitation flight when the run has one). Returns (Identification, labels of the data)."""
+    committed = run.committed_trials()
+    if trials is None:
+        chosen = [t for t in run.trials() if t.valid]
+        excitation = _load_flight(run, "excitation")
+    else:
+        missing = [k for k in trials if k >= committed]
+        if missing:
+            raise IdentificationError(
+                f"--trials: expected trials of this run (0-{committed - 1}), got {missing}"
+            )
+        chosen = [run.load_trial(k) for k in trials]
+        excitation = None
+    data = [trial_data(t) for t in chosen]
+    labels = [str(t.trial) for t in chosen]
+    if excitation is not None:
+        data.insert(0, excitation)
+        labels.insert(0, "excitation")
+    if not data:
+        raise IdentificationError(f"{run.path}: no valid trial to identify from")
+    return idf.identify(data, orders=orders), labels
+
+
+# --- reporting ----------------------------------------------------------------------------
+def _g(x: float) -> str:
+    return f"{x:.10g}"
+
+
+def model_block(model: idf.OeModel, comment: str) -> str:
+    """A ``model:`` block ready to paste into a mission."""
+    num = ", ".join(_g(v) for v in model.num)
+    den = ", ".join(_g(v) for v in model.den)
+    return f"model:                        # {comment}\n  num: [{num}]\n  den: [{den}]\n"
+
+
+def frequency_table(model: idf.OeModel, sample_time_s: float, band_hz: float):
+    """Rows (f_hz, |G|, 2σ of |G| (from the covariance), phase_deg) over the band."""
+    nyq = 0.5 / sample_time_s
+    f = np.array([x for x in REPORT_FREQS_HZ if x <= min(band_hz, nyq)] or [band_hz])
+    G, sd = idf.freqresp_band(model, 2.0 * np.pi * f * sample_time_s)
+    return [
+        (float(fi), float(abs(g)), float(2 * s), float(np.degrees(np.angle(g))))
+        for fi, g, s in zip(f, G, sd, strict=True)
+    ]
+
+
+def band_uncertainty(model: idf.OeModel, sample_time_s: float, band_hz: float):
+    """(max over the band of 2σ/|G|, where): the relative width of the uncertainty band."""
+    f = np.linspace(band_hz / 400, band_hz, 400)
+    G, sd = idf.freqresp_band(model, 2.0 * np.pi * f * sample_time_s)
+    rel = 2.0 * sd / np.abs(G)
+    i = int(np.argmax(rel))
+    return float(rel[i]), float(f[i])
+
+
+def format_identification(ident, labels, sample_time_s: float, band_hz: float) -> list[str]:
+    m = ident.model
+    na, nb, nk = m.orders
+    lines = [f"data: {len(labels)} trial(s) ({', '.join(labels)}), {m.n_samples} samples reported"]
+    if len(ident.scores) > 1:
+        lines.append(
+            f"order selection: fitted without {ident.held_out}, scored on it "
+            f"(smallest model within {100 * ident.tolerance:.1f} % of the best RMS)"
+        )
+        lines.append("   na nb nk   held-out fit   held-out RMS (deg)")
+        for s in ident.scores:
+            mark = "  <- chosen" if s.orders == m.orders else ""
+            unstable = "" if s.stable else "  (unstable)"
+            lines.append(
+                f"   {s.orders[0]:2d} {s.orders[1]:2d} {s.orders[2]:2d}   "
+                f"{s.held_out_fit_percent:10.3f} %   {s.held_out_rms_deg:14.6g}{unstable}{mark}"
+            )
+    lines.append(
+        f"output-error model (na={na}, nb={nb}, nk={nk}; orders {ident.chosen_by}), "
+        f"refitted on all the data:"
+    )
+    names = [f"a{i}" for i in range(1, na + 1)] + [f"b{nk + i}" for i in range(nb)]
+    for name, v, s in zip(names, m.theta, m.theta_std, strict=True):
+        lines.append(f"  {name:4s} = {v: .8g}  ± {2 * s:.2g} (2σ)")
+    poles = ", ".join(f"{p:.5g}" for p in m.poles)
+    lines.append(
+        f"  poles: {poles}; |z|max = {m.pole_radius:.5f}: "
+        + ("stable" if m.is_stable else "UNSTABLE")
+    )
+    lines.append(f"  DC gain {m.dc_gain:.6g}; residual std {m.noise_std_deg:.4g} deg")
+    lines.append(
+        f"held-out fit: {ident.held_out_fit_percent:.3f} % on {ident.held_out}; "
+        f"fit on all the data: {ident.fit_percent_all:.3f} %"
+    )
+    worst, where = band_uncertainty(m, sample_time_s, band_hz)
+    lines.append(
+        f"frequency response over 0 - {band_hz:g} Hz (2σ band from the residuals; "
+        f"widest {100 * worst:.3g} % of |P̂| at {where:.3g} Hz):"
+    )
+    lines.append("   f (Hz)      |P̂|        ±2σ    phase (deg)")
+    for f, mag, two_sd, ph in frequency_table(m, sample_time_s, band_hz):
+        lines.append(f"   {f:6.3g}   {mag:9.5g}   {two_sd:8.2g}   {ph:9.4g}")
+    return lines
+
+
+def identification_doc(ident, labels, sample_time_s: float, band_hz: float, source: str):
+    m = ident.model
+    worst, where = band_uncertainty(m, sample_time_s, band_hz)
+    return {
+        "source": source,
+        "method": m.method,
+        "num": list(m.num),
+        "den": list(m.den),
+        "orders": list(m.orders),
+        "chosen_by": ident.chosen_by,
+        "theta": [float(v) for v in m.theta],
+        "theta_std": [float(v) for v in m.theta_std],
+        "covariance": np.asarray(m.covariance).tolist(),
+        "noise_std_deg": m.noise_std_deg,
+        "n_samples": m.n_samples,
+        "data": labels,
+        "held_out": ident.held_out,
+        "held_out_fit_percent": ident.held_out_fit_percent,
+        "fit_percent_all": ident.fit_percent_all,
+        "pole_radius": m.pole_radius,
+        "stable": m.is_stable,
+        "band_hz": band_hz,
+        "band_relative_2sigma_max": worst,
+        "band_relative_2sigma_max_at_hz": where,
+        "frequency_response": [
+            {"f_hz": f, "abs": a, "abs_2sigma": s, "phase_deg": p}
+            for f, a, s, p in frequency_table(m, sample_time_s, band_hz)
+        ],
+        "scores": [
+            {
+                "orders": list(s.orders),
+                "held_out_fit_percent": s.held_out_fit_percent,
+                "held_out_rms_deg": s.held_out_rms_deg,
+                "stable": s.stable,
+            }
+            for s in ident.scores
+        ],
+    }
+
+
+# --- writing a model into a mission -------------------------------------------------------
+_TOP_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*\s*:")
+
+
+def replace_model_block(text: str, block: str) -> str:
+    """``text`` with its top-level ``model:`` entry (the key line and its indented lines)
+    replaced by ``block``; comments and every other line kept as they were."""
+    lines = text.splitlines(keepends=True)
+    start = next((i for i, ln in enumerate(lines) if re.match(r"^model\s*:", ln)), None)
+    if start is None:
+        raise ValueError("no top-level model: key")
+    end = start + 1
+    while end < len(lines) and not _TOP_KEY.match(lines[end]):
+        end += 1
+    while end - 1 > start and (not lines[end - 1].strip() or lines[end - 1].startswith("#")):
+        end -= 1  # blank lines and column-0 comments before the next key stay where they are
+    return "".join(lines[:start]) + block + "".join(lines[end:])
+
+
+def write_model_into(mission_path: Path, model: idf.OeModel, comment: str) -> None:
+    """Replace the mission's ``model:`` by the identified one, checking the result loads."""
+    mission_path = Path(mission_path)
+    try:
+        text = mission_path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise MissionError([f"{mission_path}: cannot read: {why}"]) from None
+    parse_mission_text(text, str(mission_path), mission_path.parent)  # bad input before writing
+    try:
+        new = replace_model_block(text, model_block(model, comment))
+    except ValueError:
+        raise MissionError(
+            [f"{mission_path}:1: model: expected a top-level model: key to replace, got none"]
+        ) from None
+    parse_mission_text(new, str(mission_path), mission_path.parent)
+    _atomic_write(mission_path, new.encode("utf-8"))
+
+
+# --- designs before the model exists ------------------------------------------------------
+def stand_in(mission: Mission) -> tuple[Mission, list[str]]:
+    """For ``check`` and input validation: a mission whose design can be built now.
+    ``model: identify`` uses sitl.plant in place of the model to come; ``compensator: auto``
+    is resolved on that model."""
+    notes = []
+    if isinstance(mission.model, IdentifySpec):
+        mission = replace(mission, model=mission.sitl.plant)
+        notes.append(
+            "model: identify: P̂ is fitted after the reference trial; until then this check "
+            "uses sitl.plant in its place"
+        )
+    if isinstance(mission.ilc.compensator, AutoCompensatorSpec):
+        mission, choice = resolve_auto(mission)
+        notes.extend(choice.explain())
+    return mission, notes
+
+
+def validate_design(mission: Mission) -> None:
+    """Design problems are bad input: raise MissionError before any folder or flight."""
+    from gcs_ilc.laws import build_design
+
+    m = mission
+    if isinstance(m.model, IdentifySpec):
+        m = replace(m, model=m.sitl.plant)
+    if isinstance(m.ilc.compensator, AutoCompensatorSpec):
+        m = replace(m, ilc=replace(m.ilc, compensator=CompensatorSpec(1, 0, 0, 1)))
+    build_design(m)
+
+
+def resolve_auto(mission: Mission, orders=None, covariance=None):
+    """``compensator: auto`` -> the (k, m, n) core.choose picks on the mission's model (and its
+    uncertainty when identified). Returns (mission, Choice)."""
+    from gcs_ilc.core.choose import choose_compensator
+    from gcs_ilc.errors import FilterError
+    from gcs_ilc.laws import build_design
+
+    probe = replace(mission, ilc=replace(mission.ilc, compensator=None))
+    d = build_design(probe)
+    try:
+        choice = choose_compensator(
+            d.model, d.Q, d.L, mission.reference, orders=orders, covariance=covariance
+        )
+    except FilterError as exc:
+        raise MissionError(
+            [f"{mission.source}: ilc.compensator: expected a design auto can choose, got {exc}"]
+        ) from exc
+    number = next((d for d, t in TABLE1_DESIGNS.items() if t == choice.kmn), None)
+    comp = CompensatorSpec(*choice.kmn, design=number)
+    return replace(mission, ilc=replace(mission.ilc, compensator=comp)), choice
+
+
+# --- the campaign's identification phase --------------------------------------------------
+def excitation_signal(spec, sample_time_s: float, safety) -> np.ndarray:
+    """Pseudo-random steps of ±amplitude_deg, each held hold_s at least, over duration_s;
+    bounded by safety's learning-signal magnitude and rate (the same projection as s_j)."""
+    n = max(2, int(round(spec.duration_s / sample_time_s)))
+    hold = max(1, int(round(spec.hold_s / sample_time_s)))
+    rng = np.random.default_rng([spec.seed, 7])
+    blocks = rng.choice([-1.0, 1.0], size=-(-n // hold))
+    x = np.repeat(blocks, hold)[:n] * spec.amplitude_deg
+    x[0] = 0.0  # leave rest from rest
+    bound = min(safety.max_learning_signal_deg, safety.max_command_deviation_deg)
+    x, _ = limit_learning_signal(x, bound, safety.max_learning_rate_deg_s * sample_time_s)
+    return x
+
+
+def _fly(link, mission: Mission, command, against, tlog):
+    v = mission.vehicle
+    started = time.monotonic()
+    link.set_tlog(tlog)
+    try:
+        link.rest_at(
+            float(mission.reference[0]),
+            v.rest_tolerance_deg,
+            v.rest_samples,
+            v.rest_timeout_s,
+        )
+        record = link.fly_trial(command, mission.sample_time_s, None)
+    finally:
+        link.set_tlog(None)
+    y = unwrap_against(record.heading_deg, against)
+    return record, y, time.monotonic() - started
+
+
+def _save_flight(run: RunFolder, name: str, command, y, reference, record, valid, reason):
+    folder = run.path / "identification"
+    folder.mkdir(exist_ok=True)
+    from gcs_ilc.runs import _npz_bytes
+
+    _atomic_write(
+        folder / f"{name}.npz",
+        _npz_bytes(
+            command_deg=np.asarray(command, float),
+            response_deg=np.asarray(y, float),
+            reference_deg=np.asarray(reference, float),
+            vehicle_time_ms=np.asarray(record.vehicle_time_ms),
+        ),
+    )
+    write_json(folder / f"{name}.json", {"flight": name, "valid": valid, "reason": reason})
+
+
+def _load_flight(run: RunFolder, name: str):
+    p = run.path / "identification" / f"{name}.npz"
+    if not p.is_file():
+        return None
+    with np.load(p, allow_pickle=False) as z:
+        r0 = float(z["reference_deg"][0])
+        return idf.TrialData(z["command_deg"] - r0, z["response_deg"] - r0)
+
+
+def _fly_until_valid(run, link, mission, name, command, against, need_all):
+    retries = mission.vehicle.trial_retries
+    for attempt in range(retries + 1):
+        stem = name if attempt == 0 else f"{name}-retry{attempt}"
+        (run.path / "identification").mkdir(exist_ok=True)
+        # trial 0's traffic where every trial's is; the other flights beside their samples
+        tlog = (
+            run.tlog_path(0)
+            if stem == "reference"
+            else run.path / "identification" / f"{stem}.tlog"
+        )
+        record, y, duration = _fly(link, mission, command, against, tlog)
+        finite = np.isfinite(y)
+        valid = bool(record.valid) and (bool(np.all(finite)) if need_all else bool(finite.any()))
+        reason = record.reason if not record.valid else ("" if valid else "samples missing")
+        _save_flight(run, stem, command, y, mission.reference, record, valid, reason)
+        if valid:
+            return record, y, duration
+        if record.stats.get("pilot_took_over"):
+            from gcs_ilc.errors import PilotTookOver
+
+            raise PilotTookOver(f"identification, {name} flight: {reason}")
+    raise LinkError(f"identification: {retries + 1} invalid {name} flights in a row; giving up")
+
+
+def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
+    """Before the learning loop: identify P̂ (``model: identify``) and choose (k, m, n)
+    (``compensator: auto``) unless the run already has them; set ``run.mission`` to the
+    mission as it will be flown. With a fresh identification, trial 0 (the reference it
+    flew) is learned from and committed here."""
+    say = say or (lambda *a, **k: None)
+    mission = run.mission
+    ident = None
+    ref = None
+    if isinstance(mission.model, IdentifySpec):
+        if run.load_state() is not None:
+            raise IdentificationError(
+                f"{run.path}: committed trials but no {IDENTIFIED_MODEL}: not resumable"
+            )
+        r = mission.reference
+        say("identification: flying the reference (trial 0)", flush=True)
+        ref = _fly_until_valid(run, link, mission, "reference", r, r, need_all=True)
+        data = [idf.TrialData(r - r[0], ref[1] - r[0])]
+        labels = ["0"]
+        exc = mission.model.excitation
+        if exc is not None:
+            x = excitation_signal(exc, mission.sample_time_s, mission.safety)
+            u = r[0] + x
+            say(
+                f"identification: flying the excitation (±{exc.amplitude_deg:g} deg, "
+                f"{x.size} samples)",
+                flush=True,
+            )
+            _, y, _ = _fly_until_valid(run, link, mission, "excitation", u, u, need_all=False)
+            data.insert(0, idf.TrialData(x, y - r[0]))
+            labels.insert(0, "excitation")
+        ident = idf.identify(data, orders=mission.model.orders)
+        band = mission.ilc.band_hz
+        for line in format_identification(ident, labels, mission.sample_time_s, band):
+            say(line)
+        doc = identification_doc(
+            ident, labels, mission.sample_time_s, band, "model: identify (campaign)"
+        )
+        write_json(run.path / IDENTIFIED_MODEL, doc)
+        run.mission = resolved_mission(run.path, mission)
+        say(model_block(ident.model, "identified from this run's trials"), end="")
+    if isinstance(run.mission.ilc.compensator, AutoCompensatorSpec):
+        orders = cov = None
+        p = run.path / IDENTIFIED_MODEL
+        if p.is_file():
+            doc = json.loads(p.read_text())
+            orders, cov = tuple(doc["orders"]), np.asarray(doc["covariance"])
+        resolved, choice = resolve_auto(run.mission, orders, cov)
+        write_json(
+            run.path / AUTO_COMPENSATOR,
+            {
+                "kmn": list(choice.kmn),
+                "explanation": choice.explain(),
+                "candidates": [
+                    {
+                        "kmn": list(c.kmn),
+                        "spectral_radius": c.spectral_radius,
+                        "predicted_norm": c.predicted_norm,
+                        "worst_norm": c.worst_norm,
+                        "eligible": bool(c.eligible),
+                    }
+                    for c in choice.candidates
+                ],
+            },
+        )
+        run.mission = resolved
+        for line in choice.explain():
+            say(line)
+    if ident is not None:
+        _learn_trial0(run, ref, on_trial, say)
+
+
+def _learn_trial0(run: RunFolder, ref, on_trial, say) -> None:
+    from gcs_ilc.checks import format_report, run_checks
+    from gcs_ilc.laws import build_design, learning_law
+
+    mission = run.mission
+    report = run_checks(mission)
+    say("check of the design on the identified model:")
+    say(format_report(report), flush=True)
+    if not report.ok:
+        raise SafetyAbort("the design on the identified model fails its check; not learning")
+    record, y, duration = ref
+    r = mission.reference
+    e = r - y
+    law = learning_law(mission, build_design(mission))
+    state = initial_state(r.size)
+    update = learn(law, state, e)
+    extra = {"duration_s": round(duration, 6), "eq6": update.eq6, "identification": True}
+    if record.stats:
+        extra["link"] = {
+            k: v for k, v in record.stats.items() if isinstance(v, bool | int | float | str)
+        }
+    result = TrialResult(
+        trial=0,
+        iteration=0,
+        valid=True,
+        reason="",
+        error_norm=update.error_norm,
+        law_terms=0,
+        converged=update.converged,
+        law_updated=update.law_updated,
+        time_s=np.asarray(mission.time_s),
+        reference_deg=r,
+        command_deg=r.copy(),
+        response_deg=y,
+        error_deg=e,
+        vehicle_time_ms=np.asarray(record.vehicle_time_ms),
+        notes=update.notes,
+        extra=extra,
+    )
+    progress = CampaignProgress(next_trial=1, retries=0, best_norm=update.error_norm)
+    run.commit_trial(result, update.state, progress)
+    if on_trial:
+        on_trial(result)
+
+
+__all__ = [
+    "excitation_signal",
+    "format_identification",
+    "identification_doc",
+    "identify_run",
+    "model_block",
+    "parse_trials",
+    "prepare_campaign",
+    "replace_model_block",
+    "resolve_auto",
+    "stand_in",
+    "trial_data",
+    "validate_design",
+    "write_model_into",
+]
