@@ -88,6 +88,29 @@ def _parser() -> argparse.ArgumentParser:
         " several runs also get OUT/error-norms-overlay.png; never inside a run folder",
     )
 
+    sp = sub.add_parser("identify", help="fit P̂ to a run's trials; print a model: block")
+    sp.add_argument("run_dir", type=Path)
+    sp.add_argument("--trials", help="trials to fit, e.g. 0,1 or 0-3 (default: every valid one)")
+    sp.add_argument("--orders", help="na,nb,nk (default: chosen by the held-out fit)")
+    sp.add_argument(
+        "--write", type=Path, metavar="MISSION", help="replace MISSION's model: by the fit"
+    )
+
+    sp = sub.add_parser("sweep", help="many simulations over a grid of overrides, in parallel")
+    sp.add_argument("mission", type=Path, help="mission YAML")
+    sp.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        required=True,
+        metavar="dotted.key=v1,v2|a..b",
+        help="values of one mission key (repeatable: the grid is their product)",
+    )
+    sp.add_argument("--set", dest="overrides", action="append", default=[], metavar="k=v")
+    sp.add_argument("--trials", type=_positive_int)
+    sp.add_argument("--jobs", type=_positive_int, help="worker processes (default: CPU count)")
+    sp.add_argument("-o", "--output", type=Path, help="folder (default: runs/sweep-STAMP-NAME)")
+
     sp = sub.add_parser("report", help="one self-contained HTML report of a run")
     sp.add_argument("run_dir", type=Path)
     sp.add_argument(
@@ -333,6 +356,68 @@ def cmd_report(args) -> int:
     return EXIT_OK
 
 
+def cmd_identify(args) -> int:
+    from gcs_ilc.errors import IdentificationError
+    from gcs_ilc.identification import (
+        compact,
+        format_identification,
+        identify_run,
+        model_block,
+        parse_trials,
+        write_model_into,
+    )
+    from gcs_ilc.runs import RunFolder
+
+    try:
+        trials = parse_trials(args.trials) if args.trials is not None else None
+    except ValueError as exc:
+        print(f"gcs-ilc: --trials: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    orders = None
+    if args.orders is not None:
+        parts = args.orders.split(",")
+        if len(parts) != 3 or not all(p.strip().isdigit() for p in parts) or int(parts[1]) < 1:
+            print(
+                f"gcs-ilc: --orders: expected na,nb,nk (integers, nb >= 1), got {args.orders!r}",
+                file=sys.stderr,
+            )
+            return EXIT_BAD_INPUT
+        orders = tuple(int(p) for p in parts)
+    run = RunFolder.open(args.run_dir)
+    try:
+        ident, labels = identify_run(run, trials, orders)
+    except IdentificationError as exc:
+        print(f"gcs-ilc: {run.path}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    m = run.mission
+    print(f"run {run.path} (mission {m.name}, {m.sample_time_s:g} s samples)")
+    simulated = run.meta.get("command") == "simulate" or run.meta.get("connection") == "sitl"
+    if simulated and m.sitl.noise_frozen and m.sitl.noise_std_deg > 0 and len(labels) > 1:
+        print(
+            "note: this run's simulated noise is frozen (the same in every trial), so the "
+            "learned commands of later trials are correlated with their own noise and bias "
+            "the fit; trial 0 (and an excitation) alone are free of it: --trials 0"
+        )
+    for line in format_identification(ident, labels, m.sample_time_s, m.ilc.band_hz):
+        print(line)
+    comment = (
+        f"identified by gcs-ilc identify from {run.path.name} (trials {compact(labels)}), "
+        f"held-out fit {ident.held_out_fit_percent:.2f} %"
+    )
+    block = model_block(ident.model, comment)
+    print(block, end="")
+    if args.write is not None:
+        write_model_into(args.write, ident.model, comment)
+        print(f"wrote the model into {args.write}")
+    return EXIT_OK
+
+
+def cmd_sweep(args) -> int:
+    from gcs_ilc.sweep import run_sweep
+
+    return run_sweep(args)
+
+
 _COMMANDS = {
     "simulate": cmd_simulate,
     "fly": cmd_fly,
@@ -341,6 +426,8 @@ _COMMANDS = {
     "export": cmd_export,
     "plot": cmd_plot,
     "report": cmd_report,
+    "identify": cmd_identify,
+    "sweep": cmd_sweep,
 }
 
 

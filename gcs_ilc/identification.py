@@ -72,15 +72,15 @@ def identify_run(run: RunFolder, trials=None, orders=None):
     """Fit P̂ to ``trials`` of the run (default: every valid committed trial, and the
     excitation flight when the run has one). Returns (Identification, labels of the data)."""
     committed = run.committed_trials()
+    if trials is not None and any(k >= committed for k in trials):
+        bad = [k for k in trials if k >= committed]
+        raise IdentificationError(
+            f"--trials: expected trials of this run (0-{committed - 1}), got {bad}"
+        )
     if trials is None:
         chosen = [t for t in run.trials() if t.valid]
         excitation = _load_flight(run, "excitation")
     else:
-        missing = [k for k in trials if k >= committed]
-        if missing:
-            raise IdentificationError(
-                f"--trials: expected trials of this run (0-{committed - 1}), got {missing}"
-            )
         chosen = [run.load_trial(k) for k in trials]
         excitation = None
     data = [trial_data(t) for t in chosen]
@@ -96,6 +96,21 @@ def identify_run(run: RunFolder, trials=None, orders=None):
 # --- reporting ----------------------------------------------------------------------------
 def _g(x: float) -> str:
     return f"{x:.10g}"
+
+
+def compact(labels) -> str:
+    """'0, 1, 2, 3, 7' -> '0-3, 7' (other labels kept as they are)."""
+    out, run = [], []
+    for lab in list(labels) + [None]:
+        if lab is not None and lab.isdigit() and (not run or int(lab) == run[-1] + 1):
+            run.append(int(lab))
+            continue
+        if run:
+            out.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+        run = [int(lab)] if lab is not None and lab.isdigit() else []
+        if lab is not None and not lab.isdigit():
+            out.append(lab)
+    return ", ".join(out)
 
 
 def model_block(model: idf.OeModel, comment: str) -> str:

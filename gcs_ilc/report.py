@@ -207,6 +207,46 @@ def diagnosis(run: RunFolder, trials: list[TrialResult], rep: CheckReport) -> li
     return out
 
 
+def _identified_section(run: RunFolder) -> list[str]:
+    """``model: identify`` / ``compensator: auto``: the fitted model, its fit, its uncertainty
+    band, and why (k, m, n) was chosen, from the files the campaign wrote."""
+    import json
+
+    from gcs_ilc.runs import AUTO_COMPENSATOR, IDENTIFIED_MODEL
+
+    out = []
+    p = run.path / IDENTIFIED_MODEL
+    if p.is_file():
+        doc = json.loads(p.read_text())
+        na, nb, nk = doc["orders"]
+        rows = "".join(
+            f"<tr><td>{r['f_hz']:g}</td><td>{r['abs']:.5g}</td><td>{r['abs_2sigma']:.2g}</td>"
+            f"<td>{r['phase_deg']:.4g}</td></tr>"
+            for r in doc["frequency_response"]
+        )
+        out += [
+            '<h2 id="identified-model">Identified model (<code>model: identify</code>)</h2>',
+            f"<p>Output-error fit of orders na={na}, nb={nb}, nk={nk} ({_e(doc['chosen_by'])})"
+            f" to {doc['n_samples']} reported samples of {_e(', '.join(doc['data']))}; held-out "
+            f"fit {doc['held_out_fit_percent']:.3f} % on {_e(doc['held_out'])}; residual std "
+            f"{doc['noise_std_deg']:.4g} deg; pole radius {doc['pole_radius']:.5f}; the 2σ band "
+            f"of |P̂| is at most {100 * doc['band_relative_2sigma_max']:.3g} % wide over "
+            f"0 - {doc['band_hz']:g} Hz.</p>",
+            f'<pre id="identified-yaml">num: {_e(doc["num"])}\nden: {_e(doc["den"])}</pre>',
+            "<table><tr><th>f (Hz)</th><th>|P̂|</th><th>±2σ</th><th>phase (deg)</th></tr>"
+            + rows
+            + "</table>",
+        ]
+    p = run.path / AUTO_COMPENSATOR
+    if p.is_file():
+        doc = json.loads(p.read_text())
+        out += [
+            '<h2 id="auto-compensator">Compensator chosen (<code>compensator: auto</code>)</h2>',
+            f'<pre id="auto-text">{_e(chr(10).join(doc["explanation"]))}</pre>',
+        ]
+    return out
+
+
 def render_report(run_dir) -> str:
     """The report's HTML text."""
     run = RunFolder.open(run_dir)
@@ -260,6 +300,7 @@ def render_report(run_dir) -> str:
             if rep.predicted_norms
             else "<p>No prediction: the finite-trial analysis was skipped or diverges.</p>",
         ]
+    parts += _identified_section(run)
     parts += [
         '<h2 id="mission">Mission</h2>',
         f'<pre id="mission-yaml">{_e(mission_to_yaml(run.mission))}</pre>',

@@ -1,0 +1,219 @@
+"""``gcs-ilc identify`` on run folders, and ``model: identify`` / ``compensator: auto`` in a
+simulated campaign (no sockets): the fit, the model block, --write, bad input, the run folder,
+the report and resume."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_ilc.cli import main
+from gcs_ilc.mission import FilterSpec, load_mission
+from gcs_ilc.runs import AUTO_COMPENSATOR, IDENTIFIED_MODEL, RunFolder
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO2 = ROOT / "missions" / "paper_scenario2.yaml"
+EQ20_NUM = np.array([0.0, 0.01241]) / 0.9829
+EQ20_DEN = np.array([0.9829, -1.775, 0.8041]) / 0.9829
+FRESH_NOISE = ["--set", "sitl.noise_std_deg=0.1", "--set", "sitl.noise_frozen=false"]
+
+
+def _identify_mission(tmp_path: Path, compensator: str = "auto") -> Path:
+    text = SCENARIO2.read_text()
+    text = re.sub(r"model:.*?\n  num.*?\n  den.*?\n", "model: identify\n", text, flags=re.S)
+    text = text.replace("compensator: {design: 1}", f"compensator: {compensator}")
+    path = tmp_path / "scenario2-identify.yaml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def noisy_run(tmp_path_factory) -> Path:
+    """Scenario 2 (L, Δ on eq. (21)), 3 trials, fresh 0.1 deg noise."""
+    out = tmp_path_factory.mktemp("runs") / "s2"
+    argv = ["simulate", str(SCENARIO2), "--out", str(out), "--trials", "3", "--quiet"]
+    assert main(argv + FRESH_NOISE) == 0
+    return out
+
+
+def _printed_model(text: str):
+    num = re.search(r"^  num: \[(.*)\]$", text, re.M).group(1)
+    den = re.search(r"^  den: \[(.*)\]$", text, re.M).group(1)
+    return np.array(num.split(","), float), np.array(den.split(","), float)
+
+
+def test_identify_prints_a_model_block_close_to_eq20(noisy_run, capsys):
+    assert main(["identify", str(noisy_run)]) == 0
+    out = capsys.readouterr().out
+    assert "<- chosen" in out and "held-out fit:" in out
+    assert re.search(r"^model: +# identified by gcs-ilc identify from s2 \(trials 0-2\)", out, re.M)
+    num, den = _printed_model(out)
+    np.testing.assert_allclose(num, EQ20_NUM, rtol=1e-2, atol=1e-12)
+    np.testing.assert_allclose(den, EQ20_DEN, rtol=1e-2)
+    assert "(na=2, nb=1, nk=1; orders held-out fit)" in out
+
+
+def test_identify_with_given_orders_and_trials(noisy_run, capsys):
+    assert main(["identify", str(noisy_run), "--trials", "0-1", "--orders", "1,1,1"]) == 0
+    out = capsys.readouterr().out
+    assert "orders given" in out and "order selection" not in out
+    num, den = _printed_model(out)
+    assert den.size == 2 and num.size == 2
+
+
+def test_write_replaces_only_the_model_block(noisy_run, tmp_path, capsys):
+    target = tmp_path / "m.yaml"
+    original = SCENARIO2.read_text()
+    target.write_text(original)
+    assert main(["identify", str(noisy_run), "--write", str(target)]) == 0
+    printed = capsys.readouterr().out
+    new = target.read_text()
+    before, after = original.splitlines(), new.splitlines()
+    changed = [i for i, (a, b) in enumerate(zip(before, after, strict=True)) if a != b]
+    assert len(before) == len(after) and len(changed) == 3  # model:, num:, den:
+    assert after[changed[0]].startswith("model:") and "identified by gcs-ilc identify" in new
+    m = load_mission(target)
+    num, den = _printed_model(printed)
+    assert m.model == FilterSpec(tuple(num), tuple(den))
+    assert m.sitl == load_mission(SCENARIO2).sitl and m.ilc == load_mission(SCENARIO2).ilc
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--orders", "2,1"], "--orders: expected na,nb,nk"),
+        (["--orders", "2,0,1"], "--orders: expected na,nb,nk"),
+        (["--trials", "0,x"], "--trials: expected trial numbers like 0,1,5-8"),
+        (["--trials", "7"], "--trials: expected trials of this run (0-2), got [7]"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(noisy_run, capsys, args, message):
+    assert main(["identify", str(noisy_run), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+
+
+def test_not_a_run_folder_is_bad_input(tmp_path, capsys):
+    assert main(["identify", str(tmp_path)]) == 2
+    assert "not a gcs-ilc run folder" in capsys.readouterr().err
+
+
+def test_write_into_a_broken_mission_is_bad_input(noisy_run, tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nsample_time_s: fast\n")
+    assert main(["identify", str(noisy_run), "--write", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and all(line.startswith(f"{bad}:") for line in err)
+    assert bad.read_text() == "name: x\nsample_time_s: fast\n"
+
+
+@pytest.fixture(scope="module")
+def identified_run(tmp_path_factory) -> Path:
+    """Scenario 2 with model: identify and compensator: auto, 6 trials."""
+    tmp = tmp_path_factory.mktemp("ident")
+    out = tmp / "run"
+    mission = _identify_mission(tmp)
+    assert main(["simulate", str(mission), "--out", str(out), "--trials", "6", "--quiet"]) == 0
+    return out
+
+
+def test_model_identify_fits_from_trial0_and_designs_on_the_fit(identified_run):
+    run = RunFolder.open(identified_run)
+    doc = json.loads((identified_run / IDENTIFIED_MODEL).read_text())
+    assert doc["data"] == ["0"] and doc["orders"] == [2, 1, 1] and doc["stable"]
+    np.testing.assert_allclose(doc["den"], EQ20_DEN, rtol=2e-3)
+    np.testing.assert_allclose(doc["num"], EQ20_NUM, rtol=5e-3, atol=1e-12)
+    assert len(doc["covariance"]) == 3 and doc["held_out_fit_percent"] > 99
+    # the run's mission is the resolved one; its mission.yaml keeps what the user wrote
+    assert run.mission.model == FilterSpec(tuple(doc["num"]), tuple(doc["den"]))
+    assert "identify" in (identified_run / "mission.yaml").read_text()
+    auto = json.loads((identified_run / AUTO_COMPENSATOR).read_text())
+    assert auto["kmn"] == [1, 0, 1]  # design 2 on a model this close to the plant
+    assert run.mission.ilc.compensator.design == 2
+    trials = run.trials()
+    assert [t.trial for t in trials] == list(range(6)) and all(t.valid for t in trials)
+    np.testing.assert_array_equal(trials[0].command_deg, trials[0].reference_deg)
+    assert trials[0].extra.get("identification") is True
+
+
+def test_design_on_the_fit_beats_the_papers_model(identified_run, tmp_path):
+    """Same plant, same noise: design 2 on the identified model ends far below design 2 on
+    eq. (21) after 6 trials."""
+    paper = tmp_path / "paper"
+    argv = ["simulate", str(SCENARIO2), "--out", str(paper), "--trials", "6", "--quiet"]
+    assert main(argv + ["--set", "ilc.compensator.design=2"]) == 0
+    ident_final = RunFolder.open(identified_run).trials()[-1].error_norm
+    paper_final = RunFolder.open(paper).trials()[-1].error_norm
+    assert ident_final < 0.5 * paper_final
+
+
+def test_resume_reuses_the_identified_model(identified_run, tmp_path):
+    """An interrupted identify campaign resumes with the same model (no refit) and flies
+    exactly what an uninterrupted one flies."""
+    mission = _identify_mission(tmp_path)
+    part = tmp_path / "part"
+    assert main(["simulate", str(mission), "--out", str(part), "--trials", "4", "--quiet"]) == 0
+    before = (part / IDENTIFIED_MODEL).read_bytes()
+    meta = json.loads((part / "run.json").read_text())
+    meta.update(status="interrupted", target_trials=6)
+    (part / "run.json").write_text(json.dumps(meta))
+    assert main(["resume", str(part), "--quiet"]) == 0
+    assert (part / IDENTIFIED_MODEL).read_bytes() == before
+    resumed = [t.error_norm for t in RunFolder.open(part).trials()]
+    whole = [t.error_norm for t in RunFolder.open(identified_run).trials()]
+    assert resumed == whole
+
+
+def test_report_shows_the_identified_model_and_the_choice(identified_run, tmp_path):
+    out = tmp_path / "r.html"
+    assert main(["report", str(identified_run), "-o", str(out)]) == 0
+    html = out.read_text()
+    assert 'id="identified-model"' in html and 'id="auto-compensator"' in html
+    assert "&lt;- chosen" in html or "<- chosen" in html
+
+
+def test_check_of_an_identify_mission_uses_the_stand_in_and_explains_auto(tmp_path, capsys):
+    mission = _identify_mission(tmp_path)
+    assert main(["check", str(mission)]) == 0
+    out = capsys.readouterr().out
+    assert "uses sitl.plant in its place" in out
+    assert "compensator auto:" in out and "<- chosen" in out
+    assert "excluded: rho(T)" in out  # some candidates' updates expand the error
+
+
+def test_excitation_is_flown_within_safety_and_used(tmp_path):
+    text = _identify_mission(tmp_path, compensator="{design: 2}").read_text()
+    text = text.replace(
+        "model: identify", "model: {identify: {excitation: {amplitude_deg: 4, duration_s: 8}}}"
+    )
+    mission = tmp_path / "exc.yaml"
+    mission.write_text(text)
+    out = tmp_path / "run"
+    argv = ["simulate", str(mission), "--out", str(out), "--trials", "2", "--quiet"]
+    assert main(argv + FRESH_NOISE) == 0
+    doc = json.loads((out / IDENTIFIED_MODEL).read_text())
+    assert doc["data"] == ["excitation", "0"] and "last of 2 trials" in doc["held_out"]
+    with np.load(out / "identification" / "excitation.npz") as z:
+        x = z["command_deg"] - z["reference_deg"][0]
+    assert x.size == 80 and np.max(np.abs(x)) == pytest.approx(4.0)
+    assert not (out / AUTO_COMPENSATOR).exists()
+    np.testing.assert_allclose(doc["den"], EQ20_DEN, rtol=1e-2)  # 0.1 deg noise
+
+
+def test_excitation_beyond_safety_is_bad_input(tmp_path, capsys):
+    text = (
+        _identify_mission(tmp_path)
+        .read_text()
+        .replace("model: identify", "model: {identify: {excitation: {amplitude_deg: 400}}}")
+    )
+    mission = tmp_path / "exc.yaml"
+    mission.write_text(text)
+    assert main(["simulate", str(mission), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "model.identify.excitation.amplitude_deg: expected an amplitude within safety" in err[0]
+    assert not (tmp_path / "x").exists()
