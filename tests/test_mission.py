@@ -389,7 +389,8 @@ BROKEN = [
     (
         "compensator_word",
         sub("{design: 2}", "traditional"),
-        "m.yaml:11: ilc.compensator: expected {design: 1..4}, {k, m, n}, auto or none, got 'traditional'",
+        "m.yaml:11: ilc.compensator: expected {design: 1..4}, {k, m, n}, auto or none, "
+        "got 'traditional'",
     ),
     (
         "cutoff_nyquist",
