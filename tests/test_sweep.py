@@ -108,7 +108,8 @@ def test_a_bad_value_in_the_grid_is_bad_input_before_anything_runs(tmp_path, cap
     argv = ["sweep", str(SCENARIO2), "--grid", "ilc.compensator.design=2,7", "-o", str(out)]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["--set:1: ilc.compensator.design: expected an integer from 1 to 4, got 7"] or (
-        len(err) == 1 and "ilc.compensator.design" in err[0] and "got 7" in err[0]
-    )
+    assert err == [
+        "--grid ilc.compensator.design=7: ilc.compensator.design: "
+        "expected an integer from 1 to 4, got 7"
+    ]
     assert not out.exists()
