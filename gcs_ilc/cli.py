@@ -110,6 +110,9 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--trials", type=_positive_int)
     sp.add_argument("--jobs", type=_positive_int, help="worker processes (default: CPU count)")
     sp.add_argument("-o", "--output", type=Path, help="folder (default: runs/sweep-STAMP-NAME)")
+    sp.add_argument(
+        "--keep-runs", action="store_true", help="write every simulation's run folder to DIR/runs/"
+    )
 
     sp = sub.add_parser("report", help="one self-contained HTML report of a run")
     sp.add_argument("run_dir", type=Path)

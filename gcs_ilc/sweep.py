@@ -4,7 +4,10 @@ parallel over the machine's cores.
 ``--grid key=v1,v2,...`` or ``--grid key=a..b`` (integers, inclusive) gives one key's values;
 the grid is the product of all of them, in the order given (the last key varies fastest).
 Each point is a ``gcs-ilc simulate`` with those overrides, run in a worker process
-(concurrent.futures.ProcessPoolExecutor) into its own run folder under ``DIR/runs/``. Results
+(concurrent.futures.ProcessPoolExecutor). Its trials stay in memory (a run folder's durable,
+fsync'd commit per trial is what a vehicle needs, not a sweep: on a shared disk it took most
+of the wall time); ``--keep-runs`` writes each point's full run folder under ``DIR/runs/``
+instead. Results
 are collected in grid order, whatever order the workers finish in, and every simulation is
 seeded by its mission alone: the tables and figure are the same for a grid at any ``--jobs``.
 
@@ -31,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs_ilc.errors import GcsIlcError, LinkError, MissionError, SafetyAbort
+from gcs_ilc.runs import RunFolder
 
 _KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 _RANGE = re.compile(r"^\s*(-?\d+)\s*\.\.\s*(-?\d+)\s*$")
@@ -99,28 +103,59 @@ def grid_points(grid) -> list[Point]:
     return [Point(i, tuple(zip(keys, c, strict=True))) for i, c in enumerate(combos)]
 
 
-def simulate_point(mission_path: str, base_overrides, point: Point, root: str, trials):
+class InMemoryRun(RunFolder):
+    """A run whose trials and learning state stay in memory; only the files written before
+    learning (identified_model.json, auto_compensator.json, identification/) go to ``path``."""
+
+    def __init__(self, path, mission, meta):
+        super().__init__(path, mission, meta)
+        Path(path).mkdir(parents=True, exist_ok=True)
+        self._trials: list = []
+        self._state = None
+
+    def write_meta(self) -> None:
+        pass
+
+    def tlog_path(self, trial: int):
+        return None
+
+    def commit_trial(self, result, state, progress) -> None:
+        self._trials.append(result)
+        self._state = (state, progress)
+
+    def save_state(self, state, progress) -> None:
+        self._state = (state, progress)
+
+    def load_state(self):
+        return self._state
+
+    def trials(self):
+        return list(self._trials)
+
+
+def simulate_point(
+    mission_path: str, base_overrides, point: Point, root: str, trials, keep_runs: bool = False
+):
     """One simulation, as ``gcs-ilc simulate`` runs it, quietly (a worker's job)."""
     from gcs_ilc.campaign import run_campaign
     from gcs_ilc.cli import _simulated_link
     from gcs_ilc.identification import prepare_campaign
     from gcs_ilc.laws import build_design, learning_law
     from gcs_ilc.mission import load_mission
-    from gcs_ilc.runs import RunFolder
 
     mission = load_mission(mission_path, [*base_overrides, *point.overrides])
     rel = Path("runs") / point.name
-    run = RunFolder.create(
-        Path(root) / rel,
-        mission,
-        {
-            "command": "simulate",
-            "name": mission.name,
-            "mission_source": str(mission_path),
-            "overrides": [*base_overrides, *point.overrides],
-            "sweep_point": point.index,
-        },
-    )
+    meta = {
+        "command": "simulate",
+        "name": mission.name,
+        "mission_source": str(mission_path),
+        "overrides": [*base_overrides, *point.overrides],
+        "sweep_point": point.index,
+    }
+    if keep_runs:
+        run = RunFolder.create(Path(root) / rel, mission, meta)
+    else:
+        run = InMemoryRun(Path(root) / rel, mission, meta)
     link = _simulated_link(mission)
     status = "done"
     try:
@@ -134,12 +169,15 @@ def simulate_point(mission_path: str, base_overrides, point: Point, root: str, t
     first = next((t.trial for t in valid if t.law_updated), None)
     if first is None:
         first = next((t.trial for t in valid if t.converged), None)
-    return Outcome(point, status, tuple(t.error_norm for t in valid), first, str(rel))
+    shown = str(rel) if keep_runs else ""
+    return Outcome(point, status, tuple(t.error_norm for t in valid), first, shown)
 
 
-def run_points(mission_path, base_overrides, points, root, trials, jobs: int):
+def run_points(mission_path, base_overrides, points, root, trials, jobs: int, keep_runs=False):
     """Every point's Outcome, in grid order."""
-    args = [(str(mission_path), list(base_overrides), p, str(root), trials) for p in points]
+    args = [
+        (str(mission_path), list(base_overrides), p, str(root), trials, keep_runs) for p in points
+    ]
     if jobs <= 1:
         return [simulate_point(*a) for a in args]
     with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -302,7 +340,9 @@ def run_sweep(args) -> int:
     shape = " x ".join(str(len(v)) for _, v in grid)
     print(f"sweep {mission.name}: {len(points)} simulations ({shape}) on {jobs} process(es)")
     started = time.perf_counter()
-    outcomes = run_points(args.mission, args.overrides, points, root, args.trials, jobs)
+    outcomes = run_points(
+        args.mission, args.overrides, points, root, args.trials, jobs, args.keep_runs
+    )
     wall = time.perf_counter() - started
     rows = summarise(outcomes)
     for line in format_table(rows):

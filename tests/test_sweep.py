@@ -53,8 +53,11 @@ def sweeps(tmp_path_factory):
     for jobs in (1, 2):
         d = tmp / f"jobs{jobs}"
         argv = ["sweep", str(SCENARIO2), *GRID, *FEW, "--jobs", str(jobs), "-o", str(d)]
-        assert main(argv) == 0
+        assert main(argv + ["--keep-runs"]) == 0
         out[jobs] = d
+    d = tmp / "in-memory"
+    assert main(["sweep", str(SCENARIO2), *GRID, *FEW, "--jobs", "2", "-o", str(d)]) == 0
+    out["memory"] = d
     return out
 
 
@@ -65,6 +68,13 @@ def test_the_same_grid_gives_the_same_tables_at_any_jobs(sweeps):
     assert rows[0][:3] == ["index", "ilc.compensator.design", "sitl.seed"]
     assert [r[1:3] for r in rows[1:]] == [[d, s] for d in "12" for s in "123"]
     assert (sweeps[2] / "error-norms-overlay.png").stat().st_size > 10_000
+
+
+def test_in_memory_runs_give_the_same_results_and_write_no_trials(sweeps):
+    kept, memory = _read(sweeps[2] / "sweep.csv"), _read(sweeps["memory"] / "sweep.csv")
+    assert [r[:-1] for r in kept] == [r[:-1] for r in memory]  # all but the run folder column
+    assert all(r[-1] == "" for r in memory[1:])
+    assert not list((sweeps["memory"] / "runs").rglob("*.npz"))
 
 
 def test_each_point_is_what_simulate_gives(sweeps, tmp_path):
