@@ -468,19 +468,26 @@ def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
         for line in choice.explain():
             say(line)
     if ident is not None:
-        _learn_trial0(run, ref, on_trial, say)
+        _check_identified(run, say)
+        _learn_trial0(run, ref, on_trial)
+    elif (run.path / IDENTIFIED_MODEL).is_file() and run.load_state() is None:
+        _check_identified(run, say)  # stopped between the fit and trial 0: the same refusal
 
 
-def _learn_trial0(run: RunFolder, ref, on_trial, say) -> None:
+def _check_identified(run: RunFolder, say) -> None:
     from gcs_ilc.checks import format_report, run_checks
-    from gcs_ilc.laws import build_design, learning_law
 
-    mission = run.mission
-    report = run_checks(mission)
+    report = run_checks(run.mission)
     say("check of the design on the identified model:")
     say(format_report(report), flush=True)
     if not report.ok:
         raise SafetyAbort("the design on the identified model fails its check; not learning")
+
+
+def _learn_trial0(run: RunFolder, ref, on_trial) -> None:
+    from gcs_ilc.laws import build_design, learning_law
+
+    mission = run.mission
     record, y, duration = ref
     r = mission.reference
     e = r - y

@@ -178,10 +178,16 @@ def run_points(mission_path, base_overrides, points, root, trials, jobs: int, ke
     args = [
         (str(mission_path), list(base_overrides), p, str(root), trials, keep_runs) for p in points
     ]
+    # imported before the workers fork, so that they start with them loaded
+    import gcs_ilc.campaign  # noqa: F401
+    import gcs_ilc.cli  # noqa: F401
+    import gcs_ilc.link.simulated  # noqa: F401
+
     if jobs <= 1:
         return [simulate_point(*a) for a in args]
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        return list(pool.map(simulate_point, *zip(*args, strict=True)))
+        chunk = max(1, len(args) // (4 * jobs))
+        return list(pool.map(simulate_point, *zip(*args, strict=True), chunksize=chunk))
 
 
 def _group_key(point: Point) -> tuple:
