@@ -58,12 +58,15 @@ def summary(run: RunFolder):
     return first, trials[-1].error_norm
 
 
-def label(design: str, run: RunFolder) -> str:
+def label(design: str, paper: RunFolder, identified: RunFolder) -> str:
     if design == "none":
         return "traditional ILC"
     if design == "auto":
-        k, m, n = json.loads((run.path / AUTO_COMPENSATOR).read_text())["kmn"]
-        return f"auto (chose k={k}, m={m}, n={n})"
+        kmn = [
+            tuple(json.loads((r.path / AUTO_COMPENSATOR).read_text())["kmn"])
+            for r in (paper, identified)
+        ]
+        return f"`auto`: chose (k, m, n) = {kmn[0]} on eq. (21), {kmn[1]} on the fit"
     return f"design {design}"
 
 
@@ -74,12 +77,21 @@ def relative_errors(model_num, model_den):
     return coef
 
 
-def band_error(ident_model):
-    w = 2 * np.pi * np.linspace(0.005, 1.0, 400) * TS
+BAND_W = 2 * np.pi * np.linspace(0.005, 1.0, 400) * TS
+
+
+def response(num, den, w=BAND_W):
     zinv = np.exp(-1j * w)
-    G_true = (EQ20[0][1] * zinv) / np.polyval(EQ20[1][::-1], zinv)
-    G, sd = freqresp_band(ident_model, w)
+    return np.polyval(np.asarray(num)[::-1], zinv) / np.polyval(np.asarray(den)[::-1], zinv)
+
+
+def band_error(ident_model):
+    G_true = response(*EQ20)
+    G, sd = freqresp_band(ident_model, BAND_W)
     return float(np.max(np.abs(G - G_true) / np.abs(G_true))), float(np.max(2 * sd / np.abs(G)))
+
+
+EQ21 = (np.array([0.0, 0.01241]), np.array([0.7175, -1.292, 0.587]))
 
 
 def main() -> None:
@@ -102,7 +114,7 @@ def main() -> None:
         "the last trial's error norm over traditional ILC's with the same model.",
         "",
     ]
-    ident_rows = []
+    ident_rows, fr_errors = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for sc, name in SCENARIOS.items():
@@ -117,15 +129,12 @@ def main() -> None:
             results = {}
             for source in ("paper", "identify"):
                 for design in DESIGNS:
-                    if source == "paper" and design == "auto":
-                        extra = ()
-                    else:
-                        extra = ("model=identify",) if source == "identify" else ()
+                    extra = ("model=identify",) if source == "identify" else ()
                     out = tmp / f"s{sc}-{source}-{design}"
                     run = simulate(mission, out, compensator_override(design), *extra)
                     results[source, design] = (run, *summary(run))
             for design in DESIGNS:
-                cells = [label(design, results["identify", design][0])]
+                cells = [label(design, results["paper", design][0], results["identify", design][0])]
                 for source in ("paper", "identify"):
                     _, first, final = results[source, design]
                     trad = results[source, "none"][2]
@@ -163,12 +172,15 @@ def main() -> None:
                 m = ident.model
                 coef = relative_errors(m.num, m.den)
                 fr, band = band_error(m)
+                fr_errors.append(fr)
                 ident_rows.append(
                     f"| {noise:g} | {', '.join(map(str, trials))} | {m.orders} | "
                     f"{ident.held_out_fit_percent:.3f} % | "
                     + " | ".join(f"{c:.2e}" for c in coef)
                     + f" | {fr:.2e} | {band:.2e} |"
                 )
+    g20, g21 = response(*EQ20), response(*EQ21)
+    err21 = float(np.max(np.abs(g21 - g20) / np.abs(g20)))
     lines += [
         "## How close the fit is to eq. (20)",
         "",
@@ -189,16 +201,16 @@ def main() -> None:
         "",
         "## What the tables say",
         "",
-        "- The paper's P̂ (eq. (21)) differs from the vehicle (eq. (20)) by much more than any fit",
-        "  above: its DC gain and poles are off, so L = P̂⁻¹ is far from the vehicle's inverse and",
-        "  traditional ILC converges slowly. Designed on the fit of trial 0, L is close to the",
-        "  vehicle's inverse and the compensation term does what eq. (19) promises.",
+        "- The paper's P̂ (eq. (21)) is off the vehicle (eq. (20)) by up to "
+        f"{100 * err21:.0f} % of |P(e^jw)| over",
+        f"  0-1 Hz; every fit below is within {100 * max(fr_errors):.2g} %. Designed on eq. (21), "
+        "L = P̂⁻¹ is far from the",
+        "  vehicle's inverse and traditional ILC converges late; designed on the fit of trial 0,",
+        "  it converges by trial 3 and the compensation term of design 2 removes most of what",
+        "  traditional ILC leaves.",
         "- `compensator: auto` scores candidates by their worst predicted final error over the",
         "  model and the plants 2σ away along each principal axis of the parameter covariance",
         "  (`gcs_ilc/core/choose.py`), among those whose update map does not expand the error.",
-        "- Noise in these runs is frozen (the same realisation every trial, as the shipped",
-        "  missions have it), so what the learning cannot remove is that realisation's share of",
-        "  the error: the final errors of the identified designs are near that floor.",
         "- Frozen noise also biases fits over several learning trials (each trial's command",
         "  depends on the previous trial's noise, which is the same as its own); trial 0 (and an",
         "  excitation trial) are free of it, and with fresh noise, as on a real vehicle, so are",

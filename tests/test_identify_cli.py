@@ -217,3 +217,21 @@ def test_excitation_beyond_safety_is_bad_input(tmp_path, capsys):
     assert len(err) == 1
     assert "model.identify.excitation.amplitude_deg: expected an amplitude within safety" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_a_design_that_fails_its_check_on_the_fit_is_not_flown(tmp_path, capsys):
+    """Odd padding of the zero-phase Q makes the finite-trial map diverge (README): the
+    campaign identifies, prints the failing check, learns nothing and stops with exit 1;
+    the fit is kept, and resume refuses the same way."""
+    mission = _identify_mission(tmp_path, compensator="{design: 2}")
+    out = tmp_path / "run"
+    argv = ["simulate", str(mission), "--out", str(out), "--set", "ilc.Q.lowpass.edge=odd"]
+    assert main(argv) == 1
+    captured = capsys.readouterr()
+    assert "DIVERGES on this trial length" in captured.out
+    assert "fails its check; not learning" in captured.err
+    assert (out / IDENTIFIED_MODEL).is_file()
+    run = RunFolder.open(out)
+    assert run.load_state() is None and run.meta["status"].startswith("stopped")
+    assert main(["resume", str(out), "--quiet"]) == 1
+    assert RunFolder.open(out).load_state() is None
