@@ -235,3 +235,18 @@ def test_a_design_that_fails_its_check_on_the_fit_is_not_flown(tmp_path, capsys)
     assert run.load_state() is None and run.meta["status"].startswith("stopped")
     assert main(["resume", str(out), "--quiet"]) == 1
     assert RunFolder.open(out).load_state() is None
+
+
+def test_auto_on_a_given_model_is_chosen_once_and_kept(tmp_path, capsys):
+    """compensator: auto with the mission's own P̂ (no identification): chosen at the start
+    on that model alone, written to the run, shown by check, reused by the run folder."""
+    out = tmp_path / "run"
+    argv = ["simulate", str(SCENARIO2), "--out", str(out), "--trials", "2"]
+    assert main(argv + ["--set", "ilc.compensator=auto"]) == 0
+    printed = capsys.readouterr().out
+    assert "over 1 plant(s) (the model alone: no uncertainty known)" in printed
+    auto = json.loads((out / AUTO_COMPENSATOR).read_text())
+    assert not (out / IDENTIFIED_MODEL).exists()
+    run = RunFolder.open(out)
+    assert run.mission.ilc.compensator.design == 2 and auto["kmn"] == [1, 0, 1]
+    assert "compensator: auto" in (out / "mission.yaml").read_text()
