@@ -95,6 +95,7 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument(
         "--write", type=Path, metavar="MISSION", help="replace MISSION's model: by the fit"
     )
+    sp.add_argument("--plot", type=Path, metavar="DIR", help="write a Bode plot with the band")
 
     sp = sub.add_parser("sweep", help="many simulations over a grid of overrides, in parallel")
     sp.add_argument("mission", type=Path, help="mission YAML")
@@ -409,6 +410,22 @@ def cmd_identify(args) -> int:
     )
     block = model_block(ident.model, comment)
     print(block, end="")
+    if args.plot is not None:
+        from gcs_ilc.identification import bode_figure
+
+        others = [("the run's model", m.model.num, m.model.den)]
+        if simulated:
+            others.append(
+                ("sitl.plant (the simulated vehicle)", m.sitl.plant.num, m.sitl.plant.den)
+            )
+        fig = bode_figure(ident.model, m.sample_time_s, m.ilc.band_hz, others, comment)
+        try:
+            args.plot.mkdir(parents=True, exist_ok=True)
+            path = args.plot / "identified-bode.png"
+            fig.savefig(path, format="png", dpi=110)
+        except OSError as exc:
+            return _cannot_write(exc)
+        print(f"wrote {path}")
     if args.write is not None:
         write_model_into(args.write, ident.model, comment)
         print(f"wrote the model into {args.write}")

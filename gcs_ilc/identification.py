@@ -225,6 +225,56 @@ def identification_doc(ident, labels, sample_time_s: float, band_hz: float, sour
     }
 
 
+def model_from_doc(doc: dict) -> idf.OeModel:
+    """The OeModel an ``identified_model.json`` describes."""
+    return idf.OeModel(
+        num=tuple(doc["num"]),
+        den=tuple(doc["den"]),
+        orders=tuple(doc["orders"]),
+        covariance=np.asarray(doc["covariance"], dtype=float),
+        noise_std_deg=float(doc["noise_std_deg"]),
+        n_samples=int(doc["n_samples"]),
+        method=doc.get("method", "output-error"),
+    )
+
+
+def bode_figure(model: idf.OeModel, sample_time_s: float, band_hz: float, others=(), title=""):
+    """|P̂| with its ±2σ band (from the parameter covariance) and phase, up to Nyquist, the
+    band of interest marked; ``others``: (label, num, den) drawn for comparison."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    nyq = 0.5 / sample_time_s
+    f = np.logspace(np.log10(nyq / 1000), np.log10(nyq), 600)
+    w = 2 * np.pi * f * sample_time_s
+    G, sd = idf.freqresp_band(model, w)
+    fig = Figure(figsize=(8.0, 6.0), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_m, ax_p = fig.subplots(2, 1, sharex=True)
+    mag = np.abs(G)
+    (ln,) = ax_m.loglog(f, mag, lw=1.8, label="P̂ identified")
+    ln.set_gid("identified")
+    ax_m.fill_between(
+        f, np.clip(mag - 2 * sd, mag * 1e-3, None), mag + 2 * sd, alpha=0.3, label="±2σ"
+    ).set_gid("band")
+    ax_p.semilogx(f, np.degrees(np.unwrap(np.angle(G))), lw=1.8)
+    zinv = np.exp(-1j * w)
+    for label, num, den in others:
+        H = np.polyval(np.asarray(num)[::-1], zinv) / np.polyval(np.asarray(den)[::-1], zinv)
+        (o,) = ax_m.loglog(f, np.abs(H), "--", lw=1.2, label=label)
+        o.set_gid(f"other-{label}")
+        ax_p.semilogx(f, np.degrees(np.unwrap(np.angle(H))), "--", lw=1.2)
+    for ax in (ax_m, ax_p):
+        ax.axvspan(f[0], band_hz, color="0.9", zorder=0)
+        ax.grid(True, which="both", alpha=0.3)
+    ax_m.set_ylabel("|P(e^jωT)|")
+    ax_p.set_ylabel("phase (deg)")
+    ax_p.set_xlabel("frequency (Hz); shaded: the band of interest")
+    ax_m.legend(fontsize=8, loc="lower left")
+    ax_m.set_title(title or "identified model with its 2σ band")
+    return fig
+
+
 # --- writing a model into a mission -------------------------------------------------------
 _TOP_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*\s*:")
 

@@ -42,6 +42,7 @@ _CAPTIONS = {
     "error-spectrum": "Amplitude spectrum of the error against Q's cutoff.",
     "bode-P-Q-L": "Bode plots of P, Q, L (Fig. 2).",
     "bode-Lambda-Gamma-Omega": "Bode plots of Λ, Γ and Ω (Fig. 7).",
+    "identified-bode": "The identified P̂ with its 2σ band from the fit's residuals.",
 }
 
 
@@ -237,6 +238,12 @@ def _identified_section(run: RunFolder) -> list[str]:
             + rows
             + "</table>",
         ]
+        from gcs_ilc.identification import bode_figure, model_from_doc
+
+        m = run.mission
+        others = [("sitl.plant", m.sitl.plant.num, m.sitl.plant.den)] if is_simulated(run) else []
+        fig = bode_figure(model_from_doc(doc), m.sample_time_s, doc["band_hz"], others)
+        out.append(_img("identified-bode", plots.figure_png(fig)))
     p = run.path / AUTO_COMPENSATOR
     if p.is_file():
         doc = json.loads(p.read_text())

@@ -16,6 +16,9 @@ reference:
 # Nominal model P-hat of the closed-loop heading dynamics, num/den in powers of z^-1
 # (eq. (20) of the paper: 0.01241 z^-1 / (0.9829 - 1.775 z^-1 + 0.8041 z^-2)).
 # L and Δ are designed on it.  den[0] != 0 and all poles inside the unit circle.
+# Or `model: identify`: fitted from trial 0 before learning (docs/identification.md), with
+#   model: {identify: {orders: [2, 1, 1], excitation: {amplitude_deg: 5, duration_s: 10}}}
+# for given orders (default auto) and a step excitation within safety: (default none).
 model:
   num: [0, 0.01241]
   den: [0.9829, -1.775, 0.8041]
@@ -29,7 +32,8 @@ ilc:
   # or explicit {num, den, lead: d} (output at t uses input up to t + d samples).
   L: {inverse_of: model, gain: 1.0, method: auto}
   # Compensatory filter Δ of eq. (12): {design: 1..4} as in Table 1, or {k: 1, m: 1, n: 2},
-  # or none (traditional Q-filtered ILC, eq. (2) only).
+  # or none (traditional Q-filtered ILC, eq. (2) only), or auto (chosen by the predicted
+  # final error over the model's uncertainty; `gcs-ilc check` shows the choice).
   compensator: {design: 2}
   sigma: 1.0e-5               # convergence threshold σ of eq. (6)
   # paper = eq. (6) as written; plateau = the noise-robust rule.  Over MAVLink even a noise-free

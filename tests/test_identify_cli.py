@@ -173,6 +173,7 @@ def test_report_shows_the_identified_model_and_the_choice(identified_run, tmp_pa
     assert main(["report", str(identified_run), "-o", str(out)]) == 0
     html = out.read_text()
     assert 'id="identified-model"' in html and 'id="auto-compensator"' in html
+    assert 'id="fig-identified-bode"' in html
     assert "&lt;- chosen" in html or "<- chosen" in html
 
 
@@ -250,3 +251,10 @@ def test_auto_on_a_given_model_is_chosen_once_and_kept(tmp_path, capsys):
     run = RunFolder.open(out)
     assert run.mission.ilc.compensator.design == 2 and auto["kmn"] == [1, 0, 1]
     assert "compensator: auto" in (out / "mission.yaml").read_text()
+
+
+def test_plot_writes_the_band_figure(noisy_run, tmp_path, capsys):
+    assert main(["identify", str(noisy_run), "--plot", str(tmp_path / "p")]) == 0
+    png = tmp_path / "p" / "identified-bode.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert f"wrote {png}" in capsys.readouterr().out
