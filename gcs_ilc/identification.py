@@ -429,18 +429,17 @@ def _fly_until_valid(run, link, mission, name, command, against, need_all):
     for attempt in range(retries + 1):
         stem = name if attempt == 0 else f"{name}-retry{attempt}"
         (run.path / "identification").mkdir(exist_ok=True)
-        # trial 0's traffic where every trial's is; the other flights beside their samples
-        tlog = (
-            run.tlog_path(0)
-            if stem == "reference"
-            else run.path / "identification" / f"{stem}.tlog"
-        )
+        tlog = run.path / "identification" / f"{stem}.tlog"
         record, y, duration = _fly(link, mission, command, against, tlog)
         finite = np.isfinite(y)
         valid = bool(record.valid) and (bool(np.all(finite)) if need_all else bool(finite.any()))
         reason = record.reason if not record.valid else ("" if valid else "samples missing")
         _save_flight(run, stem, command, y, mission.reference, record, valid, reason)
         if valid:
+            trial0 = run.tlog_path(0)
+            if name == "reference" and trial0 is not None and tlog.is_file():
+                # the valid reference is trial 0: its traffic where every trial's is
+                _atomic_write(trial0, tlog.read_bytes())
             return record, y, duration
         if record.stats.get("pilot_took_over"):
             from gcs_ilc.errors import PilotTookOver
