@@ -258,3 +258,48 @@ def test_plot_writes_the_band_figure(noisy_run, tmp_path, capsys):
     png = tmp_path / "p" / "identified-bode.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     assert f"wrote {png}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        (
+            "name: a\nmodel: {num: [0, 1], den: [1, -0.5]}  # flow\nilc: x\n",
+            "name: a\nBLOCK\nilc: x\n",
+        ),
+        (
+            "name: a\n# about the model\nmodel:\n  num: [0, 1]   # b\n\n  den: [1, -0.5]\n"
+            "\n# about ilc\nilc: x\n",
+            "name: a\n# about the model\nBLOCK\n\n# about ilc\nilc: x\n",
+        ),
+        ("name: a\nmodel: identify\n", "name: a\nBLOCK\n"),
+    ],
+)
+def test_replace_model_block_keeps_every_other_line(text, expected):
+    from gcs_ilc.identification import replace_model_block
+
+    assert replace_model_block(text, "BLOCK\n") == expected
+
+
+def test_identify_uses_only_reported_samples_of_the_trials_asked_for(noisy_run, tmp_path, capsys):
+    """A copy of the run whose trial 1 lost 50 samples and was marked invalid: by default only
+    the valid trials 0 and 2 are fitted; asked for, trial 1's 201 reported samples count."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(noisy_run, copy)
+    stem = copy / "trials" / "0001"
+    with np.load(stem.with_suffix(".npz")) as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    arrays["response_deg"][100:150] = np.nan
+    np.savez(stem.with_suffix(".npz"), **arrays)
+    summary = json.loads(stem.with_suffix(".json").read_text())
+    summary.update(valid=False, reason="samples missing")
+    stem.with_suffix(".json").write_text(json.dumps(summary))
+    assert main(["identify", str(copy)]) == 0
+    assert "data: 2 trial(s) (0, 2), 502 samples reported" in capsys.readouterr().out
+    assert main(["identify", str(copy), "--trials", "0-2"]) == 0
+    out = capsys.readouterr().out
+    assert "data: 3 trial(s) (0, 1, 2), 703 samples reported" in out
+    num, den = _printed_model(out)
+    np.testing.assert_allclose(den, EQ20_DEN, rtol=1e-2)
