@@ -143,7 +143,7 @@ def band_uncertainty(model: idf.OeModel, sample_time_s: float, band_hz: float):
 def format_identification(ident, labels, sample_time_s: float, band_hz: float) -> list[str]:
     m = ident.model
     na, nb, nk = m.orders
-    lines = [f"data: {len(labels)} trial(s) ({', '.join(labels)}), {m.n_samples} samples reported"]
+    lines = [f"data: {len(labels)} trial(s) ({compact(labels)}), {m.n_samples} samples reported"]
     if len(ident.scores) > 1:
         lines.append(
             f"order selection: fitted without {ident.held_out}, scored on it "
@@ -489,6 +489,16 @@ def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
         write_json(run.path / IDENTIFIED_MODEL, doc)
         run.mission = resolved_mission(run.path, mission)
         say(model_block(ident.model, "identified from this run's trials"), end="")
+    elif (run.path / IDENTIFIED_MODEL).is_file():
+        doc = json.loads((run.path / IDENTIFIED_MODEL).read_text())
+        say(
+            f"model: identified earlier in this run ({IDENTIFIED_MODEL}: orders "
+            f"{tuple(doc['orders'])}, held-out fit {doc['held_out_fit_percent']:.3f} %); "
+            "not refitted"
+        )
+    if (run.path / AUTO_COMPENSATOR).is_file():
+        kmn = tuple(json.loads((run.path / AUTO_COMPENSATOR).read_text())["kmn"])
+        say(f"compensator: (k, m, n) = {kmn} chosen earlier in this run ({AUTO_COMPENSATOR})")
     if isinstance(run.mission.ilc.compensator, AutoCompensatorSpec):
         orders = cov = None
         p = run.path / IDENTIFIED_MODEL

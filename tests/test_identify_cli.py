@@ -151,7 +151,7 @@ def test_design_on_the_fit_beats_the_papers_model(identified_run, tmp_path):
     assert ident_final < 0.5 * paper_final
 
 
-def test_resume_reuses_the_identified_model(identified_run, tmp_path):
+def test_resume_reuses_the_identified_model(identified_run, tmp_path, capsys):
     """An interrupted identify campaign resumes with the same model (no refit) and flies
     exactly what an uninterrupted one flies."""
     mission = _identify_mission(tmp_path)
@@ -161,7 +161,8 @@ def test_resume_reuses_the_identified_model(identified_run, tmp_path):
     meta = json.loads((part / "run.json").read_text())
     meta.update(status="interrupted", target_trials=6)
     (part / "run.json").write_text(json.dumps(meta))
-    assert main(["resume", str(part), "--quiet"]) == 0
+    assert main(["resume", str(part)]) == 0
+    assert "not refitted" in capsys.readouterr().out
     assert (part / IDENTIFIED_MODEL).read_bytes() == before
     resumed = [t.error_norm for t in RunFolder.open(part).trials()]
     whole = [t.error_norm for t in RunFolder.open(identified_run).trials()]
@@ -300,6 +301,6 @@ def test_identify_uses_only_reported_samples_of_the_trials_asked_for(noisy_run, 
     assert "data: 2 trial(s) (0, 2), 502 samples reported" in capsys.readouterr().out
     assert main(["identify", str(copy), "--trials", "0-2"]) == 0
     out = capsys.readouterr().out
-    assert "data: 3 trial(s) (0, 1, 2), 703 samples reported" in out
+    assert "data: 3 trial(s) (0-2), 703 samples reported" in out
     num, den = _printed_model(out)
     np.testing.assert_allclose(den, EQ20_DEN, rtol=1e-2)
