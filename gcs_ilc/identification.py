@@ -89,7 +89,7 @@ def identify_run(run: RunFolder, trials=None, orders=None):
         data.insert(0, excitation)
         labels.insert(0, "excitation")
     if not data:
-        raise IdentificationError(f"{run.path}: no valid trial to identify from")
+        raise IdentificationError("expected a valid trial to identify from, got none")
     return idf.identify(data, orders=orders), labels
 
 

@@ -304,3 +304,11 @@ def test_identify_uses_only_reported_samples_of_the_trials_asked_for(noisy_run, 
     assert "data: 3 trial(s) (0-2), 703 samples reported" in out
     num, den = _printed_model(out)
     np.testing.assert_allclose(den, EQ20_DEN, rtol=1e-2)
+
+
+def test_a_run_with_no_trial_yet_is_bad_input(tmp_path, capsys):
+    out = tmp_path / "empty"
+    RunFolder.create(out, load_mission(SCENARIO2), {"command": "simulate"})
+    assert main(["identify", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"gcs-ilc: {out}: expected a valid trial to identify from, got none"]

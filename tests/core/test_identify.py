@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gcs_ilc.core.design import butterworth_q, inverse_l
 from gcs_ilc.core.filters import TransferFunction
@@ -168,3 +170,24 @@ def test_bad_input_is_an_identification_error():
         identify([TrialData(np.ones(10), np.full(10, np.nan))])
     with pytest.raises(IdentificationError, match="nb must be"):
         oe_fit(scenario2_trials(0.0, n_trials=1), (2, 0, 1))
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(
+    radius=st.floats(0.3, 0.9),
+    angle=st.floats(0.0, 1.2),
+    b=st.lists(st.floats(0.05, 1.0), min_size=1, max_size=2),
+    nk=st.integers(0, 2),
+)
+def test_noise_free_data_of_any_stable_second_order_model_are_fitted_exactly(radius, angle, b, nk):
+    """Property: the zero-state response of a stable (2, nb, nk) model to a rich input is
+    reproduced by the output-error fit of those orders to 1e-6 in every coefficient."""
+    p = radius * np.exp(1j * angle)
+    den = np.real(np.poly([p, np.conj(p)]))
+    num = np.concatenate([np.zeros(nk), b])
+    rng = np.random.default_rng(0)
+    u = np.repeat(rng.choice([-1.0, 1.0], size=60), 5)
+    y = TransferFunction(num, den).apply(u)
+    m = oe_fit([TrialData(u, y)], (2, len(b), nk))
+    np.testing.assert_allclose(m.theta, np.concatenate([den[1:], b]), atol=1e-6)
+    assert m.is_stable
