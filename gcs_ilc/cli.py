@@ -361,75 +361,9 @@ def cmd_report(args) -> int:
 
 
 def cmd_identify(args) -> int:
-    from gcs_ilc.errors import IdentificationError
-    from gcs_ilc.identification import (
-        compact,
-        format_identification,
-        identify_run,
-        model_block,
-        parse_trials,
-        write_model_into,
-    )
-    from gcs_ilc.runs import RunFolder
+    from gcs_ilc.identification import identify_command
 
-    try:
-        trials = parse_trials(args.trials) if args.trials is not None else None
-    except ValueError as exc:
-        print(f"gcs-ilc: --trials: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    orders = None
-    if args.orders is not None:
-        parts = args.orders.split(",")
-        if len(parts) != 3 or not all(p.strip().isdigit() for p in parts) or int(parts[1]) < 1:
-            print(
-                f"gcs-ilc: --orders: expected na,nb,nk (integers, nb >= 1), got {args.orders!r}",
-                file=sys.stderr,
-            )
-            return EXIT_BAD_INPUT
-        orders = tuple(int(p) for p in parts)
-    run = RunFolder.open(args.run_dir)
-    try:
-        ident, labels = identify_run(run, trials, orders)
-    except IdentificationError as exc:
-        print(f"gcs-ilc: {run.path}: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    m = run.mission
-    print(f"run {run.path} (mission {m.name}, {m.sample_time_s:g} s samples)")
-    simulated = run.meta.get("command") == "simulate" or run.meta.get("connection") == "sitl"
-    if simulated and m.sitl.noise_frozen and m.sitl.noise_std_deg > 0 and len(labels) > 1:
-        print(
-            "note: this run's simulated noise is frozen (the same in every trial), so the "
-            "learned commands of later trials are correlated with their own noise and bias "
-            "the fit; trial 0 (and an excitation) alone are free of it: --trials 0"
-        )
-    for line in format_identification(ident, labels, m.sample_time_s, m.ilc.band_hz):
-        print(line)
-    comment = (
-        f"identified by gcs-ilc identify from {run.path.name} (trials {compact(labels)}), "
-        f"held-out fit {ident.held_out_fit_percent:.2f} %"
-    )
-    block = model_block(ident.model, comment)
-    print(block, end="")
-    if args.plot is not None:
-        from gcs_ilc.identification import bode_figure
-
-        others = [("the run's model", m.model.num, m.model.den)]
-        if simulated:
-            others.append(
-                ("sitl.plant (the simulated vehicle)", m.sitl.plant.num, m.sitl.plant.den)
-            )
-        fig = bode_figure(ident.model, m.sample_time_s, m.ilc.band_hz, others, comment)
-        try:
-            args.plot.mkdir(parents=True, exist_ok=True)
-            path = args.plot / "identified-bode.png"
-            fig.savefig(path, format="png", dpi=110)
-        except OSError as exc:
-            return _cannot_write(exc)
-        print(f"wrote {path}")
-    if args.write is not None:
-        write_model_into(args.write, ident.model, comment)
-        print(f"wrote the model into {args.write}")
-    return EXIT_OK
+    return identify_command(args)
 
 
 def cmd_sweep(args) -> int:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -29,6 +30,7 @@ from gcs_ilc.mission import (
     TABLE1_DESIGNS,
     AutoCompensatorSpec,
     CompensatorSpec,
+    FilterSpec,
     IdentifySpec,
     Mission,
     parse_mission_text,
@@ -582,10 +584,77 @@ def _learn_trial0(run: RunFolder, ref, on_trial) -> None:
         on_trial(result)
 
 
+def identify_command(args) -> int:
+    """``gcs-ilc identify``: fit, print, and optionally --plot / --write (exit 0 / 2)."""
+    try:
+        trials = parse_trials(args.trials) if args.trials is not None else None
+    except ValueError as exc:
+        print(f"gcs-ilc: --trials: {exc}", file=sys.stderr)
+        return 2
+    orders = None
+    if args.orders is not None:
+        parts = args.orders.split(",")
+        if len(parts) != 3 or not all(p.strip().isdigit() for p in parts) or int(parts[1]) < 1:
+            print(
+                f"gcs-ilc: --orders: expected na,nb,nk (integers, nb >= 1), got {args.orders!r}",
+                file=sys.stderr,
+            )
+            return 2
+        orders = tuple(int(p) for p in parts)
+    run = RunFolder.open(args.run_dir)
+    try:
+        ident, labels = identify_run(run, trials, orders)
+    except IdentificationError as exc:
+        print(f"gcs-ilc: {run.path}: {exc}", file=sys.stderr)
+        return 2
+    m = run.mission
+    print(f"run {run.path} (mission {m.name}, {m.sample_time_s:g} s samples)")
+    simulated = run.meta.get("command") == "simulate" or run.meta.get("connection") == "sitl"
+    if simulated and m.sitl.noise_frozen and m.sitl.noise_std_deg > 0 and len(labels) > 1:
+        print(
+            "note: this run's simulated noise is frozen (the same in every trial), so the "
+            "learned commands of later trials are correlated with their own noise and bias "
+            "the fit; trial 0 (and an excitation) alone are free of it: --trials 0"
+        )
+    for line in format_identification(ident, labels, m.sample_time_s, m.ilc.band_hz):
+        print(line)
+    comment = (
+        f"identified by gcs-ilc identify from {run.path.name} (trials {compact(labels)}), "
+        f"held-out fit {ident.held_out_fit_percent:.2f} %"
+    )
+    block = model_block(ident.model, comment)
+    print(block, end="")
+    if args.plot is not None:
+        others = []
+        if isinstance(m.model, FilterSpec):
+            others.append(("the run's model", m.model.num, m.model.den))
+        if simulated:
+            others.append(
+                ("sitl.plant (the simulated vehicle)", m.sitl.plant.num, m.sitl.plant.den)
+            )
+        fig = bode_figure(ident.model, m.sample_time_s, m.ilc.band_hz, others, comment)
+        try:
+            args.plot.mkdir(parents=True, exist_ok=True)
+            path = args.plot / "identified-bode.png"
+            fig.savefig(path, format="png", dpi=110)
+        except OSError as exc:
+            print(
+                f"gcs-ilc: --plot: expected a writable folder, got {exc.filename}: {exc.strerror}",
+                file=sys.stderr,
+            )
+            return 2
+        print(f"wrote {path}")
+    if args.write is not None:
+        write_model_into(args.write, ident.model, comment)
+        print(f"wrote the model into {args.write}")
+    return 0
+
+
 __all__ = [
     "excitation_signal",
     "format_identification",
     "identification_doc",
+    "identify_command",
     "identify_run",
     "model_block",
     "parse_trials",
