@@ -31,6 +31,7 @@ CANDIDATES = ((1, 0, 0),) + tuple((k, m, n) for n in (1, 2) for k in (1, 2) for 
 """(1, 0, 0) is Δ = QL (design 1; k and m do not matter when n = 0), then k, n in {1, 2} and
 m in {0, 1}: Table 1's four designs and five more."""
 
+MAX_SAMPLES = 2000  # the lifted analysis is O(N^3) per plant and candidate
 RHO_TOLERANCE = 1e-6  # rho(T) up to 1 + this counts as not expanding (rounding)
 WIRE_RESOLUTION_DEG = 1e-5  # float32 heading on the MAVLink wire, about 1e-5 deg
 
@@ -139,6 +140,11 @@ def choose_compensator(
     plant P is r - r[0] - P{r - r[0]} (trials start from rest)."""
     r = np.asarray(reference_deg, dtype=float)
     n = r.size
+    if n > MAX_SAMPLES:
+        raise FilterError(
+            f"compensator auto: a trial of at most {MAX_SAMPLES} samples (the lifted analysis "
+            f"is O(N^3)), got {n}; give the compensator explicitly"
+        )
     dev = r - r[0]
 
     def e0_of(P):

@@ -87,3 +87,11 @@ def test_a_mismatched_model_still_picks_among_contracting_designs(Q_zp, r):
     c = choose_compensator(P_hat, Q_zp, inverse_l(P_hat), r)
     assert c.n_plants == 1
     assert next(x for x in c.candidates if x.kmn == c.kmn).eligible
+
+
+def test_trials_too_long_for_the_lifted_analysis_are_refused(P, Q_zp, L):
+    from gcs_ilc.core.choose import MAX_SAMPLES
+    from gcs_ilc.errors import FilterError
+
+    with pytest.raises(FilterError, match="give the compensator explicitly"):
+        choose_compensator(P, Q_zp, L, np.zeros(MAX_SAMPLES + 1))
