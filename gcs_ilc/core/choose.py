@@ -75,6 +75,10 @@ class Choice:
                 f"    {c.kmn[0]} {c.kmn[1]} {c.kmn[2]}   {c.spectral_radius:7.4f}   "
                 f"{c.predicted_norm:13.6g}   {c.worst_norm:13.6g}{mark}{why}"
             )
+        lines.append(
+            f"  chosen: (k, m, n) = {self.kmn}, the simplest (smallest k + m + n) of the eligible "
+            "candidates whose worst ||e_c|| (floored) is within 1 % of the best"
+        )
         return lines
 
 
