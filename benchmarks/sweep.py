@@ -35,6 +35,31 @@ def sweep(jobs: int, out: Path) -> tuple[float, float]:
     return whole, float(re.search(r"^wall time ([0-9.]+) s$", text, re.M).group(1))
 
 
+def _timed_point(point, root):
+    from gcs_ilc.sweep import simulate_point
+
+    t = time.perf_counter()
+    simulate_point(str(MISSION), [], point, root, None)
+    return time.perf_counter() - t
+
+
+def per_simulation_ms(jobs: int, root: Path) -> float:
+    """Median time of one simulation measured inside the process that runs it: how much each
+    worker gets done, whatever the others on the machine are doing."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    import gcs_ilc.campaign  # noqa: F401  (loaded before the workers fork, as the sweep does)
+    from gcs_ilc.sweep import grid_points, parse_grid
+
+    points = grid_points(parse_grid(["ilc.compensator.design=1,2,3,4", "sitl.seed=1..20"]))
+    if jobs == 1:
+        times = [_timed_point(p, str(root)) for p in points]
+    else:
+        with ProcessPoolExecutor(jobs) as pool:
+            times = list(pool.map(_timed_point, points, [str(root)] * len(points), chunksize=10))
+    return 1000 * statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=2)
@@ -46,6 +71,7 @@ def main() -> None:
         for i in range(args.repeat):
             for jobs in (args.jobs, 1):
                 times[jobs].append(sweep(jobs, tmp / f"jobs{jobs}-{i}"))
+        per_sim = {j: per_simulation_ms(j, tmp / f"per-sim-{j}") for j in (args.jobs, 1)}
         t0 = time.perf_counter()
         for design in (1, 2, 3, 4):
             for seed in range(1, 21):
@@ -69,6 +95,10 @@ def main() -> None:
         )
     print(f"| the same 80 as `gcs-ilc simulate` commands, one after another | {separate:.2f} s | |")
     j = args.jobs
+    print(
+        f"\none simulation, timed inside the process that runs it (median of 80): "
+        f"{per_sim[j]:.1f} ms in each of {j} workers, {per_sim[1]:.1f} ms alone"
+    )
     print(
         f"\nsimulations alone, --jobs {j} vs --jobs 1: {med[1][1] / med[j][1]:.2f}x faster; "
         f"whole command: {med[1][0] / med[j][0]:.2f}x; "
