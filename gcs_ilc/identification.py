@@ -354,9 +354,20 @@ def resolve_auto(mission: Mission, orders=None, covariance=None):
 
     probe = replace(mission, ilc=replace(mission.ilc, compensator=None))
     d = build_design(probe)
+
+    def delta_of(kmn):  # exactly the Δ the campaign builds for this (k, m, n)
+        comp = CompensatorSpec(*kmn)
+        return build_design(replace(mission, ilc=replace(mission.ilc, compensator=comp))).Delta
+
     try:
         choice = choose_compensator(
-            d.model, d.Q, d.L, mission.reference, orders=orders, covariance=covariance
+            d.model,
+            d.Q,
+            d.L,
+            mission.reference,
+            orders=orders,
+            covariance=covariance,
+            delta_of=delta_of,
         )
     except FilterError as exc:
         raise MissionError(

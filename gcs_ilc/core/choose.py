@@ -139,9 +139,11 @@ def choose_compensator(
     orders=None,
     covariance=None,
     candidates=CANDIDATES,
+    delta_of=None,
 ) -> Choice:
     """Pick (k, m, n) as the module docstring says. ``reference_deg``: the trial's r; e_0 of
-    plant P is r - r[0] - P{r - r[0]} (trials start from rest)."""
+    plant P is r - r[0] - P{r - r[0]} (trials start from rest). ``delta_of(kmn)``: the Δ the
+    campaign will fly for that candidate (default: eq. (12) on the model)."""
     r = np.asarray(reference_deg, dtype=float)
     n = r.size
     if n > MAX_SAMPLES:
@@ -154,7 +156,12 @@ def choose_compensator(
     def e0_of(P):
         return dev - P.apply(dev)
 
-    deltas = [compensator(model, Q, L, *kmn) for kmn in candidates]
+    if delta_of is None:
+
+        def delta_of(kmn):
+            return compensator(model, Q, L, *kmn)
+
+    deltas = [delta_of(kmn) for kmn in candidates]
     plants = perturbed_plants(model, orders, covariance) if orders else [model]
     e0, e_a, nominal, lu = _fixed_points(model, Q, L, deltas, e0_of, n, check=True)
     worst = np.array([np.linalg.norm(errs[-1]) for errs in nominal])
