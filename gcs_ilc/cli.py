@@ -84,6 +84,16 @@ def _trial_count(text: str) -> int:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # argparse's own exit code 2 is right; keep its one-line form
         self.print_usage(sys.stderr)
@@ -253,6 +263,52 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="output folder (default: ./plots); each run's figures go to OUT/<run folder name>/,"
         " several runs also get OUT/error-norms-overlay.png; never inside a run folder",
+    )
+
+    sp = sub.add_parser(
+        "identify",
+        help="fit P̂ to a run's trials; print a model: block",
+        description="Fit a discrete model to the recorded (command, response) pairs of a run's "
+        "valid trials (output-error, orders chosen by the held-out fit); print the fit, its "
+        "uncertainty over the band and a model: block ready to paste.",
+    )
+    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    sp.add_argument("--trials", help="trials to fit, e.g. 0,1 or 0-3 (default: every valid one)")
+    sp.add_argument("--orders", help="na,nb,nk (default: chosen by the held-out fit)")
+    sp.add_argument(
+        "--write", type=Path, metavar="MISSION", help="replace MISSION's model: by the fit"
+    )
+    sp.add_argument("--plot", type=Path, metavar="DIR", help="write a Bode plot with the band")
+
+    sp = sub.add_parser(
+        "sweep",
+        help="many simulations over a grid of overrides, in parallel",
+        description="Simulate the mission for every combination of the --grid values in worker "
+        "processes; print and write the final errors with their spread per group and an "
+        "overlay figure (the same tables at any --jobs).",
+    )
+    sp.add_argument("mission", type=Path, help="mission YAML")
+    sp.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        required=True,
+        metavar="dotted.key=v1,v2|a..b",
+        help="values of one mission key (repeatable: the grid is their product)",
+    )
+    sp.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="k=v",
+        help="override one mission value for every simulation (repeatable)",
+    )
+    sp.add_argument("--trials", type=_trial_count, help="trials per simulation")
+    sp.add_argument("--jobs", type=_positive_int, help="worker processes (default: CPU count)")
+    sp.add_argument("-o", "--output", type=Path, help="folder (default: runs/sweep-STAMP-NAME)")
+    sp.add_argument(
+        "--keep-runs", action="store_true", help="write every simulation's run folder to DIR/runs/"
     )
 
     sp = sub.add_parser(
@@ -469,12 +525,18 @@ def _campaign(run, link, console, trials=None, replay=None) -> int:
     """Run (or replay) the campaign on ``link`` and turn its ending into an exit code; the
     vehicle is left holding whenever it stops early."""
     from gcs_ilc.campaign import replay_campaign, run_campaign
+    from gcs_ilc.errors import IdentificationError
+    from gcs_ilc.identification import prepare_campaign
     from gcs_ilc.laws import build_design, learning_law
 
     console = Console.of(console)
     status = console.status
-    design = build_design(run.mission)
     try:
+        if replay is None:
+            # model: identify / compensator: auto: fly the reference, fit, choose (a no-op else)
+            say = None if console.quiet else (lambda text, **_: console.say(text))
+            prepare_campaign(run, link, console.trial, say)
+        design = build_design(run.mission)
         if replay is not None:
             outcome = replay_campaign(
                 run,
@@ -502,7 +564,7 @@ def _campaign(run, link, console, trials=None, replay=None) -> int:
         status.end("interrupted", EXIT_STOPPED)
         _summary(run, f"{what}: the vehicle was sent to hold; `gcs-ilc resume` continues")
         return EXIT_STOPPED
-    except (SafetyAbort, LinkError) as exc:
+    except (SafetyAbort, LinkError, IdentificationError) as exc:
         link.hold()
         _safe_status(run, f"stopped: {exc}")
         status.end(f"stopped: {exc}", EXIT_STOPPED)
@@ -550,18 +612,19 @@ def _campaign(run, link, console, trials=None, replay=None) -> int:
 
 
 def _simulated_link(mission, first_trial: int = 0):
-    from gcs_ilc.laws import build_design
+    from gcs_ilc.core.filters import TransferFunction
     from gcs_ilc.link.simulated import SimulatedVehicle
 
-    return SimulatedVehicle.for_mission(mission, build_design(mission).plant, first_trial)
+    plant = TransferFunction(mission.sitl.plant.num, mission.sitl.plant.den)
+    return SimulatedVehicle.for_mission(mission, plant, first_trial)
 
 
 def cmd_simulate(args) -> int:
-    from gcs_ilc.laws import build_design
+    from gcs_ilc.identification import validate_design
     from gcs_ilc.runs import RunFolder, check_run_path
 
     mission = _load(args)
-    build_design(mission)  # design problems are bad input: report before creating a folder
+    validate_design(mission)  # design problems are bad input: report before creating a folder
     path = args.out or RunFolder.default_path(mission)
     check_run_path(path, mission, args.trials or mission.ilc.trials, flown=False)
     console = Console(args.quiet, args.events)
@@ -694,8 +757,11 @@ def cmd_export(args) -> int:
 
 def cmd_check(args) -> int:
     from gcs_ilc.checks import format_report, run_checks
+    from gcs_ilc.identification import stand_in
 
-    mission = _load(args)
+    mission, notes = stand_in(_load(args))  # model: identify / compensator: auto
+    for line in notes:
+        print(line)
     report = run_checks(mission)
     _out(format_report(report))
     if args.plot:
@@ -733,6 +799,18 @@ def cmd_report(args) -> int:
     return EXIT_OK
 
 
+def cmd_identify(args) -> int:
+    from gcs_ilc.identification import identify_command
+
+    return identify_command(args)
+
+
+def cmd_sweep(args) -> int:
+    from gcs_ilc.sweep import run_sweep
+
+    return run_sweep(args)
+
+
 _COMMANDS = {
     "simulate": cmd_simulate,
     "fly": cmd_fly,
@@ -741,6 +819,8 @@ _COMMANDS = {
     "export": cmd_export,
     "plot": cmd_plot,
     "report": cmd_report,
+    "identify": cmd_identify,
+    "sweep": cmd_sweep,
 }
 
 

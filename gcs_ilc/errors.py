@@ -47,3 +47,7 @@ class SafetyAbort(GcsIlcError):
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM (systemd, docker, CI): handled exactly like Ctrl-C (KeyboardInterrupt)."""
+
+
+class IdentificationError(GcsIlcError, ValueError):
+    """The data do not determine a usable model (too few samples, no stable fit, ...)."""
