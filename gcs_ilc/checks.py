@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -11,7 +11,10 @@ from gcs_ilc.laws import Design, build_design, initial_error
 from gcs_ilc.mission import Mission
 
 WIRE_JITTER_RELATIVE = 1e-5  # measured: default mission at 0 and at 80 deg, design 2
-MAX_LIFTED_SAMPLES = 4000  # 128 MB per N x N matrix; beyond this the finite-trial check is skipped
+MAX_LIFTED_SAMPLES = 4000  # kept for callers that build lifted matrices; check itself has no limit
+NUMERICAL_FLOOR = 1e-9
+"""A predicted error below this fraction of ||e_0|| is zero to the arithmetic: that the next
+one is not smaller is rounding, not growth."""
 
 
 @dataclass(frozen=True)
@@ -22,47 +25,79 @@ class CheckReport:
     finite: dz.FiniteTrialCheck | None
     predicted_norms: list  # ||e_0||, ||e_a||, ||e_b||, ||e_c|| on the nominal model
     warnings: list
+    finite_plant: dz.FiniteTrialCheck | None = None  # the same on sitl.plant, when it differs
+    predicted_plant_norms: list = field(default_factory=list)
+    failures: list = field(default_factory=list)  # every reason the check fails, one line each
 
     @property
     def ok(self) -> bool:
-        finite_ok = self.finite is None or self.finite.converges
-        return finite_ok and all(c.ok for c in self.band)
+        return not self.failures
 
 
-def predicted_final_errors(mission: Mission, d: Design, updates: int = 2) -> list[np.ndarray]:
-    """Fixed points of the finite-trial learning on the nominal model: e_a, then e_b, e_c...
-    after each Δ term (eqs. (7), (19) without assuming the trial's operators commute):
-    s* = (I - M)^-1 (QL e_0 + Σ Δ{e}), e* = e_0 - P s*."""
-    n = mission.n_samples
-    e0 = initial_error(mission, d)
-    M = dz.iteration_matrix(d.model, d.Q, d.L, n)
-    I_M = np.eye(n) - M
-    drive = (d.Q * d.L).apply(e0)
-    errors = [e0]
-    compensation = np.zeros(n)
-    for i in range(1 + (updates if d.Delta is not None else 0)):
-        if i > 0:
-            compensation = compensation + d.Delta.apply(errors[-1])
-        s_star = np.linalg.solve(I_M, drive + compensation)
-        errors.append(e0 - d.model.apply(s_star))
-    return errors
+def predicted_final_errors(
+    mission: Mission, d: Design, updates: int = 2, plant: bool = False
+) -> list[np.ndarray]:
+    """Fixed points of the finite-trial learning without noise on the nominal model (or, with
+    ``plant``, on ``sitl.plant``): e_0, e_a, then e_b, e_c... after each Δ term (eqs. (7),
+    (19) without assuming the trial's operators commute); matrix-free for long trials."""
+    P = d.plant if plant else d.model
+    e0 = initial_error(mission, d, plant=plant)
+    return dz.fixed_point_errors(P, d.model, d.Q, d.L, d.Delta, e0, updates)
+
+
+def growth_failures(norms, where: str) -> list[str]:
+    """One line per predicted final error that is not below the one before it."""
+    names = ["e_0", "e_a", "e_b", "e_c", "e_d", "e_e"]
+    out = []
+    if not norms:
+        return out
+    floor = NUMERICAL_FLOOR * norms[0]
+    for i in range(1, len(norms)):
+        prev, cur = norms[i - 1], norms[i]
+        if not np.isfinite(cur) or (cur >= prev and prev > floor):
+            out.append(
+                f"predicted ||{names[i]}|| = {cur:.6g} is not below ||{names[i - 1]}|| = "
+                f"{prev:.6g} on {where}"
+            )
+    return out
+
+
+def _same_filter(a, b) -> bool:
+    return (a.num, a.den, a.lead) == (b.num, b.den, b.lead)
 
 
 def run_checks(mission: Mission) -> CheckReport:
     d = build_design(mission)
     band = dz.band_checks(d.model, d.Q, d.L, mission.sample_time_s, mission.ilc.band_hz, d.kmn)
-    warnings = []
-    finite = None
-    predicted = []
-    if mission.n_samples <= MAX_LIFTED_SAMPLES:
-        finite = dz.finite_trial_check(d.model, d.Q, d.L, mission.n_samples)
-        if finite.converges:
-            predicted = [float(np.linalg.norm(e)) for e in predicted_final_errors(mission, d)]
-    else:
-        warnings.append(
-            f"trial of {mission.n_samples} samples: finite-trial check skipped "
-            f"(above {MAX_LIFTED_SAMPLES})"
-        )
+    warnings, failures = [], []
+    for c in band:
+        if not c.ok:
+            failures.append(f"{c.equation} ||{c.name}|| = {c.peak:.4g} at {c.peak_hz:.3f} Hz")
+    n = mission.n_samples
+    on_plant = not _same_filter(d.plant, d.model)
+    finite = dz.finite_trial_check(d.model, d.Q, d.L, n)
+    finite_plant = dz.finite_trial_check(d.plant, d.Q, d.L, n) if on_plant else None
+    predicted, predicted_plant = [], []
+    for f, where, plant in (
+        (finite, "the nominal model", False),
+        (finite_plant, "sitl.plant", True),
+    ):
+        if f is None:
+            continue
+        if not f.solver_converged:
+            warnings.append(
+                f"finite trial on {where}: the eigenvalue solver stopped short of its "
+                f"tolerance; spectral radius about {f.spectral_radius:.4g}"
+            )
+        if not f.converges:
+            failures.append(
+                f"finite trial on {where}: spectral radius {f.spectral_radius:.4g} >= 1 "
+                "(the learning diverges on this trial length)"
+            )
+            continue
+        norms = [float(np.linalg.norm(e)) for e in predicted_final_errors(mission, d, plant=plant)]
+        (predicted_plant if plant else predicted).extend(norms)
+        failures.extend(growth_failures(norms, where))
     if (
         mission.sitl.noise_std_deg > 0
         and not mission.sitl.noise_frozen
@@ -77,10 +112,12 @@ def run_checks(mission: Mission) -> CheckReport:
         warnings.append(
             f"convergence: paper with sigma = {mission.ilc.sigma:g}: over MAVLink (and in "
             "simulate, which models it) the float32 heading resolution makes ||e_j|| jitter by "
-            f"about {WIRE_JITTER_RELATIVE:g} relative once learning has converged, so whether and "
-            "when eq. (6) fires can depend on the absolute heading; plateau does not"
+            f"about {WIRE_JITTER_RELATIVE:g} relative once learning has converged; gcs-ilc "
+            "decides eq. (6)'s <= within that resolution so that fly and simulate agree"
         )
-    return CheckReport(mission, d, band, finite, predicted, warnings)
+    return CheckReport(
+        mission, d, band, finite, predicted, warnings, finite_plant, predicted_plant, failures
+    )
 
 
 def format_report(rep: CheckReport) -> str:
@@ -95,18 +132,25 @@ def format_report(rep: CheckReport) -> str:
             f"  {c.equation:5s} ||{c.name}|| = {c.peak:.4f} at {c.peak_hz:.3f} Hz "
             f"{op} 1: {'ok' if c.ok else 'FAIL'} (margin {c.margin:+.4f})"
         )
-    if rep.finite is not None:
-        f = rep.finite
+    names = ["e_0", "e_a = Γe_0", "e_b = ΩΓe_a", "e_c = ΩΓe_b"]
+    for f, norms, where in (
+        (rep.finite, rep.predicted_norms, "the nominal model"),
+        (rep.finite_plant, rep.predicted_plant_norms, "sitl.plant"),
+    ):
+        if f is None:
+            continue
         lines.append(
-            f"  finite trial (N = {f.n_samples}): spectral radius {f.spectral_radius:.4f}, "
-            f"2-norm {f.norm_2:.4f}: "
+            f"  finite trial{'' if f is rep.finite else ' on ' + where} (N = {f.n_samples}): "
+            "spectral radius "
+            f"{f.spectral_radius:.4f}, 2-norm {f.norm_2:.4f}: "
             + ("converges" if f.converges else "DIVERGES on this trial length")
         )
-    if rep.predicted_norms:
-        names = ["e_0", "e_a = Γe_0", "e_b = ΩΓe_a", "e_c = ΩΓe_b"]
-        lines.append("predicted on the nominal model (finite trial):")
-        for name, v in zip(names, rep.predicted_norms, strict=False):
-            lines.append(f"  ||{name}|| = {v:.6g}")
+        if norms:
+            lines.append(f"predicted on {where} (finite trial):")
+            for name, v in zip(names, norms, strict=False):
+                lines.append(f"  ||{name}|| = {v:.6g}")
+    for fail in rep.failures:
+        lines.append(f"FAIL: {fail}")
     for w in rep.warnings:
         lines.append(f"warning: {w}")
     lines.append("result: " + ("ok" if rep.ok else "FAIL"))

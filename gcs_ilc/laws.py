@@ -52,7 +52,8 @@ def build_design(mission: Mission) -> Design:
         if comp is None:
             return Design(model, plant, Q, L, None, None, "traditional ILC")
         kmn = (comp.k, comp.m, comp.n)
-        Delta = design.compensator(model, Q, L, *kmn)
+        # P̂L = g exactly when L is the exact inverse: eq. (12) is built with the pairs cancelled
+        Delta = design.compensator(model, Q, L, *kmn, pl_gain=design.exact_inverse_gain(model, L))
     except FilterError as exc:
         raise MissionError(
             [f"{mission.source}: ilc: expected a realisable design, got {exc}"]

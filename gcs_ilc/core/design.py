@@ -15,6 +15,7 @@ from math import comb
 
 import numpy as np
 from scipy import signal
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, gmres
 
 from gcs_ilc.errors import FilterError
 
@@ -59,41 +60,82 @@ def is_minimum_phase(model: TransferFunction) -> bool:
     return bool(np.all(np.abs(model_zeros(model)) < 1.0))
 
 
+NEAR_CIRCLE_RATIO = 10.0
+"""A zero z inside the unit circle is inverted only when its inverse amplifies no frequency by
+more than this factor over its DC gain: max_w |1 - z e^-jw|^-1 / |1 - z|^-1 = |1 - z| / (1 - |z|).
+A sampling zero at -0.9993 (Ts = 0.001 s) has 2856: its inverse rings at Nyquist."""
+
+
+def invertible_zero(z: complex) -> bool:
+    """True for a zero that an inverse L may cancel (strictly inside the unit circle and not
+    near it in the sense of :data:`NEAR_CIRCLE_RATIO`)."""
+    r = abs(z)
+    return r < 1.0 and abs(1.0 - z) <= NEAR_CIRCLE_RATIO * (1.0 - r)
+
+
 def inverse_l(model: TransferFunction, gain_factor: float = 1.0, method: str = "auto") -> Filter:
     """Learning filter L ≈ P^-1.
 
     ``exact``: L = z^d A / B' where P = z^-d B'/A (needs every zero of B' inside the unit circle).
-    ``zpetc``: B' = B_s B_u (stable / unstable zeros); L = z^(d+nu) A B_u^rev / (B_s B_u(1)^2),
-    whose phase error is zero and whose gain error is confined to high frequencies.
-    ``auto``: exact where the model is minimum phase, zpetc otherwise.
+    ``zpetc``: B' = B_s B_u, where B_u holds the zeros an inverse must not cancel (on or outside
+    the unit circle, or so near it that their inverse rings, :func:`invertible_zero`);
+    L = z^(d+nu) A B_u^rev / (B_s B_u(1)^2), whose phase error is zero and whose gain error is
+    confined to the frequencies of those zeros.
+    ``auto``: exact where every zero is invertible, zpetc otherwise.
     """
     if method not in ("auto", "exact", "zpetc"):
         raise FilterError(f"method must be auto, exact or zpetc, got {method!r}")
     delay, b = _split_delay(model.num)
     a = np.asarray(model.den, dtype=float)
-    minimum_phase = is_minimum_phase(model)
-    if method == "exact" and not minimum_phase:
+    zeros = model_zeros(model)
+    if method == "exact" and not is_minimum_phase(model):
         raise FilterError(
             "the model has zeros on or outside the unit circle "
-            f"({np.round(model_zeros(model), 6).tolist()}): no stable exact inverse; use zpetc"
+            f"({np.round(zeros, 6).tolist()}): no stable exact inverse; use zpetc"
         )
-    if method == "exact" or (method == "auto" and minimum_phase):
+    keep = np.array([invertible_zero(z) for z in zeros], dtype=bool)
+    if method == "exact" or keep.all():
         return TransferFunction(gain_factor * a, b, lead=delay)
-    zeros = model_zeros(model)
-    stable = zeros[np.abs(zeros) < 1.0]
-    unstable = zeros[np.abs(zeros) >= 1.0]
+    stable = zeros[keep]
+    unstable = zeros[~keep]
     b_s = b[0] * np.atleast_1d(np.real(np.poly(stable)))  # polynomial in z^-1 with these zeros
     b_u = np.atleast_1d(np.real(np.poly(unstable)))
     b_u_at_1 = float(np.sum(b_u))
-    if b_u_at_1 == 0.0:
+    if abs(b_u_at_1) < 1e-12:
         raise FilterError("the model has a zero at z = 1: zero DC gain, no ZPETC inverse")
     num = gain_factor * np.convolve(a, b_u[::-1]) / b_u_at_1**2
     return TransferFunction(num, b_s, lead=delay + len(unstable))
 
 
+def exact_inverse_gain(model: TransferFunction, L: Filter) -> float | None:
+    """g when L = g P̂^-1 exactly (P̂ L = g as operators on the infinite line), else None."""
+    if not isinstance(L, TransferFunction):
+        return None
+    delay, b = _split_delay(model.num)
+    a = np.asarray(model.den, dtype=float)
+    if L.lead != delay or len(L.num) != a.size or len(L.den) != b.size:
+        return None
+    g = L.num[0] / a[0]
+    scale = L.den[0] / b[0]
+    if not (
+        np.allclose(np.asarray(L.num), g * a, rtol=1e-13, atol=0.0)
+        and np.allclose(np.asarray(L.den), scale * b, rtol=1e-13, atol=0.0)
+    ):
+        return None
+    return float(g / scale)
+
+
 # --- Δ ------------------------------------------------------------------------------------
-def compensator(P: Filter, Q: Filter, L: Filter, k: int, m: int, n: int) -> Filter:
-    """Eq. (12): Δ = QL + (1 - Q)(-Σ_{i=1}^{n} C(n, i) P^{k i - 1} (-L^k Q^m)^i)."""
+def compensator(
+    P: Filter, Q: Filter, L: Filter, k: int, m: int, n: int, pl_gain: float | None = None
+) -> Filter:
+    """Eq. (12): Δ = QL + (1 - Q)(-Σ_{i=1}^{n} C(n, i) P^{k i - 1} (-L^k Q^m)^i).
+
+    With ``pl_gain = g`` (L = g P̂^-1, so P̂L = g), every inverse pair is cancelled before
+    anything runs: P^{ki-1} L^{ki} = g^{ki-1} L, and the i-th term is g^{ki-1} L Q^{mi}. This is
+    the same Δ in frequency response, but on a finite trial it applies one L instead of L^{ki}
+    (whose edge transients grow like |L|^{ki}) and P^{ki-1} separately.
+    """
     _check_kmn(k, m, n)
     QL = Q * L
     if n == 0:
@@ -101,7 +143,11 @@ def compensator(P: Filter, Q: Filter, L: Filter, k: int, m: int, n: int) -> Filt
     terms = []
     for i in range(1, n + 1):
         coef = -comb(n, i) * (-1.0) ** i
-        terms.append((coef, (P ** (k * i - 1)) * ((L**k) * (Q**m)) ** i))
+        if pl_gain is not None:
+            g = float(pl_gain) ** (k * i - 1)
+            terms.append((coef * g, L * (Q ** (m * i))))
+        else:
+            terms.append((coef, (P ** (k * i - 1)) * ((L**k) * (Q**m)) ** i))
     return QL + (1.0 - Q) * Sum(tuple(terms))
 
 
@@ -199,18 +245,163 @@ class FiniteTrialCheck:
     n_samples: int
     spectral_radius: float
     norm_2: float
+    solver_converged: bool = True  # the eigenvalue solver met its tolerance
 
     @property
     def converges(self) -> bool:
         return self.spectral_radius < 1.0
 
 
+EIG_TOL = 1e-12
+"""Relative accuracy asked of ARPACK for the spectral radius and the 2-norm."""
+
+
+def iteration_operator(P: Filter, Q: Filter, L: Filter, n_samples: int) -> LinearOperator:
+    """M = Q(1 - LP) on an N-sample trial as a matrix-free operator (matvec and its transpose
+    both apply filters: O(N) per product)."""
+    n = int(n_samples)
+
+    def mv(x):
+        x = np.asarray(x, dtype=float)
+        return Q.apply(x - L.apply(P.apply(x)))
+
+    def rmv(y):
+        y = np.asarray(y, dtype=float)
+        z = Q.adjoint(y)
+        return z - P.adjoint(L.adjoint(z))
+
+    return LinearOperator((n, n), matvec=mv, rmatvec=rmv, matmat=mv, rmatmat=rmv, dtype=float)
+
+
+def _start_vector(n: int) -> np.ndarray:
+    v = np.random.default_rng(12345).standard_normal(n)  # fixed: reproducible results
+    return v / np.linalg.norm(v)
+
+
+def largest_eigenvalue_modulus(
+    matvec, n: int, tol: float = EIG_TOL, max_dim: int = 60
+) -> tuple[float, bool]:
+    """max |λ| of the linear map ``matvec`` on R^n, and whether it met ``tol``.
+
+    First Arnoldi without restart: it stops when the top Ritz pair (θ, x = V y, ||y|| = 1) has
+    the residual ||A x - θ x|| = h_{m+1,m} |y_m| <= tol |θ| (or the Krylov space is invariant);
+    one matvec and O(n m) of orthogonalisation (twice, for stability) per step. That is fast
+    where the top eigenvalue stands apart (Q(1 - LP) with a good inverse). Where it does not (a
+    dense cluster at the top of a non-normal, Toeplitz-like map under model mismatch), ARPACK's
+    implicitly restarted Arnoldi with 12 wanted values takes over at relative tolerance 1e-10;
+    if it too fails, the best Ritz value is returned with ``False``."""
+    if n <= 64:
+        dense = np.column_stack([matvec(c) for c in np.eye(n)])
+        return float(np.max(np.abs(np.linalg.eigvals(dense)))), True
+    m = min(max_dim, n - 1)
+    V = np.zeros((m + 1, n))
+    H = np.zeros((m + 1, m))
+    V[0] = _start_vector(n)
+    theta = 0.0
+    for j in range(m):
+        w = np.asarray(matvec(V[j]), dtype=float).ravel()
+        for _twice in range(2):
+            c = V[: j + 1] @ w
+            w = w - c @ V[: j + 1]
+            H[: j + 1, j] += c
+        h = float(np.linalg.norm(w))
+        H[j + 1, j] = h
+        vals, vecs = np.linalg.eig(H[: j + 1, : j + 1])
+        i = int(np.argmax(np.abs(vals)))
+        theta = float(np.abs(vals[i]))
+        y = vecs[:, i] / np.linalg.norm(vecs[:, i])
+        if h == 0.0 or h * abs(y[-1]) <= tol * max(theta, np.finfo(float).tiny):
+            return theta, True
+        V[j + 1] = w / h
+    op = LinearOperator((n, n), matvec=matvec, dtype=float)
+    k = min(12, n - 2)
+    try:
+        vals = eigs(
+            op,
+            k=k,
+            ncv=min(n - 1, 80),
+            which="LM",
+            tol=1e-10,
+            v0=V[0],
+            maxiter=100 * n,
+            return_eigenvectors=False,
+        )
+        return float(np.max(np.abs(vals))), True
+    except ArpackNoConvergence as exc:
+        best = np.abs(exc.eigenvalues) if len(exc.eigenvalues) else np.array([theta])
+        return float(max(np.max(best), theta)), False
+
+
+def spectral_radius(op: LinearOperator, tol: float = EIG_TOL) -> tuple[float, bool]:
+    """ρ(op) = max |λ|, matrix-free (:func:`largest_eigenvalue_modulus`)."""
+    return largest_eigenvalue_modulus(op.matvec, op.shape[0], tol)
+
+
+def operator_norm_2(op: LinearOperator, tol: float = EIG_TOL) -> float:
+    """||op||_2 = sqrt(ρ(op^T op)), matrix-free (the same Arnoldi, which on the symmetric
+    op^T op is Lanczos with full reorthogonalisation; its top is well separated or, being
+    symmetric, well conditioned)."""
+    lam, _ = largest_eigenvalue_modulus(lambda x: op.rmatvec(op.matvec(x)), op.shape[0], tol)
+    return float(np.sqrt(lam))
+
+
 def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
-    """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP). With ρ(M) >= 1 the
-    learning diverges on this trial length whatever (5) says."""
+    """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP), matrix-free for any N.
+    With ρ(M) >= 1 the learning diverges on this trial length whatever (5) says."""
+    op = iteration_operator(P, Q, L, n_samples)
+    if P.is_causal and Q.is_causal and L.is_causal:
+        # lower-triangular Toeplitz: every eigenvalue is the diagonal M[0, 0]. (A Krylov method
+        # would find pseudo-eigenvalues of this defective, highly non-normal matrix instead.)
+        e = np.zeros(int(n_samples))
+        e[0] = 1.0
+        rho, converged = float(abs(op.matvec(e)[0])), True
+    else:
+        rho, converged = spectral_radius(op)
+    return FiniteTrialCheck(n_samples, rho, operator_norm_2(op), converged)
+
+
+def finite_trial_check_dense(P, Q, L, n_samples: int) -> FiniteTrialCheck:
+    """The same from the N x N matrix (O(N^2) memory, O(N^3) time): the reference in tests."""
     m = iteration_matrix(P, Q, L, n_samples)
     rho = float(np.max(np.abs(np.linalg.eigvals(m))))
     return FiniteTrialCheck(n_samples, rho, float(np.linalg.norm(m, 2)))
+
+
+def fixed_point_errors(
+    plant: Filter, P_hat: Filter, Q: Filter, L: Filter, Delta: Filter | None, e0, updates: int = 2
+) -> list[np.ndarray]:
+    """Final errors of Algorithm 1 without noise on ``plant`` (the nominal P̂ or the true P):
+    e_0, then e_a, e_b, ... (eqs. (7), (19) on the finite trial, no commuting assumed).
+
+    Each stage's fixed point of s = Q(s + L(e_0 - P s)) + C is s* = (I - M)^-1 (QL e_0 + C),
+    M = Q(1 - LP), e* = e_0 - P s*; C gains Δ{e*} after each stage (eq. (11)). Solved directly
+    for short trials, by GMRES on the matrix-free M otherwise."""
+    e0 = np.asarray(e0, dtype=float)
+    n = e0.size
+    if n <= 2000:
+        A = np.eye(n) - iteration_matrix(plant, Q, L, n)
+
+        def solve(b):
+            return np.linalg.solve(A, b)
+    else:
+        op = iteration_operator(plant, Q, L, n)
+        A_op = LinearOperator((n, n), matvec=lambda x: x - op.matvec(x), dtype=float)
+
+        def solve(b):
+            x, info = gmres(A_op, b, rtol=1e-11, atol=0.0, restart=100, maxiter=20)
+            if info != 0:
+                raise FilterError(f"the fixed point did not converge (GMRES info {info})")
+            return x
+
+    del P_hat  # Δ is designed on P̂ already; named for the reader
+    drive = (Q * L).apply(e0)
+    errors = [e0]
+    compensation = np.zeros(n)
+    for i in range(1 + (updates if Delta is not None else 0)):
+        if i > 0:
+            compensation = compensation + Delta.apply(errors[-1])
+        errors.append(e0 - plant.apply(solve(drive + compensation)))
+    return errors
 
 
 __all__ = [
@@ -220,7 +411,14 @@ __all__ = [
     "band_checks",
     "butterworth_q",
     "compensator",
+    "exact_inverse_gain",
     "finite_trial_check",
+    "finite_trial_check_dense",
+    "fixed_point_errors",
+    "invertible_zero",
+    "iteration_operator",
+    "operator_norm_2",
+    "spectral_radius",
     "gamma_freqresp",
     "gamma_lifted",
     "gain",
@@ -229,6 +427,7 @@ __all__ = [
     "is_minimum_phase",
     "iteration_matrix",
     "lambda_op",
+    "largest_eigenvalue_modulus",
     "model_zeros",
     "omega",
     "table1_compensator",

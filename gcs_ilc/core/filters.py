@@ -72,6 +72,11 @@ class Filter:
         F.apply(x)``. O(N^2) memory: for analysis, not for applying."""
         return self.apply(np.eye(n_samples))
 
+    def adjoint(self, y) -> np.ndarray:
+        """The transpose on an N-sample trial: ``F.adjoint(y) == F.lifted(N).T @ y``, without
+        forming the matrix (what an iterative norm solver needs)."""
+        raise NotImplementedError
+
     def freqresp_hz(self, f_hz, sample_time_s: float) -> np.ndarray:
         return self.freqresp(2.0 * np.pi * np.asarray(f_hz, dtype=float) * sample_time_s)
 
@@ -185,6 +190,16 @@ class TransferFunction(Filter):
         held = np.repeat(x[-1:], self.lead, axis=0)
         return self._causal(np.concatenate([x, held], axis=0))[self.lead :]
 
+    def adjoint(self, y) -> np.ndarray:
+        y = _as_trial(y)
+        n, d = y.shape[0], self.lead
+        z = np.concatenate([np.zeros((d,) + y.shape[1:]), y], axis=0) if d else y
+        w = self._causal(z[::-1])[::-1]  # a causal Toeplitz matrix's transpose: flip, filter, flip
+        out = w[:n].copy()
+        if d:
+            out[n - 1] = out[n - 1] + w[n:].sum(axis=0)  # the held input past the end
+        return out
+
     def freqresp(self, w) -> np.ndarray:
         w = np.asarray(w, dtype=float)
         zinv = np.exp(-1j * w)
@@ -271,8 +286,46 @@ class ZeroPhase(Filter):
             return signal.sosfilt(sos, y[::-1], axis=0)[::-1]
         return signal.sosfiltfilt(sos, x, axis=0, padtype=None)
 
+    def adjoint(self, y) -> np.ndarray:
+        y = _as_trial(y)
+        if self.edge == "zero":  # R T R T is symmetric
+            return self.apply(y)
+        sos, n = self._sos, y.shape[0]
+        pad = 0 if self.edge == "hold" else _default_padlen(sos)
+        if pad and n <= pad:
+            raise ValueError(f"a trial must have more than {pad} samples for edge {self.edge}")
+        m = n + 2 * pad
+        v = np.zeros((m,) + y.shape[1:])
+        v[pad : pad + n] = y
+        h = signal.sosfilt(sos, np.zeros(m), zi=signal.sosfilt_zi(sos))[0]  # free response of zi
+        hb = h[::-1]
+        # backward pass B(u) = R T R u + R h u[-1];  B^T v = T v + e_last (R h . v)
+        u = signal.sosfilt(sos, v, axis=0)
+        u[-1] = u[-1] + np.tensordot(hb, v, axes=(0, 0))
+        # forward pass F(x) = T x + h x[0];  F^T u = R T R u + e_0 (h . u)
+        w = signal.sosfilt(sos, u[::-1], axis=0)[::-1]
+        w[0] = w[0] + np.tensordot(h, u, axes=(0, 0))
+        if not pad:
+            return w
+        out = w[pad : pad + n].copy()
+        left, right = w[:pad], w[pad + n :]  # left[i] came from x[pad - i], right[i] from x[n-2-i]
+        sign = -1.0 if self.edge == "odd" else 1.0
+        out[1 : pad + 1] += sign * left[::-1]
+        out[n - 1 - pad : n - 1] += sign * right[::-1]
+        if self.edge == "odd":
+            out[0] = out[0] + 2.0 * left.sum(axis=0)
+            out[n - 1] = out[n - 1] + 2.0 * right.sum(axis=0)
+        return out
+
     def freqresp(self, w) -> np.ndarray:
         return np.abs(self.inner.freqresp(w)) ** 2 + 0j
+
+
+def _default_padlen(sos: np.ndarray) -> int:
+    """scipy ``sosfiltfilt``'s default reflection length for these sections."""
+    ntaps = 2 * len(sos) + 1
+    ntaps -= min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
+    return 3 * ntaps
 
 
 def _sections_of(f: Filter):
@@ -314,6 +367,12 @@ class Series(Filter):
             y = f.apply(y)
         return y
 
+    def adjoint(self, y) -> np.ndarray:
+        y = _as_trial(y)
+        for f in self.factors:
+            y = f.adjoint(y)
+        return y
+
     def freqresp(self, w) -> np.ndarray:
         out = np.ones_like(np.asarray(w, dtype=float), dtype=complex)
         for f in self.factors:
@@ -345,6 +404,13 @@ class Sum(Filter):
         out = np.zeros_like(x)
         for c, f in self.terms:
             out = out + c * f.apply(x)
+        return out
+
+    def adjoint(self, y) -> np.ndarray:
+        y = _as_trial(y)
+        out = np.zeros_like(y)
+        for c, f in self.terms:
+            out = out + c * f.adjoint(y)
         return out
 
     def freqresp(self, w) -> np.ndarray:

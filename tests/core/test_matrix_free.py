@@ -1,0 +1,163 @@
+"""Matrix-free finite-trial analysis: filter adjoints, the Arnoldi spectral radius and 2-norm
+against dense linear algebra, eq. (12) with inverse pairs cancelled, L that leaves zeros near
+the unit circle alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy import signal
+
+from gcs_ilc.core.design import (
+    NEAR_CIRCLE_RATIO,
+    butterworth_q,
+    compensator,
+    exact_inverse_gain,
+    finite_trial_check,
+    finite_trial_check_dense,
+    fixed_point_errors,
+    inverse_l,
+    invertible_zero,
+    table1_compensator,
+)
+from gcs_ilc.core.filters import EDGE_RULES, TransferFunction
+
+from .conftest import TS
+
+P_HAT = TransferFunction([0.0, 0.01241], [0.7175, -1.292, 0.587])  # eq. (21)
+W = np.linspace(1e-4, np.pi, 801)
+SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@SETTINGS
+@given(
+    edge=st.sampled_from(EDGE_RULES),
+    zero_phase=st.booleans(),
+    n=st.integers(30, 90),
+    design=st.sampled_from([1, 2, 3, 4]),
+)
+def test_adjoint_is_the_transpose_of_the_lifted_matrix(edge, zero_phase, n, design, P, L):
+    """For every filter F built from P, Q, L: F.adjoint(I) == F.lifted(N).T."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=zero_phase, edge=edge)
+    for F in (Q, L, P, Q * (1.0 - L * P), table1_compensator(design, P, Q, L)):
+        A = F.lifted(n)
+        assert np.max(np.abs(F.adjoint(np.eye(n)) - A.T)) <= 1e-12 * max(1.0, np.abs(A).max())
+
+
+@pytest.mark.parametrize("edge", EDGE_RULES)
+@pytest.mark.parametrize("model", ["nominal", "mismatch"])
+def test_matrix_free_check_equals_dense(edge, model, P, L):
+    """Spectral radius and 2-norm of M = Q(1 - LP) on 300 samples: Arnoldi == LAPACK."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True, edge=edge)
+    Lm = L if model == "nominal" else inverse_l(P_HAT)
+    a = finite_trial_check(P, Q, Lm, 300)
+    b = finite_trial_check_dense(P, Q, Lm, 300)
+    assert a.solver_converged
+    assert a.norm_2 == pytest.approx(b.norm_2, rel=1e-10)
+    # Under mismatch the top of the spectrum is a dense cluster of complex pairs of a non-normal
+    # map: its eigenvalues are ill-conditioned, and LAPACK itself moves them by ~1e-8 under
+    # perturbations of rounding size. Where the top eigenvalue stands apart, they agree to 1e-10.
+    tol = 1e-10 if model == "nominal" else 1e-6
+    assert a.spectral_radius == pytest.approx(b.spectral_radius, rel=tol)
+
+
+def test_causal_map_spectral_radius_is_its_diagonal(P, Q_causal, L_causal):
+    """All-causal filters: M is lower-triangular Toeplitz, every eigenvalue is M[0, 0]."""
+    f = finite_trial_check(P, Q_causal, L_causal, 500)
+    M = (Q_causal * (1.0 - L_causal * P)).lifted(500)
+    assert f.spectral_radius == pytest.approx(abs(M[0, 0]), rel=1e-14)
+
+
+def test_long_trial_check_runs_matrix_free(P, L, Q_zp):
+    """N = 20 000 (3.2 GB as a dense matrix): the same ρ as the short trial's."""
+    f = finite_trial_check(P, Q_zp, L, 20_000)
+    assert f.spectral_radius == pytest.approx(finite_trial_check(P, Q_zp, L, 251).spectral_radius)
+    assert f.converges and f.solver_converged
+
+
+def test_fixed_point_matrix_free_equals_dense(P, L, Q_zp, e0):
+    """The GMRES path (long trials) of the predicted errors equals the direct solve."""
+    D = compensator(P, Q_zp, L, 1, 1, 1, pl_gain=1.0)
+    long_e0 = np.concatenate([e0] * 9)  # 2259 samples: the matrix-free path
+    es = fixed_point_errors(P, P, Q_zp, L, D, long_e0, 1)
+    ref = []
+    n = long_e0.size
+    A = np.eye(n) - (Q_zp * (1.0 - L * P)).lifted(n)
+    s = np.linalg.solve(A, (Q_zp * L).apply(long_e0))
+    ref.append(long_e0 - P.apply(s))
+    s = np.linalg.solve(A, (Q_zp * L).apply(long_e0) + D.apply(ref[0]))
+    ref.append(long_e0 - P.apply(s))
+    for a, b in zip(es[1:], ref, strict=True):
+        assert np.linalg.norm(a - b) <= 1e-8 * np.linalg.norm(long_e0)
+
+
+# --- eq. (12) with P̂L = g -----------------------------------------------------------------
+@pytest.mark.parametrize("kmn", [(1, 0, 1), (1, 1, 1), (1, 1, 2), (2, 1, 3), (3, 2, 2)])
+@pytest.mark.parametrize("g", [1.0, 0.7])
+def test_cancelled_eq12_is_eq12_in_frequency_response(kmn, g, P, Q_zp):
+    """With L = g P^-1, the cancelled form equals eq. (12) as written (frequency response)."""
+    L = inverse_l(P, gain_factor=g)
+    assert exact_inverse_gain(P, L) == pytest.approx(g)
+    a = compensator(P, Q_zp, L, *kmn, pl_gain=g).freqresp(W)
+    b = compensator(P, Q_zp, L, *kmn).freqresp(W)
+    assert np.max(np.abs(a - b)) <= 1e-8 * np.max(np.abs(b))
+
+
+@pytest.mark.parametrize("design", [1, 2, 3, 4])
+def test_cancelled_eq12_equals_table1_in_frequency_response(design, P, Q_zp, L):
+    k, m, n = {1: (1, 0, 0), 2: (1, 0, 1), 3: (1, 1, 1), 4: (1, 1, 2)}[design]
+    a = compensator(P, Q_zp, L, k, m, n, pl_gain=1.0).freqresp(W)
+    b = table1_compensator(design, P, Q_zp, L).freqresp(W)
+    assert np.max(np.abs(a - b)) <= 1e-10 * max(1.0, np.max(np.abs(b)))
+
+
+def test_213_stays_bounded_on_a_finite_trial(P, Q_zp, L, e0):
+    """(k, m, n) = (2, 1, 3) on the nominal scenario: the final errors decrease (eq. (19))."""
+    D = compensator(P, Q_zp, L, 2, 1, 3, pl_gain=exact_inverse_gain(P, L))
+    norms = [np.linalg.norm(e) for e in fixed_point_errors(P, P, Q_zp, L, D, e0, 2)]
+    assert norms[1] == pytest.approx(4.71484, rel=1e-5)
+    assert norms[1] > norms[2] > norms[3]
+    assert norms[2] == pytest.approx(3.9546, rel=1e-3)
+    assert norms[3] == pytest.approx(3.9096, rel=1e-3)
+
+
+def test_exact_inverse_gain_only_for_the_exact_inverse(P):
+    assert exact_inverse_gain(P, inverse_l(P, 0.5)) == pytest.approx(0.5)
+    assert exact_inverse_gain(P, inverse_l(P_HAT)) is None
+    assert exact_inverse_gain(P, butterworth_q(0.6, 2, TS)) is None
+
+
+# --- L and zeros near the unit circle -----------------------------------------------------
+def _fast_model():
+    """A 2nd-order heading loop (1.5 rad/s, ζ = 0.7) sampled by ZOH at 1 kHz: a sampling zero
+    at -0.9993."""
+    num, den, _ = signal.cont2discrete(([2.25], [1.0, 2.1, 2.25]), 0.001, "zoh")
+    return TransferFunction(np.ravel(num), den)
+
+
+def test_sampling_zero_is_not_inverted():
+    model = _fast_model()
+    zeros = np.roots(np.trim_zeros(np.asarray(model.num), "f"))
+    assert zeros[0] == pytest.approx(-0.9993, abs=1e-4)
+    assert not invertible_zero(zeros[0])
+    exact = inverse_l(model, method="exact")
+    for method in ("auto", "zpetc"):
+        L = inverse_l(model, method=method)
+        nyq = abs(L.freqresp(np.array([np.pi]))[0])
+        assert nyq < 1e-3 * abs(exact.freqresp(np.array([np.pi]))[0])
+        pl = (model * L).freqresp(np.array([1e-3, 1e-2]))
+        assert np.allclose(pl, 1.0, atol=1e-3)  # still the inverse at low frequency
+        assert np.max(np.abs(np.angle(pl))) < 1e-6  # zero phase error
+
+
+@pytest.mark.parametrize(
+    ("z", "ok"),
+    [(0.5, True), (0.95, True), (-0.5, True), (-0.8, True), (-0.9, False), (1.0, False)],
+)
+def test_invertible_zero_rule(z, ok):
+    """Inverted when the inverse's peak gain is within NEAR_CIRCLE_RATIO of its DC gain."""
+    assert invertible_zero(z) is ok
+    if abs(z) < 1:
+        assert (abs(1 - z) / (1 - abs(z)) <= NEAR_CIRCLE_RATIO) is ok

@@ -1,0 +1,85 @@
+"""``gcs-ilc check`` tells the truth: exit 1 whenever a predicted final error grows, on the
+nominal model and on sitl.plant; exit 0 on every shipped mission."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gcs_ilc.checks import growth_failures, run_checks
+from gcs_ilc.cli import main
+from gcs_ilc.mission import load_mission
+
+ROOT = Path(__file__).resolve().parent.parent
+MISSIONS = sorted((ROOT / "missions").glob("*.yaml"))
+SCENARIO1 = ROOT / "missions" / "paper_scenario1.yaml"
+SCENARIO2 = ROOT / "missions" / "paper_scenario2.yaml"
+
+# 2nd-order heading loop (1.5 rad/s, zeta 0.7) sampled by ZOH at 1 kHz: sampling zero at -0.9993
+FAST = """\
+name: fast
+sample_time_s: 0.001
+reference: {waypoints: [[0, 0], [0.5, 10], [1.0, 10], [1.5, 0]]}
+model: {num: [0.0, 1.1242127e-06, 1.1234260e-06], den: [1.0, -1.99789996, 0.99790220]}
+ilc:
+  Q: {lowpass: {cutoff_hz: 2.0, order: 2, zero_phase: true, edge: even}}
+  L: {inverse_of: model, method: METHOD}
+  compensator: none
+  convergence: plateau
+"""
+
+
+@pytest.mark.parametrize("mission", MISSIONS, ids=lambda p: p.stem)
+def test_shipped_missions_pass(mission, capsys):
+    assert main(["check", str(mission)]) == 0
+    out = capsys.readouterr().out
+    assert "FAIL" not in out and "result: ok" in out
+
+
+def test_design4_with_even_edges_predicted_worse_fails(capsys):
+    """Design 4 with `edge: even` predicts e_b > e_a on the finite trial: exit 1."""
+    args = ["check", str(SCENARIO1), "--set", "ilc.compensator.design=4"]
+    assert main(args + ["--set", "ilc.Q.lowpass.edge=even"]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL: predicted ||e_b||" in out and "is not below ||e_a||" in out
+    assert "result: FAIL" in out
+    assert main(args) == 0  # the same design with the hold rule improves
+
+
+def test_eq12_213_is_bounded_and_passes(capsys):
+    """(k, m, n) = (2, 1, 3) with the exact inverse: 4.71 -> 3.95 -> 3.91, not 6.5e5."""
+    rep = run_checks(load_mission(SCENARIO1, ["ilc.compensator={k: 2, m: 1, n: 3}"]))
+    assert rep.ok
+    assert [round(v, 2) for v in rep.predicted_norms[1:]] == [4.71, 3.95, 3.91]
+
+
+def test_the_plant_is_judged_too(capsys):
+    """Scenario 2: the nominal map has ρ = 0.084, the true plant's map 0.276; a vehicle stronger
+    as strong as its model (3.2x) diverges although the nominal checks pass."""
+    rep = run_checks(load_mission(SCENARIO2))
+    assert rep.finite.spectral_radius == pytest.approx(0.0839, abs=1e-4)
+    assert rep.finite_plant.spectral_radius == pytest.approx(0.2764, abs=1e-4)
+    assert rep.predicted_plant_norms[0] > rep.predicted_plant_norms[1]
+    strong = ["sitl.plant.num=[0, 0.04]", "ilc.compensator=none"]
+    assert main(["check", str(SCENARIO2), "--set", strong[0], "--set", strong[1]]) == 1
+    out = capsys.readouterr().out
+    assert "finite trial on sitl.plant" in out and "DIVERGES" in out
+    assert "finite trial (N = 251)" in out and "converges" in out  # nominal: fine
+
+
+@pytest.mark.parametrize(("method", "code"), [("exact", 1), ("auto", 0)])
+def test_inverting_a_sampling_zero_is_predicted_worse(method, code, tmp_path, capsys):
+    """At Ts = 0.001 s the exact inverse cancels the sampling zero at -0.9993: traditional ILC
+    is predicted to end above e_0 and check says so; auto leaves that zero alone."""
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("METHOD", method))
+    assert main(["check", str(path)]) == code
+    out = capsys.readouterr().out
+    assert ("FAIL: predicted ||e_a||" in out) is (code == 1)
+
+
+def test_growth_failures_ignore_the_numerical_floor():
+    assert growth_failures([100.0, 4.0, 1e-13, 2e-13], "m") == []
+    assert len(growth_failures([100.0, 4.0, 4.0], "m")) == 1
+    assert len(growth_failures([100.0, 120.0, 3.0, 5.0], "m")) == 2
