@@ -62,14 +62,34 @@ def build_design(mission: Mission) -> Design:
     return Design(model, plant, Q, L, Delta, kmn, f"{name}(k={kmn[0]}, m={kmn[1]}, n={kmn[2]})")
 
 
+def norm_resolution(mission: Mission) -> float:
+    """How finely ||e_j|| is measured: headings arrive as float32 radians, whose spacing at the
+    trial's largest heading is u; rounding moves each sample by at most u/2, the norm by at
+    most sqrt(N) u/2."""
+    r = np.asarray(mission.reference)
+    wrapped = np.abs((r + 180.0) % 360.0 - 180.0)
+    ulp_rad = float(np.spacing(np.float32(np.deg2rad(max(float(wrapped.max()), 1.0)))))
+    return 0.5 * np.rad2deg(ulp_rad) * np.sqrt(r.size)
+
+
+def model_delay(d: Design) -> int:
+    """Samples of the nominal model's pure delay: no command changes them."""
+    num = np.asarray(d.model.num)
+    return max(0, int(np.argmax(num != 0.0)) - d.model.lead)
+
+
 def learning_law(mission: Mission, d: Design) -> LearningLaw:
     ilc, safety = mission.ilc, mission.safety
+    robust = ilc.noise_robust
+    convergence = ilc.convergence
+    if robust and convergence == "plateau":
+        convergence = "averaged"
     return LearningLaw(
         Q=d.Q,
         L=d.L,
         Delta=d.Delta,
         sigma=ilc.sigma,
-        convergence=ilc.convergence,
+        convergence=convergence,
         plateau_tolerance=ilc.plateau_tolerance,
         plateau_trials=ilc.plateau_trials,
         guard=ilc.guard,
@@ -77,6 +97,9 @@ def learning_law(mission: Mission, d: Design) -> LearningLaw:
             safety.max_learning_signal_deg, safety.max_command_deviation_deg
         ),
         max_learning_step_deg=safety.max_learning_rate_deg_s * mission.sample_time_s,
+        norm_resolution=norm_resolution(mission),
+        skip_samples=model_delay(d) if robust else 0,
+        average_trials=ilc.average_trials if robust else 1,
     )
 
 

@@ -48,7 +48,7 @@ TABLE1_DESIGNS: dict[int, tuple[int, int, int]] = {
 }
 Q_EDGES = ("hold", "zero", "odd", "even")
 L_METHODS = ("auto", "exact", "zpetc")
-CONVERGENCE_RULES = ("paper", "plateau")
+CONVERGENCE_RULES = ("paper", "plateau", "averaged")
 BACKENDS = ("pymavlink", "mavsdk")
 TRANSPORTS = ("upload", "stream")
 GRID_TOLERANCE = 1e-9  # |t/Ts - round(t/Ts)| below this counts as on the sample grid
@@ -155,6 +155,8 @@ class IlcSpec:
     trials: int = 14
     guard: bool = True
     band_hz: float = 1.0
+    noise_robust: bool = False
+    average_trials: int = 3
 
 
 @dataclass(frozen=True)
@@ -997,6 +999,8 @@ class _Checker:
             "trials",
             "guard",
             "band_hz",
+            "noise_robust",
+            "average_trials",
         )
         m = self.mapping(
             path,
@@ -1021,7 +1025,10 @@ class _Checker:
         trials = self.get(m, path, "trials", 14, self.integer, ge=1)
         guard = self.get(m, path, "guard", True, self.boolean)
         band = self.get(m, path, "band_hz", 1.0, self.number, gt=0, le=nyq)
-        if None in (q, L, sigma, conv, ptol, ptrials, trials, guard, band) or comp is _MISSING:
+        robust = self.get(m, path, "noise_robust", False, self.boolean)
+        avg = self.get(m, path, "average_trials", 3, self.integer, ge=1, le=20)
+        values = (q, L, sigma, conv, ptol, ptrials, trials, guard, band, robust, avg)
+        if None in values or comp is _MISSING:
             return None
         return IlcSpec(
             Q=q,
@@ -1034,6 +1041,8 @@ class _Checker:
             trials=trials,
             guard=guard,
             band_hz=band,
+            noise_robust=robust,
+            average_trials=avg,
         )
 
     def q(self, v, nyq: float | None):
@@ -1378,6 +1387,8 @@ def mission_to_yaml(mission: Mission) -> str:
             "trials": ilc.trials,
             "guard": ilc.guard,
             "band_hz": ilc.band_hz,
+            "noise_robust": ilc.noise_robust,
+            "average_trials": ilc.average_trials,
         },
         "vehicle": {
             "connection": v.connection,

@@ -232,12 +232,15 @@ class RunFolder:
                 norms=np.array(state.norms, dtype=float),
                 converged=np.array(state.converged, dtype=bool),
                 law_terms=np.array(state.law_terms, dtype=int),
+                term_gains=np.array(state.term_gains, dtype=float),
+                recent_errors=np.array(state.recent_errors).reshape(-1, n),
                 meta=np.array(
                     json.dumps(
                         {
                             "frozen": state.frozen,
                             "withdrawn": state.withdrawn,
                             "clamped_samples": state.clamped_samples,
+                            "judge_norm": _json_float(state.judge_norm),
                             "progress": asdict(progress),
                         }
                     )
@@ -263,6 +266,15 @@ class RunFolder:
                     frozen=bool(meta["frozen"]),
                     withdrawn=int(meta["withdrawn"]),
                     clamped_samples=int(meta["clamped_samples"]),
+                    term_gains=tuple(float(v) for v in z["term_gains"])
+                    if "term_gains" in z.files
+                    else (),
+                    judge_norm=np.inf
+                    if meta.get("judge_norm") is None
+                    else float(meta["judge_norm"]),
+                    recent_errors=tuple(row.copy() for row in z["recent_errors"])
+                    if "recent_errors" in z.files
+                    else (),
                 )
         except (OSError, ValueError, KeyError) as exc:
             raise RunFolderError(f"{p}: unreadable learning state: {exc}") from exc

@@ -286,13 +286,18 @@ def test_a_learning_state_that_does_not_fit_the_mission_is_bad_input(tmp_path, c
 
 
 def test_the_converged_column_is_eq6_also_under_the_plateau_rule(default_run, tmp_path):
-    """SPEC: trials.csv `converged` is whether eq. (6) held at that trial."""
+    """SPEC: trials.csv `converged` is whether eq. (6) held at that trial, its "<=" decided
+    within the norm's float32 measurement resolution (so that rounding cannot decide it)."""
+    from gcs_ilc.laws import norm_resolution
+
     main(["export", str(default_run), "--format", "csv", "-o", str(tmp_path)])
     with open(tmp_path / "trials.csv") as f:
         rows = list(csv.DictReader(f))
     norms = [float(r["error_norm"]) for r in rows]
+    res = norm_resolution(RunFolder.open(default_run).mission)
+    assert 0 < res < 1e-3
     eq6 = [False] + [
-        b <= a and abs(b - a) / a < 1e-5 for a, b in zip(norms[:-1], norms[1:], strict=True)
+        b <= a + res and abs(b - a) / a < 1e-5 for a, b in zip(norms[:-1], norms[1:], strict=True)
     ]
     assert [r["converged"] == "1" for r in rows] == eq6
     assert RunFolder.open(default_run).mission.ilc.convergence == "plateau"

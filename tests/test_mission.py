@@ -252,7 +252,7 @@ def test_load_mission_with_overrides_round_trips(tmp_path):
 
 KEYS_ILC = (
     "Q, L, compensator, sigma, convergence, plateau_tolerance, plateau_trials, trials, "
-    "guard, band_hz"
+    "guard, band_hz, noise_robust, average_trials"
 )
 KEYS_TOP = "name, sample_time_s, reference, model, ilc, vehicle, sitl, safety"
 WP = "  waypoints: [[0, 0], [1, 10], [2, 0]]\n"

@@ -7,10 +7,21 @@ error, and returns the new state, whose ``s`` is the learning signal of trial j 
 - after it, eqs. (10)-(11): s_{j+1} = Q{s_j + L{e_j}} + Σ_{e ∈ E} Δ{e}, where E holds the
   error of every trial at which the error had converged (eq. (6) or the plateau rule).
 
-A guard (on by default) keeps what eq. (19) promises: the final errors in E must decrease. When
-a newly converged error is not below the last element of E, that element's term is withdrawn and
-no further terms are added. Without it, a law whose Ω exceeds 1 somewhere the error lives can
-make every update worse (seen with a causal Q and a one-step-lead inverse).
+A guard (on by default) keeps what eq. (19) promises, that no update leaves the vehicle worse:
+
+- the first trial flown under a new Δ term is judged against the converged error that term was
+  built from, with a noise-aware margin; when it is worse, the term's gain is halved and the
+  trial is flown again from the same learned signal (backtracking), and below 1/16 the term is
+  withdrawn and the law frozen;
+- when a newly converged error is not below the last element of E, that element's term is
+  withdrawn and no further terms are added (a law whose Ω exceeds 1 somewhere the error lives
+  can make every update worse: seen with a causal Q and a one-step-lead inverse).
+
+Safety bounds are met inside the law, before a command flies. Eq. (2)'s update is projected onto
+them (projected ILC: the state holds what flies). A new Δ term is never cut sample by sample (a
+rate-clamped exact inverse flies a different, often much worse, command): its gain is shrunk to
+the largest that keeps the next signal within the bounds (they are convex), and below 1/16 the
+term is not added.
 """
 
 from __future__ import annotations
@@ -21,7 +32,10 @@ import numpy as np
 
 from .filters import Filter
 
-CONVERGENCE_RULES = ("paper", "plateau")
+CONVERGENCE_RULES = ("paper", "plateau", "averaged")
+NORM_STD_PER_NOISE_STD = 1.25
+"""||e + n|| fluctuates by at most about 1.25 σ_noise (σ (e.n)/||e|| plus the χ part
+σ² sqrt(2N) / (2 ||e||), which is σ/√2 at the noise floor ||e|| = σ√N)."""
 
 
 @dataclass(frozen=True)
@@ -38,10 +52,19 @@ class LearningLaw:
     guard: bool = True
     max_learning_signal_deg: float = np.inf
     max_learning_step_deg: float = np.inf  # per sample: rate limit x sample time
+    noise_std_deg: float = 0.0  # known measurement noise (else estimated from the trials)
+    norm_resolution: float = 0.0  # how finely ||e_j|| is measured (eq. (6)'s "<=" within it)
+    judge_margin_sigmas: float = 3.0
+    backtrack_factor: float = 0.5
+    min_term_gain: float = 1.0 / 16.0
+    skip_samples: int = 0  # leading samples no command can change (the model's delay): not learned
+    average_trials: int = 1  # Δ{e} from the mean error of this many trials under the same law
 
     def __post_init__(self):
         if self.convergence not in CONVERGENCE_RULES:
-            raise ValueError(f"convergence must be paper or plateau, got {self.convergence!r}")
+            raise ValueError(
+                f"convergence must be paper, plateau or averaged, got {self.convergence!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -63,6 +86,9 @@ class LearningState:
     frozen: bool = False
     withdrawn: int = 0
     clamped_samples: int = 0
+    term_gains: tuple = ()  # gain of each Δ term in E (backtracking or the bounds shrink it)
+    judge_norm: float = np.inf  # the norm the next trial must not exceed (inf: not judging)
+    recent_errors: tuple = ()  # the last learned errors under the current law (newest last)
 
     @property
     def iteration(self) -> int:
@@ -91,9 +117,13 @@ def initial_state(n_samples: int) -> LearningState:
     return LearningState(s=z, compensation=z.copy())
 
 
-def paper_converged(norm_j: float, norm_prev: float, sigma: float) -> bool:
-    """Eq. (6): ||e_j|| <= ||e_{j-1}|| and | ||e_j|| - ||e_{j-1}|| | / ||e_{j-1}|| < σ."""
-    if norm_j > norm_prev:
+def paper_converged(norm_j: float, norm_prev: float, sigma: float, resolution: float = 0.0) -> bool:
+    """Eq. (6): ||e_j|| <= ||e_{j-1}|| and | ||e_j|| - ||e_{j-1}|| | / ||e_{j-1}|| < σ.
+
+    "<=" is decided within ``resolution``, how finely the norm is measured (float32 headings
+    on the wire): an increase smaller than that is no increase, so that rounding cannot decide
+    whether the law updates (fly and simulate, or two runs, update at the same trial)."""
+    if norm_j > norm_prev + resolution:
         return False
     if norm_prev == 0.0:
         return True
@@ -132,6 +162,81 @@ def limit_learning_signal(s: np.ndarray, max_abs: float, max_step: float) -> tup
     return out, changed
 
 
+def fits_bounds(s: np.ndarray, max_abs: float, max_step: float) -> bool:
+    """|s| <= max_abs and |s[t] - s[t-1]| <= max_step (s[-1] := 0), with a 1e-12 relative slack."""
+    if np.max(np.abs(s), initial=0.0) > max_abs * (1 + 1e-12):
+        return False
+    if np.isfinite(max_step):
+        return bool(np.max(np.abs(np.diff(np.r_[0.0, s]))) <= max_step * (1 + 1e-12))
+    return True
+
+
+def largest_fitting_step(s_from, direction, max_abs: float, max_step: float) -> float:
+    """The largest β in [0, 1] with s_from + β direction within the bounds (bisection to 1e-9;
+    the bounds are convex, so every smaller β fits too). 0 when even s_from does not fit."""
+    if fits_bounds(s_from + direction, max_abs, max_step):
+        return 1.0
+    if not fits_bounds(s_from, max_abs, max_step):
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while hi - lo > 1e-9:
+        mid = 0.5 * (lo + hi)
+        if fits_bounds(s_from + mid * direction, max_abs, max_step):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def largest_term_gain(s_free, term, max_abs: float, max_step: float) -> float:
+    """The largest g in [0, 1] at which adding g Δ{e} to the unbounded eq. (2) signal s_free
+    changes nothing the bounds cut: the samples clamped, and the clamped values, are those of
+    s_free alone (so the term itself is never cut; bisection to 1e-9)."""
+    base, _ = limit_learning_signal(s_free, max_abs, max_step)
+    cut = base != s_free
+
+    def ok(g):
+        x = s_free + g * term
+        lim, _ = limit_learning_signal(x, max_abs, max_step)
+        changed = lim != x
+        return not np.any(changed & ~cut) and np.allclose(lim[cut], base[cut], rtol=0, atol=1e-9)
+
+    if ok(1.0):
+        return 1.0
+    lo, hi = 0.0, 1.0
+    while hi - lo > 1e-9:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
+def noise_std_estimate(law: LearningLaw, errors) -> float:
+    """σ of the measurement noise: the law's, when known; else from the last two errors under
+    one converged law, ||e_j - e_{j-1}|| / sqrt(2 N) (their difference is two noise draws)."""
+    if law.noise_std_deg > 0:
+        return float(law.noise_std_deg)
+    if len(errors) < 2:
+        return 0.0
+    d = np.asarray(errors[-1]) - np.asarray(errors[-2])
+    d = d[law.skip_samples :]
+    return float(np.linalg.norm(d) / np.sqrt(2.0 * max(d.size, 1)))
+
+
+def averaged_converged(
+    norms_same_law, average_trials: int, tolerance: float, norm_std: float
+) -> bool:
+    """Noise-robust rule on averaged norms: with K = ``average_trials``, converged when the mean
+    of the last K norms under the current law improves on the mean of the K before by less than
+    ``tolerance`` (relative) plus three standard deviations of that difference of means,
+    3 sqrt(2 / K) σ_norm."""
+    k = int(average_trials)
+    norms = list(norms_same_law)
+    if len(norms) < 2 * k:
+        return False
+    now, before = float(np.mean(norms[-k:])), float(np.mean(norms[-2 * k : -k]))
+    return before - now < tolerance * before + 3.0 * np.sqrt(2.0 / k) * norm_std
+
+
 def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     """One step of Algorithm 1 from a valid trial's error e_j = r - y_j."""
     e_j = np.asarray(e_j, dtype=float)
@@ -141,46 +246,135 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         raise ValueError("e_j must be finite everywhere (invalid trials are not learned from)")
     norm = float(np.linalg.norm(e_j))
     terms_now = state.n_terms
+    bounds = (law.max_learning_signal_deg, law.max_learning_step_deg)
+    notes = []
+    eq6 = bool(state.norms) and paper_converged(
+        norm, state.norms[-1], law.sigma, law.norm_resolution
+    )
+    gains = state.term_gains if len(state.term_gains) == terms_now else (1.0,) * terms_now
 
-    eq6 = bool(state.norms) and paper_converged(norm, state.norms[-1], law.sigma)
+    # 1. The first trial under a new (or shrunk) term is judged against the converged error.
+    if law.guard and np.isfinite(state.judge_norm) and terms_now and law.Delta is not None:
+        sigma = noise_std_estimate(law, state.recent_errors)
+        margin = (
+            3.0 * np.sqrt(2.0) * NORM_STD_PER_NOISE_STD * sigma
+            + law.norm_resolution
+            + 1e-9 * state.judge_norm
+        )
+        if norm > state.judge_norm + margin:
+            term = law.Delta.apply(_learnable(law, state.final_errors[-1]))
+            g_old = gains[-1]
+            s_without = state.s - g_old * term
+            g_new = g_old * law.backtrack_factor
+            g_new *= largest_fitting_step(s_without, g_new * term, *bounds)
+            head = (
+                f"guard: |e| = {norm:.6g} above the converged {state.judge_norm:.6g} "
+                f"+ margin {margin:.3g}"
+            )
+            if g_new < law.min_term_gain:
+                final_errors, gains = state.final_errors[:-1], gains[:-1]
+                s_next = s_without
+                notes.append(f"{head}; withdrew term {terms_now} and froze the law; flying again")
+                new_state = replace(
+                    state,
+                    s=s_next,
+                    final_errors=final_errors,
+                    term_gains=gains,
+                    compensation=state.compensation - g_old * term,
+                    frozen=True,
+                    withdrawn=state.withdrawn + 1,
+                    judge_norm=np.inf,
+                    recent_errors=(),
+                )
+                withdrew = True
+            else:
+                s_next = s_without + g_new * term
+                notes.append(f"{head}; shrank term {terms_now} to gain {g_new:.4g}; flying again")
+                new_state = replace(
+                    state,
+                    s=s_next,
+                    term_gains=gains[:-1] + (g_new,),
+                    compensation=state.compensation + (g_new - g_old) * term,
+                    recent_errors=(),
+                )
+                withdrew = False
+            new_state = replace(
+                new_state,
+                norms=state.norms + (norm,),
+                converged=state.converged + (False,),
+                law_terms=state.law_terms + (terms_now,),
+            )
+            return Update(new_state, norm, False, False, withdrew, tuple(notes), eq6)
+    judge_norm = np.inf
+
+    # 2. Convergence (eq. (6), or a noise-robust rule).
+    same_law = [n for n, t in zip(state.norms, state.law_terms, strict=True) if t == terms_now]
+    recent = (state.recent_errors + (e_j.copy(),))[-max(2, law.average_trials) :]
     if law.convergence == "paper":
         converged = eq6
-    else:
-        same_law = [n for n, t in zip(state.norms, state.law_terms, strict=True) if t == terms_now]
+    elif law.convergence == "plateau":
         converged = plateau_converged(same_law + [norm], law.plateau_tolerance, law.plateau_trials)
+    else:
+        norm_std = NORM_STD_PER_NOISE_STD * noise_std_estimate(law, recent)
+        converged = averaged_converged(
+            same_law + [norm], law.average_trials, law.plateau_tolerance, norm_std
+        )
 
+    # 3. Eq. (2) / (10): the next learning signal, within the bounds.
     final_errors = state.final_errors
     compensation = state.compensation
     frozen = state.frozen
     withdrawn = state.withdrawn
     law_updated = withdrew = False
-    notes = []
+    s_free = law.Q.apply(state.s + law.L.apply(_learnable(law, e_j))) + compensation
+    # eq. (2) under the bounds: projected onto them (projected ILC; the state keeps what flies)
+    s_next, clamped = limit_learning_signal(s_free, *bounds)
+    if clamped:
+        notes.append(f"safety: {clamped} samples of the learning signal clamped")
+
     if converged and law.Delta is not None and not frozen:
-        if law.guard and final_errors and norm >= np.linalg.norm(final_errors[-1]):
+        k = min(law.average_trials, len(recent))
+        e_final = np.mean(np.asarray(recent[-k:]), axis=0) if k > 1 else e_j.copy()
+        final_norm = float(np.linalg.norm(e_final))
+        if law.guard and final_errors and final_norm >= np.linalg.norm(final_errors[-1]):
             last = final_errors[-1]
-            final_errors = final_errors[:-1]
-            compensation = _sum_terms(law.Delta, final_errors, state.s.size)
+            term = law.Delta.apply(_learnable(law, last))
+            compensation = compensation - gains[-1] * term
+            s_next, _ = limit_learning_signal(s_next - gains[-1] * term, *bounds)
+            final_errors, gains = final_errors[:-1], gains[:-1]
             frozen, withdrew = True, True
             withdrawn += 1
             notes.append(
-                f"guard: converged error {norm:.6g} not below the last final error "
+                f"guard: converged error {final_norm:.6g} not below the last final error "
                 f"{np.linalg.norm(last):.6g}; withdrew that term and froze the law"
             )
         else:
-            final_errors = final_errors + (e_j.copy(),)
-            compensation = compensation + law.Delta.apply(e_j)
-            law_updated = True
+            term = law.Delta.apply(_learnable(law, e_final))
+            g = largest_term_gain(s_free, term, *bounds)
+            if g < law.min_term_gain:
+                frozen = True
+                notes.append(
+                    "safety: the new term breaks the bounds even at gain "
+                    f"{law.min_term_gain:g}; not added, law frozen"
+                )
+            else:
+                if g < 1.0:
+                    notes.append(f"safety: new term shrunk to gain {g:.4g} to stay within bounds")
+                final_errors = final_errors + (e_final,)
+                gains = gains + (g,)
+                compensation = compensation + g * term
+                s_next, _ = limit_learning_signal(s_free + g * term, *bounds)
+                law_updated = True
+                judge_norm = float(np.mean(same_law[-(k - 1) :] + [norm])) if k > 1 else norm
+                if k > 1:
+                    notes.append(f"term from the mean error of {k} trials")
 
-    s_next = law.Q.apply(state.s + law.L.apply(e_j)) + compensation
-    s_next, clamped = limit_learning_signal(
-        s_next, law.max_learning_signal_deg, law.max_learning_step_deg
-    )
-    if clamped:
-        notes.append(f"safety: {clamped} samples of the learning signal clamped")
+    law_changed = law_updated or withdrew
     new_state = replace(
         state,
         s=s_next,
         final_errors=final_errors,
+        term_gains=gains,
         compensation=compensation,
         norms=state.norms + (norm,),
         converged=state.converged + (converged,),
@@ -188,12 +382,20 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         frozen=frozen,
         withdrawn=withdrawn,
         clamped_samples=state.clamped_samples + clamped,
+        judge_norm=judge_norm,
+        recent_errors=() if law_changed else recent,
     )
     return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
 
 
-def _sum_terms(Delta: Filter, errors, n_samples: int) -> np.ndarray:
-    total = np.zeros(n_samples)
-    for e in errors:
-        total = total + Delta.apply(e)
-    return total
+def _learnable(law: LearningLaw, e: np.ndarray) -> np.ndarray:
+    """e with the samples no command can change set to zero (they are noise only)."""
+    if law.skip_samples <= 0:
+        return e
+    out = np.array(e, dtype=float)
+    out[: law.skip_samples] = 0.0
+    return out
+
+
+def _out_of_bounds(s: np.ndarray, max_abs: float, max_step: float) -> int:
+    return limit_learning_signal(s, max_abs, max_step)[1]

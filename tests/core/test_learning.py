@@ -193,26 +193,60 @@ def test_plateau_counts_only_trials_under_the_current_law(Q_zp, L):
 
 
 # --- guard --------------------------------------------------------------------------------
-def test_guard_withdraws_a_worsening_term_and_freezes(P, Q_causal, L, e0):
-    """Causal 2nd-order Q + exact one-step-lead inverse, design 4, reference #1: the second Δ
-    term makes the converged error worse (e_b < e_c). With the guard the term is withdrawn and
-    the law frozen, ending at e_b's level; with guard=False the error ends far worse."""
+def test_guard_backtracks_a_worsening_term(P, Q_causal, L, e0):
+    """Causal 2nd-order Q + exact one-step-lead inverse, design 4, reference #1: without the
+    guard the second Δ term makes the converged error worse (e_c > e_b) and the campaign ends
+    far worse. With it, the first trial under each new term is judged: the worsening second
+    and third terms are shrunk (gain 1/2, 1/4, ...) and flown again until they improve, so no
+    trial after a judged one is above the converged error it was judged against, and the
+    campaign ends below e_b."""
     D = table1_compensator(4, P, Q_causal, L)
     guarded, ups = _run(LearningLaw(Q_causal, L, D, sigma=1e-5), P, e0, 14)
     free, _ = _run(LearningLaw(Q_causal, L, D, sigma=1e-5, guard=False), P, e0, 14)
     final_guarded = np.linalg.norm(e0 - P.apply(guarded.s))
     final_free = np.linalg.norm(e0 - P.apply(free.s))
-    # the worsening really happens without the guard
-    assert free.n_terms >= 3
     free_finals = [np.linalg.norm(x) for x in free.final_errors]
-    assert free_finals[2] > free_finals[1]
-    # with it: one withdrawal, frozen, only the helpful e_a term kept
-    assert guarded.frozen and guarded.withdrawn == 1 and guarded.n_terms == 1
-    assert sum(u.withdrawn for _, _, u in ups) == 1
-    assert any("guard" in note for _, _, u in ups for note in u.notes)
-    assert final_guarded == pytest.approx(free_finals[1], rel=1e-6)
-    assert final_guarded < free_finals[0]
+    assert free.n_terms >= 3 and free_finals[2] > free_finals[1]  # the worsening is real
+    shrinks = [u for _, _, u in ups if any("shrank term" in n for n in u.notes)]
+    assert shrinks and all(not u.law_updated for u in shrinks)
+    assert min(guarded.term_gains) < 1.0
+    assert final_guarded < free_finals[1]
     assert final_free > 3.0 * final_guarded
+
+
+def test_guard_withdraws_a_term_that_no_gain_rescues(P, Q_zp, L, e0):
+    """Δ = -L makes the error worse at every gain: halved down to 1/16, then withdrawn and the
+    law frozen; the trial after the withdrawal flies the converged law again."""
+    law = LearningLaw(Q_zp, L, -1.0 * L, convergence="plateau")
+    state, ups = _run(law, P, e0, 14)
+    notes = [n for _, _, u in ups for n in u.notes]
+    assert sum("shrank term 1" in n for n in notes) == 4  # 1/2, 1/4, 1/8, 1/16
+    assert any("withdrew term 1 and froze the law" in n for n in notes)
+    assert state.frozen and state.withdrawn == 1 and state.n_terms == 0
+    converged_norm = next(u.error_norm for _, _, u in ups if u.law_updated)
+    after = [u.error_norm for _, _, u in ups][-3:]
+    assert max(after) <= converged_norm * (1 + 1e-6)
+
+
+def test_convergence_guard_withdraws_a_term_whose_final_error_is_worse(P, Q_zp, L, e0):
+    """The second guard (eq. (19)): a converged error not below the last element of E
+    withdraws that element's term and freezes the law."""
+    from gcs_ilc.core.learning import LearningState
+
+    law = LearningLaw(Q_zp, L, L, convergence="plateau")
+    e_small = 1e-3 * e0
+    state = LearningState(
+        s=np.zeros(e0.size),
+        final_errors=(e_small,),
+        compensation=L.apply(e_small),
+        norms=(5.0, 5.0),
+        converged=(False, False),
+        law_terms=(1, 1),
+        term_gains=(1.0,),
+    )
+    u = learn(law, state, 5.0 / np.linalg.norm(e0) * e0)
+    assert u.converged and u.withdrawn and u.state.frozen and u.state.n_terms == 0
+    assert np.allclose(u.state.compensation, 0.0, atol=1e-12)
 
 
 # --- bounds -------------------------------------------------------------------------------
@@ -248,6 +282,34 @@ def test_learn_applies_the_bounds_and_counts_them(P, Q_zp, L, e0):
     assert np.abs(u.state.s).max() <= 2.0
     assert np.abs(np.diff(np.r_[0.0, u.state.s])).max() <= 0.5 + 1e-12
     assert u.state.clamped_samples > 0 and any("clamped" in n for n in u.notes)
+
+
+def test_a_new_term_is_shrunk_not_cut(P, Q_zp, L, e0):
+    """A Δ term that would break the bounds is added at the largest gain that fits: the next
+    signal minus the term-free one is g Δ{e} exactly, not a sample-wise cut of it."""
+    from gcs_ilc.core.learning import LearningState
+
+    e_conv = 0.05 * e0
+    law = LearningLaw(Q_zp, L, L, convergence="plateau", max_learning_step_deg=3.0)
+    state = LearningState(
+        s=np.zeros(e0.size),
+        compensation=np.zeros(e0.size),
+        norms=(1.0, 1.0),
+        converged=(False, False),
+        law_terms=(0, 0),
+    )
+    u = learn(law, state, np.linalg.norm(e_conv) / np.linalg.norm(e0) * e0)
+    assert u.law_updated
+    g = u.state.term_gains[0]
+    assert law.min_term_gain <= g < 1.0
+    base = learn(
+        LearningLaw(Q_zp, L, None, max_learning_step_deg=3.0), state, u.state.final_errors[0]
+    )
+    np.testing.assert_allclose(
+        u.state.s - base.state.s, g * L.apply(u.state.final_errors[0]), atol=1e-9
+    )
+    assert np.abs(np.diff(np.r_[0.0, u.state.s])).max() <= 3.0 * (1 + 1e-9)
+    assert any("shrunk to gain" in n for n in u.notes)
 
 
 # --- inputs -------------------------------------------------------------------------------

@@ -1,0 +1,60 @@
+"""No update leaves the vehicle worse: the sharp-waypoint case of the guard, simulated (no
+sockets), with the default (conservative) safety bounds."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from gcs_ilc.cli import main
+from gcs_ilc.runs import RunFolder
+
+SHARP = """\
+name: sharp
+sample_time_s: 0.1
+reference:
+  waypoints: [[0, 170], [5, 195], [10, 160], [15, 185], [20, 170], [30, 170]]
+model: {num: [0, 0.01241], den: [0.9829, -1.775, 0.8041]}
+ilc:
+  Q: {lowpass: {cutoff_hz: 0.6, order: 2, zero_phase: true}}
+  L: {inverse_of: model}
+  compensator: {design: 2}
+  convergence: plateau
+  trials: 14
+"""
+
+
+@pytest.fixture(scope="module")
+def sharp_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sharp")
+    (d / "sharp.yaml").write_text(SHARP)
+    assert main(["simulate", str(d / "sharp.yaml"), "--out", str(d / "run"), "--quiet"]) == 0
+    return RunFolder.open(d / "run")
+
+
+def test_sharp_waypoints_never_above_the_converged_error(sharp_run):
+    """170 -> 195 -> 160 -> 185 -> 170 deg, design 2, safety defaults (45 deg, 180 deg/s):
+    traditional ILC converges to 3.41; the exact inverse's Δ{e_a} would need 92 deg per
+    sample, so the term is added at the largest gain the rate bound allows (not rate-clamped
+    into a 26-deg error as before); no trial after trial 3 is above 3.41, the last is below."""
+    trials = sharp_run.trials()
+    assert sharp_run.mission.safety.max_learning_rate_deg_s == 180.0  # the defaults
+    converged = next(t for t in trials if t.law_updated)
+    assert converged.error_norm == pytest.approx(3.41, abs=0.01)
+    after = [t.error_norm for t in trials if t.trial > converged.trial]
+    assert max(after) <= converged.error_norm * (1 + 1e-6)
+    assert after[-1] < 0.8 * converged.error_norm
+    assert any("shrunk to gain" in n for n in converged.notes)
+    assert not any("learning signal clamped" in n and "term" in n for t in trials for n in t.notes)
+
+
+def test_the_decision_is_on_disk_with_the_trial(sharp_run, tmp_path):
+    """The shrink is in the trial's own record (trials/NNNN.json notes) and the law_terms
+    column of trials.csv shows the term from the next trial on."""
+    rec = sharp_run.load_trial(3)
+    assert any("shrunk to gain" in n for n in rec.notes)
+    main(["export", str(sharp_run.path), "--format", "csv", "-o", str(tmp_path)])
+    with open(tmp_path / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["law_terms"]) for r in rows][:5] == [0, 0, 0, 0, 1]
