@@ -482,7 +482,7 @@ BROKEN = [
     (
         "convergence",
         BASE + "  convergence: fast\n",
-        "m.yaml:13: ilc.convergence: expected one of paper, plateau, got 'fast'",
+        "m.yaml:13: ilc.convergence: expected one of paper, plateau, averaged, got 'fast'",
     ),
     (
         "transport",
