@@ -125,6 +125,7 @@ def format_report(rep: CheckReport) -> str:
     lines = [
         f"mission {m.name}: {m.n_samples} samples at {m.sample_time_s:g} s, {d.label}",
         f"band of interest: 0 - {m.ilc.band_hz:g} Hz",
+        *(f"  {note}" for note in d.notes),
     ]
     for c in rep.band:
         op = "<" if c.strict else "<="

@@ -25,6 +25,7 @@ class Design:
     Delta: Filter | None
     kmn: tuple | None
     label: str  # "design 2 (k=1, m=0, n=1)" or "traditional ILC"
+    notes: tuple = ()  # choices build_design made (the noise-robust edge rule)
 
 
 def _tf(spec: FilterSpec) -> TransferFunction:
@@ -37,20 +38,23 @@ def build_design(mission: Mission) -> Design:
         model = _tf(mission.model)
         plant = _tf(mission.sitl.plant)
         q = mission.ilc.Q
-        if isinstance(q, LowpassSpec):
-            Q = design.butterworth_q(
-                q.cutoff_hz, q.order, mission.sample_time_s, q.zero_phase, q.edge
-            )
-        else:
-            Q = _tf(q)
         lspec = mission.ilc.L
         if isinstance(lspec, InverseSpec):
             L = design.inverse_l(model, lspec.gain, lspec.method)
         else:
             L = _tf(lspec)
+        notes = ()
+        if isinstance(q, LowpassSpec):
+            Q = design.butterworth_q(
+                q.cutoff_hz, q.order, mission.sample_time_s, q.zero_phase, q.edge
+            )
+            if q.zero_phase and mission.ilc.noise_robust:
+                Q, notes = _quietest_edge(mission, model, L, q)
+        else:
+            Q = _tf(q)
         comp = mission.ilc.compensator
         if comp is None:
-            return Design(model, plant, Q, L, None, None, "traditional ILC")
+            return Design(model, plant, Q, L, None, None, "traditional ILC", notes)
         kmn = (comp.k, comp.m, comp.n)
         # P̂L = g exactly when L is the exact inverse: eq. (12) is built with the pairs cancelled
         Delta = design.compensator(model, Q, L, *kmn, pl_gain=design.exact_inverse_gain(model, L))
@@ -59,7 +63,25 @@ def build_design(mission: Mission) -> Design:
             [f"{mission.source}: ilc: expected a realisable design, got {exc}"]
         ) from exc
     name = f"design {comp.design} " if comp.design else ""
-    return Design(model, plant, Q, L, Delta, kmn, f"{name}(k={kmn[0]}, m={kmn[1]}, n={kmn[2]})")
+    label = f"{name}(k={kmn[0]}, m={kmn[1]}, n={kmn[2]})"
+    return Design(model, plant, Q, L, Delta, kmn, label, notes)
+
+
+def _quietest_edge(mission: Mission, model, L, q: LowpassSpec):
+    """noise_robust: the zero-phase edge rule whose finite-trial map converges and whose noise
+    gain (learned noise per unit of measurement noise, on the nominal model) is the smallest."""
+    n, skip = mission.n_samples, max(0, int(np.argmax(np.asarray(model.num) != 0.0)) - model.lead)
+    gains = {}
+    for edge in ("hold", "zero", "even", "odd"):
+        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, edge)
+        if design.finite_trial_check(model, Q, L, n).converges:
+            gains[edge] = (design.noise_gain(model, Q, L, n, skip), Q)
+    if not gains:
+        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, q.edge)
+        return Q, ()
+    best = min(gains, key=lambda k: gains[k][0])
+    listed = ", ".join(f"{k} {v[0]:.3g}" for k, v in gains.items())
+    return gains[best][1], (f"noise_robust: Q edge rule {best} (finite-trial noise gain {listed})",)
 
 
 def norm_resolution(mission: Mission) -> float:

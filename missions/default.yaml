@@ -39,7 +39,21 @@ ilc:
   plateau_tolerance: 0.02     # plateau rule: relative change of ||e_j|| counted as "flat"
   plateau_trials: 2           # plateau rule: that many flat trials in a row
   trials: 14                  # trials in the campaign (trial 0 has no learning signal)
-  guard: true                 # withdraw a Δ term whose converged error is not below the last one
+  # guard: judge the first trial under each new Δ term against the converged error it was
+  # built from (margin: 3 standard deviations of the noise, estimated from the trials); when it
+  # is worse, halve the term's gain and fly again (down to 1/16, then withdraw the term and
+  # freeze the law); and withdraw a term whose converged error is not below the last one.
+  guard: true
+  # noise_robust: one switch for fresh measurement noise (this mission has none, so it is off):
+  #  - the first samples no command can change (the model's delay: e[0]) are not learned from;
+  #  - a zero-phase Q gets the edge rule (hold|zero|even|odd) with the smallest finite-trial
+  #    noise gain among those whose trial-to-trial map converges (`check` prints the choice);
+  #  - each Δ term is built from the mean error of the last `average_trials` trials;
+  #  - convergence: plateau becomes `averaged`: the mean norm of the last K trials improved on
+  #    the K before by less than plateau_tolerance plus 3 standard deviations of that
+  #    difference (noise estimated from the trials). convergence: paper stays eq. (6).
+  noise_robust: false
+  average_trials: 3           # K of noise_robust (1..20)
   band_hz: 1.0                # band of interest for the checks (5), (9), (17)
 
 # The vehicle that `fly` talks to.  connection: sitl = start the embedded sitl-mock,

@@ -20,7 +20,8 @@ ilc:
   compensator: {design: 1}
   sigma: 1.0e-5
   convergence: paper
-  trials: 14
+  noise_robust: true          # measurement noise: see default.yaml (e[0] not learned, edge rule
+  trials: 14                  # by noise gain, Δ from the mean of 3 trials)
 
 vehicle:                     # rest: see default.yaml
   {connection: sitl, backend: pymavlink, transport: upload, rest_tolerance_deg: 0.1, rest_samples: 200}

@@ -57,7 +57,7 @@ def test_eq12_213_is_bounded_and_passes(capsys):
 def test_the_plant_is_judged_too(capsys):
     """Scenario 2: the nominal map has ρ = 0.084, the true plant's map 0.276; a vehicle stronger
     as strong as its model (3.2x) diverges although the nominal checks pass."""
-    rep = run_checks(load_mission(SCENARIO2))
+    rep = run_checks(load_mission(SCENARIO2, ["ilc.noise_robust=false"]))  # the hold edge rule
     assert rep.finite.spectral_radius == pytest.approx(0.0839, abs=1e-4)
     assert rep.finite_plant.spectral_radius == pytest.approx(0.2764, abs=1e-4)
     assert rep.predicted_plant_norms[0] > rep.predicted_plant_norms[1]
@@ -77,6 +77,14 @@ def test_inverting_a_sampling_zero_is_predicted_worse(method, code, tmp_path, ca
     assert main(["check", str(path)]) == code
     out = capsys.readouterr().out
     assert ("FAIL: predicted ||e_a||" in out) is (code == 1)
+
+
+def test_noise_robust_picks_the_quietest_edge_rule(capsys):
+    """Scenario 2 ships noise_robust: the zero edge rule has the smallest noise gain (0.32, the
+    LTI value) against hold's 0.83, and check says which rule it chose and why."""
+    assert main(["check", str(SCENARIO2)]) == 0
+    out = capsys.readouterr().out
+    assert "noise_robust: Q edge rule zero" in out and "hold 0.83" in out
 
 
 def test_growth_failures_ignore_the_numerical_floor():

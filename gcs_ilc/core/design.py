@@ -404,7 +404,35 @@ def fixed_point_errors(
     return errors
 
 
+def noise_gain(P: Filter, Q: Filter, L: Filter, n_samples: int, skip: int = 0) -> float:
+    """RMS gain from white measurement noise n to the learned response at the fixed point of
+    eq. (2) on the finite trial: ||P (I - M)^-1 Q L S||_F / sqrt(N), M = Q(1 - LP), where S
+    zeroes the first ``skip`` samples (those no command can change are not learned from).
+    The learned noise P s* adds to the next trial's error: LTI theory for the paper's Q and L
+    gives about 0.3; an edge rule that starts Q's pass from one amplified sample gives more."""
+    n = int(n_samples)
+    QL = Q * L
+    if n <= 1500:
+        S = np.eye(n)
+        S[:skip] = 0.0
+        A = np.eye(n) - iteration_matrix(P, Q, L, n)
+        G = P.apply(np.linalg.solve(A, QL.apply(S)))
+        return float(np.linalg.norm(G) / np.sqrt(n))
+    rng = np.random.default_rng(7)  # fixed probes: a reproducible estimate (Hutchinson)
+    op = iteration_operator(P, Q, L, n)
+    A_op = LinearOperator((n, n), matvec=lambda x: x - op.matvec(x), dtype=float)
+    total = 0.0
+    probes = 8
+    for _ in range(probes):
+        v = rng.standard_normal(n)
+        v[:skip] = 0.0
+        x, _info = gmres(A_op, QL.apply(v), rtol=1e-8, atol=0.0, restart=100, maxiter=20)
+        total += float(np.sum(P.apply(x) ** 2))
+    return float(np.sqrt(total / probes / n))
+
+
 __all__ = [
+    "noise_gain",
     "TABLE1",
     "BandCheck",
     "FiniteTrialCheck",

@@ -234,7 +234,7 @@ def averaged_converged(
     if len(norms) < 2 * k:
         return False
     now, before = float(np.mean(norms[-k:])), float(np.mean(norms[-2 * k : -k]))
-    return before - now < tolerance * before + 3.0 * np.sqrt(2.0 / k) * norm_std
+    return bool(before - now < tolerance * before + 3.0 * np.sqrt(2.0 / k) * norm_std)
 
 
 def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
