@@ -40,6 +40,7 @@ SETTINGS = {
     "plateau": ["ilc.convergence=plateau", "ilc.noise_robust=false"],
     "noise_robust": ["ilc.convergence=plateau", "ilc.noise_robust=true"],
 }
+BASELINE_DESIGNS = ["none", 2]  # the plateau rule as before: the reference points only
 TRIALS = 20
 
 
@@ -83,8 +84,8 @@ def main(argv=None) -> int:
         (m, nz, d, st, seed)
         for m in MISSIONS
         for nz in NOISES
-        for d in DESIGNS
         for st in SETTINGS
+        for d in (DESIGNS if st == "noise_robust" else BASELINE_DESIGNS)
         for seed in range(1, args.seeds + 1)
     ]
     started = time.monotonic()
@@ -95,6 +96,8 @@ def main(argv=None) -> int:
     elapsed = time.monotonic() - started
 
     def cell(key):
+        if key not in results:
+            return "-"
         v = np.asarray(results[key])
         return f"{np.median(v):.2f} / {np.max(v):.2f}"
 
@@ -110,8 +113,9 @@ def main(argv=None) -> int:
         "error left is the noise on the measurement itself). Fresh noise every trial",
         "(`sitl.noise_frozen: false`, `sitl.seed` = 1..20), the `gcs-ilc simulate` campaign",
         "(mission's `sitl.plant` as the vehicle, float32 wire formats, no MAVLink). `plateau`: the",
-        "plateau rule with the hold edge rule, as shipped before; `noise_robust`:",
-        "`ilc.noise_robust: true` (see README, How a campaign works).",
+        "plateau rule with the hold edge rule, as shipped before (traditional ILC and design 2",
+        "only, for reference); `noise_robust`: `ilc.noise_robust: true` (see README, How a",
+        "campaign works). `-`: not run.",
         "",
     ]
     for nz in NOISES:
@@ -132,6 +136,8 @@ def main(argv=None) -> int:
             for st in SETTINGS:
                 trad = np.asarray(results[(m, nz, "none", st)])
                 for d in DESIGNS[1:]:
+                    if (m, nz, d, st) not in results:
+                        continue
                     v = np.asarray(results[(m, nz, d, st)])
                     n_worse = int(np.sum(v > trad))
                     if n_worse:
