@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
 import pytest
 
 from gcs_ilc.cli import main
@@ -58,3 +59,55 @@ def test_the_decision_is_on_disk_with_the_trial(sharp_run, tmp_path):
     with open(tmp_path / "trials.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["law_terms"]) for r in rows][:5] == [0, 0, 0, 0, 1]
+
+
+@pytest.mark.parametrize("stop_after", [4, 5])
+def test_resume_keeps_the_guard_and_averaging_state(tmp_path, stop_after):
+    """Interrupted right after the term was added (4) or after the judged trial (5), then
+    resumed: the sharp-waypoint campaign with noise_robust and fresh noise is bit-for-bit the
+    uninterrupted one (term gains, the pending judgement, the errors being averaged)."""
+    from gcs_ilc.runs import RunFolder
+
+    (tmp_path / "sharp.yaml").write_text(SHARP)
+    extra = ["--set", "ilc.noise_robust=true", "--set", "sitl.noise_std_deg=0.02"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    m = str(tmp_path / "sharp.yaml")
+    assert main(["simulate", m, "--out", str(full), "--quiet", *extra]) == 0
+    args = ["simulate", m, "--out", str(part), "--quiet", "--trials", str(stop_after), *extra]
+    assert main(args) == 0
+    run = RunFolder.open(part)
+    run.meta["target_trials"] = 14
+    run.set_status("interrupted")
+    assert main(["resume", str(part), "--quiet"]) == 0
+    a, _ = RunFolder.open(full).load_state()
+    b, _ = RunFolder.open(part).load_state()
+    np.testing.assert_array_equal(a.s, b.s)
+    assert a.norms == b.norms and a.law_terms == b.law_terms and a.term_gains == b.term_gains
+    assert a.n_terms >= 1
+
+
+def test_two_runs_decide_alike(tmp_path):
+    """The same noisy mission simulated twice: identical norms and decisions."""
+    (tmp_path / "sharp.yaml").write_text(SHARP)
+    extra = ["--set", "ilc.noise_robust=true", "--set", "sitl.noise_std_deg=0.05"]
+    runs = []
+    for name in ("a", "b"):
+        assert (
+            main(
+                [
+                    "simulate",
+                    str(tmp_path / "sharp.yaml"),
+                    "--out",
+                    str(tmp_path / name),
+                    "--quiet",
+                    *extra,
+                ]
+            )
+            == 0
+        )
+        runs.append(RunFolder.open(tmp_path / name).trials())
+    a, b = runs
+    assert [t.error_norm for t in a] == [t.error_norm for t in b]
+    assert [(t.converged, t.law_updated, t.notes) for t in a] == [
+        (t.converged, t.law_updated, t.notes) for t in b
+    ]
