@@ -131,10 +131,14 @@ def compensator(
 ) -> Filter:
     """Eq. (12): Δ = QL + (1 - Q)(-Σ_{i=1}^{n} C(n, i) P^{k i - 1} (-L^k Q^m)^i).
 
-    With ``pl_gain = g`` (L = g P̂^-1, so P̂L = g), every inverse pair is cancelled before
-    anything runs: P^{ki-1} L^{ki} = g^{ki-1} L, and the i-th term is g^{ki-1} L Q^{mi}. This is
-    the same Δ in frequency response, but on a finite trial it applies one L instead of L^{ki}
-    (whose edge transients grow like |L|^{ki}) and P^{ki-1} separately.
+    With ``pl_gain = g`` (L = g P̂^-1, so P̂L = g), a term in which two L's would run back to
+    back (k >= 2, or m = 0 and i >= 2) is built with its inverse pairs cancelled:
+    P^{ki-1} L^{ki} = g^{ki-1} L, so the term is g^{ki-1} L Q^{mi}. The same Δ in frequency
+    response; on a finite trial, L applied to L's output multiplies its edge transients by
+    |L| ~ 1e2 per extra factor ((2, 1, 3) on scenario 1: e_b = 6.5e5 as written, 3.95
+    cancelled). A term whose L's are separated by Q (Table 1's designs) is kept as written:
+    there P applied to L's output models the plant's one-step delay on the trial, which
+    cancelling would drop (design 4 on scenario 1: e_c = 2.28 as written, 4.05 cancelled).
     """
     _check_kmn(k, m, n)
     QL = Q * L
@@ -143,7 +147,8 @@ def compensator(
     terms = []
     for i in range(1, n + 1):
         coef = -comb(n, i) * (-1.0) ** i
-        if pl_gain is not None:
+        back_to_back = k >= 2 or (m == 0 and i >= 2)
+        if pl_gain is not None and back_to_back:
             g = float(pl_gain) ** (k * i - 1)
             terms.append((coef * g, L * (Q ** (m * i))))
         else:
