@@ -95,7 +95,10 @@ def main() -> None:
             f"{mission.n_samples} samples at {mission.sample_time_s:g} s; "
             f"noise {mission.sitl.noise_std_deg:g} deg "
             f"({'frozen' if mission.sitl.noise_frozen else 'fresh each trial'}); "
-            f"convergence rule `{mission.ilc.convergence}`.",
+            f"convergence rule `{mission.ilc.convergence}`"
+            + ("; `noise_robust: true`" if mission.ilc.noise_robust else "")
+            + "".join(f"; {note}" for note in check.design.notes)
+            + ".",
             "",
         ]
         out += [
