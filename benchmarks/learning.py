@@ -7,7 +7,9 @@ zero-phase Butterworth Q at 0.6 Hz with the hold and zero edge rules, exact one-
 inverse L) and for the mismatched scenario 2 (L from eq. (21) on the plant of eq. (20)), the
 spectral radius and 2-norm of M = Q(1 - LP) from ``finite_trial_check`` (Arnoldi on filter
 applications, tolerance 1e-12 on the Ritz residual) and from LAPACK on the N x N matrix at
-N = 2000, their relative difference, and the matrix-free wall time at N = 2000, 10^4, 10^5.
+N = 2000, their relative difference, and the matrix-free wall time at N = 2000 and, for the
+nominal maps, 10^4 and 10^5. (Under mismatch the top of the spectrum is a dense cluster and the
+solver falls back to ARPACK with restarts: seconds at N = 2000, much longer for long trials.)
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def main(argv=None) -> int:
             lambda Pp=Pp, Q=Q, L=L: dz.finite_trial_check_dense(Pp, Q, L, 2000), 1
         )
         big = {}
-        for n in (10_000, 100_000):
+        for n in (10_000, 100_000) if name.startswith("nominal") else ():
             big[n] = timed(
                 lambda Pp=Pp, Q=Q, L=L, n=n: dz.finite_trial_check(Pp, Q, L, n), args.repeat
             )
@@ -73,11 +75,15 @@ def main(argv=None) -> int:
     )
     print("|---|---|---|---|---|---|---|---|")
     for name, free, d_rho, d_norm, t2k, t_dense, big in rows:
-        b5, t5 = big[100_000]
+        t4 = f"{big[10_000][1] * 1e3:.0f} ms" if big else "-"
+        t5 = (
+            f"{big[100_000][1] * 1e3:.0f} ms ({big[100_000][0].spectral_radius:.6f})"
+            if big
+            else "-"
+        )
         print(
             f"| {name} | {free.spectral_radius:.10f} | {d_rho:.1e} | {d_norm:.1e} | "
-            f"{t2k * 1e3:.0f} ms | {t_dense:.1f} s | {big[10_000][1] * 1e3:.0f} ms | "
-            f"{t5 * 1e3:.0f} ms ({b5.spectral_radius:.6f}) |"
+            f"{t2k * 1e3:.0f} ms | {t_dense:.1f} s | {t4} | {t5} |"
         )
     return 0
 

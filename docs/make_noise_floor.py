@@ -142,7 +142,25 @@ def main(argv=None) -> int:
                     n_worse = int(np.sum(v > trad))
                     if n_worse:
                         worse.append(f"{m}, {nz} deg, {st}, design {d}: {n_worse} of {v.size}")
+    best = [
+        (m, nz, float(np.median(results[(m, nz, 2, "noise_robust")])))
+        for m in MISSIONS
+        for nz in NOISES
+    ]
+    met = [b for b in best if b[2] <= 1.3]
     lines += [
+        "## Summary",
+        "",
+        f"- Best shipped setting: design 2 with `noise_robust`; its median is <= 1.3 in "
+        f"{len(met)} of {len(best)} cases"
+        + (
+            "; above it in: "
+            + ", ".join(f"{m} at {nz} deg ({v:.2f})" for m, nz, v in best if v > 1.3)
+            if len(met) < len(best)
+            else ""
+        )
+        + ".",
+        "",
         "## Seeds where a design ended above traditional ILC (same seed, same setting)",
         "",
         *([f"- {w}" for w in worse] or ["- none"]),
