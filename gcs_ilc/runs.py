@@ -241,6 +241,7 @@ class RunFolder:
                             "withdrawn": state.withdrawn,
                             "clamped_samples": state.clamped_samples,
                             "judge_norm": _json_float(state.judge_norm),
+                            "noise_std_est": state.noise_std_est,
                             "progress": asdict(progress),
                         }
                     )
@@ -272,6 +273,7 @@ class RunFolder:
                     judge_norm=np.inf
                     if meta.get("judge_norm") is None
                     else float(meta["judge_norm"]),
+                    noise_std_est=float(meta.get("noise_std_est", 0.0)),
                     recent_errors=tuple(row.copy() for row in z["recent_errors"])
                     if "recent_errors" in z.files
                     else (),

@@ -89,6 +89,7 @@ class LearningState:
     term_gains: tuple = ()  # gain of each Δ term in E (backtracking or the bounds shrink it)
     judge_norm: float = np.inf  # the norm the next trial must not exceed (inf: not judging)
     recent_errors: tuple = ()  # the last learned errors under the current law (newest last)
+    noise_std_est: float = 0.0  # σ estimated when the law last changed (for the judgement)
 
     @property
     def iteration(self) -> int:
@@ -255,7 +256,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
 
     # 1. The first trial under a new (or shrunk) term is judged against the converged error.
     if law.guard and np.isfinite(state.judge_norm) and terms_now and law.Delta is not None:
-        sigma = noise_std_estimate(law, state.recent_errors)
+        sigma = max(noise_std_estimate(law, state.recent_errors), state.noise_std_est)
         margin = (
             3.0 * np.sqrt(2.0) * NORM_STD_PER_NOISE_STD * sigma
             + law.norm_resolution
@@ -384,6 +385,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         clamped_samples=state.clamped_samples + clamped,
         judge_norm=judge_norm,
         recent_errors=() if law_changed else recent,
+        noise_std_est=noise_std_estimate(law, recent) if law_changed else state.noise_std_est,
     )
     return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
 

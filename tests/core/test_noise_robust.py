@@ -116,3 +116,21 @@ def test_noise_gain_matrix_free_estimate_matches_dense(P, L):
     Q = butterworth_q(0.6, 2, TS, zero_phase=True, edge="zero")
     exact = noise_gain(P, Q, L, 1500, skip=1)
     assert noise_gain(P, Q, L, 1501, skip=1) == pytest.approx(exact, rel=0.1)
+
+
+def test_the_judgement_knows_the_noise_after_the_law_changed(P, Q_zp, L, e0):
+    """When a term is added, the noise estimate from the trials before it travels with the
+    state, so the first trial under the term is judged with a noise margin: a term that leaves
+    the error where it was (up to noise) is not backtracked (10 seeds; without the margin about
+    half of them would be)."""
+    law = LearningLaw(Q_zp, L, 1e-9 * L, convergence="plateau")  # a term that changes nothing
+    flat = 0.05 * e0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        state = initial_state(e0.size)
+        for _ in range(3):
+            u = learn(law, state, flat + rng.normal(0, 0.05, e0.size))
+            state = u.state
+        assert u.law_updated and state.noise_std_est == pytest.approx(0.05, rel=0.2)
+        u = learn(law, state, flat + rng.normal(0, 0.05, e0.size))
+        assert not any("guard" in n for n in u.notes)
