@@ -156,7 +156,7 @@ class IlcSpec:
     guard: bool = True
     band_hz: float = 1.0
     noise_robust: bool = False
-    average_trials: int = 3
+    average_trials: int = 2
 
 
 @dataclass(frozen=True)
@@ -1026,7 +1026,7 @@ class _Checker:
         guard = self.get(m, path, "guard", True, self.boolean)
         band = self.get(m, path, "band_hz", 1.0, self.number, gt=0, le=nyq)
         robust = self.get(m, path, "noise_robust", False, self.boolean)
-        avg = self.get(m, path, "average_trials", 3, self.integer, ge=1, le=20)
+        avg = self.get(m, path, "average_trials", 2, self.integer, ge=1, le=20)
         values = (q, L, sigma, conv, ptol, ptrials, trials, guard, band, robust, avg)
         if None in values or comp is _MISSING:
             return None

@@ -53,7 +53,7 @@ ilc:
   #    the K before by less than plateau_tolerance plus 3 standard deviations of that
   #    difference (noise estimated from the trials). convergence: paper stays eq. (6).
   noise_robust: false
-  average_trials: 3           # K of noise_robust (1..20)
+  average_trials: 2           # K of noise_robust (1..20)
   band_hz: 1.0                # band of interest for the checks (5), (9), (17)
 
 # The vehicle that `fly` talks to.  connection: sitl = start the embedded sitl-mock,

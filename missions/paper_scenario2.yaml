@@ -21,7 +21,7 @@ ilc:
   sigma: 1.0e-5
   convergence: paper
   noise_robust: true          # measurement noise: see default.yaml (e[0] not learned, edge rule
-  trials: 14                  # by noise gain, Δ from the mean of 3 trials)
+  trials: 14                  # by noise gain, Δ from the mean of 2 trials)
 
 vehicle:                     # rest: see default.yaml
   {connection: sitl, backend: pymavlink, transport: upload, rest_tolerance_deg: 0.1, rest_samples: 200}
