@@ -25,6 +25,7 @@ class Design:
     Delta: Filter | None
     kmn: tuple | None
     label: str  # "design 2 (k=1, m=0, n=1)" or "traditional ILC"
+    notes: tuple = ()  # choices build_design made (the noise-robust edge rule)
 
 
 def _tf(spec: FilterSpec) -> TransferFunction:
@@ -41,39 +42,80 @@ def build_design(mission: Mission) -> Design:
         model = _tf(mission.model)
         plant = _tf(mission.sitl.plant)
         q = mission.ilc.Q
-        if isinstance(q, LowpassSpec):
-            Q = design.butterworth_q(
-                q.cutoff_hz, q.order, mission.sample_time_s, q.zero_phase, q.edge
-            )
-        else:
-            Q = _tf(q)
         lspec = mission.ilc.L
         if isinstance(lspec, InverseSpec):
             L = design.inverse_l(model, lspec.gain, lspec.method)
         else:
             L = _tf(lspec)
+        notes = ()
+        if isinstance(q, LowpassSpec):
+            Q = design.butterworth_q(
+                q.cutoff_hz, q.order, mission.sample_time_s, q.zero_phase, q.edge
+            )
+            if q.zero_phase and mission.ilc.noise_robust:
+                Q, notes = _quietest_edge(mission, model, L, q)
+        else:
+            Q = _tf(q)
         comp = mission.ilc.compensator
         if comp is None:
-            return Design(model, plant, Q, L, None, None, "traditional ILC")
+            return Design(model, plant, Q, L, None, None, "traditional ILC", notes)
         kmn = (comp.k, comp.m, comp.n)
-        Delta = design.compensator(model, Q, L, *kmn)
+        # P̂L = g exactly when L is the exact inverse: eq. (12) is built with the pairs cancelled
+        Delta = design.compensator(model, Q, L, *kmn, pl_gain=design.exact_inverse_gain(model, L))
     except FilterError as exc:
         raise MissionError(
             [f"{mission.source}: ilc: expected a realisable design, got {exc}"]
         ) from exc
     k_m_n = f"k={kmn[0]}, m={kmn[1]}, n={kmn[2]}"
     label = f"design {comp.design} ({k_m_n})" if comp.design else f"custom Δ {k_m_n}"
-    return Design(model, plant, Q, L, Delta, kmn, label)
+    return Design(model, plant, Q, L, Delta, kmn, label, notes)
+
+
+def _quietest_edge(mission: Mission, model, L, q: LowpassSpec):
+    """noise_robust: the zero-phase edge rule whose finite-trial map converges and whose noise
+    gain (learned noise per unit of measurement noise, on the nominal model) is the smallest."""
+    n, skip = mission.n_samples, max(0, int(np.argmax(np.asarray(model.num) != 0.0)) - model.lead)
+    gains = {}
+    for edge in ("hold", "zero", "even", "odd"):
+        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, edge)
+        if design.finite_trial_check(model, Q, L, n).converges:
+            gains[edge] = (design.noise_gain(model, Q, L, n, skip), Q)
+    if not gains:
+        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, q.edge)
+        return Q, ()
+    best = min(gains, key=lambda k: gains[k][0])
+    listed = ", ".join(f"{k} {v[0]:.3g}" for k, v in gains.items())
+    return gains[best][1], (f"noise_robust: Q edge rule {best} (finite-trial noise gain {listed})",)
+
+
+def norm_resolution(mission: Mission) -> float:
+    """How finely ||e_j|| is measured: headings arrive as float32 radians, whose spacing at the
+    trial's largest heading is u; rounding moves each sample by at most u/2, the norm by at
+    most sqrt(N) u/2."""
+    r = np.asarray(mission.reference)
+    wrapped = np.abs((r + 180.0) % 360.0 - 180.0)
+    ulp_rad = float(np.spacing(np.float32(np.deg2rad(max(float(wrapped.max()), 1.0)))))
+    return 0.5 * np.rad2deg(ulp_rad) * np.sqrt(r.size)
+
+
+def model_delay(d: Design) -> int:
+    """Samples of the nominal model's pure delay: no command changes them."""
+    num = np.asarray(d.model.num)
+    return max(0, int(np.argmax(num != 0.0)) - d.model.lead)
 
 
 def learning_law(mission: Mission, d: Design) -> LearningLaw:
     ilc, safety = mission.ilc, mission.safety
+    robust = ilc.noise_robust
+    convergence = ilc.convergence
+    if robust and convergence == "plateau":
+        convergence = "averaged"
     return LearningLaw(
         Q=d.Q,
         L=d.L,
         Delta=d.Delta,
         sigma=ilc.sigma,
-        convergence=ilc.convergence,
+        convergence=convergence,
         plateau_tolerance=ilc.plateau_tolerance,
         plateau_trials=ilc.plateau_trials,
         guard=ilc.guard,
@@ -81,6 +123,9 @@ def learning_law(mission: Mission, d: Design) -> LearningLaw:
             safety.max_learning_signal_deg, safety.max_command_deviation_deg
         ),
         max_learning_step_deg=safety.max_learning_rate_deg_s * mission.sample_time_s,
+        norm_resolution=norm_resolution(mission),
+        skip_samples=model_delay(d) if robust else 0,
+        average_trials=ilc.average_trials if robust else 1,
     )
 
 

@@ -257,7 +257,7 @@ def test_load_mission_with_overrides_round_trips(tmp_path):
 
 KEYS_ILC = (
     "Q, L, compensator, sigma, convergence, plateau_tolerance, plateau_trials, trials, "
-    "guard, band_hz"
+    "guard, band_hz, noise_robust, average_trials"
 )
 KEYS_TOP = "name, sample_time_s, reference, model, ilc, vehicle, sitl, safety"
 WP = "  waypoints: [[0, 0], [1, 10], [2, 0]]\n"
@@ -493,7 +493,7 @@ BROKEN = [
     (
         "convergence",
         BASE + "  convergence: fast\n",
-        "m.yaml:13: ilc.convergence: expected one of paper, plateau, got 'fast'",
+        "m.yaml:13: ilc.convergence: expected one of paper, plateau, averaged, got 'fast'",
     ),
     (
         "transport",
