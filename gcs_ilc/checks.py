@@ -45,19 +45,44 @@ def predicted_final_errors(
     return dz.fixed_point_errors(P, d.model, d.Q, d.L, d.Delta, e0, updates)
 
 
+ROUNDING_RELATIVE = 1e-9
+"""Two predicted errors closer than this (relative) are equal to the arithmetic: the later is
+not growth but a Δ term that gains nothing."""
+
+_NAMES = ["e_0", "e_a", "e_b", "e_c", "e_d", "e_e"]
+
+
 def growth_failures(norms, where: str) -> list[str]:
-    """One line per predicted final error that is not below the one before it."""
-    names = ["e_0", "e_a", "e_b", "e_c", "e_d", "e_e"]
+    """One line per predicted final error that grows on the one before it: above it by more
+    than rounding (ROUNDING_RELATIVE), or not finite. Errors at the numerical floor never
+    count."""
     out = []
     if not norms:
         return out
     floor = NUMERICAL_FLOOR * norms[0]
     for i in range(1, len(norms)):
         prev, cur = norms[i - 1], norms[i]
-        if not np.isfinite(cur) or (cur >= prev and prev > floor):
+        if not np.isfinite(cur) or (cur > prev * (1 + ROUNDING_RELATIVE) and prev > floor):
             out.append(
-                f"predicted ||{names[i]}|| = {cur:.6g} is not below ||{names[i - 1]}|| = "
+                f"predicted ||{_NAMES[i]}|| = {cur:.6g} is not below ||{_NAMES[i - 1]}|| = "
                 f"{prev:.6g} on {where}"
+            )
+    return out
+
+
+def stagnation_warnings(norms, where: str) -> list[str]:
+    """One line per predicted final error equal to the one before it to rounding (above the
+    numerical floor): that step's Δ term changes nothing, and the guard withdraws it."""
+    out = []
+    if not norms:
+        return out
+    floor = NUMERICAL_FLOOR * norms[0]
+    for i in range(1, len(norms)):
+        prev, cur = norms[i - 1], norms[i]
+        if prev > floor and np.isfinite(cur) and abs(cur - prev) <= prev * ROUNDING_RELATIVE:
+            out.append(
+                f"predicted ||{_NAMES[i]}|| = {cur:.6g} equals ||{_NAMES[i - 1]}|| to rounding on "
+                f"{where}: that step's Δ term gains nothing (the guard withdraws it)"
             )
     return out
 
@@ -98,6 +123,7 @@ def run_checks(mission: Mission) -> CheckReport:
         norms = [float(np.linalg.norm(e)) for e in predicted_final_errors(mission, d, plant=plant)]
         (predicted_plant if plant else predicted).extend(norms)
         failures.extend(growth_failures(norms, where))
+        warnings.extend(stagnation_warnings(norms, where))
     if (
         mission.sitl.noise_std_deg > 0
         and not mission.sitl.noise_frozen

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs_ilc.checks import growth_failures, run_checks
+from gcs_ilc.checks import growth_failures, run_checks, stagnation_warnings
 from gcs_ilc.cli import main
 from gcs_ilc.mission import load_mission
 
@@ -89,5 +89,9 @@ def test_noise_robust_picks_the_quietest_edge_rule(capsys):
 
 def test_growth_failures_ignore_the_numerical_floor():
     assert growth_failures([100.0, 4.0, 1e-13, 2e-13], "m") == []
-    assert len(growth_failures([100.0, 4.0, 4.0], "m")) == 1
+    assert len(growth_failures([100.0, 4.0, 4.0 * (1 + 1e-6)], "m")) == 1
+    # equal to rounding: a Δ term that gains nothing, said, but not growth
+    assert growth_failures([100.0, 4.0, 4.0 * (1 + 1e-14)], "m") == []
+    assert len(stagnation_warnings([100.0, 4.0, 4.0 * (1 + 1e-14)], "m")) == 1
+    assert stagnation_warnings([100.0, 4.0, 1e-13, 1e-13], "m") == []
     assert len(growth_failures([100.0, 120.0, 3.0, 5.0], "m")) == 2

@@ -227,7 +227,9 @@ def test_a_design_that_fails_its_check_on_the_fit_is_not_flown(tmp_path, capsys)
     the fit is kept, and resume refuses the same way."""
     mission = _identify_mission(tmp_path, compensator="{design: 2}")
     out = tmp_path / "run"
-    argv = ["simulate", str(mission), "--out", str(out), "--set", "ilc.Q.lowpass.edge=odd"]
+    # noise_robust (scenario 2's) would pick the edge rule itself: keep the diverging odd one
+    odd = ["--set", "ilc.Q.lowpass.edge=odd", "--set", "ilc.noise_robust=false"]
+    argv = ["simulate", str(mission), "--out", str(out), *odd]
     assert main(argv) == 1
     captured = capsys.readouterr()
     assert "DIVERGES on this trial length" in captured.out
