@@ -248,7 +248,7 @@ def cmd_simulate(args) -> int:
 def cmd_fly(args) -> int:
     from gcs_ilc.flight import fly
 
-    return fly(args)
+    return fly(args, _campaign)
 
 
 def cmd_resume(args) -> int:
@@ -264,7 +264,7 @@ def cmd_resume(args) -> int:
         return _campaign(run, link, args.quiet, trials)
     from gcs_ilc.flight import fly_run
 
-    return fly_run(run, connect=args.connect, quiet=args.quiet, trials=trials)
+    return fly_run(run, _campaign, connect=args.connect, quiet=args.quiet, trials=trials)
 
 
 def _cannot_write(exc: OSError) -> int:

@@ -15,10 +15,17 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from gcs_ilc.errors import LinkError, MissionError
 from gcs_ilc.runs import RunFolder
+
+EXIT_STOPPED = 1  # the campaign stopped early (the CLI's exit status)
+
+# (run, link, quiet, trials) -> exit status: the CLI's campaign runner and reporter, passed in
+# so that this module never imports the CLI (which imports this module).
+CampaignRunner = Callable[..., int]
 
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
 
@@ -120,7 +127,7 @@ def _check_connection(url: str, backend: str, mission, flag: str | None) -> None
         raise MissionError([f"{where}: expected {expected}, got {url!r}"])
 
 
-def fly(args) -> int:
+def fly(args, campaign: CampaignRunner) -> int:
     from gcs_ilc.laws import build_design
     from gcs_ilc.mission import load_mission
 
@@ -157,11 +164,16 @@ def fly(args) -> int:
             "connection": args.connect or mission.vehicle.connection,
         },
     )
-    return fly_run(run, connect=args.connect, quiet=args.quiet, trials=args.trials)
+    return fly_run(run, campaign, connect=args.connect, quiet=args.quiet, trials=args.trials)
 
 
-def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, trials=None) -> int:
-    from gcs_ilc.cli import EXIT_STOPPED, _campaign
+def fly_run(
+    run: RunFolder,
+    campaign: CampaignRunner,
+    connect: str | None = None,
+    quiet: bool = False,
+    trials=None,
+) -> int:
     from gcs_ilc.link import open_link
 
     mission = run.mission
@@ -198,7 +210,7 @@ def fly_run(run: RunFolder, connect: str | None = None, quiet: bool = False, tri
                     f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}",
                     flush=True,
                 )
-            return _campaign(run, link, quiet, trials)
+            return campaign(run, link, quiet, trials)
         except LinkError as exc:
             run.set_status(f"stopped: {exc}")
             print(f"gcs-ilc: {exc}", file=sys.stderr)
