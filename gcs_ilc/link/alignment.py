@@ -9,9 +9,11 @@ the grid time lies outside the reports, the sample is NaN: never invented, never
 
 The alignment error of a sample is bounded by two terms, both measured from the reports:
 
-* interpolation: a curve with second derivative ``y''`` differs from its chord over an interval
-  of length ``h`` by at most ``h^2 / 8 * |y''|``; ``|y''|`` is the largest second divided
-  difference of the reports around the interval;
+* interpolation: a smooth curve differs from its chord over an interval of length ``h`` by at
+  most ``h^2 / 8 * |y''|``; a heading with a kink inside the interval (a slope change ``ds``,
+  e.g. a vehicle whose target changes at one instant) by up to ``h * ds / 4``. Both are covered
+  by ``h^2 / 2 * D``, ``D`` the largest second divided difference of the reports on either side
+  of the interval (at least ``ds / (2 h)`` across a kink, at least ``|y''|`` near a smooth one);
 * timing: an uncertainty ``dt`` of ``t0`` (clock offset, stamp resolution) moves the sample by
   at most ``dt * |y'|``, ``|y'|`` the slope of the bracketing interval.
 
@@ -134,5 +136,5 @@ def align_reports(
         f = (g - t[i]) / span
         out[k] = y[i] + f * (y[j] - y[i])
         slope = abs((y[j] - y[i]) / span)
-        err[k] = span * span / 8.0 * curv[i] + t0_uncertainty_ms * slope
+        err[k] = span * span / 2.0 * curv[i] + t0_uncertainty_ms * slope
     return Aligned(np.where(np.isnan(out), np.nan, _wrap(out)), err, grid, interval)

@@ -68,7 +68,9 @@ class AutopilotProfile:
     takeoff: TakeoffPlan
     setpoint_timeout_s: float | None  # follow mode left after this long without setpoints
     failsafe_param: str | None = None  # parameter naming the mode the timeout selects
-    failsafe_modes: dict = field(default_factory=dict, hash=False)  # param value -> mode
+    # param value -> the modes the failsafe may end in (PX4 falls back along a chain when the
+    # selected mode cannot run, e.g. Position mode without manual control)
+    failsafe_modes: dict = field(default_factory=dict, hash=False)
     failsafe_default: int | None = None  # the parameter's default value
     real: bool = True  # a real firmware (False: sitl-mock's ideal vehicle)
     echoes_targets: bool = False  # POSITION_TARGET_LOCAL_NED carries each step's yaw
@@ -95,14 +97,14 @@ class AutopilotProfile:
     def is_holding(self, custom_mode: int) -> bool:
         return int(custom_mode) in self.hold_modes
 
-    def expected_failsafe_mode(self, param_value: float | None) -> int | None:
-        """The mode the setpoint-timeout failsafe selects, given the parameter's value (None:
-        not read, the default is assumed); None when this firmware has no such failsafe or
-        the action is not a mode (terminate, disarm)."""
+    def expected_failsafe_modes(self, param_value: float | None) -> frozenset:
+        """The modes the setpoint-timeout failsafe can end in, given the parameter's value
+        (None: not read, the default is assumed); empty when this firmware has no such
+        failsafe or the action is not a mode (terminate, disarm)."""
         if self.failsafe_param is None:
-            return None
+            return frozenset()
         value = self.failsafe_default if param_value is None else int(round(param_value))
-        return self.failsafe_modes.get(value)
+        return self.failsafe_modes.get(value, frozenset())
 
     def judge_mode_change(
         self, mode: int, since_last_step_s: float, failsafe_param_value: float | None = None
@@ -112,14 +114,9 @@ class AutopilotProfile:
         setpoints at least as long as its timeout), else ``("pilot", text)``: someone else
         switched modes, and gcs-ilc never takes control back."""
         name = self.mode_name(mode)
-        expected = self.expected_failsafe_mode(failsafe_param_value)
+        expected = self.expected_failsafe_modes(failsafe_param_value)
         timeout = self.setpoint_timeout_s
-        if (
-            expected is not None
-            and int(mode) == expected
-            and timeout is not None
-            and since_last_step_s >= 0.8 * timeout
-        ):
+        if int(mode) in expected and timeout is not None and since_last_step_s >= 0.8 * timeout:
             return (
                 "link",
                 f"link lost: vehicle switched to {name}, its offboard-loss failsafe "
@@ -157,6 +154,15 @@ _PX4_MODES = {
     PX4_STABILIZED: "STABILIZED",
 }
 
+_PX4_FALLBACK = (
+    PX4_POSCTL,
+    PX4_ALTCTL,
+    PX4_STABILIZED,
+    PX4_AUTO_LOITER,
+    PX4_AUTO_RTL,
+    PX4_AUTO_LAND,
+)
+
 PX4 = AutopilotProfile(
     name="px4",
     modes=_PX4_MODES,
@@ -167,14 +173,16 @@ PX4 = AutopilotProfile(
     takeoff=TakeoffPlan(mode_before_arming=None, altitude_is_amsl=True),
     setpoint_timeout_s=1.0,  # COM_OF_LOSS_T default
     failsafe_param="COM_OBL_RC_ACT",
-    # COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold
+    # COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold; a mode
+    # that cannot run falls through to the next (failsafe/framework.cpp: PosCtrl -> AltCtrl ->
+    # Stab -> Hold -> RTL -> Land)
     failsafe_modes={
-        0: PX4_POSCTL,
-        1: PX4_ALTCTL,
-        2: PX4_STABILIZED,
-        3: PX4_AUTO_RTL,
-        4: PX4_AUTO_LAND,
-        5: PX4_AUTO_LOITER,
+        0: frozenset(_PX4_FALLBACK[0:]),
+        1: frozenset(_PX4_FALLBACK[1:]),
+        2: frozenset(_PX4_FALLBACK[2:]),
+        5: frozenset(_PX4_FALLBACK[3:]),
+        3: frozenset(_PX4_FALLBACK[4:]),
+        4: frozenset(_PX4_FALLBACK[5:]),
     },
     failsafe_default=0,
 )

@@ -33,7 +33,24 @@ def test_the_error_bound_holds_on_a_curve():
     truth = 20.0 * np.sin(w * a.grid_ms)
     actual = np.abs(a.heading_deg - truth)
     assert np.all(actual <= a.error_deg + 1e-12)
-    assert a.max_error_deg < 0.05  # and it is a useful bound, not a huge one
+    assert a.max_error_deg < 0.2  # and a useful bound: 1 % of the amplitude
+
+
+def test_the_error_bound_holds_across_kinks_at_px4_like_stamps():
+    """A heading linear between 100 ms grid instants with a slope change at each (what a vehicle
+    following a sampled target does), reported at 100 Hz with stamps 2.5 ms off the grid and
+    truncated to whole ms: the bound covers the truncation (t0 uncertainty 1 ms) and the kinks."""
+    rng = np.random.default_rng(3)
+    knots_t = np.arange(0.0, 3001.0, 100.0)
+    knots_y = np.cumsum(rng.normal(0.0, 2.0, knots_t.size))
+    true_t = np.arange(2.5, 3000.0, 10.0)
+    stamps = np.floor(true_t)
+    reported = np.interp(true_t, knots_t, knots_y)
+    a = align_reports(stamps, reported, 0.0, 100.0, 30, max_gap_ms=25.0, t0_uncertainty_ms=1.0)
+    truth = np.interp(a.grid_ms, knots_t, knots_y)
+    ok = np.isfinite(a.heading_deg)
+    assert ok[1:].all()  # sample 0 lies before the first report: NaN, not extrapolated
+    assert np.all(np.abs(a.heading_deg[ok] - truth[ok]) <= a.error_deg[ok] + 1e-12)
 
 
 def test_gaps_longer_than_allowed_are_nan_never_invented():

@@ -37,6 +37,8 @@ def test_px4_offboard_loss_reads_com_obl_rc_act():
     # the same mode while our setpoints were flowing: a pilot
     kind, text = p.PX4.judge_mode_change(p.PX4_POSCTL, since_last_step_s=0.1)
     assert kind == "pilot" and "POSCTL" in text
+    # without manual control Position mode cannot run: PX4 falls through to Hold (AUTO.LOITER)
+    assert p.PX4.judge_mode_change(p.PX4_AUTO_LOITER, since_last_step_s=1.5)[0] == "link"
     # COM_OBL_RC_ACT = 4 (Land): POSCTL is a pilot even after a gap, AUTO.LAND is the failsafe
     assert p.PX4.judge_mode_change(p.PX4_POSCTL, 5.0, failsafe_param_value=4)[0] == "pilot"
     assert p.PX4.judge_mode_change(p.PX4_AUTO_LAND, 5.0, failsafe_param_value=4)[0] == "link"
