@@ -1,0 +1,359 @@
+"""The stream transport on a real autopilot (PX4, ArduCopter): resting and trials.
+
+Every setpoint is SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED, type_mask 0x9F8: x, y, z of
+the hover point captured at the start of the campaign and the trial's heading as yaw (radians);
+velocity, acceleration and yaw rate ignored (``profiles.TYPE_MASK_POSITION_YAW``). The vehicle
+is put in the profile's follow mode (PX4 OFFBOARD after a primed stream; ArduCopter GUIDED
+before the stream, which it ignores in other modes).
+
+A real autopilot echoes no per-step target and stamps ATTITUDE on its own clock, so the
+response is placed on the trial's grid by interpolation (:mod:`gcs_ilc.link.alignment`):
+
+* lockstep (sitl-mock's test clock): a TIMESYNC request just before setpoint 0 is answered with
+  the vehicle time before its step, so setpoint 0 takes effect at ``t0 = tc1 + step``; each
+  setpoint is one step, confirmed by an ATTITUDE stamped at or after its step's start (or, when
+  those are lost, by the answer to a REQUEST_MESSAGE for ATTITUDE, which does not step the
+  clock); a TIMESYNC after the last setpoint proves that the vehicle made exactly one step per
+  setpoint (else the trial is invalid).
+* real time: setpoints on a drift-free schedule; ``t0`` = the first send on the vehicle's clock
+  (TIMESYNC offset) plus half the round trip, uncertain by half the round trip.
+
+Samples the vehicle did not report are NaN and make the trial invalid; the alignment error
+bound, the hover deviation (from LOCAL_POSITION_NED) and the clock evidence go into the record's
+``stats``. A mode change is read with the profile's failsafe rules.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
+from gcs_ilc.link import profiles, wire
+from gcs_ilc.link.alignment import align_reports
+from gcs_ilc.link.base import TrialRecord
+
+CMD_REQUEST_MESSAGE = 512
+MSG_ATTITUDE = 30
+STAMP_RESOLUTION_MS = 1.0  # time_boot_ms is truncated to whole milliseconds
+FOLLOW_TRIES = 5
+
+
+class _Reports:
+    """ATTITUDE and LOCAL_POSITION_NED as the vehicle stamped them."""
+
+    def __init__(self):
+        self.attitude: dict[int, float] = {}  # time_boot_ms -> wrapped heading deg
+        self.position: list[tuple[int, float, float, float]] = []
+        self.latest_t = -math.inf
+
+    def feed(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "ATTITUDE":
+            t = int(msg.time_boot_ms)
+            self.attitude.setdefault(t, wire.yaw_rad_to_heading_deg(msg.yaw))
+            self.latest_t = max(self.latest_t, t)
+        elif kind == "LOCAL_POSITION_NED":
+            self.position.append((int(msg.time_boot_ms), msg.x, msg.y, msg.z))
+
+    def latest_heading(self) -> float | None:
+        if not self.attitude:
+            return None
+        return self.attitude[max(self.attitude)]
+
+    def arrays(self):
+        t = np.array(sorted(self.attitude), dtype=float)
+        return t, np.array([self.attitude[int(x)] for x in t])
+
+
+KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC")
+
+
+class RealStream:
+    """Part of the pymavlink link (connection, commands, clock and flight ops)."""
+
+    _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
+
+    # ------------------------------------------------------------------ one setpoint
+    def _send_hover_setpoint(self, heading_deg: float) -> None:
+        h = self.hover
+        if h is None:
+            raise LinkError("no hover point: the campaign's start (prepare) did not run")
+        st = self._state
+        self._send(
+            "set_position_target_local_ned",
+            0,
+            st.system_id,
+            st.component_id,
+            profiles.MAV_FRAME_LOCAL_NED,
+            profiles.TYPE_MASK_POSITION_YAW,
+            h.north_m,
+            h.east_m,
+            h.down_m,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            wire.heading_to_yaw_rad(heading_deg),
+            0.0,
+        )
+        self._last_setpoint_at = time.monotonic()
+
+    def _drain_reports(self, q, reports: _Reports, linger_s: float = 0.0) -> None:
+        end = time.monotonic() + linger_s
+        while (msg := self._get(q, end - time.monotonic())) is not None:
+            reports.feed(msg)
+
+    def _sync_step_clock(self, q) -> float:
+        """Lockstep: one TIMESYNC step; returns (and keeps) the vehicle time of the next step."""
+        r = self._timesync(q)
+        if r is None:
+            raise LinkError("lockstep: no answer to TIMESYNC (link lost)")
+        return self._vehicle_next_ms  # set by _timesync: the time after that step
+
+    def _step_setpoint(self, q, reports: _Reports, heading_deg: float, give_up_s: float) -> bool:
+        """Lockstep: one setpoint, one step. True once the vehicle made the step (an ATTITUDE
+        stamped at or after the step's start); a setpoint is sent again only when a probe shows
+        that the clock did not move. False when nothing came back within ``give_up_s``."""
+        if self._vehicle_next_ms is None:
+            self._sync_step_clock(q)
+        start_ms = self._vehicle_next_ms
+        give_up = time.monotonic() + give_up_s
+        self._send_hover_setpoint(heading_deg)
+        deadline = time.monotonic() + self._step_timeout()
+        probed = False
+        while True:
+            if reports.latest_t >= start_ms:
+                self._vehicle_next_ms = start_ms + self.step_ms
+                return True
+            msg = self._get(q, min(deadline, give_up) - time.monotonic())
+            now = time.monotonic()
+            if msg is not None:
+                reports.feed(msg)
+                if (
+                    probed
+                    and msg.get_type() == "ATTITUDE"
+                    and msg.time_boot_ms < start_ms - self.step_ms / 2
+                ):
+                    probed = False  # the clock has not moved: the setpoint was lost
+                    self._send_hover_setpoint(heading_deg)
+                    deadline = now + self._step_timeout()
+                continue
+            if now >= give_up:
+                return False
+            self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+            probed = True
+            deadline = now + self._step_timeout()
+
+    # ------------------------------------------------------------------ follow mode
+    def _judge(self, mode: int, since_setpoint_s: float) -> tuple[str, str]:
+        return self.profile.judge_mode_change(mode, since_setpoint_s, self.failsafe_param_value)
+
+    def _since_setpoint_s(self, reports: _Reports, last_setpoint_ms: float | None) -> float:
+        wall = time.monotonic() - self._last_setpoint_at
+        if self.lockstep and last_setpoint_ms is not None and reports.latest_t > -math.inf:
+            return max(0.0, (reports.latest_t - last_setpoint_ms) / 1000.0)
+        return wall
+
+    def _rest_real(self, heading_deg, tolerance_deg, samples, timeout_s) -> float:
+        """Hold the hover point with yaw ``heading_deg`` in the follow mode until the reported
+        heading changed by less than ``tolerance_deg`` over ``samples`` consecutive steps."""
+        p = self.profile
+        self._require_link("rest_at")
+        deadline = time.monotonic() + timeout_s
+        ts = self.sample_time_s
+        follow = p.follow_mode
+        if p.takeoff.mode_before_arming == follow and self._fresh_mode() != follow:
+            # ArduCopter uses setpoints only in GUIDED: be there before the stream
+            self._set_mode(follow, f"set mode {p.mode_name(follow)}")
+        reports = _Reports()
+        last_h = None
+        settled = primed = tries = 0
+        asked = self._fresh_mode() == follow
+        next_send = time.monotonic()
+        with self._subscribe(*KINDS) as q:
+            while True:
+                now = time.monotonic()
+                if now > deadline:
+                    raise LinkError(
+                        f"rest_at {heading_deg:.3f} deg: not settled within {timeout_s:g} s"
+                    )
+                problem = self._link_problem()
+                if problem:
+                    raise LinkError(f"rest_at: {problem}")
+                if self.lockstep:
+                    if not self._step_setpoint(q, reports, heading_deg, 3.0):
+                        raise LinkError("rest_at: the vehicle made no step on our setpoints")
+                else:
+                    if now >= next_send:
+                        self._send_hover_setpoint(heading_deg)
+                        next_send = max(next_send + ts, now)
+                    self._drain_reports(q, reports, max(0.0, next_send - time.monotonic()))
+                primed += 1
+                mode = self._fresh_mode()
+                if mode != follow:
+                    if asked:
+                        kind, text = self._judge(mode, self._since_setpoint_s(reports, None))
+                        if kind == "pilot":
+                            raise PilotTookOver(f"rest_at: {text}")
+                        asked = False  # the failsafe took it: prime again, ask again
+                        primed = 0
+                    if primed >= 2:
+                        tries += 1
+                        try:
+                            self._set_mode(follow, f"set mode {p.mode_name(follow)}")
+                            asked = True
+                        except VehicleRefused as exc:
+                            if tries >= FOLLOW_TRIES or exc.result not in (
+                                "MAV_RESULT_DENIED",
+                                "MAV_RESULT_TEMPORARILY_REJECTED",
+                            ):
+                                raise
+                            primed = 0
+                    settled = 0
+                    continue
+                h = reports.latest_heading()
+                if h is None:
+                    continue
+                if last_h is not None and abs(wire.wrap_deg(h - last_h)) < tolerance_deg:
+                    settled += 1
+                else:
+                    settled = 0
+                last_h = h
+                if settled >= samples:
+                    self._rest_heading_deg = float(heading_deg)
+                    return h
+
+    # ------------------------------------------------------------------ a trial
+    def _fly_stream_real(self, commands, stats, progress) -> TrialRecord:
+        n = len(commands)
+        reasons: list[str] = []
+        reports = _Reports()
+        follow = self.profile.follow_mode
+        t0 = None
+        t0_unc = STAMP_RESOLUTION_MS
+        flown = 0
+        last_setpoint_ms = None
+        with self._subscribe(*KINDS) as q:
+            try:
+                if self._fresh_mode() != follow:
+                    raise LinkError(
+                        f"vehicle in {self.profile.mode_name(self._fresh_mode())}, "
+                        f"not {self.profile.mode_name(follow)}: call rest_at first"
+                    )
+                if self.lockstep:
+                    t0 = self._sync_step_clock(q)
+                    stats["t0_from"] = "TIMESYNC before setpoint 0 (lockstep)"
+                else:
+                    off = self._clock_offset_ms()
+                    if off is None:
+                        raise LinkError("no answer to TIMESYNC: the vehicle clock is unknown")
+                    offset_ms, t0_unc = off
+                    one_way_ms = t0_unc - STAMP_RESOLUTION_MS  # half the round trip
+                    stats["t0_from"] = "TIMESYNC offset + half round trip (real time)"
+                start = time.monotonic() + self.sample_time_s
+                for k, c in enumerate(commands):
+                    if self.lockstep:
+                        last_setpoint_ms = self._vehicle_next_ms
+                        if not self._step_setpoint(q, reports, c, 3.0):
+                            reasons.append(
+                                self._link_problem()
+                                or f"link lost: no vehicle step for setpoint {k} within 3 s"
+                            )
+                            break
+                    else:
+                        due = start + k * self.sample_time_s
+                        self._drain_reports(q, reports, max(0.0, due - time.monotonic()))
+                        sent = time.monotonic()
+                        self._send_hover_setpoint(c)
+                        if k == 0:
+                            t0 = 1000.0 * sent + offset_ms + one_way_ms
+                    flown = k + 1
+                    mode = self._fresh_mode()
+                    if mode != follow:
+                        kind, text = self._judge(
+                            mode, self._since_setpoint_s(reports, last_setpoint_ms)
+                        )
+                        if kind == "pilot":
+                            stats["pilot_took_over"] = True
+                        reasons.append(text)
+                        break
+                    problem = self._link_problem()
+                    if problem:
+                        reasons.append(problem)
+                        break
+                    if progress is not None and (k % 50 == 0 or k == n - 1):
+                        progress(k + 1, n)
+                if self.lockstep and not reasons:
+                    end = self._timesync(q)
+                    expect = t0 + n * self.step_ms
+                    if end is None:
+                        reasons.append("link lost: no answer to TIMESYNC after the trial")
+                    elif abs(end.vehicle_ms - expect) > 0.5:
+                        steps = (end.vehicle_ms - t0) / self.step_ms
+                        reasons.append(
+                            f"the vehicle made {steps:.0f} steps for {n} setpoints "
+                            "(a setpoint sent again after its step was lost)"
+                        )
+                    else:
+                        self._vehicle_next_ms = end.vehicle_ms + self.step_ms
+                    self._drain_reports(q, reports)
+                else:
+                    self._drain_reports(q, reports, linger_s=2 * self.sample_time_s + 0.05)
+            except LinkError as exc:
+                reasons.append(self._link_problem() or str(exc))
+        return self._judge_real_record(commands, reports, t0, t0_unc, flown, reasons, stats)
+
+    def _judge_real_record(self, commands, reports, t0, t0_unc, flown, reasons, stats):
+        n = len(commands)
+        ts_ms = self.sample_time_s * 1000.0
+        heading = np.full(n, np.nan)
+        vtime = np.full(n, -1, dtype=np.int64)
+        if t0 is not None:
+            t, h = reports.arrays()
+            interval = self.attitude_interval_ms or ts_ms / 2
+            max_gap = min(ts_ms, 3.0 * interval)
+            a = align_reports(t, h, t0, ts_ms, n, max_gap, t0_unc)
+            stats.update(a.stats())
+            stats["alignment_t0_uncertainty_ms"] = t0_unc
+            stats["vehicle_t0_ms"] = t0
+            heading = a.heading_deg.copy()
+            ok = np.isfinite(heading)
+            vtime[ok] = np.round(a.grid_ms[ok]).astype(np.int64)
+            if flown < n:
+                heading[flown:] = np.nan
+                vtime[flown:] = -1
+            missing = int(np.count_nonzero(np.isnan(heading[:flown])))
+            if missing > self.max_missing_samples and not reasons:
+                first = int(np.flatnonzero(np.isnan(heading[:flown]))[0])
+                reasons.append(
+                    f"{missing} of {n} samples not reported by the vehicle (first at sample "
+                    f"{first}; gaps over {max_gap:.0f} ms are not interpolated)"
+                )
+            # how far the vehicle strayed from the hover point during the trial
+            end_ms = t0 + n * ts_ms
+            d = [
+                self.hover.distance_m(x, y, z)
+                for (tp, x, y, z) in reports.position
+                if t0 - ts_ms <= tp <= end_ms
+            ]
+            if d:
+                stats["hover_deviation_m_max"] = float(max(d))
+        elif not reasons:
+            reasons.append("no trial start on the vehicle clock")
+        if flown < n and not reasons:
+            reasons.append(f"trial stopped at sample {flown} of {n}")
+        stats.setdefault("pilot_took_over", False)
+        stats["autopilot"] = self.profile.name
+        return TrialRecord(
+            heading_deg=heading,
+            vehicle_time_ms=vtime,
+            valid=not reasons,
+            reason="; ".join(reasons),
+            target_echo_deg=None,
+            stats=stats,
+        )
