@@ -149,6 +149,9 @@ class RealStream:
             probed = True
             deadline = now + self._step_timeout()
 
+    def _before_real_trial(self, q, reports: _Reports) -> None:
+        """Hook: what a backend must do right before a trial's first setpoint (nothing here)."""
+
     # ------------------------------------------------------------------ follow mode
     def _judge(self, mode: int, since_setpoint_s: float) -> tuple[str, str]:
         return self.profile.judge_mode_change(mode, since_setpoint_s, self.failsafe_param_value)
@@ -245,6 +248,7 @@ class RealStream:
                         f"vehicle in {self.profile.mode_name(self._fresh_mode())}, "
                         f"not {self.profile.mode_name(follow)}: call rest_at first"
                     )
+                self._before_real_trial(q, reports)
                 if self.lockstep:
                     t0 = self._sync_step_clock(q)
                     stats["t0_from"] = "TIMESYNC before setpoint 0 (lockstep)"
@@ -349,6 +353,10 @@ class RealStream:
             reasons.append(f"trial stopped at sample {flown} of {n}")
         stats.setdefault("pilot_took_over", False)
         stats["autopilot"] = self.profile.name
+        if self.hover is not None:
+            stats["hover_north_m"] = self.hover.north_m
+            stats["hover_east_m"] = self.hover.east_m
+            stats["hover_down_m"] = self.hover.down_m
         return TrialRecord(
             heading_deg=heading,
             vehicle_time_ms=vtime,
