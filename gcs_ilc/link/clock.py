@@ -2,7 +2,8 @@
 
 TIMESYNC (MAVLink's time synchronisation): a request carries ``tc1 = 0`` and ``ts1`` = our time
 in ns; the vehicle answers ``tc1`` = its own clock in ns and ``ts1`` echoed (ArduPilot
-``GCS_MAVLINK::handle_timesync``: ``tc1 = AP_HAL::micros64() * 1000``; PX4 answers the same way).
+``GCS_MAVLINK::handle_timesync``: ``tc1 = AP_HAL::micros64() * 1000``; PX4
+``MavlinkTimesync::handle_message``: ``tc1 = hrt_absolute_time() * 1000``).
 In real time the offset between the clocks is ``tc1 - (ts1 + now) / 2``, good to half the round
 trip. Against sitl-mock's px4 / ardupilot personalities in lockstep each request also advances
 the vehicle's clock by one step and the answer carries the time before that step (the lockstep
