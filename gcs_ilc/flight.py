@@ -21,7 +21,7 @@ from pathlib import Path
 from gcs_ilc.errors import LinkError, MissionError
 from gcs_ilc.runs import RunFolder
 
-EXIT_STOPPED = 1  # the campaign stopped early (the CLI's exit status)
+EXIT_OK, EXIT_STOPPED = 0, 1  # done / stopped early (the CLI's exit statuses)
 
 # (run, link, quiet, trials) -> exit status: the CLI's campaign runner and reporter, passed in
 # so that this module never imports the CLI (which imports this module).
@@ -167,6 +167,21 @@ def fly(args, campaign: CampaignRunner) -> int:
     return fly_run(run, campaign, connect=args.connect, quiet=args.quiet, trials=args.trials)
 
 
+def _finish(link, land: bool, quiet: bool) -> int:
+    """After a completed campaign on a real autopilot: land, or leave it holding."""
+    if not land:
+        link.hold()
+        return EXIT_OK
+    try:
+        done = link.land()
+    except LinkError as exc:
+        print(f"gcs-ilc: the campaign is done, landing failed: {exc}", file=sys.stderr)
+        return EXIT_STOPPED
+    if not quiet:
+        print(f"end: {done}", flush=True)
+    return EXIT_OK
+
+
 def fly_run(
     run: RunFolder,
     campaign: CampaignRunner,
@@ -211,7 +226,14 @@ def fly_run(
                     f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}",
                     flush=True,
                 )
-            return campaign(run, link, quiet, trials)
+            v = mission.vehicle
+            started = link.prepare(v.start, v.takeoff_altitude_m, mission.sample_time_s)
+            if started and not quiet:
+                print(f"start: {started}", flush=True)
+            rc = campaign(run, link, quiet, trials)
+            if rc == EXIT_OK and started is not None:
+                return _finish(link, v.land_at_end, quiet)
+            return rc
         except LinkError as exc:
             run.set_status(f"stopped: {exc}")
             print(f"gcs-ilc: {exc}", file=sys.stderr)

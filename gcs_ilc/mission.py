@@ -51,6 +51,8 @@ L_METHODS = ("auto", "exact", "zpetc")
 CONVERGENCE_RULES = ("paper", "plateau")
 BACKENDS = ("pymavlink", "mavsdk")
 TRANSPORTS = ("upload", "stream")
+STARTS = ("airborne", "takeoff")
+AUTOPILOTS = ("ideal", "px4", "ardupilot")
 GRID_TOLERANCE = 1e-9  # |t/Ts - round(t/Ts)| below this counts as on the sample grid
 MAX_SAMPLES = 1_000_000
 MAX_LOWPASS_ORDER = 10
@@ -171,6 +173,10 @@ class VehicleSpec:
     link_timeout_s: float = 30.0
     trial_retries: int = 3
     lockstep: bool | None = None
+    # a real autopilot: start from a hover it is already in, or take off (takeoff_altitude_m)
+    start: str = "airborne"
+    takeoff_altitude_m: float | None = None
+    land_at_end: bool = False
 
 
 @dataclass(frozen=True)
@@ -180,6 +186,8 @@ class SitlSpec:
     noise_frozen: bool = False
     seed: int = 1
     initial_heading_deg: float | None = None
+    autopilot: str = "ideal"  # the embedded sitl-mock's personality
+    yaw_rate_limit_deg_s: float | None = None  # px4/ardupilot: None = the firmware default
 
 
 @dataclass(frozen=True)
@@ -1150,6 +1158,9 @@ class _Checker:
             "link_timeout_s",
             "trial_retries",
             "lockstep",
+            "start",
+            "takeoff_altitude_m",
+            "land_at_end",
         )
         m = self.mapping(path, v, keys)
         if m is None:
@@ -1205,8 +1216,21 @@ class _Checker:
             lockstep = self.boolean(path + ("lockstep",), lockstep)
             if lockstep is None:
                 lockstep = _MISSING
+        start = g(m, path, "start", "airborne", self.choice, STARTS)
+        takeoff_alt = m.get("takeoff_altitude_m")
+        if takeoff_alt is not None:
+            takeoff_alt = self.number(path + ("takeoff_altitude_m",), takeoff_alt, gt=0)
+            if takeoff_alt is None:
+                takeoff_alt = _MISSING
+        elif start == "takeoff":
+            self.missing(
+                path + ("takeoff_altitude_m",),
+                "a number > 0 (metres above the ground) when vehicle.start is takeoff",
+            )
+            takeoff_alt = _MISSING
+        land = g(m, path, "land_at_end", False, self.boolean)
         vals = (conn, backend, transport, tol, samples, rest_to, conn_to, link_to, retries)
-        if None in vals or _MISSING in (key_file, key_env, lockstep):
+        if None in vals + (start, land) or _MISSING in (key_file, key_env, lockstep, takeoff_alt):
             return None
         return VehicleSpec(
             connection=conn,
@@ -1221,11 +1245,22 @@ class _Checker:
             link_timeout_s=link_to,
             trial_retries=retries,
             lockstep=lockstep,
+            start=start,
+            takeoff_altitude_m=takeoff_alt,
+            land_at_end=land,
         )
 
     def sitl(self, v, model: FilterSpec | None) -> SitlSpec | None:
         path = ("sitl",)
-        keys = ("plant", "noise_std_deg", "noise_frozen", "seed", "initial_heading_deg")
+        keys = (
+            "plant",
+            "noise_std_deg",
+            "noise_frozen",
+            "seed",
+            "initial_heading_deg",
+            "autopilot",
+            "yaw_rate_limit_deg_s",
+        )
         m = self.mapping(path, v, keys)
         if m is None:
             return None
@@ -1240,10 +1275,22 @@ class _Checker:
             h0 = self.number(path + ("initial_heading_deg",), h0)
             if h0 is None:
                 h0 = _MISSING
-        if None in (plant, noise, frozen, seed) or h0 is _MISSING:
+        autopilot = self.get(m, path, "autopilot", "ideal", self.choice, AUTOPILOTS)
+        limit = m.get("yaw_rate_limit_deg_s")
+        if limit is not None:
+            limit = self.number(path + ("yaw_rate_limit_deg_s",), limit, ge=0)
+            if limit is None:
+                limit = _MISSING
+        if None in (plant, noise, frozen, seed, autopilot) or _MISSING in (h0, limit):
             return None
         return SitlSpec(
-            plant=plant, noise_std_deg=noise, noise_frozen=frozen, seed=seed, initial_heading_deg=h0
+            plant=plant,
+            noise_std_deg=noise,
+            noise_frozen=frozen,
+            seed=seed,
+            initial_heading_deg=h0,
+            autopilot=autopilot,
+            yaw_rate_limit_deg_s=limit,
         )
 
     def safety(self, v) -> SafetySpec | None:
@@ -1396,6 +1443,9 @@ def mission_to_yaml(mission: Mission) -> str:
             "link_timeout_s": v.link_timeout_s,
             "trial_retries": v.trial_retries,
             "lockstep": v.lockstep,
+            "start": v.start,
+            "takeoff_altitude_m": v.takeoff_altitude_m,
+            "land_at_end": v.land_at_end,
         },
         "sitl": {
             "plant": _filter_dict(s.plant, False),
@@ -1403,6 +1453,8 @@ def mission_to_yaml(mission: Mission) -> str:
             "noise_frozen": s.noise_frozen,
             "seed": s.seed,
             "initial_heading_deg": s.initial_heading_deg,
+            "autopilot": s.autopilot,
+            "yaw_rate_limit_deg_s": s.yaw_rate_limit_deg_s,
         },
         "safety": {
             f: getattr(mission.safety, f)

@@ -87,6 +87,19 @@ class VehicleLink(abc.ABC):
         only when the vehicle cannot be reached at all, VehicleRefused when it refuses the
         trial (e.g. a mission upload it denies)."""
 
+    def prepare(  # noqa: B027 - a vehicle without a start rule (simulated, ideal) does nothing
+        self, start: str, takeoff_altitude_m: float | None, sample_time_s: float
+    ) -> str | None:
+        """Get the vehicle ready for the campaign: ``start`` is ``"airborne"`` (refuse, raising
+        LinkError before any motor command, unless armed, in the air and holding) or
+        ``"takeoff"`` (arm, take off to ``takeoff_altitude_m``, wait for it). Returns one line
+        saying what was done, or None when this vehicle has no such step."""
+        return None
+
+    def land(self) -> str | None:  # noqa: B027
+        """Land and wait until on the ground; one line, or None when not applicable."""
+        return None
+
     @abc.abstractmethod
     def hold(self) -> None:
         """Stop commanding and leave the vehicle holding (AUTO.LOITER). Never raises."""

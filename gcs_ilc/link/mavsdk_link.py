@@ -46,15 +46,12 @@ from contextlib import contextmanager
 from urllib.parse import urlsplit
 
 from gcs_ilc.errors import LinkError, VehicleRefused
-from gcs_ilc.link import wire
+from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.base import VehicleInfo
-from gcs_ilc.link.pymavlink_link import (
-    GIVE_UP_S,
-    LINK_TIMEOUT_S,
-    PymavlinkLink,
-    _Steps,
-    item_tuple,
-)
+from gcs_ilc.link.mav import GIVE_UP_S, LINK_TIMEOUT_S
+from gcs_ilc.link.mission_transfer import item_tuple
+from gcs_ilc.link.pymavlink_link import PymavlinkLink
+from gcs_ilc.link.telemetry import _Steps
 from gcs_ilc.link.tlog import split_packets
 
 log = logging.getLogger(__name__)
@@ -67,6 +64,19 @@ _MESSAGES = (
     "NAMED_VALUE_INT",
     "MISSION_ITEM_REACHED",
     "COMMAND_ACK",
+    # a real PX4: its identity, the clock, start / takeoff / landing, parameters
+    "AUTOPILOT_VERSION",
+    "TIMESYNC",
+    "LOCAL_POSITION_NED",
+    "EXTENDED_SYS_STATE",
+    "GLOBAL_POSITION_INT",
+    "HOME_POSITION",
+    "STATUSTEXT",
+    "PARAM_VALUE",
+)
+NO_ARDUPILOT = (
+    "the mavsdk backend flies PX4 only: MAVSDK's offboard and action calls for ArduPilot were "
+    "not verified against ArduCopter's GUIDED mode here; use --backend pymavlink"
 )
 _REFUSALS = (
     "DENIED",
@@ -226,6 +236,8 @@ class MavsdkLink(PymavlinkLink):
 
             autopilot = self._system.autopilot_type()
             sysid = self._system.get_system_id()
+        if autopilot == Autopilot.ARDUPILOT:
+            raise LinkError(f"vehicle {sysid} on {self.url} is ArduPilot: {NO_ARDUPILOT}")
         if autopilot != Autopilot.PX4:
             raise LinkError(
                 f"vehicle {sysid} on {self.url}: expected a PX4 autopilot "
@@ -233,8 +245,11 @@ class MavsdkLink(PymavlinkLink):
             )
         with self._state_lock:
             self._state.system_id, self._state.component_id = sysid, 1
+        version = self._request_autopilot_version()
+        self.profile = self._choose_profile(profiles.MAV_AUTOPILOT_PX4, version)
+        self._check_transport(sysid, 1)
         self.info = VehicleInfo(
-            system_id=sysid, component_id=1, autopilot="px4", description="via MAVSDK"
+            system_id=sysid, component_id=1, autopilot=self.profile.name, description="via MAVSDK"
         )
         return self.info
 
@@ -333,7 +348,49 @@ class MavsdkLink(PymavlinkLink):
 
     # ------------------------------------------------------------------ primitives
     def _send(self, name: str, *args) -> None:
-        raise LinkError(f"mavsdk backend: no raw {name} (internal error)")
+        """A message MAVSDK has no call for (TIMESYNC, PARAM_REQUEST_READ), through
+        MavlinkDirect: pymavlink encodes the fields, MavlinkDirect sends them."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        from gcs_ilc.link.mav import mavlink
+
+        msg = getattr(mavlink, f"MAVLink_{name}_message")(*args)
+        fields = {}
+        for f in msg.fieldnames:
+            v = getattr(msg, f)
+            fields[f] = v.decode(errors="replace").rstrip("\x00") if isinstance(v, bytes) else v
+        st = self._state
+        message = MavlinkMessage(
+            message_name=msg.msgname,
+            system_id=245,
+            component_id=190,
+            target_system_id=st.system_id,
+            target_component_id=st.component_id,
+            fields_json=json.dumps(fields),
+        )
+        with self._io(msg.msgname):
+            self._plugins["direct"].send_message(message)
+
+    def _send_hover_setpoint(self, heading_deg: float) -> None:
+        """The hover point and the heading through MAVSDK's offboard API (PositionNedYaw: the
+        same SET_POSITION_TARGET_LOCAL_NED, type_mask 0x9F8, yaw as float32 degrees)."""
+        from mavsdk.plugins.offboard import PositionNedYaw
+
+        h = self.hover
+        if h is None:
+            raise LinkError("no hover point: the campaign's start (prepare) did not run")
+        with self._io("offboard setpoint"):
+            self._plugins["offboard"].set_position_ned(
+                PositionNedYaw(h.north_m, h.east_m, h.down_m, wire.wrap_deg(heading_deg))
+            )
+        self._last_setpoint_at = time.monotonic()
+
+    def _before_real_trial(self, q, reports) -> None:
+        # MAVSDK re-sends the last setpoint 50 ms after the latest set_position_ned, and each
+        # re-send is a step in lockstep: one more rest step right before the trial restarts
+        # that timer, so only the trial's own setpoints step the vehicle during it.
+        if self.lockstep:
+            self._step_setpoint(q, reports, self._rest_heading_deg, 1.0)
 
     def _send_setpoint(self, heading_deg: float):
         from mavsdk.plugins.offboard import PositionNedYaw
@@ -374,17 +431,23 @@ class MavsdkLink(PymavlinkLink):
             self._plugins["action"].arm()
 
     def _set_mode(self, custom_mode: int, what: str):
+        if custom_mode not in (wire.CUSTOM_MODE_OFFBOARD, wire.CUSTOM_MODE_LOITER):
+            # no MAVSDK call to switch to it and stay in offboard's good books: stop offboard
+            # first (if it runs), then the mode by MAV_CMD_DO_SET_MODE through MavlinkDirect
+            with self._io(what):
+                if self._plugins["offboard"].is_active():
+                    self._plugins["offboard"].stop()
+            super()._set_mode(custom_mode, what)
+            return
         with self._io(what):
             if custom_mode == wire.CUSTOM_MODE_OFFBOARD:
                 self._plugins["offboard"].start()
-            elif custom_mode == wire.CUSTOM_MODE_LOITER:
+            else:
                 offboard = self._plugins["offboard"]
                 if offboard.is_active():
                     offboard.stop()  # stops the 50 ms re-sending too; asks for Hold
                 else:
                     self._plugins["action"].hold()
-            else:
-                raise LinkError(f"{what}: no MAVSDK call for {wire.px4_mode_name(custom_mode)}")
         self._note_mode(custom_mode)
 
     def _before_lockstep_stream(self, q) -> None:

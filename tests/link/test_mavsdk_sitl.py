@@ -37,7 +37,7 @@ def test_trials_match_the_plant(mock_factory, transport, tmp_path):
     tol = F32_DEG if transport == "upload" else MAVSDK_STREAM_DEG
     try:
         info = link.connect(timeout_s=5)
-        assert (info.system_id, info.autopilot) == (1, "px4")
+        assert (info.system_id, info.autopilot) == (1, "ideal")
         link.set_tlog(tmp_path / "t.tlog")
         for amp in (5.0, 30.0):
             # float32 ATTITUDE hides per-step changes under ~1.4e-5 deg: ask for a long run

@@ -47,7 +47,7 @@ def test_trial_matches_the_plant(mock_factory, transport, tmp_path):
     link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
     try:
         info = link.connect(timeout_s=5)
-        assert (info.system_id, info.component_id, info.autopilot) == (1, 1, "px4")
+        assert (info.system_id, info.component_id, info.autopilot) == (1, 1, "ideal")
         assert abs(link.rest_at(h0, 1e-6, 5, 5.0) - h0) < F32_DEG
         tlog = tmp_path / "trial.tlog"
         link.set_tlog(tlog)
@@ -148,7 +148,9 @@ def test_signing(mock_factory, key_file):
     unsigned = open_link(mock.url_for_pymavlink, transport="stream", lockstep=True)
     try:
         unsigned.connect(timeout_s=5)  # the vehicle's signed heartbeats are readable
-        with pytest.raises(LinkError, match="no step on our setpoints|no COMMAND_ACK"):
+        with pytest.raises(
+            LinkError, match="no step on our setpoints|no COMMAND_ACK|no answer to TIMESYNC"
+        ):
             unsigned.rest_at(h0, 1e-6, 5, 1.0)
     finally:
         unsigned.close()

@@ -16,6 +16,11 @@ reference:
 model:
   num: [0, 0.01241]
   den: [0.9829, -1.775, 0.8041]
+ilc:
+  Q: {lowpass: {cutoff_hz: 0.6, order: 2}}
+  L: {inverse_of: model}
+  compensator: {design: 2}
+  trials: 5
 """
 
 

@@ -1,0 +1,398 @@
+"""MAVLink connection and heartbeat: the mavutil link, the reader and heartbeat threads, the
+vehicle's identity and mode, subscriptions, and the one place backend errors become LinkError."""
+
+from __future__ import annotations
+
+import math
+import queue
+import struct
+import threading
+import time
+from collections import deque
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs_ilc.errors import LinkError
+from gcs_ilc.link import profiles
+from gcs_ilc.link.base import VehicleInfo
+from gcs_ilc.link.mav import (
+    HEARD_WITHIN_S,
+    HEARTBEAT_PERIOD_S,
+    LINK_TIMEOUT_S,
+    REPLY_GAP_S,
+    mavlink,
+    mavutil,
+)
+from gcs_ilc.link.telemetry import _Steps
+from gcs_ilc.link.tlog import TlogWriter
+
+
+def _verify_first_check_signature(self, msgbuf, src_system, src_component):
+    """MAVLink 2 signature check that verifies the HMAC before it stores the stream's timestamp
+    (pymavlink 2.4.50 stores first, so one forged packet with a future timestamp would lock the
+    real sender out; the C library verifies first)."""
+    signing = self.signing
+    tlow, thigh = struct.unpack("<IH", msgbuf[-12:-6])
+    timestamp = tlow + (thigh << 32)
+    link_id = msgbuf[-13]
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(signing.secret_key)
+    h.update(msgbuf[:-6])
+    if h.digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    stream_key = (link_id, src_system, src_component)
+    last = signing.stream_timestamps.get(stream_key)
+    if last is not None:
+        if timestamp <= last:
+            return False
+    elif timestamp + 6000 * 1000 < signing.timestamp:
+        return False
+    signing.stream_timestamps[stream_key] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
+@dataclass
+class _VehicleState:
+    system_id: int = 0
+    component_id: int = 0
+    autopilot: int = -1
+    custom_mode: int = -1
+    base_mode: int = 0
+    last_heartbeat: float = -math.inf  # monotonic wall clock
+    heartbeats: int = 0
+    heartbeat_times: deque = field(default_factory=lambda: deque(maxlen=64))  # monotonic
+
+
+IDEAL_UID = 0x5157_4D4F_434B_0001  # sitl-mock's ideal vehicle (AUTOPILOT_VERSION.uid)
+
+
+class ConnectionService:
+    """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    # ------------------------------------------------------------------ backend boundary
+    @contextmanager
+    def _io(self, what: str):
+        """The one place where backend exceptions become LinkError."""
+        try:
+            yield
+        except (LinkError, KeyboardInterrupt):
+            raise
+        except (OSError, ValueError, TypeError, struct.error, EOFError) as exc:
+            raise LinkError(f"{what} on {self.url}: {type(exc).__name__}: {exc}") from exc
+        except Exception as exc:  # serial.SerialException and friends
+            raise LinkError(f"{what} on {self.url}: {type(exc).__name__}: {exc}") from exc
+
+    def _open(self):
+        with self._io("opening the connection"):
+            conn = mavutil.mavlink_connection(
+                self.url,
+                source_system=self._source[0],
+                source_component=self._source[1],
+                autoreconnect=False,
+            )
+        if self._signing_key is not None:
+            conn.setup_signing(self._signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+            import types
+
+            conn.mav.check_signature = types.MethodType(_verify_first_check_signature, conn.mav)
+        raw_write = conn.write
+
+        def write(buf, _raw_write=raw_write):
+            tlog = self._tlog
+            if tlog is not None:
+                tlog.write(buf, outgoing=True)
+            return _raw_write(buf)
+
+        conn.write = write
+        self._conn = conn
+
+    def _send(self, name: str, *args) -> None:
+        if self._conn is None:
+            raise LinkError("not connected: call connect() first")
+        with self._send_lock, self._io(f"sending {name}"):
+            getattr(self._conn.mav, name + "_send")(*args)
+
+    # ------------------------------------------------------------------ threads
+    def _reader(self):
+        conn = self._conn
+        try:
+            while not self._stop.is_set():
+                msg = conn.recv_match(blocking=True, timeout=0.05)
+                if msg is None:
+                    continue
+                kind = msg.get_type()
+                if kind == "BAD_DATA":
+                    continue
+                msg._rx_mono = time.monotonic()
+                tlog = self._tlog
+                if tlog is not None:
+                    tlog.write(msg.get_msgbuf(), outgoing=False)
+                self._dispatch(msg, kind)
+        except Exception as exc:  # reported through is_alive / _check_alive
+            if not self._stop.is_set():
+                self._reader_error = exc
+
+    def _dispatch(self, msg, kind):
+        st = self._state
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT" and st.system_id and src == (st.system_id, st.component_id):
+            with self._state_lock:
+                st.custom_mode = msg.custom_mode
+                st.base_mode = msg.base_mode
+                st.last_heartbeat = msg._rx_mono
+                st.heartbeat_times.append(msg._rx_mono)
+                st.heartbeats += 1
+        if st.system_id and src[0] != st.system_id:
+            return
+        if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
+            if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
+                self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
+            self._last_reply_at = msg._rx_mono
+        for kinds, q in list(self._subscribers):
+            if kind in kinds:
+                q.put(msg)
+
+    def _heartbeat_loop(self):
+        while not self._stop.is_set():
+            try:
+                self._send(
+                    "heartbeat",
+                    mavlink.MAV_TYPE_GCS,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
+                )
+            except LinkError:
+                pass
+            self._stop.wait(HEARTBEAT_PERIOD_S)
+
+    @contextmanager
+    def _subscribe(self, *kinds: str):
+        entry = (frozenset(kinds), queue.SimpleQueue())
+        self._subscribers.append(entry)
+        try:
+            yield entry[1]
+        finally:
+            self._subscribers.remove(entry)
+
+    @staticmethod
+    def _get(q, timeout_s: float):
+        try:
+            return q.get(timeout=max(0.0, timeout_s))
+        except queue.Empty:
+            return None
+
+    # ------------------------------------------------------------------ state helpers
+    def _mode(self) -> int:
+        with self._state_lock:
+            return self._state.custom_mode
+
+    def _fresh_mode(self) -> int:
+        """The vehicle's mode from a heartbeat newer than our last mode change, else the mode
+        we last put it in (a heartbeat older than the change says nothing about it)."""
+        with self._state_lock:
+            if self._state.last_heartbeat > self._mode_set_at:
+                return self._state.custom_mode
+        return self._mode_set
+
+    def _armed(self) -> bool:
+        with self._state_lock:
+            return bool(self._state.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def _heartbeat_age(self) -> float:
+        with self._state_lock:
+            return time.monotonic() - self._state.last_heartbeat
+
+    def _link_problem(self, silence_s: float = LINK_TIMEOUT_S) -> str | None:
+        """Why the link is down (no heartbeat for ``silence_s``), or None."""
+        if self._reader_error is not None:
+            return f"link lost: receive failed ({type(self._reader_error).__name__})"
+        age = self._heartbeat_age()
+        if age > silence_s:
+            return f"link lost: no heartbeat from the vehicle for {age:.1f} s"
+        return None
+
+    def _link_gone(self) -> str | None:
+        """Why gcs-ilc should give up on the vehicle (silent past ``link_timeout_s``), or None.
+        Shorter gaps are outages the vehicle may come back from."""
+        return self._link_problem(self.link_timeout_s)
+
+    def _silent_between(self, t0: float, t1: float) -> bool:
+        """The vehicle's heartbeat paused (more than two periods) somewhere in [t0, t1]."""
+        with self._state_lock:
+            times = [h for h in self._state.heartbeat_times if t0 <= h <= t1]
+        edges = [t0, *times, t1]
+        gaps = np.diff(edges)
+        return bool(np.any(gaps > 2 * HEARTBEAT_PERIOD_S))
+
+    def _heard_around(self, t: float) -> bool:
+        """Vehicle heartbeats arrived within HEARD_WITHIN_S before and after time ``t``: the
+        link was carrying traffic when something sent at ``t`` reached the vehicle."""
+        with self._state_lock:
+            times = list(self._state.heartbeat_times)
+        before = any(t - HEARD_WITHIN_S <= h <= t for h in times)
+        after = any(t < h <= t + HEARD_WITHIN_S for h in times)
+        return before and after
+
+    def _require_link(self, what: str):
+        if self._conn is None or self.info is None:
+            raise LinkError(f"{what}: not connected (call connect() first)")
+        gone = self._link_gone()
+        if gone:
+            raise LinkError(f"{what}: {gone}")
+
+    # ------------------------------------------------------------------ connect
+    def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
+        """Wait for an autopilot HEARTBEAT, read AUTOPILOT_VERSION, check MISSION_INT (upload)."""
+        if self._conn is None:
+            self._open()
+            self._stop.clear()
+            with self._subscribe("HEARTBEAT") as q:
+                for target in (self._reader, self._heartbeat_loop):
+                    t = threading.Thread(
+                        target=target, name=f"gcs-ilc-{target.__name__}", daemon=True
+                    )
+                    t.start()
+                    self._threads.append(t)
+                hb = self._wait_vehicle_heartbeat(q, timeout_s)
+        else:
+            with self._subscribe("HEARTBEAT") as q:
+                hb = self._wait_vehicle_heartbeat(q, timeout_s)
+        src = (hb.get_srcSystem(), hb.get_srcComponent())
+        with self._state_lock:
+            self._state.system_id, self._state.component_id = src
+            self._state.autopilot = hb.autopilot
+            self._state.custom_mode = hb.custom_mode
+            self._state.base_mode = hb.base_mode
+            self._state.last_heartbeat = hb._rx_mono
+        self._conn.target_system, self._conn.target_component = src
+        if hb.autopilot not in (
+            profiles.MAV_AUTOPILOT_PX4,
+            profiles.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        ):
+            raise LinkError(
+                f"vehicle {src[0]}/{src[1]} on {self.url}: expected a PX4 or ArduPilot "
+                f"autopilot, got autopilot {hb.autopilot}"
+            )
+        version = self._request_autopilot_version()
+        self.profile = self._choose_profile(hb.autopilot, version)
+        description = ""
+        if version is not None:
+            sw = version.flight_sw_version
+            description = (
+                f"flight_sw {sw >> 24 & 0xFF}.{sw >> 16 & 0xFF}.{sw >> 8 & 0xFF}, "
+                f"capabilities 0x{version.capabilities:x}"
+            )
+            has_int = bool(version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
+        else:
+            has_int = False
+        self._check_transport(*src)
+        if self.transport == "upload" and not has_int:
+            why = (
+                "did not send AUTOPILOT_VERSION"
+                if version is None
+                else "does not report MAV_PROTOCOL_CAPABILITY_MISSION_INT"
+            )
+            raise LinkError(
+                f"vehicle {src[0]}/{src[1]} {why}: the upload transport needs "
+                "MISSION_ITEM_INT; use transport 'stream'"
+            )
+        self.info = VehicleInfo(
+            system_id=src[0],
+            component_id=src[1],
+            autopilot=self.profile.name,
+            description=description,
+        )
+        return self.info
+
+    @staticmethod
+    def _choose_profile(autopilot: int, version) -> profiles.AutopilotProfile:
+        """The vehicle's profile: from HEARTBEAT.autopilot; sitl-mock's ideal vehicle names
+        itself by its AUTOPILOT_VERSION uid (``docs/vehicle-protocol.md``)."""
+        ideal = version is not None and getattr(version, "uid", 0) == IDEAL_UID
+        return profiles.choose_profile(autopilot, ideal=ideal)
+
+    def _check_transport(self, system_id: int, component_id: int) -> None:
+        """The upload transport needs an onboard player: refuse it for a real autopilot before
+        anything is flown."""
+        p = self.profile
+        if self.transport == "upload" and not p.has_player:
+            firmware = {"px4": "PX4", "ardupilot": "ArduPilot"}.get(p.name, p.name)
+            raise LinkError(
+                f"vehicle {system_id}/{component_id} is {firmware}: the upload transport is not "
+                f"available for {firmware} yet (it needs an onboard player to run the trial on "
+                "the vehicle); use vehicle.transport: stream"
+            )
+
+    def _wait_vehicle_heartbeat(self, q, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            msg = self._get(q, deadline - time.monotonic())
+            if msg is None:
+                if self._reader_error is not None:
+                    raise LinkError(f"no vehicle on {self.url}: {self._reader_error}")
+                raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
+            if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                return msg
+
+    def _note_mode(self, custom_mode: int):
+        self._mode_set, self._mode_set_at = custom_mode, time.monotonic()
+
+    def _drain(self, q, steps: _Steps, linger_s: float = 0.0):
+        end = time.monotonic() + linger_s
+        while (msg := self._get(q, end - time.monotonic())) is not None:
+            steps.feed(msg)
+
+    def _drain_until(self, q, steps, until: float):
+        while (msg := self._get(q, until - time.monotonic())) is not None:
+            steps.feed(msg)
+
+    def _mode_after(self, since: float) -> int | None:
+        """The vehicle's mode from a heartbeat received after ``since`` (monotonic), else None."""
+        with self._state_lock:
+            if self._state.last_heartbeat > since:
+                return self._state.custom_mode
+        return None
+
+    def _reply_silence(self, since: float) -> float:
+        """The longest pause in the vehicle's step reports after ``since`` (monotonic) and
+        within the last three heartbeat periods, the current one included: the link gap that
+        may have tripped the vehicle's offboard failsafe. (A mode change shows in a heartbeat
+        up to ~2 s after it happened, some steps past the gap that caused it.)"""
+        now = time.monotonic()
+        since = max(since, now - 3 * HEARTBEAT_PERIOD_S)
+        longest = now - max(self._last_reply_at, since)
+        for a, b in list(self._reply_gaps):
+            if b >= since:
+                longest = max(longest, b - max(a, since))
+        return longest
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=1.0)
+        self._threads.clear()
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:
+                pass
+        tlog, self._tlog = self._tlog, None
+        if tlog is not None:
+            try:
+                tlog.close()
+            except Exception:
+                pass
+
+    def set_tlog(self, path) -> None:
+        old, self._tlog = self._tlog, (TlogWriter(path) if path is not None else None)
+        if old is not None:
+            old.close()

@@ -1,0 +1,30 @@
+"""pymavlink imported once, as MAVLink 2 with the common dialect; the link's timing constants."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someone else as v1
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect("common")
+
+mavlink = mavutil.mavlink
+
+HEARTBEAT_PERIOD_S = 1.0
+LINK_TIMEOUT_S = 3.0  # vehicle silence that spoils a trial ("link lost" in its record)
+GIVE_UP_S = 30.0  # vehicle silence after which gcs-ilc stops (vehicle.link_timeout_s)
+COMMAND_RETRY_S = 0.5
+COMMAND_TRIES = 4  # AUTOPILOT_VERSION requests at connect
+COMMAND_TRIES_HEARD = 8  # unanswered tries sent while the vehicle was heard, before giving up
+REPLY_GAP_S = 0.5  # a pause in the vehicle's step reports worth remembering
+HEARD_WITHIN_S = 1.25  # a try was "heard" when vehicle heartbeats came this close either side
+MISSION_RETRY_S = 0.5
+MISSION_TRIES = 5
+MISSION_PATIENCE_S = MISSION_TRIES * MISSION_RETRY_S  # silence before giving up, however short
+# the per-message timeout
+ECHO_TOL_DEG = 1e-4  # echoed target (float32 rad) vs command
+OFFBOARD_DENIALS_MAX = 5
+_RETRYABLE = ("MAV_RESULT_DENIED", "MAV_RESULT_TEMPORARILY_REJECTED")

@@ -1,0 +1,168 @@
+"""MAVLink mission protocol: upload and download of mission items, verification."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from gcs_ilc.errors import LinkError, VehicleRefused
+from gcs_ilc.link.mav import (
+    MISSION_PATIENCE_S,
+    MISSION_TRIES,
+    mavlink,
+)
+
+
+def _mission_result_name(result: int) -> str:
+    entry = mavlink.enums["MAV_MISSION_RESULT"].get(result)
+    return entry.name if entry is not None else str(result)
+
+
+def item_tuple(m, system_id: int, component_id: int) -> tuple:
+    """A downloaded MISSION_ITEM_INT (pymavlink or MAVSDK's) as the argument tuple of
+    ``mission_item_int_send`` after the target ids, for field-by-field verification."""
+    return (
+        system_id,
+        component_id,
+        m.seq,
+        m.frame,
+        m.command,
+        m.current,
+        m.autocontinue,
+        m.param1,
+        m.param2,
+        m.param3,
+        m.param4,
+        m.x,
+        m.y,
+        m.z,
+        m.mission_type,
+    )
+
+
+class MissionTransferService:
+    """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    def upload_mission(self, items) -> dict:
+        """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats."""
+        st = self._state
+        n = len(items)
+        t_start = time.monotonic()
+        resent = 0
+        with self._subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as q:
+            last_sent = (
+                "mission_count",
+                st.system_id,
+                st.component_id,
+                n,
+                mavlink.MAV_MISSION_TYPE_MISSION,
+                0,
+            )
+            self._send(*last_sent)
+            tries = 0
+            quiet_since = time.monotonic()
+            requested = set()
+            while True:
+                msg = self._get(q, self._mission_timeout())
+                if msg is None:
+                    tries += 1
+                    if (
+                        tries >= MISSION_TRIES
+                        and time.monotonic() - quiet_since >= MISSION_PATIENCE_S
+                    ):
+                        what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
+                        raise LinkError(
+                            f"mission upload: vehicle silent after {what} ({MISSION_TRIES} tries)"
+                        )
+                    self._send(*last_sent)
+                    resent += 1
+                    continue
+                if getattr(msg, "mission_type", 0) != mavlink.MAV_MISSION_TYPE_MISSION:
+                    continue
+                if msg.get_type() == "MISSION_ACK":
+                    if msg.type == mavlink.MAV_MISSION_ACCEPTED and len(requested) == n:
+                        break
+                    if msg.type == mavlink.MAV_MISSION_ACCEPTED:
+                        continue  # an ACK for an older transfer
+                    raise VehicleRefused("mission upload", _mission_result_name(msg.type))
+                seq = msg.seq
+                if not 0 <= seq < n:
+                    continue
+                tries = 0
+                quiet_since = time.monotonic()
+                if seq in requested:
+                    resent += 1
+                requested.add(seq)
+                last_sent = ("mission_item_int", *items[seq])
+                self._send(*last_sent)
+        return {"upload_s": time.monotonic() - t_start, "upload_resent": resent}
+
+    def download_mission(self) -> list:
+        """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in
+        the order of :meth:`_items`."""
+        st = self._state
+        with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
+
+            def ask(request, accept):
+                start, tries = time.monotonic(), 0
+                while tries < MISSION_TRIES or time.monotonic() - start < MISSION_PATIENCE_S:
+                    tries += 1
+                    self._send(*request)
+                    deadline = time.monotonic() + self._mission_timeout()
+                    while (m := self._get(q, deadline - time.monotonic())) is not None:
+                        if accept(m):
+                            return m
+                raise LinkError(
+                    f"mission download: no answer to {request[0]} after {MISSION_TRIES} tries"
+                )
+
+            mt = mavlink.MAV_MISSION_TYPE_MISSION
+            count = ask(
+                ("mission_request_list", st.system_id, st.component_id, mt),
+                lambda m: m.get_type() == "MISSION_COUNT" and getattr(m, "mission_type", 0) == mt,
+            ).count
+            items = []
+            for seq in range(count):
+                m = ask(
+                    ("mission_request_int", st.system_id, st.component_id, seq, mt),
+                    lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
+                )
+                items.append(item_tuple(m, st.system_id, st.component_id))
+            self._send(
+                "mission_ack", st.system_id, st.component_id, mavlink.MAV_MISSION_ACCEPTED, mt, 0
+            )
+        return items
+
+    @staticmethod
+    def _as_stored(item):
+        """An item as the vehicle stores it: the float fields through float32, and without
+        ``current`` (on download it tells the vehicle's current item, not what was sent)."""
+        f32 = lambda v: float(np.float32(v))  # noqa: E731
+        i = list(item)
+        for j in (7, 8, 9, 10, 13):
+            i[j] = f32(i[j])
+        i[5] = None
+        return tuple(i)
+
+    def _upload_verified(self, items, stats):
+        stats.update(self.upload_mission(items))
+        want = [self._as_stored(i) for i in items]
+        if self.verify == "never" or (self.verify == "changed" and want == self._verified_items):
+            stats["verify_s"] = 0.0
+            return
+        t = time.monotonic()
+        got = [self._as_stored(i) for i in self.download_mission()]
+        stats["verify_s"] = time.monotonic() - t
+        if got != want:
+            self._verified_items = None
+            if len(got) != len(want):
+                raise LinkError(
+                    f"mission verify: vehicle holds {len(got)} items, uploaded {len(want)}"
+                )
+            k = next(j for j in range(len(want)) if got[j] != want[j])
+            raise LinkError(
+                f"mission verify: item {k} differs: uploaded {want[k][2:]}, "
+                f"vehicle holds {got[k][2:]}"
+            )
+        self._verified_items = want

@@ -1,0 +1,456 @@
+"""Offboard stream: setpoints, lockstep stepping, resting at a heading, stream trials."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
+from gcs_ilc.link import wire
+from gcs_ilc.link.base import TrialRecord
+from gcs_ilc.link.mav import (
+    _RETRYABLE,
+    ECHO_TOL_DEG,
+    HEARTBEAT_PERIOD_S,
+    LINK_TIMEOUT_S,
+    OFFBOARD_DENIALS_MAX,
+    mavlink,
+)
+from gcs_ilc.link.telemetry import _Steps, build_record
+
+# x, y, z ignored (bits 0-2) on top of 0x9F8: the yaw alone
+TYPE_MASK_YAW_ONLY = 0x9FF
+
+
+class OffboardStream:
+    """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    def _send_setpoint(self, heading_deg: float):
+        """The ideal vehicle's setpoint: yaw only, the position ignored (``type_mask`` 0x9FF;
+        it has no position). Real autopilots get the hover point (:mod:`real_stream`)."""
+        st = self._state
+        self._send(
+            "set_position_target_local_ned",
+            0,
+            st.system_id,
+            st.component_id,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            TYPE_MASK_YAW_ONLY,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            wire.heading_to_yaw_rad(heading_deg),
+            0.0,
+        )
+        self._last_setpoint_at = time.monotonic()
+
+    def _lockstep_step(
+        self, q, steps: _Steps, heading_deg: float, stats: dict, give_up_s: float
+    ) -> tuple[int | None, bool]:
+        """Send one setpoint and wait until the vehicle stepped on it (ATTITUDE or the echo of a
+        step newer than the last). When neither comes back in time, first ask for the current
+        ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle): newer than the last step,
+        the step happened and only its reports were lost; not newer, the setpoint was lost and
+        is sent again. So a setpoint is retransmitted only when it did not arrive. Returns (step
+        time, retransmitted) or (None, ...) when the vehicle gave no step within ``give_up_s``."""
+        last = self._last_step_ms if self._last_step_ms is not None else -1
+        give_up = time.monotonic() + give_up_s
+        retransmitted = False
+        probed = False
+        sent = time.monotonic()
+        self._send_setpoint(heading_deg)
+        deadline = sent + self._step_timeout()
+        while True:
+            msg = self._get(q, min(deadline, give_up) - time.monotonic())
+            now = time.monotonic()
+            if msg is None:
+                if now >= give_up:
+                    return None, retransmitted
+                probed = self._probe_clock()
+                if not probed:  # no way to ask: send again (may step twice; detected later)
+                    self._send_setpoint(heading_deg)
+                    retransmitted = True
+                    stats["retransmits"] = stats.get("retransmits", 0) + 1
+                else:
+                    stats["probes"] = stats.get("probes", 0) + 1
+                deadline = now + self._step_timeout()
+                continue
+            t = steps.feed(msg)
+            if t is None:
+                continue
+            if t > last:
+                if not retransmitted and not probed:
+                    self._step_rtt_s.append(now - sent)
+                self._last_step_ms = t
+                return t, retransmitted
+            if probed and msg.get_type() == "ATTITUDE":
+                # the vehicle's clock has not moved: the setpoint was lost
+                probed = False
+                self._send_setpoint(heading_deg)
+                retransmitted = True
+                stats["retransmits"] = stats.get("retransmits", 0) + 1
+                deadline = now + self._step_timeout()
+
+    # ------------------------------------------------------------------ rest
+    def rest_at(
+        self, heading_deg: float, tolerance_deg: float, samples: int, timeout_s: float
+    ) -> float:
+        """Arm if needed, prime two setpoints, DO_SET_MODE OFFBOARD, and keep streaming
+        ``heading_deg`` until ``samples`` consecutive steps that used it as their target (by the
+        echo) each changed the heading by less than ``tolerance_deg``. A real autopilot rests
+        at the hover point instead (:meth:`RealStream._rest_real`)."""
+        if self.profile is not None and self.profile.real:
+            return self._rest_real(heading_deg, tolerance_deg, samples, timeout_s)
+        self._require_link("rest_at")
+        deadline = time.monotonic() + timeout_s
+        ts = self.sample_time_s
+        if not self._armed():
+            self._arm()
+        steps = _Steps()
+        judged: set[int] = set()
+        last_h: float | None = None
+        settled = 0
+        sent = 0
+        asked_offboard = -math.inf
+        denials = fallbacks = 0
+        next_send = time.monotonic()
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+            while True:
+                now = time.monotonic()
+                if now > deadline:
+                    raise LinkError(
+                        f"rest_at {heading_deg:.3f} deg: not settled within "
+                        f"{timeout_s:g} s (last heading "
+                        f"{last_h if last_h is not None else float('nan'):.4f} deg)"
+                    )
+                gone = self._link_gone()
+                if gone:
+                    raise LinkError(f"rest_at: {gone}")
+                if self.lockstep:
+                    give_up = min(LINK_TIMEOUT_S, max(0.05, deadline - now))
+                    t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up)
+                    if t is None and self._silent_between(now, time.monotonic()):
+                        settled = 0  # an outage: keep stepping until the vehicle is back
+                        continue
+                    if t is None:
+                        raise LinkError(
+                            f"rest_at: the vehicle made no step on our setpoints for "
+                            f"{give_up:.1f} s (lockstep): setpoints refused or lost"
+                        )
+                    sent += 1
+                    self._drain(q, steps)
+                else:
+                    if now >= next_send:
+                        self._send_setpoint(heading_deg)
+                        sent += 1
+                        next_send += ts
+                        if next_send < now:
+                            next_send = now + ts
+                    self._drain_until(q, steps, next_send)
+                if asked_offboard > -math.inf:
+                    mode = self._mode_after(asked_offboard)
+                    if mode is not None and mode != wire.CUSTOM_MODE_OFFBOARD:
+                        if mode != wire.CUSTOM_MODE_LOITER:
+                            # a pilot (or someone) switched modes: never fight them for it
+                            raise PilotTookOver(
+                                f"rest_at: vehicle switched to "
+                                f"{wire.px4_mode_name(mode)} while resting"
+                            )
+                        # AUTO.LOITER is the offboard-loss failsafe (setpoints lost on the
+                        # link): prime again and ask for OFFBOARD again, a few times.
+                        fallbacks += 1
+                        if fallbacks > OFFBOARD_DENIALS_MAX:
+                            raise LinkError(
+                                "rest_at: the vehicle kept falling back to AUTO.LOITER "
+                                "(offboard setpoints lost)"
+                            )
+                        asked_offboard = -math.inf
+                        sent = 0
+                        settled = 0
+                        continue
+                if sent >= 2 and (
+                    time.monotonic() - asked_offboard > 1.0
+                    and (
+                        asked_offboard == -math.inf
+                        or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD
+                    )
+                ):
+                    try:
+                        self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
+                    except VehicleRefused as exc:
+                        # PX4 refuses OFFBOARD until setpoints arrive; on a lossy link both
+                        # primers can be lost. Prime again and ask again, a few times.
+                        denials += 1
+                        if denials >= OFFBOARD_DENIALS_MAX or exc.result not in _RETRYABLE:
+                            raise
+                        sent = 0
+                        continue
+                    asked_offboard = time.monotonic()
+                    settled = 0
+                    continue
+                times = steps.times()
+                latest = times[-1] if times else None
+                for t in times:
+                    if t in judged or (
+                        t == latest and not (t in steps.heading and t in steps.target)
+                    ):
+                        continue
+                    judged.add(t)
+                    h, echo = steps.heading.get(t), steps.target.get(t)
+                    if echo is not None and abs(wire.wrap_deg(echo - heading_deg)) > ECHO_TOL_DEG:
+                        settled = 0  # not (yet) following our setpoints
+                        continue
+                    if h is None or echo is None:
+                        continue  # a lost report: neither counts nor breaks the run
+                    if last_h is not None and abs(wire.wrap_deg(h - last_h)) < tolerance_deg:
+                        settled += 1
+                    else:
+                        settled = 0
+                    last_h = h
+                    self._last_step_rx = steps.rx.get(t)
+                if settled >= samples and asked_offboard > -math.inf:
+                    self._last_step_ms = latest
+                    self._rest_heading_deg = float(heading_deg)
+                    return last_h
+
+    def _before_lockstep_stream(self, q) -> None:
+        """Hook: what a backend must do just before the first setpoint of a lockstep stream
+        trial (nothing here: only our setpoints step the vehicle)."""
+
+    # stream -----------------------------------------------------------
+    def _fly_stream(self, commands, stats, progress) -> TrialRecord:
+        if self.profile is not None and self.profile.real:
+            return self._fly_stream_real(commands, stats, progress)
+        ts_ms = self.sample_time_s * 1000.0
+        if self._rest_heading_deg is None:
+            return build_record(
+                _Steps(),
+                None,
+                commands,
+                ts_ms,
+                ["not at rest: call rest_at before a stream trial"],
+                stats,
+                False,
+            )
+        if (
+            time.monotonic() - self._last_setpoint_at > 0.5
+            or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD
+        ):
+            # Since rest_at the vehicle may have dropped OFFBOARD on its setpoint timeout: take
+            # it again with one more setpoint at the rest heading (one more rest step).
+            stats["reasserted_offboard"] = True
+            try:
+                with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+                    if self.lockstep:
+                        self._lockstep_step(q, _Steps(), self._rest_heading_deg, stats, 1.0)
+                    else:
+                        self._send_setpoint(self._rest_heading_deg)
+                self._set_mode(wire.CUSTOM_MODE_OFFBOARD, "set mode OFFBOARD")
+            except VehicleRefused:
+                raise
+            except LinkError as exc:
+                return build_record(
+                    _Steps(),
+                    None,
+                    commands,
+                    ts_ms,
+                    [self._link_problem() or str(exc)],
+                    stats,
+                    False,
+                )
+        if self.lockstep:
+            return self._fly_stream_lockstep(commands, stats, progress)
+        return self._fly_stream_realtime(commands, stats, progress)
+
+    def _judge_mode_change(self, reasons, stats, since_reply: float) -> bool:
+        """After the vehicle stopped following: classify by its mode. True if classified."""
+        deadline = time.monotonic() + HEARTBEAT_PERIOD_S * 1.5
+        asked = time.monotonic()
+        while time.monotonic() < deadline:
+            mode = self._mode_after(asked)
+            if mode is not None:
+                if mode == wire.CUSTOM_MODE_OFFBOARD:
+                    return False
+                if mode == wire.CUSTOM_MODE_LOITER and since_reply > 0.8:
+                    reasons.append(
+                        "link lost: vehicle fell back to AUTO.LOITER (offboard setpoints timed out)"
+                    )
+                    return True
+                stats["pilot_took_over"] = True
+                reasons.append(
+                    f"pilot took over: vehicle switched to "
+                    f"{wire.px4_mode_name(mode)} during the trial"
+                )
+                return True
+            time.sleep(0.01)
+        return False
+
+    def _fly_stream_lockstep(self, commands, stats, progress) -> TrialRecord:
+        n = len(commands)
+        ts_ms = self.sample_time_s * 1000.0
+        steps = _Steps()
+        reasons: list[str] = []
+        t0 = None
+        stats["retransmits"] = 0
+        last_reply = time.monotonic()
+        valid_until = None
+        gaps: list[float] = []  # wall time waited for each step
+        checked = 0  # echoes of samples below this index were compared with their commands
+        want = wire.wrap_deg_array(commands)
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT") as q:
+            self._before_lockstep_stream(q)
+            self._drain(q, steps)
+            started = time.monotonic()
+            for k, c in enumerate(commands):
+                t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
+                if t is None:
+                    if not self._judge_mode_change(reasons, stats, time.monotonic() - last_reply):
+                        reasons.append(
+                            self._link_problem()
+                            or f"link lost: no vehicle step for setpoint {k} "
+                            f"within {LINK_TIMEOUT_S:g} s"
+                        )
+                    break
+                gap = time.monotonic() - last_reply
+                gaps.append(gap)
+                last_reply = time.monotonic()
+                if t0 is None:
+                    t0 = t
+                if abs(t - (t0 + k * ts_ms)) > min(1.5, ts_ms / 4):
+                    reasons.append(
+                        f"vehicle stepped twice on setpoint {k} (retransmitted "
+                        "after both replies were lost)"
+                    )
+                    valid_until = k + 1
+                    break
+                # Every echo received so far (the echo of a step may come after its ATTITUDE).
+                while checked <= k:
+                    echo = steps.target.get(round(t0 + checked * ts_ms))
+                    if echo is None and checked < k:
+                        checked += 1  # lost; build_record judges what arrives later
+                        continue
+                    if echo is None:
+                        break
+                    if abs(wire.wrap_deg(echo - want[checked])) > ECHO_TOL_DEG:
+                        valid_until = checked
+                        break
+                    checked += 1
+                if valid_until is not None:
+                    # the vehicle is not following: stop commanding at once, then classify
+                    # (a long wait for that step means a link gap: offboard timed out)
+                    since = max(max(gaps[valid_until:]), self._reply_silence(started))
+                    if not self._judge_mode_change(reasons, stats, since):
+                        echo = steps.target.get(round(t0 + valid_until * ts_ms))
+                        reasons.append(
+                            f"vehicle used target {echo:.4f} deg at sample "
+                            f"{valid_until}, commanded {want[valid_until]:.4f} deg "
+                            "(a step on another setpoint)"
+                        )
+                    break
+                if self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD:
+                    if self._judge_mode_change(reasons, stats, self._reply_silence(started)):
+                        break
+                if progress is not None and (k % 50 == 0 or k == n - 1):
+                    progress(k + 1, n)
+            self._drain(q, steps, linger_s=0.01)
+            if self.recover_missing and not stats["pilot_took_over"]:
+                done = n if valid_until is None else valid_until
+                if not reasons or valid_until is not None:
+                    self._recover_missing(q, steps, t0, ts_ms, min(done, len(gaps)), stats)
+        stats["vehicle_t0_ms"] = t0
+        return build_record(
+            steps,
+            t0,
+            commands,
+            ts_ms,
+            reasons,
+            stats,
+            check_echo=True,
+            max_missing=self.max_missing_samples,
+            valid_until=valid_until,
+        )
+
+    def _fly_stream_realtime(self, commands, stats, progress) -> TrialRecord:
+        n = len(commands)
+        ts = self.sample_time_s
+        ts_ms = ts * 1000.0
+        steps = _Steps()
+        reasons: list[str] = []
+        lateness = []
+        t0 = None
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT") as q:
+            # Phase: send half a sample after a vehicle step, so each setpoint lands mid-step.
+            now = time.monotonic()
+            start = now + ts
+            if self._last_step_rx is not None:
+                start = self._last_step_rx + ts / 2
+                while start < now + 0.2 * ts:
+                    start += ts
+            first_send = None
+            for k, c in enumerate(commands):
+                due = start + k * ts  # drift-free schedule, not sleep(ts)
+                self._drain_until(q, steps, due)
+                sent = time.monotonic()
+                self._send_setpoint(c)
+                lateness.append(sent - due)
+                if first_send is None:
+                    first_send = sent
+                mode = self._fresh_mode()
+                if mode != wire.CUSTOM_MODE_OFFBOARD:
+                    if self._judge_mode_change(reasons, stats, self._reply_silence(first_send)):
+                        break
+                problem = self._link_problem()
+                if problem:
+                    reasons.append(problem)
+                    break
+                if progress is not None and (k % 10 == 0 or k == n - 1):
+                    progress(k + 1, n)
+            self._drain_until(q, steps, time.monotonic() + 2 * ts + 0.05)
+            if first_send is not None:
+                t0 = self._best_shift(steps, commands, ts_ms, first_send)
+            if self.recover_missing and not stats["pilot_took_over"]:
+                self._recover_missing(q, steps, t0, ts_ms, n, stats)
+        late = np.array(lateness)
+        if late.size:
+            stats["send_late_ms_median"] = float(np.median(late) * 1e3)
+            stats["send_late_ms_max"] = float(late.max() * 1e3)
+        stats["vehicle_t0_ms"] = t0
+        if steps.times():
+            last_t = max(steps.times())
+            self._last_step_ms = last_t
+            self._last_step_rx = steps.rx.get(last_t)
+        return build_record(
+            steps,
+            t0,
+            commands,
+            ts_ms,
+            reasons,
+            stats,
+            check_echo=True,
+            max_missing=self.max_missing_samples,
+        )
+
+    @staticmethod
+    def _best_shift(steps: _Steps, commands, ts_ms, first_send) -> float | None:
+        """The step that took setpoint 0: among steps received after the first send, the one
+        from which the echoed targets match the commands best (earliest on a tie)."""
+        want = wire.wrap_deg_array(commands)
+        cands = sorted(t for t in steps.target if steps.rx.get(t, -math.inf) >= first_send)
+        best, best_score = None, -1
+        for t0 in cands[:5]:
+            score = 0
+            for k in range(len(want)):
+                y = steps.target.get(round(t0 + k * ts_ms))
+                if y is not None and abs(wire.wrap_deg(y - want[k])) <= ECHO_TOL_DEG:
+                    score += 1
+            if score > best_score:
+                best, best_score = t0, score
+        return best

@@ -1,0 +1,183 @@
+"""Telemetry: what the vehicle reported per step, placed on the trial's grid and judged."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from gcs_ilc.link import wire
+from gcs_ilc.link.base import TrialRecord
+from gcs_ilc.link.mav import (
+    ECHO_TOL_DEG,
+    mavlink,
+)
+
+
+class _Steps:
+    """What the vehicle reported per plant step, keyed by its ``time_boot_ms``."""
+
+    def __init__(self):
+        self.heading = {}  # time_ms -> wrapped deg (ATTITUDE.yaw)
+        self.target = {}  # time_ms -> wrapped deg (POSITION_TARGET_LOCAL_NED.yaw)
+        self.rx = {}  # time_ms -> monotonic receive time of the first message of that step
+        self.markers = {}  # ilc_seq value -> time_ms
+        self.heading_e7 = {}  # time_ms -> wrapped deg from NAMED_VALUE_INT "hdg_e7" (if sent)
+        self.item_reached = -1
+
+    def feed(self, msg) -> int | None:
+        """Store one message; return the step time it belongs to (None if not a step report)."""
+        kind = msg.get_type()
+        if kind == "ATTITUDE":
+            t = msg.time_boot_ms
+            self.heading.setdefault(t, wire.yaw_rad_to_heading_deg(msg.yaw))
+        elif kind == "POSITION_TARGET_LOCAL_NED":
+            t = msg.time_boot_ms
+            self.target.setdefault(t, wire.yaw_rad_to_heading_deg(msg.yaw))
+        elif kind == "NAMED_VALUE_INT":
+            name = msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")
+            name = name.rstrip("\x00")
+            if name == "ilc_seq":
+                self.markers.setdefault(int(msg.value), msg.time_boot_ms)
+            elif name == "hdg_e7":
+                self.heading_e7.setdefault(msg.time_boot_ms, wire.item_x_to_heading_deg(msg.value))
+            return None
+        elif kind == "MISSION_ITEM_REACHED":
+            self.item_reached = max(self.item_reached, msg.seq)
+            return None
+        else:
+            return None
+        self.rx.setdefault(t, getattr(msg, "_rx_mono", time.monotonic()))
+        return t
+
+    def times(self) -> list[int]:
+        return sorted(set(self.heading) | set(self.target))
+
+
+def _grid_index(t_ms: float, t0_ms: float, ts_ms: float, n: int) -> int | None:
+    k = round((t_ms - t0_ms) / ts_ms)
+    if 0 <= k < n and abs(t_ms - (t0_ms + k * ts_ms)) <= min(1.5, ts_ms / 4):
+        return k
+    return None
+
+
+def build_record(
+    steps: _Steps,
+    t0_ms: float | None,
+    commands_deg: np.ndarray,
+    ts_ms: float,
+    reasons: list[str],
+    stats: dict,
+    check_echo: bool,
+    max_missing: int = 0,
+    valid_until: int | None = None,
+) -> TrialRecord:
+    """Place the steps on the trial grid from ``t0_ms`` and judge the record.
+
+    Invalid when a reason was given already, when any sample is missing, or (``check_echo``)
+    when an echoed target differs from the command of its sample. Samples from the first one
+    the vehicle did not fly as commanded (``valid_until``, or the first differing echo) on are
+    left NaN: what is there is always the response to the commands. ``max_missing`` isolated
+    missing samples (NaN, never filled in) may be tolerated; the default tolerates none."""
+    n = len(commands_deg)
+    heading = np.full(n, np.nan)
+    echo = np.full(n, np.nan)
+    vtime = np.full(n, -1, dtype=np.int64)
+    reasons = list(reasons)
+    if t0_ms is not None:
+        fine = 0
+        for t in set(steps.heading) | set(steps.heading_e7):
+            k = _grid_index(t, t0_ms, ts_ms, n)
+            if k is not None:
+                # the 1e-7 deg heading of the same step where the vehicle sends one
+                h = steps.heading.get(t)
+                e7 = steps.heading_e7.get(t)
+                if e7 is not None and (h is None or abs(wire.wrap_deg(e7 - h)) < 1e-3):
+                    h = e7
+                    fine += 1
+                heading[k] = h
+                vtime[k] = t
+        if fine:
+            stats["samples_at_1e7_deg"] = fine
+        for t, y in steps.target.items():
+            k = _grid_index(t, t0_ms, ts_ms, n)
+            if k is not None:
+                echo[k] = y
+    elif not reasons:
+        reasons.append("no trial start seen on the vehicle")
+    cut = n if valid_until is None else max(0, min(n, valid_until))
+    if check_echo and t0_ms is not None:
+        want = wire.wrap_deg_array(commands_deg)
+        diff = np.abs(wire.wrap_deg_array(echo - want))
+        bad = np.flatnonzero(diff[:cut] > ECHO_TOL_DEG)  # NaN (echo lost) compares False
+        if bad.size:
+            k = int(bad[0])
+            reasons.append(
+                f"vehicle used target {echo[k]:.4f} deg at sample {k}, commanded {want[k]:.4f} deg"
+            )
+            cut = k
+    if cut < n:
+        heading[cut:] = np.nan
+        vtime[cut:] = -1
+        stats["flown_as_commanded"] = cut
+    missing = np.flatnonzero(np.isnan(heading[:cut]))
+    stats["missing_samples"] = int(missing.size)
+    if missing.size and t0_ms is not None:
+        runs = np.split(missing, np.flatnonzero(np.diff(missing) != 1) + 1)
+        longest = max(len(r) for r in runs)
+        stats["longest_gap_samples"] = int(longest)
+        if missing.size > max_missing or longest > 1:
+            reasons.append(
+                f"{missing.size} of {n} samples missing (first at sample "
+                f"{missing[0]}, longest gap {longest})"
+            )
+    if cut < n and not reasons:
+        reasons.append(f"trial stopped at sample {cut} of {n}")
+    stats.setdefault("pilot_took_over", False)
+    return TrialRecord(
+        heading_deg=heading,
+        vehicle_time_ms=vtime,
+        valid=not reasons,
+        reason="; ".join(reasons),
+        target_echo_deg=echo,
+        stats=stats,
+    )
+
+
+class TelemetryService:
+    """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    def _recover_missing(
+        self, q, steps: _Steps, t0_ms, ts_ms: float, until: int, stats: dict
+    ) -> None:
+        """Ask again for the ATTITUDE / POSITION_TARGET_LOCAL_NED of trial steps that did not
+        arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, a few
+        rounds. This is a sitl-mock extension for lossy links (``docs/sitl-mock.md``); a vehicle
+        without it answers with its current message, whose time matches no missing step, so
+        nothing lands on the grid that was not that step's report."""
+        if t0_ms is None or until <= 0:
+            return
+        asked = got = 0
+        for attempt in range(5):
+            want = []
+            for k in range(until):
+                t = round(t0_ms + k * ts_ms)
+                if t not in steps.heading and t not in steps.heading_e7:
+                    want.append((mavlink.MAVLINK_MSG_ID_ATTITUDE, t))
+                if t not in steps.target:
+                    want.append((mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, t))
+            if not want:
+                break
+            before = len(steps.heading) + len(steps.target)
+            for msg_id, t in want:
+                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
+            asked += len(want)
+            rtt = self._rtt_p90() or 0.05
+            self._drain(q, steps, linger_s=max(0.03, 8.0 * rtt))
+            gained = len(steps.heading) + len(steps.target) - before
+            got += gained
+            if gained == 0 and attempt >= 1:
+                break
+        if asked:
+            stats["reports_requested_again"] = asked
+            stats["reports_recovered"] = got
