@@ -92,6 +92,7 @@ class FlightOps:
     connection (``_subscribe``, ``_get``, ``_send``), command service (``_command``,
     ``_set_mode``) and clock (``_timesync``); ``self.profile`` is the vehicle's profile."""
 
+    ATTITUDE_INTERVAL_MAX_S = 0.01  # ATTITUDE asked for at Ts / 10, at least every 10 ms
     hover: HoverPoint | None = None
     step_ms: float | None = None  # lockstep: vehicle time per stepping message
     failsafe_param_value: float | None = None
@@ -196,7 +197,7 @@ class FlightOps:
         airborne and holding), waits for the altitude. Captures the hover point."""
         p = self.profile
         ts_ms = 1000.0 * sample_time_s
-        attitude_interval_s = min(sample_time_s / 4.0, 0.02)
+        attitude_interval_s = min(sample_time_s / 10.0, self.ATTITUDE_INTERVAL_MAX_S)
         with self._subscribe(*WATCHED) as q:
             watch = _Watch(self, q)
             if self.lockstep:

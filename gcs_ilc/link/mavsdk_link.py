@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import socket
 import threading
 import time
@@ -172,6 +173,10 @@ class _RawUdp:
 class MavsdkLink(PymavlinkLink):
     """A PX4 vehicle through MAVSDK; URLs in MAVSDK's form (``udpout://127.0.0.1:14540``)."""
 
+    # MavlinkDirect hands every message over as JSON: at 100 Hz ATTITUDE it fell behind
+    ATTITUDE_INTERVAL_MAX_S = 0.02
+    DOUBLED_STEP_CAUSE = "MAVSDK re-sends the last setpoint after 50 ms without a new one"
+
     def __init__(
         self,
         url: str,
@@ -193,6 +198,7 @@ class MavsdkLink(PymavlinkLink):
             verify=verify,
             link_timeout_s=link_timeout_s,
         )
+        self._source = (245, 190)  # MAVSDK's own ids: the vehicle answers commands to them
         self._mavsdk = None
         self._system = None
         self._raw: _RawUdp | None = None
@@ -402,11 +408,14 @@ class MavsdkLink(PymavlinkLink):
         self._last_setpoint_at = time.monotonic()
 
     def _send_command(self, command, confirmation, *params):
-        """COMMAND_LONG through MavlinkDirect, for what MAVSDK has no call for (the clock probe
-        and the requests for lost step reports); fire and forget."""
+        """COMMAND_LONG through MavlinkDirect, for what MAVSDK has no call for (the clock probe,
+        the requests for lost step reports, message intervals, the takeoff); the ACK, where it
+        is waited for, comes back through the subscriptions (``_command``)."""
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
-        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        # MavlinkDirect's JSON has no NaN: null goes on the wire as NaN (checked in a .tlog)
+        p = [None if math.isnan(float(v)) else float(v) for v in params]
+        p += [0.0] * (7 - len(params))
         st = self._state
         fields = {
             "target_system": st.system_id,

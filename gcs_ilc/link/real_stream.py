@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -39,6 +40,7 @@ CMD_REQUEST_MESSAGE = 512
 MSG_ATTITUDE = 30
 STAMP_RESOLUTION_MS = 1.0  # time_boot_ms is truncated to whole milliseconds
 FOLLOW_TRIES = 5
+PROBE_GRACE_S = 0.05  # after a probe's ACK, the time its answer may still take
 
 
 class _Reports:
@@ -68,13 +70,14 @@ class _Reports:
         return t, np.array([self.attitude[int(x)] for x in t])
 
 
-KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC")
+KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK")
 
 
 class RealStream:
     """Part of the pymavlink link (connection, commands, clock and flight ops)."""
 
     _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
+    DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
 
     # ------------------------------------------------------------------ one setpoint
     def _send_hover_setpoint(self, heading_deg: float) -> None:
@@ -117,8 +120,12 @@ class RealStream:
 
     def _step_setpoint(self, q, reports: _Reports, heading_deg: float, give_up_s: float) -> bool:
         """Lockstep: one setpoint, one step. True once the vehicle made the step (an ATTITUDE
-        stamped at or after the step's start); a setpoint is sent again only when a probe shows
-        that the clock did not move. False when nothing came back within ``give_up_s``."""
+        stamped at or after the step's start); when none comes in time the clock is probed
+        (REQUEST_MESSAGE ATTITUDE, which does not step it) and the setpoint is sent again only
+        when the probe shows the clock did not move. False when nothing came back within
+        ``give_up_s``."""
+        if not hasattr(self, "_step_counts"):
+            self._step_counts = Counter()
         if self._vehicle_next_ms is None:
             self._sync_step_clock(q)
         start_ms = self._vehicle_next_ms
@@ -126,28 +133,43 @@ class RealStream:
         self._send_hover_setpoint(heading_deg)
         deadline = time.monotonic() + self._step_timeout()
         probed = False
+        acked_at = None
         while True:
             if reports.latest_t >= start_ms:
                 self._vehicle_next_ms = start_ms + self.step_ms
                 return True
-            msg = self._get(q, min(deadline, give_up) - time.monotonic())
+            now = time.monotonic()
+            if acked_at is not None and now - acked_at > PROBE_GRACE_S:
+                # The probe was answered (ACK and message in either order: PX4 sends the
+                # message first, ArduPilot queues it after the ACK) and nothing newer than the
+                # step's start came: the clock has not moved, the setpoint was lost.
+                probed, acked_at = False, None
+                self._step_counts["setpoints_resent"] += 1
+                self._send_hover_setpoint(heading_deg)
+                deadline = now + self._step_timeout()
+                continue
+            wait = min(deadline, give_up) - now
+            if acked_at is not None:
+                wait = min(wait, acked_at + PROBE_GRACE_S - now)
+            msg = self._get(q, wait)
             now = time.monotonic()
             if msg is not None:
                 reports.feed(msg)
                 if (
                     probed
-                    and msg.get_type() == "ATTITUDE"
-                    and msg.time_boot_ms < start_ms - self.step_ms / 2
+                    and acked_at is None
+                    and msg.get_type() == "COMMAND_ACK"
+                    and msg.command == CMD_REQUEST_MESSAGE
                 ):
-                    probed = False  # the clock has not moved: the setpoint was lost
-                    self._send_hover_setpoint(heading_deg)
-                    deadline = now + self._step_timeout()
+                    acked_at = now
                 continue
             if now >= give_up:
                 return False
-            self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
-            probed = True
-            deadline = now + self._step_timeout()
+            if acked_at is None and now >= deadline:
+                self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+                self._step_counts["clock_probes"] += 1
+                probed = True
+                deadline = now + self._step_timeout()
 
     def _before_real_trial(self, q, reports: _Reports) -> None:
         """Hook: what a backend must do right before a trial's first setpoint (nothing here)."""
@@ -241,6 +263,7 @@ class RealStream:
         t0_unc = STAMP_RESOLUTION_MS
         flown = 0
         last_setpoint_ms = None
+        self._step_counts = Counter()
         with self._subscribe(*KINDS) as q:
             try:
                 if self._fresh_mode() != follow:
@@ -300,8 +323,8 @@ class RealStream:
                     elif abs(end.vehicle_ms - expect) > 0.5:
                         steps = (end.vehicle_ms - t0) / self.step_ms
                         reasons.append(
-                            f"the vehicle made {steps:.0f} steps for {n} setpoints "
-                            "(a setpoint sent again after its step was lost)"
+                            f"the vehicle made {steps:.0f} steps for {n} setpoints (a "
+                            f"setpoint sent twice: {self.DOUBLED_STEP_CAUSE})"
                         )
                     else:
                         self._vehicle_next_ms = end.vehicle_ms + self.step_ms
@@ -310,6 +333,7 @@ class RealStream:
                     self._drain_reports(q, reports, linger_s=2 * self.sample_time_s + 0.05)
             except LinkError as exc:
                 reasons.append(self._link_problem() or str(exc))
+        stats.update(self._step_counts)
         return self._judge_real_record(commands, reports, t0, t0_unc, flown, reasons, stats)
 
     def _judge_real_record(self, commands, reports, t0, t0_unc, flown, reasons, stats):

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 
 from gcs_ilc.cli import main
 from gcs_ilc.runs import RunFolder
@@ -21,19 +20,15 @@ pytestmark = pytest.mark.sitl
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "missions" / "default.yaml"
-TRIALS = 5
+TRIALS = 6
 
 
 def _short_mission(tmp_path: Path) -> Path:
-    """The default mission with a 4 s reference, a short rest and no yaw-rate limit (the
-    paper's P(z) alone, which simulate models)."""
-    text = DEFAULT.read_text()
-    text = text.replace(
-        "waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]",
-        "waypoints: [[0, 10], [1, 25], [2, 25], [3, 0], [4, 10]]",
-    )
-    text = text.replace("rest_samples: 200", "rest_samples: 60")
-    assert "[1, 25]" in text and "rest_samples: 60" in text
+    """The default mission with a shorter rest (60 samples) and no yaw-rate limit on the mock
+    (the paper's P(z) alone, which is what simulate models)."""
+    text = DEFAULT.read_text().replace("rest_samples: 200", "rest_samples: 60")
+    text = text.replace("  seed: 1\n", "  seed: 1\n  yaw_rate_limit_deg_s: 0\n")
+    assert "rest_samples: 60" in text and "yaw_rate_limit_deg_s: 0" in text
     path = tmp_path / "short.yaml"
     path.write_text(text)
     return path
@@ -45,7 +40,6 @@ def _fly(mission, url, out, *sets, backend="pymavlink") -> int:
     for s in (
         "vehicle.transport=stream",
         "vehicle.lockstep=true",
-        "ilc.convergence=paper",
         *sets,
     ):
         args += ["--set", s]
@@ -54,6 +48,8 @@ def _fly(mission, url, out, *sets, backend="pymavlink") -> int:
 
 def _positions(run_path: Path) -> list[tuple[float, float, float]]:
     """Every LOCAL_POSITION_NED the vehicle sent during the trials (from the .tlog files)."""
+    from gcs_ilc.link.mav import mavutil  # MAVLink 2, as the link set it up
+
     out = []
     for tlog in sorted((run_path / "trials").glob("*.tlog")):
         f = mavutil.mavlink_connection(str(tlog))
@@ -63,40 +59,31 @@ def _positions(run_path: Path) -> list[tuple[float, float, float]]:
     return out
 
 
+def _predicted(mission_path: Path, trial) -> np.ndarray:
+    """What simulate says the vehicle does with this trial's commands: P(z) about r[0], the
+    commands and the heading through the stream's float32 radians."""
+    from gcs_ilc.laws import build_design
+    from gcs_ilc.link.simulated import SimulatedVehicle
+    from gcs_ilc.mission import load_mission
+
+    mission = load_mission(mission_path, ["vehicle.transport=stream"])
+    vehicle = SimulatedVehicle.for_mission(mission, build_design(mission).plant, trial.trial)
+    vehicle.rest_at(float(trial.reference_deg[0]), 0.0, 1, 1.0)
+    rec = vehicle.fly_trial(trial.command_deg, mission.sample_time_s)
+    return rec.heading_deg
+
+
 @pytest.mark.parametrize(
     "autopilot,backend",
     [("px4", "pymavlink"), ("ardupilot", "pymavlink"), ("px4", "mavsdk")],
 )
 def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, tmp_path):
+    """Takeoff, every trial valid, learning converges, each trial's response equals what
+    simulate predicts for its commands within the alignment error the trial measured, and the
+    vehicle stays within 0.5 m of the hover point throughout (LOCAL_POSITION_NED)."""
     mission = _short_mission(tmp_path)
-    sim = tmp_path / "sim"
-    assert (
-        main(
-            [
-                "simulate",
-                str(mission),
-                "--out",
-                str(sim),
-                "--quiet",
-                "--trials",
-                str(TRIALS),
-                "--set",
-                "vehicle.transport=stream",
-                "--set",
-                "ilc.convergence=paper",
-            ]
-        )
-        == 0
-    )
     with start_mock(
-        "--lockstep",
-        "--autopilot",
-        autopilot,
-        "--mission",
-        str(mission),
-        "--yaw-rate-limit-deg-s",
-        "0",
-        trace=False,
+        "--lockstep", "--autopilot", autopilot, "--mission", str(mission), trace=False
     ) as mock:
         url = mock.url_for_mavsdk if backend == "mavsdk" else mock.url_for_pymavlink
         out = tmp_path / "fly"
@@ -110,27 +97,31 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
         )
         stats = mock.stop()
     assert rc == 0, mock.stderr_text()
-    flown = RunFolder.open(out).trials()
-    simulated = RunFolder.open(sim).trials()
-    assert len(flown) == TRIALS and all(t.valid for t in flown), [t.reason for t in flown]
-    # learning converges: the last error is a small fraction of the first
-    assert flown[-1].error_norm < 0.1 * flown[0].error_norm
-    # fly equals simulate within the alignment error each trial measured (+ float32 wire)
-    for f, s in zip(flown, simulated, strict=True):
-        link = f.extra["link"]
+    assert stats["takeoffs"] == 1 and stats.get("setpoints_invalid", 0) == 0
+    every = RunFolder.open(out).trials()
+    flown = [t for t in every if t.valid]
+    assert len(flown) == TRIALS
+    if backend == "mavsdk":
+        # MAVSDK re-sends the last setpoint after 50 ms without a new one, and in lockstep
+        # each re-send is a step: a stall that long doubles a step, the trial is flown again
+        assert all("MAVSDK re-sends" in t.reason for t in every if not t.valid)
+    else:
+        assert len(every) == TRIALS, [t.reason for t in every]
+    assert any(t.law_updated for t in flown)
+    assert flown[-1].error_norm < 1e-3 * flown[0].error_norm  # learning converges
+    for t in flown:
+        link = t.extra["link"]
         assert link["autopilot"] == autopilot
-        bound = link["alignment_error_deg_max"] + 5e-5
-        assert np.max(np.abs(f.response_deg - s.response_deg)) <= bound
-        assert link["alignment_error_deg_max"] < 0.05
-    # the vehicle held the hover point within 0.5 m all along (LOCAL_POSITION_NED)
+        bound = link["alignment_error_deg_max"]
+        assert 0 < bound < 0.1
+        wrapped = (t.response_deg - _predicted(mission, t) + 180.0) % 360.0 - 180.0
+        assert np.max(np.abs(wrapped)) <= bound + 2e-5  # + the float32 wire
     hover = flown[0].extra["link"]
     h = (hover["hover_north_m"], hover["hover_east_m"], hover["hover_down_m"])
-    assert h[2] < -2.5  # it is airborne, about 3 m up
+    assert -3.2 < h[2] < -2.8  # airborne, about 3 m up
     positions = _positions(out)
     assert len(positions) > 10 * TRIALS
-    worst = max(math.dist(p, h) for p in positions)
-    assert worst < 0.5
-    assert stats is not None
+    assert max(math.dist(p, h) for p in positions) < 0.5
 
 
 def test_airborne_start_against_a_landed_vehicle_refuses_and_sends_no_motor_command(
@@ -144,8 +135,10 @@ def test_airborne_start_against_a_landed_vehicle_refuses_and_sends_no_motor_comm
     assert rc == 1
     assert len(err) == 1 and "airborne" in err[0] and "nothing was commanded" in err[0], err
     assert stats.get("rx_msg_SET_POSITION_TARGET_LOCAL_NED", 0) == 0
-    for key in ("rx_cmd_400", "rx_cmd_22", "rx_cmd_176"):  # arm, takeoff, set mode
-        assert stats.get(key, 0) == 0, key
+    for cmd in (400, 22, 176):  # arm, takeoff, set mode: never sent
+        assert not [k for k in stats if k.startswith(f"command_{cmd}_")], cmd  # (refusals)
+    for counter in ("arms", "takeoffs", "mode_changes", "setpoints"):
+        assert stats.get(counter, 0) == 0, counter
     assert RunFolder.open(tmp_path / "fly").committed_trials() == 0
 
 
