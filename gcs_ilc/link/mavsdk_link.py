@@ -517,6 +517,8 @@ class MavsdkLink(PymavlinkLink):
         return [item_tuple(m, st.system_id, st.component_id) for m in items]
 
     def hold(self) -> None:
+        if self.pilot_has_control:
+            return  # never take control back from a pilot
         try:
             if self._system is not None:
                 self._set_mode(wire.CUSTOM_MODE_LOITER, "hold")

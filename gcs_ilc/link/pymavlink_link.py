@@ -1,31 +1,23 @@
 """The pymavlink backend: any mavutil connection, upload and stream transports, signing, tlog.
 
+:class:`PymavlinkLink` is assembled from one part per MAVLink service, each in its own file:
+
+* ``connection.py``: the mavutil link, the reader and heartbeat threads, the vehicle's identity
+  (and its autopilot profile, ``profiles.py``), mode and liveness; backend exceptions become
+  :class:`LinkError` there only (``_io``);
+* ``commands.py``: COMMAND_LONG with retries and ACKs, modes in the profile's encoding, arming;
+* ``mission_transfer.py``: the mission protocol both ways, with verification;
+* ``upload.py``: the upload transport (the ideal vehicle's onboard player);
+* ``offboard.py``: the ideal vehicle's setpoint stream, lockstep stepping, resting;
+* ``telemetry.py``: the ideal vehicle's per-step reports on the trial's grid, echo checks;
+* ``clock.py``, ``flight_ops.py``, ``real_stream.py``: a real autopilot's clock (TIMESYNC),
+  start / takeoff / landing with checked telemetry rates, and hover-point stream trials aligned
+  by interpolation (``alignment.py``).
+
 Threads: one reader (parses everything the vehicle sends, tracks its heartbeat and mode, hands
 messages to whoever subscribed) and one heartbeat sender (1 Hz, wall clock). Everything that
 commands the vehicle runs in the caller's thread; all sends go through one lock, so sequence
-numbers and signing timestamps stay in order.
-
-Alignment (``docs/vehicle-protocol.md``): every plant step on the vehicle reports ATTITUDE and
-POSITION_TARGET_LOCAL_NED with the same ``time_boot_ms``. A trial's sample k is the vehicle step
-at ``t0 + k * Ts`` where ``t0`` is the vehicle time of sample 0:
-
-* upload: from the start markers, ``t0 = time_boot_ms(ilc_seq k) - k * Ts`` (all must agree);
-* stream, lockstep: the step the first setpoint caused (the vehicle steps only on setpoints);
-* stream, real time: the first step after the first send whose echoed targets match the
-  commands best; the receive time only narrows the search, it never places a sample.
-
-Lockstep: each setpoint steps the vehicle once, so a setpoint is re-sent only when it is known
-to be lost: when neither report of its step came back in time, the link first asks for the
-current ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle) and re-sends only if the
-vehicle's clock has not moved. A step doubled anyway shows in the vehicle time; samples from
-the first one not flown as commanded (doubled step, echo differing) on are left NaN.
-
-Lost step reports are asked for again after the trial by REQUEST_MESSAGE with p2 = the step's
-``time_boot_ms`` (a sitl-mock extension; a vehicle without it sends its current message, whose
-time matches no missing step). Where the vehicle sends NAMED_VALUE_INT ``hdg_e7`` (sitl-mock
-``--heading-e7``) that step's heading is taken at 1e-7 deg instead of float32 ATTITUDE.yaw.
-
-Backend exceptions (socket, serial, pymavlink) become :class:`LinkError` in :meth:`_io` only.
+numbers and signing timestamps stay in order. Wire details: ``docs/vehicle-protocol.md``.
 """
 
 from __future__ import annotations
@@ -38,6 +30,7 @@ from collections import deque
 
 import numpy as np
 
+from gcs_ilc.errors import PilotTookOver
 from gcs_ilc.link import profiles
 from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
 from gcs_ilc.link.clock import VehicleClock
@@ -126,6 +119,7 @@ class PymavlinkLink(
         self.stats: dict = {}
         self.profile: profiles.AutopilotProfile | None = None  # set by connect()
         self.hover = None  # a real autopilot: the hover point of the campaign (prepare)
+        self.pilot_has_control = False  # a pilot took over: never command the vehicle again
 
     def __repr__(self):  # never shows the key
         signed = "signed" if self._signing_key else "unsigned"
@@ -160,11 +154,24 @@ class PymavlinkLink(
             if self._tlog is not None:
                 self._tlog.flush()
         record.stats["wall_s"] = time.monotonic() - start
+        if record.stats.get("pilot_took_over"):
+            self.pilot_has_control = True
         self.last_record = record
         return record
 
+    def rest_at(self, heading_deg, tolerance_deg, samples, timeout_s) -> float:
+        try:
+            return super().rest_at(heading_deg, tolerance_deg, samples, timeout_s)
+        except PilotTookOver:
+            self.pilot_has_control = True
+            raise
+
     # ------------------------------------------------------------------ hold / close / tlog
     def hold(self) -> None:
+        """Leave the vehicle holding, unless a pilot took it over: then nothing is sent (gcs-ilc
+        never takes control back)."""
+        if self.pilot_has_control:
+            return
         try:
             if self._conn is not None and self.info is not None:
                 p = self.profile

@@ -1,4 +1,12 @@
-"""Telemetry: what the vehicle reported per step, placed on the trial's grid and judged."""
+"""Telemetry of the ideal vehicle: what it reported per step, placed on the trial's grid, judged.
+
+Every plant step reports ATTITUDE and POSITION_TARGET_LOCAL_NED with the same ``time_boot_ms``;
+sample k is the step at ``t0 + k * Ts`` (upload: ``t0`` from the ``ilc_seq`` start markers;
+stream in lockstep: the step the first setpoint caused; stream in real time: the first step
+after the first send whose echoed targets match the commands best). Lost step reports are asked
+for again after the trial (REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, a sitl-mock
+extension); NAMED_VALUE_INT ``hdg_e7`` (``--heading-e7``) gives a step's heading at 1e-7 deg.
+"""
 
 from __future__ import annotations
 

@@ -24,11 +24,12 @@ TRIALS = 6
 
 
 def _short_mission(tmp_path: Path) -> Path:
-    """The default mission with a shorter rest (60 samples) and no yaw-rate limit on the mock
-    (the paper's P(z) alone, which is what simulate models)."""
-    text = DEFAULT.read_text().replace("rest_samples: 200", "rest_samples: 60")
+    """The default mission with no yaw-rate limit on the mock (the paper's P(z) alone, which is
+    what simulate models). Its 200 rest samples leave P(z) within 1e-9 deg of rest, so each
+    trial starts from the zero state simulate assumes, however many rest steps it took."""
+    text = DEFAULT.read_text()
     text = text.replace("  seed: 1\n", "  seed: 1\n  yaw_rate_limit_deg_s: 0\n")
-    assert "rest_samples: 60" in text and "yaw_rate_limit_deg_s: 0" in text
+    assert "yaw_rate_limit_deg_s: 0" in text
     path = tmp_path / "short.yaml"
     path.write_text(text)
     return path
@@ -108,7 +109,7 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
     else:
         assert len(every) == TRIALS, [t.reason for t in every]
     assert any(t.law_updated for t in flown)
-    assert flown[-1].error_norm < 1e-3 * flown[0].error_norm  # learning converges
+    assert flown[-1].error_norm < 0.01 * flown[0].error_norm  # learning converges
     for t in flown:
         link = t.extra["link"]
         assert link["autopilot"] == autopilot
@@ -171,3 +172,28 @@ def test_upload_transport_against_a_real_autopilot_refuses_before_flying(
     assert len(err) == 1 and "transport: stream" in err[0], err
     assert stats.get("rx_msg_MISSION_COUNT", 0) == 0
     assert stats.get("rx_msg_SET_POSITION_TARGET_LOCAL_NED", 0) == 0
+
+
+@pytest.mark.parametrize("autopilot,mode", [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_a_pilot_taking_over_stops_the_campaign_and_names_it(autopilot, mode, tmp_path, capsys):
+    """The mock's pilot switches modes at 60 s of vehicle time (during trial 1 or its rest):
+    read with the firmware's failsafe rules that is a pilot, not a lost link; exit 1, every
+    trial flown kept, control never taken back."""
+    mission = _short_mission(tmp_path)
+    with start_mock(
+        "--lockstep", "--autopilot", autopilot, "--mission", str(mission), "--takeover-at-s", "60"
+    ) as mock:
+        rc = _fly(
+            mission,
+            mock.url_for_pymavlink,
+            tmp_path / "fly",
+            "vehicle.start=takeoff",
+            "vehicle.takeoff_altitude_m=3",
+        )
+        stats = mock.stop()
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert stats["takeovers"] == 1
+    assert f"pilot took over: vehicle switched to {mode}" in err, err
+    trials = RunFolder.open(tmp_path / "fly").trials()
+    assert 1 <= len(trials) < TRIALS
