@@ -281,6 +281,7 @@ class ConnectionService:
                 f"autopilot, got autopilot {hb.autopilot}"
             )
         version = self._request_autopilot_version()
+        self.capabilities = None if version is None else int(version.capabilities)
         self.profile = self._choose_profile(hb.autopilot, version)
         description = ""
         if version is not None:

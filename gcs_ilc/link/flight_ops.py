@@ -183,7 +183,13 @@ class FlightOps:
                     pid = msg.param_id
                     pid = pid if isinstance(pid, str) else pid.decode(errors="replace")
                     if pid.rstrip("\x00") == name:
-                        return float(msg.param_value)
+                        caps = getattr(self, "capabilities", None)
+                        bytewise = (
+                            self.profile.params_bytewise
+                            if caps is None
+                            else bool(caps & profiles.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+                        )
+                        return profiles.decode_param(msg.param_value, msg.param_type, bytewise)
         return None
 
     # ------------------------------------------------------------------ the start

@@ -252,6 +252,7 @@ class MavsdkLink(PymavlinkLink):
         with self._state_lock:
             self._state.system_id, self._state.component_id = sysid, 1
         version = self._request_autopilot_version()
+        self.capabilities = None if version is None else int(version.capabilities)
         self.profile = self._choose_profile(profiles.MAV_AUTOPILOT_PX4, version)
         self._check_transport(sysid, 1)
         self.info = VehicleInfo(

@@ -21,6 +21,7 @@ read from, is in ``docs/vehicle-protocol.md``:
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 
 # MAVLink numbers used below (common.xml); named here so this module needs no pymavlink.
@@ -75,6 +76,7 @@ class AutopilotProfile:
     real: bool = True  # a real firmware (False: sitl-mock's ideal vehicle)
     echoes_targets: bool = False  # POSITION_TARGET_LOCAL_NED carries each step's yaw
     has_player: bool = False  # can play an uploaded trial (the upload transport)
+    params_bytewise: bool = False  # integer parameters bytewise (when AUTOPILOT_VERSION is silent)
 
     def mode_name(self, custom_mode: int) -> str:
         name = self.modes.get(int(custom_mode))
@@ -185,6 +187,7 @@ PX4 = AutopilotProfile(
         4: frozenset(_PX4_FALLBACK[5:]),
     },
     failsafe_default=0,
+    params_bytewise=True,
 )
 
 # ArduCopter -------------------------------------------------------------------------------------
@@ -266,6 +269,22 @@ def choose_profile(heartbeat_autopilot: int, ideal: bool = False) -> AutopilotPr
         f"expected a PX4 or ArduPilot autopilot (HEARTBEAT autopilot {MAV_AUTOPILOT_PX4} or "
         f"{MAV_AUTOPILOT_ARDUPILOTMEGA}), got autopilot {heartbeat_autopilot}"
     )
+
+
+MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE = 16
+_INT_PARAM_TYPES = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}  # MAV_PARAM_TYPE
+
+
+def decode_param(value: float, param_type: int, bytewise: bool) -> float:
+    """A PARAM_VALUE's number. Integer parameters travel either bytewise (PX4: the integer's
+    bytes in the float's four, MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE) or as a C cast
+    to float (ArduPilot); floats as they are."""
+    fmt = _INT_PARAM_TYPES.get(int(param_type))
+    if fmt is None or not bytewise:
+        return float(value)
+    raw = struct.pack("<f", value)
+    size = struct.calcsize(fmt)
+    return float(struct.unpack(fmt, raw[:size])[0])
 
 
 def landed_state_name(state: int) -> str:

@@ -120,6 +120,7 @@ class PymavlinkLink(
         self.profile: profiles.AutopilotProfile | None = None  # set by connect()
         self.hover = None  # a real autopilot: the hover point of the campaign (prepare)
         self.pilot_has_control = False  # a pilot took over: never command the vehicle again
+        self.capabilities: int | None = None  # AUTOPILOT_VERSION.capabilities (connect)
 
     def __repr__(self):  # never shows the key
         signed = "signed" if self._signing_key else "unsigned"

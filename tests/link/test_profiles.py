@@ -70,3 +70,12 @@ def test_takeoff_altitude_param7():
 def test_only_ideal_has_a_player_and_echoes():
     assert p.IDEAL.has_player and p.IDEAL.echoes_targets and not p.IDEAL.real
     assert not p.PX4.has_player and not p.ARDUPILOT.has_player
+
+
+def test_integer_parameters_bytewise_or_c_cast():
+    import struct
+
+    as_float = struct.unpack("<f", struct.pack("<i", 5))[0]  # PX4's bytewise COM_OBL_RC_ACT = 5
+    assert p.decode_param(as_float, 6, bytewise=True) == 5.0
+    assert p.decode_param(5.0, 6, bytewise=False) == 5.0  # ArduPilot: a C cast
+    assert p.decode_param(1.5, 9, bytewise=True) == 1.5  # REAL32 as it is
