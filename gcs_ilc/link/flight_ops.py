@@ -99,13 +99,26 @@ class FlightOps:
     attitude_interval_ms: float | None = None
 
     # ------------------------------------------------------------------ waiting on the vehicle
-    def _advance(self, watch: _Watch) -> None:
-        """Let vehicle time pass: one TIMESYNC step in lockstep, a short wait in real time."""
+    def _advance(self, watch: _Watch) -> bool:
+        """Let vehicle time pass: one TIMESYNC step in lockstep, a short wait in real time. In
+        lockstep no step is taken while the reports received lag the vehicle's clock by more
+        than two steps (a slow link, e.g. MAVSDK's JSON hand-over): they catch up first."""
         if self.lockstep:
+            now_ms = self._vehicle_next_ms
+            latest = max(watch.attitude_times, default=None)
+            if (
+                now_ms is not None
+                and latest is not None
+                and self.step_ms
+                and now_ms - latest > 2 * self.step_ms
+            ):
+                watch.drain(linger_s=0.02)
+                return False
             self._timesync(watch.q, tries=1)
             watch.drain()
-        else:
-            watch.drain(linger_s=0.05)
+            return True
+        watch.drain(linger_s=0.05)
+        return True
 
     def _wait_for(self, watch: _Watch, done, what: str, vehicle_s: float, wall_s: float):
         """Advance until ``done()`` is truthy; LinkError naming ``what`` after ``vehicle_s`` of
@@ -126,8 +139,7 @@ class FlightOps:
             if steps > max_steps or time.monotonic() > deadline:
                 said = f" (vehicle said: {watch.statustext[-1]})" if watch.statustext else ""
                 raise LinkError(f"{what}: not done within {vehicle_s:g} s{said}")
-            self._advance(watch)
-            steps += 1
+            steps += self._advance(watch)
 
     # ------------------------------------------------------------------ telemetry
     def _set_interval(self, msg_id: int, interval_s: float, name: str) -> None:
