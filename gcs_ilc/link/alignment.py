@@ -12,8 +12,9 @@ The alignment error of a sample is bounded by two terms, both measured from the 
 * interpolation: a smooth curve differs from its chord over an interval of length ``h`` by at
   most ``h^2 / 8 * |y''|``; a heading with a kink inside the interval (a slope change ``ds``,
   e.g. a vehicle whose target changes at one instant) by up to ``h * ds / 4``. Both are covered
-  by ``h^2 / 2 * D``, ``D`` the largest second divided difference of the reports on either side
-  of the interval (at least ``ds / (2 h)`` across a kink, at least ``|y''|`` near a smooth one);
+  by ``h^2 * D``, ``D`` the largest second divided difference of the reports within two
+  intervals of it (at least ``ds / (2 h)`` across a kink, also when a lost report made ``h``
+  longer than its neighbours; at least ``|y''|`` near a smooth curve);
 * timing: an uncertainty ``dt`` of ``t0`` (clock offset, stamp resolution) moves the sample by
   at most ``dt * |y'|``, ``|y'|`` the slope of the bracketing interval.
 
@@ -112,8 +113,10 @@ def align_reports(
     if t.size >= 3:
         d1 = np.diff(y) / np.diff(t)
         d2 = np.abs(2.0 * np.diff(d1) / (t[2:] - t[:-2]))
-        # interval i (t[i], t[i+1]) touches second differences i-1 and i
-        curv = np.maximum(np.concatenate([[d2[0]], d2]), np.concatenate([d2, [d2[-1]]]))
+        # interval i (t[i], t[i+1]) touches second differences i-1 and i; take the largest of
+        # i-2 .. i+1, so that a lost report (a longer interval) still sees the kink beside it
+        padded = np.concatenate([[d2[0], d2[0]], d2, [d2[-1], d2[-1]]])
+        curv = np.max(np.stack([padded[j : j + t.size - 1] for j in range(4)]), axis=0)
     exact_tol = 1e-6
     for k, g in enumerate(grid):
         j = int(np.searchsorted(t, g))
@@ -136,5 +139,5 @@ def align_reports(
         f = (g - t[i]) / span
         out[k] = y[i] + f * (y[j] - y[i])
         slope = abs((y[j] - y[i]) / span)
-        err[k] = span * span / 2.0 * curv[i] + t0_uncertainty_ms * slope
+        err[k] = span * span * curv[i] + t0_uncertainty_ms * slope
     return Aligned(np.where(np.isnan(out), np.nan, _wrap(out)), err, grid, interval)

@@ -33,7 +33,7 @@ def test_the_error_bound_holds_on_a_curve():
     truth = 20.0 * np.sin(w * a.grid_ms)
     actual = np.abs(a.heading_deg - truth)
     assert np.all(actual <= a.error_deg + 1e-12)
-    assert a.max_error_deg < 0.2  # and a useful bound: 1 % of the amplitude
+    assert a.max_error_deg < 0.5  # and a useful bound: 2.5 % of the amplitude
 
 
 def test_the_error_bound_holds_across_kinks_at_px4_like_stamps():

@@ -114,7 +114,7 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
         link = t.extra["link"]
         assert link["autopilot"] == autopilot
         bound = link["alignment_error_deg_max"]
-        assert 0 < bound < 0.1
+        assert 0 < bound < 0.2
         wrapped = (t.response_deg - _predicted(mission, t) + 180.0) % 360.0 - 180.0
         assert np.max(np.abs(wrapped)) <= bound + 2e-5  # + the float32 wire
     hover = flown[0].extra["link"]
