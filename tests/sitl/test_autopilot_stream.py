@@ -2,7 +2,7 @@
 
 Each campaign starts landed (``vehicle.start: takeoff``), so the link must arm, take off as the
 firmware wants, hold the hover point with every setpoint and read the response from ATTITUDE
-stamped on the vehicle's clock. A short mission keeps these fast."""
+stamped on the vehicle's clock. Six trials of the default mission, in lockstep, keep them fast."""
 
 from __future__ import annotations
 
