@@ -15,17 +15,10 @@ import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
 from pathlib import Path
 
 from gcs_ilc.errors import LinkError, MissionError
-from gcs_ilc.runs import RunFolder
-
-EXIT_OK, EXIT_STOPPED = 0, 1  # done / stopped early (the CLI's exit statuses)
-
-# (run, link, quiet, trials) -> exit status: the CLI's campaign runner and reporter, passed in
-# so that this module never imports the CLI (which imports this module).
-CampaignRunner = Callable[..., int]
+from gcs_ilc.runs import PendingRun, RunFolder, check_run_path
 
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
 
@@ -127,7 +120,7 @@ def _check_connection(url: str, backend: str, mission, flag: str | None) -> None
         raise MissionError([f"{where}: expected {expected}, got {url!r}"])
 
 
-def fly(args, campaign: CampaignRunner) -> int:
+def fly(args, console=None, replay=None) -> int:
     from gcs_ilc.laws import build_design
     from gcs_ilc.mission import load_mission
 
@@ -151,7 +144,8 @@ def fly(args, campaign: CampaignRunner) -> int:
         "--connect" if args.connect else None,
     )
     path = args.out or RunFolder.default_path(mission)
-    run = RunFolder.create(
+    check_run_path(path, mission, args.trials or mission.ilc.trials, flown=True)
+    run = PendingRun(  # made once the vehicle answers
         path,
         mission,
         {
@@ -162,38 +156,40 @@ def fly(args, campaign: CampaignRunner) -> int:
             "backend": backend,
             "transport": mission.vehicle.transport,
             "connection": args.connect or mission.vehicle.connection,
+            **(
+                {"replay_of": str(replay[0]), "replay_command_deg": list(replay[1])}
+                if replay
+                else {}
+            ),
         },
     )
-    return fly_run(run, campaign, connect=args.connect, quiet=args.quiet, trials=args.trials)
+    return fly_run(run, args.connect, args.quiet, args.trials, console, replay)
 
 
-def _finish(link, land: bool, quiet: bool) -> int:
+def _finish(link, land: bool, quiet: bool, console) -> int:
     """After a completed campaign on a real autopilot: land, or leave it holding."""
     if not land:
         link.hold()
-        return EXIT_OK
+        return 0
     try:
         done = link.land()
     except LinkError as exc:
         print(f"gcs-ilc: the campaign is done, landing failed: {exc}", file=sys.stderr)
-        return EXIT_STOPPED
+        return 1
     if not quiet:
-        print(f"end: {done}", flush=True)
-    return EXIT_OK
+        console.say(f"end: {done}")
+    return 0
 
 
-def fly_run(
-    run: RunFolder,
-    campaign: CampaignRunner,
-    connect: str | None = None,
-    quiet: bool = False,
-    trials=None,
-) -> int:
+def fly_run(run, connect=None, quiet=False, trials=None, console=None, replay=None) -> int:
+    from gcs_ilc.cli import EXIT_STOPPED, Console, _campaign, require_backend
     from gcs_ilc.link import open_link
 
     mission = run.mission
     backend = run.meta.get("backend") or mission.vehicle.backend
     url = connect or run.meta.get("connection") or mission.vehicle.connection
+    require_backend(backend)
+    console = Console.of(console or quiet)
     _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
     sitl = None
@@ -206,7 +202,7 @@ def fly_run(
             extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
             if mission.vehicle.signing_key_file is not None:
                 extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
-            sitl = EmbeddedSitl(run.path / "mission.yaml", extra)
+            sitl = EmbeddedSitl(run.mission_file(), extra)
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep
         link = open_link(
@@ -219,20 +215,21 @@ def fly_run(
             link_timeout_s=mission.vehicle.link_timeout_s,
         )
         try:
+            console.status.phase("connecting", url=url)
             info = link.connect(mission.vehicle.connect_timeout_s)
+            run = run.created(autopilot=info.autopilot, system_id=info.system_id)
             if not quiet:
-                print(
+                console.say(
                     f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
-                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}",
-                    flush=True,
+                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}"
                 )
             v = mission.vehicle
             started = link.prepare(v.start, v.takeoff_altitude_m, mission.sample_time_s)
             if started and not quiet:
-                print(f"start: {started}", flush=True)
-            rc = campaign(run, link, quiet, trials)
-            if rc == EXIT_OK and started is not None:
-                return _finish(link, v.land_at_end, quiet)
+                console.say(f"start: {started}")
+            rc = _campaign(run, link, console, trials, replay)
+            if rc == 0 and started is not None:
+                return _finish(link, v.land_at_end, quiet, console)
             return rc
         except LinkError as exc:
             run.set_status(f"stopped: {exc}")

@@ -11,7 +11,15 @@ import pytest
 from scipy.io import loadmat
 
 from gcs_ilc.cli import main
-from gcs_ilc.runs import SAMPLE_COLUMNS, TRIAL_COLUMNS, RunFolder
+from gcs_ilc.runs import (
+    EXPORT_RUN_FIELDS,
+    EXPORT_SAMPLE_COLUMNS,
+    EXPORT_TRIAL_COLUMNS,
+    SAMPLE_COLUMNS,
+    TRIAL_COLUMNS,
+    UNITS,
+    RunFolder,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = ROOT / "missions" / "default.yaml"
@@ -49,19 +57,58 @@ def test_default_mission_design2_reaches_zero_after_the_update(default_run):
     assert after < 1e-3 * trials[updated[0]].error_norm
 
 
-def test_export_csv_has_exactly_the_spec_columns(default_run, tmp_path):
+def test_export_csv_has_the_spec_columns_first(default_run, tmp_path):
     assert main(["export", str(default_run), "--format", "csv", "-o", str(tmp_path)]) == 0
     with open(tmp_path / "trials.csv") as f:
         rows = list(csv.reader(f))
-    assert tuple(rows[0]) == TRIAL_COLUMNS
+    assert tuple(rows[0][: len(TRIAL_COLUMNS)]) == TRIAL_COLUMNS
+    assert tuple(rows[0]) == EXPORT_TRIAL_COLUMNS
     assert len(rows) == 15
     with open(tmp_path / "samples.csv") as f:
         rows = list(csv.reader(f))
-    assert tuple(rows[0]) == ("trial", "sample") + SAMPLE_COLUMNS
+    assert tuple(rows[0][: 2 + len(SAMPLE_COLUMNS)]) == ("trial", "sample") + SAMPLE_COLUMNS
+    assert tuple(rows[0]) == ("trial", "sample") + EXPORT_SAMPLE_COLUMNS
     assert len(rows) == 1 + 14 * 251
     trials = RunFolder.open(default_run).trials()
     last = rows[-1]
     assert float(last[5]) == trials[-1].response_deg[-1]  # repr round-trips exactly
+    assert int(last[7]) == int(trials[-1].vehicle_time_ms[-1])
+    with open(tmp_path / "run.csv") as f:
+        run = dict(list(csv.reader(f))[1:])
+    assert tuple(run) == EXPORT_RUN_FIELDS
+    assert run["status"] == "done" and run["command"] == "simulate"
+    assert run["sample_time_s"] == "0.1" and run["convergence_rule"] == "plateau"
+
+
+def test_every_export_column_has_a_unit_and_the_readme_lists_it():
+    readme = (ROOT / "README.md").read_text()
+    for c in ("sample",) + EXPORT_TRIAL_COLUMNS + EXPORT_SAMPLE_COLUMNS:
+        assert c in UNITS, c
+        assert f"`{c}`" in readme, c
+
+
+def test_exports_agree_on_every_trial_field(default_run, tmp_path):
+    """csv, json and mat carry the same schema and the same values; converged is eq. (6)."""
+    for fmt, name in (("csv", "c"), ("json", "c.json"), ("mat", "c.mat")):
+        assert main(["export", str(default_run), "--format", fmt, "-o", str(tmp_path / name)]) == 0
+    with open(tmp_path / "c" / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    doc = json.loads((tmp_path / "c.json").read_text())
+    mat = loadmat(tmp_path / "c.mat")
+    trials = RunFolder.open(default_run).trials()
+    for i, t in enumerate(trials):
+        row, js = rows[i], doc["trials"][i]
+        assert set(EXPORT_TRIAL_COLUMNS) <= set(js)
+        assert int(row["converged"]) == js["converged"] == mat["converged"][0, i] == t.eq6
+        assert int(row["rule_converged"]) == js["rule_converged"] == t.converged
+        assert int(row["law_updated"]) == js["law_updated"] == mat["law_updated"][0, i]
+        rms = t.error_norm / np.sqrt(251)
+        assert float(row["rms_error_deg"]) == pytest.approx(rms, rel=1e-12)
+        assert js["rms_error_deg"] == pytest.approx(mat["rms_error_deg"][0, i], rel=1e-15)
+        assert float(row["max_error_deg"]) == np.max(np.abs(t.error_deg))
+        assert js["max_error_deg"] == mat["max_error_deg"][0, i]
+    assert doc["run"]["status"] == "done" and doc["units"]["error_norm"].startswith("deg")
+    assert any(t.law_updated and not t.eq6 for t in trials)  # the plateau rule fired alone
 
 
 def test_export_json_and_mat(default_run, tmp_path):
@@ -73,7 +120,7 @@ def test_export_json_and_mat(default_run, tmp_path):
     assert len(doc["trials"]) == 14
     first = doc["trials"][0]
     assert set(TRIAL_COLUMNS) <= set(first)
-    assert set(first["samples"]) == {"sample", *SAMPLE_COLUMNS}  # samples.csv less trial
+    assert set(first["samples"]) == {"sample", *EXPORT_SAMPLE_COLUMNS}  # samples.csv less trial
     assert main(["export", str(default_run), "--format", "mat", "-o", str(tmp_path / "c.mat")]) == 0
     mat = loadmat(tmp_path / "c.mat")
     assert mat["error_norm"].size == 14
@@ -228,12 +275,12 @@ def test_commands_are_clamped_before_they_are_sent(tmp_path):
     assert any("clamped" in n for t in trials for n in t.notes)
 
 
-@pytest.mark.parametrize("value", ["0", "-3", "two"])
-def test_trials_must_be_a_positive_integer(value, tmp_path, capsys):
+@pytest.mark.parametrize("value", ["0", "-3", "two", "10001", "99999999999999999999"])
+def test_trials_must_be_a_bounded_positive_integer(value, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["simulate", str(DEFAULT), "--trials", value, "--out", str(tmp_path / "r")])
     assert exc.value.code == 2
-    assert "expected an integer >= 1" in capsys.readouterr().err
+    assert "--trials: expected an integer from 1 to 10000" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
 
 
@@ -328,3 +375,121 @@ def test_an_unreadable_signing_key_is_bad_input_with_its_line(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert err.startswith("--set:1: vehicle.signing_key_file: expected a readable file")
+
+
+# --- words: --help, --version, grammar, follow-up commands ------------------------------------
+def _subparsers():
+    import argparse
+
+    from gcs_ilc.cli import _parser
+
+    p = _parser()
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    return p, sub.choices
+
+
+def test_every_option_and_command_has_help():
+    p, commands = _subparsers()
+    assert "thin" not in p.description and "library" not in p.description
+    assert "iterative learning control" in p.description
+    for name, sp in commands.items():
+        assert sp.description, name
+        for action in sp._actions:
+            assert action.help, f"{name} {action.option_strings or action.dest}"
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"gcs-ilc {version('gcs-ilc')}"
+
+
+def test_one_trial_one_term_in_the_singular(tmp_path, capsys):
+    out = tmp_path / "one"
+    assert main(["simulate", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "done: 1 trial learned from" in text and "(0 compensation terms" in text
+    run = RunFolder.open(out)
+    assert main(["resume", str(out), "--trials", "5", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "done: 5 trials learned from" in text and "(1 compensation term," in text
+    assert RunFolder.open(out).committed_trials() == 5 and run.meta["status"] == "done"
+
+
+def test_resume_extends_a_finished_campaign_only_when_asked(default_run, tmp_path, capsys):
+    import shutil
+
+    run_dir = tmp_path / "copy"
+    shutil.copytree(default_run, run_dir)
+    assert main(["resume", str(run_dir)]) == 0
+    assert "campaign already done (14 trials learned from)" in capsys.readouterr().err
+    assert main(["resume", str(run_dir), "--trials", "16", "--quiet"]) == 0
+    run = RunFolder.open(run_dir)
+    assert run.committed_trials() == 16 and run.meta["status"] == "done"
+    assert run.meta["target_trials"] == 16
+
+
+def test_follow_up_commands_are_shell_quoted(tmp_path, capsys):
+    import shlex
+
+    out = tmp_path / "a run; rm -rf x"
+    assert main(["simulate", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    export = next(ln for ln in lines if ln.strip().startswith("export:"))
+    argv = shlex.split(export.split(":", 1)[1])
+    assert argv == ["gcs-ilc", "export", str(out), "--format", "csv"]
+
+
+# --- keeping the result: the learned command, and flying it without learning -------------------
+def test_export_command_is_the_learned_command(default_run, tmp_path):
+    path = tmp_path / "u.csv"
+    assert main(["export", str(default_run), "--format", "command", "-o", str(path)]) == 0
+    rows = list(csv.reader(path.read_text().splitlines()))
+    assert rows[0] == ["time_s", "command_deg"] and len(rows) == 252
+    run = RunFolder.open(default_run)
+    u = np.array([float(r[1]) for r in rows[1:]])
+    np.testing.assert_array_equal(u, run.mission.reference + run.load_state()[0].s)
+
+
+def test_replay_refuses_a_command_outside_the_missions_safety_bounds(default_run, capsys):
+    """The default mission's learned command peaks at 81 deg: the built-in 45 deg bound of a
+    mission without a safety section refuses to replay it (exit 2, before any connection)."""
+    rc = main(
+        [
+            "fly",
+            "--replay",
+            str(default_run),
+            "--set",
+            "safety.max_command_deviation_deg=45",
+            "--set",
+            "safety.max_learning_signal_deg=45",
+            "--set",
+            "safety.max_learning_rate_deg_s=180",
+        ]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].endswith(
+        "safety: expected the replayed command within |u - r| <= 45 deg, got 81.3 deg"
+    )
+    assert "rate <= 180 deg/s" in err[1]
+
+
+def test_quick_start_is_two_commands_and_installs_what_ci_installs():
+    """mavsdk is an extra; the Quick start and .ci/run install the same extras."""
+    import re
+    import tomllib
+
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    commands = [ln for ln in quick.splitlines() if ln.strip()]
+    assert len(commands) == 2
+    spec = re.search(r"pip install -e '(\.\[[a-z,]+\])'", commands[0]).group(1)
+    assert spec == ".[test,mavsdk]"
+    assert f"pip install -q -e '{spec}'" in (ROOT / ".ci" / "run").read_text()
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not any(d.startswith("mavsdk") for d in project["dependencies"])
+    assert any(d.startswith("mavsdk") for d in project["optional-dependencies"]["mavsdk"])
