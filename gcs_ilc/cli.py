@@ -336,20 +336,6 @@ def _load(args):
     return load_mission(args.mission, args.overrides)
 
 
-def require_backend(backend: str) -> None:
-    """The mavsdk backend is an extra: say how to get it rather than fail deep inside."""
-    if backend == "mavsdk":
-        import importlib.util
-
-        if importlib.util.find_spec("mavsdk") is None:
-            raise MissionError(
-                [
-                    "--backend: expected the mavsdk package for the mavsdk backend (install it"
-                    " with: pip install 'gcs-ilc[mavsdk]'), got it not installed"
-                ]
-            )
-
-
 class Console:
     """What the operator sees (trial lines on stdout, the status line on stderr) and the
     machine-readable events (``--events``)."""
@@ -589,7 +575,7 @@ def cmd_fly(args) -> int:
     if args.mission is None:
         raise MissionError(["fly: expected a MISSION file (or --replay RUN), got neither"])
     console = Console(args.quiet, args.events)
-    return _finishing(console, lambda: fly(args, console))
+    return _finishing(console, lambda: fly(args, console, campaign=_campaign))
 
 
 def _fly_replay(args) -> int:
@@ -614,7 +600,9 @@ def _fly_replay(args) -> int:
     _check_replay_bounds(mission, command)
     args.trials = args.trials or 1
     console = Console(args.quiet, args.events)
-    return _finishing(console, lambda: fly(args, console, replay=(source.path, command)))
+    return _finishing(
+        console, lambda: fly(args, console, replay=(source.path, command), campaign=_campaign)
+    )
 
 
 def _check_replay_bounds(mission, command) -> None:
@@ -670,7 +658,8 @@ def cmd_resume(args) -> int:
     from gcs_ilc.flight import fly_run
 
     return _finishing(
-        console, lambda: fly_run(run, args.connect, args.quiet, trials, console, replay)
+        console,
+        lambda: fly_run(run, args.connect, args.quiet, trials, console, replay, campaign=_campaign),
     )
 
 

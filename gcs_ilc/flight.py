@@ -15,12 +15,16 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from gcs_ilc.errors import LinkError, MissionError
 from gcs_ilc.runs import PendingRun, RunFolder, check_run_path
 
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
+
+
+CampaignRunner = Callable[..., int]  # the CLI's: (run, link, console, trials, replay) -> status
 
 
 def _own_session_dying_with_parent() -> None:  # runs in the child between fork and exec
@@ -120,7 +124,7 @@ def _check_connection(url: str, backend: str, mission, flag: str | None) -> None
         raise MissionError([f"{where}: expected {expected}, got {url!r}"])
 
 
-def fly(args, console=None, replay=None) -> int:
+def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
     from gcs_ilc.laws import build_design
     from gcs_ilc.mission import load_mission
 
@@ -163,7 +167,7 @@ def fly(args, console=None, replay=None) -> int:
             ),
         },
     )
-    return fly_run(run, args.connect, args.quiet, args.trials, console, replay)
+    return fly_run(run, args.connect, args.quiet, args.trials, console, replay, campaign=campaign)
 
 
 def _finish(link, land: bool, quiet: bool, console) -> int:
@@ -181,15 +185,25 @@ def _finish(link, land: bool, quiet: bool, console) -> int:
     return 0
 
 
-def fly_run(run, connect=None, quiet=False, trials=None, console=None, replay=None) -> int:
-    from gcs_ilc.cli import EXIT_STOPPED, Console, _campaign, require_backend
-    from gcs_ilc.link import open_link
+def fly_run(
+    run,
+    connect=None,
+    quiet=False,
+    trials=None,
+    console=None,
+    replay=None,
+    *,
+    campaign: CampaignRunner,
+) -> int:
+    """Fly ``run``. ``console`` is the CLI's (what the operator sees) and ``campaign`` its
+    campaign runner ``(run, link, console, trials, replay) -> exit status``: passed in, so that
+    this module never imports the CLI (which imports this one)."""
+    from gcs_ilc.link import open_link, require_backend
 
     mission = run.mission
     backend = run.meta.get("backend") or mission.vehicle.backend
     url = connect or run.meta.get("connection") or mission.vehicle.connection
     require_backend(backend)
-    console = Console.of(console or quiet)
     _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
     sitl = None
@@ -227,14 +241,14 @@ def fly_run(run, connect=None, quiet=False, trials=None, console=None, replay=No
             started = link.prepare(v.start, v.takeoff_altitude_m, mission.sample_time_s)
             if started and not quiet:
                 console.say(f"start: {started}")
-            rc = _campaign(run, link, console, trials, replay)
+            rc = campaign(run, link, console, trials, replay)
             if rc == 0 and started is not None:
                 return _finish(link, v.land_at_end, quiet, console)
             return rc
         except LinkError as exc:
             run.set_status(f"stopped: {exc}")
             print(f"gcs-ilc: {exc}", file=sys.stderr)
-            return EXIT_STOPPED
+            return 1  # stopped early
         finally:
             link.close()
     finally:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 
+from gcs_ilc.errors import MissionError
 from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
 
 BACKENDS = ("pymavlink", "mavsdk")
@@ -29,6 +30,20 @@ _PYMAVLINK_URL = re.compile(
     r"|^(/|COM\d)[^,\s]*(,\d+)?$"  # serial device, optional baud
 )
 _MAVSDK_URL = re.compile(r"^(udpin|udpout|udp|tcpin|tcpout|tcp|serial)://\S+$")
+
+
+def require_backend(backend: str) -> None:
+    """The mavsdk backend is an extra: say how to get it rather than fail deep inside."""
+    if backend == "mavsdk":
+        import importlib.util
+
+        if importlib.util.find_spec("mavsdk") is None:
+            raise MissionError(
+                [
+                    "--backend: expected the mavsdk package for the mavsdk backend (install it"
+                    " with: pip install 'gcs-ilc[mavsdk]'), got it not installed"
+                ]
+            )
 
 
 def check_url(url: str, backend: str = "pymavlink") -> str | None:
