@@ -71,12 +71,20 @@ DESCRIPTIONS = {
     "vehicle.trial_retries": "an invalid trial is flown again at most this many times",
     "vehicle.lockstep": "the vehicle's clock is stepped by the ground (null: only the embedded"
     " sitl-mock)",
+    "vehicle.start": "a real autopilot: airborne (refuse unless armed, in the air, holding) or"
+    " takeoff",
+    "vehicle.takeoff_altitude_m": "takeoff altitude above the ground (m); required with"
+    " start: takeoff",
+    "vehicle.land_at_end": "land after a completed campaign (false: leave it holding)",
     "sitl.plant": "true closed-loop dynamics of the simulated vehicle (null: the model)",
     "sitl.noise_std_deg": "measurement noise on the reported heading (std, deg)",
     "sitl.noise_frozen": "true: the same noise realisation every trial",
     "sitl.seed": "noise seed",
     "sitl.initial_heading_deg": "the embedded sitl-mock's heading at boot (null: the reference's"
     " first heading)",
+    "sitl.autopilot": "the embedded sitl-mock's personality: ideal | px4 | ardupilot",
+    "sitl.yaw_rate_limit_deg_s": "px4/ardupilot mock: yaw rate limit on top of P(z), 0 off"
+    " (null: the firmware's default; simulate does not model it)",
     "safety.max_command_deviation_deg": "bound on |u - r| of every command sent (deg)",
     "safety.max_learning_signal_deg": "bound on |s_j| (deg)",
     "safety.max_learning_rate_deg_s": "bound on |s_j[t] - s_j[t-1]| / Ts (deg/s)",

@@ -1,0 +1,199 @@
+"""`gcs-ilc fly` against sitl-mock's px4 and ardupilot personalities (stream, lockstep).
+
+Each campaign starts landed (``vehicle.start: takeoff``), so the link must arm, take off as the
+firmware wants, hold the hover point with every setpoint and read the response from ATTITUDE
+stamped on the vehicle's clock. Six trials of the default mission, in lockstep, keep them fast."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_ilc.cli import main
+from gcs_ilc.runs import RunFolder
+from tests.sitl.mockproc import start_mock
+
+pytestmark = pytest.mark.sitl
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT = ROOT / "missions" / "default.yaml"
+TRIALS = 6
+
+
+def _short_mission(tmp_path: Path) -> Path:
+    """The default mission with no yaw-rate limit on the mock (the paper's P(z) alone, which is
+    what simulate models). Its 200 rest samples leave P(z) within 1e-9 deg of rest, so each
+    trial starts from the zero state simulate assumes, however many rest steps it took."""
+    text = DEFAULT.read_text()
+    text = text.replace("  seed: 1\n", "  seed: 1\n  yaw_rate_limit_deg_s: 0\n")
+    assert "yaw_rate_limit_deg_s: 0" in text
+    path = tmp_path / "short.yaml"
+    path.write_text(text)
+    return path
+
+
+def _fly(mission, url, out, *sets, backend="pymavlink") -> int:
+    args = ["fly", str(mission), "--connect", url, "--out", str(out), "--quiet"]
+    args += ["--backend", backend, "--trials", str(TRIALS)]
+    for s in (
+        "vehicle.transport=stream",
+        "vehicle.lockstep=true",
+        *sets,
+    ):
+        args += ["--set", s]
+    return main(args)
+
+
+def _positions(run_path: Path) -> list[tuple[float, float, float]]:
+    """Every LOCAL_POSITION_NED the vehicle sent during the trials (from the .tlog files)."""
+    from gcs_ilc.link.mav import mavutil  # MAVLink 2, as the link set it up
+
+    out = []
+    for tlog in sorted((run_path / "trials").glob("*.tlog")):
+        f = mavutil.mavlink_connection(str(tlog))
+        while (m := f.recv_match(type="LOCAL_POSITION_NED")) is not None:
+            out.append((m.x, m.y, m.z))
+        f.close()
+    return out
+
+
+def _predicted(mission_path: Path, trial) -> np.ndarray:
+    """What simulate says the vehicle does with this trial's commands: P(z) about r[0], the
+    commands and the heading through the stream's float32 radians."""
+    from gcs_ilc.laws import build_design
+    from gcs_ilc.link.simulated import SimulatedVehicle
+    from gcs_ilc.mission import load_mission
+
+    mission = load_mission(mission_path, ["vehicle.transport=stream"])
+    vehicle = SimulatedVehicle.for_mission(mission, build_design(mission).plant, trial.trial)
+    vehicle.rest_at(float(trial.reference_deg[0]), 0.0, 1, 1.0)
+    rec = vehicle.fly_trial(trial.command_deg, mission.sample_time_s)
+    return rec.heading_deg
+
+
+@pytest.mark.parametrize(
+    "autopilot,backend",
+    [("px4", "pymavlink"), ("ardupilot", "pymavlink"), ("px4", "mavsdk")],
+)
+def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, tmp_path):
+    """Takeoff, every trial valid, learning converges, each trial's response equals what
+    simulate predicts for its commands within the alignment error the trial measured, and the
+    vehicle stays within 0.5 m of the hover point throughout (LOCAL_POSITION_NED)."""
+    mission = _short_mission(tmp_path)
+    with start_mock(
+        "--lockstep", "--autopilot", autopilot, "--mission", str(mission), trace=False
+    ) as mock:
+        url = mock.url_for_mavsdk if backend == "mavsdk" else mock.url_for_pymavlink
+        out = tmp_path / "fly"
+        rc = _fly(
+            mission,
+            url,
+            out,
+            "vehicle.start=takeoff",
+            "vehicle.takeoff_altitude_m=3",
+            backend=backend,
+        )
+        stats = mock.stop()
+    assert rc == 0, mock.stderr_text()
+    assert stats["takeoffs"] == 1 and stats.get("setpoints_invalid", 0) == 0
+    every = RunFolder.open(out).trials()
+    flown = [t for t in every if t.valid]
+    assert len(flown) == TRIALS
+    if backend == "mavsdk":
+        # MAVSDK re-sends the last setpoint after 50 ms without a new one, and in lockstep
+        # each re-send is a step: a stall that long doubles a step, the trial is flown again
+        assert all("MAVSDK re-sends" in t.reason for t in every if not t.valid)
+    else:
+        assert len(every) == TRIALS, [t.reason for t in every]
+    assert any(t.law_updated for t in flown)
+    assert flown[-1].error_norm < 0.01 * flown[0].error_norm  # learning converges
+    for t in flown:
+        link = t.extra["link"]
+        assert link["autopilot"] == autopilot
+        bound = link["alignment_error_deg_max"]
+        assert 0 < bound < 0.2
+        wrapped = (t.response_deg - _predicted(mission, t) + 180.0) % 360.0 - 180.0
+        assert np.max(np.abs(wrapped)) <= bound + 2e-5  # + the float32 wire
+    hover = flown[0].extra["link"]
+    h = (hover["hover_north_m"], hover["hover_east_m"], hover["hover_down_m"])
+    assert -3.2 < h[2] < -2.8  # airborne, about 3 m up
+    positions = _positions(out)
+    assert len(positions) > 10 * TRIALS
+    assert max(math.dist(p, h) for p in positions) < 0.5
+
+
+def test_airborne_start_against_a_landed_vehicle_refuses_and_sends_no_motor_command(
+    tmp_path, capsys
+):
+    mission = _short_mission(tmp_path)
+    with start_mock("--lockstep", "--autopilot", "px4", "--mission", str(mission)) as mock:
+        rc = _fly(mission, mock.url_for_pymavlink, tmp_path / "fly", "vehicle.start=airborne")
+        stats = mock.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1
+    assert len(err) == 1 and "airborne" in err[0] and "nothing was commanded" in err[0], err
+    assert stats.get("rx_msg_SET_POSITION_TARGET_LOCAL_NED", 0) == 0
+    for cmd in (400, 22, 176):  # arm, takeoff, set mode: never sent
+        assert not [k for k in stats if k.startswith(f"command_{cmd}_")], cmd  # (refusals)
+    for counter in ("arms", "takeoffs", "mode_changes", "setpoints"):
+        assert stats.get(counter, 0) == 0, counter
+    assert RunFolder.open(tmp_path / "fly").committed_trials() == 0
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_upload_transport_against_a_real_autopilot_refuses_before_flying(
+    autopilot, tmp_path, capsys
+):
+    mission = _short_mission(tmp_path)
+    with start_mock("--lockstep", "--autopilot", autopilot, "--mission", str(mission)) as mock:
+        rc = main(
+            [
+                "fly",
+                str(mission),
+                "--connect",
+                mock.url_for_pymavlink,
+                "--out",
+                str(tmp_path / "fly"),
+                "--quiet",
+                "--set",
+                "vehicle.transport=upload",
+                "--set",
+                "vehicle.start=takeoff",
+                "--set",
+                "vehicle.takeoff_altitude_m=3",
+            ]
+        )
+        stats = mock.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1
+    assert len(err) == 1 and "transport: stream" in err[0], err
+    assert stats.get("rx_msg_MISSION_COUNT", 0) == 0
+    assert stats.get("rx_msg_SET_POSITION_TARGET_LOCAL_NED", 0) == 0
+
+
+@pytest.mark.parametrize("autopilot,mode", [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_a_pilot_taking_over_stops_the_campaign_and_names_it(autopilot, mode, tmp_path, capsys):
+    """The mock's pilot switches modes at 60 s of vehicle time (during trial 1 or its rest):
+    read with the firmware's failsafe rules that is a pilot, not a lost link; exit 1, every
+    trial flown kept, control never taken back."""
+    mission = _short_mission(tmp_path)
+    with start_mock(
+        "--lockstep", "--autopilot", autopilot, "--mission", str(mission), "--takeover-at-s", "60"
+    ) as mock:
+        rc = _fly(
+            mission,
+            mock.url_for_pymavlink,
+            tmp_path / "fly",
+            "vehicle.start=takeoff",
+            "vehicle.takeoff_altitude_m=3",
+        )
+        stats = mock.stop()
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert stats["takeovers"] == 1
+    assert f"pilot took over: vehicle switched to {mode}" in err, err
+    trials = RunFolder.open(tmp_path / "fly").trials()
+    assert 1 <= len(trials) < TRIALS
