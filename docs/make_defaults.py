@@ -53,8 +53,16 @@ DESCRIPTIONS = {
     "ilc.plateau_tolerance": "plateau rule: relative change of ||e_j|| counted as flat",
     "ilc.plateau_trials": "plateau rule: that many flat trials in a row",
     "ilc.trials": "valid trials learned from (1 to 10000; --trials overrides)",
-    "ilc.guard": "withdraw a Δ term whose converged error is not below the last one",
+    "ilc.guard": (
+        "judge the first trial under a new Δ term (shrink or withdraw it when worse) and "
+        "withdraw a term whose converged error is not below the last one"
+    ),
     "ilc.band_hz": "band of interest of the checks (5), (9), (17), Hz",
+    "ilc.noise_robust": (
+        "learning for fresh measurement noise: e[0] not learned from, Q's edge rule by noise "
+        "gain, Δ from averaged trials, the averaged convergence rule"
+    ),
+    "ilc.average_trials": "with noise_robust: a Δ term is built from the mean of this many trials",
     "vehicle.connection": "sitl (start the embedded sitl-mock) or a connection URL",
     "vehicle.backend": "pymavlink | mavsdk (mavsdk needs the gcs-ilc[mavsdk] extra)",
     "vehicle.transport": "upload (onboard playback) | stream (setpoints from the ground)",
