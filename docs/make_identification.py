@@ -36,14 +36,21 @@ TS = 0.1
 
 
 def simulate(mission: Path, out: Path, *overrides: str) -> RunFolder:
+    """The run; exit 1 only where the design on the identified model failed its check (the
+    campaign then stops before learning, and the table says so)."""
     argv = ["simulate", str(mission), "--out", str(out), "--quiet", "--trials", str(TRIALS)]
     for o in overrides:
         argv += ["--set", o]
-    with contextlib.redirect_stdout(io.StringIO()):
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
         code = gcs_ilc(argv)
-    if code != 0:
-        raise SystemExit(f"simulate {mission.name} {overrides} exited {code}")
+    if code != 0 and not (code == 1 and "fails its check" in err.getvalue()):
+        raise SystemExit(f"simulate {mission.name} {overrides} exited {code}: {err.getvalue()}")
     return RunFolder.open(out)
+
+
+def refused(run: RunFolder) -> bool:
+    return run.load_state() is None
 
 
 def compensator_override(design: str) -> str:
@@ -53,6 +60,8 @@ def compensator_override(design: str) -> str:
 
 
 def summary(run: RunFolder):
+    if refused(run):
+        return None, float("nan")
     trials = [t for t in run.trials() if t.valid]
     first = next((t.trial for t in trials if t.converged), None)
     return first, trials[-1].error_norm
@@ -136,8 +145,11 @@ def main() -> None:
             for design in DESIGNS:
                 cells = [label(design, results["paper", design][0], results["identify", design][0])]
                 for source in ("paper", "identify"):
-                    _, first, final = results[source, design]
+                    run, first, final = results[source, design]
                     trad = results[source, "none"][2]
+                    if refused(run):
+                        cells += ["refused: the check predicts a final error that grows", "-", "-"]
+                        continue
                     cells += [
                         "never" if first is None else str(first),
                         f"{final:.4g}",
