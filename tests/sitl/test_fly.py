@@ -127,8 +127,20 @@ def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path
         ]
     )
     assert rc == 0
-    flown, sim = _trials(out), simulated[transport]
-    assert [t.valid for t in flown] == [True] * 14
+    every = _trials(out)
+    invalid = [t for t in every if not t.valid]
+    if (backend, transport) == ("mavsdk", "stream"):
+        # MAVSDK re-sends the last setpoint after 50 ms without a new one; on a loaded machine
+        # that can step the lockstep vehicle twice. The link sees it, the trial is kept marked
+        # invalid and flown again with the same command: nothing corrupt is learned.
+        doubled = ("stepped twice", "a step on another setpoint")
+        assert all(any(d in t.reason for d in doubled) for t in invalid), [
+            t.reason for t in invalid
+        ]
+    else:
+        assert not invalid, [t.reason for t in invalid]
+    flown, sim = [t for t in every if t.valid], simulated[transport]
+    assert len(flown) == 14
     assert [t.law_updated for t in flown] == [t.law_updated for t in sim]
     assert [t.converged for t in flown] == [t.converged for t in sim]
     atol = 1e-5 if (backend, transport) == ("mavsdk", "stream") else 1e-6
