@@ -96,6 +96,10 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         help="HTML file (default: RUN_DIR.report.html beside the run folder)",
     )
+
+    from gcs_ilc.onboard.commands import add_parsers as add_onboard_parsers
+
+    add_onboard_parsers(sub)
     return p
 
 
@@ -333,6 +337,10 @@ _COMMANDS = {
     "plot": cmd_plot,
     "report": cmd_report,
 }
+
+from gcs_ilc.onboard.commands import COMMANDS as _ONBOARD_COMMANDS  # noqa: E402
+
+_COMMANDS.update(_ONBOARD_COMMANDS)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,59 @@
+"""The ``gcs-ilc onboard-script`` and ``gcs-ilc onboard`` subcommands (kept out of cli.py)."""
+
+from __future__ import annotations
+
+import sys
+from importlib.resources import files
+from pathlib import Path
+
+SCRIPT_NAME = "ilc_player.lua"
+
+
+def add_parsers(sub) -> None:
+    sp = sub.add_parser(
+        "onboard-script", help="write the ArduPilot Lua player for the SD card's APM/scripts"
+    )
+    sp.add_argument(
+        "-o", "--output", type=Path, required=True, metavar="DIR", help="folder to write it into"
+    )
+    sp = sub.add_parser(
+        "onboard", help="the PX4 companion player: route MAVLink and fly uploaded trials"
+    )
+    sp.add_argument(
+        "--autopilot", required=True, metavar="URL", help="pymavlink URL of the autopilot link"
+    )
+    sp.add_argument("--gcs", required=True, metavar="URL", help="pymavlink URL of the ground link")
+    sp.add_argument(
+        "--autopilot-timeout-s",
+        type=float,
+        default=1.0,
+        help="autopilot silent this long: the trial stops (default 1.0)",
+    )
+    sp.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+
+
+def script_text() -> str:
+    return (files("gcs_ilc.onboard") / SCRIPT_NAME).read_text()
+
+
+def cmd_onboard_script(args) -> int:
+    out = args.output
+    if out.exists() and not out.is_dir():
+        print(f"{out}: output: expected a folder, got a file", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    target = out / SCRIPT_NAME
+    target.write_text(script_text())
+    print(f"wrote {target}: copy it to the SD card's APM/scripts/ (SCR_ENABLE=1, then reboot)")
+    return 0
+
+
+def cmd_onboard(args) -> int:
+    from gcs_ilc.onboard.companion import run_companion
+
+    return run_companion(
+        args.autopilot, args.gcs, autopilot_timeout_s=args.autopilot_timeout_s, quiet=args.quiet
+    )
+
+
+COMMANDS = {"onboard-script": cmd_onboard_script, "onboard": cmd_onboard}

@@ -1,0 +1,166 @@
+"""The shipped Lua player, unchanged, in a real Lua interpreter against the emulated bindings."""
+
+from __future__ import annotations
+
+from importlib.resources import files
+
+import numpy as np
+import pytest
+
+from gcs_ilc.onboard.protocol import encode_trial, wrap180
+from sitl_mock.ap_scripting import (
+    MODE_GUIDED,
+    LuaScript,
+    ScriptError,
+    ScriptVehicle,
+    f32,
+)
+
+pytest.importorskip("lupa")
+
+SCRIPT = files("gcs_ilc.onboard") / "ilc_player.lua"
+TS_MS = 100
+LOITER = 5
+
+
+def headings(n=31):
+    k = np.arange(n)
+    return list(170.0 + 25.0 * np.sin(2 * np.pi * k / 20.0))  # crosses +-180
+
+
+def loaded(lua="5.3", n=31, trial_id=7, **state):
+    vehicle = ScriptVehicle(time_ms=5000, **state)
+    vehicle.upload(encode_trial(headings(n), TS_MS / 1000.0, trial_id))
+    script = LuaScript(SCRIPT, vehicle, lua=lua)
+    script.advance_to(6000)
+    return vehicle, script
+
+
+def named(vehicle, name):
+    return [(t, v) for t, n, v in vehicle.named_floats if n == name]
+
+
+def start(vehicle, script, value, at_ms):
+    script.advance_to(at_ms)
+    vehicle.params["SCR_USER1"] = float(value)
+
+
+@pytest.mark.parametrize("lua", ["5.3", "5.4"])
+def test_flies_the_uploaded_headings_on_the_vehicle_clock(lua):
+    vehicle, script = loaded(lua)
+    assert named(vehicle, "ilc_ver")[0][1] == 1.0
+    start(vehicle, script, 7, 6050)
+    script.advance_to(20_000)
+    ((t0, trial),) = named(vehicle, "ilc_start")
+    assert trial == 7.0
+    times = [t for t, _, _ in vehicle.targets]
+    assert times == [t0 + TS_MS * k for k in range(31)]  # drift-free, absolute deadlines
+    yaws = [y for _, _, y in vehicle.targets]
+    assert yaws == [f32(wrap180(h)) for h in headings()]
+    assert {p for _, p, _ in vehicle.targets} == {(0.0, 0.0, -10.0)}  # the hover point
+    assert [v for _, v in named(vehicle, "ilc_k")] == list(range(31))
+    assert [t for t, _ in named(vehicle, "ilc_k")] == times  # stamped at send time
+    assert named(vehicle, "ilc_done") == [(times[-1], 7.0)]
+    assert not named(vehicle, "ilc_stop") and not named(vehicle, "ilc_rej")
+
+
+def test_starts_within_one_poll_and_loads_long_trials_under_the_instruction_limit():
+    vehicle, script = loaded(n=600)  # 200 data items: read over several runs
+    start(vehicle, script, 7, 6050)
+    script.advance_to(6200)
+    ((t0, _),) = named(vehicle, "ilc_start")
+    assert 6050 <= t0 <= 6050 + 100
+    script.advance_to(6000 + 600 * TS_MS + 1000)
+    assert len(vehicle.targets) == 600 and named(vehicle, "ilc_done")
+
+
+@pytest.mark.parametrize(
+    "state, reason",
+    [
+        ({"mode": LOITER}, 1.0),
+        ({"armed": False}, 2.0),
+        ({"flying": False}, 3.0),
+        ({"position_ned_m": None}, 4.0),
+    ],
+)
+def test_refuses_outside_guided_unarmed_landed(state, reason):
+    vehicle, script = loaded(**state)
+    start(vehicle, script, 7, 6050)
+    script.advance_to(12_000)
+    assert named(vehicle, "ilc_rej") == [(named(vehicle, "ilc_rej")[0][0], reason)]
+    assert vehicle.targets == [] and vehicle.refused_targets == 0
+    assert any("refused" in text for _, _, text in vehicle.texts)
+
+
+def test_refuses_a_start_for_another_trial_or_without_upload():
+    vehicle, script = loaded(trial_id=7)
+    start(vehicle, script, 8, 6050)
+    script.advance_to(7000)
+    assert [v for _, v in named(vehicle, "ilc_rej")] == [6.0]
+    vehicle.mission = vehicle.mission[:1]
+    start(vehicle, script, 9, 7050)
+    script.advance_to(8000)
+    assert [v for _, v in named(vehicle, "ilc_rej")] == [6.0, 5.0]
+    assert vehicle.targets == []
+
+
+def test_mode_change_mid_trial_stops_and_never_commands_outside_guided():
+    vehicle, script = loaded()
+    start(vehicle, script, 7, 6050)
+    script.advance_to(7000)
+    flown = len(vehicle.targets)
+    assert 8 <= flown <= 10
+    vehicle.mode = LOITER
+    script.advance_to(20_000)
+    assert len(vehicle.targets) == flown and vehicle.refused_targets == 0
+    assert [v for _, v in named(vehicle, "ilc_stop")] == [1.0]
+    assert not named(vehicle, "ilc_done")
+
+
+def test_abort_by_the_start_parameter_holds_the_hover_point_with_the_current_heading():
+    vehicle, script = loaded()
+    start(vehicle, script, 7, 6050)
+    script.advance_to(6500)
+    vehicle.yaw_deg = 123.0
+    vehicle.params["SCR_USER1"] = 0.0
+    script.advance_to(20_000)
+    assert [v for _, v in named(vehicle, "ilc_stop")] == [9.0]
+    last_t, last_pos, last_yaw = vehicle.targets[-1]
+    assert last_pos == (0.0, 0.0, -10.0) and last_yaw == pytest.approx(123.0, abs=1e-4)
+    assert len(vehicle.targets) < 31
+
+
+def test_a_missed_deadline_stops_the_trial():
+    vehicle, script = loaded()
+    start(vehicle, script, 7, 6050)
+    script.advance_to(6500)
+    # the scheduler could not run the script for 250 ms (another script, a busy CPU)
+    script.next_run_ms += 250
+    script.advance_to(20_000)
+    assert [v for _, v in named(vehicle, "ilc_stop")] == [8.0]
+
+
+def test_the_emulation_removes_a_script_that_breaks_the_firmware_rules(tmp_path):
+    bad = tmp_path / "bad.lua"
+    bad.write_text("local function u() return u, -5 end\nreturn u, 10\n")
+    script = LuaScript(bad, ScriptVehicle())
+    with pytest.raises(ScriptError, match="negative delay"):
+        script.advance_to(100)
+    busy = tmp_path / "busy.lua"
+    busy.write_text("local function u() while true do end end\nreturn u, 10\n")
+    script = LuaScript(busy, ScriptVehicle())
+    with pytest.raises(ScriptError, match="exceeded time limit"):
+        script.advance_to(100)
+    wrong = tmp_path / "wrong.lua"
+    wrong.write_text("vehicle:set_target_pos_NED(Vector3f(), true, 0)\nreturn nil\n")
+    with pytest.raises(ScriptError, match="expected 7 arguments"):
+        LuaScript(wrong, ScriptVehicle())
+    guided_only = ScriptVehicle(mode=LOITER)
+    ok = tmp_path / "ok.lua"
+    ok.write_text(
+        "local r = vehicle:set_target_pos_NED(Vector3f(), true, 0, false, 0, false, false)\n"
+        "gcs:send_named_float('r', r and 1 or 0)\nreturn function() end, 1000\n"
+    )
+    LuaScript(ok, guided_only)
+    assert guided_only.named_floats == [(0, "r", 0.0)] and guided_only.refused_targets == 1
+    assert MODE_GUIDED == 4
