@@ -1,0 +1,541 @@
+"""The PX4 companion player (``gcs-ilc onboard``): a MAVLink router plus a heading player.
+
+It sits on a companion computer between the ground link and the autopilot link and
+
+- routes every frame both ways unchanged (raw bytes, signatures included), except frames
+  addressed to its own component (MAV_COMP_ID_ONBOARD_COMPUTER, 191), which it consumes;
+- serves the mission protocol for its component: the ground station uploads a trial
+  (gcs_ilc.onboard.protocol) and may download it back to verify it;
+- on MAV_CMD_USER_1 (param1 = trial id) checks armed and in air in Hold or OFFBOARD, captures
+  the hover position, enters OFFBOARD and streams SET_POSITION_TARGET_LOCAL_NED (hover point +
+  the trial's yaw, type_mask 0x9F8) at t0 + k * Ts of its own monotonic clock (never re-based);
+- reports NAMED_VALUE_FLOAT ilc_start / ilc_k / ilc_done / ilc_stop / ilc_rej stamped with the
+  autopilot's clock (estimated by TIMESYNC), and keeps the last trial's send times, which the
+  ground station can ask for again (MAV_CMD_USER_2) after a ground-link outage.
+
+A ground-link loss does not touch a trial; an autopilot silent for ``autopilot_timeout_s``
+stops it. The wire protocol is docs/onboard-players.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import sys
+import time
+from dataclasses import dataclass, field
+
+from gcs_ilc.onboard.protocol import (
+    COMPANION_COMPONENT,
+    PROTOCOL_VERSION,
+    Trial,
+    decode_trial,
+)
+
+# PX4 custom_mode (src/modules/commander/px4_custom_mode.h): main << 16 | sub << 24
+PX4_OFFBOARD = 6 << 16
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+# position + yaw: ignore velocity (8|16|32), acceleration (64|128|256), yaw rate (2048)
+TYPE_MASK_POSITION_YAW = 0x9F8
+MAV_CMD_USER_1, MAV_CMD_USER_2 = 31010, 31011
+MAV_CMD_DO_SET_MODE, MAV_CMD_SET_MESSAGE_INTERVAL = 176, 511
+LANDED_IN_AIR = 2
+ARMED_FLAG = 128
+MSG_LOCAL_POSITION_NED, MSG_EXTENDED_SYS_STATE, MSG_ATTITUDE = 32, 245, 30
+
+R_MODE, R_DISARMED, R_LANDED, R_NO_POS = 1, 2, 3, 4
+R_BAD_UPLOAD, R_ID, R_LATE, R_ABORT, R_AUTOPILOT_LOST = 5, 6, 8, 9, 10
+
+FRESH_S = 1.0  # telemetry older than this does not count for a start check
+OFFBOARD_WAIT_S = 2.0
+MISSION_RETRY_S, MISSION_RETRIES = 0.5, 5
+TIMESYNC_EVERY_S = 1.0
+
+
+@dataclass
+class _Autopilot:
+    sysid: int | None = None
+    last_rx: float = -math.inf
+    custom_mode: int = 0
+    armed: bool = False
+    heartbeat_at: float = -math.inf
+    landed_state: int = 0
+    landed_at: float = -math.inf
+    position: tuple[float, float, float] | None = None
+    position_at: float = -math.inf
+    yaw_rad: float | None = None
+    yaw_at: float = -math.inf
+
+
+@dataclass
+class _Upload:
+    expected: int
+    items: list = field(default_factory=list)
+    peer: tuple[int, int] = (0, 0)
+    asked_at: float = 0.0
+    retries: int = 0
+
+
+class Companion:
+    """The router and player; ``poll(now)`` does one turn (see run_companion)."""
+
+    def __init__(self, autopilot, gcs, autopilot_timeout_s: float = 1.0, log=None):
+        self.ap, self.gcs = autopilot, gcs
+        self.timeout_s = autopilot_timeout_s
+        self.log = log or (lambda text: None)
+        self.vehicle = _Autopilot()
+        self.items: list = []  # the stored trial, as received
+        self.trial: Trial | None = None
+        self.upload: _Upload | None = None
+        self.state = "idle"  # idle | preroll | running
+        self.hover: tuple[float, float, float] | None = None
+        self.preroll_yaw = 0.0
+        self.preroll_until = 0.0
+        self.t0 = 0.0
+        self.k = 0
+        self.sent_ms: list[int] = []  # per-sample send times, autopilot clock
+        self.last_trial: tuple[int, int, list[int]] | None = None  # id, t0 ms, send times
+        self.offset_ns: float | None = None  # autopilot time - local monotonic time
+        self.best_rtt_ns = math.inf
+        self.next_timesync = 0.0
+        self.next_heartbeat = 0.0
+        self.counters = {"to_autopilot": 0, "to_gcs": 0, "consumed": 0}
+
+    # ------------------------------------------------------------------ clocks
+    def vehicle_ms(self, now: float) -> int:
+        """The autopilot's time_boot_ms at local monotonic time ``now`` (0 before TIMESYNC)."""
+        if self.offset_ns is None:
+            return 0
+        return max(0, int((now * 1e9 + self.offset_ns) // 1_000_000))
+
+    def next_deadline(self) -> float | None:
+        if self.state == "running":
+            return self.t0 + self.k * self.trial.sample_time_ms / 1000.0
+        if self.state == "preroll":
+            return time.monotonic() + self.trial.sample_time_ms / 1000.0
+        return None
+
+    # ------------------------------------------------------------------ one turn
+    def poll(self, now: float) -> None:
+        for conn, side in ((self.ap, "ap"), (self.gcs, "gcs")):
+            while True:
+                msg = conn.recv_msg()
+                if msg is None:
+                    break
+                if msg.get_type() == "BAD_DATA":
+                    continue
+                self._route(msg, side, now)
+        self._tick(now)
+
+    def _tick(self, now: float) -> None:
+        v = self.vehicle
+        if v.sysid is not None and now - v.last_rx > self.timeout_s and self.state != "idle":
+            self._stop(R_AUTOPILOT_LOST, now, hold=False)
+        if now >= self.next_heartbeat and v.sysid is not None:
+            self.next_heartbeat = now + 1.0
+            for conn in (self.gcs, self.ap):
+                conn.mav.heartbeat_send(18, 8, 0, 0, 4)  # ONBOARD_CONTROLLER, INVALID, ACTIVE
+            if self.state == "idle":
+                self._named(now, "ilc_ver", PROTOCOL_VERSION)
+        if now >= self.next_timesync and v.sysid is not None:
+            self.next_timesync = now + TIMESYNC_EVERY_S
+            self.ap.mav.timesync_send(0, int(now * 1e9))
+        self._mission_retry(now)
+        if self.state == "preroll":
+            self._preroll(now)
+        if self.state == "running":
+            self._run(now)
+
+    # ------------------------------------------------------------------ routing
+    def _route(self, msg, side: str, now: float) -> None:
+        ours = self._addressed_to_us(msg)
+        if side == "ap":
+            self._watch_autopilot(msg, now)
+            if not ours:
+                self.gcs.write(msg.get_msgbuf())
+                self.counters["to_gcs"] += 1
+            else:
+                self.counters["consumed"] += 1
+            return
+        if not ours:
+            self.ap.write(msg.get_msgbuf())
+            self.counters["to_autopilot"] += 1
+            return
+        self.counters["consumed"] += 1
+        handler = {
+            "MISSION_COUNT": self._on_mission_count,
+            "MISSION_ITEM_INT": self._on_mission_item,
+            "MISSION_REQUEST_LIST": self._on_request_list,
+            "MISSION_REQUEST_INT": self._on_request_item,
+            "MISSION_REQUEST": self._on_request_item,
+            "COMMAND_LONG": self._on_command,
+        }.get(msg.get_type())
+        if handler is not None:
+            handler(msg, now)
+
+    def _addressed_to_us(self, msg) -> bool:
+        comp = getattr(msg, "target_component", None)
+        system = getattr(msg, "target_system", None)
+        sysid = self.vehicle.sysid
+        return comp == COMPANION_COMPONENT and sysid is not None and system == sysid
+
+    def _watch_autopilot(self, msg, now: float) -> None:
+        v = self.vehicle
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.autopilot != 8:
+            if v.sysid is None:
+                v.sysid = msg.get_srcSystem()
+                for conn in (self.ap, self.gcs):
+                    conn.mav.srcSystem, conn.mav.srcComponent = v.sysid, COMPANION_COMPONENT
+                self.log(f"autopilot is system {v.sysid}")
+                self._ask_rates()
+            v.custom_mode, v.armed = msg.custom_mode, bool(msg.base_mode & ARMED_FLAG)
+            v.heartbeat_at = now
+        if v.sysid is None or msg.get_srcSystem() != v.sysid:
+            return
+        v.last_rx = now
+        if kind == "EXTENDED_SYS_STATE":
+            v.landed_state, v.landed_at = msg.landed_state, now
+        elif kind == "LOCAL_POSITION_NED":
+            v.position, v.position_at = (msg.x, msg.y, msg.z), now
+        elif kind == "ATTITUDE":
+            v.yaw_rad, v.yaw_at = msg.yaw, now
+        elif kind == "TIMESYNC" and msg.tc1 != 0:
+            self._on_timesync(msg, now)
+
+    def _ask_rates(self) -> None:
+        # the start checks need position and landed state; PX4 sends them only when asked
+        for msg_id, interval_us in (
+            (MSG_LOCAL_POSITION_NED, 50_000),
+            (MSG_EXTENDED_SYS_STATE, 200_000),
+        ):
+            self.ap.mav.command_long_send(
+                self.vehicle.sysid,
+                1,
+                MAV_CMD_SET_MESSAGE_INTERVAL,
+                0,
+                msg_id,
+                interval_us,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+
+    def _on_timesync(self, msg, now: float) -> None:
+        # our request carried ts1 = local ns; PX4 answers tc1 = its time (ns), ts1 echoed
+        sent_ns = msg.ts1
+        rtt = now * 1e9 - sent_ns
+        if not 0 <= rtt < 1e9:
+            return  # an answer to somebody else's request
+        if self.state == "running":
+            return  # one offset per trial: the stamps keep the schedule's spacing exactly
+        if rtt <= self.best_rtt_ns * 1.5 or self.offset_ns is None:
+            self.best_rtt_ns = min(self.best_rtt_ns, rtt)
+            self.offset_ns = msg.tc1 - (sent_ns + rtt / 2.0)
+
+    # ------------------------------------------------------------------ reports
+    def _named(self, now: float, name: str, value: float, stamp_ms: int | None = None) -> None:
+        ms = self.vehicle_ms(now) if stamp_ms is None else stamp_ms
+        self.gcs.mav.named_value_float_send(ms, name.encode(), float(value))
+
+    def _text(self, text: str) -> None:
+        self.gcs.mav.statustext_send(6, ("ILC: " + text).encode()[:50])
+        self.log(text)
+
+    # ------------------------------------------------------------------ mission protocol
+    def _on_mission_count(self, msg, now: float) -> None:
+        peer = (msg.get_srcSystem(), msg.get_srcComponent())
+        if getattr(msg, "mission_type", 0) != 0:
+            self._mission_ack(peer, 13)  # MAV_MISSION_UNSUPPORTED
+            return
+        if self.state != "idle":
+            self._mission_ack(peer, 14)  # MAV_MISSION_DENIED: a trial is flying
+            return
+        if msg.count == 0:
+            self.items, self.trial = [], None
+            self._mission_ack(peer, 0)
+            return
+        self.upload = _Upload(expected=msg.count, peer=peer)
+        self._ask_item(now)
+
+    def _ask_item(self, now: float) -> None:
+        up = self.upload
+        self.gcs.mav.mission_request_int_send(*up.peer, len(up.items), 0)
+        up.asked_at = now
+
+    def _mission_retry(self, now: float) -> None:
+        up = self.upload
+        if up is None or now - up.asked_at < MISSION_RETRY_S:
+            return
+        if up.retries >= MISSION_RETRIES:
+            self._mission_ack(up.peer, 15)  # MAV_MISSION_OPERATION_CANCELLED
+            self.upload = None
+            return
+        up.retries += 1
+        self._ask_item(now)
+
+    def _on_mission_item(self, msg, now: float) -> None:
+        up = self.upload
+        if up is None:
+            return
+        if msg.seq != len(up.items):
+            self._ask_item(now)
+            return
+        up.items.append(
+            {
+                "command": msg.command,
+                "param1": msg.param1,
+                "param2": msg.param2,
+                "param3": msg.param3,
+                "param4": msg.param4,
+                "x": msg.x,
+                "y": msg.y,
+                "z": msg.z,
+            }
+        )
+        up.retries = 0
+        if len(up.items) < up.expected:
+            self._ask_item(now)
+            return
+        self.upload = None
+        try:
+            trial = decode_trial(up.items)
+        except ValueError as exc:
+            self._text(f"upload refused: {exc}")
+            self._mission_ack(up.peer, 1)  # MAV_MISSION_ERROR
+            return
+        self.items, self.trial = up.items, trial
+        self._mission_ack(up.peer, 0)
+        self.log(f"trial {trial.trial_id} stored: {len(trial.headings_deg)} samples")
+
+    def _mission_ack(self, peer, result: int) -> None:
+        self.gcs.mav.mission_ack_send(*peer, result, 0)
+
+    def _on_request_list(self, msg, now: float) -> None:
+        self.gcs.mav.mission_count_send(
+            msg.get_srcSystem(), msg.get_srcComponent(), len(self.items), 0
+        )
+
+    def _on_request_item(self, msg, now: float) -> None:
+        if not 0 <= msg.seq < len(self.items):
+            self._mission_ack((msg.get_srcSystem(), msg.get_srcComponent()), 11)  # INVALID_SEQ
+            return
+        it = self.items[msg.seq]
+        self.gcs.mav.mission_item_int_send(
+            msg.get_srcSystem(),
+            msg.get_srcComponent(),
+            msg.seq,
+            2,
+            it["command"],
+            0,
+            1,
+            it["param1"],
+            it["param2"],
+            it["param3"],
+            it["param4"],
+            it["x"],
+            it["y"],
+            it["z"],
+            0,
+        )
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, msg, now: float) -> None:
+        peer = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.command == MAV_CMD_USER_1:
+            trial_id = msg.param1
+            if trial_id <= 0:
+                if self.state != "idle":
+                    self._stop(R_ABORT, now, hold=True)
+                self._ack(peer, msg.command, 0, 0)
+                return
+            reason = self._start(trial_id, now)
+            self._ack(peer, msg.command, 0 if reason is None else 2, reason or 0)
+        elif msg.command == MAV_CMD_USER_2:
+            if self.last_trial is None or self.last_trial[0] != msg.param1:
+                self._ack(peer, msg.command, 2, R_ID)
+                return
+            self._ack(peer, msg.command, 0, 0)
+            trial_id, t0_ms, sent = self.last_trial
+            self._named(now, "ilc_start", trial_id, stamp_ms=t0_ms)
+            for k, ms in enumerate(sent):
+                self._named(now, "ilc_k", k, stamp_ms=ms)
+        else:
+            self._ack(peer, msg.command, 3, 0)  # MAV_RESULT_UNSUPPORTED
+
+    def _ack(self, peer, command: int, result: int, reason: int) -> None:
+        self.gcs.mav.command_ack_send(command, result, 0, reason, *peer)
+
+    def _flight_problem(self, now: float, need_mode: tuple[int, ...]) -> int | None:
+        v = self.vehicle
+        if now - v.heartbeat_at > 2.5:
+            return R_AUTOPILOT_LOST
+        if v.custom_mode not in need_mode:
+            return R_MODE
+        if not v.armed:
+            return R_DISARMED
+        if now - v.landed_at > FRESH_S or v.landed_state != LANDED_IN_AIR:
+            return R_LANDED
+        return None
+
+    def _start(self, trial_id: float, now: float) -> int | None:
+        if self.state != "idle":
+            return R_ABORT
+        if self.trial is None:
+            return self._refuse(R_BAD_UPLOAD, now)
+        if self.trial.trial_id != trial_id:
+            return self._refuse(R_ID, now)
+        problem = self._flight_problem(now, (PX4_AUTO_LOITER, PX4_OFFBOARD))
+        if problem is not None:
+            return self._refuse(problem, now)
+        v = self.vehicle
+        if v.position is None or now - v.position_at > FRESH_S:
+            return self._refuse(R_NO_POS, now)
+        self.hover = v.position
+        fresh_yaw = v.yaw_rad is not None and now - v.yaw_at <= FRESH_S
+        self.preroll_yaw = v.yaw_rad if fresh_yaw else math.radians(self.trial.headings_deg[0])
+        self.state, self.preroll_until = "preroll", now + OFFBOARD_WAIT_S
+        self.sent_ms = []
+        self._setpoint(self.preroll_yaw, now)
+        if v.custom_mode != PX4_OFFBOARD:
+            # PX4 accepts OFFBOARD once setpoints arrive (COM_OF_LOSS_T): ask after the first
+            self.ap.mav.command_long_send(v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+        return None
+
+    def _refuse(self, reason: int, now: float) -> int:
+        self._named(now, "ilc_rej", reason)
+        self._text(f"refused: reason {reason}")
+        return reason
+
+    def _setpoint(self, yaw_rad: float, now: float) -> None:
+        v = self.vehicle
+        self.ap.mav.set_position_target_local_ned_send(
+            self.vehicle_ms(now),
+            v.sysid,
+            1,
+            1,
+            TYPE_MASK_POSITION_YAW,
+            *self.hover,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            yaw_rad,
+            0,
+        )
+
+    def _preroll(self, now: float) -> None:
+        v = self.vehicle
+        if v.custom_mode == PX4_OFFBOARD:
+            self.state, self.t0, self.k = "running", now, 0
+            self._named(now, "ilc_start", self.trial.trial_id)
+            return
+        if now > self.preroll_until or v.custom_mode != PX4_AUTO_LOITER:
+            self._stop(R_MODE, now, hold=False)
+            return
+        if now >= getattr(self, "_next_preroll", 0.0):
+            self._next_preroll = now + self.trial.sample_time_ms / 1000.0
+            self._setpoint(self.preroll_yaw, now)
+            if self.k == 0:
+                self.ap.mav.command_long_send(
+                    v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0
+                )
+
+    def _run(self, now: float) -> None:
+        problem = self._flight_problem(now, (PX4_OFFBOARD,))
+        if problem is not None:
+            self._stop(problem, now, hold=problem != R_MODE)
+            return
+        ts = self.trial.sample_time_ms / 1000.0
+        deadline = self.t0 + self.k * ts
+        if now < deadline:
+            return
+        if now >= deadline + ts:
+            self._stop(R_LATE, now, hold=True)
+            return
+        self._setpoint(math.radians(self.trial.headings_deg[self.k]), now)
+        sent = self.vehicle_ms(now)
+        self.sent_ms.append(sent)
+        self._named(now, "ilc_k", self.k, stamp_ms=sent)
+        self.k += 1
+        if self.k >= len(self.trial.headings_deg):
+            self.last_trial = (self.trial.trial_id, self.sent_ms[0], list(self.sent_ms))
+            self._named(now, "ilc_done", self.trial.trial_id)
+            self._text(f"trial {self.trial.trial_id} done")
+            self.state = "idle"
+            self._hold()
+
+    def _hold(self) -> None:
+        """Hand the vehicle to PX4's Hold (AUTO.LOITER) and stop streaming."""
+        self.ap.mav.command_long_send(
+            self.vehicle.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0
+        )
+
+    def _stop(self, reason: int, now: float, hold: bool) -> None:
+        if self.state == "running" and self.sent_ms:
+            self.last_trial = (self.trial.trial_id, self.sent_ms[0], list(self.sent_ms))
+        self.state = "idle"
+        if hold and self.vehicle.custom_mode == PX4_OFFBOARD:
+            self._hold()
+        self._named(now, "ilc_stop", reason)
+        self._text(f"stopped at sample {self.k}: reason {reason}")
+
+
+def _bound_url(conn, url: str) -> str:
+    if url.startswith("udpin:") and hasattr(conn, "port"):
+        host, port = conn.port.getsockname()[:2]
+        return f"udpin:{host}:{port}"
+    return url
+
+
+def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, quiet=False) -> int:
+    """Run until SIGTERM/SIGINT; exit status 0, or 2 on a URL pymavlink cannot open."""
+    from pymavlink import mavutil
+
+    os.environ.setdefault("MAVLINK20", "1")
+    log = (
+        (lambda text: None)
+        if quiet
+        else (lambda text: print(f"gcs-ilc onboard: {text}", file=sys.stderr, flush=True))
+    )
+    try:
+        ap = mavutil.mavlink_connection(
+            autopilot_url, source_system=255, source_component=COMPANION_COMPONENT
+        )
+        gcs = mavutil.mavlink_connection(
+            gcs_url, source_system=255, source_component=COMPANION_COMPONENT
+        )
+    except Exception as exc:  # pymavlink raises several kinds for a bad URL
+        print(f"gcs-ilc onboard: cannot open a link: {exc}", file=sys.stderr)
+        return 2
+    import signal
+
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    print(
+        f"gcs-ilc onboard: routing {_bound_url(ap, autopilot_url)} <-> {_bound_url(gcs, gcs_url)}",
+        flush=True,
+    )
+    comp = Companion(ap, gcs, autopilot_timeout_s, log)
+    # udpout links start talking so that a udpin peer learns where we are
+    ap.mav.heartbeat_send(18, 8, 0, 0, 4)
+    try:
+        while not stopping:
+            now = time.monotonic()
+            deadline = comp.next_deadline()
+            wait = 0.05 if deadline is None else min(0.05, max(0.0, deadline - now))
+            fds = [c.fd for c in (ap, gcs) if getattr(c, "fd", None) is not None]
+            if fds:
+                select.select(fds, [], [], wait)
+            else:
+                time.sleep(wait)
+            comp.poll(time.monotonic())
+    except KeyboardInterrupt:
+        pass
+    log(f"stopped; frames {comp.counters}")
+    return 0
