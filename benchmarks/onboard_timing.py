@@ -59,8 +59,8 @@ def lua_emulated(n, ts_ms):
     s.advance_to(2000 + (n + 20) * ts_ms)
     (t0,) = [t for t, name, _ in v.named_floats if name == "ilc_start"]
     sent = {int(val): t for t, name, val in v.named_floats if name == "ilc_k"}
-    assert sorted(sent) == list(range(n)), "the emulated trial did not complete"
-    return [sent[k] - (t0 + k * ts_ms) for k in range(n)]
+    end = "ilc_done" if any(name == "ilc_done" for _, name, _ in v.named_floats) else "ilc_stop"
+    return [sent[k] - (t0 + k * ts_ms) for k in sorted(sent)], end
 
 
 def _wait(c, cond, timeout_s):
@@ -98,9 +98,9 @@ def companion(n, ts_ms):
         start = _wait(c, lambda m: _named(m, "ilc_start"), 5)
         sent = {}
         end = _wait_collect(c, sent, n * ts_ms / 1000.0 + 5)
-        assert end == "ilc_done", f"trial ended with {end}: {comp.stderr_text()}"
+        assert end in ("ilc_done", "ilc_stop"), f"no end of trial: {comp.stderr_text()}"
         t0 = start.time_boot_ms
-        return [sent[k] - (t0 + k * ts_ms) for k in range(n)]
+        return [sent[k] - (t0 + k * ts_ms) for k in sorted(sent)], end
     finally:
         c.close()
         comp.cleanup()
@@ -126,13 +126,16 @@ def main() -> int:
     p.add_argument("--sample-time-ms", type=int, nargs="+", default=[100, 20])
     args = p.parse_args()
     print(f"# {platform.python_version()} on {platform.machine()}, {args.samples} samples")
-    print("| player | Ts (ms) | samples | p50 (ms) | p99 (ms) | max (ms) | min (ms) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| player | Ts (ms) | samples sent | end | p50 (ms) | p99 (ms) | max (ms) | min (ms) |")
+    print("|---|---|---|---|---|---|---|---|")
     for ts in args.sample_time_ms:
         for name, fn in (("lua-emulated", lua_emulated), ("companion", companion)):
-            s = stats(fn(args.samples, ts))
+            dev, end = fn(args.samples, ts)
+            s = stats(dev)
+            end = "done" if end == "ilc_done" else "stopped"
             print(
-                f"| {name} | {ts} | {s['n']} | {s['p50']:.1f} | {s['p99']:.1f} | "
+                f"| {name} | {ts} | {s['n']}/{args.samples} | {end} | {s['p50']:.1f} | "
+                f"{s['p99']:.1f} | "
                 f"{s['max']:.1f} | {s['min']:.1f} |",
                 flush=True,
             )

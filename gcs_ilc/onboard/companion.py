@@ -118,6 +118,8 @@ class Companion:
 
     # ------------------------------------------------------------------ one turn
     def poll(self, now: float) -> None:
+        if self.state == "running":
+            self._run(now)  # a due sample goes out before any routing work
         for conn, side in ((self.ap, "ap"), (self.gcs, "gcs")):
             while True:
                 msg = conn.recv_msg()
@@ -126,7 +128,7 @@ class Companion:
                 if msg.get_type() == "BAD_DATA":
                     continue
                 self._route(msg, side, now)
-        self._tick(now)
+        self._tick(time.monotonic())
 
     def _tick(self, now: float) -> None:
         v = self.vehicle
