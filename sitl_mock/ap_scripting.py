@@ -370,3 +370,68 @@ class LuaScript:
 
 def _wrap180(deg: float) -> float:
     return (deg + 180.0) % 360.0 - 180.0
+
+
+class PersonalityScript:
+    """A LuaScript run inside the mock's ``ardupilot`` personality (``--lua-script FILE``).
+
+    ``tick()`` is called from the personality's 400 Hz loop: it copies the vehicle's state
+    (vehicle clock, mode, armed, flying, local position, heading, SCR_USER1..6, the stored
+    mission as ``format_item`` gives it back) into the emulation, runs the script when due, and
+    applies its effects: an accepted ``set_target_pos_NED`` becomes the personality's GUIDED
+    position + yaw target (as ``ModeGuided`` would), NAMED_VALUE_FLOAT and STATUSTEXT go out
+    on the link. Runs are therefore quantised to the loop's 2.5 ms ticks.
+    """
+
+    def __init__(self, path: Path | str, autopilot):
+        self.ap = autopilot
+        self.vehicle = ScriptVehicle(on_target=self._target)
+        self._copy_state()
+        self.script = LuaScript(path, self.vehicle)
+        self._flush()
+
+    def _copy_state(self) -> None:
+        ap, v = self.ap, self.vehicle
+        v.time_ms = ap.t_us // 1000
+        v.mode, v.armed, v.flying = ap.mode, ap.armed, ap.flying
+        v.position_ned_m = tuple(ap.loop.position)
+        v.yaw_deg = ap.path.heading_deg
+        for name in v.params:
+            if name in ap.params:
+                v.params[name] = float(ap.param(name))
+
+    def _copy_mission(self) -> None:
+        items = []
+        for seq in range(self.ap.mission_count()):
+            it = self.ap.format_item(seq)
+            items.append(
+                StoredItem(
+                    it["command"], it["param1"], it["param2"], it["param3"], it["param4"],
+                    it["x"], it["y"], it["z"], it["frame"],
+                )
+            )  # fmt: skip
+        self.vehicle.mission = items
+
+    def tick(self) -> None:
+        if self.script.next_run_ms is None or self.ap.t_us // 1000 < self.script.next_run_ms:
+            return
+        self._copy_state()
+        self._copy_mission()
+        self.script.run_due()
+        self._flush()
+
+    def _target(self, time_ms, pos, yaw_deg) -> None:
+        ap = self.ap
+        ap._store_setpoint(list(pos), None, math.radians(yaw_deg))
+        ap.guided_update_us = ap.t_us
+        ap.guided_takeoff = False
+        ap.takeoff_z = None  # a new destination ends the takeoff submode
+
+    def _flush(self) -> None:
+        v, ap = self.vehicle, self.ap
+        for t, name, value in v.named_floats:
+            ap.send(ap.mav.named_value_float_encode(t, name.encode(), value))
+        for _, severity, text in v.texts:
+            ap.text(severity, text)
+        v.named_floats.clear()
+        v.texts.clear()
