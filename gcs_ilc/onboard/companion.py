@@ -117,9 +117,12 @@ class Companion:
         return None
 
     # ------------------------------------------------------------------ one turn
-    def poll(self, now: float) -> None:
+    def poll(self, now: float | None = None) -> None:
+        """Send a due sample, route what arrived, then the timed duties. ``now``: a fixed
+        time for every step (tests); None: the monotonic clock, read afresh at each step."""
+        clock = time.monotonic if now is None else (lambda: now)
         if self.state == "running":
-            self._run(now)  # a due sample goes out before any routing work
+            self._run(clock())  # a due sample goes out before any routing work
         for conn, side in ((self.ap, "ap"), (self.gcs, "gcs")):
             while True:
                 msg = conn.recv_msg()
@@ -127,8 +130,8 @@ class Companion:
                     break
                 if msg.get_type() == "BAD_DATA":
                     continue
-                self._route(msg, side, now)
-        self._tick(time.monotonic())
+                self._route(msg, side, clock())
+        self._tick(clock())
 
     def _tick(self, now: float) -> None:
         v = self.vehicle
@@ -373,7 +376,7 @@ class Companion:
 
     def _flight_problem(self, now: float, need_mode: tuple[int, ...]) -> int | None:
         v = self.vehicle
-        if now - v.heartbeat_at > 2.5:
+        if now - v.last_rx > self.timeout_s or now - v.heartbeat_at > 2.5:
             return R_AUTOPILOT_LOST
         if v.custom_mode not in need_mode:
             return R_MODE
@@ -451,7 +454,7 @@ class Companion:
     def _run(self, now: float) -> None:
         problem = self._flight_problem(now, (PX4_OFFBOARD,))
         if problem is not None:
-            self._stop(problem, now, hold=problem != R_MODE)
+            self._stop(problem, now, hold=problem not in (R_MODE, R_AUTOPILOT_LOST))
             return
         ts = self.trial.sample_time_ms / 1000.0
         deadline = self.t0 + self.k * ts
@@ -536,7 +539,7 @@ def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, qui
                 select.select(fds, [], [], wait)
             else:
                 time.sleep(wait)
-            comp.poll(time.monotonic())
+            comp.poll()
     except KeyboardInterrupt:
         pass
     log(f"stopped; frames {comp.counters}")

@@ -1,0 +1,182 @@
+"""The companion's routing, mission protocol and schedule, pure (fake links, a given clock)."""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_ilc.onboard.companion import (
+    PX4_AUTO_LOITER,
+    PX4_OFFBOARD,
+    TYPE_MASK_POSITION_YAW,
+    Companion,
+)
+from gcs_ilc.onboard.protocol import encode_trial
+
+
+class FakeLink:
+    """pymavlink-connection-shaped: ``mav`` encodes into ``out``, ``recv_msg`` pops ``inbox``."""
+
+    def __init__(self):
+        self.out_raw: list[bytes] = []
+        self.mav = mavlink.MAVLink(self, srcSystem=255, srcComponent=191)
+        self.inbox: list = []
+
+    def write(self, buf):
+        self.out_raw.append(bytes(buf))
+
+    def recv_msg(self):
+        return self.inbox.pop(0) if self.inbox else None
+
+    def sent(self):
+        rx = mavlink.MAVLink(None)
+        msgs = []
+        for raw in self.out_raw:
+            msgs.extend(rx.parse_buffer(raw) or [])
+        return msgs
+
+
+def frame(sysid, compid, encode):
+    """A message as received: encoded by (sysid, compid), parsed back (raw bytes kept)."""
+    tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    raw = encode(tx).pack(tx)
+    (msg,) = mavlink.MAVLink(None).parse_buffer(raw)
+    return msg
+
+
+def autopilot(encode):
+    return frame(1, 1, encode)
+
+
+def ground(encode):
+    return frame(255, 190, encode)
+
+
+def vehicle_state(mode=PX4_AUTO_LOITER, armed=True, landed=2):
+    base = 128 if armed else 0
+    return [
+        autopilot(lambda m: m.heartbeat_encode(2, 12, base | 1, mode, 4)),
+        autopilot(lambda m: m.extended_sys_state_encode(0, landed)),
+        autopilot(lambda m: m.local_position_ned_encode(0, 1.0, 2.0, -5.0, 0, 0, 0)),
+        autopilot(lambda m: m.attitude_encode(0, 0, 0, 0.25, 0, 0, 0)),
+    ]
+
+
+def is_named(m, name):
+    return m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name
+
+
+def make():
+    ap, gcs = FakeLink(), FakeLink()
+    return Companion(ap, gcs, autopilot_timeout_s=1.0), ap, gcs
+
+
+def upload(comp, gcs, items, now):
+    gcs.inbox.append(ground(lambda m: m.mission_count_encode(1, 191, len(items), 0)))
+    comp.poll(now)
+    for seq, it in enumerate(items):
+        gcs.inbox.append(
+            ground(
+                lambda m, seq=seq, it=it: m.mission_item_int_encode(
+                    1, 191, seq, 2, it["command"], 0, 1, it["param1"], it["param2"],
+                    it["param3"], it["param4"], 0, 0, 0.0, 0,
+                )
+            )
+        )  # fmt: skip
+        comp.poll(now)
+
+
+def test_routes_other_traffic_byte_for_byte_and_keeps_its_own():
+    comp, ap, gcs = make()
+    hb = autopilot(lambda m: m.heartbeat_encode(2, 12, 1, PX4_AUTO_LOITER, 3))
+    ap.inbox.append(hb)
+    comp.poll(0.0)
+    assert hb.get_msgbuf() in gcs.out_raw  # forwarded unchanged
+    to_autopilot = ground(lambda m: m.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    to_us = ground(lambda m: m.mission_request_list_encode(1, 191, 0))
+    gcs.inbox += [to_autopilot, to_us]
+    comp.poll(0.1)
+    assert to_autopilot.get_msgbuf() in ap.out_raw
+    assert to_us.get_msgbuf() not in ap.out_raw
+    (count,) = [m for m in gcs.sent() if m.get_type() == "MISSION_COUNT"]
+    assert count.count == 0 and count.get_srcComponent() == 191 and count.get_srcSystem() == 1
+
+
+def test_upload_decodes_the_trial_and_answers_errors():
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(0.0)
+    upload(comp, gcs, encode_trial([1.0, 2.0, 3.0, 4.0], 0.05, 9), 0.1)
+    acks = [m.type for m in gcs.sent() if m.get_type() == "MISSION_ACK"]
+    assert acks == [0] and comp.trial.headings_deg == (1.0, 2.0, 3.0, 4.0)
+    bad = encode_trial([1.0, 2.0, 3.0, 4.0], 0.05, 9)
+    bad[1]["param1"] = 5.0
+    upload(comp, gcs, bad, 0.2)
+    acks = [m.type for m in gcs.sent() if m.get_type() == "MISSION_ACK"]
+    assert acks == [0, 1] and comp.trial.trial_id == 9  # the good one is kept
+
+
+def test_flies_on_absolute_deadlines_and_stops_when_late():
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(0.0)
+    comp.offset_ns = 5e9  # autopilot clock = local + 5 s
+    upload(comp, gcs, encode_trial([10.0, 20.0, 30.0, 40.0, 50.0], 0.1, 4), 0.0)
+    gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31010, 0, 4, 0, 0, 0, 0, 0, 0)))
+    comp.poll(1.0)
+    ack = [m for m in gcs.sent() if m.get_type() == "COMMAND_ACK"][-1]
+    assert (ack.command, ack.result) == (31010, 0)
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.05)  # OFFBOARD seen: t0 = 1.05
+    for now in (1.05, 1.10, 1.149, 1.1501, 1.2503):
+        ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+        comp.poll(now)
+    sps = [m for m in ap.sent() if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    trial = [m for m in sps if m.type_mask == TYPE_MASK_POSITION_YAW and m.time_boot_ms >= 6050]
+    assert [round(math.degrees(m.yaw), 4) for m in trial] == [10.0, 20.0, 30.0]
+    assert {(m.x, m.y, m.z) for m in sps} == {(1.0, 2.0, -5.0)}  # the hover point
+    stamps = [m.time_boot_ms for m in gcs.sent() if is_named(m, "ilc_k")]
+    assert stamps == [6050, 6150, 6250]  # t0 + k * Ts on the autopilot clock
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.46)  # sample 3 was due at 1.35, a whole sample ago
+    stops = [m.value for m in gcs.sent() if is_named(m, "ilc_stop")]
+    assert stops == [8.0] and comp.state == "idle"
+    modes = [m for m in ap.sent() if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    assert (modes[-1].param2, modes[-1].param3) == (4, 3)  # back to Hold
+
+
+def test_a_silent_autopilot_stops_the_trial_a_silent_ground_does_not():
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(0.0)
+    upload(comp, gcs, encode_trial([0.0] * 50, 0.1, 2), 0.0)
+    gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31010, 0, 2, 0, 0, 0, 0, 0, 0)))
+    comp.poll(0.1)
+    now = 0.1
+    for _ in range(20):  # 2 s of autopilot traffic, nothing from the ground
+        now += 0.1
+        ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+        comp.poll(now)
+    assert comp.state == "running" and comp.k > 10
+    comp.poll(now + 1.2)  # the autopilot silent for more than 1 s
+    stops = [m.value for m in gcs.sent() if is_named(m, "ilc_stop")]
+    assert stops == [10.0] and comp.state == "idle"
+
+
+def test_refusals_name_the_reason():
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state(armed=False, landed=1)
+    comp.poll(0.0)
+    gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31010, 0, 2, 0, 0, 0, 0, 0, 0)))
+    comp.poll(0.1)
+    upload(comp, gcs, encode_trial([0.0], 0.1, 2), 0.2)
+    for trial_id in (3, 2):
+        gcs.inbox.append(
+            ground(
+                lambda m, t=trial_id: m.command_long_encode(1, 191, 31010, 0, t, 0, 0, 0, 0, 0, 0)
+            )
+        )
+        comp.poll(0.3)
+    acks = [(m.result, m.result_param2) for m in gcs.sent() if m.get_type() == "COMMAND_ACK"]
+    assert acks == [(2, 5), (2, 6), (2, 2)]  # no upload, wrong id, disarmed
