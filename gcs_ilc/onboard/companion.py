@@ -508,16 +508,29 @@ def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, qui
         if quiet
         else (lambda text: print(f"gcs-ilc onboard: {text}", file=sys.stderr, flush=True))
     )
-    try:
-        ap = mavutil.mavlink_connection(
-            autopilot_url, source_system=255, source_component=COMPANION_COMPONENT
-        )
-        gcs = mavutil.mavlink_connection(
-            gcs_url, source_system=255, source_component=COMPANION_COMPONENT
-        )
-    except Exception as exc:  # pymavlink raises several kinds for a bad URL
-        print(f"gcs-ilc onboard: cannot open a link: {exc}", file=sys.stderr)
-        return 2
+    links = []
+    for option, url in (("--autopilot", autopilot_url), ("--gcs", gcs_url)):
+        try:
+            links.append(
+                mavutil.mavlink_connection(
+                    url, source_system=255, source_component=COMPANION_COMPONENT
+                )
+            )
+        except ModuleNotFoundError as exc:  # pymavlink opens serial ports with pyserial
+            print(
+                f"gcs-ilc onboard: {option}: expected a link pymavlink can open, got {url!r}"
+                f" ({exc.name} is not installed: pip install pyserial)",
+                file=sys.stderr,
+            )
+            return 2
+        except Exception as exc:  # pymavlink raises several kinds for a bad URL
+            print(
+                f"gcs-ilc onboard: {option}: expected a link pymavlink can open, got {url!r}"
+                f" ({exc})",
+                file=sys.stderr,
+            )
+            return 2
+    ap, gcs = links
     import signal
 
     stopping = []

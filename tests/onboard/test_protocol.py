@@ -60,3 +60,10 @@ def test_onboard_script_writes_the_packaged_player(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert main(["onboard-script", "-o", str(tmp_path / "file")]) == 2
     assert capsys.readouterr().err.strip().endswith("expected a folder, got a file")
+
+
+def test_onboard_refuses_a_link_it_cannot_open_in_one_line(capsys):
+    rc = main(["onboard", "--autopilot", "udpin:127.0.0.1:notaport", "--gcs", "udpin:127.0.0.1:0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0].startswith("gcs-ilc onboard: --autopilot: expected a link pymavlink can open")
