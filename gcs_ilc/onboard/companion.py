@@ -522,6 +522,8 @@ def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, qui
                 f" ({exc.name} is not installed: pip install pyserial)",
                 file=sys.stderr,
             )
+            for link in links:
+                link.close()
             return 2
         except Exception as exc:  # pymavlink raises several kinds for a bad URL
             print(
@@ -529,6 +531,8 @@ def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, qui
                 f" ({exc})",
                 file=sys.stderr,
             )
+            for link in links:
+                link.close()
             return 2
     ap, gcs = links
     import signal
@@ -556,4 +560,6 @@ def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, qui
     except KeyboardInterrupt:
         pass
     log(f"stopped; frames {comp.counters}")
+    for link in links:
+        link.close()
     return 0

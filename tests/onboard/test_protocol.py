@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -62,8 +65,13 @@ def test_onboard_script_writes_the_packaged_player(tmp_path, capsys):
     assert capsys.readouterr().err.strip().endswith("expected a folder, got a file")
 
 
-def test_onboard_refuses_a_link_it_cannot_open_in_one_line(capsys):
-    rc = main(["onboard", "--autopilot", "udpin:127.0.0.1:notaport", "--gcs", "udpin:127.0.0.1:0"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and len(err) == 1
+def test_onboard_refuses_a_link_it_cannot_open_in_one_line():
+    # a process: pymavlink leaves the socket of a half-built connection to the GC
+    out = subprocess.run(
+        [sys.executable, "-m", "gcs_ilc.cli", "onboard", "--autopilot",
+         "udpin:127.0.0.1:notaport", "--gcs", "udpin:127.0.0.1:0"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    err = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(err) == 1, out.stderr
     assert err[0].startswith("gcs-ilc onboard: --autopilot: expected a link pymavlink can open")
