@@ -76,7 +76,7 @@ class ScriptVehicle:
     position_ned_m: tuple[float, float, float] | None = (0.0, 0.0, -10.0)
     yaw_deg: float = 0.0
     params: dict[str, float] = field(
-        default_factory=lambda: {f"SCR_USER{i}": 0.0 for i in range(1, 7)}
+        default_factory=lambda: {f"SCR_USER{i}": 0.0 for i in range(1, 7)} | {"GUID_TIMEOUT": 3.0}
     )
     mission: list[StoredItem] = field(default_factory=lambda: [StoredItem(16)])
     named_floats: list[tuple[int, str, float]] = field(default_factory=list)

@@ -82,6 +82,9 @@ local function read_header(id)
     return nil
   end
   if mission:num_commands() ~= 2 + (n + 2) // 3 then return nil end
+  -- an absolute yaw target in GUIDED is held for GUID_TIMEOUT only (ModeGuided ANGLE_RATE)
+  local guid_timeout = param:get("GUID_TIMEOUT")
+  if guid_timeout ~= nil and ts_ms >= guid_timeout * 1000 then return nil end
   if trial_id ~= id then return false end
   return {id = id, n = math.floor(n), ts_ms = math.floor(ts_ms), headings = {}, next_item = 0}
 end

@@ -164,3 +164,17 @@ def test_the_emulation_removes_a_script_that_breaks_the_firmware_rules(tmp_path)
     LuaScript(ok, guided_only)
     assert guided_only.named_floats == [(0, "r", 0.0)] and guided_only.refused_targets == 1
     assert MODE_GUIDED == 4
+
+
+def test_refuses_a_sample_time_the_guided_yaw_target_would_not_survive():
+    vehicle = ScriptVehicle(time_ms=5000)
+    vehicle.upload(encode_trial(headings(4), 3.0, 7))  # GUID_TIMEOUT is 3 s
+    script = LuaScript(SCRIPT, vehicle)
+    start(vehicle, script, 7, 6050)
+    script.advance_to(7000)
+    assert [v for _, v in named(vehicle, "ilc_rej")] == [5.0] and vehicle.targets == []
+    vehicle.params["GUID_TIMEOUT"] = 5.0
+    start(vehicle, script, 0, 7050)
+    start(vehicle, script, 7, 7250)
+    script.advance_to(8000)
+    assert named(vehicle, "ilc_start") and len(vehicle.targets) == 1
