@@ -214,17 +214,27 @@ end)
 
 local current = nil  -- the function the script returned last
 
+local function over_budget() error("exceeded time limit", 2) end
+
 local function limited(fn)
-  -- the firmware's instruction budget per run
-  debug.sethook(function() error("exceeded time limit", 2) end, "", VM_I_COUNT)
-  local r = table.pack(pcall(fn))
-  debug.sethook()
-  if not r[1] then return "error", tostring(r[2]) end
-  if r.n - 1 ~= 2 then return "error", string.format("returned bad result count (%d)", r.n - 1) end
-  if type(r[2]) ~= "function" then return "error", "did not return a function" end
-  if type(r[3]) ~= "number" then return "error", "did not return a number" end
-  current = r[2]
-  return "ok", r[3]
+  -- the firmware's instruction budget per run: the count hook is armed for the whole run;
+  -- the outer pcall also catches it firing outside the script's own frames
+  local ok, status, value = pcall(function()
+    debug.sethook(over_budget, "", VM_I_COUNT)
+    local r = table.pack(pcall(fn))
+    debug.sethook()
+    if not r[1] then return "error", tostring(r[2]) end
+    if r.n - 1 ~= 2 then
+      return "error", string.format("returned bad result count (%d)", r.n - 1)
+    end
+    if type(r[2]) ~= "function" then return "error", "did not return a function" end
+    if type(r[3]) ~= "number" then return "error", "did not return a number" end
+    current = r[2]
+    return "ok", r[3]
+  end)
+  debug.sethook()  -- the count restarted when it fired: it cannot fire again before this
+  if not ok then return "error", tostring(status) end
+  return status, value
 end
 
 local function load_script(source, name)

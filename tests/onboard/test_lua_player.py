@@ -178,3 +178,15 @@ def test_refuses_a_sample_time_the_guided_yaw_target_would_not_survive():
     start(vehicle, script, 7, 7250)
     script.advance_to(8000)
     assert named(vehicle, "ilc_start") and len(vehicle.targets) == 1
+
+
+def test_every_run_stays_under_half_the_firmware_instruction_budget(monkeypatch):
+    # the emulation's bindings are Lua wrappers the firmware's C bindings do not count, so this
+    # over-counts: the real runs have more margin still
+    import sitl_mock.ap_scripting as emulation
+
+    monkeypatch.setattr(emulation, "VM_I_COUNT", 5_000)
+    vehicle, script = loaded(n=600)
+    start(vehicle, script, 7, 6050)
+    script.advance_to(6000 + 600 * TS_MS + 1000)
+    assert named(vehicle, "ilc_done") and len(vehicle.targets) == 600
