@@ -6,6 +6,8 @@ from importlib.resources import files
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gcs_ilc.onboard.protocol import encode_trial, wrap180
 from sitl_mock.ap_scripting import (
@@ -190,3 +192,23 @@ def test_every_run_stays_under_half_the_firmware_instruction_budget(monkeypatch)
     start(vehicle, script, 7, 6050)
     script.advance_to(6000 + 600 * TS_MS + 1000)
     assert named(vehicle, "ilc_done") and len(vehicle.targets) == 600
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    n=st.integers(1, 80),
+    ts_ms=st.integers(5, 2999),
+    start_ms=st.integers(5001, 9000),
+    values=st.lists(st.floats(-720, 720), min_size=80, max_size=80),
+)
+def test_any_trial_is_commanded_exactly_on_its_schedule(n, ts_ms, start_ms, values):
+    """Property: every sample k is commanded once, at t0 + k*Ts, with its float32 heading."""
+    vehicle = ScriptVehicle(time_ms=5000)
+    vehicle.upload(encode_trial(values[:n], ts_ms / 1000.0, 5))
+    script = LuaScript(SCRIPT, vehicle)
+    start(vehicle, script, 5, start_ms)
+    script.advance_to(start_ms + 200 + n * ts_ms)
+    ((t0, _),) = named(vehicle, "ilc_start")
+    assert [t for t, _, _ in vehicle.targets] == [t0 + k * ts_ms for k in range(n)]
+    assert [y for _, _, y in vehicle.targets] == [f32(wrap180(h)) for h in values[:n]]
+    assert start_ms <= t0 <= start_ms + 100  # the next idle poll
