@@ -180,3 +180,33 @@ def test_refusals_name_the_reason():
         comp.poll(0.3)
     acks = [(m.result, m.result_param2) for m in gcs.sent() if m.get_type() == "COMMAND_ACK"]
     assert acks == [(2, 5), (2, 6), (2, 2)]  # no upload, wrong id, disarmed
+
+
+def test_a_lost_item_is_asked_for_again_and_the_upload_completes():
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(0.0)
+    items = encode_trial([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0], 0.1, 8)
+    gcs.inbox.append(ground(lambda m: m.mission_count_encode(1, 191, len(items), 0)))
+    comp.poll(0.0)
+    now, lost = 0.0, {1}  # item 1 is lost the first time
+    while comp.trial is None and now < 5.0:
+        now += 0.1
+        requests = [m for m in gcs.sent() if m.get_type() == "MISSION_REQUEST_INT"]
+        gcs.out_raw.clear()
+        for r in requests:
+            if r.seq in lost:
+                lost.discard(r.seq)
+                continue
+            it = items[r.seq]
+            gcs.inbox.append(
+                ground(
+                    lambda m, s=r.seq, it=it: m.mission_item_int_encode(
+                        1, 191, s, 2, it["command"], 0, 1, it["param1"], it["param2"],
+                        it["param3"], it["param4"], 0, 0, 0.0, 0,
+                    )
+                )
+            )  # fmt: skip
+        comp.poll(now)
+    assert comp.trial is not None and comp.trial.headings_deg[:7] == tuple(range(1, 8))
+    assert 0.5 <= now < 1.5  # one re-request after MISSION_RETRY_S
