@@ -92,6 +92,7 @@ class Companion:
         self.hover: tuple[float, float, float] | None = None
         self.preroll_yaw = 0.0
         self.preroll_until = 0.0
+        self.next_preroll = 0.0
         self.t0 = 0.0
         self.k = 0
         self.sent_ms: list[int] = []  # per-sample send times, autopilot clock
@@ -403,7 +404,7 @@ class Companion:
         fresh_yaw = v.yaw_rad is not None and now - v.yaw_at <= FRESH_S
         self.preroll_yaw = v.yaw_rad if fresh_yaw else math.radians(self.trial.headings_deg[0])
         self.state, self.preroll_until = "preroll", now + OFFBOARD_WAIT_S
-        self.sent_ms = []
+        self.next_preroll, self.k, self.sent_ms = now + self.trial.sample_time_ms / 1000.0, 0, []
         self._setpoint(self.preroll_yaw, now)
         if v.custom_mode != PX4_OFFBOARD:
             # PX4 accepts OFFBOARD once setpoints arrive (COM_OF_LOSS_T): ask after the first
@@ -443,13 +444,10 @@ class Companion:
         if now > self.preroll_until or v.custom_mode != PX4_AUTO_LOITER:
             self._stop(R_MODE, now, hold=False)
             return
-        if now >= getattr(self, "_next_preroll", 0.0):
-            self._next_preroll = now + self.trial.sample_time_ms / 1000.0
+        if now >= self.next_preroll:  # keep the offboard signal alive, ask again for OFFBOARD
+            self.next_preroll = now + self.trial.sample_time_ms / 1000.0
             self._setpoint(self.preroll_yaw, now)
-            if self.k == 0:
-                self.ap.mav.command_long_send(
-                    v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0
-                )
+            self.ap.mav.command_long_send(v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
 
     def _run(self, now: float) -> None:
         problem = self._flight_problem(now, (PX4_OFFBOARD,))
