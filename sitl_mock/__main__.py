@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 
 from .config import ConfigError, MockConfig, load_mission, read_signing_key
@@ -78,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="MS",
         help="px4/ardupilot with --lockstep: vehicle time per stepping message "
         "(default: sample_time_s)",
+    )
+    p.add_argument(
+        "--lua-script",
+        metavar="FILE",
+        help="ardupilot: run this Lua script against the scripting-API emulation "
+        "(sitl_mock/ap_scripting.py; docs/onboard-players.md)",
     )
     clock = p.add_mutually_exclusive_group()
     clock.add_argument(
@@ -244,6 +251,12 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
         changes["yaw_rate_limit_deg_s"] = args.yaw_rate_limit_deg_s
     if args.step_ms is not None:
         changes["step_ms"] = args.step_ms
+    if args.lua_script is not None:
+        if not os.path.isfile(args.lua_script):
+            raise ConfigError(f"--lua-script: expected a Lua file, found {args.lua_script!r}")
+        if changes.get("autopilot", cfg.autopilot) != "ardupilot":
+            raise ConfigError("--lua-script: expected with --autopilot ardupilot")
+        changes["lua_script"] = args.lua_script
     if not (0.0 <= args.loss < 1.0):
         raise ConfigError(f"--loss: expected a probability in [0, 1), found {args.loss}")
     for name, value in (

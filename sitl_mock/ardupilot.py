@@ -70,6 +70,11 @@ class ArduPilot(Autopilot):
         self.guided_update_us = 0
         self.guided_takeoff = False
         super().__init__(*args, **kwargs)
+        self.script = None
+        if self.cfg.lua_script:  # the onboard player's test bed (docs/onboard-players.md)
+            from .ap_scripting import PersonalityScript
+
+            self.script = PersonalityScript(self.cfg.lua_script, self)
 
     def default_params(self):
         limit = self.cfg.yaw_rate_limit_deg_s
@@ -82,6 +87,7 @@ class ArduPilot(Autopilot):
             "SR0_EXTRA1": (1, INT16),
             "SR0_POSITION": (1, INT16),
             "SR0_EXT_STAT": (1, INT16),
+            **{f"SCR_USER{i}": (0.0, REAL32) for i in range(1, 7)},  # AP_Scripting.cpp
         }
 
     def default_streams_us(self):
@@ -362,6 +368,8 @@ class ArduPilot(Autopilot):
             self._disarm("landed")
 
     def _timers(self):
+        if self.script is not None:
+            self.script.tick()
         t = self.t_us
         delay = self.param("DISARM_DELAY")
         if self.armed and not self.flying and delay > 0 and self.landed_since_us is not None:
@@ -378,7 +386,7 @@ class ArduPilot(Autopilot):
 
     # --- missions (AP_Mission): seq 0 is home
     LOCATION_CMDS = (16, 17, 19, 21, 22)
-    OTHER_CMDS = (20, 112, 115, 177, 178)
+    OTHER_CMDS = (20, 112, 115, 177, 178, 217)  # 217 DO_SEND_SCRIPT_MESSAGE (param1: uint16)
 
     def mission_count(self):
         return max(len(self.mission), 1)

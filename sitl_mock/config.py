@@ -66,6 +66,7 @@ class MockConfig:
     autopilot: str = "ideal"  # personality: px4 | ardupilot | ideal (docs/autopilots.md)
     yaw_rate_limit_deg_s: float | None = None  # px4/ardupilot: None = the firmware default, 0 off
     step_ms: float | None = None  # px4/ardupilot lockstep step (None: sample_time_s)
+    lua_script: str | None = None  # ardupilot: a Lua script run by sitl_mock.ap_scripting
 
 
 def _float(value, where: str) -> float:
