@@ -5,6 +5,9 @@ For each player, the per-sample command time on the vehicle clock and its deviat
 schedule t0 + k * Ts (t0 = the start marker):
 - lua-emulated: the shipped ilc_player.lua in a real Lua 5.3 against sitl_mock.ap_scripting
   (ArduPilot's scheduler semantics, script runs cost no vehicle time): the script's own error;
+- lua in sitl-mock ardupilot: the same script inside `sitl-mock --autopilot ardupilot
+  --lua-script` in real time (runs on the mock's 400 Hz loop), reports read over UDP
+  (NAMED_VALUE_FLOAT ilc_k.time_boot_ms = the autopilot's millis() at the command);
 - companion: `gcs-ilc onboard` as its own process between `sitl-mock --autopilot px4` (real
   time) and a pymavlink ground station on loopback; the stamps are the companion's send times
   mapped to the autopilot clock by TIMESYNC (NAMED_VALUE_FLOAT ilc_k.time_boot_ms).
@@ -107,6 +110,34 @@ def companion(n, ts_ms):
         mock.cleanup()
 
 
+def lua_personality(n, ts_ms):
+    mock = start_mock(
+        "--autopilot", "ardupilot", "--lua-script", str(SCRIPT), "--yaw-rate-limit-deg-s", "0"
+    )
+    c = Client(mock.port)
+    try:
+        assert c.hello(timeout=5.0) is not None
+        assert c.command(511, 245, 100000).result == 0
+        assert c.command(176, 1, 4).result == 0  # GUIDED
+        assert c.command(400, 1).result == 0
+        assert c.command(22, 0, 0, 0, 0, 0, 0, 5.0).result == 0
+        _wait(c, lambda m: m.get_type() == "EXTENDED_SYS_STATE" and m.landed_state == 2, 20)
+        items = [(0, 0, 16, 0, 1, 0, 0, 0, 0, 0, 0, 0.0)]  # seq 0: home
+        for i, it in enumerate(encode_trial(headings(n), ts_ms / 1000.0, 13), start=1):
+            p = (it["param1"], it["param2"], it["param3"], it["param4"])
+            items.append((i, 2, it["command"], 0, 1, *p, 0, 0, 0.0))
+        assert upload_mission(c, items, timeout_s=0.3) == 0
+        c.mav.param_set_send(1, 1, b"SCR_USER1", 13.0, 9)
+        start = _wait(c, lambda m: _named(m, "ilc_start"), 5)
+        sent = {}
+        end = _wait_collect(c, sent, n * ts_ms / 1000.0 + 5)
+        t0 = start.time_boot_ms
+        return [sent[k] - (t0 + k * ts_ms) for k in sorted(sent)], end
+    finally:
+        c.close()
+        mock.cleanup()
+
+
 def _wait_collect(c, sent, timeout_s):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -129,7 +160,12 @@ def main() -> int:
     print("| player | Ts (ms) | samples sent | end | p50 (ms) | p99 (ms) | max (ms) | min (ms) |")
     print("|---|---|---|---|---|---|---|---|")
     for ts in args.sample_time_ms:
-        for name, fn in (("lua-emulated", lua_emulated), ("companion", companion)):
+        players = (
+            ("lua-emulated", lua_emulated),
+            ("lua in sitl-mock ardupilot", lua_personality),
+            ("companion", companion),
+        )
+        for name, fn in players:
             dev, end = fn(args.samples, ts)
             s = stats(dev)
             end = "done" if end == "ilc_done" else "stopped"
