@@ -324,6 +324,10 @@ def _parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="HTML file (default: RUN_DIR.report.html beside the run folder)",
     )
+
+    from gcs_ilc.onboard.commands import add_parsers as add_onboard_parsers
+
+    add_onboard_parsers(sub)
     return p
 
 
@@ -811,6 +815,10 @@ _COMMANDS = {
     "identify": cmd_identify,
     "sweep": cmd_sweep,
 }
+
+from gcs_ilc.onboard.commands import COMMANDS as _ONBOARD_COMMANDS  # noqa: E402
+
+_COMMANDS.update(_ONBOARD_COMMANDS)
 
 
 if __name__ == "__main__":  # python -m gcs_ilc.cli: the one gcs_ilc.cli module, not a copy
