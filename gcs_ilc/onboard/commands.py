@@ -11,13 +11,20 @@ SCRIPT_NAME = "ilc_player.lua"
 
 def add_parsers(sub) -> None:
     sp = sub.add_parser(
-        "onboard-script", help="write the ArduPilot Lua player for the SD card's APM/scripts"
+        "onboard-script",
+        help="write the ArduPilot Lua player for the SD card's APM/scripts",
+        description="Write the ArduPilot Lua heading player (docs/onboard-players.md) into DIR, "
+        "to be copied to the SD card's APM/scripts; prints the path written.",
     )
     sp.add_argument(
         "-o", "--output", type=Path, required=True, metavar="DIR", help="folder to write it into"
     )
     sp = sub.add_parser(
-        "onboard", help="the PX4 companion player: route MAVLink and fly uploaded trials"
+        "onboard",
+        help="the PX4 companion player: route MAVLink and fly uploaded trials",
+        description="On a companion computer wired to a PX4 autopilot: route MAVLink between the "
+        "ground station and the autopilot, accept trials uploaded to this component (191) and "
+        "fly them as OFFBOARD setpoints on a drift-free schedule (docs/onboard-players.md).",
     )
     sp.add_argument(
         "--autopilot", required=True, metavar="URL", help="pymavlink URL of the autopilot link"
