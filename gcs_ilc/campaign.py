@@ -29,6 +29,47 @@ class CampaignOutcome:
     reason: str = ""
 
 
+@dataclass(frozen=True)
+class FlownTrial:
+    """One trial as flown: the link's record, the response unwrapped against ``against``
+    (the reference unless told), and the wall time it took, rest included."""
+
+    record: object  # link.base.TrialRecord
+    response_deg: np.ndarray
+    duration_s: float
+
+
+def fly_one(
+    link: VehicleLink,
+    mission: Mission,
+    command_deg: np.ndarray,
+    tlog_path,
+    trial: int | None = None,
+    on_phase: Callable | None = None,
+    on_progress: Callable[[int, int, int], None] | None = None,
+    against: np.ndarray | None = None,
+) -> FlownTrial:
+    """The trial convention: bring the vehicle to rest at r[0], then fly ``command_deg`` once,
+    its raw traffic recorded to ``tlog_path``."""
+    v, r = mission.vehicle, mission.reference
+    phase = on_phase or (lambda name, **fields: None)
+    started = time.monotonic()
+    link.set_tlog(tlog_path)
+    try:
+        phase("resting", trial=trial, heading_deg=float(r[0]))
+        link.rest_at(float(r[0]), v.rest_tolerance_deg, v.rest_samples, v.rest_timeout_s)
+        phase("flying", trial=trial, samples=int(r.size))
+        record = link.fly_trial(
+            command_deg,
+            mission.sample_time_s,
+            None if on_progress is None else (lambda done, total: on_progress(trial, done, total)),
+        )
+    finally:
+        link.set_tlog(None)
+    y = unwrap_against(record.heading_deg, r if against is None else against)
+    return FlownTrial(record, y, time.monotonic() - started)
+
+
 def _error_norm(e: np.ndarray) -> float:
     return float(np.linalg.norm(e)) if np.all(np.isfinite(e)) else math.nan
 
@@ -66,31 +107,12 @@ def run_campaign(
     while state.iteration < target:
         k = progress.next_trial
         command = r + state.s
-        run_started = time.monotonic()
-        link.set_tlog(run.tlog_path(k))
-        try:
-            phase("resting", trial=k, heading_deg=float(r[0]))
-            link.rest_at(
-                float(r[0]),
-                vehicle.rest_tolerance_deg,
-                vehicle.rest_samples,
-                vehicle.rest_timeout_s,
-            )
-            phase("flying", trial=k, samples=int(r.size))
-            record = link.fly_trial(
-                command,
-                mission.sample_time_s,
-                None
-                if on_progress is None
-                else (lambda done, total, k=k: on_progress(k, done, total)),
-            )
-        finally:
-            link.set_tlog(None)
-        y = unwrap_against(record.heading_deg, r)
+        flown = fly_one(link, mission, command, run.tlog_path(k), k, phase, on_progress)
+        record, y = flown.record, flown.response_deg
         e = r - y
         valid = bool(record.valid) and bool(np.all(np.isfinite(e)))
         reason = record.reason if not record.valid else ("" if valid else "samples missing")
-        extra = {"duration_s": round(time.monotonic() - run_started, 6)}
+        extra = {"duration_s": round(flown.duration_s, 6)}
         if record.stats:
             extra["link"] = {key: v for key, v in record.stats.items() if _jsonable(v)}
 
@@ -194,27 +216,8 @@ def replay_campaign(
     phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
     while state.iteration < target:
         k = progress.next_trial
-        started = time.monotonic()
-        link.set_tlog(run.tlog_path(k))
-        try:
-            phase("resting", trial=k, heading_deg=float(r[0]))
-            link.rest_at(
-                float(r[0]),
-                vehicle.rest_tolerance_deg,
-                vehicle.rest_samples,
-                vehicle.rest_timeout_s,
-            )
-            phase("flying", trial=k, samples=int(r.size))
-            record = link.fly_trial(
-                command,
-                mission.sample_time_s,
-                None
-                if on_progress is None
-                else (lambda done, total, k=k: on_progress(k, done, total)),
-            )
-        finally:
-            link.set_tlog(None)
-        y = unwrap_against(record.heading_deg, r)
+        flown = fly_one(link, mission, command, run.tlog_path(k), k, phase, on_progress)
+        record, y = flown.record, flown.response_deg
         e = r - y
         valid = bool(record.valid) and bool(np.all(np.isfinite(e)))
         norm = _error_norm(e)
@@ -234,7 +237,7 @@ def replay_campaign(
             error_deg=e,
             vehicle_time_ms=np.asarray(record.vehicle_time_ms),
             notes=("replay: no learning",),
-            extra={"duration_s": round(time.monotonic() - started, 6), "eq6": False},
+            extra={"duration_s": round(flown.duration_s, 6), "eq6": False},
         )
         if valid:
             state = replace(

@@ -16,14 +16,13 @@ from __future__ import annotations
 import json
 import re
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from gcs_ilc.campaign import fly_one
 from gcs_ilc.core import identify as idf
-from gcs_ilc.core.heading import unwrap_against
 from gcs_ilc.core.learning import initial_state, learn, limit_learning_signal
 from gcs_ilc.errors import IdentificationError, LinkError, MissionError, SafetyAbort
 from gcs_ilc.mission import (
@@ -393,24 +392,6 @@ def excitation_signal(spec, sample_time_s: float, safety) -> np.ndarray:
     return x
 
 
-def _fly(link, mission: Mission, command, against, tlog):
-    v = mission.vehicle
-    started = time.monotonic()
-    link.set_tlog(tlog)
-    try:
-        link.rest_at(
-            float(mission.reference[0]),
-            v.rest_tolerance_deg,
-            v.rest_samples,
-            v.rest_timeout_s,
-        )
-        record = link.fly_trial(command, mission.sample_time_s, None)
-    finally:
-        link.set_tlog(None)
-    y = unwrap_against(record.heading_deg, against)
-    return record, y, time.monotonic() - started
-
-
 def _save_flight(run: RunFolder, name: str, command, y, reference, record, valid, reason):
     folder = run.path / "identification"
     folder.mkdir(exist_ok=True)
@@ -443,7 +424,8 @@ def _fly_until_valid(run, link, mission, name, command, against, need_all):
         stem = name if attempt == 0 else f"{name}-retry{attempt}"
         (run.path / "identification").mkdir(exist_ok=True)
         tlog = run.path / "identification" / f"{stem}.tlog"
-        record, y, duration = _fly(link, mission, command, against, tlog)
+        flown = fly_one(link, mission, command, tlog, against=against)
+        record, y, duration = flown.record, flown.response_deg, flown.duration_s
         finite = np.isfinite(y)
         valid = bool(record.valid) and (bool(np.all(finite)) if need_all else bool(finite.any()))
         reason = record.reason if not record.valid else ("" if valid else "samples missing")
