@@ -335,6 +335,10 @@ def test_fly_with_mavlink2_signing_and_refusals(tmp_path, capsys):
     assert not (tmp_path / "m").exists()
 
 
+def _sigint_default() -> None:  # runs in the child between fork and exec
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
     """SIGINT (Ctrl-C) during the campaign: exit 1, status interrupted, every committed trial
     on disk, the vehicle left in AUTO.LOITER; resume on the same vehicle completes it."""
@@ -347,6 +351,9 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            # as from a terminal: a suite started in the background (nohup, a CI runner without
+            # job control) inherits SIGINT ignored, and a program rightly keeps it so
+            preexec_fn=_sigint_default,
         )
         deadline = time.monotonic() + 60
         while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 2:
