@@ -165,6 +165,9 @@ class TransferFunction(Filter):
         object.__setattr__(self, "den", den)
         object.__setattr__(self, "lead", int(self.lead))
         object.__setattr__(self, "_sos", _to_sos(num, den))
+        # a polynomial (FIR) runs as len(num) vector multiply-adds, not lfilter's per-sample dot
+        fir = np.asarray(num) / den[0] if len(den) == 1 else None
+        object.__setattr__(self, "_fir", fir)
 
     @property
     def poles(self) -> np.ndarray:
@@ -179,9 +182,15 @@ class TransferFunction(Filter):
         return self.lead == 0
 
     def _causal(self, x: np.ndarray) -> np.ndarray:
+        if self._fir is not None:
+            return _fir(self._fir, x)
         if self._sos is None:
             return signal.lfilter(self.num, self.den, x, axis=0)
         return signal.sosfilt(self._sos, x, axis=0)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.lead == 0 and self.num == (1.0,) and self.den == (1.0,)
 
     def apply(self, x) -> np.ndarray:
         x = _as_trial(x)
@@ -206,6 +215,17 @@ class TransferFunction(Filter):
         b = np.polyval(self.num[::-1], zinv)
         a = np.polyval(self.den[::-1], zinv)
         return np.exp(1j * w * self.lead) * b / a
+
+
+def _fir(b: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """sum_k b[k] x[t - k] from zero initial state (what ``lfilter(b, [1], x, axis=0)`` gives,
+    to rounding), in len(b) whole-array operations."""
+    n = x.shape[0]
+    y = np.zeros_like(x)
+    for k in range(min(len(b), n) - 1, -1, -1):  # the oldest tap first, as lfilter sums
+        if b[k] != 0.0:
+            y[k:] += b[k] * x[: n - k]
+    return y
 
 
 def _to_sos(num, den):
@@ -271,6 +291,8 @@ class ZeroPhase(Filter):
         poles = np.concatenate([np.roots(row[3:]) for row in sos]) if len(sos) else np.zeros(0)
         if poles.size and float(np.max(np.abs(poles))) >= 1.0:
             raise FilterError("a zero-phase filter must be stable")
+        # the steady state per unit input of each section, computed once (hold edge rule)
+        object.__setattr__(self, "_zi", signal.sosfilt_zi(sos))
 
     @property
     def is_causal(self) -> bool:
@@ -284,7 +306,11 @@ class ZeroPhase(Filter):
         if self.edge == "zero":
             y = signal.sosfilt(sos, x, axis=0)
             return signal.sosfilt(sos, y[::-1], axis=0)[::-1]
-        return signal.sosfiltfilt(sos, x, axis=0, padtype=None)
+        # hold: sosfiltfilt(sos, x, axis=0, padtype=None), with its initial states precomputed
+        zi = self._zi.reshape(self._zi.shape + (1,) * (x.ndim - 1))
+        y, _ = signal.sosfilt(sos, x, axis=0, zi=zi * x[:1])
+        y, _ = signal.sosfilt(sos, y[::-1], axis=0, zi=zi * y[-1:])
+        return y[::-1]
 
     def adjoint(self, y) -> np.ndarray:
         y = _as_trial(y)
@@ -340,6 +366,10 @@ def _sections_of(f: Filter):
     return None
 
 
+def _is_identity(f: Filter) -> bool:
+    return isinstance(f, TransferFunction) and f.is_identity
+
+
 def _same_length(b, a):
     n = max(len(b), len(a))
     return np.pad(np.asarray(b), (0, n - len(b))), np.pad(np.asarray(a), (0, n - len(a)))
@@ -363,9 +393,11 @@ class Series(Filter):
 
     def apply(self, x) -> np.ndarray:
         y = _as_trial(x)
+        applied = False
         for f in reversed(self.factors):
-            y = f.apply(y)
-        return y
+            if not _is_identity(f):
+                y, applied = f.apply(y), True
+        return y if applied else y.copy()
 
     def adjoint(self, y) -> np.ndarray:
         y = _as_trial(y)
@@ -402,8 +434,14 @@ class Sum(Filter):
     def apply(self, x) -> np.ndarray:
         x = _as_trial(x)
         out = np.zeros_like(x)
-        for c, f in self.terms:
-            out = out + c * f.apply(x)
+        for c, f in self.terms:  # in place, in order: the same sums as out = out + c * F x
+            y = x if _is_identity(f) else f.apply(x)
+            if c == 1.0:
+                out += y
+            elif c == -1.0:
+                out -= y
+            else:
+                out += c * y
         return out
 
     def adjoint(self, y) -> np.ndarray:
@@ -418,3 +456,33 @@ class Sum(Filter):
         for c, f in self.terms:
             out = out + c * f.freqresp(w)
         return out
+
+
+def apply_reference(f: Filter, x) -> np.ndarray:
+    """``f.apply(x)`` by the plain scipy calls of each piece (``lfilter``, ``sosfilt``,
+    ``sosfiltfilt``, sums with fresh arrays): slower, kept to test the fast path against and to
+    benchmark it (they agree to rounding)."""
+    x = _as_trial(x)
+    if isinstance(f, TransferFunction):
+        xe = np.concatenate([x, np.repeat(x[-1:], f.lead, axis=0)], axis=0) if f.lead else x
+        if f._sos is None:
+            y = signal.lfilter(f.num, f.den, xe, axis=0)
+        else:
+            y = signal.sosfilt(f._sos, xe, axis=0)
+        return y[f.lead :]
+    if isinstance(f, ZeroPhase):
+        if f.edge == "zero":
+            y = signal.sosfilt(f._sos, x, axis=0)
+            return signal.sosfilt(f._sos, y[::-1], axis=0)[::-1]
+        padtype = None if f.edge == "hold" else f.edge
+        return signal.sosfiltfilt(f._sos, x, axis=0, padtype=padtype)
+    if isinstance(f, Series):
+        for g in reversed(f.factors):
+            x = apply_reference(g, x)
+        return x
+    if isinstance(f, Sum):
+        out = np.zeros_like(x)
+        for c, g in f.terms:
+            out = out + c * apply_reference(g, x)
+        return out
+    return f.apply(x)

@@ -155,12 +155,37 @@ def limit_learning_signal(s: np.ndarray, max_abs: float, max_step: float) -> tup
     bounded signal and how many samples were changed."""
     out = np.clip(s, -max_abs, max_abs)
     if np.isfinite(max_step):
-        prev = 0.0
-        for t in range(out.size):
-            out[t] = min(max(out[t], prev - max_step), prev + max_step)
-            prev = out[t]
+        _limit_rate(out, max_step)
     changed = int(np.count_nonzero(out != s))
     return out, changed
+
+
+_RATE_CHUNK = 4096
+
+
+def _limit_rate(out: np.ndarray, max_step: float) -> None:
+    """In place, out[t] = min(max(out[t], out[t-1] - max_step), out[t-1] + max_step) for t = 0, 1,
+    ... (out[-1] := 0): the same values as that loop, which runs only where it changes a sample;
+    stretches it leaves alone are recognised a chunk at a time by the same comparisons."""
+    n, t = out.size, 0
+    while t < n:
+        seg = out[t : t + _RATE_CHUNK]
+        prev = np.empty_like(seg)
+        prev[0] = out[t - 1] if t else 0.0
+        prev[1:] = seg[:-1]
+        bad = np.flatnonzero((seg < prev - max_step) | (seg > prev + max_step))
+        if bad.size == 0:
+            t += seg.size
+            continue
+        t += int(bad[0])
+        last = out[t - 1] if t else 0.0
+        while t < n:  # the loop as written, until a sample passes unchanged
+            v = min(max(out[t], last - max_step), last + max_step)
+            unchanged = v == out[t]
+            out[t] = last = v
+            t += 1
+            if unchanged:
+                break
 
 
 def fits_bounds(s: np.ndarray, max_abs: float, max_step: float) -> bool:

@@ -1,0 +1,191 @@
+"""One Algorithm 1 update (eqs. (2), (10)-(11)) for N = 10^3 ... 10^6 samples: time and memory.
+
+    python benchmarks/update.py [--quick] [--repeat R]
+
+The default mission's filters (eq. (20), zero-phase Butterworth Q at 0.6 Hz with the hold edge,
+exact one-step-lead inverse L, Δ of Table 1's design 4) and safety bounds (150 deg, 150 deg per
+sample), on a smooth error of N samples. Three updates through ``learning.learn``:
+
+- eq. (2): no Δ term yet (s_{j+1} = Q{s_j + L{e_j}}, projected onto the bounds);
+- eq. (10) with two Δ terms in E (their sum is carried, so the cost is that of eq. (2));
+- the update at a convergence, which builds the new term Δ{e_j} (design 4: 10 filter passes)
+  and the largest gain within the bounds.
+
+Each is timed on the fast path (what gcs-ilc runs) and on the reference path (every filter by
+the plain scipy calls, ``filters.apply_reference``, and the bounds by the per-sample loop), in
+the same run: the ratio is the speed-up. Peak memory of one update is from tracemalloc (numpy
+reports its arrays to it), per sample. Beside them, the same eq. (2) update with dense lifted
+matrices (s' = Q_N (s + L_N e), what most ILC code does), up to the N where three N x N
+matrices fit in --dense-max-mb. Medians of --repeat runs (fewer at large N).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+import tracemalloc
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from gcs_ilc.core import design as dz  # noqa: E402
+from gcs_ilc.core import learning as lr  # noqa: E402
+from gcs_ilc.core.filters import Filter, TransferFunction, apply_reference  # noqa: E402
+
+P = TransferFunction([0.0, 0.01241], [0.9829, -1.775, 0.8041])  # eq. (20)
+
+
+class Reference(Filter):
+    """A filter applied by the reference path."""
+
+    def __init__(self, f):
+        self.f = f
+
+    def apply(self, x):
+        return apply_reference(self.f, x)
+
+
+def _limit_rate_loop(out, max_step):
+    prev = 0.0
+    for t in range(out.size):
+        out[t] = min(max(out[t], prev - max_step), prev + max_step)
+        prev = out[t]
+
+
+def laws():
+    Q = dz.butterworth_q(0.6, 2, 0.1, zero_phase=True, edge="hold")
+    L = dz.inverse_l(P)
+    D = dz.compensator(P, Q, L, *dz.TABLE1[4], pl_gain=dz.exact_inverse_gain(P, L))
+    common = dict(convergence="plateau", max_learning_signal_deg=150.0, max_learning_step_deg=150.0)
+    fast = lr.LearningLaw(Q=Q, L=L, Delta=D, **common)
+    ref = lr.LearningLaw(Q=Reference(Q), L=Reference(L), Delta=Reference(D), **common)
+    return fast, ref
+
+
+def states(law, n):
+    """(error, {case: state}) for the three updates."""
+    t = np.arange(n) / n
+    e = 3.0 * np.sin(2 * np.pi * 3 * t) + 0.5 * np.cos(2 * np.pi * 17 * t)
+    s = 0.1 * np.cos(2 * np.pi * 5 * t)
+    plain = replace(lr.initial_state(n), s=s)
+    e_a, e_b = 0.2 * e, 0.05 * e
+    comp = law.Delta.apply(e_a) + law.Delta.apply(e_b)
+    norm = float(np.linalg.norm(e))
+    with_terms = replace(
+        plain,
+        s=s + comp,
+        final_errors=(e_a, e_b),
+        term_gains=(1.0, 1.0),
+        compensation=comp,
+        norms=(3 * norm, 2 * norm, norm * 1.5, norm * 1.2),
+        converged=(False, True, False, True),
+        law_terms=(0, 0, 1, 1),
+    )
+    converging = replace(plain, norms=(norm, norm), converged=(False, False), law_terms=(0, 0))
+    return e, {"eq. (2)": plain, "eq. (10), 2 terms": with_terms, "adds a term": converging}
+
+
+def timed(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def peak_bytes(fn):
+    tracemalloc.start()
+    fn()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return peak
+
+
+def measure(sizes, repeat, dense_max_mb):
+    fast_law, ref_law = laws()
+    rows = []
+    for n in sizes:
+        reps = max(1, repeat if n <= 10**4 else repeat // 3 if n <= 10**5 else 3)
+        e, cases = states(fast_law, n)
+        for case, state in cases.items():
+            up = lr.learn(fast_law, state, e)
+            assert up.law_updated == (case == "adds a term"), case
+            t_fast = timed(lambda s=state: lr.learn(fast_law, s, e), reps)
+            mem = peak_bytes(lambda s=state: lr.learn(fast_law, s, e))
+            keep = lr._limit_rate
+            lr._limit_rate = _limit_rate_loop
+            try:
+                ref_reps = reps if n < 10**6 else 1
+                t_ref = timed(lambda s=state: lr.learn(ref_law, s, e), ref_reps)
+                ref_s = lr.learn(ref_law, state, e).state.s
+            finally:
+                lr._limit_rate = keep
+            diff = float(np.max(np.abs(up.state.s - ref_s)) / np.max(np.abs(ref_s)))
+            rows.append(dict(n=n, case=case, fast=t_fast, ref=t_ref, mem=mem, diff=diff))
+        # dense lifted matrices: Q_N, L_N (and Δ_N) built once; the update is two products
+        if 3 * n * n * 8 <= dense_max_mb * 2**20:
+            Qm, Lm = fast_law.Q.lifted(n), fast_law.L.lifted(n)
+            st = cases["eq. (2)"]
+
+            def dense(st=st, Qm=Qm, Lm=Lm):
+                s_free = Qm @ (st.s + Lm @ e) + st.compensation
+                return lr.limit_learning_signal(s_free, 150.0, 150.0)[0]
+
+            t_dense = timed(dense, reps)
+            diff = float(np.max(np.abs(dense() - lr.learn(fast_law, st, e).state.s)))
+            rows.append(dict(n=n, case="dense eq. (2)", fast=t_dense, mem=2 * n * n * 8, diff=diff))
+            del Qm, Lm
+    return rows
+
+
+def table(rows) -> str:
+    by_n = {}
+    for r in rows:
+        by_n.setdefault(r["n"], {})[r["case"]] = r
+    out = [
+        "| N | eq. (2) | eq. (10), 2 terms | adds a term (design 4) | per sample (eq. (2)) | "
+        "peak memory per sample (eq. (2) / adds a term) | reference path eq. (2) (fast is Nx) | "
+        "reference path adds a term (fast is Nx) | dense lifted eq. (2) (fast is Nx) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n, c in sorted(by_n.items()):
+        a, b, t = c["eq. (2)"], c["eq. (10), 2 terms"], c["adds a term"]
+        d = c.get("dense eq. (2)")
+        dense = f"{_ms(d['fast'])} ({d['fast'] / a['fast']:.0f}x)" if d else "does not fit"
+        out.append(
+            f"| 10^{round(np.log10(n))} | {_ms(a['fast'])} | {_ms(b['fast'])} | {_ms(t['fast'])} | "
+            f"{a['fast'] / n * 1e9:.0f} ns | {a['mem'] / n:.0f} B / {t['mem'] / n:.0f} B | "
+            f"{_ms(a['ref'])} ({a['ref'] / a['fast']:.1f}x) | "
+            f"{_ms(t['ref'])} ({t['ref'] / t['fast']:.1f}x) | {dense} |"
+        )
+    worst = max(r["diff"] for r in rows if r["case"] != "dense eq. (2)")
+    out.append("")
+    out.append(f"Largest difference fast vs reference path, relative to max |s|: {worst:.1e}.")
+    return "\n".join(out)
+
+
+def _ms(seconds):
+    return f"{seconds * 1e3:.2f} ms" if seconds < 0.1 else f"{seconds * 1e3:.0f} ms"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="N up to 10^5, fewer repeats")
+    ap.add_argument("--repeat", type=int, default=15)
+    ap.add_argument("--dense-max-mb", type=float, default=600.0)
+    args = ap.parse_args(argv)
+    sizes = [10**3, 10**4, 10**5] if args.quick else [10**3, 10**4, 10**5, 10**6]
+    repeat = 5 if args.quick else args.repeat
+    print(table(measure(sizes, repeat, args.dense_max_mb)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
