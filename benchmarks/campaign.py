@@ -1,0 +1,253 @@
+"""Campaign throughput in lockstep over UDP, per personality, transport and backend.
+
+    python benchmarks/campaign.py [--quick] [--repeat R]
+
+Each case flies missions/default.yaml (14 trials of 25 s, 20 s rests) with ``gcs-ilc fly
+--connect`` against a ``sitl-mock --lockstep`` this script starts itself (the same arguments as
+fly's embedded mock: playback paced at 3000 steps/s for pymavlink, 1000 for MAVSDK), so that
+it can read both processes' CPU time (``os.wait4``) and the mock's message counters
+(``--stats-file``). px4 and ardupilot start landed (``vehicle.start: takeoff``, 3 m); PX4
+takes only the stream transport (gcs-ilc refuses upload there).
+
+Per case: wall time of the fly command, vehicle time (the mock's clock at the end, and the
+trials' own 14 x 25 s), their ratio, the CPU time of gcs-ilc and of the mock, and the time
+neither ran (wall - both CPUs: pacing, round trips and, on a shared machine, waiting for a
+core). The codec floor: the messages both ways (mock counters) times the CPU pymavlink
+takes to encode and decode that mix (timed in this process right after the case): what the
+campaign would cost if nothing but the codec ran. The CPU of both processes is split into that
+codec estimate, learning (14 updates at 251 samples, timed here), start-up (Python and the
+imports of both processes, timed here) and the rest (the mock's vehicle, the link's
+bookkeeping, telemetry log and run folder); "neither ran" is waiting: pacing, round trips and,
+on a shared machine, queueing for a core. CPU times hold up on a busy machine far better than
+wall times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+MISSION = ROOT / "missions" / "default.yaml"
+TRIAL_TIME_S = 14 * 25.0
+READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
+
+CASES = [  # (autopilot, transport, backend)
+    ("ideal", "upload", "pymavlink"),
+    ("ideal", "stream", "pymavlink"),
+    ("px4", "stream", "pymavlink"),
+    ("ardupilot", "upload", "pymavlink"),
+    ("ardupilot", "stream", "pymavlink"),
+    ("ideal", "upload", "mavsdk"),
+    ("ideal", "stream", "mavsdk"),
+]
+QUICK = CASES[:3]
+
+
+def _cpu(ru) -> float:
+    return ru.ru_utime + ru.ru_stime
+
+
+def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = None) -> dict:
+    stats_file = tmp / "stats.json"
+    stats_file.unlink(missing_ok=True)
+    rate = "3000" if backend == "pymavlink" else "1000"
+    mock = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock", "--port", "0", "--lockstep", "--mission",
+         str(MISSION), "--autopilot", autopilot, "--playback-rate-hz", rate,
+         "--stats-file", str(stats_file)],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+    )
+    port = None
+    for line in mock.stdout:
+        m = READY.search(line)
+        if m:
+            port = int(m.group(1))
+            break
+    if port is None:
+        mock.kill()
+        raise RuntimeError("sitl-mock did not start")
+    url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
+    out = tmp / f"run-{time.monotonic_ns()}"
+    sets = [f"vehicle.transport={transport}", "vehicle.lockstep=true"]
+    if autopilot != "ideal":
+        sets += ["vehicle.start=takeoff", "vehicle.takeoff_altitude_m=3"]
+    prof = ["-m", "cProfile", "-o", str(profile)] if profile else []
+    cmd = [sys.executable, *prof, "-m", "gcs_ilc.cli", "fly", str(MISSION), "--connect", url,
+           "--backend", backend, "--out", str(out), "--quiet"]
+    for s in sets:
+        cmd += ["--set", s]
+    t0 = time.perf_counter()
+    gcs = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    _, status, ru_gcs = os.wait4(gcs.pid, 0)
+    wall = time.perf_counter() - t0
+    err = gcs.stderr.read().decode(errors="replace")
+    gcs.returncode = os.waitstatus_to_exitcode(status)
+    mock.terminate()
+    _, _, ru_mock = os.wait4(mock.pid, 0)
+    mock.returncode = 0
+    if gcs.returncode != 0:
+        raise RuntimeError(f"{autopilot} {transport} {backend}: exit {gcs.returncode}: {err[-300:]}")
+    stats = json.loads(stats_file.read_text())
+    trials = [json.loads(p.read_text()) for p in sorted((out / "trials").glob("*.json"))]
+    return dict(
+        wall=wall,
+        gcs_cpu=_cpu(ru_gcs),
+        mock_cpu=_cpu(ru_mock),
+        vehicle=float(stats["vehicle_time_s"]),
+        tx=int(stats.get("tx_messages", 0)),
+        rx=sum(v for k, v in stats.items() if k.startswith("rx_msg_")),
+        mix=collections.Counter(
+            {k[7:]: v for k, v in stats.items() if k.startswith(("tx_msg_", "rx_msg_"))}
+        ),
+        trials=len(trials),
+        flown_s=sum(t["duration_s"] for t in trials if "duration_s" in t) or None,
+    )
+
+
+def codec_costs(names) -> dict:
+    """CPU seconds to encode one message of each type with pymavlink and decode it again."""
+    from pymavlink.dialects.v20 import common as mav
+
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    dec = mav.MAVLink(None)
+    out = {}
+    for name in names:
+        cls = getattr(mav, f"MAVLink_{name.lower()}_message", None)
+        if cls is None:
+            continue
+        fields = [0] * len(cls.fieldnames)
+        for i, (f, t) in enumerate(zip(cls.fieldnames, cls.fieldtypes, strict=True)):
+            length = cls.array_lengths[cls.ordered_fieldnames.index(f)] if f in cls.ordered_fieldnames else 0
+            if t == "char":
+                fields[i] = b"x"
+            elif length:
+                fields[i] = [0] * length
+        msg = cls(*fields)
+        buf = msg.pack(enc)
+        reps = 2000
+        t0 = time.process_time()
+        for _ in range(reps):
+            buf = msg.pack(enc)
+        t_enc = (time.process_time() - t0) / reps
+        t0 = time.process_time()
+        for _ in range(reps):
+            dec.parse_buffer(buf)
+        t_dec = (time.process_time() - t0) / reps
+        out[name] = t_enc + t_dec
+    return out
+
+
+def cpu_of(cmd) -> float:
+    """CPU seconds (user + system) of a command run to the end."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    _, _, ru = os.wait4(proc.pid, 0)
+    return _cpu(ru)
+
+
+def startup_cpu() -> float:
+    """CPU of starting both processes: Python and the imports a fly and a mock make."""
+    gcs = "import gcs_ilc.cli, gcs_ilc.campaign, gcs_ilc.link.pymavlink_link, gcs_ilc.laws"
+    return cpu_of([sys.executable, "-c", gcs]) + cpu_of([sys.executable, "-c", "import sitl_mock.__main__"])
+
+
+def learning_cpu_per_trial() -> float:
+    """CPU of one Algorithm 1 update at the default's 251 samples (design 4: an upper bound)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import update
+
+    from gcs_ilc.core import learning as lr
+
+    law, _ = update.laws()
+    e, cases = update.states(law, 251)
+    t0 = time.process_time()
+    for _ in range(50):
+        for st in cases.values():
+            lr.learn(law, st, e)
+    return (time.process_time() - t0) / 150
+
+
+def measure(cases, repeat):
+    rows = []
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        for case in cases:
+            runs = []
+            for _ in range(repeat):
+                try:
+                    runs.append(fly_once(*case, tmp))
+                except RuntimeError as exc:
+                    rows.append(dict(case=case, error=str(exc)))
+                    break
+            if not runs:
+                continue
+            keys = ("wall", "gcs_cpu", "mock_cpu", "vehicle")
+            med = {k: statistics.median(r[k] for r in runs) for k in keys}
+            last = runs[-1]
+            # the codec timed right after the case, in the same conditions
+            costs = codec_costs(sorted(last["mix"]))
+            known = {k: v for k, v in last["mix"].items() if k in costs}
+            codec_s = sum(costs[k] * v for k, v in known.items())
+            rows.append(
+                dict(case=case, **med, tx=last["tx"], rx=last["rx"], trials=last["trials"],
+                     codec_s=codec_s, codec_rate=sum(known.values()) / codec_s)
+            )
+    startup = startup_cpu()
+    learn = learning_cpu_per_trial()
+    for r in rows:
+        r["startup_cpu"], r["learn_cpu"] = startup, learn * r.get("trials", 0)
+    return rows
+
+
+def _s(seconds):
+    return f"{seconds:.2f} s" if seconds >= 0.1 else f"{seconds * 1e3:.0f} ms"
+
+
+def table(rows) -> str:
+    out = [
+        "| autopilot, transport, backend | trials | wall | vehicle time | x real time "
+        "(all / trials only) | CPU gcs-ilc + mock | of which codec (floor) | learning | "
+        "start-up | the rest | neither ran | messages to / from vehicle | wall / floor |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        name = ", ".join(r["case"])
+        if "error" in r:
+            out.append(f"| {name} | failed: {r['error'][:160]} |" + " |" * 11)
+            continue
+        cpu = r["gcs_cpu"] + r["mock_cpu"]
+        idle = max(0.0, r["wall"] - cpu)
+        rest = max(0.0, cpu - r["codec_s"] - r["learn_cpu"] - r["startup_cpu"])
+        out.append(
+            f"| {name} | {r['trials']} | {_s(r['wall'])} | {r['vehicle']:.0f} s | "
+            f"{r['vehicle'] / r['wall']:.0f}x / {TRIAL_TIME_S / r['wall']:.0f}x | "
+            f"{_s(r['gcs_cpu'])} + {_s(r['mock_cpu'])} | {_s(r['codec_s'])} "
+            f"({100 * r['codec_s'] / cpu:.0f} %, {r['codec_rate']:.0f} msg/s) | "
+            f"{_s(r['learn_cpu'])} | {_s(r['startup_cpu'])} | {_s(rest)} | {_s(idle)} | "
+            f"{r['rx']} / {r['tx']} | {r['wall'] / r['codec_s']:.1f}x |"
+        )
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="ideal upload/stream and px4, once each")
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+    cases = QUICK if args.quick else CASES
+    print(table(measure(cases, 1 if args.quick else args.repeat)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
