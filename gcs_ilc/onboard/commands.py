@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from importlib.resources import files
 from pathlib import Path
 
 SCRIPT_NAME = "ilc_player.lua"
@@ -40,6 +39,8 @@ def add_parsers(sub) -> None:
 
 
 def script_text() -> str:
+    from importlib.resources import files  # here, not at import: --help does not need it
+
     return (files("gcs_ilc.onboard") / SCRIPT_NAME).read_text()
 
 

@@ -1,0 +1,160 @@
+"""Real-time fidelity of the stream transport: send-time jitter and alignment on the vehicle clock.
+
+    python benchmarks/realtime.py [--quick] [--trials N]
+
+``sitl-mock`` in real time (no lockstep; the ideal personality, which echoes the setpoint each
+step used in POSITION_TARGET_LOCAL_NED) and ``gcs-ilc fly tests/data/short.yaml --connect``
+with ``vehicle.transport: stream`` at Ts = 100 ms (10 Hz) and 20 ms (50 Hz), each once on the
+machine as it is and once with one more process spinning (``python -c 'while 1: pass'``, which
+takes a whole core of the two). From every trial's telemetry log (.tlog):
+
+- send jitter: each setpoint's send time (the log's stamp, written just before the send)
+  against the trial's drift-free schedule t_0 + k Ts, t_0 fitted as the earliest; median, p99
+  and max over all trials' samples;
+- alignment on the vehicle clock: the echo the vehicle sent at step t_0 + k Ts (its
+  time_boot_ms) against command k: samples whose step used another command (a late or early
+  setpoint) and the largest |time_boot_ms[k] - time_boot_ms[0] - k Ts| of the recorded samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+MISSION = ROOT / "tests" / "data" / "short.yaml"
+READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
+
+
+def read_tlog(path: Path):
+    """(send times of setpoints, [(time_boot_ms, yaw_deg) of echoes])."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(path))
+    sends, echoes = [], []
+    while True:
+        m = log.recv_match()
+        if m is None:
+            break
+        kind = m.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            sends.append(m._timestamp)
+        elif kind == "POSITION_TARGET_LOCAL_NED":
+            echoes.append((m.time_boot_ms, math.degrees(m.yaw)))
+    return np.array(sends), echoes
+
+
+def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path) -> dict:
+    mock = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock", "--port", "0", "--mission", str(MISSION),
+         "--sample-time-s", str(ts_s)],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+    )
+    spinner = None
+    try:
+        port = None
+        for line in mock.stdout:
+            m = READY.search(line)
+            if m:
+                port = int(m.group(1))
+                break
+        if port is None:
+            raise RuntimeError("sitl-mock did not start")
+        if busy:
+            spinner = subprocess.Popen([sys.executable, "-c", "while 1: pass"])
+        out = tmp / f"rt-{time.monotonic_ns()}"
+        rest = max(10, round(1.0 / ts_s))  # 1 s at rest (the plant settles well within)
+        cmd = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(MISSION), "--connect",
+               f"udpout:127.0.0.1:{port}", "--out", str(out), "--quiet", "--trials", str(trials)]
+        for s in ("vehicle.transport=stream", "vehicle.lockstep=false", f"sample_time_s={ts_s}",
+                  f"vehicle.rest_samples={rest}"):
+            cmd += ["--set", s]
+        done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+        if done.returncode != 0:
+            raise RuntimeError(f"fly exit {done.returncode}: {done.stderr[-300:]}")
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+        mock.terminate()
+        mock.wait()
+    from gcs_ilc.runs import RunFolder
+
+    late, misapplied, grid_dev, n_total, invalid = [], 0, 0.0, 0, 0
+    ts_ms = ts_s * 1000.0
+    for t in RunFolder.open(out).trials():
+        n = len(t.command_deg)
+        n_total += n
+        invalid += not t.valid
+        sends, echoes = read_tlog(out / "trials" / f"{t.trial:04d}.tlog")
+        sends = sends[-n:]  # the trial's setpoints close the log
+        k = np.arange(sends.size)
+        offset = sends - k * ts_s
+        late.extend((offset - offset.min()) * 1e3)
+        vt = np.asarray(t.vehicle_time_ms, dtype=float)
+        ok = vt >= 0
+        if ok.any():
+            grid_dev = max(grid_dev, float(np.max(np.abs(vt[ok] - vt[ok][0] - (np.flatnonzero(ok) - np.flatnonzero(ok)[0]) * ts_ms))))
+        by_time = dict(echoes)
+        for i in range(n):
+            echo = by_time.get(round(vt[0] + i * ts_ms)) if vt[0] >= 0 else None
+            cmd_deg = float(t.command_deg[i])
+            if echo is None or abs((echo - cmd_deg + 180.0) % 360.0 - 180.0) > 1e-3:
+                misapplied += 1
+    late = np.asarray(late)
+    return dict(ts_ms=ts_ms, busy=busy, samples=n_total, invalid=invalid,
+                median=float(np.median(late)), p99=float(np.percentile(late, 99)),
+                max=float(late.max()), misapplied=misapplied, grid_dev=grid_dev)
+
+
+def measure(trials: int):
+    rows = []
+    with tempfile.TemporaryDirectory() as tmpdir:
+        for ts_s in (0.1, 0.02):
+            for busy in (False, True):
+                try:
+                    rows.append(fly_case(ts_s, trials, busy, Path(tmpdir)))
+                except RuntimeError as exc:
+                    rows.append(dict(ts_ms=ts_s * 1e3, busy=busy, error=str(exc)))
+    return rows
+
+
+def table(rows) -> str:
+    out = [
+        "| rate | other load | samples (trials invalid) | send late: median | p99 | max | "
+        "samples applied at another step | max vehicle-clock deviation from the grid |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        rate = f"{1000 / r['ts_ms']:.0f} Hz"
+        load = "+ 1 spinning process" if r["busy"] else "as it was"
+        if "error" in r:
+            out.append(f"| {rate} | {load} | failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | |")
+            continue
+        out.append(
+            f"| {rate} | {load} | {r['samples']} ({r['invalid']}) | {r['median']:.2f} ms | "
+            f"{r['p99']:.2f} ms | {r['max']:.2f} ms | {r['misapplied']} | {r['grid_dev']:.0f} ms |"
+        )
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 trials per case")
+    ap.add_argument("--trials", type=int, default=4)
+    args = ap.parse_args(argv)
+    print(table(measure(2 if args.quick else args.trials)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,155 @@
+"""Upload of one 600-sample trial over loopback at 0 and 10 % packet loss, pymavlink and MAVSDK.
+
+    python benchmarks/upload.py [--quick] [--repeat R]
+
+missions/default.yaml with a 60 s reference (600 samples at 10 Hz), one trial (``--trials 1``)
+flown with ``vehicle.transport: upload`` in lockstep against ``sitl-mock --lockstep --loss P``
+(each packet in each direction dropped with probability P, seeded; --seed differs per repeat).
+Per upload, from the trial's record: the upload time (MISSION_COUNT to the final MISSION_ACK)
+and, for pymavlink, the items and counts it sent again; for both backends, from the mock's
+counters, the MISSION_ITEM_INT it received and the MISSION_REQUEST_INT it sent per upload (600
+each without loss; more when the vehicle asked again or a resent item got through; every
+message is counted after the loss, so a lost one is not). Download-verify time beside it.
+A trial the loss spoiled is flown again (its upload counts too). Medians over the uploads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+DEFAULT = ROOT / "missions" / "default.yaml"
+READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
+N_SAMPLES = 600
+
+
+def mission_600(tmp: Path) -> Path:
+    text = DEFAULT.read_text()
+    old = "  waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]"
+    assert old in text
+    path = tmp / "upload600.yaml"
+    path.write_text(text.replace(old, "  waypoints: [[0, 0], [20, 30], [40, -20], [59.9, 0]]"))
+    return path
+
+
+def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> dict:
+    stats_file = tmp / "stats.json"
+    stats_file.unlink(missing_ok=True)
+    mock = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock", "--port", "0", "--lockstep", "--mission", str(mission),
+         "--loss", str(loss), "--seed", str(seed), "--stats-file", str(stats_file),
+         "--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+    )
+    try:
+        port = None
+        for line in mock.stdout:
+            m = READY.search(line)
+            if m:
+                port = int(m.group(1))
+                break
+        if port is None:
+            raise RuntimeError("sitl-mock did not start")
+        url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
+        out = tmp / f"up-{backend}-{loss}-{seed}"
+        done = subprocess.run(
+            [sys.executable, "-m", "gcs_ilc.cli", "fly", str(mission), "--connect", url,
+             "--backend", backend, "--out", str(out), "--quiet", "--trials", "1",
+             "--set", "vehicle.transport=upload", "--set", "vehicle.lockstep=true"],
+            capture_output=True, text=True, cwd=ROOT, timeout=600,
+        )
+    finally:
+        mock.terminate()
+        mock.wait()
+    stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
+    links = []
+    for p in sorted((out / "trials").glob("*.json")) if out.exists() else ():
+        link = json.loads(p.read_text()).get("link", {})
+        if "upload_s" in link:
+            links.append(link)
+    if not links:
+        raise RuntimeError(f"no upload recorded (exit {done.returncode}): {done.stderr[-200:]}")
+    uploads = len(links)
+    return dict(
+        exit=done.returncode,
+        uploads=links,
+        items_rx=stats.get("rx_msg_MISSION_ITEM_INT", 0),
+        requests_tx=stats.get("tx_msg_MISSION_REQUEST_INT", 0),
+        n_uploads=uploads,
+    )
+
+
+def measure(repeat: int, backends):
+    rows = []
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        mission = mission_600(tmp)
+        for backend in backends:
+            for loss in (0.0, 0.1):
+                runs = []
+                for seed in range(1, repeat + 1):
+                    try:
+                        runs.append(fly_once(mission, backend, loss, seed, tmp))
+                    except (RuntimeError, subprocess.TimeoutExpired) as exc:
+                        rows.append(dict(backend=backend, loss=loss, error=str(exc)))
+                        break
+                if not runs:
+                    continue
+                ups = [u for r in runs for u in r["uploads"]]
+                n_up = sum(r["n_uploads"] for r in runs)
+                rows.append(dict(
+                    backend=backend, loss=loss, uploads=n_up,
+                    upload_s=statistics.median(u["upload_s"] for u in ups),
+                    upload_max=max(u["upload_s"] for u in ups),
+                    verify_s=statistics.median(u.get("verify_s", float("nan")) for u in ups),
+                    resent=(statistics.median(u["upload_resent"] for u in ups)
+                            if all("upload_resent" in u for u in ups) else None),
+                    items_rx=sum(r["items_rx"] for r in runs) / n_up,
+                    requests_tx=sum(r["requests_tx"] for r in runs) / n_up,
+                    exits=sorted({r["exit"] for r in runs}),
+                ))
+    return rows
+
+
+def table(rows) -> str:
+    out = [
+        "| backend | loss | uploads | upload: median (max) | sent again by gcs-ilc (median) | "
+        "items the vehicle received per upload | item requests it sent per upload | download-verify | "
+        "fly exit |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        head = f"| {r['backend']} | {100 * r['loss']:.0f} % |"
+        if "error" in r:
+            out.append(f"{head} failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | | |")
+            continue
+        resent = "-" if r["resent"] is None else f"{r['resent']:.0f}"
+        out.append(
+            f"{head} {r['uploads']} | {r['upload_s'] * 1e3:.0f} ms ({r['upload_max'] * 1e3:.0f} ms) "
+            f"| {resent} | {r['items_rx']:.0f} | {r['requests_tx']:.0f} | "
+            f"{r['verify_s'] * 1e3:.0f} ms | {','.join(map(str, r['exits']))} |"
+        )
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one flight per case")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--backend", action="append", choices=("pymavlink", "mavsdk"))
+    args = ap.parse_args(argv)
+    backends = args.backend or ["pymavlink", "mavsdk"]
+    print(table(measure(1 if args.quick else args.repeat, backends)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
