@@ -150,7 +150,7 @@ def table(rows) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 trials per case")
-    ap.add_argument("--trials", type=int, default=4)
+    ap.add_argument("--trials", "--repeat", type=int, default=4, help="trials per case")
     args = ap.parse_args(argv)
     print(table(measure(2 if args.quick else args.trials)))
     return 0

@@ -1,159 +1,103 @@
-"""Benchmarks behind BENCHMARKS.md. Rerun: python benchmarks/run.py [--repeat N]
+"""Run every benchmark behind BENCHMARKS.md and rewrite its tables.
 
-Measures wall time of whole commands (the README's first command's campaign, simulate,
-check) and of the core's hot operations, and the simulated flight time a fly campaign covers.
-Times are medians over --repeat runs on whatever machine runs it; compare ratios within one run.
+    python benchmarks/run.py [--quick] [--only NAME ...] [--no-write]
+
+Runs, each as its own process: update.py (one Algorithm 1 update, N = 10^3 ... 10^6),
+campaign.py (lockstep campaign throughput per personality, transport and backend),
+realtime.py (stream jitter and alignment at 10 and 50 Hz), upload.py (600-sample upload at
+0 / 10 % loss) and startup.py (--help, imports, time to the first trial). Each prints a
+Markdown table; this script puts it, with the date, the machine and its load average, between
+the ``<!-- bench:NAME -->`` and ``<!-- /bench:NAME -->`` markers of BENCHMARKS.md (--no-write:
+print only). --quick passes --quick to each (smaller N, fewer cases and repeats: minutes, not
+the better part of an hour). Wall times depend on the machine and on what else runs on it:
+compare within one table.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import platform
-import statistics
+import re
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from gcs_ilc.core import design as dz  # noqa: E402
-from gcs_ilc.core.filters import TransferFunction  # noqa: E402
-from gcs_ilc.runs import RunFolder  # noqa: E402
-
-DEFAULT = ROOT / "missions" / "default.yaml"
-GCS = [sys.executable, "-m", "gcs_ilc.cli"]
+DOC = ROOT / "BENCHMARKS.md"
+BENCHES = ("update", "campaign", "realtime", "upload", "startup")
 
 
-def wall(cmd) -> float:
-    t = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - t
+def machine() -> str:
+    import numpy
+    import scipy
+
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        mem_kb = int(Path("/proc/meminfo").read_text().split()[1])
+        mem = f"{mem_kb / 2**20:.0f} GiB"
+    except (OSError, ValueError, IndexError):
+        mem = "? GiB"
+    return (f"{cpu}, {os.cpu_count()} cores, {mem}, Python {platform.python_version()}, "
+            f"numpy {numpy.__version__}, scipy {scipy.__version__}")
 
 
-def median_of(fn, repeat):
-    return statistics.median(fn() for _ in range(repeat))
+def load() -> str:
+    try:
+        return "load average {:.1f} / {:.1f} / {:.1f} (1 / 5 / 15 min)".format(*os.getloadavg())
+    except OSError:
+        return "load average unknown"
 
 
-def flight_time_s(run_dir: Path) -> float:
-    """Simulated (vehicle-clock) time the campaign covered: from the first trial's first sample
-    to the last trial's last, by the vehicle's own time_boot_ms."""
-    trials = RunFolder.open(run_dir).trials()
-    return (trials[-1].vehicle_time_ms[-1] - trials[0].vehicle_time_ms[0]) / 1000.0
+def run_one(name: str, quick: bool, repeat: int | None = None) -> str:
+    extra = (["--quick"] if quick else []) + ([] if repeat is None else ["--repeat", str(repeat)])
+    cmd = [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), *extra]
+    before = load()
+    t0 = time.monotonic()
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    took = time.monotonic() - t0
+    if done.returncode != 0:
+        raise SystemExit(f"{name}.py failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    head = (f"`python benchmarks/{' '.join([f'{name}.py', *extra])}`, {stamp}, "
+            f"{took:.0f} s; {before} at the start, {load()} at the end.")
+    return head + "\n\n" + done.stdout.strip()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--repeat", type=int, default=3)
-    repeat = ap.parse_args().repeat
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        counter = iter(range(10**6))
+def rewrite(text: str, name: str, body: str) -> str:
+    pattern = re.compile(rf"(<!-- bench:{name} -->\n).*?(\n<!-- /bench:{name} -->)", re.S)
+    if not pattern.search(text):
+        raise SystemExit(f"BENCHMARKS.md has no <!-- bench:{name} --> ... <!-- /bench:{name} -->")
+    return pattern.sub(lambda m: m.group(1) + body + m.group(2), text)
 
-        def fly(backend="pymavlink", transport="upload"):
-            out = Path(tmp) / f"fly{next(counter)}"
-            w = wall(
-                GCS
-                + [
-                    "fly",
-                    str(DEFAULT),
-                    "--out",
-                    str(out),
-                    "--quiet",
-                    "--backend",
-                    backend,
-                    "--set",
-                    f"vehicle.transport={transport}",
-                ]
-            )
-            fly.last = out
-            return w
 
-        for backend, transport in (
-            ("pymavlink", "upload"),
-            ("pymavlink", "stream"),
-            ("mavsdk", "upload"),
-            ("mavsdk", "stream"),
-        ):
-            w = median_of(lambda b=backend, t=transport: fly(b, t), repeat)
-            rows.append(
-                (
-                    f"`gcs-ilc fly` default mission, {backend} {transport}, lockstep "
-                    f"(14 trials, {flight_time_s(fly.last):.0f} s of vehicle time)",
-                    w,
-                )
-            )
-
-        def simulate():
-            return wall(
-                GCS
-                + [
-                    "simulate",
-                    str(DEFAULT),
-                    "--out",
-                    str(Path(tmp) / f"sim{next(counter)}"),
-                    "--quiet",
-                ]
-            )
-
-        rows.append(("`gcs-ilc simulate` default mission (14 trials)", median_of(simulate, repeat)))
-        rows.append(
-            (
-                "`gcs-ilc check` default mission",
-                median_of(lambda: wall(GCS + ["check", str(DEFAULT)]), repeat),
-            )
-        )
-        rows.append(
-            (
-                "python start-up + `import gcs_ilc.cli` (baseline of the above)",
-                median_of(lambda: wall([sys.executable, "-c", "import gcs_ilc.cli"]), repeat),
-            )
-        )
-
-    P = TransferFunction([0, 0.01241], [0.9829, -1.775, 0.8041])
-    Q = dz.butterworth_q(0.6, 2, 0.1, zero_phase=True)
-    L = dz.inverse_l(P)
-    delta4 = dz.compensator(P, Q, L, *dz.TABLE1[4])
-    for n in (251, 3000):
-        x = np.random.default_rng(0).normal(size=n)
-
-        def apply(x=x):
-            t = time.perf_counter()
-            for _ in range(100):
-                delta4.apply(x)
-            return (time.perf_counter() - t) / 100
-
-        rows.append(
-            (f"apply Δ of design 4 (zero-phase Q) to a {n}-sample trial", median_of(apply, repeat))
-        )
-
-        def finite(n=n):
-            t = time.perf_counter()
-            dz.finite_trial_check(P, Q, L, n)
-            return time.perf_counter() - t
-
-        rows.append(
-            (
-                f"finite-trial check (lifted N x N map, eigenvalues), N = {n}",
-                median_of(finite, 1 if n > 1000 else repeat),
-            )
-        )
-
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}, "
-        f"numpy {np.__version__}; median of {repeat}"
-    )
-    print("| what | wall time |\n|---|---|")
-    for what, seconds in rows:
-        shown = f"{seconds * 1e3:.2f} ms" if seconds < 1 else f"{seconds:.2f} s"
-        print(f"| {what} | {shown} |")
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--only", action="append", choices=BENCHES, metavar="NAME",
+                    help=f"one of {', '.join(BENCHES)} (repeatable; default all)")
+    ap.add_argument("--repeat", type=int, help="passed to each script (default: theirs)")
+    ap.add_argument("--no-write", action="store_true", help="print, leave BENCHMARKS.md alone")
+    args = ap.parse_args(argv)
+    print(f"machine: {machine()}", flush=True)
+    for name in args.only or BENCHES:
+        body = run_one(name, args.quick, args.repeat)
+        print(f"\n## {name}\n\n{body}", flush=True)
+        if not args.no_write:
+            text = DOC.read_text()
+            text = rewrite(text, "machine", f"Machine: {machine()}.")
+            DOC.write_text(rewrite(text, name, body))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -119,15 +119,17 @@ def measure(sizes, repeat, dense_max_mb):
             assert up.law_updated == (case == "adds a term"), case
             t_fast = timed(lambda s=state: lr.learn(fast_law, s, e), reps)
             mem = peak_bytes(lambda s=state: lr.learn(fast_law, s, e))
-            keep = lr._limit_rate
-            lr._limit_rate = _limit_rate_loop
-            try:
-                ref_reps = reps if n < 10**6 else 1
-                t_ref = timed(lambda s=state: lr.learn(ref_law, s, e), ref_reps)
-                ref_s = lr.learn(ref_law, state, e).state.s
-            finally:
-                lr._limit_rate = keep
-            diff = float(np.max(np.abs(up.state.s - ref_s)) / np.max(np.abs(ref_s)))
+            t_ref, diff = float("nan"), 0.0
+            if n < 10**6 or case == "eq. (2)":  # the reference adding a term at 10^6: minutes
+                keep = lr._limit_rate
+                lr._limit_rate = _limit_rate_loop
+                try:
+                    ref_reps = reps if n < 10**6 else 1
+                    t_ref = timed(lambda s=state: lr.learn(ref_law, s, e), ref_reps)
+                    ref_s = lr.learn(ref_law, state, e).state.s
+                finally:
+                    lr._limit_rate = keep
+                diff = float(np.max(np.abs(up.state.s - ref_s)) / np.max(np.abs(ref_s)))
             rows.append(dict(n=n, case=case, fast=t_fast, ref=t_ref, mem=mem, diff=diff))
         # dense lifted matrices: Q_N, L_N (and Δ_N) built once; the update is two products
         if 3 * n * n * 8 <= dense_max_mb * 2**20:
@@ -163,12 +165,18 @@ def table(rows) -> str:
             f"| 10^{round(np.log10(n))} | {_ms(a['fast'])} | {_ms(b['fast'])} | {_ms(t['fast'])} | "
             f"{a['fast'] / n * 1e9:.0f} ns | {a['mem'] / n:.0f} B / {t['mem'] / n:.0f} B | "
             f"{_ms(a['ref'])} ({a['ref'] / a['fast']:.1f}x) | "
-            f"{_ms(t['ref'])} ({t['ref'] / t['fast']:.1f}x) | {dense} |"
+            f"{_ref(t)} | {dense} |"
         )
     worst = max(r["diff"] for r in rows if r["case"] != "dense eq. (2)")
     out.append("")
     out.append(f"Largest difference fast vs reference path, relative to max |s|: {worst:.1e}.")
     return "\n".join(out)
+
+
+def _ref(r):
+    if r["ref"] != r["ref"]:  # NaN: not run
+        return "not run"
+    return f"{_ms(r['ref'])} ({r['ref'] / r['fast']:.1f}x)"
 
 
 def _ms(seconds):
