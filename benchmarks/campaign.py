@@ -63,10 +63,26 @@ def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = No
     stats_file.unlink(missing_ok=True)
     rate = "3000" if backend == "pymavlink" else "1000"
     mock = subprocess.Popen(
-        [sys.executable, "-m", "sitl_mock", "--port", "0", "--lockstep", "--mission",
-         str(MISSION), "--autopilot", autopilot, "--playback-rate-hz", rate,
-         "--stats-file", str(stats_file)],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "sitl_mock",
+            "--port",
+            "0",
+            "--lockstep",
+            "--mission",
+            str(MISSION),
+            "--autopilot",
+            autopilot,
+            "--playback-rate-hz",
+            rate,
+            "--stats-file",
+            str(stats_file),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
     )
     port = None
     for line in mock.stdout:
@@ -83,8 +99,21 @@ def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = No
     if autopilot != "ideal":
         sets += ["vehicle.start=takeoff", "vehicle.takeoff_altitude_m=3"]
     prof = ["-m", "cProfile", "-o", str(profile)] if profile else []
-    cmd = [sys.executable, *prof, "-m", "gcs_ilc.cli", "fly", str(MISSION), "--connect", url,
-           "--backend", backend, "--out", str(out), "--quiet"]
+    cmd = [
+        sys.executable,
+        *prof,
+        "-m",
+        "gcs_ilc.cli",
+        "fly",
+        str(MISSION),
+        "--connect",
+        url,
+        "--backend",
+        backend,
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     for s in sets:
         cmd += ["--set", s]
     t0 = time.perf_counter()
@@ -97,7 +126,9 @@ def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = No
     _, _, ru_mock = os.wait4(mock.pid, 0)
     mock.returncode = 0
     if gcs.returncode != 0:
-        raise RuntimeError(f"{autopilot} {transport} {backend}: exit {gcs.returncode}: {err[-300:]}")
+        raise RuntimeError(
+            f"{autopilot} {transport} {backend}: exit {gcs.returncode}: {err[-300:]}"
+        )
     stats = json.loads(stats_file.read_text())
     trials = [json.loads(p.read_text()) for p in sorted((out / "trials").glob("*.json"))]
     return dict(
@@ -128,7 +159,11 @@ def codec_costs(names) -> dict:
             continue
         fields = [0] * len(cls.fieldnames)
         for i, (f, t) in enumerate(zip(cls.fieldnames, cls.fieldtypes, strict=True)):
-            length = cls.array_lengths[cls.ordered_fieldnames.index(f)] if f in cls.ordered_fieldnames else 0
+            length = (
+                cls.array_lengths[cls.ordered_fieldnames.index(f)]
+                if f in cls.ordered_fieldnames
+                else 0
+            )
             if t == "char":
                 fields[i] = b"x"
             elif length:
@@ -158,7 +193,9 @@ def cpu_of(cmd) -> float:
 def startup_cpu() -> float:
     """CPU of starting both processes: Python and the imports a fly and a mock make."""
     gcs = "import gcs_ilc.cli, gcs_ilc.campaign, gcs_ilc.link.pymavlink_link, gcs_ilc.laws"
-    return cpu_of([sys.executable, "-c", gcs]) + cpu_of([sys.executable, "-c", "import sitl_mock.__main__"])
+    return cpu_of([sys.executable, "-c", gcs]) + cpu_of(
+        [sys.executable, "-c", "import sitl_mock.__main__"]
+    )
 
 
 def learning_cpu_per_trial() -> float:
@@ -199,8 +236,15 @@ def measure(cases, repeat):
             known = {k: v for k, v in last["mix"].items() if k in costs}
             codec_s = sum(costs[k] * v for k, v in known.items())
             rows.append(
-                dict(case=case, **med, tx=last["tx"], rx=last["rx"], trials=last["trials"],
-                     codec_s=codec_s, codec_rate=sum(known.values()) / codec_s)
+                dict(
+                    case=case,
+                    **med,
+                    tx=last["tx"],
+                    rx=last["rx"],
+                    trials=last["trials"],
+                    codec_s=codec_s,
+                    codec_rate=sum(known.values()) / codec_s,
+                )
             )
     startup = startup_cpu()
     learn = learning_cpu_per_trial()

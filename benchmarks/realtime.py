@@ -53,11 +53,28 @@ def read_tlog(path: Path):
     return np.array(sends), echoes
 
 
-def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path) -> dict:
+def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path, repeat: int = 1) -> dict:
+    outs = [fly_once(ts_s, trials, busy, tmp) for _ in range(repeat)]
+    return summarise(outs, ts_s, busy)
+
+
+def fly_once(ts_s: float, trials: int, busy: bool, tmp: Path) -> Path:
     mock = subprocess.Popen(
-        [sys.executable, "-m", "sitl_mock", "--port", "0", "--mission", str(MISSION),
-         "--sample-time-s", str(ts_s)],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "sitl_mock",
+            "--port",
+            "0",
+            "--mission",
+            str(MISSION),
+            "--sample-time-s",
+            str(ts_s),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
     )
     spinner = None
     try:
@@ -73,10 +90,26 @@ def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path) -> dict:
             spinner = subprocess.Popen([sys.executable, "-c", "while 1: pass"])
         out = tmp / f"rt-{time.monotonic_ns()}"
         rest = max(10, round(1.0 / ts_s))  # 1 s at rest (the plant settles well within)
-        cmd = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(MISSION), "--connect",
-               f"udpout:127.0.0.1:{port}", "--out", str(out), "--quiet", "--trials", str(trials)]
-        for s in ("vehicle.transport=stream", "vehicle.lockstep=false", f"sample_time_s={ts_s}",
-                  f"vehicle.rest_samples={rest}"):
+        cmd = [
+            sys.executable,
+            "-m",
+            "gcs_ilc.cli",
+            "fly",
+            str(MISSION),
+            "--connect",
+            f"udpout:127.0.0.1:{port}",
+            "--out",
+            str(out),
+            "--quiet",
+            "--trials",
+            str(trials),
+        ]
+        for s in (
+            "vehicle.transport=stream",
+            "vehicle.lockstep=false",
+            f"sample_time_s={ts_s}",
+            f"vehicle.rest_samples={rest}",
+        ):
             cmd += ["--set", s]
         done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
         if done.returncode != 0:
@@ -87,11 +120,15 @@ def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path) -> dict:
             spinner.wait()
         mock.terminate()
         mock.wait()
+    return out
+
+
+def summarise(outs, ts_s: float, busy: bool) -> dict:
     from gcs_ilc.runs import RunFolder
 
     late, misapplied, grid_dev, n_total, invalid = [], 0, 0.0, 0, 0
     ts_ms = ts_s * 1000.0
-    for t in RunFolder.open(out).trials():
+    for out, t in ((o, t) for o in outs for t in RunFolder.open(o).trials()):
         n = len(t.command_deg)
         n_total += n
         invalid += not t.valid
@@ -103,7 +140,18 @@ def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path) -> dict:
         vt = np.asarray(t.vehicle_time_ms, dtype=float)
         ok = vt >= 0
         if ok.any():
-            grid_dev = max(grid_dev, float(np.max(np.abs(vt[ok] - vt[ok][0] - (np.flatnonzero(ok) - np.flatnonzero(ok)[0]) * ts_ms))))
+            grid_dev = max(
+                grid_dev,
+                float(
+                    np.max(
+                        np.abs(
+                            vt[ok]
+                            - vt[ok][0]
+                            - (np.flatnonzero(ok) - np.flatnonzero(ok)[0]) * ts_ms
+                        )
+                    )
+                ),
+            )
         by_time = dict(echoes)
         for i in range(n):
             echo = by_time.get(round(vt[0] + i * ts_ms)) if vt[0] >= 0 else None
@@ -111,18 +159,26 @@ def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path) -> dict:
             if echo is None or abs((echo - cmd_deg + 180.0) % 360.0 - 180.0) > 1e-3:
                 misapplied += 1
     late = np.asarray(late)
-    return dict(ts_ms=ts_ms, busy=busy, samples=n_total, invalid=invalid,
-                median=float(np.median(late)), p99=float(np.percentile(late, 99)),
-                max=float(late.max()), misapplied=misapplied, grid_dev=grid_dev)
+    return dict(
+        ts_ms=ts_ms,
+        busy=busy,
+        samples=n_total,
+        invalid=invalid,
+        median=float(np.median(late)),
+        p99=float(np.percentile(late, 99)),
+        max=float(late.max()),
+        misapplied=misapplied,
+        grid_dev=grid_dev,
+    )
 
 
-def measure(trials: int):
+def measure(trials: int, repeat: int = 1):
     rows = []
     with tempfile.TemporaryDirectory() as tmpdir:
         for ts_s in (0.1, 0.02):
             for busy in (False, True):
                 try:
-                    rows.append(fly_case(ts_s, trials, busy, Path(tmpdir)))
+                    rows.append(fly_case(ts_s, trials, busy, Path(tmpdir), repeat))
                 except RuntimeError as exc:
                     rows.append(dict(ts_ms=ts_s * 1e3, busy=busy, error=str(exc)))
     return rows
@@ -138,7 +194,9 @@ def table(rows) -> str:
         rate = f"{1000 / r['ts_ms']:.0f} Hz"
         load = "+ 1 spinning process" if r["busy"] else "as it was"
         if "error" in r:
-            out.append(f"| {rate} | {load} | failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | |")
+            out.append(
+                f"| {rate} | {load} | failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | |"
+            )
             continue
         out.append(
             f"| {rate} | {load} | {r['samples']} ({r['invalid']}) | {r['median']:.2f} ms | "
@@ -150,9 +208,10 @@ def table(rows) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 trials per case")
-    ap.add_argument("--trials", "--repeat", type=int, default=4, help="trials per case")
+    ap.add_argument("--trials", type=int, default=4, help="trials per flight")
+    ap.add_argument("--repeat", type=int, default=1, help="flights per case (samples pooled)")
     args = ap.parse_args(argv)
-    print(table(measure(2 if args.quick else args.trials)))
+    print(table(measure(2 if args.quick else args.trials, args.repeat)))
     return 0
 
 

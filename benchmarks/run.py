@@ -47,8 +47,10 @@ def machine() -> str:
         mem = f"{mem_kb / 2**20:.0f} GiB"
     except (OSError, ValueError, IndexError):
         mem = "? GiB"
-    return (f"{cpu}, {os.cpu_count()} cores, {mem}, Python {platform.python_version()}, "
-            f"numpy {numpy.__version__}, scipy {scipy.__version__}")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {mem}, Python {platform.python_version()}, "
+        f"numpy {numpy.__version__}, scipy {scipy.__version__}"
+    )
 
 
 def load() -> str:
@@ -67,24 +69,32 @@ def run_one(name: str, quick: bool, repeat: int | None = None) -> str:
     took = time.monotonic() - t0
     if done.returncode != 0:
         raise SystemExit(f"{name}.py failed ({done.returncode}):\n{done.stderr[-2000:]}")
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    head = (f"`python benchmarks/{' '.join([f'{name}.py', *extra])}`, {stamp}, "
-            f"{took:.0f} s; {before} at the start, {load()} at the end.")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    head = (
+        f"`python benchmarks/{' '.join([f'{name}.py', *extra])}`, {stamp}, "
+        f"{took:.0f} s; {before} at the start, {load()} at the end."
+    )
     return head + "\n\n" + done.stdout.strip()
 
 
 def rewrite(text: str, name: str, body: str) -> str:
-    pattern = re.compile(rf"(<!-- bench:{name} -->\n).*?(\n<!-- /bench:{name} -->)", re.S)
+    begin, end = f"<!-- bench:{name} -->", f"<!-- /bench:{name} -->"
+    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
     if not pattern.search(text):
-        raise SystemExit(f"BENCHMARKS.md has no <!-- bench:{name} --> ... <!-- /bench:{name} -->")
-    return pattern.sub(lambda m: m.group(1) + body + m.group(2), text)
+        raise SystemExit(f"BENCHMARKS.md has no {begin} ... {end}")
+    return pattern.sub(lambda m: f"{begin}\n{body}\n{end}", text)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--only", action="append", choices=BENCHES, metavar="NAME",
-                    help=f"one of {', '.join(BENCHES)} (repeatable; default all)")
+    ap.add_argument(
+        "--only",
+        action="append",
+        choices=BENCHES,
+        metavar="NAME",
+        help=f"one of {', '.join(BENCHES)} (repeatable; default all)",
+    )
     ap.add_argument("--repeat", type=int, help="passed to each script (default: theirs)")
     ap.add_argument("--no-write", action="store_true", help="print, leave BENCHMARKS.md alone")
     args = ap.parse_args(argv)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import statistics
 import subprocess
@@ -36,8 +35,9 @@ def wall(cmd) -> float:
 
 
 def heavy_imports(args) -> list[str]:
-    done = subprocess.run([sys.executable, "-X", "importtime", *args], capture_output=True,
-                          text=True, cwd=ROOT)
+    done = subprocess.run(
+        [sys.executable, "-X", "importtime", *args], capture_output=True, text=True, cwd=ROOT
+    )
     names = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if "|" in line}
     return sorted(n for n in names if n in HEAVY)
 
@@ -46,9 +46,19 @@ def first_trial(tmp: Path) -> tuple[float, float]:
     events = tmp / f"events-{time.monotonic_ns()}.jsonl"
     t0 = time.perf_counter()
     proc = subprocess.Popen(
-        GCS + ["fly", str(ROOT / "missions" / "default.yaml"), "--out", str(tmp / f"run-{time.monotonic_ns()}"),
-               "--quiet", "--events", str(events)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
+        GCS
+        + [
+            "fly",
+            str(ROOT / "missions" / "default.yaml"),
+            "--out",
+            str(tmp / f"run-{time.monotonic_ns()}"),
+            "--quiet",
+            "--events",
+            str(events),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=ROOT,
     )
     flying = ended = None
     try:
@@ -98,10 +108,15 @@ def table(result) -> str:
     if fly:
         f1 = statistics.median(r[0] for r in fly)
         f2 = statistics.median(r[1] for r in fly)
-        out.append(f"| `gcs-ilc fly missions/default.yaml`: start to trial 0 flying | {f1 * 1e3:.0f} ms | |")
+        out.append(
+            f"| `gcs-ilc fly missions/default.yaml`: start to trial 0 flying "
+            f"| {f1 * 1e3:.0f} ms | |"
+        )
         out.append(f"| the same: start to trial 0 done | {f2 * 1e3:.0f} ms | |")
     out.append("")
-    out.append("Heavy modules `gcs-ilc --help` imports: " + (", ".join(heavy) if heavy else "none") + ".")
+    out.append(
+        "Heavy modules `gcs-ilc --help` imports: " + (", ".join(heavy) if heavy else "none") + "."
+    )
     return "\n".join(out)
 
 

@@ -15,8 +15,9 @@ Each is timed on the fast path (what gcs-ilc runs) and on the reference path (ev
 the plain scipy calls, ``filters.apply_reference``, and the bounds by the per-sample loop), in
 the same run: the ratio is the speed-up. Peak memory of one update is from tracemalloc (numpy
 reports its arrays to it), per sample. Beside them, the same eq. (2) update with dense lifted
-matrices (s' = Q_N (s + L_N e), what most ILC code does), up to the N where three N x N
-matrices fit in --dense-max-mb. Medians of --repeat runs (fewer at large N).
+matrices (s' = Q_N (s + L_N e), what most ILC code does), up to the N where its two N x N
+matrices fit in --dense-max-mb. Times are CPU time (``time.process_time``), medians of --repeat
+runs (fewer at large N): on a shared machine the wall time also counts waiting for a core.
 """
 
 from __future__ import annotations
@@ -92,11 +93,13 @@ def states(law, n):
 
 
 def timed(fn, repeat):
+    """Median CPU seconds of fn (process time: a shared machine's waiting for a core is not
+    counted, the work and its page faults are)."""
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return statistics.median(times)
 
 
@@ -117,26 +120,26 @@ def measure(sizes, repeat, dense_max_mb):
         for case, state in cases.items():
             up = lr.learn(fast_law, state, e)
             assert up.law_updated == (case == "adds a term"), case
-            t_fast = timed(lambda s=state: lr.learn(fast_law, s, e), reps)
-            mem = peak_bytes(lambda s=state: lr.learn(fast_law, s, e))
+            t_fast = timed(lambda s=state, e=e: lr.learn(fast_law, s, e), reps)
+            mem = peak_bytes(lambda s=state, e=e: lr.learn(fast_law, s, e))
             t_ref, diff = float("nan"), 0.0
             if n < 10**6 or case == "eq. (2)":  # the reference adding a term at 10^6: minutes
                 keep = lr._limit_rate
                 lr._limit_rate = _limit_rate_loop
                 try:
                     ref_reps = reps if n < 10**6 else 1
-                    t_ref = timed(lambda s=state: lr.learn(ref_law, s, e), ref_reps)
+                    t_ref = timed(lambda s=state, e=e: lr.learn(ref_law, s, e), ref_reps)
                     ref_s = lr.learn(ref_law, state, e).state.s
                 finally:
                     lr._limit_rate = keep
                 diff = float(np.max(np.abs(up.state.s - ref_s)) / np.max(np.abs(ref_s)))
             rows.append(dict(n=n, case=case, fast=t_fast, ref=t_ref, mem=mem, diff=diff))
-        # dense lifted matrices: Q_N, L_N (and Δ_N) built once; the update is two products
-        if 3 * n * n * 8 <= dense_max_mb * 2**20:
+        # dense lifted matrices: Q_N and L_N built once; the update is two matrix-vector products
+        if 2 * n * n * 8 <= dense_max_mb * 2**20:
             Qm, Lm = fast_law.Q.lifted(n), fast_law.L.lifted(n)
             st = cases["eq. (2)"]
 
-            def dense(st=st, Qm=Qm, Lm=Lm):
+            def dense(st=st, Qm=Qm, Lm=Lm, e=e):
                 s_free = Qm @ (st.s + Lm @ e) + st.compensation
                 return lr.limit_learning_signal(s_free, 150.0, 150.0)[0]
 
@@ -162,7 +165,7 @@ def table(rows) -> str:
         d = c.get("dense eq. (2)")
         dense = f"{_ms(d['fast'])} ({d['fast'] / a['fast']:.0f}x)" if d else "does not fit"
         out.append(
-            f"| 10^{round(np.log10(n))} | {_ms(a['fast'])} | {_ms(b['fast'])} | {_ms(t['fast'])} | "
+            f"| {n:,} | {_ms(a['fast'])} | {_ms(b['fast'])} | {_ms(t['fast'])} | "
             f"{a['fast'] / n * 1e9:.0f} ns | {a['mem'] / n:.0f} B / {t['mem'] / n:.0f} B | "
             f"{_ms(a['ref'])} ({a['ref'] / a['fast']:.1f}x) | "
             f"{_ref(t)} | {dense} |"
@@ -189,7 +192,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--dense-max-mb", type=float, default=600.0)
     args = ap.parse_args(argv)
-    sizes = [10**3, 10**4, 10**5] if args.quick else [10**3, 10**4, 10**5, 10**6]
+    sizes = [10**3, 3000, 10**4, 10**5] + ([] if args.quick else [10**6])
     repeat = 5 if args.quick else args.repeat
     print(table(measure(sizes, repeat, args.dense_max_mb)))
     return 0

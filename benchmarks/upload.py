@@ -44,10 +44,28 @@ def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> 
     stats_file = tmp / "stats.json"
     stats_file.unlink(missing_ok=True)
     mock = subprocess.Popen(
-        [sys.executable, "-m", "sitl_mock", "--port", "0", "--lockstep", "--mission", str(mission),
-         "--loss", str(loss), "--seed", str(seed), "--stats-file", str(stats_file),
-         "--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "sitl_mock",
+            "--port",
+            "0",
+            "--lockstep",
+            "--mission",
+            str(mission),
+            "--loss",
+            str(loss),
+            "--seed",
+            str(seed),
+            "--stats-file",
+            str(stats_file),
+            "--playback-rate-hz",
+            "3000" if backend == "pymavlink" else "1000",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
     )
     try:
         port = None
@@ -61,10 +79,30 @@ def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> 
         url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
         out = tmp / f"up-{backend}-{loss}-{seed}"
         done = subprocess.run(
-            [sys.executable, "-m", "gcs_ilc.cli", "fly", str(mission), "--connect", url,
-             "--backend", backend, "--out", str(out), "--quiet", "--trials", "1",
-             "--set", "vehicle.transport=upload", "--set", "vehicle.lockstep=true"],
-            capture_output=True, text=True, cwd=ROOT, timeout=600,
+            [
+                sys.executable,
+                "-m",
+                "gcs_ilc.cli",
+                "fly",
+                str(mission),
+                "--connect",
+                url,
+                "--backend",
+                backend,
+                "--out",
+                str(out),
+                "--quiet",
+                "--trials",
+                "1",
+                "--set",
+                "vehicle.transport=upload",
+                "--set",
+                "vehicle.lockstep=true",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=600,
         )
     finally:
         mock.terminate()
@@ -105,25 +143,32 @@ def measure(repeat: int, backends):
                     continue
                 ups = [u for r in runs for u in r["uploads"]]
                 n_up = sum(r["n_uploads"] for r in runs)
-                rows.append(dict(
-                    backend=backend, loss=loss, uploads=n_up,
-                    upload_s=statistics.median(u["upload_s"] for u in ups),
-                    upload_max=max(u["upload_s"] for u in ups),
-                    verify_s=statistics.median(u.get("verify_s", float("nan")) for u in ups),
-                    resent=(statistics.median(u["upload_resent"] for u in ups)
-                            if all("upload_resent" in u for u in ups) else None),
-                    items_rx=sum(r["items_rx"] for r in runs) / n_up,
-                    requests_tx=sum(r["requests_tx"] for r in runs) / n_up,
-                    exits=sorted({r["exit"] for r in runs}),
-                ))
+                rows.append(
+                    dict(
+                        backend=backend,
+                        loss=loss,
+                        uploads=n_up,
+                        upload_s=statistics.median(u["upload_s"] for u in ups),
+                        upload_max=max(u["upload_s"] for u in ups),
+                        verify_s=statistics.median(u.get("verify_s", float("nan")) for u in ups),
+                        resent=(
+                            statistics.median(u["upload_resent"] for u in ups)
+                            if all("upload_resent" in u for u in ups)
+                            else None
+                        ),
+                        items_rx=sum(r["items_rx"] for r in runs) / n_up,
+                        requests_tx=sum(r["requests_tx"] for r in runs) / n_up,
+                        exits=sorted({r["exit"] for r in runs}),
+                    )
+                )
     return rows
 
 
 def table(rows) -> str:
     out = [
         "| backend | loss | uploads | upload: median (max) | sent again by gcs-ilc (median) | "
-        "items the vehicle received per upload | item requests it sent per upload | download-verify | "
-        "fly exit |",
+        "items the vehicle received per upload | item requests it sent per upload | "
+        "download-verify | fly exit |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -133,7 +178,8 @@ def table(rows) -> str:
             continue
         resent = "-" if r["resent"] is None else f"{r['resent']:.0f}"
         out.append(
-            f"{head} {r['uploads']} | {r['upload_s'] * 1e3:.0f} ms ({r['upload_max'] * 1e3:.0f} ms) "
+            f"{head} {r['uploads']} | {r['upload_s'] * 1e3:.0f} ms "
+            f"({r['upload_max'] * 1e3:.0f} ms) "
             f"| {resent} | {r['items_rx']:.0f} | {r['requests_tx']:.0f} | "
             f"{r['verify_s'] * 1e3:.0f} ms | {','.join(map(str, r['exits']))} |"
         )
