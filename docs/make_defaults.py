@@ -77,8 +77,8 @@ DESCRIPTIONS = {
         "before gcs-ilc stops (s)"
     ),
     "vehicle.trial_retries": "an invalid trial is flown again at most this many times",
-    "vehicle.lockstep": "the vehicle's clock is stepped by the ground (null: only the embedded"
-    " sitl-mock)",
+    "vehicle.lockstep": "the vehicle's clock is stepped by the ground (null: measured from the"
+    " vehicle at connect; the embedded sitl-mock is)",
     "vehicle.start": "a real autopilot: airborne (refuse unless armed, in the air, holding) or"
     " takeoff",
     "vehicle.takeoff_altitude_m": "takeoff altitude above the ground (m); required with"

@@ -207,7 +207,7 @@ def fly_run(
     _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
     sitl = None
-    lockstep = bool(mission.vehicle.lockstep)
+    lockstep = mission.vehicle.lockstep  # None: the link measures the vehicle's clock
     try:
         if url == "sitl":
             # Lockstep playback pace: pymavlink keeps up with 3000 steps/s on loopback (a
@@ -235,7 +235,7 @@ def fly_run(
             if not quiet:
                 console.say(
                     f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
-                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}"
+                    f"{mission.vehicle.transport}{', lockstep' if link.lockstep else ''}"
                 )
             v = mission.vehicle
             started = link.prepare(v.start, v.takeoff_altitude_m, mission.sample_time_s)

@@ -354,3 +354,27 @@ def test_an_oserror_that_is_not_the_disk_is_not_called_a_full_disk(tmp_path, mon
     with pytest.raises(ConnectionResetError):
         main(["simulate", str(SHORT), "--out", str(out), "--quiet"])
     assert RunFolder.open(out).meta["status"].startswith("crashed: ConnectionResetError")
+
+
+# --- URLs the backend cannot open: refused at once ----------------------------------------
+@pytest.mark.parametrize(
+    ("backend", "url", "words"),
+    [
+        ("pymavlink", "udpout:127.0.0.1:99999", "port from 1 to 65535"),
+        ("pymavlink", "udpin:0.0.0.0:0", "port from 1 to 65535"),
+        ("pymavlink", "udpout://127.0.0.1:14540", "--backend mavsdk"),
+        ("mavsdk", "udpout://127.0.0.1:99999", "port from 1 to 65535"),
+        ("mavsdk", "udpout:127.0.0.1:14540", "a MAVSDK URL"),
+    ],
+)
+def test_a_connection_url_the_backend_cannot_open_is_bad_input(
+    backend, url, words, tmp_path, capsys, monkeypatch
+):
+    """Exit 2 with one line before any socket is opened (no 20 s wait for a heartbeat), and
+    no run folder."""
+    monkeypatch.chdir(tmp_path)
+    rc = main(["fly", str(SHORT), "--backend", backend, "--connect", url])
+    assert rc == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("--connect: expected ") and words in line and repr(url) in line
+    assert not (tmp_path / "runs").exists()

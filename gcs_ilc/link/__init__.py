@@ -26,10 +26,13 @@ __all__ = [
 
 
 _PYMAVLINK_URL = re.compile(
-    r"^(udpin|udpout|udp|udpbcast|tcp|tcpin):[^:\s]*:\d{1,5}$"  # network: kind:host:port
+    # network: kind:host:port (a host never starts with "/": "udpout://..." is MAVSDK's form)
+    r"^(udpin|udpout|udp|udpbcast|tcp|tcpin):(?!/)[^:\s]*:(?P<port>\d{1,5})$"
     r"|^(/|COM\d)[^,\s]*(,\d+)?$"  # serial device, optional baud
 )
-_MAVSDK_URL = re.compile(r"^(udpin|udpout|udp|tcpin|tcpout|tcp|serial)://\S+$")
+_MAVSDK_URL = re.compile(
+    r"^(udpin|udpout|udp|tcpin|tcpout|tcp)://[^:\s/]*:(?P<port>\d{1,5})$|^serial://\S+$"
+)
 
 
 def require_backend(backend: str) -> None:
@@ -54,6 +57,10 @@ def check_url(url: str, backend: str = "pymavlink") -> str | None:
     else:
         ok = _PYMAVLINK_URL.match(url)
         expected = "a mavutil URL such as udpin:0.0.0.0:14550, tcp:host:5760 or /dev/ttyACM0,57600"
+        if "://" in url:
+            expected += " (udpout://... is the mavsdk backend's form: --backend mavsdk)"
+    if ok and ok.group("port") is not None and not 0 < int(ok.group("port")) <= 65535:
+        return expected + " with a port from 1 to 65535"
     return None if ok else expected
 
 
@@ -62,7 +69,7 @@ def open_link(
     backend: str = "pymavlink",
     transport: str = "upload",
     signing_key: bytes | None = None,
-    lockstep: bool = False,
+    lockstep: bool | None = False,
     sample_time_s: float = 0.1,
     link_timeout_s: float = 30.0,
 ) -> VehicleLink:
@@ -71,7 +78,9 @@ def open_link(
     ``url`` is a mavutil string for the pymavlink backend (``udpout:127.0.0.1:14540``,
     ``udpin:0.0.0.0:14550``, ``tcp:host:port``, ``/dev/ttyACM0,57600``) and a MAVSDK URL for
     the mavsdk backend (``udpout://127.0.0.1:14540``, ``udpin://0.0.0.0:14550``); ``lockstep``
-    says the vehicle's clock advances only when stepped (sitl-mock ``--lockstep``);
+    says the vehicle's clock advances only when stepped (sitl-mock ``--lockstep``); None
+    measures the vehicle's clock at connect (:mod:`gcs_ilc.link.clock_rate`): lockstep or real
+    time from it, and a stream refused against a clock running faster or slower than ours;
     ``link_timeout_s`` is how long the vehicle may be silent before the link gives up on it
     (shorter outages are ridden through: commands are retried meanwhile). The mavsdk
     backend refuses a signing key (LinkError): MAVSDK has no MAVLink 2 signing.

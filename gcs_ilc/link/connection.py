@@ -17,6 +17,7 @@ import numpy as np
 from gcs_ilc.errors import LinkError
 from gcs_ilc.link import profiles
 from gcs_ilc.link.base import VehicleInfo
+from gcs_ilc.link.clock_rate import ClockRateProbe
 from gcs_ilc.link.mav import (
     HEARD_WITHIN_S,
     HEARTBEAT_PERIOD_S,
@@ -71,7 +72,7 @@ class _VehicleState:
 IDEAL_UID = 0x5157_4D4F_434B_0001  # sitl-mock's ideal vehicle (AUTOPILOT_VERSION.uid)
 
 
-class ConnectionService:
+class ConnectionService(ClockRateProbe):
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
     # ------------------------------------------------------------------ backend boundary
@@ -294,6 +295,7 @@ class ConnectionService:
         else:
             has_int = False
         self._check_transport(*src)
+        self._find_clock()
         if self.transport == "upload" and not has_int:
             why = (
                 "did not send AUTOPILOT_VERSION"

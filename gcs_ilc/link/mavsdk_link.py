@@ -182,7 +182,7 @@ class MavsdkLink(PymavlinkLink):
         url: str,
         transport: str = "upload",
         signing_key: bytes | None = None,
-        lockstep: bool = False,
+        lockstep: bool | None = False,
         sample_time_s: float = 0.1,
         verify: str = "changed",
         link_timeout_s: float = GIVE_UP_S,
@@ -255,6 +255,7 @@ class MavsdkLink(PymavlinkLink):
         self.capabilities = None if version is None else int(version.capabilities)
         self.profile = self._choose_profile(profiles.MAV_AUTOPILOT_PX4, version)
         self._check_transport(sysid, 1)
+        self._find_clock()
         self.info = VehicleInfo(
             system_id=sysid, component_id=1, autopilot=self.profile.name, description="via MAVSDK"
         )

@@ -72,7 +72,7 @@ class PymavlinkLink(
         url: str,
         transport: str = "upload",
         signing_key: bytes | None = None,
-        lockstep: bool = False,
+        lockstep: bool | None = False,
         sample_time_s: float = 0.1,
         source_system: int = 255,
         source_component: int = 190,
@@ -88,6 +88,8 @@ class PymavlinkLink(
         self.url = url
         self.transport = transport
         self.lockstep = bool(lockstep)
+        self._clock_from_vehicle = lockstep is None  # measured at connect (clock_rate.py)
+        self.clock_rate = None
         self.sample_time_s = float(sample_time_s)
         self.verify = verify
         self.link_timeout_s = float(link_timeout_s)
