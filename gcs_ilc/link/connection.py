@@ -128,6 +128,8 @@ class ConnectionService(ClockRateProbe):
                     continue
                 kind = msg.get_type()
                 if kind == "BAD_DATA":
+                    if "signature" in str(getattr(msg, "reason", "")):
+                        self._refused_signatures += 1  # unsigned, or signed with another key
                     continue
                 msg._rx_mono = time.monotonic()
                 tlog = self._tlog
@@ -282,6 +284,10 @@ class ConnectionService(ClockRateProbe):
                 f"autopilot, got autopilot {hb.autopilot}"
             )
         version = self._request_autopilot_version()
+        if version is None:
+            signing = self._signing_problem()
+            if signing:
+                raise LinkError(f"vehicle {src[0]}/{src[1]} on {self.url}: {signing}")
         self.capabilities = None if version is None else int(version.capabilities)
         self.profile = self._choose_profile(hb.autopilot, version)
         description = ""
@@ -340,9 +346,39 @@ class ConnectionService(ClockRateProbe):
             if msg is None:
                 if self._reader_error is not None:
                     raise LinkError(f"no vehicle on {self.url}: {self._reader_error}")
+                signing = self._signing_problem()
+                if signing:
+                    raise LinkError(f"no vehicle heartbeat accepted on {self.url}: {signing}")
                 raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
             if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 return msg
+
+    def _signing_problem(self) -> str | None:
+        """Why the vehicle's messages and our signing setup do not meet, from what was received
+        (pymavlink's counters of signed frames; None when nothing says so)."""
+        signing = getattr(getattr(self._conn, "mav", None), "signing", None)
+        if signing is None:
+            return None
+        if self._signing_key is None:
+            if signing.sig_count:
+                return (
+                    "the vehicle signs with a key you do not have (its messages carry MAVLink 2 "
+                    "signatures, and it ignores our unsigned commands); set "
+                    "vehicle.signing_key_file or vehicle.signing_key_env to its key"
+                )
+            return None
+        if signing.badsig_count and not signing.goodsig_count:
+            return (
+                f"the vehicle signs with a different key ({signing.badsig_count} signed "
+                "messages failed the check with vehicle.signing_key_file / signing_key_env)"
+            )
+        if self._refused_signatures and not signing.sig_count:
+            return (
+                f"the vehicle does not sign its messages ({self._refused_signatures} unsigned "
+                "messages refused), but a signing key is set: set up signing on the vehicle, "
+                "or fly without a key"
+            )
+        return None
 
     def _note_mode(self, custom_mode: int):
         self._mode_set, self._mode_set_at = custom_mode, time.monotonic()

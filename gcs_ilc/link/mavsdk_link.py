@@ -203,6 +203,7 @@ class MavsdkLink(PymavlinkLink):
         self._system = None
         self._raw: _RawUdp | None = None
         self._plugins: dict = {}
+        self._signed_in = 0  # signed packets received (the raw UDP tap)
 
     def __repr__(self):
         return f"MavsdkLink({self.url!r}, transport={self.transport!r})"
@@ -252,6 +253,12 @@ class MavsdkLink(PymavlinkLink):
         with self._state_lock:
             self._state.system_id, self._state.component_id = sysid, 1
         version = self._request_autopilot_version()
+        if version is None and self._signed_in:
+            raise LinkError(
+                f"vehicle {sysid} on {self.url}: the vehicle signs with a key you do not have "
+                f"(its messages carry MAVLink 2 signatures, and it ignores our unsigned "
+                f"commands): {NO_SIGNING}"
+            )
         self.capabilities = None if version is None else int(version.capabilities)
         self.profile = self._choose_profile(profiles.MAV_AUTOPILOT_PX4, version)
         self._check_transport(sysid, 1)
@@ -303,6 +310,8 @@ class MavsdkLink(PymavlinkLink):
 
     def _tap(self, outgoing: bool):
         def write(packet):
+            if not outgoing and len(packet) > 2 and packet[0] == 0xFD and packet[2] & 0x01:
+                self._signed_in += 1  # MAVLink 2 incompat flag "signed"
             tlog = self._tlog
             if tlog is not None:
                 tlog.write(packet, outgoing=outgoing)

@@ -103,6 +103,7 @@ class PymavlinkLink(
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._reader_error: BaseException | None = None
+        self._refused_signatures = 0  # frames our signing check refused (reader thread)
         self._tlog: TlogWriter | None = None
         self._verified_items: list | None = None
         self._last_step_ms: int | None = None
