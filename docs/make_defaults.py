@@ -84,6 +84,9 @@ DESCRIPTIONS = {
     "vehicle.takeoff_altitude_m": "takeoff altitude above the ground (m); required with"
     " start: takeoff",
     "vehicle.land_at_end": "land after a completed campaign (false: leave it holding)",
+    "vehicle.gcs_system_id": "our MAVLink system id, 1-255 (null: the backend's, pymavlink 255,"
+    " MAVSDK 245); gcs-ilc refuses to start when another ground station uses our ids",
+    "vehicle.gcs_component_id": "our MAVLink component id, 1-255 (null: 190, both backends)",
     "sitl.plant": "true closed-loop dynamics of the simulated vehicle (null: the model)",
     "sitl.noise_std_deg": "measurement noise on the reported heading (std, deg)",
     "sitl.noise_frozen": "true: the same noise realisation every trial",

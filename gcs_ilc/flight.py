@@ -24,6 +24,8 @@ from gcs_ilc.runs import PendingRun, RunFolder, check_run_path
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
 
 
+ID_CLASH_LISTEN_S = 1.5  # a ground station's heartbeat comes every second
+
 CampaignRunner = Callable[..., int]  # the CLI's: (run, link, console, trials, replay) -> status
 
 
@@ -227,7 +229,10 @@ def fly_run(
             lockstep=lockstep,
             sample_time_s=mission.sample_time_s,
             link_timeout_s=mission.vehicle.link_timeout_s,
+            gcs_ids=(mission.vehicle.gcs_system_id, mission.vehicle.gcs_component_id),
         )
+        if sitl is None:  # a link others may share: hear their heartbeats before starting
+            link.id_clash_listen_s = ID_CLASH_LISTEN_S
         try:
             console.status.phase("connecting", url=url)
             info = link.connect(mission.vehicle.connect_timeout_s)

@@ -212,6 +212,9 @@ class VehicleSpec:
     start: str = "airborne"
     takeoff_altitude_m: float | None = None
     land_at_end: bool = False
+    # our MAVLink ids on the link (None: the backend's own, pymavlink 255/190, MAVSDK 245/190)
+    gcs_system_id: int | None = None
+    gcs_component_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -1263,6 +1266,8 @@ class _Checker:
             "start",
             "takeoff_altitude_m",
             "land_at_end",
+            "gcs_system_id",
+            "gcs_component_id",
         )
         m = self.mapping(path, v, keys)
         if m is None:
@@ -1331,8 +1336,17 @@ class _Checker:
             )
             takeoff_alt = _MISSING
         land = g(m, path, "land_at_end", False, self.boolean)
+        ids = []
+        for key in ("gcs_system_id", "gcs_component_id"):
+            ident = m.get(key)
+            if ident is not None:
+                ident = self.integer(path + (key,), ident, ge=1, le=255)
+                if ident is None:
+                    ident = _MISSING
+            ids.append(ident)
         vals = (conn, backend, transport, tol, samples, rest_to, conn_to, link_to, retries)
-        if None in vals + (start, land) or _MISSING in (key_file, key_env, lockstep, takeoff_alt):
+        optional = (key_file, key_env, lockstep, takeoff_alt, *ids)
+        if None in vals + (start, land) or _MISSING in optional:
             return None
         return VehicleSpec(
             connection=conn,
@@ -1350,6 +1364,8 @@ class _Checker:
             start=start,
             takeoff_altitude_m=takeoff_alt,
             land_at_end=land,
+            gcs_system_id=ids[0],
+            gcs_component_id=ids[1],
         )
 
     def sitl(self, v, model: FilterSpec | None) -> SitlSpec | None:
@@ -1569,6 +1585,8 @@ def mission_to_yaml(mission: Mission) -> str:
             "start": v.start,
             "takeoff_altitude_m": v.takeoff_altitude_m,
             "land_at_end": v.land_at_end,
+            "gcs_system_id": v.gcs_system_id,
+            "gcs_component_id": v.gcs_component_id,
         },
         "sitl": {
             "plant": _filter_dict(s.plant, False),

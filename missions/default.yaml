@@ -82,6 +82,11 @@ vehicle:
   # drops out for seconds at a time; 30 s is far longer than that.
   link_timeout_s: 30.0
   trial_retries: 3            # an invalid trial is flown again at most this many times
+  # Our MAVLink ids (unset: pymavlink 255/190, MAVSDK 245/190; QGC and MAVProxy use 255/190
+  # too).  gcs-ilc refuses to start when it hears another ground station with its ids.
+  # gcs_system_id: 200
+  # gcs_component_id: 190
+  # lockstep: unset = measured from the vehicle's clock at connect (docs/vehicle-protocol.md)
 
 # The simulated vehicle (`simulate`, and the sitl-mock that `fly` starts).
 sitl:

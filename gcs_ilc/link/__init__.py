@@ -72,6 +72,7 @@ def open_link(
     lockstep: bool | None = False,
     sample_time_s: float = 0.1,
     link_timeout_s: float = 30.0,
+    gcs_ids: tuple[int | None, int | None] = (None, None),
 ) -> VehicleLink:
     """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
 
@@ -83,8 +84,15 @@ def open_link(
     time from it, and a stream refused against a clock running faster or slower than ours;
     ``link_timeout_s`` is how long the vehicle may be silent before the link gives up on it
     (shorter outages are ridden through: commands are retried meanwhile). The mavsdk
-    backend refuses a signing key (LinkError): MAVSDK has no MAVLink 2 signing.
+    backend refuses a signing key (LinkError): MAVSDK has no MAVLink 2 signing. ``gcs_ids``
+    are our MAVLink (system, component) ids (None: the backend's own, 255/190 for pymavlink,
+    245/190 for MAVSDK).
     """
+    ids = {}
+    if gcs_ids[0] is not None:
+        ids["source_system"] = int(gcs_ids[0])
+    if gcs_ids[1] is not None:
+        ids["source_component"] = int(gcs_ids[1])
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if transport not in TRANSPORTS:
@@ -99,6 +107,7 @@ def open_link(
             lockstep=lockstep,
             sample_time_s=sample_time_s,
             link_timeout_s=link_timeout_s,
+            **ids,
         )
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
@@ -109,4 +118,5 @@ def open_link(
         lockstep=lockstep,
         sample_time_s=sample_time_s,
         link_timeout_s=link_timeout_s,
+        **ids,
     )

@@ -143,6 +143,8 @@ class ConnectionService(ClockRateProbe):
     def _dispatch(self, msg, kind):
         st = self._state
         src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT" and src == self._source and msg.type == mavlink.MAV_TYPE_GCS:
+            self._id_clash = self._id_clash or src  # another ground station with our ids
         if kind == "HEARTBEAT" and st.system_id and src == (st.system_id, st.component_id):
             with self._state_lock:
                 st.custom_mode = msg.custom_mode
@@ -243,9 +245,24 @@ class ConnectionService(ClockRateProbe):
         after = any(t < h <= t + HEARD_WITHIN_S for h in times)
         return before and after
 
+    def _id_clash_problem(self) -> str | None:
+        """Another ground station heard on the link with our system and component ids."""
+        if not self._id_clash:
+            return None
+        sysid, compid = self._id_clash
+        return (
+            f"another ground station (HEARTBEAT type GCS) is on the link with our MAVLink ids "
+            f"{sysid}/{compid}: the vehicle cannot tell its commands and ours apart; give "
+            "gcs-ilc ids no other station uses (vehicle.gcs_system_id, "
+            "vehicle.gcs_component_id)"
+        )
+
     def _require_link(self, what: str):
         if self._conn is None or self.info is None:
             raise LinkError(f"{what}: not connected (call connect() first)")
+        clash = self._id_clash_problem()
+        if clash:
+            raise LinkError(clash)
         gone = self._link_gone()
         if gone:
             raise LinkError(f"{what}: {gone}")
@@ -255,6 +272,7 @@ class ConnectionService(ClockRateProbe):
         """Wait for an autopilot HEARTBEAT, read AUTOPILOT_VERSION, check MISSION_INT (upload)."""
         if self._conn is None:
             self._open()
+            self._opened_at = time.monotonic()
             self._stop.clear()
             with self._subscribe("HEARTBEAT") as q:
                 for target in (self._reader, self._heartbeat_loop):
@@ -312,6 +330,7 @@ class ConnectionService(ClockRateProbe):
                 f"vehicle {src[0]}/{src[1]} {why}: the upload transport needs "
                 "MISSION_ITEM_INT; use transport 'stream'"
             )
+        self._listen_for_id_clash()
         self.info = VehicleInfo(
             system_id=src[0],
             component_id=src[1],
@@ -319,6 +338,18 @@ class ConnectionService(ClockRateProbe):
             description=description,
         )
         return self.info
+
+    def _listen_for_id_clash(self) -> None:
+        """Refuse to start when another ground station uses our ids: listen until
+        ``id_clash_listen_s`` after the link opened (a ground station sends a heartbeat at
+        1 Hz), then LinkError if one was heard. The reader keeps listening afterwards
+        (``_require_link``)."""
+        until = getattr(self, "_opened_at", 0.0) + self.id_clash_listen_s
+        while not self._id_clash and time.monotonic() < until:
+            time.sleep(0.05)
+        clash = self._id_clash_problem()
+        if clash:
+            raise LinkError(clash)
 
     @staticmethod
     def _choose_profile(autopilot: int, version) -> profiles.AutopilotProfile:

@@ -186,6 +186,8 @@ class MavsdkLink(PymavlinkLink):
         sample_time_s: float = 0.1,
         verify: str = "changed",
         link_timeout_s: float = GIVE_UP_S,
+        source_system: int = 245,
+        source_component: int = 190,
     ):
         if signing_key is not None:
             raise LinkError(NO_SIGNING)
@@ -198,7 +200,8 @@ class MavsdkLink(PymavlinkLink):
             verify=verify,
             link_timeout_s=link_timeout_s,
         )
-        self._source = (245, 190)  # MAVSDK's own ids: the vehicle answers commands to them
+        # MAVSDK's own ids by default (a ground station's: 245/190); the vehicle answers to them
+        self._source = (int(source_system), int(source_component))
         self._mavsdk = None
         self._system = None
         self._raw: _RawUdp | None = None
@@ -231,6 +234,7 @@ class MavsdkLink(PymavlinkLink):
     def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
         """Open MAVSDK on the URL, wait for the autopilot, set up the plugins."""
         if self._system is None:
+            self._opened_at = time.monotonic()
             self._open_mavsdk(timeout_s)
         with self._state_lock:
             fresh = time.monotonic() - self._state.last_heartbeat < 3.0
@@ -263,6 +267,7 @@ class MavsdkLink(PymavlinkLink):
         self.profile = self._choose_profile(profiles.MAV_AUTOPILOT_PX4, version)
         self._check_transport(sysid, 1)
         self._find_clock()
+        self._listen_for_id_clash()
         self.info = VehicleInfo(
             system_id=sysid, component_id=1, autopilot=self.profile.name, description="via MAVSDK"
         )
@@ -278,7 +283,9 @@ class MavsdkLink(PymavlinkLink):
         log_subscribe(_route_mavsdk_log)
         scheme = urlsplit(self.url).scheme
         with self._io("opening MAVSDK"):
-            m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+            config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+            config.system_id, config.component_id = self._source
+            m = Mavsdk(config)
             self._mavsdk = m
             self._conn = m  # "connected" for the shared checks
             if scheme in ("udpin", "udpout"):
@@ -310,13 +317,28 @@ class MavsdkLink(PymavlinkLink):
 
     def _tap(self, outgoing: bool):
         def write(packet):
-            if not outgoing and len(packet) > 2 and packet[0] == 0xFD and packet[2] & 0x01:
-                self._signed_in += 1  # MAVLink 2 incompat flag "signed"
+            if not outgoing:
+                self._look_at_header(packet)
             tlog = self._tlog
             if tlog is not None:
                 tlog.write(packet, outgoing=outgoing)
 
         return write
+
+    def _look_at_header(self, packet: bytes) -> None:
+        """What MavlinkDirect does not hand over: whether the vehicle signs (MAVLink 2 incompat
+        flag 0x01), and a ground station's HEARTBEAT with our own ids (MAVSDK drops those)."""
+        if len(packet) < 12 or packet[0] not in (0xFD, 0xFE):
+            return
+        if packet[0] == 0xFD:
+            signed = packet[2] & 0x01
+            src, msgid, payload = (packet[5], packet[6]), int.from_bytes(packet[7:10], "little"), 10
+        else:
+            signed, src, msgid, payload = 0, (packet[3], packet[4]), packet[5], 6
+        self._signed_in += signed
+        if msgid == 0 and src == self._source and len(packet) > payload + 4:
+            if packet[payload + 4] == 6:  # HEARTBEAT.type (after custom_mode): MAV_TYPE_GCS
+                self._id_clash = self._id_clash or src
 
     def _on_message(self, message, _user_data=None):
         try:
@@ -379,8 +401,8 @@ class MavsdkLink(PymavlinkLink):
         st = self._state
         message = MavlinkMessage(
             message_name=msg.msgname,
-            system_id=245,
-            component_id=190,
+            system_id=self._source[0],
+            component_id=self._source[1],
             target_system_id=st.system_id,
             target_component_id=st.component_id,
             fields_json=json.dumps(fields),
@@ -437,8 +459,8 @@ class MavsdkLink(PymavlinkLink):
         }
         message = MavlinkMessage(
             message_name="COMMAND_LONG",
-            system_id=245,
-            component_id=190,
+            system_id=self._source[0],
+            component_id=self._source[1],
             target_system_id=st.system_id,
             target_component_id=st.component_id,
             fields_json=json.dumps(fields),

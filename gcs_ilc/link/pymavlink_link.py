@@ -104,6 +104,8 @@ class PymavlinkLink(
         self._threads: list[threading.Thread] = []
         self._reader_error: BaseException | None = None
         self._refused_signatures = 0  # frames our signing check refused (reader thread)
+        self._id_clash: tuple[int, int] | None = None  # a GCS heartbeat with our ids, heard
+        self.id_clash_listen_s = 0.0  # connect listens this long after opening (flight.py)
         self._tlog: TlogWriter | None = None
         self._verified_items: list | None = None
         self._last_step_ms: int | None = None

@@ -56,3 +56,85 @@ def test_signing_mismatches_say_which(mock_factory, tmp_path, capsys):
         "--set", "vehicle.transport=stream",
     )  # fmt: skip
     assert "the vehicle signs with a key you do not have" in line and "pymavlink" in line
+
+
+@pytest.fixture
+def shared_link(tmp_path):
+    """A UDP port gcs-ilc listens on (udpin), with a sitl-mock sending to it, and
+    ``impostor(sysid, compid)`` to start a second ground station (pymavlink) that sends its
+    heartbeats there too, as another station on a shared radio or router would."""
+    import socket
+    import subprocess
+    import sys
+    import threading
+
+    from pymavlink import mavutil
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    vehicle = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock", "--connect", f"udpout:127.0.0.1:{port}",
+         "--lockstep", "--mission", str(SHORT)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    stop = threading.Event()
+    threads = []
+
+    def impostor(sysid, compid):
+        conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=compid
+        )
+
+        def beat():
+            while not stop.is_set():
+                conn.mav.heartbeat_send(
+                    mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4
+                )
+                stop.wait(1.0)
+            conn.close()
+
+        t = threading.Thread(target=beat, daemon=True)
+        t.start()
+        threads.append(t)
+
+    yield f"udpin:127.0.0.1:{port}", impostor
+    stop.set()
+    for t in threads:
+        t.join(2)
+    vehicle.terminate()
+    vehicle.wait(10)
+
+
+@pytest.mark.parametrize(("backend", "ids"), [("pymavlink", (255, 190)), ("mavsdk", (245, 190))])
+def test_another_ground_station_with_our_ids_is_refused(
+    backend, ids, shared_link, tmp_path, capsys
+):
+    """Each backend's default ids (pymavlink's are QGC's and MAVProxy's too)."""
+    url, impostor = shared_link
+    impostor(*ids)
+    if backend == "mavsdk":
+        url = url.replace("udpin:", "udpin://")
+    line = _refused(
+        capsys, tmp_path, url, "--backend", backend, "--set", "vehicle.transport=stream",
+        "--set", "vehicle.connect_timeout_s=10",
+    )  # fmt: skip
+    assert "another ground station (HEARTBEAT type GCS) is on the link" in line
+    assert f"{ids[0]}/{ids[1]}" in line and "vehicle.gcs_system_id" in line
+
+
+def test_our_ids_are_configurable(mock_factory, tmp_path, capsys):
+    """vehicle.gcs_system_id / gcs_component_id are the ids every packet we send carries."""
+    from gcs_ilc.link.tlog import read_tlog
+
+    mock = mock_factory("--lockstep", "--mission", str(SHORT))
+    out = tmp_path / "run"
+    rc = main(
+        ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out), "--quiet",
+         "--trials", "1", "--set", "vehicle.rest_samples=5", "--set", "vehicle.gcs_system_id=200",
+         "--set", "vehicle.gcs_component_id=191", "--set", "vehicle.lockstep=true"]
+    )  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    senders = {(p[5], p[6]) for _, p in read_tlog(out / "trials" / "0000.tlog") if p[0] == 0xFD}
+    assert (200, 191) in senders and (255, 190) not in senders
