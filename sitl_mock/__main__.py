@@ -21,11 +21,23 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("gcs-ilc")  # sitl-mock ships in the gcs-ilc distribution
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="sitl-mock",
         description="A MAVLink vehicle (PX4-style) whose closed-loop "
         "heading follows a discrete transfer function P(z).",
+    )
+    p.add_argument(
+        "--version", action="version", version=f"sitl-mock {_version()}", help="print the version"
     )
     p.add_argument(
         "--connect",
@@ -233,7 +245,8 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
         try:
             changes["plant"] = Plant.parse(args.plant)
         except PlantError as exc:
-            raise ConfigError(str(exc)) from None
+            text = str(exc)
+            raise ConfigError(text if text.startswith("--plant") else f"--plant: {text}") from None
     _positive(args.sample_time_s, "--sample-time-s")
     _positive(args.speedup, "--speedup")
     _positive(args.noise_std, "--noise-std", allow_zero=True)
@@ -315,6 +328,9 @@ def main(argv=None) -> int:
         server = Server(cfg)
     except ConfigError as exc:
         print(f"sitl-mock: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # anything else the transport could not open
+        print(f"sitl-mock: {cfg.connect}: cannot open it ({exc.strerror or exc})", file=sys.stderr)
         return 2
     server.install_signal_handlers()
     server.announce()

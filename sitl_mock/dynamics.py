@@ -71,6 +71,14 @@ class Plant:
             raise PlantError(f"plant den: expected a non-zero leading coefficient, got {den!r}")
         if not all(math.isfinite(c) for c in num + den):
             raise PlantError(f"plant: expected finite coefficients, got num={num} den={den}")
+        if len(den) > 1:
+            # as gcs-ilc's mission check: an unstable closed loop is no vehicle to fly
+            radius = float(np.max(np.abs(np.roots(den))))
+            if not radius < 1:
+                raise PlantError(
+                    f"plant den: expected a stable filter (every pole |z| < 1), got a pole at "
+                    f"|z| = {radius:.4g}"
+                )
         object.__setattr__(self, "num", num)
         object.__setattr__(self, "den", den)
 

@@ -11,6 +11,8 @@ One thread, one ``select`` loop. Clocks (``docs/vehicle-protocol.md``, "Clocks")
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import random
@@ -44,12 +46,16 @@ class UdpTransport:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.setblocking(False)
         self.new_peer = False
-        if kind == "udpin":
-            self.sock.bind((host, port))
-            self.peer = None
-        else:
-            self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
-            self.peer = (host, port)
+        try:
+            if kind == "udpin":
+                self.sock.bind((host, port))
+                self.peer = None
+            else:
+                self.sock.bind(("127.0.0.1" if host.startswith("127.") else "0.0.0.0", 0))
+                self.peer = (host, port)
+        except OSError:
+            self.sock.close()
+            raise
         self.host, self.port = self.sock.getsockname()[0], self.sock.getsockname()[1]
         self.url = f"{kind}:{host}:{self.port if kind == 'udpin' else port}"
 
@@ -128,11 +134,17 @@ def open_transport(url: str):
             port = int(parts[2])
         except ValueError:
             raise ConfigError(f"--connect: expected {parts[0]}:HOST:PORT, found {url!r}") from None
-        return UdpTransport(kind, parts[1] or "0.0.0.0", port)
+        if not 0 <= port <= 65535:
+            raise ConfigError(f"--connect: expected a port from 0 to 65535, found {url!r}")
+        try:
+            return UdpTransport(kind, parts[1] or "0.0.0.0", port)
+        except OSError as exc:  # the port is taken, the address is not this machine's
+            raise ConfigError(f"{url}: cannot listen there ({exc.strerror or exc})") from None
     if parts[0] in ("udpin", "udpout", "udp"):
         raise ConfigError(f"--connect: expected {parts[0]}:HOST:PORT, found {url!r}")
     try:
-        return MavutilTransport(url)
+        with contextlib.redirect_stdout(io.StringIO()):  # pymavlink prints its TCP retries
+            return MavutilTransport(url)
     except Exception as exc:
         raise ConfigError(f"--connect: cannot open {url!r}: {exc}") from None
 

@@ -19,12 +19,44 @@ from sitl_mock.__main__ import build_parser, config_from_args, main
         (["--mission", "/nonexistent.yaml"], "/nonexistent.yaml"),
         (["--speedup", "0"], "--speedup"),
         (["--connect", "udpin:127.0.0.1:x"], "--connect"),
+        (["--connect", "udpin:127.0.0.1:70000"], "from 0 to 65535"),
+        # an unstable P(z), which gcs-ilc's mission check refuses too
+        (["--plant", "0,1;1,-2.5"], "--plant: plant den: expected a stable filter"),
+        (["--connect", "tcp:127.0.0.1:1"], "Connection refused"),
     ],
 )
 def test_bad_input_is_one_line_and_status_2(argv, needle, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0]
+
+
+def test_a_port_in_use_is_one_line_and_status_2(capsys):
+    import socket
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        assert main(["--port", str(busy.getsockname()[1])]) == 2
+    finally:
+        busy.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot listen there (Address already in use)" in err[0]
+
+
+def test_an_unstable_mission_plant_is_refused(tmp_path, capsys):
+    m = tmp_path / "m.yaml"
+    m.write_text("sample_time_s: 0.1\nsitl: {plant: {num: [0, 1], den: [1, -1.2]}}\n")
+    assert main(["--mission", str(m)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sitl.plant den: expected a stable filter" in err[0]
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    assert capsys.readouterr().out.startswith("sitl-mock ")
 
 
 def test_bad_key_file(tmp_path, capsys):
