@@ -46,7 +46,7 @@ def fly_one(
     tlog_path,
     trial: int | None = None,
     on_phase: Callable | None = None,
-    on_progress: Callable[[int, int, int], None] | None = None,
+    on_progress: Callable[..., None] | None = None,
     against: np.ndarray | None = None,
 ) -> FlownTrial:
     """The trial convention: bring the vehicle to rest at r[0], then fly ``command_deg`` once,
@@ -62,12 +62,27 @@ def fly_one(
         record = link.fly_trial(
             command_deg,
             mission.sample_time_s,
-            None if on_progress is None else (lambda done, total: on_progress(trial, done, total)),
+            None if on_progress is None else _live(on_progress, trial, r),
         )
     finally:
         link.set_tlog(None)
     y = unwrap_against(record.heading_deg, r if against is None else against)
     return FlownTrial(record, y, time.monotonic() - started)
+
+
+def _live(on_progress: Callable, trial, r: np.ndarray) -> Callable:
+    """The link's ``progress(done, total[, heading_deg])`` -> ``on_progress(trial, done, total,
+    heading_deg, error_deg)``: the latest reported heading, continuous next to the reference
+    at the sample being flown, and its error r - y there (both None before a report)."""
+
+    def report(done, total, heading_deg=None):
+        if heading_deg is None or done < 1:
+            return on_progress(trial, done, total)
+        ref = float(r[min(done, r.size) - 1])
+        y = ref + (float(heading_deg) - ref + 180.0) % 360.0 - 180.0
+        return on_progress(trial, done, total, heading_deg=y, error_deg=ref - y)
+
+    return report
 
 
 def _error_norm(e: np.ndarray) -> float:
@@ -80,7 +95,7 @@ def run_campaign(
     law: LearningLaw,
     trials: int | None = None,
     on_trial: Callable[[TrialResult], None] | None = None,
-    on_progress: Callable[[int, int, int], None] | None = None,
+    on_progress: Callable[..., None] | None = None,
     on_phase: Callable[..., None] | None = None,
 ) -> CampaignOutcome:
     """Fly until ``trials`` valid trials (default: the mission's ``ilc.trials``) have been
@@ -194,7 +209,7 @@ def replay_campaign(
     replay: tuple,
     trials: int | None = None,
     on_trial: Callable[[TrialResult], None] | None = None,
-    on_progress: Callable[[int, int, int], None] | None = None,
+    on_progress: Callable[..., None] | None = None,
     on_phase: Callable[..., None] | None = None,
 ) -> ReplayOutcome:
     """Fly the fixed command ``replay = (source_run_path, command_deg)`` ``trials`` times

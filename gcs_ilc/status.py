@@ -100,20 +100,37 @@ class Status:
             self.trial = fields.get("trial", self.trial)
         if name == "flying":
             self.done, self.total = 0, int(fields.get("samples", 0))
+            self.live = {}
         self.phase_name, self.phase_started = name, now
         self._emit({"event": "phase", "phase": name, **self._where(), **fields})
         self._draw(force_plain=True, extra=fields)
 
-    def samples(self, trial: int, done: int, total: int) -> None:
+    def samples(
+        self,
+        trial: int,
+        done: int,
+        total: int,
+        heading_deg: float | None = None,
+        error_deg: float | None = None,
+    ) -> None:
+        """``done`` of ``total`` samples flown; over MAVLink also the latest reported heading
+        and its error against the reference at the sample being flown (deg)."""
         now = _clock()
         if self.phase_name != "flying":
             self.phase_name, self.phase_started = "flying", now
         self.trial = trial
         self.done, self.total = int(done), int(total)
+        self.live = {"heading_deg": _num(heading_deg), "error_deg": _num(error_deg)}
         if done in (1, total) or now - self._last_sample_event >= self.sample_event_interval_s:
             self._last_sample_event = now
             self._emit(
-                {"event": "samples", **self._where(), "done": int(done), "total": int(total)}
+                {
+                    "event": "samples",
+                    **self._where(),
+                    "done": int(done),
+                    "total": int(total),
+                    **{k: None if v is None else round(v, 6) for k, v in self.live.items()},
+                }
             )
         self._draw()
 
@@ -188,6 +205,11 @@ class Status:
         phase = self.phase_name
         if phase == "flying" and getattr(self, "total", 0):
             phase = f"flying sample {self.done}/{self.total}"
+            live = getattr(self, "live", {})
+            if live.get("heading_deg") is not None:
+                phase += (
+                    f"  heading {live['heading_deg']:.2f} deg, error {live['error_deg']:+.3f} deg"
+                )
         if phase:
             parts.append(phase)
         if self.last.get("rms_error_deg") is not None:

@@ -134,3 +134,37 @@ def test_a_closed_stderr_does_not_stop_the_campaign(clock):
     s.phase("start", target=1, learned=0, trial=0)
     s.phase("resting", trial=0)
     assert s.show is False
+
+
+def test_the_live_heading_and_error_while_flying(clock):
+    """Over MAVLink each sample carries the latest reported heading and its error: on the
+    terminal line, on the plain lines (one every plain_interval_s) and in the sample events."""
+    tty, plain, ev = io.StringIO(), io.StringIO(), io.StringIO()
+    a = Status(stream=tty, tty=True)
+    b = Status(stream=plain, events=ev, tty=False, plain_interval_s=5.0)
+    for s in (a, b):
+        s.phase("start", target=1, learned=0, trial=0)
+        s.phase("flying", trial=0, samples=100)
+    for k in range(1, 101):
+        clock.now += 0.1  # 10 s of a 10 Hz trial
+        for s in (a, b):
+            s.samples(0, k, 100, heading_deg=10.0 + k / 10, error_deg=-0.001 * k)
+    assert (
+        tty.getvalue()
+        .split("\r")[-1]
+        .endswith("flying sample 100/100  heading 20.00 deg, error -0.100 deg  ETA ?")
+    )
+    flying = [ln for ln in plain.getvalue().splitlines() if "flying sample" in ln]
+    assert 2 <= len(flying) <= 3  # one every 5 s of the 10 s
+    assert "heading" not in flying[0]  # the phase line: no sample flown yet
+    assert all(" deg, error -0.0" in ln and "  heading 1" in ln for ln in flying[1:])
+    samples = [e for e in _events(ev) if e["event"] == "samples"]
+    assert samples[-1]["heading_deg"] == 20.0 and samples[-1]["error_deg"] == -0.1
+    assert all(e["heading_deg"] == pytest.approx(10.0 + e["done"] / 10) for e in samples)
+    # simulate has no live heading: null in the events, nothing on the line
+    c = Status(stream=io.StringIO(), events=(ev2 := io.StringIO()), tty=False)
+    c.phase("flying", trial=0, samples=5)
+    c.samples(0, 5, 5)
+    last = _events(ev2)[-1]
+    assert last["heading_deg"] is None and last["error_deg"] is None
+    assert "heading" not in c.text()

@@ -44,7 +44,9 @@ class TrialRecord:
     stats: dict = field(default_factory=dict)
 
 
-ProgressCallback = Callable[[int, int], None]  # (samples done, samples total)
+# (samples done, samples total[, heading_deg]): the MAVLink links add the latest heading the
+# vehicle reported (wrapped, deg; None before any), for the live status
+ProgressCallback = Callable[..., None]
 
 
 class VehicleLink(abc.ABC):

@@ -154,6 +154,8 @@ class ConnectionService(ClockRateProbe):
                 st.heartbeats += 1
         if st.system_id and src[0] != st.system_id:
             return
+        if kind == "ATTITUDE":
+            self._latest_yaw_rad = msg.yaw  # the live status's heading (fly_trial's progress)
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))

@@ -411,7 +411,7 @@ class OffboardStream:
                 if problem:
                     reasons.append(problem)
                     break
-                if progress is not None and (k % 10 == 0 or k == n - 1):
+                if progress is not None:  # every sample: the live heading
                     progress(k + 1, n)
             self._drain_until(q, steps, time.monotonic() + 2 * ts + 0.05)
             if first_send is not None:

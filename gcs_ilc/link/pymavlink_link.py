@@ -31,7 +31,7 @@ from collections import deque
 import numpy as np
 
 from gcs_ilc.errors import PilotTookOver
-from gcs_ilc.link import profiles
+from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
 from gcs_ilc.link.clock import VehicleClock
 from gcs_ilc.link.commands import CommandService
@@ -103,6 +103,7 @@ class PymavlinkLink(
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._reader_error: BaseException | None = None
+        self._latest_yaw_rad: float | None = None  # the last ATTITUDE.yaw (reader thread)
         self._refused_signatures = 0  # frames our signing check refused (reader thread)
         self._id_clash: tuple[int, int] | None = None  # a GCS heartbeat with our ids, heard
         self.id_clash_listen_s = 0.0  # connect listens this long after opening (flight.py)
@@ -132,6 +133,16 @@ class PymavlinkLink(
         return f"PymavlinkLink({self.url!r}, transport={self.transport!r}, {signed})"
 
     # ------------------------------------------------------------------ trials
+    def _with_heading(self, progress):
+        """``progress(done, total)`` as the transports call it, plus the latest heading the
+        vehicle reported (ATTITUDE.yaw, wrapped degrees; None before any)."""
+
+        def report(done, total):
+            yaw = self._latest_yaw_rad
+            progress(done, total, None if yaw is None else wire.yaw_rad_to_heading_deg(yaw))
+
+        return report
+
     def fly_trial(
         self,
         commands_deg: np.ndarray,
@@ -151,6 +162,8 @@ class PymavlinkLink(
             "pilot_took_over": False,
         }
         start = time.monotonic()
+        if progress is not None:
+            progress = self._with_heading(progress)
         try:
             if self.transport == "upload":
                 record = self._fly_upload(commands, stats, progress)

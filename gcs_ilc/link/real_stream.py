@@ -313,7 +313,7 @@ class RealStream:
                     if problem:
                         reasons.append(problem)
                         break
-                    if progress is not None and (k % 50 == 0 or k == n - 1):
+                    if progress is not None and (not self.lockstep or k % 50 == 0 or k == n - 1):
                         progress(k + 1, n)
                 if self.lockstep and not reasons:
                     end = self._timesync(q)

@@ -66,11 +66,18 @@ def test_the_event_stream_of_a_real_time_campaign(tmp_path):
     phases = [e["phase"] for e in ev if e["event"] == "phase"]
     assert phases == ["connecting", "start", "arming", "flying", "resting", "flying"]
     assert ev[-1]["event"] == "end" and ev[-1]["status"] == "done" and ev[-1]["exit_code"] == 0
+    reference = [min(10.0, 1.0 * k) for k in range(21)]  # the waypoints at 0.1 s
     for k in (0, 1):
         samples = [e for e in ev if e["event"] == "samples" and e["trial"] == k]
         done = [e["done"] for e in samples]
         assert done == sorted(done) and done[-1] == 21 and samples[-1]["total"] == 21
         assert all(e["target"] == 2 for e in samples)
+        # the live heading the vehicle reported while flying, and its error at that sample
+        assert len(samples) >= 3  # a 2 s trial at one event every 0.25 s at most
+        for e in samples:
+            r = reference[e["done"] - 1]
+            assert -5.0 < e["heading_deg"] < 20.0  # a 0 -> 10 deg step, overshoot and all
+            assert e["error_deg"] == pytest.approx(r - e["heading_deg"], abs=1e-5)
     trials = [e for e in ev if e["event"] == "trial"]
     assert [t["trial"] for t in trials] == [0, 1] and all(t["valid"] for t in trials)
     run = RunFolder.open(out).trials()
