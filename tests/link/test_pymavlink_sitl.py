@@ -136,7 +136,7 @@ def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
 
 def test_signing(mock_factory, key_file):
     """With the mock's key the link flies; without it the vehicle refuses our commands and the
-    link says so; the key never appears in the link's repr."""
+    link says so at connect; the key never appears in the link's repr."""
     h0 = 0.0
     mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--signing-key-file", key_file)
     key = wire.load_signing_key(key_file)
@@ -147,11 +147,9 @@ def test_signing(mock_factory, key_file):
     assert KEY_HEX not in repr(link) and key.hex() not in repr(link)
     unsigned = open_link(mock.url_for_pymavlink, transport="stream", lockstep=True)
     try:
-        unsigned.connect(timeout_s=5)  # the vehicle's signed heartbeats are readable
-        with pytest.raises(
-            LinkError, match="no step on our setpoints|no COMMAND_ACK|no answer to TIMESYNC"
-        ):
-            unsigned.rest_at(h0, 1e-6, 5, 1.0)
+        # the vehicle's signed heartbeats are readable, its answers to us never come
+        with pytest.raises(LinkError, match="the vehicle signs with a key you do not have"):
+            unsigned.connect(timeout_s=5)
     finally:
         unsigned.close()
 
