@@ -100,19 +100,15 @@ class ClockRateProbe:
         with self._subscribe(*STAMPED) as q:
             self._probe_clock()
             end = time.monotonic() + window_s
-            while (msg := self._get(q, end - time.monotonic())) is not None:
-                take(msg)
-            self._probe_clock()
+            while (left := end - time.monotonic()) > 0:
+                take(self._get(q, left))
+            self._probe_clock()  # the closing reading: its answer, or the stream's next
             asked = time.monotonic()
-            before = len(readings)
             end = asked + ANSWER_WAIT_S
-            while (msg := self._get(q, end - time.monotonic())) is not None:
+            while (left := end - time.monotonic()) > 0:
+                msg = self._get(q, left)
                 take(msg)
-                if (
-                    len(readings) > before
-                    and readings[-1][0] >= asked
-                    and msg.get_type() == ("ATTITUDE")
-                ):
+                if msg is not None and msg.get_type() == "ATTITUDE" and readings[-1][0] >= asked:
                     break
         return rate_from(readings)
 
