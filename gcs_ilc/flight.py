@@ -24,6 +24,8 @@ from gcs_ilc.runs import PendingRun, RunFolder, check_run_path
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
 
 
+ID_CLASH_LISTEN_S = 1.5  # a ground station's heartbeat comes every second
+
 CampaignRunner = Callable[..., int]  # the CLI's: (run, link, console, trials, replay) -> status
 
 
@@ -207,7 +209,7 @@ def fly_run(
     _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
     sitl = None
-    lockstep = bool(mission.vehicle.lockstep)
+    lockstep = mission.vehicle.lockstep  # None: the link measures the vehicle's clock
     try:
         if url == "sitl":
             # Lockstep playback pace: pymavlink keeps up with 3000 steps/s on loopback (a
@@ -227,7 +229,10 @@ def fly_run(
             lockstep=lockstep,
             sample_time_s=mission.sample_time_s,
             link_timeout_s=mission.vehicle.link_timeout_s,
+            gcs_ids=(mission.vehicle.gcs_system_id, mission.vehicle.gcs_component_id),
         )
+        if sitl is None:  # a link others may share: hear their heartbeats before starting
+            link.id_clash_listen_s = ID_CLASH_LISTEN_S
         try:
             console.status.phase("connecting", url=url)
             info = link.connect(mission.vehicle.connect_timeout_s)
@@ -235,7 +240,7 @@ def fly_run(
             if not quiet:
                 console.say(
                     f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
-                    f"{mission.vehicle.transport}{', lockstep' if lockstep else ''}"
+                    f"{mission.vehicle.transport}{', lockstep' if link.lockstep else ''}"
                 )
             v = mission.vehicle
             started = link.prepare(v.start, v.takeoff_altitude_m, mission.sample_time_s)

@@ -17,6 +17,7 @@ import numpy as np
 from gcs_ilc.errors import LinkError
 from gcs_ilc.link import profiles
 from gcs_ilc.link.base import VehicleInfo
+from gcs_ilc.link.clock_rate import ClockRateProbe
 from gcs_ilc.link.mav import (
     HEARD_WITHIN_S,
     HEARTBEAT_PERIOD_S,
@@ -71,7 +72,7 @@ class _VehicleState:
 IDEAL_UID = 0x5157_4D4F_434B_0001  # sitl-mock's ideal vehicle (AUTOPILOT_VERSION.uid)
 
 
-class ConnectionService:
+class ConnectionService(ClockRateProbe):
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
     # ------------------------------------------------------------------ backend boundary
@@ -127,6 +128,8 @@ class ConnectionService:
                     continue
                 kind = msg.get_type()
                 if kind == "BAD_DATA":
+                    if "signature" in str(getattr(msg, "reason", "")):
+                        self._refused_signatures += 1  # unsigned, or signed with another key
                     continue
                 msg._rx_mono = time.monotonic()
                 tlog = self._tlog
@@ -140,6 +143,8 @@ class ConnectionService:
     def _dispatch(self, msg, kind):
         st = self._state
         src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT" and src == self._source and msg.type == mavlink.MAV_TYPE_GCS:
+            self._id_clash = self._id_clash or src  # another ground station with our ids
         if kind == "HEARTBEAT" and st.system_id and src == (st.system_id, st.component_id):
             with self._state_lock:
                 st.custom_mode = msg.custom_mode
@@ -149,6 +154,8 @@ class ConnectionService:
                 st.heartbeats += 1
         if st.system_id and src[0] != st.system_id:
             return
+        if kind == "ATTITUDE":
+            self._latest_yaw_rad = msg.yaw  # the live status's heading (fly_trial's progress)
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
@@ -240,9 +247,24 @@ class ConnectionService:
         after = any(t < h <= t + HEARD_WITHIN_S for h in times)
         return before and after
 
+    def _id_clash_problem(self) -> str | None:
+        """Another ground station heard on the link with our system and component ids."""
+        if not self._id_clash:
+            return None
+        sysid, compid = self._id_clash
+        return (
+            f"another ground station (HEARTBEAT type GCS) is on the link with our MAVLink ids "
+            f"{sysid}/{compid}: the vehicle cannot tell its commands and ours apart; give "
+            "gcs-ilc ids no other station uses (vehicle.gcs_system_id, "
+            "vehicle.gcs_component_id)"
+        )
+
     def _require_link(self, what: str):
         if self._conn is None or self.info is None:
             raise LinkError(f"{what}: not connected (call connect() first)")
+        clash = self._id_clash_problem()
+        if clash:
+            raise LinkError(clash)
         gone = self._link_gone()
         if gone:
             raise LinkError(f"{what}: {gone}")
@@ -252,6 +274,7 @@ class ConnectionService:
         """Wait for an autopilot HEARTBEAT, read AUTOPILOT_VERSION, check MISSION_INT (upload)."""
         if self._conn is None:
             self._open()
+            self._opened_at = time.monotonic()
             self._stop.clear()
             with self._subscribe("HEARTBEAT") as q:
                 for target in (self._reader, self._heartbeat_loop):
@@ -281,6 +304,10 @@ class ConnectionService:
                 f"autopilot, got autopilot {hb.autopilot}"
             )
         version = self._request_autopilot_version()
+        if version is None:
+            signing = self._signing_problem()
+            if signing:
+                raise LinkError(f"vehicle {src[0]}/{src[1]} on {self.url}: {signing}")
         self.capabilities = None if version is None else int(version.capabilities)
         self.profile = self._choose_profile(hb.autopilot, version)
         description = ""
@@ -294,6 +321,7 @@ class ConnectionService:
         else:
             has_int = False
         self._check_transport(*src)
+        self._find_clock()
         if self.transport == "upload" and not has_int:
             why = (
                 "did not send AUTOPILOT_VERSION"
@@ -304,6 +332,7 @@ class ConnectionService:
                 f"vehicle {src[0]}/{src[1]} {why}: the upload transport needs "
                 "MISSION_ITEM_INT; use transport 'stream'"
             )
+        self._listen_for_id_clash()
         self.info = VehicleInfo(
             system_id=src[0],
             component_id=src[1],
@@ -311,6 +340,18 @@ class ConnectionService:
             description=description,
         )
         return self.info
+
+    def _listen_for_id_clash(self) -> None:
+        """Refuse to start when another ground station uses our ids: listen until
+        ``id_clash_listen_s`` after the link opened (a ground station sends a heartbeat at
+        1 Hz), then LinkError if one was heard. The reader keeps listening afterwards
+        (``_require_link``)."""
+        until = getattr(self, "_opened_at", 0.0) + self.id_clash_listen_s
+        while not self._id_clash and time.monotonic() < until:
+            time.sleep(0.05)
+        clash = self._id_clash_problem()
+        if clash:
+            raise LinkError(clash)
 
     @staticmethod
     def _choose_profile(autopilot: int, version) -> profiles.AutopilotProfile:
@@ -338,9 +379,39 @@ class ConnectionService:
             if msg is None:
                 if self._reader_error is not None:
                     raise LinkError(f"no vehicle on {self.url}: {self._reader_error}")
+                signing = self._signing_problem()
+                if signing:
+                    raise LinkError(f"no vehicle heartbeat accepted on {self.url}: {signing}")
                 raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
             if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 return msg
+
+    def _signing_problem(self) -> str | None:
+        """Why the vehicle's messages and our signing setup do not meet, from what was received
+        (pymavlink's counters of signed frames; None when nothing says so)."""
+        signing = getattr(getattr(self._conn, "mav", None), "signing", None)
+        if signing is None:
+            return None
+        if self._signing_key is None:
+            if signing.sig_count:
+                return (
+                    "the vehicle signs with a key you do not have (its messages carry MAVLink 2 "
+                    "signatures, and it ignores our unsigned commands); set "
+                    "vehicle.signing_key_file or vehicle.signing_key_env to its key"
+                )
+            return None
+        if signing.badsig_count and not signing.goodsig_count:
+            return (
+                f"the vehicle signs with a different key ({signing.badsig_count} signed "
+                "messages failed the check with vehicle.signing_key_file / signing_key_env)"
+            )
+        if self._refused_signatures and not signing.sig_count:
+            return (
+                f"the vehicle does not sign its messages ({self._refused_signatures} unsigned "
+                "messages refused), but a signing key is set: set up signing on the vehicle, "
+                "or fly without a key"
+            )
+        return None
 
     def _note_mode(self, custom_mode: int):
         self._mode_set, self._mode_set_at = custom_mode, time.monotonic()

@@ -31,7 +31,7 @@ from collections import deque
 import numpy as np
 
 from gcs_ilc.errors import PilotTookOver
-from gcs_ilc.link import profiles
+from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
 from gcs_ilc.link.clock import VehicleClock
 from gcs_ilc.link.commands import CommandService
@@ -72,7 +72,7 @@ class PymavlinkLink(
         url: str,
         transport: str = "upload",
         signing_key: bytes | None = None,
-        lockstep: bool = False,
+        lockstep: bool | None = False,
         sample_time_s: float = 0.1,
         source_system: int = 255,
         source_component: int = 190,
@@ -88,6 +88,8 @@ class PymavlinkLink(
         self.url = url
         self.transport = transport
         self.lockstep = bool(lockstep)
+        self._clock_from_vehicle = lockstep is None  # measured at connect (clock_rate.py)
+        self.clock_rate = None
         self.sample_time_s = float(sample_time_s)
         self.verify = verify
         self.link_timeout_s = float(link_timeout_s)
@@ -101,6 +103,10 @@ class PymavlinkLink(
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._reader_error: BaseException | None = None
+        self._latest_yaw_rad: float | None = None  # the last ATTITUDE.yaw (reader thread)
+        self._refused_signatures = 0  # frames our signing check refused (reader thread)
+        self._id_clash: tuple[int, int] | None = None  # a GCS heartbeat with our ids, heard
+        self.id_clash_listen_s = 0.0  # connect listens this long after opening (flight.py)
         self._tlog: TlogWriter | None = None
         self._verified_items: list | None = None
         self._last_step_ms: int | None = None
@@ -127,6 +133,16 @@ class PymavlinkLink(
         return f"PymavlinkLink({self.url!r}, transport={self.transport!r}, {signed})"
 
     # ------------------------------------------------------------------ trials
+    def _with_heading(self, progress):
+        """``progress(done, total)`` as the transports call it, plus the latest heading the
+        vehicle reported (ATTITUDE.yaw, wrapped degrees; None before any)."""
+
+        def report(done, total):
+            yaw = self._latest_yaw_rad
+            progress(done, total, None if yaw is None else wire.yaw_rad_to_heading_deg(yaw))
+
+        return report
+
     def fly_trial(
         self,
         commands_deg: np.ndarray,
@@ -146,6 +162,8 @@ class PymavlinkLink(
             "pilot_took_over": False,
         }
         start = time.monotonic()
+        if progress is not None:
+            progress = self._with_heading(progress)
         try:
             if self.transport == "upload":
                 record = self._fly_upload(commands, stats, progress)
