@@ -66,6 +66,8 @@ DESCRIPTIONS = {
     "vehicle.connection": "sitl (start the embedded sitl-mock) or a connection URL",
     "vehicle.backend": "pymavlink | mavsdk (mavsdk needs the gcs-ilc[mavsdk] extra)",
     "vehicle.transport": "upload (onboard playback) | stream (setpoints from the ground)",
+    "vehicle.player": "who plays an upload: auto (from the autopilot: ArduPilot the Lua player, "
+    "PX4 the companion, sitl-mock's ideal vehicle its built-in one) | lua | companion | none",
     "vehicle.signing_key_file": "MAVLink 2 signing key file (64 hex characters); none: unsigned",
     "vehicle.signing_key_env": "or an environment variable holding the key",
     "vehicle.rest_tolerance_deg": "at rest when the heading changes by less than this per sample",

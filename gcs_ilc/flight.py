@@ -227,6 +227,7 @@ def fly_run(
             lockstep=lockstep,
             sample_time_s=mission.sample_time_s,
             link_timeout_s=mission.vehicle.link_timeout_s,
+            player=mission.vehicle.player,
         )
         try:
             console.status.phase("connecting", url=url)

@@ -55,6 +55,7 @@ CONVERGENCE_RULES = ("paper", "plateau", "averaged")
 BACKENDS = ("pymavlink", "mavsdk")
 TRANSPORTS = ("upload", "stream")
 STARTS = ("airborne", "takeoff")
+PLAYERS = ("auto", "lua", "companion", "none")  # who plays an upload (gcs_ilc/link/players.py)
 AUTOPILOTS = ("ideal", "px4", "ardupilot")
 GRID_TOLERANCE = 1e-9  # |t/Ts - round(t/Ts)| below this counts as on the sample grid
 MAX_SAMPLES = 1_000_000
@@ -199,6 +200,7 @@ class VehicleSpec:
     connection: str = "sitl"
     backend: str = "pymavlink"
     transport: str = "upload"
+    player: str = "auto"
     signing_key_file: Path | None = None
     signing_key_env: str | None = None
     rest_tolerance_deg: float = 0.05
@@ -1251,6 +1253,7 @@ class _Checker:
             "connection",
             "backend",
             "transport",
+            "player",
             "signing_key_file",
             "signing_key_env",
             "rest_tolerance_deg",
@@ -1278,6 +1281,7 @@ class _Checker:
         )
         backend = g(m, path, "backend", "pymavlink", self.choice, BACKENDS)
         transport = g(m, path, "transport", "upload", self.choice, TRANSPORTS)
+        player = g(m, path, "player", "auto", self.choice, PLAYERS)
         key_file = None
         if m.get("signing_key_file") is not None:
             key_file = _MISSING
@@ -1331,13 +1335,14 @@ class _Checker:
             )
             takeoff_alt = _MISSING
         land = g(m, path, "land_at_end", False, self.boolean)
-        vals = (conn, backend, transport, tol, samples, rest_to, conn_to, link_to, retries)
+        vals = (conn, backend, transport, player, tol, samples, rest_to, conn_to, link_to, retries)
         if None in vals + (start, land) or _MISSING in (key_file, key_env, lockstep, takeoff_alt):
             return None
         return VehicleSpec(
             connection=conn,
             backend=backend,
             transport=transport,
+            player=player,
             signing_key_file=key_file,
             signing_key_env=key_env,
             rest_tolerance_deg=tol,
@@ -1557,6 +1562,7 @@ def mission_to_yaml(mission: Mission) -> str:
             "connection": v.connection,
             "backend": v.backend,
             "transport": v.transport,
+            "player": v.player,
             "signing_key_file": None if v.signing_key_file is None else str(v.signing_key_file),
             "signing_key_env": v.signing_key_env,
             "rest_tolerance_deg": v.rest_tolerance_deg,

@@ -76,6 +76,14 @@ class ArduPilot(Autopilot):
 
             self.script = PersonalityScript(self.cfg.lua_script, self)
 
+    def _script_due_us(self):
+        if self.script is None or self.script.script.next_run_ms is None:
+            return math.inf
+        return max(self.script.script.next_run_ms * 1000, self.t_us)
+
+    def _run_script(self):
+        self.script.tick()
+
     def default_params(self):
         limit = self.cfg.yaw_rate_limit_deg_s
         return {
@@ -368,8 +376,6 @@ class ArduPilot(Autopilot):
             self._disarm("landed")
 
     def _timers(self):
-        if self.script is not None:
-            self.script.tick()
         t = self.t_us
         delay = self.param("DISARM_DELAY")
         if self.armed and not self.flying and delay > 0 and self.landed_since_us is not None:

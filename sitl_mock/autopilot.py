@@ -235,11 +235,14 @@ class Autopilot:
     def advance_to(self, t_end_us: int) -> None:
         """Run the inner loop over [now, t_end_us): P(z) grid instants and 400 Hz ticks."""
         while True:
-            te = min(self._next_plant_us, self._next_tick_us)
+            script_us = self._script_due_us()
+            te = min(self._next_plant_us, self._next_tick_us, script_us)
             if te >= t_end_us:
                 break
             self.t_us = te
-            if te == self._next_plant_us:
+            if te == script_us:
+                self._run_script()  # before a plant instant at the same time: in force there
+            elif te == self._next_plant_us:
                 self._plant_instant()
                 self._next_plant_us += self.sample_us
             else:
@@ -255,7 +258,16 @@ class Autopilot:
 
     def next_event_us(self) -> int:
         """Vehicle time of the next thing that sends something (real-time wake-up)."""
-        return min(self._next_plant_us, self._next_tick_us)
+        return min(self._next_plant_us, self._next_tick_us, self._script_due_us())
+
+    def _script_due_us(self) -> float:
+        """Vehicle time (us) of the next onboard-script run (ardupilot ``--lua-script``), else
+        inf. The scripting thread sleeps until its next script is due, independent of the
+        main loop (AP_Scripting lua_scripts.cpp ``run``)."""
+        return math.inf
+
+    def _run_script(self) -> None:
+        """Run the onboard script due now (see ``_script_due_us``)."""
 
     def tick(self, now: float) -> None:
         """Wall-clock duties: heartbeat, mission-protocol retries."""

@@ -65,6 +65,7 @@ def open_link(
     lockstep: bool = False,
     sample_time_s: float = 0.1,
     link_timeout_s: float = 30.0,
+    player: str = "auto",
 ) -> VehicleLink:
     """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
 
@@ -90,6 +91,7 @@ def open_link(
             lockstep=lockstep,
             sample_time_s=sample_time_s,
             link_timeout_s=link_timeout_s,
+            player=player,
         )
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 

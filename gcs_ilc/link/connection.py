@@ -320,16 +320,10 @@ class ConnectionService:
         return profiles.choose_profile(autopilot, ideal=ideal)
 
     def _check_transport(self, system_id: int, component_id: int) -> None:
-        """The upload transport needs an onboard player: refuse it for a real autopilot before
-        anything is flown."""
-        p = self.profile
-        if self.transport == "upload" and not p.has_player:
-            firmware = {"px4": "PX4", "ardupilot": "ArduPilot"}.get(p.name, p.name)
-            raise LinkError(
-                f"vehicle {system_id}/{component_id} is {firmware}: the upload transport is not "
-                f"available for {firmware} yet (it needs an onboard player to run the trial on "
-                "the vehicle); use vehicle.transport: stream"
-            )
+        """The upload transport needs an onboard player: choose it and check it answers before
+        anything is flown (``players.py``)."""
+        if self.transport == "upload":
+            self._check_player(system_id, component_id)
 
     def _wait_vehicle_heartbeat(self, q, timeout_s):
         deadline = time.monotonic() + timeout_s

@@ -171,6 +171,7 @@ class _RawUdp:
 
 
 class MavsdkLink(PymavlinkLink):
+    _players_supported = False  # the onboard players' protocol is spoken by the pymavlink link
     """A PX4 vehicle through MAVSDK; URLs in MAVSDK's form (``udpout://127.0.0.1:14540``)."""
 
     # MavlinkDirect hands every message over as JSON: at 100 Hz ATTITUDE it fell behind

@@ -44,9 +44,11 @@ def item_tuple(m, system_id: int, component_id: int) -> tuple:
 class MissionTransferService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
-    def upload_mission(self, items) -> dict:
-        """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats."""
+    def upload_mission(self, items, target_component: int | None = None) -> dict:
+        """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats.
+        ``target_component``: another component than the autopilot's (a companion's)."""
         st = self._state
+        comp = st.component_id if target_component is None else target_component
         n = len(items)
         t_start = time.monotonic()
         resent = 0
@@ -54,7 +56,7 @@ class MissionTransferService:
             last_sent = (
                 "mission_count",
                 st.system_id,
-                st.component_id,
+                comp,
                 n,
                 mavlink.MAV_MISSION_TYPE_MISSION,
                 0,
@@ -98,10 +100,11 @@ class MissionTransferService:
                 self._send(*last_sent)
         return {"upload_s": time.monotonic() - t_start, "upload_resent": resent}
 
-    def download_mission(self) -> list:
+    def download_mission(self, target_component: int | None = None) -> list:
         """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in
         the order of :meth:`_items`."""
         st = self._state
+        comp = st.component_id if target_component is None else target_component
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
 
             def ask(request, accept):
@@ -119,19 +122,17 @@ class MissionTransferService:
 
             mt = mavlink.MAV_MISSION_TYPE_MISSION
             count = ask(
-                ("mission_request_list", st.system_id, st.component_id, mt),
+                ("mission_request_list", st.system_id, comp, mt),
                 lambda m: m.get_type() == "MISSION_COUNT" and getattr(m, "mission_type", 0) == mt,
             ).count
             items = []
             for seq in range(count):
                 m = ask(
-                    ("mission_request_int", st.system_id, st.component_id, seq, mt),
+                    ("mission_request_int", st.system_id, comp, seq, mt),
                     lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
                 )
-                items.append(item_tuple(m, st.system_id, st.component_id))
-            self._send(
-                "mission_ack", st.system_id, st.component_id, mavlink.MAV_MISSION_ACCEPTED, mt, 0
-            )
+                items.append(item_tuple(m, st.system_id, comp))
+            self._send("mission_ack", st.system_id, comp, mavlink.MAV_MISSION_ACCEPTED, mt, 0)
         return items
 
     @staticmethod

@@ -8,6 +8,7 @@
 * ``commands.py``: COMMAND_LONG with retries and ACKs, modes in the profile's encoding, arming;
 * ``mission_transfer.py``: the mission protocol both ways, with verification;
 * ``upload.py``: the upload transport (the ideal vehicle's onboard player);
+* ``players.py``: the upload transport on PX4 / ArduPilot (the companion and Lua players);
 * ``offboard.py``: the ideal vehicle's setpoint stream, lockstep stepping, resting;
 * ``telemetry.py``: the ideal vehicle's per-step reports on the trial's grid, echo checks;
 * ``clock.py``, ``flight_ops.py``, ``real_stream.py``: a real autopilot's clock (TIMESYNC),
@@ -46,6 +47,7 @@ from gcs_ilc.link.mav import (
 )
 from gcs_ilc.link.mission_transfer import MissionTransferService, item_tuple  # noqa: F401
 from gcs_ilc.link.offboard import OffboardStream
+from gcs_ilc.link.players import PlayerTransport
 from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.link.telemetry import TelemetryService, _Steps, build_record  # noqa: F401
 from gcs_ilc.link.tlog import TlogWriter
@@ -57,6 +59,7 @@ class PymavlinkLink(
     CommandService,
     MissionTransferService,
     UploadTransport,
+    PlayerTransport,
     OffboardStream,
     RealStream,
     FlightOps,
@@ -78,6 +81,7 @@ class PymavlinkLink(
         source_component: int = 190,
         verify: str = "changed",
         link_timeout_s: float = GIVE_UP_S,
+        player: str = "auto",
     ):
         if transport not in ("upload", "stream"):
             raise ValueError(f"transport: expected 'upload' or 'stream', got {transport!r}")
@@ -87,6 +91,7 @@ class PymavlinkLink(
             raise ValueError(f"signing key: expected 32 bytes, got {len(signing_key)}")
         self.url = url
         self.transport = transport
+        self.player = player
         self.lockstep = bool(lockstep)
         self.sample_time_s = float(sample_time_s)
         self.verify = verify
@@ -147,7 +152,9 @@ class PymavlinkLink(
         }
         start = time.monotonic()
         try:
-            if self.transport == "upload":
+            if self.transport == "upload" and self.profile.real:
+                record = self._fly_player(commands, stats, progress)
+            elif self.transport == "upload":
                 record = self._fly_upload(commands, stats, progress)
             else:
                 record = self._fly_stream(commands, stats, progress)

@@ -37,6 +37,20 @@ def add_parsers(sub) -> None:
         help="autopilot silent this long: the trial stops (default 1.0)",
     )
     sp.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+    sp.add_argument(
+        "--gcs-loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="test fault: lose each ground-link frame, either way, with probability P",
+    )
+    sp.add_argument(
+        "--gcs-outage",
+        default=None,
+        metavar="START_S,DURATION_S",
+        help="test fault: lose the ground link for DURATION_S seconds, START_S after the first "
+        "trial started",
+    )
 
 
 def script_text() -> str:
@@ -58,8 +72,32 @@ def cmd_onboard_script(args) -> int:
 def cmd_onboard(args) -> int:
     from gcs_ilc.onboard.companion import run_companion
 
+    outage = None
+    if args.gcs_outage is not None:
+        try:
+            outage = tuple(float(x) for x in args.gcs_outage.split(","))
+            if len(outage) != 2 or min(outage) < 0:
+                raise ValueError
+        except ValueError:
+            print(
+                f"gcs-ilc onboard: --gcs-outage: expected START_S,DURATION_S (two numbers >= 0),"
+                f" got {args.gcs_outage!r}",
+                file=sys.stderr,
+            )
+            return 2
+    if not 0.0 <= args.gcs_loss < 1.0:
+        print(
+            f"gcs-ilc onboard: --gcs-loss: expected a probability in [0, 1), got {args.gcs_loss}",
+            file=sys.stderr,
+        )
+        return 2
     return run_companion(
-        args.autopilot, args.gcs, autopilot_timeout_s=args.autopilot_timeout_s, quiet=args.quiet
+        args.autopilot,
+        args.gcs,
+        autopilot_timeout_s=args.autopilot_timeout_s,
+        quiet=args.quiet,
+        gcs_loss=args.gcs_loss,
+        gcs_outage=outage,
     )
 
 

@@ -97,6 +97,10 @@ class Companion:
         self.k = 0
         self.sent_ms: list[int] = []  # per-sample send times, autopilot clock
         self.last_trial: tuple[int, int, list[int]] | None = None  # id, t0 ms, send times
+        self.attitude: list[tuple[int, float]] = []  # the autopilot's ATTITUDE of the trial
+        self.last_attitude: list[tuple[int, float]] = []
+        self.last_end = (0, 0)  # samples flown, stop reason (0: done)
+        self.faults = None  # a test's ground-link faults (_GroundFaults)
         self.offset_ns: float | None = None  # autopilot time - local monotonic time
         self.best_rtt_ns = math.inf
         self.next_timesync = 0.0
@@ -130,6 +134,8 @@ class Companion:
                 if msg is None:
                     break
                 if msg.get_type() == "BAD_DATA":
+                    continue
+                if side == "gcs" and self.faults is not None and self.faults.drop(clock()):
                     continue
                 self._route(msg, side, clock())
         self._tick(clock())
@@ -207,6 +213,8 @@ class Companion:
             v.position, v.position_at = (msg.x, msg.y, msg.z), now
         elif kind == "ATTITUDE":
             v.yaw_rad, v.yaw_at = msg.yaw, now
+            if self.state == "running":
+                self.attitude.append((int(msg.time_boot_ms), float(msg.yaw)))
         elif kind == "TIMESYNC" and msg.tc1 != 0:
             self._on_timesync(msg, now)
 
@@ -369,6 +377,12 @@ class Companion:
             self._named(now, "ilc_start", trial_id, stamp_ms=t0_ms)
             for k, ms in enumerate(sent):
                 self._named(now, "ilc_k", k, stamp_ms=ms)
+            for ms, yaw in self.last_attitude:  # the autopilot's ATTITUDE.yaw, as it sent it
+                self._named(now, "ilc_att", yaw, stamp_ms=ms)
+            flown, why = self.last_end
+            self._named(now, "ilc_n", flown)
+            self._named(now, "ilc_why", why)
+            self._named(now, "ilc_rse", trial_id)
         else:
             self._ack(peer, msg.command, 3, 0)  # MAV_RESULT_UNSUPPORTED
 
@@ -439,6 +453,9 @@ class Companion:
         v = self.vehicle
         if v.custom_mode == PX4_OFFBOARD:
             self.state, self.t0, self.k = "running", now, 0
+            self.attitude = []
+            if self.faults is not None:
+                self.faults.trial_started(now)
             self._named(now, "ilc_start", self.trial.trial_id)
             return
         if now > self.preroll_until or v.custom_mode != PX4_AUTO_LOITER:
@@ -467,7 +484,9 @@ class Companion:
         self._named(now, "ilc_k", self.k, stamp_ms=sent)
         self.k += 1
         if self.k >= len(self.trial.headings_deg):
-            self.last_trial = (self.trial.trial_id, self.sent_ms[0], list(self.sent_ms))
+            self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
+            self.last_attitude = self.attitude
+            self.last_end = (self.k, 0)
             self._named(now, "ilc_done", self.trial.trial_id)
             self._text(f"trial {self.trial.trial_id} done")
             self.state = "idle"
@@ -481,12 +500,47 @@ class Companion:
 
     def _stop(self, reason: int, now: float, hold: bool) -> None:
         if self.state == "running" and self.sent_ms:
-            self.last_trial = (self.trial.trial_id, self.sent_ms[0], list(self.sent_ms))
+            self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
+            self.last_attitude = self.attitude
+            self.last_end = (self.k, reason)
         self.state = "idle"
         if hold and self.vehicle.custom_mode == PX4_OFFBOARD:
             self._hold()
         self._named(now, "ilc_stop", reason)
         self._text(f"stopped at sample {self.k}: reason {reason}")
+
+
+class _GroundFaults:
+    """Test faults on the ground link (``--gcs-loss``, ``--gcs-outage``): each frame either way
+    lost with probability ``loss``; everything lost for ``outage[1]`` s from ``outage[0]`` s
+    after the first trial started."""
+
+    def __init__(self, loss: float = 0.0, outage=None, seed: int = 1):
+        import random
+
+        self.loss, self.outage = float(loss), outage
+        self.rng = random.Random(seed)
+        self.window = None
+        self.dropped = 0
+
+    def trial_started(self, now: float) -> None:
+        if self.outage is not None and self.window is None:
+            self.window = (now + self.outage[0], now + self.outage[0] + self.outage[1])
+
+    def drop(self, now: float) -> bool:
+        w = self.window
+        lost = (w is not None and w[0] <= now < w[1]) or self.rng.random() < self.loss
+        self.dropped += lost
+        return lost
+
+    def wrap(self, conn) -> None:
+        raw = conn.write
+
+        def write(buf, _raw=raw):
+            if not self.drop(time.monotonic()):
+                _raw(buf)
+
+        conn.write = write
 
 
 def _bound_url(conn, url: str) -> str:
@@ -496,8 +550,16 @@ def _bound_url(conn, url: str) -> str:
     return url
 
 
-def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, quiet=False) -> int:
-    """Run until SIGTERM/SIGINT; exit status 0, or 2 on a URL pymavlink cannot open."""
+def run_companion(
+    autopilot_url: str,
+    gcs_url: str,
+    autopilot_timeout_s=1.0,
+    quiet=False,
+    gcs_loss: float = 0.0,
+    gcs_outage=None,
+) -> int:
+    """Run until SIGTERM/SIGINT; exit status 0, or 2 on a URL pymavlink cannot open.
+    ``gcs_loss`` / ``gcs_outage`` (start_s, duration_s): test faults on the ground link."""
     from pymavlink import mavutil
 
     os.environ.setdefault("MAVLINK20", "1")
@@ -542,6 +604,9 @@ def run_companion(autopilot_url: str, gcs_url: str, autopilot_timeout_s=1.0, qui
         flush=True,
     )
     comp = Companion(ap, gcs, autopilot_timeout_s, log)
+    if gcs_loss or gcs_outage:
+        comp.faults = _GroundFaults(gcs_loss, gcs_outage)
+        comp.faults.wrap(gcs)
     # udpout links start talking so that a udpin peer learns where we are
     ap.mav.heartbeat_send(18, 8, 0, 0, 4)
     try:

@@ -7,7 +7,12 @@
 --            seq 2+j carries samples 3j..3j+2 in param2..param4 (degrees), param1 = j.
 --   start  : SCR_USER1 set to the header's trial id (any other change aborts a trial).
 --   reports: NAMED_VALUE_FLOAT ilc_ver (idle, 1 Hz), ilc_start, ilc_k (one per commanded
---            sample, stamped by the autopilot at send time), ilc_done, ilc_stop, ilc_rej.
+--            sample, stamped by the autopilot at send time), ilc_y (the AHRS yaw in radians
+--            read just before commanding sample k, same stamp), ilc_done, ilc_stop, ilc_rej.
+--   again  : SCR_USER2 changed to v >= 1 while idle re-sends the last trial's record from
+--            sample (v - 1) % 65536: ilc_rs (trial id), ilc_t0h / ilc_t0l (t0 = h * 65536 + l
+--            ms), ilc_n (samples flown), ilc_why (0 done, else the stop reason), then per
+--            sample c<k> (command time - t0, ms) and y<k> (yaw, rad), then ilc_rse (trial id).
 -- It never commands outside GUIDED and stops (holding the hover point) on any anomaly.
 
 local VERSION = 1
@@ -18,6 +23,8 @@ local ITEMS_PER_RUN = 20       -- keeps one run far below SCR_VM_I_COUNT
 local IDLE_MS = 100
 local VERSION_EVERY_MS = 1000
 local START_PARAM = "SCR_USER1"
+local AGAIN_PARAM = "SCR_USER2"
+local AGAIN_PER_RUN, AGAIN_EVERY_MS = 2, 20  -- 4 reports per 20 ms: ~6 kB/s on the link
 
 -- reasons carried by ilc_rej / ilc_stop
 local R_MODE, R_DISARMED, R_LANDED, R_NO_POS = 1, 2, 3, 4
@@ -29,8 +36,11 @@ local REASON_TEXT = {
   [R_LATE] = "missed a sample deadline", [R_ABORT] = "aborted by SCR_USER1",
 }
 
-local state = "idle"          -- idle | loading | running
+local state = "idle"          -- idle | loading | running | again
 local last_start_value = param:get(START_PARAM) or 0
+local last_again_value = param:get(AGAIN_PARAM) or 0
+local record = nil            -- the last trial: {id, t0, n, why, c = {}, y = {}}
+local again = 0               -- next sample to re-send
 local last_version_ms = -VERSION_EVERY_MS
 local trial = nil             -- {id, n, ts_ms, headings, next_item}
 local hover = nil             -- Vector3f, NED from the EKF origin (m)
@@ -68,7 +78,32 @@ local function stop(reason)
   hold()
   gcs:send_named_float("ilc_stop", reason)
   say(4, string.format("stopped at sample %d: %s", k, REASON_TEXT[reason]))
+  if state == "running" and record ~= nil then record.n, record.why = k, reason end
   state, trial = "idle", nil
+end
+
+-- re-send part of the last trial's record; true when all of it went out
+local function send_again()
+  if again == -1 then
+    gcs:send_named_float("ilc_rs", record.id)
+    gcs:send_named_float("ilc_t0h", record.t0 // 65536)
+    gcs:send_named_float("ilc_t0l", record.t0 % 65536)
+    gcs:send_named_float("ilc_n", record.n)
+    gcs:send_named_float("ilc_why", record.why)
+    again = record.from
+    return false
+  end
+  local last = math.min(record.n - 1, again + AGAIN_PER_RUN - 1)
+  for j = again, last do
+    gcs:send_named_float("c" .. j, record.c[j])
+    gcs:send_named_float("y" .. j, record.y[j])
+  end
+  again = last + 1
+  if again >= record.n then
+    gcs:send_named_float("ilc_rse", record.id)
+    return true
+  end
+  return false
 end
 
 local function read_header(id)
@@ -129,6 +164,23 @@ local function update()
   local value = param:get(START_PARAM) or 0
   local changed = value ~= last_start_value
   last_start_value = value
+  local again_value = param:get(AGAIN_PARAM) or 0
+  local again_asked = again_value ~= last_again_value and again_value >= 1
+  last_again_value = again_value
+
+  if state == "again" then
+    if changed then state = "idle" else
+      if send_again() then state = "idle"; return update, IDLE_MS end
+      return update, AGAIN_EVERY_MS
+    end
+  end
+
+  if state == "idle" and not changed and again_asked and record ~= nil then
+    record.from = math.floor(again_value - 1) % 65536
+    again, state = -1, "again"
+    send_again()
+    return update, AGAIN_EVERY_MS
+  end
 
   if state == "idle" then
     if changed and value > 0 then
@@ -159,6 +211,7 @@ local function update()
     hover = ahrs:get_relative_position_NED_origin()
     if hover == nil then refuse(R_NO_POS); return update, IDLE_MS end
     t0_ms, k, state = now_ms(), 0, "running"
+    record = {id = trial.id, t0 = t0_ms, n = 0, why = 0, c = {}, y = {}}
     gcs:send_named_float("ilc_start", trial.id)
   end
 
@@ -170,9 +223,13 @@ local function update()
     stop(R_LATE); return update, IDLE_MS
   end
   if now >= t0_ms + k * trial.ts_ms then
+    local yaw = ahrs:get_yaw()
     if not command(k) then stop(R_REFUSED); return update, IDLE_MS end
     gcs:send_named_float("ilc_k", k)
+    gcs:send_named_float("ilc_y", yaw)
+    record.c[k], record.y[k] = now - t0_ms, yaw
     k = k + 1
+    record.n = k
     if k >= trial.n then
       gcs:send_named_float("ilc_done", trial.id)
       say(6, string.format("trial %d done, %d samples", trial.id, trial.n))
