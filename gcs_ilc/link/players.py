@@ -23,7 +23,6 @@ TIMESYNC requests while the player flies. The companion needs real time.
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -229,7 +228,8 @@ class PlayerTransport:
         if kind == "companion" and self.lockstep:
             raise LinkError(
                 f"{who}: the companion player runs in real time, not against a lockstep "
-                "vehicle (vehicle.lockstep: false); nothing was flown"
+                "vehicle (vehicle.lockstep: false), or use vehicle.transport: stream; nothing "
+                "was flown"
             )
         comp = self._player_component()
         version = self._wait_player_version(system_id, comp)
@@ -337,7 +337,9 @@ class PlayerTransport:
         want = [key(i) for i in items[skip:]]
         have = [key(i) for i in got[skip:]]
         if len(got) != len(items):
-            raise LinkError(f"trial verify: the vehicle holds {len(got)} items, uploaded {len(items)}")
+            raise LinkError(
+                f"trial verify: the vehicle holds {len(got)} items, uploaded {len(items)}"
+            )
         if want != have:
             k = next(j for j in range(len(want)) if want[j] != have[j])
             raise LinkError(
@@ -347,9 +349,7 @@ class PlayerTransport:
     def _set_player_param(self, q, name: str, value: float, rec, tries: int = 10) -> None:
         st = self._state
         for _ in range(tries):
-            self._send(
-                "param_set", st.system_id, 1, name.encode(), float(value), PARAM_TYPE_REAL32
-            )
+            self._send("param_set", st.system_id, 1, name.encode(), float(value), PARAM_TYPE_REAL32)
             end = time.monotonic() + max(0.1, self._mission_timeout())
             while (msg := self._get(q, end - time.monotonic())) is not None:
                 if msg.get_type() == "PARAM_VALUE":
@@ -451,9 +451,7 @@ class PlayerTransport:
                     answer = self._companion_command(q, MAV_CMD_USER_1, trial_id, rec)
                     if answer != "accepted":
                         rec.refused = int(answer.split(":")[1])
-                self._player_wait(
-                    q, rec, 3.0, 10, lambda: rec.started or rec.refused is not None
-                )
+                self._player_wait(q, rec, 3.0, 10, lambda: rec.started or rec.refused is not None)
                 if rec.refused is not None or not rec.started:
                     why = protocol.REASONS.get(rec.refused, "no ilc_start")
                     what = f"{rec.refused}: {why}" if rec.refused is not None else why
@@ -537,7 +535,9 @@ class PlayerTransport:
             stats["player_command_late_ms_max"] = float(late_max)
             stats["player_command_early_ms_max"] = float(max(0.0, -min(late, default=0.0)))
             if kind == "lua":
-                pts = {rec.command_ms[k]: rec.yaw_rad[k] for k in rec.yaw_rad if k in rec.command_ms}
+                pts = {
+                    rec.command_ms[k]: rec.yaw_rad[k] for k in rec.yaw_rad if k in rec.command_ms
+                }
                 unc = STAMP_MS + AHRS_AGE_MS
                 max_gap = 1.5 * ts_ms
             else:

@@ -100,6 +100,7 @@ class Companion:
         self.attitude: list[tuple[int, float]] = []  # the autopilot's ATTITUDE of the trial
         self.last_attitude: list[tuple[int, float]] = []
         self.last_end = (0, 0)  # samples flown, stop reason (0: done)
+        self.record_until = -math.inf  # ATTITUDE kept a little past the last sample
         self.faults = None  # a test's ground-link faults (_GroundFaults)
         self.offset_ns: float | None = None  # autopilot time - local monotonic time
         self.best_rtt_ns = math.inf
@@ -200,6 +201,9 @@ class Companion:
                 v.sysid = msg.get_srcSystem()
                 for conn in (self.ap, self.gcs):
                     conn.mav.srcSystem, conn.mav.srcComponent = v.sysid, COMPANION_COMPONENT
+                    # mavutil makes a new MAVLink object from these on the first frame it
+                    # receives (auto_mavlink_version): set them too, or that one sends as 255
+                    conn.source_system, conn.source_component = v.sysid, COMPANION_COMPONENT
                 self.log(f"autopilot is system {v.sysid}")
                 self._ask_rates()
             v.custom_mode, v.armed = msg.custom_mode, bool(msg.base_mode & ARMED_FLAG)
@@ -213,7 +217,7 @@ class Companion:
             v.position, v.position_at = (msg.x, msg.y, msg.z), now
         elif kind == "ATTITUDE":
             v.yaw_rad, v.yaw_at = msg.yaw, now
-            if self.state == "running":
+            if self.state != "idle" or now < self.record_until:
                 self.attitude.append((int(msg.time_boot_ms), float(msg.yaw)))
         elif kind == "TIMESYNC" and msg.tc1 != 0:
             self._on_timesync(msg, now)
@@ -418,6 +422,7 @@ class Companion:
         fresh_yaw = v.yaw_rad is not None and now - v.yaw_at <= FRESH_S
         self.preroll_yaw = v.yaw_rad if fresh_yaw else math.radians(self.trial.headings_deg[0])
         self.state, self.preroll_until = "preroll", now + OFFBOARD_WAIT_S
+        self.attitude = []  # from the preroll on: the reports bracketing sample 0
         self.next_preroll, self.k, self.sent_ms = now + self.trial.sample_time_ms / 1000.0, 0, []
         self._setpoint(self.preroll_yaw, now)
         if v.custom_mode != PX4_OFFBOARD:
@@ -453,7 +458,6 @@ class Companion:
         v = self.vehicle
         if v.custom_mode == PX4_OFFBOARD:
             self.state, self.t0, self.k = "running", now, 0
-            self.attitude = []
             if self.faults is not None:
                 self.faults.trial_started(now)
             self._named(now, "ilc_start", self.trial.trial_id)
@@ -485,7 +489,8 @@ class Companion:
         self.k += 1
         if self.k >= len(self.trial.headings_deg):
             self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
-            self.last_attitude = self.attitude
+            self.last_attitude = self.attitude  # the same list: filled on for a while
+            self.record_until = now + 3 * self.trial.sample_time_ms / 1000.0
             self.last_end = (self.k, 0)
             self._named(now, "ilc_done", self.trial.trial_id)
             self._text(f"trial {self.trial.trial_id} done")
