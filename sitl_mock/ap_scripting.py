@@ -287,6 +287,7 @@ class LuaScript:
             self._clear,
         ) = self._lua.execute(_PRELUDE, VM_I_COUNT)
         self._mission_seen: list[StoredItem] | None = None
+        self._params_seen: dict[str, float] = {}
         self.next_run_ms = None
         self._sync()
         self._finish(*self._load(self.path.read_text(), self.path.name))
@@ -308,7 +309,9 @@ class LuaScript:
             yaw,
         )
         for name, value in v.params.items():
-            self._set_param(name, float(value))
+            if self._params_seen.get(name) != value:  # a call into Lua only for a change
+                self._set_param(name, float(value))
+                self._params_seen[name] = value
         if self._mission_seen != v.mission:
             for i, it in enumerate(v.mission):
                 self._set_item(
@@ -396,6 +399,7 @@ class PersonalityScript:
     def __init__(self, path: Path | str, autopilot):
         self.ap = autopilot
         self.vehicle = ScriptVehicle(on_target=self._target)
+        self._mission_ref = None
         self._copy_state()
         self.script = LuaScript(path, self.vehicle)
         self._flush()
@@ -411,6 +415,9 @@ class PersonalityScript:
                 v.params[name] = float(ap.param(name))
 
     def _copy_mission(self) -> None:
+        if self.ap.mission is self._mission_ref:
+            return  # an upload replaces the list: the same list is the same mission
+        self._mission_ref = self.ap.mission
         items = []
         for seq in range(self.ap.mission_count()):
             it = self.ap.format_item(seq)

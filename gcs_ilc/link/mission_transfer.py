@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -65,6 +66,8 @@ class MissionTransferService:
             tries = 0
             quiet_since = time.monotonic()
             requested = set()
+            sent_at: dict[int, float] = {}
+            absorbed = 0
             while True:
                 msg = self._get(q, self._mission_timeout())
                 if msg is None:
@@ -88,17 +91,31 @@ class MissionTransferService:
                     if msg.type == mavlink.MAV_MISSION_ACCEPTED:
                         continue  # an ACK for an older transfer
                     raise VehicleRefused("mission upload", _mission_result_name(msg.type))
+                if msg.get_srcComponent() != comp:
+                    continue
                 seq = msg.seq
                 if not 0 <= seq < n:
                     continue
                 tries = 0
-                quiet_since = time.monotonic()
+                now = quiet_since = time.monotonic()
+                if now - sent_at.get(seq, -math.inf) < self._mission_timeout():
+                    # the answer to a request we re-sent into a slow link: the item is already
+                    # on its way. Sending it again would double every later request and item
+                    # (the vehicle answers each duplicate with a request), a storm that grows
+                    # with every timeout.
+                    absorbed += 1
+                    continue
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
+                sent_at[seq] = now
                 last_sent = ("mission_item_int", *items[seq])
                 self._send(*last_sent)
-        return {"upload_s": time.monotonic() - t_start, "upload_resent": resent}
+        return {
+            "upload_s": time.monotonic() - t_start,
+            "upload_resent": resent,
+            "upload_requests_absorbed": absorbed,
+        }
 
     def download_mission(self, target_component: int | None = None) -> list:
         """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in

@@ -233,6 +233,7 @@ class PlayerTransport:
             )
         comp = self._player_component()
         version = self._wait_player_version(system_id, comp)
+        self._vehicle_next_ms = None  # lockstep: the clock moved while we listened
         if version is None:
             if kind == "lua":
                 how = (
@@ -496,6 +497,8 @@ class PlayerTransport:
                 stats["player_resends"] = resends
             except LinkError as exc:
                 reasons.append(self._link_problem() or str(exc))
+        if self.lockstep:
+            self._vehicle_next_ms = None  # our TIMESYNC steps moved the clock: sync again
         if kind == "companion" and not stats.get("pilot_took_over"):
             self._note_mode(p.hold_mode)  # the companion hands the vehicle to Hold
         return self._player_record(commands, rec, reasons, stats)
