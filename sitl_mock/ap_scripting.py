@@ -388,12 +388,14 @@ def _wrap180(deg: float) -> float:
 class PersonalityScript:
     """A LuaScript run inside the mock's ``ardupilot`` personality (``--lua-script FILE``).
 
-    ``tick()`` is called from the personality's 400 Hz loop: it copies the vehicle's state
+    ``tick()`` is called by the personality at the script's due millisecond of the vehicle
+    clock (AP_Scripting's thread sleeps until a script is due, apart from the main loop): it
+    copies the vehicle's state
     (vehicle clock, mode, armed, flying, local position, heading, SCR_USER1..6, the stored
     mission as ``format_item`` gives it back) into the emulation, runs the script when due, and
     applies its effects: an accepted ``set_target_pos_NED`` becomes the personality's GUIDED
     position + yaw target (as ``ModeGuided`` would), NAMED_VALUE_FLOAT and STATUSTEXT go out
-    on the link. Runs are therefore quantised to the loop's 2.5 ms ticks.
+    on the link. The heading it reads is the state of the last 400 Hz tick (as AHRS).
     """
 
     def __init__(self, path: Path | str, autopilot):

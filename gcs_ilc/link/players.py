@@ -41,7 +41,7 @@ AGAIN_PARAM = "SCR_USER2"
 PRESENT_WAIT_S = 3.0  # ilc_ver is sent once a second while idle
 STAMP_MS = 1.0  # time_boot_ms is whole milliseconds
 AHRS_AGE_MS = 2.5  # the yaw a script reads is the 400 Hz main loop's last estimate
-RESEND_TRIES = 10
+RESEND_TRIES = 20
 FIRMWARE = {"px4": "PX4", "ardupilot": "ArduPilot"}
 
 
@@ -492,7 +492,7 @@ class PlayerTransport:
                         rec,
                         1.0 + 0.02 * n,
                         3 + (n - first) // 10,
-                        lambda: rec.resend_ended and rec.first_missing(n, kind, ts_ms) is None,
+                        lambda: rec.ended and rec.first_missing(n, kind, ts_ms) is None,
                     )
                 stats["player_resends"] = resends
             except LinkError as exc:

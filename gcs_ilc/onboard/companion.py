@@ -298,6 +298,8 @@ class Companion:
     def _on_mission_item(self, msg, now: float) -> None:
         up = self.upload
         if up is None:
+            if self.items and msg.seq == len(self.items) - 1:  # our final ACK was lost
+                self._mission_ack((msg.get_srcSystem(), msg.get_srcComponent()), 0)
             return
         if msg.seq != len(up.items):
             self._ask_item(now)

@@ -85,8 +85,8 @@ def test_the_script_flies_the_upload_on_the_vehicle_clock(hovering):
     assert start.value == 12.0 and start.get_srcComponent() == 1
     sent = [m.time_boot_ms for m in named(msgs, "ilc_k")]
     assert [int(m.value) for m in named(msgs, "ilc_k")] == list(range(N))
-    for k, t in enumerate(sent):  # the mock's 400 Hz loop runs the script: 2.5 ms ticks
-        assert 0 <= t - (start.time_boot_ms + 100 * k) <= 2
+    for k, t in enumerate(sent):  # the script runs at its due millisecond
+        assert t == start.time_boot_ms + 100 * k
     assert named(msgs, "ilc_done") and not named(msgs, "ilc_stop")
     mock.stop()
     with open(mock.trace_path) as f:
