@@ -212,3 +212,30 @@ def test_any_trial_is_commanded_exactly_on_its_schedule(n, ts_ms, start_ms, valu
     assert [t for t, _, _ in vehicle.targets] == [t0 + k * ts_ms for k in range(n)]
     assert [y for _, _, y in vehicle.targets] == [f32(wrap180(h)) for h in values[:n]]
     assert start_ms <= t0 <= start_ms + 100  # the next idle poll
+
+
+def test_reports_its_yaw_and_sends_the_record_again_on_scr_user2():
+    vehicle, script = loaded()
+    start(vehicle, script, 7, 6050)
+    script.advance_to(20_000)
+    ((t0, _),) = named(vehicle, "ilc_start")
+    live = named(vehicle, "ilc_y")
+    assert [t for t, _ in live] == [t0 + TS_MS * k for k in range(31)]  # with each ilc_k
+    vehicle.named_floats.clear()
+    vehicle.params["SCR_USER2"] = float(65536 * 1 + 5 + 1)  # from sample 5
+    script.advance_to(21_000)
+    got = {n: v for _, n, v in vehicle.named_floats}
+    assert got["ilc_rs"] == 7.0 and got["ilc_rse"] == 7.0
+    assert got["ilc_t0h"] * 65536 + got["ilc_t0l"] == t0
+    assert got["ilc_n"] == 31.0 and got["ilc_why"] == 0.0
+    assert "c4" not in got and "y4" not in got
+    for k in range(5, 31):
+        assert got[f"c{k}"] == TS_MS * k and got[f"y{k}"] == live[k][1]
+    assert vehicle.targets[-1][0] < 20_000  # re-sending commands nothing
+
+
+def test_no_record_is_sent_again_before_a_trial():
+    vehicle, script = loaded()
+    vehicle.params["SCR_USER2"] = 1.0
+    script.advance_to(7000)
+    assert not named(vehicle, "ilc_rs")
