@@ -216,6 +216,14 @@ def fly_run(
             extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
             if mission.vehicle.signing_key_file is not None:
                 extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
+            if (
+                mission.sitl.autopilot == "ardupilot"
+                and mission.vehicle.transport == "upload"
+                and mission.vehicle.player in ("auto", "lua")
+            ):  # the shipped Lua player, as installed on the vehicle's SD card
+                from importlib.resources import files
+
+                extra += ["--lua-script", str(files("gcs_ilc.onboard") / "ilc_player.lua")]
             sitl = EmbeddedSitl(run.mission_file(), extra)
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep
