@@ -218,6 +218,14 @@ def fly_run(
             extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
             if mission.vehicle.signing_key_file is not None:
                 extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
+            if (
+                mission.sitl.autopilot == "ardupilot"
+                and mission.vehicle.transport == "upload"
+                and mission.vehicle.player in ("auto", "lua")
+            ):  # the shipped Lua player, as installed on the vehicle's SD card
+                from importlib.resources import files
+
+                extra += ["--lua-script", str(files("gcs_ilc.onboard") / "ilc_player.lua")]
             sitl = EmbeddedSitl(run.mission_file(), extra)
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep
@@ -230,6 +238,7 @@ def fly_run(
             sample_time_s=mission.sample_time_s,
             link_timeout_s=mission.vehicle.link_timeout_s,
             gcs_ids=(mission.vehicle.gcs_system_id, mission.vehicle.gcs_component_id),
+            player=mission.vehicle.player,
         )
         if sitl is None:  # a link others may share: hear their heartbeats before starting
             link.id_clash_listen_s = ID_CLASH_LISTEN_S

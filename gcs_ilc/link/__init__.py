@@ -73,6 +73,7 @@ def open_link(
     sample_time_s: float = 0.1,
     link_timeout_s: float = 30.0,
     gcs_ids: tuple[int | None, int | None] = (None, None),
+    player: str = "auto",
 ) -> VehicleLink:
     """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
 
@@ -108,6 +109,7 @@ def open_link(
             sample_time_s=sample_time_s,
             link_timeout_s=link_timeout_s,
             **ids,
+            player=player,
         )
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 

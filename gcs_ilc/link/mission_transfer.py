@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -44,9 +45,11 @@ def item_tuple(m, system_id: int, component_id: int) -> tuple:
 class MissionTransferService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
-    def upload_mission(self, items) -> dict:
-        """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats."""
+    def upload_mission(self, items, target_component: int | None = None) -> dict:
+        """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats.
+        ``target_component``: another component than the autopilot's (a companion's)."""
         st = self._state
+        comp = st.component_id if target_component is None else target_component
         n = len(items)
         t_start = time.monotonic()
         resent = 0
@@ -54,7 +57,7 @@ class MissionTransferService:
             last_sent = (
                 "mission_count",
                 st.system_id,
-                st.component_id,
+                comp,
                 n,
                 mavlink.MAV_MISSION_TYPE_MISSION,
                 0,
@@ -63,6 +66,8 @@ class MissionTransferService:
             tries = 0
             quiet_since = time.monotonic()
             requested = set()
+            sent_at: dict[int, float] = {}
+            absorbed = 0
             while True:
                 msg = self._get(q, self._mission_timeout())
                 if msg is None:
@@ -86,22 +91,37 @@ class MissionTransferService:
                     if msg.type == mavlink.MAV_MISSION_ACCEPTED:
                         continue  # an ACK for an older transfer
                     raise VehicleRefused("mission upload", _mission_result_name(msg.type))
+                if msg.get_srcComponent() != comp:
+                    continue
                 seq = msg.seq
                 if not 0 <= seq < n:
                     continue
                 tries = 0
-                quiet_since = time.monotonic()
+                now = quiet_since = time.monotonic()
+                if now - sent_at.get(seq, -math.inf) < self._mission_timeout():
+                    # the answer to a request we re-sent into a slow link: the item is already
+                    # on its way. Sending it again would double every later request and item
+                    # (the vehicle answers each duplicate with a request), a storm that grows
+                    # with every timeout.
+                    absorbed += 1
+                    continue
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
+                sent_at[seq] = now
                 last_sent = ("mission_item_int", *items[seq])
                 self._send(*last_sent)
-        return {"upload_s": time.monotonic() - t_start, "upload_resent": resent}
+        return {
+            "upload_s": time.monotonic() - t_start,
+            "upload_resent": resent,
+            "upload_requests_absorbed": absorbed,
+        }
 
-    def download_mission(self) -> list:
+    def download_mission(self, target_component: int | None = None) -> list:
         """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in
         the order of :meth:`_items`."""
         st = self._state
+        comp = st.component_id if target_component is None else target_component
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
 
             def ask(request, accept):
@@ -119,19 +139,17 @@ class MissionTransferService:
 
             mt = mavlink.MAV_MISSION_TYPE_MISSION
             count = ask(
-                ("mission_request_list", st.system_id, st.component_id, mt),
+                ("mission_request_list", st.system_id, comp, mt),
                 lambda m: m.get_type() == "MISSION_COUNT" and getattr(m, "mission_type", 0) == mt,
             ).count
             items = []
             for seq in range(count):
                 m = ask(
-                    ("mission_request_int", st.system_id, st.component_id, seq, mt),
+                    ("mission_request_int", st.system_id, comp, seq, mt),
                     lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
                 )
-                items.append(item_tuple(m, st.system_id, st.component_id))
-            self._send(
-                "mission_ack", st.system_id, st.component_id, mavlink.MAV_MISSION_ACCEPTED, mt, 0
-            )
+                items.append(item_tuple(m, st.system_id, comp))
+            self._send("mission_ack", st.system_id, comp, mavlink.MAV_MISSION_ACCEPTED, mt, 0)
         return items
 
     @staticmethod
