@@ -45,7 +45,10 @@ REQUIRED = {
 
 DESCRIPTIONS = {
     "ilc.Q.lowpass.zero_phase": "run the low-pass forward and backward (no phase lag)",
-    "ilc.Q.lowpass.edge": "how the zero-phase pass treats the trial's ends: hold|zero|odd|even",
+    "ilc.Q.lowpass.edge": (
+        "how the zero-phase pass treats the trial's ends: auto|hold|zero|odd|even (auto: hold, "
+        "or with noise_robust the least noise gain; a written rule wins over noise_robust)"
+    ),
     "ilc.L.gain": "gain on the inverse of the model",
     "ilc.L.method": "inverse: auto | exact | zpetc (auto: exact when minimum-phase)",
     "ilc.sigma": "convergence threshold σ of eq. (6)",
@@ -60,7 +63,7 @@ DESCRIPTIONS = {
     "ilc.band_hz": "band of interest of the checks (5), (9), (17), Hz",
     "ilc.noise_robust": (
         "learning for fresh measurement noise: e[0] not learned from, Q's edge rule by noise "
-        "gain, Δ from averaged trials, the averaged convergence rule"
+        "gain (edge: auto), Δ from averaged trials, the averaged convergence rule"
     ),
     "ilc.average_trials": "with noise_robust: a Δ term is built from the mean of this many trials",
     "vehicle.connection": "sitl (start the embedded sitl-mock) or a connection URL",

@@ -49,11 +49,16 @@ def build_design(mission: Mission) -> Design:
             L = _tf(lspec)
         notes = ()
         if isinstance(q, LowpassSpec):
+            edge = "hold" if q.edge == "auto" else q.edge
             Q = design.butterworth_q(
-                q.cutoff_hz, q.order, mission.sample_time_s, q.zero_phase, q.edge
+                q.cutoff_hz, q.order, mission.sample_time_s, q.zero_phase, edge
             )
             if q.zero_phase and mission.ilc.noise_robust:
-                Q, notes = _quietest_edge(mission, model, L, q)
+                if q.edge == "auto":
+                    Q, notes = _quietest_edge(mission, model, L, q)
+                else:  # a written edge rule is the user's choice: kept, and said so
+                    notes = (f"noise_robust: Q edge rule {q.edge} as written (edge: auto would "
+                             "choose by finite-trial noise gain)",)
         else:
             Q = _tf(q)
         comp = mission.ilc.compensator
@@ -72,8 +77,8 @@ def build_design(mission: Mission) -> Design:
 
 
 def _quietest_edge(mission: Mission, model, L, q: LowpassSpec):
-    """noise_robust: the zero-phase edge rule whose finite-trial map converges and whose noise
-    gain (learned noise per unit of measurement noise, on the nominal model) is the smallest."""
+    """noise_robust with ``edge: auto``: the zero-phase edge rule whose finite-trial map
+    converges and whose noise gain (learned noise per unit of measurement noise, on the nominal model) is the smallest."""
     n, skip = mission.n_samples, max(0, int(np.argmax(np.asarray(model.num) != 0.0)) - model.lead)
     gains = {}
     for edge in ("hold", "zero", "even", "odd"):
@@ -81,8 +86,8 @@ def _quietest_edge(mission: Mission, model, L, q: LowpassSpec):
         if design.finite_trial_check(model, Q, L, n).converges:
             gains[edge] = (design.noise_gain(model, Q, L, n, skip), Q)
     if not gains:
-        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, q.edge)
-        return Q, ()
+        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, "hold")
+        return Q, ("noise_robust: no edge rule's finite-trial map converges; Q edge rule hold",)
     best = min(gains, key=lambda k: gains[k][0])
     listed = ", ".join(f"{k} {v[0]:.3g}" for k, v in gains.items())
     return gains[best][1], (f"noise_robust: Q edge rule {best} (finite-trial noise gain {listed})",)

@@ -49,7 +49,9 @@ TABLE1_DESIGNS: dict[int, tuple[int, int, int]] = {
     3: (1, 1, 1),
     4: (1, 1, 2),
 }
-Q_EDGES = ("hold", "zero", "odd", "even")
+Q_EDGES = ("auto", "hold", "zero", "odd", "even")
+"""A zero-phase Q's edge rules as a mission writes them: ``auto`` is ``hold``, or with
+``ilc.noise_robust`` the rule of smallest finite-trial noise gain; a written rule is kept."""
 L_METHODS = ("auto", "exact", "zpetc")
 CONVERGENCE_RULES = ("paper", "plateau", "averaged")
 BACKENDS = ("pymavlink", "mavsdk")
@@ -131,7 +133,7 @@ class LowpassSpec:
     cutoff_hz: float
     order: int
     zero_phase: bool = True
-    edge: str = "hold"
+    edge: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -1180,7 +1182,7 @@ class _Checker:
             cut = self.get(s, lp, "cutoff_hz", None, self.number, gt=0)
         order = self.get(s, lp, "order", None, self.integer, ge=1, le=MAX_LOWPASS_ORDER)
         zp = self.get(s, lp, "zero_phase", True, self.boolean)
-        edge = self.get(s, lp, "edge", "hold", self.choice, Q_EDGES)
+        edge = self.get(s, lp, "edge", "auto", self.choice, Q_EDGES)
         if None in (cut, order, zp, edge):
             return None
         return LowpassSpec(cutoff_hz=cut, order=order, zero_phase=zp, edge=edge)

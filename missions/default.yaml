@@ -25,9 +25,10 @@ model:
 
 ilc:
   # Q filter: Butterworth low-pass (cutoff below Nyquist = 1/(2 Ts)), zero-phase by default;
-  # edge: hold | zero | odd | even = how the zero-phase pass treats the trial's ends.
+  # edge: auto | hold | zero | odd | even = how the zero-phase pass treats the trial's ends
+  # (auto: hold, or with noise_robust the rule of least noise gain; a written rule is kept).
   # Or an explicit causal filter {num: [...], den: [...], lead: 0}.
-  Q: {lowpass: {cutoff_hz: 0.6, order: 2, zero_phase: true, edge: hold}}
+  Q: {lowpass: {cutoff_hz: 0.6, order: 2, zero_phase: true, edge: auto}}
   # Learning filter L: gain times the inverse of the model (method auto | exact | zpetc),
   # or explicit {num, den, lead: d} (output at t uses input up to t + d samples).
   L: {inverse_of: model, gain: 1.0, method: auto}
@@ -50,8 +51,9 @@ ilc:
   guard: true
   # noise_robust: one switch for fresh measurement noise (this mission has none, so it is off):
   #  - the first samples no command can change (the model's delay: e[0]) are not learned from;
-  #  - a zero-phase Q gets the edge rule (hold|zero|even|odd) with the smallest finite-trial
-  #    noise gain among those whose trial-to-trial map converges (`check` prints the choice);
+  #  - a zero-phase Q with edge: auto gets the edge rule (hold|zero|even|odd) with the smallest
+  #    finite-trial noise gain among those whose trial-to-trial map converges (`check` prints
+  #    the choice; an edge rule written in Q is kept);
   #  - each Δ term is built from the mean error of the last `average_trials` trials;
   #  - convergence: plateau becomes `averaged`: the mean norm of the last K trials improved on
   #    the K before by less than plateau_tolerance plus 3 standard deviations of that

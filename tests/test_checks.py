@@ -9,6 +9,7 @@ import pytest
 
 from gcs_ilc.checks import growth_failures, run_checks, stagnation_warnings
 from gcs_ilc.cli import main
+from gcs_ilc.laws import build_design
 from gcs_ilc.mission import load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,6 +27,22 @@ ilc:
   Q: {lowpass: {cutoff_hz: 2.0, order: 2, zero_phase: true, edge: even}}
   L: {inverse_of: model, method: METHOD}
   compensator: none
+  convergence: plateau
+"""
+
+
+# The same vehicle at Ts = 0.01 s: eq. (20)'s poles as a continuous 2nd-order loop (DC gain
+# 1.034), sampled by ZOH at 0.01 s (sampling zero at -0.9933; at 0.1 s this gives e_0 = 115.7
+# on the default reference, eq. (20) itself 115.68)
+TEN_MS = """\
+name: ten-ms
+sample_time_s: 0.01
+reference: {waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]}
+model: {num: [0.0, 6.929216513e-05, 6.882995488e-05], den: [1.0, -1.9799882948, 0.9801218536]}
+ilc:
+  Q: {lowpass: {cutoff_hz: 0.6, order: 2, zero_phase: true}}
+  L: {inverse_of: model, method: METHOD}
+  compensator: {design: 2}
   convergence: plateau
 """
 
@@ -95,3 +112,30 @@ def test_growth_failures_ignore_the_numerical_floor():
     assert len(stagnation_warnings([100.0, 4.0, 4.0 * (1 + 1e-14)], "m")) == 1
     assert stagnation_warnings([100.0, 4.0, 1e-13, 1e-13], "m") == []
     assert len(growth_failures([100.0, 120.0, 3.0, 5.0], "m")) == 2
+
+
+@pytest.mark.parametrize("method", ["exact", "auto"])
+def test_a_ten_ms_sample_time_with_the_exact_inverse_is_predicted_worse(method, tmp_path, capsys):
+    """Ts = 0.01 s, exact inverse of the sampling zero at -0.9933: e_a = 493 > e_0 = 366, exit 1;
+    auto leaves the zero to ZPETC and improves (366 -> 128 -> 53)."""
+    path = tmp_path / "ten_ms.yaml"
+    path.write_text(TEN_MS.replace("METHOD", method))
+    rep = run_checks(load_mission(path))
+    assert rep.predicted_norms[0] == pytest.approx(366.43, abs=0.01)
+    if method == "exact":
+        assert rep.predicted_norms[1] == pytest.approx(493.18, abs=0.01)
+        assert not rep.ok and "predicted ||e_a|| = 493.18" in rep.failures[0]
+    else:
+        assert rep.ok and rep.predicted_norms[0] > rep.predicted_norms[1] > rep.predicted_norms[2]
+
+
+def test_a_written_edge_rule_wins_over_noise_robust(capsys):
+    """Scenario 2 ships noise_robust with edge: auto (zero chosen); a written hold is kept."""
+    written = load_mission(SCENARIO2, ["ilc.Q.lowpass.edge=hold"])
+    d = build_design(written)
+    assert d.Q.edge == "hold" and written.ilc.noise_robust
+    assert any("Q edge rule hold as written" in note for note in d.notes)
+    assert build_design(load_mission(SCENARIO2)).Q.edge == "zero"
+    assert build_design(load_mission(SCENARIO2, ["ilc.noise_robust=false"])).Q.edge == "hold"
+    assert main(["check", str(SCENARIO2), "--set", "ilc.Q.lowpass.edge=hold"]) == 0
+    assert "Q edge rule hold as written" in capsys.readouterr().out

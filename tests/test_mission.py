@@ -81,7 +81,7 @@ def test_shipped_mission_loads_and_round_trips(name):
         "plateau" if name == "default" else "paper"
     )  # default flies over MAVLink: see its comment
     assert m.ilc.sigma == 1e-5 and m.ilc.convergence == rule and m.ilc.trials == 14
-    assert m.ilc.Q == LowpassSpec(cutoff_hz=0.6, order=2, zero_phase=True, edge="hold")
+    assert m.ilc.Q == LowpassSpec(cutoff_hz=0.6, order=2, zero_phase=True, edge="auto")
     assert m.ilc.L == InverseSpec()
     assert m.vehicle.connection == "sitl" and m.vehicle.transport == "upload"
 
@@ -415,7 +415,7 @@ BROKEN = [
     (
         "edge",
         sub("order: 2}", "order: 2, edge: wrap}"),
-        "m.yaml:9: ilc.Q.lowpass.edge: expected one of hold, zero, odd, even, got 'wrap'",
+        "m.yaml:9: ilc.Q.lowpass.edge: expected one of auto, hold, zero, odd, even, got 'wrap'",
     ),
     (
         "method",
