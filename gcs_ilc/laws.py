@@ -57,8 +57,10 @@ def build_design(mission: Mission) -> Design:
                 if q.edge == "auto":
                     Q, notes = _quietest_edge(mission, model, L, q)
                 else:  # a written edge rule is the user's choice: kept, and said so
-                    notes = (f"noise_robust: Q edge rule {q.edge} as written (edge: auto would "
-                             "choose by finite-trial noise gain)",)
+                    notes = (
+                        f"noise_robust: Q edge rule {q.edge} as written (edge: auto would "
+                        "choose by finite-trial noise gain)",
+                    )
         else:
             Q = _tf(q)
         comp = mission.ilc.compensator
@@ -78,7 +80,8 @@ def build_design(mission: Mission) -> Design:
 
 def _quietest_edge(mission: Mission, model, L, q: LowpassSpec):
     """noise_robust with ``edge: auto``: the zero-phase edge rule whose finite-trial map
-    converges and whose noise gain (learned noise per unit of measurement noise, on the nominal model) is the smallest."""
+    converges and whose noise gain (learned noise per unit of measurement noise, on the nominal
+    model) is the smallest."""
     n, skip = mission.n_samples, max(0, int(np.argmax(np.asarray(model.num) != 0.0)) - model.lead)
     gains = {}
     for edge in ("hold", "zero", "even", "odd"):

@@ -20,6 +20,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, gmres
 from gcs_ilc.errors import FilterError
 
 from .filters import Filter, Series, Sum, TransferFunction, ZeroPhase, gain, identity
+from .similarity import scale_bounds, scaled_apply, symbol
 
 TABLE1 = {1: (1, 0, 0), 2: (1, 0, 1), 3: (1, 1, 1), 4: (1, 1, 2)}
 """Table 1's designs as (k, m, n)."""
@@ -350,6 +351,115 @@ def operator_norm_2(op: LinearOperator, tol: float = EIG_TOL) -> float:
     return float(np.sqrt(lam))
 
 
+SMALL_TRIALS = (300, 600)
+"""Trial lengths at which the top of a cluster is computed densely (balanced) to fit its
+approach to the branch point (:func:`cluster_spectral_radius`)."""
+
+
+def _critical_points(M: Filter):
+    """Critical points z_c (f'(z_c) = 0, Im z_c >= 0) of M's symbol f in the annulus where the
+    similarity D M D^-1 with r = 1/|z_c| stays stable, with f(z_c) and f''(z_c); largest
+    |f(z_c)| first. Newton from a grid of starts."""
+    lo, hi = scale_bounds(M)
+    z_in, z_out = 1.0 / hi, (1.0 / lo if lo > 0 else 10.0)
+    radii = np.linspace(z_in, min(z_out, 10.0), 8)[1:-1]
+    z = (radii[:, None] * np.exp(1j * np.linspace(0.0, np.pi, 17))[None, :]).ravel()
+    with np.errstate(all="ignore"):
+        for _ in range(40):
+            _f0, f1, f2 = symbol(M, z)
+            step = f1 / f2
+            z = z - step
+            if np.all(~np.isfinite(step) | (np.abs(step) < 1e-13 * np.abs(z))):
+                break
+        f0, f1, f2 = symbol(M, z)
+    ok = (
+        np.isfinite(z)
+        & (np.abs(z) > z_in * (1 + 1e-6))
+        & (np.abs(z) < z_out * (1 - 1e-6))
+        & (np.abs(f1) <= 1e-10 * np.maximum(np.abs(f2), 1.0))
+        & (np.abs(f0) > 1e-9)
+    )
+    out = {}
+    for zc, v, d2 in zip(z[ok], f0[ok], f2[ok], strict=True):
+        zc = complex(zc.real, abs(zc.imag))
+        out.setdefault((round(zc.real, 7), round(zc.imag, 7)), (zc, complex(v), complex(d2)))
+    return sorted(out.values(), key=lambda c: -abs(c[1]))
+
+
+def _nearest_eigenvalue(B: np.ndarray, guess: complex, spacing: float) -> complex:
+    """The eigenvalue of B nearest ``guess`` by inverse iteration with Rayleigh quotients (one
+    solve per step instead of a full eigendecomposition, which it falls back to)."""
+    n = B.shape[0]
+    x = _start_vector(n).astype(complex)
+    sigma = complex(guess)
+    eye = np.eye(n)
+    for _ in range(12):
+        try:
+            x = np.linalg.solve(B - sigma * eye, x)
+        except np.linalg.LinAlgError:
+            return sigma
+        x = x / np.linalg.norm(x)
+        new = complex(np.vdot(x, B @ x))
+        if abs(new - sigma) <= 1e-15 * max(abs(new), 1.0):
+            return new
+        if abs(new - guess) > 0.5 * spacing:  # stay near the predicted eigenvalue
+            new = sigma
+            break
+        sigma = new
+    res = np.linalg.norm(B @ x - sigma * x)
+    if res <= 1e-11 * max(abs(sigma), 1e-300):
+        return sigma
+    vals = np.linalg.eigvals(B)  # did not settle: the whole spectrum after all
+    return complex(vals[np.argmin(np.abs(vals - guess))])
+
+
+def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
+    """ρ of M = Q(1 - LP) where its top eigenvalues form a cluster (model mismatch), from the
+    Toeplitz structure; None where it does not apply.
+
+    M is Toeplitz with symbol f = q(1 - lp) plus corrections at the trial's ends. Its
+    eigenvectors are, away from the ends, sums of z^t over the roots of f(z) = λ; an arc of
+    eigenvalues ends at a branch point λ* = f(z*), f'(z*) = 0, and near it the N-sample
+    trial's eigenvalues are λ_k = λ* - K (πk/N)^2 + c3/N^3 + c4/N^4 ..., K = f''(z*) z*^2 / 2
+    (z = z* e^(iθ), θ quantised by the ends). c3, c4 are fitted to the top eigenvalue at the
+    :data:`SMALL_TRIALS` lengths, computed densely on D M D^-1, D = diag(|z*|^-t), which is
+    nearly normal (its eigenvalues well conditioned; those of M itself are not: LAPACK on M
+    moves ρ by 1e-2 at N = 600 when M is transposed). Short trials are solved densely the same
+    way. The branch point must be the top: an eigenvalue of the short trials above |λ*|
+    (a mode at an end) returns None."""
+    n = int(n_samples)
+    M = Q * (1.0 - L * P)
+    for zc, lam, d2 in _critical_points(M):
+        r = 1.0 / abs(zc)
+        K = 0.5 * d2 * zc * zc
+        sizes = (n,) if n <= SMALL_TRIALS[-1] else SMALL_TRIALS
+        tops = []
+        for i, ns in enumerate(sizes):
+            B = scaled_apply(M, np.eye(ns), r)
+            guess = lam - K * (np.pi / ns) ** 2
+            if i == 0:  # the whole spectrum once: is the cluster's end the top?
+                vals = np.linalg.eigvals(B)
+                near = complex(vals[np.argmin(np.abs(vals - guess))])
+                if np.max(np.abs(vals)) > abs(near) * (1 + 1e-9) + 1e-12:
+                    return None  # something above the cluster's top: not this structure
+            else:  # the longer trial: the eigenvalue nearest the prediction
+                near = _nearest_eigenvalue(B, guess, abs(K) * (np.pi / ns) ** 2)
+            if abs(near - guess) > 0.3 * abs(K) * (np.pi / ns) ** 2:
+                break  # this arc's end is not where the trial's eigenvalues are
+            tops.append(near)
+        else:
+            if n <= SMALL_TRIALS[-1]:
+                return abs(tops[0])
+            # λ(N) = λ* - K π^2 / N^2 + c3 / N^3 + c4 / N^4 through the two short trials
+            a = np.array([[ns**-3.0, ns**-4.0] for ns in SMALL_TRIALS], dtype=complex)
+            b = np.array(
+                [t - lam + K * (np.pi / ns) ** 2 for t, ns in zip(tops, SMALL_TRIALS, strict=True)]
+            )
+            c3, c4 = np.linalg.solve(a, b)
+            return float(abs(lam - K * (np.pi / n) ** 2 + c3 / n**3 + c4 / n**4))
+    return None
+
+
 def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
     """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP), matrix-free for any N.
     With ρ(M) >= 1 the learning diverges on this trial length whatever (5) says."""
@@ -361,7 +471,11 @@ def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
         e[0] = 1.0
         rho, converged = float(abs(op.matvec(e)[0])), True
     else:
-        rho, converged = spectral_radius(op)
+        rho = cluster_spectral_radius(P, Q, L, n_samples)
+        if rho is not None:
+            converged = True
+        else:  # no cluster at the top (the nominal model: M is its end corrections only)
+            rho, converged = spectral_radius(op)
     return FiniteTrialCheck(n_samples, rho, operator_norm_2(op), converged)
 
 
@@ -437,6 +551,7 @@ def noise_gain(P: Filter, Q: Filter, L: Filter, n_samples: int, skip: int = 0) -
 
 
 __all__ = [
+    "cluster_spectral_radius",
     "noise_gain",
     "TABLE1",
     "BandCheck",

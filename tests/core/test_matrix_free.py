@@ -1,6 +1,6 @@
 """Matrix-free finite-trial analysis: filter adjoints, the Arnoldi spectral radius and 2-norm
-against dense linear algebra, eq. (12) with inverse pairs cancelled, L that leaves zeros near
-the unit circle alone."""
+against dense linear algebra, the mismatched map's cluster from its Toeplitz structure, eq. (12)
+with inverse pairs cancelled, L that leaves zeros near the unit circle alone."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from scipy import signal
 from gcs_ilc.core.design import (
     NEAR_CIRCLE_RATIO,
     butterworth_q,
+    cluster_spectral_radius,
     compensator,
     exact_inverse_gain,
     finite_trial_check,
@@ -23,6 +24,7 @@ from gcs_ilc.core.design import (
     table1_compensator,
 )
 from gcs_ilc.core.filters import EDGE_RULES, TransferFunction
+from gcs_ilc.core.similarity import scaled_apply, symbol
 
 from .conftest import TS
 
@@ -56,11 +58,67 @@ def test_matrix_free_check_equals_dense(edge, model, P, L):
     b = finite_trial_check_dense(P, Q, Lm, 300)
     assert a.solver_converged
     assert a.norm_2 == pytest.approx(b.norm_2, rel=1e-10)
-    # Under mismatch the top of the spectrum is a dense cluster of complex pairs of a non-normal
-    # map: its eigenvalues are ill-conditioned, and LAPACK itself moves them by ~1e-8 under
-    # perturbations of rounding size. Where the top eigenvalue stands apart, they agree to 1e-10.
-    tol = 1e-10 if model == "nominal" else 1e-6
-    assert a.spectral_radius == pytest.approx(b.spectral_radius, rel=tol)
+    if model == "nominal":  # the top eigenvalue stands apart: well conditioned
+        assert a.spectral_radius == pytest.approx(b.spectral_radius, rel=1e-10)
+    else:  # a cluster of a non-normal map: LAPACK on M is off; on D M D^-1 it is not
+        assert a.spectral_radius == pytest.approx(_balanced_dense_radius(P, Q, Lm, 300), rel=1e-10)
+
+
+def _balanced_dense_radius(P, Q, L, n, rs=(0.92, 0.93)) -> float:
+    """ρ from LAPACK on D M D^-1, D = diag(r^t), at two r: equal eigenvalues, and (r near the
+    eigenvectors' decay, 0.927 here) well conditioned; the test asserts the two agree."""
+    M = Q * (1.0 - L * P)
+    rho = [float(np.max(np.abs(np.linalg.eigvals(scaled_apply(M, np.eye(n), r))))) for r in rs]
+    assert rho[0] == pytest.approx(rho[1], rel=1e-11)
+    return rho[0]
+
+
+def test_mismatch_radius_of_a_long_trial_equals_balanced_dense(P):
+    """N = 750 (beyond the short trials the branch-point fit uses; N = 2000 and the `zero` edge
+    rule in benchmarks/learning.py): equal to 1e-8."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True)
+    L = inverse_l(P_HAT)
+    rho = cluster_spectral_radius(P, Q, L, 750)
+    assert rho == pytest.approx(_balanced_dense_radius(P, Q, L, 750), rel=1e-8)
+
+
+def test_lapack_on_the_unbalanced_mismatch_map_is_not_a_reference(P):
+    """Why the reference is D M D^-1: on M itself LAPACK moves ρ by more than 1e-4 between M
+    and its transpose at N = 600 (their eigenvalues are equal)."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True)
+    M = (Q * (1.0 - inverse_l(P_HAT) * P)).lifted(600)
+    a, b = (float(np.max(np.abs(np.linalg.eigvals(x)))) for x in (M, M.T.copy()))
+    assert abs(a - b) > 1e-4 * b
+
+
+@SETTINGS
+@given(
+    edge=st.sampled_from(EDGE_RULES),
+    zero_phase=st.booleans(),
+    r=st.floats(0.8, 1.1),
+    design=st.sampled_from([1, 2, 3, 4]),
+)
+def test_scaled_apply_is_the_diagonal_similarity(edge, zero_phase, r, design, P):
+    """scaled_apply(F, I, r) == D F D^-1 with D = diag(r^t), for every filter built from P, Q, L
+    (every edge rule, a lead, sums and series)."""
+    n = 70
+    Q = butterworth_q(0.6, 2, TS, zero_phase=zero_phase, edge=edge)
+    L = inverse_l(P_HAT)
+    D = r ** np.arange(n)
+    for F in (Q, L, P, Q * (1.0 - L * P), table1_compensator(design, P, Q, L)):
+        ref = D[:, None] * F.lifted(n) / D[None, :]
+        got = scaled_apply(F, np.eye(n), r)
+        assert np.max(np.abs(got - ref)) <= 1e-11 * max(1.0, np.abs(ref).max())
+
+
+def test_symbol_is_the_frequency_response_and_has_its_derivatives(P, Q_zp):
+    M = Q_zp * (1.0 - inverse_l(P_HAT) * P)
+    w = np.linspace(0.05, 3.1, 40)
+    assert np.max(np.abs(symbol(M, np.exp(1j * w))[0] - M.freqresp(w))) <= 1e-13
+    z, h = 1.07 + 0.3j, 1e-6
+    f0, f1, f2 = symbol(M, z)
+    assert f1 == pytest.approx((symbol(M, z + h)[0] - symbol(M, z - h)[0]) / (2 * h), rel=1e-7)
+    assert f2 == pytest.approx((symbol(M, z + h)[1] - symbol(M, z - h)[1]) / (2 * h), rel=1e-7)
 
 
 def test_causal_map_spectral_radius_is_its_diagonal(P, Q_causal, L_causal):
