@@ -1,0 +1,61 @@
+"""Reproducible decisions (issue: eq. (6) and the noise-robust rules must not be decided by
+rounding): two lockstep ``fly`` runs of one noisy mission give identical samples and decisions,
+and ``simulate`` and ``fly`` make the same decisions under the noise-robust rules."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_ilc.cli import main
+from gcs_ilc.runs import RunFolder
+
+pytestmark = pytest.mark.sitl
+
+SHORT = Path(__file__).resolve().parents[1] / "data" / "short.yaml"
+ROBUST = [
+    "--set",
+    "ilc.compensator.design=2",
+    "--set",
+    "ilc.noise_robust=true",
+    "--set",
+    "ilc.trials=7",
+    "--set",
+    "vehicle.lockstep=true",
+]
+
+
+def _run(command, out, *extra):
+    assert main([command, str(SHORT), "--out", str(out), "--quiet", *ROBUST, *extra]) == 0
+    return [t for t in RunFolder.open(out).trials() if t.valid]
+
+
+def _decisions(trials):
+    return [(t.converged, t.law_updated, t.notes) for t in trials]
+
+
+def test_two_lockstep_fly_runs_are_identical(tmp_path):
+    """Fresh noise (seeded), noise_robust, design 2: sample for sample and decision for decision."""
+    noisy = ["--set", "sitl.noise_std_deg=0.02", "--set", "sitl.seed=3"]
+    noisy += ["--set", "vehicle.rest_tolerance_deg=0.3"]  # rest above the noise
+    a = _run("fly", tmp_path / "a", *noisy)
+    b = _run("fly", tmp_path / "b", *noisy)
+    assert len(a) == len(b) == 7
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.response_deg, y.response_deg)
+    assert [t.error_norm for t in a] == [t.error_norm for t in b]
+    assert _decisions(a) == _decisions(b)
+    assert any(t.converged for t in a)  # the rules were exercised, not only trial 0
+
+
+def test_simulate_and_fly_decide_alike_under_the_noise_robust_rules(tmp_path):
+    """Noise-free (the wire's float32 rounding only): the averaged rule and the bounds' refusal
+    of the Δ term decide at the same trials in fly and simulate."""
+    flown = _run("fly", tmp_path / "fly")
+    sim = _run("simulate", tmp_path / "sim")
+    assert _decisions(flown) == _decisions(sim)
+    assert any(t.converged for t in sim)  # decided (the default bounds then refuse the term)
+    for f, s in zip(flown, sim, strict=True):
+        np.testing.assert_allclose(f.response_deg, s.response_deg, rtol=0, atol=1e-6)
