@@ -112,8 +112,9 @@ def fly_once(ts_s: float, trials: int, busy: bool, tmp: Path) -> Path:
         ):
             cmd += ["--set", s]
         done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-        if done.returncode != 0:
+        if done.returncode != 0 and not list((out / "trials").glob("*.tlog")):
             raise RuntimeError(f"fly exit {done.returncode}: {done.stderr[-300:]}")
+        # a campaign stopped by invalid trials (exit 1) still has their timing to show
     finally:
         if spinner is not None:
             spinner.kill()
@@ -129,6 +130,8 @@ def summarise(outs, ts_s: float, busy: bool) -> dict:
     late, misapplied, grid_dev, n_total, invalid = [], 0, 0.0, 0, 0
     ts_ms = ts_s * 1000.0
     for out, t in ((o, t) for o in outs for t in RunFolder.open(o).trials()):
+        if not (out / "trials" / f"{t.trial:04d}.tlog").exists():
+            continue
         n = len(t.command_deg)
         n_total += n
         invalid += not t.valid
@@ -172,22 +175,23 @@ def summarise(outs, ts_s: float, busy: bool) -> dict:
     )
 
 
-def measure(trials: int, repeat: int = 1):
+def measure(trials: int, repeat: int = 1, rates_hz=(10, 50)):
     rows = []
     with tempfile.TemporaryDirectory() as tmpdir:
-        for ts_s in (0.1, 0.02):
+        for ts_s in (1.0 / r for r in rates_hz):
             for busy in (False, True):
                 try:
                     rows.append(fly_case(ts_s, trials, busy, Path(tmpdir), repeat))
                 except RuntimeError as exc:
-                    rows.append(dict(ts_ms=ts_s * 1e3, busy=busy, error=str(exc)))
+                    rows.append(dict(ts_ms=round(ts_s * 1e3, 6), busy=busy, error=str(exc)))
     return rows
 
 
 def table(rows) -> str:
     out = [
         "| rate | other load | samples (trials invalid) | send late: median | p99 | max | "
-        "samples applied at another step | max vehicle-clock deviation from the grid |",
+        "samples not applied at their step (or not reported) | "
+        "max vehicle-clock deviation from the grid |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -210,8 +214,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 trials per case")
     ap.add_argument("--trials", type=int, default=4, help="trials per flight")
     ap.add_argument("--repeat", type=int, default=1, help="flights per case (samples pooled)")
+    ap.add_argument("--rate-hz", type=int, action="append", help="10 and 50 unless given")
     args = ap.parse_args(argv)
-    print(table(measure(2 if args.quick else args.trials, args.repeat)))
+    rates = tuple(args.rate_hz or (10, 50))
+    print(table(measure(2 if args.quick else args.trials, args.repeat, rates)))
     return 0
 
 
