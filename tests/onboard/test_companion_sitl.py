@@ -148,16 +148,17 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     comp.stop()
     mock.stop()
     # the vehicle's target heading followed the schedule: at each plant step the target is the
-    # last sample sent (or, within 10 ms of a send, the one before: loopback latency)
+    # last sample sent (or, within 25 ms of a send, the one before: loopback latency plus the
+    # TIMESYNC offset's error, which reached 10 ms on this shared 2-core machine under load)
     headings = trial_headings()
     checked = 0
     with open(mock.trace_path) as f:
         for row in csv.reader(f):
             t = int(row[0])
-            if not sent[0] + 10 <= t < sent[N - 1] + 50:
+            if not sent[0] + 25 <= t < sent[N - 1] + 50:
                 continue
             k = max(i for i in range(N) if sent[i] <= t)
-            allowed = {headings[k]} | ({headings[k - 1]} if t - sent[k] < 10 else set())
+            allowed = {headings[k]} | ({headings[k - 1]} if t - sent[k] < 25 else set())
             assert any(abs(wrap180(float(row[2]) - h)) < 1e-3 for h in allowed), (t, k, row)
             checked += 1
     assert checked >= N - 2
