@@ -175,14 +175,79 @@ def format_identification(ident, labels, sample_time_s: float, band_hz: float) -
         f"held-out fit: {ident.held_out_fit_percent:.3f} % on {ident.held_out}; "
         f"fit on all the data: {ident.fit_percent_all:.3f} %"
     )
+    lines.extend(linearity_lines(ident, sample_time_s, labels))
     worst, where = band_uncertainty(m, sample_time_s, band_hz)
+    how = (
+        "from the residuals"
+        if ident.band_inflation <= 1.0
+        else f"from the residuals, widened x{np.sqrt(ident.band_inflation):.3g} for their "
+        "correlation"
+    )
     lines.append(
-        f"frequency response over 0 - {band_hz:g} Hz (2σ band from the residuals; "
+        f"frequency response over 0 - {band_hz:g} Hz (2σ band {how}; "
         f"widest {100 * worst:.3g} % of |P̂| at {where:.3g} Hz):"
     )
     lines.append("   f (Hz)      |P̂|        ±2σ    phase (deg)")
     for f, mag, two_sd, ph in frequency_table(m, sample_time_s, band_hz):
         lines.append(f"   {f:6.3g}   {mag:9.5g}   {two_sd:8.2g}   {ph:9.4g}")
+    return lines
+
+
+def linearity_lines(ident, sample_time_s: float, labels=None) -> list[str]:
+    """The residual tests and where the linear model holds, in words (rates in deg/s)."""
+    t, lin = ident.tests, ident.linear
+    if t is None or lin is None:
+        return []
+    per_s = 1.0 / sample_time_s
+    lines = [
+        f"residuals: {'white' if t.white else 'NOT white'} (Ljung-Box over {t.lags} lags, "
+        f"p = {t.white_p:.2g}), {'independent of' if t.independent else 'correlated with'} "
+        f"the command (p = {t.independent_p:.2g}; each test rejects below p = "
+        f"{idf.TEST_LEVEL:g})"
+    ]
+    if lin.holds_everywhere:
+        lines.append(
+            "linear model: no sign of nonlinearity; it is verified up to the heading rates "
+            f"({lin.rate_ok_deg_per_sample * per_s:.3g} deg/s) and deviations from r[0] "
+            f"({lin.deviation_ok_deg:.3g} deg) these trials reached, and no further"
+        )
+        return lines
+    lines.append(
+        "linear model: DOES NOT HOLD over all the data: the fit above (and its band) is a "
+        "linear approximation, not a model of the vehicle"
+    )
+    if lin.prefix_samples is None:
+        lines.append(
+            f"  no prefix of {idf.PREFIX_MIN_SAMPLES} samples or more is fitted with white "
+            "residuals: the linear model holds nowhere in these trials"
+        )
+        return lines
+    T = lin.prefix_samples
+    pm = lin.model
+    lines.append(
+        f"  it holds over the first {T} samples ({T * sample_time_s:.3g} s) of every trial: "
+        f"orders {tuple(pm.orders)}, num = [{', '.join(f'{v:.6g}' for v in pm.num)}], "
+        f"den = [{', '.join(f'{v:.6g}' for v in pm.den)}], residual std "
+        f"{pm.noise_std_deg:.3g} deg"
+    )
+    if lin.departure is None:
+        lines.append("  and that model never leaves the data by more than 4 residual std")
+        return lines
+    i, k = lin.departure
+    trial = f"trial {labels[i]}" if labels is not None and i < len(labels) else f"trial #{i + 1}"
+    asked = lin.model_rate_at_departure_deg_per_sample * per_s
+    done = lin.vehicle_rate_at_departure_deg_per_sample * per_s
+    lines.append(
+        f"  up to heading rates of {lin.rate_ok_deg_per_sample * per_s:.3g} deg/s and "
+        f"deviations of {lin.deviation_ok_deg:.3g} deg; it leaves the data at sample {k} "
+        f"({k * sample_time_s:.3g} s) of {trial}, {lin.deviation_at_departure_deg:.3g} "
+        f"deg from r[0], where the vehicle turns at {done:.3g} deg/s and the model asks "
+        f"{asked:.3g} deg/s"
+    )
+    lines.append(
+        f"  => the linear model stops holding near {done:.3g} deg/s of heading rate (a rate "
+        f"limit?): a sine of amplitude A deg stays below it up to {done / (2 * np.pi):.3g}/A Hz"
+    )
     return lines
 
 
@@ -210,6 +275,16 @@ def identification_doc(ident, labels, sample_time_s: float, band_hz: float, sour
         "band_hz": band_hz,
         "band_relative_2sigma_max": worst,
         "band_relative_2sigma_max_at_hz": where,
+        "band_inflation": ident.band_inflation,
+        "residual_tests": None
+        if ident.tests is None
+        else {
+            "lags": ident.tests.lags,
+            "white_p": ident.tests.white_p,
+            "independent_p": ident.tests.independent_p,
+        },
+        "linear_range": _linear_doc(ident.linear, sample_time_s),
+        "linearity_text": linearity_lines(ident, sample_time_s, labels),
         "frequency_response": [
             {"f_hz": f, "abs": a, "abs_2sigma": s, "phase_deg": p}
             for f, a, s, p in frequency_table(m, sample_time_s, band_hz)
@@ -223,6 +298,28 @@ def identification_doc(ident, labels, sample_time_s: float, band_hz: float, sour
             }
             for s in ident.scores
         ],
+    }
+
+
+def _linear_doc(lin, sample_time_s: float):
+    if lin is None:
+        return None
+
+    def rate(x):
+        return None if x is None else x / sample_time_s
+
+    return {
+        "holds_everywhere": lin.holds_everywhere,
+        "prefix_samples": lin.prefix_samples,
+        "prefix_model": None
+        if lin.model is None or lin.holds_everywhere
+        else {"num": list(lin.model.num), "den": list(lin.model.den)},
+        "departure": None if lin.departure is None else list(lin.departure),
+        "rate_ok_deg_s": rate(lin.rate_ok_deg_per_sample),
+        "deviation_ok_deg": lin.deviation_ok_deg,
+        "model_rate_at_departure_deg_s": rate(lin.model_rate_at_departure_deg_per_sample),
+        "vehicle_rate_at_departure_deg_s": rate(lin.vehicle_rate_at_departure_deg_per_sample),
+        "deviation_at_departure_deg": lin.deviation_at_departure_deg,
     }
 
 

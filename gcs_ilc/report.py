@@ -246,6 +246,8 @@ def _identified_section(run: RunFolder) -> list[str]:
             f"of |P̂| is at most {100 * doc['band_relative_2sigma_max']:.3g} % wide over "
             f"0 - {doc['band_hz']:g} Hz.</p>",
             f'<pre id="identified-yaml">num: {_e(doc["num"])}\nden: {_e(doc["den"])}</pre>',
+            f'<pre id="identified-linearity">{_e(chr(10).join(doc.get("linearity_text", [])))}'
+            "</pre>",
             "<table><tr><th>f (Hz)</th><th>|P̂|</th><th>±2σ</th><th>phase (deg)</th></tr>"
             + rows
             + "</table>",

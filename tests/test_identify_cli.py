@@ -50,6 +50,7 @@ def test_identify_prints_a_model_block_close_to_eq20(noisy_run, capsys):
     assert main(["identify", str(noisy_run)]) == 0
     out = capsys.readouterr().out
     assert "<- chosen" in out and "held-out fit:" in out
+    assert "residuals: white" in out and "linear model: no sign of nonlinearity" in out
     assert re.search(r"^model: +# identified by gcs-ilc identify from s2 \(trials 0-2\)", out, re.M)
     num, den = _printed_model(out)
     np.testing.assert_allclose(num, EQ20_NUM, rtol=1e-2, atol=1e-12)
@@ -128,6 +129,10 @@ def test_model_identify_fits_from_trial0_and_designs_on_the_fit(identified_run):
     np.testing.assert_allclose(doc["den"], EQ20_DEN, rtol=2e-3)
     np.testing.assert_allclose(doc["num"], EQ20_NUM, rtol=5e-3, atol=1e-12)
     assert len(doc["covariance"]) == 3 and doc["held_out_fit_percent"] > 99
+    # a linear vehicle: the residual tests pass, the band is the white-noise one
+    assert doc["residual_tests"]["white_p"] >= 0.01 and doc["band_inflation"] == 1.0
+    assert doc["linear_range"]["holds_everywhere"] is True
+    assert any("no sign of nonlinearity" in line for line in doc["linearity_text"])
     # the run's mission is the resolved one; its mission.yaml keeps what the user wrote
     assert run.mission.model == FilterSpec(tuple(doc["num"]), tuple(doc["den"]))
     assert "identify" in (identified_run / "mission.yaml").read_text()
@@ -175,6 +180,8 @@ def test_report_shows_the_identified_model_and_the_choice(identified_run, tmp_pa
     html = out.read_text()
     assert 'id="identified-model"' in html and 'id="auto-compensator"' in html
     assert 'id="fig-identified-bode"' in html
+    linearity = re.search(r'<pre id="identified-linearity">(.*?)</pre>', html, re.S).group(1)
+    assert "residuals: white" in linearity and "no sign of nonlinearity" in linearity
     assert "&lt;- chosen" in html or "<- chosen" in html
 
 

@@ -18,14 +18,24 @@ is sigma^2 (J^T J)^-1 from the residuals; the frequency response's uncertainty f
 linearisation. Orders are chosen on held-out data (the last trial, or the last third of a
 single trial): the fewest parameters whose held-out residual is within ``tolerance`` of the
 best.
+
+That covariance is only right when the residuals are white and independent of the input. The
+fit's residuals are tested for both (Ljung-Box portmanteau; the cross-correlation chi^2 test of
+Ljung, *System Identification*, 2nd ed., sec. 16.6). When either test rejects, the covariance is
+replaced by the smallest multiple of it that covers the heteroscedasticity-and-autocorrelation
+consistent (HAC, Newey-West) sandwich, and :func:`linear_range` finds where the linear model
+stops holding: every trial starts from rest, so the zero-state response over a prefix of the
+trials is exact for as long as the vehicle behaved linearly; the longest prefix that a linear
+model fits with white residuals, and the first sample where that model leaves the data, give
+the heading rates and deviations the linear model holds for.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import optimize, signal, stats
 
 from gcs_ilc.errors import IdentificationError
 
@@ -42,7 +52,16 @@ __all__ = [
     "identify",
     "candidate_orders",
     "freqresp_band",
+    "ResidualTests",
+    "residual_tests",
+    "LinearRange",
+    "linear_range",
 ]
+
+# tests reject at this level (a 1 % chance of calling white noise coloured)
+TEST_LEVEL = 0.01
+PREFIX_MIN_SAMPLES = 24  # the shortest prefix linear_range fits
+ROUNDING_RELATIVE = 1e-5  # residual RMS below this times the output's RMS: rounding, not error
 
 
 @dataclass(frozen=True)
@@ -252,12 +271,21 @@ def oe_fit(data, orders, start=None) -> OeModel:
     den0 = _stabilise(den0)
     theta0 = np.concatenate([den0[1:], np.asarray(num0)[nk:]])
 
+    last = {}
+
+    def both(th):  # the solver asks for the residual and the Jacobian at the same theta
+        key = th.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = _oe_residual_and_jac(th, data, orders)
+        return last[key]
+
     def fun(th):
-        r, _ = _oe_residual_and_jac(th, data, orders)
+        r, _ = both(th)
         return r if np.all(np.isfinite(r)) else np.full(r.shape, 1e150)
 
     def jac(th):
-        _, j = _oe_residual_and_jac(th, data, orders)
+        _, j = both(th)
         return j if np.all(np.isfinite(j)) else np.zeros(j.shape)
 
     sol = optimize.least_squares(fun, theta0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
@@ -308,6 +336,257 @@ def freqresp_band(model: OeModel, w) -> tuple[np.ndarray, np.ndarray]:
     return G, np.sqrt(np.clip(var, 0.0, None))
 
 
+# --- residual analysis: is the linear model, and its covariance, to be believed? ----------
+def _residuals(model, data):
+    """Per trial: (residual, input, used mask), the residual zero where not used."""
+    out = []
+    for d in data:
+        use = d.used
+        r = np.where(use, d.y_deg - simulate(model.num, model.den, d.u_deg), 0.0)
+        out.append((np.nan_to_num(r), d.u_deg, use))
+    return out
+
+
+def _lags(n_used: int) -> int:
+    return int(max(5, min(25, n_used // 10)))
+
+
+@dataclass(frozen=True)
+class ResidualTests:
+    """Ljung-Box on the residual's autocorrelation (lags 1..``lags``) and the chi^2 test of its
+    cross-correlation with the input (lags 0..``lags``); p-values, each rejecting below
+    TEST_LEVEL."""
+
+    lags: int
+    white_p: float
+    independent_p: float
+    max_autocorrelation: float  # the largest |rho(k)|, k >= 1
+
+    @property
+    def white(self) -> bool:
+        return self.white_p >= TEST_LEVEL
+
+    @property
+    def independent(self) -> bool:
+        return self.independent_p >= TEST_LEVEL
+
+    @property
+    def passed(self) -> bool:
+        return self.white and self.independent
+
+
+def residual_tests(model, data, lags: int | None = None) -> ResidualTests:
+    """Whiteness of the output-error residual and its independence of the input (eq. numbers
+    of Ljung 1999, sec. 16.6): the two assumptions behind sigma^2 (J^T J)^-1."""
+    trials = _residuals(model, data)
+    n = sum(int(np.count_nonzero(use)) for _, _, use in trials)
+    lags = _lags(n) if lags is None else int(lags)
+    pairs = np.zeros(lags + 1)
+    acov = np.zeros(lags + 1)
+    ccov = np.zeros(lags + 1)
+    ucov = np.zeros(lags + 1)
+    for r, u, use in trials:
+        m = use.astype(float)
+        for k in range(lags + 1):
+            a, b = slice(k, None), slice(0, r.size - k)
+            pairs[k] += float(m[a] @ m[b])
+            acov[k] += float(r[a] @ r[b])
+            ccov[k] += float(r[a] @ (u[b] * m[a]))  # r(t) u(t - k)
+            ucov[k] += float(u[a] @ u[b])
+    y_used = np.concatenate([d.y_deg[d.used] for d in data])
+    y_rms = float(np.sqrt(np.mean(y_used**2))) if y_used.size else 0.0
+    if n <= lags + 1 or acov[0] <= (ROUNDING_RELATIVE * y_rms) ** 2 * n:
+        # nothing to test: the model reproduces the data to their rounding (float32 on the
+        # wire is ~1e-7 relative), whose residual is structured but no model error
+        return ResidualTests(lags, 1.0, 1.0, 0.0)
+    rho = (acov[1:] / np.maximum(pairs[1:], 1)) / (acov[0] / pairs[0])
+    q = n * (n + 2) * float(np.sum(rho**2 / np.maximum(n - np.arange(1, lags + 1), 1)))
+    white_p = float(stats.chi2.sf(q, lags))
+    # cross-correlation: zeta = N r_eu' (R_e(0) R_u)^-1 r_eu ~ chi^2(lags + 1) under H0
+    ntot = sum(u.size for _, u, _ in trials)
+    r_eu = ccov / n
+    ru = ucov / ntot
+    Ru = np.array([[ru[abs(i - j)] for j in range(lags + 1)] for i in range(lags + 1)])
+    re0 = acov[0] / n
+    w, v = np.linalg.eigh(Ru)
+    keep = w > 1e-9 * max(float(w.max()), 1e-300)
+    proj = v[:, keep].T @ r_eu
+    zeta = n * float(np.sum(proj**2 / w[keep])) / re0 if re0 > 0 else 0.0
+    independent_p = float(stats.chi2.sf(zeta, int(np.count_nonzero(keep))))
+    return ResidualTests(lags, white_p, independent_p, float(np.max(np.abs(rho))))
+
+
+def hac_inflation(model, data, lags: int | None = None) -> float:
+    """The smallest c >= 1 with c sigma^2 (J^T J)^-1 >= the Newey-West sandwich
+    (J^T J)^-1 S (J^T J)^-1, S the Bartlett-weighted long-run covariance of the scores
+    J_t r_t over ``lags`` lags (default: up to the residual's correlation length, N/4 at
+    most). 1 when the residuals are white."""
+    theta = model.theta
+    r, J = _oe_residual_and_jac(theta, data, model.orders)
+    # per trial blocks: trials are independent, so no cross-trial terms
+    sizes = [int(np.count_nonzero(d.used)) for d in data]
+    n = int(sum(sizes))
+    if lags is None:
+        rho = _pooled_autocorrelation(r, sizes, max(1, n // 4))
+        bound = 2.58 / np.sqrt(n)
+        inside = np.nonzero(np.abs(rho) < bound)[0]
+        lags = int(inside[0]) + 1 if inside.size else max(1, n // 4)
+    H = J.T @ J
+    S = np.zeros_like(H)
+    start = 0
+    for size in sizes:
+        g = J[start : start + size] * r[start : start + size, None]
+        start += size
+        S += g.T @ g
+        for k in range(1, min(lags, size - 1) + 1):
+            w = 1.0 - k / (lags + 1.0)
+            c = g[k:].T @ g[:-k]
+            S += w * (c + c.T)
+    Hi = np.linalg.pinv(H)
+    sandwich = Hi @ S @ Hi
+    classic = (float(r @ r) / max(n - theta.size, 1)) * Hi
+    # largest generalised eigenvalue of (sandwich, classic)
+    L = np.linalg.cholesky(classic + 1e-300 * np.eye(theta.size))
+    Li = np.linalg.inv(L)
+    c = float(np.max(np.linalg.eigvalsh(Li @ sandwich @ Li.T)))
+    return max(1.0, c)
+
+
+def _pooled_autocorrelation(r, sizes, lags):
+    num = np.zeros(lags + 1)
+    start = 0
+    for size in sizes:
+        x = r[start : start + size]
+        start += size
+        for k in range(min(lags, size - 1) + 1):
+            num[k] += float(x[k:] @ x[: size - k])
+    return num[1:] / num[0] if num[0] > 0 else np.zeros(lags)
+
+
+@dataclass(frozen=True)
+class LinearRange:
+    """Where the linear model holds. ``prefix_samples``: the longest prefix (the same number
+    of samples from rest in every trial) that a linear model fits with white residuals
+    independent of the input (None: no prefix does); ``model``: that fit; ``departure``:
+    (trial index, sample) where that model first leaves the data by more than 4 residual
+    std, None when it never does. Rates are deg per sample (of the model's response up to
+    the departure: ``rate_ok``; at the departure, asked by the model and done by the
+    vehicle); deviations in deg from r[0]."""
+
+    holds_everywhere: bool
+    prefix_samples: int | None
+    model: OeModel | None
+    departure: tuple | None
+    rate_ok_deg_per_sample: float
+    deviation_ok_deg: float
+    model_rate_at_departure_deg_per_sample: float | None = None
+    vehicle_rate_at_departure_deg_per_sample: float | None = None
+    deviation_at_departure_deg: float | None = None
+
+
+def _prefix(data, n):
+    return [TrialData(d.u_deg, d.y_deg, d.used & (np.arange(d.u_deg.size) < n)) for d in data]
+
+
+def _white_fit(data, candidates):
+    """The fewest-parameter stable candidate whose residuals pass both tests, or None."""
+    n_used = sum(int(np.count_nonzero(d.used)) for d in data)
+    for o in sorted(candidates, key=_n_params):
+        if 8 * _n_params(o) > n_used:
+            continue
+        try:
+            m = oe_fit(data, o)
+        except (IdentificationError, np.linalg.LinAlgError, ValueError):
+            continue
+        if m.is_stable and residual_tests(m, data).passed:
+            return m
+    return None
+
+
+def _vehicle_rate(y, t):
+    """|dy| per sample at t from the reported heading: central difference over +-2 samples
+    (less noisy than one step), one-sided at the ends."""
+    lo, hi = max(0, t - 2), min(y.size - 1, t + 2)
+    seg = y[lo : hi + 1]
+    ok = np.isfinite(seg)
+    if np.count_nonzero(ok) < 2:
+        return float("nan")
+    idx = np.arange(lo, hi + 1)[ok]
+    return float(abs(seg[ok][-1] - seg[ok][0]) / (idx[-1] - idx[0]))
+
+
+def linear_range(model, data, candidates=None, tests: ResidualTests | None = None) -> LinearRange:
+    """Where a linear model holds for these trials (see the module docstring). When the fit's
+    residuals pass both tests, everywhere the data went; otherwise the longest prefix whose own
+    fit does (bisection over prefix lengths from PREFIX_MIN_SAMPLES), and where that fit departs."""
+    data = [d for d in data if np.count_nonzero(d.used)]
+    tests = tests or residual_tests(model, data)
+
+    def ranges(m, upto):
+        rate = dev = 0.0
+        for i, d in enumerate(data):
+            n = d.u_deg.size if upto is None else (upto[1] if upto[0] == i else d.u_deg.size)
+            if upto is not None and i > upto[0]:
+                n = min(n, upto[1])
+            yhat = simulate(m.num, m.den, d.u_deg)[:n]
+            if yhat.size > 1:
+                rate = max(rate, float(np.max(np.abs(np.diff(yhat)))))
+            if yhat.size:
+                dev = max(dev, float(np.max(np.abs(yhat))))
+        return rate, dev
+
+    if tests.passed:
+        rate, dev = ranges(model, None)
+        return LinearRange(True, None, model, None, rate, dev)
+    # small models only: a prefix is short, and a large model fits anything short
+    candidates = [o for o in (candidates or candidate_orders()) if _n_params(o) <= 3]
+    candidates = candidates or [tuple(model.orders)]
+    longest = max(d.u_deg.size for d in data)
+    lo, hi, best = PREFIX_MIN_SAMPLES, longest, None
+    if lo >= hi:
+        return LinearRange(False, None, None, None, 0.0, 0.0)
+    # bisection: the prefix fits while lo is white, fails at hi (the whole data failed)
+    m = _white_fit(_prefix(data, lo), candidates)
+    if m is None:
+        return LinearRange(False, None, None, None, 0.0, 0.0)
+    best = m
+    while hi - lo > max(2, longest // 50):
+        mid = (lo + hi) // 2
+        m = _white_fit(_prefix(data, mid), candidates)
+        if m is None:
+            hi = mid
+        else:
+            lo, best = mid, m
+    sigma = best.noise_std_deg
+    departure = None
+    for i, d in enumerate(data):
+        yhat = simulate(best.num, best.den, d.u_deg)
+        miss = d.used & (np.abs(d.y_deg - yhat) > 4.0 * sigma)
+        miss[:lo] = False
+        if np.any(miss):
+            t = int(np.argmax(miss))
+            if departure is None or t < departure[1]:
+                departure = (i, t)
+    if departure is None:
+        rate, dev = ranges(best, None)
+        return LinearRange(False, lo, best, None, rate, dev)
+    i, t = departure
+    rate, dev = ranges(best, (i, t))
+    yhat = simulate(best.num, best.den, data[i].u_deg)
+    asked = float(abs(yhat[t] - yhat[t - 1])) if t > 0 else 0.0
+    return LinearRange(
+        False,
+        lo,
+        best,
+        departure,
+        rate,
+        dev,
+        model_rate_at_departure_deg_per_sample=asked,
+        vehicle_rate_at_departure_deg_per_sample=_vehicle_rate(data[i].y_deg, t),
+        deviation_at_departure_deg=float(abs(data[i].y_deg[t])),
+    )
+
+
 @dataclass(frozen=True)
 class OrderScore:
     orders: tuple
@@ -328,6 +607,9 @@ class Identification:
     fit_percent_all: float  # the final model on every sample used
     chosen_by: str  # "held-out fit" or "given"
     tolerance: float = 0.0  # relative held-out RMS within which the smaller model wins
+    tests: ResidualTests | None = None  # of the final model's residuals
+    band_inflation: float = 1.0  # the covariance is the white-noise one times this
+    linear: LinearRange | None = None
 
 
 def candidate_orders(max_na: int = 3, max_nb: int = 2, max_nk: int = 2) -> list[tuple]:
@@ -415,6 +697,12 @@ def identify(data, orders=None, candidates=None, tolerance: float | None = None)
             f"the model of orders {chosen.orders} fitted on all the data is unstable "
             f"(pole radius {final.pole_radius:.4g})"
         )
+    tests = residual_tests(final, data)
+    inflation = 1.0
+    if not tests.passed:
+        inflation = hac_inflation(final, data)
+        final = replace(final, covariance=inflation * final.covariance)
+    linear = linear_range(final, data, candidates=tried if orders is None else None, tests=tests)
     return Identification(
         model=final,
         scores=tuple(scores),
@@ -423,4 +711,7 @@ def identify(data, orders=None, candidates=None, tolerance: float | None = None)
         fit_percent_all=fit_percent(final, data),
         chosen_by="given" if orders is not None else "held-out fit",
         tolerance=float(tolerance),
+        tests=tests,
+        band_inflation=float(inflation),
+        linear=linear,
     )

@@ -191,3 +191,67 @@ def test_noise_free_data_of_any_stable_second_order_model_are_fitted_exactly(rad
     m = oe_fit([TrialData(u, y)], (2, len(b), nk))
     np.testing.assert_allclose(m.theta, np.concatenate([den[1:], b]), atol=1e-6)
     assert m.is_stable
+
+
+def rate_limited_trial(limit_deg_per_sample: float, noise_std_deg: float = 0.02, seed: int = 0):
+    """Trial 0 of scenario 2 on eq. (20) whose output is then rate-limited (as sitl-mock's
+    px4 personality applies MC_YAWRATE_MAX after P(z)), with fresh noise."""
+    P, r = paper_plant(), reference_1()
+    u = r - r[0]
+    y_lin = P.apply(u)
+    y = np.zeros_like(y_lin)
+    for t in range(1, y.size):
+        y[t] = y[t - 1] + np.clip(y_lin[t] - y[t - 1], -limit_deg_per_sample, limit_deg_per_sample)
+    rng = np.random.default_rng([seed, 13])
+    return TrialData(u, y + rng.normal(0.0, noise_std_deg, y.size))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_linear_data_pass_the_residual_tests_and_keep_the_white_band(seed):
+    """Eq. (20) with white noise: residuals white and independent of the command, the band
+    not widened, and the linear range is everywhere the data went."""
+    ident = identify(scenario2_trials(0.02, seed))
+    assert ident.tests.passed and ident.band_inflation == 1.0
+    lin = ident.linear
+    assert lin.holds_everywhere and lin.departure is None
+    # the reference's steepest ramp is 1 deg per sample (10 deg/s); the response gets near it
+    assert 0.8 < lin.rate_ok_deg_per_sample < 1.2
+
+
+def test_noise_free_data_are_not_called_nonlinear():
+    ident = identify(scenario2_trials(0.0))
+    assert ident.tests.passed and ident.linear.holds_everywhere
+
+
+@pytest.mark.parametrize("limit, seed", [(0.8, 0), (0.4, 0), (0.4, 1)])
+def test_a_rate_limit_is_found_where_the_linear_model_stops(limit, seed):
+    """A rate limit the reference reaches: the residual tests reject, the band is widened,
+    and the linear range ends where the vehicle turns at the limit (within 10 %); with the
+    limit at 0.8 deg per sample the prefix before it gives eq. (20) back within 1 % over the
+    band."""
+    d = rate_limited_trial(limit, seed=seed)
+    ident = identify([d])
+    assert not ident.tests.passed
+    assert ident.band_inflation > 4.0
+    lin = ident.linear
+    assert not lin.holds_everywhere and lin.prefix_samples is not None
+    assert lin.departure is not None
+    assert lin.vehicle_rate_at_departure_deg_per_sample == pytest.approx(limit, rel=0.1)
+    # the fit held while the response was slower than the limit, plus a little: it departs
+    # once the lag behind the linear response exceeds 4 noise std
+    assert lin.rate_ok_deg_per_sample < 1.15 * limit
+    if limit == 0.8:
+        G = lin.model.freqresp(BAND_W)
+        G_true = paper_plant().freqresp(BAND_W)
+        assert np.max(np.abs(G - G_true) / np.abs(G_true)) < 0.01
+
+
+def test_the_band_widens_with_the_nonlinearity():
+    """The white-noise band of the linear fit to rate-limited data understates its error; the
+    reported band is wider by the inflation factor exactly."""
+    d = rate_limited_trial(0.4)
+    ident = identify([d])
+    white = oe_fit([d], ident.model.orders)
+    wide = freqresp_band(ident.model, BAND_W)[1]
+    narrow = freqresp_band(white, BAND_W)[1]
+    np.testing.assert_allclose(wide / narrow, np.sqrt(ident.band_inflation), rtol=1e-3)

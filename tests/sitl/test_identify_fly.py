@@ -38,3 +38,29 @@ def test_fly_identifies_the_mock_and_learns_on_the_fit(tmp_path):
     assert len(trials) == 5 and all(t.valid for t in trials)
     assert (out / "trials" / "0000.tlog").stat().st_size > 0
     assert trials[-1].error_norm < 0.1 * trials[0].error_norm
+
+
+def test_identify_says_where_the_px4_yaw_rate_limit_stops_the_linear_model(tmp_path, capsys):
+    """Trial 0 of scenario 2 flown against the px4 personality with MC_YAWRATE_MAX = 4 deg/s
+    (the reference ramps at 6 and 10 deg/s): `gcs-ilc identify` rejects the residuals, widens
+    the band, and names the rate where the linear model stops, within 10 % of the limit."""
+    out = tmp_path / "px4"
+    sets = [
+        "sitl.autopilot=px4",
+        "sitl.yaw_rate_limit_deg_s=4",
+        "vehicle.transport=stream",
+        "vehicle.start=takeoff",
+        "vehicle.takeoff_altitude_m=3",
+    ]
+    argv = ["fly", str(SCENARIO2), "--out", str(out), "--trials", "1", "--quiet"]
+    for s in sets:
+        argv += ["--set", s]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(["identify", str(out), "--trials", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "residuals: NOT white" in text
+    assert "linear model: DOES NOT HOLD" in text
+    assert "widened x" in text
+    rate = float(re.search(r"stops holding near ([0-9.]+) deg/s", text).group(1))
+    assert rate == pytest.approx(4.0, rel=0.1)
