@@ -133,6 +133,34 @@ class InMemoryRun(RunFolder):
         return list(self._trials)
 
 
+def design_key(mission) -> tuple:
+    """Everything ``laws.build_design`` reads from a mission (model, sitl.plant, ilc,
+    sample_time_s, the reference's length), so that the points of a grid that differ only in
+    what the design does not read (a seed, the noise) share one design: with
+    ``ilc.noise_robust`` the design's edge-rule choice costs more than a simulation."""
+    r = np.asarray(mission.reference, dtype=float)
+    return (
+        mission.model,
+        mission.sitl.plant,
+        mission.ilc,
+        mission.sample_time_s,
+        mission.n_samples,
+        r.tobytes(),
+    )
+
+
+_DESIGNS: dict = {}  # per process: design_key -> Design (a forked worker starts empty)
+
+
+def cached_design(mission):
+    from gcs_ilc.laws import build_design
+
+    key = design_key(mission)
+    if key not in _DESIGNS:
+        _DESIGNS[key] = build_design(mission)
+    return _DESIGNS[key]
+
+
 def simulate_point(
     mission_path: str, base_overrides, point: Point, root: str, trials, keep_runs: bool = False
 ):
@@ -140,7 +168,7 @@ def simulate_point(
     from gcs_ilc.campaign import run_campaign
     from gcs_ilc.cli import _simulated_link
     from gcs_ilc.identification import prepare_campaign
-    from gcs_ilc.laws import build_design, learning_law
+    from gcs_ilc.laws import learning_law
     from gcs_ilc.mission import load_mission
 
     mission = load_mission(mission_path, [*base_overrides, *point.overrides])
@@ -160,7 +188,7 @@ def simulate_point(
     status = "done"
     try:
         prepare_campaign(run, link, None, None)
-        law = learning_law(run.mission, build_design(run.mission))
+        law = learning_law(run.mission, cached_design(run.mission))
         run_campaign(run, link, law, trials=trials)
     except (SafetyAbort, LinkError, GcsIlcError) as exc:
         status = f"stopped: {exc}"
@@ -312,10 +340,14 @@ def run_sweep(args) -> int:
     points = grid_points(grid)
     problems: list[str] = []
     mission = None
+    validated: set = set()  # design_key of the designs already validated
     for p in points:
         try:
             mission = load_mission(args.mission, [*args.overrides, *p.overrides])
-            validate_design(mission)
+            key = design_key(mission)
+            if key not in validated:
+                validate_design(mission)
+                validated.add(key)
         except MissionError as exc:
             base = len(args.overrides)
             for line in exc.problems:

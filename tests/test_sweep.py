@@ -123,3 +123,19 @@ def test_a_bad_value_in_the_grid_is_bad_input_before_anything_runs(tmp_path, cap
         "expected an integer from 1 to 4, got 7"
     ]
     assert not out.exists()
+
+
+def test_points_that_differ_only_in_seed_or_noise_share_one_design():
+    """The sweep builds (and validates) a design once per design_key: seeds and noise do not
+    enter it, the compensator and the model do."""
+    from gcs_ilc.mission import load_mission
+    from gcs_ilc.sweep import design_key
+
+    def key(*sets):
+        return design_key(load_mission(SCENARIO2, list(sets)))
+
+    base = key("sitl.seed=1")
+    assert key("sitl.seed=2") == base
+    assert key("sitl.noise_std_deg=0.1", "sitl.noise_frozen=false") == base
+    assert key("ilc.compensator.design=2") != base
+    assert key("model.den=[0.9829, -1.775, 0.8041]") != base
