@@ -585,9 +585,12 @@ def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
         doc = json.loads((run.path / IDENTIFIED_MODEL).read_text())
         say(
             f"model: identified earlier in this run ({IDENTIFIED_MODEL}: orders "
-            f"{tuple(doc['orders'])}, held-out fit {doc['held_out_fit_percent']:.3f} %); "
-            "not refitted"
+            f"{tuple(doc['orders'])}, held-out fit {doc['held_out_fit_percent']:.3f} %, 2σ band "
+            f"at most {100 * doc['band_relative_2sigma_max']:.3g} % of |P̂| over "
+            f"0 - {doc['band_hz']:g} Hz); not refitted"
         )
+        for line in doc.get("linearity_text", []):
+            say(line)
     if (run.path / AUTO_COMPENSATOR).is_file():
         kmn = tuple(json.loads((run.path / AUTO_COMPENSATOR).read_text())["kmn"])
         say(f"compensator: (k, m, n) = {kmn} chosen earlier in this run ({AUTO_COMPENSATOR})")

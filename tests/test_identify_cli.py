@@ -167,7 +167,9 @@ def test_resume_reuses_the_identified_model(identified_run, tmp_path, capsys):
     meta.update(status="interrupted", target_trials=6)
     (part / "run.json").write_text(json.dumps(meta))
     assert main(["resume", str(part)]) == 0
-    assert "not refitted" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "not refitted" in said and "2σ band at most" in said
+    assert "linear model: no sign of nonlinearity" in said
     assert (part / IDENTIFIED_MODEL).read_bytes() == before
     resumed = [t.error_norm for t in RunFolder.open(part).trials()]
     whole = [t.error_norm for t in RunFolder.open(identified_run).trials()]
