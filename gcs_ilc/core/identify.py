@@ -376,8 +376,8 @@ class ResidualTests:
 
 
 def residual_tests(model, data, lags: int | None = None) -> ResidualTests:
-    """Whiteness of the output-error residual and its independence of the input (eq. numbers
-    of Ljung 1999, sec. 16.6): the two assumptions behind sigma^2 (J^T J)^-1."""
+    """Whiteness of the output-error residual and its independence of the input (Ljung,
+    *System Identification*, 1999, sec. 16.6): the two assumptions behind sigma^2 (J^T J)^-1."""
     trials = _residuals(model, data)
     n = sum(int(np.count_nonzero(use)) for _, _, use in trials)
     lags = _lags(n) if lags is None else int(lags)
@@ -523,12 +523,12 @@ def linear_range(model, data, candidates=None, tests: ResidualTests | None = Non
     tests = tests or residual_tests(model, data)
 
     def ranges(m, upto):
+        """The model's largest rate and deviation over the first ``upto`` samples of every
+        trial (None: all): the departure is the earliest over the trials, so the model holds
+        before it in each."""
         rate = dev = 0.0
-        for i, d in enumerate(data):
-            n = d.u_deg.size if upto is None else (upto[1] if upto[0] == i else d.u_deg.size)
-            if upto is not None and i > upto[0]:
-                n = min(n, upto[1])
-            yhat = simulate(m.num, m.den, d.u_deg)[:n]
+        for d in data:
+            yhat = simulate(m.num, m.den, d.u_deg)[: d.u_deg.size if upto is None else upto]
             if yhat.size > 1:
                 rate = max(rate, float(np.max(np.abs(np.diff(yhat)))))
             if yhat.size:
@@ -571,7 +571,7 @@ def linear_range(model, data, candidates=None, tests: ResidualTests | None = Non
         rate, dev = ranges(best, None)
         return LinearRange(False, lo, best, None, rate, dev)
     i, t = departure
-    rate, dev = ranges(best, (i, t))
+    rate, dev = ranges(best, t)
     yhat = simulate(best.num, best.den, data[i].u_deg)
     asked = float(abs(yhat[t] - yhat[t - 1])) if t > 0 else 0.0
     return LinearRange(
