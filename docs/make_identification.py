@@ -101,6 +101,91 @@ def band_error(ident_model):
 
 
 EQ21 = (np.array([0.0, 0.01241]), np.array([0.7175, -1.292, 0.587]))
+YAW_LIMITS = (0, 200, 10, 8, 6, 4)  # deg/s; 0 = off, 200 = PX4's MC_YAWRATE_MAX default
+
+
+TOLERANCE_SHOWN = [0.0]
+SHOWN_ORDERS = ((1, 1, 1), (2, 1, 0), (2, 1, 1), (2, 2, 1), (3, 1, 1), (3, 2, 1))
+
+
+def order_table(ident) -> list[str]:
+    """Rows of the order selection: held-out fit and RMS of some candidates."""
+    by = {s.orders: s for s in ident.scores}
+    best = min(s.held_out_rms_deg for s in ident.scores if s.stable)
+    rows = []
+    for o in SHOWN_ORDERS:
+        sc = by[o]
+        verdict = (
+            "chosen"
+            if o == ident.model.orders
+            else (
+                "rejected: held-out RMS beyond the tolerance"
+                if sc.held_out_rms_deg > (1 + ident.tolerance) * best
+                else "within the tolerance, more parameters"
+            )
+        )
+        if not sc.stable:
+            verdict = "rejected: unstable"
+        rows.append(
+            f"| {o} | {sc.held_out_fit_percent:.3f} % | {sc.held_out_rms_deg:.5f} | "
+            f"{sc.held_out_rms_deg / best:.4f} | {verdict} |"
+        )
+    return rows
+
+
+def fly_px4(mission: Path, out: Path, limit: float) -> RunFolder:
+    """Trial 0 of the mission flown by ``gcs-ilc fly`` against the embedded sitl-mock with the
+    px4 personality (stream transport, from the ground) and MC_YAWRATE_MAX = ``limit``."""
+    argv = ["fly", str(mission), "--out", str(out), "--quiet", "--trials", "1"]
+    for o in (
+        "sitl.autopilot=px4",
+        f"sitl.yaw_rate_limit_deg_s={limit:g}",
+        "vehicle.transport=stream",
+        "vehicle.start=takeoff",
+        "vehicle.takeoff_altitude_m=3",
+    ):
+        argv += ["--set", o]
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        code = gcs_ilc(argv)
+    if code != 0:
+        raise SystemExit(f"fly {mission.name} limit {limit} exited {code}: {err.getvalue()}")
+    return RunFolder.open(out)
+
+
+def px4_rows(tmp: Path) -> list[str]:
+    rows = []
+    mission = ROOT / "missions" / SCENARIOS[2]
+    for limit in YAW_LIMITS:
+        run = fly_px4(mission, tmp / f"px4-{limit}", limit)
+        ident, labels = identify_run(run, [0])
+        m, t, lin = ident.model, ident.tests, ident.linear
+        _, band = band_error(m)
+        white_band = band / np.sqrt(ident.band_inflation)
+        if lin.holds_everywhere:
+            where = (
+                f"everywhere the data went (up to {lin.rate_ok_deg_per_sample / TS:.3g} deg/s, "
+                f"{lin.deviation_ok_deg:.3g} deg)"
+            )
+            prefix_err = "-"
+        elif lin.prefix_samples is None:
+            where, prefix_err = "nowhere", "-"
+        else:
+            T = lin.prefix_samples
+            stop = (
+                "never leaves the data"
+                if lin.departure is None
+                else f"stops near {lin.vehicle_rate_at_departure_deg_per_sample / TS:.3g} deg/s "
+                f"(at {lin.departure[1] * TS:.3g} s)"
+            )
+            where = f"first {T * TS:.3g} s ({T} samples); {stop}"
+            prefix_err = f"{band_error(lin.model)[0]:.2e}"
+        rows.append(
+            f"| {'off' if limit == 0 else f'{limit:g}'} | {m.orders} | "
+            f"{ident.held_out_fit_percent:.2f} % | {t.white_p:.2g} | {t.independent_p:.2g} | "
+            f"{100 * white_band:.3g} % | {100 * band:.3g} % | {where} | {prefix_err} |"
+        )
+    return rows
 
 
 def main() -> None:
@@ -181,6 +266,9 @@ def main() -> None:
             )
             for trials in ([0], [0, 1]):
                 ident, _ = identify_run(run, trials)
+                if noise == 0.1 and trials == [0, 1]:
+                    order_rows = order_table(ident)
+                    TOLERANCE_SHOWN[0] = ident.tolerance
                 m = ident.model
                 coef = relative_errors(m.num, m.den)
                 fr, band = band_error(m)
@@ -191,6 +279,7 @@ def main() -> None:
                     + " | ".join(f"{c:.2e}" for c in coef)
                     + f" | {fr:.2e} | {band:.2e} |"
                 )
+        px4 = px4_rows(tmp)
     g20, g21 = response(*EQ20), response(*EQ21)
     err21 = float(np.max(np.abs(g21 - g20) / np.abs(g20)))
     lines += [
@@ -211,6 +300,52 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|---|",
         *ident_rows,
         "",
+        "## A wrong order is rejected by the held-out fit",
+        "",
+        "The 0.1 deg run above, trials 0 and 1: every candidate order is fitted on trial 0 and",
+        "scored on trial 1 (held out); the fewest parameters whose held-out RMS is within",
+        f"{100 * TOLERANCE_SHOWN[0]:.1f} % (two standard errors of an RMS from that many samples) "
+        "of the best win.",
+        "",
+        "| orders (na, nb, nk) | held-out fit | held-out RMS (deg) | / best | |",
+        "|---|---|---|---|---|",
+        *order_rows,
+        "",
+        "## Where the linear model stops: sitl-mock's px4 personality with a yaw-rate limit",
+        "",
+        "Trial 0 of scenario 2 (the reference alone: ramps of 6, 10 and 2 deg/s; frozen noise",
+        "0.02 deg) flown by `gcs-ilc fly` against sitl-mock's px4 personality (stream transport,",
+        "from the ground) with `sitl.yaw_rate_limit_deg_s` = MC_YAWRATE_MAX, which the mock",
+        "applies to the heading after P(z) = eq. (20) (docs/autopilots.md), then",
+        "`gcs-ilc identify RUN --trials 0`. The fit's residuals are tested for whiteness",
+        "(Ljung-Box) and for independence of the command (cross-correlation χ²); each rejects",
+        "below p = 0.01. When one rejects, the 2σ band is widened by the residuals' correlation",
+        "(the smallest multiple of the white-noise covariance that covers the Newey-West",
+        "sandwich), and the longest prefix of the trial (from rest) that a linear model fits with",
+        "white residuals says where the linear model holds; *stops near* is the vehicle's heading",
+        "rate where that prefix model first leaves the data by 4 residual std. *Prefix model vs",
+        "eq. (20)*: the largest relative error of that prefix model's frequency response over",
+        "0-1 Hz.",
+        "",
+        "| MC_YAWRATE_MAX (deg/s) | orders | held-out fit | white p | independent p "
+        "| 2σ band (white residuals) | 2σ band (as reported) | linear model holds | "
+        "prefix model vs eq. (20) |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *px4,
+        "",
+        "Without a limit (off, or PX4's default 200 deg/s, far above the 10 deg/s the reference",
+        "asks) the residuals are noise and the model is verified up to the rates the trial",
+        "reached. With a limit the reference reaches, the fit over the whole trial is a poor",
+        "linear approximation and its band, widened for the correlated residuals, is still",
+        "narrow: a band from the data can only say how well the data pin down *this*",
+        "(wrong) model, so `identify` says in words that the linear model does not hold, over",
+        "which first seconds it does, and the heading rate at which it stops (the limit itself,",
+        "to the noise). How well the prefix model is pinned down depends on how long the",
+        "prefix is: 12-14 s give eq. (20) back within 0.4 %, 2.7 s at 4 deg/s do not.",
+        "A campaign with `model: identify` on such a vehicle should keep its",
+        "learned commands below that rate (`safety.max_learning_rate_deg_s` bounds only s_j's",
+        "rate, not the response's).",
+        "",
         "## Using it",
         "",
         "- `gcs-ilc identify RUN_DIR [--trials 0,1] [--orders 2,1,1] [--write MISSION] "
@@ -219,7 +354,8 @@ def main() -> None:
         "  the vehicle reported (missing samples are left out; each trial is the zero-state",
         "  response from rest at r[0]). It prints the order table (each candidate fitted without",
         "  the held-out data and scored on it), the coefficients with 2σ, poles, the held-out",
-        "  fit, the frequency response with its 2σ band, and a `model:` block; `--write` replaces",
+        "  fit, the residual tests and where the linear model holds, the frequency response",
+        "  with its 2σ band, and a `model:` block; `--write` replaces",
         "  the mission's `model:` with it (every other line kept, a comment saying where it came",
         "  from); `--plot` draws the Bode plot with the band.",
         "- `model: identify` (or `model: {identify: {orders: [na, nb, nk], excitation:",
@@ -245,8 +381,6 @@ def main() -> None:
         "  depends on the previous trial's noise, which is the same as its own); trial 0 (and an",
         "  excitation trial) are free of it, and with fresh noise, as on a real vehicle, so are",
         "  later trials. `gcs-ilc identify` says so when a simulated run's noise is frozen.",
-        "- Not shown here: a fit against sitl-mock's px4 personality with its yaw-rate limit, to",
-        "  see where the linear model stops holding (that personality is not on this branch).",
         "",
     ]
     (ROOT / "docs" / "identification.md").write_text("\n".join(lines))
