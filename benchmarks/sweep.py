@@ -38,14 +38,15 @@ def sweep(jobs: int, out: Path) -> tuple[float, float]:
 def _timed_point(point, root):
     from gcs_ilc.sweep import simulate_point
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     simulate_point(str(MISSION), [], point, root, None)
-    return time.perf_counter() - t
+    return time.perf_counter() - t, time.process_time() - c
 
 
-def per_simulation_ms(jobs: int, root: Path) -> float:
-    """Median time of one simulation measured inside the process that runs it: how much each
-    worker gets done, whatever the others on the machine are doing."""
+def per_simulation_ms(jobs: int, root: Path) -> tuple[float, float]:
+    """Median wall and CPU time of one simulation measured inside the process that runs it:
+    how much each worker gets done, whatever the others on the machine are doing (the CPU
+    time is what the simulation costs; wall above it is waiting for a core)."""
     from concurrent.futures import ProcessPoolExecutor
 
     import gcs_ilc.campaign  # noqa: F401  (loaded before the workers fork, as the sweep does)
@@ -57,14 +58,21 @@ def per_simulation_ms(jobs: int, root: Path) -> float:
     else:
         with ProcessPoolExecutor(jobs) as pool:
             times = list(pool.map(_timed_point, points, [str(root)] * len(points), chunksize=10))
-    return 1000 * statistics.median(times)
+    wall, cpu = zip(*times, strict=True)
+    return 1000 * statistics.median(wall), 1000 * statistics.median(cpu)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument(
+        "--skip-separate",
+        action="store_true",
+        help="leave out the 80 separate gcs-ilc simulate commands (minutes on a busy machine)",
+    )
     args = ap.parse_args()
+    load0 = os.getloadavg()
     times: dict[int, list] = {args.jobs: [], 1: []}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -73,7 +81,7 @@ def main() -> None:
                 times[jobs].append(sweep(jobs, tmp / f"jobs{jobs}-{i}"))
         per_sim = {j: per_simulation_ms(j, tmp / f"per-sim-{j}") for j in (args.jobs, 1)}
         t0 = time.perf_counter()
-        for design in (1, 2, 3, 4):
+        for design in (1, 2, 3, 4) if not args.skip_separate else ():
             for seed in range(1, 21):
                 out = tmp / f"sim-{design}-{seed}"
                 sets = ["--set", f"ilc.compensator.design={design}", "--set", f"sitl.seed={seed}"]
@@ -93,16 +101,28 @@ def main() -> None:
             f"| `gcs-ilc sweep` 4 designs x 20 seeds, `--jobs {jobs}` "
             f"| {med[jobs][0]:.2f} s | {med[jobs][1]:.2f} s |"
         )
-    print(f"| the same 80 as `gcs-ilc simulate` commands, one after another | {separate:.2f} s | |")
+    if not args.skip_separate:
+        print(
+            "| the same 80 as `gcs-ilc simulate` commands, one after another "
+            f"| {separate:.2f} s | |"
+        )
     j = args.jobs
     print(
         f"\none simulation, timed inside the process that runs it (median of 80): "
-        f"{per_sim[j]:.1f} ms in each of {j} workers, {per_sim[1]:.1f} ms alone"
+        f"{per_sim[j][0]:.1f} ms wall / {per_sim[j][1]:.1f} ms CPU in each of {j} workers, "
+        f"{per_sim[1][0]:.1f} ms wall / {per_sim[1][1]:.1f} ms CPU alone"
     )
+    load = os.getloadavg()
+    print(f"load average (1, 5, 15 min) at the start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+    print(f"load average (1, 5, 15 min) at the end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print(
         f"\nsimulations alone, --jobs {j} vs --jobs 1: {med[1][1] / med[j][1]:.2f}x faster; "
-        f"whole command: {med[1][0] / med[j][0]:.2f}x; "
-        f"sweep --jobs {j} vs separate commands: {separate / med[j][0]:.1f}x"
+        f"whole command: {med[1][0] / med[j][0]:.2f}x"
+        + (
+            ""
+            if args.skip_separate
+            else f"; sweep --jobs {j} vs separate commands: {separate / med[j][0]:.1f}x"
+        )
     )
 
 
