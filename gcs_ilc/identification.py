@@ -199,12 +199,15 @@ def linearity_lines(ident, sample_time_s: float, labels=None) -> list[str]:
     if t is None or lin is None:
         return []
     per_s = 1.0 / sample_time_s
-    lines = [
-        f"residuals: {'white' if t.white else 'NOT white'} (Ljung-Box over {t.lags} lags, "
-        f"p = {t.white_p:.2g}), {'independent of' if t.independent else 'correlated with'} "
-        f"the command (p = {t.independent_p:.2g}; each test rejects below p = "
-        f"{idf.TEST_LEVEL:g})"
-    ]
+    if t.rounding:
+        lines = ["residuals: at the data's rounding (the model reproduces them; nothing to test)"]
+    else:
+        lines = [
+            f"residuals: {'white' if t.white else 'NOT white'} (Ljung-Box over {t.lags} lags, "
+            f"p = {t.white_p:.2g}), {'independent of' if t.independent else 'correlated with'} "
+            f"the command (p = {t.independent_p:.2g}; each test rejects below p = "
+            f"{idf.TEST_LEVEL:g})"
+        ]
     if lin.holds_everywhere:
         lines.append(
             "linear model: no sign of nonlinearity; it is verified up to the heading rates "

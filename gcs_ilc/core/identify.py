@@ -361,6 +361,7 @@ class ResidualTests:
     white_p: float
     independent_p: float
     max_autocorrelation: float  # the largest |rho(k)|, k >= 1
+    rounding: bool = False  # the residual is at the data's rounding: nothing was tested
 
     @property
     def white(self) -> bool:
@@ -398,7 +399,7 @@ def residual_tests(model, data, lags: int | None = None) -> ResidualTests:
     if n <= lags + 1 or acov[0] <= (ROUNDING_RELATIVE * y_rms) ** 2 * n:
         # nothing to test: the model reproduces the data to their rounding (float32 on the
         # wire is ~1e-7 relative), whose residual is structured but no model error
-        return ResidualTests(lags, 1.0, 1.0, 0.0)
+        return ResidualTests(lags, 1.0, 1.0, 0.0, rounding=True)
     rho = (acov[1:] / np.maximum(pairs[1:], 1)) / (acov[0] / pairs[0])
     q = n * (n + 2) * float(np.sum(rho**2 / np.maximum(n - np.arange(1, lags + 1), 1)))
     white_p = float(stats.chi2.sf(q, lags))

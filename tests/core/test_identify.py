@@ -220,7 +220,7 @@ def test_linear_data_pass_the_residual_tests_and_keep_the_white_band(seed):
 
 def test_noise_free_data_are_not_called_nonlinear():
     ident = identify(scenario2_trials(0.0))
-    assert ident.tests.passed and ident.linear.holds_everywhere
+    assert ident.tests.passed and ident.tests.rounding and ident.linear.holds_everywhere
 
 
 @pytest.mark.parametrize("limit, seed", [(0.8, 0), (0.4, 0), (0.4, 1)])
