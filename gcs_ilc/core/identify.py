@@ -447,10 +447,13 @@ def hac_inflation(model, data, lags: int | None = None) -> float:
     sandwich = Hi @ S @ Hi
     classic = (float(r @ r) / max(n - theta.size, 1)) * Hi
     # largest generalised eigenvalue of (sandwich, classic)
-    L = np.linalg.cholesky(classic + 1e-300 * np.eye(theta.size))
-    Li = np.linalg.inv(L)
-    c = float(np.max(np.linalg.eigvalsh(Li @ sandwich @ Li.T)))
-    return max(1.0, c)
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(classic))
+        c = float(np.max(np.linalg.eigvalsh(Li @ sandwich @ Li.T)))
+    except np.linalg.LinAlgError:  # a singular covariance: compare the diagonals instead
+        d = np.diag(classic)
+        c = float(np.max(np.diag(sandwich)[d > 0] / d[d > 0])) if np.any(d > 0) else 1.0
+    return max(1.0, c) if np.isfinite(c) else 1.0
 
 
 def _pooled_autocorrelation(r, sizes, lags):
