@@ -125,6 +125,7 @@ class ArduPilot(Autopilot):
             for mid in self.STREAM_PARAMS[name]:
                 s = self.streams[mid]
                 s.default_us = s.interval_us = int(1e6 / hz) if hz > 0 else None
+            self.streams_changed()
 
     def _on_request_data_stream(self, msg, now):
         names = (
@@ -173,6 +174,9 @@ class ArduPilot(Autopilot):
             return False
         s.last_sent_us = self.t_us
         return True
+
+    def _earliest_due_us(self, s):
+        return s.last_sent_us + s.interval_us  # the 4x slow-downs only make it later
 
     def _position_target_message(self):
         if not (self.guided_mode() and self.sp_position is not None):

@@ -26,9 +26,13 @@ from .config import MockConfig
 from .dynamics import MeasurementNoise, unwrap_near, wrap_rad
 from .flight import HeadingPath, PositionLoop
 
-TICK_US = 2500  # the inner loop: ArduCopter's 400 Hz main loop; PX4's estimator runs every 4th
-TICK_PHASE_US = 1100  # ticks are not on the sample grid (the vehicle booted at its own time)
-ESTIMATOR_EVERY = 4  # PX4: a 100 Hz estimator output (vehicle_attitude, local/global position)
+TICK_US = 2500  # the inner loop: ArduCopter's 400 Hz main loop (PX4: its own, px4.py)
+# Real time: the ticks are not on the sample grid (the vehicle booted at its own time). Lockstep
+# is a simulator-stepped clock: as in PX4 SITL lockstep (the simulator sets PX4's clock,
+# SimulatorMavlink.cpp handle_message_hil_sensor; SIH's loop adds its interval) and ArduPilot
+# SITL (AP_HAL_SITL/Scheduler.cpp stop_clock, "set simulation timestamp"), every time stamp is a
+# simulator step counted from boot, so the ticks start at 0.
+TICK_PHASE_US = 1100
 PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
 EARTH_RADIUS_M = 6378137.0
@@ -119,6 +123,8 @@ class Autopilot:
     name = "autopilot"
     autopilot_id = MSG.MAV_AUTOPILOT_GENERIC
     home = (473977420, 85455940, 488.0)  # lat e7, lon e7, AMSL m
+    tick_us = TICK_US  # the inner loop's period
+    estimator_every = 4  # ticks per estimator output (PX4: vehicle_attitude)
     nack = MSG.MAV_RESULT_FAILED  # how a refused command is ACKed
     unknown_stream_result = MSG.MAV_RESULT_UNSUPPORTED  # SET_MESSAGE_INTERVAL, unknown id
 
@@ -142,7 +148,8 @@ class Autopilot:
         self.step_us = int(round((config.step_ms or config.sample_time_s * 1000.0) * 1000.0))
         self._next_plant_us = 0
         self._last_plant_us = 0
-        self._next_tick_us = TICK_PHASE_US
+        self._next_tick_us = 0 if config.lockstep else TICK_PHASE_US
+        self._streams_wake_us = 0  # no stream can be due before this vehicle time
         self._tick_index = 0
         self.params: OrderedDict[str, list] = OrderedDict(
             (k, [float(v), t]) for k, (v, t) in self.default_params().items()
@@ -244,7 +251,7 @@ class Autopilot:
                 self._next_plant_us += self.sample_us
             else:
                 self._tick()
-                self._next_tick_us += TICK_US
+                self._next_tick_us += self.tick_us
                 self._tick_index += 1
         self.t_us = max(self.t_us, t_end_us)
 
@@ -294,7 +301,7 @@ class Autopilot:
             self.trace(self.t_us // 1000, -1, self.path.target_deg, y, y)
 
     def _tick(self) -> None:
-        dt = TICK_US * 1e-6
+        dt = self.tick_us * 1e-6
         if self.flying:
             frac = (self.t_us - self._last_plant_us) / self.sample_us
             self.path.advance(min(frac, 1.0), dt)
@@ -305,10 +312,11 @@ class Autopilot:
             self.path.rate_deg_s = 0.0
             self.loop.hold()
         self._timers()
-        if self._tick_index % ESTIMATOR_EVERY == 0:
+        if self._tick_index % self.estimator_every == 0:
             self._sample += 1
             self._est = self._snapshot()
-        self._send_streams()
+        if self.t_us >= self._streams_wake_us:
+            self._send_streams()
 
     def _snapshot(self):
         """What the estimator publishes now: (t_us, heading_deg, yawrate_rad_s, pos, vel)."""
@@ -562,15 +570,27 @@ class Autopilot:
         raise NotImplementedError
 
     def _send_streams(self) -> None:
+        wake = math.inf
         for mid, s in self.streams.items():
-            if s.interval_us is None or not self._due(mid, s):
+            if s.interval_us is None:
                 continue
-            out = self._message(mid)
-            if out is not None:
-                self.send(out)
-                self.stats[f"stream_{mid}"] += 1
+            if self._due(mid, s):
+                out = self._message(mid)
+                if out is not None:
+                    self.send(out)
+                    self.stats[f"stream_{mid}"] += 1
+            wake = min(wake, self._earliest_due_us(s))
+        self._streams_wake_us = wake
+
+    def streams_changed(self) -> None:
+        """An interval or a rate multiplier changed: look at every stream at the next tick."""
+        self._streams_wake_us = 0
 
     def _due(self, mid: int, s: _Stream) -> bool:
+        raise NotImplementedError
+
+    def _earliest_due_us(self, s: _Stream) -> int:
+        """The first vehicle time at which ``_due`` could be true for ``s`` (a lower bound)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ commands
@@ -642,6 +662,7 @@ class Autopilot:
         else:
             s.interval_us = max(int(p[1]), 1000)
         s.last_sent_us = self.t_us - (s.interval_us or 0)
+        self.streams_changed()
         self.stats["message_intervals_set"] += 1
         return MSG.MAV_RESULT_ACCEPTED, []
 
@@ -769,7 +790,8 @@ class Autopilot:
 
     def _on_param_request_list(self, msg, now: float) -> None:
         self.stats["param_lists"] += 1
-        self._param_until_us = self.t_us + len(self.params) * TICK_US
+        self._param_until_us = self.t_us + len(self.params) * self.tick_us
+        self.streams_changed()
         for i in range(len(self.params)):
             self.send(self._param_value(i))
 

@@ -20,6 +20,7 @@ POSITION_NATURAL_FREQ_RAD_S = 1.5  # settles in ~3 s, critically damped
 MAX_SPEED_XY_M_S = 5.0
 MAX_SPEED_UP_M_S = 2.5
 MAX_SPEED_DOWN_M_S = 1.5
+SNAP_M = 1e-9  # m and m/s: closer than this to the commanded point and at rest = on it
 
 
 class HeadingPath:
@@ -103,6 +104,19 @@ class PositionLoop:
     ) -> None:
         wn = self.wn
         p, v = self.position, self.velocity
+        if (
+            abs(p[0] - target[0]) < SNAP_M
+            and abs(p[1] - target[1]) < SNAP_M
+            and abs(p[2] - target[2]) < SNAP_M
+            and abs(v[0]) < SNAP_M
+            and abs(v[1]) < SNAP_M
+            and abs(v[2]) < SNAP_M
+        ):
+            # settled on the point (within a nanometre): it stays there exactly, which spares
+            # the integration while hovering (the common case)
+            p[0], p[1], p[2] = float(target[0]), float(target[1]), float(target[2])
+            v[0] = v[1] = v[2] = 0.0
+            return
         for i in range(3):
             a = wn * wn * (target[i] - p[i]) - 2.0 * wn * v[i]
             v[i] += a * dt_s

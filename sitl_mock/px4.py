@@ -91,6 +91,12 @@ class Px4(Autopilot):
     autopilot_id = MSG.MAV_AUTOPILOT_PX4
     nack = MSG.MAV_RESULT_TEMPORARILY_REJECTED
     unknown_stream_result = MSG.MAV_RESULT_FAILED
+    # PX4 SITL: the simulator's sensor step is 4 ms and IMU_INTEG_RATE is 250 Hz
+    # (ROMFS/px4fmu_common/init.d-posix/px4-rc.simulator; the firmware default is 200 Hz,
+    # src/modules/sensors/vehicle_imu/imu_parameters.yaml); EKF2 publishes vehicle_attitude for
+    # every IMU sample (EKF2.cpp Run: PublishAttitude after each setIMUData).
+    tick_us = 4000
+    estimator_every = 1
 
     def default_params(self):
         limit = self.cfg.yaw_rate_limit_deg_s
@@ -161,6 +167,9 @@ class Px4(Autopilot):
             s.last_sample = self._sample
         s.last_sent_us = s.last_sent_us + s.interval_us if 1.5 * s.interval_us > dt else self.t_us
         return True
+
+    def _earliest_due_us(self, s):
+        return s.last_sent_us + s.interval_us - PX4_STREAM_SLACK_US + 1
 
     def _position_target_message(self):
         if self.flying and self.guided_mode() and self.sp_position is not None:

@@ -259,3 +259,21 @@ def test_lockstep_step_ms_and_timesync_answers():
     answers = [m.tc1 for m in h.out if m.get_type() == "TIMESYNC"]
     assert answers == [k * 20_000_000 for k in range(10)]
     assert h.ap.t_us == 200_000 and h.ap.stats["plant_samples"] == 2  # at 0 and 100 ms
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_px4_attitude_stamps_lattice_in_lockstep_off_grid_in_real_time(lockstep):
+    """PX4 SITL publishes an attitude per 4 ms sensor step (IMU_INTEG_RATE 250). In lockstep
+    the clock is the simulator's, counted from boot, so stamps sit on that lattice; in real
+    time the vehicle booted at its own moment and no stamp falls on the 100 ms sample grid."""
+    out = []
+    cfg = MockConfig(autopilot="px4", lockstep=lockstep)
+    ap = PERSONALITIES["px4"](cfg, out.append, 0.0)
+    ap.streams[mavlink.MAVLINK_MSG_ID_ATTITUDE].interval_us = 4000  # every estimator output
+    ap.advance_to(2_000_000)
+    stamps = [m.time_boot_ms for m in out if m.get_type() == "ATTITUDE"]
+    assert 480 <= len(stamps) <= 500  # 250 Hz
+    if lockstep:
+        assert all(t % 4 == 0 for t in stamps) and 1000 in stamps
+    else:
+        assert not any(t % 100 == 0 for t in stamps)

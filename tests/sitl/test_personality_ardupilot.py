@@ -83,7 +83,8 @@ def test_guided_takeoff_hover_hold_while_yawing(ardupilot):
     assert len(lpos) > 600
     assert max(math.dist((m.x, m.y, m.z), HOVER) for m in lpos) < 0.5
     att = [m for m in msgs if m.get_type() == "ATTITUDE"]
-    assert all(m.time_boot_ms % 100 for m in att)  # millis() at send: off the sample grid
+    # millis() at send, on a 400 Hz loop tick of the simulated clock (lockstep)
+    assert all(m.time_boot_ms * 1000 % 2500 < 1000 for m in att)
     assert max(abs(math.degrees(m.yaw)) for m in att) > 8.0
 
 

@@ -103,7 +103,8 @@ def test_offboard_takeoff_hover_hold_while_yawing_and_heading_is_pz(px4):
     worst = max(math.dist((m.x, m.y, m.z), HOVER) for m in lpos)
     assert worst < 0.5, worst
     att = [m for m in msgs if m.get_type() == "ATTITUDE"]
-    assert att and all(m.time_boot_ms % 100 for m in att)  # never on the 100 ms sample grid
+    # lockstep is a simulator-stepped clock: stamps on PX4 SITL's 4 ms sensor step
+    assert att and all(m.time_boot_ms % 4 == 0 for m in att)
     assert max(abs(math.degrees(m.yaw)) for m in att) > 8.0  # it does yaw
     mock.stop()
     trace = mock.trace()
@@ -166,11 +167,11 @@ def test_default_rates_and_set_message_interval(px4):
     timesync(c, 20)  # 2 s of vehicle time at the default 15 Hz
     att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
     assert 28 <= len(att) <= 32
-    assert all(m.time_boot_ms % 100 for m in att)
+    assert all(m.time_boot_ms % 4 == 0 for m in att)  # the SITL sensor step (lockstep)
     assert c.command(511, ATT, 10000).result == 0
     timesync(c, 20)
     att = [m for m in c.sync() if m.get_type() == "ATTITUDE"]
-    assert 195 <= len(att) <= 201  # 100 Hz: the estimator's rate
+    assert 195 <= len(att) <= 201  # 100 Hz, asked for (the estimator runs at 250 Hz)
     assert c.command(511, ATT, -1).result == 0
     timesync(c, 10)
     assert not [m for m in c.sync() if m.get_type() == "ATTITUDE"]
