@@ -392,6 +392,9 @@ class MavsdkLink(PymavlinkLink):
             )
         self._last_setpoint_at = time.monotonic()
 
+    def _extra_steps_cause(self) -> str:
+        return f"a setpoint sent twice: {self.DOUBLED_STEP_CAUSE}"
+
     def _before_real_trial(self, q, reports) -> None:
         # MAVSDK re-sends the last setpoint 50 ms after the latest set_position_ned, and each
         # re-send is a step in lockstep: one more rest step right before the trial restarts

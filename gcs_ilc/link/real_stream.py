@@ -40,7 +40,6 @@ CMD_REQUEST_MESSAGE = 512
 MSG_ATTITUDE = 30
 STAMP_RESOLUTION_MS = 1.0  # time_boot_ms is truncated to whole milliseconds
 FOLLOW_TRIES = 5
-PROBE_GRACE_S = 0.05  # after a probe's ACK, the time its answer may still take
 
 
 class _Reports:
@@ -122,8 +121,15 @@ class RealStream:
         """Lockstep: one setpoint, one step. True once the vehicle made the step (an ATTITUDE
         stamped at or after the step's start); when none comes in time the clock is probed
         (REQUEST_MESSAGE ATTITUDE, which does not step it) and the setpoint is sent again only
-        when the probe shows the clock did not move. False when nothing came back within
-        ``give_up_s``."""
+        when the probe's answer shows the clock did not move. False when nothing came back
+        within ``give_up_s``.
+
+        The answer is the first ATTITUDE after the probe's ACK (the vehicle handles the
+        setpoint before the probe, so a step it made is reported before that ACK). A vehicle
+        that answers before its ACK (PX4 sends the message, then acknowledges) is judged one
+        step timeout after the ACK. Never on a wall-clock grace alone: a ground station slowed
+        down between the ACK and the answer would otherwise send the setpoint twice and the
+        vehicle would make two steps for it."""
         if not hasattr(self, "_step_counts"):
             self._step_counts = Counter()
         if self._vehicle_next_ms is None:
@@ -134,34 +140,33 @@ class RealStream:
         deadline = time.monotonic() + self._step_timeout()
         probed = False
         acked_at = None
+        answered = False
         while True:
             if reports.latest_t >= start_ms:
                 self._vehicle_next_ms = start_ms + self.step_ms
                 return True
             now = time.monotonic()
-            if acked_at is not None and now - acked_at > PROBE_GRACE_S:
-                # The probe was answered (ACK and message in either order: PX4 sends the
-                # message first, ArduPilot queues it after the ACK) and nothing newer than the
-                # step's start came: the clock has not moved, the setpoint was lost.
-                probed, acked_at = False, None
+            if acked_at is not None and (answered or now - acked_at > self._step_timeout()):
+                # the probe was answered and nothing stamped at or after the step's start came:
+                # the clock has not moved, the setpoint was lost
+                probed, acked_at, answered = False, None, False
                 self._step_counts["setpoints_resent"] += 1
                 self._send_hover_setpoint(heading_deg)
                 deadline = now + self._step_timeout()
                 continue
             wait = min(deadline, give_up) - now
             if acked_at is not None:
-                wait = min(wait, acked_at + PROBE_GRACE_S - now)
+                wait = min(wait, acked_at + self._step_timeout() - now)
             msg = self._get(q, wait)
             now = time.monotonic()
             if msg is not None:
                 reports.feed(msg)
-                if (
-                    probed
-                    and acked_at is None
-                    and msg.get_type() == "COMMAND_ACK"
-                    and msg.command == CMD_REQUEST_MESSAGE
-                ):
-                    acked_at = now
+                kind = msg.get_type()
+                if probed and acked_at is None:
+                    if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
+                        acked_at = now
+                elif acked_at is not None and kind == "ATTITUDE":
+                    answered = True
                 continue
             if now >= give_up:
                 return False
@@ -170,6 +175,12 @@ class RealStream:
                 self._step_counts["clock_probes"] += 1
                 probed = True
                 deadline = now + self._step_timeout()
+
+    def _extra_steps_cause(self) -> str:
+        """Why a lockstep vehicle made more steps than the trial had setpoints."""
+        if self._step_counts.get("setpoints_resent", 0):
+            return f"a setpoint sent twice: {self.DOUBLED_STEP_CAUSE}"
+        return "its clock ran on without setpoints: a gap in the stream"
 
     def _before_real_trial(self, q, reports: _Reports) -> None:
         """Hook: what a backend must do right before a trial's first setpoint (nothing here)."""
@@ -263,6 +274,7 @@ class RealStream:
         t0_unc = STAMP_RESOLUTION_MS
         flown = 0
         last_setpoint_ms = None
+        longest_gap_s = 0.0  # the longest time between two setpoints of this trial
         self._step_counts = Counter()
         with self._subscribe(*KINDS) as q:
             try:
@@ -285,6 +297,10 @@ class RealStream:
                 start = time.monotonic() + self.sample_time_s
                 for k, c in enumerate(commands):
                     if self.lockstep:
+                        if last_setpoint_ms is not None:  # vehicle time since the previous one
+                            longest_gap_s = max(
+                                longest_gap_s, (self._vehicle_next_ms - last_setpoint_ms) / 1e3
+                            )
                         last_setpoint_ms = self._vehicle_next_ms
                         if not self._step_setpoint(q, reports, c, 3.0):
                             reasons.append(
@@ -296,15 +312,20 @@ class RealStream:
                         due = start + k * self.sample_time_s
                         self._drain_reports(q, reports, max(0.0, due - time.monotonic()))
                         sent = time.monotonic()
+                        if k > 0:
+                            longest_gap_s = max(longest_gap_s, sent - self._last_setpoint_at)
                         self._send_hover_setpoint(c)
                         if k == 0:
                             t0 = 1000.0 * sent + offset_ms + one_way_ms
                     flown = k + 1
                     mode = self._fresh_mode()
                     if mode != follow:
-                        kind, text = self._judge(
-                            mode, self._since_setpoint_s(reports, last_setpoint_ms)
+                        # the failsafe may have fired in an earlier gap than the latest one
+                        # (the mode arrives with the next HEARTBEAT): the longest counts
+                        since = max(
+                            longest_gap_s, self._since_setpoint_s(reports, last_setpoint_ms)
                         )
+                        kind, text = self._judge(mode, since)
                         if kind == "pilot":
                             stats["pilot_took_over"] = True
                         reasons.append(text)
@@ -323,8 +344,8 @@ class RealStream:
                     elif abs(end.vehicle_ms - expect) > 0.5:
                         steps = (end.vehicle_ms - t0) / self.step_ms
                         reasons.append(
-                            f"the vehicle made {steps:.0f} steps for {n} setpoints (a "
-                            f"setpoint sent twice: {self.DOUBLED_STEP_CAUSE})"
+                            f"the vehicle made {steps:.0f} steps for {n} setpoints "
+                            f"({self._extra_steps_cause()})"
                         )
                     else:
                         self._vehicle_next_ms = end.vehicle_ms + self.step_ms
