@@ -156,8 +156,10 @@ class ArduPilot(Autopilot):
 
     # --- telemetry: millis() at send, buckets slowed 4x during transfers
     def _state_for(self, mid):
+        # millis() and the attitude of the loop's last tick: a message sent between ticks (an
+        # answer to REQUEST_MESSAGE) carries that tick's time and state, as SITL's stopped clock
         return (
-            self.t_us // 1000,
+            self._last_tick_us // 1000,
             self.path.heading_deg + self.noise.sample(),
             math.radians(self.path.rate_deg_s),
             tuple(self.loop.position),

@@ -150,6 +150,7 @@ class Autopilot:
         self._last_plant_us = 0
         self._next_tick_us = 0 if config.lockstep else TICK_PHASE_US
         self._streams_wake_us = 0  # no stream can be due before this vehicle time
+        self._last_tick_us = 0  # the loop's time: what the firmware's clock read last
         self._tick_index = 0
         self.params: OrderedDict[str, list] = OrderedDict(
             (k, [float(v), t]) for k, (v, t) in self.default_params().items()
@@ -301,6 +302,7 @@ class Autopilot:
             self.trace(self.t_us // 1000, -1, self.path.target_deg, y, y)
 
     def _tick(self) -> None:
+        self._last_tick_us = self.t_us
         dt = self.tick_us * 1e-6
         if self.flying:
             frac = (self.t_us - self._last_plant_us) / self.sample_us

@@ -30,6 +30,7 @@ CMD_COMPONENT_ARM_DISARM = 400
 CMD_NAV_TAKEOFF = 22
 
 ATTITUDE_MIN_RATE_FACTOR = 2.0  # ATTITUDE at least twice the sample rate, or no flight
+ATTITUDE_RATE_SLACK = 1.05
 TAKEOFF_ALTITUDE_TOL_M = 0.15
 LOCAL_POSITION_INTERVAL_S = 0.1
 EXTENDED_SYS_STATE_INTERVAL_S = 0.5
@@ -173,7 +174,9 @@ class FlightOps:
         t = np.unique(np.array(watch.attitude_times, dtype=float))
         interval = float(np.median(np.diff(t)))
         limit = 1000.0 * sample_time_s / ATTITUDE_MIN_RATE_FACTOR
-        if interval > limit:
+        # A stream goes out on the firmware's loop ticks, so single intervals differ from the
+        # one asked for by up to a tick (PX4 SITL asked for 50 ms: 52, 48, 52, ...): 5 % slack.
+        if interval > ATTITUDE_RATE_SLACK * limit:
             raise VehicleNotReady(
                 f"ATTITUDE arrives every {interval:.0f} ms of vehicle time "
                 f"({1000.0 / interval:.1f} Hz), below twice the sample rate "
@@ -215,7 +218,14 @@ class FlightOps:
         airborne and holding), waits for the altitude. Captures the hover point."""
         p = self.profile
         ts_ms = 1000.0 * sample_time_s
-        attitude_interval_s = min(sample_time_s / 10.0, self.ATTITUDE_INTERVAL_MAX_S)
+        if self.lockstep:
+            # A stepped clock is a simulator's: the vehicle's loop and estimator run on a
+            # lattice counted from boot that the step is a multiple of (PX4 SITL's 4 ms sensor
+            # step, ArduPilot SITL's loop), so reports at an interval dividing the step fall on
+            # the sample instants themselves. Twice per step: the least the rule allows.
+            attitude_interval_s = sample_time_s / ATTITUDE_MIN_RATE_FACTOR
+        else:
+            attitude_interval_s = min(sample_time_s / 10.0, self.ATTITUDE_INTERVAL_MAX_S)
         with self._subscribe(*WATCHED) as q:
             watch = _Watch(self, q)
             if self.lockstep:

@@ -17,12 +17,16 @@ Choices and limits, stated once:
   setpoint the vehicle receives differs from the command by up to about 1.5e-5 deg near
   +-180 (the pymavlink stream sends float32 radians: 7e-6 deg). The echo shows what was used.
 * MAVSDK re-sends the last offboard setpoint every 50 ms after the latest ``set_position_ned``.
-  In lockstep each one advances the vehicle a step, so: a stream trial starts with one more
-  rest step (restarting that timer) and then sends each setpoint as soon as the previous step
-  came back, well inside 50 ms; a lost reply is resolved by a clock probe (below) in about
-  10 ms; a step doubled anyway (a stall past 50 ms) shows in the vehicle time and makes the
-  trial invalid. Before an upload trial offboard is stopped (``Offboard.stop()``, which also
-  ends the re-sending), so no setpoint steps a playback.
+  In lockstep each setpoint advances the vehicle a step, so a re-send would be a step the trial
+  never commanded (whenever the ground station took 50 ms, e.g. on a loaded machine). Against
+  a real autopilot in lockstep the stream therefore goes out through ``MavlinkDirect``, each
+  setpoint once, and OFFBOARD is asked for with MAV_CMD_DO_SET_MODE: ``Offboard`` is never
+  started. In real time ``Offboard`` streams (its re-sends are PX4's proof of life). On sitl-mock's
+  ideal vehicle (lockstep) a stream trial starts with one more rest step (restarting that
+  timer) and sends each setpoint as soon as the previous step came back; a step doubled anyway
+  shows in the vehicle time and makes the trial invalid. Before an upload trial offboard is
+  stopped (``Offboard.stop()``, which also ends the re-sending), so no setpoint steps a
+  playback.
 * The clock probe (REQUEST_MESSAGE ATTITUDE) and the requests for lost step reports are
   COMMAND_LONGs sent through ``MavlinkDirect`` (MAVSDK has no call for them); their ACKs are
   not waited for.
@@ -52,6 +56,7 @@ from gcs_ilc.link.base import VehicleInfo
 from gcs_ilc.link.mav import GIVE_UP_S, LINK_TIMEOUT_S
 from gcs_ilc.link.mission_transfer import item_tuple
 from gcs_ilc.link.pymavlink_link import PymavlinkLink
+from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.link.telemetry import _Steps
 from gcs_ilc.link.tlog import split_packets
 
@@ -175,7 +180,6 @@ class MavsdkLink(PymavlinkLink):
 
     # MavlinkDirect hands every message over as JSON: at 100 Hz ATTITUDE it fell behind
     ATTITUDE_INTERVAL_MAX_S = 0.02
-    DOUBLED_STEP_CAUSE = "MAVSDK re-sends the last setpoint after 50 ms without a new one"
 
     def __init__(
         self,
@@ -378,11 +382,23 @@ class MavsdkLink(PymavlinkLink):
         with self._io(msg.msgname):
             self._plugins["direct"].send_message(message)
 
+    def _direct_stream(self) -> bool:
+        """Lockstep against a real autopilot: each setpoint goes out once, through
+        MavlinkDirect, and OFFBOARD is asked for by MAV_CMD_DO_SET_MODE. MAVSDK's Offboard
+        re-sends the last setpoint 50 ms after the latest ``set_position_ned``, and in lockstep
+        every setpoint is a step: a re-send would be a step the trial never commanded (the
+        previous heading held one sample longer), whenever the ground station took 50 ms."""
+        return self.lockstep and self.profile is not None and self.profile.real
+
     def _send_hover_setpoint(self, heading_deg: float) -> None:
         """The hover point and the heading through MAVSDK's offboard API (PositionNedYaw: the
-        same SET_POSITION_TARGET_LOCAL_NED, type_mask 0x9F8, yaw as float32 degrees)."""
+        same SET_POSITION_TARGET_LOCAL_NED, type_mask 0x9F8, yaw as float32 degrees); in
+        lockstep the same message through MavlinkDirect (:meth:`_direct_stream`)."""
         from mavsdk.plugins.offboard import PositionNedYaw
 
+        if self._direct_stream():
+            RealStream._send_hover_setpoint(self, heading_deg)
+            return
         h = self.hover
         if h is None:
             raise LinkError("no hover point: the campaign's start (prepare) did not run")
@@ -392,14 +408,11 @@ class MavsdkLink(PymavlinkLink):
             )
         self._last_setpoint_at = time.monotonic()
 
-    def _extra_steps_cause(self) -> str:
-        return f"a setpoint sent twice: {self.DOUBLED_STEP_CAUSE}"
-
     def _before_real_trial(self, q, reports) -> None:
         # MAVSDK re-sends the last setpoint 50 ms after the latest set_position_ned, and each
         # re-send is a step in lockstep: one more rest step right before the trial restarts
         # that timer, so only the trial's own setpoints step the vehicle during it.
-        if self.lockstep:
+        if self.lockstep and not self._direct_stream():
             self._step_setpoint(q, reports, self._rest_heading_deg, 1.0)
 
     def _send_setpoint(self, heading_deg: float):
@@ -444,6 +457,9 @@ class MavsdkLink(PymavlinkLink):
             self._plugins["action"].arm()
 
     def _set_mode(self, custom_mode: int, what: str):
+        if self._direct_stream():  # Offboard never started: nothing of MAVSDK's re-sends
+            super()._set_mode(custom_mode, what)
+            return
         if custom_mode not in (wire.CUSTOM_MODE_OFFBOARD, wire.CUSTOM_MODE_LOITER):
             # no MAVSDK call to switch to it and stay in offboard's good books: stop offboard
             # first (if it runs), then the mode by MAV_CMD_DO_SET_MODE through MavlinkDirect

@@ -76,6 +76,7 @@ class RealStream:
     """Part of the pymavlink link (connection, commands, clock and flight ops)."""
 
     _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
+    _probes_unacked = 0  # clock probes sent whose COMMAND_ACK has not come back yet
     DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
 
     # ------------------------------------------------------------------ one setpoint
@@ -125,7 +126,8 @@ class RealStream:
         within ``give_up_s``.
 
         The answer is the first ATTITUDE after the probe's ACK (the vehicle handles the
-        setpoint before the probe, so a step it made is reported before that ACK). A vehicle
+        setpoint before the probe, so a step it made is reported before that ACK); with
+        probes of earlier steps still unacknowledged, after the last of their ACKs. A vehicle
         that answers before its ACK (PX4 sends the message, then acknowledges) is judged one
         step timeout after the ACK. Never on a wall-clock grace alone: a ground station slowed
         down between the ACK and the answer would otherwise send the setpoint twice and the
@@ -141,11 +143,14 @@ class RealStream:
         probed = False
         acked_at = None
         answered = False
+        probe_at = 0.0
         while True:
             if reports.latest_t >= start_ms:
                 self._vehicle_next_ms = start_ms + self.step_ms
                 return True
             now = time.monotonic()
+            if probed and acked_at is None and now - probe_at > 4 * self._step_timeout():
+                self._probes_unacked = 0  # those ACKs were lost: stop waiting for them
             if acked_at is not None and (answered or now - acked_at > self._step_timeout()):
                 # the probe was answered and nothing stamped at or after the step's start came:
                 # the clock has not moved, the setpoint was lost
@@ -162,8 +167,11 @@ class RealStream:
             if msg is not None:
                 reports.feed(msg)
                 kind = msg.get_type()
-                if probed and acked_at is None:
-                    if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
+                if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
+                    # ACKs come in order: only the last probe's tells that its answer follows
+                    # (an earlier step's probe may be acknowledged only now)
+                    self._probes_unacked = max(0, self._probes_unacked - 1)
+                    if probed and acked_at is None and self._probes_unacked == 0:
                         acked_at = now
                 elif acked_at is not None and kind == "ATTITUDE":
                     answered = True
@@ -173,7 +181,8 @@ class RealStream:
             if acked_at is None and now >= deadline:
                 self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
                 self._step_counts["clock_probes"] += 1
-                probed = True
+                self._probes_unacked += 1
+                probed, probe_at = True, now
                 deadline = now + self._step_timeout()
 
     def _extra_steps_cause(self) -> str:

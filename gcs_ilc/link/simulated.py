@@ -5,6 +5,14 @@ zero-state response of P(z) to u - r[0]) and, unless told otherwise, the number 
 MAVLink transport the mission flies with, so that ``simulate`` predicts what ``fly`` measures:
 commands as the transport carries them (upload: 1e-7 deg integers; stream: float32 radians) and
 the heading as ATTITUDE.yaw carries it (float32 radians, wrapped).
+
+For a mission whose ``sitl.autopilot`` is ``px4`` or ``ardupilot`` it also models the one
+nonlinearity those vehicles add on top of P(z): the yaw-rate limit (``sitl.yaw_rate_limit_deg_s``,
+else the firmware default: PX4 MC_YAWRATE_MAX 200 deg/s, ArduCopter ATC_SLEW_YAW 6000 cdeg/s;
+0 = off), as sitl-mock applies it: between two samples the heading heads for the straight line
+between P(z)'s outputs, moving at most ``limit * tick`` per tick of the vehicle's inner loop
+(PX4 SITL 4 ms, ArduCopter 2.5 ms), and is read at the sample instants
+(``docs/autopilots.md``, "Yaw limit on top of P(z)").
 """
 
 from __future__ import annotations
@@ -32,6 +40,32 @@ def as_e7_deg(heading_deg) -> np.ndarray:
     )
 
 
+# sitl.autopilot -> (firmware default yaw-rate limit deg/s, inner-loop tick s)
+YAW_LIMITS = {"px4": (200.0, 0.004), "ardupilot": (60.0, 0.0025)}
+
+
+def rate_limited(y_deg, h0_deg: float, sample_time_s: float, limit_deg_s: float, tick_s: float):
+    """The heading at the sample instants when it follows the straight lines between the
+    samples ``y_deg`` of P(z) (starting at rest at ``h0_deg``) at no more than ``limit_deg_s``,
+    updated once per ``tick_s`` (the first tick of each sample interval on its instant)."""
+    y = np.asarray(y_deg, dtype=float)
+    if limit_deg_s <= 0 or y.size == 0:
+        return y.copy()
+    ticks = max(1, int(round(sample_time_s / tick_s)))
+    step = limit_deg_s * tick_s
+    h = float(h0_deg)
+    out = np.empty_like(y)
+    for k in range(y.size):
+        a = y[k]
+        b = y[k + 1] if k + 1 < y.size else y[k]
+        for j in range(ticks):
+            d = a + (j / ticks) * (b - a) - h
+            h += step if d > step else -step if d < -step else d
+            if j == 0:
+                out[k] = h
+    return out
+
+
 def _unwrap_near(wrapped_deg, near_deg):
     return wrapped_deg + 360.0 * np.round((near_deg - wrapped_deg) / 360.0)
 
@@ -45,6 +79,8 @@ class SimulatedVehicle(VehicleLink):
         seed: int = 1,
         wire: str | None = None,
         first_trial: int = 0,
+        yaw_rate_limit_deg_s: float = 0.0,
+        tick_s: float = 0.004,
     ):
         if wire not in (None, "upload", "stream"):
             raise ValueError(f"wire must be None, upload or stream, got {wire!r}")
@@ -55,12 +91,16 @@ class SimulatedVehicle(VehicleLink):
         self.wire = wire
         self.rest_heading_deg = 0.0
         self.trials_flown = int(first_trial)  # seeds fresh noise: resume continues the sequence
+        self.yaw_rate_limit_deg_s = float(yaw_rate_limit_deg_s)
+        self.tick_s = float(tick_s)
 
     @classmethod
     def for_mission(cls, mission, plant: Filter, first_trial: int = 0) -> SimulatedVehicle:
         """The vehicle ``gcs-ilc simulate`` flies: ``plant`` with the mission's ``sitl`` noise
         and the number formats of its ``vehicle.transport``."""
         s = mission.sitl
+        default, tick = YAW_LIMITS.get(s.autopilot, (0.0, 0.004))
+        limit = default if s.yaw_rate_limit_deg_s is None else s.yaw_rate_limit_deg_s
         return cls(
             plant,
             s.noise_std_deg,
@@ -68,6 +108,8 @@ class SimulatedVehicle(VehicleLink):
             s.seed,
             wire=mission.vehicle.transport,
             first_trial=first_trial,
+            yaw_rate_limit_deg_s=limit,
+            tick_s=tick,
         )
 
     def connect(self, timeout_s: float = 10.0) -> VehicleInfo:
@@ -93,7 +135,10 @@ class SimulatedVehicle(VehicleLink):
         elif self.wire == "stream":
             u = _unwrap_near(as_float32_rad_deg(u), u)
         h0 = self.rest_heading_deg
-        y = h0 + self.plant.apply(u - h0) + self.noise(self.trials_flown, u.size)
+        y = h0 + self.plant.apply(u - h0)
+        if self.yaw_rate_limit_deg_s > 0:
+            y = rate_limited(y, h0, sample_time_s, self.yaw_rate_limit_deg_s, self.tick_s)
+        y = y + self.noise(self.trials_flown, u.size)
         self.trials_flown += 1
         reported = as_float32_rad_deg(y) if self.wire is not None else wire.wrap_deg_array(y)
         t_ms = np.round(np.arange(u.size) * sample_time_s * 1000.0).astype(np.int64)

@@ -74,6 +74,47 @@ def _predicted(mission_path: Path, trial) -> np.ndarray:
     return rec.heading_deg
 
 
+def _assert_simulate_decides_alike(mission, autopilot, flown, tmp_path, *sets) -> None:
+    """`simulate` of the same mission, campaign-wide: the same law updates, convergence and
+    terms trial by trial, and the same error norms (float32 wire, stamp resolution)."""
+    sim = tmp_path / "sim"
+    args = ["simulate", str(mission), "--out", str(sim), "--quiet", "--trials", str(len(flown))]
+    for s in ("vehicle.transport=stream", f"sitl.autopilot={autopilot}", *sets):
+        args += ["--set", s]
+    assert main(args) == 0
+    predicted = RunFolder.open(sim).trials()
+
+    def decisions(trials):
+        return [(t.law_updated, t.converged, t.law_terms) for t in trials]
+
+    assert decisions(flown) == decisions(predicted)
+    np.testing.assert_allclose(
+        [t.error_norm for t in flown], [t.error_norm for t in predicted], rtol=1e-3, atol=1e-4
+    )
+
+
+def test_a_binding_yaw_rate_limit_is_what_simulate_models(tmp_path):
+    """ArduCopter with its yaw slew limit at 8 deg/s, below the 10 deg/s the default mission's
+    response reaches: the limit binds in every trial (the learning suffers), and simulate,
+    which applies the same limit, still makes the campaign's decisions."""
+    mission = _short_mission(tmp_path)
+    limit = "sitl.yaw_rate_limit_deg_s=8"
+    with start_mock(
+        "--lockstep", "--autopilot", "ardupilot", "--mission", str(mission),
+        "--yaw-rate-limit-deg-s", "8", trace=False,
+    ) as mock:  # fmt: skip
+        args = ["fly", str(mission), "--connect", mock.url_for_pymavlink, "--quiet"]
+        args += ["--out", str(tmp_path / "fly"), "--trials", "3"]
+        for s in ("vehicle.transport=stream", "vehicle.lockstep=true", "vehicle.start=takeoff"):
+            args += ["--set", s]
+        assert main(args) == 0, mock.stderr_text()
+    flown = RunFolder.open(tmp_path / "fly").trials()
+    assert len(flown) == 3 and all(t.valid for t in flown)
+    _assert_simulate_decides_alike(mission, "ardupilot", flown, tmp_path, limit)
+    unlimited = _predicted(mission, flown[1])  # the mission's own limit is 0
+    assert np.max(np.abs(unlimited - flown[1].response_deg)) > 0.1  # the limit did bind
+
+
 @pytest.mark.parametrize(
     "autopilot,backend",
     [("px4", "pymavlink"), ("ardupilot", "pymavlink"), ("px4", "mavsdk")],
@@ -102,12 +143,9 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
     every = RunFolder.open(out).trials()
     flown = [t for t in every if t.valid]
     assert len(flown) == TRIALS
-    if backend == "mavsdk":
-        # MAVSDK re-sends the last setpoint after 50 ms without a new one, and in lockstep
-        # each re-send is a step: a stall that long doubles a step, the trial is flown again
-        assert all("MAVSDK re-sends" in t.reason for t in every if not t.valid)
-    else:
-        assert len(every) == TRIALS, [t.reason for t in every]
+    # no trial flown twice, MAVSDK included: in lockstep its stream goes out once per setpoint
+    # (MavlinkDirect), never re-sent by MAVSDK's 50 ms timer into an extra step
+    assert len(every) == TRIALS, [t.reason for t in every]
     assert any(t.law_updated for t in flown)
     assert flown[-1].error_norm < 0.01 * flown[0].error_norm  # learning converges
     for t in flown:
@@ -117,6 +155,7 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
         assert 0 < bound < 0.2
         wrapped = (t.response_deg - _predicted(mission, t) + 180.0) % 360.0 - 180.0
         assert np.max(np.abs(wrapped)) <= bound + 2e-5  # + the float32 wire
+    _assert_simulate_decides_alike(mission, autopilot, flown, tmp_path)  # campaign-wide
     hover = flown[0].extra["link"]
     h = (hover["hover_north_m"], hover["hover_east_m"], hover["hover_down_m"])
     assert -3.2 < h[2] < -2.8  # airborne, about 3 m up
