@@ -157,21 +157,34 @@ class FlightOps:
         b = self._timesync(watch.q)
         if a is None or b is None:
             return None
-        return b.vehicle_ms - a.vehicle_ms
+        step = b.vehicle_ms - a.vehicle_ms
+        self._vehicle_next_ms = b.vehicle_ms + step  # the vehicle's time now
+        return step
 
     def _check_attitude_rate(self, watch: _Watch, sample_time_s: float) -> float:
         """The median interval (ms of vehicle time) of ATTITUDE reports; VehicleNotReady when
         it is longer than half the sample time."""
+        # only reports stamped after the request count (a slow link, e.g. MAVSDK's JSON
+        # hand-over, still delivers older ones at the old rate): in lockstep the request took
+        # effect at the start of the next step, in real time after the latest report seen
+        if self.lockstep and self._vehicle_next_ms is not None:
+            after = float(self._vehicle_next_ms)
+        else:
+            after = float(max(watch.attitude_times, default=-1))
         watch.attitude_times.clear()
         need = 12
+
+        def fresh():
+            return sorted({t for t in watch.attitude_times if t >= after})
+
         self._wait_for(
             watch,
-            lambda: len(set(watch.attitude_times)) >= need,
+            lambda: len(fresh()) >= need,
             "waiting for ATTITUDE reports",
             vehicle_s=max(5.0, 20 * sample_time_s),
             wall_s=10.0,
         )
-        t = np.unique(np.array(watch.attitude_times, dtype=float))
+        t = np.array(fresh(), dtype=float)
         interval = float(np.median(np.diff(t)))
         limit = 1000.0 * sample_time_s / ATTITUDE_MIN_RATE_FACTOR
         # A stream goes out on the firmware's loop ticks, so single intervals differ from the
