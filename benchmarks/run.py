@@ -55,7 +55,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         counter = iter(range(10**6))
 
-        def fly(backend="pymavlink", transport="upload"):
+        def fly(backend="pymavlink", transport="upload", autopilot="ideal"):
             out = Path(tmp) / f"fly{next(counter)}"
             w = wall(
                 GCS
@@ -69,22 +69,26 @@ def main() -> None:
                     backend,
                     "--set",
                     f"vehicle.transport={transport}",
+                    "--set",
+                    f"sitl.autopilot={autopilot}",
                 ]
             )
             fly.last = out
             return w
 
-        for backend, transport in (
-            ("pymavlink", "upload"),
-            ("pymavlink", "stream"),
-            ("mavsdk", "upload"),
-            ("mavsdk", "stream"),
+        for backend, transport, autopilot in (
+            ("pymavlink", "stream", "px4"),  # the default mission as shipped
+            ("mavsdk", "stream", "px4"),
+            ("pymavlink", "upload", "ideal"),
+            ("pymavlink", "stream", "ideal"),
+            ("mavsdk", "upload", "ideal"),
+            ("mavsdk", "stream", "ideal"),
         ):
-            w = median_of(lambda b=backend, t=transport: fly(b, t), repeat)
+            w = median_of(lambda b=backend, t=transport, a=autopilot: fly(b, t, a), repeat)
             rows.append(
                 (
-                    f"`gcs-ilc fly` default mission, {backend} {transport}, lockstep "
-                    f"(14 trials, {flight_time_s(fly.last):.0f} s of vehicle time)",
+                    f"`gcs-ilc fly` default mission, {autopilot}, {backend} {transport}, "
+                    f"lockstep (14 trials, {flight_time_s(fly.last):.0f} s of vehicle time)",
                     w,
                 )
             )

@@ -60,19 +60,26 @@ ilc:
   average_trials: 2           # K of noise_robust (1..20)
   band_hz: 1.0                # band of interest for the checks (5), (9), (17)
 
-# The vehicle that `fly` talks to.  connection: sitl = start the embedded sitl-mock,
-# or a pymavlink URL such as udpin:0.0.0.0:14550.  backend: pymavlink | mavsdk.
-# transport: upload (one mission item per sample) | stream (one setpoint per sample).
+# The vehicle that `fly` talks to.  connection: sitl = start the embedded sitl-mock (in
+# lockstep: its clock advances one sample per setpoint), or a pymavlink URL such as
+# udpin:0.0.0.0:14550.  backend: pymavlink | mavsdk.
+# transport: stream (one position + yaw setpoint per sample, sent from the ground) | upload
+# (the whole trial to an onboard player; the ideal mock has one built in, docs/onboard-players.md).
+# start: takeoff = arm and take off to takeoff_altitude_m from the ground; airborne (the
+# built-in default, for a real vehicle) = refuse unless armed, in the air and holding.
 vehicle:
   connection: sitl
   backend: pymavlink
-  transport: upload
+  transport: stream
+  start: takeoff
+  takeoff_altitude_m: 5.0
   # signing_key_file: key.hex   # MAVLink 2 signing: 64 hex characters (or signing_key_env: VAR)
   # At rest when the heading changes by less than rest_tolerance_deg per sample for
   # rest_samples consecutive samples.  Keep the tolerance above the heading noise and the
   # window long enough for the closed loop to settle: a trial that starts before the vehicle
   # is really at rest repeats badly and the learning chases the difference.  200 samples
-  # (20 s at 10 Hz) leave the mock's P(z) within 1e-9 deg of rest; in lockstep they cost ~0.1 s.
+  # (20 s at 10 Hz) leave the mock's P(z) within 1e-9 deg of rest; in lockstep they cost about
+  # as much wall time as the trial (one round trip per step; ~0.1 s on the ideal vehicle).
   rest_tolerance_deg: 0.05
   rest_samples: 200
   rest_timeout_s: 120.0
@@ -84,7 +91,11 @@ vehicle:
   trial_retries: 3            # an invalid trial is flown again at most this many times
 
 # The simulated vehicle (`simulate`, and the sitl-mock that `fly` starts).
+# autopilot: px4 | ardupilot (behave on the wire as that firmware does, docs/autopilots.md) |
+# ideal (the simplified mock, not a real autopilot: per-step telemetry on the sample grid and
+# a built-in upload player; the paper's scenarios fly it).
 sitl:
+  autopilot: px4
   plant:                      # true closed-loop dynamics P (defaults to model when absent)
     num: [0, 0.01241]
     den: [0.9829, -1.775, 0.8041]

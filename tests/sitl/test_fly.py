@@ -14,12 +14,13 @@ import pytest
 
 from gcs_ilc.cli import main
 from gcs_ilc.runs import RunFolder, pending_mission_file
+from tests.missions import IDEAL_DEFAULT
 from tests.sitl.mockproc import start_mock
 
 pytestmark = pytest.mark.sitl
 
 ROOT = Path(__file__).resolve().parents[2]
-DEFAULT = ROOT / "missions" / "default.yaml"
+DEFAULT = IDEAL_DEFAULT  # the default mission on the ideal vehicle, upload transport
 
 # Per-sample equality to 1e-6 deg goes through float32 yaw on the wire (ulp 1.7e-6 deg at
 # 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. 400 rest samples

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.missions import IDEAL_DEFAULT
 from tests.sitl.mockproc import start_mock
 
 pytestmark = pytest.mark.sitl
@@ -22,7 +23,7 @@ pytestmark = pytest.mark.sitl
 MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which(
     "mavproxy.py"
 )
-DEFAULT = Path(__file__).resolve().parents[2] / "missions" / "default.yaml"
+DEFAULT = IDEAL_DEFAULT  # the default mission on the ideal vehicle, upload transport
 
 
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (.ci/run installs it)")

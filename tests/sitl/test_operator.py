@@ -13,12 +13,13 @@ from pathlib import Path
 import pytest
 
 from gcs_ilc.runs import RunFolder
+from tests.missions import IDEAL_DEFAULT
 from tests.sitl.mockproc import start_mock
 
 pytestmark = pytest.mark.sitl
 
 ROOT = Path(__file__).resolve().parents[2]
-DEFAULT = ROOT / "missions" / "default.yaml"
+DEFAULT = IDEAL_DEFAULT  # the default mission on the ideal vehicle, upload transport
 # A 2 s trial (21 samples) that starts at rest: a few seconds of real time in all.
 SHORT_TRIAL = [
     "--set",
