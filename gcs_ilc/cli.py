@@ -39,7 +39,7 @@ EPILOG = """\
 examples:
   gcs-ilc check missions/default.yaml
   gcs-ilc fly missions/default.yaml
-  gcs-ilc fly missions/default.yaml --connect udpin:0.0.0.0:14550 --events events.jsonl
+  gcs-ilc fly my-vehicle.yaml --connect udpin:0.0.0.0:14550 --events events.jsonl
   gcs-ilc export runs/RUN --format csv
 exit status: 0 done; 1 stopped early (safety abort, vehicle lost, pilot took over,
 interrupted) or a check failed; 2 bad input (one line per problem, no traceback).

@@ -67,6 +67,8 @@ ilc:
 # (the whole trial to an onboard player; the ideal mock has one built in, docs/onboard-players.md).
 # start: takeoff = arm and take off to takeoff_altitude_m from the ground; airborne (the
 # built-in default, for a real vehicle) = refuse unless armed, in the air and holding.
+# This mission is for the embedded mock: never fly it on a real vehicle as it is (its takeoff,
+# and its safety: section below, are not for one).
 vehicle:
   connection: sitl
   backend: pymavlink
