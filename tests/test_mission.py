@@ -83,7 +83,12 @@ def test_shipped_mission_loads_and_round_trips(name):
     assert m.ilc.sigma == 1e-5 and m.ilc.convergence == rule and m.ilc.trials == 14
     assert m.ilc.Q == LowpassSpec(cutoff_hz=0.6, order=2, zero_phase=True, edge="hold")
     assert m.ilc.L == InverseSpec()
-    assert m.vehicle.connection == "sitl" and m.vehicle.transport == "upload"
+    assert m.vehicle.connection == "sitl"
+    if name == "default":  # the px4 personality from the ground, the setpoint stream
+        assert m.sitl.autopilot == "px4" and m.vehicle.transport == "stream"
+        assert m.vehicle.start == "takeoff" and m.vehicle.takeoff_altitude_m == 5.0
+    else:  # the paper's scenarios: the ideal vehicle and its player
+        assert m.sitl.autopilot == "ideal" and m.vehicle.transport == "upload"
 
 
 def test_default_mission_is_the_spec_example():
