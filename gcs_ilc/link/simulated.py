@@ -55,15 +55,20 @@ def rate_limited(y_deg, h0_deg: float, sample_time_s: float, limit_deg_s: float,
     step = limit_deg_s * tick_s
     h = float(h0_deg)
     out = np.empty_like(y)
+    clamped = False
     for k in range(y.size):
         a = y[k]
         b = y[k + 1] if k + 1 < y.size else y[k]
         for j in range(ticks):
             d = a + (j / ticks) * (b - a) - h
-            h += step if d > step else -step if d < -step else d
+            if d > step or d < -step:
+                h += step if d > step else -step
+                clamped = True
+            else:
+                h += d
             if j == 0:
                 out[k] = h
-    return out
+    return out if clamped else y.copy()  # never binding: P(z) itself, to the last bit
 
 
 def _unwrap_near(wrapped_deg, near_deg):
