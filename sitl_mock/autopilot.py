@@ -247,13 +247,15 @@ class Autopilot:
             if te >= t_end_us:
                 break
             self.t_us = te
-            if te == self._next_plant_us:
-                self._plant_instant()
-                self._next_plant_us += self.sample_us
-            else:
+            if te == self._next_tick_us:
+                # a tick on a sample instant (lockstep) runs first: what the vehicle's own loop
+                # commands at that instant (a script's target) is what P(z) samples there
                 self._tick()
                 self._next_tick_us += self.tick_us
                 self._tick_index += 1
+            else:
+                self._plant_instant()
+                self._next_plant_us += self.sample_us
         self.t_us = max(self.t_us, t_end_us)
 
     def step(self) -> None:
