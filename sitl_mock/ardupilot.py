@@ -133,6 +133,7 @@ class ArduPilot(Autopilot):
             for mid in self.STREAM_PARAMS[name]:
                 s = self.streams[mid]
                 s.default_us = s.interval_us = int(1e6 / hz) if hz > 0 else None
+            self.streams_changed()
 
     def _on_request_data_stream(self, msg, now):
         names = (
@@ -163,8 +164,10 @@ class ArduPilot(Autopilot):
 
     # --- telemetry: millis() at send, buckets slowed 4x during transfers
     def _state_for(self, mid):
+        # millis() and the attitude of the loop's last tick: a message sent between ticks (an
+        # answer to REQUEST_MESSAGE) carries that tick's time and state, as SITL's stopped clock
         return (
-            self.t_us // 1000,
+            self._last_tick_us // 1000,
             self.path.heading_deg + self.noise.sample(),
             math.radians(self.path.rate_deg_s),
             tuple(self.loop.position),
@@ -181,6 +184,9 @@ class ArduPilot(Autopilot):
             return False
         s.last_sent_us = self.t_us
         return True
+
+    def _earliest_due_us(self, s):
+        return s.last_sent_us + s.interval_us  # the 4x slow-downs only make it later
 
     def _position_target_message(self):
         if not (self.guided_mode() and self.sp_position is not None):
