@@ -97,6 +97,7 @@ def run_campaign(
     t = np.asarray(mission.time_s)
     loaded = run.load_state()
     state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
     progress = replace(progress, retries=0)  # a new start gets a fresh retry budget
     vehicle, safety = mission.vehicle, mission.safety
     run.meta["target_trials"] = target
@@ -207,6 +208,7 @@ def replay_campaign(
     command = np.asarray(replay[1], dtype=float)
     loaded = run.load_state()
     state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
     state = replace(state, s=command - r)
     progress = replace(progress, retries=0)
     vehicle = mission.vehicle

@@ -627,6 +627,7 @@ def cmd_simulate(args) -> int:
             "name": mission.name,
             "mission_source": str(args.mission),
             "overrides": list(args.overrides),
+            "target_trials": args.trials or mission.ilc.trials,
         },
     )
     return _finishing(
@@ -699,6 +700,12 @@ def cmd_resume(args) -> int:
     from gcs_ilc.runs import RunFolder
 
     run = RunFolder.open(args.run_dir)
+    if run.interrupted:
+        _err(
+            f"gcs-ilc: {run.path}: the campaign was interrupted (killed while running);"
+            f" {_plural(run.committed_trials(), 'trial')} committed, resuming from there"
+        )
+    run.lock()  # refused while another gcs-ilc flies this folder
     trials = args.trials or run.meta.get("target_trials")
     loaded = run.load_state()
     learned = 0 if loaded is None else loaded[0].iteration
@@ -739,6 +746,12 @@ def cmd_export(args) -> int:
     from gcs_ilc.runs import RunFolder, export_run
 
     run = RunFolder.open(args.run_dir)
+    if run.interrupted:
+        _err(
+            f"gcs-ilc: {run.path}: the campaign was interrupted (killed while running); the "
+            f"export has its {_plural(run.committed_trials(), 'committed trial')}"
+            " (status: interrupted); `gcs-ilc resume` continues it"
+        )
     try:
         paths = export_run(run, args.format, args.output)
     except OSError as exc:

@@ -160,6 +160,7 @@ def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
             "backend": backend,
             "transport": mission.vehicle.transport,
             "connection": args.connect or mission.vehicle.connection,
+            "target_trials": args.trials or mission.ilc.trials,
             **(
                 {"replay_of": str(replay[0]), "replay_command_deg": list(replay[1])}
                 if replay

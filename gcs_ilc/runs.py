@@ -15,20 +15,31 @@ Layout (format ``gcs-ilc-run/1``)::
       auto_compensator.json   with ``compensator: auto``: the chosen (k, m, n) and why
       identification/     the flights the fit used (reference, excitation)
 
-Every file is written to a temporary name, flushed and renamed. ``state.npz`` is the commit
-point: its ``next_trial`` says how many trials are complete. Trial files numbered at or past
-it belong to a trial that was interrupted; resume flies that trial again and overwrites them.
+Every file is written to a temporary name, flushed and renamed, and the folder itself is made
+the same way (built under a hidden temporary name, then renamed into place), so it either does
+not exist or holds ``run.json`` and ``mission.yaml``. ``state.npz`` is the commit point: its
+``next_trial`` says how many trials are complete. Trial files numbered at or past it belong to a
+trial that was interrupted; ``resume`` sets them aside as ``trials/NNNN.interrupted-K.EXT``
+(the raw traffic of the interrupted flight is kept beside the retry) and flies that trial again.
+
+While a gcs-ilc process writes the folder it holds a POSIX lock on ``.lock`` (released by the
+kernel however the process ends, ``kill -9`` included): ``run.json`` saying ``running`` with
+nobody holding the lock is a campaign that was killed (:attr:`RunFolder.interrupted`), and
+``resume`` refuses a folder another process is still flying.
 """
 
 from __future__ import annotations
 
 import csv
 import datetime as _dt
+import fcntl
 import hashlib
 import io
 import json
 import math
 import os
+import re
+import secrets
 import shutil
 import tempfile
 import weakref
@@ -43,6 +54,10 @@ from gcs_ilc.errors import MissionError, RunFolderError
 from gcs_ilc.mission import FrozenMap, Mission, load_mission, mission_to_yaml
 
 FORMAT = "gcs-ilc-run/1"
+LOCK_FILE = ".lock"
+_TRIAL_FILE = re.compile(r"^(\d{4,})\.(npz|json|tlog)$")
+#: run.json statuses of a campaign that has not ended (one still "running" nobody holds was killed)
+LIVE_STATUSES = ("running",)
 IDENTIFIED_MODEL = "identified_model.json"
 AUTO_COMPENSATOR = "auto_compensator.json"
 SAMPLE_COLUMNS = ("time_s", "reference_deg", "command_deg", "response_deg", "error_deg")
@@ -258,6 +273,44 @@ def _atomic_write(path: Path, data: bytes) -> None:
         os.close(dir_fd)
 
 
+def _fsync_dir(path: Path) -> None:
+    dir_fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _lock(folder: Path) -> int:
+    """A POSIX write lock on ``folder/.lock`` (kept until the fd closes or the process ends)."""
+    fd = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise RunFolderError(
+            f"{folder}: another gcs-ilc process is writing this run folder (it holds "
+            f"{LOCK_FILE}); let it finish or stop it first"
+        ) from None
+    return fd
+
+
+def _locked_elsewhere(folder: Path) -> bool:
+    """Whether another process holds ``folder``'s lock (asked without taking it)."""
+    try:
+        fd = os.open(folder / LOCK_FILE, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        # F_GETLK through lockf is not exposed; a shared lock attempt fails iff a writer holds it
+        fcntl.lockf(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
 def _npz_bytes(**arrays) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -279,26 +332,47 @@ class RunFolder:
     # --- creating and opening ----------------------------------------------------------
     @classmethod
     def create(cls, path, mission: Mission, meta: dict) -> RunFolder:
+        """Make the run folder whole or not at all: built under a hidden name beside ``path``
+        (``mission.yaml``, ``run.json``, ``trials/``), locked, then renamed into place (a rename
+        may replace an empty folder). A kill -9 at any moment leaves either no folder at
+        ``path`` or one that ``resume`` opens."""
         path = Path(path)
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunFolderError(f"{path}: run folder exists and is not empty")
+        tmp = path.parent / f".{path.name}.creating-{secrets.token_hex(4)}"
         try:
-            (path / "trials").mkdir(parents=True, exist_ok=True)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            (tmp / "trials").mkdir(parents=True)
         except OSError as exc:
             raise RunFolderError(
                 f"{path}: expected a run folder gcs-ilc can create, got {exc.strerror or exc}"
             ) from None
-        if "csv" in mission.reference_spec:
-            # the run keeps its own reference: resume, export and plots never depend on a file
-            # outside the run folder that may have changed or gone
-            pairs = zip(mission.time_s, mission.reference_deg, strict=True)
-            rows = "".join(f"{float(t)!r},{float(h)!r}\n" for t, h in pairs)
-            _atomic_write(path / "reference.csv", ("time_s,heading_deg\n" + rows).encode())
-            mission = replace(mission, reference_spec=FrozenMap({"csv": "reference.csv"}))
-        _atomic_write(path / "mission.yaml", mission_to_yaml(mission).encode())
-        meta = {"format": FORMAT, "created_utc": _utc_now(), "status": "running", **meta}
-        run = cls(path, mission, meta)
-        run.write_meta()
+        try:
+            lock_fd = _lock(tmp)
+            if "csv" in mission.reference_spec:
+                # the run keeps its own reference: resume, export and plots never depend on a
+                # file outside the run folder that may have changed or gone
+                pairs = zip(mission.time_s, mission.reference_deg, strict=True)
+                rows = "".join(f"{float(t)!r},{float(h)!r}\n" for t, h in pairs)
+                _atomic_write(tmp / "reference.csv", ("time_s,heading_deg\n" + rows).encode())
+                mission = replace(mission, reference_spec=FrozenMap({"csv": "reference.csv"}))
+            _atomic_write(tmp / "mission.yaml", mission_to_yaml(mission).encode())
+            meta = {"format": FORMAT, "created_utc": _utc_now(), "status": "running", **meta}
+            run = cls(tmp, mission, meta)
+            run.write_meta()
+            try:
+                os.rename(tmp, path)
+            except OSError as exc:
+                raise RunFolderError(
+                    f"{path}: expected a run folder gcs-ilc can create, got "
+                    f"{exc.strerror or exc}"
+                ) from None
+            _fsync_dir(path.parent)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        run.path = path
+        run._hold(lock_fd)
         return run
 
     def created(self, **meta) -> RunFolder:
@@ -311,10 +385,42 @@ class RunFolder:
     def mission_file(self) -> Path:
         return self.path / "mission.yaml"
 
+    # --- who is writing it --------------------------------------------------------------
+    _lock_fd: int | None = None
+
+    def _hold(self, fd: int) -> None:
+        self._lock_fd = fd
+        weakref.finalize(self, os.close, fd)
+
+    def lock(self) -> None:
+        """Hold the folder's lock for as long as this process lives (``resume``): RunFolderError
+        when another process holds it (that campaign is still flying)."""
+        if self._lock_fd is None:
+            self._hold(_lock(self.path))
+
+    @property
+    def interrupted(self) -> bool:
+        """run.json says the campaign is running, but no process holds the folder: it was
+        killed (kill -9, power loss) before it could record how it ended."""
+        if self.meta.get("status") not in LIVE_STATUSES or self._lock_fd is not None:
+            return False
+        return not _locked_elsewhere(self.path)
+
+    @property
+    def status(self) -> str:
+        """run.json's status, or ``interrupted`` for a campaign killed while running."""
+        return "interrupted" if self.interrupted else str(self.meta.get("status", ""))
+
     @classmethod
     def open(cls, path) -> RunFolder:
         path = Path(path)
         meta_path = path / "run.json"
+        if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+            raise RunFolderError(
+                f"{path}: not a gcs-ilc run folder (nothing there): fly makes it once the "
+                "vehicle has answered, so a fly stopped or killed before that flew nothing; "
+                "run `gcs-ilc fly` again"
+            )
         if not meta_path.is_file():
             raise RunFolderError(f"{path}: not a gcs-ilc run folder (no run.json)")
         try:
@@ -359,6 +465,28 @@ class RunFolder:
 
     def tlog_path(self, trial: int) -> Path:
         return self.trial_stem(trial).with_suffix(".tlog")
+
+    def set_aside_uncommitted(self) -> list[Path]:
+        """Rename the files of trials at or past the commit point (an interrupted flight: a
+        partial ``.tlog``, or a trial killed between its files and ``state.npz``) to
+        ``NNNN.interrupted-K.EXT``, so the trial flown again never overwrites them and no
+        reader takes them for committed. Returns the new names."""
+        first = self.committed_trials()
+        moved = []
+        for p in sorted((self.path / "trials").iterdir()):
+            m = _TRIAL_FILE.match(p.name)
+            if m is None or int(m.group(1)) < first:
+                continue
+            stem, ext = m.groups()
+            k = 1
+            while (p.parent / f"{stem}.interrupted-{k}.{ext}").exists():
+                k += 1
+            target = p.parent / f"{stem}.interrupted-{k}.{ext}"
+            os.rename(p, target)
+            moved.append(target)
+        if moved:
+            _fsync_dir(self.path / "trials")
+        return moved
 
     def commit_trial(
         self, result: TrialResult, state: LearningState, progress: CampaignProgress
@@ -605,7 +733,7 @@ def run_fields(run: RunFolder) -> dict:
     values = {
         "name": m.name,
         "command": run.meta.get("command", ""),
-        "status": run.meta.get("status", ""),
+        "status": run.status,
         "backend": run.meta.get("backend", "" if run.meta.get("command") == "fly" else "none"),
         "transport": run.meta.get("transport", m.vehicle.transport),
         "autopilot": run.meta.get("autopilot", ""),
