@@ -25,24 +25,26 @@ def main() -> int:
     real = runs._atomic_write
     count = [0]
 
-    def die():
+    def die(path):
+        print(f"crash_child: kill -9 at write {n} {mode} {Path(path).name}", file=sys.stderr,
+              flush=True)
         os.kill(os.getpid(), signal.SIGKILL)
 
     def write(path, data):
         count[0] += 1
         if count[0] == n:
             if mode == "before":
-                die()
+                die(path)
             if mode == "torn":
                 path = Path(path)
                 with open(path.parent / f".{path.name}.torn", "wb") as f:
                     f.write(data[: len(data) // 2])
                     f.flush()
                     os.fsync(f.fileno())
-                die()
+                die(path)
         real(path, data)
         if count[0] == n:
-            die()
+            die(path)
 
     runs._atomic_write = write
     from gcs_ilc.cli import main as cli_main

@@ -108,7 +108,9 @@ def run_campaign(
     while state.iteration < target:
         k = progress.next_trial
         command = r + state.s
-        flown = fly_one(link, mission, command, run.tlog_path(k), k, phase, on_progress)
+        flown = fly_one(
+            link, mission, command, run.tlog_path(k, partial=True), k, phase, on_progress
+        )
         record, y = flown.record, flown.response_deg
         e = r - y
         valid = bool(record.valid) and bool(np.all(np.isfinite(e)))
@@ -218,7 +220,9 @@ def replay_campaign(
     phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
     while state.iteration < target:
         k = progress.next_trial
-        flown = fly_one(link, mission, command, run.tlog_path(k), k, phase, on_progress)
+        flown = fly_one(
+            link, mission, command, run.tlog_path(k, partial=True), k, phase, on_progress
+        )
         record, y = flown.record, flown.response_deg
         e = r - y
         valid = bool(record.valid) and bool(np.all(np.isfinite(e)))

@@ -10,7 +10,8 @@ Layout (format ``gcs-ilc-run/1``)::
                           response_deg, error_deg, vehicle_time_ms
       trials/NNNN.json    trial summary: trial, iteration, valid, reason, error_norm,
                           law_terms, converged, law_updated, notes, ...
-      trials/NNNN.tlog    raw MAVLink traffic of that trial, both directions (fly only)
+      trials/NNNN.tlog    raw MAVLink traffic of that trial, both directions (fly only);
+                      NNNN.tlog.partial while the trial is flown
       identified_model.json   with ``model: identify``: the fitted P̂, its fit and uncertainty
       auto_compensator.json   with ``compensator: auto``: the chosen (k, m, n) and why
       identification/     the flights the fit used (reference, excitation)
@@ -55,7 +56,7 @@ from gcs_ilc.mission import FrozenMap, Mission, load_mission, mission_to_yaml
 
 FORMAT = "gcs-ilc-run/1"
 LOCK_FILE = ".lock"
-_TRIAL_FILE = re.compile(r"^(\d{4,})\.(npz|json|tlog)$")
+_TRIAL_FILE = re.compile(r"^(\d{4,})\.(npz|json|tlog)(?:\.partial)?$")
 #: run.json statuses of a campaign that has not ended (one still "running" nobody holds was killed)
 LIVE_STATUSES = ("running",)
 IDENTIFIED_MODEL = "identified_model.json"
@@ -463,8 +464,11 @@ class RunFolder:
     def trial_stem(self, trial: int) -> Path:
         return self.path / "trials" / f"{trial:04d}"
 
-    def tlog_path(self, trial: int) -> Path:
-        return self.trial_stem(trial).with_suffix(".tlog")
+    def tlog_path(self, trial: int, partial: bool = False) -> Path:
+        """The trial's raw traffic; ``partial``: the name it has while the trial is flown
+        (``NNNN.tlog.partial``), renamed to ``NNNN.tlog`` when the trial is committed."""
+        path = self.trial_stem(trial).with_suffix(".tlog")
+        return path.with_name(path.name + ".partial") if partial else path
 
     def set_aside_uncommitted(self) -> list[Path]:
         """Rename the files of trials at or past the commit point (an interrupted flight: a
@@ -477,7 +481,7 @@ class RunFolder:
             m = _TRIAL_FILE.match(p.name)
             if m is None or int(m.group(1)) < first:
                 continue
-            stem, ext = m.groups()
+            stem, ext = m.group(1), m.group(2)
             k = 1
             while (p.parent / f"{stem}.interrupted-{k}.{ext}").exists():
                 k += 1
@@ -494,6 +498,9 @@ class RunFolder:
         """Write the trial's samples and summary, then the state that follows it (the commit
         point). Nothing of the trial counts until ``state.npz`` says so."""
         stem = self.trial_stem(result.trial)
+        partial = self.tlog_path(result.trial, partial=True)
+        if partial.exists():
+            os.replace(partial, self.tlog_path(result.trial))
         _atomic_write(
             stem.with_suffix(".npz"),
             _npz_bytes(

@@ -144,6 +144,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--latency-ms", type=float, default=0.0, metavar="MS", help="delay every outgoing packet"
     )
     p.add_argument(
+        "--jitter-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="with --latency-ms: each outgoing packet waits latency + uniform(0, MS), "
+        "in order (a radio link does not reorder)",
+    )
+    p.add_argument(
+        "--reboot-at-s",
+        type=float,
+        metavar="T",
+        help="reboot once when the vehicle clock reaches T: silent for --reboot-s, then a "
+        "fresh vehicle (disarmed, AUTO.LOITER, no mission, time_boot_ms from 0)",
+    )
+    p.add_argument(
+        "--reboot-s", type=float, default=2.0, metavar="S", help="reboot duration (default 2)"
+    )
+    p.add_argument(
         "--outage",
         metavar="START_S,DURATION_S",
         help="drop everything both ways for DURATION_S wall seconds once the vehicle "
@@ -285,6 +303,12 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
     if args.takeover_at_s is not None:
         _positive(args.takeover_at_s, "--takeover-at-s", allow_zero=True)
         changes["takeover_at_s"] = args.takeover_at_s
+    _positive(args.jitter_ms, "--jitter-ms", allow_zero=True)
+    _positive(args.reboot_s, "--reboot-s", allow_zero=True)
+    if args.reboot_at_s is not None:
+        _positive(args.reboot_at_s, "--reboot-at-s", allow_zero=True)
+        changes["reboot_at_s"] = args.reboot_at_s
+    changes.update(jitter_ms=args.jitter_ms, reboot_s=args.reboot_s)
     if args.signing_key_file:
         changes["signing_key"] = read_signing_key(args.signing_key_file)
     if not 1 <= args.system_id <= 255:

@@ -51,6 +51,9 @@ class MockConfig:
     speedup: float = 1.0
     loss: float = 0.0
     latency_ms: float = 0.0
+    jitter_ms: float = 0.0  # each outgoing packet delayed by latency + uniform(0, jitter), in order
+    reboot_at_s: float | None = None  # vehicle clock s: reboot once (state and time_boot_ms reset)
+    reboot_s: float = 2.0  # wall seconds the rebooting vehicle is silent and deaf
     outage: tuple[float, float] | None = None  # (start on the vehicle clock s, wall duration s)
     takeover_at_s: float | None = None
     offboard_timeout_s: float = 1.0

@@ -173,16 +173,34 @@ class Server:
         self._pending: list[bytes] = []
         self._outage_until: float | None = None
         self._outage_done = config.outage is None
+        self._reboot_done = config.reboot_at_s is None
+        self._last_due = 0.0  # --jitter-ms keeps packets in order
         self._trace_lines: list[str] = []
         self.running = False
         self.t0 = time.monotonic()
-        if config.autopilot == "ideal":
-            self.vehicle = Vehicle(config, self._send_msg, self.t0, trace=self._trace)
+        self.vehicle = self._boot(self.t0)
+
+    def _boot(self, now: float):
+        """A vehicle fresh from power-on (also after --reboot-at-s)."""
+        cfg = self.cfg
+        if cfg.autopilot == "ideal":
+            vehicle = Vehicle(cfg, self._send_msg, now, trace=self._trace)
         else:
-            self.vehicle = PERSONALITIES[config.autopilot](
-                config, self._send_msg, self.t0, trace=self._trace
-            )
-        self.vehicle.stats = self.stats  # one counter for the whole mock
+            vehicle = PERSONALITIES[cfg.autopilot](cfg, self._send_msg, now, trace=self._trace)
+        vehicle.stats = self.stats  # one counter for the whole mock
+        return vehicle
+
+    def _maybe_reboot(self, now: float) -> None:
+        """--reboot-at-s: silent and deaf for reboot_s (an outage), then a new vehicle whose
+        time_boot_ms starts again from 0. Once per process."""
+        if self._reboot_done or self.vehicle.sim_time_s < self.cfg.reboot_at_s - 1e-9:
+            return
+        self._reboot_done = True
+        self.stats["reboots"] += 1
+        self._latency_q.clear()
+        self._pending.clear()
+        self._outage_until = max(self._outage_until or now, now + self.cfg.reboot_s)
+        self.vehicle = self._boot(now + self.cfg.reboot_s)
 
     # ------------------------------------------------------------------ outgoing
     def _trace(self, t_ms, k, target, heading, reported):
@@ -204,8 +222,10 @@ class Server:
         if self.cfg.loss > 0 and self._rng_tx.random() < self.cfg.loss:
             self.stats["tx_dropped_loss"] += 1
             return
-        if self.cfg.latency_ms > 0:
-            self._latency_q.append((now + self.cfg.latency_ms / 1000.0, buf))
+        if self.cfg.latency_ms > 0 or self.cfg.jitter_ms > 0:
+            delay_s = (self.cfg.latency_ms + self._rng_tx.uniform(0, self.cfg.jitter_ms)) / 1e3
+            self._last_due = max(self._last_due, now + delay_s)
+            self._latency_q.append((self._last_due, buf))
         else:
             self._pending.append(buf)
 
@@ -273,6 +293,8 @@ class Server:
             now = time.monotonic()
             self._receive(now)
             now = time.monotonic()
+            self._maybe_reboot(now)
+            v = self.vehicle
             v.tick(now)
             if not self._outage_done and v.sim_time_s >= cfg.outage[0] - 1e-9:
                 self._outage_done = True

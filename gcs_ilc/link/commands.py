@@ -111,7 +111,7 @@ class CommandService:
     def _rtt_p90(self) -> float | None:
         if not self._step_rtt_s:
             return None
-        rtts = sorted(self._step_rtt_s[-200:])
+        rtts = sorted(self._step_rtt_s)
         return rtts[int(0.9 * (len(rtts) - 1))]
 
     # A premature step timeout only costs a clock probe here (never a doubled step).

@@ -150,6 +150,7 @@ class ConnectionService:
         if st.system_id and src[0] != st.system_id:
             return
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
+            self._note_boot_time(msg.time_boot_ms)
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
             self._last_reply_at = msg._rx_mono
@@ -218,9 +219,30 @@ class ConnectionService:
             return f"link lost: no heartbeat from the vehicle for {age:.1f} s"
         return None
 
+    # A vehicle's clock never runs backwards by more than reordering could explain.
+    REBOOT_BACKSTEP_MS = 5000
+
+    def _note_boot_time(self, t_ms: int) -> None:
+        """``time_boot_ms`` of our vehicle going back by more than REBOOT_BACKSTEP_MS: it
+        rebooted (or was replaced), so its arming, mode, mission and clock are not what
+        gcs-ilc left; the campaign must stop rather than re-arm it."""
+        if t_ms > self._boot_ms_max:
+            self._boot_ms_max = t_ms
+        elif (
+            self._rebooted is None
+            and t_ms < self._boot_ms_max - self.REBOOT_BACKSTEP_MS
+            and t_ms not in self._history_asked  # a past report we asked for again
+        ):
+            self._rebooted = (
+                f"the vehicle rebooted (its time_boot_ms went back from {self._boot_ms_max} to"
+                f" {t_ms} ms): gcs-ilc never re-arms a vehicle it did not leave that way"
+            )
+
     def _link_gone(self) -> str | None:
-        """Why gcs-ilc should give up on the vehicle (silent past ``link_timeout_s``), or None.
-        Shorter gaps are outages the vehicle may come back from."""
+        """Why gcs-ilc should give up on the vehicle (silent past ``link_timeout_s``, or it
+        rebooted), or None. Shorter gaps are outages the vehicle may come back from."""
+        if self._rebooted is not None:
+            return self._rebooted
         return self._link_problem(self.link_timeout_s)
 
     def _silent_between(self, t0: float, t1: float) -> bool:

@@ -105,7 +105,10 @@ class PymavlinkLink(
         self._verified_items: list | None = None
         self._last_step_ms: int | None = None
         self._last_step_rx: float | None = None
-        self._step_rtt_s: list[float] = []
+        self._step_rtt_s: deque = deque(maxlen=200)  # the last round trips (bounded: a soak)
+        self._boot_ms_max = -1  # the largest time_boot_ms our vehicle reported
+        self._rebooted: str | None = None  # why we think it rebooted (its clock went back)
+        self._history_asked: set[int] = set()  # time_boot_ms of past reports asked for again
         self._mode_set = -1
         self._mode_set_at = -math.inf
         self._last_setpoint_at = -math.inf

@@ -166,6 +166,7 @@ class TelemetryService:
         if t0_ms is None or until <= 0:
             return
         asked = got = 0
+        self._history_asked.clear()  # (bounded: one trial's steps)
         for attempt in range(5):
             want = []
             for k in range(until):
@@ -177,6 +178,7 @@ class TelemetryService:
             if not want:
                 break
             before = len(steps.heading) + len(steps.target)
+            self._history_asked.update(t for _, t in want)  # their answers are not a reboot
             for msg_id, t in want:
                 self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
             asked += len(want)

@@ -1,0 +1,140 @@
+"""RELIABILITY.md from the stored results of benchmarks/reliability.py (no measuring here)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+HEAD = """# Reliability
+
+What gcs-ilc was put through, how often, and what held. Every figure below comes from
+`python benchmarks/reliability.py PART` (PART = `matrix`, `kill`, `soak`), which stores its raw
+results in `benchmarks/results/reliability-PART.json` and rewrites this file; `python
+benchmarks/reliability.py render` rewrites it from the stored results alone. Each run is a real
+`gcs-ilc` process flying a real `sitl-mock` process over UDP on 127.0.0.1, in lockstep. The
+machine is shared with other jobs, so wall times are noisy: compare ratios within one table.
+A fast subset runs with the test suite: `tests/reliability/`.
+"""
+
+
+def _fmt_norms(norms):
+    return ", ".join(f"{v:.6g}" for v in norms[:3]) + (" ..." if len(norms) > 3 else "")
+
+
+def _matrix(doc) -> list[str]:
+    out = ["## Fault matrix", "", f"Command: `{doc['command']}`. Machine: {doc['machine']}.", ""]
+    if doc.get("quick"):
+        out += ["A subset (`--quick`: one seed, 4 trials a cell) of the full matrix.", ""]
+    out += [
+        "Each cell flies the default mission (251 samples) with the pymavlink backend unless it "
+        "says otherwise, against an external `sitl-mock` with the cell's faults (`mock args`). "
+        "*held*: the campaign completed and learned exactly what the loss-free run of the "
+        "same transport learned (error norms of the valid trials equal to 1e-6 relative); "
+        "*stopped*: it ended with the reason shown (exit 1). *slowdown*: wall time over the "
+        "loss-free cell's of the same transport and personality.",
+        "",
+        "| cell | mock args | result | trials flown (invalid) | wall s | slowdown | reason |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    cells = doc["cells"]
+    base = {}
+    for c in cells:
+        if "loss-free" in c["fault"]:
+            base[(c["transport"], c["fault"].split(":")[0], c.get("backend", "pymavlink"))] = c
+    for c in cells:
+        ap = c["fault"].split(":")[0] if ":" in c["fault"] else "loss-free"
+        ref = base.get((c["transport"], ap, c.get("backend", "pymavlink"))) or base.get(
+            (c["transport"], "loss-free", "pymavlink")
+        )
+        result = "stopped" if c["rc"] else "completed"
+        if c["rc"] == 0 and ref and ref.get("norms"):
+            a, b = ref["norms"], c.get("norms", [])
+            same = len(a) == len(b) and all(
+                abs(x - y) <= 1e-6 * max(abs(x), 1e-9) for x, y in zip(a, b, strict=True)
+            )
+            result = "held" if same else f"completed, learning differs ({_fmt_norms(b)})"
+        slow = f"{c['wall_s'] / ref['wall_s']:.1f}x" if ref and ref["wall_s"] else ""
+        reason = c["reason"].replace("|", "/") if c["rc"] else ""
+        out.append(
+            f"| {c['name']} | `{c['mock_args']}` | {result} | {c.get('flown', 0)} "
+            f"({c.get('invalid', 0)}) | {c['wall_s']:.0f} | {slow} | {reason} |"
+        )
+    return out + [""]
+
+
+def _kill(doc) -> list[str]:
+    pts = doc["points"]
+    held = sum(p["held"] for p in pts)
+    by_phase = defaultdict(lambda: [0, 0])
+    for p in pts:
+        by_phase[p["phase"]][0] += 1
+        by_phase[p["phase"]][1] += p["held"]
+    out = [
+        "## kill -9 at seeded points, then resume",
+        "",
+        f"Command: `{doc['command']}`. Machine: {doc['machine']}.",
+        "",
+        f"`gcs-ilc fly tests/data/short.yaml --trials {doc['trials']}` (embedded sitl-mock, "
+        "400 rest samples) killed with SIGKILL at seeded points: 1 in 10 at a random time in "
+        "the first 3 s of the process (start-up), 4 in 10 at a random time after its first "
+        "event (`connecting`) within the uninterrupted run's "
+        f"{doc['reference_wall_s']} s from there to the end, half at a random write of a "
+        "run-folder file (`benchmarks/crash_child.py`: just before it, half-way through its "
+        "temporary file, or just after its rename). Then `gcs-ilc resume` (or, where no run "
+        "folder exists yet because the vehicle had not answered, the same `fly` again). "
+        "*held*: the recovered run's final learning state equals the uninterrupted run's "
+        "(s within 1e-6 deg, norms within 1e-7 relative, same law terms and convergence) and "
+        "no file under a committed name is torn or uncommitted.",
+        "",
+        f"**{held} of {len(pts)} held.**",
+        "",
+        "| phase at the kill | points | held |",
+        "|---|---|---|",
+    ]
+    for phase, (n, h) in sorted(by_phase.items()):
+        out.append(f"| {phase} | {n} | {h} |")
+    failed = [p for p in pts if not p["held"]]
+    if failed:
+        out += ["", "Failures:", ""]
+        out += [f"- point {p['index']} ({p['kind']}, {p['phase']}): {p.get('detail', '')}"
+                for p in failed]
+    statuses = defaultdict(int)
+    for p in pts:
+        statuses[str(p.get("status_after_kill"))] += 1
+    out += ["", "Status a reader saw after the kill (`RunFolder.status`, export's `status`): "
+            + ", ".join(f"{k}: {v}" for k, v in sorted(statuses.items())) + "."]
+    kept = sum(bool(p.get("set_aside")) for p in pts)
+    out += [f"Runs where the interrupted trial's files were kept beside the retry "
+            f"(`trials/NNNN.interrupted-K.*`): {kept}.", ""]
+    return out
+
+
+def _soak(doc) -> list[str]:
+    return [
+        "## Soak",
+        "",
+        f"Command: `{doc['command']}`. Machine: {doc['machine']}.",
+        "",
+        f"One lockstep campaign of {doc['trials']} trials of `tests/data/short.yaml` "
+        "(61 samples, upload transport, Q-filtered ILC only) with the embedded sitl-mock; "
+        f"exit {doc['rc']}, {doc['trials_done']} trials done.",
+        "",
+        "| figure | value |",
+        "|---|---|",
+        f"| wall s per trial, median of the first tenth | {doc['per_trial_first_tenth_s']} |",
+        f"| wall s per trial, median of the last tenth | {doc['per_trial_last_tenth_s']} |",
+        f"| gcs-ilc resident memory after the first trials | {doc['rss_first_kb']} kB |",
+        f"| gcs-ilc resident memory at the end | {doc['rss_last_kb']} kB |",
+        f"| gcs-ilc resident memory, maximum | {doc['rss_max_kb']} kB |",
+        f"| run folder | {doc['run_folder_mb']} MB |",
+        "",
+    ]
+
+
+def render_markdown(parts: dict) -> str:
+    out = [HEAD]
+    for name, fn in (("matrix", _matrix), ("kill", _kill), ("soak", _soak)):
+        if parts.get(name):
+            out += fn(parts[name])
+        else:
+            out += [f"## {name}", "", f"Not run yet: `python benchmarks/reliability.py {name}`.", ""]
+    return "\n".join(out).rstrip() + "\n"
