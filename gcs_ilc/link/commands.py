@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 from gcs_ilc.errors import LinkError, VehicleRefused
@@ -9,9 +10,32 @@ from gcs_ilc.link.mav import (
     COMMAND_RETRY_S,
     COMMAND_TRIES,
     COMMAND_TRIES_HEARD,
+    HEARTBEAT_PERIOD_S,
     MISSION_RETRY_S,
     mavlink,
 )
+
+#: Give up on an unanswered request only when a link as lossy as the one measured would have
+#: failed every try this rarely: a lost answer must not end a campaign.
+GIVE_UP_ODDS = 1e-6
+MAX_TRIES = 200
+RETRY_MIN_S, RETRY_MAX_S = 0.1, 2.0
+
+
+class LinkQuality:
+    """Tries and answers of this link's requests: the measured chance that a try (out and back)
+    goes unanswered, with a Laplace prior so that two lucky tries do not claim a perfect link."""
+
+    def __init__(self):
+        self.tries = 0
+        self.answered = 0
+
+    def note(self, tries: int, answered: bool) -> None:
+        self.tries += tries
+        self.answered += int(answered)
+
+    def unanswered_p(self) -> float:
+        return (self.tries - self.answered + 1) / (self.tries + 2)
 
 
 def _result_name(result: int) -> str:
@@ -22,23 +46,72 @@ def _result_name(result: int) -> str:
 class CommandService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
+    # ------------------------------------------------------------------ the link's measure
+    @property
+    def _quality(self) -> LinkQuality:
+        quality = self.__dict__.get("_link_quality")
+        if quality is None:
+            quality = self.__dict__["_link_quality"] = LinkQuality()
+        return quality
+
+    def _heartbeat_loss(self) -> float:
+        """The vehicle's heartbeats missing over the last ones heard (1 Hz): the downlink's loss."""
+        with self._state_lock:
+            times = list(self._state.heartbeat_times)
+        if len(times) < 5:
+            return 0.0
+        expected = (times[-1] - times[0]) / HEARTBEAT_PERIOD_S + 1
+        return min(0.95, max(0.0, 1.0 - len(times) / expected))
+
+    def _try_failure_p(self) -> float:
+        """Chance that one try goes unanswered: what this link's requests measured, and no less
+        than the heartbeat loss implies for a message out and its answer back."""
+        p_hb = self._heartbeat_loss()
+        return min(0.98, max(self._quality.unanswered_p(), 1.0 - (1.0 - p_hb) ** 2))
+
+    def _tries_to_give_up(self, at_least: int = COMMAND_TRIES_HEARD) -> int:
+        """Unanswered tries (sent while the vehicle was heard) after which a request has failed
+        for a reason other than loss: P(all lost) < GIVE_UP_ODDS on the measured link."""
+        q = self._try_failure_p()
+        n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if q > 0 else 1
+        return max(at_least, min(MAX_TRIES, n))
+
+    def _retry_s(self) -> float:
+        """Interval between tries: 4 measured round trips (p90), within [0.1, 2] s; MAVLink's
+        0.5 s before anything was measured."""
+        rtt = self._rtt_p90()
+        return COMMAND_RETRY_S if rtt is None else min(RETRY_MAX_S, max(RETRY_MIN_S, 4.0 * rtt))
+
     def _request_autopilot_version(self):
+        """AUTOPILOT_VERSION (it names sitl-mock's ideal vehicle): asked until answered or
+        refused, as long as the link's loss can explain the silence (a vehicle misread as
+        PX4 on a lossy link would be flown the wrong way)."""
+        sends: list[float] = []
         with self._subscribe("AUTOPILOT_VERSION", "COMMAND_ACK") as q:
-            for attempt in range(COMMAND_TRIES):
+            for attempt in range(MAX_TRIES):
+                sends.append(time.monotonic())
                 self._send_command(
                     mavlink.MAV_CMD_REQUEST_MESSAGE,
-                    attempt,
+                    min(attempt, 255),
                     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                 )
-                deadline = time.monotonic() + COMMAND_RETRY_S
+                deadline = time.monotonic() + self._retry_s()
                 while (msg := self._get(q, deadline - time.monotonic())) is not None:
                     if msg.get_type() == "AUTOPILOT_VERSION":
+                        self._quality.note(len(sends), True)
                         return msg
                     if msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE and msg.result not in (
                         mavlink.MAV_RESULT_ACCEPTED,
                         mavlink.MAV_RESULT_IN_PROGRESS,
                     ):
+                        self._quality.note(len(sends), True)
                         return None
+                heard = sum(self._heard_around(t) for t in sends)
+                if len(sends) >= COMMAND_TRIES and heard >= self._tries_to_give_up(COMMAND_TRIES):
+                    break
+                if self._link_gone():
+                    break
+        self._quality.note(len(sends), False)
         return None
 
     # ------------------------------------------------------------------ commands
@@ -52,9 +125,11 @@ class CommandService:
         that the command took effect although its ACK was lost (then no retransmit).
 
         A try sent into an outage proves nothing, so the command is retried every
-        COMMAND_RETRY_S for as long as the vehicle may still come back (``link_timeout_s`` of
-        silence). It gives up, with the reason, when COMMAND_TRIES_HEARD tries went unanswered
-        while the vehicle's heartbeats were arriving around them, or when the link is gone."""
+        ``_retry_s()`` (4 measured round trips) for as long as the vehicle may still come back
+        (``link_timeout_s`` of silence). It gives up, with the reason, when more tries went
+        unanswered while the vehicle's heartbeats were arriving around them than the measured
+        loss explains (``_tries_to_give_up``: at least COMMAND_TRIES_HEARD), or when the link
+        is gone."""
         me = self._source[0]
         st = self._state
         first = time.monotonic()
@@ -64,7 +139,8 @@ class CommandService:
                 sent = time.monotonic()
                 self._send_command(command, min(len(sends), 255), *params)
                 sends.append(sent)
-                deadline = sent + COMMAND_RETRY_S
+                retry_s = self._retry_s()
+                deadline = sent + retry_s
                 while True:
                     msg = self._get(q, min(0.05, deadline - time.monotonic()))
                     if msg is not None:
@@ -77,25 +153,30 @@ class CommandService:
                         if msg.result == mavlink.MAV_RESULT_ACCEPTED:
                             if len(sends) == 1:
                                 self._step_rtt_s.append(time.monotonic() - sent)
+                            self._quality.note(len(sends), True)
                             return
                         if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
-                            deadline = time.monotonic() + COMMAND_RETRY_S
+                            deadline = time.monotonic() + retry_s
                             continue
+                        self._quality.note(len(sends), True)
                         raise VehicleRefused(what, _result_name(msg.result))
                     if done is not None and done():
+                        self._quality.note(len(sends), True)
                         return
                     if time.monotonic() >= deadline:
                         break
                 heard = sum(self._heard_around(t) for t in sends)
                 took = time.monotonic() - first
                 tries = f"{len(sends)} tries over {took:.1f} s"
-                if heard >= COMMAND_TRIES_HEARD:
+                if heard >= self._tries_to_give_up():
+                    self._quality.note(len(sends), False)
                     raise LinkError(
                         f"{what}: no COMMAND_ACK from vehicle {st.system_id}/{st.component_id} "
                         f"({tries}; {heard} of them sent while its heartbeats were arriving)"
                     )
                 gone = self._link_gone()
                 if gone:
+                    self._quality.note(len(sends), False)
                     raise LinkError(f"{what}: no COMMAND_ACK ({tries}): {gone}")
 
     def _set_mode(self, custom_mode: int, what: str):

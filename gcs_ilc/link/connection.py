@@ -56,6 +56,11 @@ def _verify_first_check_signature(self, msgbuf, src_system, src_component):
     return True
 
 
+def _refuse_unsigned(mav, msg_id) -> bool:
+    """Signing on: no unsigned (or badly signed) packet is accepted, whatever its type."""
+    return False
+
+
 @dataclass
 class _VehicleState:
     system_id: int = 0
@@ -96,7 +101,11 @@ class ConnectionService:
                 autoreconnect=False,
             )
         if self._signing_key is not None:
-            conn.setup_signing(self._signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+            # refusing through the callback makes pymavlink count unsigned packets too
+            # (signing.reject_count; forged and replayed: badsig_count)
+            conn.setup_signing(
+                self._signing_key, sign_outgoing=True, allow_unsigned_callback=_refuse_unsigned
+            )
             import types
 
             conn.mav.check_signature = types.MethodType(_verify_first_check_signature, conn.mav)
@@ -150,7 +159,8 @@ class ConnectionService:
         if st.system_id and src[0] != st.system_id:
             return
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
-            self._note_boot_time(msg.time_boot_ms)
+            if st.system_id and src == (st.system_id, st.component_id):
+                self._note_boot_time(msg.time_boot_ms)
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
             self._last_reply_at = msg._rx_mono

@@ -27,4 +27,5 @@ MISSION_PATIENCE_S = MISSION_TRIES * MISSION_RETRY_S  # silence before giving up
 # the per-message timeout
 ECHO_TOL_DEG = 1e-4  # echoed target (float32 rad) vs command
 OFFBOARD_DENIALS_MAX = 5
+FALLBACK_PROGRESS_STEPS = 20  # steps in OFFBOARD that make the next fallback a first one again
 _RETRYABLE = ("MAV_RESULT_DENIED", "MAV_RESULT_TEMPORARILY_REJECTED")

@@ -60,22 +60,29 @@ class MissionTransferService:
                 0,
             )
             self._send(*last_sent)
-            tries = 0
+            sent_at = [time.monotonic()]
             quiet_since = time.monotonic()
             requested = set()
             while True:
                 msg = self._get(q, self._mission_timeout())
                 if msg is None:
-                    tries += 1
+                    # as for commands: only tries sent while the vehicle was heard count, and
+                    # as many as the measured loss needs; an outage waits for the link timeout
+                    heard = sum(self._heard_around(t) for t in sent_at)
+                    what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
+                    gone = self._link_gone()
+                    if gone:
+                        raise LinkError(f"mission upload: no answer after {what}: {gone}")
                     if (
-                        tries >= MISSION_TRIES
+                        heard >= self._tries_to_give_up(MISSION_TRIES)
                         and time.monotonic() - quiet_since >= MISSION_PATIENCE_S
                     ):
-                        what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
                         raise LinkError(
-                            f"mission upload: vehicle silent after {what} ({MISSION_TRIES} tries)"
+                            f"mission upload: vehicle silent after {what} ({len(sent_at)} tries,"
+                            f" {heard} of them while its heartbeats were arriving)"
                         )
                     self._send(*last_sent)
+                    sent_at.append(time.monotonic())
                     resent += 1
                     continue
                 if getattr(msg, "mission_type", 0) != mavlink.MAV_MISSION_TYPE_MISSION:
@@ -89,13 +96,13 @@ class MissionTransferService:
                 seq = msg.seq
                 if not 0 <= seq < n:
                     continue
-                tries = 0
                 quiet_since = time.monotonic()
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
                 last_sent = ("mission_item_int", *items[seq])
                 self._send(*last_sent)
+                sent_at = [time.monotonic()]
         return {"upload_s": time.monotonic() - t_start, "upload_resent": resent}
 
     def download_mission(self) -> list:

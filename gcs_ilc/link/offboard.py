@@ -15,6 +15,7 @@ from gcs_ilc.link.mav import (
     ECHO_TOL_DEG,
     HEARTBEAT_PERIOD_S,
     LINK_TIMEOUT_S,
+    FALLBACK_PROGRESS_STEPS,
     OFFBOARD_DENIALS_MAX,
     mavlink,
 )
@@ -165,7 +166,11 @@ class OffboardStream:
                                 f"{wire.px4_mode_name(mode)} while resting"
                             )
                         # AUTO.LOITER is the offboard-loss failsafe (setpoints lost on the
-                        # link): prime again and ask for OFFBOARD again, a few times.
+                        # link): prime again and ask for OFFBOARD again, a few times in a row;
+                        # a fallback after the vehicle rested on our setpoints a while is a
+                        # lossy link doing its worst, not a refusal (the rest timeout bounds it)
+                        if sent >= FALLBACK_PROGRESS_STEPS:
+                            fallbacks = 0
                         fallbacks += 1
                         if fallbacks > OFFBOARD_DENIALS_MAX:
                             raise LinkError(
