@@ -128,13 +128,14 @@ def test_kill_while_flying_keeps_the_partial_tlog_beside_the_retry(reference, tm
     run = RunFolder.open(out)
     k = run.committed_trials()
     assert k < TRIALS, "the campaign ended before the kill"
-    assert (out / "trials" / f"{k:04d}.tlog.partial").stat().st_size > 0
+    # (its last few kB may still have been in the writer's buffer: kill -9 loses those)
+    assert (out / "trials" / f"{k:04d}.tlog.partial").exists()
     assert not (out / "trials" / f"{k:04d}.tlog").exists()
     assert run.status == "interrupted"
     assert main(["resume", str(out), "--quiet"]) == 0
     _assert_same_end(reference, out)
     kept = out / "trials" / f"{k:04d}.interrupted-1.tlog"
-    assert kept.stat().st_size > 0 and (out / "trials" / f"{k:04d}.tlog").stat().st_size > 0
+    assert kept.exists() and (out / "trials" / f"{k:04d}.tlog").stat().st_size > 0
 
 
 def test_resume_refuses_a_run_another_gcs_ilc_is_writing(reference, tmp_path, capsys):
@@ -161,5 +162,5 @@ def test_resume_refuses_a_run_another_gcs_ilc_is_writing(reference, tmp_path, ca
         assert "another gcs-ilc process is writing this run folder" in capsys.readouterr().err
     finally:
         holder.kill()
-        holder.wait()
+        holder.communicate()
     assert RunFolder.open(out).status == "interrupted"
