@@ -49,7 +49,7 @@ def machine() -> str:
     except (OSError, StopIteration, ValueError):
         pass
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return f"{platform.processor() or platform.machine()}, {cpus} cores{mem}, load {load:.1f} at start"
+    return f"{platform.processor() or platform.machine()}, {cpus} cores{mem}, load {load:.1f} (1-min average, when recorded)"
 
 
 def _state(run_dir: Path):
@@ -341,6 +341,11 @@ def part_matrix(opts) -> dict:
                   f"flown={r.get('flown', 0)} invalid={r.get('invalid', 0)} {r['reason'][:80]}",
                   flush=True)
             results.append(r)
+            # every finished cell is kept, so a run cut short still reports what it measured
+            partial = dict(cells=results, machine=machine(), quick=opts.quick, partial=True,
+                           command="python benchmarks/reliability.py matrix"
+                                   + (" --quick" if opts.quick else ""))
+            (RESULTS / "reliability-matrix.json").write_text(json.dumps(partial, indent=1))
     shutil.rmtree(work, ignore_errors=True)
     previous = _load("matrix") if opts.only else None
     if previous:
@@ -360,7 +365,7 @@ def part_soak(opts) -> dict:
     cmd = GCS + ["fly", str(SHORT), "--trials", str(opts.trials), "--out", str(out), "--quiet",
                  "--events", str(events), "--set", "ilc.compensator=none"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    rss = []
+    rss = []  # (events written so far, resident kB) every 2 s
     while proc.poll() is None:
         try:
             status = Path(f"/proc/{proc.pid}/status").read_text()
@@ -380,7 +385,9 @@ def part_soak(opts) -> dict:
                trials_done=len(ends),
                per_trial_first_tenth_s=round(float(np.median(per[:tenth])), 4) if per.size else None,
                per_trial_last_tenth_s=round(float(np.median(per[-tenth:])), 4) if per.size else None,
-               rss_first_kb=rss[min(len(rss) - 1, 2)][1] if rss else None,
+               # after a tenth of the trials (the imports and first allocations are done)
+               rss_first_kb=next((kb for n, kb in rss if n >= 6 * len(ends) // 10), None),
+               rss_series=rss[:: max(1, len(rss) // 50)],
                rss_last_kb=rss[-1][1] if rss else None, rss_max_kb=max(k for _, k in rss) if rss else None,
                run_folder_mb=round(du / 1e6, 1), machine=machine(),
                command=f"python benchmarks/reliability.py soak --trials {opts.trials}")

@@ -22,6 +22,9 @@ def _fmt_norms(norms):
 
 def _matrix(doc) -> list[str]:
     out = ["## Fault matrix", "", f"Command: `{doc['command']}`. Machine: {doc['machine']}.", ""]
+    if doc.get("partial"):
+        out += ["**Cut short**: only the cells below finished on this machine in the time "
+                "there was; the rest of the matrix was not run.", ""]
     if doc.get("quick"):
         out += ["A subset (`--quick`: one seed, 4 trials a cell) of the full matrix.", ""]
     out += [
@@ -109,6 +112,10 @@ def _kill(doc) -> list[str]:
 
 
 def _soak(doc) -> list[str]:
+    first = ("after the first tenth of the trials" if "rss_series" in doc
+             else "4 s after start (still importing: not a baseline)")
+    cut = (f" **Cut short** at {doc['trials_done']} of {doc['trials']} trials (SIGINT, exit 1)."
+           if doc["trials_done"] < doc["trials"] else "")
     return [
         "## Soak",
         "",
@@ -116,13 +123,15 @@ def _soak(doc) -> list[str]:
         "",
         f"One lockstep campaign of {doc['trials']} trials of `tests/data/short.yaml` "
         "(61 samples, upload transport, Q-filtered ILC only) with the embedded sitl-mock; "
-        f"exit {doc['rc']}, {doc['trials_done']} trials done.",
+        f"exit {doc['rc']}, {doc['trials_done']} trials done.{cut} The machine's load rose "
+        "during the run, so the per-trial times compare the machine as "
+        "much as gcs-ilc.",
         "",
         "| figure | value |",
         "|---|---|",
         f"| wall s per trial, median of the first tenth | {doc['per_trial_first_tenth_s']} |",
         f"| wall s per trial, median of the last tenth | {doc['per_trial_last_tenth_s']} |",
-        f"| gcs-ilc resident memory after the first trials | {doc['rss_first_kb']} kB |",
+        f"| gcs-ilc resident memory {first} | {doc['rss_first_kb']} kB |",
         f"| gcs-ilc resident memory at the end | {doc['rss_last_kb']} kB |",
         f"| gcs-ilc resident memory, maximum | {doc['rss_max_kb']} kB |",
         f"| run folder | {doc['run_folder_mb']} MB |",
@@ -130,8 +139,23 @@ def _soak(doc) -> list[str]:
     ]
 
 
+NOTES = """## What gcs-ilc does about it (and what it does not yet)
+
+- Commands, the AUTOPILOT_VERSION request and mission-upload messages are retried every 4
+  measured round trips, and given up only after as many unanswered tries *sent while the
+  vehicle was heard* as make "all of them were lost" less likely than 1e-6 on the loss this link
+  measured (docs/vehicle-protocol.md, "Retries, sized from the link"). Silence is waited out up
+  to `vehicle.link_timeout_s`.
+- A vehicle whose `time_boot_ms` goes back by more than 5 s rebooted (or was replaced by a
+  restarted mock): gcs-ilc stops with that reason and never re-arms it.
+- Lockstep pays one round trip per step (rest and stream trials; the upload transport's trial
+  is played back by the vehicle). The latency rows measure what that costs; pipelining the rest
+  setpoints (they are all the same) is not done yet.
+"""
+
+
 def render_markdown(parts: dict) -> str:
-    out = [HEAD]
+    out = [HEAD, NOTES]
     for name, fn in (("matrix", _matrix), ("kill", _kill), ("soak", _soak)):
         if parts.get(name):
             out += fn(parts[name])

@@ -341,6 +341,9 @@ class RunFolder:
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunFolderError(f"{path}: run folder exists and is not empty")
         tmp = path.parent / f".{path.name}.creating-{secrets.token_hex(4)}"
+        for stale in path.parent.glob(f".{path.name}.creating-*"):  # left by a kill -9
+            if stale.is_dir() and not _locked_elsewhere(stale):
+                shutil.rmtree(stale, ignore_errors=True)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             (tmp / "trials").mkdir(parents=True)

@@ -98,8 +98,10 @@ def test_kill_before_the_folder_is_whole_leaves_none(reference, tmp_path, capsys
     assert not out.exists()
     assert main(["resume", str(out)]) == 2
     assert "flew nothing" in capsys.readouterr().err
+    assert list(tmp_path.glob(".run.creating-*")), "the half-built folder beside --out"
     assert main(_fly_args(out)) == 0
     _assert_same_end(reference, out)
+    assert not list(tmp_path.glob(".run.creating-*")), "the next fly removes what a kill left"
 
 
 def test_kill_while_flying_keeps_the_partial_tlog_beside_the_retry(reference, tmp_path):
