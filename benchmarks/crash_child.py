@@ -26,8 +26,11 @@ def main() -> int:
     count = [0]
 
     def die(path):
-        print(f"crash_child: kill -9 at write {n} {mode} {Path(path).name}", file=sys.stderr,
-              flush=True)
+        print(
+            f"crash_child: kill -9 at write {n} {mode} {Path(path).name}",
+            file=sys.stderr,
+            flush=True,
+        )
         os.kill(os.getpid(), signal.SIGKILL)
 
     def write(path, data):

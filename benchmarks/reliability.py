@@ -34,7 +34,9 @@ RESULTS = ROOT / "benchmarks" / "results"
 SHORT = ROOT / "tests" / "data" / "short.yaml"
 DEFAULT = ROOT / "missions" / "default.yaml"
 BIN = Path(sys.executable).parent
-GCS = [str(BIN / "gcs-ilc")] if (BIN / "gcs-ilc").exists() else [sys.executable, "-m", "gcs_ilc.cli"]
+GCS = (
+    [str(BIN / "gcs-ilc")] if (BIN / "gcs-ilc").exists() else [sys.executable, "-m", "gcs_ilc.cli"]
+)
 # 400 rest samples leave the plant within ~1e-16 of rest, so a trial flown after a fresh mock
 # (resume) and one flown after the previous trial start from the same state to float32 precision
 TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
@@ -44,12 +46,15 @@ def machine() -> str:
     cpus = os.cpu_count()
     mem = ""
     try:
-        kb = int(next(line for line in open("/proc/meminfo") if line.startswith("MemTotal")).split()[1])
+        kb = int(
+            next(line for line in open("/proc/meminfo") if line.startswith("MemTotal")).split()[1]
+        )
         mem = f", {kb / 2**20:.0f} GiB"
     except (OSError, StopIteration, ValueError):
         pass
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return f"{platform.processor() or platform.machine()}, {cpus} cores{mem}, load {load:.1f} (1-min average, when recorded)"
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {cpus} cores{mem}, load {load:.1f} (1-min average, when recorded)"
 
 
 def _state(run_dir: Path):
@@ -117,16 +122,33 @@ def _phase_at_kill(events: Path) -> str:
 def _kill_one(point: dict, work: Path, trials: int, reference: Path) -> dict:
     run = work / f"p{point['index']:02d}"
     events = work / f"p{point['index']:02d}.events"
-    args = ["fly", str(SHORT), "--trials", str(trials), "--out", str(run), "--quiet",
-            "--events", str(events), *TIGHT_REST]
+    args = [
+        "fly",
+        str(SHORT),
+        "--trials",
+        str(trials),
+        "--out",
+        str(run),
+        "--quiet",
+        "--events",
+        str(events),
+        *TIGHT_REST,
+    ]
     if point["kind"] == "time":
         cmd = GCS + args
     else:
-        cmd = [sys.executable, str(ROOT / "benchmarks" / "crash_child.py"),
-               str(point["write"]), point["mode"], "--", *args]
+        cmd = [
+            sys.executable,
+            str(ROOT / "benchmarks" / "crash_child.py"),
+            str(point["write"]),
+            point["mode"],
+            "--",
+            *args,
+        ]
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     if point["kind"] == "time":
         # at_s after the first event (the `connecting` phase; "startup" points: after the
         # process started), so that points fall in the campaign whatever the import time
@@ -139,8 +161,12 @@ def _kill_one(point: dict, work: Path, trials: int, reference: Path) -> dict:
             os.kill(proc.pid, signal.SIGKILL)
     err = proc.communicate()[1]
     killed = proc.returncode == -signal.SIGKILL
-    out = dict(point, killed=killed, killed_after_s=round(time.monotonic() - t0, 2),
-               phase=_phase_at_kill(events) if killed else "ended before the kill")
+    out = dict(
+        point,
+        killed=killed,
+        killed_after_s=round(time.monotonic() - t0, 2),
+        phase=_phase_at_kill(events) if killed else "ended before the kill",
+    )
     if killed and point["kind"] == "write":
         name = next((x.split()[-1] for x in err.splitlines() if x.startswith("crash_child:")), "?")
         name = "NNNN" + name[4:] if name[:4].isdigit() else name
@@ -165,8 +191,10 @@ def _kill_one(point: dict, work: Path, trials: int, reference: Path) -> dict:
         again = GCS + args
     res = subprocess.run(again, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if res.returncode != 0:
-        out.update(held=False, detail=f"{out['recovery']} exited {res.returncode}: "
-                   f"{res.stderr.strip()[-300:]}")
+        out.update(
+            held=False,
+            detail=f"{out['recovery']} exited {res.returncode}: {res.stderr.strip()[-300:]}",
+        )
         return out
     ok, why = same_outcome(reference, run)
     ok2, why2 = trusted_files_ok(run, resumed=True)
@@ -181,9 +209,23 @@ def part_kill(opts) -> dict:
     work = Path(tempfile.mkdtemp(prefix="gcs-ilc-kill-"))
     reference = work / "reference"
     ref_events = work / "reference.events"
-    subprocess.run(GCS + ["fly", str(SHORT), "--trials", str(opts.trials), "--out",
-                          str(reference), "--quiet", "--events", str(ref_events), *TIGHT_REST],
-                   check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        GCS
+        + [
+            "fly",
+            str(SHORT),
+            "--trials",
+            str(opts.trials),
+            "--out",
+            str(reference),
+            "--quiet",
+            "--events",
+            str(ref_events),
+            *TIGHT_REST,
+        ],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     elapsed = [json.loads(x)["elapsed_s"] for x in ref_events.read_text().splitlines()]
     ref_wall = elapsed[-1] - elapsed[0]  # from `connecting` to the end
     writes = 3 + 3 * opts.trials + 1  # mission.yaml, run.json, run.json running, 3/trial, done
@@ -191,25 +233,45 @@ def part_kill(opts) -> dict:
     points = []
     for i in range(opts.points):
         if i % 10 == 0:
-            points.append(dict(index=i, kind="time", at_s=round(rng.uniform(0.3, 3.0), 2),
-                               **{"from": "startup"}))
+            points.append(
+                dict(
+                    index=i,
+                    kind="time",
+                    at_s=round(rng.uniform(0.3, 3.0), 2),
+                    **{"from": "startup"},
+                )
+            )
         elif i % 2 == 0:
             points.append(dict(index=i, kind="time", at_s=round(rng.uniform(0.0, ref_wall), 2)))
         else:
-            points.append(dict(index=i, kind="write", write=rng.randint(1, writes),
-                               mode=rng.choice(("before", "torn", "after"))))
+            points.append(
+                dict(
+                    index=i,
+                    kind="write",
+                    write=rng.randint(1, writes),
+                    mode=rng.choice(("before", "torn", "after")),
+                )
+            )
     results = []
     with cf.ThreadPoolExecutor(opts.jobs) as ex:
         for r in ex.map(lambda p: _kill_one(p, work, opts.trials, reference), points):
-            print(f"kill {r['index']:2d} {r['kind']:5s} {r.get('at_s', r.get('write'))!s:>6} "
-                  f"{r.get('mode', ''):6s} phase={r['phase']:32s} "
-                  f"{'held' if r['held'] else 'FAILED'} {r.get('detail', '')}", flush=True)
+            print(
+                f"kill {r['index']:2d} {r['kind']:5s} {r.get('at_s', r.get('write'))!s:>6} "
+                f"{r.get('mode', ''):6s} phase={r['phase']:32s} "
+                f"{'held' if r['held'] else 'FAILED'} {r.get('detail', '')}",
+                flush=True,
+            )
             results.append(r)
     shutil.rmtree(work, ignore_errors=True)
-    return dict(trials=opts.trials, seed=opts.seed, reference_wall_s=round(ref_wall, 1),
-                points=results, machine=machine(),
-                command=f"python benchmarks/reliability.py kill --points {opts.points} "
-                        f"--seed {opts.seed} --trials {opts.trials}")
+    return dict(
+        trials=opts.trials,
+        seed=opts.seed,
+        reference_wall_s=round(ref_wall, 1),
+        points=results,
+        machine=machine(),
+        command=f"python benchmarks/reliability.py kill --points {opts.points} "
+        f"--seed {opts.seed} --trials {opts.trials}",
+    )
 
 
 # ------------------------------------------------------------------------- the fault matrix
@@ -225,19 +287,45 @@ def _fly_cell(cell: dict, work: Path) -> dict:
 
     mission = str(cell.get("mission", DEFAULT))
     out = work / cell["name"].replace(" ", "_").replace("/", "-").replace(",", "")
-    mock_args = ["--lockstep", "--mission", mission, "--seed", str(cell.get("seed", 1)),
-                 *cell.get("mock", [])]
-    args = ["fly", mission, "--out", str(out), "--quiet", "--trials", str(cell["trials"]),
-            "--set", "vehicle.lockstep=true", "--set", f"vehicle.transport={cell['transport']}",
-            "--backend", cell.get("backend", "pymavlink"), *cell.get("fly", [])]
+    mock_args = [
+        "--lockstep",
+        "--mission",
+        mission,
+        "--seed",
+        str(cell.get("seed", 1)),
+        *cell.get("mock", []),
+    ]
+    args = [
+        "fly",
+        mission,
+        "--out",
+        str(out),
+        "--quiet",
+        "--trials",
+        str(cell["trials"]),
+        "--set",
+        "vehicle.lockstep=true",
+        "--set",
+        f"vehicle.transport={cell['transport']}",
+        "--backend",
+        cell.get("backend", "pymavlink"),
+        *cell.get("fly", []),
+    ]
     t0 = time.monotonic()
     stats = {}
     mock = start_mock(*mock_args, trace=False, ready_timeout_s=120)
     try:
-        url = mock.url_for_pymavlink if cell.get("backend", "pymavlink") == "pymavlink" \
+        url = (
+            mock.url_for_pymavlink
+            if cell.get("backend", "pymavlink") == "pymavlink"
             else mock.url_for_mavsdk
-        proc = subprocess.Popen(GCS + args + ["--connect", url], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
+        )
+        proc = subprocess.Popen(
+            GCS + args + ["--connect", url],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         if cell.get("restart_mock_after_trial") is not None:
             # kill -9 the mock once trial K is committed (the vehicle is resting for K+1),
             # then start a new one on the same port: a vehicle that lost power and came back
@@ -249,8 +337,9 @@ def _fly_cell(cell: dict, work: Path) -> dict:
                 mock.proc.kill()
                 mock.stop()
                 time.sleep(cell.get("restart_gap_s", 2.0))
-                mock = start_mock(*mock_args, "--port", str(mock.port), trace=False,
-                                  ready_timeout_s=120)
+                mock = start_mock(
+                    *mock_args, "--port", str(mock.port), trace=False, ready_timeout_s=120
+                )
         try:
             _, err = proc.communicate(timeout=cell.get("timeout_s", 900))
         except subprocess.TimeoutExpired:
@@ -263,8 +352,12 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         except Exception:  # noqa: BLE001 - the stats are a bonus
             stats = {}
     wall = time.monotonic() - t0
-    res = dict(cell, rc=proc.returncode, wall_s=round(wall, 1),
-               reason=err.strip().splitlines()[-1][:200] if err.strip() else "")
+    res = dict(
+        cell,
+        rc=proc.returncode,
+        wall_s=round(wall, 1),
+        reason=err.strip().splitlines()[-1][:200] if err.strip() else "",
+    )
     res.pop("mock", None)
     res["mock_args"] = " ".join(cell.get("mock", []))
     if (out / "run.json").exists():
@@ -275,8 +368,9 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         res["flown"] = len(trials)
         res["invalid"] = sum(not t.valid for t in trials)
         res["norms"] = [t.error_norm for t in trials if t.valid]
-        res["missing_samples"] = int(sum(int(np.sum(~np.isfinite(t.response_deg)))
-                                         for t in trials if t.valid))
+        res["missing_samples"] = int(
+            sum(int(np.sum(~np.isfinite(t.response_deg))) for t in trials if t.valid)
+        )
     res["outages"] = stats.get("outages", 0)
     res["dropped"] = stats.get("tx_dropped_loss", 0) + stats.get("rx_dropped_loss", 0)
     return res
@@ -292,29 +386,60 @@ def matrix_cells(quick: bool) -> list[dict]:
         if quick and full_only:
             return
         for s in seeds:
-            cells.append(dict(name=f"{name} [{transport}, seed {s}]", fault=name,
-                              transport=transport, mock=list(mock), fly=list(fly), seed=s,
-                              trials=trials, timeout_s=kw.pop("timeout_s", 900), **kw))
+            cells.append(
+                dict(
+                    name=f"{name} [{transport}, seed {s}]",
+                    fault=name,
+                    transport=transport,
+                    mock=list(mock),
+                    fly=list(fly),
+                    seed=s,
+                    trials=trials,
+                    timeout_s=kw.pop("timeout_s", 900),
+                    **kw,
+                )
+            )
 
     seeds = (1,) if quick else (1, 2)
     for transport in ("upload", "stream"):
         add("loss-free", transport)
         for loss in (0.05, 0.2, 0.4):
-            add(f"loss {loss:.0%}", transport, ["--loss", str(loss)], seeds=seeds,
-                full_only=loss == 0.05)
+            add(
+                f"loss {loss:.0%}",
+                transport,
+                ["--loss", str(loss)],
+                seeds=seeds,
+                full_only=loss == 0.05,
+            )
         for lat in (50, 200):
-            add(f"latency {lat} ms + jitter {lat // 4} ms", transport,
-                ["--latency-ms", str(lat), "--jitter-ms", str(lat // 4)], full_only=lat == 50)
+            add(
+                f"latency {lat} ms + jitter {lat // 4} ms",
+                transport,
+                ["--latency-ms", str(lat), "--jitter-ms", str(lat // 4)],
+                full_only=lat == 50,
+            )
         # default mission, vehicle clock: rest 0-20.1 s, trial 0 flies 20.2-45.3 s, rest until
         # 67.3 s, trial 1 flies 67.4-92.4 s
         for dur in (0.5, 5, 20):
-            add(f"outage {dur} s mid-trial", transport, ["--outage", f"32,{dur}"],
-                full_only=dur != 5)
-            add(f"outage {dur} s during rest", transport, ["--outage", f"50,{dur}"],
-                full_only=dur != 20)
+            add(
+                f"outage {dur} s mid-trial",
+                transport,
+                ["--outage", f"32,{dur}"],
+                full_only=dur != 5,
+            )
+            add(
+                f"outage {dur} s during rest",
+                transport,
+                ["--outage", f"50,{dur}"],
+                full_only=dur != 20,
+            )
             if transport == "upload":  # the clock stands at 20.1 s while trial 0 is uploaded
-                add(f"outage {dur} s during upload", transport, ["--outage", f"20.1,{dur}"],
-                    full_only=dur != 5)
+                add(
+                    f"outage {dur} s during upload",
+                    transport,
+                    ["--outage", f"20.1,{dur}"],
+                    full_only=dur != 5,
+                )
         add("pilot takeover", transport, ["--takeover-at-s", "75"])
         add("vehicle reboot (time_boot_ms reset)", transport, ["--reboot-at-s", "75"])
         add("mock killed and restarted", transport, restart_mock_after_trial=0)
@@ -322,8 +447,13 @@ def matrix_cells(quick: bool) -> list[dict]:
     for ap in ("px4", "ardupilot"):
         add(f"{ap}: loss-free", "stream", ["--autopilot", ap], takeoff)
         add(f"{ap}: loss 20%", "stream", ["--autopilot", ap, "--loss", "0.2"], takeoff)
-        add(f"{ap}: outage 5 s", "stream", ["--autopilot", ap, "--outage", "32,5"], takeoff,
-            full_only=True)
+        add(
+            f"{ap}: outage 5 s",
+            "stream",
+            ["--autopilot", ap, "--outage", "32,5"],
+            takeoff,
+            full_only=True,
+        )
     add("mavsdk: loss-free", "upload", backend="mavsdk")
     add("mavsdk: loss 5%", "upload", ["--loss", "0.05"], backend="mavsdk", full_only=True)
     return cells
@@ -337,22 +467,33 @@ def part_matrix(opts) -> dict:
     results = []
     with cf.ThreadPoolExecutor(opts.jobs) as ex:
         for r in ex.map(lambda c: _fly_cell(c, work), cells):
-            print(f"{r['name']:60s} rc={r['rc']} {r['wall_s']:7.1f} s "
-                  f"flown={r.get('flown', 0)} invalid={r.get('invalid', 0)} {r['reason'][:80]}",
-                  flush=True)
+            print(
+                f"{r['name']:60s} rc={r['rc']} {r['wall_s']:7.1f} s "
+                f"flown={r.get('flown', 0)} invalid={r.get('invalid', 0)} {r['reason'][:80]}",
+                flush=True,
+            )
             results.append(r)
             # every finished cell is kept, so a run cut short still reports what it measured
-            partial = dict(cells=results, machine=machine(), quick=opts.quick, partial=True,
-                           command="python benchmarks/reliability.py matrix"
-                                   + (" --quick" if opts.quick else ""))
+            partial = dict(
+                cells=results,
+                machine=machine(),
+                quick=opts.quick,
+                partial=True,
+                command="python benchmarks/reliability.py matrix"
+                + (" --quick" if opts.quick else ""),
+            )
             (RESULTS / "reliability-matrix.json").write_text(json.dumps(partial, indent=1))
     shutil.rmtree(work, ignore_errors=True)
     previous = _load("matrix") if opts.only else None
     if previous:
         names = {r["name"] for r in results}
         results = [r for r in previous["cells"] if r["name"] not in names] + results
-    return dict(cells=results, machine=machine(), quick=opts.quick,
-                command="python benchmarks/reliability.py matrix" + (" --quick" if opts.quick else ""))
+    return dict(
+        cells=results,
+        machine=machine(),
+        quick=opts.quick,
+        command="python benchmarks/reliability.py matrix" + (" --quick" if opts.quick else ""),
+    )
 
 
 # ------------------------------------------------------------------------- soak
@@ -362,8 +503,19 @@ def part_soak(opts) -> dict:
     work = Path(tempfile.mkdtemp(prefix="gcs-ilc-soak-"))
     out = work / "soak"
     events = work / "events.jsonl"
-    cmd = GCS + ["fly", str(SHORT), "--trials", str(opts.trials), "--out", str(out), "--quiet",
-                 "--events", str(events), "--set", "ilc.compensator=none"]
+    cmd = GCS + [
+        "fly",
+        str(SHORT),
+        "--trials",
+        str(opts.trials),
+        "--out",
+        str(out),
+        "--quiet",
+        "--events",
+        str(events),
+        "--set",
+        "ilc.compensator=none",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     rss = []  # (events written so far, resident kB) every 2 s
     while proc.poll() is None:
@@ -376,21 +528,30 @@ def part_soak(opts) -> dict:
             pass
         time.sleep(2.0)
     err = proc.communicate()[1]
-    ends = [json.loads(x)["elapsed_s"] for x in events.read_text().splitlines()
-            if json.loads(x)["event"] == "trial"]
+    ends = [
+        json.loads(x)["elapsed_s"]
+        for x in events.read_text().splitlines()
+        if json.loads(x)["event"] == "trial"
+    ]
     per = np.diff(ends)
     tenth = max(1, len(per) // 10)
     du = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    res = dict(trials=opts.trials, rc=proc.returncode, reason=err.strip()[-200:],
-               trials_done=len(ends),
-               per_trial_first_tenth_s=round(float(np.median(per[:tenth])), 4) if per.size else None,
-               per_trial_last_tenth_s=round(float(np.median(per[-tenth:])), 4) if per.size else None,
-               # after a tenth of the trials (the imports and first allocations are done)
-               rss_first_kb=next((kb for n, kb in rss if n >= 6 * len(ends) // 10), None),
-               rss_series=rss[:: max(1, len(rss) // 50)],
-               rss_last_kb=rss[-1][1] if rss else None, rss_max_kb=max(k for _, k in rss) if rss else None,
-               run_folder_mb=round(du / 1e6, 1), machine=machine(),
-               command=f"python benchmarks/reliability.py soak --trials {opts.trials}")
+    res = dict(
+        trials=opts.trials,
+        rc=proc.returncode,
+        reason=err.strip()[-200:],
+        trials_done=len(ends),
+        per_trial_first_tenth_s=round(float(np.median(per[:tenth])), 4) if per.size else None,
+        per_trial_last_tenth_s=round(float(np.median(per[-tenth:])), 4) if per.size else None,
+        # after a tenth of the trials (the imports and first allocations are done)
+        rss_first_kb=next((kb for n, kb in rss if n >= 6 * len(ends) // 10), None),
+        rss_series=rss[:: max(1, len(rss) // 50)],
+        rss_last_kb=rss[-1][1] if rss else None,
+        rss_max_kb=max(k for _, k in rss) if rss else None,
+        run_folder_mb=round(du / 1e6, 1),
+        machine=machine(),
+        command=f"python benchmarks/reliability.py soak --trials {opts.trials}",
+    )
     shutil.rmtree(work, ignore_errors=True)
     return res
 

@@ -23,8 +23,11 @@ def _fmt_norms(norms):
 def _matrix(doc) -> list[str]:
     out = ["## Fault matrix", "", f"Command: `{doc['command']}`. Machine: {doc['machine']}.", ""]
     if doc.get("partial"):
-        out += ["**Cut short**: only the cells below finished on this machine in the time "
-                "there was; the rest of the matrix was not run.", ""]
+        out += [
+            "**Cut short**: only the cells below finished on this machine in the time "
+            "there was; the rest of the matrix was not run.",
+            "",
+        ]
     if doc.get("quick"):
         out += ["A subset (`--quick`: one seed, 4 trials a cell) of the full matrix.", ""]
     out += [
@@ -98,24 +101,39 @@ def _kill(doc) -> list[str]:
     failed = [p for p in pts if not p["held"]]
     if failed:
         out += ["", "Failures:", ""]
-        out += [f"- point {p['index']} ({p['kind']}, {p['phase']}): {p.get('detail', '')}"
-                for p in failed]
+        out += [
+            f"- point {p['index']} ({p['kind']}, {p['phase']}): {p.get('detail', '')}"
+            for p in failed
+        ]
     statuses = defaultdict(int)
     for p in pts:
         statuses[str(p.get("status_after_kill"))] += 1
-    out += ["", "Status a reader saw after the kill (`RunFolder.status`, export's `status`): "
-            + ", ".join(f"{k}: {v}" for k, v in sorted(statuses.items())) + "."]
+    out += [
+        "",
+        "Status a reader saw after the kill (`RunFolder.status`, export's `status`): "
+        + ", ".join(f"{k}: {v}" for k, v in sorted(statuses.items()))
+        + ".",
+    ]
     kept = sum(bool(p.get("set_aside")) for p in pts)
-    out += [f"Runs where the interrupted trial's files were kept beside the retry "
-            f"(`trials/NNNN.interrupted-K.*`): {kept}.", ""]
+    out += [
+        f"Runs where the interrupted trial's files were kept beside the retry "
+        f"(`trials/NNNN.interrupted-K.*`): {kept}.",
+        "",
+    ]
     return out
 
 
 def _soak(doc) -> list[str]:
-    first = ("after the first tenth of the trials" if "rss_series" in doc
-             else "4 s after start (still importing: not a baseline)")
-    cut = (f" **Cut short** at {doc['trials_done']} of {doc['trials']} trials (SIGINT, exit 1)."
-           if doc["trials_done"] < doc["trials"] else "")
+    first = (
+        "after the first tenth of the trials"
+        if "rss_series" in doc
+        else "4 s after start (still importing: not a baseline)"
+    )
+    cut = (
+        f" **Cut short** at {doc['trials_done']} of {doc['trials']} trials (SIGINT, exit 1)."
+        if doc["trials_done"] < doc["trials"]
+        else ""
+    )
     return [
         "## Soak",
         "",
@@ -160,5 +178,10 @@ def render_markdown(parts: dict) -> str:
         if parts.get(name):
             out += fn(parts[name])
         else:
-            out += [f"## {name}", "", f"Not run yet: `python benchmarks/reliability.py {name}`.", ""]
+            out += [
+                f"## {name}",
+                "",
+                f"Not run yet: `python benchmarks/reliability.py {name}`.",
+                "",
+            ]
     return "\n".join(out).rstrip() + "\n"

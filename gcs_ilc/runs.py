@@ -368,8 +368,7 @@ class RunFolder:
                 os.rename(tmp, path)
             except OSError as exc:
                 raise RunFolderError(
-                    f"{path}: expected a run folder gcs-ilc can create, got "
-                    f"{exc.strerror or exc}"
+                    f"{path}: expected a run folder gcs-ilc can create, got {exc.strerror or exc}"
                 ) from None
             _fsync_dir(path.parent)
         except BaseException:

@@ -13,9 +13,9 @@ from gcs_ilc.link.base import TrialRecord
 from gcs_ilc.link.mav import (
     _RETRYABLE,
     ECHO_TOL_DEG,
+    FALLBACK_PROGRESS_STEPS,
     HEARTBEAT_PERIOD_S,
     LINK_TIMEOUT_S,
-    FALLBACK_PROGRESS_STEPS,
     OFFBOARD_DENIALS_MAX,
     mavlink,
 )

@@ -97,8 +97,9 @@ class HostileProxy:
         o.attitude_send(r.randint(0, 2**31), 0, 0, r.uniform(-3, 3), 0, 0, 0)
         o.command_ack_send(176, 0, 0, 0, 255, 190)
         o.mission_request_int_send(255, 190, r.randint(0, 500), 0)
-        o.position_target_local_ned_send(r.randint(0, 2**31), 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                         r.uniform(-3, 3), 0)
+        o.position_target_local_ned_send(
+            r.randint(0, 2**31), 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, r.uniform(-3, 3), 0
+        )
         if self.replay:
             self.forger.heartbeat_send(2, 12, 0, 0, 4)  # forged: wrong key
             self.forger.attitude_send(r.randint(0, 2**31), 0, 0, 1.0, 0, 0, 0)
@@ -170,7 +171,11 @@ def test_signing_refuses_and_counts_unsigned_forged_and_replayed(tmp_path):
     key = wire.load_signing_key(str(key_file))
     tlog = tmp_path / "trial.tlog"
     with start_mock(
-        "--lockstep", "--initial-heading-deg", "10", "--signing-key-file", str(key_file),
+        "--lockstep",
+        "--initial-heading-deg",
+        "10",
+        "--signing-key-file",
+        str(key_file),
         trace=False,
         ready_timeout_s=60,
     ) as mock:
