@@ -158,9 +158,10 @@ class ConnectionService:
                 st.heartbeats += 1
         if st.system_id and src[0] != st.system_id:
             return
+        t_boot = getattr(msg, "time_boot_ms", None)  # also GLOBAL_POSITION_INT between steps
+        if t_boot is not None and st.system_id and src == (st.system_id, st.component_id):
+            self._note_boot_time(t_boot)
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
-            if st.system_id and src == (st.system_id, st.component_id):
-                self._note_boot_time(msg.time_boot_ms)
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
             self._last_reply_at = msg._rx_mono
