@@ -465,6 +465,9 @@ def part_matrix(opts) -> dict:
     if opts.only:
         cells = [c for c in cells if any(o in c["name"] for o in opts.only)]
     results = []
+    kept = (_load("matrix") or {}).get("cells", []) if opts.only else []  # --only adds to them
+    names = {c["name"] for c in cells}
+    kept = [c for c in kept if c["name"] not in names]
     with cf.ThreadPoolExecutor(opts.jobs) as ex:
         for r in ex.map(lambda c: _fly_cell(c, work), cells):
             print(
@@ -475,7 +478,7 @@ def part_matrix(opts) -> dict:
             results.append(r)
             # every finished cell is kept, so a run cut short still reports what it measured
             partial = dict(
-                cells=results,
+                cells=kept + results,
                 machine=machine(),
                 quick=opts.quick,
                 partial=True,
@@ -484,10 +487,7 @@ def part_matrix(opts) -> dict:
             )
             (RESULTS / "reliability-matrix.json").write_text(json.dumps(partial, indent=1))
     shutil.rmtree(work, ignore_errors=True)
-    previous = _load("matrix") if opts.only else None
-    if previous:
-        names = {r["name"] for r in results}
-        results = [r for r in previous["cells"] if r["name"] not in names] + results
+    results = kept + results
     return dict(
         cells=results,
         machine=machine(),
