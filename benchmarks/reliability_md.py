@@ -29,7 +29,11 @@ def _matrix(doc) -> list[str]:
             "",
         ]
     if doc.get("quick"):
-        out += ["A subset (`--quick`: one seed, 3 trials a cell) of the full matrix; the cells listed are those run so far (`--only` adds cells to the stored results).", ""]
+        out += [
+            "A subset (`--quick`: one seed, 3 trials a cell) of the full matrix; the cells "
+            "listed are those run so far (`--only` adds cells to the stored results).",
+            "",
+        ]
     out += [
         "Each cell flies the default mission (251 samples) with the pymavlink backend unless it "
         "says otherwise, against an external `sitl-mock` with the cell's faults (`mock args`). "
