@@ -112,6 +112,7 @@ def run_campaign(
     t = np.asarray(mission.time_s)
     loaded = run.load_state()
     state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
     progress = replace(progress, retries=0)  # a new start gets a fresh retry budget
     vehicle, safety = mission.vehicle, mission.safety
     run.meta["target_trials"] = target
@@ -122,7 +123,9 @@ def run_campaign(
     while state.iteration < target:
         k = progress.next_trial
         command = r + state.s
-        flown = fly_one(link, mission, command, run.tlog_path(k), k, phase, on_progress)
+        flown = fly_one(
+            link, mission, command, run.tlog_path(k, partial=True), k, phase, on_progress
+        )
         record, y = flown.record, flown.response_deg
         e = r - y
         valid = bool(record.valid) and bool(np.all(np.isfinite(e)))
@@ -222,6 +225,7 @@ def replay_campaign(
     command = np.asarray(replay[1], dtype=float)
     loaded = run.load_state()
     state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
+    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
     state = replace(state, s=command - r)
     progress = replace(progress, retries=0)
     vehicle = mission.vehicle
@@ -231,7 +235,9 @@ def replay_campaign(
     phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
     while state.iteration < target:
         k = progress.next_trial
-        flown = fly_one(link, mission, command, run.tlog_path(k), k, phase, on_progress)
+        flown = fly_one(
+            link, mission, command, run.tlog_path(k, partial=True), k, phase, on_progress
+        )
         record, y = flown.record, flown.response_deg
         e = r - y
         valid = bool(record.valid) and bool(np.all(np.isfinite(e)))

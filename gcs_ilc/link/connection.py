@@ -57,6 +57,11 @@ def _verify_first_check_signature(self, msgbuf, src_system, src_component):
     return True
 
 
+def _refuse_unsigned(mav, msg_id) -> bool:
+    """Signing on: no unsigned (or badly signed) packet is accepted, whatever its type."""
+    return False
+
+
 @dataclass
 class _VehicleState:
     system_id: int = 0
@@ -97,7 +102,11 @@ class ConnectionService(ClockRateProbe):
                 autoreconnect=False,
             )
         if self._signing_key is not None:
-            conn.setup_signing(self._signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+            # refusing through the callback makes pymavlink count unsigned packets too
+            # (signing.reject_count; forged and replayed: badsig_count)
+            conn.setup_signing(
+                self._signing_key, sign_outgoing=True, allow_unsigned_callback=_refuse_unsigned
+            )
             import types
 
             conn.mav.check_signature = types.MethodType(_verify_first_check_signature, conn.mav)
@@ -156,6 +165,9 @@ class ConnectionService(ClockRateProbe):
             return
         if kind == "ATTITUDE":
             self._latest_yaw_rad = msg.yaw  # the live status's heading (fly_trial's progress)
+        t_boot = getattr(msg, "time_boot_ms", None)  # also GLOBAL_POSITION_INT between steps
+        if t_boot is not None and st.system_id and src == (st.system_id, st.component_id):
+            self._note_boot_time(t_boot)
         if kind in ("ATTITUDE", "POSITION_TARGET_LOCAL_NED"):
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
@@ -225,9 +237,30 @@ class ConnectionService(ClockRateProbe):
             return f"link lost: no heartbeat from the vehicle for {age:.1f} s"
         return None
 
+    # A vehicle's clock never runs backwards by more than reordering could explain.
+    REBOOT_BACKSTEP_MS = 5000
+
+    def _note_boot_time(self, t_ms: int) -> None:
+        """``time_boot_ms`` of our vehicle going back by more than REBOOT_BACKSTEP_MS: it
+        rebooted (or was replaced), so its arming, mode, mission and clock are not what
+        gcs-ilc left; the campaign must stop rather than re-arm it."""
+        if t_ms > self._boot_ms_max:
+            self._boot_ms_max = t_ms
+        elif (
+            self._rebooted is None
+            and t_ms < self._boot_ms_max - self.REBOOT_BACKSTEP_MS
+            and t_ms not in self._history_asked  # a past report we asked for again
+        ):
+            self._rebooted = (
+                f"the vehicle rebooted (its time_boot_ms went back from {self._boot_ms_max} to"
+                f" {t_ms} ms): gcs-ilc never re-arms a vehicle it did not leave that way"
+            )
+
     def _link_gone(self) -> str | None:
-        """Why gcs-ilc should give up on the vehicle (silent past ``link_timeout_s``), or None.
-        Shorter gaps are outages the vehicle may come back from."""
+        """Why gcs-ilc should give up on the vehicle (silent past ``link_timeout_s``, or it
+        rebooted), or None. Shorter gaps are outages the vehicle may come back from."""
+        if self._rebooted is not None:
+            return self._rebooted
         return self._link_problem(self.link_timeout_s)
 
     def _silent_between(self, t0: float, t1: float) -> bool:

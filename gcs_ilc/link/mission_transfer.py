@@ -63,24 +63,31 @@ class MissionTransferService:
                 0,
             )
             self._send(*last_sent)
-            tries = 0
+            tries_at = [time.monotonic()]  # sends of what is now awaiting an answer
             quiet_since = time.monotonic()
             requested = set()
-            sent_at: dict[int, float] = {}
+            item_sent_at: dict[int, float] = {}
             absorbed = 0
             while True:
                 msg = self._get(q, self._mission_timeout())
                 if msg is None:
-                    tries += 1
+                    # as for commands: only tries sent while the vehicle was heard count, and
+                    # as many as the measured loss needs; an outage waits for the link timeout
+                    heard = sum(self._heard_around(t) for t in tries_at)
+                    what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
+                    gone = self._link_gone()
+                    if gone:
+                        raise LinkError(f"mission upload: no answer after {what}: {gone}")
                     if (
-                        tries >= MISSION_TRIES
+                        heard >= self._tries_to_give_up(MISSION_TRIES)
                         and time.monotonic() - quiet_since >= MISSION_PATIENCE_S
                     ):
-                        what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
                         raise LinkError(
-                            f"mission upload: vehicle silent after {what} ({MISSION_TRIES} tries)"
+                            f"mission upload: vehicle silent after {what} ({len(tries_at)} tries,"
+                            f" {heard} of them while its heartbeats were arriving)"
                         )
                     self._send(*last_sent)
+                    tries_at.append(time.monotonic())
                     resent += 1
                     continue
                 if getattr(msg, "mission_type", 0) != mavlink.MAV_MISSION_TYPE_MISSION:
@@ -96,9 +103,8 @@ class MissionTransferService:
                 seq = msg.seq
                 if not 0 <= seq < n:
                     continue
-                tries = 0
                 now = quiet_since = time.monotonic()
-                if now - sent_at.get(seq, -math.inf) < self._mission_timeout():
+                if now - item_sent_at.get(seq, -math.inf) < self._mission_timeout():
                     # the answer to a request we re-sent into a slow link: the item is already
                     # on its way. Sending it again would double every later request and item
                     # (the vehicle answers each duplicate with a request), a storm that grows
@@ -108,9 +114,10 @@ class MissionTransferService:
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
-                sent_at[seq] = now
+                item_sent_at[seq] = now
                 last_sent = ("mission_item_int", *items[seq])
                 self._send(*last_sent)
+                tries_at = [now]
         return {
             "upload_s": time.monotonic() - t_start,
             "upload_resent": resent,
