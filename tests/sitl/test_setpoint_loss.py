@@ -37,7 +37,7 @@ def _stall_at(link, k_stall: int, steps: int):
     ``k_stall``, lets ``steps`` of vehicle time pass
     without a setpoint (one TIMESYNC request each)."""
 
-    def progress(done, total):
+    def progress(done, total, heading_deg=None):
         if done == k_stall + 1:
             with link._subscribe("TIMESYNC") as q:
                 for _ in range(steps):
