@@ -116,8 +116,11 @@ class InMemoryRun(RunFolder):
     def write_meta(self) -> None:
         pass
 
-    def tlog_path(self, trial: int):
+    def tlog_path(self, trial: int, partial: bool = False):
         return None
+
+    def set_aside_uncommitted(self) -> list:
+        return []  # no trial files: nothing an interrupted flight could have left
 
     def commit_trial(self, result, state, progress) -> None:
         self._trials.append(result)
