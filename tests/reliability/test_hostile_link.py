@@ -154,7 +154,14 @@ def test_garbage_floods_and_other_systems_are_ignored():
     ) as mock:
         proxy = HostileProxy(mock.port)
         try:
-            info, rec, link, want = _fly(f"udpout:127.0.0.1:{proxy.port}")
+            # a flood can overflow a loaded machine's socket buffer and lose one of the
+            # vehicle's reports: that trial is invalid and flown again, as a campaign does
+            # (vehicle.trial_retries); what must never happen is a wrong or foreign sample
+            for _attempt in range(3):
+                info, rec, link, want = _fly(f"udpout:127.0.0.1:{proxy.port}")
+                if rec.valid:
+                    break
+                assert "missing" in rec.reason, rec.reason
         finally:
             proxy.close()
     assert proxy.injected > 500
