@@ -186,6 +186,9 @@ that can fail at random blocks every change). Each is a defect, not a test to be
 - `tests/onboard/test_upload_players.py::test_px4_companion_player_rides_through_a_lossy_ground_link_and_an_outage`:
   real time, 20 % ground-link loss and a 3 s outage; in a full suite run 2 of 61 samples were
   still missing after the ground station's 20 re-send requests.
+- `tests/onboard/test_companion_sitl.py::test_routes_uploads_flies_on_schedule_through_a_ground_outage`:
+  real time; with the other core busy the companion misses a sample deadline by more than one
+  sample and stops the trial, as it is built to (seen in several full-suite runs under load).
 """
 
 

@@ -101,6 +101,7 @@ def flying(mock_factory):
         comp.cleanup()
 
 
+@pytest.mark.load_sensitive  # real time: on a busy machine the player misses a deadline and stops
 def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
