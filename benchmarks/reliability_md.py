@@ -183,12 +183,12 @@ that can fail at random blocks every change). Each is a defect, not a test to be
   pass alone with a core busy, but in a full suite run on the 2-core machine the second
   flight's trial 0 started at another vehicle time (`vehicle_time_ms` differs). Something
   before trial 0 (connect, arming, takeoff or the rest) still depends on wall time in lockstep.
-- `tests/onboard/test_upload_players.py::test_px4_companion_player_rides_through_a_lossy_ground_link_and_an_outage`:
-  real time, 20 % ground-link loss and a 3 s outage; in a full suite run 2 of 61 samples were
-  still missing after the ground station's 20 re-send requests.
-- `tests/onboard/test_companion_sitl.py::test_routes_uploads_flies_on_schedule_through_a_ground_outage`:
-  real time; with the other core busy the companion misses a sample deadline by more than one
-  sample and stops the trial, as it is built to (seen in several full-suite runs under load).
+- `tests/onboard/test_upload_players.py`, the companion player through a lossy ground link and
+  an outage: real time, 20 % ground-link loss and a 3 s outage; in a full suite run 2 of 61
+  samples were still missing after the ground station's 20 re-send requests.
+- `tests/onboard/test_companion_sitl.py`, the companion routing and flying through a ground
+  outage: real time; with the other core busy the companion misses a sample deadline by more
+  than one sample and stops the trial, as it is built to (seen in full-suite runs under load).
 """
 
 

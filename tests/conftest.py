@@ -23,7 +23,9 @@ def pytest_collection_modifyitems(config, items):
     random blocks everything, so they run only when asked: GCS_ILC_LOAD_SENSITIVE=1."""
     if os.environ.get("GCS_ILC_LOAD_SENSITIVE") == "1":
         return
-    skip = pytest.mark.skip(reason="load-sensitive (RELIABILITY.md); GCS_ILC_LOAD_SENSITIVE=1 runs it")
+    skip = pytest.mark.skip(
+        reason="load-sensitive (RELIABILITY.md); GCS_ILC_LOAD_SENSITIVE=1 runs it"
+    )
     for item in items:
         if "load_sensitive" in item.keywords:
             item.add_marker(skip)
