@@ -189,6 +189,12 @@ that can fail at random blocks every change). Each is a defect, not a test to be
 - `tests/onboard/test_companion_sitl.py`, the companion routing and flying through a ground
   outage: real time; with the other core busy the companion misses a sample deadline by more
   than one sample and stops the trial, as it is built to (seen in full-suite runs under load).
+- `tests/reliability/test_hostile_link.py`, garbage, floods and other systems: passes alone. In
+  full-suite runs it failed twice: once a flooded trial lost one of its 60 reports (the GCS
+  socket overflows while its reader is starved), once gcs-ilc took the proxy's forged system 2
+  (a PX4 heartbeat) for its vehicle, because it connects to the first autopilot heartbeat it
+  hears. A link with two systems needs a way to name the vehicle (a `vehicle.system_id`), and
+  with none named gcs-ilc should refuse to choose rather than take the first.
 """
 
 

@@ -148,6 +148,7 @@ def _fly(url, key=None, tlog=None):
         link.close()
 
 
+@pytest.mark.load_sensitive  # in full suites: a lost report, or the forged system 2 taken first
 def test_garbage_floods_and_other_systems_are_ignored():
     with start_mock(
         "--lockstep", "--initial-heading-deg", "10", trace=False, ready_timeout_s=60
