@@ -645,6 +645,36 @@ def pending_mission_file(path) -> Path:
     return Path(tempfile.gettempdir()) / f"gcs-ilc-pending-{digest}" / "mission.yaml"
 
 
+PENDING_OWNER = "owner.pid"
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def remove_abandoned_pending(tmp_dir=None) -> list[Path]:
+    """Remove the pending-mission folders (:class:`PendingRun`) that a killed gcs-ilc left in
+    the temporary directory: those whose ``owner.pid`` names a process that no longer runs.
+    A folder without a readable owner is left alone (a gcs-ilc of another version, or one
+    between making the folder and writing its owner). Returns the folders removed."""
+    removed = []
+    for folder in Path(tmp_dir or tempfile.gettempdir()).glob("gcs-ilc-pending-*"):
+        try:
+            pid = int((folder / PENDING_OWNER).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if pid != os.getpid() and not _process_alive(pid):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
 class PendingRun:
     """A run folder not made yet: ``fly`` makes it (:meth:`created`) once the vehicle has
     answered, so a failed connection leaves nothing behind. Until then :meth:`mission_file` is
@@ -659,11 +689,13 @@ class PendingRun:
 
     def mission_file(self) -> Path:
         if self._tmp is None:
+            remove_abandoned_pending()
             file = pending_mission_file(self.path)
             try:
                 os.mkdir(file.parent, 0o700)
-            except FileExistsError:  # left by a killed gcs-ilc: use a fresh private folder
+            except FileExistsError:  # another live gcs-ilc's: use a fresh private folder
                 file = Path(tempfile.mkdtemp(prefix="gcs-ilc-pending-")) / "mission.yaml"
+            (file.parent / PENDING_OWNER).write_text(f"{os.getpid()}\n")
             file.write_text(mission_to_yaml(self.mission))
             self._tmp = file.parent
             self._cleanup = weakref.finalize(self, shutil.rmtree, str(file.parent), True)
