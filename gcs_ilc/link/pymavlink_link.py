@@ -183,10 +183,28 @@ class PymavlinkLink(
             if self._tlog is not None:
                 self._tlog.flush()
         record.stats["wall_s"] = time.monotonic() - start
+        for key, count in (self._signing_counts() or {}).items():
+            record.stats[f"signing_{key}"] = count
         if record.stats.get("pilot_took_over"):
             self.pilot_has_control = True
         self.last_record = record
         return record
+
+    def _signing_counts(self) -> dict | None:
+        """With signing on, the frames received since connect by how the check judged them
+        (cumulative; pymavlink's counters): kept in each trial's ``link`` stats so a run folder
+        shows what was refused. pymavlink counts a badly signed frame in both ``badsig_count``
+        and ``reject_count``, so the unsigned ones are their difference."""
+        if self._signing_key is None:
+            return None
+        signing = getattr(getattr(self._conn, "mav", None), "signing", None)
+        if signing is None:
+            return None
+        return {
+            "good_signature": int(signing.goodsig_count),
+            "bad_signature_or_replayed": int(signing.badsig_count),
+            "unsigned_refused": int(signing.reject_count - signing.badsig_count),
+        }
 
     def rest_at(self, heading_deg, tolerance_deg, samples, timeout_s) -> float:
         try:

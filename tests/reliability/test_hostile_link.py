@@ -211,6 +211,11 @@ def test_signing_refuses_and_counts_unsigned_forged_and_replayed(tmp_path):
     assert signing.badsig_count > 0, "forged and replayed packets were not refused"
     # reject_count: every refused packet, the unsigned ones too (badsig_count: bad signatures)
     assert signing.reject_count > signing.badsig_count, "unsigned packets were not counted"
+    counts = {k: v for k, v in rec.stats.items() if k.startswith("signing_")}
+    # what the run folder keeps (the trial's link stats)
+    assert counts["signing_bad_signature_or_replayed"] > 0, counts
+    assert counts["signing_unsigned_refused"] > 0, counts
+    assert counts["signing_good_signature"] > len(want), counts
     assert stats["forged_refused"] > 0 and stats.get("unsigned_refused", 0) > 0, stats
     assert stats.get("replay_refused", 0) > 0 or stats.get("forged_refused", 0) > 1, stats
     assert _targets(proxy.uplink) <= {0, 1}
