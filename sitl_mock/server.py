@@ -303,6 +303,11 @@ class Server:
         real = cfg.autopilot != "ideal"
         while self.running:
             now = time.monotonic()
+            if real and not cfg.lockstep:
+                # the vehicle clock first: a frame received now acts from now on. Received
+                # before the clock caught up (a late wake-up on a busy machine), a setpoint
+                # would act at plant instants that passed before it arrived.
+                self.vehicle.advance_to(int((now - self.t0) * cfg.speedup * 1e6))
             self._receive(now)
             now = time.monotonic()
             self._maybe_reboot(now)

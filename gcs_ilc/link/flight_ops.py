@@ -365,9 +365,14 @@ class FlightOps:
             wall_s=60.0 + 2 * altitude_m,
         )
         # The mode comes with the HEARTBEAT (1 Hz of wall time in every clock mode): wait for
-        # one newer than the takeoff command without advancing the vehicle's clock.
-        deadline = time.monotonic() + 2.5
-        while (mode := self._mode_after(asked)) is None and time.monotonic() < deadline:
+        # one newer than the takeoff command that shows Hold, without advancing the vehicle's
+        # clock; a heartbeat from the climb still says AUTO.TAKEOFF, and the one sent at the
+        # switch may be lost on a lossy link (the next comes a second later).
+        deadline, mode = time.monotonic() + 2.5, None
+        while time.monotonic() < deadline:
+            mode = self._mode_after(asked)
+            if mode is not None and p.is_holding(mode):
+                break
             watch.drain(linger_s=0.02)
         if mode is None or not p.is_holding(mode):
             now = "no heartbeat" if mode is None else p.mode_name(mode)

@@ -41,7 +41,18 @@ AGAIN_PARAM = "SCR_USER2"
 PRESENT_WAIT_S = 3.0  # ilc_ver is sent once a second while idle
 STAMP_MS = 1.0  # time_boot_ms is whole milliseconds
 AHRS_AGE_MS = 2.5  # the yaw a script reads is the 400 Hz main loop's last estimate
-RESEND_TRIES = 20
+RESEND_TRIES = 20  # the Lua player's re-send requests per trial
+# The companion's record is asked for window by window (at most RESEND_WINDOW_MS of it, about
+# 110 reports at 100 Hz ATTITUDE: a burst a starved receiver's socket holds), for as long as
+# requests bring something new; given up only after RESEND_IDLE_RTTS round trips (at least
+# RESEND_IDLE_MIN_S) of a working link with nothing new, or when the link is lost for good
+# (vehicle.link_timeout_s).
+RESEND_WINDOW_MS = 1000.0
+RESEND_IDLE_RTTS, RESEND_IDLE_MIN_S = 100, 5.0
+# A command later than this many samples is not the commanded sequence (the companion stops
+# there: gcs_ilc.onboard.companion.LATE_LIMIT_SAMPLES); the ground station refuses such a record
+# from either player, so the rule does not rest on the player alone.
+LATE_LIMIT_SAMPLES = 0.5
 FIRMWARE = {"px4": "PX4", "ardupilot": "ArduPilot"}
 
 
@@ -175,6 +186,47 @@ class _PlayerRecord:
         if self.stop_reason not in (None, 0):
             return len(self.command_ms)
         return n
+
+    def missing_windows(self, n: int, ts_ms: float, max_ms: float) -> list[tuple[float, float]]:
+        """The companion's record still missing, as windows [lo, hi) of ms after t0 (each at
+        most ``max_ms`` long), in time order; [(0, 1)] when only the start or end is unknown."""
+        t0 = self.start_time()
+        if t0 is None:
+            return [(0.0, 1.0)]  # any reply carries ilc_start, ilc_n and ilc_why
+        m = self.expected(n)
+        want = [(k * ts_ms, (k + 1) * ts_ms) for k in range(m) if k not in self.command_ms]
+        if m > 0:
+            times = sorted(self.attitude)
+            last = (m - 1) * ts_ms
+            if not times:
+                want.append((-3 * ts_ms, last + 3 * ts_ms))
+            else:
+                first, end = times[0] - t0, times[-1] - t0
+                if first > 0:
+                    want.append((-3 * ts_ms, first + 1))
+                if end < last:
+                    want.append((end, last + 3 * ts_ms))
+                for a, b in zip(times[:-1], times[1:], strict=True):
+                    lo, hi = a - t0, b - t0
+                    grid_after = (np.floor(lo / ts_ms) + 1) * ts_ms  # first grid point > lo
+                    if hi - lo > ts_ms and grid_after < hi and grid_after <= last:
+                        want.append((lo + 1, hi))
+        if not want:
+            return [] if self.ended else [(0.0, 1.0)]
+        want.sort()
+        merged = [list(want[0])]
+        for lo, hi in want[1:]:
+            if lo <= merged[-1][1]:
+                merged[-1][1] = max(merged[-1][1], hi)
+            else:
+                merged.append([lo, hi])
+        out = []
+        for lo, hi in merged:
+            while hi - lo > max_ms:
+                out.append((lo, lo + max_ms))
+                lo += max_ms
+            out.append((lo, hi))
+        return out
 
     def first_missing(self, n: int, player: str, ts_ms: float) -> int | None:
         """The first sample whose record is incomplete (None: whole)."""
@@ -478,8 +530,12 @@ class PlayerTransport:
                 budget_s = n * self.sample_time_s + 3.0
                 self._player_wait(q, rec, budget_s, n + 20, ended)
                 resends = 0
-                while not reasons and (
-                    not rec.ended or rec.first_missing(n, kind, ts_ms) is not None
+                if kind == "companion" and not reasons:
+                    resends = self._recover_companion(q, rec, trial_id, n, ts_ms, stats)
+                while (
+                    kind == "lua"
+                    and not reasons
+                    and (not rec.ended or rec.first_missing(n, kind, ts_ms) is not None)
                 ):
                     if resends >= RESEND_TRIES or self._link_gone():
                         break
@@ -502,6 +558,64 @@ class PlayerTransport:
         if kind == "companion" and not stats.get("pilot_took_over"):
             self._note_mode(p.hold_mode)  # the companion hands the vehicle to Hold
         return self._player_record(commands, rec, reasons, stats)
+
+    def _recover_companion(self, q, rec, trial_id: int, n: int, ts_ms: float, stats) -> int:
+        """Fetch what is missing of the companion's record, one window at a time
+        (MAV_CMD_USER_2, param2..3 = the window in ms after t0), until it is whole; the
+        number of requests. Gives up only after RESEND_IDLE_RTTS round trips (at least
+        RESEND_IDLE_MIN_S) in which the vehicle's heartbeat kept coming and nothing new
+        arrived, or when the link is gone (vehicle.link_timeout_s): an outage only delays."""
+        st = self._state
+        comp = protocol.COMPANION_COMPONENT
+        rtts: list[float] = []
+
+        def missing() -> float:  # how much is missing (ms of windows; live ATTITUDE after the
+            # trial keeps arriving and must not count as progress)
+            left = rec.missing_windows(n, ts_ms, RESEND_WINDOW_MS)
+            return sum(hi - lo for lo, hi in left) + (0.0 if rec.ended else 1.0)
+
+        requests, seen, progress_at = 0, missing(), time.monotonic()
+        while True:
+            windows = rec.missing_windows(n, ts_ms, RESEND_WINDOW_MS)
+            if not windows or self._link_gone():
+                break
+            now = time.monotonic()
+            rtt = float(np.median(rtts)) if rtts else None
+            idle_s = max(RESEND_IDLE_MIN_S, RESEND_IDLE_RTTS * (rtt or 0.0))
+            if now - progress_at > idle_s and not self._silent_between(progress_at, now):
+                break  # the link worked all along and the player has nothing more
+            # round robin: a window the player cannot fill does not hold up the others
+            lo, hi = windows[requests % len(windows)]
+            requests += 1
+            rec.resend_ended = False
+            sent = time.monotonic()
+            self._send(
+                "command_long", st.system_id, comp, MAV_CMD_USER_2, 0, trial_id, lo, hi, 0, 0, 0, 0
+            )
+            wait_s = 0.3 if rtt is None else max(0.05, 4.0 * rtt)
+            end = sent + wait_s
+            acked = False
+            while not rec.resend_ended:
+                msg = self._get(q, end - time.monotonic())
+                if msg is None:
+                    break
+                if msg.get_type() == "COMMAND_ACK":
+                    if msg.command == MAV_CMD_USER_2 and msg.get_srcComponent() == comp:
+                        if msg.result != mavlink.MAV_RESULT_ACCEPTED:
+                            return requests  # it holds another trial's record: nothing to get
+                        if not acked:
+                            rtts.append(time.monotonic() - sent)
+                        acked = True
+                        end = time.monotonic() + max(0.2, 4.0 * rtts[-1])  # the reply's burst
+                    continue
+                rec.feed(msg, self.player_kind)
+                if acked and msg.get_type() == "NAMED_VALUE_FLOAT":
+                    end = max(end, time.monotonic() + 0.05)  # still arriving
+            if missing() < seen:
+                seen, progress_at = missing(), time.monotonic()
+        if rtts:
+            stats["player_resend_rtt_ms_median"] = 1000.0 * float(np.median(rtts))
+        return requests
 
     def _player_mode_ok(self, mode: int) -> bool:
         p = self.profile
@@ -537,6 +651,16 @@ class PlayerTransport:
             late_max = max(late) if late else 0.0
             stats["player_command_late_ms_max"] = float(late_max)
             stats["player_command_early_ms_max"] = float(max(0.0, -min(late, default=0.0)))
+            if late_max >= LATE_LIMIT_SAMPLES * ts_ms and not reasons:
+                k = max(
+                    (k for k in rec.command_ms if k < n),
+                    key=lambda k: rec.command_ms[k] - k * ts_ms,
+                )
+                reasons.append(
+                    f"the {kind} player commanded sample {k} {late_max:.0f} ms late (limit "
+                    f"{LATE_LIMIT_SAMPLES:g} sample = {LATE_LIMIT_SAMPLES * ts_ms:.0f} ms): the "
+                    "vehicle did not fly the commanded sequence"
+                )
             if kind == "lua":
                 pts = {
                     rec.command_ms[k]: rec.yaw_rad[k] for k in rec.yaw_rad if k in rec.command_ms

@@ -37,6 +37,14 @@ def add_parsers(sub) -> None:
     )
     sp.add_argument("--quiet", action="store_true", help="no status lines on stderr")
     sp.add_argument(
+        "--rt-priority",
+        type=int,
+        default=10,
+        metavar="N",
+        help="run the player at SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE; 0: "
+        "normal scheduling). Default 10: a busy computer then cannot delay a setpoint",
+    )
+    sp.add_argument(
         "--gcs-loss",
         type=float,
         default=0.0,
@@ -86,6 +94,12 @@ def cmd_onboard(args) -> int:
                 file=sys.stderr,
             )
             return 2
+    if not 0 <= args.rt_priority <= 99:
+        print(
+            f"gcs-ilc onboard: --rt-priority: expected 0..99, got {args.rt_priority}",
+            file=sys.stderr,
+        )
+        return 2
     if not 0.0 <= args.gcs_loss < 1.0:
         print(
             f"gcs-ilc onboard: --gcs-loss: expected a probability in [0, 1), got {args.gcs_loss}",
@@ -99,6 +113,7 @@ def cmd_onboard(args) -> int:
         quiet=args.quiet,
         gcs_loss=args.gcs_loss,
         gcs_outage=outage,
+        rt_priority=args.rt_priority,
     )
 
 

@@ -24,6 +24,7 @@ import os
 import select
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from gcs_ilc.onboard.protocol import (
@@ -48,6 +49,14 @@ R_MODE, R_DISARMED, R_LANDED, R_NO_POS = 1, 2, 3, 4
 R_BAD_UPLOAD, R_ID, R_LATE, R_ABORT, R_AUTOPILOT_LOST = 5, 6, 8, 9, 10
 
 FRESH_S = 1.0  # telemetry older than this does not count for a start check
+# A setpoint that leaves this many samples after its deadline stops the trial (reason 8): from
+# then on the vehicle flew the previous heading for longer than this one within the sample's
+# interval, which is not the commanded sequence. Smaller lateness is sent, stamped with its
+# real send time and charged by the ground station as timing uncertainty of the record
+# (docs/onboard-players.md "Lateness"). PX4 itself keeps flying the last setpoint for
+# COM_OF_LOSS_T (1.0 s) before its offboard-loss failsafe: this limit is about the trial's
+# validity, not the vehicle's safety.
+LATE_LIMIT_SAMPLES = 0.5
 OFFBOARD_WAIT_S = 2.0
 MISSION_RETRY_S, MISSION_RETRIES = 0.5, 5
 TIMESYNC_EVERY_S = 1.0
@@ -96,8 +105,10 @@ class Companion:
         self.t0 = 0.0
         self.k = 0
         self.sent_ms: list[int] = []  # per-sample send times, autopilot clock
+        self.late_max_s = 0.0  # the trial's latest setpoint against its deadline
         self.last_trial: tuple[int, int, list[int]] | None = None  # id, t0 ms, send times
         self.attitude: list[tuple[int, float]] = []  # the autopilot's ATTITUDE of the trial
+        self.recent_attitude: deque = deque(maxlen=64)  # the latest ATTITUDE, before a start
         self.last_attitude: list[tuple[int, float]] = []
         self.last_end = (0, 0)  # samples flown, stop reason (0: done)
         self.record_until = -math.inf  # ATTITUDE kept a little past the last sample
@@ -116,7 +127,7 @@ class Companion:
         return max(0, int((now * 1e9 + self.offset_ns) // 1_000_000))
 
     def next_deadline(self) -> float | None:
-        if self.state == "running":
+        if self.state == "running":  # sample k's deadline; after the last: the trial's end
             return self.t0 + self.k * self.trial.sample_time_ms / 1000.0
         if self.state == "preroll":
             return time.monotonic() + self.trial.sample_time_ms / 1000.0
@@ -217,8 +228,10 @@ class Companion:
             v.position, v.position_at = (msg.x, msg.y, msg.z), now
         elif kind == "ATTITUDE":
             v.yaw_rad, v.yaw_at = msg.yaw, now
+            stamped = (int(msg.time_boot_ms), float(msg.yaw))
+            self.recent_attitude.append(stamped)
             if self.state != "idle" or now < self.record_until:
-                self.attitude.append((int(msg.time_boot_ms), float(msg.yaw)))
+                self.attitude.append(stamped)
         elif kind == "TIMESYNC" and msg.tc1 != 0:
             self._on_timesync(msg, now)
 
@@ -379,18 +392,33 @@ class Companion:
                 self._ack(peer, msg.command, 2, R_ID)
                 return
             self._ack(peer, msg.command, 0, 0)
-            trial_id, t0_ms, sent = self.last_trial
-            self._named(now, "ilc_start", trial_id, stamp_ms=t0_ms)
-            for k, ms in enumerate(sent):
-                self._named(now, "ilc_k", k, stamp_ms=ms)
-            for ms, yaw in self.last_attitude:  # the autopilot's ATTITUDE.yaw, as it sent it
-                self._named(now, "ilc_att", yaw, stamp_ms=ms)
-            flown, why = self.last_end
-            self._named(now, "ilc_n", flown)
-            self._named(now, "ilc_why", why)
-            self._named(now, "ilc_rse", trial_id)
+            self._resend(now, msg.param2, msg.param3)
         else:
             self._ack(peer, msg.command, 3, 0)  # MAV_RESULT_UNSUPPORTED
+
+    def _resend(self, now: float, from_ms: float, to_ms: float) -> None:
+        """The last trial's record again, with its original stamps: the sample times and the
+        autopilot's ATTITUDE stamped in [t0 + from_ms, t0 + to_ms) (from = to = 0: all of it),
+        then its start, end and ``ilc_rse``. The ground station asks window by window, so a
+        reply is a bounded burst (a whole trial at once can overflow a starved receiver's
+        socket every time, losing the same tail on every request). Kept until the next trial
+        starts: the ground station starts one only when it has the record or gave up on it."""
+        trial_id, t0_ms, sent = self.last_trial
+        if from_ms == 0 and to_ms == 0:
+            lo, hi = -math.inf, math.inf
+        else:
+            lo, hi = t0_ms + from_ms, t0_ms + to_ms
+        self._named(now, "ilc_start", trial_id, stamp_ms=t0_ms)
+        for k, ms in enumerate(sent):
+            if lo <= ms < hi:
+                self._named(now, "ilc_k", k, stamp_ms=ms)
+        for ms, yaw in self.last_attitude:  # the autopilot's ATTITUDE.yaw, as it sent it
+            if lo <= ms < hi:
+                self._named(now, "ilc_att", yaw, stamp_ms=ms)
+        flown, why = self.last_end
+        self._named(now, "ilc_n", flown)
+        self._named(now, "ilc_why", why)
+        self._named(now, "ilc_rse", trial_id)
 
     def _ack(self, peer, command: int, result: int, reason: int) -> None:
         self.gcs.mav.command_ack_send(command, result, 0, reason, *peer)
@@ -424,7 +452,12 @@ class Companion:
         fresh_yaw = v.yaw_rad is not None and now - v.yaw_at <= FRESH_S
         self.preroll_yaw = v.yaw_rad if fresh_yaw else math.radians(self.trial.headings_deg[0])
         self.state, self.preroll_until = "preroll", now + OFFBOARD_WAIT_S
-        self.attitude = []  # from the preroll on: the reports bracketing sample 0
+        # the record's ATTITUDE: from 3 samples before the start on, so that it brackets
+        # sample 0 however short the preroll (PX4 may enter OFFBOARD within a millisecond)
+        newest = self.recent_attitude[-1][0] if self.recent_attitude else 0
+        self.attitude = [
+            a for a in self.recent_attitude if a[0] >= newest - 3 * self.trial.sample_time_ms
+        ]
         self.next_preroll, self.k, self.sent_ms = now + self.trial.sample_time_ms / 1000.0, 0, []
         self._setpoint(self.preroll_yaw, now)
         if v.custom_mode != PX4_OFFBOARD:
@@ -459,7 +492,7 @@ class Companion:
     def _preroll(self, now: float) -> None:
         v = self.vehicle
         if v.custom_mode == PX4_OFFBOARD:
-            self.state, self.t0, self.k = "running", now, 0
+            self.state, self.t0, self.k, self.late_max_s = "running", now, 0, 0.0
             if self.faults is not None:
                 self.faults.trial_started(now)
             self._named(now, "ilc_start", self.trial.trial_id)
@@ -481,23 +514,32 @@ class Companion:
         deadline = self.t0 + self.k * ts
         if now < deadline:
             return
-        if now >= deadline + ts:
+        n = len(self.trial.headings_deg)
+        if self.k >= n:  # the last sample has been flown for its whole interval
+            self._finish(now)
+            return
+        late_s = now - deadline
+        if late_s >= LATE_LIMIT_SAMPLES * ts:
             self._stop(R_LATE, now, hold=True)
             return
         self._setpoint(math.radians(self.trial.headings_deg[self.k]), now)
         sent = self.vehicle_ms(now)
         self.sent_ms.append(sent)
+        self.late_max_s = max(self.late_max_s, late_s)
         self._named(now, "ilc_k", self.k, stamp_ms=sent)
         self.k += 1
-        if self.k >= len(self.trial.headings_deg):
-            self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
-            self.last_attitude = self.attitude  # the same list: filled on for a while
-            self.record_until = now + 3 * self.trial.sample_time_ms / 1000.0
-            self.last_end = (self.k, 0)
-            self._named(now, "ilc_done", self.trial.trial_id)
-            self._text(f"trial {self.trial.trial_id} done")
-            self.state = "idle"
-            self._hold()
+
+    def _finish(self, now: float) -> None:
+        self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
+        self.last_attitude = self.attitude  # the same list: filled on for a while
+        self.record_until = now + 3 * self.trial.sample_time_ms / 1000.0
+        self.last_end = (self.k, 0)
+        self._named(now, "ilc_done", self.trial.trial_id)
+        self._text(
+            f"trial {self.trial.trial_id} done (latest setpoint {1000 * self.late_max_s:.1f} ms)"
+        )
+        self.state = "idle"
+        self._hold()
 
     def _hold(self) -> None:
         """Hand the vehicle to PX4's Hold (AUTO.LOITER) and stop streaming."""
@@ -557,6 +599,26 @@ def _bound_url(conn, url: str) -> str:
     return url
 
 
+def real_time_priority(priority: int) -> str:
+    """Ask the kernel to run this process at SCHED_FIFO ``priority`` (0: leave it); what
+    happened, in words. A player at normal priority shares the CPU with every busy process:
+    measured on the shared 2-core machine with both cores busy, its setpoints left up to 97 ms
+    (0.97 samples) late, against 7 ms at SCHED_FIFO 10 (docs/onboard-players.md)."""
+    if priority <= 0:
+        return "normal scheduling (--rt-priority 0)"
+    if not hasattr(os, "sched_setscheduler"):
+        return "normal scheduling (this system has no SCHED_FIFO)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return (
+            f"normal scheduling: SCHED_FIFO {priority} refused ({exc.strerror}); a busy computer "
+            "can then delay setpoints: run as root, grant CAP_SYS_NICE (setcap cap_sys_nice+ep "
+            "on the python binary) or start it under chrt -f"
+        )
+    return f"SCHED_FIFO priority {priority}"
+
+
 def run_companion(
     autopilot_url: str,
     gcs_url: str,
@@ -564,9 +626,11 @@ def run_companion(
     quiet=False,
     gcs_loss: float = 0.0,
     gcs_outage=None,
+    rt_priority: int = 10,
 ) -> int:
     """Run until SIGTERM/SIGINT; exit status 0, or 2 on a URL pymavlink cannot open.
-    ``gcs_loss`` / ``gcs_outage`` (start_s, duration_s): test faults on the ground link."""
+    ``gcs_loss`` / ``gcs_outage`` (start_s, duration_s): test faults on the ground link;
+    ``rt_priority``: SCHED_FIFO priority asked for (real_time_priority)."""
     from pymavlink import mavutil
 
     os.environ.setdefault("MAVLINK20", "1")
@@ -611,6 +675,7 @@ def run_companion(
         flush=True,
     )
     comp = Companion(ap, gcs, autopilot_timeout_s, log)
+    log(real_time_priority(rt_priority))
     if gcs_loss or gcs_outage:
         comp.faults = _GroundFaults(gcs_loss, gcs_outage)
         comp.faults.wrap(gcs)

@@ -139,7 +139,7 @@ def test_flies_on_absolute_deadlines_and_stops_when_late():
     stamps = [m.time_boot_ms for m in gcs.sent() if is_named(m, "ilc_k")]
     assert stamps == [6050, 6150, 6250]  # t0 + k * Ts on the autopilot clock
     ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
-    comp.poll(1.46)  # sample 3 was due at 1.35, a whole sample ago
+    comp.poll(1.46)  # sample 3 was due at 1.35: more than half a sample ago
     stops = [m.value for m in gcs.sent() if is_named(m, "ilc_stop")]
     assert stops == [8.0] and comp.state == "idle"
     modes = [m for m in ap.sent() if m.get_type() == "COMMAND_LONG" and m.command == 176]
@@ -154,8 +154,8 @@ def test_a_silent_autopilot_stops_the_trial_a_silent_ground_does_not():
     gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31010, 0, 2, 0, 0, 0, 0, 0, 0)))
     comp.poll(0.1)
     now = 0.1
-    for _ in range(20):  # 2 s of autopilot traffic, nothing from the ground
-        now += 0.1
+    for _ in range(40):  # 2 s of autopilot traffic, nothing from the ground
+        now += 0.05
         ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
         comp.poll(now)
     assert comp.state == "running" and comp.k > 10
@@ -210,3 +210,62 @@ def test_a_lost_item_is_asked_for_again_and_the_upload_completes():
         comp.poll(now)
     assert comp.trial is not None and comp.trial.headings_deg[:7] == tuple(range(1, 8))
     assert 0.5 <= now < 1.5  # one re-request after MISSION_RETRY_S
+
+
+def _flying(headings, trial_id=4):
+    """A companion that started ``headings`` at Ts = 0.1 s; OFFBOARD seen at 1.05 (t0)."""
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(0.0)
+    comp.offset_ns = 5e9  # autopilot clock = local + 5 s
+    upload(comp, gcs, encode_trial(headings, 0.1, trial_id), 0.0)
+    gcs.inbox.append(
+        ground(lambda m: m.command_long_encode(1, 191, 31010, 0, trial_id, 0, 0, 0, 0, 0, 0))
+    )
+    comp.poll(1.0)
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.05)
+    return comp, ap, gcs
+
+
+def test_a_late_setpoint_goes_out_stamped_when_sent_and_the_last_is_flown_its_whole_sample():
+    comp, ap, gcs = _flying([10.0, 20.0, 30.0])
+    for now in (1.199, 1.2501, 1.34):  # sample 1 due at 1.15 goes 49 ms late: under half a sample
+        ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+        comp.poll(now)
+    stamps = [m.time_boot_ms for m in gcs.sent() if is_named(m, "ilc_k")]
+    assert stamps == [6050, 6199, 6250]  # the real send times
+    assert comp.state == "running"  # sample 2 (sent at 1.2501) is flown until 1.35
+    assert not [m for m in ap.sent() if m.get_type() == "COMMAND_LONG" and m.param2 == 4]
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.3502)
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_done")] == [4.0]
+    modes = [m for m in ap.sent() if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    assert (modes[-1].param2, modes[-1].param3) == (4, 3)  # then Hold
+
+
+def test_half_a_sample_late_stops_the_trial():
+    comp, ap, gcs = _flying([10.0, 20.0, 30.0])
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.2001)  # sample 1 was due at 1.15
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_stop")] == [8.0]
+    assert [m.time_boot_ms for m in gcs.sent() if is_named(m, "ilc_k")] == [6050]
+
+
+def test_the_record_is_sent_again_window_by_window_until_the_next_trial():
+    comp, ap, gcs = _flying([10.0, 20.0, 30.0])
+    for now in (1.1501, 1.2501, 1.3502):
+        ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+        comp.poll(now)
+    gcs.out_raw.clear()
+    gcs.inbox.append(  # samples sent 100 ms to 201 ms after t0
+        ground(lambda m: m.command_long_encode(1, 191, 31011, 0, 4, 100, 201, 0, 0, 0, 0))
+    )
+    comp.poll(2.0)
+    got = [(m.name, m.value) for m in gcs.sent() if m.get_type() == "NAMED_VALUE_FLOAT"]
+    assert [v for name, v in got if name == "ilc_k"] == [1.0, 2.0]
+    assert ("ilc_start", 4.0) in got and ("ilc_n", 3.0) in got and ("ilc_rse", 4.0) in got
+    gcs.out_raw.clear()
+    gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31011, 0, 4, 0, 0, 0, 0, 0, 0)))
+    comp.poll(2.1)  # a window 0..0: all of it
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_k")] == [0.0, 1.0, 2.0]

@@ -101,7 +101,6 @@ def flying(mock_factory):
         comp.cleanup()
 
 
-@pytest.mark.load_sensitive  # real time: on a busy machine the player misses a deadline and stops
 def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
@@ -134,8 +133,8 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     sent = {int(m.value): m.time_boot_ms for m in named(msgs, "ilc_k")}
     assert sorted(sent) == list(range(N))
     t0 = sent[0]
-    for k in range(N):  # never early, never a whole sample late (the player stops then)
-        assert 0 <= sent[k] - (t0 + 100 * k) < 100
+    for k in range(N):  # never early, never half a sample late (the player stops then)
+        assert 0 <= sent[k] - (t0 + 100 * k) <= 50
     # back in Hold after the trial
     wait_for(
         c,

@@ -98,7 +98,6 @@ def test_no_player_refuses_before_flying_in_one_line(autopilot, tmp_path, capsys
     assert stats.get("arms", 0) == 0 and stats.get("takeoffs", 0) == 0
 
 
-@pytest.mark.load_sensitive  # real time: a loaded machine misses samples the player re-sends
 def test_px4_companion_player_rides_through_a_lossy_ground_link_and_an_outage(tmp_path):
     """Real time, three processes: the ground link (companion <-> gcs-ilc) loses 20 % of the
     frames each way and is cut for 3 s in the middle of trial 0; every record comes back whole
