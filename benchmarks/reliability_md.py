@@ -183,18 +183,31 @@ that can fail at random blocks every change). Each is a defect, not a test to be
   pass alone with a core busy, but in a full suite run on the 2-core machine the second
   flight's trial 0 started at another vehicle time (`vehicle_time_ms` differs). Something
   before trial 0 (connect, arming, takeoff or the rest) still depends on wall time in lockstep.
-- `tests/onboard/test_upload_players.py`, the companion player through a lossy ground link and
-  an outage: real time, 20 % ground-link loss and a 3 s outage; in a full suite run 2 of 61
-  samples were still missing after the ground station's 20 re-send requests.
-- `tests/onboard/test_companion_sitl.py`, the companion routing and flying through a ground
-  outage: real time; with the other core busy the companion misses a sample deadline by more
-  than one sample and stops the trial, as it is built to (seen in full-suite runs under load).
 - `tests/reliability/test_hostile_link.py`, garbage, floods and other systems: passes alone. In
   full-suite runs it failed twice: once a flooded trial lost one of its 60 reports (the GCS
   socket overflows while its reader is starved), once gcs-ilc took the proxy's forged system 2
   (a PX4 heartbeat) for its vehicle, because it connects to the first autopilot heartbeat it
   hears. A link with two systems needs a way to name the vehicle (a `vehicle.system_id`), and
   with none named gcs-ilc should refuse to choose rather than take the first.
+
+Fixed and run in the suite again: the PX4 companion player's two real-time tests
+(`tests/onboard/test_upload_players.py` through 20 % ground-link loss and a 3 s outage,
+`tests/onboard/test_companion_sitl.py` through a ground outage). Their defects were:
+
+- the ground station asked for the whole record at once, 600+ reports in one burst, and a
+  starved receiver's socket lost the same tail on every one of its 20 requests; and the
+  record could lack an ATTITUDE before sample 0 when the preroll was shorter than one report,
+  which no request could fill. Now the record is fetched window by window (at most 1 s each,
+  in turn) until whole, given up only after 100 round trips (at least 5 s) of a working link
+  with nothing new, or at `vehicle.link_timeout_s`; the companion keeps 3 samples of ATTITUDE
+  from before the start, and its record until the next trial starts.
+- at normal priority the player's setpoints left up to 97 ms late with both cores busy
+  (`python benchmarks/companion_lateness.py`). It now asks for SCHED_FIFO (`--rt-priority`,
+  default 10; 7 ms at most in the same run), and a setpoint half a sample late stops the trial,
+  a rule the ground station applies to the record too (docs/onboard-players.md, "Lateness").
+- sitl-mock applied a frame before its clock caught up with a late wake-up, so a setpoint acted
+  at plant instants that passed before it arrived; the companion handed the vehicle to Hold
+  right after the last setpoint, so the last sample was never flown.
 """
 
 
