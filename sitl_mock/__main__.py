@@ -216,6 +216,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--system-id", type=int, default=1, metavar="ID", help="default 1")
     p.add_argument("--stats-file", metavar="PATH", help="write the counters as JSON on exit")
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run at SCHED_FIFO priority N (1-99, needs root or CAP_SYS_NICE), as PX4's POSIX "
+        "build runs its tasks (px4_platform_common/tasks.h SCHED_DEFAULT); default 0: normal "
+        "scheduling",
+    )
+    p.add_argument(
         "--trace-file",
         metavar="PATH",
         help="CSV of every plant step in full double precision: time_boot_ms,"
@@ -357,6 +366,11 @@ def main(argv=None) -> int:
         print(f"sitl-mock: {cfg.connect}: cannot open it ({exc.strerror or exc})", file=sys.stderr)
         return 2
     server.install_signal_handlers()
+    if args.rt_priority > 0:  # a real autopilot's loop is not delayed by a busy computer
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(args.rt_priority, 99)))
+        except (OSError, AttributeError) as exc:
+            print(f"sitl-mock: --rt-priority: normal scheduling ({exc})", file=sys.stderr)
     server.announce()
     trace = open(args.trace_file, "w") if args.trace_file else None  # noqa: SIM115
     try:

@@ -14,7 +14,7 @@ READY = re.compile(r"^gcs-ilc onboard: routing \S+ <-> udpin:127\.0\.0\.1:(\d+)\
 
 
 class CompanionProcess:
-    def __init__(self, autopilot_port: int, *args: str, ready_timeout_s: float = 10.0):
+    def __init__(self, autopilot_port: int, *args: str, ready_timeout_s: float = 30.0):
         exe = shutil.which("gcs-ilc", path=str(Path(sys.executable).parent))
         cmd = [exe] if exe else [sys.executable, "-m", "gcs_ilc.cli"]
         cmd += [

@@ -269,3 +269,9 @@ def test_the_record_is_sent_again_window_by_window_until_the_next_trial():
     gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31011, 0, 4, 0, 0, 0, 0, 0, 0)))
     comp.poll(2.1)  # a window 0..0: all of it
     assert [m.value for m in gcs.sent() if is_named(m, "ilc_k")] == [0.0, 1.0, 2.0]
+
+
+def test_normal_scheduling_when_no_priority_is_asked():
+    from gcs_ilc.onboard.companion import real_time_priority
+
+    assert real_time_priority(0) == "normal scheduling (--rt-priority 0)"

@@ -90,7 +90,9 @@ def hovering(c):
 
 @pytest.fixture
 def flying(mock_factory):
-    mock = mock_factory("--autopilot", "px4", "--yaw-rate-limit-deg-s", "0")
+    # the autopilot at real-time priority as PX4 runs (its POSIX build's tasks are SCHED_FIFO),
+    # and the companion at its default SCHED_FIFO 10: a busy machine delays neither
+    mock = mock_factory("--autopilot", "px4", "--yaw-rate-limit-deg-s", "0", "--rt-priority", "20")
     comp = CompanionProcess(mock.port)
     c = Client(comp.port)
     try:

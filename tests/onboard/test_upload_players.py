@@ -104,7 +104,7 @@ def test_px4_companion_player_rides_through_a_lossy_ground_link_and_an_outage(tm
     (the companion flew on and sent its record again), and learning converges."""
     mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
     with start_mock(
-        "--autopilot", "px4", "--mission", str(mission), trace=False
+        "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20", trace=False
     ) as mock:  # fmt: skip
         comp = CompanionProcess(mock.port, "--gcs-loss", "0.2", "--gcs-outage", "2,3")
         try:

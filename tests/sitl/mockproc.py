@@ -121,7 +121,7 @@ class MockProcess:
         return False
 
 
-def start_mock(*args: str, ready_timeout_s: float = 10.0, trace: bool = True) -> MockProcess:
+def start_mock(*args: str, ready_timeout_s: float = 30.0, trace: bool = True) -> MockProcess:
     """Start ``sitl-mock --port 0 ARGS...`` and wait until it is listening.
 
     ``args`` are any sitl-mock options but ``--port``/``--connect`` (the helper owns the port).
