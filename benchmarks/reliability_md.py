@@ -201,10 +201,13 @@ Fixed and run in the suite again: the PX4 companion player's two real-time tests
   in turn) until whole, given up only after 100 round trips (at least 5 s) of a working link
   with nothing new, or at `vehicle.link_timeout_s`; the companion keeps 3 samples of ATTITUDE
   from before the start, and its record until the next trial starts.
-- at normal priority the player's setpoints left up to 97 ms late with both cores busy
-  (`python benchmarks/companion_lateness.py`). It now asks for SCHED_FIFO (`--rt-priority`,
-  default 10; 7 ms at most in the same run), and a setpoint half a sample late stops the trial,
-  a rule the ground station applies to the record too (docs/onboard-players.md, "Lateness").
+- at normal priority the player's setpoints left late on a busy machine: with both cores busy
+  (load 17-20), 4 of 5 trials stopped on a setpoint half a sample late (`python
+  benchmarks/companion_lateness.py`). It now asks for SCHED_FIFO (`--rt-priority`, default 10:
+  5 of 5 done, 0 ms late, in the same run), and a setpoint half a sample late stops the trial,
+  a rule the ground station applies to the record too (docs/onboard-players.md, "Lateness");
+  sitl-mock can run at SCHED_FIFO as PX4's POSIX build does (`--rt-priority`), and the two tests
+  use it.
 - sitl-mock applied a frame before its clock caught up with a late wake-up, so a setpoint acted
   at plant instants that passed before it arrived; the companion handed the vehicle to Hold
   right after the last setpoint, so the last sample was never flown.

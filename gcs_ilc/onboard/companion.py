@@ -601,9 +601,10 @@ def _bound_url(conn, url: str) -> str:
 
 def real_time_priority(priority: int) -> str:
     """Ask the kernel to run this process at SCHED_FIFO ``priority`` (0: leave it); what
-    happened, in words. A player at normal priority shares the CPU with every busy process:
-    measured on the shared 2-core machine with both cores busy, its setpoints left up to 97 ms
-    (0.97 samples) late, against 7 ms at SCHED_FIFO 10 (docs/onboard-players.md)."""
+    happened, in words. A player at normal priority shares the CPU with every busy process: on
+    the shared 2-core machine with both cores busy, 4 of 5 trials stopped on a setpoint half a
+    sample late, none at SCHED_FIFO 10 (benchmarks/companion_lateness.py; docs/onboard-players.md
+    "Scheduling")."""
     if priority <= 0:
         return "normal scheduling (--rt-priority 0)"
     if not hasattr(os, "sched_setscheduler"):
