@@ -90,7 +90,9 @@ def hovering(c):
 
 @pytest.fixture
 def flying(mock_factory):
-    mock = mock_factory("--autopilot", "px4", "--yaw-rate-limit-deg-s", "0")
+    # the autopilot at real-time priority as PX4 runs (its POSIX build's tasks are SCHED_FIFO),
+    # and the companion at its default SCHED_FIFO 10: a busy machine delays neither
+    mock = mock_factory("--autopilot", "px4", "--yaw-rate-limit-deg-s", "0", "--rt-priority", "20")
     comp = CompanionProcess(mock.port)
     c = Client(comp.port)
     try:
@@ -101,7 +103,6 @@ def flying(mock_factory):
         comp.cleanup()
 
 
-@pytest.mark.load_sensitive  # real time: on a busy machine the player misses a deadline and stops
 def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
@@ -134,8 +135,8 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     sent = {int(m.value): m.time_boot_ms for m in named(msgs, "ilc_k")}
     assert sorted(sent) == list(range(N))
     t0 = sent[0]
-    for k in range(N):  # never early, never a whole sample late (the player stops then)
-        assert 0 <= sent[k] - (t0 + 100 * k) < 100
+    for k in range(N):  # never early, never half a sample late (the player stops then)
+        assert 0 <= sent[k] - (t0 + 100 * k) <= 50
     # back in Hold after the trial
     wait_for(
         c,
