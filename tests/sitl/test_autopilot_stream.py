@@ -2,7 +2,8 @@
 
 Each campaign starts landed (``vehicle.start: takeoff``), so the link must arm, take off as the
 firmware wants, hold the hover point with every setpoint and read the response from ATTITUDE
-stamped on the vehicle's clock. Six trials of the default mission, in lockstep, keep them fast."""
+stamped on the vehicle's clock. Five trials of the default mission, in lockstep, keep them fast:
+the plateau rule updates the law after trial 3, so trial 4 flies the Δ term."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ pytestmark = pytest.mark.sitl
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "missions" / "default.yaml"
-TRIALS = 6
+TRIALS = 5
 
 
 def _short_mission(tmp_path: Path) -> Path:

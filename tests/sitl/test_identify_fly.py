@@ -29,13 +29,14 @@ def test_fly_identifies_the_mock_and_learns_on_the_fit(tmp_path):
     mission = tmp_path / "identify.yaml"
     mission.write_text(text)
     out = tmp_path / "run"
-    assert main(["fly", str(mission), "--out", str(out), "--trials", "5", "--quiet"]) == 0
+    # three trials: trial 0 is the identification data, 1 and 2 are learned on the fit
+    assert main(["fly", str(mission), "--out", str(out), "--trials", "3", "--quiet"]) == 0
     doc = json.loads((out / IDENTIFIED_MODEL).read_text())
     assert doc["orders"] == [2, 1, 1] and doc["n_samples"] == 251
     np.testing.assert_allclose(doc["den"], np.array([0.9829, -1.775, 0.8041]) / 0.9829, rtol=3e-3)
     assert doc["num"][1] == pytest.approx(0.01241 / 0.9829, rel=1e-2)
     trials = RunFolder.open(out).trials()
-    assert len(trials) == 5 and all(t.valid for t in trials)
+    assert len(trials) == 3 and all(t.valid for t in trials)
     assert (out / "trials" / "0000.tlog").stat().st_size > 0
     assert trials[-1].error_norm < 0.1 * trials[0].error_norm
 

@@ -120,6 +120,8 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
                 "--quiet",
                 "--set",
                 "vehicle.lockstep=true",
+                "--trials",  # stopped after 2, resume flies the other 3
+                "5",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

@@ -16,13 +16,15 @@ from gcs_ilc.runs import RunFolder
 pytestmark = pytest.mark.sitl
 
 SHORT = Path(__file__).resolve().parents[1] / "data" / "short.yaml"
+# Five trials: the averaged rule decides at trial 4 (its Δ term refused by the bounds, the law
+# frozen; `gcs-ilc simulate` of these settings); later trials only repeat "converged".
 ROBUST = [
     "--set",
     "ilc.compensator.design=2",
     "--set",
     "ilc.noise_robust=true",
     "--set",
-    "ilc.trials=7",
+    "ilc.trials=5",
     "--set",
     "vehicle.lockstep=true",
 ]
@@ -43,6 +45,6 @@ def test_simulate_and_fly_decide_alike_under_the_noise_robust_rules(tmp_path):
     flown = _run("fly", tmp_path / "fly")
     sim = _run("simulate", tmp_path / "sim")
     assert _decisions(flown) == _decisions(sim)
-    assert any(t.converged for t in sim)  # decided (the default bounds then refuse the term)
+    assert sim[-1].converged  # decided (the default bounds then refuse the term)
     for f, s in zip(flown, sim, strict=True):
         np.testing.assert_allclose(f.response_deg, s.response_deg, rtol=0, atol=1e-6)
