@@ -4,12 +4,12 @@ clock is refused for the stream transport with what it needs, before anything is
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
+from gcs_ilc.cli import main
 from gcs_ilc.link.clock_rate import ClockRate, rate_from
 from tests.sitl.mockproc import start_mock
 
@@ -18,12 +18,15 @@ SHORT = ROOT / "tests" / "data" / "short.yaml"
 QUICK = ["--set", "vehicle.transport=stream", "--set", "vehicle.rest_samples=5"]
 
 
-def _fly(url, out, *more, backend="pymavlink"):
-    return subprocess.run(
-        [sys.executable, "-m", "gcs_ilc.cli", "fly", str(SHORT), "--connect", url,
-         "--backend", backend, "--out", str(out), "--trials", "1", *QUICK, *more],
-        capture_output=True, text=True, timeout=300,
+def _fly(capsys, url, out, *more, backend="pymavlink"):
+    """``gcs-ilc fly`` in this process (no interpreter start-up): (exit code, stdout, stderr)."""
+    capsys.readouterr()
+    rc = main(
+        ["fly", str(SHORT), "--connect", url, "--backend", backend, "--out", str(out),
+         "--trials", "1", *QUICK, *more]
     )  # fmt: skip
+    captured = capsys.readouterr()
+    return SimpleNamespace(returncode=rc, stdout=captured.out, stderr=captured.err)
 
 
 def test_rates_are_classified():
@@ -41,9 +44,9 @@ def test_rates_are_classified():
 
 
 @pytest.mark.sitl
-def test_an_external_lockstep_vehicle_is_flown_in_lockstep_untold(tmp_path):
+def test_an_external_lockstep_vehicle_is_flown_in_lockstep_untold(tmp_path, capsys):
     with start_mock("--lockstep", "--mission", str(SHORT)) as mock:
-        proc = _fly(mock.url_for_pymavlink, tmp_path / "run")
+        proc = _fly(capsys, mock.url_for_pymavlink, tmp_path / "run")
     assert proc.returncode == 0, proc.stderr
     assert "via pymavlink stream, lockstep" in proc.stdout
     assert " valid " in proc.stdout and "INVALID" not in proc.stdout
@@ -51,10 +54,10 @@ def test_an_external_lockstep_vehicle_is_flown_in_lockstep_untold(tmp_path):
 
 @pytest.mark.sitl
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
-def test_a_fast_clock_is_refused_for_the_stream_with_what_it_needs(backend, tmp_path):
+def test_a_fast_clock_is_refused_for_the_stream_with_what_it_needs(backend, tmp_path, capsys):
     with start_mock("--speedup", "10", "--mission", str(SHORT)) as mock:
         url = mock.url_for_mavsdk if backend == "mavsdk" else mock.url_for_pymavlink
-        proc = _fly(url, tmp_path / "run", backend=backend)
+        proc = _fly(capsys, url, tmp_path / "run", backend=backend)
     assert proc.returncode == 1, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if not ln.startswith("status:")]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
