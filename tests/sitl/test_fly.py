@@ -31,6 +31,10 @@ TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
 # difference (MAVSDK's own float32 yaw conversion) can tip; eq. (6) at sigma = 1e-5 never fires
 # there, so both sides decide alike.
 PAPER_RULE = ["--set", "ilc.convergence=paper"]
+# Six of the mission's 14 trials: under eq. (6) trial 2 converges and its law update gives
+# trials 3-5 the Δ term at the float32 floor (`gcs-ilc simulate` of the mission with
+# --set ilc.convergence=paper); the later trials repeat that floor and add only wall time.
+FEW_TRIALS = 6
 
 
 def _mock_pids(marker: str) -> list[int]:
@@ -94,6 +98,8 @@ def simulated(tmp_path_factory):
             "--quiet",
             "--set",
             f"vehicle.transport={transport}",
+            "--trials",
+            str(FEW_TRIALS),
             *PAPER_RULE,
         ]
         assert main(args) == 0
@@ -123,6 +129,8 @@ def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path
             backend,
             "--set",
             f"vehicle.transport={transport}",
+            "--trials",
+            str(FEW_TRIALS),
             *TIGHT_REST,
             *PAPER_RULE,
         ]
@@ -141,7 +149,7 @@ def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path
     else:
         assert not invalid, [t.reason for t in invalid]
     flown, sim = [t for t in every if t.valid], simulated[transport]
-    assert len(flown) == 14
+    assert len(flown) == FEW_TRIALS
     assert [t.law_updated for t in flown] == [t.law_updated for t in sim]
     assert [t.converged for t in flown] == [t.converged for t in sim]
     atol = 1e-5 if (backend, transport) == ("mavsdk", "stream") else 1e-6
@@ -171,27 +179,41 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     differently, and L amplifies that into norm jitter of ~1e-5 relative, enough to tip eq. (6)
     (σ = 1e-5, and its "no increase" condition) one trial either way. After the law update both
     errors sit at that floor (~1e-4 deg), hence the absolute tolerance."""
+
+    def argv(shift):
+        return [
+            "fly",
+            str(_shifted_mission(tmp_path, shift)),
+            "--out",
+            str(tmp_path / f"run{shift:g}"),
+            "--quiet",
+            "--trials",
+            "5",  # the plateau rule updates the law after trial 3: trial 4 has the term
+            "--set",
+            "ilc.convergence=plateau",
+            *TIGHT_REST,
+        ]
+
+    # the shifted campaign flies meanwhile in a child process, on its own embedded mock (a
+    # lockstep campaign is a ping-pong between two processes and leaves a core idle)
+    with open(tmp_path / "run80.stderr", "w") as err:
+        shifted = subprocess.Popen(
+            [sys.executable, "-m", "gcs_ilc.cli", *argv(80.0)],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            start_new_session=True,
+        )
+    try:
+        assert main(argv(170.0)) == 0
+        shifted.wait(timeout=300)
+        assert shifted.returncode == 0, (tmp_path / "run80.stderr").read_text()
+    finally:
+        if shifted.poll() is None:
+            os.killpg(shifted.pid, signal.SIGKILL)
+            shifted.wait()
     norms = {}
     for shift in (170.0, 80.0):
-        out = tmp_path / f"run{shift:g}"
-        assert (
-            main(
-                [
-                    "fly",
-                    str(_shifted_mission(tmp_path, shift)),
-                    "--out",
-                    str(out),
-                    "--quiet",
-                    "--trials",
-                    "6",
-                    "--set",
-                    "ilc.convergence=plateau",
-                    *TIGHT_REST,
-                ]
-            )
-            == 0
-        )
-        trials = _trials(out)
+        trials = _trials(tmp_path / f"run{shift:g}")
         norms[shift] = np.array([t.error_norm for t in trials])
         assert all(t.valid for t in trials)
         assert trials[0].response_deg.max() > 180.0 if shift == 170.0 else True
@@ -199,26 +221,43 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     assert norms[170.0][-1] < 1e-3 * norms[170.0][0]
 
 
+# kill -9 during trial 5 of 7: after the law update of trial 3 (plateau rule), so the state
+# resumed from carries the Δ term and the trials it was judged on; 14 trials add only time.
+KILL_TRIALS = ["--trials", "7"]
+
+
 def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_path):
-    full = tmp_path / "full"
-    assert main(["fly", str(DEFAULT), "--out", str(full), "--quiet", *TIGHT_REST]) == 0
-    part = tmp_path / "part"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "gcs_ilc.cli",
-            "fly",
-            str(DEFAULT),
-            "--out",
-            str(part),
-            "--quiet",
-            *TIGHT_REST,
-        ],
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    full, part = tmp_path / "full", tmp_path / "part"
+
+    def fly(out):
+        with open(tmp_path / f"{out.name}.stderr", "w") as err:
+            return subprocess.Popen(
+                [sys.executable, "-m", "gcs_ilc.cli", "fly", str(DEFAULT), "--out", str(out),
+                 "--quiet", *KILL_TRIALS, *TIGHT_REST],
+                start_new_session=True, stdout=subprocess.DEVNULL, stderr=err,
+            )  # fmt: skip
+
+    # the uninterrupted campaign flies meanwhile, on its own embedded mock: a lockstep campaign
+    # is a ping-pong between two processes and leaves a core idle, so the two overlap
+    uninterrupted = fly(full)
+    try:
+        _kill_9_during_trial_5_then_resume(fly(part), part)
+        uninterrupted.wait(timeout=300)
+        assert uninterrupted.returncode == 0, (tmp_path / "full.stderr").read_text()
+    finally:
+        if uninterrupted.poll() is None:
+            os.killpg(uninterrupted.pid, signal.SIGKILL)
+            uninterrupted.wait()
+    a, _ = RunFolder.open(full).load_state()
+    b, _ = RunFolder.open(part).load_state()
+    assert b.iteration == a.iteration == 7
+    assert a.law_terms  # the interrupted state had a Δ term to carry over
+    assert a.law_terms == b.law_terms and a.converged == b.converged
+    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
+
+
+def _kill_9_during_trial_5_then_resume(proc, part):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -240,14 +279,8 @@ def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_pat
         proc.wait()
     assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
-    assert 5 <= run.committed_trials() < 14
+    assert 5 <= run.committed_trials() < 7
     assert main(["resume", str(part), "--quiet"]) == 0
-    a, _ = RunFolder.open(full).load_state()
-    b, _ = RunFolder.open(part).load_state()
-    assert b.iteration == a.iteration == 14
-    assert a.law_terms == b.law_terms and a.converged == b.converged
-    np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
 
 
 @pytest.mark.parametrize("transport", ["stream", "upload"])
@@ -266,7 +299,7 @@ def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
             mock,
             out,
             "--trials",
-            "4",
+            "2",  # the outage hits trial 0; trial 1 is the one learned from it
             "--set",
             f"vehicle.transport={transport}",
             "--set",
@@ -278,7 +311,7 @@ def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
     assert stats["outages"] == 1 and stats["tx_dropped_outage"] > 0
     valid = [t for t in trials if t.valid]
     invalid = [t for t in trials if not t.valid]
-    assert len(valid) == 4
+    assert len(valid) == 2
     assert all(np.all(np.isfinite(t.response_deg)) for t in valid)
     if transport == "stream":
         assert invalid, "the outage should have spoiled the trial it hit"
@@ -287,7 +320,7 @@ def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
         again = next(v for v in trials if v.trial > t.trial and v.iteration == t.iteration)
         np.testing.assert_array_equal(again.command_deg, t.command_deg)
     # what was learned from equals the loss-free campaign's first trials
-    np.testing.assert_allclose([t.error_norm for t in valid][:2], [115.678040, 4.714838], rtol=1e-6)
+    np.testing.assert_allclose([t.error_norm for t in valid], [115.678040, 4.714838], rtol=1e-6)
 
 
 def test_pilot_takeover_stops_the_campaign_with_exit_1_and_keeps_every_trial(tmp_path, capsys):
@@ -309,7 +342,7 @@ def test_fly_with_mavlink2_signing_and_refusals(tmp_path, capsys):
     key.write_text("ab" * 32 + "\n")
     signed = ["--set", f"vehicle.signing_key_file={key}"]
     out = tmp_path / "signed"
-    assert main(["fly", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "3", *signed]) == 0
+    assert main(["fly", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "2", *signed]) == 0
     assert all(t.valid for t in _trials(out))
     assert "ab" * 32 not in (out / "run.json").read_text() + (out / "mission.yaml").read_text()
 
@@ -347,8 +380,8 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
 
     with start_mock("--lockstep", "--mission", str(DEFAULT)) as mock:
         out = tmp_path / "ctrlc"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out)],
+        proc = subprocess.Popen(  # 5 trials: stopped after 2, resume flies the other 3
+            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out, "--trials", "5")],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -373,7 +406,7 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
         assert hb is not None and hb.custom_mode == 0x03040000  # PX4 AUTO.LOITER
         run = RunFolder.open(out)
         assert run.meta["status"] == "interrupted"
-        assert 2 <= run.committed_trials() < 14
+        assert 2 <= run.committed_trials() < 5
         # the same vehicle, still holding: resume takes it from there
         assert main(["resume", str(out), "--connect", mock.url_for_pymavlink, "--quiet"]) == 0
-    assert len([t for t in _trials(out) if t.valid]) == 14
+    assert len([t for t in _trials(out) if t.valid]) == 5
