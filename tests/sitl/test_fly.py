@@ -179,41 +179,27 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     differently, and L amplifies that into norm jitter of ~1e-5 relative, enough to tip eq. (6)
     (σ = 1e-5, and its "no increase" condition) one trial either way. After the law update both
     errors sit at that floor (~1e-4 deg), hence the absolute tolerance."""
-
-    def argv(shift):
-        return [
-            "fly",
-            str(_shifted_mission(tmp_path, shift)),
-            "--out",
-            str(tmp_path / f"run{shift:g}"),
-            "--quiet",
-            "--trials",
-            "5",  # the plateau rule updates the law after trial 3: trial 4 has the term
-            "--set",
-            "ilc.convergence=plateau",
-            *TIGHT_REST,
-        ]
-
-    # the shifted campaign flies meanwhile in a child process, on its own embedded mock (a
-    # lockstep campaign is a ping-pong between two processes and leaves a core idle)
-    with open(tmp_path / "run80.stderr", "w") as err:
-        shifted = subprocess.Popen(
-            [sys.executable, "-m", "gcs_ilc.cli", *argv(80.0)],
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-            start_new_session=True,
-        )
-    try:
-        assert main(argv(170.0)) == 0
-        shifted.wait(timeout=300)
-        assert shifted.returncode == 0, (tmp_path / "run80.stderr").read_text()
-    finally:
-        if shifted.poll() is None:
-            os.killpg(shifted.pid, signal.SIGKILL)
-            shifted.wait()
     norms = {}
     for shift in (170.0, 80.0):
-        trials = _trials(tmp_path / f"run{shift:g}")
+        out = tmp_path / f"run{shift:g}"
+        assert (
+            main(
+                [
+                    "fly",
+                    str(_shifted_mission(tmp_path, shift)),
+                    "--out",
+                    str(out),
+                    "--quiet",
+                    "--trials",
+                    "5",  # the plateau rule updates the law after trial 3: trial 4 has the term
+                    "--set",
+                    "ilc.convergence=plateau",
+                    *TIGHT_REST,
+                ]
+            )
+            == 0
+        )
+        trials = _trials(out)
         norms[shift] = np.array([t.error_norm for t in trials])
         assert all(t.valid for t in trials)
         assert trials[0].response_deg.max() > 180.0 if shift == 170.0 else True
