@@ -92,6 +92,9 @@ DESCRIPTIONS = {
     "vehicle.gcs_system_id": "our MAVLink system id, 1-255 (null: the backend's, pymavlink 255,"
     " MAVSDK 245); gcs-ilc refuses to start when another ground station uses our ids",
     "vehicle.gcs_component_id": "our MAVLink component id, 1-255 (null: 190, both backends)",
+    "vehicle.system_id": "the vehicle's MAVLink system id, 1-255: only its messages are taken"
+    " (null: the one autopilot on the link; gcs-ilc refuses to start when it hears autopilots of"
+    " several systems at connect)",
     "sitl.plant": "true closed-loop dynamics of the simulated vehicle (null: the model)",
     "sitl.noise_std_deg": "measurement noise on the reported heading (std, deg)",
     "sitl.noise_frozen": "true: the same noise realisation every trial",

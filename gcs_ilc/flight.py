@@ -219,6 +219,8 @@ def fly_run(
             extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
             if mission.vehicle.signing_key_file is not None:
                 extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
+            if mission.vehicle.system_id is not None:
+                extra += ["--system-id", str(mission.vehicle.system_id)]
             if (
                 mission.sitl.autopilot == "ardupilot"
                 and mission.vehicle.transport == "upload"
@@ -240,9 +242,12 @@ def fly_run(
             link_timeout_s=mission.vehicle.link_timeout_s,
             gcs_ids=(mission.vehicle.gcs_system_id, mission.vehicle.gcs_component_id),
             player=mission.vehicle.player,
+            system_id=mission.vehicle.system_id,
         )
         if sitl is None:  # a link others may share: hear their heartbeats before starting
             link.id_clash_listen_s = ID_CLASH_LISTEN_S
+        else:  # our own sitl-mock on a port of its own: no other vehicle to hear
+            link.vehicle_listen_s = 0.0
         try:
             console.status.phase("connecting", url=url)
             info = link.connect(mission.vehicle.connect_timeout_s)

@@ -219,6 +219,8 @@ class VehicleSpec:
     # our MAVLink ids on the link (None: the backend's own, pymavlink 255/190, MAVSDK 245/190)
     gcs_system_id: int | None = None
     gcs_component_id: int | None = None
+    # the vehicle's MAVLink system id (None: the one autopilot on the link, refused if several)
+    system_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -1273,6 +1275,7 @@ class _Checker:
             "land_at_end",
             "gcs_system_id",
             "gcs_component_id",
+            "system_id",
         )
         m = self.mapping(path, v, keys)
         if m is None:
@@ -1343,7 +1346,7 @@ class _Checker:
             takeoff_alt = _MISSING
         land = g(m, path, "land_at_end", False, self.boolean)
         ids = []
-        for key in ("gcs_system_id", "gcs_component_id"):
+        for key in ("gcs_system_id", "gcs_component_id", "system_id"):
             ident = m.get(key)
             if ident is not None:
                 ident = self.integer(path + (key,), ident, ge=1, le=255)
@@ -1373,6 +1376,7 @@ class _Checker:
             land_at_end=land,
             gcs_system_id=ids[0],
             gcs_component_id=ids[1],
+            system_id=ids[2],
         )
 
     def sitl(self, v, model: FilterSpec | None) -> SitlSpec | None:
@@ -1595,6 +1599,7 @@ def mission_to_yaml(mission: Mission) -> str:
             "land_at_end": v.land_at_end,
             "gcs_system_id": v.gcs_system_id,
             "gcs_component_id": v.gcs_component_id,
+            "system_id": v.system_id,
         },
         "sitl": {
             "plant": _filter_dict(s.plant, False),

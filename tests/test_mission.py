@@ -855,3 +855,12 @@ def test_an_unquoted_number_as_name_is_bad_input():
     """What a user's editor writes unquoted is read as YAML 1.2 does: name: 0E0 is a number."""
     with pytest.raises(MissionError, match=r"m\.yaml:\d+: name: expected a non-empty .*, got 0\.0"):
         parse(yaml.safe_dump(NAME_0E0))
+
+
+def test_vehicle_system_id():
+    assert parse().vehicle.system_id is None
+    assert parse(overrides=["vehicle.system_id=7"]).vehicle.system_id == 7
+    for bad in ("0", "256", "x"):
+        (line,) = problems(overrides=[f"vehicle.system_id={bad}"])
+        want = "--set:1: vehicle.system_id: expected an integer from 1 to 255"
+        assert line.startswith(want), line

@@ -74,6 +74,7 @@ def open_link(
     link_timeout_s: float = 30.0,
     gcs_ids: tuple[int | None, int | None] = (None, None),
     player: str = "auto",
+    system_id: int | None = None,
 ) -> VehicleLink:
     """A :class:`VehicleLink` for ``url`` (not yet connected: call ``connect()``).
 
@@ -87,7 +88,9 @@ def open_link(
     (shorter outages are ridden through: commands are retried meanwhile). The mavsdk
     backend refuses a signing key (LinkError): MAVSDK has no MAVLink 2 signing. ``gcs_ids``
     are our MAVLink (system, component) ids (None: the backend's own, 255/190 for pymavlink,
-    245/190 for MAVSDK).
+    245/190 for MAVSDK). ``system_id`` names the vehicle's MAVLink system: only its messages
+    are taken; None takes the one autopilot on the link and refuses (LinkError) when
+    autopilots of several systems are heard at connect.
     """
     ids = {}
     if gcs_ids[0] is not None:
@@ -110,6 +113,7 @@ def open_link(
             link_timeout_s=link_timeout_s,
             **ids,
             player=player,
+            system_id=system_id,
         )
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
@@ -121,4 +125,5 @@ def open_link(
         sample_time_s=sample_time_s,
         link_timeout_s=link_timeout_s,
         **ids,
+        system_id=system_id,
     )

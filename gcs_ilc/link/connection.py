@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import queue
+import socket
 import struct
 import threading
 import time
@@ -76,6 +77,37 @@ class _VehicleState:
 
 IDEAL_UID = 0x5157_4D4F_434B_0001  # sitl-mock's ideal vehicle (AUTOPILOT_VERSION.uid)
 
+# HEARTBEAT types that are never a vehicle's autopilot, whatever their `autopilot` field says
+_NOT_A_VEHICLE = frozenset(
+    getattr(mavlink, f"MAV_TYPE_{name}")
+    for name in (
+        "GCS", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION", "FLARM",
+        "SERVO", "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH",
+    )
+    if hasattr(mavlink, f"MAV_TYPE_{name}")
+)  # fmt: skip
+RCVBUF_BYTES = 4 << 20  # the GCS socket's receive buffer: a flood must not overflow it while
+# the reader thread waits for a core
+
+
+def is_autopilot_heartbeat(msg) -> bool:
+    """A HEARTBEAT from a vehicle's autopilot component: an autopilot named (not
+    MAV_AUTOPILOT_INVALID) and a vehicle type (not a ground station, companion or peripheral).
+    The component id is not required to be 1: PX4's MAV_COMP_ID may move it (docs/autopilots.md)."""
+    return msg.type not in _NOT_A_VEHICLE and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+
+
+def enlarge_receive_buffer(sock, size_bytes: int = RCVBUF_BYTES) -> int:
+    """Ask for a ``size_bytes`` SO_RCVBUF on a UDP socket; the size the kernel granted (Linux
+    doubles the request and caps it at twice net.core.rmem_max), 0 for other sockets."""
+    if not isinstance(sock, socket.socket) or sock.type != socket.SOCK_DGRAM:
+        return 0
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size_bytes)
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError:
+        return 0
+
 
 class ConnectionService(ClockRateProbe):
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
@@ -119,6 +151,7 @@ class ConnectionService(ClockRateProbe):
             return _raw_write(buf)
 
         conn.write = write
+        self.receive_buffer_bytes = enlarge_receive_buffer(getattr(conn, "port", None))
         self._conn = conn
 
     def _send(self, name: str, *args) -> None:
@@ -152,6 +185,8 @@ class ConnectionService(ClockRateProbe):
     def _dispatch(self, msg, kind):
         st = self._state
         src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT" and is_autopilot_heartbeat(msg):
+            self._autopilots_heard.setdefault(src[0], src[1])  # at most 255 system ids
         if kind == "HEARTBEAT" and src == self._source and msg.type == mavlink.MAV_TYPE_GCS:
             self._id_clash = self._id_clash or src  # another ground station with our ids
         if kind == "HEARTBEAT" and st.system_id and src == (st.system_id, st.component_id):
@@ -320,6 +355,14 @@ class ConnectionService(ClockRateProbe):
         else:
             with self._subscribe("HEARTBEAT") as q:
                 hb = self._wait_vehicle_heartbeat(q, timeout_s)
+        try:
+            return self._connect_to(hb)
+        except LinkError:
+            self._listen_for_other_vehicles(hb._rx_mono)  # two vehicles explain the failure
+            raise
+
+    def _connect_to(self, hb) -> VehicleInfo:
+        """The rest of connect, with the vehicle's first HEARTBEAT ``hb``."""
         src = (hb.get_srcSystem(), hb.get_srcComponent())
         with self._state_lock:
             self._state.system_id, self._state.component_id = src
@@ -365,6 +408,7 @@ class ConnectionService(ClockRateProbe):
                 f"vehicle {src[0]}/{src[1]} {why}: the upload transport needs "
                 "MISSION_ITEM_INT; use transport 'stream'"
             )
+        self._listen_for_other_vehicles(hb._rx_mono)
         self._listen_for_id_clash()
         self.info = VehicleInfo(
             system_id=src[0],
@@ -385,6 +429,24 @@ class ConnectionService(ClockRateProbe):
         clash = self._id_clash_problem()
         if clash:
             raise LinkError(clash)
+
+    def _listen_for_other_vehicles(self, first_heartbeat_at: float) -> None:
+        """No ``system_id`` named: listen until ``vehicle_listen_s`` after the vehicle's first
+        heartbeat (autopilots send one a second), then LinkError if autopilots of more than one
+        system were heard: gcs-ilc does not choose which one to fly. Nothing but requests for
+        information has been sent by then. With a ``system_id``, the others are ignored."""
+        if self.system_id is not None:
+            return
+        until = first_heartbeat_at + self.vehicle_listen_s
+        while len(self._autopilots_heard) < 2 and time.monotonic() < until:
+            time.sleep(0.05)
+        heard = sorted(self._autopilots_heard)
+        if len(heard) > 1:
+            ids = ", ".join(str(i) for i in heard[:-1]) + f" and {heard[-1]}"
+            raise LinkError(
+                f"autopilots of {len(heard)} systems on {self.url} (system ids {ids}): gcs-ilc "
+                "does not choose which one to fly; set vehicle.system_id to the vehicle's"
+            )
 
     @staticmethod
     def _choose_profile(autopilot: int, version) -> profiles.AutopilotProfile:
@@ -409,8 +471,15 @@ class ConnectionService(ClockRateProbe):
                 signing = self._signing_problem()
                 if signing:
                     raise LinkError(f"no vehicle heartbeat accepted on {self.url}: {signing}")
+                others = sorted(self._autopilots_heard)
+                if self.system_id is not None and others:
+                    raise LinkError(
+                        f"no heartbeat from system {self.system_id} (vehicle.system_id) on "
+                        f"{self.url} within {timeout_s:g} s; autopilots heard: system "
+                        + ", ".join(str(i) for i in others)
+                    )
                 raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
-            if msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+            if is_autopilot_heartbeat(msg) and self.system_id in (None, msg.get_srcSystem()):
                 return msg
 
     def _signing_problem(self) -> str | None:

@@ -53,6 +53,7 @@ from urllib.parse import urlsplit
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.base import VehicleInfo
+from gcs_ilc.link.connection import enlarge_receive_buffer, is_autopilot_heartbeat
 from gcs_ilc.link.mav import GIVE_UP_S, LINK_TIMEOUT_S
 from gcs_ilc.link.mission_transfer import item_tuple
 from gcs_ilc.link.pymavlink_link import PymavlinkLink
@@ -121,6 +122,8 @@ def _route_mavsdk_log(level, message, file, line):
 class _RawUdp:
     """The UDP socket behind a ``raw://`` MAVSDK connection; taps both directions."""
 
+    MAX_PEERS = 16  # udpin: the senders answered (the least recently heard is dropped)
+
     def __init__(self, url: str, on_packet_in, on_packet_out):
         parts = urlsplit(url)
         host, port = parts.hostname or "0.0.0.0", parts.port
@@ -128,11 +131,12 @@ class _RawUdp:
             raise LinkError(f"{url}: expected udpin://HOST:PORT or udpout://HOST:PORT")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.settimeout(0.05)
-        self.peer = None
+        self.receive_buffer_bytes = enlarge_receive_buffer(self.sock)
+        self.peers: dict = {}  # address -> last heard (monotonic); udpout: the one address
         if parts.scheme == "udpin":
             self.sock.bind((host, port))
         else:
-            self.peer = (socket.gethostbyname(host), port)
+            self.peers[(socket.gethostbyname(host), port)] = math.inf
         self._in, self._out = on_packet_in, on_packet_out
         self._stop = threading.Event()
         self.error: BaseException | None = None
@@ -149,8 +153,12 @@ class _RawUdp:
                     if not self._stop.is_set():
                         self.error = exc
                     return
-                if self.peer is None or addr != self.peer:
-                    self.peer = addr  # udpin: answer the last sender, as mavutil does
+                if self.peers.get(addr) != math.inf:
+                    # udpin: answer every sender heard lately, as mavutil does (two systems
+                    # behind one port each get what is addressed to them)
+                    self.peers[addr] = time.monotonic()
+                    if len(self.peers) > self.MAX_PEERS:
+                        del self.peers[min(self.peers, key=self.peers.get)]
                 for p in split_packets(data):
                     self._in(p)
                 deliver(data)
@@ -162,9 +170,9 @@ class _RawUdp:
         if self._stop.is_set():
             return
         self._out(data)
-        if self.peer is not None:
+        for peer in list(self.peers):
             try:
-                self.sock.sendto(data, self.peer)
+                self.sock.sendto(data, peer)
             except OSError as exc:
                 self.error = exc
 
@@ -193,6 +201,7 @@ class MavsdkLink(PymavlinkLink):
         link_timeout_s: float = GIVE_UP_S,
         source_system: int = 245,
         source_component: int = 190,
+        system_id: int | None = None,
     ):
         if signing_key is not None:
             raise LinkError(NO_SIGNING)
@@ -204,6 +213,7 @@ class MavsdkLink(PymavlinkLink):
             sample_time_s=sample_time_s,
             verify=verify,
             link_timeout_s=link_timeout_s,
+            system_id=system_id,
         )
         # MAVSDK's own ids by default (a ground station's: 245/190); the vehicle answers to them
         self._source = (int(source_system), int(source_component))
@@ -241,6 +251,14 @@ class MavsdkLink(PymavlinkLink):
         if self._system is None:
             self._opened_at = time.monotonic()
             self._open_mavsdk(timeout_s)
+            self._first_heartbeat_at = time.monotonic()
+        try:
+            return self._connect_mavsdk(timeout_s)
+        except LinkError:
+            self._listen_for_other_vehicles(self._first_heartbeat_at)  # two explain it
+            raise
+
+    def _connect_mavsdk(self, timeout_s: float) -> VehicleInfo:
         with self._state_lock:
             fresh = time.monotonic() - self._state.last_heartbeat < 3.0
         if not fresh:
@@ -272,6 +290,7 @@ class MavsdkLink(PymavlinkLink):
         self.profile = self._choose_profile(profiles.MAV_AUTOPILOT_PX4, version)
         self._check_transport(sysid, 1)
         self._find_clock()
+        self._listen_for_other_vehicles(self._first_heartbeat_at)
         self._listen_for_id_clash()
         self.info = VehicleInfo(
             system_id=sysid, component_id=1, autopilot=self.profile.name, description="via MAVSDK"
@@ -304,9 +323,16 @@ class MavsdkLink(PymavlinkLink):
             self.close()
             raise LinkError(f"MAVSDK could not open {self.url}: {result.name}")
         with self._io("waiting for the autopilot"):
-            system = m.first_autopilot(timeout_s)
+            system = self._wait_autopilot(m, timeout_s)
         if system is None:
+            others = sorted(self._autopilot_ids(m))
             self.close()
+            if self.system_id is not None and others:
+                raise LinkError(
+                    f"no heartbeat from system {self.system_id} (vehicle.system_id) on "
+                    f"{self.url} within {timeout_s:g} s; autopilots heard: system "
+                    + ", ".join(str(i) for i in others)
+                )
             raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
         self._system = system
         with self._io("creating the MAVSDK plugins"):
@@ -319,6 +345,37 @@ class MavsdkLink(PymavlinkLink):
             }
             for name in _MESSAGES:
                 direct.subscribe_message(name, self._on_message)
+
+    def _wait_autopilot(self, m, timeout_s: float):
+        """MAVSDK's first autopilot, or with ``system_id`` the autopilot of that system (MAVSDK
+        lists every system it heard: ``Mavsdk.get_systems``); None after ``timeout_s``."""
+        if self.system_id is None:
+            return m.first_autopilot(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for system in m.get_systems():
+                if system.get_system_id() == self.system_id and system.has_autopilot():
+                    return system
+            time.sleep(0.05)
+        return None
+
+    @staticmethod
+    def _autopilot_ids(m) -> set[int]:
+        try:
+            return {s.get_system_id() for s in m.get_systems() if s.has_autopilot()}
+        except Exception:
+            return set()
+
+    def _listen_for_other_vehicles(self, first_heartbeat_at: float) -> None:
+        """As the pymavlink link's; MavlinkDirect hands over our system's messages only, so
+        the other systems come from the raw socket's tap and from MAVSDK's list of systems."""
+        if self.system_id is None and self._mavsdk is not None:
+            until = first_heartbeat_at + self.vehicle_listen_s
+            while len(self._autopilots_heard) < 2 and time.monotonic() < until:
+                time.sleep(0.05)
+            for sysid in self._autopilot_ids(self._mavsdk):
+                self._autopilots_heard.setdefault(sysid, 1)
+        super()._listen_for_other_vehicles(first_heartbeat_at)
 
     def _tap(self, outgoing: bool):
         def write(packet):
@@ -341,6 +398,11 @@ class MavsdkLink(PymavlinkLink):
         else:
             signed, src, msgid, payload = 0, (packet[3], packet[4]), packet[5], 6
         self._signed_in += signed
+        if msgid == 0:  # HEARTBEAT: type, autopilot after custom_mode (MAVLink 2 trims zeros)
+            body = packet[payload : payload + packet[1]] + bytes(9)
+            hb = _Msg("HEARTBEAT", *src, {"type": body[4], "autopilot": body[5]})
+            if is_autopilot_heartbeat(hb):
+                self._autopilots_heard.setdefault(*src)
         if msgid == 0 and src == self._source and len(packet) > payload + 4:
             if packet[payload + 4] == 6:  # HEARTBEAT.type (after custom_mode): MAV_TYPE_GCS
                 self._id_clash = self._id_clash or src

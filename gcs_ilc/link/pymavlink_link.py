@@ -44,6 +44,7 @@ from gcs_ilc.link.connection import (  # noqa: F401
 from gcs_ilc.link.flight_ops import FlightOps
 from gcs_ilc.link.mav import (
     GIVE_UP_S,
+    HEARTBEAT_PERIOD_S,
 )
 from gcs_ilc.link.mission_transfer import MissionTransferService, item_tuple  # noqa: F401
 from gcs_ilc.link.offboard import OffboardStream
@@ -52,6 +53,8 @@ from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.link.telemetry import TelemetryService, _Steps, build_record  # noqa: F401
 from gcs_ilc.link.tlog import TlogWriter
 from gcs_ilc.link.upload import UploadTransport
+
+VEHICLE_LISTEN_S = 1.5 * HEARTBEAT_PERIOD_S  # after the first autopilot heartbeat: any other?
 
 
 class PymavlinkLink(
@@ -82,6 +85,7 @@ class PymavlinkLink(
         verify: str = "changed",
         link_timeout_s: float = GIVE_UP_S,
         player: str = "auto",
+        system_id: int | None = None,
     ):
         if transport not in ("upload", "stream"):
             raise ValueError(f"transport: expected 'upload' or 'stream', got {transport!r}")
@@ -112,6 +116,10 @@ class PymavlinkLink(
         self._refused_signatures = 0  # frames our signing check refused (reader thread)
         self._id_clash: tuple[int, int] | None = None  # a GCS heartbeat with our ids, heard
         self.id_clash_listen_s = 0.0  # connect listens this long after opening (flight.py)
+        self.system_id = None if system_id is None else int(system_id)  # the vehicle's, or any
+        self._autopilots_heard: dict[int, int] = {}  # system id -> component (reader thread)
+        self.vehicle_listen_s = VEHICLE_LISTEN_S  # no system_id: hear the link this long
+        self.receive_buffer_bytes = 0  # SO_RCVBUF the kernel granted (connect)
         self._tlog: TlogWriter | None = None
         self._verified_items: list | None = None
         self._last_step_ms: int | None = None
