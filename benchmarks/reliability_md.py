@@ -173,6 +173,17 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
 - Lockstep pays one round trip per step (rest and stream trials; the upload transport's trial
   is played back by the vehicle). The latency rows measure what that costs; pipelining the rest
   setpoints (they are all the same) is not done yet.
+- Another vehicle on the link: `vehicle.system_id` names the vehicle, and only its messages are
+  taken; with none named, connect refuses when it hears autopilots of two systems within 1.5
+  heartbeat periods (`tests/reliability/test_two_vehicles.py`, two sitl-mocks on one port). The
+  ground station's UDP socket asks for a 4 MiB receive buffer, so a flood does not overflow it
+  while the reader thread waits for a core. Both were defects of
+  `tests/reliability/test_hostile_link.py` (in full-suite runs a flooded trial lost one of its 60
+  reports, and once the proxy's forged system 2 was taken for the vehicle); it now names its
+  vehicle and passed 5 of 5 runs in a row with both cores kept busy (`python -m pytest
+  tests/reliability/test_hostile_link.py::test_garbage_floods_and_other_systems_are_ignored`
+  five times beside two `python3 -c 'while 1: pass'`, on the shared 2-core Xeon at load average
+  11.7), each with its first trial valid, and is no longer marked load-sensitive.
 
 ### Known defects: tests that fail when the machine is overloaded
 
@@ -189,12 +200,6 @@ that can fail at random blocks every change). Each is a defect, not a test to be
 - `tests/onboard/test_companion_sitl.py`, the companion routing and flying through a ground
   outage: real time; with the other core busy the companion misses a sample deadline by more
   than one sample and stops the trial, as it is built to (seen in full-suite runs under load).
-- `tests/reliability/test_hostile_link.py`, garbage, floods and other systems: passes alone. In
-  full-suite runs it failed twice: once a flooded trial lost one of its 60 reports (the GCS
-  socket overflows while its reader is starved), once gcs-ilc took the proxy's forged system 2
-  (a PX4 heartbeat) for its vehicle, because it connects to the first autopilot heartbeat it
-  hears. A link with two systems needs a way to name the vehicle (a `vehicle.system_id`), and
-  with none named gcs-ilc should refuse to choose rather than take the first.
 """
 
 

@@ -133,9 +133,11 @@ def _targets(uplink: list[bytes]) -> set[int]:
 
 
 def _fly(url, key=None, tlog=None):
+    """One trial of system 1, named (vehicle.system_id): the proxy's system 2 is another
+    vehicle on the link, and with none named gcs-ilc would refuse to choose."""
     h0 = 10.0
     u = h0 + 20 * np.sin(np.arange(60) * 2 * np.pi / 40)
-    link = open_link(url, transport="upload", lockstep=True, signing_key=key)
+    link = open_link(url, transport="upload", lockstep=True, signing_key=key, system_id=1)
     try:
         info = link.connect(timeout_s=20)
         link.rest_at(h0, 1e-6, 5, 20.0)
@@ -148,15 +150,14 @@ def _fly(url, key=None, tlog=None):
         link.close()
 
 
-@pytest.mark.load_sensitive  # in full suites: a lost report, or the forged system 2 taken first
 def test_garbage_floods_and_other_systems_are_ignored():
     with start_mock(
         "--lockstep", "--initial-heading-deg", "10", trace=False, ready_timeout_s=60
     ) as mock:
         proxy = HostileProxy(mock.port)
         try:
-            # a flood can overflow a loaded machine's socket buffer and lose one of the
-            # vehicle's reports: that trial is invalid and flown again, as a campaign does
+            # a lost report (the GCS socket's 4 MiB receive buffer makes an overflow unlikely)
+            # makes a trial invalid and it is flown again, as a campaign does
             # (vehicle.trial_retries); what must never happen is a wrong or foreign sample
             for _attempt in range(3):
                 info, rec, link, want = _fly(f"udpout:127.0.0.1:{proxy.port}")
