@@ -356,7 +356,7 @@ class MavsdkLink(PymavlinkLink):
             for system in m.get_systems():
                 if system.get_system_id() == self.system_id and system.has_autopilot():
                     return system
-            time.sleep(0.05)
+            time.sleep(0.1)  # each look wraps every system anew (freed with the Mavsdk)
         return None
 
     @staticmethod
