@@ -28,7 +28,6 @@ import argparse
 import collections
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -38,9 +37,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from benchmarks.mockproc import start_mock  # noqa: E402
+
 MISSION = ROOT / "missions" / "default.yaml"
 TRIAL_TIME_S = 14 * 25.0
-READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
 
 CASES = [  # (autopilot, transport, backend)
     ("ideal", "upload", "pymavlink"),
@@ -62,37 +62,19 @@ def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = No
     stats_file = tmp / "stats.json"
     stats_file.unlink(missing_ok=True)
     rate = "3000" if backend == "pymavlink" else "1000"
-    mock = subprocess.Popen(
+    mock, port = start_mock(
         [
-            sys.executable,
-            "-m",
-            "sitl_mock",
-            "--port",
-            "0",
             "--lockstep",
             "--mission",
-            str(MISSION),
+            MISSION,
             "--autopilot",
             autopilot,
             "--playback-rate-hz",
             rate,
             "--stats-file",
-            str(stats_file),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
+            stats_file,
+        ]
     )
-    port = None
-    for line in mock.stdout:
-        m = READY.search(line)
-        if m:
-            port = int(m.group(1))
-            break
-    if port is None:
-        mock.kill()
-        raise RuntimeError("sitl-mock did not start")
     url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
     out = tmp / f"run-{time.monotonic_ns()}"
     sets = [f"vehicle.transport={transport}", "vehicle.lockstep=true"]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 import subprocess
 import sys
 import tempfile
@@ -31,8 +30,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from benchmarks.mockproc import start_mock  # noqa: E402
+
 MISSION = ROOT / "tests" / "data" / "short.yaml"
-READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
 
 
 def read_tlog(path: Path):
@@ -59,33 +59,9 @@ def fly_case(ts_s: float, trials: int, busy: bool, tmp: Path, repeat: int = 1) -
 
 
 def fly_once(ts_s: float, trials: int, busy: bool, tmp: Path) -> Path:
-    mock = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sitl_mock",
-            "--port",
-            "0",
-            "--mission",
-            str(MISSION),
-            "--sample-time-s",
-            str(ts_s),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-    )
+    mock, port = start_mock(["--mission", MISSION, "--sample-time-s", ts_s])
     spinner = None
     try:
-        port = None
-        for line in mock.stdout:
-            m = READY.search(line)
-            if m:
-                port = int(m.group(1))
-                break
-        if port is None:
-            raise RuntimeError("sitl-mock did not start")
         if busy:
             spinner = subprocess.Popen([sys.executable, "-c", "while 1: pass"])
         out = tmp / f"rt-{time.monotonic_ns()}"

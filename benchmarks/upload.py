@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import statistics
 import subprocess
 import sys
@@ -26,8 +25,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from benchmarks.mockproc import start_mock  # noqa: E402
+
 DEFAULT = ROOT / "missions" / "default.yaml"
-READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
 N_SAMPLES = 600
 
 
@@ -43,39 +43,22 @@ def mission_600(tmp: Path) -> Path:
 def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> dict:
     stats_file = tmp / "stats.json"
     stats_file.unlink(missing_ok=True)
-    mock = subprocess.Popen(
+    mock, port = start_mock(
         [
-            sys.executable,
-            "-m",
-            "sitl_mock",
-            "--port",
-            "0",
             "--lockstep",
             "--mission",
-            str(mission),
+            mission,
             "--loss",
-            str(loss),
+            loss,
             "--seed",
-            str(seed),
+            seed,
             "--stats-file",
-            str(stats_file),
+            stats_file,
             "--playback-rate-hz",
             "3000" if backend == "pymavlink" else "1000",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
+        ]
     )
     try:
-        port = None
-        for line in mock.stdout:
-            m = READY.search(line)
-            if m:
-                port = int(m.group(1))
-                break
-        if port is None:
-            raise RuntimeError("sitl-mock did not start")
         url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
         out = tmp / f"up-{backend}-{loss}-{seed}"
         done = subprocess.run(

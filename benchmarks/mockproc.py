@@ -1,0 +1,32 @@
+"""The ``sitl-mock`` a benchmark flies against, started as its own process (campaign.py,
+realtime.py, upload.py): the same command line everywhere, and the port read from its banner."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
+
+
+def start_mock(args) -> tuple[subprocess.Popen, int]:
+    """``python -m sitl_mock --port 0 ARGS`` from the repository root; returns the process and
+    the UDP port it listens on once it said so. RuntimeError (the process killed) when it ends
+    without saying so."""
+    mock = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock", "--port", "0", *[str(a) for a in args]],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+    )
+    for line in mock.stdout:
+        m = READY.search(line)
+        if m:
+            return mock, int(m.group(1))
+    mock.kill()
+    mock.wait()
+    raise RuntimeError(f"sitl-mock did not start (sitl-mock --port 0 {' '.join(map(str, args))})")
