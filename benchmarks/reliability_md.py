@@ -173,16 +173,21 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
 - Lockstep pays one round trip per step (rest and stream trials; the upload transport's trial
   is played back by the vehicle). The latency rows measure what that costs; pipelining the rest
   setpoints (they are all the same) is not done yet.
+- In lockstep nothing gcs-ilc decides depends on thread scheduling: the thread that flies
+  reads the link itself and a wait ends only after everything that had arrived was parsed, and
+  after each step it waits (one step timeout at most) for the rest of that step's reports
+  before it judges the step. Until then a busy core could delay a step's
+  POSITION_TARGET_LOCAL_NED past the next setpoint, so the rest ended one step later and the
+  trial started at another vehicle time (`tests/reliability/test_determinism.py`, now run in
+  every suite; 5 of 5 passed with both cores busy). Left on the wall clock by design: the
+  ideal mock's offboard timeout (`--offboard-timeout-s`, 1 s): a ground station stalled that
+  long between trials still finds the vehicle in AUTO.LOITER and flies another rest.
 
 ### Known defects: tests that fail when the machine is overloaded
 
 Marked `load_sensitive` in the suite and skipped unless `GCS_ILC_LOAD_SENSITIVE=1` (a suite
 that can fail at random blocks every change). Each is a defect, not a test to be relaxed:
 
-- `tests/reliability/test_determinism.py`: two lockstep stream flights of `tests/data/short.yaml`
-  pass alone with a core busy, but in a full suite run on the 2-core machine the second
-  flight's trial 0 started at another vehicle time (`vehicle_time_ms` differs). Something
-  before trial 0 (connect, arming, takeoff or the rest) still depends on wall time in lockstep.
 - `tests/onboard/test_upload_players.py`, the companion player through a lossy ground link and
   an outage: real time, 20 % ground-link loss and a 3 s outage; in a full suite run 2 of 61
   samples were still missing after the ground station's 20 re-send requests.

@@ -91,6 +91,7 @@ class OffboardStream:
                 if not retransmitted and not probed:
                     self._step_rtt_s.append(now - sent)
                 self._last_step_ms = t
+                self._await_step_reports(q, steps, t)
                 return t, retransmitted
             if probed and msg.get_type() == "ATTITUDE":
                 # the vehicle's clock has not moved: the setpoint was lost
@@ -99,6 +100,23 @@ class OffboardStream:
                 retransmitted = True
                 stats["retransmits"] = stats.get("retransmits", 0) + 1
                 deadline = now + self._step_timeout()
+
+    def _await_step_reports(self, q, steps: _Steps, t: int) -> None:
+        """The rest of step ``t``'s reports: its ATTITUDE and POSITION_TARGET_LOCAL_NED (and
+        NAMED_VALUE_INT hdg_e7 where the vehicle sends those) leave the vehicle together, so
+        wait for the ones not here yet, up to one step timeout. Then what is judged after a
+        step (the rest's settling, a trial's echo checks) is the whole step, whenever the
+        reports were read; a report really lost is asked for again after the trial."""
+        until = time.monotonic() + self._step_timeout()
+        while not (
+            t in steps.heading
+            and t in steps.target
+            and (not steps.heading_e7 or t in steps.heading_e7)
+        ):
+            msg = self._get(q, until - time.monotonic())
+            if msg is None:
+                return
+            steps.feed(msg)
 
     # ------------------------------------------------------------------ rest
     def rest_at(
@@ -295,7 +313,7 @@ class OffboardStream:
                     f"{wire.px4_mode_name(mode)} during the trial"
                 )
                 return True
-            time.sleep(0.01)
+            self._idle(0.01)
         return False
 
     def _fly_stream_lockstep(self, commands, stats, progress) -> TrialRecord:

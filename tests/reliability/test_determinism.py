@@ -36,7 +36,6 @@ def _fly(out: Path, *extra: str) -> None:
     assert main(["fly", str(SHORT), "--out", str(out), "--quiet", "--trials", "3", *extra]) == 0
 
 
-@pytest.mark.load_sensitive  # in the full suite the second flight started at another vehicle time
 @pytest.mark.parametrize("transport", ["stream"])  # the setpoint-per-step transport
 def test_two_lockstep_flights_under_load_are_byte_identical(tmp_path, transport):
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
