@@ -168,7 +168,7 @@ class ArduPilot(Autopilot):
         # answer to REQUEST_MESSAGE) carries that tick's time and state, as SITL's stopped clock
         return (
             self._last_tick_us // 1000,
-            self.path.heading_deg + self.noise.sample(),
+            self.path.heading_deg + self._tick_noise_deg,
             math.radians(self.path.rate_deg_s),
             tuple(self.loop.position),
             tuple(self.loop.velocity),
@@ -381,7 +381,14 @@ class ArduPilot(Autopilot):
         if self.mode_name() in ("LAND", "RTL"):  # mode_land.cpp: disarm on landing (not verified)
             self._disarm("landed")
 
+    _tick_noise_deg = 0.0  # the heading noise of the loop's last tick
+
     def _timers(self):
+        # One noise draw per tick of the vehicle's clock, whatever is sent: every message of a
+        # tick, and an answer to REQUEST_MESSAGE between ticks, reports that tick's. (A draw per
+        # message made the noise depend on what the ground station asked when, e.g. a lockstep
+        # clock probe after a reply came late on a busy machine.)
+        self._tick_noise_deg = self.noise.sample()
         t = self.t_us
         delay = self.param("DISARM_DELAY")
         if self.armed and not self.flying and delay > 0 and self.landed_since_us is not None:
