@@ -173,15 +173,14 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
 - Lockstep pays one round trip per step (rest and stream trials; the upload transport's trial
   is played back by the vehicle). The latency rows measure what that costs; pipelining the rest
   setpoints (they are all the same) is not done yet.
-- In lockstep nothing gcs-ilc decides depends on thread scheduling: the thread that flies
-  reads the link itself and a wait ends only after everything that had arrived was parsed, and
-  after each step it waits (one step timeout at most) for the rest of that step's reports
-  before it judges the step. Until then a busy core could delay a step's
-  POSITION_TARGET_LOCAL_NED past the next setpoint, so the rest ended one step later and the
-  trial started at another vehicle time (`tests/reliability/test_determinism.py`, now run in
-  every suite; 5 of 5 passed with both cores busy). Left on the wall clock by design: the
-  ideal mock's offboard timeout (`--offboard-timeout-s`, 1 s): a ground station stalled that
-  long between trials still finds the vehicle in AUTO.LOITER and flies another rest.
+- In lockstep a step is judged only once all its reports are in: after each step gcs-ilc
+  waits (one step timeout at most, so only a report really lost costs time) for the rest of
+  that step's reports. Until then a busy core could delay the reader thread's hand-over of a
+  step's POSITION_TARGET_LOCAL_NED past the next setpoint, so the rest ended one step later
+  and the trial started at another vehicle time (`tests/reliability/test_determinism.py`, now
+  run in every suite). Left on the wall clock by design: the ideal mock's offboard timeout
+  (`--offboard-timeout-s`, 1 s): a ground station stalled that long between trials still
+  finds the vehicle in AUTO.LOITER and flies another rest.
 
 ### Known defects: tests that fail when the machine is overloaded
 

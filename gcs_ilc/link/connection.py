@@ -128,76 +128,26 @@ class ConnectionService(ClockRateProbe):
             getattr(self._conn.mav, name + "_send")(*args)
 
     # ------------------------------------------------------------------ threads
-    # Receiving. The reader thread reads the connection whenever nobody else does. In lockstep
-    # the thread that flies takes the receive lock (``_rx_lock``) for as long as it holds a
-    # subscription and reads the connection itself while it waits (``_get``): a step's reply is
-    # parsed by the thread that waits for it (no hand-over to the reader and back, the cost of
-    # a lockstep step), and a wait returns only after everything that had arrived was parsed,
-    # so what a step's decision sees never depends on when a thread was scheduled.
-    PUMP_MAX_MESSAGES = 1000  # per call: a flood cannot keep a waiter from its deadline
-    _pump_ok = False  # set by our reader thread: the connection is a mavutil one we may read
-    _rx_owner = None  # the thread that holds _rx_lock for its subscriptions (lockstep)
-    _rx_depth = 0
-
     def _reader(self):
         conn = self._conn
-        self._pump_ok = True
         try:
             while not self._stop.is_set():
-                with self._rx_lock:
-                    if self._stop.is_set():
-                        break
-                    got = self._pump(conn)
-                if not got:
-                    conn.select(0.05)  # wait for data without the lock
+                msg = conn.recv_match(blocking=True, timeout=0.05)
+                if msg is None:
+                    continue
+                kind = msg.get_type()
+                if kind == "BAD_DATA":
+                    if "signature" in str(getattr(msg, "reason", "")):
+                        self._refused_signatures += 1  # unsigned, or signed with another key
+                    continue
+                msg._rx_mono = time.monotonic()
+                tlog = self._tlog
+                if tlog is not None:
+                    tlog.write(msg.get_msgbuf(), outgoing=False)
+                self._dispatch(msg, kind)
         except Exception as exc:  # reported through is_alive / _check_alive
             if not self._stop.is_set():
                 self._reader_error = exc
-
-    def _pump(self, conn) -> bool:
-        """Parse and dispatch everything that has arrived (up to PUMP_MAX_MESSAGES); True if
-        anything did. Call with ``_rx_lock`` held."""
-        got = 0
-        while got < self.PUMP_MAX_MESSAGES:
-            msg = conn.recv_msg()
-            if msg is None:
-                break
-            got += 1
-            kind = msg.get_type()
-            if kind == "BAD_DATA":
-                if "signature" in str(getattr(msg, "reason", "")):
-                    self._refused_signatures += 1  # unsigned, or signed with another key
-                continue
-            msg._rx_mono = time.monotonic()
-            tlog = self._tlog
-            if tlog is not None:
-                tlog.write(msg.get_msgbuf(), outgoing=False)
-            self._dispatch(msg, kind)
-        return got > 0
-
-    def _take_receiving(self) -> bool:
-        """In lockstep, make the calling thread the one that receives (True) unless another
-        thread is; reentrant. The reader thread waits meanwhile."""
-        if not (self.lockstep and self._pump_ok):
-            return False
-        me = threading.current_thread()
-        with self._rx_owner_lock:
-            if self._rx_owner is me:
-                self._rx_depth += 1
-                return True
-            if self._rx_owner is not None:
-                return False
-            self._rx_owner, self._rx_depth = me, 1
-        self._rx_lock.acquire()  # held by the reader at most for one pump
-        return True
-
-    def _give_receiving(self) -> None:
-        with self._rx_owner_lock:
-            self._rx_depth -= 1
-            if self._rx_depth:
-                return
-            self._rx_owner = None
-        self._rx_lock.release()
 
     def _dispatch(self, msg, kind):
         st = self._state
@@ -245,67 +195,17 @@ class ConnectionService(ClockRateProbe):
     def _subscribe(self, *kinds: str):
         entry = (frozenset(kinds), queue.SimpleQueue())
         self._subscribers.append(entry)
-        direct = self._take_receiving()
         try:
             yield entry[1]
         finally:
-            if direct:
-                self._give_receiving()
             self._subscribers.remove(entry)
 
-    def _get(self, q, timeout_s: float):
-        """The next message on subscription ``q``, or None after ``timeout_s``. The thread that
-        receives (lockstep) reads the connection here: a message that arrived before the
-        deadline is always returned, however late this thread ran."""
-        if self._rx_owner is not threading.current_thread():
-            try:
-                return q.get(timeout=max(0.0, timeout_s))
-            except queue.Empty:
-                return None
-        deadline = time.monotonic() + max(0.0, timeout_s)
-        while True:
-            try:
-                return q.get_nowait()
-            except queue.Empty:
-                pass
-            got = False
-            if self._reader_error is None and self._conn is not None:
-                try:
-                    got = self._pump(self._conn)
-                except Exception as exc:
-                    if not self._stop.is_set():
-                        self._reader_error = exc
-            if got and not q.empty():
-                continue
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return None
-            if got:
-                continue  # more may have come meanwhile (a flood: the deadline still holds)
-            if self._reader_error is not None or self._conn is None:
-                self._stop.wait(left)
-                return None
-            self._conn.select(left)
-
-    def _idle(self, seconds: float) -> None:
-        """Let ``seconds`` pass; the thread that receives (lockstep) goes on receiving, so the
-        heartbeats and modes it waits for still arrive."""
-        if self._rx_owner is not threading.current_thread():
-            time.sleep(seconds)
-            return
-        end = time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            if self._reader_error is not None or self._conn is None:
-                self._stop.wait(left)
-                return
-            try:
-                if self._pump(self._conn):
-                    continue
-            except Exception as exc:
-                if not self._stop.is_set():
-                    self._reader_error = exc
-                continue
-            self._conn.select(left)
+    @staticmethod
+    def _get(q, timeout_s: float):
+        try:
+            return q.get(timeout=max(0.0, timeout_s))
+        except queue.Empty:
+            return None
 
     # ------------------------------------------------------------------ state helpers
     def _mode(self) -> int:

@@ -313,7 +313,7 @@ class OffboardStream:
                     f"{wire.px4_mode_name(mode)} during the trial"
                 )
                 return True
-            self._idle(0.01)
+            time.sleep(0.01)
         return False
 
     def _fly_stream_lockstep(self, commands, stats, progress) -> TrialRecord:

@@ -16,10 +16,7 @@
   by interpolation (``alignment.py``).
 
 Threads: one reader (parses everything the vehicle sends, tracks its heartbeat and mode, hands
-messages to whoever subscribed) and one heartbeat sender (1 Hz, wall clock). In lockstep the
-thread that flies reads the connection itself while it holds a subscription (the reader waits):
-a step's reply is parsed by the thread waiting for it, and a wait ends only after everything
-that had arrived was parsed, so no decision depends on thread scheduling. Everything that
+messages to whoever subscribed) and one heartbeat sender (1 Hz, wall clock). Everything that
 commands the vehicle runs in the caller's thread; all sends go through one lock, so sequence
 numbers and signing timestamps stay in order. Wire details: ``docs/vehicle-protocol.md``.
 """
@@ -106,8 +103,6 @@ class PymavlinkLink(
         self._conn = None
         self._send_lock = threading.Lock()
         self._state_lock = threading.Lock()
-        self._rx_lock = threading.Lock()  # whoever reads the connection (connection.py)
-        self._rx_owner_lock = threading.Lock()
         self._state = _VehicleState()
         self._subscribers: list[tuple[frozenset, queue.SimpleQueue]] = []
         self._stop = threading.Event()
