@@ -184,18 +184,24 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   tests/reliability/test_hostile_link.py::test_garbage_floods_and_other_systems_are_ignored`
   five times beside two `python3 -c 'while 1: pass'`, on the shared 2-core Xeon at load average
   11.7), each with its first trial valid, and is no longer marked load-sensitive.
+- In lockstep a step is judged only once all its reports are in: after each step gcs-ilc
+  waits (one step timeout at most, so only a report really lost costs time) for the rest of
+  that step's reports. Until then a busy core could delay the reader thread's hand-over of a
+  step's POSITION_TARGET_LOCAL_NED past the next setpoint, so the rest ended one step later
+  and the trial started at another vehicle time (`tests/reliability/test_determinism.py`, now
+  run in every suite). Left on the wall clock by design: the ideal mock's offboard timeout
+  (`--offboard-timeout-s`, 1 s): a ground station stalled that long between trials still
+  finds the vehicle in AUTO.LOITER and flies another rest.
 
-### Known defects: tests that fail when the machine is overloaded
+### Tests once marked load-sensitive
 
-Marked `load_sensitive` in the suite and skipped unless `GCS_ILC_LOAD_SENSITIVE=1` (a suite
-that can fail at random blocks every change). Each is a defect, not a test to be relaxed:
+None is marked now. The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
+kept for a test found to fail at random later, with its defect on record here: a suite that
+can fail at random blocks every change, and such a test is a defect, not a test to relax. The
+four marked ones were fixed at their cause and run in every suite again: lockstep determinism
+and the flood test (above), and the following.
 
-- `tests/reliability/test_determinism.py`: two lockstep stream flights of `tests/data/short.yaml`
-  pass alone with a core busy, but in a full suite run on the 2-core machine the second
-  flight's trial 0 started at another vehicle time (`vehicle_time_ms` differs). Something
-  before trial 0 (connect, arming, takeoff or the rest) still depends on wall time in lockstep.
-
-Fixed and run in the suite again: the PX4 companion player's two real-time tests
+The PX4 companion player's two real-time tests
 (`tests/onboard/test_upload_players.py` through 20 % ground-link loss and a 3 s outage,
 `tests/onboard/test_companion_sitl.py` through a ground outage). Their defects were:
 
