@@ -210,36 +210,57 @@ def test_export_of_a_truncated_trial(short_run, tmp_path, capsys):
 
 
 # --- a closed pipe (gcs-ilc ... | head) ---------------------------------------------------------
-@pytest.mark.parametrize(
-    "args",
-    [
-        ["check", str(SHORT)],
-        ["simulate", str(SHORT), "--trials", "3", "--out", "{tmp}/run"],
-        ["export", "{run}", "--format", "csv", "-o", "{tmp}/csv"],
-        ["--help"],
-    ],
-    ids=["check", "simulate", "export", "help"],
-)
-def test_a_closed_stdout_pipe_is_no_traceback(args, short_run, tmp_path):
+PIPE_CASES = {
+    "check": ["check", str(SHORT)],
+    "simulate": ["simulate", str(SHORT), "--trials", "3", "--out", "{tmp}/run"],
+    "export": ["export", "{run}", "--format", "csv", "-o", "{tmp}/csv"],
+    "help": ["--help"],
+}
+
+
+@pytest.fixture(scope="module")
+def closed_pipe_runs(short_run, tmp_path_factory):
+    """Every case's real ``python -m gcs_ilc.cli`` process, started together (each spends most
+    of its time importing numpy and scipy, so they overlap on the cores), its stdout a pipe
+    whose reader is already closed. Returns {case: (completed process, its working folder)}."""
+    procs = {}
+    for case, args in PIPE_CASES.items():
+        tmp = tmp_path_factory.mktemp(f"pipe-{case}")
+        args = [a.format(tmp=tmp, run=short_run) for a in args]
+        r, w = os.pipe()
+        os.close(r)  # every write to w now fails with EPIPE
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "gcs_ilc.cli", *args],
+                stdout=w,
+                stderr=subprocess.PIPE,
+                text=True,
+                cwd=tmp,
+            )
+        finally:
+            os.close(w)
+        procs[case] = (proc, args, tmp)
+    done = {}
+    try:
+        for case, (proc, args, tmp) in procs.items():
+            _, err = proc.communicate(timeout=300)
+            done[case] = (subprocess.CompletedProcess(args, proc.returncode, None, err), tmp)
+    finally:
+        for proc, _, _ in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return done
+
+
+@pytest.mark.parametrize("case", list(PIPE_CASES))
+def test_a_closed_stdout_pipe_is_no_traceback(case, closed_pipe_runs):
     """The reader is gone before the first line (the worst case of `| head -1`): no
     BrokenPipeError traceback, and simulate still finishes its campaign."""
-    args = [a.format(tmp=tmp_path, run=short_run) for a in args]
-    r, w = os.pipe()
-    os.close(r)  # every write to w now fails with EPIPE
-    try:
-        proc = subprocess.run(
-            [sys.executable, "-m", "gcs_ilc.cli", *args],
-            stdout=w,
-            stderr=subprocess.PIPE,
-            text=True,
-            timeout=120,
-            cwd=tmp_path,
-        )
-    finally:
-        os.close(w)
+    proc, tmp_path = closed_pipe_runs[case]
     assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
     assert proc.returncode in (0, 1), proc.stderr
-    if args[0] == "simulate":
+    if case == "simulate":
         assert RunFolder.open(tmp_path / "run").meta["status"] == "done"
 
 
