@@ -61,25 +61,35 @@ def test_the_decision_is_on_disk_with_the_trial(sharp_run, tmp_path):
     assert [int(r["law_terms"]) for r in rows][:5] == [0, 0, 0, 0, 1]
 
 
+NOISY = ["--set", "ilc.noise_robust=true", "--set", "sitl.noise_std_deg=0.02"]
+
+
+@pytest.fixture(scope="module")
+def noisy_full_run(tmp_path_factory):
+    """The sharp-waypoint campaign with noise_robust and fresh noise, uninterrupted (read only)."""
+    d = tmp_path_factory.mktemp("sharp-noisy")
+    (d / "sharp.yaml").write_text(SHARP)
+    assert (
+        main(["simulate", str(d / "sharp.yaml"), "--out", str(d / "full"), "--quiet", *NOISY]) == 0
+    )
+    return d / "full"
+
+
 @pytest.mark.parametrize("stop_after", [4, 5])
-def test_resume_keeps_the_guard_and_averaging_state(tmp_path, stop_after):
+def test_resume_keeps_the_guard_and_averaging_state(tmp_path, stop_after, noisy_full_run):
     """Interrupted right after the term was added (4) or after the judged trial (5), then
     resumed: the sharp-waypoint campaign with noise_robust and fresh noise is bit-for-bit the
     uninterrupted one (term gains, the pending judgement, the errors being averaged)."""
-    from gcs_ilc.runs import RunFolder
-
     (tmp_path / "sharp.yaml").write_text(SHARP)
-    extra = ["--set", "ilc.noise_robust=true", "--set", "sitl.noise_std_deg=0.02"]
-    full, part = tmp_path / "full", tmp_path / "part"
+    part = tmp_path / "part"
     m = str(tmp_path / "sharp.yaml")
-    assert main(["simulate", m, "--out", str(full), "--quiet", *extra]) == 0
-    args = ["simulate", m, "--out", str(part), "--quiet", "--trials", str(stop_after), *extra]
+    args = ["simulate", m, "--out", str(part), "--quiet", "--trials", str(stop_after), *NOISY]
     assert main(args) == 0
     run = RunFolder.open(part)
     run.meta["target_trials"] = 14
     run.set_status("interrupted")
     assert main(["resume", str(part), "--quiet"]) == 0
-    a, _ = RunFolder.open(full).load_state()
+    a, _ = RunFolder.open(noisy_full_run).load_state()
     b, _ = RunFolder.open(part).load_state()
     np.testing.assert_array_equal(a.s, b.s)
     assert a.norms == b.norms and a.law_terms == b.law_terms and a.term_gains == b.term_gains
