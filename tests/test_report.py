@@ -33,20 +33,46 @@ def run_copy(tmp_path):
     return dst
 
 
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """The design-1 run's report, written once by ``gcs-ilc report RUN`` (in-process) to its
+    default path beside a copy of the run, for the tests that only read it (rendering the eight
+    figures is most of a report's cost). The copy's tree hash is taken before and after."""
+    run = tmp_path_factory.mktemp("rendered") / "short-design1"
+    shutil.copytree(RUN_D1, run)
+    before = tree_hash(run)
+    code, printed = _cli_report(run)
+    return {"run": run, "code": code, "printed": printed, "before": before, "after": tree_hash(run)}
+
+
+def _cli_report(run: Path) -> tuple[int, str]:
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["report", str(run)])
+    return code, buf.getvalue()
+
+
+def _report_text(rendered) -> str:
+    return (rendered["run"].parent / "short-design1.report.html").read_text()
+
+
 def images(text: str) -> list[str]:
     return re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([^"]+)"', text)
 
 
-def test_default_path_is_beside_the_run_folder_and_the_folder_is_untouched(run_copy):
-    before = tree_hash(run_copy)
-    out = report.write_report(run_copy)
-    assert out == run_copy.resolve().with_name("short-design1.report.html")
+def test_default_path_is_beside_the_run_folder_and_the_folder_is_untouched(rendered):
+    out = rendered["run"].resolve().with_name("short-design1.report.html")
+    assert rendered["code"] == 0 and Path(rendered["printed"].strip()).resolve() == out
     assert out.is_file()
-    assert tree_hash(run_copy) == before
+    assert rendered["after"] == rendered["before"]
+    assert report.default_report_path(rendered["run"]).resolve() == out  # what write_report uses
 
 
-def test_report_is_self_contained_with_every_figure(run_copy, tmp_path):
-    text = report.write_report(run_copy, tmp_path / "r.html").read_text()
+def test_report_is_self_contained_with_every_figure(rendered):
+    text = _report_text(rendered)
     imgs = images(text)
     assert [alt for alt, _ in imgs] == list(plots.RUN_FIGURES) + list(plots.BODE_FIGURES)
     for _, data in imgs:
@@ -57,9 +83,9 @@ def test_report_is_self_contained_with_every_figure(run_copy, tmp_path):
     assert "http://" not in text and "https://" not in text
 
 
-def test_report_has_the_trial_table_mission_and_checks(run_copy, tmp_path):
-    text = report.write_report(run_copy, tmp_path / "r.html").read_text()
-    trials = RunFolder.open(run_copy).trials()
+def test_report_has_the_trial_table_mission_and_checks(rendered):
+    text = _report_text(rendered)
+    trials = RunFolder.open(rendered["run"]).trials()
     table = text.split('<table id="trials">')[1].split("</table>")[0]
     rows = re.findall(r"<tr[^>]*>(.*?)</tr>", table.split("<tbody>")[1], re.S)
     assert len(rows) == len(trials) == 8
@@ -118,9 +144,18 @@ def test_report_inside_the_run_folder_is_refused(run_copy):
     assert tree_hash(run_copy) == before
 
 
-def test_cli_report(run_copy, capsys):
-    assert main(["report", str(run_copy)]) == 0
-    assert Path(capsys.readouterr().out.strip()).name == "short-design1.report.html"
+def test_cli_report(rendered):
+    assert rendered["code"] == 0
+    assert Path(rendered["printed"].strip()).name == "short-design1.report.html"
+
+
+def test_report_to_a_given_path(run_copy, tmp_path, monkeypatch):
+    """``write_report(run, PATH)`` writes the rendered text to PATH and nowhere else (the
+    rendering itself is stubbed: the shared report above covers it)."""
+    monkeypatch.setattr(report, "render_report", lambda run_dir: f"<html>{Path(run_dir).name}")
+    out = report.write_report(run_copy, tmp_path / "sub" / "r.html")
+    assert out == tmp_path / "sub" / "r.html" and out.read_text() == "<html>short-design1"
+    assert not run_copy.with_name("short-design1.report.html").exists()
 
 
 # --- in a browser -------------------------------------------------------------------------
@@ -149,14 +184,14 @@ _PROBE = """<script>window.addEventListener("load", function () {
 _BROKEN = '<img alt="broken-control" src="data:image/png;base64,iVBORw0KGgoAAAAN">'
 
 
-def test_report_renders_in_headless_chromium(run_copy, tmp_path):
+def test_report_renders_in_headless_chromium(rendered, tmp_path):
     """Loads the report from disk (file://, no server) and reads back, after the load event,
     every image's natural size and the table rows. A deliberately broken image proves that the
     probe would see a figure that fails to decode."""
     chromium = _chromium()
     if chromium is None:
         pytest.skip("chromium not found (Debian package 'chromium'; .ci/run installs it)")
-    text = report.write_report(run_copy, tmp_path / "report.html").read_text()
+    text = _report_text(rendered)
     probe_page = tmp_path / "probe.html"
     probe_page.write_text(text.replace("</body>", _BROKEN + _PROBE + "</body>"))
     cmd = [
