@@ -269,12 +269,27 @@ def test_overlay_has_one_line_per_run_with_its_name():
     assert any("short-tilc" in s and "traditional ILC" in s for s in labels)
 
 
-def test_plot_runs_writes_pngs_of_readable_size_and_leaves_runs_alone(tmp_path, hashes_before):
-    out = tmp_path / "figs"
-    paths = plots.plot_runs([RUN_D1, RUN_TILC], out)
+@pytest.fixture(scope="module")
+def cli_plotted(tmp_path_factory, hashes_before):
+    """``gcs-ilc plot RUN_D1 RUN_TILC -o DIR`` (in-process) once: 13 figures, the most costly
+    thing in this file, shared by the tests that read them. Returns (exit code, printed, DIR)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("cli-plot") / "figs"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["plot", str(RUN_D1), str(RUN_TILC), "-o", str(out)])
+    return code, buf.getvalue(), out
+
+
+def test_plot_runs_writes_pngs_of_readable_size_and_leaves_runs_alone(cli_plotted, hashes_before):
+    code, printed, out = cli_plotted
+    assert code == 0
+    paths = [Path(p) for p in printed.split()]  # what plots.plot_runs returned, one per line
     expected = {out / r.name / f"{s}.png" for r in (RUN_D1, RUN_TILC) for s in plots.RUN_FIGURES}
     expected.add(out / "error-norms-overlay.png")
-    assert set(paths) == expected
+    assert set(paths) == expected and len(paths) == len(expected)
     for p in paths:
         w, h = png_size(p)
         assert (w, h) == ((800, 720) if p.stem == "command" else (800, 480)), p
@@ -299,10 +314,12 @@ def test_output_inside_a_run_folder_is_refused(tmp_path):
     assert tree_hash(run) == before
 
 
-def test_cli_plot(tmp_path, capsys, hashes_before):
-    assert main(["plot", str(RUN_D1), "-o", str(tmp_path)]) == 0
-    printed = capsys.readouterr().out.split()
-    assert len(printed) == len(plots.RUN_FIGURES) and all(Path(p).is_file() for p in printed)
+def test_cli_plot(cli_plotted, hashes_before):
+    code, printed, _ = cli_plotted
+    assert code == 0
+    printed = printed.split()
+    assert len(printed) == 2 * len(plots.RUN_FIGURES) + 1  # two runs and their overlay
+    assert all(Path(p).is_file() for p in printed)
     assert tree_hash(RUN_D1) == hashes_before[RUN_D1]
 
 
@@ -358,12 +375,13 @@ def test_bode_operators_mark_the_missions_own_compensator():
 
 
 def test_design_bode_plots_and_check_plot(tmp_path, capsys):
-    m = load_mission(MISSIONS / "paper_scenario1.yaml")
-    paths = plots.design_bode_plots(m, tmp_path / "a")
-    assert [p.name for p in paths] == ["bode-P-Q-L.png", "bode-Lambda-Gamma-Omega.png"]
-    for p in paths:
-        assert png_size(p) == (800, 640)
+    """``check --plot DIR`` writes design_bode_plots' two figures (its only caller) and says so."""
     code = main(["check", str(MISSIONS / "paper_scenario1.yaml"), "--plot", str(tmp_path / "b")])
     assert code == 0
-    assert (tmp_path / "b" / "bode-P-Q-L.png").is_file()
-    assert "wrote" in capsys.readouterr().out
+    paths = [tmp_path / "b" / "bode-P-Q-L.png", tmp_path / "b" / "bode-Lambda-Gamma-Omega.png"]
+    out = capsys.readouterr().out
+    assert [ln for ln in out.splitlines() if ln.startswith("wrote ")] == [
+        f"wrote {p}" for p in paths
+    ]
+    for p in paths:
+        assert png_size(p) == (800, 640)
