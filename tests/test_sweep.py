@@ -15,8 +15,7 @@ from gcs_ilc.sweep import grid_points, parse_grid
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO2 = ROOT / "missions" / "paper_scenario2.yaml"
-# two designs by two seeds: the least grid with a spread over seeds within each design
-GRID = ["--grid", "ilc.compensator.design=1,2", "--grid", "sitl.seed=1..2"]
+GRID = ["--grid", "ilc.compensator.design=1,2", "--grid", "sitl.seed=1..3"]
 FEW = ["--trials", "5", "--set", "sitl.noise_frozen=false", "--set", "ilc.convergence=plateau"]
 
 
@@ -67,7 +66,7 @@ def test_the_same_grid_gives_the_same_tables_at_any_jobs(sweeps):
         assert _read(sweeps[1] / name) == _read(sweeps[2] / name)
     rows = _read(sweeps[2] / "sweep.csv")
     assert rows[0][:3] == ["index", "ilc.compensator.design", "sitl.seed"]
-    assert [r[1:3] for r in rows[1:]] == [[d, s] for d in "12" for s in "12"]
+    assert [r[1:3] for r in rows[1:]] == [[d, s] for d in "12" for s in "123"]
     assert (sweeps[2] / "error-norms-overlay.png").stat().st_size > 10_000
 
 
@@ -100,7 +99,7 @@ def test_summary_spread_is_over_the_seeds(sweeps):
     for design in "12":
         finals = np.array([float(r[3]) for r in rows if r[1] == design])
         s = summary[design]
-        assert int(s[1]) == 2
+        assert int(s[1]) == 3
         assert float(s[3]) == pytest.approx(np.median(finals), rel=1e-12)
         assert float(s[5]) == pytest.approx(np.std(finals, ddof=1), rel=1e-12)
         assert float(s[5]) > 0  # fresh noise: the seeds differ
