@@ -139,3 +139,21 @@ def test_points_that_differ_only_in_seed_or_noise_share_one_design():
     assert key("sitl.noise_std_deg=0.1", "sitl.noise_frozen=false") == base
     assert key("ilc.compensator.design=2") != base
     assert key("model.den=[0.9829, -1.775, 0.8041]") != base
+
+
+def test_workers_run_one_blas_thread_each_and_the_parent_keeps_its_own(monkeypatch):
+    """N workers on N cores: each worker's BLAS/OpenMP pools have one thread (the variables
+    are set in the worker before numpy loads, or threadpoolctl limits it there); the parent's
+    environment is as it was."""
+    from gcs_ilc.sweep import THREAD_VARS, worker_pool, worker_threads
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "7")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with worker_pool(2) as pool:
+        seen = [pool.submit(worker_threads).result() for _ in range(4)]
+    for s in seen:
+        assert all(s[var] == "1" for var in THREAD_VARS)
+        assert all(n == 1 for n in s.get("pools", []))
+    import os
+
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "OMP_NUM_THREADS" not in os.environ
