@@ -1,6 +1,6 @@
 """The matrix-free finite-trial check against dense linear algebra, and its speed.
 
-    python benchmarks/learning.py [--repeat 3]
+    python benchmarks/learning.py [--repeat 3] [--quick]
 
 Prints a Markdown table (pasted into BENCHMARKS.md): for the default mission's filters (eq. (20),
 zero-phase Butterworth Q at 0.6 Hz with the hold and zero edge rules, exact one-step-lead
@@ -63,7 +63,10 @@ def timed(fn, repeat):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="one repeat")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.repeat = 1
     rows = []
     x = np.random.default_rng(0).standard_normal(100_000)
     for name, Pp, Q, L in cases():
@@ -89,15 +92,17 @@ def main(argv=None) -> int:
     print(
         "| finite-trial map M = Q(1 - LP) | ρ (N = 2000) | LAPACK on M | LAPACK reference "
         "(D M D^-1 at r = 0.92 vs 0.93) | ρ vs reference | 2-norm vs LAPACK | N = 2000 | "
-        "N = 10^4 | N = 10^5 (ρ) | one M.apply, N = 10^5 |"
+        "N = 10^4 | N = 10^5 (ρ) | ||M||_2 at N = 10^5 [upper], how | one M.apply, N = 10^5 |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t_apply in rows:
         print(
             f"| {name} | {free.spectral_radius:.10f} | {dense.spectral_radius:.10f} | "
             f"{ref:.10f} ({agree}) | {d_rho:.1e} | {d_norm:.1e} | {t2k:.2f} s | "
             f"{big[10_000][1]:.2f} s | {big[100_000][1]:.2f} s "
-            f"({big[100_000][0].spectral_radius:.10f}) | {t_apply * 1e3:.0f} ms |"
+            f"({big[100_000][0].spectral_radius:.10f}) | {big[100_000][0].norm_2:.10f} "
+            f"[{big[100_000][0].norm_2_upper:.10f}], {big[100_000][0].norm_2_method} | "
+            f"{t_apply * 1e3:.0f} ms |"
         )
     return 0
 

@@ -3,6 +3,8 @@
     python benchmarks/run.py [--quick] [--only NAME ...] [--no-write]
 
 Runs, each as its own process: update.py (one Algorithm 1 update, N = 10^3 ... 10^6),
+learning.py (the finite-trial check, spectral radius and 2-norm, against LAPACK at N = 2000 and
+timed to N = 10^5),
 campaign.py (lockstep campaign throughput per personality, transport and backend),
 realtime.py (stream jitter and alignment at 10 and 50 Hz), upload.py (600-sample upload at
 0 / 10 % loss) and startup.py (--help, imports, time to the first trial). Each prints a
@@ -27,7 +29,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "BENCHMARKS.md"
-BENCHES = ("update", "campaign", "realtime", "upload", "startup")
+BENCHES = ("update", "learning", "campaign", "realtime", "upload", "startup")
 
 
 def machine() -> str:

@@ -15,7 +15,7 @@ from math import comb
 
 import numpy as np
 from scipy import signal
-from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, gmres
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh, gmres
 
 from gcs_ilc.errors import FilterError
 
@@ -248,10 +248,24 @@ def band_checks(
 
 @dataclass(frozen=True)
 class FiniteTrialCheck:
+    """ρ(M) and ||M||_2 of the N-sample map M = Q(1 - LP).
+
+    ρ < 1: the learning signal converges on this trial length. ||M||_2 < 1 in addition: it
+    converges monotonically, ||s_{j+1} - s*|| <= ||M||_2 ||s_j - s*|| from any start.
+    ``norm_2`` is the finite trial's largest singular value itself, not a bound on it (see
+    :func:`structured_norm_2`); ``norm_2_method`` says how it was obtained."""
+
     n_samples: int
     spectral_radius: float
     norm_2: float
     solver_converged: bool = True  # the eigenvalue solver met its tolerance
+    norm_2_method: str = "dense"
+    norm_2_upper: float = float("nan")  # what ||M||_2 is judged by; NaN: not known
+
+    @property
+    def monotone(self) -> bool:
+        """||M||_2 < 1 (by ``norm_2_upper``): the learning signal converges monotonically."""
+        return bool(self.norm_2_upper < 1.0)
 
     @property
     def converges(self) -> bool:
@@ -461,8 +475,9 @@ def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
 
 
 def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
-    """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP), matrix-free for any N.
-    With ρ(M) >= 1 the learning diverges on this trial length whatever (5) says."""
+    """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP), matrix-free for any N
+    (about 1 s at N = 10^5, BENCHMARKS.md). With ρ(M) >= 1 the learning diverges on this trial
+    length whatever (5) says; the 2-norm is :func:`structured_norm_2`'s."""
     op = iteration_operator(P, Q, L, n_samples)
     if P.is_causal and Q.is_causal and L.is_causal:
         # lower-triangular Toeplitz: every eigenvalue is the diagonal M[0, 0]. (A Krylov method
@@ -476,14 +491,162 @@ def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
             converged = True
         else:  # no cluster at the top (the nominal model: M is its end corrections only)
             rho, converged = spectral_radius(op)
-    return FiniteTrialCheck(n_samples, rho, operator_norm_2(op), converged)
+    norm, upper, method = structured_norm_2(Q * (1.0 - L * P), n_samples, op)
+    return FiniteTrialCheck(n_samples, rho, norm, converged, method, upper)
+
+
+# --- the 2-norm from the Toeplitz structure -----------------------------------------------
+NORM_DENSE_SAMPLES = 600
+"""Up to this trial length ||M||_2 is LAPACK's largest singular value of the lifted M."""
+NORM_TRIALS = (300, 600)
+"""The short trials whose dense singular values give ||M||_2 of a long one."""
+
+
+def symbol_peak(F: Filter, points: int = 4096) -> tuple[float, float, float]:
+    """(w*, |f(e^jw*)|^2, d^2/dw^2 |f|^2 at w*) for the largest |f| on the unit circle of F's
+    Toeplitz part (:func:`symbol`): a grid, then Newton on d|f|^2/dw = 0. ||f||_inf = sqrt of
+    the second value (the H-infinity norm of the symbol)."""
+
+    def derivs(w):
+        z = np.exp(1j * np.asarray(w, dtype=float))
+        f0, f1, f2 = symbol(F, z)
+        fw = 1j * z * f1  # d f / d w on the circle
+        fww = -(z**2) * f2 - z * f1
+        a0 = np.abs(f0) ** 2
+        a1 = 2.0 * np.real(fw * np.conj(f0))
+        a2 = 2.0 * np.real(fww * np.conj(f0)) + 2.0 * np.abs(fw) ** 2
+        return a0, a1, a2
+
+    w = np.linspace(0.0, np.pi, points + 1)
+    a0 = derivs(w)[0]
+    i = int(np.argmax(a0))
+    wc = float(w[i])
+    if 0 < i < points:  # an interior peak: refine (at 0 or pi the symbol is even: a' = 0)
+        for _ in range(30):
+            _, a1, a2 = derivs(wc)
+            if not a2 < 0:
+                break
+            step = float(a1 / a2)
+            wc = min(max(wc - step, w[i - 1]), w[i + 1])
+            if abs(step) < 1e-15:
+                break
+    a0, _, a2 = derivs(wc)
+    return wc, float(a0), float(a2)
+
+
+def _top_singular_value(F: Filter, n: int) -> float:
+    """LAPACK-grade largest singular value of F's lifted N x N matrix (ARPACK on the dense
+    Gram matrix to 1e-15; LAPACK's full SVD for short trials)."""
+    A = F.lifted(n)
+    if n <= 200:
+        return float(np.linalg.norm(A, 2))
+    G = A.T @ A
+    v0 = _start_vector(n)
+    val = eigsh(G, k=1, which="LA", tol=1e-15, v0=v0, ncv=min(n - 1, 40), maxiter=100 * n)
+    return float(np.sqrt(max(val[0][0], 0.0)))
+
+
+def _lanczos_top(matvec, v0: np.ndarray, steps: int, tol: float = 1e-13, enough=None) -> float:
+    """The largest Ritz value of the symmetric ``matvec`` on the Krylov space of ``v0``
+    (Lanczos, full reorthogonalisation): never above the largest eigenvalue. Stops early at a
+    converged residual or once the value reaches ``enough``."""
+    n = v0.size
+    m = min(steps, n)
+    V = np.zeros((m, n))
+    T = np.zeros((m, m))
+    V[0] = v0 / np.linalg.norm(v0)
+    top = 0.0
+    for j in range(m):
+        w = np.asarray(matvec(V[j]), dtype=float).ravel()
+        for _twice in range(2):
+            c = V[: j + 1] @ w
+            w = w - c @ V[: j + 1]
+            T[: j + 1, j] += c
+        Tj = T[: j + 1, : j + 1]
+        vals, vecs = np.linalg.eigh(0.5 * (Tj + Tj.T))
+        top = float(vals[-1])
+        h = float(np.linalg.norm(w))
+        if h * abs(vecs[-1, -1]) <= tol * max(abs(top), np.finfo(float).tiny) or j + 1 == m:
+            break
+        if enough is not None and top >= enough:
+            break
+        T[j + 1, j] = h
+        V[j + 1] = w / h
+    return top
+
+
+CLUSTER_LANCZOS_STEPS = 30
+CLUSTER_BRACKET = 1e-7
+"""Lanczos on a cluster stops once its value is within this (relative) of ||f||_inf above it."""
+
+
+def structured_norm_2(F: Filter, n_samples: int, op: LinearOperator | None = None):
+    """(||F||_2, upper, method) on an N-sample trial for a filter whose lifted matrix is
+    Toeplitz (symbol f) plus corrections at the trial's ends, such as M = Q(1 - LP).
+
+    What it gives: ``||F||_2`` is the finite trial's largest singular value itself (or a value
+    just below it), not a bound from the frequency response. The symbol's H-infinity norm
+    ||f||_inf bounds ||F||_2 only for a lower-triangular Toeplitz matrix (every filter causal,
+    zero initial state); a zero-phase Q's edge rule or L's lead add end corrections that lift
+    ||F||_2 above it (M on the nominal model of eq. (20): ||f||_inf = 0 but ||M||_2 = 0.0943;
+    scenario 2's mismatch with the hold edge: ||f||_inf = 0.3278, ||M||_2 = 0.3527). ``upper``
+    is the value to judge monotone convergence by (||M||_2 < 1), NaN where none is known.
+
+    * N <= NORM_DENSE_SAMPLES: LAPACK-grade on the lifted matrix ("dense"; upper = value).
+    * Otherwise the dense top singular value s(n) at the NORM_TRIALS lengths decides:
+      - s(n) above ||f||_inf and equal at both lengths to 1e-12 ("end mode"): the singular
+        vector sits at an end of the trial and decays exponentially into it, so every longer
+        trial has the same value, to about 1e-15 (upper = value).
+      - s(n) at or below ||f||_inf ("cluster end"): the top is the end of the singular
+        values' cluster, which approaches ||f||_inf from below as 1/N^2 (Böttcher &
+        Silbermann, *Introduction to large truncated Toeplitz matrices*, 1999): the value is
+        the largest Ritz value of Lanczos on F^T F from the cluster's own shape (sin(πt/N)
+        times cos and sin of w* t, the symbol's peak), a true lower bound of ||F||_2, within
+        2e-8 of LAPACK at N = 2000 and 3e-6 at N = 1200; upper = ||f||_inf (not a theorem for
+        maps with end corrections: the short trials show the cluster below it).
+    * Lanczos on F^T F from a random start (:func:`operator_norm_2`) where neither applies
+      (a lower estimate; upper NaN).
+    """
+    n = int(n_samples)
+    if n <= NORM_DENSE_SAMPLES:
+        v = _top_singular_value(F, n)
+        return v, v, "dense"
+    a, b = (_top_singular_value(F, ns) for ns in NORM_TRIALS)
+    wc, peak, _curv = symbol_peak(F)
+    hinf = float(np.sqrt(peak))
+    if b > hinf * (1 + 1e-9) and abs(a - b) <= 1e-12 * b:
+        return b, b, "end mode"
+    if op is None:
+        op = _filter_operator(F, n)
+    gram = lambda x: op.rmatvec(op.matvec(x))  # noqa: E731
+    if b <= hinf * (1 + 1e-9):
+        t = np.arange(n, dtype=float)
+        env = np.sin(np.pi * (t + 1.0) / (n + 1.0))
+        enough = (peak * (1.0 - CLUSTER_BRACKET) ** 2) if peak > 0 else None
+        starts = [np.cos(wc * t)] + ([np.sin(wc * t)] if wc > 0 else [])
+        top = 0.0
+        for s in starts:
+            top = max(top, _lanczos_top(gram, env * s, CLUSTER_LANCZOS_STEPS, enough=enough))
+        return float(np.sqrt(max(top, 0.0))), hinf, "cluster end"
+    return operator_norm_2(op), float("nan"), "Lanczos"
+
+
+def _filter_operator(F: Filter, n: int) -> LinearOperator:
+    def mv(x):
+        return F.apply(np.asarray(x, dtype=float))
+
+    def rmv(y):
+        return F.adjoint(np.asarray(y, dtype=float))
+
+    return LinearOperator((n, n), matvec=mv, rmatvec=rmv, dtype=float)
 
 
 def finite_trial_check_dense(P, Q, L, n_samples: int) -> FiniteTrialCheck:
     """The same from the N x N matrix (O(N^2) memory, O(N^3) time): the reference in tests."""
     m = iteration_matrix(P, Q, L, n_samples)
     rho = float(np.max(np.abs(np.linalg.eigvals(m))))
-    return FiniteTrialCheck(n_samples, rho, float(np.linalg.norm(m, 2)))
+    norm = float(np.linalg.norm(m, 2))
+    return FiniteTrialCheck(n_samples, rho, norm, norm_2_upper=norm)
 
 
 def fixed_point_errors(
@@ -566,6 +729,8 @@ __all__ = [
     "invertible_zero",
     "iteration_operator",
     "operator_norm_2",
+    "structured_norm_2",
+    "symbol_peak",
     "spectral_radius",
     "gamma_freqresp",
     "gamma_lifted",

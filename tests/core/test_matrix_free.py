@@ -21,6 +21,8 @@ from gcs_ilc.core.design import (
     fixed_point_errors,
     inverse_l,
     invertible_zero,
+    structured_norm_2,
+    symbol_peak,
     table1_compensator,
 )
 from gcs_ilc.core.filters import EDGE_RULES, TransferFunction
@@ -219,3 +221,75 @@ def test_invertible_zero_rule(z, ok):
     assert invertible_zero(z) is ok
     if abs(z) < 1:
         assert (abs(1 - z) / (1 - abs(z)) <= NEAR_CIRCLE_RATIO) is ok
+
+
+# --- the 2-norm from the structure (structured_norm_2) ------------------------------------
+def _m(P, edge, model):
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True, edge=edge)
+    L = inverse_l(P if model == "nominal" else P_HAT)
+    return Q * (1.0 - L * P)
+
+
+def test_the_symbols_hinf_norm_is_no_bound_on_these_maps(P):
+    """Why the 2-norm is computed, not bounded by ||f||_inf: with the exact inverse the
+    symbol of M is 0, yet the trial's ends give ||M||_2 = 0.0943 (hold edge); under
+    scenario 2's mismatch the hold edge lifts it from ||f||_inf = 0.3278 to 0.3527."""
+    M = _m(P, "hold", "nominal")
+    assert np.sqrt(symbol_peak(M)[1]) < 1e-12
+    assert np.linalg.norm(M.lifted(300), 2) == pytest.approx(0.0943456803, rel=1e-9)
+    Mm = _m(P, "hold", "mismatch")
+    assert np.sqrt(symbol_peak(Mm)[1]) == pytest.approx(0.3277825905, rel=1e-9)
+    assert np.linalg.norm(Mm.lifted(300), 2) == pytest.approx(0.3527480922, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "edge, model", [("hold", "nominal"), ("odd", "nominal"), ("hold", "mismatch")]
+)
+def test_end_mode_norm_of_a_long_trial_equals_dense(edge, model, P):
+    """A top singular vector at an end of the trial: N = 900 equals LAPACK to 1e-12."""
+    M = _m(P, edge, model)
+    value, upper, method = structured_norm_2(M, 900)
+    assert method == "end mode" and upper == value
+    assert value == pytest.approx(np.linalg.norm(M.lifted(900), 2), rel=1e-12)
+
+
+def test_cluster_norm_is_a_tight_lower_value_under_its_upper(P):
+    """The zero edge under mismatch: the top is the cluster's end below ||f||_inf; the value
+    is a Ritz value (never above LAPACK's), within 2e-6 of it at N = 1000, and LAPACK's is
+    below the upper value."""
+    M = _m(P, "zero", "mismatch")
+    value, upper, method = structured_norm_2(M, 1000)
+    dense = np.linalg.norm(M.lifted(1000), 2)
+    assert method == "cluster end"
+    assert value <= dense * (1 + 1e-13) and dense <= upper
+    assert (dense - value) / dense < 2e-6
+
+
+def test_finite_trial_check_says_whether_the_learning_is_monotone(P):
+    ok = finite_trial_check(P, butterworth_q(0.6, 2, TS, True, "hold"), inverse_l(P), 700)
+    assert ok.monotone and ok.norm_2_method == "end mode"
+    bad = finite_trial_check(P, butterworth_q(0.6, 2, TS, True, "odd"), inverse_l(P), 700)
+    assert bad.norm_2 == pytest.approx(2.45006142308, rel=1e-11) and not bad.monotone
+
+
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(
+    edge=st.sampled_from(EDGE_RULES),
+    scale=st.floats(0.7, 1.3),
+    n=st.integers(601, 720),
+)
+def test_structured_norm_is_never_above_dense_and_its_upper_never_below(edge, scale, n, P):
+    """Property, for a model of eq. (20) with its gain off by ``scale``: the value is at most
+    LAPACK's largest singular value (to rounding) and the upper value at least it; where the
+    method is an end mode both equal it to 1e-11."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True, edge=edge)
+    L = inverse_l(TransferFunction(np.asarray(P.num) * scale, P.den))
+    M = Q * (1.0 - L * P)
+    value, upper, method = structured_norm_2(M, n)
+    dense = float(np.linalg.norm(M.lifted(n), 2))
+    if method == "Lanczos":
+        assert value <= dense * (1 + 1e-10)
+        return
+    assert value <= dense * (1 + 1e-11) and dense <= upper * (1 + 1e-11)
+    if method == "end mode":
+        assert value == pytest.approx(dense, rel=1e-11)
