@@ -144,7 +144,7 @@ def band_uncertainty(model: idf.OeModel, sample_time_s: float, band_hz: float):
 def format_identification(ident, labels, sample_time_s: float, band_hz: float) -> list[str]:
     m = ident.model
     na, nb, nk = m.orders
-    lines = [f"data: {len(labels)} trial(s) ({compact(labels)}), {m.n_samples} samples reported"]
+    lines = [f"data: {len(labels)} trial(s) ({compact(labels)}), {used_text(ident, sample_time_s)}"]
     if len(ident.scores) > 1:
         lines.append(
             f"order selection: fitted without {ident.held_out}, scored on it "
@@ -191,6 +191,19 @@ def format_identification(ident, labels, sample_time_s: float, band_hz: float) -
     for f, mag, two_sd, ph in frequency_table(m, sample_time_s, band_hz):
         lines.append(f"   {f:6.3g}   {mag:9.5g}   {two_sd:8.2g}   {ph:9.4g}")
     return lines
+
+
+def used_text(ident, sample_time_s: float) -> str:
+    """How many reported samples the fit used, and why any were left out."""
+    used = ident.model.n_samples
+    out = getattr(ident, "excluded_samples", 0)
+    if not out:
+        return f"{used} samples reported, all used"
+    rate = ident.saturation_rate_deg_per_sample / sample_time_s
+    return (
+        f"{used + out} samples reported, {used} used ({out} left out: in or after rate "
+        f"saturation, where the linear response is faster than {rate:.3g} deg/s)"
+    )
 
 
 def linearity_lines(ident, sample_time_s: float, labels=None) -> list[str]:
@@ -269,6 +282,10 @@ def identification_doc(ident, labels, sample_time_s: float, band_hz: float, sour
         "covariance": np.asarray(m.covariance).tolist(),
         "noise_std_deg": m.noise_std_deg,
         "n_samples": m.n_samples,
+        "excluded_samples": ident.excluded_samples,
+        "saturation_rate_deg_s": None
+        if ident.saturation_rate_deg_per_sample is None
+        else ident.saturation_rate_deg_per_sample / sample_time_s,
         "data": labels,
         "held_out": ident.held_out,
         "held_out_fit_percent": ident.held_out_fit_percent,

@@ -56,6 +56,7 @@ __all__ = [
     "residual_tests",
     "LinearRange",
     "linear_range",
+    "saturated_masks",
 ]
 
 # tests reject at this level (a 1 % chance of calling white noise coloured)
@@ -614,6 +615,8 @@ class Identification:
     tests: ResidualTests | None = None  # of the final model's residuals
     band_inflation: float = 1.0  # the covariance is the white-noise one times this
     linear: LinearRange | None = None
+    excluded_samples: int = 0  # reported samples left out: in or after rate saturation
+    saturation_rate_deg_per_sample: float | None = None  # the rate above which they were
 
 
 def candidate_orders(max_na: int = 3, max_nb: int = 2, max_nk: int = 2) -> list[tuple]:
@@ -633,13 +636,16 @@ def _holdout(data):
     if len(data) >= 2:
         return data[:-1], data[-1:], f"the last of {len(data)} trials"
     (d,) = data
-    split = (2 * d.u_deg.size) // 3
+    idx = np.flatnonzero(d.used)  # the last third of the samples used (all, unless masked)
+    split = int(idx[(2 * idx.size) // 3]) if idx.size else (2 * d.u_deg.size) // 3
+    if idx.size == d.u_deg.size:
+        split = (2 * d.u_deg.size) // 3
     early = np.arange(d.u_deg.size) < split
     base = d.used
     return (
         [TrialData(d.u_deg, d.y_deg, base & early)],
         [TrialData(d.u_deg, d.y_deg, base & ~early)],
-        f"samples {split}-{d.u_deg.size - 1} of the only trial",
+        f"samples {split}-{int(idx[-1]) if idx.size else d.u_deg.size - 1} of the only trial",
     )
 
 
@@ -652,7 +658,39 @@ def _rms(model, data) -> float:
     return float(np.sqrt(np.mean(e**2))) if np.all(np.isfinite(e)) else np.inf
 
 
-def identify(data, orders=None, candidates=None, tolerance: float | None = None) -> Identification:
+def saturated_masks(data, linear: LinearRange) -> tuple[list, float] | None:
+    """Where the linear range ends in rate saturation: each trial's data with every sample
+    from the first one whose linear response (the linear stretch's model, simulated from
+    rest) is faster than the rate the model was seen to hold at, to the trial's end, left
+    out (after it the zero-state response is no longer the vehicle's). The rate is the smaller
+    of :class:`LinearRange`'s verified model rate and the vehicle's rate at the departure.
+    None when the linear model holds everywhere or no stretch of it was found."""
+    if linear is None or linear.holds_everywhere or linear.model is None:
+        return None
+    if linear.departure is None:
+        return None
+    limit = linear.rate_ok_deg_per_sample
+    v = linear.vehicle_rate_at_departure_deg_per_sample
+    if v is not None and np.isfinite(v):
+        limit = min(limit, v)
+    out = []
+    for d in data:
+        yhat = simulate(linear.model.num, linear.model.den, d.u_deg)
+        fast = np.abs(np.diff(yhat, prepend=0.0)) > limit
+        keep = np.ones(d.u_deg.size, dtype=bool)
+        if fast.any():
+            keep[int(np.argmax(fast)) :] = False
+        out.append(TrialData(d.u_deg, d.y_deg, d.used & keep))
+    return out, float(limit)
+
+
+def identify(
+    data,
+    orders=None,
+    candidates=None,
+    tolerance: float | None = None,
+    exclude_saturated: bool = True,
+) -> Identification:
     """Fit an OE model to ``data`` (TrialData list). With ``orders`` given, that order;
     otherwise every candidate (default :func:`candidate_orders`) is fitted on the estimation
     part and scored on the held-out part, and the fewest parameters (then the best score)
@@ -660,7 +698,12 @@ def identify(data, orders=None, candidates=None, tolerance: float | None = None)
     The default tolerance, sqrt(2 / N_held_out), is two standard errors of an RMS estimated
     from N_held_out samples: a smaller gain of a larger model is what noise alone gives it.
     (Plus 1e-6 of the held-out output's RMS, for noise-free data.) The chosen order is then
-    refitted on all the data."""
+    refitted on all the data.
+
+    ``exclude_saturated``: where the linear range ends in rate saturation
+    (:func:`saturated_masks`), the fit is made again without the saturated samples (and those
+    after them in each trial); ``excluded_samples`` says how many were left out, and
+    ``linear`` stays the first fit's finding of where the model stops."""
     data = [d for d in data if np.count_nonzero(d.used)]
     if not data:
         raise IdentificationError("no reported samples to identify from")
@@ -707,6 +750,23 @@ def identify(data, orders=None, candidates=None, tolerance: float | None = None)
         inflation = hac_inflation(final, data)
         final = replace(final, covariance=inflation * final.covariance)
     linear = linear_range(final, data, candidates=tried if orders is None else None, tests=tests)
+    masked = saturated_masks(data, linear) if exclude_saturated else None
+    if masked is not None:
+        kept, limit = masked
+        n_all = sum(int(np.count_nonzero(d.used)) for d in data)
+        n_kept = sum(int(np.count_nonzero(d.used)) for d in kept)
+        if n_kept >= 2 * PREFIX_MIN_SAMPLES and n_kept < n_all:
+            try:
+                sub = identify(kept, orders, candidates, tolerance, exclude_saturated=False)
+            except IdentificationError:
+                sub = None
+            if sub is not None:
+                return replace(
+                    sub,
+                    linear=linear,
+                    excluded_samples=n_all - n_kept,
+                    saturation_rate_deg_per_sample=limit,
+                )
     return Identification(
         model=final,
         scores=tuple(scores),

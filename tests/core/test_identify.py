@@ -230,7 +230,7 @@ def test_a_rate_limit_is_found_where_the_linear_model_stops(limit, seed):
     limit at 0.8 deg per sample the prefix before it gives eq. (20) back within 1 % over the
     band."""
     d = rate_limited_trial(limit, seed=seed)
-    ident = identify([d])
+    ident = identify([d], exclude_saturated=False)  # the fit over all the data
     assert not ident.tests.passed
     assert ident.band_inflation > 4.0
     lin = ident.linear
@@ -250,8 +250,34 @@ def test_the_band_widens_with_the_nonlinearity():
     """The white-noise band of the linear fit to rate-limited data understates its error; the
     reported band is wider by the inflation factor exactly."""
     d = rate_limited_trial(0.4)
-    ident = identify([d])
+    ident = identify([d], exclude_saturated=False)
     white = oe_fit([d], ident.model.orders)
     wide = freqresp_band(ident.model, BAND_W)[1]
     narrow = freqresp_band(white, BAND_W)[1]
     np.testing.assert_allclose(wide / narrow, np.sqrt(ident.band_inflation), rtol=1e-3)
+
+
+@pytest.mark.parametrize("limit, seed", [(0.8, 0), (0.8, 1)])
+def test_saturated_samples_are_left_out_of_the_fit(limit, seed):
+    """Rate-limited data: the fit leaves out every sample from where the linear response
+    first outruns the rate the linear model held at, says how many, and recovers eq. (20)
+    over the band within 1 % (the fit over all the data misses it by more), with white
+    residuals and the band not widened."""
+    d = rate_limited_trial(limit, seed=seed)
+    ident = identify([d])
+    every = identify([d], exclude_saturated=False)
+    assert ident.excluded_samples > 0
+    assert ident.model.n_samples + ident.excluded_samples == d.u_deg.size
+    assert ident.saturation_rate_deg_per_sample <= 1.15 * limit
+    assert ident.tests.passed and ident.band_inflation == 1.0
+    G_true = paper_plant().freqresp(BAND_W)
+
+    def worst(m):
+        return np.max(np.abs(m.freqresp(BAND_W) - G_true) / np.abs(G_true))
+
+    assert worst(ident.model) < 0.01 < worst(every.model)
+
+
+def test_linear_data_lose_no_sample():
+    ident = identify(scenario2_trials(0.02, 0))
+    assert ident.excluded_samples == 0 and ident.saturation_rate_deg_per_sample is None
