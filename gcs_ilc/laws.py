@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,10 +44,7 @@ def build_design(mission: Mission) -> Design:
         plant = _tf(mission.sitl.plant)
         q = mission.ilc.Q
         lspec = mission.ilc.L
-        if isinstance(lspec, InverseSpec):
-            L = design.inverse_l(model, lspec.gain, lspec.method)
-        else:
-            L = _tf(lspec)
+        L = _build_l(model, lspec)
         notes = ()
         if isinstance(q, LowpassSpec):
             edge = "hold" if q.edge == "auto" else q.edge
@@ -55,7 +53,9 @@ def build_design(mission: Mission) -> Design:
             )
             if q.zero_phase and mission.ilc.noise_robust:
                 if q.edge == "auto":
-                    Q, notes = _quietest_edge(mission, model, L, q)
+                    Q, notes = _quietest_edge(
+                        mission.model, lspec, q, mission.sample_time_s, mission.n_samples
+                    )
                 else:  # a written edge rule is the user's choice: kept, and said so
                     notes = (
                         f"noise_robust: Q edge rule {q.edge} as written (edge: auto would "
@@ -78,18 +78,30 @@ def build_design(mission: Mission) -> Design:
     return Design(model, plant, Q, L, Delta, kmn, label, notes)
 
 
-def _quietest_edge(mission: Mission, model, L, q: LowpassSpec):
+def _build_l(model: TransferFunction, lspec) -> Filter:
+    if isinstance(lspec, InverseSpec):
+        return design.inverse_l(model, lspec.gain, lspec.method)
+    return _tf(lspec)
+
+
+@functools.lru_cache(maxsize=64)
+def _quietest_edge(
+    model_spec: FilterSpec, lspec, q: LowpassSpec, sample_time_s: float, n: int
+) -> tuple[Filter, tuple]:
     """noise_robust with ``edge: auto``: the zero-phase edge rule whose finite-trial map
     converges and whose noise gain (learned noise per unit of measurement noise, on the nominal
-    model) is the smallest."""
-    n, skip = mission.n_samples, max(0, int(np.argmax(np.asarray(model.num) != 0.0)) - model.lead)
+    model) is the smallest. It depends on P̂, L, Q and N only, not on Δ: cached, so choosing a
+    compensator (which builds a design per candidate) judges the edges once, not per design."""
+    model = _tf(model_spec)
+    L = _build_l(model, lspec)
+    skip = max(0, int(np.argmax(np.asarray(model.num) != 0.0)) - model.lead)
     gains = {}
     for edge in ("hold", "zero", "even", "odd"):
-        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, edge)
+        Q = design.butterworth_q(q.cutoff_hz, q.order, sample_time_s, True, edge)
         if design.finite_trial_check(model, Q, L, n).converges:
             gains[edge] = (design.noise_gain(model, Q, L, n, skip), Q)
     if not gains:
-        Q = design.butterworth_q(q.cutoff_hz, q.order, mission.sample_time_s, True, "hold")
+        Q = design.butterworth_q(q.cutoff_hz, q.order, sample_time_s, True, "hold")
         return Q, ("noise_robust: no edge rule's finite-trial map converges; Q edge rule hold",)
     best = min(gains, key=lambda k: gains[k][0])
     listed = ", ".join(f"{k} {v[0]:.3g}" for k, v in gains.items())

@@ -139,3 +139,27 @@ def test_a_written_edge_rule_wins_over_noise_robust(capsys):
     assert build_design(load_mission(SCENARIO2, ["ilc.noise_robust=false"])).Q.edge == "hold"
     assert main(["check", str(SCENARIO2), "--set", "ilc.Q.lowpass.edge=hold"]) == 0
     assert "Q edge rule hold as written" in capsys.readouterr().out
+
+
+def test_the_edge_rule_is_judged_once_for_every_compensator_of_one_model(monkeypatch):
+    """Choosing a compensator builds a design per candidate; the noise-robust edge rule depends
+    on P̂, L, Q and N only, so it is judged once, and a design with another model is judged
+    anew (the cache never hands one model's edge rule to another)."""
+    from gcs_ilc.core import design as core_design
+    from gcs_ilc.laws import _quietest_edge
+
+    _quietest_edge.cache_clear()
+    calls = []
+    real = core_design.finite_trial_check
+    monkeypatch.setattr(
+        core_design, "finite_trial_check", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    first = build_design(load_mission(SCENARIO2))
+    judged = len(calls)
+    assert judged == 4  # the four edge rules
+    for number in (1, 2, 3, 4):
+        other = build_design(load_mission(SCENARIO2, [f"ilc.compensator={{design: {number}}}"]))
+        assert other.notes == first.notes and other.Q is first.Q
+    assert len(calls) == judged
+    slower = build_design(load_mission(SCENARIO2, ["model.den=[1.0, -0.9]"]))
+    assert len(calls) == 2 * judged and slower.notes != first.notes
