@@ -693,7 +693,7 @@ class PendingRun:
             file = pending_mission_file(self.path)
             try:
                 os.mkdir(file.parent, 0o700)
-            except FileExistsError:  # another live gcs-ilc's: use a fresh private folder
+            except FileExistsError:  # a live gcs-ilc's, or one without owner: use a fresh one
                 file = Path(tempfile.mkdtemp(prefix="gcs-ilc-pending-")) / "mission.yaml"
             (file.parent / PENDING_OWNER).write_text(f"{os.getpid()}\n")
             file.write_text(mission_to_yaml(self.mission))
