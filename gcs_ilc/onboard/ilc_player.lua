@@ -219,10 +219,13 @@ local function update()
   local problem = flight_problem()
   if problem then stop(problem); return update, IDLE_MS end
   local now = now_ms()
-  if now >= t0_ms + (k + 1) * trial.ts_ms then
+  local late = now - (t0_ms + k * trial.ts_ms)
+  -- half a sample late or more: the vehicle would fly the previous heading longer than this
+  -- one within the sample's interval, not the commanded sequence (the companion's rule)
+  if 2 * late >= trial.ts_ms then
     stop(R_LATE); return update, IDLE_MS
   end
-  if now >= t0_ms + k * trial.ts_ms then
+  if late >= 0 then
     local yaw = ahrs:get_yaw()
     if not command(k) then stop(R_REFUSED); return update, IDLE_MS end
     gcs:send_named_float("ilc_k", k)

@@ -142,6 +142,47 @@ def test_a_missed_deadline_stops_the_trial():
     assert [v for _, v in named(vehicle, "ilc_stop")] == [8.0]
 
 
+@pytest.mark.parametrize("lua", ["5.3", "5.4"])
+@pytest.mark.parametrize(
+    "ts_ms, late_ms, stops",
+    [(100, 49, False), (100, 50, True), (75, 37, False), (75, 38, True)],
+)
+def test_a_sample_half_a_sample_late_stops_the_trial_on_the_vehicle_clock(
+    lua, ts_ms, late_ms, stops
+):
+    """The companion's rule (LATE_LIMIT_SAMPLES = 0.5): a setpoint that would go out half a
+    sample late or more stops the trial (reason 8) and holds; less is flown, stamped late."""
+    vehicle = ScriptVehicle(time_ms=5000)
+    vehicle.upload(encode_trial(headings(), ts_ms / 1000.0, 7))
+    script = LuaScript(SCRIPT, vehicle, lua=lua)
+    start(vehicle, script, 7, 6050)
+    script.advance_to(6600)
+    ((t0, _),) = named(vehicle, "ilc_start")
+    k = len(vehicle.targets)  # the next sample, due at t0 + k * Ts > 6600
+    assert script.next_run_ms == t0 + k * ts_ms
+    vehicle.yaw_deg = -42.0
+    script.next_run_ms += late_ms  # the scheduler ran the script late (a busy CPU, a script)
+    script.advance_to(6000 + 40 * ts_ms)
+    times = [t for t, _, _ in vehicle.targets]
+    if not stops:
+        assert not named(vehicle, "ilc_stop") and named(vehicle, "ilc_done")
+        assert times[k] == t0 + k * ts_ms + late_ms  # sent late, stamped when sent
+        assert times[:k] + times[k + 1 :] == [t0 + j * ts_ms for j in range(31) if j != k]
+        return
+    assert named(vehicle, "ilc_stop") == [(t0 + k * ts_ms + late_ms, 8.0)]
+    assert [v for _, v in named(vehicle, "ilc_k")] == list(range(k))  # sample k never went out
+    hold_t, hold_pos, hold_yaw = vehicle.targets[-1]  # the hover point, the current heading
+    assert len(vehicle.targets) == k + 1 and hold_t == t0 + k * ts_ms + late_ms
+    assert hold_pos == (0.0, 0.0, -10.0) and hold_yaw == pytest.approx(-42.0, abs=1e-4)
+    assert any(f"stopped at sample {k}: missed" in text for _, _, text in vehicle.texts)
+    assert not named(vehicle, "ilc_done")
+    vehicle.named_floats.clear()
+    vehicle.params["SCR_USER2"] = 1.0  # the record says so too
+    script.advance_to(6000 + 50 * ts_ms)
+    got = {n: v for _, n, v in vehicle.named_floats}
+    assert got["ilc_n"] == float(k) and got["ilc_why"] == 8.0
+
+
 def test_the_emulation_removes_a_script_that_breaks_the_firmware_rules(tmp_path):
     bad = tmp_path / "bad.lua"
     bad.write_text("local function u() return u, -5 end\nreturn u, 10\n")
