@@ -44,6 +44,33 @@ class TrialRecord:
     stats: dict = field(default_factory=dict)
 
 
+def record_from(
+    heading_deg: np.ndarray,
+    vehicle_time_ms: np.ndarray,
+    reasons: list[str],
+    stats: dict,
+    flown: int,
+    n: int,
+    target_echo_deg: np.ndarray | None = None,
+    **more_stats,
+) -> TrialRecord:
+    """The record of a trial judged by ``reasons`` (appended to, joined into ``reason``): a
+    trial flown to sample ``flown`` of ``n`` with no other reason says it stopped there;
+    ``stats`` gets ``pilot_took_over`` (False unless set), then ``more_stats``."""
+    if flown < n and not reasons:
+        reasons.append(f"trial stopped at sample {flown} of {n}")
+    stats.setdefault("pilot_took_over", False)
+    stats.update(more_stats)
+    return TrialRecord(
+        heading_deg=heading_deg,
+        vehicle_time_ms=vehicle_time_ms,
+        valid=not reasons,
+        reason="; ".join(reasons),
+        target_echo_deg=target_echo_deg,
+        stats=stats,
+    )
+
+
 # (samples done, samples total[, heading_deg]): the MAVLink links add the latest heading the
 # vehicle reported (wrapped, deg; None before any), for the live status
 ProgressCallback = Callable[..., None]

@@ -30,7 +30,7 @@ import numpy as np
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link import wire
 from gcs_ilc.link.alignment import align_reports
-from gcs_ilc.link.base import TrialRecord
+from gcs_ilc.link.base import TrialRecord, record_from
 from gcs_ilc.link.mav import mavlink
 from gcs_ilc.onboard import protocol
 
@@ -359,16 +359,7 @@ class PlayerTransport:
                     comp,
                     len(out),
                     mavlink.MAV_FRAME_MISSION,
-                    it["command"],
-                    0,
-                    1,
-                    it["param1"],
-                    it["param2"],
-                    it["param3"],
-                    it["param4"],
-                    it["x"],
-                    it["y"],
-                    it["z"],
+                    *protocol.mission_item_fields(it),
                     mavlink.MAV_MISSION_TYPE_MISSION,
                 )
             )
@@ -697,15 +688,6 @@ class PlayerTransport:
             reasons.append(f"the {kind} player did not start the trial")
         if rec.started and not rec.ended and not reasons:
             reasons.append(f"the {kind} player did not report the end of the trial")
-        if flown < n and not reasons:
-            reasons.append(f"trial stopped at sample {flown} of {n}")
-        stats.setdefault("pilot_took_over", False)
-        stats["markers_seen"] = len(rec.command_ms)
-        return TrialRecord(
-            heading_deg=heading,
-            vehicle_time_ms=vtime,
-            valid=not reasons,
-            reason="; ".join(reasons),
-            target_echo_deg=None,
-            stats=stats,
+        return record_from(
+            heading, vtime, reasons, stats, flown, n, markers_seen=len(rec.command_ms)
         )

@@ -34,7 +34,7 @@ import numpy as np
 from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
 from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.alignment import align_reports
-from gcs_ilc.link.base import TrialRecord
+from gcs_ilc.link.base import TrialRecord, record_from
 
 CMD_REQUEST_MESSAGE = 512
 MSG_ATTITUDE = 30
@@ -403,19 +403,9 @@ class RealStream:
                 stats["hover_deviation_m_max"] = float(max(d))
         elif not reasons:
             reasons.append("no trial start on the vehicle clock")
-        if flown < n and not reasons:
-            reasons.append(f"trial stopped at sample {flown} of {n}")
-        stats.setdefault("pilot_took_over", False)
-        stats["autopilot"] = self.profile.name
+        more = {"autopilot": self.profile.name}
         if self.hover is not None:
-            stats["hover_north_m"] = self.hover.north_m
-            stats["hover_east_m"] = self.hover.east_m
-            stats["hover_down_m"] = self.hover.down_m
-        return TrialRecord(
-            heading_deg=heading,
-            vehicle_time_ms=vtime,
-            valid=not reasons,
-            reason="; ".join(reasons),
-            target_echo_deg=None,
-            stats=stats,
-        )
+            more["hover_north_m"] = self.hover.north_m
+            more["hover_east_m"] = self.hover.east_m
+            more["hover_down_m"] = self.hover.down_m
+        return record_from(heading, vtime, reasons, stats, flown, n, **more)

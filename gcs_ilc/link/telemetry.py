@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from gcs_ilc.link import wire
-from gcs_ilc.link.base import TrialRecord
+from gcs_ilc.link.base import TrialRecord, record_from
 from gcs_ilc.link.mav import (
     ECHO_TOL_DEG,
     mavlink,
@@ -139,17 +139,7 @@ def build_record(
                 f"{missing.size} of {n} samples missing (first at sample "
                 f"{missing[0]}, longest gap {longest})"
             )
-    if cut < n and not reasons:
-        reasons.append(f"trial stopped at sample {cut} of {n}")
-    stats.setdefault("pilot_took_over", False)
-    return TrialRecord(
-        heading_deg=heading,
-        vehicle_time_ms=vtime,
-        valid=not reasons,
-        reason="; ".join(reasons),
-        target_echo_deg=echo,
-        stats=stats,
-    )
+    return record_from(heading, vtime, reasons, stats, cut, n, target_echo_deg=echo)
 
 
 class TelemetryService:

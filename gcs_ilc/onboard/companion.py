@@ -32,6 +32,7 @@ from gcs_ilc.onboard.protocol import (
     PROTOCOL_VERSION,
     Trial,
     decode_trial,
+    mission_item_fields,
 )
 
 # PX4 custom_mode (src/modules/commander/px4_custom_mode.h): main << 16 | sub << 24
@@ -362,16 +363,7 @@ class Companion:
             msg.get_srcComponent(),
             msg.seq,
             2,
-            it["command"],
-            0,
-            1,
-            it["param1"],
-            it["param2"],
-            it["param3"],
-            it["param4"],
-            it["x"],
-            it["y"],
-            it["z"],
+            *mission_item_fields(it),
             0,
         )
 

@@ -96,6 +96,15 @@ def decode_trial(items: list[dict]) -> Trial:
     return Trial(int(trial_id), ts_ms, values)
 
 
+def mission_item_fields(it: dict) -> tuple:
+    """An item's MISSION_ITEM_INT fields from ``command`` to ``z`` in ``mission_item_int_send``
+    order: command, current 0, autocontinue 1, param1..param4, x, y, z."""
+    return (
+        it["command"], 0, 1, it["param1"], it["param2"], it["param3"], it["param4"],
+        it["x"], it["y"], it["z"],
+    )  # fmt: skip
+
+
 def _item(p1, p2, p3, p4) -> dict:
     return {
         "command": CMD_DO_SEND_SCRIPT_MESSAGE,

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from gcs_ilc.onboard.protocol import encode_trial, wrap180
+from gcs_ilc.onboard.protocol import encode_trial, mission_item_fields, wrap180
 from tests.sitl.client import Client, download_mission, upload_mission
 
 from .companion_proc import CompanionProcess
@@ -29,23 +29,7 @@ def trial_headings():
 
 
 def as_args(items):
-    return [
-        (
-            seq + 0,
-            0,
-            it["command"],
-            0,
-            1,
-            it["param1"],
-            it["param2"],
-            it["param3"],
-            it["param4"],
-            it["x"],
-            it["y"],
-            it["z"],
-        )
-        for seq, it in enumerate(items)
-    ]
+    return [(seq, 0, *mission_item_fields(it)) for seq, it in enumerate(items)]
 
 
 def is_named(m, *names):

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from gcs_ilc.link.base import record_from
 from gcs_ilc.link.players import _PlayerRecord
 
 
@@ -56,3 +59,15 @@ def test_the_tail_of_the_record_is_a_window():
     for t in [t for t in rec.attitude if t > 5000 + 1500]:
         del rec.attitude[t]
     assert rec.missing_windows(20, 100.0, 1000.0) == [(1500.0, 2200.0)]
+
+
+def test_a_record_stopped_early_says_where_unless_another_reason_does():
+    h, t = np.zeros(5), np.zeros(5, dtype=np.int64)
+    stats = {"a": 1}
+    r = record_from(h, t, [], stats, 3, 5, markers_seen=4)
+    assert not r.valid and r.reason == "trial stopped at sample 3 of 5"
+    assert list(r.stats.items()) == [("a", 1), ("pilot_took_over", False), ("markers_seen", 4)]
+    r = record_from(h, t, ["lost", "late"], {"pilot_took_over": True}, 3, 5)
+    assert r.reason == "lost; late" and r.stats == {"pilot_took_over": True}
+    r = record_from(h, t, [], {}, 5, 5, target_echo_deg=h)
+    assert r.valid and r.reason == "" and r.target_echo_deg is h

@@ -10,7 +10,13 @@ import pytest
 
 from gcs_ilc.cli import main
 from gcs_ilc.onboard.commands import script_text
-from gcs_ilc.onboard.protocol import HEADER_ID, decode_trial, encode_trial, wrap180
+from gcs_ilc.onboard.protocol import (
+    HEADER_ID,
+    decode_trial,
+    encode_trial,
+    mission_item_fields,
+    wrap180,
+)
 from sitl_mock.ap_scripting import store_item
 
 
@@ -75,3 +81,8 @@ def test_onboard_refuses_a_link_it_cannot_open_in_one_line():
     err = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(err) == 1, out.stderr
     assert err[0].startswith("gcs-ilc onboard: --autopilot: expected a link pymavlink can open")
+
+
+def test_mission_item_fields_are_the_send_arguments_from_command_to_z():
+    head = encode_trial([1.0, 2.0], 0.1, 9)[0]
+    assert mission_item_fields(head) == (217, 0, 1, 65000.0, 2.0, 100.0, 9.0, 0, 0, 0.0)
