@@ -305,10 +305,32 @@ class Autopilot:
 
     # ------------------------------------------------------------------ the inner loop
     def _plant_instant(self) -> None:
+        """A P(z) instant. In real time a setpoint arrives between two instants; the input is
+        held from its arrival (a zero-order hold inside the sample), so the interval since the
+        last instant is stepped again with the input's mean over it: the previous target until
+        the arrival, this one after (first order in the sub-interval: exact for a plant whose
+        input reaches the output through one sample, the b1 term). Lockstep takes a setpoint at
+        its step's start, on an instant: nothing to redo, the plant is stepped as it was."""
+        path = self.path
         if not self.flying:
-            self.path.reset(self.path.heading_deg)  # yaw setpoints discarded on the ground
+            path.reset(path.heading_deg)  # yaw setpoints discarded on the ground
+        elif self.cfg.lockstep:
+            path.sample(unwrap_near(self._yaw_target_deg(), path.target_deg))
         else:
-            self.path.sample(unwrap_near(self._yaw_target_deg(), self.path.target_deg))
+            target = unwrap_near(self._yaw_target_deg(), path.target_deg)
+            dyn, last, arrived = path._dyn, self._last_plant_us, self.sp_time_us
+            held = getattr(self, "_held_interval", None)  # P(z) as it was at the last instant
+            if held is not None and held[0] is dyn and arrived is not None:
+                if last < arrived < self.t_us and target != path.target_deg:
+                    _, z, heading_deg, target_deg, steps = held
+                    before = (arrived - last) / (self.t_us - last)
+                    u_prev = path.target_deg
+                    dyn._z[:] = z
+                    dyn.heading_deg, dyn.target_deg, dyn.steps = heading_deg, target_deg, steps
+                    path.sample(u_prev + (1.0 - before) * (target - u_prev))
+                    self.stats["plant_intervals_held_from_arrival"] += 1
+            self._held_interval = (dyn, list(dyn._z), dyn.heading_deg, dyn.target_deg, dyn.steps)
+            path.sample(target)
         self._last_plant_us = self.t_us
         self.stats["plant_samples"] += 1
         if self.trace is not None:
