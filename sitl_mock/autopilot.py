@@ -307,10 +307,10 @@ class Autopilot:
     def _plant_instant(self) -> None:
         """A P(z) instant. In real time a setpoint arrives between two instants; the input is
         held from its arrival (a zero-order hold inside the sample), so the interval since the
-        last instant is stepped again with the input's mean over it: the previous target until
-        the arrival, this one after (first order in the sub-interval: exact for a plant whose
-        input reaches the output through one sample, the b1 term). Lockstep takes a setpoint at
-        its step's start, on an instant: nothing to redo, the plant is stepped as it was."""
+        last instant is stepped again: the previous target until the arrival, this one after,
+        through P(z)'s continuous equivalent (``held_input``), else with the input's mean over
+        the interval (first order; for a P(z) with no continuous equivalent). Lockstep takes a
+        setpoint at its step's start, on an instant: the plant is stepped as it was."""
         path = self.path
         if not self.flying:
             path.reset(path.heading_deg)  # yaw setpoints discarded on the ground
@@ -325,9 +325,18 @@ class Autopilot:
                     _, z, heading_deg, target_deg, steps = held
                     before = (arrived - last) / (self.t_us - last)
                     u_prev = path.target_deg
-                    dyn._z[:] = z
-                    dyn.heading_deg, dyn.target_deg, dyn.steps = heading_deg, target_deg, steps
-                    path.sample(u_prev + (1.0 - before) * (target - u_prev))
+                    from .held_input import held_interval_state
+
+                    h0 = dyn.h0_deg
+                    exact = held_interval_state(
+                        dyn._b, dyn._a, z, u_prev - h0, target - h0, before
+                    )  # fmt: skip
+                    if exact is not None:
+                        dyn._z[:] = exact
+                    else:
+                        dyn._z[:] = z
+                        dyn.heading_deg, dyn.target_deg, dyn.steps = heading_deg, target_deg, steps
+                        path.sample(u_prev + (1.0 - before) * (target - u_prev))
                     self.stats["plant_intervals_held_from_arrival"] += 1
             self._held_interval = (dyn, list(dyn._z), dyn.heading_deg, dyn.target_deg, dyn.steps)
             path.sample(target)

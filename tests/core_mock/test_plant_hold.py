@@ -4,10 +4,13 @@ instants is held from its arrival (sitl_mock/autopilot.py ``_plant_instant``).""
 import math
 import struct
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+from scipy import linalg, signal
 
 from sitl_mock.config import MockConfig
-from sitl_mock.dynamics import simulate
+from sitl_mock.dynamics import HeadingDynamics, simulate
+from sitl_mock.held_input import held_interval_state
 from sitl_mock.personalities import PERSONALITIES
 
 GCS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -63,14 +66,35 @@ def response(arrive_after_us, samples=12):
     return [v.plant_out[(t_k + j * TS_US) // 1000] for j in range(1, samples + 1)], v
 
 
+def held_from(plant, u, before, samples=12):
+    """P(z)'s outputs at the instants after the input steps from 0 to u ``before`` of a sample
+    past an instant: P(z) read as a zero-order-hold system, its continuous equivalent from
+    scipy's matrix logarithm (any realisation: the same input-output map)."""
+    num = list(plant.num) + [0.0] * (len(plant.den) - len(plant.num))  # powers of z^-1
+    a_mat, b_mat, c_mat, d_mat = signal.tf2ss(np.trim_zeros(num, "f"), plant.den)
+    n = a_mat.shape[0]
+    gen = np.real(linalg.logm(np.block([[a_mat, b_mat], [np.zeros((1, n)), np.eye(1)]])))
+    x = np.zeros(n + 1)
+    x = linalg.expm(gen * before) @ x  # input 0 until the arrival
+    x[n] = u
+    x = linalg.expm(gen * (1.0 - before)) @ x
+    out = []
+    for _ in range(samples):
+        out.append(float((c_mat @ x[:n])[0] + d_mat[0, 0] * u))
+        x = linalg.expm(gen) @ x
+    return out
+
+
 def test_a_setpoint_between_instants_is_held_from_its_arrival():
     u = math.degrees(f32(math.radians(20.0)))  # the float32 yaw on the wire
     plant = MockConfig(autopilot="px4").plant
     got, v = response(30_000)
-    # over [t_k, t_k+1) the input was 0 for 30 ms and u for 70 ms: its mean; then u
-    want = simulate(plant, [0.0 + (1.0 - 0.3) * (u - 0.0)] + [u] * 12, 0.0)[1:]
-    assert max(abs(a - b) for a, b in zip(got, want, strict=True)) < 1e-12
+    # over [t_k, t_k+1) the input was 0 for 30 ms and u for the other 70 ms; then u
+    want = held_from(plant, u, 0.3)
+    assert max(abs(a - b) for a, b in zip(got, want, strict=True)) < 1e-9
     assert v.ap.stats["plant_intervals_held_from_arrival"] == 1  # only the change is redone
+    mean = simulate(plant, [0.7 * u] + [u] * 12, 0.0)[1:]  # the first-order rule: close
+    assert 0 < max(abs(a - b) for a, b in zip(got, mean, strict=True)) < 0.05
     late = simulate(plant, [0.0] + [u] * 12, 0.0)[1:]  # held from the next instant instead
     early = simulate(plant, [u] * 13, 0.0)[1:]
     assert all(lo < g < hi for lo, g, hi in zip(late[1:], got[1:], early[1:], strict=False))
@@ -81,3 +105,14 @@ def test_a_setpoint_on_an_instant_is_stepped_as_before():
     u = math.degrees(f32(math.radians(20.0)))
     want = simulate(MockConfig(autopilot="px4").plant, [u] * 13, 0.0)[1:]
     assert got == list(want) and v.ap.stats["plant_intervals_held_from_arrival"] == 0
+
+
+def test_the_held_interval_without_a_switch_is_one_step_and_a_pure_delay_has_no_equivalent():
+    d = HeadingDynamics(MockConfig(autopilot="px4").plant, 0.0)
+    for x in (3.0, -1.0, 4.0):
+        d.step(x)
+    z = list(d._z)
+    held = held_interval_state(d._b, d._a, z, 2.5, 2.5, 0.4)
+    d.step(2.5)
+    assert max(abs(a - b) for a, b in zip(held, d._z, strict=True)) < 1e-12
+    assert held_interval_state([0.0, 1.0], [1.0, 0.0], [0.0], 1.0, 2.0, 0.5) is None  # z^-1
