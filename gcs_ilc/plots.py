@@ -99,38 +99,77 @@ def _figure(size=FIGSIZE_IN) -> Figure:
     return fig
 
 
+def _title(ax, text: str) -> None:
+    """The axes' title at its default place, fixed: matplotlib would otherwise measure every
+    tick label of the axes and its siblings at each layout pass and draw to see whether top tick
+    labels push it up, and none of these figures has any."""
+    ax.set_title(text, y=1.0)
+
+
 _FONTS: dict = {}
+_DRAWABLE: dict = {}  # (font file, text) -> the text with '?' for the glyphs that font lacks
+
+
+def _texts(fig: Figure):
+    """The texts that can carry a user's words (titles, axis labels, legends, annotations):
+    tick labels are numbers the formatters make, which every font draws."""
+    yield from fig.texts
+    for ax in fig.axes:
+        yield from (ax.title, ax._left_title, ax._right_title)
+        yield from (ax.xaxis.label, ax.yaxis.label)
+        yield from ax.texts
+        legend = ax.get_legend()
+        if legend is not None:
+            yield from legend.get_texts()
+            yield legend.get_title()
 
 
 def _drawable_text(fig: Figure) -> None:
     """Replace characters the text's font has no glyph for (a mission named in CJK, an emoji)
     by '?': matplotlib would draw an empty box and warn on stderr for each one."""
     from matplotlib import font_manager, ft2font
-    from matplotlib.text import Text
 
-    for text in fig.findobj(Text):
+    for text in _texts(fig):
         s = text.get_text()
         if not s or s.isascii():
             continue
         path = font_manager.findfont(text.get_fontproperties())
-        font = _FONTS.get(path) or _FONTS.setdefault(path, ft2font.FT2Font(path))
-        fixed = "".join(c if c.isascii() or font.get_char_index(ord(c)) else "?" for c in s)
+        fixed = _DRAWABLE.get((path, s))
+        if fixed is None:
+            font = _FONTS.get(path) or _FONTS.setdefault(path, ft2font.FT2Font(path))
+            fixed = "".join(c if c.isascii() or font.get_char_index(ord(c)) else "?" for c in s)
+            _DRAWABLE[(path, s)] = fixed
         if fixed != s:
             text.set_text(fixed)
+
+
+def _render(fig: Figure, target) -> None:
+    """One PNG of ``fig``: the constrained layout computed once and then frozen (savefig with a
+    layout engine draws the whole figure twice: once to lay it out, once to paint it). PNG's
+    deflate stays at Pillow's level 6: level 1 saved 0.13 of 6 s for 10 % larger files."""
+    import matplotlib
+
+    _drawable_text(fig)
+    engine = fig.get_layout_engine()
+    if engine is not None:
+        engine.execute(fig)
+        # no engine at all (not "none", whose placeholder still costs savefig its layout draw)
+        off = {"figure.autolayout": False, "figure.constrained_layout.use": False}
+        with matplotlib.rc_context(off):
+            fig.set_layout_engine(None)
+    fig.savefig(target, format="png", dpi=DPI)
 
 
 def save_figure(fig: Figure, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _drawable_text(fig)
-    fig.savefig(path, format="png", dpi=DPI)
+    _render(fig, path)
     return path
 
 
 def figure_png(fig: Figure) -> bytes:
     buf = io.BytesIO()
-    _drawable_text(fig)
-    fig.savefig(buf, format="png", dpi=DPI)
+    _render(fig, buf)
     return buf.getvalue()
 
 
@@ -305,7 +344,7 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
     ax.set_xlabel("trial")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("tracking error ||e_j||_2 (deg)")
-    ax.set_title(f"{rv.title}\nerror 2-norm per trial")
+    _title(ax, f"{rv.title}\nerror 2-norm per trial")
     if rv.trials:
         ax.set_xlim(-0.5, max(t.trial for t in rv.trials) + 0.5)
     ax.grid(True, which="both", alpha=0.3)
@@ -348,7 +387,7 @@ def make_rms_max_figure(run) -> Figure:
     ax.set_xlabel("trial")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("error (deg)")
-    ax.set_title(f"{rv.title}\nRMS and max error per trial")
+    _title(ax, f"{rv.title}\nRMS and max error per trial")
     if rv.trials:
         ax.set_xlim(-0.5, max(t.trial for t in rv.trials) + 0.5)
     ax.grid(True, which="both", alpha=0.3)
@@ -414,7 +453,7 @@ def make_command_figure(run) -> Figure:
     ax_s.set_ylabel("s = u - r (deg)")
     ax_rate.set_ylabel("|Δs| / Ts (deg/s)")
     ax_rate.set_xlabel("time (s)")
-    ax_u.set_title(f"{rv.title}\ncommand and learning signal against the safety bounds")
+    _title(ax_u, f"{rv.title}\ncommand and learning signal against the safety bounds")
     for ax in (ax_u, ax_s, ax_rate):
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8, loc="upper right")
@@ -448,7 +487,7 @@ def make_tracking_figure(run) -> Figure:
         ln.set_gid(f"response-{t.trial}")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("heading (deg)")
-    ax.set_title(f"{rv.title}\nreference and response")
+    _title(ax, f"{rv.title}\nreference and response")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=9, loc="best")
     return fig
@@ -469,7 +508,7 @@ def make_error_figure(run) -> Figure:
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("tracking error r - y (deg)")
-    ax.set_title(f"{rv.title}\ntracking error")
+    _title(ax, f"{rv.title}\ntracking error")
     ax.grid(True, alpha=0.3)
     if sel:
         ax.legend(fontsize=9, loc="best")
@@ -525,7 +564,7 @@ def make_spectrum_figure(run) -> Figure:
     ax.set_xlim(0.0, nyq)
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel("error amplitude (deg)")
-    ax.set_title(f"{rv.title}\nerror spectrum of the {which}")
+    _title(ax, f"{rv.title}\nerror spectrum of the {which}")
     ax.grid(True, which="both", alpha=0.3)
     ax2 = ax.twinx()
     fq = np.linspace(0.0, nyq, 512)
@@ -569,7 +608,7 @@ def make_overlay_figure(runs: Iterable) -> Figure:
     ax.set_xlabel("trial")
     ax.set_ylabel("tracking error ||e_j||_2 (deg)")
     names = sorted({rv.mission.name for rv in views})
-    ax.set_title(f"mission {', '.join(names)}: error 2-norm per trial, {len(views)} runs")
+    _title(ax, f"mission {', '.join(names)}: error 2-norm per trial, {len(views)} runs")
     ax.grid(True, which="both", alpha=0.3)
     if views:
         ax.legend(fontsize=8, loc="upper right")
@@ -639,7 +678,7 @@ def make_bode_pql_figure(mission: Mission) -> Figure:
         ax_mag.axvline(fc, color="C3", ls=":", lw=1.2, label=f"Q cutoff {fc:.3g} Hz")
     _finish_bode(ax_mag, ax_ph, f)
     ax_mag.set_ylim(MAG_FLOOR_DB, max(10.0, ax_mag.get_ylim()[1]))
-    ax_mag.set_title(f"mission {mission.name}: Bode plots of P, Q, L\n{d.label}")
+    _title(ax_mag, f"mission {mission.name}: Bode plots of P, Q, L\n{d.label}")
     ax_mag.legend(fontsize=9, loc="lower left")
     return fig
 
@@ -682,9 +721,10 @@ def make_bode_operators_figure(mission: Mission) -> Figure:
     ax_mag.axhline(0.0, color="k", lw=0.8)
     band = mission.ilc.band_hz
     _finish_bode(ax_mag, ax_ph, f, band_hz=band)
-    ax_mag.set_title(
+    _title(
+        ax_mag,
         f"mission {mission.name}: Λ, Γ, Ω on the nominal model\n{d.label}; "
-        f"shaded: band of interest 0-{band:g} Hz"
+        f"shaded: band of interest 0-{band:g} Hz",
     )
     ax_mag.set_ylim(MAG_FLOOR_DB, max(10.0, ax_mag.get_ylim()[1]))
     ax_mag.legend(fontsize=8, loc="lower left")
