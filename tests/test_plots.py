@@ -298,7 +298,10 @@ def test_plot_runs_writes_pngs_of_readable_size_and_leaves_runs_alone(cli_plotte
 
 
 def test_plot_runs_default_output_is_plots_in_the_working_directory(tmp_path, monkeypatch):
+    """Where the files go (their pixels: ``cli_plotted`` above): each figure is built, and
+    written as a bare PNG signature."""
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(plots, "_render", lambda fig, path: Path(path).write_bytes(PNG_MAGIC))
     paths = plots.plot_runs([RUN_TILC])
     assert sorted(p.name for p in paths) == sorted(f"{s}.png" for s in plots.RUN_FIGURES)
     assert all(p.parent == Path("plots") / "short-tilc" for p in paths)

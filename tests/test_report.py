@@ -45,6 +45,13 @@ def rendered(tmp_path_factory):
     return {"run": run, "code": code, "printed": printed, "before": before, "after": tree_hash(run)}
 
 
+@pytest.fixture
+def stub_pngs(monkeypatch):
+    """For the tests that read the report's tables only: every figure is still built, but
+    rendered as a bare PNG signature (the ``rendered`` report above holds the real pixels)."""
+    monkeypatch.setattr(plots, "figure_png", lambda fig: PNG_MAGIC)
+
+
 def _cli_report(run: Path) -> tuple[int, str]:
     import contextlib
     import io
@@ -105,7 +112,7 @@ def test_report_has_the_trial_table_mission_and_checks(rendered):
     assert "||Lambda||" in text and "finite trial (N = 61)" in text  # check results
 
 
-def test_simulated_run_shows_measured_next_to_predicted(tmp_path):
+def test_simulated_run_shows_measured_next_to_predicted(tmp_path, stub_pngs):
     """Traditional ILC on model = plant, no noise: the measured final error equals ||Γe_0||."""
     run = tmp_path / "tilc"
     shutil.copytree(RUN_TILC, run)
@@ -117,7 +124,7 @@ def test_simulated_run_shows_measured_next_to_predicted(tmp_path):
     assert float(row.group(2)) == pytest.approx(predicted, rel=1e-5)
 
 
-def test_flown_run_on_a_real_vehicle_has_no_prediction_table(run_copy, tmp_path):
+def test_flown_run_on_a_real_vehicle_has_no_prediction_table(run_copy, tmp_path, stub_pngs):
     meta = json.loads((run_copy / "run.json").read_text())
     meta.update(command="fly", connection="udpin:0.0.0.0:14550")
     (run_copy / "run.json").write_text(json.dumps(meta))
