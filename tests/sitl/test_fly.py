@@ -194,7 +194,9 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
                     "5",  # the plateau rule updates the law after trial 3: trial 4 has the term
                     "--set",
                     "ilc.convergence=plateau",
-                    *TIGHT_REST,
+                    # the mission's own rest (200 samples), not TIGHT_REST: the property is
+                    # the two campaigns alike, and each leaves its trials the same residual
+                    # motion (shift-invariant dynamics); 400 added 20 s of vehicle time a trial
                 ]
             )
             == 0
@@ -207,12 +209,14 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     assert norms[170.0][-1] < 1e-3 * norms[170.0][0]
 
 
-# kill -9 during trial 5 of 7: after the law update of trial 3 (plateau rule), so the state
-# resumed from carries the Δ term and the trials it was judged on; 14 trials add only time.
-KILL_TRIALS = ["--trials", "7"]
+# kill -9 during trial 4 of 5: after the law update of trial 3 (plateau rule), so the state
+# resumed from carries the Δ term and the trials it was judged on, and the resumed trial flies
+# under it; more trials add only time.
+KILL_TRIALS = ["--trials", "5"]
+KILL_DURING = 4
 
 
-def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_path):
+def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
 
     def fly(out):
@@ -227,7 +231,7 @@ def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_pat
     # is a ping-pong between two processes and leaves a core idle, so the two overlap
     uninterrupted = fly(full)
     try:
-        _kill_9_during_trial_5_then_resume(fly(part), part)
+        _kill_9_during_trial_4_then_resume(fly(part), part)
         uninterrupted.wait(timeout=300)
         assert uninterrupted.returncode == 0, (tmp_path / "full.stderr").read_text()
     finally:
@@ -236,27 +240,27 @@ def test_kill_9_during_trial_5_then_resume_gives_the_uninterrupted_state(tmp_pat
             uninterrupted.wait()
     a, _ = RunFolder.open(full).load_state()
     b, _ = RunFolder.open(part).load_state()
-    assert b.iteration == a.iteration == 7
+    assert b.iteration == a.iteration == 5
     assert a.law_terms  # the interrupted state had a Δ term to carry over
     assert a.law_terms == b.law_terms and a.converged == b.converged
     np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-6)
     np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
 
 
-def _kill_9_during_trial_5_then_resume(proc, part):
+def _kill_9_during_trial_4_then_resume(proc, part):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             if (
-                (part / "trials" / "0004.json").exists()
+                (part / "trials" / f"{KILL_DURING - 1:04d}.json").exists()
                 and (part / "state.npz").exists()
-                and RunFolder.open(part).committed_trials() >= 5
+                and RunFolder.open(part).committed_trials() >= KILL_DURING
             ):
                 break
-            assert proc.poll() is None, "fly ended before trial 5"
+            assert proc.poll() is None, f"fly ended before trial {KILL_DURING}"
             time.sleep(0.005)
         else:
-            pytest.fail("trial 5 never started")
+            pytest.fail(f"trial {KILL_DURING} never started")
         # the mock was started before the run folder existed (made once the vehicle answers)
         marker = str(pending_mission_file(part))
         assert _mock_pids(marker), "the embedded sitl-mock is not found by its mission path"
@@ -265,7 +269,7 @@ def _kill_9_during_trial_5_then_resume(proc, part):
         proc.wait()
     assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
-    assert 5 <= run.committed_trials() < 7
+    assert KILL_DURING <= run.committed_trials() < 5
     assert main(["resume", str(part), "--quiet"]) == 0
 
 
@@ -366,8 +370,8 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
 
     with start_mock("--lockstep", "--mission", str(DEFAULT)) as mock:
         out = tmp_path / "ctrlc"
-        proc = subprocess.Popen(  # 5 trials: stopped after 2, resume flies the other 3
-            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out, "--trials", "5")],
+        proc = subprocess.Popen(  # 3 trials: stopped during trial 1, resume flies 1 and 2
+            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out, "--trials", "3")],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -376,7 +380,7 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
             preexec_fn=_sigint_default,
         )
         deadline = time.monotonic() + 60
-        while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 2:
+        while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 1:
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.01)
         proc.send_signal(signal.SIGINT)
@@ -392,7 +396,7 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
         assert hb is not None and hb.custom_mode == 0x03040000  # PX4 AUTO.LOITER
         run = RunFolder.open(out)
         assert run.meta["status"] == "interrupted"
-        assert 2 <= run.committed_trials() < 5
+        assert 1 <= run.committed_trials() < 3
         # the same vehicle, still holding: resume takes it from there
         assert main(["resume", str(out), "--connect", mock.url_for_pymavlink, "--quiet"]) == 0
-    assert len([t for t in _trials(out) if t.valid]) == 5
+    assert len([t for t in _trials(out) if t.valid]) == 3

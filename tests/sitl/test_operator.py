@@ -120,15 +120,15 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
                 "--quiet",
                 "--set",
                 "vehicle.lockstep=true",
-                "--trials",  # stopped after 2, resume flies the other 3
-                "5",
+                "--trials",  # stopped during trial 1, resume flies 1 and 2
+                "3",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
         deadline = time.monotonic() + 60
-        while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 2:
+        while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 1:
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.01)
         proc.send_signal(signal.SIGTERM)
