@@ -462,8 +462,6 @@ class ConnectionService(ClockRateProbe):
             self._check_player(system_id, component_id)
 
     def _wait_vehicle_heartbeat(self, q, timeout_s):
-        """The first autopilot HEARTBEAT (of ``system_id`` when set); LinkError naming why when
-        none comes within ``timeout_s``, or at once when it is signed and we have no key."""
         deadline = time.monotonic() + timeout_s
         while True:
             msg = self._get(q, deadline - time.monotonic())
@@ -482,16 +480,6 @@ class ConnectionService(ClockRateProbe):
                     )
                 raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
             if is_autopilot_heartbeat(msg) and self.system_id in (None, msg.get_srcSystem()):
-                if (
-                    self._signing_key is None
-                    and msg._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED
-                ):
-                    # a signed heartbeat and no key of ours: the vehicle would ignore every
-                    # unsigned command, said now rather than after AUTOPILOT_VERSION times out
-                    raise LinkError(
-                        f"vehicle {msg.get_srcSystem()}/{msg.get_srcComponent()} on {self.url}: "
-                        + (self._signing_problem() or "the vehicle signs its messages")
-                    )
                 return msg
 
     def _signing_problem(self) -> str | None:
