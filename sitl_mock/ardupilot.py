@@ -383,6 +383,20 @@ class ArduPilot(Autopilot):
 
     _tick_noise_deg = 0.0  # the heading noise of the loop's last tick
 
+    def _timers_quiet_through(self, t_us):
+        # flying: no disarm delay; the takeover only grows true. With noise, each tick draws
+        # here before the estimator's draw: those interleave, so such ticks run one by one
+        if self.noise.std_deg != 0.0:
+            return False
+        return not (
+            self.cfg.takeover_at_s is not None
+            and not self._takeover_done
+            and t_us >= self.cfg.takeover_at_s * 1e6
+        )
+
+    def _quiet_tick_effects(self):
+        self._tick_noise_deg = self.noise.sample()  # 0.0: no noise (_timers_quiet_through)
+
     def _timers(self):
         # One noise draw per tick of the vehicle's clock, whatever is sent: every message of a
         # tick, and an answer to REQUEST_MESSAGE between ticks, reports that tick's. (A draw per

@@ -15,6 +15,7 @@ grid.
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -117,8 +118,14 @@ class _Stream:
     last_sample: int = -1  # PX4: the estimator sample last sent
 
 
+_F3 = struct.Struct("<3d")
+_ZERO3 = _F3.pack(0.0, 0.0, 0.0)
+
+
 class Autopilot:
     """What the two personalities share; subclasses hold the tables and the differences."""
+
+    quiet_ticks = True  # lockstep and real time: run quiet ticks at once (_quiet_ticks)
 
     name = "autopilot"
     autopilot_id = MSG.MAV_AUTOPILOT_GENERIC
@@ -150,6 +157,7 @@ class Autopilot:
         self._last_plant_us = 0
         self._next_tick_us = 0 if config.lockstep else TICK_PHASE_US
         self._streams_wake_us = 0  # no stream can be due before this vehicle time
+        self._stream_due_at: dict[int, int] = {}  # per stream, as _earliest_due_us said last
         self._last_tick_us = 0  # the loop's time: what the firmware's clock read last
         self._tick_index = 0
         self.params: OrderedDict[str, list] = OrderedDict(
@@ -253,9 +261,12 @@ class Autopilot:
             elif te == self._next_tick_us:
                 # a tick on a sample instant (lockstep) runs first: what the vehicle's own loop
                 # commands at that instant is what P(z) samples there
-                self._tick()
-                self._next_tick_us += self.tick_us
-                self._tick_index += 1
+                # quiet ticks: up to the one at the next plant instant (which runs first)
+                end = min(t_end_us, self._next_plant_us + 1, script_us)
+                if not (self.quiet_ticks and end - te > self.tick_us and self._quiet_ticks(end)):
+                    self._tick()
+                    self._next_tick_us += self.tick_us
+                    self._tick_index += 1
             else:
                 self._plant_instant()
                 self._next_plant_us += self.sample_us
@@ -333,6 +344,111 @@ class Autopilot:
             self._est = self._snapshot()
         if self.t_us >= self._streams_wake_us:
             self._send_streams()
+
+    def _quiet_ticks(self, end_us: int) -> bool:
+        """Run the ticks before ``end_us`` at once when nothing but the heading moves in them:
+        hovering exactly on the commanded point (the position loop's settled branch keeps it
+        there), no take-off, landing or return, no timer due (:meth:`_timers_quiet_through`)
+        and no plant instant or script run among them (the caller's ``end_us``). Each tick's
+        heading is computed as :meth:`HeadingPath.advance` computes it (the same floating-point
+        operations in the same order: the yaw-rate limit makes the heading depend on the one
+        before); at a tick where a stream is due, everything the tick would have left (clock,
+        counters, the estimator's last output with the noise drawn as often as the ticks would,
+        heading and rate) is in place before :meth:`_send_streams` runs, as at the end of the
+        last tick. The same bytes on the wire as tick by tick (tests/core_mock/
+        test_quiet_ticks.py), with a few float operations per tick instead of the whole loop.
+        False (nothing done) when the ticks are not quiet."""
+        t = self._next_tick_us
+        tick = self.tick_us
+        n = (end_us - t + tick - 1) // tick  # ticks at t, t + tick, ... below end_us
+        last_t = t + (n - 1) * tick
+        if not (
+            self.flying
+            and self.takeoff_z is None
+            and not self.landing
+            and not self.returning()
+            and self._timers_quiet_through(last_t)
+        ):
+            return False
+        if self.guided_mode() and (self.sp_position is not None or self.sp_velocity is not None):
+            if self.sp_position is None or self.sp_velocity is not None:
+                return False  # velocity setpoints move the commanded point every tick
+            target = self.sp_position
+        else:
+            target = self.hold_position
+        loop = self.loop
+        pos, vel = loop.position, loop.velocity
+        if (
+            not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2]))
+            or _F3.pack(*pos) != _F3.pack(*target)
+            or _F3.pack(*vel) != _ZERO3
+        ):
+            return False  # not (yet) exactly on the point: the loop integrates
+        if pos[2] >= -TOUCHDOWN_M and target[2] > -TOUCHDOWN_M and vel[2] >= -0.05:
+            return False  # _check_flight_phase would touch down
+        path = self.path
+        noise = self.noise
+        dt = tick * 1e-6
+        y_now = path.y_now
+        dy = path.y_next - y_now
+        last_plant = self._last_plant_us
+        sample = self.sample_us
+        limit = path.rate_limit_deg_s
+        limited = limit > 0 and dt > 0
+        step = limit * dt
+        h = path.heading_deg
+        rate = path.rate_deg_s
+        every = self.estimator_every
+        index = self._tick_index
+        done = 0
+        while done < n:
+            wake = self._streams_wake_us
+            est_count = 0
+            est_at = None
+            while done < n:
+                frac = (t - last_plant) / sample
+                desired = y_now + (1.0 if 1.0 < frac else frac) * dy
+                prev = h
+                if limited:
+                    d = desired - prev
+                    d = d if d < step else step
+                    h = prev + (d if d > -step else -step)
+                else:
+                    h = desired
+                rate = (h - prev) / dt if dt > 0 else 0.0
+                if index % every == 0:
+                    est_count += 1
+                    est_at = (t, h, rate)
+                index += 1
+                done += 1
+                t += tick
+                if t - tick >= wake:
+                    break  # this tick sends
+            self._quiet_tick_effects()
+            if est_at is not None:
+                self._sample += est_count
+                if noise.std_deg != 0.0:
+                    for _ in range(est_count - 1):
+                        noise.sample()  # the draws of the estimator's earlier ticks
+                self.t_us, path.heading_deg, path.rate_deg_s = est_at
+                self._est = self._snapshot()
+            self.t_us = self._last_tick_us = t - tick
+            path.heading_deg = h
+            path.rate_deg_s = rate
+            self._tick_index = index
+            self._next_tick_us = t
+            if t - tick >= wake:
+                self._send_streams()
+        self.stats["quiet_ticks"] += n
+        return True
+
+    def _timers_quiet_through(self, t_us: int) -> bool:
+        """True when no timer of :meth:`_timers` acts at any tick up to ``t_us`` while flying
+        (each is monotone in time). Personalities without this answer never skip a tick."""
+        return False
+
+    def _quiet_tick_effects(self) -> None:
+        """What quiet ticks' :meth:`_timers` leave besides timers (nothing here)."""
 
     def _snapshot(self):
         """What the estimator publishes now: (t_us, heading_deg, yawrate_rad_s, pos, vel)."""
@@ -586,21 +702,32 @@ class Autopilot:
         raise NotImplementedError
 
     def _send_streams(self) -> None:
+        """Send the streams due now, in their order. A stream's earliest due time is kept
+        from when it was last looked at: before it ``_due`` is false and changes nothing
+        (``_earliest_due_us`` is a lower bound), so it is not asked; any other change of a
+        stream goes through :meth:`streams_changed`, which forgets them all."""
         wake = math.inf
+        t = self.t_us
+        due_at = self._stream_due_at
         for mid, s in self.streams.items():
             if s.interval_us is None:
                 continue
-            if self._due(mid, s):
-                out = self._message(mid)
-                if out is not None:
-                    self.send(out)
-                    self.stats[f"stream_{mid}"] += 1
-            wake = min(wake, self._earliest_due_us(s))
+            e = due_at.get(mid)
+            if e is None or t >= e:
+                if self._due(mid, s):
+                    out = self._message(mid)
+                    if out is not None:
+                        self.send(out)
+                        self.stats[f"stream_{mid}"] += 1
+                e = due_at[mid] = self._earliest_due_us(s)
+            if e < wake:
+                wake = e
         self._streams_wake_us = wake
 
     def streams_changed(self) -> None:
         """An interval or a rate multiplier changed: look at every stream at the next tick."""
         self._streams_wake_us = 0
+        self._stream_due_at.clear()
 
     def _due(self, mid: int, s: _Stream) -> bool:
         raise NotImplementedError

@@ -402,6 +402,18 @@ class Px4(Autopilot):
             self.stats["takeovers"] += 1
             self.set_mode(PX4_MODES["POSCTL"], "pilot")
 
+    def _timers_quiet_through(self, t_us):
+        # flying: no auto-disarm; the offboard-loss check and the takeover only grow true
+        if self.armed and self.mode == PX4_MODES["OFFBOARD"]:
+            limit_us = self.param("COM_OF_LOSS_T") * 1e6
+            if self.sp_time_us is None or not (t_us - self.sp_time_us <= limit_us):
+                return False
+        return not (
+            self.cfg.takeover_at_s is not None
+            and not self._takeover_done
+            and t_us >= self.cfg.takeover_at_s * 1e6
+        )
+
     def land_point(self):
         return self.hold_position
 
