@@ -1,0 +1,148 @@
+"""The mock's own work in the default campaign, without sockets, waits or the ground station.
+
+    python benchmarks/mock_replay.py [--repeat R] [--save FILE | --load FILE] [--sleep-ms MS]
+
+Flies missions/default.yaml once (``gcs-ilc fly --connect`` against a ``sitl-mock --lockstep``
+that records every datagram it receives, with its wall time), then feeds the recording to a
+fresh mock R times in this process (the same Server, the transport replaced by a list) and
+prints the CPU seconds of each replay and a digest of every byte the mock sent. In lockstep
+the mock's output is a function of what it received (and of the wall time of its heartbeats,
+replayed as recorded), so two versions of the mock that print the same digest for the same
+recording (``--save`` it once, ``--load`` it in the other checkout) sent the same bytes. The
+CPU is the mock's work alone, with a warm cache (a live campaign's mock also pays a wake-up
+per step on a shared machine: ``--sleep-ms`` sleeps that long after each datagram, so the
+replay pays those wake-ups too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import pickle
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+MISSION = ROOT / "missions" / "default.yaml"
+MOCK_ARGS = ["--lockstep", "--mission", str(MISSION), "--playback-rate-hz", "3000"]
+READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
+
+
+def serve(out: str, argv: list[str]) -> int:
+    """``sitl-mock ARGV`` recording what it receives into ``out`` (pickle) when it stops."""
+    import atexit
+
+    import sitl_mock.server as server
+    from sitl_mock.__main__ import main
+
+    rec: list = []
+    t0 = time.monotonic()
+    recv = server.UdpTransport.recv
+
+    def recording(self):
+        datagrams = recv(self)
+        if datagrams:
+            rec.append((time.monotonic() - t0, list(datagrams)))
+        return datagrams
+
+    server.UdpTransport.recv = recording
+    atexit.register(lambda: Path(out).write_bytes(pickle.dumps(rec)))
+    return main(argv)
+
+
+def record(path: Path) -> None:
+    mock = subprocess.Popen(
+        [sys.executable, __file__, "--serve", str(path), "--port", "0", *MOCK_ARGS],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+    )
+    port = next(int(m.group(1)) for line in mock.stdout if (m := READY.search(line)))
+    fly = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(MISSION), "--quiet"]
+    fly += ["--connect", f"udpout:127.0.0.1:{port}", "--set", "vehicle.lockstep=true"]
+    fly += ["--out", str(path.parent / "run")]
+    subprocess.run(fly, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    mock.terminate()
+    mock.wait()
+
+
+class _ListTransport:
+    datagram = True
+    url = "replay"
+
+    def __init__(self):
+        self.incoming: list[bytes] = []
+        self.digest = hashlib.sha1()
+        self.sent = 0
+
+    def recv(self):
+        out, self.incoming = self.incoming, []
+        return out
+
+    def send(self, data):
+        self.digest.update(data)
+        self.sent += 1
+        return True
+
+    def fileno(self):
+        return -1
+
+    def close(self):
+        pass
+
+
+def replay(rec, sleep_s: float = 0.0) -> tuple[float, str, int]:
+    """(CPU seconds, digest of what was sent, datagrams sent) of one replay."""
+    from sitl_mock.__main__ import build_parser, config_from_args
+    from sitl_mock.server import Server
+
+    cfg = config_from_args(build_parser().parse_args([*MOCK_ARGS, "--port", "0"]))
+    transport = _ListTransport()
+    server = Server(cfg, transport=transport)
+    c0 = time.process_time()
+    for t, datagrams in rec:
+        now = server.t0 + t
+        transport.incoming = datagrams
+        server._receive(now)
+        server.vehicle.tick(now)
+        server._flush(now)
+        if sleep_s:
+            time.sleep(sleep_s)
+    return time.process_time() - c0, transport.digest.hexdigest()[:12], transport.sent
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--serve"]:
+        return serve(argv[1], argv[2:])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--save", type=Path, help="keep the recording in this file")
+    ap.add_argument("--load", type=Path, help="replay this recording instead of flying")
+    ap.add_argument("--sleep-ms", type=float, default=0.0, help="after each datagram")
+    args = ap.parse_args(argv)
+    if args.load:
+        rec = pickle.loads(args.load.read_bytes())
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "received.pkl"
+            record(path)
+            rec = pickle.loads(path.read_bytes())
+        if args.save:
+            args.save.write_bytes(pickle.dumps(rec))
+    runs = [replay(rec, args.sleep_ms / 1e3) for _ in range(args.repeat)]
+    for cpu, digest, sent in runs:
+        print(f"replay: {cpu:.2f} s CPU, {sent} datagrams sent, digest {digest}")
+    print(f"median {statistics.median(r[0] for r in runs):.2f} s CPU")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
