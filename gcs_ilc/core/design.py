@@ -15,6 +15,7 @@ from math import comb
 
 import numpy as np
 from scipy import signal
+from scipy.linalg import lu_factor, lu_solve
 from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh, gmres
 
 from gcs_ilc.errors import FilterError
@@ -261,6 +262,7 @@ class FiniteTrialCheck:
     solver_converged: bool = True  # the eigenvalue solver met its tolerance
     norm_2_method: str = "dense"
     norm_2_upper: float = float("nan")  # what ||M||_2 is judged by; NaN: not known
+    spectral_radius_method: str = "dense"  # diagonal, cluster end, end mode, Arnoldi
 
     @property
     def monotone(self) -> bool:
@@ -401,30 +403,40 @@ def _critical_points(M: Filter):
 
 
 def _nearest_eigenvalue(B: np.ndarray, guess: complex, spacing: float) -> complex:
-    """The eigenvalue of B nearest ``guess`` by inverse iteration with Rayleigh quotients (one
-    solve per step instead of a full eigendecomposition, which it falls back to)."""
+    """The eigenvalue of B nearest ``guess``: inverse iteration at the fixed shift ``guess``
+    (one complex LU, then triangular solves; it gains a factor |λ - guess| / |λ' - guess| per
+    step, λ' the next nearest, about 1e-2 for a cluster's top predicted to O(1/N^3)), the
+    estimate a Rayleigh quotient, done at a residual ||B x - θ x|| <= 1e-13 |θ|. Falls back to
+    the whole spectrum where it does not settle or leaves ``spacing / 2`` around ``guess``."""
     n = B.shape[0]
+    A = B.astype(complex)
+    A[np.diag_indices(n)] -= guess
+    try:
+        lu = lu_factor(A, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return complex(guess)
     x = _start_vector(n).astype(complex)
-    sigma = complex(guess)
-    eye = np.eye(n)
-    for _ in range(12):
-        try:
-            x = np.linalg.solve(B - sigma * eye, x)
-        except np.linalg.LinAlgError:
-            return sigma
-        x = x / np.linalg.norm(x)
-        new = complex(np.vdot(x, B @ x))
-        if abs(new - sigma) <= 1e-15 * max(abs(new), 1.0):
-            return new
-        if abs(new - guess) > 0.5 * spacing:  # stay near the predicted eigenvalue
-            new = sigma
+    for _ in range(40):
+        x = lu_solve(lu, x, check_finite=False)
+        norm = np.linalg.norm(x)
+        if not np.isfinite(norm) or norm == 0.0:
             break
-        sigma = new
-    res = np.linalg.norm(B @ x - sigma * x)
-    if res <= 1e-11 * max(abs(sigma), 1e-300):
-        return sigma
+        x = x / norm
+        bx = B @ x
+        theta = complex(np.vdot(x, bx))
+        if abs(theta - guess) > 0.5 * spacing:  # not the predicted eigenvalue
+            break
+        if np.linalg.norm(bx - theta * x) <= 1e-13 * max(abs(theta), 1e-300):
+            return theta
     vals = np.linalg.eigvals(B)  # did not settle: the whole spectrum after all
     return complex(vals[np.argmin(np.abs(vals - guess))])
+
+
+CLUSTER_ONE_TRIAL = 50_000
+"""From this trial length on, the cluster's top is λ* - K (π/N)^2 + c3/N^3 with c3 from the
+first short trial alone (no dense 600-sample problem): the error is about |c3(300) - c3| / N^3,
+c3 moving by about 130 from N = 300 to its limit on scenario 2's map, so 4e-12 relative at
+5 10^4 and 4e-13 at 10^5 (the two fits compared, BENCHMARKS.md)."""
 
 
 def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
@@ -436,34 +448,44 @@ def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
     eigenvalues ends at a branch point λ* = f(z*), f'(z*) = 0, and near it the N-sample
     trial's eigenvalues are λ_k = λ* - K (πk/N)^2 + c3/N^3 + c4/N^4 ..., K = f''(z*) z*^2 / 2
     (z = z* e^(iθ), θ quantised by the ends). c3, c4 are fitted to the top eigenvalue at the
-    :data:`SMALL_TRIALS` lengths, computed densely on D M D^-1, D = diag(|z*|^-t), which is
-    nearly normal (its eigenvalues well conditioned; those of M itself are not: LAPACK on M
-    moves ρ by 1e-2 at N = 600 when M is transposed). Short trials are solved densely the same
-    way. The branch point must be the top: an eigenvalue of the short trials above |λ*|
-    (a mode at an end) returns None."""
+    :data:`SMALL_TRIALS` lengths (from :data:`CLUSTER_ONE_TRIAL` samples on, c3 alone from
+    the first), computed densely on D M D^-1, D = diag(|z*|^-t), which is nearly normal (its
+    eigenvalues well conditioned; those of M itself are not: LAPACK on M moves ρ by 1e-2 at
+    N = 600 when M is transposed). Short trials are solved densely the same way. The branch
+    point must be the top: an eigenvalue of the first short trial above the one at the arc's
+    end (a mode at an end) returns None."""
     n = int(n_samples)
     M = Q * (1.0 - L * P)
+    if n <= SMALL_TRIALS[-1]:
+        sizes = (n,)
+    elif n >= CLUSTER_ONE_TRIAL:
+        sizes = SMALL_TRIALS[:1]
+    else:
+        sizes = SMALL_TRIALS
     for zc, lam, d2 in _critical_points(M):
         r = 1.0 / abs(zc)
         K = 0.5 * d2 * zc * zc
-        sizes = (n,) if n <= SMALL_TRIALS[-1] else SMALL_TRIALS
         tops = []
+        c3 = 0.0
         for i, ns in enumerate(sizes):
             B = scaled_apply(M, np.eye(ns), r)
+            step = abs(K) * (np.pi / ns) ** 2  # the cluster's spacing near its top
             guess = lam - K * (np.pi / ns) ** 2
+            # the arc's end first (cheap): is it where the trial's eigenvalues are?
+            near = _nearest_eigenvalue(B, guess + c3 / ns**3, step)
+            if abs(near - guess) > 0.3 * step:
+                break  # this arc's end is not where the trial's eigenvalues are
             if i == 0:  # the whole spectrum once: is the cluster's end the top?
                 vals = np.linalg.eigvals(B)
-                near = complex(vals[np.argmin(np.abs(vals - guess))])
                 if np.max(np.abs(vals)) > abs(near) * (1 + 1e-9) + 1e-12:
                     return None  # something above the cluster's top: not this structure
-            else:  # the longer trial: the eigenvalue nearest the prediction
-                near = _nearest_eigenvalue(B, guess, abs(K) * (np.pi / ns) ** 2)
-            if abs(near - guess) > 0.3 * abs(K) * (np.pi / ns) ** 2:
-                break  # this arc's end is not where the trial's eigenvalues are
+                c3 = (near - guess) * ns**3
             tops.append(near)
         else:
             if n <= SMALL_TRIALS[-1]:
                 return abs(tops[0])
+            if len(tops) == 1:  # λ(N) = λ* - K π^2 / N^2 + c3 / N^3
+                return float(abs(lam - K * (np.pi / n) ** 2 + c3 / n**3))
             # λ(N) = λ* - K π^2 / N^2 + c3 / N^3 + c4 / N^4 through the two short trials
             a = np.array([[ns**-3.0, ns**-4.0] for ns in SMALL_TRIALS], dtype=complex)
             b = np.array(
@@ -474,25 +496,62 @@ def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
     return None
 
 
+END_MODE_RHO_TOL = 1e-12
+"""Relative agreement of the short trials' spectral radii for an end mode."""
+
+
+def end_mode_spectral_radius(M: Filter, n_samples: int) -> float | None:
+    """ρ of an N-sample M whose top eigenvalue is an end mode, from two short trials; None
+    where it is not.
+
+    An eigenvalue above the symbol's H-infinity norm ||f||_inf cannot belong to the Toeplitz
+    part's limiting spectrum (it lies in f's image of the unit circle and the points it
+    winds around, all of modulus <= ||f||_inf): it comes from the corrections at an end of
+    the trial, and its eigenvector decays exponentially into the trial, so that every trial
+    long enough to hold it has the same eigenvalue to rounding. That is decided at the
+    :data:`SMALL_TRIALS` lengths (Arnoldi on the filters, a few ms each): equal to
+    :data:`END_MODE_RHO_TOL` and above ||f||_inf (1 + 1e-6), it is the N-sample value."""
+    n = int(n_samples)
+    if n <= 2 * SMALL_TRIALS[-1]:
+        return None  # short enough for Arnoldi on the trial itself
+    tops = []
+    for ns in SMALL_TRIALS:
+        top, ok = largest_eigenvalue_modulus(lambda x, ns=ns: M.apply(np.asarray(x, float)), ns)
+        if not ok:
+            return None
+        tops.append(top)
+    a, b = tops
+    hinf = float(np.sqrt(symbol_peak(M)[1]))
+    if abs(a - b) <= END_MODE_RHO_TOL * b and b > hinf * (1 + 1e-6):
+        return float(b)
+    return None
+
+
 def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
     """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP), matrix-free for any N
-    (about 1 s at N = 10^5, BENCHMARKS.md). With ρ(M) >= 1 the learning diverges on this trial
-    length whatever (5) says; the 2-norm is :func:`structured_norm_2`'s."""
+    (under a second at N = 10^5, BENCHMARKS.md). With ρ(M) >= 1 the learning diverges on this
+    trial length whatever (5) says; the 2-norm is :func:`structured_norm_2`'s.
+
+    ρ from the structure, in this order: every filter causal, the diagonal ("diagonal",
+    exact); a cluster at the top, its end (:func:`cluster_spectral_radius`, "cluster end");
+    an end mode above the symbol (:func:`end_mode_spectral_radius`, "end mode", equal for
+    every longer trial); otherwise Arnoldi on the trial itself ("Arnoldi")."""
     op = iteration_operator(P, Q, L, n_samples)
+    M = Q * (1.0 - L * P)
     if P.is_causal and Q.is_causal and L.is_causal:
         # lower-triangular Toeplitz: every eigenvalue is the diagonal M[0, 0]. (A Krylov method
         # would find pseudo-eigenvalues of this defective, highly non-normal matrix instead.)
         e = np.zeros(int(n_samples))
         e[0] = 1.0
-        rho, converged = float(abs(op.matvec(e)[0])), True
+        rho, converged, how = float(abs(op.matvec(e)[0])), True, "diagonal"
     else:
-        rho = cluster_spectral_radius(P, Q, L, n_samples)
-        if rho is not None:
-            converged = True
-        else:  # no cluster at the top (the nominal model: M is its end corrections only)
-            rho, converged = spectral_radius(op)
-    norm, upper, method = structured_norm_2(Q * (1.0 - L * P), n_samples, op)
-    return FiniteTrialCheck(n_samples, rho, norm, converged, method, upper)
+        rho, converged, how = cluster_spectral_radius(P, Q, L, n_samples), True, "cluster end"
+        if rho is None:  # no cluster at the top (the nominal model: its end corrections only)
+            rho, how = end_mode_spectral_radius(M, n_samples), "end mode"
+        if rho is None:
+            (rho, converged), how = spectral_radius(op), "Arnoldi"
+    norm, upper, method = structured_norm_2(M, n_samples, op)
+    return FiniteTrialCheck(n_samples, rho, norm, converged, method, upper, how)
 
 
 # --- the 2-norm from the Toeplitz structure -----------------------------------------------
@@ -715,6 +774,7 @@ def noise_gain(P: Filter, Q: Filter, L: Filter, n_samples: int, skip: int = 0) -
 
 __all__ = [
     "cluster_spectral_radius",
+    "end_mode_spectral_radius",
     "noise_gain",
     "TABLE1",
     "BandCheck",

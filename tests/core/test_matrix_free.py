@@ -10,11 +10,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
+from gcs_ilc.core import design as dz
 from gcs_ilc.core.design import (
     NEAR_CIRCLE_RATIO,
     butterworth_q,
     cluster_spectral_radius,
     compensator,
+    end_mode_spectral_radius,
     exact_inverse_gain,
     finite_trial_check,
     finite_trial_check_dense,
@@ -82,6 +84,52 @@ def test_mismatch_radius_of_a_long_trial_equals_balanced_dense(P):
     L = inverse_l(P_HAT)
     rho = cluster_spectral_radius(P, Q, L, 750)
     assert rho == pytest.approx(_balanced_dense_radius(P, Q, L, 750), rel=1e-8)
+
+
+@pytest.mark.parametrize("edge", ["hold", "zero"])
+def test_long_trial_cluster_from_one_short_trial_equals_the_two_trial_fit(edge, P, monkeypatch):
+    """From CLUSTER_ONE_TRIAL samples on, c3 comes from the 300-sample trial alone: at
+    N = 10^5 that equals the fit through both short trials to 1e-12, and the value sits just
+    under the branch point |λ*| = 0.27723515940 by Re(K λ*' / |λ*|) π^2 / N^2 (5.30 π^2 / N^2,
+    K = f''(z*) z*^2 / 2)."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True, edge=edge)
+    L = inverse_l(P_HAT)
+    n = 100_000
+    f = finite_trial_check(P, Q, L, n)
+    one = cluster_spectral_radius(P, Q, L, n)
+    assert f.spectral_radius_method == "cluster end" and f.spectral_radius == one
+    monkeypatch.setattr(dz, "CLUSTER_ONE_TRIAL", 10**9)
+    two = cluster_spectral_radius(P, Q, L, n)
+    assert one == pytest.approx(two, rel=1e-12)
+    assert 0.27723515940385 - one == pytest.approx(5.30 * np.pi**2 / n**2, rel=0.01)
+
+
+@pytest.mark.parametrize("edge", ["hold", "zero", "odd"])
+def test_end_mode_radius_equals_dense_on_a_longer_trial(edge, P, monkeypatch):
+    """The nominal map's top eigenvalue is an end mode (the symbol is 0): with the short
+    trials at 100 and 200 samples, ρ of a 450-sample trial equals LAPACK's on it to 1e-12."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True, edge=edge)
+    M = Q * (1.0 - inverse_l(P) * P)
+    monkeypatch.setattr(dz, "SMALL_TRIALS", (100, 200))
+    rho = end_mode_spectral_radius(M, 450)
+    assert rho == pytest.approx(np.max(np.abs(np.linalg.eigvals(M.lifted(450)))), rel=1e-12)
+
+
+def test_end_mode_radius_of_a_long_trial_equals_arnoldi_on_it(P, L, Q_zp):
+    """N = 5000: the end mode from the short trials is Arnoldi's on the whole trial (1e-12),
+    and finite_trial_check says which it used."""
+    M = Q_zp * (1.0 - L * P)
+    rho = end_mode_spectral_radius(M, 5000)
+    ref, ok = dz.spectral_radius(dz.iteration_operator(P, Q_zp, L, 5000))
+    assert ok and rho == pytest.approx(ref, rel=1e-12)
+    f = finite_trial_check(P, Q_zp, L, 5000)
+    assert f.spectral_radius_method == "end mode" and f.spectral_radius == rho
+
+
+def test_no_end_mode_under_a_cluster(P):
+    """Under mismatch the top is the cluster (below ||f||_inf): not an end mode."""
+    Q = butterworth_q(0.6, 2, TS, zero_phase=True)
+    assert end_mode_spectral_radius(Q * (1.0 - inverse_l(P_HAT) * P), 5000) is None
 
 
 def test_lapack_on_the_unbalanced_mismatch_map_is_not_a_reference(P):
