@@ -146,6 +146,33 @@ def run_checks(mission: Mission) -> CheckReport:
     )
 
 
+def monotone_line(f: dz.FiniteTrialCheck) -> str:
+    """What ``FiniteTrialCheck.monotone`` says, in words: ||M||_2 < 1 (judged by its upper
+    value) means s_{j+1} - s* = M (s_j - s*) shrinks in norm every trial from any start: the
+    learning never grows on its way to the limit (no transient growth). The error follows,
+    e_j - e* = -P (s_j - s*) without noise, so ||e_j - e*|| <= ||P|| ||M||_2^j ||s_0 - s*||."""
+    upper = f.norm_2_upper
+    if not np.isfinite(upper):
+        return (
+            "monotone: unknown (the 2-norm has no upper value here: a Lanczos estimate "
+            f"{f.norm_2:.4f} from below)"
+        )
+    value = (
+        f"{upper:.4f}"
+        if abs(upper - f.norm_2) <= 1e-12 * upper
+        else f"{f.norm_2:.4f} (at most {upper:.4f})"
+    )
+    if f.monotone:
+        return (
+            f"monotone: yes (2-norm {value} < 1): every trial brings the learned signal "
+            "closer to its limit, by that factor at least (no transient growth)"
+        )
+    return (
+        f"monotone: no (2-norm {value} >= 1): the learned signal can move away from its "
+        "limit for some trials (transient growth)" + ("" if f.converges else "; here it diverges")
+    )
+
+
 def format_report(rep: CheckReport) -> str:
     m, d = rep.mission, rep.design
     lines = [
@@ -172,6 +199,7 @@ def format_report(rep: CheckReport) -> str:
             f"{f.spectral_radius:.4f}, 2-norm {f.norm_2:.4f}: "
             + ("converges" if f.converges else "DIVERGES on this trial length")
         )
+        lines.append(f"    {monotone_line(f)}")
         if norms:
             lines.append(f"predicted on {where} (finite trial):")
             for name, v in zip(names, norms, strict=False):

@@ -163,3 +163,33 @@ def test_the_edge_rule_is_judged_once_for_every_compensator_of_one_model(monkeyp
     assert len(calls) == judged
     slower = build_design(load_mission(SCENARIO2, ["model.den=[1.0, -0.9]"]))
     assert len(calls) == 2 * judged and slower.notes != first.notes
+
+
+def test_check_prints_whether_learning_is_monotone(capsys):
+    """The default mission: ||M||_2 = 0.0943 < 1, monotone; scipy's odd padding: 2.45, not."""
+    assert main(["check", str(ROOT / "missions" / "default.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "    monotone: yes (2-norm 0.0943 < 1): every trial brings the learned signal" in out
+    assert main(["check", str(ROOT / "missions" / "default.yaml"), "--set", ODD]) == 1
+    out = capsys.readouterr().out
+    assert "monotone: no (2-norm 2.4501 >= 1)" in out and "here it diverges" in out
+
+
+ODD = "ilc.Q.lowpass.edge=odd"
+
+
+@pytest.mark.parametrize(
+    ("rho", "norm", "upper", "says"),
+    [
+        (0.27, 0.3278, 0.3279, "monotone: yes (2-norm 0.3278 (at most 0.3279) < 1)"),
+        (0.5, 1.2, 1.2, "monotone: no (2-norm 1.2000 >= 1): the learned signal can move away"),
+        (0.5, 0.4, float("nan"), "monotone: unknown (the 2-norm has no upper value here"),
+    ],
+)
+def test_monotone_line_says_what_the_upper_value_decides(rho, norm, upper, says):
+    from gcs_ilc.checks import monotone_line
+    from gcs_ilc.core.design import FiniteTrialCheck
+
+    line = monotone_line(FiniteTrialCheck(500, rho, norm, norm_2_upper=upper))
+    assert line.startswith(says)
+    assert "diverges" not in line  # every one of these converges (ρ < 1)
