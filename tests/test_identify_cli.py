@@ -176,7 +176,12 @@ def test_resume_reuses_the_identified_model(identified_run, tmp_path, capsys):
     assert resumed == whole
 
 
-def test_report_shows_the_identified_model_and_the_choice(identified_run, tmp_path):
+def test_report_shows_the_identified_model_and_the_choice(identified_run, tmp_path, monkeypatch):
+    """The report's identify sections (every figure is built, none rasterised: drawing the
+    report's nine PNGs was 50 of this test's 55 s, and tests/test_report.py draws them)."""
+    from gcs_ilc import plots
+
+    monkeypatch.setattr(plots, "figure_png", lambda fig: b"\x89PNG\r\n\x1a\n")
     out = tmp_path / "r.html"
     assert main(["report", str(identified_run), "-o", str(out)]) == 0
     html = out.read_text()

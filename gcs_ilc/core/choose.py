@@ -22,6 +22,7 @@ from scipy import linalg
 
 from gcs_ilc.errors import FilterError
 
+from .blas import single_threaded
 from .design import compensator
 from .filters import Filter, TransferFunction
 
@@ -131,6 +132,7 @@ def _fixed_points(P: Filter, Q, L, deltas, e0_dev, n, check: bool = False):
     return e0, e_a, out, lu
 
 
+@single_threaded
 def choose_compensator(
     model: TransferFunction,
     Q: Filter,

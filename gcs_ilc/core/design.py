@@ -20,6 +20,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from gcs_ilc.errors import FilterError
 
+from .blas import single_threaded
 from .filters import Filter, Series, Sum, TransferFunction, ZeroPhase, gain, identity
 from .similarity import scale_bounds, scaled_apply, symbol
 
@@ -462,6 +463,9 @@ def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
         sizes = SMALL_TRIALS[:1]
     else:
         sizes = SMALL_TRIALS
+    circle = np.exp(1j * np.linspace(0.0, np.pi, 65))
+    if np.max(np.abs(symbol(M, circle)[0])) <= 1e-12:
+        return None  # the Toeplitz part vanishes (L the exact inverse): no cluster
     for zc, lam, d2 in _critical_points(M):
         r = 1.0 / abs(zc)
         K = 0.5 * d2 * zc * zc
@@ -527,6 +531,7 @@ def end_mode_spectral_radius(M: Filter, n_samples: int) -> float | None:
     return None
 
 
+@single_threaded
 def finite_trial_check(P, Q, L, n_samples: int) -> FiniteTrialCheck:
     """Spectral radius and 2-norm of the finite-trial map M = Q(1 - LP), matrix-free for any N
     (under a second at N = 10^5, BENCHMARKS.md). With ρ(M) >= 1 the learning diverges on this
@@ -708,6 +713,7 @@ def finite_trial_check_dense(P, Q, L, n_samples: int) -> FiniteTrialCheck:
     return FiniteTrialCheck(n_samples, rho, norm, norm_2_upper=norm)
 
 
+@single_threaded
 def fixed_point_errors(
     plant: Filter, P_hat: Filter, Q: Filter, L: Filter, Delta: Filter | None, e0, updates: int = 2
 ) -> list[np.ndarray]:
@@ -745,6 +751,7 @@ def fixed_point_errors(
     return errors
 
 
+@single_threaded
 def noise_gain(P: Filter, Q: Filter, L: Filter, n_samples: int, skip: int = 0) -> float:
     """RMS gain from white measurement noise n to the learned response at the fixed point of
     eq. (2) on the finite trial: ||P (I - M)^-1 Q L S||_F / sqrt(N), M = Q(1 - LP), where S
