@@ -664,6 +664,12 @@ def saturated_masks(data, linear: LinearRange) -> tuple[list, float] | None:
     rest) is faster than the rate the model was seen to hold at, to the trial's end, left
     out (after it the zero-state response is no longer the vehicle's). The rate is the smaller
     of :class:`LinearRange`'s verified model rate and the vehicle's rate at the departure.
+    The search starts after the verified prefix (``prefix_samples``, where the linear model
+    fits with white residuals), and in the trial where the model departs from the data the
+    cut is at that departure at the latest: a limit the vehicle only just reaches (the
+    reference's 0.6 deg/sample ramp against a 0.6 deg/sample limit) would otherwise put the
+    cut where the model's rate first grazes the noisy vehicle rate, inside the verified
+    prefix (37-40 of its 55 samples), and leave too few samples to refit.
     None when the linear model holds everywhere or no stretch of it was found."""
     if linear is None or linear.holds_everywhere or linear.model is None:
         return None
@@ -673,10 +679,14 @@ def saturated_masks(data, linear: LinearRange) -> tuple[list, float] | None:
     v = linear.vehicle_rate_at_departure_deg_per_sample
     if v is not None and np.isfinite(v):
         limit = min(limit, v)
+    start = int(linear.prefix_samples or 0)
     out = []
-    for d in data:
+    for i, d in enumerate(data):
         yhat = simulate(linear.model.num, linear.model.den, d.u_deg)
         fast = np.abs(np.diff(yhat, prepend=0.0)) > limit
+        fast[:start] = False
+        if i == linear.departure[0]:
+            fast[linear.departure[1] :] = True
         keep = np.ones(d.u_deg.size, dtype=bool)
         if fast.any():
             keep[int(np.argmax(fast)) :] = False

@@ -281,3 +281,25 @@ def test_saturated_samples_are_left_out_of_the_fit(limit, seed):
 def test_linear_data_lose_no_sample():
     ident = identify(scenario2_trials(0.02, 0))
     assert ident.excluded_samples == 0 and ident.saturation_rate_deg_per_sample is None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_limit_the_vehicle_only_just_reaches_still_leaves_saturation_out(seed):
+    """The 0.6 deg/sample ramp against a 0.6 deg/sample limit: the model's rate grazes the
+    noisy vehicle rate inside the verified linear prefix (55 samples); the cut is after that
+    prefix, at the departure, so the refit runs on the linear samples alone (it used to keep
+    37-40 samples, too few to refit, and left nothing out) and misses eq. (20) over the band
+    by far less than the fit over all the data (0.22-0.39 against 2.16)."""
+    d = rate_limited_trial(0.6, seed=seed)
+    ident = identify([d])
+    lin = ident.linear
+    assert ident.excluded_samples > 0 and ident.model.n_samples == lin.departure[1]
+    assert ident.model.n_samples >= lin.prefix_samples
+    assert ident.tests.passed
+    G_true = paper_plant().freqresp(BAND_W)
+
+    def worst(m):
+        return np.max(np.abs(m.freqresp(BAND_W) - G_true) / np.abs(G_true))
+
+    every = identify([d], exclude_saturated=False)
+    assert worst(ident.model) < 0.5 < 2.0 < worst(every.model)
