@@ -7,11 +7,9 @@ zero-phase Butterworth Q at 0.6 Hz with the hold and zero edge rules, exact one-
 inverse L) and for the mismatched scenario 2 (L from eq. (21) on the plant of eq. (20)), the
 spectral radius and 2-norm of M = Q(1 - LP) from ``finite_trial_check`` and from LAPACK at
 N = 2000, their relative difference, and the wall time of ``finite_trial_check`` at N = 2000,
-10^4 and 10^5 (with how ρ was obtained at N = 10^5), the N = 10^5 check again in a child
-process limited to one BLAS thread (OPENBLAS_NUM_THREADS=1: on a loaded 2-core machine a
-300 x 300 eigenproblem takes about ten times as long with two spinning BLAS threads as with
-one), with the time of one application of M at N = 10^5 in the same run (the machine is
-shared: compare ratios).
+10^4 and 10^5 (with how ρ was obtained at N = 10^5, and the CPU time of the N = 10^5 check:
+on a loaded machine the wall time is mostly waiting for a core), with the time of one
+application of M at N = 10^5 in the same run (the machine is shared: compare ratios).
 
 The dense reference: LAPACK on M where its top eigenvalue stands apart (nominal); under
 mismatch the top is a cluster of a strongly non-normal map whose eigenvalues LAPACK cannot
@@ -22,10 +20,7 @@ D = diag(r^t), at r = 0.92 and 0.93 (equal eigenvalues; the table shows the two 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -58,37 +53,23 @@ def balanced_dense_radius(Pp, Q, L, n, r) -> float:
 
 
 def timed(fn, repeat):
-    times, out = [], None
+    times, cpus, out = [], [], None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    timed.cpu = statistics.median(cpus)
     return out, statistics.median(times)
-
-
-def one_thread_times(repeat: int) -> list[float]:
-    """The N = 10^5 check per case in a child process with one BLAS thread."""
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    cmd = [sys.executable, __file__, "--times-1e5", "--repeat", str(repeat)]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
-    return json.loads(done.stdout)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="one repeat")
-    ap.add_argument("--times-1e5", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.quick:
         args.repeat = 1
-    if args.times_1e5:
-        out = []
-        for _name, Pp, Q, L in cases():
-            fn = lambda Pp=Pp, Q=Q, L=L: dz.finite_trial_check(Pp, Q, L, 100_000)  # noqa: E731
-            out.append(timed(fn, args.repeat)[1])
-        print(json.dumps(out))
-        return 0
     rows = []
     x = np.random.default_rng(0).standard_normal(100_000)
     for name, Pp, Q, L in cases():
@@ -105,23 +86,21 @@ def main(argv=None) -> int:
             n: timed(lambda Pp=Pp, Q=Q, L=L, n=n: dz.finite_trial_check(Pp, Q, L, n), args.repeat)
             for n in (10_000, 100_000)
         }
+        cpu_1e5 = timed.cpu
         M = Q * (1.0 - L * Pp)
         _, t_apply = timed(lambda M=M: M.apply(x), args.repeat)
         d_rho = abs(free.spectral_radius - ref) / ref
         d_norm = abs(free.norm_2 - dense.norm_2) / dense.norm_2
-        rows.append((name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t_apply))
+        rows.append((name, free, dense, ref, agree, d_rho, d_norm, t2k, big, cpu_1e5, t_apply))
     print()
     print(
         "| finite-trial map M = Q(1 - LP) | ρ (N = 2000) | LAPACK on M | LAPACK reference "
         "(D M D^-1 at r = 0.92 vs 0.93) | ρ vs reference | 2-norm vs LAPACK | N = 2000 | "
-        "N = 10^4 | N = 10^5 (ρ, how) | N = 10^5, 1 BLAS thread | "
+        "N = 10^4 | N = 10^5 (ρ, how) | CPU, N = 10^5 | "
         "||M||_2 at N = 10^5 [upper], how | one M.apply, N = 10^5 |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    single = one_thread_times(args.repeat)
-    for (name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t_apply), t1 in zip(
-        rows, single, strict=True
-    ):
+    for name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t1, t_apply in rows:
         print(
             f"| {name} | {free.spectral_radius:.10f} | {dense.spectral_radius:.10f} | "
             f"{ref:.10f} ({agree}) | {d_rho:.1e} | {d_norm:.1e} | {t2k:.2f} s | "

@@ -183,7 +183,8 @@ def px4_rows(tmp: Path) -> list[str]:
         rows.append(
             f"| {'off' if limit == 0 else f'{limit:g}'} | {m.orders} | "
             f"{ident.held_out_fit_percent:.2f} % | {t.white_p:.2g} | {t.independent_p:.2g} | "
-            f"{100 * white_band:.3g} % | {100 * band:.3g} % | {where} | {prefix_err} |"
+            f"{100 * white_band:.3g} % | {100 * band:.3g} % | {where} | {prefix_err} | "
+            f"{ident.excluded_samples} |"
         )
     return rows
 
@@ -325,12 +326,19 @@ def main() -> None:
         "white residuals says where the linear model holds; *stops near* is the vehicle's heading",
         "rate where that prefix model first leaves the data by 4 residual std. *Prefix model vs",
         "eq. (20)*: the largest relative error of that prefix model's frequency response over",
-        "0-1 Hz.",
+        "0-1 Hz. *Samples left out*: where the linear model stops in rate saturation, the",
+        "columns before it are of a refit without the samples from the first one after the",
+        "verified prefix whose linear response outruns the rate the model held at (and from the",
+        "departure at the latest) to the trial's end; the refit is skipped when fewer than 48",
+        "samples would remain (the fit over all the data is kept, 0 left out). At a limit the",
+        "reference only just reaches (6 deg/s against its 6 deg/s ramp) the cut used to fall",
+        "inside the verified prefix, where the model's rate grazes the noisy vehicle rate, and",
+        "left too few samples: nothing was left out. It now starts after the prefix.",
         "",
         "| MC_YAWRATE_MAX (deg/s) | orders | held-out fit | white p | independent p "
         "| 2σ band (white residuals) | 2σ band (as reported) | linear model holds | "
-        "prefix model vs eq. (20) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "prefix model vs eq. (20) | samples left out |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *px4,
         "",
         "Without a limit (off, or PX4's default 200 deg/s, far above the 10 deg/s the reference",
