@@ -7,8 +7,9 @@ zero-phase Butterworth Q at 0.6 Hz with the hold and zero edge rules, exact one-
 inverse L) and for the mismatched scenario 2 (L from eq. (21) on the plant of eq. (20)), the
 spectral radius and 2-norm of M = Q(1 - LP) from ``finite_trial_check`` and from LAPACK at
 N = 2000, their relative difference, and the wall time of ``finite_trial_check`` at N = 2000,
-10^4 and 10^5, with the time of one application of M at N = 10^5 in the same run (the machine
-is shared: compare ratios).
+10^4 and 10^5 (with how ρ was obtained at N = 10^5, and the CPU time of the N = 10^5 check:
+on a loaded machine the wall time is mostly waiting for a core), with the time of one
+application of M at N = 10^5 in the same run (the machine is shared: compare ratios).
 
 The dense reference: LAPACK on M where its top eigenvalue stands apart (nominal); under
 mismatch the top is a cluster of a strongly non-normal map whose eigenvalues LAPACK cannot
@@ -52,11 +53,13 @@ def balanced_dense_radius(Pp, Q, L, n, r) -> float:
 
 
 def timed(fn, repeat):
-    times, out = [], None
+    times, cpus, out = [], [], None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    timed.cpu = statistics.median(cpus)
     return out, statistics.median(times)
 
 
@@ -83,24 +86,28 @@ def main(argv=None) -> int:
             n: timed(lambda Pp=Pp, Q=Q, L=L, n=n: dz.finite_trial_check(Pp, Q, L, n), args.repeat)
             for n in (10_000, 100_000)
         }
+        cpu_1e5 = timed.cpu
         M = Q * (1.0 - L * Pp)
         _, t_apply = timed(lambda M=M: M.apply(x), args.repeat)
         d_rho = abs(free.spectral_radius - ref) / ref
         d_norm = abs(free.norm_2 - dense.norm_2) / dense.norm_2
-        rows.append((name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t_apply))
+        rows.append((name, free, dense, ref, agree, d_rho, d_norm, t2k, big, cpu_1e5, t_apply))
     print()
     print(
         "| finite-trial map M = Q(1 - LP) | ρ (N = 2000) | LAPACK on M | LAPACK reference "
         "(D M D^-1 at r = 0.92 vs 0.93) | ρ vs reference | 2-norm vs LAPACK | N = 2000 | "
-        "N = 10^4 | N = 10^5 (ρ) | ||M||_2 at N = 10^5 [upper], how | one M.apply, N = 10^5 |"
+        "N = 10^4 | N = 10^5 (ρ, how) | CPU, N = 10^5 | "
+        "||M||_2 at N = 10^5 [upper], how | one M.apply, N = 10^5 |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t_apply in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, free, dense, ref, agree, d_rho, d_norm, t2k, big, t1, t_apply in rows:
         print(
             f"| {name} | {free.spectral_radius:.10f} | {dense.spectral_radius:.10f} | "
             f"{ref:.10f} ({agree}) | {d_rho:.1e} | {d_norm:.1e} | {t2k:.2f} s | "
             f"{big[10_000][1]:.2f} s | {big[100_000][1]:.2f} s "
-            f"({big[100_000][0].spectral_radius:.10f}) | {big[100_000][0].norm_2:.10f} "
+            f"({big[100_000][0].spectral_radius:.10f}, "
+            f"{big[100_000][0].spectral_radius_method}) | {t1:.2f} s | "
+            f"{big[100_000][0].norm_2:.10f} "
             f"[{big[100_000][0].norm_2_upper:.10f}], {big[100_000][0].norm_2_method} | "
             f"{t_apply * 1e3:.0f} ms |"
         )

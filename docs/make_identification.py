@@ -183,7 +183,8 @@ def px4_rows(tmp: Path) -> list[str]:
         rows.append(
             f"| {'off' if limit == 0 else f'{limit:g}'} | {m.orders} | "
             f"{ident.held_out_fit_percent:.2f} % | {t.white_p:.2g} | {t.independent_p:.2g} | "
-            f"{100 * white_band:.3g} % | {100 * band:.3g} % | {where} | {prefix_err} |"
+            f"{100 * white_band:.3g} % | {100 * band:.3g} % | {where} | {prefix_err} | "
+            f"{ident.excluded_samples} |"
         )
     return rows
 
@@ -325,23 +326,34 @@ def main() -> None:
         "white residuals says where the linear model holds; *stops near* is the vehicle's heading",
         "rate where that prefix model first leaves the data by 4 residual std. *Prefix model vs",
         "eq. (20)*: the largest relative error of that prefix model's frequency response over",
-        "0-1 Hz.",
+        "0-1 Hz. *Samples left out*: where the linear model stops in rate saturation, the",
+        "columns before it are of a refit without the samples from the first one after the",
+        "verified prefix whose linear response outruns the rate the model held at (and from the",
+        "departure at the latest) to the trial's end; the refit is skipped when fewer than 48",
+        "samples would remain (the fit over all the data is kept, 0 left out). At a limit the",
+        "reference only just reaches (6 deg/s against its 6 deg/s ramp) the cut used to fall",
+        "inside the verified prefix, where the model's rate grazes the noisy vehicle rate, and",
+        "left too few samples: nothing was left out. It now starts after the prefix.",
         "",
         "| MC_YAWRATE_MAX (deg/s) | orders | held-out fit | white p | independent p "
         "| 2σ band (white residuals) | 2σ band (as reported) | linear model holds | "
-        "prefix model vs eq. (20) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "prefix model vs eq. (20) | samples left out |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *px4,
         "",
         "Without a limit (off, or PX4's default 200 deg/s, far above the 10 deg/s the reference",
         "asks) the residuals are noise and the model is verified up to the rates the trial",
-        "reached. With a limit the reference reaches, the fit over the whole trial is a poor",
-        "linear approximation and its band, widened for the correlated residuals, is still",
-        "narrow: a band from the data can only say how well the data pin down *this*",
-        "(wrong) model, so `identify` says in words that the linear model does not hold, over",
-        "which first seconds it does, and the heading rate at which it stops (the limit itself,",
-        "to the noise). How well the prefix model is pinned down depends on how long the",
-        "prefix is: 12-14 s give eq. (20) back within 0.4 %, 2.7 s at 4 deg/s do not.",
+        "reached. With a limit the reference reaches (10, 8 and 6 deg/s), the samples in and",
+        "after saturation are left out and the refit's residuals are white again: at 10 and 8",
+        "deg/s a (2, 1, 1) model with a 0.44-0.51 % band; at 6 deg/s only the first 55 samples",
+        "remain, a ramp at the limit, which pin a model down poorly (orders (2, 2, 2), a 6.6 %",
+        "band, and it says so). At 4 deg/s fewer than 48 samples come before saturation: the fit",
+        "over the whole trial is kept, a poor linear approximation whose band, widened for the",
+        "correlated residuals, is still narrow: a band from the data can only say how well the",
+        "data pin down *this* (wrong) model, so `identify` says in words that the linear model",
+        "does not hold, over which first seconds it does, and the heading rate at which it stops",
+        "(the limit itself, to the noise). How well the prefix model is pinned down depends on how",
+        "long the prefix is: 12-14 s give eq. (20) back within 0.3 %, 3.1 s at 4 deg/s do not.",
         "A campaign with `model: identify` on such a vehicle should keep its",
         "learned commands below that rate (`safety.max_learning_rate_deg_s` bounds only s_j's",
         "rate, not the response's).",
