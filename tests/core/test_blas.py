@@ -4,19 +4,25 @@
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_info
 
-from gcs_ilc.core.blas import _openblas_handles, one_blas_thread
+from gcs_ilc.core.blas import one_blas_thread
+
+
+def _blas_threads() -> list[int]:
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
 
 
 def test_one_thread_inside_and_restored_after():
-    before = [get() for get, _ in _openblas_handles()]
+    before = _blas_threads()
+    assert before  # numpy's BLAS is seen
     A = np.random.default_rng(0).standard_normal((120, 120))
     ref = np.sort_complex(np.linalg.eigvals(A))
     with one_blas_thread():
-        assert all(get() == 1 for get, _ in _openblas_handles())
+        assert set(_blas_threads()) == {1}
         with one_blas_thread():
-            assert all(get() == 1 for get, _ in _openblas_handles())
-        assert all(get() == 1 for get, _ in _openblas_handles())  # the outer block still rules
+            assert set(_blas_threads()) == {1}
+        assert set(_blas_threads()) == {1}  # the outer block still rules
         got = np.sort_complex(np.linalg.eigvals(A))
-    assert [get() for get, _ in _openblas_handles()] == before
+    assert _blas_threads() == before
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12)
