@@ -227,43 +227,23 @@ THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _limit_threads() -> None:
-    """Worker initialiser: one BLAS/OpenMP thread (threadpoolctl acts on libraries already
+    """Worker initialiser: one BLAS/OpenMP thread (threadpoolctl acts on the libraries already
     loaded; the variables cover any loaded later)."""
+    from threadpoolctl import threadpool_limits
+
     for var in THREAD_VARS:
         os.environ[var] = "1"
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # spawned workers: the variables were set before numpy was imported
-        return
     threadpool_limits(limits=1)
 
 
 def worker_pool(jobs: int) -> ProcessPoolExecutor:
-    """The sweep's worker processes, one BLAS thread each. With threadpoolctl installed they
-    are forked (starting with the parent's imports) and limited in the initialiser; without
-    it, a forked child would keep the parent's already-sized BLAS pool, so they are spawned
-    with the variables in their environment before anything imports numpy."""
+    """The sweep's worker processes, one BLAS thread each: forked (starting with the parent's
+    imports) and limited in the initialiser, every worker started at once."""
     import multiprocessing
 
-    try:
-        import threadpoolctl  # noqa: F401
-
-        ctx = multiprocessing.get_context("fork")
-    except ImportError:
-        ctx = multiprocessing.get_context("spawn")
-    saved = {var: os.environ.get(var) for var in THREAD_VARS}
-    for var in THREAD_VARS:  # inherited by the spawned workers at their start
-        os.environ[var] = "1"
-    try:
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_limit_threads)
-        # start every worker now, while the variables are set
-        list(pool.map(_noop, range(jobs)))
-    finally:
-        for var, old in saved.items():
-            if old is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = old
+    ctx = multiprocessing.get_context("fork")
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_limit_threads)
+    list(pool.map(_noop, range(jobs)))
     return pool
 
 
@@ -272,13 +252,11 @@ def _noop(_):
 
 
 def worker_threads() -> dict:
-    """A worker's view of its thread limits (for the tests): the variables, and the
-    threadpoolctl report when it is installed."""
+    """A worker's view of its thread limits (for the tests): the variables and the
+    threadpoolctl report."""
+    from threadpoolctl import threadpool_info
+
     out = {var: os.environ.get(var) for var in THREAD_VARS}
-    try:
-        from threadpoolctl import threadpool_info
-    except ImportError:
-        return out
     out["pools"] = [p.get("num_threads") for p in threadpool_info()]
     return out
 

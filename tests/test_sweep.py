@@ -143,7 +143,7 @@ def test_points_that_differ_only_in_seed_or_noise_share_one_design():
 
 def test_workers_run_one_blas_thread_each_and_the_parent_keeps_its_own(monkeypatch):
     """N workers on N cores: each worker's BLAS/OpenMP pools have one thread (the variables
-    are set in the worker before numpy loads, or threadpoolctl limits it there); the parent's
+    are set in the worker and threadpoolctl limits the pools already loaded); the parent's
     environment is as it was."""
     from gcs_ilc.sweep import THREAD_VARS, worker_pool, worker_threads
 
@@ -153,7 +153,7 @@ def test_workers_run_one_blas_thread_each_and_the_parent_keeps_its_own(monkeypat
         seen = [pool.submit(worker_threads).result() for _ in range(4)]
     for s in seen:
         assert all(s[var] == "1" for var in THREAD_VARS)
-        assert all(n == 1 for n in s.get("pools", []))
+        assert s["pools"] and all(n == 1 for n in s["pools"])
     import os
 
     assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "OMP_NUM_THREADS" not in os.environ
