@@ -376,15 +376,19 @@ def _fly_cell(cell: dict, work: Path) -> dict:
     return res
 
 
-def matrix_cells(quick: bool) -> list[dict]:
+def matrix_cells(quick: bool, every_value: bool = False) -> list[dict]:
     """The full matrix, or (``quick``) the subset that fits a loaded machine: one seed, 3
-    trials, the harder value of each fault."""
+    trials, the harder value of each fault (``every_value``: every value of each fault)."""
     trials = 3 if quick else 6
     cells = []
 
     def add(name, transport="upload", mock=(), fly=(), seeds=(1,), full_only=False, **kw):
-        if quick and full_only:
+        if quick and full_only and not every_value:
             return
+        if transport == "upload" and "--autopilot" not in mock:
+            # px4/ardupilot fly the upload transport through an onboard player that runs in
+            # real time (docs/onboard-players.md); the ideal vehicle has one built in
+            mock = ["--autopilot", "ideal", *mock]
         for s in seeds:
             cells.append(
                 dict(
@@ -418,8 +422,12 @@ def matrix_cells(quick: bool) -> list[dict]:
                 ["--latency-ms", str(lat), "--jitter-ms", str(lat // 4)],
                 full_only=lat == 50,
             )
-        # default mission, vehicle clock: rest 0-20.1 s, trial 0 flies 20.2-45.3 s, rest until
-        # 67.3 s, trial 1 flies 67.4-92.4 s
+        # default mission, vehicle clock (trial records of loss-free runs): upload on the ideal
+        # vehicle rests 0-20.1 s, trial 0 flies 20.2-45.3 s, rest until 67.3 s, trial 1 flies
+        # 67.4-92.4 s; stream on px4 takes off until ~8 s, trial 0 flies 27.8-52.8 s, rest
+        # until 75 s, trial 1 flies 75.1-100.1 s
+        rest_s = 50 if transport == "upload" else 62
+        trial1_s = 75 if transport == "upload" else 85
         for dur in (0.5, 5, 20):
             add(
                 f"outage {dur} s mid-trial",
@@ -430,7 +438,7 @@ def matrix_cells(quick: bool) -> list[dict]:
             add(
                 f"outage {dur} s during rest",
                 transport,
-                ["--outage", f"50,{dur}"],
+                ["--outage", f"{rest_s},{dur}"],
                 full_only=dur != 20,
             )
             if transport == "upload":  # the clock stands at 20.1 s while trial 0 is uploaded
@@ -440,9 +448,18 @@ def matrix_cells(quick: bool) -> list[dict]:
                     ["--outage", f"20.1,{dur}"],
                     full_only=dur != 5,
                 )
-        add("pilot takeover", transport, ["--takeover-at-s", "75"])
-        add("vehicle reboot (time_boot_ms reset)", transport, ["--reboot-at-s", "75"])
+        add("pilot takeover", transport, ["--takeover-at-s", str(trial1_s)])
+        add("vehicle reboot (time_boot_ms reset)", transport, ["--reboot-at-s", str(trial1_s)])
         add("mock killed and restarted", transport, restart_mock_after_trial=0)
+    add("mavsdk: loss-free", "upload", backend="mavsdk")
+    add("mavsdk: loss 5%", "upload", ["--loss", "0.05"], backend="mavsdk", full_only=True)
+    add("mavsdk: outage 5 s mid-trial", "upload", ["--outage", "32,5"], backend="mavsdk")
+    add(
+        "mavsdk: vehicle reboot (time_boot_ms reset)",
+        "upload",
+        ["--reboot-at-s", "75"],
+        backend="mavsdk",
+    )
     takeoff = ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=3"]
     for ap in ("px4", "ardupilot"):
         add(f"{ap}: loss-free", "stream", ["--autopilot", ap], takeoff)
@@ -454,18 +471,22 @@ def matrix_cells(quick: bool) -> list[dict]:
             takeoff,
             full_only=True,
         )
-    add("mavsdk: loss-free", "upload", backend="mavsdk")
-    add("mavsdk: loss 5%", "upload", ["--loss", "0.05"], backend="mavsdk", full_only=True)
     return cells
 
 
 def part_matrix(opts) -> dict:
     work = Path(tempfile.mkdtemp(prefix="gcs-ilc-matrix-"))
-    cells = matrix_cells(opts.quick)
+    cells = matrix_cells(opts.quick, opts.every_value)
     if opts.only:
         cells = [c for c in cells if any(o in c["name"] for o in opts.only)]
+    if opts.skip:
+        cells = [c for c in cells if not any(o in c["name"] for o in opts.skip)]
     results = []
-    kept = (_load("matrix") or {}).get("cells", []) if opts.only else []  # --only adds to them
+    stored = (_load("matrix") or {}).get("cells", [])
+    kept = stored if opts.only or opts.resume else []  # --only adds to them
+    if opts.resume:  # the cells a run cut short did not get to
+        done = {c["name"] for c in stored}
+        cells = [c for c in cells if c["name"] not in done]
     names = {c["name"] for c in cells}
     kept = [c for c in kept if c["name"] not in names]
     with cf.ThreadPoolExecutor(opts.jobs) as ex:
@@ -482,8 +503,7 @@ def part_matrix(opts) -> dict:
                 machine=machine(),
                 quick=opts.quick,
                 partial=True,
-                command="python benchmarks/reliability.py matrix"
-                + (" --quick" if opts.quick else ""),
+                command=_matrix_command(opts),
             )
             (RESULTS / "reliability-matrix.json").write_text(json.dumps(partial, indent=1))
     shutil.rmtree(work, ignore_errors=True)
@@ -492,7 +512,15 @@ def part_matrix(opts) -> dict:
         cells=results,
         machine=machine(),
         quick=opts.quick,
-        command="python benchmarks/reliability.py matrix" + (" --quick" if opts.quick else ""),
+        command=_matrix_command(opts),
+    )
+
+
+def _matrix_command(opts) -> str:
+    return (
+        "python benchmarks/reliability.py matrix"
+        + (" --quick" if opts.quick else "")
+        + (" --every-value" if opts.every_value else "")
     )
 
 
@@ -565,7 +593,7 @@ def _load(part: str):
 def render() -> str:
     from benchmarks.reliability_md import render_markdown
 
-    return render_markdown({p: _load(p) for p in ("matrix", "kill", "soak")})
+    return render_markdown({p: _load(p) for p in ("matrix", "matrix-before", "kill", "soak")})
 
 
 def main() -> int:
@@ -578,7 +606,16 @@ def main() -> int:
     k.add_argument("--jobs", type=int, default=2)
     m = sub.add_parser("matrix")
     m.add_argument("--quick", action="store_true", help="one seed, 4 trials per cell")
+    m.add_argument(
+        "--every-value",
+        action="store_true",
+        help="with --quick: every value of each fault (one seed, 3 trials a cell)",
+    )
     m.add_argument("--only", action="append", help="cells whose name contains this (repeat)")
+    m.add_argument("--skip", action="append", help="not the cells whose name contains this")
+    m.add_argument(
+        "--resume", action="store_true", help="only the cells not in the stored results yet"
+    )
     m.add_argument("--jobs", type=int, default=2)
     s = sub.add_parser("soak")
     s.add_argument("--trials", type=int, default=1000)

@@ -20,8 +20,10 @@ def _fmt_norms(norms):
     return ", ".join(f"{v:.6g}" for v in norms[:3]) + (" ..." if len(norms) > 3 else "")
 
 
-def _matrix(doc) -> list[str]:
-    out = ["## Fault matrix", "", f"Command: `{doc['command']}`. Machine: {doc['machine']}.", ""]
+def _matrix(doc, title: str = "Fault matrix") -> list[str]:
+    out = [f"## {title}", "", f"Command: `{doc['command']}`. Machine: {doc['machine']}.", ""]
+    if doc.get("note"):
+        out += [doc["note"], ""]
     if doc.get("partial"):
         out += [
             "**Cut short**: only the cells below finished on this machine in the time "
@@ -29,14 +31,21 @@ def _matrix(doc) -> list[str]:
             "",
         ]
     if doc.get("quick"):
+        every = "--every-value" in doc.get("command", "")
         out += [
-            "A subset (`--quick`: one seed, 3 trials a cell) of the full matrix; the cells "
-            "listed are those run so far (`--only` adds cells to the stored results).",
+            "A subset (`--quick`: one seed, 3 trials a cell"
+            + (", every value of each fault" if every else ", the harder value of each fault")
+            + ") of the full matrix (two seeds for the loss cells, 6 trials a cell); the cells "
+            "listed are those run so far (`--only` adds cells to the stored results, "
+            "`--resume` runs the ones a run cut short did not reach).",
             "",
         ]
     out += [
         "Each cell flies the default mission (251 samples) with the pymavlink backend unless it "
-        "says otherwise, against an external `sitl-mock` with the cell's faults (`mock args`). "
+        "says otherwise, against an external `sitl-mock` with the cell's faults (`mock args`): "
+        "the upload cells on the `ideal` vehicle (its built-in player; px4 and ardupilot fly "
+        "the upload transport through an onboard player that runs in real time, not in "
+        "lockstep), the stream cells on the mission's `px4` personality (takeoff first). "
         "*held*: the campaign completed and learned exactly what the loss-free run of the "
         "same transport learned (error norms of the valid trials equal to 1e-6 relative); "
         "*stopped*: it ended with the reason shown (exit 1). *slowdown*: wall time over the "
@@ -237,4 +246,6 @@ def render_markdown(parts: dict) -> str:
                 f"Not run yet: `python benchmarks/reliability.py {name}`.",
                 "",
             ]
+        if name == "matrix" and parts.get("matrix-before"):
+            out += _matrix(parts["matrix-before"], "Fault matrix on main, before the fixes")
     return "\n".join(out).rstrip() + "\n"
