@@ -14,6 +14,12 @@ from gcs_ilc.link.mav import (
     mavlink,
 )
 
+#: PX4 drops a mission transfer it heard nothing of for this long and answers the next item
+#: with MISSION_ACK ERROR (mavlink_mission.h MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT)
+PX4_MISSION_PROTOCOL_TIMEOUT_S = 5.0
+#: New transfers (from MISSION_COUNT) in a row that the vehicle did not answer, before giving up
+TRANSFER_RESTARTS = 3
+
 
 def _mission_result_name(result: int) -> str:
     entry = mavlink.enums["MAV_MISSION_RESULT"].get(result)
@@ -47,25 +53,44 @@ class MissionTransferService:
 
     def upload_mission(self, items, target_component: int | None = None) -> dict:
         """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats.
-        ``target_component``: another component than the autopilot's (a companion's)."""
+        ``target_component``: another component than the autopilot's (a companion's).
+
+        A vehicle drops a transfer it has heard nothing of for a while (PX4: 5 s, then a
+        MISSION_ACK ERROR to the next item; ArduPilot: 8 s, MISSION_ACK OPERATION_CANCELLED;
+        docs/autopilots.md, "Mission transfer on a bad link"): an outage mid-upload is ridden
+        through by starting the transfer again from MISSION_COUNT once the vehicle is back, at
+        most TRANSFER_RESTARTS times in a row that the vehicle did not answer. ArduPilot answers a
+        duplicated item with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal."""
         st = self._state
         comp = st.component_id if target_component is None else target_component
         n = len(items)
         t_start = time.monotonic()
-        resent = 0
+        resent = restarts = stale_restarts = 0
+        count_msg = ("mission_count", st.system_id, comp, n, mavlink.MAV_MISSION_TYPE_MISSION, 0)
         with self._subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as q:
-            last_sent = (
-                "mission_count",
-                st.system_id,
-                comp,
-                n,
-                mavlink.MAV_MISSION_TYPE_MISSION,
-                0,
-            )
+
+            def restart(why: str):
+                nonlocal restarts, stale_restarts, last_sent, tries_at, quiet_since
+                nonlocal item_sent_at, restarted_at
+                if stale_restarts >= TRANSFER_RESTARTS:
+                    raise LinkError(
+                        f"mission upload: {why}, and {stale_restarts} new transfers in a row got "
+                        "no answer"
+                    )
+                restarts += 1
+                stale_restarts += 1
+                item_sent_at = {}  # the vehicle asks from item 0 again: answer at once
+                last_sent = count_msg
+                self._send(*last_sent)
+                tries_at = [time.monotonic()]
+                quiet_since = restarted_at = time.monotonic()
+
+            last_sent = count_msg
             self._send(*last_sent)
             tries_at = [time.monotonic()]  # sends of what is now awaiting an answer
-            quiet_since = time.monotonic()
-            requested = set()
+            quiet_since = time.monotonic()  # the vehicle's last answer in this transfer
+            restarted_at = -math.inf
+            requested: set[int] = set()
             item_sent_at: dict[int, float] = {}
             absorbed = 0
             while True:
@@ -82,10 +107,12 @@ class MissionTransferService:
                         heard >= self._tries_to_give_up(MISSION_TRIES)
                         and time.monotonic() - quiet_since >= MISSION_PATIENCE_S
                     ):
-                        raise LinkError(
-                            f"mission upload: vehicle silent after {what} ({len(tries_at)} tries,"
-                            f" {heard} of them while its heartbeats were arriving)"
+                        # heard but not answered: the vehicle dropped the transfer
+                        restart(
+                            f"vehicle silent after {what} ({len(tries_at)} tries, {heard} of "
+                            "them while its heartbeats were arriving)"
                         )
+                        continue
                     self._send(*last_sent)
                     tries_at.append(time.monotonic())
                     resent += 1
@@ -95,8 +122,29 @@ class MissionTransferService:
                 if msg.get_type() == "MISSION_ACK":
                     if msg.type == mavlink.MAV_MISSION_ACCEPTED and len(requested) == n:
                         break
-                    if msg.type == mavlink.MAV_MISSION_ACCEPTED:
-                        continue  # an ACK for an older transfer
+                    if msg.type in (
+                        mavlink.MAV_MISSION_ACCEPTED,  # an ACK for an older transfer
+                        mavlink.MAV_MISSION_INVALID_SEQUENCE,  # a duplicated item (ArduPilot)
+                    ):
+                        continue
+                    now = time.monotonic()
+                    silent_s = now - quiet_since
+                    if msg.type == mavlink.MAV_MISSION_OPERATION_CANCELLED or (
+                        msg.type == mavlink.MAV_MISSION_ERROR
+                        and silent_s >= PX4_MISSION_PROTOCOL_TIMEOUT_S
+                    ):
+                        restart(
+                            f"the vehicle dropped the transfer after {silent_s:.1f} s without "
+                            f"our messages ({_mission_result_name(msg.type)})"
+                        )
+                        continue
+                    if (
+                        msg.type == mavlink.MAV_MISSION_ERROR
+                        and now - restarted_at < PX4_MISSION_PROTOCOL_TIMEOUT_S
+                    ):
+                        # PX4's answer to a MISSION_COUNT in a transfer it still runs ("busy"):
+                        # it goes on asking for its next item, which is answered below
+                        continue
                     raise VehicleRefused("mission upload", _mission_result_name(msg.type))
                 if msg.get_srcComponent() != comp:
                     continue
@@ -111,6 +159,7 @@ class MissionTransferService:
                     # with every timeout.
                     absorbed += 1
                     continue
+                stale_restarts = 0  # the vehicle is in the transfer and asking
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
@@ -122,6 +171,7 @@ class MissionTransferService:
             "upload_s": time.monotonic() - t_start,
             "upload_resent": resent,
             "upload_requests_absorbed": absorbed,
+            "upload_restarts": restarts,
         }
 
     def download_mission(self, target_component: int | None = None) -> list:
@@ -132,17 +182,29 @@ class MissionTransferService:
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
 
             def ask(request, accept):
-                start, tries = time.monotonic(), 0
-                while tries < MISSION_TRIES or time.monotonic() - start < MISSION_PATIENCE_S:
-                    tries += 1
+                """Sent again every mission timeout; given up as an upload message is: after
+                as many unanswered tries sent while the vehicle was heard as the measured loss
+                needs (and MISSION_PATIENCE_S), or once the link is gone (an outage waits)."""
+                start, sends = time.monotonic(), []
+                while True:
+                    sends.append(time.monotonic())
                     self._send(*request)
                     deadline = time.monotonic() + self._mission_timeout()
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
                             return m
-                raise LinkError(
-                    f"mission download: no answer to {request[0]} after {MISSION_TRIES} tries"
-                )
+                    gone = self._link_gone()
+                    if gone:
+                        raise LinkError(f"mission download: no answer to {request[0]}: {gone}")
+                    heard = sum(self._heard_around(t) for t in sends)
+                    if (
+                        heard >= self._tries_to_give_up(MISSION_TRIES)
+                        and time.monotonic() - start >= MISSION_PATIENCE_S
+                    ):
+                        raise LinkError(
+                            f"mission download: no answer to {request[0]} after {len(sends)} "
+                            f"tries ({heard} of them while its heartbeats were arriving)"
+                        )
 
             mt = mavlink.MAV_MISSION_TYPE_MISSION
             count = ask(
