@@ -10,6 +10,7 @@ from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link import wire
 from gcs_ilc.link.base import TrialRecord
 from gcs_ilc.link.mav import (
+    HEARTBEAT_PERIOD_S,
     mavlink,
 )
 from gcs_ilc.link.telemetry import _Steps, build_record
@@ -75,8 +76,16 @@ class UploadTransport:
             deadline = started + wall_budget
             ended_at = None
             last_progress = -1
+            before = started
             while True:
                 now = time.monotonic()
+                if self._heartbeat_age() > 2 * HEARTBEAT_PERIOD_S:
+                    # the vehicle plays the trial on its own: a silent link only delays its
+                    # reports (asked for again below), so the wait stops while it is silent
+                    deadline += now - before
+                    if ended_at is not None:
+                        ended_at += now - before
+                before = now
                 msg = self._get(q, 0.02)
                 if msg is not None:
                     steps.feed(msg)
@@ -108,7 +117,7 @@ class UploadTransport:
                     break
                 if mode == wire.CUSTOM_MODE_LOITER and ended_at is None:
                     ended_at = now  # playback over; collect stragglers, then judge coverage
-                problem = self._link_problem()
+                problem = self._link_gone()  # vehicle.link_timeout_s of silence, or a reboot
                 if problem:
                     reasons.append(problem)
                     break
