@@ -152,6 +152,9 @@ def build_record(
     )
 
 
+HISTORY_WINDOW = 32  # requests for past reports in flight at once (_recover_missing)
+
+
 class TelemetryService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
@@ -159,15 +162,18 @@ class TelemetryService:
         self, q, steps: _Steps, t0_ms, ts_ms: float, until: int, stats: dict
     ) -> None:
         """Ask again for the ATTITUDE / POSITION_TARGET_LOCAL_NED of trial steps that did not
-        arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, a few
-        rounds. This is a sitl-mock extension for lossy links (``docs/sitl-mock.md``); a vehicle
-        without it answers with its current message, whose time matches no missing step, so
-        nothing lands on the grid that was not that step's report."""
+        arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, in
+        rounds until all came or two rounds in a row brought nothing. This is a sitl-mock
+        extension for lossy links (``docs/sitl-mock.md``); a vehicle without it answers with
+        its current message, whose time matches no missing step, so nothing lands on the grid
+        that was not that step's report."""
         if t0_ms is None or until <= 0:
             return
         asked = got = 0
+        barren = 0  # rounds in a row that recovered nothing
         self._history_asked.clear()  # (bounded: one trial's steps)
-        for attempt in range(5):
+        # as many rounds as a request needs tries on the loss this link measured (commands.py)
+        for attempt in range(self._tries_to_give_up()):
             want = []
             for k in range(until):
                 t = round(t0_ms + k * ts_ms)
@@ -179,14 +185,25 @@ class TelemetryService:
                 break
             before = len(steps.heading) + len(steps.target)
             self._history_asked.update(t for _, t in want)  # their answers are not a reboot
-            for msg_id, t in want:
-                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
-            asked += len(want)
             rtt = self._rtt_p90() or 0.05
-            self._drain(q, steps, linger_s=max(0.03, 8.0 * rtt))
+            # a window at a time: each request is answered by two datagrams, and a burst of
+            # hundreds fills the vehicle's UDP send buffer (208 KiB, about 200 small datagrams
+            # until the ground station has read them), so the rest were never sent: 264
+            # requests at once got 100 answers, and the rounds after it none
+            for i in range(0, len(want), HISTORY_WINDOW):
+                for msg_id, t in want[i : i + HISTORY_WINDOW]:
+                    self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
+                # wait 8 round trips, and for as long as answers keep coming (quiet for 4)
+                now = time.monotonic()
+                end, cap = now + max(0.03, 8.0 * rtt), now + 5.0
+                while (msg := self._get(q, min(end, cap) - time.monotonic())) is not None:
+                    steps.feed(msg)
+                    end = max(end, time.monotonic() + max(0.02, 4.0 * rtt))
+            asked += len(want)
             gained = len(steps.heading) + len(steps.target) - before
             got += gained
-            if gained == 0 and attempt >= 1:
+            barren = 0 if gained else barren + 1
+            if barren >= 2:
                 break
         if asked:
             stats["reports_requested_again"] = asked
