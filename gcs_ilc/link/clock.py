@@ -41,8 +41,12 @@ class VehicleClock:
 
     TIMESYNC_WAIT_S = 0.25
 
-    def _timesync(self, q=None, tries: int = 4) -> ClockReading | None:
-        """One TIMESYNC request and its answer (None if none came back in ``tries``)."""
+    def _timesync(self, q=None, tries: int | None = None) -> ClockReading | None:
+        """One TIMESYNC request and its answer (None if none came back in ``tries``; by
+        default 4, or as many as the link's measured loss needs, commands.py)."""
+        if tries is None:
+            sized = getattr(self, "_tries_to_give_up", None)
+            tries = max(4, sized()) if sized is not None else 4
         if q is None:
             with self._subscribe("TIMESYNC") as q2:
                 return self._timesync(q2, tries)

@@ -152,18 +152,25 @@ class FlightOps:
         )
 
     def _measure_step(self, watch: _Watch) -> float | None:
-        """Lockstep: the vehicle time one stepping message advances (two TIMESYNC answers)."""
-        a = self._timesync(watch.q)
-        b = self._timesync(watch.q)
-        if a is None or b is None:
-            return None
-        step = b.vehicle_ms - a.vehicle_ms
-        self._vehicle_next_ms = b.vehicle_ms + step  # the vehicle's time now
-        return step
+        """Lockstep: the vehicle time one stepping message advances: the difference of the
+        answers to two consecutive TIMESYNC requests each answered at its first try (a request
+        whose answer was lost stepped the vehicle too, so a retry between them would measure
+        two steps); asked until the measured loss cannot explain the silence."""
+        prev = None
+        for _ in range(max(30, self._tries_to_give_up())):
+            r = self._timesync(watch.q, tries=1)
+            if r is not None and prev is not None:
+                step = r.vehicle_ms - prev.vehicle_ms
+                self._vehicle_next_ms = r.vehicle_ms + step  # the vehicle's time now
+                return step
+            prev = r
+            if self._link_gone():
+                break
+        return None
 
     def _check_attitude_rate(self, watch: _Watch, sample_time_s: float) -> float:
-        """The median interval (ms of vehicle time) of ATTITUDE reports; VehicleNotReady when
-        it is longer than half the sample time."""
+        """The interval (ms of vehicle time) of ATTITUDE reports (lower quartile of those
+        measured); VehicleNotReady when it is longer than half the sample time."""
         # only reports stamped after the request count (a slow link, e.g. MAVSDK's JSON
         # hand-over, still delivers older ones at the old rate): in lockstep the request took
         # effect at the start of the next step, in real time after the latest report seen
@@ -185,7 +192,10 @@ class FlightOps:
             wall_s=10.0,
         )
         t = np.array(fresh(), dtype=float)
-        interval = float(np.median(np.diff(t)))
+        # a lost report makes one interval a multiple of the stream's, never shorter: the
+        # stream's interval is the lower quartile (right while fewer than 3 in 4 are lengthened;
+        # the median was not at 20 % loss), a stream slower than asked has only long ones
+        interval = float(np.percentile(np.diff(t), 25))
         limit = 1000.0 * sample_time_s / ATTITUDE_MIN_RATE_FACTOR
         # A stream goes out on the firmware's loop ticks, so single intervals differ from the
         # one asked for by up to a tick (PX4 SITL asked for 50 ms: 52, 48, 52, ...): 5 % slack.
