@@ -35,6 +35,7 @@ from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
 from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.alignment import align_reports
 from gcs_ilc.link.base import TrialRecord
+from gcs_ilc.link.mav import HEARTBEAT_PERIOD_S
 
 CMD_REQUEST_MESSAGE = 512
 MSG_ATTITUDE = 30
@@ -150,7 +151,11 @@ class RealStream:
                 return True
             now = time.monotonic()
             if probed and acked_at is None and now - probe_at > 4 * self._step_timeout():
-                self._probes_unacked = 0  # those ACKs were lost: stop waiting for them
+                # those ACKs were lost: stop waiting for them (counted from this step's first
+                # unacknowledged probe: with a probe re-sent every step timeout, one lost ACK
+                # kept the count above 0 and the step waited until give_up_s)
+                self._probes_unacked = 0
+                probe_at = now
             if acked_at is not None and (answered or now - acked_at > self._step_timeout()):
                 # the probe was answered and nothing stamped at or after the step's start came:
                 # the clock has not moved, the setpoint was lost
@@ -182,7 +187,9 @@ class RealStream:
                 self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
                 self._step_counts["clock_probes"] += 1
                 self._probes_unacked += 1
-                probed, probe_at = True, now
+                if not probed:
+                    probe_at = now
+                probed = True
                 deadline = now + self._step_timeout()
 
     def _extra_steps_cause(self) -> str:
@@ -227,12 +234,18 @@ class RealStream:
                     raise LinkError(
                         f"rest_at {heading_deg:.3f} deg: not settled within {timeout_s:g} s"
                     )
-                problem = self._link_problem()
+                problem = self._link_gone()  # vehicle.link_timeout_s of silence, or a reboot
                 if problem:
                     raise LinkError(f"rest_at: {problem}")
                 if self.lockstep:
                     if not self._step_setpoint(q, reports, heading_deg, 3.0):
-                        raise LinkError("rest_at: the vehicle made no step on our setpoints")
+                        if self._heartbeat_age() > 2 * HEARTBEAT_PERIOD_S:
+                            settled = 0  # an outage: keep stepping until the vehicle is back
+                            continue
+                        gone = self._link_gone()  # a rebooted vehicle's clock is not ours
+                        raise LinkError(
+                            f"rest_at: {gone or 'the vehicle made no step on our setpoints'}"
+                        )
                 else:
                     if now >= next_send:
                         self._send_hover_setpoint(heading_deg)
