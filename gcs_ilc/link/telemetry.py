@@ -10,6 +10,7 @@ extension); NAMED_VALUE_INT ``hdg_e7`` (``--heading-e7``) gives a step's heading
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -163,14 +164,18 @@ class TelemetryService:
     ) -> None:
         """Ask again for the ATTITUDE / POSITION_TARGET_LOCAL_NED of trial steps that did not
         arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, in
-        rounds until all came or two rounds in a row brought nothing. This is a sitl-mock
-        extension for lossy links (``docs/sitl-mock.md``); a vehicle without it answers with
-        its current message, whose time matches no missing step, so nothing lands on the grid
-        that was not that step's report."""
+        rounds until all came or more rounds in a row brought nothing than the measured loss
+        explains. This is a sitl-mock extension for lossy links (``docs/sitl-mock.md``); a
+        vehicle without it answers with its current message, whose time matches no missing
+        step, so nothing lands on the grid that was not that step's report."""
         if t0_ms is None or until <= 0:
             return
         asked = got = 0
         barren = 0  # rounds in a row that recovered nothing
+        # enough of those that the measured loss would explain them less than once in 1000
+        # (2 on a clean link: a vehicle without the extension answers none)
+        q = min(0.98, self._try_failure_p())
+        barren_max = max(2, math.ceil(math.log(1e-3) / math.log(q))) if q > 0 else 2
         self._history_asked.clear()  # (bounded: one trial's steps)
         # as many rounds as a request needs tries on the loss this link measured (commands.py)
         for attempt in range(self._tries_to_give_up()):
@@ -203,7 +208,7 @@ class TelemetryService:
             gained = len(steps.heading) + len(steps.target) - before
             got += gained
             barren = 0 if gained else barren + 1
-            if barren >= 2:
+            if barren >= barren_max:
                 break
         if asked:
             stats["reports_requested_again"] = asked
