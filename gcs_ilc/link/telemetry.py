@@ -174,8 +174,8 @@ class TelemetryService:
         barren = 0  # rounds in a row that recovered nothing
         # enough of those that the measured loss would explain them less than once in 1000
         # (2 on a clean link: a vehicle without the extension answers none)
-        q = min(0.98, self._try_failure_p())
-        barren_max = max(2, math.ceil(math.log(1e-3) / math.log(q))) if q > 0 else 2
+        p_fail = min(0.98, self._try_failure_p())
+        barren_max = max(2, math.ceil(math.log(1e-3) / math.log(p_fail))) if p_fail > 0 else 2
         self._history_asked.clear()  # (bounded: one trial's steps)
         # as many rounds as a request needs tries on the loss this link measured (commands.py)
         for attempt in range(self._tries_to_give_up()):
