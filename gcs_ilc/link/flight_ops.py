@@ -134,7 +134,7 @@ class FlightOps:
             result = done()
             if result:
                 return result
-            problem = self._link_problem()
+            problem = self._link_gone()  # vehicle.link_timeout_s of silence, or a reboot
             if problem:
                 raise LinkError(f"{what}: {problem}")
             if steps > max_steps or time.monotonic() > deadline:
