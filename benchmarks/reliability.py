@@ -593,7 +593,12 @@ def _load(part: str):
 def render() -> str:
     from benchmarks.reliability_md import render_markdown
 
-    return render_markdown({p: _load(p) for p in ("matrix", "matrix-before", "kill", "soak")})
+    parts = {p: _load(p) for p in ("matrix", "matrix-before", "kill", "soak")}
+    order = {c["name"]: i for i, c in enumerate(matrix_cells(False) + matrix_cells(True, True))}
+    for name in ("matrix", "matrix-before"):
+        if parts[name]:  # in the matrix's order, whatever order --only and --resume ran them in
+            parts[name]["cells"].sort(key=lambda c: order.get(c["name"], len(order)))
+    return render_markdown(parts)
 
 
 def main() -> int:

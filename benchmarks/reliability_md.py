@@ -178,10 +178,61 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   measured (docs/vehicle-protocol.md, "Retries, sized from the link"). Silence is waited out up
   to `vehicle.link_timeout_s`.
 - A vehicle whose `time_boot_ms` goes back by more than 5 s rebooted (or was replaced by a
-  restarted mock): gcs-ilc stops with that reason and never re-arms it.
+  restarted mock): gcs-ilc stops with that reason and never re-arms it. The MAVSDK backend
+  does the same (its MavlinkDirect messages go through the same dispatch): the matrix's
+  `mavsdk: vehicle reboot` cell stops with that reason.
 - Lockstep pays one round trip per step (rest and stream trials; the upload transport's trial
   is played back by the vehicle). The latency rows measure what that costs; pipelining the rest
-  setpoints (they are all the same) is not done yet.
+  setpoints (they are all the same) is not done yet. The 200 ms cells were not run in the
+  matrix below (at about 0.5 s a step, 200 rest steps and 500 mission messages a trial, a
+  3-trial cell needs more than its 900 s budget).
+- Found by the matrix run on main (the last table) and fixed:
+  - a mission upload that lost the link in mid-transfer was given up once the vehicle, back,
+    ignored the old transfer's next item (the vehicle drops a transfer it hears nothing of:
+    PX4 after 5 s, ArduPilot after 8 s, the mock after 3 s; docs/autopilots.md, "Mission
+    transfer on a bad link"): now the transfer starts again from MISSION_COUNT (at most 3 times
+    in a row without an answer); a MISSION_ACK ERROR after 5 s of silence, OPERATION_CANCELLED
+    and ArduPilot's INVALID_SEQUENCE for a duplicated item are no longer refusals
+    (`tests/reliability/test_mission_transfer_faults.py`). The mission download (verify) now
+    rides through an outage as the upload does (it gave up after 2.5 s);
+  - the reports lost in an upload trial (a 0.5 s outage lost 82 samples) were asked for again
+    in one burst of up to 600 requests: the mock answers each with two datagrams, its UDP send
+    buffer (208 KiB) held about 200, and the rest were never sent (264 requests, 100 answers,
+    the next rounds none), so the trial was flown again. Now 32 requests at a time, each window
+    waited for while answers keep coming, in as many rounds as the measured loss needs;
+  - an upload trial ended at 3 s without a heartbeat although the vehicle plays it on its own:
+    it now waits through silence up to `vehicle.link_timeout_s` and asks for what was lost;
+  - px4 stream cells at 5-40 % loss stopped before the first trial: the attitude-rate check
+    took the median interval, which loss lengthens (76 ms measured for a 50 ms stream at 20 %
+    loss: the lower quartile now); the lockstep step was measured across a TIMESYNC retry (two
+    steps) and TIMESYNC was asked only 4 times (now until the measured loss cannot explain the
+    silence); a rest step whose probe ACK was lost waited 3 s and stopped the campaign (a
+    probe re-sent every step timeout kept its count of unacknowledged probes above zero); a
+    3 s heartbeat gap during a px4 rest stopped the campaign (now the rest keeps stepping
+    through an outage up to `vehicle.link_timeout_s`); the start's waits (ATTITUDE rate,
+    takeoff) stopped at a 3 s heartbeat gap too (now at `vehicle.link_timeout_s`).
+- Not fixed yet (the first table shows them):
+  - px4/ardupilot stream trials at 5 % loss and more: ATTITUDE is asked for twice a sample in
+    lockstep, and real autopilots cannot be asked for a past report, so a sample whose two
+    reports were both lost makes the trial invalid (6 of 9 trials at 5 % loss; at 20 % loss
+    nearly every trial). The cause is the report rate: it should follow the measured loss
+    (e.g. 4 or 10 reports a sample), which changes the loss-free run's traffic and was not
+    done here.
+  - px4 stream at 5 % loss completed but learned slightly differently from the loss-free run
+    (error norms 4.71414 and 4.71396 against 4.71484): a lost on-grid ATTITUDE is
+    interpolated from its neighbours 50 ms away when the gap is at most 100 ms
+    (`gcs_ilc/link/alignment.py`), so a valid record is not exactly what the vehicle flew.
+    In lockstep every sample instant has its own report; a lost one should make the sample
+    missing (or be asked for again), not interpolated.
+  - px4 stream at 20 % loss: the takeoff did not finish within its 35 s of vehicle time;
+    ardupilot at 20 % loss: 4 trials in a row with a setpoint stepped twice (its step
+    reports and the clock probe both lost).
+  - at 20 % loss the upload transport's wall time is about 5x the loss-free run's (mission
+    upload and verify: 6-11 s each a trial for 252 items; each lost exchange waits one mission
+    timeout, 8 round trips), not the 3x the issue asks for.
+  - the 40 % loss upload cell completes, in about 10 minutes (3 of 6 trials invalid, each a
+    single sample missing; measured before the last change to the report recovery, which
+    addresses exactly that).
 - Another vehicle on the link: `vehicle.system_id` names the vehicle, and only its messages are
   taken; with none named, connect refuses when it hears autopilots of two systems within 1.5
   heartbeat periods (`tests/reliability/test_two_vehicles.py`, two sitl-mocks on one port). The
@@ -201,6 +252,21 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   run in every suite). Left on the wall clock by design: the ideal mock's offboard timeout
   (`--offboard-timeout-s`, 1 s): a ground station stalled that long between trials still
   finds the vehicle in AUTO.LOITER and flies another rest.
+
+### The CI subset: `python -m pytest -q tests/reliability`
+
+13 tests (the crash, determinism, hostile-link, two-vehicle and mission-transfer-fault tests),
+run 5 times in a row beside one `python3 -c 'while 1: pass'` on the shared 2-core Xeon (other
+engineers' jobs running too; 1-min load average at the end of each run in brackets): 89.8 s
+(2.4), 80.1 s (2.9), 106.4 s (4.2), 83.9 s (3.7), 79.3 s (3.5) of wall time, all under the 3
+minutes asked, so nothing was trimmed; the slowest test is the new mid-upload outage (14 s, a
+4 s blackout it must ride through). **4 of 5 passed**: run 4 failed
+`test_determinism.py::test_two_lockstep_flights_under_load_are_byte_identical[stream]`
+(`0000.npz: vehicle_time_ms differs`: trial 0 started at 20.3 s of vehicle time in one flight
+and 20.2 s in the other, so a rest ended one step later). That test flies the ideal vehicle's
+stream rest and trial; the rest that decides when trial 0 starts (`gcs_ilc/link/offboard.py`
+`rest_at`) was not changed by this branch; the
+defect is on record here, not fixed, and the test is not marked.
 
 ### Tests once marked load-sensitive
 
