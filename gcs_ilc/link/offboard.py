@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 
 import numpy as np
 
@@ -24,9 +25,20 @@ from gcs_ilc.link.telemetry import _Steps, build_record
 # x, y, z ignored (bits 0-2) on top of 0x9F8: the yaw alone
 TYPE_MASK_YAW_ONLY = 0x9FF
 
+#: How long a step's missing reports are waited for while none has ever been lost on this link:
+#: on a clean link a late report is a starved reader (a busy core), not a loss, and judging the
+#: step without it would end a rest a step later than the same flight on an idle machine. Once
+#: a report was lost, the wait is one step timeout (a lossy link must not pay this per loss).
+CLEAN_LINK_REPORT_WAIT_S = 0.5
+#: A clock probe whose ATTITUDE has not come back after this long is taken as lost.
+PROBE_ANSWER_EXPIRY_S = 2.0
+
 
 class OffboardStream:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    _step_report_lost = False  # set once a lockstep step's report never came
+    _probes_pending: deque | None = None  # clock probes not yet answered (send times)
 
     def _send_setpoint(self, heading_deg: float):
         """The ideal vehicle's setpoint: yaw only, the position ignored (``type_mask`` 0x9FF;
@@ -66,6 +78,13 @@ class OffboardStream:
         give_up = time.monotonic() + give_up_s
         retransmitted = False
         probed = False
+        # probes not yet answered, oldest first: answers come back in the order asked, so an
+        # ATTITUDE no newer than the last step answers the oldest. Only the answer to a probe
+        # sent after this setpoint shows it lost; one sent before it (an earlier step's, its
+        # answer late behind a starved reader) says nothing of this setpoint
+        if self._probes_pending is None:
+            self._probes_pending = deque()
+        pending = self._probes_pending
         sent = time.monotonic()
         self._send_setpoint(heading_deg)
         deadline = sent + self._step_timeout()
@@ -81,6 +100,9 @@ class OffboardStream:
                     retransmitted = True
                     stats["retransmits"] = stats.get("retransmits", 0) + 1
                 else:
+                    while pending and now - pending[0] > PROBE_ANSWER_EXPIRY_S:
+                        pending.popleft()
+                    pending.append(now)
                     stats["probes"] = stats.get("probes", 0) + 1
                 deadline = now + self._step_timeout()
                 continue
@@ -90,11 +112,18 @@ class OffboardStream:
             if t > last:
                 if not retransmitted and not probed:
                     self._step_rtt_s.append(now - sent)
+                while pending and pending[0] < sent:
+                    # asked before this setpoint: answered ahead of this step's reports, or lost
+                    pending.popleft()
                 self._last_step_ms = t
                 self._await_step_reports(q, steps, t)
                 return t, retransmitted
-            if probed and msg.get_type() == "ATTITUDE":
-                # the vehicle's clock has not moved: the setpoint was lost
+            if msg.get_type() != "ATTITUDE" or not pending:
+                continue
+            answered = pending.popleft()
+            if probed and answered >= sent:
+                # a probe of this step answered: the vehicle's clock has not moved, the
+                # setpoint was lost
                 probed = False
                 self._send_setpoint(heading_deg)
                 retransmitted = True
@@ -104,10 +133,14 @@ class OffboardStream:
     def _await_step_reports(self, q, steps: _Steps, t: int) -> None:
         """The rest of step ``t``'s reports: its ATTITUDE and POSITION_TARGET_LOCAL_NED (and
         NAMED_VALUE_INT hdg_e7 where the vehicle sends those) leave the vehicle together, so
-        wait for the ones not here yet, up to one step timeout. Then what is judged after a
-        step (the rest's settling, a trial's echo checks) is the whole step, whenever the
-        reports were read; a report really lost is asked for again after the trial."""
-        until = time.monotonic() + self._step_timeout()
+        wait for the ones not here yet: up to one step timeout once this link has lost a
+        report, else up to CLEAN_LINK_REPORT_WAIT_S. Then what is judged after a step (the
+        rest's settling, a trial's echo checks) is the whole step, whenever the reports were
+        read; a report really lost is asked for again after the trial."""
+        wait_s = self._step_timeout()
+        if not self._step_report_lost:
+            wait_s = max(wait_s, CLEAN_LINK_REPORT_WAIT_S)
+        until = time.monotonic() + wait_s
         while not (
             t in steps.heading
             and t in steps.target
@@ -115,6 +148,7 @@ class OffboardStream:
         ):
             msg = self._get(q, until - time.monotonic())
             if msg is None:
+                self._step_report_lost = True
                 return
             steps.feed(msg)
 
