@@ -263,10 +263,22 @@ minutes asked, so nothing was trimmed; the slowest test is the new mid-upload ou
 4 s blackout it must ride through). **4 of 5 passed**: run 4 failed
 `test_determinism.py::test_two_lockstep_flights_under_load_are_byte_identical[stream]`
 (`0000.npz: vehicle_time_ms differs`: trial 0 started at 20.3 s of vehicle time in one flight
-and 20.2 s in the other, so a rest ended one step later). That test flies the ideal vehicle's
-stream rest and trial; the rest that decides when trial 0 starts (`gcs_ilc/link/offboard.py`
-`rest_at`) was not changed by this branch; the
-defect is on record here, not fixed, and the test is not marked.
+and 20.2 s in the other, so a rest ended one step later). Two causes in
+`gcs_ilc/link/offboard.py`, both from the lockstep step timeout (4 round trips, 10 ms on
+loopback) being shorter than a busy core can starve the reader thread:
+- `_await_step_reports` gave up on a step's late reports after one step timeout, so the rest
+  judged that step one setpoint later and ended a step later. On a link that has not yet lost
+  a report it now waits up to 0.5 s (`CLEAN_LINK_REPORT_WAIT_S`); after the first report
+  really lost, one step timeout as before.
+- A clock probe's ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle) could arrive
+  late, during the next step's own probe, and be read as "the clock has not moved: the
+  setpoint was lost", so the setpoint was sent again and the vehicle stepped twice. Probes are
+  now kept in the order sent; only the answer to a probe sent after this step's setpoint
+  shows the setpoint lost.
+
+After the fix, the same 13 tests 5 times in a row beside one `python3 -c 'while 1: pass'`:
+**5 of 5 passed**, 89, 81, 83, 83, 83 s (1-min load 2.8-3.1); the determinism test alone 6 of
+6 beside a second spinning process (both cores busy).
 
 ### Tests once marked load-sensitive
 
