@@ -276,9 +276,10 @@ loopback) being shorter than a busy core can starve the reader thread:
   now kept in the order sent; only the answer to a probe sent after this step's setpoint
   shows the setpoint lost.
 
-After the fix, the same 13 tests 5 times in a row beside one `python3 -c 'while 1: pass'`:
-**5 of 5 passed**, 89, 81, 83, 83, 83 s (1-min load 2.8-3.1); the determinism test alone 6 of
-6 beside a second spinning process (both cores busy).
+After the fix, the same 13 tests 5 times in a row beside two `python3 -c 'while 1: pass'`
+(one was meant; one left running from the runs before made it two, so both cores were busy):
+**5 of 5 passed**, 89, 81, 83, 83, 83 s (1-min load 2.8-3.1); before them the determinism test
+alone 6 of 6 beside one more spinning process (its own keeps the other core busy).
 
 ### Tests once marked load-sensitive
 
