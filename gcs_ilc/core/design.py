@@ -301,6 +301,18 @@ def _start_vector(n: int) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _reorthogonalised(w: np.ndarray, basis: np.ndarray, coeffs: np.ndarray) -> np.ndarray:
+    """``w`` with its components along the orthonormal rows of ``basis`` removed (classical
+    Gram-Schmidt, twice for stability), the removed coefficients added to ``coeffs[:len(basis)]``
+    (the Krylov recurrence's column: Arnoldi's H, Lanczos' T)."""
+    k = basis.shape[0]
+    for _twice in range(2):
+        c = basis @ w
+        w = w - c @ basis
+        coeffs[:k] += c
+    return w
+
+
 def largest_eigenvalue_modulus(
     matvec, n: int, tol: float = EIG_TOL, max_dim: int = 60
 ) -> tuple[float, bool]:
@@ -322,11 +334,7 @@ def largest_eigenvalue_modulus(
     V[0] = _start_vector(n)
     theta = 0.0
     for j in range(m):
-        w = np.asarray(matvec(V[j]), dtype=float).ravel()
-        for _twice in range(2):
-            c = V[: j + 1] @ w
-            w = w - c @ V[: j + 1]
-            H[: j + 1, j] += c
+        w = _reorthogonalised(np.asarray(matvec(V[j]), dtype=float).ravel(), V[: j + 1], H[:, j])
         h = float(np.linalg.norm(w))
         H[j + 1, j] = h
         vals, vecs = np.linalg.eig(H[: j + 1, : j + 1])
@@ -621,11 +629,7 @@ def _lanczos_top(matvec, v0: np.ndarray, steps: int, tol: float = 1e-13, enough=
     V[0] = v0 / np.linalg.norm(v0)
     top = 0.0
     for j in range(m):
-        w = np.asarray(matvec(V[j]), dtype=float).ravel()
-        for _twice in range(2):
-            c = V[: j + 1] @ w
-            w = w - c @ V[: j + 1]
-            T[: j + 1, j] += c
+        w = _reorthogonalised(np.asarray(matvec(V[j]), dtype=float).ravel(), V[: j + 1], T[:, j])
         Tj = T[: j + 1, : j + 1]
         vals, vecs = np.linalg.eigh(0.5 * (Tj + Tj.T))
         top = float(vals[-1])
