@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import random
 import socket
-import threading
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link, wire  # noqa: E402
 from tests.link.conftest import KEY_HEX, expected_heading  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
 
 pytestmark = pytest.mark.sitl
@@ -32,19 +32,12 @@ class _Sink:
         self.buf.append(bytes(b))
 
 
-class HostileProxy:
+class HostileProxy(UdpProxy):
     """gcs-ilc <-> proxy (udpin on a free port) <-> sitl-mock; injects toward gcs-ilc."""
 
     def __init__(self, mock_port: int, seed: int = 5, replay: bool = False):
+        super().__init__(mock_port)
         self.rng = random.Random(seed)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.01)
-        self.port = self.sock.getsockname()[1]
-        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.up.settimeout(0.01)
-        self.mock = ("127.0.0.1", mock_port)
-        self.gcs = None
         self.uplink: list[bytes] = []  # everything gcs-ilc sent
         self.replay = replay
         self.captured: list[bytes] = []  # genuine downlink datagrams, replayed later
@@ -57,10 +50,7 @@ class HostileProxy:
         self.forger.signing.timestamp = 10**13  # far future: must not lock the real one out
         self.unsigned = mavlink2.MAVLink(sink, srcSystem=1, srcComponent=1)
         self.sink = sink
-        self.stop = threading.Event()
-        self.threads = [threading.Thread(target=f, daemon=True) for f in (self._down, self._up)]
-        for t in self.threads:
-            t.start()
+        self.start()
 
     def _up(self):
         while not self.stop.is_set():
@@ -111,13 +101,6 @@ class HostileProxy:
         for f in frames:
             self.sock.sendto(f, self.gcs)
             self.injected += 1
-
-    def close(self):
-        self.stop.set()
-        for t in self.threads:
-            t.join(2)
-        self.sock.close()
-        self.up.close()
 
 
 def _targets(uplink: list[bytes]) -> set[int]:

@@ -9,8 +9,6 @@ again from MISSION_COUNT, and the mission the vehicle holds is the one sent, ite
 from __future__ import annotations
 
 import os
-import socket
-import threading
 import time
 
 import numpy as np
@@ -20,6 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
 
 pytestmark = pytest.mark.sitl
@@ -27,29 +26,19 @@ pytestmark = pytest.mark.sitl
 ITEM_INT = mavlink2.MAVLINK_MSG_ID_MISSION_ITEM_INT
 
 
-class BlackoutProxy:
+class BlackoutProxy(UdpProxy):
     """gcs-ilc <-> proxy <-> sitl-mock; after ``after_items`` MISSION_ITEM_INT went up, nothing
     passes either way for ``blackout_s``."""
 
     def __init__(self, mock_port: int, after_items: int, blackout_s: float):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.01)
-        self.port = self.sock.getsockname()[1]
-        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.up.settimeout(0.01)
-        self.mock = ("127.0.0.1", mock_port)
-        self.gcs = None
+        super().__init__(mock_port)
         self.after_items, self.blackout_s = after_items, blackout_s
         self.items = 0
         self.dark_until = None
         self.dropped = 0
         self.parser = mavlink2.MAVLink(None)
         self.parser.robust_parsing = True
-        self.stop = threading.Event()
-        self.threads = [threading.Thread(target=f, daemon=True) for f in (self._down, self._up)]
-        for t in self.threads:
-            t.start()
+        self.start()
 
     def _dark(self) -> bool:
         return self.dark_until is not None and time.monotonic() < self.dark_until
@@ -82,13 +71,6 @@ class BlackoutProxy:
                 self.sock.sendto(data, self.gcs)
             elif self._dark():
                 self.dropped += 1
-
-    def close(self):
-        self.stop.set()
-        for t in self.threads:
-            t.join(2)
-        self.sock.close()
-        self.up.close()
 
 
 def test_an_outage_mid_upload_starts_the_transfer_again():
