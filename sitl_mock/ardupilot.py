@@ -388,11 +388,7 @@ class ArduPilot(Autopilot):
         # here before the estimator's draw: those interleave, so such ticks run one by one
         if self.noise.std_deg != 0.0:
             return False
-        return not (
-            self.cfg.takeover_at_s is not None
-            and not self._takeover_done
-            and t_us >= self.cfg.takeover_at_s * 1e6
-        )
+        return not self._takeover_due(t_us)
 
     def _quiet_tick_effects(self):
         self._tick_noise_deg = self.noise.sample()  # 0.0: no noise (_timers_quiet_through)
@@ -408,11 +404,7 @@ class ArduPilot(Autopilot):
         if self.armed and not self.flying and delay > 0 and self.landed_since_us is not None:
             if t - self.landed_since_us >= delay * 1e6:
                 self._disarm("disarm_delay")
-        if (
-            self.cfg.takeover_at_s is not None
-            and not self._takeover_done
-            and t >= self.cfg.takeover_at_s * 1e6
-        ):
+        if self._takeover_due(t):
             self._takeover_done = True
             self.stats["takeovers"] += 1
             self.set_mode(AP_MODES["LOITER"], "pilot")

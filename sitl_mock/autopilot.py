@@ -582,6 +582,14 @@ class Autopilot:
     def _timers(self) -> None:
         raise NotImplementedError
 
+    def _takeover_due(self, t_us: float) -> bool:
+        """``--takeover-at-s`` reached at vehicle time ``t_us`` and the pilot not yet in."""
+        return (
+            self.cfg.takeover_at_s is not None
+            and not self._takeover_done
+            and t_us >= self.cfg.takeover_at_s * 1e6
+        )
+
     def _enter_hold(self) -> None:
         self.hold_position = list(self.loop.position)
         self.hold_yaw_deg = self.path.target_deg if self.flying else self.path.heading_deg

@@ -393,11 +393,7 @@ class Px4(Autopilot):
             # through to Hold; 3 Return, 4 Land, 5 Hold
             mode = {3: "AUTO.RTL", 4: "AUTO.LAND"}.get(action, "AUTO.LOITER")
             self.set_mode(PX4_MODES[mode], "offboard loss")
-        if (
-            self.cfg.takeover_at_s is not None
-            and not self._takeover_done
-            and t >= self.cfg.takeover_at_s * 1e6
-        ):
+        if self._takeover_due(t):
             self._takeover_done = True
             self.stats["takeovers"] += 1
             self.set_mode(PX4_MODES["POSCTL"], "pilot")
@@ -408,11 +404,7 @@ class Px4(Autopilot):
             limit_us = self.param("COM_OF_LOSS_T") * 1e6
             if self.sp_time_us is None or not (t_us - self.sp_time_us <= limit_us):
                 return False
-        return not (
-            self.cfg.takeover_at_s is not None
-            and not self._takeover_done
-            and t_us >= self.cfg.takeover_at_s * 1e6
-        )
+        return not self._takeover_due(t_us)
 
     def land_point(self):
         return self.hold_position
