@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .config import MockConfig
 from .dynamics import MeasurementNoise, unwrap_near, wrap_rad
 from .flight import HeadingPath, PositionLoop
+from .held_input import HeldInterval
 
 TICK_US = 2500  # the inner loop: ArduCopter's 400 Hz main loop (PX4: its own, px4.py)
 # Real time: the ticks are not on the sample grid (the vehicle booted at its own time). Lockstep
@@ -179,6 +180,7 @@ class Autopilot:
         self.sp_velocity: list | None = None
         self.sp_yaw_deg: float | None = None
         self.sp_time_us: int | None = None  # vehicle time of the last accepted setpoint
+        self._interval = None  # real time: the P(z) interval in progress (_plant_instant)
         self.takeoff_z: float | None = None  # climbing to this z (NED) in a takeoff
         self.landing = False
         self._takeover_done = False
@@ -316,53 +318,81 @@ class Autopilot:
 
     # ------------------------------------------------------------------ the inner loop
     def _plant_instant(self) -> None:
-        """A P(z) instant. In real time a setpoint arrives between two instants; the input is
-        held from its arrival (a zero-order hold inside the sample), so the interval since the
-        last instant is stepped again: the previous target until the arrival, this one after,
-        through P(z)'s continuous equivalent (``held_input``), else with the input's mean over
-        the interval (first order; for a P(z) with no continuous equivalent). Lockstep takes a
-        setpoint at its step's start, on an instant: the plant is stepped as it was."""
+        """A P(z) instant. Lockstep takes a setpoint at its step's start, on an instant: the
+        plant is stepped as it was. In real time a setpoint arrives between two instants and the
+        firmware consumes it at its controller's next cycle (the mock's next inner-loop tick,
+        docs/autopilots.md); each such switch of the yaw input is held over its own part of the
+        interval (``held_input.HeldInterval``: P(z) read as a zero-order-hold system), so the
+        interval that had switches is stepped again from its start through every one of them,
+        and between instants the heading is that system's output (``_tick``). A P(z) with no
+        continuous equivalent gets the first-order rule instead: the interval stepped with the
+        input's mean over it, the heading linear in between. A change of the yaw target that is
+        no setpoint (a mode change, a timeout) is taken at the instant."""
         path = self.path
         if not self.flying:
             path.reset(path.heading_deg)  # yaw setpoints discarded on the ground
+            self._interval = None
         elif self.cfg.lockstep:
             path.sample(unwrap_near(self._yaw_target_deg(), path.target_deg))
         else:
             target = unwrap_near(self._yaw_target_deg(), path.target_deg)
-            dyn, last, arrived = path._dyn, self._last_plant_us, self.sp_time_us
-            held = getattr(self, "_held_interval", None)  # P(z) as it was at the last instant
-            if held is not None and held[0] is dyn and arrived is not None:
-                if last < arrived < self.t_us and target != path.target_deg:
-                    _, z, heading_deg, target_deg, steps = held
-                    before = (arrived - last) / (self.t_us - last)
-                    u_prev = path.target_deg
-                    from .held_input import held_interval_state
-
-                    h0 = dyn.h0_deg
-                    exact = held_interval_state(
-                        dyn._b, dyn._a, z, u_prev - h0, target - h0, before
-                    )  # fmt: skip
-                    if exact is not None:
-                        dyn._z[:] = exact
-                    else:
-                        dyn._z[:] = z
-                        dyn.heading_deg, dyn.target_deg, dyn.steps = heading_deg, target_deg, steps
-                        path.sample(u_prev + (1.0 - before) * (target - u_prev))
-                    self.stats["plant_intervals_held_from_arrival"] += 1
-            self._held_interval = (dyn, list(dyn._z), dyn.heading_deg, dyn.target_deg, dyn.steps)
+            dyn = path._dyn
+            iv = self._interval
+            if iv is not None and iv[0] is dyn and iv[4]:
+                _, held, saved, _, switches = iv
+                z_end = held.end_state() if held is not None else None
+                if z_end is not None:
+                    dyn._z[:] = z_end
+                else:  # first order: the previous instant stepped again with the mean input
+                    z, heading_deg, target_deg, steps, u0 = saved
+                    dyn._z[:] = z
+                    dyn.heading_deg, dyn.target_deg, dyn.steps = heading_deg, target_deg, steps
+                    fs = [0.0] + [f for f, _ in switches] + [1.0]
+                    us = [u0] + [u for _, u in switches]
+                    path.sample(sum((fs[i + 1] - fs[i]) * us[i] for i in range(len(us))))
+                self.stats["plant_intervals_held_from_arrival"] += 1
+                self.stats["plant_interval_switches"] += len(switches)
+            saved = (list(dyn._z), dyn.heading_deg, dyn.target_deg, dyn.steps, target)
+            held = HeldInterval.start(dyn._b, dyn._a, dyn._z, target - dyn.h0_deg)
             path.sample(target)
+            self._interval = [dyn, held, saved, target, []]
         self._last_plant_us = self.t_us
         self.stats["plant_samples"] += 1
         if self.trace is not None:
             y = self.path.y_now
             self.trace(self.t_us // 1000, -1, self.path.target_deg, y, y)
 
+    def _switch_yaw(self, t_us: int, yaw_deg: float) -> None:
+        """Real time: the yaw input becomes ``yaw_deg`` at vehicle time ``t_us`` inside the
+        interval in progress (on the next instant: sampled there, nothing to hold)."""
+        iv = self._interval
+        if iv is None or iv[0] is not self.path._dyn:
+            return
+        f = (t_us - self._last_plant_us) / self.sample_us
+        if not 0.0 < f < 1.0:
+            return
+        yaw = unwrap_near(yaw_deg, iv[3])
+        if yaw == iv[3]:
+            return
+        iv[3] = yaw
+        iv[4].append((f, yaw))
+        if iv[1] is not None:
+            iv[1].switch(f, yaw - iv[0].h0_deg)
+
+    def _heading_between_instants(self, frac: float) -> float | None:
+        """Real time: P(z)'s continuous-equivalent output at ``frac`` of the interval (degrees),
+        None where the heading is linear between instants (lockstep, no equivalent)."""
+        iv = self._interval
+        if iv is None or iv[1] is None or iv[0] is not self.path._dyn:
+            return None
+        return iv[0].h0_deg + iv[1].output(frac)
+
     def _tick(self) -> None:
         self._last_tick_us = self.t_us
         dt = self.tick_us * 1e-6
         if self.flying:
-            frac = (self.t_us - self._last_plant_us) / self.sample_us
-            self.path.advance(min(frac, 1.0), dt)
+            frac = min((self.t_us - self._last_plant_us) / self.sample_us, 1.0)
+            self.path.advance(frac, dt, self._heading_between_instants(frac))
             target, up, down = self._position_command(dt)
             self.loop.step(dt, target, up, down)
             self._check_flight_phase(target)
@@ -422,6 +452,9 @@ class Autopilot:
         dt = tick * 1e-6
         y_now = path.y_now
         dy = path.y_next - y_now
+        between = None if self._heading_between_instants(0.0) is None else (
+            self._heading_between_instants
+        )  # fmt: skip
         last_plant = self._last_plant_us
         sample = self.sample_us
         limit = path.rate_limit_deg_s
@@ -438,7 +471,8 @@ class Autopilot:
             est_at = None
             while done < n:
                 frac = (t - last_plant) / sample
-                desired = y_now + (1.0 if 1.0 < frac else frac) * dy
+                frac = 1.0 if 1.0 < frac else frac
+                desired = y_now + frac * dy if between is None else between(frac)
                 prev = h
                 if limited:
                     d = desired - prev
@@ -931,6 +965,13 @@ class Autopilot:
         if yaw_rad is not None:
             self.sp_yaw_deg = unwrap_near(math.degrees(yaw_rad), self.path.target_deg)
         self.sp_time_us = self.t_us
+        if not self.cfg.lockstep and self.flying:
+            # in force from its arrival (the yaw the base rule gives: ArduPilot's GUID_TIMEOUT
+            # is measured from this update, which its caller stamps after this call)
+            yaw = Autopilot._yaw_target_deg(self)
+            self._switch_yaw(self.t_us, yaw)
+            if self.trace is not None:  # k = -2: an accepted setpoint, its arrival (ms, float)
+                self.trace(self.t_us // 1000, -2, yaw, self.t_us / 1000.0, self.t_us / 1000.0)
 
     # ------------------------------------------------------------------ small services
     def _on_timesync(self, msg, now: float) -> None:

@@ -66,9 +66,10 @@ class HeadingPath:
     def desired_at(self, fraction: float) -> float:
         return self.y_now + fraction * (self.y_next - self.y_now)
 
-    def advance(self, fraction: float, dt_s: float) -> float:
-        """The heading at ``fraction`` of the current sample interval, ``dt_s`` after the last."""
-        desired = self.desired_at(fraction)
+    def advance(self, fraction: float, dt_s: float, desired_deg: float | None = None) -> float:
+        """The heading at ``fraction`` of the current sample interval, ``dt_s`` after the last
+        (``desired_deg``: P(z)'s own value there, else linear between the grid instants)."""
+        desired = self.desired_at(fraction) if desired_deg is None else desired_deg
         prev = self.heading_deg
         if self.rate_limit_deg_s > 0 and dt_s > 0:
             step = self.rate_limit_deg_s * dt_s

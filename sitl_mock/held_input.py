@@ -51,3 +51,52 @@ def held_interval_state(b, a, z, x_before: float, x_after: float, before: float)
     if np.max(np.abs(s.imag)) > 1e-9 * max(1.0, float(np.max(np.abs(s.real)))):
         return None
     return [float(v) for v in s.real[:-1]]
+
+
+class HeldInterval:
+    """One P(z) sample interval whose input switches at any fractions of it, each input held
+    over its own part (a zero-order hold per switch, so several switches in one interval are
+    all held). ``z``: the DF2T state at the interval's start, ``x``: the input sampled there
+    (deviations from h0). :meth:`switch` at increasing fractions; :meth:`output` is the
+    continuous equivalent's output at a fraction past the last switch; :meth:`end_state` the
+    state at the next instant (None if the continuous path left the real axis)."""
+
+    __slots__ = ("_lam", "_vec", "_inv", "_w", "at", "x", "b0", "switches")
+
+    def __init__(self, eig, z, x: float, b0: float):
+        self._lam, self._vec, self._inv = eig
+        self._w = self._inv @ np.array([*z, x], dtype=complex)  # eigen coordinates
+        self.at = 0.0  # fraction of the last switch (or the start)
+        self.x = float(x)
+        self.b0 = float(b0)
+        self.switches = 0
+
+    @classmethod
+    def start(cls, b, a, z, x: float):
+        """The interval from an instant with state ``z`` and input ``x``; None when P(z) has
+        no continuous equivalent (see the module docstring)."""
+        eig = _eigen(tuple(float(c) for c in b), tuple(float(c) for c in a))
+        return None if eig is None else cls(eig, z, x, float(b[0]))
+
+    def _state(self, f: float) -> np.ndarray:
+        return self._vec @ (self._lam ** (f - self.at) * self._w)
+
+    def switch(self, f: float, x: float) -> None:
+        """The input becomes ``x`` at fraction ``f`` (``self.at <= f < 1``)."""
+        s = self._state(f)
+        s[-1] = x
+        self._w = self._inv @ s
+        self.at, self.x = f, float(x)
+        self.switches += 1
+
+    def output(self, f: float) -> float:
+        """The output (deviation) at fraction ``f >= self.at``: ``z(t)[0] + b0 x(t)`` (a zero-
+        order-hold discretisation keeps C and D)."""
+        y = (self._vec[0] * self._lam ** (f - self.at)) @ self._w
+        return float(y.real) + self.b0 * self.x
+
+    def end_state(self):
+        s = self._state(1.0)
+        if np.max(np.abs(s.imag)) > 1e-9 * max(1.0, float(np.max(np.abs(s.real)))):
+            return None
+        return [float(v) for v in s.real[:-1]]

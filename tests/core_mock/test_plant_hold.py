@@ -29,7 +29,7 @@ class RealTime:
             self.cfg,
             lambda m: None,
             0.0,
-            trace=lambda t, _, u, y, y2: self.plant_out.update({t: y}),
+            trace=lambda t, k, u, y, y2: k == -1 and self.plant_out.update({t: y}),
         )
 
     def send(self, msg):
@@ -116,3 +116,52 @@ def test_the_held_interval_without_a_switch_is_one_step_and_a_pure_delay_has_no_
     d.step(2.5)
     assert max(abs(a - b) for a, b in zip(held, d._z, strict=True)) < 1e-12
     assert held_interval_state([0.0, 1.0], [1.0, 0.0], [0.0], 1.0, 2.0, 0.5) is None  # z^-1
+
+
+def continuous(plant, switches, t_query):
+    """P(z)'s continuous equivalent (scipy's logm, any realisation) from rest, its input
+    switched to ``u`` at each ``(t, u)`` of ``switches`` (t in samples), at times ``t_query``."""
+    num = list(plant.num) + [0.0] * (len(plant.den) - len(plant.num))
+    a_mat, b_mat, c_mat, d_mat = signal.tf2ss(np.trim_zeros(num, "f"), plant.den)
+    n = a_mat.shape[0]
+    gen = np.real(linalg.logm(np.block([[a_mat, b_mat], [np.zeros((1, n)), np.eye(1)]])))
+    out = []
+    for tq in t_query:
+        x, t = np.zeros(n + 1), 0.0
+        for ts, u in switches:
+            if ts > tq:
+                break
+            x = linalg.expm(gen * (ts - t)) @ x
+            x[n], t = u, ts
+        x = linalg.expm(gen * (tq - t)) @ x
+        out.append(float((c_mat @ x[:n])[0] + d_mat[0, 0] * x[n]))
+    return out
+
+
+def test_two_setpoints_in_one_interval_are_each_held_over_their_part():
+    """20 ms past an instant the yaw steps to 10 deg, 50 ms later to 20 deg: both are held
+    (before, only the later one was), at the instants and at every tick in between."""
+    u1, u2 = (math.degrees(f32(math.radians(d))) for d in (10.0, 20.0))
+    plant = MockConfig(autopilot="px4").plant
+    v = RealTime().hovering()
+    t_k = 121 * TS_US
+    ticks, headings = [], []
+    v.ap.advance_to(t_k + 1)
+    tick = v.ap._next_tick_us
+    for arrive_us, yaw_deg in ((20_000, 10.0), (70_000, 20.0), (6 * TS_US, None)):
+        while tick < t_k + arrive_us:  # the heading at each tick (the ATTITUDE it reports)
+            v.ap.advance_to(tick + 1)
+            ticks.append((tick - t_k) / TS_US)
+            headings.append(v.ap.path.heading_deg)
+            tick += v.ap.tick_us
+        v.ap.advance_to(t_k + arrive_us)
+        if yaw_deg is not None:
+            v.setpoint(math.radians(yaw_deg))
+    assert v.ap.stats["plant_interval_switches"] == 2
+    want = continuous(plant, [(0.2, u1), (0.7, u2)], ticks)
+    assert max(abs(a - b) for a, b in zip(headings, want, strict=True)) < 1e-9
+    instants = [v.plant_out[(t_k + j * TS_US) // 1000] for j in range(1, 6)]
+    both = continuous(plant, [(0.2, u1), (0.7, u2)], [1, 2, 3, 4, 5])
+    assert max(abs(a - b) for a, b in zip(instants, both, strict=True)) < 1e-9
+    later = continuous(plant, [(0.7, u2)], [1, 2, 3, 4, 5])  # the earlier one dropped
+    assert max(abs(a - b) for a, b in zip(instants, later, strict=True)) > 1e-3

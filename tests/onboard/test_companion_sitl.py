@@ -141,8 +141,8 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     with open(mock.trace_path) as f:
         for row in csv.reader(f):
             t = int(row[0])
-            if not sent[0] + 25 <= t < sent[N - 1] + 50:
-                continue
+            if row[1] != "-1" or not sent[0] + 25 <= t < sent[N - 1] + 50:
+                continue  # plant instants only (k = -2 rows: setpoint arrivals)
             k = max(i for i in range(N) if sent[i] <= t)
             allowed = {headings[k]} | ({headings[k - 1]} if t - sent[k] < 25 else set())
             assert any(abs(wrap180(float(row[2]) - h)) < 1e-3 for h in allowed), (t, k, row)
