@@ -1,0 +1,74 @@
+"""PX4 + the companion player in real time flies what simulate predicts, trial by trial, to
+within the error that trial measured: its own setpoint arrivals (sitl-mock's trace) propagated
+through the plant, plus its own alignment bound and the float32 wire (tests/onboard/
+fidelity.py derives the bound; nothing in it is tuned). A late setpoint under load is in the
+bound, because the bound is computed from when the setpoints really arrived."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs_ilc.mission import load_mission
+from gcs_ilc.runs import RunFolder
+from sitl_mock.config import load_mission as mock_settings
+from tests.sitl.mockproc import start_mock
+
+from .companion_proc import CompanionProcess
+from .fidelity import WIRE_DEG, timing_error_response, trial_arrivals
+from .test_upload_players import _fly, _mission, _predicted
+
+pytestmark = pytest.mark.sitl
+
+
+def trial_gaps(mission_path, trial, trace):
+    """(max |fly - simulate - dy|, the bound, max |dy|, max |fly - simulate|) of one trial."""
+    mission = load_mission(mission_path)
+    ts_ms = 1000.0 * mission.sample_time_s
+    link = trial.extra["link"]
+    sim = _predicted(mission_path, trial)
+    fly = trial.response_deg
+    n = len(sim)
+    commands = np.degrees(np.radians(trial.command_deg).astype(np.float32).astype(float))
+    r0 = float(trial.reference_deg[0])
+    dy, truncation = timing_error_response(
+        mock_settings(mission_path).plant,
+        trace,
+        float(link["vehicle_t0_ms"]),
+        ts_ms,
+        commands,
+        r0,
+        n,
+    )
+    # the player commanded this trial: one setpoint per sample, in order, with its heading
+    # (float32 degrees in the upload, then float32 radians on the wire: within 2e-5 deg)
+    got = [yaw for _, yaw in trial_arrivals(trace, float(link["vehicle_t0_ms"]), ts_ms, n)]
+    assert len(got) == n, (trial.trial, len(got), n)
+    assert np.max(np.abs((np.array(got) - commands + 180.0) % 360.0 - 180.0)) < 2e-5
+    d = (fly - sim + 180.0) % 360.0 - 180.0
+    # the response and simulate's each carry one float32 rounding of ATTITUDE.yaw
+    bound = link["alignment_error_deg_max"] + 2.0 * WIRE_DEG + truncation
+    return float(np.max(np.abs(d - dy))), bound, float(np.max(np.abs(dy))), float(np.max(np.abs(d)))
+
+
+def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_path):
+    mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
+    with start_mock(
+        "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20"
+    ) as mock:  # fmt: skip
+        comp = CompanionProcess(mock.port)
+        try:
+            rc = _fly(mission, f"udpout:127.0.0.1:{comp.port}", tmp_path / "fly")
+        finally:
+            comp.cleanup()
+        stats = mock.stop()
+    assert rc == 0, mock.stderr_text()
+    trace = mock.trace()
+    assert any(row[1] == -2 for row in trace)  # the arrivals are recorded
+    assert stats.get("plant_intervals_held_from_arrival", 0) > 0
+    trials = [t for t in RunFolder.open(tmp_path / "fly").trials() if t.valid]
+    assert len(trials) == 2
+    for t in trials:
+        assert t.extra["link"]["samples_not_reported"] == 0
+        residual, bound, timing, gap = trial_gaps(mission, t, trace)
+        assert residual <= bound, (t.trial, residual, bound, timing, gap)
