@@ -5,7 +5,11 @@ Rerun: python benchmarks/companion_vs_simulate.py [--trials N] [--runs R]
 10 by default) as separate processes on loopback, `gcs-ilc fly` of tests/data/short.yaml with
 `transport: upload` through the companion, no faults, no yaw-rate limit (P(z) alone, as
 simulate). For each valid trial: max |response - simulate's response to the same commands|
-(deg), and the alignment error bound the trial measured itself.
+(deg); the trial's own alignment bound (`alignment_error_deg_max`, what the ground station
+measured); how late its setpoints arrived after their grid times (the mock's trace, vehicle
+clock); ``dy``, that measured timing error propagated through the plant, and what is left
+after it, against the bound tests/onboard/fidelity.py derives (alignment + float32 wire +
+the input before its 25 s window).
 """
 
 from __future__ import annotations
@@ -25,19 +29,20 @@ sys.path.insert(0, str(ROOT))
 
 from gcs_ilc.runs import RunFolder  # noqa: E402
 from tests.onboard.companion_proc import CompanionProcess  # noqa: E402
-from tests.onboard.test_upload_players import _fly, _mission, _predicted  # noqa: E402
+from tests.onboard.fidelity import trial_arrivals  # noqa: E402
+from tests.onboard.test_fly_equals_simulate import trial_gaps  # noqa: E402
+from tests.onboard.test_upload_players import _fly, _mission  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
 
 
-def gaps(trials: int) -> list[tuple[int, bool, float, float, float]]:
-    """(trial, valid, max |fly - simulate| deg, alignment bound deg, t0's phase on the mock's
-    P(z) grid in ms) per trial of one campaign."""
+def gaps(trials: int) -> list[dict]:
+    """One dict per trial of one campaign (see the module docstring)."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         mission = _mission(tmp, trials, ", rest_samples: 30, lockstep: false")
         with start_mock(
-            "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20", trace=False
-        ) as mock:  # fmt: skip
+            "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20"
+        ) as mock:
             comp = CompanionProcess(mock.port)
             try:
                 with contextlib.redirect_stdout(io.StringIO()):
@@ -47,23 +52,24 @@ def gaps(trials: int) -> list[tuple[int, bool, float, float, float]]:
             mock.stop()
         if rc != 0:
             raise SystemExit(f"fly exited {rc}: {mock.stderr_text()[-2000:]}")
+        trace = mock.trace()
         out = []
         for t in RunFolder.open(tmp / "fly").trials():
             if not t.valid:
-                out.append((t.trial, False, float("nan"), float("nan"), float("nan")))
+                out.append({"trial": t.trial, "valid": False})
                 continue
-            d = (t.response_deg - _predicted(mission, t) + 180.0) % 360.0 - 180.0
             link = t.extra["link"]
-            bound = link.get("alignment_error_deg_max", float("nan"))
-            phase = link["vehicle_t0_ms"] % (1000.0 * mission_ts_s(mission))
-            out.append((t.trial, True, float(np.nanmax(np.abs(d))), float(bound), phase))
+            t0, n = float(link["vehicle_t0_ms"]), len(t.command_deg)
+            residual, bound, timing, gap = trial_gaps(mission, t, trace)
+            cmd = np.degrees(np.radians(t.command_deg).astype(np.float32).astype(float))
+            arrived = np.array(trial_arrivals(trace, t0, 100.0, cmd))
+            late = arrived - (t0 + 100.0 * np.arange(n))
+            out.append({
+                "trial": t.trial, "valid": True, "gap": gap, "own": link["alignment_error_deg_max"],
+                "late_max": link["player_command_late_ms_max"], "arrival": late,
+                "dy": timing, "residual": residual, "bound": bound, "phase": t0 % 100.0,
+            })  # fmt: skip
         return out
-
-
-def mission_ts_s(path: Path) -> float:
-    from gcs_ilc.mission import load_mission
-
-    return load_mission(path).sample_time_s
 
 
 def main() -> None:
@@ -73,11 +79,22 @@ def main() -> None:
     args = ap.parse_args()
     print(f"load average at start: {os.getloadavg()[0]:.1f}")
     for r in range(args.runs):
-        for trial, valid, gap, bound, phase in gaps(args.trials):
-            state = "valid" if valid else "INVALID"
-            print(f"run {r} trial {trial} {state}: max |fly - simulate| = {gap:.4f} deg "
-                  f"(alignment bound {bound:.4f} deg; t0 {phase:.0f} ms after a P(z) instant)",
-                  flush=True)  # fmt: skip
+        for g in gaps(args.trials):
+            if not g["valid"]:
+                print(f"run {r} trial {g['trial']} INVALID", flush=True)
+                continue
+            a = g["arrival"]
+            own = "within" if g["gap"] <= g["own"] else "OUTSIDE"
+            fits = "yes" if g["residual"] <= g["bound"] else "NO"
+            print(
+                f"run {r} trial {g['trial']}: max |fly - simulate| {g['gap']:.4f} deg, own "
+                f"alignment bound {g['own']:.4f} deg ({own}); setpoints arrived "
+                f"{a.min():.2f} .. {a.max():.2f} ms after the grid (median {np.median(a):.2f}; "
+                f"sent at most {g['late_max']:.0f} ms late); |dy| {g['dy']:.4f} deg; "
+                f"|fly - simulate - dy| {g['residual']:.5f} <= {g['bound']:.5f} deg: {fits}; "
+                f"t0 {g['phase']:.0f} ms after an instant",
+                flush=True,
+            )
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 

@@ -135,9 +135,18 @@ def timing_error_response(plant, trace_rows, t0_ms, ts_ms, commands_deg, r0_deg,
     return dy, worst * tail
 
 
-def trial_arrivals(trace_rows, t0_ms: float, ts_ms: float, n: int):
-    """(arrival ms, yaw deg) of the last ``n`` setpoints accepted from a sample before the
-    trial's first grid time to the end of its last sample (the companion's hover setpoints
-    accepted in OFFBOARD just before sample 0 come first; nothing is sent after the last)."""
-    lo, hi = t0_ms - ts_ms, t0_ms + n * ts_ms
-    return [(r[3], r[2]) for r in trace_rows if r[1] == -2 and lo <= r[3] < hi][-n:]
+def trial_arrivals(trace_rows, t0_ms: float, ts_ms: float, commands_deg, tol_deg: float = 2e-5):
+    """The arrival (ms) of each command's setpoint: the commands, in order, as a subsequence of
+    the setpoints accepted from a sample before the trial's first grid time to a sample after
+    its last (the companion's hover setpoints just before sample 0 and the ground station's
+    after the trial may be among them). None when the commands are not all there in order."""
+    n = len(commands_deg)
+    lo, hi = t0_ms - ts_ms, t0_ms + (n + 1) * ts_ms
+    rows = [(r[3], r[2]) for r in trace_rows if r[1] == -2 and lo <= r[3] < hi]
+    out, j = [], 0
+    for t, yaw in rows:
+        if j < n and abs((yaw - commands_deg[j] + 180.0) % 360.0 - 180.0) < tol_deg:
+            if j == 0 or t >= t0_ms + (j - 0.5) * ts_ms:
+                out.append(t)
+                j += 1
+    return out if j == n else None

@@ -1,8 +1,9 @@
-"""PX4 + the companion player in real time flies what simulate predicts, trial by trial, to
-within the error that trial measured: its own setpoint arrivals (sitl-mock's trace) propagated
-through the plant, plus its own alignment bound and the float32 wire (tests/onboard/
-fidelity.py derives the bound; nothing in it is tuned). A late setpoint under load is in the
-bound, because the bound is computed from when the setpoints really arrived."""
+"""Both onboard players in real time fly what simulate predicts, trial by trial, to within the
+error that trial measured: its own setpoint arrivals (sitl-mock's trace) propagated through the
+plant, plus its own alignment bound and the float32 wire (tests/onboard/fidelity.py derives the
+bound; nothing in it is tuned). A late setpoint under load is in the bound, because the bound
+is computed from when the setpoints really arrived. PX4 + the companion (three processes) and
+ArduPilot + the Lua player (the script inside sitl-mock), both real time on loopback."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from tests.sitl.mockproc import start_mock
 
 from .companion_proc import CompanionProcess
 from .fidelity import WIRE_DEG, timing_error_response, trial_arrivals
-from .test_upload_players import _fly, _mission, _predicted
+from .test_upload_players import SCRIPT, _fly, _mission, _predicted
 
 pytestmark = pytest.mark.sitl
 
@@ -40,15 +41,22 @@ def trial_gaps(mission_path, trial, trace):
         r0,
         n,
     )
-    # the player commanded this trial: one setpoint per sample, in order, with its heading
-    # (float32 degrees in the upload, then float32 radians on the wire: within 2e-5 deg)
-    got = [yaw for _, yaw in trial_arrivals(trace, float(link["vehicle_t0_ms"]), ts_ms, n)]
-    assert len(got) == n, (trial.trial, len(got), n)
-    assert np.max(np.abs((np.array(got) - commands + 180.0) % 360.0 - 180.0)) < 2e-5
+    # the player commanded this trial: every sample's heading (float32 degrees in the upload,
+    # then float32 on the wire: within 2e-5 deg), in order
+    assert trial_arrivals(trace, float(link["vehicle_t0_ms"]), ts_ms, commands) is not None
     d = (fly - sim + 180.0) % 360.0 - 180.0
     # the response and simulate's each carry one float32 rounding of ATTITUDE.yaw
     bound = link["alignment_error_deg_max"] + 2.0 * WIRE_DEG + truncation
     return float(np.max(np.abs(d - dy))), bound, float(np.max(np.abs(dy))), float(np.max(np.abs(d)))
+
+
+def assert_trials_fit(mission, run, trace):
+    trials = [t for t in RunFolder.open(run).trials() if t.valid]
+    assert len(trials) == 2
+    for t in trials:
+        assert t.extra["link"]["samples_not_reported"] == 0
+        residual, bound, timing, gap = trial_gaps(mission, t, trace)
+        assert residual <= bound, (t.trial, residual, bound, timing, gap)
 
 
 def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_path):
@@ -66,9 +74,19 @@ def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_p
     trace = mock.trace()
     assert any(row[1] == -2 for row in trace)  # the arrivals are recorded
     assert stats.get("plant_intervals_held_from_arrival", 0) > 0
-    trials = [t for t in RunFolder.open(tmp_path / "fly").trials() if t.valid]
-    assert len(trials) == 2
-    for t in trials:
-        assert t.extra["link"]["samples_not_reported"] == 0
-        residual, bound, timing, gap = trial_gaps(mission, t, trace)
-        assert residual <= bound, (t.trial, residual, bound, timing, gap)
+    assert_trials_fit(mission, tmp_path / "fly", trace)
+
+
+def test_ardupilot_lua_trials_equal_simulate_within_their_own_timing_error(tmp_path):
+    pytest.importorskip("lupa")
+    mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
+    with start_mock(
+        "--autopilot", "ardupilot", "--mission", str(mission), "--lua-script", SCRIPT,
+        "--rt-priority", "20",
+    ) as mock:  # fmt: skip
+        rc = _fly(mission, mock.url_for_pymavlink, tmp_path / "fly")
+        mock.stop()
+    assert rc == 0, mock.stderr_text()
+    trace = mock.trace()
+    assert any(row[1] == -2 for row in trace)
+    assert_trials_fit(mission, tmp_path / "fly", trace)
