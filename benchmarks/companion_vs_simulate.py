@@ -27,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from gcs_ilc.link.simulated import as_float32_rad_deg  # noqa: E402
 from gcs_ilc.runs import RunFolder  # noqa: E402
 from tests.onboard.companion_proc import CompanionProcess  # noqa: E402
 from tests.onboard.fidelity import trial_arrivals  # noqa: E402
@@ -61,7 +62,8 @@ def gaps(trials: int) -> list[dict]:
             link = t.extra["link"]
             t0, n = float(link["vehicle_t0_ms"]), len(t.command_deg)
             residual, bound, timing, gap = trial_gaps(mission, t, trace)
-            cmd = np.degrees(np.radians(t.command_deg).astype(np.float32).astype(float))
+            c = np.asarray(t.command_deg, dtype=float)
+            cmd = c + ((as_float32_rad_deg(c) - c + 180.0) % 360.0 - 180.0)
             arrived = np.array(trial_arrivals(trace, t0, 100.0, cmd))
             late = arrived - (t0 + 100.0 * np.arange(n))
             out.append({

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gcs_ilc.link.simulated import as_float32_rad_deg
 from gcs_ilc.mission import load_mission
 from gcs_ilc.runs import RunFolder
 from sitl_mock.config import load_mission as mock_settings
@@ -30,7 +31,9 @@ def trial_gaps(mission_path, trial, trace):
     sim = _predicted(mission_path, trial)
     fly = trial.response_deg
     n = len(sim)
-    commands = np.degrees(np.radians(trial.command_deg).astype(np.float32).astype(float))
+    # the input simulate was given: the commands after the float32-radians wire
+    c = np.asarray(trial.command_deg, dtype=float)
+    commands = c + ((as_float32_rad_deg(c) - c + 180.0) % 360.0 - 180.0)
     r0 = float(trial.reference_deg[0])
     dy, truncation = timing_error_response(
         mock_settings(mission_path).plant,
