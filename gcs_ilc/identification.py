@@ -132,6 +132,38 @@ def frequency_table(model: idf.OeModel, sample_time_s: float, band_hz: float):
     ]
 
 
+def bootstrap_table(model: idf.OeModel, boot, sample_time_s: float, band_hz: float):
+    """Rows (f_hz, |G|, |G| 5 %, |G| 95 %, phase_deg, phase 5 %, phase 95 %, radius) of the
+    residual bootstrap's band (core.identify.bootstrap_band) over the band."""
+    nyq = 0.5 / sample_time_s
+    f = np.array([x for x in REPORT_FREQS_HZ if x <= min(band_hz, nyq)] or [band_hz])
+    b = idf.bootstrap_band(model, boot, 2.0 * np.pi * f * sample_time_s)
+    return [
+        tuple(float(v) for v in row)
+        for row in zip(
+            f,
+            np.abs(b.G),
+            b.mag_lo,
+            b.mag_hi,
+            np.degrees(np.angle(b.G)),
+            b.phase_lo_deg,
+            b.phase_hi_deg,
+            b.radius,
+            strict=True,
+        )
+    ]
+
+
+def bootstrap_widest(model: idf.OeModel, boot, sample_time_s: float, band_hz: float):
+    """(max over the band of the bootstrap radius |ΔP / P̂|, where)."""
+    f = np.linspace(band_hz / 400, band_hz, 400)
+    b = idf.bootstrap_band(model, boot, 2.0 * np.pi * f * sample_time_s)
+    if not np.any(np.isfinite(b.radius)):
+        return float("nan"), float("nan")
+    i = int(np.nanargmax(b.radius))
+    return float(b.radius[i]), float(f[i])
+
+
 def band_uncertainty(model: idf.OeModel, sample_time_s: float, band_hz: float):
     """(max over the band of 2σ/|G|, where): the relative width of the uncertainty band."""
     f = np.linspace(band_hz / 400, band_hz, 400)
@@ -190,6 +222,40 @@ def format_identification(ident, labels, sample_time_s: float, band_hz: float) -
     lines.append("   f (Hz)      |P̂|        ±2σ    phase (deg)")
     for f, mag, two_sd, ph in frequency_table(m, sample_time_s, band_hz):
         lines.append(f"   {f:6.3g}   {mag:9.5g}   {two_sd:8.2g}   {ph:9.4g}")
+    lines.extend(bootstrap_lines(ident, sample_time_s, band_hz))
+    return lines
+
+
+def bootstrap_lines(ident, sample_time_s: float, band_hz: float) -> list[str]:
+    """The residual bootstrap's band in words and a table (nothing without a bootstrap)."""
+    boot, m = getattr(ident, "bootstrap", None), ident.model
+    if boot is None:
+        return []
+    kept = boot.thetas.shape[0]
+    pct = 100 * idf.BAND_LEVEL
+    lo, hi = 50 - pct / 2, 50 + pct / 2
+    head = (
+        f"residual bootstrap: {kept} refits of orders {tuple(boot.orders)} on resampled "
+        f"residuals (sign flips of {boot.block_samples}-sample blocks, which keep their "
+        f"correlation; seed {boot.seed % 10**8:08d} from the data)"
+    )
+    if boot.failed:
+        head += f"; {boot.failed} of {boot.replicates} refits unstable or failed, left out"
+    if kept < 2:
+        return [head, "  too few refits for a band"]
+    worst, where = bootstrap_widest(m, boot, sample_time_s, band_hz)
+    lines = [
+        head,
+        f"  {lo:g}-{hi:g} % band of |P̂| and phase, and the radius |ΔP/P̂| holding {pct:g} % of "
+        f"the refits (widest {100 * worst:.3g} % at {where:.3g} Hz):",
+        f"   f (Hz)      |P̂|      |P̂| {lo:g} %   |P̂| {hi:g} %   phase (deg)   "
+        f"phase {lo:g} %   phase {hi:g} %   |ΔP/P̂| {pct:g} %",
+    ]
+    for f, mag, mlo, mhi, ph, plo, phi, rad in bootstrap_table(m, boot, sample_time_s, band_hz):
+        lines.append(
+            f"   {f:6.3g}   {mag:9.5g}   {mlo:9.5g}   {mhi:9.5g}   {ph:11.4g}   {plo:9.4g}   "
+            f"{phi:9.4g}   {100 * rad:10.3g} %"
+        )
     return lines
 
 
@@ -309,6 +375,7 @@ def identification_doc(ident, labels, sample_time_s: float, band_hz: float, sour
             {"f_hz": f, "abs": a, "abs_2sigma": s, "phase_deg": p}
             for f, a, s, p in frequency_table(m, sample_time_s, band_hz)
         ],
+        "bootstrap": _bootstrap_doc(ident, sample_time_s, band_hz),
         "scores": [
             {
                 "orders": list(s.orders),
@@ -319,6 +386,62 @@ def identification_doc(ident, labels, sample_time_s: float, band_hz: float, sour
             for s in ident.scores
         ],
     }
+
+
+def _bootstrap_doc(ident, sample_time_s: float, band_hz: float):
+    boot = getattr(ident, "bootstrap", None)
+    if boot is None:
+        return None
+    ok = boot.thetas.shape[0] >= 2
+    worst, where = (
+        bootstrap_widest(ident.model, boot, sample_time_s, band_hz) if ok else (None, None)
+    )
+    return {
+        "method": "dependent wild bootstrap (sign flips of residual blocks)",
+        "orders": list(boot.orders),
+        "replicates": boot.replicates,
+        "failed": boot.failed,
+        "block_samples": boot.block_samples,
+        "seed": str(boot.seed),
+        "level": idf.BAND_LEVEL,
+        "thetas": boot.thetas.tolist(),
+        "radius_max": worst,
+        "radius_max_at_hz": where,
+        "band": []
+        if not ok
+        else [
+            {
+                "f_hz": f,
+                "abs": a,
+                "abs_lo": alo,
+                "abs_hi": ahi,
+                "phase_deg": p,
+                "phase_lo_deg": plo,
+                "phase_hi_deg": phi,
+                "radius": rad,
+            }
+            for f, a, alo, ahi, p, plo, phi, rad in bootstrap_table(
+                ident.model, boot, sample_time_s, band_hz
+            )
+        ],
+    }
+
+
+def bootstrap_from_doc(doc: dict):
+    """The Bootstrap an ``identified_model.json`` holds (None: none)."""
+    b = doc.get("bootstrap")
+    if not b:
+        return None
+    orders = tuple(b["orders"])
+    p = orders[0] + orders[1]
+    return idf.Bootstrap(
+        orders,
+        np.asarray(b["thetas"], dtype=float).reshape(-1, p),
+        int(b["block_samples"]),
+        int(b["seed"]),
+        int(b["replicates"]),
+        int(b.get("failed", 0)),
+    )
 
 
 def _linear_doc(lin, sample_time_s: float):
@@ -356,9 +479,12 @@ def model_from_doc(doc: dict) -> idf.OeModel:
     )
 
 
-def bode_figure(model: idf.OeModel, sample_time_s: float, band_hz: float, others=(), title=""):
+def bode_figure(
+    model: idf.OeModel, sample_time_s: float, band_hz: float, others=(), title="", boot=None
+):
     """|P̂| with its ±2σ band (from the parameter covariance) and phase, up to Nyquist, the
-    band of interest marked; ``others``: (label, num, den) drawn for comparison."""
+    band of interest marked; ``others``: (label, num, den) drawn for comparison; ``boot``:
+    the residual bootstrap's band of |P̂| and phase drawn too."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -375,7 +501,18 @@ def bode_figure(model: idf.OeModel, sample_time_s: float, band_hz: float, others
     ax_m.fill_between(
         f, np.clip(mag - 2 * sd, mag * 1e-3, None), mag + 2 * sd, alpha=0.3, label="±2σ"
     ).set_gid("band")
-    ax_p.semilogx(f, np.degrees(np.unwrap(np.angle(G))), lw=1.8)
+    phase = np.degrees(np.unwrap(np.angle(G)))
+    ax_p.semilogx(f, phase, lw=1.8)
+    if boot is not None and boot.thetas.shape[0] >= 2:
+        b = idf.bootstrap_band(model, boot, w)
+        pct = f"{100 * b.level:g} %"
+        ax_m.fill_between(
+            f, b.mag_lo, b.mag_hi, alpha=0.3, color="tab:orange", label=f"bootstrap {pct}"
+        ).set_gid("bootstrap-band")
+        shift = phase - np.degrees(np.angle(G))  # the unwrapped branch
+        ax_p.fill_between(
+            f, b.phase_lo_deg + shift, b.phase_hi_deg + shift, alpha=0.3, color="tab:orange"
+        ).set_gid("bootstrap-phase-band")
     zinv = np.exp(-1j * w)
     for label, num, den in others:
         H = np.polyval(np.asarray(num)[::-1], zinv) / np.polyval(np.asarray(den)[::-1], zinv)
@@ -461,10 +598,11 @@ def validate_design(mission: Mission) -> None:
     build_design(m)
 
 
-def resolve_auto(mission: Mission, orders=None, covariance=None):
+def resolve_auto(mission: Mission, orders=None, covariance=None, boot=None):
     """``compensator: auto`` -> the (k, m, n) core.choose picks on the mission's model (and its
-    uncertainty when identified). Returns (mission, Choice)."""
-    from gcs_ilc.core.choose import choose_compensator
+    uncertainty when identified: the residual bootstrap's edge models when ``boot`` is given,
+    else ±2σ of the covariance). Returns (mission, Choice)."""
+    from gcs_ilc.core.choose import choose_compensator, edge_plants
     from gcs_ilc.errors import FilterError
     from gcs_ilc.laws import build_design
 
@@ -475,6 +613,14 @@ def resolve_auto(mission: Mission, orders=None, covariance=None):
         comp = CompensatorSpec(*kmn)
         return build_design(replace(mission, ilc=replace(mission.ilc, compensator=comp))).Delta
 
+    plants, plants_from = None, ""
+    if boot is not None and boot.thetas.shape[0] >= 2:
+        plants = edge_plants(d.model, boot.orders, boot.thetas, idf.BAND_LEVEL)
+        plants_from = (
+            f"the model and {len(plants)} of {boot.thetas.shape[0]} residual-bootstrap models: "
+            f"on the edge of their {100 * idf.BAND_LEVEL:g} % region, the farthest along "
+            "each principal axis"
+        )
     try:
         choice = choose_compensator(
             d.model,
@@ -484,6 +630,8 @@ def resolve_auto(mission: Mission, orders=None, covariance=None):
             orders=orders,
             covariance=covariance,
             delta_of=delta_of,
+            plants=plants,
+            plants_from=plants_from,
         )
     except FilterError as exc:
         raise MissionError(
@@ -615,12 +763,13 @@ def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
         kmn = tuple(json.loads((run.path / AUTO_COMPENSATOR).read_text())["kmn"])
         say(f"compensator: (k, m, n) = {kmn} chosen earlier in this run ({AUTO_COMPENSATOR})")
     if isinstance(run.mission.ilc.compensator, AutoCompensatorSpec):
-        orders = cov = None
+        orders = cov = boot = None
         p = run.path / IDENTIFIED_MODEL
         if p.is_file():
             doc = json.loads(p.read_text())
             orders, cov = tuple(doc["orders"]), np.asarray(doc["covariance"])
-        resolved, choice = resolve_auto(run.mission, orders, cov)
+            boot = bootstrap_from_doc(doc)
+        resolved, choice = resolve_auto(run.mission, orders, cov, boot)
         write_json(
             run.path / AUTO_COMPENSATOR,
             {
@@ -633,6 +782,11 @@ def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
                         "predicted_norm": c.predicted_norm,
                         "worst_norm": c.worst_norm,
                         "eligible": bool(c.eligible),
+                        "edge_spectral_radius": None
+                        if not np.isfinite(c.edge_spectral_radius)
+                        else c.edge_spectral_radius,
+                        "robust": bool(c.robust),
+                        "note": c.note,
                     }
                     for c in choice.candidates
                 ],
@@ -745,7 +899,9 @@ def identify_command(args) -> int:
             others.append(
                 ("sitl.plant (the simulated vehicle)", m.sitl.plant.num, m.sitl.plant.den)
             )
-        fig = bode_figure(ident.model, m.sample_time_s, m.ilc.band_hz, others, comment)
+        fig = bode_figure(
+            ident.model, m.sample_time_s, m.ilc.band_hz, others, comment, ident.bootstrap
+        )
         try:
             args.plot.mkdir(parents=True, exist_ok=True)
             path = args.plot / "identified-bode.png"
@@ -767,6 +923,8 @@ __all__ = [
     "excitation_signal",
     "format_identification",
     "identification_doc",
+    "bootstrap_from_doc",
+    "bootstrap_lines",
     "identify_command",
     "identify_run",
     "model_block",

@@ -52,6 +52,15 @@ __all__ = [
     "identify",
     "candidate_orders",
     "freqresp_band",
+    "Bootstrap",
+    "Band",
+    "bootstrap",
+    "bootstrap_band",
+    "bootstrap_responses",
+    "block_length",
+    "data_seed",
+    "BOOTSTRAP_REPLICATES",
+    "BAND_LEVEL",
     "ResidualTests",
     "residual_tests",
     "LinearRange",
@@ -253,6 +262,29 @@ def _oe_residual_and_jac(theta, data, orders):
     return np.concatenate(res), np.vstack(jac)
 
 
+def _oe_minimise(data, orders, theta0, tol: float = 1e-12) -> np.ndarray:
+    """Levenberg-Marquardt on the simulated-output residual from theta0."""
+    last = {}
+
+    def both(th):  # the solver asks for the residual and the Jacobian at the same theta
+        key = th.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = _oe_residual_and_jac(th, data, orders)
+        return last[key]
+
+    def fun(th):
+        r, _ = both(th)
+        return r if np.all(np.isfinite(r)) else np.full(r.shape, 1e150)
+
+    def jac(th):
+        _, j = both(th)
+        return j if np.all(np.isfinite(j)) else np.zeros(j.shape)
+
+    sol = optimize.least_squares(fun, theta0, jac=jac, method="lm", xtol=tol, ftol=tol)
+    return sol.x
+
+
 def oe_fit(data, orders, start=None) -> OeModel:
     """Prediction-error minimum of the output-error model (the simulated-output residual),
     started from IV; covariance sigma^2 (J^T J)^-1 at the minimum."""
@@ -272,25 +304,7 @@ def oe_fit(data, orders, start=None) -> OeModel:
     den0 = _stabilise(den0)
     theta0 = np.concatenate([den0[1:], np.asarray(num0)[nk:]])
 
-    last = {}
-
-    def both(th):  # the solver asks for the residual and the Jacobian at the same theta
-        key = th.tobytes()
-        if key not in last:
-            last.clear()
-            last[key] = _oe_residual_and_jac(th, data, orders)
-        return last[key]
-
-    def fun(th):
-        r, _ = both(th)
-        return r if np.all(np.isfinite(r)) else np.full(r.shape, 1e150)
-
-    def jac(th):
-        _, j = both(th)
-        return j if np.all(np.isfinite(j)) else np.zeros(j.shape)
-
-    sol = optimize.least_squares(fun, theta0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
-    theta = sol.x
+    theta = _oe_minimise(data, orders, theta0)
     r, J = _oe_residual_and_jac(theta, data, orders)
     dof = max(n_used - p, 1)
     sigma2 = float(r @ r) / dof
@@ -335,6 +349,173 @@ def freqresp_band(model: OeModel, w) -> tuple[np.ndarray, np.ndarray]:
     g = np.stack(grads, axis=-1)  # (len(w), p)
     var = np.real(np.einsum("fi,ij,fj->f", g, model.covariance, np.conj(g)))
     return G, np.sqrt(np.clip(var, 0.0, None))
+
+
+# --- residual bootstrap: the band from refits on resampled residuals ----------------------
+BOOTSTRAP_REPLICATES = 200
+BAND_LEVEL = 0.90  # two-sided: the 5 % and 95 % quantiles, a 90 % radius
+
+
+@dataclass(frozen=True)
+class Bootstrap:
+    """The model structure refitted on ``thetas.shape[0]`` resampled data sets (dependent wild
+    bootstrap, see :func:`bootstrap`); ``thetas`` in OeModel.theta's order (a_1.., b_0..);
+    ``failed``: replicates whose refit was unstable or did not finish (left out)."""
+
+    orders: tuple
+    thetas: np.ndarray = field(repr=False)
+    block_samples: int
+    seed: int
+    replicates: int
+    failed: int = 0
+
+    def models(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(num, den) of every kept replicate."""
+        return [_split(th, self.orders) for th in self.thetas]
+
+
+@dataclass(frozen=True)
+class Band:
+    """Per frequency: the nominal G, the ``level`` bounds of |G| and of its phase (deg, as
+    P̂'s phase plus the quantiles of arg(G_b / P̂)), and the radius: the ``level`` quantile of
+    |G_b - P̂| / |P̂| over the bootstrap models (the disk that holds them)."""
+
+    w: np.ndarray
+    G: np.ndarray
+    mag_lo: np.ndarray
+    mag_hi: np.ndarray
+    phase_lo_deg: np.ndarray
+    phase_hi_deg: np.ndarray
+    radius: np.ndarray
+    level: float
+
+    def contains(self, H) -> np.ndarray:
+        """Per frequency: H inside the magnitude and the phase bounds and inside the radius."""
+        H = np.asarray(H)
+        mag = (np.abs(H) >= self.mag_lo) & (np.abs(H) <= self.mag_hi)
+        ph = np.degrees(np.angle(self.G)) + np.degrees(np.angle(H / self.G))
+        phase = (ph >= self.phase_lo_deg) & (ph <= self.phase_hi_deg)
+        return mag & phase & self.inside_radius(H)
+
+    def inside_radius(self, H) -> np.ndarray:
+        return np.abs(np.asarray(H) - self.G) <= self.radius * np.abs(self.G)
+
+
+def data_seed(data, orders) -> int:
+    """A seed from the data themselves (the same data, the same band): 8 bytes of the SHA-256
+    of the orders and every trial's u, y (NaN as written) and mask."""
+    import hashlib
+
+    h = hashlib.sha256(repr(tuple(int(v) for v in orders)).encode())
+    for d in data:
+        h.update(np.ascontiguousarray(d.u_deg, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(np.nan_to_num(d.y_deg, nan=1e308), dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(d.used, dtype=np.uint8).tobytes())
+    return int.from_bytes(h.digest()[:8], "little")
+
+
+def block_length(model, data) -> int:
+    """Blocks of the dependent wild bootstrap: at least N^(1/3) samples (N the longest trial's
+    used samples: the usual rate for block resampling) and at least the residual's
+    correlation length (the first lag whose pooled autocorrelation is inside the 99 % white
+    band 2.58/sqrt(N), as hac_inflation takes it), a quarter of the longest trial at most."""
+    r, _ = _oe_residual_and_jac(model.theta, data, model.orders)
+    sizes = [int(np.count_nonzero(d.used)) for d in data]
+    n, longest = int(sum(sizes)), max(sizes)
+    rho = _pooled_autocorrelation(r, sizes, max(1, longest // 4))
+    inside = np.nonzero(np.abs(rho) < 2.58 / np.sqrt(n))[0]
+    corr = int(inside[0]) + 1 if inside.size else max(1, longest // 4)
+    return int(min(max(int(np.ceil(longest ** (1 / 3))), corr), max(1, longest // 4)))
+
+
+def bootstrap(
+    model: OeModel, data, replicates: int = BOOTSTRAP_REPLICATES, block=None, seed=None
+) -> Bootstrap:
+    """Residual bootstrap of the OE fit: y* = ŷ + η·r, r the fit's residual (scaled by
+    sqrt(N / (N - p)) for the degrees of freedom the fit took), η = ±1 with probability 1/2,
+    one sign per block of ``block`` consecutive samples of a trial (a dependent wild
+    bootstrap, Shao, JASA 2010); the same structure refitted from the fit on each y*.
+
+    Why this resampling: a sign flip keeps each residual at its sample, so what the
+    residual does where the command does something (a rate limit's error comes with the
+    fast parts of the command) stays there, which resampling blocks to other times would
+    lose; one sign per block keeps the residual's autocorrelation up to the block length
+    (coloured noise, or a structured model error, moves a fit more than white noise of the
+    same size); E*[r*] = 0 whatever r's mean. Deterministic: the seed defaults to
+    :func:`data_seed`."""
+    data = [d for d in data if np.count_nonzero(d.used)]
+    orders = tuple(model.orders)
+    seed = data_seed(data, orders) if seed is None else int(seed)
+    block = block_length(model, data) if block is None else max(1, int(block))
+    theta0 = model.theta
+    num, den = _split(theta0, orders)
+    p = theta0.size
+    n = int(sum(int(np.count_nonzero(d.used)) for d in data))
+    scale = np.sqrt(n / max(n - p, 1))
+    fitted = []
+    for d in data:
+        yhat = simulate(num, den, d.u_deg)
+        r = np.where(d.used, d.y_deg - yhat, 0.0) * scale
+        fitted.append((yhat, np.nan_to_num(r)))
+    rng = np.random.default_rng(seed)
+    thetas, failed = [], 0
+    for _ in range(int(replicates)):
+        star = []
+        for d, (yhat, r) in zip(data, fitted, strict=True):
+            signs = rng.choice((-1.0, 1.0), size=-(-d.u_deg.size // block))
+            y = np.where(d.used, yhat + np.repeat(signs, block)[: d.u_deg.size] * r, np.nan)
+            star.append(TrialData(d.u_deg, y))
+        try:
+            th = _oe_minimise(star, orders, theta0, tol=1e-10)
+        except (ValueError, np.linalg.LinAlgError):
+            failed += 1
+            continue
+        den_b = np.concatenate([[1.0], th[: orders[0]]])
+        if not np.all(np.isfinite(th)) or (
+            den_b.size > 1 and np.max(np.abs(np.roots(den_b))) >= 1.0
+        ):
+            failed += 1
+            continue
+        thetas.append(th)
+    return Bootstrap(
+        orders, np.asarray(thetas).reshape(-1, p), int(block), seed, int(replicates), failed
+    )
+
+
+def bootstrap_responses(boot: Bootstrap, w) -> np.ndarray:
+    """(replicates, len(w)) frequency responses of the bootstrap models."""
+    na, nb, nk = boot.orders
+    zinv = np.exp(-1j * np.asarray(w, dtype=float))
+    th = boot.thetas
+    A = 1.0 + sum(th[:, i - 1, None] * zinv[None, :] ** i for i in range(1, na + 1))
+    B = sum(th[:, na + i, None] * zinv[None, :] ** (nk + i) for i in range(nb))
+    return B / A
+
+
+def bootstrap_band(model: OeModel, boot: Bootstrap, w, level: float = BAND_LEVEL) -> Band:
+    """Per-frequency bounds from the bootstrap models (see :class:`Band`); the quantiles are
+    numpy's default (linear) ones."""
+    w = np.asarray(w, dtype=float)
+    G = model.freqresp(w)
+    Gb = bootstrap_responses(boot, w)
+    lo, hi = (1.0 - level) / 2.0, (1.0 + level) / 2.0
+    if Gb.shape[0] == 0:
+        nan = np.full(w.shape, np.nan)
+        return Band(w, G, nan, nan, nan, nan, nan, level)
+    mag = np.abs(Gb)
+    dphase = np.degrees(np.angle(Gb / G[None, :]))
+    base = np.degrees(np.angle(G))
+    radius = np.quantile(np.abs(Gb - G[None, :]) / np.abs(G)[None, :], level, axis=0)
+    return Band(
+        w,
+        G,
+        np.quantile(mag, lo, axis=0),
+        np.quantile(mag, hi, axis=0),
+        base + np.quantile(dphase, lo, axis=0),
+        base + np.quantile(dphase, hi, axis=0),
+        radius,
+        level,
+    )
 
 
 # --- residual analysis: is the linear model, and its covariance, to be believed? ----------
@@ -617,6 +798,7 @@ class Identification:
     linear: LinearRange | None = None
     excluded_samples: int = 0  # reported samples left out: in or after rate saturation
     saturation_rate_deg_per_sample: float | None = None  # the rate above which they were
+    bootstrap: Bootstrap | None = None  # the residual bootstrap of the final fit (its band)
 
 
 def candidate_orders(max_na: int = 3, max_nb: int = 2, max_nk: int = 2) -> list[tuple]:
@@ -700,6 +882,7 @@ def identify(
     candidates=None,
     tolerance: float | None = None,
     exclude_saturated: bool = True,
+    replicates: int = BOOTSTRAP_REPLICATES,
 ) -> Identification:
     """Fit an OE model to ``data`` (TrialData list). With ``orders`` given, that order;
     otherwise every candidate (default :func:`candidate_orders`) is fitted on the estimation
@@ -713,7 +896,10 @@ def identify(
     ``exclude_saturated``: where the linear range ends in rate saturation
     (:func:`saturated_masks`), the fit is made again without the saturated samples (and those
     after them in each trial); ``excluded_samples`` says how many were left out, and
-    ``linear`` stays the first fit's finding of where the model stops."""
+    ``linear`` stays the first fit's finding of where the model stops.
+
+    ``replicates``: the residual bootstrap of the final fit (:func:`bootstrap`, on the data
+    it was fitted to; 0: none)."""
     data = [d for d in data if np.count_nonzero(d.used)]
     if not data:
         raise IdentificationError("no reported samples to identify from")
@@ -767,7 +953,14 @@ def identify(
         n_kept = sum(int(np.count_nonzero(d.used)) for d in kept)
         if n_kept >= 2 * PREFIX_MIN_SAMPLES and n_kept < n_all:
             try:
-                sub = identify(kept, orders, candidates, tolerance, exclude_saturated=False)
+                sub = identify(
+                    kept,
+                    orders,
+                    candidates,
+                    tolerance,
+                    exclude_saturated=False,
+                    replicates=replicates,
+                )
             except IdentificationError:
                 sub = None
             if sub is not None:
@@ -788,4 +981,5 @@ def identify(
         tests=tests,
         band_inflation=float(inflation),
         linear=linear,
+        bootstrap=bootstrap(final, data, replicates) if replicates > 0 else None,
     )
