@@ -16,6 +16,8 @@ import json
 import platform
 import sys
 import tempfile
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +26,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from gcs_ilc.cli import main as gcs_ilc  # noqa: E402
+from gcs_ilc.core import identify as idf  # noqa: E402
+from gcs_ilc.core.blas import one_blas_thread  # noqa: E402
 from gcs_ilc.core.identify import freqresp_band  # noqa: E402
-from gcs_ilc.identification import identify_run  # noqa: E402
+from gcs_ilc.identification import identify_run, resolve_auto  # noqa: E402
+from gcs_ilc.mission import FilterSpec, load_mission  # noqa: E402
 from gcs_ilc.runs import AUTO_COMPENSATOR, IDENTIFIED_MODEL, RunFolder  # noqa: E402
 
 TRIALS = 15
@@ -153,6 +158,24 @@ def fly_px4(mission: Path, out: Path, limit: float) -> RunFolder:
     return RunFolder.open(out)
 
 
+def boot_radius(ident) -> float:
+    """The residual bootstrap's widest 90 % radius |ΔP/P̂| over 0-1 Hz."""
+    return float(np.max(idf.bootstrap_band(ident.model, ident.bootstrap, BAND_W).radius))
+
+
+def auto_on(mission_path: Path, ident):
+    """``compensator: auto`` on the mission with this fit as its model, judged on the fit's
+    bootstrap band: (chosen (k, m, n), candidates dropped for robustness)."""
+    m = load_mission(mission_path)
+    mission = replace(m, model=FilterSpec(tuple(ident.model.num), tuple(ident.model.den)))
+    with one_blas_thread():
+        _, choice = resolve_auto(
+            mission, ident.model.orders, ident.model.covariance, ident.bootstrap
+        )
+    dropped = [c.kmn for c in choice.candidates if c.spectral_radius <= 1 + 1e-6 and not c.robust]
+    return choice.kmn, dropped
+
+
 def px4_rows(tmp: Path) -> list[str]:
     rows = []
     mission = ROOT / "missions" / SCENARIOS[2]
@@ -160,6 +183,7 @@ def px4_rows(tmp: Path) -> list[str]:
         run = fly_px4(mission, tmp / f"px4-{limit}", limit)
         ident, labels = identify_run(run, [0])
         m, t, lin = ident.model, ident.tests, ident.linear
+        kmn, dropped = auto_on(mission, ident)
         _, band = band_error(m)
         white_band = band / np.sqrt(ident.band_inflation)
         if lin.holds_everywhere:
@@ -183,10 +207,62 @@ def px4_rows(tmp: Path) -> list[str]:
         rows.append(
             f"| {'off' if limit == 0 else f'{limit:g}'} | {m.orders} | "
             f"{ident.held_out_fit_percent:.2f} % | {t.white_p:.2g} | {t.independent_p:.2g} | "
-            f"{100 * white_band:.3g} % | {100 * band:.3g} % | {where} | {prefix_err} | "
-            f"{ident.excluded_samples} |"
+            f"{100 * white_band:.3g} % | {100 * band:.3g} % | "
+            f"{100 * boot_radius(ident):.3g} % ({ident.bootstrap.block_samples}) | {where} | "
+            f"{prefix_err} | {ident.excluded_samples} | {kmn}; "
+            + (", ".join(map(str, dropped)) if dropped else "none")
+            + " |"
         )
     return rows
+
+
+COVERAGE_SEEDS = 40
+
+
+def coverage_rows() -> tuple[list[str], dict]:
+    """Empirical coverage of the bootstrap band: eq. (20) driven by scenario 2's reference
+    (trial 0: what ``model: identify`` fits), fresh white noise, ``COVERAGE_SEEDS`` seeds;
+    fitted as ``gcs-ilc identify`` does (orders by the held-out fit, then the bootstrap)."""
+    m = load_mission(ROOT / "missions" / SCENARIOS[2])
+    r = np.asarray(m.reference, dtype=float)
+    u = r - r[0]
+    num, den = EQ20
+    y_lin = np.asarray(response_time(num, den, u))
+    G_true = response(*EQ20)
+    rows, cpu = [], {}
+    for noise in (0.02, 0.1):
+        radius, mag, phase, every, whole, orders_ok, secs = [], [], [], [], 0, 0, []
+        for seed in range(COVERAGE_SEEDS):
+            rng = np.random.default_rng([seed, 20])
+            data = [idf.TrialData(u, y_lin + rng.normal(0.0, noise, u.size))]
+            with one_blas_thread():
+                ident = idf.identify(data, replicates=0)
+                t0 = time.process_time()
+                boot = idf.bootstrap(ident.model, data, idf.BOOTSTRAP_REPLICATES)
+                secs.append(time.process_time() - t0)
+            band = idf.bootstrap_band(ident.model, boot, BAND_W)
+            inside = band.inside_radius(G_true)
+            radius.append(inside)
+            mag.append((np.abs(G_true) >= band.mag_lo) & (np.abs(G_true) <= band.mag_hi))
+            ph = np.degrees(np.angle(band.G)) + np.degrees(np.angle(G_true / band.G))
+            phase.append((ph >= band.phase_lo_deg) & (ph <= band.phase_hi_deg))
+            every.append(band.contains(G_true))
+            whole += bool(np.all(inside))
+            orders_ok += ident.model.orders == (2, 1, 1)
+        cpu[noise] = (float(np.median(secs)), float(np.max(secs)))
+        rows.append(
+            f"| {noise:g} | {COVERAGE_SEEDS} x {BAND_W.size} | {orders_ok} | "
+            f"{100 * np.mean(radius):.1f} % | {100 * np.mean(mag):.1f} % | "
+            f"{100 * np.mean(phase):.1f} % | {100 * np.mean(every):.1f} % | "
+            f"{whole} of {COVERAGE_SEEDS} | {cpu[noise][0]:.2f} s ({cpu[noise][1]:.2f} s) |"
+        )
+    return rows, cpu
+
+
+def response_time(num, den, u):
+    from scipy import signal
+
+    return signal.lfilter(np.asarray(num, float), np.asarray(den, float), u)
 
 
 def main() -> None:
@@ -243,8 +319,24 @@ def main() -> None:
                     ]
                 lines.append("| " + " | ".join(cells) + " |")
             doc = json.loads((results["identify", "none"][0].path / IDENTIFIED_MODEL).read_text())
+            auto = json.loads((results["identify", "auto"][0].path / AUTO_COMPENSATOR).read_text())
+            expanding = [
+                tuple(c["kmn"]) for c in auto["candidates"] if c["spectral_radius"] > 1 + 1e-6
+            ]
+            not_robust = [
+                tuple(c["kmn"])
+                for c in auto["candidates"]
+                if c["spectral_radius"] <= 1 + 1e-6 and not c.get("robust", True)
+            ]
+            boot = doc["bootstrap"]
             lines += [
                 "",
+                f"`auto` on the fit: scored over the model and the residual-bootstrap models on "
+                f"the edge of the band (the widest 90 % radius {100 * boot['radius_max']:.3g} % "
+                f"of |P̂|, at {boot['radius_max_at_hz']:.3g} Hz); excluded because their updates "
+                f"expand the error on the model: {', '.join(map(str, expanding)) or 'none'}; "
+                "dropped for robustness (not expanding on the model, expanding on a plant of the "
+                f"band): {', '.join(map(str, not_robust)) or 'none'}; chose {tuple(auto['kmn'])}.",
                 f"Identified from trial 0: orders (na, nb, nk) = {tuple(doc['orders'])} "
                 f"({doc['chosen_by']}), held-out fit {doc['held_out_fit_percent']:.3f} % on "
                 f"{doc['held_out']}, residual std {doc['noise_std_deg']:.4g} deg; "
@@ -281,6 +373,7 @@ def main() -> None:
                     + f" | {fr:.2e} | {band:.2e} |"
                 )
         px4 = px4_rows(tmp)
+    cov_rows, cpu = coverage_rows()
     g20, g21 = response(*EQ20), response(*EQ21)
     err21 = float(np.max(np.abs(g21 - g20) / np.abs(g20)))
     lines += [
@@ -335,10 +428,17 @@ def main() -> None:
         "inside the verified prefix, where the model's rate grazes the noisy vehicle rate, and",
         "left too few samples: nothing was left out. It now starts after the prefix.",
         "",
+        "*Bootstrap radius*: the residual bootstrap's widest 90 % radius |ΔP/P̂| over 0-1 Hz",
+        "(see the next section), with its block length in samples. *auto*: `compensator: auto`",
+        "on scenario 2 with this fit as the model, judged on its bootstrap band: the (k, m, n) it",
+        "chose; then the candidates it dropped for robustness (their updates do not expand the",
+        "error on the fit but do on a bootstrap model at the band's edge).",
+        "",
         "| MC_YAWRATE_MAX (deg/s) | orders | held-out fit | white p | independent p "
-        "| 2σ band (white residuals) | 2σ band (as reported) | linear model holds | "
-        "prefix model vs eq. (20) | samples left out |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| 2σ band (white residuals) | 2σ band (as reported) | bootstrap radius (block) "
+        "| linear model holds | prefix model vs eq. (20) | samples left out | auto: chosen; "
+        "dropped |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         *px4,
         "",
         "Without a limit (off, or PX4's default 200 deg/s, far above the 10 deg/s the reference",
@@ -358,6 +458,45 @@ def main() -> None:
         "learned commands below that rate (`safety.max_learning_rate_deg_s` bounds only s_j's",
         "rate, not the response's).",
         "",
+        "## The uncertainty band: a residual bootstrap",
+        "",
+        "`gcs-ilc identify` and `model: identify` refit the chosen structure on "
+        f"{idf.BOOTSTRAP_REPLICATES} resampled",
+        "data sets, y* = ŷ + η·r: r the fit's residual, η = ±1, one sign per block of",
+        "consecutive samples (a dependent wild bootstrap). A sign flip keeps each residual at",
+        "its sample, so a model error that comes with a part of the command (a rate limit's,",
+        "with the fast ramps) stays with it, which moving blocks to other times would lose; one",
+        "sign per block keeps the residual's autocorrelation within the block, so coloured",
+        "residuals move the refits as much as they move the fit. The block is N^(1/3) samples",
+        "(7 for 251) or the residual's correlation length if longer, a quarter of the trial at",
+        "most. The seed is a hash of the data: the same data give the same band. Per frequency:",
+        "the 5-95 % range of |P̂| and of the phase over the refits, and the radius |ΔP/P̂| that",
+        "holds 90 % of them. `compensator: auto` judges robustness on the refits themselves (the",
+        "ones at the edge of their 90 % region, farthest along each principal axis).",
+        "",
+        f"Coverage: eq. (20) driven by scenario 2's reference (trial 0), fresh white noise, "
+        f"{COVERAGE_SEEDS} seeds per",
+        "noise level, fitted as `identify` does (orders by the held-out fit); the truth counted at",
+        f"{BAND_W.size} frequencies over 0-1 Hz for each seed. Three parameters set the whole",
+        "curve, so a seed's frequencies are in or out together: the counts have the precision of",
+        f"about {COVERAGE_SEEDS} draws (±5 % for a 90 % rate), not of the number of pairs. *CPU*:",
+        f"process time of the {idf.BOOTSTRAP_REPLICATES} refits on one BLAS thread, median "
+        "(largest) over the seeds, on this",
+        "machine (a shared 2-core Xeon, loaded by other work while it ran).",
+        "",
+        "| noise (deg) | seeds x frequencies | orders (2, 1, 1) chosen | inside the 90 % radius "
+        "| |P| inside 5-95 % | phase inside 5-95 % | all three | seeds inside at every "
+        "frequency | CPU of the bootstrap |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *cov_rows,
+        "",
+        "The nominal rate is 90 % for each of the radius, |P| and phase; all three at once is",
+        "lower. A percentile bootstrap of a 251-sample fit tends to cover a little less than its",
+        "nominal rate; `tests/core/test_identify_band.py` asserts 60 % inside the radius over 8",
+        "fixed seeds at each noise level (4 or fewer of 8 seeds inside happen with probability",
+        "0.5 % at a 90 % rate, 2 % at 85 %), and that the radius is within a factor two of the",
+        "linearised band's (1.52-1.645 times its rms for Gaussian errors).",
+        "",
         "## Using it",
         "",
         "- `gcs-ilc identify RUN_DIR [--trials 0,1] [--orders 2,1,1] [--write MISSION] "
@@ -367,7 +506,8 @@ def main() -> None:
         "  response from rest at r[0]). It prints the order table (each candidate fitted without",
         "  the held-out data and scored on it), the coefficients with 2σ, poles, the held-out",
         "  fit, the residual tests and where the linear model holds, the frequency response",
-        "  with its 2σ band, and a `model:` block; `--write` replaces",
+        "  with its 2σ band and the residual bootstrap's band, and a `model:` block; `--write`"
+        " replaces",
         "  the mission's `model:` with it (every other line kept, a comment saying where it came",
         "  from); `--plot` draws the Bode plot with the band.",
         "- `model: identify` (or `model: {identify: {orders: [na, nb, nk], excitation:",
@@ -387,8 +527,10 @@ def main() -> None:
         "  it converges by trial 3 and the compensation term of design 2 removes most of what",
         "  traditional ILC leaves.",
         "- `compensator: auto` scores candidates by their worst predicted final error over the",
-        "  model and the plants 2σ away along each principal axis of the parameter covariance",
-        "  (`gcs_ilc/core/choose.py`), among those whose update map does not expand the error.",
+        "  model and the residual-bootstrap models at the edge of the band",
+        "  (`gcs_ilc/core/choose.py`), among those whose update map does not expand the error on",
+        "  the model nor on any of those plants (without a bootstrap: the plants 2σ away along",
+        "  each principal axis of the parameter covariance).",
         "- Frozen noise also biases fits over several learning trials (each trial's command",
         "  depends on the previous trial's noise, which is the same as its own); trial 0 (and an",
         "  excitation trial) are free of it, and with fresh noise, as on a real vehicle, so are",

@@ -91,7 +91,7 @@ def identify_run(run: RunFolder, trials=None, orders=None):
         labels.insert(0, "excitation")
     if not data:
         raise IdentificationError("expected a valid trial to identify from, got none")
-    return idf.identify(data, orders=orders), labels
+    return idf.identify(data, orders=orders, replicates=idf.BOOTSTRAP_REPLICATES), labels
 
 
 # --- reporting ----------------------------------------------------------------------------
@@ -581,8 +581,14 @@ def stand_in(mission: Mission) -> tuple[Mission, list[str]]:
             "uses sitl.plant in its place"
         )
     if isinstance(mission.ilc.compensator, AutoCompensatorSpec):
+        identify_later = bool(notes)
         mission, choice = resolve_auto(mission)
         notes.extend(choice.explain())
+        if identify_later:
+            notes.append(
+                "  (the campaign chooses again on the fitted P̂, keeping only candidates whose "
+                "updates do not expand the error on the plants of its residual-bootstrap band)"
+            )
     return mission, notes
 
 
@@ -739,7 +745,7 @@ def prepare_campaign(run: RunFolder, link, on_trial=None, say=print) -> None:
             _, y, _ = _fly_until_valid(run, link, mission, "excitation", u, u, need_all=False)
             data.insert(0, idf.TrialData(x, y - r[0]))
             labels.insert(0, "excitation")
-        ident = idf.identify(data, orders=mission.model.orders)
+        ident = idf.identify(data, orders=mission.model.orders, replicates=idf.BOOTSTRAP_REPLICATES)
         band = mission.ilc.band_hz
         for line in format_identification(ident, labels, mission.sample_time_s, band):
             say(line)

@@ -252,11 +252,26 @@ def _identified_section(run: RunFolder) -> list[str]:
             + rows
             + "</table>",
         ]
-        from gcs_ilc.identification import bode_figure, model_from_doc
+        from gcs_ilc.identification import bode_figure, bootstrap_from_doc, model_from_doc
 
+        boot = doc.get("bootstrap")
+        if boot and boot.get("band"):
+            out.append(
+                f'<p id="identified-bootstrap">Residual bootstrap ({boot["replicates"]} refits, '
+                f"residual blocks of {boot['block_samples']} samples): the radius |ΔP/P̂| that "
+                f"holds {100 * boot['level']:g} % of the refits is at most "
+                f"{100 * boot['radius_max']:.3g} % over 0 - {doc['band_hz']:g} Hz (at "
+                f"{boot['radius_max_at_hz']:.3g} Hz).</p>"
+            )
         m = run.mission
         others = [("sitl.plant", m.sitl.plant.num, m.sitl.plant.den)] if is_simulated(run) else []
-        fig = bode_figure(model_from_doc(doc), m.sample_time_s, doc["band_hz"], others)
+        fig = bode_figure(
+            model_from_doc(doc),
+            m.sample_time_s,
+            doc["band_hz"],
+            others,
+            boot=bootstrap_from_doc(doc),
+        )
         out.append(_img("identified-bode", plots.figure_png(fig)))
     p = run.path / AUTO_COMPENSATOR
     if p.is_file():

@@ -56,6 +56,17 @@ def test_identify_prints_a_model_block_close_to_eq20(noisy_run, capsys):
     np.testing.assert_allclose(num, EQ20_NUM, rtol=1e-2, atol=1e-12)
     np.testing.assert_allclose(den, EQ20_DEN, rtol=1e-2)
     assert "(na=2, nb=1, nk=1; orders held-out fit)" in out
+    assert "residual bootstrap: 200 refits of orders (2, 1, 1)" in out
+    assert "|ΔP/P̂| 90 %" in out and "5-95 % band of |P̂| and phase" in out
+
+
+def test_identify_prints_the_same_band_for_the_same_run(noisy_run, capsys):
+    """The bootstrap's seed comes from the data: two runs of identify print the same."""
+    outs = []
+    for _ in range(2):
+        assert main(["identify", str(noisy_run), "--trials", "0"]) == 0
+        outs.append(capsys.readouterr().out)
+    assert outs[0] == outs[1] and "residual bootstrap" in outs[0]
 
 
 def test_identify_with_given_orders_and_trials(noisy_run, capsys):
@@ -138,6 +149,14 @@ def test_model_identify_fits_from_trial0_and_designs_on_the_fit(identified_run):
     assert "identify" in (identified_run / "mission.yaml").read_text()
     auto = json.loads((identified_run / AUTO_COMPENSATOR).read_text())
     assert auto["kmn"] == [1, 0, 1]  # design 2 on a model this close to the plant
+    # the residual bootstrap's band is in the run, and auto judged robustness on it
+    boot = doc["bootstrap"]
+    assert boot["replicates"] == 200 and len(boot["thetas"]) == 200 - boot["failed"]
+    assert 0 < boot["radius_max"] < 0.01
+    assert len(boot["band"]) == len(doc["frequency_response"])
+    assert all(b["abs_lo"] <= b["abs_hi"] and b["radius"] > 0 for b in boot["band"])
+    assert all("robust" in c for c in auto["candidates"])
+    assert any("residual-bootstrap models" in line for line in auto["explanation"])
     assert run.mission.ilc.compensator.design == 2
     trials = run.trials()
     assert [t.trial for t in trials] == list(range(6)) and all(t.valid for t in trials)
@@ -186,7 +205,7 @@ def test_report_shows_the_identified_model_and_the_choice(identified_run, tmp_pa
     assert main(["report", str(identified_run), "-o", str(out)]) == 0
     html = out.read_text()
     assert 'id="identified-model"' in html and 'id="auto-compensator"' in html
-    assert 'id="fig-identified-bode"' in html
+    assert 'id="fig-identified-bode"' in html and 'id="identified-bootstrap"' in html
     linearity = re.search(r'<pre id="identified-linearity">(.*?)</pre>', html, re.S).group(1)
     assert "residuals: white" in linearity and "no sign of nonlinearity" in linearity
     assert "&lt;- chosen" in html or "<- chosen" in html

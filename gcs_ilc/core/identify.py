@@ -882,7 +882,7 @@ def identify(
     candidates=None,
     tolerance: float | None = None,
     exclude_saturated: bool = True,
-    replicates: int = BOOTSTRAP_REPLICATES,
+    replicates: int = 0,
 ) -> Identification:
     """Fit an OE model to ``data`` (TrialData list). With ``orders`` given, that order;
     otherwise every candidate (default :func:`candidate_orders`) is fitted on the estimation
@@ -899,7 +899,8 @@ def identify(
     ``linear`` stays the first fit's finding of where the model stops.
 
     ``replicates``: the residual bootstrap of the final fit (:func:`bootstrap`, on the data
-    it was fitted to; 0: none)."""
+    it was fitted to; 0, the default here: none; ``gcs-ilc identify`` and ``model: identify``
+    ask for BOOTSTRAP_REPLICATES)."""
     data = [d for d in data if np.count_nonzero(d.used)]
     if not data:
         raise IdentificationError("no reported samples to identify from")
