@@ -176,6 +176,9 @@ def auto_on(mission_path: Path, ident):
     return choice.kmn, dropped
 
 
+PX4_BAND = {}  # limit -> (bootstrap radius, block, the fit's largest error from eq. (20))
+
+
 def px4_rows(tmp: Path) -> list[str]:
     rows = []
     mission = ROOT / "missions" / SCENARIOS[2]
@@ -184,7 +187,8 @@ def px4_rows(tmp: Path) -> list[str]:
         ident, labels = identify_run(run, [0])
         m, t, lin = ident.model, ident.tests, ident.linear
         kmn, dropped = auto_on(mission, ident)
-        _, band = band_error(m)
+        fit_err, band = band_error(m)
+        PX4_BAND[limit] = (boot_radius(ident), ident.bootstrap.block_samples, fit_err)
         white_band = band / np.sqrt(ident.band_inflation)
         if lin.holds_everywhere:
             where = (
@@ -454,6 +458,15 @@ def main() -> None:
         "does not hold, over which first seconds it does, and the heading rate at which it stops",
         "(the limit itself, to the noise). How well the prefix model is pinned down depends on how",
         "long the prefix is: 12-14 s give eq. (20) back within 0.3 %, 3.1 s at 4 deg/s do not.",
+        "The bootstrap radius widens the same way: "
+        f"{100 * PX4_BAND[0][0]:.2g} % without a limit, {100 * PX4_BAND[6][0]:.2g} % at 6 deg/s,",
+        f"{100 * PX4_BAND[4][0]:.2g} % at 4 deg/s, where the correlated residuals lengthen its "
+        f"blocks to {PX4_BAND[4][1]} samples",
+        f"(from {PX4_BAND[0][1]}). It too says how well the data pin down the fitted structure, "
+        "not how far that",
+        f"structure is from the vehicle: at 4 deg/s eq. (20) is {100 * PX4_BAND[4][2]:.2g} % "
+        "of |P| from the fit, far outside",
+        "the radius; the residual tests and the linear range are what say the model is wrong.",
         "A campaign with `model: identify` on such a vehicle should keep its",
         "learned commands below that rate (`safety.max_learning_rate_deg_s` bounds only s_j's",
         "rate, not the response's).",
