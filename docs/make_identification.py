@@ -464,7 +464,7 @@ def main() -> None:
         f"blocks to {PX4_BAND[4][1]} samples",
         f"(from {PX4_BAND[0][1]}). It too says how well the data pin down the fitted structure, "
         "not how far that",
-        f"structure is from the vehicle: at 4 deg/s eq. (20) is {100 * PX4_BAND[4][2]:.2g} % "
+        f"structure is from the vehicle: at 4 deg/s eq. (20) is {100 * PX4_BAND[4][2]:.0f} % "
         "of |P| from the fit, far outside",
         "the radius; the residual tests and the linear range are what say the model is wrong.",
         "A campaign with `model: identify` on such a vehicle should keep its",
