@@ -34,6 +34,9 @@ TICK_US = 2500  # the inner loop: ArduCopter's 400 Hz main loop (PX4: its own, p
 # SITL (AP_HAL_SITL/Scheduler.cpp stop_clock, "set simulation timestamp"), every time stamp is a
 # simulator step counted from boot, so the ticks start at 0.
 TICK_PHASE_US = 1100
+#: ATTITUDE reports kept for REQUEST_MESSAGE(ATTITUDE, p2 = time_boot_ms) in lockstep (the
+#: mock's extension): at 20 Hz, 200 s of vehicle time, several trials
+ATTITUDE_HISTORY = 4096
 PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
 EARTH_RADIUS_M = 6378137.0
@@ -192,6 +195,7 @@ class Autopilot:
         }
         self._sample = 0  # PX4 estimator sample counter
         self._est = self._snapshot()
+        self._attitude_history: OrderedDict[int, object] = OrderedDict()  # lockstep only
         self._reported_deg = self.path.heading_deg
         self._next_heartbeat = now
         self._heartbeat_due = False
@@ -681,9 +685,13 @@ class Autopilot:
     def _message(self, mid: int):
         if mid == ATTITUDE:
             t, hdg, rate, _, _ = self._state_for(mid)
-            return self.mav.attitude_encode(
-                t, 0.0, 0.0, wrap_rad(math.radians(hdg)), 0.0, 0.0, rate
-            )
+            out = self.mav.attitude_encode(t, 0.0, 0.0, wrap_rad(math.radians(hdg)), 0.0, 0.0, rate)
+            if self.cfg.lockstep:  # what a past ATTITUDE said, for _cmd_request_message
+                hist = self._attitude_history
+                hist.setdefault(t, out)
+                if len(hist) > ATTITUDE_HISTORY:
+                    hist.popitem(last=False)
+            return out
         if mid == LOCAL_POSITION_NED:
             t, _, _, p, v = self._state_for(mid)
             return self.mav.local_position_ned_encode(t, p[0], p[1], p[2], v[0], v[1], v[2])
@@ -851,6 +859,15 @@ class Autopilot:
     def _cmd_request_message(self, p, frame, msg):
         if not math.isfinite(p[0]):
             return MSG.MAV_RESULT_DENIED, []
+        if self.cfg.lockstep and int(round(p[0])) == ATTITUDE and math.isfinite(p[1]) and p[1] > 0:
+            # the mock's extension on its test clock (docs/autopilots.md, "Lockstep"): p2 =
+            # time_boot_ms of an ATTITUDE sent before gets that report again, as it was; PX4
+            # and ArduPilot ignore p2 for ATTITUDE and send their current one
+            past = self._attitude_history.get(int(round(p[1])))
+            if past is None:
+                return MSG.MAV_RESULT_DENIED, []
+            self.stats["attitude_asked_again"] += 1
+            return MSG.MAV_RESULT_ACCEPTED, [past]
         out = self._message(int(round(p[0])))
         if out is None:
             return MSG.MAV_RESULT_UNSUPPORTED, []

@@ -54,6 +54,7 @@ class Aligned:
     error_deg: np.ndarray
     grid_ms: np.ndarray
     report_interval_ms: float  # median spacing of the reports used
+    interpolated: bool = True  # False: only reports at the grid times were taken
 
     @property
     def missing(self) -> int:
@@ -68,7 +69,7 @@ class Aligned:
         """The numbers a TrialRecord keeps about its alignment."""
         e = self.error_deg[np.isfinite(self.error_deg)]
         return {
-            "alignment": "interpolated",
+            "alignment": "interpolated" if self.interpolated else "reports at the sample instants",
             "alignment_error_deg_max": float(e.max()) if e.size else None,
             "alignment_error_deg_median": float(np.median(e)) if e.size else None,
             "report_interval_ms_median": self.report_interval_ms,
@@ -84,9 +85,12 @@ def align_reports(
     n: int,
     max_gap_ms: float,
     t0_uncertainty_ms: float = 0.0,
+    interpolate: bool = True,
 ) -> Aligned:
     """Sample ``n`` grid times ``t0_ms + k * ts_ms`` from reports ``(t_ms, heading_deg)``
-    (any order, duplicates by time keep the first). See the module docstring."""
+    (any order, duplicates by time keep the first). See the module docstring. With
+    ``interpolate`` false only a report stamped at a grid time gives that sample (reports on
+    the grid, as in lockstep): any other sample is NaN."""
     if n < 0 or ts_ms <= 0 or max_gap_ms <= 0:
         raise ValueError(
             f"expected n >= 0, ts_ms > 0, max_gap_ms > 0, got {n}, {ts_ms}, {max_gap_ms}"
@@ -130,7 +134,7 @@ def align_reports(
             out[k] = y[j]
             err[k] = t0_uncertainty_ms * slope
             continue
-        if j == 0 or j >= t.size:
+        if j == 0 or j >= t.size or not interpolate:
             continue  # outside the reports: never extrapolated
         i = j - 1
         span = t[j] - t[i]
@@ -140,4 +144,4 @@ def align_reports(
         out[k] = y[i] + f * (y[j] - y[i])
         slope = abs((y[j] - y[i]) / span)
         err[k] = span * span * curv[i] + t0_uncertainty_ms * slope
-    return Aligned(np.where(np.isnan(out), np.nan, _wrap(out)), err, grid, interval)
+    return Aligned(np.where(np.isnan(out), np.nan, _wrap(out)), err, grid, interval, interpolate)

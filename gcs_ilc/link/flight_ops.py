@@ -103,7 +103,10 @@ class FlightOps:
     def _advance(self, watch: _Watch) -> bool:
         """Let vehicle time pass: one TIMESYNC step in lockstep, a short wait in real time. In
         lockstep no step is taken while the reports received lag the vehicle's clock by more
-        than two steps (a slow link, e.g. MAVSDK's JSON hand-over): they catch up first."""
+        than two steps (a slow link, e.g. MAVSDK's JSON hand-over): they catch up first, for
+        as long as they keep coming. Reports that do not come were lost, and only a step makes
+        new ones: waiting on for them stalled the takeoff at 20 % loss (the clock at 5.5 s,
+        the last report 5.15 s, no step taken for a minute)."""
         if self.lockstep:
             now_ms = self._vehicle_next_ms
             latest = max(watch.attitude_times, default=None)
@@ -112,8 +115,10 @@ class FlightOps:
                 and latest is not None
                 and self.step_ms
                 and now_ms - latest > 2 * self.step_ms
+                and latest != getattr(self, "_lag_waited_at_ms", None)
             ):
-                watch.drain(linger_s=0.02)
+                self._lag_waited_at_ms = latest  # one wait per report: then a step
+                watch.drain(linger_s=max(0.02, self._step_timeout()))
                 return False
             self._timesync(watch.q, tries=1)
             watch.drain()

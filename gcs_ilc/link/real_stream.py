@@ -126,13 +126,14 @@ class RealStream:
         when the probe's answer shows the clock did not move. False when nothing came back
         within ``give_up_s``.
 
-        The answer is the first ATTITUDE after the probe's ACK (the vehicle handles the
-        setpoint before the probe, so a step it made is reported before that ACK); with
-        probes of earlier steps still unacknowledged, after the last of their ACKs. A vehicle
-        that answers before its ACK (PX4 sends the message, then acknowledges) is judged one
-        step timeout after the ACK. Never on a wall-clock grace alone: a ground station slowed
-        down between the ACK and the answer would otherwise send the setpoint twice and the
-        vehicle would make two steps for it."""
+        The answer is the first ATTITUDE after the probe's ACK stamped within the step before
+        this one (the vehicle handles the setpoint before the probe, so a step it made is
+        reported before that ACK); with probes of earlier steps still unacknowledged, after the
+        last of their ACKs. Lockstep is sitl-mock's test clock, which acknowledges before it
+        answers. An ACK whose answer does not come is probed again, never taken as "the clock
+        stood still": neither a lost answer nor a wall-clock grace (a ground station slowed
+        down between the ACK and the answer) may send the setpoint twice, which would make
+        the vehicle step twice on it."""
         if not hasattr(self, "_step_counts"):
             self._step_counts = Counter()
         if self._vehicle_next_ms is None:
@@ -156,7 +157,7 @@ class RealStream:
                 # kept the count above 0 and the step waited until give_up_s)
                 self._probes_unacked = 0
                 probe_at = now
-            if acked_at is not None and (answered or now - acked_at > self._step_timeout()):
+            if acked_at is not None and answered:
                 # the probe was answered and nothing stamped at or after the step's start came:
                 # the clock has not moved, the setpoint was lost
                 probed, acked_at, answered = False, None, False
@@ -164,6 +165,13 @@ class RealStream:
                 self._send_hover_setpoint(heading_deg)
                 deadline = now + self._step_timeout()
                 continue
+            if acked_at is not None and now - acked_at > self._step_timeout():
+                # acknowledged, but its answer was lost: silence is no evidence that the clock
+                # stood still (sending the setpoint again on it made the vehicle step twice
+                # on one setpoint at 20 % loss): ask again
+                probed, acked_at = False, None
+                self._step_counts["clock_probe_answers_lost"] += 1
+                deadline = now
             wait = min(deadline, give_up) - now
             if acked_at is not None:
                 wait = min(wait, acked_at + self._step_timeout() - now)
@@ -178,7 +186,13 @@ class RealStream:
                     self._probes_unacked = max(0, self._probes_unacked - 1)
                     if probed and acked_at is None and self._probes_unacked == 0:
                         acked_at = now
-                elif acked_at is not None and kind == "ATTITUDE":
+                elif (
+                    acked_at is not None
+                    and kind == "ATTITUDE"
+                    and msg.time_boot_ms >= start_ms - self.step_ms
+                ):
+                    # the probe's answer: the vehicle's clock still inside the step before
+                    # this setpoint's (a past report asked for again is older)
                     answered = True
                 continue
             if now >= give_up:
@@ -191,6 +205,62 @@ class RealStream:
                     probe_at = now
                 probed = True
                 deadline = now + self._step_timeout()
+
+    def _check_step_count(self, q, reports: _Reports, t0: float, n: int, reasons) -> None:
+        """Lockstep, after the last setpoint: that the vehicle made exactly one step per
+        setpoint. One TIMESYNC: its answer carries the vehicle time before its own step, which
+        must be ``t0 + n * step``. It is not asked again: a retry would step the vehicle again,
+        and whether the lost try had stepped it (its answer lost) or not (the request lost)
+        cannot be told, so a retry's answer read one step too many as a doubled setpoint (the
+        20 % loss cells). Instead the clock is read without stepping it (REQUEST_MESSAGE
+        ATTITUDE): its last report is in step ``n - 1`` (the TIMESYNC lost) or ``n`` (its
+        answer lost); step ``n`` is also what a doubled setpoint with the TIMESYNC lost would
+        show, so it passes only when no setpoint of the trial was sent twice."""
+        expect = t0 + n * self.step_ms
+        end = self._timesync(q, tries=1)
+        if end is not None:
+            if abs(end.vehicle_ms - expect) > 0.5:
+                steps = (end.vehicle_ms - t0) / self.step_ms
+                reasons.append(
+                    f"the vehicle made {steps:.0f} steps for {n} setpoints "
+                    f"({self._extra_steps_cause()})"
+                )
+            else:
+                self._vehicle_next_ms = end.vehicle_ms + self.step_ms
+            return
+        stamp = self._read_clock(q, reports)
+        if stamp is None:
+            reasons.append("link lost: no answer to TIMESYNC or REQUEST_MESSAGE after the trial")
+            return
+        m = math.floor((stamp - t0) / self.step_ms)  # the step the vehicle's clock is in
+        resent = self._step_counts.get("setpoints_resent", 0)
+        if m == n - 1 or (m == n and not resent):
+            self._vehicle_next_ms = t0 + (m + 1) * self.step_ms
+            self._step_counts["step_count_read_without_timesync"] += 1
+            return
+        reasons.append(
+            f"the vehicle's clock is in step {m} after {n} setpoints and a TIMESYNC whose "
+            f"answer was lost ({self._extra_steps_cause() if m > n - 1 else 'steps missing'})"
+        )
+
+    def _read_clock(self, q, reports: _Reports) -> float | None:
+        """The vehicle time of the last report it made, without stepping it: the ATTITUDE that
+        answers a REQUEST_MESSAGE (the first after its ACK), asked until the measured loss
+        cannot explain the silence."""
+        for _ in range(self._tries_to_give_up()):
+            self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+            acked = False
+            deadline = time.monotonic() + self._retry_s()
+            while (msg := self._get(q, deadline - time.monotonic())) is not None:
+                reports.feed(msg)
+                kind = msg.get_type()
+                if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
+                    acked = True
+                elif acked and kind == "ATTITUDE":
+                    return float(msg.time_boot_ms)
+            if self._link_gone():
+                return None
+        return None
 
     def _extra_steps_cause(self) -> str:
         """Why a lockstep vehicle made more steps than the trial had setpoints."""
@@ -352,32 +422,59 @@ class RealStream:
                             stats["pilot_took_over"] = True
                         reasons.append(text)
                         break
-                    problem = self._link_problem()
+                    # lockstep: each step was just confirmed by the vehicle, so a gap in its
+                    # heartbeats (3 in a row lost: about 1 % a second at 20 % loss, which
+                    # spoiled a trial in 10) is no lost link; only a reboot or
+                    # vehicle.link_timeout_s of silence is. Real time: 3 s without one is.
+                    problem = self._link_gone() if self.lockstep else self._link_problem()
                     if problem:
                         reasons.append(problem)
                         break
                     if progress is not None and (not self.lockstep or k % 50 == 0 or k == n - 1):
                         progress(k + 1, n)
                 if self.lockstep and not reasons:
-                    end = self._timesync(q)
-                    expect = t0 + n * self.step_ms
-                    if end is None:
-                        reasons.append("link lost: no answer to TIMESYNC after the trial")
-                    elif abs(end.vehicle_ms - expect) > 0.5:
-                        steps = (end.vehicle_ms - t0) / self.step_ms
-                        reasons.append(
-                            f"the vehicle made {steps:.0f} steps for {n} setpoints "
-                            f"({self._extra_steps_cause()})"
-                        )
-                    else:
-                        self._vehicle_next_ms = end.vehicle_ms + self.step_ms
+                    self._check_step_count(q, reports, t0, n, reasons)
                     self._drain_reports(q, reports)
+                    if self.recover_missing and not stats.get("pilot_took_over"):
+                        self._recover_grid_reports(q, reports, t0, flown, stats)
                 else:
                     self._drain_reports(q, reports, linger_s=2 * self.sample_time_s + 0.05)
             except LinkError as exc:
                 reasons.append(self._link_problem() or str(exc))
         stats.update(self._step_counts)
         return self._judge_real_record(commands, reports, t0, t0_unc, flown, reasons, stats)
+
+    def _on_grid(self, reports: _Reports, t0: float, n: int) -> bool:
+        """Lockstep: whether this vehicle's reports fall on the sample instants (its loop ticks
+        from 0 on the stepped clock and the report interval divides the step, docs/autopilots.md
+        "Lockstep"): most instants the reports span have a report stamped exactly there. Then
+        sample k is that report and nothing else; a lost one is asked for again, never
+        interpolated from its neighbours half a sample away."""
+        if not self.lockstep or not reports.attitude:
+            return False
+        ts_ms = self.sample_time_s * 1000.0
+        grid = [round(t0 + k * ts_ms) for k in range(n)]
+        lo, hi = min(reports.attitude), max(reports.attitude)
+        spanned = [t for t in grid if lo <= t <= hi]
+        hits = sum(t in reports.attitude for t in spanned)
+        return bool(spanned) and 2 * hits > len(spanned)
+
+    def _recover_grid_reports(self, q, reports: _Reports, t0, flown: int, stats) -> None:
+        """Lockstep, reports on the sample instants: ask again for the ATTITUDE of each instant
+        whose report was lost (REQUEST_MESSAGE ATTITUDE, p2 = its time_boot_ms: sitl-mock's
+        extension on its test clock; PX4 and ArduPilot ignore p2 and send their current
+        ATTITUDE, stamped at another time, so nothing is put on an instant it was not
+        reported at)."""
+        if t0 is None or flown <= 0 or not self._on_grid(reports, t0, flown):
+            return
+        ts_ms = self.sample_time_s * 1000.0
+
+        def wanted():
+            grid = (round(t0 + k * ts_ms) for k in range(flown))
+            return [(MSG_ATTITUDE, t) for t in grid if t not in reports.attitude]
+
+        self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), stats)
+        self._drain_reports(q, reports)
 
     def _judge_real_record(self, commands, reports, t0, t0_unc, flown, reasons, stats):
         n = len(commands)
@@ -388,7 +485,8 @@ class RealStream:
             t, h = reports.arrays()
             interval = self.attitude_interval_ms or ts_ms / 2
             max_gap = min(ts_ms, 3.0 * interval)
-            a = align_reports(t, h, t0, ts_ms, n, max_gap, t0_unc)
+            on_grid = self._on_grid(reports, t0, flown)
+            a = align_reports(t, h, t0, ts_ms, n, max_gap, t0_unc, interpolate=not on_grid)
             stats.update(a.stats())
             stats["alignment_t0_uncertainty_ms"] = t0_unc
             stats["vehicle_t0_ms"] = t0
@@ -403,7 +501,12 @@ class RealStream:
                 first = int(np.flatnonzero(np.isnan(heading[:flown]))[0])
                 reasons.append(
                     f"{missing} of {n} samples not reported by the vehicle (first at sample "
-                    f"{first}; gaps over {max_gap:.0f} ms are not interpolated)"
+                    f"{first}; "
+                    + (
+                        "lockstep: only the report at a sample instant is that sample)"
+                        if on_grid
+                        else f"gaps over {max_gap:.0f} ms are not interpolated)"
+                    )
                 )
             # how far the vehicle strayed from the hover point during the trial
             end_ms = t0 + n * ts_ms

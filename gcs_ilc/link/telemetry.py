@@ -153,13 +153,33 @@ class TelemetryService:
         self, q, steps: _Steps, t0_ms, ts_ms: float, until: int, stats: dict
     ) -> None:
         """Ask again for the ATTITUDE / POSITION_TARGET_LOCAL_NED of trial steps that did not
-        arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms``, pipelined, in
-        rounds until all came or more rounds in a row brought nothing than the measured loss
-        explains. This is a sitl-mock extension for lossy links (``docs/sitl-mock.md``); a
-        vehicle without it answers with its current message, whose time matches no missing
-        step, so nothing lands on the grid that was not that step's report."""
+        arrive: MAV_CMD_REQUEST_MESSAGE with p2 = the step's ``time_boot_ms`` (a sitl-mock
+        extension for lossy links, ``docs/sitl-mock.md``; a vehicle without it answers with its
+        current message, whose time matches no missing step, so nothing lands on the grid that
+        was not that step's report), through :meth:`_request_past_reports`."""
         if t0_ms is None or until <= 0:
             return
+
+        def wanted():
+            want = []
+            for k in range(until):
+                t = round(t0_ms + k * ts_ms)
+                if t not in steps.heading and t not in steps.heading_e7:
+                    want.append((mavlink.MAVLINK_MSG_ID_ATTITUDE, t))
+                if t not in steps.target:
+                    want.append((mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, t))
+            return want
+
+        self._request_past_reports(
+            q, wanted, steps.feed, lambda: len(steps.heading) + len(steps.target), stats
+        )
+
+    def _request_past_reports(self, q, wanted, feed, count, stats: dict) -> None:
+        """Ask again for past reports (``wanted()``: (message id, time_boot_ms) pairs still
+        missing) with MAV_CMD_REQUEST_MESSAGE p2 = that time, pipelined a window at a time, in
+        rounds until all came or more rounds in a row brought nothing than the measured loss
+        explains. ``feed(msg)`` takes each message read; ``count()`` is how many reports are
+        in hand (a round that did not raise it recovered nothing)."""
         asked = got = 0
         barren = 0  # rounds in a row that recovered nothing
         # enough of those that the measured loss would explain them less than once in 1000
@@ -169,16 +189,10 @@ class TelemetryService:
         self._history_asked.clear()  # (bounded: one trial's steps)
         # as many rounds as a request needs tries on the loss this link measured (commands.py)
         for attempt in range(self._tries_to_give_up()):
-            want = []
-            for k in range(until):
-                t = round(t0_ms + k * ts_ms)
-                if t not in steps.heading and t not in steps.heading_e7:
-                    want.append((mavlink.MAVLINK_MSG_ID_ATTITUDE, t))
-                if t not in steps.target:
-                    want.append((mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, t))
+            want = wanted()
             if not want:
                 break
-            before = len(steps.heading) + len(steps.target)
+            before = count()
             self._history_asked.update(t for _, t in want)  # their answers are not a reboot
             rtt = self._rtt_p90() or 0.05
             # a window at a time: each request is answered by two datagrams, and a burst of
@@ -192,10 +206,10 @@ class TelemetryService:
                 now = time.monotonic()
                 end, cap = now + max(0.03, 8.0 * rtt), now + 5.0
                 while (msg := self._get(q, min(end, cap) - time.monotonic())) is not None:
-                    steps.feed(msg)
+                    feed(msg)
                     end = max(end, time.monotonic() + max(0.02, 4.0 * rtt))
             asked += len(want)
-            gained = len(steps.heading) + len(steps.target) - before
+            gained = count() - before
             got += gained
             barren = 0 if gained else barren + 1
             if barren >= barren_max:

@@ -15,6 +15,21 @@ def test_reports_on_the_grid_are_taken_as_they_are():
     assert a.max_error_deg == 0.0
 
 
+def test_on_the_grid_a_lost_report_is_a_missing_sample_not_an_interpolation():
+    """Lockstep: reports at every grid time and half-way; without interpolation the sample
+    whose own report was lost is NaN, although its neighbours half a sample away bracket it."""
+    t = np.arange(0.0, 1000.0, 50.0)
+    h = 0.001 * t**1.5
+    lost = t != 400.0
+    a = align_reports(t[lost], h[lost], 0.0, 100.0, 10, max_gap_ms=150.0, interpolate=False)
+    np.testing.assert_array_equal(np.isnan(a.heading_deg), np.arange(10) == 4)
+    kept = np.arange(10) != 4
+    np.testing.assert_allclose(a.heading_deg[kept], h[::2][kept], rtol=0, atol=1e-12)
+    assert a.stats()["alignment"] == "reports at the sample instants"
+    b = align_reports(t[lost], h[lost], 0.0, 100.0, 10, max_gap_ms=150.0)
+    assert b.missing == 0  # the default interpolates it
+
+
 def test_linear_interpolation_is_exact_on_a_ramp_and_its_bound_is_zero():
     """A straight line has y'' = 0: the chord is the curve, the bound says so."""
     t = np.arange(0.0, 2000.0, 37.0)  # 27 Hz, never on the 100 ms grid
