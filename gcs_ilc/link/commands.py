@@ -106,7 +106,7 @@ class CommandService:
                     ):
                         self._quality.note(len(sends), True)
                         return None
-                heard = sum(self._heard_around(t) for t in sends)
+                heard = self._tries_heard(sends)
                 if len(sends) >= COMMAND_TRIES and heard >= self._tries_to_give_up(COMMAND_TRIES):
                     break
                 if self._link_gone():
@@ -165,7 +165,7 @@ class CommandService:
                         return
                     if time.monotonic() >= deadline:
                         break
-                heard = sum(self._heard_around(t) for t in sends)
+                heard = self._tries_heard(sends)
                 took = time.monotonic() - first
                 tries = f"{len(sends)} tries over {took:.1f} s"
                 if heard >= self._tries_to_give_up():
@@ -208,6 +208,25 @@ class CommandService:
         trips (not below 30 ms) once round trips were measured on this link."""
         rtt = self._rtt_p90()
         return MISSION_RETRY_S if rtt is None else min(MISSION_RETRY_S, max(0.03, 8.0 * rtt))
+
+    #: Heartbeat loss from which a link counts as lossy for the mission retry timeout
+    LOSSY_HEARTBEAT_LOSS = 0.05
+    #: Round trips an unanswered mission message waits on a lossy link (_mission_retry_s)
+    LOSSY_RETRY_RTTS = 3.0
+
+    def _mission_retry_s(self) -> float:
+        """How long a mission message waits for its answer before it is sent again: the
+        mission timeout (8 round trips) on a clean link, where a late answer is a slow reader,
+        not a loss; on a lossy one (its heartbeats measured missing) 3 round trips. There a
+        third of the exchanges fail at 20 % loss, and each waited 8 round trips for an answer
+        that was not coming: about half the upload's and the verify's time. A retry sent too
+        early only costs a duplicate, which the vehicle answers again and the upload absorbs
+        (within the mission timeout, as before)."""
+        t = self._mission_timeout()
+        rtt = self._rtt_p90()
+        if rtt is None or self._heartbeat_loss() < self.LOSSY_HEARTBEAT_LOSS:
+            return t
+        return min(t, max(0.02, self.LOSSY_RETRY_RTTS * rtt))
 
     def _probe_clock(self) -> bool:
         """Ask for the vehicle's current ATTITUDE (does not step it); False if not possible."""

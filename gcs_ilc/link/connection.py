@@ -315,6 +315,11 @@ class ConnectionService(ClockRateProbe):
         after = any(t < h <= t + HEARD_WITHIN_S for h in times)
         return before and after
 
+    def _tries_heard(self, sends) -> int:
+        """How many of the tries sent at ``sends`` went out while the vehicle was heard
+        (:meth:`_heard_around`): the only unanswered tries that count towards giving up."""
+        return sum(self._heard_around(t) for t in sends)
+
     def _id_clash_problem(self) -> str | None:
         """Another ground station heard on the link with our system and component ids."""
         if not self._id_clash:

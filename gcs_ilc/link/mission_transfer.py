@@ -94,11 +94,11 @@ class MissionTransferService:
             item_sent_at: dict[int, float] = {}
             absorbed = 0
             while True:
-                msg = self._get(q, self._mission_timeout())
+                msg = self._get(q, self._mission_retry_s())
                 if msg is None:
                     # as for commands: only tries sent while the vehicle was heard count, and
                     # as many as the measured loss needs; an outage waits for the link timeout
-                    heard = sum(self._heard_around(t) for t in tries_at)
+                    heard = self._tries_heard(tries_at)
                     what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
                     gone = self._link_gone()
                     if gone:
@@ -189,14 +189,14 @@ class MissionTransferService:
                 while True:
                     sends.append(time.monotonic())
                     self._send(*request)
-                    deadline = time.monotonic() + self._mission_timeout()
+                    deadline = time.monotonic() + self._mission_retry_s()
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
                             return m
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission download: no answer to {request[0]}: {gone}")
-                    heard = sum(self._heard_around(t) for t in sends)
+                    heard = self._tries_heard(sends)
                     if (
                         heard >= self._tries_to_give_up(MISSION_TRIES)
                         and time.monotonic() - start >= MISSION_PATIENCE_S
