@@ -347,17 +347,24 @@ class FlightOps:
                 said = f" (vehicle said: {watch.statustext[-1]})" if watch.statustext else ""
                 raise VehicleNotReady(f"arming refused: {exc.result}{said}") from None
         nan = float("nan")
-        self._command(
-            "takeoff",
-            CMD_NAV_TAKEOFF,
-            0.0,
-            0.0,
-            0.0,
-            nan,
-            nan,
-            nan,
-            profiles.takeoff_altitude_param(p, altitude_m, amsl),
-        )
+        try:
+            self._command(
+                "takeoff",
+                CMD_NAV_TAKEOFF,
+                0.0,
+                0.0,
+                0.0,
+                nan,
+                nan,
+                nan,
+                profiles.takeoff_altitude_param(p, altitude_m, amsl),
+            )
+        except VehicleRefused:
+            # the answer to a retry: a takeoff whose ACK was lost has started, and ArduCopter
+            # refuses another while not landed (FAILED; docs/autopilots.md, "Takeoff"), which
+            # ended the campaign at 20 % loss. The vehicle's climb says which it was.
+            if not self._climbing(watch, start_z):
+                raise
         target_z = start_z - altitude_m
 
         def up():
@@ -392,6 +399,26 @@ class FlightOps:
         if mode is None or not p.is_holding(mode):
             now = "no heartbeat" if mode is None else p.mode_name(mode)
             raise LinkError(f"takeoff to {altitude_m:g} m: reached, but the vehicle is in {now}")
+
+    def _climbing(self, watch: _Watch, start_z: float) -> bool:
+        """Whether the vehicle is taking off: EXTENDED_SYS_STATE says TAKEOFF or IN_AIR, or it
+        rose 5 cm, within 1 s of vehicle time (2 s of wall time in real time)."""
+
+        def up():
+            ess = watch.latest.get("EXTENDED_SYS_STATE")
+            pos = watch.latest.get("LOCAL_POSITION_NED")
+            return (
+                ess is not None
+                and ess.landed_state
+                in (profiles.MAV_LANDED_STATE_TAKEOFF, profiles.MAV_LANDED_STATE_IN_AIR)
+            ) or (pos is not None and pos.z < start_z - 0.05)
+
+        watch.latest.pop("EXTENDED_SYS_STATE", None)
+        try:
+            self._wait_for(watch, up, "takeoff", vehicle_s=1.0, wall_s=2.0)
+        except LinkError:
+            return False
+        return True
 
     # ------------------------------------------------------------------ the end
     def land(self, timeout_vehicle_s: float = 120.0) -> str:

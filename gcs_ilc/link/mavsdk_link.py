@@ -74,6 +74,7 @@ _MESSAGES = (
     # a real PX4: its identity, the clock, start / takeoff / landing, parameters
     "AUTOPILOT_VERSION",
     "TIMESYNC",
+    "PING",  # the reply that closes a lockstep clock probe (real_stream._send_probe)
     "LOCAL_POSITION_NED",
     "EXTENDED_SYS_STATE",
     "GLOBAL_POSITION_INT",

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 
@@ -70,14 +70,13 @@ class _Reports:
         return t, np.array([self.attitude[int(x)] for x in t])
 
 
-KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK")
+KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PING")
 
 
 class RealStream:
     """Part of the pymavlink link (connection, commands, clock and flight ops)."""
 
     _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
-    _probes_unacked = 0  # clock probes sent whose COMMAND_ACK has not come back yet
     DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
 
     # ------------------------------------------------------------------ one setpoint
@@ -119,21 +118,47 @@ class RealStream:
             raise LinkError("lockstep: no answer to TIMESYNC (link lost)")
         return self._vehicle_next_ms  # set by _timesync: the time after that step
 
+    def _send_probe(self) -> int:
+        """Ask for the vehicle's current ATTITUDE (REQUEST_MESSAGE, which does not step it),
+        followed by a PING whose ``seq`` names this probe; returns that seq. The vehicle
+        handles the two in order, so the PING's reply closes the probe's answer: the COMMAND_ACK
+        and the ATTITUDE just before it (in either order: sitl-mock acknowledges first, PX4
+        sends the message inside its handler) are this probe's, never an earlier one's."""
+        self._probe_seq = getattr(self, "_probe_seq", 0) + 1
+        self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+        self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
+        return self._probe_seq
+
+    def _probe_answer(self, recent, msg, first_seq: int):
+        """The ATTITUDE that answered a probe numbered ``first_seq`` or later, when ``msg`` is
+        that probe's PING reply and the two messages read before it are its ACK and ATTITUDE;
+        else None (not a probe's reply, an earlier probe's, or part of the answer lost)."""
+        if msg.get_type() != "PING" or msg.target_system != self._source[0]:
+            return None
+        if msg.seq < first_seq or len(recent) < 3:
+            return None
+        a, b = recent[-3], recent[-2]  # recent[-1] is msg
+        kinds = {a.get_type(), b.get_type()}
+        if kinds != {"COMMAND_ACK", "ATTITUDE"}:
+            return None
+        ack = a if a.get_type() == "COMMAND_ACK" else b
+        if ack.command != CMD_REQUEST_MESSAGE:
+            return None
+        return b if b.get_type() == "ATTITUDE" else a
+
     def _step_setpoint(self, q, reports: _Reports, heading_deg: float, give_up_s: float) -> bool:
         """Lockstep: one setpoint, one step. True once the vehicle made the step (an ATTITUDE
         stamped at or after the step's start); when none comes in time the clock is probed
-        (REQUEST_MESSAGE ATTITUDE, which does not step it) and the setpoint is sent again only
-        when the probe's answer shows the clock did not move. False when nothing came back
-        within ``give_up_s``.
+        (:meth:`_send_probe`) and the setpoint is sent again only when the answer to a probe
+        sent after it shows the clock did not move. False when nothing came back within
+        ``give_up_s``.
 
-        The answer is the first ATTITUDE after the probe's ACK stamped within the step before
-        this one (the vehicle handles the setpoint before the probe, so a step it made is
-        reported before that ACK); with probes of earlier steps still unacknowledged, after the
-        last of their ACKs. Lockstep is sitl-mock's test clock, which acknowledges before it
-        answers. An ACK whose answer does not come is probed again, never taken as "the clock
-        stood still": neither a lost answer nor a wall-clock grace (a ground station slowed
-        down between the ACK and the answer) may send the setpoint twice, which would make
-        the vehicle step twice on it."""
+        A probe whose answer is incomplete (its ACK, its ATTITUDE or its PING reply lost) is
+        probed again, never taken as "the clock stood still", and an answer is paired with its
+        probe by the PING's seq: with counted ACKs, a lost ACK, a lost answer or a reader
+        starved past a few step timeouts paired an earlier step's answer (stamped in the step
+        before) with this step's probe, and the setpoint sent again made the vehicle step twice
+        on it (at 20 % loss, and once loss-free on a loaded machine)."""
         if not hasattr(self, "_step_counts"):
             self._step_counts = Counter()
         if self._vehicle_next_ms is None:
@@ -142,68 +167,32 @@ class RealStream:
         give_up = time.monotonic() + give_up_s
         self._send_hover_setpoint(heading_deg)
         deadline = time.monotonic() + self._step_timeout()
-        probed = False
-        acked_at = None
-        answered = False
-        probe_at = 0.0
+        first_seq = getattr(self, "_probe_seq", 0) + 1  # probes sent after this setpoint
+        recent: deque = deque(maxlen=3)
         while True:
             if reports.latest_t >= start_ms:
                 self._vehicle_next_ms = start_ms + self.step_ms
                 return True
             now = time.monotonic()
-            if probed and acked_at is None and now - probe_at > 4 * self._step_timeout():
-                # those ACKs were lost: stop waiting for them (counted from this step's first
-                # unacknowledged probe: with a probe re-sent every step timeout, one lost ACK
-                # kept the count above 0 and the step waited until give_up_s)
-                self._probes_unacked = 0
-                probe_at = now
-            if acked_at is not None and answered:
-                # the probe was answered and nothing stamped at or after the step's start came:
-                # the clock has not moved, the setpoint was lost
-                probed, acked_at, answered = False, None, False
-                self._step_counts["setpoints_resent"] += 1
-                self._send_hover_setpoint(heading_deg)
-                deadline = now + self._step_timeout()
-                continue
-            if acked_at is not None and now - acked_at > self._step_timeout():
-                # acknowledged, but its answer was lost: silence is no evidence that the clock
-                # stood still (sending the setpoint again on it made the vehicle step twice
-                # on one setpoint at 20 % loss): ask again
-                probed, acked_at = False, None
-                self._step_counts["clock_probe_answers_lost"] += 1
-                deadline = now
-            wait = min(deadline, give_up) - now
-            if acked_at is not None:
-                wait = min(wait, acked_at + self._step_timeout() - now)
-            msg = self._get(q, wait)
+            msg = self._get(q, min(deadline, give_up) - now)
             now = time.monotonic()
             if msg is not None:
                 reports.feed(msg)
-                kind = msg.get_type()
-                if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
-                    # ACKs come in order: only the last probe's tells that its answer follows
-                    # (an earlier step's probe may be acknowledged only now)
-                    self._probes_unacked = max(0, self._probes_unacked - 1)
-                    if probed and acked_at is None and self._probes_unacked == 0:
-                        acked_at = now
-                elif (
-                    acked_at is not None
-                    and kind == "ATTITUDE"
-                    and msg.time_boot_ms >= start_ms - self.step_ms
-                ):
-                    # the probe's answer: the vehicle's clock still inside the step before
-                    # this setpoint's (a past report asked for again is older)
-                    answered = True
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, first_seq)
+                if answer is not None and answer.time_boot_ms < start_ms:
+                    # the vehicle handled a probe sent after the setpoint and its clock has
+                    # not reached the step's start: the setpoint was lost
+                    self._step_counts["setpoints_resent"] += 1
+                    self._send_hover_setpoint(heading_deg)
+                    first_seq = self._probe_seq + 1
+                    deadline = now + self._step_timeout()
                 continue
             if now >= give_up:
                 return False
-            if acked_at is None and now >= deadline:
-                self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+            if now >= deadline:
+                self._send_probe()
                 self._step_counts["clock_probes"] += 1
-                self._probes_unacked += 1
-                if not probed:
-                    probe_at = now
-                probed = True
                 deadline = now + self._step_timeout()
 
     def _check_step_count(self, q, reports: _Reports, t0: float, n: int, reasons) -> None:
@@ -245,19 +234,18 @@ class RealStream:
 
     def _read_clock(self, q, reports: _Reports) -> float | None:
         """The vehicle time of the last report it made, without stepping it: the ATTITUDE that
-        answers a REQUEST_MESSAGE (the first after its ACK), asked until the measured loss
-        cannot explain the silence."""
+        answers a probe (:meth:`_send_probe`), asked until the measured loss cannot explain
+        the silence."""
         for _ in range(self._tries_to_give_up()):
-            self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
-            acked = False
+            seq = self._send_probe()
+            recent: deque = deque(maxlen=3)
             deadline = time.monotonic() + self._retry_s()
             while (msg := self._get(q, deadline - time.monotonic())) is not None:
                 reports.feed(msg)
-                kind = msg.get_type()
-                if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
-                    acked = True
-                elif acked and kind == "ATTITUDE":
-                    return float(msg.time_boot_ms)
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, seq)
+                if answer is not None:
+                    return float(answer.time_boot_ms)
             if self._link_gone():
                 return None
         return None
