@@ -122,8 +122,10 @@ class RealStream:
         """Ask for the vehicle's current ATTITUDE (REQUEST_MESSAGE, which does not step it),
         followed by a PING whose ``seq`` names this probe; returns that seq. The vehicle
         handles the two in order, so the PING's reply closes the probe's answer: the COMMAND_ACK
-        and the ATTITUDE just before it (in either order: sitl-mock acknowledges first, PX4
-        sends the message inside its handler) are this probe's, never an earlier one's."""
+        and then the ATTITUDE just before it are this probe's, never an earlier one's. Only in
+        that order (sitl-mock's, which acknowledges first; lockstep is its test clock): with
+        the answer first (PX4 sends the message inside its handler) a lost answer would leave
+        an older report just before the ACK, read as the answer."""
         self._probe_seq = getattr(self, "_probe_seq", 0) + 1
         self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
         self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
@@ -137,14 +139,14 @@ class RealStream:
             return None
         if msg.seq < first_seq or len(recent) < 3:
             return None
-        a, b = recent[-3], recent[-2]  # recent[-1] is msg
-        kinds = {a.get_type(), b.get_type()}
-        if kinds != {"COMMAND_ACK", "ATTITUDE"}:
+        ack, answer = recent[-3], recent[-2]  # recent[-1] is msg
+        if (
+            ack.get_type() != "COMMAND_ACK"
+            or ack.command != CMD_REQUEST_MESSAGE
+            or answer.get_type() != "ATTITUDE"
+        ):
             return None
-        ack = a if a.get_type() == "COMMAND_ACK" else b
-        if ack.command != CMD_REQUEST_MESSAGE:
-            return None
-        return b if b.get_type() == "ATTITUDE" else a
+        return answer
 
     def _step_setpoint(self, q, reports: _Reports, heading_deg: float, give_up_s: float) -> bool:
         """Lockstep: one setpoint, one step. True once the vehicle made the step (an ATTITUDE
@@ -171,6 +173,15 @@ class RealStream:
         recent: deque = deque(maxlen=3)
         while True:
             if reports.latest_t >= start_ms:
+                if reports.latest_t >= start_ms + self.step_ms:
+                    # a report from a step after this one: the vehicle is ahead of the steps
+                    # counted here, so an earlier setpoint made two. Counted (a trial with one
+                    # is invalid), and the count follows the vehicle: left behind, a later
+                    # lost setpoint would be taken as stepped, and a doubled step plus a
+                    # missed one is the right number of steps with a record shifted between
+                    ahead = math.floor((reports.latest_t - start_ms) / self.step_ms)
+                    self._step_counts["steps_ahead_of_setpoints"] += ahead
+                    start_ms += ahead * self.step_ms
                 self._vehicle_next_ms = start_ms + self.step_ms
                 return True
             now = time.monotonic()
@@ -420,6 +431,12 @@ class RealStream:
                         break
                     if progress is not None and (not self.lockstep or k % 50 == 0 or k == n - 1):
                         progress(k + 1, n)
+                ahead = self._step_counts.get("steps_ahead_of_setpoints", 0)
+                if self.lockstep and ahead and not reasons:
+                    reasons.append(
+                        f"the vehicle made {ahead} step(s) more than the setpoints sent "
+                        f"({self._extra_steps_cause()})"
+                    )
                 if self.lockstep and not reasons:
                     self._check_step_count(q, reports, t0, n, reasons)
                     self._drain_reports(q, reports)
