@@ -229,8 +229,13 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
     with ACKs counted to pair answers with probes, a lost ACK or a reader starved for a few step
     timeouts paired an earlier step's answer with this step's probe, with the same result (once
     even loss-free, on the loaded machine). Each probe is now followed by a PING whose seq names
-    it: only an ACK and an ATTITUDE just before that PING's reply answer it, anything less is
-    probed again;
+    it: only its ACK, then an ATTITUDE, then that PING's reply answer it, anything less is
+    probed again. A first version took the ACK and ATTITUDE before the reply in either order,
+    and in one 20 % loss run an older report before a lost answer's ACK passed for the answer:
+    the setpoint was sent twice, the step count was left one behind, a later lost setpoint
+    then passed as stepped, and the two balanced, so a trial with a shifted record was valid
+    and learned from (4.75166 against 4.71484). Now also a report from a step after the one
+    counted makes the trial invalid (and the count follows the vehicle);
   - the check after a trial that the vehicle made one step per setpoint retried its TIMESYNC,
     and a retry steps the vehicle again: a lost answer read as a doubled setpoint (ardupilot at
     20 % loss: 4 trials in a row). Now one TIMESYNC; without its answer the clock is read with a
@@ -243,11 +248,19 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
     ends a trial now.
 - The mission upload and its verifying download wait 3 measured round trips for an answer,
   not 8, once heartbeats are measured missing (5 % or more; a clean link keeps 8): at 20 % loss
-  a third of the exchanges fail and each waited for an answer that was not coming.
+  a third of the exchanges fail and each waited for an answer that was not coming. The upload
+  cells below were run at a 1-min load of about 16 (other jobs on the machine), where the
+  loss-free cell took 68 s instead of 21 s: their 2.6x is not comparable with the 5.2x measured
+  at load 2 before, and was not remeasured on a quiet machine.
 - Not fixed yet:
-  - at 20 % loss the upload transport still spends most of its time in the mission transfer:
-    252 items up and 252 down, one exchange at a time, about 130 of each lost and sent again
-    a trial;
+  - at 20 % loss the upload transport still spends most of its trial time in the mission
+    transfer: 252 items up and 252 down, one exchange at a time, about 140 messages of each
+    sent again a trial (upload 6-7 s, verify 5-6 s of a 24 s trial at load 16);
+  - a lockstep trial whose closing TIMESYNC went unanswered after its last setpoint was sent
+    again is flown again: its clock, read without stepping it, cannot tell the TIMESYNC's step
+    from a doubled last setpoint (the table's runs took that rule for any setpoint sent again
+    in the trial, and flew 2 of 5 trials again at 5 % loss; it is the last one only now, since
+    an earlier doubled one shows as a report from a step ahead);
   - the 40 % loss upload cell completes, in about 10 minutes (3 of 6 trials invalid, each a
     single sample missing; measured before the last change to the report recovery, which
     addresses exactly that);

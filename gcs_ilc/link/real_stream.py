@@ -171,6 +171,7 @@ class RealStream:
         deadline = time.monotonic() + self._step_timeout()
         first_seq = getattr(self, "_probe_seq", 0) + 1  # probes sent after this setpoint
         recent: deque = deque(maxlen=3)
+        resent = 0
         while True:
             if reports.latest_t >= start_ms:
                 if reports.latest_t >= start_ms + self.step_ms:
@@ -183,6 +184,7 @@ class RealStream:
                     self._step_counts["steps_ahead_of_setpoints"] += ahead
                     start_ms += ahead * self.step_ms
                 self._vehicle_next_ms = start_ms + self.step_ms
+                self._last_step_resent = resent
                 return True
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
@@ -195,6 +197,7 @@ class RealStream:
                     # the vehicle handled a probe sent after the setpoint and its clock has
                     # not reached the step's start: the setpoint was lost
                     self._step_counts["setpoints_resent"] += 1
+                    resent += 1
                     self._send_hover_setpoint(heading_deg)
                     first_seq = self._probe_seq + 1
                     deadline = now + self._step_timeout()
@@ -214,8 +217,9 @@ class RealStream:
         cannot be told, so a retry's answer read one step too many as a doubled setpoint (the
         20 % loss cells). Instead the clock is read without stepping it (REQUEST_MESSAGE
         ATTITUDE): its last report is in step ``n - 1`` (the TIMESYNC lost) or ``n`` (its
-        answer lost); step ``n`` is also what a doubled setpoint with the TIMESYNC lost would
-        show, so it passes only when no setpoint of the trial was sent twice."""
+        answer lost); step ``n`` is also what a doubled last setpoint with the TIMESYNC lost
+        would show, so it passes only when the last setpoint was not sent again (an earlier
+        doubled one shows as a report from a step ahead, :meth:`_step_setpoint`)."""
         expect = t0 + n * self.step_ms
         end = self._timesync(q, tries=1)
         if end is not None:
@@ -233,7 +237,7 @@ class RealStream:
             reasons.append("link lost: no answer to TIMESYNC or REQUEST_MESSAGE after the trial")
             return
         m = math.floor((stamp - t0) / self.step_ms)  # the step the vehicle's clock is in
-        resent = self._step_counts.get("setpoints_resent", 0)
+        resent = getattr(self, "_last_step_resent", 0)
         if m == n - 1 or (m == n and not resent):
             self._vehicle_next_ms = t0 + (m + 1) * self.step_ms
             self._step_counts["step_count_read_without_timesync"] += 1
