@@ -246,12 +246,18 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   - a 3 s heartbeat gap (three lost in a row) spoiled a lockstep trial although the vehicle was
     confirming every step; in lockstep only a reboot or `vehicle.link_timeout_s` of silence
     ends a trial now.
+- The loss rows of the first table (loss-free, 5 % and 20 %, upload and stream, px4 and
+  ardupilot) were rerun on this code with `--only` at 1-min loads of 8-16 (other jobs on the
+  shared machine); the other rows are from the earlier run at load about 2, so a slowdown
+  across the two (e.g. the outage rows' 0.4-0.6x) compares machine loads, not gcs-ilc.
 - The mission upload and its verifying download wait 3 measured round trips for an answer,
   not 8, once heartbeats are measured missing (5 % or more; a clean link keeps 8): at 20 % loss
-  a third of the exchanges fail and each waited for an answer that was not coming. The upload
-  cells below were run at a 1-min load of about 16 (other jobs on the machine), where the
-  loss-free cell took 68 s instead of 21 s: their 2.6x is not comparable with the 5.2x measured
-  at load 2 before, and was not remeasured on a quiet machine.
+  a third of the exchanges fail and each waited for an answer that was not coming. Measured
+  twice, both times at 1-min loads of 10-16 (other jobs on the machine, and the test suite
+  beside the second): 68 s loss-free against 177 s at 20 % loss (2.6x), then 79 s against
+  216 s (2.7x; the table). The 5.2x before was measured at load 2, where the loss-free cell
+  took 21 s: the two ratios were not measured alike, and the 3x was not checked on a quiet
+  machine.
 - Not fixed yet:
   - at 20 % loss the upload transport still spends most of its trial time in the mission
     transfer: 252 items up and 252 down, one exchange at a time, about 140 messages of each
