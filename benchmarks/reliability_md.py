@@ -319,6 +319,11 @@ After the fix, the same 13 tests 5 times in a row beside two `python3 -c 'while 
 **5 of 5 passed**, 89, 81, 83, 83, 83 s (1-min load 2.8-3.1); before them the determinism test
 alone 6 of 6 beside one more spinning process (its own keeps the other core busy).
 
+Later, `tests/reliability/test_lockstep_loss.py` (2 tests: px4 and ardupilot, a loss-free and
+a 20 % loss flight each) joined the subset: all 15 passed in one run of 345 s at a 1-min load
+of about 10, beside a matrix run (the slowest there, three crash tests, took 29-46 s each);
+the two new ones took 39 s and 30 s. The 3-minute figure was not remeasured with them.
+
 ### Tests once marked load-sensitive
 
 None is marked now. The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
