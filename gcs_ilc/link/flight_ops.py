@@ -103,7 +103,10 @@ class FlightOps:
     def _advance(self, watch: _Watch) -> bool:
         """Let vehicle time pass: one TIMESYNC step in lockstep, a short wait in real time. In
         lockstep no step is taken while the reports received lag the vehicle's clock by more
-        than two steps (a slow link, e.g. MAVSDK's JSON hand-over): they catch up first."""
+        than two steps (a slow link, e.g. MAVSDK's JSON hand-over): they catch up first, for
+        as long as they keep coming. Reports that do not come were lost, and only a step makes
+        new ones: waiting on for them stalled the takeoff at 20 % loss (the clock at 5.5 s,
+        the last report 5.15 s, no step taken for a minute)."""
         if self.lockstep:
             now_ms = self._vehicle_next_ms
             latest = max(watch.attitude_times, default=None)
@@ -112,8 +115,10 @@ class FlightOps:
                 and latest is not None
                 and self.step_ms
                 and now_ms - latest > 2 * self.step_ms
+                and latest != getattr(self, "_lag_waited_at_ms", None)
             ):
-                watch.drain(linger_s=0.02)
+                self._lag_waited_at_ms = latest  # one wait per report: then a step
+                watch.drain(linger_s=max(0.02, self._step_timeout()))
                 return False
             self._timesync(watch.q, tries=1)
             watch.drain()
@@ -342,17 +347,24 @@ class FlightOps:
                 said = f" (vehicle said: {watch.statustext[-1]})" if watch.statustext else ""
                 raise VehicleNotReady(f"arming refused: {exc.result}{said}") from None
         nan = float("nan")
-        self._command(
-            "takeoff",
-            CMD_NAV_TAKEOFF,
-            0.0,
-            0.0,
-            0.0,
-            nan,
-            nan,
-            nan,
-            profiles.takeoff_altitude_param(p, altitude_m, amsl),
-        )
+        try:
+            self._command(
+                "takeoff",
+                CMD_NAV_TAKEOFF,
+                0.0,
+                0.0,
+                0.0,
+                nan,
+                nan,
+                nan,
+                profiles.takeoff_altitude_param(p, altitude_m, amsl),
+            )
+        except VehicleRefused:
+            # the answer to a retry: a takeoff whose ACK was lost has started, and ArduCopter
+            # refuses another while not landed (FAILED; docs/autopilots.md, "Takeoff"), which
+            # ended the campaign at 20 % loss. The vehicle's climb says which it was.
+            if not self._climbing(watch, start_z):
+                raise
         target_z = start_z - altitude_m
 
         def up():
@@ -387,6 +399,26 @@ class FlightOps:
         if mode is None or not p.is_holding(mode):
             now = "no heartbeat" if mode is None else p.mode_name(mode)
             raise LinkError(f"takeoff to {altitude_m:g} m: reached, but the vehicle is in {now}")
+
+    def _climbing(self, watch: _Watch, start_z: float) -> bool:
+        """Whether the vehicle is taking off: EXTENDED_SYS_STATE says TAKEOFF or IN_AIR, or it
+        rose 5 cm, within 1 s of vehicle time (2 s of wall time in real time)."""
+
+        def up():
+            ess = watch.latest.get("EXTENDED_SYS_STATE")
+            pos = watch.latest.get("LOCAL_POSITION_NED")
+            return (
+                ess is not None
+                and ess.landed_state
+                in (profiles.MAV_LANDED_STATE_TAKEOFF, profiles.MAV_LANDED_STATE_IN_AIR)
+            ) or (pos is not None and pos.z < start_z - 0.05)
+
+        watch.latest.pop("EXTENDED_SYS_STATE", None)
+        try:
+            self._wait_for(watch, up, "takeoff", vehicle_s=1.0, wall_s=2.0)
+        except LinkError:
+            return False
+        return True
 
     # ------------------------------------------------------------------ the end
     def land(self, timeout_vehicle_s: float = 120.0) -> str:

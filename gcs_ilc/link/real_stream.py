@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 
@@ -70,14 +70,13 @@ class _Reports:
         return t, np.array([self.attitude[int(x)] for x in t])
 
 
-KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK")
+KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "TIMESYNC", "COMMAND_ACK", "PING")
 
 
 class RealStream:
     """Part of the pymavlink link (connection, commands, clock and flight ops)."""
 
     _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
-    _probes_unacked = 0  # clock probes sent whose COMMAND_ACK has not come back yet
     DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
 
     # ------------------------------------------------------------------ one setpoint
@@ -119,20 +118,49 @@ class RealStream:
             raise LinkError("lockstep: no answer to TIMESYNC (link lost)")
         return self._vehicle_next_ms  # set by _timesync: the time after that step
 
+    def _send_probe(self) -> int:
+        """Ask for the vehicle's current ATTITUDE (REQUEST_MESSAGE, which does not step it),
+        followed by a PING whose ``seq`` names this probe; returns that seq. The vehicle
+        handles the two in order, so the PING's reply closes the probe's answer: the COMMAND_ACK
+        and then the ATTITUDE just before it are this probe's, never an earlier one's. Only in
+        that order (sitl-mock's, which acknowledges first; lockstep is its test clock): with
+        the answer first (PX4 sends the message inside its handler) a lost answer would leave
+        an older report just before the ACK, read as the answer."""
+        self._probe_seq = getattr(self, "_probe_seq", 0) + 1
+        self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+        self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
+        return self._probe_seq
+
+    def _probe_answer(self, recent, msg, first_seq: int):
+        """The ATTITUDE that answered a probe numbered ``first_seq`` or later, when ``msg`` is
+        that probe's PING reply and the two messages read before it are its ACK and ATTITUDE;
+        else None (not a probe's reply, an earlier probe's, or part of the answer lost)."""
+        if msg.get_type() != "PING" or msg.target_system != self._source[0]:
+            return None
+        if msg.seq < first_seq or len(recent) < 3:
+            return None
+        ack, answer = recent[-3], recent[-2]  # recent[-1] is msg
+        if (
+            ack.get_type() != "COMMAND_ACK"
+            or ack.command != CMD_REQUEST_MESSAGE
+            or answer.get_type() != "ATTITUDE"
+        ):
+            return None
+        return answer
+
     def _step_setpoint(self, q, reports: _Reports, heading_deg: float, give_up_s: float) -> bool:
         """Lockstep: one setpoint, one step. True once the vehicle made the step (an ATTITUDE
         stamped at or after the step's start); when none comes in time the clock is probed
-        (REQUEST_MESSAGE ATTITUDE, which does not step it) and the setpoint is sent again only
-        when the probe's answer shows the clock did not move. False when nothing came back
-        within ``give_up_s``.
+        (:meth:`_send_probe`) and the setpoint is sent again only when the answer to a probe
+        sent after it shows the clock did not move. False when nothing came back within
+        ``give_up_s``.
 
-        The answer is the first ATTITUDE after the probe's ACK (the vehicle handles the
-        setpoint before the probe, so a step it made is reported before that ACK); with
-        probes of earlier steps still unacknowledged, after the last of their ACKs. A vehicle
-        that answers before its ACK (PX4 sends the message, then acknowledges) is judged one
-        step timeout after the ACK. Never on a wall-clock grace alone: a ground station slowed
-        down between the ACK and the answer would otherwise send the setpoint twice and the
-        vehicle would make two steps for it."""
+        A probe whose answer is incomplete (its ACK, its ATTITUDE or its PING reply lost) is
+        probed again, never taken as "the clock stood still", and an answer is paired with its
+        probe by the PING's seq: with counted ACKs, a lost ACK, a lost answer or a reader
+        starved past a few step timeouts paired an earlier step's answer (stamped in the step
+        before) with this step's probe, and the setpoint sent again made the vehicle step twice
+        on it (at 20 % loss, and once loss-free on a loaded machine)."""
         if not hasattr(self, "_step_counts"):
             self._step_counts = Counter()
         if self._vehicle_next_ms is None:
@@ -141,56 +169,101 @@ class RealStream:
         give_up = time.monotonic() + give_up_s
         self._send_hover_setpoint(heading_deg)
         deadline = time.monotonic() + self._step_timeout()
-        probed = False
-        acked_at = None
-        answered = False
-        probe_at = 0.0
+        first_seq = getattr(self, "_probe_seq", 0) + 1  # probes sent after this setpoint
+        recent: deque = deque(maxlen=3)
+        resent = 0
         while True:
             if reports.latest_t >= start_ms:
+                if reports.latest_t >= start_ms + self.step_ms:
+                    # a report from a step after this one: the vehicle is ahead of the steps
+                    # counted here, so an earlier setpoint made two. Counted (a trial with one
+                    # is invalid), and the count follows the vehicle: left behind, a later
+                    # lost setpoint would be taken as stepped, and a doubled step plus a
+                    # missed one is the right number of steps with a record shifted between
+                    ahead = math.floor((reports.latest_t - start_ms) / self.step_ms)
+                    self._step_counts["steps_ahead_of_setpoints"] += ahead
+                    start_ms += ahead * self.step_ms
                 self._vehicle_next_ms = start_ms + self.step_ms
+                self._last_step_resent = resent
                 return True
             now = time.monotonic()
-            if probed and acked_at is None and now - probe_at > 4 * self._step_timeout():
-                # those ACKs were lost: stop waiting for them (counted from this step's first
-                # unacknowledged probe: with a probe re-sent every step timeout, one lost ACK
-                # kept the count above 0 and the step waited until give_up_s)
-                self._probes_unacked = 0
-                probe_at = now
-            if acked_at is not None and (answered or now - acked_at > self._step_timeout()):
-                # the probe was answered and nothing stamped at or after the step's start came:
-                # the clock has not moved, the setpoint was lost
-                probed, acked_at, answered = False, None, False
-                self._step_counts["setpoints_resent"] += 1
-                self._send_hover_setpoint(heading_deg)
-                deadline = now + self._step_timeout()
-                continue
-            wait = min(deadline, give_up) - now
-            if acked_at is not None:
-                wait = min(wait, acked_at + self._step_timeout() - now)
-            msg = self._get(q, wait)
+            msg = self._get(q, min(deadline, give_up) - now)
             now = time.monotonic()
             if msg is not None:
                 reports.feed(msg)
-                kind = msg.get_type()
-                if kind == "COMMAND_ACK" and msg.command == CMD_REQUEST_MESSAGE:
-                    # ACKs come in order: only the last probe's tells that its answer follows
-                    # (an earlier step's probe may be acknowledged only now)
-                    self._probes_unacked = max(0, self._probes_unacked - 1)
-                    if probed and acked_at is None and self._probes_unacked == 0:
-                        acked_at = now
-                elif acked_at is not None and kind == "ATTITUDE":
-                    answered = True
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, first_seq)
+                if answer is not None and answer.time_boot_ms < start_ms:
+                    # the vehicle handled a probe sent after the setpoint and its clock has
+                    # not reached the step's start: the setpoint was lost
+                    self._step_counts["setpoints_resent"] += 1
+                    resent += 1
+                    self._send_hover_setpoint(heading_deg)
+                    first_seq = self._probe_seq + 1
+                    deadline = now + self._step_timeout()
                 continue
             if now >= give_up:
                 return False
-            if acked_at is None and now >= deadline:
-                self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
+            if now >= deadline:
+                self._send_probe()
                 self._step_counts["clock_probes"] += 1
-                self._probes_unacked += 1
-                if not probed:
-                    probe_at = now
-                probed = True
                 deadline = now + self._step_timeout()
+
+    def _check_step_count(self, q, reports: _Reports, t0: float, n: int, reasons) -> None:
+        """Lockstep, after the last setpoint: that the vehicle made exactly one step per
+        setpoint. One TIMESYNC: its answer carries the vehicle time before its own step, which
+        must be ``t0 + n * step``. It is not asked again: a retry would step the vehicle again,
+        and whether the lost try had stepped it (its answer lost) or not (the request lost)
+        cannot be told, so a retry's answer read one step too many as a doubled setpoint (the
+        20 % loss cells). Instead the clock is read without stepping it (REQUEST_MESSAGE
+        ATTITUDE): its last report is in step ``n - 1`` (the TIMESYNC lost) or ``n`` (its
+        answer lost); step ``n`` is also what a doubled last setpoint with the TIMESYNC lost
+        would show, so it passes only when the last setpoint was not sent again (an earlier
+        doubled one shows as a report from a step ahead, :meth:`_step_setpoint`)."""
+        expect = t0 + n * self.step_ms
+        end = self._timesync(q, tries=1)
+        if end is not None:
+            if abs(end.vehicle_ms - expect) > 0.5:
+                steps = (end.vehicle_ms - t0) / self.step_ms
+                reasons.append(
+                    f"the vehicle made {steps:.0f} steps for {n} setpoints "
+                    f"({self._extra_steps_cause()})"
+                )
+            else:
+                self._vehicle_next_ms = end.vehicle_ms + self.step_ms
+            return
+        stamp = self._read_clock(q, reports)
+        if stamp is None:
+            reasons.append("link lost: no answer to TIMESYNC or REQUEST_MESSAGE after the trial")
+            return
+        m = math.floor((stamp - t0) / self.step_ms)  # the step the vehicle's clock is in
+        resent = getattr(self, "_last_step_resent", 0)
+        if m == n - 1 or (m == n and not resent):
+            self._vehicle_next_ms = t0 + (m + 1) * self.step_ms
+            self._step_counts["step_count_read_without_timesync"] += 1
+            return
+        reasons.append(
+            f"the vehicle's clock is in step {m} after {n} setpoints and a TIMESYNC whose "
+            f"answer was lost ({self._extra_steps_cause() if m > n - 1 else 'steps missing'})"
+        )
+
+    def _read_clock(self, q, reports: _Reports) -> float | None:
+        """The vehicle time of the last report it made, without stepping it: the ATTITUDE that
+        answers a probe (:meth:`_send_probe`), asked until the measured loss cannot explain
+        the silence."""
+        for _ in range(self._tries_to_give_up()):
+            seq = self._send_probe()
+            recent: deque = deque(maxlen=3)
+            deadline = time.monotonic() + self._retry_s()
+            while (msg := self._get(q, deadline - time.monotonic())) is not None:
+                reports.feed(msg)
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, seq)
+                if answer is not None:
+                    return float(answer.time_boot_ms)
+            if self._link_gone():
+                return None
+        return None
 
     def _extra_steps_cause(self) -> str:
         """Why a lockstep vehicle made more steps than the trial had setpoints."""
@@ -352,32 +425,65 @@ class RealStream:
                             stats["pilot_took_over"] = True
                         reasons.append(text)
                         break
-                    problem = self._link_problem()
+                    # lockstep: each step was just confirmed by the vehicle, so a gap in its
+                    # heartbeats (3 in a row lost: about 1 % a second at 20 % loss, which
+                    # spoiled a trial in 10) is no lost link; only a reboot or
+                    # vehicle.link_timeout_s of silence is. Real time: 3 s without one is.
+                    problem = self._link_gone() if self.lockstep else self._link_problem()
                     if problem:
                         reasons.append(problem)
                         break
                     if progress is not None and (not self.lockstep or k % 50 == 0 or k == n - 1):
                         progress(k + 1, n)
+                ahead = self._step_counts.get("steps_ahead_of_setpoints", 0)
+                if self.lockstep and ahead and not reasons:
+                    reasons.append(
+                        f"the vehicle made {ahead} step(s) more than the setpoints sent "
+                        f"({self._extra_steps_cause()})"
+                    )
                 if self.lockstep and not reasons:
-                    end = self._timesync(q)
-                    expect = t0 + n * self.step_ms
-                    if end is None:
-                        reasons.append("link lost: no answer to TIMESYNC after the trial")
-                    elif abs(end.vehicle_ms - expect) > 0.5:
-                        steps = (end.vehicle_ms - t0) / self.step_ms
-                        reasons.append(
-                            f"the vehicle made {steps:.0f} steps for {n} setpoints "
-                            f"({self._extra_steps_cause()})"
-                        )
-                    else:
-                        self._vehicle_next_ms = end.vehicle_ms + self.step_ms
+                    self._check_step_count(q, reports, t0, n, reasons)
                     self._drain_reports(q, reports)
+                    if self.recover_missing and not stats.get("pilot_took_over"):
+                        self._recover_grid_reports(q, reports, t0, flown, stats)
                 else:
                     self._drain_reports(q, reports, linger_s=2 * self.sample_time_s + 0.05)
             except LinkError as exc:
                 reasons.append(self._link_problem() or str(exc))
         stats.update(self._step_counts)
         return self._judge_real_record(commands, reports, t0, t0_unc, flown, reasons, stats)
+
+    def _on_grid(self, reports: _Reports, t0: float, n: int) -> bool:
+        """Lockstep: whether this vehicle's reports fall on the sample instants (its loop ticks
+        from 0 on the stepped clock and the report interval divides the step, docs/autopilots.md
+        "Lockstep"): most instants the reports span have a report stamped exactly there. Then
+        sample k is that report and nothing else; a lost one is asked for again, never
+        interpolated from its neighbours half a sample away."""
+        if not self.lockstep or not reports.attitude:
+            return False
+        ts_ms = self.sample_time_s * 1000.0
+        grid = [round(t0 + k * ts_ms) for k in range(n)]
+        lo, hi = min(reports.attitude), max(reports.attitude)
+        spanned = [t for t in grid if lo <= t <= hi]
+        hits = sum(t in reports.attitude for t in spanned)
+        return bool(spanned) and 2 * hits > len(spanned)
+
+    def _recover_grid_reports(self, q, reports: _Reports, t0, flown: int, stats) -> None:
+        """Lockstep, reports on the sample instants: ask again for the ATTITUDE of each instant
+        whose report was lost (REQUEST_MESSAGE ATTITUDE, p2 = its time_boot_ms: sitl-mock's
+        extension on its test clock; PX4 and ArduPilot ignore p2 and send their current
+        ATTITUDE, stamped at another time, so nothing is put on an instant it was not
+        reported at)."""
+        if t0 is None or flown <= 0 or not self._on_grid(reports, t0, flown):
+            return
+        ts_ms = self.sample_time_s * 1000.0
+
+        def wanted():
+            grid = (round(t0 + k * ts_ms) for k in range(flown))
+            return [(MSG_ATTITUDE, t) for t in grid if t not in reports.attitude]
+
+        self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), stats)
+        self._drain_reports(q, reports)
 
     def _judge_real_record(self, commands, reports, t0, t0_unc, flown, reasons, stats):
         n = len(commands)
@@ -388,7 +494,8 @@ class RealStream:
             t, h = reports.arrays()
             interval = self.attitude_interval_ms or ts_ms / 2
             max_gap = min(ts_ms, 3.0 * interval)
-            a = align_reports(t, h, t0, ts_ms, n, max_gap, t0_unc)
+            on_grid = self._on_grid(reports, t0, flown)
+            a = align_reports(t, h, t0, ts_ms, n, max_gap, t0_unc, interpolate=not on_grid)
             stats.update(a.stats())
             stats["alignment_t0_uncertainty_ms"] = t0_unc
             stats["vehicle_t0_ms"] = t0
@@ -403,7 +510,12 @@ class RealStream:
                 first = int(np.flatnonzero(np.isnan(heading[:flown]))[0])
                 reasons.append(
                     f"{missing} of {n} samples not reported by the vehicle (first at sample "
-                    f"{first}; gaps over {max_gap:.0f} ms are not interpolated)"
+                    f"{first}; "
+                    + (
+                        "lockstep: only the report at a sample instant is that sample)"
+                        if on_grid
+                        else f"gaps over {max_gap:.0f} ms are not interpolated)"
+                    )
                 )
             # how far the vehicle strayed from the hover point during the trial
             end_ms = t0 + n * ts_ms
