@@ -73,7 +73,10 @@ class Status:
         self.phase_name = ""
         self.phase_started = self.started
         self.trial_started: float | None = None
-        self.durations: list[float] = []
+        # wall time of the trials flown so far, as a total and a count: the ETA's mean in O(1)
+        # memory and time however long the campaign (a soak flies 1000 trials)
+        self.timed_trials = 0
+        self.timed_s = 0.0
         self.last: dict = {}
         self._line_len = 0
         self._last_plain = -math.inf
@@ -137,7 +140,8 @@ class Status:
     def trial_done(self, result) -> None:
         now = _clock()
         if self.trial_started is not None:
-            self.durations.append(now - self.trial_started)
+            self.timed_trials += 1
+            self.timed_s += now - self.trial_started
             self.trial_started = None
         if result.valid:
             self.learned += 1
@@ -167,9 +171,9 @@ class Status:
 
     # --- derived ---------------------------------------------------------------------------
     def eta_s(self) -> float | None:
-        if not self.durations or self.target is None:
+        if not self.timed_trials or self.target is None:
             return None
-        mean = sum(self.durations) / len(self.durations)
+        mean = self.timed_s / self.timed_trials
         left = max(0, self.target - self.learned) * mean
         if self.trial_started is not None:
             left -= min(mean, _clock() - self.trial_started)
