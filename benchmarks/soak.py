@@ -1,0 +1,468 @@
+"""Soak: N lockstep trials in one campaign, and whether memory or per-trial time grows.
+
+    nice -n 10 python benchmarks/soak.py [--trials 1000] [--backend pymavlink|mavsdk]
+        [--mission M] [--set key=value ...] [--mock-arg=ARG ...] [--interval-s 0.2] [--keep DIR]
+    nice -n 10 python benchmarks/soak.py --twice --trials 50 [--set vehicle.transport=stream]
+
+One ``gcs-ilc fly MISSION --connect ... --trials N`` against a ``sitl-mock --lockstep`` this
+script starts itself on 127.0.0.1 (benchmarks/mockproc.py; the arguments campaign.py uses).
+While it flies, /proc is sampled every ``--interval-s``: the resident memory (VmRSS) of gcs-ilc
+and of the mock, gcs-ilc's open file descriptors and threads, and both processes' CPU time.
+Each ``trial`` event of ``--events`` closes a trial; per trial the script keeps the wall time
+since the previous one, both CPU times spent in it, the largest RSS sampled in it, and the bytes
+its own files and the rewritten top-level files (state.npz, run.json) take in the run folder.
+
+Printed and stored in benchmarks/results/soak-BACKEND.json: per-decile medians and the
+Theil-Sen slopes (robust to the load spikes of a shared machine) per 100 trials, fitted after
+the first decile (imports and first allocations done), with a verdict against the thresholds
+below. The default mission is tests/data/short.yaml (61 samples of 0.1 s, 200 rest samples),
+flown with ``ilc.compensator=none`` so that the law does not gain a Δ term per convergence
+(which is learning, not a leak); upload transport as written in the mission.
+
+``--twice`` is the determinism half of the soak: the campaign flown twice in lockstep with a
+busy loop on the other core, samples (every array of every trial) compared byte for byte,
+decisions for equality (results: benchmarks/results/soak-twice-BACKEND.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from benchmarks.mockproc import start_mock  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+MISSION = ROOT / "tests" / "data" / "short.yaml"
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+#: Verdict: no growth when, fitted over trials past the first decile, gcs-ilc's RSS grows by less
+#: than this per 100 trials (0.5 MiB over 1000 trials: below any list kept per trial of even
+#: one float array of 61 samples, 0.5 kB) ...
+RSS_KB_PER_100_MAX = 50.0
+#: ... and its CPU time and the wall time per trial grow by less than this fraction of their
+#: median per 100 trials (10 % over 1000 trials)
+TIME_FRAC_PER_100_MAX = 0.01
+
+
+def _status(pid: int) -> dict:
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "Threads"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
+
+
+def _fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def _size(p: Path) -> int:
+    try:
+        return p.stat().st_size
+    except OSError:
+        return 0
+
+
+def sample(gcs_pid: int, mock_pid: int) -> dict | None:
+    try:
+        g, m = _status(gcs_pid), _status(mock_pid)
+        return dict(
+            t=time.monotonic(),
+            rss_kb=g["VmRSS"],
+            threads=g["Threads"],
+            fds=_fds(gcs_pid),
+            cpu_s=_cpu_s(gcs_pid),
+            mock_rss_kb=m["VmRSS"],
+            mock_cpu_s=_cpu_s(mock_pid),
+        )
+    except (OSError, KeyError, ValueError, IndexError):
+        return None  # the process just ended
+
+
+def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True):
+    """A ``sitl-mock --lockstep`` on a free port, and the ``gcs-ilc fly`` command against it
+    (``learn_only``: with ``ilc.compensator=none``)."""
+    rate = "3000" if opts.backend == "pymavlink" else "1000"
+    mock, port = start_mock(
+        [
+            "--lockstep",
+            "--mission",
+            mission,
+            "--playback-rate-hz",
+            rate,
+            "--stats-file",
+            work / "mock-stats.json",
+            *(opts.mock_arg or []),
+        ]
+    )
+    url = f"udpout://127.0.0.1:{port}" if opts.backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
+    sets = ["vehicle.lockstep=true", *(["ilc.compensator=none"] * learn_only), *(opts.set or [])]
+    cmd = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(mission), "--connect", url]
+    cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
+    cmd += ["--quiet", *extra]
+    for s in sets:
+        cmd += ["--set", s]
+    return mock, cmd, sets
+
+
+def soak(opts) -> dict:
+    work = Path(tempfile.mkdtemp(prefix="gcs-ilc-soak-"))
+    out, events = work / "run", work / "events.jsonl"
+    mission = Path(opts.mission).resolve()
+    mock, cmd, sets = start(opts, mission, work, out, ["--events", str(events)])
+    load_before = os.getloadavg()
+    t0 = time.monotonic()
+    gcs = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    trials: list[dict] = []
+    window: list[dict] = []  # samples since the last trial ended
+    last = None  # the sample that closed the previous trial
+    pos = 0  # bytes of the events file read so far
+    while True:
+        running = gcs.poll() is None
+        s = sample(gcs.pid, mock.pid) if running else None
+        if s:
+            window.append(s)
+        if events.exists():
+            with open(events, "rb") as f:
+                f.seek(pos)
+                chunk = f.read()
+            done = chunk.rfind(b"\n") + 1
+            pos += done
+            for line in chunk[:done].splitlines():
+                ev = json.loads(line)
+                if ev["event"] != "trial":
+                    continue
+                now = window[-1] if window else last
+                if now is None:
+                    continue
+                k = int(ev["trial"])
+                stem = out / "trials" / f"{k:04d}"
+                own = sum(_size(stem.with_suffix(x)) for x in (".npz", ".json", ".tlog"))
+                top = sum(_size(out / x) for x in ("state.npz", "run.json", "mission.yaml"))
+                summary = json.loads(stem.with_suffix(".json").read_text())
+                prev_t = last["t"] if last else t0
+                prev_elapsed = trials[-1]["elapsed_s"] if trials else None
+                trials.append(
+                    dict(
+                        trial=k,
+                        valid=bool(ev["valid"]),
+                        elapsed_s=float(ev["elapsed_s"]),
+                        wall_s=None
+                        if prev_elapsed is None
+                        else round(float(ev["elapsed_s"]) - prev_elapsed, 4),
+                        duration_s=summary.get("duration_s"),
+                        sampled_wall_s=round(now["t"] - prev_t, 3),
+                        cpu_s=None if last is None else round(now["cpu_s"] - last["cpu_s"], 3),
+                        mock_cpu_s=None
+                        if last is None
+                        else round(now["mock_cpu_s"] - last["mock_cpu_s"], 3),
+                        rss_kb=max(w["rss_kb"] for w in window) if window else now["rss_kb"],
+                        mock_rss_kb=max(w["mock_rss_kb"] for w in window)
+                        if window
+                        else now["mock_rss_kb"],
+                        fds=max(w["fds"] for w in window) if window else now["fds"],
+                        threads=max(w["threads"] for w in window) if window else now["threads"],
+                        trial_bytes=own,
+                        state_npz_bytes=_size(out / "state.npz"),
+                        top_bytes=top,
+                    )
+                )
+                last, window = now, []
+        if not running:
+            break
+        time.sleep(opts.interval_s)
+    err = gcs.stderr.read().decode(errors="replace")
+    wall = time.monotonic() - t0
+    mock.terminate()
+    mock.wait(10)
+    folder = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) if out.exists() else 0
+    files = sum(1 for p in out.rglob("*") if p.is_file()) if out.exists() else 0
+    if opts.keep:
+        shutil.copytree(out, opts.keep, dirs_exist_ok=True)
+    shutil.rmtree(work, ignore_errors=True)
+    return dict(
+        command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
+        gcs_ilc_command=" ".join(["gcs-ilc", *cmd[3:]]).replace(str(work), "TMP"),
+        backend=opts.backend,
+        mission=str(mission.relative_to(ROOT)) if mission.is_relative_to(ROOT) else str(mission),
+        sets=sets,
+        trials_asked=opts.trials,
+        exit_code=gcs.returncode,
+        stderr_tail=err.strip()[-400:],
+        wall_s=round(wall, 1),
+        run_folder_bytes=folder,
+        run_folder_files=files,
+        machine=machine(),
+        load_before=[round(x, 2) for x in load_before],
+        load_after=[round(x, 2) for x in os.getloadavg()],
+        niceness=os.nice(0),
+        started_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(time.time() - wall)),
+        trials=trials,
+    )
+
+
+DECISIONS = (
+    "trial",
+    "iteration",
+    "valid",
+    "reason",
+    "error_norm",
+    "law_terms",
+    "converged",
+    "law_updated",
+    "notes",
+    "eq6",
+)
+
+
+def twice(opts) -> dict:
+    """``--twice``: the same campaign (the mission's own compensator: its law updates and guard
+    decisions are compared too) flown twice in lockstep, a busy loop keeping the other core
+    busy, each against its own fresh mock; every trial's arrays compared byte for byte,
+    its decisions (DECISIONS of the trial's JSON) for equality, and state.npz byte for byte."""
+    work = Path(tempfile.mkdtemp(prefix="gcs-ilc-twice-"))
+    mission = Path(opts.mission).resolve()
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    runs, walls, codes = [work / "a", work / "b"], [], []
+    load_before = os.getloadavg()
+    try:
+        for out in runs:
+            mock, cmd, sets = start(opts, mission, work, out, learn_only=False)
+            t0 = time.monotonic()
+            done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+            walls.append(round(time.monotonic() - t0, 1))
+            codes.append(done.returncode)
+            mock.terminate()
+            mock.wait(10)
+    finally:
+        busy.kill()
+        busy.wait()
+    a, b = runs
+    names = sorted(p.name for p in (a / "trials").glob("*.npz"))
+    differ, decisions, worst = [], [], 0.0
+    for name in names:
+        with np.load(a / "trials" / name) as za, np.load(b / "trials" / name) as zb:
+            for k in za.files:
+                if k not in zb.files or za[k].tobytes() != zb[k].tobytes():
+                    differ.append(f"{name}:{k}")
+                    if k in zb.files and za[k].shape == zb[k].shape:
+                        worst = max(worst, float(np.max(np.abs(za[k] - zb[k]))))
+        ja = json.loads((a / "trials" / name).with_suffix(".json").read_text())
+        jb = json.loads((b / "trials" / name).with_suffix(".json").read_text())
+        if {k: ja.get(k) for k in DECISIONS} != {k: jb.get(k) for k in DECISIONS}:
+            decisions.append(name)
+    state_same = False
+    if (a / "state.npz").exists() and (b / "state.npz").exists():
+        with np.load(a / "state.npz") as sa, np.load(b / "state.npz") as sb:
+            state_same = sa.files == sb.files and all(
+                sa[k].tobytes() == sb[k].tobytes() for k in sa.files
+            )
+    res = dict(
+        command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
+        backend=opts.backend,
+        mission=str(mission.relative_to(ROOT)) if mission.is_relative_to(ROOT) else str(mission),
+        sets=sets,
+        exit_codes=codes,
+        wall_s=walls,
+        trials_compared=len(names),
+        same_trial_files=names == sorted(p.name for p in (b / "trials").glob("*.npz")),
+        arrays_differing=differ[:20],
+        n_arrays_differing=len(differ),
+        max_abs_difference=worst,
+        trials_with_different_decisions=decisions[:20],
+        state_npz_identical=state_same,
+        machine=machine(),
+        load_before=[round(x, 2) for x in load_before],
+        load_after=[round(x, 2) for x in os.getloadavg()],
+        niceness=os.nice(0),
+    )
+    res["identical"] = bool(
+        names and res["same_trial_files"] and not differ and not decisions and state_same
+    )
+    shutil.rmtree(work, ignore_errors=True)
+    return res
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+        kb = int(Path("/proc/meminfo").read_text().split()[1])
+        mem = f"{kb / 2**20:.0f} GiB"
+    except (OSError, ValueError, IndexError):
+        mem = "? GiB"
+    return f"{cpu}, {os.cpu_count()} cores, {mem}, Python {platform.python_version()}"
+
+
+def theil_sen(x, y) -> float:
+    """Median of the pairwise slopes (scipy's Theil-Sen): one load spike does not tilt it."""
+    from scipy.stats import theilslopes
+
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(y)
+    if ok.sum() < 3:
+        return float("nan")
+    return float(theilslopes(y[ok], x[ok])[0])
+
+
+def analyse(res: dict) -> dict:
+    rows = [r for r in res["trials"] if r["wall_s"] is not None and r["cpu_s"] is not None]
+    n = len(rows)
+    keys = ("wall_s", "cpu_s", "mock_cpu_s", "rss_kb", "mock_rss_kb", "fds", "threads")
+    deciles = []
+    for d in range(10):
+        part = rows[d * n // 10 : (d + 1) * n // 10]
+        if part:
+            med = {k: float(np.median([r[k] for r in part])) for k in keys}
+            deciles.append(
+                dict(
+                    first=part[0]["trial"],
+                    last=part[-1]["trial"],
+                    **med,
+                    trial_bytes=max(r["trial_bytes"] for r in part),
+                    state_npz_bytes=part[-1]["state_npz_bytes"],
+                )
+            )
+    fit = rows[n // 10 :]
+    x = [r["trial"] for r in fit]
+    slopes = {k: 100 * theil_sen(x, [r[k] for r in fit]) for k in keys}
+    slopes["trial_bytes"] = 100 * theil_sen(x, [r["trial_bytes"] for r in fit])
+    slopes["state_npz_bytes"] = 100 * theil_sen(x, [r["state_npz_bytes"] for r in fit])
+    med = {k: float(np.median([r[k] for r in fit])) if fit else float("nan") for k in keys}
+    checks = {
+        "rss_kb": slopes["rss_kb"] < RSS_KB_PER_100_MAX,
+        "mock_rss_kb": slopes["mock_rss_kb"] < RSS_KB_PER_100_MAX,
+        "cpu_s": slopes["cpu_s"] < TIME_FRAC_PER_100_MAX * med["cpu_s"],
+        "wall_s": slopes["wall_s"] < TIME_FRAC_PER_100_MAX * med["wall_s"],
+        "fds": slopes["fds"] <= 0.0,
+        "threads": slopes["threads"] <= 0.0,
+    }
+    done = len(res["trials"])
+    flat = all(checks.values())
+    verdict = (
+        f"{'no growth' if flat else 'GROWS: ' + ', '.join(k for k, v in checks.items() if not v)}"
+        + (
+            ""
+            if res["exit_code"] == 0
+            else f"; stopped after {done} trials (exit {res['exit_code']})"
+        )
+    )
+    return dict(
+        deciles=deciles,
+        slopes_per_100=slopes,
+        fit_medians=med,
+        checks=checks,
+        verdict=verdict,
+        trials_done=done,
+    )
+
+
+def table(res: dict, a: dict) -> str:
+    out = [
+        "| trials | wall / trial | gcs-ilc CPU / trial | mock CPU / trial | gcs-ilc RSS | "
+        "mock RSS | fds | threads | bytes of the trial's files | state.npz |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for d in a["deciles"]:
+        out.append(
+            f"| {d['first']}-{d['last']} | {d['wall_s'] * 1e3:.0f} ms | {d['cpu_s'] * 1e3:.0f} ms"
+            f" | {d['mock_cpu_s'] * 1e3:.0f} ms | {d['rss_kb'] / 1024:.1f} MiB | "
+            f"{d['mock_rss_kb'] / 1024:.1f} MiB | {d['fds']:.0f} | {d['threads']:.0f} | "
+            f"{d['trial_bytes']} | {d['state_npz_bytes']} |"
+        )
+    s, m = a["slopes_per_100"], a["fit_medians"]
+    out += [
+        "",
+        "Theil-Sen slopes per 100 trials (past the first decile): "
+        f"gcs-ilc RSS {s['rss_kb']:+.1f} kB, mock RSS {s['mock_rss_kb']:+.1f} kB, "
+        f"wall / trial {s['wall_s'] * 1e3:+.2f} ms ({100 * s['wall_s'] / m['wall_s']:+.2f} %), "
+        f"gcs-ilc CPU / trial {s['cpu_s'] * 1e3:+.2f} ms "
+        f"({100 * s['cpu_s'] / m['cpu_s']:+.2f} %), fds {s['fds']:+.2f}, threads "
+        f"{s['threads']:+.2f}, state.npz {s['state_npz_bytes']:+.0f} B, "
+        f"a trial's files {s['trial_bytes']:+.0f} B.",
+        f"Thresholds: RSS < {RSS_KB_PER_100_MAX:g} kB, time < "
+        f"{100 * TIME_FRAC_PER_100_MAX:g} % of the median, fds and threads <= 0. "
+        f"Verdict: **{a['verdict']}** ({a['trials_done']} trials, {res['wall_s']:.0f} s, "
+        f"run folder {res['run_folder_bytes'] / 1e6:.1f} MB in {res['run_folder_files']} files).",
+    ]
+    return "\n".join(out)
+
+
+def stored(res: dict, a: dict) -> str:
+    """The results file: everything indented but the per-trial rows, kept as one line per
+    column (``trials.COLUMN[i]`` is trial ``trials.trial[i]``)."""
+    head = {k: v for k, v in res.items() if k != "trials"} | {"analysis": a}
+    rows = res["trials"]
+    cols = {k: [r[k] for r in rows] for k in (rows[0] if rows else {})}
+    body = ",\n".join(f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in cols.items())
+    return json.dumps(head, indent=1)[:-2] + ',\n "trials": {\n' + body + "\n }\n}\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=1000)
+    ap.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    ap.add_argument("--mission", default=str(MISSION))
+    ap.add_argument("--set", action="append", help="passed to gcs-ilc fly (repeatable)")
+    ap.add_argument(
+        "--mock-arg", action="append", help="passed to sitl-mock (repeatable; --mock-arg=--x)"
+    )
+    ap.add_argument("--interval-s", type=float, default=0.2, help="/proc sampling period")
+    ap.add_argument("--keep", help="copy the run folder here")
+    ap.add_argument("--tag", default="", help="results file soak-BACKEND[-TAG].json")
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument(
+        "--twice",
+        action="store_true",
+        help="determinism: fly the campaign twice with the other core busy and compare",
+    )
+    opts = ap.parse_args(argv)
+    opts.argv = sys.argv[1:] if argv is None else list(argv)
+    if opts.twice:
+        res = twice(opts)
+        print(json.dumps(res, indent=1))
+        if not opts.no_write:
+            RESULTS.mkdir(parents=True, exist_ok=True)
+            name = f"soak-twice-{opts.backend}{'-' + opts.tag if opts.tag else ''}.json"
+            (RESULTS / name).write_text(json.dumps(res, indent=1) + "\n")
+            print(f"wrote {RESULTS / name}")
+        return 0 if res["identical"] else 1
+    res = soak(opts)
+    a = analyse(res)
+    print(
+        f"{res['command']}\nstarted {res['started_utc']}, {res['machine']}, nice "
+        f"{res['niceness']}, load {res['load_before']} before, {res['load_after']} after\n"
+    )
+    print(table(res, a))
+    if res["exit_code"] != 0:
+        print(f"\ngcs-ilc exit {res['exit_code']}: {res['stderr_tail']}")
+    if not opts.no_write:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        name = f"soak-{opts.backend}{'-' + opts.tag if opts.tag else ''}.json"
+        (RESULTS / name).write_text(stored(res, a))
+        print(f"\nwrote {RESULTS / name}")
+    return 0 if res["exit_code"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
