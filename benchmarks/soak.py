@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -257,6 +258,7 @@ def twice(opts) -> dict:
     a, b = runs
     names = sorted(p.name for p in (a / "trials").glob("*.npz"))
     differ, decisions, worst = [], [], 0.0
+    flown = Counter()  # what the compared campaign decided (run a)
     for name in names:
         with np.load(a / "trials" / name) as za, np.load(b / "trials" / name) as zb:
             for k in za.files:
@@ -266,6 +268,7 @@ def twice(opts) -> dict:
                         worst = max(worst, float(np.max(np.abs(za[k] - zb[k]))))
         ja = json.loads((a / "trials" / name).with_suffix(".json").read_text())
         jb = json.loads((b / "trials" / name).with_suffix(".json").read_text())
+        flown.update(k for k in ("valid", "law_updated", "converged") if ja.get(k))
         if {k: ja.get(k) for k in DECISIONS} != {k: jb.get(k) for k in DECISIONS}:
             decisions.append(name)
     state_same = False
@@ -282,6 +285,9 @@ def twice(opts) -> dict:
         exit_codes=codes,
         wall_s=walls,
         trials_compared=len(names),
+        trials_valid_law_updated_converged=[
+            flown[k] for k in ("valid", "law_updated", "converged")
+        ],
         same_trial_files=names == sorted(p.name for p in (b / "trials").glob("*.npz")),
         arrays_differing=differ[:20],
         n_arrays_differing=len(differ),
@@ -380,7 +386,7 @@ def analyse(res: dict) -> dict:
 def table(res: dict, a: dict) -> str:
     out = [
         "| trials | wall / trial | gcs-ilc CPU / trial | mock CPU / trial | gcs-ilc RSS | "
-        "mock RSS | fds | threads | bytes of the trial's files | state.npz |",
+        "mock RSS | fds | threads | a trial's files (max) | state.npz (last) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in a["deciles"]:
