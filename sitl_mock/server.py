@@ -332,8 +332,9 @@ class Server:
                         self.stats["realtime_resyncs"] += 1
                         next_step = now + period
             self._flush(now)
-            if trace_file is not None and self._trace_lines:
-                trace_file.writelines(self._trace_lines)
+            if self._trace_lines:  # written with --trace-file, else dropped: never kept
+                if trace_file is not None:
+                    trace_file.writelines(self._trace_lines)
                 self._trace_lines.clear()
             deadline = v.next_wall_deadline()
             if real:
