@@ -134,6 +134,7 @@ def learning_law(mission: Mission, d: Design) -> LearningLaw:
         Q=d.Q,
         L=d.L,
         Delta=d.Delta,
+        model=d.model,
         sigma=ilc.sigma,
         convergence=convergence,
         plateau_tolerance=ilc.plateau_tolerance,

@@ -16,6 +16,9 @@ A guard (on by default) keeps what eq. (19) promises, that no update leaves the 
 - when a newly converged error is not below the last element of E, that element's term is
   withdrawn and no further terms are added (a law whose Ω exceeds 1 somewhere the error lives
   can make every update worse: seen with a causal Q and a one-step-lead inverse).
+- before a term is added, its noise is judged (:func:`noise_term_gain`): from the mean and the
+  spread of the trials that converged, the gain of least expected next error, so that a term
+  built from noisy trials does not write their noise into every later command.
 
 Safety bounds are met inside the law, before a command flies. Eq. (2)'s update is projected onto
 them (projected ILC: the state holds what flies). A new Δ term is never cut sample by sample (a
@@ -59,6 +62,7 @@ class LearningLaw:
     min_term_gain: float = 1.0 / 16.0
     skip_samples: int = 0  # leading samples no command can change (the model's delay): not learned
     average_trials: int = 1  # Δ{e} from the mean error of this many trials under the same law
+    model: Filter | None = None  # P̂: a term's predicted effect on the error is -P̂{Δ{e}}
 
     def __post_init__(self):
         if self.convergence not in CONVERGENCE_RULES:
@@ -335,7 +339,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
 
     # 2. Convergence (eq. (6), or a noise-robust rule).
     same_law = [n for n, t in zip(state.norms, state.law_terms, strict=True) if t == terms_now]
-    recent = (state.recent_errors + (e_j.copy(),))[-max(2, law.average_trials) :]
+    recent = (state.recent_errors + (e_j.copy(),))[-_recent_window(law) :]
     if law.convergence == "paper":
         converged = eq6
     elif law.convergence == "plateau":
@@ -377,7 +381,14 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         else:
             term = law.Delta.apply(_learnable(law, e_final))
             g = largest_term_gain(s_free, term, *bounds)
-            if g < law.min_term_gain:
+            g_noise = 1.0
+            if law.guard:
+                g_noise, why = noise_term_gain(law, recent, k)
+                if g_noise < 1.0:
+                    notes.append(why)
+            if g_noise < law.min_term_gain:
+                frozen = True  # the bias left is within the noise: no later term can remove it
+            elif g < law.min_term_gain:
                 frozen = True
                 notes.append(
                     "safety: the new term breaks the bounds even at gain "
@@ -386,6 +397,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             else:
                 if g < 1.0:
                     notes.append(f"safety: new term shrunk to gain {g:.4g} to stay within bounds")
+                g = min(g, g_noise)
                 final_errors = final_errors + (e_final,)
                 gains = gains + (g,)
                 compensation = compensation + g * term
@@ -413,6 +425,66 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         noise_std_est=noise_std_estimate(law, recent) if law_changed else state.noise_std_est,
     )
     return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
+
+
+def _recent_window(law: LearningLaw) -> int:
+    """How many of the last errors under one law are kept: two for the noise estimate, K for
+    the average, and the trials that decide convergence (plateau: plateau_trials + 1;
+    averaged: 2K), from whose spread a new term's noise is judged."""
+    k = max(1, int(law.average_trials))
+    decide = 2 * k if law.convergence == "averaged" else law.plateau_trials + 1
+    return max(2, k, decide)
+
+
+def noise_term_gain(law: LearningLaw, errors, k: int) -> tuple[float, str]:
+    """The gain of a new Δ term built from the mean of the last ``k`` of ``errors`` (trials
+    under one converged law, oldest first) that minimises the expected next error, and a note.
+
+    Each error is e_i = b + ν_i: a bias b the learning has converged to and a zero-mean noise
+    ν_i (the measurement's, and what the learning made of earlier trials' noise). Adding
+    g Δ{ē_k} changes the next error by -g T{ē_k}, T = P̂Δ (the raw error when P̂ is not given:
+    an exact inverse cancels what it is built from), so with ν_new independent of the term,
+    E||e_new||² = ||b - g T b||² + E||ν||² + g² E||T ν||² / k, least at
+    g* = <b, T b> / (||T b||² + E||T ν||² / k). b and E||T ν||² are estimated from the M
+    errors' mean and spread (unbiased: E||T ē_M||² = ||T b||² + E||T ν||² / M). A term from one
+    noisy trial whose bias is at the noise level would otherwise write that trial's noise into
+    every later command: design 2 (Δ = L) then leaves sqrt(2) times the noise. g* is rounded in
+    log2 to a power of two (1, 1/2, 1/4, ...), so that a spread far below the bias (a noise-free
+    vehicle: float32 rounding) keeps the term whole and near-equal estimates decide alike."""
+    errs = [np.asarray(e, dtype=float) for e in errors]
+    m = len(errs)
+    if m < 2:
+        return 1.0, ""
+
+    def T(x):
+        x = _learnable(law, x)
+        return law.model.apply(law.Delta.apply(x)) if law.model is not None else x
+
+    mean = np.mean(errs, axis=0)
+    Tm = T(mean)
+    dev = [e - mean for e in errs]
+    Tdev = [T(d) for d in dev]
+    var_T = sum(float(np.dot(t, t)) for t in Tdev) / (m - 1)  # E||T ν||²
+    cross = sum(float(np.dot(_learnable(law, d), t)) for d, t in zip(dev, Tdev, strict=True)) / (
+        m - 1
+    )  # E<ν, T ν>
+    b_Tb = float(np.dot(_learnable(law, mean), Tm)) - cross / m
+    Tb2 = float(np.dot(Tm, Tm)) - var_T / m
+    denom = max(Tb2, 0.0) + var_T / max(int(k), 1)
+    if denom <= 0.0:
+        return 1.0, ""
+    g_star = max(b_Tb, 0.0) / denom
+    if g_star <= 0.0:
+        g = 0.0
+    else:
+        g = float(min(1.0, 2.0 ** np.round(np.log2(g_star))))
+    if g >= 1.0:
+        return 1.0, ""
+    ratio = max(Tb2, 0.0) / max(var_T / max(int(k), 1), 1e-300)
+    head = f"noise: the term's noise against the error it removes (bias/noise energy {ratio:.3g})"
+    if g < law.min_term_gain:
+        return g, f"{head}: term not added, law frozen"
+    return g, f"{head}: term added at gain {g:g}"
 
 
 def _learnable(law: LearningLaw, e: np.ndarray) -> np.ndarray:

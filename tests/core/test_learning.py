@@ -344,3 +344,81 @@ def test_learn_is_pure(P, Q_zp, L, e0):
     np.testing.assert_array_equal(e, e0)
     np.testing.assert_array_equal(a.state.s, b.state.s)
     assert state.norms == () and a.state.norms == (pytest.approx(np.linalg.norm(e0)),)
+
+
+# --- a new term's noise (never worse than traditional ILC under fresh noise) ---------------
+def _biased_trials(bias_energy, noise_std, m=3, n=20000, seed=3):
+    """m errors b + ν_i with ||b||² = bias_energy and white ν_i of std noise_std."""
+    rng = np.random.default_rng(seed)
+    b = rng.standard_normal(n)
+    b *= np.sqrt(bias_energy) / np.linalg.norm(b)
+    return [b + noise_std * rng.standard_normal(n) for _ in range(m)]
+
+
+@pytest.mark.parametrize(
+    ("bias_energy", "k", "expected"),
+    [
+        (20000.0, 1, 0.5),  # ||b||² = E||ν||²: g* = 1/2
+        (40000.0, 1, 0.5),  # g* = 2/3 -> 1/2 (log2 rounding)
+        (40000.0, 2, 1.0),  # the mean of 2 trials halves the term's noise: g* = 4/5 -> 1
+        (2000.0, 1, 0.125),  # g* = 1/11 -> 2^-3
+        (0.0, 1, None),  # no bias: the term would be noise only (below 1/16: not added)
+        (2.0e9, 1, 1.0),  # bias far above the noise
+    ],
+)
+def test_noise_term_gain_is_the_least_expected_error_gain(bias_energy, k, expected, Q_zp, L):
+    """E||e_new||² = ||b - g b||² + E||ν||² + g² E||ν||² / k (T = identity: an exact inverse
+    cancels what it is built from) is least at g* = ||b||² / (||b||² + E||ν||² / k), estimated
+    from three trials' mean and spread and rounded in log2."""
+    from gcs_ilc.core.learning import noise_term_gain
+
+    law = LearningLaw(Q_zp, L, L)
+    g, note = noise_term_gain(law, _biased_trials(bias_energy, 1.0), k)
+    if expected is None:
+        assert g < law.min_term_gain and "term not added" in note
+    else:
+        assert g == expected
+    assert (note == "") is (g == 1.0)
+
+
+def test_noise_term_gain_keeps_a_noise_free_term_whole(Q_zp, L, e0):
+    """Trials that differ by float32 rounding only (a noise-free vehicle): gain exactly 1."""
+    from gcs_ilc.core.learning import noise_term_gain
+
+    trials = [e0.astype(np.float32).astype(float), e0, e0 + 1e-7]
+    assert noise_term_gain(LearningLaw(Q_zp, L, L), trials, 1) == (1.0, "")
+
+
+def test_plateau_design2_under_fresh_noise_ends_no_worse_than_traditional(
+    P, Q_zp, L, e0, monkeypatch
+):
+    """A reference the learning tracks to well below the noise (e_0 / 1000: the bias Q leaves
+    is 0.002 deg against 0.1 deg noise), fresh noise, the plateau rule, design 2 (Δ = L).
+    As before (a term always added whole), it is written from one trial and carries that trial's
+    noise into every later command: the campaign ends at 8.3 against traditional ILC's 4.1
+    (1.6x over the last 8 trials, rms; 10 of seeds 1-20 ended above traditional ILC). Judged
+    for its noise, the term is not added and the campaign is traditional ILC's, trial for
+    trial (2 of the 20 seeds still end above it, by chance estimates; not this one)."""
+    from gcs_ilc.core import learning
+
+    e_ref = 1e-3 * e0
+    rng_seed = 7
+
+    def noise(j):
+        return 0.1 * np.random.default_rng([rng_seed, j]).standard_normal(e0.size)
+
+    trad, _ = _run(LearningLaw(Q_zp, L, None, convergence="plateau"), P, e_ref, 20, noise)
+    law = LearningLaw(Q_zp, L, L, convergence="plateau")
+    d2, ups = _run(law, P, e_ref, 20, noise)
+    monkeypatch.setattr(learning, "noise_term_gain", lambda *a: (1.0, ""))
+    unjudged, _ = _run(law, P, e_ref, 20, noise)
+    tail = slice(-8, None)
+    rms = {
+        k: np.sqrt(np.mean(np.square(s.norms[tail])))
+        for k, s in (("trad", trad), ("d2", d2), ("unjudged", unjudged))
+    }
+    assert unjudged.n_terms >= 1 and rms["unjudged"] > 1.5 * rms["trad"]
+    assert unjudged.norms[-1] > 2.0 * trad.norms[-1]
+    assert d2.n_terms == 0 and d2.frozen
+    assert any("term not added" in n for _, _, u in ups for n in u.notes)
+    assert d2.norms == trad.norms
