@@ -427,6 +427,11 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
 
 
+RESOLUTION_SPREADS = 3.0
+"""Trials whose spread (rms of ||e_i - mean||) is within this many norm resolutions differ by
+rounding only (a noise-free vehicle; noise of 0.02 deg spreads them 10^4 times more)."""
+
+
 def _recent_window(law: LearningLaw) -> int:
     """How many of the last errors under one law are kept: two for the noise estimate, K for
     the average, and the trials that decide convergence (plateau: plateau_trials + 1;
@@ -449,8 +454,10 @@ def noise_term_gain(law: LearningLaw, errors, k: int) -> tuple[float, str]:
     errors' mean and spread (unbiased: E||T ē_M||² = ||T b||² + E||T ν||² / M). A term from one
     noisy trial whose bias is at the noise level would otherwise write that trial's noise into
     every later command: design 2 (Δ = L) then leaves sqrt(2) times the noise. g* is rounded in
-    log2 to a power of two (1, 1/2, 1/4, ...), so that a spread far below the bias (a noise-free
-    vehicle: float32 rounding) keeps the term whole and near-equal estimates decide alike."""
+    log2 to a power of two (1, 1/2, 1/4, ...), so that a spread far below the bias keeps the
+    term whole and near-equal estimates decide alike. A spread within RESOLUTION_SPREADS x the
+    law's ``norm_resolution`` is the float32 rounding of a noise-free vehicle, not noise: gain 1
+    (the default mission's later terms are built from errors at that level)."""
     errs = [np.asarray(e, dtype=float) for e in errors]
     m = len(errs)
     if m < 2:
@@ -461,8 +468,11 @@ def noise_term_gain(law: LearningLaw, errors, k: int) -> tuple[float, str]:
         return law.model.apply(law.Delta.apply(x)) if law.model is not None else x
 
     mean = np.mean(errs, axis=0)
-    Tm = T(mean)
     dev = [e - mean for e in errs]
+    spread = np.sqrt(sum(float(np.dot(d, d)) for d in dev) / (m - 1))
+    if spread <= RESOLUTION_SPREADS * law.norm_resolution:
+        return 1.0, ""  # the trials differ by the measurement's rounding only: no noise to judge
+    Tm = T(mean)
     Tdev = [T(d) for d in dev]
     var_T = sum(float(np.dot(t, t)) for t in Tdev) / (m - 1)  # E||T ν||²
     cross = sum(float(np.dot(_learnable(law, d), t)) for d, t in zip(dev, Tdev, strict=True)) / (

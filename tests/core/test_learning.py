@@ -422,3 +422,19 @@ def test_plateau_design2_under_fresh_noise_ends_no_worse_than_traditional(
     assert d2.n_terms == 0 and d2.frozen
     assert any("term not added" in n for _, _, u in ups for n in u.notes)
     assert d2.norms == trad.norms
+
+
+def test_a_spread_within_the_measurement_resolution_is_not_noise(Q_zp, L):
+    """Errors at the float32 rounding level (the default mission's second and third terms):
+    their spread is as large as their bias, which as noise would halve the term; within
+    3 x the norm resolution it is rounding, and the term stays whole."""
+    from dataclasses import replace
+
+    from gcs_ilc.core.learning import noise_term_gain
+
+    trials = _biased_trials(2e-10 * 20000, 1e-5, n=20000)  # ||b||² = E||ν||² = 2e-6
+    law = LearningLaw(Q_zp, L, L)
+    assert noise_term_gain(law, trials, 1)[0] == 0.5
+    spread = np.sqrt(2e-6)  # rms of ||e_i - mean|| for three such trials ~ ||ν||
+    assert noise_term_gain(replace(law, norm_resolution=spread), trials, 1) == (1.0, "")
+    assert noise_term_gain(replace(law, norm_resolution=spread / 10), trials, 1)[0] == 0.5
