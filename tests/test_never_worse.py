@@ -121,3 +121,64 @@ def test_two_runs_decide_alike(tmp_path):
     assert [(t.converged, t.law_updated, t.notes) for t in a] == [
         (t.converged, t.law_updated, t.notes) for t in b
     ]
+
+
+def _final_norm(tmp_path, name, *sets):
+    args = ["simulate", "missions/default.yaml", "--out", str(tmp_path / name), "--quiet"]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 0
+    return [t.error_norm for t in RunFolder.open(tmp_path / name).trials()]
+
+
+FRESH_002 = [
+    "sitl.noise_std_deg=0.02",
+    "sitl.noise_frozen=false",
+    "sitl.seed=15",
+    "ilc.trials=20",
+    "ilc.convergence=plateau",
+]
+
+
+def test_plateau_design2_no_longer_ends_above_traditional_ilc(tmp_path, monkeypatch):
+    """docs/noise-floor.md's one 0.02-deg plateau seed where design 2 ended above traditional
+    ILC (default mission, seed 15: 10.30 x the noise floor against 9.19): its second term was
+    built from one trial whose error was noise only (the first term had removed the bias).
+    Judged for its noise, that term goes in at a lower gain and design 2 ends at 8.75."""
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    monkeypatch.chdir(root)
+    floor = 0.02 * np.sqrt(251)
+    trad = _final_norm(tmp_path, "trad", *FRESH_002, "ilc.compensator=none")
+    d2 = _final_norm(tmp_path, "d2", *FRESH_002)
+    assert trad[-1] / floor == pytest.approx(9.19, abs=0.01)
+    assert d2[-1] / floor == pytest.approx(8.75, abs=0.01)
+
+
+def test_traditional_ilc_under_noise_robust_keeps_the_zero_edge_rules_bias():
+    """Why traditional ILC ends at 17.3 x the 0.02-deg noise floor under noise_robust and at
+    14.4 under plateau: the edge rule is chosen by noise gain (zero: 0.32, hold: 0.95), and
+    the zero rule's converged error on the default mission is 5.49 deg against hold's 4.71
+    (17.3 and 14.9 x 0.02 sqrt(251)); nothing removes that bias in traditional ILC. Noise does
+    not enter: these are the noise-free fixed points."""
+    from gcs_ilc.core import design
+    from gcs_ilc.laws import build_design, initial_error
+    from gcs_ilc.mission import load_mission
+
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    m = load_mission(root / "missions" / "default.yaml", ["ilc.compensator=none"])
+    d = build_design(m)
+    e0 = initial_error(m, d)
+    bias = {}
+    for edge in ("hold", "zero"):
+        Q = design.butterworth_q(0.6, 2, 0.1, True, edge)
+        bias[edge] = np.linalg.norm(
+            design.fixed_point_errors(d.model, d.model, Q, d.L, None, e0)[1]
+        )
+    assert bias["hold"] == pytest.approx(4.7148, abs=1e-4)
+    assert bias["zero"] == pytest.approx(5.4863, abs=1e-4)
+    robust = build_design(
+        load_mission(
+            root / "missions" / "default.yaml", ["ilc.compensator=none", "ilc.noise_robust=true"]
+        )
+    )
+    assert robust.Q.edge == "zero"
