@@ -16,9 +16,9 @@ A guard (on by default) keeps what eq. (19) promises, that no update leaves the 
 - when a newly converged error is not below the last element of E, that element's term is
   withdrawn and no further terms are added (a law whose Ω exceeds 1 somewhere the error lives
   can make every update worse: seen with a causal Q and a one-step-lead inverse).
-- before a term is added, its noise is judged (:func:`noise_term_gain`): from the mean and the
-  spread of the trials that converged, the gain of least expected next error, so that a term
-  built from noisy trials does not write their noise into every later command.
+- before a term built from one trial is added, its noise is judged (:func:`noise_term_gain`):
+  from the mean and the spread of the trials that converged, the gain of least expected next
+  error, so that the term does not write that trial's noise into every later command.
 
 Safety bounds are met inside the law, before a command flies. Eq. (2)'s update is projected onto
 them (projected ILC: the state holds what flies). A new Δ term is never cut sample by sample (a
@@ -382,7 +382,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             term = law.Delta.apply(_learnable(law, e_final))
             g = largest_term_gain(s_free, term, *bounds)
             g_noise = 1.0
-            if law.guard:
+            if law.guard and k == 1:  # a term from one trial (averaged terms: noise_robust)
                 g_noise, why = noise_term_gain(law, recent, k)
                 if g_noise < 1.0:
                     notes.append(why)
@@ -434,10 +434,10 @@ rounding only (a noise-free vehicle; noise of 0.02 deg spreads them 10^4 times m
 
 def _recent_window(law: LearningLaw) -> int:
     """How many of the last errors under one law are kept: two for the noise estimate, K for
-    the average, and the trials that decide convergence (plateau: plateau_trials + 1;
-    averaged: 2K), from whose spread a new term's noise is judged."""
+    the average, and under the plateau rule the plateau_trials + 1 that decided convergence,
+    from whose spread a new term's noise is judged."""
     k = max(1, int(law.average_trials))
-    decide = 2 * k if law.convergence == "averaged" else law.plateau_trials + 1
+    decide = law.plateau_trials + 1 if law.convergence == "plateau" else 0
     return max(2, k, decide)
 
 
