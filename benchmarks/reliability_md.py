@@ -167,6 +167,10 @@ def _soak(doc) -> list[str]:
         f"| gcs-ilc resident memory, maximum | {doc['rss_max_kb']} kB |",
         f"| run folder | {doc['run_folder_mb']} MB |",
         "",
+        "A 1000-trial soak that ran to its end, with per-decile memory and time of both "
+        "processes, the MAVSDK backend and a byte-for-byte determinism check, is in "
+        "BENCHMARKS.md, \"Soak: 1000 lockstep trials\" (`python benchmarks/soak.py`).",
+        "",
     ]
 
 
