@@ -169,7 +169,7 @@ def _soak(doc) -> list[str]:
         "",
         "A 1000-trial soak that ran to its end, with per-decile memory and time of both "
         "processes, the MAVSDK backend and a byte-for-byte determinism check, is in "
-        "BENCHMARKS.md, \"Soak: 1000 lockstep trials\" (`python benchmarks/soak.py`).",
+        'BENCHMARKS.md, "Soak: 1000 lockstep trials" (`python benchmarks/soak.py`).',
         "",
     ]
 
