@@ -76,6 +76,14 @@ class ArduPilot(Autopilot):
 
             self.script = PersonalityScript(self.cfg.lua_script, self)
 
+    def _on_ping(self, msg, now: float) -> None:
+        """ArduCopter answers no PING, broadcast or addressed to it: neither
+        GCS_MAVLINK_Copter::handle_message nor GCS_MAVLINK::handle_message has a PING case
+        (docs/autopilots.md). Only in lockstep, the mock's own test clock, is it answered as
+        PX4 answers it, so that a lockstep clock probe can be closed: a mock extension."""
+        if self.cfg.lockstep:
+            super()._on_ping(msg, now)
+
     def _script_due_us(self):
         if self.script is None or self.script.script.next_run_ms is None:
             return math.inf

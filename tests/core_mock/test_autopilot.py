@@ -277,3 +277,20 @@ def test_px4_attitude_stamps_lattice_in_lockstep_off_grid_in_real_time(lockstep)
         assert all(t % 4 == 0 for t in stamps) and 1000 in stamps
     else:
         assert not any(t % 100 == 0 for t in stamps)
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_ardupilot_answers_ping_only_in_lockstep_px4_always(lockstep):
+    """ArduCopter has no PING handler (docs/autopilots.md); the ardupilot personality answers
+    one only in lockstep, its test clock's extension. PX4 answers a broadcast PING."""
+    for name, answers in (("ardupilot", lockstep), ("px4", True)):
+        h = Harness(name)
+        h.cfg = MockConfig(autopilot=name, lockstep=lockstep)
+        h.ap = PERSONALITIES[name](h.cfg, h.out.append, 0.0)
+        h.out.clear()
+        h.send(GCS.ping_encode(1234, 7, 0, 0))
+        pings = [m for m in h.out if m.get_type() == "PING"]
+        if answers:
+            assert [(p.time_usec, p.seq, p.target_system) for p in pings] == [(1234, 7, 255)]
+        else:
+            assert pings == [], name
