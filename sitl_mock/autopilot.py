@@ -115,6 +115,17 @@ class _Upload:
 
 
 @dataclass
+class _Interval:
+    """Real time: the P(z) interval in progress since the last instant (_plant_instant)."""
+
+    dyn: object  # the HeadingDynamics it belongs to (a new one starts no hold)
+    held: HeldInterval | None  # the zero-order-hold system over it; None: no equivalent
+    saved: tuple  # P(z)'s state at its start, and the yaw input then (first-order rule)
+    yaw_deg: float  # the yaw input now
+    switches: list  # (fraction of the interval, yaw_deg) of each switch of the input
+
+
+@dataclass
 class _Stream:
     default_us: int | None  # None: off by default
     interval_us: int | None
@@ -183,7 +194,7 @@ class Autopilot:
         self.sp_velocity: list | None = None
         self.sp_yaw_deg: float | None = None
         self.sp_time_us: int | None = None  # vehicle time of the last accepted setpoint
-        self._interval = None  # real time: the P(z) interval in progress (_plant_instant)
+        self._interval: _Interval | None = None  # real time (_plant_instant)
         self.takeoff_z: float | None = None  # climbing to this z (NED) in a takeoff
         self.landing = False
         self._takeover_done = False
@@ -342,8 +353,8 @@ class Autopilot:
             target = unwrap_near(self._yaw_target_deg(), path.target_deg)
             dyn = path._dyn
             iv = self._interval
-            if iv is not None and iv[0] is dyn and iv[4]:
-                _, held, saved, _, switches = iv
+            if iv is not None and iv.dyn is dyn and iv.switches:
+                held, saved, switches = iv.held, iv.saved, iv.switches
                 z_end = held.end_state() if held is not None else None
                 if z_end is not None:
                     dyn._z[:] = z_end
@@ -359,7 +370,7 @@ class Autopilot:
             saved = (list(dyn._z), dyn.heading_deg, dyn.target_deg, dyn.steps, target)
             held = HeldInterval.start(dyn._b, dyn._a, dyn._z, target - dyn.h0_deg)
             path.sample(target)
-            self._interval = [dyn, held, saved, target, []]
+            self._interval = _Interval(dyn, held, saved, target, [])
         self._last_plant_us = self.t_us
         self.stats["plant_samples"] += 1
         if self.trace is not None:
@@ -370,26 +381,26 @@ class Autopilot:
         """Real time: the yaw input becomes ``yaw_deg`` at vehicle time ``t_us`` inside the
         interval in progress (on the next instant: sampled there, nothing to hold)."""
         iv = self._interval
-        if iv is None or iv[0] is not self.path._dyn:
+        if iv is None or iv.dyn is not self.path._dyn:
             return
         f = (t_us - self._last_plant_us) / self.sample_us
         if not 0.0 < f < 1.0:
             return
-        yaw = unwrap_near(yaw_deg, iv[3])
-        if yaw == iv[3]:
+        yaw = unwrap_near(yaw_deg, iv.yaw_deg)
+        if yaw == iv.yaw_deg:
             return
-        iv[3] = yaw
-        iv[4].append((f, yaw))
-        if iv[1] is not None:
-            iv[1].switch(f, yaw - iv[0].h0_deg)
+        iv.yaw_deg = yaw
+        iv.switches.append((f, yaw))
+        if iv.held is not None:
+            iv.held.switch(f, yaw - iv.dyn.h0_deg)
 
     def _heading_between_instants(self, frac: float) -> float | None:
         """Real time: P(z)'s continuous-equivalent output at ``frac`` of the interval (degrees),
         None where the heading is linear between instants (lockstep, no equivalent)."""
         iv = self._interval
-        if iv is None or iv[1] is None or iv[0] is not self.path._dyn:
+        if iv is None or iv.held is None or iv.dyn is not self.path._dyn:
             return None
-        return iv[0].h0_deg + iv[1].output(frac)
+        return iv.dyn.h0_deg + iv.held.output(frac)
 
     def _tick(self) -> None:
         self._last_tick_us = self.t_us
