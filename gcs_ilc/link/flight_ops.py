@@ -94,6 +94,7 @@ class FlightOps:
     ``_set_mode``) and clock (``_timesync``); ``self.profile`` is the vehicle's profile."""
 
     ATTITUDE_INTERVAL_MAX_S = 0.01  # ATTITUDE asked for at Ts / 10, at least every 10 ms
+    _lag_waited_at_ms: float | None = None  # lockstep: the lagging report waited for (_advance)
     hover: HoverPoint | None = None
     step_ms: float | None = None  # lockstep: vehicle time per stepping message
     failsafe_param_value: float | None = None
@@ -115,7 +116,7 @@ class FlightOps:
                 and latest is not None
                 and self.step_ms
                 and now_ms - latest > 2 * self.step_ms
-                and latest != getattr(self, "_lag_waited_at_ms", None)
+                and latest != self._lag_waited_at_ms
             ):
                 self._lag_waited_at_ms = latest  # one wait per report: then a step
                 watch.drain(linger_s=max(0.02, self._step_timeout()))

@@ -77,6 +77,8 @@ class RealStream:
     """Part of the pymavlink link (connection, commands, clock and flight ops)."""
 
     _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
+    _probe_seq = 0  # lockstep: the seq of the last clock probe's PING (_send_probe)
+    _last_step_resent = 0  # lockstep: times the last step's setpoint was sent again
     DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
 
     # ------------------------------------------------------------------ one setpoint
@@ -126,7 +128,7 @@ class RealStream:
         that order (sitl-mock's, which acknowledges first; lockstep is its test clock): with
         the answer first (PX4 sends the message inside its handler) a lost answer would leave
         an older report just before the ACK, read as the answer."""
-        self._probe_seq = getattr(self, "_probe_seq", 0) + 1
+        self._probe_seq += 1
         self._send_command(CMD_REQUEST_MESSAGE, 0, MSG_ATTITUDE)
         self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
         return self._probe_seq
@@ -169,7 +171,7 @@ class RealStream:
         give_up = time.monotonic() + give_up_s
         self._send_hover_setpoint(heading_deg)
         deadline = time.monotonic() + self._step_timeout()
-        first_seq = getattr(self, "_probe_seq", 0) + 1  # probes sent after this setpoint
+        first_seq = self._probe_seq + 1  # probes sent after this setpoint
         recent: deque = deque(maxlen=3)
         resent = 0
         while True:
@@ -237,7 +239,7 @@ class RealStream:
             reasons.append("link lost: no answer to TIMESYNC or REQUEST_MESSAGE after the trial")
             return
         m = math.floor((stamp - t0) / self.step_ms)  # the step the vehicle's clock is in
-        resent = getattr(self, "_last_step_resent", 0)
+        resent = self._last_step_resent
         if m == n - 1 or (m == n and not resent):
             self._vehicle_next_ms = t0 + (m + 1) * self.step_ms
             self._step_counts["step_count_read_without_timesync"] += 1
