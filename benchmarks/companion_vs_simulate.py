@@ -70,6 +70,8 @@ def gaps(trials: int) -> list[dict]:
                 "trial": t.trial, "valid": True, "gap": gap, "own": link["alignment_error_deg_max"],
                 "late_max": link["player_command_late_ms_max"], "arrival": late,
                 "dy": timing, "residual": residual, "bound": bound, "phase": t0 % 100.0,
+                "one_way": link["alignment_timing_one_way_ms"],
+                "unc": link["alignment_t0_uncertainty_ms"],
             })  # fmt: skip
         return out
 
@@ -90,7 +92,8 @@ def main() -> None:
             fits = "yes" if g["residual"] <= g["bound"] else "NO"
             print(
                 f"run {r} trial {g['trial']}: max |fly - simulate| {g['gap']:.4f} deg, own "
-                f"alignment bound {g['own']:.4f} deg ({own}); setpoints arrived "
+                f"alignment bound {g['own']:.4f} deg ({own}, ratio {g['gap'] / g['own']:.2f}; "
+                f"timing {g['unc']:.1f} ms, one-way {g['one_way']:.2f} ms); setpoints arrived "
                 f"{a.min():.2f} .. {a.max():.2f} ms after the grid (median {np.median(a):.2f}; "
                 f"sent at most {g['late_max']:.0f} ms late); |dy| {g['dy']:.4f} deg; "
                 f"|fly - simulate - dy| {g['residual']:.5f} <= {g['bound']:.5f} deg: {fits}; "

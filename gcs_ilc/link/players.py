@@ -41,6 +41,13 @@ AGAIN_PARAM = "SCR_USER2"
 PRESENT_WAIT_S = 3.0  # ilc_ver is sent once a second while idle
 STAMP_MS = 1.0  # time_boot_ms is whole milliseconds
 AHRS_AGE_MS = 2.5  # the yaw a script reads is the 400 Hz main loop's last estimate
+# A setpoint that reached the autopilot takes effect at its controller's next run, up to one
+# cycle later (docs/autopilots.md, "when a received position + yaw setpoint takes effect"):
+# PX4's MulticopterPositionControl runs on each vehicle_local_position, which EKF2 publishes
+# per filter update (EKF2_PREDICT_US = 10 ms, a whole number of IMU periods: 2 of 5 ms with the
+# firmware's IMU_INTEG_RATE 200 Hz, 2 of 4 ms in PX4 SITL); ArduCopter's guided target is read
+# by the flight mode's run in every main loop (SCHED_LOOP_RATE 400 Hz).
+CONTROLLER_CYCLE_MS = {"px4": 10.0, "ardupilot": 2.5}
 RESEND_TRIES = 20  # the Lua player's re-send requests per trial
 # The companion's record is asked for window by window (at most RESEND_WINDOW_MS of it, about
 # 110 reports at 100 Hz ATTITUDE: a burst a starved receiver's socket holds), for as long as
@@ -106,6 +113,7 @@ class _PlayerRecord:
         self.resend_ended = False
         self.listening = False  # set when the start is sent: earlier reports are not ours
         self.offsets: dict[int, int] = {}  # re-sent c<k>: command time - t0
+        self.one_way_ms: float | None = None  # companion: its setpoints' one-way delay (ilc_owd)
 
     def feed(self, msg, player: str) -> None:
         kind = msg.get_type()
@@ -122,6 +130,9 @@ class _PlayerRecord:
             self.started = True
             if player == "companion" or self.t0_ms is None:
                 self.t0_ms = t
+        elif name == "ilc_owd":
+            if self.one_way_ms is None:
+                self.one_way_ms = value
         elif name == "ilc_rej":
             if not self.started:
                 self.refused = int(value)
@@ -195,6 +206,8 @@ class _PlayerRecord:
             return [(0.0, 1.0)]  # any reply carries ilc_start, ilc_n and ilc_why
         m = self.expected(n)
         want = [(k * ts_ms, (k + 1) * ts_ms) for k in range(m) if k not in self.command_ms]
+        if self.one_way_ms is None:
+            want.append((0.0, 1.0))  # ilc_owd comes with every reply's ilc_start
         if m > 0:
             times = sorted(self.attitude)
             last = (m - 1) * ts_ms
@@ -629,6 +642,34 @@ class PlayerTransport:
                 raise
 
     # ------------------------------------------------------------------ the record
+    def player_timing_ms(self, late_max_ms: float, one_way_ms: float) -> dict[str, float]:
+        """How much later than its grid time ``t0 + k Ts`` sample k's command may have taken
+        effect on the vehicle, by term (ms; their sum is the record's timing uncertainty, see
+        gcs_ilc/link/alignment.py): the stamp resolution, the latest command of the trial, the
+        command's trip from the player to the autopilot's controller (``one_way_ms``) and one
+        controller cycle; for the Lua player also the age of the yaw it reads."""
+        out = {"stamp": STAMP_MS, "late_max": float(late_max_ms), "one_way": float(one_way_ms)}
+        out["controller_cycle"] = CONTROLLER_CYCLE_MS.get(self.profile.name, 0.0)
+        if self.player_kind == "lua":
+            out["ahrs_age"] = AHRS_AGE_MS
+        return out
+
+    def _player_one_way_ms(self, rec: _PlayerRecord) -> tuple[float, str]:
+        """The command's measured trip from the player to the autopilot (ms) and where the
+        figure comes from. The Lua player calls the autopilot in its own process: 0. The
+        companion reports half the TIMESYNC round trip its clock offset came from (a stamp
+        ``s`` of the autopilot clock then means arrival near ``s + rtt/2``); when that report
+        never arrived, the ground station's own round trip to the vehicle, which crosses the
+        companion-autopilot link both ways (larger, so still a bound), else one sample."""
+        if self.player_kind != "companion":
+            return 0.0, "in process"
+        if rec.one_way_ms is not None:
+            return float(rec.one_way_ms), "companion TIMESYNC rtt/2"
+        rtt = self._rtt_p90()
+        if rtt is not None:
+            return 1000.0 * rtt, "ground round trip (no ilc_owd)"
+        return self.sample_time_s * 1000.0, "one sample (no ilc_owd, no round trip)"
+
     def _player_record(self, commands, rec: _PlayerRecord, reasons, stats) -> TrialRecord:
         n = len(commands)
         ts_ms = self.sample_time_s * 1000.0
@@ -652,15 +693,19 @@ class PlayerTransport:
                     f"{LATE_LIMIT_SAMPLES:g} sample = {LATE_LIMIT_SAMPLES * ts_ms:.0f} ms): the "
                     "vehicle did not fly the commanded sequence"
                 )
+            one_way, source = self._player_one_way_ms(rec)
+            timing = self.player_timing_ms(late_max, one_way)
+            unc = sum(timing.values())
+            for term, ms in timing.items():  # flat: the run folder keeps plain values only
+                stats[f"alignment_timing_{term}_ms"] = ms
+            stats["player_one_way_ms_source"] = source
             if kind == "lua":
                 pts = {
                     rec.command_ms[k]: rec.yaw_rad[k] for k in rec.yaw_rad if k in rec.command_ms
                 }
-                unc = STAMP_MS + AHRS_AGE_MS
                 max_gap = 1.5 * ts_ms
             else:
                 pts = dict(rec.attitude)
-                unc = STAMP_MS + late_max  # the setpoint of sample k left at most this late
                 max_gap = ts_ms
             t = np.array(sorted(pts), dtype=float)
             h = np.array([wire.yaw_rad_to_heading_deg(pts[int(x)]) for x in t])

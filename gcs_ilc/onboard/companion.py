@@ -9,9 +9,11 @@ It sits on a companion computer between the ground link and the autopilot link a
 - on MAV_CMD_USER_1 (param1 = trial id) checks armed and in air in Hold or OFFBOARD, captures
   the hover position, enters OFFBOARD and streams SET_POSITION_TARGET_LOCAL_NED (hover point +
   the trial's yaw, type_mask 0x9F8) at t0 + k * Ts of its own monotonic clock (never re-based);
-- reports NAMED_VALUE_FLOAT ilc_start / ilc_k / ilc_done / ilc_stop / ilc_rej stamped with the
-  autopilot's clock (estimated by TIMESYNC), and keeps the last trial's send times, which the
-  ground station can ask for again (MAV_CMD_USER_2) after a ground-link outage.
+- reports NAMED_VALUE_FLOAT ilc_start / ilc_owd / ilc_k / ilc_done / ilc_stop / ilc_rej stamped
+  with the autopilot's clock (estimated by TIMESYNC; ``ilc_owd``: half the round trip that
+  offset came from, the setpoints' measured one-way delay to the autopilot, in ms), and keeps
+  the last trial's send times, which the ground station can ask for again (MAV_CMD_USER_2)
+  after a ground-link outage.
 
 A ground-link loss does not touch a trial; an autopilot silent for ``autopilot_timeout_s``
 stops it. The wire protocol is docs/onboard-players.md.
@@ -116,6 +118,9 @@ class Companion:
         self.faults = None  # a test's ground-link faults (_GroundFaults)
         self.offset_ns: float | None = None  # autopilot time - local monotonic time
         self.best_rtt_ns = math.inf
+        self.offset_rtt_ns: float | None = None  # the round trip the offset in use came from
+        self.one_way_ms = 0.0  # the running trial's: half of offset_rtt_ns, frozen at its start
+        self.last_one_way_ms = 0.0  # the last trial's, sent again with its record
         self.next_timesync = 0.0
         self.next_heartbeat = 0.0
         self.counters = {"to_autopilot": 0, "to_gcs": 0, "consumed": 0}
@@ -267,6 +272,7 @@ class Companion:
         if rtt <= self.best_rtt_ns * 1.5 or self.offset_ns is None:
             self.best_rtt_ns = min(self.best_rtt_ns, rtt)
             self.offset_ns = msg.tc1 - (sent_ns + rtt / 2.0)
+            self.offset_rtt_ns = rtt
 
     # ------------------------------------------------------------------ reports
     def _named(self, now: float, name: str, value: float, stamp_ms: int | None = None) -> None:
@@ -401,6 +407,7 @@ class Companion:
         else:
             lo, hi = t0_ms + from_ms, t0_ms + to_ms
         self._named(now, "ilc_start", trial_id, stamp_ms=t0_ms)
+        self._named(now, "ilc_owd", self.last_one_way_ms, stamp_ms=t0_ms)
         for k, ms in enumerate(sent):
             if lo <= ms < hi:
                 self._named(now, "ilc_k", k, stamp_ms=ms)
@@ -488,6 +495,8 @@ class Companion:
             if self.faults is not None:
                 self.faults.trial_started(now)
             self._named(now, "ilc_start", self.trial.trial_id)
+            self.one_way_ms = (self.offset_rtt_ns or 0.0) / 2e6
+            self._named(now, "ilc_owd", self.one_way_ms)
             return
         if now > self.preroll_until or v.custom_mode != PX4_AUTO_LOITER:
             self._stop(R_MODE, now, hold=False)
@@ -524,6 +533,7 @@ class Companion:
     def _finish(self, now: float) -> None:
         self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
         self.last_attitude = self.attitude  # the same list: filled on for a while
+        self.last_one_way_ms = self.one_way_ms
         self.record_until = now + 3 * self.trial.sample_time_ms / 1000.0
         self.last_end = (self.k, 0)
         self._named(now, "ilc_done", self.trial.trial_id)
@@ -543,6 +553,7 @@ class Companion:
         if self.state == "running" and self.sent_ms:
             self.last_trial = (self.trial.trial_id, self.vehicle_ms(self.t0), list(self.sent_ms))
             self.last_attitude = self.attitude
+            self.last_one_way_ms = self.one_way_ms
             self.last_end = (self.k, reason)
         self.state = "idle"
         if hold and self.vehicle.custom_mode == PX4_OFFBOARD:

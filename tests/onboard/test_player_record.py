@@ -10,7 +10,7 @@ from gcs_ilc.link.players import _PlayerRecord
 
 def whole(n=20, t0=5000, ts=100):
     rec = _PlayerRecord(7)
-    rec.started, rec.t0_ms, rec.stop_reason = True, t0, 0
+    rec.started, rec.t0_ms, rec.stop_reason, rec.one_way_ms = True, t0, 0, 0.4
     rec.command_ms = {k: t0 + ts * k + 3 for k in range(n)}
     rec.attitude = {t: 0.0 for t in range(t0 - 30, t0 + ts * n + 30, 10)}
     return rec
@@ -51,6 +51,9 @@ def test_an_unknown_start_or_end_asks_for_the_markers():
     assert rec.missing_windows(20, 100.0, 1000.0) == [(0.0, 1.0)]
     rec = whole()
     rec.stop_reason = None
+    assert rec.missing_windows(20, 100.0, 1000.0) == [(0.0, 1.0)]
+    rec = whole()
+    rec.one_way_ms = None  # ilc_owd lost: it comes with any reply's ilc_start
     assert rec.missing_windows(20, 100.0, 1000.0) == [(0.0, 1.0)]
 
 
