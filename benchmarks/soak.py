@@ -22,6 +22,17 @@ flown with ``ilc.compensator=none`` so that the law does not gain a Δ term per 
 ``--twice`` is the determinism half of the soak: the campaign flown twice in lockstep with a
 busy loop on the other core, samples (every array of every trial) compared byte for byte,
 decisions for equality (results: benchmarks/results/soak-twice-BACKEND.json).
+
+``--tracemalloc FILE`` separates Python's heap from the rest of gcs-ilc's memory: gcs-ilc runs
+under :data:`TRACED_CHILD`, which every ``TRACE_EVERY_S`` appends to FILE (JSON lines) the
+memory Python's allocators hold for live objects (``tracemalloc.get_traced_memory``), what
+glibc's malloc has handed out in all (``mallinfo2().uordblks``: Python's large blocks, numpy's
+arrays and every C/C++ library's, libcmavsdk's included) and VmRSS; and at the end the
+allocation sites (file:line, 8 frames) whose live size grew most since the first snapshot.
+Tracing starts ``TRACE_START_S`` after start (tracing the imports made them minutes long on the
+loaded machine), the first snapshot ``TRACE_FIRST_S`` later (connected, flying). Python-heap
+flat while malloc's in-use bytes grow: the growth is in a native library, not in gcs-ilc's
+objects.
 """
 
 from __future__ import annotations
@@ -54,6 +65,49 @@ RSS_KB_PER_100_MAX = 50.0
 #: ... and its CPU time and the wall time per trial grow by less than this fraction of their
 #: median per 100 trials (10 % over 1000 trials)
 TIME_FRAC_PER_100_MAX = 0.01
+TRACE_EVERY_S, TRACE_START_S, TRACE_FIRST_S = 2.0, 20.0, 40.0
+#: ``python -c TRACED_CHILD OUT START_S FIRST_S EVERY_S fly ...``: gcs-ilc under tracemalloc
+TRACED_CHILD = r"""
+import atexit, ctypes, json, runpy, sys, threading, time, tracemalloc
+out, start_s, first_s, every_s = sys.argv[1], *map(float, sys.argv[2:5])
+sys.argv = ["gcs-ilc", *sys.argv[5:]]
+class MI(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MI
+t0, first = time.monotonic(), []
+def line(**kw):
+    with open(out, "a") as f:
+        f.write(json.dumps(kw) + "\n")
+def rss_kb():
+    for row in open("/proc/self/status"):
+        if row.startswith("VmRSS"):
+            return int(row.split()[1])
+def point():
+    cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
+    mi = libc.mallinfo2()
+    line(t=round(time.monotonic() - t0, 2), traced=cur, malloc_in_use=mi.uordblks,
+         malloc_free=mi.fordblks, mmapped=mi.hblkhd, rss_kb=rss_kb())
+def loop():
+    while True:
+        time.sleep(every_s)
+        if not tracemalloc.is_tracing() and time.monotonic() - t0 >= start_s:
+            tracemalloc.start(8)
+        if not first and time.monotonic() - t0 >= start_s + first_s:
+            first.append(tracemalloc.take_snapshot())
+        point()
+def end():
+    point()
+    if first:
+        diff = tracemalloc.take_snapshot().compare_to(first[0], "traceback")
+        for st in diff[:12]:
+            line(size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
+                 where=[f"{fr.filename}:{fr.lineno}" for fr in st.traceback][-8:])
+atexit.register(end)
+threading.Thread(target=loop, daemon=True).start()
+runpy.run_module("gcs_ilc.cli", run_name="__main__")
+"""
 
 
 def _status(pid: int) -> dict:
@@ -116,6 +170,10 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     url = f"udpout://127.0.0.1:{port}" if opts.backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
     sets = ["vehicle.lockstep=true", *(["ilc.compensator=none"] * learn_only), *(opts.set or [])]
     cmd = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(mission), "--connect", url]
+    if getattr(opts, "tracemalloc", None):
+        Path(opts.tracemalloc).unlink(missing_ok=True)
+        trace = [opts.tracemalloc, *map(str, (TRACE_START_S, TRACE_FIRST_S, TRACE_EVERY_S))]
+        cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
     cmd += ["--quiet", *extra]
     for s in sets:
@@ -200,7 +258,7 @@ def soak(opts) -> dict:
     shutil.rmtree(work, ignore_errors=True)
     return dict(
         command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
-        gcs_ilc_command=" ".join(["gcs-ilc", *cmd[3:]]).replace(str(work), "TMP"),
+        gcs_ilc_command=" ".join(["gcs-ilc", *cmd[cmd.index("fly") :]]).replace(str(work), "TMP"),
         backend=opts.backend,
         mission=str(mission.relative_to(ROOT)) if mission.is_relative_to(ROOT) else str(mission),
         sets=sets,
@@ -437,6 +495,11 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", help="copy the run folder here")
     ap.add_argument("--tag", default="", help="results file soak-BACKEND[-TAG].json")
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument(
+        "--tracemalloc",
+        metavar="FILE",
+        help="run gcs-ilc under tracemalloc; Python heap, malloc in use and RSS to FILE",
+    )
     ap.add_argument(
         "--twice",
         action="store_true",
