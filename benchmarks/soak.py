@@ -28,9 +28,10 @@ under :data:`TRACED_CHILD`, which every ``TRACE_EVERY_S`` appends to FILE (JSON 
 memory Python's allocators hold for live objects (``tracemalloc.get_traced_memory``), what
 glibc's malloc has handed out in all (``mallinfo2().uordblks``: Python's large blocks, numpy's
 arrays and every C/C++ library's, libcmavsdk's included) and VmRSS; and at the end the
-allocation sites (file:line, 8 frames) whose live size grew most since the first snapshot.
-Tracing starts ``TRACE_START_S`` after start (tracing the imports made them minutes long on the
-loaded machine), the first snapshot ``TRACE_FIRST_S`` later (connected, flying). Python-heap
+allocation sites (file:line, ``--trace-frames``) whose live size grew most since the first snapshot.
+Tracing starts when the first trial has ended (traced, the import of pymavlink's dialect
+module, one huge code object, took minutes: every allocation looks up its line), the first
+snapshot when ``TRACE_FIRST_TRIALS`` trials have ended. Python-heap
 flat while malloc's in-use bytes grow: the growth is in a native library, not in gcs-ilc's
 objects.
 """
@@ -65,12 +66,21 @@ RSS_KB_PER_100_MAX = 50.0
 #: ... and its CPU time and the wall time per trial grow by less than this fraction of their
 #: median per 100 trials (10 % over 1000 trials)
 TIME_FRAC_PER_100_MAX = 0.01
-TRACE_EVERY_S, TRACE_START_S, TRACE_FIRST_S = 2.0, 20.0, 40.0
-#: ``python -c TRACED_CHILD OUT START_S FIRST_S EVERY_S fly ...``: gcs-ilc under tracemalloc
+TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
+#: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES fly ... --events FILE``: gcs-ilc under
+#: tracemalloc, started once FILE has a trial
 TRACED_CHILD = r"""
 import atexit, ctypes, json, runpy, sys, threading, time, tracemalloc
-out, start_s, first_s, every_s = sys.argv[1], *map(float, sys.argv[2:5])
+out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
+    sys.argv[4])
 sys.argv = ["gcs-ilc", *sys.argv[5:]]
+events = sys.argv[sys.argv.index("--events") + 1]
+def trials():
+    try:
+        with open(events, "rb") as f:
+            return f.read().count(b'"event": "trial"')
+    except OSError:
+        return 0
 class MI(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
                 "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
@@ -87,14 +97,15 @@ def rss_kb():
 def point():
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
     mi = libc.mallinfo2()
-    line(t=round(time.monotonic() - t0, 2), traced=cur, malloc_in_use=mi.uordblks,
+    line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
          malloc_free=mi.fordblks, mmapped=mi.hblkhd, rss_kb=rss_kb())
 def loop():
     while True:
         time.sleep(every_s)
-        if not tracemalloc.is_tracing() and time.monotonic() - t0 >= start_s:
-            tracemalloc.start(8)
-        if not first and time.monotonic() - t0 >= start_s + first_s:
+        done = trials()
+        if not tracemalloc.is_tracing() and done >= 1:
+            tracemalloc.start(frames)
+        if not first and done >= first_trials:
             first.append(tracemalloc.take_snapshot())
         point()
 def end():
@@ -103,7 +114,7 @@ def end():
         diff = tracemalloc.take_snapshot().compare_to(first[0], "traceback")
         for st in diff[:12]:
             line(size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
-                 where=[f"{fr.filename}:{fr.lineno}" for fr in st.traceback][-8:])
+                 where=[f"{fr.filename}:{fr.lineno}" for fr in st.traceback])
 atexit.register(end)
 threading.Thread(target=loop, daemon=True).start()
 runpy.run_module("gcs_ilc.cli", run_name="__main__")
@@ -172,7 +183,8 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     cmd = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(mission), "--connect", url]
     if getattr(opts, "tracemalloc", None):
         Path(opts.tracemalloc).unlink(missing_ok=True)
-        trace = [opts.tracemalloc, *map(str, (TRACE_START_S, TRACE_FIRST_S, TRACE_EVERY_S))]
+        trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
+        trace.append(str(opts.trace_frames))
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
     cmd += ["--quiet", *extra]
@@ -499,6 +511,13 @@ def main(argv=None) -> int:
         "--tracemalloc",
         metavar="FILE",
         help="run gcs-ilc under tracemalloc; Python heap, malloc in use and RSS to FILE",
+    )
+    ap.add_argument(
+        "--trace-frames",
+        type=int,
+        default=8,
+        help="frames per traced allocation (1 is cheaper: a slowed stream trial gets MAVSDK "
+        "re-sends in lockstep)",
     )
     ap.add_argument(
         "--twice",
