@@ -67,13 +67,14 @@ RSS_KB_PER_100_MAX = 50.0
 #: median per 100 trials (10 % over 1000 trials)
 TIME_FRAC_PER_100_MAX = 0.01
 TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
-#: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES fly ... --events FILE``: gcs-ilc under
-#: tracemalloc, started once FILE has a trial
+#: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
+#: gcs-ilc under tracemalloc, started once FILE has a trial
 TRACED_CHILD = r"""
 import atexit, ctypes, json, runpy, sys, threading, time, tracemalloc
 out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
     sys.argv[4])
-sys.argv = ["gcs-ilc", *sys.argv[5:]]
+trim = sys.argv[5] == "1"
+sys.argv = ["gcs-ilc", *sys.argv[6:]]
 events = sys.argv[sys.argv.index("--events") + 1]
 def trials():
     try:
@@ -95,6 +96,8 @@ def rss_kb():
         if row.startswith("VmRSS"):
             return int(row.split()[1])
 def point():
+    if trim:
+        libc.malloc_trim(0)
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
     mi = libc.mallinfo2()
     line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
@@ -184,7 +187,7 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     if getattr(opts, "tracemalloc", None):
         Path(opts.tracemalloc).unlink(missing_ok=True)
         trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
-        trace.append(str(opts.trace_frames))
+        trace += [str(opts.trace_frames), "1" if opts.malloc_trim else "0"]
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
     cmd += ["--quiet", *extra]
@@ -518,6 +521,12 @@ def main(argv=None) -> int:
         default=8,
         help="frames per traced allocation (1 is cheaper: a slowed stream trial gets MAVSDK "
         "re-sends in lockstep)",
+    )
+    ap.add_argument(
+        "--malloc-trim",
+        action="store_true",
+        help="with --tracemalloc: glibc malloc_trim(0) at every sample, which hands the free "
+        "heap back (RSS flat with it: the growth was free heap kept, not live memory)",
     )
     ap.add_argument(
         "--twice",

@@ -1,0 +1,144 @@
+"""Which MAVSDK call keeps memory: each of the mavsdk backend's per-trial calls in a loop.
+
+    nice -n 10 python benchmarks/mavsdk_memory.py [--uploads 100] [--calls 3000] [--idle-s 60]
+
+Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
+``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
+the calls a trial makes, many times over: the mission upload of a 61-item trial
+(``MissionRaw.upload_mission``) and its download, the offboard setpoint
+(``Offboard.set_position_ned``), a message sent through ``MavlinkDirect.send_message``
+(TIMESYNC) and, idle, only the incoming messages (``MavlinkDirect`` subscriptions, the vehicle's
+telemetry at its own rates). Per phase: how much the Python heap (tracemalloc, started after
+the connect), glibc malloc's bytes in use (``mallinfo2().uordblks``: every native library's
+allocations, libcmavsdk's included, and numpy's) and VmRSS grew, per call. Python's heap flat
+while malloc's bytes in use grow is memory kept inside the native library by that call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from benchmarks.mockproc import start_mock  # noqa: E402
+
+MISSION = ROOT / "tests" / "data" / "short.yaml"
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [
+        (n, ctypes.c_size_t)
+        for n in (
+            "arena",
+            "ordblks",
+            "smblks",
+            "hblks",
+            "hblkhd",
+            "usmblks",
+            "fsmblks",
+            "uordblks",
+            "fordblks",
+            "keepcost",
+        )
+    ]
+
+
+_libc = ctypes.CDLL("libc.so.6")
+_libc.mallinfo2.restype = _MallInfo2
+
+
+def memory() -> dict:
+    rss = next(
+        int(line.split()[1])
+        for line in Path("/proc/self/status").read_text().splitlines()
+        if line.startswith("VmRSS")
+    )
+    return {
+        "python_b": tracemalloc.get_traced_memory()[0],
+        "malloc_b": _libc.mallinfo2().uordblks,
+        "rss_kb": rss,
+    }
+
+
+def phase(name: str, calls: int, fn) -> dict:
+    """Run ``fn`` ``calls`` times (a warm-up tenth first, not counted); the growth per call."""
+    for _ in range(max(1, calls // 10)):
+        fn()
+    before, t = memory(), time.monotonic()
+    for _ in range(calls):
+        fn()
+    after = memory()
+    row = {
+        "phase": name,
+        "calls": calls,
+        "s": round(time.monotonic() - t, 1),
+        "python_b_per_call": (after["python_b"] - before["python_b"]) / calls,
+        "malloc_b_per_call": (after["malloc_b"] - before["malloc_b"]) / calls,
+        "rss_kb": (before["rss_kb"], after["rss_kb"]),
+    }
+    print(
+        f"{name}: {calls} calls in {row['s']} s; per call: Python heap "
+        f"{row['python_b_per_call']:+.1f} B, malloc in use {row['malloc_b_per_call']:+.1f} B; "
+        f"RSS {before['rss_kb'] / 1024:.1f} -> {after['rss_kb'] / 1024:.1f} MiB",
+        flush=True,
+    )
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--uploads", type=int, default=100)
+    ap.add_argument("--calls", type=int, default=3000)
+    ap.add_argument("--idle-s", type=float, default=60.0)
+    args = ap.parse_args()
+    from gcs_ilc.link.mavsdk_link import MavsdkLink
+
+    mock, port = start_mock(["--mission", MISSION])
+    link = MavsdkLink(f"udpout://127.0.0.1:{port}", transport="upload", lockstep=False)
+    try:
+        link.connect()
+        print(f"load average {os.getloadavg()[0]:.1f}; connected to sitl-mock on port {port}")
+        tracemalloc.start(1)
+        commands = 10.0 + 20.0 * np.sin(np.arange(61) / 5.0)
+        items = link._items(commands)
+        step = [0]
+
+        def idle():
+            time.sleep(0.1)
+
+        def upload():
+            link.upload_mission(items)
+            link.download_mission()
+
+        def setpoint():
+            step[0] += 1
+            link._send_setpoint(float(step[0] % 360))
+
+        def timesync():
+            link._send("timesync", 0, time.monotonic_ns())
+
+        phase(f"idle {args.idle_s:g} s (incoming messages only)", int(10 * args.idle_s), idle)
+        phase("MissionRaw upload + download, 61 items", args.uploads, upload)
+        phase("Offboard.set_position_ned", args.calls, setpoint)
+        phase("MavlinkDirect.send_message (TIMESYNC)", args.calls, timesync)
+        top = tracemalloc.take_snapshot().statistics("lineno")[:5]
+        print("largest Python allocation sites now:")
+        for st in top:
+            print(f"  {st.size / 1024:.0f} kB in {st.count} blocks: {st.traceback[0]}")
+    finally:
+        link.close()
+        mock.terminate()
+        mock.wait(10)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
