@@ -169,7 +169,14 @@ def _soak(doc) -> list[str]:
         "",
         "A 1000-trial soak that ran to its end, with per-decile memory and time of both "
         "processes, the MAVSDK backend and a byte-for-byte determinism check, is in "
-        'BENCHMARKS.md, "Soak: 1000 lockstep trials" (`python benchmarks/soak.py`).',
+        'BENCHMARKS.md, "Soak: 1000 lockstep trials" (`python benchmarks/soak.py`). The '
+        "MAVSDK backend's slow RSS growth (+1.0 MB per 100 upload trials, +114 kB per 100 "
+        "stream trials) is in the library, not in gcs-ilc: under `--tracemalloc` gcs-ilc's "
+        "Python heap stayed flat (+64 kB from trial 20 to 100) and malloc's bytes in use too "
+        "(-548 kB) while its free heap grew +1.8 MB and RSS +1.5 MB (all anonymous memory), "
+        "from native calls that run per trial only on that backend (MissionRaw upload and "
+        "download, MavlinkDirect.send_message: `benchmarks/mavsdk_memory.py`); the pymavlink "
+        "backend grew +176 kB from trial 20 to 84 (BENCHMARKS.md, the MAVSDK soak).",
         "",
     ]
 

@@ -27,7 +27,8 @@ decisions for equality (results: benchmarks/results/soak-twice-BACKEND.json).
 under :data:`TRACED_CHILD`, which every ``TRACE_EVERY_S`` appends to FILE (JSON lines) the
 memory Python's allocators hold for live objects (``tracemalloc.get_traced_memory``), what
 glibc's malloc has handed out in all (``mallinfo2().uordblks``: Python's large blocks, numpy's
-arrays and every C/C++ library's, libcmavsdk's included) and VmRSS; and at the end the
+arrays and every C/C++ library's, libcmavsdk's included) and VmRSS, split into RssAnon (heap,
+stacks) and RssFile (pages of the program and its libraries read in); and at the end the
 allocation sites (file:line, ``--trace-frames``) whose live size grew most since the first snapshot.
 Tracing starts when the first trial has ended (traced, the import of pymavlink's dialect
 module, one huge code object, took minutes: every allocation looks up its line), the first
@@ -91,17 +92,17 @@ t0, first = time.monotonic(), []
 def line(**kw):
     with open(out, "a") as f:
         f.write(json.dumps(kw) + "\n")
-def rss_kb():
-    for row in open("/proc/self/status"):
-        if row.startswith("VmRSS"):
-            return int(row.split()[1])
+def status_kb():
+    keys = {"VmRSS": "rss_kb", "RssAnon": "rss_anon_kb", "RssFile": "rss_file_kb"}
+    return {keys[k]: int(v.split()[0]) for k, _, v in
+            (row.partition(":") for row in open("/proc/self/status")) if k in keys}
 def point():
     if trim:
         libc.malloc_trim(0)
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
     mi = libc.mallinfo2()
     line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
-         malloc_free=mi.fordblks, mmapped=mi.hblkhd, rss_kb=rss_kb())
+         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **status_kb())
 def loop():
     while True:
         time.sleep(every_s)
