@@ -176,7 +176,7 @@ def _soak(doc) -> list[str]:
         "(-548 kB) while its free heap grew +1.8 MB and RSS +1.5 MB (all anonymous memory), "
         "from native calls that run per trial only on that backend (MissionRaw upload and "
         "download, MavlinkDirect.send_message: `benchmarks/mavsdk_memory.py`); the pymavlink "
-        "backend grew +176 kB from trial 20 to 84 (BENCHMARKS.md, the MAVSDK soak).",
+        "backend, measured the same way, +296 kB from trial 20 to 150 (BENCHMARKS.md).",
         "",
     ]
 
