@@ -40,6 +40,15 @@ def noisy_run(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture
+def few_refits(monkeypatch):
+    """For the tests whose assertions do not read the residual bootstrap: 20 refits instead of
+    200 (the bootstrap is most of a fit's cost; the tests that read its band keep 200)."""
+    from gcs_ilc.core import identify as idf
+
+    monkeypatch.setattr(idf, "BOOTSTRAP_REPLICATES", 20)
+
+
 def _printed_model(text: str):
     num = re.search(r"^  num: \[(.*)\]$", text, re.M).group(1)
     den = re.search(r"^  den: \[(.*)\]$", text, re.M).group(1)
@@ -60,7 +69,7 @@ def test_identify_prints_a_model_block_close_to_eq20(noisy_run, capsys):
     assert "|ΔP/P̂| 90 %" in out and "5-95 % band of |P̂| and phase" in out
 
 
-def test_identify_prints_the_same_band_for_the_same_run(noisy_run, capsys):
+def test_identify_prints_the_same_band_for_the_same_run(noisy_run, capsys, few_refits):
     """The bootstrap's seed comes from the data: two runs of identify print the same."""
     outs = []
     for _ in range(2):
@@ -69,7 +78,7 @@ def test_identify_prints_the_same_band_for_the_same_run(noisy_run, capsys):
     assert outs[0] == outs[1] and "residual bootstrap" in outs[0]
 
 
-def test_identify_with_given_orders_and_trials(noisy_run, capsys):
+def test_identify_with_given_orders_and_trials(noisy_run, capsys, few_refits):
     assert main(["identify", str(noisy_run), "--trials", "0-1", "--orders", "1,1,1"]) == 0
     out = capsys.readouterr().out
     assert "orders given" in out and "order selection" not in out
@@ -77,7 +86,7 @@ def test_identify_with_given_orders_and_trials(noisy_run, capsys):
     assert den.size == 2 and num.size == 2
 
 
-def test_write_replaces_only_the_model_block(noisy_run, tmp_path, capsys):
+def test_write_replaces_only_the_model_block(noisy_run, tmp_path, capsys, few_refits):
     target = tmp_path / "m.yaml"
     original = SCENARIO2.read_text()
     target.write_text(original)
@@ -114,7 +123,7 @@ def test_not_a_run_folder_is_bad_input(tmp_path, capsys):
     assert "not a gcs-ilc run folder" in capsys.readouterr().err
 
 
-def test_write_into_a_broken_mission_is_bad_input(noisy_run, tmp_path, capsys):
+def test_write_into_a_broken_mission_is_bad_input(noisy_run, tmp_path, capsys, few_refits):
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nsample_time_s: fast\n")
     assert main(["identify", str(noisy_run), "--write", str(bad)]) == 2
@@ -220,7 +229,7 @@ def test_check_of_an_identify_mission_uses_the_stand_in_and_explains_auto(tmp_pa
     assert "excluded: rho(T)" in out  # some candidates' updates expand the error
 
 
-def test_excitation_is_flown_within_safety_and_used(tmp_path):
+def test_excitation_is_flown_within_safety_and_used(tmp_path, few_refits):
     text = _identify_mission(tmp_path, compensator="{design: 2}").read_text()
     text = text.replace(
         "model: identify", "model: {identify: {excitation: {amplitude_deg: 4, duration_s: 8}}}"
@@ -254,7 +263,7 @@ def test_excitation_beyond_safety_is_bad_input(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_a_design_that_fails_its_check_on_the_fit_is_not_flown(tmp_path, capsys):
+def test_a_design_that_fails_its_check_on_the_fit_is_not_flown(tmp_path, capsys, few_refits):
     """Odd padding of the zero-phase Q makes the finite-trial map diverge (README): the
     campaign identifies, prints the failing check, learns nothing and stops with exit 1;
     the fit is kept, and resume refuses the same way."""
@@ -289,7 +298,7 @@ def test_auto_on_a_given_model_is_chosen_once_and_kept(tmp_path, capsys):
     assert "compensator: auto" in (out / "mission.yaml").read_text()
 
 
-def test_plot_writes_the_band_figure(noisy_run, tmp_path, capsys):
+def test_plot_writes_the_band_figure(noisy_run, tmp_path, capsys, few_refits):
     assert main(["identify", str(noisy_run), "--plot", str(tmp_path / "p")]) == 0
     png = tmp_path / "p" / "identified-bode.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
@@ -317,7 +326,9 @@ def test_replace_model_block_keeps_every_other_line(text, expected):
     assert replace_model_block(text, "BLOCK\n") == expected
 
 
-def test_identify_uses_only_reported_samples_of_the_trials_asked_for(noisy_run, tmp_path, capsys):
+def test_identify_uses_only_reported_samples_of_the_trials_asked_for(
+    noisy_run, tmp_path, capsys, few_refits
+):
     """A copy of the run whose trial 1 lost 50 samples and was marked invalid: by default only
     the valid trials 0 and 2 are fitted; asked for, trial 1's 201 reported samples count."""
     import shutil

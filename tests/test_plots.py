@@ -175,18 +175,26 @@ def test_command_figure_shows_the_learned_command_against_the_safety_bounds():
     np.testing.assert_array_equal(u_last.get_ydata(), last.command_deg)
 
 
-def test_glyphs_the_font_lacks_never_warn(tmp_path):
+def test_glyphs_the_font_lacks_never_warn(tmp_path, monkeypatch):
     """A mission named in CJK: the figure says '?' where the font has no glyph; no
-    'Glyph ... missing from font' warning leaks (the suite turns warnings into errors)."""
+    'Glyph ... missing from font' warning leaks (the suite turns warnings into errors). The
+    title is read off the error-norm figure plot_runs drew (not drawn a second time)."""
     run = tmp_path / "cjk"
     shutil.copytree(RUN_TILC, run)
     mission = run / "mission.yaml"
     mission.write_text(mission.read_text().replace("name: short", "name: vol 試験"))
+    drawn = {}
+    render = plots._render
+
+    def keep(fig, target):
+        render(fig, target)
+        drawn[Path(target).stem] = fig
+
+    monkeypatch.setattr(plots, "_render", keep)
     paths = plots.plot_runs([run], tmp_path / "out")
-    assert len(paths) == len(plots.RUN_FIGURES)
-    fig = plots.make_error_norm_figure(run)
-    plots.figure_png(fig)
-    assert "vol ??" in fig.axes[0].get_title()
+    assert len(paths) == len(plots.RUN_FIGURES) and sorted(drawn) == sorted(plots.RUN_FIGURES)
+    assert all(png_size(p) for p in paths)  # really drawn
+    assert "vol ??" in drawn["error-norms"].axes[0].get_title()
 
 
 def test_a_custom_compensator_title_has_one_pair_of_parentheses():

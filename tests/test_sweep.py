@@ -46,17 +46,36 @@ def _read(path):
         return list(csv.reader(f))
 
 
+def _overlay_built_not_drawn(real):
+    """sweep.overlay_figure for the sweeps whose PNG no test reads: the figure is still built
+    from the rows, its savefig writes a bare PNG signature (the jobs-2 sweep draws it)."""
+
+    def build(rows, title):
+        fig = real(rows, title)
+        fig.savefig = lambda path, **kwargs: Path(path).write_bytes(b"\x89PNG\r\n\x1a\n")
+        return fig
+
+    return build
+
+
 @pytest.fixture(scope="module")
 def sweeps(tmp_path_factory):
+    from gcs_ilc import sweep
+
     tmp = tmp_path_factory.mktemp("sweep")
     out = {}
     for jobs in (1, 2):
         d = tmp / f"jobs{jobs}"
         argv = ["sweep", str(SCENARIO2), *GRID, *FEW, "--jobs", str(jobs), "-o", str(d)]
-        assert main(argv + ["--keep-runs"]) == 0
+        with pytest.MonkeyPatch.context() as mp:
+            if jobs == 1:
+                mp.setattr(sweep, "overlay_figure", _overlay_built_not_drawn(sweep.overlay_figure))
+            assert main(argv + ["--keep-runs"]) == 0
         out[jobs] = d
     d = tmp / "in-memory"
-    assert main(["sweep", str(SCENARIO2), *GRID, *FEW, "--jobs", "2", "-o", str(d)]) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sweep, "overlay_figure", _overlay_built_not_drawn(sweep.overlay_figure))
+        assert main(["sweep", str(SCENARIO2), *GRID, *FEW, "--jobs", "2", "-o", str(d)]) == 0
     out["memory"] = d
     return out
 
