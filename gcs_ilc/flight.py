@@ -42,6 +42,8 @@ class EmbeddedSitl:
     """A ``sitl-mock --lockstep`` child process for one campaign."""
 
     def __init__(self, mission_path: Path, extra_args=(), ready_timeout_s: float = 15.0):
+        """Start the process and return at once; :meth:`wait_ready` waits for its port (so that
+        its start-up runs on the other core while gcs-ilc imports and designs)."""
         exe = shutil.which("sitl-mock", path=str(Path(sys.executable).parent))
         cmd = ([exe] if exe else [sys.executable, "-m", "sitl_mock"]) + [
             "--port",
@@ -51,6 +53,8 @@ class EmbeddedSitl:
             str(mission_path),
             *extra_args,
         ]
+        self.ready_timeout_s = ready_timeout_s
+        self.port: int | None = None
         # Its own session: a Ctrl-C at the terminal reaches gcs-ilc, which sends the vehicle to
         # hold before it stops the mock; the mock must not die first. And it goes when gcs-ilc
         # goes, even by kill -9 (Linux: parent-death signal).
@@ -61,15 +65,24 @@ class EmbeddedSitl:
             text=True,
             preexec_fn=_own_session_dying_with_parent,
         )
-        found: list[int] = []
-        reader = threading.Thread(target=lambda: found.extend(self._read_port()), daemon=True)
-        reader.start()
-        reader.join(ready_timeout_s)
-        if not found:
-            self.stop()
+        self._found: list[int] = []
+        self._reader = threading.Thread(
+            target=lambda: self._found.extend(self._read_port()), daemon=True
+        )
+        self._reader.start()
+
+    def wait_ready(self) -> None:
+        """Wait (up to ``ready_timeout_s`` from this call) for the mock's port; stop it and
+        raise LinkError when it does not come."""
+        if self.port is not None:
+            return
+        self._reader.join(self.ready_timeout_s)
+        if not self._found:
+            self._end_process()
             err = self.proc.stderr.read() if self.proc.stderr else ""
+            self.stop()
             raise LinkError(f"the embedded sitl-mock did not start: {err.strip()[-500:]}")
-        self.port = found[0]
+        self.port = self._found[0]
 
     def _read_port(self):
         for line in self.proc.stdout:
@@ -83,7 +96,7 @@ class EmbeddedSitl:
             return f"udpout://127.0.0.1:{self.port}"
         return f"udpout:127.0.0.1:{self.port}"
 
-    def stop(self) -> None:
+    def _end_process(self) -> None:
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -91,6 +104,11 @@ class EmbeddedSitl:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+
+    def stop(self) -> None:
+        """End the process (SIGTERM, then SIGKILL after 5 s); idempotent."""
+        self._end_process()
+        self._reader.join(1.0)  # at the pipe's end now: let it finish before closing its stream
         for stream in (self.proc.stdout, self.proc.stderr):
             if stream is not None:
                 stream.close()
@@ -126,12 +144,32 @@ def _check_connection(url: str, backend: str, mission, flag: str | None) -> None
         raise MissionError([f"{where}: expected {expected}, got {url!r}"])
 
 
-def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
-    from gcs_ilc.identification import validate_design
-    from gcs_ilc.mission import load_mission
+def _sitl_args(mission, backend: str) -> list[str]:
+    """The embedded sitl-mock's arguments beyond the mission file."""
+    # Lockstep playback pace: pymavlink keeps up with 3000 steps/s on loopback (a 14-trial
+    # default campaign in 5.3 s against 7.5 s at the mock's default 1000); MAVSDK's link lost
+    # ~10 % of reports at 5000, so it keeps the default.
+    extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
+    if mission.vehicle.signing_key_file is not None:
+        extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
+    if mission.vehicle.system_id is not None:
+        extra += ["--system-id", str(mission.vehicle.system_id)]
+    if (
+        mission.sitl.autopilot == "ardupilot"
+        and mission.vehicle.transport == "upload"
+        and mission.vehicle.player in ("auto", "lua")
+    ):  # the shipped Lua player, as installed on the vehicle's SD card
+        from importlib.resources import files
 
-    mission = load_mission(args.mission, args.overrides)
-    validate_design(mission)
+        extra += ["--lua-script", str(files("gcs_ilc.onboard") / "ilc_player.lua")]
+    return extra
+
+
+def _checked_input(args, mission):
+    """The checks of ``fly``'s input that need no design (nothing is made): the backend, the
+    signing key, the connection and the run folder's path. Returns (backend, path)."""
+    from gcs_ilc.link import require_backend
+
     backend = args.backend or mission.vehicle.backend
     if backend == "mavsdk" and (
         mission.vehicle.signing_key_file or mission.vehicle.signing_key_env
@@ -151,6 +189,24 @@ def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
     )
     path = args.out or RunFolder.default_path(mission)
     check_run_path(path, mission, args.trials or mission.ilc.trials, flown=True)
+    require_backend(backend)
+    return backend, path
+
+
+def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
+    """Load and check the mission, then fly it. With the embedded sitl-mock, the mock is
+    started once every check that needs no design has passed, and boots on the other core
+    while the design (scipy.signal's import, the filters) is built; a design error stops it
+    before it is reported. The errors and their order are those of checking everything first:
+    a design error is said before any other."""
+    from gcs_ilc.mission import load_mission
+
+    mission = load_mission(args.mission, args.overrides)
+    try:
+        backend, path = _checked_input(args, mission)
+    except Exception:
+        _validate_design(mission)  # a design error is said first, as it always was
+        raise
     run = PendingRun(  # made once the vehicle answers
         path,
         mission,
@@ -170,7 +226,24 @@ def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
             ),
         },
     )
-    return fly_run(run, args.connect, args.quiet, args.trials, console, replay, campaign=campaign)
+    sitl = None
+    if (args.connect or mission.vehicle.connection) == "sitl":
+        sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend))
+    try:
+        _validate_design(mission)
+    except BaseException:
+        if sitl is not None:
+            sitl.stop()
+        raise
+    return fly_run(
+        run, args.connect, args.quiet, args.trials, console, replay, campaign=campaign, sitl=sitl
+    )
+
+
+def _validate_design(mission) -> None:
+    from gcs_ilc.identification import validate_design
+
+    validate_design(mission)
 
 
 def _finish(link, land: bool, quiet: bool, console) -> int:
@@ -197,10 +270,20 @@ def fly_run(
     replay=None,
     *,
     campaign: CampaignRunner,
+    sitl: EmbeddedSitl | None = None,
 ) -> int:
     """Fly ``run``. ``console`` is the CLI's (what the operator sees) and ``campaign`` its
     campaign runner ``(run, link, console, trials, replay) -> exit status``: passed in, so that
-    this module never imports the CLI (which imports this one)."""
+    this module never imports the CLI (which imports this one). ``sitl``: the embedded mock
+    :func:`fly` already started for this run (stopped here, whatever happens)."""
+    try:
+        return _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl)
+    finally:
+        if sitl is not None:
+            sitl.stop()
+
+
+def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> int:
     from gcs_ilc.link import open_link, require_backend
 
     mission = run.mission
@@ -209,27 +292,12 @@ def fly_run(
     require_backend(backend)
     _check_connection(url, backend, mission, "--connect" if connect else None)
     key = _signing_key(mission)
-    sitl = None
     lockstep = mission.vehicle.lockstep  # None: the link measures the vehicle's clock
     try:
         if url == "sitl":
-            # Lockstep playback pace: pymavlink keeps up with 3000 steps/s on loopback (a
-            # 14-trial default campaign in 5.3 s against 7.5 s at the mock's default 1000);
-            # MAVSDK's link lost ~10 % of reports at 5000, so it keeps the default.
-            extra = ["--playback-rate-hz", "3000" if backend == "pymavlink" else "1000"]
-            if mission.vehicle.signing_key_file is not None:
-                extra += ["--signing-key-file", str(mission.vehicle.signing_key_file)]
-            if mission.vehicle.system_id is not None:
-                extra += ["--system-id", str(mission.vehicle.system_id)]
-            if (
-                mission.sitl.autopilot == "ardupilot"
-                and mission.vehicle.transport == "upload"
-                and mission.vehicle.player in ("auto", "lua")
-            ):  # the shipped Lua player, as installed on the vehicle's SD card
-                from importlib.resources import files
-
-                extra += ["--lua-script", str(files("gcs_ilc.onboard") / "ilc_player.lua")]
-            sitl = EmbeddedSitl(run.mission_file(), extra)
+            if sitl is None:  # resume: started here
+                sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend))
+            sitl.wait_ready()
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep
         link = open_link(

@@ -47,12 +47,15 @@ import weakref
 import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gcs_ilc.core.learning import LearningState
 from gcs_ilc.errors import MissionError, RunFolderError
 from gcs_ilc.mission import FrozenMap, Mission, load_mission, mission_to_yaml
+
+if TYPE_CHECKING:  # the learning core imports scipy.signal: not needed to make or read a folder
+    from gcs_ilc.core.learning import LearningState
 
 FORMAT = "gcs-ilc-run/1"
 LOCK_FILE = ".lock"
@@ -550,6 +553,8 @@ class RunFolder:
 
     def load_state(self) -> tuple[LearningState, CampaignProgress] | None:
         """The committed state, or None when no trial was committed yet."""
+        from gcs_ilc.core.learning import LearningState
+
         p = self.path / "state.npz"
         if not p.exists():
             return None
