@@ -1,6 +1,6 @@
 """Start-up: ``gcs-ilc --help``, what it imports, and the time to the first trial.
 
-    python benchmarks/startup.py [--quick] [--repeat R]
+    python benchmarks/startup.py [--quick] [--repeat R] [--fly-repeat F] [--compare DIR]
 
 Wall times (medians of --repeat) of ``python -c pass`` (the floor), ``import gcs_ilc.cli``,
 ``gcs-ilc --help`` and ``gcs-ilc fly --help``; which heavy modules (numpy, scipy, yaml,
@@ -8,13 +8,16 @@ pymavlink, mavsdk, matplotlib) ``gcs-ilc --help`` imports (``python -X importtim
 the goal, they are imported where a command needs them); and for ``gcs-ilc fly
 missions/default.yaml`` (embedded mock, lockstep) the time from starting the command to the
 first trial's ``flying`` event and to its end (``--events``), after which it is stopped
-(SIGTERM).
+(SIGTERM), with the CPU time of the command up to its end (gcs-ilc and the mock it waited for).
+``--compare DIR`` flies the gcs_ilc of another checkout DIR too (say, the code before a
+change, unpacked with ``git archive``), alternating run by run with this one.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import statistics
 import subprocess
@@ -42,14 +45,14 @@ def heavy_imports(args) -> list[str]:
     return sorted(n for n in names if n in HEAVY)
 
 
-def first_trial(tmp: Path) -> tuple[float, float]:
+def first_trial(tmp: Path, root: Path = ROOT) -> tuple[float, float, float]:
     events = tmp / f"events-{time.monotonic_ns()}.jsonl"
     t0 = time.perf_counter()
     proc = subprocess.Popen(
         GCS
         + [
             "fly",
-            str(ROOT / "missions" / "default.yaml"),
+            str(root / "missions" / "default.yaml"),
             "--out",
             str(tmp / f"run-{time.monotonic_ns()}"),
             "--quiet",
@@ -58,7 +61,7 @@ def first_trial(tmp: Path) -> tuple[float, float]:
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        cwd=ROOT,
+        cwd=root,  # python -m: that checkout's gcs_ilc
     )
     flying = ended = None
     try:
@@ -79,11 +82,12 @@ def first_trial(tmp: Path) -> tuple[float, float]:
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-        proc.wait()
-    return flying, ended
+        _, status, usage = os.wait4(proc.pid, 0)  # wait4: the CPU time too
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    return flying, ended, usage.ru_utime + usage.ru_stime
 
 
-def measure(repeat: int):
+def measure(repeat: int, fly_repeat: int | None = None, compare: Path | None = None):
     rows = []
     for name, cmd in (
         ("`python -c pass` (the floor)", [sys.executable, "-c", "pass"]),
@@ -93,9 +97,13 @@ def measure(repeat: int):
     ):
         rows.append((name, statistics.median(wall(cmd) for _ in range(repeat))))
     heavy = heavy_imports(["-m", "gcs_ilc.cli", "--help"])
+    trees = ([("before", compare)] if compare else []) + [("", ROOT)]
+    runs: dict[str, list] = {name: [] for name, _ in trees}
     with tempfile.TemporaryDirectory() as tmpdir:
-        runs = [first_trial(Path(tmpdir)) for _ in range(max(1, repeat // 3))]
-    fly = [r for r in runs if r[1] is not None]
+        for _ in range(fly_repeat or max(1, repeat // 3)):
+            for name, root in trees:  # alternated: the same load for both
+                runs[name].append(first_trial(Path(tmpdir), root))
+    fly = {name: [r for r in rs if r[1] is not None] for name, rs in runs.items()}
     return rows, heavy, fly
 
 
@@ -105,14 +113,17 @@ def table(result) -> str:
     out = ["| what | median wall time | minus the floor |", "|---|---|---|"]
     for name, t in rows:
         out.append(f"| {name} | {t * 1e3:.0f} ms | {(t - floor) * 1e3:.0f} ms |")
-    if fly:
-        f1 = statistics.median(r[0] for r in fly)
-        f2 = statistics.median(r[1] for r in fly)
+    for tree, runs in fly.items():
+        if not runs:
+            continue
+        f1, f2, cpu = (statistics.median(r[i] for r in runs) for i in range(3))
+        which = f" ({tree}, {len(runs)} runs)" if tree else f" ({len(runs)} runs)"
         out.append(
-            f"| `gcs-ilc fly missions/default.yaml`: start to trial 0 flying "
+            f"| `gcs-ilc fly missions/default.yaml`{which}: start to trial 0 flying "
             f"| {f1 * 1e3:.0f} ms | |"
         )
         out.append(f"| the same: start to trial 0 done | {f2 * 1e3:.0f} ms | |")
+        out.append(f"| the same: CPU to the stop after trial 0 (mock included) | {cpu:.2f} s | |")
     out.append("")
     out.append(
         "Heavy modules `gcs-ilc --help` imports: " + (", ".join(heavy) if heavy else "none") + "."
@@ -124,8 +135,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="3 repeats, one fly")
     ap.add_argument("--repeat", type=int, default=9)
+    ap.add_argument("--fly-repeat", type=int, help="fly runs (default: repeat // 3)")
+    ap.add_argument("--compare", type=Path, metavar="DIR", help="another checkout, alternated")
     args = ap.parse_args(argv)
-    print(table(measure(3 if args.quick else args.repeat)))
+    repeat = 3 if args.quick else args.repeat
+    print(table(measure(repeat, args.fly_repeat, args.compare)))
     return 0
 
 
