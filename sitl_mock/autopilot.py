@@ -38,6 +38,9 @@ TICK_PHASE_US = 1100
 #: ATTITUDE reports kept for REQUEST_MESSAGE(ATTITUDE, p2 = time_boot_ms) in lockstep (the
 #: mock's extension): at 20 Hz, 200 s of vehicle time, several trials
 ATTITUDE_HISTORY = 4096
+#: Lockstep setpoints for a later step (time_boot_ms ahead of the clock) kept until their step
+#: (a mock extension, docs/autopilots.md "Lockstep"): more than a ground station keeps in flight
+LOCKSTEP_EARLY_MAX = 256
 PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
 EARTH_RADIUS_M = 6378137.0
@@ -209,6 +212,7 @@ class Autopilot:
         self._sample = 0  # PX4 estimator sample counter
         self._est = self._snapshot()
         self._attitude_history: OrderedDict[int, object] = OrderedDict()  # lockstep only
+        self._early_setpoints: dict[int, object] = {}  # lockstep: step ms -> setpoint for it
         self._reported_deg = self.path.heading_deg
         self._next_heartbeat = now
         self._heartbeat_due = False
@@ -980,9 +984,42 @@ class Autopilot:
     # ------------------------------------------------------------------ setpoints
     def _on_setpoint(self, msg, now: float) -> None:
         self.stats["setpoints"] += 1
+        if self.cfg.lockstep and msg.time_boot_ms:
+            self._on_step_setpoint(msg)
+            return
         self.accept_setpoint(msg)
         if self.cfg.lockstep:
+            self._early_setpoints.clear()  # a step not in that order: what was kept is stale
             self.step()
+
+    def _on_step_setpoint(self, msg) -> None:
+        """Lockstep, a setpoint naming its step (mock extension, docs/autopilots.md
+        "Lockstep"): ``time_boot_ms`` (which PX4 and ArduPilot ignore on this message) is the
+        vehicle time at the start of the step it is for. The clock steps strictly in order: the
+        setpoint for the step about to start is taken and stepped on, then any kept for the
+        steps after it; one for a later step is kept until then; one for a step already made
+        (a retransmission) is dropped. So a ground station may keep several in flight and send
+        again any whose step did not happen, never stepping the vehicle twice on one."""
+        early = self._early_setpoints
+        due = int(msg.time_boot_ms)
+        if due < self.t_us // 1000:
+            self.stats["setpoints_for_past_steps"] += 1
+            return
+        if due > self.t_us // 1000:
+            if due in early:
+                self.stats["setpoints_early_duplicate"] += 1
+            elif len(early) >= LOCKSTEP_EARLY_MAX:
+                self.stats["setpoints_early_dropped"] += 1
+                return
+            self.stats["setpoints_early"] += 1
+            early[due] = msg
+            return
+        while msg is not None:
+            self.accept_setpoint(msg)
+            self.step()
+            msg = early.pop(self.t_us // 1000, None)
+        for t in [t for t in early if t < self.t_us // 1000]:  # stepped by something else
+            del early[t]
 
     def accept_setpoint(self, msg) -> None:
         raise NotImplementedError
@@ -1007,6 +1044,7 @@ class Autopilot:
             return
         self.send(self.mav.timesync_encode(self.t_us * 1000, msg.ts1))
         if self.cfg.lockstep:
+            self._early_setpoints.clear()  # a step not in that order: what was kept is stale
             self.step()
 
     def _on_ping(self, msg, now: float) -> None:

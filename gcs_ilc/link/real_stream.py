@@ -80,16 +80,30 @@ class RealStream:
     _probe_seq = 0  # lockstep: the seq of the last clock probe's PING (_send_probe)
     _last_step_resent = 0  # lockstep: times the last step's setpoint was sent again
     DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
+    #: Lockstep trial setpoints kept in flight at most (:meth:`_lockstep_window`); 1 sends one
+    #: and waits for its step, as before the window (no step in ``time_boot_ms``)
+    LOCKSTEP_WINDOW_MAX = 32
+    LOCKSTEP_WINDOW_MIN = 4
+    #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
+    #: 25 inner-loop ticks and 4 reports: about 1.1 ms of its CPU per step in the campaign,
+    #: BENCHMARKS.md section 2): a window covers one measured round trip at that rate
+    LOCKSTEP_STEP_WALL_S = 0.001
+    #: None: the window from the measured round trip; a number: that window (tests, benchmarks)
+    lockstep_window: int | None = None
 
     # ------------------------------------------------------------------ one setpoint
-    def _send_hover_setpoint(self, heading_deg: float) -> None:
+    def _send_hover_setpoint(self, heading_deg: float, for_step_ms: int = 0) -> None:
+        """The hover point and ``heading_deg``. ``for_step_ms`` (lockstep only, else 0): the
+        vehicle time at the start of the step this setpoint is for, in ``time_boot_ms``, which
+        PX4 and ArduPilot ignore on this message and sitl-mock's lockstep steps by
+        (:meth:`_window_step`)."""
         h = self.hover
         if h is None:
             raise LinkError("no hover point: the campaign's start (prepare) did not run")
         st = self._state
         self._send(
             "set_position_target_local_ned",
-            0,
+            for_step_ms,
             st.system_id,
             st.component_id,
             profiles.MAV_FRAME_LOCAL_NED,
@@ -201,6 +215,81 @@ class RealStream:
                     self._step_counts["setpoints_resent"] += 1
                     resent += 1
                     self._send_hover_setpoint(heading_deg)
+                    first_seq = self._probe_seq + 1
+                    deadline = now + self._step_timeout()
+                continue
+            if now >= give_up:
+                return False
+            if now >= deadline:
+                self._send_probe()
+                self._step_counts["clock_probes"] += 1
+                deadline = now + self._step_timeout()
+
+    def _lockstep_window(self) -> int:
+        """How many trial setpoints to keep in flight in lockstep: enough to cover one
+        measured round trip (p90) at the mock's step rate, LOCKSTEP_WINDOW_MIN to _MAX. 1 (one
+        setpoint, then its step) for a backend with its own setpoint sender (MAVSDK), which
+        sends no step tag."""
+        if type(self)._send_hover_setpoint is not RealStream._send_hover_setpoint:
+            return 1
+        if self.lockstep_window is not None:
+            return max(1, int(self.lockstep_window))
+        rtt = self._rtt_p90()
+        if rtt is None:
+            return self.LOCKSTEP_WINDOW_MIN
+        cover = 1 + math.ceil(rtt / self.LOCKSTEP_STEP_WALL_S)
+        return int(min(self.LOCKSTEP_WINDOW_MAX, max(self.LOCKSTEP_WINDOW_MIN, cover)))
+
+    def _window_step(self, q, reports: _Reports, win: dict, commands, k: int, give_up_s: float):
+        """Lockstep with several setpoints in flight (a sitl-mock extension, docs/autopilots.md
+        "Lockstep"): each setpoint names its step in ``time_boot_ms`` (the vehicle time at the
+        step's start, ``t0 + j * step``); the mock steps strictly in order, keeps early ones
+        and drops one whose step was made. Tops the window up to ``win["size"]`` setpoints past
+        the last confirmed step, then waits, as :meth:`_step_setpoint` does, for step ``k``: an
+        ATTITUDE stamped at or after its start. When none comes in time the clock is probed;
+        an answer to a probe sent after the last send showing the clock before step ``k``
+        means setpoint ``k`` did not arrive (its step would have been made: the steps before it
+        were), so it and the ones after it not yet confirmed are sent again: only setpoints
+        whose step did not happen, and a copy that arrives anyway is dropped by the mock, so no
+        step is ever made twice. True once step ``k`` was made, False after ``give_up_s``
+        without it."""
+        step = self.step_ms
+        t0 = win["t0"]
+
+        def tag(j: int) -> int:
+            return int(math.floor(t0 + j * step + 1e-6))
+
+        n = len(commands)
+        while win["sent"] < n and win["sent"] < k + win["size"]:
+            j = win["sent"]
+            self._send_hover_setpoint(commands[j], tag(j))
+            win["sent"] = j + 1
+        start_ms = t0 + k * step
+        give_up = time.monotonic() + give_up_s
+        deadline = time.monotonic() + self._step_timeout()
+        first_seq = self._probe_seq + 1  # probes sent from now on
+        recent: deque = deque(maxlen=3)
+        while True:
+            if reports.latest_t >= start_ms:
+                beyond = t0 + win["sent"] * step
+                if reports.latest_t >= beyond:
+                    # a step no setpoint of ours was sent for yet: something else stepped it
+                    ahead = math.floor((reports.latest_t - beyond) / step) + 1
+                    self._step_counts["steps_ahead_of_setpoints"] += ahead
+                self._vehicle_next_ms = start_ms + step
+                self._last_step_resent = 0  # a tagged copy never steps the vehicle again
+                return True
+            now = time.monotonic()
+            msg = self._get(q, min(deadline, give_up) - now)
+            now = time.monotonic()
+            if msg is not None:
+                reports.feed(msg)
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, first_seq)
+                if answer is not None and answer.time_boot_ms < start_ms:
+                    for j in range(k, win["sent"]):
+                        self._send_hover_setpoint(commands[j], tag(j))
+                    self._step_counts["setpoints_resent"] += win["sent"] - k
                     first_seq = self._probe_seq + 1
                     deadline = now + self._step_timeout()
                 continue
@@ -384,6 +473,8 @@ class RealStream:
                 if self.lockstep:
                     t0 = self._sync_step_clock(q)
                     stats["t0_from"] = "TIMESYNC before setpoint 0 (lockstep)"
+                    win = {"t0": t0, "sent": 0, "size": self._lockstep_window()}
+                    stats["lockstep_window"] = win["size"]
                 else:
                     off = self._clock_offset_ms()
                     if off is None:
@@ -399,7 +490,11 @@ class RealStream:
                                 longest_gap_s, (self._vehicle_next_ms - last_setpoint_ms) / 1e3
                             )
                         last_setpoint_ms = self._vehicle_next_ms
-                        if not self._step_setpoint(q, reports, c, 3.0):
+                        if win["size"] > 1:
+                            stepped = self._window_step(q, reports, win, commands, k, 3.0)
+                        else:
+                            stepped = self._step_setpoint(q, reports, c, 3.0)
+                        if not stepped:
                             reasons.append(
                                 self._link_problem()
                                 or f"link lost: no vehicle step for setpoint {k} within 3 s"

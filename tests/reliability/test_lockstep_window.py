@@ -1,0 +1,92 @@
+"""Several lockstep setpoints in flight (sitl-mock's step-tagged setpoints, docs/autopilots.md
+"Lockstep"): the mock steps strictly in order whatever order the setpoints arrive in, keeps
+early ones, drops copies of steps made; and a window of setpoints through 20 % loss each way
+records the same samples as one setpoint at a time without loss."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_ilc.link.real_stream import RealStream
+from sitl_mock.config import MockConfig
+from sitl_mock.personalities import PERSONALITIES
+from tests.reliability.test_lockstep_loss import _fly
+
+GCS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+STEP_MS = 100
+
+
+def _vehicle(name: str):
+    cfg = MockConfig(autopilot=name, lockstep=True)
+    out: list[bytes] = []
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    ap = PERSONALITIES[name](cfg, lambda m: out.append(m.pack(enc)), 0.0)
+    return ap, out
+
+
+def _setpoint(step: int | None, yaw_deg: float):
+    """Setpoint for the step starting at ``step * STEP_MS`` (None: untagged, time_boot_ms 0)."""
+    tag = 0 if step is None else step * STEP_MS
+    msg = GCS.set_position_target_local_ned_encode(
+        tag, 1, 1, 1, 0x9F8, 0.0, 0.0, -5.0, 0, 0, 0, 0, 0, 0, math.radians(yaw_deg), 0
+    )
+    return GCS.decode(bytearray(msg.pack(GCS)))
+
+
+@pytest.mark.parametrize("name", ["px4", "ardupilot"])
+def test_tagged_setpoints_step_in_order_whatever_order_they_arrive_in(name):
+    yaws = [10.0 * j for j in range(1, 9)]  # steps 1..8 (the first step, at 0, is untagged)
+    plain, plain_out = _vehicle(name)
+    plain.handle(_setpoint(None, 0.0), 0.0)
+    for y in yaws:
+        plain.handle(_setpoint(None, y), 0.0)
+    tagged, tagged_out = _vehicle(name)
+    tagged.handle(_setpoint(None, 0.0), 0.0)
+    # 3 and 4 early (kept), 2 late, 2 and 1 again (copies of steps made: dropped), 6 lost and
+    # sent again after 7 and 8
+    order = [3, 1, 4, 2, 2, 1, 5, 7, 8, 3, 6, 8]
+    steps = []
+    for j in order:
+        tagged.handle(_setpoint(j, yaws[j - 1]), 0.0)
+        steps.append(tagged.t_us // 1000 // STEP_MS)
+    assert steps == [1, 2, 2, 5, 5, 5, 6, 6, 6, 6, 9, 9]
+    assert tagged.t_us == plain.t_us == 9 * STEP_MS * 1000
+    assert tagged_out == plain_out  # every message the same, byte for byte
+    assert tagged.stats["setpoints_for_past_steps"] == 4
+    assert not tagged._early_setpoints
+
+
+def test_an_untagged_step_drops_the_setpoints_kept():
+    ap, _ = _vehicle("px4")
+    ap.handle(_setpoint(None, 0.0), 0.0)
+    ap.handle(_setpoint(3, 30.0), 0.0)  # early: kept
+    assert ap.t_us == STEP_MS * 1000 and len(ap._early_setpoints) == 1
+    ap.handle(GCS.decode(bytearray(GCS.timesync_encode(0, 1).pack(GCS))), 0.0)
+    assert not ap._early_setpoints  # the clock moved without it: stale
+    ap.handle(_setpoint(2, 20.0), 0.0)
+    assert ap.t_us == 3 * STEP_MS * 1000  # step 2 made; nothing kept for step 3
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_window_through_loss_records_what_one_setpoint_at_a_time_does(
+    tmp_path, monkeypatch, autopilot
+):
+    monkeypatch.setattr(RealStream, "lockstep_window", 1)
+    clean = [t for t in _fly(tmp_path / "clean", autopilot) if t.valid]
+    monkeypatch.setattr(RealStream, "lockstep_window", 8)
+    flown = _fly(tmp_path / "lossy", autopilot, "--loss", "0.2", "--seed", "3")
+    lossy = [t for t in flown if t.valid]
+    assert len(clean) == len(lossy) == 1
+    a, b = clean[0], lossy[0]
+    np.testing.assert_array_equal(b.response_deg, a.response_deg)
+    assert b.error_norm == a.error_norm
+    assert a.extra["link"]["lockstep_window"] == 1
+    assert b.extra["link"]["lockstep_window"] == 8
+    assert b.extra["link"]["alignment"] == "reports at the sample instants"
+    assert sum(t.extra["link"].get("setpoints_resent", 0) for t in flown) > 0
+    assert not any("steps" in (t.reason or "") for t in flown)  # no step made twice
