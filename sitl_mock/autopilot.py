@@ -41,6 +41,16 @@ ATTITUDE_HISTORY = 4096
 #: Lockstep setpoints for a later step (time_boot_ms ahead of the clock) kept until their step
 #: (a mock extension, docs/autopilots.md "Lockstep"): more than a ground station keeps in flight
 LOCKSTEP_EARLY_MAX = 256
+#: with ``time_boot_ms`` set, the ``yaw_rate`` (ignored under YAW_RATE_IGNORE) of a setpoint that
+#: names its step; MAVSDK stamps ``time_boot_ms`` with its own clock
+STEP_TAG_YAW_RATE = 1.0e9
+
+
+def names_its_step(msg) -> bool:
+    """Whether a SET_POSITION_TARGET_LOCAL_NED names the lockstep step it is for."""
+    return bool(msg.time_boot_ms and msg.type_mask & 0x800 and msg.yaw_rate == STEP_TAG_YAW_RATE)
+
+
 PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
 EARTH_RADIUS_M = 6378137.0
@@ -984,7 +994,7 @@ class Autopilot:
     # ------------------------------------------------------------------ setpoints
     def _on_setpoint(self, msg, now: float) -> None:
         self.stats["setpoints"] += 1
-        if self.cfg.lockstep and msg.time_boot_ms:
+        if self.cfg.lockstep and names_its_step(msg):
             self._on_step_setpoint(msg)
             return
         self.accept_setpoint(msg)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from .autopilot import LOCKSTEP_EARLY_MAX, names_its_step
 from .config import MockConfig
 from .dynamics import HeadingDynamics, MeasurementNoise, unwrap_near, wrap_deg, wrap_rad
 
@@ -143,6 +144,7 @@ class Vehicle:
         self.epoch = 0  # bumped by every change of mode, arming, playback or mission
         self._intervals = dict(DEFAULT_INTERVALS_S)
         self._history: OrderedDict[int, tuple] = OrderedDict()  # time_boot_ms -> step record
+        self._early_setpoints: dict[int, object] = {}  # lockstep: step ms -> setpoint for it
         self._next_due = {mid: now for mid in self._intervals}
         self._next_heartbeat = now
         self._heartbeat_due = False
@@ -602,6 +604,42 @@ class Vehicle:
     # ------------------------------------------------------------------ setpoints
     def _on_setpoint(self, msg, now: float) -> None:
         self.stats["setpoints"] += 1
+        if (
+            self.cfg.lockstep
+            and names_its_step(msg)
+            and not (self.mode == AUTO_MISSION and self.playing)
+        ):
+            self._on_step_setpoint(msg, now)
+            return
+        self._early_setpoints.clear()  # kept for a step order this step is not part of: stale
+        self._take_setpoint(msg, now)
+
+    def _on_step_setpoint(self, msg, now: float) -> None:
+        """Lockstep, a setpoint naming its step in ``time_boot_ms``: the vehicle time before
+        the step it is for (mock extension, docs/autopilots.md "Lockstep", as
+        ``Autopilot._on_step_setpoint``): stepped strictly in order, early ones kept until their
+        step, copies of steps made dropped."""
+        early = self._early_setpoints
+        due = int(msg.time_boot_ms)
+        if due < self.time_boot_ms:
+            self.stats["setpoints_for_past_steps"] += 1
+            return
+        if due > self.time_boot_ms:
+            if due in early:
+                self.stats["setpoints_early_duplicate"] += 1
+            elif len(early) >= LOCKSTEP_EARLY_MAX:
+                self.stats["setpoints_early_dropped"] += 1
+                return
+            self.stats["setpoints_early"] += 1
+            early[due] = msg
+            return
+        while msg is not None:
+            self._take_setpoint(msg, now)
+            msg = early.pop(self.time_boot_ms, None)
+        for t in [t for t in early if t < self.time_boot_ms]:
+            del early[t]
+
+    def _take_setpoint(self, msg, now: float) -> None:
         if not msg.type_mask & YAW_IGNORE:
             if not math.isfinite(msg.yaw):
                 self.stats["invalid_values"] += 1

@@ -20,6 +20,7 @@ from gcs_ilc.link.mav import (
     OFFBOARD_DENIALS_MAX,
     mavlink,
 )
+from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE
 from gcs_ilc.link.telemetry import _Steps, build_record
 
 # x, y, z ignored (bits 0-2) on top of 0x9F8: the yaw alone
@@ -40,13 +41,15 @@ class OffboardStream:
     _step_report_lost = False  # set once a lockstep step's report never came
     _probes_pending: deque | None = None  # clock probes not yet answered (send times)
 
-    def _send_setpoint(self, heading_deg: float):
+    def _send_setpoint(self, heading_deg: float, for_step_ms: int = 0):
         """The ideal vehicle's setpoint: yaw only, the position ignored (``type_mask`` 0x9FF;
-        it has no position). Real autopilots get the hover point (:mod:`real_stream`)."""
+        it has no position). Real autopilots get the hover point (:mod:`real_stream`).
+        ``for_step_ms`` (lockstep only, else 0): the vehicle time before the step it is for,
+        in ``time_boot_ms`` (:meth:`_window_lockstep_step`)."""
         st = self._state
         self._send(
             "set_position_target_local_ned",
-            0,
+            for_step_ms,
             st.system_id,
             st.component_id,
             mavlink.MAV_FRAME_LOCAL_NED,
@@ -61,7 +64,7 @@ class OffboardStream:
             0.0,
             0.0,
             wire.heading_to_yaw_rad(heading_deg),
-            0.0,
+            STEP_TAG_YAW_RATE if for_step_ms else 0.0,
         )
         self._last_setpoint_at = time.monotonic()
 
@@ -128,6 +131,72 @@ class OffboardStream:
                 self._send_setpoint(heading_deg)
                 retransmitted = True
                 stats["retransmits"] = stats.get("retransmits", 0) + 1
+                deadline = now + self._step_timeout()
+
+    def _ideal_lockstep_window(self) -> int:
+        """Setpoints in flight in a lockstep trial on the ideal vehicle (as for px4/ardupilot,
+        :meth:`RealStream._lockstep_window`); 1 for a backend with its own setpoint sender."""
+        if type(self)._send_setpoint is not OffboardStream._send_setpoint:
+            return 1
+        return self._lockstep_window()
+
+    def _window_lockstep_step(self, q, steps: _Steps, win: dict, commands, k: int, give_up_s):
+        """Lockstep with several setpoints in flight on the ideal vehicle (a sitl-mock
+        extension, docs/autopilots.md "Lockstep"): setpoint ``j`` names in ``time_boot_ms``
+        the vehicle time before its step, ``t0 + (j - 1) * Ts`` (step ``j`` reports at ``t0 + j
+        * Ts``; setpoint 0, which gave ``t0``, went alone). Tops the window up, then waits for
+        step ``k``'s report; when none comes in time the clock is probed (a PING closes the
+        answer, :meth:`RealStream._send_probe`) and, when the answer shows the clock before
+        step ``k``, setpoints ``k`` and the unconfirmed ones after it are sent again (the mock
+        drops a copy of a step made: never a doubled step). Returns the step's time (off the
+        grid when the vehicle made a step no setpoint was sent for), None after
+        ``give_up_s``."""
+        ts = self.sample_time_s * 1000.0
+        t0 = win["t0"]
+        n = len(commands)
+        while win["sent"] < n and win["sent"] < k + win["size"]:
+            j = win["sent"]
+            self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
+            win["sent"] = j + 1
+        want = round(t0 + k * ts)
+        tol = min(1.5, ts / 4)
+        give_up = time.monotonic() + give_up_s
+        deadline = time.monotonic() + self._step_timeout()
+        first_seq = self._probe_seq + 1
+        recent: deque = deque(maxlen=3)
+        while True:
+            latest = win["latest"]
+            if latest >= want - tol or want in steps.heading or want in steps.target:
+                if latest > t0 + (win["sent"] - 1) * ts + tol:
+                    return latest  # a step no setpoint of ours was for (off this grid)
+                self._last_step_ms = want
+                self._await_step_reports(q, steps, want)
+                return want
+            msg = self._get(q, min(deadline, give_up) - time.monotonic())
+            now = time.monotonic()
+            if msg is not None:
+                t = steps.feed(msg)
+                if t is not None and t > win["latest"]:
+                    win["latest"] = t
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, first_seq)
+                if answer is not None and answer.time_boot_ms < want - tol:
+                    for j in range(k, win["sent"]):
+                        self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
+                    stats = win["stats"]
+                    stats["retransmits"] = stats.get("retransmits", 0) + win["sent"] - k
+                    first_seq = self._probe_seq + 1
+                    deadline = now + self._step_timeout()
+                continue
+            if now >= give_up:
+                return None
+            if now >= deadline:
+                seen = steps.times()  # reports read elsewhere (waits for a step's reports)
+                if seen and seen[-1] > win["latest"]:
+                    win["latest"] = seen[-1]
+                    continue
+                self._send_probe()
+                win["stats"]["probes"] = win["stats"].get("probes", 0) + 1
                 deadline = now + self._step_timeout()
 
     def _await_step_reports(self, q, steps: _Steps, t: int) -> None:
@@ -362,12 +431,17 @@ class OffboardStream:
         gaps: list[float] = []  # wall time waited for each step
         checked = 0  # echoes of samples below this index were compared with their commands
         want = wire.wrap_deg_array(commands)
-        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT") as q:
+        win = None  # setpoints in flight after setpoint 0 (_window_lockstep_step)
+        kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "NAMED_VALUE_INT", "COMMAND_ACK", "PING")
+        with self._subscribe(*kinds) as q:
             self._before_lockstep_stream(q)
             self._drain(q, steps)
             started = time.monotonic()
             for k, c in enumerate(commands):
-                t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
+                if win is not None:
+                    t = self._window_lockstep_step(q, steps, win, commands, k, LINK_TIMEOUT_S)
+                else:
+                    t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
                 if t is None:
                     if not self._judge_mode_change(reasons, stats, time.monotonic() - last_reply):
                         reasons.append(
@@ -381,6 +455,10 @@ class OffboardStream:
                 last_reply = time.monotonic()
                 if t0 is None:
                     t0 = t
+                    size = self._ideal_lockstep_window()
+                    stats["lockstep_window"] = size
+                    if size > 1:
+                        win = {"t0": t0, "sent": 1, "size": size, "latest": t, "stats": stats}
                 if abs(t - (t0 + k * ts_ms)) > min(1.5, ts_ms / 4):
                     reasons.append(
                         f"vehicle stepped twice on setpoint {k} (retransmitted "

@@ -41,6 +41,11 @@ CMD_REQUEST_MESSAGE = 512
 MSG_ATTITUDE = 30
 STAMP_RESOLUTION_MS = 1.0  # time_boot_ms is truncated to whole milliseconds
 FOLLOW_TRIES = 5
+#: Lockstep only: ``yaw_rate`` of a setpoint that names its step in ``time_boot_ms`` (a
+#: sitl-mock extension; the field is ignored under YAW_RATE_IGNORE, set in every setpoint sent
+#: here, and no sender means 1e9 rad/s): MAVSDK stamps ``time_boot_ms`` with its own clock, so
+#: the field alone cannot say it names a step
+STEP_TAG_YAW_RATE = 1.0e9
 
 
 class _Reports:
@@ -118,7 +123,7 @@ class RealStream:
             0.0,
             0.0,
             wire.heading_to_yaw_rad(heading_deg),
-            0.0,
+            STEP_TAG_YAW_RATE if for_step_ms else 0.0,
         )
         self._last_setpoint_at = time.monotonic()
 
