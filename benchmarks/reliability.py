@@ -422,6 +422,11 @@ def matrix_cells(quick: bool, every_value: bool = False) -> list[dict]:
                 ["--latency-ms", str(lat), "--jitter-ms", str(lat // 4)],
                 full_only=lat == 50,
             )
+        add(
+            "latency 200 ms + jitter 50 ms + loss 5%",
+            transport,
+            ["--latency-ms", "200", "--jitter-ms", "50", "--loss", "0.05"],
+        )
         # default mission, vehicle clock (trial records of loss-free runs): upload on the ideal
         # vehicle rests 0-20.1 s, trial 0 flies 20.2-45.3 s, rest until 67.3 s, trial 1 flies
         # 67.4-92.4 s; stream on px4 takes off until ~8 s, trial 0 flies 27.8-52.8 s, rest
@@ -464,6 +469,13 @@ def matrix_cells(quick: bool, every_value: bool = False) -> list[dict]:
     for ap in ("px4", "ardupilot"):
         add(f"{ap}: loss-free", "stream", ["--autopilot", ap], takeoff)
         add(f"{ap}: loss 20%", "stream", ["--autopilot", ap, "--loss", "0.2"], takeoff)
+        add(f"{ap}: loss 40%", "stream", ["--autopilot", ap, "--loss", "0.4"], takeoff)
+        add(
+            f"{ap}: latency 200 ms + jitter 50 ms + loss 5%",
+            "stream",
+            ["--autopilot", ap, "--latency-ms", "200", "--jitter-ms", "50", "--loss", "0.05"],
+            takeoff,
+        )
         add(
             f"{ap}: outage 5 s",
             "stream",

@@ -185,11 +185,19 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   restarted mock): gcs-ilc stops with that reason and never re-arms it. The MAVSDK backend
   does the same (its MavlinkDirect messages go through the same dispatch): the matrix's
   `mavsdk: vehicle reboot` cell stops with that reason.
-- Lockstep pays one round trip per step (rest and stream trials; the upload transport's trial
-  is played back by the vehicle). The latency rows measure what that costs; pipelining the rest
-  setpoints (they are all the same) is not done yet. The 200 ms cells were not run in the
-  matrix below (at about 0.5 s a step, 200 rest steps and 500 mission messages a trial, a
-  3-trial cell needs more than its 900 s budget).
+- Lockstep stream trials keep several setpoints in flight (each names its step: a sitl-mock
+  extension, docs/autopilots.md "Lockstep"; the window covers one measured round trip, 4 to
+  32), so a trial no longer pays a round trip per step; rests still do (when a rest ends is
+  decided step by step), and so does the upload transport's mission transfer. The cells
+  `latency 200 ms + jitter 50 ms + loss 5%` (ideal upload and stream, px4, ardupilot; added to
+  the matrix and run with `python benchmarks/reliability.py matrix --quick --every-value
+  --only "latency 200 ms + jitter 50 ms + loss 5%" --jobs 3`, load about 15) all stop before
+  the first trial, in the rest: stream "rest_at: the vehicle made no step on our setpoints"
+  (one setpoint lost at 5 % costs a step timeout of 4 round trips plus a probe and a resend,
+  past the rest's 3 s budget for a step), upload "kept falling back to AUTO.LOITER". The
+  40 % loss rows of px4 and ardupilot (`--only "px4: loss 40%" --only "ardupilot: loss 40%"
+  --jobs 2`): px4 completes its 3 trials (learning equal to the loss-free run's), ardupilot
+  stops in its first rest with the same rest reason.
 - Found by the matrix run on main (the last table) and fixed:
   - a mission upload that lost the link in mid-transfer was given up once the vehicle, back,
     ignored the old transfer's next item (the vehicle drops a transfer it hears nothing of:
@@ -274,7 +282,7 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   - the 40 % loss upload cell completes, in about 10 minutes (3 of 6 trials invalid, each a
     single sample missing; measured before the last change to the report recovery, which
     addresses exactly that);
-  - the 200 ms latency cells (one round trip per rest step and per mission message; not run).
+  - the 200 ms latency cells: now run (above); they stop in the rest.
 - Another vehicle on the link: `vehicle.system_id` names the vehicle, and only its messages are
   taken; with none named, connect refuses when it hears autopilots of two systems within 1.5
   heartbeat periods (`tests/reliability/test_two_vehicles.py`, two sitl-mocks on one port). The
