@@ -182,9 +182,11 @@ def edge_plants(model: TransferFunction, orders, thetas, level: float = 0.90):
     return out
 
 
-def _fixed_points(P: Filter, Q, L, deltas, e0_dev, n, check: bool = False):
-    """Final errors after 0, 1, 2 Δ updates, for every Δ in ``deltas``, on plant P."""
-    M = (Q * (1.0 - L * P)).lifted(n)
+def _fixed_points(P: Filter, Q, L, deltas, e0_dev, n, check: bool = False, M=None):
+    """Final errors after 0, 1, 2 Δ updates, for every Δ in ``deltas``, on plant P (``M``: its
+    lifted Q(1 - LP) where already formed)."""
+    if M is None:
+        M = (Q * (1.0 - L * P)).lifted(n)
     if check:
         rho_m = float(np.max(np.abs(np.linalg.eigvals(M))))
         if not rho_m < 1.0:
@@ -251,26 +253,31 @@ def choose_compensator(
     worst = np.array([np.linalg.norm(errs[-1]) for errs in nominal])
     lifted = [D.lifted(n) for D in deltas]
 
-    def rho_T(P, lu_p, i):
-        T = np.eye(n) - P.lifted(n) @ linalg.lu_solve(lu_p, lifted[i])
+    def rho_T(P_lifted, lu_p, i):
+        T = np.eye(n) - P_lifted @ linalg.lu_solve(lu_p, lifted[i])
         return float(np.max(np.abs(np.linalg.eigvals(T))))
 
-    rho = [rho_T(model, lu, i) for i in range(len(candidates))]
+    model_lifted = model.lifted(n)  # once per plant, not once per candidate
+    rho = [rho_T(model_lifted, lu, i) for i in range(len(candidates))]
     nominal_ok = [r <= 1.0 + RHO_TOLERANCE for r in rho]
     edge_rho = np.full(len(candidates), np.nan)
     edge_at = [None] * len(candidates)
     skipped = []
     for j, P in enumerate(plants[1:], start=1):
-        rho_m = float(np.max(np.abs(np.linalg.eigvals((Q * (1.0 - L * P)).lifted(n)))))
+        M = (Q * (1.0 - L * P)).lifted(n)  # formed once: its radius, then its LU
+        rho_m = float(np.max(np.abs(np.linalg.eigvals(M))))
         if not rho_m < 1.0:
             skipped.append((j, rho_m))
             continue
-        _, _, res, lu_p = _fixed_points(P, Q, L, deltas, e0_of, n)
+        _, _, res, lu_p = _fixed_points(P, Q, L, deltas, e0_of, n, M=M)
+        P_lifted = None
         worst = np.maximum(worst, [np.linalg.norm(errs[-1]) for errs in res])
         for i in range(len(candidates)):
             if not nominal_ok[i] or edge_rho[i] > 1.0 + RHO_TOLERANCE:
                 continue  # already out: no need to know by how much more
-            r_p = rho_T(P, lu_p, i)
+            if P_lifted is None:
+                P_lifted = P.lifted(n)
+            r_p = rho_T(P_lifted, lu_p, i)
             if not r_p <= edge_rho[i]:  # also replaces the first NaN
                 edge_rho[i], edge_at[i] = r_p, j
     floor = WIRE_RESOLUTION_DEG * np.sqrt(n)
