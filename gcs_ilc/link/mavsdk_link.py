@@ -13,20 +13,20 @@ Choices and limits, stated once:
   same time (``timestamp_us = time_boot_ms * 1000``) but its ``yaw_deg`` is a float32 in
   degrees, a second rounding of the float32 radians (up to 1.5e-5 deg near +-180), so the raw
   yaw is taken instead.
-* ``PositionNedYaw.yaw_deg`` is a float32 in degrees, converted to radians inside MAVSDK: the
-  setpoint the vehicle receives differs from the command by up to about 1.5e-5 deg near
-  +-180 (the pymavlink stream sends float32 radians: 7e-6 deg). The echo shows what was used.
-* MAVSDK re-sends the last offboard setpoint every 50 ms after the latest ``set_position_ned``.
-  In lockstep each setpoint advances the vehicle a step, so a re-send would be a step the trial
-  never commanded (whenever the ground station took 50 ms, e.g. on a loaded machine). Against
-  a real autopilot in lockstep the stream therefore goes out through ``MavlinkDirect``, each
-  setpoint once, and OFFBOARD is asked for with MAV_CMD_DO_SET_MODE: ``Offboard`` is never
-  started. In real time ``Offboard`` streams (its re-sends are PX4's proof of life). On sitl-mock's
-  ideal vehicle (lockstep) a stream trial starts with one more rest step (restarting that
-  timer) and sends each setpoint as soon as the previous step came back; a step doubled anyway
-  shows in the vehicle time and makes the trial invalid. Before an upload trial offboard is
-  stopped (``Offboard.stop()``, which also ends the re-sending), so no setpoint steps a
-  playback.
+* In real time ``PositionNedYaw.yaw_deg`` is a float32 in degrees, converted to radians inside
+  MAVSDK: the setpoint the vehicle receives differs from the command by up to about 1.5e-5 deg
+  near +-180 (the pymavlink stream, and this one in lockstep, send float32 radians: 7e-6 deg).
+  The echo shows what was used.
+* MAVSDK's ``Offboard`` re-sends the last setpoint every 50 ms after the latest
+  ``set_position_ned``. In lockstep each setpoint advances the vehicle a step, so a re-send would
+  be a step the trial never commanded, whenever the ground station took 50 ms (a loaded
+  machine). In lockstep, on every personality (sitl-mock's ideal vehicle and px4), the
+  stream and the rest therefore go out through ``MavlinkDirect``, each setpoint once (the ideal
+  vehicle's yaw-only form, or the hover point and yaw: float32 radians, as the pymavlink link
+  sends them), and modes are asked for with MAV_CMD_DO_SET_MODE: ``Offboard`` is never
+  started, and the vehicle steps on the trial's setpoints alone whatever the machine's timing.
+  In real time ``Offboard`` streams (its re-sends are PX4's proof of life); before an upload
+  trial it is stopped (``Offboard.stop()``, which also ends the re-sending).
 * The clock probe (REQUEST_MESSAGE ATTITUDE) and the requests for lost step reports are
   COMMAND_LONGs sent through ``MavlinkDirect`` (MAVSDK has no call for them); their ACKs are
   not waited for.
@@ -58,7 +58,6 @@ from gcs_ilc.link.mav import GIVE_UP_S, LINK_TIMEOUT_S
 from gcs_ilc.link.mission_transfer import item_tuple
 from gcs_ilc.link.pymavlink_link import PymavlinkLink
 from gcs_ilc.link.real_stream import RealStream
-from gcs_ilc.link.telemetry import _Steps
 from gcs_ilc.link.tlog import split_packets
 
 log = logging.getLogger(__name__)
@@ -479,12 +478,12 @@ class MavsdkLink(PymavlinkLink):
             self._plugins["direct"].send_message(message)
 
     def _direct_stream(self) -> bool:
-        """Lockstep against a real autopilot: each setpoint goes out once, through
-        MavlinkDirect, and OFFBOARD is asked for by MAV_CMD_DO_SET_MODE. MAVSDK's Offboard
-        re-sends the last setpoint 50 ms after the latest ``set_position_ned``, and in lockstep
-        every setpoint is a step: a re-send would be a step the trial never commanded (the
-        previous heading held one sample longer), whenever the ground station took 50 ms."""
-        return self.lockstep and self.profile is not None and self.profile.real
+        """Lockstep (any personality): each setpoint goes out once, through MavlinkDirect, and
+        modes are asked for by MAV_CMD_DO_SET_MODE. MAVSDK's Offboard re-sends the last setpoint
+        50 ms after the latest ``set_position_ned``, and in lockstep every setpoint is a step: a
+        re-send would be a step the trial never commanded (the previous heading held one sample
+        longer), whenever the ground station took 50 ms."""
+        return bool(self.lockstep)
 
     def _send_hover_setpoint(self, heading_deg: float) -> None:
         """The hover point and the heading through MAVSDK's offboard API (PositionNedYaw: the
@@ -504,16 +503,15 @@ class MavsdkLink(PymavlinkLink):
             )
         self._last_setpoint_at = time.monotonic()
 
-    def _before_real_trial(self, q, reports) -> None:
-        # MAVSDK re-sends the last setpoint 50 ms after the latest set_position_ned, and each
-        # re-send is a step in lockstep: one more rest step right before the trial restarts
-        # that timer, so only the trial's own setpoints step the vehicle during it.
-        if self.lockstep and not self._direct_stream():
-            self._step_setpoint(q, reports, self._rest_heading_deg, 1.0)
-
     def _send_setpoint(self, heading_deg: float):
+        """The ideal vehicle's setpoint: in lockstep the pymavlink link's (yaw only, float32
+        radians) through MavlinkDirect (:meth:`_direct_stream`); in real time through MAVSDK's
+        offboard API (PositionNedYaw: type_mask 0x9F8, yaw as float32 degrees)."""
         from mavsdk.plugins.offboard import PositionNedYaw
 
+        if self._direct_stream():
+            super()._send_setpoint(heading_deg)
+            return
         with self._io("offboard setpoint"):
             self._plugins["offboard"].set_position_ned(
                 PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg))
@@ -574,19 +572,6 @@ class MavsdkLink(PymavlinkLink):
                 else:
                     self._plugins["action"].hold()
         self._note_mode(custom_mode)
-
-    def _before_lockstep_stream(self, q) -> None:
-        # MAVSDK re-sends the rest setpoint every 50 ms while idle, and each re-send steps the
-        # vehicle. Let the replies of those land, then one more rest step right before
-        # setpoint 0: it restarts the re-send timer, so nothing but the trial's own setpoints
-        # steps the vehicle during the trial (each follows the last within a round trip).
-        seen = _Steps()
-        self._drain(q, seen, linger_s=0.01)
-        if seen.times():
-            self._last_step_ms = max(self._last_step_ms or -1, seen.times()[-1])
-        self._lockstep_step(q, seen, self._rest_heading_deg, {}, 1.0)
-        self._drain(q, seen, linger_s=0.002)
-        self._last_step_ms = max(self._last_step_ms or -1, seen.times()[-1])
 
     def _before_upload(self) -> None:
         with self._io("stop offboard"):

@@ -8,13 +8,12 @@ from gcs_ilc.errors import LinkError
 from gcs_ilc.link import open_link, wire
 from tests.link.conftest import expected_heading, unwrap_near
 
-# MAVSDK's PositionNedYaw.yaw_deg is float32 degrees (then float32 radians inside MAVSDK): the
-# stream's setpoints carry up to ~1.5e-5 deg of rounding near +-180, on top of ATTITUDE's.
-# Near 170 deg one float32 radian is 1.4e-5 deg: the rest setpoint (float32 rad, the same in
-# both backends) leaves the vehicle up to half of that from h0 and ATTITUDE rounds by as much
-# again, so a trial that starts from a rest there matches the zero-state response to 1.5e-5.
+# In lockstep the stream's setpoints go out through MavlinkDirect as float32 radians, as the
+# pymavlink link sends them (not MAVSDK's float32 degrees). Near 170 deg one float32 radian is
+# 1.4e-5 deg: the rest setpoint leaves the vehicle up to half of that from h0 and ATTITUDE
+# rounds by as much again, so a trial that starts from a rest there matches the zero-state
+# response to 1.5e-5.
 F32_DEG = 1.5e-5
-MAVSDK_STREAM_DEG = 3e-5
 
 
 @pytest.fixture(params=["upload", "stream"])
@@ -34,7 +33,6 @@ def test_trials_match_the_plant(mock_factory, transport, tmp_path):
     h0 = 170.0
     mock = mock_factory("--lockstep", "--initial-heading-deg", h0)
     link = open_link(mock.url_for_mavsdk, backend="mavsdk", transport=transport, lockstep=True)
-    tol = F32_DEG if transport == "upload" else MAVSDK_STREAM_DEG
     try:
         info = link.connect(timeout_s=5)
         assert (info.system_id, info.autopilot) == (1, "ideal")
@@ -46,16 +44,21 @@ def test_trials_match_the_plant(mock_factory, transport, tmp_path):
             rec = link.fly_trial(u, 0.1)
             assert rec.valid, rec.reason
             y = unwrap_near(rec.heading_deg, u)
-            np.testing.assert_allclose(y, expected_heading(u, h0), rtol=0, atol=tol)
+            np.testing.assert_allclose(y, expected_heading(u, h0), rtol=0, atol=F32_DEG)
             assert np.all(np.diff(rec.vehicle_time_ms) == 100)
         link.set_tlog(None)
     finally:
         link.close()
     conn = mavutil.mavlink_connection(str(tmp_path / "t.tlog"))
-    types = []
+    types, masks = [], set()
     while (m := conn.recv_match()) is not None:
         types.append((m.get_type(), m.get_srcSystem()))
+        if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            masks.add(m.type_mask)
     conn.close()
+    # lockstep: every setpoint sent once through MavlinkDirect (yaw only, 0x9FF), none by
+    # MAVSDK's Offboard (0x9F8, re-sent every 50 ms: a step the trial never commanded)
+    assert masks <= {0x9FF}, masks
     assert types.count(("ATTITUDE", 1)) >= 200
     sent = "MISSION_ITEM_INT" if transport == "upload" else "SET_POSITION_TARGET_LOCAL_NED"
     assert types.count((sent, 245)) >= 200
@@ -104,5 +107,5 @@ def test_lossy_stream(mock_factory):
     held = ~np.isnan(rec.heading_deg)
     assert held.sum() > 0
     np.testing.assert_allclose(
-        rec.heading_deg[held], expected_heading(u, 0.0)[held], rtol=0, atol=MAVSDK_STREAM_DEG
+        rec.heading_deg[held], expected_heading(u, 0.0)[held], rtol=0, atol=F32_DEG
     )

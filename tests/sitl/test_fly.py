@@ -112,11 +112,11 @@ def simulated(tmp_path_factory):
     [("pymavlink", "upload"), ("pymavlink", "stream"), ("mavsdk", "upload"), ("mavsdk", "stream")],
 )
 def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path):
-    """Noise-free lockstep: the same per-sample responses (1e-6 deg) and law updates.
+    """Noise-free lockstep: the same per-sample responses (1e-6 deg) and law updates, every
+    trial valid (no step the trial never commanded, however loaded the machine).
 
-    simulate models the pymavlink link's wire formats exactly. MAVSDK's offboard API takes yaw
-    as float32 degrees and converts to radians in its own float32 arithmetic, so a command can
-    land a float32 ulp or two away (3.4e-6 deg each at 30 deg): 1e-5 deg for mavsdk stream."""
+    simulate models the pymavlink link's wire formats exactly; in lockstep the mavsdk backend
+    sends the same setpoints (float32 radians, through MavlinkDirect) and mission items."""
     out = tmp_path / "fly"
     rc = main(
         [
@@ -138,23 +138,13 @@ def test_fly_equals_simulate_in_lockstep(backend, transport, simulated, tmp_path
     assert rc == 0
     every = _trials(out)
     invalid = [t for t in every if not t.valid]
-    if (backend, transport) == ("mavsdk", "stream"):
-        # MAVSDK re-sends the last setpoint after 50 ms without a new one; on a loaded machine
-        # that can step the lockstep vehicle twice. The link sees it, the trial is kept marked
-        # invalid and flown again with the same command: nothing corrupt is learned.
-        doubled = ("stepped twice", "a step on another setpoint")
-        assert all(any(d in t.reason for d in doubled) for t in invalid), [
-            t.reason for t in invalid
-        ]
-    else:
-        assert not invalid, [t.reason for t in invalid]
+    assert not invalid, [t.reason for t in invalid]
     flown, sim = [t for t in every if t.valid], simulated[transport]
     assert len(flown) == FEW_TRIALS
     assert [t.law_updated for t in flown] == [t.law_updated for t in sim]
     assert [t.converged for t in flown] == [t.converged for t in sim]
-    atol = 1e-5 if (backend, transport) == ("mavsdk", "stream") else 1e-6
     for f, s in zip(flown, sim, strict=True):
-        np.testing.assert_allclose(f.response_deg, s.response_deg, rtol=0, atol=atol)
+        np.testing.assert_allclose(f.response_deg, s.response_deg, rtol=0, atol=1e-6)
     assert any(t.law_updated for t in flown)
     assert (out / "trials" / "0000.tlog").stat().st_size > 0
 
