@@ -13,6 +13,7 @@ something by sending TIMESYNC requests, which a real autopilot simply answers.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -41,30 +42,113 @@ class VehicleClock:
 
     TIMESYNC_WAIT_S = 0.25
 
-    def _timesync(self, q=None, tries: int | None = None) -> ClockReading | None:
+    def _timesync(
+        self, q=None, tries: int | None = None, answer_from_probe: bool = True
+    ) -> ClockReading | None:
         """One TIMESYNC request and its answer (None if none came back in ``tries``; by
-        default 4, or as many as the link's measured loss needs, commands.py)."""
+        default 4, or as many as the link's measured loss needs, commands.py).
+
+        Lockstep (the request steps the vehicle): a request is sent again only when it did not
+        arrive, never because its answer was slow (each copy is one more step: a loaded
+        machine's answer after TIMESYNC_WAIT_S made the rest before a trial one step longer
+        and the run differ at 1e-5). With no answer in time the clock is probed
+        (:meth:`_lockstep_timesync_probe`); ``answer_from_probe`` False: a probe showing the
+        step made with its answer lost gives None (the caller reads the clock itself)."""
         if tries is None:
             sized = getattr(self, "_tries_to_give_up", None)
             tries = max(4, sized()) if sized is not None else 4
         if q is None:
-            with self._subscribe("TIMESYNC") as q2:
-                return self._timesync(q2, tries)
+            kinds = ("TIMESYNC", "ATTITUDE", "COMMAND_ACK", "PING")  # and a clock probe's
+            with self._subscribe(*kinds) as q2:
+                return self._timesync(q2, tries, answer_from_probe)
+        step_ms = getattr(self, "step_ms", None)
+        stepping = bool(getattr(self, "lockstep", False) and step_ms)
         for _ in range(tries):
+            before_ms = getattr(self, "_vehicle_next_ms", None) if stepping else None
             sent = time.monotonic()
             ts1 = time.monotonic_ns()
             self._send_timesync(ts1)
             deadline = sent + self.TIMESYNC_WAIT_S
-            while (msg := self._get(q, deadline - time.monotonic())) is not None:
-                if msg.get_type() != "TIMESYNC" or msg.tc1 == 0 or msg.ts1 != ts1:
-                    continue
-                reading = ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
-                step_ms = getattr(self, "step_ms", None)
-                if getattr(self, "lockstep", False) and step_ms:
-                    # the answer carries the time before this request's step
-                    self._vehicle_next_ms = reading.vehicle_ms + step_ms
-                return reading
+            reading = self._timesync_answer(q, ts1, sent, deadline)
+            if reading is None and stepping and hasattr(self, "_send_probe"):
+                kind, reading = self._lockstep_timesync_probe(q, ts1, sent, before_ms)
+                if kind == "stepped":
+                    if not answer_from_probe:
+                        return None
+                    self._step_counts_add("timesync_answers_from_probe")
+                elif kind != "answer":
+                    if kind == "not_arrived":
+                        self._step_counts_add("timesync_requests_resent")
+                    continue  # it did not arrive, or no telling: sent again, as before
+            if reading is None:
+                continue
+            if stepping:
+                # the answer carries the time before this request's step
+                self._vehicle_next_ms = reading.vehicle_ms + step_ms
+            return reading
         return None
+
+    def _timesync_answer(self, q, ts1: int, sent: float, deadline: float):
+        """The answer to the request stamped ``ts1`` if it comes before ``deadline``."""
+        while (msg := self._get(q, deadline - time.monotonic())) is not None:
+            if msg.get_type() != "TIMESYNC" or msg.tc1 == 0 or msg.ts1 != ts1:
+                continue
+            return ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
+        return None
+
+    def _step_counts_add(self, key: str) -> None:
+        counts = getattr(self, "_step_counts", None)
+        if counts is not None:
+            counts[key] += 1
+
+    def _lockstep_timesync_probe(self, q, ts1: int, sent: float, before_ms: float | None):
+        """Lockstep, a TIMESYNC request not answered in TIMESYNC_WAIT_S: probe the clock
+        (``_send_probe``: REQUEST_MESSAGE ATTITUDE + PING, which do not step it) until a
+        probe's answer comes, reading the request's answer if it comes first (the vehicle
+        handles the request before the probe, so a slow answer arrives before the probe's).
+        Returns (kind, reading):
+
+        * ("answer", reading): the answer came late;
+        * ("stepped", reading): the probe's ATTITUDE is stamped at or after ``before_ms`` (the
+          vehicle time before the request, known from the last step): the request made its
+          step and its answer was lost. sitl-mock answers a TIMESYNC with the time before the
+          step (``t_us`` then) and stamps an ATTITUDE with its last inner-loop tick (ArduPilot
+          ``millis()`` of the loop, PX4 the estimator's), in ``[t, t + step)`` of the step
+          that started at ``t``; so the step the stamp is in, ``m = floor((stamp - before) /
+          step)``, gives the answer ``before + m * step`` (m = 0 but for steps nobody counted);
+        * ("not_arrived", None): stamped before ``before_ms``: the request did not arrive;
+        * ("unknown", None): no ``before_ms`` to judge by, or no probe answered in the
+          loss-sized tries (sent again: under loss only, a step more)."""
+        from collections import deque
+
+        sized = getattr(self, "_tries_to_give_up", None)
+        rounds = sized() if sized is not None else 4
+        wait = getattr(self, "_step_timeout", None)
+        for _ in range(rounds):
+            seq = self._send_probe()
+            recent: deque = deque(maxlen=3)
+            deadline = time.monotonic() + max(self.TIMESYNC_WAIT_S, wait() if wait else 0.0)
+            while (msg := self._get(q, deadline - time.monotonic())) is not None:
+                if msg.get_type() == "TIMESYNC":
+                    if msg.tc1 != 0 and msg.ts1 == ts1:
+                        return "answer", ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
+                    continue
+                recent.append(msg)
+                answer = self._probe_answer(recent, msg, seq)
+                if answer is None:
+                    continue
+                if before_ms is None:
+                    return "unknown", None
+                stamp = float(answer.time_boot_ms)
+                if stamp < before_ms:
+                    return "not_arrived", None
+                m = math.floor((stamp - before_ms) / self.step_ms)
+                vehicle_ms = before_ms + m * self.step_ms
+                return "stepped", ClockReading(vehicle_ms, sent, time.monotonic())
+            gone = getattr(self, "_link_gone", None)
+            if gone is not None and gone():
+                break
+        return "unknown", None
 
     def _send_timesync(self, ts1_ns: int) -> None:
         self._send("timesync", 0, ts1_ns)

@@ -85,6 +85,8 @@ WATCHED = (
     "TIMESYNC",
     "STATUSTEXT",
     "PARAM_VALUE",
+    "COMMAND_ACK",  # with PING: a lockstep clock probe's answer (clock._timesync)
+    "PING",
 )
 
 

@@ -317,7 +317,7 @@ class RealStream:
         would show, so it passes only when the last setpoint was not sent again (an earlier
         doubled one shows as a report from a step ahead, :meth:`_step_setpoint`)."""
         expect = t0 + n * self.step_ms
-        end = self._timesync(q, tries=1)
+        end = self._timesync(q, tries=1, answer_from_probe=False)
         if end is not None:
             if abs(end.vehicle_ms - expect) > 0.5:
                 steps = (end.vehicle_ms - t0) / self.step_ms

@@ -1,0 +1,152 @@
+"""Lockstep against sitl-mock's px4 personality, where each TIMESYNC request steps the vehicle:
+an answer slower than the link's TIMESYNC wait (0.25 s, a loaded machine) must not make the
+ground station send the request again (a second step, the trial starting 100 ms later and the
+run differing at 1e-5), and a lost answer is read from a clock probe. A UDP proxy in the middle
+holds the vehicle's packets (in order) for 0.4 s from chosen TIMESYNC answers on, or drops one;
+the samples, the trial's start on the vehicle clock and the vehicle's step count must equal
+those of the run through the same proxy without it."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import deque
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from gcs_ilc.link import open_link  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
+from tests.sitl.mockproc import start_mock  # noqa: E402
+
+pytestmark = pytest.mark.sitl
+
+TS = 0.1
+COMMANDS = 10.0 * np.sin(np.linspace(0.0, np.pi, 20))
+HOLD_S = 0.4  # > TIMESYNC_WAIT_S
+
+
+class _Sink:
+    def write(self, b):
+        pass
+
+
+def _parser():
+    p = mavlink2.MAVLink(_Sink(), srcSystem=250, srcComponent=1)
+    p.robust_parsing = True
+    return p
+
+
+class SlowAnswerProxy(UdpProxy):
+    """Counts TIMESYNC requests; once ``armed``, the next TIMESYNC answer (or ``drop`` of
+    them: not passed on) starts a hold of all downlink packets for HOLD_S."""
+
+    def __init__(self, mock_port: int, answers: int = 0, drop: bool = False):
+        super().__init__(mock_port)
+        self.answers = answers  # how many TIMESYNC answers to slow (or drop) once armed
+        self.drop = drop
+        self.armed = False
+        self.requests = 0
+        self.slowed = 0
+        self._rx_up, self._rx_down = _parser(), _parser()
+        self.start()
+
+    def _up(self):
+        while not self.stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            self.gcs = addr
+            for m in self._rx_up.parse_buffer(data) or []:
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    self.requests += 1
+            self.up.sendto(data, self.mock)
+
+    def _down(self):
+        held: deque = deque()
+        hold_until = 0.0
+        while not self.stop.is_set():
+            try:
+                data, _ = self.up.recvfrom(65536)
+            except TimeoutError:
+                data = None
+            now = time.monotonic()
+            if data is not None and self.gcs is not None:
+                answer = any(
+                    m.get_type() == "TIMESYNC" and m.tc1 != 0
+                    for m in self._rx_down.parse_buffer(data) or []
+                )
+                if answer and self.armed and self.slowed < self.answers:
+                    self.slowed += 1
+                    hold_until = now + HOLD_S
+                    if self.drop:
+                        data = None
+                if data is not None:
+                    held.append(data)
+            if now >= hold_until:
+                while held:
+                    self.sock.sendto(held.popleft(), self.gcs)
+
+
+def _fly(answers: int, drop: bool = False):
+    """Take off, rest, arm the proxy, then one rest step more and a trial (its TIMESYNC before
+    setpoint 0 and the one after the last setpoint are the ones slowed)."""
+    with start_mock("--lockstep", "--autopilot", "px4", trace=False) as mock:
+        proxy = SlowAnswerProxy(mock.port, answers, drop)
+        try:
+            link = open_link(
+                f"udpout:127.0.0.1:{proxy.port}",
+                transport="stream",
+                lockstep=True,
+                sample_time_s=TS,
+            )
+            try:
+                link.connect(10.0)
+                link.prepare("takeoff", 3.0, TS)
+                link.rest_at(0.0, 0.05, 10, 30.0)
+                proxy.armed = True
+                rec = link.fly_trial(COMMANDS, TS)
+                end_ms = link._vehicle_next_ms
+            finally:
+                link.close()
+        finally:
+            proxy.close()
+        stats = mock.stop()
+    return rec, end_ms, proxy, stats
+
+
+@pytest.fixture(scope="module")
+def undelayed():
+    return _fly(0)
+
+
+def _same_as(undelayed, run):
+    rec0, end0, proxy0, stats0 = undelayed
+    rec, end, proxy, stats = run
+    assert rec0.valid, rec0.reason
+    assert rec.valid, rec.reason
+    assert rec.heading_deg.tobytes() == rec0.heading_deg.tobytes()
+    assert rec.stats["vehicle_t0_ms"] == rec0.stats["vehicle_t0_ms"]
+    assert end == end0
+    # one step per request and no request more: the vehicle made as many steps as unslowed
+    assert proxy.requests == proxy0.requests
+    assert stats["steps"] == stats0["steps"]
+    return rec
+
+
+def test_slow_timesync_answers_are_waited_for_not_sent_again(undelayed):
+    run = _fly(2)
+    assert run[2].slowed == 2  # the trial's opening and closing TIMESYNC
+    rec = _same_as(undelayed, run)
+    assert "timesync_requests_resent" not in rec.stats
+
+
+def test_a_lost_timesync_answer_is_read_from_a_clock_probe(undelayed):
+    run = _fly(1, drop=True)
+    assert run[2].slowed == 1  # the trial's opening TIMESYNC: its answer dropped
+    rec = _same_as(undelayed, run)
+    assert rec.stats.get("timesync_answers_from_probe") == 1
