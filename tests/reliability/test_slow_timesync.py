@@ -1,10 +1,16 @@
-"""Lockstep against sitl-mock's px4 personality, where each TIMESYNC request steps the vehicle:
-an answer slower than the link's TIMESYNC wait (0.25 s, a loaded machine) must not make the
-ground station send the request again (a second step, the trial starting 100 ms later and the
-run differing at 1e-5), and a lost answer is read from a clock probe. A UDP proxy in the middle
-holds the vehicle's packets (in order) for 0.4 s from chosen TIMESYNC answers on, or drops one;
-the samples, the trial's start on the vehicle clock and the vehicle's step count must equal
-those of the run through the same proxy without it."""
+"""Lockstep against sitl-mock's px4 and ardupilot personalities, where each TIMESYNC request
+steps the vehicle: an answer slower than the link's TIMESYNC wait (0.25 s, a loaded machine) must
+not make the ground station send the request again (a second step, the trial starting 100 ms
+later and the run differing at 1e-5), and a lost answer is read from a clock probe.
+
+A UDP proxy in the middle holds the vehicle's packets (in order) for 0.4 s from chosen TIMESYNC
+answers on, or drops one. From the rest's end on the vehicle must step exactly once per request
+and per setpoint (setpoint 0 one step after the rest's end, the opening TIMESYNC's; the clock
+one step past the closing TIMESYNC's answer), no request is sent again, and the samples equal
+those of the run through the same proxy without the hold. (The vehicle time at the rest's end
+itself varies run to run: the takeoff's waits step until reports arrive, timed by the proxy's
+threads.)
+"""
 
 from __future__ import annotations
 
@@ -62,7 +68,7 @@ class SlowAnswerProxy(UdpProxy):
                 continue
             self.gcs = addr
             for m in self._rx_up.parse_buffer(data) or []:
-                if m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0 and self.armed:
                     self.requests += 1
             self.up.sendto(data, self.mock)
 
@@ -92,10 +98,10 @@ class SlowAnswerProxy(UdpProxy):
                     self.sock.sendto(held.popleft(), self.gcs)
 
 
-def _fly(answers: int, drop: bool = False):
+def _fly(autopilot: str, answers: int, drop: bool = False):
     """Take off, rest, arm the proxy, then one rest step more and a trial (its TIMESYNC before
     setpoint 0 and the one after the last setpoint are the ones slowed)."""
-    with start_mock("--lockstep", "--autopilot", "px4", trace=False) as mock:
+    with start_mock("--lockstep", "--autopilot", autopilot, trace=False) as mock:
         proxy = SlowAnswerProxy(mock.port, answers, drop)
         try:
             link = open_link(
@@ -108,45 +114,59 @@ def _fly(answers: int, drop: bool = False):
                 link.connect(10.0)
                 link.prepare("takeoff", 3.0, TS)
                 link.rest_at(0.0, 0.05, 10, 30.0)
+                rest_end_ms = link._vehicle_next_ms
+                step_ms = link.step_ms
                 proxy.armed = True
                 rec = link.fly_trial(COMMANDS, TS)
                 end_ms = link._vehicle_next_ms
+                rec.stats["test_rest_end_ms"] = rest_end_ms
+                rec.stats["test_step_ms"] = step_ms
             finally:
                 link.close()
         finally:
             proxy.close()
-        stats = mock.stop()
-    return rec, end_ms, proxy, stats
+    return rec, end_ms, proxy
 
 
-@pytest.fixture(scope="module")
-def undelayed():
-    return _fly(0)
+PERSONALITIES = ("px4", "ardupilot")
+_UNDELAYED: dict = {}
+
+
+def _undelayed(autopilot: str):
+    if autopilot not in _UNDELAYED:
+        _UNDELAYED[autopilot] = _fly(autopilot, 0)
+    return _UNDELAYED[autopilot]
 
 
 def _same_as(undelayed, run):
-    rec0, end0, proxy0, stats0 = undelayed
-    rec, end, proxy, stats = run
+    rec0, _, proxy0 = undelayed
+    rec, end, proxy = run
     assert rec0.valid, rec0.reason
     assert rec.valid, rec.reason
     assert rec.heading_deg.tobytes() == rec0.heading_deg.tobytes()
-    assert rec.stats["vehicle_t0_ms"] == rec0.stats["vehicle_t0_ms"]
-    assert end == end0
-    # one step per request and no request more: the vehicle made as many steps as unslowed
-    assert proxy.requests == proxy0.requests
-    assert stats["steps"] == stats0["steps"]
+    for r, e in ((rec0, undelayed[1]), (rec, end)):
+        # the trial's opening TIMESYNC made one step from where the rest ended, each setpoint
+        # one, the closing TIMESYNC one
+        t0, step = r.stats["vehicle_t0_ms"], r.stats["test_step_ms"]
+        assert t0 == r.stats["test_rest_end_ms"] + step  # setpoint 0 after the TIMESYNC's step
+        assert e == t0 + (len(COMMANDS) + 1) * step
+    assert proxy.requests == proxy0.requests == 2  # no TIMESYNC request sent again
     return rec
 
 
-def test_slow_timesync_answers_are_waited_for_not_sent_again(undelayed):
-    run = _fly(2)
+@pytest.mark.parametrize("autopilot", PERSONALITIES)
+def test_slow_timesync_answers_are_waited_for_not_sent_again(autopilot):
+    undelayed = _undelayed(autopilot)
+    run = _fly(autopilot, 2)
     assert run[2].slowed == 2  # the trial's opening and closing TIMESYNC
     rec = _same_as(undelayed, run)
     assert "timesync_requests_resent" not in rec.stats
 
 
-def test_a_lost_timesync_answer_is_read_from_a_clock_probe(undelayed):
-    run = _fly(1, drop=True)
+@pytest.mark.parametrize("autopilot", PERSONALITIES)
+def test_a_lost_timesync_answer_is_read_from_a_clock_probe(autopilot):
+    undelayed = _undelayed(autopilot)
+    run = _fly(autopilot, 1, drop=True)
     assert run[2].slowed == 1  # the trial's opening TIMESYNC: its answer dropped
     rec = _same_as(undelayed, run)
     assert rec.stats.get("timesync_answers_from_probe") == 1
