@@ -241,15 +241,58 @@ def largest_term_gain(s_free, term, max_abs: float, max_step: float) -> float:
 
 
 def noise_std_estimate(law: LearningLaw, errors) -> float:
-    """σ of the measurement noise: the law's, when known; else from the last two errors under
-    one converged law, ||e_j - e_{j-1}|| / sqrt(2 N) (their difference is two noise draws)."""
+    """σ of the trial-to-trial noise: the law's, when known; else pooled from the successive
+    differences of the errors under one converged law, sqrt(Σ ||e_i - e_{i-1}||² / (2 N (M-1)))
+    (each difference is two noise draws; the samples no command can change excluded)."""
     if law.noise_std_deg > 0:
         return float(law.noise_std_deg)
     if len(errors) < 2:
         return 0.0
-    d = np.asarray(errors[-1]) - np.asarray(errors[-2])
-    d = d[law.skip_samples :]
-    return float(np.linalg.norm(d) / np.sqrt(2.0 * max(d.size, 1)))
+    sq, n = 0.0, 0
+    for a, b in zip(errors[:-1], errors[1:], strict=True):
+        d = (np.asarray(b) - np.asarray(a))[law.skip_samples :]
+        sq += float(np.dot(d, d))
+        n += max(d.size, 1)
+    return float(np.sqrt(sq / (2.0 * n)))
+
+
+def effective_noise_std(law: LearningLaw, errors) -> float:
+    """The σ the norm tests use: the larger of :func:`noise_std_estimate` and the measured
+    spread of the errors' norms, sqrt(Σ (||e_i|| - ||e_{i-1}||)² / (2 (M-1))) /
+    NORM_STD_PER_NOISE_STD. White measurement noise moves the norm by about 1.25 σ; noise the
+    learning concentrated in a few samples (L's gain ~164 on e[0] when it is learned from)
+    moves it far more than its per-sample σ says, and the norms' own spread shows that."""
+    sigma = noise_std_estimate(law, errors)
+    if len(errors) < 2:
+        return sigma
+    norms = np.array([np.linalg.norm(e) for e in errors])
+    spread = float(np.sqrt(np.sum(np.diff(norms) ** 2) / (2.0 * (norms.size - 1))))
+    return max(sigma, spread / NORM_STD_PER_NOISE_STD)
+
+
+def decision_trials(law: LearningLaw) -> int:
+    """K, how many trials' norms one decision averages: the plateau rule's window
+    (``plateau_trials + 1``), the averaged rule's ``average_trials``; 1 for eq. (6)."""
+    if law.convergence == "plateau":
+        return law.plateau_trials + 1
+    if law.convergence == "averaged":
+        return max(1, int(law.average_trials))
+    return 1
+
+
+def norm_margin(law: LearningLaw, noise_std: float, n_now: int, n_ref: int) -> float:
+    """How far a mean of ``n_now`` norms may lie above a mean of ``n_ref`` norms before it counts
+    as worse: a one-sided test at ``judge_margin_sigmas`` (3: 0.13 % false alarms for normal
+    norms) on the difference of the two means, whose standard deviation is
+    NORM_STD_PER_NOISE_STD σ sqrt(1/n_now + 1/n_ref), plus the norm's resolution (float32
+    rounding is never "worse")."""
+    spread = NORM_STD_PER_NOISE_STD * noise_std * np.sqrt(1.0 / n_now + 1.0 / n_ref)
+    return float(law.judge_margin_sigmas * spread + law.norm_resolution)
+
+
+def not_worse(law, now: float, n_now: int, ref: float, n_ref: int, noise_std: float) -> bool:
+    """The one-sided test: now <= ref + :func:`norm_margin` (means of n_now and n_ref norms)."""
+    return bool(now <= ref + norm_margin(law, noise_std, n_now, n_ref) + 1e-9 * abs(ref))
 
 
 def averaged_converged(
@@ -282,24 +325,32 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         norm, state.norms[-1], law.sigma, law.norm_resolution
     )
     gains = state.term_gains if len(state.term_gains) == terms_now else (1.0,) * terms_now
+    k_dec = decision_trials(law)
 
-    # 1. The first trial under a new (or shrunk) term is judged against the converged error.
+    # 1. The K trials under a new (or shrunk) term are judged against the converged error: after
+    #    each of them, the mean of their norms so far against the converged mean, one-sided.
+    keep_judging = False
     if law.guard and np.isfinite(state.judge_norm) and terms_now and law.Delta is not None:
-        sigma = max(noise_std_estimate(law, state.recent_errors), state.noise_std_est)
-        margin = (
-            3.0 * np.sqrt(2.0) * NORM_STD_PER_NOISE_STD * sigma
-            + law.norm_resolution
-            + 1e-9 * state.judge_norm
-        )
-        if norm > state.judge_norm + margin:
+        n_under = len(state.recent_errors) + 1  # trials flown under the term (reset at a change)
+        under = list(state.norms[len(state.norms) - (n_under - 1) :]) + [norm]
+        mean_under = float(np.mean(under))
+        sigma = max(effective_noise_std(law, state.recent_errors + (e_j,)), state.noise_std_est)
+        margin = norm_margin(law, sigma, n_under, k_dec) + 1e-9 * state.judge_norm
+        if mean_under > state.judge_norm + margin:
             term = law.Delta.apply(_learnable(law, state.final_errors[-1]))
             g_old = gains[-1]
             s_without = state.s - g_old * term
             g_new = g_old * law.backtrack_factor
             g_new *= largest_fitting_step(s_without, g_new * term, *bounds)
-            head = (
-                f"guard: |e| = {norm:.6g} above the converged {state.judge_norm:.6g} "
-                f"+ margin {margin:.3g}"
+            if n_under == 1:
+                head = f"guard: |e| = {norm:.6g}"
+            else:
+                head = (
+                    f"guard: mean |e| of the {n_under} trials under term {terms_now} = "
+                    f"{mean_under:.6g}"
+                )
+            head += f" above the converged {state.judge_norm:.6g} + margin {margin:.3g}" + (
+                f" ({law.judge_margin_sigmas:g} sigma, one-sided)" if n_under > 1 else ""
             )
             if g_new < law.min_term_gain:
                 final_errors, gains = state.final_errors[:-1], gains[:-1]
@@ -335,20 +386,39 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
                 law_terms=state.law_terms + (terms_now,),
             )
             return Update(new_state, norm, False, False, withdrew, tuple(notes), eq6)
-    judge_norm = np.inf
+        keep_judging = n_under < k_dec
+    judge_norm = state.judge_norm if keep_judging else np.inf
 
-    # 2. Convergence (eq. (6), or a noise-robust rule).
+    # 2. Convergence (eq. (6), or a noise-robust rule), and whether the plateau is flat: its
+    #    newest norm(s) not above the ones before by more than the one-sided margin.
     same_law = [n for n, t in zip(state.norms, state.law_terms, strict=True) if t == terms_now]
     recent = (state.recent_errors + (e_j.copy(),))[-_recent_window(law) :]
+    sigma_now = effective_noise_std(law, recent)
+    window = (same_law + [norm])[-k_dec:]
+    rising = None  # (now, n_now, before, n_before) when the rule held on a rising error
     if law.convergence == "paper":
         converged = eq6
     elif law.convergence == "plateau":
         converged = plateau_converged(same_law + [norm], law.plateau_tolerance, law.plateau_trials)
+        before = window[:-1]
+        if converged and before:
+            ref = float(np.mean(before))
+            if not not_worse(law, norm, 1, ref, len(before), sigma_now):
+                rising = (norm, 1, ref, len(before))
     else:
-        norm_std = NORM_STD_PER_NOISE_STD * noise_std_estimate(law, recent)
+        norm_std = NORM_STD_PER_NOISE_STD * sigma_now
+        k = int(law.average_trials)
         converged = averaged_converged(
             same_law + [norm], law.average_trials, law.plateau_tolerance, norm_std
         )
+        if converged:
+            now_k = float(np.mean(window))
+            ref = float(np.mean((same_law + [norm])[-2 * k : -k]))
+            if not not_worse(law, now_k, k, ref, k, sigma_now):
+                rising = (now_k, k, ref, k)
+    rule_held = converged
+    if rising is not None:
+        converged = False
 
     # 3. Eq. (2) / (10): the next learning signal, within the bounds.
     final_errors = state.final_errors
@@ -362,11 +432,20 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     if clamped:
         notes.append(f"safety: {clamped} samples of the learning signal clamped")
 
-    if converged and law.Delta is not None and not frozen:
+    if rule_held and law.Delta is not None and not frozen:
         k = min(law.average_trials, len(recent))
         e_final = np.mean(np.asarray(recent[-k:]), axis=0) if k > 1 else e_j.copy()
         final_norm = float(np.linalg.norm(e_final))
-        if law.guard and final_errors and final_norm >= np.linalg.norm(final_errors[-1]):
+        # the level the law has reached: the plateau's mean norm (the averaged rule's: the norm
+        # of the mean error, as its terms are built), against the last term's final error
+        level, n_level = (
+            (float(np.mean(window)), len(window))
+            if law.convergence == "plateau"
+            else (final_norm, k)
+        )
+        last_norm = float(np.linalg.norm(final_errors[-1])) if final_errors else np.inf
+        margin = norm_margin(law, sigma_now, n_level, k) + 1e-9 * last_norm
+        if law.guard and final_errors and level > last_norm + margin:
             last = final_errors[-1]
             term = law.Delta.apply(_learnable(law, last))
             compensation = compensation - gains[-1] * term
@@ -375,9 +454,18 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             frozen, withdrew = True, True
             withdrawn += 1
             notes.append(
-                f"guard: converged error {final_norm:.6g} not below the last final error "
-                f"{np.linalg.norm(last):.6g}; withdrew that term and froze the law"
+                f"guard: converged error {level:.6g} above the last final error "
+                f"{last_norm:.6g} + margin {margin:.3g}; withdrew that term and froze the law"
             )
+        elif law.guard and final_errors and level >= last_norm - margin:
+            frozen = True
+            notes.append(
+                f"guard: converged error {level:.6g} not below the last final error "
+                f"{last_norm:.6g} by the margin {margin:.3g} (within the noise); no term added, "
+                "law frozen"
+            )
+        elif rising is not None:
+            notes.append(_rising_note(law, rising, sigma_now))
         else:
             term = law.Delta.apply(_learnable(law, e_final))
             g = largest_term_gain(s_free, term, *bounds)
@@ -403,11 +491,18 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
                 compensation = compensation + g * term
                 s_next, _ = limit_learning_signal(s_free + g * term, *bounds)
                 law_updated = True
-                judge_norm = float(np.mean(same_law[-(k - 1) :] + [norm])) if k > 1 else norm
+                if law.convergence == "plateau":
+                    judge_norm = float(np.mean(window))
+                elif k > 1:
+                    judge_norm = float(np.mean(same_law[-(k - 1) :] + [norm]))
+                else:
+                    judge_norm = norm
                 if k > 1:
                     notes.append(f"term from the mean error of {k} trials")
 
     law_changed = law_updated or withdrew
+    if law_changed:
+        judge_norm = judge_norm if law_updated else np.inf
     new_state = replace(
         state,
         s=s_next,
@@ -422,9 +517,18 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         clamped_samples=state.clamped_samples + clamped,
         judge_norm=judge_norm,
         recent_errors=() if law_changed else recent,
-        noise_std_est=noise_std_estimate(law, recent) if law_changed else state.noise_std_est,
+        noise_std_est=effective_noise_std(law, recent) if law_changed else state.noise_std_est,
     )
     return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
+
+
+def _rising_note(law: LearningLaw, rising, sigma: float) -> str:
+    now, n_now, ref, n_ref = rising
+    what = "|e|" if n_now == 1 else f"mean |e| of the last {n_now}"
+    return (
+        f"{law.convergence}: {what} = {now:.6g} above the {ref:.6g} of the {n_ref} trials "
+        f"before + margin {norm_margin(law, sigma, n_now, n_ref):.3g}: not flat, no term"
+    )
 
 
 RESOLUTION_SPREADS = 3.0

@@ -290,11 +290,12 @@ def test_a_new_term_is_shrunk_not_cut(P, Q_zp, L, e0):
     from gcs_ilc.core.learning import LearningState
 
     e_conv = 0.05 * e0
+    n_conv = float(np.linalg.norm(e_conv))
     law = LearningLaw(Q_zp, L, L, convergence="plateau", max_learning_step_deg=3.0)
     state = LearningState(
         s=np.zeros(e0.size),
         compensation=np.zeros(e0.size),
-        norms=(1.0, 1.0),
+        norms=(n_conv, n_conv),  # a flat plateau (a rising one adds no term)
         converged=(False, False),
         law_terms=(0, 0),
     )
