@@ -126,6 +126,15 @@ def main(argv=None) -> int:
         "noise into every later command (noise_robust builds each term from the mean of K",
         "trials and is not judged so). `-`: not run.",
         "",
+        "Both settings decide on averaged norms with a one-sided 3-sigma margin (README, Guard):",
+        "K = the plateau rule's window (`plateau_trials + 1` = 3) or `average_trials` (2); a",
+        "rule that held on a rising error (newest norm, or mean of K, above the trials before",
+        "by more than the margin) adds no term; the K trials under a new term are judged by",
+        "their mean against the converged mean, and a term is withdrawn when the next converged",
+        "error is above the last final error by more than the margin (within it: no term is",
+        "added, the law is frozen). sigma is the larger of the errors' pooled trial-to-trial",
+        "noise and their norms' own spread.",
+        "",
     ]
     for nz in NOISES:
         lines += [

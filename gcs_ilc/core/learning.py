@@ -29,9 +29,11 @@ term is not added.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy import stats
 
 from .filters import Filter
 
@@ -257,17 +259,26 @@ def noise_std_estimate(law: LearningLaw, errors) -> float:
 
 
 def effective_noise_std(law: LearningLaw, errors) -> float:
-    """The σ the norm tests use: the larger of :func:`noise_std_estimate` and the measured
-    spread of the errors' norms, sqrt(Σ (||e_i|| - ||e_{i-1}||)² / (2 (M-1))) /
-    NORM_STD_PER_NOISE_STD. White measurement noise moves the norm by about 1.25 σ; noise the
-    learning concentrated in a few samples (L's gain ~164 on e[0] when it is learned from)
-    moves it far more than its per-sample σ says, and the norms' own spread shows that."""
+    """The σ the norm tests use: the larger of :func:`noise_std_estimate` and what the measured
+    spread of the errors' norms, s = sqrt(Σ (||e_i|| - ||e_{i-1}||)² / (2 (M-1))), says. White
+    measurement noise moves the norm by about 1.25 σ; noise the learning concentrated in a few
+    samples (L's gain ~164 on e[0] when it is learned from) moves it far more than its
+    per-sample σ says, and only the norms' own spread shows that. s has M - 1 degrees of
+    freedom (a handful), so it enters at the same one-sided level as the z of the tests: scaled
+    by t_{M-1} / z (Student's quantile; 1 difference: 79 x, 2: 6.4 x, 5: 1.8 x at z = 3)."""
     sigma = noise_std_estimate(law, errors)
     if len(errors) < 2:
         return sigma
     norms = np.array([np.linalg.norm(e) for e in errors])
-    spread = float(np.sqrt(np.sum(np.diff(norms) ** 2) / (2.0 * (norms.size - 1))))
-    return max(sigma, spread / NORM_STD_PER_NOISE_STD)
+    dof = norms.size - 1
+    spread = float(np.sqrt(np.sum(np.diff(norms) ** 2) / (2.0 * dof)))
+    return max(sigma, spread * _t_over_z(law.judge_margin_sigmas, dof) / NORM_STD_PER_NOISE_STD)
+
+
+@functools.lru_cache(maxsize=64)
+def _t_over_z(z: float, dof: int) -> float:
+    """Student's t quantile over the normal one at the one-sided level of z."""
+    return float(stats.t.isf(stats.norm.sf(z), dof) / z)
 
 
 def decision_trials(law: LearningLaw) -> int:
@@ -334,7 +345,9 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         n_under = len(state.recent_errors) + 1  # trials flown under the term (reset at a change)
         under = list(state.norms[len(state.norms) - (n_under - 1) :]) + [norm]
         mean_under = float(np.mean(under))
-        sigma = max(effective_noise_std(law, state.recent_errors + (e_j,)), state.noise_std_est)
+        # σ of the converged trials the term was built from (the judged trials would widen
+        # their own margin); from the judged ones only when none was measured
+        sigma = state.noise_std_est or effective_noise_std(law, state.recent_errors + (e_j,))
         margin = norm_margin(law, sigma, n_under, k_dec) + 1e-9 * state.judge_norm
         if mean_under > state.judge_norm + margin:
             term = law.Delta.apply(_learnable(law, state.final_errors[-1]))
@@ -403,7 +416,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         before = window[:-1]
         if converged and before:
             ref = float(np.mean(before))
-            if not not_worse(law, norm, 1, ref, len(before), sigma_now):
+            if not not_worse(law, norm, 1, ref, len(before), _sigma_before(law, recent, 1)):
                 rising = (norm, 1, ref, len(before))
     else:
         norm_std = NORM_STD_PER_NOISE_STD * sigma_now
@@ -414,7 +427,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
         if converged:
             now_k = float(np.mean(window))
             ref = float(np.mean((same_law + [norm])[-2 * k : -k]))
-            if not not_worse(law, now_k, k, ref, k, sigma_now):
+            if not not_worse(law, now_k, k, ref, k, _sigma_before(law, recent, k)):
                 rising = (now_k, k, ref, k)
     rule_held = converged
     if rising is not None:
@@ -465,7 +478,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
                 "law frozen"
             )
         elif rising is not None:
-            notes.append(_rising_note(law, rising, sigma_now))
+            notes.append(_rising_note(law, rising, _sigma_before(law, recent, rising[1])))
         else:
             term = law.Delta.apply(_learnable(law, e_final))
             g = largest_term_gain(s_free, term, *bounds)
@@ -522,6 +535,13 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     return Update(new_state, norm, converged, law_updated, withdrew, tuple(notes), eq6)
 
 
+def _sigma_before(law: LearningLaw, recent, n_new: int) -> float:
+    """σ for judging the newest ``n_new`` trials against the ones before: measured on the ones
+    before (a trial judged would widen its own margin), on all when fewer than two are left."""
+    older = recent[:-n_new]
+    return effective_noise_std(law, older if len(older) >= 2 else recent)
+
+
 def _rising_note(law: LearningLaw, rising, sigma: float) -> str:
     now, n_now, ref, n_ref = rising
     what = "|e|" if n_now == 1 else f"mean |e| of the last {n_now}"
@@ -538,10 +558,12 @@ rounding only (a noise-free vehicle; noise of 0.02 deg spreads them 10^4 times m
 
 def _recent_window(law: LearningLaw) -> int:
     """How many of the last errors under one law are kept: two for the noise estimate, K for
-    the average, and under the plateau rule the plateau_trials + 1 that decided convergence,
-    from whose spread a new term's noise is judged."""
+    the average, under the plateau rule the plateau_trials + 1 that decided convergence (from
+    whose spread a new term's noise is judged), under the averaged rule the 2K it compares."""
     k = max(1, int(law.average_trials))
     decide = law.plateau_trials + 1 if law.convergence == "plateau" else 0
+    if law.convergence == "averaged":
+        decide = 2 * k  # the K judged and the K before them, whose spread judges them
     return max(2, k, decide)
 
 

@@ -397,7 +397,9 @@ def test_plateau_design2_under_fresh_noise_ends_no_worse_than_traditional(
     is 0.002 deg against 0.1 deg noise), fresh noise, the plateau rule, design 2 (Δ = L).
     As before (a term always added whole), it is written from one trial and carries that trial's
     noise into every later command: the campaign ends at 8.3 against traditional ILC's 4.1
-    (1.6x over the last 8 trials, rms; 10 of seeds 1-20 ended above traditional ILC). Judged
+    (1.25x over the last 8 trials, rms, once the second plateau, within the noise of the first
+    final error, freezes the law; 1.6x before that rule; 10 of seeds 1-20 ended above
+    traditional ILC). Judged
     for its noise, the term is not added and the campaign is traditional ILC's, trial for
     trial (2 of the 20 seeds still end above it, by chance estimates; not this one)."""
     from gcs_ilc.core import learning
@@ -418,7 +420,7 @@ def test_plateau_design2_under_fresh_noise_ends_no_worse_than_traditional(
         k: np.sqrt(np.mean(np.square(s.norms[tail])))
         for k, s in (("trad", trad), ("d2", d2), ("unjudged", unjudged))
     }
-    assert unjudged.n_terms >= 1 and rms["unjudged"] > 1.5 * rms["trad"]
+    assert unjudged.n_terms >= 1 and rms["unjudged"] > 1.2 * rms["trad"]
     assert unjudged.norms[-1] > 2.0 * trad.norms[-1]
     assert d2.n_terms == 0 and d2.frozen
     assert any("term not added" in n for _, _, u in ups for n in u.notes)

@@ -34,7 +34,7 @@ def test_eq6_within_resolution(prev, rel, res, sigma):
     now = prev * (1 + rel)
     written = now <= prev and abs(now - prev) / prev < sigma
     assert paper_converged(now, prev, sigma, 0.0) == written
-    if abs(now - prev) > res:
+    if not prev < now <= prev + res:  # (as the code computes prev + res: no rounding edge)
         assert paper_converged(now, prev, sigma, res) == written
     else:
         assert paper_converged(now, prev, sigma, res) == (abs(now - prev) / prev < sigma)
@@ -131,7 +131,8 @@ def test_the_judgement_knows_the_noise_after_the_law_changed(P, Q_zp, L, e0):
         for _ in range(3):
             u = learn(law, state, flat + rng.normal(0, 0.05, e0.size))
             state = u.state
-        # at least the measurement's σ (the norms' own spread, 2 differences, may say more)
-        assert u.law_updated and 0.04 < state.noise_std_est < 0.2
+        # at least the measurement's σ (the norms' own spread over 2 differences, at the
+        # tests' one-sided level, may say more)
+        assert u.law_updated and state.noise_std_est > 0.04
         u = learn(law, state, flat + rng.normal(0, 0.05, e0.size))
         assert not any("guard" in n for n in u.notes)
