@@ -419,7 +419,10 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             if not not_worse(law, norm, 1, ref, len(before), _sigma_before(law, recent, 1)):
                 rising = (norm, 1, ref, len(before))
     else:
-        norm_std = NORM_STD_PER_NOISE_STD * sigma_now
+        # the rule's own σ, pooled over its last K errors: the norms' spread while the error
+        # still falls is learning, not noise (with it the rule fired 36 % above its level)
+        k_recent = recent[-max(2, int(law.average_trials)) :]
+        norm_std = NORM_STD_PER_NOISE_STD * noise_std_estimate(law, k_recent)
         k = int(law.average_trials)
         converged = averaged_converged(
             same_law + [norm], law.average_trials, law.plateau_tolerance, norm_std
