@@ -51,6 +51,33 @@ def names_its_step(msg) -> bool:
     return bool(msg.time_boot_ms and msg.type_mask & 0x800 and msg.yaw_rate == STEP_TAG_YAW_RATE)
 
 
+def step_in_order(early: dict, msg, clock_ms, take, stats) -> None:
+    """Lockstep, a setpoint naming its step in ``time_boot_ms`` (mock extension,
+    docs/autopilots.md "Lockstep"), for the personalities and the ideal vehicle alike: taken
+    (``take(msg)`` applies it and steps the clock) when it is for the step about to start
+    (``clock_ms()``: the vehicle time now), then any kept in ``early`` for the steps after it;
+    one for a later step is kept until then (at most LOCKSTEP_EARLY_MAX); one for a step
+    already made (a retransmission) is dropped. ``stats`` counts each case."""
+    due = int(msg.time_boot_ms)
+    if due < clock_ms():
+        stats["setpoints_for_past_steps"] += 1
+        return
+    if due > clock_ms():
+        if due in early:
+            stats["setpoints_early_duplicate"] += 1
+        elif len(early) >= LOCKSTEP_EARLY_MAX:
+            stats["setpoints_early_dropped"] += 1
+            return
+        stats["setpoints_early"] += 1
+        early[due] = msg
+        return
+    while msg is not None:
+        take(msg)
+        msg = early.pop(clock_ms(), None)
+    for t in [t for t in early if t < clock_ms()]:  # stepped by something else
+        del early[t]
+
+
 PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2: force
 EARTH_RADIUS_M = 6378137.0
@@ -1010,26 +1037,12 @@ class Autopilot:
         steps after it; one for a later step is kept until then; one for a step already made
         (a retransmission) is dropped. So a ground station may keep several in flight and send
         again any whose step did not happen, never stepping the vehicle twice on one."""
-        early = self._early_setpoints
-        due = int(msg.time_boot_ms)
-        if due < self.t_us // 1000:
-            self.stats["setpoints_for_past_steps"] += 1
-            return
-        if due > self.t_us // 1000:
-            if due in early:
-                self.stats["setpoints_early_duplicate"] += 1
-            elif len(early) >= LOCKSTEP_EARLY_MAX:
-                self.stats["setpoints_early_dropped"] += 1
-                return
-            self.stats["setpoints_early"] += 1
-            early[due] = msg
-            return
-        while msg is not None:
-            self.accept_setpoint(msg)
+
+        def take(m) -> None:
+            self.accept_setpoint(m)
             self.step()
-            msg = early.pop(self.t_us // 1000, None)
-        for t in [t for t in early if t < self.t_us // 1000]:  # stepped by something else
-            del early[t]
+
+        step_in_order(self._early_setpoints, msg, lambda: self.t_us // 1000, take, self.stats)
 
     def accept_setpoint(self, msg) -> None:
         raise NotImplementedError

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .autopilot import LOCKSTEP_EARLY_MAX, names_its_step
+from .autopilot import names_its_step, step_in_order
 from .config import MockConfig
 from .dynamics import HeadingDynamics, MeasurementNoise, unwrap_near, wrap_deg, wrap_rad
 
@@ -619,25 +619,13 @@ class Vehicle:
         the step it is for (mock extension, docs/autopilots.md "Lockstep", as
         ``Autopilot._on_step_setpoint``): stepped strictly in order, early ones kept until their
         step, copies of steps made dropped."""
-        early = self._early_setpoints
-        due = int(msg.time_boot_ms)
-        if due < self.time_boot_ms:
-            self.stats["setpoints_for_past_steps"] += 1
-            return
-        if due > self.time_boot_ms:
-            if due in early:
-                self.stats["setpoints_early_duplicate"] += 1
-            elif len(early) >= LOCKSTEP_EARLY_MAX:
-                self.stats["setpoints_early_dropped"] += 1
-                return
-            self.stats["setpoints_early"] += 1
-            early[due] = msg
-            return
-        while msg is not None:
-            self._take_setpoint(msg, now)
-            msg = early.pop(self.time_boot_ms, None)
-        for t in [t for t in early if t < self.time_boot_ms]:
-            del early[t]
+        step_in_order(
+            self._early_setpoints,
+            msg,
+            lambda: self.time_boot_ms,
+            lambda m: self._take_setpoint(m, now),
+            self.stats,
+        )
 
     def _take_setpoint(self, msg, now: float) -> None:
         if not msg.type_mask & YAW_IGNORE:
