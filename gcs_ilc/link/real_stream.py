@@ -187,25 +187,42 @@ class RealStream:
         if self._vehicle_next_ms is None:
             self._sync_step_clock(q)
         start_ms = self._vehicle_next_ms
-        give_up = time.monotonic() + give_up_s
-        self._send_hover_setpoint(heading_deg)
-        deadline = time.monotonic() + self._step_timeout()
-        first_seq = self._probe_seq + 1  # probes sent after this setpoint
-        recent: deque = deque(maxlen=3)
         resent = 0
+
+        def send_again() -> None:
+            nonlocal resent
+            self._step_counts["setpoints_resent"] += 1
+            resent += 1
+            self._send_hover_setpoint(heading_deg)
+
+        self._send_hover_setpoint(heading_deg)
+        if not self._await_step(q, reports, start_ms, give_up_s, send_again):
+            return False
+        if reports.latest_t >= start_ms + self.step_ms:
+            # a report from a step after this one: the vehicle is ahead of the steps counted
+            # here, so an earlier setpoint made two. Counted (a trial with one is invalid), and
+            # the count follows the vehicle: left behind, a later lost setpoint would be taken
+            # as stepped, and a doubled step plus a missed one is the right number of steps
+            # with a record shifted between
+            ahead = math.floor((reports.latest_t - start_ms) / self.step_ms)
+            self._step_counts["steps_ahead_of_setpoints"] += ahead
+            start_ms += ahead * self.step_ms
+        self._vehicle_next_ms = start_ms + self.step_ms
+        self._last_step_resent = resent
+        return True
+
+    def _await_step(self, q, reports: _Reports, start_ms: float, give_up_s: float, send_again):
+        """Lockstep: wait until the vehicle made the step starting at ``start_ms`` (an ATTITUDE
+        stamped at or after it; True), or ``give_up_s`` passed without it (False). When no step
+        comes within a step timeout the clock is probed (:meth:`_send_probe`); an answer to a
+        probe sent from now on that shows the clock before ``start_ms`` means the setpoint did
+        not arrive: ``send_again()`` sends it (and what follows it) again."""
+        give_up = time.monotonic() + give_up_s
+        deadline = time.monotonic() + self._step_timeout()
+        first_seq = self._probe_seq + 1  # probes sent from now on
+        recent: deque = deque(maxlen=3)
         while True:
             if reports.latest_t >= start_ms:
-                if reports.latest_t >= start_ms + self.step_ms:
-                    # a report from a step after this one: the vehicle is ahead of the steps
-                    # counted here, so an earlier setpoint made two. Counted (a trial with one
-                    # is invalid), and the count follows the vehicle: left behind, a later
-                    # lost setpoint would be taken as stepped, and a doubled step plus a
-                    # missed one is the right number of steps with a record shifted between
-                    ahead = math.floor((reports.latest_t - start_ms) / self.step_ms)
-                    self._step_counts["steps_ahead_of_setpoints"] += ahead
-                    start_ms += ahead * self.step_ms
-                self._vehicle_next_ms = start_ms + self.step_ms
-                self._last_step_resent = resent
                 return True
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
@@ -217,9 +234,7 @@ class RealStream:
                 if answer is not None and answer.time_boot_ms < start_ms:
                     # the vehicle handled a probe sent after the setpoint and its clock has
                     # not reached the step's start: the setpoint was lost
-                    self._step_counts["setpoints_resent"] += 1
-                    resent += 1
-                    self._send_hover_setpoint(heading_deg)
+                    send_again()
                     first_seq = self._probe_seq + 1
                     deadline = now + self._step_timeout()
                 continue
@@ -270,40 +285,22 @@ class RealStream:
             self._send_hover_setpoint(commands[j], tag(j))
             win["sent"] = j + 1
         start_ms = t0 + k * step
-        give_up = time.monotonic() + give_up_s
-        deadline = time.monotonic() + self._step_timeout()
-        first_seq = self._probe_seq + 1  # probes sent from now on
-        recent: deque = deque(maxlen=3)
-        while True:
-            if reports.latest_t >= start_ms:
-                beyond = t0 + win["sent"] * step
-                if reports.latest_t >= beyond:
-                    # a step no setpoint of ours was sent for yet: something else stepped it
-                    ahead = math.floor((reports.latest_t - beyond) / step) + 1
-                    self._step_counts["steps_ahead_of_setpoints"] += ahead
-                self._vehicle_next_ms = start_ms + step
-                self._last_step_resent = 0  # a tagged copy never steps the vehicle again
-                return True
-            now = time.monotonic()
-            msg = self._get(q, min(deadline, give_up) - now)
-            now = time.monotonic()
-            if msg is not None:
-                reports.feed(msg)
-                recent.append(msg)
-                answer = self._probe_answer(recent, msg, first_seq)
-                if answer is not None and answer.time_boot_ms < start_ms:
-                    for j in range(k, win["sent"]):
-                        self._send_hover_setpoint(commands[j], tag(j))
-                    self._step_counts["setpoints_resent"] += win["sent"] - k
-                    first_seq = self._probe_seq + 1
-                    deadline = now + self._step_timeout()
-                continue
-            if now >= give_up:
-                return False
-            if now >= deadline:
-                self._send_probe()
-                self._step_counts["clock_probes"] += 1
-                deadline = now + self._step_timeout()
+
+        def send_again() -> None:
+            for j in range(k, win["sent"]):
+                self._send_hover_setpoint(commands[j], tag(j))
+            self._step_counts["setpoints_resent"] += win["sent"] - k
+
+        if not self._await_step(q, reports, start_ms, give_up_s, send_again):
+            return False
+        beyond = t0 + win["sent"] * step
+        if reports.latest_t >= beyond:
+            # a step no setpoint of ours was sent for yet: something else stepped it
+            ahead = math.floor((reports.latest_t - beyond) / step) + 1
+            self._step_counts["steps_ahead_of_setpoints"] += ahead
+        self._vehicle_next_ms = start_ms + step
+        self._last_step_resent = 0  # a tagged copy never steps the vehicle again
+        return True
 
     def _check_step_count(self, q, reports: _Reports, t0: float, n: int, reasons) -> None:
         """Lockstep, after the last setpoint: that the vehicle made exactly one step per
