@@ -48,6 +48,12 @@ AHRS_AGE_MS = 2.5  # the yaw a script reads is the 400 Hz main loop's last estim
 # firmware's IMU_INTEG_RATE 200 Hz, 2 of 4 ms in PX4 SITL); ArduCopter's guided target is read
 # by the flight mode's run in every main loop (SCHED_LOOP_RATE 400 Hz).
 CONTROLLER_CYCLE_MS = {"px4": 10.0, "ardupilot": 2.5}
+# Lockstep: the steps a wait for the player's ilc_ver takes at most (PRESENT_WAIT_S of vehicle
+# time by the TIMESYNC answers ends it first unless the vehicle steps less than 0.3 ms)
+LOCKSTEP_WAIT_MAX_STEPS = 10_000
+# Lockstep: how long one step waits at least for the PING reply that closes its reports
+# (PlayerTransport._player_step), re-sending the PING each step timeout
+LOCKSTEP_STEP_CLOSE_S = 1.0
 RESEND_TRIES = 20  # the Lua player's re-send requests per trial
 # The companion's record is asked for window by window (at most RESEND_WINDOW_MS of it, about
 # 110 reports at 100 Hz ATTITUDE: a burst a starved receiver's socket holds), for as long as
@@ -298,7 +304,6 @@ class PlayerTransport:
             )
         comp = self._player_component()
         version = self._wait_player_version(system_id, comp)
-        self._vehicle_next_ms = None  # lockstep: the clock moved while we listened
         if version is None:
             if kind == "lua":
                 how = (
@@ -329,29 +334,105 @@ class PlayerTransport:
 
     def _wait_player_version(self, system_id: int, comp: int) -> float | None:
         heard_heartbeat = comp == 1
-        end = time.monotonic() + PRESENT_WAIT_S
-        steps = 0
-        with self._subscribe("NAMED_VALUE_FLOAT", "HEARTBEAT", "TIMESYNC") as q:
-            while time.monotonic() < end or (self.lockstep and steps < 10 * PRESENT_WAIT_S):
-                if self.lockstep:  # the script's clock only moves when we step it
-                    self._send_timesync(time.monotonic_ns())
-                    steps += 1
-                msg = self._get(q, 0.05 if self.lockstep else 0.2)
-                while msg is not None:
-                    src = (msg.get_srcSystem(), msg.get_srcComponent())
-                    if src == (system_id, comp):
-                        if msg.get_type() == "HEARTBEAT":
-                            heard_heartbeat = True
-                        elif (
-                            msg.get_type() == "NAMED_VALUE_FLOAT"
-                            and _name(msg) == "ilc_ver"
-                            and heard_heartbeat
-                        ):
-                            return float(msg.value)
+        found: list[float] = []
+
+        def feed(msg) -> None:
+            nonlocal heard_heartbeat
+            if found or (msg.get_srcSystem(), msg.get_srcComponent()) != (system_id, comp):
+                return
+            if msg.get_type() == "HEARTBEAT":
+                heard_heartbeat = True
+            elif msg.get_type() == "NAMED_VALUE_FLOAT" and _name(msg) == "ilc_ver":
+                if heard_heartbeat:
+                    found.append(float(msg.value))
+
+        with self._subscribe("NAMED_VALUE_FLOAT", "HEARTBEAT", "TIMESYNC", "PING") as q:
+            if self.lockstep:  # the script's clock only moves when we step it
+                return self._wait_player_version_lockstep(q, feed, found)
+            end = time.monotonic() + PRESENT_WAIT_S
+            while time.monotonic() < end and not found:
+                msg = self._get(q, 0.2)
+                while msg is not None and not found:
+                    feed(msg)
                     msg = self._get(q, 0.0)
-                if self.lockstep and steps >= 10 * PRESENT_WAIT_S:
-                    break
+        return found[0] if found else None
+
+    def _wait_player_version_lockstep(self, q, feed, found: list) -> float | None:
+        """Lockstep: step the vehicle one step at a time (:meth:`_player_step`) until the
+        player's ilc_ver is read, or PRESENT_WAIT_S of vehicle time passed by the TIMESYNC
+        answers (the step is not measured yet at connect). The number of steps is the
+        vehicle's: it does not depend on how fast this process reads. Gives up by wall time
+        only when the vehicle answers no request at all, or after LOCKSTEP_WAIT_MAX_STEPS."""
+        end = time.monotonic() + PRESENT_WAIT_S
+        first_ms: float | None = None
+        for _ in range(LOCKSTEP_WAIT_MAX_STEPS):
+            before_ms = self._player_step(q, feed)
+            if found:
+                return found[0]
+            if before_ms is not None:
+                first_ms = before_ms if first_ms is None else first_ms
+                if before_ms - first_ms >= 1000.0 * PRESENT_WAIT_S:
+                    return None
+            elif first_ms is None and time.monotonic() > end:
+                return None  # nothing answers TIMESYNC: no clock we can move
+            if self._link_gone():
+                return None
         return None
+
+    def _player_step(self, q, feed) -> float | None:
+        """Lockstep: one vehicle step (a TIMESYNC request) and every report the step made,
+        each given to ``feed``; the vehicle time before the step (the request's answer, ms),
+        None when that answer was not read.
+
+        sitl-mock handles what it receives in order: it answers the request, steps (the
+        step's reports follow the answer) and then answers the PING sent after the request
+        (PING does not step it). So the PING's reply closes the step: what has been fed when
+        this returns is the step's reports and everything before, however slowly this
+        process reads (a drain just after the TIMESYNC answer read more or fewer reports by
+        wall time, and the caller's "done yet?" took a load-dependent number of steps). A PING
+        not answered within a step timeout is sent again, for up to LOCKSTEP_STEP_CLOSE_S
+        (and at least the loss-sized tries): a loaded machine's slow reader is waited for;
+        after that (a link that lost everything) the step's late reports are read by the next
+        step. Keeps ``_vehicle_next_ms`` (the vehicle time after the step) when the answer
+        came, else forgets it."""
+        ts1 = time.monotonic_ns()
+        sent = time.monotonic()
+        self._send_timesync(ts1)
+        before_ms: float | None = None
+        first_seq: int | None = None
+        sized = getattr(self, "_tries_to_give_up", None)
+        tries = sized() if sized is not None else 4
+        closed = False
+        while not closed:
+            seq = self._send_step_ping()
+            first_seq = seq if first_seq is None else first_seq
+            tries -= 1
+            deadline = time.monotonic() + self._step_timeout()
+            while (msg := self._get(q, deadline - time.monotonic())) is not None:
+                kind = msg.get_type()
+                if kind == "TIMESYNC":
+                    if msg.tc1 != 0 and msg.ts1 == ts1:
+                        before_ms = msg.tc1 / 1e6
+                elif kind == "PING":
+                    # its reply names us and this step's seq (an earlier step's is older)
+                    closed = msg.seq >= first_seq and msg.target_system == self._source[0]
+                    if closed:
+                        break
+                else:
+                    feed(msg)
+            if tries <= 0 and time.monotonic() - sent >= LOCKSTEP_STEP_CLOSE_S:
+                break
+            if self._link_gone():
+                break
+        step_ms = getattr(self, "step_ms", None)
+        self._vehicle_next_ms = before_ms + step_ms if before_ms is not None and step_ms else None
+        return before_ms
+
+    def _send_step_ping(self) -> int:
+        """A PING whose ``seq`` names it (shared with the clock probes' numbering)."""
+        self._probe_seq = getattr(self, "_probe_seq", 0) + 1
+        self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
+        return self._probe_seq
 
     # ------------------------------------------------------------------ one trial
     def _next_trial_id(self) -> int:
@@ -454,22 +535,17 @@ class PlayerTransport:
 
     def _player_wait(self, q, rec, wall_s: float, steps: int, until) -> None:
         """Collect reports until ``until()``, for ``wall_s`` (real time) or ``steps`` vehicle
-        steps (lockstep, each a TIMESYNC request)."""
+        steps (lockstep: each a TIMESYNC request, :meth:`_player_step`; ``until()`` is asked
+        after each step's reports are all read, so the steps taken are a function of the
+        mission and the vehicle's answers, never of the machine's load)."""
         end = time.monotonic() + wall_s
         done_steps = 0
         while not until():
             if self.lockstep:
                 if done_steps >= steps:
                     return
-                self._send_timesync(time.monotonic_ns())
+                self._player_step(q, lambda m: rec.feed(m, self.player_kind))
                 done_steps += 1
-                wait_end = time.monotonic() + self._step_timeout()
-                while (msg := self._get(q, wait_end - time.monotonic())) is not None:
-                    if msg.get_type() == "TIMESYNC":
-                        break
-                    rec.feed(msg, self.player_kind)
-                while (msg := self._get(q, 0.0)) is not None:
-                    rec.feed(msg, self.player_kind)
             else:
                 if time.monotonic() >= end:
                     return
@@ -497,7 +573,7 @@ class PlayerTransport:
             raise
         except LinkError as exc:
             return self._player_record(commands, rec, [f"trial upload failed: {exc}"], stats)
-        kinds = ("NAMED_VALUE_FLOAT", "ATTITUDE", "PARAM_VALUE", "COMMAND_ACK", "TIMESYNC")
+        kinds = ("NAMED_VALUE_FLOAT", "ATTITUDE", "PARAM_VALUE", "COMMAND_ACK", "TIMESYNC", "PING")
         started_at = time.monotonic()
         with self._subscribe(*kinds) as q:
             try:
@@ -557,8 +633,6 @@ class PlayerTransport:
                 stats["player_resends"] = resends
             except LinkError as exc:
                 reasons.append(self._link_problem() or str(exc))
-        if self.lockstep:
-            self._vehicle_next_ms = None  # our TIMESYNC steps moved the clock: sync again
         if kind == "companion" and not stats.get("pilot_took_over"):
             self._note_mode(p.hold_mode)  # the companion hands the vehicle to Hold
         return self._player_record(commands, rec, reasons, stats)
