@@ -40,6 +40,9 @@ def signing_timestamp_now() -> int:
     return int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
 
 
+crc16 = _crc16  # CRC-16/MCRF4XX of bytes (MAVLink's X.25), from 0xFFFF
+
+
 def frame_crc(frame: bytes | bytearray, header_len: int, payload_len: int, crc_extra: int) -> int:
     return _crc16(bytes(frame[1 : header_len + payload_len]) + bytes((crc_extra,)))
 

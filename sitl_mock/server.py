@@ -19,6 +19,7 @@ import random
 import select
 import signal
 import socket
+import struct
 import sys
 import time
 from collections import Counter, deque
@@ -27,7 +28,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from .config import ConfigError, MockConfig
-from .framing import FrameReader, SignatureChecker, signing_timestamp_now
+from .framing import FrameReader, SignatureChecker, crc16, signing_timestamp_now
 from .personalities import PERSONALITIES
 from .vehicle import Vehicle
 
@@ -159,6 +160,41 @@ class _Sink:
         self.frames.append(bytes(buf))
 
 
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def _payload_only(mav, crc_extra, payload, force_mavlink1=False):
+    """Stands in for ``MAVLink_message._pack``: what a message class's ``pack`` gives it."""
+    return payload, crc_extra
+
+
+def frame_v2(mav, msg) -> bytes:
+    """``msg`` as pymavlink's ``mav.send(msg)`` frames it, unsigned MAVLink 2, byte for byte
+    (and ``mav.seq`` moved on as it moves it), without pymavlink's per-frame header object,
+    byte arrays and CRC object: the payload from the message class's own ``pack``
+    (``self.unpacker.pack(...)``), its trailing zero bytes cut as pymavlink cuts them, the
+    header, then the CRC-16/MCRF4XX over header and payload with the class's CRC extra.
+    Signing goes through pymavlink (``Server._send_msg``)."""
+    msg._pack = _payload_only  # an instance attribute: the class's pack calls it
+    try:
+        payload, crc_extra = msg.pack(mav)
+    finally:
+        del msg._pack
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    mid = msg._header.msgId
+    frame = (
+        _V2_HEADER.pack(
+            253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+        )
+        + payload[:plen]
+    )
+    mav.seq = (mav.seq + 1) % 256
+    return frame + _CRC.pack(crc16(frame[1:] + bytes((crc_extra,))))
+
+
 class Server:
     """Runs one vehicle on one transport until stopped."""
 
@@ -188,6 +224,7 @@ class Server:
         self._reboot_done = config.reboot_at_s is None
         self._last_due = 0.0  # --jitter-ms keeps packets in order
         self._trace_lines: list[str] = []
+        self._tracing = False  # run() with a trace file: the vehicle's trace rows are kept
         self.running = False
         self.t0 = time.monotonic()
         self.vehicle = self._boot(self.t0)
@@ -195,10 +232,11 @@ class Server:
     def _boot(self, now: float):
         """A vehicle fresh from power-on (also after --reboot-at-s)."""
         cfg = self.cfg
+        trace = self._trace if self._tracing else None  # no file: no rows formatted
         if cfg.autopilot == "ideal":
-            vehicle = Vehicle(cfg, self._send_msg, now, trace=self._trace)
+            vehicle = Vehicle(cfg, self._send_msg, now, trace=trace)
         else:
-            vehicle = PERSONALITIES[cfg.autopilot](cfg, self._send_msg, now, trace=self._trace)
+            vehicle = PERSONALITIES[cfg.autopilot](cfg, self._send_msg, now, trace=trace)
         vehicle.stats = self.stats  # one counter for the whole mock
         return vehicle
 
@@ -223,8 +261,11 @@ class Server:
 
     def _send_msg(self, msg) -> None:
         """Vehicle -> wire: pack (and sign), drop by --loss or outage, queue for --latency-ms."""
-        self.tx_mav.send(msg)
-        buf = self._sink.frames.pop()
+        if self.tx_mav.signing.sign_outgoing:
+            self.tx_mav.send(msg)
+            buf = self._sink.frames.pop()
+        else:
+            buf = frame_v2(self.tx_mav, msg)
         self.stats["tx_messages"] += 1
         self.stats[f"tx_msg_{msg.get_type()}"] += 1
         now = time.monotonic()
@@ -295,6 +336,8 @@ class Server:
 
     def run(self, trace_file=None) -> None:
         cfg, v = self.cfg, self.vehicle
+        self._tracing = trace_file is not None
+        v.trace = self._trace if self._tracing else None
         self.running = True
         period = cfg.sample_time_s / cfg.speedup
         next_step = time.monotonic() + period
