@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import math
 import queue
+import select
+import socket
 import threading
 import time
 from collections import deque
@@ -45,6 +47,7 @@ from gcs_ilc.link.flight_ops import FlightOps
 from gcs_ilc.link.mav import (
     GIVE_UP_S,
     HEARTBEAT_PERIOD_S,
+    mavutil,
 )
 from gcs_ilc.link.mission_transfer import MissionTransferService, item_tuple  # noqa: F401
 from gcs_ilc.link.offboard import OffboardStream
@@ -147,6 +150,54 @@ class PymavlinkLink(
     def __repr__(self):  # never shows the key
         signed = "signed" if self._signing_key else "unsigned"
         return f"PymavlinkLink({self.url!r}, transport={self.transport!r}, {signed})"
+
+    # ------------------------------------------------------------------ reader thread
+    def _reader(self):
+        """The reader thread on a UDP link (``mavutil.mavudp``): each datagram read once and
+        all its frames parsed together (``parse_buffer``), each message then handled as
+        :meth:`ConnectionService._reader` handles it (``post_message`` first, as
+        ``recv_match`` does). pymavlink's ``recv_match`` returns one message per call, and
+        each call reads the socket again (a failed ``recvfrom`` and its exception for every
+        frame after the first of a datagram): the sitl-mock sends a lockstep step's reports
+        in one datagram of several frames. The same messages, in the same order, with the
+        same bookkeeping; other connections (TCP, serial) keep ``recv_match``."""
+        conn = self._conn
+        sock = getattr(conn, "port", None)
+        if not isinstance(conn, mavutil.mavudp) or not isinstance(sock, socket.socket):
+            return super()._reader()
+        size = mavutil.UDP_MAX_PACKET_LEN
+        stop = self._stop
+        try:
+            while not stop.is_set():
+                try:
+                    data, addr = sock.recvfrom(size)
+                except (BlockingIOError, InterruptedError):
+                    select.select([sock], [], [], 0.05)
+                    continue
+                except ConnectionRefusedError:  # as mavudp.recv: an ICMP, nothing to read
+                    continue
+                if conn.udp_server:  # what mavudp.recv keeps of the sender
+                    conn.clients.add(addr)
+                    conn.clients_last_alive[addr] = time.time()
+                elif conn.broadcast:
+                    conn.last_address = addr
+                if conn.first_byte:
+                    conn.auto_mavlink_version(data)
+                for msg in conn.mav.parse_buffer(data) or ():
+                    conn.post_message(msg)
+                    kind = msg.get_type()
+                    if kind == "BAD_DATA":
+                        if "signature" in str(getattr(msg, "reason", "")):
+                            self._refused_signatures += 1  # unsigned, or another key
+                        continue
+                    msg._rx_mono = time.monotonic()
+                    tlog = self._tlog
+                    if tlog is not None:
+                        tlog.write(msg.get_msgbuf(), outgoing=False)
+                    self._dispatch(msg, kind)
+        except Exception as exc:  # reported through is_alive / _check_alive
+            if not stop.is_set():
+                self._reader_error = exc
 
     # ------------------------------------------------------------------ trials
     def _with_heading(self, progress):
