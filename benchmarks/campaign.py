@@ -1,6 +1,6 @@
 """Campaign throughput in lockstep over UDP, per personality, transport and backend.
 
-    python benchmarks/campaign.py [--quick] [--repeat R]
+    python benchmarks/campaign.py [--quick] [--repeat R] [--against CHECKOUT] [--case A,T,B]
 
 Each case flies missions/default.yaml (14 trials of 25 s, 20 s rests) with ``gcs-ilc fly
 --connect`` against a ``sitl-mock --lockstep`` this script starts itself (the same arguments as
@@ -20,6 +20,10 @@ imports of both processes, timed here) and the rest (the mock's vehicle, the lin
 bookkeeping, telemetry log and run folder); "neither ran" is waiting: pacing, round trips and,
 on a shared machine, queueing for a core. CPU times hold up on a busy machine far better than
 wall times.
+
+``--against CHECKOUT`` (another copy of the repository, e.g. ``git worktree add /tmp/old REV``)
+flies every case there and here in turn, R times each (old, new, old, new, ...), both with this
+Python, and prints the two tables and the medians new / old: an A/B in the same minutes.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from benchmarks.mockproc import start_mock  # noqa: E402
+from benchmarks.mockproc import READY, start_mock  # noqa: E402
 
 MISSION = ROOT / "missions" / "default.yaml"
 TRIAL_TIME_S = 14 * 25.0
@@ -58,22 +62,54 @@ def _cpu(ru) -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = None) -> dict:
+def _start_mock_in(tree: Path, args) -> tuple[subprocess.Popen, int]:
+    """``start_mock`` for another checkout: its sitl_mock (cwd and PYTHONPATH there)."""
+    if tree == ROOT:
+        return start_mock(args)
+    mock = subprocess.Popen(
+        [sys.executable, "-m", "sitl_mock", "--port", "0", *[str(a) for a in args]],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=tree,
+        env=_env_for(tree),
+    )
+    for line in mock.stdout:
+        m = READY.search(line)
+        if m:
+            return mock, int(m.group(1))
+    mock.kill()
+    mock.wait()
+    raise RuntimeError(f"sitl-mock of {tree} did not start")
+
+
+def _env_for(tree: Path) -> dict | None:
+    """The environment that runs ``tree``'s packages (None: this checkout's, as installed)."""
+    if tree == ROOT:
+        return None
+    return {**os.environ, "PYTHONPATH": str(tree)}
+
+
+def fly_once(
+    autopilot, transport, backend, tmp: Path, profile: Path | None = None, tree: Path = ROOT
+) -> dict:
     stats_file = tmp / "stats.json"
     stats_file.unlink(missing_ok=True)
     rate = "3000" if backend == "pymavlink" else "1000"
-    mock, port = start_mock(
+    mission = tree / "missions" / "default.yaml"
+    mock, port = _start_mock_in(
+        tree,
         [
             "--lockstep",
             "--mission",
-            MISSION,
+            mission,
             "--autopilot",
             autopilot,
             "--playback-rate-hz",
             rate,
             "--stats-file",
             stats_file,
-        ]
+        ],
     )
     url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
     out = tmp / f"run-{time.monotonic_ns()}"
@@ -87,7 +123,7 @@ def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = No
         "-m",
         "gcs_ilc.cli",
         "fly",
-        str(MISSION),
+        str(mission),
         "--connect",
         url,
         "--backend",
@@ -99,7 +135,9 @@ def fly_once(autopilot, transport, backend, tmp: Path, profile: Path | None = No
     for s in sets:
         cmd += ["--set", s]
     t0 = time.perf_counter()
-    gcs = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    gcs = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tree, env=_env_for(tree)
+    )
     _, status, ru_gcs = os.wait4(gcs.pid, 0)
     wall = time.perf_counter() - t0
     err = gcs.stderr.read().decode(errors="replace")
@@ -196,6 +234,74 @@ def learning_cpu_per_trial() -> float:
     return (time.process_time() - t0) / 150
 
 
+def _row(case, runs) -> dict:
+    keys = ("wall", "gcs_cpu", "mock_cpu", "vehicle")
+    med = {k: statistics.median(r[k] for r in runs) for k in keys}
+    last = runs[-1]
+    # the codec timed right after the case, in the same conditions
+    costs = codec_costs(sorted(last["mix"]))
+    known = {k: v for k, v in last["mix"].items() if k in costs}
+    codec_s = sum(costs[k] * v for k, v in known.items())
+    return dict(
+        case=case,
+        **med,
+        tx=last["tx"],
+        rx=last["rx"],
+        trials=last["trials"],
+        codec_s=codec_s,
+        codec_rate=sum(known.values()) / codec_s,
+        runs=runs,
+    )
+
+
+def measure_against(cases, repeat, other: Path):
+    """Each case flown in ``other`` and here in turn, ``repeat`` times each: (old, new) rows."""
+    old_rows, new_rows = [], []
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        for case in cases:
+            old, new = [], []
+            try:
+                for _ in range(repeat):
+                    old.append(fly_once(*case, tmp, tree=other))
+                    new.append(fly_once(*case, tmp))
+            except RuntimeError as exc:
+                old_rows.append(dict(case=case, error=str(exc)))
+                new_rows.append(dict(case=case, error=str(exc)))
+                continue
+            old_rows.append(_row(case, old))
+            new_rows.append(_row(case, new))
+    startup = startup_cpu()
+    learn = learning_cpu_per_trial()
+    for r in old_rows + new_rows:
+        r["startup_cpu"], r["learn_cpu"] = startup, learn * r.get("trials", 0)
+    return old_rows, new_rows
+
+
+def ratios(old_rows, new_rows) -> str:
+    """Medians new / old per case: wall, CPU of each process, both; and every run's numbers."""
+    out = [
+        "| autopilot, transport, backend | wall new / old | CPU gcs-ilc | CPU mock | CPU both "
+        "| runs: wall old / new (s) | runs: CPU both old / new (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for o, n in zip(old_rows, new_rows, strict=True):
+        if "error" in o:
+            continue
+        both = [r["gcs_cpu"] + r["mock_cpu"] for r in o["runs"]]
+        both_n = [r["gcs_cpu"] + r["mock_cpu"] for r in n["runs"]]
+        walls = " / ".join(f"{r['wall']:.1f}" for r in o["runs"])
+        walls_n = " / ".join(f"{r['wall']:.1f}" for r in n["runs"])
+        out.append(
+            f"| {', '.join(o['case'])} | {n['wall'] / o['wall']:.2f}x | "
+            f"{n['gcs_cpu'] / o['gcs_cpu']:.2f}x | {n['mock_cpu'] / o['mock_cpu']:.2f}x | "
+            f"{statistics.median(both_n) / statistics.median(both):.2f}x | "
+            f"{walls} ; {walls_n} | "
+            f"{' / '.join(f'{c:.1f}' for c in both)} ; {' / '.join(f'{c:.1f}' for c in both_n)} |"
+        )
+    return "\n".join(out)
+
+
 def measure(cases, repeat):
     rows = []
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -210,24 +316,7 @@ def measure(cases, repeat):
                     break
             if not runs:
                 continue
-            keys = ("wall", "gcs_cpu", "mock_cpu", "vehicle")
-            med = {k: statistics.median(r[k] for r in runs) for k in keys}
-            last = runs[-1]
-            # the codec timed right after the case, in the same conditions
-            costs = codec_costs(sorted(last["mix"]))
-            known = {k: v for k, v in last["mix"].items() if k in costs}
-            codec_s = sum(costs[k] * v for k, v in known.items())
-            rows.append(
-                dict(
-                    case=case,
-                    **med,
-                    tx=last["tx"],
-                    rx=last["rx"],
-                    trials=last["trials"],
-                    codec_s=codec_s,
-                    codec_rate=sum(known.values()) / codec_s,
-                )
-            )
+            rows.append(_row(case, runs))
     startup = startup_cpu()
     learn = learning_cpu_per_trial()
     for r in rows:
@@ -269,8 +358,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="ideal upload/stream and px4, once each")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--against", type=Path, help="another checkout: fly both in turn (A/B)")
+    ap.add_argument("--case", help="only this case, e.g. px4,stream,pymavlink")
     args = ap.parse_args(argv)
     cases = QUICK if args.quick else CASES
+    if args.case:
+        cases = [tuple(args.case.split(","))]
+    if args.against is not None:
+        old, new = measure_against(cases, args.repeat, args.against.resolve())
+        print(f"Old ({args.against}):\n\n{table(old)}\n\nNew ({ROOT}):\n\n{table(new)}\n")
+        print(ratios(old, new))
+        return 0
     print(table(measure(cases, 1 if args.quick else args.repeat)))
     return 0
 
