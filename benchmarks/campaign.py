@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -56,6 +57,23 @@ CASES = [  # (autopilot, transport, backend)
     ("ideal", "stream", "mavsdk"),
 ]
 QUICK = CASES[:3]
+
+
+#: Runs ``gcs-ilc ARGS`` (``python -c THREAD_CPU OUT ARGS``) and writes to OUT the CPU seconds
+#: of each thread that ended (``time.thread_time()`` at the end of its ``run``), by name
+THREAD_CPU = """
+import atexit, json, runpy, sys, threading, time
+out, cpu, run = sys.argv[1], {}, threading.Thread.run
+def timed(self):
+    try:
+        run(self)
+    finally:
+        cpu[self.name] = cpu.get(self.name, 0.0) + time.thread_time()
+threading.Thread.run = timed
+atexit.register(lambda: open(out, "w").write(json.dumps(cpu)))
+sys.argv = ["gcs-ilc", *sys.argv[2:]]
+runpy.run_module("gcs_ilc.cli", run_name="__main__", alter_sys=True)
+"""
 
 
 def _cpu(ru) -> float:
@@ -116,12 +134,15 @@ def fly_once(
     sets = [f"vehicle.transport={transport}", "vehicle.lockstep=true"]
     if autopilot != "ideal":
         sets += ["vehicle.start=takeoff", "vehicle.takeoff_altitude_m=3"]
-    prof = ["-m", "cProfile", "-o", str(profile)] if profile else []
+    threads_file = tmp / "threads.json"
+    threads_file.unlink(missing_ok=True)
+    if profile:
+        run = ["-m", "cProfile", "-o", str(profile), "-m", "gcs_ilc.cli"]
+    else:  # each thread's CPU: the reader's is the link's receiving side
+        run = ["-c", THREAD_CPU, str(threads_file)]
     cmd = [
         sys.executable,
-        *prof,
-        "-m",
-        "gcs_ilc.cli",
+        *run,
         "fly",
         str(mission),
         "--connect",
@@ -150,10 +171,12 @@ def fly_once(
             f"{autopilot} {transport} {backend}: exit {gcs.returncode}: {err[-300:]}"
         )
     stats = json.loads(stats_file.read_text())
+    threads = json.loads(threads_file.read_text()) if threads_file.exists() else {}
     trials = [json.loads(p.read_text()) for p in sorted((out / "trials").glob("*.json"))]
     return dict(
         wall=wall,
         gcs_cpu=_cpu(ru_gcs),
+        reader_cpu=threads.get("gcs-ilc-_reader", math.nan),
         mock_cpu=_cpu(ru_mock),
         vehicle=float(stats["vehicle_time_s"]),
         tx=int(stats.get("tx_messages", 0)),
@@ -235,7 +258,7 @@ def learning_cpu_per_trial() -> float:
 
 
 def _row(case, runs) -> dict:
-    keys = ("wall", "gcs_cpu", "mock_cpu", "vehicle")
+    keys = ("wall", "gcs_cpu", "reader_cpu", "mock_cpu", "vehicle")
     med = {k: statistics.median(r[k] for r in runs) for k in keys}
     last = runs[-1]
     # the codec timed right after the case, in the same conditions
@@ -281,9 +304,9 @@ def measure_against(cases, repeat, other: Path):
 def ratios(old_rows, new_rows) -> str:
     """Medians new / old per case: wall, CPU of each process, both; and every run's numbers."""
     out = [
-        "| autopilot, transport, backend | wall new / old | CPU gcs-ilc | CPU mock | CPU both "
-        "| runs: wall old / new (s) | runs: CPU both old / new (s) |",
-        "|---|---|---|---|---|---|---|",
+        "| autopilot, transport, backend | wall new / old | CPU gcs-ilc | its reader thread "
+        "| CPU mock | CPU both | runs: wall old / new (s) | runs: CPU both old / new (s) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for o, n in zip(old_rows, new_rows, strict=True):
         if "error" in o:
@@ -294,7 +317,8 @@ def ratios(old_rows, new_rows) -> str:
         walls_n = " / ".join(f"{r['wall']:.1f}" for r in n["runs"])
         out.append(
             f"| {', '.join(o['case'])} | {n['wall'] / o['wall']:.2f}x | "
-            f"{n['gcs_cpu'] / o['gcs_cpu']:.2f}x | {n['mock_cpu'] / o['mock_cpu']:.2f}x | "
+            f"{n['gcs_cpu'] / o['gcs_cpu']:.2f}x | {n['reader_cpu'] / o['reader_cpu']:.2f}x | "
+            f"{n['mock_cpu'] / o['mock_cpu']:.2f}x | "
             f"{statistics.median(both_n) / statistics.median(both):.2f}x | "
             f"{walls} ; {walls_n} | "
             f"{' / '.join(f'{c:.1f}' for c in both)} ; {' / '.join(f'{c:.1f}' for c in both_n)} |"
@@ -331,14 +355,15 @@ def _s(seconds):
 def table(rows) -> str:
     out = [
         "| autopilot, transport, backend | trials | wall | vehicle time | x real time "
-        "(all / trials only) | CPU gcs-ilc + mock | of which codec (floor) | learning | "
+        "(all / trials only) | CPU gcs-ilc + mock | gcs-ilc's reader thread | "
+        "of which codec (floor) | learning | "
         "start-up | the rest | neither ran | messages to / from vehicle | wall / floor |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         name = ", ".join(r["case"])
         if "error" in r:
-            out.append(f"| {name} | failed: {r['error'][:160]} |" + " |" * 11)
+            out.append(f"| {name} | failed: {r['error'][:160]} |" + " |" * 12)
             continue
         cpu = r["gcs_cpu"] + r["mock_cpu"]
         idle = max(0.0, r["wall"] - cpu)
@@ -346,7 +371,8 @@ def table(rows) -> str:
         out.append(
             f"| {name} | {r['trials']} | {_s(r['wall'])} | {r['vehicle']:.0f} s | "
             f"{r['vehicle'] / r['wall']:.0f}x / {TRIAL_TIME_S / r['wall']:.0f}x | "
-            f"{_s(r['gcs_cpu'])} + {_s(r['mock_cpu'])} | {_s(r['codec_s'])} "
+            f"{_s(r['gcs_cpu'])} + {_s(r['mock_cpu'])} | {_s(r['reader_cpu'])} | "
+            f"{_s(r['codec_s'])} "
             f"({100 * r['codec_s'] / cpu:.0f} %, {r['codec_rate']:.0f} msg/s) | "
             f"{_s(r['learn_cpu'])} | {_s(r['startup_cpu'])} | {_s(rest)} | {_s(idle)} | "
             f"{r['rx']} / {r['tx']} | {r['wall'] / r['codec_s']:.1f}x |"
