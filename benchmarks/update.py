@@ -18,13 +18,24 @@ reports its arrays to it), per sample. Beside them, the same eq. (2) update with
 matrices (s' = Q_N (s + L_N e), what most ILC code does), up to the N where its two N x N
 matrices fit in --dense-max-mb. Times are CPU time (``time.process_time``), medians of --repeat
 runs (fewer at large N): on a shared machine the wall time also counts waiting for a core.
+
+    python benchmarks/update.py --compare REV [--rounds 3] [--quick]
+
+A/B in one run: the fast path of git revision REV (its ``gcs_ilc`` extracted to a temporary
+folder) against the working tree's, each measured in its own child process, the two
+alternating ``--rounds`` times so that a change of the machine's load falls on both; per N
+and update, the median over the rounds of each side's medians, and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
 from dataclasses import replace
@@ -33,7 +44,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+CODE_ENV = "GCS_ILC_UPDATE_BENCH_CODE"  # --compare: the folder whose gcs_ilc a child measures
+sys.path.insert(0, os.environ.get(CODE_ENV, str(ROOT)))
 
 from gcs_ilc.core import design as dz  # noqa: E402
 from gcs_ilc.core import learning as lr  # noqa: E402
@@ -111,7 +123,7 @@ def peak_bytes(fn):
     return peak
 
 
-def measure(sizes, repeat, dense_max_mb):
+def measure(sizes, repeat, dense_max_mb, reference=True):
     fast_law, ref_law = laws()
     rows = []
     for n in sizes:
@@ -123,7 +135,7 @@ def measure(sizes, repeat, dense_max_mb):
             t_fast = timed(lambda s=state, e=e: lr.learn(fast_law, s, e), reps)
             mem = peak_bytes(lambda s=state, e=e: lr.learn(fast_law, s, e))
             t_ref, diff = float("nan"), 0.0
-            if n < 10**6 or case == "eq. (2)":  # the reference adding a term at 10^6: minutes
+            if reference and (n < 10**6 or case == "eq. (2)"):  # adding a term at 10^6: minutes
                 keep = lr._limit_rate
                 lr._limit_rate = _limit_rate_loop
                 try:
@@ -135,7 +147,7 @@ def measure(sizes, repeat, dense_max_mb):
                 diff = float(np.max(np.abs(up.state.s - ref_s)) / np.max(np.abs(ref_s)))
             rows.append(dict(n=n, case=case, fast=t_fast, ref=t_ref, mem=mem, diff=diff))
         # dense lifted matrices: Q_N and L_N built once; the update is two matrix-vector products
-        if 2 * n * n * 8 <= dense_max_mb * 2**20:
+        if reference and 2 * n * n * 8 <= dense_max_mb * 2**20:
             Qm, Lm = fast_law.Q.lifted(n), fast_law.L.lifted(n)
             st = cases["eq. (2)"]
 
@@ -186,14 +198,70 @@ def _ms(seconds):
     return f"{seconds * 1e3:.2f} ms" if seconds < 0.1 else f"{seconds * 1e3:.0f} ms"
 
 
+CASES = ("eq. (2)", "eq. (10), 2 terms", "adds a term")
+
+
+def compare(rev: str, sizes, repeat, rounds) -> str:
+    """--compare: REV's fast path (A) against the working tree's (B), alternating children."""
+    with tempfile.TemporaryDirectory(prefix="gcs-ilc-update-ab-") as old:
+        archive = subprocess.run(
+            ["git", "archive", rev, "gcs_ilc"], cwd=ROOT, capture_output=True, check=True
+        )
+        subprocess.run(["tar", "-x", "-C", old], input=archive.stdout, check=True)
+        load0, t0 = os.getloadavg(), time.time()
+        got = {"A": [], "B": []}
+        for _ in range(rounds):
+            for side, code in (("A", old), ("B", str(ROOT))):
+                args = [sys.executable, __file__, "--child-json", "--repeat", str(repeat)]
+                args += ["--sizes", ",".join(str(n) for n in sizes)]
+                out = subprocess.run(
+                    args, env={**os.environ, CODE_ENV: code}, capture_output=True, check=True
+                )
+                got[side].append({(r["n"], r["case"]): r["fast"] for r in json.loads(out.stdout)})
+        load1, wall = os.getloadavg(), time.time() - t0
+    med = {
+        side: {k: statistics.median(run[k] for run in runs) for k in runs[0]}
+        for side, runs in got.items()
+    }
+    head = (
+        f"`python benchmarks/update.py --compare {rev} --rounds {rounds}"
+        f"{' --quick' if sizes[-1] < 10**6 else ''}`, "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, {wall:.0f} s; load average "
+        f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f} (1 / 5 / 15 min) at the start, "
+        f"{load1[0]:.1f} / {load1[1]:.1f} / {load1[2]:.1f} at the end. A = {rev}, B = the "
+        f"working tree; CPU time, median of {rounds} alternating child runs' medians."
+    )
+    out = [head, "", "| N | " + " | ".join(f"{c}: A / B (A/B)" for c in CASES) + " |"]
+    out.append("|---|" + "---|" * len(CASES))
+    for n in sizes:
+        cells = []
+        for c in CASES:
+            a, b = med["A"][(n, c)], med["B"][(n, c)]
+            cells.append(f"{_ms(a)} / {_ms(b)} ({a / b:.1f}x)")
+        out.append(f"| {n:,} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="N up to 10^5, fewer repeats")
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--dense-max-mb", type=float, default=600.0)
+    ap.add_argument("--compare", metavar="REV", help="A/B: git revision REV against the tree")
+    ap.add_argument("--rounds", type=int, default=3, help="--compare: alternations")
+    ap.add_argument("--sizes", help=argparse.SUPPRESS)  # a child's N, comma-separated
+    ap.add_argument("--child-json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     sizes = [10**3, 3000, 10**4, 10**5] + ([] if args.quick else [10**6])
+    if args.sizes:
+        sizes = [int(v) for v in args.sizes.split(",")]
     repeat = 5 if args.quick else args.repeat
+    if args.child_json:
+        print(json.dumps(measure(sizes, repeat, 0.0, reference=False)))
+        return 0
+    if args.compare:
+        print(compare(args.compare, sizes, repeat, args.rounds))
+        return 0
     print(table(measure(sizes, repeat, args.dense_max_mb)))
     return 0
 

@@ -20,6 +20,7 @@ Frequencies are in rad/sample (``w``) unless a name says ``_hz``.
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,7 +56,8 @@ class Filter:
     first), ``+``, ``-``, unary ``-``, a number on either side, and ``** n`` (n >= 0)."""
 
     def apply(self, x) -> np.ndarray:
-        """Apply to one trial ``x`` of shape (N,), or to M trials at once, shape (N, M)."""
+        """Apply to one trial ``x`` of shape (N,), or to M trials at once, shape (N, M).
+        Returns a new array (never ``x`` or a view of it): callers may change it in place."""
         raise NotImplementedError
 
     def freqresp(self, w) -> np.ndarray:
@@ -196,6 +198,8 @@ class TransferFunction(Filter):
         x = _as_trial(x)
         if self.lead == 0:
             return self._causal(x)
+        if self._fir is not None:
+            return _fir(self._fir, x, self.lead)
         held = np.repeat(x[-1:], self.lead, axis=0)
         return self._causal(np.concatenate([x, held], axis=0))[self.lead :]
 
@@ -217,14 +221,29 @@ class TransferFunction(Filter):
         return np.exp(1j * w * self.lead) * b / a
 
 
-def _fir(b: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """sum_k b[k] x[t - k] from zero initial state (what ``lfilter(b, [1], x, axis=0)`` gives,
-    to rounding), in len(b) whole-array operations."""
+def _fir(b: np.ndarray, x: np.ndarray, lead: int = 0) -> np.ndarray:
+    """y[t] = sum_k b[k] x[t + lead - k] from zero initial state, x held at its last sample past
+    the end (what ``lfilter(b, [1], x, axis=0)`` gives, to rounding, on x extended by ``lead``
+    held samples, then cut by ``lead``), in len(b) whole-array multiply-adds into one output
+    through one scratch array: the same products, summed in the same order (the oldest tap
+    first, onto zeros) as on the extended input, so the same bits."""
     n = x.shape[0]
     y = np.zeros_like(x)
-    for k in range(min(len(b), n) - 1, -1, -1):  # the oldest tap first, as lfilter sums
-        if b[k] != 0.0:
-            y[k:] += b[k] * x[: n - k]
+    tmp = np.empty_like(x)
+    for k in range(len(b) - 1, -1, -1):  # the oldest tap first, as lfilter sums
+        if b[k] == 0.0:
+            continue
+        shift = lead - k  # y[t] += b[k] x[t + shift]: x[t + shift] past the end is x[-1]
+        if shift >= 0:
+            inside = max(n - shift, 0)
+            if inside:
+                np.multiply(x[shift:], b[k], out=tmp[:inside])
+                y[:inside] += tmp[:inside]
+            if inside < n:
+                y[inside:] += b[k] * x[-1]
+        elif -shift < n:
+            np.multiply(x[: n + shift], b[k], out=tmp[: n + shift])
+            y[-shift:] += tmp[: n + shift]
     return y
 
 
@@ -426,23 +445,65 @@ class Sum(Filter):
             else:
                 flat.append((float(c), f))
         object.__setattr__(self, "terms", tuple(flat))
+        # each term as the factors it applies, first applied first (identities dropped, as
+        # Series.apply skips them), and the leading runs of factors two or more terms share
+        chains = []
+        for _, f in flat:
+            factors = f.factors if isinstance(f, Series) else (f,)
+            chains.append(tuple(g for g in reversed(factors) if not _is_identity(g)))
+        runs = Counter(_run_key(ch, j) for ch in chains for j in range(1, len(ch) + 1))
+        object.__setattr__(self, "_chains", tuple(chains))
+        object.__setattr__(self, "_shared", frozenset(k for k, v in runs.items() if v > 1))
 
     @property
     def is_causal(self) -> bool:
         return all(f.is_causal for _, f in self.terms)
 
+    def _term(self, chain, x, memo):
+        """F x for one term (its chain of factors), and whether the array is this term's own
+        (not x, not kept in ``memo`` for another term): a leading run of factors another term
+        shares is applied once per call (design 4 applies L Q to e in two of its terms)."""
+        y, start = x, 0
+        for j in range(len(chain), 0, -1):
+            hit = memo.get(_run_key(chain, j))
+            if hit is not None:
+                y, start = hit, j
+                break
+        owned = False
+        for j in range(start, len(chain)):
+            y, owned = chain[j].apply(y), True
+            key = _run_key(chain, j + 1)
+            if key in self._shared:
+                memo[key], owned = y, False
+        return y, owned
+
     def apply(self, x) -> np.ndarray:
         x = _as_trial(x)
-        out = np.zeros_like(x)
-        for c, f in self.terms:  # in place, in order: the same sums as out = out + c * F x
-            y = x if _is_identity(f) else f.apply(x)
+        memo = {}
+        out = None
+        # in order: the same sums as out = 0 + c_1 F_1 x + c_2 F_2 x + ..., in place where the
+        # array is a term's own (c y == y c, 0 + y == y + 0: the same bits)
+        for (c, _), chain in zip(self.terms, self._chains, strict=True):
+            y, owned = self._term(chain, x, memo)
+            if out is None and owned:
+                if c == -1.0:
+                    out = np.subtract(0.0, y, out=y)
+                else:
+                    if c != 1.0:
+                        np.multiply(y, c, out=y)
+                    out = np.add(y, 0.0, out=y)
+                continue
+            if out is None:
+                out = np.zeros_like(x)
             if c == 1.0:
                 out += y
             elif c == -1.0:
                 out -= y
+            elif owned:
+                out += np.multiply(y, c, out=y)
             else:
                 out += c * y
-        return out
+        return out if out is not None else np.zeros_like(x)
 
     def adjoint(self, y) -> np.ndarray:
         y = _as_trial(y)
@@ -456,6 +517,11 @@ class Sum(Filter):
         for c, f in self.terms:
             out = out + c * f.freqresp(w)
         return out
+
+
+def _run_key(chain, j: int) -> tuple:
+    """Names the first j factors of a chain (filters are immutable: their ids are stable)."""
+    return tuple(id(g) for g in chain[:j])
 
 
 def apply_reference(f: Filter, x) -> np.ndarray:

@@ -43,6 +43,31 @@ NORM_STD_PER_NOISE_STD = 1.25
 σ² sqrt(2N) / (2 ||e||), which is σ/√2 at the noise floor ||e|| = σ√N)."""
 
 
+DOT_CHUNK = 10_000
+"""Longest dot product handed to BLAS in one call. OpenBLAS splits a longer ``ddot`` over its
+threads (its threshold is n > 10 000): on a shared 2-core machine that wake-up cost about 3 ms
+of wall time per call at N = 10^5 (a 0.03 ms product), and the split's partial sums depend on
+the thread count. Up to this length one call, the same bits as ``np.dot``; longer, the sum of
+the chunks' products in order, the same on every machine."""
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """<a, b> of two 1-D arrays, in chunks of :data:`DOT_CHUNK` (``float(np.dot(a, b))`` up to
+    that length)."""
+    n = a.shape[0]
+    if n <= DOT_CHUNK:
+        return float(np.dot(a, b))
+    total = 0.0
+    for i in range(0, n, DOT_CHUNK):
+        total += float(np.dot(a[i : i + DOT_CHUNK], b[i : i + DOT_CHUNK]))
+    return total
+
+
+def _norm(x: np.ndarray) -> float:
+    """||x||_2 of a 1-D array: ``float(np.linalg.norm(x))`` up to :data:`DOT_CHUNK` samples."""
+    return float(np.sqrt(_dot(x, x)))
+
+
 @dataclass(frozen=True)
 class LearningLaw:
     """Q, L and Δ (None: traditional ILC) and the convergence rule."""
@@ -166,24 +191,35 @@ def limit_learning_signal(s: np.ndarray, max_abs: float, max_step: float) -> tup
     return out, changed
 
 
-_RATE_CHUNK = 4096
+_RATE_CHUNK = 8192
 
 
 def _limit_rate(out: np.ndarray, max_step: float) -> None:
     """In place, out[t] = min(max(out[t], out[t-1] - max_step), out[t-1] + max_step) for t = 0, 1,
     ... (out[-1] := 0): the same values as that loop, which runs only where it changes a sample;
-    stretches it leaves alone are recognised a chunk at a time by the same comparisons."""
+    stretches it leaves alone are recognised a chunk at a time by the same comparisons (into
+    buffers allocated once: a fresh temporary per chunk cost more than the comparisons)."""
     n, t = out.size, 0
+    m = min(_RATE_CHUNK, n)
+    lo, hi = np.empty(m), np.empty(m)
+    below, above = np.empty(m, dtype=bool), np.empty(m, dtype=bool)
     while t < n:
-        seg = out[t : t + _RATE_CHUNK]
-        prev = np.empty_like(seg)
-        prev[0] = out[t - 1] if t else 0.0
-        prev[1:] = seg[:-1]
-        bad = np.flatnonzero((seg < prev - max_step) | (seg > prev + max_step))
-        if bad.size == 0:
-            t += seg.size
+        if t == 0:  # sample 0 against out[-1] := 0
+            start = 0 if (out[0] < -max_step or out[0] > max_step) else None
+            t = 1 if start is None else 0
+        else:
+            k = min(m, n - t)
+            seg, prev = out[t : t + k], out[t - 1 : t - 1 + k]
+            np.less(seg, np.subtract(prev, max_step, out=lo[:k]), out=below[:k])
+            np.greater(seg, np.add(prev, max_step, out=hi[:k]), out=above[:k])
+            np.logical_or(below[:k], above[:k], out=below[:k])
+            if not below[:k].any():
+                t += k
+                continue
+            start = t + int(np.argmax(below[:k]))
+        if start is None:
             continue
-        t += int(bad[0])
+        t = start
         last = out[t - 1] if t else 0.0
         while t < n:  # the loop as written, until a sample passes unchanged
             v = min(max(out[t], last - max_step), last + max_step)
@@ -224,22 +260,32 @@ def largest_term_gain(s_free, term, max_abs: float, max_step: float) -> float:
     """The largest g in [0, 1] at which adding g Δ{e} to the unbounded eq. (2) signal s_free
     changes nothing the bounds cut: the samples clamped, and the clamped values, are those of
     s_free alone (so the term itself is never cut; bisection to 1e-9)."""
-    base, _ = limit_learning_signal(s_free, max_abs, max_step)
+    return _largest_term_gain(s_free, term, max_abs, max_step)[0]
+
+
+def _largest_term_gain(s_free, term, max_abs, max_step, base=None):
+    """:func:`largest_term_gain` and the bounded signal at that gain (None when the bisection
+    ended on a gain it did not bound); ``base``: s_free already bounded, when known."""
+    if base is None:
+        base, _ = limit_learning_signal(s_free, max_abs, max_step)
     cut = base != s_free
+    last = {}
 
     def ok(g):
         x = s_free + g * term
         lim, _ = limit_learning_signal(x, max_abs, max_step)
         changed = lim != x
-        return not np.any(changed & ~cut) and np.allclose(lim[cut], base[cut], rtol=0, atol=1e-9)
+        good = not np.any(changed & ~cut) and np.allclose(lim[cut], base[cut], rtol=0, atol=1e-9)
+        last.update(g=g, lim=lim if good else None)
+        return good
 
     if ok(1.0):
-        return 1.0
+        return 1.0, last["lim"]
     lo, hi = 0.0, 1.0
     while hi - lo > 1e-9:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-    return lo
+    return lo, last["lim"] if last["g"] == lo else None
 
 
 def noise_std_estimate(law: LearningLaw, errors) -> float:
@@ -253,7 +299,7 @@ def noise_std_estimate(law: LearningLaw, errors) -> float:
     sq, n = 0.0, 0
     for a, b in zip(errors[:-1], errors[1:], strict=True):
         d = (np.asarray(b) - np.asarray(a))[law.skip_samples :]
-        sq += float(np.dot(d, d))
+        sq += _dot(d, d)
         n += max(d.size, 1)
     return float(np.sqrt(sq / (2.0 * n)))
 
@@ -269,7 +315,7 @@ def effective_noise_std(law: LearningLaw, errors) -> float:
     sigma = noise_std_estimate(law, errors)
     if len(errors) < 2:
         return sigma
-    norms = np.array([np.linalg.norm(e) for e in errors])
+    norms = np.array([_norm(np.asarray(e, dtype=float)) for e in errors])
     dof = norms.size - 1
     spread = float(np.sqrt(np.sum(np.diff(norms) ** 2) / (2.0 * dof)))
     return max(sigma, spread * _t_over_z(law.judge_margin_sigmas, dof) / NORM_STD_PER_NOISE_STD)
@@ -326,9 +372,10 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     e_j = np.asarray(e_j, dtype=float)
     if e_j.shape != state.s.shape:
         raise ValueError(f"e_j must have shape {state.s.shape}, got {e_j.shape}")
-    if not np.all(np.isfinite(e_j)):
+    norm = _norm(e_j)
+    # a finite sum of squares has finite terms: the sample-by-sample check only when it is not
+    if not np.isfinite(norm) and not np.all(np.isfinite(e_j)):
         raise ValueError("e_j must be finite everywhere (invalid trials are not learned from)")
-    norm = float(np.linalg.norm(e_j))
     terms_now = state.n_terms
     bounds = (law.max_learning_signal_deg, law.max_learning_step_deg)
     notes = []
@@ -442,7 +489,11 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     frozen = state.frozen
     withdrawn = state.withdrawn
     law_updated = withdrew = False
-    s_free = law.Q.apply(state.s + law.L.apply(_learnable(law, e_j))) + compensation
+    # Q{s_j + L{e_j}} + Σ Δ{e}, the sums in place in the filters' fresh outputs (a + b == b + a)
+    s_free = law.L.apply(_learnable(law, e_j))
+    s_free += state.s
+    s_free = law.Q.apply(s_free)
+    s_free += compensation
     # eq. (2) under the bounds: projected onto them (projected ILC; the state keeps what flies)
     s_next, clamped = limit_learning_signal(s_free, *bounds)
     if clamped:
@@ -451,7 +502,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
     if rule_held and law.Delta is not None and not frozen:
         k = min(law.average_trials, len(recent))
         e_final = np.mean(np.asarray(recent[-k:]), axis=0) if k > 1 else e_j.copy()
-        final_norm = float(np.linalg.norm(e_final))
+        final_norm = _norm(e_final)
         # the level the law has reached: the plateau's mean norm (the averaged rule's: the norm
         # of the mean error, as its terms are built), against the last term's final error
         level, n_level = (
@@ -459,7 +510,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             if law.convergence == "plateau"
             else (final_norm, k)
         )
-        last_norm = float(np.linalg.norm(final_errors[-1])) if final_errors else np.inf
+        last_norm = _norm(final_errors[-1]) if final_errors else np.inf
         margin = norm_margin(law, sigma_now, n_level, k) + 1e-9 * last_norm
         if law.guard and final_errors and level > last_norm + margin:
             last = final_errors[-1]
@@ -484,7 +535,7 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             notes.append(_rising_note(law, rising, _sigma_before(law, recent, rising[1])))
         else:
             term = law.Delta.apply(_learnable(law, e_final))
-            g = largest_term_gain(s_free, term, *bounds)
+            g, s_at_g = _largest_term_gain(s_free, term, *bounds, base=s_next)
             g_noise = 1.0
             if law.guard and k == 1:  # a term from one trial (averaged terms: noise_robust)
                 g_noise, why = noise_term_gain(law, recent, k)
@@ -501,11 +552,15 @@ def learn(law: LearningLaw, state: LearningState, e_j) -> Update:
             else:
                 if g < 1.0:
                     notes.append(f"safety: new term shrunk to gain {g:.4g} to stay within bounds")
+                g_gain = g
                 g = min(g, g_noise)
                 final_errors = final_errors + (e_final,)
                 gains = gains + (g,)
                 compensation = compensation + g * term
-                s_next, _ = limit_learning_signal(s_free + g * term, *bounds)
+                if s_at_g is not None and g == g_gain:
+                    s_next = s_at_g  # the bounded signal the gain was found with
+                else:
+                    s_next, _ = limit_learning_signal(s_free + g * term, *bounds)
                 law_updated = True
                 if law.convergence == "plateau":
                     judge_norm = float(np.mean(window))
@@ -598,17 +653,17 @@ def noise_term_gain(law: LearningLaw, errors, k: int) -> tuple[float, str]:
 
     mean = np.mean(errs, axis=0)
     dev = [e - mean for e in errs]
-    spread = np.sqrt(sum(float(np.dot(d, d)) for d in dev) / (m - 1))
+    spread = np.sqrt(sum(_dot(d, d) for d in dev) / (m - 1))
     if spread <= RESOLUTION_SPREADS * law.norm_resolution:
         return 1.0, ""  # the trials differ by the measurement's rounding only: no noise to judge
     Tm = T(mean)
     Tdev = [T(d) for d in dev]
-    var_T = sum(float(np.dot(t, t)) for t in Tdev) / (m - 1)  # E||T ν||²
-    cross = sum(float(np.dot(_learnable(law, d), t)) for d, t in zip(dev, Tdev, strict=True)) / (
+    var_T = sum(_dot(t, t) for t in Tdev) / (m - 1)  # E||T ν||²
+    cross = sum(_dot(_learnable(law, d), t) for d, t in zip(dev, Tdev, strict=True)) / (
         m - 1
     )  # E<ν, T ν>
-    b_Tb = float(np.dot(_learnable(law, mean), Tm)) - cross / m
-    Tb2 = float(np.dot(Tm, Tm)) - var_T / m
+    b_Tb = _dot(_learnable(law, mean), Tm) - cross / m
+    Tb2 = _dot(Tm, Tm) - var_T / m
     denom = max(Tb2, 0.0) + var_T / max(int(k), 1)
     if denom <= 0.0:
         return 1.0, ""
