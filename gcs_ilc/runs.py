@@ -181,6 +181,22 @@ def check_free_space(folder, mission: Mission, trials: int, flown: bool, where=N
         )
 
 
+DECISIONS = (
+    "trial",
+    "iteration",
+    "valid",
+    "reason",
+    "error_norm",
+    "law_terms",
+    "converged",
+    "law_updated",
+    "notes",
+    "eq6",
+)
+"""What a trial's JSON says was decided (validity, the norm, convergence, the law's update, the
+notes, eq. (6)): the fields two lockstep runs of one mission must agree on."""
+
+
 @dataclass(frozen=True)
 class TrialResult:
     """One flown trial as kept on disk."""
@@ -615,17 +631,7 @@ class RunFolder:
                 arrays = {k: z[k].copy() for k in z.files}
         except (*_NPZ_ERRORS, json.JSONDecodeError) as exc:
             raise RunFolderError(f"{stem}: trial {trial} is missing or unreadable: {exc}") from exc
-        known = {
-            "trial",
-            "iteration",
-            "valid",
-            "reason",
-            "error_norm",
-            "law_terms",
-            "converged",
-            "law_updated",
-            "notes",
-        }
+        known = set(DECISIONS) - {"eq6"}  # eq. (6)'s flag is kept in extra (TrialResult.eq6)
         norm = summary.get("error_norm")
         return TrialResult(
             trial=int(summary["trial"]),

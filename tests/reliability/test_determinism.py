@@ -13,23 +13,12 @@ import numpy as np
 import pytest
 
 from gcs_ilc.cli import main
+from gcs_ilc.runs import DECISIONS
 
 pytestmark = pytest.mark.sitl
 
 ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "data" / "short.yaml"
-DECISIONS = (
-    "trial",
-    "iteration",
-    "valid",
-    "reason",
-    "error_norm",
-    "law_terms",
-    "converged",
-    "law_updated",
-    "notes",
-    "eq6",
-)
 
 
 def _fly(out: Path, *extra: str) -> None:
