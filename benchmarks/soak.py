@@ -56,6 +56,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from benchmarks.mockproc import start_mock  # noqa: E402
+from gcs_ilc.runs import DECISIONS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 MISSION = ROOT / "tests" / "data" / "short.yaml"
@@ -71,7 +72,8 @@ TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
 #: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
 #: gcs-ilc under tracemalloc, started once FILE has a trial
 TRACED_CHILD = r"""
-import atexit, ctypes, json, runpy, sys, threading, time, tracemalloc
+import atexit, ctypes, gc, json, runpy, sys, threading, time, tracemalloc
+from collections import Counter
 out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
     sys.argv[4])
 trim = sys.argv[5] == "1"
@@ -96,25 +98,60 @@ def status_kb():
     keys = {"VmRSS": "rss_kb", "RssAnon": "rss_anon_kb", "RssFile": "rss_file_kb"}
     return {keys[k]: int(v.split()[0]) for k, _, v in
             (row.partition(":") for row in open("/proc/self/status")) if k in keys}
+def arenas():
+    import os, tempfile
+    with tempfile.TemporaryFile("w+") as f:  # sys._debugmallocstats writes to fd 2
+        sys.stderr.flush()
+        keep = os.dup(2)
+        os.dup2(f.fileno(), 2)
+        try:
+            sys._debugmallocstats()
+        finally:
+            os.dup2(keep, 2)
+            os.close(keep)
+        f.seek(0)
+        text = f.read()
+    for row in text.splitlines():
+        if row.startswith("# arenas allocated current"):
+            return int(row.split("=")[1].replace(",", ""))
+    return None
 def point():
     if trim:
         libc.malloc_trim(0)
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
     mi = libc.mallinfo2()
+    extra = {} if frames else dict(
+        blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), arenas=arenas())
     line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
-         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **status_kb())
+         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **extra, **status_kb())
+def types():
+    names = Counter()
+    for o in gc.get_objects():
+        k = type(o)
+        names[f"{getattr(k, '__module__', '?')}.{getattr(k, '__qualname__', k.__name__)}"] += 1
+    return names
 def loop():
+    try:
+        sample_loop()
+    except BaseException as exc:  # the sampler's own failure is recorded, not lost in stderr
+        line(error=repr(exc))
+def sample_loop():
     while True:
         time.sleep(every_s)
         done = trials()
-        if not tracemalloc.is_tracing() and done >= 1:
+        if frames and not tracemalloc.is_tracing() and done >= 1:
             tracemalloc.start(frames)
         if not first and done >= first_trials:
-            first.append(tracemalloc.take_snapshot())
+            first.append(tracemalloc.take_snapshot() if frames else types())
         point()
 def end():
     point()
-    if first:
+    if first and not frames:
+        grown = types()
+        grown.subtract(first[0])
+        for name, n in grown.most_common(12):
+            line(type=name, count_diff=n)
+    elif first:
         diff = tracemalloc.take_snapshot().compare_to(first[0], "traceback")
         for st in diff[:12]:
             line(size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
@@ -291,20 +328,6 @@ def soak(opts) -> dict:
         started_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(time.time() - wall)),
         trials=trials,
     )
-
-
-DECISIONS = (
-    "trial",
-    "iteration",
-    "valid",
-    "reason",
-    "error_norm",
-    "law_terms",
-    "converged",
-    "law_updated",
-    "notes",
-    "eq6",
-)
 
 
 def twice(opts) -> dict:
@@ -521,7 +544,9 @@ def main(argv=None) -> int:
         type=int,
         default=8,
         help="frames per traced allocation (1 is cheaper: a slowed stream trial gets MAVSDK "
-        "re-sends in lockstep)",
+        "re-sends in lockstep); 0: no tracemalloc, but pymalloc's live blocks "
+        "(sys.getallocatedblocks), its arenas, the collector's objects, and at the end the "
+        "types whose count grew (fast: no per-allocation cost)",
     )
     ap.add_argument(
         "--malloc-trim",
