@@ -76,7 +76,7 @@ import atexit, ctypes, gc, json, runpy, sys, threading, time, tracemalloc
 from collections import Counter
 out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
     sys.argv[4])
-trim = sys.argv[5] == "1"
+trim, collect = "t" in sys.argv[5], "c" in sys.argv[5]
 sys.argv = ["gcs-ilc", *sys.argv[6:]]
 events = sys.argv[sys.argv.index("--events") + 1]
 def trials():
@@ -116,6 +116,8 @@ def arenas():
             return int(row.split("=")[1].replace(",", ""))
     return None
 def point():
+    if collect:
+        gc.collect()
     if trim:
         libc.malloc_trim(0)
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
@@ -151,6 +153,21 @@ def end():
         grown.subtract(first[0])
         for name, n in grown.most_common(12):
             line(type=name, count_diff=n)
+        # what a full collection would free now: the unreachable cycles, by type, and the bytes
+        # of the arrays and buffers they hold (not tracked by the collector themselves)
+        gc.set_debug(gc.DEBUG_SAVEALL)
+        gc.collect()
+        garbage, held, seen = Counter(), Counter(), set()
+        for o in gc.garbage:
+            k = type(o)
+            garbage[f"{getattr(k, '__module__', '?')}.{getattr(k, '__qualname__', '?')}"] += 1
+            for r in gc.get_referents(o):
+                if id(r) in seen or gc.is_tracked(r):
+                    continue
+                seen.add(id(r))
+                held[type(r).__name__] += getattr(r, "nbytes", None) or sys.getsizeof(r)
+        line(garbage_objects=len(gc.garbage), garbage_types=dict(garbage.most_common(12)),
+             untracked_bytes_held=dict(held.most_common(8)))
     elif first:
         diff = tracemalloc.take_snapshot().compare_to(first[0], "traceback")
         for st in diff[:12]:
@@ -225,7 +242,8 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     if getattr(opts, "tracemalloc", None):
         Path(opts.tracemalloc).unlink(missing_ok=True)
         trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
-        trace += [str(opts.trace_frames), "1" if opts.malloc_trim else "0"]
+        flags = "t" * opts.malloc_trim + "c" * opts.gc_collect
+        trace += [str(opts.trace_frames), flags or "-"]
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
     cmd += ["--quiet", *extra]
@@ -553,6 +571,12 @@ def main(argv=None) -> int:
         action="store_true",
         help="with --tracemalloc: glibc malloc_trim(0) at every sample, which hands the free "
         "heap back (RSS flat with it: the growth was free heap kept, not live memory)",
+    )
+    ap.add_argument(
+        "--gc-collect",
+        action="store_true",
+        help="with --tracemalloc: a full gc.collect() before every sample (growth that goes "
+        "with it was cyclic garbage waiting for the collector's oldest generation)",
     )
     ap.add_argument(
         "--twice",

@@ -201,6 +201,20 @@ def _ms(seconds):
 CASES = ("eq. (2)", "eq. (10), 2 terms", "adds a term")
 
 
+def dot_probe(calls: int = 2000) -> str:
+    """--dot-probe: wall and CPU time of ``calls`` np.dot(x, x) at 10 000 and 10 001 samples
+    (OpenBLAS hands a longer ddot to its threads: why learning.DOT_CHUNK is 10 000)."""
+    out = []
+    for n in (10_000, 10_001):
+        x = np.ones(n)
+        w0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(calls):
+            x.dot(x)
+        w, c = time.perf_counter() - w0, time.process_time() - c0
+        out.append(f"n = {n}: {calls} calls, {w:.3f} s wall, {c:.3f} s CPU")
+    return "; ".join(out) + f"; load average {os.getloadavg()[0]:.1f}"
+
+
 def compare(rev: str, sizes, repeat, rounds) -> str:
     """--compare: REV's fast path (A) against the working tree's (B), alternating children."""
     with tempfile.TemporaryDirectory(prefix="gcs-ilc-update-ab-") as old:
@@ -249,6 +263,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dense-max-mb", type=float, default=600.0)
     ap.add_argument("--compare", metavar="REV", help="A/B: git revision REV against the tree")
     ap.add_argument("--rounds", type=int, default=3, help="--compare: alternations")
+    ap.add_argument("--dot-probe", action="store_true", help="np.dot at 10 000 / 10 001 samples")
     ap.add_argument("--sizes", help=argparse.SUPPRESS)  # a child's N, comma-separated
     ap.add_argument("--child-json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -256,6 +271,9 @@ def main(argv=None) -> int:
     if args.sizes:
         sizes = [int(v) for v in args.sizes.split(",")]
     repeat = 5 if args.quick else args.repeat
+    if args.dot_probe:
+        print(dot_probe())
+        return 0
     if args.child_json:
         print(json.dumps(measure(sizes, repeat, 0.0, reference=False)))
         return 0
