@@ -8,8 +8,9 @@ sample), on a smooth error of N samples. Three updates through ``learning.learn`
 
 - eq. (2): no Δ term yet (s_{j+1} = Q{s_j + L{e_j}}, projected onto the bounds);
 - eq. (10) with two Δ terms in E (their sum is carried, so the cost is that of eq. (2));
-- the update at a convergence, which builds the new term Δ{e_j} (design 4: 10 filter passes)
-  and the largest gain within the bounds.
+- the update at a convergence, which builds the new term Δ{e_j} (design 4: 10 filter passes as
+  written, 8 with L Q of e applied once for the two terms that share it) and the largest gain
+  within the bounds.
 
 Each is timed on the fast path (what gcs-ilc runs) and on the reference path (every filter by
 the plain scipy calls, ``filters.apply_reference``, and the bounds by the per-sample loop), in
