@@ -11,6 +11,7 @@ from gcs_ilc.link.mav import (
     COMMAND_TRIES,
     COMMAND_TRIES_HEARD,
     HEARTBEAT_PERIOD_S,
+    LINK_TIMEOUT_S,
     MISSION_RETRY_S,
     mavlink,
 )
@@ -202,6 +203,20 @@ class CommandService:
         rtt = self._rtt_p90()
         floor = self.MIN_STEP_TIMEOUT_S
         return max(floor, 0.05) if rtt is None else max(floor, 4.0 * rtt)
+
+    def _lockstep_step_budget_s(self) -> float:
+        """How long one lockstep step may go unconfirmed before it is given up: as many tries
+        as the measured loss needs (``_tries_to_give_up``), each a step timeout plus a clock
+        probe's round trip and the resend's, so that only a link worse than the one measured
+        runs out of it; no less than LINK_TIMEOUT_S (the fixed budget it replaces, enough on a
+        fast link), no more than ``vehicle.link_timeout_s`` (the silence gcs-ilc gives up
+        after). At 200 ms of latency one lost setpoint costs 4 round trips, a probe and a
+        resend: a second loss went past the fixed 3 s."""
+        rtt = self._rtt_p90() or 0.0
+        per_try_s = self._step_timeout() + 2.0 * rtt
+        budget_s = max(LINK_TIMEOUT_S, self._tries_to_give_up() * per_try_s)
+        ceiling_s = max(LINK_TIMEOUT_S, float(getattr(self, "link_timeout_s", LINK_TIMEOUT_S)))
+        return min(budget_s, ceiling_s)
 
     def _mission_timeout(self) -> float:
         """Per-message timeout of the mission protocol: MAVLink's 0.5 s, shortened to 8 round

@@ -327,16 +327,28 @@ class FlightOps:
         start_z = float(watch.latest["LOCAL_POSITION_NED"].z)
         amsl = None
         if plan.altitude_is_amsl:
-            self._command(
-                "request GLOBAL_POSITION_INT", CMD_REQUEST_MESSAGE, float(MSG_GLOBAL_POSITION_INT)
-            )
-            self._wait_for(
-                watch,
-                lambda: "GLOBAL_POSITION_INT" in watch.latest,
-                "waiting for GLOBAL_POSITION_INT (the takeoff altitude is AMSL)",
-                vehicle_s=2.0,
-                wall_s=3.0,
-            )
+            # the answer can be lost as its ACK was not: asked again, as many times as the
+            # measured loss needs (at 200 ms latency and 5 % loss one lost answer stopped the
+            # takeoff: "not done within 2 s")
+            tries = self._tries_to_give_up()
+            for attempt in range(tries):
+                self._command(
+                    "request GLOBAL_POSITION_INT",
+                    CMD_REQUEST_MESSAGE,
+                    float(MSG_GLOBAL_POSITION_INT),
+                )
+                try:
+                    self._wait_for(
+                        watch,
+                        lambda: "GLOBAL_POSITION_INT" in watch.latest,
+                        "waiting for GLOBAL_POSITION_INT (the takeoff altitude is AMSL)",
+                        vehicle_s=2.0,
+                        wall_s=max(3.0, 8.0 * self._retry_s()),
+                    )
+                    break
+                except LinkError:
+                    if attempt == tries - 1 or self._link_gone():
+                        raise
             amsl = watch.latest["GLOBAL_POSITION_INT"].alt / 1000.0
         if plan.mode_before_arming is not None and self._fresh_mode() != plan.mode_before_arming:
             self._set_mode(

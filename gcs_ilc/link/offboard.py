@@ -16,7 +16,6 @@ from gcs_ilc.link.mav import (
     ECHO_TOL_DEG,
     FALLBACK_PROGRESS_STEPS,
     HEARTBEAT_PERIOD_S,
-    LINK_TIMEOUT_S,
     OFFBOARD_DENIALS_MAX,
     mavlink,
 )
@@ -90,7 +89,8 @@ class OffboardStream:
         pending = self._probes_pending
         sent = time.monotonic()
         self._send_setpoint(heading_deg)
-        deadline = sent + self._step_timeout()
+        wait_s = self._setpoint_step_timeout()
+        deadline = sent + wait_s
         while True:
             msg = self._get(q, min(deadline, give_up) - time.monotonic())
             now = time.monotonic()
@@ -107,7 +107,7 @@ class OffboardStream:
                         pending.popleft()
                     pending.append(now)
                     stats["probes"] = stats.get("probes", 0) + 1
-                deadline = now + self._step_timeout()
+                deadline = now + wait_s
                 continue
             t = steps.feed(msg)
             if t is None:
@@ -131,7 +131,24 @@ class OffboardStream:
                 self._send_setpoint(heading_deg)
                 retransmitted = True
                 stats["retransmits"] = stats.get("retransmits", 0) + 1
-                deadline = now + self._step_timeout()
+                deadline = now + wait_s
+
+    def _setpoint_step_timeout(self) -> float:
+        """How long one setpoint's step is waited for before the clock is probed: the step
+        timeout (4 round trips), but short enough that the probe's answer and the setpoint sent
+        again reach the vehicle before its setpoint timeout (the ideal vehicle's, as PX4's
+        COM_OF_LOSS_T, 1 s of wall time even in lockstep): the vehicle got the setpoint before
+        about a round trip before this one was sent, so ``wait + 2 rtt`` must stay under it
+        (half of what is left). At 200 ms of latency the 4 round trips alone took it past the
+        timeout after every lost setpoint ("kept falling back to AUTO.LOITER"). A probe sent
+        early only costs the probe: the vehicle handles it after the setpoint, so its answer
+        never shows a clock that the setpoint did not move."""
+        wait_s = self._step_timeout()
+        limit_s = getattr(self.profile, "setpoint_timeout_s", None)
+        rtt = self._rtt_p90()
+        if limit_s is None or rtt is None:
+            return wait_s
+        return max(self.MIN_STEP_TIMEOUT_S, min(wait_s, 0.5 * (limit_s - 2.0 * rtt)))
 
     def _ideal_lockstep_window(self) -> int:
         """Setpoints in flight in a lockstep trial on the ideal vehicle (as for px4/ardupilot,
@@ -257,7 +274,7 @@ class OffboardStream:
                 if gone:
                     raise LinkError(f"rest_at: {gone}")
                 if self.lockstep:
-                    give_up = min(LINK_TIMEOUT_S, max(0.05, deadline - now))
+                    give_up = min(self._lockstep_step_budget_s(), max(0.05, deadline - now))
                     t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up)
                     if t is None and self._silent_between(now, time.monotonic()):
                         settled = 0  # an outage: keep stepping until the vehicle is back
@@ -438,16 +455,17 @@ class OffboardStream:
             self._drain(q, steps)
             started = time.monotonic()
             for k, c in enumerate(commands):
+                budget_s = self._lockstep_step_budget_s()
                 if win is not None:
-                    t = self._window_lockstep_step(q, steps, win, commands, k, LINK_TIMEOUT_S)
+                    t = self._window_lockstep_step(q, steps, win, commands, k, budget_s)
                 else:
-                    t, _ = self._lockstep_step(q, steps, c, stats, LINK_TIMEOUT_S)
+                    t, _ = self._lockstep_step(q, steps, c, stats, budget_s)
                 if t is None:
                     if not self._judge_mode_change(reasons, stats, time.monotonic() - last_reply):
                         reasons.append(
                             self._link_problem()
                             or f"link lost: no vehicle step for setpoint {k} "
-                            f"within {LINK_TIMEOUT_S:g} s"
+                            f"within {budget_s:.1f} s"
                         )
                     break
                 gap = time.monotonic() - last_reply

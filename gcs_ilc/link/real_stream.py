@@ -48,6 +48,19 @@ FOLLOW_TRIES = 5
 STEP_TAG_YAW_RATE = 1.0e9
 
 
+class _Repeat:
+    """The rest's commands: ``heading_deg`` at every step (as many as a window asks for)."""
+
+    def __init__(self, heading_deg: float):
+        self.heading_deg = heading_deg
+
+    def __len__(self) -> int:
+        return 1 << 62
+
+    def __getitem__(self, j: int) -> float:
+        return self.heading_deg
+
+
 class _Reports:
     """ATTITUDE and LOCAL_POSITION_NED as the vehicle stamped them."""
 
@@ -83,6 +96,7 @@ class RealStream:
 
     _vehicle_next_ms: float | None = None  # lockstep: vehicle time at the start of the next step
     _probe_seq = 0  # lockstep: the seq of the last clock probe's PING (_send_probe)
+    _probe_rtt_seq = 0  # the last probe whose round trip was measured
     _last_step_resent = 0  # lockstep: times the last step's setpoint was sent again
     DOUBLED_STEP_CAUSE = "sent again after its step reports and the clock probe were lost"
     #: Lockstep trial setpoints kept in flight at most (:meth:`_lockstep_window`); 1 sends one
@@ -152,12 +166,24 @@ class RealStream:
         self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
         return self._probe_seq
 
+    def _note_probe_round_trip(self, reply) -> None:
+        """A probe's PING reply echoes our send time (``time_usec``, monotonic): one measured
+        round trip (once per probe). In a lockstep stream they are the only round trips
+        measured after the campaign's commands, so a link that got slower since is seen."""
+        if reply.seq <= self._probe_rtt_seq:
+            return
+        self._probe_rtt_seq = reply.seq
+        rtt_s = time.monotonic() - reply.time_usec / 1e6
+        if 0.0 <= rtt_s < 60.0:
+            self._step_rtt_s.append(rtt_s)
+
     def _probe_answer(self, recent, msg, first_seq: int):
         """The ATTITUDE that answered a probe numbered ``first_seq`` or later, when ``msg`` is
         that probe's PING reply and the two messages read before it are its ACK and ATTITUDE;
         else None (not a probe's reply, an earlier probe's, or part of the answer lost)."""
         if msg.get_type() != "PING" or msg.target_system != self._source[0]:
             return None
+        self._note_probe_round_trip(msg)
         if msg.seq < first_seq or len(recent) < 3:
             return None
         ack, answer = recent[-3], recent[-2]  # recent[-1] is msg
@@ -211,14 +237,25 @@ class RealStream:
         self._last_step_resent = resent
         return True
 
-    def _await_step(self, q, reports: _Reports, start_ms: float, give_up_s: float, send_again):
+    def _await_step(
+        self,
+        q,
+        reports: _Reports,
+        start_ms: float,
+        give_up_s: float,
+        send_again,
+        wait_s: float | None = None,
+        sent_s: float | None = None,
+    ):
         """Lockstep: wait until the vehicle made the step starting at ``start_ms`` (an ATTITUDE
         stamped at or after it; True), or ``give_up_s`` passed without it (False). When no step
-        comes within a step timeout the clock is probed (:meth:`_send_probe`); an answer to a
-        probe sent from now on that shows the clock before ``start_ms`` means the setpoint did
-        not arrive: ``send_again()`` sends it (and what follows it) again."""
+        comes within a step timeout (``wait_s``, counted from ``sent_s``, the setpoint's send,
+        when given) the clock is probed (:meth:`_send_probe`); an answer to a probe sent from
+        now on that shows the clock before ``start_ms`` means the setpoint did not arrive:
+        ``send_again()`` sends it (and what follows it) again."""
         give_up = time.monotonic() + give_up_s
-        deadline = time.monotonic() + self._step_timeout()
+        timeout_s = self._step_timeout if wait_s is None else (lambda: wait_s)
+        deadline = (time.monotonic() if sent_s is None else sent_s) + timeout_s()
         first_seq = self._probe_seq + 1  # probes sent from now on
         recent: deque = deque(maxlen=3)
         while True:
@@ -236,14 +273,14 @@ class RealStream:
                     # not reached the step's start: the setpoint was lost
                     send_again()
                     first_seq = self._probe_seq + 1
-                    deadline = now + self._step_timeout()
+                    deadline = now + timeout_s()
                 continue
             if now >= give_up:
                 return False
             if now >= deadline:
                 self._send_probe()
                 self._step_counts["clock_probes"] += 1
-                deadline = now + self._step_timeout()
+                deadline = now + timeout_s()
 
     def _lockstep_window(self) -> int:
         """How many trial setpoints to keep in flight in lockstep: enough to cover one
@@ -259,6 +296,19 @@ class RealStream:
             return self.LOCKSTEP_WINDOW_MIN
         cover = 1 + math.ceil(rtt / self.LOCKSTEP_STEP_WALL_S)
         return int(min(self.LOCKSTEP_WINDOW_MAX, max(self.LOCKSTEP_WINDOW_MIN, cover)))
+
+    def _window_probe_timeout(self) -> float:
+        """How long after a windowed setpoint's send its step is waited for before the clock is
+        probed: 1.5 measured round trips (p90), not the 4 of a lone setpoint (no more than
+        those). Several setpoints are in flight, so a lost one holds up the whole window; a
+        probe sent early only costs the probe (the vehicle handles it after the setpoint, so
+        its answer never shows a clock that the setpoint did not move). At 200 ms of latency
+        and 5 % loss the 4 round trips made a rest of 200 steps take 11 s instead of 3."""
+        rtt = self._rtt_p90()
+        wait_s = self._step_timeout()
+        if rtt is None:
+            return wait_s
+        return max(self.MIN_STEP_TIMEOUT_S, min(wait_s, 1.5 * rtt))
 
     def _window_step(self, q, reports: _Reports, win: dict, commands, k: int, give_up_s: float):
         """Lockstep with several setpoints in flight (a sitl-mock extension, docs/autopilots.md
@@ -280,18 +330,28 @@ class RealStream:
             return int(math.floor(t0 + j * step + 1e-6))
 
         n = len(commands)
+        sent_at = win.setdefault("sent_at", {})  # setpoint index -> its latest send
         while win["sent"] < n and win["sent"] < k + win["size"]:
             j = win["sent"]
             self._send_hover_setpoint(commands[j], tag(j))
+            sent_at[j] = time.monotonic()
             win["sent"] = j + 1
         start_ms = t0 + k * step
 
         def send_again() -> None:
+            now = time.monotonic()
             for j in range(k, win["sent"]):
                 self._send_hover_setpoint(commands[j], tag(j))
+                sent_at[j] = now
             self._step_counts["setpoints_resent"] += win["sent"] - k
 
-        if not self._await_step(q, reports, start_ms, give_up_s, send_again):
+        wait_s = self._window_probe_timeout()
+        stepped = self._await_step(
+            q, reports, start_ms, give_up_s, send_again, wait_s, sent_at.get(k)
+        )
+        for j in [j for j in sent_at if j < k]:
+            del sent_at[j]
+        if not stepped:
             return False
         beyond = t0 + win["sent"] * step
         if reports.latest_t >= beyond:
@@ -393,6 +453,8 @@ class RealStream:
         settled = primed = tries = 0
         asked = self._fresh_mode() == follow
         next_send = time.monotonic()
+        win = None  # lockstep: the rest's setpoints in flight (_rest_window_step)
+        windowed = None  # the step just made by the window: (heading judged, step start)
         with self._subscribe(*KINDS) as q:
             while True:
                 now = time.monotonic()
@@ -404,13 +466,19 @@ class RealStream:
                 if problem:
                     raise LinkError(f"rest_at: {problem}")
                 if self.lockstep:
-                    if not self._step_setpoint(q, reports, heading_deg, 3.0):
+                    budget_s = self._lockstep_step_budget_s()
+                    steady = asked and self._fresh_mode() == follow
+                    win, windowed, stepped = self._rest_window_step(
+                        q, reports, heading_deg, win, steady, samples - settled, budget_s
+                    )
+                    if not stepped:
                         if self._heartbeat_age() > 2 * HEARTBEAT_PERIOD_S:
                             settled = 0  # an outage: keep stepping until the vehicle is back
                             continue
                         gone = self._link_gone()  # a rebooted vehicle's clock is not ours
                         raise LinkError(
                             f"rest_at: {gone or 'the vehicle made no step on our setpoints'}"
+                            f" within {budget_s:.1f} s"
                         )
                 else:
                     if now >= next_send:
@@ -440,7 +508,7 @@ class RealStream:
                             primed = 0
                     settled = 0
                     continue
-                h = reports.latest_heading()
+                h = reports.latest_heading() if windowed is None else windowed
                 if h is None:
                     continue
                 if last_h is not None and abs(wire.wrap_deg(h - last_h)) < tolerance_deg:
@@ -451,6 +519,54 @@ class RealStream:
                 if settled >= samples:
                     self._rest_heading_deg = float(heading_deg)
                     return h
+
+    def _rest_window_step(self, q, reports: _Reports, heading_deg, win, steady, room, give_up_s):
+        """Lockstep, one step of a rest; returns (win, heading, stepped). ``heading`` is None
+        when the step went one setpoint at a time (the caller reads the latest report, as
+        before), else the heading the window's step is judged by.
+
+        While the vehicle follows our setpoints (``steady``) the rest keeps several of them in
+        flight, each naming its step (:meth:`_window_step`, the trials' window), instead of
+        paying a round trip per step; but never one past the earliest step the rest can end
+        at: with ``room`` = samples still to settle, steps ``k .. k + room - 1`` are made by the
+        one-setpoint-at-a-time rest too (each step settles at most one more sample), all on
+        the same heading. That bound never moves back, so when the rest ends no setpoint is in
+        flight past its last step, and the vehicle made the same steps on the same setpoints:
+        the samples after it are those of the one-at-a-time rest. The window's step is judged
+        by its earliest report (stamped from the step's start on; the link keeps their order),
+        which is the report the one-at-a-time rest reads when it sees the step made.
+        Setpoints still in flight when the vehicle stops following are confirmed first, then
+        the rest goes one at a time again (mode changes at the same step as before)."""
+        if not hasattr(self, "_step_counts"):
+            self._step_counts = Counter()
+        if win is not None and not steady and win["sent"] <= win["k"]:
+            win = None  # nothing in flight: one setpoint at a time from here
+        size = self._lockstep_window() if steady or win is not None else 1
+        if win is None and (size <= 1 or not steady or self._vehicle_next_ms is None):
+            return None, None, self._step_setpoint(q, reports, heading_deg, give_up_s)
+        if win is None:
+            win = {"t0": self._vehicle_next_ms, "sent": 0, "k": 0, "size": 1}
+        k = win["k"]
+        win["size"] = max(1, min(size, room)) if steady else 1
+        stepped = self._window_step(q, reports, win, _Repeat(heading_deg), k, give_up_s)
+        if not stepped:
+            return win, None, False  # kept: its setpoints in flight are still the rest's
+        start_ms = win["t0"] + k * self.step_ms
+        h = self._earliest_heading(reports, start_ms)
+        win["k"] = k + 1
+        if win["sent"] <= win["k"] and not steady:
+            win = None  # nothing in flight: one setpoint at a time from here
+        return win, h, True
+
+    def _earliest_heading(self, reports: _Reports, start_ms: float) -> float | None:
+        """The heading of the earliest report stamped at or after ``start_ms`` (a step's start),
+        that step's when one of its reports came."""
+        t0 = math.ceil(start_ms - 1e-6)
+        for t in range(t0, t0 + int(math.ceil(self.step_ms))):
+            if t in reports.attitude:
+                return reports.attitude[t]
+        later = [t for t in reports.attitude if t >= t0]
+        return reports.attitude[min(later)] if later else reports.latest_heading()
 
     # ------------------------------------------------------------------ a trial
     def _fly_stream_real(self, commands, stats, progress) -> TrialRecord:
@@ -492,14 +608,16 @@ class RealStream:
                                 longest_gap_s, (self._vehicle_next_ms - last_setpoint_ms) / 1e3
                             )
                         last_setpoint_ms = self._vehicle_next_ms
+                        budget_s = self._lockstep_step_budget_s()
                         if win["size"] > 1:
-                            stepped = self._window_step(q, reports, win, commands, k, 3.0)
+                            stepped = self._window_step(q, reports, win, commands, k, budget_s)
                         else:
-                            stepped = self._step_setpoint(q, reports, c, 3.0)
+                            stepped = self._step_setpoint(q, reports, c, budget_s)
                         if not stepped:
                             reasons.append(
                                 self._link_problem()
-                                or f"link lost: no vehicle step for setpoint {k} within 3 s"
+                                or f"link lost: no vehicle step for setpoint {k} "
+                                f"within {budget_s:.1f} s"
                             )
                             break
                     else:
