@@ -41,6 +41,7 @@ class VehicleClock:
     link's connection service)."""
 
     TIMESYNC_WAIT_S = 0.25
+    PROBE_ROUND_MIN_S = 0.05
 
     def _timesync(
         self, q=None, tries: int | None = None, answer_from_probe: bool = True
@@ -121,20 +122,25 @@ class VehicleClock:
           loss-sized tries (sent again: under loss only, a step more)."""
         from collections import deque
 
-        sized = getattr(self, "_tries_to_give_up", None)
+        sized = getattr(self, "_probe_tries_to_give_up", None)
         rounds = sized() if sized is not None else 4
         wait = getattr(self, "_step_timeout", None)
+        first_seq = None  # any probe of these rounds answers: each was sent after the request
+        recent: deque = deque(maxlen=3)
         for _ in range(rounds):
             seq = self._send_probe()
-            recent: deque = deque(maxlen=3)
-            deadline = time.monotonic() + max(self.TIMESYNC_WAIT_S, wait() if wait else 0.0)
+            first_seq = seq if first_seq is None else first_seq
+            # a round waits a step timeout (4 round trips), at least PROBE_ROUND_MIN_S: at 40 %
+            # loss one probe in 13 is answered, and rounds of TIMESYNC_WAIT_S made each lost
+            # TIMESYNC cost seconds (the takeoff's waits ran out of wall time)
+            deadline = time.monotonic() + max(self.PROBE_ROUND_MIN_S, wait() if wait else 0.25)
             while (msg := self._get(q, deadline - time.monotonic())) is not None:
                 if msg.get_type() == "TIMESYNC":
                     if msg.tc1 != 0 and msg.ts1 == ts1:
                         return "answer", ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
                     continue
                 recent.append(msg)
-                answer = self._probe_answer(recent, msg, seq)
+                answer = self._probe_answer(recent, msg, first_seq)
                 if answer is None:
                     continue
                 if before_ms is None:

@@ -77,6 +77,20 @@ class CommandService:
         n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if q > 0 else 1
         return max(at_least, min(MAX_TRIES, n))
 
+    #: Messages a clock probe needs through the link: REQUEST_MESSAGE and PING out, the
+    #: COMMAND_ACK, the ATTITUDE and the PING reply back (real_stream ``_send_probe``)
+    PROBE_MESSAGES = 5
+
+    def _probe_tries_to_give_up(self) -> int:
+        """Clock probes unanswered after which the silence is no loss the link measured: each
+        needs PROBE_MESSAGES messages through, so at 40 % loss one in 13 is answered (the
+        request's 8-31 tries gave up on a link that was still there)."""
+        q2 = self._try_failure_p()  # two messages: out and back
+        per_msg = 1.0 - math.sqrt(max(0.0, 1.0 - q2))
+        q = 1.0 - (1.0 - per_msg) ** self.PROBE_MESSAGES
+        n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if 0 < q < 1 else 1
+        return max(COMMAND_TRIES_HEARD, min(MAX_TRIES, n))
+
     def _retry_s(self) -> float:
         """Interval between tries: 4 measured round trips (p90), within [0.1, 2] s; MAVLink's
         0.5 s before anything was measured."""
@@ -206,7 +220,7 @@ class CommandService:
 
     def _lockstep_step_budget_s(self) -> float:
         """How long one lockstep step may go unconfirmed before it is given up: as many tries
-        as the measured loss needs (``_tries_to_give_up``), each a step timeout plus a clock
+        as the measured loss needs (``_probe_tries_to_give_up``), each a step timeout plus a clock
         probe's round trip and the resend's, so that only a link worse than the one measured
         runs out of it; no less than LINK_TIMEOUT_S (the fixed budget it replaces, enough on a
         fast link), no more than ``vehicle.link_timeout_s`` (the silence gcs-ilc gives up
@@ -214,7 +228,7 @@ class CommandService:
         resend: a second loss went past the fixed 3 s."""
         rtt = self._rtt_p90() or 0.0
         per_try_s = self._step_timeout() + 2.0 * rtt
-        budget_s = max(LINK_TIMEOUT_S, self._tries_to_give_up() * per_try_s)
+        budget_s = max(LINK_TIMEOUT_S, self._probe_tries_to_give_up() * per_try_s)
         ceiling_s = max(LINK_TIMEOUT_S, float(getattr(self, "link_timeout_s", LINK_TIMEOUT_S)))
         return min(budget_s, ceiling_s)
 

@@ -123,9 +123,12 @@ class FlightOps:
                 self._lag_waited_at_ms = latest  # one wait per report: then a step
                 watch.drain(linger_s=max(0.02, self._step_timeout()))
                 return False
-            self._timesync(watch.q, tries=1)
+            # a step only when the clock moved: a request that did not arrive (the probe saw
+            # the clock stand) is no vehicle time, and at 40 % loss half of them counted as
+            # steps made the waits' vehicle-time budgets run out at half their length
+            stepped = self._timesync(watch.q, tries=1) is not None
             watch.drain()
-            return True
+            return stepped
         watch.drain(linger_s=0.05)
         return True
 
@@ -136,6 +139,11 @@ class FlightOps:
         max_steps = math.inf
         if self.lockstep and self.step_ms:
             max_steps = vehicle_s * 1000.0 / self.step_ms
+            # the vehicle's clock bounds the wait (each advance counts, stepped or not); a
+            # lossy link only stretches the wall time a step takes (at 40 % loss the ATTITUDE
+            # wait ran out of its 10 s, the takeoff out of its 66 s at 11.9 s of vehicle time):
+            # wall time is bounded by the steps' budgets, and silence by vehicle.link_timeout_s
+            wall_s = max(wall_s, max_steps * self._lockstep_step_budget_s())
         deadline = time.monotonic() + wall_s
         while True:
             watch.drain()
@@ -187,7 +195,10 @@ class FlightOps:
         else:
             after = float(max(watch.attitude_times, default=-1))
         watch.attitude_times.clear()
-        need = 12
+        # 12 reports on a clean link; more on a lossy one, so that the lower quartile of the
+        # intervals is still the stream's (at 40 % loss 12 gave 3 of 11 intervals at the
+        # stream's 50 ms, the quartile 75 ms, and the vehicle was refused)
+        need = max(12, math.ceil(12 / max(0.05, 1.0 - self._try_failure_p())))
 
         def fresh():
             return sorted({t for t in watch.attitude_times if t >= after})
@@ -196,14 +207,16 @@ class FlightOps:
             watch,
             lambda: len(fresh()) >= need,
             "waiting for ATTITUDE reports",
-            vehicle_s=max(5.0, 20 * sample_time_s),
+            vehicle_s=max(5.0, 20 * sample_time_s) * need / 12,
             wall_s=10.0,
         )
         t = np.array(fresh(), dtype=float)
         # a lost report makes one interval a multiple of the stream's, never shorter: the
-        # stream's interval is the lower quartile (right while fewer than 3 in 4 are lengthened;
-        # the median was not at 20 % loss), a stream slower than asked has only long ones
-        interval = float(np.percentile(np.diff(t), 25))
+        # stream's interval is the 10th percentile (right while fewer than 9 in 10 are
+        # lengthened; the median was not at 20 % loss, the lower quartile not at 40 %, where
+        # ArduPilot's 50 ms intervals were 3 in 10), a stream slower than asked has only long
+        # ones
+        interval = float(np.percentile(np.diff(t), 10))
         limit = 1000.0 * sample_time_s / ATTITUDE_MIN_RATE_FACTOR
         # A stream goes out on the firmware's loop ticks, so single intervals differ from the
         # one asked for by up to a tick (PX4 SITL asked for 50 ms: 52, 48, 52, ...): 5 % slack.

@@ -337,6 +337,7 @@ class OffboardStream:
                         sent = 0
                         continue
                     asked_offboard = time.monotonic()
+                    denials = 0  # denials in a row end the rest, not one now and then
                     settled = 0
                     continue
                 times = steps.times()

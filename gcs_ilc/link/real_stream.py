@@ -404,14 +404,15 @@ class RealStream:
         """The vehicle time of the last report it made, without stepping it: the ATTITUDE that
         answers a probe (:meth:`_send_probe`), asked until the measured loss cannot explain
         the silence."""
-        for _ in range(self._tries_to_give_up()):
-            seq = self._send_probe()
-            recent: deque = deque(maxlen=3)
+        first_seq = self._probe_seq + 1  # any of these probes: all were sent after the trial
+        recent: deque = deque(maxlen=3)
+        for _ in range(self._probe_tries_to_give_up()):
+            self._send_probe()
             deadline = time.monotonic() + self._retry_s()
             while (msg := self._get(q, deadline - time.monotonic())) is not None:
                 reports.feed(msg)
                 recent.append(msg)
-                answer = self._probe_answer(recent, msg, seq)
+                answer = self._probe_answer(recent, msg, first_seq)
                 if answer is not None:
                     return float(answer.time_boot_ms)
             if self._link_gone():
