@@ -68,15 +68,29 @@ class OffboardStream:
         self._last_setpoint_at = time.monotonic()
 
     def _lockstep_step(
-        self, q, steps: _Steps, heading_deg: float, stats: dict, give_up_s: float
+        self,
+        q,
+        steps: _Steps,
+        heading_deg: float,
+        stats: dict,
+        give_up_s: float,
+        tagged: bool = False,
     ) -> tuple[int | None, bool]:
         """Send one setpoint and wait until the vehicle stepped on it (ATTITUDE or the echo of a
         step newer than the last). When neither comes back in time, first ask for the current
         ATTITUDE (REQUEST_MESSAGE, which does not step the vehicle): newer than the last step,
         the step happened and only its reports were lost; not newer, the setpoint was lost and
         is sent again. So a setpoint is retransmitted only when it did not arrive. Returns (step
-        time, retransmitted) or (None, ...) when the vehicle gave no step within ``give_up_s``."""
+        time, retransmitted) or (None, ...) when the vehicle gave no step within ``give_up_s``.
+
+        ``tagged`` (the rest, once it saw a step of its own: the last step's time is the
+        vehicle's clock): the setpoint names its step (the vehicle time before it, the last
+        step's, :meth:`_window_lockstep_step`), so a copy of a step made is dropped by the
+        mock and a copy is sent with every probe without waiting for its answer: on a slow
+        link a lost setpoint then costs one probe timeout, not that and the probe's round
+        trip, and the vehicle's setpoint timeout (1 s of wall time) is not reached."""
         last = self._last_step_ms if self._last_step_ms is not None else -1
+        tag = int(last) if tagged and last > 0 and self._ideal_lockstep_window() > 1 else 0
         give_up = time.monotonic() + give_up_s
         retransmitted = False
         probed = False
@@ -88,7 +102,7 @@ class OffboardStream:
             self._probes_pending = deque()
         pending = self._probes_pending
         sent = time.monotonic()
-        self._send_setpoint(heading_deg)
+        self._send_setpoint(heading_deg, tag)
         wait_s = self._setpoint_step_timeout()
         deadline = sent + wait_s
         while True:
@@ -98,8 +112,11 @@ class OffboardStream:
                 if now >= give_up:
                     return None, retransmitted
                 probed = self._probe_clock()
+                if tag:  # a copy of a step made is dropped: no need to wait for the answer
+                    self._send_setpoint(heading_deg, tag)
+                    stats["tagged_copies"] = stats.get("tagged_copies", 0) + 1
                 if not probed:  # no way to ask: send again (may step twice; detected later)
-                    self._send_setpoint(heading_deg)
+                    self._send_setpoint(heading_deg, tag)
                     retransmitted = True
                     stats["retransmits"] = stats.get("retransmits", 0) + 1
                 else:
@@ -128,7 +145,7 @@ class OffboardStream:
                 # a probe of this step answered: the vehicle's clock has not moved, the
                 # setpoint was lost
                 probed = False
-                self._send_setpoint(heading_deg)
+                self._send_setpoint(heading_deg, tag)
                 retransmitted = True
                 stats["retransmits"] = stats.get("retransmits", 0) + 1
                 deadline = now + wait_s
@@ -219,13 +236,18 @@ class OffboardStream:
     def _await_step_reports(self, q, steps: _Steps, t: int) -> None:
         """The rest of step ``t``'s reports: its ATTITUDE and POSITION_TARGET_LOCAL_NED (and
         NAMED_VALUE_INT hdg_e7 where the vehicle sends those) leave the vehicle together, so
-        wait for the ones not here yet: up to one step timeout once this link has lost a
-        report, else up to CLEAN_LINK_REPORT_WAIT_S. Then what is judged after a step (the
+        wait for the ones not here yet: up to one step timeout (within the vehicle's setpoint
+        timeout, :meth:`_setpoint_step_timeout`) once this link has lost a report, else up to
+        CLEAN_LINK_REPORT_WAIT_S. Then what is judged after a step (the
         rest's settling, a trial's echo checks) is the whole step, whenever the reports were
         read; a report really lost is asked for again after the trial."""
-        wait_s = self._step_timeout()
-        if not self._step_report_lost:
-            wait_s = max(wait_s, CLEAN_LINK_REPORT_WAIT_S)
+        if self._step_report_lost:
+            # a lossy link: no longer than the vehicle's setpoint timeout allows, since the
+            # next setpoint waits for this (at 200 ms the 4 round trips after each lost report
+            # took it past the ideal vehicle's 1 s: "kept falling back to AUTO.LOITER")
+            wait_s = self._setpoint_step_timeout()
+        else:
+            wait_s = max(self._step_timeout(), CLEAN_LINK_REPORT_WAIT_S)
         until = time.monotonic() + wait_s
         while not (
             t in steps.heading
@@ -260,6 +282,7 @@ class OffboardStream:
         sent = 0
         asked_offboard = -math.inf
         denials = fallbacks = 0
+        own_step = False  # a step of this rest seen (its setpoints can name their step)
         next_send = time.monotonic()
         with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
             while True:
@@ -275,7 +298,7 @@ class OffboardStream:
                     raise LinkError(f"rest_at: {gone}")
                 if self.lockstep:
                     give_up = min(self._lockstep_step_budget_s(), max(0.05, deadline - now))
-                    t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up)
+                    t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up, own_step)
                     if t is None and self._silent_between(now, time.monotonic()):
                         settled = 0  # an outage: keep stepping until the vehicle is back
                         continue
@@ -285,6 +308,7 @@ class OffboardStream:
                             f"{give_up:.1f} s (lockstep): setpoints refused or lost"
                         )
                     sent += 1
+                    own_step = True  # the last step's time is now the vehicle's clock
                     self._drain(q, steps)
                 else:
                     if now >= next_send:

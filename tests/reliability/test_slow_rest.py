@@ -1,0 +1,181 @@
+"""The lockstep rest on a slow link (docs/autopilots.md "Lockstep"): a step's budget is sized
+from the measured round trip and loss instead of a fixed 3 s, and while the vehicle follows our
+setpoints the rest keeps several in flight (each naming its step) without ever sending one past
+the earliest step the rest can end at, so it makes the same steps on the same setpoints as a
+rest of one setpoint per round trip and the samples after it are byte-identical.
+
+The sitl tests put a UDP proxy between gcs-ilc and sitl-mock that, once armed, holds every
+downlink packet for 200 ms (in order, as the mock's ``--latency-ms``), after a take-off flown
+without the delay (a 200 ms take-off pays a round trip per TIMESYNC step: about a minute)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import deque
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from gcs_ilc.link import open_link  # noqa: E402
+from gcs_ilc.link.commands import CommandService  # noqa: E402
+from gcs_ilc.link.mav import LINK_TIMEOUT_S  # noqa: E402
+from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE, RealStream  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
+from tests.sitl.mockproc import start_mock  # noqa: E402
+
+TS = 0.1
+DELAY_S = 0.2
+COMMANDS = 20.0 + 5.0 * np.sin(np.linspace(0.0, np.pi, 30))
+
+
+# ---------------------------------------------------------------------- the budget (no sockets)
+class _Link(CommandService):
+    """The command service's measure of a link: round trips, heartbeats, the give-up time."""
+
+    def __init__(self, rtt_s: float | None, heartbeat_loss: float = 0.0, timeout_s=30.0):
+        self._step_rtt_s = deque([rtt_s] * 20 if rtt_s is not None else [], maxlen=200)
+        self.link_timeout_s = timeout_s
+        self._state_lock = threading.Lock()
+        n = 100  # heartbeats over (100 / (1 - loss)) s
+        span = n / (1.0 - heartbeat_loss)
+        times = list(np.linspace(0.0, span - 1.0, n))
+
+        class _State:
+            heartbeat_times = times
+
+        self._state = _State()
+        # 200 requests, answered as often as the heartbeats' loss lets an exchange through
+        self._quality.tries = 200
+        self._quality.answered = round(200 * (1.0 - heartbeat_loss) ** 2)
+
+
+def test_a_fast_link_keeps_the_fixed_budget():
+    assert _Link(0.001)._lockstep_step_budget_s() == LINK_TIMEOUT_S
+    # nothing measured yet: a little more patience (the measure's prior), no less than before
+    assert LINK_TIMEOUT_S <= _Link(None)._lockstep_step_budget_s() < 2 * LINK_TIMEOUT_S
+
+
+def test_a_slow_lossy_link_gets_the_tries_its_loss_needs():
+    link = _Link(0.25, heartbeat_loss=0.05)
+    budget = link._lockstep_step_budget_s()
+    per_try = link._step_timeout() + 2 * 0.25  # a step timeout, a probe and the resend
+    assert budget == pytest.approx(link._probe_tries_to_give_up() * per_try)
+    assert LINK_TIMEOUT_S <= 2 * per_try < budget <= link.link_timeout_s  # 3 s: two tries
+
+
+def test_the_budget_never_passes_the_link_timeout():
+    assert _Link(1.0, heartbeat_loss=0.4, timeout_s=12.0)._lockstep_step_budget_s() == 12.0
+
+
+def test_a_probe_needs_more_tries_than_a_request():
+    """Five messages through (REQUEST_MESSAGE and PING out; ACK, ATTITUDE, PING back) against a
+    request's two: at 40 % loss one probe in 13 is answered."""
+    link = _Link(0.001, heartbeat_loss=0.4)
+    assert link._probe_tries_to_give_up() > 2 * link._tries_to_give_up()
+    q = 1.0 - 0.6**5
+    assert link._probe_tries_to_give_up() >= np.log(1e-6) / np.log(q) - 1
+
+
+# ---------------------------------------------------------------------- the windowed rest
+class _Sink:
+    def write(self, b):
+        pass
+
+
+class DelayProxy(UdpProxy):
+    """Once ``delay_s`` is set, holds each downlink packet that long (in order), and counts the
+    step-tagged setpoints gcs-ilc sends while ``counting``."""
+
+    def __init__(self, mock_port: int):
+        super().__init__(mock_port)
+        self.delay_s = 0.0
+        self.counting = False
+        self.tagged = 0
+        self._rx = mavlink2.MAVLink(_Sink(), srcSystem=250, srcComponent=1)
+        self._rx.robust_parsing = True
+        self.start()
+
+    def _up(self):
+        while not self.stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            self.gcs = addr
+            if self.counting:
+                for m in self._rx.parse_buffer(data) or []:
+                    if (
+                        m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+                        and m.yaw_rate == STEP_TAG_YAW_RATE
+                    ):
+                        self.tagged += 1
+            self.up.sendto(data, self.mock)
+
+    def _down(self):
+        held: deque = deque()
+        while not self.stop.is_set():
+            try:
+                data, _ = self.up.recvfrom(65536)
+            except TimeoutError:
+                data = None
+            now = time.monotonic()
+            if data is not None and self.gcs is not None:
+                held.append((now + self.delay_s, data))
+            while held and held[0][0] <= now:
+                self.sock.sendto(held.popleft()[1], self.gcs)
+            if held:
+                time.sleep(max(0.0, min(0.005, held[0][0] - time.monotonic())))
+
+
+def _fly(autopilot: str, delay_s: float):
+    """Take off and rest at 0 deg (no delay), then, with ``delay_s`` on the downlink, a rest at
+    20 deg (30 samples within 0.05 deg) and a trial."""
+    with start_mock("--lockstep", "--autopilot", autopilot, trace=False) as mock:
+        proxy = DelayProxy(mock.port)
+        try:
+            link = open_link(
+                f"udpout:127.0.0.1:{proxy.port}",
+                transport="stream",
+                lockstep=True,
+                sample_time_s=TS,
+            )
+            try:
+                link.connect(10.0)
+                link.prepare("takeoff", 3.0, TS)
+                link.rest_at(0.0, 0.05, 10, 30.0)
+                proxy.delay_s = delay_s
+                proxy.counting = True
+                start_ms = link._vehicle_next_ms
+                rested = link.rest_at(20.0, 0.05, 30, 120.0)
+                rest_steps = (link._vehicle_next_ms - start_ms) / link.step_ms
+                proxy.counting = False
+                tagged = proxy.tagged
+                rec = link.fly_trial(COMMANDS, TS)
+            finally:
+                link.close()
+        finally:
+            proxy.close()
+    return rested, rest_steps, tagged, rec
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_windowed_rest_at_200_ms_makes_the_steps_of_one_setpoint_at_a_time(
+    monkeypatch, autopilot
+):
+    monkeypatch.setattr(RealStream, "lockstep_window", 1)  # one setpoint per round trip
+    ref = _fly(autopilot, 0.0)
+    monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
+    slow = _fly(autopilot, DELAY_S)
+    assert ref[2] == 0  # no setpoint in flight ahead of its step
+    assert slow[2] > slow[1] / 2  # the rest's setpoints went in windows
+    assert slow[1] == ref[1] > 30  # the same steps: none in flight past the rest's end
+    assert slow[0] == ref[0]  # the same settled heading
+    assert ref[3].valid, ref[3].reason
+    assert slow[3].valid, slow[3].reason
+    assert slow[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
