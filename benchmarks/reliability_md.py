@@ -194,17 +194,32 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   `mavsdk: vehicle reboot` cell stops with that reason.
 - Lockstep stream trials keep several setpoints in flight (each names its step: a sitl-mock
   extension, docs/autopilots.md "Lockstep"; the window covers one measured round trip, 4 to
-  32), so a trial no longer pays a round trip per step; rests still do (when a rest ends is
-  decided step by step), and so does the upload transport's mission transfer. The cells
-  `latency 200 ms + jitter 50 ms + loss 5%` (ideal upload and stream, px4, ardupilot; added to
-  the matrix and run with `python benchmarks/reliability.py matrix --quick --every-value
-  --only "latency 200 ms + jitter 50 ms + loss 5%" --jobs 3`, load about 15) all stop before
-  the first trial, in the rest: stream "rest_at: the vehicle made no step on our setpoints"
-  (one setpoint lost at 5 % costs a step timeout of 4 round trips plus a probe and a resend,
-  past the rest's 3 s budget for a step), upload "kept falling back to AUTO.LOITER". The
-  40 % loss rows of px4 and ardupilot (`--only "px4: loss 40%" --only "ardupilot: loss 40%"
-  --jobs 2`): px4 completes its 3 trials (learning equal to the loss-free run's), ardupilot
-  stops in its first rest with the same rest reason.
+  32), and so do the px4/ardupilot rests, never past the earliest step the rest can end at (so
+  the vehicle makes the same steps on the same setpoints: the default mission still prints
+  final |e| = 1.29352e-05). A step not confirmed is given up after a budget sized from the
+  measured round trip and loss (clock-probe tries enough that "all lost" is below 1e-6, each a
+  step timeout plus two round trips; at least the old 3 s, at most `vehicle.link_timeout_s`),
+  where a fixed 3 s stopped every `latency 200 ms + jitter 50 ms + loss 5%` cell and
+  ardupilot at 40 % loss in the rest ("the vehicle made no step on our setpoints"; upload
+  "kept falling back to AUTO.LOITER"). Rerun with the fixes (`python benchmarks/reliability.py
+  matrix --quick --every-value --only "latency 200 ms + jitter 50 ms + loss 5%" --jobs 2`, then
+  `--only "px4: loss 40%" --only "ardupilot: loss 40%"` and the upload cell alone:
+  the stream, px4 and ardupilot 200 ms cells complete with learning equal to the loss-free
+  run's (137, 108 and 108 s), and so do px4 and ardupilot at 40 % (208 and 188 s). At 40 %
+  ardupilot had stopped before its first rest too: a clock probe is 5 messages through (one in
+  13 answered at 40 %) but was given up after a request's tries, the take-off's waits ran out
+  of wall time while the vehicle's clock had not moved, and the ATTITUDE rate check's lower
+  quartile read 75 ms for ArduPilot's 50 ms stream (3 in 11 intervals unlengthened): probes
+  now get the tries 5 messages need, lockstep waits are bounded by vehicle time (advances that
+  moved the clock) and the steps' budgets, and the rate is the 10th percentile of more
+  reports. The upload cell on the ideal vehicle completes too, learning equal to the loss-free
+  run's, in 714 s (9.1x): its rest stays one setpoint per round trip; a lost report had made
+  the next setpoint wait 4 round trips, past the vehicle's 1 s setpoint timeout (the mock counts
+  it in wall time, even in lockstep), and now waits no longer than that timeout allows, with
+  each probe carrying a copy of the setpoint naming its step (a copy of a step made is
+  dropped); OFFBOARD denials are counted in a row, not over the whole rest.
+  The take-off still pays a round trip per TIMESYNC step (most of these cells' wall time), and
+  so do the ideal vehicle's rest and the upload transport's mission transfer.
 - Found by the matrix run on main (the last table) and fixed:
   - a mission upload that lost the link in mid-transfer was given up once the vehicle, back,
     ignored the old transfer's next item (the vehicle drops a transfer it hears nothing of:
