@@ -205,7 +205,9 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   matrix --quick --every-value --only "latency 200 ms + jitter 50 ms + loss 5%" --jobs 2`, then
   `--only "px4: loss 40%" --only "ardupilot: loss 40%"` and the upload cell alone:
   the stream, px4 and ardupilot 200 ms cells complete with learning equal to the loss-free
-  run's (137, 108 and 108 s), and so do px4 and ardupilot at 40 % (208 and 188 s). At 40 %
+  run's (137, 108 and 108 s), and so do px4 and ardupilot at 40 % (208 and 188 s) and the
+  default mission's stream at 40 % (px4, 170 s; `--only "loss 40% [stream" --skip px4 --skip
+  ardupilot`; it had stopped waiting for ATTITUDE reports). At 40 %
   ardupilot had stopped before its first rest too: a clock probe is 5 messages through (one in
   13 answered at 40 %) but was given up after a request's tries, the take-off's waits ran out
   of wall time while the vehicle's clock had not moved, and the ATTITUDE rate check's lower
