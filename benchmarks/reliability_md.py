@@ -220,6 +220,11 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   it in wall time, even in lockstep), and now waits no longer than that timeout allows, with
   each probe carrying a copy of the setpoint naming its step (a copy of a step made is
   dropped); OFFBOARD denials are counted in a row, not over the whole rest.
+  The stream loss-free cells and px4/ardupilot at 20 % were rerun on the same code (`--only
+  "loss-free [stream" --only "px4: loss 20%" --only "ardupilot: loss 20%" --jobs 2`): all
+  held, in 22 / 22 / 17 s loss-free (was 38 / 46 / 36 s: the rests no longer pay a round trip
+  per step) and 36 / 32 s at 20 % (was 136 / 48 s). The other stream rows are from earlier
+  code, so their slowdowns against these loss-free rows mix two versions.
   The take-off still pays a round trip per TIMESYNC step (most of these cells' wall time), and
   so do the ideal vehicle's rest and the upload transport's mission transfer.
 - Found by the matrix run on main (the last table) and fixed:
