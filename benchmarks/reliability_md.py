@@ -224,7 +224,11 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   "loss-free [stream" --only "px4: loss 20%" --only "ardupilot: loss 20%" --jobs 2`): all
   held, in 22 / 22 / 17 s loss-free (was 38 / 46 / 36 s: the rests no longer pay a round trip
   per step) and 36 / 32 s at 20 % (was 136 / 48 s). The other stream rows are from earlier
-  code, so their slowdowns against these loss-free rows mix two versions.
+  code, so their slowdowns against these loss-free rows mix two versions. The upload
+  loss-free and 20 % cells (`--only "loss-free [upload" --only "loss 20% [upload" --skip
+  mavsdk --jobs 2`, load about 7) held in 14 and 52 s (were 79 and 216 s at load about 15), so
+  the 200 ms upload cell's 714 s is about 50x: the ideal vehicle's rest of 200 steps pays a
+  round trip per step.
   The take-off still pays a round trip per TIMESYNC step (most of these cells' wall time), and
   so do the ideal vehicle's rest and the upload transport's mission transfer.
 - Found by the matrix run on main (the last table) and fixed:
