@@ -215,7 +215,7 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   now get the tries 5 messages need, lockstep waits are bounded by vehicle time (advances that
   moved the clock) and the steps' budgets, and the rate is the 10th percentile of more
   reports. The upload cell on the ideal vehicle completes too, learning equal to the loss-free
-  run's, in 714 s (9.1x): its rest stays one setpoint per round trip; a lost report had made
+  run's, in 714 s: its rest stays one setpoint per round trip; a lost report had made
   the next setpoint wait 4 round trips, past the vehicle's 1 s setpoint timeout (the mock counts
   it in wall time, even in lockstep), and now waits no longer than that timeout allows, with
   each probe carrying a copy of the setpoint naming its step (a copy of a step made is
