@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import random
-import socket
 
 import numpy as np
 import pytest
@@ -18,22 +17,14 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link, wire  # noqa: E402
 from tests.link.conftest import KEY_HEX, expected_heading  # noqa: E402
-from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
+from tests.reliability.udp_proxy import Frames, UdpProxy, mavlink_parser  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 
 
-class _Sink:
-    def __init__(self):
-        self.buf = []
-
-    def write(self, b):
-        self.buf.append(bytes(b))
-
-
 class HostileProxy(UdpProxy):
-    """gcs-ilc <-> proxy (udpin on a free port) <-> sitl-mock; injects toward gcs-ilc."""
+    """gcs-ilc <-> proxy <-> sitl-mock; injects toward gcs-ilc."""
 
     def __init__(self, mock_port: int, seed: int = 5, replay: bool = False):
         super().__init__(mock_port)
@@ -42,40 +33,25 @@ class HostileProxy(UdpProxy):
         self.replay = replay
         self.captured: list[bytes] = []  # genuine downlink datagrams, replayed later
         self.injected = 0
-        sink = _Sink()
-        self.other = mavlink2.MAVLink(sink, srcSystem=2, srcComponent=1)  # another vehicle
-        self.forger = mavlink2.MAVLink(sink, srcSystem=1, srcComponent=1)  # "our" vehicle
+        self.frames = Frames()
+        self.other = mavlink2.MAVLink(self.frames, srcSystem=2, srcComponent=1)  # another vehicle
+        self.forger = mavlink2.MAVLink(self.frames, srcSystem=1, srcComponent=1)  # "our" vehicle
         self.forger.signing.secret_key = bytes(32)  # the wrong key
         self.forger.signing.sign_outgoing = True
         self.forger.signing.timestamp = 10**13  # far future: must not lock the real one out
-        self.unsigned = mavlink2.MAVLink(sink, srcSystem=1, srcComponent=1)
-        self.sink = sink
+        self.unsigned = mavlink2.MAVLink(self.frames, srcSystem=1, srcComponent=1)
         self.start()
 
-    def _up(self):
-        while not self.stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except TimeoutError:
-                self._inject()
-                continue
-            self.gcs = addr
-            self.uplink.append(data)
-            self.up.sendto(data, self.mock)
-            self._inject()
+    def on_up(self, data):
+        self.uplink.append(data)
+        return data
 
-    def _down(self):
-        while not self.stop.is_set():
-            try:
-                data, _ = self.up.recvfrom(65536)
-            except TimeoutError:
-                continue
-            if self.gcs is not None:
-                self.sock.sendto(data, self.gcs)
-                if self.replay and self.rng.random() < 0.05:
-                    self.captured.append(data)
+    def on_down(self, data):
+        if self.replay and self.rng.random() < 0.05:
+            self.captured.append(data)
+        return data
 
-    def _inject(self):
+    def on_idle(self):
         if self.gcs is None:
             return
         r, o = self.rng, self.other
@@ -96,17 +72,14 @@ class HostileProxy(UdpProxy):
             self.unsigned.attitude_send(r.randint(0, 2**31), 0, 0, 1.0, 0, 0, 0)
             if self.captured:
                 frames.append(r.choice(self.captured))  # replayed genuine packet
-        frames += self.sink.buf
-        self.sink.buf = []
-        for f in frames:
-            self.sock.sendto(f, self.gcs)
+        for f in frames + self.frames.take():
+            self.to_gcs(f)
             self.injected += 1
 
 
 def _targets(uplink: list[bytes]) -> set[int]:
     """target_system of every message gcs-ilc sent (0: broadcast)."""
-    rx = mavlink2.MAVLink(_Sink(), srcSystem=250, srcComponent=1)
-    rx.robust_parsing = True
+    rx = mavlink_parser()
     out = set()
     for d in uplink:
         for m in rx.parse_buffer(d) or []:
@@ -175,17 +148,15 @@ def test_signing_refuses_and_counts_unsigned_forged_and_replayed(tmp_path):
         try:
             info, rec, link, want = _fly(f"udpout:127.0.0.1:{proxy.port}", key=key, tlog=tlog)
             # uplink: the same three kinds toward the vehicle
-            forger = mavlink2.MAVLink(_Sink(), srcSystem=255, srcComponent=190)
+            forger = mavlink2.MAVLink(Frames(), srcSystem=255, srcComponent=190)
             forger.signing.secret_key = bytes(32)
             forger.signing.sign_outgoing = True
             forger.signing.timestamp = 10**13
             forger.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)  # disarm, forged
-            plain = mavlink2.MAVLink(_Sink(), srcSystem=255, srcComponent=190)
+            plain = mavlink2.MAVLink(Frames(), srcSystem=255, srcComponent=190)
             plain.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)  # disarm, unsigned
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             for b in forger.file.buf + plain.file.buf + proxy.uplink[-5:]:  # + replays
-                s.sendto(b, ("127.0.0.1", mock.port))
-            s.close()
+                proxy.to_vehicle(b)
         finally:
             proxy.close()
         stats = mock.stop()

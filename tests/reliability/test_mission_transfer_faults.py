@@ -36,41 +36,27 @@ class BlackoutProxy(UdpProxy):
         self.items = 0
         self.dark_until = None
         self.dropped = 0
-        self.parser = mavlink2.MAVLink(None)
-        self.parser.robust_parsing = True
         self.start()
 
     def _dark(self) -> bool:
         return self.dark_until is not None and time.monotonic() < self.dark_until
 
-    def _up(self):
-        while not self.stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except TimeoutError:
-                continue
-            self.gcs = addr
-            if self._dark():
-                self.dropped += 1
-                continue
-            for m in self.parser.parse_buffer(data) or []:
-                if m.get_msgId() == ITEM_INT:
-                    self.items += 1
-                    if self.items == self.after_items and self.dark_until is None:
-                        self.dark_until = time.monotonic() + self.blackout_s
-            if not self._dark():
-                self.up.sendto(data, self.mock)
+    def on_up(self, data):
+        if self._dark():
+            self.dropped += 1
+            return None
+        for m in self.messages(data, "up"):
+            if m.get_msgId() == ITEM_INT:
+                self.items += 1
+                if self.items == self.after_items and self.dark_until is None:
+                    self.dark_until = time.monotonic() + self.blackout_s
+        return None if self._dark() else data
 
-    def _down(self):
-        while not self.stop.is_set():
-            try:
-                data, _ = self.up.recvfrom(65536)
-            except TimeoutError:
-                continue
-            if self.gcs is not None and not self._dark():
-                self.sock.sendto(data, self.gcs)
-            elif self._dark():
-                self.dropped += 1
+    def on_down(self, data):
+        if self._dark():
+            self.dropped += 1
+            return None
+        return data
 
 
 def test_an_outage_mid_upload_starts_the_transfer_again():

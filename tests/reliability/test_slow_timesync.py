@@ -15,15 +15,11 @@ threads.)
 from __future__ import annotations
 
 import os
-import time
-from collections import deque
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
 from gcs_ilc.link import open_link  # noqa: E402
 from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
@@ -33,17 +29,6 @@ pytestmark = pytest.mark.sitl
 TS = 0.1
 COMMANDS = 10.0 * np.sin(np.linspace(0.0, np.pi, 20))
 HOLD_S = 0.4  # > TIMESYNC_WAIT_S
-
-
-class _Sink:
-    def write(self, b):
-        pass
-
-
-def _parser():
-    p = mavlink2.MAVLink(_Sink(), srcSystem=250, srcComponent=1)
-    p.robust_parsing = True
-    return p
 
 
 class SlowAnswerProxy(UdpProxy):
@@ -57,45 +42,22 @@ class SlowAnswerProxy(UdpProxy):
         self.armed = False
         self.requests = 0
         self.slowed = 0
-        self._rx_up, self._rx_down = _parser(), _parser()
         self.start()
 
-    def _up(self):
-        while not self.stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except TimeoutError:
-                continue
-            self.gcs = addr
-            for m in self._rx_up.parse_buffer(data) or []:
-                if m.get_type() == "TIMESYNC" and m.tc1 == 0 and self.armed:
-                    self.requests += 1
-            self.up.sendto(data, self.mock)
+    def on_up(self, data):
+        for m in self.messages(data, "up"):
+            if m.get_type() == "TIMESYNC" and m.tc1 == 0 and self.armed:
+                self.requests += 1
+        return data
 
-    def _down(self):
-        held: deque = deque()
-        hold_until = 0.0
-        while not self.stop.is_set():
-            try:
-                data, _ = self.up.recvfrom(65536)
-            except TimeoutError:
-                data = None
-            now = time.monotonic()
-            if data is not None and self.gcs is not None:
-                answer = any(
-                    m.get_type() == "TIMESYNC" and m.tc1 != 0
-                    for m in self._rx_down.parse_buffer(data) or []
-                )
-                if answer and self.armed and self.slowed < self.answers:
-                    self.slowed += 1
-                    hold_until = now + HOLD_S
-                    if self.drop:
-                        data = None
-                if data is not None:
-                    held.append(data)
-            if now >= hold_until:
-                while held:
-                    self.sock.sendto(held.popleft(), self.gcs)
+    def on_down(self, data):
+        answer = any(m.get_type() == "TIMESYNC" and m.tc1 != 0 for m in self.messages(data, "down"))
+        if answer and self.armed and self.slowed < self.answers:
+            self.slowed += 1
+            self.hold_down(HOLD_S)
+            if self.drop:
+                return None
+        return data
 
 
 def _fly(autopilot: str, answers: int, drop: bool = False):
