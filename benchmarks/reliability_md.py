@@ -343,6 +343,51 @@ a 20 % loss flight each) joined the subset: all 15 passed in one run of 345 s at
 of about 10, beside a matrix run (the slowest there, three crash tests, took 29-46 s each);
 the two new ones took 39 s and 30 s. The 3-minute figure was not remeasured with them.
 
+Remeasured with the subset as it is now, 27 tests (the window tests of
+`tests/reliability/test_lockstep_window.py` and the slow-TIMESYNC tests joined it): `python -m
+pytest -q -rf --durations=15 tests/reliability` 5 times in a row beside one `python3 -c 'while
+True: pass'`, on the shared 2-core Xeon with other engineers' jobs running (1-min load average
+3.6-12.1 at the end of each run). Before it, one run on the code before the cut below: 27
+passed, 440 s wall, 77 s of CPU (load 10.8). The 5 runs: wall (pytest's own figure in
+brackets), CPU of pytest and its sitl-mocks, result:
+
+| run | wall (pytest) | CPU | 1-min load at the end | result |
+|---|---|---|---|---|
+| 1 | 409 s (386 s) | 68.7 s | 12.1 | 26 passed, 1 failed: window through loss, ardupilot (W) |
+| 2 | 435 s (418 s) | 71.4 s | 9.7 | 27 passed |
+| 3 | 322 s (309 s) | 64.8 s | 8.4 | 26 passed, 1 failed: lossy lockstep stream, ardupilot (L) |
+| 4 | 311 s (300 s) | 67.5 s | 8.3 | 26 passed, 1 failed: the same as run 3 |
+| 5 | 249 s (240 s) | 47.2 s | 3.6 | 27 passed |
+
+(W): `test_lockstep_window.py::`
+`test_a_window_through_loss_records_what_one_setpoint_at_a_time_does[ardupilot]`; (L):
+`test_lockstep_loss.py::test_lossy_lockstep_stream_learns_what_the_loss_free_one_does[ardupilot]`.
+
+**Neither the 3-minute target nor 5 of 5 is met on this machine at this load.** A run takes
+47-71 s of CPU, so the wall time is mostly waiting for a core. The slowest tests (range over
+the 5 runs): the four 20 % loss flights of `test_lockstep_loss.py` and `test_lockstep_window.py`
+(18-54 s each), the crash tests (10-29 s, `test_crash.py`), the mid-upload outage (15-23 s, a 4
+s blackout it must ride through), the slow-TIMESYNC tests (4-22 s), the determinism test (8-19
+s) and the flood test (6-12 s). What was cut, in the tests
+only: the 20 % loss flights rest 20 samples before trial 0, not the mission's 200
+(`vehicle.rest_samples=20`; it is the trial that is compared). Most of such a flight is the
+takeoff through 20 % loss (18.6 s of wall of a 40 s flight, against 2.2 s loss-free, at load
+17): that is the product's, and the tests still ask it to succeed.
+
+The three failures are all the ArduPilot personality's 20 % loss flight stopped by gcs-ilc in
+`prepare`, before the rest or any trial (so not from the shorter rest): stops the issue's
+target (every cell up to 20 % loss completes) rules out, which the tests rightly fail on:
+- runs 1 and 4: `ATTITUDE arrives every 88 ms of vehicle time (11.4 Hz), below twice the sample
+  rate (20 Hz) even after MAV_CMD_SET_MESSAGE_INTERVAL` (`_check_attitude_rate`: the lower
+  quartile of the intervals of at least 12 fresh reports of a 50 ms stream; at 20 % loss most
+  intervals would have to span a lost report for it to reach 88 ms: not diagnosed);
+- run 3: `takeoff: vehicle answered MAV_RESULT_FAILED`: the answer to a retried NAV_TAKEOFF
+  whose first ACK was lost (ArduCopter refuses a takeoff while not landed). `_takeoff` then
+  asks `_climbing` to see the climb within 1 s of vehicle time or 2 s of wall time; on a loaded
+  machine through 20 % loss that budget ran out.
+
+Both are in the product (`gcs_ilc/link/flight_ops.py`), left for its owners.
+
 ### Tests once marked load-sensitive
 
 None is marked now. The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
