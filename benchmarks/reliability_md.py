@@ -386,7 +386,9 @@ target (every cell up to 20 % loss completes) rules out, which the tests rightly
   asks `_climbing` to see the climb within 1 s of vehicle time or 2 s of wall time; on a loaded
   machine through 20 % loss that budget ran out.
 
-Both are in the product (`gcs_ilc/link/flight_ops.py`), left for its owners.
+Both are in the product (`gcs_ilc/link/flight_ops.py`), left for its owners. That test alone
+(`...test_lossy_lockstep_stream_learns_what_the_loss_free_one_does[ardupilot]`), 3 times
+beside one busy loop, passed 3 of 3 both with the 200-sample rest and with the 20-sample one.
 
 ### Tests once marked load-sensitive
 
