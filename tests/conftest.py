@@ -1,10 +1,12 @@
 """Suite-wide settings.
 
-Parallel, on request: ``-n auto --dist worksteal`` (pytest-xdist, in the ``test`` extra) runs
-the suite on one worker per core, an idle worker taking half of a busy one's queue. Every test
-takes its own free port (``--port 0``, ``bind(("127.0.0.1", 0))``) and its files under
-``tmp_path``, so workers share nothing. Not the default yet: on the shared 2-core machine it
-was faster than one process at low load and slower at high load (README, "Development").
+Parallel: the README's test command is ``-n auto --dist worksteal`` (pytest-xdist, in the
+``test`` extra): one worker per core, an idle worker taking half of a busy one's queue. Every
+test takes its own free port (``--port 0``, ``bind(("127.0.0.1", 0))``) and its files under
+``tmp_path``, so workers share nothing; the waits of a test that flies a vehicle are hang
+guards (minutes), never a speed limit, so a busy neighbour slows a test and does not fail it.
+A campaign in lockstep is a ping-pong between two processes that leaves a core idle, so a
+second worker finds one to run on (the measured times: README, "Development").
 
 Hypothesis: under CI (the CI environment variable set, as ``.ci/run`` runs) every property test
 draws the same examples (``derandomize``) and keeps no example database, so a green CI run is

@@ -31,10 +31,11 @@ TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
 # difference (MAVSDK's own float32 yaw conversion) can tip; eq. (6) at sigma = 1e-5 never fires
 # there, so both sides decide alike.
 PAPER_RULE = ["--set", "ilc.convergence=paper"]
-# Six of the mission's 14 trials: under eq. (6) trial 2 converges and its law update gives
-# trials 3-5 the Δ term at the float32 floor (`gcs-ilc simulate` of the mission with
-# --set ilc.convergence=paper); the later trials repeat that floor and add only wall time.
-FEW_TRIALS = 6
+# Four of the mission's 14 trials: under eq. (6) trial 2 converges and its law update gives
+# trial 3 the Δ term at the float32 floor (`gcs-ilc simulate` of the mission with
+# --set ilc.convergence=paper --trials 6: norms 115.68, 4.71, 4.71 converged, then 1.39e-4,
+# 1.51e-4, 1.52e-4 under the term); the later trials repeat that floor and add only wall time.
+FEW_TRIALS = 4
 
 
 def _mock_pids(marker: str) -> list[int]:
@@ -51,7 +52,7 @@ def _mock_pids(marker: str) -> list[int]:
     return pids
 
 
-def _wait_gone(marker: str, timeout_s: float = 5.0) -> bool:
+def _wait_gone(marker: str, timeout_s: float = 60.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while _mock_pids(marker):
         if time.monotonic() > deadline:
@@ -239,7 +240,7 @@ def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_pat
 
 def _kill_9_during_trial_4_then_resume(proc, part):
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 600  # a hang guard, not a speed limit
         while time.monotonic() < deadline:
             if (
                 (part / "trials" / f"{KILL_DURING - 1:04d}.json").exists()
@@ -322,7 +323,8 @@ def test_fly_with_mavlink2_signing_and_refusals(tmp_path, capsys):
     key.write_text("ab" * 32 + "\n")
     signed = ["--set", f"vehicle.signing_key_file={key}"]
     out = tmp_path / "signed"
-    assert main(["fly", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "2", *signed]) == 0
+    # one trial: every packet of it is signed; a second adds a learning signal, not signing
+    assert main(["fly", str(DEFAULT), "--out", str(out), "--quiet", "--trials", "1", *signed]) == 0
     assert all(t.valid for t in _trials(out))
     assert "ab" * 32 not in (out / "run.json").read_text() + (out / "mission.yaml").read_text()
 
@@ -369,18 +371,18 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
             # job control) inherits SIGINT ignored, and a program rightly keeps it so
             preexec_fn=_sigint_default,
         )
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600  # a hang guard, not a speed limit
         while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 1:
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.01)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=120)
         assert proc.returncode == 1, err
         assert "Traceback" not in err
         conn = mavutil.mavlink_connection(mock.url_for_pymavlink, source_system=250)
         try:
             conn.mav.heartbeat_send(6, 8, 0, 0, 0)
-            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
         finally:
             conn.close()
         assert hb is not None and hb.custom_mode == 0x03040000  # PX4 AUTO.LOITER

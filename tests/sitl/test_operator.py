@@ -59,7 +59,7 @@ def test_the_event_stream_of_a_real_time_campaign(tmp_path):
             ],
             capture_output=True,
             text=True,
-            timeout=120,
+            timeout=600,  # a hang guard: a loaded machine slows the start, not the trial
         )
     assert proc.returncode == 0, proc.stderr
     ev = _events(events)
@@ -127,19 +127,19 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
             stderr=subprocess.PIPE,
             text=True,
         )
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600  # a hang guard, not a speed limit
         while not (out / "state.npz").exists() or RunFolder.open(out).committed_trials() < 1:
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.01)
         proc.send_signal(signal.SIGTERM)
-        stdout, err = proc.communicate(timeout=30)
+        stdout, err = proc.communicate(timeout=120)
         assert proc.returncode == 1, err
         assert "Traceback" not in err
         assert "terminated (SIGTERM): the vehicle was sent to hold" in stdout
         conn = mavutil.mavlink_connection(mock.url_for_pymavlink, source_system=250)
         try:
             conn.mav.heartbeat_send(6, 8, 0, 0, 0)
-            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
         finally:
             conn.close()
         assert hb is not None and hb.custom_mode == 0x03040000  # PX4 AUTO.LOITER
@@ -171,7 +171,7 @@ def test_sigterm_while_connecting_leaves_nothing(tmp_path):
     line = proc.stderr.readline()  # the plain status line: connecting
     assert "connecting" in line
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=30)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "Traceback" not in err
     assert "gcs-ilc: terminated" in err
     assert not out.exists()
