@@ -503,15 +503,18 @@ class MavsdkLink(PymavlinkLink):
             )
         self._last_setpoint_at = time.monotonic()
 
-    def _send_setpoint(self, heading_deg: float):
+    def _send_setpoint(self, heading_deg: float, for_step_ms: int = 0):
         """The ideal vehicle's setpoint: in lockstep the pymavlink link's (yaw only, float32
-        radians) through MavlinkDirect (:meth:`_direct_stream`); in real time through MAVSDK's
-        offboard API (PositionNedYaw: type_mask 0x9F8, yaw as float32 degrees)."""
+        radians) through MavlinkDirect (:meth:`_direct_stream`), ``for_step_ms`` as there; in
+        real time through MAVSDK's offboard API (PositionNedYaw: type_mask 0x9F8, yaw as float32
+        degrees), which has no step to name."""
         from mavsdk.plugins.offboard import PositionNedYaw
 
         if self._direct_stream():
-            super()._send_setpoint(heading_deg)
+            super()._send_setpoint(heading_deg, for_step_ms)
             return
+        if for_step_ms:
+            raise LinkError("a setpoint names its step only in lockstep")
         with self._io("offboard setpoint"):
             self._plugins["offboard"].set_position_ned(
                 PositionNedYaw(0.0, 0.0, 0.0, wire.wrap_deg(heading_deg))

@@ -19,8 +19,6 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
 from gcs_ilc.link import open_link  # noqa: E402
 from gcs_ilc.link.commands import CommandService  # noqa: E402
 from gcs_ilc.link.mav import LINK_TIMEOUT_S  # noqa: E402
@@ -82,11 +80,6 @@ def test_a_probe_needs_more_tries_than_a_request():
 
 
 # ---------------------------------------------------------------------- the windowed rest
-class _Sink:
-    def write(self, b):
-        pass
-
-
 class DelayProxy(UdpProxy):
     """Once ``delay_s`` is set, holds each downlink packet that long (in order), and counts the
     step-tagged setpoints gcs-ilc sends while ``counting``."""
@@ -96,27 +89,20 @@ class DelayProxy(UdpProxy):
         self.delay_s = 0.0
         self.counting = False
         self.tagged = 0
-        self._rx = mavlink2.MAVLink(_Sink(), srcSystem=250, srcComponent=1)
-        self._rx.robust_parsing = True
         self.start()
 
-    def _up(self):
-        while not self.stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except TimeoutError:
-                continue
-            self.gcs = addr
-            if self.counting:
-                for m in self._rx.parse_buffer(data) or []:
-                    if (
-                        m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-                        and m.yaw_rate == STEP_TAG_YAW_RATE
-                    ):
-                        self.tagged += 1
-            self.up.sendto(data, self.mock)
+    def on_up(self, data: bytes) -> bytes:
+        if self.counting:
+            for m in self.messages(data, "up"):
+                if (
+                    m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+                    and m.yaw_rate == STEP_TAG_YAW_RATE
+                ):
+                    self.tagged += 1
+        return data
 
-    def _down(self):
+    def _down_loop(self):
+        """Each packet held ``delay_s`` from its arrival (the base holds all at once)."""
         held: deque = deque()
         while not self.stop.is_set():
             try:
