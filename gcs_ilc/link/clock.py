@@ -17,6 +17,10 @@ import math
 import time
 from dataclasses import dataclass
 
+# Lockstep: how long one step waits at least for the PING reply that closes its reports
+# (VehicleClock._close_step), re-sending the PING each step timeout
+LOCKSTEP_STEP_CLOSE_S = 1.0
+
 
 @dataclass(frozen=True)
 class ClockReading:
@@ -44,7 +48,7 @@ class VehicleClock:
     PROBE_ROUND_MIN_S = 0.05
 
     def _timesync(
-        self, q=None, tries: int | None = None, answer_from_probe: bool = True
+        self, q=None, tries: int | None = None, answer_from_probe: bool = True, feed=None
     ) -> ClockReading | None:
         """One TIMESYNC request and its answer (None if none came back in ``tries``; by
         default 4, or as many as the link's measured loss needs, commands.py).
@@ -54,7 +58,12 @@ class VehicleClock:
         machine's answer after TIMESYNC_WAIT_S made the rest before a trial one step longer
         and the run differ at 1e-5). With no answer in time the clock is probed
         (:meth:`_lockstep_timesync_probe`); ``answer_from_probe`` False: a probe showing the
-        step made with its answer lost gives None (the caller reads the clock itself)."""
+        step made with its answer lost gives None (the caller reads the clock itself).
+
+        ``feed``: every other message read while waiting is given to it instead of dropped;
+        in lockstep (the step known) the step is then closed (:meth:`_close_step`), so what
+        has been fed on return is the step's reports and everything before, however slowly
+        this process reads."""
         if tries is None:
             sized = getattr(self, "_tries_to_give_up", None)
             tries = max(4, sized()) if sized is not None else 4
@@ -69,8 +78,14 @@ class VehicleClock:
             sent = time.monotonic()
             ts1 = time.monotonic_ns()
             self._send_timesync(ts1)
-            deadline = sent + self.TIMESYNC_WAIT_S
-            reading = self._timesync_answer(q, ts1, sent, deadline)
+            if feed is not None and stepping:
+                # no answer by the closing PING's reply: the request or its answer was lost
+                # (the vehicle answers before the PING), or nothing came within the close's
+                # patience; the probe below tells which
+                reading, _ = self._close_step(q, feed, ts1, sent)
+            else:
+                deadline = sent + self.TIMESYNC_WAIT_S
+                reading = self._timesync_answer(q, ts1, sent, deadline, feed)
             if reading is None and stepping and hasattr(self, "_send_probe"):
                 kind, reading = self._lockstep_timesync_probe(q, ts1, sent, before_ms)
                 if kind == "stepped":
@@ -89,13 +104,68 @@ class VehicleClock:
             return reading
         return None
 
-    def _timesync_answer(self, q, ts1: int, sent: float, deadline: float):
-        """The answer to the request stamped ``ts1`` if it comes before ``deadline``."""
+    def _timesync_answer(self, q, ts1: int, sent: float, deadline: float, feed=None):
+        """The answer to the request stamped ``ts1`` if it comes before ``deadline``; other
+        messages read meanwhile go to ``feed`` (dropped without one)."""
         while (msg := self._get(q, deadline - time.monotonic())) is not None:
-            if msg.get_type() != "TIMESYNC" or msg.tc1 == 0 or msg.ts1 != ts1:
+            if msg.get_type() != "TIMESYNC":
+                if feed is not None:
+                    feed(msg)
+                continue
+            if msg.tc1 == 0 or msg.ts1 != ts1:
                 continue
             return ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
         return None
+
+    def _close_step(self, q, feed, ts1: int | None = None, sent: float | None = None):
+        """Lockstep: read a step's reports to their end, each given to ``feed``; returns
+        (the answer to the TIMESYNC request stamped ``ts1`` if it was read, or None; whether
+        the step was closed).
+
+        sitl-mock handles what it receives in order: it answers a TIMESYNC request, steps (the
+        step's reports follow the answer) and then answers a PING sent after the request (PING
+        does not step it). So the PING's reply closes the step: what has been fed when this
+        returns closed is the step's reports and everything before, however slowly this
+        process reads (a drain just after the TIMESYNC answer read more or fewer reports by
+        wall time, and the caller's "done yet?" took a load-dependent number of steps). A PING
+        not answered within a step timeout is sent again, for up to LOCKSTEP_STEP_CLOSE_S
+        from ``sent`` (and at least the loss-sized tries): a loaded machine's slow reader is
+        waited for; after that (a link that lost everything) the step's late reports are read
+        by the next step. TIMESYNC messages and PING replies are not fed."""
+        sent = time.monotonic() if sent is None else sent
+        reading: ClockReading | None = None
+        first_seq: int | None = None
+        sized = getattr(self, "_tries_to_give_up", None)
+        tries = sized() if sized is not None else 4
+        closed = False
+        while not closed:
+            seq = self._send_step_ping()
+            first_seq = seq if first_seq is None else first_seq
+            tries -= 1
+            deadline = time.monotonic() + self._step_timeout()
+            while (msg := self._get(q, deadline - time.monotonic())) is not None:
+                kind = msg.get_type()
+                if kind == "TIMESYNC":
+                    if ts1 is not None and msg.tc1 != 0 and msg.ts1 == ts1:
+                        reading = ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
+                elif kind == "PING":
+                    # its reply names us and this step's seq (an earlier step's is older)
+                    closed = msg.seq >= first_seq and msg.target_system == self._source[0]
+                    if closed:
+                        break
+                else:
+                    feed(msg)
+            if tries <= 0 and time.monotonic() - sent >= LOCKSTEP_STEP_CLOSE_S:
+                break
+            if self._link_gone():
+                break
+        return reading, closed
+
+    def _send_step_ping(self) -> int:
+        """A PING whose ``seq`` names it (shared with the clock probes' numbering)."""
+        self._probe_seq = getattr(self, "_probe_seq", 0) + 1
+        self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
+        return self._probe_seq
 
     def _step_counts_add(self, key: str) -> None:
         counts = getattr(self, "_step_counts", None)

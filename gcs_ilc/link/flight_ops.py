@@ -125,8 +125,14 @@ class FlightOps:
                 return False
             # a step only when the clock moved: a request that did not arrive (the probe saw
             # the clock stand) is no vehicle time, and at 40 % loss half of them counted as
-            # steps made the waits' vehicle-time budgets run out at half their length
-            stepped = self._timesync(watch.q, tries=1) is not None
+            # steps made the waits' vehicle-time budgets run out at half their length. The
+            # step is closed (clock._close_step: a PING after the request, answered after the
+            # step's reports), every message read on the way fed to the watch: the caller's
+            # "done?" sees all of the step's reports, so the steps a wait takes follow the
+            # vehicle's reports, not this process's speed (a drain of what was queued just
+            # after the answer, the reports before it dropped, made two takeoffs end at 5200
+            # and 6000 ms)
+            stepped = self._timesync(watch.q, tries=1, feed=watch.feed) is not None
             watch.drain()
             return stepped
         watch.drain(linger_s=0.05)
@@ -174,7 +180,7 @@ class FlightOps:
         two steps); asked until the measured loss cannot explain the silence."""
         prev = None
         for _ in range(max(30, self._tries_to_give_up())):
-            r = self._timesync(watch.q, tries=1)
+            r = self._timesync(watch.q, tries=1, feed=watch.feed)  # nothing read is dropped
             if r is not None and prev is not None:
                 step = r.vehicle_ms - prev.vehicle_ms
                 self._vehicle_next_ms = r.vehicle_ms + step  # the vehicle's time now

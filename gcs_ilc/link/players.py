@@ -51,9 +51,6 @@ CONTROLLER_CYCLE_MS = {"px4": 10.0, "ardupilot": 2.5}
 # Lockstep: the steps a wait for the player's ilc_ver takes at most (PRESENT_WAIT_S of vehicle
 # time by the TIMESYNC answers ends it first unless the vehicle steps less than 0.3 ms)
 LOCKSTEP_WAIT_MAX_STEPS = 10_000
-# Lockstep: how long one step waits at least for the PING reply that closes its reports
-# (PlayerTransport._player_step), re-sending the PING each step timeout
-LOCKSTEP_STEP_CLOSE_S = 1.0
 RESEND_TRIES = 20  # the Lua player's re-send requests per trial
 # The companion's record is asked for window by window (at most RESEND_WINDOW_MS of it, about
 # 110 reports at 100 Hz ATTITUDE: a burst a starved receiver's socket holds), for as long as
@@ -381,58 +378,18 @@ class PlayerTransport:
 
     def _player_step(self, q, feed) -> float | None:
         """Lockstep: one vehicle step (a TIMESYNC request) and every report the step made,
-        each given to ``feed``; the vehicle time before the step (the request's answer, ms),
-        None when that answer was not read.
-
-        sitl-mock handles what it receives in order: it answers the request, steps (the
-        step's reports follow the answer) and then answers the PING sent after the request
-        (PING does not step it). So the PING's reply closes the step: what has been fed when
-        this returns is the step's reports and everything before, however slowly this
-        process reads (a drain just after the TIMESYNC answer read more or fewer reports by
-        wall time, and the caller's "done yet?" took a load-dependent number of steps). A PING
-        not answered within a step timeout is sent again, for up to LOCKSTEP_STEP_CLOSE_S
-        (and at least the loss-sized tries): a loaded machine's slow reader is waited for;
-        after that (a link that lost everything) the step's late reports are read by the next
-        step. Keeps ``_vehicle_next_ms`` (the vehicle time after the step) when the answer
-        came, else forgets it."""
+        each given to ``feed`` (:meth:`VehicleClock._close_step`: the reply to a PING sent
+        after the request closes the step); the vehicle time before the step (the request's
+        answer, ms), None when that answer was not read. Keeps ``_vehicle_next_ms`` (the
+        vehicle time after the step) when the answer came, else forgets it."""
         ts1 = time.monotonic_ns()
         sent = time.monotonic()
         self._send_timesync(ts1)
-        before_ms: float | None = None
-        first_seq: int | None = None
-        sized = getattr(self, "_tries_to_give_up", None)
-        tries = sized() if sized is not None else 4
-        closed = False
-        while not closed:
-            seq = self._send_step_ping()
-            first_seq = seq if first_seq is None else first_seq
-            tries -= 1
-            deadline = time.monotonic() + self._step_timeout()
-            while (msg := self._get(q, deadline - time.monotonic())) is not None:
-                kind = msg.get_type()
-                if kind == "TIMESYNC":
-                    if msg.tc1 != 0 and msg.ts1 == ts1:
-                        before_ms = msg.tc1 / 1e6
-                elif kind == "PING":
-                    # its reply names us and this step's seq (an earlier step's is older)
-                    closed = msg.seq >= first_seq and msg.target_system == self._source[0]
-                    if closed:
-                        break
-                else:
-                    feed(msg)
-            if tries <= 0 and time.monotonic() - sent >= LOCKSTEP_STEP_CLOSE_S:
-                break
-            if self._link_gone():
-                break
+        reading, _ = self._close_step(q, feed, ts1, sent)
+        before_ms = None if reading is None else reading.vehicle_ms
         step_ms = getattr(self, "step_ms", None)
         self._vehicle_next_ms = before_ms + step_ms if before_ms is not None and step_ms else None
         return before_ms
-
-    def _send_step_ping(self) -> int:
-        """A PING whose ``seq`` names it (shared with the clock probes' numbering)."""
-        self._probe_seq = getattr(self, "_probe_seq", 0) + 1
-        self._send("ping", time.monotonic_ns() // 1000, self._probe_seq, 0, 0)
-        return self._probe_seq
 
     # ------------------------------------------------------------------ one trial
     def _next_trial_id(self) -> int:
