@@ -410,6 +410,11 @@ class FlightOps:
                 and ess.landed_state == profiles.MAV_LANDED_STATE_IN_AIR
                 and abs(pos.z - target_z) < TAKEOFF_ALTITUDE_TOL_M
                 and abs(pos.vz) < 0.1
+                # lockstep: and holding, by the heartbeat sent at the switch (read with the
+                # step's reports): no step is taken while the mode is waited for below, and
+                # with every report read the altitude can be within the tolerance a step before
+                # the vehicle's own "reached" (sitl-mock: 0.1 m), which then never came
+                and (not self.lockstep or p.is_holding(self._mode()))
             )
 
         asked = time.monotonic()
