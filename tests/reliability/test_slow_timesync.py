@@ -7,9 +7,9 @@ A UDP proxy in the middle holds the vehicle's packets (in order) for 0.4 s from 
 answers on, or drops one. From the rest's end on the vehicle must step exactly once per request
 and per setpoint (setpoint 0 one step after the rest's end, the opening TIMESYNC's; the clock
 one step past the closing TIMESYNC's answer), no request is sent again, and the samples equal
-those of the run through the same proxy without the hold. (The vehicle time at the rest's end
-itself varies run to run: the takeoff's waits step until reports arrive, timed by the proxy's
-threads.)
+those of the run through the same proxy without the hold. (Times are compared from the rest's
+end on; that the takeoff before it takes the same steps however fast the ground reads is
+test_takeoff_determinism.py's.)
 """
 
 from __future__ import annotations
