@@ -131,7 +131,6 @@ class Vehicle:
         self.hold_target_deg = self.dyn.h0_deg
         self.setpoint_deg: float | None = None
         self.setpoint_wall = -math.inf
-        self.setpoint_ms: int | None = None  # the vehicle time the last setpoint was taken at
         self._unwrap_ref = self.dyn.h0_deg
         self.mission: list[MissionItem] = []
         self.mission_current = 0
@@ -205,7 +204,7 @@ class Vehicle:
             if interval is not None and now >= self._next_due[mid]:
                 self._send_message_id(mid)
                 self._next_due[mid] = max(self._next_due[mid] + interval, now + interval / 2)
-        if self.mode == OFFBOARD and not self.cfg.lockstep and self._offboard_lost(now):
+        if self.mode == OFFBOARD and now - self.setpoint_wall > self.cfg.offboard_timeout_s:
             self.stats["offboard_timeouts"] += 1
             self._set_mode(AUTO_LOITER)
         up = self._upload
@@ -225,22 +224,11 @@ class Vehicle:
         for mid, interval in self._intervals.items():
             if interval is not None:
                 t = min(t, self._next_due[mid])
-        if self.mode == OFFBOARD and not self.cfg.lockstep:
+        if self.mode == OFFBOARD:
             t = min(t, self.setpoint_wall + self.cfg.offboard_timeout_s + 1e-3)
         if self._upload is not None:
             t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
         return t
-
-    def _offboard_lost(self, now: float) -> bool:
-        """No setpoint within the offboard timeout: of wall time in real time, of vehicle time
-        in lockstep (as the px4 personality's COM_OF_LOSS_T on its stepped clock: a ground
-        station that is slow between steps moves no vehicle time)."""
-        if self.cfg.lockstep:
-            return (
-                self.setpoint_ms is None
-                or self.time_boot_ms - self.setpoint_ms > 1000.0 * self.cfg.offboard_timeout_s
-            )
-        return now - self.setpoint_wall > self.cfg.offboard_timeout_s
 
     def target_for_next_step(self) -> float:
         if self.mode == AUTO_MISSION and self.playing:
@@ -298,9 +286,6 @@ class Vehicle:
             self.stats["takeovers"] += 1
             self.hold_target_deg = self.dyn.heading_deg
             self._set_mode(POSCTL)
-        if self.cfg.lockstep and self.mode == OFFBOARD and self._offboard_lost(0.0):
-            self.stats["offboard_timeouts"] += 1  # counted on the stepped clock
-            self._set_mode(AUTO_LOITER)
 
     # ------------------------------------------------------------------ dispatch
     def handle(self, msg, now: float) -> None:
@@ -590,7 +575,7 @@ class Vehicle:
             else:
                 self._set_mode(AUTO_MISSION)
         elif main == 6:
-            if self._offboard_lost(now):
+            if now - self.setpoint_wall > self.cfg.offboard_timeout_s:
                 return mavlink.MAV_RESULT_DENIED, []
             self._set_mode(OFFBOARD)
         else:
@@ -650,7 +635,6 @@ class Vehicle:
             self.setpoint_deg = unwrap_near(math.degrees(msg.yaw), self._unwrap_ref)
             self._unwrap_ref = self.setpoint_deg
         self.setpoint_wall = now
-        self.setpoint_ms = self.time_boot_ms  # taken at the start of its step
         if self.cfg.lockstep and not (self.mode == AUTO_MISSION and self.playing):
             self.step()
 
