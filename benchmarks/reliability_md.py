@@ -416,6 +416,17 @@ Both are in the product (`gcs_ilc/link/flight_ops.py`), left for its owners. Tha
 (`...test_lossy_lockstep_stream_learns_what_the_loss_free_one_does[ardupilot]`), 3 times
 beside one busy loop, passed 3 of 3 both with the 200-sample rest and with the 20-sample one.
 
+After those stops were fixed (the takeoff's steps closed by a PING, so every report of a step is
+read before "done?"; the ATTITUDE rate from more reports at the 10th percentile; the step
+budgets sized from the measured round trip and loss) and the 20-sample rest reverted (with 20
+steps the heading is still settling when the trial starts, and through 20 % loss beside a busy
+core the ArduPilot window test once had all 61 samples off, the first by 0.057 deg: the rest's
+last step differed from the loss-free flight's; not yet diagnosed), the subset as it is now, 36
+tests, on two workers as the README's test command runs it: `python -m pytest -q -rf -n auto
+--dist worksteal tests/reliability` 5 times in a row beside one `python3 -c 'while True:
+pass'`, nothing else running (1-min load average at the end 1.7-2.4): **5 of 5 passed**, in
+97, 87, 88, 98 and 102 s of wall time, **under the 3 minutes asked**.
+
 ### Tests once marked load-sensitive
 
 None is marked now. The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
