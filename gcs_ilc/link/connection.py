@@ -166,21 +166,25 @@ class ConnectionService(ClockRateProbe):
         try:
             while not self._stop.is_set():
                 msg = conn.recv_match(blocking=True, timeout=0.05)
-                if msg is None:
-                    continue
-                kind = msg.get_type()
-                if kind == "BAD_DATA":
-                    if "signature" in str(getattr(msg, "reason", "")):
-                        self._refused_signatures += 1  # unsigned, or signed with another key
-                    continue
-                msg._rx_mono = time.monotonic()
-                tlog = self._tlog
-                if tlog is not None:
-                    tlog.write(msg.get_msgbuf(), outgoing=False)
-                self._dispatch(msg, kind)
+                if msg is not None:
+                    self._received(msg)
         except Exception as exc:  # reported through is_alive / _check_alive
             if not self._stop.is_set():
                 self._reader_error = exc
+
+    def _received(self, msg) -> None:
+        """One message the reader thread parsed: a refused signature counted, anything else
+        stamped with its arrival, written to the .tlog and dispatched."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            if "signature" in str(getattr(msg, "reason", "")):
+                self._refused_signatures += 1  # unsigned, or signed with another key
+            return
+        msg._rx_mono = time.monotonic()
+        tlog = self._tlog
+        if tlog is not None:
+            tlog.write(msg.get_msgbuf(), outgoing=False)
+        self._dispatch(msg, kind)
 
     def _dispatch(self, msg, kind):
         st = self._state

@@ -154,9 +154,9 @@ class PymavlinkLink(
     # ------------------------------------------------------------------ reader thread
     def _reader(self):
         """The reader thread on a UDP link (``mavutil.mavudp``): each datagram read once and
-        all its frames parsed together (``parse_buffer``), each message then handled as
-        :meth:`ConnectionService._reader` handles it (``post_message`` first, as
-        ``recv_match`` does). pymavlink's ``recv_match`` returns one message per call, and
+        all its frames parsed together (``parse_buffer``), each message then handled by
+        :meth:`ConnectionService._received`, as the generic reader does (``post_message``
+        first, as ``recv_match`` does). pymavlink's ``recv_match`` returns one message per call, and
         each call reads the socket again (a failed ``recvfrom`` and its exception for every
         frame after the first of a datagram): the sitl-mock sends a lockstep step's reports
         in one datagram of several frames. The same messages, in the same order, with the
@@ -185,16 +185,7 @@ class PymavlinkLink(
                     conn.auto_mavlink_version(data)
                 for msg in conn.mav.parse_buffer(data) or ():
                     conn.post_message(msg)
-                    kind = msg.get_type()
-                    if kind == "BAD_DATA":
-                        if "signature" in str(getattr(msg, "reason", "")):
-                            self._refused_signatures += 1  # unsigned, or another key
-                        continue
-                    msg._rx_mono = time.monotonic()
-                    tlog = self._tlog
-                    if tlog is not None:
-                        tlog.write(msg.get_msgbuf(), outgoing=False)
-                    self._dispatch(msg, kind)
+                    self._received(msg)
         except Exception as exc:  # reported through is_alive / _check_alive
             if not stop.is_set():
                 self._reader_error = exc
