@@ -42,7 +42,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from benchmarks.mockproc import READY, start_mock  # noqa: E402
+from benchmarks.mockproc import start_mock  # noqa: E402
 
 MISSION = ROOT / "missions" / "default.yaml"
 TRIAL_TIME_S = 14 * 25.0
@@ -82,23 +82,7 @@ def _cpu(ru) -> float:
 
 def _start_mock_in(tree: Path, args) -> tuple[subprocess.Popen, int]:
     """``start_mock`` for another checkout: its sitl_mock (cwd and PYTHONPATH there)."""
-    if tree == ROOT:
-        return start_mock(args)
-    mock = subprocess.Popen(
-        [sys.executable, "-m", "sitl_mock", "--port", "0", *[str(a) for a in args]],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=tree,
-        env=_env_for(tree),
-    )
-    for line in mock.stdout:
-        m = READY.search(line)
-        if m:
-            return mock, int(m.group(1))
-    mock.kill()
-    mock.wait()
-    raise RuntimeError(f"sitl-mock of {tree} did not start")
+    return start_mock(args, tree, _env_for(tree))
 
 
 def _env_for(tree: Path) -> dict | None:

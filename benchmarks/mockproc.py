@@ -12,16 +12,18 @@ ROOT = Path(__file__).resolve().parent.parent
 READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
 
 
-def start_mock(args) -> tuple[subprocess.Popen, int]:
-    """``python -m sitl_mock --port 0 ARGS`` from the repository root; returns the process and
-    the UDP port it listens on once it said so. RuntimeError (the process killed) when it ends
-    without saying so."""
+def start_mock(args, tree: Path = ROOT, env: dict | None = None) -> tuple[subprocess.Popen, int]:
+    """``python -m sitl_mock --port 0 ARGS`` from ``tree`` (the repository root, or another
+    checkout with ``env`` running its packages); returns the process and the UDP port it
+    listens on once it said so. RuntimeError (the process killed) when it ends without saying
+    so."""
     mock = subprocess.Popen(
         [sys.executable, "-m", "sitl_mock", "--port", "0", *[str(a) for a in args]],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
-        cwd=ROOT,
+        cwd=tree,
+        env=env,
     )
     for line in mock.stdout:
         m = READY.search(line)
@@ -29,4 +31,6 @@ def start_mock(args) -> tuple[subprocess.Popen, int]:
             return mock, int(m.group(1))
     mock.kill()
     mock.wait()
-    raise RuntimeError(f"sitl-mock did not start (sitl-mock --port 0 {' '.join(map(str, args))})")
+    where = "" if tree == ROOT else f" of {tree}"
+    command = f"sitl-mock --port 0 {' '.join(map(str, args))}"
+    raise RuntimeError(f"sitl-mock{where} did not start ({command})")
