@@ -19,12 +19,10 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from gcs_ilc.link import open_link  # noqa: E402
 from gcs_ilc.link.commands import CommandService  # noqa: E402
 from gcs_ilc.link.mav import LINK_TIMEOUT_S  # noqa: E402
 from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE, RealStream  # noqa: E402
-from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
-from tests.sitl.mockproc import start_mock  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy, rested_link_through  # noqa: E402
 
 TS = 0.1
 DELAY_S = 0.2
@@ -121,31 +119,15 @@ class DelayProxy(UdpProxy):
 def _fly(autopilot: str, delay_s: float):
     """Take off and rest at 0 deg (no delay), then, with ``delay_s`` on the downlink, a rest at
     20 deg (30 samples within 0.05 deg) and a trial."""
-    with start_mock("--lockstep", "--autopilot", autopilot, trace=False) as mock:
-        proxy = DelayProxy(mock.port)
-        try:
-            link = open_link(
-                f"udpout:127.0.0.1:{proxy.port}",
-                transport="stream",
-                lockstep=True,
-                sample_time_s=TS,
-            )
-            try:
-                link.connect(10.0)
-                link.prepare("takeoff", 3.0, TS)
-                link.rest_at(0.0, 0.05, 10, 30.0)
-                proxy.delay_s = delay_s
-                proxy.counting = True
-                start_ms = link._vehicle_next_ms
-                rested = link.rest_at(20.0, 0.05, 30, 120.0)
-                rest_steps = (link._vehicle_next_ms - start_ms) / link.step_ms
-                proxy.counting = False
-                tagged = proxy.tagged
-                rec = link.fly_trial(COMMANDS, TS)
-            finally:
-                link.close()
-        finally:
-            proxy.close()
+    with rested_link_through(DelayProxy, autopilot, TS) as (link, proxy):
+        proxy.delay_s = delay_s
+        proxy.counting = True
+        start_ms = link._vehicle_next_ms
+        rested = link.rest_at(20.0, 0.05, 30, 120.0)
+        rest_steps = (link._vehicle_next_ms - start_ms) / link.step_ms
+        proxy.counting = False
+        tagged = proxy.tagged
+        rec = link.fly_trial(COMMANDS, TS)
     return rested, rest_steps, tagged, rec
 
 

@@ -20,9 +20,7 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from gcs_ilc.link import open_link  # noqa: E402
-from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
-from tests.sitl.mockproc import start_mock  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy, rested_link_through  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 
@@ -63,30 +61,18 @@ class SlowAnswerProxy(UdpProxy):
 def _fly(autopilot: str, answers: int, drop: bool = False):
     """Take off, rest, arm the proxy, then one rest step more and a trial (its TIMESYNC before
     setpoint 0 and the one after the last setpoint are the ones slowed)."""
-    with start_mock("--lockstep", "--autopilot", autopilot, trace=False) as mock:
-        proxy = SlowAnswerProxy(mock.port, answers, drop)
-        try:
-            link = open_link(
-                f"udpout:127.0.0.1:{proxy.port}",
-                transport="stream",
-                lockstep=True,
-                sample_time_s=TS,
-            )
-            try:
-                link.connect(10.0)
-                link.prepare("takeoff", 3.0, TS)
-                link.rest_at(0.0, 0.05, 10, 30.0)
-                rest_end_ms = link._vehicle_next_ms
-                step_ms = link.step_ms
-                proxy.armed = True
-                rec = link.fly_trial(COMMANDS, TS)
-                end_ms = link._vehicle_next_ms
-                rec.stats["test_rest_end_ms"] = rest_end_ms
-                rec.stats["test_step_ms"] = step_ms
-            finally:
-                link.close()
-        finally:
-            proxy.close()
+
+    def make_proxy(mock_port: int) -> SlowAnswerProxy:
+        return SlowAnswerProxy(mock_port, answers, drop)
+
+    with rested_link_through(make_proxy, autopilot, TS) as (link, proxy):
+        rest_end_ms = link._vehicle_next_ms
+        step_ms = link.step_ms
+        proxy.armed = True
+        rec = link.fly_trial(COMMANDS, TS)
+        end_ms = link._vehicle_next_ms
+        rec.stats["test_rest_end_ms"] = rest_end_ms
+        rec.stats["test_step_ms"] = step_ms
     return rec, end_ms, proxy
 
 

@@ -27,6 +27,7 @@ import socket
 import threading
 import time
 from collections import deque
+from contextlib import contextmanager
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -139,3 +140,31 @@ class UdpProxy:
             t.join(2)
         self.sock.close()
         self.up.close()
+
+
+@contextmanager
+def rested_link_through(make_proxy, autopilot: str, sample_time_s: float):
+    """A lockstep sitl-mock of ``autopilot`` behind ``make_proxy(mock_port)`` (a started
+    proxy), and a lockstep stream link through it, connected, taken off to 3 m and rested at
+    0 deg (10 samples within 0.05 deg); yields (link, proxy), both closed on exit."""
+    from gcs_ilc.link import open_link
+    from tests.sitl.mockproc import start_mock
+
+    with start_mock("--lockstep", "--autopilot", autopilot, trace=False) as mock:
+        proxy = make_proxy(mock.port)
+        try:
+            link = open_link(
+                f"udpout:127.0.0.1:{proxy.port}",
+                transport="stream",
+                lockstep=True,
+                sample_time_s=sample_time_s,
+            )
+            try:
+                link.connect(10.0)
+                link.prepare("takeoff", 3.0, sample_time_s)
+                link.rest_at(0.0, 0.05, 10, 30.0)
+                yield link, proxy
+            finally:
+                link.close()
+        finally:
+            proxy.close()
