@@ -260,6 +260,38 @@ def _trial_label(t: TrialResult, first: int, last: int, mission: Mission | None 
     return f"trial {t.trial}" + (f" ({tag})" if tag else "")
 
 
+def _mark_invalid(ax, rv, label: str, with_reasons: bool = False) -> None:
+    """Marks the invalid trials at the foot of the axes (x in data, y in axes coordinates, gid
+    ``invalid``): an invalid trial has no trustworthy figure, so never at a made-up height."""
+    invalid = [t for t in rv.trials if not t.valid]
+    if not invalid:
+        return
+    (il,) = ax.plot(
+        [t.trial for t in invalid],
+        [0.04] * len(invalid),
+        "x",
+        color="C3",
+        ms=10,
+        mew=2.5,
+        label=label,
+        transform=ax.get_xaxis_transform(),
+        clip_on=False,
+    )
+    il.set_gid("invalid")
+    if not with_reasons:
+        return
+    for t in invalid:
+        ax.annotate(
+            t.reason[:30] or "invalid",
+            (t.trial, 0.04),
+            xycoords=ax.get_xaxis_transform(),
+            textcoords="offset points",
+            xytext=(4, 6),
+            fontsize=8,
+            color="C3",
+        )
+
+
 # --- Fig. 4: error norm per trial ---------------------------------------------------------
 def make_error_norm_figure(run, prediction: bool = True) -> Figure:
     """||e_j||_2 per trial (the paper's Fig. 4). Lines (gid) inspected by tests:
@@ -288,32 +320,7 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
         )
         cl.set_gid("converged")
     positive = y[np.isfinite(y) & (y > 0)]
-    invalid = [t for t in rv.trials if not t.valid]
-    if invalid:
-        # an invalid trial has no trustworthy norm: marked at the foot of the axes (x in data,
-        # y in axes coordinates), never at a made-up height
-        (il,) = ax.plot(
-            [t.trial for t in invalid],
-            [0.04] * len(invalid),
-            "x",
-            color="C3",
-            ms=10,
-            mew=2.5,
-            label="invalid trial (no norm)",
-            transform=ax.get_xaxis_transform(),
-            clip_on=False,
-        )
-        il.set_gid("invalid")
-        for t in invalid:
-            ax.annotate(
-                t.reason[:30] or "invalid",
-                (t.trial, 0.04),
-                xycoords=ax.get_xaxis_transform(),
-                textcoords="offset points",
-                xytext=(4, 6),
-                fontsize=8,
-                color="C3",
-            )
+    _mark_invalid(ax, rv, "invalid trial (no norm)", with_reasons=True)
     updates = [t for t in rv.trials if t.law_updated]
     for i, t in enumerate(updates):
         vl = ax.axvline(
@@ -367,20 +374,7 @@ def make_rms_max_figure(run) -> Figure:
     a.set_gid("rms")
     (b,) = ax.plot(x, mx, "s--", color="C1", lw=1.4, ms=4, label="max |error| (deg)")
     b.set_gid("max")
-    invalid = [t for t in rv.trials if not t.valid]
-    if invalid:
-        (il,) = ax.plot(
-            [t.trial for t in invalid],
-            [0.04] * len(invalid),
-            "x",
-            color="C3",
-            ms=10,
-            mew=2.5,
-            label="invalid trial",
-            transform=ax.get_xaxis_transform(),
-            clip_on=False,
-        )
-        il.set_gid("invalid")
+    _mark_invalid(ax, rv, "invalid trial")
     both = np.concatenate([rms, mx])
     if both.size and np.all(np.isfinite(both) & (both > 0)):
         ax.set_yscale("log")
