@@ -176,8 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--outage",
         metavar="START_S,DURATION_S",
-        help="drop everything both ways for DURATION_S wall seconds once the vehicle "
-        "clock reaches START_S",
+        help="drop everything both ways for DURATION_S seconds (--outage-clock) once the "
+        "vehicle clock reaches START_S",
+    )
+    p.add_argument(
+        "--outage-clock",
+        choices=("wall", "vehicle"),
+        default="wall",
+        help="what --outage's DURATION_S counts. wall (default): wall seconds; in lockstep the "
+        "vehicle clock stands still meanwhile (the ground's steps are lost). vehicle: in "
+        "lockstep the vehicle flies on without the ground, stepped by the mock once per step "
+        "of wall time, until its clock has moved DURATION_S (in real time the same as wall)",
     )
     p.add_argument(
         "--takeover-at-s",
@@ -190,8 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1.0,
         metavar="S",
-        help="OFFBOARD falls back to AUTO.LOITER after S wall seconds without a "
-        "setpoint (default 1.0)",
+        help="OFFBOARD falls back to AUTO.LOITER after S seconds without a setpoint: "
+        "wall seconds in real time, vehicle seconds in lockstep (default 1.0)",
     )
     p.add_argument(
         "--mission-timeout-s",
@@ -322,6 +331,9 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
         _positive(start, "--outage START_S", allow_zero=True)
         _positive(dur, "--outage DURATION_S")
         changes["outage"] = (start, dur)
+        changes["outage_clock"] = args.outage_clock
+    elif args.outage_clock != "wall":
+        raise ConfigError("--outage-clock: expected with --outage")
     if args.takeover_at_s is not None:
         _positive(args.takeover_at_s, "--takeover-at-s", allow_zero=True)
         changes["takeover_at_s"] = args.takeover_at_s

@@ -54,7 +54,10 @@ class MockConfig:
     jitter_ms: float = 0.0  # each outgoing packet delayed by latency + uniform(0, jitter), in order
     reboot_at_s: float | None = None  # vehicle clock s: reboot once (state and time_boot_ms reset)
     reboot_s: float = 2.0  # wall seconds the rebooting vehicle is silent and deaf
-    outage: tuple[float, float] | None = None  # (start on the vehicle clock s, wall duration s)
+    outage: tuple[float, float] | None = None  # (start on the vehicle clock s, duration s)
+    # the outage's duration: "wall" s (lockstep: the vehicle clock stands still, as its steps are
+    # lost) or "vehicle" s (lockstep: the mock steps the vehicle on without the ground)
+    outage_clock: str = "wall"
     takeover_at_s: float | None = None
     offboard_timeout_s: float = 1.0
     signing_key: bytes | None = None

@@ -6,7 +6,12 @@ One thread, one ``select`` loop. Clocks (``docs/vehicle-protocol.md``, "Clocks")
 - lockstep: a step for each SET_POSITION_TARGET_LOCAL_NED received (inside the vehicle's
   handler), and during a mission playback steps back to back, paced at most
   ``playback_rate_hz`` with the socket polled between steps;
-- heartbeat, streams, offboard timeout and mission retries always on the wall clock.
+- heartbeat, streams and mission retries always on the wall clock; the offboard timeout on the
+  wall clock in real time, on the vehicle clock in lockstep (``Vehicle.setpoint_stale``);
+- ``--outage`` on the wall clock (in lockstep the vehicle clock then stands still: the steps
+  come from the ground, and they are lost), or with ``--outage-clock vehicle`` on the vehicle
+  clock: in lockstep the mock steps the vehicle on by itself, one step per step of wall time,
+  as a simulator that runs on while the radio is down.
 """
 
 from __future__ import annotations
@@ -221,6 +226,8 @@ class Server:
         self._pending: list[bytes] = []
         self._outage_until: float | None = None
         self._outage_done = config.outage is None
+        self._run_on_until_s: float | None = None  # --outage-clock vehicle: its end, vehicle s
+        self._next_run_on = 0.0  # wall time of its next step
         self._reboot_done = config.reboot_at_s is None
         self._last_due = 0.0  # --jitter-ms keeps packets in order
         self._trace_lines: list[str] = []
@@ -358,8 +365,15 @@ class Server:
             v.tick(now)
             if not self._outage_done and v.sim_time_s >= cfg.outage[0] - 1e-9:
                 self._outage_done = True
-                self._outage_until = now + cfg.outage[1]
                 self.stats["outages"] += 1
+                if cfg.lockstep and cfg.outage_clock == "vehicle":
+                    self._outage_until = math.inf  # until the vehicle clock has run on
+                    self._run_on_until_s = v.sim_time_s + cfg.outage[1]
+                    self._next_run_on = now + self._step_s()
+                else:
+                    self._outage_until = now + cfg.outage[1]
+            if self._run_on_until_s is not None:
+                self._run_on(v, now)
             if real:
                 if not cfg.lockstep:  # the vehicle clock follows the wall clock
                     v.advance_to(int((now - self.t0) * cfg.speedup * 1e6))
@@ -392,12 +406,34 @@ class Server:
                 deadline = min(deadline, self._latency_q[0][0])
             if self._outage_until is not None and now < self._outage_until:
                 deadline = min(deadline, self._outage_until)
+            if self._run_on_until_s is not None:
+                deadline = min(deadline, self._next_run_on)
             timeout = max(0.0, min(deadline - time.monotonic(), 0.5))
             try:
                 select.select([self.transport.fileno()], [], [], timeout)  # tcpin: fd changes
             except InterruptedError:
                 pass
         self._flush(math.inf)
+
+    def _step_s(self) -> float:
+        """One lockstep step in vehicle seconds (px4/ardupilot: ``--step-ms``)."""
+        if self.cfg.autopilot != "ideal" and self.cfg.step_ms is not None:
+            return self.cfg.step_ms / 1000.0
+        return self.cfg.sample_time_s
+
+    def _run_on(self, v, now: float) -> None:
+        """``--outage-clock vehicle`` in lockstep: no ground, the vehicle flies on. One step per
+        step of wall time (a playback steps itself) until the vehicle clock reached the end;
+        ``tick`` runs between the steps, so the offboard timeout acts at the same step on any
+        machine."""
+        if v.sim_time_s >= self._run_on_until_s - 1e-9:
+            self._run_on_until_s = None
+            self._outage_until = now  # the link is back
+            return
+        if not v.playing and now >= self._next_run_on:
+            v.step()
+            self.stats["outage_steps"] += 1
+            self._next_run_on = max(self._next_run_on + self._step_s(), now - 0.01)
 
     def stop(self, *_args) -> None:
         self.running = False

@@ -1,10 +1,10 @@
 """The mock vehicle's behaviour: modes, arming, commands, the mission store and telemetry.
 
 No sockets here. The server feeds decoded pymavlink messages to :meth:`Vehicle.handle` with the
-wall-clock time, calls :meth:`Vehicle.tick` for wall-clock duties (heartbeat, rates, timeouts)
-and :meth:`Vehicle.step` for plant steps; every outgoing message goes through the ``send``
-callable given at construction. Wire contract: ``docs/vehicle-protocol.md``; this module's
-choices: ``docs/sitl-mock.md``.
+wall-clock time, calls :meth:`Vehicle.tick` for timed duties (heartbeat, rates, timeouts; the
+offboard timeout counts vehicle time in lockstep) and :meth:`Vehicle.step` for plant steps;
+every outgoing message goes through the ``send`` callable given at construction. Wire
+contract: ``docs/vehicle-protocol.md``; this module's choices: ``docs/sitl-mock.md``.
 """
 
 from __future__ import annotations
@@ -131,6 +131,7 @@ class Vehicle:
         self.hold_target_deg = self.dyn.h0_deg
         self.setpoint_deg: float | None = None
         self.setpoint_wall = -math.inf
+        self._setpoint_step: int | None = None  # plant steps made when the last setpoint came
         self._unwrap_ref = self.dyn.h0_deg
         self.mission: list[MissionItem] = []
         self.mission_current = 0
@@ -193,8 +194,22 @@ class Vehicle:
     def playing(self) -> bool:
         return self.playback_index is not None
 
+    def setpoint_stale(self, now: float) -> bool:
+        """No setpoint for longer than ``offboard_timeout_s``: on the vehicle clock in lockstep,
+        as PX4's COM_OF_LOSS_T (``hrt_absolute_time``) and ArduPilot's GUID_TIMEOUT
+        (``AP_HAL::millis``) count the simulator's time in lockstep SITL (docs/autopilots.md,
+        "Setpoint timeouts"); on the wall clock in real time. In lockstep the clock stands still
+        while no step comes, so a ground station slowed or paused keeps OFFBOARD."""
+        if not self.cfg.lockstep:
+            return now - self.setpoint_wall > self.cfg.offboard_timeout_s
+        if self._setpoint_step is None:
+            return True
+        age_ms = (self.dyn.steps - self._setpoint_step) * self.sample_time_ms
+        return age_ms > self.cfg.offboard_timeout_s * 1000.0 + 1e-6
+
     def tick(self, now: float) -> None:
-        """Wall-clock duties: heartbeat, streams, offboard timeout, mission-protocol retries."""
+        """Timed duties: heartbeat, streams and mission-protocol retries on the wall clock; the
+        offboard timeout (:meth:`setpoint_stale`)."""
         if now >= self._next_heartbeat or self._heartbeat_due:
             self._heartbeat_due = False
             self._send_heartbeat()
@@ -204,7 +219,7 @@ class Vehicle:
             if interval is not None and now >= self._next_due[mid]:
                 self._send_message_id(mid)
                 self._next_due[mid] = max(self._next_due[mid] + interval, now + interval / 2)
-        if self.mode == OFFBOARD and now - self.setpoint_wall > self.cfg.offboard_timeout_s:
+        if self.mode == OFFBOARD and self.setpoint_stale(now):
             self.stats["offboard_timeouts"] += 1
             self._set_mode(AUTO_LOITER)
         up = self._upload
@@ -224,7 +239,7 @@ class Vehicle:
         for mid, interval in self._intervals.items():
             if interval is not None:
                 t = min(t, self._next_due[mid])
-        if self.mode == OFFBOARD:
+        if self.mode == OFFBOARD and not self.cfg.lockstep:  # lockstep: due only at a step
             t = min(t, self.setpoint_wall + self.cfg.offboard_timeout_s + 1e-3)
         if self._upload is not None:
             t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
@@ -575,7 +590,7 @@ class Vehicle:
             else:
                 self._set_mode(AUTO_MISSION)
         elif main == 6:
-            if now - self.setpoint_wall > self.cfg.offboard_timeout_s:
+            if self.setpoint_stale(now):
                 return mavlink.MAV_RESULT_DENIED, []
             self._set_mode(OFFBOARD)
         else:
@@ -635,6 +650,7 @@ class Vehicle:
             self.setpoint_deg = unwrap_near(math.degrees(msg.yaw), self._unwrap_ref)
             self._unwrap_ref = self.setpoint_deg
         self.setpoint_wall = now
+        self._setpoint_step = self.dyn.steps
         if self.cfg.lockstep and not (self.mode == AUTO_MISSION and self.playing):
             self.step()
 

@@ -181,13 +181,17 @@ def test_no_vehicle_is_a_link_error():
 
 
 def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
-    """A 1.5 s outage mid-trial (--outage): stream gets an invalid record saying what was lost,
-    not a pilot takeover (the vehicle's fall-back to AUTO.LOITER after its offboard timeout is a
-    failsafe); upload plays on the vehicle anyway, so its record is whole once the lost reports
-    are asked for again, or invalid. Either way what it holds is right, and the link flies the
-    next trial normally."""
+    """A 5 s outage mid-trial through which the vehicle flies on by itself (--outage-clock
+    vehicle: 50 steps without the ground; in lockstep a wall-time outage stops the vehicle
+    clock, and nothing times out): stream gets an invalid record saying the link was lost, not
+    a pilot takeover (the vehicle's fall-back to AUTO.LOITER after 1 s of its own time without
+    setpoints is a failsafe); upload plays on the vehicle anyway, so its record is whole once
+    the lost reports are asked for again, or invalid. Either way what it holds is right, and
+    the link flies the next trial normally."""
     h0 = 0.0
-    mock = mock_factory("--lockstep", "--initial-heading-deg", h0, "--outage", "4,1.5")
+    mock = mock_factory(
+        "--lockstep", "--initial-heading-deg", h0, "--outage", "4,5", "--outage-clock", "vehicle"
+    )
     u = sine(h0)
     link = open_link(mock.url_for_pymavlink, transport=transport, lockstep=True)
     try:

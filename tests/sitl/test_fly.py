@@ -266,14 +266,17 @@ def _kill_9_during_trial_4_then_resume(proc, part):
 
 @pytest.mark.parametrize("transport", ["stream", "upload"])
 def test_campaign_survives_loss_and_an_outage(transport, tmp_path):
-    """--loss 0.1 each way plus a 2 s outage when the vehicle clock reaches 40 s (trial 0).
+    """--loss 0.1 each way plus a 2 s outage when the vehicle clock reaches 40 s (trial 0),
+    through which the vehicle flies on by itself (--outage-clock vehicle: 2 s of its own time).
 
-    stream: the setpoints stop, the vehicle falls back to hold, the trial is kept on disk marked
-    invalid and flown again with the same command. upload: the vehicle flies the uploaded trial
-    on through the outage and the link asks for the reports it missed, so the trial is whole.
-    Either way the campaign completes with every valid trial complete."""
+    stream: the setpoints stop, after 1 s of vehicle time the vehicle falls back to hold, the
+    trial is kept on disk marked invalid and flown again with the same command. upload: the
+    vehicle flies the uploaded trial on through the outage and the link asks for the reports it
+    missed, so the trial is whole. Either way the campaign completes with every valid trial
+    complete."""
     with start_mock(
-        "--lockstep", "--mission", str(DEFAULT), "--loss", "0.1", "--seed", "7", "--outage", "40,2"
+        *("--lockstep", "--mission", str(DEFAULT), "--loss", "0.1", "--seed", "7"),
+        *("--outage", "40,2", "--outage-clock", "vehicle"),
     ) as mock:
         out = tmp_path / "lossy"
         rc = _fly_against(

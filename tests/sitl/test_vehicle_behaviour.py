@@ -35,8 +35,11 @@ def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
         setpoint(c, 10.0)
         assert c.command(176, 129, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
         assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == OFFBOARD_MODE) is not None
-        # setpoints stop: OFFBOARD falls back to hold on the wall clock, even in lockstep
-        assert c.recv("HEARTBEAT", timeout=2.0, cond=lambda m: m.custom_mode == LOITER)
+        # setpoints stop: in lockstep the vehicle clock stops with them, and the offboard
+        # timeout counts vehicle time, so OFFBOARD holds through wall seconds of silence
+        time.sleep(0.6)
+        c.drain()
+        assert c.recv("HEARTBEAT", timeout=1.5).custom_mode == OFFBOARD_MODE
         assert c.command(176, 1, 3, 0).result == mavlink.MAV_RESULT_ACCEPTED
         assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == POSCTL) is not None
         # ignore-yaw bit: the step happens, the setpoint does not change
@@ -45,7 +48,7 @@ def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
         pt = c.recv("POSITION_TARGET_LOCAL_NED")
         assert pt is not None and abs(math.degrees(pt.yaw)) < 1e-5
     stats = mock.stop()
-    assert stats["offboard_timeouts"] == 1 and stats["arms"] == 1
+    assert stats.get("offboard_timeouts", 0) == 0 and stats["arms"] == 1
 
 
 def test_a_refused_command_sent_again_is_judged_afresh(mock_factory):
