@@ -256,6 +256,9 @@ class Server:
         self.stats["reboots"] += 1
         self._latency_q.clear()
         self._pending.clear()
+        if self._run_on_until_s is not None:  # a vehicle-clock outage ends with its vehicle
+            self._run_on_until_s = None
+            self._outage_until = now
         self._outage_until = max(self._outage_until or now, now + self.cfg.reboot_s)
         self.vehicle = self._boot(now + self.cfg.reboot_s)
 

@@ -15,6 +15,7 @@ from sitl_mock.__main__ import build_parser, config_from_args, main
         (["--loss", "1.5"], "--loss"),
         (["--plant", "1,2"], "--plant"),
         (["--outage", "3"], "--outage"),
+        (["--outage-clock", "vehicle"], "--outage-clock: expected with --outage"),
         (["--port", "1", "--connect", "udpin:127.0.0.1:5"], "--connect and --port"),
         (["--mission", "/nonexistent.yaml"], "/nonexistent.yaml"),
         (["--speedup", "0"], "--speedup"),
@@ -93,6 +94,9 @@ def test_options_reach_the_config(tmp_path):
     assert cfg.connect == "udpin:127.0.0.1:0" and cfg.lockstep and cfg.sample_time_s == 0.2
     assert cfg.initial_heading_deg == 33.0 and cfg.noise_std_deg == 0.3 and cfg.seed == 4
     assert cfg.outage == (1.5, 2.0) and cfg.loss == 0.1 and cfg.plant.den == (1.0, -0.5)
+    assert cfg.outage_clock == "wall"
+    args = build_parser().parse_args(["--outage", "1.5,2", "--outage-clock", "vehicle"])
+    assert config_from_args(args).outage_clock == "vehicle"
 
 
 def test_sitl_mock_never_imports_gcs_ilc():
