@@ -281,6 +281,25 @@ def _mock(args: list[str]):
     return start_mock(*args)
 
 
+def _code_version() -> str:
+    """The commit the cell ran on (``+`` when the tree had uncommitted changes)."""
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no", "gcs_ilc"],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
+    return head + ("+" if dirty else "")
+
+
 def _fly_cell(cell: dict, work: Path) -> dict:
     """One cell: an external sitl-mock with the cell's faults, gcs-ilc fly against it."""
     from tests.sitl.mockproc import start_mock
@@ -367,10 +386,15 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         trials = run.trials()
         res["flown"] = len(trials)
         res["invalid"] = sum(not t.valid for t in trials)
+        # why trials were flown again (the first few distinct reasons)
+        reasons = list(dict.fromkeys(str(t.reason)[:120] for t in trials if not t.valid))
+        res["invalid_reasons"] = reasons[:3]
         res["norms"] = [t.error_norm for t in trials if t.valid]
         res["missing_samples"] = int(
             sum(int(np.sum(~np.isfinite(t.response_deg))) for t in trials if t.valid)
         )
+    res["code"] = _code_version()
+    res["load_1min"] = round(os.getloadavg()[0], 1)
     res["outages"] = stats.get("outages", 0)
     res["dropped"] = stats.get("tx_dropped_loss", 0) + stats.get("rx_dropped_loss", 0)
     return res
@@ -433,6 +457,28 @@ def matrix_cells(quick: bool, every_value: bool = False) -> list[dict]:
         # until 75 s, trial 1 flies 75.1-100.1 s
         rest_s = 50 if transport == "upload" else 62
         trial1_s = 75 if transport == "upload" else 85
+        # an outage on a slow link: the step budgets and retries sized from the measured round
+        # trip must still wait the outage out (the lockstep clock positions are as above)
+        lat200 = ["--latency-ms", "200", "--jitter-ms", "50"]
+        add(
+            "outage 5 s mid-trial at latency 200 ms + jitter 50 ms",
+            transport,
+            [*lat200, "--outage", "32,5"],
+            full_only=True,
+        )
+        add(
+            "outage 20 s during rest at latency 200 ms + jitter 50 ms",
+            transport,
+            [*lat200, "--outage", f"{rest_s},20"],
+            full_only=True,
+        )
+        if transport == "upload":
+            add(
+                "outage 5 s during upload at latency 200 ms + jitter 50 ms",
+                transport,
+                [*lat200, "--outage", "20.1,5"],
+                full_only=True,
+            )
         for dur in (0.5, 5, 20):
             add(
                 f"outage {dur} s mid-trial",
