@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 
 import numpy as np
 
@@ -19,6 +20,60 @@ from gcs_ilc.link.mav import (
 PX4_MISSION_PROTOCOL_TIMEOUT_S = 5.0
 #: New transfers (from MISSION_COUNT) in a row that the vehicle did not answer, before giving up
 TRANSFER_RESTARTS = 3
+#: Mission exchanges (a message out, the vehicle's answer back) whose answer times are kept
+EXCHANGES_KEPT = 256
+#: Exchanges measured before their answer times size the retry of a lossy link
+EXCHANGES_TO_SIZE = 10
+#: On a lossy link an unanswered mission message is sent again once its answer is later than
+#: the median answer by this many times the spread from the median to the 90th percentile ...
+ANSWER_SPREADS = 3.0
+#: ... and never sooner than this after the last send
+MIN_TRANSFER_RETRY_S = 0.01
+#: Exchanges that needed a resend, of the last ones, from which the link counts as lossy
+LOSSY_EXCHANGES = 0.05
+#: An answer this much later than the slowest one measured is not waited for on a clean link
+CLEAN_ANSWER_MARGIN = 1.5
+
+
+def _same_answer(a, b) -> bool:
+    """Two download answers (MISSION_COUNT or MISSION_ITEM_INT) are the same one."""
+    return a.get_type() == b.get_type() and getattr(a, "seq", None) == getattr(b, "seq", None)
+
+
+class MissionExchanges:
+    """This link's mission exchanges: how long the vehicle's answers took (measured where the
+    message went once, so the answer is to that send) and which exchanges needed a resend.
+
+    A message sent again before its answer came (the answer was late, not lost) also gets
+    answered twice; the second answer, a duplicate, shows that the first answered the first
+    send, and that answer time is kept too. Otherwise only the answers to a first try would
+    be measured, and on a link slower than the retry interval there would be none."""
+
+    def __init__(self):
+        self.answer_s: deque = deque(maxlen=EXCHANGES_KEPT)
+        self.resent: deque = deque(maxlen=EXCHANGES_KEPT)
+        self._unconfirmed: tuple | None = None  # (answer key, its time from the first send)
+
+    def answered(self, key, sends: list[float], now: float) -> None:
+        """The answer ``key`` (e.g. the next item's request) came at ``now`` to the message
+        sent at ``sends``."""
+        self.resent.append(len(sends) > 1)
+        if len(sends) == 1:
+            self.answer_s.append(now - sends[0])
+            self._unconfirmed = None
+        else:
+            self._unconfirmed = (key, now - sends[0])
+
+    def duplicate(self, key) -> None:
+        """A second answer ``key``: the exchange's message was sent again too early."""
+        if self._unconfirmed is not None and self._unconfirmed[0] == key:
+            self.answer_s.append(self._unconfirmed[1])
+            self._unconfirmed = None
+
+    def resent_share(self) -> float:
+        if len(self.resent) < EXCHANGES_TO_SIZE:
+            return 0.0
+        return sum(self.resent) / len(self.resent)
 
 
 def _mission_result_name(result: int) -> str:
@@ -50,6 +105,53 @@ def item_tuple(m, system_id: int, component_id: int) -> tuple:
 
 class MissionTransferService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    @property
+    def _exchanges(self) -> MissionExchanges:
+        ex = self.__dict__.get("_mission_exchanges")
+        if ex is None:
+            ex = self.__dict__["_mission_exchanges"] = MissionExchanges()
+        return ex
+
+    def _transfer_retry_s(self, unanswered: int = 0) -> float:
+        """How long after its last send an unanswered mission message is sent again, from the
+        answer times this link's mission exchanges measured.
+
+        Before any: the mission retry (``_mission_retry_s``: 3 or 8 lockstep round trips,
+        at most MAVLink's 0.5 s), but no sooner than 1.5 measured round trips. On a lossy link
+        (heartbeats or exchanges measured missing) the median answer plus ANSWER_SPREADS times
+        its spread to the 90th percentile: a vehicle answers a mission message in well under
+        a millisecond on 127.0.0.1, while a lockstep step's round trip (the vehicle steps and
+        reports) is tens of ms on a loaded machine, and a third of the exchanges fail at 20 %
+        loss, each waiting the retry out (most of the upload transport's trial time). On a
+        clean link the mission retry, but no sooner than CLEAN_ANSWER_MARGIN times the slower
+        answers measured: at 200 ms of latency an answer takes 0.4-0.5 s, and the 0.5 s retry
+        sent many items twice. A message sent again too early costs a duplicate, which the
+        upload absorbs. ``unanswered``: tries in a row without an answer double the wait (an
+        outage), up to the larger of the two rules."""
+        base = self._mission_retry_s()
+        rtt = self._rtt_p90()
+        answers = sorted(self._exchanges.answer_s)
+        if not answers:
+            return base if rtt is None else max(base, 1.5 * rtt)
+        p50 = answers[len(answers) // 2]
+        p90 = answers[int(0.9 * (len(answers) - 1))]
+        slow_s = CLEAN_ANSWER_MARGIN * (p90 if len(answers) >= 10 else answers[-1])
+        clean_s = max(base, slow_s)
+        lossy = (
+            self._heartbeat_loss() >= self.LOSSY_HEARTBEAT_LOSS
+            or self._exchanges.resent_share() >= LOSSY_EXCHANGES
+        )
+        if not lossy or len(answers) < EXCHANGES_TO_SIZE:
+            return clean_s
+        retry_s = max(MIN_TRANSFER_RETRY_S, p50 + ANSWER_SPREADS * (p90 - p50))
+        return min(retry_s * 2.0 ** min(unanswered, 16), max(retry_s, clean_s))
+
+    def _absorb_s(self) -> float:
+        """A request for an item answered less than this long ago crossed that item on the
+        link (it is a duplicate, not a loss): the mission timeout, or twice the retry interval
+        when that is longer (a duplicate comes one retry interval after the first answer)."""
+        return max(self._mission_timeout(), 2.0 * self._transfer_retry_s())
 
     def upload_mission(self, items, target_component: int | None = None) -> dict:
         """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats.
@@ -93,8 +195,10 @@ class MissionTransferService:
             requested: set[int] = set()
             item_sent_at: dict[int, float] = {}
             absorbed = 0
+            exchanges = self._exchanges
             while True:
-                msg = self._get(q, self._mission_retry_s())
+                retry_at = tries_at[-1] + self._transfer_retry_s(len(tries_at) - 1)
+                msg = self._get(q, retry_at - time.monotonic())
                 if msg is None:
                     # as for commands: only tries sent while the vehicle was heard count, and
                     # as many as the measured loss needs; an outage waits for the link timeout
@@ -121,6 +225,7 @@ class MissionTransferService:
                     continue
                 if msg.get_type() == "MISSION_ACK":
                     if msg.type == mavlink.MAV_MISSION_ACCEPTED and len(requested) == n:
+                        exchanges.answered(n, tries_at, time.monotonic())
                         break
                     if msg.type in (
                         mavlink.MAV_MISSION_ACCEPTED,  # an ACK for an older transfer
@@ -152,13 +257,16 @@ class MissionTransferService:
                 if not 0 <= seq < n:
                     continue
                 now = quiet_since = time.monotonic()
-                if now - item_sent_at.get(seq, -math.inf) < self._mission_timeout():
+                if now - item_sent_at.get(seq, -math.inf) < self._absorb_s():
                     # the answer to a request we re-sent into a slow link: the item is already
                     # on its way. Sending it again would double every later request and item
                     # (the vehicle answers each duplicate with a request), a storm that grows
                     # with every timeout.
                     absorbed += 1
+                    exchanges.duplicate(seq)
                     continue
+                if seq == (0 if last_sent is count_msg else last_sent[3] + 1):
+                    exchanges.answered(seq, tries_at, now)  # the answer to what was sent last
                 stale_restarts = 0  # the vehicle is in the transfer and asking
                 if seq in requested:
                     resent += 1
@@ -172,6 +280,7 @@ class MissionTransferService:
             "upload_resent": resent,
             "upload_requests_absorbed": absorbed,
             "upload_restarts": restarts,
+            "upload_retry_s": self._transfer_retry_s(),  # what the next transfer starts with
         }
 
     def download_mission(self, target_component: int | None = None) -> list:
@@ -180,19 +289,26 @@ class MissionTransferService:
         st = self._state
         comp = st.component_id if target_component is None else target_component
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
+            exchanges = self._exchanges
+            answered: list = []  # the answer to the request before this one
 
             def ask(request, accept):
-                """Sent again every mission timeout; given up as an upload message is: after
-                as many unanswered tries sent while the vehicle was heard as the measured loss
-                needs (and MISSION_PATIENCE_S), or once the link is gone (an outage waits)."""
+                """Sent again after ``_transfer_retry_s``; given up as an upload message is:
+                after as many unanswered tries sent while the vehicle was heard as the measured
+                loss needs (and MISSION_PATIENCE_S), or once the link is gone (an outage
+                waits)."""
                 start, sends = time.monotonic(), []
                 while True:
                     sends.append(time.monotonic())
                     self._send(*request)
-                    deadline = time.monotonic() + self._mission_retry_s()
+                    deadline = sends[-1] + self._transfer_retry_s(len(sends) - 1)
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
+                            exchanges.answered(request, sends, time.monotonic())
+                            answered[:] = [request, m]
                             return m
+                        if answered and _same_answer(m, answered[1]):
+                            exchanges.duplicate(answered[0])  # the last request went twice
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission download: no answer to {request[0]}: {gone}")

@@ -9,6 +9,8 @@ again from MISSION_COUNT, and the mission the vehicle holds is the one sent, ite
 from __future__ import annotations
 
 import os
+import random
+import threading
 import time
 
 import numpy as np
@@ -79,3 +81,139 @@ def test_an_outage_mid_upload_starts_the_transfer_again():
     assert vehicle["mission_upload_timeouts"] == 1  # and the vehicle dropped that transfer
     assert stats["upload_restarts"] >= 1
     assert [link._as_stored(i) for i in held] == [link._as_stored(i) for i in items]
+
+
+MISSION_DOWN = {
+    mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+    mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST,
+    mavlink2.MAVLINK_MSG_ID_MISSION_ACK,
+    mavlink2.MAVLINK_MSG_ID_MISSION_COUNT,
+    ITEM_INT,
+}
+
+
+class SlowMissionProxy(UdpProxy):
+    """The vehicle's mission answers reach gcs-ilc ``delay_s`` late (a slow radio: the rest of
+    the traffic, heartbeats and command ACKs, passes at once, so nothing else measures it)."""
+
+    def __init__(self, mock_port: int, delay_s: float):
+        super().__init__(mock_port)
+        self.delay_s = delay_s
+        self.start()
+
+    def on_down(self, data):
+        if any(m.get_msgId() in MISSION_DOWN for m in self.messages(data, "down")):
+            threading.Timer(self.delay_s, self._late, [data]).start()
+            return None
+        return data
+
+    def _late(self, data):
+        if not self.stop.is_set():
+            try:
+                self.to_gcs(data)
+            except OSError:  # closed meanwhile
+                pass
+
+
+class LossyMissionProxy(UdpProxy):
+    """Drops ``loss`` of the mission messages each way (seeded); the rest passes, so the
+    vehicle's heartbeats do not show the loss."""
+
+    def __init__(self, mock_port: int, loss: float, seed: int):
+        super().__init__(mock_port)
+        self.loss = loss
+        self.rng = {"up": random.Random(seed), "down": random.Random(seed + 1)}
+        self.dropped = 0
+        self.start()
+
+    def _drop(self, data, direction) -> bool:
+        msgs = self.messages(data, direction)
+        if any(m.get_msgId() in MISSION_DOWN for m in msgs):
+            if self.rng[direction].random() < self.loss:
+                self.dropped += 1
+                return True
+        return False
+
+    def on_up(self, data):
+        return None if self._drop(data, "up") else data
+
+    def on_down(self, data):
+        return None if self._drop(data, "down") else data
+
+
+def _upload_through(make_proxy, n_items: int, step_rtt_s: float | None = None, uploads: int = 1):
+    with start_mock("--lockstep", "--autopilot", "ideal", trace=False, ready_timeout_s=60) as mock:
+        proxy = make_proxy(mock.port)
+        link = open_link(
+            f"udpout:127.0.0.1:{proxy.port}", transport="upload", lockstep=True, system_id=1
+        )
+        try:
+            link.connect(timeout_s=20)
+            if step_rtt_s is not None:
+                # as a rest on a loaded machine measures it: the vehicle steps and reports
+                link._step_rtt_s.extend([step_rtt_s] * 50)
+            for k in range(uploads):  # trial after trial, each a new mission
+                items = link._items(k + 10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
+                stats = link.upload_mission(items)
+                held = link.download_mission()
+        finally:
+            link.close()
+            proxy.close()
+        vehicle = mock.stop()
+    stored = [link._as_stored(i) for i in held], [link._as_stored(i) for i in items]
+    return vehicle, link, proxy, stats, *stored
+
+
+def test_answers_slower_than_the_mission_timeout_are_waited_for():
+    """At 300 ms each way (200 ms + jitter in the matrix) an answer takes longer than MAVLink's
+    0.5 s mission timeout. The first exchange shows it (the answer to the item sent twice comes
+    twice); from then on the retry waits for the answers measured, instead of sending every item
+    twice and answering each duplicate request again (the old code: 6+ items re-sent of 6)."""
+    _, link, _, stats, held, want = _upload_through(lambda port: SlowMissionProxy(port, 0.6), 6)
+    assert held == want
+    assert stats["upload_resent"] <= 2, stats
+    assert stats["upload_retry_s"] > 0.6
+
+
+def test_a_lossy_transfer_retries_on_its_answer_times_not_the_step_round_trip():
+    """20 % of the mission messages lost (seeded), heartbeats intact, and a lockstep step round
+    trip of 200 ms measured (a loaded machine: the vehicle steps and reports). The vehicle
+    answers a mission message in about a millisecond here, so the lost exchanges are sent
+    again after the answers' own spread, not after the old 8 step round trips (0.5 s, the most):
+    at 20 % loss a third of the exchanges fail and waited that out."""
+    vehicle, link, proxy, stats, held, want = _upload_through(
+        lambda port: LossyMissionProxy(port, 0.2, seed=3), 40, step_rtt_s=0.2, uploads=2
+    )
+    assert held == want
+    assert proxy.dropped > 10 and stats["upload_resent"] > 5  # the loss hit the transfer
+    assert link._exchanges.resent_share() >= 0.05  # and the transfer measured it
+    # sized from the answers (about a millisecond here), not the step round trip (old: 0.5 s)
+    assert stats["upload_retry_s"] < 0.1 < link._mission_retry_s(), stats
+
+
+def test_the_retry_follows_the_answers_measured():
+    """The sizing alone (no vehicle): before any exchange, the mission retry but no less than
+    1.5 round trips; on a clean link no sooner than 1.5 times the slower answers; once 1 in 20
+    exchanges needed a resend, the answers' median plus 3 spreads to their 90th percentile,
+    doubled per unanswered try up to the clean rule."""
+    link = open_link("udpout:127.0.0.1:9", transport="upload", lockstep=True, system_id=1)
+    link._step_rtt_s.extend([0.4] * 20)  # 200 ms each way
+    assert link._mission_retry_s() == 0.5  # MAVLink's mission timeout: shorter than an answer
+    assert link._transfer_retry_s() == pytest.approx(0.6)
+    ex = link._exchanges
+    for k in range(30):
+        ex.answered(k, [0.0], 0.45 + 0.001 * (k % 10))
+    assert link._transfer_retry_s() == pytest.approx(1.5 * 0.458)
+    link._step_rtt_s.clear()
+    link._step_rtt_s.extend([0.05] * 20)  # a loaded machine's lockstep steps
+    ex.answer_s.clear()
+    ex.resent.clear()
+    for k in range(30):
+        ex.answered(k, [0.0], 0.001 + 0.0001 * (k % 10))
+    assert link._transfer_retry_s() == pytest.approx(0.4)  # clean: 8 step round trips, as before
+    for k in range(3):
+        ex.answered(k, [0.0, 0.4], 0.5)  # three resends in 33 exchanges: a lossy link
+    retry_s = link._transfer_retry_s()
+    assert retry_s == pytest.approx(0.01)  # the floor: 1.5 ms + 3 x 0.4 ms is less
+    assert link._transfer_retry_s(3) == pytest.approx(8 * retry_s)
+    assert link._transfer_retry_s(10) == pytest.approx(0.4)  # an outage: back to the clean rule
