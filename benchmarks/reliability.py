@@ -331,6 +331,7 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         *cell.get("fly", []),
     ]
     t0 = time.monotonic()
+    code = _code_version()  # what the cell's processes import, before anything else changes it
     stats = {}
     mock = start_mock(*mock_args, trace=False, ready_timeout_s=120)
     try:
@@ -393,7 +394,7 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         res["missing_samples"] = int(
             sum(int(np.sum(~np.isfinite(t.response_deg))) for t in trials if t.valid)
         )
-    res["code"] = _code_version()
+    res["code"] = code
     res["load_1min"] = round(os.getloadavg()[0], 1)
     res["outages"] = stats.get("outages", 0)
     res["dropped"] = stats.get("tx_dropped_loss", 0) + stats.get("rx_dropped_loss", 0)

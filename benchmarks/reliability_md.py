@@ -51,8 +51,12 @@ def _matrix(doc, title: str = "Fault matrix") -> list[str]:
         "*stopped*: it ended with the reason shown (exit 1). *slowdown*: wall time over the "
         "loss-free cell's of the same transport and personality.",
         "",
-        "| cell | mock args | result | trials flown (invalid) | wall s | slowdown | reason |",
-        "|---|---|---|---|---|---|---|",
+        "*code*: the commit the cell ran on (`+`: with uncommitted changes to `gcs_ilc/`; "
+        "*earlier*: run before cells recorded it), and the machine's 1-min load then.",
+        "",
+        "| cell | mock args | result | trials flown (invalid) | wall s | slowdown | code (load) "
+        "| reason |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     cells = doc["cells"]
     base = {}
@@ -72,10 +76,16 @@ def _matrix(doc, title: str = "Fault matrix") -> list[str]:
             )
             result = "held" if same else f"completed, learning differs ({_fmt_norms(b)})"
         slow = f"{c['wall_s'] / ref['wall_s']:.1f}x" if ref and ref["wall_s"] else ""
-        reason = c["reason"].replace("|", "/") if c["rc"] else ""
+        reason = c["reason"] if c["rc"] else ""
+        if not reason and c.get("invalid_reasons"):
+            reason = "flown again: " + "; ".join(c["invalid_reasons"])
+        reason = reason.replace("|", "/")
+        code = c.get("code", "earlier")
+        if c.get("load_1min") is not None:
+            code += f" ({c['load_1min']:.0f})"
         out.append(
             f"| {c['name']} | `{c['mock_args']}` | {result} | {c.get('flown', 0)} "
-            f"({c.get('invalid', 0)}) | {c['wall_s']:.0f} | {slow} | {reason} |"
+            f"({c.get('invalid', 0)}) | {c['wall_s']:.0f} | {slow} | {code} | {reason} |"
         )
     return out + [""]
 
@@ -188,6 +198,43 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   vehicle was heard* as make "all of them were lost" less likely than 1e-6 on the loss this link
   measured (docs/vehicle-protocol.md, "Retries, sized from the link"). Silence is waited out up
   to `vehicle.link_timeout_s`.
+- **Which code each row comes from.** The *code* column of the first table names the commit
+  each cell ran on and the 1-min load then; *earlier* rows are from the runs described below
+  and in earlier versions of this file, on older code, so a slowdown across the two compares
+  two versions and two loads. The last round of reruns, each `python
+  benchmarks/reliability.py matrix --quick --every-value --only ... --jobs 1` (one cell at a
+  time, beside up to five other jobs, loads 15-20):
+  - *98fcbcb* (before the mission-transfer change): the MAVSDK cells. Loss-free and the 5 s
+    outage mid-trial held (15 and 36 s); at 5 % loss the campaign held but flew 5 of its 8
+    trials again (174 s, 11x; the reasons were not recorded then, cells record them now); the
+    reboot cell stops with the reboot as its reason, as it should. The outage-during-upload
+    cells held on this code too (32, 33 and 38 s), before they were rerun below.
+  - *87eb351+*: the new outage cells on a 200 ms link (`--only "at latency 200 ms" --skip
+    "upload,"`), stream transport: an outage of 5 s mid-trial and one of 20 s during the rest
+    both held (56 and 72 s). The `+` was the mission-transfer change being written, which the
+    stream transport does not use.
+  - *e07efb7* (mission transfers retried on their own answer times, below): upload loss-free
+    (23 s), loss 5 % (60 s) and 20 % (117 s) held, and so did the outages of 0.5, 5 and 20 s
+    during the upload (37, 35 and 54 s). At 20 % loss that is 5.1x the loss-free cell at load
+    17-18, over the issue's 3x (3.7x on the earlier code at load about 7, 14 and 52 s). The
+    `latency 200 ms + jitter 50 ms + loss 5%` upload cell stopped after one trial, at 412 s:
+    "rest_at: the vehicle made no step on our setpoints for 0.1 s". That is the rest's
+    120 s timeout (`vehicle.rest_timeout_s`) running out: the ideal vehicle's rest pays a
+    round trip per step (200 steps of about 0.5 s at this latency, more at load 20), and its
+    last step was given only what was left of the timeout, so the message names the step, not
+    the timeout. It held in 714 s on the earlier code at a lower load. Not run: the upload
+    cells for outages on a 200 ms link (each longer than that one).
+- Mission transfers (upload and its verifying download) are retried on the answer times the
+  link's mission exchanges measured, not on the lockstep step's round trip
+  (docs/vehicle-protocol.md, "Retries, sized from the link"). A vehicle answers a mission
+  message sooner than it makes a lockstep step and reports it, which is what the step's round
+  trip measures; at 20 % loss a third of the exchanges fail and each waited 3 of those. At 200 ms of
+  latency an answer takes longer than the 0.5 s cap, and every item was sent twice and each
+  duplicate request answered again (`tests/reliability/test_mission_transfer_faults.py`: 13
+  items re-sent of 6 through a 0.6 s proxy on the old code, at most 2 now; a 20 % seeded loss
+  of mission messages ends the transfer on a retry under 0.1 s while the step round trip says
+  0.2 s). Under load 15-20 the answers' own spread is wide, and the retry with it, so a gain
+  in wall time at 20 % loss was not measurable here (the loss-free and 20 % cells above).
 - A vehicle whose `time_boot_ms` goes back by more than 5 s rebooted (or was replaced by a
   restarted mock): gcs-ilc stops with that reason and never re-arms it. The MAVSDK backend
   does the same (its MavlinkDirect messages go through the same dispatch): the matrix's
@@ -304,9 +351,11 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   took 21 s: the two ratios were not measured alike, and the 3x was not checked on a quiet
   machine.
 - Not fixed yet:
-  - at 20 % loss the upload transport still spends most of its trial time in the mission
-    transfer: 252 items up and 252 down, one exchange at a time, about 140 messages of each
-    sent again a trial (upload 6-7 s, verify 5-6 s of a 24 s trial at load 16);
+  - at 20 % loss the upload transport's time is in the ideal vehicle's rest (one setpoint a
+    round trip; a lost setpoint or report costs a step timeout) and the mission transfer (252
+    items up and 252 down, one exchange at a time as the protocol has it, about 130 of each
+    sent again a trial; each trial's `link.upload_s` and `link.verify_s` in its run folder);
+    5.1x the loss-free cell at load 17-18, not yet within 3x;
   - a lockstep trial whose closing TIMESYNC went unanswered after its last setpoint was sent
     again is flown again: its clock, read without stepping it, cannot tell the TIMESYNC's step
     from a doubled last setpoint (the table's runs took that rule for any setpoint sent again
@@ -315,7 +364,7 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   - the 40 % loss upload cell completes, in about 10 minutes (3 of 6 trials invalid, each a
     single sample missing; measured before the last change to the report recovery, which
     addresses exactly that);
-  - the 200 ms latency cells: now run (above); they stop in the rest.
+  - the 200 ms upload cell on the ideal vehicle can run out of the rest timeout (above).
 - Another vehicle on the link: `vehicle.system_id` names the vehicle, and only its messages are
   taken; with none named, connect refuses when it hears autopilots of two systems within 1.5
   heartbeat periods (`tests/reliability/test_two_vehicles.py`, two sitl-mocks on one port). The
