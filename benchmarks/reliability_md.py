@@ -206,8 +206,10 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   time, beside up to five other jobs, loads 15-20):
   - *98fcbcb* (before the mission-transfer change): the MAVSDK cells. Loss-free and the 5 s
     outage mid-trial held (15 and 36 s); at 5 % loss the campaign held but flew 5 of its 8
-    trials again (174 s, 11x; the reasons were not recorded then, cells record them now); the
-    reboot cell stops with the reboot as its reason, as it should. The outage-during-upload
+    trials again (174 s, 11x; the reasons were not recorded then, cells record them now), and
+    rerun on *0d21460* (which changed nothing on that backend) it held with none flown again,
+    in 131 s (8.5x): which trials a 5 % loss spoils on MAVSDK is not the same from run to run.
+    The reboot cell stops with the reboot as its reason, as it should. The outage-during-upload
     cells held on this code too (32, 33 and 38 s), before they were rerun below.
   - *87eb351+*: the new outage cells on a 200 ms link (`--only "at latency 200 ms" --skip
     "upload,"`), stream transport: an outage of 5 s mid-trial and one of 20 s during the rest
