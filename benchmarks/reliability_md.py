@@ -265,10 +265,10 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   moved the clock) and the steps' budgets, and the rate is the 10th percentile of more
   reports. The upload cell on the ideal vehicle completes too, learning equal to the loss-free
   run's, in 714 s: its rest stays one setpoint per round trip; a lost report had made
-  the next setpoint wait 4 round trips, past the vehicle's 1 s setpoint timeout (the mock counts
-  it in wall time, even in lockstep), and now waits no longer than that timeout allows, with
-  each probe carrying a copy of the setpoint naming its step (a copy of a step made is
-  dropped); OFFBOARD denials are counted in a row, not over the whole rest.
+  the next setpoint wait 4 round trips, past the vehicle's 1 s setpoint timeout (the mock then
+  counted it in wall time, even in lockstep; now on vehicle time), and now waits no longer than
+  that timeout allows, with each probe carrying a copy of the setpoint naming its step (a copy
+  of a step made is dropped); OFFBOARD denials are counted in a row, not over the whole rest.
   The stream loss-free cells and px4/ardupilot at 20 % were rerun on the same code (`--only
   "loss-free [stream" --only "px4: loss 20%" --only "ardupilot: loss 20%" --jobs 2`): all
   held, in 22 / 22 / 17 s loss-free (was 38 / 46 / 36 s: the rests no longer pay a round trip
@@ -383,9 +383,11 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   that step's reports. Until then a busy core could delay the reader thread's hand-over of a
   step's POSITION_TARGET_LOCAL_NED past the next setpoint, so the rest ended one step later
   and the trial started at another vehicle time (`tests/reliability/test_determinism.py`, now
-  run in every suite). Left on the wall clock by design: the ideal mock's offboard timeout
-  (`--offboard-timeout-s`, 1 s): a ground station stalled that long between trials still
-  finds the vehicle in AUTO.LOITER and flies another rest.
+  run in every suite). The ideal mock's offboard timeout (`--offboard-timeout-s`, 1 s) was
+  left on the wall clock then; since 2026-12-17 it counts vehicle time in lockstep, as PX4's
+  and ArduPilot's do on a lockstep simulator's clock (docs/autopilots.md, "Setpoint timeouts
+  in lockstep"), so a ground station stalled between steps no longer finds the vehicle in
+  AUTO.LOITER (`tests/sitl/test_lockstep_pause.py`).
 
 ### The CI subset: `python -m pytest -q tests/reliability`
 
