@@ -49,6 +49,7 @@ from gcs_ilc.link.mav import (
     HEARTBEAT_PERIOD_S,
     mavutil,
 )
+from gcs_ilc.link.mavparse import parse_datagram
 from gcs_ilc.link.mission_transfer import MissionTransferService, item_tuple  # noqa: F401
 from gcs_ilc.link.offboard import OffboardStream
 from gcs_ilc.link.players import PlayerTransport
@@ -160,7 +161,9 @@ class PymavlinkLink(
         each call reads the socket again (a failed ``recvfrom`` and its exception for every
         frame after the first of a datagram): the sitl-mock sends a lockstep step's reports
         in one datagram of several frames. The same messages, in the same order, with the
-        same bookkeeping; other connections (TCP, serial) keep ``recv_match``."""
+        same bookkeeping; other connections (TCP, serial) keep ``recv_match``. A datagram of
+        whole unsigned MAVLink 2 frames is parsed by ``mavparse.parse_datagram`` (the same
+        messages as ``parse_buffer`` in one pass), anything else by ``parse_buffer``."""
         conn = self._conn
         sock = getattr(conn, "port", None)
         if not isinstance(conn, mavutil.mavudp) or not isinstance(sock, socket.socket):
@@ -183,7 +186,10 @@ class PymavlinkLink(
                     conn.last_address = addr
                 if conn.first_byte:
                     conn.auto_mavlink_version(data)
-                for msg in conn.mav.parse_buffer(data) or ():
+                msgs = parse_datagram(conn.mav, data)
+                if msgs is None:
+                    msgs = conn.mav.parse_buffer(data) or ()
+                for msg in msgs:
                     conn.post_message(msg)
                     self._received(msg)
         except Exception as exc:  # reported through is_alive / _check_alive

@@ -1,0 +1,128 @@
+"""A datagram of unsigned MAVLink 2 frames -> the messages pymavlink's parser makes of it.
+
+``parse_datagram(mav, data)`` gives what ``mav.parse_buffer(data)`` gives (the same message
+classes, fields, ``_msgbuf``, ``_payload``, ``_crc``, ``_header``, ``_signed``, and the parser's
+counters moved on the same way) for the datagrams a lockstep link brings: whole unsigned
+MAVLink 2 frames of known ids with good CRCs, on a parser with nothing buffered, no signing key
+and no callback. It does in one pass what pymavlink does per frame through ``parse_char``
+(buffer copies, a header object, a CRC object, a per-field sort). Anything else (a partial,
+bad, signed, MAVLink 1 or unknown frame, a payload pymavlink would refuse) returns None with
+nothing changed, and the caller hands the datagram to ``parse_buffer`` as before.
+``tests/link/test_mavparse.py`` compares both on random payloads of every message.
+"""
+
+from __future__ import annotations
+
+import operator
+import struct
+import sys
+
+try:  # the CRC pymavlink itself uses when fastcrc is installed
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+
+    def _crc16(data) -> int:
+        return _mcrf4xx(bytes(data))
+except ImportError:  # pragma: no cover - pure Python fallback
+    from pymavlink.generator.mavcrc import x25crc as _x25
+
+    def _crc16(data) -> int:
+        return _x25(data).crc
+
+
+V2 = 0xFD
+HEADER_LEN = 10
+_HEADER = struct.Struct("<cBBBBBBHB")
+_plans: dict[type, tuple] = {}
+
+
+def _plan(cls) -> tuple:
+    """How pymavlink's ``decode`` puts ``cls``'s unpacked payload in its constructor's order:
+    (getter, None) when every field is one number (the getter picks them in order), else
+    (None, where each field starts and how many elements it has)."""
+    plan = _plans.get(cls)
+    if plan is None:
+        lengths, orders = cls.lengths, cls.orders
+        if sum(lengths) == len(lengths) and not any(c in cls.unpacker.format for c in "sc"):
+            pick = operator.itemgetter(*orders) if len(orders) > 1 else None
+            getter = pick if pick is not None else (lambda t, o=orders[0]: (t[o],))
+            plan = (getter, None)
+        else:
+            plan = (None, tuple((sum(lengths[:o]), lengths[o]) for o in orders))
+        _plans[cls] = plan
+    return plan
+
+
+def decode_frame(module, cls, frame: bytearray, header: tuple, msgid: int):
+    """One checked, unsigned MAVLink 2 frame as ``MAVLink.decode`` builds its message (no
+    signing key): the payload zero-padded to the class's wire size, unpacked, its fields put in
+    the constructor's order (arrays as lists, strings cut at their first trailing zeros)."""
+    unpacker = cls.unpacker
+    csize = unpacker.size
+    mbuf = frame[HEADER_LEN:-2]
+    if len(mbuf) < csize:
+        mbuf.extend(bytes(csize - len(mbuf)))
+    t = unpacker.unpack(mbuf[:csize])
+    getter, spans = _plan(cls)
+    if getter is not None:
+        m = cls(*getter(t))
+    else:
+        fields = []
+        for tip, n in spans:
+            field = t[tip]
+            if n == 1 or isinstance(field, bytes):
+                fields.append(field.rstrip(b"\x00") if isinstance(field, bytes) else field)
+            else:
+                fields.append(list(t[tip : tip + n]))
+        m = cls(*fields)
+    m._signed = False
+    m._msgbuf = frame
+    m._payload = frame[6:-2]
+    m._crc = frame[-2] | frame[-1] << 8
+    _, mlen, incompat, compat, seq, src_system, src_component, _, _ = header
+    m._header = module.MAVLink_header(msgid, incompat, compat, mlen, seq, src_system, src_component)
+    return m
+
+
+def parse_datagram(mav, data) -> list | None:
+    """The messages of ``data`` as ``mav.parse_buffer(data)`` returns them, or None (nothing
+    done) when the datagram is not all whole, good, unsigned MAVLink 2 frames of known ids or
+    ``mav`` is not in the state where that holds (see the module's docstring)."""
+    if (
+        mav.buf_index != len(mav.buf)
+        or mav.signing.secret_key is not None
+        or mav.callback is not None
+        or not getattr(mav, "robust_parsing", False)
+    ):
+        return None
+    module = sys.modules[type(mav).__module__]
+    mavlink_map = module.mavlink_map
+    buf = bytearray(data)
+    n = len(buf)
+    i = 0
+    out = []
+    try:
+        while i < n:
+            if n - i < HEADER_LEN + 2 or buf[i] != V2 or buf[i + 2] != 0:
+                return None  # not a whole unsigned MAVLink 2 frame: pymavlink's way
+            header = _HEADER.unpack_from(buf, i)
+            end = i + HEADER_LEN + header[1] + 2
+            msgid = header[7] | header[8] << 16
+            cls = mavlink_map.get(msgid)
+            if end > n or cls is None:
+                return None
+            frame = buf[i:end]
+            crc = frame[-2] | frame[-1] << 8
+            if crc != _crc16(frame[1:-2] + bytes((cls.crc_extra,))):
+                return None
+            out.append(decode_frame(module, cls, frame, header, msgid))
+            i = end
+    except Exception:  # whatever pymavlink would refuse, it refuses itself
+        return None
+    mav.total_bytes_received += n
+    mav.total_packets_received += len(out)
+    if out:
+        mav.expected_length = HEADER_LEN + 2  # where pymavlink leaves it after a V2 frame
+    if mav.buf_index != 0:
+        mav.buf = bytearray()
+        mav.buf_index = 0
+    return out
