@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import operator
 import struct
 import time
 from collections import Counter
@@ -45,6 +46,54 @@ crc16 = _crc16  # CRC-16/MCRF4XX of bytes (MAVLink's X.25), from 0xFFFF
 
 def frame_crc(frame: bytes | bytearray, header_len: int, payload_len: int, crc_extra: int) -> int:
     return _crc16(bytes(frame[1 : header_len + payload_len]) + bytes((crc_extra,)))
+
+
+_V2_HEADER = struct.Struct("<cBBBBBBHB")
+_plans: dict[type, tuple] = {}
+
+
+def _plan(cls) -> tuple:
+    """How pymavlink's ``decode`` puts ``cls``'s unpacked payload in its constructor's order:
+    a getter of the fields in order when every field is one number, else None."""
+    plan = _plans.get(cls)
+    if plan is None:
+        lengths, orders = cls.lengths, cls.orders
+        getter = None
+        if sum(lengths) == len(lengths) and not any(c in cls.unpacker.format for c in "sc"):
+            if len(orders) > 1:
+                getter = operator.itemgetter(*orders)
+            else:
+                getter = lambda t, o=orders[0]: (t[o],)  # noqa: E731
+        plan = _plans[cls] = (getter,)
+    return plan
+
+
+def decode_v2(cls, frame: bytes, msgid: int):
+    """A checked, unsigned MAVLink 2 frame of ``cls`` (no arrays, no strings) as
+    ``MAVLink.decode`` without a signing key builds its message: the payload zero-padded to the
+    wire size, unpacked, the fields in the constructor's order; the same ``_msgbuf``,
+    ``_payload``, ``_crc``, ``_header`` and ``_signed``. None for the other classes (arrays,
+    strings: left to pymavlink). ``gcs_ilc/link/mavparse.py`` does the same on the ground;
+    tests/core_mock/test_framing_decode.py compares it with pymavlink for every message."""
+    (getter,) = _plan(cls)
+    if getter is None:
+        return None
+    unpacker = cls.unpacker
+    csize = unpacker.size
+    msgbuf = bytearray(frame)
+    mbuf = msgbuf[10:-2]
+    if len(mbuf) < csize:
+        mbuf.extend(bytes(csize - len(mbuf)))
+    m = cls(*getter(unpacker.unpack(mbuf[:csize])))
+    _, mlen, incompat, compat, seq, src_system, src_component, _, _ = _V2_HEADER.unpack_from(msgbuf)
+    m._signed = False
+    m._msgbuf = msgbuf
+    m._payload = msgbuf[6:-2]
+    m._crc = msgbuf[-2] | msgbuf[-1] << 8
+    m._header = mavlink.MAVLink_header(
+        msgid, incompat, compat, mlen, seq, src_system, src_component
+    )
+    return m
 
 
 class SignatureChecker:
@@ -109,8 +158,11 @@ class FrameReader:
         out = []
         i, n = 0, len(buf)
         while i < n:
-            j1, j2 = buf.find(V2, i), buf.find(V1, i)
-            j = min(j for j in (j1, j2, n) if j >= 0)
+            if buf[i] == V2 or buf[i] == V1:
+                j = i
+            else:
+                j1, j2 = buf.find(V2, i), buf.find(V1, i)
+                j = min(j for j in (j1, j2, n) if j >= 0)
             if j > i:
                 st["rx_garbage_bytes"] += j - i
                 i = j
@@ -155,7 +207,11 @@ class FrameReader:
                     st[refused] += 1
                     continue
             try:
-                msg = self._decoder.decode(bytearray(frame))
+                msg = None
+                if v2 and not signed:
+                    msg = decode_v2(cls, frame, msgid)
+                if msg is None:
+                    msg = self._decoder.decode(bytearray(frame))
             except Exception:  # pymavlink raises MAVError and others on absurd payloads
                 st["rx_decode_errors"] += 1
                 continue
