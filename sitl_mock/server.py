@@ -15,6 +15,7 @@ import contextlib
 import io
 import json
 import math
+import operator
 import random
 import select
 import signal
@@ -169,29 +170,59 @@ def _payload_only(mav, crc_extra, payload, force_mavlink1=False):
     return payload, crc_extra
 
 
+_direct: dict[type, tuple | None] = {}
+_TX_KEYS: dict[str, str] = {}  # message type -> its tx counter
+
+
+def _direct_packing(cls):
+    """(getter of the fields in wire order, the packer, CRC extra) for a class of the common
+    dialect whose generated ``pack`` passes its fields straight to ``unpacker.pack`` (no arrays,
+    no strings), else None (other classes go through their own ``pack``)."""
+    try:
+        return _direct[cls]
+    except KeyError:
+        pass
+    plan = None
+    if (
+        mavlink.mavlink_map.get(getattr(cls, "id", None)) is cls
+        and all(n == 1 for n in cls.lengths)
+        and not any(c in cls.unpacker.format for c in "sc")
+    ):
+        plan = (operator.attrgetter(*cls.ordered_fieldnames), cls.unpacker.pack, cls.crc_extra)
+        if len(cls.ordered_fieldnames) == 1:
+            plan = None  # attrgetter of one name gives no tuple: the class's own pack
+    _direct[cls] = plan
+    return plan
+
+
 def frame_v2(mav, msg) -> bytes:
     """``msg`` as pymavlink's ``mav.send(msg)`` frames it, unsigned MAVLink 2, byte for byte
     (and ``mav.seq`` moved on as it moves it), without pymavlink's per-frame header object,
-    byte arrays and CRC object: the payload from the message class's own ``pack``
-    (``self.unpacker.pack(...)``), its trailing zero bytes cut as pymavlink cuts them, the
-    header, then the CRC-16/MCRF4XX over header and payload with the class's CRC extra.
+    byte arrays and CRC object: the payload as the message class's own ``pack`` builds it
+    (``self.unpacker.pack(...)`` of its fields in wire order; a class with arrays through that
+    ``pack`` itself), its trailing zero bytes cut as pymavlink cuts them, the header, then the
+    CRC-16/MCRF4XX over header and payload with the class's CRC extra.
     Signing goes through pymavlink (``Server._send_msg``)."""
-    msg._pack = _payload_only  # an instance attribute: the class's pack calls it
-    try:
-        payload, crc_extra = msg.pack(mav)
-    finally:
-        del msg._pack
-    plen = len(payload)
-    while plen > 1 and payload[plen - 1] == 0:
-        plen -= 1
+    direct = _direct_packing(type(msg))
+    if direct is not None:
+        getter, pack, crc_extra = direct
+        payload = pack(*getter(msg))
+    else:
+        msg._pack = _payload_only  # an instance attribute: the class's pack calls it
+        try:
+            payload, crc_extra = msg.pack(mav)
+        finally:
+            del msg._pack
+    plen = len(payload.rstrip(b"\x00")) or 1  # pymavlink keeps at least one byte
     mid = msg._header.msgId
+    seq = mav.seq
     frame = (
         _V2_HEADER.pack(
-            253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+            253, plen, 0, 0, seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
         )
         + payload[:plen]
     )
-    mav.seq = (mav.seq + 1) % 256
+    mav.seq = (seq + 1) % 256
     return frame + _CRC.pack(crc16(frame[1:] + bytes((crc_extra,))))
 
 
@@ -266,8 +297,21 @@ class Server:
             buf = self._sink.frames.pop()
         else:
             buf = frame_v2(self.tx_mav, msg)
-        self.stats["tx_messages"] += 1
-        self.stats[f"tx_msg_{msg.get_type()}"] += 1
+        stats = self.stats
+        stats["tx_messages"] += 1
+        kind = msg.get_type()
+        key = _TX_KEYS.get(kind)
+        if key is None:
+            key = _TX_KEYS[kind] = f"tx_msg_{kind}"
+        stats[key] += 1
+        cfg = self.cfg
+        if (
+            self._outage_until is None
+            and not cfg.loss > 0
+            and not (cfg.latency_ms > 0 or cfg.jitter_ms > 0)
+        ):
+            self._pending.append(buf)  # no outage, loss or latency: what the checks below do
+            return
         now = time.monotonic()
         if self._in_outage(now):
             self.stats["tx_dropped_outage"] += 1
