@@ -77,8 +77,8 @@ def check_same(data: bytes, expect_fast: bool | None = None):
 
 
 def test_every_message_random_payloads():
-    """Every common message, 20 random payloads each (alone in a datagram): the same message
-    objects, fields and parser state as parse_buffer."""
+    """Every message of the link's dialect (pymavlink's "all"), 20 random payloads each, alone
+    in a datagram: the same message objects, fields and parser state as parse_buffer."""
     rng = random.Random(14)
     for msgid, cls in CLASSES:
         for _ in range(20):
