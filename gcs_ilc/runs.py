@@ -46,6 +46,7 @@ import tempfile
 import weakref
 import zipfile
 from dataclasses import asdict, dataclass, field, replace
+from json.encoder import encode_basestring_ascii as _json_string
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -266,6 +267,89 @@ def _json_float(x: float):
     return x if np.isfinite(x) else None
 
 
+# --- indented JSON without reference cycles -------------------------------------------------
+# ``json.dumps(doc, indent=2)`` runs CPython's pure-Python encoder (its C encoder takes no
+# indent before 3.13), whose nested closures refer to each other: every call leaves a cycle of
+# about 33 objects (cells, functions, the encoder) that only the garbage collector frees, and
+# the oldest generation is collected seldom, so a campaign's per-trial summaries piled up as
+# garbage (BENCHMARKS.md, Soak). The functions below write the same bytes (same separators,
+# ASCII escapes, float repr, NaN/Infinity, key conversions) from plain module-level recursion:
+# what they allocate is freed by reference counting alone.
+_INDENT = "  "
+
+
+def _json_float_text(x: float) -> str:
+    if x != x:
+        return "NaN"
+    if x == math.inf:
+        return "Infinity"
+    if x == -math.inf:
+        return "-Infinity"
+    return float.__repr__(x)
+
+
+def _json_key(k) -> str:
+    if isinstance(k, str):
+        return k
+    if isinstance(k, float):
+        return _json_float_text(k)
+    if k is True:
+        return "true"
+    if k is False:
+        return "false"
+    if k is None:
+        return "null"
+    if isinstance(k, int):
+        return int.__repr__(k)
+    raise TypeError(f"keys must be str, int, float, bool or None, not {k.__class__.__name__}")
+
+
+def _json_chunks(o, level: int, out: list) -> None:
+    """Append the indented JSON text of ``o`` (nested ``level`` deep) to ``out``."""
+    if isinstance(o, str):
+        out.append(_json_string(o))
+    elif o is None:
+        out.append("null")
+    elif o is True:
+        out.append("true")
+    elif o is False:
+        out.append("false")
+    elif isinstance(o, int):
+        out.append(int.__repr__(o))
+    elif isinstance(o, float):
+        out.append(_json_float_text(o))
+    elif isinstance(o, (list, tuple)):
+        if not o:
+            out.append("[]")
+            return
+        inner = "\n" + _INDENT * (level + 1)
+        out.append("[" + inner)
+        for i, v in enumerate(o):
+            if i:
+                out.append("," + inner)
+            _json_chunks(v, level + 1, out)
+        out.append("\n" + _INDENT * level + "]")
+    elif isinstance(o, dict):
+        if not o:
+            out.append("{}")
+            return
+        inner = "\n" + _INDENT * (level + 1)
+        out.append("{" + inner)
+        for i, (k, v) in enumerate(o.items()):
+            out.append(("," + inner if i else "") + _json_string(_json_key(k)) + ": ")
+            _json_chunks(v, level + 1, out)
+        out.append("\n" + _INDENT * level + "}")
+    else:
+        raise TypeError(f"Object of type {o.__class__.__name__} is not JSON serializable")
+
+
+def json_text(doc) -> str:
+    """``json.dumps(doc, indent=2)``, byte for byte, without leaving garbage behind."""
+    out: list[str] = []
+    _json_chunks(doc, 0, out)
+    return "".join(out)
+
+
 def _atomic_write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename: the old content stays
     whole until the new one is. A failure (a full disk) raises OSError naming ``path``."""
@@ -474,7 +558,7 @@ class RunFolder:
         return self.meta.get("name") or self.path.name
 
     def write_meta(self) -> None:
-        _atomic_write(self.path / "run.json", (json.dumps(self.meta, indent=2) + "\n").encode())
+        _atomic_write(self.path / "run.json", (json_text(self.meta) + "\n").encode())
 
     def set_status(self, status: str) -> None:
         self.meta["status"] = status
@@ -533,9 +617,7 @@ class RunFolder:
                 vehicle_time_ms=result.vehicle_time_ms,
             ),
         )
-        _atomic_write(
-            stem.with_suffix(".json"), (json.dumps(result.summary(), indent=2) + "\n").encode()
-        )
+        _atomic_write(stem.with_suffix(".json"), (json_text(result.summary()) + "\n").encode())
         self.save_state(state, progress)
 
     def save_state(self, state: LearningState, progress: CampaignProgress) -> None:
@@ -751,7 +833,7 @@ def resolved_mission(path, mission: Mission) -> Mission:
 
 def write_json(path, doc) -> None:
     """Write a JSON document atomically (the run folder's rule for every file)."""
-    _atomic_write(Path(path), (json.dumps(doc, indent=2) + "\n").encode())
+    _atomic_write(Path(path), (json_text(doc) + "\n").encode())
 
 
 # --- export -------------------------------------------------------------------------------

@@ -8,12 +8,20 @@ the same at trial 39 as at trial 1 but for the 17 bytes per trial the state must
 
 from __future__ import annotations
 
+import gc
+import json
 import os
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from gcs_ilc import runs
 from gcs_ilc.cli import main
+from tests.sitl.mockproc import start_mock
 
 ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "data" / "short.yaml"
@@ -59,3 +67,89 @@ def test_run_folder_writes_per_trial_do_not_grow_with_the_trial_index(tmp_path, 
     # is full (the first trials), up to the digits of its JSON meta (4 bytes a character)
     fixed = [b - STATE_BYTES_PER_TRIAL * k for k, b in enumerate(state)][4:]
     assert max(fixed) - min(fixed) <= 4 * 32, fixed
+
+
+# --- what a trial leaves for the garbage collector ----------------------------------------
+# A long campaign must not pile up cyclic garbage per trial: the collector's oldest generation
+# is collected seldom, and what waits for it grew the soak's heap (BENCHMARKS.md, Soak: the
+# indented JSON of each trial's summary). Counted, not
+# timed: with the collector off, the unreachable objects a campaign of many trials leaves
+# equal those of a campaign of few, once the imports' own garbage is gone (a first campaign).
+
+json_docs = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(),
+    lambda inner: (
+        st.lists(inner)
+        | st.tuples(inner, inner)
+        | st.dictionaries(
+            st.text() | st.integers() | st.floats() | st.booleans() | st.none(), inner
+        )
+    ),
+    max_leaves=30,
+)
+
+
+@settings(max_examples=100, deadline=None)
+@given(json_docs)
+def test_run_folder_json_is_json_dumps_indent_2_byte_for_byte(doc):
+    assert runs.json_text(doc) == json.dumps(doc, indent=2)
+
+
+def test_run_folder_json_refuses_what_json_dumps_refuses():
+    for doc in (object(), {(1, 2): 3}, [np.int64(1)]):
+        with pytest.raises(TypeError):
+            json.dumps(doc, indent=2)
+        with pytest.raises(TypeError):
+            runs.json_text(doc)
+
+
+def _garbage(args: list[str]) -> int:
+    """The unreachable objects ``gcs-ilc ARGS`` leaves with the collector off."""
+    gc.collect()
+    gc.disable()
+    try:
+        assert main(args) == 0
+    finally:
+        found = gc.collect()
+        gc.enable()
+    return found
+
+
+def _left_per_campaign(tmp_path, command) -> list[int]:
+    """Garbage of campaigns of 1 (the imports' own), 2 and 4 trials: ``command(out, trials)``."""
+    return [_garbage(command(tmp_path / f"run{n}", n)) for n in (1, 2, 4)]
+
+
+def test_a_simulated_campaign_leaves_no_garbage_per_trial(tmp_path):
+    def simulate(out, trials):
+        return ["simulate", str(SHORT), "--trials", str(trials), "--out", str(out), "--quiet"]
+
+    _, few, many = _left_per_campaign(tmp_path, simulate)
+    assert many == few, f"{(many - few) / 2:.1f} unreachable objects left per trial"
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize(
+    "backend, transport",
+    [("pymavlink", "upload")],
+)
+def test_a_lockstep_flight_leaves_no_garbage_per_trial(tmp_path, backend, transport):
+    if backend == "mavsdk":
+        pytest.importorskip("mavsdk")
+    mocks = []
+
+    def fly(out, trials):
+        mock = start_mock("--lockstep", "--mission", str(SHORT), trace=False)
+        mocks.append(mock)
+        url = mock.url_for_mavsdk if backend == "mavsdk" else mock.url_for_pymavlink
+        return ["fly", str(SHORT), "--connect", url, "--backend", backend, "--out", str(out)] + [
+            "--quiet", "--trials", str(trials), "--set", "vehicle.lockstep=true",
+            "--set", f"vehicle.transport={transport}", "--set", "ilc.compensator=none",
+        ]  # fmt: skip
+
+    try:
+        _, few, many = _left_per_campaign(tmp_path, fly)
+    finally:
+        for mock in mocks:
+            mock.stop()
+    assert many == few, f"{(many - few) / 2:.1f} unreachable objects left per trial"
