@@ -1,6 +1,7 @@
 """Which MAVSDK call keeps memory: each of the mavsdk backend's per-trial calls in a loop.
 
     nice -n 10 python benchmarks/mavsdk_memory.py [--uploads 100] [--calls 3000] [--idle-s 60]
+    nice -n 10 python benchmarks/mavsdk_memory.py --raw-datagrams 200000
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
@@ -12,6 +13,12 @@ telemetry at its own rates). Per phase: how much the Python heap (tracemalloc, s
 the connect), glibc malloc's bytes in use (``mallinfo2().uordblks``: every native library's
 allocations, libcmavsdk's included, and numpy's) and VmRSS grew, per call. Python's heap flat
 while malloc's bytes in use grow is memory kept inside the native library by that call.
+
+``--raw-datagrams N`` (no mock): N datagrams of 12-600 bytes handed to a ``raw://`` Mavsdk,
+through mavsdk's ``pass_received_raw_bytes`` (a ctypes array type per call, garbage once the
+collector runs) and through the link's ``_raw_feeder`` (one buffer), alternated: CPU seconds,
+the objects the collector freed as unreachable during the pass (and at its end), malloc's
+bytes in use and free, and VmRSS.
 """
 
 from __future__ import annotations
@@ -93,12 +100,57 @@ def phase(name: str, calls: int, fn) -> dict:
     return row
 
 
+def raw_feed(datagrams: int) -> int:
+    """``--raw-datagrams``: mavsdk's raw-bytes call against the link's feeder."""
+    import gc
+    import random
+
+    from mavsdk import ComponentType, Configuration, Mavsdk
+
+    from gcs_ilc.link.mavsdk_link import _raw_feeder
+
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    m.add_any_connection("raw://")
+    rnd = random.Random(1)
+    data = [bytes(rnd.randrange(12, 600)) for _ in range(5000)]
+    feeds = {"mavsdk pass_received_raw_bytes": m.pass_received_raw_bytes, "_raw_feeder": None}
+    feeds["_raw_feeder"] = _raw_feeder(m)
+    try:
+        for name in [*feeds, *feeds]:
+            feed = feeds[name]
+            for d in data[:500]:
+                feed(d)
+            gc.collect()
+            before, t = memory(), time.process_time()
+            collected = sum(g["collected"] for g in gc.get_stats())
+            for k in range(datagrams):
+                feed(data[k % len(data)])
+            cpu = time.process_time() - t
+            found = gc.collect() + sum(g["collected"] for g in gc.get_stats()) - collected
+            time.sleep(2.0)  # MAVSDK parses on its own thread: let it catch up
+            after = memory()
+            free = _libc.mallinfo2().fordblks
+            print(
+                f"{name}: {datagrams} datagrams, {cpu:.2f} CPU s ({1e6 * cpu / datagrams:.1f} us "
+                f"each), {found} unreachable objects; malloc in use "
+                f"{(after['malloc_b'] - before['malloc_b']) / 1024:+.0f} kB, free {free / 1024:.0f}"
+                f" kB; RSS {before['rss_kb'] / 1024:.1f} -> {after['rss_kb'] / 1024:.1f} MiB",
+                flush=True,
+            )
+    finally:
+        m.destroy()
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--uploads", type=int, default=100)
     ap.add_argument("--calls", type=int, default=3000)
     ap.add_argument("--idle-s", type=float, default=60.0)
+    ap.add_argument("--raw-datagrams", type=int, help="only the raw-bytes comparison, N each")
     args = ap.parse_args()
+    if args.raw_datagrams:
+        return raw_feed(args.raw_datagrams)
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
     mock, port = start_mock(["--mission", MISSION])

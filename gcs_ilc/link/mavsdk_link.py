@@ -41,6 +41,7 @@ Choices and limits, stated once:
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import math
@@ -117,6 +118,28 @@ class _Msg:
 def _route_mavsdk_log(level, message, file, line):
     log.debug("mavsdk %s: %s", getattr(level, "name", level), message)
     return True  # suppress MAVSDK's own printing
+
+
+def _raw_feeder(m):
+    """``m.pass_received_raw_bytes`` without its per-datagram ctypes type: mavsdk 4.1's
+    wrapper builds ``ctypes.c_uint8 * len(data)`` for every datagram, and ctypes keeps array
+    types only weakly, so each length's type (a class: about 15 objects, 2-3 kB of malloc) is
+    made again after every collection and left as cyclic garbage; a soak's heap grew on that
+    churn (BENCHMARKS.md, Soak). Here one 64 KiB buffer, filled in place, goes to the same C
+    call. Without the attributes this relies on (another mavsdk), the wrapper's own call."""
+    fn = getattr(getattr(m, "_lib", None), "mavsdk_pass_received_raw_bytes", None)
+    if fn is None or not hasattr(m, "_handle"):
+        return m.pass_received_raw_bytes
+    buf = (ctypes.c_uint8 * 65536)()  # a UDP datagram's largest payload
+
+    def feed(data: bytes) -> None:
+        handle = m._handle  # None once destroyed, as the wrapper reads it
+        if handle:
+            n = len(data)
+            ctypes.memmove(buf, data, n)
+            fn(handle, buf, n)
+
+    return feed
 
 
 class _RawUdp:
@@ -316,7 +339,7 @@ class MavsdkLink(PymavlinkLink):
                 self._raw = _RawUdp(self.url, self._tap(False), self._tap(True))
                 result = m.add_any_connection("raw://")
                 m.subscribe_raw_bytes_to_be_sent(self._raw.send)
-                self._raw.start(m.pass_received_raw_bytes)
+                self._raw.start(_raw_feeder(m))
             else:
                 result = m.add_any_connection(self.url)
         if result != ConnectionResult.SUCCESS:

@@ -72,7 +72,7 @@ def test_run_folder_writes_per_trial_do_not_grow_with_the_trial_index(tmp_path, 
 # --- what a trial leaves for the garbage collector ----------------------------------------
 # A long campaign must not pile up cyclic garbage per trial: the collector's oldest generation
 # is collected seldom, and what waits for it grew the soak's heap (BENCHMARKS.md, Soak: the
-# indented JSON of each trial's summary). Counted, not
+# indented JSON of each trial's summary, and MAVSDK's per-datagram ctypes types). Counted, not
 # timed: with the collector off, the unreachable objects a campaign of many trials leaves
 # equal those of a campaign of few, once the imports' own garbage is gone (a first campaign).
 
@@ -131,7 +131,7 @@ def test_a_simulated_campaign_leaves_no_garbage_per_trial(tmp_path):
 @pytest.mark.sitl
 @pytest.mark.parametrize(
     "backend, transport",
-    [("pymavlink", "upload")],
+    [("pymavlink", "upload"), ("mavsdk", "stream")],
 )
 def test_a_lockstep_flight_leaves_no_garbage_per_trial(tmp_path, backend, transport):
     if backend == "mavsdk":
@@ -153,3 +153,34 @@ def test_a_lockstep_flight_leaves_no_garbage_per_trial(tmp_path, backend, transp
         for mock in mocks:
             mock.stop()
     assert many == few, f"{(many - few) / 2:.1f} unreachable objects left per trial"
+
+
+def test_mavsdk_raw_bytes_are_fed_without_a_ctypes_type_per_datagram():
+    """mavsdk's ``pass_received_raw_bytes`` makes an array type per datagram length (garbage
+    once the collector runs); the link's feeder hands the same bytes over from one buffer."""
+    pytest.importorskip("mavsdk")
+    from mavsdk import ComponentType, Configuration, Mavsdk
+
+    from gcs_ilc.link.mavsdk_link import _raw_feeder
+
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        m.add_any_connection("raw://")
+        datagrams = [bytes([0xFD]) + bytes(n) for n in range(20, 120)]  # 100 lengths
+        feed = _raw_feeder(m)
+        assert feed != m.pass_received_raw_bytes  # this mavsdk has what the feeder needs
+        for name, fn in (("feeder", feed), ("mavsdk", m.pass_received_raw_bytes)):
+            gc.collect()
+            gc.disable()
+            try:
+                for d in datagrams:
+                    fn(d)
+            finally:
+                left = gc.collect()
+                gc.enable()
+            if name == "feeder":
+                assert left == 0
+            else:  # the wrapper's: what the feeder avoids (shows the count sees it)
+                assert left >= len(datagrams)
+    finally:
+        m.destroy()
