@@ -498,6 +498,45 @@ def analyse(res: dict) -> dict:
     )
 
 
+TRACE_COLUMNS = (
+    "traced",
+    "blocks",
+    "gc_objects",
+    "malloc_in_use",
+    "malloc_free",
+    "rss_anon_kb",
+    "rss_kb",
+)
+
+
+def trace_summary(path) -> dict:
+    """``--tracemalloc FILE``'s samples: first and last value and the Theil-Sen slope per 100
+    trials of each column, from trial ``TRACE_FIRST_TRIALS + 2`` on (the first snapshot
+    taken), and the lines the child wrote at its end (growing types or sites, garbage)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    points = [r for r in rows if "trials" in r and r["trials"] >= TRACE_FIRST_TRIALS + 2]
+    out: dict = {"samples": len(points), "end": [r for r in rows if "trials" not in r]}
+    if points:
+        out["trials"] = [points[0]["trials"], points[-1]["trials"]]
+    for k in TRACE_COLUMNS:
+        got = [(r["trials"], r[k]) for r in points if r.get(k) is not None]
+        if len(got) >= 3:
+            x, y = zip(*got, strict=True)
+            out[k] = dict(first=y[0], last=y[-1], per_100=round(100 * theil_sen(x, y), 1))
+    return out
+
+
+def trace_text(t: dict) -> str:
+    unit = {"traced": "B", "malloc_in_use": "B", "malloc_free": "B"}
+    parts = [
+        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
+        for k in TRACE_COLUMNS
+        if k in t
+    ]
+    head = f"--tracemalloc, trials {t.get('trials')}, {t['samples']} samples: "
+    return head + "; ".join(parts) + "".join(f"\n  {json.dumps(e)}" for e in t["end"])
+
+
 def table(res: dict, a: dict) -> str:
     out = [
         "| trials | wall / trial | gcs-ilc CPU / trial | mock CPU / trial | gcs-ilc RSS | "
@@ -595,12 +634,16 @@ def main(argv=None) -> int:
             print(f"wrote {RESULTS / name}")
         return 0 if res["identical"] else 1
     res = soak(opts)
+    if opts.tracemalloc and Path(opts.tracemalloc).exists():
+        res["tracemalloc"] = trace_summary(opts.tracemalloc)
     a = analyse(res)
     print(
         f"{res['command']}\nstarted {res['started_utc']}, {res['machine']}, nice "
         f"{res['niceness']}, load {res['load_before']} before, {res['load_after']} after\n"
     )
     print(table(res, a))
+    if "tracemalloc" in res:
+        print("\n" + trace_text(res["tracemalloc"]))
     if res["exit_code"] != 0:
         print(f"\ngcs-ilc exit {res['exit_code']}: {res['stderr_tail']}")
     if not opts.no_write:
