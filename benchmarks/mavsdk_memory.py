@@ -2,6 +2,7 @@
 
     nice -n 10 python benchmarks/mavsdk_memory.py [--uploads 100] [--calls 3000] [--idle-s 60]
     nice -n 10 python benchmarks/mavsdk_memory.py --raw-datagrams 200000
+    nice -n 10 python benchmarks/mavsdk_memory.py --retained 60 [--backend B] [--no-collect]
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
@@ -19,6 +20,12 @@ through mavsdk's ``pass_received_raw_bytes`` (a ctypes array type per call, garb
 collector runs) and through the link's ``_raw_feeder`` (one buffer), alternated: CPU seconds,
 the objects the collector freed as unreachable during the pass (and at its end), malloc's
 bytes in use and free, and VmRSS.
+
+``--retained N``: one in-process lockstep ``gcs-ilc fly`` of N trials (MAVSDK stream by default)
+against a ``sitl-mock --lockstep``, under tracemalloc (6 frames) from trial 2, with snapshots
+after trials 8 and N-1 (a full ``gc.collect()`` before each unless ``--no-collect``): the
+Python heap's change between them and the 12 allocation sites that grew most, with their
+callers. A site that grows only without the collection holds memory through cyclic garbage.
 """
 
 from __future__ import annotations
@@ -142,15 +149,74 @@ def raw_feed(datagrams: int) -> int:
     return 0
 
 
+def retained(trials: int, backend: str, collect: bool) -> int:
+    """``--retained``: what a flight keeps per trial (see the module docstring)."""
+    import gc
+    import tempfile
+
+    from gcs_ilc import runs
+    from gcs_ilc.cli import main as gcs_ilc
+
+    snaps = {}
+    commit = runs.RunFolder.commit_trial
+
+    def watched(self, result, state, progress):
+        commit(self, result, state, progress)
+        if result.trial == 2:
+            tracemalloc.start(6)
+        if result.trial in (8, trials - 1):
+            if collect:
+                gc.collect()
+            snaps[result.trial] = tracemalloc.take_snapshot()
+
+    runs.RunFolder.commit_trial = watched
+    rate = "1000" if backend == "mavsdk" else "3000"
+    mock, port = start_mock(["--lockstep", "--mission", MISSION, "--playback-rate-hz", rate])
+    url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
+    sets = ["vehicle.lockstep=true", "ilc.compensator=none"]
+    sets += ["vehicle.transport=stream"] * (backend == "mavsdk")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            args = ["fly", str(MISSION), "--connect", url, "--backend", backend, "--quiet"]
+            args += ["--trials", str(trials), "--out", f"{tmp}/run"]
+            rc = gcs_ilc(args + [x for s in sets for x in ("--set", s)])
+    finally:
+        runs.RunFolder.commit_trial = commit
+        mock.terminate()
+        mock.wait(10)
+    if rc != 0 or len(snaps) < 2:
+        print(f"gcs-ilc fly exit {rc}")
+        return 1
+    a, b = snaps[8], snaps[trials - 1]
+    keep = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    a, b = a.filter_traces(keep), b.filter_traces(keep)
+    total = sum(st.size for st in b.statistics("filename"))
+    total -= sum(st.size for st in a.statistics("filename"))
+    print(
+        f"{backend}, load average {os.getloadavg()[0]:.1f}, collection before each snapshot: "
+        f"{collect}; Python heap from trial 8 to {trials - 1}: {total / 1024:+.1f} kB"
+    )
+    for st in b.compare_to(a, "traceback")[:12]:
+        print(f"{st.size_diff:+d} B in {st.count_diff:+d} blocks")
+        for row in st.traceback.format()[-8:]:
+            print("   ", row)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--uploads", type=int, default=100)
     ap.add_argument("--calls", type=int, default=3000)
     ap.add_argument("--idle-s", type=float, default=60.0)
     ap.add_argument("--raw-datagrams", type=int, help="only the raw-bytes comparison, N each")
+    ap.add_argument("--retained", type=int, metavar="N", help="only an N-trial flight's growth")
+    ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), default="mavsdk")
+    ap.add_argument("--no-collect", action="store_true", help="with --retained")
     args = ap.parse_args()
     if args.raw_datagrams:
         return raw_feed(args.raw_datagrams)
+    if args.retained:
+        return retained(args.retained, args.backend, not args.no_collect)
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
     mock, port = start_mock(["--mission", MISSION])
