@@ -3,6 +3,7 @@
     nice -n 10 python benchmarks/mavsdk_memory.py [--uploads 100] [--calls 3000] [--idle-s 60]
     nice -n 10 python benchmarks/mavsdk_memory.py --raw-datagrams 200000
     nice -n 10 python benchmarks/mavsdk_memory.py --retained 60 [--backend B] [--no-collect]
+    python benchmarks/mavsdk_memory.py --freelist
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
@@ -25,7 +26,13 @@ bytes in use and free, and VmRSS.
 against a ``sitl-mock --lockstep``, under tracemalloc (6 frames) from trial 2, with snapshots
 after trials 8 and N-1 (a full ``gc.collect()`` before each unless ``--no-collect``): the
 Python heap's change between them and the 12 allocation sites that grew most, with their
-callers. A site that grows only without the collection holds memory through cyclic garbage.
+callers. A site that grows only without the collection holds memory through cyclic garbage or a
+free list (which a full collection empties).
+
+``--freelist``: the blocks tracemalloc still counts at ``json/encoder.py`` after compact
+``json.dumps`` of dicts of 100, 1000 and 5000 keys (the C encoder's (key, value) tuples, freed
+into CPython's tuple free list, which keeps up to 2000 of each size), and after a
+``gc.collect()``.
 """
 
 from __future__ import annotations
@@ -203,6 +210,25 @@ def retained(trials: int, backend: str, collect: bool) -> int:
     return 0
 
 
+def freelist() -> int:
+    """``--freelist`` (see the module docstring)."""
+    import gc
+    import json
+
+    tracemalloc.start(1)
+
+    def at_encoder() -> int:
+        stats = tracemalloc.take_snapshot().statistics("lineno")
+        return sum(st.count for st in stats if "json/encoder.py" in str(st.traceback[0]))
+
+    for n in (100, 1000, 5000):
+        json.dumps({f"k{j}": j for j in range(n)})
+        kept = at_encoder()
+        gc.collect()
+        print(f"{n} keys: {kept} blocks kept at json/encoder.py, {at_encoder()} after gc.collect()")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--uploads", type=int, default=100)
@@ -212,7 +238,10 @@ def main() -> int:
     ap.add_argument("--retained", type=int, metavar="N", help="only an N-trial flight's growth")
     ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), default="mavsdk")
     ap.add_argument("--no-collect", action="store_true", help="with --retained")
+    ap.add_argument("--freelist", action="store_true", help="only the tuple free list's blocks")
     args = ap.parse_args()
+    if args.freelist:
+        return freelist()
     if args.raw_datagrams:
         return raw_feed(args.raw_datagrams)
     if args.retained:
