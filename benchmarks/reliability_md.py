@@ -186,7 +186,11 @@ def _soak(doc) -> list[str]:
         "(-548 kB) while its free heap grew +1.8 MB and RSS +1.5 MB (all anonymous memory), "
         "from native calls that run per trial only on that backend (MissionRaw upload and "
         "download, MavlinkDirect.send_message: `benchmarks/mavsdk_memory.py`); the pymavlink "
-        "backend, measured the same way, +296 kB from trial 20 to 150 (BENCHMARKS.md).",
+        "backend, measured the same way, +296 kB from trial 20 to 150 (BENCHMARKS.md). "
+        "Since 2026-12-17 a trial leaves no cyclic garbage on either backend (the run files' "
+        "indented JSON and MAVSDK's per-datagram ctypes type each left some: "
+        "`tests/reliability/test_soak_short.py` counts it); RSS still grows, natively "
+        '(BENCHMARKS.md, "Soak", the 22:26 UTC 1000-trial run: +154 kB per 100 trials).',
         "",
     ]
 
