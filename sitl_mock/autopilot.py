@@ -348,6 +348,17 @@ class Autopilot:
     def _run_script(self) -> None:
         """Run the onboard script due now (see ``_script_due_us``)."""
 
+    def _send_due_heartbeat(self) -> None:
+        """The heartbeat a mode change or disarm asked for, now rather than at the next
+        :meth:`tick`. Lockstep: the ground closes a step by a PING answered after the step's
+        reports; the heartbeat of a switch made in the step is one of them. Sent at ``tick``,
+        it went before the PING's answer when the PING came in a later read than the step's
+        TIMESYNC and after it when both came in one, so a takeoff's wait for Hold took one
+        step more or less depending on the ground's timing (5100 against 5000 ms)."""
+        if self._heartbeat_due:
+            self._heartbeat_due = False
+            self._send_heartbeat()
+
     def tick(self, now: float) -> None:
         """Wall-clock duties: heartbeat, mission-protocol retries."""
         if now >= self._next_heartbeat or self._heartbeat_due:
@@ -1072,6 +1083,8 @@ class Autopilot:
 
     def _on_ping(self, msg, now: float) -> None:
         if msg.target_system == 0:
+            if self.cfg.lockstep:
+                self._send_due_heartbeat()
             self.send(
                 self.mav.ping_encode(
                     msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()

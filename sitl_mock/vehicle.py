@@ -804,6 +804,11 @@ class Vehicle:
 
     def _on_ping(self, msg, now):
         if msg.target_system == 0:
+            if self.cfg.lockstep and self._heartbeat_due:
+                # the step's mode-change heartbeat before the PING that closes the step
+                # (Autopilot._send_due_heartbeat), not at the next tick
+                self._heartbeat_due = False
+                self._send_heartbeat()
             self.send(
                 self.mav.ping_encode(
                     msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()

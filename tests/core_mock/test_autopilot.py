@@ -294,3 +294,28 @@ def test_ardupilot_answers_ping_only_in_lockstep_px4_always(lockstep):
             assert [(p.time_usec, p.seq, p.target_system) for p in pings] == [(1234, 7, 255)]
         else:
             assert pings == [], name
+
+
+@pytest.mark.parametrize("name", ["px4", "ardupilot"])
+def test_lockstep_ping_is_answered_after_the_heartbeat_of_a_mode_switch(name):
+    """The ground closes a lockstep step by a PING answered after the step's reports. A mode
+    switch's heartbeat is one of them: it comes before the PING's answer even when the PING
+    arrives with the switch in one read, before the loop's next tick (sent at the tick, it came
+    after the answer then and before it otherwise: a takeoff's wait for Hold ended one step
+    later depending on the ground's timing)."""
+    h = Harness(name)
+    guided = (1, 6, 0) if name == "px4" else (1, AP_MODES["GUIDED"])
+    if name == "px4":
+        for _ in range(3):
+            h.setpoint(z=-5.0)
+    h.ap.tick(0.0)  # the first periodic heartbeat: the next is a second of wall time away
+    h.out.clear()
+    h.send(GCS.command_long_encode(1, 1, 176, 0, *guided, *[0.0] * (7 - len(guided))))
+    h.send(GCS.ping_encode(1234, 7, 0, 0))  # no tick in between: one read of both
+    kinds = [m.get_type() for m in h.out if m.get_type() in ("HEARTBEAT", "PING")]
+    assert kinds == ["HEARTBEAT", "PING"], kinds
+    beat = next(m for m in h.out if m.get_type() == "HEARTBEAT")
+    assert beat.custom_mode == h.ap.mode
+    h.out.clear()
+    h.ap.tick(0.5)  # sent once: the tick has no second heartbeat for the same switch
+    assert [m for m in h.out if m.get_type() == "HEARTBEAT"] == []
