@@ -109,6 +109,9 @@ class RealStream:
     LOCKSTEP_STEP_WALL_S = 0.001
     #: None: the window from the measured round trip; a number: that window (tests, benchmarks)
     lockstep_window: int | None = None
+    #: lockstep rests: (steps whose report at their start came, steps made), over the link's
+    #: rests (:meth:`_rest_step_heading`)
+    _rest_grid_hits: tuple[int, int] = (0, 0)
 
     # ------------------------------------------------------------------ one setpoint
     def _send_hover_setpoint(self, heading_deg: float, for_step_ms: int = 0) -> None:
@@ -509,7 +512,10 @@ class RealStream:
                             primed = 0
                     settled = 0
                     continue
-                h = reports.latest_heading() if windowed is None else windowed
+                if self.lockstep:
+                    h = self._rest_step_heading(q, reports, windowed)
+                else:
+                    h = reports.latest_heading()
                 if h is None:
                     continue
                 if last_h is not None and abs(wire.wrap_deg(h - last_h)) < tolerance_deg:
@@ -558,6 +564,38 @@ class RealStream:
         if win["sent"] <= win["k"] and not steady:
             win = None  # nothing in flight: one setpoint at a time from here
         return win, h, True
+
+    def _rest_step_heading(self, q, reports: _Reports, windowed: float | None) -> float | None:
+        """Lockstep: the heading the rest judges the step just made by: its ATTITUDE stamped at
+        the step's start, the report a rest of one setpoint at a time reads on a clean link,
+        asked for again when it was lost (REQUEST_MESSAGE, p2 = its time_boot_ms: sitl-mock's
+        extension on its test clock, which does not step it). Judged by whichever of its
+        reports came instead (the step's later one, a clock probe's answer, the next step's),
+        the rest's settling followed what the link lost, and sitl-mock's loss pattern moves
+        with wall time (it draws per packet, its heartbeats come by wall time): through 20 %
+        loss the rest ended at a load-dependent step. A vehicle whose reports are not on the
+        step grid (most steps without a report at their start) is judged as before:
+        ``windowed`` (the window's earliest report of the step) or the latest report."""
+        start_ms = self._vehicle_next_ms - self.step_ms
+        t = int(round(start_ms))
+        fallback = reports.latest_heading() if windowed is None else windowed
+        hits, steps = self._rest_grid_hits
+        h = reports.attitude.get(t) if abs(start_ms - t) < 1e-6 else None
+        self._rest_grid_hits = (hits + (h is not None), steps + 1)
+        if h is not None:
+            return h
+        if 2 * hits <= steps:  # not (yet) seen on the grid: nothing to ask for
+            return fallback
+
+        def wanted():
+            return [] if t in reports.attitude else [(MSG_ATTITUDE, t)]
+
+        asked: dict = {}
+        self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), asked)
+        if not hasattr(self, "_step_counts"):
+            self._step_counts = Counter()
+        self._step_counts["rest_reports_requested_again"] += 1
+        return reports.attitude.get(t, fallback)
 
     def _earliest_heading(self, reports: _Reports, start_ms: float) -> float | None:
         """The heading of the earliest report stamped at or after ``start_ms`` (a step's start),

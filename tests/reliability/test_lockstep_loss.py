@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from gcs_ilc.cli import main
+from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.runs import RunFolder
+from tests.reliability.udp_proxy import UdpProxy, rested_link_through
 from tests.sitl.mockproc import start_mock
 
 pytestmark = pytest.mark.sitl
@@ -47,3 +49,67 @@ def test_lossy_lockstep_stream_learns_what_the_loss_free_one_does(tmp_path, auto
     asked = sum(t.extra["link"].get("reports_requested_again", 0) for t in flown)
     assert asked > 0, "20 % loss lost no report at a sample instant"
     assert not any("steps for" in (t.reason or "") for t in flown)  # no doubled setpoint
+
+
+# ---------------------------------------------------------------------- the rest through loss
+class StepStartDropProxy(UdpProxy):
+    """Once ``dropping``, drops the ATTITUDE stamped at the start of every ``every``-th step
+    (the report a rest of one setpoint at a time judges the step by on a clean link), once (a
+    copy asked for again passes), and keeps the step's other report. Which of a step's reports
+    a lossy link loses is what load changes: sitl-mock draws its loss per packet, and its
+    heartbeats (packets too) come by wall time."""
+
+    def __init__(self, mock_port: int, every: int = 3, step_ms: int = 100):
+        super().__init__(mock_port)
+        self.every, self.step_ms = every, step_ms
+        self.dropping = False
+        self.dropped: set[int] = set()
+        self.start()
+
+    def _drop(self, m) -> bool:
+        if not self.dropping or m.get_type() != "ATTITUDE":
+            return False
+        t = int(m.time_boot_ms)
+        if t in self.dropped or t % self.step_ms or (t // self.step_ms) % self.every:
+            return False
+        self.dropped.add(t)
+        return True
+
+    def on_down(self, data):
+        msgs = self.messages(data, "down")
+        kept = [m for m in msgs if not self._drop(m)]
+        if len(kept) == len(msgs):
+            return data
+        return b"".join(bytes(m.get_msgbuf()) for m in kept) or None
+
+
+REST_COMMANDS = 20.0 + 2.0 * np.sin(np.linspace(0.0, np.pi, 15))
+
+
+def _rest_through(autopilot: str, dropping: bool):
+    """Take off and rest at 0 deg, then rest at 20 deg (30 samples within 0.05 deg: the heading
+    still settles when it ends) with step-start reports dropped or not, and fly a short trial."""
+    with rested_link_through(StepStartDropProxy, autopilot, 0.1) as (link, proxy):
+        proxy.dropping = dropping
+        start_ms = link._vehicle_next_ms
+        rested = link.rest_at(20.0, 0.05, 30, 120.0)
+        rest_steps = (link._vehicle_next_ms - start_ms) / link.step_ms
+        proxy.dropping = False
+        rec = link.fly_trial(REST_COMMANDS, 0.1)
+        return rested, rest_steps, len(proxy.dropped), rec
+
+
+@pytest.mark.parametrize(("autopilot", "window"), [("px4", 1), ("ardupilot", 8)])
+def test_a_rest_ends_at_the_same_step_whichever_reports_are_lost(monkeypatch, autopilot, window):
+    """A rest judges each step by the report at the step's start, asked for again when it was
+    lost, never by whichever report of the step came: the rest through the drops ends at the
+    step of the one without them, on the same heading, and the trial after it is the same."""
+    monkeypatch.setattr(RealStream, "lockstep_window", 1)
+    ref = _rest_through(autopilot, False)
+    monkeypatch.setattr(RealStream, "lockstep_window", window)
+    lossy = _rest_through(autopilot, True)
+    assert lossy[2] > 3  # step-start reports were dropped during the rest
+    assert lossy[1] == ref[1]  # the same steps
+    assert lossy[0] == ref[0]  # the same heading judged last
+    assert ref[3].valid and lossy[3].valid, (ref[3].reason, lossy[3].reason)
+    assert lossy[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
