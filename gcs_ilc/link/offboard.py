@@ -194,44 +194,51 @@ class OffboardStream:
             win["sent"] = j + 1
         want = round(t0 + k * ts)
         tol = min(1.5, ts / 4)
-        give_up = time.monotonic() + give_up_s
+
+        def done() -> bool:
+            return win["latest"] >= want - tol or want in steps.heading or want in steps.target
+
+        def feed(msg) -> None:
+            t = steps.feed(msg)
+            if t is not None and t > win["latest"]:
+                win["latest"] = t
+
+        def send_again() -> None:
+            for j in range(k, win["sent"]):
+                self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
+            stats = win["stats"]
+            stats["retransmits"] = stats.get("retransmits", 0) + win["sent"] - k
+
+        def probed() -> None:
+            win["stats"]["probes"] = win["stats"].get("probes", 0) + 1
+
+        def skip_probe() -> bool:
+            seen = steps.times()  # reports read elsewhere (waits for a step's reports)
+            if seen and seen[-1] > win["latest"]:
+                win["latest"] = seen[-1]
+                return True
+            return False
+
         deadline = time.monotonic() + self._step_timeout()
-        first_seq = self._probe_seq + 1
-        recent: deque = deque(maxlen=3)
-        while True:
-            latest = win["latest"]
-            if latest >= want - tol or want in steps.heading or want in steps.target:
-                if latest > t0 + (win["sent"] - 1) * ts + tol:
-                    return latest  # a step no setpoint of ours was for (off this grid)
-                self._last_step_ms = want
-                self._await_step_reports(q, steps, want)
-                return want
-            msg = self._get(q, min(deadline, give_up) - time.monotonic())
-            now = time.monotonic()
-            if msg is not None:
-                t = steps.feed(msg)
-                if t is not None and t > win["latest"]:
-                    win["latest"] = t
-                recent.append(msg)
-                answer = self._probe_answer(recent, msg, first_seq)
-                if answer is not None and answer.time_boot_ms < want - tol:
-                    for j in range(k, win["sent"]):
-                        self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
-                    stats = win["stats"]
-                    stats["retransmits"] = stats.get("retransmits", 0) + win["sent"] - k
-                    first_seq = self._probe_seq + 1
-                    deadline = now + self._step_timeout()
-                continue
-            if now >= give_up:
-                return None
-            if now >= deadline:
-                seen = steps.times()  # reports read elsewhere (waits for a step's reports)
-                if seen and seen[-1] > win["latest"]:
-                    win["latest"] = seen[-1]
-                    continue
-                self._send_probe()
-                win["stats"]["probes"] = win["stats"].get("probes", 0) + 1
-                deadline = now + self._step_timeout()
+        if not self._await_lockstep_step(
+            q,
+            done,
+            feed,
+            want - tol,
+            give_up_s,
+            send_again,
+            self._step_timeout,
+            deadline,
+            probed,
+            skip_probe,
+        ):
+            return None
+        latest = win["latest"]
+        if latest > t0 + (win["sent"] - 1) * ts + tol:
+            return latest  # a step no setpoint of ours was for (off this grid)
+        self._last_step_ms = want
+        self._await_step_reports(q, steps, want)
+        return want
 
     def _await_step_reports(self, q, steps: _Steps, t: int) -> None:
         """The rest of step ``t``'s reports: its ATTITUDE and POSITION_TARGET_LOCAL_NED (and

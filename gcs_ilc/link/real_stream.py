@@ -256,22 +256,58 @@ class RealStream:
         when given) the clock is probed (:meth:`_send_probe`); an answer to a probe sent from
         now on that shows the clock before ``start_ms`` means the setpoint did not arrive:
         ``send_again()`` sends it (and what follows it) again."""
-        give_up = time.monotonic() + give_up_s
         timeout_s = self._step_timeout if wait_s is None else (lambda: wait_s)
-        deadline = (time.monotonic() if sent_s is None else sent_s) + timeout_s()
+        first_deadline = (time.monotonic() if sent_s is None else sent_s) + timeout_s()
+
+        def probed() -> None:
+            self._step_counts["clock_probes"] += 1
+
+        return self._await_lockstep_step(
+            q,
+            lambda: reports.latest_t >= start_ms,
+            reports.feed,
+            start_ms,
+            give_up_s,
+            send_again,
+            timeout_s,
+            first_deadline,
+            probed,
+        )
+
+    def _await_lockstep_step(
+        self,
+        q,
+        done,
+        feed,
+        before_ms: float,
+        give_up_s: float,
+        send_again,
+        timeout_s,
+        deadline: float,
+        probed,
+        skip_probe=None,
+    ) -> bool:
+        """Lockstep: the wait for a step, for every stream (real autopilots' and the ideal
+        vehicle's, one setpoint or a window): read and ``feed`` messages until ``done()`` (True)
+        or ``give_up_s`` passed (False). When nothing came by ``deadline`` the clock is probed
+        (:meth:`_send_probe`, then ``probed()``; not when ``skip_probe()`` says the step showed
+        up by another way) and the deadline moved a ``timeout_s()`` on; an answer to a probe
+        sent from now on stamped before ``before_ms`` (the step's start) means the setpoint did
+        not arrive: ``send_again()`` sends it (and what follows it) again."""
+        give_up = time.monotonic() + give_up_s
         first_seq = self._probe_seq + 1  # probes sent from now on
         recent: deque = deque(maxlen=3)
         while True:
-            if reports.latest_t >= start_ms:
+            if done():
                 return True
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
             now = time.monotonic()
             if msg is not None:
-                reports.feed(msg)
+                feed(msg)
                 recent.append(msg)
                 answer = self._probe_answer(recent, msg, first_seq)
-                if answer is not None and answer.time_boot_ms < start_ms:
+                if answer is not None and answer.time_boot_ms < before_ms:
                     # the vehicle handled a probe sent after the setpoint and its clock has
                     # not reached the step's start: the setpoint was lost
                     send_again()
@@ -281,8 +317,10 @@ class RealStream:
             if now >= give_up:
                 return False
             if now >= deadline:
+                if skip_probe is not None and skip_probe():
+                    continue
                 self._send_probe()
-                self._step_counts["clock_probes"] += 1
+                probed()
                 deadline = now + timeout_s()
 
     def _lockstep_window(self) -> int:
