@@ -20,11 +20,6 @@ pytestmark = pytest.mark.sitl
 
 SHORT = Path(__file__).resolve().parents[2] / "tests" / "data" / "short.yaml"
 START = ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=3"]
-#: the rest before trial 0: 20 samples, not the mission's 200 (the takeoff leaves the heading at
-#: 0 deg, settled; what is compared is the trial). A rest judges each step by the report at the
-#: step's start, asked for again when lost, so it ends at the loss-free flight's step on the
-#: heading it would have judged there (test_a_rest_ends_at_the_same_step_whichever_...).
-REST = ["--set", "vehicle.rest_samples=20"]
 
 
 def _fly(out: Path, autopilot: str, *mock_args: str) -> list:
@@ -34,9 +29,7 @@ def _fly(out: Path, autopilot: str, *mock_args: str) -> list:
         rc = main(
             ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
             + ["--quiet", "--trials", "1", "--set", "vehicle.lockstep=true"]
-            + ["--set", "vehicle.transport=stream", "--set", "vehicle.trial_retries=6"]
-            + START
-            + REST
+            + ["--set", "vehicle.transport=stream", "--set", "vehicle.trial_retries=6", *START]
         )
     trials = RunFolder.open(out).trials()
     assert rc == 0, [(t.trial, t.reason) for t in trials]
@@ -48,7 +41,7 @@ def test_lossy_lockstep_stream_learns_what_the_loss_free_one_does(tmp_path, auto
     clean = [t for t in _fly(tmp_path / "clean", autopilot) if t.valid]
     flown = _fly(tmp_path / "lossy", autopilot, "--loss", "0.2", "--seed", "3")
     lossy = [t for t in flown if t.valid]
-    assert len(clean) == len(lossy) == 1  # trial 0: the response to r, after a 20-step rest
+    assert len(clean) == len(lossy) == 1  # trial 0: the response to r, after a 200-step rest
     for a, b in zip(clean, lossy, strict=True):
         np.testing.assert_allclose(b.response_deg, a.response_deg, rtol=0, atol=1e-6)
         assert b.error_norm == pytest.approx(a.error_norm, rel=1e-7)
