@@ -109,6 +109,9 @@ class RealStream:
     LOCKSTEP_STEP_WALL_S = 0.001
     #: None: the window from the measured round trip; a number: that window (tests, benchmarks)
     lockstep_window: int | None = None
+    #: lockstep rests: (steps whose report at their start came, steps made), over the link's
+    #: rests (:meth:`_rest_step_heading`)
+    _rest_grid_hits: tuple[int, int] = (0, 0)
 
     # ------------------------------------------------------------------ one setpoint
     def _send_hover_setpoint(self, heading_deg: float, for_step_ms: int = 0) -> None:
@@ -253,22 +256,58 @@ class RealStream:
         when given) the clock is probed (:meth:`_send_probe`); an answer to a probe sent from
         now on that shows the clock before ``start_ms`` means the setpoint did not arrive:
         ``send_again()`` sends it (and what follows it) again."""
-        give_up = time.monotonic() + give_up_s
         timeout_s = self._step_timeout if wait_s is None else (lambda: wait_s)
-        deadline = (time.monotonic() if sent_s is None else sent_s) + timeout_s()
+        first_deadline = (time.monotonic() if sent_s is None else sent_s) + timeout_s()
+
+        def probed() -> None:
+            self._step_counts["clock_probes"] += 1
+
+        return self._await_lockstep_step(
+            q,
+            lambda: reports.latest_t >= start_ms,
+            reports.feed,
+            start_ms,
+            give_up_s,
+            send_again,
+            timeout_s,
+            first_deadline,
+            probed,
+        )
+
+    def _await_lockstep_step(
+        self,
+        q,
+        done,
+        feed,
+        before_ms: float,
+        give_up_s: float,
+        send_again,
+        timeout_s,
+        deadline: float,
+        probed,
+        skip_probe=None,
+    ) -> bool:
+        """Lockstep: the wait for a step, for every stream (real autopilots' and the ideal
+        vehicle's, one setpoint or a window): read and ``feed`` messages until ``done()`` (True)
+        or ``give_up_s`` passed (False). When nothing came by ``deadline`` the clock is probed
+        (:meth:`_send_probe`, then ``probed()``; not when ``skip_probe()`` says the step showed
+        up by another way) and the deadline moved a ``timeout_s()`` on; an answer to a probe
+        sent from now on stamped before ``before_ms`` (the step's start) means the setpoint did
+        not arrive: ``send_again()`` sends it (and what follows it) again."""
+        give_up = time.monotonic() + give_up_s
         first_seq = self._probe_seq + 1  # probes sent from now on
         recent: deque = deque(maxlen=3)
         while True:
-            if reports.latest_t >= start_ms:
+            if done():
                 return True
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
             now = time.monotonic()
             if msg is not None:
-                reports.feed(msg)
+                feed(msg)
                 recent.append(msg)
                 answer = self._probe_answer(recent, msg, first_seq)
-                if answer is not None and answer.time_boot_ms < start_ms:
+                if answer is not None and answer.time_boot_ms < before_ms:
                     # the vehicle handled a probe sent after the setpoint and its clock has
                     # not reached the step's start: the setpoint was lost
                     send_again()
@@ -278,8 +317,10 @@ class RealStream:
             if now >= give_up:
                 return False
             if now >= deadline:
+                if skip_probe is not None and skip_probe():
+                    continue
                 self._send_probe()
-                self._step_counts["clock_probes"] += 1
+                probed()
                 deadline = now + timeout_s()
 
     def _lockstep_window(self) -> int:
@@ -509,7 +550,10 @@ class RealStream:
                             primed = 0
                     settled = 0
                     continue
-                h = reports.latest_heading() if windowed is None else windowed
+                if self.lockstep:
+                    h = self._rest_step_heading(q, reports, windowed)
+                else:
+                    h = reports.latest_heading()
                 if h is None:
                     continue
                 if last_h is not None and abs(wire.wrap_deg(h - last_h)) < tolerance_deg:
@@ -558,6 +602,38 @@ class RealStream:
         if win["sent"] <= win["k"] and not steady:
             win = None  # nothing in flight: one setpoint at a time from here
         return win, h, True
+
+    def _rest_step_heading(self, q, reports: _Reports, windowed: float | None) -> float | None:
+        """Lockstep: the heading the rest judges the step just made by: its ATTITUDE stamped at
+        the step's start, the report a rest of one setpoint at a time reads on a clean link,
+        asked for again when it was lost (REQUEST_MESSAGE, p2 = its time_boot_ms: sitl-mock's
+        extension on its test clock, which does not step it). Judged by whichever of its
+        reports came instead (the step's later one, a clock probe's answer, the next step's),
+        the rest's settling followed what the link lost, and sitl-mock's loss pattern moves
+        with wall time (it draws per packet, its heartbeats come by wall time): through 20 %
+        loss the rest ended at a load-dependent step. A vehicle whose reports are not on the
+        step grid (most steps without a report at their start) is judged as before:
+        ``windowed`` (the window's earliest report of the step) or the latest report."""
+        start_ms = self._vehicle_next_ms - self.step_ms
+        t = int(round(start_ms))
+        fallback = reports.latest_heading() if windowed is None else windowed
+        hits, steps = self._rest_grid_hits
+        h = reports.attitude.get(t) if abs(start_ms - t) < 1e-6 else None
+        self._rest_grid_hits = (hits + (h is not None), steps + 1)
+        if h is not None:
+            return h
+        if 2 * hits <= steps:  # not (yet) seen on the grid: nothing to ask for
+            return fallback
+
+        def wanted():
+            return [] if t in reports.attitude else [(MSG_ATTITUDE, t)]
+
+        asked: dict = {}
+        self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), asked)
+        if not hasattr(self, "_step_counts"):
+            self._step_counts = Counter()
+        self._step_counts["rest_reports_requested_again"] += 1
+        return reports.attitude.get(t, fallback)
 
     def _earliest_heading(self, reports: _Reports, start_ms: float) -> float | None:
         """The heading of the earliest report stamped at or after ``start_ms`` (a step's start),
