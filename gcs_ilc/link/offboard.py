@@ -309,6 +309,8 @@ class OffboardStream:
                     if t is None and self._silent_between(now, time.monotonic()):
                         settled = 0  # an outage: keep stepping until the vehicle is back
                         continue
+                    if t is None and time.monotonic() > deadline:
+                        continue  # the rest's own timeout ran out, not the step's: said above
                     if t is None:
                         raise LinkError(
                             f"rest_at: the vehicle made no step on our setpoints for "
