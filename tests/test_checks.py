@@ -47,10 +47,31 @@ ilc:
 """
 
 
+@pytest.fixture(scope="module")
+def shipped_check():
+    """``gcs-ilc check MISSION`` of a shipped mission, run once per mission and module: its exit
+    status and what it printed, for the tests that only read them (each test asks for the
+    missions it reads, so a worker runs only those)."""
+    import contextlib
+    import io
+
+    done: dict[Path, tuple[int, str]] = {}
+
+    def check(mission: Path) -> tuple[int, str]:
+        if mission not in done:
+            buf = io.StringIO()
+            with contextlib.redirect_stdout(buf):
+                code = main(["check", str(mission)])
+            done[mission] = (code, buf.getvalue())
+        return done[mission]
+
+    return check
+
+
 @pytest.mark.parametrize("mission", MISSIONS, ids=lambda p: p.stem)
-def test_shipped_missions_pass(mission, capsys):
-    assert main(["check", str(mission)]) == 0
-    out = capsys.readouterr().out
+def test_shipped_missions_pass(mission, shipped_check):
+    code, out = shipped_check(mission)
+    assert code == 0
     assert "FAIL" not in out and "result: ok" in out
 
 
@@ -96,11 +117,11 @@ def test_inverting_a_sampling_zero_is_predicted_worse(method, code, tmp_path, ca
     assert ("FAIL: predicted ||e_a||" in out) is (code == 1)
 
 
-def test_noise_robust_picks_the_quietest_edge_rule(capsys):
+def test_noise_robust_picks_the_quietest_edge_rule(shipped_check):
     """Scenario 2 ships noise_robust: the zero edge rule has the smallest noise gain (0.32, the
     LTI value) against hold's 0.83, and check says which rule it chose and why."""
-    assert main(["check", str(SCENARIO2)]) == 0
-    out = capsys.readouterr().out
+    code, out = shipped_check(SCENARIO2)
+    assert code == 0
     assert "noise_robust: Q edge rule zero" in out and "hold 0.83" in out
 
 

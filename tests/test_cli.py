@@ -87,14 +87,22 @@ def test_every_export_column_has_a_unit_and_the_readme_lists_it():
         assert f"`{c}`" in readme, c
 
 
-def test_exports_agree_on_every_trial_field(default_run, tmp_path):
-    """csv, json and mat carry the same schema and the same values; converged is eq. (6)."""
+@pytest.fixture(scope="module")
+def exports(default_run, tmp_path_factory) -> Path:
+    """The default run exported once in each format (csv folder ``c``, ``c.json``, ``c.mat``),
+    for the tests that only read the exports."""
+    out = tmp_path_factory.mktemp("exports")
     for fmt, name in (("csv", "c"), ("json", "c.json"), ("mat", "c.mat")):
-        assert main(["export", str(default_run), "--format", fmt, "-o", str(tmp_path / name)]) == 0
-    with open(tmp_path / "c" / "trials.csv") as f:
+        assert main(["export", str(default_run), "--format", fmt, "-o", str(out / name)]) == 0
+    return out
+
+
+def test_exports_agree_on_every_trial_field(default_run, exports):
+    """csv, json and mat carry the same schema and the same values; converged is eq. (6)."""
+    with open(exports / "c" / "trials.csv") as f:
         rows = list(csv.DictReader(f))
-    doc = json.loads((tmp_path / "c.json").read_text())
-    mat = loadmat(tmp_path / "c.mat")
+    doc = json.loads((exports / "c.json").read_text())
+    mat = loadmat(exports / "c.mat")
     trials = RunFolder.open(default_run).trials()
     for i, t in enumerate(trials):
         row, js = rows[i], doc["trials"][i]
@@ -111,18 +119,14 @@ def test_exports_agree_on_every_trial_field(default_run, tmp_path):
     assert any(t.law_updated and not t.eq6 for t in trials)  # the plateau rule fired alone
 
 
-def test_export_json_and_mat(default_run, tmp_path):
-    assert (
-        main(["export", str(default_run), "--format", "json", "-o", str(tmp_path / "c.json")]) == 0
-    )
-    doc = json.loads((tmp_path / "c.json").read_text())
+def test_export_json_and_mat(exports):
+    doc = json.loads((exports / "c.json").read_text())
     assert doc["mission"]["name"] == "default"
     assert len(doc["trials"]) == 14
     first = doc["trials"][0]
     assert set(TRIAL_COLUMNS) <= set(first)
     assert set(first["samples"]) == {"sample", *EXPORT_SAMPLE_COLUMNS}  # samples.csv less trial
-    assert main(["export", str(default_run), "--format", "mat", "-o", str(tmp_path / "c.mat")]) == 0
-    mat = loadmat(tmp_path / "c.mat")
+    mat = loadmat(exports / "c.mat")
     assert mat["error_norm"].size == 14
     assert mat["response_deg"].shape == (14, 251)
     np.testing.assert_allclose(mat["error_norm"].ravel(), [t["error_norm"] for t in doc["trials"]])
