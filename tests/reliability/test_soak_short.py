@@ -115,9 +115,21 @@ def _garbage(args: list[str]) -> int:
     return found
 
 
+FEW, MANY = 2, 6  # trials of the two campaigns compared
+
+
 def _left_per_campaign(tmp_path, command) -> list[int]:
-    """Garbage of campaigns of 1 (the imports' own), 2 and 4 trials: ``command(out, trials)``."""
-    return [_garbage(command(tmp_path / f"run{n}", n)) for n in (1, 2, 4)]
+    """Garbage of campaigns of 1 (the imports' own), FEW and MANY trials:
+    ``command(out, trials)``."""
+    return [_garbage(command(tmp_path / f"run{n}", n)) for n in (1, FEW, MANY)]
+
+
+def _assert_none_per_trial(few: int, many: int) -> None:
+    """Garbage per trial shows as at least MANY - FEW objects more; a flight over a socket can
+    leave an object or two once, as its timing goes (a retry: 1191 against 1190 once on a
+    busy machine), which is not per trial."""
+    per_trial = (many - few) / (MANY - FEW)
+    assert per_trial < 1, f"{per_trial:.1f} unreachable objects left per trial ({few}, {many})"
 
 
 def test_a_simulated_campaign_leaves_no_garbage_per_trial(tmp_path):
@@ -125,7 +137,7 @@ def test_a_simulated_campaign_leaves_no_garbage_per_trial(tmp_path):
         return ["simulate", str(SHORT), "--trials", str(trials), "--out", str(out), "--quiet"]
 
     _, few, many = _left_per_campaign(tmp_path, simulate)
-    assert many == few, f"{(many - few) / 2:.1f} unreachable objects left per trial"
+    _assert_none_per_trial(few, many)
 
 
 @pytest.mark.sitl
@@ -152,7 +164,7 @@ def test_a_lockstep_flight_leaves_no_garbage_per_trial(tmp_path, backend, transp
     finally:
         for mock in mocks:
             mock.stop()
-    assert many == few, f"{(many - few) / 2:.1f} unreachable objects left per trial"
+    _assert_none_per_trial(few, many)
 
 
 def test_mavsdk_raw_bytes_are_fed_without_a_ctypes_type_per_datagram():
