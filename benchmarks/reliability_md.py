@@ -484,6 +484,12 @@ tests, on two workers as the README's test command runs it: `python -m pytest -q
 pass'`, nothing else running (1-min load average at the end 1.7-2.4): **5 of 5 passed**, in
 97, 87, 88, 98 and 102 s of wall time, **under the 3 minutes asked**.
 
+The subset grew to 47 tests (the rest judged by its step-start report, the mission-transfer
+retry tests, the garbage-per-trial tests). The same command 5 times in a row on a fresh clone
+of d922ffc, beside one `python3 -c 'while 1: pass'`, nothing else running, from 2026-12-17
+23:55 to 12-18 00:07 UTC (1-min load average at the end 2.0-2.2): **5 of 5 passed**, in 139,
+149, 147, 147 and 143 s of wall time, under the 3 minutes.
+
 ### Tests once marked load-sensitive
 
 None is marked now. The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
