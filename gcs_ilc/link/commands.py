@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -48,12 +49,10 @@ class CommandService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
     # ------------------------------------------------------------------ the link's measure
-    @property
+    @functools.cached_property
     def _quality(self) -> LinkQuality:
-        quality = self.__dict__.get("_link_quality")
-        if quality is None:
-            quality = self.__dict__["_link_quality"] = LinkQuality()
-        return quality
+        """This link's measure, made at first use (the service is a mixin: no __init__)."""
+        return LinkQuality()
 
     def _heartbeat_loss(self) -> float:
         """The vehicle's heartbeats missing over the last ones heard (1 Hz): the downlink's loss."""

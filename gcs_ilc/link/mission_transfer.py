@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import deque
@@ -106,12 +107,10 @@ def item_tuple(m, system_id: int, component_id: int) -> tuple:
 class MissionTransferService:
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
 
-    @property
+    @functools.cached_property
     def _exchanges(self) -> MissionExchanges:
-        ex = self.__dict__.get("_mission_exchanges")
-        if ex is None:
-            ex = self.__dict__["_mission_exchanges"] = MissionExchanges()
-        return ex
+        """This link's mission exchanges, made at first use (as ``CommandService._quality``)."""
+        return MissionExchanges()
 
     def _transfer_retry_s(self, unanswered: int = 0) -> float:
         """How long after its last send an unanswered mission message is sent again, from the
