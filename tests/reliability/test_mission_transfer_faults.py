@@ -62,25 +62,13 @@ class BlackoutProxy(UdpProxy):
 
 
 def test_an_outage_mid_upload_starts_the_transfer_again():
-    with start_mock("--lockstep", "--autopilot", "ideal", trace=False, ready_timeout_s=60) as mock:
-        proxy = BlackoutProxy(mock.port, after_items=20, blackout_s=4.0)
-        link = open_link(
-            f"udpout:127.0.0.1:{proxy.port}", transport="upload", lockstep=True, system_id=1
-        )
-        try:
-            link.connect(timeout_s=20)
-            commands = 10 + 20 * np.sin(np.arange(60) * 2 * np.pi / 40)
-            items = link._items(commands)
-            stats = link.upload_mission(items)
-            held = link.download_mission()
-        finally:
-            link.close()
-            proxy.close()
-        vehicle = mock.stop()
+    vehicle, _, proxy, stats, held, sent = _upload_through(
+        lambda port: BlackoutProxy(port, after_items=20, blackout_s=4.0), 60
+    )
     assert proxy.dropped > 0 and proxy.items > 20  # the blackout came mid-transfer
     assert vehicle["mission_upload_timeouts"] == 1  # and the vehicle dropped that transfer
     assert stats["upload_restarts"] >= 1
-    assert [link._as_stored(i) for i in held] == [link._as_stored(i) for i in items]
+    assert held == sent
 
 
 MISSION_DOWN = {
@@ -142,6 +130,10 @@ class LossyMissionProxy(UdpProxy):
 
 
 def _upload_through(make_proxy, n_items: int, step_rtt_s: float | None = None, uploads: int = 1):
+    """Upload ``uploads`` missions of ``n_items`` through ``make_proxy(mock_port)`` to the ideal
+    lockstep mock, each downloaded back: (the mock's stats, the link, the proxy, the last
+    upload's stats, the mission the vehicle held and the one sent, both as the vehicle stores
+    them)."""
     with start_mock("--lockstep", "--autopilot", "ideal", trace=False, ready_timeout_s=60) as mock:
         proxy = make_proxy(mock.port)
         link = open_link(
