@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections import Counter, OrderedDict
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -27,6 +27,7 @@ from .config import MockConfig
 from .dynamics import MeasurementNoise, unwrap_near, wrap_rad
 from .flight import HeadingPath, PositionLoop
 from .held_input import HeldInterval
+from .mavlink_peer import MavlinkPeer, MissionUpload
 
 TICK_US = 2500  # the inner loop: ArduCopter's 400 Hz main loop (PX4: its own, px4.py)
 # Real time: the ticks are not on the sample grid (the vehicle booted at its own time). Lockstep
@@ -145,16 +146,6 @@ def wrap_2pi(x: float) -> float:
 
 
 @dataclass
-class _Upload:
-    peer: tuple[int, int]
-    count: int
-    items: list
-    next_seq: int
-    last_request_wall: float
-    retries: int = 0
-
-
-@dataclass
 class _Interval:
     """Real time: the P(z) interval in progress since the last instant (_plant_instant)."""
 
@@ -177,9 +168,10 @@ _F3 = struct.Struct("<3d")
 _ZERO3 = _F3.pack(0.0, 0.0, 0.0)
 
 
-class Autopilot:
+class Autopilot(MavlinkPeer):
     """What the two personalities share; subclasses hold the tables and the differences."""
 
+    untargeted = ("PING", "TIMESYNC")
     quiet_ticks = True  # lockstep and real time: run quiet ticks at once (_quiet_ticks)
 
     name = "autopilot"
@@ -197,13 +189,7 @@ class Autopilot:
         now: float,
         trace: Callable[[int, int, float, float, float], None] | None = None,
     ):
-        self.cfg = config
-        self.send = send
-        self.trace = trace
-        self.mav = mavlink.MAVLink(
-            None, srcSystem=config.system_id, srcComponent=config.component_id
-        )
-        self.stats: Counter = Counter()
+        super().__init__(config, send, now, trace)
         self.noise = MeasurementNoise(config.noise_std_deg, config.seed, False)
         self.t_us = 0
         self.sample_us = int(round(config.sample_time_s * 1e6))
@@ -239,9 +225,6 @@ class Autopilot:
         self.landing = False
         self._takeover_done = False
         self._text_id = 0
-        self.mission: list[dict] = []
-        self.mission_current = 0
-        self._upload: _Upload | None = None
         self._param_until_us = -1
         self.streams: dict[int, _Stream] = {
             mid: _Stream(us, us) for mid, us in self.default_streams_us().items()
@@ -249,10 +232,7 @@ class Autopilot:
         self._sample = 0  # PX4 estimator sample counter
         self._est = self._snapshot()
         self._attitude_history: OrderedDict[int, object] = OrderedDict()  # lockstep only
-        self._early_setpoints: dict[int, object] = {}  # lockstep: step ms -> setpoint for it
         self._reported_deg = self.path.heading_deg
-        self._next_heartbeat = now
-        self._heartbeat_due = False
         self._handlers = {
             "HEARTBEAT": lambda m, now: None,
             "COMMAND_LONG": self._on_command,
@@ -347,41 +327,6 @@ class Autopilot:
 
     def _run_script(self) -> None:
         """Run the onboard script due now (see ``_script_due_us``)."""
-
-    def _send_due_heartbeat(self) -> None:
-        """The heartbeat a mode change or disarm asked for, now rather than at the next
-        :meth:`tick`. Lockstep: the ground closes a step by a PING answered after the step's
-        reports; the heartbeat of a switch made in the step is one of them. Sent at ``tick``,
-        it went before the PING's answer when the PING came in a later read than the step's
-        TIMESYNC and after it when both came in one, so a takeoff's wait for Hold took one
-        step more or less depending on the ground's timing (5100 against 5000 ms)."""
-        if self._heartbeat_due:
-            self._heartbeat_due = False
-            self._send_heartbeat()
-
-    def tick(self, now: float) -> None:
-        """Wall-clock duties: heartbeat, mission-protocol retries."""
-        if now >= self._next_heartbeat or self._heartbeat_due:
-            self._heartbeat_due = False
-            self._send_heartbeat()
-            if now >= self._next_heartbeat:
-                self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
-        up = self._upload
-        if up is not None and now - up.last_request_wall > self.cfg.mission_timeout_s:
-            if up.retries >= self.cfg.mission_retries:
-                self.stats["mission_upload_timeouts"] += 1
-                self._upload = None
-                self._mission_ack(up.peer, MSG.MAV_MISSION_OPERATION_CANCELLED)
-            else:
-                up.retries += 1
-                self.stats["mission_request_retries"] += 1
-                self._request_item(up, now)
-
-    def next_wall_deadline(self) -> float:
-        t = -math.inf if self._heartbeat_due else self._next_heartbeat
-        if self._upload is not None:
-            t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
-        return t
 
     # ------------------------------------------------------------------ the inner loop
     def _plant_instant(self) -> None:
@@ -708,28 +653,7 @@ class Autopilot:
             self.stats[f"disarms_{reason}"] += 1
             self._heartbeat_due = True
 
-    # ------------------------------------------------------------------ dispatch
-    def handle(self, msg, now: float) -> None:
-        name = msg.get_type()
-        handler = self._handlers.get(name)
-        if handler is None:
-            self.stats["rx_ignored_types"] += 1
-            return
-        if name not in ("PING", "TIMESYNC") and (
-            getattr(msg, "target_system", 0) not in (0, self.cfg.system_id)
-            or getattr(msg, "target_component", 0) not in (0, self.cfg.component_id)
-        ):
-            self.stats["rx_not_for_us"] += 1
-            return
-        handler(msg, now)
-
-    @staticmethod
-    def _peer(msg) -> tuple[int, int]:
-        return msg.get_srcSystem(), msg.get_srcComponent()
-
-    def announce(self) -> None:
-        self._send_heartbeat()
-
+    # ------------------------------------------------------------------ statustext
     def text(self, severity: int, text: str) -> None:
         """STATUSTEXT; longer than 50 bytes: chunks sharing an id (MAVLink 2 STATUSTEXT.id)."""
         self.stats["statustexts"] += 1
@@ -811,10 +735,7 @@ class Autopilot:
                 MSG.MAV_VTOL_STATE_UNDEFINED, self.landed_state()
             )
         if mid == SYS_STATUS:
-            sensors = 0x0020_002F
-            return self.mav.sys_status_encode(
-                sensors, sensors, sensors, 100, 12600, 100, 90, 0, 0, 0, 0, 0, 0
-            )
+            return self._sys_status()
         if mid == HOME_POSITION:
             return self.mav.home_position_encode(
                 self.home[0],
@@ -883,17 +804,8 @@ class Autopilot:
     # ------------------------------------------------------------------ commands
     def _on_command(self, msg, now: float) -> None:
         self.stats["commands"] += 1
-        is_int = msg.get_type() == "COMMAND_INT"
-        p = (
-            msg.param1,
-            msg.param2,
-            msg.param3,
-            msg.param4,
-            float(msg.x) if is_int else msg.param5,
-            float(msg.y) if is_int else msg.param6,
-            msg.z if is_int else msg.param7,
-        )
-        frame = msg.frame if is_int else None
+        p = self._command_params(msg)
+        frame = msg.frame if msg.get_type() == "COMMAND_INT" else None
         handler = self.commands().get(msg.command)
         extra: list = []
         if handler is None:
@@ -1081,16 +993,6 @@ class Autopilot:
             self._early_setpoints.clear()  # a step not in that order: what was kept is stale
             self.step()
 
-    def _on_ping(self, msg, now: float) -> None:
-        if msg.target_system == 0:
-            if self.cfg.lockstep:
-                self._send_due_heartbeat()
-            self.send(
-                self.mav.ping_encode(
-                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
-                )
-            )
-
     def _on_request_data_stream(self, msg, now: float) -> None:
         pass
 
@@ -1108,10 +1010,8 @@ class Autopilot:
     def decode_param(self, value: float, ptype: int) -> float:
         return float(value)
 
-    @staticmethod
-    def _param_name(msg) -> str:
-        pid = msg.param_id
-        return pid if isinstance(pid, str) else pid.decode(errors="replace")
+    def param_names(self) -> list[str]:
+        return list(self.params)
 
     def _on_param_request_list(self, msg, now: float) -> None:
         self.stats["param_lists"] += 1
@@ -1119,14 +1019,6 @@ class Autopilot:
         self.streams_changed()
         for i in range(len(self.params)):
             self.send(self._param_value(i))
-
-    def _on_param_request_read(self, msg, now: float) -> None:
-        names = list(self.params)
-        pid = self._param_name(msg)
-        if 0 <= msg.param_index < len(names):
-            self.send(self._param_value(msg.param_index))
-        elif pid in names:
-            self.send(self._param_value(names.index(pid)))
 
     def _on_param_set(self, msg, now: float) -> None:
         names = list(self.params)
@@ -1146,18 +1038,8 @@ class Autopilot:
         pass
 
     # ------------------------------------------------------------------ missions
-    def mission_count(self) -> int:
-        return len(self.mission)
-
     def max_mission_items(self) -> int:
         return 2000
-
-    def _mission_ack(self, peer, result: int, mission_type: int = 0) -> None:
-        self.send(self.mav.mission_ack_encode(peer[0], peer[1], result, mission_type))
-
-    def _request_item(self, up: _Upload, now: float) -> None:
-        up.last_request_wall = now
-        self.send(self.mav.mission_request_int_encode(up.peer[0], up.peer[1], up.next_seq))
 
     def _on_mission_count(self, msg, now: float) -> None:
         peer = self._peer(msg)
@@ -1173,96 +1055,5 @@ class Autopilot:
             self._upload = None
             self._mission_ack(peer, MSG.MAV_MISSION_ACCEPTED)
             return
-        self._upload = _Upload(peer, msg.count, [], 0, now)
+        self._upload = MissionUpload(peer, msg.count, [], 0, now)
         self._request_item(self._upload, now)
-
-    def _on_mission_item_int(self, msg, now: float) -> None:
-        up = self._upload
-        peer = self._peer(msg)
-        if msg.mission_type != MSG.MAV_MISSION_TYPE_MISSION:
-            return
-        if up is None or peer != up.peer:
-            if self.mission and msg.seq == self.mission_count() - 1:  # our final ACK was lost
-                self._mission_ack(peer, MSG.MAV_MISSION_ACCEPTED)
-            else:
-                self.stats["mission_items_unexpected"] += 1
-            return
-        if msg.seq >= up.count or msg.seq > up.next_seq:
-            self.stats["out_of_range_seq"] += 1
-            return
-        if msg.seq < up.next_seq:
-            self.stats["mission_items_duplicate"] += 1
-            self._request_item(up, now)
-            return
-        result, item = self.parse_item(msg)
-        if result != MSG.MAV_MISSION_ACCEPTED:
-            self._upload = None
-            self.stats["mission_uploads_refused"] += 1
-            self._mission_ack(peer, result)
-            return
-        up.items.append(item)
-        up.next_seq += 1
-        up.retries = 0
-        if up.next_seq < up.count:
-            self._request_item(up, now)
-            return
-        self.mission = up.items
-        self.mission_current = 0
-        self._upload = None
-        self.stats["mission_uploads_completed"] += 1
-        self._mission_ack(peer, MSG.MAV_MISSION_ACCEPTED)
-
-    def _on_mission_request_list(self, msg, now: float) -> None:
-        peer = self._peer(msg)
-        n = self.mission_count() if msg.mission_type == MSG.MAV_MISSION_TYPE_MISSION else 0
-        self.stats["mission_downloads_started"] += 1
-        self.send(self.mav.mission_count_encode(peer[0], peer[1], n, msg.mission_type))
-
-    def _on_mission_request_int(self, msg, now: float) -> None:
-        peer = self._peer(msg)
-        if msg.mission_type != MSG.MAV_MISSION_TYPE_MISSION or msg.seq >= self.mission_count():
-            self.stats["out_of_range_seq"] += 1
-            return
-        f = self.format_item(msg.seq)
-        self.stats["mission_items_sent"] += 1
-        self.send(
-            self.mav.mission_item_int_encode(
-                peer[0],
-                peer[1],
-                msg.seq,
-                f["frame"],
-                f["command"],
-                f["current"],
-                f["autocontinue"],
-                f["param1"],
-                f["param2"],
-                f["param3"],
-                f["param4"],
-                f["x"],
-                f["y"],
-                f["z"],
-            )
-        )
-
-    def _on_mission_clear_all(self, msg, now: float) -> None:
-        if msg.mission_type in (MSG.MAV_MISSION_TYPE_MISSION, MSG.MAV_MISSION_TYPE_ALL):
-            self.clear_mission()
-        self._upload = None
-        self._mission_ack(self._peer(msg), MSG.MAV_MISSION_ACCEPTED, msg.mission_type)
-
-    def _on_mission_set_current(self, msg, now: float) -> None:
-        if msg.seq >= self.mission_count():
-            self.stats["out_of_range_seq"] += 1
-            return
-        self.mission_current = msg.seq
-        self.send(self.mav.mission_current_encode(msg.seq, self.mission_count()))
-
-    def clear_mission(self) -> None:
-        self.mission = []
-        self.mission_current = 0
-
-    def parse_item(self, msg) -> tuple[int, dict | None]:
-        raise NotImplementedError
-
-    def format_item(self, seq: int) -> dict:
-        raise NotImplementedError

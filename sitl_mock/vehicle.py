@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections import Counter, OrderedDict
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .autopilot import names_its_step, step_in_order
 from .config import MockConfig
 from .dynamics import HeadingDynamics, MeasurementNoise, unwrap_near, wrap_deg, wrap_rad
+from .mavlink_peer import MavlinkPeer, MissionUpload
 
 # PX4 custom modes: main << 16 | sub << 24.
 POSCTL = 3 << 16
@@ -75,16 +76,6 @@ PARAMS = {  # a few read-only parameters so that parameter-hungry clients finish
 }
 
 
-@dataclass
-class _Upload:
-    peer: tuple[int, int]
-    count: int
-    items: list
-    next_seq: int
-    last_request_wall: float
-    retries: int = 0
-
-
 @dataclass(frozen=True)
 class MissionItem:
     """A stored MISSION_ITEM_INT, kept verbatim so a download returns what was uploaded."""
@@ -107,7 +98,7 @@ class MissionItem:
         return wrap_deg(self.x * ITEM_X_SCALE)
 
 
-class Vehicle:
+class Vehicle(MavlinkPeer):
     """One PX4-like vehicle around a :class:`HeadingDynamics`."""
 
     def __init__(
@@ -117,15 +108,9 @@ class Vehicle:
         now: float,
         trace: Callable[[int, int, float, float, float], None] | None = None,
     ):
-        self.cfg = config
-        self.send = send
-        self.trace = trace
-        self.mav = mavlink.MAVLink(
-            None, srcSystem=config.system_id, srcComponent=config.component_id
-        )
+        super().__init__(config, send, now, trace)
         self.dyn = HeadingDynamics(config.plant, config.initial_heading_deg)
         self.noise = MeasurementNoise(config.noise_std_deg, config.seed, config.noise_frozen)
-        self.stats: Counter = Counter()
         self.mode = AUTO_LOITER
         self.armed = False
         self.hold_target_deg = self.dyn.h0_deg
@@ -133,9 +118,6 @@ class Vehicle:
         self.setpoint_wall = -math.inf
         self._setpoint_step: int | None = None  # plant steps made when the last setpoint came
         self._unwrap_ref = self.dyn.h0_deg
-        self.mission: list[MissionItem] = []
-        self.mission_current = 0
-        self._upload: _Upload | None = None
         self.playback_index: int | None = None
         self._reported_deg = self.dyn.h0_deg
         self._last_heading_deg = self.dyn.h0_deg
@@ -145,10 +127,7 @@ class Vehicle:
         self.epoch = 0  # bumped by every change of mode, arming, playback or mission
         self._intervals = dict(DEFAULT_INTERVALS_S)
         self._history: OrderedDict[int, tuple] = OrderedDict()  # time_boot_ms -> step record
-        self._early_setpoints: dict[int, object] = {}  # lockstep: step ms -> setpoint for it
         self._next_due = {mid: now for mid in self._intervals}
-        self._next_heartbeat = now
-        self._heartbeat_due = False
         self.sample_time_ms = config.sample_time_s * 1000.0
         self._handlers = {
             "HEARTBEAT": self._ignore,
@@ -210,11 +189,7 @@ class Vehicle:
     def tick(self, now: float) -> None:
         """Timed duties: heartbeat, streams and mission-protocol retries on the wall clock; the
         offboard timeout (:meth:`setpoint_stale`)."""
-        if now >= self._next_heartbeat or self._heartbeat_due:
-            self._heartbeat_due = False
-            self._send_heartbeat()
-            if now >= self._next_heartbeat:  # a mode-change heartbeat does not shift the 1 Hz
-                self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
+        self._heartbeat_on_time(now)
         for mid, interval in self._intervals.items():
             if interval is not None and now >= self._next_due[mid]:
                 self._send_message_id(mid)
@@ -222,27 +197,16 @@ class Vehicle:
         if self.mode == OFFBOARD and self.setpoint_stale(now):
             self.stats["offboard_timeouts"] += 1
             self._set_mode(AUTO_LOITER)
-        up = self._upload
-        if up is not None and now - up.last_request_wall > self.cfg.mission_timeout_s:
-            if up.retries >= self.cfg.mission_retries:
-                self.stats["mission_upload_timeouts"] += 1
-                self._upload = None
-                self._mission_ack(up.peer, mavlink.MAV_MISSION_OPERATION_CANCELLED)
-            else:
-                up.retries += 1
-                self.stats["mission_request_retries"] += 1
-                self._request_item(up, now)
+        self._retry_mission_request(now)
 
     def next_wall_deadline(self) -> float:
         """The earliest wall time at which :meth:`tick` has something to do."""
-        t = -math.inf if self._heartbeat_due else self._next_heartbeat
+        t = super().next_wall_deadline()
         for mid, interval in self._intervals.items():
             if interval is not None:
                 t = min(t, self._next_due[mid])
         if self.mode == OFFBOARD and not self.cfg.lockstep:  # lockstep: due only at a step
             t = min(t, self.setpoint_wall + self.cfg.offboard_timeout_s + 1e-3)
-        if self._upload is not None:
-            t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
         return t
 
     def target_for_next_step(self) -> float:
@@ -303,33 +267,10 @@ class Vehicle:
             self._set_mode(POSCTL)
 
     # ------------------------------------------------------------------ dispatch
-    def handle(self, msg, now: float) -> None:
-        """One decoded message from the ground station."""
-        name = msg.get_type()
-        handler = self._handlers.get(name)
-        if handler is None:
-            self.stats["rx_ignored_types"] += 1
-            return
-        if name != "PING" and (
-            getattr(msg, "target_system", 0) not in (0, self.cfg.system_id)
-            or getattr(msg, "target_component", 0) not in (0, self.cfg.component_id)
-        ):
-            self.stats["rx_not_for_us"] += 1  # e.g. MAVSDK asking for a camera component
-            return
-        handler(msg, now)
-
     def _ignore(self, msg, now):
         pass
 
-    @staticmethod
-    def _peer(msg) -> tuple[int, int]:
-        return msg.get_srcSystem(), msg.get_srcComponent()
-
     # ------------------------------------------------------------------ telemetry
-    def announce(self) -> None:
-        """Heartbeat now (a new client appeared)."""
-        self._send_heartbeat()
-
     def _send_heartbeat(self) -> None:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.armed:
@@ -383,10 +324,7 @@ class Vehicle:
                 t_ms, HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM, 0, 0, 0, 0, hdg
             )
         if mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = 0x0020_002F  # gyro, accel, mag, abs pressure, GPS, AHRS
-            return self.mav.sys_status_encode(
-                sensors, sensors, sensors, 100, 12600, 100, 90, 0, 0, 0, 0, 0, 0
-            )
+            return self._sys_status()
         if mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             return self._home()
         if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
@@ -465,16 +403,7 @@ class Vehicle:
     def _on_command(self, msg, now: float) -> None:
         self.stats["commands"] += 1
         peer = self._peer(msg)
-        is_int = msg.get_type() == "COMMAND_INT"
-        params = (
-            msg.param1,
-            msg.param2,
-            msg.param3,
-            msg.param4,
-            float(msg.x) if is_int else msg.param5,
-            float(msg.y) if is_int else msg.param6,
-            msg.z if is_int else msg.param7,
-        )
+        params = self._command_params(msg)
         key = struct.pack("<H7d", msg.command, *params)
         last = self._last_command.get(peer)
         if (
@@ -655,13 +584,6 @@ class Vehicle:
             self.step()
 
     # ------------------------------------------------------------------ mission protocol
-    def _mission_ack(self, peer, result: int, mission_type: int = 0) -> None:
-        self.send(self.mav.mission_ack_encode(peer[0], peer[1], result, mission_type))
-
-    def _request_item(self, up: _Upload, now: float) -> None:
-        up.last_request_wall = now
-        self.send(self.mav.mission_request_int_encode(up.peer[0], up.peer[1], up.next_seq))
-
     def _on_mission_count(self, msg, now):
         peer = self._peer(msg)
         if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
@@ -676,101 +598,45 @@ class Vehicle:
             self._upload = None
             self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
             return
-        self._upload = _Upload(peer, msg.count, [], 0, now)
+        self._upload = MissionUpload(peer, msg.count, [], 0, now)
         self._request_item(self._upload, now)
 
     def _on_mission_item_int(self, msg, now):
-        up = self._upload
-        peer = self._peer(msg)
         if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
             self.stats["mission_items_ignored"] += 1
             return
-        if up is None or peer != up.peer:
-            if self.mission and msg.seq == len(self.mission) - 1:  # our final ACK was lost
-                self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
-            else:
-                self.stats["mission_items_unexpected"] += 1
-            return
-        if msg.seq >= up.count or msg.seq > up.next_seq:
-            self.stats["out_of_range_seq"] += 1
-            return
-        if msg.seq < up.next_seq:  # a retransmit of an item we already have
-            self.stats["mission_items_duplicate"] += 1
-            self._request_item(up, now)
-            return
+        super()._on_mission_item_int(msg, now)
+
+    def parse_item(self, msg):
         if msg.command != mavlink.MAV_CMD_CONDITION_YAW:
-            self._upload = None
-            self.stats["mission_uploads_refused"] += 1
-            self._mission_ack(peer, mavlink.MAV_MISSION_UNSUPPORTED)
-            return
+            return mavlink.MAV_MISSION_UNSUPPORTED, None
         if msg.frame != mavlink.MAV_FRAME_MISSION:
-            self._upload = None
-            self.stats["mission_uploads_refused"] += 1
-            self._mission_ack(peer, mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
-            return
-        up.items.append(
-            MissionItem(
-                msg.seq,
-                msg.frame,
-                msg.command,
-                msg.current,
-                msg.autocontinue,
-                msg.param1,
-                msg.param2,
-                msg.param3,
-                msg.param4,
-                msg.x,
-                msg.y,
-                msg.z,
-            )
+            return mavlink.MAV_MISSION_UNSUPPORTED_FRAME, None
+        item = MissionItem(
+            msg.seq,
+            msg.frame,
+            msg.command,
+            msg.current,
+            msg.autocontinue,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.x,
+            msg.y,
+            msg.z,
         )
-        up.next_seq += 1
-        up.retries = 0
-        if up.next_seq < up.count:
-            self._request_item(up, now)
-            return
-        self.mission = up.items
+        return mavlink.MAV_MISSION_ACCEPTED, item
+
+    def mission_stored(self):
         self.epoch += 1
-        self.mission_current = 0
-        self._upload = None
-        self.stats["mission_uploads_completed"] += 1
-        self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+
+    def format_item(self, seq):
+        return vars(self.mission[seq])  # MISSION_ITEM_INT.seq n is stored at index n
 
     def _on_mission_item_float(self, msg, now):
         self.stats["mission_item_float_refused"] += 1
         self._mission_ack(self._peer(msg), mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
-
-    def _on_mission_request_list(self, msg, now):
-        n = len(self.mission) if msg.mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0
-        self.stats["mission_downloads_started"] += 1
-        peer = self._peer(msg)
-        self.send(self.mav.mission_count_encode(peer[0], peer[1], n, msg.mission_type))
-
-    def _on_mission_request_int(self, msg, now):
-        peer = self._peer(msg)
-        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION or msg.seq >= len(self.mission):
-            self.stats["out_of_range_seq"] += 1
-            return
-        it = self.mission[msg.seq]
-        self.stats["mission_items_sent"] += 1
-        self.send(
-            self.mav.mission_item_int_encode(
-                peer[0],
-                peer[1],
-                it.seq,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x,
-                it.y,
-                it.z,
-            )
-        )
 
     def _on_mission_request_float(self, msg, now):
         self.stats["mission_request_float_refused"] += 1
@@ -782,38 +648,17 @@ class Vehicle:
     def _on_mission_clear_all(self, msg, now):
         if self.playing:
             self._set_mode(AUTO_LOITER)
-        if msg.mission_type in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
-            self.mission = []
-            self.mission_current = 0
-        self._upload = None
-        self._mission_ack(self._peer(msg), mavlink.MAV_MISSION_ACCEPTED, msg.mission_type)
+        super()._on_mission_clear_all(msg, now)
 
     def _on_mission_set_current(self, msg, now):
-        if msg.seq >= len(self.mission):
-            self.stats["out_of_range_seq"] += 1
-            return
-        self.mission_current = msg.seq
-        if self.playing:
+        super()._on_mission_set_current(msg, now)
+        if self.playing and msg.seq < len(self.mission):
             self.playback_index = msg.seq
-        self.send(self.mav.mission_current_encode(msg.seq, len(self.mission)))
 
     # ------------------------------------------------------------------ small services
     def _on_timesync(self, msg, now):
         if msg.tc1 == 0:
             self.send(self.mav.timesync_encode(int(now * 1e9), msg.ts1))
-
-    def _on_ping(self, msg, now):
-        if msg.target_system == 0:
-            if self.cfg.lockstep and self._heartbeat_due:
-                # the step's mode-change heartbeat before the PING that closes the step
-                # (Autopilot._send_due_heartbeat), not at the next tick
-                self._heartbeat_due = False
-                self._send_heartbeat()
-            self.send(
-                self.mav.ping_encode(
-                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
-                )
-            )
 
     def _param_value(self, index: int):
         name = list(PARAMS)[index]
@@ -828,20 +673,11 @@ class Vehicle:
         for i in range(len(PARAMS)):
             self.send(self._param_value(i))
 
-    def _on_param_request_read(self, msg, now):
-        names = list(PARAMS)
-        pid = (
-            msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-        )
-        if 0 <= msg.param_index < len(names):
-            self.send(self._param_value(msg.param_index))
-        elif pid in names:
-            self.send(self._param_value(names.index(pid)))
+    def param_names(self):
+        return list(PARAMS)
 
     def _on_param_set(self, msg, now):
         names = list(PARAMS)
-        pid = (
-            msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-        )
+        pid = self._param_name(msg)
         if pid in names:  # read-only: echo the current value so the client stops retrying
             self.send(self._param_value(names.index(pid)))
