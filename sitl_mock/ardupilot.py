@@ -13,19 +13,15 @@ from .autopilot import (
     GLOBAL_FRAMES,
     GLOBAL_POSITION_INT,
     HOME_POSITION,
-    IN_AIR,
     INT8,
     INT16,
-    LANDING,
     LOCAL_POSITION_NED,
     MSG,
-    ON_GROUND,
     POS_IGNORE,
     POSITION_TARGET_LOCAL_NED,
     REAL32,
     RELATIVE_FRAMES,
     SYS_STATUS,
-    TAKEOFF,
     VEL_IGNORE,
     YAW_IGNORE,
     YAW_RATE_IGNORE,
@@ -55,6 +51,10 @@ class ArduPilot(Autopilot):
     autopilot_id = MSG.MAV_AUTOPILOT_ARDUPILOTMEGA
     home = (-353632620, 1491652370, 584.0)  # ArduPilot SITL's default (CMAC, Canberra)
     nack = MSG.MAV_RESULT_FAILED
+    mode_names = AP_MODE_NAMES
+    land_mode = AP_MODES["LAND"]
+    rtl_mode = AP_MODES["RTL"]
+    mission_mode = AP_MODES["AUTO"]
     STREAM_PARAMS = {
         "SR0_EXTRA1": (ATTITUDE,),
         "SR0_POSITION": (GLOBAL_POSITION_INT, LOCAL_POSITION_NED),
@@ -121,14 +121,8 @@ class ArduPilot(Autopilot):
     def yaw_limit_deg_s(self):
         return self.param("ATC_SLEW_YAW") / 100.0
 
-    def mode_name(self, mode=None):
-        return AP_MODE_NAMES.get(self.mode if mode is None else mode, "?")
-
     def guided_mode(self):
         return self.mode == AP_MODES["GUIDED"]
-
-    def returning(self):
-        return self.mode == AP_MODES["RTL"]
 
     def velocity_active(self):
         return self.t_us - self.guided_update_us <= self.param("GUID_TIMEOUT") * 1e6
@@ -237,9 +231,7 @@ class ArduPilot(Autopilot):
             self._enter_hold()
             self.guided_takeoff = False
             self.takeoff_z = None
-            self.landing = mode == AP_MODES["LAND"] and self.flying
-            if mode == AP_MODES["RTL"] and self.flying:
-                self.hold_position = [0.0, 0.0, self.loop.position[2]]
+            self._land_or_return(mode)
             if mode == AP_MODES["GUIDED"]:  # init: velaccel_control_start, zero velocity: stop
                 self.sp_position = None
                 self.sp_velocity = None
@@ -252,10 +244,8 @@ class ArduPilot(Autopilot):
         self.set_mode(custom_mode)
         return MSG.MAV_RESULT_ACCEPTED
 
-    def _cmd_do_set_mode(self, p, frame, msg):
-        if not int(p[0]) & MSG.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return MSG.MAV_RESULT_UNSUPPORTED, []
-        return self.set_mode_request(int(p[1])), []
+    def custom_mode_of(self, p):
+        return int(p[1])
 
     def arming_refusal(self):
         if self.mode_name() in AP_NOT_ARMABLE:
@@ -283,15 +273,6 @@ class ArduPilot(Autopilot):
         self.sp_velocity = None
         self._start_flying()
         return MSG.MAV_RESULT_ACCEPTED, []
-
-    def _cmd_land(self, p, frame, msg):
-        return self.set_mode_request(AP_MODES["LAND"]), []
-
-    def _cmd_rtl(self, p, frame, msg):
-        return self.set_mode_request(AP_MODES["RTL"]), []
-
-    def _cmd_mission_start(self, p, frame, msg):
-        return self.set_mode_request(AP_MODES["AUTO"]), []
 
     def commands(self):
         c = super().commands()
@@ -376,15 +357,6 @@ class ArduPilot(Autopilot):
             return self.sp_yaw_deg
         return self.hold_yaw_deg
 
-    def landed_state(self):
-        if not self.flying:
-            return ON_GROUND
-        if self.landing:
-            return LANDING
-        if self.takeoff_z is not None:
-            return TAKEOFF
-        return IN_AIR
-
     def landed(self):
         if self.mode_name() in ("LAND", "RTL"):  # mode_land.cpp: disarm on landing (not verified)
             self._disarm("landed")
@@ -412,10 +384,7 @@ class ArduPilot(Autopilot):
         if self.armed and not self.flying and delay > 0 and self.landed_since_us is not None:
             if t - self.landed_since_us >= delay * 1e6:
                 self._disarm("disarm_delay")
-        if self._takeover_due(t):
-            self._takeover_done = True
-            self.stats["takeovers"] += 1
-            self.set_mode(AP_MODES["LOITER"], "pilot")
+        self._pilot_takes_over_if_due(t, AP_MODES["LOITER"])
 
     # --- missions (AP_Mission): seq 0 is home
     LOCATION_CMDS = (16, 17, 19, 21, 22)
@@ -423,10 +392,6 @@ class ArduPilot(Autopilot):
 
     def mission_count(self):
         return max(len(self.mission), 1)
-
-    def clear_mission(self):
-        self.mission = []
-        self.mission_current = 0
 
     def parse_item(self, msg):
         cmd, frame = msg.command, msg.frame

@@ -181,6 +181,11 @@ class Autopilot(MavlinkPeer):
     estimator_every = 4  # ticks per estimator output (PX4: vehicle_attitude)
     nack = MSG.MAV_RESULT_FAILED  # how a refused command is ACKed
     unknown_stream_result = MSG.MAV_RESULT_UNSUPPORTED  # SET_MESSAGE_INTERVAL, unknown id
+    # the firmware's custom_mode numbers and names (subclasses)
+    mode_names: dict[int, str] = {}
+    land_mode: int  # NAV_LAND
+    rtl_mode: int  # NAV_RETURN_TO_LAUNCH; returning() while in it
+    mission_mode: int  # MISSION_START
 
     def __init__(
         self,
@@ -268,7 +273,7 @@ class Autopilot(MavlinkPeer):
         raise NotImplementedError
 
     def mode_name(self, mode: int | None = None) -> str:
-        raise NotImplementedError
+        return self.mode_names.get(self.mode if mode is None else mode, "?")
 
     # ------------------------------------------------------------------ clocks
     @property
@@ -616,8 +621,8 @@ class Autopilot(MavlinkPeer):
         return True
 
     def returning(self) -> bool:
-        """In a return-to-launch mode."""
-        return False
+        """In the return-to-launch mode."""
+        return self.mode == self.rtl_mode
 
     def takeoff_complete(self) -> None:
         pass
@@ -635,6 +640,19 @@ class Autopilot(MavlinkPeer):
             and not self._takeover_done
             and t_us >= self.cfg.takeover_at_s * 1e6
         )
+
+    def _pilot_takes_over_if_due(self, t_us: float, mode: int) -> None:
+        """``--takeover-at-s``: the pilot switches to ``mode`` (the firmware's manual one)."""
+        if self._takeover_due(t_us):
+            self._takeover_done = True
+            self.stats["takeovers"] += 1
+            self.set_mode(mode, "pilot")
+
+    def _land_or_return(self, mode: int) -> None:
+        """A switch to ``mode`` in the air: landing where it is, or returning at its height."""
+        self.landing = mode == self.land_mode and self.flying
+        if mode == self.rtl_mode and self.flying:
+            self.hold_position = [0.0, 0.0, self.loop.position[2]]
 
     def _enter_hold(self) -> None:
         self.hold_position = list(self.loop.position)
@@ -883,6 +901,12 @@ class Autopilot(MavlinkPeer):
         return MSG.MAV_RESULT_ACCEPTED, [out]
 
     def _cmd_do_set_mode(self, p, frame, msg):
+        if not int(p[0]) & MSG.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return MSG.MAV_RESULT_UNSUPPORTED, []
+        return self.set_mode_request(self.custom_mode_of(p)), []
+
+    def custom_mode_of(self, p) -> int:
+        """DO_SET_MODE's custom_mode from its params (p[0] has CUSTOM_MODE_ENABLED)."""
         raise NotImplementedError
 
     def _cmd_arm_disarm(self, p, frame, msg):
@@ -925,13 +949,13 @@ class Autopilot(MavlinkPeer):
         raise NotImplementedError
 
     def _cmd_land(self, p, frame, msg):
-        raise NotImplementedError
+        return self.set_mode_request(self.land_mode), []
 
     def _cmd_rtl(self, p, frame, msg):
-        raise NotImplementedError
+        return self.set_mode_request(self.rtl_mode), []
 
     def _cmd_mission_start(self, p, frame, msg):
-        raise NotImplementedError
+        return self.set_mode_request(self.mission_mode), []
 
     def _on_set_mode(self, msg, now: float) -> None:
         if msg.target_system not in (0, self.cfg.system_id):

@@ -91,6 +91,10 @@ class Px4(Autopilot):
     autopilot_id = MSG.MAV_AUTOPILOT_PX4
     nack = MSG.MAV_RESULT_TEMPORARILY_REJECTED
     unknown_stream_result = MSG.MAV_RESULT_FAILED
+    mode_names = PX4_MODE_NAMES
+    land_mode = PX4_MODES["AUTO.LAND"]
+    rtl_mode = PX4_MODES["AUTO.RTL"]
+    mission_mode = PX4_MODES["AUTO.MISSION"]
     # PX4 SITL: the simulator's sensor step is 4 ms and IMU_INTEG_RATE is 250 Hz
     # (ROMFS/px4fmu_common/init.d-posix/px4-rc.simulator; the firmware default is 200 Hz,
     # src/modules/sensors/vehicle_imu/imu_parameters.yaml); EKF2 publishes vehicle_attitude for
@@ -129,14 +133,8 @@ class Px4(Autopilot):
     def yaw_limit_deg_s(self):
         return self.param("MC_YAWRATE_MAX")
 
-    def mode_name(self, mode=None):
-        return PX4_MODE_NAMES.get(self.mode if mode is None else mode, "?")
-
     def guided_mode(self):
         return self.mode == PX4_MODES["OFFBOARD"]
-
-    def returning(self):
-        return self.mode == PX4_MODES["AUTO.RTL"]
 
     def param_changed(self, name):
         if name == "MC_YAWRATE_MAX":
@@ -216,11 +214,9 @@ class Px4(Autopilot):
             self._enter_hold()
             if mode == PX4_MODES["OFFBOARD"]:  # holds until the next setpoint arrives
                 self.sp_position = self.sp_velocity = self.sp_yaw_deg = None
-            self.landing = mode == PX4_MODES["AUTO.LAND"] and self.flying
             if mode != PX4_MODES["AUTO.TAKEOFF"]:
                 self.takeoff_z = None
-            if mode == PX4_MODES["AUTO.RTL"] and self.flying:
-                self.hold_position = [0.0, 0.0, self.loop.position[2]]
+            self._land_or_return(mode)
             if mode == PX4_MODES["AUTO.TAKEOFF"]:
                 self._begin_takeoff()
         super().set_mode(mode, reason)
@@ -247,11 +243,9 @@ class Px4(Autopilot):
         self.set_mode(custom_mode)
         return MSG.MAV_RESULT_ACCEPTED
 
-    def _cmd_do_set_mode(self, p, frame, msg):
-        if not int(p[0]) & MSG.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return MSG.MAV_RESULT_UNSUPPORTED, []
+    def custom_mode_of(self, p):
         main, sub = int(p[1]), int(p[2]) if int(p[1]) == 4 else 0
-        return self.set_mode_request(px4_mode(main, sub)), []
+        return px4_mode(main, sub)
 
     def arming_refusal(self):
         name = self.mode_name()
@@ -293,15 +287,6 @@ class Px4(Autopilot):
         else:
             self.set_mode(PX4_MODES["AUTO.TAKEOFF"])
         return MSG.MAV_RESULT_ACCEPTED, []
-
-    def _cmd_land(self, p, frame, msg):
-        return self.set_mode_request(PX4_MODES["AUTO.LAND"]), []
-
-    def _cmd_rtl(self, p, frame, msg):
-        return self.set_mode_request(PX4_MODES["AUTO.RTL"]), []
-
-    def _cmd_mission_start(self, p, frame, msg):
-        return self.set_mode_request(PX4_MODES["AUTO.MISSION"]), []
 
     def commands(self):
         c = super().commands()
@@ -393,10 +378,7 @@ class Px4(Autopilot):
             # through to Hold; 3 Return, 4 Land, 5 Hold
             mode = {3: "AUTO.RTL", 4: "AUTO.LAND"}.get(action, "AUTO.LOITER")
             self.set_mode(PX4_MODES[mode], "offboard loss")
-        if self._takeover_due(t):
-            self._takeover_done = True
-            self.stats["takeovers"] += 1
-            self.set_mode(PX4_MODES["POSCTL"], "pilot")
+        self._pilot_takes_over_if_due(t, PX4_MODES["POSCTL"])
 
     def _timers_quiet_through(self, t_us):
         # flying: no auto-disarm; the offboard-loss check and the takeover only grow true
@@ -405,9 +387,6 @@ class Px4(Autopilot):
             if self.sp_time_us is None or not (t_us - self.sp_time_us <= limit_us):
                 return False
         return not self._takeover_due(t_us)
-
-    def land_point(self):
-        return self.hold_position
 
     # --- missions (mavlink_mission.cpp parse_mavlink_mission_item / format_mavlink_mission_item)
     GLOBAL_CMDS = (16, 17, 19, 21, 22)
