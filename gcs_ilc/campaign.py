@@ -89,6 +89,21 @@ def _error_norm(e: np.ndarray) -> float:
     return float(np.linalg.norm(e)) if np.all(np.isfinite(e)) else math.nan
 
 
+def _begin(run: RunFolder, target: int, size: int, on_phase: Callable[..., None] | None):
+    """Start or resume a campaign (learning or replay) on ``run``: its committed state and
+    progress (fresh ones for a new run) with a fresh retry budget, the run marked running
+    towards ``target`` valid trials, and the phase callback, told "start"."""
+    loaded = run.load_state()
+    state, progress = loaded if loaded else (initial_state(size), CampaignProgress())
+    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
+    progress = replace(progress, retries=0)  # a new start gets a fresh retry budget
+    run.meta["target_trials"] = target
+    run.set_status("running")
+    phase = on_phase or (lambda name, **fields: None)
+    phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
+    return state, progress, phase
+
+
 def run_campaign(
     run: RunFolder,
     link: VehicleLink,
@@ -110,15 +125,8 @@ def run_campaign(
     target = mission.ilc.trials if trials is None else int(trials)
     r = mission.reference
     t = np.asarray(mission.time_s)
-    loaded = run.load_state()
-    state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
-    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
-    progress = replace(progress, retries=0)  # a new start gets a fresh retry budget
+    state, progress, phase = _begin(run, target, r.size, on_phase)
     vehicle, safety = mission.vehicle, mission.safety
-    run.meta["target_trials"] = target
-    run.set_status("running")
-    phase = on_phase or (lambda name, **fields: None)
-    phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
 
     while state.iteration < target:
         k = progress.next_trial
@@ -223,16 +231,9 @@ def replay_campaign(
     r = mission.reference
     t = np.asarray(mission.time_s)
     command = np.asarray(replay[1], dtype=float)
-    loaded = run.load_state()
-    state, progress = loaded if loaded else (initial_state(r.size), CampaignProgress())
-    run.set_aside_uncommitted()  # an interrupted flight's files stay, beside the retry
+    state, progress, phase = _begin(run, target, r.size, on_phase)
     state = replace(state, s=command - r)
-    progress = replace(progress, retries=0)
     vehicle = mission.vehicle
-    run.meta["target_trials"] = target
-    run.set_status("running")
-    phase = on_phase or (lambda name, **fields: None)
-    phase("start", target=target, learned=state.iteration, trial=progress.next_trial)
     while state.iteration < target:
         k = progress.next_trial
         flown = fly_one(
