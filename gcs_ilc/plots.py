@@ -346,17 +346,24 @@ def make_error_norm_figure(run, prediction: bool = True) -> Figure:
         if ga is not None:
             hl = ax.axhline(ga, color="0.55", ls="-.", lw=1.2, label=f"||Γe_0|| = {ga:.4g}")
             hl.set_gid("gamma-e0")
-    if positive.size and np.all(positive > 0):
+    log = bool(positive.size and np.all(positive > 0))
+    _per_trial_axes(ax, rv, log, "tracking error ||e_j||_2 (deg)", "error 2-norm per trial")
+    return fig
+
+
+def _per_trial_axes(ax, rv: RunView, log: bool, ylabel: str, what: str) -> None:
+    """The axes of a one-run figure over trials: log y when asked (every value > 0), integer
+    trial ticks over every trial flown, grid, legend, the run's title with ``what``."""
+    if log:
         ax.set_yscale("log")
     ax.set_xlabel("trial")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_ylabel("tracking error ||e_j||_2 (deg)")
-    _title(ax, f"{rv.title}\nerror 2-norm per trial")
+    ax.set_ylabel(ylabel)
+    _title(ax, f"{rv.title}\n{what}")
     if rv.trials:
         ax.set_xlim(-0.5, max(t.trial for t in rv.trials) + 0.5)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=9, loc="upper right")
-    return fig
 
 
 # --- Figs. 5 and 6: tracking and error of selected trials ----------------------------------
@@ -376,16 +383,8 @@ def make_rms_max_figure(run) -> Figure:
     b.set_gid("max")
     _mark_invalid(ax, rv, "invalid trial")
     both = np.concatenate([rms, mx])
-    if both.size and np.all(np.isfinite(both) & (both > 0)):
-        ax.set_yscale("log")
-    ax.set_xlabel("trial")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_ylabel("error (deg)")
-    _title(ax, f"{rv.title}\nRMS and max error per trial")
-    if rv.trials:
-        ax.set_xlim(-0.5, max(t.trial for t in rv.trials) + 0.5)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=9, loc="upper right")
+    log = bool(both.size and np.all(np.isfinite(both) & (both > 0)))
+    _per_trial_axes(ax, rv, log, "error (deg)", "RMS and max error per trial")
     return fig
 
 
