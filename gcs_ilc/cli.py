@@ -70,28 +70,26 @@ def _plural(n: int, word: str) -> str:
     return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
+def _int_arg(text: str, expected: str, high: int | None = None) -> int:
+    """An option's integer >= 1 (and <= ``high``); else argparse's error "expected ...,
+    got ..."."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    if value < 1 or (high is not None and value > high):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {value}")
+    return value
+
+
 def _trial_count(text: str) -> int:
     from gcs_ilc.mission import MAX_TRIALS
 
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected an integer from 1 to {MAX_TRIALS}, got {text!r}"
-        ) from None
-    if not 1 <= value <= MAX_TRIALS:
-        raise argparse.ArgumentTypeError(f"expected an integer from 1 to {MAX_TRIALS}, got {value}")
-    return value
+    return _int_arg(text, f"an integer from 1 to {MAX_TRIALS}", MAX_TRIALS)
 
 
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+    return _int_arg(text, "an integer >= 1")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -141,6 +139,12 @@ def _parser() -> argparse.ArgumentParser:
             help="valid trials to learn from, 1 to 10000 (default: the mission's ilc.trials)",
         )
         output_args(sp)
+
+    def run_dir_arg(sp):
+        sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+
+    def output_path_arg(sp, help, metavar=None):
+        sp.add_argument("-o", "--output", type=Path, metavar=metavar, help=help)
 
     def output_args(sp):
         sp.add_argument(
@@ -215,7 +219,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Continue a campaign from its last complete trial with the same learning"
         " state. A flown run reconnects to its vehicle (or starts a new embedded sitl-mock).",
     )
-    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    run_dir_arg(sp)
     sp.add_argument(
         "--connect", metavar="URL", help="vehicle URL (default: the one the run was flown with)"
     )
@@ -234,7 +238,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Write a run for analysis (README 'Run folder and export' lists every"
         " column and its unit). Prints the paths written.",
     )
-    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    run_dir_arg(sp)
     sp.add_argument(
         "--format",
         required=True,
@@ -242,12 +246,8 @@ def _parser() -> argparse.ArgumentParser:
         help="csv: run.csv, trials.csv, samples.csv; json: campaign.json; mat: campaign.mat;"
         " command: command.csv, the learned command sequence (time_s,command_deg)",
     )
-    sp.add_argument(
-        "-o",
-        "--output",
-        type=Path,
-        metavar="PATH",
-        help="folder (csv) or file (json, mat, command); default: RUN_DIR/export/",
+    output_path_arg(
+        sp, "folder (csv) or file (json, mat, command); default: RUN_DIR/export/", "PATH"
     )
 
     sp = sub.add_parser(
@@ -256,13 +256,11 @@ def _parser() -> argparse.ArgumentParser:
         description="Write PNG figures of each run; prints the paths written.",
     )
     sp.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run folders")
-    sp.add_argument(
-        "-o",
-        "--output",
-        type=Path,
-        metavar="DIR",
-        help="output folder (default: ./plots); each run's figures go to OUT/<run folder name>/,"
+    output_path_arg(
+        sp,
+        "output folder (default: ./plots); each run's figures go to OUT/<run folder name>/,"
         " several runs also get OUT/error-norms-overlay.png; never inside a run folder",
+        "DIR",
     )
 
     sp = sub.add_parser(
@@ -272,7 +270,7 @@ def _parser() -> argparse.ArgumentParser:
         "valid trials (output-error, orders chosen by the held-out fit); print the fit, its "
         "uncertainty over the band and a model: block ready to paste.",
     )
-    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    run_dir_arg(sp)
     sp.add_argument("--trials", help="trials to fit, e.g. 0,1 or 0-3 (default: every valid one)")
     sp.add_argument("--orders", help="na,nb,nk (default: chosen by the held-out fit)")
     sp.add_argument(
@@ -306,7 +304,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--trials", type=_trial_count, help="trials per simulation")
     sp.add_argument("--jobs", type=_positive_int, help="worker processes (default: CPU count)")
-    sp.add_argument("-o", "--output", type=Path, help="folder (default: runs/sweep-STAMP-NAME)")
+    output_path_arg(sp, "folder (default: runs/sweep-STAMP-NAME)")
     sp.add_argument(
         "--keep-runs", action="store_true", help="write every simulation's run folder to DIR/runs/"
     )
@@ -316,14 +314,8 @@ def _parser() -> argparse.ArgumentParser:
         help="one self-contained HTML report of a run",
         description="Write one HTML file (figures embedded, no network); prints its path.",
     )
-    sp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
-    sp.add_argument(
-        "-o",
-        "--output",
-        type=Path,
-        metavar="FILE",
-        help="HTML file (default: RUN_DIR.report.html beside the run folder)",
-    )
+    run_dir_arg(sp)
+    output_path_arg(sp, "HTML file (default: RUN_DIR.report.html beside the run folder)", "FILE")
 
     from gcs_ilc.onboard.commands import add_parsers as add_onboard_parsers
 
