@@ -589,6 +589,13 @@ class _Checker:
     def missing(self, path: tuple, expected: str) -> None:
         self.probs.add(self.doc.at(path[:-1]), path, expected, "nothing (the key is missing)")
 
+    def checked(self, path: tuple, v, ok: bool, expected: str):
+        """``v`` when ``ok``; else None, and ``v`` reported as not the ``expected``."""
+        if not ok:
+            self.bad(path, expected, _describe(v))
+            return None
+        return v
+
     # -- shapes --
     def mapping(
         self, path: tuple, value, allowed: Sequence[str], required: Mapping[str, str] | None = None
@@ -651,43 +658,35 @@ class _Checker:
             expected = f"an integer >= {ge}"
         else:
             expected = "an integer"
-        if type(v) is not int or (ge is not None and v < ge) or (le is not None and v > le):
-            self.bad(path, expected, _describe(v))
-            return None
-        return v
+        ok = type(v) is int and not (ge is not None and v < ge) and not (le is not None and v > le)
+        return self.checked(path, v, ok, expected)
 
     def always_true(self, path: tuple, v) -> bool | None:
         """safety.abort_on_mode_change: gcs-ilc never takes control back from a pilot."""
-        if v is not True:
-            self.bad(path, "true (gcs-ilc never takes control back from a pilot)", _describe(v))
-            return None
-        return v
+        what = "true (gcs-ilc never takes control back from a pilot)"
+        return self.checked(path, v, v is True, what)
 
     def boolean(self, path: tuple, v) -> bool | None:
-        if not isinstance(v, bool):
-            self.bad(path, "true or false", _describe(v))
-            return None
-        return v
+        return self.checked(path, v, isinstance(v, bool), "true or false")
 
     def choice(self, path: tuple, v, options: Sequence[str]) -> str | None:
-        if not isinstance(v, str) or v not in options:
-            self.bad(path, "one of " + ", ".join(options), _describe(v))
-            return None
-        return v
+        ok = isinstance(v, str) and v in options
+        return self.checked(path, v, ok, "one of " + ", ".join(options))
 
     def text(self, path: tuple, v, what: str = "a non-empty string") -> str | None:
-        if not isinstance(v, str) or not v.strip():
-            self.bad(path, what, _describe(v))
-            return None
-        return v
+        return self.checked(path, v, isinstance(v, str) and bool(v.strip()), what)
 
     def run_name(self, path: tuple, v) -> str | None:
         """The mission's name also names its run folder: one printable line, no separators."""
         what = "a non-empty printable name without / or \\"
-        if not isinstance(v, str) or not v.strip() or not v.isprintable() or "/" in v or "\\" in v:
-            self.bad(path, what, _describe(v))
-            return None
-        return v
+        ok = (
+            isinstance(v, str)
+            and bool(v.strip())
+            and v.isprintable()
+            and "/" not in v
+            and "\\" not in v
+        )
+        return self.checked(path, v, ok, what)
 
     def get(self, m: dict, path: tuple, key: str, default, fn, *args, **kw):
         v = m.get(key, _MISSING)
@@ -711,6 +710,17 @@ class _Checker:
             )
             return None
         return present[0]
+
+    def in_one_form(
+        self, path: tuple, v, forms: Mapping[str, Sequence[str]], expected: str
+    ) -> tuple[dict | None, str | None]:
+        """A mapping whose keys are those of ``forms`` (name -> its keys) and which of them it
+        is written in: (the mapping, the form's name); the form None, reported, when it is no
+        mapping, has unknown keys only or mixes forms."""
+        m = self.mapping(path, v, tuple(k for keys in forms.values() for k in keys))
+        if m is None:
+            return None, None
+        return m, self.one_of(path, m, forms, expected)
 
     # -- filters --
     def coeffs(self, path: tuple, v) -> tuple[float, ...] | None:
@@ -888,10 +898,7 @@ class _Checker:
     def reference(self, v, ts: float | None):
         path = ("reference",)
         forms = {"waypoints": ("waypoints",), "sine": ("sine",), "csv": ("csv",)}
-        m = self.mapping(path, v, tuple(forms))
-        if m is None:
-            return None
-        form = self.one_of(path, m, forms, "exactly one of waypoints, sine, csv")
+        m, form = self.in_one_form(path, v, forms, "exactly one of waypoints, sine, csv")
         if form is None:
             return None
         sub = path + (form,)
@@ -1157,10 +1164,7 @@ class _Checker:
     def q(self, v, nyq: float | None):
         path = ("ilc", "Q")
         forms = {"lowpass": ("lowpass",), "filter": ("num", "den", "lead")}
-        m = self.mapping(path, v, ("lowpass", "num", "den", "lead"))
-        if m is None:
-            return None
-        form = self.one_of(path, m, forms, "either lowpass or num/den/lead")
+        m, form = self.in_one_form(path, v, forms, "either lowpass or num/den/lead")
         if form is None:
             return None
         if form == "filter":
@@ -1197,10 +1201,7 @@ class _Checker:
     def l_filter(self, v, model: FilterSpec | None):
         path = ("ilc", "L")
         forms = {"inverse": ("inverse_of", "gain", "method"), "filter": ("num", "den", "lead")}
-        m = self.mapping(path, v, ("inverse_of", "gain", "method", "num", "den", "lead"))
-        if m is None:
-            return None
-        form = self.one_of(path, m, forms, "either inverse_of/gain/method or num/den/lead")
+        m, form = self.in_one_form(path, v, forms, "either inverse_of/gain/method or num/den/lead")
         if form is None:
             return None
         if form == "filter":
@@ -1231,10 +1232,8 @@ class _Checker:
         if not isinstance(v, dict):
             self.bad(path, "{design: 1..4}, {k, m, n}, auto or none", _describe(v))
             return _MISSING
-        m = self.mapping(path, v, ("design", "k", "m", "n"))
-        form = self.one_of(
-            path, m, {"design": ("design",), "kmn": ("k", "m", "n")}, "either design or k/m/n"
-        )
+        forms = {"design": ("design",), "kmn": ("k", "m", "n")}
+        m, form = self.in_one_form(path, v, forms, "either design or k/m/n")
         if form is None:
             return _MISSING
         if form == "design":
