@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from .config import ConfigError, MockConfig
 from .framing import FrameReader, SignatureChecker, crc16, signing_timestamp_now
+from .loss import LossDraw
 from .personalities import PERSONALITIES
 from .vehicle import Vehicle
 
@@ -251,8 +252,9 @@ class Server:
             self.tx_mav.signing.timestamp = signing_timestamp_now()
             signing = SignatureChecker(config.signing_key, config.allow_unsigned_heartbeat)
         self.reader = FrameReader(self.stats, signing)
-        self._rng_rx = random.Random(f"rx-{config.seed}")
-        self._rng_tx = random.Random(f"tx-{config.seed}")
+        self._loss_rx = LossDraw(config.loss, config.seed, "rx")  # what each packet is
+        self._loss_tx = LossDraw(config.loss, config.seed, "tx")
+        self._rng_tx = random.Random(f"tx-{config.seed}")  # --jitter-ms
         self._latency_q: deque[tuple[float, bytes]] = deque()
         self._pending: list[bytes] = []
         self._outage_until: float | None = None
@@ -297,6 +299,11 @@ class Server:
     def _trace(self, t_ms, k, target, heading, reported):
         self._trace_lines.append(f"{t_ms},{k},{target!r},{heading!r},{reported!r}\n")
 
+    def _vehicle_us(self) -> int:
+        """The vehicle clock now, in microseconds (what --loss keys a packet by)."""
+        vehicle = getattr(self, "vehicle", None)  # None while the first one boots
+        return 0 if vehicle is None else round(vehicle.sim_time_s * 1e6)
+
     def _in_outage(self, now: float) -> bool:
         return self._outage_until is not None and now < self._outage_until
 
@@ -326,8 +333,8 @@ class Server:
         if self._in_outage(now):
             self.stats["tx_dropped_outage"] += 1
             return
-        if self.cfg.loss > 0 and self._rng_tx.random() < self.cfg.loss:
-            self.stats["tx_dropped_loss"] += 1
+        if cfg.loss > 0 and self._loss_tx.drops(msg, self._vehicle_us(), stats["reboots"]):
+            stats["tx_dropped_loss"] += 1
             return
         if self.cfg.latency_ms > 0 or self.cfg.jitter_ms > 0:
             delay_s = (self.cfg.latency_ms + self._rng_tx.uniform(0, self.cfg.jitter_ms)) / 1e3
@@ -374,7 +381,9 @@ class Server:
                 self.stats["rx_dropped_outage"] += 1
                 continue
             for msg in self.reader.feed(data, self.transport.datagram):
-                if self.cfg.loss > 0 and self._rng_rx.random() < self.cfg.loss:
+                if self.cfg.loss > 0 and self._loss_rx.drops(
+                    msg, self._vehicle_us(), self.stats["reboots"]
+                ):
                     self.stats["rx_dropped_loss"] += 1
                     continue
                 self.stats[f"rx_msg_{msg.get_type()}"] += 1

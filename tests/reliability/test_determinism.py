@@ -1,21 +1,23 @@
 """The same mission flown twice in lockstep, with the other core kept busy: byte-identical
 samples and identical decisions (lockstep makes the vehicle's clock ours, so wall-clock load
-must change nothing but wall time)."""
+must change nothing but wall time), loss-free and through sitl-mock's seeded ``--loss``."""
 
 from __future__ import annotations
 
 import json
+import random
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_ilc.cli import main
 from gcs_ilc.runs import DECISIONS
-
-pytestmark = pytest.mark.sitl
+from sitl_mock.loss import LossDraw
+from tests.sitl.mockproc import start_mock
 
 ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "data" / "short.yaml"
@@ -25,17 +27,7 @@ def _fly(out: Path, *extra: str) -> None:
     assert main(["fly", str(SHORT), "--out", str(out), "--quiet", "--trials", "3", *extra]) == 0
 
 
-@pytest.mark.parametrize("transport", ["stream"])  # the setpoint-per-step transport
-def test_two_lockstep_flights_under_load_are_byte_identical(tmp_path, transport):
-    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        runs = [tmp_path / "a", tmp_path / "b"]
-        for out in runs:
-            _fly(out, "--set", f"vehicle.transport={transport}")
-    finally:
-        busy.kill()
-        busy.wait()
-    a, b = runs
+def _assert_identical(a: Path, b: Path) -> None:
     names = sorted(p.name for p in (a / "trials").glob("*.npz"))
     assert names == sorted(p.name for p in (b / "trials").glob("*.npz")) and names
     for name in names:
@@ -49,3 +41,116 @@ def test_two_lockstep_flights_under_load_are_byte_identical(tmp_path, transport)
     with np.load(a / "state.npz") as sa, np.load(b / "state.npz") as sb:
         for k in sa.files:
             assert sa[k].tobytes() == sb[k].tobytes(), f"state.npz: {k} differs"
+
+
+def _busy():
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("transport", ["stream"])  # the setpoint-per-step transport
+def test_two_lockstep_flights_under_load_are_byte_identical(tmp_path, transport):
+    busy = _busy()
+    try:
+        runs = [tmp_path / "a", tmp_path / "b"]
+        for out in runs:
+            _fly(out, "--set", f"vehicle.transport={transport}")
+    finally:
+        busy.kill()
+        busy.wait()
+    _assert_identical(*runs)
+
+
+def _fly_lossy(out: Path, loss: str, seed: str) -> dict:
+    """Three stream trials of the short mission in lockstep through ``--loss``; the mock's
+    counters."""
+    with start_mock(
+        "--lockstep", "--mission", str(SHORT), "--loss", loss, "--seed", seed, trace=False
+    ) as mock:
+        rc = main(
+            ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
+            + ["--quiet", "--trials", "3", "--set", "vehicle.lockstep=true"]
+            + ["--set", "vehicle.transport=stream"]
+        )
+        stats = mock.stop() or {}
+    assert rc == 0
+    return stats
+
+
+@pytest.mark.sitl
+def test_two_lossy_lockstep_flights_under_load_are_byte_identical(tmp_path):
+    """Through 5 % loss each way. sitl-mock drew its loss from one random stream per
+    direction, and its heartbeats (wall-timed packets) took draws from it, so load changed
+    which setpoints and reports were lost: on that mock this test failed 2 runs of 2
+    (``0000.npz: vehicle_time_ms differs``: trial 0 started at another vehicle time). Now a
+    packet's draw is keyed by what it is (sitl_mock/loss.py)."""
+    busy = _busy()
+    try:
+        runs = [tmp_path / "a", tmp_path / "b"]
+        stats = [_fly_lossy(out, "0.05", "1") for out in runs]
+    finally:
+        busy.kill()
+        busy.wait()
+    for s in stats:  # the loss was there, both ways
+        assert s.get("tx_dropped_loss", 0) > 20 and s.get("rx_dropped_loss", 0) > 20, s
+    _assert_identical(*runs)
+
+
+# ---------------------------------------------------------------------- the draw itself
+MAV = mavlink.MAVLink(None)
+
+
+def _report(k: int):
+    return MAV.attitude_encode(100 * k, 0.0, 0.0, 0.01 * k, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("loss", [0.05, 0.2, 0.4])
+def test_the_loss_rate_is_what_loss_says(loss):
+    """Over 10 000 packets, distinct ones, copies of one, and PINGs differing only in their
+    stamp and count, the fraction dropped is ``--loss`` (within 0.025: 5 standard deviations
+    at 0.4)."""
+    n = 10_000
+    draw = LossDraw(loss, 1, "tx")
+    distinct = sum(draw.drops(_report(k), 100_000 * k) for k in range(n)) / n
+    beat = MAV.heartbeat_encode(2, 12, 0, 0, 4)
+    copies = sum(draw.drops(beat, 0) for _ in range(n)) / n
+    rx = LossDraw(loss, 1, "rx")
+    pings = sum(rx.drops(MAV.ping_encode(k, k, 0, 0), 7) for k in range(n)) / n
+    for fraction in (distinct, copies, pings):
+        assert abs(fraction - loss) < 0.025, (distinct, copies, pings)
+
+
+def test_a_reports_draw_does_not_move_with_wall_timed_packets():
+    """The same reports with heartbeats and wall-stamped PINGs at other places between them
+    (as load moves them): each report is lost or kept alike. One random stream per direction
+    gave another pattern for every heartbeat moved."""
+    rng = random.Random(5)
+
+    def fates(seed_of_interleaving: int) -> list[bool]:
+        draw, rx = LossDraw(0.2, 3, "tx"), LossDraw(0.2, 3, "rx")
+        order = random.Random(seed_of_interleaving)
+        out = []
+        for k in range(2000):
+            while order.random() < 0.3:  # heartbeats, a PING and its answer, wall-timed
+                draw.drops(MAV.heartbeat_encode(2, 12, 0, 0, 4), 100_000 * k)
+                ping = MAV.ping_encode(rng.getrandbits(40), rng.getrandbits(16), 0, 0)
+                rx.drops(ping, 100_000 * k)
+                draw.drops(MAV.ping_encode(ping.time_usec, ping.seq, 255, 0), 100_000 * k)
+            out.append(draw.drops(_report(k), 100_000 * k))
+        return out
+
+    a, b = fates(1), fates(2)
+    assert a == b and 300 < sum(a) < 500
+
+
+def test_a_copy_sent_again_has_its_own_draw():
+    """A lost setpoint sent again is not lost again for being the same packet: its n-th copy
+    has its own draw, the same in every run."""
+    sp = MAV.set_position_target_local_ned_encode(
+        0, 1, 1, 1, 0xDF8, 0.0, 0.0, -3.0, 0, 0, 0, 0, 0, 0, 0.5, 0
+    )
+    runs = []
+    for _ in range(2):
+        rx = LossDraw(0.5, 1, "rx")
+        runs.append([rx.drops(sp, 5_000_000) for _ in range(64)])
+    assert runs[0] == runs[1] and 16 < sum(runs[0]) < 48
