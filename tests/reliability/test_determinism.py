@@ -65,7 +65,9 @@ def _fly_lossy(out: Path, loss: str, seed: str) -> dict:
     """Three stream trials of the short mission in lockstep through ``--loss``; the mock's
     counters."""
     with start_mock(
-        "--lockstep", "--mission", str(SHORT), "--loss", loss, "--seed", seed, trace=False
+        *("--lockstep", "--mission", str(SHORT), "--loss", loss, "--seed", seed),
+        trace=False,
+        ready_timeout_s=120,  # a hang guard: its imports take seconds on a loaded machine
     ) as mock:
         rc = main(
             ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
