@@ -522,8 +522,64 @@ The PX4 companion player's two real-time tests
 """
 
 
+DETERMINISM = """## Determinism: the same lockstep flight twice, beside a busy core
+
+Issue 15 item 5. `tests/reliability/test_determinism.py` flies `tests/data/short.yaml` twice
+(3 stream trials, lockstep, the ideal vehicle) beside a `python3 -c 'while True: pass'` and
+compares every trial array byte for byte, the decisions and `state.npz`: loss-free
+(`test_two_lockstep_flights_under_load_are_byte_identical`) and through sitl-mock's
+`--loss 0.05 --seed 1` (`test_two_lossy_lockstep_flights_under_load_are_byte_identical`).
+
+- Under loss it did not hold, for a reason in the mock: sitl-mock drew each packet's fate as
+  the next number of one random stream per direction, and the packets timed by the wall clock
+  (its heartbeats, the ground's heartbeats, the ground's retries) took draws too, so one
+  heartbeat more or less moved every later draw and which setpoint or report was lost followed
+  the load. On that mock the lossy test failed 2 runs of 2 (`0000.npz: vehicle_time_ms
+  differs`: trial 0 started at another vehicle time), and `python benchmarks/lossy_determinism.py
+  --autopilot px4 --trials 2` (5 % loss, a takeoff and 2 trials) gave 0 pairs the same of 2
+  (in each pair one flight ended at 61.1 s of vehicle time, the other at 61.5 s).
+- Now (`sitl_mock/loss.py`) a packet's draw is a seeded hash of what the packet is: its message
+  id; its fields but those stamped from the ground's clock or counting its sends (its
+  `time_boot_ms`/`time_usec`, a TIMESYNC's `ts1`, a PING's `seq`, their echoes in the answers);
+  the vehicle time it is about (its own stamp when it carries one on the vehicle clock, as the
+  reports and a setpoint naming its step do, else the vehicle time at which it is sent or
+  handled); the vehicle's boot; and which copy of it this is, so a packet sent again has a
+  draw of its own and copies of other packets do not move it. In lockstep everything timed by
+  the vehicle clock is then lost or kept alike in every run. The rate is what `--loss` says:
+  within 0.025 of 0.05, 0.2 and 0.4 over 10 000 packets, distinct ones and copies of one
+  (`test_the_loss_rate_is_what_loss_says`); `--loss` and `--seed` mean what they meant
+  (docs/sitl-mock.md).
+- With it, `python benchmarks/lossy_determinism.py --autopilot px4 --trials 2` gave 2 pairs the
+  same of 2, alternated with the 2 on the old mock above (2026-12-18 01:19-01:39 UTC, 1-min
+  load 21-29: the shared 2-core Xeon, 24 GiB, with other engineers' test runs).
+- What still makes lossy lockstep runs differ is in the ground station, timed by the wall
+  clock (`gcs_ilc/link/real_stream.py`, `gcs_ilc/link/flight_ops.py`; not changed here):
+  - the ideal vehicle's rest: the lossy test, then 3 trials of the ideal vehicle, failed 1 of
+    the 2 runs that flew, at load 22-24 (`0001.npz: response_deg differs`); the mock's `--trace-file` of a pair that
+    differed the same way shows the rest before trial 2 ending one step later in one flight
+    (trial 2 starting at 53.4 s of vehicle time against 53.3 s). The lockstep rest
+    (`RealStream._rest_real`, `_rest_window_step`) still takes wall-timed inputs: the window's
+    size from the measured round trips (`_lockstep_window`) and whether the vehicle is
+    following from its heartbeats (`_fresh_mode`; heartbeats come by wall time, so which of
+    them are lost is not fixed). Which of these ends the rest a step later is not pinned down;
+    that case is marked `load_sensitive` (the px4 case runs in every suite). Needed: a rest
+    whose end depends only on the step-start reports and the steps made.
+  - the rest's timeout (`vehicle.rest_timeout_s`, 120 s) counts wall seconds in lockstep too
+    (`_rest_real`: `deadline = time.monotonic() + timeout_s`): in a pair flown as `python
+    benchmarks/lossy_determinism.py --autopilot px4 --loss 0.2 --seed 3 --trials 2` does, at
+    load 21, one flight stopped with `rest_at 0.000 deg: not settled within 120 s` after 257 s
+    of wall time and the other finished in 128 s. In lockstep it should count vehicle time
+    (the steps made), with a wall hang guard far above it.
+  - the takeoff in lockstep ends when the heartbeat shows Hold while the climb is stepped
+    (`FlightOps` takeoff, `up()`): the heartbeat sent at the switch is now lost or kept alike
+    in every run, but when it is lost the climb steps on until the next one, a wall second
+    later. Asking for a HEARTBEAT (REQUEST_MESSAGE, which does not step) when a step's reports
+    show the altitude reached would end it at the same step (read in the code, not measured).
+"""
+
+
 def render_markdown(parts: dict) -> str:
-    out = [HEAD, NOTES]
+    out = [HEAD, NOTES, DETERMINISM]
     for name, fn in (("matrix", _matrix), ("kill", _kill), ("soak", _soak)):
         if parts.get(name):
             out += fn(parts[name])
