@@ -524,20 +524,24 @@ The PX4 companion player's two real-time tests
 
 DETERMINISM = """## Determinism: the same lockstep flight twice, beside a busy core
 
-Issue 15 item 5. `tests/reliability/test_determinism.py` flies `tests/data/short.yaml` twice
-(3 stream trials, lockstep, the ideal vehicle) beside a `python3 -c 'while True: pass'` and
-compares every trial array byte for byte, the decisions and `state.npz`: loss-free
-(`test_two_lockstep_flights_under_load_are_byte_identical`) and through sitl-mock's
-`--loss 0.05 --seed 1` (`test_two_lossy_lockstep_flights_under_load_are_byte_identical`).
+Issue 15 item 5. `tests/reliability/test_determinism.py` flies `tests/data/short.yaml` twice in
+lockstep (stream transport) beside a `python3 -c 'while True: pass'` and compares every trial
+array byte for byte, the decisions and `state.npz`: loss-free, 3 trials of the ideal vehicle
+(`test_two_lockstep_flights_under_load_are_byte_identical`), and through sitl-mock's `--loss
+0.05 --seed 1`, a takeoff and 2 trials of px4
+(`test_two_lossy_lockstep_flights_under_load_are_byte_identical[px4]`; the ideal vehicle's
+case is below).
 
 - Under loss it did not hold, for a reason in the mock: sitl-mock drew each packet's fate as
   the next number of one random stream per direction, and the packets timed by the wall clock
   (its heartbeats, the ground's heartbeats, the ground's retries) took draws too, so one
   heartbeat more or less moved every later draw and which setpoint or report was lost followed
-  the load. On that mock the lossy test failed 2 runs of 2 (`0000.npz: vehicle_time_ms
-  differs`: trial 0 started at another vehicle time), and `python benchmarks/lossy_determinism.py
-  --autopilot px4 --trials 2` (5 % loss, a takeoff and 2 trials) gave 0 pairs the same of 2
-  (in each pair one flight ended at 61.1 s of vehicle time, the other at 61.5 s).
+  the load. On that mock the px4 test failed (`0000.npz: vehicle_time_ms differs`: trial 0
+  started at 25.4 s of vehicle time in one flight, 25.8 s in the other), its first version
+  (3 trials of the ideal vehicle) failed 2 runs of 2 the same way, and `python
+  benchmarks/lossy_determinism.py --autopilot px4 --trials 2` (the px4 test's flight) gave 0
+  pairs the same of 2 (in each, one flight ended at 61.1 s of vehicle time, the other at
+  61.5 s).
 - Now (`sitl_mock/loss.py`) a packet's draw is a seeded hash of what the packet is: its message
   id; its fields but those stamped from the ground's clock or counting its sends (its
   `time_boot_ms`/`time_usec`, a TIMESYNC's `ts1`, a PING's `seq`, their echoes in the answers);
@@ -554,9 +558,9 @@ compares every trial array byte for byte, the decisions and `state.npz`: loss-fr
   load 21-29: the shared 2-core Xeon, 24 GiB, with other engineers' test runs).
 - What still makes lossy lockstep runs differ is in the ground station, timed by the wall
   clock (`gcs_ilc/link/real_stream.py`, `gcs_ilc/link/flight_ops.py`; not changed here):
-  - the ideal vehicle's rest: the lossy test, then 3 trials of the ideal vehicle, failed 1 of
-    the 2 runs that flew, at load 22-24 (`0001.npz: response_deg differs`); the mock's `--trace-file` of a pair that
-    differed the same way shows the rest before trial 2 ending one step later in one flight
+  - the ideal vehicle's rest: the lossy test's first version (3 trials of the ideal vehicle)
+    failed 1 of the 2 runs that flew, at load 22-24 (`0001.npz: response_deg differs`); the
+    mock's `--trace-file` of a pair that differed the same way shows the rest before trial 2 ending one step later in one flight
     (trial 2 starting at 53.4 s of vehicle time against 53.3 s). The lockstep rest
     (`RealStream._rest_real`, `_rest_window_step`) still takes wall-timed inputs: the window's
     size from the measured round trips (`_lockstep_window`) and whether the vehicle is
