@@ -560,9 +560,9 @@ case is below).
   clock (`gcs_ilc/link/real_stream.py`, `gcs_ilc/link/flight_ops.py`; not changed here):
   - the ideal vehicle's rest: the lossy test's first version (3 trials of the ideal vehicle)
     failed 1 of the 2 runs that flew, at load 22-24 (`0001.npz: response_deg differs`); the
-    mock's `--trace-file` of a pair that differed the same way shows the rest before trial 2
-    ending one step later in one flight (trial 2 starting at 53.4 s of vehicle time against
-    53.3 s). The lockstep rest
+    mock's `--trace-file` of a pair flown the same way that differed shows the rest before
+    trial 1 ending one step later in one flight (trial 1 starting at 53.4 s of vehicle time
+    against 53.3 s). The lockstep rest
     (`RealStream._rest_real`, `_rest_window_step`) still takes wall-timed inputs: the window's
     size from the measured round trips (`_lockstep_window`) and whether the vehicle is
     following from its heartbeats (`_fresh_mode`; heartbeats come by wall time, so which of
