@@ -492,7 +492,8 @@ of d922ffc, beside one `python3 -c 'while 1: pass'`, nothing else running, from 
 
 ### Tests once marked load-sensitive
 
-None is marked now. The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
+One is marked now, the ideal vehicle's case of the lossy determinism test (its defect under
+"Determinism" below). The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
 kept for a test found to fail at random later, with its defect on record here: a suite that
 can fail at random blocks every change, and such a test is a defect, not a test to relax. The
 four marked ones were fixed at their cause and run in every suite again: lockstep determinism
