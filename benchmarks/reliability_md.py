@@ -556,7 +556,8 @@ case is below).
   (docs/sitl-mock.md).
 - With it, `python benchmarks/lossy_determinism.py --autopilot px4 --trials 2` gave 2 pairs the
   same of 2, alternated with the 2 on the old mock above (2026-12-18 01:19-01:39 UTC, 1-min
-  load 21-29: the shared 2-core Xeon, 24 GiB, with other engineers' test runs).
+  load 21-29: the shared 2-core Xeon, 24 GiB, with other engineers' test runs), and the px4
+  test passed 2 runs of 2 (01:44-01:52 UTC, load 17-21).
 - What still makes lossy lockstep runs differ is in the ground station, timed by the wall
   clock (`gcs_ilc/link/real_stream.py`, `gcs_ilc/link/flight_ops.py`; not changed here):
   - the ideal vehicle's rest: the lossy test's first version (3 trials of the ideal vehicle)
