@@ -4,6 +4,9 @@
     nice -n 10 python benchmarks/mavsdk_memory.py --raw-datagrams 200000
     nice -n 10 python benchmarks/mavsdk_memory.py --retained 60 [--backend B] [--no-collect]
     python benchmarks/mavsdk_memory.py --freelist
+    nice -n 10 python benchmarks/mavsdk_memory.py --retained 120 --at 40,80 --backend pymavlink
+    nice -n 10 python benchmarks/mavsdk_memory.py --growing 60 [--first 10] [--backend B]
+    nice -n 10 python benchmarks/mavsdk_memory.py --recv-churn 200000 --recv recvfrom|recv_into
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
@@ -27,7 +30,17 @@ against a ``sitl-mock --lockstep``, under tracemalloc (6 frames) from trial 2, w
 after trials 8 and N-1 (a full ``gc.collect()`` before each unless ``--no-collect``): the
 Python heap's change between them and the 12 allocation sites that grew most, with their
 callers. A site that grows only without the collection holds memory through cyclic garbage or a
-free list (which a full collection empties).
+free list (which a full collection empties). ``--at K1,K2``: snapshots after those trials too;
+per window the growth per 100 trials of the Python heap, pymalloc's blocks, malloc's bytes in
+use and VmRSS (tracemalloc's own tables included), the sites of the last window.
+
+``--growing N``: the same in-process flight without tracemalloc; after trial ``--first`` and
+after trial N-1 (a full collection before each) the length of every container alive (the
+collector's, and the untracked dicts and tuples they hold): those that grew by one item per 10
+trials or more, and those new since that hold 20 or more, with the attribute that holds them.
+
+``--recv-churn N``: a UDP reader thread's heap with ``recvfrom(65536)`` against ``recv_into``
+one buffer (see :func:`recv_churn`).
 
 ``--freelist``: the blocks tracemalloc still counts at ``json/encoder.py`` after compact
 ``json.dumps`` of dicts of 100, 1000 and 5000 keys (the C encoder's (key, value) tuples, freed
@@ -156,7 +169,7 @@ def raw_feed(datagrams: int) -> int:
     return 0
 
 
-def retained(trials: int, backend: str, collect: bool) -> int:
+def retained(trials: int, backend: str, collect: bool, at: tuple[int, ...] = ()) -> int:
     """``--retained``: what a flight keeps per trial (see the module docstring)."""
     import gc
     import tempfile
@@ -164,17 +177,24 @@ def retained(trials: int, backend: str, collect: bool) -> int:
     from gcs_ilc import runs
     from gcs_ilc.cli import main as gcs_ilc
 
-    snaps = {}
+    snaps, sizes = {}, {}
+    at = tuple(sorted({8, *at, trials - 1}))
     commit = runs.RunFolder.commit_trial
 
     def watched(self, result, state, progress):
         commit(self, result, state, progress)
         if result.trial == 2:
             tracemalloc.start(6)
-        if result.trial in (8, trials - 1):
+        if result.trial in at:
             if collect:
                 gc.collect()
             snaps[result.trial] = tracemalloc.take_snapshot()
+            sizes[result.trial] = (
+                tracemalloc.get_traced_memory()[0],
+                sys.getallocatedblocks(),
+                _libc.mallinfo2().uordblks,
+                memory()["rss_kb"],
+            )
 
     runs.RunFolder.commit_trial = watched
     rate = "1000" if backend == "mavsdk" else "3000"
@@ -194,19 +214,207 @@ def retained(trials: int, backend: str, collect: bool) -> int:
     if rc != 0 or len(snaps) < 2:
         print(f"gcs-ilc fly exit {rc}")
         return 1
-    a, b = snaps[8], snaps[trials - 1]
-    keep = [tracemalloc.Filter(False, tracemalloc.__file__)]
-    a, b = a.filter_traces(keep), b.filter_traces(keep)
-    total = sum(st.size for st in b.statistics("filename"))
-    total -= sum(st.size for st in a.statistics("filename"))
     print(
         f"{backend}, load average {os.getloadavg()[0]:.1f}, collection before each snapshot: "
-        f"{collect}; Python heap from trial 8 to {trials - 1}: {total / 1024:+.1f} kB"
+        f"{collect}"
     )
+    keep = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    for k0, k1 in zip(at, at[1:], strict=False):
+        (h0, b0, m0, r0), (h1, b1, m1, r1) = sizes[k0], sizes[k1]
+        per = 100 / (k1 - k0)
+        print(
+            f"trials {k0} -> {k1}, per 100 trials: Python heap {per * (h1 - h0) / 1024:+.1f} kB, "
+            f"pymalloc blocks {per * (b1 - b0):+.0f}, malloc in use {per * (m1 - m0) / 1024:+.1f}"
+            f" kB, RSS {per * (r1 - r0):+.0f} kB"
+        )
+    a, b = snaps[at[-2]].filter_traces(keep), snaps[at[-1]].filter_traces(keep)
+    total = sum(st.size for st in b.statistics("filename"))
+    total -= sum(st.size for st in a.statistics("filename"))
+    print(f"Python heap from trial {at[-2]} to {at[-1]}: {total / 1024:+.1f} kB; the sites:")
     for st in b.compare_to(a, "traceback")[:12]:
         print(f"{st.size_diff:+d} B in {st.count_diff:+d} blocks")
         for row in st.traceback.format()[-8:]:
             print("   ", row)
+    return 0
+
+
+def _fly(trials: int, backend: str, after_trial) -> int:
+    """One in-process lockstep ``gcs-ilc fly`` of ``trials`` trials against a ``sitl-mock
+    --lockstep`` (MAVSDK: stream transport), ``after_trial(k)`` called once trial k is committed;
+    its exit code."""
+    import tempfile
+
+    from gcs_ilc import runs
+    from gcs_ilc.cli import main as gcs_ilc
+
+    commit = runs.RunFolder.commit_trial
+
+    def watched(self, result, state, progress):
+        commit(self, result, state, progress)
+        after_trial(result.trial)
+
+    runs.RunFolder.commit_trial = watched
+    rate = "1000" if backend == "mavsdk" else "3000"
+    mock, port = start_mock(["--lockstep", "--mission", MISSION, "--playback-rate-hz", rate])
+    url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
+    sets = ["vehicle.lockstep=true", "ilc.compensator=none"]
+    sets += ["vehicle.transport=stream"] * (backend == "mavsdk")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            args = ["fly", str(MISSION), "--connect", url, "--backend", backend, "--quiet"]
+            args += ["--trials", str(trials), "--out", f"{tmp}/run"]
+            return gcs_ilc(args + [x for s in sets for x in ("--set", s)])
+    finally:
+        runs.RunFolder.commit_trial = commit
+        mock.terminate()
+        mock.wait(10)
+
+
+def _sizes() -> dict[int, tuple[object, int]]:
+    """Every container the collector tracks, and the untracked ones they refer to (a dict or
+    tuple of atomic values only, which the collector leaves alone): id -> (object, length)."""
+    import collections
+    import gc
+
+    kinds = (list, dict, set, tuple, bytearray, collections.deque, collections.OrderedDict)
+    tracked = gc.get_objects()
+    out = {id(o): (o, len(o)) for o in tracked if isinstance(o, kinds)}
+    for o in tracked:
+        for r in gc.get_referents(o):
+            if isinstance(r, kinds) and id(r) not in out:
+                out[id(r)] = (r, len(r))
+    return out
+
+
+def _name(o, depth: int = 3) -> str:
+    """Where a container hangs: the attribute or key names of its referrers, ``depth`` up."""
+    import gc
+    import types
+
+    path, cur = [], o
+    for _ in range(depth):
+        holders = [
+            r
+            for r in gc.get_referrers(cur)
+            if not isinstance(r, types.FrameType)
+            and r is not path
+            and type(r) is not list
+            or (type(r) is list and r is not path and len(r) < 10_000)
+        ]
+        found = None
+        for r in holders:
+            if isinstance(r, dict):
+                key = next((k for k, v in r.items() if v is cur), None)
+                if key is not None:
+                    found = (r, f"[{key!r}]")
+                    break
+        if found is None:
+            break
+        path.append(found[1])
+        owner = next(
+            (x for x in gc.get_referrers(found[0]) if getattr(x, "__dict__", None) is found[0]),
+            None,
+        )
+        if owner is not None:
+            path[-1] = f"{type(owner).__module__}.{type(owner).__qualname__}.{str(found[1])[2:-2]}"
+            break
+        cur = found[0]
+    return " <- ".join(path) or "?"
+
+
+def growing(trials: int, backend: str, first: int) -> int:
+    """``--growing N``: the containers (lists, dicts, sets, tuples, deques, bytearrays) alive
+    both after trial ``first`` and after trial N-1 (full collection before each) whose length
+    grew by at least one per 10 trials in between, and the containers new since trial ``first``
+    that hold 20 items or more. No tracemalloc: a trial costs what it costs in a soak."""
+    import gc
+
+    seen: dict[int, dict] = {}
+
+    def after(k: int) -> None:
+        if k in (first, trials - 1):
+            gc.collect()
+            seen[k] = _sizes()
+
+    rc = _fly(trials, backend, after)
+    if rc != 0 or len(seen) < 2:
+        print(f"gcs-ilc fly exit {rc}")
+        return 1
+    a, b = seen[first], seen[trials - 1]
+    span = trials - 1 - first
+    print(
+        f"{backend}, load average {os.getloadavg()[0]:.1f}; containers tracked after trial "
+        f"{first}: {len(a)}, after trial {trials - 1}: {len(b)}"
+    )
+    rows = []
+    for key, (o, n) in b.items():
+        old = a.get(key)
+        if old is not None and old[0] is o:
+            if (n - old[1]) * 10 >= span:
+                rows.append((n - old[1], n, o, "grew"))
+        elif n >= 20:
+            rows.append((n, n, o, "new"))
+    rows.sort(key=lambda r: -r[0])
+    print(f"{len(rows)} grew by >= {span / 10:g} items or are new with >= 20 items:")
+    for d, n, o, how in rows[:25]:
+        print(f"  {how} {d:+d} -> {n} items: {type(o).__qualname__} at {_name(o)}")
+    return 0
+
+
+def recv_churn(datagrams: int, how: str) -> int:
+    """``--recv-churn N --recv HOW``: N datagrams of 40-700 bytes over loopback read by a
+    second thread (its own malloc arena, as a link's reader thread) with ``recvfrom(65536)``
+    (CPython allocates 64 KiB and shrinks it to the datagram: the rest of the 64 KiB goes
+    back to malloc behind the small block) or ``recv_into`` one reused buffer and a copy of the
+    datagram's size; the reader keeps the latest datagram of each of 12 kinds and the last 300
+    (as the latest message of each type and a subscription queue keep messages). Printed:
+    malloc's bytes in use and free, and VmRSS, every N/5 datagrams."""
+    import collections
+    import random
+    import socket
+    import threading
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rnd = random.Random(1)
+    sizes = [rnd.randrange(40, 700) for _ in range(4096)]
+    got, done = [0], threading.Event()
+
+    def reader():
+        latest, recent = {}, collections.deque(maxlen=300)
+        buf = bytearray(65536)
+        view = memoryview(buf)
+        while got[0] < datagrams:
+            if how == "recvfrom":
+                data, _ = rx.recvfrom(65536)
+            else:
+                n, _ = rx.recvfrom_into(buf)
+                data = bytes(view[:n])
+            latest[data[0] % 12] = data
+            recent.append(data)
+            got[0] += 1
+        done.set()
+
+    t = threading.Thread(target=reader, daemon=True)
+    t.start()
+    mark = datagrams // 5
+    print(f"{how}: load average {os.getloadavg()[0]:.1f}")
+    for k in range(datagrams):
+        while k - got[0] > 200:  # never more in the socket than it holds
+            time.sleep(0.0005)
+        tx.sendto(bytes([k % 251]) * sizes[k % len(sizes)], rx.getsockname())
+        if (k + 1) % mark == 0:
+            while got[0] < k + 1 - 200:
+                time.sleep(0.001)
+            mi = _libc.mallinfo2()
+            print(
+                f"  {k + 1} datagrams: malloc in use {mi.uordblks / 1024:.0f} kB, free "
+                f"{mi.fordblks / 1024:.0f} kB, RSS {memory()['rss_kb']} kB",
+                flush=True,
+            )
+    done.wait(10)
     return 0
 
 
@@ -238,14 +446,31 @@ def main() -> int:
     ap.add_argument("--retained", type=int, metavar="N", help="only an N-trial flight's growth")
     ap.add_argument("--backend", choices=("mavsdk", "pymavlink"), default="mavsdk")
     ap.add_argument("--no-collect", action="store_true", help="with --retained")
+    ap.add_argument(
+        "--at",
+        default="",
+        help="with --retained: more trials to take a snapshot after (comma-separated); the "
+        "growth per 100 trials between each two, the sites of the last window",
+    )
     ap.add_argument("--freelist", action="store_true", help="only the tuple free list's blocks")
+    ap.add_argument(
+        "--growing", type=int, metavar="N", help="only the containers that grow over N trials"
+    )
+    ap.add_argument("--first", type=int, default=10, help="with --growing: the first snapshot")
+    ap.add_argument("--recv-churn", type=int, metavar="N", help="only the UDP reader's heap")
+    ap.add_argument("--recv", choices=("recvfrom", "recv_into"), default="recvfrom")
     args = ap.parse_args()
     if args.freelist:
         return freelist()
     if args.raw_datagrams:
         return raw_feed(args.raw_datagrams)
+    if args.recv_churn:
+        return recv_churn(args.recv_churn, args.recv)
+    if args.growing:
+        return growing(args.growing, args.backend, args.first)
     if args.retained:
-        return retained(args.retained, args.backend, not args.no_collect)
+        at = tuple(int(k) for k in args.at.split(",") if k)
+        return retained(args.retained, args.backend, not args.no_collect, at)
     from gcs_ilc.link.mavsdk_link import MavsdkLink
 
     mock, port = start_mock(["--mission", MISSION])

@@ -3,6 +3,8 @@
     nice -n 10 python benchmarks/soak.py [--trials 1000] [--backend pymavlink|mavsdk]
         [--mission M] [--set key=value ...] [--mock-arg=ARG ...] [--interval-s 0.2] [--keep DIR]
     nice -n 10 python benchmarks/soak.py --twice --trials 50 [--set vehicle.transport=stream]
+    nice -n 10 python benchmarks/soak.py --trials 400 --env MALLOC_ARENA_MAX=2 --tracemalloc F
+        --trace-frames 0
 
 One ``gcs-ilc fly MISSION --connect ... --trials N`` against a ``sitl-mock --lockstep`` this
 script starts itself on 127.0.0.1 (benchmarks/mockproc.py; the arguments campaign.py uses).
@@ -34,7 +36,12 @@ Tracing starts when the first trial has ended (traced, the import of pymavlink's
 module, one huge code object, took minutes: every allocation looks up its line), the first
 snapshot when ``TRACE_FIRST_TRIALS`` trials have ended. Python-heap
 flat while malloc's in-use bytes grow: the growth is in a native library, not in gcs-ilc's
-objects.
+objects. With ``--trace-frames 0`` the samples also count the objects CPython keeps in its free
+lists (tuples of 1-20 items, floats, lists, dicts: ``sys._debugmallocstats``), which a full
+collection empties and which are bounded (2000 tuples of each size at most).
+
+``--env KEY=VALUE`` sets gcs-ilc's environment, e.g. ``MALLOC_ARENA_MAX=2`` (glibc malloc's
+per-thread arenas limited to two).
 """
 
 from __future__ import annotations
@@ -111,10 +118,15 @@ def arenas():
             os.close(keep)
         f.seek(0)
         text = f.read()
+    out = dict(arenas=None, freelist_objects=0, freelist_bytes=0)
     for row in text.splitlines():
         if row.startswith("# arenas allocated current"):
-            return int(row.split("=")[1].replace(",", ""))
-    return None
+            out["arenas"] = int(row.split("=")[1].replace(",", ""))
+        elif " free " in row and row.rstrip()[-1:].isdigit() and "=" in row:
+            # "  9 free 2-sized PyTupleObjects * 40 bytes each =   360": CPython's free lists
+            out["freelist_objects"] += int(row.split()[0].replace(",", ""))
+            out["freelist_bytes"] += int(row.split("=")[1].replace(",", ""))
+    return out
 def point():
     if collect:
         gc.collect()
@@ -123,7 +135,7 @@ def point():
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
     mi = libc.mallinfo2()
     extra = {} if frames else dict(
-        blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), arenas=arenas())
+        blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), **arenas())
     line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
          malloc_free=mi.fordblks, mmapped=mi.hblkhd, **extra, **status_kb())
 def types():
@@ -259,7 +271,10 @@ def soak(opts) -> dict:
     mock, cmd, sets = start(opts, mission, work, out, ["--events", str(events)])
     load_before = os.getloadavg()
     t0 = time.monotonic()
-    gcs = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    env = os.environ | dict(kv.split("=", 1) for kv in opts.env or [])
+    gcs = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT, env=env
+    )
     trials: list[dict] = []
     window: list[dict] = []  # samples since the last trial ended
     last = None  # the sample that closed the previous trial
@@ -330,6 +345,7 @@ def soak(opts) -> dict:
     return dict(
         command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
         gcs_ilc_command=" ".join(["gcs-ilc", *cmd[cmd.index("fly") :]]).replace(str(work), "TMP"),
+        gcs_ilc_env=list(opts.env or []),
         backend=opts.backend,
         mission=str(mission.relative_to(ROOT)) if mission.is_relative_to(ROOT) else str(mission),
         sets=sets,
@@ -501,6 +517,8 @@ def analyse(res: dict) -> dict:
 TRACE_COLUMNS = (
     "traced",
     "blocks",
+    "freelist_objects",
+    "freelist_bytes",
     "gc_objects",
     "malloc_in_use",
     "malloc_free",
@@ -586,6 +604,12 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", help="passed to gcs-ilc fly (repeatable)")
     ap.add_argument(
         "--mock-arg", action="append", help="passed to sitl-mock (repeatable; --mock-arg=--x)"
+    )
+    ap.add_argument(
+        "--env",
+        action="append",
+        metavar="KEY=VALUE",
+        help="set in gcs-ilc's environment (repeatable), e.g. MALLOC_ARENA_MAX=2",
     )
     ap.add_argument("--interval-s", type=float, default=0.2, help="/proc sampling period")
     ap.add_argument("--keep", help="copy the run folder here")
