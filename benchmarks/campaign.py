@@ -23,7 +23,9 @@ wall times.
 
 ``--against CHECKOUT`` (another copy of the repository, e.g. ``git worktree add /tmp/old REV``)
 flies every case there and here in turn, R times each (old, new, old, new, ...), both with this
-Python, and prints the two tables and the medians new / old: an A/B in the same minutes.
+Python, and prints the two tables and the medians new / old: an A/B in the same minutes, with
+the frames per datagram the mock received and sent (its ``rx_datagrams`` / ``tx_datagrams``
+counters against its messages).
 """
 
 from __future__ import annotations
@@ -165,6 +167,10 @@ def fly_once(
         vehicle=float(stats["vehicle_time_s"]),
         tx=int(stats.get("tx_messages", 0)),
         rx=sum(v for k, v in stats.items() if k.startswith("rx_msg_")),
+        rx_datagrams=int(stats.get("rx_datagrams", 0)),
+        gcs_waits=ru_gcs.ru_nvcsw,  # voluntary context switches: each a wait that blocked
+        mock_waits=ru_mock.ru_nvcsw,
+        tx_datagrams=int(stats.get("tx_datagrams", 0)),
         mix=collections.Counter(
             {k[7:]: v for k, v in stats.items() if k.startswith(("tx_msg_", "rx_msg_"))}
         ),
@@ -285,12 +291,31 @@ def measure_against(cases, repeat, other: Path):
     return old_rows, new_rows
 
 
+def _per_datagram(row) -> str:
+    """Frames per datagram the mock received / sent (its counters, the case's last run)."""
+    last = row["runs"][-1]
+    if not last.get("rx_datagrams") or not last.get("tx_datagrams"):
+        return "?"
+    return f"{last['rx'] / last['rx_datagrams']:.2f} / {last['tx'] / last['tx_datagrams']:.2f}"
+
+
+def _waits(row) -> str:
+    """Median voluntary context switches of gcs-ilc / the mock (``ru_nvcsw``, all threads):
+    how often a thread blocked and had to be woken."""
+    runs = row["runs"]
+    g = statistics.median(r.get("gcs_waits", math.nan) for r in runs)
+    m = statistics.median(r.get("mock_waits", math.nan) for r in runs)
+    return f"{g:.0f} / {m:.0f}"
+
+
 def ratios(old_rows, new_rows) -> str:
     """Medians new / old per case: wall, CPU of each process, both; and every run's numbers."""
     out = [
         "| autopilot, transport, backend | wall new / old | CPU gcs-ilc | its reader thread "
-        "| CPU mock | CPU both | runs: wall old / new (s) | runs: CPU both old / new (s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| CPU mock | CPU both | frames a datagram to / from the vehicle, old ; new "
+        "| blocking waits gcs-ilc / mock, old ; new "
+        "| runs: wall old / new (s) | runs: CPU both old / new (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for o, n in zip(old_rows, new_rows, strict=True):
         if "error" in o:
@@ -304,6 +329,7 @@ def ratios(old_rows, new_rows) -> str:
             f"{n['gcs_cpu'] / o['gcs_cpu']:.2f}x | {n['reader_cpu'] / o['reader_cpu']:.2f}x | "
             f"{n['mock_cpu'] / o['mock_cpu']:.2f}x | "
             f"{statistics.median(both_n) / statistics.median(both):.2f}x | "
+            f"{_per_datagram(o)} ; {_per_datagram(n)} | {_waits(o)} ; {_waits(n)} | "
             f"{walls} ; {walls_n} | "
             f"{' / '.join(f'{c:.1f}' for c in both)} ; {' / '.join(f'{c:.1f}' for c in both_n)} |"
         )
