@@ -118,7 +118,9 @@ def test_lossy_link_gives_valid_or_marked_records(mock_factory, transport):
         link.connect(timeout_s=10)
         for i in range(2):
             u = sine(h0, n=60, amp=10.0 + i)
-            link.rest_at(h0, 1e-6, 40, 10.0)
+            # a wall-clock give-up time, not a speed check: at load 20 on 2 cores, 10 s
+            # (40 settled steps through 10 % loss each way) ran out
+            link.rest_at(h0, 1e-6, 40, 120.0)
             rec = link.fly_trial(u, 0.1)
             assert rec.valid or rec.reason
             held = ~np.isnan(rec.heading_deg)
