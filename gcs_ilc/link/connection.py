@@ -148,17 +148,9 @@ class ConnectionService(ClockRateProbe):
             tlog = self._tlog
             if tlog is not None:
                 tlog.write(buf, outgoing=True)
-            held = self._held_frames
-            if self._holding_thread == threading.get_ident():
-                held.append(bytes(buf))  # goes out with the others (_holding_sends)
-                return None
-            if held:  # frames packed before this one go out before it
-                self._send_held()
             return _raw_write(buf)
 
         conn.write = write
-        self._raw_write = raw_write
-        self._held_frames = []
         self.receive_buffer_bytes = enlarge_receive_buffer(getattr(conn, "port", None))
         self._conn = conn
 
@@ -167,57 +159,6 @@ class ConnectionService(ClockRateProbe):
             raise LinkError("not connected: call connect() first")
         with self._send_lock, self._io(f"sending {name}"):
             getattr(self._conn.mav, name + "_send")(*args)
-
-    # ------------------------------------------------------------------ sends held together
-    #: frames packed inside :meth:`_holding_sends`, not yet on the wire (in packing order)
-    _held_frames: list | None = None
-    _holding_thread: int | None = None  # the thread whose sends are held, while it holds
-    #: held frames go out in datagrams of whole frames up to this size (under a 1500-byte MTU)
-    HELD_DATAGRAM_MAX_BYTES = 1400
-    held_datagrams = 0  # datagrams of held frames sent (since connect)
-    held_frames_sent = 0  # frames they carried
-
-    @contextmanager
-    def _holding_sends(self):
-        """Sends made by this thread inside the block are packed (sequence number, signature,
-        .tlog entry: all as now) but held, to go out together in one datagram of several
-        MAVLink frames (:meth:`_send_held`): when this thread's next :meth:`_get` would wait
-        (nothing received to handle first), when any other frame is sent (first, so the wire
-        keeps the packing order: sequence numbers and signing timestamps stay increasing), or
-        at :meth:`_flush_held`. UDP only; elsewhere the block changes nothing. The lockstep
-        window's setpoints (``real_stream._window_step``): a window refilled by several
-        setpoints costs the vehicle one wake-up, not one per setpoint."""
-        if not isinstance(self._conn, mavutil.mavudp) or self._holding_thread is not None:
-            yield
-            return
-        self._holding_thread = threading.get_ident()
-        try:
-            yield
-        finally:
-            self._holding_thread = None
-
-    def _send_held(self) -> None:
-        """The held frames out, in order, in datagrams of whole frames of at most
-        HELD_DATAGRAM_MAX_BYTES (one frame alone if larger). The caller holds ``_send_lock``."""
-        frames, self._held_frames = self._held_frames, []
-        chunk = b""
-        for frame in frames:
-            if chunk and len(chunk) + len(frame) > self.HELD_DATAGRAM_MAX_BYTES:
-                self._raw_write(chunk)
-                self.held_datagrams += 1
-                chunk = b""
-            chunk += frame
-        if chunk:
-            self._raw_write(chunk)
-            self.held_datagrams += 1
-        self.held_frames_sent += len(frames)
-
-    def _flush_held(self) -> None:
-        """Send what :meth:`_holding_sends` held, now."""
-        if self._held_frames:
-            with self._send_lock, self._io("sending held frames"):
-                if self._held_frames:
-                    self._send_held()
 
     # ------------------------------------------------------------------ threads
     def _reader(self):
@@ -298,15 +239,8 @@ class ConnectionService(ClockRateProbe):
         finally:
             self._subscribers.remove(entry)
 
-    def _get(self, q, timeout_s: float):
-        """The next message of subscription ``q``, waiting up to ``timeout_s``; None if none.
-        Before waiting, held sends go out (:meth:`_holding_sends`): what they ask for is what
-        is waited for."""
-        if self._held_frames:
-            try:
-                return q.get_nowait()
-            except queue.Empty:
-                self._flush_held()
+    @staticmethod
+    def _get(q, timeout_s: float):
         try:
             return q.get(timeout=max(0.0, timeout_s))
         except queue.Empty:

@@ -25,7 +25,6 @@ bound, the hover deviation (from LOCAL_POSITION_NED) and the clock evidence go i
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections import Counter, deque
@@ -364,12 +363,7 @@ class RealStream:
         were), so it and the ones after it not yet confirmed are sent again: only setpoints
         whose step did not happen, and a copy that arrives anyway is dropped by the mock, so no
         step is ever made twice. True once step ``k`` was made, False after ``give_up_s``
-        without it.
-
-        The setpoints are held to go out together (``_holding_sends``): they leave when the
-        wait for step ``k`` has nothing left to read, so when the reports of several steps
-        came at once (the mock sends a datagram's steps' reports so) the setpoints that refill
-        the window for them leave in one datagram of several frames."""
+        without it."""
         step = self.step_ms
         t0 = win["t0"]
 
@@ -378,20 +372,18 @@ class RealStream:
 
         n = len(commands)
         sent_at = win.setdefault("sent_at", {})  # setpoint index -> its latest send
-        with self._holding_sends():
-            while win["sent"] < n and win["sent"] < k + win["size"]:
-                j = win["sent"]
-                self._send_hover_setpoint(commands[j], tag(j))
-                sent_at[j] = time.monotonic()
-                win["sent"] = j + 1
+        while win["sent"] < n and win["sent"] < k + win["size"]:
+            j = win["sent"]
+            self._send_hover_setpoint(commands[j], tag(j))
+            sent_at[j] = time.monotonic()
+            win["sent"] = j + 1
         start_ms = t0 + k * step
 
         def send_again() -> None:
             now = time.monotonic()
-            with self._holding_sends():
-                for j in range(k, win["sent"]):
-                    self._send_hover_setpoint(commands[j], tag(j))
-                    sent_at[j] = now
+            for j in range(k, win["sent"]):
+                self._send_hover_setpoint(commands[j], tag(j))
+                sent_at[j] = now
             self._step_counts["setpoints_resent"] += win["sent"] - k
 
         wait_s = self._window_probe_timeout()
@@ -752,9 +744,6 @@ class RealStream:
                     self._drain_reports(q, reports, linger_s=2 * self.sample_time_s + 0.05)
             except LinkError as exc:
                 reasons.append(self._link_problem() or str(exc))
-            finally:
-                with contextlib.suppress(LinkError):  # the window's held setpoints, if any
-                    self._flush_held()
         stats.update(self._step_counts)
         return self._judge_real_record(commands, reports, t0, t0_unc, flown, reasons, stats)
 
