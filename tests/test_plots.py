@@ -175,28 +175,6 @@ def test_command_figure_shows_the_learned_command_against_the_safety_bounds():
     np.testing.assert_array_equal(u_last.get_ydata(), last.command_deg)
 
 
-def test_glyphs_the_font_lacks_never_warn(tmp_path, monkeypatch):
-    """A mission named in CJK: the figure says '?' where the font has no glyph; no
-    'Glyph ... missing from font' warning leaks (the suite turns warnings into errors). The
-    title is read off the error-norm figure plot_runs drew (not drawn a second time)."""
-    run = tmp_path / "cjk"
-    shutil.copytree(RUN_TILC, run)
-    mission = run / "mission.yaml"
-    mission.write_text(mission.read_text().replace("name: short", "name: vol 試験"))
-    drawn = {}
-    render = plots._render
-
-    def keep(fig, target):
-        render(fig, target)
-        drawn[Path(target).stem] = fig
-
-    monkeypatch.setattr(plots, "_render", keep)
-    paths = plots.plot_runs([run], tmp_path / "out")
-    assert len(paths) == len(plots.RUN_FIGURES) and sorted(drawn) == sorted(plots.RUN_FIGURES)
-    assert all(png_size(p) for p in paths)  # really drawn
-    assert "vol ??" in drawn["error-norms"].axes[0].get_title()
-
-
 def test_a_custom_compensator_title_has_one_pair_of_parentheses():
     m = load_mission(MISSIONS / "default.yaml", ["ilc.compensator={k: 1, m: 1, n: 2}"])
     label = build_design(m).label
@@ -277,32 +255,66 @@ def test_overlay_has_one_line_per_run_with_its_name():
     assert any("short-tilc" in s and "traditional ILC" in s for s in labels)
 
 
+def _cjk_copy(folder: Path) -> Path:
+    """A copy of the traditional-ILC run (same folder name) whose mission is named in CJK."""
+    run = folder / RUN_TILC.name
+    shutil.copytree(RUN_TILC, run)
+    mission = run / "mission.yaml"
+    mission.write_text(mission.read_text().replace("name: short", "name: vol 試験"))
+    return run
+
+
 @pytest.fixture(scope="module")
 def cli_plotted(tmp_path_factory, hashes_before):
-    """``gcs-ilc plot RUN_D1 RUN_TILC -o DIR`` (in-process) once: 13 figures, the most costly
-    thing in this file, shared by the tests that read them. Returns (exit code, printed, DIR)."""
+    """``gcs-ilc plot RUN_D1 TILC -o DIR`` (in-process) once: 13 figures, the most costly thing
+    in this file, shared by the tests that read them. TILC is a copy of RUN_TILC whose mission
+    is named in CJK, so the same drawing also shows that glyphs the font lacks never warn (the
+    suite turns warnings into errors). Returns (exit code, printed, DIR, the TILC copy, its
+    tree hash before, the figures drawn by (run name, figure name))."""
     import contextlib
     import io
 
-    out = tmp_path_factory.mktemp("cli-plot") / "figs"
+    tmp = tmp_path_factory.mktemp("cli-plot")
+    tilc = _cjk_copy(tmp / "runs")
+    tilc_before = tree_hash(tilc)
+    out = tmp / "figs"
+    drawn = {}
+    render = plots._render
+
+    def keep(fig, target):
+        render(fig, target)
+        drawn[(Path(target).parent.name, Path(target).stem)] = fig
+
     buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        code = main(["plot", str(RUN_D1), str(RUN_TILC), "-o", str(out)])
-    return code, buf.getvalue(), out
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(buf):
+        mp.setattr(plots, "_render", keep)
+        code = main(["plot", str(RUN_D1), str(tilc), "-o", str(out)])
+    return code, buf.getvalue(), out, tilc, tilc_before, drawn
 
 
 def test_plot_runs_writes_pngs_of_readable_size_and_leaves_runs_alone(cli_plotted, hashes_before):
-    code, printed, out = cli_plotted
+    code, printed, out, tilc, tilc_before, _ = cli_plotted
     assert code == 0
     paths = [Path(p) for p in printed.split()]  # what plots.plot_runs returned, one per line
-    expected = {out / r.name / f"{s}.png" for r in (RUN_D1, RUN_TILC) for s in plots.RUN_FIGURES}
+    expected = {out / r.name / f"{s}.png" for r in (RUN_D1, tilc) for s in plots.RUN_FIGURES}
     expected.add(out / "error-norms-overlay.png")
     assert set(paths) == expected and len(paths) == len(expected)
     for p in paths:
         w, h = png_size(p)
         assert (w, h) == ((800, 720) if p.stem == "command" else (800, 480)), p
         assert p.stat().st_size > 10_000  # not blank
-    assert {p: tree_hash(p) for p in (RUN_D1, RUN_TILC)} == hashes_before
+    assert tree_hash(RUN_D1) == hashes_before[RUN_D1] and tree_hash(tilc) == tilc_before
+
+
+def test_glyphs_the_font_lacks_never_warn(cli_plotted):
+    """The CJK-named run of ``cli_plotted``: every figure was drawn (no 'Glyph ... missing from
+    font' warning, which the suite would have raised in the fixture) and says '?' where the
+    font has no glyph. The title is read off the error-norm figure plot_runs drew."""
+    _, _, out, tilc, _, drawn = cli_plotted
+    mine = sorted(name for run, name in drawn if run == tilc.name)
+    assert mine == sorted(plots.RUN_FIGURES)
+    assert all(png_size(out / tilc.name / f"{name}.png") for name in mine)  # really drawn
+    assert "vol ??" in drawn[(tilc.name, "error-norms")].axes[0].get_title()
 
 
 def test_plot_runs_default_output_is_plots_in_the_working_directory(tmp_path, monkeypatch):
@@ -326,7 +338,7 @@ def test_output_inside_a_run_folder_is_refused(tmp_path):
 
 
 def test_cli_plot(cli_plotted, hashes_before):
-    code, printed, _ = cli_plotted
+    code, printed, *_ = cli_plotted
     assert code == 0
     printed = printed.split()
     assert len(printed) == 2 * len(plots.RUN_FIGURES) + 1  # two runs and their overlay

@@ -26,9 +26,10 @@ ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "data" / "short.yaml"
 CHILD = ROOT / "benchmarks" / "crash_child.py"
 TRIALS = 2
-# 400 rest samples: a trial flown after a fresh mock (resume) starts where one flown after the
-# previous trial starts, to float32 precision
-ARGS = ["--trials", str(TRIALS), "--quiet", "--set", "vehicle.rest_samples=400"]
+# 300 rest samples: a trial flown after a fresh mock (resume) starts where one flown after the
+# previous trial starts, to float32 precision (what is left of the previous trial is below
+# 0.05 * 17 * 0.9045**300 = 7e-14 deg: tests/sitl/test_fly.py, TIGHT_REST)
+ARGS = ["--trials", str(TRIALS), "--quiet", "--set", "vehicle.rest_samples=300"]
 
 
 def _fly_args(out: Path, *extra: str) -> list[str]:

@@ -3,7 +3,10 @@
 Each campaign starts landed (``vehicle.start: takeoff``), so the link must arm, take off as the
 firmware wants, hold the hover point with every setpoint and read the response from ATTITUDE
 stamped on the vehicle's clock. Five trials of the default mission, in lockstep, keep them fast:
-the plateau rule updates the law after trial 3, so trial 4 flies the Δ term."""
+the plateau rule updates the law after trial 3, so trial 4 flies the Δ term. The campaigns that
+learn take the plateau after one flat trial instead of two (``ilc.plateau_trials=1``): the law is
+updated after trial 2 (-0.00 % against trial 1's -95.92 %, the tolerance 2 %) and trial 3, the
+last of four, flies the Δ term; a fifth trial would repeat trial 3's floor."""
 
 from __future__ import annotations
 
@@ -22,6 +25,9 @@ pytestmark = pytest.mark.sitl
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "missions" / "default.yaml"
 TRIALS = 5
+# the stream campaigns: four trials, the plateau after one flat trial (module docstring)
+LEARN_TRIALS = 4
+ONE_FLAT = "ilc.plateau_trials=1"
 
 
 def _short_mission(tmp_path: Path) -> Path:
@@ -36,9 +42,9 @@ def _short_mission(tmp_path: Path) -> Path:
     return path
 
 
-def _fly(mission, url, out, *sets, backend="pymavlink") -> int:
+def _fly(mission, url, out, *sets, backend="pymavlink", trials=TRIALS) -> int:
     args = ["fly", str(mission), "--connect", url, "--out", str(out), "--quiet"]
-    args += ["--backend", backend, "--trials", str(TRIALS)]
+    args += ["--backend", backend, "--trials", str(trials)]
     for s in (
         "vehicle.transport=stream",
         "vehicle.lockstep=true",
@@ -136,17 +142,19 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
             out,
             "vehicle.start=takeoff",
             "vehicle.takeoff_altitude_m=3",
+            ONE_FLAT,
             backend=backend,
+            trials=LEARN_TRIALS,
         )
         stats = mock.stop()
     assert rc == 0, mock.stderr_text()
     assert stats["takeoffs"] == 1 and stats.get("setpoints_invalid", 0) == 0
     every = RunFolder.open(out).trials()
     flown = [t for t in every if t.valid]
-    assert len(flown) == TRIALS
+    assert len(flown) == LEARN_TRIALS
     # no trial flown twice, MAVSDK included: in lockstep its stream goes out once per setpoint
     # (MavlinkDirect), never re-sent by MAVSDK's 50 ms timer into an extra step
-    assert len(every) == TRIALS, [t.reason for t in every]
+    assert len(every) == LEARN_TRIALS, [t.reason for t in every]
     assert any(t.law_updated for t in flown)
     assert flown[-1].error_norm < 0.01 * flown[0].error_norm  # learning converges
     for t in flown:
@@ -156,12 +164,13 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
         assert 0 < bound < 0.2
         wrapped = (t.response_deg - _predicted(mission, t) + 180.0) % 360.0 - 180.0
         assert np.max(np.abs(wrapped)) <= bound + 2e-5  # + the float32 wire
-    _assert_simulate_decides_alike(mission, autopilot, flown, tmp_path)  # campaign-wide
+    assert flown[-1].law_terms and not flown[-2].law_terms  # the last trial flew the Δ term
+    _assert_simulate_decides_alike(mission, autopilot, flown, tmp_path, ONE_FLAT)  # campaign-wide
     hover = flown[0].extra["link"]
     h = (hover["hover_north_m"], hover["hover_east_m"], hover["hover_down_m"])
     assert -3.2 < h[2] < -2.8  # airborne, about 3 m up
     positions = _positions(out)
-    assert len(positions) > 10 * TRIALS
+    assert len(positions) > 10 * LEARN_TRIALS
     assert max(math.dist(p, h) for p in positions) < 0.5
 
 

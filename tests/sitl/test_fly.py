@@ -23,9 +23,12 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = IDEAL_DEFAULT  # the default mission on the ideal vehicle, upload transport
 
 # Per-sample equality to 1e-6 deg goes through float32 yaw on the wire (ulp 1.7e-6 deg at
-# 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. 400 rest samples
-# leave P within ~1e-16 of rest.
-TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
+# 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. A rest ends once
+# the heading moved less than rest_tolerance_deg (0.05) over its last rest_samples samples;
+# P's poles have radius sqrt(0.8041 / 0.9829) = 0.9045, so after 300 such samples what is left
+# of the previous trial is below 0.05 * 17 * 0.9045**300 = 7e-14 deg (17 = 1 / sin of the
+# poles' angle, 0.058 rad, allows for the oscillation's envelope), far below that.
+TIGHT_REST = ["--set", "vehicle.rest_samples=300"]
 # The equality tests decide convergence by eq. (6): once design 2 has taken the error to the
 # float32 floor (~1e-4 deg), the plateau rule fires on that floor's jitter, which a one-ulp
 # difference (MAVSDK's own float32 yaw conversion) can tip; eq. (6) at sigma = 1e-5 never fires
@@ -36,6 +39,11 @@ PAPER_RULE = ["--set", "ilc.convergence=paper"]
 # --set ilc.convergence=paper --trials 6: norms 115.68, 4.71, 4.71 converged, then 1.39e-4,
 # 1.51e-4, 1.52e-4 under the term); the later trials repeat that floor and add only wall time.
 FEW_TRIALS = 4
+# The plateau rule after one flat trial instead of two: the law is updated after trial 2 (-0.00 %
+# against trial 1's -95.92 %, the tolerance 2 %), so trial 3 is the first under the Δ term, as
+# trial 4 is with the mission's two flat trials; the extra trial before it added only time.
+ONE_FLAT = ["--set", "ilc.plateau_trials=1"]
+SHORT_REST = ["--set", "vehicle.rest_samples=20"]
 
 
 def _mock_pids(marker: str) -> list[int]:
@@ -182,9 +190,10 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
                     str(out),
                     "--quiet",
                     "--trials",
-                    "5",  # the plateau rule updates the law after trial 3: trial 4 has the term
+                    "4",  # the law is updated after trial 2 (ONE_FLAT): trial 3 has the term
                     "--set",
                     "ilc.convergence=plateau",
+                    *ONE_FLAT,
                     # the mission's own rest (200 samples), not TIGHT_REST: the property is
                     # the two campaigns alike, and each leaves its trials the same residual
                     # motion (shift-invariant dynamics); 400 added 20 s of vehicle time a trial
@@ -200,14 +209,14 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     assert norms[170.0][-1] < 1e-3 * norms[170.0][0]
 
 
-# kill -9 during trial 4 of 5: after the law update of trial 3 (plateau rule), so the state
-# resumed from carries the Δ term and the trials it was judged on, and the resumed trial flies
-# under it; more trials add only time.
-KILL_TRIALS = ["--trials", "5"]
-KILL_DURING = 4
+# kill -9 during trial 3 of 4: after the law update of trial 2, so the state resumed from
+# carries the Δ term and the trials it was judged on, and the resumed trial flies under it;
+# more trials add only time.
+KILL_TRIALS = ["--trials", "4", *ONE_FLAT]
+KILL_DURING = 3
 
 
-def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_path):
+def test_kill_9_during_trial_3_then_resume_gives_the_uninterrupted_state(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
 
     def fly(out):
@@ -222,7 +231,7 @@ def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_pat
     # is a ping-pong between two processes and leaves a core idle, so the two overlap
     uninterrupted = fly(full)
     try:
-        _kill_9_during_trial_4_then_resume(fly(part), part)
+        _kill_9_during_trial_3_then_resume(fly(part), part)
         uninterrupted.wait(timeout=300)
         assert uninterrupted.returncode == 0, (tmp_path / "full.stderr").read_text()
     finally:
@@ -231,14 +240,14 @@ def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_pat
             uninterrupted.wait()
     a, _ = RunFolder.open(full).load_state()
     b, _ = RunFolder.open(part).load_state()
-    assert b.iteration == a.iteration == 5
+    assert b.iteration == a.iteration == 4
     assert a.law_terms  # the interrupted state had a Δ term to carry over
     assert a.law_terms == b.law_terms and a.converged == b.converged
     np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-6)
     np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
 
 
-def _kill_9_during_trial_4_then_resume(proc, part):
+def _kill_9_during_trial_3_then_resume(proc, part):
     try:
         deadline = time.monotonic() + 600  # a hang guard, not a speed limit
         while time.monotonic() < deadline:
@@ -260,7 +269,7 @@ def _kill_9_during_trial_4_then_resume(proc, part):
         proc.wait()
     assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
-    assert KILL_DURING <= run.committed_trials() < 5
+    assert KILL_DURING <= run.committed_trials() < 4
     assert main(["resume", str(part), "--quiet"]) == 0
 
 
@@ -365,8 +374,11 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
 
     with start_mock("--lockstep", "--mission", str(DEFAULT)) as mock:
         out = tmp_path / "ctrlc"
-        proc = subprocess.Popen(  # 3 trials: stopped during trial 1, resume flies 1 and 2
-            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out, "--trials", "3")],
+        # 3 trials: stopped during trial 1, resume flies 1 and 2; rests of 20 samples, not the
+        # mission's 200: nothing here compares a trial with another
+        args = _fly_args(mock, out, "--trials", "3", *SHORT_REST)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "gcs_ilc.cli", *args],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,

@@ -120,6 +120,9 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
                 "--quiet",
                 "--set",
                 "vehicle.lockstep=true",
+                # rests of 20 samples, not the mission's 200: nothing here compares trials
+                "--set",
+                "vehicle.rest_samples=20",
                 "--trials",  # stopped during trial 1, resume flies 1 and 2
                 "3",
             ],
