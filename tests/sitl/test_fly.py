@@ -248,8 +248,17 @@ def test_kill_9_during_trial_3_then_resume_gives_the_uninterrupted_state(tmp_pat
 
 
 def _kill_9_during_trial_3_then_resume(proc, part):
+    # the mock is started before the run folder exists (made once the vehicle answers), under
+    # a mission path known from the run folder's; it is found first, so that the kill follows
+    # the check for trial 3 at once: a scan of /proc between the two gave a loaded machine time
+    # to end the campaign, which stops the mock
+    marker = str(pending_mission_file(part))
     try:
         deadline = time.monotonic() + 600  # a hang guard, not a speed limit
+        while not _mock_pids(marker):
+            assert proc.poll() is None, "fly ended before its sitl-mock was seen"
+            assert time.monotonic() < deadline, "the embedded sitl-mock is not found"
+            time.sleep(0.05)
         while time.monotonic() < deadline:
             if (
                 (part / "trials" / f"{KILL_DURING - 1:04d}.json").exists()
@@ -261,15 +270,13 @@ def _kill_9_during_trial_3_then_resume(proc, part):
             time.sleep(0.005)
         else:
             pytest.fail(f"trial {KILL_DURING} never started")
-        # the mock was started before the run folder existed (made once the vehicle answers)
-        marker = str(pending_mission_file(part))
-        assert _mock_pids(marker), "the embedded sitl-mock is not found by its mission path"
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
+    # killed mid-campaign (before the last commit), so its mock was still running: it has to go
     assert KILL_DURING <= run.committed_trials() < 4
+    assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     assert main(["resume", str(part), "--quiet"]) == 0
 
 
