@@ -209,14 +209,15 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     assert norms[170.0][-1] < 1e-3 * norms[170.0][0]
 
 
-# kill -9 during trial 3 of 4: after the law update of trial 2, so the state resumed from
-# carries the Δ term and the trials it was judged on, and the resumed trial flies under it;
-# more trials add only time.
-KILL_TRIALS = ["--trials", "4", *ONE_FLAT]
+# kill -9 once trial 3 has started, so during trial 3 or 4 of 5: after the law update of trial
+# 2, so the state resumed from carries the Δ term and the trials it was judged on, and the
+# resumed trial flies under it. Two trials after the kill point give the kill two trials' time
+# to land: with one, a campaign at load 22 ended before the kill did.
+KILL_TRIALS = ["--trials", "5", *ONE_FLAT]
 KILL_DURING = 3
 
 
-def test_kill_9_during_trial_3_then_resume_gives_the_uninterrupted_state(tmp_path):
+def test_kill_9_from_trial_3_then_resume_gives_the_uninterrupted_state(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
 
     def fly(out):
@@ -231,7 +232,7 @@ def test_kill_9_during_trial_3_then_resume_gives_the_uninterrupted_state(tmp_pat
     # is a ping-pong between two processes and leaves a core idle, so the two overlap
     uninterrupted = fly(full)
     try:
-        _kill_9_during_trial_3_then_resume(fly(part), part)
+        _kill_9_from_trial_3_then_resume(fly(part), part)
         uninterrupted.wait(timeout=300)
         assert uninterrupted.returncode == 0, (tmp_path / "full.stderr").read_text()
     finally:
@@ -240,14 +241,14 @@ def test_kill_9_during_trial_3_then_resume_gives_the_uninterrupted_state(tmp_pat
             uninterrupted.wait()
     a, _ = RunFolder.open(full).load_state()
     b, _ = RunFolder.open(part).load_state()
-    assert b.iteration == a.iteration == 4
+    assert b.iteration == a.iteration == 5
     assert a.law_terms  # the interrupted state had a Δ term to carry over
     assert a.law_terms == b.law_terms and a.converged == b.converged
     np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-6)
     np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
 
 
-def _kill_9_during_trial_3_then_resume(proc, part):
+def _kill_9_from_trial_3_then_resume(proc, part):
     # the mock is started before the run folder exists (made once the vehicle answers), under
     # a mission path known from the run folder's; it is found first, so that the kill follows
     # the check for trial 3 at once: a scan of /proc between the two gave a loaded machine time
@@ -275,7 +276,7 @@ def _kill_9_during_trial_3_then_resume(proc, part):
         proc.wait()
     run = RunFolder.open(part)
     # killed mid-campaign (before the last commit), so its mock was still running: it has to go
-    assert KILL_DURING <= run.committed_trials() < 4
+    assert KILL_DURING <= run.committed_trials() < 5
     assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     assert main(["resume", str(part), "--quiet"]) == 0
 
