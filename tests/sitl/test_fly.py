@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from gcs_ilc.cli import main
+from gcs_ilc.mission import load_mission
 from gcs_ilc.runs import RunFolder, pending_mission_file
 from tests.missions import IDEAL_DEFAULT
 from tests.sitl.mockproc import start_mock
@@ -228,6 +229,11 @@ def test_kill_9_from_trial_3_then_resume_gives_the_uninterrupted_state(tmp_path)
                 start_new_session=True, stdout=subprocess.DEVNULL, stderr=err,
             )  # fmt: skip
 
+    # the run-folder reader's first call imports the mission validator: 23 s at load 16 in a
+    # fresh worker, longer than the trials left after trial 3 starts; made once before the flights
+    warm = tmp_path / "warm"
+    RunFolder.create(warm, load_mission(DEFAULT), {"command": "simulate"})
+    assert RunFolder.open(warm).committed_trials() == 0
     # the uninterrupted campaign flies meanwhile, on its own embedded mock: a lockstep campaign
     # is a ping-pong between two processes and leaves a core idle, so the two overlap
     uninterrupted = fly(full)
