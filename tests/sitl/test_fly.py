@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from gcs_ilc.cli import main
+from gcs_ilc.mission import load_mission
 from gcs_ilc.runs import RunFolder, pending_mission_file
 from tests.missions import IDEAL_DEFAULT
 from tests.sitl.mockproc import start_mock
@@ -23,9 +24,12 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = IDEAL_DEFAULT  # the default mission on the ideal vehicle, upload transport
 
 # Per-sample equality to 1e-6 deg goes through float32 yaw on the wire (ulp 1.7e-6 deg at
-# 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. 400 rest samples
-# leave P within ~1e-16 of rest.
-TIGHT_REST = ["--set", "vehicle.rest_samples=400"]
+# 21 deg): a 1e-9 deg residual of the previous trial can flip one rounding. A rest ends once
+# the heading moved less than rest_tolerance_deg (0.05) over its last rest_samples samples;
+# P's poles have radius sqrt(0.8041 / 0.9829) = 0.9045, so after 300 such samples what is left
+# of the previous trial is below 0.05 * 17 * 0.9045**300 = 7e-14 deg (17 = 1 / sin of the
+# poles' angle, 0.058 rad, allows for the oscillation's envelope), far below that.
+TIGHT_REST = ["--set", "vehicle.rest_samples=300"]
 # The equality tests decide convergence by eq. (6): once design 2 has taken the error to the
 # float32 floor (~1e-4 deg), the plateau rule fires on that floor's jitter, which a one-ulp
 # difference (MAVSDK's own float32 yaw conversion) can tip; eq. (6) at sigma = 1e-5 never fires
@@ -36,6 +40,11 @@ PAPER_RULE = ["--set", "ilc.convergence=paper"]
 # --set ilc.convergence=paper --trials 6: norms 115.68, 4.71, 4.71 converged, then 1.39e-4,
 # 1.51e-4, 1.52e-4 under the term); the later trials repeat that floor and add only wall time.
 FEW_TRIALS = 4
+# The plateau rule after one flat trial instead of two: the law is updated after trial 2 (-0.00 %
+# against trial 1's -95.92 %, the tolerance 2 %), so trial 3 is the first under the Δ term, as
+# trial 4 is with the mission's two flat trials; the extra trial before it added only time.
+ONE_FLAT = ["--set", "ilc.plateau_trials=1"]
+SHORT_REST = ["--set", "vehicle.rest_samples=20"]
 
 
 def _mock_pids(marker: str) -> list[int]:
@@ -182,9 +191,10 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
                     str(out),
                     "--quiet",
                     "--trials",
-                    "5",  # the plateau rule updates the law after trial 3: trial 4 has the term
+                    "4",  # the law is updated after trial 2 (ONE_FLAT): trial 3 has the term
                     "--set",
                     "ilc.convergence=plateau",
+                    *ONE_FLAT,
                     # the mission's own rest (200 samples), not TIGHT_REST: the property is
                     # the two campaigns alike, and each leaves its trials the same residual
                     # motion (shift-invariant dynamics); 400 added 20 s of vehicle time a trial
@@ -200,14 +210,15 @@ def test_a_reference_through_180_behaves_like_the_same_shifted_by_90(tmp_path):
     assert norms[170.0][-1] < 1e-3 * norms[170.0][0]
 
 
-# kill -9 during trial 4 of 5: after the law update of trial 3 (plateau rule), so the state
-# resumed from carries the Δ term and the trials it was judged on, and the resumed trial flies
-# under it; more trials add only time.
-KILL_TRIALS = ["--trials", "5"]
-KILL_DURING = 4
+# kill -9 once trial 3 has started, so during trial 3 or 4 of 5: after the law update of trial
+# 2, so the state resumed from carries the Δ term and the trials it was judged on, and the
+# resumed trial flies under it. Two trials after the kill point give the kill two trials' time
+# to land: with one, a campaign at load 22 ended before the kill did.
+KILL_TRIALS = ["--trials", "5", *ONE_FLAT]
+KILL_DURING = 3
 
 
-def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_path):
+def test_kill_9_from_trial_3_then_resume_gives_the_uninterrupted_state(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
 
     def fly(out):
@@ -218,11 +229,16 @@ def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_pat
                 start_new_session=True, stdout=subprocess.DEVNULL, stderr=err,
             )  # fmt: skip
 
+    # the run-folder reader's first call imports the mission validator: 23 s at load 16 in a
+    # fresh worker, longer than the trials left after trial 3 starts; made once before the flights
+    warm = tmp_path / "warm"
+    RunFolder.create(warm, load_mission(DEFAULT), {"command": "simulate"})
+    assert RunFolder.open(warm).committed_trials() == 0
     # the uninterrupted campaign flies meanwhile, on its own embedded mock: a lockstep campaign
     # is a ping-pong between two processes and leaves a core idle, so the two overlap
     uninterrupted = fly(full)
     try:
-        _kill_9_during_trial_4_then_resume(fly(part), part)
+        _kill_9_from_trial_3_then_resume(fly(part), part)
         uninterrupted.wait(timeout=300)
         assert uninterrupted.returncode == 0, (tmp_path / "full.stderr").read_text()
     finally:
@@ -238,9 +254,18 @@ def test_kill_9_during_trial_4_then_resume_gives_the_uninterrupted_state(tmp_pat
     np.testing.assert_allclose(b.norms, a.norms, rtol=1e-7, atol=1e-7)
 
 
-def _kill_9_during_trial_4_then_resume(proc, part):
+def _kill_9_from_trial_3_then_resume(proc, part):
+    # the mock is started before the run folder exists (made once the vehicle answers), under
+    # a mission path known from the run folder's; it is found first, so that the kill follows
+    # the check for trial 3 at once: a scan of /proc between the two gave a loaded machine time
+    # to end the campaign, which stops the mock
+    marker = str(pending_mission_file(part))
     try:
         deadline = time.monotonic() + 600  # a hang guard, not a speed limit
+        while not _mock_pids(marker):
+            assert proc.poll() is None, "fly ended before its sitl-mock was seen"
+            assert time.monotonic() < deadline, "the embedded sitl-mock is not found"
+            time.sleep(0.05)
         while time.monotonic() < deadline:
             if (
                 (part / "trials" / f"{KILL_DURING - 1:04d}.json").exists()
@@ -252,15 +277,13 @@ def _kill_9_during_trial_4_then_resume(proc, part):
             time.sleep(0.005)
         else:
             pytest.fail(f"trial {KILL_DURING} never started")
-        # the mock was started before the run folder existed (made once the vehicle answers)
-        marker = str(pending_mission_file(part))
-        assert _mock_pids(marker), "the embedded sitl-mock is not found by its mission path"
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     run = RunFolder.open(part)
+    # killed mid-campaign (before the last commit), so its mock was still running: it has to go
     assert KILL_DURING <= run.committed_trials() < 5
+    assert _wait_gone(marker), "the embedded sitl-mock outlived kill -9"
     assert main(["resume", str(part), "--quiet"]) == 0
 
 
@@ -365,8 +388,11 @@ def test_ctrl_c_sends_the_vehicle_to_hold_and_the_run_resumes(tmp_path):
 
     with start_mock("--lockstep", "--mission", str(DEFAULT)) as mock:
         out = tmp_path / "ctrlc"
-        proc = subprocess.Popen(  # 3 trials: stopped during trial 1, resume flies 1 and 2
-            [sys.executable, "-m", "gcs_ilc.cli", *_fly_args(mock, out, "--trials", "3")],
+        # 3 trials: stopped during trial 1, resume flies 1 and 2; rests of 20 samples, not the
+        # mission's 200: nothing here compares a trial with another
+        args = _fly_args(mock, out, "--trials", "3", *SHORT_REST)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "gcs_ilc.cli", *args],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
