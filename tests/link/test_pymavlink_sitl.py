@@ -161,17 +161,25 @@ def test_stream_in_real_time(mock_factory):
 
     Ts = 0.2 s: each setpoint is sent mid-step, so it may be up to 100 ms late and still land in
     its step; how late sends are on this machine is measured by benchmarks/realtime.py, not
-    asserted here (a loaded neighbour would make such a bound fail at random)."""
+    asserted here (a loaded neighbour would make such a bound fail at random). A setpoint the
+    machine delivered a step late anyway (seen once at load 20 on 2 cores) must make the record
+    invalid, naming the sample; then the trial is flown again on a fresh mock (the contract's
+    zero initial state; P(z)'s poles at 0.9 would take a long real-time rest to get back to it),
+    up to 4 tries for a clean one."""
     h0 = 5.0
-    mock = mock_factory("--initial-heading-deg", h0, "--sample-time-s", 0.2)
     u = h0 + np.concatenate([np.zeros(3), np.linspace(0, 10, 12)])
-    link = open_link(mock.url_for_pymavlink, transport="stream", lockstep=False)
-    try:
-        link.connect(timeout_s=5)
-        link.rest_at(h0, 1e-6, 3, 5.0)
-        rec = link.fly_trial(u, 0.2)
-    finally:
-        link.close()
+    for _ in range(4):
+        mock = mock_factory("--initial-heading-deg", h0, "--sample-time-s", 0.2)
+        link = open_link(mock.url_for_pymavlink, transport="stream", lockstep=False)
+        try:
+            link.connect(timeout_s=5)
+            link.rest_at(h0, 1e-6, 3, 5.0)
+            rec = link.fly_trial(u, 0.2)
+        finally:
+            link.close()
+        if rec.valid:
+            break
+        assert "vehicle used target" in rec.reason, rec.reason
     assert rec.valid, rec.reason
     np.testing.assert_allclose(rec.heading_deg, expected_heading(u, h0), rtol=0, atol=F32_DEG)
     # never before its deadline: the sender waits for t_0 + k Ts, it does not sleep(Ts)
