@@ -19,7 +19,7 @@ from gcs_ilc.link.mav import (
     OFFBOARD_DENIALS_MAX,
     mavlink,
 )
-from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE
+from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE, _Repeat
 from gcs_ilc.link.telemetry import _Steps, build_record
 
 # x, y, z ignored (bits 0-2) on top of 0x9F8: the yaw alone
@@ -174,7 +174,9 @@ class OffboardStream:
             return 1
         return self._lockstep_window()
 
-    def _window_lockstep_step(self, q, steps: _Steps, win: dict, commands, k: int, give_up_s):
+    def _window_lockstep_step(
+        self, q, steps: _Steps, win: dict, commands, k: int, give_up_s, copies: bool = False
+    ):
         """Lockstep with several setpoints in flight on the ideal vehicle (a sitl-mock
         extension, docs/autopilots.md "Lockstep"): setpoint ``j`` names in ``time_boot_ms``
         the vehicle time before its step, ``t0 + (j - 1) * Ts`` (step ``j`` reports at ``t0 + j
@@ -184,7 +186,13 @@ class OffboardStream:
         step ``k``, setpoints ``k`` and the unconfirmed ones after it are sent again (the mock
         drops a copy of a step made: never a doubled step). Returns the step's time (off the
         grid when the vehicle made a step no setpoint was sent for), None after
-        ``give_up_s``."""
+        ``give_up_s``.
+
+        ``copies`` (the rest, whose setpoints are all alike): the probe comes after 1.5 round
+        trips (:meth:`RealStream._window_probe_timeout`) instead of 4, and copies of the
+        setpoints not confirmed go with it, without waiting for its answer (a copy of a step
+        made is dropped): at 20 % loss a probe's answer (4 messages) comes back one time in 3,
+        and each lost setpoint held up the whole window for several of them."""
         ts = self.sample_time_s * 1000.0
         t0 = win["t0"]
         n = len(commands)
@@ -211,6 +219,11 @@ class OffboardStream:
 
         def probed() -> None:
             win["stats"]["probes"] = win["stats"].get("probes", 0) + 1
+            if copies:
+                for j in range(k, win["sent"]):
+                    self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
+                stats = win["stats"]
+                stats["tagged_copies"] = stats.get("tagged_copies", 0) + win["sent"] - k
 
         def skip_probe() -> bool:
             seen = steps.times()  # reports read elsewhere (waits for a step's reports)
@@ -219,7 +232,8 @@ class OffboardStream:
                 return True
             return False
 
-        deadline = time.monotonic() + self._step_timeout()
+        timeout_s = self._window_probe_timeout if copies else self._step_timeout
+        deadline = time.monotonic() + timeout_s()
         if not self._await_lockstep_step(
             q,
             done,
@@ -227,7 +241,7 @@ class OffboardStream:
             want - tol,
             give_up_s,
             send_again,
-            self._step_timeout,
+            timeout_s,
             deadline,
             probed,
             skip_probe,
@@ -247,7 +261,17 @@ class OffboardStream:
         timeout, :meth:`_setpoint_step_timeout`) once this link has lost a report, else up to
         CLEAN_LINK_REPORT_WAIT_S. Then what is judged after a step (the
         rest's settling, a trial's echo checks) is the whole step, whenever the reports were
-        read; a report really lost is asked for again after the trial."""
+        read; a report really lost is asked for again after the trial.
+
+        A report of a later step ends the wait at once: the vehicle sends a step's reports
+        before the next step's and the link keeps their order (the mock's ``--jitter-ms``
+        too), so what of step ``t`` has not come by then was lost. With setpoints in flight
+        (the window) the next step's reports are already on their way, and a lost report
+        costs nothing; one setpoint at a time, there is no later step to wait for."""
+        if any(x > t for x in steps.heading) or any(x > t for x in steps.target):
+            if not self._complete_step(steps, t):
+                self._step_report_lost = True
+            return
         if self._step_report_lost:
             # a lossy link: no longer than the vehicle's setpoint timeout allows, since the
             # next setpoint waits for this (at 200 ms the 4 round trips after each lost report
@@ -256,16 +280,24 @@ class OffboardStream:
         else:
             wait_s = max(self._step_timeout(), CLEAN_LINK_REPORT_WAIT_S)
         until = time.monotonic() + wait_s
-        while not (
-            t in steps.heading
-            and t in steps.target
-            and (not steps.heading_e7 or t in steps.heading_e7)
-        ):
+        while not self._complete_step(steps, t):
             msg = self._get(q, until - time.monotonic())
             if msg is None:
                 self._step_report_lost = True
                 return
-            steps.feed(msg)
+            later = steps.feed(msg)
+            if later is not None and later > t and not self._complete_step(steps, t):
+                self._step_report_lost = True  # a later step's report: the rest was lost
+                return
+
+    @staticmethod
+    def _complete_step(steps: _Steps, t: int) -> bool:
+        """Every report of step ``t`` is in."""
+        return (
+            t in steps.heading
+            and t in steps.target
+            and (not steps.heading_e7 or t in steps.heading_e7)
+        )
 
     # ------------------------------------------------------------------ rest
     def rest_at(
@@ -290,8 +322,11 @@ class OffboardStream:
         asked_offboard = -math.inf
         denials = fallbacks = 0
         own_step = False  # a step of this rest seen (its setpoints can name their step)
+        win = None  # lockstep: the rest's setpoints in flight (_rest_window_lockstep_step)
         next_send = time.monotonic()
-        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
+        # COMMAND_ACK and PING: a windowed step's clock probe is answered by both
+        kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "COMMAND_ACK", "PING")
+        with self._subscribe(*kinds) as q:
             while True:
                 now = time.monotonic()
                 if now > deadline:
@@ -305,7 +340,22 @@ class OffboardStream:
                     raise LinkError(f"rest_at: {gone}")
                 if self.lockstep:
                     give_up = min(self._lockstep_step_budget_s(), max(0.05, deadline - now))
-                    t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up, own_step)
+                    steady = (
+                        own_step
+                        and asked_offboard > -math.inf
+                        and self._fresh_mode() == wire.CUSTOM_MODE_OFFBOARD
+                    )
+                    win, t = self._rest_window_lockstep_step(
+                        q,
+                        steps,
+                        heading_deg,
+                        win,
+                        steady,
+                        samples - settled,
+                        max(judged) if judged else None,
+                        give_up,
+                        own_step,
+                    )
                     if t is None and self._silent_between(now, time.monotonic()):
                         settled = 0  # an outage: keep stepping until the vehicle is back
                         continue
@@ -397,6 +447,56 @@ class OffboardStream:
                     self._last_step_ms = latest
                     self._rest_heading_deg = float(heading_deg)
                     return last_h
+
+    def _rest_window_lockstep_step(
+        self, q, steps, heading_deg, win, steady, room, judged_ms, give_up_s, own_step
+    ):
+        """Lockstep, one step of the ideal vehicle's rest; returns (win, the step's time or
+        None when none came within ``give_up_s``).
+
+        While the vehicle follows our setpoints (``steady``: in OFFBOARD after one of the
+        rest's own steps) several are kept in flight, each naming its step
+        (:meth:`_window_lockstep_step`, the trials' window), instead of one per round trip
+        with a step timeout for each lost setpoint or report (most of this rest's wall time at
+        20 % loss); as :meth:`RealStream._rest_window_step` does on px4/ardupilot, never one
+        past the earliest step the rest can end at. With ``room`` = samples still to settle
+        after the last judged step (``judged_ms``: every step up to it counted, broke the run
+        or had a report lost), the one-at-a-time rest makes every step up to ``room`` past it
+        too, all on the same heading (a step settles at most one more sample; a lost report
+        none). That bound never moves back, so when the rest ends no setpoint is in flight past
+        its last step: the vehicle made the same steps on the same setpoints and the samples
+        after it are those of the one-at-a-time rest. Setpoints still in flight when the
+        vehicle stops following are confirmed first, then the rest goes one at a time again
+        (mode changes at the same step as before). 1 in flight: one setpoint at a time."""
+        if win is not None and not steady and win["sent"] <= win["k"]:
+            win = None  # nothing in flight: one setpoint at a time from here
+        size = self._ideal_lockstep_window() if steady or win is not None else 1
+        if win is None and (size <= 1 or not steady or self._last_step_ms is None):
+            t, _ = self._lockstep_step(q, steps, heading_deg, {}, give_up_s, own_step)
+            return None, t
+        ts = self.sample_time_s * 1000.0
+        if win is None:
+            # setpoint j is for the step reported at t0 + j * Ts; 0 is the step just made
+            last = self._last_step_ms
+            win = {"t0": last, "sent": 1, "k": 1, "size": 1, "latest": last, "stats": {}}
+        k = win["k"]
+        if steady:
+            done = k - 2  # the last step made may still count (its report late)
+            if judged_ms is not None:
+                done = max(done, round((judged_ms - win["t0"]) / ts))
+            # setpoints up to done + room; at least step k's (the one-at-a-time rest sends it)
+            win["size"] = max(1, min(size, done + room + 1 - k))
+        else:
+            win["size"] = 1  # only those in flight
+        t = self._window_lockstep_step(q, steps, win, _Repeat(heading_deg), k, give_up_s, True)
+        if t is None:
+            return win, None  # kept: its setpoints in flight are still the rest's
+        if abs(t - (win["t0"] + k * ts)) > min(1.5, ts / 4):
+            return None, t  # a step none of ours was for: one at a time from its clock
+        win["k"] = k + 1
+        if not steady and win["sent"] <= win["k"]:
+            win = None
+        return win, t
 
     def _before_lockstep_stream(self, q) -> None:
         """Hook: what a backend must do just before the first setpoint of a lockstep stream

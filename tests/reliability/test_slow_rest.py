@@ -80,13 +80,16 @@ def test_a_probe_needs_more_tries_than_a_request():
 # ---------------------------------------------------------------------- the windowed rest
 class DelayProxy(UdpProxy):
     """Once ``delay_s`` is set, holds each downlink packet that long (in order), and counts the
-    step-tagged setpoints gcs-ilc sends while ``counting``."""
+    step-tagged setpoints gcs-ilc sends while ``counting`` (``ahead``: those naming a step
+    after the latest one it was told of, by an ATTITUDE passed on to it)."""
 
     def __init__(self, mock_port: int):
         super().__init__(mock_port)
         self.delay_s = 0.0
         self.counting = False
         self.tagged = 0
+        self.ahead = 0
+        self.seen_ms = -1  # the latest ATTITUDE passed on to gcs-ilc
         self.start()
 
     def on_up(self, data: bytes) -> bytes:
@@ -97,6 +100,7 @@ class DelayProxy(UdpProxy):
                     and m.yaw_rate == STEP_TAG_YAW_RATE
                 ):
                     self.tagged += 1
+                    self.ahead += m.time_boot_ms > self.seen_ms
         return data
 
     def _down_loop(self):
@@ -111,7 +115,12 @@ class DelayProxy(UdpProxy):
             if data is not None and self.gcs is not None:
                 held.append((now + self.delay_s, data))
             while held and held[0][0] <= now:
-                self.sock.sendto(held.popleft()[1], self.gcs)
+                out = held.popleft()[1]
+                if self.counting:
+                    for m in self.messages(out, "down"):
+                        if m.get_type() == "ATTITUDE":
+                            self.seen_ms = max(self.seen_ms, m.time_boot_ms)
+                self.sock.sendto(out, self.gcs)
             if held:
                 time.sleep(max(0.0, min(0.005, held[0][0] - time.monotonic())))
 
@@ -146,4 +155,60 @@ def test_a_windowed_rest_at_200_ms_makes_the_steps_of_one_setpoint_at_a_time(
     assert slow[0] == ref[0]  # the same settled heading
     assert ref[3].valid, ref[3].reason
     assert slow[3].valid, slow[3].reason
+    assert slow[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
+
+
+def _fly_ideal(delay_s: float):
+    """The ideal vehicle (its own rest: settled by the echo of each step, offboard.py): a rest
+    at 0 deg without delay, then with ``delay_s`` on the downlink a rest at 20 deg (30 samples
+    within 0.05 deg) and a trial."""
+    from gcs_ilc.link import open_link
+    from tests.sitl.mockproc import start_mock
+
+    with start_mock("--lockstep", "--autopilot", "ideal", trace=False) as mock:
+        proxy = DelayProxy(mock.port)
+        try:
+            link = open_link(
+                f"udpout:127.0.0.1:{proxy.port}",
+                transport="stream",
+                lockstep=True,
+                sample_time_s=TS,
+            )
+            try:
+                link.connect(10.0)
+                link.rest_at(0.0, 0.05, 10, 30.0)
+                proxy.delay_s = delay_s
+                proxy.counting = True
+                start_ms = link._last_step_ms
+                rested = link.rest_at(20.0, 0.05, 30, 120.0)
+                rest_steps = (link._last_step_ms - start_ms) / (1000.0 * TS)
+                proxy.counting = False
+                ahead = proxy.ahead
+                rec = link.fly_trial(COMMANDS, TS)
+            finally:
+                link.close()
+        finally:
+            proxy.close()
+    return rested, rest_steps, ahead, rec
+
+
+@pytest.mark.sitl
+def test_a_windowed_rest_on_the_ideal_vehicle_makes_the_steps_of_one_setpoint_at_a_time(
+    monkeypatch,
+):
+    """As on px4/ardupilot above: at 200 ms the ideal vehicle's rest keeps several setpoints in
+    flight (it paid a round trip per step, 0.5 s each in the matrix's 200 ms upload cell, and
+    ran out of its 120 s timeout), ends at the same step and gives the trial after it the same
+    samples, byte for byte."""
+    monkeypatch.setattr(RealStream, "lockstep_window", 1)  # one setpoint per round trip
+    ref = _fly_ideal(0.0)
+    monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
+    slow = _fly_ideal(DELAY_S)
+    assert ref[2] == 0  # no setpoint ahead of the last step reported
+    assert slow[2] > slow[1] / 2  # the rest's setpoints went in windows
+    assert slow[1] == ref[1] > 30  # the same steps: none in flight past the rest's end
+    assert slow[0] == ref[0]  # the same settled heading
+    assert ref[3].valid, ref[3].reason
+    assert slow[3].valid, slow[3].reason
+    assert slow[3].vehicle_time_ms.tobytes() == ref[3].vehicle_time_ms.tobytes()
     assert slow[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
