@@ -168,6 +168,8 @@ class VehicleClock:
         return self._probe_seq
 
     def _step_counts_add(self, key: str) -> None:
+        """One more ``key`` in the link's step counts (``RealStream._step_counts``, always
+        there on the pymavlink and MAVSDK links); a clock without them counts nothing."""
         counts = getattr(self, "_step_counts", None)
         if counts is not None:
             counts[key] += 1

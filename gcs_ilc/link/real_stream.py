@@ -25,6 +25,7 @@ bound, the hover deviation (from LOCAL_POSITION_NED) and the clock evidence go i
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import Counter, deque
@@ -112,6 +113,15 @@ class RealStream:
     #: lockstep rests: (steps whose report at their start came, steps made), over the link's
     #: rests (:meth:`_rest_step_heading`)
     _rest_grid_hits: tuple[int, int] = (0, 0)
+
+    @functools.cached_property
+    def _step_counts(self) -> Counter:
+        """Lockstep step counts (setpoints sent again, clock probes, steps ahead, TIMESYNC
+        answers read from a probe, ...): made at first use, and a fresh one at each trial's
+        start (:meth:`_fly_stream_real`), whose stats get it, so a trial counts its own steps.
+        What the take-off and the rests count goes to the one in use, never into a trial's
+        stats. ``VehicleClock._step_counts_add`` counts into it too."""
+        return Counter()
 
     # ------------------------------------------------------------------ one setpoint
     def _send_hover_setpoint(self, heading_deg: float, for_step_ms: int = 0) -> None:
@@ -211,8 +221,6 @@ class RealStream:
         starved past a few step timeouts paired an earlier step's answer (stamped in the step
         before) with this step's probe, and the setpoint sent again made the vehicle step twice
         on it (at 20 % loss, and once loss-free on a loaded machine)."""
-        if not hasattr(self, "_step_counts"):
-            self._step_counts = Counter()
         if self._vehicle_next_ms is None:
             self._sync_step_clock(q)
         start_ms = self._vehicle_next_ms
@@ -582,8 +590,6 @@ class RealStream:
         which is the report the one-at-a-time rest reads when it sees the step made.
         Setpoints still in flight when the vehicle stops following are confirmed first, then
         the rest goes one at a time again (mode changes at the same step as before)."""
-        if not hasattr(self, "_step_counts"):
-            self._step_counts = Counter()
         if win is not None and not steady and win["sent"] <= win["k"]:
             win = None  # nothing in flight: one setpoint at a time from here
         size = self._lockstep_window() if steady or win is not None else 1
@@ -630,8 +636,6 @@ class RealStream:
 
         asked: dict = {}
         self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), asked)
-        if not hasattr(self, "_step_counts"):
-            self._step_counts = Counter()
         self._step_counts["rest_reports_requested_again"] += 1
         return reports.attitude.get(t, fallback)
 
