@@ -330,6 +330,8 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         cell.get("backend", "pymavlink"),
         *cell.get("fly", []),
     ]
+    events = out.parent / (out.name + ".events")
+    args += ["--events", str(events)]
     t0 = time.monotonic()
     code = _code_version()  # what the cell's processes import, before anything else changes it
     stats = {}
@@ -394,11 +396,42 @@ def _fly_cell(cell: dict, work: Path) -> dict:
         res["missing_samples"] = int(
             sum(int(np.sum(~np.isfinite(t.response_deg))) for t in trials if t.valid)
         )
+        res["time_split_s"] = _time_split(events, out, wall)
     res["code"] = code
     res["load_1min"] = round(os.getloadavg()[0], 1)
     res["outages"] = stats.get("outages", 0)
     res["dropped"] = stats.get("tx_dropped_loss", 0) + stats.get("rx_dropped_loss", 0)
     return res
+
+
+def _time_split(events: Path, out: Path, wall_s: float) -> dict:
+    """Where a cell's campaign spent its wall time, from its events and trial files: resting
+    (the first rest is the ``arming`` phase), the upload transport's mission upload and
+    verifying download (each trial's ``link.upload_s``, ``link.verify_s``), the rest of
+    ``flying`` (a trial's playback or stream), and the rest of the cell's ``wall_s``
+    (starting the mock, gcs-ilc's start-up and connect, learning and writing between trials)."""
+    split = {"rest": 0.0, "upload": 0.0, "verify": 0.0, "fly": 0.0, "other": 0.0}
+    try:
+        marks = [
+            (d["elapsed_s"], d.get("phase", d["event"]))
+            for d in map(json.loads, events.read_text().splitlines())
+            if d["event"] in ("phase", "trial", "end")
+        ]
+    except (OSError, ValueError, KeyError):
+        return {}
+    for (a, name), (b, _) in zip(marks, marks[1:], strict=False):
+        key = {"arming": "rest", "resting": "rest", "flying": "fly"}.get(name, "other")
+        split[key] += b - a
+    for p in sorted((out / "trials").glob("[0-9]*.json")):
+        try:
+            link = json.loads(p.read_text()).get("link", {})
+        except (OSError, ValueError):
+            continue
+        split["upload"] += link.get("upload_s", 0.0)
+        split["verify"] += link.get("verify_s", 0.0)
+    split["fly"] -= split["upload"] + split["verify"]
+    split["other"] = wall_s - sum(v for k, v in split.items() if k != "other")
+    return {k: round(v, 1) for k, v in split.items()}
 
 
 def matrix_cells(quick: bool, every_value: bool = False) -> list[dict]:
@@ -542,23 +575,31 @@ def part_matrix(opts) -> dict:
         cells = [c for c in cells if not any(o in c["name"] for o in opts.skip)]
     results = []
     stored = (_load("matrix") or {}).get("cells", [])
-    kept = stored if opts.only or opts.resume else []  # --only adds to them
     if opts.resume:  # the cells a run cut short did not get to
         done = {c["name"] for c in stored}
         cells = [c for c in cells if c["name"] not in done]
     names = {c["name"] for c in cells}
-    kept = [c for c in kept if c["name"] not in names]
+
+    def kept() -> list[dict]:
+        """The stored cells this run does not rerun (--only adds to them), read again at each
+        write, so that two runs of other cells side by side keep each other's."""
+        if not (opts.only or opts.resume):
+            return []
+        now = (_load("matrix") or {}).get("cells", [])
+        return [c for c in now if c["name"] not in names]
+
     with cf.ThreadPoolExecutor(opts.jobs) as ex:
         for r in ex.map(lambda c: _fly_cell(c, work), cells):
             print(
                 f"{r['name']:60s} rc={r['rc']} {r['wall_s']:7.1f} s "
-                f"flown={r.get('flown', 0)} invalid={r.get('invalid', 0)} {r['reason'][:80]}",
+                f"flown={r.get('flown', 0)} invalid={r.get('invalid', 0)} {r['reason'][:80]} "
+                f"{r.get('time_split_s', '')}",
                 flush=True,
             )
             results.append(r)
             # every finished cell is kept, so a run cut short still reports what it measured
             partial = dict(
-                cells=kept + results,
+                cells=kept() + results,
                 machine=machine(),
                 quick=opts.quick,
                 partial=True,
@@ -566,7 +607,7 @@ def part_matrix(opts) -> dict:
             )
             (RESULTS / "reliability-matrix.json").write_text(json.dumps(partial, indent=1))
     shutil.rmtree(work, ignore_errors=True)
-    results = kept + results
+    results = kept() + results
     return dict(
         cells=results,
         machine=machine(),

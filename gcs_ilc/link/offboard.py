@@ -188,11 +188,13 @@ class OffboardStream:
         grid when the vehicle made a step no setpoint was sent for), None after
         ``give_up_s``.
 
-        ``copies`` (the rest, whose setpoints are all alike): the probe comes after 1.5 round
-        trips (:meth:`RealStream._window_probe_timeout`) instead of 4, and copies of the
-        setpoints not confirmed go with it, without waiting for its answer (a copy of a step
-        made is dropped): at 20 % loss a probe's answer (4 messages) comes back one time in 3,
-        and each lost setpoint held up the whole window for several of them."""
+        ``copies`` (the rest, whose setpoints are all alike): after 1.5 round trips
+        (:meth:`RealStream._window_probe_timeout`) instead of 4 without the step, copies of
+        the setpoints not confirmed are sent (a copy of a step made is dropped, one kept early
+        waits for its step) with a plain REQUEST_MESSAGE ATTITUDE, whose answer, stamped at
+        the vehicle's clock, shows a step whose reports were all lost: nothing waits for a
+        probe's answer to tell a lost setpoint (at 20 % loss the 4 messages of a paired probe
+        come back one time in 3, and each lost setpoint held up the window for several)."""
         ts = self.sample_time_s * 1000.0
         t0 = win["t0"]
         n = len(commands)
@@ -233,6 +235,7 @@ class OffboardStream:
             return False
 
         timeout_s = self._window_probe_timeout if copies else self._step_timeout
+        send_probe = self._probe_clock if copies else None
         deadline = time.monotonic() + timeout_s()
         if not self._await_lockstep_step(
             q,
@@ -245,6 +248,7 @@ class OffboardStream:
             deadline,
             probed,
             skip_probe,
+            send_probe,
         ):
             return None
         latest = win["latest"]
@@ -324,9 +328,7 @@ class OffboardStream:
         own_step = False  # a step of this rest seen (its setpoints can name their step)
         win = None  # lockstep: the rest's setpoints in flight (_rest_window_lockstep_step)
         next_send = time.monotonic()
-        # COMMAND_ACK and PING: a windowed step's clock probe is answered by both
-        kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "COMMAND_ACK", "PING")
-        with self._subscribe(*kinds) as q:
+        with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
             while True:
                 now = time.monotonic()
                 if now > deadline:

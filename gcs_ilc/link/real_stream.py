@@ -294,14 +294,16 @@ class RealStream:
         deadline: float,
         probed,
         skip_probe=None,
+        send_probe=None,
     ) -> bool:
         """Lockstep: the wait for a step, for every stream (real autopilots' and the ideal
         vehicle's, one setpoint or a window): read and ``feed`` messages until ``done()`` (True)
         or ``give_up_s`` passed (False). When nothing came by ``deadline`` the clock is probed
-        (:meth:`_send_probe`, then ``probed()``; not when ``skip_probe()`` says the step showed
-        up by another way) and the deadline moved a ``timeout_s()`` on; an answer to a probe
-        sent from now on stamped before ``before_ms`` (the step's start) means the setpoint did
-        not arrive: ``send_again()`` sends it (and what follows it) again."""
+        (:meth:`_send_probe`, or ``send_probe()`` when given, then ``probed()``; not when
+        ``skip_probe()`` says the step showed up by another way) and the deadline moved a
+        ``timeout_s()`` on; an answer to a probe sent from now on stamped before ``before_ms``
+        (the step's start) means the setpoint did not arrive: ``send_again()`` sends it (and
+        what follows it) again."""
         give_up = time.monotonic() + give_up_s
         first_seq = self._probe_seq + 1  # probes sent from now on
         recent: deque = deque(maxlen=3)
@@ -327,7 +329,7 @@ class RealStream:
             if now >= deadline:
                 if skip_probe is not None and skip_probe():
                     continue
-                self._send_probe()
+                (self._send_probe if send_probe is None else send_probe)()
                 probed()
                 deadline = now + timeout_s()
 
