@@ -189,12 +189,15 @@ class OffboardStream:
         ``give_up_s``.
 
         ``copies`` (the rest, whose setpoints are all alike): after 1.5 round trips
-        (:meth:`RealStream._window_probe_timeout`) instead of 4 without the step, copies of
-        the setpoints not confirmed are sent (a copy of a step made is dropped, one kept early
-        waits for its step) with a plain REQUEST_MESSAGE ATTITUDE, whose answer, stamped at
-        the vehicle's clock, shows a step whose reports were all lost: nothing waits for a
-        probe's answer to tell a lost setpoint (at 20 % loss the 4 messages of a paired probe
-        come back one time in 3, and each lost setpoint held up the window for several)."""
+        (:meth:`RealStream._window_probe_timeout`) instead of 4 without the step, a copy of
+        setpoint ``k`` is sent (a copy of a step made is dropped; the vehicle steps in order,
+        so the later ones, kept early, wait for it) with a plain REQUEST_MESSAGE ATTITUDE,
+        whose answer, stamped at the vehicle's clock, shows a step whose reports were all
+        lost: nothing waits for a probe's answer to tell a lost setpoint (at 20 % loss the 4
+        messages of a paired probe come back one time in 3, and each lost setpoint held up the
+        window for several). One copy, not the whole window's: on a loaded machine the step
+        is often late, not lost, and copies of every setpoint in flight made the vehicle
+        decode a window of them each time."""
         ts = self.sample_time_s * 1000.0
         t0 = win["t0"]
         n = len(commands)
@@ -221,11 +224,9 @@ class OffboardStream:
 
         def probed() -> None:
             win["stats"]["probes"] = win["stats"].get("probes", 0) + 1
-            if copies:
-                for j in range(k, win["sent"]):
-                    self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
-                stats = win["stats"]
-                stats["tagged_copies"] = stats.get("tagged_copies", 0) + win["sent"] - k
+            if copies:  # step k's: the vehicle steps in order, the later ones wait for it
+                self._send_setpoint(commands[k], round(t0 + (k - 1) * ts))
+                win["stats"]["tagged_copies"] = win["stats"].get("tagged_copies", 0) + 1
 
         def skip_probe() -> bool:
             seen = steps.times()  # reports read elsewhere (waits for a step's reports)
