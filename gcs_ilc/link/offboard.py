@@ -201,9 +201,11 @@ class OffboardStream:
         ts = self.sample_time_s * 1000.0
         t0 = win["t0"]
         n = len(commands)
+        sent_at = win.setdefault("sent_at", {})  # copies: setpoint -> its only send
         while win["sent"] < n and win["sent"] < k + win["size"]:
             j = win["sent"]
             self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
+            sent_at[j] = time.monotonic()
             win["sent"] = j + 1
         want = round(t0 + k * ts)
         tol = min(1.5, ts / 4)
@@ -226,6 +228,7 @@ class OffboardStream:
             win["stats"]["probes"] = win["stats"].get("probes", 0) + 1
             if copies:  # step k's: the vehicle steps in order, the later ones wait for it
                 self._send_setpoint(commands[k], round(t0 + (k - 1) * ts))
+                sent_at.pop(k, None)  # sent twice: its step times no round trip
                 win["stats"]["tagged_copies"] = win["stats"].get("tagged_copies", 0) + 1
 
         def skip_probe() -> bool:
@@ -235,8 +238,24 @@ class OffboardStream:
                 return True
             return False
 
-        timeout_s = self._window_probe_timeout if copies else self._step_timeout
-        send_probe = self._probe_clock if copies else None
+        timeout_s, send_probe = self._step_timeout, None
+        if copies:
+            rtts = win.setdefault("rtt_s", deque(maxlen=16))
+
+            def timeout_s() -> float:
+                # the window's own round trips (a setpoint sent once to its step's report;
+                # the shortest: those behind a lost one waited for it too): the link's were
+                # measured one setpoint at a time, maybe before it got slower
+                return max(self._window_probe_timeout(), 1.5 * min(rtts, default=0.0))
+
+            def send_probe() -> None:
+                # kept with the other probes, so that a one-setpoint-at-a-time step after the
+                # rest takes this probe's late answer for this probe's, not its own
+                self._probe_clock()
+                if self._probes_pending is None:
+                    self._probes_pending = deque()
+                self._probes_pending.append(time.monotonic())
+
         deadline = time.monotonic() + timeout_s()
         if not self._await_lockstep_step(
             q,
@@ -255,6 +274,10 @@ class OffboardStream:
         latest = win["latest"]
         if latest > t0 + (win["sent"] - 1) * ts + tol:
             return latest  # a step no setpoint of ours was for (off this grid)
+        if copies and k in sent_at:
+            win["rtt_s"].append(time.monotonic() - sent_at[k])
+        for j in [j for j in sent_at if j <= k]:
+            del sent_at[j]
         self._last_step_ms = want
         self._await_step_reports(q, steps, want)
         return want
