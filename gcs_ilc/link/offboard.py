@@ -205,7 +205,7 @@ class OffboardStream:
         while win["sent"] < n and win["sent"] < k + win["size"]:
             j = win["sent"]
             self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
-            sent_at[j] = time.monotonic()
+            sent_at[j] = (time.monotonic(), j == k)  # its send; none ahead of it in flight
             win["sent"] = j + 1
         want = round(t0 + k * ts)
         tol = min(1.5, ts / 4)
@@ -229,6 +229,7 @@ class OffboardStream:
             if copies:  # step k's: the vehicle steps in order, the later ones wait for it
                 self._send_setpoint(commands[k], round(t0 + (k - 1) * ts))
                 sent_at.pop(k, None)  # sent twice: its step times no round trip
+                win["held_at"] = time.monotonic()  # and those sent before waited for it
                 win["stats"]["tagged_copies"] = win["stats"].get("tagged_copies", 0) + 1
 
         def skip_probe() -> bool:
@@ -274,8 +275,15 @@ class OffboardStream:
         latest = win["latest"]
         if latest > t0 + (win["sent"] - 1) * ts + tol:
             return latest  # a step no setpoint of ours was for (off this grid)
-        if copies and k in sent_at:
-            win["rtt_s"].append(time.monotonic() - sent_at[k])
+        if copies and k in sent_at and sent_at[k][0] > win.get("held_at", -math.inf):
+            # a setpoint sent once, not held up behind a lost one: a round trip, the
+            # vehicle's steps on the setpoints ahead of it included
+            rtt_s = time.monotonic() - sent_at[k][0]
+            win["rtt_s"].append(rtt_s)
+            if sent_at[k][1]:
+                # none ahead: a round trip of the link, as the one-setpoint rest measured at
+                # every step (command retries, mission transfers, step budgets use them)
+                self._step_rtt_s.append(rtt_s)
         for j in [j for j in sent_at if j <= k]:
             del sent_at[j]
         self._last_step_ms = want
