@@ -230,6 +230,29 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
     last step was given only what was left of the timeout, so the message names the step, not
     the timeout. It held in 714 s on the earlier code at a lower load. Not run: the upload
     cells for outages on a 200 ms link (each longer than that one).
+  - *952a3a0* (the ideal vehicle's rest windowed, below) against *d95c321* (before it), the upload
+    loss-free and 20 % cells alternated, new then old, each pair side by side (`--only "loss-free
+    [upload" --only "loss 20% [upload" --skip mavsdk --jobs 2`; the old code's tree run with the
+    same command), load 16-18, with where each cell's wall time went (its `time_split_s` in
+    `benchmarks/results/reliability-matrix.json`: rest, mission upload, verifying download,
+    playback, the rest of the wall time). Loss-free: new 65.6 s (rest 1.5, upload 2.2, verify 2.3,
+    playback 1.7, the rest 57.8); old 51.2 s (2.8, 1.4, 1.3, 2.6, 43.2). 20 % loss: new 139.2 s,
+    2.1x (17.9, 27.9, 29.0, 5.8, 58.6); old 136.5 s, 2.7x (37.0, 21.0, 29.6, 4.8, 44.1). The rest at
+    20 % loss took 17.9 s against 37.0 s (and 13 / 91 s in a pair at load 23-29 on 6dc720d, 29 / 43
+    s at load 16-18 on c3dc601, steps of the same change); loss-free rests are a few seconds either
+    way. The wall time did not drop with it: the mission transfer at 20 % took longer after the
+    change (upload + verify 57 s against 51 s here, 126 / 46 s and 40 / 20 s in the other pairs)
+    although `mission_transfer.py` is unchanged, and start-up and connect (the rest of the wall
+    time) varied by more than the rest saved. A likely cause, not yet shown: the transfer's
+    duplicate rule (`_absorb_s`) and first retries are sized from the lockstep step round trip,
+    which the one-setpoint rest measured at every step, slow under load, and the windowed rest
+    measures only from setpoints with none ahead of them, so duplicated requests are answered
+    again. Most of every cell's wall time here is the rest of it (start-up and connect at
+    load 17: 43-59 s of 51-139 s). The pairs' cells are in
+    `benchmarks/results/reliability-rest-ab.json`. The `latency 200 ms + jitter 50 ms + loss 5%`
+    upload cell on c3dc601 (the window's round trip not yet measured) stopped after one trial, 324
+    s: its rest ran 100 s and gave up a step after 20 s; a mission upload and its download took 76 s
+    each (252 exchanges of about 0.3 s).
 - Mission transfers (upload and its verifying download) are retried on the answer times the
   link's mission exchanges measured, not on the lockstep step's round trip
   (docs/vehicle-protocol.md, "Retries, sized from the link"). A vehicle answers a mission
@@ -356,12 +379,22 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   216 s (2.7x; the table). The 5.2x before was measured at load 2, where the loss-free cell
   took 21 s: the two ratios were not measured alike, and the 3x was not checked on a quiet
   machine.
+- The ideal vehicle's lockstep rest (the upload transport's; `offboard.py`
+  `_rest_window_lockstep_step`) keeps several setpoints in flight once the vehicle follows
+  them, as the px4/ardupilot rests do and under the same bound (never one past the earliest
+  step the rest can end at, so it makes the same steps on the same setpoints:
+  `tests/reliability/test_slow_rest.py`, the ideal case, at 200 ms the same steps and a
+  byte-identical trial after the rest). One setpoint a round trip, a lost setpoint or report
+  cost a step timeout each, most of the rest's time at 20 % loss. Now a step's reports missing
+  when a later step's came are lost (the link keeps their order: no wait), and a step late by
+  1.5 round trips gets a copy of its setpoint (a copy of a step made is dropped) with a plain
+  REQUEST_MESSAGE, whose late answers a later one-setpoint step no longer takes for its own.
 - Not fixed yet:
-  - at 20 % loss the upload transport's time is in the ideal vehicle's rest (one setpoint a
-    round trip; a lost setpoint or report costs a step timeout) and the mission transfer (252
-    items up and 252 down, one exchange at a time as the protocol has it, about 130 of each
-    sent again a trial; each trial's `link.upload_s` and `link.verify_s` in its run folder);
-    5.1x the loss-free cell at load 17-18, not yet within 3x;
+  - at 20 % loss the upload transport's time was in the ideal vehicle's rest and the mission
+    transfer (252 items up and 252 down, one exchange at a time as the protocol has it); the
+    rest is windowed now (above), the transfer took longer in the same runs (the *952a3a0*
+    item above); each cell's `time_split_s` and each trial's `link.upload_s` and
+    `link.verify_s` say where the time goes;
   - a lockstep trial whose closing TIMESYNC went unanswered after its last setpoint was sent
     again is flown again: its clock, read without stepping it, cannot tell the TIMESYNC's step
     from a doubled last setpoint (the table's runs took that rule for any setpoint sent again
@@ -370,7 +403,12 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   - the 40 % loss upload cell completes, in about 10 minutes (3 of 6 trials invalid, each a
     single sample missing; measured before the last change to the report recovery, which
     addresses exactly that);
-  - the 200 ms upload cell on the ideal vehicle can run out of the rest timeout (above).
+  - the 200 ms upload cell on the ideal vehicle now holds (952a3a0, load 18 to 4: 567 s,
+    3 trials, none flown again; it stopped after one trial at 412 s on e07efb7): its four rests
+    took 31 s in all, where each paid 200 round trips of about 0.5 s; 472 s of it are the
+    mission upload and download (241 and 231 s, 252 exchanges each way a trial, one a round
+    trip as the protocol has it). The upload cells for outages on a 200 ms link were not run
+    (each at least as long).
 - Another vehicle on the link: `vehicle.system_id` names the vehicle, and only its messages are
   taken; with none named, connect refuses when it hears autopilots of two systems within 1.5
   heartbeat periods (`tests/reliability/test_two_vehicles.py`, two sitl-mocks on one port). The
