@@ -20,6 +20,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link  # noqa: E402
+from gcs_ilc.link.mission_transfer import ANSWER_SPREADS, MIN_TRANSFER_RETRY_S  # noqa: E402
 from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
 
@@ -179,8 +180,15 @@ def test_a_lossy_transfer_retries_on_its_answer_times_not_the_step_round_trip():
     assert held == want
     assert proxy.dropped > 10 and stats["upload_resent"] > 5  # the loss hit the transfer
     assert link._exchanges.resent_share() >= 0.05  # and the transfer measured it
-    # sized from the answers (about a millisecond here), not the step round trip (old: 0.5 s)
-    assert stats["upload_retry_s"] < 0.1 < link._mission_retry_s(), stats
+    # sized from the answers, not the step round trip (old: 0.5 s): the median answer plus
+    # ANSWER_SPREADS spreads to the 90th percentile, whatever the load made the answers take
+    answers = sorted(link._exchanges.answer_s)
+    p50, p90 = answers[len(answers) // 2], answers[int(0.9 * (len(answers) - 1))]
+    from_answers = max(MIN_TRANSFER_RETRY_S, p50 + ANSWER_SPREADS * (p90 - p50))
+    assert link._transfer_retry_s() == pytest.approx(from_answers, rel=1e-12)
+    assert link._mission_retry_s() == pytest.approx(0.5)  # what the step round trip gives
+    if p90 < 0.02:  # answers in milliseconds, as on a machine not overloaded
+        assert stats["upload_retry_s"] < 0.1, stats
 
 
 def test_the_retry_follows_the_answers_measured():
