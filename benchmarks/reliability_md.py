@@ -528,6 +528,16 @@ of d922ffc, beside one `python3 -c 'while 1: pass'`, nothing else running, from 
 23:55 to 12-18 00:07 UTC (1-min load average at the end 2.0-2.2): **5 of 5 passed**, in 139,
 149, 147, 147 and 143 s of wall time, under the 3 minutes.
 
+Then 55 tests (the lossy determinism tests and the loss draw's own, the ideal vehicle's windowed
+rest; one of them, the ideal vehicle's lossy determinism case, skipped as `load_sensitive`).
+The same command 5 times in a row on a fresh clone of 45b7b7b beside one busy loop, nothing
+else running, 2026-12-18 02:48-03:04 UTC (1-min load average at the end 1.7-1.9): **5 of 5
+passed**, in 151, 154, 143, 145 and 251 s of wall time: four under the 3 minutes, the fifth
+not. What took the fifth 100 s longer was not found: a sixth run with `--durations` took
+146 s with no test above 18 s, and `tests/reliability/test_mission_transfer_faults.py`, 25 s
+alone, once took 266 s beside two busy loops the same evening. A stall of that size is a defect
+on record here, not yet diagnosed.
+
 ### Tests once marked load-sensitive
 
 One is marked now, the ideal vehicle's case of the lossy determinism test (its defect under
