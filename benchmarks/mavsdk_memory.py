@@ -172,45 +172,25 @@ def raw_feed(datagrams: int) -> int:
 def retained(trials: int, backend: str, collect: bool, at: tuple[int, ...] = ()) -> int:
     """``--retained``: what a flight keeps per trial (see the module docstring)."""
     import gc
-    import tempfile
-
-    from gcs_ilc import runs
-    from gcs_ilc.cli import main as gcs_ilc
 
     snaps, sizes = {}, {}
     at = tuple(sorted({8, *at, trials - 1}))
-    commit = runs.RunFolder.commit_trial
 
-    def watched(self, result, state, progress):
-        commit(self, result, state, progress)
-        if result.trial == 2:
+    def after(trial: int) -> None:
+        if trial == 2:
             tracemalloc.start(6)
-        if result.trial in at:
+        if trial in at:
             if collect:
                 gc.collect()
-            snaps[result.trial] = tracemalloc.take_snapshot()
-            sizes[result.trial] = (
+            snaps[trial] = tracemalloc.take_snapshot()
+            sizes[trial] = (
                 tracemalloc.get_traced_memory()[0],
                 sys.getallocatedblocks(),
                 _libc.mallinfo2().uordblks,
                 memory()["rss_kb"],
             )
 
-    runs.RunFolder.commit_trial = watched
-    rate = "1000" if backend == "mavsdk" else "3000"
-    mock, port = start_mock(["--lockstep", "--mission", MISSION, "--playback-rate-hz", rate])
-    url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
-    sets = ["vehicle.lockstep=true", "ilc.compensator=none"]
-    sets += ["vehicle.transport=stream"] * (backend == "mavsdk")
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            args = ["fly", str(MISSION), "--connect", url, "--backend", backend, "--quiet"]
-            args += ["--trials", str(trials), "--out", f"{tmp}/run"]
-            rc = gcs_ilc(args + [x for s in sets for x in ("--set", s)])
-    finally:
-        runs.RunFolder.commit_trial = commit
-        mock.terminate()
-        mock.wait(10)
+    rc = _fly(trials, backend, after)
     if rc != 0 or len(snaps) < 2:
         print(f"gcs-ilc fly exit {rc}")
         return 1
