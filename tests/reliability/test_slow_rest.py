@@ -162,33 +162,15 @@ def _fly_ideal(delay_s: float):
     """The ideal vehicle (its own rest: settled by the echo of each step, offboard.py): a rest
     at 0 deg without delay, then with ``delay_s`` on the downlink a rest at 20 deg (30 samples
     within 0.05 deg) and a trial."""
-    from gcs_ilc.link import open_link
-    from tests.sitl.mockproc import start_mock
-
-    with start_mock("--lockstep", "--autopilot", "ideal", trace=False) as mock:
-        proxy = DelayProxy(mock.port)
-        try:
-            link = open_link(
-                f"udpout:127.0.0.1:{proxy.port}",
-                transport="stream",
-                lockstep=True,
-                sample_time_s=TS,
-            )
-            try:
-                link.connect(10.0)
-                link.rest_at(0.0, 0.05, 10, 30.0)
-                proxy.delay_s = delay_s
-                proxy.counting = True
-                start_ms = link._last_step_ms
-                rested = link.rest_at(20.0, 0.05, 30, 120.0)
-                rest_steps = (link._last_step_ms - start_ms) / (1000.0 * TS)
-                proxy.counting = False
-                ahead = proxy.ahead
-                rec = link.fly_trial(COMMANDS, TS)
-            finally:
-                link.close()
-        finally:
-            proxy.close()
+    with rested_link_through(DelayProxy, "ideal", TS) as (link, proxy):
+        proxy.delay_s = delay_s
+        proxy.counting = True
+        start_ms = link._last_step_ms
+        rested = link.rest_at(20.0, 0.05, 30, 120.0)
+        rest_steps = (link._last_step_ms - start_ms) / (1000.0 * TS)
+        proxy.counting = False
+        ahead = proxy.ahead
+        rec = link.fly_trial(COMMANDS, TS)
     return rested, rest_steps, ahead, rec
 
 

@@ -145,8 +145,9 @@ class UdpProxy:
 @contextmanager
 def rested_link_through(make_proxy, autopilot: str, sample_time_s: float):
     """A lockstep sitl-mock of ``autopilot`` behind ``make_proxy(mock_port)`` (a started
-    proxy), and a lockstep stream link through it, connected, taken off to 3 m and rested at
-    0 deg (10 samples within 0.05 deg); yields (link, proxy), both closed on exit."""
+    proxy), and a lockstep stream link through it, connected, taken off to 3 m (px4, ardupilot;
+    the ideal vehicle hovers from the start) and rested at 0 deg (10 samples within 0.05 deg);
+    yields (link, proxy), both closed on exit."""
     from gcs_ilc.link import open_link
     from tests.sitl.mockproc import start_mock
 
@@ -161,7 +162,8 @@ def rested_link_through(make_proxy, autopilot: str, sample_time_s: float):
             )
             try:
                 link.connect(10.0)
-                link.prepare("takeoff", 3.0, sample_time_s)
+                if autopilot != "ideal":
+                    link.prepare("takeoff", 3.0, sample_time_s)
                 link.rest_at(0.0, 0.05, 10, 30.0)
                 yield link, proxy
             finally:
