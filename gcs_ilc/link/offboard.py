@@ -304,7 +304,7 @@ class OffboardStream:
         too), so what of step ``t`` has not come by then was lost. With setpoints in flight
         (the window) the next step's reports are already on their way, and a lost report
         costs nothing; one setpoint at a time, there is no later step to wait for."""
-        if any(x > t for x in steps.heading) or any(x > t for x in steps.target):
+        if steps.latest_ms > t:
             if not self._complete_step(steps, t):
                 self._step_report_lost = True
             return

@@ -33,6 +33,7 @@ class _Steps:
         self.markers = {}  # ilc_seq value -> time_ms
         self.heading_e7 = {}  # time_ms -> wrapped deg from NAMED_VALUE_INT "hdg_e7" (if sent)
         self.item_reached = -1
+        self.latest_ms = -1  # the latest time_ms of a heading or target report
 
     def feed(self, msg) -> int | None:
         """Store one message; return the step time it belongs to (None if not a step report)."""
@@ -57,6 +58,8 @@ class _Steps:
         else:
             return None
         self.rx.setdefault(t, getattr(msg, "_rx_mono", time.monotonic()))
+        if t > self.latest_ms:
+            self.latest_ms = t
         return t
 
     def times(self) -> list[int]:
