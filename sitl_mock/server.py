@@ -254,7 +254,7 @@ class Server:
         self.reader = FrameReader(self.stats, signing)
         self._loss_rx = LossDraw(config.loss, config.seed, "rx")  # what each packet is
         self._loss_tx = LossDraw(config.loss, config.seed, "tx")
-        self._rng_tx = random.Random(f"tx-{config.seed}")  # --jitter-ms
+        self._rng_jitter = random.Random(f"tx-{config.seed}")  # --jitter-ms (its old seed)
         self._latency_q: deque[tuple[float, bytes]] = deque()
         self._pending: list[bytes] = []
         self._outage_until: float | None = None
@@ -337,7 +337,7 @@ class Server:
             stats["tx_dropped_loss"] += 1
             return
         if self.cfg.latency_ms > 0 or self.cfg.jitter_ms > 0:
-            delay_s = (self.cfg.latency_ms + self._rng_tx.uniform(0, self.cfg.jitter_ms)) / 1e3
+            delay_s = (self.cfg.latency_ms + self._rng_jitter.uniform(0, self.cfg.jitter_ms)) / 1e3
             self._last_due = max(self._last_due, now + delay_s)
             self._latency_q.append((self._last_due, buf))
         else:
