@@ -11,6 +11,8 @@ import numpy as np
 
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link.mav import (
+    GIVE_UP_S,
+    HEARTBEAT_PERIOD_S,
     MISSION_PATIENCE_S,
     MISSION_TRIES,
     mavlink,
@@ -34,6 +36,42 @@ MIN_TRANSFER_RETRY_S = 0.01
 LOSSY_EXCHANGES = 0.05
 #: An answer this much later than the slowest one measured is not waited for on a clean link
 CLEAN_ANSWER_MARGIN = 1.5
+
+
+class _Stalled(Exception):
+    """A download the vehicle heard and did not answer for ``_stall_s``: start it again."""
+
+
+class ProgressWatchdog:
+    """Seconds the vehicle was heard (a heartbeat within two periods) since a transfer last
+    made progress: the vehicle asked for an item it had not asked for in this transfer, or
+    sent a count or item not received before. Time in an outage does not count (that waits
+    for ``vehicle.link_timeout_s``); ``tick`` at every wake-up of the transfer loop."""
+
+    def __init__(self, now: float):
+        self.heard_s = 0.0
+        self._last = now
+
+    def progress(self, now: float) -> None:
+        self.heard_s = 0.0
+        self._last = now
+
+    def tick(self, now: float, heard: bool) -> float:
+        if heard:
+            self.heard_s += max(0.0, now - self._last)
+        self._last = now
+        return self.heard_s
+
+
+def _new_request(msg, component: int, n: int, asked: set) -> bool:
+    """``msg`` is the vehicle's request for an item of this upload it had not asked for."""
+    return (
+        msg.get_type() != "MISSION_ACK"
+        and getattr(msg, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_MISSION
+        and msg.get_srcComponent() == component
+        and 0 <= msg.seq < n
+        and msg.seq not in asked
+    )
 
 
 def _same_answer(a, b) -> bool:
@@ -152,16 +190,36 @@ class MissionTransferService:
         when that is longer (a duplicate comes one retry interval after the first answer)."""
         return max(self._mission_timeout(), 2.0 * self._transfer_retry_s())
 
+    def _stall_s(self) -> float:
+        """How long the vehicle may be heard without the transfer making progress (a new item
+        asked for or received) before the vehicle counts as having dropped it: as many tries
+        as the measured loss needs (``_tries_to_give_up``: P(all lost) < 1e-6), each waiting
+        the retry of an unanswered message (``_transfer_retry_s``, doubled up to its cap, from
+        the answer times measured), and no less than MISSION_PATIENCE_S; no more than what lets
+        TRANSFER_RESTARTS + 1 transfers that the vehicle hears and never answers end within
+        ``vehicle.link_timeout_s``. The vehicle drops a transfer after 3-8 s without our
+        messages, so past that more waiting only sends items into a transfer that is gone."""
+        tries = self._tries_to_give_up(MISSION_TRIES)
+        wait_s = max(MISSION_PATIENCE_S, tries * self._transfer_retry_s(tries))
+        ceiling_s = float(getattr(self, "link_timeout_s", GIVE_UP_S)) / (TRANSFER_RESTARTS + 1)
+        return min(wait_s, max(MISSION_PATIENCE_S, ceiling_s))
+
+    def _heard_now(self) -> bool:
+        """A vehicle heartbeat arrived within two periods: the link is up."""
+        return self._heartbeat_age() <= 2.0 * HEARTBEAT_PERIOD_S
+
     def upload_mission(self, items, target_component: int | None = None) -> dict:
         """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats.
         ``target_component``: another component than the autopilot's (a companion's).
 
-        A vehicle drops a transfer it has heard nothing of for a while (PX4: 5 s, then a
-        MISSION_ACK ERROR to the next item; ArduPilot: 8 s, MISSION_ACK OPERATION_CANCELLED;
-        docs/autopilots.md, "Mission transfer on a bad link"): an outage mid-upload is ridden
-        through by starting the transfer again from MISSION_COUNT once the vehicle is back, at
-        most TRANSFER_RESTARTS times in a row that the vehicle did not answer. ArduPilot answers a
-        duplicated item with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal."""
+        A vehicle drops a transfer it has heard nothing of for a while (PX4: 5 s, silently;
+        ArduPilot: 8 s, MISSION_ACK OPERATION_CANCELLED; docs/autopilots.md, "Mission transfer
+        on a bad link"): an outage mid-upload is ridden through by starting the transfer again
+        from MISSION_COUNT once the vehicle is back, at most TRANSFER_RESTARTS times in a row
+        that the vehicle did not answer. The transfer is judged by its progress, an item asked
+        for that the vehicle had not asked for in this transfer: heard for ``_stall_s`` without
+        any (:class:`ProgressWatchdog`), it starts again. ArduPilot answers a duplicated item
+        with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal."""
         st = self._state
         comp = st.component_id if target_component is None else target_component
         n = len(items)
@@ -172,7 +230,7 @@ class MissionTransferService:
 
             def restart(why: str):
                 nonlocal restarts, stale_restarts, last_sent, tries_at, quiet_since
-                nonlocal item_sent_at, restarted_at
+                nonlocal item_sent_at, restarted_at, asked
                 if stale_restarts >= TRANSFER_RESTARTS:
                     raise LinkError(
                         f"mission upload: {why}, and {stale_restarts} new transfers in a row got "
@@ -181,10 +239,12 @@ class MissionTransferService:
                 restarts += 1
                 stale_restarts += 1
                 item_sent_at = {}  # the vehicle asks from item 0 again: answer at once
+                asked = set()
                 last_sent = count_msg
                 self._send(*last_sent)
                 tries_at = [time.monotonic()]
                 quiet_since = restarted_at = time.monotonic()
+                watchdog.progress(restarted_at)  # the new transfer gets its own bound
 
             last_sent = count_msg
             self._send(*last_sent)
@@ -192,30 +252,34 @@ class MissionTransferService:
             quiet_since = time.monotonic()  # the vehicle's last answer in this transfer
             restarted_at = -math.inf
             requested: set[int] = set()
+            asked: set[int] = set()  # the items the vehicle asked for in this transfer
+            watchdog = ProgressWatchdog(time.monotonic())
             item_sent_at: dict[int, float] = {}
             absorbed = 0
             exchanges = self._exchanges
             while True:
                 retry_at = tries_at[-1] + self._transfer_retry_s(len(tries_at) - 1)
                 msg = self._get(q, retry_at - time.monotonic())
+                stalled_s = watchdog.tick(time.monotonic(), self._heard_now())
+                what = f"item {max(asked) + 1}" if asked else "MISSION_COUNT"
+                if (
+                    stalled_s >= MISSION_PATIENCE_S
+                    and not (msg is not None and _new_request(msg, comp, n, asked))
+                    and stalled_s >= self._stall_s()
+                ):
+                    # heard, and no new item asked for: the vehicle dropped the transfer (its
+                    # OPERATION_CANCELLED lost, or PX4, which sends none)
+                    restart(
+                        f"no new item asked for in {stalled_s:.1f} s while the vehicle was "
+                        f"heard, after {what} ({len(tries_at)} tries)"
+                    )
+                    continue
                 if msg is None:
-                    # as for commands: only tries sent while the vehicle was heard count, and
-                    # as many as the measured loss needs; an outage waits for the link timeout
-                    heard = self._tries_heard(tries_at)
-                    what = f"item {max(requested) + 1}" if requested else "MISSION_COUNT"
+                    # as for commands: an outage (the vehicle not heard) waits for the link
+                    # timeout; the watchdog above counts only the time the vehicle was heard
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission upload: no answer after {what}: {gone}")
-                    if (
-                        heard >= self._tries_to_give_up(MISSION_TRIES)
-                        and time.monotonic() - quiet_since >= MISSION_PATIENCE_S
-                    ):
-                        # heard but not answered: the vehicle dropped the transfer
-                        restart(
-                            f"vehicle silent after {what} ({len(tries_at)} tries, {heard} of "
-                            "them while its heartbeats were arriving)"
-                        )
-                        continue
                     self._send(*last_sent)
                     tries_at.append(time.monotonic())
                     resent += 1
@@ -256,6 +320,10 @@ class MissionTransferService:
                 if not 0 <= seq < n:
                     continue
                 now = quiet_since = time.monotonic()
+                if seq not in asked:  # progress: a repeated or stale request is none
+                    asked.add(seq)
+                    watchdog.progress(now)
+                    stale_restarts = 0  # the vehicle is in the transfer and asking
                 if now - item_sent_at.get(seq, -math.inf) < self._absorb_s():
                     # the answer to a request we re-sent into a slow link: the item is already
                     # on its way. Sending it again would double every later request and item
@@ -266,7 +334,6 @@ class MissionTransferService:
                     continue
                 if seq == (0 if last_sent is count_msg else last_sent[3] + 1):
                     exchanges.answered(seq, tries_at, now)  # the answer to what was sent last
-                stale_restarts = 0  # the vehicle is in the transfer and asking
                 if seq in requested:
                     resent += 1
                 requested.add(seq)
@@ -284,55 +351,77 @@ class MissionTransferService:
 
     def download_mission(self, target_component: int | None = None) -> list:
         """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in
-        the order of :meth:`_items`."""
+        the order of :meth:`_items`.
+
+        Judged by progress as the upload is: a count or item received. Heard for ``_stall_s``
+        without one, the download starts again from MISSION_REQUEST_LIST (PX4 drops a download
+        it heard nothing of for 5 s and then ignores its requests: docs/autopilots.md), at most
+        TRANSFER_RESTARTS times in a row without an answer; an outage waits for the link
+        timeout."""
         st = self._state
         comp = st.component_id if target_component is None else target_component
         with self._subscribe("MISSION_COUNT", "MISSION_ITEM_INT") as q:
             exchanges = self._exchanges
             answered: list = []  # the answer to the request before this one
+            watchdog = ProgressWatchdog(time.monotonic())
+            stale_restarts = 0
 
             def ask(request, accept):
-                """Sent again after ``_transfer_retry_s``; given up as an upload message is:
-                after as many unanswered tries sent while the vehicle was heard as the measured
-                loss needs (and MISSION_PATIENCE_S), or once the link is gone (an outage
-                waits)."""
-                start, sends = time.monotonic(), []
+                """Sent again after ``_transfer_retry_s`` until answered; _Stalled once the
+                vehicle was heard for ``_stall_s`` without an answer, LinkError once the link
+                is gone (an outage waits)."""
+                nonlocal stale_restarts
+                sends = []
                 while True:
                     sends.append(time.monotonic())
                     self._send(*request)
                     deadline = sends[-1] + self._transfer_retry_s(len(sends) - 1)
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
-                            exchanges.answered(request, sends, time.monotonic())
+                            now = time.monotonic()
+                            exchanges.answered(request, sends, now)
                             answered[:] = [request, m]
+                            watchdog.progress(now)
+                            stale_restarts = 0
                             return m
                         if answered and _same_answer(m, answered[1]):
                             exchanges.duplicate(answered[0])  # the last request went twice
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission download: no answer to {request[0]}: {gone}")
-                    heard = self._tries_heard(sends)
-                    if (
-                        heard >= self._tries_to_give_up(MISSION_TRIES)
-                        and time.monotonic() - start >= MISSION_PATIENCE_S
-                    ):
-                        raise LinkError(
-                            f"mission download: no answer to {request[0]} after {len(sends)} "
-                            f"tries ({heard} of them while its heartbeats were arriving)"
+                    stalled_s = watchdog.tick(time.monotonic(), self._heard_now())
+                    if stalled_s >= MISSION_PATIENCE_S and stalled_s >= self._stall_s():
+                        raise _Stalled(
+                            f"no answer to {request[0]} in {stalled_s:.1f} s while the vehicle "
+                            f"was heard ({len(sends)} tries)"
                         )
 
             mt = mavlink.MAV_MISSION_TYPE_MISSION
-            count = ask(
-                ("mission_request_list", st.system_id, comp, mt),
-                lambda m: m.get_type() == "MISSION_COUNT" and getattr(m, "mission_type", 0) == mt,
-            ).count
-            items = []
-            for seq in range(count):
-                m = ask(
-                    ("mission_request_int", st.system_id, comp, seq, mt),
-                    lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
-                )
-                items.append(item_tuple(m, st.system_id, comp))
+            while True:
+                try:
+                    count = ask(
+                        ("mission_request_list", st.system_id, comp, mt),
+                        lambda m: (
+                            m.get_type() == "MISSION_COUNT" and getattr(m, "mission_type", 0) == mt
+                        ),
+                    ).count
+                    items = []
+                    for seq in range(count):
+                        m = ask(
+                            ("mission_request_int", st.system_id, comp, seq, mt),
+                            lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s,
+                        )
+                        items.append(item_tuple(m, st.system_id, comp))
+                    break
+                except _Stalled as e:
+                    if stale_restarts >= TRANSFER_RESTARTS:
+                        raise LinkError(
+                            f"mission download: {e}, and {stale_restarts} new downloads in a row "
+                            "got no answer"
+                        ) from None
+                    stale_restarts += 1
+                    answered.clear()
+                    watchdog.progress(time.monotonic())
             self._send("mission_ack", st.system_id, comp, mavlink.MAV_MISSION_ACCEPTED, mt, 0)
         return items
 

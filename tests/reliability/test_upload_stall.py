@@ -1,0 +1,198 @@
+"""A mission transfer the vehicle dropped without a word, while its heartbeats go on.
+
+The field case (issue 15, the 20 % loss upload cell): the ground sent item 8 again every 3 s for
+more than 12 minutes to a vehicle that had dropped the transfer. The retry had grown to 3 s from
+the answer times a loaded machine measured, and the restart waited for as many unanswered tries
+sent while the vehicle was heard as the loss needs (14-20 at 20 %), judged against the last 64
+heartbeats the link keeps: 64 heartbeats hold about 20 tries 3 s apart, so the count could
+never be reached. Now the transfer is judged by its progress (a new item asked for or received)
+over the time the vehicle was heard, and starts again after ``_stall_s``.
+
+Here the ideal sitl-mock drops a transfer after 0.6 s without our items (``--mission-timeout-s
+0.2 --mission-retries 2``, standing for PX4's 5 s), a proxy hides the mission traffic from an
+item on until the vehicle dropped the transfer, and hides its MISSION_ACK OPERATION_CANCELLED
+(PX4 sends none), so only the silence tells. The link's answer times are those of the field
+case (2 s, so a 3 s retry). Nothing is random and no time is asserted: a proxy that saw more
+items go into the dropped transfer than the watchdog allows cuts the link, and the old code
+ended there with "link lost"."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from gcs_ilc.link import open_link  # noqa: E402
+from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
+from tests.sitl.mockproc import start_mock  # noqa: E402
+
+pytestmark = pytest.mark.sitl
+
+ITEM_INT = mavlink2.MAVLINK_MSG_ID_MISSION_ITEM_INT
+ACK = mavlink2.MAVLINK_MSG_ID_MISSION_ACK
+MISSION = {
+    mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+    mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST,
+    mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST,
+    mavlink2.MAVLINK_MSG_ID_MISSION_COUNT,
+    ACK,
+    ITEM_INT,
+}
+#: Items the ground may send into the dropped transfer before the proxy cuts the link: the
+#: watchdog restarts after 2.5 s heard (link timeout 10 s / 4 transfers), before the first
+#: 3 s retry; the old code needed 13+ tries (40 s)
+STRAY_LIMIT = 4
+
+
+class SilentDropProxy(UdpProxy):
+    """After ``after_items`` MISSION_ITEM_INT went up, no mission message passes either way
+    until the vehicle's OPERATION_CANCELLED came down (dropped too); then all passes again.
+    Items that reach the vehicle after that, until a MISSION_COUNT goes up, are ``stray``;
+    past STRAY_LIMIT of them nothing passes any more (the vehicle is gone)."""
+
+    def __init__(self, mock_port: int, after_items: int):
+        super().__init__(mock_port)
+        self.after_items = after_items
+        self.items = 0
+        self.state = "open"  # -> "dark" (mission traffic hidden) -> "dropped" -> "open"
+        self.stray = 0
+        self.cut = False
+        self.start()
+
+    def on_up(self, data):
+        if self.cut:
+            return None
+        msgs = self.messages(data, "up")
+        ids = {m.get_msgId() for m in msgs}
+        if self.state == "dark" and ids & MISSION:
+            return None
+        if ITEM_INT in ids:
+            self.items += 1
+            if self.state == "open" and self.items == self.after_items:
+                self.state = "dark"
+                return None
+            if self.state == "dropped":
+                self.stray += 1
+                if self.stray > STRAY_LIMIT:
+                    self.cut = True
+                    return None
+        if mavlink2.MAVLINK_MSG_ID_MISSION_COUNT in ids and self.state == "dropped":
+            self.state = "restarted"
+        return data
+
+    def on_down(self, data):
+        if self.cut:
+            return None
+        msgs = self.messages(data, "down")
+        if self.state == "dark":
+            if any(
+                m.get_msgId() == ACK and m.type == mavlink2.MAV_MISSION_OPERATION_CANCELLED
+                for m in msgs
+            ):
+                self.state = "dropped"
+                return None
+            if any(m.get_msgId() in MISSION for m in msgs):
+                return None
+        return data
+
+
+class IgnoredDownloadProxy(UdpProxy):
+    """After ``after_items`` MISSION_ITEM_INT came down, the vehicle's items are dropped until a
+    MISSION_REQUEST_LIST goes up: PX4 drops a download it heard nothing of for 5 s and then
+    ignores its requests (docs/autopilots.md). Requests sent meanwhile are ``stray``; past
+    STRAY_LIMIT nothing passes any more."""
+
+    def __init__(self, mock_port: int, after_items: int):
+        super().__init__(mock_port)
+        self.after_items = after_items
+        self.down_items = 0
+        self.ignoring = False
+        self.stray = 0
+        self.cut = False
+        self.start()
+
+    def on_up(self, data):
+        if self.cut:
+            return None
+        ids = {m.get_msgId() for m in self.messages(data, "up")}
+        if self.ignoring:
+            if mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST in ids:
+                self.ignoring = False
+            elif mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT in ids:
+                self.stray += 1
+                if self.stray > STRAY_LIMIT:
+                    self.cut = True
+                return None
+        return data
+
+    def on_down(self, data):
+        if self.cut:
+            return None
+        if any(m.get_msgId() == ITEM_INT for m in self.messages(data, "down")):
+            self.down_items += 1
+            if self.down_items == self.after_items and self.stray == 0:
+                self.ignoring = True
+            if self.ignoring:
+                return None
+        return data
+
+
+def _transfer_through(make_proxy, n_items: int = 30):
+    """Upload ``n_items`` through ``make_proxy(mock_port)`` to the ideal lockstep mock whose
+    transfer times out after 0.6 s, then download them: (mock stats, upload stats, proxy, the
+    mission held and the one sent, as the vehicle stores them)."""
+    with start_mock(
+        "--lockstep",
+        "--autopilot",
+        "ideal",
+        "--mission-timeout-s",
+        "0.2",
+        "--mission-retries",
+        "2",
+        trace=False,
+        ready_timeout_s=60,
+    ) as mock:
+        proxy = make_proxy(mock.port)
+        link = open_link(
+            f"udpout:127.0.0.1:{proxy.port}",
+            transport="upload",
+            lockstep=True,
+            system_id=1,
+            link_timeout_s=10.0,
+        )
+        try:
+            link.connect(timeout_s=20)
+            # the answer times of the field case: 2 s, so a 3 s retry (1.5 times the slower)
+            link._exchanges.answer_s.extend([2.0] * 60)
+            items = link._items(10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
+            stats = link.upload_mission(items)
+            held = link.download_mission()
+        finally:
+            link.close()
+            proxy.close()
+        vehicle = mock.stop()
+    stored = [link._as_stored(i) for i in held], [link._as_stored(i) for i in items]
+    return vehicle, stats, proxy, *stored
+
+
+def test_an_upload_the_vehicle_dropped_silently_starts_again_from_the_count():
+    vehicle, stats, proxy, held, sent = _transfer_through(
+        lambda port: SilentDropProxy(port, after_items=9)
+    )
+    assert vehicle["mission_upload_timeouts"] == 1  # the vehicle dropped the transfer
+    assert proxy.state == "restarted" and not proxy.cut, proxy.stray
+    assert stats["upload_restarts"] == 1
+    assert held == sent
+
+
+def test_a_download_the_vehicle_ignores_starts_again_from_the_request_list():
+    vehicle, stats, proxy, held, sent = _transfer_through(
+        lambda port: IgnoredDownloadProxy(port, after_items=9)
+    )
+    assert not proxy.ignoring and not proxy.cut, proxy.stray
+    assert vehicle["mission_downloads_started"] == 2  # the first, and the one started again
+    assert held == sent
