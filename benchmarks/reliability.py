@@ -3,6 +3,7 @@
     python benchmarks/reliability.py kill [--points 50] [--seed 1] [--jobs 2]
     python benchmarks/reliability.py matrix [--quick] [--jobs 2]
     python benchmarks/reliability.py soak [--trials 1000]
+    python benchmarks/reliability.py transfer --against OLD_TREE [--repeat 2] [--seeds 1,2]
     python benchmarks/reliability.py render
 
 Each part stores its results in benchmarks/results/reliability-PART.json and then rewrites
@@ -300,12 +301,15 @@ def _code_version() -> str:
     return head + ("+" if dirty else "")
 
 
-def _fly_cell(cell: dict, work: Path) -> dict:
-    """One cell: an external sitl-mock with the cell's faults, gcs-ilc fly against it."""
+def _fly_cell(cell: dict, work: Path, tree: Path | None = None, tag: str = "") -> dict:
+    """One cell: an external sitl-mock with the cell's faults, gcs-ilc fly against it.
+    ``tree``: another copy of the repository whose ``gcs_ilc`` the gcs-ilc process imports
+    (PYTHONPATH; the mock stays this checkout's). ``tag``: added to the run folder's name (a
+    cell flown more than once)."""
     from tests.sitl.mockproc import start_mock
 
     mission = str(cell.get("mission", DEFAULT))
-    out = work / cell["name"].replace(" ", "_").replace("/", "-").replace(",", "")
+    out = work / (cell["name"].replace(" ", "_").replace("/", "-").replace(",", "") + tag)
     mock_args = [
         "--lockstep",
         "--mission",
@@ -333,7 +337,8 @@ def _fly_cell(cell: dict, work: Path) -> dict:
     events = out.parent / (out.name + ".events")
     args += ["--events", str(events)]
     t0 = time.monotonic()
-    code = _code_version()  # what the cell's processes import, before anything else changes it
+    # what the cell's processes import, before anything else changes it
+    code = _code_version() if tree is None else _tree_version(tree)
     stats = {}
     mock = start_mock(*mock_args, trace=False, ready_timeout_s=120)
     try:
@@ -347,6 +352,7 @@ def _fly_cell(cell: dict, work: Path) -> dict:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            env=None if tree is None else {**os.environ, "PYTHONPATH": str(tree)},
         )
         if cell.get("restart_mock_after_trial") is not None:
             # kill -9 the mock once trial K is committed (the vehicle is resting for K+1),
@@ -397,11 +403,42 @@ def _fly_cell(cell: dict, work: Path) -> dict:
             sum(int(np.sum(~np.isfinite(t.response_deg))) for t in trials if t.valid)
         )
         res["time_split_s"] = _time_split(events, out, wall)
+        res["transfer"] = _transfer_per_trial(out)
     res["code"] = code
     res["load_1min"] = round(os.getloadavg()[0], 1)
     res["outages"] = stats.get("outages", 0)
     res["dropped"] = stats.get("tx_dropped_loss", 0) + stats.get("rx_dropped_loss", 0)
     return res
+
+
+def _tree_version(tree: Path) -> str:
+    """The commit another copy of the repository was taken from (its ``COMMIT`` file, as
+    ``transfer --against`` asks for), else its folder name."""
+    f = tree / "COMMIT"
+    return f.read_text().strip() if f.exists() else tree.name
+
+
+#: What each trial's mission transfer recorded (its ``link`` stats, upload_mission)
+TRANSFER_KEYS = (
+    "upload_s",
+    "verify_s",
+    "upload_resent",
+    "upload_restarts",
+    "upload_requests_absorbed",
+    "upload_retry_s",
+)
+
+
+def _transfer_per_trial(out: Path) -> list[dict]:
+    """Each trial's mission upload and verifying download: times, items sent again, restarts."""
+    rows = []
+    for p in sorted((out / "trials").glob("[0-9]*.json")):
+        try:
+            link = json.loads(p.read_text()).get("link", {})
+        except (OSError, ValueError):
+            continue
+        rows.append({k: link[k] for k in TRANSFER_KEYS if k in link})
+    return rows
 
 
 def _time_split(events: Path, out: Path, wall_s: float) -> dict:
@@ -624,6 +661,53 @@ def _matrix_command(opts) -> str:
     )
 
 
+# ------------------------------------------------------------------------- mission transfer A/B
+def part_transfer(opts) -> dict:
+    """The quick matrix's upload cell at ``--loss`` (ideal vehicle, 3 trials, the default
+    mission), flown with another copy of the repository's gcs_ilc (``--against``, with a
+    ``COMMIT`` file naming its commit) and with this one side by side, ``--repeat`` times per
+    seed: each trial's mission upload and verify time, items sent again and restarts."""
+    work = Path(tempfile.mkdtemp(prefix="gcs-ilc-transfer-"))
+    other = opts.against.resolve()
+    name = f"loss {opts.loss:.0%} [upload"
+    cells = [c for c in matrix_cells(True, True) if c["name"].startswith(name)]
+    if not cells:
+        raise SystemExit(f"no quick matrix cell named {name!r}")
+    runs = []
+    with cf.ThreadPoolExecutor(2) as ex:
+        for k in range(opts.repeat):
+            for seed in opts.seeds:
+                cell = dict(
+                    cells[0], seed=seed, name=cells[0]["name"].replace("seed 1", f"seed {seed}")
+                )
+                pair = (
+                    [("old", other), ("new", None)]
+                    if k % 2 == 0
+                    else [("new", None), ("old", other)]
+                )
+                futures = [
+                    (side, ex.submit(_fly_cell, cell, work, tree, f"-{side}-{k}"))
+                    for side, tree in pair
+                ]
+                for side, f in futures:
+                    r = dict(f.result(), side=side, repeat=k)
+                    up = [t.get("upload_s", 0.0) for t in r.get("transfer", [])]
+                    print(
+                        f"{side} {r['code']} seed {seed}: rc={r['rc']} {r['wall_s']:.0f} s, "
+                        f"uploads {[round(u, 1) for u in up]} s",
+                        flush=True,
+                    )
+                    runs.append(r)
+    shutil.rmtree(work, ignore_errors=True)
+    seeds = ",".join(map(str, opts.seeds))
+    return dict(
+        runs=runs,
+        machine=machine(),
+        command=f"python benchmarks/reliability.py transfer --against OLD_TREE --loss {opts.loss} "
+        f"--repeat {opts.repeat} --seeds {seeds}",
+    )
+
+
 # ------------------------------------------------------------------------- soak
 def part_soak(opts) -> dict:
     """``opts.trials`` lockstep trials in one campaign (short mission, upload): wall time per
@@ -693,7 +777,7 @@ def _load(part: str):
 def render() -> str:
     from benchmarks.reliability_md import render_markdown
 
-    parts = {p: _load(p) for p in ("matrix", "matrix-before", "kill", "soak")}
+    parts = {p: _load(p) for p in ("matrix", "matrix-before", "kill", "soak", "transfer")}
     order = {c["name"]: i for i, c in enumerate(matrix_cells(False) + matrix_cells(True, True))}
     for name in ("matrix", "matrix-before"):
         if parts[name]:  # in the matrix's order, whatever order --only and --resume ran them in
@@ -724,11 +808,17 @@ def main() -> int:
     m.add_argument("--jobs", type=int, default=2)
     s = sub.add_parser("soak")
     s.add_argument("--trials", type=int, default=1000)
+    t = sub.add_parser("transfer")
+    t.add_argument("--against", type=Path, required=True, help="another copy of the repository")
+    t.add_argument("--loss", type=float, default=0.2)
+    t.add_argument("--repeat", type=int, default=2)
+    t.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=[1, 2])
     sub.add_parser("render")
     opts = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     if opts.part != "render":
-        res = {"kill": part_kill, "matrix": part_matrix, "soak": part_soak}[opts.part](opts)
+        parts = {"kill": part_kill, "matrix": part_matrix, "soak": part_soak}
+        res = {**parts, "transfer": part_transfer}[opts.part](opts)
         (RESULTS / f"reliability-{opts.part}.json").write_text(json.dumps(res, indent=1) + "\n")
     (ROOT / "RELIABILITY.md").write_text(render())
     print(f"wrote {ROOT / 'RELIABILITY.md'}")

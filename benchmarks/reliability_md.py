@@ -201,7 +201,10 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   measured round trips, and given up only after as many unanswered tries *sent while the
   vehicle was heard* as make "all of them were lost" less likely than 1e-6 on the loss this link
   measured (docs/vehicle-protocol.md, "Retries, sized from the link"). Silence is waited out up
-  to `vehicle.link_timeout_s`.
+  to `vehicle.link_timeout_s`. A mission transfer is judged by its progress instead (a new item
+  asked for or received, over the time the vehicle was heard) and started again after a bound
+  sized the same way (docs/autopilots.md, "Mission transfer on a bad link"; below, "Mission
+  transfer at 20 % loss").
 - **Which code each row comes from.** The *code* column of the first table names the commit
   each cell ran on and the 1-min load then; *earlier* rows are from the runs described below
   and in earlier versions of this file, on older code, so a slowdown across the two compares
@@ -633,6 +636,77 @@ case is below).
 """
 
 
+def _transfer(doc) -> list[str]:
+    """The mission transfer at 20 % loss, old code against new (``reliability.py transfer``)."""
+    import statistics
+
+    runs = doc["runs"]
+    out = [
+        "## Mission transfer at 20 % loss, old against new",
+        "",
+        f"Command: `{doc['command']}` (OLD_TREE: the old commit's files with a `COMMIT` file "
+        f"naming it). Machine: {doc['machine']}.",
+        "",
+        "The quick matrix's `loss 20% [upload` cell (ideal vehicle, 3 trials of the default "
+        "mission, 251 items uploaded and downloaded again per trial), flown with the old code "
+        "and with the new side by side, in turns, per seed of the mock's loss. Per trial: the "
+        "mission upload and its verifying download (s), items sent again, transfers started "
+        "again, and the retry the transfer ended on (`upload_retry_s`, from the answer times "
+        "measured).",
+        "",
+        "| side | code (load) | seed | result | wall s | upload s | verify s | items sent again "
+        "| restarts | retry ms |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def col(r, key, fmt):
+        return ", ".join(fmt(t.get(key, 0)) for t in r.get("transfer", []))
+
+    for r in runs:
+        result = "stopped: " + r["reason"].replace("|", "/") if r["rc"] else "completed"
+        out.append(
+            f"| {r['side']} | {r['code']} ({r.get('load_1min', 0):.0f}) | {r['seed']} | "
+            f"{result} | {r['wall_s']:.0f} | {col(r, 'upload_s', lambda v: f'{v:.1f}')} | "
+            f"{col(r, 'verify_s', lambda v: f'{v:.1f}')} | "
+            f"{col(r, 'upload_resent', str)} | {col(r, 'upload_restarts', str)} | "
+            f"{col(r, 'upload_retry_s', lambda v: f'{1000 * v:.0f}')} |"
+        )
+    out.append("")
+    summary = []
+    for side in ("old", "new"):
+        trials = [t for r in runs if r["side"] == side for t in r.get("transfer", [])]
+        if not trials:
+            continue
+        up = [t.get("upload_s", 0.0) for t in trials]
+        ver = [t.get("verify_s", 0.0) for t in trials]
+        summary.append(
+            f"{side}: {len(trials)} trials, upload median {statistics.median(up):.1f} s "
+            f"(max {max(up):.1f}), verify median {statistics.median(ver):.1f} s "
+            f"(max {max(ver):.1f}), items sent again median "
+            f"{statistics.median(t.get('upload_resent', 0) for t in trials):.0f}, "
+            f"restarts {sum(t.get('upload_restarts', 0) for t in trials)}"
+        )
+    spread = []
+    for side in ("old", "new"):
+        for seed in sorted({r["seed"] for r in runs}):
+            sums = [
+                sum(t.get("upload_s", 0.0) + t.get("verify_s", 0.0) for t in r["transfer"])
+                for r in runs
+                if r["side"] == side and r["seed"] == seed and r.get("transfer")
+            ]
+            if len(sums) > 1:
+                spread.append(f"{side} seed {seed}: " + " / ".join(f"{v:.1f}" for v in sums) + " s")
+    if spread:
+        summary.append(
+            "upload + verify over a cell's 3 trials, run by run (the same code and seed): "
+            + "; ".join(spread)
+        )
+    out += ["- " + line for line in summary]
+    if doc.get("note"):
+        out += ["", doc["note"]]
+    return out + [""]
+
+
 def render_markdown(parts: dict) -> str:
     out = [HEAD, NOTES, DETERMINISM]
     for name, fn in (("matrix", _matrix), ("kill", _kill), ("soak", _soak)):
@@ -647,4 +721,6 @@ def render_markdown(parts: dict) -> str:
             ]
         if name == "matrix" and parts.get("matrix-before"):
             out += _matrix(parts["matrix-before"], "Fault matrix on main, before the fixes")
+        if name == "matrix" and parts.get("transfer"):
+            out += _transfer(parts["transfer"])
     return "\n".join(out).rstrip() + "\n"
