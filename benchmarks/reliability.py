@@ -426,6 +426,9 @@ TRANSFER_KEYS = (
     "upload_restarts",
     "upload_requests_absorbed",
     "upload_retry_s",
+    "upload_retry_wait_s",
+    "verify_retry_wait_s",
+    "verify_restarts",
 )
 
 

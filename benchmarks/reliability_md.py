@@ -651,16 +651,17 @@ def _transfer(doc) -> list[str]:
         "mission, 251 items uploaded and downloaded again per trial), flown with the old code "
         "and with the new side by side, in turns, per seed of the mock's loss. Per trial: the "
         "mission upload and its verifying download (s), items sent again, transfers started "
-        "again, and the retry the transfer ended on (`upload_retry_s`, from the answer times "
-        "measured).",
+        "again, the retry the transfer ended on (`upload_retry_s`, from the answer times "
+        "measured), and the time spent waiting for answers that did not come before sending "
+        "again (`upload_retry_wait_s`, `verify_retry_wait_s`; recorded by the new code only).",
         "",
         "| side | code (load) | seed | result | wall s | upload s | verify s | items sent again "
-        "| restarts | retry ms |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| restarts | retry ms | upload waiting out retries s | verify waiting out retries s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def col(r, key, fmt):
-        return ", ".join(fmt(t.get(key, 0)) for t in r.get("transfer", []))
+        return ", ".join(fmt(t[key]) for t in r.get("transfer", []) if key in t)
 
     for r in runs:
         result = "stopped: " + r["reason"].replace("|", "/") if r["rc"] else "completed"
@@ -669,7 +670,9 @@ def _transfer(doc) -> list[str]:
             f"{result} | {r['wall_s']:.0f} | {col(r, 'upload_s', lambda v: f'{v:.1f}')} | "
             f"{col(r, 'verify_s', lambda v: f'{v:.1f}')} | "
             f"{col(r, 'upload_resent', str)} | {col(r, 'upload_restarts', str)} | "
-            f"{col(r, 'upload_retry_s', lambda v: f'{1000 * v:.0f}')} |"
+            f"{col(r, 'upload_retry_s', lambda v: f'{1000 * v:.0f}')} | "
+            f"{col(r, 'upload_retry_wait_s', lambda v: f'{v:.1f}') or '-'} | "
+            f"{col(r, 'verify_retry_wait_s', lambda v: f'{v:.1f}') or '-'} |"
         )
     out.append("")
     summary = []

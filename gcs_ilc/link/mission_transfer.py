@@ -225,6 +225,7 @@ class MissionTransferService:
         n = len(items)
         t_start = time.monotonic()
         resent = restarts = stale_restarts = 0
+        retry_wait_s = 0.0  # waiting for answers that did not come (then sending again)
         count_msg = ("mission_count", st.system_id, comp, n, mavlink.MAV_MISSION_TYPE_MISSION, 0)
         with self._subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as q:
 
@@ -259,7 +260,10 @@ class MissionTransferService:
             exchanges = self._exchanges
             while True:
                 retry_at = tries_at[-1] + self._transfer_retry_s(len(tries_at) - 1)
-                msg = self._get(q, retry_at - time.monotonic())
+                waited_from = time.monotonic()
+                msg = self._get(q, retry_at - waited_from)
+                if msg is None:
+                    retry_wait_s += time.monotonic() - waited_from
                 stalled_s = watchdog.tick(time.monotonic(), self._heard_now())
                 what = f"item {max(asked) + 1}" if asked else "MISSION_COUNT"
                 if (
@@ -347,6 +351,7 @@ class MissionTransferService:
             "upload_requests_absorbed": absorbed,
             "upload_restarts": restarts,
             "upload_retry_s": self._transfer_retry_s(),  # what the next transfer starts with
+            "upload_retry_wait_s": retry_wait_s,
         }
 
     def download_mission(self, target_component: int | None = None) -> list:
@@ -365,6 +370,8 @@ class MissionTransferService:
             answered: list = []  # the answer to the request before this one
             watchdog = ProgressWatchdog(time.monotonic())
             stale_restarts = 0
+            waits = {"retry_wait_s": 0.0, "restarts": 0}  # as the upload's stats
+            self._download_stats = waits
 
             def ask(request, accept):
                 """Sent again after ``_transfer_retry_s`` until answered; _Stalled once the
@@ -376,6 +383,7 @@ class MissionTransferService:
                     sends.append(time.monotonic())
                     self._send(*request)
                     deadline = sends[-1] + self._transfer_retry_s(len(sends) - 1)
+                    tried_at = time.monotonic()
                     while (m := self._get(q, deadline - time.monotonic())) is not None:
                         if accept(m):
                             now = time.monotonic()
@@ -386,6 +394,7 @@ class MissionTransferService:
                             return m
                         if answered and _same_answer(m, answered[1]):
                             exchanges.duplicate(answered[0])  # the last request went twice
+                    waits["retry_wait_s"] += time.monotonic() - tried_at
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission download: no answer to {request[0]}: {gone}")
@@ -420,6 +429,7 @@ class MissionTransferService:
                             "got no answer"
                         ) from None
                     stale_restarts += 1
+                    waits["restarts"] += 1
                     answered.clear()
                     watchdog.progress(time.monotonic())
             self._send("mission_ack", st.system_id, comp, mavlink.MAV_MISSION_ACCEPTED, mt, 0)
@@ -445,6 +455,8 @@ class MissionTransferService:
         t = time.monotonic()
         got = [self._as_stored(i) for i in self.download_mission()]
         stats["verify_s"] = time.monotonic() - t
+        stats["verify_retry_wait_s"] = self._download_stats["retry_wait_s"]
+        stats["verify_restarts"] = self._download_stats["restarts"]
         if got != want:
             self._verified_items = None
             if len(got) != len(want):
