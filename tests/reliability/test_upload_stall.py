@@ -196,3 +196,36 @@ def test_a_download_the_vehicle_ignores_starts_again_from_the_request_list():
     assert not proxy.ignoring and not proxy.cut, proxy.stray
     assert vehicle["mission_downloads_started"] == 2  # the first, and the one started again
     assert held == sent
+
+
+def test_the_stall_bound_follows_the_loss_and_answers_within_the_link_timeout():
+    """The sizing alone (no vehicle): as many tries as the measured loss needs, each the retry
+    of an unanswered message, at least MISSION_PATIENCE_S, at most a quarter of the link
+    timeout; and only time the vehicle was heard counts towards it."""
+    from gcs_ilc.link.mav import MISSION_PATIENCE_S
+    from gcs_ilc.link.mission_transfer import TRANSFER_RESTARTS, ProgressWatchdog
+
+    link = open_link(
+        "udpout:127.0.0.1:9", transport="upload", lockstep=True, system_id=1, link_timeout_s=120
+    )
+    for _ in range(99):
+        link._quality.note(1, True)  # commands answered at their first try: a clean link
+    assert link._tries_to_give_up(5) == 5
+    assert link._stall_s() == pytest.approx(MISSION_PATIENCE_S)  # 5 tries of the 0.5 s retry
+    link._exchanges.answer_s.extend([2.0] * 60)  # the field case: a 3 s retry
+    assert link._transfer_retry_s() == pytest.approx(3.0)
+    assert link._stall_s() == pytest.approx(5 * 3.0)
+    for _ in range(50):
+        link._quality.note(2, False)  # then as many tries went unanswered
+    tries = link._tries_to_give_up(5)
+    assert tries > 5
+    assert link._stall_s() == pytest.approx(120 / (TRANSFER_RESTARTS + 1))  # the ceiling
+    link.link_timeout_s = 8.0
+    assert link._stall_s() == pytest.approx(MISSION_PATIENCE_S)  # never under the patience
+
+    dog = ProgressWatchdog(0.0)
+    assert dog.tick(1.0, heard=True) == pytest.approx(1.0)
+    assert dog.tick(5.0, heard=False) == pytest.approx(1.0)  # an outage does not count
+    assert dog.tick(5.5, heard=True) == pytest.approx(1.5)
+    dog.progress(6.0)
+    assert dog.tick(6.5, heard=True) == pytest.approx(0.5)
