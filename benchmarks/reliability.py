@@ -705,6 +705,7 @@ def part_transfer(opts) -> dict:
     seeds = ",".join(map(str, opts.seeds))
     return dict(
         runs=runs,
+        loss=opts.loss,
         machine=machine(),
         command=f"python benchmarks/reliability.py transfer --against OLD_TREE --loss {opts.loss} "
         f"--repeat {opts.repeat} --seeds {seeds}",

@@ -689,6 +689,20 @@ def _transfer(doc) -> list[str]:
             f"{statistics.median(t.get('upload_resent', 0) for t in trials):.0f}, "
             f"restarts {sum(t.get('upload_restarts', 0) for t in trials)}"
         )
+    waited = [t for r in runs for t in r.get("transfer", []) if "upload_retry_wait_s" in t]
+    if waited:
+        busy = sum(t["upload_s"] + t["verify_s"] for t in waited)
+        wait = sum(t["upload_retry_wait_s"] + t.get("verify_retry_wait_s", 0.0) for t in waited)
+        resent = sorted(t.get("upload_resent", 0) for t in waited)
+        loss = doc.get("loss", 0.2)
+        summary.append(
+            f"where the time goes ({len(waited)} trials of the new code): "
+            f"{wait / busy:.0%} of upload + verify ({wait:.0f} of {busy:.0f} s) was spent "
+            "waiting for answers that did not come, then sending again; an upload sent "
+            f"{resent[len(resent) // 2] / 251:.2f} items again per item (median), where a "
+            f"loss of {loss:.0%} each way makes {1 / (1 - loss) ** 2 - 1:.2f} failed tries per "
+            "exchange (an item up and the next request back both have to arrive)"
+        )
     spread = []
     for side in ("old", "new"):
         for seed in sorted({r["seed"] for r in runs}):

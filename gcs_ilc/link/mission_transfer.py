@@ -212,9 +212,10 @@ class MissionTransferService:
         """MISSION_COUNT, answer each MISSION_REQUEST_INT, until MISSION_ACK. Returns stats.
         ``target_component``: another component than the autopilot's (a companion's).
 
-        A vehicle drops a transfer it has heard nothing of for a while (PX4: 5 s, silently;
-        ArduPilot: 8 s, MISSION_ACK OPERATION_CANCELLED; docs/autopilots.md, "Mission transfer
-        on a bad link"): an outage mid-upload is ridden through by starting the transfer again
+        A vehicle drops a transfer it has heard nothing of for a while (PX4: 5 s, silently,
+        then a MISSION_ACK ERROR to the next item; ArduPilot: 8 s, MISSION_ACK
+        OPERATION_CANCELLED; docs/autopilots.md, "Mission transfer on a bad link"): an outage
+        mid-upload is ridden through by starting the transfer again
         from MISSION_COUNT once the vehicle is back, at most TRANSFER_RESTARTS times in a row
         that the vehicle did not answer. The transfer is judged by its progress, an item asked
         for that the vehicle had not asked for in this transfer: heard for ``_stall_s`` without
