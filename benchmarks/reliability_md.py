@@ -655,6 +655,7 @@ def _transfer(doc) -> list[str]:
         "measured), and the time spent waiting for answers that did not come before sending "
         "again (`upload_retry_wait_s`, `verify_retry_wait_s`; recorded by the new code only).",
         "",
+        *([doc["note"], ""] if doc.get("note") else []),
         "| side | code (load) | seed | result | wall s | upload s | verify s | items sent again "
         "| restarts | retry ms | upload waiting out retries s | verify waiting out retries s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -703,7 +704,7 @@ def _transfer(doc) -> list[str]:
             f"loss of {loss:.0%} each way makes {1 / (1 - loss) ** 2 - 1:.2f} failed tries per "
             "exchange (an item up and the next request back both have to arrive)"
         )
-    spread = []
+    spread, spread_sums = [], []
     for side in ("old", "new"):
         for seed in sorted({r["seed"] for r in runs}):
             sums = [
@@ -711,6 +712,7 @@ def _transfer(doc) -> list[str]:
                 for r in runs
                 if r["side"] == side and r["seed"] == seed and r.get("transfer")
             ]
+            spread_sums.append(sums)
             if len(sums) > 1:
                 spread.append(f"{side} seed {seed}: " + " / ".join(f"{v:.1f}" for v in sums) + " s")
     if spread:
@@ -719,8 +721,29 @@ def _transfer(doc) -> list[str]:
             + "; ".join(spread)
         )
     out += ["- " + line for line in summary]
-    if doc.get("note"):
-        out += ["", doc["note"]]
+    retries = [
+        t["upload_retry_s"] for r in runs for t in r.get("transfer", []) if "upload_retry_s" in t
+    ]
+    if retries:
+        restarts = sum(t.get("upload_restarts", 0) for r in runs for t in r.get("transfer", []))
+        ratios = [max(v) / min(v) for v in spread_sums if len(v) > 1 and min(v) > 0]
+        text = (
+            "Why the transfer at 20 % is not faster: the mission protocol moves one item per "
+            "exchange, and a lost item or request is seen only as silence, so every failed try "
+            "waits one retry before the item goes again. The retry is sized from the answers "
+            f"measured ({1000 * min(retries):.0f}-{1000 * max(retries):.0f} ms here, longer "
+            "under more load, where the answers themselves come late). The old code's 50.6 s "
+            "against the new code's 56.9 s for a cell's transfers (1.12x; one pair at load 17, "
+            "d95c321 against 952a3a0, in the notes above) is no more than two runs of one code "
+            "and seed differ here" + (f" (up to {max(ratios):.2f}x)." if ratios else ".")
+        )
+        if restarts == 0:
+            text += (
+                " In none of these trials did a transfer start again, so both codes took the "
+                "same path; the case the new code bounds (a vehicle that dropped the transfer "
+                "and whose answer saying so was lost) is `tests/reliability/test_upload_stall.py`."
+            )
+        out += ["", text]
     return out + [""]
 
 
