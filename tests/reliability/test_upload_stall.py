@@ -229,3 +229,24 @@ def test_the_stall_bound_follows_the_loss_and_answers_within_the_link_timeout():
     assert dog.tick(5.5, heard=True) == pytest.approx(1.5)
     dog.progress(6.0)
     assert dog.tick(6.5, heard=True) == pytest.approx(0.5)
+
+
+def test_heard_tries_judged_on_the_kept_heartbeats_stop_counting_at_a_3_s_retry():
+    """Why the stall is counted in heard time, not heard tries: a try counts as heard when a
+    kept heartbeat (the last 64) came within 1.25 s either side of it, so tries 3 s apart stop
+    adding up once they span more than the heartbeats kept. At 20 % heartbeat loss (seeded)
+    the count stays near 20 however long the upload goes on: under the 14-20 tries a 20 % loss
+    needs (give up at P(all lost) < 1e-6), which is how the field case sent item 8 for good."""
+    import random
+
+    link = open_link("udpout:127.0.0.1:9", transport="upload", lockstep=True, system_id=1)
+    rng = random.Random(1)
+    beats = [float(t) for t in range(1300) if rng.random() >= 0.2]  # 1 Hz, 20 % lost
+    tries = [3.0 * k for k in range(1, 400)]
+    counts = []
+    for t_s in (300, 600, 1200):
+        link._state.heartbeat_times.clear()
+        link._state.heartbeat_times.extend(b for b in beats if b <= t_s)
+        counts.append(link._tries_heard([t for t in tries if t <= t_s]))
+    assert max(counts) <= 27  # 64 heartbeats span at most 80 s here: 27 tries 3 s apart
+    assert counts[-1] <= counts[0] + 2  # no growth from 5 to 20 minutes
