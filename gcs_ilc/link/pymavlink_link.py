@@ -163,17 +163,24 @@ class PymavlinkLink(
         in one datagram of several frames. The same messages, in the same order, with the
         same bookkeeping; other connections (TCP, serial) keep ``recv_match``. A datagram of
         whole unsigned MAVLink 2 frames is parsed by ``mavparse.parse_datagram`` (the same
-        messages as ``parse_buffer`` in one pass), anything else by ``parse_buffer``."""
+        messages as ``parse_buffer`` in one pass), anything else by ``parse_buffer``.
+
+        The datagram is read into one buffer kept for the thread's life (``recvfrom_into``), both
+        parsers copying what they keep. ``recvfrom(65535)`` allocated 64 KiB per call (the
+        failed ones too) and shrank it to the datagram, and here the last datagram was still
+        alive while the next call allocated: malloc's heap grew by about 1.5 MB of free space
+        per 100 soak trials (BENCHMARKS.md, Soak, 2026-12-18 03:49)."""
         conn = self._conn
         sock = getattr(conn, "port", None)
         if not isinstance(conn, mavutil.mavudp) or not isinstance(sock, socket.socket):
             return super()._reader()
-        size = mavutil.UDP_MAX_PACKET_LEN
+        buf = bytearray(mavutil.UDP_MAX_PACKET_LEN)  # mavudp.recv's size
+        view = memoryview(buf)
         stop = self._stop
         try:
             while not stop.is_set():
                 try:
-                    data, addr = sock.recvfrom(size)
+                    n, addr = sock.recvfrom_into(buf)
                 except (BlockingIOError, InterruptedError):
                     select.select([sock], [], [], 0.05)
                     continue
@@ -184,6 +191,7 @@ class PymavlinkLink(
                     conn.clients_last_alive[addr] = time.time()
                 elif conn.broadcast:
                     conn.last_address = addr
+                data = view[:n]
                 if conn.first_byte:
                     conn.auto_mavlink_version(data)
                 msgs = parse_datagram(conn.mav, data)

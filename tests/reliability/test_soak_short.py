@@ -196,3 +196,30 @@ def test_mavsdk_raw_bytes_are_fed_without_a_ctypes_type_per_datagram():
                 assert left >= len(datagrams)
     finally:
         m.destroy()
+
+
+# --- the UDP reader's allocations per datagram --------------------------------------------
+# ``sock.recvfrom(65535)`` allocates 64 KiB for every call (the failed ones as well) and
+# shrinks it to the datagram; the batched reader kept the last datagram alive while the next
+# call allocated, and the soak's malloc heap grew with free space (BENCHMARKS.md, Soak,
+# 2026-12-18 03:49). The reader now reads into one buffer. Checked without timing: the traced
+# peak above what is kept over 40 datagrams, which each such call raises by 64 KiB.
+def test_udp_reader_allocates_no_datagram_sized_buffer_per_read():
+    import tracemalloc
+
+    from tests.link.test_pymavlink_sitl import READER_KINDS, step_frames, udp_reader
+
+    with udp_reader(*READER_KINDS) as (send, q):
+        send(b"".join(step_frames(0)))
+        got = [q.get(timeout=5.0) for _ in range(3)]  # the reader is in its loop
+        tracemalloc.start(1)
+        try:
+            tracemalloc.reset_peak()
+            for k in range(1, 41):
+                send(b"".join(step_frames(k)))
+                got += [q.get(timeout=5.0) for _ in range(3)]
+            current, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+    assert len(got) == 123
+    assert peak - current < 32 * 1024, (peak, current)  # 64 KiB per recvfrom before
