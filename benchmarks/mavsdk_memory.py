@@ -7,6 +7,7 @@
     nice -n 10 python benchmarks/mavsdk_memory.py --retained 120 --at 40,80 --backend pymavlink
     nice -n 10 python benchmarks/mavsdk_memory.py --growing 60 [--first 10] [--backend B]
     nice -n 10 python benchmarks/mavsdk_memory.py --recv-churn 200000 --recv recvfrom|recv_into
+    nice -n 10 python benchmarks/mavsdk_memory.py --reader 60000
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
@@ -41,6 +42,17 @@ trials or more, and those new since that hold 20 or more, with the attribute tha
 
 ``--recv-churn N``: a UDP reader thread's heap with ``recvfrom(65536)`` against ``recv_into``
 one buffer (see :func:`recv_churn`).
+
+``--reader N``: the pymavlink link's own UDP reader thread (``PymavlinkLink._reader`` on a
+``udpin`` mavutil connection, no vehicle) fed N datagrams of 1-4 MAVLink 2 frames (a lockstep
+step's reports: ATTITUDE, POSITION_TARGET_LOCAL_NED, GLOBAL_POSITION_INT, every 10th with a
+HEARTBEAT) from a plain UDP socket, one at a time, each sent when the previous one's messages
+reached the subscriber (as lockstep steps); the caller keeps every message of a "trial" of 300
+datagrams, then drops them (as a trial record). Printed: the reader thread's CPU per datagram
+(its own clock, ``pthread_getcpuclockid``), malloc's heap (bytes in use and free, all arenas)
+and VmRSS every N/5 datagrams, and a SHA-256 of every message's type and bytes in the order
+received (equal digests: the same messages in the same order). Run it on two trees to compare
+their readers.
 
 ``--freelist``: the blocks tracemalloc still counts at ``json/encoder.py`` after compact
 ``json.dumps`` of dicts of 100, 1000 and 5000 keys (the C encoder's (key, value) tuples, freed
@@ -398,6 +410,76 @@ def recv_churn(datagrams: int, how: str) -> int:
     return 0
 
 
+def reader(datagrams: int) -> int:
+    """``--reader N`` (see the module docstring)."""
+    import hashlib
+    import socket
+    import threading
+
+    from gcs_ilc.link.mav import mavutil
+    from gcs_ilc.link.pymavlink_link import PymavlinkLink
+
+    mavlink = mavutil.mavlink
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    link = PymavlinkLink(f"udpin:127.0.0.1:{port}")
+    link._open()
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "GLOBAL_POSITION_INT", "HEARTBEAT")
+
+    def step(k: int) -> tuple[bytes, int]:
+        t_ms = 100 * k
+        frames = [
+            mavlink.MAVLink_attitude_message(t_ms, 0.0, 0.0, (k % 628) / 100, 0.0, 0.0, 0.1),
+            mavlink.MAVLink_position_target_local_ned_message(
+                t_ms, 1, 0b100111111111, 0, 0, 0, 0, 0, 0, 0, 0, 0, (k % 314) / 100, 0
+            ),
+        ]
+        if k % 2:
+            frames.append(
+                mavlink.MAVLink_global_position_int_message(t_ms, 0, 0, 0, 0, 0, 0, 0, k % 36000)
+            )
+        if k % 10 == 0:
+            frames.append(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3))
+        return b"".join(bytes(m.pack(enc)) for m in frames), len(frames)
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    digest = hashlib.sha256()
+    link._stop.clear()
+    thread = threading.Thread(target=link._reader, daemon=True)
+    with link._subscribe(*kinds) as q:
+        thread.start()
+        clock = time.pthread_getcpuclockid(thread.ident)
+        kept: list = []
+        mark = datagrams // 5
+        print(f"load average {os.getloadavg()[0]:.1f}; {datagrams} datagrams to port {port}")
+        cpu0, start = time.clock_gettime(clock), time.monotonic()
+        for k in range(datagrams):
+            data, frames = step(k)
+            tx.sendto(data, ("127.0.0.1", port))
+            for _ in range(frames):
+                msg = q.get(timeout=5.0)
+                digest.update(msg.get_type().encode() + bytes(msg.get_msgbuf()))
+                kept.append(msg)
+            if (k + 1) % 300 == 0:
+                kept = []
+            if (k + 1) % mark == 0:
+                cpu = time.clock_gettime(clock) - cpu0
+                mi = _libc.mallinfo2()
+                print(
+                    f"  {k + 1} datagrams: reader CPU {1e6 * cpu / (k + 1):.1f} us a datagram, "
+                    f"malloc in use {mi.uordblks / 1024:.0f} kB, free {mi.fordblks / 1024:.0f} "
+                    f"kB, RSS {memory()['rss_kb']} kB ({time.monotonic() - start:.0f} s)",
+                    flush=True,
+                )
+    link._stop.set()
+    thread.join(2.0)
+    print(f"messages in order: sha256 {digest.hexdigest()[:16]}")
+    return 0
+
+
 def freelist() -> int:
     """``--freelist`` (see the module docstring)."""
     import gc
@@ -439,7 +521,10 @@ def main() -> int:
     ap.add_argument("--first", type=int, default=10, help="with --growing: the first snapshot")
     ap.add_argument("--recv-churn", type=int, metavar="N", help="only the UDP reader's heap")
     ap.add_argument("--recv", choices=("recvfrom", "recv_into"), default="recvfrom")
+    ap.add_argument("--reader", type=int, metavar="N", help="only the link's UDP reader")
     args = ap.parse_args()
+    if args.reader:
+        return reader(args.reader)
     if args.freelist:
         return freelist()
     if args.raw_datagrams:
