@@ -168,7 +168,7 @@ class PymavlinkLink(
         The datagram is read into one buffer kept for the thread's life (``recvfrom_into``), both
         parsers copying what they keep. ``recvfrom(65535)`` allocated 64 KiB per call (the
         failed ones too) and shrank it to the datagram, and here the last datagram was still
-        alive while the next call allocated: malloc's heap grew by about 1.5 MB of free space
+        alive while the next call allocated: malloc's heap grew by 1.1 to 1.7 MB of free space
         per 100 soak trials (BENCHMARKS.md, Soak, 2026-12-18 03:49)."""
         conn = self._conn
         sock = getattr(conn, "port", None)
