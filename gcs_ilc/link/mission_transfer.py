@@ -456,8 +456,10 @@ class MissionTransferService:
         t = time.monotonic()
         got = [self._as_stored(i) for i in self.download_mission()]
         stats["verify_s"] = time.monotonic() - t
-        stats["verify_retry_wait_s"] = self._download_stats["retry_wait_s"]
-        stats["verify_restarts"] = self._download_stats["restarts"]
+        waits = getattr(self, "_download_stats", None)  # MAVSDK's download keeps none
+        if waits is not None:
+            stats["verify_retry_wait_s"] = waits["retry_wait_s"]
+            stats["verify_restarts"] = waits["restarts"]
         if got != want:
             self._verified_items = None
             if len(got) != len(want):
