@@ -167,9 +167,14 @@ class _RawUdp:
 
     def start(self, deliver):
         def run():
+            # one buffer for the thread's life: recvfrom(65536) allocated 64 KiB per call, and
+            # with the last datagram still alive grew malloc's free heap (BENCHMARKS.md "Soak")
+            buf = bytearray(65536)
+            view = memoryview(buf)
             while not self._stop.is_set():
                 try:
-                    data, addr = self.sock.recvfrom(65536)
+                    n, addr = self.sock.recvfrom_into(buf)
+                    data = bytes(view[:n])
                 except TimeoutError:
                     continue
                 except OSError as exc:
