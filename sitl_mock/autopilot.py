@@ -97,6 +97,14 @@ HOME_POSITION = MSG.MAVLINK_MSG_ID_HOME_POSITION
 POSITION_TARGET_LOCAL_NED = MSG.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 ESTIMATED = (ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED)  # PX4: sent on a new sample
 
+_ATTITUDE_CLS = MSG.MAVLink_attitude_message
+_LOCAL_POSITION_NED_CLS = MSG.MAVLink_local_position_ned_message
+_GLOBAL_POSITION_INT_CLS = MSG.MAVLink_global_position_int_message
+_EXTENDED_SYS_STATE_CLS = MSG.MAVLink_extended_sys_state_message
+#: the reports Autopilot._report gives as values (the streams sent most)
+_REPORTS = frozenset((ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE))
+_STREAM_KEYS = {mid: f"stream_{mid}" for mid in _REPORTS}
+
 POS_IGNORE = 0x7
 VEL_IGNORE = 0x38
 ACC_IGNORE = 0x1C0
@@ -186,6 +194,9 @@ class Autopilot(MavlinkPeer):
     land_mode: int  # NAV_LAND
     rtl_mode: int  # NAV_RETURN_TO_LAUNCH; returning() while in it
     mission_mode: int  # MISSION_START
+    #: (message class, values in its constructor's order) -> on the wire as ``send`` would
+    #: send ``cls(*values)``: set by the server (``Server._send_fields``); None: through send
+    send_fields: Callable[[type, tuple], None] | None = None
 
     def __init__(
         self,
@@ -236,7 +247,8 @@ class Autopilot(MavlinkPeer):
         }
         self._sample = 0  # PX4 estimator sample counter
         self._est = self._snapshot()
-        self._attitude_history: OrderedDict[int, object] = OrderedDict()  # lockstep only
+        # lockstep only: time_boot_ms -> the ATTITUDE's values then (_report)
+        self._attitude_history: OrderedDict[int, tuple] = OrderedDict()
         self._reported_deg = self.path.heading_deg
         self._handlers = {
             "HEARTBEAT": lambda m, now: None,
@@ -721,23 +733,28 @@ class Autopilot(MavlinkPeer):
         """(stamp_ms, heading_deg, yawrate, pos, vel) as the firmware reports it for ``mid``."""
         raise NotImplementedError
 
-    def _message(self, mid: int):
+    def _report(self, mid: int):
+        """(message class, its field values in the constructor's order) of the reports sent
+        most (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE), else
+        None: what :meth:`_message` builds for them, without the message object, so that
+        :meth:`_send_streams` can hand the values to ``send_fields`` (the server frames them
+        straight from the values)."""
         if mid == ATTITUDE:
             t, hdg, rate, _, _ = self._state_for(mid)
-            out = self.mav.attitude_encode(t, 0.0, 0.0, wrap_rad(math.radians(hdg)), 0.0, 0.0, rate)
+            values = (t, 0.0, 0.0, wrap_rad(math.radians(hdg)), 0.0, 0.0, rate)
             if self.cfg.lockstep:  # what a past ATTITUDE said, for _cmd_request_message
                 hist = self._attitude_history
-                hist.setdefault(t, out)
+                hist.setdefault(t, values)
                 if len(hist) > ATTITUDE_HISTORY:
                     hist.popitem(last=False)
-            return out
+            return _ATTITUDE_CLS, values
         if mid == LOCAL_POSITION_NED:
             t, _, _, p, v = self._state_for(mid)
-            return self.mav.local_position_ned_encode(t, p[0], p[1], p[2], v[0], v[1], v[2])
+            return _LOCAL_POSITION_NED_CLS, (t, p[0], p[1], p[2], v[0], v[1], v[2])
         if mid == GLOBAL_POSITION_INT:
             t, hdg, _, p, v = self._state_for(mid)
             lat, lon = self._latlon(p[0], p[1])
-            return self.mav.global_position_int_encode(
+            return _GLOBAL_POSITION_INT_CLS, (
                 t,
                 lat,
                 lon,
@@ -749,9 +766,13 @@ class Autopilot(MavlinkPeer):
                 int(round(hdg % 360.0 * 100.0)) % 36000,
             )
         if mid == EXTENDED_SYS_STATE:
-            return self.mav.extended_sys_state_encode(
-                MSG.MAV_VTOL_STATE_UNDEFINED, self.landed_state()
-            )
+            return _EXTENDED_SYS_STATE_CLS, (MSG.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
+        return None
+
+    def _message(self, mid: int):
+        if mid in _REPORTS:
+            cls, values = self._report(mid)
+            return cls(*values)
         if mid == SYS_STATUS:
             return self._sys_status()
         if mid == HOME_POSITION:
@@ -798,10 +819,19 @@ class Autopilot(MavlinkPeer):
             e = due_at.get(mid)
             if e is None or t >= e:
                 if self._due(mid, s):
-                    out = self._message(mid)
-                    if out is not None:
-                        self.send(out)
-                        self.stats[f"stream_{mid}"] += 1
+                    if mid in _REPORTS:  # as _message would build it (a subclass: _report)
+                        cls, values = self._report(mid)
+                        send_fields = self.send_fields
+                        if send_fields is None:
+                            self.send(cls(*values))
+                        else:
+                            send_fields(cls, values)
+                        self.stats[_STREAM_KEYS[mid]] += 1
+                    else:
+                        out = self._message(mid)
+                        if out is not None:
+                            self.send(out)
+                            self.stats[f"stream_{mid}"] += 1
                 e = due_at[mid] = self._earliest_due_us(s)
             if e < wake:
                 wake = e
@@ -894,7 +924,7 @@ class Autopilot(MavlinkPeer):
             if past is None:
                 return MSG.MAV_RESULT_DENIED, []
             self.stats["attitude_asked_again"] += 1
-            return MSG.MAV_RESULT_ACCEPTED, [past]
+            return MSG.MAV_RESULT_ACCEPTED, [_ATTITUDE_CLS(*past)]
         out = self._message(int(round(p[0])))
         if out is None:
             return MSG.MAV_RESULT_UNSUPPORTED, []

@@ -177,6 +177,7 @@ def _payload_only(mav, crc_extra, payload, force_mavlink1=False):
 
 
 _direct: dict[type, tuple | None] = {}
+_field_plans: dict[type, tuple | None] = {}
 _TX_KEYS: dict[str, str] = {}  # message type -> its tx counter
 
 
@@ -219,8 +220,41 @@ def frame_v2(mav, msg) -> bytes:
             payload, crc_extra = msg.pack(mav)
         finally:
             del msg._pack
+    return _frame(mav, msg._header.msgId, payload, crc_extra)
+
+
+def _fields_plan(cls):
+    """(getter of the wire order from the constructor's order, packer, CRC extra, message id,
+    tx counter) for a class that :func:`frame_v2` packs straight from its fields, else None."""
+    try:
+        return _field_plans[cls]
+    except KeyError:
+        pass
+    plan = None
+    if _direct_packing(cls) is not None:
+        wire = [cls.fieldnames.index(name) for name in cls.ordered_fieldnames]
+        key = f"tx_msg_{cls.msgname}"
+        plan = (operator.itemgetter(*wire), cls.unpacker.pack, cls.crc_extra, cls.id, key)
+    _field_plans[cls] = plan
+    return plan
+
+
+def frame_v2_fields(mav, cls, values) -> bytes | None:
+    """``frame_v2(mav, cls(*values))`` without the message object (``values`` in the order of
+    ``cls``'s constructor, as pymavlink's ``*_encode`` passes them), byte for byte and ``mav.seq``
+    moved on alike; None (nothing done) for a class with arrays or strings.
+    tests/core_mock/test_frame_v2.py compares it with pymavlink's own framing."""
+    plan = _fields_plan(cls)
+    if plan is None:
+        return None
+    wire, pack, crc_extra, mid, _ = plan
+    return _frame(mav, mid, pack(*wire(values)), crc_extra)
+
+
+def _frame(mav, mid: int, payload: bytes, crc_extra: int) -> bytes:
+    """An unsigned MAVLink 2 frame of ``payload`` as pymavlink frames it (``mav.seq`` moved
+    on): the payload's trailing zero bytes cut, the header, the CRC with ``crc_extra``."""
     plen = len(payload.rstrip(b"\x00")) or 1  # pymavlink keeps at least one byte
-    mid = msg._header.msgId
     seq = mav.seq
     frame = (
         _V2_HEADER.pack(
@@ -278,6 +312,8 @@ class Server:
         else:
             vehicle = PERSONALITIES[cfg.autopilot](cfg, self._send_msg, now, trace=trace)
         vehicle.stats = self.stats  # one counter for the whole mock
+        if cfg.autopilot != "ideal":
+            vehicle.send_fields = self._send_fields
         return vehicle
 
     def _maybe_reboot(self, now: float) -> None:
@@ -342,6 +378,28 @@ class Server:
             self._latency_q.append((self._last_due, buf))
         else:
             self._pending.append(buf)
+
+    def _send_fields(self, cls, values) -> None:
+        """Vehicle -> wire for a report given as its class and field values (the constructor's
+        order): what ``_send_msg(cls(*values))`` does, without the message object when the
+        frame only needs queueing (no signing, outage, loss or latency configured)."""
+        cfg = self.cfg
+        plan = _fields_plan(cls)
+        if (
+            plan is None
+            or self._outage_until is not None
+            or cfg.loss > 0
+            or cfg.latency_ms > 0
+            or cfg.jitter_ms > 0
+            or self.tx_mav.signing.sign_outgoing
+        ):
+            self._send_msg(cls(*values))
+            return
+        wire, pack, crc_extra, mid, key = plan
+        self._pending.append(_frame(self.tx_mav, mid, pack(*wire(values)), crc_extra))
+        stats = self.stats
+        stats["tx_messages"] += 1
+        stats[key] += 1
 
     def _flush(self, now: float) -> None:
         while self._latency_q and self._latency_q[0][0] <= now:
