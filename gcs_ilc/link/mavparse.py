@@ -9,6 +9,9 @@ and no callback. It does in one pass what pymavlink does per frame through ``par
 bad, signed, MAVLink 1 or unknown frame, a payload pymavlink would refuse) returns None with
 nothing changed, and the caller hands the datagram to ``parse_buffer`` as before.
 ``tests/link/test_mavparse.py`` compares both on random payloads of every message.
+
+``encode_v2(mav, cls, values)`` goes the other way: the frame ``mav.send(cls(*values))`` would
+write, without the message object, header object and CRC object (the lockstep setpoints).
 """
 
 from __future__ import annotations
@@ -126,3 +129,55 @@ def parse_datagram(mav, data) -> list | None:
         mav.buf = bytearray()
         mav.buf_index = 0
     return out
+
+
+# ---------------------------------------------------------------------- the other way
+_V2_OUT = struct.Struct("<BBBBBBBHB")
+_CRC_OUT = struct.Struct("<H")
+_encode_plans: dict[type, tuple | None] = {}
+
+
+def _encode_plan(cls) -> tuple | None:
+    """(getter of the wire order from the constructor's order, packer) for a class whose
+    generated ``pack`` hands its fields straight to ``unpacker.pack`` (no arrays, no strings,
+    more than one field), else None."""
+    try:
+        return _encode_plans[cls]
+    except KeyError:
+        pass
+    plan = None
+    if (
+        all(n == 1 for n in cls.lengths)
+        and not any(c in cls.unpacker.format for c in "sc")
+        and len(cls.ordered_fieldnames) > 1
+    ):
+        wire = [cls.fieldnames.index(name) for name in cls.ordered_fieldnames]
+        plan = (operator.itemgetter(*wire), cls.unpacker.pack)
+    _encode_plans[cls] = plan
+    return plan
+
+
+def encode_v2(mav, cls, values) -> bytes | None:
+    """The frame ``mav.send(cls(*values))`` writes (``values`` in the constructor's order, as
+    pymavlink's ``*_send`` passes them) when ``mav`` sends unsigned MAVLink 2: the payload
+    packed as the class's ``pack`` packs it, trailing zero bytes cut (at least one kept), the
+    header with ``mav.seq``, ``mav.srcSystem`` and ``mav.srcComponent``, the CRC with the
+    class's CRC extra. ``mav`` is not changed (the caller moves ``mav.seq`` on once the frame
+    is written, as ``MAVLink.send`` does). None for a signing ``mav``, a MAVLink 1 dialect or a
+    class with arrays or strings. ``tests/link/test_mavparse.py`` compares it with pymavlink."""
+    plan = _encode_plan(cls)
+    if plan is None or mav.signing.sign_outgoing:
+        return None
+    if sys.modules[type(mav).__module__].WIRE_PROTOCOL_VERSION != "2.0":
+        return None
+    wire, pack = plan
+    payload = pack(*wire(values))
+    plen = len(payload.rstrip(b"\x00")) or 1
+    mid = cls.id
+    frame = (
+        _V2_OUT.pack(
+            V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+        )
+        + payload[:plen]
+    )
+    return frame + _CRC_OUT.pack(_crc16(frame[1:] + bytes((cls.crc_extra,))))

@@ -27,15 +27,17 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import time
 from collections import Counter, deque
 
 import numpy as np
 
 from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
-from gcs_ilc.link import profiles, wire
+from gcs_ilc.link import mavparse, profiles, wire
 from gcs_ilc.link.alignment import align_reports
 from gcs_ilc.link.base import TrialRecord, record_from
+from gcs_ilc.link.connection import ConnectionService
 from gcs_ilc.link.mav import HEARTBEAT_PERIOD_S
 
 CMD_REQUEST_MESSAGE = 512
@@ -47,6 +49,7 @@ FOLLOW_TRIES = 5
 #: here, and no sender means 1e9 rad/s): MAVSDK stamps ``time_boot_ms`` with its own clock, so
 #: the field alone cannot say it names a step
 STEP_TAG_YAW_RATE = 1.0e9
+_CONNECTION_SEND = ConnectionService._send  # the pymavlink link's (MAVSDK's has its own)
 
 
 class _Repeat:
@@ -133,8 +136,7 @@ class RealStream:
         if h is None:
             raise LinkError("no hover point: the campaign's start (prepare) did not run")
         st = self._state
-        self._send(
-            "set_position_target_local_ned",
+        values = (
             for_step_ms,
             st.system_id,
             st.component_id,
@@ -152,7 +154,36 @@ class RealStream:
             wire.heading_to_yaw_rad(heading_deg),
             STEP_TAG_YAW_RATE if for_step_ms else 0.0,
         )
+        if not self._send_setpoint_frame(values):
+            self._send("set_position_target_local_ned", *values)
         self._last_setpoint_at = time.monotonic()
+
+    def _send_setpoint_frame(self, values) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED of ``values`` (its ``_send`` arguments) on a pymavlink
+        connection sending unsigned MAVLink 2 without a send callback: the frame built by
+        ``mavparse.encode_v2`` (the bytes pymavlink's ``set_position_target_local_ned_send``
+        writes, without its message, header and CRC objects), written and counted as
+        ``MAVLink.send`` does, under the send lock. False (nothing sent) otherwise: the caller
+        sends through ``_send``."""
+        conn = getattr(self, "_conn", None)
+        mav = getattr(conn, "mav", None)
+        if (
+            mav is None
+            or type(self)._send is not _CONNECTION_SEND
+            or mav.send_callback is not None
+            or mav.signing.sign_outgoing
+        ):
+            return False
+        cls = sys.modules[type(mav).__module__].MAVLink_set_position_target_local_ned_message
+        with self._send_lock, self._io("sending set_position_target_local_ned"):
+            buf = mavparse.encode_v2(mav, cls, values)
+            if buf is None:
+                return False
+            mav.file.write(buf)
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(buf)
+        return True
 
     def _drain_reports(self, q, reports: _Reports, linger_s: float = 0.0) -> None:
         end = time.monotonic() + linger_s

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ PX4_SUB_AUTO_MISSION = 4
 PX4_SUB_AUTO_LOITER = 3
 
 SIGNING_KEY_ENV = "GCS_ILC_SIGNING_KEY"
+_F32 = struct.Struct("<f")  # IEEE float32, rounded to nearest as numpy's float32() rounds
 
 
 def wrap_deg(heading_deg: float) -> float:
@@ -47,7 +49,7 @@ def wrap_deg_array(heading_deg) -> np.ndarray:
 def heading_to_yaw_rad(heading_deg: float) -> float:
     """Yaw for SET_POSITION_TARGET_LOCAL_NED: radians, wrapped to (-pi, pi], as the float32
     the message carries (returned as a Python float holding that float32 value)."""
-    return float(np.float32(math.radians(wrap_deg(heading_deg))))
+    return _F32.unpack(_F32.pack(math.radians(wrap_deg(heading_deg))))[0]
 
 
 def yaw_rad_to_heading_deg(yaw_rad: float) -> float:

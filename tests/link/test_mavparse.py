@@ -1,10 +1,14 @@
-"""parse_datagram gives what pymavlink's parse_buffer gives, or declines with nothing changed."""
+"""parse_datagram gives what pymavlink's parse_buffer gives, or declines with nothing changed;
+encode_v2 gives the frame pymavlink's send writes."""
 
 import random
 import struct
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from gcs_ilc.link.mav import mavlink
-from gcs_ilc.link.mavparse import parse_datagram
+from gcs_ilc.link.mavparse import encode_v2, parse_datagram
 
 CLASSES = sorted(mavlink.mavlink_map.items())
 
@@ -133,3 +137,77 @@ def test_declines_a_parser_it_cannot_stand_in_for():
     mav = robust(mavlink.MAVLink(None))
     mav.set_callback(lambda m: None)
     assert parse_datagram(mav, data) is None
+
+
+class _Sink:
+    def __init__(self):
+        self.frames = []
+
+    def write(self, buf):
+        self.frames.append(bytes(buf))
+
+
+def _decoded_values(cls, payload: bytes):
+    """Field values (the constructor's order) a random payload decodes to."""
+    a, _ = parsers()
+    robust(a)
+    (msg,) = a.parse_buffer(frame(cls.id, payload))
+    return tuple(getattr(msg, name) for name in cls.fieldnames)
+
+
+def test_encode_gives_the_bytes_pymavlink_sends_for_every_message_it_takes():
+    """encode_v2 against ``MAVLink.send`` of the message built from the same values, for every
+    message of the link's dialect it takes (random values, NaN and infinities included), through
+    a sequence-number wrap; None, with nothing changed, for the others."""
+    rng = random.Random(5)
+    sink = _Sink()
+    ref = mavlink.MAVLink(sink, srcSystem=255, srcComponent=190)
+    ours = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    taken = 0
+    for _ in range(2):
+        for _, cls in CLASSES:
+            values = _decoded_values(cls, random_payload(rng, cls))
+            seq = ours.seq
+            buf = encode_v2(ours, cls, values)
+            assert ours.seq == seq  # the caller moves it on once the frame is written
+            if buf is None:
+                continue
+            ref.send(cls(*values))
+            assert buf == sink.frames.pop(), cls.msgname
+            ours.seq = (ours.seq + 1) % 256
+            assert ours.seq == ref.seq
+            taken += 1
+    assert taken > 256
+
+
+_f32 = st.floats(width=32)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    t_ms=st.integers(0, 2**32 - 1),
+    ids=st.tuples(st.integers(0, 255), st.integers(0, 255), st.integers(0, 255)),
+    mask=st.integers(0, 2**16 - 1),
+    xs=st.tuples(*[_f32] * 11),
+    src=st.tuples(st.integers(0, 255), st.integers(0, 255)),
+    seq=st.integers(0, 255),
+)
+def test_the_lockstep_setpoint_encodes_as_pymavlink_sends_it(t_ms, ids, mask, xs, src, seq):
+    """SET_POSITION_TARGET_LOCAL_NED (what a lockstep step sends) over its fields' ranges, at
+    any sequence number and source ids: encode_v2's frame is the one
+    ``set_position_target_local_ned_send`` writes."""
+    sink = _Sink()
+    ref = mavlink.MAVLink(sink, srcSystem=src[0], srcComponent=src[1])
+    ours = mavlink.MAVLink(None, srcSystem=src[0], srcComponent=src[1])
+    ref.seq = ours.seq = seq
+    values = (t_ms, ids[0], ids[1], ids[2], mask, *xs)
+    ref.set_position_target_local_ned_send(*values)
+    cls = mavlink.MAVLink_set_position_target_local_ned_message
+    assert encode_v2(ours, cls, values) == sink.frames.pop()
+
+
+def test_encode_declines_a_signing_sender():
+    mav = mavlink.MAVLink(None)
+    mav.signing.sign_outgoing = True
+    cls = mavlink.MAVLink_set_position_target_local_ned_message
+    assert encode_v2(mav, cls, (0,) * len(cls.fieldnames)) is None

@@ -135,3 +135,12 @@ def test_signing_key_from_env(monkeypatch):
 def test_signing_key_missing_file(tmp_path):
     with pytest.raises(MissionError, match="cannot be read"):
         wire.load_signing_key(tmp_path / "nope")
+
+
+@given(st.floats(allow_nan=False, allow_infinity=False, min_value=-1e12, max_value=1e12))
+def test_heading_to_yaw_is_numpys_float32_of_the_wrapped_radians(h):
+    """The setpoint's yaw is the float32 numpy makes of the wrapped heading in radians, bit for
+    bit (the struct round trip that replaced ``np.float32`` rounds the same way)."""
+    want = float(np.float32(math.radians(wire.wrap_deg(h))))
+    got = wire.heading_to_yaw_rad(h)
+    assert np.float64(got).tobytes() == np.float64(want).tobytes()
