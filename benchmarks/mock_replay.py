@@ -1,7 +1,7 @@
 """The mock's own work in the default campaign, without sockets, waits or the ground station.
 
     python benchmarks/mock_replay.py [--repeat R] [--save FILE | --load FILE] [--sleep-ms MS]
-                                     [--decode]
+                                     [--decode] [--autopilot NAME]
 
 Flies missions/default.yaml once (``gcs-ilc fly --connect`` against a ``sitl-mock --lockstep``
 that records every datagram it receives, with its wall time), then feeds the recording to a
@@ -14,7 +14,8 @@ CPU is the mock's work alone, with a warm cache (a live campaign's mock also pay
 per step on a shared machine: ``--sleep-ms`` sleeps that long after each datagram, so the
 replay pays those wake-ups too). ``--decode`` then times the ground's parse of every datagram
 the mock sent (pymavlink's ``parse_buffer`` against ``gcs_ilc.link.mavparse``, alternated, the
-messages checked equal first).
+messages checked equal first). ``--autopilot`` flies and replays that personality instead of
+the mission's (px4); a recording is replayed with the personality it was made with.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 MISSION = ROOT / "missions" / "default.yaml"
 MOCK_ARGS = ["--lockstep", "--mission", str(MISSION), "--playback-rate-hz", "3000"]
 READY = re.compile(r"listening on udpin:127\.0\.0\.1:(\d+)")
+_AUTOPILOT: list[str] = []  # --autopilot NAME, when given
 
 
 def serve(out: str, argv: list[str]) -> int:
@@ -61,7 +63,7 @@ def serve(out: str, argv: list[str]) -> int:
 
 def record(path: Path) -> None:
     mock = subprocess.Popen(
-        [sys.executable, __file__, "--serve", str(path), "--port", "0", *MOCK_ARGS],
+        [sys.executable, __file__, "--serve", str(path), "--port", "0", *MOCK_ARGS, *_AUTOPILOT],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -110,7 +112,7 @@ def replay(rec, sleep_s: float = 0.0, kept: list | None = None) -> tuple[float, 
     from sitl_mock.__main__ import build_parser, config_from_args
     from sitl_mock.server import Server
 
-    cfg = config_from_args(build_parser().parse_args([*MOCK_ARGS, "--port", "0"]))
+    cfg = config_from_args(build_parser().parse_args([*MOCK_ARGS, *_AUTOPILOT, "--port", "0"]))
     transport = _ListTransport()
     transport.kept = kept
     server = Server(cfg, transport=transport)
@@ -184,7 +186,10 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--decode", action="store_true", help="then time the ground's parse of what was sent"
     )
+    ap.add_argument("--autopilot", help="this personality instead of the mission's")
     args = ap.parse_args(argv)
+    if args.autopilot:
+        _AUTOPILOT[:] = ["--autopilot", args.autopilot]
     if args.load:
         rec = pickle.loads(args.load.read_bytes())
     else:

@@ -312,8 +312,7 @@ class Server:
         else:
             vehicle = PERSONALITIES[cfg.autopilot](cfg, self._send_msg, now, trace=trace)
         vehicle.stats = self.stats  # one counter for the whole mock
-        if cfg.autopilot != "ideal":
-            vehicle.send_fields = self._send_fields
+        vehicle.send_fields = self._send_fields
         return vehicle
 
     def _maybe_reboot(self, now: float) -> None:

@@ -45,6 +45,8 @@ CAPABILITIES = (
 HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000  # PX4 SITL's Zurich home
 YAW_IGNORE = 1024
 DEDUP_WINDOW_S = 1.0
+_ATTITUDE = mavlink.MAVLink_attitude_message
+_POSITION_TARGET = mavlink.MAVLink_position_target_local_ned_message
 # Commands that change state are de-duplicated; requests are simply answered again.
 STATEFUL_COMMANDS = (
     mavlink.MAV_CMD_DO_SET_MODE,
@@ -100,6 +102,18 @@ class MissionItem:
 
 class Vehicle(MavlinkPeer):
     """One PX4-like vehicle around a :class:`HeadingDynamics`."""
+
+    #: (message class, values in its constructor's order) -> on the wire as ``send`` would
+    #: send ``cls(*values)``: set by the server (``Server._send_fields``); None: through send
+    send_fields: Callable[[type, tuple], None] | None = None
+
+    def _send_values(self, cls, values: tuple) -> None:
+        """A per-step report given as its class and values (``send_fields``, else ``send``)."""
+        send_fields = self.send_fields
+        if send_fields is None:
+            self.send(cls(*values))
+        else:
+            send_fields(cls, values)
 
     def __init__(
         self,
@@ -230,8 +244,8 @@ class Vehicle(MavlinkPeer):
         t_ms = self.time_boot_ms
         yawspeed = math.radians(heading - prev) / self.cfg.sample_time_s
         yaw = wrap_rad(math.radians(self._reported_deg))
-        self.send(self.mav.attitude_encode(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
-        self.send(self._position_target(t_ms, target))
+        self._send_values(_ATTITUDE, (t_ms, 0.0, 0.0, yaw, 0.0, 0.0, yawspeed))
+        self._send_values(_POSITION_TARGET, self._position_target_values(t_ms, target))
         if self.cfg.heading_e7:  # opt-in: the reported heading at 1e-7 deg, beyond float32
             self.send(
                 self.mav.named_value_int_encode(
@@ -283,7 +297,11 @@ class Vehicle(MavlinkPeer):
         )
 
     def _position_target(self, t_ms: int, target_deg: float):
-        return self.mav.position_target_local_ned_encode(
+        return _POSITION_TARGET(*self._position_target_values(t_ms, target_deg))
+
+    def _position_target_values(self, t_ms: int, target_deg: float) -> tuple:
+        """POSITION_TARGET_LOCAL_NED's values (its constructor's order) for ``target_deg``."""
+        return (
             t_ms,
             mavlink.MAV_FRAME_LOCAL_NED,
             0x9F8,

@@ -164,7 +164,7 @@ def test_encode_gives_the_bytes_pymavlink_sends_for_every_message_it_takes():
     ref = mavlink.MAVLink(sink, srcSystem=255, srcComponent=190)
     ours = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     taken = 0
-    for _ in range(2):
+    for _ in range(3):  # over 256 frames whichever dialect the link loaded: the seq wraps
         for _, cls in CLASSES:
             values = _decoded_values(cls, random_payload(rng, cls))
             seq = ours.seq
