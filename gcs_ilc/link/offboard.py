@@ -46,8 +46,7 @@ class OffboardStream:
         ``for_step_ms`` (lockstep only, else 0): the vehicle time before the step it is for,
         in ``time_boot_ms`` (:meth:`_window_lockstep_step`)."""
         st = self._state
-        self._send(
-            "set_position_target_local_ned",
+        values = (
             for_step_ms,
             st.system_id,
             st.component_id,
@@ -65,6 +64,9 @@ class OffboardStream:
             wire.heading_to_yaw_rad(heading_deg),
             STEP_TAG_YAW_RATE if for_step_ms else 0.0,
         )
+        framed = getattr(self, "_send_setpoint_frame", None)  # real_stream's, on pymavlink
+        if framed is None or not framed(values):
+            self._send("set_position_target_local_ned", *values)
         self._last_setpoint_at = time.monotonic()
 
     def _lockstep_step(
