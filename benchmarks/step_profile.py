@@ -1,0 +1,195 @@
+"""Where a lockstep campaign's CPU goes on each side, sampled: both processes under py-spy.
+
+    python benchmarks/step_profile.py [--autopilot px4] [--transport stream] [--rate-hz 1000]
+                                      [--keep DIR]
+
+Flies missions/default.yaml once as ``benchmarks/campaign.py`` does (``sitl-mock --lockstep``,
+``gcs-ilc fly --connect``, pymavlink), each process under ``py-spy record --format raw`` (the
+ground with ``--threads``; py-spy must be installed: ``pip install py-spy``), then prints the
+share of each process's (and ground thread's) samples by what the innermost known frame of
+the sample was doing (:data:`KINDS`): the mock's ticks, reports, setpoint decoding, sockets;
+the ground's start-up, setpoint encoding and send, waits, step bookkeeping; the reader's
+parse, dispatch and .tlog. Sampling slows both processes (the shares, not the times, are the
+result); samples in ``select`` are the mock waiting for the ground.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MISSION = ROOT / "missions" / "default.yaml"
+
+
+def _starts(*prefixes):
+    return lambda f: f.startswith(prefixes)
+
+
+#: (process or thread, [(kind, test of one frame "function (file:line)")]): the innermost
+#: frame that some test accepts names the sample's kind; none: "other"
+KINDS = {
+    "mock": [
+        ("waiting: select", lambda f: f.startswith("Server.run (") and "select" in f),
+        ("start-up: imports", lambda f: "importlib" in f),
+        ("datagram out: sendto", _starts("UdpTransport.send ", "Server._flush", "Server._write")),
+        ("datagram in: recvfrom", _starts("UdpTransport.recv")),
+        (
+            "reports: frame and queue",
+            _starts("Server._send_msg", "Server._send_fields", "frame_v2"),
+        ),
+        ("reports: frame and queue", _starts("_frame ")),
+        ("reports: values / message objects", _starts("Autopilot._message", "Autopilot._report")),
+        ("reports: values / message objects", _starts("Px4._message", "MAVLink.", "MAVLink_")),
+        ("reports: stream bookkeeping", _starts("Autopilot._send_streams")),
+        ("ticks: quiet", _starts("Autopilot._quiet_ticks")),
+        ("ticks: full, and the plant", _starts("Autopilot._tick", "Autopilot._plant_instant")),
+        ("ticks: full, and the plant", _starts("Autopilot.advance_to", "Autopilot.step ")),
+        ("setpoint: accept", _starts("Px4.accept_setpoint", "Autopilot._on_setpoint")),
+        ("setpoint: accept", _starts("Autopilot._on_step_setpoint", "step_in_order")),
+        ("frames in: decode", _starts("FrameReader.feed", "decode_v2")),
+        ("dispatch", _starts("MavlinkPeer.handle", "Server._receive")),
+    ],
+    "MainThread": [
+        ("start-up: imports", lambda f: "importlib" in f),
+        ("waiting: queue", _starts("ConnectionService._get")),
+        ("setpoint: sendto", _starts("mavudp.write")),
+        ("setpoint: .tlog", _starts("TlogWriter.write")),
+        ("setpoint: encode", _starts("MAVLink.", "MAVLink_", "encode_v2", "heading_to_yaw_rad")),
+        (
+            "setpoint: encode",
+            _starts("RealStream._send_setpoint_frame", "ConnectionService._send "),
+        ),
+        ("mission transfer", _starts("MissionTransferService")),
+        ("timeouts and budgets", _starts("CommandService.", "RealStream._window_probe_timeout")),
+        ("step wait: feed, probe checks", _starts("RealStream._await", "_Reports.feed")),
+        ("step wait: feed, probe checks", _starts("RealStream._probe_answer", "_Steps.")),
+        ("step wait: feed, probe checks", _starts("OffboardStream._await")),
+        ("step bookkeeping", _starts("RealStream._window_step", "RealStream._send_hover_setpoint")),
+        ("step bookkeeping", _starts("OffboardStream._window_lockstep_step")),
+        ("step bookkeeping", _starts("OffboardStream._send_setpoint")),
+        ("rests", _starts("RealStream._rest", "OffboardStream._rest", "OffboardStream.rest_at")),
+        ("trial loop and record", _starts("RealStream._fly_stream_real", "RealStream._judge")),
+        ("trial loop and record", _starts("RealStream._check", "record_from", "align_reports")),
+        ("trial loop and record", _starts("OffboardStream._fly")),
+        ("learning, campaign, run folder", _starts("run_campaign", "fly_one", "commit", "Run")),
+    ],
+    "gcs-ilc-_reader": [
+        ("waiting: select", lambda f: f.startswith("PymavlinkLink._reader") and "select" in f),
+        ("parse", _starts("parse_datagram", "decode_frame", "_crc16", "MAVLink")),
+        ("post_message", _starts("mavfile.")),
+        (".tlog", _starts("TlogWriter")),
+        (
+            "dispatch and queue",
+            _starts("ConnectionService._dispatch", "ConnectionService._received"),
+        ),
+        ("dispatch and queue", _starts("ConnectionService._note", "SimpleQueue")),
+        ("recvfrom", lambda f: f.startswith("PymavlinkLink._reader") and "recvfrom" in f),
+    ],
+}
+
+
+def _source_line(frame: str) -> str:
+    """``function (file:line)`` -> that line of the file (to tell select from recvfrom)."""
+    try:
+        where = frame.rsplit("(", 1)[1].rstrip(")")
+        path, line = where.rsplit(":", 1)
+        return (ROOT / path).read_text().splitlines()[int(line) - 1]
+    except (IndexError, ValueError, OSError):
+        return ""
+
+
+def kinds_of(raw: Path, who: str, thread: str | None = None) -> tuple[int, collections.Counter]:
+    """(samples, samples per kind) of a py-spy raw file, one thread's when ``thread``."""
+    tests = KINDS[thread or who]
+    lines: dict[str, str] = {}
+    out: collections.Counter = collections.Counter()
+    total = 0
+    for row in raw.read_text().splitlines():
+        stack, _, n = row.rpartition(" ")
+        if not n.isdigit():
+            continue
+        frames = stack.split(";")
+        if thread is not None and not frames[0].endswith(f": {thread}"):
+            continue
+        total += int(n)
+        kind = "other" if frames[1:] else "no Python frame (in C: a lock, the GIL)"
+        for f in reversed(frames[1:]):
+            if f not in lines:
+                src = _source_line(f)
+                lines[f] = f + "".join(f" {w}" for w in ("select", "recvfrom") if w in src)
+            hit = next((name for name, test in tests if test(lines[f])), None)
+            if hit is not None:
+                kind = hit
+                break
+        out[kind] += int(n)
+    return total, out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--autopilot", default="px4")
+    ap.add_argument("--transport", default="stream")
+    ap.add_argument("--rate-hz", type=int, default=1000, help="py-spy samples per second")
+    ap.add_argument("--keep", type=Path, help="keep the raw samples and the run here")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        where = args.keep or Path(tmp)
+        where.mkdir(parents=True, exist_ok=True)
+        spy = [str(Path(sys.executable).parent / "py-spy")]  # pip install py-spy
+        rec = [*spy, "record", "-r", str(args.rate_hz), "--format", "raw", "-o"]
+        port = 15000 + int(time.time() * 1000) % 1000
+        mock_cmd = [sys.executable, "-m", "sitl_mock", "--port", str(port), "--lockstep"]
+        mock_cmd += ["--mission", str(MISSION), "--autopilot", args.autopilot]
+        mock_cmd += ["--playback-rate-hz", "3000"]
+        mock = subprocess.Popen(
+            [*rec, str(where / "mock.raw"), "--", *mock_cmd],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for line in mock.stdout:
+            if "listening on" in line:
+                break
+        fly = [sys.executable, "-m", "gcs_ilc.cli", "fly", str(MISSION), "--quiet"]
+        fly += ["--connect", f"udpout:127.0.0.1:{port}", "--backend", "pymavlink"]
+        fly += ["--out", str(where / "run"), "--set", f"vehicle.transport={args.transport}"]
+        fly += ["--set", "vehicle.lockstep=true"]
+        if args.autopilot != "ideal":
+            fly += ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=3"]
+        t0 = time.perf_counter()
+        subprocess.run(
+            [*rec, str(where / "gcs.raw"), "--threads", "--", *fly],
+            cwd=ROOT,
+            check=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        wall = time.perf_counter() - t0
+        children = Path(f"/proc/{mock.pid}/task/{mock.pid}/children").read_text().split()
+        for pid in children:  # the mock py-spy started: stopped, py-spy writes its samples
+            os.kill(int(pid), signal.SIGINT)
+        mock.communicate(timeout=60)
+        print(f"{args.autopilot}, {args.transport}, pymavlink: {wall:.1f} s wall under py-spy")
+        for raw, who, thread in (
+            ("mock.raw", "mock", None),
+            ("gcs.raw", "gcs", "MainThread"),
+            ("gcs.raw", "gcs", "gcs-ilc-_reader"),
+        ):
+            total, kinds = kinds_of(where / raw, who, thread)
+            print(f"\n{thread or who}: {total} samples")
+            for kind, n in kinds.most_common():
+                print(f"  {100 * n / max(total, 1):5.1f} %  {kind}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
