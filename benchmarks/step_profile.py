@@ -8,7 +8,8 @@ Flies missions/default.yaml once as ``benchmarks/campaign.py`` does (``sitl-mock
 ground with ``--threads``; py-spy must be installed: ``pip install py-spy``), then prints the
 share of each process's (and ground thread's) samples by what the innermost known frame of
 the sample was doing (:data:`KINDS`): the mock's ticks, reports, setpoint decoding, sockets;
-the ground's start-up, setpoint encoding and send, waits, step bookkeeping; the reader's
+the ground's start-up, encoding and sending (setpoints; mission items in an upload), waits,
+step bookkeeping, mission transfer; the reader's
 parse, dispatch and .tlog. Sampling slows both processes (the shares, not the times, are the
 result); samples in ``select`` are the mock waiting for the ground.
 """
@@ -60,13 +61,15 @@ KINDS = {
     "MainThread": [
         ("start-up: imports", lambda f: "importlib" in f),
         ("waiting: queue", _starts("ConnectionService._get")),
-        ("setpoint: sendto", _starts("mavudp.write")),
-        ("setpoint: .tlog", _starts("TlogWriter.write")),
-        ("setpoint: encode", _starts("MAVLink.", "MAVLink_", "encode_v2", "heading_to_yaw_rad")),
+        ("messages out: sendto", _starts("mavudp.write")),
+        ("messages out: .tlog", _starts("TlogWriter.write")),
+        ("messages out: encode", _starts("MAVLink.", "MAVLink_", "encode_v2")),
+        ("messages out: encode", _starts("heading_to_yaw_rad")),
         (
-            "setpoint: encode",
+            "messages out: encode",
             _starts("RealStream._send_setpoint_frame", "ConnectionService._send "),
         ),
+        ("mission transfer: retry times", _starts("MissionTransferService._transfer_retry_s")),
         ("mission transfer", _starts("MissionTransferService")),
         ("timeouts and budgets", _starts("CommandService.", "RealStream._window_probe_timeout")),
         ("step wait: feed, probe checks", _starts("RealStream._await", "_Reports.feed")),
@@ -133,6 +136,26 @@ def kinds_of(raw: Path, who: str, thread: str | None = None) -> tuple[int, colle
     return total, out
 
 
+#: the flying thread's samples with one of these frames anywhere in the stack (inclusive)
+PHASES = (
+    ("inside mission transfer", "MissionTransferService."),
+    ("inside a trial's stream", "._fly_stream"),
+    ("inside rests", ".rest_at ("),
+)
+
+
+def phases_of(raw: Path, thread: str) -> collections.Counter:
+    """Samples of ``thread`` per :data:`PHASES` entry (a sample may count in several)."""
+    out: collections.Counter = collections.Counter()
+    for row in raw.read_text().splitlines():
+        stack, _, n = row.rpartition(" ")
+        if n.isdigit() and stack.split(";")[0].endswith(f": {thread}"):
+            for name, marker in PHASES:
+                if marker in stack:
+                    out[name] += int(n)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--autopilot", default="px4")
@@ -188,6 +211,9 @@ def main(argv=None) -> int:
             print(f"\n{thread or who}: {total} samples")
             for kind, n in kinds.most_common():
                 print(f"  {100 * n / max(total, 1):5.1f} %  {kind}")
+            if thread == "MainThread":
+                for name, n in phases_of(where / raw, thread).items():
+                    print(f"  ({100 * n / max(total, 1):5.1f} %  {name}, inclusive)")
     return 0
 
 
