@@ -5,7 +5,7 @@
 
 Flies missions/default.yaml once as ``benchmarks/campaign.py`` does (``sitl-mock --lockstep``,
 ``gcs-ilc fly --connect``, pymavlink), each process under ``py-spy record --format raw`` (the
-ground with ``--threads``; py-spy must be installed: ``pip install py-spy``), then prints the
+ground with ``--threads``; py-spy: ``pip install -e '.[profile]'``), then prints the
 share of each process's (and ground thread's) samples by what the innermost known frame of
 the sample was doing (:data:`KINDS`): the mock's ticks, reports, setpoint decoding, sockets;
 the ground's start-up, encoding and sending (setpoints; mission items in an upload), waits,
@@ -166,7 +166,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         where = args.keep or Path(tmp)
         where.mkdir(parents=True, exist_ok=True)
-        spy = [str(Path(sys.executable).parent / "py-spy")]  # pip install py-spy
+        spy = [str(Path(sys.executable).parent / "py-spy")]
+        if not Path(spy[0]).exists():
+            sys.exit("step_profile.py needs py-spy: pip install -e '.[profile]'")
         rec = [*spy, "record", "-r", str(args.rate_hz), "--format", "raw", "-o"]
         port = 15000 + int(time.time() * 1000) % 1000
         mock_cmd = [sys.executable, "-m", "sitl_mock", "--port", str(port), "--lockstep"]
