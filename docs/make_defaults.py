@@ -75,7 +75,7 @@ DESCRIPTIONS = {
     "vehicle.signing_key_env": "or an environment variable holding the key",
     "vehicle.rest_tolerance_deg": "at rest when the heading changes by less than this per sample",
     "vehicle.rest_samples": "... for this many consecutive samples (200 = 20 s at 10 Hz)",
-    "vehicle.rest_timeout_s": "give up resting after this long (s)",
+    "vehicle.rest_timeout_s": "give up resting after this long (s; lockstep: of vehicle time)",
     "vehicle.connect_timeout_s": "wait this long for the vehicle's first answer (s)",
     "vehicle.link_timeout_s": (
         "vehicle silence ridden through (commands retried, a spoiled trial flown again) "

@@ -19,7 +19,13 @@ from gcs_ilc.link.mav import (
     OFFBOARD_DENIALS_MAX,
     mavlink,
 )
-from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE, _Repeat
+from gcs_ilc.link.real_stream import (
+    STEP_TAG_YAW_RATE,
+    _Repeat,
+    rest_timed_out,
+    rest_timeout_text,
+    rest_wall_deadline,
+)
 from gcs_ilc.link.telemetry import _Steps, build_record
 
 # x, y, z ignored (bits 0-2) on top of 0x9F8: the yaw alone
@@ -346,12 +352,14 @@ class OffboardStream:
         if self.profile is not None and self.profile.real:
             return self._rest_real(heading_deg, tolerance_deg, samples, timeout_s)
         self._require_link("rest_at")
-        deadline = time.monotonic() + timeout_s
+        deadline = rest_wall_deadline(self.lockstep, timeout_s)
+        start_ms = self._last_step_ms  # lockstep: the vehicle time the rest began at
         ts = self.sample_time_s
         if not self._armed():
             self._arm()
         steps = _Steps()
         judged: set[int] = set()
+        made: list[int] = []  # lockstep: the steps the vehicle made on the rest's setpoints
         last_h: float | None = None
         settled = 0
         sent = 0
@@ -363,10 +371,14 @@ class OffboardStream:
         with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
             while True:
                 now = time.monotonic()
-                if now > deadline:
+                if start_ms is None:
+                    start_ms = self._last_step_ms
+                if now > deadline or rest_timed_out(
+                    self.lockstep, start_ms, self._last_step_ms, timeout_s
+                ):
                     raise LinkError(
-                        f"rest_at {heading_deg:.3f} deg: not settled within "
-                        f"{timeout_s:g} s (last heading "
+                        rest_timeout_text(heading_deg, timeout_s, self.lockstep, now > deadline)
+                        + f" (last heading "
                         f"{last_h if last_h is not None else float('nan'):.4f} deg)"
                     )
                 gone = self._link_gone()
@@ -402,6 +414,8 @@ class OffboardStream:
                         )
                     sent += 1
                     own_step = True  # the last step's time is now the vehicle's clock
+                    if not made or t > made[-1]:
+                        made.append(t)
                     self._drain(q, steps)
                 else:
                     if now >= next_send:
@@ -459,11 +473,18 @@ class OffboardStream:
                     continue
                 times = steps.times()
                 latest = times[-1] if times else None
-                for t in times:
-                    if t in judged or (
-                        t == latest and not (t in steps.heading and t in steps.target)
-                    ):
-                        continue
+                if self.lockstep:
+                    due = [t for t in made if t not in judged]
+                else:
+                    due = [
+                        t
+                        for t in times
+                        if t not in judged
+                        and (t != latest or (t in steps.heading and t in steps.target))
+                    ]
+                for t in due:
+                    if self.lockstep:
+                        self._rest_reports_again(q, steps, t)
                     judged.add(t)
                     h, echo = steps.heading.get(t), steps.target.get(t)
                     if echo is not None and abs(wire.wrap_deg(echo - heading_deg)) > ECHO_TOL_DEG:
@@ -481,6 +502,40 @@ class OffboardStream:
                     self._last_step_ms = latest
                     self._rest_heading_deg = float(heading_deg)
                     return last_h
+
+    def _rest_reports_again(self, q, steps: _Steps, t: int) -> None:
+        """Lockstep: the reports of the rest's step ``t`` its waits did not bring (lost, or
+        later than the wait), asked for again (REQUEST_MESSAGE, p2 = ``t``: sitl-mock's
+        extension on its test clock, which sends the step's report as it was and does not step
+        the vehicle). So every step is judged by its own reports, never by what the link
+        happened to lose: judged without them ("a lost report neither counts nor breaks the
+        run"), a step counted or not depending on whether a clock probe's answer (stamped at
+        the same time, sent when the wall clock said so) brought its heading instead, and one
+        flight of a pair rested a step longer (the ideal vehicle at 5 % loss, with stalls
+        injected by ``benchmarks/lossy_determinism.py --stall``)."""
+
+        def wanted():
+            want = []
+            if t not in steps.heading:
+                want.append((mavlink.MAVLINK_MSG_ID_ATTITUDE, t))
+            if t not in steps.target:
+                want.append((mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, t))
+            return want
+
+        if not wanted():
+            return
+        self._step_counts["rest_reports_requested_again"] += 1
+        self._history_asked.add(t)  # its answer is a past report, not a reboot
+        # asked until it came, as many times as the measured loss needs (no vehicle without
+        # the extension flies this rest: sitl-mock's ideal vehicle is the only one)
+        for attempt in range(self._tries_to_give_up()):
+            for msg_id, _ in wanted():
+                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
+            until = time.monotonic() + self._retry_s()
+            while wanted() and (msg := self._get(q, until - time.monotonic())) is not None:
+                steps.feed(msg)
+            if not wanted() or self._link_gone():
+                return
 
     def _rest_window_lockstep_step(
         self, q, steps, heading_deg, win, steady, room, judged_ms, give_up_s, own_step
@@ -551,10 +606,7 @@ class OffboardStream:
                 stats,
                 False,
             )
-        if (
-            time.monotonic() - self._last_setpoint_at > 0.5
-            or self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD
-        ):
+        if self._offboard_may_have_lapsed():
             # Since rest_at the vehicle may have dropped OFFBOARD on its setpoint timeout: take
             # it again with one more setpoint at the rest heading (one more rest step).
             stats["reasserted_offboard"] = True
@@ -580,6 +632,20 @@ class OffboardStream:
         if self.lockstep:
             return self._fly_stream_lockstep(commands, stats, progress)
         return self._fly_stream_realtime(commands, stats, progress)
+
+    def _offboard_may_have_lapsed(self) -> bool:
+        """Whether the ideal vehicle may have left OFFBOARD since the rest: its mode from a
+        heartbeat newer than our last mode change says so, or (real time only) more than 0.5 s
+        passed since the last setpoint, the setpoint timeout's margin. Lockstep: never by the
+        wall clock. The vehicle's setpoint timeout counts its own steps (sitl-mock, as PX4's
+        COM_OF_LOSS_T in lockstep SITL), and no step is made between the rest and the trial,
+        so a pause there (a loaded machine, a slow disk) cannot have timed it out; counting
+        that pause made one flight of a pair take one more rest step than the other (the
+        ideal vehicle's lossy determinism case, at load 22-24 and with stalls injected by
+        ``benchmarks/lossy_determinism.py --stall``)."""
+        if self._fresh_mode() != wire.CUSTOM_MODE_OFFBOARD:
+            return True
+        return not self.lockstep and time.monotonic() - self._last_setpoint_at > 0.5
 
     def _judge_mode_change(self, reasons, stats, since_reply: float) -> bool:
         """After the vehicle stopped following: classify by its mode. True if classified."""

@@ -47,6 +47,37 @@ FOLLOW_TRIES = 5
 #: here, and no sender means 1e9 rad/s): MAVSDK stamps ``time_boot_ms`` with its own clock, so
 #: the field alone cannot say it names a step
 STEP_TAG_YAW_RATE = 1.0e9
+#: Lockstep: a rest's ``timeout_s`` counts vehicle time (its steps), and its wall-clock guard,
+#: there only to end a rest that hangs without a step count moving, is this many times longer.
+#: Counted in wall seconds, the timeout ended one flight of a pair at 20 % loss ("not settled
+#: within 120 s" after 257 s) while the other settled after 128 s.
+REST_WALL_GUARD_FACTOR = 10.0
+
+
+def rest_timed_out(lockstep: bool, start_ms, now_ms, timeout_s: float) -> bool:
+    """Lockstep: whether a rest that began at vehicle time ``start_ms`` has used up its
+    ``timeout_s`` by ``now_ms`` (None before the rest's first step: not yet)."""
+    if not lockstep or start_ms is None or now_ms is None:
+        return False
+    return now_ms - start_ms > timeout_s * 1000.0
+
+
+def rest_wall_deadline(lockstep: bool, timeout_s: float) -> float:
+    """The wall-clock end of a rest: ``timeout_s`` from now in real time; in lockstep only the
+    guard (REST_WALL_GUARD_FACTOR times it), the timeout itself counting vehicle time."""
+    return time.monotonic() + timeout_s * (REST_WALL_GUARD_FACTOR if lockstep else 1.0)
+
+
+def rest_timeout_text(heading_deg: float, timeout_s: float, lockstep: bool, wall: bool) -> str:
+    """What a rest that ran out of time says: of vehicle time, or (lockstep) its wall guard."""
+    if lockstep and wall:
+        return (
+            f"rest_at {heading_deg:.3f} deg: not settled within "
+            f"{timeout_s * REST_WALL_GUARD_FACTOR:g} s of wall time (the guard, "
+            f"{REST_WALL_GUARD_FACTOR:g}x vehicle.rest_timeout_s)"
+        )
+    clock = " of vehicle time" if lockstep else ""
+    return f"rest_at {heading_deg:.3f} deg: not settled within {timeout_s:g} s{clock}"
 
 
 class _Repeat:
@@ -494,7 +525,8 @@ class RealStream:
         heading changed by less than ``tolerance_deg`` over ``samples`` consecutive steps."""
         p = self.profile
         self._require_link("rest_at")
-        deadline = time.monotonic() + timeout_s
+        deadline = rest_wall_deadline(self.lockstep, timeout_s)
+        start_ms = self._vehicle_next_ms  # lockstep: the vehicle time the rest began at
         ts = self.sample_time_s
         follow = p.follow_mode
         if p.takeoff.mode_before_arming == follow and self._fresh_mode() != follow:
@@ -510,9 +542,13 @@ class RealStream:
         with self._subscribe(*KINDS) as q:
             while True:
                 now = time.monotonic()
-                if now > deadline:
+                if start_ms is None:
+                    start_ms = self._vehicle_next_ms
+                if now > deadline or rest_timed_out(
+                    self.lockstep, start_ms, self._vehicle_next_ms, timeout_s
+                ):
                     raise LinkError(
-                        f"rest_at {heading_deg:.3f} deg: not settled within {timeout_s:g} s"
+                        rest_timeout_text(heading_deg, timeout_s, self.lockstep, now > deadline)
                     )
                 problem = self._link_gone()  # vehicle.link_timeout_s of silence, or a reboot
                 if problem:

@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_ilc.cli import main
 from gcs_ilc.runs import DECISIONS
 from sitl_mock.loss import LossDraw
+from tests.reliability.stalls import Stalls
 from tests.sitl.mockproc import start_mock
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -106,6 +107,26 @@ def test_two_lossy_lockstep_flights_under_load_are_byte_identical(tmp_path, auto
         busy.wait()
     for s in stats:  # the loss was there, both ways
         assert s.get("tx_dropped_loss", 0) > 20 and s.get("rx_dropped_loss", 0) > 20, s
+    _assert_identical(*runs)
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("autopilot", ["ideal", "px4"])
+def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(tmp_path, autopilot):
+    """The lossy pair again, the second flight with the ground station paused at seeded random
+    points (tests/reliability/stalls.py: its reader, its flying thread) and every trial
+    started 0.6-1.2 s after its rest: a loaded machine on demand. Before the rest's decisions
+    left the wall clock, the ideal vehicle's pair differed: a trial that started more than
+    0.5 s after its rest took one more rest step (OFFBOARD "may have lapsed"), and a rest
+    step whose report was lost counted or not as a clock probe's answer (sent by wall time)
+    brought its heading instead, so the rest ended a step apart."""
+    runs = [tmp_path / "a", tmp_path / "b"]
+    _fly_lossy(runs[0], autopilot)
+    undo = Stalls(1, trial_p=1.0, trial_s=(0.6, 1.2)).install()  # every trial 0.6-1.2 s late
+    try:
+        _fly_lossy(runs[1], autopilot)
+    finally:
+        undo()
     _assert_identical(*runs)
 
 

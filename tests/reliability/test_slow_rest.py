@@ -21,12 +21,38 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from gcs_ilc.link.commands import CommandService  # noqa: E402
 from gcs_ilc.link.mav import LINK_TIMEOUT_S  # noqa: E402
-from gcs_ilc.link.real_stream import STEP_TAG_YAW_RATE, RealStream  # noqa: E402
+from gcs_ilc.link.real_stream import (  # noqa: E402
+    REST_WALL_GUARD_FACTOR,
+    STEP_TAG_YAW_RATE,
+    RealStream,
+    rest_timed_out,
+    rest_timeout_text,
+    rest_wall_deadline,
+)
 from tests.reliability.udp_proxy import UdpProxy, rested_link_through  # noqa: E402
 
 TS = 0.1
 DELAY_S = 0.2
 COMMANDS = 20.0 + 5.0 * np.sin(np.linspace(0.0, np.pi, 30))
+
+
+# ---------------------------------------------------------------------- the rest's timeout
+def test_a_lockstep_rest_times_out_on_vehicle_time_and_only_its_guard_on_wall_time():
+    """``vehicle.rest_timeout_s`` counts the vehicle's steps in lockstep: a rest that took
+    longer in wall seconds (a lossy link, a loaded machine) but not in steps goes on; the wall
+    clock keeps only a guard REST_WALL_GUARD_FACTOR times longer. In real time the wall
+    deadline is the timeout itself."""
+    assert not rest_timed_out(True, 1000, 1000 + 120_000, 120.0)
+    assert rest_timed_out(True, 1000, 1000 + 120_100, 120.0)
+    assert not rest_timed_out(True, None, 500_000, 120.0)  # before the rest's first step
+    assert not rest_timed_out(False, 0, 10**9, 120.0)  # real time: the wall deadline decides
+    now = time.monotonic()
+    assert rest_wall_deadline(False, 120.0) - now == pytest.approx(120.0, abs=1.0)
+    guard = rest_wall_deadline(True, 120.0) - now
+    assert guard == pytest.approx(REST_WALL_GUARD_FACTOR * 120.0, abs=1.0) and guard > 120.0
+    assert rest_timeout_text(0.0, 120.0, True, False).endswith("within 120 s of vehicle time")
+    assert "of wall time (the guard" in rest_timeout_text(0.0, 120.0, True, True)
+    assert rest_timeout_text(0.0, 120.0, False, True).endswith("within 120 s")
 
 
 # ---------------------------------------------------------------------- the budget (no sockets)
