@@ -199,6 +199,53 @@ class CommandService:
         self._command(what, mavlink.MAV_CMD_DO_SET_MODE, p1, p2, p3)
         self._note_mode(custom_mode)
 
+    def _requested_mode(self, what: str) -> int:
+        """Lockstep: the vehicle's custom mode at its last step, from a HEARTBEAT asked for
+        (MAV_CMD_REQUEST_MESSAGE, id 0: PX4 and ArduPilot both send one at once,
+        docs/autopilots.md "HEARTBEAT on request"), asked again every ``_retry_s()`` until one
+        comes, as long as the measured loss explains the silence (LinkError naming ``what``
+        after that). Nothing steps the vehicle while it is asked, so the answer is the same in
+        every run however long the wall clock took; the 1 Hz heartbeat comes by wall time, so
+        how many steps went by before it showed a switch (and whether the switch's own was
+        lost) moved with the machine's load. Each request follows a PING (the step's fence,
+        :meth:`VehicleClock._send_step_ping`): the vehicle handles the two in order, so only a
+        HEARTBEAT read after the PING's reply was sent after it, never one of an earlier step
+        still queued behind a slow reader or the answer to an earlier request."""
+        st = self._state
+        sends: list[float] = []
+        first_seq = None
+        fenced = False  # a reply to one of this call's PINGs read
+        with self._subscribe("HEARTBEAT", "PING") as q:
+            for attempt in range(MAX_TRIES):
+                sent = time.monotonic()
+                sends.append(sent)
+                seq = self._send_step_ping()
+                first_seq = seq if first_seq is None else first_seq
+                self._send_command(
+                    mavlink.MAV_CMD_REQUEST_MESSAGE,
+                    min(attempt, 255),
+                    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+                )
+                deadline = sent + self._retry_s()
+                while (msg := self._get(q, deadline - time.monotonic())) is not None:
+                    if msg.get_type() == "PING":
+                        if msg.target_system == self._source[0] and msg.seq >= first_seq:
+                            fenced = True
+                    elif fenced and (msg.get_srcSystem(), msg.get_srcComponent()) == (
+                        st.system_id,
+                        st.component_id,
+                    ):
+                        self._quality.note(len(sends), True)
+                        return int(msg.custom_mode)
+                heard = self._tries_heard(sends)
+                if len(sends) >= COMMAND_TRIES and heard >= self._tries_to_give_up(COMMAND_TRIES):
+                    break
+                gone = self._link_gone()
+                if gone:
+                    raise LinkError(f"{what}: {gone}")
+        self._quality.note(len(sends), False)
+        raise LinkError(f"{what}: no HEARTBEAT from the vehicle after {len(sends)} requests")
+
     def _arm(self):
         self._command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, done=self._armed)
 

@@ -410,11 +410,13 @@ class FlightOps:
                 and ess.landed_state == profiles.MAV_LANDED_STATE_IN_AIR
                 and abs(pos.z - target_z) < TAKEOFF_ALTITUDE_TOL_M
                 and abs(pos.vz) < 0.1
-                # lockstep: and holding, by the heartbeat sent at the switch (read with the
-                # step's reports): no step is taken while the mode is waited for below, and
-                # with every report read the altitude can be within the tolerance a step before
-                # the vehicle's own "reached" (sitl-mock: 0.1 m), which then never came
-                and (not self.lockstep or p.is_holding(self._mode()))
+                # lockstep: and holding at this step, by a HEARTBEAT asked for (the altitude
+                # can be within the tolerance a step before the vehicle's own "reached",
+                # sitl-mock: 0.1 m, and no step is taken while the mode is waited for below);
+                # read from the heartbeat sent at the switch, the takeoff ended a wall-timed
+                # number of steps later when that one was lost (the next comes 1 s of wall
+                # time later, the climb stepped meanwhile)
+                and (not self.lockstep or p.is_holding(self._requested_mode("takeoff")))
             )
 
         asked = time.monotonic()
@@ -430,6 +432,8 @@ class FlightOps:
         # clock; a heartbeat from the climb still says AUTO.TAKEOFF, and the one sent at the
         # switch may be lost on a lossy link (the next comes a second later).
         deadline, mode = time.monotonic() + 2.5, None
+        if self.lockstep:
+            return  # holding: the answer to the request in up() said so
         while time.monotonic() < deadline:
             mode = self._mode_after(asked)
             if mode is not None and p.is_holding(mode):
