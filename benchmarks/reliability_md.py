@@ -540,12 +540,12 @@ on record here, not yet diagnosed.
 
 ### Tests once marked load-sensitive
 
-One is marked now, the ideal vehicle's case of the lossy determinism test (its defect under
-"Determinism" below). The `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) is
-kept for a test found to fail at random later, with its defect on record here: a suite that
-can fail at random blocks every change, and such a test is a defect, not a test to relax. The
-four marked ones were fixed at their cause and run in every suite again: lockstep determinism
-and the flood test (above), and the following.
+None is marked now. The last one, the ideal vehicle's case of the lossy determinism test, was
+fixed at its cause (under "Determinism" below). The `load_sensitive` marker (skipped unless
+`GCS_ILC_LOAD_SENSITIVE=1`) is kept for a test found to fail at random later, with its defect on
+record here: a suite that can fail at random blocks every change, and such a test is a defect,
+not a test to relax. The four marked before it were fixed at their cause too and run in every
+suite again: lockstep determinism and the flood test (above), and the following.
 
 The PX4 companion player's two real-time tests
 (`tests/onboard/test_upload_players.py` through 20 % ground-link loss and a 3 s outage,
@@ -606,30 +606,71 @@ case is below).
   same of 2, alternated with the 2 on the old mock above (2026-12-18 01:19-01:39 UTC, 1-min
   load 21-29: the shared 2-core Xeon, 24 GiB, with other engineers' test runs), and the px4
   test passed 2 runs of 2 (01:44-01:52 UTC, load 17-21).
-- What still makes lossy lockstep runs differ is in the ground station, timed by the wall
-  clock (`gcs_ilc/link/real_stream.py`, `gcs_ilc/link/flight_ops.py`; not changed here):
-  - the ideal vehicle's rest: the lossy test's first version (3 trials of the ideal vehicle)
-    failed 1 of the 2 runs that flew, at load 22-24 (`0001.npz: response_deg differs`); the
-    mock's `--trace-file` of a pair flown the same way that differed shows the rest before
-    trial 1 ending one step later in one flight (trial 1 starting at 53.4 s of vehicle time
-    against 53.3 s). The lockstep rest
-    (`RealStream._rest_real`, `_rest_window_step`) still takes wall-timed inputs: the window's
-    size from the measured round trips (`_lockstep_window`) and whether the vehicle is
-    following from its heartbeats (`_fresh_mode`; heartbeats come by wall time, so which of
-    them are lost is not fixed). Which of these ends the rest a step later is not pinned down;
-    that case is marked `load_sensitive` (the px4 case runs in every suite). Needed: a rest
-    whose end depends only on the step-start reports and the steps made.
-  - the rest's timeout (`vehicle.rest_timeout_s`, 120 s) counts wall seconds in lockstep too
-    (`_rest_real`: `deadline = time.monotonic() + timeout_s`): in a pair flown as `python
-    benchmarks/lossy_determinism.py --autopilot px4 --loss 0.2 --seed 3 --trials 2` does, at
-    load 21, one flight stopped with `rest_at 0.000 deg: not settled within 120 s` after 257 s
-    of wall time and the other finished in 128 s. In lockstep it should count vehicle time
-    (the steps made), with a wall hang guard far above it.
-  - the takeoff in lockstep ends when the heartbeat shows Hold while the climb is stepped
-    (`FlightOps` takeoff, `up()`): the heartbeat sent at the switch is now lost or kept alike
-    in every run, but when it is lost the climb steps on until the next one, a wall second
-    later. Asking for a HEARTBEAT (REQUEST_MESSAGE, which does not step) when a step's reports
-    show the altitude reached would end it at the same step (read in the code, not measured).
+- What made lossy lockstep runs differ after that was in the ground station: decisions of the
+  lockstep rest and takeoff that took the wall clock as an input. The ideal vehicle's case
+  failed 1 of the 2 runs that flew at load 22-24 (`0001.npz: response_deg differs`: trial 1
+  started at 53.4 s of vehicle time in one flight, 53.3 s in the other) and was marked
+  `load_sensitive`. To find the causes without a loaded machine, `python
+  benchmarks/lossy_determinism.py --stall N` (and `tests/reliability/stalls.py`) pauses the
+  ground station at points drawn from seed N: its reader thread before 1 % of the messages it
+  parses and its flying thread before 0.5 % of its queue reads (up to 50 ms each), and half
+  the trials up to 1.5 s after their rest. Each flight of a pair gets other pauses. Two
+  causes showed up in pairs that differed:
+  - A trial of the ideal vehicle began with one more rest step when more than 0.5 s of wall
+    time had passed since the rest's last setpoint, in case OFFBOARD had lapsed. In lockstep
+    the vehicle's setpoint timeout counts its own steps, and no step is made between the rest
+    and the trial, so now only a heartbeat that shows another mode triggers that step
+    (`OffboardStream._offboard_may_have_lapsed`).
+  - A rest step whose report was lost counted in one flight and not in the other. A clock
+    probe's answer, sent whenever the wall clock decided to ask, carries the same vehicle
+    time and brought the step's heading in one flight, while the other judged the step
+    without it ("a lost report neither counts nor breaks the run"). So the rests ended a step
+    apart. Now the lockstep rest judges each step it made, in order, by that step's own
+    reports, and asks again for a lost one (REQUEST_MESSAGE, p2 = its `time_boot_ms`), as the
+    px4/ardupilot rest already did for its step-start report (`_rest_reports_again`).
+  - `test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical` (in
+    tests/reliability/test_determinism.py) flies the ideal lossy pair with the second flight
+    stalled and every trial in it started 0.6-1.2 s after its rest. It failed on main
+    (a2cecba) and passes now.
+  - `python benchmarks/lossy_determinism.py --autopilot ideal --trials 2 --pairs 3 --stall 1`,
+    main (with this benchmark copied in) and this code run one after the other, 2026-12-18
+    04:21-04:24 UTC, 1-min load 7.5-9.9: **0 of 3 pairs the same on main**. In each pair one
+    flight ended at 59.4 s of vehicle time and the other at 59.5-59.7 s. **3 of 3 now**, every
+    flight ending at 55.6 s: the rests end sooner, because a lost report asked for again now
+    counts towards settling.
+- Two more wall-clock inputs were taken out, though no pair was seen to differ by them:
+  - `vehicle.rest_timeout_s` counts vehicle time in lockstep (the steps the rest made), with a
+    wall-clock guard 10 times longer that only ends a rest that hangs without steps
+    (`REST_WALL_GUARD_FACTOR`, gcs_ilc/link/real_stream.py). Counted in wall seconds, at 20 %
+    loss and load 21 one flight of a pair (`python benchmarks/lossy_determinism.py --autopilot
+    px4 --loss 0.2 --seed 3 --trials 2`) stopped with `rest_at 0.000 deg: not settled within
+    120 s` after 257 s of wall time, while the other finished in 128 s.
+  - The lockstep takeoff ends at the step where a HEARTBEAT asked for (REQUEST_MESSAGE id 0,
+    after a PING that fences off older ones) shows Hold. Before, it ended when the 1 Hz
+    heartbeat showed Hold, and when the switch's own heartbeat was lost, the climb stepped on
+    for up to a wall second. PX4 and ArduPilot both answer that request (docs/autopilots.md,
+    "HEARTBEAT on request"). sitl-mock's ideal vehicle answers it with the wrong arming flags,
+    so it is not asked there.
+- Still timed by the wall clock, and shown not to change what is recorded:
+  - The lockstep window's size comes from measured round trips (`_lockstep_window`), and in a
+    rest it also depends on whether the last heartbeat showed the vehicle following. Every
+    windowed setpoint names its step, the vehicle steps strictly in order and drops a copy of
+    a step it already made, and a rest never sends a setpoint past the earliest step it can
+    end at. So the vehicle makes the same steps on the same setpoints whatever the size. Each
+    report's loss draw depends only on what it is and its vehicle time, and a lost one is asked
+    for again as it was. The size changes only when setpoints are sent, and it is in the
+    trial's `link` statistics, not in its arrays or decisions.
+  - A mode the vehicle changes by itself in the middle of a lockstep rest or trial is still
+    read from the 1 Hz heartbeat, at a step that depends on the load. In lockstep only a
+    takeover can cause such a change (the setpoint timeouts count steps), and a takeover ends
+    the campaign.
+- With these changes the ideal vehicle's case is no longer marked `load_sensitive`.
+  `GCS_ILC_LOAD_SENSITIVE=1 python -m pytest
+  "tests/reliability/test_determinism.py::test_two_lossy_lockstep_flights_under_load_are_byte_identical[ideal]"`
+  (the test spins its own busy loop) ran 5 times in a row beside one more `python3 -c 'while 1:
+  pass'`, 04:11-04:20 UTC, on the shared 2-core Xeon (24 GiB) with other engineers' runs, 1-min
+  load 9.2-17.3 at the starts and ends: **5 of 5 passed** (82, 99, 143, 58 and 27 s). It was not
+  rerun at load 22-24, where it had failed. The stalled pair above is the harder case.
 """
 
 

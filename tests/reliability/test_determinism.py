@@ -88,9 +88,9 @@ def _fly_lossy(out: Path, autopilot: str) -> dict:
 @pytest.mark.sitl
 @pytest.mark.parametrize(
     "autopilot",
-    # ideal: its rest still ended a step later in one flight of some pairs beside a busy core
-    # (RELIABILITY.md, "Determinism"): on record, run with GCS_ILC_LOAD_SENSITIVE=1
-    ["px4", pytest.param("ideal", marks=pytest.mark.load_sensitive)],
+    # ideal: its rest ended a step later in one flight of some pairs beside a busy core until
+    # the lockstep rest stopped taking the wall clock as an input (RELIABILITY.md, "Determinism")
+    ["px4", "ideal"],
 )
 def test_two_lossy_lockstep_flights_under_load_are_byte_identical(tmp_path, autopilot):
     """Through 5 % loss each way. sitl-mock drew its loss from one random stream per
@@ -111,20 +111,20 @@ def test_two_lossy_lockstep_flights_under_load_are_byte_identical(tmp_path, auto
 
 
 @pytest.mark.sitl
-@pytest.mark.parametrize("autopilot", ["ideal", "px4"])
-def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(tmp_path, autopilot):
+def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(tmp_path):
     """The lossy pair again, the second flight with the ground station paused at seeded random
     points (tests/reliability/stalls.py: its reader, its flying thread) and every trial
     started 0.6-1.2 s after its rest: a loaded machine on demand. Before the rest's decisions
     left the wall clock, the ideal vehicle's pair differed: a trial that started more than
     0.5 s after its rest took one more rest step (OFFBOARD "may have lapsed"), and a rest
     step whose report was lost counted or not as a clock probe's answer (sent by wall time)
-    brought its heading instead, so the rest ended a step apart."""
+    brought its heading instead, so the rest ended a step apart (on main this failed, the px4
+    case passed: its rest already asked again for a lost step-start report)."""
     runs = [tmp_path / "a", tmp_path / "b"]
-    _fly_lossy(runs[0], autopilot)
+    _fly_lossy(runs[0], "ideal")
     undo = Stalls(1, trial_p=1.0, trial_s=(0.6, 1.2)).install()  # every trial 0.6-1.2 s late
     try:
-        _fly_lossy(runs[1], autopilot)
+        _fly_lossy(runs[1], "ideal")
     finally:
         undo()
     _assert_identical(*runs)
