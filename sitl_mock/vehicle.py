@@ -286,14 +286,16 @@ class Vehicle(MavlinkPeer):
 
     # ------------------------------------------------------------------ telemetry
     def _send_heartbeat(self) -> None:
+        self.send(self._heartbeat())
+
+    def _heartbeat(self):
+        """The HEARTBEAT of now: the 1 Hz one and the one REQUEST_MESSAGE asks for alike."""
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
-        self.send(
-            self.mav.heartbeat_encode(
-                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, self.mode, status
-            )
+        return self.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, self.mode, status
         )
 
     def _position_target(self, t_ms: int, target_deg: float):
@@ -373,14 +375,7 @@ class Vehicle(MavlinkPeer):
                 0x5157_4D4F_434B_0001,
             )
         if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            return self.mav.heartbeat_encode(
-                mavlink.MAV_TYPE_QUADROTOR,
-                mavlink.MAV_AUTOPILOT_PX4,
-                base,
-                self.mode,
-                mavlink.MAV_STATE_STANDBY,
-            )
+            return self._heartbeat()
         if mid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
             return self.mav.mission_current_encode(self.mission_current, len(self.mission))
         return None

@@ -32,6 +32,12 @@ def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
         assert c.command(400, 1).result == mavlink.MAV_RESULT_ACCEPTED
         hb = c.recv("HEARTBEAT", cond=lambda m: m.base_mode & 128)
         assert hb.system_status == 4
+        # the HEARTBEAT REQUEST_MESSAGE asks for is the one of now, as PX4 sends it
+        # (docs/autopilots.md): armed and active, not a fixed STANDBY
+        c.drain()
+        assert c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 0).result == mavlink.MAV_RESULT_ACCEPTED
+        hb = c.recv("HEARTBEAT")
+        assert hb.base_mode & 128 and hb.system_status == 4 and hb.custom_mode == LOITER
         setpoint(c, 10.0)
         assert c.command(176, 129, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
         assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == OFFBOARD_MODE) is not None
