@@ -101,6 +101,7 @@ class CommandService:
         refused, as long as the link's loss can explain the silence (a vehicle misread as
         PX4 on a lossy link would be flown the wrong way)."""
         sends: list[float] = []
+        judged: dict = {}  # each try's verdict, once final (_tries_heard)
         with self._subscribe("AUTOPILOT_VERSION", "COMMAND_ACK") as q:
             for attempt in range(MAX_TRIES):
                 sends.append(time.monotonic())
@@ -120,7 +121,7 @@ class CommandService:
                     ):
                         self._quality.note(len(sends), True)
                         return None
-                heard = self._tries_heard(sends)
+                heard = self._tries_heard(sends, judged)
                 if len(sends) >= COMMAND_TRIES and heard >= self._tries_to_give_up(COMMAND_TRIES):
                     break
                 if self._link_gone():
@@ -148,6 +149,7 @@ class CommandService:
         st = self._state
         first = time.monotonic()
         sends: list[float] = []
+        judged: dict = {}  # each try's verdict, once final (_tries_heard)
         with self._subscribe("COMMAND_ACK") as q:
             while True:
                 sent = time.monotonic()
@@ -179,7 +181,7 @@ class CommandService:
                         return
                     if time.monotonic() >= deadline:
                         break
-                heard = self._tries_heard(sends)
+                heard = self._tries_heard(sends, judged)
                 took = time.monotonic() - first
                 tries = f"{len(sends)} tries over {took:.1f} s"
                 if heard >= self._tries_to_give_up():
@@ -213,6 +215,7 @@ class CommandService:
         still queued behind a slow reader or the answer to an earlier request."""
         st = self._state
         sends: list[float] = []
+        judged: dict = {}  # each try's verdict, once final (_tries_heard)
         first_seq = None
         fenced = False  # a reply to one of this call's PINGs read
         with self._subscribe("HEARTBEAT", "PING") as q:
@@ -237,7 +240,7 @@ class CommandService:
                     ):
                         self._quality.note(len(sends), True)
                         return int(msg.custom_mode)
-                heard = self._tries_heard(sends)
+                heard = self._tries_heard(sends, judged)
                 if len(sends) >= COMMAND_TRIES and heard >= self._tries_to_give_up(COMMAND_TRIES):
                     break
                 gone = self._link_gone()

@@ -319,10 +319,27 @@ class ConnectionService(ClockRateProbe):
         after = any(t < h <= t + HEARD_WITHIN_S for h in times)
         return before and after
 
-    def _tries_heard(self, sends) -> int:
+    def _tries_heard(self, sends, judged: dict | None = None) -> int:
         """How many of the tries sent at ``sends`` went out while the vehicle was heard
-        (:meth:`_heard_around`): the only unanswered tries that count towards giving up."""
-        return sum(self._heard_around(t) for t in sends)
+        (:meth:`_heard_around`): the only unanswered tries that count towards giving up.
+
+        ``judged`` (one dict per request, kept across calls) holds each try's verdict once the
+        heartbeats around it have all been read. Without it a long request forgets its early
+        tries: only the last 64 heartbeats are kept, so tries 2-3 s apart stop adding up near
+        20-30, short of the 31 tries a 40 % loss needs, and the request went on for up to
+        MAX_TRIES."""
+        with self._state_lock:
+            times = self._state.heartbeat_times
+            latest = times[-1] if times else -math.inf
+        heard = 0
+        for t in sends:
+            verdict = judged.get(t) if judged is not None else None
+            if verdict is None:
+                verdict = self._heard_around(t)
+                if judged is not None and latest > t + HEARD_WITHIN_S:
+                    judged[t] = verdict  # a heartbeat past its window came: no more can count
+            heard += verdict
+        return heard
 
     def _id_clash_problem(self) -> str | None:
         """Another ground station heard on the link with our system and component ids."""

@@ -250,3 +250,29 @@ def test_heard_tries_judged_on_the_kept_heartbeats_stop_counting_at_a_3_s_retry(
         counts.append(link._tries_heard([t for t in tries if t <= t_s]))
     assert max(counts) <= 27  # 64 heartbeats span at most 80 s here: 27 tries 3 s apart
     assert counts[-1] <= counts[0] + 2  # no growth from 5 to 20 minutes
+
+
+def test_heard_tries_judged_once_each_keep_counting_past_the_kept_heartbeats():
+    """A command's tries are judged once each, when a heartbeat past their window has come
+    (``_tries_heard`` with the request's ``judged``): on the same seeded link as above, where
+    the count without it stays near 20, a request judged at every retry counts every heard try
+    of 20 minutes, so a command at 40 % loss gives up after the 31 tries it needs instead of
+    going on to MAX_TRIES; each try's verdict is the one its own heartbeats give."""
+    import random
+
+    link = open_link("udpout:127.0.0.1:9", transport="upload", lockstep=True, system_id=1)
+    rng = random.Random(1)
+    beats = [float(t) for t in range(1300) if rng.random() >= 0.2]  # 1 Hz, 20 % lost
+    tries = [3.0 * k for k in range(1, 400)]
+    judged: dict = {}
+    alone = {}  # each try judged on the heartbeats around it only
+    counts = []
+    for k, t_s in enumerate(tries):
+        link._state.heartbeat_times.clear()
+        link._state.heartbeat_times.extend(b for b in beats if b <= t_s + 2.0)
+        counts.append(link._tries_heard(tries[: k + 1], judged))
+        alone[t_s] = link._heard_around(t_s)
+    assert all(a <= b for a, b in zip(counts, counts[1:], strict=False))
+    assert counts[99] > 60 and counts[-1] > 250  # of 100 and 399 tries, each heard p >= 0.64
+    assert counts[-1] == sum(alone.values()) == sum(judged.values())
+    assert judged == {t: alone[t] for t in judged}
