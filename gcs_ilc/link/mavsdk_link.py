@@ -494,12 +494,16 @@ class MavsdkLink(PymavlinkLink):
             v = getattr(msg, f)
             fields[f] = v.decode(errors="replace").rstrip("\x00") if isinstance(v, bytes) else v
         st = self._state
+        # MavlinkDirect writes its target ids into the message's target fields: a PING to the
+        # vehicle's ids would be a reply, which no autopilot answers (MAVLink's PING: a request
+        # has target_system 0), so a PING goes out with the zeros its fields hold
+        to_vehicle = msg.msgname != "PING"
         message = MavlinkMessage(
             message_name=msg.msgname,
             system_id=self._source[0],
             component_id=self._source[1],
-            target_system_id=st.system_id,
-            target_component_id=st.component_id,
+            target_system_id=st.system_id if to_vehicle else 0,
+            target_component_id=st.component_id if to_vehicle else 0,
             fields_json=json.dumps(fields),
         )
         with self._io(msg.msgname):
