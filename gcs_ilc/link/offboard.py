@@ -355,7 +355,6 @@ class OffboardStream:
             return self._rest_real(heading_deg, tolerance_deg, samples, timeout_s)
         self._require_link("rest_at")
         deadline = rest_wall_deadline(self.lockstep, timeout_s)
-        start_ms = self._last_step_ms  # lockstep: the vehicle time the rest began at
         ts = self.sample_time_s
         if not self._armed():
             self._arm()
@@ -373,10 +372,11 @@ class OffboardStream:
         with self._subscribe("ATTITUDE", "POSITION_TARGET_LOCAL_NED") as q:
             while True:
                 now = time.monotonic()
-                if start_ms is None:
-                    start_ms = self._last_step_ms
+                # lockstep: the vehicle time from the rest's first step to its last (the link's
+                # _last_step_ms is the end of the last rest: after a trial, or an upload
+                # trial played by the vehicle, it is older than this rest by their length)
                 if now > deadline or rest_timed_out(
-                    self.lockstep, start_ms, self._last_step_ms, timeout_s
+                    self.lockstep, made[0] if made else None, made[-1] if made else None, timeout_s
                 ):
                     raise LinkError(
                         rest_timeout_text(heading_deg, timeout_s, self.lockstep, now > deadline)
