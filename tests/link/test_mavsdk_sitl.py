@@ -39,7 +39,7 @@ def test_trials_match_the_plant(mock_factory, transport, tmp_path):
         link.set_tlog(tmp_path / "t.tlog")
         for amp in (5.0, 30.0):
             # float32 ATTITUDE hides per-step changes under ~1.4e-5 deg: ask for a long run
-            assert abs(wire.wrap_deg(link.rest_at(h0, 1e-7, 60, 5.0) - h0)) < 1e-4
+            assert abs(wire.wrap_deg(link.rest_at(h0, 1e-7, 60, 30.0) - h0)) < 1e-4
             u = h0 + amp * np.sin(np.arange(100) * 2 * np.pi / 40)
             rec = link.fly_trial(u, 0.1)
             assert rec.valid, rec.reason

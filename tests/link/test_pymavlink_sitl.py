@@ -224,7 +224,7 @@ def test_outage_gives_an_invalid_record_not_a_takeover(mock_factory, transport):
         np.testing.assert_allclose(
             rec.heading_deg[held], expected_heading(u, h0)[held], rtol=0, atol=F32_DEG
         )
-        link.rest_at(h0, 1e-6, 60, 10.0)
+        link.rest_at(h0, 1e-6, 60, 30.0)  # vehicle seconds in lockstep: 60 samples need 6
         rec = link.fly_trial(u, 0.1)
         assert rec.valid, rec.reason
     finally:
