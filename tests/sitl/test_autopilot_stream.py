@@ -4,9 +4,10 @@ Each campaign starts landed (``vehicle.start: takeoff``), so the link must arm, 
 firmware wants, hold the hover point with every setpoint and read the response from ATTITUDE
 stamped on the vehicle's clock. Five trials of the default mission, in lockstep, keep them fast:
 the plateau rule updates the law after trial 3, so trial 4 flies the Δ term. The campaigns that
-learn take the plateau after one flat trial instead of two (``ilc.plateau_trials=1``): the law is
-updated after trial 2 (-0.00 % against trial 1's -95.92 %, the tolerance 2 %) and trial 3, the
-last of four, flies the Δ term; a fifth trial would repeat trial 3's floor."""
+learn fly the default mission with a 6 s reference and take the plateau after one flat trial
+instead of two (``ilc.plateau_trials=1``): the law is updated after trial 2 (+0.01 % against
+trial 1's -88.99 %, the tolerance 2 %) and trial 3, the last of four, flies the Δ term; a fifth
+trial would repeat trial 3's floor."""
 
 from __future__ import annotations
 
@@ -39,6 +40,20 @@ def _short_mission(tmp_path: Path) -> Path:
     assert "yaw_rate_limit_deg_s: 0" in text
     path = tmp_path / "short.yaml"
     path.write_text(text)
+    return path
+
+
+def _six_second_mission(tmp_path: Path) -> Path:
+    """:func:`_short_mission` with tests/data/short.yaml's 6 s reference (61 samples, not 251):
+    the same law, Q, L, design 2 and 200 rest samples, so the same decisions come a quarter of
+    the trial steps sooner (`gcs-ilc simulate` of it, --set vehicle.transport=stream --set
+    ilc.plateau_trials=1 --trials 4: norms 64.93, 7.147, 7.148 plateau and law updated, then
+    0.00537 under the Δ term)."""
+    path = _short_mission(tmp_path)
+    text = path.read_text()
+    waypoints = "waypoints: [[0, 0], [5, 30], [10, 30], [15, -20], [25, 0]]"
+    assert waypoints in text
+    path.write_text(text.replace(waypoints, "waypoints: [[0, 0], [2, 20], [4, 20], [6, 0]]"))
     return path
 
 
@@ -130,7 +145,7 @@ def test_campaign_from_the_ground_with_the_stream_transport(autopilot, backend, 
     """Takeoff, every trial valid, learning converges, each trial's response equals what
     simulate predicts for its commands within the alignment error the trial measured, and the
     vehicle stays within 0.5 m of the hover point throughout (LOCAL_POSITION_NED)."""
-    mission = _short_mission(tmp_path)
+    mission = _six_second_mission(tmp_path)
     with start_mock(
         "--lockstep", "--autopilot", autopilot, "--mission", str(mission), trace=False
     ) as mock:
