@@ -12,6 +12,10 @@ import time
 from pymavlink.dialects.v20 import common as mavlink
 
 GCS_SYSID, GCS_COMPID = 255, 190
+# How long an expected answer is waited for by default: a hang guard, not a speed limit (at a
+# load of 20 on 2 cores a mock can answer seconds late). A test that asserts silence passes
+# its own short timeout.
+HANG_GUARD_S = 30.0
 
 
 class Client:
@@ -68,7 +72,7 @@ class Client:
         self._queue.extend(m for m in msgs if m.get_type() != "BAD_DATA")
         return True
 
-    def recv(self, types=None, timeout: float = 2.0, cond=None):
+    def recv(self, types=None, timeout: float = HANG_GUARD_S, cond=None):
         """The next message of one of ``types`` (str or tuple) satisfying ``cond``, or None."""
         if isinstance(types, str):
             types = (types,)
@@ -112,7 +116,7 @@ class Client:
                 out.append(m)
         raise TimeoutError("the vehicle did not answer PING")
 
-    def hello(self, timeout: float = 3.0):
+    def hello(self, timeout: float = HANG_GUARD_S):
         """Heartbeat until the vehicle's heartbeat comes back."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -122,7 +126,7 @@ class Client:
                 return hb
         return None
 
-    def command(self, command: int, *params: float, timeout: float = 2.0):
+    def command(self, command: int, *params: float, timeout: float = HANG_GUARD_S):
         p = list(params) + [0.0] * (7 - len(params))
         self.mav.command_long_send(1, 1, command, 0, *p)
         return self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == command)

@@ -4,13 +4,10 @@ home at seq 0) and arms it. Skipped where MAVProxy is absent (see tests/sitl/tes
 
 from __future__ import annotations
 
-import subprocess
-import time
-
 import pytest
 
 from tests.sitl.mockproc import start_mock
-from tests.sitl.test_mavproxy import MAVPROXY
+from tests.sitl.test_mavproxy import MAVPROXY, run_mavproxy
 
 pytestmark = pytest.mark.sitl
 
@@ -21,26 +18,10 @@ pytestmark = pytest.mark.sitl
     [("px4", "Mode LOITER", "Requesting 0 waypoints"), ("ardupilot", "STABILIZE", "Requesting 1")],
 )
 def test_mavproxy_accepts_the_personality(tmp_path, autopilot, mode, waypoints):
+    expected = ("Detected vehicle 1:1", mode, waypoints, "COMPONENT_ARM_DISARM: ACCEPTED")
     with start_mock("--autopilot", autopilot, "--speedup", "2") as mock:
-        proc = subprocess.Popen(
-            [
-                MAVPROXY,
-                f"--master={mock.url_for_pymavlink}",
-                "--daemon",
-                "--non-interactive",
-                f"--state-basedir={tmp_path}",
-                "--cmd=wp list; arm throttle",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        time.sleep(8)
-        proc.terminate()
-        out = proc.communicate(timeout=20)[0]
+        out = run_mavproxy(mock.url_for_pymavlink, tmp_path, *expected)
         stats = mock.stop()
-    assert "Detected vehicle 1:1" in out, out
-    assert mode in out, out
-    assert waypoints in out, out
-    assert "COMPONENT_ARM_DISARM: ACCEPTED" in out, out
+    for text in expected:
+        assert text in out, (text, out)
     assert stats["arms"] == 1 and stats["rx_msg_MISSION_REQUEST_LIST"] >= 1

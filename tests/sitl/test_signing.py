@@ -13,7 +13,12 @@ pytestmark = pytest.mark.sitl
 NOW_TS = int((time.time() - 1420070400) * 100_000)
 
 
-def pinged(c, usec, timeout=0.5):
+# An answer is waited for up to a hang guard (a loaded machine can take seconds); a refusal is
+# a PING left unanswered for REFUSED_S, with the mock's refusal counters as the proof.
+ANSWER_S, REFUSED_S = 30.0, 0.5
+
+
+def pinged(c, usec, timeout=ANSWER_S):
     c.mav.ping_send(usec, 1, 0, 0)
     return c.recv("PING", timeout=timeout, cond=lambda m: m.time_usec == usec) is not None
 
@@ -28,12 +33,12 @@ def test_signed_link_and_refusals(mock_factory, signing_key_file):
     ):
         assert pinged(good, 1)  # the client verifies the mock's signatures (pymavlink check)
         assert good.received_raw and all(d[2] & 1 for d in good.received_raw)  # signed
-        assert not pinged(plain, 2)
-        assert not pinged(evil, 3)
+        assert not pinged(plain, 2, REFUSED_S)
+        assert not pinged(evil, 3, REFUSED_S)
         # replay: the exact bytes of an authentic packet, sent again
         assert pinged(good, 4)
         good.send_raw(good.sent[-1])
-        assert good.recv("PING", timeout=0.5, cond=lambda m: m.time_usec == 4) is None
+        assert good.recv("PING", timeout=REFUSED_S, cond=lambda m: m.time_usec == 4) is None
         assert pinged(good, 5)
     stats = mock.stop()
     assert stats["unsigned_refused"] >= 1 and stats["forged_refused"] >= 1
@@ -67,7 +72,7 @@ def test_unsigned_heartbeat_only_when_allowed(mock_factory, signing_key_file):
     with Client(mock.port) as plain:
         for _ in range(3):
             plain.mav.heartbeat_send(6, 8, 0, 0, 0)
-        assert plain.recv("HEARTBEAT", timeout=2.0) is not None  # signed, read without a key
-        assert not pinged(plain, 20)
+        assert plain.recv("HEARTBEAT", timeout=ANSWER_S) is not None  # signed, read without a key
+        assert not pinged(plain, 20, REFUSED_S)
     stats = mock.stop()
     assert stats["unsigned_refused"] == 1 and stats["rx_messages"] >= 3

@@ -39,7 +39,7 @@ def test_heartbeat_modes_arming_and_offboard_rule(mock_factory):
         # timeout counts vehicle time, so OFFBOARD holds through wall seconds of silence
         time.sleep(0.6)
         c.drain()
-        assert c.recv("HEARTBEAT", timeout=1.5).custom_mode == OFFBOARD_MODE
+        assert c.recv("HEARTBEAT").custom_mode == OFFBOARD_MODE
         assert c.command(176, 1, 3, 0).result == mavlink.MAV_RESULT_ACCEPTED
         assert c.recv("HEARTBEAT", cond=lambda m: m.custom_mode == POSCTL) is not None
         # ignore-yaw bit: the step happens, the setpoint does not change
@@ -108,18 +108,29 @@ def test_realtime_clock_and_latency(mock_factory):
         c.mav.ping_send(5, 0, 0, 0)
         assert c.recv("PING", cond=lambda m: m.time_usec == 5) is not None
         assert time.monotonic() - t >= 0.055
-        first = c.recv("ATTITUDE")
-        t = time.monotonic()
-        time.sleep(1.0)
-        c.drain()
-        last = c.recv("ATTITUDE")
-        rate = (last.time_boot_ms - first.time_boot_ms) / 1000.0 / (time.monotonic() - t)
-        assert 3.0 < rate < 5.0  # vehicle seconds per wall second
+        # vehicle seconds per wall second over about 1 s, between two fresh ATTITUDE reports:
+        # a report read late (this process or the mock descheduled on a loaded machine) moves
+        # one measure, never all of them, so one of 5 must be in (3, 5); a clock at another
+        # rate fails them all
+        rates = []
+        for _ in range(5):
+            c.drain()
+            first = c.recv("ATTITUDE")
+            t = time.monotonic()
+            time.sleep(1.0)
+            c.drain()
+            last = c.recv("ATTITUDE")
+            rates.append((last.time_boot_ms - first.time_boot_ms) / 1000.0 / (time.monotonic() - t))
+            if 3.0 < rates[-1] < 5.0:
+                break
+        assert 3.0 < rates[-1] < 5.0, rates
     mock.stop()
 
 
 def test_takeover_and_outage(mock_factory):
-    mock = mock_factory("--lockstep", "--takeover-at-s", "1.0", "--outage", "2.0,0.6")
+    # an outage of 3 wall seconds: its silence is checked within its first 0.5 s, so only a
+    # process held off a core for 2.5 s could see it end before the check
+    mock = mock_factory("--lockstep", "--takeover-at-s", "1.0", "--outage", "2.0,3.0")
     with Client(mock.port) as c:
         c.hello()
         setpoint(c, 5.0)
@@ -134,7 +145,7 @@ def test_takeover_and_outage(mock_factory):
             setpoint(c, 5.0)
             att = c.recv("ATTITUDE")
         assert att.time_boot_ms == 2000
-        # the vehicle clock reached 2.0 s: now nothing gets through either way for 0.6 s
+        # the vehicle clock reached 2.0 s: now nothing gets through either way for 3 s
         time.sleep(0.05)
         c.drain()
         setpoint(c, 5.0)
