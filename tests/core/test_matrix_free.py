@@ -188,7 +188,7 @@ def test_long_trial_check_runs_matrix_free(P, L, Q_zp):
 def test_fixed_point_matrix_free_equals_dense(P, L, Q_zp, e0):
     """The GMRES path (long trials) of the predicted errors equals the direct solve."""
     D = compensator(P, Q_zp, L, 1, 1, 1, pl_gain=1.0)
-    long_e0 = np.concatenate([e0] * 9)  # 2259 samples: the matrix-free path
+    long_e0 = np.concatenate([e0] * 8)  # 2008 samples: past 2000, the matrix-free path
     es = fixed_point_errors(P, P, Q_zp, L, D, long_e0, 1)
     ref = []
     n = long_e0.size
