@@ -27,14 +27,16 @@ def drone(mock_factory):
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         sdk.add_any_connection(mock.url_for_mavsdk)
-        system = sdk.first_autopilot(5.0)
+        system = sdk.first_autopilot(30.0)  # a hang guard: it returns at the first heartbeat
         assert system is not None, "MAVSDK found no autopilot"
         yield mock, system
     finally:
         sdk.destroy()
 
 
-def wait_for(predicate, timeout_s=5.0, period_s=0.05):
+def wait_for(predicate, timeout_s=60.0, period_s=0.05):
+    """``predicate()`` once true, polled; ``timeout_s`` is a hang guard, not a speed limit (the
+    mock's 5x real time slows with a loaded machine, and MAVSDK's threads with it)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = predicate()
@@ -66,7 +68,7 @@ def test_offboard_heading_follows_pz(drone):
     off.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 40.0))
     off.start()
     assert wait_for(lambda: tel.flight_mode() == FlightMode.OFFBOARD)
-    assert wait_for(lambda: tel.attitude_euler().yaw_deg > 35.0, timeout_s=6.0)
+    assert wait_for(lambda: tel.attitude_euler().yaw_deg > 35.0)
     off.stop()
     assert wait_for(lambda: tel.flight_mode() == FlightMode.HOLD)
     time.sleep(0.3)
