@@ -11,7 +11,7 @@ import time
 import pytest
 
 from gcs_ilc.onboard.protocol import encode_trial, mission_item_fields, wrap180
-from tests.sitl.client import Client, download_mission, upload_mission
+from tests.sitl.client import HANG_GUARD_S, Client, download_mission, upload_mission
 
 from .companion_proc import CompanionProcess
 
@@ -51,7 +51,7 @@ def wait_for(c, cond, timeout_s, what):
 
 def hovering(c):
     """Through the companion: rates, arm, NAV_TAKEOFF, until in air in Hold."""
-    assert c.hello(timeout=5.0) is not None
+    assert c.hello() is not None
     for mid, us in ((ATT, 20000), (ESS, 100000)):
         assert c.command(511, mid, us).result == 0
     assert c.command(400, 1).result == 0
@@ -59,7 +59,7 @@ def hovering(c):
     wait_for(
         c,
         lambda m: m.get_type() == "EXTENDED_SYS_STATE" and m.landed_state == 2,
-        10.0,
+        HANG_GUARD_S,
         "IN_AIR",
     )
     wait_for(
@@ -67,7 +67,7 @@ def hovering(c):
         lambda m: (
             m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.custom_mode == LOITER
         ),
-        10.0,
+        HANG_GUARD_S,
         "Hold after the takeoff",
     )
 
@@ -97,25 +97,29 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     ]
     # a plain autopilot mission is untouched: the companion consumed only its own
     c.mav.mission_request_list_send(1, 1, 0)
-    assert c.recv("MISSION_COUNT", timeout=2.0, cond=lambda m: m.get_srcComponent() == 1)
+    assert c.recv("MISSION_COUNT", cond=lambda m: m.get_srcComponent() == 1)
 
     c.mav.command_long_send(*COMPANION, 31010, 0, 21, 0, 0, 0, 0, 0, 0)
-    ack = c.recv("COMMAND_ACK", timeout=2.0, cond=lambda m: m.command == 31010)
+    ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
     assert ack is not None and ack.result == 0
-    start = wait_for(c, lambda m: is_named(m, "ilc_start"), 3.0, "ilc_start")
+    start = wait_for(c, lambda m: is_named(m, "ilc_start"), HANG_GUARD_S, "ilc_start")
     assert start.value == 21.0 and start.get_srcComponent() == 191
     # ground link gone for 1.5 s mid-trial (socket closed, packets to it lost)
     c.close()
     time.sleep(1.5)
     c = Client(comp.port)
     c.mav.heartbeat_send(6, 8, 0, 0, 0)
-    done = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), 5.0, "end")
+    done = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), HANG_GUARD_S, "end")
     assert done.name == "ilc_done", comp.stderr_text()
     # the record of the whole trial, asked for again after the outage
     c.mav.command_long_send(*COMPANION, 31011, 0, 21, 0, 0, 0, 0, 0, 0)
-    ack = c.recv("COMMAND_ACK", timeout=2.0, cond=lambda m: m.command == 31011)
+    ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31011)
     assert ack is not None and ack.result == 0
-    msgs = c.drain(0.5)
+    # read until the whole record is in (a loaded machine sends it slower than any fixed wait)
+    msgs, deadline = [], time.monotonic() + HANG_GUARD_S
+    while len({int(m.value) for m in named(msgs, "ilc_k")}) < N and time.monotonic() < deadline:
+        msgs += c.drain(0.1)
+    msgs += c.drain(0.2)  # and anything sent after it
     sent = {int(m.value): m.time_boot_ms for m in named(msgs, "ilc_k")}
     assert sorted(sent) == list(range(N))
     t0 = sent[0]
@@ -127,7 +131,7 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
         lambda m: (
             m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.custom_mode == LOITER
         ),
-        3.0,
+        HANG_GUARD_S,
         "Hold after the trial",
     )
     c.close()
@@ -155,24 +159,24 @@ def test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial(mock_fac
     comp = CompanionProcess(mock.port, "--autopilot-timeout-s", "0.5")
     c = Client(comp.port)
     try:
-        assert c.hello(timeout=5.0) is not None
+        assert c.hello() is not None
         assert c.command(511, ESS, 100000).result == 0
         items = encode_trial(trial_headings(), TS_S, 3)
         assert upload_mission(c, as_args(items), timeout_s=0.3, target=COMPANION) == 0
         time.sleep(0.5)
         c.mav.command_long_send(*COMPANION, 31010, 0, 3, 0, 0, 0, 0, 0, 0)
-        ack = c.recv("COMMAND_ACK", timeout=2.0, cond=lambda m: m.command == 31010)
+        ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
         assert ack.result == 2 and ack.result_param2 in (2, 3)  # disarmed / not flying
         c.mav.command_long_send(*COMPANION, 31010, 0, 4, 0, 0, 0, 0, 0, 0)
-        ack = c.recv("COMMAND_ACK", timeout=2.0, cond=lambda m: m.command == 31010)
+        ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
         assert ack.result == 2 and ack.result_param2 == 6  # not the uploaded trial
         hovering(c)
         c.mav.command_long_send(*COMPANION, 31010, 0, 3, 0, 0, 0, 0, 0, 0)
-        ack = c.recv("COMMAND_ACK", timeout=2.0, cond=lambda m: m.command == 31010)
+        ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
         assert ack.result == 0
-        wait_for(c, lambda m: is_named(m, "ilc_start"), 3.0, "ilc_start")
+        wait_for(c, lambda m: is_named(m, "ilc_start"), HANG_GUARD_S, "ilc_start")
         mock.stop()  # the autopilot link dies mid-trial
-        stop = wait_for(c, lambda m: is_named(m, "ilc_stop"), 3.0, "ilc_stop")
+        stop = wait_for(c, lambda m: is_named(m, "ilc_stop"), HANG_GUARD_S, "ilc_stop")
         assert stop.value == 10.0
     finally:
         c.close()
