@@ -3,8 +3,7 @@ error that trial measured: its own setpoint arrivals (sitl-mock's trace) propaga
 plant, plus its own alignment bound and the float32 wire (tests/onboard/fidelity.py derives the
 bound; nothing in it is tuned). A late setpoint under load is in the bound, because the bound
 is computed from when the setpoints really arrived. PX4 + the companion (three processes) and
-ArduPilot + the Lua player (the script inside sitl-mock), both real time on loopback; the PX4
-campaign is the one tests/onboard/test_upload_players.py checks for its lossy ground link."""
+ArduPilot + the Lua player (the script inside sitl-mock), both real time on loopback."""
 
 from __future__ import annotations
 
@@ -17,6 +16,7 @@ from gcs_ilc.runs import RunFolder
 from sitl_mock.config import load_mission as mock_settings
 from tests.sitl.mockproc import start_mock
 
+from .companion_proc import CompanionProcess
 from .fidelity import WIRE_DEG, timing_error_response, trial_arrivals
 from .test_upload_players import SCRIPT, _fly, _mission, _predicted
 
@@ -62,17 +62,22 @@ def assert_trials_fit(mission, run, trace):
         assert residual <= bound, (t.trial, residual, bound, timing, gap)
 
 
-def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(
-    px4_companion_lossy_flight,
-):
-    """The campaign of tests/onboard/conftest.py: its ground link's loss and outage are between
-    gcs-ilc and the companion, not on the companion's side where it plays the setpoints, so
-    each trial still fits simulate within the timing error the mock's trace shows."""
-    flight = px4_companion_lossy_flight
-    assert flight.rc == 0, flight.mock_stderr
-    assert any(row[1] == -2 for row in flight.trace)  # the arrivals are recorded
-    assert flight.stats.get("plant_intervals_held_from_arrival", 0) > 0
-    assert_trials_fit(flight.mission, flight.run, flight.trace)
+def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_path):
+    mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
+    with start_mock(
+        "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20"
+    ) as mock:  # fmt: skip
+        comp = CompanionProcess(mock.port)
+        try:
+            rc = _fly(mission, f"udpout:127.0.0.1:{comp.port}", tmp_path / "fly")
+        finally:
+            comp.cleanup()
+        stats = mock.stop()
+    assert rc == 0, mock.stderr_text()
+    trace = mock.trace()
+    assert any(row[1] == -2 for row in trace)  # the arrivals are recorded
+    assert stats.get("plant_intervals_held_from_arrival", 0) > 0
+    assert_trials_fit(mission, tmp_path / "fly", trace)
 
 
 def test_ardupilot_lua_trials_equal_simulate_within_their_own_timing_error(tmp_path):

@@ -15,6 +15,8 @@ from gcs_ilc.cli import main
 from gcs_ilc.runs import RunFolder
 from tests.sitl.mockproc import start_mock
 
+from .companion_proc import CompanionProcess
+
 pytestmark = pytest.mark.sitl
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -96,15 +98,22 @@ def test_no_player_refuses_before_flying_in_one_line(autopilot, tmp_path, capsys
     assert stats.get("arms", 0) == 0 and stats.get("takeoffs", 0) == 0
 
 
-def test_px4_companion_player_rides_through_a_lossy_ground_link_and_an_outage(
-    px4_companion_lossy_flight,
-):
+def test_px4_companion_player_rides_through_a_lossy_ground_link_and_an_outage(tmp_path):
     """Real time, three processes: the ground link (companion <-> gcs-ilc) loses 20 % of the
     frames each way and is cut for 3 s in the middle of trial 0; every record comes back whole
     (the companion flew on and sent its record again), and learning converges."""
-    flight = px4_companion_lossy_flight
-    assert flight.rc == 0, flight.mock_stderr
-    every = RunFolder.open(flight.run).trials()
+    mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
+    with start_mock(
+        "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20", trace=False
+    ) as mock:  # fmt: skip
+        comp = CompanionProcess(mock.port, "--gcs-loss", "0.2", "--gcs-outage", "2,3")
+        try:
+            rc = _fly(mission, f"udpout:127.0.0.1:{comp.port}", tmp_path / "fly")
+        finally:
+            comp.cleanup()
+        mock.stop()
+    assert rc == 0, mock.stderr_text()
+    every = RunFolder.open(tmp_path / "fly").trials()
     # a record is never lost; a trial is flown again only when the player itself stopped it
     # (on this loaded machine its real-time loop can miss a deadline: reason 8)
     assert all("player stopped" in t.reason for t in every if not t.valid), [
