@@ -454,6 +454,15 @@ class Server:
     def announce(self) -> None:
         print(f"sitl-mock: listening on {self.transport.url}", file=self.out, flush=True)
 
+    def _realtime_step(self, v, now: float, next_step: float, period: float) -> float:
+        """The ideal vehicle's step due at ``next_step`` (real time); the next one's time."""
+        v.step()
+        next_step += period
+        if now - next_step > 1.0:  # fell far behind (suspended?): do not catch up
+            self.stats["realtime_resyncs"] += 1
+            next_step = now + period
+        return next_step
+
     def run(self, trace_file=None) -> None:
         cfg, v = self.cfg, self.vehicle
         self._tracing = trace_file is not None
@@ -471,6 +480,12 @@ class Server:
                 # before the clock caught up (a late wake-up on a busy machine), a setpoint
                 # would act at plant instants that passed before it arrived.
                 self.vehicle.advance_to(int((now - self.t0) * cfg.speedup * 1e6))
+            elif not cfg.lockstep and now >= next_step:
+                # the ideal vehicle in real time, likewise: a step that fell due before this
+                # (late) wake-up is made on the setpoints read before it. Read first, the next
+                # step's setpoint, sent mid-step, replaced this one's: "vehicle used target ..
+                # at sample 12" on a loaded machine
+                next_step = self._realtime_step(self.vehicle, now, next_step, period)
             self._receive(now)
             now = time.monotonic()
             self._maybe_reboot(now)
@@ -494,13 +509,8 @@ class Server:
                 if v.playing and now >= next_play:
                     v.step()
                     next_play = max(next_play + play_period, now - 0.01)
-            else:
-                if now >= next_step:
-                    v.step()
-                    next_step += period
-                    if now - next_step > 1.0:  # fell far behind (suspended?): do not catch up
-                        self.stats["realtime_resyncs"] += 1
-                        next_step = now + period
+            elif now >= next_step:
+                next_step = self._realtime_step(v, now, next_step, period)
             self._flush(now)
             if self._trace_lines:  # written with --trace-file, else dropped: never kept
                 if trace_file is not None:
