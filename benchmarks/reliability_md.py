@@ -541,6 +541,18 @@ not. What took the fifth 100 s longer was not found: a sixth run with `--duratio
 alone, once took 266 s beside two busy loops the same evening. A stall of that size is a defect
 on record here, not yet diagnosed.
 
+Then 63 tests (the stalled-transfer tests, the stalled-ground determinism pair, and the ideal
+vehicle's lossy determinism case no longer skipped). The same command on a fresh clone of
+713caf7 beside one busy loop, nothing else running, 2026-12-18 05:34-06:01 UTC (1-min load
+average at the end 1.1-2.2): a first run took 353 s (63 passed; without `--durations`, so what
+took it long is not known, like the 251 s run above); one run with `--durations=25` took 192 s,
+no test above 22 s; then 5 in a row with `--durations=8`: **5 of 5 passed**, in 187, 186, 187,
+178 and 159 s of wall time. **Over the 3 minutes asked** in four of those five, by up to 7 s:
+the subset grew by 8 tests, and its slowest tests (the px4 lossy determinism pair, 22 s; the
+20 % loss flights, 16-18 s each) are flights the targets ask for. The occasional run 100-160 s
+longer than its neighbours stays a defect on record, not yet diagnosed; the mission transfer
+that never ended is bounded now (`ProgressWatchdog`), so it is not that one.
+
 ### Tests once marked load-sensitive
 
 None is marked now. The last one, the ideal vehicle's case of the lossy determinism test, was
