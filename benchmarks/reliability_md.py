@@ -550,8 +550,9 @@ no test above 22 s; then 5 in a row with `--durations=8`: **5 of 5 passed**, in 
 178 and 159 s of wall time. **Over the 3 minutes asked** in four of those five, by up to 7 s:
 the subset grew by 8 tests, and its slowest tests (the px4 lossy determinism pair, 22 s; the
 20 % loss flights, 16-18 s each) are flights the targets ask for. The occasional run 100-160 s
-longer than its neighbours stays a defect on record, not yet diagnosed; the mission transfer
-that never ended is bounded now (`ProgressWatchdog`), so it is not that one.
+longer than its neighbours stays a defect on record, not yet diagnosed; the 353 s run was on
+code where a stalled mission transfer is bounded (`ProgressWatchdog`), so it was not a transfer
+that never ended.
 
 ### Tests once marked load-sensitive
 
