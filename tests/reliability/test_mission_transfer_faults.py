@@ -130,21 +130,39 @@ class LossyMissionProxy(UdpProxy):
         return None if self._drop(data, "down") else data
 
 
-def _upload_through(make_proxy, n_items: int, step_rtt_s: float | None = None, uploads: int = 1):
+def _upload_through(
+    make_proxy,
+    n_items: int,
+    step_rtt_s: float | None = None,
+    uploads: int = 1,
+    *,
+    mock_args: tuple = (),
+    link_timeout_s: float = 30.0,
+    answer_s: float | None = None,
+):
     """Upload ``uploads`` missions of ``n_items`` through ``make_proxy(mock_port)`` to the ideal
-    lockstep mock, each downloaded back: (the mock's stats, the link, the proxy, the last
-    upload's stats, the mission the vehicle held and the one sent, both as the vehicle stores
-    them)."""
-    with start_mock("--lockstep", "--autopilot", "ideal", trace=False, ready_timeout_s=60) as mock:
+    lockstep mock (``mock_args`` added to its command line), each downloaded back: (the mock's
+    stats, the link, the proxy, the last upload's stats, the mission the vehicle held and the
+    one sent, both as the vehicle stores them). ``step_rtt_s`` / ``answer_s``: step round
+    trips / mission answer times the link has measured before its first upload."""
+    with start_mock(
+        "--lockstep", "--autopilot", "ideal", *mock_args, trace=False, ready_timeout_s=60
+    ) as mock:
         proxy = make_proxy(mock.port)
         link = open_link(
-            f"udpout:127.0.0.1:{proxy.port}", transport="upload", lockstep=True, system_id=1
+            f"udpout:127.0.0.1:{proxy.port}",
+            transport="upload",
+            lockstep=True,
+            system_id=1,
+            link_timeout_s=link_timeout_s,
         )
         try:
             link.connect(timeout_s=20)
             if step_rtt_s is not None:
                 # as a rest on a loaded machine measures it: the vehicle steps and reports
                 link._step_rtt_s.extend([step_rtt_s] * 50)
+            if answer_s is not None:
+                link._exchanges.answer_s.extend([answer_s] * 60)
             for k in range(uploads):  # trial after trial, each a new mission
                 items = link._items(k + 10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
                 stats = link.upload_mission(items)

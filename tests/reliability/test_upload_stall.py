@@ -20,15 +20,14 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link  # noqa: E402
+from tests.reliability.test_mission_transfer_faults import _upload_through  # noqa: E402
 from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
-from tests.sitl.mockproc import start_mock  # noqa: E402
 
 pytestmark = pytest.mark.sitl
 
@@ -144,39 +143,16 @@ class IgnoredDownloadProxy(UdpProxy):
 def _transfer_through(make_proxy, n_items: int = 30):
     """Upload ``n_items`` through ``make_proxy(mock_port)`` to the ideal lockstep mock whose
     transfer times out after 0.6 s, then download them: (mock stats, upload stats, proxy, the
-    mission held and the one sent, as the vehicle stores them)."""
-    with start_mock(
-        "--lockstep",
-        "--autopilot",
-        "ideal",
-        "--mission-timeout-s",
-        "0.2",
-        "--mission-retries",
-        "2",
-        trace=False,
-        ready_timeout_s=60,
-    ) as mock:
-        proxy = make_proxy(mock.port)
-        link = open_link(
-            f"udpout:127.0.0.1:{proxy.port}",
-            transport="upload",
-            lockstep=True,
-            system_id=1,
-            link_timeout_s=10.0,
-        )
-        try:
-            link.connect(timeout_s=20)
-            # the answer times of the field case: 2 s, so a 3 s retry (1.5 times the slower)
-            link._exchanges.answer_s.extend([2.0] * 60)
-            items = link._items(10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
-            stats = link.upload_mission(items)
-            held = link.download_mission()
-        finally:
-            link.close()
-            proxy.close()
-        vehicle = mock.stop()
-    stored = [link._as_stored(i) for i in held], [link._as_stored(i) for i in items]
-    return vehicle, stats, proxy, *stored
+    mission held and the one sent, as the vehicle stores them). The link's answer times are the
+    field case's, 2 s, so a 3 s retry (1.5 times the slower)."""
+    vehicle, _, proxy, stats, held, sent = _upload_through(
+        make_proxy,
+        n_items,
+        mock_args=("--mission-timeout-s", "0.2", "--mission-retries", "2"),
+        link_timeout_s=10.0,
+        answer_s=2.0,
+    )
+    return vehicle, stats, proxy, held, sent
 
 
 def test_an_upload_the_vehicle_dropped_silently_starts_again_from_the_count():
