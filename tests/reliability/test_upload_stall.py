@@ -47,19 +47,32 @@ MISSION = {
 STRAY_LIMIT = 4
 
 
-class SilentDropProxy(UdpProxy):
-    """After ``after_items`` MISSION_ITEM_INT went up, no mission message passes either way
-    until the vehicle's OPERATION_CANCELLED came down (dropped too); then all passes again.
-    Items that reach the vehicle after that, until a MISSION_COUNT goes up, are ``stray``;
-    past STRAY_LIMIT of them nothing passes any more (the vehicle is gone)."""
+class _DroppedTransferProxy(UdpProxy):
+    """What both proxies below share: the transfer is dropped after ``after_items`` items;
+    messages the ground sends into it afterwards are ``stray``, and past STRAY_LIMIT of them
+    the link is ``cut`` (nothing passes any more: the vehicle is gone)."""
 
     def __init__(self, mock_port: int, after_items: int):
         super().__init__(mock_port)
         self.after_items = after_items
-        self.items = 0
-        self.state = "open"  # -> "dark" (mission traffic hidden) -> "dropped" -> "open"
         self.stray = 0
         self.cut = False
+
+    def _stray_sent(self) -> None:
+        self.stray += 1
+        if self.stray > STRAY_LIMIT:
+            self.cut = True
+
+
+class SilentDropProxy(_DroppedTransferProxy):
+    """After ``after_items`` MISSION_ITEM_INT went up, no mission message passes either way
+    until the vehicle's OPERATION_CANCELLED came down (dropped too); then all passes again.
+    Items that reach the vehicle after that, until a MISSION_COUNT goes up, are ``stray``."""
+
+    def __init__(self, mock_port: int, after_items: int):
+        super().__init__(mock_port, after_items)
+        self.items = 0
+        self.state = "open"  # -> "dark" (mission traffic hidden) -> "dropped" -> "open"
         self.start()
 
     def on_up(self, data):
@@ -75,9 +88,8 @@ class SilentDropProxy(UdpProxy):
                 self.state = "dark"
                 return None
             if self.state == "dropped":
-                self.stray += 1
-                if self.stray > STRAY_LIMIT:
-                    self.cut = True
+                self._stray_sent()
+                if self.cut:
                     return None
         if mavlink2.MAVLINK_MSG_ID_MISSION_COUNT in ids and self.state == "dropped":
             self.state = "restarted"
@@ -99,19 +111,15 @@ class SilentDropProxy(UdpProxy):
         return data
 
 
-class IgnoredDownloadProxy(UdpProxy):
+class IgnoredDownloadProxy(_DroppedTransferProxy):
     """After ``after_items`` MISSION_ITEM_INT came down, the vehicle's items are dropped until a
     MISSION_REQUEST_LIST goes up: PX4 drops a download it heard nothing of for 5 s and then
-    ignores its requests (docs/autopilots.md). Requests sent meanwhile are ``stray``; past
-    STRAY_LIMIT nothing passes any more."""
+    ignores its requests (docs/autopilots.md). Requests sent meanwhile are ``stray``."""
 
     def __init__(self, mock_port: int, after_items: int):
-        super().__init__(mock_port)
-        self.after_items = after_items
+        super().__init__(mock_port, after_items)
         self.down_items = 0
         self.ignoring = False
-        self.stray = 0
-        self.cut = False
         self.start()
 
     def on_up(self, data):
@@ -122,9 +130,7 @@ class IgnoredDownloadProxy(UdpProxy):
             if mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST in ids:
                 self.ignoring = False
             elif mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT in ids:
-                self.stray += 1
-                if self.stray > STRAY_LIMIT:
-                    self.cut = True
+                self._stray_sent()
                 return None
         return data
 
