@@ -166,6 +166,19 @@ def _fly(autopilot: str, delay_s: float):
     return rested, rest_steps, tagged, rec
 
 
+def _assert_same_windowed_rest(ref, slow) -> None:
+    """``slow`` (a rest with its setpoints in windows) ended as ``ref`` (one setpoint per round
+    trip, none ahead of its step) did: the same steps, the same heading, a valid trial after it
+    with the same samples byte for byte. Each is ``(rested, rest_steps, ahead, record)``."""
+    assert ref[2] == 0  # no setpoint in flight ahead of its step
+    assert slow[2] > slow[1] / 2  # the rest's setpoints went in windows
+    assert slow[1] == ref[1] > 30  # the same steps: none in flight past the rest's end
+    assert slow[0] == ref[0]  # the same settled heading
+    assert ref[3].valid, ref[3].reason
+    assert slow[3].valid, slow[3].reason
+    assert slow[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
+
+
 @pytest.mark.sitl
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_a_windowed_rest_at_200_ms_makes_the_steps_of_one_setpoint_at_a_time(
@@ -175,13 +188,7 @@ def test_a_windowed_rest_at_200_ms_makes_the_steps_of_one_setpoint_at_a_time(
     ref = _fly(autopilot, 0.0)
     monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
     slow = _fly(autopilot, DELAY_S)
-    assert ref[2] == 0  # no setpoint in flight ahead of its step
-    assert slow[2] > slow[1] / 2  # the rest's setpoints went in windows
-    assert slow[1] == ref[1] > 30  # the same steps: none in flight past the rest's end
-    assert slow[0] == ref[0]  # the same settled heading
-    assert ref[3].valid, ref[3].reason
-    assert slow[3].valid, slow[3].reason
-    assert slow[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
+    _assert_same_windowed_rest(ref, slow)
 
 
 def _fly_ideal(delay_s: float):
@@ -212,11 +219,5 @@ def test_a_windowed_rest_on_the_ideal_vehicle_makes_the_steps_of_one_setpoint_at
     ref = _fly_ideal(0.0)
     monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
     slow = _fly_ideal(DELAY_S)
-    assert ref[2] == 0  # no setpoint ahead of the last step reported
-    assert slow[2] > slow[1] / 2  # the rest's setpoints went in windows
-    assert slow[1] == ref[1] > 30  # the same steps: none in flight past the rest's end
-    assert slow[0] == ref[0]  # the same settled heading
-    assert ref[3].valid, ref[3].reason
-    assert slow[3].valid, slow[3].reason
+    _assert_same_windowed_rest(ref, slow)
     assert slow[3].vehicle_time_ms.tobytes() == ref[3].vehicle_time_ms.tobytes()
-    assert slow[3].heading_deg.tobytes() == ref[3].heading_deg.tobytes()
