@@ -413,19 +413,11 @@ def recv_churn(datagrams: int, how: str) -> int:
 def reader(datagrams: int) -> int:
     """``--reader N`` (see the module docstring)."""
     import hashlib
-    import socket
-    import threading
 
     from gcs_ilc.link.mav import mavutil
-    from gcs_ilc.link.pymavlink_link import PymavlinkLink
+    from tests.link.udp_reader import udp_reader
 
     mavlink = mavutil.mavlink
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    link = PymavlinkLink(f"udpin:127.0.0.1:{port}")
-    link._open()
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     kinds = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "GLOBAL_POSITION_INT", "HEARTBEAT")
 
@@ -445,20 +437,16 @@ def reader(datagrams: int) -> int:
             frames.append(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3))
         return b"".join(bytes(m.pack(enc)) for m in frames), len(frames)
 
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     digest = hashlib.sha256()
-    link._stop.clear()
-    thread = threading.Thread(target=link._reader, daemon=True)
-    with link._subscribe(*kinds) as q:
-        thread.start()
+    with udp_reader(*kinds) as (send, q, thread):
         clock = time.pthread_getcpuclockid(thread.ident)
         kept: list = []
         mark = datagrams // 5
-        print(f"load average {os.getloadavg()[0]:.1f}; {datagrams} datagrams to port {port}")
+        print(f"load average {os.getloadavg()[0]:.1f}; {datagrams} datagrams")
         cpu0, start = time.clock_gettime(clock), time.monotonic()
         for k in range(datagrams):
             data, frames = step(k)
-            tx.sendto(data, ("127.0.0.1", port))
+            send(data)
             for _ in range(frames):
                 msg = q.get(timeout=5.0)
                 digest.update(msg.get_type().encode() + bytes(msg.get_msgbuf()))
@@ -474,8 +462,6 @@ def reader(datagrams: int) -> int:
                     f"kB, RSS {memory()['rss_kb']} kB ({time.monotonic() - start:.0f} s)",
                     flush=True,
                 )
-    link._stop.set()
-    thread.join(2.0)
     print(f"messages in order: sha256 {digest.hexdigest()[:16]}")
     return 0
 

@@ -1,9 +1,6 @@
 """The pymavlink backend against the real sitl-mock process (lockstep unless stated)."""
 
-import socket
-import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -13,6 +10,7 @@ from gcs_ilc.errors import LinkError
 from gcs_ilc.link import open_link, wire
 from gcs_ilc.link.tlog import read_tlog
 from tests.link.conftest import KEY_HEX, expected_heading, unwrap_near
+from tests.link.udp_reader import READER_KINDS, step_frames, udp_reader
 
 pytestmark = pytest.mark.sitl
 
@@ -280,48 +278,7 @@ def test_heading_e7_gives_1e6_agreement(mock_factory, transport):
     np.testing.assert_allclose(rec.heading_deg, expected_heading(u, h0), rtol=0, atol=1e-6)
 
 
-# --- the UDP reader thread, fed datagrams from a plain socket (no vehicle) ----------------
-@contextmanager
-def udp_reader(*kinds: str):
-    """A PymavlinkLink's reader thread on a ``udpin`` connection, a function that sends it one
-    datagram, and the queue of the messages of ``kinds`` it dispatched."""
-    from gcs_ilc.link.pymavlink_link import PymavlinkLink
-
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    link = PymavlinkLink(f"udpin:127.0.0.1:{port}")
-    link._open()
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    thread = threading.Thread(target=link._reader, daemon=True)
-    try:
-        with link._subscribe(*kinds) as q:
-            thread.start()
-            yield (lambda data: tx.sendto(data, ("127.0.0.1", port))), q
-    finally:
-        link._stop.set()
-        thread.join(2.0)
-        tx.close()
-        link._conn.close()
-
-
-def step_frames(k: int) -> list[bytes]:
-    """The frames of a lockstep step's reports from vehicle 1/1 (k: the step)."""
-    enc = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    enc.seq = k % 256
-    t_ms = 100 * k
-    msgs = [
-        mavutil.mavlink.MAVLink_attitude_message(t_ms, 0.0, 0.0, k / 100, 0.0, 0.0, 0.1),
-        mavutil.mavlink.MAVLink_position_target_local_ned_message(
-            t_ms, 1, 0b100111111111, 0, 0, 0, 0, 0, 0, 0, 0, 0, k / 50, 0
-        ),
-        mavutil.mavlink.MAVLink_global_position_int_message(t_ms, 0, 0, 0, 0, 0, 0, 0, k),
-    ]
-    return [bytes(m.pack(enc)) for m in msgs]
-
-
-READER_KINDS = ("ATTITUDE", "POSITION_TARGET_LOCAL_NED", "GLOBAL_POSITION_INT")
+# --- the UDP reader thread, fed datagrams from a plain socket (no vehicle): udp_reader.py
 
 
 def test_udp_reader_gives_parse_buffers_messages_in_order():
@@ -342,7 +299,7 @@ def test_udp_reader_gives_parse_buffers_messages_in_order():
         if m.get_type() != "BAD_DATA"
     ]
     assert len(want) == 17
-    with udp_reader(*READER_KINDS) as (send, q):
+    with udp_reader(*READER_KINDS) as (send, q, _):
         for d in datagrams:
             send(d)
         got = [q.get(timeout=5.0) for _ in want]

@@ -207,9 +207,9 @@ def test_mavsdk_raw_bytes_are_fed_without_a_ctypes_type_per_datagram():
 def test_udp_reader_allocates_no_datagram_sized_buffer_per_read():
     import tracemalloc
 
-    from tests.link.test_pymavlink_sitl import READER_KINDS, step_frames, udp_reader
+    from tests.link.udp_reader import READER_KINDS, step_frames, udp_reader
 
-    with udp_reader(*READER_KINDS) as (send, q):
+    with udp_reader(*READER_KINDS) as (send, q, _):
         send(b"".join(step_frames(0)))
         got = [q.get(timeout=5.0) for _ in range(3)]  # the reader is in its loop
         tracemalloc.start(1)
