@@ -66,15 +66,23 @@ class UdpTransport:
             raise
         self.host, self.port = self.sock.getsockname()[0], self.sock.getsockname()[1]
         self.url = f"{kind}:{host}:{self.port if kind == 'udpin' else port}"
+        # one buffer for the transport's life: recvfrom(65535) allocated 64 KiB per call
+        # (the failed one that ends each read too) and then shrank it to the datagram
+        self._buf = bytearray(65535)
+        self._view = memoryview(self._buf)
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
     def recv(self) -> list[bytes]:
+        """Up to 256 datagrams waiting, each read into the one kept buffer
+        (``recvfrom_into``) and copied out at its own length."""
         out = []
+        buf, view = self._buf, self._view
+        recv_into = self.sock.recvfrom_into
         for _ in range(256):
             try:
-                data, addr = self.sock.recvfrom(65535)
+                n, addr = recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 break
             except ConnectionRefusedError:  # ICMP from a peer that went away
@@ -83,7 +91,7 @@ class UdpTransport:
                 if addr != self.peer:
                     self.new_peer = True
                 self.peer = addr
-            out.append(data)
+            out.append(bytes(view[:n]))
         return out
 
     def send(self, data: bytes) -> bool:
