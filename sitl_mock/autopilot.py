@@ -103,7 +103,6 @@ _GLOBAL_POSITION_INT_CLS = MSG.MAVLink_global_position_int_message
 _EXTENDED_SYS_STATE_CLS = MSG.MAVLink_extended_sys_state_message
 #: the reports Autopilot._report gives as values (the streams sent most)
 _REPORTS = frozenset((ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE))
-_STREAM_KEYS = {mid: f"stream_{mid}" for mid in _REPORTS}
 
 POS_IGNORE = 0x7
 VEL_IGNORE = 0x38
@@ -214,7 +213,7 @@ class Autopilot(MavlinkPeer):
         self._last_plant_us = 0
         self._next_tick_us = 0 if config.lockstep else TICK_PHASE_US
         self._streams_wake_us = 0  # no stream can be due before this vehicle time
-        self._stream_due_at: dict[int, int] = {}  # per stream, as _earliest_due_us said last
+        self._stream_plan: list | None = None  # the streams on, listed by _send_streams
         self._last_tick_us = 0  # the loop's time: what the firmware's clock read last
         self._tick_index = 0
         self.params: OrderedDict[str, list] = OrderedDict(
@@ -317,7 +316,7 @@ class Autopilot(MavlinkPeer):
                 # a tick on a sample instant (lockstep) runs first: what the vehicle's own loop
                 # commands at that instant is what P(z) samples there
                 # quiet ticks: up to the one at the next plant instant (which runs first)
-                end = min(t_end_us, self._next_plant_us + 1, script_us)
+                end = min(t_end_us, self._next_plant_us + self.sample_us + 1, script_us)
                 if not (self.quiet_ticks and end - te > self.tick_us and self._quiet_ticks(end)):
                     self._tick()
                     self._next_tick_us += self.tick_us
@@ -479,62 +478,125 @@ class Autopilot(MavlinkPeer):
         path = self.path
         noise = self.noise
         dt = tick * 1e-6
-        y_now = path.y_now
-        dy = path.y_next - y_now
-        between = None if self._heading_between_instants(0.0) is None else (
-            self._heading_between_instants
-        )  # fmt: skip
-        last_plant = self._last_plant_us
         sample = self.sample_us
         limit = path.rate_limit_deg_s
         limited = limit > 0 and dt > 0
         step = limit * dt
         h = path.heading_deg
-        rate = path.rate_deg_s
         every = self.estimator_every
         index = self._tick_index
+        plant_at = self._next_plant_us  # run after the last tick at or before it, if any after
+        y_now = None  # P(z)'s interval the ticks are in: read again after a plant instant
         done = 0
         while done < n:
+            if y_now is None:
+                y_now = path.y_now
+                dy = path.y_next - y_now
+                between = self._heading_between_instants
+                if between(0.0) is None:
+                    between = None
+                k0 = t - self._last_plant_us
+                y_end = y_now + dy  # P(z)'s value at the fraction 1: every one lies in between
+                y_lo, y_hi = (y_now, y_end) if y_now <= y_end else (y_end, y_now)
+            # this chunk: the ticks up to the first one at or past the streams' wake time (it
+            # sends), or up to the last one at or before the plant instant (which follows it)
             wake = self._streams_wake_us
-            est_count = 0
-            est_at = None
-            while done < n:
-                frac = (t - last_plant) / sample
-                frac = 1.0 if 1.0 < frac else frac
-                desired = y_now + frac * dy if between is None else between(frac)
+            m = n - done
+            if wake <= t + (m - 1) * tick:
+                m = int(max(0, -((t - wake) // tick))) + 1  # ceil((wake - t) / tick) + 1
+            if plant_at is not None and plant_at < t + (m - 1) * tick:
+                m = (plant_at - t) // tick + 1
+            # the estimator's ticks among them (index % every == 0): how many, the last one
+            last_i = index + m - 1
+            est_i = last_i - last_i % every
+            est_count = 0 if est_i < index else (est_i - (index + (-index) % every)) // every + 1
+            # each tick's heading as HeadingPath.advance computes it: P(z)'s value there (the
+            # fraction of the interval capped at 1), then the rate limit, which makes each
+            # heading depend on the one before; (heading, previous) kept at the estimator's
+            # last tick and at the last tick, whose rates are (h - prev) / dt as advance's
+            cut = est_i - index + 1 if est_count else 0
+            if between is None and (not limited or self._headings_exact(h, y_lo, y_hi, step)):
+                # every tick's heading is P(z)'s value there, exactly: only four are computed
+                def at(j, k0=k0):
+                    k = k0 + j * tick
+                    return y_now + (k if k < sample else sample) / sample * dy
+
+                prev = at(m - 2) if m > 1 else h
+                if cut:
+                    est_h = at(cut - 1)
+                    est_prev = at(cut - 2) if cut > 1 else h
+                h = at(m - 1)
+            else:
+                k1 = k0 + m * tick
+                if between is None:
+                    want = [y_now + (k if k < sample else sample) / sample * dy
+                            for k in range(k0, k1, tick)]  # fmt: skip
+                else:
+                    want = [between((k if k < sample else sample) / sample)
+                            for k in range(k0, k1, tick)]  # fmt: skip
                 prev = h
                 if limited:
-                    d = desired - prev
-                    d = d if d < step else step
-                    h = prev + (d if d > -step else -step)
+                    for i, desired in enumerate(want):
+                        prev = h
+                        d = desired - prev
+                        d = d if d < step else step
+                        h = prev + (d if d > -step else -step)
+                        if i + 1 == cut:
+                            est_h, est_prev = h, prev
                 else:
-                    h = desired
-                rate = (h - prev) / dt if dt > 0 else 0.0
-                if index % every == 0:
-                    est_count += 1
-                    est_at = (t, h, rate)
-                index += 1
-                done += 1
-                t += tick
-                if t - tick >= wake:
-                    break  # this tick sends
+                    if cut:
+                        est_h = want[cut - 1]
+                        est_prev = want[cut - 2] if cut > 1 else h
+                    prev = want[-2] if m > 1 else h
+                    h = want[-1]
+            k0 += m * tick
+            index += m
+            done += m
+            t += m * tick
             self._quiet_tick_effects()
-            if est_at is not None:
+            if est_count:
                 self._sample += est_count
                 if noise.std_deg != 0.0:
                     for _ in range(est_count - 1):
                         noise.sample()  # the draws of the estimator's earlier ticks
-                self.t_us, path.heading_deg, path.rate_deg_s = est_at
+                self.t_us = t - (m - cut + 1) * tick
+                path.heading_deg = est_h
+                path.rate_deg_s = (est_h - est_prev) / dt if dt > 0 else 0.0
                 self._est = self._snapshot()
             self.t_us = self._last_tick_us = t - tick
             path.heading_deg = h
-            path.rate_deg_s = rate
+            path.rate_deg_s = (h - prev) / dt if dt > 0 else 0.0
             self._tick_index = index
             self._next_tick_us = t
             if t - tick >= wake:
                 self._send_streams()
+            if plant_at is not None and t > plant_at and done < n:
+                # the plant instant, after the tick at or before it, as advance_to runs it
+                self.t_us = plant_at
+                self._plant_instant()
+                self._next_plant_us += sample
+                plant_at = None
+                y_now = None
         self.stats["quiet_ticks"] += n
         return True
+
+    @staticmethod
+    def _headings_exact(h: float, y_lo: float, y_hi: float, step: float) -> bool:
+        """Whether ticks that start at heading ``h`` and follow P(z)'s values, all within
+        [y_lo, y_hi], reach each value exactly under the rate limit ``step`` (degrees a tick):
+        every heading and value then lies in [lo, hi] with lo and hi of one sign and within a
+        factor of two, so each difference ``desired - prev`` is exact (Sterbenz's lemma), and
+        below ``step`` (``hi - lo`` is exact too), so ``prev + d`` is ``desired`` itself: no
+        tick is limited and none rounds. False on NaN, infinities or near zero."""
+        lo = h if h < y_lo else y_lo
+        hi = h if h > y_hi else y_hi
+        if not (lo == lo and hi == hi and h == h):
+            return False
+        if lo > 0.0:
+            return hi <= 2.0 * lo and hi - lo < step
+        if hi < 0.0:
+            return lo >= 2.0 * hi and hi - lo < step
+        return False
 
     def _timers_quiet_through(self, t_us: int) -> bool:
         """True when no timer of :meth:`_timers` acts at any tick up to ``t_us`` while flying
@@ -809,30 +871,38 @@ class Autopilot(MavlinkPeer):
         """Send the streams due now, in their order. A stream's earliest due time is kept
         from when it was last looked at: before it ``_due`` is false and changes nothing
         (``_earliest_due_us`` is a lower bound), so it is not asked; any other change of a
-        stream goes through :meth:`streams_changed`, which forgets them all."""
+        stream goes through :meth:`streams_changed`, which forgets them all. The streams that
+        are on are listed once after such a change (``_stream_plan``: the earliest due time
+        last computed, or None, then the stream, its counter and whether it is a report that
+        goes out as values), in the streams' order."""
+        plan = self._stream_plan
+        if plan is None:
+            plan = self._stream_plan = [
+                [None, mid, s, f"stream_{mid}", mid in _REPORTS]
+                for mid, s in self.streams.items()
+                if s.interval_us is not None
+            ]
         wake = math.inf
         t = self.t_us
-        due_at = self._stream_due_at
-        for mid, s in self.streams.items():
-            if s.interval_us is None:
-                continue
-            e = due_at.get(mid)
+        for entry in plan:
+            e = entry[0]
             if e is None or t >= e:
+                _, mid, s, key, report = entry
                 if self._due(mid, s):
-                    if mid in _REPORTS:  # as _message would build it (a subclass: _report)
+                    if report:  # as _message would build it (a subclass: _report)
                         cls, values = self._report(mid)
                         send_fields = self.send_fields
                         if send_fields is None:
                             self.send(cls(*values))
                         else:
                             send_fields(cls, values)
-                        self.stats[_STREAM_KEYS[mid]] += 1
+                        self.stats[key] += 1
                     else:
                         out = self._message(mid)
                         if out is not None:
                             self.send(out)
-                            self.stats[f"stream_{mid}"] += 1
-                e = due_at[mid] = self._earliest_due_us(s)
+                            self.stats[key] += 1
+                e = entry[0] = self._earliest_due_us(s)
             if e < wake:
                 wake = e
         self._streams_wake_us = wake
@@ -840,7 +910,7 @@ class Autopilot(MavlinkPeer):
     def streams_changed(self) -> None:
         """An interval or a rate multiplier changed: look at every stream at the next tick."""
         self._streams_wake_us = 0
-        self._stream_due_at.clear()
+        self._stream_plan = None
 
     def _due(self, mid: int, s: _Stream) -> bool:
         raise NotImplementedError

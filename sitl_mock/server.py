@@ -299,6 +299,7 @@ class Server:
         self._rng_jitter = random.Random(f"tx-{config.seed}")  # --jitter-ms (its old seed)
         self._latency_q: deque[tuple[float, bytes]] = deque()
         self._pending: list[bytes] = []
+        self._queue_plans: dict[type, tuple] = {}  # _send_fields: classes queued from values
         self._outage_until: float | None = None
         self._outage_done = config.outage is None
         self._run_on_until_s: float | None = None  # --outage-clock vehicle: its end, vehicle s
@@ -389,19 +390,23 @@ class Server:
     def _send_fields(self, cls, values) -> None:
         """Vehicle -> wire for a report given as its class and field values (the constructor's
         order): what ``_send_msg(cls(*values))`` does, without the message object when the
-        frame only needs queueing (no signing, outage, loss or latency configured)."""
-        cfg = self.cfg
-        plan = _fields_plan(cls)
-        if (
-            plan is None
-            or self._outage_until is not None
-            or cfg.loss > 0
-            or cfg.latency_ms > 0
-            or cfg.jitter_ms > 0
-            or self.tx_mav.signing.sign_outgoing
-        ):
-            self._send_msg(cls(*values))
-            return
+        frame only needs queueing (no signing, outage, loss or latency configured:
+        ``_queue_plans`` has the classes framed from their values then)."""
+        plan = self._queue_plans.get(cls)
+        if plan is None or self._outage_until is not None:
+            cfg = self.cfg
+            plan = _fields_plan(cls)
+            if (
+                plan is None
+                or self._outage_until is not None
+                or cfg.loss > 0
+                or cfg.latency_ms > 0
+                or cfg.jitter_ms > 0
+                or self.tx_mav.signing.sign_outgoing
+            ):
+                self._send_msg(cls(*values))
+                return
+            self._queue_plans[cls] = plan
         wire, pack, crc_extra, mid, key = plan
         self._pending.append(_frame(self.tx_mav, mid, pack(*wire(values)), crc_extra))
         stats = self.stats
