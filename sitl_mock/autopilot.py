@@ -75,8 +75,9 @@ def step_in_order(early: dict, msg, clock_ms, take, stats) -> None:
     while msg is not None:
         take(msg)
         msg = early.pop(clock_ms(), None)
-    for t in [t for t in early if t < clock_ms()]:  # stepped by something else
-        del early[t]
+    if early:
+        for t in [t for t in early if t < clock_ms()]:  # stepped by something else
+            del early[t]
 
 
 PX4_STREAM_SLACK_US = 300  # MavlinkStream::update sends a little before the interval expires
@@ -169,6 +170,30 @@ class _Stream:
     interval_us: int | None
     last_sent_us: int = 0
     last_sample: int = -1  # PX4: the estimator sample last sent
+
+
+def _linear_at(y_now: float, dy: float, k: int, sample_us: int) -> float:
+    """P(z)'s heading ``k`` us into its interval, as ``HeadingPath.desired_at`` computes it
+    with the fraction capped at 1 (``Autopilot._tick``)."""
+    return y_now + (k if k < sample_us else sample_us) / sample_us * dy
+
+
+def _headings_exact(h: float, y_lo: float, y_hi: float, step: float) -> bool:
+    """Whether ticks that start at heading ``h`` and follow P(z)'s values, all within
+    [y_lo, y_hi], reach each value exactly under the rate limit ``step`` (degrees a tick):
+    every heading and value then lies in [lo, hi] with lo and hi of one sign and within a
+    factor of two, so each difference ``desired - prev`` is exact (Sterbenz's lemma), and
+    below ``step`` (``hi - lo`` is exact too), so ``prev + d`` is ``desired`` itself: no
+    tick is limited and none rounds. False on NaN, infinities or near zero."""
+    lo = h if h < y_lo else y_lo
+    hi = h if h > y_hi else y_hi
+    if not (lo == lo and hi == hi and h == h):
+        return False
+    if lo > 0.0:
+        return hi <= 2.0 * lo and hi - lo < step
+    if hi < 0.0:
+        return lo >= 2.0 * hi and hi - lo < step
+    return False
 
 
 _F3 = struct.Struct("<3d")
@@ -503,7 +528,7 @@ class Autopilot(MavlinkPeer):
             wake = self._streams_wake_us
             m = n - done
             if wake <= t + (m - 1) * tick:
-                m = int(max(0, -((t - wake) // tick))) + 1  # ceil((wake - t) / tick) + 1
+                m = (wake - t - 1) // tick + 2 if wake > t else 1  # ceil((wake - t) / tick) + 1
             if plant_at is not None and plant_at < t + (m - 1) * tick:
                 m = (plant_at - t) // tick + 1
             # the estimator's ticks among them (index % every == 0): how many, the last one
@@ -515,17 +540,13 @@ class Autopilot(MavlinkPeer):
             # heading depend on the one before; (heading, previous) kept at the estimator's
             # last tick and at the last tick, whose rates are (h - prev) / dt as advance's
             cut = est_i - index + 1 if est_count else 0
-            if between is None and (not limited or self._headings_exact(h, y_lo, y_hi, step)):
-                # every tick's heading is P(z)'s value there, exactly: only four are computed
-                def at(j, k0=k0):
-                    k = k0 + j * tick
-                    return y_now + (k if k < sample else sample) / sample * dy
-
-                prev = at(m - 2) if m > 1 else h
+            if between is None and (not limited or _headings_exact(h, y_lo, y_hi, step)):
+                # every tick's heading is P(z)'s value there, exactly: only those read are
+                prev = _linear_at(y_now, dy, k0 + (m - 2) * tick, sample) if m > 1 else h
                 if cut:
-                    est_h = at(cut - 1)
-                    est_prev = at(cut - 2) if cut > 1 else h
-                h = at(m - 1)
+                    est_h = _linear_at(y_now, dy, k0 + (cut - 1) * tick, sample)
+                    est_prev = _linear_at(y_now, dy, k0 + (cut - 2) * tick, sample) if cut > 1 else h
+                h = _linear_at(y_now, dy, k0 + (m - 1) * tick, sample)
             else:
                 k1 = k0 + m * tick
                 if between is None:
@@ -579,24 +600,6 @@ class Autopilot(MavlinkPeer):
                 y_now = None
         self.stats["quiet_ticks"] += n
         return True
-
-    @staticmethod
-    def _headings_exact(h: float, y_lo: float, y_hi: float, step: float) -> bool:
-        """Whether ticks that start at heading ``h`` and follow P(z)'s values, all within
-        [y_lo, y_hi], reach each value exactly under the rate limit ``step`` (degrees a tick):
-        every heading and value then lies in [lo, hi] with lo and hi of one sign and within a
-        factor of two, so each difference ``desired - prev`` is exact (Sterbenz's lemma), and
-        below ``step`` (``hi - lo`` is exact too), so ``prev + d`` is ``desired`` itself: no
-        tick is limited and none rounds. False on NaN, infinities or near zero."""
-        lo = h if h < y_lo else y_lo
-        hi = h if h > y_hi else y_hi
-        if not (lo == lo and hi == hi and h == h):
-            return False
-        if lo > 0.0:
-            return hi <= 2.0 * lo and hi - lo < step
-        if hi < 0.0:
-            return lo >= 2.0 * hi and hi - lo < step
-        return False
 
     def _timers_quiet_through(self, t_us: int) -> bool:
         """True when no timer of :meth:`_timers` acts at any tick up to ``t_us`` while flying
@@ -785,10 +788,16 @@ class Autopilot(MavlinkPeer):
     def stamp_ms(self, mid: int) -> int:
         raise NotImplementedError
 
+    _lon_scale: tuple | None = None  # (home, its parallel's radius in m): _latlon
+
     def _latlon(self, north_m: float, east_m: float) -> tuple[int, int]:
-        lat0, lon0 = self.home[0] * 1e-7, self.home[1] * 1e-7
+        home = self.home
+        scale = self._lon_scale
+        if scale is None or scale[0] is not home:  # the radius of home's parallel, once per home
+            scale = self._lon_scale = (home, EARTH_RADIUS_M * math.cos(math.radians(home[0] * 1e-7)))
+        lat0, lon0 = home[0] * 1e-7, home[1] * 1e-7
         lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
-        lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+        lon = lon0 + math.degrees(east_m / scale[1])
         return int(round(lat * 1e7)), int(round(lon * 1e7))
 
     def _state_for(self, mid: int):

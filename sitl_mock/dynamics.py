@@ -131,10 +131,12 @@ class HeadingDynamics:
             raise ValueError(f"target: expected a finite heading in degrees, got {target_deg}")
         x = target_deg - self.h0_deg
         b, a, z = self._b, self._a, self._z
-        y = b[0] * x + (z[0] if z else 0.0)
-        for i in range(len(z)):
-            nxt = z[i + 1] if i + 1 < len(z) else 0.0
-            z[i] = b[i + 1] * x + nxt - a[i + 1] * y
+        n = len(z)
+        y = b[0] * x + (z[0] if n else 0.0)
+        for i in range(n - 1):
+            z[i] = b[i + 1] * x + z[i + 1] - a[i + 1] * y
+        if n:
+            z[n - 1] = b[n] * x + 0.0 - a[n] * y  # + 0.0 as the state past the last is 0
         self.target_deg = float(target_deg)
         self.heading_deg = self.h0_deg + y
         self.steps += 1

@@ -317,10 +317,16 @@ class Px4(Autopilot):
             )
             return
         m = msg.type_mask
-        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
-        fields = [math.nan if m & (1 << i) else vals[i] for i in range(9)]
-        pos, vel, acc = fields[0:3], fields[3:6], fields[6:9]
-        has = [any(math.isfinite(c) for c in g) for g in (pos, vel, acc)]
+        nan, finite = math.nan, math.isfinite
+        # each field NaN where type_mask ignores it (bits 0-8), then which groups have a value
+        pos = [nan if m & 1 else msg.x, nan if m & 2 else msg.y, nan if m & 4 else msg.z]
+        vel = [nan if m & 8 else msg.vx, nan if m & 16 else msg.vy, nan if m & 32 else msg.vz]
+        acc = [nan if m & 64 else msg.afx, nan if m & 128 else msg.afy, nan if m & 256 else msg.afz]
+        has = [
+            finite(pos[0]) or finite(pos[1]) or finite(pos[2]),
+            finite(vel[0]) or finite(vel[1]) or finite(vel[2]),
+            finite(acc[0]) or finite(acc[1]) or finite(acc[2]),
+        ]
         if has[2] and m & FORCE_SET:
             self.text(
                 MSG.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported"
@@ -337,8 +343,13 @@ class Px4(Autopilot):
         if self.mode != PX4_MODES["OFFBOARD"]:
             return  # the trajectory setpoint is only published in OFFBOARD
         cur = self.loop.position if self.sp_position is None else self.sp_position
-        new_pos = [pos[i] if math.isfinite(pos[i]) else cur[i] for i in range(3)]
-        new_vel = [v if math.isfinite(v) else 0.0 for v in vel] if has[1] else None
+        x, y, z = pos
+        new_pos = [x if finite(x) else cur[0], y if finite(y) else cur[1], z if finite(z) else cur[2]]
+        if has[1]:
+            vx, vy, vz = vel
+            new_vel = [vx if finite(vx) else 0.0, vy if finite(vy) else 0.0, vz if finite(vz) else 0.0]
+        else:
+            new_vel = None
         if not has[0]:
             new_pos = list(cur)
         self._store_setpoint(new_pos, new_vel, yaw)
@@ -383,7 +394,7 @@ class Px4(Autopilot):
     def _timers_quiet_through(self, t_us):
         # flying: no auto-disarm; the offboard-loss check and the takeover only grow true
         if self.armed and self.mode == PX4_MODES["OFFBOARD"]:
-            limit_us = self.param("COM_OF_LOSS_T") * 1e6
+            limit_us = self.params["COM_OF_LOSS_T"][0] * 1e6  # self.param's value
             if self.sp_time_us is None or not (t_us - self.sp_time_us <= limit_us):
                 return False
         return not self._takeover_due(t_us)

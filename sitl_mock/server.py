@@ -232,8 +232,9 @@ def frame_v2(mav, msg) -> bytes:
 
 
 def _fields_plan(cls):
-    """(getter of the wire order from the constructor's order, packer, CRC extra, message id,
-    tx counter) for a class that :func:`frame_v2` packs straight from its fields, else None."""
+    """(getter of the wire order from the constructor's order, None where the two are one;
+    packer, CRC extra, message id, tx counter) for a class that :func:`frame_v2` packs
+    straight from its fields, else None."""
     try:
         return _field_plans[cls]
     except KeyError:
@@ -242,7 +243,8 @@ def _fields_plan(cls):
     if _direct_packing(cls) is not None:
         wire = [cls.fieldnames.index(name) for name in cls.ordered_fieldnames]
         key = f"tx_msg_{cls.msgname}"
-        plan = (operator.itemgetter(*wire), cls.unpacker.pack, cls.crc_extra, cls.id, key)
+        getter = None if wire == sorted(wire) else operator.itemgetter(*wire)  # None: as given
+        plan = (getter, cls.unpacker.pack, cls.crc_extra, cls.id, key)
     _field_plans[cls] = plan
     return plan
 
@@ -256,7 +258,7 @@ def frame_v2_fields(mav, cls, values) -> bytes | None:
     if plan is None:
         return None
     wire, pack, crc_extra, mid, _ = plan
-    return _frame(mav, mid, pack(*wire(values)), crc_extra)
+    return _frame(mav, mid, pack(*(values if wire is None else wire(values))), crc_extra)
 
 
 def _frame(mav, mid: int, payload: bytes, crc_extra: int) -> bytes:
@@ -408,7 +410,8 @@ class Server:
                 return
             self._queue_plans[cls] = plan
         wire, pack, crc_extra, mid, key = plan
-        self._pending.append(_frame(self.tx_mav, mid, pack(*wire(values)), crc_extra))
+        payload = pack(*values) if wire is None else pack(*wire(values))
+        self._pending.append(_frame(self.tx_mav, mid, payload, crc_extra))
         stats = self.stats
         stats["tx_messages"] += 1
         stats[key] += 1
