@@ -511,6 +511,7 @@ class Autopilot(MavlinkPeer):
         every = self.estimator_every
         index = self._tick_index
         plant_at = self._next_plant_us  # run after the last tick at or before it, if any after
+        still_pos, still_vel = tuple(pos), tuple(vel)  # the loop's, unchanged by these ticks
         y_now = None  # P(z)'s interval the ticks are in: read again after a plant instant
         done = 0
         while done < n:
@@ -583,7 +584,7 @@ class Autopilot(MavlinkPeer):
                 self.t_us = t - (m - cut + 1) * tick
                 path.heading_deg = est_h
                 path.rate_deg_s = (est_h - est_prev) / dt if dt > 0 else 0.0
-                self._est = self._snapshot()
+                self._est = self._snapshot(still_pos, still_vel)
             self.t_us = self._last_tick_us = t - tick
             path.heading_deg = h
             path.rate_deg_s = (h - prev) / dt if dt > 0 else 0.0
@@ -609,15 +610,17 @@ class Autopilot(MavlinkPeer):
     def _quiet_tick_effects(self) -> None:
         """What quiet ticks' :meth:`_timers` leave besides timers (nothing here)."""
 
-    def _snapshot(self):
-        """What the estimator publishes now: (t_us, heading_deg, yawrate_rad_s, pos, vel)."""
+    def _snapshot(self, pos: tuple | None = None, vel: tuple | None = None):
+        """What the estimator publishes now: (t_us, heading_deg, yawrate_rad_s, pos, vel);
+        ``pos`` and ``vel``, when given, are the position loop's as tuples (quiet ticks,
+        where they stand still)."""
         reported = self.path.heading_deg + self.noise.sample()
         return (
             self.t_us,
             reported,
             math.radians(self.path.rate_deg_s),
-            tuple(self.loop.position),
-            tuple(self.loop.velocity),
+            tuple(self.loop.position) if pos is None else pos,
+            tuple(self.loop.velocity) if vel is None else vel,
         )
 
     def _yaw_target_deg(self) -> float:
@@ -897,7 +900,8 @@ class Autopilot(MavlinkPeer):
             e = entry[0]
             if e is None or t >= e:
                 _, mid, s, key, report = entry
-                if self._due(mid, s):
+                due, e = self._due_next(mid, s)
+                if due:
                     if report:  # as _message would build it (a subclass: _report)
                         cls, values = self._report(mid)
                         send_fields = self.send_fields
@@ -911,7 +915,7 @@ class Autopilot(MavlinkPeer):
                         if out is not None:
                             self.send(out)
                             self.stats[key] += 1
-                e = entry[0] = self._earliest_due_us(s)
+                entry[0] = e
             if e < wake:
                 wake = e
         self._streams_wake_us = wake
@@ -920,6 +924,12 @@ class Autopilot(MavlinkPeer):
         """An interval or a rate multiplier changed: look at every stream at the next tick."""
         self._streams_wake_us = 0
         self._stream_plan = None
+
+    def _due_next(self, mid: int, s: _Stream) -> tuple[bool, int]:
+        """``(self._due(mid, s), self._earliest_due_us(s))``: whether ``s`` is due now (and
+        marked sent if so), then its next earliest due time (sending does not move it); a
+        personality may give both in one call (px4.py)."""
+        return self._due(mid, s), self._earliest_due_us(s)
 
     def _due(self, mid: int, s: _Stream) -> bool:
         raise NotImplementedError

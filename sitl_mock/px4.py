@@ -169,6 +169,21 @@ class Px4(Autopilot):
     def _earliest_due_us(self, s):
         return s.last_sent_us + s.interval_us - PX4_STREAM_SLACK_US + 1
 
+    def _due_next(self, mid, s):
+        # _due, then _earliest_due_us, in one call (tests/core_mock/test_streams.py)
+        interval = s.interval_us
+        last = s.last_sent_us
+        t = self.t_us
+        dt = t - last
+        if dt <= interval - PX4_STREAM_SLACK_US:
+            return False, last + interval - PX4_STREAM_SLACK_US + 1
+        if mid in ESTIMATED:
+            if s.last_sample == self._sample:
+                return False, last + interval - PX4_STREAM_SLACK_US + 1
+            s.last_sample = self._sample
+        last = s.last_sent_us = last + interval if 1.5 * interval > dt else t
+        return True, last + interval - PX4_STREAM_SLACK_US + 1
+
     def _position_target_message(self):
         if self.flying and self.guided_mode() and self.sp_position is not None:
             p = self.sp_position

@@ -187,6 +187,7 @@ def _payload_only(mav, crc_extra, payload, force_mavlink1=False):
 _direct: dict[type, tuple | None] = {}
 _field_plans: dict[type, tuple | None] = {}
 _TX_KEYS: dict[str, str] = {}  # message type -> its tx counter
+_RX_KEYS: dict[str, str] = {}  # message type -> its rx counter
 
 
 def _direct_packing(cls):
@@ -459,7 +460,11 @@ class Server:
                 ):
                     self.stats["rx_dropped_loss"] += 1
                     continue
-                self.stats[f"rx_msg_{msg.get_type()}"] += 1
+                kind = msg.get_type()
+                key = _RX_KEYS.get(kind)
+                if key is None:
+                    key = _RX_KEYS[kind] = f"rx_msg_{kind}"
+                self.stats[key] += 1
                 try:
                     self.vehicle.handle(msg, now)
                 except Exception as exc:  # a handler must never take the vehicle down
