@@ -190,11 +190,11 @@ class ArduPilot(Autopilot):
     def _earliest_due_us(self, s):
         return s.last_sent_us + s.interval_us  # the 4x slow-downs only make it later
 
-    def _position_target_message(self):
+    def _position_target_values(self):
         if not (self.guided_mode() and self.sp_position is not None):
             return None
         p = self.sp_position
-        return self.mav.position_target_local_ned_encode(
+        return (
             self.t_us // 1000,
             MSG.MAV_FRAME_LOCAL_NED,
             VEL_IGNORE | ACC_IGNORE | YAW_IGNORE | YAW_RATE_IGNORE,

@@ -102,8 +102,11 @@ _ATTITUDE_CLS = MSG.MAVLink_attitude_message
 _LOCAL_POSITION_NED_CLS = MSG.MAVLink_local_position_ned_message
 _GLOBAL_POSITION_INT_CLS = MSG.MAVLink_global_position_int_message
 _EXTENDED_SYS_STATE_CLS = MSG.MAVLink_extended_sys_state_message
+_POSITION_TARGET_LOCAL_NED_CLS = MSG.MAVLink_position_target_local_ned_message
 #: the reports Autopilot._report gives as values (the streams sent most)
-_REPORTS = frozenset((ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE))
+_REPORTS = frozenset(
+    (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE, POSITION_TARGET_LOCAL_NED)
+)
 
 POS_IGNORE = 0x7
 VEL_IGNORE = 0x38
@@ -809,10 +812,11 @@ class Autopilot(MavlinkPeer):
 
     def _report(self, mid: int):
         """(message class, its field values in the constructor's order) of the reports sent
-        most (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE), else
-        None: what :meth:`_message` builds for them, without the message object, so that
-        :meth:`_send_streams` can hand the values to ``send_fields`` (the server frames them
-        straight from the values)."""
+        most (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE,
+        POSITION_TARGET_LOCAL_NED), else None (also for POSITION_TARGET_LOCAL_NED when the
+        firmware sends none now): what :meth:`_message` builds for them, without the message
+        object, so that :meth:`_send_streams` can hand the values to ``send_fields`` (the
+        server frames them straight from the values)."""
         if mid == ATTITUDE:
             t, hdg, rate, _, _ = self._state_for(mid)
             values = (t, 0.0, 0.0, wrap_rad(math.radians(hdg)), 0.0, 0.0, rate)
@@ -841,12 +845,15 @@ class Autopilot(MavlinkPeer):
             )
         if mid == EXTENDED_SYS_STATE:
             return _EXTENDED_SYS_STATE_CLS, (MSG.MAV_VTOL_STATE_UNDEFINED, self.landed_state())
+        if mid == POSITION_TARGET_LOCAL_NED:
+            values = self._position_target_values()
+            return None if values is None else (_POSITION_TARGET_LOCAL_NED_CLS, values)
         return None
 
     def _message(self, mid: int):
         if mid in _REPORTS:
-            cls, values = self._report(mid)
-            return cls(*values)
+            report = self._report(mid)
+            return None if report is None else report[0](*report[1])
         if mid == SYS_STATUS:
             return self._sys_status()
         if mid == HOME_POSITION:
@@ -863,8 +870,6 @@ class Autopilot(MavlinkPeer):
                 0.0,
                 self.t_us,
             )
-        if mid == POSITION_TARGET_LOCAL_NED:
-            return self._position_target_message()
         if mid == MSG.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self._autopilot_version()
         if mid == MSG.MAVLINK_MSG_ID_HEARTBEAT:
@@ -873,7 +878,9 @@ class Autopilot(MavlinkPeer):
             return self.mav.mission_current_encode(self.mission_current, self.mission_count())
         return None
 
-    def _position_target_message(self):
+    def _position_target_values(self) -> tuple | None:
+        """POSITION_TARGET_LOCAL_NED's values (the constructor's order) when the firmware
+        sends it now, else None."""
         return None
 
     def _autopilot_version(self):
@@ -903,13 +910,14 @@ class Autopilot(MavlinkPeer):
                 due, e = self._due_next(mid, s)
                 if due:
                     if report:  # as _message would build it (a subclass: _report)
-                        cls, values = self._report(mid)
-                        send_fields = self.send_fields
-                        if send_fields is None:
-                            self.send(cls(*values))
-                        else:
-                            send_fields(cls, values)
-                        self.stats[key] += 1
+                        report = self._report(mid)
+                        if report is not None:
+                            send_fields = self.send_fields
+                            if send_fields is None:
+                                self.send(report[0](*report[1]))
+                            else:
+                                send_fields(*report)
+                            self.stats[key] += 1
                     else:
                         out = self._message(mid)
                         if out is not None:

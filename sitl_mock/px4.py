@@ -184,11 +184,11 @@ class Px4(Autopilot):
         last = s.last_sent_us = last + interval if 1.5 * interval > dt else t
         return True, last + interval - PX4_STREAM_SLACK_US + 1
 
-    def _position_target_message(self):
+    def _position_target_values(self):
         if self.flying and self.guided_mode() and self.sp_position is not None:
             p = self.sp_position
             yaw = math.radians(wrap_deg(self._yaw_target_deg()))
-            return self.mav.position_target_local_ned_encode(
+            return (
                 self._est[0] // 1000,
                 MSG.MAV_FRAME_LOCAL_NED,
                 VEL_IGNORE | ACC_IGNORE | YAW_RATE_IGNORE,
