@@ -334,17 +334,23 @@ class Autopilot(MavlinkPeer):
         """Run the inner loop over [now, t_end_us): P(z) grid instants and 400 Hz ticks."""
         while True:
             script_us = self._script_due_us()
-            te = min(self._next_plant_us, self._next_tick_us, script_us)
+            plant_us, tick_us = self._next_plant_us, self._next_tick_us
+            te = plant_us if plant_us < tick_us else tick_us
+            if script_us < te:
+                te = script_us
             if te >= t_end_us:
                 break
             self.t_us = te
             if te == script_us:
                 self._run_script()  # before a plant instant at the same time: in force there
-            elif te == self._next_tick_us:
+            elif te == tick_us:
                 # a tick on a sample instant (lockstep) runs first: what the vehicle's own loop
                 # commands at that instant is what P(z) samples there
-                # quiet ticks: up to the one at the next plant instant (which runs first)
-                end = min(t_end_us, self._next_plant_us + self.sample_us + 1, script_us)
+                # quiet ticks: up to the one after the next plant instant (which they run at
+                # its time, after the tick at or before it), or the script's run
+                end = plant_us + self.sample_us + 1
+                end = t_end_us if t_end_us < end else end
+                end = script_us if script_us < end else end
                 if not (self.quiet_ticks and end - te > self.tick_us and self._quiet_ticks(end)):
                     self._tick()
                     self._next_tick_us += self.tick_us
@@ -536,20 +542,25 @@ class Autopilot(MavlinkPeer):
             if plant_at is not None and plant_at < t + (m - 1) * tick:
                 m = (plant_at - t) // tick + 1
             # the estimator's ticks among them (index % every == 0): how many, the last one
-            last_i = index + m - 1
-            est_i = last_i - last_i % every
-            est_count = 0 if est_i < index else (est_i - (index + (-index) % every)) // every + 1
+            # (cut: how many ticks up to and including that last one)
+            if every == 1:
+                est_count = cut = m
+            else:
+                last_i = index + m - 1
+                est_i = last_i - last_i % every
+                first_i = index + (-index) % every
+                est_count = 0 if est_i < index else (est_i - first_i) // every + 1
+                cut = est_i - index + 1 if est_count else 0
             # each tick's heading as HeadingPath.advance computes it: P(z)'s value there (the
             # fraction of the interval capped at 1), then the rate limit, which makes each
             # heading depend on the one before; (heading, previous) kept at the estimator's
             # last tick and at the last tick, whose rates are (h - prev) / dt as advance's
-            cut = est_i - index + 1 if est_count else 0
             if between is None and (not limited or _headings_exact(h, y_lo, y_hi, step)):
                 # every tick's heading is P(z)'s value there, exactly: only those read are
-                prev = _linear_at(y_now, dy, k0 + (m - 2) * tick, sample) if m > 1 else h
-                if cut:
+                if cut and cut != m:
                     est_h = _linear_at(y_now, dy, k0 + (cut - 1) * tick, sample)
                     est_prev = _linear_at(y_now, dy, k0 + (cut - 2) * tick, sample) if cut > 1 else h
+                prev = _linear_at(y_now, dy, k0 + (m - 2) * tick, sample) if m > 1 else h
                 h = _linear_at(y_now, dy, k0 + (m - 1) * tick, sample)
             else:
                 k1 = k0 + m * tick
@@ -578,19 +589,26 @@ class Autopilot(MavlinkPeer):
             index += m
             done += m
             t += m * tick
+            t_last = t - tick
+            rate = (h - prev) / dt if dt > 0 else 0.0
             self._quiet_tick_effects()
             if est_count:
                 self._sample += est_count
                 if noise.std_deg != 0.0:
                     for _ in range(est_count - 1):
                         noise.sample()  # the draws of the estimator's earlier ticks
-                self.t_us = t - (m - cut + 1) * tick
-                path.heading_deg = est_h
-                path.rate_deg_s = (est_h - est_prev) / dt if dt > 0 else 0.0
+                if cut == m:  # at the last tick
+                    self.t_us = t_last
+                    path.heading_deg = h
+                    path.rate_deg_s = rate
+                else:
+                    self.t_us = t - (m - cut + 1) * tick
+                    path.heading_deg = est_h
+                    path.rate_deg_s = (est_h - est_prev) / dt if dt > 0 else 0.0
                 self._est = self._snapshot(still_pos, still_vel)
-            self.t_us = self._last_tick_us = t - tick
+            self.t_us = self._last_tick_us = t_last
             path.heading_deg = h
-            path.rate_deg_s = (h - prev) / dt if dt > 0 else 0.0
+            path.rate_deg_s = rate
             self._tick_index = index
             self._next_tick_us = t
             if t - tick >= wake:
