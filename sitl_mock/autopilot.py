@@ -1129,12 +1129,15 @@ class Autopilot(MavlinkPeer):
         steps after it; one for a later step is kept until then; one for a step already made
         (a retransmission) is dropped. So a ground station may keep several in flight and send
         again any whose step did not happen, never stepping the vehicle twice on one."""
+        step_in_order(self._early_setpoints, msg, self._clock_ms, self._take_step, self.stats)
 
-        def take(m) -> None:
-            self.accept_setpoint(m)
-            self.step()
+    def _clock_ms(self) -> int:
+        return self.t_us // 1000
 
-        step_in_order(self._early_setpoints, msg, lambda: self.t_us // 1000, take, self.stats)
+    def _take_step(self, msg) -> None:
+        """The setpoint for the step about to start: taken, then the step."""
+        self.accept_setpoint(msg)
+        self.step()
 
     def accept_setpoint(self, msg) -> None:
         raise NotImplementedError

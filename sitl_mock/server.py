@@ -412,7 +412,18 @@ class Server:
             self._queue_plans[cls] = plan
         wire, pack, crc_extra, mid, key = plan
         payload = pack(*values) if wire is None else pack(*wire(values))
-        self._pending.append(_frame(self.tx_mav, mid, payload, crc_extra))
+        # _frame(self.tx_mav, mid, payload, crc_extra), inline: the reports' one hot path
+        plen = len(payload.rstrip(b"\x00")) or 1
+        mav = self.tx_mav
+        seq = mav.seq
+        frame = (
+            _V2_HEADER.pack(
+                253, plen, 0, 0, seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
+            )
+            + payload[:plen]
+        )
+        mav.seq = (seq + 1) % 256
+        self._pending.append(frame + _CRC.pack(crc16(frame[1:] + bytes((crc_extra,)))))
         stats = self.stats
         stats["tx_messages"] += 1
         stats[key] += 1
@@ -423,6 +434,10 @@ class Server:
         if not self._pending:
             return
         if self.transport.datagram:
+            if sum(map(len, self._pending)) <= MAX_DATAGRAM:  # all in one (the loop's result)
+                self._write(b"".join(self._pending))
+                self._pending.clear()
+                return
             chunk = b""
             for buf in self._pending:
                 if chunk and len(chunk) + len(buf) > MAX_DATAGRAM:
