@@ -105,7 +105,13 @@ _EXTENDED_SYS_STATE_CLS = MSG.MAVLink_extended_sys_state_message
 _POSITION_TARGET_LOCAL_NED_CLS = MSG.MAVLink_position_target_local_ned_message
 #: the reports Autopilot._report gives as values (the streams sent most)
 _REPORTS = frozenset(
-    (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE, POSITION_TARGET_LOCAL_NED)
+    (
+        ATTITUDE,
+        LOCAL_POSITION_NED,
+        GLOBAL_POSITION_INT,
+        EXTENDED_SYS_STATE,
+        POSITION_TARGET_LOCAL_NED,
+    )
 )
 
 POS_IGNORE = 0x7
@@ -559,7 +565,9 @@ class Autopilot(MavlinkPeer):
                 # every tick's heading is P(z)'s value there, exactly: only those read are
                 if cut and cut != m:
                     est_h = _linear_at(y_now, dy, k0 + (cut - 1) * tick, sample)
-                    est_prev = _linear_at(y_now, dy, k0 + (cut - 2) * tick, sample) if cut > 1 else h
+                    est_prev = (
+                        _linear_at(y_now, dy, k0 + (cut - 2) * tick, sample) if cut > 1 else h
+                    )
                 prev = _linear_at(y_now, dy, k0 + (m - 2) * tick, sample) if m > 1 else h
                 h = _linear_at(y_now, dy, k0 + (m - 1) * tick, sample)
             else:
@@ -818,7 +826,10 @@ class Autopilot(MavlinkPeer):
         home = self.home
         scale = self._lon_scale
         if scale is None or scale[0] is not home:  # the radius of home's parallel, once per home
-            scale = self._lon_scale = (home, EARTH_RADIUS_M * math.cos(math.radians(home[0] * 1e-7)))
+            scale = self._lon_scale = (
+                home,
+                EARTH_RADIUS_M * math.cos(math.radians(home[0] * 1e-7)),
+            )
         lat0, lon0 = home[0] * 1e-7, home[1] * 1e-7
         lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
         lon = lon0 + math.degrees(east_m / scale[1])

@@ -44,8 +44,11 @@ def signing_timestamp_now() -> int:
 crc16 = _crc16  # CRC-16/MCRF4XX of bytes (MAVLink's X.25), from 0xFFFF
 
 
+_EXTRA = [bytes((i,)) for i in range(256)]  # each CRC extra as the byte the CRC ends with
+
+
 def frame_crc(frame: bytes | bytearray, header_len: int, payload_len: int, crc_extra: int) -> int:
-    return _crc16(bytes(frame[1 : header_len + payload_len]) + bytes((crc_extra,)))
+    return _crc16(bytes(frame[1 : header_len + payload_len]) + _EXTRA[crc_extra])
 
 
 _V2_HEADER = struct.Struct("<cBBBBBBHB")
@@ -75,7 +78,7 @@ def decode_v2(cls, frame: bytes, msgid: int):
     ``_payload``, ``_crc``, ``_header`` and ``_signed``. None for the other classes (arrays,
     strings: left to pymavlink). ``gcs_ilc/link/mavparse.py`` does the same on the ground;
     tests/core_mock/test_framing_decode.py compares it with pymavlink for every message."""
-    (getter,) = _plan(cls)
+    (getter,) = _plans.get(cls) or _plan(cls)
     if getter is None:
         return None
     unpacker = cls.unpacker

@@ -359,10 +359,18 @@ class Px4(Autopilot):
             return  # the trajectory setpoint is only published in OFFBOARD
         cur = self.loop.position if self.sp_position is None else self.sp_position
         x, y, z = pos
-        new_pos = [x if finite(x) else cur[0], y if finite(y) else cur[1], z if finite(z) else cur[2]]
+        new_pos = [
+            x if finite(x) else cur[0],
+            y if finite(y) else cur[1],
+            z if finite(z) else cur[2],
+        ]
         if has[1]:
             vx, vy, vz = vel
-            new_vel = [vx if finite(vx) else 0.0, vy if finite(vy) else 0.0, vz if finite(vz) else 0.0]
+            new_vel = [
+                vx if finite(vx) else 0.0,
+                vy if finite(vy) else 0.0,
+                vz if finite(vz) else 0.0,
+            ]
         else:
             new_vel = None
         if not has[0]:

@@ -5,6 +5,8 @@ without, and every message either way is compared packed, byte for byte."""
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_mock.ardupilot import AP_MODES
@@ -171,5 +173,45 @@ def test_px4_in_real_time_steps_the_same():
         t.setpoint(30.0 * math.sin(k / 20.0))
         for ap in t.aps:
             ap.advance_to(now)
+    assert t.a.stats["quiet_ticks"] > 0
+    t.assert_same()
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    name=st.sampled_from(["px4", "ardupilot"]),
+    heading=st.sampled_from([0.0, 0.3, -0.2, 45.0, -120.0, 179.9, -179.5]),
+    limit=st.sampled_from([0.0, 0.5, 5.0, 20.0, 200.0]),
+    yaws=st.lists(
+        st.one_of(st.floats(-0.5, 0.5), st.floats(-200.0, 200.0), st.just(0.0)),
+        min_size=10,
+        max_size=40,
+    ),
+)
+def test_random_yaw_flights_are_the_same_with_quiet_ticks(name, heading, limit, yaws):
+    """Headings near zero, across the wrap and far apart, rate limits that bind or not: the
+    quiet ticks (their headings computed only where read when provably exact, a plant
+    instant run inside them) against the inner loop tick by tick."""
+    t = Twin(name, initial_heading_deg=heading, yaw_rate_limit_deg_s=limit)
+    t.interval(ATTITUDE, 50_000)
+    t.interval(LOCAL_POSITION_NED, 100_000)
+    if name == "px4":
+        for _ in range(3):
+            t.setpoint(heading)
+        t.command(176, 1, 6, 0)
+        t.command(400, 1)
+        for _ in range(250):
+            t.setpoint(heading)
+    else:
+        t.command(176, 1, AP_MODES["GUIDED"])
+        t.command(400, 1)
+        t.command(22, 0, 0, 0, 0, 0, 0, 5.0)
+        t.timesync(80)
+        for _ in range(250):
+            t.setpoint(heading)
+    for k, yaw in enumerate(yaws):
+        t.setpoint(heading + yaw)
+        if k % 5 == 2:
+            t.request(ATTITUDE)
     assert t.a.stats["quiet_ticks"] > 0
     t.assert_same()
