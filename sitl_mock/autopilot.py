@@ -364,7 +364,8 @@ class Autopilot(MavlinkPeer):
             else:
                 self._plant_instant()
                 self._next_plant_us += self.sample_us
-        self.t_us = max(self.t_us, t_end_us)
+        if self.t_us < t_end_us:
+            self.t_us = t_end_us
 
     def step(self) -> None:
         """Lockstep: one step of ``--step-ms``."""

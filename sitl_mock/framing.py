@@ -87,7 +87,7 @@ def decode_v2(cls, frame: bytes, msgid: int):
     mbuf = msgbuf[10:-2]
     if len(mbuf) < csize:
         mbuf.extend(bytes(csize - len(mbuf)))
-    m = cls(*getter(unpacker.unpack(mbuf[:csize])))
+    m = cls(*getter(unpacker.unpack_from(mbuf)))  # its first csize bytes
     _, mlen, incompat, compat, seq, src_system, src_component, _, _ = _V2_HEADER.unpack_from(msgbuf)
     m._signed = False
     m._msgbuf = msgbuf

@@ -176,6 +176,7 @@ class _Sink:
 
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
+_EXTRA = [bytes((i,)) for i in range(256)]  # each CRC extra as the byte the CRC ends with
 _CRC = struct.Struct("<H")
 
 
@@ -274,7 +275,7 @@ def _frame(mav, mid: int, payload: bytes, crc_extra: int) -> bytes:
         + payload[:plen]
     )
     mav.seq = (seq + 1) % 256
-    return frame + _CRC.pack(crc16(frame[1:] + bytes((crc_extra,))))
+    return frame + _CRC.pack(crc16(frame[1:] + _EXTRA[crc_extra]))
 
 
 class Server:
@@ -423,7 +424,7 @@ class Server:
             + payload[:plen]
         )
         mav.seq = (seq + 1) % 256
-        self._pending.append(frame + _CRC.pack(crc16(frame[1:] + bytes((crc_extra,)))))
+        self._pending.append(frame + _CRC.pack(crc16(frame[1:] + _EXTRA[crc_extra])))
         stats = self.stats
         stats["tx_messages"] += 1
         stats[key] += 1
@@ -463,10 +464,11 @@ class Server:
             self.transport.new_peer = False
             self.stats["peers_seen"] += 1
             self.vehicle.announce()  # a heartbeat at once, so a new client connects quickly
+        stats = self.stats
         for data in datagrams:
-            self.stats["rx_datagrams"] += 1
-            self.stats["rx_bytes"] += len(data)
-            if self._in_outage(now):
+            stats["rx_datagrams"] += 1
+            stats["rx_bytes"] += len(data)
+            if self._outage_until is not None and now < self._outage_until:  # _in_outage
                 self.stats["rx_dropped_outage"] += 1
                 continue
             for msg in self.reader.feed(data, self.transport.datagram):
