@@ -644,7 +644,8 @@ class Autopilot(MavlinkPeer):
         """What the estimator publishes now: (t_us, heading_deg, yawrate_rad_s, pos, vel);
         ``pos`` and ``vel``, when given, are the position loop's as tuples (quiet ticks,
         where they stand still)."""
-        reported = self.path.heading_deg + self.noise.sample()
+        noise = self.noise
+        reported = self.path.heading_deg + (noise.sample() if noise.std_deg != 0.0 else 0.0)
         return (
             self.t_us,
             reported,
