@@ -479,15 +479,19 @@ class Autopilot(MavlinkPeer):
         """Run the ticks before ``end_us`` at once when nothing but the heading moves in them:
         hovering exactly on the commanded point (the position loop's settled branch keeps it
         there), no take-off, landing or return, no timer due (:meth:`_timers_quiet_through`)
-        and no plant instant or script run among them (the caller's ``end_us``). Each tick's
-        heading is computed as :meth:`HeadingPath.advance` computes it (the same floating-point
-        operations in the same order: the yaw-rate limit makes the heading depend on the one
-        before); at a tick where a stream is due, everything the tick would have left (clock,
-        counters, the estimator's last output with the noise drawn as often as the ticks would,
-        heading and rate) is in place before :meth:`_send_streams` runs, as at the end of the
-        last tick. The same bytes on the wire as tick by tick (tests/core_mock/
-        test_quiet_ticks.py), with a few float operations per tick instead of the whole loop.
-        False (nothing done) when the ticks are not quiet."""
+        and no script run among them (the caller's ``end_us``). At most one plant instant lies
+        among them (``end_us`` is past the next one by at most a sample): it runs after the
+        tick at or before it, as :meth:`advance_to` would run it, and nothing it changes makes
+        the ticks less quiet. Each tick's heading is what :meth:`HeadingPath.advance` computes
+        (the same floating-point operations in the same order: the yaw-rate limit makes the
+        heading depend on the one before), and only the headings read are computed when every
+        tick of a chunk provably reaches P(z)'s value exactly (:func:`_headings_exact`); at a
+        tick where a stream is due, everything the tick would have left (clock, counters, the
+        estimator's last output with the noise drawn as often as the ticks would, heading and
+        rate) is in place before :meth:`_send_streams` runs, as at the end of the last tick.
+        The same bytes on the wire as tick by tick (tests/core_mock/test_quiet_ticks.py,
+        test_fast_paths.py), with a few float operations per chunk of ticks instead of the
+        whole loop per tick. False (nothing done) when the ticks are not quiet."""
         t = self._next_tick_us
         tick = self.tick_us
         n = (end_us - t + tick - 1) // tick  # ticks at t, t + tick, ... below end_us
@@ -562,7 +566,11 @@ class Autopilot(MavlinkPeer):
             # fraction of the interval capped at 1), then the rate limit, which makes each
             # heading depend on the one before; (heading, previous) kept at the estimator's
             # last tick and at the last tick, whose rates are (h - prev) / dt as advance's
-            if between is None and (not limited or _headings_exact(h, y_lo, y_hi, step)):
+            if (
+                between is None
+                and k0 >= 0  # fractions in [0, 1]: P(z)'s values within [y_lo, y_hi]
+                and (not limited or _headings_exact(h, y_lo, y_hi, step))
+            ):
                 # every tick's heading is P(z)'s value there, exactly: only those read are
                 if cut and cut != m:
                     est_h = _linear_at(y_now, dy, k0 + (cut - 1) * tick, sample)
