@@ -30,8 +30,14 @@ EXCHANGES_TO_SIZE = 10
 #: On a lossy link an unanswered mission message is sent again once its answer is later than
 #: the median answer by this many times the spread from the median to the 90th percentile ...
 ANSWER_SPREADS = 3.0
-#: ... and never sooner than this after the last send
-MIN_TRANSFER_RETRY_S = 0.01
+#: ... and never sooner than this after the last send. A vehicle answers in well under a
+#: millisecond on 127.0.0.1 (p90 0.6-1.4 ms at load 2-5); a retry sent before a late answer
+#: costs one duplicate each way, which the transfer absorbs, and its answer time is measured
+#: (``MissionExchanges.duplicate``), so the retry grows with the answers of a loaded machine
+MIN_TRANSFER_RETRY_S = 0.003
+#: Unanswered tries in a row that the measured loss explains at odds above this are each sent
+#: one plain retry after the last; only the tries past them (an outage) double the wait
+DOUBLING_ODDS = 1e-3
 #: Exchanges that needed a resend, of the last ones, from which the link counts as lossy
 LOSSY_EXCHANGES = 0.05
 #: An answer this much later than the slowest one measured is not waited for on a clean link
@@ -92,10 +98,13 @@ class MissionExchanges:
         self.answer_s: deque = deque(maxlen=EXCHANGES_KEPT)
         self.resent: deque = deque(maxlen=EXCHANGES_KEPT)
         self._unconfirmed: tuple | None = None  # (answer key, its time from the first send)
+        self.version = 0  # counts the changes to answer_s and resent (a cache's key)
+        self._sorted: tuple[int, list] = (-1, [])
 
     def answered(self, key, sends: list[float], now: float) -> None:
         """The answer ``key`` (e.g. the next item's request) came at ``now`` to the message
         sent at ``sends``."""
+        self.version += 1
         self.resent.append(len(sends) > 1)
         if len(sends) == 1:
             self.answer_s.append(now - sends[0])
@@ -106,8 +115,15 @@ class MissionExchanges:
     def duplicate(self, key) -> None:
         """A second answer ``key``: the exchange's message was sent again too early."""
         if self._unconfirmed is not None and self._unconfirmed[0] == key:
+            self.version += 1
             self.answer_s.append(self._unconfirmed[1])
             self._unconfirmed = None
+
+    def sorted_answers(self) -> list:
+        """``answer_s`` in order, sorted once per change (not at every wake-up of a transfer)."""
+        if self._sorted[0] != self.version or len(self._sorted[1]) != len(self.answer_s):
+            self._sorted = (self.version, sorted(self.answer_s))
+        return self._sorted[1]
 
     def resent_share(self) -> float:
         if len(self.resent) < EXCHANGES_TO_SIZE:
@@ -164,25 +180,60 @@ class MissionTransferService:
         clean link the mission retry, but no sooner than CLEAN_ANSWER_MARGIN times the slower
         answers measured: at 200 ms of latency an answer takes 0.4-0.5 s, and the 0.5 s retry
         sent many items twice. A message sent again too early costs a duplicate, which the
-        upload absorbs. ``unanswered``: tries in a row without an answer double the wait (an
-        outage), up to the larger of the two rules."""
+        upload absorbs. ``unanswered``: tries in a row without an answer; those the measured
+        loss explains (``_loss_explains``) each wait the same retry, and each one past them
+        doubles the wait (an outage), up to the larger of the two rules. Doubling from the
+        first unanswered try made a lossy transfer wait out 20, 40, 80 ms for what was one more
+        loss: at 20 % loss a third of the exchanges fail, one in eight twice in a row.
+
+        Sized once per change of what it is sized from (the exchanges, the step round trips, a
+        new heartbeat), not at every wake-up of the transfer loop."""
+        key = (
+            self._exchanges.version,
+            len(self._exchanges.answer_s),
+            len(self._step_rtt_s),
+            self._step_rtt_s[-1] if self._step_rtt_s else None,
+            self._state.last_heartbeat,
+        )
+        cached = self.__dict__.get("_transfer_retry_cache")
+        if cached is None or cached[0] != key:
+            cached = (key, *self._size_transfer_retry())
+            self._transfer_retry_cache = cached
+        _, retry_s, cap_s, free = cached
+        if cap_s <= retry_s:
+            return retry_s
+        return min(retry_s * 2.0 ** min(max(0, unanswered - free), 16), cap_s)
+
+    def _size_transfer_retry(self) -> tuple[float, float, int]:
+        """(the retry, the most it doubles to, the unanswered tries before it doubles): see
+        ``_transfer_retry_s``."""
         base = self._mission_retry_s()
         rtt = self._rtt_p90()
-        answers = sorted(self._exchanges.answer_s)
+        answers = self._exchanges.sorted_answers()
         if not answers:
-            return base if rtt is None else max(base, 1.5 * rtt)
+            retry_s = base if rtt is None else max(base, 1.5 * rtt)
+            return retry_s, retry_s, 0
         p50 = answers[len(answers) // 2]
         p90 = answers[int(0.9 * (len(answers) - 1))]
         slow_s = CLEAN_ANSWER_MARGIN * (p90 if len(answers) >= 10 else answers[-1])
         clean_s = max(base, slow_s)
+        resent_share = self._exchanges.resent_share()
         lossy = (
-            self._heartbeat_loss() >= self.LOSSY_HEARTBEAT_LOSS
-            or self._exchanges.resent_share() >= LOSSY_EXCHANGES
+            self._heartbeat_loss() >= self.LOSSY_HEARTBEAT_LOSS or resent_share >= LOSSY_EXCHANGES
         )
         if not lossy or len(answers) < EXCHANGES_TO_SIZE:
-            return clean_s
+            return clean_s, clean_s, 0
         retry_s = max(MIN_TRANSFER_RETRY_S, p50 + ANSWER_SPREADS * (p90 - p50))
-        return min(retry_s * 2.0 ** min(unanswered, 16), max(retry_s, clean_s))
+        return retry_s, max(retry_s, clean_s), self._loss_explains(resent_share)
+
+    def _loss_explains(self, resent_share: float) -> int:
+        """Unanswered tries in a row that the measured loss explains with odds above
+        DOUBLING_ODDS: the share of exchanges that needed a resend, and no less than the
+        heartbeat loss implies for a message out and its answer back."""
+        q = max(resent_share, 1.0 - (1.0 - self._heartbeat_loss()) ** 2)
+        if not 0.0 < q < 1.0:
+            return 0
+        return max(0, math.ceil(math.log(DOUBLING_ODDS) / math.log(q)) - 1)
 
     def _absorb_s(self) -> float:
         """A request for an item answered less than this long ago crossed that item on the

@@ -212,8 +212,9 @@ def test_a_lossy_transfer_retries_on_its_answer_times_not_the_step_round_trip():
 def test_the_retry_follows_the_answers_measured():
     """The sizing alone (no vehicle): before any exchange, the mission retry but no less than
     1.5 round trips; on a clean link no sooner than 1.5 times the slower answers; once 1 in 20
-    exchanges needed a resend, the answers' median plus 3 spreads to their 90th percentile,
-    doubled per unanswered try up to the clean rule."""
+    exchanges needed a resend, the answers' median plus 3 spreads to their 90th percentile, the
+    same for as many unanswered tries in a row as the measured loss explains (odds above 1e-3),
+    doubled per try past them up to the clean rule."""
     link = open_link("udpout:127.0.0.1:9", transport="upload", lockstep=True, system_id=1)
     link._step_rtt_s.extend([0.4] * 20)  # 200 ms each way
     assert link._mission_retry_s() == 0.5  # MAVLink's mission timeout: shorter than an answer
@@ -232,6 +233,8 @@ def test_the_retry_follows_the_answers_measured():
     for k in range(3):
         ex.answered(k, [0.0, 0.4], 0.5)  # three resends in 33 exchanges: a lossy link
     retry_s = link._transfer_retry_s()
-    assert retry_s == pytest.approx(0.01)  # the floor: 1.5 ms + 3 x 0.4 ms is less
-    assert link._transfer_retry_s(3) == pytest.approx(8 * retry_s)
+    assert retry_s == pytest.approx(MIN_TRANSFER_RETRY_S)  # the floor: 1.5 + 3 x 0.4 ms is less
+    # 3 of 33 exchanges resent: 2 failures in a row are 1 in 121, 3 are 1 in 1331
+    assert link._transfer_retry_s(1) == link._transfer_retry_s(2) == retry_s
+    assert link._transfer_retry_s(3) == pytest.approx(2 * retry_s)
     assert link._transfer_retry_s(10) == pytest.approx(0.4)  # an outage: back to the clean rule
