@@ -21,7 +21,8 @@ from .config import MockConfig
 
 @dataclass
 class MissionUpload:
-    """A mission upload in progress: the item asked for next and when (wall clock)."""
+    """A mission upload in progress: the item asked for next and when (wall clock), and when
+    the vehicle last heard the ground station in it (the clock its timeout runs on)."""
 
     peer: tuple[int, int]
     count: int
@@ -29,6 +30,51 @@ class MissionUpload:
     next_seq: int
     last_request_wall: float
     retries: int = 0
+    last_heard_wall: float | None = None
+
+    def __post_init__(self):
+        if self.last_heard_wall is None:
+            self.last_heard_wall = self.last_request_wall
+
+
+@dataclass(frozen=True)
+class UploadRules:
+    """How a vehicle's mission upload meets silence, repeated items and items after it ended
+    (docs/autopilots.md, "Mission transfer on a bad link", where each rule is cited)."""
+
+    #: the item request is sent again this long after the last one (None: --mission-timeout-s)
+    request_every_s: float | None
+    #: the upload is dropped after this long without hearing the ground station (None: after
+    #: --mission-retries requests in a row went unanswered)
+    drop_after_s: float | None
+    #: what resets that clock: "any" message of the transfer (PX4 ``_time_last_recv``: the
+    #: count again, or an item of any seq) or only an "item" taken (ArduPilot
+    #: ``timelast_receive_ms``)
+    heard_on: str
+    #: the MISSION_ACK sent when the upload is dropped (None: none, back to idle silently)
+    drop_ack: int | None
+    #: an item other than the one asked for: "ask_again" (the request again at once),
+    #: "ignore", or "invalid_sequence" (MISSION_ACK INVALID_SEQUENCE, no request)
+    other_item: str
+    #: an item when no upload runs: "ignore" (but the last item of a finished upload gets
+    #: ACCEPTED again), "error" (MISSION_ACK ERROR), or "error_unless_next" (ERROR, but
+    #: ACCEPTED for the item before the one the last upload expected next)
+    late_item: str
+
+
+UPLOAD_RULES = {
+    "ideal": UploadRules(
+        None, None, "item", mavlink.MAV_MISSION_OPERATION_CANCELLED, "ask_again", "ignore"
+    ),
+    # mavlink_mission.cpp MavlinkMissionManager::send, handle_mission_item_both;
+    # mavlink_mission.h MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT, ..._PROTOCOL_TIMEOUT_DEFAULT
+    "px4": UploadRules(0.25, 5.0, "any", None, "ignore", "error_unless_next"),
+    # MissionItemProtocol.cpp update, handle_mission_item; MissionItemProtocol.h
+    # upload_timeout_ms; GCS_Common.cpp GCS_MAVLINK::handle_mission_item (!prot->receiving)
+    "ardupilot": UploadRules(
+        1.0, 8.0, "item", mavlink.MAV_MISSION_OPERATION_CANCELLED, "invalid_sequence", "error"
+    ),
+}
 
 
 class MavlinkPeer:
@@ -55,6 +101,8 @@ class MavlinkPeer:
         self.mission: list = []
         self.mission_current = 0
         self._upload: MissionUpload | None = None
+        self.upload_rules = UPLOAD_RULES.get(config.autopilot, UPLOAD_RULES["ideal"])
+        self._expected_after_upload: int | None = None  # PX4 _transfer_seq once idle again
         self._early_setpoints: dict[int, object] = {}  # lockstep: step ms -> setpoint for it
         self._next_heartbeat = now
         self._heartbeat_due = False
@@ -88,19 +136,34 @@ class MavlinkPeer:
             if now >= self._next_heartbeat:
                 self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
 
+    def _request_every_s(self) -> float:
+        r = self.upload_rules.request_every_s
+        return self.cfg.mission_timeout_s if r is None else r
+
     def _retry_mission_request(self, now: float) -> None:
-        """An upload whose item request went unanswered for ``mission_timeout_s``: ask again,
-        or cancel it after ``mission_retries``."""
+        """An upload whose item request went unanswered: ask again every ``_request_every_s``;
+        drop it after ``mission_retries`` of them (the ideal vehicle) or once the ground
+        station was not heard for ``drop_after_s`` (PX4, ArduPilot)."""
         up = self._upload
-        if up is not None and now - up.last_request_wall > self.cfg.mission_timeout_s:
-            if up.retries >= self.cfg.mission_retries:
-                self.stats["mission_upload_timeouts"] += 1
-                self._upload = None
-                self._mission_ack(up.peer, mavlink.MAV_MISSION_OPERATION_CANCELLED)
+        if up is None:
+            return
+        rules = self.upload_rules
+        if rules.drop_after_s is not None and now - up.last_heard_wall > rules.drop_after_s:
+            self._drop_upload(up)
+        elif now - up.last_request_wall > self._request_every_s():
+            if rules.drop_after_s is None and up.retries >= self.cfg.mission_retries:
+                self._drop_upload(up)
             else:
                 up.retries += 1
                 self.stats["mission_request_retries"] += 1
                 self._request_item(up, now)
+
+    def _drop_upload(self, up: MissionUpload) -> None:
+        self.stats["mission_upload_timeouts"] += 1
+        self._upload = None
+        self._expected_after_upload = up.next_seq
+        if self.upload_rules.drop_ack is not None:
+            self._mission_ack(up.peer, self.upload_rules.drop_ack)
 
     def tick(self, now: float) -> None:
         """Wall-clock duties: heartbeat, mission-protocol retries."""
@@ -110,8 +173,11 @@ class MavlinkPeer:
     def next_wall_deadline(self) -> float:
         """The earliest wall time at which :meth:`tick` has something to do."""
         t = -math.inf if self._heartbeat_due else self._next_heartbeat
-        if self._upload is not None:
-            t = min(t, self._upload.last_request_wall + self.cfg.mission_timeout_s + 1e-3)
+        up = self._upload
+        if up is not None:
+            t = min(t, up.last_request_wall + self._request_every_s() + 1e-3)
+            if self.upload_rules.drop_after_s is not None:
+                t = min(t, up.last_heard_wall + self.upload_rules.drop_after_s + 1e-3)
         return t
 
     # ------------------------------------------------------------------ dispatch
@@ -189,19 +255,23 @@ class MavlinkPeer:
         peer = self._peer(msg)
         if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
             return
+        rules = self.upload_rules
         if up is None or peer != up.peer:
-            if self.mission and msg.seq == self.mission_count() - 1:  # our final ACK was lost
-                self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+            self._late_item(msg, peer)
+            return
+        if rules.heard_on == "any":
+            up.last_heard_wall = now
+        if msg.seq != up.next_seq:
+            if msg.seq < up.next_seq:  # a retransmit of an item we already have
+                self.stats["mission_items_duplicate"] += 1
             else:
-                self.stats["mission_items_unexpected"] += 1
+                self.stats["out_of_range_seq"] += 1
+            if rules.other_item == "invalid_sequence":
+                self._mission_ack(peer, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+            elif rules.other_item == "ask_again" and msg.seq < up.next_seq:
+                self._request_item(up, now)
             return
-        if msg.seq >= up.count or msg.seq > up.next_seq:
-            self.stats["out_of_range_seq"] += 1
-            return
-        if msg.seq < up.next_seq:  # a retransmit of an item we already have
-            self.stats["mission_items_duplicate"] += 1
-            self._request_item(up, now)
-            return
+        up.last_heard_wall = now
         result, item = self.parse_item(msg)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self._upload = None
@@ -218,8 +288,25 @@ class MavlinkPeer:
         self.mission_stored()
         self.mission_current = 0
         self._upload = None
+        self._expected_after_upload = up.count
         self.stats["mission_uploads_completed"] += 1
         self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+
+    def _late_item(self, msg, peer) -> None:
+        """An item when no upload from ``peer`` runs: the upload ended (its final ACK lost?)
+        or was dropped (the ground station was not heard for too long)."""
+        late = self.upload_rules.late_item
+        if late == "ignore":
+            if self.mission and msg.seq == self.mission_count() - 1:  # our final ACK was lost
+                self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+            else:
+                self.stats["mission_items_unexpected"] += 1
+            return
+        if late == "error_unless_next" and self._expected_after_upload == msg.seq + 1:
+            self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+            return
+        self.stats["mission_items_unexpected"] += 1
+        self._mission_ack(peer, mavlink.MAV_MISSION_ERROR)
 
     def _on_mission_request_list(self, msg, now: float) -> None:
         peer = self._peer(msg)

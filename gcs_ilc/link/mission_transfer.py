@@ -271,7 +271,15 @@ class MissionTransferService:
         that the vehicle did not answer. The transfer is judged by its progress, an item asked
         for that the vehicle had not asked for in this transfer: heard for ``_stall_s`` without
         any (:class:`ProgressWatchdog`), it starts again. ArduPilot answers a duplicated item
-        with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal."""
+        with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal.
+
+        A MISSION_ACK ERROR is the dropped transfer when no new item was asked for in the
+        last 5 s (PX4's timeout): a vehicle that hears nothing still asks for its item again
+        (PX4 every 250 ms, ArduPilot every 1 s), so a one-way outage of the uplink goes on
+        sending requests down until the vehicle gives up. ERROR to the last item sent again
+        means the vehicle took it and its ACCEPTED was lost (ArduPilot; PX4 answers ACCEPTED
+        again): the upload ends with ``upload_ack_inferred``, and ``_upload_verified``
+        downloads the mission whatever ``verify`` says."""
         st = self._state
         comp = st.component_id if target_component is None else target_component
         n = len(items)
@@ -282,7 +290,7 @@ class MissionTransferService:
         with self._subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as q:
 
             def restart(why: str):
-                nonlocal restarts, stale_restarts, last_sent, tries_at, quiet_since
+                nonlocal restarts, stale_restarts, last_sent, tries_at, progress_at
                 nonlocal item_sent_at, restarted_at, asked
                 if stale_restarts >= TRANSFER_RESTARTS:
                     raise LinkError(
@@ -296,19 +304,22 @@ class MissionTransferService:
                 last_sent = count_msg
                 self._send(*last_sent)
                 tries_at = [time.monotonic()]
-                quiet_since = restarted_at = time.monotonic()
+                progress_at = restarted_at = time.monotonic()
                 watchdog.progress(restarted_at)  # the new transfer gets its own bound
 
             last_sent = count_msg
             self._send(*last_sent)
             tries_at = [time.monotonic()]  # sends of what is now awaiting an answer
-            quiet_since = time.monotonic()  # the vehicle's last answer in this transfer
+            # the last sign that the vehicle heard this transfer: a new item asked for (a
+            # request for one asked before is also what a vehicle that hears nothing sends)
+            progress_at = time.monotonic()
             restarted_at = -math.inf
             requested: set[int] = set()
             asked: set[int] = set()  # the items the vehicle asked for in this transfer
             watchdog = ProgressWatchdog(time.monotonic())
             item_sent_at: dict[int, float] = {}
             absorbed = 0
+            ack_inferred = False
             exchanges = self._exchanges
             while True:
                 retry_at = tries_at[-1] + self._transfer_retry_s(len(tries_at) - 1)
@@ -352,7 +363,7 @@ class MissionTransferService:
                     ):
                         continue
                     now = time.monotonic()
-                    silent_s = now - quiet_since
+                    silent_s = now - progress_at
                     if msg.type == mavlink.MAV_MISSION_OPERATION_CANCELLED or (
                         msg.type == mavlink.MAV_MISSION_ERROR
                         and silent_s >= PX4_MISSION_PROTOCOL_TIMEOUT_S
@@ -362,6 +373,20 @@ class MissionTransferService:
                             f"our messages ({_mission_result_name(msg.type)})"
                         )
                         continue
+                    if (
+                        msg.type == mavlink.MAV_MISSION_ERROR
+                        and len(asked) == n
+                        and last_sent[0] == "mission_item_int"
+                        and last_sent[3] == n - 1
+                        and len(tries_at) > 1
+                    ):
+                        # the last item sent again, and the vehicle no longer receives: it
+                        # took the first one and its ACCEPTED was lost (ArduPilot answers an
+                        # item after an upload with ERROR; it drops one only after 8 s). The
+                        # verifying download is what shows the mission it holds.
+                        exchanges.answered(n, tries_at, now)
+                        ack_inferred = True
+                        break
                     if (
                         msg.type == mavlink.MAV_MISSION_ERROR
                         and now - restarted_at < PX4_MISSION_PROTOCOL_TIMEOUT_S
@@ -375,9 +400,10 @@ class MissionTransferService:
                 seq = msg.seq
                 if not 0 <= seq < n:
                     continue
-                now = quiet_since = time.monotonic()
+                now = time.monotonic()
                 if seq not in asked:  # progress: a repeated or stale request is none
                     asked.add(seq)
+                    progress_at = now
                     watchdog.progress(now)
                     stale_restarts = 0  # the vehicle is in the transfer and asking
                 if now - item_sent_at.get(seq, -math.inf) < self._absorb_s():
@@ -404,6 +430,7 @@ class MissionTransferService:
             "upload_restarts": restarts,
             "upload_retry_s": self._transfer_retry_s(),  # what the next transfer starts with
             "upload_retry_wait_s": retry_wait_s,
+            "upload_ack_inferred": ack_inferred,
         }
 
     def download_mission(self, target_component: int | None = None) -> list:
@@ -501,7 +528,9 @@ class MissionTransferService:
     def _upload_verified(self, items, stats):
         stats.update(self.upload_mission(items))
         want = [self._as_stored(i) for i in items]
-        if self.verify == "never" or (self.verify == "changed" and want == self._verified_items):
+        if stats.get("upload_ack_inferred"):
+            pass  # no ACCEPTED came: only the download shows what the vehicle holds
+        elif self.verify == "never" or (self.verify == "changed" and want == self._verified_items):
             stats["verify_s"] = 0.0
             return
         t = time.monotonic()

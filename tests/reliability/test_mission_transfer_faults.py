@@ -139,19 +139,25 @@ def _upload_through(
     mock_args: tuple = (),
     link_timeout_s: float = 30.0,
     answer_s: float | None = None,
+    autopilot: str = "ideal",
+    make_items=None,
 ):
-    """Upload ``uploads`` missions of ``n_items`` through ``make_proxy(mock_port)`` to the ideal
-    lockstep mock (``mock_args`` added to its command line), each downloaded back: (the mock's
+    """Upload ``uploads`` missions of ``n_items`` through ``make_proxy(mock_port)`` to the
+    lockstep mock of ``autopilot`` (``mock_args`` added to its command line), each downloaded
+    back (over a stream link for px4 / ardupilot, whose upload transport needs a player; the
+    mission transfer is the same): (the mock's
     stats, the link, the proxy, the last upload's stats, the mission the vehicle held and the
     one sent, both as the vehicle stores them). ``step_rtt_s`` / ``answer_s``: step round
-    trips / mission answer times the link has measured before its first upload."""
+    trips / mission answer times the link has measured before its first upload; ``make_items(k,
+    n_items)``: the k-th mission's items (default: the upload transport's CONDITION_YAW items,
+    which PX4 refuses)."""
     with start_mock(
-        "--lockstep", "--autopilot", "ideal", *mock_args, trace=False, ready_timeout_s=60
+        "--lockstep", "--autopilot", autopilot, *mock_args, trace=False, ready_timeout_s=60
     ) as mock:
         proxy = make_proxy(mock.port)
         link = open_link(
             f"udpout:127.0.0.1:{proxy.port}",
-            transport="upload",
+            transport="upload" if autopilot == "ideal" else "stream",
             lockstep=True,
             system_id=1,
             link_timeout_s=link_timeout_s,
@@ -164,7 +170,10 @@ def _upload_through(
             if answer_s is not None:
                 link._exchanges.answer_s.extend([answer_s] * 60)
             for k in range(uploads):  # trial after trial, each a new mission
-                items = link._items(k + 10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
+                if make_items is None:
+                    items = link._items(k + 10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
+                else:
+                    items = make_items(k, n_items)
                 stats = link.upload_mission(items)
                 held = link.download_mission()
         finally:
@@ -238,3 +247,95 @@ def test_the_retry_follows_the_answers_measured():
     assert link._transfer_retry_s(1) == link._transfer_retry_s(2) == retry_s
     assert link._transfer_retry_s(3) == pytest.approx(2 * retry_s)
     assert link._transfer_retry_s(10) == pytest.approx(0.4)  # an outage: back to the clean rule
+
+
+# ------------------------------------------------------------------ one-way uplink outage
+OUTAGE_S = 6.0
+
+
+class UplinkOutageProxy(UdpProxy):
+    """After ``after_items`` MISSION_ITEM_INT went up, nothing the ground sends reaches the
+    vehicle for OUTAGE_S; the vehicle's traffic reaches the ground all along."""
+
+    def __init__(self, mock_port: int, after_items: int):
+        super().__init__(mock_port)
+        self.after_items = after_items
+        self.items = 0
+        self.dark_until: float | None = None
+        self.dropped = 0
+        self.errors_down = 0
+        self.start()
+
+    def on_up(self, data):
+        if self.dark_until is not None and time.monotonic() < self.dark_until:
+            self.dropped += 1
+            return None
+        for m in self.messages(data, "up"):
+            if m.get_msgId() == ITEM_INT:
+                self.items += 1
+                if self.items == self.after_items and self.dark_until is None:
+                    self.dark_until = time.monotonic() + OUTAGE_S
+        return data
+
+    def on_down(self, data):
+        for m in self.messages(data, "down"):
+            if m.get_type() == "MISSION_ACK" and m.type == mavlink2.MAV_MISSION_ERROR:
+                self.errors_down += 1
+        return data
+
+
+def waypoints(frame: int, param2: float):
+    """``make_items`` for ``_upload_through``: NAV_WAYPOINT items as the autopilot stores them
+    (PX4: GLOBAL_RELATIVE_ALT_INT and its acceptance radius; ArduPilot: GLOBAL_RELATIVE_ALT,
+    no radius)."""
+
+    def make(k: int, n: int) -> list[tuple]:
+        return [
+            (1, 1, j, frame, 16, int(j == 0), 1, 0.0, param2, 0.0, 0.0,
+             473977420 + 37 * j + k, 85455940 - 23 * j, float(10 + j % 20), 0)
+            for j in range(n)
+        ]  # fmt: skip
+
+    return make
+
+
+ITEMS = {"px4": waypoints(6, 1.0), "ardupilot": waypoints(3, 0.0)}
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_a_one_way_uplink_outage_mid_upload(autopilot):
+    """A one-way outage of the uplink (ground to vehicle) for 6 s in the middle of a mission upload,
+    against the px4 and ardupilot personalities of a real sitl-mock process.
+
+    The vehicle's item requests still reach the ground, so the ground hears the vehicle asking for
+    the same item all along. PX4 asks again every 250 ms and drops the upload once it heard nothing
+    for 5 s, silently (no MISSION_ACK); the item that reaches it after the outage is answered with
+    MISSION_ACK ERROR ("IGN MISSION_ITEM: No transfer"). ArduPilot asks again every 1 s and drops an
+    upload only after 8 s without an item, so it takes the next item and goes on
+    (docs/autopilots.md, "Mission transfer on a bad link"). Either way the mission the vehicle holds
+    in the end is the one sent, item by item.
+
+    ff506ff took PX4's ERROR for a refusal (VehicleRefused: MAV_MISSION_ERROR): it judged the
+    silence from the vehicle's last request, and the vehicle had asked until 1 s before."""
+    vehicle, _, proxy, stats, held, sent = _upload_through(
+        lambda port: UplinkOutageProxy(port, after_items=20),
+        40,
+        autopilot=autopilot,
+        make_items=ITEMS[autopilot],
+    )
+    assert proxy.dropped > 0 and proxy.items > 20  # the outage came mid-transfer
+    assert len(held) == len(sent)
+    # ArduPilot keeps its home position as item 0, whatever was uploaded there
+    first = 1 if autopilot == "ardupilot" else 0
+    assert held[first:] == sent[first:]
+    if autopilot == "px4":
+        # PX4 dropped the upload after 5 s without a word, answered the next item with ERROR,
+        # and the ground started the transfer again
+        assert vehicle["mission_upload_timeouts"] == 1
+        assert proxy.errors_down >= 1
+        assert stats["upload_restarts"] == 1
+    else:
+        # ArduPilot keeps an upload 8 s: it asked again and took the next item after the outage
+        assert vehicle.get("mission_upload_timeouts", 0) == 0
+        assert vehicle["mission_request_retries"] >= 4
+        assert stats["upload_restarts"] == 0
