@@ -645,12 +645,13 @@ class MavsdkLink(PymavlinkLink):
             self._plugins["mission"].upload_mission(mission)
         return {"upload_s": time.monotonic() - t}
 
-    def download_mission(self) -> list:
+    def _download_mission(self, target_component: int | None = None) -> tuple[list, dict]:
+        """MissionRaw's download: the items, and no stats (the library keeps its own)."""
         st = self._state
         with self._io("mission download"):
             got = self._plugins["mission"].download_mission()
         items = got if isinstance(got, list) else getattr(got, "mission_items", got)
-        return [item_tuple(m, st.system_id, st.component_id) for m in items]
+        return [item_tuple(m, st.system_id, st.component_id) for m in items], {}
 
     def hold(self) -> None:
         if self.pilot_has_control:

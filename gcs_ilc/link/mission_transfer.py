@@ -435,7 +435,14 @@ class MissionTransferService:
 
     def download_mission(self, target_component: int | None = None) -> list:
         """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in
-        the order of :meth:`_items`.
+        the order of :meth:`_items` (:meth:`_download_mission` also returns its stats)."""
+        return self._download_mission(target_component)[0]
+
+    def _download_mission(self, target_component: int | None = None) -> tuple[list, dict]:
+        """:meth:`download_mission`'s items, and its stats as a trial records them
+        (``verify_retry_wait_s``: waiting for answers that did not come, then asking again;
+        ``verify_restarts``: downloads started again). A backend whose library downloads the
+        mission (MAVSDK) returns no stats.
 
         Judged by progress as the upload is: a count or item received. Heard for ``_stall_s``
         without one, the download starts again from MISSION_REQUEST_LIST (PX4 drops a download
@@ -449,8 +456,7 @@ class MissionTransferService:
             answered: list = []  # the answer to the request before this one
             watchdog = ProgressWatchdog(time.monotonic())
             stale_restarts = 0
-            waits = {"retry_wait_s": 0.0, "restarts": 0}  # as the upload's stats
-            self._download_stats = waits
+            waits = {"verify_retry_wait_s": 0.0, "verify_restarts": 0}  # as the upload's stats
 
             def ask(request, accept):
                 """Sent again after ``_transfer_retry_s`` until answered; _Stalled once the
@@ -473,7 +479,7 @@ class MissionTransferService:
                             return m
                         if answered and _same_answer(m, answered[1]):
                             exchanges.duplicate(answered[0])  # the last request went twice
-                    waits["retry_wait_s"] += time.monotonic() - tried_at
+                    waits["verify_retry_wait_s"] += time.monotonic() - tried_at
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission download: no answer to {request[0]}: {gone}")
@@ -508,11 +514,11 @@ class MissionTransferService:
                             "got no answer"
                         ) from None
                     stale_restarts += 1
-                    waits["restarts"] += 1
+                    waits["verify_restarts"] += 1
                     answered.clear()
                     watchdog.progress(time.monotonic())
             self._send("mission_ack", st.system_id, comp, mavlink.MAV_MISSION_ACCEPTED, mt, 0)
-        return items
+        return items, waits
 
     @staticmethod
     def _as_stored(item):
@@ -534,12 +540,10 @@ class MissionTransferService:
             stats["verify_s"] = 0.0
             return
         t = time.monotonic()
-        got = [self._as_stored(i) for i in self.download_mission()]
+        held, download_stats = self._download_mission()
         stats["verify_s"] = time.monotonic() - t
-        waits = getattr(self, "_download_stats", None)  # MAVSDK's download keeps none
-        if waits is not None:
-            stats["verify_retry_wait_s"] = waits["retry_wait_s"]
-            stats["verify_restarts"] = waits["restarts"]
+        stats.update(download_stats)
+        got = [self._as_stored(i) for i in held]
         if got != want:
             self._verified_items = None
             if len(got) != len(want):

@@ -422,8 +422,9 @@ class PlayerTransport:
         comp = self._player_component()
         stats.update(self.upload_mission(items, target_component=comp))
         t = time.monotonic()
-        got = self.download_mission(target_component=comp)
+        got, download_stats = self._download_mission(target_component=comp)
         stats["verify_s"] = time.monotonic() - t
+        stats.update(download_stats)
         skip = 1 if self.player_kind == "lua" else 0
 
         def key(i):
