@@ -672,7 +672,7 @@ def part_transfer(opts) -> dict:
     seed: each trial's mission upload and verify time, items sent again and restarts."""
     work = Path(tempfile.mkdtemp(prefix="gcs-ilc-transfer-"))
     other = opts.against.resolve()
-    name = f"loss {opts.loss:.0%} [upload"
+    name = "loss-free [upload" if opts.loss == 0 else f"loss {opts.loss:.0%} [upload"
     cells = [c for c in matrix_cells(True, True) if c["name"].startswith(name)]
     if not cells:
         raise SystemExit(f"no quick matrix cell named {name!r}")

@@ -339,3 +339,39 @@ def test_a_one_way_uplink_outage_mid_upload(autopilot):
         assert vehicle.get("mission_upload_timeouts", 0) == 0
         assert vehicle["mission_request_retries"] >= 4
         assert stats["upload_restarts"] == 0
+
+
+class LostFinalAckProxy(UdpProxy):
+    """The vehicle's first MISSION_ACK ACCEPTED (the end of the upload) does not reach the
+    ground; the vehicle's answers to what the ground sends after it are counted."""
+
+    def __init__(self, mock_port: int):
+        super().__init__(mock_port)
+        self.acks_dropped = 0
+        self.after = []  # MISSION_ACK results that reached the ground after the lost one
+        self.start()
+
+    def on_down(self, data):
+        for m in self.messages(data, "down"):
+            if m.get_type() == "MISSION_ACK":
+                if self.acks_dropped == 0 and m.type == mavlink2.MAV_MISSION_ACCEPTED:
+                    self.acks_dropped = 1
+                    return None
+                if self.acks_dropped:
+                    self.after.append(m.type)
+        return data
+
+
+def test_ardupilot_answers_the_last_item_again_with_error_after_a_lost_final_ack():
+    """ArduPilot took the last item and its ACCEPTED was lost: the ground sends the last item
+    again, and ArduPilot, no longer receiving, answers MISSION_ACK ERROR (GCS_Common.cpp
+    ``GCS_MAVLINK::handle_mission_item``, ``!prot->receiving``). That is the finished upload,
+    not a refusal: the upload ends, and the download shows the mission the vehicle holds.
+    ff506ff raised VehicleRefused (MAV_MISSION_ERROR) here."""
+    vehicle, _, proxy, stats, held, sent = _upload_through(
+        LostFinalAckProxy, 12, autopilot="ardupilot", make_items=ITEMS["ardupilot"]
+    )
+    assert proxy.acks_dropped == 1 and mavlink2.MAV_MISSION_ERROR in proxy.after
+    assert vehicle["mission_uploads_completed"] == 1 and stats["upload_restarts"] == 0
+    assert stats["upload_ack_inferred"] is True
+    assert held[1:] == sent[1:]
