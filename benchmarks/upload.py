@@ -1,6 +1,6 @@
 """Upload of one 600-sample trial over loopback at 0 and 10 % packet loss, pymavlink and MAVSDK.
 
-    python benchmarks/upload.py [--quick] [--repeat R]
+    python benchmarks/upload.py [--quick] [--repeat R] [--against OLD_TREE]
 
 missions/default.yaml with a 60 s reference (600 samples at 10 Hz), one trial (``--trials 1``)
 flown with ``vehicle.transport: upload`` in lockstep against ``sitl-mock --lockstep --loss P``
@@ -11,12 +11,17 @@ counters, the MISSION_ITEM_INT it received and the MISSION_REQUEST_INT it sent p
 each without loss; more when the vehicle asked again or a resent item got through; every
 message is counted after the loss, so a lost one is not). Download-verify time beside it.
 A trial the loss spoiled is flown again (its upload counts too). Medians over the uploads.
+The mock is the ideal vehicle (``--autopilot ideal``: the mission names px4, whose upload
+transport needs a player). ``--against OLD_TREE``: each flight also flown by another copy of the
+repository's gcs_ilc (the mock stays this checkout's), old and new in turns, one table each,
+with the 1-min load beside each row.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -40,12 +45,16 @@ def mission_600(tmp: Path) -> Path:
     return path
 
 
-def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> dict:
+def fly_once(
+    mission: Path, backend: str, loss: float, seed: int, tmp: Path, tree: Path | None = None
+) -> dict:
     stats_file = tmp / "stats.json"
     stats_file.unlink(missing_ok=True)
     mock, port = start_mock(
         [
             "--lockstep",
+            "--autopilot",
+            "ideal",
             "--mission",
             mission,
             "--loss",
@@ -60,7 +69,7 @@ def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> 
     )
     try:
         url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
-        out = tmp / f"up-{backend}-{loss}-{seed}"
+        out = tmp / f"up-{backend}-{loss}-{seed}-{'new' if tree is None else 'old'}"
         done = subprocess.run(
             [
                 sys.executable,
@@ -84,7 +93,8 @@ def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> 
             ],
             capture_output=True,
             text=True,
-            cwd=ROOT,
+            cwd=ROOT if tree is None else tree,
+            env=None if tree is None else {**os.environ, "PYTHONPATH": str(tree)},
             timeout=600,
         )
     finally:
@@ -101,6 +111,7 @@ def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> 
     uploads = len(links)
     return dict(
         exit=done.returncode,
+        load=os.getloadavg()[0],
         uploads=links,
         items_rx=stats.get("rx_msg_MISSION_ITEM_INT", 0),
         requests_tx=stats.get("tx_msg_MISSION_REQUEST_INT", 0),
@@ -108,63 +119,76 @@ def fly_once(mission: Path, backend: str, loss: float, seed: int, tmp: Path) -> 
     )
 
 
-def measure(repeat: int, backends):
-    rows = []
+def measure(repeat: int, backends, against: Path | None = None) -> dict:
+    """{side: rows}; side "new" (this checkout) and, with ``against``, "old", flown in turns."""
+    sides = {"new": None} if against is None else {"new": None, "old": against}
+    rows = {side: [] for side in sides}
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
         mission = mission_600(tmp)
         for backend in backends:
             for loss in (0.0, 0.1):
-                runs = []
+                runs = {side: [] for side in sides}
+                failed = set()
                 for seed in range(1, repeat + 1):
-                    try:
-                        runs.append(fly_once(mission, backend, loss, seed, tmp))
-                    except (RuntimeError, subprocess.TimeoutExpired) as exc:
-                        rows.append(dict(backend=backend, loss=loss, error=str(exc)))
-                        break
-                if not runs:
-                    continue
-                ups = [u for r in runs for u in r["uploads"]]
-                n_up = sum(r["n_uploads"] for r in runs)
-                rows.append(
-                    dict(
-                        backend=backend,
-                        loss=loss,
-                        uploads=n_up,
-                        upload_s=statistics.median(u["upload_s"] for u in ups),
-                        upload_max=max(u["upload_s"] for u in ups),
-                        verify_s=statistics.median(u.get("verify_s", float("nan")) for u in ups),
-                        resent=(
-                            statistics.median(u["upload_resent"] for u in ups)
-                            if all("upload_resent" in u for u in ups)
-                            else None
-                        ),
-                        items_rx=sum(r["items_rx"] for r in runs) / n_up,
-                        requests_tx=sum(r["requests_tx"] for r in runs) / n_up,
-                        exits=sorted({r["exit"] for r in runs}),
-                    )
-                )
+                    order = list(sides) if seed % 2 else list(sides)[::-1]
+                    for side in order:
+                        if side in failed:
+                            continue
+                        try:
+                            runs[side].append(
+                                fly_once(mission, backend, loss, seed, tmp, sides[side])
+                            )
+                        except (RuntimeError, subprocess.TimeoutExpired) as exc:
+                            rows[side].append(dict(backend=backend, loss=loss, error=str(exc)))
+                            failed.add(side)
+                for side in sides:
+                    if runs[side]:
+                        rows[side].append(_row(backend, loss, runs[side]))
     return rows
+
+
+def _row(backend: str, loss: float, runs: list) -> dict:
+    ups = [u for r in runs for u in r["uploads"]]
+    n_up = sum(r["n_uploads"] for r in runs)
+    return dict(
+        backend=backend,
+        loss=loss,
+        uploads=n_up,
+        upload_s=statistics.median(u["upload_s"] for u in ups),
+        upload_max=max(u["upload_s"] for u in ups),
+        verify_s=statistics.median(u.get("verify_s", float("nan")) for u in ups),
+        resent=(
+            statistics.median(u["upload_resent"] for u in ups)
+            if all("upload_resent" in u for u in ups)
+            else None
+        ),
+        items_rx=sum(r["items_rx"] for r in runs) / n_up,
+        requests_tx=sum(r["requests_tx"] for r in runs) / n_up,
+        exits=sorted({r["exit"] for r in runs}),
+        load=[round(r["load"], 1) for r in runs],
+    )
 
 
 def table(rows) -> str:
     out = [
         "| backend | loss | uploads | upload: median (max) | sent again by gcs-ilc (median) | "
         "items the vehicle received per upload | item requests it sent per upload | "
-        "download-verify | fly exit |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "download-verify | fly exit | 1-min load |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         head = f"| {r['backend']} | {100 * r['loss']:.0f} % |"
         if "error" in r:
-            out.append(f"{head} failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | | |")
+            out.append(f"{head} failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | | | |")
             continue
         resent = "-" if r["resent"] is None else f"{r['resent']:.0f}"
         out.append(
             f"{head} {r['uploads']} | {r['upload_s'] * 1e3:.0f} ms "
             f"({r['upload_max'] * 1e3:.0f} ms) "
             f"| {resent} | {r['items_rx']:.0f} | {r['requests_tx']:.0f} | "
-            f"{r['verify_s'] * 1e3:.0f} ms | {','.join(map(str, r['exits']))} |"
+            f"{r['verify_s'] * 1e3:.0f} ms | {','.join(map(str, r['exits']))} | "
+            f"{', '.join(map(str, r['load']))} |"
         )
     return "\n".join(out)
 
@@ -174,9 +198,15 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one flight per case")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--backend", action="append", choices=("pymavlink", "mavsdk"))
+    ap.add_argument("--against", type=Path, help="another copy of the repository (old code)")
     args = ap.parse_args(argv)
     backends = args.backend or ["pymavlink", "mavsdk"]
-    print(table(measure(1 if args.quick else args.repeat, backends)))
+    against = None if args.against is None else args.against.resolve()
+    rows = measure(1 if args.quick else args.repeat, backends, against)
+    for side, side_rows in rows.items():
+        if len(rows) > 1:
+            print(f"\n{side} ({'this checkout' if side == 'new' else against}):\n")
+        print(table(side_rows))
     return 0
 
 
