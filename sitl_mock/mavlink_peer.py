@@ -60,6 +60,10 @@ class UploadRules:
     #: ACCEPTED again), "error" (MISSION_ACK ERROR), or "error_unless_next" (ERROR, but
     #: ACCEPTED for the item before the one the last upload expected next)
     late_item: str
+    #: a MISSION_COUNT from the same ground station while its upload runs: "restart" the
+    #: upload, or "busy_after_first" (PX4 handle_mission_count: before item 0 came, ask for it
+    #: again; later MISSION_ACK ERROR, and the old upload goes on)
+    count_during_upload: str = "restart"
 
 
 UPLOAD_RULES = {
@@ -68,7 +72,7 @@ UPLOAD_RULES = {
     ),
     # mavlink_mission.cpp MavlinkMissionManager::send, handle_mission_item_both;
     # mavlink_mission.h MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT, ..._PROTOCOL_TIMEOUT_DEFAULT
-    "px4": UploadRules(0.25, 5.0, "any", None, "ignore", "error_unless_next"),
+    "px4": UploadRules(0.25, 5.0, "any", None, "ignore", "error_unless_next", "busy_after_first"),
     # MissionItemProtocol.cpp update, handle_mission_item; MissionItemProtocol.h
     # upload_timeout_ms; GCS_Common.cpp GCS_MAVLINK::handle_mission_item (!prot->receiving)
     "ardupilot": UploadRules(
@@ -291,6 +295,22 @@ class MavlinkPeer:
         self._expected_after_upload = up.count
         self.stats["mission_uploads_completed"] += 1
         self._mission_ack(peer, mavlink.MAV_MISSION_ACCEPTED)
+
+    def count_during_upload(self, msg, now: float) -> bool:
+        """A MISSION_COUNT from the peer whose upload runs, handled as the firmware does when
+        its rule is not to start the upload again (True: handled, the upload goes on)."""
+        up = self._upload
+        if up is None or self._peer(msg) != up.peer:
+            return False
+        if self.upload_rules.count_during_upload != "busy_after_first":
+            return False
+        up.last_heard_wall = now
+        if up.next_seq == 0:
+            self._request_item(up, now)  # "looks like our MISSION_REQUEST was lost"
+        else:
+            self.stats["mission_counts_busy"] += 1
+            self._mission_ack(up.peer, mavlink.MAV_MISSION_ERROR)
+        return True
 
     def _late_item(self, msg, peer) -> None:
         """An item when no upload from ``peer`` runs: the upload ended (its final ACK lost?)
