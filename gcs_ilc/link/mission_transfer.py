@@ -30,8 +30,14 @@ EXCHANGES_TO_SIZE = 10
 #: On a lossy link an unanswered mission message is sent again once its answer is later than
 #: the median answer by this many times the spread from the median to the 90th percentile ...
 ANSWER_SPREADS = 3.0
-#: ... and never sooner than this after the last send
-MIN_TRANSFER_RETRY_S = 0.01
+#: ... and never sooner than this after the last send. A vehicle answers in well under a
+#: millisecond on 127.0.0.1 (p90 0.6-1.4 ms at load 2-5); a retry sent before a late answer
+#: costs one duplicate each way, which the transfer absorbs, and its answer time is measured
+#: (``MissionExchanges.duplicate``), so the retry grows with the answers of a loaded machine
+MIN_TRANSFER_RETRY_S = 0.003
+#: Unanswered tries in a row that the measured loss explains at odds above this are each sent
+#: one plain retry after the last; only the tries past them (an outage) double the wait
+DOUBLING_ODDS = 1e-3
 #: Exchanges that needed a resend, of the last ones, from which the link counts as lossy
 LOSSY_EXCHANGES = 0.05
 #: An answer this much later than the slowest one measured is not waited for on a clean link
@@ -92,10 +98,13 @@ class MissionExchanges:
         self.answer_s: deque = deque(maxlen=EXCHANGES_KEPT)
         self.resent: deque = deque(maxlen=EXCHANGES_KEPT)
         self._unconfirmed: tuple | None = None  # (answer key, its time from the first send)
+        self.version = 0  # counts the changes to answer_s and resent (a cache's key)
+        self._sorted: tuple[int, list] = (-1, [])
 
     def answered(self, key, sends: list[float], now: float) -> None:
         """The answer ``key`` (e.g. the next item's request) came at ``now`` to the message
         sent at ``sends``."""
+        self.version += 1
         self.resent.append(len(sends) > 1)
         if len(sends) == 1:
             self.answer_s.append(now - sends[0])
@@ -106,8 +115,15 @@ class MissionExchanges:
     def duplicate(self, key) -> None:
         """A second answer ``key``: the exchange's message was sent again too early."""
         if self._unconfirmed is not None and self._unconfirmed[0] == key:
+            self.version += 1
             self.answer_s.append(self._unconfirmed[1])
             self._unconfirmed = None
+
+    def sorted_answers(self) -> list:
+        """``answer_s`` in order, sorted once per change (not at every wake-up of a transfer)."""
+        if self._sorted[0] != self.version or len(self._sorted[1]) != len(self.answer_s):
+            self._sorted = (self.version, sorted(self.answer_s))
+        return self._sorted[1]
 
     def resent_share(self) -> float:
         if len(self.resent) < EXCHANGES_TO_SIZE:
@@ -164,25 +180,60 @@ class MissionTransferService:
         clean link the mission retry, but no sooner than CLEAN_ANSWER_MARGIN times the slower
         answers measured: at 200 ms of latency an answer takes 0.4-0.5 s, and the 0.5 s retry
         sent many items twice. A message sent again too early costs a duplicate, which the
-        upload absorbs. ``unanswered``: tries in a row without an answer double the wait (an
-        outage), up to the larger of the two rules."""
+        upload absorbs. ``unanswered``: tries in a row without an answer; those the measured
+        loss explains (``_loss_explains``) each wait the same retry, and each one past them
+        doubles the wait (an outage), up to the larger of the two rules. Doubling from the
+        first unanswered try made a lossy transfer wait out 20, 40, 80 ms for what was one more
+        loss: at 20 % loss a third of the exchanges fail, one in eight twice in a row.
+
+        Sized once per change of what it is sized from (the exchanges, the step round trips, a
+        new heartbeat), not at every wake-up of the transfer loop."""
+        key = (
+            self._exchanges.version,
+            len(self._exchanges.answer_s),
+            len(self._step_rtt_s),
+            self._step_rtt_s[-1] if self._step_rtt_s else None,
+            self._state.last_heartbeat,
+        )
+        cached = self.__dict__.get("_transfer_retry_cache")
+        if cached is None or cached[0] != key:
+            cached = (key, *self._size_transfer_retry())
+            self._transfer_retry_cache = cached
+        _, retry_s, cap_s, free = cached
+        if cap_s <= retry_s:
+            return retry_s
+        return min(retry_s * 2.0 ** min(max(0, unanswered - free), 16), cap_s)
+
+    def _size_transfer_retry(self) -> tuple[float, float, int]:
+        """(the retry, the most it doubles to, the unanswered tries before it doubles): see
+        ``_transfer_retry_s``."""
         base = self._mission_retry_s()
         rtt = self._rtt_p90()
-        answers = sorted(self._exchanges.answer_s)
+        answers = self._exchanges.sorted_answers()
         if not answers:
-            return base if rtt is None else max(base, 1.5 * rtt)
+            retry_s = base if rtt is None else max(base, 1.5 * rtt)
+            return retry_s, retry_s, 0
         p50 = answers[len(answers) // 2]
         p90 = answers[int(0.9 * (len(answers) - 1))]
         slow_s = CLEAN_ANSWER_MARGIN * (p90 if len(answers) >= 10 else answers[-1])
         clean_s = max(base, slow_s)
+        resent_share = self._exchanges.resent_share()
         lossy = (
-            self._heartbeat_loss() >= self.LOSSY_HEARTBEAT_LOSS
-            or self._exchanges.resent_share() >= LOSSY_EXCHANGES
+            self._heartbeat_loss() >= self.LOSSY_HEARTBEAT_LOSS or resent_share >= LOSSY_EXCHANGES
         )
         if not lossy or len(answers) < EXCHANGES_TO_SIZE:
-            return clean_s
+            return clean_s, clean_s, 0
         retry_s = max(MIN_TRANSFER_RETRY_S, p50 + ANSWER_SPREADS * (p90 - p50))
-        return min(retry_s * 2.0 ** min(unanswered, 16), max(retry_s, clean_s))
+        return retry_s, max(retry_s, clean_s), self._loss_explains(resent_share)
+
+    def _loss_explains(self, resent_share: float) -> int:
+        """Unanswered tries in a row that the measured loss explains with odds above
+        DOUBLING_ODDS: the share of exchanges that needed a resend, and no less than the
+        heartbeat loss implies for a message out and its answer back."""
+        q = max(resent_share, 1.0 - (1.0 - self._heartbeat_loss()) ** 2)
+        if not 0.0 < q < 1.0:
+            return 0
+        return max(0, math.ceil(math.log(DOUBLING_ODDS) / math.log(q)) - 1)
 
     def _absorb_s(self) -> float:
         """A request for an item answered less than this long ago crossed that item on the
@@ -220,7 +271,15 @@ class MissionTransferService:
         that the vehicle did not answer. The transfer is judged by its progress, an item asked
         for that the vehicle had not asked for in this transfer: heard for ``_stall_s`` without
         any (:class:`ProgressWatchdog`), it starts again. ArduPilot answers a duplicated item
-        with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal."""
+        with MISSION_ACK INVALID_SEQUENCE and goes on: not a refusal.
+
+        A MISSION_ACK ERROR is the dropped transfer when no new item was asked for in the
+        last 5 s (PX4's timeout): a vehicle that hears nothing still asks for its item again
+        (PX4 every 250 ms, ArduPilot every 1 s), so a one-way outage of the uplink goes on
+        sending requests down until the vehicle gives up. ERROR to the last item sent again
+        means the vehicle took it and its ACCEPTED was lost (ArduPilot; PX4 answers ACCEPTED
+        again): the upload ends with ``upload_ack_inferred``, and ``_upload_verified``
+        downloads the mission whatever ``verify`` says."""
         st = self._state
         comp = st.component_id if target_component is None else target_component
         n = len(items)
@@ -231,7 +290,7 @@ class MissionTransferService:
         with self._subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as q:
 
             def restart(why: str):
-                nonlocal restarts, stale_restarts, last_sent, tries_at, quiet_since
+                nonlocal restarts, stale_restarts, last_sent, tries_at, progress_at
                 nonlocal item_sent_at, restarted_at, asked
                 if stale_restarts >= TRANSFER_RESTARTS:
                     raise LinkError(
@@ -245,19 +304,22 @@ class MissionTransferService:
                 last_sent = count_msg
                 self._send(*last_sent)
                 tries_at = [time.monotonic()]
-                quiet_since = restarted_at = time.monotonic()
+                progress_at = restarted_at = time.monotonic()
                 watchdog.progress(restarted_at)  # the new transfer gets its own bound
 
             last_sent = count_msg
             self._send(*last_sent)
             tries_at = [time.monotonic()]  # sends of what is now awaiting an answer
-            quiet_since = time.monotonic()  # the vehicle's last answer in this transfer
+            # the last sign that the vehicle heard this transfer: a new item asked for (a
+            # request for one asked before is also what a vehicle that hears nothing sends)
+            progress_at = time.monotonic()
             restarted_at = -math.inf
             requested: set[int] = set()
             asked: set[int] = set()  # the items the vehicle asked for in this transfer
             watchdog = ProgressWatchdog(time.monotonic())
             item_sent_at: dict[int, float] = {}
             absorbed = 0
+            ack_inferred = False
             exchanges = self._exchanges
             while True:
                 retry_at = tries_at[-1] + self._transfer_retry_s(len(tries_at) - 1)
@@ -301,7 +363,7 @@ class MissionTransferService:
                     ):
                         continue
                     now = time.monotonic()
-                    silent_s = now - quiet_since
+                    silent_s = now - progress_at
                     if msg.type == mavlink.MAV_MISSION_OPERATION_CANCELLED or (
                         msg.type == mavlink.MAV_MISSION_ERROR
                         and silent_s >= PX4_MISSION_PROTOCOL_TIMEOUT_S
@@ -311,6 +373,20 @@ class MissionTransferService:
                             f"our messages ({_mission_result_name(msg.type)})"
                         )
                         continue
+                    if (
+                        msg.type == mavlink.MAV_MISSION_ERROR
+                        and len(asked) == n
+                        and last_sent[0] == "mission_item_int"
+                        and last_sent[3] == n - 1
+                        and len(tries_at) > 1
+                    ):
+                        # the last item sent again, and the vehicle no longer receives: it
+                        # took the first one and its ACCEPTED was lost (ArduPilot answers an
+                        # item after an upload with ERROR; it drops one only after 8 s). The
+                        # verifying download is what shows the mission it holds.
+                        exchanges.answered(n, tries_at, now)
+                        ack_inferred = True
+                        break
                     if (
                         msg.type == mavlink.MAV_MISSION_ERROR
                         and now - restarted_at < PX4_MISSION_PROTOCOL_TIMEOUT_S
@@ -324,9 +400,10 @@ class MissionTransferService:
                 seq = msg.seq
                 if not 0 <= seq < n:
                     continue
-                now = quiet_since = time.monotonic()
+                now = time.monotonic()
                 if seq not in asked:  # progress: a repeated or stale request is none
                     asked.add(seq)
+                    progress_at = now
                     watchdog.progress(now)
                     stale_restarts = 0  # the vehicle is in the transfer and asking
                 if now - item_sent_at.get(seq, -math.inf) < self._absorb_s():
@@ -353,11 +430,19 @@ class MissionTransferService:
             "upload_restarts": restarts,
             "upload_retry_s": self._transfer_retry_s(),  # what the next transfer starts with
             "upload_retry_wait_s": retry_wait_s,
+            "upload_ack_inferred": ack_inferred,
         }
 
     def download_mission(self, target_component: int | None = None) -> list:
         """MISSION_REQUEST_LIST, then each MISSION_REQUEST_INT; returns the items as tuples in
-        the order of :meth:`_items`.
+        the order of :meth:`_items` (:meth:`_download_mission` also returns its stats)."""
+        return self._download_mission(target_component)[0]
+
+    def _download_mission(self, target_component: int | None = None) -> tuple[list, dict]:
+        """:meth:`download_mission`'s items, and its stats as a trial records them
+        (``verify_retry_wait_s``: waiting for answers that did not come, then asking again;
+        ``verify_restarts``: downloads started again). A backend whose library downloads the
+        mission (MAVSDK) returns no stats.
 
         Judged by progress as the upload is: a count or item received. Heard for ``_stall_s``
         without one, the download starts again from MISSION_REQUEST_LIST (PX4 drops a download
@@ -371,8 +456,7 @@ class MissionTransferService:
             answered: list = []  # the answer to the request before this one
             watchdog = ProgressWatchdog(time.monotonic())
             stale_restarts = 0
-            waits = {"retry_wait_s": 0.0, "restarts": 0}  # as the upload's stats
-            self._download_stats = waits
+            waits = {"verify_retry_wait_s": 0.0, "verify_restarts": 0}  # as the upload's stats
 
             def ask(request, accept):
                 """Sent again after ``_transfer_retry_s`` until answered; _Stalled once the
@@ -395,7 +479,7 @@ class MissionTransferService:
                             return m
                         if answered and _same_answer(m, answered[1]):
                             exchanges.duplicate(answered[0])  # the last request went twice
-                    waits["retry_wait_s"] += time.monotonic() - tried_at
+                    waits["verify_retry_wait_s"] += time.monotonic() - tried_at
                     gone = self._link_gone()
                     if gone:
                         raise LinkError(f"mission download: no answer to {request[0]}: {gone}")
@@ -430,11 +514,11 @@ class MissionTransferService:
                             "got no answer"
                         ) from None
                     stale_restarts += 1
-                    waits["restarts"] += 1
+                    waits["verify_restarts"] += 1
                     answered.clear()
                     watchdog.progress(time.monotonic())
             self._send("mission_ack", st.system_id, comp, mavlink.MAV_MISSION_ACCEPTED, mt, 0)
-        return items
+        return items, waits
 
     @staticmethod
     def _as_stored(item):
@@ -450,16 +534,16 @@ class MissionTransferService:
     def _upload_verified(self, items, stats):
         stats.update(self.upload_mission(items))
         want = [self._as_stored(i) for i in items]
-        if self.verify == "never" or (self.verify == "changed" and want == self._verified_items):
+        if stats.get("upload_ack_inferred"):
+            pass  # no ACCEPTED came: only the download shows what the vehicle holds
+        elif self.verify == "never" or (self.verify == "changed" and want == self._verified_items):
             stats["verify_s"] = 0.0
             return
         t = time.monotonic()
-        got = [self._as_stored(i) for i in self.download_mission()]
+        held, download_stats = self._download_mission()
         stats["verify_s"] = time.monotonic() - t
-        waits = getattr(self, "_download_stats", None)  # MAVSDK's download keeps none
-        if waits is not None:
-            stats["verify_retry_wait_s"] = waits["retry_wait_s"]
-            stats["verify_restarts"] = waits["restarts"]
+        stats.update(download_stats)
+        got = [self._as_stored(i) for i in held]
         if got != want:
             self._verified_items = None
             if len(got) != len(want):
