@@ -1239,6 +1239,8 @@ class Autopilot(MavlinkPeer):
         if msg.mission_type != MSG.MAV_MISSION_TYPE_MISSION:
             self._mission_ack(peer, MSG.MAV_MISSION_UNSUPPORTED, msg.mission_type)
             return
+        if self.count_during_upload(msg, now):  # PX4: "busy" once item 0 came
+            return
         self.stats["mission_uploads_started"] += 1
         if msg.count > self.max_mission_items():
             self._mission_ack(peer, MSG.MAV_MISSION_NO_SPACE)

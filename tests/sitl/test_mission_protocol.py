@@ -112,3 +112,31 @@ def test_protocol_edge_cases(mock_factory):
         assert c.recv("MISSION_ACK", timeout=1.0).type == mavlink.MAV_MISSION_OPERATION_CANCELLED
     mock.stop()
     assert mock.stats["out_of_range_seq"] >= 2 and mock.stats["mission_upload_timeouts"] == 1
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ideal"])
+def test_a_mission_count_in_the_middle_of_an_upload(mock_factory, autopilot):
+    """PX4 (MavlinkMissionManager::handle_mission_count, docs/autopilots.md): a MISSION_COUNT
+    while its upload runs asks again for item 0 if none came yet, and is refused ("Busy", ERROR)
+    once one did; the upload goes on. The ideal vehicle starts the upload over."""
+    mock = mock_factory("--autopilot", autopilot, "--lockstep")
+    with Client(mock.port) as c:
+        assert c.hello() is not None
+        c.mav.mission_count_send(1, 1, 3, 0)
+        assert c.recv("MISSION_REQUEST_INT").seq == 0
+        c.mav.mission_count_send(1, 1, 3, 0)  # before item 0: asked for again in both
+        assert c.recv("MISSION_REQUEST_INT").seq == 0
+        if autopilot == "px4":  # a waypoint: PX4 takes no CONDITION_YAW in MAV_FRAME_MISSION
+            c.mav.mission_item_int_send(1, 1, 0, 6, 16, 1, 1, 0, 0, 0, 0, 0, 0, 5.0, 0)
+        else:  # the ideal vehicle's player takes CONDITION_YAW items only
+            c.mav.mission_item_int_send(1, 1, 0, 2, 115, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0)
+        assert c.recv("MISSION_REQUEST_INT").seq == 1
+        c.mav.mission_count_send(1, 1, 3, 0)
+        answer = c.recv(("MISSION_ACK", "MISSION_REQUEST_INT"))
+        if autopilot == "px4":
+            assert answer.get_type() == "MISSION_ACK"
+            assert answer.type == mavlink.MAV_MISSION_ERROR
+        else:
+            assert answer.get_type() == "MISSION_REQUEST_INT" and answer.seq == 0
+    mock.stop()
+    assert mock.stats.get("mission_counts_busy", 0) == (autopilot == "px4")
