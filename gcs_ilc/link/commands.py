@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 import time
+from collections import deque
 
 from gcs_ilc.errors import LinkError, VehicleRefused
 from gcs_ilc.link.mav import (
@@ -22,6 +24,117 @@ from gcs_ilc.link.mav import (
 GIVE_UP_ODDS = 1e-6
 MAX_TRIES = 200
 RETRY_MIN_S, RETRY_MAX_S = 0.1, 2.0
+
+
+class SortedDeque(deque):
+    """A bounded deque of numbers (measured round trips) that also keeps them sorted, so that
+    a percentile is read without sorting them every time it is asked for (the lockstep step
+    budgets ask several times a step). ``append`` moves the sorted copy on in place (the value
+    pushed out of a full deque removed, the new one inserted after the values equal to it,
+    where ``sorted`` puts it: the oldest of equal values comes first in both); every other
+    change has it made again by ``sorted`` at the next read (every read while a NaN is in
+    it). :meth:`sorted_view` is therefore always ``sorted(self)``, element for element."""
+
+    def __init__(self, iterable=(), maxlen=None):
+        super().__init__(iterable, maxlen)
+        self._sorted: list | None = None
+
+    def append(self, x) -> None:
+        maxlen = self.maxlen
+        full = maxlen is not None and len(self) == maxlen
+        if maxlen == 0:
+            return
+        old = self[0] if full else None
+        super().append(x)
+        s = self._sorted
+        if s is None:
+            return
+        if x != x or (full and old != old):  # NaN: no order to keep in place
+            self._sorted = None
+            return
+        if full:
+            del s[bisect.bisect_left(s, old)]
+        bisect.insort_right(s, x)
+
+    def sorted_view(self) -> list:
+        """``sorted(self)``, kept between calls: read it, never change it."""
+        s = self._sorted
+        if s is None:
+            s = sorted(self)
+            if all(v == v for v in s):  # with a NaN in it, sorted again at each read
+                self._sorted = s
+        return s
+
+    def p90(self):
+        """The 90th percentile as ``_rtt_p90`` takes it (index ``int(0.9 * (n - 1))`` of the
+        sorted values), None when empty."""
+        s = self.sorted_view()
+        return s[int(0.9 * (len(s) - 1))] if s else None
+
+
+def _changes(name):
+    def method(self, *args):
+        self._sorted = None
+        return getattr(deque, name)(self, *args)
+
+    method.__name__ = name
+    return method
+
+
+for _name in (
+    "appendleft", "clear", "extend", "extendleft", "insert", "pop", "popleft", "remove",
+    "__delitem__", "__setitem__",
+):  # fmt: skip
+    setattr(SortedDeque, _name, _changes(_name))
+
+
+def _iadd(self, other):
+    self._sorted = None
+    self.extend(other)
+    return self
+
+
+def _imul(self, n):
+    self._sorted = None
+    return deque.__imul__(self, n)
+
+
+SortedDeque.__iadd__ = _iadd
+SortedDeque.__imul__ = _imul
+del _name, _iadd, _imul
+
+
+@functools.lru_cache(maxsize=256)
+def _tries_for(q: float, at_least: int) -> int:
+    """Tries after which P(all lost) < GIVE_UP_ODDS when each is lost with chance ``q``."""
+    n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if q > 0 else 1
+    return max(at_least, min(MAX_TRIES, n))
+
+
+@functools.lru_cache(maxsize=256)
+def _probe_tries_for(q2: float, messages: int) -> int:
+    """``_tries_for`` of a probe of ``messages`` messages on a link whose out-and-back try is
+    lost with chance ``q2``."""
+    per_msg = 1.0 - math.sqrt(max(0.0, 1.0 - q2))
+    q = 1.0 - (1.0 - per_msg) ** messages
+    n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if 0 < q < 1 else 1
+    return max(COMMAND_TRIES_HEARD, min(MAX_TRIES, n))
+
+
+def _step_timeout_for(rtt: float | None, floor: float) -> float:
+    """``CommandService._step_timeout`` for a round-trip p90 ``rtt`` (None: none measured)."""
+    return max(floor, 0.05) if rtt is None else max(floor, 4.0 * rtt)
+
+
+@functools.lru_cache(maxsize=256)
+def _step_budget_for(rtt, q2: float, floor: float, messages: int, link_timeout_s) -> float:
+    """``CommandService._lockstep_step_budget_s`` as a function of what it depends on: the
+    round-trip p90, the measured chance a try goes unanswered, the step timeout's floor, a
+    probe's messages and the link's timeout; computed once per new figure."""
+    per_try_s = _step_timeout_for(rtt, floor) + 2.0 * (rtt or 0.0)
+    budget_s = max(LINK_TIMEOUT_S, _probe_tries_for(q2, messages) * per_try_s)
+    ceiling_s = max(LINK_TIMEOUT_S, float(link_timeout_s))
+    return min(budget_s, ceiling_s)
 
 
 class LinkQuality:
@@ -56,12 +169,14 @@ class CommandService:
 
     def _heartbeat_loss(self) -> float:
         """The vehicle's heartbeats missing over the last ones heard (1 Hz): the downlink's loss."""
-        with self._state_lock:
-            times = list(self._state.heartbeat_times)
-        if len(times) < 5:
-            return 0.0
-        expected = (times[-1] - times[0]) / HEARTBEAT_PERIOD_S + 1
-        return min(0.95, max(0.0, 1.0 - len(times) / expected))
+        with self._state_lock:  # what the loss depends on: how many, the first, the last
+            times = self._state.heartbeat_times
+            n = len(times)
+            if n < 5:
+                return 0.0
+            span = times[-1] - times[0]
+        expected = span / HEARTBEAT_PERIOD_S + 1
+        return min(0.95, max(0.0, 1.0 - n / expected))
 
     def _try_failure_p(self) -> float:
         """Chance that one try goes unanswered: what this link's requests measured, and no less
@@ -72,9 +187,7 @@ class CommandService:
     def _tries_to_give_up(self, at_least: int = COMMAND_TRIES_HEARD) -> int:
         """Unanswered tries (sent while the vehicle was heard) after which a request has failed
         for a reason other than loss: P(all lost) < GIVE_UP_ODDS on the measured link."""
-        q = self._try_failure_p()
-        n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if q > 0 else 1
-        return max(at_least, min(MAX_TRIES, n))
+        return _tries_for(self._try_failure_p(), at_least)  # computed once per loss figure
 
     #: Messages a clock probe needs through the link: REQUEST_MESSAGE and PING out, the
     #: COMMAND_ACK, the ATTITUDE and the PING reply back (real_stream ``_send_probe``)
@@ -84,11 +197,8 @@ class CommandService:
         """Clock probes unanswered after which the silence is no loss the link measured: each
         needs PROBE_MESSAGES messages through, so at 40 % loss one in 13 is answered (the
         request's 8-31 tries gave up on a link that was still there)."""
-        q2 = self._try_failure_p()  # two messages: out and back
-        per_msg = 1.0 - math.sqrt(max(0.0, 1.0 - q2))
-        q = 1.0 - (1.0 - per_msg) ** self.PROBE_MESSAGES
-        n = math.ceil(math.log(GIVE_UP_ODDS) / math.log(q)) if 0 < q < 1 else 1
-        return max(COMMAND_TRIES_HEARD, min(MAX_TRIES, n))
+        # two messages: out and back; computed once per loss figure
+        return _probe_tries_for(self._try_failure_p(), self.PROBE_MESSAGES)
 
     def _retry_s(self) -> float:
         """Interval between tries: 4 measured round trips (p90), within [0.1, 2] s; MAVLink's
@@ -254,18 +364,21 @@ class CommandService:
 
     # ------------------------------------------------------------------ lockstep stepping
     def _rtt_p90(self) -> float | None:
-        if not self._step_rtt_s:
+        """The 90th percentile of the measured round trips (None before any): kept sorted
+        between calls by a :class:`SortedDeque` (the pymavlink link's), sorted here otherwise."""
+        rtts = self._step_rtt_s
+        if type(rtts) is SortedDeque:
+            return rtts.p90()
+        if not rtts:
             return None
-        rtts = sorted(self._step_rtt_s)
+        rtts = sorted(rtts)
         return rtts[int(0.9 * (len(rtts) - 1))]
 
     # A premature step timeout only costs a clock probe here (never a doubled step).
     MIN_STEP_TIMEOUT_S = 0.01
 
     def _step_timeout(self) -> float:
-        rtt = self._rtt_p90()
-        floor = self.MIN_STEP_TIMEOUT_S
-        return max(floor, 0.05) if rtt is None else max(floor, 4.0 * rtt)
+        return _step_timeout_for(self._rtt_p90(), self.MIN_STEP_TIMEOUT_S)
 
     def _lockstep_step_budget_s(self) -> float:
         """How long one lockstep step may go unconfirmed before it is given up: as many tries
@@ -274,7 +387,23 @@ class CommandService:
         runs out of it; no less than LINK_TIMEOUT_S (the fixed budget it replaces, enough on a
         fast link), no more than ``vehicle.link_timeout_s`` (the silence gcs-ilc gives up
         after). At 200 ms of latency one lost setpoint costs 4 round trips, a probe and a
-        resend: a second loss went past the fixed 3 s."""
+        resend: a second loss went past the fixed 3 s.
+
+        Asked before every lockstep step: computed once per round-trip p90 and loss figure
+        (``_step_budget_for``), unless a subclass computes the step timeout or the probe's
+        tries its own way."""
+        cls = type(self)
+        if (
+            cls._step_timeout is CommandService._step_timeout
+            and cls._probe_tries_to_give_up is CommandService._probe_tries_to_give_up
+        ):
+            return _step_budget_for(
+                self._rtt_p90(),
+                self._try_failure_p(),
+                self.MIN_STEP_TIMEOUT_S,
+                self.PROBE_MESSAGES,
+                getattr(self, "link_timeout_s", LINK_TIMEOUT_S),
+            )
         rtt = self._rtt_p90() or 0.0
         per_try_s = self._step_timeout() + 2.0 * rtt
         budget_s = max(LINK_TIMEOUT_S, self._probe_tries_to_give_up() * per_try_s)

@@ -37,7 +37,7 @@ from gcs_ilc.errors import PilotTookOver
 from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.base import ProgressCallback, TrialRecord, VehicleInfo, VehicleLink
 from gcs_ilc.link.clock import VehicleClock
-from gcs_ilc.link.commands import CommandService
+from gcs_ilc.link.commands import CommandService, SortedDeque
 from gcs_ilc.link.connection import (  # noqa: F401
     ConnectionService,
     _VehicleState,
@@ -128,7 +128,8 @@ class PymavlinkLink(
         self._verified_items: list | None = None
         self._last_step_ms: int | None = None
         self._last_step_rx: float | None = None
-        self._step_rtt_s: deque = deque(maxlen=200)  # the last round trips (bounded: a soak)
+        # the last round trips (bounded: a soak), kept sorted for their p90 (_rtt_p90)
+        self._step_rtt_s: deque = SortedDeque(maxlen=200)
         self._boot_ms_max = -1  # the largest time_boot_ms our vehicle reported
         self._rebooted: str | None = None  # why we think it rebooted (its clock went back)
         self._history_asked: set[int] = set()  # time_boot_ms of past reports asked for again
