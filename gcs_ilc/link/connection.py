@@ -3,6 +3,7 @@ vehicle's identity and mode, subscriptions, and the one place backend errors bec
 
 from __future__ import annotations
 
+import itertools
 import math
 import queue
 import socket
@@ -109,8 +110,73 @@ def enlarge_receive_buffer(sock, size_bytes: int = RCVBUF_BYTES) -> int:
         return 0
 
 
+_SUBS_VERSIONS = itertools.count(1)  # one number per change of any link's subscriptions
+_RADIO = (ord("3"), ord("D"))  # SiK radios' ids, whose messages pymavlink posts to all systems
+#: the types ``mavfile.post_message`` does more for than keep the message and count its seq
+_POSTED_WITH_STATE = frozenset(("HEARTBEAT", "HIGH_LATENCY2", "PARAM_VALUE", "GPS_RAW_INT"))
+_MAVFILE_POST = mavutil.mavfile.post_message
+
+
+def plain_post_ok(conn) -> bool:
+    """Whether :func:`post_plain` may stand in for ``conn.post_message``: pymavlink's own,
+    no message hooks, timestamps from the clock (not from a log)."""
+    return (
+        getattr(type(conn), "post_message", None) is _MAVFILE_POST
+        and not conn.message_hooks
+        and conn._timestamp is None
+    )
+
+
+def post_plain(conn, msg) -> bool:
+    """What ``mavfile.post_message(msg)`` (pymavlink 2.4.50) does to ``conn`` and ``msg`` for
+    an unsigned message of a known id without an instance field, of a type it keeps no other
+    state for, not from a radio, on a connection where :func:`plain_post_ok`: the message
+    marked posted and stamped, the uptime from its ``usec`` or ``time_boot_ms``, kept as its
+    system's latest of its type, its sequence number counted (losses included), the
+    connection's timestamp. False (nothing done) for any other message: the caller posts it
+    with ``post_message``. ``tests/link/test_post_plain.py`` compares the two."""
+    d = msg.__dict__
+    kind = msg._type
+    h = msg._header
+    if (
+        "_posted" in d
+        or kind in _POSTED_WITH_STATE
+        or msg._instance_field is not None
+        or msg._signed
+        or h.msgId < 0
+    ):
+        return False
+    src_system = h.srcSystem
+    src = (src_system, h.srcComponent)
+    if src == _RADIO:
+        return False
+    msg._posted = True
+    msg._timestamp = stamp = time.time()
+    if "usec" in d:
+        conn.uptime = msg.usec * 1.0e-6
+    if "time_boot_ms" in d:
+        conn.uptime = msg.time_boot_ms * 1.0e-3
+    states = conn.sysid_state
+    state = states.get(src_system)
+    if state is None:
+        state = states[src_system] = mavutil.mavfile_state()
+    state.messages[kind] = msg
+    last_seq = conn.last_seq.get(src, -1)
+    seq = (last_seq + 1) % 256
+    seq2 = h.seq
+    if seq != seq2 and last_seq != -1:
+        conn.mav_loss += (seq2 - seq) % 256
+    conn.last_seq[src] = seq2
+    conn.mav_count += 1
+    conn.timestamp = stamp
+    return True
+
+
 class ConnectionService(ClockRateProbe):
     """Part of :class:`gcs_ilc.link.pymavlink_link.PymavlinkLink` (state lives there)."""
+
+    _subs_version = 0  # moved on by every change of _subscribers (_subscribe)
+    _kind_queues: tuple = (-1, {})  # (_subs_version, kind -> its subscribers' queues)
 
     # ------------------------------------------------------------------ backend boundary
     @contextmanager
@@ -120,10 +186,13 @@ class ConnectionService(ClockRateProbe):
             yield
         except (LinkError, KeyboardInterrupt):
             raise
-        except (OSError, ValueError, TypeError, struct.error, EOFError) as exc:
-            raise LinkError(f"{what} on {self.url}: {type(exc).__name__}: {exc}") from exc
-        except Exception as exc:  # serial.SerialException and friends
-            raise LinkError(f"{what} on {self.url}: {type(exc).__name__}: {exc}") from exc
+        except Exception as exc:  # OSError, ValueError, struct.error, serial.SerialException...
+            raise self._io_error(what, exc) from exc
+
+    def _io_error(self, what: str, exc: Exception) -> LinkError:
+        """The LinkError :meth:`_io` raises for a backend exception (for a caller on a hot
+        path that catches it itself instead of entering the context manager)."""
+        return LinkError(f"{what} on {self.url}: {type(exc).__name__}: {exc}")
 
     def _open(self):
         with self._io("opening the connection"):
@@ -186,20 +255,69 @@ class ConnectionService(ClockRateProbe):
             tlog.write(msg.get_msgbuf(), outgoing=False)
         self._dispatch(msg, kind)
 
+    def _received_datagram(self, conn, msgs, plain: bool) -> None:
+        """The messages of one datagram, in order, as :meth:`_received` handles each after
+        ``conn.post_message`` (the UDP reader's path): each posted (``post_plain`` when
+        ``plain``, i.e. they came from ``mavparse.parse_datagram``), stamped with its arrival,
+        then all written to the .tlog in one write (the same records, each with the time it
+        was read at), then dispatched in order. The records of one datagram are written
+        before any of its messages reaches a subscriber, so what the flying thread sends on
+        one of them is written after them (they all arrived before it could be sent)."""
+        post = conn.post_message
+        plain = plain and plain_post_ok(conn)
+        tlog = self._tlog
+        clock = None if tlog is None else tlog.clock
+        records = []
+        kept = []
+        monotonic = time.monotonic
+        for msg in msgs:
+            if not (plain and post_plain(conn, msg)):
+                post(msg)
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                if "signature" in str(getattr(msg, "reason", "")):
+                    self._refused_signatures += 1  # unsigned, or signed with another key
+                continue
+            msg._rx_mono = monotonic()
+            if clock is not None:
+                records.append((clock(), msg.get_msgbuf()))
+            kept.append((msg, kind))
+        if records:
+            tlog.write_received(records)
+        dispatch = self._dispatch
+        for msg, kind in kept:
+            dispatch(msg, kind)
+
+    def _subscribed(self, kind: str) -> tuple:
+        """The queues of the subscriptions that take ``kind`` (reader thread), kept per kind
+        until the subscriptions change (:meth:`_subscribe` moves ``_subs_version`` on after
+        changing the list: a dispatch that read the version before sees the list as it was
+        before, as when it copied the list)."""
+        version = self._subs_version
+        cached = self._kind_queues
+        if cached[0] != version:
+            cached = self._kind_queues = (version, {})
+        queues = cached[1].get(kind)
+        if queues is None:
+            queues = tuple(q for kinds, q in list(self._subscribers) if kind in kinds)
+            cached[1][kind] = queues
+        return queues
+
     def _dispatch(self, msg, kind):
         st = self._state
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if kind == "HEARTBEAT" and is_autopilot_heartbeat(msg):
-            self._autopilots_heard.setdefault(src[0], src[1])  # at most 255 system ids
-        if kind == "HEARTBEAT" and src == self._source and msg.type == mavlink.MAV_TYPE_GCS:
-            self._id_clash = self._id_clash or src  # another ground station with our ids
-        if kind == "HEARTBEAT" and st.system_id and src == (st.system_id, st.component_id):
-            with self._state_lock:
-                st.custom_mode = msg.custom_mode
-                st.base_mode = msg.base_mode
-                st.last_heartbeat = msg._rx_mono
-                st.heartbeat_times.append(msg._rx_mono)
-                st.heartbeats += 1
+        if kind == "HEARTBEAT":
+            if is_autopilot_heartbeat(msg):
+                self._autopilots_heard.setdefault(src[0], src[1])  # at most 255 system ids
+            if src == self._source and msg.type == mavlink.MAV_TYPE_GCS:
+                self._id_clash = self._id_clash or src  # another ground station with our ids
+            if st.system_id and src == (st.system_id, st.component_id):
+                with self._state_lock:
+                    st.custom_mode = msg.custom_mode
+                    st.base_mode = msg.base_mode
+                    st.last_heartbeat = msg._rx_mono
+                    st.heartbeat_times.append(msg._rx_mono)
+                    st.heartbeats += 1
         if st.system_id and src[0] != st.system_id:
             return
         if kind == "ATTITUDE":
@@ -211,9 +329,8 @@ class ConnectionService(ClockRateProbe):
             if msg._rx_mono - self._last_reply_at > REPLY_GAP_S:
                 self._reply_gaps.append((self._last_reply_at, msg._rx_mono))
             self._last_reply_at = msg._rx_mono
-        for kinds, q in list(self._subscribers):
-            if kind in kinds:
-                q.put(msg)
+        for q in self._subscribed(kind):
+            q.put(msg)
 
     def _heartbeat_loop(self):
         while not self._stop.is_set():
@@ -234,10 +351,12 @@ class ConnectionService(ClockRateProbe):
     def _subscribe(self, *kinds: str):
         entry = (frozenset(kinds), queue.SimpleQueue())
         self._subscribers.append(entry)
+        self._subs_version = next(_SUBS_VERSIONS)  # after the change (_subscribed)
         try:
             yield entry[1]
         finally:
             self._subscribers.remove(entry)
+            self._subs_version = next(_SUBS_VERSIONS)
 
     @staticmethod
     def _get(q, timeout_s: float):

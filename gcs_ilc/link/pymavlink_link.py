@@ -156,9 +156,10 @@ class PymavlinkLink(
     # ------------------------------------------------------------------ reader thread
     def _reader(self):
         """The reader thread on a UDP link (``mavutil.mavudp``): each datagram read once and
-        all its frames parsed together (``parse_buffer``), each message then handled by
-        :meth:`ConnectionService._received`, as the generic reader does (``post_message``
-        first, as ``recv_match`` does). pymavlink's ``recv_match`` returns one message per call, and
+        all its frames parsed together (``parse_buffer``), its messages then handled by
+        :meth:`ConnectionService._received_datagram` as the generic reader handles each
+        (``post_message`` first, as ``recv_match`` does, then :meth:`_received`), their .tlog
+        records written together. pymavlink's ``recv_match`` returns one message per call, and
         each call reads the socket again (a failed ``recvfrom`` and its exception for every
         frame after the first of a datagram): the sitl-mock sends a lockstep step's reports
         in one datagram of several frames. The same messages, in the same order, with the
@@ -196,11 +197,10 @@ class PymavlinkLink(
                 if conn.first_byte:
                     conn.auto_mavlink_version(data)
                 msgs = parse_datagram(conn.mav, data)
-                if msgs is None:
-                    msgs = conn.mav.parse_buffer(data) or ()
-                for msg in msgs:
-                    conn.post_message(msg)
-                    self._received(msg)
+                if msgs is not None:
+                    self._received_datagram(conn, msgs, plain=True)
+                else:
+                    self._received_datagram(conn, conn.mav.parse_buffer(data) or (), plain=False)
         except Exception as exc:  # reported through is_alive / _check_alive
             if not stop.is_set():
                 self._reader_error = exc

@@ -30,15 +30,38 @@ class TlogWriter:
         self._file = os.fdopen(fd, "wb")
         self.records = 0
 
+    @property
+    def clock(self):
+        """The wall clock records are stamped by (``time.time`` unless given)."""
+        return self._clock
+
     def write(self, packet: bytes, outgoing: bool, time_s: float | None = None) -> None:
         """Record one packet; ``time_s`` defaults to now (wall clock)."""
         t = self._clock() if time_s is None else time_s
         usec = (int(t * 1e6) & ~3) | (DIRECTION_OUT if outgoing else DIRECTION_IN)
         with self._lock:
+            f = self._file
+            if f is None:
+                return
+            f.write(_STAMP.pack(usec))
+            f.write(packet)
+            self.records += 1
+
+    def write_received(self, records) -> None:
+        """Record packets received, ``records`` of ``(time_s, packet)`` in order: the records
+        :meth:`write` makes of each with ``outgoing=False``, written in one call (the reader
+        thread's datagram of several frames)."""
+        pack = _STAMP.pack
+        parts = []
+        for t, packet in records:
+            parts.append(pack(int(t * 1e6) & ~3 | DIRECTION_IN))
+            parts.append(packet)
+        data = b"".join(parts)
+        with self._lock:
             if self._file is None:
                 return
-            self._file.write(_STAMP.pack(usec) + bytes(packet))
-            self.records += 1
+            self._file.write(data)
+            self.records += len(parts) // 2
 
     def flush(self) -> None:
         """Push everything written so far to the file (and the disk)."""
