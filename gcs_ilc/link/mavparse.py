@@ -20,16 +20,26 @@ import operator
 import struct
 import sys
 
+_EXTRA = [bytes((i,)) for i in range(256)]  # a CRC extra as the byte the CRC ends with
+
 try:  # the CRC pymavlink itself uses when fastcrc is installed
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 
     def _crc16(data) -> int:
         return _mcrf4xx(bytes(data))
+
+    def _frame_crc(buf: bytearray, start: int, end: int, extra: int) -> int:
+        """The CRC of ``buf[start:end]`` and then the byte ``extra`` (MCRF4XX has no final
+        XOR: the CRC of a + b is that of b started from a's), without joining the two."""
+        return _mcrf4xx(_EXTRA[extra], _mcrf4xx(buf[start:end]))
 except ImportError:  # pragma: no cover - pure Python fallback
     from pymavlink.generator.mavcrc import x25crc as _x25
 
     def _crc16(data) -> int:
         return _x25(data).crc
+
+    def _frame_crc(buf: bytearray, start: int, end: int, extra: int) -> int:
+        return _x25(buf[start:end] + _EXTRA[extra]).crc
 
 
 V2 = 0xFD
@@ -61,10 +71,12 @@ def decode_frame(module, cls, frame: bytearray, header: tuple, msgid: int):
     the constructor's order (arrays as lists, strings cut at their first trailing zeros)."""
     unpacker = cls.unpacker
     csize = unpacker.size
-    mbuf = frame[HEADER_LEN:-2]
-    if len(mbuf) < csize:
+    if len(frame) - HEADER_LEN - 2 >= csize:
+        t = unpacker.unpack_from(frame, HEADER_LEN)  # = unpack(frame[HEADER_LEN:-2][:csize])
+    else:
+        mbuf = frame[HEADER_LEN:-2]
         mbuf.extend(bytes(csize - len(mbuf)))
-    t = unpacker.unpack(mbuf[:csize])
+        t = unpacker.unpack(mbuf)
     getter, spans = _plan(cls)
     if getter is not None:
         m = cls(*getter(t))
@@ -113,11 +125,10 @@ def parse_datagram(mav, data) -> list | None:
             cls = mavlink_map.get(msgid)
             if end > n or cls is None:
                 return None
-            frame = buf[i:end]
-            crc = frame[-2] | frame[-1] << 8
-            if crc != _crc16(frame[1:-2] + bytes((cls.crc_extra,))):
+            crc = buf[end - 2] | buf[end - 1] << 8
+            if crc != _frame_crc(buf, i + 1, end - 2, cls.crc_extra):
                 return None
-            out.append(decode_frame(module, cls, frame, header, msgid))
+            out.append(decode_frame(module, cls, buf[i:end], header, msgid))
             i = end
     except Exception:  # whatever pymavlink would refuse, it refuses itself
         return None
