@@ -207,14 +207,19 @@ class RealStream:
         ):
             return False
         cls = sys.modules[type(mav).__module__].MAVLink_set_position_target_local_ned_message
-        with self._send_lock, self._io("sending set_position_target_local_ned"):
-            buf = mavparse.encode_v2(mav, cls, values)
-            if buf is None:
-                return False
-            mav.file.write(buf)
-            mav.seq = (mav.seq + 1) % 256
-            mav.total_packets_sent += 1
-            mav.total_bytes_sent += len(buf)
+        with self._send_lock:
+            try:  # what self._io does, without a context manager per setpoint
+                buf = mavparse.encode_v2(mav, cls, values)
+                if buf is None:
+                    return False
+                mav.file.write(buf)
+                mav.seq = (mav.seq + 1) % 256
+                mav.total_packets_sent += 1
+                mav.total_bytes_sent += len(buf)
+            except (LinkError, KeyboardInterrupt):
+                raise
+            except Exception as exc:
+                raise self._io_error("sending set_position_target_local_ned", exc) from exc
         return True
 
     def _drain_reports(self, q, reports: _Reports, linger_s: float = 0.0) -> None:
