@@ -305,7 +305,8 @@ class ConnectionService(ClockRateProbe):
 
     def _dispatch(self, msg, kind):
         st = self._state
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        h = msg._header  # what get_srcSystem() and get_srcComponent() read
+        src = (h.srcSystem, h.srcComponent)
         if kind == "HEARTBEAT":
             if is_autopilot_heartbeat(msg):
                 self._autopilots_heard.setdefault(src[0], src[1])  # at most 255 system ids

@@ -163,9 +163,12 @@ def _encode_plan(cls) -> tuple | None:
         and len(cls.ordered_fieldnames) > 1
     ):
         wire = [cls.fieldnames.index(name) for name in cls.ordered_fieldnames]
-        plan = (operator.itemgetter(*wire), cls.unpacker.pack)
+        plan = (operator.itemgetter(*wire), cls.unpacker.pack, cls.id, cls.crc_extra)
     _encode_plans[cls] = plan
     return plan
+
+
+_v2_senders: dict[type, bool] = {}  # MAVLink class -> its dialect module sends MAVLink 2
 
 
 def encode_v2(mav, cls, values) -> bytes | None:
@@ -176,19 +179,22 @@ def encode_v2(mav, cls, values) -> bytes | None:
     class's CRC extra. ``mav`` is not changed (the caller moves ``mav.seq`` on once the frame
     is written, as ``MAVLink.send`` does). None for a signing ``mav``, a MAVLink 1 dialect or a
     class with arrays or strings. ``tests/link/test_mavparse.py`` compares it with pymavlink."""
-    plan = _encode_plan(cls)
+    plan = _encode_plans[cls] if cls in _encode_plans else _encode_plan(cls)
     if plan is None or mav.signing.sign_outgoing:
         return None
-    if sys.modules[type(mav).__module__].WIRE_PROTOCOL_VERSION != "2.0":
+    mav_type = type(mav)
+    v2 = _v2_senders.get(mav_type)
+    if v2 is None:
+        v2 = _v2_senders[mav_type] = sys.modules[mav_type.__module__].WIRE_PROTOCOL_VERSION == "2.0"
+    if not v2:
         return None
-    wire, pack = plan
+    wire, pack, mid, extra = plan
     payload = pack(*wire(values))
     plen = len(payload.rstrip(b"\x00")) or 1
-    mid = cls.id
     frame = (
         _V2_OUT.pack(
             V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
         )
         + payload[:plen]
     )
-    return frame + _CRC_OUT.pack(_crc16(frame[1:] + bytes((cls.crc_extra,))))
+    return frame + _CRC_OUT.pack(_frame_crc(frame, 1, len(frame), extra))

@@ -183,12 +183,23 @@ class RealStream:
             0.0,
             0.0,
             0.0,
-            wire.heading_to_yaw_rad(heading_deg),
+            self._yaw_of(heading_deg),
             STEP_TAG_YAW_RATE if for_step_ms else 0.0,
         )
         if not self._send_setpoint_frame(values):
             self._send("set_position_target_local_ned", *values)
         self._last_setpoint_at = time.monotonic()
+
+    _last_yaw: tuple = (object(), 0.0)  # (heading object, its wire.heading_to_yaw_rad)
+
+    def _yaw_of(self, heading_deg) -> float:
+        """``wire.heading_to_yaw_rad(heading_deg)``, kept for the last heading object: a rest
+        sends the same one at every step (:class:`_Repeat`)."""
+        last, yaw = self._last_yaw
+        if heading_deg is not last:
+            yaw = wire.heading_to_yaw_rad(heading_deg)
+            self._last_yaw = (heading_deg, yaw)
+        return yaw
 
     def _send_setpoint_frame(self, values) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED of ``values`` (its ``_send`` arguments) on a pymavlink
@@ -384,6 +395,8 @@ class RealStream:
             if msg is not None:
                 feed(msg)
                 recent.append(msg)
+                if msg.get_type() != "PING":  # only a PING reply closes a probe's answer
+                    continue
                 answer = self._probe_answer(recent, msg, first_seq)
                 if answer is not None and answer.time_boot_ms < before_ms:
                     # the vehicle handled a probe sent after the setpoint and its clock has
