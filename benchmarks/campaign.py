@@ -63,6 +63,10 @@ QUICK = CASES[:3]
 
 #: Runs ``gcs-ilc ARGS`` (``python -c THREAD_CPU OUT ARGS``) and writes to OUT the CPU seconds
 #: of each thread that ended (``time.thread_time()`` at the end of its ``run``), by name
+#: and, as "prepared" and "end", the process's CPU (all threads) when the link's ``prepare``
+#: (take-off, right before the campaign) began and at exit: what the lockstep steps (take-off,
+#: rests, trials, landing, and the trials' run files) cost past start-up, the connection and
+#: the run folder's creation
 THREAD_CPU = """
 import atexit, json, runpy, sys, threading, time
 out, cpu, run = sys.argv[1], {}, threading.Thread.run
@@ -72,10 +76,20 @@ def timed(self):
     finally:
         cpu[self.name] = cpu.get(self.name, 0.0) + time.thread_time()
 threading.Thread.run = timed
-atexit.register(lambda: open(out, "w").write(json.dumps(cpu)))
+from gcs_ilc.link.pymavlink_link import PymavlinkLink
+prepare = PymavlinkLink.prepare
+def prepared(self, *args, **kwargs):
+    cpu.setdefault("prepared", time.process_time())
+    return prepare(self, *args, **kwargs)
+PymavlinkLink.prepare = prepared
+def end():
+    cpu["end"] = time.process_time()
+    open(out, "w").write(json.dumps(cpu))
+atexit.register(end)
 sys.argv = ["gcs-ilc", *sys.argv[2:]]
 runpy.run_module("gcs_ilc.cli", run_name="__main__", alter_sys=True)
 """
+STEP_S = 0.1  # the default mission's sample time: one lockstep step
 
 
 def _cpu(ru) -> float:
@@ -163,6 +177,8 @@ def fly_once(
         wall=wall,
         gcs_cpu=_cpu(ru_gcs),
         reader_cpu=threads.get("gcs-ilc-_reader", math.nan),
+        # from the link's prepare on (imports, design, connection, run folder done)
+        stepping_cpu=threads.get("end", math.nan) - threads.get("prepared", math.nan),
         mock_cpu=_cpu(ru_mock),
         vehicle=float(stats["vehicle_time_s"]),
         tx=int(stats.get("tx_messages", 0)),
@@ -248,7 +264,7 @@ def learning_cpu_per_trial() -> float:
 
 
 def _row(case, runs) -> dict:
-    keys = ("wall", "gcs_cpu", "reader_cpu", "mock_cpu", "vehicle")
+    keys = ("wall", "gcs_cpu", "reader_cpu", "stepping_cpu", "mock_cpu", "vehicle")
     med = {k: statistics.median(r[k] for r in runs) for k in keys}
     last = runs[-1]
     # the codec timed right after the case, in the same conditions
@@ -299,6 +315,11 @@ def _per_datagram(row) -> str:
     return f"{last['rx'] / last['rx_datagrams']:.2f} / {last['tx'] / last['tx_datagrams']:.2f}"
 
 
+def _per_step(row, key) -> str:
+    """Median CPU ``key`` of a row's runs per lockstep step (its vehicle time / STEP_S), ms."""
+    return f"{1e3 * row[key] / (row['vehicle'] / STEP_S):.3f} ms"
+
+
 def _waits(row) -> str:
     """Median voluntary context switches of gcs-ilc / the mock (``ru_nvcsw``, all threads):
     how often a thread blocked and had to be woken."""
@@ -312,10 +333,11 @@ def ratios(old_rows, new_rows) -> str:
     """Medians new / old per case: wall, CPU of each process, both; and every run's numbers."""
     out = [
         "| autopilot, transport, backend | wall new / old | CPU gcs-ilc | its reader thread "
+        "| gcs-ilc a step from prepare on, old ; new (new / old) | its reader a step, old ; new "
         "| CPU mock | CPU both | frames a datagram to / from the vehicle, old ; new "
         "| blocking waits gcs-ilc / mock, old ; new "
         "| runs: wall old / new (s) | runs: CPU both old / new (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for o, n in zip(old_rows, new_rows, strict=True):
         if "error" in o:
@@ -327,6 +349,9 @@ def ratios(old_rows, new_rows) -> str:
         out.append(
             f"| {', '.join(o['case'])} | {n['wall'] / o['wall']:.2f}x | "
             f"{n['gcs_cpu'] / o['gcs_cpu']:.2f}x | {n['reader_cpu'] / o['reader_cpu']:.2f}x | "
+            f"{_per_step(o, 'stepping_cpu')} ; {_per_step(n, 'stepping_cpu')} "
+            f"({n['stepping_cpu'] / o['stepping_cpu']:.2f}x) | "
+            f"{_per_step(o, 'reader_cpu')} ; {_per_step(n, 'reader_cpu')} | "
             f"{n['mock_cpu'] / o['mock_cpu']:.2f}x | "
             f"{statistics.median(both_n) / statistics.median(both):.2f}x | "
             f"{_per_datagram(o)} ; {_per_datagram(n)} | {_waits(o)} ; {_waits(n)} | "
