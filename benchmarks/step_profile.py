@@ -64,7 +64,7 @@ KINDS = {
         ("messages out: sendto", _starts("mavudp.write")),
         ("messages out: .tlog", _starts("TlogWriter.write")),
         ("messages out: encode", _starts("MAVLink.", "MAVLink_", "encode_v2")),
-        ("messages out: encode", _starts("heading_to_yaw_rad")),
+        ("messages out: encode", _starts("heading_to_yaw_rad", "RealStream._yaw_of", "_frame_crc")),
         (
             "messages out: encode",
             _starts("RealStream._send_setpoint_frame", "ConnectionService._send "),
@@ -72,6 +72,7 @@ KINDS = {
         ("mission transfer: retry times", _starts("MissionTransferService._transfer_retry_s")),
         ("mission transfer", _starts("MissionTransferService")),
         ("timeouts and budgets", _starts("CommandService.", "RealStream._window_probe_timeout")),
+        ("timeouts and budgets", _starts("SortedDeque.", "_step_timeout_for", "_step_budget_for")),
         ("step wait: feed, probe checks", _starts("RealStream._await", "_Reports.feed")),
         ("step wait: feed, probe checks", _starts("RealStream._probe_answer", "_Steps.")),
         ("step wait: feed, probe checks", _starts("OffboardStream._await")),
@@ -86,12 +87,16 @@ KINDS = {
     ],
     "gcs-ilc-_reader": [
         ("waiting: select", lambda f: f.startswith("PymavlinkLink._reader") and "select" in f),
-        ("parse", _starts("parse_datagram", "decode_frame", "_crc16", "MAVLink")),
-        ("post_message", _starts("mavfile.")),
+        ("parse", _starts("parse_datagram", "decode_frame", "_crc16", "_frame_crc", "MAVLink")),
+        ("post_message", _starts("mavfile.", "post_plain", "plain_post_ok")),
         (".tlog", _starts("TlogWriter")),
         (
             "dispatch and queue",
-            _starts("ConnectionService._dispatch", "ConnectionService._received"),
+            _starts(
+                "ConnectionService._dispatch",
+                "ConnectionService._received",
+                "ConnectionService._subscribed",
+            ),
         ),
         ("dispatch and queue", _starts("ConnectionService._note", "SimpleQueue")),
         ("recvfrom", lambda f: f.startswith("PymavlinkLink._reader") and "recvfrom" in f),
