@@ -305,8 +305,7 @@ class ConnectionService(ClockRateProbe):
 
     def _dispatch(self, msg, kind):
         st = self._state
-        h = msg._header  # what get_srcSystem() and get_srcComponent() read
-        src = (h.srcSystem, h.srcComponent)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())  # MAVSDK's messages have them too
         if kind == "HEARTBEAT":
             if is_autopilot_heartbeat(msg):
                 self._autopilots_heard.setdefault(src[0], src[1])  # at most 255 system ids
