@@ -262,11 +262,14 @@ class ConnectionService(ClockRateProbe):
         then all written to the .tlog in one write (the same records, each with the time it
         was read at), then dispatched in order. The records of one datagram are written
         before any of its messages reaches a subscriber, so what the flying thread sends on
-        one of them is written after them (they all arrived before it could be sent)."""
+        one of them is written after them (they all arrived before it could be sent). They
+        go to the .tlog in use when they are written (``set_tlog`` may have moved to the next
+        trial's meanwhile: a record is never written to a closed one), as each went to the one
+        in use when it was handled."""
         post = conn.post_message
         plain = plain and plain_post_ok(conn)
         tlog = self._tlog
-        clock = None if tlog is None else tlog.clock
+        clock = time.time if tlog is None else tlog.clock
         records = []
         kept = []
         monotonic = time.monotonic
@@ -279,10 +282,10 @@ class ConnectionService(ClockRateProbe):
                     self._refused_signatures += 1  # unsigned, or signed with another key
                 continue
             msg._rx_mono = monotonic()
-            if clock is not None:
-                records.append((clock(), msg.get_msgbuf()))
+            records.append((clock(), msg.get_msgbuf()))
             kept.append((msg, kind))
-        if records:
+        tlog = self._tlog  # the one in use now
+        if tlog is not None and records:
             tlog.write_received(records)
         dispatch = self._dispatch
         for msg, kind in kept:

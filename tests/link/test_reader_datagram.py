@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from gcs_ilc.link.connection import plain_post_ok, post_plain  # noqa: E402
 from gcs_ilc.link.mavparse import parse_datagram  # noqa: E402
 from gcs_ilc.link.pymavlink_link import PymavlinkLink  # noqa: E402
-from gcs_ilc.link.tlog import TlogWriter  # noqa: E402
+from gcs_ilc.link.tlog import TlogWriter, read_tlog  # noqa: E402
 from tests.link.udp_reader import READER_KINDS, step_frames  # noqa: E402
 
 
@@ -247,3 +247,31 @@ def _decode(msg, src, seq):
     dec.robust_parsing = True
     (m,) = dec.parse_buffer(buf)
     return m
+
+
+def test_a_tlog_changed_while_a_datagram_is_handled_gets_its_records(tmp_path):
+    """The next trial's .tlog set while a datagram's messages are being posted (the flying
+    thread's ``set_tlog``, which closes the one before): the records go to the new one, none
+    is lost."""
+    link = _link(tmp_path, "first")
+    conn = link._conn
+    try:
+        frames = b"".join(step_frames(5))
+        msgs = parse_datagram(conn.mav, bytearray(frames))
+        posted = []
+
+        def post(msg):  # pymavlink's, and the trial's switch after the first message
+            posted.append(msg)
+            type(conn).post_message(conn, msg)
+            if len(posted) == 1:
+                link.set_tlog(tmp_path / "second.tlog")
+
+        conn.post_message = post
+        link._received_datagram(conn, msgs, plain=False)
+        assert len(posted) == 3
+        link._tlog.close()
+        assert (tmp_path / "first.tlog").read_bytes() == b""
+        records = list(read_tlog(tmp_path / "second.tlog"))
+        assert [bytes(p) for _, p in records] == step_frames(5)
+    finally:
+        link.close()
