@@ -20,16 +20,26 @@ import operator
 import struct
 import sys
 
+_EXTRA = [bytes((i,)) for i in range(256)]  # a CRC extra as the byte the CRC ends with
+
 try:  # the CRC pymavlink itself uses when fastcrc is installed
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 
     def _crc16(data) -> int:
         return _mcrf4xx(bytes(data))
+
+    def _frame_crc(buf: bytearray, start: int, end: int, extra: int) -> int:
+        """The CRC of ``buf[start:end]`` and then the byte ``extra`` (MCRF4XX has no final
+        XOR: the CRC of a + b is that of b started from a's), without joining the two."""
+        return _mcrf4xx(_EXTRA[extra], _mcrf4xx(buf[start:end]))
 except ImportError:  # pragma: no cover - pure Python fallback
     from pymavlink.generator.mavcrc import x25crc as _x25
 
     def _crc16(data) -> int:
         return _x25(data).crc
+
+    def _frame_crc(buf: bytearray, start: int, end: int, extra: int) -> int:
+        return _x25(buf[start:end] + _EXTRA[extra]).crc
 
 
 V2 = 0xFD
@@ -61,10 +71,12 @@ def decode_frame(module, cls, frame: bytearray, header: tuple, msgid: int):
     the constructor's order (arrays as lists, strings cut at their first trailing zeros)."""
     unpacker = cls.unpacker
     csize = unpacker.size
-    mbuf = frame[HEADER_LEN:-2]
-    if len(mbuf) < csize:
+    if len(frame) - HEADER_LEN - 2 >= csize:
+        t = unpacker.unpack_from(frame, HEADER_LEN)  # = unpack(frame[HEADER_LEN:-2][:csize])
+    else:
+        mbuf = frame[HEADER_LEN:-2]
         mbuf.extend(bytes(csize - len(mbuf)))
-    t = unpacker.unpack(mbuf[:csize])
+        t = unpacker.unpack(mbuf)
     getter, spans = _plan(cls)
     if getter is not None:
         m = cls(*getter(t))
@@ -113,11 +125,10 @@ def parse_datagram(mav, data) -> list | None:
             cls = mavlink_map.get(msgid)
             if end > n or cls is None:
                 return None
-            frame = buf[i:end]
-            crc = frame[-2] | frame[-1] << 8
-            if crc != _crc16(frame[1:-2] + bytes((cls.crc_extra,))):
+            crc = buf[end - 2] | buf[end - 1] << 8
+            if crc != _frame_crc(buf, i + 1, end - 2, cls.crc_extra):
                 return None
-            out.append(decode_frame(module, cls, frame, header, msgid))
+            out.append(decode_frame(module, cls, buf[i:end], header, msgid))
             i = end
     except Exception:  # whatever pymavlink would refuse, it refuses itself
         return None
@@ -152,9 +163,12 @@ def _encode_plan(cls) -> tuple | None:
         and len(cls.ordered_fieldnames) > 1
     ):
         wire = [cls.fieldnames.index(name) for name in cls.ordered_fieldnames]
-        plan = (operator.itemgetter(*wire), cls.unpacker.pack)
+        plan = (operator.itemgetter(*wire), cls.unpacker.pack, cls.id, cls.crc_extra)
     _encode_plans[cls] = plan
     return plan
+
+
+_v2_senders: dict[type, bool] = {}  # MAVLink class -> its dialect module sends MAVLink 2
 
 
 def encode_v2(mav, cls, values) -> bytes | None:
@@ -165,19 +179,22 @@ def encode_v2(mav, cls, values) -> bytes | None:
     class's CRC extra. ``mav`` is not changed (the caller moves ``mav.seq`` on once the frame
     is written, as ``MAVLink.send`` does). None for a signing ``mav``, a MAVLink 1 dialect or a
     class with arrays or strings. ``tests/link/test_mavparse.py`` compares it with pymavlink."""
-    plan = _encode_plan(cls)
+    plan = _encode_plans[cls] if cls in _encode_plans else _encode_plan(cls)
     if plan is None or mav.signing.sign_outgoing:
         return None
-    if sys.modules[type(mav).__module__].WIRE_PROTOCOL_VERSION != "2.0":
+    mav_type = type(mav)
+    v2 = _v2_senders.get(mav_type)
+    if v2 is None:
+        v2 = _v2_senders[mav_type] = sys.modules[mav_type.__module__].WIRE_PROTOCOL_VERSION == "2.0"
+    if not v2:
         return None
-    wire, pack = plan
+    wire, pack, mid, extra = plan
     payload = pack(*wire(values))
     plen = len(payload.rstrip(b"\x00")) or 1
-    mid = cls.id
     frame = (
         _V2_OUT.pack(
             V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16
         )
         + payload[:plen]
     )
-    return frame + _CRC_OUT.pack(_crc16(frame[1:] + bytes((cls.crc_extra,))))
+    return frame + _CRC_OUT.pack(_frame_crc(frame, 1, len(frame), extra))
