@@ -267,6 +267,29 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   of mission messages ends the transfer on a retry under 0.1 s while the step round trip says
   0.2 s). Under load 15-20 the answers' own spread is wide, and the retry with it, so a gain
   in wall time at 20 % loss was not measurable here (the loss-free and 20 % cells above).
+  - *Since 9b71bcc* (2026-12-18), against ff506ff (`python benchmarks/reliability.py transfer
+    --against OLD_TREE --loss 0.2 --repeat 2 --seeds 1,2`, load 3-5; and `--seeds 3,4`, load
+    5.5-6.6): a trial's upload + verify, median, 1.8 / 1.6 s against 4.9 / 5.3 s; the cell's wall,
+    median, 33 / 39 s against 43 / 51 s; waiting out retries 75 % of the transfer's time against
+    89-90 %. A failed try had doubled the retry from the first one (20, 40, 80 ms for one more
+    loss; at 20 % each way 36 % of the exchanges fail and 13 % twice in a row), and the 10 ms floor
+    was ten times the answers' p90 (1 ms, traced at load 2). Now the tries the measured loss
+    explains (6 at 20 %: "all lost" above 1e-3) wait one plain retry each and only later ones
+    double, with a 3 ms floor; the retry is computed again only when a new answer time, round trip
+    or heartbeat arrives. Loss-free (`--loss 0`) the cell took 7-11 s on both, so the 20 % upload
+    cell is 3.7x its loss-free run (4.8x before): still over the 3x asked, and its rests (about
+    18 s) are most of what is left. `benchmarks/upload.py --against` (600 items, pymavlink, load
+    2.7-3.3): 163 / 196 ms upload / verify loss-free against 454 / 228 ms, 785 / 697 ms at 10 %
+    against 2233 / 2034 ms, with the same 149 items sent again.
+  - *A one-way outage of the uplink mid-upload*: PX4 drops an upload 5 s after the last message
+    it received, silently (STATUSTEXT "Operation timeout", no MISSION_ACK), then answers a late
+    item with ERROR; ArduPilot cancels after 8 s (OPERATION_CANCELLED). gcs-ilc stopped with
+    `VehicleRefused: MAV_MISSION_ERROR` on the first; it now starts the transfer over
+    (`test_a_one_way_uplink_outage_mid_upload[px4|ardupilot]` through a proxy that drops only
+    ground-to-vehicle traffic for 6 s; the px4 case fails on the old code, the ardupilot one
+    passes on both, since ArduPilot has not dropped the upload by then). An ERROR in answer to the
+    last item sent again (ArduPilot, its final ACCEPTED lost) ends the upload, and the mission is
+    then always downloaded to check it.
 - A vehicle whose `time_boot_ms` goes back by more than 5 s rebooted (or was replaced by a
   restarted mock): gcs-ilc stops with that reason and never re-arms it. The MAVSDK backend
   does the same (its MavlinkDirect messages go through the same dispatch): the matrix's
