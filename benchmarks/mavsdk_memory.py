@@ -8,6 +8,8 @@
     nice -n 10 python benchmarks/mavsdk_memory.py --growing 60 [--first 10] [--backend B]
     nice -n 10 python benchmarks/mavsdk_memory.py --recv-churn 200000 --recv recvfrom|recv_into
     nice -n 10 python benchmarks/mavsdk_memory.py --reader 60000
+    nice -n 10 python benchmarks/mavsdk_memory.py --per-trial 250 --backend pymavlink
+        [--prefill-numpy-cache] [--frames 6 --at 50,150,250] [--rows FILE] [--hard-exit]
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
@@ -54,6 +56,14 @@ and VmRSS every N/5 datagrams, and a SHA-256 of every message's type and bytes i
 received (equal digests: the same messages in the same order). Run it on two trees to compare
 their readers.
 
+``--per-trial N``: the in-process lockstep flight sampled once per trial, when it is committed,
+after a full collection (see :func:`per_trial`): Theil-Sen slopes per trial of malloc's bytes in
+use and free, pymalloc's blocks, the collector's objects and RssAnon. ``--prefill-numpy-cache``
+fills numpy's small-buffer cache first (:func:`fill_numpy_cache`); run it with
+``GLIBC_TUNABLES=glibc.malloc.tcache_count=0`` for glibc's tcache off, and under ``heaptrack``
+with ``--hard-exit`` (what is alive after the last trial is then its "leaked"; diff two lengths
+with ``heaptrack_print -f LONG -d SHORT -l 1``).
+
 ``--freelist``: the blocks tracemalloc still counts at ``json/encoder.py`` after compact
 ``json.dumps`` of dicts of 100, 1000 and 5000 keys (the C encoder's (key, value) tuples, freed
 into CPython's tuple free list, which keeps up to 2000 of each size), and after a
@@ -64,8 +74,10 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import os
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -98,6 +110,7 @@ class _MallInfo2(ctypes.Structure):
 
 
 _libc = ctypes.CDLL("libc.so.6")
+_MOCKS: list = []  # the mocks _fly started (ended before a --hard-exit)
 _libc.mallinfo2.restype = _MallInfo2
 
 
@@ -247,7 +260,12 @@ def _fly(trials: int, backend: str, after_trial) -> int:
 
     runs.RunFolder.commit_trial = watched
     rate = "1000" if backend == "mavsdk" else "3000"
-    mock, port = start_mock(["--lockstep", "--mission", MISSION, "--playback-rate-hz", rate])
+    # the mock without a preloaded allocator tracer (heaptrack): that is this process's
+    env = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
+    mock, port = start_mock(
+        ["--lockstep", "--mission", MISSION, "--playback-rate-hz", rate], env=env
+    )
+    _MOCKS.append(mock)
     url = f"udpout://127.0.0.1:{port}" if backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
     sets = ["vehicle.lockstep=true", "ilc.compensator=none"]
     sets += ["vehicle.transport=stream"] * (backend == "mavsdk")
@@ -350,6 +368,137 @@ def growing(trials: int, backend: str, first: int) -> int:
     print(f"{len(rows)} grew by >= {span / 10:g} items or are new with >= 20 items:")
     for d, n, o, how in rows[:25]:
         print(f"  {how} {d:+d} -> {n} items: {type(o).__qualname__} at {_name(o)}")
+    return 0
+
+
+#: numpy's data cache (numpy/_core/src/multiarray/alloc.cpp): per thread, freed array buffers
+#: of fewer than NPY_CACHE_BUCKETS bytes are kept, NPY_CACHE_PER_BUCKET of each byte size, for
+#: the next array of that size; malloc counts them in use, tracemalloc no longer does
+NPY_CACHE_BUCKETS, NPY_CACHE_PER_BUCKET = 1024, 7
+
+
+def fill_numpy_cache() -> int:
+    """Fill this thread's numpy data cache: NPY_CACHE_PER_BUCKET buffers of every byte size
+    1 .. NPY_CACHE_BUCKETS - 1, allocated together and freed; malloc's bytes in use it added."""
+    before = _libc.mallinfo2().uordblks
+    for size in range(1, NPY_CACHE_BUCKETS):
+        held = [np.empty(size, np.uint8) for _ in range(NPY_CACHE_PER_BUCKET)]
+        del held
+    return _libc.mallinfo2().uordblks - before
+
+
+def per_trial(
+    trials: int,
+    backend: str,
+    first: int,
+    frames: int,
+    at: tuple[int, ...],
+    rows_to=None,
+    hard_exit=None,
+    prefill=False,
+) -> int:
+    """``--per-trial N``: one in-process lockstep flight sampled at the same point of every
+    trial (once it is committed), after a full ``gc.collect()`` (which also empties CPython's
+    free lists), so that neither garbage nor free lists nor the phase of a trial in progress
+    moves the figures: malloc's bytes in use and free (all arenas), pymalloc's blocks, the
+    collector's objects and RssAnon; Theil-Sen slopes per trial from trial ``first``. With
+    ``--frames F`` (> 0) under tracemalloc from trial 2, snapshots after the trials ``--at``
+    (grouped by traceback, the growth between the last two) and malloc's bytes split: what
+    Python's allocators took from malloc (blocks above pymalloc's 512 B, and numpy's data),
+    tracemalloc's own tables, and the rest (native libraries)."""
+    import gc
+
+    from scipy.stats import theilslopes
+
+    snaps = {}
+    rows_to = rows_to or os.path.join(tempfile.gettempdir(), f"per-trial-{os.getpid()}.jsonl")
+    Path(rows_to).unlink(missing_ok=True)
+    at = tuple(sorted(set(at))) if frames else ()
+    if prefill:
+        fill_numpy_cache()
+    numpy_domain = 389047  # numpy's tracemalloc domain for array data
+
+    def python_malloc(snap) -> int:
+        return sum(t.size for t in snap.traces if t.domain == numpy_domain or t.size > 512)
+
+    def after(k: int) -> None:
+        if frames and k == 2:
+            tracemalloc.start(frames)
+        gc.collect()
+        mi = _libc.mallinfo2()
+        status = dict(
+            (key, int(v.split()[0]))
+            for key, _, v in (r.partition(":") for r in open("/proc/self/status"))
+            if key in ("RssAnon", "VmRSS")
+        )
+        row = dict(
+            trial=k,
+            malloc_in_use=mi.uordblks,
+            malloc_free=mi.fordblks,
+            mmapped=mi.hblkhd,
+            blocks=sys.getallocatedblocks(),
+            gc_objects=len(gc.get_objects()),
+            rss_anon_kb=status["RssAnon"],
+        )
+        if tracemalloc.is_tracing():
+            row["traced"] = tracemalloc.get_traced_memory()[0]
+            row["tracemalloc_tables"] = tracemalloc.get_tracemalloc_memory()
+            if k in at:
+                snap = tracemalloc.take_snapshot()
+                snaps[k] = snap
+                row["python_malloc"] = python_malloc(snap)
+        with open(rows_to, "a") as f:  # on file, not kept: the probe adds nothing per trial
+            f.write(json.dumps(row) + "\n")
+        if hard_exit and k == trials - 1:
+            # under heaptrack: what is alive now is what it reports as leaked (no teardown)
+            sys.stdout.flush()
+            for mock in _MOCKS:
+                mock.terminate()
+                mock.wait(10)
+            os._exit(0)
+
+    rc = _fly(trials, backend, after)
+    if rc != 0:
+        print(f"gcs-ilc fly exit {rc}")
+        return 1
+    rows = [json.loads(line) for line in Path(rows_to).read_text().splitlines()]
+    print(
+        f"{backend}, {trials} trials, load average {os.getloadavg()[0]:.1f}; sampled after "
+        f"every trial's commit and a full collection; slopes from trial {first}:"
+    )
+    fit = [r for r in rows if r["trial"] >= first]
+    for key in rows[-1]:
+        got = [(r["trial"], r[key]) for r in fit if key in r]
+        if key == "trial" or len(got) < 3:
+            continue
+        x, y = (np.asarray(v, float) for v in zip(*got, strict=True))
+        slope = theilslopes(y, x)[0]
+        print(f"  {key}: {int(y[0])} -> {int(y[-1])}, {slope:+.1f} a trial")
+    if len(snaps) >= 2:
+        ks = sorted(snaps)
+        a, b = snaps[ks[-2]], snaps[ks[-1]]
+        # neither tracemalloc's own nor this probe's sampling (innermost frame)
+        keep = [
+            tracemalloc.Filter(False, tracemalloc.__file__),
+            tracemalloc.Filter(False, __file__),
+        ]
+        r0 = next(r for r in rows if r["trial"] == ks[-2])
+        r1 = next(r for r in rows if r["trial"] == ks[-1])
+        n = ks[-1] - ks[-2]
+        print(f"trials {ks[-2]} -> {ks[-1]}, per trial:")
+        for key in ("malloc_in_use", "traced", "python_malloc", "tracemalloc_tables"):
+            print(f"  {key}: {(r1[key] - r0[key]) / n:+.1f} B")
+        native = (
+            (r1["malloc_in_use"] - r0["malloc_in_use"])
+            - (r1["python_malloc"] - r0["python_malloc"])
+            - (r1["tracemalloc_tables"] - r0["tracemalloc_tables"])
+        )
+        print(f"  the rest of malloc in use (native): {native / n:+.1f} B")
+        print("the sites that grew most (traceback):")
+        for st in b.filter_traces(keep).compare_to(a.filter_traces(keep), "traceback")[:15]:
+            print(f"{st.size_diff:+d} B in {st.count_diff:+d} blocks ({st.size} B now)")
+            for line in st.traceback.format()[-2 * frames :]:
+                print("   ", line)
     return 0
 
 
@@ -508,7 +657,33 @@ def main() -> int:
     ap.add_argument("--recv-churn", type=int, metavar="N", help="only the UDP reader's heap")
     ap.add_argument("--recv", choices=("recvfrom", "recv_into"), default="recvfrom")
     ap.add_argument("--reader", type=int, metavar="N", help="only the link's UDP reader")
+    ap.add_argument("--per-trial", type=int, metavar="N", help="only N trials, each sampled")
+    ap.add_argument(
+        "--hard-exit",
+        action="store_true",
+        help="with --per-trial: os._exit after the last trial's sample (under heaptrack: what "
+        "is alive then is reported as leaked)",
+    )
+    ap.add_argument(
+        "--prefill-numpy-cache",
+        action="store_true",
+        help="with --per-trial: fill numpy's small-buffer cache before the flight",
+    )
+    ap.add_argument("--rows", help="with --per-trial: every trial's sample to this file")
+    ap.add_argument("--frames", type=int, default=0, help="with --per-trial: tracemalloc frames")
     args = ap.parse_args()
+    if args.per_trial:
+        at = tuple(int(k) for k in args.at.split(",") if k)
+        return per_trial(
+            args.per_trial,
+            args.backend,
+            args.first,
+            args.frames,
+            at,
+            args.rows,
+            args.hard_exit,
+            args.prefill_numpy_cache,
+        )
     if args.reader:
         return reader(args.reader)
     if args.freelist:
