@@ -5,6 +5,8 @@
     nice -n 10 python benchmarks/soak.py --twice --trials 50 [--set vehicle.transport=stream]
     nice -n 10 python benchmarks/soak.py --trials 400 --env MALLOC_ARENA_MAX=2 --tracemalloc F
         --trace-frames 0
+    nice -n 10 python benchmarks/soak.py --trials 250 --tracemalloc F --trace-frames 0
+        --per-trial-samples [--no-caches] [--mock-trace M --mock-history 3000]
 
 One ``gcs-ilc fly MISSION --connect ... --trials N`` against a ``sitl-mock --lockstep`` this
 script starts itself on 127.0.0.1 (benchmarks/mockproc.py; the arguments campaign.py uses).
@@ -39,6 +41,17 @@ flat while malloc's in-use bytes grow: the growth is in a native library, not in
 objects. With ``--trace-frames 0`` the samples also count the objects CPython keeps in its free
 lists (tuples of 1-20 items, floats, lists, dicts: ``sys._debugmallocstats``), which a full
 collection empties and which are bounded (2000 tuples of each size at most).
+
+``--per-trial-samples`` (with ``--tracemalloc``) samples once per trial instead, when it is
+committed and after a full collection (garbage and free lists gone, the same point of every
+trial), with the bytes of the learning state's per-trial history (``history_bytes``: its error
+norms, convergence flags and law-term counts, which ``resume`` needs: about 50 B a trial, by
+design). ``--no-caches`` removes the two bounded caches that fill during a soak and that
+malloc counts as in use: numpy's small-buffer cache (filled before the flight: 7 buffers of
+each size below 1 KiB, 3.6 MB) and glibc's tcache (off: ``GLIBC_TUNABLES``); what malloc's
+bytes in use still gain per trial is then live memory. ``--mock-trace FILE`` samples the mock
+the same way every ``MOCK_TRACE_EVERY_STEPS`` vehicle steps, ``--mock-history N`` bounding its
+step history to N steps so that it fills early.
 
 ``--env KEY=VALUE`` sets gcs-ilc's environment, e.g. ``MALLOC_ARENA_MAX=2`` (glibc malloc's
 per-thread arenas limited to two).
@@ -76,6 +89,9 @@ RSS_KB_PER_100_MAX = 50.0
 #: median per 100 trials (10 % over 1000 trials)
 TIME_FRAC_PER_100_MAX = 0.01
 TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
+#: ``--no-caches``: glibc's per-thread cache of freed small chunks off (mallinfo2 counts the
+#: chunks it holds as in use; it fills towards 7 of each of its 64 sizes per thread)
+NO_TCACHE = "glibc.malloc.tcache_count=0"
 #: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
 #: gcs-ilc under tracemalloc, started once FILE has a trial
 TRACED_CHILD = r"""
@@ -84,6 +100,7 @@ from collections import Counter
 out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
     sys.argv[4])
 trim, collect = "t" in sys.argv[5], "c" in sys.argv[5]
+per_trial, prefill = "p" in sys.argv[5], "n" in sys.argv[5]
 sys.argv = ["gcs-ilc", *sys.argv[6:]]
 events = sys.argv[sys.argv.index("--events") + 1]
 def trials():
@@ -105,6 +122,19 @@ def status_kb():
     keys = {"VmRSS": "rss_kb", "RssAnon": "rss_anon_kb", "RssFile": "rss_file_kb"}
     return {keys[k]: int(v.split()[0]) for k, _, v in
             (row.partition(":") for row in open("/proc/self/status")) if k in keys}
+def maps_kb():
+    # the writable private anonymous mappings (malloc's heaps, pymalloc's arenas, stacks):
+    # their size (address space committed) against their resident pages
+    out, cur = dict(heap_size_kb=0, heap_rss_kb=0, anon_rw_size_kb=0, anon_rw_rss_kb=0), None
+    for row in open("/proc/self/smaps"):
+        head = row.split()
+        if "-" in head[0] and len(head) >= 5:  # a mapping's first line
+            path = head[5] if len(head) > 5 else ""
+            cur = "heap" if path == "[heap]" else (
+                "anon_rw" if head[1].startswith("rw") and head[1][3] == "p" and not path else None)
+        elif cur and head[0] in ("Size:", "Rss:"):
+            out[f"{cur}_{head[0][:-1].lower()}_kb"] += int(head[1])
+    return out
 def arenas():
     import os, tempfile
     with tempfile.TemporaryFile("w+") as f:  # sys._debugmallocstats writes to fd 2
@@ -127,8 +157,13 @@ def arenas():
             out["freelist_objects"] += int(row.split()[0].replace(",", ""))
             out["freelist_bytes"] += int(row.split("=")[1].replace(",", ""))
     return out
-def point():
-    if collect:
+def history_bytes(state):
+    # the learning state's per-trial history, which resume needs (by design: one float
+    # object and three tuple slots a trial; the bools and small ints are shared objects)
+    rows = (state.norms, state.converged, state.law_terms)
+    return sum(map(sys.getsizeof, rows)) + sum(map(sys.getsizeof, state.norms))
+def point(**extra_kw):
+    if collect or per_trial:
         gc.collect()
     if trim:
         libc.malloc_trim(0)
@@ -137,7 +172,8 @@ def point():
     extra = {} if frames else dict(
         blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), **arenas())
     line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
-         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **extra, **status_kb())
+         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **extra, **extra_kw, **status_kb(),
+         **(maps_kb() if per_trial else {}))
 def types():
     names = Counter()
     for o in gc.get_objects():
@@ -149,17 +185,30 @@ def loop():
         sample_loop()
     except BaseException as exc:  # the sampler's own failure is recorded, not lost in stderr
         line(error=repr(exc))
+def sample(done, **kw):
+    if frames and not tracemalloc.is_tracing() and done >= 1:
+        tracemalloc.start(frames)
+    if not first and done >= first_trials:
+        first.append(tracemalloc.take_snapshot() if frames else types())
+    point(**kw)
 def sample_loop():
     while True:
         time.sleep(every_s)
-        done = trials()
-        if frames and not tracemalloc.is_tracing() and done >= 1:
-            tracemalloc.start(frames)
-        if not first and done >= first_trials:
-            first.append(tracemalloc.take_snapshot() if frames else types())
-        point()
+        sample(trials())
+if per_trial:  # every sample at the same point of a trial: once it is committed
+    from gcs_ilc import runs
+    commit = runs.RunFolder.commit_trial
+    def committed(self, result, state, progress):
+        commit(self, result, state, progress)
+        sample(result.trial + 1, history_bytes=history_bytes(state))
+    runs.RunFolder.commit_trial = committed
+if prefill:  # numpy's small-buffer cache full from the start (it fills towards its bound)
+    import numpy as np
+    for size in range(1, 1024):
+        held = [np.empty(size, np.uint8) for _ in range(7)]
+        del held
 def end():
-    point()
+    point(at_exit=True)
     if first and not frames:
         grown = types()
         grown.subtract(first[0])
@@ -186,9 +235,68 @@ def end():
             line(size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
                  where=[f"{fr.filename}:{fr.lineno}" for fr in st.traceback])
 atexit.register(end)
-threading.Thread(target=loop, daemon=True).start()
+if not per_trial:
+    threading.Thread(target=loop, daemon=True).start()
 runpy.run_module("gcs_ilc.cli", run_name="__main__")
 """
+
+#: ``python -c MOCK_TRACED OUT EVERY HISTORY sitl-mock-args...``: the mock (ideal vehicle),
+#: sampled in its own main loop every EVERY vehicle steps after a full collection (JSON lines
+#: to OUT: steps, malloc's bytes in use and free, pymalloc's blocks, the collector's objects,
+#: the step history's length, RssAnon); HISTORY > 0 replaces ``vehicle.HISTORY_STEPS`` (the
+#: bounded telemetry history, 100 000 steps, about 30 MB when full) so that it fills early
+MOCK_TRACED = r"""
+import ctypes, gc, json, runpy, sys
+out, every, history = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+sys.argv = ["sitl-mock", *sys.argv[4:]]
+import sitl_mock.vehicle as vehicle
+if history > 0:
+    vehicle.HISTORY_STEPS = history
+class MI(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MI
+steps = [0]
+step = vehicle.Vehicle.step
+def counted(self):
+    step(self)
+    steps[0] += 1
+    if steps[0] % every:
+        return
+    gc.collect()
+    mi = libc.mallinfo2()
+    anon = next(int(r.split()[1]) for r in open("/proc/self/status") if r.startswith("RssAnon"))
+    with open(out, "a") as f:
+        f.write(json.dumps(dict(steps=steps[0], malloc_in_use=mi.uordblks, malloc_free=mi.fordblks,
+            blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()),
+            history=len(self._history), rss_anon_kb=anon)) + "\n")
+vehicle.Vehicle.step = counted
+runpy.run_module("sitl_mock", run_name="__main__")
+"""
+MOCK_TRACE_EVERY_STEPS = 2000
+
+
+def _start_traced_mock(args, out: str, history: int):
+    """``start_mock`` with the mock under :data:`MOCK_TRACED`."""
+    from benchmarks.mockproc import READY
+
+    Path(out).unlink(missing_ok=True)
+    cmd = [sys.executable, "-c", MOCK_TRACED, out, str(MOCK_TRACE_EVERY_STEPS), str(history)]
+    mock = subprocess.Popen(
+        [*cmd, "--port", "0", *[str(a) for a in args]],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+    )
+    for line in mock.stdout:
+        m = READY.search(line)
+        if m:
+            return mock, int(m.group(1))
+    mock.kill()
+    mock.wait()
+    raise RuntimeError("sitl-mock under MOCK_TRACED did not start")
 
 
 def _status(pid: int) -> dict:
@@ -236,7 +344,9 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     """A ``sitl-mock --lockstep`` on a free port, and the ``gcs-ilc fly`` command against it
     (``learn_only``: with ``ilc.compensator=none``)."""
     rate = "3000" if opts.backend == "pymavlink" else "1000"
-    mock, port = start_mock(
+    traced = getattr(opts, "mock_trace", None)
+    launch = (lambda a: _start_traced_mock(a, traced, opts.mock_history)) if traced else start_mock
+    mock, port = launch(
         [
             "--lockstep",
             "--mission",
@@ -254,7 +364,8 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     if getattr(opts, "tracemalloc", None):
         Path(opts.tracemalloc).unlink(missing_ok=True)
         trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
-        flags = "t" * opts.malloc_trim + "c" * opts.gc_collect
+        flags = "t" * opts.malloc_trim + "c" * opts.gc_collect + "p" * opts.per_trial_samples
+        flags += "n" * opts.no_caches
         trace += [str(opts.trace_frames), flags or "-"]
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
@@ -272,6 +383,8 @@ def soak(opts) -> dict:
     load_before = os.getloadavg()
     t0 = time.monotonic()
     env = os.environ | dict(kv.split("=", 1) for kv in opts.env or [])
+    if getattr(opts, "no_caches", False):
+        env["GLIBC_TUNABLES"] = NO_TCACHE
     gcs = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT, env=env
     )
@@ -524,6 +637,11 @@ TRACE_COLUMNS = (
     "malloc_free",
     "rss_anon_kb",
     "rss_kb",
+    "history_bytes",
+    "heap_size_kb",
+    "heap_rss_kb",
+    "anon_rw_size_kb",
+    "anon_rw_rss_kb",
 )
 
 
@@ -532,7 +650,11 @@ def trace_summary(path) -> dict:
     trials of each column, from trial ``TRACE_FIRST_TRIALS + 2`` on (the first snapshot
     taken), and the lines the child wrote at its end (growing types or sites, garbage)."""
     rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-    points = [r for r in rows if "trials" in r and r["trials"] >= TRACE_FIRST_TRIALS + 2]
+    points = [
+        r
+        for r in rows
+        if "trials" in r and r["trials"] >= TRACE_FIRST_TRIALS + 2 and not r.get("at_exit")
+    ]
     out: dict = {"samples": len(points), "end": [r for r in rows if "trials" not in r]}
     if points:
         out["trials"] = [points[0]["trials"], points[-1]["trials"]]
@@ -544,6 +666,46 @@ def trace_summary(path) -> dict:
     return out
 
 
+MOCK_TRACE_COLUMNS = ("malloc_in_use", "malloc_free", "blocks", "gc_objects", "rss_anon_kb")
+
+
+def mock_trace_summary(path, trials: int) -> dict:
+    """``--mock-trace FILE``'s samples from the first with the step history full (its bound
+    reached) and 1/10 of the steps past it: first and last value and the Theil-Sen slope per
+    100 trials (steps per trial: the run's steps over its trials)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    if not rows:
+        return {"samples": 0}
+    full = max(r["history"] for r in rows)
+    at = next(r["steps"] for r in rows if r["history"] == full)
+    skip = at + (rows[-1]["steps"] - at) // 10
+    points = [r for r in rows if r["steps"] >= skip]
+    per_trial = rows[-1]["steps"] / max(trials, 1)
+    out = dict(samples=len(points), history=full, full_at_steps=at, steps_per_trial=per_trial)
+    out["steps"] = [points[0]["steps"], points[-1]["steps"]] if points else None
+    for k in MOCK_TRACE_COLUMNS:
+        got = [(r["steps"], r[k]) for r in points]
+        if len(got) >= 3:
+            x, y = zip(*got, strict=True)
+            slope = 100 * per_trial * theil_sen(x, y)
+            out[k] = dict(first=y[0], last=y[-1], per_100=round(slope, 1))
+    return out
+
+
+def mock_trace_text(t: dict) -> str:
+    unit = {"malloc_in_use": "B", "malloc_free": "B", "rss_anon_kb": ""}
+    parts = [
+        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
+        for k in MOCK_TRACE_COLUMNS
+        if k in t
+    ]
+    return (
+        f"--mock-trace, history {t.get('history')} steps (full at step {t.get('full_at_steps')}),"
+        f" steps {t.get('steps')} ({t.get('steps_per_trial', 0):.0f} a trial), "
+        f"{t['samples']} samples: " + "; ".join(parts)
+    )
+
+
 def trace_text(t: dict) -> str:
     unit = {"traced": "B", "malloc_in_use": "B", "malloc_free": "B"}
     parts = [
@@ -552,7 +714,18 @@ def trace_text(t: dict) -> str:
         if k in t
     ]
     head = f"--tracemalloc, trials {t.get('trials')}, {t['samples']} samples: "
-    return head + "; ".join(parts) + "".join(f"\n  {json.dumps(e)}" for e in t["end"])
+    text = head + "; ".join(parts)
+    if "history_bytes" in t:
+        h = t["history_bytes"]["per_100"]
+        text += (
+            f"\nOf it by design: the learning state's per-trial history, {h:+g} B/100 trials "
+            f"({h / 100:.0f} B a trial: an error norm, a convergence flag, a law-term count)"
+        )
+        if "rss_kb" in t:
+            text += f"; RSS beside it {t['rss_kb']['per_100'] - h / 1024:+.1f} kB/100"
+        if "malloc_in_use" in t:
+            text += f", malloc in use beside it at most {t['malloc_in_use']['per_100']:+g} B/100"
+    return text + "".join(f"\n  {json.dumps(e)}" for e in t["end"])
 
 
 def table(res: dict, a: dict) -> str:
@@ -611,6 +784,19 @@ def main(argv=None) -> int:
         metavar="KEY=VALUE",
         help="set in gcs-ilc's environment (repeatable), e.g. MALLOC_ARENA_MAX=2",
     )
+    ap.add_argument(
+        "--mock-trace",
+        metavar="FILE",
+        help=f"sample the mock every {MOCK_TRACE_EVERY_STEPS} vehicle steps (after a full "
+        "collection) to FILE: malloc, pymalloc blocks, the collector's objects, its step "
+        "history, RssAnon",
+    )
+    ap.add_argument(
+        "--mock-history",
+        type=int,
+        default=0,
+        help="with --mock-trace: the mock's step history bound instead of 100 000 steps",
+    )
     ap.add_argument("--interval-s", type=float, default=0.2, help="/proc sampling period")
     ap.add_argument("--keep", help="copy the run folder here")
     ap.add_argument("--tag", default="", help="results file soak-BACKEND[-TAG].json")
@@ -642,6 +828,19 @@ def main(argv=None) -> int:
         "with it was cyclic garbage waiting for the collector's oldest generation)",
     )
     ap.add_argument(
+        "--per-trial-samples",
+        action="store_true",
+        help="with --tracemalloc: sample once per trial, after its commit and a full "
+        "gc.collect() (the same point of every trial; free lists emptied), instead of every "
+        f"{TRACE_EVERY_S:g} s; with the bytes of the learning state's per-trial history",
+    )
+    ap.add_argument(
+        "--no-caches",
+        action="store_true",
+        help="with --tracemalloc: numpy's small-buffer cache filled before the flight and "
+        f"glibc's tcache off ({NO_TCACHE}), the two bounded caches that fill during a soak",
+    )
+    ap.add_argument(
         "--twice",
         action="store_true",
         help="determinism: fly the campaign twice with the other core busy and compare",
@@ -660,6 +859,8 @@ def main(argv=None) -> int:
     res = soak(opts)
     if opts.tracemalloc and Path(opts.tracemalloc).exists():
         res["tracemalloc"] = trace_summary(opts.tracemalloc)
+    if opts.mock_trace and Path(opts.mock_trace).exists():
+        res["mock_trace"] = mock_trace_summary(opts.mock_trace, len(res["trials"]))
     a = analyse(res)
     print(
         f"{res['command']}\nstarted {res['started_utc']}, {res['machine']}, nice "
@@ -668,6 +869,8 @@ def main(argv=None) -> int:
     print(table(res, a))
     if "tracemalloc" in res:
         print("\n" + trace_text(res["tracemalloc"]))
+    if res.get("mock_trace", {}).get("samples"):
+        print("\n" + mock_trace_text(res["mock_trace"]))
     if res["exit_code"] != 0:
         print(f"\ngcs-ilc exit {res['exit_code']}: {res['stderr_tail']}")
     if not opts.no_write:
