@@ -11,6 +11,8 @@ from __future__ import annotations
 import gc
 import json
 import os
+import sys
+import tracemalloc
 from collections import Counter
 from pathlib import Path
 
@@ -205,8 +207,6 @@ def test_mavsdk_raw_bytes_are_fed_without_a_ctypes_type_per_datagram():
 # 2026-12-18 03:49). The reader now reads into one buffer. Checked without timing: the traced
 # peak above what is kept over 40 datagrams, which each such call raises by 64 KiB.
 def test_udp_reader_allocates_no_datagram_sized_buffer_per_read():
-    import tracemalloc
-
     from tests.link.udp_reader import READER_KINDS, step_frames, udp_reader
 
     with udp_reader(*READER_KINDS) as (send, q, _):
@@ -223,3 +223,58 @@ def test_udp_reader_allocates_no_datagram_sized_buffer_per_read():
             tracemalloc.stop()
     assert len(got) == 123
     assert peak - current < 32 * 1024, (peak, current)  # 64 KiB per recvfrom before
+
+
+# --- what a campaign keeps per trial --------------------------------------------------------
+# The soak's memory growth (BENCHMARKS.md, Soak, 2026-12-18 06:49) is bounded caches filling
+# (numpy's small-buffer cache, glibc's tcache, CPython's free lists and its type attribute
+# cache) and the learning state's per-trial history, which resume needs: one error norm (a
+# float object), a convergence flag and a law-term count (shared objects) and a slot in each
+# of the three tuples, 48 bytes a trial. Counted, not timed: the live Python heap at the
+# commits of two trials, after a full collection (which also empties the free lists) and with
+# the type attribute cache emptied (its 4096 entries keep the attribute-name strings numpy and
+# scipy build per call, e.g. ``getattr(xp, f"atleast_{ndim}d")``: +180 to +330 B a trial until
+# it is full). Beside the history it must not grow by an object a trial.
+HISTORY_BYTES_PER_TRIAL = 24 + 3 * 8  # the norm's float object, three tuple slots
+
+
+def _history_bytes(state) -> int:
+    rows = (state.norms, state.converged, state.law_terms)
+    return sum(map(sys.getsizeof, rows)) + sum(map(sys.getsizeof, state.norms))
+
+
+def _live_python_heap() -> int:
+    gc.collect()
+    sys._clear_type_cache()
+    return tracemalloc.get_traced_memory()[0]
+
+
+def test_a_campaign_keeps_per_trial_only_its_learning_history(tmp_path, monkeypatch):
+    # from trial 21 on the history's tuples are longer than CPython's tuple free lists take
+    # (20 items), so neither count holds a tuple reused from memory allocated before tracing
+    first, last = 21, 81
+    seen: dict[int, tuple[int, int]] = {}
+    commit = runs.RunFolder.commit_trial
+
+    def watched(self, result, state, progress):
+        commit(self, result, state, progress)
+        if result.trial in (first, last):
+            seen[result.trial] = (_live_python_heap(), _history_bytes(state))
+
+    monkeypatch.setattr(runs.RunFolder, "commit_trial", watched)
+    monkeypatch.setattr(os, "fsync", lambda fd: None)
+    out = tmp_path / "run"
+    args = ["simulate", str(SHORT), "--trials", str(last + 1), "--out", str(out), "--quiet"]
+    gc.collect()  # the free lists emptied: what the campaign allocates from here on is traced
+    tracemalloc.start(1)
+    try:
+        assert main([*args, "--set", "ilc.compensator=none"]) == 0
+    finally:
+        tracemalloc.stop()
+    (heap0, hist0), (heap1, hist1) = seen[first], seen[last]
+    trials = last - first
+    assert hist1 - hist0 == HISTORY_BYTES_PER_TRIAL * trials
+    beside = (heap1 - heap0) - (hist1 - hist0)
+    # a few hundred bytes either way are the order of the tests before this one (-7.5 B and
+    # +9.3 B a trial over 30 trials); one object kept a trial is 32 B or more
+    assert beside < 16 * trials, f"{beside / trials:+.1f} B a trial beside the history"
