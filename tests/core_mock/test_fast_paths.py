@@ -17,6 +17,7 @@ from sitl_mock.px4 import ESTIMATED, PX4_MODES, Px4
 from sitl_mock.server import MAX_DATAGRAM, Server, UdpTransport
 
 _any = st.floats(allow_nan=True, allow_infinity=True)
+_wire = st.floats(allow_nan=True, allow_infinity=True, width=32)  # a float32 field on the wire
 _finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6)
 
 
@@ -169,7 +170,7 @@ def _state(ap):
 @settings(max_examples=300, deadline=None)
 @given(
     mask=st.integers(0, 0xFFFF),
-    values=st.lists(_any, min_size=10, max_size=10),
+    values=st.lists(_wire, min_size=10, max_size=10),
     offboard=st.booleans(),
     armed=st.booleans(),
     sp=st.one_of(st.none(), st.lists(_finite, min_size=3, max_size=3)),

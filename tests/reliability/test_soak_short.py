@@ -78,15 +78,17 @@ def test_run_folder_writes_per_trial_do_not_grow_with_the_trial_index(tmp_path, 
 # timed: with the collector off, the unreachable objects a campaign of many trials leaves
 # equal those of a campaign of few, once the imports' own garbage is gone (a first campaign).
 
+
+def _json_containers(inner):
+    """Lists, tuples and dicts of ``inner`` (a named function: hypothesis 6.177 judges a
+    multi-line lambda as not using its argument and warns, which fails the test)."""
+    keys = st.text() | st.integers() | st.floats() | st.booleans() | st.none()
+    return st.lists(inner) | st.tuples(inner, inner) | st.dictionaries(keys, inner)
+
+
 json_docs = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(),
-    lambda inner: (
-        st.lists(inner)
-        | st.tuples(inner, inner)
-        | st.dictionaries(
-            st.text() | st.integers() | st.floats() | st.booleans() | st.none(), inner
-        )
-    ),
+    _json_containers,
     max_leaves=30,
 )
 
