@@ -17,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_ilc.cli import main
 from gcs_ilc.runs import DECISIONS
 from sitl_mock.loss import LossDraw
+from tests.reliability.own_vehicle import no_listen_window
 from tests.reliability.stalls import Stalls
 from tests.sitl.mockproc import start_mock
 
@@ -67,13 +68,16 @@ def _fly_lossy(out: Path, autopilot: str) -> dict:
     first), 2 stream trials; the mock's counters."""
     mock_args = ("--lockstep", "--mission", str(SHORT), "--loss", "0.05", "--seed", "1")
     start = ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=3"]
-    with start_mock(
-        *mock_args,
-        "--autopilot",
-        autopilot,
-        trace=False,
-        ready_timeout_s=120,  # a hang guard: its imports take seconds on a loaded machine
-    ) as mock:
+    with (
+        start_mock(
+            *mock_args,
+            "--autopilot",
+            autopilot,
+            trace=False,
+            ready_timeout_s=120,  # a hang guard: its imports take seconds on a loaded machine
+        ) as mock,
+        no_listen_window(),
+    ):
         rc = main(
             ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
             + ["--quiet", "--trials", "2", "--set", "vehicle.lockstep=true"]

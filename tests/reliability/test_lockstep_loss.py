@@ -13,6 +13,7 @@ import pytest
 from gcs_ilc.cli import main
 from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.runs import RunFolder
+from tests.reliability.own_vehicle import no_listen_window
 from tests.reliability.udp_proxy import UdpProxy, rested_link_through
 from tests.sitl.mockproc import start_mock
 
@@ -23,9 +24,12 @@ START = ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=
 
 
 def _fly(out: Path, autopilot: str, *mock_args: str) -> list:
-    with start_mock(
-        "--lockstep", "--mission", str(SHORT), "--autopilot", autopilot, *mock_args
-    ) as mock:
+    with (
+        start_mock(
+            "--lockstep", "--mission", str(SHORT), "--autopilot", autopilot, *mock_args
+        ) as mock,
+        no_listen_window(),
+    ):
         rc = main(
             ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
             + ["--quiet", "--trials", "1", "--set", "vehicle.lockstep=true"]

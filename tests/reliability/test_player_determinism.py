@@ -20,6 +20,7 @@ from gcs_ilc.link.clock import VehicleClock
 from gcs_ilc.link.connection import ConnectionService
 from gcs_ilc.link.players import PlayerTransport
 from tests.onboard.test_upload_players import SCRIPT, _fly, _mission
+from tests.reliability.own_vehicle import no_listen_window
 from tests.sitl.mockproc import start_mock
 
 pytestmark = pytest.mark.sitl
@@ -91,7 +92,7 @@ def _mocks(mission: Path, count: int) -> list:
 
 
 def _campaign(mock, mission: Path, out: Path) -> None:
-    with mock:
+    with mock, no_listen_window():
         rc = _fly(mission, mock.url_for_pymavlink, out, "vehicle.lockstep=true")
     assert rc == 0, mock.stderr_text()
 

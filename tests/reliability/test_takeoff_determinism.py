@@ -64,6 +64,7 @@ def _take_off(mock) -> tuple[float, str, tuple]:
     """The vehicle time after ``prepare`` (ms, from the last TIMESYNC answer), what it said,
     and the hover point."""
     link = open_link(mock.url_for_pymavlink, transport="stream", lockstep=True, sample_time_s=TS)
+    link.vehicle_listen_s = 0.0  # our own mock on its own port (tests/reliability/own_vehicle.py)
     try:
         link.connect(10.0)
         said = link.prepare("takeoff", 3.0, TS)

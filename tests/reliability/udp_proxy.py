@@ -160,6 +160,7 @@ def rested_link_through(make_proxy, autopilot: str, sample_time_s: float):
                 lockstep=True,
                 sample_time_s=sample_time_s,
             )
+            link.vehicle_listen_s = 0.0  # our own mock behind our own proxy (own_vehicle.py)
             try:
                 link.connect(10.0)
                 if autopilot != "ideal":
