@@ -1,7 +1,8 @@
 """Lockstep stream trials on the px4 and ardupilot personalities through 20 % loss each way:
 the trial learned from equals the loss-free flight's, sample for sample. A lost report at a
 sample instant is asked for again (never interpolated), a lost probe answer is asked for again
-(never read as a lost setpoint) and the step count is read without a retried TIMESYNC."""
+(never read as a lost setpoint) and the step count is read without a retried TIMESYNC; a
+window of setpoints in flight through the loss records what one at a time does without it."""
 
 from __future__ import annotations
 
@@ -41,18 +42,28 @@ def _fly(out: Path, autopilot: str, *mock_args: str) -> list:
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_lossy_lockstep_stream_learns_what_the_loss_free_one_does(tmp_path, autopilot):
+def test_lossy_lockstep_stream_learns_what_the_loss_free_one_does(tmp_path, monkeypatch, autopilot):
+    """The loss-free flight sends one setpoint at a time (RealStream.lockstep_window 1); the
+    20 % loss flight keeps the window the product sizes from the round trip (at least
+    LOCKSTEP_WINDOW_MIN setpoints in flight, each naming its step): the trial through the loss
+    and the window is the loss-free one-at-a-time trial, byte for byte. (Two claims on one pair
+    of flights: the window's was test_lockstep_window.py's, on a pair of its own.)"""
+    monkeypatch.setattr(RealStream, "lockstep_window", 1)
     clean = [t for t in _fly(tmp_path / "clean", autopilot) if t.valid]
+    monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
     flown = _fly(tmp_path / "lossy", autopilot, "--loss", "0.2", "--seed", "3")
     lossy = [t for t in flown if t.valid]
     assert len(clean) == len(lossy) == 1  # trial 0: the response to r, after a 200-step rest
-    for a, b in zip(clean, lossy, strict=True):
-        np.testing.assert_allclose(b.response_deg, a.response_deg, rtol=0, atol=1e-6)
-        assert b.error_norm == pytest.approx(a.error_norm, rel=1e-7)
-        assert b.extra["link"]["alignment"] == "reports at the sample instants"
+    a, b = clean[0], lossy[0]
+    np.testing.assert_array_equal(b.response_deg, a.response_deg)
+    assert b.error_norm == a.error_norm
+    assert a.extra["link"]["lockstep_window"] == 1
+    assert b.extra["link"]["lockstep_window"] >= RealStream.LOCKSTEP_WINDOW_MIN
+    assert b.extra["link"]["alignment"] == "reports at the sample instants"
     asked = sum(t.extra["link"].get("reports_requested_again", 0) for t in flown)
     assert asked > 0, "20 % loss lost no report at a sample instant"
-    assert not any("steps for" in (t.reason or "") for t in flown)  # no doubled setpoint
+    assert sum(t.extra["link"].get("setpoints_resent", 0) for t in flown) > 0
+    assert not any("steps" in (t.reason or "") for t in flown)  # no step made twice
 
 
 # ---------------------------------------------------------------------- the rest through loss

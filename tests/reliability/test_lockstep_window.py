@@ -1,22 +1,20 @@
 """Several lockstep setpoints in flight (sitl-mock's step-tagged setpoints, docs/autopilots.md
 "Lockstep"): the mock steps strictly in order whatever order the setpoints arrive in, keeps
-early ones, drops copies of steps made; and a window of setpoints through 20 % loss each way
-records the same samples as one setpoint at a time without loss."""
+early ones, drops copies of steps made. That a window of setpoints through 20 % loss each way
+records the same samples as one setpoint at a time without loss is asserted on the 20 % loss
+flights of test_lockstep_loss.py."""
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_ilc.link.real_stream import RealStream
 from sitl_mock.autopilot import STEP_TAG_YAW_RATE
 from sitl_mock.config import MockConfig
 from sitl_mock.personalities import PERSONALITIES
 from sitl_mock.vehicle import Vehicle
-from tests.reliability.test_lockstep_loss import _fly
 
 GCS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
 STEP_MS = 100
@@ -89,24 +87,3 @@ def test_an_untagged_step_drops_the_setpoints_kept():
     assert not ap._early_setpoints  # the clock moved without it: stale
     ap.handle(_setpoint(2, 20.0), 0.0)
     assert ap.t_us == 3 * STEP_MS * 1000  # step 2 made; nothing kept for step 3
-
-
-@pytest.mark.sitl
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_a_window_through_loss_records_what_one_setpoint_at_a_time_does(
-    tmp_path, monkeypatch, autopilot
-):
-    monkeypatch.setattr(RealStream, "lockstep_window", 1)
-    clean = [t for t in _fly(tmp_path / "clean", autopilot) if t.valid]
-    monkeypatch.setattr(RealStream, "lockstep_window", 8)
-    flown = _fly(tmp_path / "lossy", autopilot, "--loss", "0.2", "--seed", "3")
-    lossy = [t for t in flown if t.valid]
-    assert len(clean) == len(lossy) == 1
-    a, b = clean[0], lossy[0]
-    np.testing.assert_array_equal(b.response_deg, a.response_deg)
-    assert b.error_norm == a.error_norm
-    assert a.extra["link"]["lockstep_window"] == 1
-    assert b.extra["link"]["lockstep_window"] == 8
-    assert b.extra["link"]["alignment"] == "reports at the sample instants"
-    assert sum(t.extra["link"].get("setpoints_resent", 0) for t in flown) > 0
-    assert not any("steps" in (t.reason or "") for t in flown)  # no step made twice
