@@ -89,6 +89,26 @@ def _fly_lossy(out: Path, autopilot: str) -> dict:
     return stats
 
 
+def _fly_lossy_busy(out: Path, autopilot: str) -> dict:
+    """_fly_lossy beside a busy core (the other one)."""
+    busy = _busy()
+    try:
+        return _fly_lossy(out, autopilot)
+    finally:
+        busy.kill()
+        busy.wait()
+
+
+@pytest.fixture(scope="module")
+def ideal_lossy(tmp_path_factory) -> tuple[Path, dict]:
+    """One lossy flight of the ideal vehicle beside a busy core, and the mock's counters: the
+    first of the ideal vehicle's pair below and the flight the stalled one must equal (each
+    test flies its own second flight, so the two assert different things on the same
+    reference)."""
+    out = tmp_path_factory.mktemp("ideal-lossy") / "run"
+    return out, _fly_lossy_busy(out, "ideal")
+
+
 @pytest.mark.sitl
 @pytest.mark.parametrize(
     "autopilot",
@@ -96,26 +116,30 @@ def _fly_lossy(out: Path, autopilot: str) -> dict:
     # the lockstep rest stopped taking the wall clock as an input (RELIABILITY.md, "Determinism")
     ["px4", "ideal"],
 )
-def test_two_lossy_lockstep_flights_under_load_are_byte_identical(tmp_path, autopilot):
+def test_two_lossy_lockstep_flights_under_load_are_byte_identical(request, tmp_path, autopilot):
     """Through 5 % loss each way. sitl-mock drew its loss from one random stream per
     direction, and its heartbeats (wall-timed packets) took draws from it, so load changed
     which setpoints and reports were lost: on that mock px4 flights like these differed in 2
     pairs of 2 (``benchmarks/lossy_determinism.py --autopilot px4 --trials 2``). Now a
-    packet's draw is keyed by what it is (sitl_mock/loss.py)."""
-    busy = _busy()
-    try:
-        runs = [tmp_path / "a", tmp_path / "b"]
-        stats = [_fly_lossy(out, autopilot) for out in runs]
-    finally:
-        busy.kill()
-        busy.wait()
+    packet's draw is keyed by what it is (sitl_mock/loss.py). Two trials, not one: the rest
+    before trial 1 brings the heading back from where trial 0 ended, so a rest step judged on
+    the wrong report moves the rest's end (the rest before trial 0 starts at r[0])."""
+    if autopilot == "ideal":
+        first, first_stats = request.getfixturevalue("ideal_lossy")
+    else:
+        first = tmp_path / "a"
+        first_stats = _fly_lossy_busy(first, autopilot)
+    second = tmp_path / "b"
+    stats = [first_stats, _fly_lossy_busy(second, autopilot)]
     for s in stats:  # the loss was there, both ways
         assert s.get("tx_dropped_loss", 0) > 20 and s.get("rx_dropped_loss", 0) > 20, s
-    _assert_identical(*runs)
+    _assert_identical(first, second)
 
 
 @pytest.mark.sitl
-def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(tmp_path):
+def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(
+    tmp_path, ideal_lossy
+):
     """The lossy pair again, the second flight with the ground station paused at seeded random
     points (tests/reliability/stalls.py: its reader, its flying thread) and every trial
     started 0.6-1.2 s after its rest: a loaded machine on demand. Before the rest's decisions
@@ -123,15 +147,14 @@ def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(t
     0.5 s after its rest took one more rest step (OFFBOARD "may have lapsed"), and a rest
     step whose report was lost counted or not as a clock probe's answer (sent by wall time)
     brought its heading instead, so the rest ended a step apart (on main this failed, the px4
-    case passed: its rest already asked again for a lost step-start report)."""
-    runs = [tmp_path / "a", tmp_path / "b"]
-    _fly_lossy(runs[0], "ideal")
+    case passed: its rest already asked again for a lost step-start report). The first flight
+    is the ideal vehicle's of the pair above (flown beside a busy core)."""
     undo = Stalls(1, trial_p=1.0, trial_s=(0.6, 1.2)).install()  # every trial 0.6-1.2 s late
     try:
-        _fly_lossy(runs[1], "ideal")
+        _fly_lossy(tmp_path / "b", "ideal")
     finally:
         undo()
-    _assert_identical(*runs)
+    _assert_identical(ideal_lossy[0], tmp_path / "b")
 
 
 # ---------------------------------------------------------------------- the draw itself
