@@ -14,9 +14,8 @@ import pytest
 from gcs_ilc.cli import main
 from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.runs import RunFolder
-from tests.reliability.own_vehicle import no_listen_window
-from tests.reliability.udp_proxy import UdpProxy, rested_link_through
-from tests.sitl.mockproc import start_mock
+from tests.reliability.own_vehicle import no_listen_window, start_mocks
+from tests.reliability.udp_proxy import UdpProxy, rested_link_through, rested_mock_args
 
 pytestmark = pytest.mark.sitl
 
@@ -24,13 +23,14 @@ SHORT = Path(__file__).resolve().parents[2] / "tests" / "data" / "short.yaml"
 START = ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=3"]
 
 
-def _fly(out: Path, autopilot: str, *mock_args: str) -> list:
-    with (
-        start_mock(
-            "--lockstep", "--mission", str(SHORT), "--autopilot", autopilot, *mock_args
-        ) as mock,
-        no_listen_window(),
-    ):
+def _mock_args(autopilot: str, *extra: str) -> tuple[str, ...]:
+    return ("--lockstep", "--mission", str(SHORT), "--autopilot", autopilot, *extra)
+
+
+def _fly(out: Path, mock) -> list:
+    """One stream trial in lockstep on ``mock`` (started with ``_mock_args``), after a takeoff
+    to 3 m and the mission's 200-sample rest; the run's trials."""
+    with mock, no_listen_window():
         rc = main(
             ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
             + ["--quiet", "--trials", "1", "--set", "vehicle.lockstep=true"]
@@ -48,10 +48,17 @@ def test_lossy_lockstep_stream_learns_what_the_loss_free_one_does(tmp_path, monk
     LOCKSTEP_WINDOW_MIN setpoints in flight, each naming its step): the trial through the loss
     and the window is the loss-free one-at-a-time trial, byte for byte. (Two claims on one pair
     of flights: the window's was test_lockstep_window.py's, on a pair of its own.)"""
-    monkeypatch.setattr(RealStream, "lockstep_window", 1)
-    clean = [t for t in _fly(tmp_path / "clean", autopilot) if t.valid]
-    monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
-    flown = _fly(tmp_path / "lossy", autopilot, "--loss", "0.2", "--seed", "3")
+    mocks = start_mocks(
+        _mock_args(autopilot), _mock_args(autopilot, "--loss", "0.2", "--seed", "3")
+    )
+    try:
+        monkeypatch.setattr(RealStream, "lockstep_window", 1)
+        clean = [t for t in _fly(tmp_path / "clean", mocks[0]) if t.valid]
+        monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
+        flown = _fly(tmp_path / "lossy", mocks[1])
+    finally:
+        for mock in mocks:
+            mock.cleanup()
     lossy = [t for t in flown if t.valid]
     assert len(clean) == len(lossy) == 1  # trial 0: the response to r, after a 200-step rest
     a, b = clean[0], lossy[0]
@@ -101,10 +108,10 @@ class StepStartDropProxy(UdpProxy):
 REST_COMMANDS = 20.0 + 2.0 * np.sin(np.linspace(0.0, np.pi, 15))
 
 
-def _rest_through(autopilot: str, dropping: bool):
+def _rest_through(autopilot: str, dropping: bool, mock):
     """Take off and rest at 0 deg, then rest at 20 deg (30 samples within 0.05 deg: the heading
     still settles when it ends) with step-start reports dropped or not, and fly a short trial."""
-    with rested_link_through(StepStartDropProxy, autopilot, 0.1) as (link, proxy):
+    with rested_link_through(StepStartDropProxy, autopilot, 0.1, mock) as (link, proxy):
         proxy.dropping = dropping
         start_ms = link._vehicle_next_ms
         rested = link.rest_at(20.0, 0.05, 30, 120.0)
@@ -119,10 +126,15 @@ def test_a_rest_ends_at_the_same_step_whichever_reports_are_lost(monkeypatch, au
     """A rest judges each step by the report at the step's start, asked for again when it was
     lost, never by whichever report of the step came: the rest through the drops ends at the
     step of the one without them, on the same heading, and the trial after it is the same."""
-    monkeypatch.setattr(RealStream, "lockstep_window", 1)
-    ref = _rest_through(autopilot, False)
-    monkeypatch.setattr(RealStream, "lockstep_window", window)
-    lossy = _rest_through(autopilot, True)
+    mocks = start_mocks(*[rested_mock_args(autopilot)] * 2, trace=False)
+    try:
+        monkeypatch.setattr(RealStream, "lockstep_window", 1)
+        ref = _rest_through(autopilot, False, mocks[0])
+        monkeypatch.setattr(RealStream, "lockstep_window", window)
+        lossy = _rest_through(autopilot, True, mocks[1])
+    finally:
+        for mock in mocks:
+            mock.cleanup()
     assert lossy[2] > 3  # step-start reports were dropped during the rest
     assert lossy[1] == ref[1]  # the same steps
     assert lossy[0] == ref[0]  # the same heading judged last

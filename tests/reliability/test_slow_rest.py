@@ -29,7 +29,12 @@ from gcs_ilc.link.real_stream import (  # noqa: E402
     rest_timeout_text,
     rest_wall_deadline,
 )
-from tests.reliability.udp_proxy import UdpProxy, rested_link_through  # noqa: E402
+from tests.reliability.own_vehicle import start_mocks  # noqa: E402
+from tests.reliability.udp_proxy import (  # noqa: E402
+    UdpProxy,
+    rested_link_through,
+    rested_mock_args,
+)
 
 TS = 0.1
 DELAY_S = 0.2
@@ -151,10 +156,10 @@ class DelayProxy(UdpProxy):
                 time.sleep(max(0.0, min(0.005, held[0][0] - time.monotonic())))
 
 
-def _fly(autopilot: str, delay_s: float):
+def _fly(autopilot: str, delay_s: float, mock):
     """Take off and rest at 0 deg (no delay), then, with ``delay_s`` on the downlink, a rest at
     20 deg (30 samples within 0.05 deg) and a trial."""
-    with rested_link_through(DelayProxy, autopilot, TS) as (link, proxy):
+    with rested_link_through(DelayProxy, autopilot, TS, mock) as (link, proxy):
         proxy.delay_s = delay_s
         proxy.counting = True
         start_ms = link._vehicle_next_ms
@@ -184,18 +189,23 @@ def _assert_same_windowed_rest(ref, slow) -> None:
 def test_a_windowed_rest_at_200_ms_makes_the_steps_of_one_setpoint_at_a_time(
     monkeypatch, autopilot
 ):
-    monkeypatch.setattr(RealStream, "lockstep_window", 1)  # one setpoint per round trip
-    ref = _fly(autopilot, 0.0)
-    monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
-    slow = _fly(autopilot, DELAY_S)
+    mocks = start_mocks(*[rested_mock_args(autopilot)] * 2, trace=False)
+    try:
+        monkeypatch.setattr(RealStream, "lockstep_window", 1)  # one setpoint per round trip
+        ref = _fly(autopilot, 0.0, mocks[0])
+        monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
+        slow = _fly(autopilot, DELAY_S, mocks[1])
+    finally:
+        for mock in mocks:
+            mock.cleanup()
     _assert_same_windowed_rest(ref, slow)
 
 
-def _fly_ideal(delay_s: float):
+def _fly_ideal(delay_s: float, mock):
     """The ideal vehicle (its own rest: settled by the echo of each step, offboard.py): a rest
     at 0 deg without delay, then with ``delay_s`` on the downlink a rest at 20 deg (30 samples
     within 0.05 deg) and a trial."""
-    with rested_link_through(DelayProxy, "ideal", TS) as (link, proxy):
+    with rested_link_through(DelayProxy, "ideal", TS, mock) as (link, proxy):
         proxy.delay_s = delay_s
         proxy.counting = True
         start_ms = link._last_step_ms
@@ -215,9 +225,14 @@ def test_a_windowed_rest_on_the_ideal_vehicle_makes_the_steps_of_one_setpoint_at
     flight (it paid a round trip per step, 0.5 s each in the matrix's 200 ms upload cell, and
     ran out of its 120 s timeout), ends at the same step and gives the trial after it the same
     samples, byte for byte."""
-    monkeypatch.setattr(RealStream, "lockstep_window", 1)  # one setpoint per round trip
-    ref = _fly_ideal(0.0)
-    monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
-    slow = _fly_ideal(DELAY_S)
+    mocks = start_mocks(*[rested_mock_args("ideal")] * 2, trace=False)
+    try:
+        monkeypatch.setattr(RealStream, "lockstep_window", 1)  # one setpoint per round trip
+        ref = _fly_ideal(0.0, mocks[0])
+        monkeypatch.setattr(RealStream, "lockstep_window", None)  # sized from the round trip
+        slow = _fly_ideal(DELAY_S, mocks[1])
+    finally:
+        for mock in mocks:
+            mock.cleanup()
     _assert_same_windowed_rest(ref, slow)
     assert slow[3].vehicle_time_ms.tobytes() == ref[3].vehicle_time_ms.tobytes()

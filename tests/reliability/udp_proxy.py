@@ -142,16 +142,24 @@ class UdpProxy:
         self.up.close()
 
 
+def rested_mock_args(autopilot: str) -> tuple[str, ...]:
+    """The sitl-mock options of ``rested_link_through`` (for a mock started beforehand)."""
+    return ("--lockstep", "--autopilot", autopilot)
+
+
 @contextmanager
-def rested_link_through(make_proxy, autopilot: str, sample_time_s: float):
+def rested_link_through(make_proxy, autopilot: str, sample_time_s: float, mock=None):
     """A lockstep sitl-mock of ``autopilot`` behind ``make_proxy(mock_port)`` (a started
     proxy), and a lockstep stream link through it, connected, taken off to 3 m (px4, ardupilot;
     the ideal vehicle hovers from the start) and rested at 0 deg (10 samples within 0.05 deg);
-    yields (link, proxy), both closed on exit."""
+    yields (link, proxy), both closed on exit, and the mock stopped. ``mock``: one started
+    with ``rested_mock_args(autopilot)`` (own_vehicle.start_mocks), else one is started here."""
     from gcs_ilc.link import open_link
     from tests.sitl.mockproc import start_mock
 
-    with start_mock("--lockstep", "--autopilot", autopilot, trace=False) as mock:
+    if mock is None:
+        mock = start_mock(*rested_mock_args(autopilot), trace=False)
+    with mock:
         proxy = make_proxy(mock.port)
         try:
             link = open_link(
