@@ -17,9 +17,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_ilc.cli import main
 from gcs_ilc.runs import DECISIONS
 from sitl_mock.loss import LossDraw
-from tests.reliability.own_vehicle import no_listen_window
+from tests.reliability.own_vehicle import start_mocks
 from tests.reliability.stalls import Stalls
-from tests.sitl.mockproc import start_mock
 
 ROOT = Path(__file__).resolve().parents[2]
 SHORT = ROOT / "tests" / "data" / "short.yaml"
@@ -63,21 +62,25 @@ def test_two_lockstep_flights_under_load_are_byte_identical(tmp_path, transport)
     _assert_identical(*runs)
 
 
-def _fly_lossy(out: Path, autopilot: str) -> dict:
+def _start_lossy_mocks(autopilot: str, count: int = 1) -> list:
+    """``count`` lockstep mocks of ``autopilot`` through ``--loss 0.05 --seed 1``."""
+    args = ("--lockstep", "--mission", str(SHORT), "--loss", "0.05", "--seed", "1")
+    args += ("--autopilot", autopilot)
+    # ready_timeout_s: a hang guard: its imports take seconds on a loaded machine
+    return start_mocks(*[args] * count, trace=False, ready_timeout_s=120)
+
+
+def _fly_lossy(out: Path, autopilot: str, mock=None) -> dict:
     """The short mission in lockstep through ``--loss 0.05 --seed 1`` (px4: a takeoff to 3 m
-    first), 2 stream trials; the mock's counters."""
-    mock_args = ("--lockstep", "--mission", str(SHORT), "--loss", "0.05", "--seed", "1")
+    first), 2 stream trials, on ``mock`` (from ``_start_lossy_mocks``) or a mock started here;
+    the mock's counters."""
     start = ["--set", "vehicle.start=takeoff", "--set", "vehicle.takeoff_altitude_m=3"]
-    with (
-        start_mock(
-            *mock_args,
-            "--autopilot",
-            autopilot,
-            trace=False,
-            ready_timeout_s=120,  # a hang guard: its imports take seconds on a loaded machine
-        ) as mock,
-        no_listen_window(),
-    ):
+    if mock is None:
+        (mock,) = _start_lossy_mocks(autopilot)
+    # the 1.5 s listen for other vehicles kept (tests/reliability/own_vehicle.py): its
+    # heartbeats, both ways, are wall-timed packets in flights whose samples must not depend
+    # on the wall clock
+    with mock:
         rc = main(
             ["fly", str(SHORT), "--connect", mock.url_for_pymavlink, "--out", str(out)]
             + ["--quiet", "--trials", "2", "--set", "vehicle.lockstep=true"]
@@ -85,15 +88,16 @@ def _fly_lossy(out: Path, autopilot: str) -> dict:
             + (start if autopilot != "ideal" else [])
         )
         stats = mock.stop() or {}
+    mock.cleanup()
     assert rc == 0
     return stats
 
 
-def _fly_lossy_busy(out: Path, autopilot: str) -> dict:
+def _fly_lossy_busy(out: Path, autopilot: str, mock=None) -> dict:
     """_fly_lossy beside a busy core (the other one)."""
     busy = _busy()
     try:
-        return _fly_lossy(out, autopilot)
+        return _fly_lossy(out, autopilot, mock)
     finally:
         busy.kill()
         busy.wait()
@@ -124,13 +128,18 @@ def test_two_lossy_lockstep_flights_under_load_are_byte_identical(request, tmp_p
     packet's draw is keyed by what it is (sitl_mock/loss.py). Two trials, not one: the rest
     before trial 1 brings the heading back from where trial 0 ended, so a rest step judged on
     the wrong report moves the rest's end (the rest before trial 0 starts at r[0])."""
+    first, second = tmp_path / "a", tmp_path / "b"
     if autopilot == "ideal":
         first, first_stats = request.getfixturevalue("ideal_lossy")
+        stats = [first_stats, _fly_lossy_busy(second, autopilot)]
     else:
-        first = tmp_path / "a"
-        first_stats = _fly_lossy_busy(first, autopilot)
-    second = tmp_path / "b"
-    stats = [first_stats, _fly_lossy_busy(second, autopilot)]
+        mocks = _start_lossy_mocks(autopilot, 2)
+        try:
+            stats = [_fly_lossy_busy(first, autopilot, mocks[0])]
+            stats.append(_fly_lossy_busy(second, autopilot, mocks[1]))
+        finally:
+            for mock in mocks:
+                mock.cleanup()
     for s in stats:  # the loss was there, both ways
         assert s.get("tx_dropped_loss", 0) > 20 and s.get("rx_dropped_loss", 0) > 20, s
     _assert_identical(first, second)
