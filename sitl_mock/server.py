@@ -21,6 +21,7 @@ import io
 import json
 import math
 import operator
+import os
 import random
 import select
 import signal
@@ -313,6 +314,7 @@ class Server:
         self._trace_lines: list[str] = []
         self._tracing = False  # run() with a trace file: the vehicle's trace rows are kept
         self.running = False
+        self._wake_r: int | None = None  # install_signal_handlers: the signal pipe
         self.t0 = time.monotonic()
         self.vehicle = self._boot(self.t0)
 
@@ -571,7 +573,10 @@ class Server:
                 deadline = min(deadline, self._next_run_on)
             timeout = max(0.0, min(deadline - time.monotonic(), 0.5))
             try:
-                select.select([self.transport.fileno()], [], [], timeout)  # tcpin: fd changes
+                fds = [self.transport.fileno()]  # tcpin: the fd changes
+                if self._wake_r is not None:
+                    fds.append(self._wake_r)
+                select.select(fds, [], [], timeout)
             except InterruptedError:
                 pass
         self._flush(math.inf)
@@ -600,6 +605,13 @@ class Server:
         self.running = False
 
     def install_signal_handlers(self) -> None:
+        # the signal's byte goes down a pipe the run loop's select watches: a handler alone
+        # does not end the select (PEP 475 retries it), so a stop waited out its timeout, up
+        # to 0.5 s (0.2-0.9 s measured per stop)
+        self._wake_r, wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(wake_w, False)
+        signal.set_wakeup_fd(wake_w)
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
 
