@@ -192,6 +192,23 @@ def _soak(doc) -> list[str]:
         "`tests/reliability/test_soak_short.py` counts it); RSS still grows, natively "
         '(BENCHMARKS.md, "Soak", the 22:26 UTC 1000-trial run: +154 kB per 100 trials).',
         "",
+        "Since 2026-12-18 the growth is accounted for, but for one part (BENCHMARKS.md, "
+        '"Soak", 2026-12-18 06:49-07:45 UTC; `python benchmarks/soak.py --per-trial-samples '
+        "[--no-caches]`, sampled at every trial's commit after a full collection, load 3-8). "
+        "Over 1000 lockstep trials time per trial, file descriptors and threads stay flat. "
+        "malloc's bytes in use grow +1202 B a trial as they are, +423 B with numpy's "
+        "small-buffer cache filled first (at most 3.7 MB a thread) and +39 B with glibc's "
+        "tcache off too (about 240 kB a thread): two bounded caches, and the learning "
+        "state's own history, 48 B a trial, which `resume` needs "
+        "(`test_a_campaign_keeps_per_trial_only_its_learning_history` counts it with "
+        "tracemalloc: exactly 48 B a trial, anything else under 16 B). Not yet traced: RSS "
+        "is flat to about trial 500, then grows +80 to +90 kB per 100 trials with or without "
+        "those caches, all in the main heap (a 132 kB extension every 100 trials while the "
+        "bytes in use rise by under 1 kB: fragmentation, not memory kept), and only in a "
+        "flown campaign (1000 trials of `simulate` never extend the heap). The mock's step "
+        "history fills its 100 000-step cap by trial ~333 and is flat after one 9.2 MB "
+        "rebuild of its table.",
+        "",
     ]
 
 
