@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import deque
@@ -38,6 +39,24 @@ TYPE_MASK_YAW_ONLY = 0x9FF
 CLEAN_LINK_REPORT_WAIT_S = 0.5
 #: A clock probe whose ATTITUDE has not come back after this long is taken as lost.
 PROBE_ANSWER_EXPIRY_S = 2.0
+#: A rest's lost report is asked for again in as many copies at once as make all of them
+#: going unanswered (request or answer lost) no likelier than this, on the measured link ...
+REQUEST_COPIES_MISS_ODDS = 0.05
+#: ... and no more copies than this (at 40 % loss one copy in 1.6 is answered)
+REQUEST_COPIES_MAX = 4
+
+
+@functools.lru_cache(maxsize=256)
+def _request_copies(try_failure_p: float) -> int:
+    """Copies of one request for a past report to send at once when each goes unanswered
+    with chance ``try_failure_p`` (out and back): each unanswered try of a rest's lost report
+    waited a retry interval (4 round trips, at least 0.1 s) before the next, one step at a
+    time, most of the ideal vehicle's rest at 20 % loss (a third of its steps lose a report,
+    a third of the tries go unanswered). Computed once per loss figure."""
+    if not 0.0 < try_failure_p < 1.0:
+        return 1
+    n = math.ceil(math.log(REQUEST_COPIES_MISS_ODDS) / math.log(try_failure_p))
+    return max(1, min(REQUEST_COPIES_MAX, n))
 
 
 class OffboardStream:
@@ -529,10 +548,17 @@ class OffboardStream:
         self._step_counts["rest_reports_requested_again"] += 1
         self._history_asked.add(t)  # its answer is a past report, not a reboot
         # asked until it came, as many times as the measured loss needs (no vehicle without
-        # the extension flies this rest: sitl-mock's ideal vehicle is the only one)
+        # the extension flies this rest: sitl-mock's ideal vehicle is the only one); each try
+        # sent in several copies at once, so that one try, not a retry interval, is what a
+        # lost report usually costs (the vehicle answers every copy, and is not stepped)
+        copies = _request_copies(self._try_failure_p())
         for attempt in range(self._tries_to_give_up()):
             for msg_id, _ in wanted():
-                self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
+                for c in range(copies):
+                    confirmation = min(255, attempt * copies + c)
+                    self._send_command(
+                        mavlink.MAV_CMD_REQUEST_MESSAGE, confirmation, msg_id, float(t)
+                    )
             until = time.monotonic() + self._retry_s()
             while wanted() and (msg := self._get(q, until - time.monotonic())) is not None:
                 steps.feed(msg)
