@@ -229,9 +229,15 @@ class OffboardStream:
         t0 = win["t0"]
         n = len(commands)
         sent_at = win.setdefault("sent_at", {})  # copies: setpoint -> its only send
+        # the rest on a link that loses a try in 4 or more (a message in 8 each way): each
+        # setpoint sent twice at once (the vehicle drops the copy of a step made or kept), so
+        # a lost one seldom holds up the window for a probe timeout and a copy
+        twice = copies and _request_copies(self._try_failure_p()) >= 3
         while win["sent"] < n and win["sent"] < k + win["size"]:
             j = win["sent"]
             self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
+            if twice:
+                self._send_setpoint(commands[j], round(t0 + (j - 1) * ts))
             sent_at[j] = (time.monotonic(), j == k)  # its send; none ahead of it in flight
             win["sent"] = j + 1
         want = round(t0 + k * ts)

@@ -122,3 +122,52 @@ def test_the_copies_make_a_lost_try_as_rare_as_the_odds_say_up_to_the_cap():
         if n > 1:
             assert p ** (n - 1) > REQUEST_COPIES_MISS_ODDS  # and no more
     assert _request_copies(0.0) == 1 and _request_copies(1.0) == 1
+
+
+class _Window(OffboardStream):
+    """Just what ``_window_lockstep_step`` uses; every step comes at once."""
+
+    sample_time_s = 0.1
+
+    def __init__(self, try_failure_p: float):
+        self.p = try_failure_p
+        self.setpoints: list[int] = []  # the step each setpoint sent names
+        self._step_rtt_s = deque(maxlen=50)
+
+    def _try_failure_p(self):
+        return self.p
+
+    def _send_setpoint(self, heading_deg, for_step_ms=0):
+        self.setpoints.append(for_step_ms)
+
+    def _step_timeout(self):
+        return 0.05
+
+    def _window_probe_timeout(self):
+        return 0.05
+
+    def _await_lockstep_step(self, q, done, feed, before_ms, give_up_s, *rest):
+        self.win["latest"] = before_ms + 1.0  # the step was made
+        return True
+
+    def _await_step_reports(self, q, steps, t):
+        pass
+
+
+def _rest_window(v: _Window, copies: bool = True):
+    v.win = {"t0": 1000, "sent": 1, "k": 1, "size": 4, "latest": 1000, "stats": {}}
+    for k in (1, 2, 3):
+        v._window_lockstep_step(None, _Steps(), v.win, [5.0] * 10, k, 1.0, copies)
+    return v.setpoints
+
+
+def test_the_rests_setpoints_go_twice_on_a_link_that_loses_a_try_in_three():
+    # 20 % loss each way: each of the rest's windowed setpoints is sent twice at once (the
+    # vehicle drops the copy), so one lost rarely holds up the window for a probe timeout
+    sent = _rest_window(_Window(0.36))
+    assert sent == [1000, 1000, 1100, 1100, 1200, 1200, 1300, 1300, 1400, 1400, 1500, 1500]
+
+
+def test_the_rests_setpoints_go_once_on_a_cleaner_link_and_a_trials_always():
+    assert _rest_window(_Window(0.0975)) == [1000, 1100, 1200, 1300, 1400, 1500]
+    assert _rest_window(_Window(0.36), copies=False) == [1000, 1100, 1200, 1300, 1400, 1500]
