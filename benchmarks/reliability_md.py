@@ -432,12 +432,25 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
   when a later step's came are lost (the link keeps their order: no wait), and a step late by
   1.5 round trips gets a copy of its setpoint (a copy of a step made is dropped) with a plain
   REQUEST_MESSAGE, whose late answers a later one-setpoint step no longer takes for its own.
+- At 20 % loss the ideal vehicle's lockstep rest spent most of its time asking again for lost
+  reports: a third of its steps lose a report, and each try of `_rest_reports_again` (one
+  REQUEST_MESSAGE, p2 = the step) went unanswered one time in three and then waited a retry
+  interval (4 round trips, at least 0.1 s): 13.6 s of the 3-trial upload cell's 17.8 s of
+  rests. Each try now goes out as several copies at once, as many as make "all unanswered" no
+  likelier than 5 % on the measured link (3 at 20 %, at most 4, 1 on a clean link;
+  `_request_copies`), and on a link that loses a try in 4 or more the rest's windowed setpoints
+  go twice (the vehicle drops the copy of a step made or kept, so a lost one seldom holds the
+  window up for a probe timeout). Trials still send each setpoint once, the vehicle makes the
+  same steps on the same setpoints, and the norms are identical
+  (`tests/link/test_rest_reports_again.py`). `python benchmarks/reliability.py transfer --loss
+  0.2 --repeat 2 --seeds 1 --against OLD_TREE`, 3 trials, 2026-12-18 08:09-08:11 UTC, 1-min load
+  2.4-3.3: 14.7 / 16.8 s (rests 2.0 / 2.4 s) against 29.7 / 30.5 s (rests 16.5 / 17.2 s) on
+  a8f56b5, loss-free 7.1-9.6 s: 1.9x (3.6x before). The 6-trial cell, old and new alternated one
+  at a time, 08:06-08:09 UTC, load 2.1-3.2: 20.1 / 21.7 s (rests 4.5 / 4.9 s) against 47.6 / 49.6
+  s (rests 31.6 / 31.6 s), loss-free 6.4-8.9 s: **2.8-3.0x, within the 3x asked only just**.
+  What is left at 20 % is mostly the mission transfer (upload + verify 7.4-9.3 s of about 21 s).
+  The px4/ardupilot rests ask again through `_request_past_reports` one copy a try, as before.
 - Not fixed yet:
-  - at 20 % loss the upload transport's time was in the ideal vehicle's rest and the mission
-    transfer (252 items up and 252 down, one exchange at a time as the protocol has it); the
-    rest is windowed now (above), the transfer took longer in the same runs (the *952a3a0*
-    item above); each cell's `time_split_s` and each trial's `link.upload_s` and
-    `link.verify_s` say where the time goes;
   - a lockstep trial whose closing TIMESYNC went unanswered after its last setpoint was sent
     again is flown again: its clock, read without stepping it, cannot tell the TIMESYNC's step
     from a doubled last setpoint (the table's runs took that rule for any setpoint sent again
