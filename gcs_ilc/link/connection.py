@@ -695,6 +695,10 @@ class ConnectionService(ClockRateProbe):
             if t is not threading.current_thread():
                 t.join(timeout=1.0)
         self._threads.clear()
+        # the reader's queues per kind, as of the last message it dispatched: a subscription
+        # that ended after that message keeps its queue (and what it holds) in them until the
+        # next one, which after close never comes
+        self.__dict__.pop("_kind_queues", None)
         conn, self._conn = self._conn, None
         if conn is not None:
             try:

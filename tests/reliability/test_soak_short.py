@@ -171,6 +171,22 @@ def test_a_lockstep_flight_leaves_no_garbage_per_trial(tmp_path, backend, transp
     _assert_none_per_trial(few, many)
 
 
+def test_a_closed_link_keeps_no_queue_of_an_ended_subscription():
+    """The reader keeps its subscribers' queues per message kind until the subscriptions
+    change; the next message rebuilds them. A subscription that ended after the last message
+    before close stayed in them with its queue (7 objects more with the link's garbage, as the
+    flight's timing went: 1204 against 1197, the lockstep flight's check above failed at 1.8
+    a trial). Closing the link drops them."""
+    from gcs_ilc.link.pymavlink_link import PymavlinkLink
+
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    with link._subscribe("ATTITUDE", "HEARTBEAT") as q:
+        assert link._subscribed("ATTITUDE") == (q,)  # as the reader's dispatch of a message
+    link.close()
+    kept = link._kind_queues[1].values()
+    assert not any(q in queues for queues in kept)
+
+
 def test_mavsdk_raw_bytes_are_fed_without_a_ctypes_type_per_datagram():
     """mavsdk's ``pass_received_raw_bytes`` makes an array type per datagram length (garbage
     once the collector runs); the link's feeder hands the same bytes over from one buffer."""
