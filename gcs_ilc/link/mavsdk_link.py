@@ -468,6 +468,7 @@ class MavsdkLink(PymavlinkLink):
             except Exception:
                 pass
         self._conn = None
+        self.__dict__.pop("_kind_queues", None)  # as ConnectionService.close: no ended queue kept
         tlog, self._tlog = self._tlog, None
         if tlog is not None:
             try:
