@@ -209,6 +209,13 @@ def _soak(doc) -> list[str]:
         "history fills its 100 000-step cap by trial ~333 and is flat after one 9.2 MB "
         "rebuild of its table.",
         "",
+        "A closed link kept the queue of a subscription that ended after the last message it "
+        "dispatched, in its per-kind queue cache: 7 objects more in the link's garbage as the "
+        "flight's timing went (1204 against 1197), which failed the garbage-per-trial check "
+        "at 1.8 a trial in 1 of 3 runs. `close()` now drops that cache: 1196 in each of 70 "
+        "two-trial lockstep flights (load 2.6-4.5; "
+        "`test_a_closed_link_keeps_no_queue_of_an_ended_subscription`).",
+        "",
     ]
 
 
