@@ -42,6 +42,9 @@ DOUBLING_ODDS = 1e-3
 LOSSY_EXCHANGES = 0.05
 #: An answer this much later than the slowest one measured is not waited for on a clean link
 CLEAN_ANSWER_MARGIN = 1.5
+#: The shortest interval at which a vehicle asks again on its own for an item it asked for
+#: during an upload and did not get (PX4 250 ms; ArduPilot 1 s; docs/autopilots.md)
+VEHICLE_REQUEST_RETRY_S = 0.25
 
 
 class _Stalled(Exception):
@@ -92,32 +95,63 @@ class MissionExchanges:
     A message sent again before its answer came (the answer was late, not lost) also gets
     answered twice; the second answer, a duplicate, shows that the first answered the first
     send, and that answer time is kept too. Otherwise only the answers to a first try would
-    be measured, and on a link slower than the retry interval there would be none."""
+    be measured, and on a link slower than the retry interval there would be none.
+
+    ``timed_retry_s`` (an upload: the vehicle asks again for an item on its own, PX4 every
+    250 ms, ArduPilot every 1 s, after a request of its that got no item): an answer may be
+    that re-request and not an answer to our send. It is kept only where it cannot be: a
+    first try's answer less than half of it later than the fastest answer measured (a re-request
+    comes at least one vehicle retry after the lost request, itself no faster than an
+    answer), and a duplicate only when it came as long after the first answer as our last
+    send after the first, within a quarter of it, and our two sends were less than a quarter
+    of it apart or the first answer came too soon after our last send to answer it (sooner
+    than half the fastest answer measured, or none measured yet): otherwise the first answer
+    may be the answer to our last send and the duplicate a re-request. Kept, such
+    re-requests made the answers' 90th percentile the vehicle's retry, and the retry sized
+    from it outgrew the time the vehicle keeps a transfer."""
 
     def __init__(self):
         self.answer_s: deque = deque(maxlen=EXCHANGES_KEPT)
         self.resent: deque = deque(maxlen=EXCHANGES_KEPT)
-        self._unconfirmed: tuple | None = None  # (answer key, its time from the first send)
+        # (answer key, its time from the first send, when it came, timed_retry_s, sends' span)
+        self._unconfirmed: tuple | None = None
         self.version = 0  # counts the changes to answer_s and resent (a cache's key)
         self._sorted: tuple[int, list] = (-1, [])
 
-    def answered(self, key, sends: list[float], now: float) -> None:
+    def answered(
+        self, key, sends: list[float], now: float, timed_retry_s: float | None = None
+    ) -> None:
         """The answer ``key`` (e.g. the next item's request) came at ``now`` to the message
-        sent at ``sends``."""
+        sent at ``sends``; ``timed_retry_s``: see the class."""
         self.version += 1
         self.resent.append(len(sends) > 1)
+        self._unconfirmed = None
         if len(sends) == 1:
-            self.answer_s.append(now - sends[0])
-            self._unconfirmed = None
-        else:
-            self._unconfirmed = (key, now - sends[0])
+            answer_s = now - sends[0]
+            if (
+                timed_retry_s is None
+                or not self.answer_s
+                or answer_s < min(self.answer_s) + 0.5 * timed_retry_s
+            ):
+                self.answer_s.append(answer_s)
+        elif (
+            timed_retry_s is None
+            or sends[-1] - sends[0] < 0.25 * timed_retry_s
+            or not self.answer_s
+            or now - sends[-1] < 0.5 * min(self.answer_s)
+        ):
+            self._unconfirmed = (key, now - sends[0], now, timed_retry_s, sends[-1] - sends[0])
 
-    def duplicate(self, key) -> None:
-        """A second answer ``key``: the exchange's message was sent again too early."""
-        if self._unconfirmed is not None and self._unconfirmed[0] == key:
+    def duplicate(self, key, now: float | None = None) -> None:
+        """A second answer ``key`` (at ``now``): the exchange's message was sent again too
+        early."""
+        u = self._unconfirmed
+        if u is None or u[0] != key:
+            return
+        self._unconfirmed = None
+        if u[3] is None or (now is not None and abs(now - u[2] - u[4]) < 0.25 * u[3]):
             self.version += 1
-            self.answer_s.append(self._unconfirmed[1])
-            self._unconfirmed = None
+            self.answer_s.append(u[1])
 
     def sorted_answers(self) -> list:
         """``answer_s`` in order, sorted once per change (not at every wake-up of a transfer)."""
@@ -412,10 +446,11 @@ class MissionTransferService:
                     # (the vehicle answers each duplicate with a request), a storm that grows
                     # with every timeout.
                     absorbed += 1
-                    exchanges.duplicate(seq)
+                    exchanges.duplicate(seq, now)
                     continue
                 if seq == (0 if last_sent is count_msg else last_sent[3] + 1):
-                    exchanges.answered(seq, tries_at, now)  # the answer to what was sent last
+                    # the answer to what was sent last, or the vehicle's own re-request
+                    exchanges.answered(seq, tries_at, now, VEHICLE_REQUEST_RETRY_S)
                 if seq in requested:
                     resent += 1
                 requested.add(seq)

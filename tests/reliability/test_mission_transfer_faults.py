@@ -20,7 +20,11 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link  # noqa: E402
-from gcs_ilc.link.mission_transfer import ANSWER_SPREADS, MIN_TRANSFER_RETRY_S  # noqa: E402
+from gcs_ilc.link.mission_transfer import (  # noqa: E402
+    ANSWER_SPREADS,
+    MIN_TRANSFER_RETRY_S,
+    VEHICLE_REQUEST_RETRY_S,
+)
 from tests.reliability.udp_proxy import UdpProxy  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
 
@@ -214,6 +218,11 @@ def test_a_lossy_transfer_retries_on_its_answer_times_not_the_step_round_trip():
     from_answers = max(MIN_TRANSFER_RETRY_S, p50 + ANSWER_SPREADS * (p90 - p50))
     assert link._transfer_retry_s() == pytest.approx(from_answers, rel=1e-12)
     assert link._mission_retry_s() == pytest.approx(0.5)  # what the step round trip gives
+    # the vehicle's own re-requests (every 0.5 s here) are not measured as answers: measured,
+    # they made the 90th percentile 0.5 s, the retry 1.5 s, longer than the 3 s the vehicle
+    # keeps a transfer allows, and transfers were dropped and started again (an upload 89 s)
+    assert p90 < VEHICLE_REQUEST_RETRY_S, answers[-30:]
+    assert vehicle.get("mission_upload_timeouts", 0) == 0 and stats["upload_restarts"] == 0
     if p90 < 0.02:  # answers in milliseconds, as on a machine not overloaded
         assert stats["upload_retry_s"] < 0.1, stats
 
