@@ -314,6 +314,17 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
     passes on both, since ArduPilot has not dropped the upload by then). An ERROR in answer to the
     last item sent again (ArduPilot, its final ACCEPTED lost) ends the upload, and the mission is
     then always downloaded to check it.
+  - *An upload's answer that may be the vehicle's own timed re-request* (PX4 asks again every
+    250 ms, ArduPilot every 1 s, the ideal mock every 0.5 s) is no longer measured as an answer
+    time (`MissionExchanges.answered` / `duplicate`, `VEHICLE_REQUEST_RETRY_S`). Such
+    re-requests had made the answers' p90 0.505 s on a lossy link and the retry 1.5 s, longer than
+    the 3 s the ideal mock keeps a silent transfer, so transfer after transfer was dropped and
+    started again: the occasional CI-subset run 100-160 s longer than its neighbours (below).
+    `test_a_lossy_transfer_retries_on_its_answer_times_not_the_step_round_trip` beside a busy
+    loop, load 2.6-4.8: old code 1 of 12 runs 214.8 s (7 and 5 restarts in its two uploads, the
+    others 4.7-8.6 s); new code 26 of 26 runs 3.9-8.2 s, median 5.3 s, no restart. The test now
+    asserts no restart and an answer p90 under the vehicle's retry; scripted sequences
+    (`tests/link/test_mission_exchanges.py`) pin the rule.
 - A vehicle whose `time_boot_ms` goes back by more than 5 s rebooted (or was replaced by a
   restarted mock): gcs-ilc stops with that reason and never re-arms it. The MAVSDK backend
   does the same (its MavlinkDirect messages go through the same dispatch): the matrix's
