@@ -7,6 +7,8 @@ ArduPilot + the Lua player (the script inside sitl-mock), both real time on loop
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -53,8 +55,24 @@ def trial_gaps(mission_path, trial, trace):
     return float(np.max(np.abs(d - dy))), bound, float(np.max(np.abs(dy))), float(np.max(np.abs(d)))
 
 
+# Real time on a shared machine: the whole computer (both players' processes, SCHED_FIFO or
+# not) is sometimes not run for up to ~100 ms. A SCHED_FIFO 10 process sleeping 10 ms overslept
+# by 50-100 ms 4-14 times in 20 s at load 3.2-3.8 (beside one or two busy processes), and never
+# by more than 0.2 ms at load 1.5-2.4. A stall over a sample deadline stops that trial (reason
+# 8: the vehicle flew the previous heading too long) and the ground station flies it again; up
+# to 6 in a row were seen, on this code and on the code before the mock's CPU fast paths alike.
+# The claim below is about the trials that were flown valid, so the run may take as many late
+# attempts as it needs; each invalid one must be invalid for lateness and nothing else.
+LATE_RETRIES = 20
+# the player's stop, or the ground station's own check of the record (gcs_ilc/link/players.py)
+LATE = ("reason 8 (missed a sample deadline)", " ms late (limit ")
+
+
 def assert_trials_fit(mission, run, trace):
-    trials = [t for t in RunFolder.open(run).trials() if t.valid]
+    every = RunFolder.open(run).trials()
+    late = [any(w in t.reason for w in LATE) for t in every if not t.valid]
+    assert all(late), [t.reason for t in every]
+    trials = [t for t in every if t.valid]
     assert len(trials) == 2
     for t in trials:
         assert t.extra["link"]["samples_not_reported"] == 0
@@ -63,7 +81,9 @@ def assert_trials_fit(mission, run, trace):
 
 
 def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_path):
-    mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
+    mission = _mission(
+        tmp_path, 2, f", rest_samples: 30, lockstep: false, trial_retries: {LATE_RETRIES}"
+    )
     with start_mock(
         "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20"
     ) as mock:  # fmt: skip
@@ -75,6 +95,7 @@ def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_p
         stats = mock.stop()
     assert rc == 0, mock.stderr_text()
     trace = mock.trace()
+    (tmp_path / "trace.json").write_text(json.dumps(trace))  # kept for a failure's reading
     assert any(row[1] == -2 for row in trace)  # the arrivals are recorded
     assert stats.get("plant_intervals_held_from_arrival", 0) > 0
     assert_trials_fit(mission, tmp_path / "fly", trace)
@@ -82,7 +103,9 @@ def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_p
 
 def test_ardupilot_lua_trials_equal_simulate_within_their_own_timing_error(tmp_path):
     pytest.importorskip("lupa")
-    mission = _mission(tmp_path, 2, ", rest_samples: 30, lockstep: false")
+    mission = _mission(
+        tmp_path, 2, f", rest_samples: 30, lockstep: false, trial_retries: {LATE_RETRIES}"
+    )
     with start_mock(
         "--autopilot", "ardupilot", "--mission", str(mission), "--lua-script", SCRIPT,
         "--rt-priority", "20",
