@@ -655,6 +655,23 @@ The PX4 companion player's two real-time tests
 - sitl-mock applied a frame before its clock caught up with a late wake-up, so a setpoint acted
   at plant instants that passed before it arrived; the companion handed the vehicle to Hold
   right after the last setpoint, so the last sample was never flown.
+
+The real-time fly-equals-simulate tests (`tests/onboard/test_fly_equals_simulate.py`: the px4
+companion and the ArduPilot Lua player) failed once in a suite run on 2026-12-18 (load 3-5):
+"4 invalid trials in a row (... reason 8 (missed a sample deadline))". Not today's code: beside
+one busy loop, runs alternated, the px4 test stopped 7 of 12 trials late on the new code and 2
+of 6 on ff506ff, and none alone at load 2-3. Each late sample came after a `select` asked to
+wait 50 ms that returned 53-69 ms later, with no datagram waking it though the mock (at a higher
+SCHED_FIFO priority) sends one about every 8 ms; a bare SCHED_FIFO script sleeping 10 ms in a
+loop overslept by 50-100 ms 4-14 times in 20 s at load 3.2-3.8 and never by more than 0.2 ms at
+load 1.5-2.4: the whole virtual machine pauses, which no priority inside it prevents. The
+player's rule is right (in such a pause the vehicle really flew the previous heading for more
+than half a sample, so the trial is flown again), and the tests now allow up to 20 late
+trials (`trial_retries: 20`), check that every invalid trial was invalid for lateness only,
+and still ask for two valid trials equal to simulate within their own timing error. Seen twice
+and not understood: a run that failed after the flight instead (once `trial_arrivals` gave
+None for a valid trial 25 ms late); the test now keeps the mock's trace in its `tmp_path` so
+the next one can be read.
 """
 
 
