@@ -87,7 +87,7 @@ def flying(mock_factory):
         comp.cleanup()
 
 
-def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
+def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, request):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
     assert upload_mission(c, as_args(items), timeout_s=0.3, target=COMPANION) == 0
@@ -108,6 +108,9 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying):
     c.close()
     time.sleep(1.5)
     c = Client(comp.port)
+    # closed also when an assert below fails (the fixture closes the first client only): left
+    # to the collector, its socket's ResourceWarning failed whichever test ran next
+    request.addfinalizer(c.close)
     c.mav.heartbeat_send(6, 8, 0, 0, 0)
     done = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), HANG_GUARD_S, "end")
     assert done.name == "ilc_done", comp.stderr_text()
