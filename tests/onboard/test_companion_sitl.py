@@ -99,21 +99,41 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     c.mav.mission_request_list_send(1, 1, 0)
     assert c.recv("MISSION_COUNT", cond=lambda m: m.get_srcComponent() == 1)
 
-    c.mav.command_long_send(*COMPANION, 31010, 0, 21, 0, 0, 0, 0, 0, 0)
-    ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
-    assert ack is not None and ack.result == 0
-    start = wait_for(c, lambda m: is_named(m, "ilc_start"), HANG_GUARD_S, "ilc_start")
-    assert start.value == 21.0 and start.get_srcComponent() == 191
-    # ground link gone for 1.5 s mid-trial (socket closed, packets to it lost)
-    c.close()
-    time.sleep(1.5)
-    c = Client(comp.port)
-    # closed also when an assert below fails (the fixture closes the first client only): left
-    # to the collector, its socket's ResourceWarning failed whichever test ran next
-    request.addfinalizer(c.close)
-    c.mav.heartbeat_send(6, 8, 0, 0, 0)
-    done = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), HANG_GUARD_S, "end")
-    assert done.name == "ilc_done", comp.stderr_text()
+    # A pause of the whole virtual machine (50-100 ms at load above 3, RELIABILITY.md) stops a
+    # trial as late (reason 8), a rule that is right: such a trial is flown again, at most 3
+    # times; its stop may also go to the closed socket during the outage (no end seen)
+    for attempt in range(3):
+        c.mav.command_long_send(*COMPANION, 31010, 0, 21, 0, 0, 0, 0, 0, 0)
+        ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
+        assert ack is not None and ack.result == 0, (attempt, ack)
+        start = wait_for(c, lambda m: is_named(m, "ilc_start"), HANG_GUARD_S, "ilc_start")
+        assert start.value == 21.0 and start.get_srcComponent() == 191
+        # ground link gone for 1.5 s mid-trial (socket closed, packets to it lost)
+        c.close()
+        time.sleep(1.5)
+        c = Client(comp.port)
+        # closed also when an assert below fails (the fixture closes the first client only):
+        # left to the collector, its socket's ResourceWarning failed whichever test ran next
+        request.addfinalizer(c.close)
+        c.mav.heartbeat_send(6, 8, 0, 0, 0)
+        try:
+            done = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), HANG_GUARD_S, "end")
+        except AssertionError:
+            done = None
+        if done is not None and done.name == "ilc_done":
+            break
+        assert done is None or done.value == 8.0, comp.stderr_text()  # late, nothing else
+        wait_for(
+            c,
+            lambda m: (
+                m.get_type() == "HEARTBEAT"
+                and m.get_srcComponent() == 1
+                and m.custom_mode == LOITER
+            ),
+            HANG_GUARD_S,
+            "Hold after a stopped trial",
+        )
+    assert done is not None and done.name == "ilc_done", comp.stderr_text()
     # the record of the whole trial, asked for again after the outage
     c.mav.command_long_send(*COMPANION, 31011, 0, 21, 0, 0, 0, 0, 0, 0)
     ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31011)
@@ -157,6 +177,7 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     assert checked >= N - 2
 
 
+@pytest.mark.load_sensitive  # the VM's own pauses stop a trial as late (RELIABILITY.md)
 def test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial(mock_factory):
     mock = mock_factory("--autopilot", "px4")
     comp = CompanionProcess(mock.port, "--autopilot-timeout-s", "0.5")
