@@ -627,7 +627,14 @@ that never ended.
 
 ### Tests once marked load-sensitive
 
-None is marked now. The last one, the ideal vehicle's case of the lossy determinism test, was
+One is marked now (2026-12-18): `tests/onboard/test_companion_sitl.py::
+test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial`. It stops the mock
+mid-trial and asks for the companion's "autopilot lost" stop (reason 10); in one of two CI runs
+side by side beside a busy core (load 3.5-5) the player stopped the trial as late first (reason
+8), on a pause of the whole virtual machine (below: the real-time companion tests), and a
+trial whose autopilot is gone cannot be flown again. Its neighbour, the outage test, failed
+the same way in the other run and now flies its trial again when it was stopped as late (at
+most 3 times). The one before it, the ideal vehicle's case of the lossy determinism test, was
 fixed at its cause (under "Determinism" below). The `load_sensitive` marker (skipped unless
 `GCS_ILC_LOAD_SENSITIVE=1`) is kept for a test found to fail at random later, with its defect on
 record here: a suite that can fail at random blocks every change, and such a test is a defect,
