@@ -87,6 +87,7 @@ def flying(mock_factory):
         comp.cleanup()
 
 
+@pytest.mark.load_sensitive  # the VM's own pauses stop a trial as late (RELIABILITY.md)
 def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, request):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
