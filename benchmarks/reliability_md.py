@@ -627,14 +627,19 @@ that never ended.
 
 ### Tests once marked load-sensitive
 
-One is marked now (2026-12-18): `tests/onboard/test_companion_sitl.py::
-test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial`. It stops the mock
-mid-trial and asks for the companion's "autopilot lost" stop (reason 10); in one of two CI runs
-side by side beside a busy core (load 3.5-5) the player stopped the trial as late first (reason
-8), on a pause of the whole virtual machine (below: the real-time companion tests), and a
-trial whose autopilot is gone cannot be flown again. Its neighbour, the outage test, failed
-the same way in the other run and now flies its trial again when it was stopped as late (at
-most 3 times). The one before it, the ideal vehicle's case of the lossy determinism test, was
+Two are marked now (2026-12-18), the two real-time tests of
+`tests/onboard/test_companion_sitl.py`. On this machine (a 2-core VM, AMD EPYC by
+/proc/cpuinfo, new this stop) the whole virtual machine pauses for 50-100 ms several times a
+minute at load above 3 (below: the real-time companion tests), and a pause stops the player's
+trial as late (reason 8), which is the player's rule and right. In CI runs side by side beside
+a busy core (load 3.5-5): `test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial`
+(it stops the mock mid-trial and asks for the "autopilot lost" stop, reason 10) got reason 8
+first once, and a trial whose autopilot is gone cannot be flown again;
+`test_routes_uploads_flies_on_schedule_through_a_ground_outage` failed once, and with its trial
+flown again when stopped as late, was stopped three times in a row (at samples 12, 20 and 7 of
+30) in the next pair. Both ran and passed alone (`GCS_ILC_LOAD_SENSITIVE=1`, load about 2). The
+px4 companion's fly-equals-simulate test, which can fly its trials again (up to 20 late ones),
+passed in all four CI runs. The one before them, the ideal vehicle's case of the lossy determinism test, was
 fixed at its cause (under "Determinism" below). The `load_sensitive` marker (skipped unless
 `GCS_ILC_LOAD_SENSITIVE=1`) is kept for a test found to fail at random later, with its defect on
 record here: a suite that can fail at random blocks every change, and such a test is a defect,
