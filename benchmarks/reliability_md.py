@@ -628,7 +628,8 @@ that never ended.
 ### Tests once marked load-sensitive
 
 Three are marked now (2026-12-18): the two real-time tests of
-`tests/onboard/test_companion_sitl.py` and the px4 companion's real-time fly-equals-simulate test. On this machine (a 2-core VM, AMD EPYC by
+`tests/onboard/test_companion_sitl.py` and the px4 companion's real-time fly-equals-simulate
+test. On this machine (a 2-core VM, AMD EPYC by
 /proc/cpuinfo, new this stop) the whole virtual machine pauses for 50-100 ms several times a
 minute at load above 3 (below: the real-time companion tests), and a pause stops the player's
 trial as late (reason 8), which is the player's rule and right. In CI runs side by side beside
@@ -641,7 +642,8 @@ flown again when stopped as late, was stopped three times in a row (at samples 1
 px4 companion's fly-equals-simulate test, which flies late trials again (up to 20), passed in
 five CI runs and failed in the sixth after the flight (`trial_arrivals` found no arrivals for a
 valid trial: seen twice before, not understood; the test keeps the mock's trace in its
-`tmp_path` so the next run with `GCS_ILC_LOAD_SENSITIVE=1` that fails can be read). The one before them, the ideal vehicle's case of the lossy determinism test, was
+`tmp_path` so the next run with `GCS_ILC_LOAD_SENSITIVE=1` that fails can be read). The one
+before them, the ideal vehicle's case of the lossy determinism test, was
 fixed at its cause (under "Determinism" below). The `load_sensitive` marker (skipped unless
 `GCS_ILC_LOAD_SENSITIVE=1`) is kept for a test found to fail at random later, with its defect on
 record here: a suite that can fail at random blocks every change, and such a test is a defect,
