@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import random
+import threading
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from gcs_ilc.link import open_link, wire  # noqa: E402
+from sitl_mock.framing import signing_timestamp_now  # noqa: E402
 from tests.link.conftest import KEY_HEX, expected_heading  # noqa: E402
 from tests.reliability.udp_proxy import Frames, UdpProxy, mavlink_parser  # noqa: E402
 from tests.sitl.mockproc import start_mock  # noqa: E402
@@ -40,6 +42,8 @@ class HostileProxy(UdpProxy):
         self.forger.signing.sign_outgoing = True
         self.forger.signing.timestamp = 10**13  # far future: must not lock the real one out
         self.unsigned = mavlink2.MAVLink(self.frames, srcSystem=1, srcComponent=1)
+        self.watch_command: int | None = None  # COMMAND_ACKs of this command set command_acked
+        self.command_acked = threading.Event()
         self.start()
 
     def on_up(self, data):
@@ -47,6 +51,10 @@ class HostileProxy(UdpProxy):
         return data
 
     def on_down(self, data):
+        if self.watch_command is not None:
+            for m in self.messages(data, "down"):
+                if m.get_type() == "COMMAND_ACK" and m.command == self.watch_command:
+                    self.command_acked.set()
         if self.replay and self.rng.random() < 0.05:
             self.captured.append(data)
         return data
@@ -157,6 +165,21 @@ def test_signing_refuses_and_counts_unsigned_forged_and_replayed(tmp_path):
             plain.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)  # disarm, unsigned
             for b in forger.file.buf + plain.file.buf + proxy.uplink[-5:]:  # + replays
                 proxy.to_vehicle(b)
+            # then a genuine request on a stream of its own: the vehicle reads its one socket
+            # in order, so its answer means every datagram above was judged and counted
+            # before the mock is stopped (stopped at once, they could still sit unread)
+            proxy.watch_command = mavlink2.MAV_CMD_REQUEST_MESSAGE
+            genuine = mavlink2.MAVLink(Frames(), srcSystem=255, srcComponent=190)
+            genuine.signing.secret_key = key
+            genuine.signing.sign_outgoing = True
+            genuine.signing.link_id = 9
+            genuine.signing.timestamp = signing_timestamp_now()
+            genuine.command_long_send(
+                1, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
+                mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+            proxy.to_vehicle(genuine.file.buf[0])
+            assert proxy.command_acked.wait(20), "the vehicle never answered a genuine request"
         finally:
             proxy.close()
         stats = mock.stop()
