@@ -1,10 +1,10 @@
 """The MAVSDK backend: the real ``mavsdk`` package (4.x, ctypes over libcmavsdk).
 
 What MAVSDK does here: discovery and heartbeats (``Mavsdk``/``System``), arming (``Action``),
-offboard with ``set_position_ned(PositionNedYaw(0, 0, 0, yaw_deg))`` (``Offboard``), the
-mission as ``MissionRaw`` items (upload, download for verification, ``start_mission``), and the
-incoming messages (``MavlinkDirect``). The trial logic (resting, pacing, alignment, validity) is
-the pymavlink backend's, on top of these primitives, so both backends judge trials alike.
+offboard with ``set_position_ned(PositionNedYaw(0, 0, 0, yaw_deg))`` (``Offboard``),
+``MissionRaw.start_mission``, and the messages both ways (``MavlinkDirect``). The trial logic
+(resting, pacing, alignment, validity) and the mission protocol are the pymavlink backend's,
+on top of these primitives, so both backends judge trials alike.
 
 Choices and limits, stated once:
 
@@ -30,9 +30,14 @@ Choices and limits, stated once:
 * The clock probe (REQUEST_MESSAGE ATTITUDE) and the requests for lost step reports are
   COMMAND_LONGs sent through ``MavlinkDirect`` (MAVSDK has no call for them); their ACKs are
   not waited for.
-* Under heavy loss MAVSDK's MissionRaw upload can give up (TIMEOUT: it never re-sends an item
-  by itself and waits for the vehicle's re-requests); the trial is then invalid with that
-  reason and the campaign flies it again.
+* The mission upload and its verifying download are gcs-ilc's mission protocol
+  (``mission_transfer.py``: retries sized from the link, a transfer started again when the
+  vehicle dropped it) through ``MavlinkDirect``, not ``MissionRaw``'s. MissionRaw's upload never
+  sends an item again (it waits for the vehicle to ask again) and gives up once an item was
+  asked for again, or its 0.5 s timeout passed, 5 times in a row (MAVSDK's
+  ``MavlinkMissionTransferClient``, ``retries = 5``); its download asks again only after that
+  timeout. At 10 % loss a 600-item upload gave up (MAVSDK TIMEOUT) in each of 3 seeds, and the
+  one recorded before took 70 s, its download 75 s (BENCHMARKS.md, "Upload").
 * No MAVLink 2 signing in MAVSDK: a signing key is refused before anything is sent.
 * UDP URLs (``udpin://``, ``udpout://``) run over MAVSDK's ``raw://`` connection with the
   socket here, so the .tlog holds the exact packets both ways; other URLs are given to MAVSDK
@@ -42,6 +47,8 @@ Choices and limits, stated once:
 from __future__ import annotations
 
 import ctypes
+import functools
+import inspect
 import json
 import logging
 import math
@@ -56,7 +63,6 @@ from gcs_ilc.link import profiles, wire
 from gcs_ilc.link.base import VehicleInfo
 from gcs_ilc.link.connection import enlarge_receive_buffer, is_autopilot_heartbeat
 from gcs_ilc.link.mav import GIVE_UP_S, LINK_TIMEOUT_S
-from gcs_ilc.link.mission_transfer import item_tuple
 from gcs_ilc.link.pymavlink_link import PymavlinkLink
 from gcs_ilc.link.real_stream import RealStream
 from gcs_ilc.link.tlog import split_packets
@@ -81,6 +87,12 @@ _MESSAGES = (
     "HOME_POSITION",
     "STATUSTEXT",
     "PARAM_VALUE",
+    # the mission protocol (gcs-ilc's transfer: mission_transfer.py)
+    "MISSION_REQUEST_INT",
+    "MISSION_REQUEST",
+    "MISSION_ACK",
+    "MISSION_COUNT",
+    "MISSION_ITEM_INT",
 )
 NO_ARDUPILOT = (
     "the mavsdk backend flies PX4 only: MAVSDK's offboard and action calls for ArduPilot were "
@@ -94,6 +106,29 @@ _REFUSALS = (
     "TOO_MANY_MISSION_ITEMS",
     "INVALID_ARGUMENT",
 )
+
+
+@functools.cache
+def _message_class(name: str):
+    from gcs_ilc.link.mav import mavlink
+
+    return getattr(mavlink, f"MAVLink_{name}_message")
+
+
+@functools.cache
+def _send_parameters(name: str) -> tuple[str, ...]:
+    """The parameters of pymavlink's ``NAME_send`` after ``self``."""
+    from gcs_ilc.link.mav import mavlink
+
+    return tuple(inspect.signature(getattr(mavlink.MAVLink, f"{name}_send")).parameters)[1:]
+
+
+def _message_args(name: str, args: tuple) -> tuple:
+    """``args`` of ``NAME_send`` without its ``force_mavlink1``: the message's fields."""
+    params = _send_parameters(name)
+    if len(args) == len(params) and params[-1] == "force_mavlink1":
+        return args[:-1]
+    return args
 
 
 class _Msg:
@@ -483,28 +518,28 @@ class MavsdkLink(PymavlinkLink):
 
     # ------------------------------------------------------------------ primitives
     def _send(self, name: str, *args) -> None:
-        """A message MAVSDK has no call for (TIMESYNC, PARAM_REQUEST_READ), through
-        MavlinkDirect: pymavlink encodes the fields, MavlinkDirect sends them."""
+        """A message MAVSDK has no call for (TIMESYNC, PARAM_REQUEST_READ, the mission
+        protocol), through MavlinkDirect: pymavlink encodes the fields, MavlinkDirect sends
+        them. ``args`` as pymavlink's ``NAME_send`` takes them (its trailing
+        ``force_mavlink1`` is dropped: MavlinkDirect sends MAVLink 2)."""
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
-        from gcs_ilc.link.mav import mavlink
-
-        msg = getattr(mavlink, f"MAVLink_{name}_message")(*args)
+        msg = _message_class(name)(*_message_args(name, args))
         fields = {}
         for f in msg.fieldnames:
             v = getattr(msg, f)
             fields[f] = v.decode(errors="replace").rstrip("\x00") if isinstance(v, bytes) else v
         st = self._state
-        # MavlinkDirect writes its target ids into the message's target fields: a PING to the
-        # vehicle's ids would be a reply, which no autopilot answers (MAVLink's PING: a request
-        # has target_system 0), so a PING goes out with the zeros its fields hold
-        to_vehicle = msg.msgname != "PING"
+        # MavlinkDirect writes its target ids into the message's target fields, so they are
+        # the fields' own where the message has them: a PING request's zeros (to the vehicle's
+        # ids it would be a reply, which no autopilot answers), a mission message's component;
+        # else the vehicle's
         message = MavlinkMessage(
             message_name=msg.msgname,
             system_id=self._source[0],
             component_id=self._source[1],
-            target_system_id=st.system_id if to_vehicle else 0,
-            target_component_id=st.component_id if to_vehicle else 0,
+            target_system_id=int(fields.get("target_system", st.system_id)),
+            target_component_id=int(fields.get("target_component", st.component_id)),
             fields_json=json.dumps(fields),
         )
         with self._io(msg.msgname):
@@ -619,40 +654,6 @@ class MavsdkLink(PymavlinkLink):
     def _start_mission(self, n: int, done) -> None:
         with self._io("start mission"):
             self._plugins["mission"].start_mission()
-
-    def upload_mission(self, items) -> dict:
-        from mavsdk.plugins.mission_raw import MissionItem
-
-        t = time.monotonic()
-        mission = [
-            MissionItem(
-                seq=i[2],
-                frame=i[3],
-                command=i[4],
-                current=i[5],
-                autocontinue=i[6],
-                param1=i[7],
-                param2=i[8],
-                param3=i[9],
-                param4=i[10],
-                x=i[11],
-                y=i[12],
-                z=i[13],
-                mission_type=i[14],
-            )
-            for i in items
-        ]
-        with self._io("mission upload"):
-            self._plugins["mission"].upload_mission(mission)
-        return {"upload_s": time.monotonic() - t}
-
-    def _download_mission(self, target_component: int | None = None) -> tuple[list, dict]:
-        """MissionRaw's download: the items, and no stats (the library keeps its own)."""
-        st = self._state
-        with self._io("mission download"):
-            got = self._plugins["mission"].download_mission()
-        items = got if isinstance(got, list) else getattr(got, "mission_items", got)
-        return [item_tuple(m, st.system_id, st.component_id) for m in items], {}
 
     def hold(self) -> None:
         if self.pilot_has_control:
