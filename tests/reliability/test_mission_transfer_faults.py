@@ -33,17 +33,20 @@ pytestmark = pytest.mark.sitl
 ITEM_INT = mavlink2.MAVLINK_MSG_ID_MISSION_ITEM_INT
 
 
-class BlackoutProxy(UdpProxy):
-    """gcs-ilc <-> proxy <-> sitl-mock; after ``after_items`` MISSION_ITEM_INT went up, nothing
-    passes either way for ``blackout_s``."""
+class OutageAfterItems(UdpProxy):
+    """gcs-ilc <-> proxy <-> sitl-mock; once ``after_items`` MISSION_ITEM_INT went up, nothing
+    gcs-ilc sends reaches the vehicle for ``outage_s`` (``dropped`` counts what was lost). The
+    item that starts the outage is lost with it unless ``LAST_ITEM_PASSES``; the downlink is
+    the subclass's."""
 
-    def __init__(self, mock_port: int, after_items: int, blackout_s: float):
+    LAST_ITEM_PASSES = False
+
+    def __init__(self, mock_port: int, after_items: int, outage_s: float):
         super().__init__(mock_port)
-        self.after_items, self.blackout_s = after_items, blackout_s
+        self.after_items, self.outage_s = after_items, outage_s
         self.items = 0
-        self.dark_until = None
+        self.dark_until: float | None = None
         self.dropped = 0
-        self.start()
 
     def _dark(self) -> bool:
         return self.dark_until is not None and time.monotonic() < self.dark_until
@@ -56,8 +59,16 @@ class BlackoutProxy(UdpProxy):
             if m.get_msgId() == ITEM_INT:
                 self.items += 1
                 if self.items == self.after_items and self.dark_until is None:
-                    self.dark_until = time.monotonic() + self.blackout_s
-        return None if self._dark() else data
+                    self.dark_until = time.monotonic() + self.outage_s
+        return data if self.LAST_ITEM_PASSES or not self._dark() else None
+
+
+class BlackoutProxy(OutageAfterItems):
+    """An outage of both directions: the downlink is dark as long as the uplink."""
+
+    def __init__(self, mock_port: int, after_items: int, blackout_s: float):
+        super().__init__(mock_port, after_items, blackout_s)
+        self.start()
 
     def on_down(self, data):
         if self._dark():
@@ -145,6 +156,7 @@ def _upload_through(
     answer_s: float | None = None,
     autopilot: str = "ideal",
     make_items=None,
+    before_upload=None,
 ):
     """Upload ``uploads`` missions of ``n_items`` through ``make_proxy(mock_port)`` to the
     lockstep mock of ``autopilot`` (``mock_args`` added to its command line), each downloaded
@@ -154,7 +166,7 @@ def _upload_through(
     one sent, both as the vehicle stores them). ``step_rtt_s`` / ``answer_s``: step round
     trips / mission answer times the link has measured before its first upload; ``make_items(k,
     n_items)``: the k-th mission's items (default: the upload transport's CONDITION_YAW items,
-    which PX4 refuses)."""
+    which PX4 refuses); ``before_upload(link)``: called once connected."""
     with start_mock(
         "--lockstep", "--autopilot", autopilot, *mock_args, trace=False, ready_timeout_s=60
     ) as mock:
@@ -173,6 +185,8 @@ def _upload_through(
                 link._step_rtt_s.extend([step_rtt_s] * 50)
             if answer_s is not None:
                 link._exchanges.answer_s.extend([answer_s] * 60)
+            if before_upload is not None:
+                before_upload(link)
             for k in range(uploads):  # trial after trial, each a new mission
                 if make_items is None:
                     items = link._items(k + 10 + 20 * np.sin(np.arange(n_items) * 2 * np.pi / 40))
@@ -189,16 +203,36 @@ def _upload_through(
 
 
 def test_answers_slower_than_the_mission_timeout_are_waited_for():
-    """At 300 ms each way (200 ms + jitter in the matrix) an answer takes longer than MAVLink's
-    0.5 s mission timeout. The first exchange shows it (the answer to the item sent twice comes
-    twice); from then on the retry waits for the answers measured, instead of sending every item
-    twice and answering each duplicate request again (the old code: 6+ items re-sent of 6).
-    At most half: beside a busy core (load about 5) the duplicate that shows the slow answer
-    came off its send's spacing by more than the quarter of a vehicle retry the rule allows
-    (``MissionExchanges.duplicate``), and 3 were re-sent."""
-    _, link, _, stats, held, want = _upload_through(lambda port: SlowMissionProxy(port, 0.6), 6)
+    """The vehicle's mission answers 0.6 s late, longer than MAVLink's 0.5 s mission timeout
+    (the retry before any answer is measured). An exchange sent twice is answered twice, and
+    the second answer shows that the first answered the first send: the slow answer is
+    measured, and from then on nothing is sent twice (the old code sent every item twice and
+    answered each duplicate request again: 6+ re-sent of 6). How many go twice before that is
+    the machine's: a duplicate is taken as one only when it came as long after the first answer
+    as our two sends were apart, within a quarter of a vehicle retry (62 ms), and a loaded
+    machine can shift it by more (at a 1-min load of 8-12 beside a busy core: 28 of 29 within
+    25 ms, one off by 94 ms; that exchange went twice and the next one was measured)."""
+    sends: list[tuple] = []  # (what was sent, whether a slow answer was measured by then)
+
+    def record_sends(link):
+        send = link._send
+
+        def recording(name, *args):
+            if name in ("mission_count", "mission_item_int"):
+                measured = max(link._exchanges.answer_s, default=0.0) >= 0.6
+                sends.append(((name, args[2] if name == "mission_item_int" else None), measured))
+            send(name, *args)
+
+        link._send = recording
+
+    _, link, _, stats, held, want = _upload_through(
+        lambda port: SlowMissionProxy(port, 0.6), 6, before_upload=record_sends
+    )
     assert held == want
-    assert stats["upload_resent"] <= 3, stats
+    measured_at = [i for i, (_, measured) in enumerate(sends) if measured]
+    assert measured_at, sends  # a slow answer was measured within the 6 items
+    after = [what for what, _ in sends[measured_at[0] :]]
+    assert len(after) == len(set(after)), sends  # and from then on nothing was sent twice
     assert stats["upload_retry_s"] > 0.6
 
 
@@ -265,29 +299,16 @@ def test_the_retry_follows_the_answers_measured():
 OUTAGE_S = 6.0
 
 
-class UplinkOutageProxy(UdpProxy):
-    """After ``after_items`` MISSION_ITEM_INT went up, nothing the ground sends reaches the
-    vehicle for OUTAGE_S; the vehicle's traffic reaches the ground all along."""
+class UplinkOutageProxy(OutageAfterItems):
+    """After ``after_items`` MISSION_ITEM_INT went up (that one too), nothing the ground sends
+    reaches the vehicle for OUTAGE_S; the vehicle's traffic reaches the ground all along."""
+
+    LAST_ITEM_PASSES = True
 
     def __init__(self, mock_port: int, after_items: int):
-        super().__init__(mock_port)
-        self.after_items = after_items
-        self.items = 0
-        self.dark_until: float | None = None
-        self.dropped = 0
+        super().__init__(mock_port, after_items, OUTAGE_S)
         self.errors_down = 0
         self.start()
-
-    def on_up(self, data):
-        if self.dark_until is not None and time.monotonic() < self.dark_until:
-            self.dropped += 1
-            return None
-        for m in self.messages(data, "up"):
-            if m.get_msgId() == ITEM_INT:
-                self.items += 1
-                if self.items == self.after_items and self.dark_until is None:
-                    self.dark_until = time.monotonic() + OUTAGE_S
-        return data
 
     def on_down(self, data):
         for m in self.messages(data, "down"):
