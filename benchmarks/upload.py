@@ -1,12 +1,14 @@
-"""Upload of one 600-sample trial over loopback at 0 and 10 % packet loss, pymavlink and MAVSDK.
+"""Upload of one 600-sample trial over loopback at 0, 10 and 20 % packet loss, pymavlink and MAVSDK.
 
-    python benchmarks/upload.py [--quick] [--repeat R] [--against OLD_TREE]
+    python benchmarks/upload.py [--quick] [--repeat R] [--loss P ...] [--first-seed S]
+                                [--against OLD_TREE]
 
 missions/default.yaml with a 60 s reference (600 samples at 10 Hz), one trial (``--trials 1``)
 flown with ``vehicle.transport: upload`` in lockstep against ``sitl-mock --lockstep --loss P``
 (each packet in each direction dropped with probability P, seeded; --seed differs per repeat).
 Per upload, from the trial's record: the upload time (MISSION_COUNT to the final MISSION_ACK)
-and, for pymavlink, the items and counts it sent again; for both backends, from the mock's
+and the items and counts gcs-ilc sent again (both backends run gcs-ilc's mission transfer, the
+MAVSDK one through MavlinkDirect); for both backends, from the mock's
 counters, the MISSION_ITEM_INT it received and the MISSION_REQUEST_INT it sent per upload (600
 each without loss; more when the vehicle asked again or a resent item got through; every
 message is counted after the loss, so a lost one is not). Download-verify time beside it.
@@ -34,6 +36,7 @@ from benchmarks.mockproc import start_mock  # noqa: E402
 
 DEFAULT = ROOT / "missions" / "default.yaml"
 N_SAMPLES = 600
+LOSSES = (0.0, 0.1, 0.2)
 
 
 def mission_600(tmp: Path) -> Path:
@@ -119,7 +122,9 @@ def fly_once(
     )
 
 
-def measure(repeat: int, backends, against: Path | None = None) -> dict:
+def measure(
+    repeat: int, backends, against: Path | None = None, losses=LOSSES, first_seed: int = 1
+) -> dict:
     """{side: rows}; side "new" (this checkout) and, with ``against``, "old", flown in turns."""
     sides = {"new": None} if against is None else {"new": None, "old": against}
     rows = {side: [] for side in sides}
@@ -127,24 +132,24 @@ def measure(repeat: int, backends, against: Path | None = None) -> dict:
         tmp = Path(tmpdir)
         mission = mission_600(tmp)
         for backend in backends:
-            for loss in (0.0, 0.1):
+            for loss in losses:
                 runs = {side: [] for side in sides}
-                failed = set()
-                for seed in range(1, repeat + 1):
+                # every seed flown, whatever the last did
+                for seed in range(first_seed, first_seed + repeat):
                     order = list(sides) if seed % 2 else list(sides)[::-1]
                     for side in order:
-                        if side in failed:
-                            continue
                         try:
                             runs[side].append(
                                 fly_once(mission, backend, loss, seed, tmp, sides[side])
                             )
                         except (RuntimeError, subprocess.TimeoutExpired) as exc:
                             rows[side].append(dict(backend=backend, loss=loss, error=str(exc)))
-                            failed.add(side)
                 for side in sides:
                     if runs[side]:
-                        rows[side].append(_row(backend, loss, runs[side]))
+                        row = _row(backend, loss, runs[side])
+                        row["flights"] = f"{sum(r['exit'] == 0 for r in runs[side])}/{repeat}"
+                        row["seeds"] = f"{first_seed}-{first_seed + repeat - 1}"
+                        rows[side].append(row)
     return rows
 
 
@@ -172,19 +177,21 @@ def _row(backend: str, loss: float, runs: list) -> dict:
 
 def table(rows) -> str:
     out = [
-        "| backend | loss | uploads | upload: median (max) | sent again by gcs-ilc (median) | "
+        "| backend | loss | seeds | flights completed | uploads | upload: median (max) | "
+        "sent again by gcs-ilc (median) | "
         "items the vehicle received per upload | item requests it sent per upload | "
         "download-verify | fly exit | 1-min load |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         head = f"| {r['backend']} | {100 * r['loss']:.0f} % |"
         if "error" in r:
-            out.append(f"{head} failed: {r['error'][:160].replace(chr(10), ' ')} | | | | | | | |")
+            err = r["error"][:160].replace(chr(10), " ")
+            out.append(f"{head} | failed: {err} | | | | | | | | |")
             continue
         resent = "-" if r["resent"] is None else f"{r['resent']:.0f}"
         out.append(
-            f"{head} {r['uploads']} | {r['upload_s'] * 1e3:.0f} ms "
+            f"{head} {r['seeds']} | {r['flights']} | {r['uploads']} | {r['upload_s'] * 1e3:.0f} ms "
             f"({r['upload_max'] * 1e3:.0f} ms) "
             f"| {resent} | {r['items_rx']:.0f} | {r['requests_tx']:.0f} | "
             f"{r['verify_s'] * 1e3:.0f} ms | {','.join(map(str, r['exits']))} | "
@@ -198,11 +205,14 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one flight per case")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--backend", action="append", choices=("pymavlink", "mavsdk"))
+    ap.add_argument("--loss", action="append", type=float, help="default 0, 0.1 and 0.2")
+    ap.add_argument("--first-seed", type=int, default=1, help="seeds from this one (default 1)")
     ap.add_argument("--against", type=Path, help="another copy of the repository (old code)")
     args = ap.parse_args(argv)
     backends = args.backend or ["pymavlink", "mavsdk"]
     against = None if args.against is None else args.against.resolve()
-    rows = measure(1 if args.quick else args.repeat, backends, against)
+    losses = tuple(args.loss) if args.loss else LOSSES
+    rows = measure(1 if args.quick else args.repeat, backends, against, losses, args.first_seed)
     for side, side_rows in rows.items():
         if len(rows) > 1:
             print(f"\n{side} ({'this checkout' if side == 'new' else against}):\n")
