@@ -75,7 +75,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from benchmarks.mockproc import start_mock  # noqa: E402
+from benchmarks.mockproc import MODULE, start_mock  # noqa: E402
 from gcs_ilc.runs import DECISIONS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -92,10 +92,35 @@ TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
 #: ``--no-caches``: glibc's per-thread cache of freed small chunks off (mallinfo2 counts the
 #: chunks it holds as in use; it fills towards 7 of each of its 64 sizes per thread)
 NO_TCACHE = "glibc.malloc.tcache_count=0"
+
+
+#: what both traced children (gcs-ilc's and the mock's) sample: glibc malloc's bytes in use,
+#: free in its arenas and mmapped (``mallinfo2``), VmRSS split into RssAnon and RssFile; and
+#: ``line(out, **kw)``, one JSON line appended to ``out``
+PROBE = r"""
+import ctypes, json
+class MI(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MI
+def status_kb():
+    keys = {"VmRSS": "rss_kb", "RssAnon": "rss_anon_kb", "RssFile": "rss_file_kb"}
+    return {keys[k]: int(v.split()[0]) for k, _, v in
+            (row.partition(":") for row in open("/proc/self/status")) if k in keys}
+def malloc_kw():
+    mi = libc.mallinfo2()
+    return dict(malloc_in_use=mi.uordblks, malloc_free=mi.fordblks, mmapped=mi.hblkhd)
+def line(out, **kw):
+    with open(out, "a") as f:
+        f.write(json.dumps(kw) + "\n")
+"""
 #: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
 #: gcs-ilc under tracemalloc, started once FILE has a trial
-TRACED_CHILD = r"""
-import atexit, ctypes, gc, json, runpy, sys, threading, time, tracemalloc
+TRACED_CHILD = (
+    PROBE
+    + r"""
+import atexit, gc, json, runpy, sys, threading, time, tracemalloc
 from collections import Counter
 out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
     sys.argv[4])
@@ -109,19 +134,7 @@ def trials():
             return f.read().count(b'"event": "trial"')
     except OSError:
         return 0
-class MI(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
-                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
-libc = ctypes.CDLL("libc.so.6")
-libc.mallinfo2.restype = MI
 t0, first = time.monotonic(), []
-def line(**kw):
-    with open(out, "a") as f:
-        f.write(json.dumps(kw) + "\n")
-def status_kb():
-    keys = {"VmRSS": "rss_kb", "RssAnon": "rss_anon_kb", "RssFile": "rss_file_kb"}
-    return {keys[k]: int(v.split()[0]) for k, _, v in
-            (row.partition(":") for row in open("/proc/self/status")) if k in keys}
 def maps_kb():
     # the writable private anonymous mappings (malloc's heaps, pymalloc's arenas, stacks):
     # their size (address space committed) against their resident pages
@@ -168,12 +181,10 @@ def point(**extra_kw):
     if trim:
         libc.malloc_trim(0)
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
-    mi = libc.mallinfo2()
     extra = {} if frames else dict(
         blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), **arenas())
-    line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
-         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **extra, **extra_kw, **status_kb(),
-         **(maps_kb() if per_trial else {}))
+    line(out, t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, **malloc_kw(),
+         **extra, **extra_kw, **status_kb(), **(maps_kb() if per_trial else {}))
 def types():
     names = Counter()
     for o in gc.get_objects():
@@ -184,7 +195,7 @@ def loop():
     try:
         sample_loop()
     except BaseException as exc:  # the sampler's own failure is recorded, not lost in stderr
-        line(error=repr(exc))
+        line(out, error=repr(exc))
 def sample(done, **kw):
     if frames and not tracemalloc.is_tracing() and done >= 1:
         tracemalloc.start(frames)
@@ -213,7 +224,7 @@ def end():
         grown = types()
         grown.subtract(first[0])
         for name, n in grown.most_common(12):
-            line(type=name, count_diff=n)
+            line(out, type=name, count_diff=n)
         # what a full collection would free now: the unreachable cycles, by type, and the bytes
         # of the arrays and buffers they hold (not tracked by the collector themselves)
         gc.set_debug(gc.DEBUG_SAVEALL)
@@ -227,36 +238,34 @@ def end():
                     continue
                 seen.add(id(r))
                 held[type(r).__name__] += getattr(r, "nbytes", None) or sys.getsizeof(r)
-        line(garbage_objects=len(gc.garbage), garbage_types=dict(garbage.most_common(12)),
+        line(out, garbage_objects=len(gc.garbage), garbage_types=dict(garbage.most_common(12)),
              untracked_bytes_held=dict(held.most_common(8)))
     elif first:
         diff = tracemalloc.take_snapshot().compare_to(first[0], "traceback")
         for st in diff[:12]:
-            line(size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
+            line(out, size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
                  where=[f"{fr.filename}:{fr.lineno}" for fr in st.traceback])
 atexit.register(end)
 if not per_trial:
     threading.Thread(target=loop, daemon=True).start()
 runpy.run_module("gcs_ilc.cli", run_name="__main__")
 """
+)
 
 #: ``python -c MOCK_TRACED OUT EVERY HISTORY sitl-mock-args...``: the mock (ideal vehicle),
 #: sampled in its own main loop every EVERY vehicle steps after a full collection (JSON lines
 #: to OUT: steps, malloc's bytes in use and free, pymalloc's blocks, the collector's objects,
 #: the step history's length, RssAnon); HISTORY > 0 replaces ``vehicle.HISTORY_STEPS`` (the
 #: bounded telemetry history, 100 000 steps, about 30 MB when full) so that it fills early
-MOCK_TRACED = r"""
-import ctypes, gc, json, runpy, sys
+MOCK_TRACED = (
+    PROBE
+    + r"""
+import gc, runpy, sys
 out, every, history = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 sys.argv = ["sitl-mock", *sys.argv[4:]]
 import sitl_mock.vehicle as vehicle
 if history > 0:
     vehicle.HISTORY_STEPS = history
-class MI(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
-                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
-libc = ctypes.CDLL("libc.so.6")
-libc.mallinfo2.restype = MI
 steps = [0]
 step = vehicle.Vehicle.step
 def counted(self):
@@ -265,38 +274,13 @@ def counted(self):
     if steps[0] % every:
         return
     gc.collect()
-    mi = libc.mallinfo2()
-    anon = next(int(r.split()[1]) for r in open("/proc/self/status") if r.startswith("RssAnon"))
-    with open(out, "a") as f:
-        f.write(json.dumps(dict(steps=steps[0], malloc_in_use=mi.uordblks, malloc_free=mi.fordblks,
-            blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()),
-            history=len(self._history), rss_anon_kb=anon)) + "\n")
+    line(out, steps=steps[0], **malloc_kw(), blocks=sys.getallocatedblocks(),
+         gc_objects=len(gc.get_objects()), history=len(self._history), **status_kb())
 vehicle.Vehicle.step = counted
 runpy.run_module("sitl_mock", run_name="__main__")
 """
+)
 MOCK_TRACE_EVERY_STEPS = 2000
-
-
-def _start_traced_mock(args, out: str, history: int):
-    """``start_mock`` with the mock under :data:`MOCK_TRACED`."""
-    from benchmarks.mockproc import READY
-
-    Path(out).unlink(missing_ok=True)
-    cmd = [sys.executable, "-c", MOCK_TRACED, out, str(MOCK_TRACE_EVERY_STEPS), str(history)]
-    mock = subprocess.Popen(
-        [*cmd, "--port", "0", *[str(a) for a in args]],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-    )
-    for line in mock.stdout:
-        m = READY.search(line)
-        if m:
-            return mock, int(m.group(1))
-    mock.kill()
-    mock.wait()
-    raise RuntimeError("sitl-mock under MOCK_TRACED did not start")
 
 
 def _status(pid: int) -> dict:
@@ -345,8 +329,11 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     (``learn_only``: with ``ilc.compensator=none``)."""
     rate = "3000" if opts.backend == "pymavlink" else "1000"
     traced = getattr(opts, "mock_trace", None)
-    launch = (lambda a: _start_traced_mock(a, traced, opts.mock_history)) if traced else start_mock
-    mock, port = launch(
+    run = MODULE
+    if traced:  # the mock under MOCK_TRACED
+        Path(traced).unlink(missing_ok=True)
+        run = ("-c", MOCK_TRACED, traced, MOCK_TRACE_EVERY_STEPS, opts.mock_history)
+    mock, port = start_mock(
         [
             "--lockstep",
             "--mission",
@@ -356,7 +343,8 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
             "--stats-file",
             work / "mock-stats.json",
             *(opts.mock_arg or []),
-        ]
+        ],
+        run=run,
     )
     url = f"udpout://127.0.0.1:{port}" if opts.backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
     sets = ["vehicle.lockstep=true", *(["ilc.compensator=none"] * learn_only), *(opts.set or [])]
@@ -373,6 +361,10 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     for s in sets:
         cmd += ["--set", s]
     return mock, cmd, sets
+
+
+#: per trial, the largest of the samples taken during it
+PEAKS = ("rss_kb", "mock_rss_kb", "fds", "threads")
 
 
 def soak(opts) -> dict:
@@ -431,12 +423,7 @@ def soak(opts) -> dict:
                         mock_cpu_s=None
                         if last is None
                         else round(now["mock_cpu_s"] - last["mock_cpu_s"], 3),
-                        rss_kb=max(w["rss_kb"] for w in window) if window else now["rss_kb"],
-                        mock_rss_kb=max(w["mock_rss_kb"] for w in window)
-                        if window
-                        else now["mock_rss_kb"],
-                        fds=max(w["fds"] for w in window) if window else now["fds"],
-                        threads=max(w["threads"] for w in window) if window else now["threads"],
+                        **{k: max(w[k] for w in window or [now]) for k in PEAKS},
                         trial_bytes=own,
                         state_npz_bytes=_size(out / "state.npz"),
                         top_bytes=top,
@@ -658,12 +645,28 @@ def trace_summary(path) -> dict:
     out: dict = {"samples": len(points), "end": [r for r in rows if "trials" not in r]}
     if points:
         out["trials"] = [points[0]["trials"], points[-1]["trials"]]
-    for k in TRACE_COLUMNS:
-        got = [(r["trials"], r[k]) for r in points if r.get(k) is not None]
+    return out | _columns(points, "trials", TRACE_COLUMNS, 100)
+
+
+def _columns(points: list[dict], x: str, columns, per_x: float) -> dict:
+    """Of each column the samples have (3 at least): its first and last value and its
+    Theil-Sen slope against ``x``, times ``per_x`` (per 100 trials)."""
+    out = {}
+    for k in columns:
+        got = [(r[x], r[k]) for r in points if r.get(k) is not None]
         if len(got) >= 3:
-            x, y = zip(*got, strict=True)
-            out[k] = dict(first=y[0], last=y[-1], per_100=round(100 * theil_sen(x, y), 1))
+            xs, ys = zip(*got, strict=True)
+            out[k] = dict(first=ys[0], last=ys[-1], per_100=round(per_x * theil_sen(xs, ys), 1))
     return out
+
+
+def _columns_text(t: dict, columns) -> str:
+    unit = {"traced": "B", "malloc_in_use": "B", "malloc_free": "B"}
+    return "; ".join(
+        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
+        for k in columns
+        if k in t
+    )
 
 
 MOCK_TRACE_COLUMNS = ("malloc_in_use", "malloc_free", "blocks", "gc_objects", "rss_anon_kb")
@@ -683,38 +686,20 @@ def mock_trace_summary(path, trials: int) -> dict:
     per_trial = rows[-1]["steps"] / max(trials, 1)
     out = dict(samples=len(points), history=full, full_at_steps=at, steps_per_trial=per_trial)
     out["steps"] = [points[0]["steps"], points[-1]["steps"]] if points else None
-    for k in MOCK_TRACE_COLUMNS:
-        got = [(r["steps"], r[k]) for r in points]
-        if len(got) >= 3:
-            x, y = zip(*got, strict=True)
-            slope = 100 * per_trial * theil_sen(x, y)
-            out[k] = dict(first=y[0], last=y[-1], per_100=round(slope, 1))
-    return out
+    return out | _columns(points, "steps", MOCK_TRACE_COLUMNS, 100 * per_trial)
 
 
 def mock_trace_text(t: dict) -> str:
-    unit = {"malloc_in_use": "B", "malloc_free": "B", "rss_anon_kb": ""}
-    parts = [
-        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
-        for k in MOCK_TRACE_COLUMNS
-        if k in t
-    ]
     return (
         f"--mock-trace, history {t.get('history')} steps (full at step {t.get('full_at_steps')}),"
         f" steps {t.get('steps')} ({t.get('steps_per_trial', 0):.0f} a trial), "
-        f"{t['samples']} samples: " + "; ".join(parts)
+        f"{t['samples']} samples: " + _columns_text(t, MOCK_TRACE_COLUMNS)
     )
 
 
 def trace_text(t: dict) -> str:
-    unit = {"traced": "B", "malloc_in_use": "B", "malloc_free": "B"}
-    parts = [
-        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
-        for k in TRACE_COLUMNS
-        if k in t
-    ]
     head = f"--tracemalloc, trials {t.get('trials')}, {t['samples']} samples: "
-    text = head + "; ".join(parts)
+    text = head + _columns_text(t, TRACE_COLUMNS)
     if "history_bytes" in t:
         h = t["history_bytes"]["per_100"]
         text += (
