@@ -7,6 +7,7 @@
         --trace-frames 0
     nice -n 10 python benchmarks/soak.py --trials 250 --tracemalloc F --trace-frames 0
         --per-trial-samples [--no-caches] [--mock-trace M --mock-history 3000]
+        [--probe-whole-events] [--fit-from 500]
 
 One ``gcs-ilc fly MISSION --connect ... --trials N`` against a ``sitl-mock --lockstep`` this
 script starts itself on 127.0.0.1 (benchmarks/mockproc.py; the arguments campaign.py uses).
@@ -53,6 +54,11 @@ bytes in use still gain per trial is then live memory. ``--mock-trace FILE`` sam
 the same way every ``MOCK_TRACE_EVERY_STEPS`` vehicle steps, ``--mock-history N`` bounding its
 step history to N steps so that it fills early.
 
+The probe counts the trials in the events file by reading on from where it stopped
+(:class:`TrialCount`); ``--probe-whole-events`` reads the whole file at every sample, as it did
+before 2026-12-18, which grew gcs-ilc's heap by the file's growth (BENCHMARKS.md "## Soak").
+``--fit-from TRIAL`` fits every slope from that trial on.
+
 ``--env KEY=VALUE`` sets gcs-ilc's environment, e.g. ``MALLOC_ARENA_MAX=2`` (glibc malloc's
 per-thread arenas limited to two).
 """
@@ -60,6 +66,7 @@ per-thread arenas limited to two).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import platform
@@ -94,6 +101,41 @@ TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
 NO_TCACHE = "glibc.malloc.tcache_count=0"
 
 
+class TrialCount:
+    """The trial events in gcs-ilc's events file so far (``counter()``), as
+    :data:`TRACED_CHILD` counts them inside gcs-ilc's process: each call reads on from where
+    the last one stopped (to its last full line), what the file gained, under 2 kB a trial.
+    ``whole``: the whole file at every call, as the probe did before 2026-12-18: one buffer the
+    file's size, 1.35 kB larger a trial, which malloc placed in its main heap once the dynamic
+    mmap threshold had risen past it (the heap growth it made: BENCHMARKS.md "## Soak");
+    ``last_read`` is then that buffer's (address, size)."""
+
+    TRIAL = b'"event": "trial"'
+
+    def __init__(self, path, whole: bool = False):
+        import threading
+
+        self.path, self.whole, self.lock = path, whole, threading.Lock()
+        self.pos = self.n = 0
+        self.last_read = None
+
+    def __call__(self) -> int:
+        with self.lock:
+            try:
+                with open(self.path, "rb") as f:
+                    f.seek(0 if self.whole else self.pos)
+                    chunk = f.read()
+            except OSError:
+                return self.n
+            if self.whole:
+                self.last_read = (id(chunk), len(chunk))
+                return chunk.count(self.TRIAL)
+            done = chunk.rfind(b"\n") + 1
+            self.pos += done
+            self.n += chunk.count(self.TRIAL, 0, done)
+            return self.n
+
+
 #: what both traced children (gcs-ilc's and the mock's) sample: glibc malloc's bytes in use,
 #: free in its arenas and mmapped (``mallinfo2``), VmRSS split into RssAnon and RssFile; and
 #: ``line(out, **kw)``, one JSON line appended to ``out``
@@ -119,6 +161,7 @@ def line(out, **kw):
 #: gcs-ilc under tracemalloc, started once FILE has a trial
 TRACED_CHILD = (
     PROBE
+    + inspect.getsource(TrialCount)
     + r"""
 import atexit, gc, json, runpy, sys, threading, time, tracemalloc
 from collections import Counter
@@ -126,14 +169,10 @@ out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.ar
     sys.argv[4])
 trim, collect = "t" in sys.argv[5], "c" in sys.argv[5]
 per_trial, prefill = "p" in sys.argv[5], "n" in sys.argv[5]
+whole = "w" in sys.argv[5]
 sys.argv = ["gcs-ilc", *sys.argv[6:]]
 events = sys.argv[sys.argv.index("--events") + 1]
-def trials():
-    try:
-        with open(events, "rb") as f:
-            return f.read().count(b'"event": "trial"')
-    except OSError:
-        return 0
+trials = TrialCount(events, whole)
 t0, first = time.monotonic(), []
 def maps_kb():
     # the writable private anonymous mappings (malloc's heaps, pymalloc's arenas, stacks):
@@ -143,6 +182,11 @@ def maps_kb():
         head = row.split()
         if "-" in head[0] and len(head) >= 5:  # a mapping's first line
             path = head[5] if len(head) > 5 else ""
+            if path == "[heap]" and trials.last_read:  # the whole-file read's buffer
+                lo, hi = (int(a, 16) for a in head[0].split("-"))
+                address, size = trials.last_read
+                out["events_read_kb"] = size // 1024
+                out["events_read_in_heap"] = lo <= address < hi
             cur = "heap" if path == "[heap]" else (
                 "anon_rw" if head[1].startswith("rw") and head[1][3] == "p" and not path else None)
         elif cur and head[0] in ("Size:", "Rss:"):
@@ -353,7 +397,7 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
         Path(opts.tracemalloc).unlink(missing_ok=True)
         trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
         flags = "t" * opts.malloc_trim + "c" * opts.gc_collect + "p" * opts.per_trial_samples
-        flags += "n" * opts.no_caches
+        flags += "n" * opts.no_caches + "w" * opts.probe_whole_events
         trace += [str(opts.trace_frames), flags or "-"]
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
@@ -443,7 +487,7 @@ def soak(opts) -> dict:
         shutil.copytree(out, opts.keep, dirs_exist_ok=True)
     shutil.rmtree(work, ignore_errors=True)
     return dict(
-        command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
+        command=f"nice -n {os.nice(0)} python benchmarks/soak.py " + " ".join(opts.argv),
         gcs_ilc_command=" ".join(["gcs-ilc", *cmd[cmd.index("fly") :]]).replace(str(work), "TMP"),
         gcs_ilc_env=list(opts.env or []),
         backend=opts.backend,
@@ -509,7 +553,7 @@ def twice(opts) -> dict:
                 sa[k].tobytes() == sb[k].tobytes() for k in sa.files
             )
     res = dict(
-        command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
+        command=f"nice -n {os.nice(0)} python benchmarks/soak.py " + " ".join(opts.argv),
         backend=opts.backend,
         mission=str(mission.relative_to(ROOT)) if mission.is_relative_to(ROOT) else str(mission),
         sets=sets,
@@ -562,7 +606,7 @@ def theil_sen(x, y) -> float:
     return float(theilslopes(y[ok], x[ok])[0])
 
 
-def analyse(res: dict) -> dict:
+def analyse(res: dict, fit_from: int | None = None) -> dict:
     rows = [r for r in res["trials"] if r["wall_s"] is not None and r["cpu_s"] is not None]
     n = len(rows)
     keys = ("wall_s", "cpu_s", "mock_cpu_s", "rss_kb", "mock_rss_kb", "fds", "threads")
@@ -580,7 +624,7 @@ def analyse(res: dict) -> dict:
                     state_npz_bytes=part[-1]["state_npz_bytes"],
                 )
             )
-    fit = rows[n // 10 :]
+    fit = rows[n // 10 :] if fit_from is None else [r for r in rows if r["trial"] >= fit_from]
     x = [r["trial"] for r in fit]
     slopes = {k: 100 * theil_sen(x, [r[k] for r in fit]) for k in keys}
     slopes["trial_bytes"] = 100 * theil_sen(x, [r["trial_bytes"] for r in fit])
@@ -609,6 +653,7 @@ def analyse(res: dict) -> dict:
         slopes_per_100=slopes,
         fit_medians=med,
         checks=checks,
+        fitted="past the first decile" if fit_from is None else f"from trial {fit_from}",
         verdict=verdict,
         trials_done=done,
     )
@@ -629,22 +674,27 @@ TRACE_COLUMNS = (
     "heap_rss_kb",
     "anon_rw_size_kb",
     "anon_rw_rss_kb",
+    "events_read_kb",
 )
 
 
-def trace_summary(path) -> dict:
+def trace_summary(path, fit_from: int | None = None) -> dict:
     """``--tracemalloc FILE``'s samples: first and last value and the Theil-Sen slope per 100
     trials of each column, from trial ``TRACE_FIRST_TRIALS + 2`` on (the first snapshot
-    taken), and the lines the child wrote at its end (growing types or sites, garbage)."""
+    taken; ``fit_from``: from that trial), and the lines the child wrote at its end (growing
+    types or sites, garbage)."""
     rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-    points = [
-        r
-        for r in rows
-        if "trials" in r and r["trials"] >= TRACE_FIRST_TRIALS + 2 and not r.get("at_exit")
-    ]
+    start = TRACE_FIRST_TRIALS + 2 if fit_from is None else fit_from
+    points = [r for r in rows if "trials" in r and r["trials"] >= start and not r.get("at_exit")]
     out: dict = {"samples": len(points), "end": [r for r in rows if "trials" not in r]}
     if points:
         out["trials"] = [points[0]["trials"], points[-1]["trials"]]
+    seen = [r for r in points if "events_read_in_heap" in r]
+    if seen:  # --probe-whole-events: where its buffer was
+        heap = [r["trials"] for r in seen if r["events_read_in_heap"]]
+        out["events_reads_in_heap"] = dict(
+            of=len(seen), n=len(heap), first_trial=heap[0] if heap else None
+        )
     return out | _columns(points, "trials", TRACE_COLUMNS, 100)
 
 
@@ -700,6 +750,12 @@ def mock_trace_text(t: dict) -> str:
 def trace_text(t: dict) -> str:
     head = f"--tracemalloc, trials {t.get('trials')}, {t['samples']} samples: "
     text = head + _columns_text(t, TRACE_COLUMNS)
+    if "events_reads_in_heap" in t:
+        h = t["events_reads_in_heap"]
+        text += (
+            f"\nThe probe's whole-file reads of the events file: {h['n']} of {h['of']} in "
+            f"malloc's main heap (the first after trial {h['first_trial']})"
+        )
     if "history_bytes" in t:
         h = t["history_bytes"]["per_100"]
         text += (
@@ -729,7 +785,7 @@ def table(res: dict, a: dict) -> str:
     s, m = a["slopes_per_100"], a["fit_medians"]
     out += [
         "",
-        "Theil-Sen slopes per 100 trials (past the first decile): "
+        f"Theil-Sen slopes per 100 trials ({a['fitted']}): "
         f"gcs-ilc RSS {s['rss_kb']:+.1f} kB, mock RSS {s['mock_rss_kb']:+.1f} kB, "
         f"wall / trial {s['wall_s'] * 1e3:+.2f} ms ({100 * s['wall_s'] / m['wall_s']:+.2f} %), "
         f"gcs-ilc CPU / trial {s['cpu_s'] * 1e3:+.2f} ms "
@@ -782,6 +838,13 @@ def main(argv=None) -> int:
         default=0,
         help="with --mock-trace: the mock's step history bound instead of 100 000 steps",
     )
+    ap.add_argument(
+        "--fit-from",
+        type=int,
+        metavar="TRIAL",
+        help="fit the slopes from this trial on (default: past the first decile; the "
+        f"--tracemalloc samples from trial {TRACE_FIRST_TRIALS + 2})",
+    )
     ap.add_argument("--interval-s", type=float, default=0.2, help="/proc sampling period")
     ap.add_argument("--keep", help="copy the run folder here")
     ap.add_argument("--tag", default="", help="results file soak-BACKEND[-TAG].json")
@@ -826,6 +889,14 @@ def main(argv=None) -> int:
         f"glibc's tcache off ({NO_TCACHE}), the two bounded caches that fill during a soak",
     )
     ap.add_argument(
+        "--probe-whole-events",
+        action="store_true",
+        help="with --tracemalloc: the probe counts the trials by reading the whole events file "
+        "at every sample, as before 2026-12-18 (a buffer the file's size, 1.35 kB more a "
+        "trial: it fragmented gcs-ilc's heap); with --per-trial-samples each sample says "
+        "whether that buffer was in malloc's main heap",
+    )
+    ap.add_argument(
         "--twice",
         action="store_true",
         help="determinism: fly the campaign twice with the other core busy and compare",
@@ -843,10 +914,10 @@ def main(argv=None) -> int:
         return 0 if res["identical"] else 1
     res = soak(opts)
     if opts.tracemalloc and Path(opts.tracemalloc).exists():
-        res["tracemalloc"] = trace_summary(opts.tracemalloc)
+        res["tracemalloc"] = trace_summary(opts.tracemalloc, opts.fit_from)
     if opts.mock_trace and Path(opts.mock_trace).exists():
         res["mock_trace"] = mock_trace_summary(opts.mock_trace, len(res["trials"]))
-    a = analyse(res)
+    a = analyse(res, opts.fit_from)
     print(
         f"{res['command']}\nstarted {res['started_utc']}, {res['machine']}, nice "
         f"{res['niceness']}, load {res['load_before']} before, {res['load_after']} after\n"

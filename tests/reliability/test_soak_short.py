@@ -296,3 +296,44 @@ def test_a_campaign_keeps_per_trial_only_its_learning_history(tmp_path, monkeypa
     # a few hundred bytes either way are the order of the tests before this one (-7.5 B and
     # +9.3 B a trial over 30 trials); one object kept a trial is 32 B or more
     assert beside < 16 * trials, f"{beside / trials:+.1f} B a trial beside the history"
+
+
+# --- the soak's own probe -------------------------------------------------------------------
+# benchmarks/soak.py --tracemalloc runs a probe inside gcs-ilc's process that counts the trials
+# in gcs-ilc's events file (1.35 kB a trial). Until 2026-12-18 it read the whole file at every
+# sample: one buffer the file's size, a little larger each trial, which malloc placed in its
+# main heap (under the dynamic mmap threshold an earlier such buffer had raised) and which grew
+# the heap 132 kB every 100 trials past trial ~500: the "RSS growth" those soaks measured
+# (BENCHMARKS.md, Soak, 2026-12-18 09:49). Counted, not timed: a read allocates what the file
+# gained, not the file.
+def test_the_soak_probe_reads_only_what_the_events_file_gained(tmp_path):
+    from benchmarks.soak import TrialCount
+
+    events = tmp_path / "events.jsonl"
+    trial = json.dumps({"event": "trial", "trial": 0, "notes": "x" * 1300}) + "\n"
+    phase = json.dumps({"event": "phase", "phase": "resting", "trial": 1}) + "\n"
+    events.write_text(trial * 500)
+    size = events.stat().st_size
+
+    def peak_of(count) -> tuple[int, int]:
+        tracemalloc.start(1)
+        try:
+            tracemalloc.reset_peak()
+            n = count()
+            current, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        return n, peak - current
+
+    count, whole = TrialCount(events), TrialCount(events, whole=True)
+    assert count() == 500 and whole() == 500
+    with open(events, "a") as f:
+        f.write(trial + phase + trial[:40])  # one trial more, and the next one's line half written
+    n, read = peak_of(count)
+    assert n == 501
+    assert read < 16 * 1024, read
+    _, read_whole = peak_of(whole)  # the probe before: the whole file, every sample
+    assert read_whole > size
+    with open(events, "a") as f:
+        f.write(trial[40:])  # the half-written line completed
+    assert count() == 502
