@@ -106,8 +106,9 @@ class TrialCount:
     :data:`TRACED_CHILD` counts them inside gcs-ilc's process: each call reads on from where
     the last one stopped (to its last full line), what the file gained, under 2 kB a trial.
     ``whole``: the whole file at every call, as the probe did before 2026-12-18: one buffer the
-    file's size, 1.35 kB larger a trial, which malloc placed in its main heap once the dynamic
-    mmap threshold had risen past it (the heap growth it made: BENCHMARKS.md "## Soak");
+    file's size, 1.32 kB larger a trial, which malloc placed in its main heap (its mmap
+    threshold near 2.4 MB since the import of pymavlink's dialect) and grew it with the file
+    (BENCHMARKS.md "## Soak");
     ``last_read`` is then that buffer's (address, size)."""
 
     TRIAL = b'"event": "trial"'
@@ -892,7 +893,7 @@ def main(argv=None) -> int:
         "--probe-whole-events",
         action="store_true",
         help="with --tracemalloc: the probe counts the trials by reading the whole events file "
-        "at every sample, as before 2026-12-18 (a buffer the file's size, 1.35 kB more a "
+        "at every sample, as before 2026-12-18 (a buffer the file's size, 1.32 kB more a "
         "trial: it fragmented gcs-ilc's heap); with --per-trial-samples each sample says "
         "whether that buffer was in malloc's main heap",
     )

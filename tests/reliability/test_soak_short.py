@@ -300,10 +300,10 @@ def test_a_campaign_keeps_per_trial_only_its_learning_history(tmp_path, monkeypa
 
 # --- the soak's own probe -------------------------------------------------------------------
 # benchmarks/soak.py --tracemalloc runs a probe inside gcs-ilc's process that counts the trials
-# in gcs-ilc's events file (1.35 kB a trial). Until 2026-12-18 it read the whole file at every
+# in gcs-ilc's events file (1.32 kB a trial). Until 2026-12-18 it read the whole file at every
 # sample: one buffer the file's size, a little larger each trial, which malloc placed in its
-# main heap (under the dynamic mmap threshold an earlier such buffer had raised) and which grew
-# the heap 132 kB every 100 trials past trial ~500: the "RSS growth" those soaks measured
+# main heap (its mmap threshold near 2.4 MB since the import of pymavlink's dialect) and which
+# grew the heap 132 kB every 100 trials past trial ~500: the "RSS growth" those soaks measured
 # (BENCHMARKS.md, Soak, 2026-12-18 09:49). Counted, not timed: a read allocates what the file
 # gained, not the file.
 def test_the_soak_probe_reads_only_what_the_events_file_gained(tmp_path):
