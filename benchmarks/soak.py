@@ -7,6 +7,7 @@
         --trace-frames 0
     nice -n 10 python benchmarks/soak.py --trials 250 --tracemalloc F --trace-frames 0
         --per-trial-samples [--no-caches] [--mock-trace M --mock-history 3000]
+        [--probe-whole-events] [--fit-from 500]
 
 One ``gcs-ilc fly MISSION --connect ... --trials N`` against a ``sitl-mock --lockstep`` this
 script starts itself on 127.0.0.1 (benchmarks/mockproc.py; the arguments campaign.py uses).
@@ -53,6 +54,11 @@ bytes in use still gain per trial is then live memory. ``--mock-trace FILE`` sam
 the same way every ``MOCK_TRACE_EVERY_STEPS`` vehicle steps, ``--mock-history N`` bounding its
 step history to N steps so that it fills early.
 
+The probe counts the trials in the events file by reading on from where it stopped
+(:class:`TrialCount`); ``--probe-whole-events`` reads the whole file at every sample, as it did
+before 2026-12-18, which grew gcs-ilc's heap by the file's growth (BENCHMARKS.md "## Soak").
+``--fit-from TRIAL`` fits every slope from that trial on.
+
 ``--env KEY=VALUE`` sets gcs-ilc's environment, e.g. ``MALLOC_ARENA_MAX=2`` (glibc malloc's
 per-thread arenas limited to two).
 """
@@ -60,6 +66,7 @@ per-thread arenas limited to two).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import platform
@@ -75,7 +82,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from benchmarks.mockproc import start_mock  # noqa: E402
+from benchmarks.mockproc import MODULE, start_mock  # noqa: E402
 from gcs_ilc.runs import DECISIONS  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -92,36 +99,82 @@ TRACE_EVERY_S, TRACE_FIRST_TRIALS = 2.0, 20
 #: ``--no-caches``: glibc's per-thread cache of freed small chunks off (mallinfo2 counts the
 #: chunks it holds as in use; it fills towards 7 of each of its 64 sizes per thread)
 NO_TCACHE = "glibc.malloc.tcache_count=0"
-#: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
-#: gcs-ilc under tracemalloc, started once FILE has a trial
-TRACED_CHILD = r"""
-import atexit, ctypes, gc, json, runpy, sys, threading, time, tracemalloc
-from collections import Counter
-out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
-    sys.argv[4])
-trim, collect = "t" in sys.argv[5], "c" in sys.argv[5]
-per_trial, prefill = "p" in sys.argv[5], "n" in sys.argv[5]
-sys.argv = ["gcs-ilc", *sys.argv[6:]]
-events = sys.argv[sys.argv.index("--events") + 1]
-def trials():
-    try:
-        with open(events, "rb") as f:
-            return f.read().count(b'"event": "trial"')
-    except OSError:
-        return 0
+
+
+class TrialCount:
+    """The trial events in gcs-ilc's events file so far (``counter()``), as
+    :data:`TRACED_CHILD` counts them inside gcs-ilc's process: each call reads on from where
+    the last one stopped (to its last full line), what the file gained, under 2 kB a trial.
+    ``whole``: the whole file at every call, as the probe did before 2026-12-18: one buffer the
+    file's size, 1.32 kB larger a trial, which malloc placed in its main heap (its mmap
+    threshold near 2.4 MB since the import of pymavlink's dialect) and grew it with the file
+    (BENCHMARKS.md "## Soak");
+    ``last_read`` is then that buffer's (address, size)."""
+
+    TRIAL = b'"event": "trial"'
+
+    def __init__(self, path, whole: bool = False):
+        import threading
+
+        self.path, self.whole, self.lock = path, whole, threading.Lock()
+        self.pos = self.n = 0
+        self.last_read = None
+
+    def __call__(self) -> int:
+        with self.lock:
+            try:
+                with open(self.path, "rb") as f:
+                    f.seek(0 if self.whole else self.pos)
+                    chunk = f.read()
+            except OSError:
+                return self.n
+            if self.whole:
+                self.last_read = (id(chunk), len(chunk))
+                return chunk.count(self.TRIAL)
+            done = chunk.rfind(b"\n") + 1
+            self.pos += done
+            self.n += chunk.count(self.TRIAL, 0, done)
+            return self.n
+
+
+#: what both traced children (gcs-ilc's and the mock's) sample: glibc malloc's bytes in use,
+#: free in its arenas and mmapped (``mallinfo2``), VmRSS split into RssAnon and RssFile; and
+#: ``line(out, **kw)``, one JSON line appended to ``out``
+PROBE = r"""
+import ctypes, json
 class MI(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
                 "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
 libc = ctypes.CDLL("libc.so.6")
 libc.mallinfo2.restype = MI
-t0, first = time.monotonic(), []
-def line(**kw):
-    with open(out, "a") as f:
-        f.write(json.dumps(kw) + "\n")
 def status_kb():
     keys = {"VmRSS": "rss_kb", "RssAnon": "rss_anon_kb", "RssFile": "rss_file_kb"}
     return {keys[k]: int(v.split()[0]) for k, _, v in
             (row.partition(":") for row in open("/proc/self/status")) if k in keys}
+def malloc_kw():
+    mi = libc.mallinfo2()
+    return dict(malloc_in_use=mi.uordblks, malloc_free=mi.fordblks, mmapped=mi.hblkhd)
+def line(out, **kw):
+    with open(out, "a") as f:
+        f.write(json.dumps(kw) + "\n")
+"""
+#: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
+#: gcs-ilc under tracemalloc, started once FILE has a trial
+TRACED_CHILD = (
+    PROBE
+    + inspect.getsource(TrialCount)
+    + r"""
+import atexit, gc, json, runpy, sys, threading, time, tracemalloc
+from collections import Counter
+out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(
+    sys.argv[4])
+trim, collect = "t" in sys.argv[5], "c" in sys.argv[5]
+per_trial, prefill = "p" in sys.argv[5], "n" in sys.argv[5]
+whole = "w" in sys.argv[5]
+sys.argv = ["gcs-ilc", *sys.argv[6:]]
+events = sys.argv[sys.argv.index("--events") + 1]
+trials = TrialCount(events, whole)
+t0, first = time.monotonic(), []
 def maps_kb():
     # the writable private anonymous mappings (malloc's heaps, pymalloc's arenas, stacks):
     # their size (address space committed) against their resident pages
@@ -130,6 +183,11 @@ def maps_kb():
         head = row.split()
         if "-" in head[0] and len(head) >= 5:  # a mapping's first line
             path = head[5] if len(head) > 5 else ""
+            if path == "[heap]" and trials.last_read:  # the whole-file read's buffer
+                lo, hi = (int(a, 16) for a in head[0].split("-"))
+                address, size = trials.last_read
+                out["events_read_kb"] = size // 1024
+                out["events_read_in_heap"] = lo <= address < hi
             cur = "heap" if path == "[heap]" else (
                 "anon_rw" if head[1].startswith("rw") and head[1][3] == "p" and not path else None)
         elif cur and head[0] in ("Size:", "Rss:"):
@@ -168,12 +226,10 @@ def point(**extra_kw):
     if trim:
         libc.malloc_trim(0)
     cur = tracemalloc.get_traced_memory()[0] if tracemalloc.is_tracing() else None
-    mi = libc.mallinfo2()
     extra = {} if frames else dict(
         blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), **arenas())
-    line(t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, malloc_in_use=mi.uordblks,
-         malloc_free=mi.fordblks, mmapped=mi.hblkhd, **extra, **extra_kw, **status_kb(),
-         **(maps_kb() if per_trial else {}))
+    line(out, t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, **malloc_kw(),
+         **extra, **extra_kw, **status_kb(), **(maps_kb() if per_trial else {}))
 def types():
     names = Counter()
     for o in gc.get_objects():
@@ -184,7 +240,7 @@ def loop():
     try:
         sample_loop()
     except BaseException as exc:  # the sampler's own failure is recorded, not lost in stderr
-        line(error=repr(exc))
+        line(out, error=repr(exc))
 def sample(done, **kw):
     if frames and not tracemalloc.is_tracing() and done >= 1:
         tracemalloc.start(frames)
@@ -213,7 +269,7 @@ def end():
         grown = types()
         grown.subtract(first[0])
         for name, n in grown.most_common(12):
-            line(type=name, count_diff=n)
+            line(out, type=name, count_diff=n)
         # what a full collection would free now: the unreachable cycles, by type, and the bytes
         # of the arrays and buffers they hold (not tracked by the collector themselves)
         gc.set_debug(gc.DEBUG_SAVEALL)
@@ -227,36 +283,34 @@ def end():
                     continue
                 seen.add(id(r))
                 held[type(r).__name__] += getattr(r, "nbytes", None) or sys.getsizeof(r)
-        line(garbage_objects=len(gc.garbage), garbage_types=dict(garbage.most_common(12)),
+        line(out, garbage_objects=len(gc.garbage), garbage_types=dict(garbage.most_common(12)),
              untracked_bytes_held=dict(held.most_common(8)))
     elif first:
         diff = tracemalloc.take_snapshot().compare_to(first[0], "traceback")
         for st in diff[:12]:
-            line(size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
+            line(out, size_diff=st.size_diff, count_diff=st.count_diff, size=st.size,
                  where=[f"{fr.filename}:{fr.lineno}" for fr in st.traceback])
 atexit.register(end)
 if not per_trial:
     threading.Thread(target=loop, daemon=True).start()
 runpy.run_module("gcs_ilc.cli", run_name="__main__")
 """
+)
 
 #: ``python -c MOCK_TRACED OUT EVERY HISTORY sitl-mock-args...``: the mock (ideal vehicle),
 #: sampled in its own main loop every EVERY vehicle steps after a full collection (JSON lines
 #: to OUT: steps, malloc's bytes in use and free, pymalloc's blocks, the collector's objects,
 #: the step history's length, RssAnon); HISTORY > 0 replaces ``vehicle.HISTORY_STEPS`` (the
 #: bounded telemetry history, 100 000 steps, about 30 MB when full) so that it fills early
-MOCK_TRACED = r"""
-import ctypes, gc, json, runpy, sys
+MOCK_TRACED = (
+    PROBE
+    + r"""
+import gc, runpy, sys
 out, every, history = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 sys.argv = ["sitl-mock", *sys.argv[4:]]
 import sitl_mock.vehicle as vehicle
 if history > 0:
     vehicle.HISTORY_STEPS = history
-class MI(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
-                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
-libc = ctypes.CDLL("libc.so.6")
-libc.mallinfo2.restype = MI
 steps = [0]
 step = vehicle.Vehicle.step
 def counted(self):
@@ -265,38 +319,13 @@ def counted(self):
     if steps[0] % every:
         return
     gc.collect()
-    mi = libc.mallinfo2()
-    anon = next(int(r.split()[1]) for r in open("/proc/self/status") if r.startswith("RssAnon"))
-    with open(out, "a") as f:
-        f.write(json.dumps(dict(steps=steps[0], malloc_in_use=mi.uordblks, malloc_free=mi.fordblks,
-            blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()),
-            history=len(self._history), rss_anon_kb=anon)) + "\n")
+    line(out, steps=steps[0], **malloc_kw(), blocks=sys.getallocatedblocks(),
+         gc_objects=len(gc.get_objects()), history=len(self._history), **status_kb())
 vehicle.Vehicle.step = counted
 runpy.run_module("sitl_mock", run_name="__main__")
 """
+)
 MOCK_TRACE_EVERY_STEPS = 2000
-
-
-def _start_traced_mock(args, out: str, history: int):
-    """``start_mock`` with the mock under :data:`MOCK_TRACED`."""
-    from benchmarks.mockproc import READY
-
-    Path(out).unlink(missing_ok=True)
-    cmd = [sys.executable, "-c", MOCK_TRACED, out, str(MOCK_TRACE_EVERY_STEPS), str(history)]
-    mock = subprocess.Popen(
-        [*cmd, "--port", "0", *[str(a) for a in args]],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-    )
-    for line in mock.stdout:
-        m = READY.search(line)
-        if m:
-            return mock, int(m.group(1))
-    mock.kill()
-    mock.wait()
-    raise RuntimeError("sitl-mock under MOCK_TRACED did not start")
 
 
 def _status(pid: int) -> dict:
@@ -345,8 +374,11 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     (``learn_only``: with ``ilc.compensator=none``)."""
     rate = "3000" if opts.backend == "pymavlink" else "1000"
     traced = getattr(opts, "mock_trace", None)
-    launch = (lambda a: _start_traced_mock(a, traced, opts.mock_history)) if traced else start_mock
-    mock, port = launch(
+    run = MODULE
+    if traced:  # the mock under MOCK_TRACED
+        Path(traced).unlink(missing_ok=True)
+        run = ("-c", MOCK_TRACED, traced, MOCK_TRACE_EVERY_STEPS, opts.mock_history)
+    mock, port = start_mock(
         [
             "--lockstep",
             "--mission",
@@ -356,7 +388,8 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
             "--stats-file",
             work / "mock-stats.json",
             *(opts.mock_arg or []),
-        ]
+        ],
+        run=run,
     )
     url = f"udpout://127.0.0.1:{port}" if opts.backend == "mavsdk" else f"udpout:127.0.0.1:{port}"
     sets = ["vehicle.lockstep=true", *(["ilc.compensator=none"] * learn_only), *(opts.set or [])]
@@ -365,7 +398,7 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
         Path(opts.tracemalloc).unlink(missing_ok=True)
         trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
         flags = "t" * opts.malloc_trim + "c" * opts.gc_collect + "p" * opts.per_trial_samples
-        flags += "n" * opts.no_caches
+        flags += "n" * opts.no_caches + "w" * opts.probe_whole_events
         trace += [str(opts.trace_frames), flags or "-"]
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
@@ -373,6 +406,10 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     for s in sets:
         cmd += ["--set", s]
     return mock, cmd, sets
+
+
+#: per trial, the largest of the samples taken during it
+PEAKS = ("rss_kb", "mock_rss_kb", "fds", "threads")
 
 
 def soak(opts) -> dict:
@@ -431,12 +468,7 @@ def soak(opts) -> dict:
                         mock_cpu_s=None
                         if last is None
                         else round(now["mock_cpu_s"] - last["mock_cpu_s"], 3),
-                        rss_kb=max(w["rss_kb"] for w in window) if window else now["rss_kb"],
-                        mock_rss_kb=max(w["mock_rss_kb"] for w in window)
-                        if window
-                        else now["mock_rss_kb"],
-                        fds=max(w["fds"] for w in window) if window else now["fds"],
-                        threads=max(w["threads"] for w in window) if window else now["threads"],
+                        **{k: max(w[k] for w in window or [now]) for k in PEAKS},
                         trial_bytes=own,
                         state_npz_bytes=_size(out / "state.npz"),
                         top_bytes=top,
@@ -456,7 +488,7 @@ def soak(opts) -> dict:
         shutil.copytree(out, opts.keep, dirs_exist_ok=True)
     shutil.rmtree(work, ignore_errors=True)
     return dict(
-        command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
+        command=f"nice -n {os.nice(0)} python benchmarks/soak.py " + " ".join(opts.argv),
         gcs_ilc_command=" ".join(["gcs-ilc", *cmd[cmd.index("fly") :]]).replace(str(work), "TMP"),
         gcs_ilc_env=list(opts.env or []),
         backend=opts.backend,
@@ -522,7 +554,7 @@ def twice(opts) -> dict:
                 sa[k].tobytes() == sb[k].tobytes() for k in sa.files
             )
     res = dict(
-        command="nice -n 10 python benchmarks/soak.py " + " ".join(opts.argv),
+        command=f"nice -n {os.nice(0)} python benchmarks/soak.py " + " ".join(opts.argv),
         backend=opts.backend,
         mission=str(mission.relative_to(ROOT)) if mission.is_relative_to(ROOT) else str(mission),
         sets=sets,
@@ -575,7 +607,7 @@ def theil_sen(x, y) -> float:
     return float(theilslopes(y[ok], x[ok])[0])
 
 
-def analyse(res: dict) -> dict:
+def analyse(res: dict, fit_from: int | None = None) -> dict:
     rows = [r for r in res["trials"] if r["wall_s"] is not None and r["cpu_s"] is not None]
     n = len(rows)
     keys = ("wall_s", "cpu_s", "mock_cpu_s", "rss_kb", "mock_rss_kb", "fds", "threads")
@@ -593,7 +625,7 @@ def analyse(res: dict) -> dict:
                     state_npz_bytes=part[-1]["state_npz_bytes"],
                 )
             )
-    fit = rows[n // 10 :]
+    fit = rows[n // 10 :] if fit_from is None else [r for r in rows if r["trial"] >= fit_from]
     x = [r["trial"] for r in fit]
     slopes = {k: 100 * theil_sen(x, [r[k] for r in fit]) for k in keys}
     slopes["trial_bytes"] = 100 * theil_sen(x, [r["trial_bytes"] for r in fit])
@@ -622,6 +654,7 @@ def analyse(res: dict) -> dict:
         slopes_per_100=slopes,
         fit_medians=med,
         checks=checks,
+        fitted="past the first decile" if fit_from is None else f"from trial {fit_from}",
         verdict=verdict,
         trials_done=done,
     )
@@ -642,28 +675,49 @@ TRACE_COLUMNS = (
     "heap_rss_kb",
     "anon_rw_size_kb",
     "anon_rw_rss_kb",
+    "events_read_kb",
 )
 
 
-def trace_summary(path) -> dict:
+def trace_summary(path, fit_from: int | None = None) -> dict:
     """``--tracemalloc FILE``'s samples: first and last value and the Theil-Sen slope per 100
     trials of each column, from trial ``TRACE_FIRST_TRIALS + 2`` on (the first snapshot
-    taken), and the lines the child wrote at its end (growing types or sites, garbage)."""
+    taken; ``fit_from``: from that trial), and the lines the child wrote at its end (growing
+    types or sites, garbage)."""
     rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-    points = [
-        r
-        for r in rows
-        if "trials" in r and r["trials"] >= TRACE_FIRST_TRIALS + 2 and not r.get("at_exit")
-    ]
+    start = TRACE_FIRST_TRIALS + 2 if fit_from is None else fit_from
+    points = [r for r in rows if "trials" in r and r["trials"] >= start and not r.get("at_exit")]
     out: dict = {"samples": len(points), "end": [r for r in rows if "trials" not in r]}
     if points:
         out["trials"] = [points[0]["trials"], points[-1]["trials"]]
-    for k in TRACE_COLUMNS:
-        got = [(r["trials"], r[k]) for r in points if r.get(k) is not None]
+    seen = [r for r in points if "events_read_in_heap" in r]
+    if seen:  # --probe-whole-events: where its buffer was
+        heap = [r["trials"] for r in seen if r["events_read_in_heap"]]
+        out["events_reads_in_heap"] = dict(
+            of=len(seen), n=len(heap), first_trial=heap[0] if heap else None
+        )
+    return out | _columns(points, "trials", TRACE_COLUMNS, 100)
+
+
+def _columns(points: list[dict], x: str, columns, per_x: float) -> dict:
+    """Of each column the samples have (3 at least): its first and last value and its
+    Theil-Sen slope against ``x``, times ``per_x`` (per 100 trials)."""
+    out = {}
+    for k in columns:
+        got = [(r[x], r[k]) for r in points if r.get(k) is not None]
         if len(got) >= 3:
-            x, y = zip(*got, strict=True)
-            out[k] = dict(first=y[0], last=y[-1], per_100=round(100 * theil_sen(x, y), 1))
+            xs, ys = zip(*got, strict=True)
+            out[k] = dict(first=ys[0], last=ys[-1], per_100=round(per_x * theil_sen(xs, ys), 1))
     return out
+
+
+def _columns_text(t: dict, columns) -> str:
+    unit = {"traced": "B", "malloc_in_use": "B", "malloc_free": "B"}
+    return "; ".join(
+        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
+        for k in columns
+        if k in t
+    )
 
 
 MOCK_TRACE_COLUMNS = ("malloc_in_use", "malloc_free", "blocks", "gc_objects", "rss_anon_kb")
@@ -683,38 +737,26 @@ def mock_trace_summary(path, trials: int) -> dict:
     per_trial = rows[-1]["steps"] / max(trials, 1)
     out = dict(samples=len(points), history=full, full_at_steps=at, steps_per_trial=per_trial)
     out["steps"] = [points[0]["steps"], points[-1]["steps"]] if points else None
-    for k in MOCK_TRACE_COLUMNS:
-        got = [(r["steps"], r[k]) for r in points]
-        if len(got) >= 3:
-            x, y = zip(*got, strict=True)
-            slope = 100 * per_trial * theil_sen(x, y)
-            out[k] = dict(first=y[0], last=y[-1], per_100=round(slope, 1))
-    return out
+    return out | _columns(points, "steps", MOCK_TRACE_COLUMNS, 100 * per_trial)
 
 
 def mock_trace_text(t: dict) -> str:
-    unit = {"malloc_in_use": "B", "malloc_free": "B", "rss_anon_kb": ""}
-    parts = [
-        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
-        for k in MOCK_TRACE_COLUMNS
-        if k in t
-    ]
     return (
         f"--mock-trace, history {t.get('history')} steps (full at step {t.get('full_at_steps')}),"
         f" steps {t.get('steps')} ({t.get('steps_per_trial', 0):.0f} a trial), "
-        f"{t['samples']} samples: " + "; ".join(parts)
+        f"{t['samples']} samples: " + _columns_text(t, MOCK_TRACE_COLUMNS)
     )
 
 
 def trace_text(t: dict) -> str:
-    unit = {"traced": "B", "malloc_in_use": "B", "malloc_free": "B"}
-    parts = [
-        f"{k} {t[k]['first']} -> {t[k]['last']} ({t[k]['per_100']:+g} {unit.get(k, '')}/100)"
-        for k in TRACE_COLUMNS
-        if k in t
-    ]
     head = f"--tracemalloc, trials {t.get('trials')}, {t['samples']} samples: "
-    text = head + "; ".join(parts)
+    text = head + _columns_text(t, TRACE_COLUMNS)
+    if "events_reads_in_heap" in t:
+        h = t["events_reads_in_heap"]
+        text += (
+            f"\nThe probe's whole-file reads of the events file: {h['n']} of {h['of']} in "
+            f"malloc's main heap (the first after trial {h['first_trial']})"
+        )
     if "history_bytes" in t:
         h = t["history_bytes"]["per_100"]
         text += (
@@ -744,7 +786,7 @@ def table(res: dict, a: dict) -> str:
     s, m = a["slopes_per_100"], a["fit_medians"]
     out += [
         "",
-        "Theil-Sen slopes per 100 trials (past the first decile): "
+        f"Theil-Sen slopes per 100 trials ({a['fitted']}): "
         f"gcs-ilc RSS {s['rss_kb']:+.1f} kB, mock RSS {s['mock_rss_kb']:+.1f} kB, "
         f"wall / trial {s['wall_s'] * 1e3:+.2f} ms ({100 * s['wall_s'] / m['wall_s']:+.2f} %), "
         f"gcs-ilc CPU / trial {s['cpu_s'] * 1e3:+.2f} ms "
@@ -797,6 +839,13 @@ def main(argv=None) -> int:
         default=0,
         help="with --mock-trace: the mock's step history bound instead of 100 000 steps",
     )
+    ap.add_argument(
+        "--fit-from",
+        type=int,
+        metavar="TRIAL",
+        help="fit the slopes from this trial on (default: past the first decile; the "
+        f"--tracemalloc samples from trial {TRACE_FIRST_TRIALS + 2})",
+    )
     ap.add_argument("--interval-s", type=float, default=0.2, help="/proc sampling period")
     ap.add_argument("--keep", help="copy the run folder here")
     ap.add_argument("--tag", default="", help="results file soak-BACKEND[-TAG].json")
@@ -841,6 +890,14 @@ def main(argv=None) -> int:
         f"glibc's tcache off ({NO_TCACHE}), the two bounded caches that fill during a soak",
     )
     ap.add_argument(
+        "--probe-whole-events",
+        action="store_true",
+        help="with --tracemalloc: the probe counts the trials by reading the whole events file "
+        "at every sample, as before 2026-12-18 (a buffer the file's size, 1.32 kB more a "
+        "trial: it fragmented gcs-ilc's heap); with --per-trial-samples each sample says "
+        "whether that buffer was in malloc's main heap",
+    )
+    ap.add_argument(
         "--twice",
         action="store_true",
         help="determinism: fly the campaign twice with the other core busy and compare",
@@ -858,10 +915,10 @@ def main(argv=None) -> int:
         return 0 if res["identical"] else 1
     res = soak(opts)
     if opts.tracemalloc and Path(opts.tracemalloc).exists():
-        res["tracemalloc"] = trace_summary(opts.tracemalloc)
+        res["tracemalloc"] = trace_summary(opts.tracemalloc, opts.fit_from)
     if opts.mock_trace and Path(opts.mock_trace).exists():
         res["mock_trace"] = mock_trace_summary(opts.mock_trace, len(res["trials"]))
-    a = analyse(res)
+    a = analyse(res, opts.fit_from)
     print(
         f"{res['command']}\nstarted {res['started_utc']}, {res['machine']}, nice "
         f"{res['niceness']}, load {res['load_before']} before, {res['load_after']} after\n"
