@@ -13,8 +13,9 @@
 
 Against a real-time ``sitl-mock`` (ideal vehicle, benchmarks/mockproc.py) on 127.0.0.1, one
 ``MavsdkLink`` connected as ``gcs-ilc fly --backend mavsdk`` connects; then, phase by phase,
-the calls a trial makes, many times over: the mission upload of a 61-item trial
-(``MissionRaw.upload_mission``) and its download, the offboard setpoint
+the calls a trial makes, many times over: the mission upload of a 61-item trial and its
+download (gcs-ilc's own transfer through ``MavlinkDirect`` since 2026-12-18; MAVSDK's
+``MissionRaw`` before, whose figures BENCHMARKS.md keeps), the offboard setpoint
 (``Offboard.set_position_ned``), a message sent through ``MavlinkDirect.send_message``
 (TIMESYNC) and, idle, only the incoming messages (``MavlinkDirect`` subscriptions, the vehicle's
 telemetry at its own rates). Per phase: how much the Python heap (tracemalloc, started after
@@ -724,7 +725,7 @@ def main() -> int:
             link._send("timesync", 0, time.monotonic_ns())
 
         phase(f"idle {args.idle_s:g} s (incoming messages only)", int(10 * args.idle_s), idle)
-        phase("MissionRaw upload + download, 61 items", args.uploads, upload)
+        phase("mission upload + download, 61 items (MavlinkDirect)", args.uploads, upload)
         phase("Offboard.set_position_ned", args.calls, setpoint)
         phase("MavlinkDirect.send_message (TIMESYNC)", args.calls, timesync)
         top = tracemalloc.take_snapshot().statistics("lineno")[:5]
