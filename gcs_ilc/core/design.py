@@ -12,17 +12,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import comb
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import signal
-from scipy.linalg import lu_factor, lu_solve
-from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh, gmres
 
+from gcs_ilc import small_signal as signal  # scipy's butter, without importing scipy.signal
 from gcs_ilc.errors import FilterError
 
 from .blas import single_threaded
 from .filters import Filter, Series, Sum, TransferFunction, ZeroPhase, gain, identity
 from .similarity import scale_bounds, scaled_apply, symbol
+
+if TYPE_CHECKING:  # scipy.sparse.linalg is imported where an operator is made (0.5 s of CPU)
+    from scipy.sparse.linalg import LinearOperator
 
 TABLE1 = {1: (1, 0, 0), 2: (1, 0, 1), 3: (1, 1, 1), 4: (1, 1, 2)}
 """Table 1's designs as (k, m, n)."""
@@ -282,6 +284,8 @@ EIG_TOL = 1e-12
 def iteration_operator(P: Filter, Q: Filter, L: Filter, n_samples: int) -> LinearOperator:
     """M = Q(1 - LP) on an N-sample trial as a matrix-free operator (matvec and its transpose
     both apply filters: O(N) per product)."""
+    from scipy.sparse.linalg import LinearOperator
+
     n = int(n_samples)
 
     def mv(x):
@@ -325,6 +329,8 @@ def largest_eigenvalue_modulus(
     dense cluster at the top of a non-normal, Toeplitz-like map under model mismatch), ARPACK's
     implicitly restarted Arnoldi with 12 wanted values takes over at relative tolerance 1e-10;
     if it too fails, the best Ritz value is returned with ``False``."""
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
+
     if n <= 64:
         dense = np.column_stack([matvec(c) for c in np.eye(n)])
         return float(np.max(np.abs(np.linalg.eigvals(dense)))), True
@@ -417,6 +423,8 @@ def _nearest_eigenvalue(B: np.ndarray, guess: complex, spacing: float) -> comple
     step, λ' the next nearest, about 1e-2 for a cluster's top predicted to O(1/N^3)), the
     estimate a Rayleigh quotient, done at a residual ||B x - θ x|| <= 1e-13 |θ|. Falls back to
     the whole spectrum where it does not settle or leaves ``spacing / 2`` around ``guess``."""
+    from scipy.linalg import lu_factor, lu_solve
+
     n = B.shape[0]
     A = B.astype(complex)
     A[np.diag_indices(n)] -= guess
@@ -609,6 +617,8 @@ def symbol_peak(F: Filter, points: int = 4096) -> tuple[float, float, float]:
 def _top_singular_value(F: Filter, n: int) -> float:
     """LAPACK-grade largest singular value of F's lifted N x N matrix (ARPACK on the dense
     Gram matrix to 1e-15; LAPACK's full SVD for short trials)."""
+    from scipy.sparse.linalg import eigsh
+
     A = F.lifted(n)
     if n <= 200:
         return float(np.linalg.norm(A, 2))
@@ -700,6 +710,8 @@ def structured_norm_2(F: Filter, n_samples: int, op: LinearOperator | None = Non
 
 
 def _filter_operator(F: Filter, n: int) -> LinearOperator:
+    from scipy.sparse.linalg import LinearOperator
+
     def mv(x):
         return F.apply(np.asarray(x, dtype=float))
 
@@ -727,6 +739,8 @@ def fixed_point_errors(
     Each stage's fixed point of s = Q(s + L(e_0 - P s)) + C is s* = (I - M)^-1 (QL e_0 + C),
     M = Q(1 - LP), e* = e_0 - P s*; C gains Δ{e*} after each stage (eq. (11)). Solved directly
     for short trials, by GMRES on the matrix-free M otherwise."""
+    from scipy.sparse.linalg import LinearOperator, gmres
+
     e0 = np.asarray(e0, dtype=float)
     n = e0.size
     if n <= 2000:
@@ -762,6 +776,8 @@ def noise_gain(P: Filter, Q: Filter, L: Filter, n_samples: int, skip: int = 0) -
     zeroes the first ``skip`` samples (those no command can change are not learned from).
     The learned noise P s* adds to the next trial's error: LTI theory for the paper's Q and L
     gives about 0.3; an edge rule that starts Q's pass from one amplified sample gives more."""
+    from scipy.sparse.linalg import LinearOperator, gmres
+
     n = int(n_samples)
     QL = Q * L
     if n <= 1500:

@@ -24,8 +24,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
+from gcs_ilc import small_signal as signal  # scipy's arithmetic, without importing scipy.signal
 from gcs_ilc.errors import FilterError
 
 __all__ = [
