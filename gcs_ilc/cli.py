@@ -508,14 +508,15 @@ def _campaign(run, link, console, trials=None, replay=None) -> int:
     vehicle is left holding whenever it stops early."""
     from gcs_ilc.campaign import replay_campaign, run_campaign
     from gcs_ilc.errors import IdentificationError
-    from gcs_ilc.identification import prepare_campaign
     from gcs_ilc.laws import build_design, learning_law
 
     console = Console.of(console)
     status = console.status
     try:
-        if replay is None:
-            # model: identify / compensator: auto: fly the reference, fit, choose (a no-op else)
+        if replay is None and _prepared_campaign(run):
+            # model: identify / compensator: auto: fly the reference, fit, choose
+            from gcs_ilc.identification import prepare_campaign
+
             say = None if console.quiet else (lambda text, **_: console.say(text))
             prepare_campaign(run, link, console.trial, say)
         design = build_design(run.mission)
@@ -591,6 +592,23 @@ def _campaign(run, link, console, trials=None, replay=None) -> int:
         f" ({_plural(outcome.state.n_terms, 'compensation term')}, {design.label})",
     )
     return EXIT_OK
+
+
+def _prepared_campaign(run) -> bool:
+    """Whether ``identification.prepare_campaign`` has anything to do for ``run`` (identify
+    the model, choose the compensator, or say what an earlier part of the run found): it is
+    a no-op otherwise, and importing it costs scipy.optimize and scipy.stats (about 1 s of CPU
+    before the first trial)."""
+    from gcs_ilc.mission import AutoCompensatorSpec, IdentifySpec
+    from gcs_ilc.runs import AUTO_COMPENSATOR, IDENTIFIED_MODEL
+
+    m = run.mission
+    return (
+        isinstance(m.model, IdentifySpec)
+        or isinstance(m.ilc.compensator, AutoCompensatorSpec)
+        or (run.path / IDENTIFIED_MODEL).is_file()
+        or (run.path / AUTO_COMPENSATOR).is_file()
+    )
 
 
 def _simulated_link(mission, first_trial: int = 0):

@@ -241,9 +241,21 @@ def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
 
 
 def _validate_design(mission) -> None:
-    from gcs_ilc.identification import validate_design
+    """``identification.validate_design``; a mission with its model and compensator given
+    is checked by building its design alone, without importing the identification (and with
+    it scipy.optimize and scipy.stats, about 1 s of CPU before the first trial)."""
+    from gcs_ilc.mission import AutoCompensatorSpec, IdentifySpec
 
-    validate_design(mission)
+    if isinstance(mission.model, IdentifySpec) or isinstance(
+        mission.ilc.compensator, AutoCompensatorSpec
+    ):
+        from gcs_ilc.identification import validate_design
+
+        validate_design(mission)
+        return
+    from gcs_ilc.laws import build_design
+
+    build_design(mission)  # what validate_design builds for such a mission
 
 
 def _finish(link, land: bool, quiet: bool, console) -> int:
