@@ -3,6 +3,7 @@ and the package stays independent of gcs_ilc."""
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -106,3 +107,60 @@ def test_sitl_mock_never_imports_gcs_ilc():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+HEAVY = ("numpy", "scipy", "yaml", "pymavlink", "mavsdk", "matplotlib")
+
+
+def _imported_after(code: str) -> set[str]:
+    """The top-level packages and the modules a fresh interpreter holds after ``code``."""
+    done = subprocess.run(
+        [sys.executable, "-c", code + "\nimport sys; print(' '.join(sorted(sys.modules)))"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return set(done.stdout.split())
+
+
+def test_gcs_ilc_help_imports_nothing_heavy():
+    mods = _imported_after(
+        "import contextlib, io, gcs_ilc.cli as c\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        "    try:\n"
+        "        c.main(['--help'])\n"
+        "    except SystemExit:\n"
+        "        pass"
+    )
+    assert "gcs_ilc.cli" in mods
+    assert not [m for m in mods if m.split(".")[0] in HEAVY]
+
+
+def test_filters_and_the_butterworth_q_import_no_scipy():
+    """The design of a fly (one Butterworth section, its steady state) and a trial's filtering
+    run without scipy.signal (1-2 s of CPU to import); the results are scipy's
+    (tests/core/test_small_signal.py)."""
+    mods = _imported_after(
+        "import numpy as np\n"
+        "from gcs_ilc.core.filters import Series, TransferFunction, ZeroPhase\n"
+        "from gcs_ilc import small_signal\n"
+        "sos = small_signal.butter(2, 0.5, fs=10.0, output='sos')\n"
+        "q = ZeroPhase(Series(tuple(TransferFunction(r[:3], r[3:]) for r in sos)))\n"
+        "p = TransferFunction([0.0, 0.01241], [0.9829, -1.775, 0.8041])\n"
+        "y = q.apply(p.apply(np.linspace(0.0, 1.0, 251)))\n"
+    )
+    assert "gcs_ilc.core.filters" in mods
+    assert not [m for m in mods if m.split(".")[0] == "scipy"]
+
+
+def test_fly_checks_a_given_design_without_the_identification():
+    """``fly`` of a mission with its model and compensator given builds the design alone:
+    the identification (and its scipy.optimize, scipy.stats) is not imported for it."""
+    mission = Path(__file__).resolve().parents[2] / "missions" / "default.yaml"
+    mods = _imported_after(
+        "from gcs_ilc.mission import load_mission\n"
+        "from gcs_ilc import flight\n"
+        f"flight._validate_design(load_mission({str(mission)!r}, []))\n"
+    )
+    assert "gcs_ilc.laws" in mods
+    assert "gcs_ilc.identification" not in mods and "gcs_ilc.core.identify" not in mods
