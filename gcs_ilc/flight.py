@@ -258,6 +258,15 @@ def _validate_design(mission) -> None:
     build_design(mission)  # what validate_design builds for such a mission
 
 
+def _import_backend(backend: str) -> None:
+    """Import the link's backend module (pymavlink's: 0.2-0.3 s of CPU), which ``open_link``
+    would import after the wait for the embedded mock's port."""
+    if backend == "pymavlink":
+        import gcs_ilc.link.pymavlink_link  # noqa: F401
+    elif backend == "mavsdk":
+        import gcs_ilc.link.mavsdk_link  # noqa: F401
+
+
 def _finish(link, land: bool, quiet: bool, console) -> int:
     """After a completed campaign on a real autopilot: land, or leave it holding."""
     if not land:
@@ -309,6 +318,7 @@ def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> in
         if url == "sitl":
             if sitl is None:  # resume: started here
                 sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend))
+            _import_backend(backend)  # while the mock boots (its own imports, about 1 s)
             sitl.wait_ready()
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep
