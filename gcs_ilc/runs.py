@@ -435,11 +435,14 @@ class RunFolder:
 
     # --- creating and opening ----------------------------------------------------------
     @classmethod
-    def create(cls, path, mission: Mission, meta: dict) -> RunFolder:
+    def create(
+        cls, path, mission: Mission, meta: dict, mission_yaml: str | None = None
+    ) -> RunFolder:
         """Make the run folder whole or not at all: built under a hidden name beside ``path``
         (``mission.yaml``, ``run.json``, ``trials/``), locked, then renamed into place (a rename
         may replace an empty folder). A kill -9 at any moment leaves either no folder at
-        ``path`` or one that ``resume`` opens."""
+        ``path`` or one that ``resume`` opens. ``mission_yaml``: ``mission_to_yaml(mission)``,
+        when the caller has it already (a CSV reference is re-written all the same)."""
         path = Path(path)
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunFolderError(f"{path}: run folder exists and is not empty")
@@ -463,7 +466,10 @@ class RunFolder:
                 rows = "".join(f"{float(t)!r},{float(h)!r}\n" for t, h in pairs)
                 _atomic_write(tmp / "reference.csv", ("time_s,heading_deg\n" + rows).encode())
                 mission = replace(mission, reference_spec=FrozenMap({"csv": "reference.csv"}))
-            _atomic_write(tmp / "mission.yaml", mission_to_yaml(mission).encode())
+                mission_yaml = None
+            if mission_yaml is None:
+                mission_yaml = mission_to_yaml(mission)
+            _atomic_write(tmp / "mission.yaml", mission_yaml.encode())
             meta = {"format": FORMAT, "created_utc": _utc_now(), "status": "running", **meta}
             run = cls(tmp, mission, meta)
             run.write_meta()
@@ -778,6 +784,7 @@ class PendingRun:
         self.mission = mission
         self.meta = dict(meta)
         self._tmp: Path | None = None
+        self._yaml: tuple[Mission, str] | None = None
         self._cleanup = None
 
     def mission_file(self) -> Path:
@@ -789,13 +796,16 @@ class PendingRun:
             except FileExistsError:  # a live gcs-ilc's, or one without owner: use a fresh one
                 file = Path(tempfile.mkdtemp(prefix="gcs-ilc-pending-")) / "mission.yaml"
             (file.parent / PENDING_OWNER).write_text(f"{os.getpid()}\n")
-            file.write_text(mission_to_yaml(self.mission))
+            self._yaml = (self.mission, mission_to_yaml(self.mission))
+            file.write_text(self._yaml[1])
             self._tmp = file.parent
             self._cleanup = weakref.finalize(self, shutil.rmtree, str(file.parent), True)
         return self._tmp / "mission.yaml"
 
     def created(self, **meta) -> RunFolder:
-        run = RunFolder.create(self.path, self.mission, {**self.meta, **meta})
+        # the YAML the mock was started from is the run's (written once, 30 ms of YAML)
+        text = self._yaml[1] if self._yaml and self._yaml[0] is self.mission else None
+        run = RunFolder.create(self.path, self.mission, {**self.meta, **meta}, text)
         if self._cleanup is not None:
             self._cleanup()
             self._tmp = self._cleanup = None

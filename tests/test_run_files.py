@@ -64,3 +64,31 @@ def test_a_pending_run_owns_its_folder_and_removes_it_once_created(tmp_path, mon
     pending.created()
     assert not file.parent.exists()
     assert (tmp_path / "run" / "mission.yaml").is_file()
+
+
+def test_a_created_run_keeps_the_mission_the_mock_flew_made_once(tmp_path, monkeypatch):
+    """The run's mission.yaml is the pending file the embedded mock was started from, byte for
+    byte, and the mission is turned into YAML once for both (it is 30 ms of start-up)."""
+    import gcs_ilc.runs as runs
+    from gcs_ilc.mission import mission_to_yaml
+
+    calls = []
+
+    def counted(mission):
+        calls.append(mission)
+        return mission_to_yaml(mission)
+
+    monkeypatch.setattr(runs, "mission_to_yaml", counted)
+    pending = PendingRun(tmp_path / "run", load_mission(SHORT), {"command": "fly"})
+    flown = pending.mission_file().read_bytes()
+    run = pending.created(autopilot="px4")
+    assert (run.path / "mission.yaml").read_bytes() == flown
+    assert len(calls) == 1
+    assert runs.RunFolder.open(run.path).meta["autopilot"] == "px4"
+    # a mission changed after the pending file was written is written anew
+    other = PendingRun(tmp_path / "run2", load_mission(SHORT), {"command": "fly"})
+    other.mission_file()
+    other.mission = load_mission(SHORT, ["name=renamed"])
+    run2 = other.created()
+    assert (run2.path / "mission.yaml").read_text() == mission_to_yaml(other.mission)
+    assert "renamed" in (run2.path / "mission.yaml").read_text()
