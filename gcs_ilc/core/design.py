@@ -21,7 +21,6 @@ from gcs_ilc.errors import FilterError
 
 from .blas import single_threaded
 from .filters import Filter, Series, Sum, TransferFunction, ZeroPhase, gain, identity
-from .similarity import scale_bounds, scaled_apply, symbol
 
 if TYPE_CHECKING:  # scipy.sparse.linalg is imported where an operator is made (0.5 s of CPU)
     from scipy.sparse.linalg import LinearOperator
@@ -391,6 +390,8 @@ def _critical_points(M: Filter):
     """Critical points z_c (f'(z_c) = 0, Im z_c >= 0) of M's symbol f in the annulus where the
     similarity D M D^-1 with r = 1/|z_c| stays stable, with f(z_c) and f''(z_c); largest
     |f(z_c)| first. Newton from a grid of starts."""
+    from .similarity import scale_bounds, symbol  # the checks only: not a fly's design
+
     lo, hi = scale_bounds(M)
     z_in, z_out = 1.0 / hi, (1.0 / lo if lo > 0 else 10.0)
     radii = np.linspace(z_in, min(z_out, 10.0), 8)[1:-1]
@@ -471,6 +472,8 @@ def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
     N = 600 when M is transposed). Short trials are solved densely the same way. The branch
     point must be the top: an eigenvalue of the first short trial above the one at the arc's
     end (a mode at an end) returns None."""
+    from .similarity import scaled_apply, symbol
+
     n = int(n_samples)
     M = Q * (1.0 - L * P)
     if n <= SMALL_TRIALS[-1]:
@@ -586,6 +589,7 @@ def symbol_peak(F: Filter, points: int = 4096) -> tuple[float, float, float]:
     """(w*, |f(e^jw*)|^2, d^2/dw^2 |f|^2 at w*) for the largest |f| on the unit circle of F's
     Toeplitz part (:func:`symbol`): a grid, then Newton on d|f|^2/dw = 0. ||f||_inf = sqrt of
     the second value (the H-infinity norm of the symbol)."""
+    from .similarity import symbol
 
     def derivs(w):
         z = np.exp(1j * np.asarray(w, dtype=float))

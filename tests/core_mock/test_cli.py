@@ -137,19 +137,19 @@ def test_gcs_ilc_help_imports_nothing_heavy():
 
 
 def test_filters_and_the_butterworth_q_import_no_scipy():
-    """The design of a fly (one Butterworth section, its steady state) and a trial's filtering
-    run without scipy.signal (1-2 s of CPU to import); the results are scipy's
-    (tests/core/test_small_signal.py)."""
+    """The design of a fly (one Butterworth section, its steady state, an inverse L) and a
+    trial's filtering run without scipy (1-2 s of CPU to import scipy.signal); the results are
+    scipy's (tests/core/test_small_signal.py)."""
     mods = _imported_after(
         "import numpy as np\n"
-        "from gcs_ilc.core.filters import Series, TransferFunction, ZeroPhase\n"
-        "from gcs_ilc import small_signal\n"
-        "sos = small_signal.butter(2, 0.5, fs=10.0, output='sos')\n"
-        "q = ZeroPhase(Series(tuple(TransferFunction(r[:3], r[3:]) for r in sos)))\n"
+        "from gcs_ilc.core.design import butterworth_q, inverse_l\n"
+        "from gcs_ilc.core.filters import TransferFunction\n"
         "p = TransferFunction([0.0, 0.01241], [0.9829, -1.775, 0.8041])\n"
-        "y = q.apply(p.apply(np.linspace(0.0, 1.0, 251)))\n"
+        "q = butterworth_q(0.5, 2, 0.1)\n"
+        "e = np.linspace(0.0, 1.0, 251)\n"
+        "u = q.apply(e + inverse_l(p).apply(e - p.apply(e)))\n"
     )
-    assert "gcs_ilc.core.filters" in mods
+    assert "gcs_ilc.core.design" in mods
     assert not [m for m in mods if m.split(".")[0] == "scipy"]
 
 
