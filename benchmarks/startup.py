@@ -9,8 +9,8 @@ the goal, they are imported where a command needs them); and for ``gcs-ilc fly
 missions/default.yaml`` (embedded mock, lockstep) the time from starting the command to the
 first trial's ``flying`` event and to its end (``--events``), after which it is stopped
 (SIGTERM), with the CPU time of the command up to its end (gcs-ilc and the mock it waited for).
-``--compare DIR`` flies the gcs_ilc of another checkout DIR too (say, the code before a
-change, unpacked with ``git archive``), alternating run by run with this one.
+``--compare DIR`` runs the commands and flies the gcs_ilc of another checkout DIR too (say, the
+code before a change: ``git worktree add DIR COMMIT``), alternating run by run with this one.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ HEAVY = ("numpy", "scipy", "yaml", "pymavlink", "mavsdk", "matplotlib")
 GCS = [sys.executable, "-m", "gcs_ilc.cli"]
 
 
-def wall(cmd) -> float:
+def wall(cmd, root: Path = ROOT) -> float:
     t = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=root)
     return time.perf_counter() - t
 
 
@@ -88,6 +88,7 @@ def first_trial(tmp: Path, root: Path = ROOT) -> tuple[float, float, float]:
 
 
 def measure(repeat: int, fly_repeat: int | None = None, compare: Path | None = None):
+    trees = ([("before", compare)] if compare else []) + [("", ROOT)]
     rows = []
     for name, cmd in (
         ("`python -c pass` (the floor)", [sys.executable, "-c", "pass"]),
@@ -95,9 +96,15 @@ def measure(repeat: int, fly_repeat: int | None = None, compare: Path | None = N
         ("`gcs-ilc --help`", GCS + ["--help"]),
         ("`gcs-ilc fly --help`", GCS + ["fly", "--help"]),
     ):
-        rows.append((name, statistics.median(wall(cmd) for _ in range(repeat))))
+        times: dict[str, list[float]] = {tree: [] for tree, _ in trees}
+        for _ in range(repeat):
+            for tree, root in trees:  # alternated, each in its checkout (python -m, -c: cwd)
+                times[tree].append(wall(cmd, root))
+        for tree, _ in trees:
+            which = f" ({tree})" if tree and not name.startswith("`python -c pass") else ""
+            if which or tree == "":
+                rows.append((name + which, statistics.median(times[tree])))
     heavy = heavy_imports(["-m", "gcs_ilc.cli", "--help"])
-    trees = ([("before", compare)] if compare else []) + [("", ROOT)]
     runs: dict[str, list] = {name: [] for name, _ in trees}
     with tempfile.TemporaryDirectory() as tmpdir:
         for _ in range(fly_repeat or max(1, repeat // 3)):
