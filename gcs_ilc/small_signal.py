@@ -19,9 +19,13 @@ import sys
 
 import numpy as np
 
-# A pure-Python recursion step is ~0.2-0.4 us per sample, section and column; scipy.signal's
-# import 1-2 s: past this many steps a call imports it and runs scipy's C loop.
-SMALL_STEPS = 100_000
+# A pure-Python recursion step (a sample of a section of a column) is 0.5-0.9 us here, scipy's
+# C loop 0.02 us, scipy.signal's import 1-2 s. A call of more steps than SMALL_STEPS (10-20 ms)
+# imports scipy.signal, and so does every call once this process has run BUDGET_STEPS here
+# (0.5-0.9 s): a long computation pays the import once and then runs at C speed.
+SMALL_STEPS = 20_000
+BUDGET_STEPS = 1_000_000
+_steps_done = 0
 
 __all__ = ["butter", "lfilter", "sosfilt", "sosfilt_zi", "sosfiltfilt", "tf2sos"]
 
@@ -33,7 +37,14 @@ def _scipy():
 
 
 def _loaded() -> bool:
-    return "scipy.signal" in sys.modules
+    """Whether scipy's loop is the one to run: scipy.signal is imported (by anything), or
+    this module has used up its budget."""
+    return "scipy.signal" in sys.modules or _steps_done > BUDGET_STEPS
+
+
+def _spend(steps: int) -> None:
+    global _steps_done
+    _steps_done += steps
 
 
 def _float_trial(x):
@@ -80,6 +91,7 @@ def sosfilt(sos, x, axis=-1, zi=None):
         )
     if not ok:
         return _scipy().sosfilt(sos, x, axis=axis, zi=zi)
+    _spend(xs.size * n_sections)
     cols = _columns(xs)
     k = len(cols)
     if zi is None:
@@ -137,6 +149,7 @@ def lfilter(b, a, x, axis=-1, zi=None):
     if not ok:
         return _scipy().lfilter(b, a, x, axis=axis, zi=zi)
     n = max(aa.size, bb.size)  # both padded with zeros to one length, then divided by a[0]
+    _spend(xs.size * n)
     a0 = float(aa[0])
     bn = [v / a0 for v in bb.tolist()] + [0.0] * (n - bb.size)
     an = [v / a0 for v in aa.tolist()] + [0.0] * (n - aa.size)

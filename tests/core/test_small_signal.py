@@ -135,3 +135,22 @@ def test_other_inputs_go_to_scipy(monkeypatch):
     monkeypatch.setattr(ss, "_loaded", lambda: True)  # once scipy.signal is in: always it
     ss.sosfilt(sos, x, axis=0)
     assert calls[-1] == "sosfilt"
+
+
+def test_the_budget_spent_hands_every_call_to_scipy(monkeypatch):
+    monkeypatch.undo()  # the real _loaded and _scipy
+    monkeypatch.setattr(ss, "sys", type("S", (), {"modules": {}})())  # scipy.signal not in
+    monkeypatch.setattr(ss, "_steps_done", 0)
+    sos = signal.butter(2, 0.1, output="sos")
+    x = np.ones(100)
+    assert not ss._loaded()
+    ss.sosfilt(sos, x, axis=0)
+    assert ss._steps_done == 100
+    ss.lfilter([1.0], [1.0, -0.5], x, axis=0)
+    assert ss._steps_done == 300  # 100 samples, a and b padded to 2 coefficients
+    monkeypatch.setattr(ss, "_steps_done", ss.BUDGET_STEPS + 1)
+    assert ss._loaded()
+    calls = []
+    monkeypatch.setattr(ss, "_scipy", lambda: calls.append(1) or signal)
+    same(ss.sosfilt(sos, x, axis=0), signal.sosfilt(sos, x, axis=0))
+    assert calls == [1]
