@@ -2,10 +2,10 @@
 
     python benchmarks/startup.py [--quick] [--repeat R] [--fly-repeat F] [--compare DIR]
 
-Wall times (medians of --repeat) of ``python -c pass`` (the floor), ``import gcs_ilc.cli``,
-``gcs-ilc --help`` and ``gcs-ilc fly --help``; which heavy modules (numpy, scipy, yaml,
-pymavlink, mavsdk, matplotlib) ``gcs-ilc --help`` imports (``python -X importtime``: none is
-the goal, they are imported where a command needs them); and for ``gcs-ilc fly
+Wall and CPU times (medians of --repeat) of ``python -c pass`` (the floor), ``import
+gcs_ilc.cli``, ``gcs-ilc --help`` and ``gcs-ilc fly --help``; which heavy modules (numpy,
+scipy, yaml, pymavlink, mavsdk, matplotlib) ``gcs-ilc --help`` imports (``python -X
+importtime``: none is the goal, they are imported where a command needs them); and for ``gcs-ilc fly
 missions/default.yaml`` (embedded mock, lockstep) the time from starting the command to the
 first trial's ``flying`` event and to its end (``--events``), after which it is stopped
 (SIGTERM), with the CPU time of the command up to its end (gcs-ilc and the mock it waited for).
@@ -31,10 +31,17 @@ HEAVY = ("numpy", "scipy", "yaml", "pymavlink", "mavsdk", "matplotlib")
 GCS = [sys.executable, "-m", "gcs_ilc.cli"]
 
 
-def wall(cmd, root: Path = ROOT) -> float:
+def wall(cmd, root: Path = ROOT) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``cmd`` run in ``root``: the CPU (user + system, wait4) moves
+    less than the wall with other jobs on the machine."""
     t = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=root)
-    return time.perf_counter() - t
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=root)
+    _, status, usage = os.wait4(proc.pid, 0)
+    took = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, cmd)
+    return took, usage.ru_utime + usage.ru_stime
 
 
 def heavy_imports(args) -> list[str]:
@@ -96,14 +103,15 @@ def measure(repeat: int, fly_repeat: int | None = None, compare: Path | None = N
         ("`gcs-ilc --help`", GCS + ["--help"]),
         ("`gcs-ilc fly --help`", GCS + ["fly", "--help"]),
     ):
-        times: dict[str, list[float]] = {tree: [] for tree, _ in trees}
+        times: dict[str, list[tuple[float, float]]] = {tree: [] for tree, _ in trees}
         for _ in range(repeat):
             for tree, root in trees:  # alternated, each in its checkout (python -m, -c: cwd)
                 times[tree].append(wall(cmd, root))
         for tree, _ in trees:
             which = f" ({tree})" if tree and not name.startswith("`python -c pass") else ""
             if which or tree == "":
-                rows.append((name + which, statistics.median(times[tree])))
+                walls, cpus = zip(*times[tree], strict=True)
+                rows.append((name + which, statistics.median(walls), statistics.median(cpus)))
     heavy = heavy_imports(["-m", "gcs_ilc.cli", "--help"])
     runs: dict[str, list] = {name: [] for name, _ in trees}
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -116,10 +124,16 @@ def measure(repeat: int, fly_repeat: int | None = None, compare: Path | None = N
 
 def table(result) -> str:
     rows, heavy, fly = result
-    floor = rows[0][1]
-    out = ["| what | median wall time | minus the floor |", "|---|---|---|"]
-    for name, t in rows:
-        out.append(f"| {name} | {t * 1e3:.0f} ms | {(t - floor) * 1e3:.0f} ms |")
+    floor, floor_cpu = rows[0][1], rows[0][2]
+    out = [
+        "| what | median wall time | minus the floor | median CPU | minus the floor's |",
+        "|---|---|---|---|---|",
+    ]
+    for name, t, cpu in rows:
+        out.append(
+            f"| {name} | {t * 1e3:.0f} ms | {(t - floor) * 1e3:.0f} ms "
+            f"| {cpu * 1e3:.0f} ms | {(cpu - floor_cpu) * 1e3:.0f} ms |"
+        )
     for tree, runs in fly.items():
         if not runs:
             continue
@@ -127,10 +141,10 @@ def table(result) -> str:
         which = f" ({tree}, {len(runs)} runs)" if tree else f" ({len(runs)} runs)"
         out.append(
             f"| `gcs-ilc fly missions/default.yaml`{which}: start to trial 0 flying "
-            f"| {f1 * 1e3:.0f} ms | |"
+            f"| {f1 * 1e3:.0f} ms | | | |"
         )
-        out.append(f"| the same: start to trial 0 done | {f2 * 1e3:.0f} ms | |")
-        out.append(f"| the same: CPU to the stop after trial 0 (mock included) | {cpu:.2f} s | |")
+        out.append(f"| the same: start to trial 0 done | {f2 * 1e3:.0f} ms | | | |")
+        out.append(f"| the same: to the stop after trial 0 (mock included) | | | {cpu:.2f} s | |")
     out.append("")
     out.append(
         "Heavy modules `gcs-ilc --help` imports: " + (", ".join(heavy) if heavy else "none") + "."
