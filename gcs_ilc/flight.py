@@ -241,9 +241,30 @@ def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
 
 
 def _validate_design(mission) -> None:
-    from gcs_ilc.identification import validate_design
+    """``identification.validate_design``; a mission with its model and compensator given
+    is checked by building its design alone, without importing the identification (and with
+    it scipy.optimize and scipy.stats, about 1 s of CPU before the first trial)."""
+    from gcs_ilc.mission import AutoCompensatorSpec, IdentifySpec
 
-    validate_design(mission)
+    if isinstance(mission.model, IdentifySpec) or isinstance(
+        mission.ilc.compensator, AutoCompensatorSpec
+    ):
+        from gcs_ilc.identification import validate_design
+
+        validate_design(mission)
+        return
+    from gcs_ilc.laws import build_design
+
+    build_design(mission)  # what validate_design builds for such a mission
+
+
+def _import_backend(backend: str) -> None:
+    """Import the link's backend module (pymavlink's: 0.2-0.3 s of CPU), which ``open_link``
+    would import after the wait for the embedded mock's port."""
+    if backend == "pymavlink":
+        import gcs_ilc.link.pymavlink_link  # noqa: F401
+    elif backend == "mavsdk":
+        import gcs_ilc.link.mavsdk_link  # noqa: F401
 
 
 def _finish(link, land: bool, quiet: bool, console) -> int:
@@ -297,6 +318,7 @@ def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> in
         if url == "sitl":
             if sitl is None:  # resume: started here
                 sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend))
+            _import_backend(backend)  # while the mock boots (its own imports, about 1 s)
             sitl.wait_ready()
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep

@@ -12,17 +12,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import comb
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import signal
-from scipy.linalg import lu_factor, lu_solve
-from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh, gmres
 
+from gcs_ilc import small_signal as signal  # scipy's butter, without importing scipy.signal
 from gcs_ilc.errors import FilterError
 
 from .blas import single_threaded
 from .filters import Filter, Series, Sum, TransferFunction, ZeroPhase, gain, identity
-from .similarity import scale_bounds, scaled_apply, symbol
+
+if TYPE_CHECKING:  # scipy.sparse.linalg is imported where an operator is made (0.5 s of CPU)
+    from scipy.sparse.linalg import LinearOperator
 
 TABLE1 = {1: (1, 0, 0), 2: (1, 0, 1), 3: (1, 1, 1), 4: (1, 1, 2)}
 """Table 1's designs as (k, m, n)."""
@@ -282,6 +283,8 @@ EIG_TOL = 1e-12
 def iteration_operator(P: Filter, Q: Filter, L: Filter, n_samples: int) -> LinearOperator:
     """M = Q(1 - LP) on an N-sample trial as a matrix-free operator (matvec and its transpose
     both apply filters: O(N) per product)."""
+    from scipy.sparse.linalg import LinearOperator
+
     n = int(n_samples)
 
     def mv(x):
@@ -325,6 +328,8 @@ def largest_eigenvalue_modulus(
     dense cluster at the top of a non-normal, Toeplitz-like map under model mismatch), ARPACK's
     implicitly restarted Arnoldi with 12 wanted values takes over at relative tolerance 1e-10;
     if it too fails, the best Ritz value is returned with ``False``."""
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
+
     if n <= 64:
         dense = np.column_stack([matvec(c) for c in np.eye(n)])
         return float(np.max(np.abs(np.linalg.eigvals(dense)))), True
@@ -385,6 +390,8 @@ def _critical_points(M: Filter):
     """Critical points z_c (f'(z_c) = 0, Im z_c >= 0) of M's symbol f in the annulus where the
     similarity D M D^-1 with r = 1/|z_c| stays stable, with f(z_c) and f''(z_c); largest
     |f(z_c)| first. Newton from a grid of starts."""
+    from .similarity import scale_bounds, symbol  # the checks only: not a fly's design
+
     lo, hi = scale_bounds(M)
     z_in, z_out = 1.0 / hi, (1.0 / lo if lo > 0 else 10.0)
     radii = np.linspace(z_in, min(z_out, 10.0), 8)[1:-1]
@@ -417,6 +424,8 @@ def _nearest_eigenvalue(B: np.ndarray, guess: complex, spacing: float) -> comple
     step, λ' the next nearest, about 1e-2 for a cluster's top predicted to O(1/N^3)), the
     estimate a Rayleigh quotient, done at a residual ||B x - θ x|| <= 1e-13 |θ|. Falls back to
     the whole spectrum where it does not settle or leaves ``spacing / 2`` around ``guess``."""
+    from scipy.linalg import lu_factor, lu_solve
+
     n = B.shape[0]
     A = B.astype(complex)
     A[np.diag_indices(n)] -= guess
@@ -463,6 +472,8 @@ def cluster_spectral_radius(P, Q, L, n_samples: int) -> float | None:
     N = 600 when M is transposed). Short trials are solved densely the same way. The branch
     point must be the top: an eigenvalue of the first short trial above the one at the arc's
     end (a mode at an end) returns None."""
+    from .similarity import scaled_apply, symbol
+
     n = int(n_samples)
     M = Q * (1.0 - L * P)
     if n <= SMALL_TRIALS[-1]:
@@ -578,6 +589,7 @@ def symbol_peak(F: Filter, points: int = 4096) -> tuple[float, float, float]:
     """(w*, |f(e^jw*)|^2, d^2/dw^2 |f|^2 at w*) for the largest |f| on the unit circle of F's
     Toeplitz part (:func:`symbol`): a grid, then Newton on d|f|^2/dw = 0. ||f||_inf = sqrt of
     the second value (the H-infinity norm of the symbol)."""
+    from .similarity import symbol
 
     def derivs(w):
         z = np.exp(1j * np.asarray(w, dtype=float))
@@ -609,6 +621,8 @@ def symbol_peak(F: Filter, points: int = 4096) -> tuple[float, float, float]:
 def _top_singular_value(F: Filter, n: int) -> float:
     """LAPACK-grade largest singular value of F's lifted N x N matrix (ARPACK on the dense
     Gram matrix to 1e-15; LAPACK's full SVD for short trials)."""
+    from scipy.sparse.linalg import eigsh
+
     A = F.lifted(n)
     if n <= 200:
         return float(np.linalg.norm(A, 2))
@@ -700,6 +714,8 @@ def structured_norm_2(F: Filter, n_samples: int, op: LinearOperator | None = Non
 
 
 def _filter_operator(F: Filter, n: int) -> LinearOperator:
+    from scipy.sparse.linalg import LinearOperator
+
     def mv(x):
         return F.apply(np.asarray(x, dtype=float))
 
@@ -727,6 +743,8 @@ def fixed_point_errors(
     Each stage's fixed point of s = Q(s + L(e_0 - P s)) + C is s* = (I - M)^-1 (QL e_0 + C),
     M = Q(1 - LP), e* = e_0 - P s*; C gains Δ{e*} after each stage (eq. (11)). Solved directly
     for short trials, by GMRES on the matrix-free M otherwise."""
+    from scipy.sparse.linalg import LinearOperator, gmres
+
     e0 = np.asarray(e0, dtype=float)
     n = e0.size
     if n <= 2000:
@@ -762,6 +780,8 @@ def noise_gain(P: Filter, Q: Filter, L: Filter, n_samples: int, skip: int = 0) -
     zeroes the first ``skip`` samples (those no command can change are not learned from).
     The learned noise P s* adds to the next trial's error: LTI theory for the paper's Q and L
     gives about 0.3; an edge rule that starts Q's pass from one amplified sample gives more."""
+    from scipy.sparse.linalg import LinearOperator, gmres
+
     n = int(n_samples)
     QL = Q * L
     if n <= 1500:
