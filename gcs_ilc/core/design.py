@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gcs_ilc import small_signal as signal  # scipy's butter, without importing scipy.signal
+from gcs_ilc.core import small_signal as signal  # scipy's butter, without importing scipy.signal
 from gcs_ilc.errors import FilterError
 
 from .blas import single_threaded

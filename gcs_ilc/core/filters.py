@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gcs_ilc import small_signal as signal  # scipy's arithmetic, without importing scipy.signal
+from gcs_ilc.core import small_signal as signal  # scipy's arithmetic, not its import
 from gcs_ilc.errors import FilterError
 
 __all__ = [

@@ -33,7 +33,6 @@ import functools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import stats
 
 from .filters import Filter
 
@@ -324,6 +323,8 @@ def effective_noise_std(law: LearningLaw, errors) -> float:
 @functools.lru_cache(maxsize=64)
 def _t_over_z(z: float, dof: int) -> float:
     """Student's t quantile over the normal one at the one-sided level of z."""
+    from scipy import stats  # here: importing it is about 1 s of CPU, before trial 0 else
+
     return float(stats.t.isf(stats.norm.sf(z), dof) / z)
 
 

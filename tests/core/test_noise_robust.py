@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from gcs_ilc.core.design import butterworth_q, noise_gain
@@ -61,7 +61,10 @@ def test_averaged_rule(level, k, drop, norm_std):
     after = [level * (1 - drop)] * k
     assert not averaged_converged(before + after[:-1], k, 0.02, norm_std)
     improvement = level * drop
-    expected = improvement < 0.02 * level + 3.0 * np.sqrt(2.0 / k) * norm_std
+    threshold = 0.02 * level + 3.0 * np.sqrt(2.0 / k) * norm_std
+    # on the boundary itself rounding decides (level 5, drop 0.02: 5 - 4.9 < 0.1 in floats)
+    assume(abs(improvement - threshold) > 1e-9 * level)
+    expected = improvement < threshold
     assert averaged_converged(before + after, k, 0.02, norm_std) == expected
 
 

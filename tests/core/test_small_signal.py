@@ -1,5 +1,5 @@
-"""gcs_ilc.small_signal computes scipy.signal's butter, sosfilt_zi, sosfilt and lfilter for small
-inputs without importing scipy.signal: its results must be scipy's, bit for bit."""
+"""gcs_ilc.core.small_signal computes scipy.signal's butter, sosfilt_zi, sosfilt and lfilter for
+small inputs without importing scipy.signal: its results must be scipy's, bit for bit."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from gcs_ilc import small_signal as ss
+from gcs_ilc.core import small_signal as ss
 
 # scipy's compiled loops on x86-64 wheels do no fused multiply-add: the same bits. Elsewhere
 # (aarch64 has FMA in its base set) a compiler may fuse, and the last bit may differ.
