@@ -138,11 +138,16 @@ class RealStream:
     #: Lockstep trial setpoints kept in flight at most (:meth:`_lockstep_window`); 1 sends one
     #: and waits for its step, as before the window (no step in ``time_boot_ms``)
     LOCKSTEP_WINDOW_MAX = 32
-    LOCKSTEP_WINDOW_MIN = 4
+    #: The mock steps every setpoint that has arrived before it sends that pass's reports, so
+    #: a window of W lets at most W steps be made per round trip of wake-ups (the mock's, the
+    #: reader's, the flying thread's): 4 made about 100 of them a trial and its rest, 8 about
+    #: half as many (BENCHMARKS.md section 2, "The trials' own time")
+    LOCKSTEP_WINDOW_MIN = 8
     #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
-    #: 25 inner-loop ticks and 4 reports: about 1.1 ms of its CPU per step in the campaign,
-    #: BENCHMARKS.md section 2): a window covers one measured round trip at that rate
-    LOCKSTEP_STEP_WALL_S = 0.001
+    #: 25 inner-loop ticks and 4 reports: 0.12 ms of its CPU per step in the default mission's
+    #: rests and trials, 2026-12-18; 1.1 ms when this was first set): a window covers one
+    #: measured round trip at that rate
+    LOCKSTEP_STEP_WALL_S = 0.00012
     #: None: the window from the measured round trip; a number: that window (tests, benchmarks)
     lockstep_window: int | None = None
     #: lockstep rests: (steps whose report at their start came, steps made), over the link's
