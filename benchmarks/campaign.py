@@ -21,6 +21,12 @@ bookkeeping, telemetry log and run folder); "neither ran" is waiting: pacing, ro
 on a shared machine, queueing for a core. CPU times hold up on a busy machine far better than
 wall times.
 
+The trial time, per case, from the run folder (the trials' JSON files): the sum over the trials
+of ``duration_s`` (each trial with the rest before it, as ``fly_one`` times it) and of
+``link.wall_s`` (the trial's flight alone), each against the trials' own vehicle time (251
+samples of 0.1 s each): what "x real time for the trial time" means beside the whole
+command's wall time, which adds start-up, take-off and landing.
+
 ``--against CHECKOUT`` (another copy of the repository, e.g. ``git worktree add /tmp/old REV``)
 flies every case there and here in turn, R times each (old, new, old, new, ...), both with this
 Python, and prints the two tables and the medians new / old: an A/B in the same minutes, with
@@ -191,8 +197,25 @@ def fly_once(
             {k[7:]: v for k, v in stats.items() if k.startswith(("tx_msg_", "rx_msg_"))}
         ),
         trials=len(trials),
-        flown_s=sum(t["duration_s"] for t in trials if "duration_s" in t) or None,
+        **trial_time(out),
     )
+
+
+def trial_time(run: Path) -> dict:
+    """What a user calls the trial time, from a run folder: the sum over its trials of
+    ``duration_s`` (fly_one: the rest before the trial, then the trial; from the trial's JSON)
+    and of ``link.wall_s`` (the trial's flight alone, ``fly_trial``), and the vehicle time
+    the trials cover (their samples times the sample time)."""
+    import numpy as np
+
+    duration = flight = vehicle = 0.0
+    for p in sorted((run / "trials").glob("*.json")):
+        t = json.loads(p.read_text())
+        duration += t.get("duration_s", math.nan)
+        flight += t.get("link", {}).get("wall_s", math.nan)
+        with np.load(p.with_suffix(".npz")) as z:
+            vehicle += z["time_s"].size * STEP_S
+    return dict(trials_duration=duration, trials_flight=flight, trials_vehicle=vehicle)
 
 
 def codec_costs(names) -> dict:
@@ -265,6 +288,7 @@ def learning_cpu_per_trial() -> float:
 
 def _row(case, runs) -> dict:
     keys = ("wall", "gcs_cpu", "reader_cpu", "stepping_cpu", "mock_cpu", "vehicle")
+    keys += ("trials_duration", "trials_flight", "trials_vehicle")
     med = {k: statistics.median(r[k] for r in runs) for k in keys}
     last = runs[-1]
     # the codec timed right after the case, in the same conditions
@@ -336,8 +360,9 @@ def ratios(old_rows, new_rows) -> str:
         "| gcs-ilc a step from prepare on, old ; new (new / old) | its reader a step, old ; new "
         "| CPU mock | CPU both | frames a datagram to / from the vehicle, old ; new "
         "| blocking waits gcs-ilc / mock, old ; new "
-        "| runs: wall old / new (s) | runs: CPU both old / new (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| runs: wall old / new (s) | runs: CPU both old / new (s) "
+        "| trials' duration_s, old ; new (new / old) | trials' link.wall_s, old ; new |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for o, n in zip(old_rows, new_rows, strict=True):
         if "error" in o:
@@ -356,7 +381,10 @@ def ratios(old_rows, new_rows) -> str:
             f"{statistics.median(both_n) / statistics.median(both):.2f}x | "
             f"{_per_datagram(o)} ; {_per_datagram(n)} | {_waits(o)} ; {_waits(n)} | "
             f"{walls} ; {walls_n} | "
-            f"{' / '.join(f'{c:.1f}' for c in both)} ; {' / '.join(f'{c:.1f}' for c in both_n)} |"
+            f"{' / '.join(f'{c:.1f}' for c in both)} ; {' / '.join(f'{c:.1f}' for c in both_n)} | "
+            f"{_s(o['trials_duration'])} ; {_s(n['trials_duration'])} "
+            f"({n['trials_duration'] / o['trials_duration']:.2f}x) | "
+            f"{_s(o['trials_flight'])} ; {_s(n['trials_flight'])} |"
         )
     return "\n".join(out)
 
@@ -392,13 +420,15 @@ def table(rows) -> str:
         "| autopilot, transport, backend | trials | wall | vehicle time | x real time "
         "(all / trials only) | CPU gcs-ilc + mock | gcs-ilc's reader thread | "
         "of which codec (floor) | learning | "
-        "start-up | the rest | neither ran | messages to / from vehicle | wall / floor |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "start-up | the rest | neither ran | messages to / from vehicle | wall / floor | "
+        "the trials: sum of duration_s (rest + trial), x real time | "
+        "sum of link.wall_s (the flights), x real time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         name = ", ".join(r["case"])
         if "error" in r:
-            out.append(f"| {name} | failed: {r['error'][:160]} |" + " |" * 12)
+            out.append(f"| {name} | failed: {r['error'][:160]} |" + " |" * 14)
             continue
         cpu = r["gcs_cpu"] + r["mock_cpu"]
         idle = max(0.0, r["wall"] - cpu)
@@ -410,7 +440,9 @@ def table(rows) -> str:
             f"{_s(r['codec_s'])} "
             f"({100 * r['codec_s'] / cpu:.0f} %, {r['codec_rate']:.0f} msg/s) | "
             f"{_s(r['learn_cpu'])} | {_s(r['startup_cpu'])} | {_s(rest)} | {_s(idle)} | "
-            f"{r['rx']} / {r['tx']} | {r['wall'] / r['codec_s']:.1f}x |"
+            f"{r['rx']} / {r['tx']} | {r['wall'] / r['codec_s']:.1f}x | "
+            f"{_s(r['trials_duration'])}, {r['trials_vehicle'] / r['trials_duration']:.0f}x | "
+            f"{_s(r['trials_flight'])}, {r['trials_vehicle'] / r['trials_flight']:.0f}x |"
         )
     return "\n".join(out)
 
