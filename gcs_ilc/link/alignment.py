@@ -122,26 +122,34 @@ def align_reports(
         padded = np.concatenate([[d2[0], d2[0]], d2, [d2[-1], d2[-1]]])
         curv = np.max(np.stack([padded[j : j + t.size - 1] for j in range(4)]), axis=0)
     exact_tol = 1e-6
-    for k, g in enumerate(grid):
-        j = int(np.searchsorted(t, g))
-        if j < t.size and abs(t[j] - g) <= exact_tol:
-            slope = 0.0
-            if t.size > 1:
-                a = max(j - 1, 0)
-                b = min(j + 1, t.size - 1)
-                if t[b] - t[a] <= 2 * max_gap_ms:
-                    slope = abs((y[b] - y[a]) / (t[b] - t[a]))
-            out[k] = y[j]
-            err[k] = t0_uncertainty_ms * slope
-            continue
-        if j == 0 or j >= t.size or not interpolate:
-            continue  # outside the reports: never extrapolated
-        i = j - 1
-        span = t[j] - t[i]
-        if span > max_gap_ms:
-            continue  # a gap the interpolation does not bridge
-        f = (g - t[i]) / span
-        out[k] = y[i] + f * (y[j] - y[i])
-        slope = abs((y[j] - y[i]) / span)
+    # all grid times at once, each as the per-sample rule: a report stamped at the grid time
+    # (the first at or after it, within exact_tol) gives the sample; else, interpolating, the
+    # two reports around it when their gap is bridged; the same float operations in the same
+    # order per sample (tests/link/test_alignment.py compares it with the loop it replaced)
+    j = np.searchsorted(t, grid)
+    jc = np.minimum(j, t.size - 1)
+    exact = (j < t.size) & (np.abs(t[jc] - grid) <= exact_tol)
+    if exact.any():
+        je = jc[exact]
+        slope = np.zeros(je.size)
+        if t.size > 1:
+            a = np.maximum(je - 1, 0)
+            b = np.minimum(je + 1, t.size - 1)
+            near = t[b] - t[a] <= 2 * max_gap_ms
+            a, b = a[near], b[near]
+            slope[near] = np.abs((y[b] - y[a]) / (t[b] - t[a]))
+        out[exact] = y[je]
+        err[exact] = t0_uncertainty_ms * slope
+    if interpolate:
+        between = ~exact & (j > 0) & (j < t.size)
+        jb = j[between]
+        span = t[jb] - t[jb - 1]
+        bridged = ~(span > max_gap_ms)  # a gap the interpolation does not bridge stays NaN
+        k = np.flatnonzero(between)[bridged]
+        jb, span = jb[bridged], span[bridged]
+        i = jb - 1
+        f = (grid[k] - t[i]) / span
+        out[k] = y[i] + f * (y[jb] - y[i])
+        slope = np.abs((y[jb] - y[i]) / span)
         err[k] = span * span * curv[i] + t0_uncertainty_ms * slope
     return Aligned(np.where(np.isnan(out), np.nan, _wrap(out)), err, grid, interval, interpolate)
