@@ -140,8 +140,8 @@ class RealStream:
     LOCKSTEP_WINDOW_MAX = 32
     #: The mock steps every setpoint that has arrived before it sends that pass's reports, so
     #: a window of W lets at most W steps be made per round trip of wake-ups (the mock's, the
-    #: reader's, the flying thread's): 4 made about 100 of them a trial and its rest, 8 about
-    #: half as many (BENCHMARKS.md section 2, "The trials' own time")
+    #: reader's, the flying thread's): with 4 the mock blocked 80-110 times a rest and trial,
+    #: with 8 40-60, with 16 25-45 (BENCHMARKS.md section 2, "The trials' own time")
     LOCKSTEP_WINDOW_MIN = 8
     #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
     #: 25 inner-loop ticks and 4 reports: 0.12 ms of its CPU per step in the default mission's
