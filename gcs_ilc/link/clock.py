@@ -112,8 +112,11 @@ class VehicleClock:
                 if feed is not None:
                     feed(msg)
                 continue
-            if msg.tc1 == 0 or msg.ts1 != ts1:
+            if msg.ts1 != ts1:
                 continue
+            # tc1 == 0 marks a request, but one carrying our own stamp from the vehicle is the
+            # answer of a clock that reads 0 (a lockstep simulator before its first step):
+            # waited out as a request, it cost 0.25 s of every lockstep start
             return ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
         return None
 
