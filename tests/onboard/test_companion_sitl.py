@@ -19,8 +19,16 @@ pytestmark = pytest.mark.sitl
 
 LOITER, OFFBOARD = 0x03040000, 0x00060000
 COMPANION = (1, 191)
-TS_S, N = 0.1, 30
 ATT, LPOS, ESS = 30, 32, 245
+# The trials' sample times. The player stops a trial whose setpoint leaves half a sample late
+# (reason 8), a rule that is right; on this shared 2-core VM the whole machine, SCHED_FIFO
+# processes included, is not run for 50-100 ms several times a minute at load above 3
+# (RELIABILITY.md), so at 0.1 s such a pause stopped the trial and the test failed at random.
+# What these tests check (routing, the schedule kept through an outage, the autopilot-loss
+# stop) holds at any sample time; at these a pause of 50-100 ms is a fifth of a sample or less
+# and the checks below are in samples, as the player's own rule is.
+TS_S, N = 0.5, 12  # the outage test: a 6 s trial, the 1.5 s outage in its first half
+LOSS_TS_S = 1.0  # the autopilot-loss test: half a sample is the 0.5 s autopilot timeout
 
 
 def trial_headings():
@@ -87,7 +95,6 @@ def flying(mock_factory):
         comp.cleanup()
 
 
-@pytest.mark.load_sensitive  # the VM's own pauses stop a trial as late (RELIABILITY.md)
 def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, request):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
@@ -100,9 +107,9 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     c.mav.mission_request_list_send(1, 1, 0)
     assert c.recv("MISSION_COUNT", cond=lambda m: m.get_srcComponent() == 1)
 
-    # A pause of the whole virtual machine (50-100 ms at load above 3, RELIABILITY.md) stops a
-    # trial as late (reason 8), a rule that is right: such a trial is flown again, at most 3
-    # times; its stop may also go to the closed socket during the outage (no end seen)
+    # A trial stopped as late (reason 8: a pause of the machine of half a sample, TS_S above)
+    # is flown again, at most 3 times, as the ground station does; its stop may also go to the
+    # closed socket during the outage (no end seen). Any other stop fails the test.
     for attempt in range(3):
         c.mav.command_long_send(*COMPANION, 31010, 0, 21, 0, 0, 0, 0, 0, 0)
         ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
@@ -146,9 +153,9 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     msgs += c.drain(0.2)  # and anything sent after it
     sent = {int(m.value): m.time_boot_ms for m in named(msgs, "ilc_k")}
     assert sorted(sent) == list(range(N))
-    t0 = sent[0]
+    t0, ts_ms = sent[0], round(1000 * TS_S)
     for k in range(N):  # never early, never half a sample late (the player stops then)
-        assert 0 <= sent[k] - (t0 + 100 * k) <= 50
+        assert 0 <= sent[k] - (t0 + ts_ms * k) < ts_ms / 2, (k, sent[k] - (t0 + ts_ms * k))
     # back in Hold after the trial
     wait_for(
         c,
@@ -161,24 +168,47 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     c.close()
     comp.stop()
     mock.stop()
-    # the vehicle's target heading followed the schedule: at each plant step the target is the
-    # last sample sent (or, within 25 ms of a send, the one before: loopback latency plus the
-    # TIMESYNC offset's error, which reached 10 ms on this shared 2-core machine under load)
-    headings = trial_headings()
-    checked = 0
-    with open(mock.trace_path) as f:
-        for row in csv.reader(f):
-            t = int(row[0])
-            if row[1] != "-1" or not sent[0] + 25 <= t < sent[N - 1] + 50:
-                continue  # plant instants only (k = -2 rows: setpoint arrivals)
-            k = max(i for i in range(N) if sent[i] <= t)
-            allowed = {headings[k]} | ({headings[k - 1]} if t - sent[k] < 25 else set())
-            assert any(abs(wrap180(float(row[2]) - h)) < 1e-3 for h in allowed), (t, k, row)
+    assert_vehicle_flew(mock.trace_path, trial_headings(), sent, ts_ms)
+
+
+def assert_vehicle_flew(trace_path, headings, sent, ts_ms):
+    """The vehicle's target heading followed the samples: in the mock's trace (its events in
+    the order it handled them), the setpoints it accepted from sample 0's on are the trial's
+    samples, each once and in order, each arriving after its send stamp (within the TIMESYNC
+    offset's error: 25 ms, it reached 10 ms on this shared machine under load) and less than
+    half a sample after it (so the vehicle flew each sample for most of its interval); and at
+    every plant instant until the trial's end the target is the last sample that arrived."""
+    n = len(headings)
+    with open(trace_path) as f:
+        rows = [(int(r[0]), int(r[1]), float(r[2]), float(r[3])) for r in csv.reader(f)]
+
+    def same(a, b):
+        return abs(wrap180(a - b)) < 1e-3
+
+    first = next(
+        i
+        for i, (_, k, target, arrival) in enumerate(rows)
+        if k == -2 and same(target, headings[0]) and arrival >= sent[0] - 25
+    )
+    arrivals, current, checked = [], None, 0
+    for t_ms, k, target, arrival in rows[first:]:
+        if k == -2:  # an accepted setpoint, its arrival (ms)
+            if len(arrivals) == n:
+                break  # the ground station's, after the trial
+            j = len(arrivals)
+            assert same(target, headings[j]), (j, target, headings[j])
+            assert -25 <= arrival - sent[j] < ts_ms / 2, (j, arrival - sent[j])
+            arrivals.append(arrival)
+            current = target
+        elif k == -1:  # a plant instant: P(z) sampled its input, the target
+            if len(arrivals) == n and t_ms >= arrivals[-1] + ts_ms:
+                break  # the last sample's interval is over
+            assert target == current, (len(arrivals) - 1, target, current)
             checked += 1
-    assert checked >= N - 2
+    assert len(arrivals) == n, arrivals
+    assert checked >= (n - 1) * ts_ms / 100  # the mock's P(z) runs at 0.1 s
 
 
-@pytest.mark.load_sensitive  # the VM's own pauses stop a trial as late (RELIABILITY.md)
 def test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial(mock_factory):
     mock = mock_factory("--autopilot", "px4")
     comp = CompanionProcess(mock.port, "--autopilot-timeout-s", "0.5")
@@ -186,7 +216,9 @@ def test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial(mock_fac
     try:
         assert c.hello() is not None
         assert c.command(511, ESS, 100000).result == 0
-        items = encode_trial(trial_headings(), TS_S, 3)
+        # at LOSS_TS_S a pause of the machine never stops the trial as late (reason 8) before
+        # the autopilot's silence does: once the mock is stopped, a trial cannot be flown again
+        items = encode_trial(trial_headings(), LOSS_TS_S, 3)
         assert upload_mission(c, as_args(items), timeout_s=0.3, target=COMPANION) == 0
         time.sleep(0.5)
         c.mav.command_long_send(*COMPANION, 31010, 0, 3, 0, 0, 0, 0, 0, 0)
