@@ -150,3 +150,29 @@ def trial_arrivals(trace_rows, t0_ms: float, ts_ms: float, commands_deg, tol_deg
                 out.append(t)
                 j += 1
     return out if j == n else None
+
+
+def arrivals_gap(trace_rows, t0_ms: float, ts_ms: float, commands_deg, tol_deg: float = 2e-5):
+    """Why :func:`trial_arrivals` found no arrivals, in words, for a failure's message: the
+    first command not found (where the subsequence broke) and the accepted setpoints near its
+    grid time (arrival ms from t0, yaw)."""
+    n = len(commands_deg)
+    lo, hi = t0_ms - ts_ms, t0_ms + (n + 1) * ts_ms
+    rows = [(r[3], r[2]) for r in trace_rows if r[1] == -2 and lo <= r[3] < hi]
+    j = 0
+    for t, yaw in rows:
+        if j < n and abs((yaw - commands_deg[j] + 180.0) % 360.0 - 180.0) < tol_deg:
+            if j == 0 or t >= t0_ms + (j - 0.5) * ts_ms:
+                j += 1
+    if j == n:
+        return "all found"
+    g = t0_ms + j * ts_ms
+    near = [
+        (round(r[3] - t0_ms, 3), r[2])
+        for r in trace_rows
+        if r[1] == -2 and g - 3 * ts_ms <= r[3] < g + 3 * ts_ms
+    ]
+    return (
+        f"command {j} of {n} ({float(commands_deg[j])!r} deg, grid {j * ts_ms:g} ms after t0) not "
+        f"found; {len(rows)} setpoints accepted in the window; near it: {near}"
+    )

@@ -19,7 +19,7 @@ from sitl_mock.config import load_mission as mock_settings
 from tests.sitl.mockproc import start_mock
 
 from .companion_proc import CompanionProcess
-from .fidelity import WIRE_DEG, timing_error_response, trial_arrivals
+from .fidelity import WIRE_DEG, arrivals_gap, timing_error_response, trial_arrivals
 from .test_upload_players import SCRIPT, _fly, _mission, _predicted
 
 pytestmark = pytest.mark.sitl
@@ -48,7 +48,12 @@ def trial_gaps(mission_path, trial, trace):
     )
     # the player commanded this trial: every sample's heading (float32 degrees in the upload,
     # then float32 on the wire: within 2e-5 deg), in order
-    assert trial_arrivals(trace, float(link["vehicle_t0_ms"]), ts_ms, commands) is not None
+    t0 = float(link["vehicle_t0_ms"])
+    assert trial_arrivals(trace, t0, ts_ms, commands) is not None, (
+        trial.trial,
+        link.get("player_command_late_ms_max"),
+        arrivals_gap(trace, t0, ts_ms, commands),
+    )
     d = (fly - sim + 180.0) % 360.0 - 180.0
     # the response and simulate's each carry one float32 rounding of ATTITUDE.yaw
     bound = link["alignment_error_deg_max"] + 2.0 * WIRE_DEG + truncation
