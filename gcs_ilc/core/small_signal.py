@@ -6,15 +6,16 @@ interpolate and spatial with it): most of the time from ``gcs-ilc fly`` to its f
 where the design needs one Butterworth section and its steady state, and a trial of a few
 hundred samples a few recursions. Here those run as the same floating-point operations, in the
 same order, as scipy's own loops (``sosfilt``'s Cython loop, ``lfilter``'s C loop, and
-``butter`` / ``sosfilt_zi``'s Python code, followed line by line), so the results are the same
-bits (tests/core/test_small_signal.py compares them over generated inputs). Anything else (a
-large input, another dtype or axis, a case only scipy's checks handle, an error) goes to
-``scipy.signal`` itself, imported on first use, as does every call once something else has
-imported it.
+``butter`` / ``sosfilt_zi``'s Python code, followed line by line), so on x86-64 the results
+are the same bits (tests/core/test_small_signal.py compares them over generated inputs).
+Anything else (a large input, an empty one, another dtype or axis, a case only scipy's checks
+handle, an error, another platform: :data:`EXACT_PLATFORM`) goes to ``scipy.signal`` itself,
+imported on first use, as does every call once something else has imported it.
 """
 
 from __future__ import annotations
 
+import platform
 import sys
 
 import numpy as np
@@ -36,10 +37,17 @@ def _scipy():
     return signal
 
 
+#: scipy's compiled loops in x86-64 wheels do no fused multiply-add, so the loops here give
+#: their bits; elsewhere (aarch64 has FMA in its base set) the last bit may differ, and which
+#: path ran would depend on the process's history (its budget, what imported scipy.signal):
+#: there every call is scipy's
+EXACT_PLATFORM = platform.machine() in ("x86_64", "AMD64")
+
+
 def _loaded() -> bool:
-    """Whether scipy's loop is the one to run: scipy.signal is imported (by anything), or
-    this module has used up its budget."""
-    return "scipy.signal" in sys.modules or _steps_done > BUDGET_STEPS
+    """Whether scipy's loop is the one to run: not an exact platform, scipy.signal imported
+    (by anything), or this module's budget used up."""
+    return not EXACT_PLATFORM or "scipy.signal" in sys.modules or _steps_done > BUDGET_STEPS
 
 
 def _spend(steps: int) -> None:
@@ -78,7 +86,7 @@ def sosfilt(sos, x, axis=-1, zi=None):
         and sos.shape[1] == 6
         and sos.shape[0] > 0
         and (axis == 0 or (axis == -1 and xs.ndim == 1))
-        and xs.shape[0] > 0
+        and xs.size > 0
         and xs.size * sos.shape[0] <= SMALL_STEPS
         and bool(np.all(sos[:, 3] == 1.0))
     )
@@ -134,7 +142,7 @@ def lfilter(b, a, x, axis=-1, zi=None):
         and zi is None
         and xs is not None
         and (axis == 0 or (axis == -1 and xs.ndim == 1))
-        and xs.shape[0] > 0
+        and xs.size > 0
         and bb.ndim == 1
         and aa.ndim == 1
         and bb.size > 0

@@ -131,7 +131,17 @@ def test_other_inputs_go_to_scipy(monkeypatch):
     ss.butter(2, 0.1, fs=1.0, output="ba")
     with pytest.raises(ValueError):
         ss.butter(2, 0.6, fs=1.0, output="sos")  # above Nyquist: scipy's error
-    assert calls == ["sosfilt"] * 3 + ["lfilter"] * 2 + ["butter"] * 3
+    empty = np.zeros((5, 0))  # no columns: scipy's shapes, (5, 0) and zf (1, 2, 0)
+    same(ss.sosfilt(sos, empty, axis=0), signal.sosfilt(sos, empty, axis=0))
+    y, zf = ss.sosfilt(sos, empty, axis=0, zi=np.zeros((1, 2, 0)))
+    assert (y.shape, zf.shape) == ((5, 0), (1, 2, 0))
+    same(
+        ss.lfilter([1.0], [1.0, -0.5], empty, axis=0),
+        signal.lfilter([1.0], [1.0, -0.5], empty, axis=0),
+    )
+    assert calls == ["sosfilt"] * 3 + ["lfilter"] * 2 + ["butter"] * 3 + ["sosfilt"] * 2 + [
+        "lfilter"
+    ]
     monkeypatch.setattr(ss, "_loaded", lambda: True)  # once scipy.signal is in: always it
     ss.sosfilt(sos, x, axis=0)
     assert calls[-1] == "sosfilt"
