@@ -267,6 +267,25 @@ def _import_backend(backend: str) -> None:
         import gcs_ilc.link.mavsdk_link  # noqa: F401
 
 
+#: What a campaign may import on first use between trials: the noise-robust rule's
+#: scipy.stats (core.learning) and, past small_signal's budget, scipy.signal (core.filters)
+LATE_IMPORTS = ("scipy.stats", "scipy.signal")
+
+
+def _import_before_streaming(link) -> None:
+    """On a vehicle in real time, import now, before :meth:`prepare` starts the setpoint
+    stream, what the campaign would import between trials: 1-3 s that would stop the
+    pymavlink backend's stream (its flying thread sends every setpoint), longer than PX4's
+    offboard-loss timeout COM_OF_LOSS_T (1 s). In lockstep the vehicle waits for the ground:
+    imported when first needed, they cost nothing before trial 0."""
+    if link.lockstep:
+        return
+    import importlib
+
+    for name in LATE_IMPORTS:
+        importlib.import_module(name)
+
+
 def _finish(link, land: bool, quiet: bool, console) -> int:
     """After a completed campaign on a real autopilot: land, or leave it holding."""
     if not land:
@@ -347,6 +366,7 @@ def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> in
                     f"connected: system {info.system_id} ({info.autopilot}) via {backend} "
                     f"{mission.vehicle.transport}{', lockstep' if link.lockstep else ''}"
                 )
+            _import_before_streaming(link)
             v = mission.vehicle
             started = link.prepare(v.start, v.takeoff_altitude_m, mission.sample_time_s)
             if started and not quiet:
