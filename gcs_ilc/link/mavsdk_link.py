@@ -475,6 +475,8 @@ class MavsdkLink(PymavlinkLink):
             fields = json.loads(message.fields_json)
         except ValueError:
             return
+        if None in fields.values():  # a NaN field (a mission item's "unchanged" param)
+            fields = {k: math.nan if v is None else v for k, v in fields.items()}
         msg = _Msg(message.message_name, message.system_id, message.component_id, fields)
         with self._state_lock:
             if not self._state.system_id and message.component_id == 1:
@@ -528,7 +530,11 @@ class MavsdkLink(PymavlinkLink):
         fields = {}
         for f in msg.fieldnames:
             v = getattr(msg, f)
-            fields[f] = v.decode(errors="replace").rstrip("\x00") if isinstance(v, bytes) else v
+            if isinstance(v, bytes):
+                v = v.decode(errors="replace").rstrip("\x00")
+            elif isinstance(v, float) and math.isnan(v):
+                v = None  # MavlinkDirect's JSON has no NaN: null goes on the wire as NaN
+            fields[f] = v
         st = self._state
         # MavlinkDirect writes its target ids into the message's target fields, so they are
         # the fields' own where the message has them: a PING request's zeros (to the vehicle's
