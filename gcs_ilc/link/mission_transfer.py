@@ -171,7 +171,7 @@ def _mission_result_name(result: int) -> str:
 
 
 def item_tuple(m, system_id: int, component_id: int) -> tuple:
-    """A downloaded MISSION_ITEM_INT (pymavlink or MAVSDK's) as the argument tuple of
+    """A downloaded MISSION_ITEM_INT (either backend's message) as the argument tuple of
     ``mission_item_int_send`` after the target ids, for field-by-field verification."""
     return (
         system_id,
@@ -476,8 +476,7 @@ class MissionTransferService:
     def _download_mission(self, target_component: int | None = None) -> tuple[list, dict]:
         """:meth:`download_mission`'s items, and its stats as a trial records them
         (``verify_retry_wait_s``: waiting for answers that did not come, then asking again;
-        ``verify_restarts``: downloads started again). A backend whose library downloads the
-        mission (MAVSDK) returns no stats.
+        ``verify_restarts``: downloads started again), on both backends.
 
         Judged by progress as the upload is: a count or item received. Heard for ``_stall_s``
         without one, the download starts again from MISSION_REQUEST_LIST (PX4 drops a download
