@@ -630,28 +630,42 @@ that never ended.
 
 ### Tests once marked load-sensitive
 
-Three are marked now (2026-12-18): the two real-time tests of
-`tests/onboard/test_companion_sitl.py` and the px4 companion's real-time fly-equals-simulate
-test. On this machine (a 2-core VM, AMD EPYC by
-/proc/cpuinfo, new this stop) the whole virtual machine pauses for 50-100 ms several times a
-minute at load above 3 (below: the real-time companion tests), and a pause stops the player's
-trial as late (reason 8), which is the player's rule and right. In CI runs side by side beside
-a busy core (load 3.5-5): `test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial`
-(it stops the mock mid-trial and asks for the "autopilot lost" stop, reason 10) got reason 8
-first once, and a trial whose autopilot is gone cannot be flown again;
-`test_routes_uploads_flies_on_schedule_through_a_ground_outage` failed once, and with its trial
-flown again when stopped as late, was stopped three times in a row (at samples 12, 20 and 7 of
-30) in the next pair. Both ran and passed alone (`GCS_ILC_LOAD_SENSITIVE=1`, load about 2). The
-px4 companion's fly-equals-simulate test, which flies late trials again (up to 20), passed in
-five CI runs and failed in the sixth after the flight (`trial_arrivals` found no arrivals for a
-valid trial: seen twice before, not understood; the test keeps the mock's trace in its
-`tmp_path` so the next run with `GCS_ILC_LOAD_SENSITIVE=1` that fails can be read). The one
-before them, the ideal vehicle's case of the lossy determinism test, was
-fixed at its cause (under "Determinism" below). The `load_sensitive` marker (skipped unless
-`GCS_ILC_LOAD_SENSITIVE=1`) is kept for a test found to fail at random later, with its defect on
-record here: a suite that can fail at random blocks every change, and such a test is a defect,
-not a test to relax. The four marked before it were fixed at their cause too and run in every
-suite again: lockstep determinism and the flood test (above), and the following.
+One is marked now (2026-12-18): the px4 companion's real-time fly-equals-simulate test. On this
+machine (a 2-core VM, AMD EPYC by /proc/cpuinfo) the whole virtual machine sometimes pauses for
+50-100 ms, several times a minute (a SCHED_FIFO script sleeping 10 ms overslept by 50-100 ms
+4-14 times in 20 s at load 3.2-3.8; on 2026-12-18 09:55-10:45 UTC the same probe saw none in 30
+s at load 10.0, nor in 10 s at 11.8 and 5.9: the pauses come from the host, not from the VM's
+own load). At 0.1 s samples such a pause is half a sample, and the player rightly stops the
+trial as late (reason 8). The two real-time tests of `tests/onboard/test_companion_sitl.py`
+failed at random from it: the outage test (its trial stopped as late three times in a row) and
+the autopilot-loss test (reason 8 before 10, and no retry once its mock is stopped). What they
+check holds at any sample time, so they now fly 0.5 s samples (the outage test: 12 samples, the
+1.5 s outage in the first half) and 1.0 s (the autopilot-loss test: half a sample is its 0.5 s
+autopilot timeout), where a 100 ms pause is a fifth of a sample or less. Their checks are in
+samples, as the player's rule is: every sent stamp within [0, Ts/2) of t0 + k Ts; the mock's
+accepted setpoints from sample 0 on are the trial's samples, once each and in order, each within
+Ts/2 of its stamp; the target at every plant instant is the last sample that arrived. They still
+fail on the faults they guard (sample 5 sent with sample 4's heading; the autopilot-loss check
+removed gives stop reason 3, not 10), and they run in every suite again: 15 of 15 runs of the
+file passed beside one `python3 -c 'while 1: pass'` (load 5.8-9.1). With the test's process tree
+stopped (SIGSTOP) 60-110 ms about once a second, runs alternated, the old file failed 2 of 5
+(its passing runs took 50-82 s, retrying trials stopped as late) and the new one passed 5 of 5
+in 19-21 s. `tests/onboard` beside a busy loop: 140 s with them (load 2.2-4.9), 116 s without
+(load 4.7-5.7). The fly-equals-simulate test (it flies late trials again, up to 20) failed twice
+after the flight: `trial_arrivals` found no arrivals for a valid trial, once 25 ms late. It was
+not reproduced in 22 runs: 7 beside a busy loop (load 8-12), 7 with its process tree stopped
+20-60 ms every 0.4-0.7 s, 5 with only the ground station stopped 80-400 ms every 1.5 s, and 3
+two-worker runs of `tests/onboard`. The limits on arrival times are lower bounds only and t0 is
+the companion's own stamp, so such a failure means a sample's setpoint is missing from the
+mock's accepted ones (lost, or arrived outside OFFBOARD, where PX4 drops it). A candidate, not
+checked: a brief Hold that neither the companion (it routes every pending frame before its mode
+check) nor the ground station saw. Its assert now names the first command not found and the
+setpoints near it, and the test keeps the mock's trace (`trace.json` in its `tmp_path`). The
+`load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) stays for it: a suite that
+can fail at random blocks every change, and such a test is a defect, not a test to relax. The
+ones marked before were fixed at their cause and run in every suite again: the two above,
+lockstep determinism and the flood test (above), the ideal vehicle's case of the lossy
+determinism test (under "Determinism" below), and the following.
 
 The PX4 companion player's two real-time tests
 (`tests/onboard/test_upload_players.py` through 20 % ground-link loss and a 3 s outage,
