@@ -24,8 +24,9 @@ class Stalls:
         self._lock = threading.Lock()
         self.trial_p, self.trial_s = trial_p, trial_s  # the chance and length of a late trial
         self.paused_s = 0.0
+        self.reader_pauses = 0  # pauses of the reader thread made (it must pause to be tested)
 
-    def pause(self, p: float, most_s: float, least_s: float = 0.0) -> None:
+    def pause(self, p: float, most_s: float, least_s: float = 0.0) -> bool:
         with self._lock:
             hit = self._rng.random() < p
             pause_s = least_s + self._rng.random() * (most_s - least_s)
@@ -33,20 +34,24 @@ class Stalls:
                 self.paused_s += pause_s
         if hit:
             time.sleep(pause_s)
+        return hit
 
     def install(self):
         """Patch the link class; returns a function that takes the patches out again."""
         cls = PymavlinkLink
-        received, get, fly_trial = cls._received, cls._get, cls.fly_trial  # _get: static
-        own = {
-            name: cls.__dict__[name]
-            for name in ("_received", "_get", "fly_trial")
-            if name in cls.__dict__
-        }
+        names = ("_received", "_received_datagram", "_get", "fly_trial")
+        received, datagram = cls._received, cls._received_datagram
+        get, fly_trial = cls._get, cls.fly_trial  # _get: static
+        own = {name: cls.__dict__[name] for name in names if name in cls.__dict__}
 
-        def _received(link, msg):
-            self.pause(0.01, 0.05)
+        def _received(link, msg):  # a message parsed alone (pymavlink's recv_match)
+            self.reader_pauses += self.pause(0.01, 0.05)
             return received(link, msg)
+
+        def _received_datagram(link, conn, msgs, plain):  # the UDP reader: a datagram's
+            for _ in msgs:
+                self.reader_pauses += self.pause(0.01, 0.05)
+            return datagram(link, conn, msgs, plain)
 
         def _get(q, timeout_s):
             self.pause(0.005, 0.05)
@@ -56,10 +61,11 @@ class Stalls:
             self.pause(self.trial_p, self.trial_s[1], self.trial_s[0])
             return fly_trial(link, *a, **k)
 
-        cls._received, cls._get, cls.fly_trial = _received, staticmethod(_get), _fly_trial
+        cls._received, cls._received_datagram = _received, _received_datagram
+        cls._get, cls.fly_trial = staticmethod(_get), _fly_trial
 
         def undo():
-            for name in ("_received", "_get", "fly_trial"):
+            for name in names:
                 if name in own:
                     setattr(cls, name, own[name])
                 else:

@@ -158,11 +158,13 @@ def test_two_lossy_lockstep_flights_with_the_ground_stalled_are_byte_identical(
     brought its heading instead, so the rest ended a step apart (on main this failed, the px4
     case passed: its rest already asked again for a lost step-start report). The first flight
     is the ideal vehicle's of the pair above (flown beside a busy core)."""
-    undo = Stalls(1, trial_p=1.0, trial_s=(0.6, 1.2)).install()  # every trial 0.6-1.2 s late
+    stalls = Stalls(1, trial_p=1.0, trial_s=(0.6, 1.2))  # every trial 0.6-1.2 s late
+    undo = stalls.install()
     try:
         _fly_lossy(tmp_path / "b", "ideal")
     finally:
         undo()
+    assert stalls.reader_pauses > 0, "the reader thread was never paused"
     _assert_identical(ideal_lossy[0], tmp_path / "b")
 
 
