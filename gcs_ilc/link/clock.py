@@ -112,11 +112,13 @@ class VehicleClock:
                 if feed is not None:
                     feed(msg)
                 continue
-            if msg.ts1 != ts1:
+            if msg.ts1 != ts1 or (msg.tc1 == 0 and not getattr(self, "lockstep", False)):
                 continue
-            # tc1 == 0 marks a request, but one carrying our own stamp from the vehicle is the
-            # answer of a clock that reads 0 (a lockstep simulator before its first step):
-            # waited out as a request, it cost 0.25 s of every lockstep start
+            # tc1 == 0 marks a request, but in lockstep one carrying our own stamp from the
+            # vehicle is the answer of a clock that reads 0 (a simulator before its first
+            # step): waited out as a request, it cost 0.25 s of every lockstep start. No
+            # clock in real time reads 0, so there it stays a request (a reflected copy of
+            # ours, which _dispatch drops already unless it came from the vehicle's ids)
             return ClockReading(msg.tc1 / 1e6, sent, time.monotonic())
         return None
 
