@@ -239,6 +239,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="CSV of every plant step in full double precision: time_boot_ms,"
         "playback_index,target_deg,heading_deg,reported_deg",
     )
+    p.add_argument(
+        "--trace-drops",
+        action="store_true",
+        help="with --trace-file (px4): also a row for every SET_POSITION_TARGET_LOCAL_NED the "
+        "vehicle drops: time_boot_ms,-3,yaw_deg (nan: none),arrival_ms,reason (1 not in "
+        "OFFBOARD, 2 coordinate frame unsupported, 3 force unsupported, 4 invalid)",
+    )
     return p
 
 
@@ -385,6 +392,7 @@ def main(argv=None) -> int:
             print(f"sitl-mock: --rt-priority: normal scheduling ({exc})", file=sys.stderr)
     server.announce()
     trace = open(args.trace_file, "w") if args.trace_file else None  # noqa: SIM115
+    server.trace_drops = bool(args.trace_drops)
     try:
         server.run(trace)
     finally:

@@ -56,6 +56,9 @@ PX4_MODES = {
     "STABILIZED": px4_mode(7),
 }
 PX4_MODE_NAMES = {v: k for k, v in PX4_MODES.items()}
+# why a setpoint was dropped: the reason column of a --trace-drops row (k = -3)
+DROP_NOT_OFFBOARD, DROP_FRAME, DROP_FORCE, DROP_INVALID = 1, 2, 3, 4
+DROP_NAMES = {1: "not_offboard", 2: "frame", 3: "force", 4: "invalid"}
 PX4_NEEDS_RC = ("MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED")
 
 
@@ -322,8 +325,18 @@ class Px4(Autopilot):
         return super()._message(mid)
 
     # --- setpoints (mavlink_receiver.cpp handle_message_set_position_target_local_ned)
+    def _dropped(self, msg, reason: int) -> None:
+        """--trace-drops: a row k = -3 for a setpoint not acted on (PX4 itself says nothing
+        outside OFFBOARD): its yaw (deg, nan when ignored), its arrival (ms), ``reason``
+        (DROP_NOT_OFFBOARD, DROP_FRAME, DROP_FORCE, DROP_INVALID)."""
+        self.stats[f"setpoints_dropped_{DROP_NAMES[reason]}"] += 1
+        if self.trace is not None and getattr(self, "trace_drops", False):
+            yaw = math.nan if msg.type_mask & YAW_IGNORE else math.degrees(msg.yaw)
+            self.trace(self.t_us // 1000, -3, yaw, self.t_us / 1000.0, float(reason))
+
     def accept_setpoint(self, msg):
         if msg.coordinate_frame != MSG.MAV_FRAME_LOCAL_NED:
+            self._dropped(msg, DROP_FRAME)
             self.stats["setpoints_refused_frame"] += 1
             self.text(
                 MSG.MAV_SEVERITY_CRITICAL,
@@ -343,11 +356,13 @@ class Px4(Autopilot):
             finite(acc[0]) or finite(acc[1]) or finite(acc[2]),
         ]
         if has[2] and m & FORCE_SET:
+            self._dropped(msg, DROP_FORCE)
             self.text(
                 MSG.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported"
             )
             return
         if not any(has):
+            self._dropped(msg, DROP_INVALID)
             self.stats["setpoints_invalid"] += 1
             self.text(MSG.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid")
             return
@@ -356,6 +371,7 @@ class Px4(Autopilot):
             yaw = None
         self.sp_time_us = self.t_us  # offboard_control_mode: proof of life in any mode
         if self.mode != PX4_MODES["OFFBOARD"]:
+            self._dropped(msg, DROP_NOT_OFFBOARD)
             return  # the trajectory setpoint is only published in OFFBOARD
         cur = self.loop.position if self.sp_position is None else self.sp_position
         x, y, z = pos

@@ -313,6 +313,7 @@ class Server:
         self._last_due = 0.0  # --jitter-ms keeps packets in order
         self._trace_lines: list[str] = []
         self._tracing = False  # run() with a trace file: the vehicle's trace rows are kept
+        self.trace_drops = False  # --trace-drops: the setpoints it drops go in the trace too
         self.running = False
         self._wake_r: int | None = None  # install_signal_handlers: the signal pipe
         self.t0 = time.monotonic()
@@ -327,6 +328,7 @@ class Server:
         else:
             vehicle = PERSONALITIES[cfg.autopilot](cfg, self._send_msg, now, trace=trace)
         vehicle.stats = self.stats  # one counter for the whole mock
+        vehicle.trace_drops = self.trace_drops
         vehicle.send_fields = self._send_fields
         return vehicle
 
@@ -507,6 +509,7 @@ class Server:
         cfg, v = self.cfg, self.vehicle
         self._tracing = trace_file is not None
         v.trace = self._trace if self._tracing else None
+        v.trace_drops = self.trace_drops
         self.running = True
         period = cfg.sample_time_s / cfg.speedup
         next_step = time.monotonic() + period
