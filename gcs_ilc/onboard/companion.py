@@ -43,7 +43,7 @@ PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
 # position + yaw: ignore velocity (8|16|32), acceleration (64|128|256), yaw rate (2048)
 TYPE_MASK_POSITION_YAW = 0x9F8
 MAV_CMD_USER_1, MAV_CMD_USER_2 = 31010, 31011
-MAV_CMD_DO_SET_MODE, MAV_CMD_SET_MESSAGE_INTERVAL = 176, 511
+MAV_CMD_DO_SET_MODE, MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE = 176, 511, 512
 LANDED_IN_AIR = 2
 ARMED_FLAG = 128
 MSG_LOCAL_POSITION_NED, MSG_EXTENDED_SYS_STATE, MSG_ATTITUDE = 32, 245, 30
@@ -123,6 +123,7 @@ class Companion:
         self.last_one_way_ms = 0.0  # the last trial's, sent again with its record
         self.next_timesync = 0.0
         self.next_heartbeat = 0.0
+        self.start_at = -math.inf  # the running start's time: a heartbeat before it is stale
         self.counters = {"to_autopilot": 0, "to_gcs": 0, "consumed": 0}
 
     # ------------------------------------------------------------------ clocks
@@ -140,10 +141,12 @@ class Companion:
         return None
 
     # ------------------------------------------------------------------ one turn
-    def poll(self, now: float | None = None) -> None:
+    def poll(self, now: float | None = None, clock=None) -> None:
         """Send a due sample, route what arrived, then the timed duties. ``now``: a fixed
-        time for every step (tests); None: the monotonic clock, read afresh at each step."""
-        clock = time.monotonic if now is None else (lambda: now)
+        time for every step (tests); None: ``clock`` (default the monotonic clock), read
+        afresh at each step."""
+        if clock is None:
+            clock = time.monotonic if now is None else (lambda: now)
         if self.state == "running":
             self._run(clock())  # a due sample goes out before any routing work
         for conn, side in ((self.ap, "ap"), (self.gcs, "gcs")):
@@ -156,9 +159,9 @@ class Companion:
                 if side == "gcs" and self.faults is not None and self.faults.drop(clock()):
                     continue
                 self._route(msg, side, clock())
-        self._tick(clock())
+        self._tick(clock(), clock)
 
-    def _tick(self, now: float) -> None:
+    def _tick(self, now: float, clock=None) -> None:
         v = self.vehicle
         if v.sysid is not None and now - v.last_rx > self.timeout_s and self.state != "idle":
             self._stop(R_AUTOPILOT_LOST, now, hold=False)
@@ -172,10 +175,17 @@ class Companion:
             self.next_timesync = now + TIMESYNC_EVERY_S
             self.ap.mav.timesync_send(0, int(now * 1e9))
         self._mission_retry(now)
+        # the clock read again below: the heartbeat, TIMESYNC and mission work above took
+        # time, and a sample's stamp and lateness are those of its send, not of this turn's
+        # start (a stamp before the send under-reports the lateness)
+        fresh = (lambda: now) if clock is None else clock
         if self.state == "preroll":
-            self._preroll(now)
+            self._preroll(fresh())
+            if self.state == "running":
+                self._run(self.t0)  # sample 0 at t0 itself: its send starts the trial's clock
+                return
         if self.state == "running":
-            self._run(now)
+            self._run(fresh())
 
     # ------------------------------------------------------------------ routing
     def _route(self, msg, side: str, now: float) -> None:
@@ -225,6 +235,13 @@ class Companion:
                 self._ask_rates()
             v.custom_mode, v.armed = msg.custom_mode, bool(msg.base_mode & ARMED_FLAG)
             v.heartbeat_at = now
+            if self.state == "running" and (v.custom_mode != PX4_OFFBOARD or not v.armed):
+                # judged as it is routed, each one: a turn can read several heartbeats, and a
+                # Hold one followed by an OFFBOARD one would leave only OFFBOARD for _run to
+                # see, while the setpoints sent in Hold were dropped (PX4 publishes the
+                # trajectory setpoint only in OFFBOARD): the trial did not fly its sequence
+                why = R_MODE if v.custom_mode != PX4_OFFBOARD else R_DISARMED
+                self._stop(why, now, hold=False)
         if v.sysid is None or msg.get_srcSystem() != v.sysid:
             return
         v.last_rx = now
@@ -458,11 +475,26 @@ class Companion:
             a for a in self.recent_attitude if a[0] >= newest - 3 * self.trial.sample_time_ms
         ]
         self.next_preroll, self.k, self.sent_ms = now + self.trial.sample_time_ms / 1000.0, 0, []
+        self.start_at = now
         self._setpoint(self.preroll_yaw, now)
-        if v.custom_mode != PX4_OFFBOARD:
-            # PX4 accepts OFFBOARD once setpoints arrive (COM_OF_LOSS_T): ask after the first
-            self.ap.mav.command_long_send(v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+        # PX4 accepts OFFBOARD once setpoints arrive (COM_OF_LOSS_T): ask after the first, even
+        # if the last heartbeat said OFFBOARD (it may be older than a Hold since), and ask for
+        # a heartbeat showing the mode now
+        self._ask_offboard()
         return None
+
+    def _ask_offboard(self) -> None:
+        v = self.vehicle
+        self.ap.mav.command_long_send(v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+        self.ap.mav.command_long_send(v.sysid, 1, MAV_CMD_REQUEST_MESSAGE, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    def _offboard_seen(self) -> bool:
+        """OFFBOARD, by a heartbeat received after the start: PX4 sends HEARTBEAT at 1 Hz, and
+        the last one before it can show a mode a Hold has left since (ours at the previous
+        trial's end, or the ground station's before the upload); streamed into that Hold, the
+        trial's setpoints would be dropped until the next heartbeat."""
+        v = self.vehicle
+        return v.custom_mode == PX4_OFFBOARD and v.heartbeat_at > self.start_at
 
     def _refuse(self, reason: int, now: float) -> int:
         self._named(now, "ilc_rej", reason)
@@ -490,7 +522,7 @@ class Companion:
 
     def _preroll(self, now: float) -> None:
         v = self.vehicle
-        if v.custom_mode == PX4_OFFBOARD:
+        if self._offboard_seen():
             self.state, self.t0, self.k, self.late_max_s = "running", now, 0, 0.0
             if self.faults is not None:
                 self.faults.trial_started(now)
@@ -498,13 +530,13 @@ class Companion:
             self.one_way_ms = (self.offset_rtt_ns or 0.0) / 2e6
             self._named(now, "ilc_owd", self.one_way_ms)
             return
-        if now > self.preroll_until or v.custom_mode != PX4_AUTO_LOITER:
+        if now > self.preroll_until or v.custom_mode not in (PX4_AUTO_LOITER, PX4_OFFBOARD):
             self._stop(R_MODE, now, hold=False)
             return
         if now >= self.next_preroll:  # keep the offboard signal alive, ask again for OFFBOARD
             self.next_preroll = now + self.trial.sample_time_ms / 1000.0
             self._setpoint(self.preroll_yaw, now)
-            self.ap.mav.command_long_send(v.sysid, 1, MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+            self._ask_offboard()
 
     def _run(self, now: float) -> None:
         problem = self._flight_problem(now, (PX4_OFFBOARD,))

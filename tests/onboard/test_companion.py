@@ -275,3 +275,70 @@ def test_normal_scheduling_when_no_priority_is_asked():
     from gcs_ilc.onboard.companion import real_time_priority
 
     assert real_time_priority(0) == "normal scheduling (--rt-priority 0)"
+
+
+def test_a_hold_between_two_turns_stops_the_trial_though_offboard_is_back_when_judged():
+    """Two heartbeats read in one turn, Hold then OFFBOARD: the setpoints sent in Hold were
+    dropped by PX4, so the trial is stopped (reason 1), not flown on with a sample missing."""
+    comp, ap, gcs = _flying([10.0, 20.0, 30.0, 40.0])
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.1501)
+    ap.inbox += vehicle_state(mode=PX4_AUTO_LOITER) + vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.2501)
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_stop")] == [1.0]
+    assert comp.state == "idle" and comp.last_end == (3, 1)  # sample 2 left first
+    assert not [m for m in gcs.sent() if is_named(m, "ilc_done")]
+
+
+def test_after_its_own_hold_a_start_waits_for_a_newer_heartbeat_showing_offboard():
+    """The last heartbeat still says OFFBOARD after a Hold (the companion's at a trial's end,
+    or the ground station's before an upload; PX4 sends HEARTBEAT at 1 Hz): the next trial
+    asks for OFFBOARD and for a heartbeat, and starts only on one received after its start,
+    not at once into a Hold that drops its setpoints."""
+    comp, ap, gcs = _flying([10.0, 20.0])
+    for now in (1.1501, 1.2502):
+        ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+        comp.poll(now)
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_done")] == [4.0]
+    upload(comp, gcs, encode_trial([30.0, 40.0], 0.1, 5), 1.3)
+    ap.out_raw.clear()
+    gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31010, 0, 5, 0, 0, 0, 0, 0, 0)))
+    comp.poll(1.31)  # no heartbeat since the Hold: its OFFBOARD is stale
+    assert comp.state == "preroll"
+    modes = [m for m in ap.sent() if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    assert modes and modes[0].param2 == 6  # OFFBOARD asked for again
+    asked = [m for m in ap.sent() if m.get_type() == "COMMAND_LONG" and m.command == 512]
+    assert asked and asked[0].param1 == 0  # and a HEARTBEAT now
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_start")] == [4.0]
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.4)
+    assert comp.state == "running" and comp.t0 == 1.4
+
+
+def test_a_sample_is_stamped_with_its_send_time_after_the_turns_other_work():
+    """A sample that falls due while a turn routes frames goes out after the turn's heartbeat
+    and TIMESYNC; if that work took time, its stamp is when it left, not when the turn's
+    duties began (a stamp earlier than the send under-reports the lateness)."""
+    comp, ap, gcs = _flying([10.0, 20.0, 30.0])
+    t = [1.149]  # sample 1 is due at 1.15: not yet when the turn starts
+    ap_write, gcs_write = ap.write, gcs.write
+    setpoint_at = []
+
+    def to_ground(buf):  # each frame to the ground takes 10 ms of the clock
+        t[0] += 0.010
+        gcs_write(buf)
+
+    def to_autopilot(buf):
+        if mavlink.MAVLink(None).parse_buffer(bytes(buf))[0].get_type().startswith("SET_POS"):
+            setpoint_at.append(t[0])
+        ap_write(buf)
+
+    gcs.write, ap.write = to_ground, to_autopilot
+    comp.next_heartbeat = 0.0  # a heartbeat is due this turn
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)  # 4 frames routed to the ground: 40 ms
+    comp.poll(clock=lambda: t[0])
+    (k1,) = [m for m in gcs.sent() if is_named(m, "ilc_k") and m.value == 1.0]
+    (sp,) = setpoint_at
+    assert sp > 1.19  # it left after the routing and the heartbeat
+    assert k1.time_boot_ms == comp.vehicle_ms(sp)
+    assert abs(comp.late_max_s - (sp - 1.15)) < 1e-9  # its lateness too
