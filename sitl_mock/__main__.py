@@ -244,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --trace-file (px4): also a row for every SET_POSITION_TARGET_LOCAL_NED the "
         "vehicle drops: time_boot_ms,-3,yaw_deg (nan: none),arrival_ms,reason (1 not in "
-        "OFFBOARD, 2 coordinate frame unsupported, 3 force unsupported, 4 invalid)",
+        "OFFBOARD, 2 coordinate frame unsupported, 3 force unsupported, 4 invalid), and one for "
+        "every mode change: time_boot_ms,-4,new custom_mode,time ms,old custom_mode",
     )
     return p
 

@@ -228,6 +228,11 @@ class Px4(Autopilot):
         )
 
     def set_mode(self, mode, reason=""):
+        if mode != self.mode and self.trace is not None and getattr(self, "trace_drops", False):
+            # --trace-drops: a row k = -4 per mode change (new mode, time ms, old mode), so that
+            # a drop row can be placed before or after the switch it follows (rows are in the
+            # order the vehicle handled them)
+            self.trace(self.t_us // 1000, -4, float(mode), self.t_us / 1000.0, float(self.mode))
         if mode != self.mode:
             self._enter_hold()
             if mode == PX4_MODES["OFFBOARD"]:  # holds until the next setpoint arrives

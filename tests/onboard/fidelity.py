@@ -152,6 +152,9 @@ def trial_arrivals(trace_rows, t0_ms: float, ts_ms: float, commands_deg, tol_deg
     return out if j == n else None
 
 
+DROP_REASONS = {1: "not in OFFBOARD", 2: "frame", 3: "force", 4: "invalid"}
+
+
 def arrivals_gap(trace_rows, t0_ms: float, ts_ms: float, commands_deg, tol_deg: float = 2e-5):
     """Why :func:`trial_arrivals` found no arrivals, in words, for a failure's message: the
     first command not found (where the subsequence broke) and the accepted setpoints near its
@@ -172,7 +175,14 @@ def arrivals_gap(trace_rows, t0_ms: float, ts_ms: float, commands_deg, tol_deg: 
         for r in trace_rows
         if r[1] == -2 and g - 3 * ts_ms <= r[3] < g + 3 * ts_ms
     ]
+    # rows k = -3 (sitl-mock --trace-drops): setpoints the vehicle dropped, and why
+    dropped = [
+        (round(r[3] - t0_ms, 3), r[2], DROP_REASONS.get(int(r[4]), r[4]))
+        for r in trace_rows
+        if r[1] == -3 and g - 3 * ts_ms <= r[3] < g + 3 * ts_ms
+    ]
     return (
         f"command {j} of {n} ({float(commands_deg[j])!r} deg, grid {j * ts_ms:g} ms after t0) not "
-        f"found; {len(rows)} setpoints accepted in the window; near it: {near}"
+        f"found; {len(rows)} setpoints accepted in the window; near it: {near}; dropped near it "
+        f"(ms from t0, yaw, why): {dropped}"
     )

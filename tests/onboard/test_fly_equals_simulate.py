@@ -16,6 +16,7 @@ from gcs_ilc.link.simulated import as_float32_rad_deg
 from gcs_ilc.mission import load_mission
 from gcs_ilc.runs import RunFolder
 from sitl_mock.config import load_mission as mock_settings
+from sitl_mock.px4 import PX4_MODES
 from tests.sitl.mockproc import start_mock
 
 from .companion_proc import CompanionProcess
@@ -23,6 +24,7 @@ from .fidelity import WIRE_DEG, arrivals_gap, timing_error_response, trial_arriv
 from .test_upload_players import SCRIPT, _fly, _mission, _predicted
 
 pytestmark = pytest.mark.sitl
+OFFBOARD = float(PX4_MODES["OFFBOARD"])
 
 
 def trial_gaps(mission_path, trial, trace):
@@ -49,6 +51,19 @@ def trial_gaps(mission_path, trial, trace):
     # the player commanded this trial: every sample's heading (float32 degrees in the upload,
     # then float32 on the wire: within 2e-5 deg), in order
     t0 = float(link["vehicle_t0_ms"])
+    # from the vehicle's switch to OFFBOARD for this trial (--trace-drops: rows k = -4, in the
+    # order the vehicle handled them) to the trial's end, it stayed in OFFBOARD and dropped
+    # none of the setpoints (rows k = -3); the preroll's, before that switch, are dropped by
+    # design (the companion starts at the heartbeat showing the switch: after it)
+    end = t0 + n * ts_ms
+    entries = [
+        i for i, r in enumerate(trace) if r[1] == -4 and r[2] == OFFBOARD and r[3] <= t0 + 1.0
+    ]
+    assert entries, (trial.trial, "no switch to OFFBOARD before t0")
+    after = [r for r in trace[entries[-1] + 1 :] if r[3] < end]
+    left = [(r[3] - t0, r[2]) for r in after if r[1] == -4]
+    dropped = [(r[3] - t0, r[2], r[4]) for r in after if r[1] == -3]
+    assert not left and not dropped, (trial.trial, "left OFFBOARD", left, "dropped", dropped)
     assert trial_arrivals(trace, t0, ts_ms, commands) is not None, (
         trial.trial,
         link.get("player_command_late_ms_max"),
@@ -91,7 +106,7 @@ def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_p
         tmp_path, 2, f", rest_samples: 30, lockstep: false, trial_retries: {LATE_RETRIES}"
     )
     with start_mock(
-        "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20"
+        "--autopilot", "px4", "--mission", str(mission), "--rt-priority", "20", "--trace-drops"
     ) as mock:  # fmt: skip
         comp = CompanionProcess(mock.port)
         try:

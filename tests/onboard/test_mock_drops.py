@@ -54,3 +54,15 @@ def test_without_the_option_the_trace_has_no_drop_rows():
     ap.advance_to(1_000_000)
     setpoint(ap, 30.0)
     assert not [r for r in rows if r[1] == -3]
+
+
+def test_mode_changes_are_traced_in_order_with_the_drops():
+    ap, rows = px4(trace_drops=True)
+    ap.advance_to(1_000_000)
+    setpoint(ap, 30.0)  # dropped: AUTO.LOITER
+    ap.set_mode(PX4_MODES["OFFBOARD"])
+    setpoint(ap, 40.0)  # accepted (not traced: the vehicle is not flying)
+    ap.set_mode(PX4_MODES["AUTO.LOITER"])
+    marks = [(r[1], r[2], r[4]) for r in rows if r[1] in (-3, -4)]
+    loiter, offboard = float(PX4_MODES["AUTO.LOITER"]), float(PX4_MODES["OFFBOARD"])
+    assert marks == [(-3, marks[0][1], 1.0), (-4, offboard, loiter), (-4, loiter, offboard)]
