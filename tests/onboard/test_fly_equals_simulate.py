@@ -27,8 +27,9 @@ pytestmark = pytest.mark.sitl
 OFFBOARD = float(PX4_MODES["OFFBOARD"])
 
 
-def trial_gaps(mission_path, trial, trace):
-    """(max |fly - simulate - dy|, the bound, max |dy|, max |fly - simulate|) of one trial."""
+def trial_gaps(mission_path, trial, trace, mode_rows=False):
+    """(max |fly - simulate - dy|, the bound, max |dy|, max |fly - simulate|) of one trial.
+    ``mode_rows``: the trace has the px4 mock's mode and drop rows (--trace-drops)."""
     mission = load_mission(mission_path)
     ts_ms = 1000.0 * mission.sample_time_s
     link = trial.extra["link"]
@@ -55,15 +56,16 @@ def trial_gaps(mission_path, trial, trace):
     # order the vehicle handled them) to the trial's end, it stayed in OFFBOARD and dropped
     # none of the setpoints (rows k = -3); the preroll's, before that switch, are dropped by
     # design (the companion starts at the heartbeat showing the switch: after it)
-    end = t0 + n * ts_ms
-    entries = [
-        i for i, r in enumerate(trace) if r[1] == -4 and r[2] == OFFBOARD and r[3] <= t0 + 1.0
-    ]
-    assert entries, (trial.trial, "no switch to OFFBOARD before t0")
-    after = [r for r in trace[entries[-1] + 1 :] if r[3] < end]
-    left = [(r[3] - t0, r[2]) for r in after if r[1] == -4]
-    dropped = [(r[3] - t0, r[2], r[4]) for r in after if r[1] == -3]
-    assert not left and not dropped, (trial.trial, "left OFFBOARD", left, "dropped", dropped)
+    if mode_rows:
+        end = t0 + n * ts_ms
+        entries = [
+            i for i, r in enumerate(trace) if r[1] == -4 and r[2] == OFFBOARD and r[3] <= t0 + 1.0
+        ]
+        assert entries, (trial.trial, "no switch to OFFBOARD before t0")
+        after = [r for r in trace[entries[-1] + 1 :] if r[3] < end]
+        left = [(r[3] - t0, r[2]) for r in after if r[1] == -4]
+        dropped = [(r[3] - t0, r[2], r[4]) for r in after if r[1] == -3]
+        assert not left and not dropped, (trial.trial, "left OFFBOARD", left, "dropped", dropped)
     assert trial_arrivals(trace, t0, ts_ms, commands) is not None, (
         trial.trial,
         link.get("player_command_late_ms_max"),
@@ -88,7 +90,7 @@ LATE_RETRIES = 20
 LATE = ("reason 8 (missed a sample deadline)", " ms late (limit ")
 
 
-def assert_trials_fit(mission, run, trace):
+def assert_trials_fit(mission, run, trace, mode_rows=False):
     every = RunFolder.open(run).trials()
     late = [any(w in t.reason for w in LATE) for t in every if not t.valid]
     assert all(late), [t.reason for t in every]
@@ -96,7 +98,7 @@ def assert_trials_fit(mission, run, trace):
     assert len(trials) == 2
     for t in trials:
         assert t.extra["link"]["samples_not_reported"] == 0
-        residual, bound, timing, gap = trial_gaps(mission, t, trace)
+        residual, bound, timing, gap = trial_gaps(mission, t, trace, mode_rows)
         assert residual <= bound, (t.trial, residual, bound, timing, gap)
 
 
@@ -119,7 +121,7 @@ def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_p
     (tmp_path / "trace.json").write_text(json.dumps(trace))  # kept for a failure's reading
     assert any(row[1] == -2 for row in trace)  # the arrivals are recorded
     assert stats.get("plant_intervals_held_from_arrival", 0) > 0
-    assert_trials_fit(mission, tmp_path / "fly", trace)
+    assert_trials_fit(mission, tmp_path / "fly", trace, mode_rows=True)
 
 
 def test_ardupilot_lua_trials_equal_simulate_within_their_own_timing_error(tmp_path):
