@@ -241,7 +241,7 @@ class Companion:
                 # see, while the setpoints sent in Hold were dropped (PX4 publishes the
                 # trajectory setpoint only in OFFBOARD): the trial did not fly its sequence
                 why = R_MODE if v.custom_mode != PX4_OFFBOARD else R_DISARMED
-                self._stop(why, now, hold=False)
+                self._stop(why, now, hold=why != R_MODE)  # as _run stops on them
         if v.sysid is None or msg.get_srcSystem() != v.sysid:
             return
         v.last_rx = now
