@@ -657,10 +657,22 @@ not reproduced in 22 runs: 7 beside a busy loop (load 8-12), 7 with its process 
 20-60 ms every 0.4-0.7 s, 5 with only the ground station stopped 80-400 ms every 1.5 s, and 3
 two-worker runs of `tests/onboard`. The limits on arrival times are lower bounds only and t0 is
 the companion's own stamp, so such a failure means a sample's setpoint is missing from the
-mock's accepted ones (lost, or arrived outside OFFBOARD, where PX4 drops it). A candidate, not
-checked: a brief Hold that neither the companion (it routes every pending frame before its mode
-check) nor the ground station saw. Its assert now names the first command not found and the
-setpoints near it, and the test keeps the mock's trace (`trace.json` in its `tmp_path`). The
+mock's accepted ones (lost, or arrived outside OFFBOARD, where PX4 drops it). Since 2026-12-18
+the mock, run with `--trace-drops`, traces every setpoint it drops (row k = -3, with the reason:
+outside OFFBOARD, frame, force, invalid) and every mode change (row k = -4). The test asserts
+that from the vehicle's switch to OFFBOARD to each valid trial's end there is neither, and the
+failure message lists the drops near a missing sample. The candidate (a brief Hold then OFFBOARD
+that the player missed, because it judged only the last heartbeat of a turn) was checked:
+nothing in this test sends OFFBOARD during a trial, but the player now judges every HEARTBEAT as
+it is routed, and such a trial stops with reason 1. Found and fixed on the way: after a Hold,
+the last heartbeat (1 Hz) could still say OFFBOARD, and a start took it and streamed into Hold;
+a start now asks for OFFBOARD and a HEARTBEAT and runs only on one received after it. Also
+fixed: a sample's stamp could be read before a turn's heartbeat and TIMESYNC work (10 ms of it
+made a 49 ms late sample read 39 ms); it is now read just before the send. Each fix has a
+scripted test that fails on the old code. Since then: 10 of 10 runs passed beside one `python3
+-c 'while 1: pass'` (load 1.9-2.4, 34-47 s each) and 5 of 5 beside two (load 7.4-9.4, 78-142 s).
+The marker stays: the two failures are not explained, and the next one will show whether its
+sample was dropped (and why) or never reached the vehicle. The
 `load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) stays for it: a suite that
 can fail at random blocks every change, and such a test is a defect, not a test to relax. The
 ones marked before were fixed at their cause and run in every suite again: the two above,
