@@ -13,7 +13,14 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_mock.autopilot import _headings_exact, _linear_at, _Stream
 from sitl_mock.config import MockConfig
 from sitl_mock.dynamics import HeadingDynamics, Plant
-from sitl_mock.px4 import ESTIMATED, PX4_MODES, Px4
+from sitl_mock.px4 import (
+    DROP_FORCE,
+    DROP_INVALID,
+    DROP_NOT_OFFBOARD,
+    ESTIMATED,
+    PX4_MODES,
+    Px4,
+)
 from sitl_mock.server import MAX_DATAGRAM, Server, UdpTransport
 
 _any = st.floats(allow_nan=True, allow_infinity=True)
@@ -119,7 +126,8 @@ def _old_fields(msg):
 
 
 class _OldPx4(Px4):
-    """Px4 with accept_setpoint as it was."""
+    """Px4 with accept_setpoint as it was (with the drops counted where it returned, as
+    Px4._dropped does since --trace-drops)."""
 
     def accept_setpoint(self, msg):
         if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
@@ -127,11 +135,13 @@ class _OldPx4(Px4):
         pos, vel, acc, has = _old_fields(msg)
         m = msg.type_mask
         if has[2] and m & 0x200:
+            self._dropped(msg, DROP_FORCE)
             self.text(
                 mavlink.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED force not supported"
             )
             return
         if not any(has):
+            self._dropped(msg, DROP_INVALID)
             self.stats["setpoints_invalid"] += 1
             self.text(mavlink.MAV_SEVERITY_CRITICAL, "SET_POSITION_TARGET_LOCAL_NED invalid")
             return
@@ -140,6 +150,7 @@ class _OldPx4(Px4):
             yaw = None
         self.sp_time_us = self.t_us
         if self.mode != PX4_MODES["OFFBOARD"]:
+            self._dropped(msg, DROP_NOT_OFFBOARD)
             return
         cur = self.loop.position if self.sp_position is None else self.sp_position
         new_pos = [pos[i] if math.isfinite(pos[i]) else cur[i] for i in range(3)]
