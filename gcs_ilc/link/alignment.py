@@ -77,6 +77,27 @@ class Aligned:
         }
 
 
+def _sorted_reports(t: np.ndarray, h: np.ndarray):
+    """The reports as :func:`align_reports` samples them: by time (the first of equal times
+    kept), headings unwrapped; their median interval (ms) and, per interval, the largest
+    |y''| around it (second divided differences of the reports)."""
+    order = np.argsort(t, kind="stable")
+    t, h = t[order], h[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, h = t[keep], h[keep]
+    y = unwrap_sequence_deg(h)
+    interval = float(np.median(np.diff(t))) if t.size > 1 else float("nan")
+    curv = np.zeros(max(t.size - 1, 0))
+    if t.size >= 3:
+        d1 = np.diff(y) / np.diff(t)
+        d2 = np.abs(2.0 * np.diff(d1) / (t[2:] - t[:-2]))
+        # interval i (t[i], t[i+1]) touches second differences i-1 and i; take the largest of
+        # i-2 .. i+1, so that a lost report (a longer interval) still sees the kink beside it
+        padded = np.concatenate([[d2[0], d2[0]], d2, [d2[-1], d2[-1]]])
+        curv = np.max(np.stack([padded[j : j + t.size - 1] for j in range(4)]), axis=0)
+    return t, y, interval, curv
+
+
 def align_reports(
     t_ms,
     heading_deg,
@@ -106,26 +127,12 @@ def align_reports(
     err = np.full(n, np.nan)
     if t.size == 0:
         return Aligned(out, err, grid, float("nan"))
-    order = np.argsort(t, kind="stable")
-    t, h = t[order], h[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t, h = t[keep], h[keep]
-    y = unwrap_sequence_deg(h)
-    interval = float(np.median(np.diff(t))) if t.size > 1 else float("nan")
-    # largest |y''| around each interval (second divided differences of the reports)
-    curv = np.zeros(max(t.size - 1, 0))
-    if t.size >= 3:
-        d1 = np.diff(y) / np.diff(t)
-        d2 = np.abs(2.0 * np.diff(d1) / (t[2:] - t[:-2]))
-        # interval i (t[i], t[i+1]) touches second differences i-1 and i; take the largest of
-        # i-2 .. i+1, so that a lost report (a longer interval) still sees the kink beside it
-        padded = np.concatenate([[d2[0], d2[0]], d2, [d2[-1], d2[-1]]])
-        curv = np.max(np.stack([padded[j : j + t.size - 1] for j in range(4)]), axis=0)
+    t, y, interval, curv = _sorted_reports(t, h)
     exact_tol = 1e-6
     # all grid times at once, each as the per-sample rule: a report stamped at the grid time
     # (the first at or after it, within exact_tol) gives the sample; else, interpolating, the
     # two reports around it when their gap is bridged; the same float operations in the same
-    # order per sample (tests/link/test_alignment.py compares it with the loop it replaced)
+    # order per sample (tests/link/test_alignment_vector.py compares it with the loop it replaced)
     j = np.searchsorted(t, grid)
     jc = np.minimum(j, t.size - 1)
     exact = (j < t.size) & (np.abs(t[jc] - grid) <= exact_tol)

@@ -4,13 +4,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs_ilc.link.alignment import Aligned, _wrap, align_reports, unwrap_sequence_deg
+from gcs_ilc.link.alignment import Aligned, _sorted_reports, _wrap, align_reports
 
 
 def align_reports_loop(
     t_ms, heading_deg, t0_ms, ts_ms, n, max_gap_ms, t0_uncertainty_ms=0.0, interpolate=True
 ):
-    """align_reports as it was: one grid time at a time."""
+    """align_reports's sampling as it was: one grid time at a time (the reports sorted and
+    unwrapped as align_reports does, which the change left as it was)."""
     t = np.asarray(t_ms, dtype=float)
     h = np.asarray(heading_deg, dtype=float)
     grid = t0_ms + np.arange(n) * ts_ms
@@ -18,18 +19,7 @@ def align_reports_loop(
     err = np.full(n, np.nan)
     if t.size == 0:
         return Aligned(out, err, grid, float("nan"))
-    order = np.argsort(t, kind="stable")
-    t, h = t[order], h[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t, h = t[keep], h[keep]
-    y = unwrap_sequence_deg(h)
-    interval = float(np.median(np.diff(t))) if t.size > 1 else float("nan")
-    curv = np.zeros(max(t.size - 1, 0))
-    if t.size >= 3:
-        d1 = np.diff(y) / np.diff(t)
-        d2 = np.abs(2.0 * np.diff(d1) / (t[2:] - t[:-2]))
-        padded = np.concatenate([[d2[0], d2[0]], d2, [d2[-1], d2[-1]]])
-        curv = np.max(np.stack([padded[j : j + t.size - 1] for j in range(4)]), axis=0)
+    t, y, interval, curv = _sorted_reports(t, h)
     exact_tol = 1e-6
     for k, g in enumerate(grid):
         j = int(np.searchsorted(t, g))
