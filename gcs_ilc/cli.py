@@ -599,13 +599,10 @@ def _prepared_campaign(run) -> bool:
     the model, choose the compensator, or say what an earlier part of the run found): it is
     a no-op otherwise, and importing it costs scipy.optimize and scipy.stats (about 1 s of CPU
     before the first trial)."""
-    from gcs_ilc.mission import AutoCompensatorSpec, IdentifySpec
     from gcs_ilc.runs import AUTO_COMPENSATOR, IDENTIFIED_MODEL
 
-    m = run.mission
     return (
-        isinstance(m.model, IdentifySpec)
-        or isinstance(m.ilc.compensator, AutoCompensatorSpec)
+        run.mission.decided_in_flight
         or (run.path / IDENTIFIED_MODEL).is_file()
         or (run.path / AUTO_COMPENSATOR).is_file()
     )

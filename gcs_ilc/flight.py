@@ -244,11 +244,7 @@ def _validate_design(mission) -> None:
     """``identification.validate_design``; a mission with its model and compensator given
     is checked by building its design alone, without importing the identification (and with
     it scipy.optimize and scipy.stats, about 1 s of CPU before the first trial)."""
-    from gcs_ilc.mission import AutoCompensatorSpec, IdentifySpec
-
-    if isinstance(mission.model, IdentifySpec) or isinstance(
-        mission.ilc.compensator, AutoCompensatorSpec
-    ):
+    if mission.decided_in_flight:
         from gcs_ilc.identification import validate_design
 
         validate_design(mission)

@@ -276,6 +276,14 @@ class Mission:
     def duration_s(self) -> float:
         return self.time_s[-1]
 
+    @property
+    def decided_in_flight(self) -> bool:
+        """Whether gcs_ilc.identification decides part of the design from flown trials
+        (``model: identify``, ``compensator: auto``); else the mission gives it whole."""
+        return isinstance(self.model, IdentifySpec) or isinstance(
+            self.ilc.compensator, AutoCompensatorSpec
+        )
+
 
 # --------------------------------------------------------------------------------------------
 # YAML with node marks
