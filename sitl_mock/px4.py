@@ -98,6 +98,7 @@ class Px4(Autopilot):
     land_mode = PX4_MODES["AUTO.LAND"]
     rtl_mode = PX4_MODES["AUTO.RTL"]
     mission_mode = PX4_MODES["AUTO.MISSION"]
+    trace_drops = False  # --trace-drops (the server sets it): drops and mode changes traced
     # PX4 SITL: the simulator's sensor step is 4 ms and IMU_INTEG_RATE is 250 Hz
     # (ROMFS/px4fmu_common/init.d-posix/px4-rc.simulator; the firmware default is 200 Hz,
     # src/modules/sensors/vehicle_imu/imu_parameters.yaml); EKF2 publishes vehicle_attitude for
@@ -228,7 +229,7 @@ class Px4(Autopilot):
         )
 
     def set_mode(self, mode, reason=""):
-        if mode != self.mode and self.trace is not None and getattr(self, "trace_drops", False):
+        if mode != self.mode and self.trace is not None and self.trace_drops:
             # --trace-drops: a row k = -4 per mode change (new mode, time ms, old mode), so that
             # a drop row can be placed before or after the switch it follows (rows are in the
             # order the vehicle handled them)
@@ -335,7 +336,7 @@ class Px4(Autopilot):
         outside OFFBOARD): its yaw (deg, nan when ignored), its arrival (ms), ``reason``
         (DROP_NOT_OFFBOARD, DROP_FRAME, DROP_FORCE, DROP_INVALID)."""
         self.stats[f"setpoints_dropped_{DROP_NAMES[reason]}"] += 1
-        if self.trace is not None and getattr(self, "trace_drops", False):
+        if self.trace is not None and self.trace_drops:
             yaw = math.nan if msg.type_mask & YAW_IGNORE else math.degrees(msg.yaw)
             self.trace(self.t_us // 1000, -3, yaw, self.t_us / 1000.0, float(reason))
 
