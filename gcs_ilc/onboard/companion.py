@@ -159,9 +159,12 @@ class Companion:
                 if side == "gcs" and self.faults is not None and self.faults.drop(clock()):
                     continue
                 self._route(msg, side, clock())
-        self._tick(clock(), clock)
+        self._tick(clock)
 
-    def _tick(self, now: float, clock=None) -> None:
+    def _tick(self, clock) -> None:
+        """The timed duties at ``clock()``, then the preroll or the due sample at a new
+        reading of it."""
+        now = clock()
         v = self.vehicle
         if v.sysid is not None and now - v.last_rx > self.timeout_s and self.state != "idle":
             self._stop(R_AUTOPILOT_LOST, now, hold=False)
@@ -178,14 +181,13 @@ class Companion:
         # the clock read again below: the heartbeat, TIMESYNC and mission work above took
         # time, and a sample's stamp and lateness are those of its send, not of this turn's
         # start (a stamp before the send under-reports the lateness)
-        fresh = (lambda: now) if clock is None else clock
         if self.state == "preroll":
-            self._preroll(fresh())
+            self._preroll(clock())
             if self.state == "running":
                 self._run(self.t0)  # sample 0 at t0 itself: its send starts the trial's clock
                 return
         if self.state == "running":
-            self._run(fresh())
+            self._run(clock())
 
     # ------------------------------------------------------------------ routing
     def _route(self, msg, side: str, now: float) -> None:
