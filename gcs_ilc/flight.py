@@ -254,15 +254,6 @@ def _validate_design(mission) -> None:
     build_design(mission)  # what validate_design builds for such a mission
 
 
-def _import_backend(backend: str) -> None:
-    """Import the link's backend module (pymavlink's: 0.2-0.3 s of CPU), which ``open_link``
-    would import after the wait for the embedded mock's port."""
-    if backend == "pymavlink":
-        import gcs_ilc.link.pymavlink_link  # noqa: F401
-    elif backend == "mavsdk":
-        import gcs_ilc.link.mavsdk_link  # noqa: F401
-
-
 #: What a campaign may import on first use between trials: the noise-robust rule's
 #: scipy.stats (core.learning) and, past small_signal's budget, scipy.signal (core.filters)
 LATE_IMPORTS = ("scipy.stats", "scipy.signal")
@@ -320,7 +311,7 @@ def fly_run(
 
 
 def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> int:
-    from gcs_ilc.link import open_link, require_backend
+    from gcs_ilc.link import link_class, open_link, require_backend
 
     mission = run.mission
     backend = run.meta.get("backend") or mission.vehicle.backend
@@ -333,7 +324,7 @@ def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> in
         if url == "sitl":
             if sitl is None:  # resume: started here
                 sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend))
-            _import_backend(backend)  # while the mock boots (its own imports, about 1 s)
+            link_class(backend)  # its module imported while the mock boots (about 1 s)
             sitl.wait_ready()
             url = sitl.url(backend)
             lockstep = True if mission.vehicle.lockstep is None else lockstep

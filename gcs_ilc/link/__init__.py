@@ -64,6 +64,18 @@ def check_url(url: str, backend: str = "pymavlink") -> str | None:
     return None if ok else expected
 
 
+def link_class(backend: str):
+    """The link class of ``backend`` ("pymavlink" or "mavsdk"), its module imported on first
+    call (pymavlink's: 0.2-0.3 s of CPU)."""
+    if backend == "pymavlink":
+        from gcs_ilc.link.pymavlink_link import PymavlinkLink
+
+        return PymavlinkLink
+    from gcs_ilc.link.mavsdk_link import MavsdkLink
+
+    return MavsdkLink
+
+
 def open_link(
     url: str,
     backend: str = "pymavlink",
@@ -101,23 +113,9 @@ def open_link(
         raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if transport not in TRANSPORTS:
         raise ValueError(f"transport: expected one of {', '.join(TRANSPORTS)}, got {transport!r}")
-    if backend == "pymavlink":
-        from gcs_ilc.link.pymavlink_link import PymavlinkLink
-
-        return PymavlinkLink(
-            url,
-            transport=transport,
-            signing_key=signing_key,
-            lockstep=lockstep,
-            sample_time_s=sample_time_s,
-            link_timeout_s=link_timeout_s,
-            **ids,
-            player=player,
-            system_id=system_id,
-        )
-    from gcs_ilc.link.mavsdk_link import MavsdkLink
-
-    return MavsdkLink(
+    # the onboard player is the pymavlink backend's only (MavsdkLink takes no player)
+    player_arg = {"player": player} if backend == "pymavlink" else {}
+    return link_class(backend)(
         url,
         transport=transport,
         signing_key=signing_key,
@@ -125,5 +123,6 @@ def open_link(
         sample_time_s=sample_time_s,
         link_timeout_s=link_timeout_s,
         **ids,
+        **player_arg,
         system_id=system_id,
     )
