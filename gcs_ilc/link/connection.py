@@ -220,6 +220,7 @@ class ConnectionService(ClockRateProbe):
             return _raw_write(buf)
 
         conn.write = write
+        self._raw_write = raw_write  # the socket's write, without the .tlog record
         self.receive_buffer_bytes = enlarge_receive_buffer(getattr(conn, "port", None))
         self._conn = conn
 

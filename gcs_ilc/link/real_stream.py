@@ -206,6 +206,89 @@ class RealStream:
             self._last_yaw = (heading_deg, yaw)
         return yaw
 
+    #: Bytes of setpoints sent in one datagram at most (:meth:`_send_setpoint_frames`): the
+    #: size sitl-mock packs its own datagrams to (``server.MAX_DATAGRAM``)
+    SETPOINT_DATAGRAM_BYTES = 1200
+
+    def _send_setpoints(self, items) -> None:
+        """Lockstep window: the setpoints ``items`` of ``(heading_deg, for_step_ms)``, in
+        order, framed as :meth:`_send_hover_setpoint` frames each, sent in as few datagrams as
+        fit ``SETPOINT_DATAGRAM_BYTES`` (one sendto for a window's top-up instead of one per
+        setpoint), each frame its own .tlog record; one by one where the frames are not built
+        here (:meth:`_send_setpoint_frame`'s cases)."""
+        h = self.hover
+        if len(items) > 1 and h is not None and self._send_setpoint_frames(items, h):
+            self._last_setpoint_at = time.monotonic()
+            return
+        for heading_deg, for_step_ms in items:
+            self._send_hover_setpoint(heading_deg, for_step_ms)
+
+    def _send_setpoint_frames(self, items, h) -> bool:
+        conn = getattr(self, "_conn", None)
+        mav = getattr(conn, "mav", None)
+        raw_write = getattr(self, "_raw_write", None)
+        if (
+            mav is None
+            or raw_write is None
+            or type(self)._send is not _CONNECTION_SEND
+            or mav.send_callback is not None
+            or mav.signing.sign_outgoing
+        ):
+            return False
+        cls = sys.modules[type(mav).__module__].MAVLink_set_position_target_local_ned_message
+        st = self._state
+        head = (
+            st.system_id,
+            st.component_id,
+            profiles.MAV_FRAME_LOCAL_NED,
+            profiles.TYPE_MASK_POSITION_YAW,
+            h.north_m,
+            h.east_m,
+            h.down_m,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        limit = self.SETPOINT_DATAGRAM_BYTES
+        with self._send_lock:
+            try:
+                seq0, frames = mav.seq, []
+                for heading_deg, for_step_ms in items:
+                    values = (
+                        for_step_ms,
+                        *head,
+                        self._yaw_of(heading_deg),
+                        STEP_TAG_YAW_RATE if for_step_ms else 0.0,
+                    )
+                    buf = mavparse.encode_v2(mav, cls, values)
+                    if buf is None:
+                        mav.seq = seq0
+                        return False
+                    frames.append(buf)
+                    mav.seq = (mav.seq + 1) % 256
+                tlog = self._tlog
+                chunk: list = []
+                size = 0
+                for buf in frames:
+                    if tlog is not None:
+                        tlog.write(buf, outgoing=True)
+                    if chunk and size + len(buf) > limit:
+                        raw_write(b"".join(chunk))
+                        chunk, size = [], 0
+                    chunk.append(buf)
+                    size += len(buf)
+                    mav.total_packets_sent += 1
+                    mav.total_bytes_sent += len(buf)
+                raw_write(b"".join(chunk))
+            except (LinkError, KeyboardInterrupt):
+                raise
+            except Exception as exc:
+                raise self._io_error("sending set_position_target_local_ned", exc) from exc
+        return True
+
     def _send_setpoint_frame(self, values) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED of ``values`` (its ``_send`` arguments) on a pymavlink
         connection sending unsigned MAVLink 2 without a send callback: the frame built by
@@ -341,6 +424,7 @@ class RealStream:
         send_again,
         wait_s: float | None = None,
         sent_s: float | None = None,
+        before_block=None,
     ):
         """Lockstep: wait until the vehicle made the step starting at ``start_ms`` (an ATTITUDE
         stamped at or after it; True), or ``give_up_s`` passed without it (False). When no step
@@ -364,6 +448,7 @@ class RealStream:
             timeout_s,
             first_deadline,
             probed,
+            before_block=before_block,
         )
 
     def _await_lockstep_step(
@@ -379,6 +464,7 @@ class RealStream:
         probed,
         skip_probe=None,
         send_probe=None,
+        before_block=None,
     ) -> bool:
         """Lockstep: the wait for a step, for every stream (real autopilots' and the ideal
         vehicle's, one setpoint or a window): read and ``feed`` messages until ``done()`` (True)
@@ -387,13 +473,17 @@ class RealStream:
         ``skip_probe()`` says the step showed up by another way) and the deadline moved a
         ``timeout_s()`` on; an answer to a probe sent from now on stamped before ``before_ms``
         (the step's start) means the setpoint did not arrive: ``send_again()`` sends it (and
-        what follows it) again."""
+        what follows it) again. ``before_block()``, when given, is called once, the first time
+        the wait finds no message waiting (before it blocks or probes)."""
         give_up = time.monotonic() + give_up_s
         first_seq = self._probe_seq + 1  # probes sent from now on
         recent: deque = deque(maxlen=3)
         while True:
             if done():
                 return True
+            if before_block is not None and q.empty():
+                before_block()  # what was put off until the messages read so far were handled
+                before_block = None
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
             now = time.monotonic()
@@ -468,11 +558,26 @@ class RealStream:
 
         n = len(commands)
         sent_at = win.setdefault("sent_at", {})  # setpoint index -> its latest send
-        while win["sent"] < n and win["sent"] < k + win["size"]:
-            j = win["sent"]
-            self._send_hover_setpoint(commands[j], tag(j))
-            sent_at[j] = time.monotonic()
-            win["sent"] = j + 1
+
+        def top_up() -> None:
+            j0, end = win["sent"], min(n, k + win["size"])
+            if j0 >= end:
+                return
+            self._send_setpoints([(commands[j], tag(j)) for j in range(j0, end)])
+            now = time.monotonic()
+            for j in range(j0, end):
+                sent_at[j] = now
+            win["sent"] = end
+
+        # Topped up when setpoint k is not out yet or no report waits to be read; else once
+        # the reports read so far are handled (the wait's queue empty): the steps confirmed
+        # from one datagram of the vehicle's get their successors in one datagram back, not
+        # one sendto (and one wake-up of the vehicle and of this thread) each
+        deferred = None
+        if win["sent"] <= k or q.empty():
+            top_up()
+        else:
+            deferred = top_up
         start_ms = t0 + k * step
 
         def send_again() -> None:
@@ -484,7 +589,7 @@ class RealStream:
 
         wait_s = self._window_probe_timeout()
         stepped = self._await_step(
-            q, reports, start_ms, give_up_s, send_again, wait_s, sent_at.get(k)
+            q, reports, start_ms, give_up_s, send_again, wait_s, sent_at.get(k), deferred
         )
         for j in [j for j in sent_at if j < k]:
             del sent_at[j]
