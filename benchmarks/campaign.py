@@ -449,20 +449,25 @@ def table(rows) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="ideal upload/stream and px4, once each")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="ideal upload/stream and px4, once each (unless --repeat)",
+    )
+    ap.add_argument("--repeat", type=int, help="runs per case (default 3; 1 with --quick)")
     ap.add_argument("--against", type=Path, help="another checkout: fly both in turn (A/B)")
     ap.add_argument("--case", help="only this case, e.g. px4,stream,pymavlink")
     args = ap.parse_args(argv)
     cases = QUICK if args.quick else CASES
+    repeat = args.repeat if args.repeat is not None else (1 if args.quick else 3)
     if args.case:
         cases = [tuple(args.case.split(","))]
     if args.against is not None:
-        old, new = measure_against(cases, args.repeat, args.against.resolve())
+        old, new = measure_against(cases, repeat, args.against.resolve())
         print(f"Old ({args.against}):\n\n{table(old)}\n\nNew ({ROOT}):\n\n{table(new)}\n")
         print(ratios(old, new))
         return 0
-    print(table(measure(cases, 1 if args.quick else args.repeat)))
+    print(table(measure(cases, repeat)))
     return 0
 
 

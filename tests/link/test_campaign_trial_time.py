@@ -41,3 +41,22 @@ def test_a_trial_without_the_links_wall_time_leaves_the_flights_sum_unknown(tmp_
     got = trial_time(tmp_path)
     assert got["trials_duration"] == pytest.approx(0.4)
     assert math.isnan(got["trials_flight"])
+
+
+@pytest.mark.parametrize(
+    "argv, runs",
+    [
+        (["--quick"], 1),
+        (["--quick", "--repeat", "4"], 4),
+        ([], 3),
+        (["--repeat", "2"], 2),
+        (["--case", "px4,stream,pymavlink", "--repeat", "5"], 5),
+    ],
+)
+def test_the_runs_per_case_follow_repeat_with_or_without_quick(monkeypatch, capsys, argv, runs):
+    import benchmarks.campaign as campaign
+
+    seen = []
+    monkeypatch.setattr(campaign, "measure", lambda cases, repeat: seen.append(repeat) or [])
+    assert campaign.main(argv) == 0
+    assert seen == [runs]
