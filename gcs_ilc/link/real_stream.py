@@ -146,7 +146,16 @@ class RealStream:
     #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
     #: 25 inner-loop ticks and 4 reports: 0.12 ms of its CPU per step in the default mission's
     #: rests and trials, 2026-12-18; 1.1 ms when this was first set): a window covers one
-    #: measured round trip at that rate
+    #: measured round trip at that rate. In a lockstep stream the only round trips measured
+    #: after the campaign's first commands are clock probes (:meth:`_note_probe_round_trip`),
+    #: sent only when a step is late, and a probe's answer comes after every setpoint in flight
+    #: was stepped: two stalls of the machine caught by probes (15 and 25 ms measured at load
+    #: 2, beside the 7 round trips of the start's commands, 0.6-0.7 ms) give a p90 past 3.7 ms
+    #: (31 steps), and it does not come down: only late steps add samples, and with the
+    #: window at 32 a probe waits 32 steps (3.8 ms) behind it, so the window stays at the cap
+    #: for the rest of the campaign. Harmless: the window decides neither the steps nor the samples
+    #: nor any check, the mock keeps up to 256 early setpoints, and 32 measured no slower than
+    #: 8 (BENCHMARKS.md section 2); a link with real latency gets the cap it needs
     LOCKSTEP_STEP_WALL_S = 0.00012
     #: None: the window from the measured round trip; a number: that window (tests, benchmarks)
     lockstep_window: int | None = None
