@@ -31,7 +31,6 @@ import sys
 import time
 from collections import Counter, deque
 
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from .config import ConfigError, MockConfig
@@ -114,6 +113,11 @@ class MavutilTransport:
     datagram = False
 
     def __init__(self, url: str):
+        # imported here: mavutil (and the MAVLink 1 dialect it loads) is 45-120 ms of the
+        # mock's start-up, on the way to the first trial of `gcs-ilc fly`, and only tcp:,
+        # tcpin: and serial links use it
+        from pymavlink import mavutil
+
         self.conn = mavutil.mavlink_connection(url, autoreconnect=True)
         self.url = url
         self.port = (
@@ -315,6 +319,7 @@ class Server:
         self._tracing = False  # run() with a trace file: the vehicle's trace rows are kept
         self.trace_drops = False  # --trace-drops: the setpoints it drops go in the trace too
         self.running = False
+        self._stop_asked = False  # stop() came, maybe before run(): run() returns at once
         self._wake_r: int | None = None  # install_signal_handlers: the signal pipe
         self.t0 = time.monotonic()
         self.vehicle = self._boot(self.t0)
@@ -510,7 +515,9 @@ class Server:
         self._tracing = trace_file is not None
         v.trace = self._trace if self._tracing else None
         v.trace_drops = self.trace_drops
-        self.running = True
+        # not True after a stop() that came first: a SIGTERM right after the banner (before
+        # this line) was lost, and the mock ran until the next one
+        self.running = not self._stop_asked
         period = cfg.sample_time_s / cfg.speedup
         next_step = time.monotonic() + period
         next_play = 0.0
@@ -605,6 +612,7 @@ class Server:
             self._next_run_on = max(self._next_run_on + self._step_s(), now - 0.01)
 
     def stop(self, *_args) -> None:
+        self._stop_asked = True
         self.running = False
 
     def install_signal_handlers(self) -> None:
