@@ -122,7 +122,14 @@ class Companion:
         self.one_way_ms = 0.0  # the running trial's: half of offset_rtt_ns, frozen at its start
         self.last_one_way_ms = 0.0  # the last trial's, sent again with its record
         self.next_timesync = 0.0
+        # the ts1 of our TIMESYNC requests not yet answered: an answer carrying another ts1
+        # answers somebody else's request (the ground station's, which we route and whose
+        # answers pass us on their way back) and says nothing about our clock
+        self.timesync_asked: deque = deque(maxlen=8)
         self.next_heartbeat = 0.0
+        # the trial id of the last start accepted: a retransmission of it (confirmation > 0)
+        # is acknowledged again and does not fly the trial again
+        self.last_started: float | None = None
         self.start_at = -math.inf  # the running start's time: a heartbeat before it is stale
         self.counters = {"to_autopilot": 0, "to_gcs": 0, "consumed": 0}
 
@@ -176,7 +183,9 @@ class Companion:
                 self._named(now, "ilc_ver", PROTOCOL_VERSION)
         if now >= self.next_timesync and v.sysid is not None:
             self.next_timesync = now + TIMESYNC_EVERY_S
-            self.ap.mav.timesync_send(0, int(now * 1e9))
+            ts1 = int(now * 1e9)
+            self.timesync_asked.append(ts1)
+            self.ap.mav.timesync_send(0, ts1)
         self._mission_retry(now)
         # the clock read again below: the heartbeat, TIMESYNC and mission work above took
         # time, and a sample's stamp and lateness are those of its send, not of this turn's
@@ -281,11 +290,22 @@ class Companion:
             )
 
     def _on_timesync(self, msg, now: float) -> None:
-        # our request carried ts1 = local ns; PX4 answers tc1 = its time (ns), ts1 echoed
+        # our request carried ts1 = local ns; PX4 answers tc1 = its time (ns), ts1 echoed, to
+        # the requester (target_component, in MAVLink versions that have it). The ground
+        # station's requests pass through us and so do their answers: on one computer its ts1
+        # is the same monotonic clock as ours and looks like a round trip of ours, but it went
+        # ground -> us -> autopilot -> us, so its midpoint is not the autopilot's stamp time
+        # (and from another computer's clock it is any number). Only our own requests count.
+        target = getattr(msg, "target_component", None)
+        if target not in (None, 0, COMPANION_COMPONENT):
+            return
         sent_ns = msg.ts1
+        if sent_ns not in self.timesync_asked:
+            return  # an answer to somebody else's request, or a second answer to ours
+        self.timesync_asked.remove(sent_ns)
         rtt = now * 1e9 - sent_ns
         if not 0 <= rtt < 1e9:
-            return  # an answer to somebody else's request
+            return
         if self.state == "running":
             return  # one offset per trial: the stamps keep the schedule's spacing exactly
         if rtt <= self.best_rtt_ns * 1.5 or self.offset_ns is None:
@@ -367,6 +387,7 @@ class Companion:
             self._mission_ack(up.peer, 1)  # MAV_MISSION_ERROR
             return
         self.items, self.trial = up.items, trial
+        self.last_started = None  # a new trial: no start of it is a retransmission yet
         self._mission_ack(up.peer, 0)
         self.log(f"trial {trial.trial_id} stored: {len(trial.headings_deg)} samples")
 
@@ -402,7 +423,17 @@ class Companion:
                     self._stop(R_ABORT, now, hold=True)
                 self._ack(peer, msg.command, 0, 0)
                 return
+            if msg.confirmation > 0 and trial_id == self.last_started:
+                # a retransmission (MAVLink's command protocol counts them in confirmation):
+                # the ground station saw neither our ACK nor the trial's start in time. That
+                # start was accepted: ACCEPTED again, and the trial is not flown a second time
+                # (after a trial that ended, it would have been). A refused start is judged
+                # again: a refusal changes nothing
+                self._ack(peer, msg.command, 0, 0)
+                return
             reason = self._start(trial_id, now)
+            if reason is None:
+                self.last_started = trial_id
             self._ack(peer, msg.command, 0 if reason is None else 2, reason or 0)
         elif msg.command == MAV_CMD_USER_2:
             if self.last_trial is None or self.last_trial[0] != msg.param1:

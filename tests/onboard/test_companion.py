@@ -342,3 +342,88 @@ def test_a_sample_is_stamped_with_its_send_time_after_the_turns_other_work():
     assert sp > 1.19  # it left after the routing and the heartbeat
     assert k1.time_boot_ms == comp.vehicle_ms(sp)
     assert abs(comp.late_max_s - (sp - 1.15)) < 1e-9  # its lateness too
+
+
+def _start_cmd(trial_id, confirmation):
+    return ground(
+        lambda m: m.command_long_encode(1, 191, 31010, confirmation, trial_id, 0, 0, 0, 0, 0, 0)
+    )
+
+
+def _acks(gcs):
+    return [m.result for m in gcs.sent() if m.get_type() == "COMMAND_ACK" and m.command == 31010]
+
+
+def test_a_retransmitted_start_is_acknowledged_and_does_not_fly_the_trial_again():
+    """The ground station sends MAV_CMD_USER_1 again (confirmation 1, 2, ...) when neither its
+    ACK nor the trial's start reached it in time. While the trial flies, and after it ended,
+    that retransmission is the start already made: ACCEPTED, and the vehicle is not taken into
+    OFFBOARD for a second flight. A new command (confirmation 0) starts it again."""
+    comp, ap, gcs = _flying([10.0, 20.0])
+    gcs.inbox.append(_start_cmd(4, 1))  # while it flies
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.1501)
+    assert _acks(gcs) == [0, 0] and comp.state == "running"
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.2502)
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_done")] == [4.0]
+    ap.out_raw.clear()
+    for confirmation in (1, 2):  # after its end
+        gcs.inbox.append(_start_cmd(4, confirmation))
+        ap.inbox += vehicle_state(mode=PX4_AUTO_LOITER)
+        comp.poll(1.3 + 0.01 * confirmation)
+    assert _acks(gcs) == [0, 0, 0, 0] and comp.state == "idle"
+    sent = [m.get_type() for m in ap.sent()]
+    assert "SET_POSITION_TARGET_LOCAL_NED" not in sent and "COMMAND_LONG" not in sent
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_start")] == [4.0]
+    gcs.inbox.append(_start_cmd(4, 0))  # asked for anew
+    comp.poll(1.4)
+    assert comp.state == "preroll" and _acks(gcs)[-1] == 0
+
+
+def test_a_refused_start_sent_again_is_judged_again():
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state(landed=1)  # on the ground: refused (reason 3)
+    comp.poll(0.0)
+    upload(comp, gcs, encode_trial([10.0, 20.0], 0.1, 4), 0.0)
+    gcs.inbox.append(_start_cmd(4, 0))
+    comp.poll(0.1)
+    ap.inbox += vehicle_state()  # in the air now
+    gcs.inbox.append(_start_cmd(4, 1))
+    comp.poll(0.2)
+    assert _acks(gcs) == [2, 0] and comp.state == "preroll"
+
+
+def _timesync_answer(ts1_s, tc1_s):
+    return autopilot(lambda m: m.timesync_encode(round(tc1_s * 1e9), round(ts1_s * 1e9)))
+
+
+def test_the_clock_offset_comes_from_answers_to_its_own_timesync_requests_only():
+    """The ground station's TIMESYNC requests pass through the companion to the autopilot and
+    their answers back through it to the ground. Their ts1 is the ground's clock: from another
+    computer, 0.3 s behind ours here, such an answer read as our own gave an offset 150 ms
+    wrong; from this computer, its round trip includes the ground -> companion leg, and the
+    midpoint is not when the autopilot stamped it. Neither moves the offset; both are routed."""
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(10.0)  # the autopilot known: our first TIMESYNC request, ts1 = 10.0 s
+    (ours,) = [m for m in ap.sent() if m.get_type() == "TIMESYNC"]
+    assert (ours.tc1, ours.ts1) == (0, 10_000_000_000)
+    # autopilot clock = ours + 5 s; each leg to or from it takes 0.1 ms
+    foreign = _timesync_answer(9.6999, 15.0)  # from a ground 0.3 s behind, asked at our 9.9999
+    ap.inbox.append(foreign)
+    comp.poll(10.0001)
+    assert comp.offset_ns is None
+    assert foreign.get_msgbuf() in gcs.out_raw  # on to the ground station
+    ap.inbox.append(_timesync_answer(10.0, 15.0001))
+    comp.poll(10.0002)
+    assert comp.offset_ns == 5e9 and comp.offset_rtt_ns == 2e5
+    # a ground on this computer: asked at 10.50062, 0.08 ms to reach us, answered at 10.5008,
+    # back at 10.5009: a 0.28 ms "round trip", within 1.5 x our best 0.2 ms: it was taken, 40 us
+    # off (its midpoint is 40 us before the autopilot's stamp)
+    ap.inbox.append(_timesync_answer(10.50062, 15.5008))
+    comp.poll(10.5009)
+    assert comp.offset_ns == 5e9
+    ap.inbox.append(_timesync_answer(10.0, 15.0001))  # our answer again: used once
+    comp.poll(10.6)
+    assert comp.offset_ns == 5e9 and comp.vehicle_ms(11.0) == 16_000
