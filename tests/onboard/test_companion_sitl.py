@@ -238,3 +238,59 @@ def test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial(mock_fac
     finally:
         c.close()
         comp.cleanup()
+
+
+def test_a_start_sent_again_after_the_trial_ended_is_not_flown_again(mock_factory):
+    """The ground station sends MAV_CMD_USER_1 again (confirmation 1) when neither the ACK nor
+    ilc_start reached it in 0.3 s; such a retransmission can arrive after a short trial ended.
+    It is acknowledged ACCEPTED and the vehicle stays in Hold: the mock's trace shows one switch
+    to OFFBOARD per trial flown, none after the retransmission (the old companion flew the
+    trial a second time). The 2.5 s watched after it cover two of the autopilot's 1 Hz
+    heartbeats; the companion acts on a command within its turn."""
+    mock = mock_factory(
+        "--autopilot", "px4", "--yaw-rate-limit-deg-s", "0", "--rt-priority", "20", "--trace-drops"
+    )
+    comp = CompanionProcess(mock.port)
+    c = Client(comp.port)
+    flown = 0
+    try:
+        hovering(c)
+        items = encode_trial([10.0, 16.0], TS_S, 22)  # 1 s
+        assert upload_mission(c, as_args(items), timeout_s=0.3, target=COMPANION) == 0
+        for attempt in range(3):  # a trial stopped as late is flown again, as the ground does
+            c.mav.command_long_send(*COMPANION, 31010, 0, 22, 0, 0, 0, 0, 0, 0)
+            ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
+            assert ack is not None and ack.result == 0, (attempt, ack)
+            flown += 1
+            end = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), HANG_GUARD_S, "end")
+            wait_for(
+                c,
+                lambda m: (
+                    m.get_type() == "HEARTBEAT"
+                    and m.get_srcComponent() == 1
+                    and m.custom_mode == LOITER
+                ),
+                HANG_GUARD_S,
+                "Hold after the trial",
+            )
+            if end.name == "ilc_done":
+                break
+            assert end.value == 8.0, comp.stderr_text()  # late, nothing else
+        assert end.name == "ilc_done", comp.stderr_text()
+        c.mav.command_long_send(*COMPANION, 31010, 1, 22, 0, 0, 0, 0, 0, 0)  # the retry
+        ack = c.recv("COMMAND_ACK", cond=lambda m: m.command == 31010)
+        assert ack is not None and ack.result == 0
+        after = c.drain(2.5)
+        assert not [m for m in after if is_named(m, "ilc_start", "ilc_k")]
+        modes = {
+            m.custom_mode
+            for m in after
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
+        }
+        assert modes == {LOITER}, modes
+    finally:
+        c.close()
+        comp.cleanup()
+    mock.stop()
+    offboard = [r for r in mock.trace() if r[1] == -4 and r[2] == float(OFFBOARD)]
+    assert len(offboard) == flown, (offboard, flown)
