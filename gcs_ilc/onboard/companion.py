@@ -63,6 +63,11 @@ LATE_LIMIT_SAMPLES = 0.5
 OFFBOARD_WAIT_S = 2.0
 MISSION_RETRY_S, MISSION_RETRIES = 0.5, 5
 TIMESYNC_EVERY_S = 1.0
+# The offset in use comes from the fastest of the last answers (their round trip bounds its
+# error): a window, not the fastest ever, because two computers' clocks drift apart (PX4
+# estimates that skew in its own filter: src/lib/timesync/Timesync.cpp, _time_skew) and an
+# offset kept from one lucky round trip would drift with them for as long as none is as fast.
+TIMESYNC_WINDOW = 16
 
 
 @dataclass
@@ -117,7 +122,7 @@ class Companion:
         self.record_until = -math.inf  # ATTITUDE kept a little past the last sample
         self.faults = None  # a test's ground-link faults (_GroundFaults)
         self.offset_ns: float | None = None  # autopilot time - local monotonic time
-        self.best_rtt_ns = math.inf
+        self.timesync_samples: deque = deque(maxlen=TIMESYNC_WINDOW)  # (rtt, offset) ns
         self.offset_rtt_ns: float | None = None  # the round trip the offset in use came from
         self.one_way_ms = 0.0  # the running trial's: half of offset_rtt_ns, frozen at its start
         self.last_one_way_ms = 0.0  # the last trial's, sent again with its record
@@ -306,12 +311,10 @@ class Companion:
         rtt = now * 1e9 - sent_ns
         if not 0 <= rtt < 1e9:
             return
+        self.timesync_samples.append((rtt, msg.tc1 - (sent_ns + rtt / 2.0)))
         if self.state == "running":
             return  # one offset per trial: the stamps keep the schedule's spacing exactly
-        if rtt <= self.best_rtt_ns * 1.5 or self.offset_ns is None:
-            self.best_rtt_ns = min(self.best_rtt_ns, rtt)
-            self.offset_ns = msg.tc1 - (sent_ns + rtt / 2.0)
-            self.offset_rtt_ns = rtt
+        self.offset_rtt_ns, self.offset_ns = min(self.timesync_samples)
 
     # ------------------------------------------------------------------ reports
     def _named(self, now: float, name: str, value: float, stamp_ms: int | None = None) -> None:

@@ -427,3 +427,32 @@ def test_the_clock_offset_comes_from_answers_to_its_own_timesync_requests_only()
     ap.inbox.append(_timesync_answer(10.0, 15.0001))  # our answer again: used once
     comp.poll(10.6)
     assert comp.offset_ns == 5e9 and comp.vehicle_ms(11.0) == 16_000
+
+
+def test_the_clock_offset_follows_a_drifting_autopilot_clock():
+    """The autopilot's clock runs 50 ppm fast against ours (two computers' clocks drift
+    apart). One early answer came back in 0.1 ms, every later one in 0.3 ms. The offset in use
+    is the fastest answer's of the last TIMESYNC_WINDOW: it follows the drift. Kept from the
+    fastest answer ever (the old rule: only an answer within 1.5 x the best counts), it stayed
+    at the first one's, 1.5 ms behind after 30 s."""
+    from gcs_ilc.onboard.companion import TIMESYNC_WINDOW
+
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+
+    def autopilot_s(local_s):
+        return 5.0 + local_s * (1 + 50e-6)
+
+    for i in range(31):
+        t = 10.0 + i
+        comp.poll(t)  # our request at t (the autopilot is kept fresh)
+        ts1 = [m for m in ap.sent() if m.get_type() == "TIMESYNC"][-1].ts1
+        assert ts1 == round(t * 1e9)
+        rtt = 1e-4 if i == 0 else 3e-4
+        ap.inbox.append(_timesync_answer(t, autopilot_s(t + rtt / 2)))
+        ap.inbox += vehicle_state()
+        comp.poll(t + rtt)
+    truth_ns = (autopilot_s(40.0) - 40.0) * 1e9
+    # the window's fastest answer is at most TIMESYNC_WINDOW s old: 50 ppm of that
+    assert abs(comp.offset_ns - truth_ns) <= 50e-6 * TIMESYNC_WINDOW * 1e9 + 1e3
+    assert comp.offset_rtt_ns == 3e5
