@@ -102,7 +102,6 @@ def assert_trials_fit(mission, run, trace, mode_rows=False):
         assert residual <= bound, (t.trial, residual, bound, timing, gap)
 
 
-@pytest.mark.load_sensitive  # real time: a VM pause moves its arrivals (RELIABILITY.md)
 def test_px4_companion_trials_equal_simulate_within_their_own_timing_error(tmp_path):
     mission = _mission(
         tmp_path, 2, f", rest_samples: 30, lockstep: false, trial_retries: {LATE_RETRIES}"
