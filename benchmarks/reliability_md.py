@@ -671,10 +671,29 @@ fixed: a sample's stamp could be read before a turn's heartbeat and TIMESYNC wor
 made a 49 ms late sample read 39 ms); it is now read just before the send. Each fix has a
 scripted test that fails on the old code. Since then: 10 of 10 runs passed beside one `python3
 -c 'while 1: pass'` (load 1.9-2.4, 34-47 s each) and 5 of 5 beside two (load 7.4-9.4, 78-142 s).
-The marker stays: the two failures are not explained, and the next one will show whether its
-sample was dropped (and why) or never reached the vehicle. The
-`load_sensitive` marker (skipped unless `GCS_ILC_LOAD_SENSITIVE=1`) stays for it: a suite that
-can fail at random blocks every change, and such a test is a defect, not a test to relax. The
+**Found and fixed (2026-12-18): the random failures came from the px4 mock's clock, not the
+player.** In real time the mock's loop read its clock, brought the vehicle up to it, and only
+then read its socket: what it read was handled, flown and traced at that older time, so when
+the mock was not run between the two (a VM pause, SIGSTOP) a setpoint sent during the pause
+acted before it was sent. Samples 50 and 51 both "arrived" 4977.5 ms after t0 while sample 51
+left the companion at 5100 ms (1 ms late). PX4 stamps what it reads with the time it reads it
+(docs/autopilots.md, "Fly equals simulate, per trial"). With the mock or the companion stopped
+50-150 ms at random every 1.5-4 s beside one `python3 -c 'while 1: pass'` (12:51-12:59 and
+13:41-13:54 UTC, load 3.2-5.2): **3 of 17 runs failed** that way, each a sample traced 87-123
+ms before it was sent. With the mock reading its clock again after the socket
+(`sitl_mock/server.py` `Server._receive`; `tests/onboard/test_mock_arrival.py` fails without
+it), same conditions: **15 of 15 passed** (12:59-13:16, load 2.1-5.0; 21 late trials stopped
+and flown again); with the ground station also stopped 50-500 ms: **12 of 12** (13:16-13:28,
+load 3.6-4.2); beside two busy loops: **10 of 10** (13:28-13:38, load 4.1-6.5). A sample's
+arrival minus its send stamp was at least 0.1 ms in all 27 runs measured, against down to
+-123 ms before. The test runs in every suite again, and no test is marked `load_sensitive` any
+more (the marker is gone). Fixed in the companion on the way, each with a test that fails on the
+old code: a USER_1 retransmitted after a trial ended flew the trial again; the ground station's
+TIMESYNC answers were taken as the companion's own (150 ms off from a ground 0.3 s behind, 40 us
+on one computer); the offset kept the fastest answer ever, so it stopped following a drifting
+clock (1.5 ms behind after 30 s at 50 ppm). The `load_sensitive` marker (it skipped a test
+unless `GCS_ILC_LOAD_SENSITIVE=1`) was there because a suite that can fail at random blocks
+every change, and such a test is a defect, not a test to relax. The
 ones marked before were fixed at their cause and run in every suite again: the two above,
 lockstep determinism and the flood test (above), the ideal vehicle's case of the lossy
 determinism test (under "Determinism" below), and the following.

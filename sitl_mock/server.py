@@ -469,6 +469,14 @@ class Server:
     # ------------------------------------------------------------------ incoming
     def _receive(self, now: float) -> None:
         datagrams = self.transport.recv()
+        cfg = self.cfg
+        if datagrams and cfg.autopilot != "ideal" and not cfg.lockstep:
+            # real time: what was read is handled no earlier than it left the socket. The
+            # loop's clock was read before the catch-up; a pause since (a VM stall, a busy
+            # core) had setpoints act, and TIMESYNC answered, before they were sent. PX4
+            # stamps what it reads with the time it reads it (docs/autopilots.md).
+            now = time.monotonic()
+            self.vehicle.advance_to(int((now - self.t0) * cfg.speedup * 1e6))
         if getattr(self.transport, "new_peer", False):
             self.transport.new_peer = False
             self.stats["peers_seen"] += 1

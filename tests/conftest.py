@@ -15,7 +15,6 @@ reproducible; local runs keep exploring new examples and remember the failures t
 
 import os
 
-import pytest
 from hypothesis import settings
 
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
@@ -23,17 +22,3 @@ settings.register_profile("dev", print_blob=True)
 settings.load_profile(
     os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.environ.get("CI") else "dev")
 )
-
-
-def pytest_collection_modifyitems(config, items):
-    """Tests marked ``load_sensitive`` fail at random on an overloaded machine (each is a defect
-    on record in RELIABILITY.md, with what is known of its cause); a suite that can fail at
-    random blocks everything, so they run only when asked: GCS_ILC_LOAD_SENSITIVE=1."""
-    if os.environ.get("GCS_ILC_LOAD_SENSITIVE") == "1":
-        return
-    skip = pytest.mark.skip(
-        reason="load-sensitive (RELIABILITY.md); GCS_ILC_LOAD_SENSITIVE=1 runs it"
-    )
-    for item in items:
-        if "load_sensitive" in item.keywords:
-            item.add_marker(skip)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import io
 
-import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 import sitl_mock.server as server_mod
@@ -44,11 +43,6 @@ class FakeTransport:
         return -1
 
 
-# strict: passes (and so fails as XPASS) once sitl_mock/server.py reads the clock again after
-# the socket (Server._receive); then this marker goes
-@pytest.mark.xfail(
-    strict=True, reason="sitl_mock/server.py: frames handled at the loop's older clock"
-)
 def test_a_request_read_after_a_pause_is_answered_with_the_time_it_was_read(monkeypatch):
     clock = [100.0]
     monkeypatch.setattr(server_mod.time, "monotonic", lambda: clock[0])
