@@ -64,15 +64,20 @@ class TlogWriter:
             self.records += len(parts) // 2
 
     def flush(self) -> None:
-        """Push everything written so far to the file (and the disk)."""
+        """Push everything written so far to the file: a reader of the path (or a process
+        killed after this) sees it whole, up to the last record. Not to the disk: that is
+        :meth:`close`'s, which every trial reaches before it is committed (the campaign's
+        ``set_tlog(None)``, before the rename of ``NNNN.tlog.partial``), and which also covers
+        what the reader thread records after this call; an fsync here as well was a second
+        one per trial over the same bytes."""
         with self._lock:
             if self._file is None:
                 return
             self._file.flush()
-            os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        """Flush and close; further writes are ignored."""
+        """Flush, fsync and close (the records durable on disk before the trial that owns
+        them is committed); further writes are ignored."""
         with self._lock:
             f, self._file = self._file, None
         if f is not None:
