@@ -157,6 +157,42 @@ def malloc_kw():
 def line(out, **kw):
     with open(out, "a") as f:
         f.write(json.dumps(kw) + "\n")
+import collections, gc as _gc, sys as _sys
+_SIZED = (dict, list, set, collections.deque, bytearray)
+_first_sizes = {}
+def cache_sizes(prefixes, classes):
+    # what a soak could fill: every functools cache of the modules under ``prefixes``
+    # (module level and class level: its currsize, and its maxsize once), the length of every
+    # module- and class-level container there whose length changed since the first call, and
+    # of every container attribute of the live instances of ``classes`` (found by the
+    # collector's list), keyed "module.name", "module.Class.name", "Class.attr"
+    caches, grown, held = {}, {}, {}
+    for name, mod in list(_sys.modules.items()):
+        if not name.startswith(prefixes) or mod is None:
+            continue
+        spaces = [(name, vars(mod))]
+        spaces += [(f"{name}.{k}", vars(v)) for k, v in list(vars(mod).items())
+                   if isinstance(v, type) and v.__module__ == name]
+        for where, space in spaces:
+            for k, v in list(space.items()):
+                key = f"{where}.{k}"
+                if hasattr(v, "cache_info"):
+                    ci = v.cache_info()
+                    caches[key] = ci.currsize
+                    if key not in _first_sizes:
+                        _first_sizes[key] = ci.maxsize
+                        grown[key + ".maxsize"] = ci.maxsize
+                elif type(v) in _SIZED or isinstance(v, (dict, collections.deque)):
+                    n = len(v)
+                    if _first_sizes.setdefault(key, n) != n:
+                        grown[key] = n
+    for o in _gc.get_objects():
+        if isinstance(o, classes):
+            for k, v in list(vars(o).items()):
+                if isinstance(v, _SIZED):
+                    key = f"{type(o).__name__}.{k}"
+                    held[key] = max(held.get(key, 0), len(v))
+    return dict(caches=caches, grown=grown, held=held)
 """
 #: ``python -c TRACED_CHILD OUT FIRST_TRIALS EVERY_S FRAMES TRIM fly ... --events FILE``:
 #: gcs-ilc under tracemalloc, started once FILE has a trial
@@ -170,7 +206,7 @@ out, first_trials, every_s, frames = sys.argv[1], int(sys.argv[2]), float(sys.ar
     sys.argv[4])
 trim, collect = "t" in sys.argv[5], "c" in sys.argv[5]
 per_trial, prefill = "p" in sys.argv[5], "n" in sys.argv[5]
-whole = "w" in sys.argv[5]
+whole, sizes = "w" in sys.argv[5], "s" in sys.argv[5]
 sys.argv = ["gcs-ilc", *sys.argv[6:]]
 events = sys.argv[sys.argv.index("--events") + 1]
 trials = TrialCount(events, whole)
@@ -229,7 +265,17 @@ def point(**extra_kw):
     extra = {} if frames else dict(
         blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()), **arenas())
     line(out, t=round(time.monotonic() - t0, 2), trials=trials(), traced=cur, **malloc_kw(),
-         **extra, **extra_kw, **status_kb(), **(maps_kb() if per_trial else {}))
+         **extra, **extra_kw, **status_kb(), **(maps_kb() if per_trial else {}),
+         **(cache_sizes(("gcs_ilc", "pymavlink"), watched()) if sizes else {}))
+def watched():
+    # the objects a lockstep pymavlink campaign keeps for its whole length: the link, its
+    # connection, pymavlink's connection (mavfile) and parser (MAVLink), the learning state
+    from gcs_ilc.link import connection, pymavlink_link
+    from gcs_ilc.core import learning
+    from pymavlink import mavutil  # mavutil.mavlink: the dialect in use (common)
+    return tuple(c for c in (pymavlink_link.PymavlinkLink, connection.ConnectionService,
+                             connection._VehicleState, mavutil.mavfile, mavutil.mavlink.MAVLink,
+                             learning.LearningState) if isinstance(c, type))
 def types():
     names = Counter()
     for o in gc.get_objects():
@@ -297,6 +343,46 @@ runpy.run_module("gcs_ilc.cli", run_name="__main__")
 """
 )
 
+#: ``python -c TLOG_FLUSH_CHILD fsync|as-is OUT fly ...``: gcs-ilc with ``TlogWriter.flush`` as
+#: it was before 2026-12-18 (``fsync``: the file also fsynced, a second time per trial beside
+#: ``close``'s) or as it is (``as-is``), both arms through the same wrapper (``--tlog-flush``),
+#: which times every ``os.fsync`` and at exit writes to OUT (JSON) their count and seconds, of
+#: all files and of the .tlog files
+TLOG_FLUSH_CHILD = r"""
+import atexit, json, os, runpy, sys, time
+how, out = sys.argv[1], sys.argv[2]
+sys.argv = ["gcs-ilc", *sys.argv[3:]]
+calls = dict(all=0, all_s=0.0, tlog=0, tlog_s=0.0)
+fsync = os.fsync
+def timed(fd):
+    try:
+        name = os.readlink(f"/proc/self/fd/{fd}")
+    except OSError:
+        name = ""
+    t = time.perf_counter()
+    try:
+        fsync(fd)
+    finally:
+        dt = time.perf_counter() - t
+        calls["all"] += 1
+        calls["all_s"] += dt
+        if ".tlog" in name:
+            calls["tlog"] += 1
+            calls["tlog_s"] += dt
+os.fsync = timed
+atexit.register(lambda: open(out, "w").write(json.dumps(calls)))
+if how == "fsync":
+    from gcs_ilc.link import tlog
+    def flush(self):
+        with self._lock:
+            if self._file is None:
+                return
+            self._file.flush()
+            os.fsync(self._file.fileno())
+    tlog.TlogWriter.flush = flush
+runpy.run_module("gcs_ilc.cli", run_name="__main__")
+"""
+
 #: ``python -c MOCK_TRACED OUT EVERY HISTORY sitl-mock-args...``: the mock (ideal vehicle),
 #: sampled in its own main loop every EVERY vehicle steps after a full collection (JSON lines
 #: to OUT: steps, malloc's bytes in use and free, pymalloc's blocks, the collector's objects,
@@ -307,8 +393,14 @@ MOCK_TRACED = (
     + r"""
 import gc, runpy, sys
 out, every, history = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+with_sizes = sys.argv[4] == "sizes"
+if sys.argv[4] == "sizes":
+    del sys.argv[4]
 sys.argv = ["sitl-mock", *sys.argv[4:]]
 import sitl_mock.vehicle as vehicle
+import sitl_mock.autopilot as autopilot, sitl_mock.server as server
+classes = tuple(c for c in (getattr(autopilot, "Autopilot", None), getattr(server, "Server", None))
+                if isinstance(c, type))
 if history > 0:
     vehicle.HISTORY_STEPS = history
 steps = [0]
@@ -319,8 +411,9 @@ def counted(self):
     if steps[0] % every:
         return
     gc.collect()
+    sizes = cache_sizes(("sitl_mock",), (vehicle.Vehicle, *classes)) if with_sizes else {}
     line(out, steps=steps[0], **malloc_kw(), blocks=sys.getallocatedblocks(),
-         gc_objects=len(gc.get_objects()), history=len(self._history), **status_kb())
+         gc_objects=len(gc.get_objects()), history=len(self._history), **status_kb(), **sizes)
 vehicle.Vehicle.step = counted
 runpy.run_module("sitl_mock", run_name="__main__")
 """
@@ -378,6 +471,7 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
     if traced:  # the mock under MOCK_TRACED
         Path(traced).unlink(missing_ok=True)
         run = ("-c", MOCK_TRACED, traced, MOCK_TRACE_EVERY_STEPS, opts.mock_history)
+        run += ("sizes",) * bool(getattr(opts, "cache_sizes", False))
     mock, port = start_mock(
         [
             "--lockstep",
@@ -399,8 +493,12 @@ def start(opts, mission: Path, work: Path, out: Path, extra=(), learn_only=True)
         trace = [opts.tracemalloc, str(TRACE_FIRST_TRIALS), str(TRACE_EVERY_S)]
         flags = "t" * opts.malloc_trim + "c" * opts.gc_collect + "p" * opts.per_trial_samples
         flags += "n" * opts.no_caches + "w" * opts.probe_whole_events
+        flags += "s" * opts.cache_sizes
         trace += [str(opts.trace_frames), flags or "-"]
         cmd = [sys.executable, "-c", TRACED_CHILD, *trace, *cmd[3:]]
+    elif getattr(opts, "tlog_flush", None):
+        fsyncs = str(work / "fsyncs.json")
+        cmd = [sys.executable, "-c", TLOG_FLUSH_CHILD, opts.tlog_flush, fsyncs, *cmd[3:]]
     cmd += ["--backend", opts.backend, "--trials", str(opts.trials), "--out", str(out)]
     cmd += ["--quiet", *extra]
     for s in sets:
@@ -482,6 +580,9 @@ def soak(opts) -> dict:
     wall = time.monotonic() - t0
     mock.terminate()
     mock.wait(10)
+    fsyncs = (
+        json.loads((work / "fsyncs.json").read_text()) if (work / "fsyncs.json").exists() else None
+    )
     folder = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) if out.exists() else 0
     files = sum(1 for p in out.rglob("*") if p.is_file()) if out.exists() else 0
     if opts.keep:
@@ -505,6 +606,7 @@ def soak(opts) -> dict:
         load_after=[round(x, 2) for x in os.getloadavg()],
         niceness=os.nice(0),
         started_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(time.time() - wall)),
+        **({} if fsyncs is None else dict(tlog_flush=opts.tlog_flush, fsyncs=fsyncs)),
         trials=trials,
     )
 
@@ -607,6 +709,23 @@ def theil_sen(x, y) -> float:
     return float(theilslopes(y[ok], x[ok])[0])
 
 
+def theil_sen_ci(x, y, alpha: float = 0.95) -> tuple[float, float]:
+    """The confidence interval of :func:`theil_sen`'s slope (scipy's, at ``alpha``)."""
+    from scipy.stats import theilslopes
+
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(y)
+    if ok.sum() < 3:
+        return float("nan"), float("nan")
+    r = theilslopes(y[ok], x[ok], alpha=alpha)
+    return float(r[2]), float(r[3])
+
+
+#: the trials at which the results give gcs-ilc's and the mock's RSS (median of the 21 trials
+#: centred on each; of the last 11 for a run that ends there)
+RSS_AT = (100, 500, 1000, 1500, 2000, 3000)
+
+
 def analyse(res: dict, fit_from: int | None = None) -> dict:
     rows = [r for r in res["trials"] if r["wall_s"] is not None and r["cpu_s"] is not None]
     n = len(rows)
@@ -631,6 +750,34 @@ def analyse(res: dict, fit_from: int | None = None) -> dict:
     slopes["trial_bytes"] = 100 * theil_sen(x, [r["trial_bytes"] for r in fit])
     slopes["state_npz_bytes"] = 100 * theil_sen(x, [r["state_npz_bytes"] for r in fit])
     med = {k: float(np.median([r[k] for r in fit])) if fit else float("nan") for k in keys}
+    ci = {
+        k: [round(100 * v, 6) for v in theil_sen_ci(x, [r[k] for r in fit])]
+        for k in ("wall_s", "cpu_s", "rss_kb", "mock_rss_kb")
+    }
+    rss_at = {}
+    for at in RSS_AT:
+        near = [r for r in rows if abs(r["trial"] + 1 - at) <= 10] if at <= n + 1 else []
+        if near:
+            rss_at[str(at)] = dict(
+                rss_kb=float(np.median([r["rss_kb"] for r in near])),
+                mock_rss_kb=float(np.median([r["mock_rss_kb"] for r in near])),
+            )
+    # the same slopes over consecutive windows of the fitted trials (a quarter each, 100 at
+    # least): a cache filling towards its bound shows as slopes that fall window by window
+    size = max(100, len(fit) // 4)
+    windows = []
+    for i in range(0, len(fit) - size // 2, size):
+        part = fit[i : i + size]
+        xs = [r["trial"] for r in part]
+        windows.append(
+            dict(
+                first=part[0]["trial"],
+                last=part[-1]["trial"],
+                **{k: round(100 * theil_sen(xs, [r[k] for r in part]), 6) for k in keys[:5]},
+                wall_s_median=float(np.median([r["wall_s"] for r in part])),
+                cpu_s_median=float(np.median([r["cpu_s"] for r in part])),
+            )
+        )
     checks = {
         "rss_kb": slopes["rss_kb"] < RSS_KB_PER_100_MAX,
         "mock_rss_kb": slopes["mock_rss_kb"] < RSS_KB_PER_100_MAX,
@@ -652,6 +799,9 @@ def analyse(res: dict, fit_from: int | None = None) -> dict:
     return dict(
         deciles=deciles,
         slopes_per_100=slopes,
+        slopes_per_100_ci95=ci,
+        rss_at_trial=rss_at,
+        windows_per_100=windows,
         fit_medians=med,
         checks=checks,
         fitted="past the first decile" if fit_from is None else f"from trial {fit_from}",
@@ -696,7 +846,49 @@ def trace_summary(path, fit_from: int | None = None) -> dict:
         out["events_reads_in_heap"] = dict(
             of=len(seen), n=len(heap), first_trial=heap[0] if heap else None
         )
+    # from the first sample: a cache full before the fitted trials shows when it filled
+    every = [r for r in rows if "trials" in r and not r.get("at_exit")]
+    out["sizes"] = sizes_summary(every, "trials")
+    size = max(100, len(points) // 4)
+    out["windows"] = [
+        dict(first=part[0]["trials"], last=part[-1]["trials"])
+        | {k: v["per_100"] for k, v in _columns(part, "trials", TRACE_COLUMNS, 100).items()}
+        for part in (points[i : i + size] for i in range(0, len(points) - size // 2, size))
+    ]
     return out | _columns(points, "trials", TRACE_COLUMNS, 100)
+
+
+def sizes_summary(points: list[dict], x: str) -> dict:
+    """``--cache-sizes``: of each cache and container the samples name, its size at the
+    first sample, at the samples nearest to 1/10, 1/2 and the end of the run, its largest, and
+    the x (trial or step) at which it last changed; the functools caches' ``maxsize``."""
+    got = [r for r in points if "caches" in r]
+    if not got:
+        return {}
+    out: dict = {}
+    marks = [got[0], got[len(got) // 10], got[len(got) // 2], got[-1]]
+    for group in ("caches", "grown", "held"):
+        names = sorted({k for r in got for k in r.get(group, {}) if not k.endswith(".maxsize")})
+        rows = {}
+        for k in names:
+            seq = [(r[x], r[group].get(k)) for r in got if k in r.get(group, {})]
+            last_change = next(
+                (seq[i][0] for i in range(len(seq) - 1, 0, -1) if seq[i][1] != seq[i - 1][1]),
+                seq[0][0],
+            )
+            rows[k] = dict(
+                at={str(m[x]): m[group].get(k) for m in marks},
+                max=max(v for _, v in seq),
+                last_changed_at=last_change,
+            )
+        out[group] = rows
+    out["maxsize"] = {
+        k[: -len(".maxsize")]: v
+        for r in got
+        for k, v in r.get("grown", {}).items()
+        if k.endswith(".maxsize")
+    }
+    return out
 
 
 def _columns(points: list[dict], x: str, columns, per_x: float) -> dict:
@@ -737,6 +929,7 @@ def mock_trace_summary(path, trials: int) -> dict:
     per_trial = rows[-1]["steps"] / max(trials, 1)
     out = dict(samples=len(points), history=full, full_at_steps=at, steps_per_trial=per_trial)
     out["steps"] = [points[0]["steps"], points[-1]["steps"]] if points else None
+    out["sizes"] = sizes_summary(rows, "steps")
     return out | _columns(points, "steps", MOCK_TRACE_COLUMNS, 100 * per_trial)
 
 
@@ -744,13 +937,43 @@ def mock_trace_text(t: dict) -> str:
     return (
         f"--mock-trace, history {t.get('history')} steps (full at step {t.get('full_at_steps')}),"
         f" steps {t.get('steps')} ({t.get('steps_per_trial', 0):.0f} a trial), "
-        f"{t['samples']} samples: " + _columns_text(t, MOCK_TRACE_COLUMNS)
+        f"{t['samples']} samples: "
+        + _columns_text(t, MOCK_TRACE_COLUMNS)
+        + (f"\nSizes that changed (value@step):\n{sizes_text(t['sizes'])}" * bool(t.get("sizes")))
     )
+
+
+def sizes_text(sizes: dict) -> str:
+    """The caches and containers whose size changed over the samples: first -> ... -> last
+    (largest, the sample where it last changed), and a functools cache's maxsize."""
+    out = []
+    for group in ("caches", "grown", "held"):
+        for k, v in sizes.get(group, {}).items():
+            seq = list(v["at"].values())
+            if len({x for x in seq if x is not None}) < 2 and v["max"] == seq[-1] == seq[0]:
+                continue
+            bound = sizes.get("maxsize", {}).get(k)
+            out.append(
+                f"  {group} {k}: "
+                + " -> ".join(f"{x}@{at}" for at, x in v["at"].items())
+                + f" (max {v['max']}, last changed at {v['last_changed_at']}"
+                + (f", maxsize {bound}" if bound is not None else "")
+                + ")"
+            )
+    return "\n".join(out)
 
 
 def trace_text(t: dict) -> str:
     head = f"--tracemalloc, trials {t.get('trials')}, {t['samples']} samples: "
     text = head + _columns_text(t, TRACE_COLUMNS)
+    for w in t.get("windows", []):
+        text += f"\n  trials {w['first']}-{w['last']}, per 100: " + ", ".join(
+            f"{k} {w[k]:+g}"
+            for k in ("rss_kb", "malloc_in_use", "heap_rss_kb", "history_bytes")
+            if k in w
+        )
+    if t.get("sizes"):
+        text += "\nSizes that changed (value@trial):\n" + sizes_text(t["sizes"])
     if "events_reads_in_heap" in t:
         h = t["events_reads_in_heap"]
         text += (
@@ -793,6 +1016,26 @@ def table(res: dict, a: dict) -> str:
         f"({100 * s['cpu_s'] / m['cpu_s']:+.2f} %), fds {s['fds']:+.2f}, threads "
         f"{s['threads']:+.2f}, state.npz {s['state_npz_bytes']:+.0f} B, "
         f"a trial's files {s['trial_bytes']:+.0f} B.",
+        "95 % intervals of the slopes per 100 trials: "
+        + "; ".join(
+            f"{k} [{lo * (1e3 if k.endswith('_s') else 1):+.2f}, "
+            f"{hi * (1e3 if k.endswith('_s') else 1):+.2f}] {'ms' if k.endswith('_s') else 'kB'}"
+            for k, (lo, hi) in a["slopes_per_100_ci95"].items()
+        )
+        + ". RSS (median of 21 trials) at trial "
+        + ", ".join(
+            f"{at}: {v['rss_kb']:.0f} kB (mock {v['mock_rss_kb']:.0f})"
+            for at, v in a["rss_at_trial"].items()
+        )
+        + ".",
+        "By window (slopes per 100 trials): "
+        + "; ".join(
+            f"{w['first']}-{w['last']}: RSS {w['rss_kb']:+.1f} kB, mock {w['mock_rss_kb']:+.1f} kB,"
+            f" wall {w['wall_s'] * 1e3:+.2f} ms (median {w['wall_s_median'] * 1e3:.0f}), CPU "
+            f"{w['cpu_s'] * 1e3:+.2f} ms (median {w['cpu_s_median'] * 1e3:.0f})"
+            for w in a["windows_per_100"]
+        )
+        + ".",
         f"Thresholds: RSS < {RSS_KB_PER_100_MAX:g} kB, time < "
         f"{100 * TIME_FRAC_PER_100_MAX:g} % of the median, fds and threads <= 0. "
         f"Verdict: **{a['verdict']}** ({a['trials_done']} trials, {res['wall_s']:.0f} s, "
@@ -809,6 +1052,94 @@ def stored(res: dict, a: dict) -> str:
     cols = {k: [r[k] for r in rows] for k in (rows[0] if rows else {})}
     body = ",\n".join(f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in cols.items())
     return json.dumps(head, indent=1)[:-2] + ',\n "trials": {\n' + body + "\n }\n}\n"
+
+
+#: ``python -c HISTORY_ALONE OUT STEPS EVERY BOUND dict|ring``: the mock's step history alone
+#: (``sitl_mock/vehicle.py`` ``Vehicle.step``: one record a step into an ``OrderedDict`` keyed
+#: by time_boot_ms, the oldest popped past BOUND; ``ring``: the same records in a list of BOUND
+#: slots allocated once, slot = step mod BOUND), sampled every EVERY steps: malloc in use and
+#: free, RssAnon, the history's length (JSON lines to OUT)
+HISTORY_ALONE = (
+    PROBE
+    + r"""
+import sys
+from collections import OrderedDict
+out, steps, every, bound, how = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(
+    sys.argv[4]), sys.argv[5]
+hist = OrderedDict() if how == "dict" else [None] * bound
+for step in range(steps):
+    t_ms = 100 * step
+    rec = (0.001 * step, 0.5, float(step % 360), step % 61)
+    if how == "dict":
+        hist[t_ms] = rec
+        if len(hist) > bound:
+            hist.popitem(last=False)
+    else:
+        hist[step % bound] = (t_ms, rec)
+    if step % every == 0:
+        line(out, steps=step, **malloc_kw(), **status_kb())
+"""
+)
+
+
+def history_alone(opts) -> int:
+    """``--history-alone STEPS``: :data:`HISTORY_ALONE` for both kinds, one after the other;
+    prints RssAnon and malloc's bytes at every 10th sample and where RssAnon stepped."""
+    res = {}
+    for how in ("dict", "ring"):
+        out = Path(tempfile.mkdtemp(prefix="gcs-ilc-history-")) / "h.jsonl"
+        t = time.monotonic()
+        args = [out, opts.history_alone, 2000, opts.mock_history or 100_000, how]
+        subprocess.run([sys.executable, "-c", HISTORY_ALONE, *map(str, args)], check=True)
+        rows = [json.loads(x) for x in out.read_text().splitlines()]
+        steps = [
+            dict(at=b["steps"], rss_anon_kb=[a["rss_anon_kb"], b["rss_anon_kb"]],
+                 malloc_in_use=[a["malloc_in_use"], b["malloc_in_use"]],
+                 malloc_free=[a["malloc_free"], b["malloc_free"]])
+            for a, b in zip(rows, rows[1:], strict=False)
+            if abs(b["rss_anon_kb"] - a["rss_anon_kb"]) > 500
+        ]  # fmt: skip
+        res[how] = dict(
+            seconds=round(time.monotonic() - t, 1),
+            rss_anon_kb={r["steps"]: r["rss_anon_kb"] for r in rows[:: max(1, len(rows) // 10)]},
+            last=rows[-1],
+            steps_over_500_kb=steps,
+        )
+        shutil.rmtree(out.parent, ignore_errors=True)
+    print(json.dumps(res, indent=1))
+    if not opts.no_write:
+        name = f"soak-history-alone{'-' + opts.tag if opts.tag else ''}.json"
+        info = dict(
+            command=f"nice -n {os.nice(0)} python benchmarks/soak.py " + " ".join(opts.argv),
+            machine=machine(),
+            load=[round(x, 2) for x in os.getloadavg()],
+        )
+        (RESULTS / name).write_text(json.dumps(info | res, indent=1) + "\n")
+        print(f"wrote {RESULTS / name}")
+    return 0
+
+
+def reanalyse(opts) -> int:
+    """``--reanalyse RESULTS``: the stored per-trial columns analysed again."""
+    path = Path(opts.reanalyse)
+    res = json.loads(path.read_text())
+    res.pop("analysis", None)
+    cols = res["trials"]
+    res["trials"] = [dict(zip(cols, row, strict=True)) for row in zip(*cols.values(), strict=True)]
+    if opts.tracemalloc and Path(opts.tracemalloc).exists():
+        res["tracemalloc"] = trace_summary(opts.tracemalloc, opts.fit_from)
+    if opts.mock_trace and Path(opts.mock_trace).exists():
+        res["mock_trace"] = mock_trace_summary(opts.mock_trace, len(res["trials"]))
+    a = analyse(res, opts.fit_from)
+    print(table(res, a))
+    if "tracemalloc" in res:
+        print("\n" + trace_text(res["tracemalloc"]))
+    if res.get("mock_trace", {}).get("samples"):
+        print("\n" + mock_trace_text(res["mock_trace"]))
+    if not opts.no_write:
+        path.write_text(stored(res, a))
+        print(f"\nwrote {path}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -898,12 +1229,46 @@ def main(argv=None) -> int:
         "whether that buffer was in malloc's main heap",
     )
     ap.add_argument(
+        "--cache-sizes",
+        action="store_true",
+        help="with --tracemalloc (and --mock-trace): every sample also records the size of "
+        "every functools cache of gcs_ilc and pymavlink (sitl_mock in the mock's), the "
+        "module- and class-level containers whose length changed, and the container "
+        "attributes of the link, pymavlink's connection and parser and the learning state "
+        "(the vehicle, autopilot and server in the mock's)",
+    )
+    ap.add_argument(
+        "--tlog-flush",
+        choices=("fsync", "as-is"),
+        help="A/B of the .tlog's fsyncs (not with --tracemalloc): gcs-ilc through a wrapper "
+        "that gives TlogWriter.flush its fsync back (fsync: two per trial, as before "
+        "2026-12-18) or leaves it as it is (as-is: one, close's)",
+    )
+    ap.add_argument(
         "--twice",
         action="store_true",
         help="determinism: fly the campaign twice with the other core busy and compare",
     )
+    ap.add_argument(
+        "--history-alone",
+        type=int,
+        metavar="STEPS",
+        help="no flight: the mock's step history alone for STEPS steps (its OrderedDict, then a "
+        "ring of as many slots), malloc and RssAnon every 2000 steps (--mock-history: its "
+        "bound instead of 100 000)",
+    )
+    ap.add_argument(
+        "--reanalyse",
+        metavar="RESULTS",
+        help="analyse a results file again (this script's analysis as it is now; with "
+        "--tracemalloc/--mock-trace FILE their samples too), print it and store it back",
+    )
     opts = ap.parse_args(argv)
     opts.argv = sys.argv[1:] if argv is None else list(argv)
+    if opts.reanalyse:
+        return reanalyse(opts)
+    if opts.history_alone:
+        return history_alone(opts)
     if opts.twice:
         res = twice(opts)
         print(json.dumps(res, indent=1))

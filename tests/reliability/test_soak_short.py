@@ -337,3 +337,43 @@ def test_the_soak_probe_reads_only_what_the_events_file_gained(tmp_path):
     with open(events, "a") as f:
         f.write(trial[40:])  # the half-written line completed
     assert count() == 502
+
+
+# benchmarks/soak.py --cache-sizes: what the probe says of each cache and container it finds
+# (a soak's evidence that what fills is bounded). Counted on a module made here.
+def test_the_soak_probe_names_each_cache_its_size_and_what_grew(monkeypatch):
+    import functools
+    import types
+
+    from benchmarks.soak import PROBE
+
+    probe: dict = {}
+    exec(PROBE, probe)  # noqa: S102 - the probe's own text, as gcs-ilc's process runs it
+    mod = types.ModuleType("gcs_ilc_probe_case")
+
+    @functools.lru_cache(maxsize=4)
+    def cached(x):
+        return x
+
+    class Held:
+        def __init__(self):
+            self.queue, self.name = [], "not a container"
+
+    mod.cached, mod.table, mod.Held, mod.FIXED = cached, {}, Held, (1, 2)
+    Held.__module__ = mod.__name__
+    monkeypatch.setitem(sys.modules, mod.__name__, mod)
+    held = Held()
+    first = probe["cache_sizes"](("gcs_ilc_probe_case",), (Held,))
+    assert first["caches"] == {"gcs_ilc_probe_case.cached": 0}
+    assert first["grown"] == {"gcs_ilc_probe_case.cached.maxsize": 4}  # named once
+    assert first["held"] == {"Held.queue": 0}
+    for x in range(10):
+        cached(x)
+    mod.table.update(a=1, b=2)
+    held.queue.append(1)
+    then = probe["cache_sizes"](("gcs_ilc_probe_case",), (Held,))
+    assert then == dict(
+        caches={"gcs_ilc_probe_case.cached": 4},  # full at its bound
+        grown={"gcs_ilc_probe_case.table": 2},  # changed since the first call
+        held={"Held.queue": 1},
+    )
