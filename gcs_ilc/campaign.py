@@ -65,6 +65,8 @@ def fly_one(
             None if on_progress is None else _live(on_progress, trial, r),
         )
     finally:
+        # closes the .tlog, fsynced: on disk, whole, before commit_trial renames it (the one
+        # fsync of its records; the link's flush only hands them to the file)
         link.set_tlog(None)
     y = unwrap_against(record.heading_deg, r if against is None else against)
     return FlownTrial(record, y, time.monotonic() - started)
