@@ -454,12 +454,17 @@ def main(argv=None) -> int:
         action="store_true",
         help="ideal upload/stream and px4, once each (unless --repeat)",
     )
-    ap.add_argument("--repeat", type=int, help="runs per case (default 3; 1 with --quick)")
+    ap.add_argument(
+        "--repeat", type=int, help="runs per case (default 3; 1 with --quick unless --against)"
+    )
     ap.add_argument("--against", type=Path, help="another checkout: fly both in turn (A/B)")
     ap.add_argument("--case", help="only this case, e.g. px4,stream,pymavlink")
     args = ap.parse_args(argv)
     cases = QUICK if args.quick else CASES
-    repeat = args.repeat if args.repeat is not None else (1 if args.quick else 3)
+    # an A/B keeps 3 pairs by default, --quick or not (a single pair says little on a shared
+    # machine); --quick alone flies each case once
+    quick_once = args.quick and args.against is None
+    repeat = args.repeat if args.repeat is not None else (1 if quick_once else 3)
     if args.case:
         cases = [tuple(args.case.split(","))]
     if args.against is not None:

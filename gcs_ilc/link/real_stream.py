@@ -215,9 +215,10 @@ class RealStream:
             self._last_yaw = (heading_deg, yaw)
         return yaw
 
-    #: Bytes of setpoints sent in one datagram at most (:meth:`_send_setpoint_frames`): the
-    #: size sitl-mock packs its own datagrams to (``server.MAX_DATAGRAM``)
-    SETPOINT_DATAGRAM_BYTES = 1200
+    #: Bytes of setpoints sent in one datagram at most (:meth:`_send_setpoint_frames`): 1000,
+    #: what PX4's MAVLink receiver reads from one UDP datagram on a NuttX build with
+    #: networking (``MavlinkReceiver::Run``, ``buf[1000]``; POSIX/SITL builds read 8000)
+    SETPOINT_DATAGRAM_BYTES = 1000
 
     def _send_setpoints(self, items) -> None:
         """Lockstep window: the setpoints ``items`` of ``(heading_deg, for_step_ms)``, in
@@ -278,20 +279,24 @@ class RealStream:
                         return False
                     frames.append(buf)
                     mav.seq = (mav.seq + 1) % 256
+                # each datagram's .tlog records and counters once it is sent, and the
+                # sequence number moved past what was sent only: a failed send leaves the
+                # link as one-by-one sends would have
                 tlog = self._tlog
-                chunk: list = []
-                size = 0
-                for buf in frames:
-                    if tlog is not None:
-                        tlog.write(buf, outgoing=True)
-                    if chunk and size + len(buf) > limit:
-                        raw_write(b"".join(chunk))
-                        chunk, size = [], 0
-                    chunk.append(buf)
-                    size += len(buf)
-                    mav.total_packets_sent += 1
-                    mav.total_bytes_sent += len(buf)
-                raw_write(b"".join(chunk))
+                mav.seq, sent = seq0, 0
+                while sent < len(frames):
+                    end, size = sent, 0
+                    while end < len(frames) and (end == sent or size + len(frames[end]) <= limit):
+                        size += len(frames[end])
+                        end += 1
+                    raw_write(b"".join(frames[sent:end]))
+                    for buf in frames[sent:end]:
+                        if tlog is not None:
+                            tlog.write(buf, outgoing=True)
+                        mav.total_packets_sent += 1
+                        mav.total_bytes_sent += len(buf)
+                    sent = end
+                    mav.seq = (seq0 + sent) % 256
             except (LinkError, KeyboardInterrupt):
                 raise
             except Exception as exc:
@@ -433,7 +438,6 @@ class RealStream:
         send_again,
         wait_s: float | None = None,
         sent_s: float | None = None,
-        before_block=None,
     ):
         """Lockstep: wait until the vehicle made the step starting at ``start_ms`` (an ATTITUDE
         stamped at or after it; True), or ``give_up_s`` passed without it (False). When no step
@@ -457,7 +461,6 @@ class RealStream:
             timeout_s,
             first_deadline,
             probed,
-            before_block=before_block,
         )
 
     def _await_lockstep_step(
@@ -473,7 +476,6 @@ class RealStream:
         probed,
         skip_probe=None,
         send_probe=None,
-        before_block=None,
     ) -> bool:
         """Lockstep: the wait for a step, for every stream (real autopilots' and the ideal
         vehicle's, one setpoint or a window): read and ``feed`` messages until ``done()`` (True)
@@ -482,17 +484,13 @@ class RealStream:
         ``skip_probe()`` says the step showed up by another way) and the deadline moved a
         ``timeout_s()`` on; an answer to a probe sent from now on stamped before ``before_ms``
         (the step's start) means the setpoint did not arrive: ``send_again()`` sends it (and
-        what follows it) again. ``before_block()``, when given, is called once, the first time
-        the wait finds no message waiting (before it blocks or probes)."""
+        what follows it) again."""
         give_up = time.monotonic() + give_up_s
         first_seq = self._probe_seq + 1  # probes sent from now on
         recent: deque = deque(maxlen=3)
         while True:
             if done():
                 return True
-            if before_block is not None and q.empty():
-                before_block()  # what was put off until the messages read so far were handled
-                before_block = None
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
             now = time.monotonic()
@@ -578,15 +576,13 @@ class RealStream:
                 sent_at[j] = now
             win["sent"] = end
 
-        # Topped up when setpoint k is not out yet or no report waits to be read; else once
-        # the reports read so far are handled (the wait's queue empty): the steps confirmed
-        # from one datagram of the vehicle's get their successors in one datagram back, not
-        # one sendto (and one wake-up of the vehicle and of this thread) each
-        deferred = None
+        # Topped up when setpoint k is not out yet or no report waits to be read, else left
+        # to a later step: in practice the window is refilled once the vehicle has used it
+        # (step k's other reports are still queued when its ATTITUDE ends the wait), so a
+        # window's setpoints go out in one datagram, not one sendto (and one wake-up of the
+        # vehicle and of this thread) each
         if win["sent"] <= k or q.empty():
             top_up()
-        else:
-            deferred = top_up
         start_ms = t0 + k * step
 
         def send_again() -> None:
@@ -598,7 +594,7 @@ class RealStream:
 
         wait_s = self._window_probe_timeout()
         stepped = self._await_step(
-            q, reports, start_ms, give_up_s, send_again, wait_s, sent_at.get(k), deferred
+            q, reports, start_ms, give_up_s, send_again, wait_s, sent_at.get(k)
         )
         for j in [j for j in sent_at if j < k]:
             del sent_at[j]
