@@ -194,7 +194,8 @@ def _soak(doc) -> list[str]:
         "",
         'Since 2026-12-18 the growth is accounted for (BENCHMARKS.md, "Soak", 2026-12-18 '
         "06:49-07:45 and 09:49 UTC). Over 1000 lockstep trials (pymavlink upload) CPU per "
-        "trial, file descriptors and threads stay flat, and glibc's main heap keeps one size. "
+        "trial, file descriptors and threads stay flat, and glibc's main heap keeps one size "
+        "after one extension (trial 760 or 1431). "
         "malloc's bytes in use grow by two bounded caches (numpy's small-buffer cache, at "
         "most 3.7 MB a thread, and glibc's tcache, about 240 kB a thread) and the learning "
         "state's own history, 48 B a trial, which `resume` needs "
@@ -209,8 +210,28 @@ def _soak(doc) -> list[str]:
         "put in the main heap (its mmap threshold had risen to 2.4 MB when pymavlink's "
         "2.4 MB dialect module was read at import); the probe now reads on from where it "
         "stopped (`test_the_soak_probe_reads_only_what_the_events_file_gained`). The mock's "
-        "step history fills its 100 000-step cap by trial ~333 and is flat after one 9.2 MB "
-        "rebuild of its table.",
+        "step history fills its 100 000-step cap by trial ~333 and settles after three "
+        "rebuilds of its table (+9.2, +4.1, +10.2 MB at trials ~585, ~1415, ~3056), then "
+        "keeps one size to step 3 000 000.",
+        "",
+        'Longer (BENCHMARKS.md, "Soak", 2026-12-18 12:48-13:53 UTC; `nice -n 5 python '
+        "benchmarks/soak.py --trials 2000|3500 [--tracemalloc F --trace-frames 0 "
+        "--per-trial-samples --cache-sizes]`, load 2-6): over 3500 lockstep trials CPU per "
+        "trial is 80-100 ms in every decile and wall per trial -0.30 ms per 100 trials "
+        "[95 %: -0.51, -0.07] from trial 1000; 7 fds, 5 threads. Every cache gcs-ilc or "
+        "pymavlink holds by name is full at its bound by trial 255 (four "
+        "`lru_cache(maxsize=256)` of the link's retry and budget arithmetic; the link's "
+        "deques of 200 and 64), no module-level container grows, and numpy's and glibc's "
+        "caches stop by trial ~1250-1500; then malloc's bytes in use grow by the learning "
+        "history alone (48 B a trial, which `resume` needs). gcs-ilc's RSS: 121.6, 121.8, "
+        "122.0 and 122.1 MB at trials 1000, 2000, 3000 and 3500 (+22.6 kB per 100 from "
+        "trial 1000; +8.4 kB per 100 over the last 1000); at each commit after a collection, "
+        "+10.4 kB per 100 over trials 1500-2999, 5.6 of it beyond the history, in heap pages "
+        "touched for the first time: **not yet explained**, so that it stops is not shown. "
+        "A flown trial's `.tlog` is fsynced once (at close, before its commit), not twice: "
+        "about 1 ms a trial in fsync saved (3.71 -> 2.27 ms a trial, medians of 8 alternated "
+        "runs of 300 trials, load 2.0-4.7), the same durability "
+        "(`tests/link/test_tlog_fsync.py`).",
         "",
         "A closed link kept the queue of a subscription that ended after the last message it "
         "dispatched, in its per-kind queue cache: 7 objects more in the link's garbage as the "
