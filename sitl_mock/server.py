@@ -525,7 +525,9 @@ class Server:
         v.trace_drops = self.trace_drops
         # not True after a stop() that came first: a SIGTERM right after the banner (before
         # this line) was lost, and the mock ran until the next one
-        self.running = not self._stop_asked
+        self.running = True
+        if self._stop_asked:  # stop() sets _stop_asked first: every ordering ends the loop
+            self.running = False
         period = cfg.sample_time_s / cfg.speedup
         next_step = time.monotonic() + period
         next_play = 0.0

@@ -81,9 +81,11 @@ class TlogWriter:
         with self._lock:
             f, self._file = self._file, None
         if f is not None:
-            f.flush()
-            os.fsync(f.fileno())
-            f.close()
+            try:
+                f.flush()
+                os.fsync(f.fileno())
+            finally:  # a failed fsync (a full disk) still closes it; the error blocks the commit
+                f.close()
 
 
 def packet_size(data, i: int = 0) -> int:

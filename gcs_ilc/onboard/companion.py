@@ -68,6 +68,9 @@ TIMESYNC_EVERY_S = 1.0
 # estimates that skew in its own filter: src/lib/timesync/Timesync.cpp, _time_skew) and an
 # offset kept from one lucky round trip would drift with them for as long as none is as fast.
 TIMESYNC_WINDOW = 16
+# an answer whose offset differs from the one in use by more than its own round trip and this
+# is of a clock that jumped, not of drift (50 ppm is 0.8 ms over a window of 16 s)
+TIMESYNC_JUMP_NS = 10_000_000
 
 
 @dataclass
@@ -311,7 +314,13 @@ class Companion:
         rtt = now * 1e9 - sent_ns
         if not 0 <= rtt < 1e9:
             return
-        self.timesync_samples.append((rtt, msg.tc1 - (sent_ns + rtt / 2.0)))
+        offset = msg.tc1 - (sent_ns + rtt / 2.0)
+        if self.offset_ns is not None and abs(offset - self.offset_ns) > rtt + TIMESYNC_JUMP_NS:
+            # the autopilot's clock jumped (a reboot restarts it): what the window holds is of
+            # the old clock, and its fastest sample would keep the old offset for up to a
+            # window of answers. PX4 resets its own filter on such a jump (Timesync::update)
+            self.timesync_samples.clear()
+        self.timesync_samples.append((rtt, offset))
         if self.state == "running":
             return  # one offset per trial: the stamps keep the schedule's spacing exactly
         self.offset_rtt_ns, self.offset_ns = min(self.timesync_samples)
@@ -437,6 +446,8 @@ class Companion:
             reason = self._start(trial_id, now)
             if reason is None:
                 self.last_started = trial_id
+            elif reason != R_ABORT:  # refused as things stand (R_ABORT: flying the start made)
+                self.last_started = None  # so a retransmission of it is judged again too
             self._ack(peer, msg.command, 0 if reason is None else 2, reason or 0)
         elif msg.command == MAV_CMD_USER_2:
             if self.last_trial is None or self.last_trial[0] != msg.param1:

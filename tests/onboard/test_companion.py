@@ -456,3 +456,39 @@ def test_the_clock_offset_follows_a_drifting_autopilot_clock():
     # the window's fastest answer is at most TIMESYNC_WINDOW s old: 50 ppm of that
     assert abs(comp.offset_ns - truth_ns) <= 50e-6 * TIMESYNC_WINDOW * 1e9 + 1e3
     assert comp.offset_rtt_ns == 3e5
+
+
+def test_a_start_refused_after_a_flown_trial_is_judged_again_when_retransmitted():
+    """Trial 4 flown, then started anew (confirmation 0) on the ground: refused (landed). Its
+    DENIED lost, the ground station retransmits it (confirmation 1): still on the ground, so
+    still refused. The retransmission of the start made before must not answer it."""
+    comp, ap, gcs = _flying([10.0, 20.0])
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.1501)
+    ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
+    comp.poll(1.2502)
+    assert [m.value for m in gcs.sent() if is_named(m, "ilc_done")] == [4.0]
+    for confirmation in (0, 1):
+        ap.inbox += vehicle_state(landed=1)
+        gcs.inbox.append(_start_cmd(4, confirmation))
+        comp.poll(1.3 + 0.01 * confirmation)
+    assert _acks(gcs)[-2:] == [2, 2] and comp.state == "idle"
+
+
+def test_the_clock_offset_follows_an_autopilot_clock_that_jumped():
+    """PX4 rebooted: its clock restarts. The first answer after it, slower than the window's
+    fastest (of the old clock), gives the new offset at once: the window is of a clock that is
+    gone (PX4's own filter resets on such a jump: Timesync::update)."""
+    comp, ap, gcs = make()
+    ap.inbox += vehicle_state()
+    comp.poll(10.0)
+    ap.inbox.append(_timesync_answer(10.0, 15.0001))  # autopilot = ours + 5 s, 0.2 ms round trip
+    comp.poll(10.0002)
+    assert comp.offset_ns == 5e9
+    ap.inbox += vehicle_state()
+    comp.poll(11.0)  # the next request
+    ts1 = [m for m in ap.sent() if m.get_type() == "TIMESYNC"][-1].ts1
+    assert ts1 == 11_000_000_000
+    ap.inbox.append(_timesync_answer(11.0, 0.50015))  # rebooted: 0.5 s up; 0.3 ms round trip
+    comp.poll(11.0003)
+    assert comp.offset_ns == -10.5e9 and comp.offset_rtt_ns == 3e5
