@@ -2,6 +2,8 @@
 
     python benchmarks/step_profile.py [--autopilot px4] [--transport stream] [--rate-hz 1000]
                                       [--keep DIR]
+    python benchmarks/step_profile.py --cpu N [--frames]
+
 
 Flies missions/default.yaml once as ``benchmarks/campaign.py`` does (``sitl-mock --lockstep``,
 ``gcs-ilc fly --connect``, pymavlink), each process under ``py-spy record --format raw`` (the
@@ -12,6 +14,14 @@ the ground's start-up, encoding and sending (setpoints; mission items in an uplo
 step bookkeeping, mission transfer; the reader's
 parse, dispatch and .tlog. Sampling slows both processes (the shares, not the times, are the
 result); samples in ``select`` are the mock waiting for the ground.
+
+``--cpu N`` measures instead of sampling: N runs of ``gcs-ilc fly missions/default.yaml`` (the
+embedded mock, px4, lockstep stream), each in a fresh process with the link's reader and its
+lockstep calls wrapped, and prints per run the CPU (``time.thread_time``) of the reader thread
+over its life and of the flying thread inside ``fly_trial`` / ``rest_at``, per lockstep step
+(:data:`STEPS`), the process's CPU over the trials and rests, and the 1-min load; then the
+medians. With ``--frames`` it also counts the frames the reader parsed by kind and how many
+arrived when no subscription took their kind (the counting costs reader CPU: not for timing).
 """
 
 from __future__ import annotations
@@ -161,13 +171,122 @@ def phases_of(raw: Path, thread: str) -> collections.Counter:
     return out
 
 
+#: lockstep steps of ``fly missions/default.yaml`` (px4, stream): 14 trials, 14 rests
+STEPS = 6384
+
+
+def _cpu_child(out: str, frames: bool) -> None:
+    """One in-process ``fly`` with the reader and the flying thread's CPU measured (``--cpu``)."""
+    import collections
+    import json
+    import shutil
+
+    from gcs_ilc import cli
+    from gcs_ilc.link import connection, pymavlink_link
+
+    acc = {"reader_s": 0.0, "flying_s": 0.0}
+    proc = []
+    link_cls = pymavlink_link.PymavlinkLink
+    reader = link_cls._reader
+
+    def timed_reader(self):
+        t0 = time.thread_time()
+        try:
+            return reader(self)
+        finally:
+            acc["reader_s"] += time.thread_time() - t0
+
+    link_cls._reader = timed_reader
+
+    def timing(call):
+        def timed(self, *a, **k):
+            proc.append(time.process_time())
+            t0 = time.thread_time()
+            try:
+                return call(self, *a, **k)
+            finally:
+                acc["flying_s"] += time.thread_time() - t0
+                proc.append(time.process_time())
+
+        return timed
+
+    for name in ("fly_trial", "rest_at"):
+        setattr(link_cls, name, timing(getattr(link_cls, name)))
+    kinds: collections.Counter = collections.Counter()
+    unsubscribed: collections.Counter = collections.Counter()
+    if frames:
+        received = connection.ConnectionService._received_datagram
+
+        def counted(self, conn, msgs, plain):
+            for m in msgs:
+                kind = m.get_type()
+                kinds[kind] += 1
+                if not self._subscribed(kind):
+                    unsubscribed[kind] += 1
+            return received(self, conn, msgs, plain)
+
+        connection.ConnectionService._received_datagram = counted
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.monotonic()
+    cli.main(["fly", str(MISSION), "--out", out, "--quiet"])
+    acc["wall_s"] = time.monotonic() - t0
+    acc["campaign_process_s"] = proc[-1] - proc[0] if proc else None
+    acc["load"] = os.getloadavg()[0]
+    if frames:
+        acc["frames"] = dict(kinds.most_common())
+        acc["frames_no_subscriber"] = dict(unsubscribed.most_common())
+    print("CPU " + json.dumps(acc))
+
+
+def _cpu(runs: int, frames: bool) -> int:
+    import json
+    import statistics
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(runs):
+            cmd = [sys.executable, __file__, "--cpu-child", str(Path(tmp) / f"run{i}")]
+            done = subprocess.run(
+                cmd + (["--frames"] if frames else []), cwd=ROOT, capture_output=True, text=True
+            )
+            line = [x for x in done.stdout.splitlines() if x.startswith("CPU ")]
+            if done.returncode or not line:
+                sys.exit(f"run {i} failed: {done.stderr[-2000:]}")
+            row = json.loads(line[-1][4:])
+            rows.append(row)
+            print(
+                f"run {i}: reader {row['reader_s']:.3f} s, flying {row['flying_s']:.3f} s"
+                f" ({1e3 * (row['reader_s'] + row['flying_s']) / STEPS:.3f} ms a step),"
+                f" process in the campaign {row['campaign_process_s']:.3f} s,"
+                f" wall {row['wall_s']:.2f} s, load {row['load']:.2f}"
+            )
+            if frames:
+                print(f"  frames {row['frames']}")
+                print(f"  no subscriber {row['frames_no_subscriber']}")
+    med = {k: statistics.median(r[k] for r in rows) for k in ("reader_s", "flying_s", "load")}
+    print(
+        f"median of {runs}: reader {med['reader_s']:.3f} s ({1e3 * med['reader_s'] / STEPS:.3f}"
+        f" ms a step), flying {med['flying_s']:.3f} s ({1e3 * med['flying_s'] / STEPS:.3f} ms"
+        f" a step), load {med['load']:.2f}"
+    )
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--autopilot", default="px4")
     ap.add_argument("--transport", default="stream")
     ap.add_argument("--rate-hz", type=int, default=1000, help="py-spy samples per second")
     ap.add_argument("--keep", type=Path, help="keep the raw samples and the run here")
+    ap.add_argument("--cpu", type=int, metavar="N", help="N timed runs instead of sampling")
+    ap.add_argument("--frames", action="store_true", help="--cpu: count frames by kind")
+    ap.add_argument("--cpu-child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.cpu_child:
+        _cpu_child(args.cpu_child, args.frames)
+        return 0
+    if args.cpu:
+        return _cpu(args.cpu, args.frames)
     with tempfile.TemporaryDirectory() as tmp:
         where = args.keep or Path(tmp)
         where.mkdir(parents=True, exist_ok=True)
