@@ -838,7 +838,18 @@ class RealStream:
             return [] if t in reports.attitude else [(MSG_ATTITUDE, t)]
 
         asked: dict = {}
-        self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), asked)
+        # in copies, as the ideal vehicle's rest asks (offboard._rest_reports_again): at 20 %
+        # loss one ask in 3 went unanswered and waited a round's 30 ms before the next
+        from gcs_ilc.link.offboard import _request_copies
+
+        self._request_past_reports(
+            q,
+            wanted,
+            reports.feed,
+            lambda: len(reports.attitude),
+            asked,
+            copies=_request_copies(self._try_failure_p()),
+        )
         self._step_counts["rest_reports_requested_again"] += 1
         return reports.attitude.get(t, fallback)
 

@@ -177,12 +177,17 @@ class TelemetryService:
             q, wanted, steps.feed, lambda: len(steps.heading) + len(steps.target), stats
         )
 
-    def _request_past_reports(self, q, wanted, feed, count, stats: dict) -> None:
+    def _request_past_reports(
+        self, q, wanted, feed, count, stats: dict, copies: int = 1
+    ) -> None:
         """Ask again for past reports (``wanted()``: (message id, time_boot_ms) pairs still
         missing) with MAV_CMD_REQUEST_MESSAGE p2 = that time, pipelined a window at a time, in
         rounds until all came or more rounds in a row brought nothing than the measured loss
         explains. ``feed(msg)`` takes each message read; ``count()`` is how many reports are
-        in hand (a round that did not raise it recovered nothing)."""
+        in hand (a round that did not raise it recovered nothing). ``copies``: each request
+        sent that many times at once (a rest's one report; the vehicle answers every copy and
+        is not stepped), and once all came the other copies' answers are read too, for as
+        long as they keep coming (quiet for 2 round trips), not left to whatever reads next."""
         asked = got = 0
         barren = 0  # rounds in a row that recovered nothing
         # enough of those that the measured loss would explain them less than once in 1000
@@ -203,13 +208,30 @@ class TelemetryService:
             # until the ground station has read them), so the rest were never sent: 264
             # requests at once got 100 answers, and the rounds after it none
             for i in range(0, len(want), HISTORY_WINDOW):
+                if i and not wanted():
+                    break  # the window before brought the rest (answers to earlier rounds)
                 for msg_id, t in want[i : i + HISTORY_WINDOW]:
-                    self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, attempt, msg_id, float(t))
-                # wait 8 round trips, and for as long as answers keep coming (quiet for 4)
+                    for c in range(copies):
+                        confirmation = min(255, attempt * copies + c)
+                        self._send_command(
+                            mavlink.MAV_CMD_REQUEST_MESSAGE, confirmation, msg_id, float(t)
+                        )
+                # wait 8 round trips, and for as long as answers keep coming (quiet for 4),
+                # but no longer once every report wanted is in hand: at 20 % loss a rest asks
+                # again for the report of one step in five, and each ask, answered in a
+                # round trip, waited its 30 ms floor and the 20 ms of quiet after the answer
+                # (6.0 of a 3-trial stream cell's 8.5 s of rests)
                 now = time.monotonic()
                 end, cap = now + max(0.03, 8.0 * rtt), now + 5.0
                 while (msg := self._get(q, min(end, cap) - time.monotonic())) is not None:
+                    had = count()
                     feed(msg)
+                    if count() > had and not wanted():
+                        if copies > 1:
+                            quiet = max(0.003, 2.0 * rtt)
+                            while (m := self._get(q, quiet)) is not None:
+                                feed(m)
+                        break
                     end = max(end, time.monotonic() + max(0.02, 4.0 * rtt))
             asked += len(want)
             gained = count() - before
