@@ -204,9 +204,17 @@ class VehicleClock:
         wait = getattr(self, "_step_timeout", None)
         first_seq = None  # any probe of these rounds answers: each was sent after the request
         recent: deque = deque(maxlen=3)
+        # each round in as many copies at once as make all of them going unanswered no
+        # likelier than the rest's asks for a lost report (offboard._request_copies): a probe
+        # needs its 5 messages through, 1 in 3 at 20 % loss, and each unanswered round waited
+        # PROBE_ROUND_MIN_S (a lockstep takeoff's 32 probes took 3.5 s of 3.7). Any copy's
+        # answer is this request's: each copy was sent after it, and the vehicle handles them
+        # in order, none stepping it
+        copies = self._probe_copies()
         for _ in range(rounds):
-            seq = self._send_probe()
-            first_seq = seq if first_seq is None else first_seq
+            for _c in range(copies):
+                seq = self._send_probe()
+                first_seq = seq if first_seq is None else first_seq
             # a round waits a step timeout (4 round trips), at least PROBE_ROUND_MIN_S: at 40 %
             # loss one probe in 13 is answered, and rounds of TIMESYNC_WAIT_S made each lost
             # TIMESYNC cost seconds (the takeoff's waits ran out of wall time)
@@ -232,6 +240,19 @@ class VehicleClock:
             if gone is not None and gone():
                 break
         return "unknown", None
+
+    def _probe_copies(self) -> int:
+        """Copies of a clock probe to send at once on the measured link (1 before any loss
+        was measured, or on a clock without a measure of it)."""
+        failure_p = getattr(self, "_try_failure_p", None)
+        messages = getattr(self, "PROBE_MESSAGES", 5)
+        if failure_p is None:
+            return 1
+        from gcs_ilc.link.offboard import _request_copies
+
+        # a try is 2 messages (out and back); a probe is ``messages`` of them
+        miss = 1.0 - (1.0 - failure_p()) ** (messages / 2.0)
+        return _request_copies(round(miss, 3))
 
     def _send_timesync(self, ts1_ns: int) -> None:
         self._send("timesync", 0, ts1_ns)

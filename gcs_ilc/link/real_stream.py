@@ -512,7 +512,14 @@ class RealStream:
             if now >= deadline:
                 if skip_probe is not None and skip_probe():
                     continue
-                (self._send_probe if send_probe is None else send_probe)()
+                if send_probe is None:
+                    # in copies on a lossy link (clock._probe_copies): any copy's answer
+                    # tells, each was sent after the setpoint, and one in 3 probes comes
+                    # back whole at 20 % loss, each miss a step timeout more
+                    for _ in range(self._probe_copies()):
+                        self._send_probe()
+                else:
+                    send_probe()
                 probed()
                 deadline = now + timeout_s()
 
