@@ -229,6 +229,13 @@ class OffboardStream:
         t0 = win["t0"]
         n = len(commands)
         sent_at = win.setdefault("sent_at", {})  # copies: setpoint -> its only send
+        if copies and time.monotonic() - win.get("left_at", math.inf) > self._step_timeout():
+            # this process was away since the last step (the rest of its reports waited for,
+            # a lost report asked for again): the setpoints in flight waited for it, and timed
+            # as round trips they made the next probe timeout 1.5x that wait, then each hold
+            # longer (at 20 % loss a window of 32 measured 0.12 s, then 0.3 s: rests of 1 s
+            # took 2-4 s, one cell in two)
+            win["held_at"] = time.monotonic()
         # the rest on a link that loses a try in 4 or more (a message in 8 each way): each
         # setpoint sent twice at once (the vehicle drops the copy of a step made or kept), so
         # a lost one seldom holds up the window for a probe timeout and a copy
@@ -269,6 +276,12 @@ class OffboardStream:
             seen = steps.times()  # reports read elsewhere (waits for a step's reports)
             if seen and seen[-1] > win["latest"]:
                 win["latest"] = seen[-1]
+                if copies:
+                    # late past its probe timeout all the same: the setpoints sent before
+                    # now waited for it, and timed as round trips they made the next timeout
+                    # 1.5x this hold, then each hold longer (at 20 % loss a window of 32
+                    # measured 0.12 s, then 0.3 s: a rest of 0.9 s took 4 s)
+                    win["held_at"] = time.monotonic()
                 return True
             return False
 
@@ -320,6 +333,7 @@ class OffboardStream:
         for j in [j for j in sent_at if j <= k]:
             del sent_at[j]
         self._last_step_ms = want
+        win["left_at"] = time.monotonic()
         self._await_step_reports(q, steps, want)
         return want
 
