@@ -177,9 +177,7 @@ class TelemetryService:
             q, wanted, steps.feed, lambda: len(steps.heading) + len(steps.target), stats
         )
 
-    def _request_past_reports(
-        self, q, wanted, feed, count, stats: dict, copies: int = 1
-    ) -> None:
+    def _request_past_reports(self, q, wanted, feed, count, stats: dict, copies: int = 1) -> None:
         """Ask again for past reports (``wanted()``: (message id, time_boot_ms) pairs still
         missing) with MAV_CMD_REQUEST_MESSAGE p2 = that time, pipelined a window at a time, in
         rounds until all came or more rounds in a row brought nothing than the measured loss
