@@ -512,7 +512,14 @@ class RealStream:
             if now >= deadline:
                 if skip_probe is not None and skip_probe():
                     continue
-                (self._send_probe if send_probe is None else send_probe)()
+                if send_probe is None:
+                    # in copies on a lossy link (clock._probe_copies): any copy's answer
+                    # tells, each was sent after the setpoint, and one in 3 probes comes
+                    # back whole at 20 % loss, each miss a step timeout more
+                    for _ in range(self._probe_copies()):
+                        self._send_probe()
+                else:
+                    send_probe()
                 probed()
                 deadline = now + timeout_s()
 
@@ -838,7 +845,18 @@ class RealStream:
             return [] if t in reports.attitude else [(MSG_ATTITUDE, t)]
 
         asked: dict = {}
-        self._request_past_reports(q, wanted, reports.feed, lambda: len(reports.attitude), asked)
+        # in copies, as the ideal vehicle's rest asks (offboard._rest_reports_again): at 20 %
+        # loss one ask in 3 went unanswered and waited a round's 30 ms before the next
+        from gcs_ilc.link.offboard import _request_copies
+
+        self._request_past_reports(
+            q,
+            wanted,
+            reports.feed,
+            lambda: len(reports.attitude),
+            asked,
+            copies=_request_copies(self._try_failure_p()),
+        )
         self._step_counts["rest_reports_requested_again"] += 1
         return reports.attitude.get(t, fallback)
 
