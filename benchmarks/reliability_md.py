@@ -329,6 +329,29 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
     18 s) are most of what is left. `benchmarks/upload.py --against` (600 items, pymavlink, load
     2.7-3.3): 163 / 196 ms upload / verify loss-free against 454 / 228 ms, 785 / 697 ms at 10 %
     against 2233 / 2034 ms, with the same 149 items sent again.
+  - *Since 2f9e5f0* (2026-12-18): **wall time at 20 % loss within 3x the loss-free run, met on
+    every cell measured.** Old (68166a8) and new alternated three times in one run, per cell,
+    seed 1, 3 trials (14:29-14:35 UTC, load 0.4-0.8): upload (ideal vehicle) 11.3-12.7 s against
+    4.5-4.9 s loss-free, 2.4-2.6x (old 2.4-2.8x); stream 8.9-9.0 s against 3.7 s, 2.4x (old
+    22.2-22.8 s, 6.0-6.4x); px4 stream 8.5-8.9 s against 3.6-3.8 s, 2.3-2.4x (old 5.8-6.0x).
+    Every cell held with the loss-free run's norms and no trial flown again. The matrix cells on
+    the merged code (512d189, `--only "loss-free [" --only "loss 20% [" --jobs 1`, 14:36-14:37
+    UTC, load 0.3-0.5; the table above): upload 12.1 / 4.5 s (2.7x), stream 9.4 / 4.1 s (2.3x),
+    px4 8.6 / 3.9 s (2.2x), ardupilot 10.0 / 3.5 s (2.9x). Three things went:
+    - the stream rest asked for a lost report one copy at a time, and each ask waited 30 ms and
+      20 ms of quiet even after the report came (6.0 of 8.5 s of rests): it now stops once the
+      report is in, and asks in 3 copies at 20 % loss (`TelemetryService._request_past_reports`);
+    - clock probes need 5 messages through, 1 in 3 whole at 20 % loss, and went one a round:
+      they go in copies on a lossy link (4 at 20 %, 1 on a clean one; `VehicleClock._probe_copies`);
+      the lockstep take-off's prepare fell from 5.8 to 1.7 s;
+    - the ideal vehicle's windowed rest timed setpoints that had waited while gcs-ilc read a
+      step's other reports as round trips, and its probe timeout climbed (0.05, 0.18 s, then
+      more): about one upload cell in two rested 6-7 s instead of 2 s, on the old code too
+      (3.3-3.45x in such runs); traced rests 2.7-7.0 s before, 3.0-3.2 s in 4 of 4 runs after.
+    `tests/link/test_lossy_waits.py` (no timing) fails on the old code. These loads are far
+    below the 15-20 of the figures above; at such a load the ratio has not been measured again.
+    What is left at 20 %: the mission transfer (upload + verify 3.8 s), connect (1.8 s, 1.0 s of
+    it the fixed `vehicle_listen_s`) and px4's parameter read (1.0 s, its fixed timeout).
   - *A one-way outage of the uplink mid-upload*: PX4 drops an upload 5 s after the last message
     it received, silently (STATUSTEXT "Operation timeout", no MISSION_ACK), then answers a late
     item with ERROR; ArduPilot cancels after 8 s (OPERATION_CANCELLED). gcs-ilc stopped with
