@@ -618,15 +618,16 @@ def part_matrix(opts) -> dict:
     if opts.resume:  # the cells a run cut short did not get to
         done = {c["name"] for c in stored}
         cells = [c for c in cells if c["name"] not in done]
-    names = {c["name"] for c in cells}
 
     def kept() -> list[dict]:
-        """The stored cells this run does not rerun (--only adds to them), read again at each
+        """The stored cells this run has not rerun (yet): --only adds to them, and a run cut
+        short keeps the stored results of the cells it did not get to. Read again at each
         write, so that two runs of other cells side by side keep each other's."""
         if not (opts.only or opts.resume):
             return []
         now = (_load("matrix") or {}).get("cells", [])
-        return [c for c in now if c["name"] not in names]
+        rerun = {r["name"] for r in results}
+        return [c for c in now if c["name"] not in rerun]
 
     with cf.ThreadPoolExecutor(opts.jobs) as ex:
         for r in ex.map(lambda c: _fly_cell(c, work), cells):
