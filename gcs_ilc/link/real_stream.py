@@ -181,9 +181,21 @@ class RealStream:
         h = self.hover
         if h is None:
             raise LinkError("no hover point: the campaign's start (prepare) did not run")
-        st = self._state
         values = (
             for_step_ms,
+            *self._hover_head(h),
+            self._yaw_of(heading_deg),
+            STEP_TAG_YAW_RATE if for_step_ms else 0.0,
+        )
+        if not self._send_setpoint_frame(values):
+            self._send("set_position_target_local_ned", *values)
+        self._last_setpoint_at = time.monotonic()
+
+    def _hover_head(self, h) -> tuple:
+        """The hover setpoint's fields between its time and its yaw: target ids, frame, mask,
+        the hover point, zero velocity and acceleration."""
+        st = self._state
+        return (
             st.system_id,
             st.component_id,
             profiles.MAV_FRAME_LOCAL_NED,
@@ -197,12 +209,7 @@ class RealStream:
             0.0,
             0.0,
             0.0,
-            self._yaw_of(heading_deg),
-            STEP_TAG_YAW_RATE if for_step_ms else 0.0,
         )
-        if not self._send_setpoint_frame(values):
-            self._send("set_position_target_local_ned", *values)
-        self._last_setpoint_at = time.monotonic()
 
     _last_yaw: tuple = (object(), 0.0)  # (heading object, its wire.heading_to_yaw_rad)
 
@@ -233,35 +240,27 @@ class RealStream:
         for heading_deg, for_step_ms in items:
             self._send_hover_setpoint(heading_deg, for_step_ms)
 
-    def _send_setpoint_frames(self, items, h) -> bool:
+    def _setpoint_framer(self):
+        """``(mav, message class)`` where setpoint frames are built here: a pymavlink
+        connection sending unsigned MAVLink 2 without a send callback; None otherwise."""
         conn = getattr(self, "_conn", None)
         mav = getattr(conn, "mav", None)
-        raw_write = getattr(self, "_raw_write", None)
         if (
             mav is None
-            or raw_write is None
             or type(self)._send is not _CONNECTION_SEND
             or mav.send_callback is not None
             or mav.signing.sign_outgoing
         ):
+            return None
+        return mav, sys.modules[type(mav).__module__].MAVLink_set_position_target_local_ned_message
+
+    def _send_setpoint_frames(self, items, h) -> bool:
+        framer = self._setpoint_framer()
+        raw_write = getattr(self, "_raw_write", None)
+        if framer is None or raw_write is None:
             return False
-        cls = sys.modules[type(mav).__module__].MAVLink_set_position_target_local_ned_message
-        st = self._state
-        head = (
-            st.system_id,
-            st.component_id,
-            profiles.MAV_FRAME_LOCAL_NED,
-            profiles.TYPE_MASK_POSITION_YAW,
-            h.north_m,
-            h.east_m,
-            h.down_m,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-        )
+        mav, cls = framer
+        head = self._hover_head(h)
         limit = self.SETPOINT_DATAGRAM_BYTES
         with self._send_lock:
             try:
@@ -310,16 +309,10 @@ class RealStream:
         writes, without its message, header and CRC objects), written and counted as
         ``MAVLink.send`` does, under the send lock. False (nothing sent) otherwise: the caller
         sends through ``_send``."""
-        conn = getattr(self, "_conn", None)
-        mav = getattr(conn, "mav", None)
-        if (
-            mav is None
-            or type(self)._send is not _CONNECTION_SEND
-            or mav.send_callback is not None
-            or mav.signing.sign_outgoing
-        ):
+        framer = self._setpoint_framer()
+        if framer is None:
             return False
-        cls = sys.modules[type(mav).__module__].MAVLink_set_position_target_local_ned_message
+        mav, cls = framer
         with self._send_lock:
             try:  # what self._io does, without a context manager per setpoint
                 buf = mavparse.encode_v2(mav, cls, values)
