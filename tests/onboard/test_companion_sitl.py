@@ -95,6 +95,18 @@ def flying(mock_factory):
         comp.cleanup()
 
 
+def _wait_for_hold(c, what: str):
+    """The autopilot's heartbeat in Hold (AUTO.LOITER), as it is after a trial ends or stops."""
+    return wait_for(
+        c,
+        lambda m: (
+            m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.custom_mode == LOITER
+        ),
+        HANG_GUARD_S,
+        what,
+    )
+
+
 def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, request):
     mock, comp, c = flying
     items = encode_trial(trial_headings(), TS_S, 21)
@@ -131,16 +143,7 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
         if done is not None and done.name == "ilc_done":
             break
         assert done is None or done.value == 8.0, comp.stderr_text()  # late, nothing else
-        wait_for(
-            c,
-            lambda m: (
-                m.get_type() == "HEARTBEAT"
-                and m.get_srcComponent() == 1
-                and m.custom_mode == LOITER
-            ),
-            HANG_GUARD_S,
-            "Hold after a stopped trial",
-        )
+        _wait_for_hold(c, "Hold after a stopped trial")
     assert done is not None and done.name == "ilc_done", comp.stderr_text()
     # the record of the whole trial, asked for again after the outage
     c.mav.command_long_send(*COMPANION, 31011, 0, 21, 0, 0, 0, 0, 0, 0)
@@ -263,16 +266,7 @@ def test_a_start_sent_again_after_the_trial_ended_is_not_flown_again(mock_factor
             assert ack is not None and ack.result == 0, (attempt, ack)
             flown += 1
             end = wait_for(c, lambda m: is_named(m, "ilc_done", "ilc_stop"), HANG_GUARD_S, "end")
-            wait_for(
-                c,
-                lambda m: (
-                    m.get_type() == "HEARTBEAT"
-                    and m.get_srcComponent() == 1
-                    and m.custom_mode == LOITER
-                ),
-                HANG_GUARD_S,
-                "Hold after the trial",
-            )
+            _wait_for_hold(c, "Hold after the trial")
             if end.name == "ilc_done":
                 break
             assert end.value == 8.0, comp.stderr_text()  # late, nothing else
