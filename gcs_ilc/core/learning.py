@@ -35,6 +35,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .filters import Filter
+from .student_t import normal_sf, t_isf
 
 CONVERGENCE_RULES = ("paper", "plateau", "averaged")
 NORM_STD_PER_NOISE_STD = 1.25
@@ -322,10 +323,9 @@ def effective_noise_std(law: LearningLaw, errors) -> float:
 
 @functools.lru_cache(maxsize=64)
 def _t_over_z(z: float, dof: int) -> float:
-    """Student's t quantile over the normal one at the one-sided level of z."""
-    from scipy import stats  # here: importing it is about 1 s of CPU, before trial 0 else
-
-    return float(stats.t.isf(stats.norm.sf(z), dof) / z)
+    """Student's t quantile over the normal one at the one-sided level of z (computed in
+    core.student_t: importing scipy.stats cost about 0.75 s of wall between trials)."""
+    return t_isf(normal_sf(z), dof) / z
 
 
 def decision_trials(law: LearningLaw) -> int:
