@@ -64,6 +64,19 @@ RESEND_IDLE_RTTS, RESEND_IDLE_MIN_S = 100, 5.0
 # from either player, so the rule does not rest on the player alone.
 LATE_LIMIT_SAMPLES = 0.5
 FIRMWARE = {"px4": "PX4", "ardupilot": "ArduPilot"}
+# Which trial an id-less report is of. The players' reports carry no trial id except these
+# markers (value = trial id), which open a stream (ilc_start: the live trial, and each
+# companion reply; ilc_rs: each Lua reply) or end one (ilc_done, ilc_rse; ilc_stop ends a live
+# trial too). A player sends on one link in order and never interleaves two streams, so an
+# id-less report belongs to the stream last opened. Those a player sends only in a reply
+# (ilc_t0h/ilc_t0l/ilc_n/ilc_why, c<k>/y<k>, ilc_att) count only inside a stream this trial's
+# id opened: a reply the ground station asked for in an earlier trial (still being sent, or
+# delayed) is not attributed to this one. The live ones below are stamped at or after their
+# trial's start (the companion's ilc_k/ilc_owd also when re-sent: original stamps), so one
+# stamped before the vehicle time the ground station had read when it sent the start is an
+# earlier trial's; they also count before any marker, so a lost ilc_start costs nothing.
+STREAM_MARKERS = ("ilc_start", "ilc_rs", "ilc_done", "ilc_rse")
+LIVE_REPORTS = ("ilc_k", "ilc_y", "ilc_owd", "ilc_stop", "ilc_rej")
 
 
 def choose_player(autopilot: str, requested: str = "auto") -> tuple[str | None, str | None]:
@@ -115,6 +128,10 @@ class _PlayerRecord:
         self.refused: int | None = None
         self.resend_ended = False
         self.listening = False  # set when the start is sent: earlier reports are not ours
+        # the vehicle's latest time_boot_ms the ground station had read when it sent the start:
+        # every live report of this trial is stamped at or after it (None: not known)
+        self.not_before_ms: int | None = None
+        self.ours = False  # inside a stream this trial's id opened (ilc_start / ilc_rs = id)
         self.offsets: dict[int, int] = {}  # re-sent c<k>: command time - t0
         self.one_way_ms: float | None = None  # companion: its setpoints' one-way delay (ilc_owd)
 
@@ -129,7 +146,17 @@ class _PlayerRecord:
         name, value, t = _name(msg), float(msg.value), int(msg.time_boot_ms)
         if not self.listening:
             return  # reports of an earlier trial
-        if name == "ilc_start" and value == self.trial_id:
+        if name in STREAM_MARKERS:
+            ours = value == self.trial_id
+            self.ours = ours and name in ("ilc_start", "ilc_rs")  # an end closes the stream
+            if not ours:
+                return  # another trial's stream begins or ended: what follows is not ours
+        elif name in LIVE_REPORTS:
+            if self.not_before_ms is not None and t < self.not_before_ms:
+                return  # stamped before our start was sent: an earlier trial's
+        elif not self.ours:
+            return  # only a reply this trial's id opened carries these
+        if name == "ilc_start":
             self.started = True
             if player == "companion" or self.t0_ms is None:
                 self.t0_ms = t
@@ -148,13 +175,14 @@ class _PlayerRecord:
                 self.yaw_rad.setdefault(k, value)
         elif name == "ilc_att":
             self.attitude.setdefault(t, value)
-        elif name == "ilc_done" and value == self.trial_id:
+        elif name == "ilc_done":
             self.stop_reason = 0
         elif name == "ilc_stop":
             self.stop_reason = int(value)
-        elif name == "ilc_rs" and value == self.trial_id:
+            self.ours = False  # the live stream's last report
+        elif name == "ilc_rs":
             self.started = True
-        elif name == "ilc_rse" and value == self.trial_id:
+        elif name == "ilc_rse":
             self.resend_ended = True
         elif name == "ilc_t0h":
             self.t0_hi = int(value)
@@ -536,6 +564,8 @@ class PlayerTransport:
         with self._subscribe(*kinds) as q:
             try:
                 rec.listening = True
+                seen = getattr(self, "_boot_ms_max", -1)  # the vehicle's latest time_boot_ms
+                rec.not_before_ms = int(seen) if seen >= 0 else None
                 if kind == "lua":
                     self._set_player_param(q, protocol.START_PARAM, trial_id, rec)
                 else:
