@@ -59,10 +59,10 @@ RESEND_TRIES = 20  # the Lua player's re-send requests per trial
 # (vehicle.link_timeout_s).
 RESEND_WINDOW_MS = 1000.0
 RESEND_IDLE_RTTS, RESEND_IDLE_MIN_S = 100, 5.0
-# A command later than this many samples is not the commanded sequence (the companion stops
-# there: gcs_ilc.onboard.companion.LATE_LIMIT_SAMPLES); the ground station refuses such a record
-# from either player, so the rule does not rest on the player alone.
-LATE_LIMIT_SAMPLES = 0.5
+# A command half a sample late or more is not the commanded sequence (both players stop there);
+# the ground station refuses such a record from either player, so the rule does not rest on the
+# player alone, and judges it as they do: protocol.late_ms of the stamps, protocol.too_late.
+LATE_LIMIT_SAMPLES = protocol.LATE_LIMIT_SAMPLES
 FIRMWARE = {"px4": "PX4", "ardupilot": "ArduPilot"}
 # Which trial an id-less report is of. The players' reports carry no trial id except these
 # markers (value = trial id), which open a stream (ilc_start: the live trial, and each
@@ -741,15 +741,16 @@ class PlayerTransport:
         t0 = rec.start_time()
         flown = rec.expected(n) if rec.started else 0
         if t0 is not None and flown > 0:
-            late = [rec.command_ms[k] - (t0 + k * ts_ms) for k in rec.command_ms if k < n]
+            ts_whole = round(ts_ms)  # whole ms (protocol.encode_trial)
+            late_of = {
+                k: protocol.late_ms(c, t0, k, ts_whole) for k, c in rec.command_ms.items() if k < n
+            }
+            late = list(late_of.values())
             late_max = max(late) if late else 0.0
             stats["player_command_late_ms_max"] = float(late_max)
             stats["player_command_early_ms_max"] = float(max(0.0, -min(late, default=0.0)))
-            if late_max >= LATE_LIMIT_SAMPLES * ts_ms and not reasons:
-                k = max(
-                    (k for k in rec.command_ms if k < n),
-                    key=lambda k: rec.command_ms[k] - k * ts_ms,
-                )
+            if late and protocol.too_late(late_max, ts_whole) and not reasons:
+                k = max(late_of, key=late_of.get)
                 reasons.append(
                     f"the {kind} player commanded sample {k} {late_max:.0f} ms late (limit "
                     f"{LATE_LIMIT_SAMPLES:g} sample = {LATE_LIMIT_SAMPLES * ts_ms:.0f} ms): the "

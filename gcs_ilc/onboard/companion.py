@@ -34,7 +34,9 @@ from gcs_ilc.onboard.protocol import (
     PROTOCOL_VERSION,
     Trial,
     decode_trial,
+    late_ms,
     mission_item_fields,
+    too_late,
 )
 
 # PX4 custom_mode (src/modules/commander/px4_custom_mode.h): main << 16 | sub << 24
@@ -52,14 +54,17 @@ R_MODE, R_DISARMED, R_LANDED, R_NO_POS = 1, 2, 3, 4
 R_BAD_UPLOAD, R_ID, R_LATE, R_ABORT, R_AUTOPILOT_LOST = 5, 6, 8, 9, 10
 
 FRESH_S = 1.0  # telemetry older than this does not count for a start check
-# A setpoint that leaves this many samples after its deadline stops the trial (reason 8): from
-# then on the vehicle flew the previous heading for longer than this one within the sample's
-# interval, which is not the commanded sequence. Smaller lateness is sent, stamped with its
-# real send time and charged by the ground station as timing uncertainty of the record
-# (docs/onboard-players.md "Lateness"). PX4 itself keeps flying the last setpoint for
-# COM_OF_LOSS_T (1.0 s) before its offboard-loss failsafe: this limit is about the trial's
-# validity, not the vehicle's safety.
-LATE_LIMIT_SAMPLES = 0.5
+# A setpoint that leaves half a sample or more after its deadline stops the trial (reason 8,
+# protocol.LATE_LIMIT_SAMPLES): from then on the vehicle flew the previous heading for longer
+# than this one within the sample's interval, which is not the commanded sequence. It is
+# judged as the ground station judges the record (protocol.late_ms / too_late): in the whole
+# milliseconds of the stamps sent, the setpoint's against the trial start's, so a trial the
+# companion flew to its end is never refused as late on the ground (before, the companion
+# judged its float clock and the ground the floored stamps: a setpoint 49.7 ms late could be
+# stamped 50 ms late). Smaller lateness is sent, stamped with its real send time and charged
+# by the ground station as timing uncertainty of the record (docs/onboard-players.md
+# "Lateness"). PX4 itself keeps flying the last setpoint for COM_OF_LOSS_T (1.0 s) before its
+# offboard-loss failsafe: this limit is about the trial's validity, not the vehicle's safety.
 OFFBOARD_WAIT_S = 2.0
 MISSION_RETRY_S, MISSION_RETRIES = 0.5, 5
 TIMESYNC_EVERY_S = 1.0
@@ -146,7 +151,12 @@ class Companion:
         """The autopilot's time_boot_ms at local monotonic time ``now`` (0 before TIMESYNC)."""
         if self.offset_ns is None:
             return 0
-        return max(0, int((now * 1e9 + self.offset_ns) // 1_000_000))
+        return max(0, self._stamp_ms(now))
+
+    def _stamp_ms(self, now: float) -> int:
+        """``now`` in the whole milliseconds the stamps are in (the local clock's before
+        TIMESYNC): what lateness is judged in."""
+        return int((now * 1e9 + (self.offset_ns or 0.0)) // 1_000_000)
 
     def next_deadline(self) -> float | None:
         if self.state == "running":  # sample k's deadline; after the last: the trial's end
@@ -599,7 +609,8 @@ class Companion:
             self._finish(now)
             return
         late_s = now - deadline
-        if late_s >= LATE_LIMIT_SAMPLES * ts:
+        ts_ms = self.trial.sample_time_ms
+        if too_late(late_ms(self._stamp_ms(now), self._stamp_ms(self.t0), self.k, ts_ms), ts_ms):
             self._stop(R_LATE, now, hold=True)
             return
         self._setpoint(math.radians(self.trial.headings_deg[self.k]), now)

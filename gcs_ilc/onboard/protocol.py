@@ -17,6 +17,9 @@ SAMPLES_PER_ITEM = 3
 MAX_TRIAL_ID = 1 << 24  # exact in the float32 of param4 and NAMED_VALUE_FLOAT.value
 START_PARAM = "SCR_USER1"  # the Lua player's start channel
 COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+# A command half a sample or more after its due time stops the trial (reason 8): from then on
+# the vehicle flew the previous heading longer than this one within the sample's interval.
+LATE_LIMIT_SAMPLES = 0.5
 
 # reasons carried by ilc_rej / ilc_stop (value of the NAMED_VALUE_FLOAT)
 REASONS = {
@@ -40,6 +43,21 @@ class Trial:
     trial_id: int
     sample_time_ms: int
     headings_deg: tuple[float, ...]
+
+
+def late_ms(command_ms: int, t0_ms: int, k: int, sample_time_ms: int) -> int:
+    """How late sample ``k``'s command was, in the whole milliseconds the reports are stamped
+    in: its stamp ``command_ms`` minus its due time ``t0_ms + k * Ts`` (``t0_ms``: the trial
+    start's stamp). The one measure of lateness: the companion judges each setpoint by the
+    stamps it is about to send, the ground station by the stamps it received, so both judge
+    the same number (the Lua player the same difference of its ``millis()`` readings)."""
+    return int(command_ms) - (int(t0_ms) + int(k) * int(sample_time_ms))
+
+
+def too_late(late: int, sample_time_ms: int) -> bool:
+    """The one lateness rule of both players and the ground station: ``late_ms`` is half a
+    sample or more (``2 * late >= Ts`` in integers, as ``ilc_player.lua`` tests it)."""
+    return 2 * int(late) >= int(sample_time_ms)
 
 
 def wrap180(deg: float) -> float:

@@ -154,8 +154,11 @@ def test_a_silent_autopilot_stops_the_trial_a_silent_ground_does_not():
     gcs.inbox.append(ground(lambda m: m.command_long_encode(1, 191, 31010, 0, 2, 0, 0, 0, 0, 0, 0)))
     comp.poll(0.1)
     now = 0.1
-    for _ in range(40):  # 2 s of autopilot traffic, nothing from the ground
-        now += 0.05
+    # 1.6 s of autopilot traffic, nothing from the ground; polled every 40 ms, not on the
+    # 50 ms grid of the deadlines: there a poll a float's 4e-17 s before one sent the sample at
+    # the next, exactly half a sample late (stamped 50 ms late: a stop, as the ground judges it)
+    for _ in range(40):
+        now += 0.04
         ap.inbox += vehicle_state(mode=PX4_OFFBOARD)
         comp.poll(now)
     assert comp.state == "running" and comp.k > 10
