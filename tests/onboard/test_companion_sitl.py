@@ -156,6 +156,7 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     msgs += c.drain(0.2)  # and anything sent after it
     sent = {int(m.value): m.time_boot_ms for m in named(msgs, "ilc_k")}
     assert sorted(sent) == list(range(N))
+    (owd,) = {m.value for m in named(msgs, "ilc_owd")}  # the trial's, sent with the record
     t0, ts_ms = sent[0], round(1000 * TS_S)
     for k in range(N):  # never early, never half a sample late (the player stops then)
         assert 0 <= sent[k] - (t0 + ts_ms * k) < ts_ms / 2, (k, sent[k] - (t0 + ts_ms * k))
@@ -171,17 +172,33 @@ def test_routes_uploads_flies_on_schedule_through_a_ground_outage(flying, reques
     c.close()
     comp.stop()
     mock.stop()
-    assert_vehicle_flew(mock.trace_path, trial_headings(), sent, ts_ms)
+    early = assert_vehicle_flew(mock.trace_path, trial_headings(), sent, ts_ms, owd)
+    request.node.user_properties += [("arrival_minus_stamp_min_ms", early), ("ilc_owd_ms", owd)]
 
 
-def assert_vehicle_flew(trace_path, headings, sent, ts_ms):
+# The trace's arrivals are the mock's clock truncated to whole microseconds (t_us / 1000)
+TRACE_RESOLUTION_MS = 0.001
+
+
+def assert_vehicle_flew(trace_path, headings, sent, ts_ms, one_way_ms):
     """The vehicle's target heading followed the samples: in the mock's trace (its events in
     the order it handled them), the setpoints it accepted from sample 0's on are the trial's
-    samples, each once and in order, each arriving after its send stamp (within the TIMESYNC
-    offset's error: 25 ms, it reached 10 ms on this shared machine under load) and less than
-    half a sample after it (so the vehicle flew each sample for most of its interval); and at
-    every plant instant until the trial's end the target is the last sample that arrived."""
+    samples, each once and in order, each arriving no earlier than its send stamp less the
+    stamp's own error bound, and less than half a sample after it (so the vehicle flew each
+    sample for most of its interval); and at every plant instant until the trial's end the
+    target is the last sample that arrived. Returns the smallest arrival - stamp (ms).
+
+    The error bound, from what both processes do on one machine's monotonic clock: the
+    companion stamps with offset = tc1 - (ts1 + rtt/2) from the fastest TIMESYNC answer of its
+    window, and the mock answers tc1 = its clock read after the request left the socket (the
+    read after the socket, sitl_mock/server.py ``Server._receive``) and before the answer was
+    sent, so the offset is at most rtt/2 ahead and a stamp (floored to the ms) at most rtt/2
+    after the true send time; the setpoint's arrival is the mock's clock read after it left
+    the socket, after that send. So arrival - stamp >= -rtt/2, which the companion reports as
+    ``ilc_owd`` (``one_way_ms``), less the trace's microsecond truncation. (25 ms was allowed
+    while the mock handled what it read at the clock reading from before the read.)"""
     n = len(headings)
+    early_ms = one_way_ms + 2 * TRACE_RESOLUTION_MS  # and ilc_owd's float32 rounding (1e-7)
     with open(trace_path) as f:
         rows = [(int(r[0]), int(r[1]), float(r[2]), float(r[3])) for r in csv.reader(f)]
 
@@ -191,7 +208,7 @@ def assert_vehicle_flew(trace_path, headings, sent, ts_ms):
     first = next(
         i
         for i, (_, k, target, arrival) in enumerate(rows)
-        if k == -2 and same(target, headings[0]) and arrival >= sent[0] - 25
+        if k == -2 and same(target, headings[0]) and arrival >= sent[0] - early_ms
     )
     arrivals, current, checked = [], None, 0
     for t_ms, k, target, arrival in rows[first:]:
@@ -200,7 +217,7 @@ def assert_vehicle_flew(trace_path, headings, sent, ts_ms):
                 break  # the ground station's, after the trial
             j = len(arrivals)
             assert same(target, headings[j]), (j, target, headings[j])
-            assert -25 <= arrival - sent[j] < ts_ms / 2, (j, arrival - sent[j])
+            assert -early_ms <= arrival - sent[j] < ts_ms / 2, (j, arrival - sent[j], early_ms)
             arrivals.append(arrival)
             current = target
         elif k == -1:  # a plant instant: P(z) sampled its input, the target
@@ -210,6 +227,7 @@ def assert_vehicle_flew(trace_path, headings, sent, ts_ms):
             checked += 1
     assert len(arrivals) == n, arrivals
     assert checked >= (n - 1) * ts_ms / 100  # the mock's P(z) runs at 0.1 s
+    return min(a - s for a, s in zip(arrivals, [sent[j] for j in range(n)], strict=True))
 
 
 def test_start_refused_on_the_ground_and_autopilot_loss_stops_the_trial(mock_factory):
