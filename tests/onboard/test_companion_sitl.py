@@ -306,3 +306,19 @@ def test_a_start_sent_again_after_the_trial_ended_is_not_flown_again(mock_factor
     mock.stop()
     offboard = [r for r in mock.trace() if r[1] == -4 and r[2] == float(OFFBOARD)]
     assert len(offboard) == flown, (offboard, flown)
+
+
+def test_the_trace_check_refuses_an_arrival_earlier_than_the_stamp_error_allows(tmp_path):
+    """No processes: a trace whose sample 1 arrived 1 ms before its stamp, with a stamp error
+    bound (ilc_owd) of 0.2 ms, is refused (it passed the 25 ms allowance before)."""
+    headings, ts_ms, sent = [10.0, 12.0, 14.0], 500, {0: 1000, 1: 1500, 2: 2000}
+    rows = []
+    for k, arrival in enumerate((1000.3, 1499.0, 2000.2)):
+        rows.append(f"{int(arrival)},-2,{headings[k]!r},{arrival!r},{arrival!r}\n")
+        for t in range(int(arrival) // 100 * 100 + 100, int(arrival) + 500, 100):
+            rows.append(f"{t},-1,{headings[k]!r},0.0,0.0\n")
+    path = tmp_path / "trace.csv"
+    path.write_text("".join(rows))
+    with pytest.raises(AssertionError, match=r"\(1, -1\.0"):
+        assert_vehicle_flew(path, headings, sent, ts_ms, 0.2)
+    assert assert_vehicle_flew(path, headings, sent, ts_ms, 1.0) == pytest.approx(-1.0)
