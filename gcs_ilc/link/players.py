@@ -154,8 +154,13 @@ class _PlayerRecord:
         elif name in LIVE_REPORTS:
             if self.not_before_ms is not None and t < self.not_before_ms:
                 return  # stamped before our start was sent: an earlier trial's
-        elif not self.ours:
-            return  # only a reply this trial's id opened carries these
+        elif not self.ours and not (player == "lua" and self._after_start(t)):
+            # only a reply this trial's id opened carries these; the Lua player's also when
+            # stamped after this trial's t0: the script ends a reply when it reads the next
+            # start, before that trial's t0, and stamps what it sends when it sends it, so a
+            # reply whose ilc_rs was lost still counts (the companion's ilc_att keep their
+            # original stamps: its replies need their marker)
+            return
         if name == "ilc_start":
             self.started = True
             if player == "companion" or self.t0_ms is None:
@@ -210,6 +215,10 @@ class _PlayerRecord:
             if c == t:
                 return k
         return None
+
+    def _after_start(self, t_ms: int) -> bool:
+        t0 = self.start_time()
+        return t0 is not None and t_ms > t0
 
     def start_time(self) -> int | None:
         """t0: ilc_start's stamp, else (lost) sample 0's command time."""
@@ -753,7 +762,7 @@ class PlayerTransport:
                 k = max(late_of, key=late_of.get)
                 reasons.append(
                     f"the {kind} player commanded sample {k} {late_max:.0f} ms late (limit "
-                    f"{LATE_LIMIT_SAMPLES:g} sample = {LATE_LIMIT_SAMPLES * ts_ms:.0f} ms): the "
+                    f"{LATE_LIMIT_SAMPLES:g} sample = {(ts_whole + 1) // 2} ms): the "
                     "vehicle did not fly the commanded sequence"
                 )
             one_way, source = self._player_one_way_ms(rec)

@@ -229,6 +229,11 @@ local function update()
     local yaw = ahrs:get_yaw()
     if not command(k) then stop(R_REFUSED); return update, IDLE_MS end
     gcs:send_named_float("ilc_k", k)
+    -- the ground judges ilc_k's stamp, taken at its send, after `now`: judged again here, a
+    -- trial the script flies to its end is never one the ground refuses as late
+    if 2 * (now_ms() - (t0_ms + k * trial.ts_ms)) >= trial.ts_ms then
+      stop(R_LATE); return update, IDLE_MS
+    end
     gcs:send_named_float("ilc_y", yaw)
     record.c[k], record.y[k] = now - t0_ms, yaw
     k = k + 1

@@ -74,3 +74,19 @@ def test_a_setpoint_at_the_half_sample_boundary_is_judged_alike_on_both_sides(
     if not stopped_late:  # the record it sent is not refused as late either
         assert rec.command_ms[1] == 6150 + stamp_late_ms
         assert "late" not in ground_verdict(rec)
+
+
+@pytest.mark.parametrize("ts_ms, limit_ms", [(100, 50), (33, 17), (25, 13)])
+def test_the_refusal_names_the_limit_the_rule_applies(ts_ms, limit_ms):
+    """The limit printed is the first whole ms ``too_late`` refuses: 17 at Ts = 33 ms (not
+    0.5 x 33 = 16.5 rounded to 16), 13 at Ts = 25 (not 12.5 rounded to even)."""
+    assert too_late(limit_ms, ts_ms) and not too_late(limit_ms - 1, ts_ms)
+    link = PlayerTransport()
+    link.sample_time_s, link.player_kind = ts_ms / 1000.0, "companion"
+    link.profile = SimpleNamespace(name="px4")
+    link._rtt_p90 = lambda: None
+    rec = _PlayerRecord(4)
+    rec.started, rec.t0_ms, rec.stop_reason, rec.one_way_ms = True, 6000, 0, 0.0
+    rec.command_ms = {0: 6000, 1: 6000 + ts_ms + limit_ms, 2: 6000 + 2 * ts_ms}
+    reason = link._player_record(HEADINGS, rec, [], {}).reason
+    assert f"{limit_ms} ms late (limit 0.5 sample = {limit_ms} ms)" in reason, reason

@@ -68,6 +68,42 @@ def test_a_lua_reply_still_streaming_when_the_next_trial_starts_is_not_attribute
     assert rec.ended and rec.stop_reason == 0 and rec.first_missing(N, "lua", TS_MS) is None
 
 
+def test_a_lua_reply_whose_ilc_rs_was_lost_still_fills_the_record():
+    """The script stamps what it sends when it sends it and ends a reply when it reads the next
+    start, before that trial's t0: a reply stamped after this trial's t0 is this trial's even
+    when its opening ilc_rs was lost (before this rule, one lost frame voided the whole reply:
+    under heavy loss the script's 20 requests ran out more often)."""
+    pytest.importorskip("lupa")
+    vehicle = ScriptVehicle(time_ms=5000)
+    vehicle.on_target = lambda t, pos, yaw_deg: setattr(vehicle, "yaw_deg", yaw_deg)
+    script = LuaScript(SCRIPT, vehicle)
+    vehicle.upload(encode_trial([30.0 + k for k in range(N)], TS_MS / 1000.0, 7))
+    script.advance_to(6000)
+    rec = _PlayerRecord(7)
+    rec.listening, rec.not_before_ms = True, vehicle.time_ms
+    vehicle.params["SCR_USER1"] = 7.0
+    script.advance_to(6000 + (N + 5) * TS_MS)  # trial 7 flown, ilc_done sent
+    live = list(vehicle.named_floats)
+    lost = {10, 11, 12}  # samples whose live ilc_k / ilc_y were lost
+    k = None
+    for t, name, value in live:
+        k = int(value) if name == "ilc_k" else k  # each ilc_y follows its sample's ilc_k
+        if not (name in ("ilc_k", "ilc_y") and k in lost):
+            rec.feed(as_msg(t, name, value), "lua")
+    assert rec.first_missing(N, "lua", TS_MS) == 10
+    vehicle.params["SCR_USER2"] = float(65536 * 1 + 10 + 1)  # again, from sample 10
+    script.advance_to(vehicle.time_ms + 1000)
+    reply = [x for x in vehicle.named_floats[len(live) :] if x[1] != "ilc_ver"]
+    assert [n for _, n, _ in reply][:1] == ["ilc_rs"] and reply[-1][1] == "ilc_rse"
+    for t, name, value in reply[1:]:  # the reply's ilc_rs lost
+        rec.feed(as_msg(t, name, value), "lua")
+    assert rec.first_missing(N, "lua", TS_MS) is None
+    t0 = rec.start_time()
+    for k in lost:
+        c = next(v for _, n, v in reply if n == f"c{k}")
+        assert rec.command_ms[k] == t0 + int(c)
+
+
 def _reports(gcs):
     return [m for m in gcs.sent() if m.get_type() == "NAMED_VALUE_FLOAT"]
 
@@ -136,3 +172,41 @@ def test_a_lost_ilc_start_still_lets_the_live_reports_count():
         if m.name != "ilc_start":
             rec.feed(m, "companion")
     assert rec.started and sorted(rec.command_ms) == [0, 1, 2] and rec.stop_reason == 0
+
+
+class _StartSent(Exception):
+    pass
+
+
+@pytest.mark.parametrize("kind", ["lua", "companion"])
+@pytest.mark.parametrize("boot_ms_max, expected", [(8123, 8123), (-1, None)])
+def test_the_start_is_sent_with_the_vehicle_time_already_seen_as_the_records_floor(
+    kind, boot_ms_max, expected
+):
+    """The live reports' floor (``not_before_ms``) is the latest time_boot_ms the link had read
+    from the vehicle when the start went out (none read yet: no floor), in place before the
+    start is sent, so the first live report is judged against it."""
+    from contextlib import contextmanager
+
+    from gcs_ilc.link.players import PlayerTransport
+
+    link = PlayerTransport()
+    link.sample_time_s, link.player_kind, link.lockstep = 0.1, kind, False
+    link.profile = SimpleNamespace(name="px4", hold_mode=4, mode_name=str)
+    link._boot_ms_max = boot_ms_max
+    link._next_trial_id = lambda: 5
+    link._fresh_mode = lambda: link.profile.hold_mode
+    link._player_items = lambda commands, trial_id: []
+    link._upload_to_player = lambda items, stats: None
+    seen = []
+
+    def start(q, *args):
+        seen.append((args[-1].listening, args[-1].not_before_ms))
+        raise _StartSent
+
+    link._set_player_param = start
+    link._companion_command = start
+    link._subscribe = contextmanager(lambda *kinds: (yield None))
+    with pytest.raises(_StartSent):
+        link._fly_player([0.0, 1.0, 2.0], {}, None)
+    assert seen == [(True, expected)]
