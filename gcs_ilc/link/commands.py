@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import bisect
 import functools
+import itertools
 import math
 import time
 from collections import deque
@@ -26,26 +27,79 @@ MAX_TRIES = 200
 RETRY_MIN_S, RETRY_MAX_S = 0.1, 2.0
 
 
-class SortedDeque(deque):
+_VERSIONS = itertools.count(1)  # one number per change of any VersionedDeque
+
+
+class VersionedDeque(deque):
+    """A deque with a ``version``: a number unique in the process, given at its making and
+    again after every change made through any of its methods (also one that raised part
+    way), so that a figure computed from its contents can be kept until the version moves.
+    Another thread that reads the version first and the contents after gets a figure no
+    older than the version it keys it on (the number moves after the change)."""
+
+    def __init__(self, iterable=(), maxlen=None):
+        super().__init__(iterable, maxlen)
+        self.version = next(_VERSIONS)
+
+    def append(self, x) -> None:
+        try:
+            super().append(x)
+        finally:
+            self.version = next(_VERSIONS)
+
+    def __iadd__(self, other):
+        self.extend(other)  # deque's own += would extend without this class's extend
+        return self
+
+
+def _changes(name):
+    base = getattr(deque, name)
+
+    def method(self, *args):
+        try:
+            return base(self, *args)
+        finally:
+            self.version = next(_VERSIONS)
+
+    method.__name__ = name
+    return method
+
+
+for _name in (
+    "appendleft", "clear", "extend", "extendleft", "insert", "pop", "popleft", "remove",
+    "rotate", "reverse", "__delitem__", "__setitem__", "__imul__",
+):  # fmt: skip
+    setattr(VersionedDeque, _name, _changes(_name))
+del _name
+
+
+class SortedDeque(VersionedDeque):
     """A bounded deque of numbers (measured round trips) that also keeps them sorted, so that
-    a percentile is read without sorting them every time it is asked for (the lockstep step
-    budgets ask several times a step). ``append`` moves the sorted copy on in place (the value
-    pushed out of a full deque removed, the new one inserted after the values equal to it,
-    where ``sorted`` puts it: the oldest of equal values comes first in both); every other
-    change has it made again by ``sorted`` at the next read (every read while a NaN is in
-    it). :meth:`sorted_view` is therefore always ``sorted(self)``, element for element."""
+    a percentile is read without sorting them every time it is asked for. ``append`` moves
+    the sorted copy on in place (the value pushed out of a full deque removed, the new one
+    inserted after the values equal to it, where ``sorted`` puts it: the oldest of equal
+    values comes first in both); every other change has it made again by ``sorted`` at the
+    next read (every read while a NaN is in it). :meth:`sorted_view` is therefore always
+    ``sorted(self)``, element for element. Its ``version`` (:class:`VersionedDeque`) keys
+    the figures computed from it (``CommandService._figures_key``)."""
 
     def __init__(self, iterable=(), maxlen=None):
         super().__init__(iterable, maxlen)
         self._sorted: list | None = None
 
     def append(self, x) -> None:
+        try:
+            self._append(x)
+        finally:
+            self.version = next(_VERSIONS)
+
+    def _append(self, x) -> None:
         maxlen = self.maxlen
         full = maxlen is not None and len(self) == maxlen
         if maxlen == 0:
             return
         old = self[0] if full else None
-        super().append(x)
+        deque.append(self, x)
         s = self._sorted
         if s is None:
             return
@@ -72,10 +126,12 @@ class SortedDeque(deque):
         return s[int(0.9 * (len(s) - 1))] if s else None
 
 
-def _changes(name):
+def _resorts(name):
+    base = getattr(VersionedDeque, name)
+
     def method(self, *args):
         self._sorted = None
-        return getattr(deque, name)(self, *args)
+        return base(self, *args)
 
     method.__name__ = name
     return method
@@ -83,25 +139,10 @@ def _changes(name):
 
 for _name in (
     "appendleft", "clear", "extend", "extendleft", "insert", "pop", "popleft", "remove",
-    "__delitem__", "__setitem__",
+    "__delitem__", "__setitem__", "__imul__",
 ):  # fmt: skip
-    setattr(SortedDeque, _name, _changes(_name))
-
-
-def _iadd(self, other):
-    self._sorted = None
-    self.extend(other)
-    return self
-
-
-def _imul(self, n):
-    self._sorted = None
-    return deque.__imul__(self, n)
-
-
-SortedDeque.__iadd__ = _iadd
-SortedDeque.__imul__ = _imul
-del _name, _iadd, _imul
+    setattr(SortedDeque, _name, _resorts(_name))
+del _name
 
 
 @functools.lru_cache(maxsize=256)
@@ -380,6 +421,55 @@ class CommandService:
     def _step_timeout(self) -> float:
         return _step_timeout_for(self._rtt_p90(), self.MIN_STEP_TIMEOUT_S)
 
+    #: the methods the per-step figures are computed with (:meth:`_figures_key`)
+    _FIGURE_METHODS = (
+        "_rtt_p90", "_heartbeat_loss", "_try_failure_p", "_step_timeout", "_probe_tries_to_give_up",
+    )  # fmt: skip
+    _figures_plain: dict = {}  # class -> none of _FIGURE_METHODS overridden
+    _budget_memo: tuple = (None, None)  # (_figures_key, _lockstep_step_budget_s) of the last call
+
+    def _figures_key(self):
+        """Everything the per-step figures (the step budget, the window's probe timeout and
+        size) are computed from, as a key that differs whenever any of it changed: the round
+        trips' and the heartbeat times' versions (:class:`VersionedDeque`, so any change made
+        to them, whoever made it), the requests' tries and answers, the step timeout's floor,
+        a probe's messages and the link's timeout. None when that cannot be told (a method of
+        :data:`_FIGURE_METHODS` overridden by the class or the instance, the round trips or
+        heartbeat times in another container, another measure): the figure is computed then.
+        None of them depends on the clock: the heartbeat loss is the times' count, first and
+        last, not a window ending now."""
+        cls = type(self)
+        plain = CommandService._figures_plain.get(cls)
+        if plain is None:
+            plain = all(getattr(cls, n) is getattr(CommandService, n) for n in self._FIGURE_METHODS)
+            CommandService._figures_plain[cls] = plain
+        d = self.__dict__
+        if (
+            not plain
+            or "_rtt_p90" in d
+            or "_heartbeat_loss" in d
+            or "_try_failure_p" in d
+            or "_step_timeout" in d
+            or "_probe_tries_to_give_up" in d
+        ):
+            return None
+        rtts = self._step_rtt_s
+        beats = self._state.heartbeat_times
+        q = self._quality
+        if type(rtts) is not SortedDeque or type(beats) is not VersionedDeque:
+            return None
+        if type(q) is not LinkQuality or "unanswered_p" in q.__dict__:
+            return None
+        return (
+            rtts.version,
+            beats.version,
+            q.tries,
+            q.answered,
+            self.MIN_STEP_TIMEOUT_S,
+            self.PROBE_MESSAGES,
+            getattr(self, "link_timeout_s", LINK_TIMEOUT_S),
+        )
+
     def _lockstep_step_budget_s(self) -> float:
         """How long one lockstep step may go unconfirmed before it is given up: as many tries
         as the measured loss needs (``_probe_tries_to_give_up``), each a step timeout plus a clock
@@ -389,9 +479,22 @@ class CommandService:
         after). At 200 ms of latency one lost setpoint costs 4 round trips, a probe and a
         resend: a second loss went past the fixed 3 s.
 
-        Asked before every lockstep step: computed once per round-trip p90 and loss figure
+        Asked before every lockstep step: kept until what it is computed from changes
+        (:meth:`_figures_key`), and computed once per round-trip p90 and loss figure
         (``_step_budget_for``), unless a subclass computes the step timeout or the probe's
         tries its own way."""
+        key = self._figures_key()
+        if key is not None:
+            memo = self._budget_memo
+            if memo[0] == key:
+                return memo[1]
+            budget_s = self._step_budget_s()
+            self._budget_memo = (key, budget_s)
+            return budget_s
+        return self._step_budget_s()
+
+    def _step_budget_s(self) -> float:
+        """:meth:`_lockstep_step_budget_s` computed."""
         cls = type(self)
         if (
             cls._step_timeout is CommandService._step_timeout

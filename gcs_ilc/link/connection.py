@@ -20,6 +20,7 @@ from gcs_ilc.errors import LinkError
 from gcs_ilc.link import profiles
 from gcs_ilc.link.base import VehicleInfo
 from gcs_ilc.link.clock_rate import ClockRateProbe
+from gcs_ilc.link.commands import VersionedDeque
 from gcs_ilc.link.mav import (
     HEARD_WITHIN_S,
     HEARTBEAT_PERIOD_S,
@@ -73,7 +74,8 @@ class _VehicleState:
     base_mode: int = 0
     last_heartbeat: float = -math.inf  # monotonic wall clock
     heartbeats: int = 0
-    heartbeat_times: deque = field(default_factory=lambda: deque(maxlen=64))  # monotonic
+    # monotonic; its version keys the figures computed from it (CommandService._figures_key)
+    heartbeat_times: deque = field(default_factory=lambda: VersionedDeque(maxlen=64))
 
 
 IDEAL_UID = 0x5157_4D4F_434B_0001  # sitl-mock's ideal vehicle (AUTOPILOT_VERSION.uid)

@@ -525,6 +525,32 @@ class RealStream:
             return 1
         if self.lockstep_window is not None:
             return max(1, int(self.lockstep_window))
+        key = self._figures_key()  # asked at every step of a rest: kept until its inputs move
+        if key is not None:
+            key = (
+                key,
+                self.LOCKSTEP_STEP_WALL_S,
+                self.LOCKSTEP_WINDOW_MIN,
+                self.LOCKSTEP_WINDOW_MAX,
+            )
+            memo = self._window_memo
+            if memo[0] == key:
+                return memo[1]
+            size = self._lockstep_window_of_rtt()
+            self._window_memo = (key, size)
+            return size
+        return self._lockstep_window_of_rtt()
+
+    _window_memo: tuple = (None, None)  # (key, _lockstep_window) of the last call
+    _probe_timeout_memo: tuple = (None, None)  # (key, _window_probe_timeout) of the last call
+
+    def _figures_key(self):
+        """None: a stream without the command service's measure keeps no figure (the link's
+        ``CommandService._figures_key``, before this class in its bases, says what they
+        depend on)."""
+        return None
+
+    def _lockstep_window_of_rtt(self) -> int:
         rtt = self._rtt_p90()
         if rtt is None:
             return self.LOCKSTEP_WINDOW_MIN
@@ -537,7 +563,20 @@ class RealStream:
         those). Several setpoints are in flight, so a lost one holds up the whole window; a
         probe sent early only costs the probe (the vehicle handles it after the setpoint, so
         its answer never shows a clock that the setpoint did not move). At 200 ms of latency
-        and 5 % loss the 4 round trips made a rest of 200 steps take 11 s instead of 3."""
+        and 5 % loss the 4 round trips made a rest of 200 steps take 11 s instead of 3.
+        Asked at every windowed step: kept until what it is computed from changes
+        (``_figures_key``)."""
+        key = self._figures_key()
+        if key is not None:
+            memo = self._probe_timeout_memo
+            if memo[0] == key:
+                return memo[1]
+            wait_s = self._window_probe_timeout_of_rtt()
+            self._probe_timeout_memo = (key, wait_s)
+            return wait_s
+        return self._window_probe_timeout_of_rtt()
+
+    def _window_probe_timeout_of_rtt(self) -> float:
         rtt = self._rtt_p90()
         wait_s = self._step_timeout()
         if rtt is None:

@@ -3,12 +3,22 @@ or loss figure they are what computing them from scratch gives (the formulas as 
 before anything was kept), so caching them changes no timing decision."""
 
 import math
+import threading
+import time
 from collections import deque
+from unittest import mock
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs_ilc.link.commands import GIVE_UP_ODDS, MAX_TRIES, SortedDeque
+from gcs_ilc.link.commands import (
+    GIVE_UP_ODDS,
+    MAX_TRIES,
+    CommandService,
+    LinkQuality,
+    SortedDeque,
+    VersionedDeque,
+)
 from gcs_ilc.link.mav import COMMAND_RETRY_S, COMMAND_TRIES_HEARD, LINK_TIMEOUT_S
 from gcs_ilc.link.pymavlink_link import PymavlinkLink
 
@@ -67,6 +77,16 @@ def _retry_s(link):
     return COMMAND_RETRY_S if rtt is None else min(2.0, max(0.1, 4.0 * rtt))
 
 
+def _window(link):
+    if link.lockstep_window is not None:
+        return max(1, int(link.lockstep_window))
+    rtt = _p90(link._step_rtt_s)
+    if rtt is None:
+        return link.LOCKSTEP_WINDOW_MIN
+    cover = 1 + math.ceil(rtt / link.LOCKSTEP_STEP_WALL_S)
+    return int(min(link.LOCKSTEP_WINDOW_MAX, max(link.LOCKSTEP_WINDOW_MIN, cover)))
+
+
 def _assert_as_from_scratch(link):
     assert link._rtt_p90() == _p90(link._step_rtt_s)
     assert link._heartbeat_loss() == _heartbeat_loss(link._state.heartbeat_times)
@@ -82,6 +102,7 @@ def _assert_as_from_scratch(link):
         if _p90(link._step_rtt_s) is None
         else max(link.MIN_STEP_TIMEOUT_S, min(_step_timeout(link), 1.5 * _p90(link._step_rtt_s)))
     )
+    assert link._lockstep_window() == _window(link)
 
 
 # ---------------------------------------------------------------- what happens to a link
@@ -188,3 +209,211 @@ def test_a_plain_deque_is_still_sorted_each_time():
     link._step_rtt_s.clear()
     assert link._rtt_p90() is None
     assert type(PymavlinkLink("udpin:127.0.0.1:0")._step_rtt_s) is SortedDeque
+
+
+# ---------------------------------------------------------------- kept between steps, never stale
+
+_beat = st.floats(0.5, 3.5, allow_nan=False)
+_step_event = st.one_of(
+    st.tuples(st.just("rtt"), _rtt),
+    st.tuples(st.just("rtts: extend"), st.lists(_rtt, max_size=5)),
+    st.tuples(st.just("rtts: +="), st.lists(_rtt, max_size=3)),
+    st.tuples(st.just("rtts: *="), st.integers(0, 2)),
+    st.tuples(st.just("rtts: popleft")),
+    st.tuples(st.just("rtts: pop")),
+    st.tuples(st.just("rtts: appendleft"), _rtt),
+    st.tuples(st.just("rtts: set first"), _rtt),
+    st.tuples(st.just("rtts: clear")),
+    st.tuples(st.just("rtts: a new deque"), st.lists(_rtt, max_size=20), st.booleans()),
+    st.tuples(st.just("heartbeat"), _beat),
+    st.tuples(st.just("heartbeats: popleft")),
+    st.tuples(st.just("heartbeats: clear, extend"), st.lists(_beat, max_size=70)),
+    st.tuples(st.just("heartbeats: a new deque"), st.lists(_beat, max_size=70), st.booleans()),
+    st.tuples(st.just("request"), st.integers(1, 6), st.booleans()),
+    st.tuples(st.just("quality: set"), st.integers(0, 300), st.integers(0, 300)),
+    st.tuples(st.just("timeout"), st.sampled_from([3.0, 12.0, 60.0])),
+    st.tuples(st.just("step timeout floor"), st.sampled_from([0.001, 0.01, 0.05])),
+    st.tuples(st.just("window"), st.sampled_from([None, 1, 4])),
+    st.tuples(st.just("p90 replaced"), st.sampled_from([None, 0.002, 0.3, "back"])),
+    st.tuples(st.just("clock advance"), st.floats(0.0, 5.0, allow_nan=False)),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_step_event, max_size=300), st.integers(1, 30))
+def test_figures_kept_between_steps_equal_the_uncached_computation_after_every_event(
+    events, maxlen
+):
+    """The budget, the window's probe timeout and its size are kept from one lockstep step to
+    the next and computed again only when what they depend on changed: after any sequence of
+    round trips, heartbeats (the reader's append, or a test's clear and extend of the times, as
+    tests/reliability/test_upload_stall.py does), requests, containers replaced, methods
+    replaced on the link, settings changed and the clock moving, asked twice after each event
+    (the second time from what was kept), each is what the formulas give from scratch."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    link._step_rtt_s = SortedDeque(maxlen=maxlen)
+    clock = [1000.0]
+    with mock.patch.object(time, "monotonic", lambda: clock[0]):
+        _fly_events(link, events, maxlen, clock)
+
+
+def _fly_events(link, events, maxlen, clock):
+    t = 0.0
+    for ev in events:
+        kind, rtts = ev[0], link._step_rtt_s
+        beats = link._state.heartbeat_times
+        if kind == "rtt":
+            rtts.append(ev[1])
+        elif kind == "rtts: extend":
+            rtts.extend(ev[1])
+        elif kind == "rtts: +=":
+            link._step_rtt_s += ev[1]
+        elif kind == "rtts: *=":
+            link._step_rtt_s *= ev[1]
+        elif kind in ("rtts: popleft", "rtts: pop") and rtts:
+            getattr(rtts, kind.split()[-1])()
+        elif kind == "rtts: appendleft" and len(rtts) != rtts.maxlen:
+            rtts.appendleft(ev[1])
+        elif kind == "rtts: set first" and rtts:
+            rtts[0] = ev[1]
+        elif kind == "rtts: clear":
+            rtts.clear()
+        elif kind == "rtts: a new deque":
+            link._step_rtt_s = (SortedDeque if ev[2] else deque)(ev[1], maxlen=maxlen)
+        elif kind == "heartbeat":
+            t += ev[1]
+            with link._state_lock:  # as the reader thread appends them
+                beats.append(t)
+        elif kind == "heartbeats: popleft" and beats:
+            beats.popleft()
+        elif kind == "heartbeats: clear, extend":
+            beats.clear()
+            beats.extend(t + sum(ev[1][: i + 1]) for i in range(len(ev[1])))
+            t += sum(ev[1])
+        elif kind == "heartbeats: a new deque":
+            times = [t + sum(ev[1][: i + 1]) for i in range(len(ev[1]))]
+            t += sum(ev[1])
+            link._state.heartbeat_times = (VersionedDeque if ev[2] else deque)(times, maxlen=64)
+        elif kind == "request":
+            link._quality.note(ev[1], ev[2])
+        elif kind == "quality: set":
+            link._quality.tries, link._quality.answered = ev[1] + ev[2], ev[1]
+        elif kind == "timeout":
+            link.link_timeout_s = ev[1]
+        elif kind == "step timeout floor":
+            link.MIN_STEP_TIMEOUT_S = ev[1]
+        elif kind == "window":
+            link.lockstep_window = ev[1]
+        elif kind == "p90 replaced":
+            if ev[1] == "back":
+                link.__dict__.pop("_rtt_p90", None)
+            else:
+                link._rtt_p90 = lambda v=ev[1]: v
+        elif kind == "clock advance":
+            clock[0] += ev[1]  # none of the figures reads the clock: nothing may move
+        for _ in range(2):
+            _assert_kept_as_from_scratch(link)
+
+
+def _assert_kept_as_from_scratch(link):
+    """The kept figures against the formulas, with the link's ``_rtt_p90`` when replaced."""
+    if "_rtt_p90" not in link.__dict__:
+        _assert_as_from_scratch(link)
+        return
+    rtt = link._rtt_p90()
+    floor = link.MIN_STEP_TIMEOUT_S
+    timeout = max(floor, 0.05) if rtt is None else max(floor, 4.0 * rtt)
+    budget = min(
+        max(LINK_TIMEOUT_S, _probe_tries(link) * (timeout + 2.0 * (rtt or 0.0))),
+        max(LINK_TIMEOUT_S, float(link.link_timeout_s)),
+    )
+    assert link._lockstep_step_budget_s() == budget
+    assert link._window_probe_timeout() == (
+        timeout if rtt is None else max(floor, min(timeout, 1.5 * rtt))
+    )
+
+
+def test_the_figures_are_computed_again_only_when_an_input_changed(monkeypatch):
+    """Asked at every step, the budget is computed once while nothing it depends on moves,
+    and again after a round trip, a heartbeat or a request."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    computed = []
+    real = CommandService._step_budget_s
+    monkeypatch.setattr(
+        CommandService, "_step_budget_s", lambda self: computed.append(1) or real(self)
+    )
+    for _ in range(5):
+        link._lockstep_step_budget_s()
+    assert len(computed) == 1
+    for change in (
+        lambda: link._step_rtt_s.append(0.001),
+        lambda: link._state.heartbeat_times.append(1.0),
+        lambda: link._quality.note(1, True),
+    ):
+        change()
+        link._lockstep_step_budget_s()
+        link._lockstep_step_budget_s()
+    assert len(computed) == 4
+
+
+def test_a_versioned_deque_moves_its_version_at_every_change():
+    """Every method that changes the deque gives it a new version (also one that raised part
+    way through, an extend whose iterable failed); reading leaves it."""
+    d = VersionedDeque([1.0, 2.0], maxlen=4)
+    seen = {d.version}
+
+    def bad():
+        yield 9.0
+        raise RuntimeError
+
+    for change in (
+        lambda: d.append(3.0),
+        lambda: d.appendleft(0.0),
+        lambda: d.extend([4.0]),
+        lambda: d.extendleft([5.0]),
+        lambda: d.pop(),
+        lambda: d.popleft(),
+        lambda: d.insert(0, 7.0),
+        lambda: d.remove(7.0),
+        lambda: d.rotate(1),
+        lambda: d.reverse(),
+        lambda: d.__setitem__(0, 8.0),
+        lambda: d.__delitem__(0),
+        lambda: d.__iadd__([6.0]),
+        lambda: d.__imul__(1),
+        lambda: d.clear(),
+    ):
+        change()
+        assert d.version not in seen
+        seen.add(d.version)
+    try:
+        d.extend(bad())
+    except RuntimeError:
+        pass
+    assert list(d) == [9.0] and d.version not in seen
+    v = d.version
+    assert (len(d), d[0], list(d), d.copy().maxlen) == (1, 9.0, [9.0], 4) and d.version == v
+    assert SortedDeque([0.2], maxlen=2).version != SortedDeque([0.2], maxlen=2).version
+
+
+def test_the_reader_appending_heartbeats_never_leaves_a_stale_budget():
+    """The reader thread appends heartbeats (under the state lock) while the flying thread
+    asks for the budget without it: once the reader is done, the budget is the one its
+    heartbeats give."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    beats = link._state.heartbeat_times
+    done = threading.Event()
+
+    def reader():
+        for i in range(3000):
+            with link._state_lock:
+                beats.append(i * (1.0 if i % 3 else 2.7))  # a lossy stretch now and then
+        done.set()
+
+    th = threading.Thread(target=reader)
+    th.start()
+    while not done.is_set():
+        link._lockstep_step_budget_s()
+    th.join()
+    assert link._lockstep_step_budget_s() == _budget(link)
+    assert type(link._quality) is LinkQuality
