@@ -2,7 +2,7 @@
 
     python benchmarks/step_profile.py [--autopilot px4] [--transport stream] [--rate-hz 1000]
                                       [--keep DIR]
-    python benchmarks/step_profile.py --cpu N [--frames]
+    python benchmarks/step_profile.py --cpu N [--frames] [--against CHECKOUT]
 
 
 Flies missions/default.yaml once as ``benchmarks/campaign.py`` does (``sitl-mock --lockstep``,
@@ -22,6 +22,9 @@ over its life and of the flying thread inside ``fly_trial`` / ``rest_at``, per l
 (:data:`STEPS`), the process's CPU over the trials and rests, and the 1-min load; then the
 medians. With ``--frames`` it also counts the frames the reader parsed by kind and how many
 arrived when no subscription took their kind (the counting costs reader CPU: not for timing).
+With ``--against CHECKOUT`` (another copy of the repository) each of the N runs is a pair, that
+checkout's code first (its packages on PYTHONPATH, its mission), then this one's, and the medians
+of both and their ratios are printed: an A/B in the same minutes.
 """
 
 from __future__ import annotations
@@ -175,7 +178,7 @@ def phases_of(raw: Path, thread: str) -> collections.Counter:
 STEPS = 6384
 
 
-def _cpu_child(out: str, frames: bool) -> None:
+def _cpu_child(out: str, frames: bool, mission: Path = MISSION) -> None:
     """One in-process ``fly`` with the reader and the flying thread's CPU measured (``--cpu``)."""
     import collections
     import json
@@ -228,7 +231,7 @@ def _cpu_child(out: str, frames: bool) -> None:
         connection.ConnectionService._received_datagram = counted
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.monotonic()
-    cli.main(["fly", str(MISSION), "--out", out, "--quiet"])
+    cli.main(["fly", str(mission), "--out", out, "--quiet"])
     acc["wall_s"] = time.monotonic() - t0
     acc["campaign_process_s"] = proc[-1] - proc[0] if proc else None
     acc["load"] = os.getloadavg()[0]
@@ -238,37 +241,68 @@ def _cpu_child(out: str, frames: bool) -> None:
     print("CPU " + json.dumps(acc))
 
 
-def _cpu(runs: int, frames: bool) -> int:
+def _cpu_run(tree: Path, out: Path, frames: bool) -> dict:
+    """One ``--cpu-child`` process flying ``tree``'s code (this checkout's or another's)."""
     import json
+
+    cmd = [sys.executable, __file__, "--cpu-child", str(out)]
+    cmd += ["--mission", str(tree / "missions" / "default.yaml")]
+    env = None if tree == ROOT else {**os.environ, "PYTHONPATH": str(tree)}
+    done = subprocess.run(
+        cmd + (["--frames"] if frames else []), cwd=tree, env=env, capture_output=True, text=True
+    )
+    line = [x for x in done.stdout.splitlines() if x.startswith("CPU ")]
+    if done.returncode or not line:
+        sys.exit(f"run in {tree} failed: {done.stderr[-2000:]}")
+    return json.loads(line[-1][4:])
+
+
+def _print_run(name: str, row: dict, frames: bool) -> None:
+    print(
+        f"{name}: reader {row['reader_s']:.3f} s, flying {row['flying_s']:.3f} s"
+        f" ({1e3 * (row['reader_s'] + row['flying_s']) / STEPS:.3f} ms a step),"
+        f" process in the campaign {row['campaign_process_s']:.3f} s,"
+        f" wall {row['wall_s']:.2f} s, load {row['load']:.2f}"
+    )
+    if frames:
+        print(f"  frames {row['frames']}")
+        print(f"  no subscriber {row['frames_no_subscriber']}")
+
+
+def _medians(rows: list) -> dict:
     import statistics
 
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(runs):
-            cmd = [sys.executable, __file__, "--cpu-child", str(Path(tmp) / f"run{i}")]
-            done = subprocess.run(
-                cmd + (["--frames"] if frames else []), cwd=ROOT, capture_output=True, text=True
-            )
-            line = [x for x in done.stdout.splitlines() if x.startswith("CPU ")]
-            if done.returncode or not line:
-                sys.exit(f"run {i} failed: {done.stderr[-2000:]}")
-            row = json.loads(line[-1][4:])
-            rows.append(row)
-            print(
-                f"run {i}: reader {row['reader_s']:.3f} s, flying {row['flying_s']:.3f} s"
-                f" ({1e3 * (row['reader_s'] + row['flying_s']) / STEPS:.3f} ms a step),"
-                f" process in the campaign {row['campaign_process_s']:.3f} s,"
-                f" wall {row['wall_s']:.2f} s, load {row['load']:.2f}"
-            )
-            if frames:
-                print(f"  frames {row['frames']}")
-                print(f"  no subscriber {row['frames_no_subscriber']}")
-    med = {k: statistics.median(r[k] for r in rows) for k in ("reader_s", "flying_s", "load")}
+    return {k: statistics.median(r[k] for r in rows) for k in ("reader_s", "flying_s", "load")}
+
+
+def _print_medians(name: str, med: dict) -> None:
     print(
-        f"median of {runs}: reader {med['reader_s']:.3f} s ({1e3 * med['reader_s'] / STEPS:.3f}"
+        f"{name}: reader {med['reader_s']:.3f} s ({1e3 * med['reader_s'] / STEPS:.3f}"
         f" ms a step), flying {med['flying_s']:.3f} s ({1e3 * med['flying_s'] / STEPS:.3f} ms"
         f" a step), load {med['load']:.2f}"
     )
+
+
+def _cpu(runs: int, frames: bool, against: Path | None = None) -> int:
+    trees = [ROOT] if against is None else [against, ROOT]
+    rows: dict = {tree: [] for tree in trees}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(runs):
+            for tree in trees:
+                row = _cpu_run(tree, Path(tmp) / f"run{i}-{len(rows[tree])}-{tree.name}", frames)
+                rows[tree].append(row)
+                _print_run(f"run {i}" + ("" if against is None else f" ({tree})"), row, frames)
+    for tree in trees:
+        name = f"median of {runs}" + ("" if against is None else f" ({tree})")
+        _print_medians(name, _medians(rows[tree]))
+    if against is not None:
+        old, new = _medians(rows[against]), _medians(rows[ROOT])
+        print(
+            f"new / old: reader {new['reader_s'] / old['reader_s']:.3f},"
+            f" flying {new['flying_s'] / old['flying_s']:.3f}, both"
+            f" {(new['reader_s'] + new['flying_s']) / (old['reader_s'] + old['flying_s']):.3f}"
+            " (medians)"
+        )
     return 0
 
 
@@ -280,13 +314,16 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", type=Path, help="keep the raw samples and the run here")
     ap.add_argument("--cpu", type=int, metavar="N", help="N timed runs instead of sampling")
     ap.add_argument("--frames", action="store_true", help="--cpu: count frames by kind")
+    ap.add_argument("--against", type=Path, help="--cpu: another checkout, run in turn (A/B)")
     ap.add_argument("--cpu-child", help=argparse.SUPPRESS)
+    ap.add_argument("--mission", type=Path, default=MISSION, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.cpu_child:
-        _cpu_child(args.cpu_child, args.frames)
+        _cpu_child(args.cpu_child, args.frames, args.mission)
         return 0
     if args.cpu:
-        return _cpu(args.cpu, args.frames)
+        against = None if args.against is None else args.against.resolve()
+        return _cpu(args.cpu, args.frames, against)
     with tempfile.TemporaryDirectory() as tmp:
         where = args.keep or Path(tmp)
         where.mkdir(parents=True, exist_ok=True)
