@@ -180,7 +180,11 @@ def _step_budget_for(rtt, q2: float, floor: float, messages: int, link_timeout_s
 
 class LinkQuality:
     """Tries and answers of this link's requests: the measured chance that a try (out and back)
-    goes unanswered, with a Laplace prior so that two lucky tries do not claim a perfect link."""
+    goes unanswered, with a Laplace prior so that two lucky tries do not claim a perfect link.
+    Slotted: no method can be replaced on an instance, so the two counts are all that the
+    figures kept from it depend on (``CommandService._figures_key``)."""
+
+    __slots__ = ("tries", "answered")
 
     def __init__(self):
         self.tries = 0
@@ -421,11 +425,6 @@ class CommandService:
     def _step_timeout(self) -> float:
         return _step_timeout_for(self._rtt_p90(), self.MIN_STEP_TIMEOUT_S)
 
-    #: the methods the per-step figures are computed with (:meth:`_figures_key`)
-    _FIGURE_METHODS = (
-        "_rtt_p90", "_heartbeat_loss", "_try_failure_p", "_step_timeout", "_probe_tries_to_give_up",
-    )  # fmt: skip
-    _figures_plain: dict = {}  # class -> none of _FIGURE_METHODS overridden
     _budget_memo: tuple = (None, None)  # (_figures_key, _lockstep_step_budget_s) of the last call
 
     def _figures_key(self):
@@ -433,19 +432,20 @@ class CommandService:
         size) are computed from, as a key that differs whenever any of it changed: the round
         trips' and the heartbeat times' versions (:class:`VersionedDeque`, so any change made
         to them, whoever made it), the requests' tries and answers, the step timeout's floor,
-        a probe's messages and the link's timeout. None when that cannot be told (a method of
-        :data:`_FIGURE_METHODS` overridden by the class or the instance, the round trips or
-        heartbeat times in another container, another measure): the figure is computed then.
+        a probe's messages and the link's timeout. None when that cannot be told (a method
+        they are computed with replaced on the class or the instance, checked at every call,
+        the round trips or heartbeat times in another container, another measure): the
+        figure is computed then.
         None of them depends on the clock: the heartbeat loss is the times' count, first and
         last, not a window ending now."""
         cls = type(self)
-        plain = CommandService._figures_plain.get(cls)
-        if plain is None:
-            plain = all(getattr(cls, n) is getattr(CommandService, n) for n in self._FIGURE_METHODS)
-            CommandService._figures_plain[cls] = plain
         d = self.__dict__
         if (
-            not plain
+            cls._rtt_p90 is not _RTT_P90
+            or cls._heartbeat_loss is not _HEARTBEAT_LOSS
+            or cls._try_failure_p is not _TRY_FAILURE_P
+            or cls._step_timeout is not _STEP_TIMEOUT
+            or cls._probe_tries_to_give_up is not _PROBE_TRIES
             or "_rtt_p90" in d
             or "_heartbeat_loss" in d
             or "_try_failure_p" in d
@@ -458,7 +458,7 @@ class CommandService:
         q = self._quality
         if type(rtts) is not SortedDeque or type(beats) is not VersionedDeque:
             return None
-        if type(q) is not LinkQuality or "unanswered_p" in q.__dict__:
+        if type(q) is not LinkQuality:
             return None
         return (
             rtts.version,
@@ -542,3 +542,11 @@ class CommandService:
         """Ask for the vehicle's current ATTITUDE (does not step it); False if not possible."""
         self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_ATTITUDE)
         return True
+
+
+# the methods the kept figures are computed with (CommandService._figures_key)
+_RTT_P90 = CommandService._rtt_p90
+_HEARTBEAT_LOSS = CommandService._heartbeat_loss
+_TRY_FAILURE_P = CommandService._try_failure_p
+_STEP_TIMEOUT = CommandService._step_timeout
+_PROBE_TRIES = CommandService._probe_tries_to_give_up

@@ -37,6 +37,7 @@ from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
 from gcs_ilc.link import mavparse, profiles, wire
 from gcs_ilc.link.alignment import align_reports
 from gcs_ilc.link.base import TrialRecord, record_from
+from gcs_ilc.link.commands import CommandService
 from gcs_ilc.link.connection import ConnectionService
 from gcs_ilc.link.mav import HEARTBEAT_PERIOD_S
 
@@ -109,8 +110,11 @@ class _Reports:
         kind = msg.get_type()
         if kind == "ATTITUDE":
             t = int(msg.time_boot_ms)
-            self.attitude.setdefault(t, wire.yaw_rad_to_heading_deg(msg.yaw))
-            self.latest_t = max(self.latest_t, t)
+            attitude = self.attitude
+            if t not in attitude:  # the first report stamped t is kept
+                attitude[t] = wire.yaw_rad_to_heading_deg(msg.yaw)
+            if t > self.latest_t:
+                self.latest_t = t
         elif kind == "LOCAL_POSITION_NED":
             self.position.append((int(msg.time_boot_ms), msg.x, msg.y, msg.z))
 
@@ -486,12 +490,14 @@ class RealStream:
                 return True
             now = time.monotonic()
             msg = self._get(q, min(deadline, give_up) - now)
-            now = time.monotonic()
             if msg is not None:
+                if msg.get_type() != "PING":  # only a PING reply closes a probe's answer
+                    feed(msg)
+                    recent.append(msg)
+                    continue
+                now = time.monotonic()  # read only where it is used: not per report
                 feed(msg)
                 recent.append(msg)
-                if msg.get_type() != "PING":  # only a PING reply closes a probe's answer
-                    continue
                 answer = self._probe_answer(recent, msg, first_seq)
                 if answer is not None and answer.time_boot_ms < before_ms:
                     # the vehicle handled a probe sent after the setpoint and its clock has
@@ -500,6 +506,7 @@ class RealStream:
                     first_seq = self._probe_seq + 1
                     deadline = now + timeout_s()
                 continue
+            now = time.monotonic()
             if now >= give_up:
                 return False
             if now >= deadline:
@@ -542,6 +549,46 @@ class RealStream:
         return self._lockstep_window_of_rtt()
 
     _window_memo: tuple = (None, None)  # (key, _lockstep_window) of the last call
+    _step_figures_memo: tuple = (None, None)  # (key, _lockstep_step_figures) of the last call
+
+    def _lockstep_step_figures(self) -> tuple[float, float, int]:
+        """``(_lockstep_step_budget_s(), _window_probe_timeout(), _lockstep_window())``, what
+        each lockstep step of a trial or rest asks for: kept under one key (``_figures_key``
+        and the window's settings) until one of their inputs changes, while none of the three
+        is replaced on the class or the instance; else each asked for."""
+        cls = type(self)
+        d = self.__dict__
+        key = None
+        if (
+            cls._lockstep_step_budget_s is _BUDGET
+            and cls._window_probe_timeout is _PROBE_TIMEOUT
+            and cls._lockstep_window is _WINDOW
+            and "_lockstep_step_budget_s" not in d
+            and "_window_probe_timeout" not in d
+            and "_lockstep_window" not in d
+        ):
+            key = self._figures_key()
+        if key is not None:
+            key = (
+                key,
+                self.lockstep_window,
+                cls._send_hover_setpoint is RealStream._send_hover_setpoint,
+                self.LOCKSTEP_STEP_WALL_S,
+                self.LOCKSTEP_WINDOW_MIN,
+                self.LOCKSTEP_WINDOW_MAX,
+            )
+            memo = self._step_figures_memo
+            if memo[0] == key:
+                return memo[1]
+        figures = (
+            self._lockstep_step_budget_s(),
+            self._window_probe_timeout(),
+            self._lockstep_window(),
+        )
+        if key is not None:
+            self._step_figures_memo = (key, figures)
+        return figures
+
     _probe_timeout_memo: tuple = (None, None)  # (key, _window_probe_timeout) of the last call
 
     def _figures_key(self):
@@ -583,7 +630,9 @@ class RealStream:
             return wait_s
         return max(self.MIN_STEP_TIMEOUT_S, min(wait_s, 1.5 * rtt))
 
-    def _window_step(self, q, reports: _Reports, win: dict, commands, k: int, give_up_s: float):
+    def _window_step(
+        self, q, reports: _Reports, win: dict, commands, k: int, give_up_s: float, wait_s=None
+    ):
         """Lockstep with several setpoints in flight (a sitl-mock extension, docs/autopilots.md
         "Lockstep"): each setpoint names its step in ``time_boot_ms`` (the vehicle time at the
         step's start, ``t0 + j * step``); the mock steps strictly in order, keeps early ones
@@ -595,7 +644,7 @@ class RealStream:
         were), so it and the ones after it not yet confirmed are sent again: only setpoints
         whose step did not happen, and a copy that arrives anyway is dropped by the mock, so no
         step is ever made twice. True once step ``k`` was made, False after ``give_up_s``
-        without it."""
+        without it. ``wait_s``: ``_window_probe_timeout()`` when the caller has it."""
         step = self.step_ms
         t0 = win["t0"]
 
@@ -631,12 +680,16 @@ class RealStream:
                 sent_at[j] = now
             self._step_counts["setpoints_resent"] += win["sent"] - k
 
-        wait_s = self._window_probe_timeout()
+        if wait_s is None:
+            wait_s = self._window_probe_timeout()
         stepped = self._await_step(
             q, reports, start_ms, give_up_s, send_again, wait_s, sent_at.get(k)
         )
-        for j in [j for j in sent_at if j < k]:
-            del sent_at[j]
+        # the sends of setpoints before k are never read again (only sent_at[k] is): dropped,
+        # from the first index not dropped yet (every index added is k or later)
+        for j in range(win.get("dropped", 0), k):
+            sent_at.pop(j, None)
+        win["dropped"] = max(k, win.get("dropped", 0))
         if not stepped:
             return False
         beyond = t0 + win["sent"] * step
@@ -758,10 +811,18 @@ class RealStream:
                 if problem:
                     raise LinkError(f"rest_at: {problem}")
                 if self.lockstep:
-                    budget_s = self._lockstep_step_budget_s()
+                    budget_s, wait_s, size = self._lockstep_step_figures()
                     steady = asked and self._fresh_mode() == follow
                     win, windowed, stepped = self._rest_window_step(
-                        q, reports, heading_deg, win, steady, samples - settled, budget_s
+                        q,
+                        reports,
+                        heading_deg,
+                        win,
+                        steady,
+                        samples - settled,
+                        budget_s,
+                        size,
+                        wait_s,
                     )
                     if not stepped:
                         if self._heartbeat_age() > 2 * HEARTBEAT_PERIOD_S:
@@ -815,7 +876,18 @@ class RealStream:
                     self._rest_heading_deg = float(heading_deg)
                     return h
 
-    def _rest_window_step(self, q, reports: _Reports, heading_deg, win, steady, room, give_up_s):
+    def _rest_window_step(
+        self,
+        q,
+        reports: _Reports,
+        heading_deg,
+        win,
+        steady,
+        room,
+        give_up_s,
+        size=None,
+        wait_s=None,
+    ):
         """Lockstep, one step of a rest; returns (win, heading, stepped). ``heading`` is None
         when the step went one setpoint at a time (the caller reads the latest report, as
         before), else the heading the window's step is judged by.
@@ -831,17 +903,22 @@ class RealStream:
         by its earliest report (stamped from the step's start on; the link keeps their order),
         which is the report the one-at-a-time rest reads when it sees the step made.
         Setpoints still in flight when the vehicle stops following are confirmed first, then
-        the rest goes one at a time again (mode changes at the same step as before)."""
+        the rest goes one at a time again (mode changes at the same step as before). ``size``
+        and ``wait_s``: ``_lockstep_window()`` and ``_window_probe_timeout()`` when the caller
+        has them (:meth:`_lockstep_step_figures`)."""
         if win is not None and not steady and win["sent"] <= win["k"]:
             win = None  # nothing in flight: one setpoint at a time from here
-        size = self._lockstep_window() if steady or win is not None else 1
+        if not (steady or win is not None):
+            size = 1
+        elif size is None:
+            size = self._lockstep_window()
         if win is None and (size <= 1 or not steady or self._vehicle_next_ms is None):
             return None, None, self._step_setpoint(q, reports, heading_deg, give_up_s)
         if win is None:
             win = {"t0": self._vehicle_next_ms, "sent": 0, "k": 0, "size": 1}
         k = win["k"]
         win["size"] = max(1, min(size, room)) if steady else 1
-        stepped = self._window_step(q, reports, win, _Repeat(heading_deg), k, give_up_s)
+        stepped = self._window_step(q, reports, win, _Repeat(heading_deg), k, give_up_s, wait_s)
         if not stepped:
             return win, None, False  # kept: its setpoints in flight are still the rest's
         start_ms = win["t0"] + k * self.step_ms
@@ -942,9 +1019,11 @@ class RealStream:
                                 longest_gap_s, (self._vehicle_next_ms - last_setpoint_ms) / 1e3
                             )
                         last_setpoint_ms = self._vehicle_next_ms
-                        budget_s = self._lockstep_step_budget_s()
+                        budget_s, wait_s, _ = self._lockstep_step_figures()
                         if win["size"] > 1:
-                            stepped = self._window_step(q, reports, win, commands, k, budget_s)
+                            stepped = self._window_step(
+                                q, reports, win, commands, k, budget_s, wait_s
+                            )
                         else:
                             stepped = self._step_setpoint(q, reports, c, budget_s)
                         if not stepped:
@@ -1085,3 +1164,9 @@ class RealStream:
             more["hover_east_m"] = self.hover.east_m
             more["hover_down_m"] = self.hover.down_m
         return record_from(heading, vtime, reasons, stats, flown, n, **more)
+
+
+# the methods whose answers _lockstep_step_figures keeps
+_BUDGET = CommandService._lockstep_step_budget_s
+_PROBE_TIMEOUT = RealStream._window_probe_timeout
+_WINDOW = RealStream._lockstep_window

@@ -97,12 +97,15 @@ def _assert_as_from_scratch(link):
     for at_least in (COMMAND_TRIES_HEARD, 5, 8):
         assert link._tries_to_give_up(at_least) == _tries_to_give_up(link, at_least)
     assert link._retry_s() == _retry_s(link)
-    assert link._window_probe_timeout() == (
+    rtt = _p90(link._step_rtt_s)
+    wait = (
         _step_timeout(link)
-        if _p90(link._step_rtt_s) is None
-        else max(link.MIN_STEP_TIMEOUT_S, min(_step_timeout(link), 1.5 * _p90(link._step_rtt_s)))
+        if rtt is None
+        else max(link.MIN_STEP_TIMEOUT_S, min(_step_timeout(link), 1.5 * rtt))
     )
+    assert link._window_probe_timeout() == wait
     assert link._lockstep_window() == _window(link)
+    assert link._lockstep_step_figures() == (_budget(link), wait, _window(link))
 
 
 # ---------------------------------------------------------------- what happens to a link
@@ -328,9 +331,14 @@ def _assert_kept_as_from_scratch(link):
         max(LINK_TIMEOUT_S, float(link.link_timeout_s)),
     )
     assert link._lockstep_step_budget_s() == budget
-    assert link._window_probe_timeout() == (
-        timeout if rtt is None else max(floor, min(timeout, 1.5 * rtt))
-    )
+    wait = timeout if rtt is None else max(floor, min(timeout, 1.5 * rtt))
+    assert link._window_probe_timeout() == wait
+    window = link._lockstep_window()
+    if link.lockstep_window is None:
+        cover = 1 if rtt is None else 1 + math.ceil(rtt / link.LOCKSTEP_STEP_WALL_S)
+        lo, hi = link.LOCKSTEP_WINDOW_MIN, link.LOCKSTEP_WINDOW_MAX
+        assert window == (lo if rtt is None else int(min(hi, max(lo, cover))))
+    assert link._lockstep_step_figures() == (budget, wait, window)
 
 
 def test_the_figures_are_computed_again_only_when_an_input_changed(monkeypatch):
@@ -417,3 +425,19 @@ def test_the_reader_appending_heartbeats_never_leaves_a_stale_budget():
     th.join()
     assert link._lockstep_step_budget_s() == _budget(link)
     assert type(link._quality) is LinkQuality
+
+
+def test_a_method_replaced_on_the_class_after_a_figure_was_kept_is_followed(monkeypatch):
+    """A figure kept from the link's own methods is not served once one of them is replaced
+    on the class (as a test's monkeypatch does): the replacement's answer counts at once."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    link._step_rtt_s.extend([0.001] * 5)
+    before = (link._lockstep_step_budget_s(), link._window_probe_timeout())
+    assert before == (_budget(link), max(link.MIN_STEP_TIMEOUT_S, min(0.01, 0.0015)))
+    monkeypatch.setattr(PymavlinkLink, "_rtt_p90", lambda self: 0.25)
+    assert link._window_probe_timeout() == 0.375  # 1.5 round trips of 0.25 s
+    assert link._lockstep_step_budget_s() > before[0]
+    monkeypatch.setattr(PymavlinkLink, "_try_failure_p", lambda self: 0.5)
+    assert link._lockstep_step_budget_s() == link._step_budget_s()
+    monkeypatch.undo()
+    assert (link._lockstep_step_budget_s(), link._window_probe_timeout()) == before
