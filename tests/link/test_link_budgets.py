@@ -441,3 +441,28 @@ def test_a_method_replaced_on_the_class_after_a_figure_was_kept_is_followed(monk
     assert link._lockstep_step_budget_s() == link._step_budget_s()
     monkeypatch.undo()
     assert (link._lockstep_step_budget_s(), link._window_probe_timeout()) == before
+
+
+def test_the_step_figures_follow_any_of_the_three_replaced(monkeypatch):
+    """The figures a lockstep step asks for at once are each link method's answer: one
+    replaced on the instance or the class after they were kept is followed at once."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    kept = link._lockstep_step_figures()
+    assert kept == (
+        link._lockstep_step_budget_s(),
+        link._window_probe_timeout(),
+        link._lockstep_window(),
+    )
+    for i, name in enumerate(
+        ("_lockstep_step_budget_s", "_window_probe_timeout", "_lockstep_window")
+    ):
+        want = list(kept)
+        want[i] = 123
+        setattr(link, name, lambda: 123)
+        assert link._lockstep_step_figures() == tuple(want)
+        delattr(link, name)
+        assert link._lockstep_step_figures() == kept
+        monkeypatch.setattr(PymavlinkLink, name, lambda self: 123)
+        assert link._lockstep_step_figures() == tuple(want)
+        monkeypatch.undo()
+        assert link._lockstep_step_figures() == kept
