@@ -484,7 +484,7 @@ class RealStream:
         what follows it) again."""
         give_up = time.monotonic() + give_up_s
         first_seq = self._probe_seq + 1  # probes sent from now on
-        recent: deque = deque(maxlen=3)
+        recent: deque = deque((), 3)  # positional: half the cost of maxlen=3
         while True:
             if done():
                 return True
@@ -744,7 +744,7 @@ class RealStream:
         answers a probe (:meth:`_send_probe`), asked until the measured loss cannot explain
         the silence."""
         first_seq = self._probe_seq + 1  # any of these probes: all were sent after the trial
-        recent: deque = deque(maxlen=3)
+        recent: deque = deque((), 3)  # positional: half the cost of maxlen=3
         for _ in range(self._probe_tries_to_give_up()):
             self._send_probe()
             deadline = time.monotonic() + self._retry_s()
