@@ -401,7 +401,27 @@ def main(argv=None) -> int:
             trace.close()
         server.write_stats()
         server.transport.close()
+    if argv is None:  # the program itself (sitl-mock, python -m sitl_mock), stopped cleanly
+        _exit_without_teardown(0)
     return 0
+
+
+def _exit_without_teardown(code: int) -> None:
+    """End the process now, its work done: the trace and stats files closed, the socket
+    closed, stdout and stderr flushed here and the atexit functions run, but not the
+    interpreter's teardown (freeing every module: 40-60 ms of numpy and pymavlink here, which
+    ``gcs-ilc fly`` waited for at its end). ``python -X dev`` keeps the full teardown."""
+    if sys.flags.dev_mode:
+        sys.exit(code)
+    import atexit
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
 
 
 if __name__ == "__main__":
