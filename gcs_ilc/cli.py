@@ -353,8 +353,43 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+#: Commands whose every file is closed (and fsynced) when they return: run as the program,
+#: they end without the interpreter's teardown (:func:`_exit_without_teardown`).
+_ENDS_WITHOUT_TEARDOWN = frozenset({"fly", "resume", "simulate"})
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    code = _run(args)
+    if argv is None and args.command in _ENDS_WITHOUT_TEARDOWN:  # gcs-ilc itself, not a caller
+        _exit_without_teardown(code)
+    return code
+
+
+def _exit_without_teardown(code: int) -> None:
+    """End the process now that the command is done: its run folder is on disk (every write
+    fsynced before it returned), its events file, .tlog and the embedded sitl-mock's pipes are
+    closed and the mock has exited. stdout and stderr are flushed and the atexit functions run
+    here; what is skipped is freeing every module (numpy, pymavlink: 50-100 ms after the
+    summary, measured in BENCHMARKS.md section 5). Not taken while a thread other than daemons
+    still runs (the interpreter would wait for it), nor under ``python -X dev`` (the full
+    teardown, with its ResourceWarnings for any file left open)."""
+    if sys.flags.dev_mode or any(
+        not t.daemon for t in threading.enumerate() if t is not threading.main_thread()
+    ):
+        return
+    import atexit
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
+def _run(args) -> int:
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _on_sigterm)

@@ -96,6 +96,11 @@ class EmbeddedSitl:
             return f"udpout://127.0.0.1:{self.port}"
         return f"udpout:127.0.0.1:{self.port}"
 
+    def terminate(self) -> None:
+        """Ask the process to end (SIGTERM) and return at once; :meth:`stop` waits for it."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+
     def _end_process(self) -> None:
         if self.proc.poll() is None:
             self.proc.terminate()
@@ -367,6 +372,8 @@ def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> in
             print(f"gcs-ilc: {exc}", file=sys.stderr)
             return 1  # stopped early
         finally:
+            if sitl is not None:  # held (or landed) by now: it ends while the link closes
+                sitl.terminate()
             link.close()
     finally:
         if sitl is not None:
