@@ -11,6 +11,15 @@ first trial's ``flying`` event and to its end (``--events``), after which it is 
 (SIGTERM), with the CPU time of the command up to its end (gcs-ilc and the mock it waited for).
 ``--compare DIR`` runs the commands and flies the gcs_ilc of another checkout DIR too (say, the
 code before a change: ``git worktree add DIR COMMIT``), alternating run by run with this one.
+
+``--whole N`` runs the whole README command ``gcs-ilc fly missions/default.yaml --out DIR`` (14
+trials, the embedded mock) N times per checkout instead, alternated, and gives the time from the
+start of the command to its first line (``status: connecting``), to ``connected:``, to trial
+0's line, to the ``done:`` line and to the exit of the process (the mock's included: gcs-ilc
+waits for it). Each checkout runs with ``PYTHONPATH`` on it, so that the embedded ``sitl-mock``
+(the environment's console script) is that checkout's too. ``--stub-t-quantile`` stands in for
+``core.learning._t_over_z`` without scipy.stats (the values it returns for the default
+mission's two calls), to time the command as it will be once that import is gone.
 """
 
 from __future__ import annotations
@@ -94,6 +103,94 @@ def first_trial(tmp: Path, root: Path = ROOT) -> tuple[float, float, float]:
     return flying, ended, usage.ru_utime + usage.ru_stime
 
 
+#: ``--stub-t-quantile``: _t_over_z's values for the default mission (scipy 1.17), set on
+#: gcs_ilc.core.learning as it is imported, so scipy.stats is never imported
+_STUB_T = """
+import importlib.machinery, sys
+_T = {(3.0, 1): 78.6004993201561, (3.0, 2): 6.402248070502864}
+class _Stub:
+    def find_spec(self, name, path=None, target=None):
+        if name != "gcs_ilc.core.learning":
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        run = spec.loader.exec_module
+        def exec_module(module):
+            run(module)
+            module._t_over_z = lambda z, dof: _T[(z, dof)]
+        spec.loader.exec_module = exec_module
+        return spec
+sys.meta_path.insert(0, _Stub())
+"""
+
+#: (mark, the start of its line) for ``--whole``
+WHOLE_MARKS = (
+    ("first line", "status: connecting"),
+    ("connected", "connected:"),
+    ("trial 0", "trial   0 "),
+    ("done", "done:"),
+)
+
+
+def whole_command(tmp: Path, root: Path, stub: bool) -> dict[str, float]:
+    """Seconds from the start of ``gcs-ilc fly missions/default.yaml --out DIR`` in ``root`` to
+    each of WHOLE_MARKS (stdout and stderr, as the lines come) and to its exit; "final" is
+    the final |e| it printed."""
+    code = (
+        _STUB_T if stub else ""
+    ) + "import sys\nfrom gcs_ilc.cli import main\nsys.exit(main())\n"
+    out = tmp / f"run-{time.monotonic_ns()}"
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    cmd = [sys.executable, "-c", code, "fly", "missions/default.yaml", "--out", str(out)]
+    marks: dict = {}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(
+        cmd, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    for line in proc.stdout:
+        now = time.perf_counter() - t0
+        for name, start in WHOLE_MARKS:
+            if name not in marks and line.startswith(start):
+                marks[name] = now
+        if line.startswith("done:"):
+            marks["final"] = line.split("final |e| = ")[1].split()[0]
+    proc.wait()
+    marks["exit"] = time.perf_counter() - t0
+    proc.stdout.close()
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, cmd)
+    return marks
+
+
+def whole_table(n: int, compare: Path | None, stub: bool) -> str:
+    trees = ([("before", compare)] if compare else []) + [("this tree", ROOT)]
+    runs: dict[str, list] = {name: [] for name, _ in trees}
+    loads = [os.getloadavg()[0]]
+    with tempfile.TemporaryDirectory() as tmpdir:
+        for _ in range(n):
+            for name, root in trees:  # alternated: the same load for both
+                runs[name].append(whole_command(Path(tmpdir), root, stub))
+                loads.append(os.getloadavg()[0])
+    names = [m for m, _ in WHOLE_MARKS] + ["exit"]
+    out = [
+        "| checkout (runs) | " + " | ".join(names) + " | done to exit | final |e| |",
+        "|---" * (len(names) + 3) + "|",
+    ]
+    for name, rs in runs.items():
+        med = {m: statistics.median(r[m] for r in rs) for m in names}
+        finals = sorted({r["final"] for r in rs})
+        out.append(
+            f"| {name} ({len(rs)}) | "
+            + " | ".join(f"{med[m]:.3f} s" for m in names)
+            + f" | {med['exit'] - med['done']:.3f} s | {', '.join(finals)} |"
+        )
+    out.append("")
+    out.append(
+        f"Medians; 1-min load {min(loads):.1f}-{max(loads):.1f} over the runs"
+        + ("; core.learning's Student quantile stubbed (no scipy.stats)." if stub else ".")
+    )
+    return "\n".join(out)
+
+
 def measure(repeat: int, fly_repeat: int | None = None, compare: Path | None = None):
     trees = ([("before", compare)] if compare else []) + [("", ROOT)]
     rows = []
@@ -158,7 +255,14 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=9)
     ap.add_argument("--fly-repeat", type=int, help="fly runs (default: repeat // 3)")
     ap.add_argument("--compare", type=Path, metavar="DIR", help="another checkout, alternated")
+    ap.add_argument("--whole", type=int, metavar="N", help="N runs of the whole README command")
+    ap.add_argument(
+        "--stub-t-quantile", action="store_true", help="--whole without scipy.stats (see above)"
+    )
     args = ap.parse_args(argv)
+    if args.whole:
+        print(whole_table(args.whole, args.compare, args.stub_t_quantile))
+        return 0
     repeat = 3 if args.quick else args.repeat
     print(table(measure(repeat, args.fly_repeat, args.compare)))
     return 0
