@@ -5,8 +5,9 @@
 
 Runs ``gcs_ilc.cli.main`` with marks on stderr, in seconds since the process started and with
 the process's own CPU time: the modules ``fly`` imports first (``gcs_ilc.flight``), the mission
-loaded, the link opened (the design built, the embedded mock listening), the ``connected:`` and
-``start:`` lines, and the campaign (the first rest and the trials). It marks the checkout on
+loaded, the wait for the embedded mock's port, the link opened (the design built, the mock
+listening), the ``connected:`` and ``start:`` lines, the campaign (the first rest and the
+trials), the mock stopped and ``main`` returned. It marks the checkout on
 ``PYTHONPATH`` (or the installed one), so two checkouts can be compared run by run.
 """
 
@@ -60,6 +61,8 @@ def main(argv=None) -> int:
     _wrap(mission, "load_mission")
     _wrap(link, "open_link")
     _wrap(cli, "_campaign")
+    _wrap(gcs_ilc.flight.EmbeddedSitl, "wait_ready")  # how long gcs-ilc waits for the mock
+    _wrap(gcs_ilc.flight.EmbeddedSitl, "stop")
     say = cli.Console.say
 
     def said(self, text, *a, **k):
@@ -67,7 +70,10 @@ def main(argv=None) -> int:
         return say(self, text, *a, **k)
 
     cli.Console.say = said
-    return cli.main(argv)
+    try:
+        return cli.main(argv)
+    finally:
+        mark("main returned")
 
 
 if __name__ == "__main__":
