@@ -3,9 +3,20 @@
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
+# mavutil imports the MAVLink 1 "all" dialect for PyInstaller's sake only, and ignores an
+# ImportError of it: 15-20 ms of CPU before every connect for a dialect never used here
+_V1_ALL = "pymavlink.dialects.v10.all"
+_skip_v1_all = _V1_ALL not in sys.modules
+if _skip_v1_all:
+    sys.modules[_V1_ALL] = None  # type: ignore[assignment]  (its import raises ImportError)
+try:
+    from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
+finally:
+    if _skip_v1_all and sys.modules.get(_V1_ALL, ...) is None:
+        del sys.modules[_V1_ALL]  # whoever needs it later imports it
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someone else as v1
     os.environ["MAVLINK20"] = "1"
