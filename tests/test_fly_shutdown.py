@@ -6,6 +6,7 @@ when the command returns: ``python -X dev`` keeps the teardown and says so of an
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -76,3 +77,34 @@ def test_fly_leaves_no_file_open_for_the_teardown_it_skips(tmp_path):
     assert "ResourceWarning" not in done["err"], done["err"]
     assert done["left"] == []
     _assert_whole(out)
+
+
+def test_closing_a_udp_link_wakes_its_reader(monkeypatch):
+    """close() stops the UDP reader at once: here its idle select would last 30 s, past
+    close()'s 1 s join, unless close() woke it; its wake-up pipe is closed with it."""
+    import select as real_select
+    import threading
+
+    from gcs_ilc.link import pymavlink_link
+    from gcs_ilc.link.mav import mavutil
+
+    class LongSelect:
+        @staticmethod
+        def select(r, w, x, timeout=None):
+            return real_select.select(r, w, x, 30.0)
+
+    monkeypatch.setattr(pymavlink_link, "select", LongSelect)
+    link = pymavlink_link.PymavlinkLink("udpin:127.0.0.1:0", transport="stream")
+    link._conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255)
+    reader = threading.Thread(target=link._reader, daemon=True)
+    link._threads.append(reader)
+    reader.start()
+    while link._reader_wake is None:  # the reader is in its loop
+        reader.join(0.01)
+    wake = link._reader_wake
+    link.close()
+    assert not reader.is_alive()
+    assert link._reader_wake is None
+    for fd in wake:
+        with pytest.raises(OSError):
+            os.fstat(fd)

@@ -23,7 +23,9 @@ numbers and signing timestamps stay in order. Wire details: ``docs/vehicle-proto
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import queue
 import select
 import socket
@@ -116,6 +118,8 @@ class PymavlinkLink(
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._reader_error: BaseException | None = None
+        self._reader_wake: tuple[int, int] | None = None  # the UDP reader's pipe (close)
+        self._reader_wake_lock = threading.Lock()
         self._latest_yaw_rad: float | None = None  # the last ATTITUDE.yaw (reader thread)
         self._refused_signatures = 0  # frames our signing check refused (reader thread)
         self._id_clash: tuple[int, int] | None = None  # a GCS heartbeat with our ids, heard
@@ -179,12 +183,15 @@ class PymavlinkLink(
         buf = bytearray(mavutil.UDP_MAX_PACKET_LEN)  # mavudp.recv's size
         view = memoryview(buf)
         stop = self._stop
+        wake = os.pipe()  # close() writes to it: the select returns at once
+        with self._reader_wake_lock:
+            self._reader_wake = wake
         try:
             while not stop.is_set():
                 try:
                     n, addr = sock.recvfrom_into(buf)
                 except (BlockingIOError, InterruptedError):
-                    select.select([sock], [], [], 0.05)
+                    select.select([sock, wake[0]], [], [], 0.05)
                     continue
                 except ConnectionRefusedError:  # as mavudp.recv: an ICMP, nothing to read
                     continue
@@ -204,6 +211,22 @@ class PymavlinkLink(
         except Exception as exc:  # reported through is_alive / _check_alive
             if not stop.is_set():
                 self._reader_error = exc
+        finally:
+            with self._reader_wake_lock:  # not while close() writes to it
+                if self._reader_wake is wake:
+                    self._reader_wake = None
+                for fd in wake:
+                    os.close(fd)
+
+    def close(self) -> None:
+        """:meth:`ConnectionService.close`, the UDP reader woken first: it waited out its
+        select's 50 ms before it saw the stop (at every close, the end of each campaign)."""
+        self._stop.set()
+        with self._reader_wake_lock:
+            if self._reader_wake is not None:
+                with contextlib.suppress(OSError):  # full: a byte is there already
+                    os.write(self._reader_wake[1], b"\0")
+        super().close()
 
     # ------------------------------------------------------------------ trials
     def _with_heading(self, progress):
