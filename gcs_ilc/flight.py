@@ -8,8 +8,6 @@ sitl_mock.
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
 import re
 import shutil
@@ -21,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gcs_ilc.errors import LinkError, MissionError
+from gcs_ilc.runs import PendingRun, RunFolder, check_run_path
 
 _READY = re.compile(r"^sitl-mock: listening on udpin:127\.0\.0\.1:(\d+)\s*$")
 
@@ -39,23 +38,6 @@ def _own_session_dying_with_parent() -> None:  # runs in the child between fork 
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _sitl_mock(args, **popen) -> subprocess.Popen:
-    """``sitl-mock ARGS`` (this environment's), started and left running. Its own session: a
-    Ctrl-C at the terminal reaches gcs-ilc, which sends the vehicle to hold before it stops the
-    mock; the mock must not die first. And it goes when gcs-ilc goes, even by kill -9 (Linux:
-    parent-death signal)."""
-    exe = shutil.which("sitl-mock", path=str(Path(sys.executable).parent))
-    return subprocess.Popen(
-        ([exe] if exe else [sys.executable, "-m", "sitl_mock"]) + list(args),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=_own_session_dying_with_parent,
-        env=_SITL_ENV | dict(os.environ) if _SITL_ENV.keys() - os.environ.keys() else None,
-        **popen,
-    )
-
-
 #: The mock's numpy arrays are a few numbers each: no BLAS threads. OpenBLAS starts one per
 #: core as numpy is imported, and they spin: ``import numpy`` 0.20-0.29 s of CPU against
 #: 0.10-0.11 s with one thread here, taken from gcs-ilc's own start-up on a 2-core machine
@@ -63,75 +45,34 @@ def _sitl_mock(args, **popen) -> subprocess.Popen:
 _SITL_ENV = {"OPENBLAS_NUM_THREADS": "1"}
 
 
-def start_warm_sitl() -> subprocess.Popen:
-    """A ``sitl-mock --args-from-stdin`` process: it imports what a vehicle needs (0.3-0.5 s
-    of its start-up) while gcs-ilc loads the mission it will be started with, then waits for
-    its arguments (:class:`EmbeddedSitl` ``warm=``); :func:`end_warm_sitl` when unused. No
-    socket is opened until it has its arguments."""
-    return _sitl_mock(["--args-from-stdin"], stdin=subprocess.PIPE)
-
-
-def end_warm_sitl(proc: subprocess.Popen) -> None:
-    """Stop a warm sitl-mock no EmbeddedSitl took (it is still importing or waiting: SIGTERM
-    ends it at once); a no-op for one an EmbeddedSitl took (that one stops it)."""
-    if proc.stdin is None or proc.stdin.closed:  # handed over
-        return
-    try:
-        proc.terminate()
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    for stream in (proc.stdin, proc.stdout, proc.stderr):
-        stream.close()
-
-
-def may_fly_the_mock(args) -> bool:
-    """Whether ``fly`` will start the embedded sitl-mock, guessed before the mission is loaded
-    (no YAML parser: it is imported with numpy, the time the guess is for): ``--connect sitl``
-    or none, and the last ``--set vehicle.connection=`` override, else every
-    ``connection:`` value of the mission file, sitl (none: sitl, the default). A wrong guess
-    costs a process started for nothing, or the mock started after the mission as before."""
-    if args.connect is not None:
-        return args.connect == "sitl"
-    for item in reversed(args.overrides):
-        key, _, value = item.partition("=")
-        if key.strip() == "vehicle.connection":
-            return value.strip().strip("'\"") == "sitl"
-    try:
-        text = Path(args.mission).read_text(encoding="utf-8")
-    except (OSError, UnicodeError, TypeError):
-        return False
-    found = re.findall(r"^[^#\n]*\bconnection\s*:\s*([^\s,}#]+)", text, re.MULTILINE)
-    return all(value.strip("'\"") == "sitl" for value in found)
-
-
 class EmbeddedSitl:
     """A ``sitl-mock --lockstep`` child process for one campaign."""
 
-    def __init__(
-        self,
-        mission_path: Path,
-        extra_args=(),
-        ready_timeout_s: float = 15.0,
-        warm: subprocess.Popen | None = None,
-    ):
+    def __init__(self, mission_path: Path, extra_args=(), ready_timeout_s: float = 15.0):
         """Start the process and return at once; :meth:`wait_ready` waits for its port (so that
-        its start-up runs on the other core while gcs-ilc imports and designs). ``warm``: a
-        :func:`start_warm_sitl` process, given its arguments instead of starting one."""
-        args = ["--port", "0", "--lockstep", "--mission", str(mission_path), *extra_args]
+        its start-up runs on the other core while gcs-ilc imports and designs)."""
+        exe = shutil.which("sitl-mock", path=str(Path(sys.executable).parent))
+        cmd = ([exe] if exe else [sys.executable, "-m", "sitl_mock"]) + [
+            "--port",
+            "0",
+            "--lockstep",
+            "--mission",
+            str(mission_path),
+            *extra_args,
+        ]
         self.ready_timeout_s = ready_timeout_s
         self.port: int | None = None
-        if warm is not None and warm.stdin is not None and not warm.stdin.closed:
-            self.proc = warm
-            try:
-                warm.stdin.write(json.dumps(args) + "\n")
-                warm.stdin.close()
-            except (OSError, ValueError):  # it died: wait_ready reports what it said
-                with contextlib.suppress(OSError, ValueError):
-                    warm.stdin.close()
-        else:
-            self.proc = _sitl_mock(args)
+        # Its own session: a Ctrl-C at the terminal reaches gcs-ilc, which sends the vehicle to
+        # hold before it stops the mock; the mock must not die first. And it goes when gcs-ilc
+        # goes, even by kill -9 (Linux: parent-death signal).
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=_own_session_dying_with_parent,
+            env=_SITL_ENV | dict(os.environ) if _SITL_ENV.keys() - os.environ.keys() else None,
+        )
         self._found: list[int] = []
         self._reader = threading.Thread(
             target=lambda: self._found.extend(self._read_port()), daemon=True
@@ -181,12 +122,9 @@ class EmbeddedSitl:
         """End the process (SIGTERM, then SIGKILL after 5 s); idempotent."""
         self._end_process()
         self._reader.join(1.0)  # at the pipe's end now: let it finish before closing its stream
-        for stream in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
-            if stream is not None and not stream.closed:
-                try:
-                    stream.close()
-                except OSError:  # stdin's last line unread (BrokenPipeError on its flush)
-                    pass
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
 
 
 def _signing_key(mission):
@@ -244,7 +182,6 @@ def _checked_input(args, mission):
     """The checks of ``fly``'s input that need no design (nothing is made): the backend, the
     signing key, the connection and the run folder's path. Returns (backend, path)."""
     from gcs_ilc.link import require_backend
-    from gcs_ilc.runs import RunFolder, check_run_path
 
     backend = args.backend or mission.vehicle.backend
     if backend == "mavsdk" and (
@@ -270,25 +207,12 @@ def _checked_input(args, mission):
 
 
 def fly(args, console, replay=None, *, campaign: CampaignRunner) -> int:
-    """Load and check the mission, then fly it. With the embedded sitl-mock, a warm sitl-mock
-    (:func:`start_warm_sitl`) is started first when the mission looks like the mock's
-    (:func:`may_fly_the_mock`): it imports while gcs-ilc imports and loads the mission, and is
-    given its arguments (it starts listening) once every check that needs no design has
-    passed; it boots on the other core while the design is built; a design error stops it
-    before it is reported, and bad input ends the warm process before it ever listened. The
-    errors and their order are those of checking everything first: a design error is said
-    before any other."""
-    warm = start_warm_sitl() if may_fly_the_mock(args) else None
-    try:
-        return _fly(args, console, replay, campaign, warm)
-    finally:
-        if warm is not None:
-            end_warm_sitl(warm)
-
-
-def _fly(args, console, replay, campaign: CampaignRunner, warm) -> int:
+    """Load and check the mission, then fly it. With the embedded sitl-mock, the mock is
+    started once every check that needs no design has passed, and boots on the other core
+    while the design (scipy.signal's import, the filters) is built; a design error stops it
+    before it is reported. The errors and their order are those of checking everything first:
+    a design error is said before any other."""
     from gcs_ilc.mission import load_mission
-    from gcs_ilc.runs import PendingRun
 
     mission = load_mission(args.mission, args.overrides)
     try:
@@ -317,7 +241,7 @@ def _fly(args, console, replay, campaign: CampaignRunner, warm) -> int:
     )
     sitl = None
     if (args.connect or mission.vehicle.connection) == "sitl":
-        sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend), warm=warm)
+        sitl = EmbeddedSitl(run.mission_file(), _sitl_args(mission, backend))
     try:
         _validate_design(mission)
     except BaseException:

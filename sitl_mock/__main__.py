@@ -247,13 +247,6 @@ def build_parser() -> argparse.ArgumentParser:
         "OFFBOARD, 2 coordinate frame unsupported, 3 force unsupported, 4 invalid), and one for "
         "every mode change: time_boot_ms,-4,new custom_mode,time ms,old custom_mode",
     )
-    p.add_argument(
-        "--args-from-stdin",
-        action="store_true",
-        help="the only argument: import everything, then read the arguments as one line from "
-        "stdin (a JSON list of strings) and start; end of file before it ends quietly "
-        "(gcs-ilc fly starts its mock so, while it loads the mission the mock is started with)",
-    )
     return p
 
 
@@ -381,12 +374,6 @@ def config_from_args(args: argparse.Namespace) -> MockConfig:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.args_from_stdin:
-        args = _args_from_stdin(argv)
-        if args is None:  # nothing to start: the ground station went on without us
-            if argv is None:
-                _exit_without_teardown(0)
-            return 0
     try:
         cfg = config_from_args(args)
         from .server import Server  # after validation: keeps `--help` and bad input fast
@@ -417,31 +404,6 @@ def main(argv=None) -> int:
     if argv is None:  # the program itself (sitl-mock, python -m sitl_mock), stopped cleanly
         _exit_without_teardown(0)
     return 0
-
-
-def _args_from_stdin(argv) -> argparse.Namespace | None:
-    """``--args-from-stdin``: the modules a vehicle needs imported first (numpy, pymavlink's
-    dialect, every personality: most of the mock's start-up), then the arguments read; None at
-    end of file."""
-    import json
-
-    given = sys.argv[1:] if argv is None else list(argv)
-    if given != ["--args-from-stdin"]:
-        build_parser().error("--args-from-stdin: expected it alone, the rest on stdin")
-    from . import server  # noqa: F401
-
-    line = sys.stdin.readline()
-    if not line.strip():
-        return None
-    try:
-        read = json.loads(line)
-    except ValueError:
-        read = None
-    if not isinstance(read, list) or not all(isinstance(a, str) for a in read):
-        build_parser().error(f"--args-from-stdin: expected a JSON list of strings, got {line!r}")
-    if "--args-from-stdin" in read:
-        build_parser().error("--args-from-stdin: expected it on the command line only")
-    return build_parser().parse_args(read)
 
 
 def _exit_without_teardown(code: int) -> None:
