@@ -369,8 +369,8 @@ def main(argv=None) -> int:
 def _exit_without_teardown(code: int) -> None:
     """End the process now that the command is done: its run folder is on disk (every write
     fsynced before it returned), its events file, .tlog and the embedded sitl-mock's pipes are
-    closed and the mock has exited. stdout and stderr are flushed and the atexit functions run
-    here; what is skipped is freeing every module (numpy, pymavlink: 50-100 ms after the
+    closed and the mock has exited. The atexit functions run and stdout and stderr are flushed
+    here; what is skipped is freeing every module (numpy, pymavlink, scipy: 80-300 ms after the
     summary, measured in BENCHMARKS.md section 5). Not taken while a thread other than daemons
     still runs (the interpreter would wait for it), nor under ``python -X dev`` (the full
     teardown, with its ResourceWarnings for any file left open)."""
@@ -380,12 +380,13 @@ def _exit_without_teardown(code: int) -> None:
         return
     import atexit
 
+    atexit._run_exitfuncs()  # first: what they print is flushed below
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:
+                stream.flush()
         except (OSError, ValueError):
             pass
-    atexit._run_exitfuncs()
     os._exit(code)
 
 

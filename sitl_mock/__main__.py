@@ -408,19 +408,20 @@ def main(argv=None) -> int:
 
 def _exit_without_teardown(code: int) -> None:
     """End the process now, its work done: the trace and stats files closed, the socket
-    closed, stdout and stderr flushed here and the atexit functions run, but not the
+    closed, the atexit functions run and stdout and stderr flushed here, but not the
     interpreter's teardown (freeing every module: 40-60 ms of numpy and pymavlink here, which
     ``gcs-ilc fly`` waited for at its end). ``python -X dev`` keeps the full teardown."""
     if sys.flags.dev_mode:
         sys.exit(code)
     import atexit
 
+    atexit._run_exitfuncs()  # first: what they print is flushed below
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:
+                stream.flush()
         except (OSError, ValueError):
             pass
-    atexit._run_exitfuncs()
     os._exit(code)
 
 
