@@ -38,6 +38,13 @@ def _own_session_dying_with_parent() -> None:  # runs in the child between fork 
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+#: The mock's numpy arrays are a few numbers each: no BLAS threads. OpenBLAS starts one per
+#: core as numpy is imported, and they spin: ``import numpy`` 0.20-0.29 s of CPU against
+#: 0.10-0.11 s with one thread here, taken from gcs-ilc's own start-up on a 2-core machine
+#: (a variable the user set is kept).
+_SITL_ENV = {"OPENBLAS_NUM_THREADS": "1"}
+
+
 class EmbeddedSitl:
     """A ``sitl-mock --lockstep`` child process for one campaign."""
 
@@ -64,6 +71,7 @@ class EmbeddedSitl:
             stderr=subprocess.PIPE,
             text=True,
             preexec_fn=_own_session_dying_with_parent,
+            env=_SITL_ENV | dict(os.environ) if _SITL_ENV.keys() - os.environ.keys() else None,
         )
         self._found: list[int] = []
         self._reader = threading.Thread(
@@ -95,6 +103,11 @@ class EmbeddedSitl:
         if backend == "mavsdk":
             return f"udpout://127.0.0.1:{self.port}"
         return f"udpout:127.0.0.1:{self.port}"
+
+    def terminate(self) -> None:
+        """Ask the process to end (SIGTERM) and return at once; :meth:`stop` waits for it."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
 
     def _end_process(self) -> None:
         if self.proc.poll() is None:
@@ -367,6 +380,8 @@ def _fly_run(run, connect, quiet, trials, console, replay, campaign, sitl) -> in
             print(f"gcs-ilc: {exc}", file=sys.stderr)
             return 1  # stopped early
         finally:
+            if sitl is not None:  # held (or landed) by now: it ends while the link closes
+                sitl.terminate()
             link.close()
     finally:
         if sitl is not None:
