@@ -267,9 +267,10 @@ def _validate_design(mission) -> None:
     build_design(mission)  # what validate_design builds for such a mission
 
 
-#: What a campaign may import on first use between trials: the noise-robust rule's
-#: scipy.stats (core.learning) and, past small_signal's budget, scipy.signal (core.filters)
-LATE_IMPORTS = ("scipy.stats", "scipy.signal")
+#: What a campaign may import on first use between trials: past small_signal's budget,
+#: scipy.signal (core.filters; it imports scipy.stats too). The noise-robust rule's t
+#: quantile is core.student_t's, without scipy
+LATE_IMPORTS = ("scipy.signal",)
 
 
 def _import_before_streaming(link) -> None:

@@ -167,15 +167,15 @@ def test_fly_checks_a_given_design_without_the_identification():
 
 
 def test_a_real_time_flight_imports_what_trials_would_import_late_before_streaming():
-    """Imported between trials (1-3 s), scipy.stats or scipy.signal would stop a real-time
-    pymavlink setpoint stream past PX4's 1 s offboard-loss timeout: they are imported before
-    the stream starts when the vehicle is in real time, and not in lockstep."""
+    """Imported between trials (1-3 s), scipy.signal would stop a real-time pymavlink setpoint
+    stream past PX4's 1 s offboard-loss timeout: it is imported before the stream starts when
+    the vehicle is in real time, and not in lockstep."""
     code = (
         "import types, sys\n"
         "from gcs_ilc import flight\n"
         "flight._import_before_streaming(types.SimpleNamespace(lockstep={}))\n"
     )
     real_time = _imported_after(code.format(False))
-    assert {"scipy.stats", "scipy.signal"} <= real_time
+    assert "scipy.signal" in real_time
     lockstep = _imported_after(code.format(True))
     assert not [m for m in lockstep if m.split(".")[0] == "scipy"]
