@@ -51,6 +51,11 @@ class VersionedDeque(deque):
         self.extend(other)  # deque's own += would extend without this class's extend
         return self
 
+    def __reduce__(self):
+        # copy, deepcopy and pickle make a new deque of the items (deque's own reduce copied
+        # the instance dict too: the version, and a SortedDeque's sorted list, items twice)
+        return (type(self), (list(self), self.maxlen))
+
 
 def _changes(name):
     base = getattr(deque, name)
@@ -131,7 +136,10 @@ def _resorts(name):
 
     def method(self, *args):
         self._sorted = None
-        return base(self, *args)
+        try:
+            return base(self, *args)
+        finally:
+            self._sorted = None  # a read during the change (from an iterable) sorted part of it
 
     method.__name__ = name
     return method
@@ -437,7 +445,11 @@ class CommandService:
         the round trips or heartbeat times in another container, another measure): the
         figure is computed then.
         None of them depends on the clock: the heartbeat loss is the times' count, first and
-        last, not a window ending now."""
+        last, not a window ending now. Only the five methods named above are followed (tests
+        replace them); the formulas behind them (``_step_budget_s``, ``_step_budget_for``,
+        ``_probe_tries_for``, ``LinkQuality.unanswered_p``, ``SortedDeque.p90``, the stream's
+        ``_window_probe_timeout_of_rtt`` and ``_lockstep_window_of_rtt``) replaced after a
+        figure was kept are not seen."""
         cls = type(self)
         d = self.__dict__
         if (

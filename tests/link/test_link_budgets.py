@@ -8,6 +8,7 @@ import time
 from collections import deque
 from unittest import mock
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -237,6 +238,13 @@ _step_event = st.one_of(
     st.tuples(st.just("timeout"), st.sampled_from([3.0, 12.0, 60.0])),
     st.tuples(st.just("step timeout floor"), st.sampled_from([0.001, 0.01, 0.05])),
     st.tuples(st.just("window"), st.sampled_from([None, 1, 4])),
+    st.tuples(
+        st.just("window setting"),
+        st.just("LOCKSTEP_STEP_WALL_S"),
+        st.sampled_from([1e-4, 1e-3, 1e-2]),
+    ),
+    st.tuples(st.just("window setting"), st.just("LOCKSTEP_WINDOW_MIN"), st.integers(1, 4)),
+    st.tuples(st.just("window setting"), st.just("LOCKSTEP_WINDOW_MAX"), st.integers(4, 64)),
     st.tuples(st.just("p90 replaced"), st.sampled_from([None, 0.002, 0.3, "back"])),
     st.tuples(st.just("clock advance"), st.floats(0.0, 5.0, allow_nan=False)),
 )
@@ -307,6 +315,8 @@ def _fly_events(link, events, maxlen, clock):
             link.MIN_STEP_TIMEOUT_S = ev[1]
         elif kind == "window":
             link.lockstep_window = ev[1]
+        elif kind == "window setting":  # one at a time: each must be in the key by itself
+            setattr(link, ev[1], ev[2])
         elif kind == "p90 replaced":
             if ev[1] == "back":
                 link.__dict__.pop("_rtt_p90", None)
@@ -402,6 +412,63 @@ def test_a_versioned_deque_moves_its_version_at_every_change():
     v = d.version
     assert (len(d), d[0], list(d), d.copy().maxlen) == (1, 9.0, [9.0], 4) and d.version == v
     assert SortedDeque([0.2], maxlen=2).version != SortedDeque([0.2], maxlen=2).version
+
+
+@pytest.mark.parametrize(
+    "setting, value",
+    [("LOCKSTEP_STEP_WALL_S", 1e-4), ("LOCKSTEP_WINDOW_MIN", 20), ("LOCKSTEP_WINDOW_MAX", 10)],
+)
+def test_each_window_setting_changed_alone_moves_the_kept_window(setting, value):
+    """The window is kept under its settings too: each changed by itself after a kept window
+    (1 + ceil(2 ms / 0.12 ms) = 18 here) gives the window the formula gives."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    link._step_rtt_s.append(0.002)
+    assert link._lockstep_step_figures()[2] == link._lockstep_window() == _window(link) == 18
+    setattr(link, setting, value)
+    assert link._lockstep_window() == _window(link) != 18
+    assert link._lockstep_step_figures()[2] == _window(link)
+
+
+@pytest.mark.parametrize("container", ["heartbeats", "round trips"])
+def test_a_figure_asked_for_in_the_middle_of_a_change_is_not_kept_past_it(container):
+    """The version moves after the change, and a sorted copy made during it is dropped: a
+    budget computed while an extend is still under way (from its iterable, as another thread
+    would between the change and the version) is computed again once the extend is done.
+    Moving the version before the change, or keeping that sorted copy, fails this."""
+    link = PymavlinkLink("udpin:127.0.0.1:0")
+    if container == "heartbeats":
+        target = link._state.heartbeat_times
+        target.extend([0.0, 1.0, 2.0])
+        more = [3.0, 6.5, 9.0]
+    else:
+        target = link._step_rtt_s
+        target.extend([0.001, 0.002])
+        more = [0.2, 5.0]  # p90 0.002 of the part, 0.2 of the whole
+    link._lockstep_step_budget_s()
+
+    def arriving():
+        yield from more[:-1]
+        link._quality.note(1, True)  # a request answered meanwhile: the figure is computed
+        link._lockstep_step_budget_s()  # from part of the change, before the version moves
+        yield more[-1]
+
+    target.extend(arriving())
+    assert link._lockstep_step_budget_s() == _budget(link)
+
+
+def test_copies_of_a_versioned_deque_are_new_and_whole():
+    """copy and deepcopy make a deque of the same items with its own version (a deep copy
+    gave a SortedDeque's sorted list its items twice)."""
+    import copy as copying
+    import pickle
+
+    d = SortedDeque([0.3, 0.1], maxlen=4)
+    assert d.p90() == 0.1  # the sorted list made
+    for twin in (copying.copy(d), copying.deepcopy(d), pickle.loads(pickle.dumps(d))):
+        assert type(twin) is SortedDeque and list(twin) == [0.3, 0.1] and twin.maxlen == 4
+        assert twin.sorted_view() == [0.1, 0.3] and twin.version != d.version
+    empty = VersionedDeque()
+    assert copying.deepcopy(empty).version != empty.version
 
 
 def test_the_reader_appending_heartbeats_never_leaves_a_stale_budget():
