@@ -169,7 +169,15 @@ local function update()
   last_again_value = again_value
 
   if state == "again" then
-    if changed then state = "idle" else
+    if changed then state = "idle"
+    elseif again_asked then
+      -- asked again while a reply is under way (the ground gave up waiting for it): the new
+      -- reply starts now from its first sample, rather than the ask being lost
+      record.from = math.floor(again_value - 1) % 65536
+      again = -1
+      send_again()
+      return update, AGAIN_EVERY_MS
+    else
       if send_again() then state = "idle"; return update, IDLE_MS end
       return update, AGAIN_EVERY_MS
     end

@@ -275,6 +275,30 @@ def test_reports_its_yaw_and_sends_the_record_again_on_scr_user2():
     assert vehicle.targets[-1][0] < 20_000  # re-sending commands nothing
 
 
+def test_an_ask_during_a_reply_starts_a_new_reply_from_its_first_sample():
+    """The ground station asks again when its wait for a reply ran out, perhaps while the
+    script is still sending the last one (2 samples per 20 ms): the new ask is answered at the
+    script's next run with a new reply from the sample it names (before, it was lost and the
+    ground station waited out another reply's time before asking a third time)."""
+    vehicle, script = loaded()
+    start(vehicle, script, 7, 6050)
+    script.advance_to(20_000)
+    vehicle.named_floats.clear()
+    vehicle.params["SCR_USER2"] = float(65536 * 1 + 0 + 1)  # all of it
+    script.advance_to(20_150)  # the reply is under way, not done
+    sent = [n for _, n, _ in vehicle.named_floats]
+    assert sent.count("ilc_rs") == 1 and "ilc_rse" not in sent and "c30" not in sent
+    cut = len(vehicle.named_floats)
+    vehicle.params["SCR_USER2"] = float(65536 * 2 + 20 + 1)  # from sample 20
+    script.advance_to(21_000)
+    again = [(t, n) for t, n, _ in vehicle.named_floats[cut:] if n != "ilc_ver"]
+    names = [n for _, n in again]
+    assert names[0] == "ilc_rs" and names[-1] == "ilc_rse" and names.count("ilc_rs") == 1
+    samples = [n for n in names if n[0] in "cy" and n[1:].isdigit()]
+    assert samples[:2] == ["c20", "y20"] and samples[-2:] == ["c30", "y30"]
+    assert again[0][0] - 20_150 <= 100  # at the script's next poll of the parameters
+
+
 def test_no_record_is_sent_again_before_a_trial():
     vehicle, script = loaded()
     vehicle.params["SCR_USER2"] = 1.0
