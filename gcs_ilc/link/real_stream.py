@@ -98,6 +98,17 @@ class _Repeat:
         return self.heading_deg
 
 
+def _top_up_due(sent: int, k: int, size: int) -> bool:
+    """Lockstep window: whether to top it up at step ``k`` with ``sent`` setpoints out and
+    reports still queued (with none queued it always is). When setpoint ``k`` is not out, or
+    when half the window (``size // 2``) or fewer of its setpoints are in flight: the vehicle
+    then steps the next half while this thread reads the reports of the one before (the two
+    processes on two cores), instead of idling until the window is used up and read. Topped
+    up only once the queue was empty, the window went fill-then-drain: one process ran at a
+    time (BENCHMARKS.md section 2)."""
+    return sent <= k or sent - k <= size // 2
+
+
 class _Reports:
     """ATTITUDE and LOCAL_POSITION_NED as the vehicle stamped them."""
 
@@ -664,12 +675,9 @@ class RealStream:
                 sent_at[j] = now
             win["sent"] = end
 
-        # Topped up when setpoint k is not out yet or no report waits to be read, else left
-        # to a later step: in practice the window is refilled once the vehicle has used it
-        # (step k's other reports are still queued when its ATTITUDE ends the wait), so a
-        # window's setpoints go out in one datagram, not one sendto (and one wake-up of the
-        # vehicle and of this thread) each
-        if win["sent"] <= k or q.empty():
+        # Topped up when setpoint k is not out yet, no report waits to be read, or half the
+        # window or less is in flight (_top_up_due), else left to a later step
+        if _top_up_due(win["sent"], k, win["size"]) or q.empty():
             top_up()
         start_ms = t0 + k * step
 
