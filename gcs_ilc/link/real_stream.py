@@ -156,8 +156,10 @@ class RealStream:
     #: The mock steps every setpoint that has arrived before it sends that pass's reports, so
     #: a window of W lets at most W steps be made per round trip of wake-ups (the mock's, the
     #: reader's, the flying thread's): with 4 the mock blocked 80-110 times a rest and trial,
-    #: with 8 40-60, with 16 25-45 (BENCHMARKS.md section 2, "The trials' own time")
-    LOCKSTEP_WINDOW_MIN = 8
+    #: with 8 40-60, with 16 25-45 (BENCHMARKS.md section 2, "The trials' own time"). Topped
+    #: up at half (:func:`_top_up_due`), 16 keeps 8 setpoints for the vehicle to step while the
+    #: ground reads the last 8 steps' reports (a top-up of 8: 520 bytes, one datagram)
+    LOCKSTEP_WINDOW_MIN = 16
     #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
     #: 25 inner-loop ticks and 4 reports: 0.12 ms of its CPU per step in the default mission's
     #: rests and trials, 2026-12-18; 1.1 ms when this was first set): a window covers one
