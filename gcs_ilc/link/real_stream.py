@@ -98,6 +98,17 @@ class _Repeat:
         return self.heading_deg
 
 
+def _top_up_due(sent: int, k: int, size: int) -> bool:
+    """Lockstep window: whether to top it up at step ``k`` with ``sent`` setpoints out and
+    reports still queued (with none queued it always is). When setpoint ``k`` is not out, or
+    when half the window (``size // 2``) or fewer of its setpoints are in flight: the vehicle
+    then steps the next half while this thread reads the reports of the one before (the two
+    processes on two cores), instead of idling until the window is used up and read. Topped
+    up only once the queue was empty, the window went fill-then-drain: one process ran at a
+    time (BENCHMARKS.md section 2)."""
+    return sent <= k or sent - k <= size // 2
+
+
 class _Reports:
     """ATTITUDE and LOCAL_POSITION_NED as the vehicle stamped them."""
 
@@ -145,8 +156,10 @@ class RealStream:
     #: The mock steps every setpoint that has arrived before it sends that pass's reports, so
     #: a window of W lets at most W steps be made per round trip of wake-ups (the mock's, the
     #: reader's, the flying thread's): with 4 the mock blocked 80-110 times a rest and trial,
-    #: with 8 40-60, with 16 25-45 (BENCHMARKS.md section 2, "The trials' own time")
-    LOCKSTEP_WINDOW_MIN = 8
+    #: with 8 40-60, with 16 25-45 (BENCHMARKS.md section 2, "The trials' own time"). Topped
+    #: up at half (:func:`_top_up_due`), 16 keeps 8 setpoints for the vehicle to step while the
+    #: ground reads the last 8 steps' reports (a top-up of 8: 520 bytes, one datagram)
+    LOCKSTEP_WINDOW_MIN = 16
     #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
     #: 25 inner-loop ticks and 4 reports: 0.12 ms of its CPU per step in the default mission's
     #: rests and trials, 2026-12-18; 1.1 ms when this was first set): a window covers one
@@ -664,12 +677,9 @@ class RealStream:
                 sent_at[j] = now
             win["sent"] = end
 
-        # Topped up when setpoint k is not out yet or no report waits to be read, else left
-        # to a later step: in practice the window is refilled once the vehicle has used it
-        # (step k's other reports are still queued when its ATTITUDE ends the wait), so a
-        # window's setpoints go out in one datagram, not one sendto (and one wake-up of the
-        # vehicle and of this thread) each
-        if win["sent"] <= k or q.empty():
+        # Topped up when setpoint k is not out yet, no report waits to be read, or half the
+        # window or less is in flight (_top_up_due), else left to a later step
+        if _top_up_due(win["sent"], k, win["size"]) or q.empty():
             top_up()
         start_ms = t0 + k * step
 
