@@ -352,6 +352,17 @@ NOTES = """## What gcs-ilc does about it (and what it does not yet)
     below the 15-20 of the figures above; at such a load the ratio has not been measured again.
     What is left at 20 %: the mission transfer (upload + verify 3.8 s), connect (1.8 s, 1.0 s of
     it the fixed `vehicle_listen_s`) and px4's parameter read (1.0 s, its fixed timeout).
+    *Rerun on 3ad381d* (2026-12-18 17:05 UTC, load 1.2, the same command; the table above): every
+    cell held, and every cell got faster, the loss-free ones more (this stop's start-up, exit and
+    lockstep window work): loss-free upload 3.7 s, stream 2.8, px4 2.7, ardupilot 2.9; at 20 %
+    11.6 s (3.1x), 8.2 (2.9x), 7.9 (2.9x), 9.2 (3.2x). So the ratio now sits at the 3x line
+    (two of four cells above it) with the lossy cells faster than when it was met; what they
+    keep is the fixed waits named above. With 6 trials a cell and two seeds (the full matrix,
+    `matrix --only ...` without `--quick`, 16:55 UTC, load 0.7-1.2), the 20 % cells on 3ad381d
+    against the code before this stop's changes (21b899b) in the same minutes, seeds 1 / 2: upload
+    18.3 / 21.8 s against 20.4 / 23.2 s, stream 11.8 / 13.1 against 13.3 / 14.0, px4 10.7 against
+    12.5, ardupilot 12.7 against 14.4; with the lockstep window's half top-up and minimum of 16
+    undone, 19.9 / 21.7, 11.8 / 12.8, 11.5 and 12.7 s: the window changed little under loss.
   - *A one-way outage of the uplink mid-upload*: PX4 drops an upload 5 s after the last message
     it received, silently (STATUSTEXT "Operation timeout", no MISSION_ACK), then answers a late
     item with ERROR; ArduPilot cancels after 8 s (OPERATION_CANCELLED). gcs-ilc stopped with
