@@ -158,7 +158,8 @@ class RealStream:
     #: reader's, the flying thread's): with 4 the mock blocked 80-110 times a rest and trial,
     #: with 8 40-60, with 16 25-45 (BENCHMARKS.md section 2, "The trials' own time"). Topped
     #: up at half (:func:`_top_up_due`), 16 keeps 8 setpoints for the vehicle to step while the
-    #: ground reads the last 8 steps' reports (a top-up of 8: 520 bytes, one datagram)
+    #: ground reads the last 8 steps' reports (a top-up of 8: 520 bytes, one datagram; the
+    #: first fill of 16, 1040 bytes, goes in two under the 1000-byte cap)
     LOCKSTEP_WINDOW_MIN = 16
     #: Wall time sitl-mock takes per step when steps come back to back (px4 personality, its
     #: 25 inner-loop ticks and 4 reports: 0.12 ms of its CPU per step in the default mission's
