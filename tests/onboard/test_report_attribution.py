@@ -28,18 +28,24 @@ def as_msg(t_ms: int, name: str, value: float):
     )
 
 
-def test_a_lua_reply_still_streaming_when_the_next_trial_starts_is_not_attributed_to_it():
-    """Real time: the ground station asked trial 7's record again from sample 0 (a lost report)
-    and had what it missed after a few runs of the reply (2 samples per 20 ms), while the
-    script went on sending the rest. It uploads trial 8 and sends its start; the script reads
-    SCR_USER1 at its next run (20 ms later here), so that run's c<k>/y<k> of trial 7 arrive
-    after the ground station listens for trial 8, followed by trial 8's own reports."""
+def _lua_with_trial_7():
+    """The shipped script in the emulated bindings at 6000 ms, trial 7 uploaded, not started."""
     pytest.importorskip("lupa")
     vehicle = ScriptVehicle(time_ms=5000)
     vehicle.on_target = lambda t, pos, yaw_deg: setattr(vehicle, "yaw_deg", yaw_deg)
     script = LuaScript(SCRIPT, vehicle)
     vehicle.upload(encode_trial([30.0 + k for k in range(N)], TS_MS / 1000.0, 7))
     script.advance_to(6000)
+    return vehicle, script
+
+
+def test_a_lua_reply_still_streaming_when_the_next_trial_starts_is_not_attributed_to_it():
+    """Real time: the ground station asked trial 7's record again from sample 0 (a lost report)
+    and had what it missed after a few runs of the reply (2 samples per 20 ms), while the
+    script went on sending the rest. It uploads trial 8 and sends its start; the script reads
+    SCR_USER1 at its next run (20 ms later here), so that run's c<k>/y<k> of trial 7 arrive
+    after the ground station listens for trial 8, followed by trial 8's own reports."""
+    vehicle, script = _lua_with_trial_7()
     vehicle.params["SCR_USER1"] = 7.0
     script.advance_to(6000 + (N + 5) * TS_MS)  # trial 7 flown, ilc_done sent
     vehicle.params["SCR_USER2"] = float(65536 * 1 + 0 + 1)  # again, from sample 0
@@ -73,12 +79,7 @@ def test_a_lua_reply_whose_ilc_rs_was_lost_still_fills_the_record():
     start, before that trial's t0: a reply stamped after this trial's t0 is this trial's even
     when its opening ilc_rs was lost (before this rule, one lost frame voided the whole reply:
     under heavy loss the script's 20 requests ran out more often)."""
-    pytest.importorskip("lupa")
-    vehicle = ScriptVehicle(time_ms=5000)
-    vehicle.on_target = lambda t, pos, yaw_deg: setattr(vehicle, "yaw_deg", yaw_deg)
-    script = LuaScript(SCRIPT, vehicle)
-    vehicle.upload(encode_trial([30.0 + k for k in range(N)], TS_MS / 1000.0, 7))
-    script.advance_to(6000)
+    vehicle, script = _lua_with_trial_7()
     rec = _PlayerRecord(7)
     rec.listening, rec.not_before_ms = True, vehicle.time_ms
     vehicle.params["SCR_USER1"] = 7.0
