@@ -186,6 +186,20 @@ def _step_budget_for(rtt, q2: float, floor: float, messages: int, link_timeout_s
     return min(budget_s, ceiling_s)
 
 
+def kept(owner, memo: str, key, compute):
+    """``compute()``, kept on ``owner`` as its attribute ``memo`` = (key, value) until ``key``
+    differs from the one it was computed under; computed every time when ``key`` is None
+    (what the value depends on cannot be told: ``CommandService._figures_key``)."""
+    if key is None:
+        return compute()
+    last = getattr(owner, memo)
+    if last[0] == key:
+        return last[1]
+    value = compute()
+    setattr(owner, memo, (key, value))
+    return value
+
+
 class LinkQuality:
     """Tries and answers of this link's requests: the measured chance that a try (out and back)
     goes unanswered, with a Laplace prior so that two lucky tries do not claim a perfect link.
@@ -495,15 +509,7 @@ class CommandService:
         (:meth:`_figures_key`), and computed once per round-trip p90 and loss figure
         (``_step_budget_for``), unless a subclass computes the step timeout or the probe's
         tries its own way."""
-        key = self._figures_key()
-        if key is not None:
-            memo = self._budget_memo
-            if memo[0] == key:
-                return memo[1]
-            budget_s = self._step_budget_s()
-            self._budget_memo = (key, budget_s)
-            return budget_s
-        return self._step_budget_s()
+        return kept(self, "_budget_memo", self._figures_key(), self._step_budget_s)
 
     def _step_budget_s(self) -> float:
         """:meth:`_lockstep_step_budget_s` computed."""

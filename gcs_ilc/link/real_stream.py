@@ -37,7 +37,7 @@ from gcs_ilc.errors import LinkError, PilotTookOver, VehicleRefused
 from gcs_ilc.link import mavparse, profiles, wire
 from gcs_ilc.link.alignment import align_reports
 from gcs_ilc.link.base import TrialRecord, record_from
-from gcs_ilc.link.commands import CommandService
+from gcs_ilc.link.commands import CommandService, kept
 from gcs_ilc.link.connection import ConnectionService
 from gcs_ilc.link.mav import HEARTBEAT_PERIOD_S
 
@@ -554,13 +554,7 @@ class RealStream:
                 self.LOCKSTEP_WINDOW_MIN,
                 self.LOCKSTEP_WINDOW_MAX,
             )
-            memo = self._window_memo
-            if memo[0] == key:
-                return memo[1]
-            size = self._lockstep_window_of_rtt()
-            self._window_memo = (key, size)
-            return size
-        return self._lockstep_window_of_rtt()
+        return kept(self, "_window_memo", key, self._lockstep_window_of_rtt)
 
     _window_memo: tuple = (None, None)  # (key, _lockstep_window) of the last call
     _step_figures_memo: tuple = (None, None)  # (key, _lockstep_step_figures) of the last call
@@ -591,17 +585,14 @@ class RealStream:
                 self.LOCKSTEP_WINDOW_MIN,
                 self.LOCKSTEP_WINDOW_MAX,
             )
-            memo = self._step_figures_memo
-            if memo[0] == key:
-                return memo[1]
-        figures = (
+        return kept(self, "_step_figures_memo", key, self._lockstep_step_figures_computed)
+
+    def _lockstep_step_figures_computed(self) -> tuple[float, float, int]:
+        return (
             self._lockstep_step_budget_s(),
             self._window_probe_timeout(),
             self._lockstep_window(),
         )
-        if key is not None:
-            self._step_figures_memo = (key, figures)
-        return figures
 
     _probe_timeout_memo: tuple = (None, None)  # (key, _window_probe_timeout) of the last call
 
@@ -628,14 +619,7 @@ class RealStream:
         Asked at every windowed step: kept until what it is computed from changes
         (``_figures_key``)."""
         key = self._figures_key()
-        if key is not None:
-            memo = self._probe_timeout_memo
-            if memo[0] == key:
-                return memo[1]
-            wait_s = self._window_probe_timeout_of_rtt()
-            self._probe_timeout_memo = (key, wait_s)
-            return wait_s
-        return self._window_probe_timeout_of_rtt()
+        return kept(self, "_probe_timeout_memo", key, self._window_probe_timeout_of_rtt)
 
     def _window_probe_timeout_of_rtt(self) -> float:
         rtt = self._rtt_p90()
